@@ -1,0 +1,267 @@
+"""Stage declarations and the one function that runs a stage through the cache.
+
+A stage author declares a `Stage` (name, version, output files, which parameters do not change
+the result) and writes a pure function `fn(ctx) -> dict` that reads `ctx.inputs`, uses
+`ctx.params` and writes its output files into `ctx.out_dir`. `run_stage` does the rest: the
+key, the lock, the cache hit, the temporary folder, the manifest, the status line and `-o`.
+No stage builds a cache path by hand.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+from crowdflow.cache.hashing import canonical_json, hash_file, hash_text
+from crowdflow.cache.store import CorruptEntry, Entry, Store
+from crowdflow.errors import BadInput
+
+
+@dataclass(frozen=True)
+class FileInput:
+    """A user file (video, trajectories, PNG mask), keyed by its content hash."""
+
+    path: Path
+
+    def key(self) -> str:
+        p = Path(self.path)
+        if not p.is_file():
+            raise BadInput(f"file not found: {p}", "check the path")
+        return hash_file(p)
+
+    def describe(self) -> dict:
+        return {"kind": "file", "path": str(self.path), "name": Path(self.path).name}
+
+
+@dataclass(frozen=True)
+class Artifact:
+    """The output of an upstream stage, keyed by its cache key."""
+
+    entry: Entry
+
+    def key(self) -> str:
+        return self.entry.key
+
+    def describe(self) -> dict:
+        return {"kind": "artifact", "stage": self.entry.stage, "key": self.entry.key,
+                "label": self.entry.manifest.get("label", "")}
+
+
+InputValue = Union[FileInput, Artifact, "list[FileInput | Artifact]"]
+
+
+@dataclass
+class StageContext:
+    """What a stage function gets.
+
+    Attributes:
+        inputs: name -> Path (file inputs) or Entry (artifacts), or a list of them.
+        params: the stage parameters (result-changing and not).
+        out_dir: the (temporary) folder to write the outputs into.
+    """
+
+    inputs: dict[str, Any]
+    params: dict[str, Any]
+    out_dir: Path
+
+    def output(self, name: str) -> Path:
+        return self.out_dir / name
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A cached stage.
+
+    Attributes:
+        name: the CLI verb (`extract`, `grid`, ...), also the cache folder.
+        version: bumped when the stage's result changes for the same inputs and parameters.
+        fn: the pure function `fn(ctx: StageContext) -> dict | None` (extra manifest fields).
+        outputs: the files fn writes into ctx.out_dir; the first is the primary artifact.
+        ignore: parameters that do not change the result (device, workers, verbosity).
+    """
+
+    name: str
+    version: int
+    fn: Callable[[StageContext], Mapping[str, Any] | None]
+    outputs: tuple[str, ...]
+    ignore: tuple[str, ...] = ()
+
+    @property
+    def primary(self) -> str:
+        return self.outputs[0]
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """The entry a stage produced or found, and how."""
+
+    entry: Entry
+    cached: bool
+    seconds: float
+
+    @property
+    def primary(self) -> Path:
+        return self.entry.path / self.entry.manifest["primary"]
+
+    def output(self, name: str) -> Path:
+        return self.entry.path / name
+
+
+Reporter = Callable[[str], None]
+
+
+def _versions() -> dict[str, str]:
+    from crowdflow import __version__
+
+    out = {"crowdflow": __version__, "python": platform.python_version()}
+    for mod in ("numpy", "torch", "cv2", "h5py", "xarray"):
+        m = sys.modules.get(mod)
+        if m is not None:
+            out[mod] = getattr(m, "__version__", "?")
+    return out
+
+
+def _input_keys(inputs: Mapping[str, InputValue]) -> tuple[dict, dict]:
+    keys: dict[str, Any] = {}
+    described: dict[str, Any] = {}
+    for name, value in sorted(inputs.items()):
+        if isinstance(value, list):
+            keys[name] = [v.key() for v in value]
+            described[name] = [{**v.describe(), "key": k} for v, k in zip(value, keys[name])]
+        else:
+            keys[name] = value.key()
+            described[name] = {**value.describe(), "key": keys[name]}
+    return keys, described
+
+
+def stage_key(stage: Stage, params: Mapping[str, Any], input_keys: Mapping[str, Any]) -> str:
+    """Key = hash(stage name, stage version, result-changing parameters, input keys)."""
+    kept = {k: v for k, v in params.items() if k not in stage.ignore}
+    return hash_text(canonical_json({"stage": stage.name, "version": stage.version, "params": kept,
+                                     "inputs": input_keys}))
+
+
+def _resolve(value: InputValue) -> Any:
+    if isinstance(value, list):
+        return [_resolve(v) for v in value]
+    return Path(value.path) if isinstance(value, FileInput) else value.entry
+
+
+def check_writable_output(out: Path) -> Path:
+    """Fail before computing where `-o PATH` cannot be written."""
+    out = Path(out)
+    parent = out.parent if str(out.parent) else Path(".")
+    if out.is_dir():
+        raise BadInput(f"-o {out} is a folder", "give a file path for -o")
+    if not parent.is_dir():
+        raise BadInput(f"cannot write -o {out}: folder {parent} does not exist", "create it or choose another -o")
+    if not os.access(parent, os.W_OK):
+        raise BadInput(f"cannot write -o {out}: folder {parent} is not writable", "choose another -o")
+    return out
+
+
+def place_output(src: Path, out: Path) -> None:
+    """Copy an artifact to where the user asked, atomically (temporary file, then os.replace)."""
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    try:
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise BadInput(f"cannot write -o {out} ({exc.strerror})", "choose another -o") from exc
+
+
+def run_stage(
+    stage: Stage,
+    *,
+    inputs: Mapping[str, InputValue],
+    params: Mapping[str, Any],
+    store: Store,
+    force: bool = False,
+    out: Path | None = None,
+    label: str = "",
+    report: Reporter | None = None,
+) -> StageResult:
+    """Run a stage through the cache: find its entry, or compute it into a new one.
+
+    Args:
+        stage: the declared stage.
+        inputs: name -> FileInput | Artifact (or a list of them).
+        params: stage parameters; those in stage.ignore stay out of the key.
+        store: the cache.
+        force: recompute even where an entry exists.
+        out: also place the primary output here (checked before computing).
+        label: a short human description kept in the manifest (e.g. the video's name).
+        report: called with the one status line (`extract  cached  ab12cd34`).
+    """
+    say = report or (lambda line: None)
+    if out is not None:
+        out = check_writable_output(out)
+    input_keys, described = _input_keys(inputs)
+    params = dict(params)
+    key = stage_key(stage, params, input_keys)
+    t0 = time.perf_counter()
+    with store.lock(stage.name, key):
+        store.sweep_temporaries(stage.name, key)
+        entry = None
+        if not force:
+            try:
+                entry = store.load(stage.name, key)
+            except CorruptEntry as exc:
+                say(f"[yellow]{stage.name:<9}corrupt entry: {exc}; recomputing[/]")
+                store.remove(stage.name, key)
+        if entry is not None:
+            result = StageResult(entry=entry, cached=True, seconds=time.perf_counter() - t0)
+            say(f"{stage.name:<9}[green]cached[/]    {entry.short}  {label}".rstrip())
+        else:
+            tmp = store.tempdir(stage.name, key)
+            try:
+                ctx = StageContext(inputs={k: _resolve(v) for k, v in inputs.items()}, params=params, out_dir=tmp)
+                meta = stage.fn(ctx) or {}
+                missing = [name for name in stage.outputs if not (tmp / name).is_file()]
+                if missing:
+                    raise RuntimeError(f"stage {stage.name} did not write {', '.join(missing)}")
+                seconds = time.perf_counter() - t0
+                manifest = {
+                    "stage": stage.name, "version": stage.version, "key": key, "label": label,
+                    "primary": stage.primary,
+                    "params": {k: v for k, v in params.items() if k not in stage.ignore},
+                    "ignored_params": {k: v for k, v in params.items() if k in stage.ignore},
+                    "inputs": described, "versions": _versions(), "duration_s": round(seconds, 3),
+                    "meta": dict(meta),
+                }
+                manifest = json.loads(canonical_json(manifest))
+                entry = store.commit(tmp, stage.name, key, manifest)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            result = StageResult(entry=entry, cached=False, seconds=seconds)
+            say(f"{stage.name:<9}[cyan]computed[/]  {seconds:.1f} s  {entry.short}  {label}".rstrip())
+    if out is not None:
+        place_output(result.primary, out)
+        say(f"{'':<9}-> {out}")
+    return result
+
+
+def upstream(store: Store, stage_name: str, *, for_stage: str, report: Reporter | None = None,
+             hint: str | None = None) -> Entry:
+    """The latest artifact of an upstream stage in this cache, named on a status line.
+
+    Raises BadInput where there is none.
+    """
+    entry = store.latest(stage_name)
+    if entry is None:
+        raise BadInput(f"no {stage_name} artifact in the cache {store.root}",
+                       hint or f"run `crowdflow {stage_name}` first, or pass the input file")
+    if report:
+        label = entry.manifest.get("label", "")
+        report(f"{for_stage:<9}<- {stage_name} {entry.short}" + (f" ({label})" if label else ""))
+    return entry

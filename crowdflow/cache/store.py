@@ -1,0 +1,189 @@
+"""The on-disk store: `<root>/<stage>/<key[:2]>/<key>/` with outputs and a `manifest.json`.
+
+An entry becomes visible in one `os.replace` of a finished temporary folder that already holds
+its manifest, so a folder without a manifest is never a valid entry (a run killed mid-stage
+leaves only a temporary folder, which is ignored and swept). A lock file per key serialises
+two processes computing the same key: the second waits, then finds the first one's entry.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from crowdflow.errors import BadInput
+
+MANIFEST = "manifest.json"
+ENV_CACHE = "CROWDFLOW_CACHE"
+DEFAULT_ROOT = Path(".crowdflow") / "cache"
+_TMP_PREFIX = ".tmp-"
+
+
+def default_root(cache_dir: Path | None = None) -> Path:
+    """`--cache-dir`, else `$CROWDFLOW_CACHE`, else `.crowdflow/cache` in the working directory."""
+    if cache_dir is not None:
+        return Path(cache_dir)
+    env = os.environ.get(ENV_CACHE)
+    return Path(env) if env else DEFAULT_ROOT
+
+
+def default_store(cache_dir: Path | None = None) -> Store:
+    return Store(default_root(cache_dir))
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One cache entry: its folder and its manifest."""
+
+    stage: str
+    key: str
+    path: Path
+    manifest: dict
+
+    @property
+    def short(self) -> str:
+        return self.key[:8]
+
+    def output(self, name: str) -> Path:
+        return self.path / name
+
+
+class CorruptEntry(Exception):
+    """An entry whose manifest is unreadable or whose outputs are missing or changed."""
+
+
+class Store:
+    """A cache root."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+
+    def entry_path(self, stage: str, key: str) -> Path:
+        return self.root / stage / key[:2] / key
+
+    # --- reading ---------------------------------------------------------------------------
+
+    def load(self, stage: str, key: str, *, deep: bool = False) -> Entry | None:
+        """The entry for (stage, key), None where there is none or it is incomplete.
+
+        Raises CorruptEntry where the manifest is unreadable or an output is missing or has
+        another size (or, with deep=True, another content hash).
+        """
+        path = self.entry_path(stage, key)
+        mpath = path / MANIFEST
+        if not mpath.is_file():
+            return None
+        try:
+            manifest = json.loads(mpath.read_text())
+            outputs = manifest["outputs"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise CorruptEntry(f"manifest of {stage} {key[:8]} is unreadable ({exc})") from exc
+        for name, info in outputs.items():
+            f = path / name
+            if not f.is_file() or f.stat().st_size != info["size"]:
+                raise CorruptEntry(f"output {name} of {stage} {key[:8]} is missing or truncated")
+            if deep:
+                from crowdflow.cache.hashing import hash_file
+
+                if hash_file(f) != info["hash"]:
+                    raise CorruptEntry(f"output {name} of {stage} {key[:8]} has changed since it was written")
+        return Entry(stage=stage, key=key, path=path, manifest=manifest)
+
+    def entries(self, stage: str | None = None) -> list[Entry]:
+        """All readable complete entries (optionally of one stage), oldest first."""
+        found: list[Entry] = []
+        if not self.root.is_dir():
+            return found
+        stages = [stage] if stage else sorted(p.name for p in self.root.iterdir() if p.is_dir())
+        for st in stages:
+            sdir = self.root / st
+            if not sdir.is_dir():
+                continue
+            for mpath in sdir.glob(f"*/*/{MANIFEST}"):
+                key = mpath.parent.name
+                try:
+                    e = self.load(st, key)
+                except CorruptEntry:
+                    continue
+                if e is not None:
+                    found.append(e)
+        found.sort(key=lambda e: e.manifest.get("created", 0.0))
+        return found
+
+    def latest(self, stage: str) -> Entry | None:
+        """The most recently created entry of a stage."""
+        es = self.entries(stage)
+        return es[-1] if es else None
+
+    def find(self, prefix: str) -> list[Entry]:
+        """Entries whose key starts with prefix (any stage)."""
+        return [e for e in self.entries() if e.key.startswith(prefix)]
+
+    # --- writing ---------------------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def lock(self, stage: str, key: str) -> Iterator[None]:
+        """An exclusive lock on one key, across processes (flock on `<key>.lock`)."""
+        path = self.entry_path(stage, key)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise BadInput(f"cannot create the cache folder {path.parent} ({exc.strerror})",
+                           "pass a writable --cache-dir or set CROWDFLOW_CACHE") from exc
+        lock_path = path.parent / f"{key}.lock"
+        with open(lock_path, "a+") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    def tempdir(self, stage: str, key: str) -> Path:
+        """A fresh temporary folder next to the entry's destination."""
+        parent = self.entry_path(stage, key).parent
+        parent.mkdir(parents=True, exist_ok=True)
+        return Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{key[:8]}-", dir=parent))
+
+    def commit(self, tmp: Path, stage: str, key: str, manifest: dict) -> Entry:
+        """Write the manifest into tmp, then move tmp into place in one os.replace."""
+        from crowdflow.cache.hashing import hash_file
+
+        outputs = {}
+        for f in sorted(tmp.iterdir()):
+            if f.is_file() and f.name != MANIFEST:
+                outputs[f.name] = {"size": f.stat().st_size, "hash": hash_file(f)}
+        manifest = {**manifest, "outputs": outputs, "created": time.time()}
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
+        dest = self.entry_path(stage, key)
+        if dest.exists():
+            shutil.rmtree(dest)
+        os.replace(tmp, dest)
+        return Entry(stage=stage, key=key, path=dest, manifest=manifest)
+
+    def remove(self, stage: str, key: str) -> None:
+        path = self.entry_path(stage, key)
+        if path.exists():
+            shutil.rmtree(path, ignore_errors=True)
+
+    def sweep_temporaries(self, stage: str, key: str) -> None:
+        """Remove temporary folders of a key left by a killed run (called under its lock)."""
+        parent = self.entry_path(stage, key).parent
+        if parent.is_dir():
+            for p in parent.glob(f"{_TMP_PREFIX}{key[:8]}-*"):
+                shutil.rmtree(p, ignore_errors=True)
+
+    def clear(self, stage: str | None = None) -> int:
+        """Remove all entries (of one stage); returns how many were removed."""
+        n = len(self.entries(stage))
+        target = self.root / stage if stage else self.root
+        if target.exists():
+            shutil.rmtree(target)
+        return n

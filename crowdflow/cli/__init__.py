@@ -1,0 +1,1 @@
+"""The command line: one thin module per verb, each with `register(app)` and an `ORDER`."""

@@ -1,0 +1,226 @@
+"""`flow.h5`: dense optical flow per frame pair (h5py).
+
+Layout (DESIGN.md "Formats and names"): dataset `flow` [n_pairs, H, W, 2] (u, v) in px per
+frame, float16 on disk, one chunk per frame, gzip + shuffle; datasets `time` [n_pairs] (s, first
+frame of each pair), `frame` [n_pairs] and `dt` [n_pairs] (s per frame over the pair, for
+variable frame rates); optional `mask` [n_pairs, H, W] uint8 (1 = crowd pixel); attributes
+`fps`, `units`, `method`, `params` (JSON), `source_sha`, `source_name`, `crowdflow_version`.
+Frames that could not be computed are NaN, never silently zero.
+
+Writing compresses each chunk in a background thread (zlib releases the GIL) and stores it with
+`write_direct_chunk`, so HDF5 output overlaps the flow computation.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from crowdflow import __version__
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+
+GZIP_LEVEL = 1  # measured: level 1 is 15 ms / 768 x 576 frame, level 4 only 4 % smaller
+
+
+def _shuffle(a: np.ndarray) -> bytes:
+    """HDF5's shuffle filter: byte k of every element, for k = 0..itemsize-1, in turn."""
+    b = np.ascontiguousarray(a).view(np.uint8).reshape(-1, a.dtype.itemsize)
+    return b.T.tobytes()
+
+
+def _encode(a: np.ndarray) -> bytes:
+    return zlib.compress(_shuffle(a), GZIP_LEVEL)
+
+
+class FlowWriter:
+    """Append flow frames to a new flow.h5, compressing in a background thread.
+
+    Use as a context manager; `append` one frame pair at a time; memory stays bounded by the
+    queue (a few frames).
+    """
+
+    def __init__(self, path: Path, *, height: int, width: int, fps: float, method: str,
+                 params: dict[str, Any], source_sha: str, source_name: str, with_mask: bool = False,
+                 extra_attrs: dict[str, Any] | None = None, queue_size: int = 4) -> None:
+        self.path = Path(path)
+        self.h, self.w = height, width
+        self.f = h5py.File(self.path, "w")
+        self.flow = self.f.create_dataset(
+            N.H5_FLOW, shape=(0, height, width, 2), maxshape=(None, height, width, 2), dtype="f2",
+            chunks=(1, height, width, 2), compression="gzip", compression_opts=GZIP_LEVEL, shuffle=True)
+        self.flow.attrs[N.H5_ATTR_UNITS] = N.FLOW_UNITS
+        self.mask = None
+        if with_mask:
+            self.mask = self.f.create_dataset(
+                N.H5_MASK, shape=(0, height, width), maxshape=(None, height, width), dtype="u1",
+                chunks=(1, height, width), compression="gzip", compression_opts=GZIP_LEVEL, shuffle=True)
+        attrs = {N.H5_ATTR_FPS: float(fps), N.H5_ATTR_UNITS: N.FLOW_UNITS, N.H5_ATTR_METHOD: method,
+                 N.H5_ATTR_PARAMS: json.dumps(params, sort_keys=True), N.H5_ATTR_SOURCE_SHA: source_sha,
+                 N.H5_ATTR_SOURCE_NAME: source_name, N.H5_ATTR_VERSION: __version__}
+        attrs.update(extra_attrs or {})
+        for k, v in attrs.items():
+            self.f.attrs[k] = v
+        self.times: list[float] = []
+        self.frames: list[int] = []
+        self.dts: list[float] = []
+        self._q: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            if self._error is not None:
+                continue
+            try:
+                i, flow, mask = item
+                self.flow.id.write_direct_chunk((i, 0, 0, 0), _encode(flow.astype(np.float16)))
+                if mask is not None and self.mask is not None:
+                    self.mask.id.write_direct_chunk((i, 0, 0), _encode(mask.astype(np.uint8)))
+            except BaseException as exc:  # surfaced in append / close
+                self._error = exc
+
+    def append(self, flow: np.ndarray, *, time: float, frame: int, dt: float, mask: np.ndarray | None = None) -> None:
+        """Add one pair: flow [H, W, 2] px/frame (NaN where not computed)."""
+        if self._error is not None:
+            raise self._error
+        i = len(self.times)
+        self.flow.resize(i + 1, axis=0)
+        if self.mask is not None:
+            self.mask.resize(i + 1, axis=0)
+        self.times.append(float(time))
+        self.frames.append(int(frame))
+        self.dts.append(float(dt))
+        self._q.put((i, flow, mask))
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self._q.put(None)
+            self._thread.join()
+        try:
+            if self._error is not None:
+                raise self._error
+            t = self.f.create_dataset(N.H5_TIME, data=np.asarray(self.times, dtype="f8"))
+            t.attrs[N.H5_ATTR_UNITS] = "s"
+            self.f.create_dataset(N.H5_FRAME, data=np.asarray(self.frames, dtype="i8"))
+            d = self.f.create_dataset(N.H5_DT, data=np.asarray(self.dts, dtype="f8"))
+            d.attrs[N.H5_ATTR_UNITS] = "s"
+        finally:
+            self.f.close()
+
+    def __enter__(self) -> FlowWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self._q.put(None)
+            self._thread.join()
+            self.f.close()
+        else:
+            self.close()
+
+
+@dataclass
+class FlowFile:
+    """An open, validated flow.h5 (read-only). Frames are read one at a time.
+
+    Attributes:
+        n: number of pairs; height, width: frame size (px); fps: nominal frames per second.
+        time, frame, dt: [n] arrays; attrs: all file attributes.
+    """
+
+    path: Path
+    h5: h5py.File
+    n: int
+    height: int
+    width: int
+    fps: float
+    time: np.ndarray
+    frame: np.ndarray
+    dt: np.ndarray
+    attrs: dict[str, Any]
+
+    @property
+    def has_mask(self) -> bool:
+        return N.H5_MASK in self.h5
+
+    def read(self, i: int) -> np.ndarray:
+        """Pair i as float32 [H, W, 2] px/frame."""
+        return self.h5[N.H5_FLOW][i].astype(np.float32)
+
+    def read_mask(self, i: int) -> np.ndarray:
+        """Pair i's crowd mask, bool [H, W]."""
+        return self.h5[N.H5_MASK][i].astype(bool)
+
+    def velocity(self, i: int) -> np.ndarray:
+        """Pair i in px/s, float32 [H, W, 2]."""
+        return self.read(i) / np.float32(self.dt[i])
+
+    def close(self) -> None:
+        self.h5.close()
+
+    def __enter__(self) -> FlowFile:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_flow(path: Path) -> FlowFile:
+    """Open and validate a flow.h5; a file of another layout is a BadInput naming what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"flow file not found: {path}", "run `crowdflow extract VIDEO` to make one")
+    try:
+        h5 = h5py.File(path, "r")
+    except OSError as exc:
+        raise BadInput(f"{path} is not an HDF5 file ({exc})", "pass a flow.h5 written by `crowdflow extract`") from exc
+    try:
+        hint = "pass a flow.h5 written by `crowdflow extract`"
+        if N.H5_FLOW not in h5 or N.H5_TIME not in h5:
+            raise BadInput(f"{path} has no '{N.H5_FLOW}' and '{N.H5_TIME}' datasets: not a crowdflow flow file", hint)
+        flow = h5[N.H5_FLOW]
+        if flow.ndim != 4 or flow.shape[-1] != 2:
+            raise BadInput(f"{path}: dataset '{N.H5_FLOW}' has shape {flow.shape}, expected [n, H, W, 2]", hint)
+        n = flow.shape[0]
+        if n == 0:
+            raise BadInput(f"{path} holds no flow frames", "extract from a video with at least two frames")
+        time = h5[N.H5_TIME][()]
+        if time.shape != (n,):
+            raise BadInput(f"{path}: '{N.H5_TIME}' has {time.shape} values for {n} flow frames", hint)
+        fps = float(h5.attrs.get(N.H5_ATTR_FPS, np.nan))
+        if not np.isfinite(fps) or fps <= 0:
+            raise BadInput(f"{path}: attribute '{N.H5_ATTR_FPS}' is missing or not positive", hint)
+        frame = h5[N.H5_FRAME][()] if N.H5_FRAME in h5 else np.arange(n)
+        dt = h5[N.H5_DT][()] if N.H5_DT in h5 else np.full(n, 1.0 / fps)
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in h5.attrs.items()}
+        return FlowFile(path=path, h5=h5, n=n, height=flow.shape[1], width=flow.shape[2], fps=fps, time=time,
+                        frame=frame, dt=dt, attrs=attrs)
+    except BaseException:
+        h5.close()
+        raise
+
+
+def write_flow(path: Path, flow: np.ndarray, *, time: np.ndarray, fps: float, method: str = "truth",
+               params: dict | None = None, source_sha: str = "", source_name: str = "",
+               mask: np.ndarray | None = None, dt: np.ndarray | None = None) -> None:
+    """Write a whole flow array [n, H, W, 2] (px/frame) at once (ground truth, tests)."""
+    n, h, w, _ = flow.shape
+    dt = np.full(n, 1.0 / fps) if dt is None else dt
+    with FlowWriter(path, height=h, width=w, fps=fps, method=method, params=params or {}, source_sha=source_sha,
+                    source_name=source_name, with_mask=mask is not None) as wr:
+        for i in range(n):
+            wr.append(flow[i], time=float(time[i]), frame=i, dt=float(dt[i]),
+                      mask=None if mask is None else mask[i])

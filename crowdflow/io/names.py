@@ -1,0 +1,52 @@
+"""Every name used in crowdflow's files: netCDF variables, dimensions, attributes, HDF5 datasets.
+
+Import these constants instead of writing the strings, so that a rename is one edit.
+"""
+
+# --- fields.nc (xarray / netCDF4, CF-1.12 style) -------------------------------------------
+DIM_TIME = "time"
+DIM_Y = "y"
+DIM_X = "x"
+DIM_TRIAL = "trial"
+
+COORD_FRAME = "frame"  # frame index beside time, dims (time,)
+
+VAR_U = "u"  # velocity, x component (px s-1 or m s-1)
+VAR_V = "v"  # velocity, y component
+VAR_MASS = "mass"  # P2G weight sum of the gridded pixels / particles
+VAR_OCCUPANCY = "occupancy"  # fraction of crowd pixels per cell
+VAR_DENSITY = "density"  # persons m-2
+VAR_U_PEOPLE = "u_people"  # P2G of the people's own velocities (ground truth)
+VAR_V_PEOPLE = "v_people"
+VAR_MASS_PEOPLE = "mass_people"
+VAR_U_STD = "u_std"  # spread over stochastic trials
+VAR_V_STD = "v_std"
+
+ATTR_DX = "dx"
+ATTR_FPS = "fps"
+ATTR_UNITS = "units"
+ATTR_SPACE_UNITS = "space_units"
+ATTR_SOURCE = "source"
+ATTR_MASK = "mask"
+ATTR_PX_PER_M = "px_per_m"
+ATTR_ORIGIN = "origin"  # (x0, y0) of the gridded region, in space units
+ATTR_CONVENTIONS = "Conventions"
+CONVENTIONS = "CF-1.12"
+ATTR_VERSION = "crowdflow_version"
+ATTR_PARAMS = "crowdflow_params"  # canonical JSON of the stage parameters
+
+# --- flow.h5 (h5py) -------------------------------------------------------------------------
+H5_FLOW = "flow"  # [n_pairs, H, W, 2] float16, px per frame
+H5_TIME = "time"  # [n_pairs] s, time of the first frame of each pair
+H5_FRAME = "frame"  # [n_pairs] index of the first frame of each pair
+H5_DT = "dt"  # [n_pairs] s per frame over the pair (handles variable frame rate)
+H5_MASK = "mask"  # [n_pairs, H, W] uint8, 1 where crowd (optional)
+H5_ATTR_FPS = "fps"
+H5_ATTR_UNITS = "units"
+H5_ATTR_METHOD = "method"
+H5_ATTR_PARAMS = "params"
+H5_ATTR_SOURCE_SHA = "source_sha"
+H5_ATTR_SOURCE_NAME = "source_name"
+H5_ATTR_VERSION = "crowdflow_version"
+H5_ATTR_MASK_METHOD = "mask_method"
+FLOW_UNITS = "px frame-1"

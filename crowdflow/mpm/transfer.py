@@ -1,0 +1,197 @@
+"""Particle <-> grid transfers with quadratic B-splines: the one place P2G and G2P are written.
+
+Used by the `grid` stage (every pixel a particle) and by the CrowdMPM engine (every person a
+particle). Each particle touches only the 3 x 3 nodes around it, so a transfer costs
+O(particles + cells): scatter with `index_add`, gather with indexing; never a particles x cells
+tensor.
+
+Quadratic B-spline in node units (taichi mpm88): with fx the particle position in node units
+and base = floor(fx - 0.5), frac = fx - base in [0.5, 1.5),
+    w0 = 0.5 (1.5 - frac)^2,  w1 = 0.75 - (frac - 1)^2,  w2 = 0.5 (frac - 0.5)^2.
+The weights sum to 1 and reproduce linear functions exactly (sum w (x_i - x_p) = 0).
+Nodes outside the grid are clamped to the edge node, so mass and momentum are conserved.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from crowdflow.mpm.grid import GridSpec
+
+
+def bspline_1d(fx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Quadratic B-spline weights of positions in node units.
+
+    Args:
+        fx: [N] positions in node units (node i at fx = i).
+
+    Returns:
+        base: [N] long, index of the first of the three nodes.
+        w: [N, 3] weights (sum to 1).
+        offset: [N, 3] node position minus particle position, in node units.
+    """
+    base = torch.floor(fx - 0.5)
+    frac = fx - base
+    w = torch.stack(
+        (0.5 * (1.5 - frac) ** 2, 0.75 - (frac - 1.0) ** 2, 0.5 * (frac - 0.5) ** 2), dim=-1
+    )
+    k = torch.arange(3, dtype=fx.dtype, device=fx.device)
+    offset = k - frac.unsqueeze(-1)
+    return base.long(), w, offset
+
+
+@dataclass(frozen=True)
+class Stencil:
+    """The 3 x 3 nodes of each particle and their weights.
+
+    Attributes:
+        index: [N, 9] long, flat node index j * nx + i (clamped into the grid).
+        weight: [N, 9] B-spline weight w_ip.
+        offset: [N, 9, 2] x_i - x_p in space units (x, y).
+        n_cells: number of grid nodes.
+    """
+
+    index: torch.Tensor
+    weight: torch.Tensor
+    offset: torch.Tensor
+    n_cells: int
+
+
+def stencil(positions: torch.Tensor, grid: GridSpec) -> Stencil:
+    """The quadratic B-spline stencil of particles on a grid.
+
+    Args:
+        positions: [N, 2] particle positions (x, y) in space units.
+        grid: the grid.
+    """
+    fx = (positions[:, 0] - grid.x0) / grid.dx - 0.5
+    fy = (positions[:, 1] - grid.y0) / grid.dx - 0.5
+    bx, wx, ox = bspline_1d(fx)
+    by, wy, oy = bspline_1d(fy)
+    k = torch.arange(3, device=positions.device)
+    ix = (bx.unsqueeze(-1) + k).clamp(0, grid.nx - 1)  # [N, 3]
+    iy = (by.unsqueeze(-1) + k).clamp(0, grid.ny - 1)
+    index = (iy.unsqueeze(-1) * grid.nx + ix.unsqueeze(-2)).reshape(-1, 9)  # [N, 3(y), 3(x)]
+    weight = (wy.unsqueeze(-1) * wx.unsqueeze(-2)).reshape(-1, 9)
+    offset = torch.stack(
+        (ox.unsqueeze(-2).expand(-1, 3, 3), oy.unsqueeze(-1).expand(-1, 3, 3)), dim=-1
+    ).reshape(-1, 9, 2) * grid.dx
+    return Stencil(index=index, weight=weight, offset=offset, n_cells=grid.n_cells)
+
+
+def p2g(st: Stencil, values: torch.Tensor) -> torch.Tensor:
+    """Scatter per-particle values to the grid: out_i = sum_p w_ip values_p.
+
+    Args:
+        st: the particles' stencil.
+        values: [N, C] per-particle values (already multiplied by mass where needed).
+
+    Returns:
+        [n_cells, C] grid sums.
+    """
+    contrib = st.weight.unsqueeze(-1) * values.unsqueeze(1)  # [N, 9, C]
+    out = values.new_zeros((st.n_cells, values.shape[-1]))
+    return out.index_add(0, st.index.reshape(-1), contrib.reshape(-1, values.shape[-1]))
+
+
+def p2g_per_node(st: Stencil, contrib: torch.Tensor) -> torch.Tensor:
+    """Scatter per-(particle, node) contributions already weighted: out_i = sum_p contrib_ip.
+
+    Args:
+        contrib: [N, 9, C].
+
+    Returns:
+        [n_cells, C].
+    """
+    out = contrib.new_zeros((st.n_cells, contrib.shape[-1]))
+    return out.index_add(0, st.index.reshape(-1), contrib.reshape(-1, contrib.shape[-1]))
+
+
+def g2p(st: Stencil, grid_values: torch.Tensor) -> torch.Tensor:
+    """Gather grid values to particles: out_p = sum_i w_ip grid_i.
+
+    Args:
+        grid_values: [n_cells, C].
+
+    Returns:
+        [N, C].
+    """
+    return (st.weight.unsqueeze(-1) * grid_values[st.index]).sum(dim=1)
+
+
+def g2p_affine(st: Stencil, grid_velocity: torch.Tensor, dx: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """APIC gather (eq. 5-6): v_p = sum w v_i and C_p = 4 / dx^2 sum w v_i (x_i - x_p)^T.
+
+    Args:
+        grid_velocity: [n_cells, 2].
+        dx: grid spacing (space units).
+
+    Returns:
+        v: [N, 2]; C: [N, 2, 2] with C[p, a, b] = d v_a / d x_b.
+    """
+    vi = grid_velocity[st.index]  # [N, 9, 2]
+    wv = st.weight.unsqueeze(-1) * vi
+    v = wv.sum(dim=1)
+    C = (4.0 / dx**2) * torch.einsum("pka,pkb->pab", wv, st.offset)
+    return v, C
+
+
+def velocity_from_momentum(momentum: torch.Tensor, mass: torch.Tensor, min_mass: float = 1e-12) -> torch.Tensor:
+    """v = (m v) / m where m > min_mass, else 0 (empty cells never divide by zero).
+
+    Args:
+        momentum: [..., C]; mass: [...].
+    """
+    safe = mass > min_mass
+    denom = torch.where(safe, mass, torch.ones_like(mass))
+    return torch.where(safe.unsqueeze(-1), momentum / denom.unsqueeze(-1), torch.zeros_like(momentum))
+
+
+# --- regular lattices (every pixel of an image a particle) ---------------------------------
+
+
+def lattice_weights(n_points: int, first: float, step: float, x0: float, dx: float, n_nodes: int) -> np.ndarray:
+    """Dense 1D B-spline weight matrix of points on a regular lattice: [n_nodes, n_points].
+
+    Point k is at first + k * step. The same weights as `stencil`, factored per axis: for a
+    lattice, P2G in 2D is Wy @ values @ Wx^T, which costs O(H W (ny + nx)) without any scatter.
+    The matrix is per axis (pixels of one row x nodes of one row), never particles x cells.
+    """
+    pos = torch.as_tensor(first + step * np.arange(n_points), dtype=torch.float64)
+    base, w, _ = bspline_1d((pos - x0) / dx - 0.5)
+    idx = (base.unsqueeze(-1) + torch.arange(3)).clamp(0, n_nodes - 1)
+    out = torch.zeros((n_nodes, n_points), dtype=torch.float64)
+    cols = torch.arange(n_points).unsqueeze(-1).expand(-1, 3)
+    out.index_put_((idx.reshape(-1), cols.reshape(-1)), w.reshape(-1), accumulate=True)
+    return out.numpy()
+
+
+@dataclass(frozen=True)
+class LatticeTransfer:
+    """P2G / G2P between an image lattice (pixel centres) and a grid, separable per axis.
+
+    Attributes:
+        wy: [ny, H] weights along y; wx: [nx, W] weights along x.
+    """
+
+    wy: np.ndarray
+    wx: np.ndarray
+
+    @classmethod
+    def for_image(cls, grid: GridSpec, *, height: int, width: int, x_first: float = 0.5, y_first: float = 0.5,
+                  step: float = 1.0) -> LatticeTransfer:
+        """Pixel (r, c) at (x_first + c step, y_first + r step): centres of pixels by default."""
+        wy = lattice_weights(height, y_first, step, grid.y0, grid.dx, grid.ny).astype(np.float32)
+        wx = lattice_weights(width, x_first, step, grid.x0, grid.dx, grid.nx).astype(np.float32)
+        return cls(wy=wy, wx=wx)
+
+    def p2g(self, values: np.ndarray) -> np.ndarray:
+        """[..., H, W] per-pixel values -> [..., ny, nx] grid sums (sum_p w_ip values_p)."""
+        return self.wy @ values @ self.wx.T
+
+    def g2p(self, grid_values: np.ndarray) -> np.ndarray:
+        """[..., ny, nx] grid values -> [..., H, W] interpolated per pixel (sum_i w_ip v_i)."""
+        return self.wy.T @ grid_values @ self.wx

@@ -1,0 +1,42 @@
+"""Terminal output: the status lines of stages and rich progress bars with rate and ETA."""
+
+from __future__ import annotations
+
+from rich.console import Console
+from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, Task, TextColumn,
+                           TimeElapsedColumn, TimeRemainingColumn)
+from rich.text import Text
+
+console = Console(highlight=False)
+err_console = Console(stderr=True, highlight=False)
+
+
+def say(line: str) -> None:
+    """One status line on stdout (rich markup allowed)."""
+    console.print(line)
+
+
+def warn(line: str) -> None:
+    """One warning line on stderr."""
+    err_console.print(f"[yellow]warning:[/] {line}")
+
+
+class RateColumn(ProgressColumn):
+    """Items per second, with the item's unit (`pairs/s`, `frames/s`, `steps/s`)."""
+
+    def __init__(self, unit: str) -> None:
+        super().__init__()
+        self.unit = unit
+
+    def render(self, task: Task) -> Text:
+        speed = task.finished_speed or task.speed
+        return Text(f"{speed:6.1f} {self.unit}/s" if speed else f"   ... {self.unit}/s", style="progress.data.speed")
+
+
+def progress(unit: str = "it", *, transient: bool = False) -> Progress:
+    """A progress bar: description, bar, done / total, rate, elapsed, ETA."""
+    return Progress(
+        TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
+        RateColumn(unit), TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
+        console=console, transient=transient,
+    )
