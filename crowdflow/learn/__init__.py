@@ -1,0 +1,1 @@
+"""Learning: training, prediction, baselines, metrics."""

@@ -1,0 +1,48 @@
+"""The one interface every field predictor implements: CrowdMPM variants and baselines alike.
+
+`eval` runs every predictor on the same split through this protocol, so a new baseline or model
+variant is one class. Velocities are in the fields' units (px s-1 or m s-1); times in seconds.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import xarray as xr
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """Predicts future velocity fields from observed ones.
+
+    Attributes:
+        name: the row name in tables (`persistence`, `crowd-active`, ...).
+        n_params: number of learned parameters (0 for a fixed rule).
+        n_input_frames: how many observed frames a prediction needs (1 for CrowdMPM).
+        stochastic: whether trials differ.
+    """
+
+    name: str
+    n_params: int
+    n_input_frames: int
+    stochastic: bool
+
+    def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
+        """Learn from training fields (each a fields.nc Dataset, possibly a time slice)."""
+
+    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
+                seed: int = 0) -> np.ndarray:
+        """Roll out from the observed frame index `start`.
+
+        Args:
+            fields: observed fields (u, v, mass on (time, y, x)); only frames <= start may be used.
+            start: index along `time` of the last observed frame.
+            times: [T] seconds after fields.time[start] at which to predict (> 0).
+            trials: number of stochastic trials.
+            seed: random seed (same seed, same result).
+
+        Returns:
+            [trials, T, ny, nx, 2] predicted (u, v).
+        """
+        ...
