@@ -50,3 +50,14 @@ H5_ATTR_SOURCE_NAME = "source_name"
 H5_ATTR_VERSION = "crowdflow_version"
 H5_ATTR_MASK_METHOD = "mask_method"
 FLOW_UNITS = "px frame-1"
+
+# --- analysis.nc (crowdflow analyze) and simulation outputs --------------------------------
+VAR_DIVERGENCE = "divergence"  # s-1
+VAR_CURL = "curl"  # s-1, dv/dx - du/dy (x right, y down)
+VAR_SPEED = "speed"  # velocity units
+VAR_VELOCITY_VARIANCE = "velocity_variance"  # m2 s-2, local (Gaussian) variance of velocity
+VAR_PRESSURE = "pressure"  # s-2, crowd pressure (density x velocity variance)
+VAR_STRESS = "stress"  # crowd-material stress magnitude on the grid
+ATTR_SIGNED = "signed"  # 1 where a variable is signed (diverging colour map centred on zero)
+ATTR_THRESHOLD = "danger_threshold"  # the level above which a variable is outlined as dangerous
+ATTR_QUANTITY = "quantity"  # which quantity an analysis.nc holds
