@@ -1,0 +1,280 @@
+"""Head trajectories: read the Juelich / PeTrack text format and JuPedSim sqlite, write the text.
+
+A `Trajectories` holds one row per (person, frame), sorted by (id, frame): ids, frames, positions
+and velocities as flat arrays. Velocities are PedPy's: central differences over +-`frame_step`
+frames, the window shrinking near the ends of a trajectory (PedPy's `BORDER_ADAPTIVE`), one-sided
+on a trajectory's first and last frame so that every row has one.
+
+Text format (PeTrack, the Juelich experiments, PedPy's demo data): columns `id frame x y [z]`,
+`#` comment lines; a `# framerate: 25 fps` line gives the frame rate and `x/m` / `x/cm` (or
+`in m` / `in cm`) in a comment the unit. A file without them needs `fps` and `unit`
+explicitly. Files ending `.gz` are read and written gzip-compressed.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import re
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from crowdflow.errors import BadInput
+
+UNITS = {"m": 1.0, "cm": 0.01}
+DEFAULT_FRAME_STEP = 5  # +-5 frames = 0.4 s at 25 fps, PedPy's usual window
+SQLITE_SUFFIXES = (".sqlite", ".sqlite3", ".db")
+
+
+@dataclass(frozen=True)
+class Trajectories:
+    """Trajectories of people, one row per (person, frame), sorted by (id, frame).
+
+    Attributes:
+        id: [N] int64 person id.
+        frame: [N] int64 frame index.
+        x, y: [N] float64 position (`units`: m, or px once in image coordinates).
+        vx, vy: [N] float64 velocity (`units` per second).
+        fps: frames per second.
+        units: "m" or "px".
+    """
+
+    id: np.ndarray
+    frame: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    fps: float
+    units: str = "m"
+
+    @property
+    def time(self) -> np.ndarray:
+        """[N] s."""
+        return self.frame / self.fps
+
+    @property
+    def n_people(self) -> int:
+        return int(np.unique(self.id).size)
+
+    @property
+    def frame_range(self) -> tuple[int, int]:
+        """(first, last) frame index, inclusive."""
+        return int(self.frame.min()), int(self.frame.max())
+
+    def at_frame(self, f: int) -> np.ndarray:
+        """Row indices of the people present at frame f (sorted by id)."""
+        return np.flatnonzero(self.frame == f)
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of all positions."""
+        return float(self.x.min()), float(self.y.min()), float(self.x.max()), float(self.y.max())
+
+
+def make_trajectories(*, id: np.ndarray, frame: np.ndarray, x: np.ndarray, y: np.ndarray, fps: float,
+                      units: str = "m", frame_step: int = DEFAULT_FRAME_STEP) -> Trajectories:
+    """Sort rows by (id, frame), check them and compute velocities (PedPy's central differences)."""
+    if not (np.isfinite(fps) and fps > 0):
+        raise BadInput(f"frame rate {fps} is not a positive number", "pass --fps > 0")
+    id = np.asarray(id, dtype=np.int64)
+    frame = np.asarray(frame, dtype=np.int64)
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if id.size == 0:
+        raise BadInput("the trajectories hold no rows", "pass a file with at least one person")
+    if not (np.isfinite(x).all() and np.isfinite(y).all()):
+        raise BadInput("the trajectories hold non-finite positions", "remove the NaN / inf rows")
+    order = np.lexsort((frame, id))
+    id, frame, x, y = id[order], frame[order], x[order], y[order]
+    dup = (np.diff(id) == 0) & (np.diff(frame) == 0)
+    if dup.any():
+        i = int(np.flatnonzero(dup)[0])
+        raise BadInput(f"person {id[i]} appears twice in frame {frame[i]}", "one row per person and frame")
+    vx, vy = central_velocity(id=id, frame=frame, x=x, y=y, fps=fps, frame_step=frame_step)
+    return Trajectories(id=id, frame=frame, x=x, y=y, vx=vx, vy=vy, fps=float(fps), units=units)
+
+
+def central_velocity(*, id: np.ndarray, frame: np.ndarray, x: np.ndarray, y: np.ndarray, fps: float,
+                     frame_step: int = DEFAULT_FRAME_STEP) -> tuple[np.ndarray, np.ndarray]:
+    """Velocities by central differences over +-frame_step rows of each person (PedPy's smoothing).
+
+    Rows must be sorted by (id, frame). The window is min(frame_step, rows to the trajectory's
+    start, rows to its end) on both sides (PedPy `BORDER_ADAPTIVE`); where that is 0 (a
+    trajectory's first or last row) the difference is one-sided over up to frame_step rows.
+    A person seen in one frame has zero velocity. Divides by the true frame difference, so
+    gaps in a trajectory do not bias the speed.
+
+    Returns:
+        vx, vy: [N] (position units) per second.
+    """
+    if frame_step < 1:
+        raise BadInput(f"frame_step={frame_step} must be >= 1", "use a window of at least one frame")
+    n = id.size
+    idx = np.arange(n)
+    new = np.r_[True, id[1:] != id[:-1]]
+    start = np.maximum.accumulate(np.where(new, idx, 0))
+    last = np.r_[id[1:] != id[:-1], True]
+    end = np.minimum.accumulate(np.where(last, idx, n - 1)[::-1])[::-1]
+    before, after = idx - start, end - idx
+    w = np.minimum(frame_step, np.minimum(before, after))
+    back = np.where(w > 0, w, np.minimum(frame_step, before))
+    fwd = np.where(w > 0, w, np.minimum(frame_step, after))
+    i0, i1 = idx - back, idx + fwd
+    dframes = (frame[i1] - frame[i0]).astype(np.float64)
+    moving = dframes > 0
+    denom = np.where(moving, dframes, 1.0) / fps
+    vx = np.where(moving, (x[i1] - x[i0]) / denom, 0.0)
+    vy = np.where(moving, (y[i1] - y[i0]) / denom, 0.0)
+    return vx, vy
+
+
+# --- reading -------------------------------------------------------------------------------
+
+
+def _open_text(path: Path) -> io.TextIOBase:
+    if path.suffix == ".gz":
+        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8-sig")
+    return open(path, encoding="utf-8-sig")
+
+
+def parse_header(lines: list[str]) -> tuple[float | None, str | None]:
+    """Frame rate and unit from the `#` comment lines of a PeTrack file (None where absent)."""
+    fps = unit = None
+    for line in lines:
+        low = line.lower()
+        if "framerate" in low and fps is None:
+            m = re.search(r"framerate\s*[:=]?\s*([0-9]*\.?[0-9]+(?:[eE][-+]?\d+)?)", low)
+            if m:
+                fps = float(m.group(1))
+        if "x/cm" in low or "in cm" in low:
+            unit = "cm"
+        elif re.search(r"x/m\b", low) or re.search(r"\bin m\b", low):
+            unit = "m"
+    return fps, unit
+
+
+def _resolve(name: str, parsed, given, path: Path, option: str):
+    if parsed is None and given is None:
+        raise BadInput(f"{path} does not say its {name} (no header line)", f"pass {option}")
+    if parsed is not None and given is not None and parsed != given:
+        raise BadInput(f"{path} says {name} {parsed} but {option} {given} was given",
+                       f"drop {option} or correct the file's header")
+    return parsed if parsed is not None else given
+
+
+def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None = None,
+                      frame_step: int = DEFAULT_FRAME_STEP) -> Trajectories:
+    """Read a PeTrack / Juelich text file (`id frame x y [z]`, optional `.gz`), positions in metres."""
+    import pandas as pd
+
+    path = Path(path)
+    if unit is not None and unit not in UNITS:
+        raise BadInput(f"unknown unit '{unit}'", f"pass --unit {' or '.join(UNITS)}")
+    try:
+        with _open_text(path) as f:
+            header = []
+            for line in f:
+                if not line.startswith("#"):
+                    break
+                header.append(line)
+        with _open_text(path) as f:
+            df = pd.read_csv(f, comment="#", sep=r"\s+", header=None, engine="c")
+    except (OSError, UnicodeDecodeError, EOFError, ValueError) as exc:
+        if isinstance(exc, pd.errors.EmptyDataError):
+            raise BadInput(f"{path} holds no trajectory rows", "pass a file with rows `id frame x y z`") from exc
+        raise BadInput(f"cannot read trajectories from {path} ({exc})",
+                       "pass a PeTrack text file with columns `id frame x y z`") from exc
+    parsed_fps, parsed_unit = parse_header(header)
+    fps = float(_resolve("frame rate", parsed_fps, fps, path, "--fps"))
+    unit = _resolve("unit", parsed_unit, unit, path, "--unit")
+    if df.shape[1] < 4:
+        raise BadInput(f"{path} has {df.shape[1]} columns, expected `id frame x y [z]`",
+                       "pass a PeTrack text file")
+    try:
+        cols = df.iloc[:, :4].to_numpy(dtype=np.float64)
+    except ValueError as exc:
+        raise BadInput(f"{path} has non-numeric values in `id frame x y`", "pass a PeTrack text file") from exc
+    if not np.isfinite(cols).all():
+        raise BadInput(f"{path} has missing or non-finite values in `id frame x y`", "remove those rows")
+    scale = UNITS[unit]
+    return make_trajectories(id=cols[:, 0].astype(np.int64), frame=cols[:, 1].astype(np.int64),
+                             x=cols[:, 2] * scale, y=cols[:, 3] * scale, fps=fps, frame_step=frame_step)
+
+
+def read_jupedsim_sqlite(path: Path, *, frame_step: int = DEFAULT_FRAME_STEP) -> Trajectories:
+    """Read a JuPedSim sqlite trajectory file (via PedPy's loader), positions in metres."""
+    import pedpy
+
+    try:
+        td = pedpy.load_trajectory_from_jupedsim_sqlite(trajectory_file=Path(path))
+    except Exception as exc:  # PedPy raises LoadTrajectoryError, sqlite3 DatabaseError...
+        raise BadInput(f"cannot read JuPedSim trajectories from {path} ({exc})",
+                       "pass a sqlite file written by JuPedSim's SqliteTrajectoryWriter") from exc
+    d = td.data
+    return make_trajectories(id=d["id"].to_numpy(), frame=d["frame"].to_numpy(), x=d["x"].to_numpy(),
+                             y=d["y"].to_numpy(), fps=float(td.frame_rate), frame_step=frame_step)
+
+
+def read_jupedsim_geometry(path: Path) -> str:
+    """The walkable area of a JuPedSim sqlite file as WKT."""
+    import pedpy
+
+    try:
+        return pedpy.load_walkable_area_from_jupedsim_sqlite(trajectory_file=Path(path)).polygon.wkt
+    except Exception as exc:
+        raise BadInput(f"cannot read the geometry of {path} ({exc})", "pass a JuPedSim sqlite file") from exc
+
+
+def read_trajectories(path: Path, *, fps: float | None = None, unit: str | None = None,
+                      frame_step: int = DEFAULT_FRAME_STEP) -> Trajectories:
+    """Read trajectories from a PeTrack text file (`.txt`, `.txt.gz`, ...) or a JuPedSim sqlite file."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"trajectory file not found: {path}", "check the path")
+    if path.suffix.lower() in SQLITE_SUFFIXES or _is_sqlite(path):
+        return read_jupedsim_sqlite(path, frame_step=frame_step)
+    return read_juelich_text(path, fps=fps, unit=unit, frame_step=frame_step)
+
+
+def _is_sqlite(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(16) == b"SQLite format 3\x00"
+
+
+# --- writing and transforming -------------------------------------------------------------
+
+
+def write_juelich_text(traj: Trajectories, path: Path, *, z: float | np.ndarray = 1.76,
+                       comment: str = "") -> None:
+    """Write the PeTrack text format (`# framerate`, `# id frame x/UNIT y/UNIT z/UNIT`); `.gz` compresses."""
+    path = Path(path)
+    unit = traj.units
+    zc = np.broadcast_to(np.asarray(z, dtype=np.float64), traj.x.shape)
+    lines = [f"# {c}" for c in comment.splitlines()] if comment else []
+    lines += [f"# framerate: {traj.fps:g} fps", f"# id frame x/{unit} y/{unit} z/{unit}"]
+    body = np.column_stack((traj.id, traj.frame, traj.x, traj.y, zc))
+    buf = io.StringIO()
+    np.savetxt(buf, body, fmt=("%d", "%d", "%.5f", "%.5f", "%.3f"), delimiter="\t",
+               header="\n".join(lines), comments="")
+    text = buf.getvalue().encode()
+    if path.suffix == ".gz":
+        with gzip.GzipFile(path, "wb", compresslevel=9, mtime=0) as f:
+            f.write(text)
+    else:
+        path.write_bytes(text)
+
+
+def to_image(traj: Trajectories, *, px_per_m: float, origin: tuple[float, float]) -> Trajectories:
+    """Metres (y up) to image pixels (x right, y down) for a top-down camera.
+
+    x_px = (x - x_left) px_per_m, y_px = (y_top - y) px_per_m, where origin = (x_left, y_top) in
+    metres is the world point at the image's top-left corner.
+    """
+    if traj.units != "m":
+        raise ValueError(f"trajectories are in {traj.units}, not m")
+    x_left, y_top = origin
+    s = float(px_per_m)
+    return replace(traj, x=(traj.x - x_left) * s, y=(y_top - traj.y) * s, vx=traj.vx * s, vy=-traj.vy * s,
+                   units="px")
