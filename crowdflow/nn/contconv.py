@@ -1,0 +1,113 @@
+"""Continuous convolution over particle neighbourhoods, in plain torch.
+
+A filter is a K x K grid of weight matrices over the relative position of a neighbour,
+d = (x_j - x_i) / radius in the unit ball (Ummenhofer et al. 2020, the CConv of CrowdMPM's
+NN_eps and NN_k, supp. 1.3). Each ordered neighbour pair (i, j) within the radius adds
+
+    out_i += window(|d|) * sum_c b_c(d) W[c] f_j,      window(r) = (1 - r^2)^3,
+
+where b_c are the bilinear weights of d among the K x K filter cells (the filter spans the
+square [-1, 1]^2 around i). The pairs come from a cell list
+(`crowdflow.mpm.neighbours.neighbour_pairs`), never from a particles x particles tensor.
+
+Cost: the pair features are scattered into [N, K*K, C_in] with one index_add (O(pairs *
+C_in)), then one matmul [N, K*K*C_in] @ [K*K*C_in, C_out].
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def window(r2: torch.Tensor) -> torch.Tensor:
+    """Smooth radial window (1 - r^2)^3 of squared normalised distances, 0 outside the ball."""
+    return torch.clamp(1.0 - r2, min=0.0) ** 3
+
+
+def bilinear_cells(d: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinear interpolation of relative positions among a K x K filter grid over [-1, 1]^2.
+
+    Args:
+        d: [E, 2] normalised relative positions (x, y), |d| <= 1.
+        k: filter cells per axis.
+
+    Returns:
+        cell: [E, 4] long, flat filter cell index (row y * k + column x).
+        weight: [E, 4] bilinear weights (sum to 1).
+    """
+    # Cell centres at -1 + (c + 0.5) * 2 / k; position in cell units u in [-0.5, k - 0.5].
+    u = ((d + 1.0) * (k / 2.0) - 0.5).clamp(0.0, k - 1.0)
+    lo = torch.floor(u).clamp(max=k - 2 if k > 1 else 0)
+    t = u - lo
+    lo = lo.long()
+    hi = (lo + 1).clamp(max=k - 1)
+    x0, y0 = lo[:, 0], lo[:, 1]
+    x1, y1 = hi[:, 0], hi[:, 1]
+    tx, ty = t[:, 0], t[:, 1]
+    cell = torch.stack((y0 * k + x0, y0 * k + x1, y1 * k + x0, y1 * k + x1), dim=-1)
+    weight = torch.stack(((1 - ty) * (1 - tx), (1 - ty) * tx, ty * (1 - tx), ty * tx), dim=-1)
+    return cell, weight
+
+
+class ContConv(nn.Module):
+    """One continuous convolution layer.
+
+    Args:
+        in_channels, out_channels: feature sizes.
+        kernel: filter cells per axis (4 in the paper).
+        bias: add a learned bias per output channel.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, *, kernel: int = 4, bias: bool = True) -> None:
+        super().__init__()
+        self.in_channels = in_channels
+        self.out_channels = out_channels
+        self.kernel = kernel
+        self.weight = nn.Parameter(torch.empty(kernel * kernel * in_channels, out_channels))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        # Fan-in of a typical neighbourhood: a few neighbours per filter cell.
+        nn.init.normal_(self.weight, std=1.0 / math.sqrt(kernel * kernel * in_channels))
+
+    def forward(self, features: torch.Tensor, positions: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor],
+                radius: float, normaliser: torch.Tensor | None = None, relative: bool = False) -> torch.Tensor:
+        """Convolve neighbour features.
+
+        Args:
+            features: [N, C_in] per-particle features f_j.
+            positions: [N, 2] particle positions (space units).
+            pairs: (i [E], j [E]) ordered neighbour pairs within `radius` (i receives from j).
+            radius: the ball radius (space units).
+            normaliser: optional [N] divisor per receiving particle (e.g. its window sum + 1).
+            relative: convolve f_j - f_i (the neighbours' features relative to the receiver).
+
+        Returns:
+            [N, C_out].
+        """
+        i, j = pairs
+        n = features.shape[0]
+        kk = self.kernel * self.kernel
+        d = (positions[j] - positions[i]) / radius  # [E, 2]
+        win = window((d * d).sum(-1))  # [E]
+        cell, bw = bilinear_cells(d, self.kernel)  # [E, 4]
+        coef = (bw * win.unsqueeze(-1)).unsqueeze(-1)  # [E, 4, 1]
+        fj = features[j] - features[i] if relative else features[j]
+        contrib = coef * fj.unsqueeze(1)  # [E, 4, C_in]
+        slots = (i.unsqueeze(-1) * kk + cell).reshape(-1)  # [E * 4]
+        gathered = features.new_zeros((n * kk, self.in_channels))
+        gathered = gathered.index_add(0, slots, contrib.reshape(-1, self.in_channels))
+        out = gathered.reshape(n, kk * self.in_channels) @ self.weight
+        if normaliser is not None:
+            out = out / normaliser.unsqueeze(-1)
+        if self.bias is not None:
+            out = out + self.bias
+        return out
+
+
+def window_sum(positions: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor], radius: float) -> torch.Tensor:
+    """[N] sum of the window over each particle's neighbours: a smooth neighbour count (density)."""
+    i, j = pairs
+    d = (positions[j] - positions[i]) / radius
+    return positions.new_zeros(positions.shape[0]).index_add(0, i, window((d * d).sum(-1)))

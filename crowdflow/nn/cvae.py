@@ -1,0 +1,114 @@
+"""The stochastic residual of the active force: a conditional VAE on the grid (eq. 14, supp. 1.4).
+
+x is the residual the deterministic model leaves, as an acceleration per cell (dimensionless:
+in units of velocity_scale per second); the condition y is the Toner-Tu terms
+(|v|^2 v, grad(div v), laplacian v, (v . grad) v) of the grid velocity, embedded by a small
+CNN. The encoder q(z | x, y) gives a latent map (z channels per cell, so any grid size works);
+the decoder is a softmax-weighted sum of several decoders D_k(z, y) with weights w_k(y) per
+cell (the paper's D0, D1, ... with omega_0, omega_1, ...). Trained with reconstruction + KL
+(weight 0.1); at prediction z ~ N(0, I) and the force on the grid is m_i * velocity_scale * x^.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from crowdflow.nn.operators import toner_tu_condition
+
+
+@dataclass(frozen=True, kw_only=True)
+class CVAEConfig:
+    """Attributes:
+        embed: channels of the condition embedding.
+        hidden: channels inside the encoder and each decoder.
+        latent: latent channels per cell.
+        decoders: number of decoders mixed by softmax weights (paper: 4).
+        kl_weight: weight of the KL term (paper: 0.1).
+    """
+
+    embed: int = 16
+    hidden: int = 32
+    latent: int = 4
+    decoders: int = 4
+    kl_weight: float = 0.1
+
+
+def _conv_block(c_in: int, hidden: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c_in, hidden, 3, padding=1), nn.Tanh(), nn.Conv2d(hidden, hidden, 3, padding=1),
+                         nn.Tanh(), nn.Conv2d(hidden, c_out, 3, padding=1))
+
+
+@dataclass
+class CVAEOutput:
+    """Attributes:
+        recon: [B, ny, nx, 2] decoded residual.
+        mu, logvar: [B, latent, ny, nx] posterior parameters (None when sampled from the prior).
+    """
+
+    recon: torch.Tensor
+    mu: torch.Tensor | None
+    logvar: torch.Tensor | None
+
+    def kl(self, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Mean KL(q || N(0, I)) per cell (over occupied cells where mask [B, ny, nx] is given)."""
+        if self.mu is None:
+            return self.recon.new_zeros(())
+        kl = 0.5 * (self.mu**2 + self.logvar.exp() - 1.0 - self.logvar).sum(1)  # [B, ny, nx]
+        if mask is None:
+            return kl.mean()
+        return (kl * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+class ResidualCVAE(nn.Module):
+    """Conditional VAE of the residual active force on the grid."""
+
+    def __init__(self, config: CVAEConfig = CVAEConfig()) -> None:
+        super().__init__()
+        self.config = config
+        self.embed = nn.Sequential(nn.Conv2d(8 + 1, config.embed, 3, padding=1), nn.Tanh(),
+                                   nn.Conv2d(config.embed, config.embed, 3, padding=1), nn.Tanh())
+        self.encoder = _conv_block(2 + config.embed, config.hidden, 2 * config.latent)
+        self.decoders = nn.ModuleList(_conv_block(config.latent + config.embed, config.hidden, 2)
+                                      for _ in range(config.decoders))
+        self.mix = nn.Conv2d(config.embed, config.decoders, 3, padding=1)
+
+    def condition(self, grid_velocity: torch.Tensor, grid_mass: torch.Tensor, velocity_scale: float) -> torch.Tensor:
+        """[B, embed, ny, nx] embedded condition of [B, ny, nx, 2] velocities ([B, ny, nx] mass)."""
+        v = grid_velocity / velocity_scale
+        occupied = (grid_mass > 1e-6).to(v.dtype).unsqueeze(-1)
+        y = torch.cat((toner_tu_condition(v, 1.0), occupied), dim=-1).permute(0, 3, 1, 2)
+        return self.embed(y)
+
+    def decode(self, z: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """Softmax-weighted sum of the decoders: [B, ny, nx, 2]."""
+        zc = torch.cat((z, cond), dim=1)
+        outs = torch.stack([d(zc) for d in self.decoders], dim=1)  # [B, K, 2, ny, nx]
+        w = torch.softmax(self.mix(cond), dim=1).unsqueeze(2)  # [B, K, 1, ny, nx]
+        return (w * outs).sum(1).permute(0, 2, 3, 1)
+
+    def forward(self, residual: torch.Tensor, grid_velocity: torch.Tensor, grid_mass: torch.Tensor, *,
+                velocity_scale: float, generator: torch.Generator | None = None) -> CVAEOutput:
+        """Encode a residual [B, ny, nx, 2] (dimensionless) and decode it (reparameterised)."""
+        cond = self.condition(grid_velocity, grid_mass, velocity_scale)
+        stats = self.encoder(torch.cat((residual.permute(0, 3, 1, 2), cond), dim=1))
+        mu, logvar = stats.chunk(2, dim=1)
+        logvar = logvar.clamp(-10.0, 10.0)
+        eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+        z = mu + eps * (0.5 * logvar).exp()
+        return CVAEOutput(recon=self.decode(z, cond), mu=mu, logvar=logvar)
+
+    def sample(self, grid_velocity: torch.Tensor, grid_mass: torch.Tensor, *, velocity_scale: float,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """A residual drawn from the prior, z ~ N(0, I): [B, ny, nx, 2] (dimensionless)."""
+        cond = self.condition(grid_velocity, grid_mass, velocity_scale)
+        b, _, ny, nx = cond.shape
+        z = torch.randn((b, self.config.latent, ny, nx), generator=generator, dtype=cond.dtype, device=cond.device)
+        return self.decode(z, cond)
+
+
+def residual_force(residual: torch.Tensor, grid_mass: torch.Tensor, velocity_scale: float) -> torch.Tensor:
+    """The residual as a grid force m_i * velocity_scale * x^ ([ny, nx, 2] momentum per second)."""
+    return grid_mass.unsqueeze(-1) * velocity_scale * residual

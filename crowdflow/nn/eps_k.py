@@ -1,0 +1,93 @@
+"""NN_eps and NN_k: per-particle material parameters from the motion of each person and its neighbours.
+
+METHOD.md step 1 and eq. 12: k_p = NN_k(x_p, v_p, N_p), eps_p = NN_eps(x_p, v_p, N_p), with the
+output scaling eps_p = eps0 (1 + 0.8 tanh(out)) so a parameter stays within 20 %..180 % of its
+base value. Both networks share one architecture (supp. fig. 8): at each layer a continuous
+convolution over the neighbours (the relative motion of the neighbourhood) plus a dense
+per-particle branch (the person's own motion), ReLU, residual connections where the sizes
+agree. The paper's channels are 32-64-128-256-1; smaller ones are the default here (the
+output is one scalar per person and the inputs are four numbers).
+
+Inputs are made dimensionless: velocities divided by `velocity_scale` (a typical speed of the
+data, space units s-1), positions by the ball radius.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from crowdflow.nn.contconv import ContConv, window_sum
+
+
+@dataclass(frozen=True, kw_only=True)
+class ParticleNetConfig:
+    """Architecture of NN_eps / NN_k.
+
+    Attributes:
+        channels: hidden sizes per layer (paper: (32, 64, 128, 256)).
+        kernel: continuous-convolution filter cells per axis (paper: 4).
+        radius_factor: neighbourhood ball radius in particle radii (paper: 10).
+        output_range: the 0.8 of eps0 (1 + 0.8 tanh(.)).
+    """
+
+    channels: tuple[int, ...] = (16, 32, 32)
+    kernel: int = 4
+    radius_factor: float = 10.0
+    output_range: float = 0.8
+
+
+def particle_features(velocity: torch.Tensor, velocity_scale: float) -> torch.Tensor:
+    """[N, 3] per-particle input: (u, v) / scale and the speed / scale."""
+    vn = velocity / velocity_scale
+    return torch.cat((vn, vn.norm(dim=-1, keepdim=True)), dim=-1)
+
+
+class ParticleParameterNet(nn.Module):
+    """A learned per-particle scale factor in (1 - range, 1 + range), e.g. for eps or k.
+
+    Args:
+        config: the architecture.
+    """
+
+    def __init__(self, config: ParticleNetConfig = ParticleNetConfig()) -> None:
+        super().__init__()
+        self.config = config
+        convs, denses = [], []
+        prev = 4  # (u, v, |v|) / velocity_scale and log(1 + neighbour window sum)
+        for width in config.channels:
+            convs.append(ContConv(prev, width, kernel=config.kernel))
+            denses.append(nn.Linear(prev, width))
+            prev = width
+        self.convs = nn.ModuleList(convs)
+        self.denses = nn.ModuleList(denses)
+        self.head = nn.Linear(prev, 1)
+        nn.init.zeros_(self.head.weight)  # start at the base value: factor 1
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, *, positions: torch.Tensor, velocity: torch.Tensor,
+                pairs: tuple[torch.Tensor, torch.Tensor], particle_radius: float,
+                velocity_scale: float) -> torch.Tensor:
+        """Per-particle factor 1 + range * tanh(NN(x, v, N)).
+
+        Args:
+            positions: [N, 2] (space units).
+            velocity: [N, 2] (space units s-1).
+            pairs: (i, j) ordered neighbour pairs within radius_factor * particle_radius.
+            particle_radius: r_p (space units).
+            velocity_scale: typical speed (space units s-1) to make inputs dimensionless.
+
+        Returns:
+            [N] factor in (1 - range, 1 + range).
+        """
+        radius = self.config.radius_factor * particle_radius
+        density = window_sum(positions, pairs, radius)
+        norm = 1.0 + density  # average over the neighbourhood: the same scale sparse or packed
+        h = torch.cat((particle_features(velocity, velocity_scale), torch.log1p(density).unsqueeze(-1)), dim=-1)
+        for layer, (conv, dense) in enumerate(zip(self.convs, self.denses)):
+            # First layer: the neighbours' motion relative to the person (local deformation rate).
+            out = torch.relu(conv(h, positions, pairs, radius, norm, relative=layer == 0) + dense(h))
+            h = out + h if out.shape == h.shape else out  # residual where the sizes agree
+        return 1.0 + self.config.output_range * torch.tanh(self.head(h).squeeze(-1))

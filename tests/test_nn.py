@@ -1,0 +1,175 @@
+"""The learned parts: shapes, finiteness, gradients, and the operators against exact answers."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from crowdflow.nn.alpha import AlphaNet, AlphaNetConfig, alignment_force
+from crowdflow.nn.contconv import ContConv, bilinear_cells, window
+from crowdflow.nn.cvae import CVAEConfig, ResidualCVAE
+from crowdflow.nn.eps_k import ParticleNetConfig, ParticleParameterNet
+from crowdflow.nn.operators import advection, divergence, grad_div, laplacian, toner_tu_condition
+
+
+def brute_pairs(x: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reference neighbour pairs for a handful of particles (tests only)."""
+    d = torch.cdist(x, x)
+    i, j = torch.nonzero((d < radius) & ~torch.eye(len(x), dtype=torch.bool), as_tuple=True)
+    return i, j
+
+
+def crowd(n: int = 40, seed: int = 0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand((n, 2), generator=g, dtype=dtype) * 10.0
+    v = torch.randn((n, 2), generator=g, dtype=dtype)
+    return x, v
+
+
+def test_bilinear_weights_sum_to_one_and_hit_the_right_cell():
+    d = torch.tensor([[-0.75, -0.75], [0.75, 0.75], [0.0, 0.0], [0.99, -0.99]])
+    cell, w = bilinear_cells(d, 4)
+    assert torch.allclose(w.sum(-1), torch.ones(4))
+    # the centre of filter cell (0, 0) takes all the weight at its centre
+    assert cell[0][w[0].argmax()] == 0 and math.isclose(w[0].max().item(), 1.0)
+    assert cell[1][w[1].argmax()] == 15
+
+
+def test_contconv_matches_a_loop_over_pairs():
+    x, v = crowd(12, dtype=torch.float64)
+    radius = 4.0
+    i, j = brute_pairs(x, radius)
+    conv = ContConv(2, 3, kernel=4).double()
+    out = conv(v, x, (i, j), radius)
+    ref = conv.bias.detach().expand(12, 3).clone()
+    w = conv.weight.detach().reshape(16, 2, 3)
+    for a, b in zip(i.tolist(), j.tolist()):
+        d = ((x[b] - x[a]) / radius).unsqueeze(0)
+        cell, bw = bilinear_cells(d, 4)
+        win = window((d * d).sum(-1))
+        for c, wc in zip(cell[0].tolist(), bw[0].tolist()):
+            ref[a] += win[0] * wc * (v[b] @ w[c])
+    assert torch.allclose(out.detach(), ref, atol=1e-10)
+
+
+def test_contconv_is_zero_without_neighbours_and_ignores_far_ones():
+    x = torch.tensor([[0.0, 0.0], [100.0, 0.0]])
+    conv = ContConv(2, 4)
+    empty = (torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long))
+    out = conv(torch.ones(2, 2), x, empty, 1.0)
+    assert torch.allclose(out, conv.bias.expand(2, 4))
+
+
+def test_particle_net_starts_at_one_stays_in_range_and_has_gradients():
+    x, v = crowd(50)
+    net = ParticleParameterNet(ParticleNetConfig(channels=(8, 16, 16)))
+    pairs = brute_pairs(x, 10 * 0.3)
+    f = net(positions=x, velocity=v, pairs=pairs, particle_radius=0.3, velocity_scale=1.0)
+    assert f.shape == (50,) and torch.allclose(f, torch.ones(50))
+    # after a nudge of the head, the factor moves, stays in (0.2, 1.8) and every layer gets a gradient
+    with torch.no_grad():
+        net.head.weight.normal_(std=0.3)
+    f = net(positions=x, velocity=v, pairs=pairs, particle_radius=0.3, velocity_scale=1.0)
+    assert torch.isfinite(f).all() and (f >= 0.2).all() and (f <= 1.8).all() and f.std() > 0
+    f.sum().backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    assert net.convs[0].weight.grad.abs().sum() > 0
+
+
+def test_particle_net_is_translation_invariant_and_float64_gradcheck():
+    x, v = crowd(8, dtype=torch.float64)
+    net = ParticleParameterNet(ParticleNetConfig(channels=(4, 4))).double()
+    with torch.no_grad():
+        net.head.weight.normal_()
+    pairs = brute_pairs(x, 5.0)
+    f1 = net(positions=x, velocity=v, pairs=pairs, particle_radius=0.5, velocity_scale=1.0)
+    f2 = net(positions=x + 3.0, velocity=v, pairs=pairs, particle_radius=0.5, velocity_scale=1.0)
+    assert torch.allclose(f1, f2)
+    vv = v.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda vel: net(positions=x, velocity=vel, pairs=pairs, particle_radius=0.5, velocity_scale=1.0), (vv,))
+
+
+@pytest.mark.parametrize("shape", [(7, 11), (20, 30), (1, 5)])
+def test_alpha_net_any_grid_size(shape):
+    ny, nx = shape
+    v = torch.randn(ny, nx, 2)
+    m = torch.rand(ny, nx)
+    net = AlphaNet(AlphaNetConfig(channels=(8, 8), alpha_max=2.0))
+    a = net(v, m, velocity_scale=1.0)
+    assert a.shape == (ny, nx) and torch.allclose(a, torch.zeros_like(a))  # starts without alignment
+    with torch.no_grad():
+        net.body[-1].weight.normal_(std=5.0)
+    a = net(v, m, velocity_scale=1.0)
+    assert (a.abs() <= 2.0).all() and a.abs().max() > 0
+    f = alignment_force(a, v, m)
+    assert f.shape == (ny, nx, 2) and torch.isfinite(f).all()
+    f.pow(2).sum().backward()
+    assert all(p.grad is not None for p in net.parameters())
+
+
+def test_laplacian_uses_the_minus_two_stencil():
+    # v = (x^2, y^2) in node units: laplacian is (2, 2) inside the grid
+    yy, xx = torch.meshgrid(torch.arange(9.0), torch.arange(12.0), indexing="ij")
+    v = torch.stack((xx**2, yy**2), -1)
+    lap = laplacian(v, 1.0)
+    assert torch.allclose(lap[1:-1, 1:-1], torch.full_like(lap[1:-1, 1:-1], 2.0))
+    # a constant field has zero laplacian everywhere, edges included
+    assert torch.allclose(laplacian(torch.ones(5, 6, 2), 0.5), torch.zeros(5, 6, 2))
+
+
+def test_divergence_grad_div_and_advection_of_known_fields():
+    dx = 0.5
+    yy, xx = torch.meshgrid(torch.arange(8.0) * dx, torch.arange(10.0) * dx, indexing="ij")
+    v = torch.stack((3 * xx, -yy), -1)  # div = 2 everywhere, grad div = 0
+    assert torch.allclose(divergence(v, dx), torch.full((8, 10), 2.0))
+    assert torch.allclose(grad_div(v, dx), torch.zeros(8, 10, 2), atol=1e-5)
+    w = torch.stack((xx**2, torch.zeros_like(xx)), -1)  # div = 2x, grad div = (2, 0)
+    gd = grad_div(w, dx)
+    assert torch.allclose(gd[:, 2:-2, 0], torch.full_like(gd[:, 2:-2, 0], 2.0), atol=1e-4)
+    adv = advection(v, dx)  # (v.grad)v = (3x * 3, -y * -1) = (9x, y)
+    assert torch.allclose(adv, torch.stack((9 * xx, yy), -1), atol=1e-4)
+    cond = toner_tu_condition(v, dx)
+    assert cond.shape == (8, 10, 8)
+
+
+@pytest.mark.parametrize("shape", [(6, 9), (13, 4)])
+def test_cvae_shapes_kl_and_prior_samples(shape):
+    ny, nx = shape
+    cfg = CVAEConfig(embed=8, hidden=8, latent=2, decoders=3)
+    net = ResidualCVAE(cfg)
+    v = torch.randn(2, ny, nx, 2)
+    m = torch.rand(2, ny, nx)
+    x = torch.randn(2, ny, nx, 2)
+    out = net(x, v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(0))
+    assert out.recon.shape == (2, ny, nx, 2) and out.mu.shape == (2, 2, ny, nx)
+    loss = (out.recon - x).pow(2).mean() + cfg.kl_weight * out.kl(m > 0.5)
+    assert torch.isfinite(loss)
+    loss.backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    s1 = net.sample(v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(3))
+    s2 = net.sample(v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(3))
+    s3 = net.sample(v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(4))
+    assert torch.equal(s1, s2) and not torch.equal(s1, s3)
+
+
+def test_cvae_learns_to_reconstruct_a_residual():
+    torch.manual_seed(0)
+    net = ResidualCVAE(CVAEConfig(embed=8, hidden=16, latent=2, decoders=2))
+    v = torch.randn(4, 8, 8, 2)
+    m = torch.ones(4, 8, 8)
+    target = 0.5 * v  # a residual that the condition explains
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    first = None
+    for _ in range(150):
+        out = net(target, v, m, velocity_scale=1.0)
+        loss = (out.recon - target).pow(2).mean() + 0.01 * out.kl()
+        first = first if first is not None else loss.item()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.3 * first
