@@ -1,0 +1,236 @@
+"""Errvel and Errflow (paper sec. 4, supp. 1.2, eq. 16-17), with their curves over horizons.
+
+Definitions (as the paper's reference code computes them):
+
+- the per-frame error is the mean of the SQUARED COMPONENTS of the error, ((du^2 + dv^2) / 2),
+  over the nodes of a region; it is half the mean of |v - v^|^2. Units: the square of the
+  fields' velocity unit, (px s-1)^2 or (m s-1)^2 for Errvel, (px frame-1)^2 for Errflow.
+- the region for Errvel is the interior of the grid: `BOUNDARY_CELLS` = 3 cells cut off each
+  side. The "occupied" variant keeps, per frame, the interior nodes the true field has people
+  in (mass above `OCCUPIED_MASS`, or occupancy > 0 where the fields carry it).
+- Errvel at horizon T = mean over the predicted frames 1..T of the per-frame error (eq. 16);
+  the curve over horizons is that running mean, frame by frame.
+- Errflow is the same on pixels (eq. 17): the predicted flow is G2P of the predicted grid
+  velocity (`LatticeTransfer.g2p`) converted to px per frame; pixels whose centre lies in the
+  interior of the grid and whose true flow is finite count.
+- over stochastic trials: `mean` is the mean of the trials' errors, `best` the smallest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import xarray as xr
+
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+from crowdflow.mpm.grid import GridSpec
+from crowdflow.mpm.transfer import LatticeTransfer
+
+BOUNDARY_CELLS = 3  # cells cut off each side of the grid (ref. code)
+OCCUPIED_MASS = 1e-3  # P2G weight sum above which a node counts as occupied
+COMPONENT_CONVENTION = "mean of squared components, (du^2 + dv^2) / 2"
+
+
+def interior_mask(ny: int, nx: int, *, cut: int = BOUNDARY_CELLS) -> np.ndarray:
+    """[ny, nx] bool, True on nodes at least `cut` cells from every edge of the grid."""
+    if ny <= 2 * cut or nx <= 2 * cut:
+        raise BadInput(f"grid of {nx} x {ny} cells has no interior once {cut} boundary cells are cut off",
+                       f"use a finer grid (more than {2 * cut} cells each way)")
+    m = np.zeros((ny, nx), dtype=bool)
+    m[cut:ny - cut, cut:nx - cut] = True
+    return m
+
+
+def occupied_mask(fields: xr.Dataset, frames: np.ndarray | slice) -> np.ndarray:
+    """[T, ny, nx] bool: where the fields have people at the given frames.
+
+    Occupancy > 0 where the fields carry it (a crowd mask was used), else mass > OCCUPIED_MASS.
+    """
+    if N.VAR_OCCUPANCY in fields:
+        return np.asarray(fields[N.VAR_OCCUPANCY].values[frames]) > 0
+    if N.VAR_MASS in fields:
+        return np.asarray(fields[N.VAR_MASS].values[frames]) > OCCUPIED_MASS
+    raise BadInput("the fields have neither 'occupancy' nor 'mass', so occupied cells are unknown",
+                   "grid them with `crowdflow grid`, which writes both")
+
+
+def velocity_of(fields: xr.Dataset, frames: np.ndarray | slice) -> np.ndarray:
+    """[T, ny, nx, 2] (u, v) of the fields at the given frame indices."""
+    return np.stack((fields[N.VAR_U].values[frames], fields[N.VAR_V].values[frames]), axis=-1).astype(np.float64)
+
+
+def compute_frame_sums(*, predicted: np.ndarray, truth: np.ndarray,
+                       region: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per trial and frame, the sum of (mean of squared error components) over a region.
+
+    Args:
+        predicted: [trials, T, ..., 2] predicted vectors (grid nodes or pixels).
+        truth: [T, ..., 2] observed vectors (NaN where unknown: left out).
+        region: bool, broadcastable to [T, ...]: the nodes that count.
+
+    Returns:
+        sums [trials, T] (square of the vectors' unit, summed over nodes) and counts [T] (nodes).
+    """
+    if predicted.shape[1:] != truth.shape:
+        raise ValueError(f"predicted {predicted.shape} does not match truth {truth.shape}")
+    finite = np.isfinite(truth)
+    keep = np.broadcast_to(region, truth.shape[:-1]) & finite.all(axis=-1)
+    sq = ((predicted - np.where(finite, truth, 0.0)) ** 2).mean(axis=-1)  # mean of squared components
+    sq = np.where(keep, sq, 0.0)
+    return sq.reshape(sq.shape[0], sq.shape[1], -1).sum(axis=-1), keep.reshape(keep.shape[0], -1).sum(axis=-1)
+
+
+def compute_frame_errors(*, predicted: np.ndarray, truth: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """Per trial and frame, the mean of squared error components over a region: [trials, T].
+
+    NaN for a frame with no node in the region.
+    """
+    sums, counts = compute_frame_sums(predicted=predicted, truth=truth, region=region)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return sums / np.where(counts > 0, counts, np.nan)
+
+
+def horizon_curve(sums: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Error at horizon k = mean over every node of frames 1..k (eq. 16), pooled over nodes.
+
+    Args:
+        sums: [..., T] squared-error sums per predicted frame; counts: [T] nodes per frame.
+
+    Returns:
+        [..., T]; with the same node count every frame it is the running mean of per-frame errors.
+    """
+    c = np.cumsum(counts, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.cumsum(sums, axis=-1) / np.where(c > 0, c, np.nan)
+
+
+@dataclass
+class ErrorSums:
+    """Squared-error sums of one metric over many rollouts, per trial and predicted frame.
+
+    Pooled over nodes and start frames: Errvel at horizon k is the sum over starts and frames
+    1..k of squared errors over the number of nodes counted (the mean of per-frame means where
+    the region is fixed, e.g. all interior nodes; each occupied node-frame weighs the same
+    where it is not).
+
+    Attributes:
+        sums: [trials, T]; counts: [T] (summed over rollouts).
+    """
+
+    sums: np.ndarray
+    counts: np.ndarray
+
+    @classmethod
+    def empty(cls, trials: int, horizon: int) -> ErrorSums:
+        return cls(sums=np.zeros((trials, horizon)), counts=np.zeros(horizon, dtype=np.int64))
+
+    def add(self, sums: np.ndarray, counts: np.ndarray) -> None:
+        self.sums += sums
+        self.counts += counts
+
+    def curve(self) -> np.ndarray:
+        """[trials, T] error at each horizon."""
+        return horizon_curve(self.sums, self.counts)
+
+
+def compute_errvel(*, predicted: np.ndarray, truth: np.ndarray, occupied: np.ndarray | None = None,
+                   cut: int = BOUNDARY_CELLS) -> tuple[np.ndarray, np.ndarray]:
+    """Errvel at every horizon of one rollout, over interior nodes and over occupied interior nodes.
+
+    Args:
+        predicted: [trials, T, ny, nx, 2]; truth: [T, ny, nx, 2] (field units).
+        occupied: [T, ny, nx] bool, or None (then the second result is all NaN).
+
+    Returns:
+        (all interior [trials, T], occupied interior [trials, T]): entry k is Errvel at horizon k+1.
+    """
+    ny, nx = truth.shape[1:3]
+    inner = interior_mask(ny, nx, cut=cut)
+    vel = horizon_curve(*compute_frame_sums(predicted=predicted, truth=truth, region=inner))
+    if occupied is None:
+        return vel, np.full_like(vel, np.nan)
+    return vel, horizon_curve(*compute_frame_sums(predicted=predicted, truth=truth, region=inner & occupied))
+
+
+@dataclass(frozen=True)
+class PixelLattice:
+    """How the grid of the fields maps onto the pixels of the flow, and its G2P.
+
+    Attributes:
+        transfer: G2P from the grid to the pixel lattice.
+        interior: [H, W] bool, pixels whose centre lies in the interior of the grid.
+        to_px_per_s: factor from the fields' velocity unit to px s-1 (1 for px fields,
+            px_per_m for metric ones); times dt (s per frame) it gives px per frame.
+    """
+
+    transfer: LatticeTransfer
+    interior: np.ndarray
+    to_px_per_s: float
+
+
+def pixel_lattice(fields: xr.Dataset, grid: GridSpec, *, height: int, width: int,
+                  cut: int = BOUNDARY_CELLS) -> PixelLattice:
+    """The pixel lattice of a flow file in the fields' space units.
+
+    Fields in px: pixel (r, c) centre at (c + 0.5, r + 0.5). Fields in metres need the attribute
+    `px_per_m` (a plain scale, origin at the image corner); anything else is a BadInput.
+    """
+    units = str(fields.attrs.get(N.ATTR_SPACE_UNITS, "px"))
+    if units == "px":
+        scale = 1.0
+    elif N.ATTR_PX_PER_M in fields.attrs:
+        scale = float(fields.attrs[N.ATTR_PX_PER_M])
+    else:
+        raise BadInput(f"fields are in {units} with no '{N.ATTR_PX_PER_M}' attribute, so the flow's pixels "
+                       "cannot be placed on the grid for Errflow", "drop --flow, or grid the flow in px")
+    step = 1.0 / scale
+    transfer = LatticeTransfer.for_image(grid, height=height, width=width, x_first=0.5 * step,
+                                         y_first=0.5 * step, step=step)
+    xs = (np.arange(width) + 0.5) * step
+    ys = (np.arange(height) + 0.5) * step
+    inx = (xs >= grid.x0 + cut * grid.dx) & (xs < grid.x0 + (grid.nx - cut) * grid.dx)
+    iny = (ys >= grid.y0 + cut * grid.dx) & (ys < grid.y0 + (grid.ny - cut) * grid.dx)
+    return PixelLattice(transfer=transfer, interior=iny[:, None] & inx[None, :], to_px_per_s=scale)
+
+
+def predicted_flow(lattice: PixelLattice, predicted: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """G2P of predicted grid velocities to pixel flow (px per frame).
+
+    Args:
+        predicted: [trials, T, ny, nx, 2] grid velocities (field units per s).
+        dt: [T] s per frame of the flow pairs compared.
+
+    Returns:
+        [trials, T, H, W, 2] flow in px per frame.
+    """
+    g = np.moveaxis(predicted, -1, -3).astype(np.float32)  # [trials, T, 2, ny, nx]
+    px = lattice.transfer.g2p(g) * (lattice.to_px_per_s * np.asarray(dt, np.float32))[None, :, None, None, None]
+    return np.moveaxis(px, -3, -1)
+
+
+def compute_flow_sums(*, lattice: PixelLattice, predicted: np.ndarray, truth_flow: np.ndarray, dt: np.ndarray,
+                      crowd: np.ndarray | None = None) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """Errflow squared-error sums per trial and frame (eq. 17): interior pixels, and crowd pixels.
+
+    Args:
+        predicted: [trials, T, ny, nx, 2] grid velocities; truth_flow: [T, H, W, 2] px per frame.
+        dt: [T] s per frame; crowd: [T, H, W] bool crowd mask of the flow, or None (no crowd pixels).
+
+    Returns:
+        ((sums, counts) over interior pixels, (sums, counts) over interior crowd pixels).
+    """
+    pf = predicted_flow(lattice, predicted, dt)
+    every = compute_frame_sums(predicted=pf, truth=truth_flow, region=lattice.interior)
+    if crowd is None:
+        return every, (np.zeros_like(every[0]), np.zeros_like(every[1]))
+    return every, compute_frame_sums(predicted=pf, truth=truth_flow, region=lattice.interior & crowd)
+
+
+def summarise_trials(errors: np.ndarray) -> dict[str, float]:
+    """[trials] errors of one horizon -> {'mean': ..., 'best': ...} (NaN-aware)."""
+    e = np.asarray(errors, dtype=float)
+    if not np.isfinite(e).any():
+        return {"mean": float("nan"), "best": float("nan")}
+    return {"mean": float(np.nanmean(e)), "best": float(np.nanmin(e))}
