@@ -1,0 +1,159 @@
+"""Baselines that every model must beat, as `Predictor`s: fixed rules and the mean field.
+
+- `persistence`: the last observed field, held.
+- `constant-acceleration`: v(t) = v_s + t a, a = (v_s - v_(s-1)) / (t_s - t_(s-1)), the
+  acceleration of the last two observed frames, per node.
+- `mean-field`: the time-mean velocity field of the training frames, per node (in a
+  bottleneck the flow is nearly stationary, so this is a strong baseline).
+- `fluid` (the paper's BaselineI) and `simvp` live in their own modules; `make_baseline`
+  builds any of them by name.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import xarray as xr
+
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+from crowdflow.learn.metrics import velocity_of
+from crowdflow.learn.predictor import Predictor
+
+
+def check_start(fields: xr.Dataset, start: int, n_input_frames: int, name: str) -> None:
+    """A BadInput where `start` leaves fewer than n_input_frames observed frames."""
+    n = fields.sizes[N.DIM_TIME]
+    if not 0 <= start < n:
+        raise BadInput(f"start frame {start} is outside the fields' {n} frames", "pick a start in range")
+    if start + 1 < n_input_frames:
+        raise BadInput(f"{name} needs {n_input_frames} observed frames, start frame {start} has {start + 1}",
+                       f"start at frame {n_input_frames - 1} or later")
+
+
+def repeat_trials(pred: np.ndarray, trials: int) -> np.ndarray:
+    """[T, ny, nx, 2] -> [trials, T, ny, nx, 2] float32 (deterministic predictors)."""
+    return np.broadcast_to(pred.astype(np.float32), (max(1, trials), *pred.shape)).copy()
+
+
+class Persistence:
+    """The last observed field, held for every future time."""
+
+    name = "persistence"
+    n_params = 0
+    n_input_frames = 1
+    stochastic = False
+
+    def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
+        """Nothing to learn."""
+
+    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
+                seed: int = 0) -> np.ndarray:
+        check_start(fields, start, self.n_input_frames, self.name)
+        last = velocity_of(fields, slice(start, start + 1))[0]
+        return repeat_trials(np.broadcast_to(last, (len(times), *last.shape)), trials)
+
+
+class ConstantAcceleration:
+    """The velocity extrapolated linearly in time from the last two observed frames, per node."""
+
+    name = "constant-acceleration"
+    n_params = 0
+    n_input_frames = 2
+    stochastic = False
+
+    def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
+        """Nothing to learn."""
+
+    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
+                seed: int = 0) -> np.ndarray:
+        check_start(fields, start, self.n_input_frames, self.name)
+        v = velocity_of(fields, slice(start - 1, start + 1))  # [2, ny, nx, 2]
+        t = fields[N.DIM_TIME].values
+        gap = float(t[start] - t[start - 1])
+        if not gap > 0:
+            raise BadInput(f"frames {start - 1} and {start} have the same time", "fix the fields' time axis")
+        accel = (v[1] - v[0]) / gap
+        tt = np.asarray(times, dtype=np.float64)[:, None, None, None]
+        return repeat_trials(v[1][None] + tt * accel[None], trials)
+
+
+class MeanField:
+    """The time-mean velocity of the training frames, per node: the same for every start."""
+
+    name = "mean-field"
+    n_input_frames = 0
+    stochastic = False
+
+    def __init__(self) -> None:
+        self.mean: np.ndarray | None = None  # [ny, nx, 2], fields' units
+
+    @property
+    def n_params(self) -> int:
+        return 0 if self.mean is None else int(self.mean.size)
+
+    def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
+        if not train:
+            raise BadInput("mean-field needs training frames", "give a training split with at least one frame")
+        shapes = {(ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]) for ds in train}
+        if len(shapes) > 1:
+            raise BadInput(f"mean-field needs training fields on one grid, got shapes {sorted(shapes)}",
+                           "grid every training run at the same region and spacing")
+        total = sum(np.nansum(velocity_of(ds, slice(None)), axis=0) for ds in train)
+        count = sum(np.isfinite(velocity_of(ds, slice(None))).sum(axis=0) for ds in train)
+        self.mean = np.where(count > 0, total / np.maximum(count, 1), 0.0)
+
+    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
+                seed: int = 0) -> np.ndarray:
+        if self.mean is None:
+            raise BadInput("mean-field was not fitted", "call fit(train, val) first")
+        shape = (fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2)
+        if self.mean.shape != shape:
+            raise BadInput(f"mean-field was fitted on a {self.mean.shape[1]} x {self.mean.shape[0]} grid, "
+                           f"the fields are {shape[1]} x {shape[0]}",
+                           "evaluate on fields gridded like the training ones")
+        return repeat_trials(np.broadcast_to(self.mean, (len(times), *shape)), trials)
+
+
+def _simvp() -> Predictor:
+    from crowdflow.learn.simvp import SimVP
+
+    return SimVP()
+
+
+def _fluid() -> Predictor:
+    from crowdflow.learn.fluid import FluidBaseline
+
+    return FluidBaseline()
+
+
+BASELINES: dict[str, Callable[[], Predictor]] = {
+    "persistence": Persistence,
+    "constant-acceleration": ConstantAcceleration,
+    "mean-field": MeanField,
+    "fluid": _fluid,
+    "simvp": _simvp,
+}
+DEFAULT_BASELINES = ("persistence", "constant-acceleration", "mean-field", "fluid", "simvp")
+
+
+def parse_baselines(spec: str | None) -> list[str]:
+    """`persistence,mean-field` -> names; `all` or None -> every baseline; `none` -> []."""
+    if spec is None or spec.strip() in ("", "all"):
+        return list(DEFAULT_BASELINES)
+    if spec.strip() == "none":
+        return []
+    names = [s.strip() for s in spec.split(",") if s.strip()]
+    bad = [n for n in names if n not in BASELINES]
+    if bad:
+        raise BadInput(f"unknown baseline(s) {', '.join(bad)}",
+                       f"choose from {', '.join(BASELINES)} (comma-separated), 'all' or 'none'")
+    return list(dict.fromkeys(names))
+
+
+def make_baseline(name: str) -> Predictor:
+    """A fresh, unfitted baseline by name."""
+    if name not in BASELINES:
+        raise BadInput(f"unknown baseline {name!r}", f"choose from {', '.join(BASELINES)}")
+    return BASELINES[name]()

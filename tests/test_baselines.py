@@ -1,0 +1,91 @@
+"""Baselines: each trains and predicts on a tiny scene; persistence of a stationary field scores 0."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from crowdflow.errors import BadInput
+from crowdflow.io.fields import make_fields
+from crowdflow.learn import metrics as M
+from crowdflow.learn.baselines import (BASELINES, ConstantAcceleration, MeanField, Persistence, make_baseline,
+                                       parse_baselines)
+from crowdflow.learn.predictor import Predictor
+from crowdflow.mpm.grid import GridSpec
+
+
+def tiny_scene(n: int = 40, *, ny: int = 10, nx: int = 12, fps: float = 10.0, stationary: bool = False):
+    """A swirl whose strength oscillates in time (or holds still), with mass on every node."""
+    grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=nx, ny=ny)
+    t = np.arange(n) / fps
+    yy, xx = np.meshgrid(grid.y_centres() - ny / 2, grid.x_centres() - nx / 2, indexing="ij")
+    amp = np.ones(n) if stationary else 1.0 + 0.5 * np.sin(2 * np.pi * 0.4 * t)
+    u = -yy[None] * 0.2 * amp[:, None, None]
+    v = xx[None] * 0.2 * amp[:, None, None]
+    return make_fields(grid=grid, time=t, fps=fps, space_units="m", u=u, v=v, mass=np.ones_like(u))
+
+
+def rollout_error(p: Predictor, ds, start: int, steps: int) -> float:
+    times = ds.time.values[start + 1:start + 1 + steps] - ds.time.values[start]
+    pred = p.predict(ds, start, times, trials=2, seed=1)
+    assert pred.shape == (2, steps, ds.sizes["y"], ds.sizes["x"], 2)
+    assert np.isfinite(pred).all()
+    vel, _ = M.compute_errvel(predicted=pred, truth=M.velocity_of(ds, slice(start + 1, start + 1 + steps)))
+    return float(vel[0, -1])
+
+
+def test_persistence_of_a_stationary_field_scores_zero():
+    ds = tiny_scene(stationary=True)
+    p = Persistence()
+    p.fit([ds.isel(time=slice(0, 20))], [])
+    assert rollout_error(p, ds, 25, 10) == 0.0
+
+
+def test_constant_acceleration_is_exact_on_linearly_accelerating_flow():
+    ds = tiny_scene()
+    ramp = 1.0 + ds.time.values[:, None, None]  # u grows linearly in time
+    ds["u"] = ds["u"].copy(data=(ramp * 0.3).astype("f4").repeat(10, 1).repeat(12, 2))
+    ds["v"] = ds["v"] * 0.0
+    p = ConstantAcceleration()
+    assert rollout_error(p, ds, 20, 10) == pytest.approx(0.0, abs=1e-9)
+    assert rollout_error(Persistence(), ds, 20, 10) > 1e-3
+
+
+def test_mean_field_predicts_the_training_mean_per_node():
+    ds = tiny_scene()
+    p = MeanField()
+    train = ds.isel(time=slice(0, 25))
+    p.fit([train], [])
+    pred = p.predict(ds, 30, np.array([0.1, 0.2]))
+    np.testing.assert_allclose(pred[0, 1, ..., 0], train.u.mean("time").values, rtol=1e-5)
+    assert p.n_params == 10 * 12 * 2 and p.n_input_frames == 0
+
+
+def test_mean_field_on_another_grid_is_bad_input():
+    p = MeanField()
+    p.fit([tiny_scene()], [])
+    with pytest.raises(BadInput, match="fitted on a 12 x 10 grid"):
+        p.predict(tiny_scene(nx=8), 5, np.array([0.1]))
+
+
+def test_constant_acceleration_needs_two_frames():
+    with pytest.raises(BadInput, match="needs 2 observed frames"):
+        ConstantAcceleration().predict(tiny_scene(), 0, np.array([0.1]))
+
+
+@pytest.mark.parametrize("name", ["persistence", "constant-acceleration", "mean-field"])
+def test_each_rule_baseline_trains_and_predicts(name):
+    ds = tiny_scene()
+    p = make_baseline(name)
+    assert isinstance(p, Predictor) and p.name == name
+    p.fit([ds.isel(time=slice(0, 24))], [ds.isel(time=slice(24, 32))])
+    assert rollout_error(p, ds, 32, 5) >= 0.0
+
+
+def test_parse_baselines_names_the_valid_ones():
+    assert parse_baselines("persistence, mean-field") == ["persistence", "mean-field"]
+    assert parse_baselines("none") == []
+    assert set(parse_baselines(None)) <= set(BASELINES)
+    with pytest.raises(BadInput, match="oracle") as exc:
+        parse_baselines("persistence,oracle")
+    assert "choose from persistence" in exc.value.line()
