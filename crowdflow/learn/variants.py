@@ -1,0 +1,186 @@
+"""Model variants of CrowdMPM, the paper's ablation ladder, read from `configs/models/*.toml`.
+
+    fluid          BaselineI: weakly compressible fluid, one global eps (learned scalar)
+    fluid-learned  II: eps per particle and step from NN_eps
+    crowd          III: + exponential resistance with k per particle from NN_k (eq. 10-11)
+    crowd-active   IV: + alignment alpha (m v) with alpha = NN_alpha(v) (eq. 13)
+    full           + stochastic residual from the conditional VAE (eq. 14)
+
+Material scales are given relative to the particle radius r_p so one config serves pixel and
+metre data: eps0 = eps_scale * rho r_p^2 (mass s-2), k0 = k_scale * rho r_p^3 (force units),
+with rho = 1 (mass per area). The research code's drill values (eps0 = 2000 at r_p = 20 px)
+give eps_scale = 5 s-2. Unknown keys are errors that list the valid ones.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from crowdflow.errors import BadInput
+from crowdflow.nn.alpha import AlphaNetConfig
+from crowdflow.nn.cvae import CVAEConfig
+from crowdflow.nn.eps_k import ParticleNetConfig
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "models"
+EPS_GLOBAL = "global"
+EPS_LEARNED = "learned"
+
+
+@dataclass(frozen=True, kw_only=True)
+class MaterialConfig:
+    """Attributes:
+        eps_scale: eps0 / (rho r_p^2), s-2 (eq. 9; ref. code eps0 = 2000 at r_p = 20 px -> 5).
+        k_scale: k0 / (rho r_p^3), s-2 (eq. 10).
+        r_a_factor: incompressible radius r_a / r_p.
+        r_b_factor: comfort radius r_b / r_p (> r_a_factor); d_c = 2 (r_b - r_a).
+        gamma: wall damping of eq. 4.
+        traction_projection: subtract f_t along each neighbour direction (eq. 11).
+    """
+
+    eps_scale: float = 5.0
+    k_scale: float = 2.0
+    r_a_factor: float = 0.6
+    r_b_factor: float = 1.0
+    gamma: float = 1.0
+    traction_projection: bool = True
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """Attributes:
+        clip_s: training clip length, s (paper: 60 frames at 50 fps = 1.2 s).
+        batch: clips per optimiser step (paper: 4).
+        lr: Adam learning rate (paper: 1e-4), decayed as lr 0.9^(epoch / lr_decay_epochs).
+        lr_decay_epochs: the 50 of 0.9^(epoch / 50).
+        stages: share of the epochs for (deterministic terms, CVAE on their residual, joint);
+            variants without the CVAE train the deterministic terms all along.
+        max_substep_cfl: a particle moves at most this many cells per substep.
+        clips_per_epoch: clips drawn per epoch from the training fields (0 = every start frame).
+        grad_clip: gradient norm clip.
+    """
+
+    clip_s: float = 1.2
+    batch: int = 4
+    lr: float = 1e-4
+    lr_decay_epochs: float = 50.0
+    stages: tuple[float, float, float] = (0.5, 0.25, 0.25)
+    max_substep_cfl: float = 0.25
+    clips_per_epoch: int = 16
+    grad_clip: float = 1.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class Variant:
+    """One model variant: which terms it has and how big its networks are.
+
+    Attributes:
+        name: `fluid`, `fluid-learned`, `crowd`, `crowd-active` or `full`.
+        description: one line for `--help` and tables.
+        eps: `global` (one learned scalar) or `learned` (NN_eps).
+        repulsion: exponential resistance with k from NN_k (eq. 10-11).
+        alignment: NN_alpha's alignment force (eq. 13).
+        residual: the CVAE's stochastic residual (eq. 14).
+    """
+
+    name: str
+    description: str = ""
+    eps: str = EPS_LEARNED
+    repulsion: bool = False
+    alignment: bool = False
+    residual: bool = False
+    material: MaterialConfig = field(default_factory=MaterialConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eps_net: ParticleNetConfig = field(default_factory=ParticleNetConfig)
+    k_net: ParticleNetConfig = field(default_factory=ParticleNetConfig)
+    alpha_net: AlphaNetConfig = field(default_factory=AlphaNetConfig)
+    cvae: CVAEConfig = field(default_factory=CVAEConfig)
+
+    @property
+    def stochastic(self) -> bool:
+        return self.residual
+
+    def to_dict(self) -> dict[str, Any]:
+        """A plain dict (TOML / JSON shaped) that `variant_from_dict` reads back."""
+        def conv(obj):
+            if hasattr(obj, "__dataclass_fields__"):
+                return {f.name: conv(getattr(obj, f.name)) for f in fields(obj)}
+            if isinstance(obj, tuple):
+                return list(obj)
+            return obj
+        return conv(self)
+
+
+_SECTIONS = {"material": MaterialConfig, "train": TrainConfig, "eps_net": ParticleNetConfig,
+             "k_net": ParticleNetConfig, "alpha_net": AlphaNetConfig, "cvae": CVAEConfig}
+
+
+def _build(cls, data: dict, where: str):
+    if not isinstance(data, dict):
+        raise BadInput(f"{where} must be a table, not {type(data).__name__}")
+    valid = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(data) - set(valid))
+    if unknown:
+        raise BadInput(f"{where}: unknown key(s) {', '.join(unknown)}", f"valid keys: {', '.join(sorted(valid))}")
+    out = {}
+    for name, value in data.items():
+        default = getattr(cls(), name) if name not in ("name",) else None
+        if isinstance(default, tuple):
+            value = tuple(value)
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise BadInput(f"{where}.{name} must be true or false, not {value!r}")
+        elif isinstance(default, (int, float)) and not isinstance(value, (int, float)):
+            raise BadInput(f"{where}.{name} must be a number, not {value!r}")
+        out[name] = value
+    return cls(**out)
+
+
+def variant_from_dict(data: dict[str, Any], *, where: str = "model config") -> Variant:
+    """Build a Variant from a parsed TOML table; unknown keys and bad values are BadInput."""
+    data = dict(data)
+    top = {f.name for f in fields(Variant)}
+    unknown = sorted(set(data) - top)
+    if unknown:
+        raise BadInput(f"{where}: unknown key(s) {', '.join(unknown)}", f"valid keys: {', '.join(sorted(top))}")
+    if "name" not in data:
+        raise BadInput(f"{where} has no `name`", "add name = \"...\"")
+    sections = {k: _build(cls, data.pop(k), f"{where} [{k}]") for k, cls in _SECTIONS.items() if k in data}
+    for key in ("repulsion", "alignment", "residual"):
+        if key in data and not isinstance(data[key], bool):
+            raise BadInput(f"{where}: {key} must be true or false, not {data[key]!r}")
+    if data.get("eps", EPS_LEARNED) not in (EPS_GLOBAL, EPS_LEARNED):
+        raise BadInput(f"{where}: eps = {data['eps']!r}", f"use \"{EPS_GLOBAL}\" or \"{EPS_LEARNED}\"")
+    variant = Variant(**data, **sections)
+    m = variant.material
+    if not (m.r_b_factor > m.r_a_factor > 0):
+        raise BadInput(f"{where}: need r_b_factor > r_a_factor > 0 (got {m.r_b_factor}, {m.r_a_factor})")
+    t = variant.train
+    if len(t.stages) != 3 or any(s < 0 for s in t.stages) or sum(t.stages) <= 0:
+        raise BadInput(f"{where} [train]: stages must be three non-negative shares, got {list(t.stages)}")
+    if t.clip_s <= 0 or t.batch < 1:
+        raise BadInput(f"{where} [train]: clip_s must be > 0 and batch >= 1")
+    return variant
+
+
+def available_variants(config_dir: Path = CONFIG_DIR) -> list[str]:
+    return sorted(p.stem for p in Path(config_dir).glob("*.toml"))
+
+
+def load_variant(name_or_path: str | Path, *, config_dir: Path = CONFIG_DIR) -> Variant:
+    """A variant by name (`full`) or from a TOML file path."""
+    path = Path(name_or_path)
+    if path.suffix != ".toml":
+        path = Path(config_dir) / f"{name_or_path}.toml"
+        if not path.is_file():
+            names = ", ".join(available_variants(config_dir)) or "(none found)"
+            raise BadInput(f"unknown model variant '{name_or_path}'", f"choose one of: {names}")
+    if not path.is_file():
+        raise BadInput(f"model config not found: {path}", "pass a variant name or an existing .toml")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise BadInput(f"{path} is not valid TOML: {exc}") from None
+    return variant_from_dict(data, where=str(path.name))
