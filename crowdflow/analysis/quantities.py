@@ -1,0 +1,182 @@
+"""From a fields Dataset to an analysis Dataset of one quantity: the dispatch behind `crowdflow analyze`.
+
+Every quantity is a [time, y, x] variable with its unit, a `signed` flag (diverging colour map)
+and, where one applies, its danger threshold. Cells with no crowd (where the fields were
+gridded with a crowd mask) are NaN, so the floor's zero velocity is not read as a crowd
+stopping: derivatives at the crowd's edge are kept, empty floor is blank.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import xarray as xr
+
+from crowdflow.analysis.density import (DANGER_DENSITY, compute_density_from_mass,
+                                        compute_density_from_occupancy)
+from crowdflow.analysis.differential import compute_curl, compute_divergence, compute_speed
+from crowdflow.analysis.pressure import DANGER_PRESSURE, DEFAULT_RADIUS_M, compute_crowd_pressure
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+
+QUANTITIES = ("divergence", "curl", "speed", "density", "pressure", "stress")
+EMPTY_OCCUPANCY = 0.05  # a cell with less crowd than this fraction is empty floor
+EMPTY_MASS_FRACTION = 0.05  # without occupancy: less than this fraction of the largest cell mass
+
+
+@dataclass(frozen=True, kw_only=True)
+class AnalysisOptions:
+    """Calibration and thresholds of an analysis.
+
+    Attributes:
+        radius: person (particle) radius in the fields' space units (20 px for the drill videos);
+            needed for density from a crowd mask.
+        px_per_m: pixels per metre, for fields in px (default: the fields' `px_per_m` attribute).
+        density_threshold: persons m-2 above which a cell is outlined (5 by default).
+        pressure_threshold: s-2 above which crowd pressure is outlined (0.02, Helbing et al. 2007).
+        pressure_radius_m: R of the Gaussian neighbourhood of the velocity variance (m).
+    """
+
+    radius: float | None = None
+    px_per_m: float | None = None
+    density_threshold: float = DANGER_DENSITY
+    pressure_threshold: float = DANGER_PRESSURE
+    pressure_radius_m: float = DEFAULT_RADIUS_M
+
+    def to_params(self) -> dict:
+        return {"radius": self.radius, "px_per_m": self.px_per_m, "density_threshold": self.density_threshold,
+                "pressure_threshold": self.pressure_threshold, "pressure_radius_m": self.pressure_radius_m}
+
+
+def check_quantity(name: str) -> str:
+    if name not in QUANTITIES:
+        raise BadInput(f"unknown quantity '{name}'", f"choose one of {', '.join(QUANTITIES)}")
+    return name
+
+
+def mean_over_trials(ds: xr.Dataset) -> xr.Dataset:
+    """A prediction with stochastic trials is analysed through its mean over trials."""
+    return ds.mean(N.DIM_TRIAL, keep_attrs=True) if N.DIM_TRIAL in ds.dims else ds
+
+
+def space_units(ds: xr.Dataset) -> str:
+    return str(ds.attrs.get(N.ATTR_SPACE_UNITS, "px"))
+
+
+def metres_per_unit(ds: xr.Dataset, opts: AnalysisOptions, *, needed_for: str) -> float:
+    """Metres per space unit: 1 for fields in metres, 1 / px_per_m for pixels."""
+    units = space_units(ds)
+    if units == "m":
+        return 1.0
+    px_per_m = opts.px_per_m or ds.attrs.get(N.ATTR_PX_PER_M)
+    if px_per_m is None or not (float(px_per_m) > 0 and math.isfinite(float(px_per_m))):
+        raise BadInput(f"{needed_for} needs a pixel scale: the fields are in {units} and carry no {N.ATTR_PX_PER_M}",
+                       "pass --px-per-m (pixels per metre on the ground)")
+    return 1.0 / float(px_per_m)
+
+
+def crowd_cells(ds: xr.Dataset) -> np.ndarray | None:
+    """[time, y, x] bool, cells that hold crowd; None where every cell counts (no mask was used)."""
+    if N.VAR_OCCUPANCY in ds:
+        return np.nan_to_num(ds[N.VAR_OCCUPANCY].values) >= EMPTY_OCCUPANCY
+    if N.VAR_DENSITY in ds:
+        return np.nan_to_num(ds[N.VAR_DENSITY].values) > 0
+    if str(ds.attrs.get(N.ATTR_MASK, "none")) != "none" and N.VAR_MASS in ds:
+        mass = np.nan_to_num(ds[N.VAR_MASS].values)
+        top = float(mass.max(initial=0.0))
+        return mass >= EMPTY_MASS_FRACTION * top if top > 0 else np.zeros(mass.shape, bool)
+    return None
+
+
+def compute_density(ds: xr.Dataset, opts: AnalysisOptions) -> np.ndarray:
+    """Persons m-2 on (time, y, x): the fields' own density, else calibrated occupancy or masked mass."""
+    if N.VAR_DENSITY in ds:
+        return ds[N.VAR_DENSITY].values.astype(np.float64)
+    hint = ("pass --radius (the person radius in the fields' units, e.g. 20 for 20 px) and a pixel scale, "
+            "on fields gridded with a crowd mask (`crowdflow grid --mask ...`)")
+    if opts.radius is None:
+        raise BadInput("density needs the person radius: the fields carry no density variable", hint)
+    masked = str(ds.attrs.get(N.ATTR_MASK, "none")) != "none" and N.VAR_MASS in ds
+    if N.VAR_OCCUPANCY not in ds and not masked:
+        raise BadInput("density needs a crowd mask: these fields gridded every pixel, so their mass is the "
+                       "floor's area, not the crowd's", hint)
+    m_per_unit = metres_per_unit(ds, opts, needed_for="density")
+    if N.VAR_OCCUPANCY in ds:
+        return compute_density_from_occupancy(occupancy=ds[N.VAR_OCCUPANCY].values,
+                                              radius_m=opts.radius * m_per_unit)
+    return compute_density_from_mass(mass=ds[N.VAR_MASS].values, dx=float(ds.attrs[N.ATTR_DX]),
+                                     radius=opts.radius, m_per_unit=m_per_unit)
+
+
+def _variable(values: np.ndarray, *, long_name: str, units: str, signed: bool,
+              threshold: float | None = None) -> xr.Variable:
+    attrs = {"long_name": long_name, "units": units, N.ATTR_SIGNED: int(signed)}
+    if threshold is not None:
+        attrs[N.ATTR_THRESHOLD] = float(threshold)
+    return xr.Variable((N.DIM_TIME, N.DIM_Y, N.DIM_X), values.astype(np.float32), attrs)
+
+
+def analyze_fields(ds: xr.Dataset, quantity: str, opts: AnalysisOptions,
+                   stress: np.ndarray | None = None) -> xr.Dataset:
+    """The analysis Dataset of one quantity of a fields (or prediction) Dataset.
+
+    Args:
+        ds: fields with u, v on (time, y, x) (a `trial` dimension is averaged out).
+        quantity: one of QUANTITIES.
+        opts: calibration and thresholds.
+        stress: [time, y, x] stress of a model rollout on the fields' grid (for `stress`, where the
+            fields do not carry one).
+    """
+    check_quantity(quantity)
+    ds = mean_over_trials(ds)
+    dx = float(ds.attrs[N.ATTR_DX])
+    su = space_units(ds)
+    u, v = ds[N.VAR_U].values.astype(np.float64), ds[N.VAR_V].values.astype(np.float64)
+    out: dict[str, xr.Variable] = {}
+    if quantity == "divergence":
+        out[N.VAR_DIVERGENCE] = _variable(compute_divergence(u=u, v=v, dx=dx), units="s-1", signed=True,
+                                          long_name="divergence of velocity (> 0 spreading, < 0 compressing)")
+    elif quantity == "curl":
+        out[N.VAR_CURL] = _variable(compute_curl(u=u, v=v, dx=dx), units="s-1", signed=True,
+                                    long_name="curl of velocity dv/dx - du/dy (x right, y down)")
+    elif quantity == "speed":
+        out[N.VAR_SPEED] = _variable(compute_speed(u=u, v=v), units=f"{su} s-1", signed=False, long_name="speed")
+    elif quantity == "density":
+        out[N.VAR_DENSITY] = _variable(compute_density(ds, opts), units="m-2", signed=False,
+                                       long_name="crowd density (persons per square metre)",
+                                       threshold=opts.density_threshold)
+    elif quantity == "pressure":
+        rho = compute_density(ds, opts)
+        m_per_unit = metres_per_unit(ds, opts, needed_for="crowd pressure")
+        p = compute_crowd_pressure(u=u, v=v, density=rho, dx=dx, radius=opts.pressure_radius_m / m_per_unit,
+                                   m_per_unit=m_per_unit)
+        out[N.VAR_PRESSURE] = _variable(p, units="s-2", signed=False, threshold=opts.pressure_threshold,
+                                        long_name="crowd pressure: density x local velocity variance "
+                                                  "(Helbing et al. 2007)")
+        out[N.VAR_DENSITY] = _variable(rho, units="m-2", signed=False, threshold=opts.density_threshold,
+                                       long_name="crowd density (persons per square metre)")
+    else:
+        out[N.VAR_STRESS] = _stress_variable(ds, stress)
+    crowd = crowd_cells(ds)
+    if crowd is not None and quantity in ("divergence", "curl", "speed"):
+        for name, var in out.items():
+            out[name] = var.copy(data=np.where(crowd, var.values, np.nan).astype(np.float32))
+    coords = {name: ds.coords[name] for name in (N.DIM_TIME, N.COORD_FRAME, N.DIM_Y, N.DIM_X) if name in ds.coords}
+    attrs = {k: ds.attrs[k] for k in (N.ATTR_CONVENTIONS, N.ATTR_DX, N.ATTR_FPS, N.ATTR_SPACE_UNITS, N.ATTR_ORIGIN,
+                                      N.ATTR_SOURCE, N.ATTR_MASK, N.ATTR_PX_PER_M) if k in ds.attrs}
+    attrs[N.ATTR_QUANTITY] = quantity
+    return xr.Dataset(out, coords=coords, attrs=attrs)
+
+
+def _stress_variable(ds: xr.Dataset, stress: np.ndarray | None) -> xr.Variable:
+    if stress is None and N.VAR_STRESS in ds:
+        da = ds[N.VAR_STRESS]
+        return _variable(da.values.astype(np.float64), units=str(da.attrs.get("units", "")), signed=False,
+                         long_name=str(da.attrs.get("long_name", "crowd-material stress")))
+    if stress is None:
+        raise BadInput("stress needs a model rollout: these fields carry no stress variable",
+                       "pass --model model.pt (or analyse the fields.nc that `crowdflow simulate` wrote)")
+    return _variable(stress, units="Pa-like (mass s-2)", signed=False,
+                     long_name="crowd-material stress of a model rollout")

@@ -1,0 +1,237 @@
+"""Analysis maps: analytic fields, density of a known lattice, crowd pressure, and the CLI end to end."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import xarray as xr
+from typer.testing import CliRunner
+
+from crowdflow.analysis.density import (compute_density_from_mass, compute_density_from_occupancy,
+                                        compute_density_from_particles)
+from crowdflow.analysis.differential import compute_curl, compute_divergence, compute_speed
+from crowdflow.analysis.pressure import compute_crowd_pressure
+from crowdflow.analysis.quantities import AnalysisOptions, analyze_fields
+from crowdflow.analysis.summary import compute_peaks
+from crowdflow.cli.main import app
+from crowdflow.io import names as N
+from crowdflow.io.fields import make_fields, write_fields
+from crowdflow.mpm.grid import GridSpec
+
+runner = CliRunner()
+GRID = GridSpec(x0=-2.0, y0=-1.5, dx=0.25, nx=16, ny=12)
+
+
+def _xy(grid: GridSpec) -> tuple[np.ndarray, np.ndarray]:
+    return np.meshgrid(grid.x_centres(), grid.y_centres())
+
+
+def _fields(u: np.ndarray, v: np.ndarray, *, grid: GridSpec = GRID, units: str = "m", **extra) -> xr.Dataset:
+    n = u.shape[0]
+    return make_fields(grid=grid, time=np.arange(n) * 0.1, fps=10.0, space_units=units, u=u, v=v,
+                       mass=np.ones_like(u), **extra)
+
+
+# --- analytic fields --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("omega", [0.5, -1.3])
+def test_solid_rotation_has_curl_two_omega_and_no_divergence(omega):
+    x, y = _xy(GRID)
+    xc, yc = 0.3, -0.2
+    u, v = -omega * (y - yc), omega * (x - xc)
+    np.testing.assert_allclose(compute_curl(u=u, v=v, dx=GRID.dx), 2 * omega, atol=1e-12)
+    np.testing.assert_allclose(compute_divergence(u=u, v=v, dx=GRID.dx), 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("a", [0.8, -0.25])
+def test_radial_expansion_has_divergence_two_a_and_no_curl(a):
+    x, y = _xy(GRID)
+    u, v = a * (x - 0.1), a * (y + 0.4)
+    np.testing.assert_allclose(compute_divergence(u=u, v=v, dx=GRID.dx), 2 * a, atol=1e-12)
+    np.testing.assert_allclose(compute_curl(u=u, v=v, dx=GRID.dx), 0.0, atol=1e-12)
+
+
+def test_derivatives_are_second_order_on_a_smooth_field():
+    errs = []
+    for dx in (0.2, 0.1):
+        g = GridSpec(x0=0.0, y0=0.0, dx=dx, nx=round(4 / dx), ny=round(3 / dx))
+        x, y = _xy(g)
+        u, v = np.sin(x) * np.cos(y), np.cos(x) * y
+        exact = np.cos(x) * np.cos(y) + np.cos(x)  # du/dx + dv/dy
+        errs.append(np.abs(compute_divergence(u=u, v=v, dx=dx) - exact).max())
+    assert errs[1] < errs[0] / 3.0  # halving dx cuts the error about 4x
+
+
+def test_speed_is_the_norm_and_batched_over_time():
+    u = np.array([[[3.0, 0.0, 1.0]] * 3] * 2)
+    v = np.array([[[4.0, -2.0, 1.0]] * 3] * 2)
+    np.testing.assert_allclose(compute_speed(u=u, v=v)[1, 2], [5.0, 2.0, math.sqrt(2)])
+
+
+# --- density ----------------------------------------------------------------------------------
+
+def test_density_of_a_known_lattice():
+    g = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=12, ny=10)
+    spacing = 0.25  # 16 persons m-2
+    xs = np.arange(0.5, 5.5, spacing) + 0.01
+    ys = np.arange(0.5, 4.5, spacing) + 0.02
+    pos = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+    rho = compute_density_from_particles(positions=pos, grid=g)
+    np.testing.assert_allclose(rho[3:7, 3:9], 1 / spacing**2, rtol=1e-9)
+    assert rho.sum() * g.dx**2 == pytest.approx(len(pos))  # every person counted once
+    dead = compute_density_from_particles(positions=pos, grid=g, alive=np.arange(len(pos)) % 2 == 0)
+    assert dead.sum() * g.dx**2 == pytest.approx(len(pos) / 2)
+
+
+def test_density_in_pixels_uses_the_scale():
+    g = GridSpec(x0=0.0, y0=0.0, dx=50.0, nx=6, ny=6)  # px, 100 px per m: a cell is 0.25 m2
+    pos = np.array([[150.0, 150.0]] * 3)
+    rho = compute_density_from_particles(positions=pos, grid=g, m_per_unit=0.01)
+    assert rho.sum() * 0.25 == pytest.approx(3)
+
+
+def test_density_from_mass_and_occupancy_calibrated_by_radius():
+    r_px, px_per_m, dx = 20.0, 80.0, 40.0
+    # a cell whose crowd area holds exactly 3 persons of radius 20 px
+    mass = np.full((1, 2, 2), 3 * math.pi * r_px**2)
+    rho = compute_density_from_mass(mass=mass, dx=dx, radius=r_px, m_per_unit=1 / px_per_m)
+    np.testing.assert_allclose(rho, 3 / (dx / px_per_m) ** 2)
+    occ = compute_density_from_occupancy(occupancy=np.array([1.0, 0.5]), radius_m=0.25)
+    np.testing.assert_allclose(occ, [1 / (math.pi * 0.0625), 0.5 / (math.pi * 0.0625)])
+
+
+# --- crowd pressure ---------------------------------------------------------------------------
+
+def test_pressure_is_zero_for_uniform_motion_and_density_times_variance_for_noise():
+    g = GridSpec(x0=0.0, y0=0.0, dx=0.25, nx=40, ny=40)
+    rho = np.full(g.shape, 4.0)
+    p0 = compute_crowd_pressure(u=np.full(g.shape, 1.2), v=np.full(g.shape, -0.3), density=rho, dx=g.dx, radius=1.0)
+    np.testing.assert_allclose(p0, 0.0, atol=1e-10)
+    jj, ii = np.indices(g.shape)
+    u = np.where((ii + jj) % 2 == 0, 1.0, -1.0)  # velocity variance 1 m2 s-2 around a zero mean
+    p = compute_crowd_pressure(u=u, v=np.zeros(g.shape), density=rho, dx=g.dx, radius=1.0)
+    np.testing.assert_allclose(p[10:30, 10:30], 4.0, rtol=1e-3)
+
+
+def test_pressure_in_pixels_is_in_s2_per_metre_scale():
+    g = GridSpec(x0=0.0, y0=0.0, dx=25.0, nx=40, ny=40)  # px, 100 px per m
+    jj, ii = np.indices(g.shape)
+    u = np.where((ii + jj) % 2 == 0, 100.0, -100.0)  # +-1 m s-1
+    p = compute_crowd_pressure(u=u, v=np.zeros(g.shape), density=np.full(g.shape, 2.0), dx=g.dx,
+                               radius=100.0, m_per_unit=0.01)
+    np.testing.assert_allclose(p[15:25, 15:25], 2.0, rtol=1e-3)
+
+
+def test_analysis_blanks_empty_floor_and_finds_the_peak():
+    x, y = _xy(GRID)
+    u = np.stack([-(y) * 0.5, -(y) * 1.0])
+    v = np.stack([x * 0.5, x * 1.0])
+    occ = np.ones_like(u)
+    occ[:, :, :3] = 0.0
+    ds = _fields(u, v, occupancy=occ)
+    out = analyze_fields(ds, "curl", AnalysisOptions())
+    curl = out[N.VAR_CURL].values
+    assert np.isnan(curl[:, :, :3]).all() and np.allclose(curl[:, :, 3:], [[[1.0]], [[2.0]]], atol=1e-6)
+    peak = compute_peaks(out)
+    mx = next(p for p in peak if p.kind == "max")
+    assert mx.value == pytest.approx(2.0, abs=1e-5) and mx.time == pytest.approx(0.1)
+
+
+# --- through the real CLI -------------------------------------------------------------------
+
+def _write_rotation(path: Path, n: int = 3, units: str = "m", grid: GridSpec = GRID, **extra) -> Path:
+    x, y = _xy(grid)
+    u = np.stack([-(y - y.mean()) * (k + 1) for k in range(n)])
+    v = np.stack([(x - x.mean()) * (k + 1) for k in range(n)])
+    write_fields(_fields(u, v, grid=grid, units=units, **extra), path)
+    return path
+
+
+def test_cli_curl_writes_analysis_png_and_mp4_and_caches(tmp_path):
+    fields = _write_rotation(tmp_path / "fields.nc")
+    out = tmp_path / "out"
+    args = ["analyze", "curl", str(fields), "-o", str(out), "--png", "--video", "--cache-dir", str(tmp_path / "c")]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "computed" in res.output and "curl: peaks" in res.output
+    ds = xr.open_dataset(out / "analysis.nc")
+    np.testing.assert_allclose(ds[N.VAR_CURL].values, np.broadcast_to(np.array([2.0, 4.0, 6.0])[:, None, None], (3, 12, 16)), atol=1e-5)
+    assert ds[N.VAR_CURL].attrs["units"] == "s-1"
+    ds.close()
+    pngs = sorted(out.glob("curl_*.png"))
+    assert len(pngs) == 3 and cv2.imread(str(pngs[0])) is not None
+    cap = cv2.VideoCapture(str(out / "analysis.mp4"))
+    assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+    cap.release()
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0 and "cached" in again.output
+
+
+def test_cli_density_and_pressure_of_fields_with_density(tmp_path):
+    jj, ii = np.indices(GRID.shape)
+    rho = np.where(ii > 8, 6.0, 2.0)[None].repeat(2, 0)
+    u = np.where((ii + jj) % 2 == 0, 0.5, -0.5)[None].repeat(2, 0)
+    write_fields(_fields(u, np.zeros_like(u), density=rho), tmp_path / "f.nc")
+    res = runner.invoke(app, ["analyze", "pressure", str(tmp_path / "f.nc"), "-o", str(tmp_path / "o"),
+                              "--png", "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    ds = xr.open_dataset(tmp_path / "o" / "analysis.nc")
+    assert ds[N.VAR_PRESSURE].attrs["units"] == "s-2" and ds[N.VAR_PRESSURE].attrs[N.ATTR_THRESHOLD] == 0.02
+    assert float(ds[N.VAR_PRESSURE].max()) > 0.02 and "pressure" in res.output
+    ds.close()
+
+
+def test_cli_over_video_draws_on_the_source_frames(tmp_path):
+    g = GridSpec(x0=0.0, y0=0.0, dx=16.0, nx=10, ny=8)  # px over a 160 x 128 video
+    fields = _write_rotation(tmp_path / "fields.nc", n=2, units="px", grid=g)
+    vw = cv2.VideoWriter(str(tmp_path / "v.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (160, 128))
+    for k in range(3):
+        vw.write(np.full((128, 160, 3), 60 * k, np.uint8))
+    vw.release()
+    res = runner.invoke(app, ["analyze", "speed", str(fields), "--over", str(tmp_path / "v.avi"),
+                              "-o", str(tmp_path / "o"), "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "o" / "analysis.mp4").stat().st_size > 0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["analyze", "vorticity", "{f}"], "unknown quantity 'vorticity'; choose one of divergence, curl"),
+    (["analyze", "density", "{f}"], "density needs the person radius"),
+    (["analyze", "density", "{f}", "--radius", "20"], "density needs a crowd mask"),
+    (["analyze", "stress", "{f}"], "stress needs a model rollout"),
+    (["analyze", "curl", "{d}/missing.nc"], "file not found"),
+    (["analyze", "curl", "{d}/notnc.nc"], "is not a readable netCDF file"),
+    (["analyze", "curl"], "no grid artifact in the cache"),
+    (["analyze", "curl", "--prediction"], "no predict artifact in the cache"),
+    (["analyze", "curl", "{f}", "--over", "{d}/nope.mp4"], "video not found"),
+])
+def test_cli_bad_input_is_one_clear_line(tmp_path, args, message):
+    fields = _write_rotation(tmp_path / "fields.nc", n=1, units="px")
+    (tmp_path / "notnc.nc").write_text("hello")
+    args = [a.format(f=fields, d=tmp_path) for a in args] + ["--cache-dir", str(tmp_path / "c")]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
+    assert message in " ".join(res.output.split()) and lines[-1].startswith("error:")
+    assert "Traceback" not in res.output
+
+
+def test_cli_without_a_file_takes_the_latest_grid_artifact(tmp_path):
+    from crowdflow.cache.stage import Stage, run_stage
+    from crowdflow.cache.store import Store
+
+    src = _write_rotation(tmp_path / "fields.nc", n=2)
+
+    def fake_grid(ctx):
+        ctx.output("fields.nc").write_bytes(src.read_bytes())
+
+    store = Store(tmp_path / "c")
+    made = run_stage(Stage(name="grid", version=1, fn=fake_grid, outputs=("fields.nc",)), inputs={},
+                     params={"dx": 0.25}, store=store, label="demo.mp4")
+    res = runner.invoke(app, ["analyze", "divergence", "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    assert f"<- grid {made.entry.short} (demo.mp4)" in res.output
