@@ -66,11 +66,13 @@ class StageContext:
         inputs: name -> Path (file inputs) or Entry (artifacts), or a list of them.
         params: the stage parameters (result-changing and not).
         out_dir: the (temporary) folder to write the outputs into.
+        keys: name -> content hash or cache key of each input.
     """
 
     inputs: dict[str, Any]
     params: dict[str, Any]
     out_dir: Path
+    keys: dict[str, Any] = field(default_factory=dict)
 
     def output(self, name: str) -> Path:
         return self.out_dir / name
@@ -224,7 +226,8 @@ def run_stage(
         else:
             tmp = store.tempdir(stage.name, key)
             try:
-                ctx = StageContext(inputs={k: _resolve(v) for k, v in inputs.items()}, params=params, out_dir=tmp)
+                ctx = StageContext(inputs={k: _resolve(v) for k, v in inputs.items()}, params=params, out_dir=tmp,
+                                   keys=input_keys)
                 meta = stage.fn(ctx) or {}
                 missing = [name for name in stage.outputs if not (tmp / name).is_file()]
                 if missing:

@@ -190,8 +190,23 @@ class LatticeTransfer:
 
     def p2g(self, values: np.ndarray) -> np.ndarray:
         """[..., H, W] per-pixel values -> [..., ny, nx] grid sums (sum_p w_ip values_p)."""
-        return self.wy @ values @ self.wx.T
+        return _sandwich(self.wy, values, self.wx)
 
     def g2p(self, grid_values: np.ndarray) -> np.ndarray:
         """[..., ny, nx] grid values -> [..., H, W] interpolated per pixel (sum_i w_ip v_i)."""
-        return self.wy.T @ grid_values @ self.wx
+        return _sandwich(self.wy.T, grid_values, self.wx.T)
+
+
+def _sandwich(left: np.ndarray, x: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """left @ x @ right.T over the last two axes of x, as two plain 2D GEMMs.
+
+    numpy's broadcasting matmul over a batch axis is ~40x slower than one reshaped GEMM here.
+    """
+    lead = x.shape[:-2]
+    n, k = x.shape[-2:]
+    b = int(np.prod(lead)) if lead else 1
+    y = x.reshape(b * n, k) @ right.T  # [b n, p]
+    p = y.shape[-1]
+    y = y.reshape(b, n, p).transpose(1, 0, 2).reshape(n, b * p)
+    z = left @ y  # [m, b p]
+    return z.reshape(left.shape[0], b, p).transpose(1, 0, 2).reshape(*lead, left.shape[0], p)

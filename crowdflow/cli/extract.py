@@ -1,0 +1,46 @@
+"""`crowdflow extract VIDEO`: dense optical flow of a video into flow.h5."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from crowdflow.cli.options import CacheDir, Force, Output
+from crowdflow.ui import say
+
+ORDER = 10
+
+
+def extract(
+    video: Annotated[Path, typer.Argument(help="Video file (mp4, avi, ...).", show_default=False)],
+    output: Output = None,
+    method: Annotated[str, typer.Option(help="Flow method: dis or farneback.")] = "dis",
+    preset: Annotated[str, typer.Option(help="DIS preset: ultrafast, fast or medium.")] = "medium",
+    finest_scale: Annotated[Optional[int], typer.Option(
+        help="DIS finest pyramid level (0 = full resolution; default: the preset's).", show_default=False)] = None,
+    stride: Annotated[int, typer.Option(help="Flow between frames t and t+K, stored per frame.")] = 1,
+    scale: Annotated[float, typer.Option(help="Resize frames by this factor before flow (0, 1].")] = 1.0,
+    start: Annotated[float, typer.Option(help="First second of the video to use.")] = 0.0,
+    duration: Annotated[Optional[float], typer.Option(help="Seconds to use (default: to the end).",
+                                                      show_default=False)] = None,
+    every: Annotated[int, typer.Option(help="Keep every N-th frame pair.")] = 1,
+    mask: Annotated[str, typer.Option(help="Crowd mask stored beside the flow: median (background "
+                                           "difference) or none.")] = "median",
+    mask_threshold: Annotated[float, typer.Option(help="Grey-level difference from the background "
+                                                       "that marks crowd.")] = 18.0,
+    force: Force = False,
+    cache_dir: CacheDir = None,
+) -> None:
+    """Compute dense optical flow per frame pair (px/frame) and write flow.h5."""
+    from crowdflow.cache import default_store
+    from crowdflow.flow.extract import ExtractParams, run_extract
+
+    params = ExtractParams(method=method, preset=preset, finest_scale=finest_scale, stride=stride, scale=scale,
+                           start=start, duration=duration, every=every, mask=mask, mask_threshold=mask_threshold)
+    run_extract(video, params, store=default_store(cache_dir), force=force, out=output, report=say)
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(extract)

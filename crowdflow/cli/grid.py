@@ -1,0 +1,61 @@
+"""`crowdflow grid [FLOW]`: P2G of optical flow into Eulerian velocity fields (fields.nc)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from crowdflow.cli.options import CacheDir, Force, Output
+from crowdflow.errors import BadInput
+from crowdflow.ui import say
+
+ORDER = 20
+
+
+def parse_roi(text: str | None) -> tuple[float, float, float, float] | None:
+    """`X0,Y0,X1,Y1` in px -> a tuple; a malformed ROI is a BadInput."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        vals = ()
+    if len(vals) != 4:
+        raise BadInput(f"--roi '{text}' is not X0,Y0,X1,Y1", "give four numbers in px, e.g. --roi 0,0,640,480")
+    return vals  # type: ignore[return-value]
+
+
+def grid(
+    flow: Annotated[Optional[Path], typer.Argument(
+        help="flow.h5 (default: the latest extract artifact in the cache).", show_default=False)] = None,
+    output: Output = None,
+    dx: Annotated[float, typer.Option(help="Cell size in px.")] = 20.0,
+    roi: Annotated[Optional[str], typer.Option(help="Region X0,Y0,X1,Y1 in px (default: whole frame).",
+                                               show_default=False)] = None,
+    mask: Annotated[str, typer.Option(help="Crowd mask: background (estimated by extract), none (every "
+                                           "pixel, the paper's way) or a PNG file (white = crowd).")] = "background",
+    allow_missing: Annotated[bool, typer.Option(help="Grid frames with NaN flow as missing frames.")] = False,
+    force: Force = False,
+    cache_dir: CacheDir = None,
+) -> None:
+    """Grid per-pixel flow into velocity fields u, v (px/s), mass and occupancy on (time, y, x)."""
+    from crowdflow.cache import default_store
+    from crowdflow.cache.stage import upstream
+    from crowdflow.gridding import GridParams, run_grid
+
+    png = None
+    mode = mask
+    if mask not in ("none", "background"):
+        png, mode = Path(mask), "png"
+    params = GridParams(dx=dx, roi=parse_roi(roi), mask=mode, allow_missing=allow_missing)
+    store = default_store(cache_dir)
+    source = flow if flow is not None else upstream(store, "extract", for_stage="grid", report=say,
+                                                   hint="run `crowdflow extract VIDEO` first, or pass FLOW")
+    run_grid(source, params, png_mask=png, store=store, force=force, out=output, report=say)
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(grid)

@@ -1,0 +1,1 @@
+"""Optical flow: video reading, flow backends, crowd masks and the `extract` stage."""

@@ -1,0 +1,169 @@
+"""The `extract` stage: a video in, `flow.h5` out (dense optical flow per frame pair).
+
+Decoding (a reader thread), flow (OpenCV, multi-threaded) and compression + HDF5 writing (a
+writer thread) overlap, and at most a few frames are in memory whatever the video's length.
+With `stride` K the flow of pair t is between frames t and t + K, divided by K, so it is always
+in px per frame of the video's time base; `dt` holds the seconds per frame of each pair
+(from the container's timestamps, so variable frame rates are handled).
+"""
+
+from __future__ import annotations
+
+import collections
+import functools
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from crowdflow.cache import Stage, StageResult, Store, run_stage
+from crowdflow.cache.stage import FileInput, StageContext
+from crowdflow.errors import BadInput
+from crowdflow.flow.mask import MASK_METHODS, BackgroundMask
+from crowdflow.flow.methods import FlowMethod
+from crowdflow.flow.video import FrameStream, VideoInfo, probe, sample_frames
+from crowdflow.io.flowfile import FlowWriter
+from crowdflow.ui import progress, warn
+
+FLOW_FILE = "flow.h5"
+BACKGROUND_SAMPLES = 31
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExtractParams:
+    """Parameters of `extract` (all change the result).
+
+    Attributes:
+        method, preset, finest_scale: the flow method (see FlowMethod).
+        stride: K, flow between frames t and t + K (>= 1).
+        scale: resize factor of frames before flow (0 < scale <= 1); flow is stored at that
+            resolution but in px of the original video.
+        start: first second of the video to use; duration: seconds to use (None = to the end).
+        every: keep every N-th pair.
+        mask: crowd mask method (`median` background difference, or `none`).
+        mask_threshold: grey-level difference for the mask.
+    """
+
+    method: str = "dis"
+    preset: str = "medium"
+    finest_scale: int | None = None
+    stride: int = 1
+    scale: float = 1.0
+    start: float = 0.0
+    duration: float | None = None
+    every: int = 1
+    mask: str = "median"
+    mask_threshold: float = 18.0
+
+    def __post_init__(self) -> None:
+        FlowMethod(method=self.method, preset=self.preset, finest_scale=self.finest_scale)
+        if self.stride < 1:
+            raise BadInput(f"--stride {self.stride} must be at least 1")
+        if self.every < 1:
+            raise BadInput(f"--every {self.every} must be at least 1")
+        if not (0 < self.scale <= 1) or not math.isfinite(self.scale):
+            raise BadInput(f"--scale {self.scale} must be in (0, 1]")
+        if self.start < 0 or not math.isfinite(self.start):
+            raise BadInput(f"--start {self.start} must be >= 0 seconds")
+        if self.duration is not None and not self.duration > 0:
+            raise BadInput(f"--duration {self.duration} must be > 0 seconds")
+        if self.mask not in MASK_METHODS:
+            raise BadInput(f"unknown mask method '{self.mask}'", f"choose one of {', '.join(MASK_METHODS)}")
+
+    def flow_method(self) -> FlowMethod:
+        return FlowMethod(method=self.method, preset=self.preset, finest_scale=self.finest_scale)
+
+
+def _expected_pairs(info: VideoInfo, p: ExtractParams) -> int | None:
+    if info.n_frames <= 0 or info.fps <= 0:
+        return None
+    n = info.n_frames - int(round(p.start * info.fps))
+    if p.duration is not None:
+        n = min(n, int(math.ceil(p.duration * info.fps)))
+    return max(0, math.ceil(max(0, n - p.stride) / p.every))
+
+
+def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = "", show_progress: bool = True) -> dict:
+    """Compute flow.h5 for a video. Returns a summary (pairs, frames, seconds, rates).
+
+    Raises BadInput for an unreadable, empty, one-frame or truncated video.
+    """
+    info = probe(video)
+    flow_fn = p.flow_method().build()
+    mask_fn = None
+    if p.mask == "median":
+        frames = sample_frames(info, n=BACKGROUND_SAMPLES, start=p.start, duration=p.duration, scale=p.scale)
+        if len(frames) >= 2:
+            mask_fn = BackgroundMask.from_frames(frames, threshold=p.mask_threshold)
+    expected = _expected_pairs(info, p)
+    stream = FrameStream(info, start=p.start, duration=p.duration, scale=p.scale)
+    window: collections.deque = collections.deque(maxlen=p.stride + 1)
+    n_pairs = 0
+    n_frames = 0
+    writer: FlowWriter | None = None
+    params = {**asdict(p), "flow": p.flow_method().params(), "pixel_size": 1.0 / p.scale}
+    bar = progress("pairs", transient=False)
+    try:
+        with bar:
+            task = bar.add_task(f"extract {Path(video).name}", total=expected, visible=show_progress)
+            for frame in stream:
+                n_frames += 1
+                window.append(frame)
+                if len(window) <= p.stride:
+                    continue
+                first, last = window[0], window[-1]
+                if (n_frames - 1 - p.stride) % p.every:
+                    continue
+                if writer is None:
+                    h, w = first.gray.shape
+                    writer = FlowWriter(out, height=h, width=w, fps=info.fps if info.fps > 0 else 1.0,
+                                        method=p.method, params=params, source_sha=source_sha,
+                                        source_name=Path(video).name, with_mask=mask_fn is not None,
+                                        extra_attrs={"pixel_size": 1.0 / p.scale, "stride": p.stride})
+                flow = flow_fn(first.gray, last.gray)
+                flow *= np.float32(1.0 / (p.stride * p.scale))  # px of the original video, per frame
+                dt = (last.time - first.time) / p.stride
+                if not dt > 0:
+                    dt = 1.0 / info.fps if info.fps > 0 else 1.0
+                writer.append(flow, time=first.time, frame=first.index, dt=dt,
+                              mask=None if mask_fn is None else functools.partial(mask_fn, first.gray))
+                n_pairs += 1
+                bar.advance(task)
+        if n_frames == 0:
+            raise BadInput(f"video {Path(video).name} has no readable frames",
+                           "the file is corrupt or its codec is unsupported; re-encode it")
+        if n_frames <= p.stride:
+            raise BadInput(f"video {Path(video).name} has {n_frames} frame(s) in the chosen window: "
+                           f"flow with stride {p.stride} needs at least {p.stride + 1}",
+                           "use a longer video, a later --duration or a smaller --stride")
+        if p.duration is None and p.start == 0 and info.n_frames > 0 and stream.n_read < 0.9 * info.n_frames - 2:
+            raise BadInput(f"video {Path(video).name} ends after {stream.n_read} of its {info.n_frames} frames: "
+                           "the file is truncated or corrupt", "re-encode or re-download it")
+        if not stream.timestamps_ok:
+            warn(f"{Path(video).name}: container timestamps unusable, using the nominal {info.fps:g} fps")
+        writer.close()
+        writer = None
+    except BaseException:
+        if writer is not None:
+            writer.__exit__(RuntimeError, None, None)
+        raise
+    return {"pairs": n_pairs, "frames": n_frames, "fps": info.fps, "width": info.width, "height": info.height,
+            "timestamps": "container" if stream.timestamps_ok else "nominal fps"}
+
+
+def _extract(ctx: StageContext) -> dict:
+    p = ExtractParams(**ctx.params)
+    return compute_flow(ctx.inputs["video"], ctx.output(FLOW_FILE), p, source_sha=ctx.keys["video"])
+
+
+EXTRACT = Stage(name="extract", version=1, fn=_extract, outputs=(FLOW_FILE,))
+
+
+def run_extract(video: Path, params: ExtractParams, *, store: Store, force: bool = False,
+                out: Path | None = None, report=None) -> StageResult:
+    """Run `extract` through the cache."""
+    video = Path(video)
+    probe(video)  # fail fast, before hashing, on a missing or unreadable file
+    return run_stage(EXTRACT, inputs={"video": FileInput(video)}, params=asdict(params), store=store,
+                     force=force, out=out, label=video.name, report=report)

@@ -1,0 +1,234 @@
+"""The `grid` stage: `flow.h5` in, `fields.nc` out (P2G of every crowd pixel's flow).
+
+Every pixel is a particle of unit mass at its centre carrying its flow as velocity (px s-1 =
+flow / dt). P2G with quadratic B-splines (the engine's kernels, `crowdflow.mpm.transfer`),
+factored per axis because pixels form a lattice: mass = Wy M Wx^T, momentum = Wy (M v) Wx^T, and
+velocity = momentum / mass where a cell has mass. With a crowd mask, M is 1 on crowd pixels
+and 0 on floor (so the still floor does not dilute the crowd's velocity) and `occupancy` is the
+B-spline-weighted fraction of crowd pixels per cell; without a mask (the paper's way) M = 1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from crowdflow.cache import Stage, StageResult, Store, run_stage
+from crowdflow.cache.stage import Artifact, FileInput, StageContext
+from crowdflow.cache.store import Entry
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+from crowdflow.io.fields import grid_of, make_fields, write_fields
+from crowdflow.io.flowfile import FlowFile, open_flow
+from crowdflow.mpm.grid import GridSpec
+from crowdflow.mpm.transfer import LatticeTransfer
+from crowdflow.ui import progress
+
+FIELDS_FILE = "fields.nc"
+MASK_MODES = ("none", "background", "png")
+MIN_MASS_FRACTION = 1e-3  # of a full cell's pixel count: below it a cell is empty
+BATCH = 16  # frames per matrix product
+
+
+@dataclass(frozen=True, kw_only=True)
+class GridParams:
+    """Parameters of `grid`.
+
+    Attributes:
+        dx: cell size in px of the original video (> 0).
+        roi: (x0, y0, x1, y1) region to grid in px, None = the whole frame.
+        mask: `none` (every pixel), `background` (the mask extract stored), `png` (a fixed region).
+        allow_missing: grid frames with NaN flow as missing (NaN fields) instead of failing.
+    """
+
+    dx: float = 20.0
+    roi: tuple[float, float, float, float] | None = None
+    mask: str = "background"
+    allow_missing: bool = False
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dx) and self.dx > 0):
+            raise BadInput(f"--dx {self.dx:g} must be a positive number of pixels")
+        if self.mask not in MASK_MODES:
+            raise BadInput(f"unknown mask '{self.mask}'", "use none, background or a PNG file")
+        if self.roi is not None:
+            x0, y0, x1, y1 = self.roi
+            if not (x1 > x0 and y1 > y0):
+                raise BadInput(f"--roi {x0:g},{y0:g},{x1:g},{y1:g} is empty", "give X0,Y0,X1,Y1 with X1 > X0, Y1 > Y0")
+
+
+@dataclass(frozen=True)
+class Lattice:
+    """The pixels gridded: rows r0:r1, columns c0:c1 of the flow frame, each pixel_size px wide."""
+
+    r0: int
+    r1: int
+    c0: int
+    c1: int
+    pixel_size: float
+
+
+def plan_grid(flow: FlowFile, p: GridParams) -> tuple[GridSpec, Lattice]:
+    """The grid and the pixel lattice for a flow file and parameters (validates dx and ROI)."""
+    ps = float(flow.attrs.get("pixel_size", 1.0))
+    width, height = flow.width * ps, flow.height * ps
+    x0, y0, x1, y1 = p.roi if p.roi is not None else (0.0, 0.0, width, height)
+    if x0 < 0 or y0 < 0 or x1 > width + 1e-9 or y1 > height + 1e-9:
+        raise BadInput(f"--roi {x0:g},{y0:g},{x1:g},{y1:g} is outside the {width:g} x {height:g} px frame",
+                       "give a region inside the frame")
+    grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=p.dx)
+    c0, c1 = int(math.floor(x0 / ps)), int(math.ceil(x1 / ps))
+    r0, r1 = int(math.floor(y0 / ps)), int(math.ceil(y1 / ps))
+    return grid, Lattice(r0=r0, r1=min(r1, flow.height), c0=c0, c1=min(c1, flow.width), pixel_size=ps)
+
+
+def lattice_transfer(grid: GridSpec, lat: Lattice) -> LatticeTransfer:
+    """The separable P2G/G2P between the lattice's pixel centres and the grid."""
+    ps = lat.pixel_size
+    return LatticeTransfer.for_image(grid, height=lat.r1 - lat.r0, width=lat.c1 - lat.c0,
+                                     x_first=(lat.c0 + 0.5) * ps, y_first=(lat.r0 + 0.5) * ps, step=ps)
+
+
+def read_png_mask(path: Path, height: int, width: int) -> np.ndarray:
+    """A fixed crowd region from a PNG (white = crowd), resized to the flow frame, [H, W] float32."""
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise BadInput(f"cannot read the mask image {path}", "pass a PNG where white marks the crowd")
+    h, w = img.shape
+    if abs(h / w - height / width) > 0.02:
+        raise BadInput(f"mask {path} is {w} x {h} px, the video {width} x {height}: another aspect ratio",
+                       "make the mask the size of the video")
+    if (h, w) != (height, width):
+        img = cv2.resize(img, (width, height), interpolation=cv2.INTER_NEAREST)
+    return (img > 127).astype(np.float32)
+
+
+def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | None = None,
+              show_progress: bool = True) -> dict:
+    """Grid a flow.h5 into fields.nc. Returns a summary."""
+    with open_flow(flow_path) as flow:
+        grid, lat = plan_grid(flow, p)
+        transfer = lattice_transfer(grid, lat)
+        fixed = None
+        if p.mask == "png":
+            if png_mask is None:
+                raise BadInput("--mask png needs the PNG file", "pass --mask PATH.png")
+            fixed = read_png_mask(png_mask, flow.height, flow.width)[lat.r0:lat.r1, lat.c0:lat.c1]
+        elif p.mask == "background" and not flow.has_mask:
+            raise BadInput(f"{Path(flow_path).name} has no crowd mask",
+                           "re-run `crowdflow extract` with --mask median, or grid with --mask none")
+        nt, (ny, nx) = flow.n, grid.shape
+        u = np.zeros((nt, ny, nx), np.float32)
+        v = np.zeros_like(u)
+        mass = np.zeros_like(u)
+        occ = np.zeros_like(u) if p.mask != "none" else None
+        full = transfer.p2g(np.ones((lat.r1 - lat.r0, lat.c1 - lat.c0), np.float32))  # [ny, nx]
+        min_mass = MIN_MASS_FRACTION * (grid.dx / lat.pixel_size) ** 2
+        ds_flow = flow.h5[N.H5_FLOW]
+        missing: list[int] = []
+        bar = progress("frames")
+        with bar:
+            task = bar.add_task(f"grid {Path(flow_path).name}", total=nt, visible=show_progress)
+            for s in range(0, nt, BATCH):
+                e = min(nt, s + BATCH)
+                f = ds_flow[s:e, lat.r0:lat.r1, lat.c0:lat.c1, :]  # float16, px/frame
+                if p.mask == "background":
+                    w = flow.h5[N.H5_MASK][s:e, lat.r0:lat.r1, lat.c0:lat.c1].astype(np.float32)
+                elif fixed is not None:
+                    w = np.broadcast_to(fixed, f.shape[:3])
+                else:
+                    w = np.ones(f.shape[:3], np.float32)
+                x = np.empty((3, *f.shape[:3]), np.float32)
+                x[0] = w
+                np.multiply(w, f[..., 0], out=x[1])
+                np.multiply(w, f[..., 1], out=x[2])
+                if np.isnan(x[1:]).any():
+                    bad = np.isnan(x[1:]).any(axis=(0, 2, 3))
+                    missing.extend((s + np.flatnonzero(bad)).tolist())
+                    if not p.allow_missing:
+                        raise BadInput(f"{Path(flow_path).name} has NaN flow (frame {missing[0]})",
+                                       "re-extract, or pass --allow-missing to grid NaN frames as missing")
+                    np.nan_to_num(x, copy=False)
+                else:
+                    bad = np.zeros(e - s, bool)
+                m, mu, mv = transfer.p2g(x)
+                inv_dt = (1.0 / flow.dt[s:e]).astype(np.float32)[:, None, None]  # P2G is linear: px/s after
+                mu *= inv_dt
+                mv *= inv_dt
+                has = m > min_mass
+                safe = np.where(has, m, 1.0)
+                u[s:e] = np.where(has, mu / safe, 0.0)
+                v[s:e] = np.where(has, mv / safe, 0.0)
+                mass[s:e] = m
+                if occ is not None:
+                    occ[s:e] = m / full
+                u[s:e][bad] = np.nan
+                v[s:e][bad] = np.nan
+                mass[s:e][bad] = 0.0
+                bar.advance(task, e - s)
+        ds = make_fields(grid=grid, time=flow.time, frame=flow.frame, fps=flow.fps, space_units="px",
+                         source=str(flow.attrs.get("source_name", Path(flow_path).name)),
+                         params={**asdict(p), "png_mask": str(png_mask) if png_mask else None},
+                         mask=p.mask, u=u, v=v, mass=mass, occupancy=occ,
+                         attrs={"pixel_size": lat.pixel_size, "flow_method": str(flow.attrs.get("method", "")),
+                                "frame_width": flow.width * lat.pixel_size,
+                                "frame_height": flow.height * lat.pixel_size})
+    write_fields(ds, out)
+    return {"frames": nt, "nx": nx, "ny": ny, "missing_frames": missing}
+
+
+def fields_to_flow(u: np.ndarray, v: np.ndarray, grid: GridSpec, *, height: int, width: int, dt: float,
+                   pixel_size: float = 1.0) -> np.ndarray:
+    """G2P of grid velocities back to per-pixel flow (predict and eval need it).
+
+    Args:
+        u, v: [..., ny, nx] velocities (px s-1).
+        height, width: the flow frame's size (pixels of the flow lattice).
+        dt: seconds per frame.
+        pixel_size: px of the original video per flow pixel.
+
+    Returns:
+        [..., H, W, 2] flow in px per frame.
+    """
+    lat = Lattice(r0=0, r1=height, c0=0, c1=width, pixel_size=pixel_size)
+    tr = lattice_transfer(grid, lat)
+    return np.stack((tr.g2p(u), tr.g2p(v)), axis=-1) * np.float32(dt)
+
+
+def _grid(ctx: StageContext) -> dict:
+    params = {k: v for k, v in ctx.params.items()}
+    if params.get("roi") is not None:
+        params["roi"] = tuple(params["roi"])
+    p = GridParams(**params)
+    flow_in = ctx.inputs["flow"]
+    flow_path = flow_in.output("flow.h5") if isinstance(flow_in, Entry) else flow_in
+    return grid_flow(flow_path, ctx.output(FIELDS_FILE), p, png_mask=ctx.inputs.get("mask_png"))
+
+
+GRID = Stage(name="grid", version=1, fn=_grid, outputs=(FIELDS_FILE,))
+
+
+def run_grid(flow: Entry | Path, params: GridParams, *, png_mask: Path | None = None, store: Store,
+             force: bool = False, out: Path | None = None, report=None) -> StageResult:
+    """Run `grid` through the cache, on an extract artifact or a flow.h5 file."""
+    if isinstance(flow, Entry):
+        inputs: dict = {"flow": Artifact(flow)}
+        label = flow.manifest.get("label", "")
+    else:
+        with open_flow(flow) as ff:  # validate before hashing
+            plan_grid(ff, params)
+        inputs = {"flow": FileInput(Path(flow))}
+        label = Path(flow).name
+    if png_mask is not None:
+        if not Path(png_mask).is_file():
+            raise BadInput(f"mask image not found: {png_mask}", "check the path")
+        inputs["mask_png"] = FileInput(Path(png_mask))
+    return run_stage(GRID, inputs=inputs, params=asdict(params), store=store, force=force, out=out,
+                     label=label, report=report)
+
+
+__all__ = ["GRID", "GridParams", "fields_to_flow", "grid_flow", "grid_of", "run_grid"]
