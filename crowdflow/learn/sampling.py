@@ -1,0 +1,161 @@
+"""People (particles) from one observed velocity field, from trajectories, and as they enter.
+
+CrowdMPM rolls out from ONE observed frame: the people are placed where the field shows crowd
+(occupied cells: occupancy above a threshold where the gridding used a crowd mask, else mass
+above a share of the file's typical full-cell mass; inside the walkable area where the scene
+has one) at the density the particle radius implies (a jittered square lattice of spacing
+2 r_p: one person per (2 r_p)^2), with velocities interpolated from the grid by G2P. Where a
+dataset has trajectories, people are placed where they are. People entering the view later
+join where and when the observed field shows crowd arriving: cells near the edge of the view
+that are occupied in the observed field but not by the model's people.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+import torch
+import xarray as xr
+
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+from crowdflow.io.fields import grid_of
+from crowdflow.mpm.grid import GridSpec
+from crowdflow.mpm.state import ParticleState
+from crowdflow.mpm.transfer import g2p, stencil
+
+DEFAULT_OCCUPIED = 0.2  # share of the reference cell mass (or occupancy) above which a cell has crowd
+
+
+def reference_mass(fields: xr.Dataset) -> float:
+    """A typical mass of a cell full of crowd: the 95th percentile of positive masses in the file."""
+    m = np.asarray(fields[N.VAR_MASS].values, dtype=float)
+    pos = m[np.isfinite(m) & (m > 0)]
+    return float(np.percentile(pos, 95)) if pos.size else 1.0
+
+
+def occupied_cells(fields: xr.Dataset, index: int, *, threshold: float = DEFAULT_OCCUPIED,
+                   ref_mass: float | None = None) -> np.ndarray:
+    """[ny, nx] bool: cells of frame `index` with crowd.
+
+    Occupancy above `threshold` where the fields carry it (a crowd mask was used), else mass
+    above `threshold` times the reference full-cell mass.
+    """
+    if N.VAR_OCCUPANCY in fields.data_vars:
+        occ = np.nan_to_num(np.asarray(fields[N.VAR_OCCUPANCY].values[index], dtype=float))
+        return occ > threshold
+    if N.VAR_MASS not in fields.data_vars:
+        raise BadInput("the fields have neither mass nor occupancy", "grid the flow with `crowdflow grid`")
+    ref = reference_mass(fields) if ref_mass is None else ref_mass
+    m = np.nan_to_num(np.asarray(fields[N.VAR_MASS].values[index], dtype=float))
+    return m > threshold * ref
+
+
+def lattice_points(grid: GridSpec, spacing: float, *, rng: np.random.Generator, jitter: float = 0.25) -> np.ndarray:
+    """[M, 2] a square lattice of the given spacing over the grid's region, jittered by +-jitter spacing."""
+    xs = grid.x0 + spacing * (np.arange(int(np.floor(grid.nx * grid.dx / spacing))) + 0.5)
+    ys = grid.y0 + spacing * (np.arange(int(np.floor(grid.ny * grid.dx / spacing))) + 0.5)
+    px, py = np.meshgrid(xs, ys)
+    pts = np.stack((px.ravel(), py.ravel()), axis=-1)
+    return pts + rng.uniform(-jitter, jitter, size=pts.shape) * spacing
+
+
+def cell_of(points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(row, col, inside) of the cell holding each point."""
+    col = np.floor((points[:, 0] - grid.x0) / grid.dx).astype(int)
+    row = np.floor((points[:, 1] - grid.y0) / grid.dx).astype(int)
+    inside = (col >= 0) & (col < grid.nx) & (row >= 0) & (row < grid.ny)
+    return row.clip(0, grid.ny - 1), col.clip(0, grid.nx - 1), inside
+
+
+def grid_velocity(fields: xr.Dataset, index: int) -> np.ndarray:
+    """[ny, nx, 2] (u, v) of frame `index`, NaN as 0."""
+    u = np.asarray(fields[N.VAR_U].values[index], dtype=np.float64)
+    v = np.asarray(fields[N.VAR_V].values[index], dtype=np.float64)
+    return np.nan_to_num(np.stack((u, v), axis=-1))
+
+
+def people_in_cells(cells: np.ndarray, grid: GridSpec, *, radius: float, seed: int, walkable=None) -> np.ndarray:
+    """[M, 2] people at the density 1 / (2 r_p)^2 in the True cells of `cells` [ny, nx]."""
+    if not radius > 0:
+        raise BadInput(f"particle radius {radius} must be > 0", "pass --radius in the fields' space units")
+    rng = np.random.default_rng(seed)
+    pts = lattice_points(grid, 2.0 * radius, rng=rng)
+    row, col, inside = cell_of(pts, grid)
+    keep = inside & cells[row, col]
+    if walkable is not None:
+        keep &= shapely.contains_xy(walkable, pts[:, 0], pts[:, 1])
+    return pts[keep]
+
+
+def particles_at(points: np.ndarray, velocity_grid: np.ndarray, grid: GridSpec, *, radius: float,
+                 entry_time: np.ndarray | None = None, t: float = 0.0,
+                 dtype: torch.dtype = torch.float32) -> ParticleState:
+    """A ParticleState at `points` with velocities by G2P of velocity_grid [ny, nx, 2]."""
+    x = torch.as_tensor(points, dtype=dtype).reshape(-1, 2)
+    st = stencil(x, grid)
+    v = g2p(st, torch.as_tensor(velocity_grid, dtype=dtype).reshape(-1, 2))
+    return ParticleState.create(x, v, radius=radius, entry_time=None if entry_time is None else
+                                torch.as_tensor(entry_time, dtype=dtype), t=t, dtype=dtype)
+
+
+def sample_from_frame(fields: xr.Dataset, index: int, *, radius: float, threshold: float = DEFAULT_OCCUPIED,
+                      walkable=None, seed: int = 0, ref_mass: float | None = None,
+                      dtype: torch.dtype = torch.float32) -> ParticleState:
+    """People from the observed frame `index` (METHOD.md "Data flow": sample particles).
+
+    Args:
+        fields: observed fields (u, v, mass; occupancy where a mask was used).
+        index: frame index along time.
+        radius: particle radius r_p (the fields' space units).
+        threshold: occupied-cell threshold (share of occupancy or of the reference cell mass).
+        walkable: optional shapely polygon; people only inside it.
+        seed: lattice jitter seed.
+
+    Returns:
+        the people at time fields.time[index] (t = that time).
+    """
+    n = fields.sizes[N.DIM_TIME]
+    if not 0 <= index < n:
+        raise BadInput(f"frame {index} is outside the fields (0..{n - 1})")
+    grid = grid_of(fields)
+    cells = occupied_cells(fields, index, threshold=threshold, ref_mass=ref_mass)
+    pts = people_in_cells(cells, grid, radius=radius, seed=seed, walkable=walkable)
+    t = float(fields[N.DIM_TIME].values[index])
+    return particles_at(pts, grid_velocity(fields, index), grid, radius=radius, t=t, dtype=dtype)
+
+
+def edge_band(grid: GridSpec, cells: int) -> np.ndarray:
+    """[ny, nx] bool, cells within `cells` of the edge of the view (where people come into it)."""
+    band = np.zeros(grid.shape, dtype=bool)
+    band[:cells, :] = band[-cells:, :] = True
+    band[:, :cells] = band[:, -cells:] = True
+    return band
+
+
+def sample_entries(fields: xr.Dataset, index: int, model_mass: np.ndarray, *, radius: float,
+                   threshold: float = DEFAULT_OCCUPIED, band_cells: int = 2, walkable=None, seed: int = 0,
+                   ref_mass: float | None = None, dtype: torch.dtype = torch.float32) -> ParticleState:
+    """People who enter the view by frame `index`: crowd the field shows near the edge of the view
+    where the model has nobody (model_mass [ny, nx] below the threshold share of one person's mass).
+
+    Returns the new people at time fields.time[index] (possibly none).
+    """
+    grid = grid_of(fields)
+    person_mass = np.pi * radius**2
+    observed = occupied_cells(fields, index, threshold=threshold, ref_mass=ref_mass)
+    empty = np.asarray(model_mass) < threshold * person_mass
+    cells = observed & empty & edge_band(grid, band_cells)
+    pts = people_in_cells(cells, grid, radius=radius, seed=seed + 7919 * (index + 1), walkable=walkable)
+    t = float(fields[N.DIM_TIME].values[index])
+    return particles_at(pts, grid_velocity(fields, index), grid, radius=radius, t=t, dtype=dtype)
+
+
+def sample_from_trajectories(x: np.ndarray, v: np.ndarray, *, radius: float, t: float = 0.0,
+                             dtype: torch.dtype = torch.float32) -> ParticleState:
+    """People where a trajectory file says they are at one frame: x, v [M, 2] (space units, per s)."""
+    x = np.asarray(x, dtype=float).reshape(-1, 2)
+    v = np.asarray(v, dtype=float).reshape(-1, 2)
+    keep = np.isfinite(x).all(-1) & np.isfinite(v).all(-1)
+    return ParticleState.create(torch.as_tensor(x[keep], dtype=dtype), torch.as_tensor(v[keep], dtype=dtype),
+                                radius=radius, t=t, dtype=dtype)

@@ -1,0 +1,91 @@
+"""People from one observed frame: where the crowd is, at the radius' density, with G2P velocities."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+import torch
+
+from crowdflow.errors import BadInput
+from crowdflow.io.fields import make_fields
+from crowdflow.learn.sampling import sample_entries, sample_from_frame, sample_from_trajectories
+from crowdflow.mpm.grid import GridSpec
+from crowdflow.mpm.transfer import p2g, stencil
+
+GRID = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=20, ny=10)
+
+
+def block_fields(u=1.5, v=-0.5, mass_block=(slice(2, 8), slice(4, 12)), occupancy=False):
+    mass = np.zeros((2, GRID.ny, GRID.nx), dtype=np.float32)
+    mass[(slice(None), *mass_block)] = 4.0
+    uu = np.where(mass > 0, u, 0.0)
+    vv = np.where(mass > 0, v, 0.0)
+    extra = {"occupancy": (mass > 0).astype(np.float32)} if occupancy else {}
+    return make_fields(grid=GRID, time=np.array([0.0, 0.04]), fps=25, space_units="m", u=uu, v=vv, mass=mass,
+                       **extra)
+
+
+@pytest.mark.parametrize("occupancy", [False, True])
+def test_people_fill_the_occupied_cells_at_the_radius_density(occupancy):
+    ds = block_fields(occupancy=occupancy)
+    r = 0.25
+    s = sample_from_frame(ds, 0, radius=r, seed=1)
+    x = s.x.numpy()
+    assert (x[:, 0] >= 4 - 0.2).all() and (x[:, 0] <= 12 + 0.2).all()
+    assert (x[:, 1] >= 2 - 0.2).all() and (x[:, 1] <= 8 + 0.2).all()
+    area = 6 * 8
+    assert abs(len(x) - area / (2 * r) ** 2) <= 0.1 * area / (2 * r) ** 2  # one person per (2 r)^2
+    # velocities by G2P: the uniform field inside the block (one cell from its edge)
+    core = (x[:, 0] > 5.5) & (x[:, 0] < 10.5) & (x[:, 1] > 3.5) & (x[:, 1] < 6.5)
+    assert np.allclose(s.v.numpy()[core], [1.5, -0.5], atol=1e-5)
+    assert torch.allclose(s.mass, torch.full_like(s.mass, np.pi * r**2))
+    assert s.alive.all() and s.t == 0.0
+
+
+def test_walkable_area_and_seed():
+    ds = block_fields()
+    walk = shapely.box(0, 0, 8, 10)
+    s = sample_from_frame(ds, 0, radius=0.25, walkable=walk, seed=3)
+    assert (s.x[:, 0] < 8).all()
+    again = sample_from_frame(ds, 0, radius=0.25, walkable=walk, seed=3)
+    other = sample_from_frame(ds, 0, radius=0.25, walkable=walk, seed=4)
+    assert torch.equal(s.x, again.x) and not torch.equal(s.x, other.x)
+
+
+def test_sampled_people_reproduce_the_field_by_p2g():
+    ds = block_fields()
+    s = sample_from_frame(ds, 0, radius=0.2)
+    st = stencil(s.x, GRID)
+    mom = p2g(st, s.mass[:, None] * s.v)
+    m = p2g(st, s.mass[:, None])[:, 0]
+    nodes = torch.tensor([j * GRID.nx + i for j in (4, 5) for i in (7, 8, 9)])  # well inside the block
+    vel = mom[nodes] / m[nodes, None]
+    assert torch.allclose(vel, torch.tensor([1.5, -0.5]), atol=0.05)
+
+
+def test_entries_appear_only_at_the_edge_where_the_model_has_nobody():
+    ds = block_fields(mass_block=(slice(0, 10), slice(0, 3)))  # crowd along the left edge
+    empty = np.zeros(GRID.shape)
+    new = sample_entries(ds, 1, empty, radius=0.25, band_cells=2)
+    x = new.x.numpy()
+    middle = (x[:, 1] > 2.2) & (x[:, 1] < 7.8)  # away from the top and bottom edges
+    assert len(x) > 0 and (x[:, 0] < 3.2).all() and (x[middle, 0] < 2.2).all() and middle.any()
+    full = np.full(GRID.shape, 10.0)
+    assert len(sample_entries(ds, 1, full, radius=0.25).x) == 0
+    assert abs(new.t - 0.04) < 1e-9
+
+
+def test_bad_inputs():
+    ds = block_fields()
+    with pytest.raises(BadInput, match="radius"):
+        sample_from_frame(ds, 0, radius=0.0)
+    with pytest.raises(BadInput, match="outside"):
+        sample_from_frame(ds, 5, radius=0.2)
+
+
+def test_from_trajectories_drops_missing_people():
+    x = np.array([[1.0, 2.0], [np.nan, 1.0], [3.0, 3.0]])
+    v = np.array([[0.1, 0.0], [0.0, 0.0], [0.0, 0.2]])
+    s = sample_from_trajectories(x, v, radius=0.2)
+    assert s.n == 2 and torch.allclose(s.v[1], torch.tensor([0.0, 0.2]))
