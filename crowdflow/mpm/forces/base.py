@@ -1,0 +1,62 @@
+"""What a force term sees and returns: the shared context of one step and a contribution.
+
+A term adds to the momentum scattered by P2G (eq. 2, 11) either a force per particle f_p
+(spread as w_ip dt f_p) or an affine part A_p (spread as w_ip dt A_p (x_i - x_p)), the form
+of the stress term G_p (eq. 8). Both ride on the step's single scatter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable
+
+import torch
+
+from crowdflow.mpm.transfer import Stencil
+
+if TYPE_CHECKING:
+    from crowdflow.mpm.params import MaterialParams
+    from crowdflow.mpm.scene import Scene
+    from crowdflow.mpm.state import ParticleState
+
+
+@dataclass(frozen=True)
+class Contribution:
+    """A term's share of the grid force.
+
+    Attributes:
+        force: [N, 2] force on each particle (mass * space units s-2), or None.
+        affine: [N, 2, 2] A_p with node force w_ip A_p (x_i - x_p), or None.
+    """
+
+    force: torch.Tensor | None = None
+    affine: torch.Tensor | None = None
+
+
+@dataclass
+class ForceContext:
+    """Everything the terms of one step share, computed once.
+
+    Attributes:
+        state, scene, params: the step's inputs; dt: the step, s.
+        st: the particles' stencil at x^n.
+        alive: [N] bool; mass: [N] mass of the alive (0 for the others).
+        static_p: [N, 3] scene's (goal direction, sdf) interpolated at each particle.
+        cache: values shared between terms (neighbour pairs, stress scale), filled on first use.
+    """
+
+    state: ParticleState
+    scene: Scene
+    params: MaterialParams
+    dt: float
+    st: Stencil
+    alive: torch.Tensor
+    mass: torch.Tensor
+    static_p: torch.Tensor
+    cache: dict = field(default_factory=dict)
+
+    def shared(self, key: str, make: Callable[[], object]):
+        """The value under key, made on first use (e.g. the stress scale both stress and repulsion use)."""
+        if key not in self.cache:
+            self.cache[key] = make()
+        return self.cache[key]

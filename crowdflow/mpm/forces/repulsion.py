@@ -1,0 +1,85 @@
+"""Exponential resistance between people with compression dominance (eq. 10-11).
+
+For neighbours p' within the comfort zone, d = (|x_p - x_p'| - 2 r_a) / d_c with
+d_c = 2 (r_b - r_a), and p is pushed away by -k_p log(d) e_p'p (eq. 10). To act on compression
+only, the traction of the stress along each contact direction, f_t = <G_p (x_i - x_p), e> e, is
+subtracted (eq. 11). With G_p = g_p I the sum over neighbours is g_p P_p (x_i - x_p), with
+P_p = sum e e^T, an affine contribution -g_p P_p. P_p is scaled so that its largest eigenvalue
+is at most 1: with two or more neighbours along one direction the literal sum would remove the
+traction more than once and reverse the stress; saturated, a person surrounded on all sides has
+the stress replaced by the resistance, not inverted.
+
+Bounded as people touch: d is floored at `log_floor` (ref. code: the distance at 2 r_a + 1e-5),
+so full contact and overlap give the largest force, never inf; two people at the same spot are
+pushed apart along a fixed, antisymmetric direction instead of 0 / 0.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from crowdflow.mpm.forces.base import Contribution, ForceContext
+from crowdflow.mpm.forces.stress import stress_scale
+from crowdflow.mpm.neighbours import neighbour_pairs
+
+_GOLDEN = 2.399963229728653  # golden angle, spreads fallback directions
+
+
+def per_pair(value, index: torch.Tensor) -> torch.Tensor:
+    """A scalar stays a scalar; an [N] tensor is gathered at index."""
+    value = torch.as_tensor(value)
+    return value if value.ndim == 0 else value[index]
+
+
+def alive_pairs(ctx: ForceContext) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ordered pairs of alive particles closer than 2 max r_b (shared by every user of neighbours)."""
+    def make():
+        idx = torch.nonzero(ctx.alive).squeeze(1)
+        reach = 2.0 * float(torch.as_tensor(ctx.params.r_b).max())
+        i, j = neighbour_pairs(ctx.state.x[idx], reach)
+        return idx[i], idx[j]
+    return ctx.shared("pairs", make)
+
+
+def pair_geometry(x: torch.Tensor, i: torch.Tensor, j: torch.Tensor, tiny: float):
+    """Unit directions e_ji = (x_i - x_j) / |x_i - x_j| and distances, safe at zero distance.
+
+    Returns:
+        e: [E, 2]; dist: [E].
+    """
+    r = x[i] - x[j]
+    d2 = (r * r).sum(-1)
+    close = d2 < tiny * tiny
+    dist = torch.sqrt(torch.where(close, torch.full_like(d2, tiny * tiny), d2))
+    ang = _GOLDEN * (i + j).to(x.dtype)
+    sign = torch.where(i > j, 1.0, -1.0).to(x.dtype)
+    fallback = sign.unsqueeze(-1) * torch.stack((torch.cos(ang), torch.sin(ang)), dim=-1)
+    e = torch.where(close.unsqueeze(-1), fallback, r / dist.unsqueeze(-1))
+    return e, dist
+
+
+def saturate(M: torch.Tensor) -> torch.Tensor:
+    """[N, 2, 2] symmetric PSD M scaled by 1 / max(1, largest eigenvalue)."""
+    a, b, d = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
+    lam = 0.5 * (a + d) + torch.sqrt(0.25 * (a - d) ** 2 + b * b + 1e-12)
+    return M / lam.clamp_min(1.0)[:, None, None]
+
+
+def contribution(ctx: ForceContext) -> Contribution:
+    s, p = ctx.state, ctx.params
+    i, j = alive_pairs(ctx)
+    n = s.n
+    r_a, r_b, k = per_pair(p.r_a, i), per_pair(p.r_b, i), per_pair(p.k, i)
+    tiny = 1e-4 * float(torch.as_tensor(p.r_a).min().clamp_min(1e-12))
+    e, dist = pair_geometry(s.x, i, j, tiny)
+    d = (dist - 2.0 * r_a) / (2.0 * (r_b - r_a))
+    contact = d < 1.0
+    push = -k * torch.log(d.clamp(p.log_floor, 1.0))  # eq. 10, >= 0, bounded
+    push = torch.where(contact, push, torch.zeros_like(push))
+    force = s.x.new_zeros((n, 2)).index_add(0, i, push.unsqueeze(-1) * e)
+    if "stress" not in p.terms:
+        return Contribution(force=force)
+    ee = e.unsqueeze(-1) * e.unsqueeze(-2) * contact.to(e.dtype)[:, None, None]
+    M = s.x.new_zeros((n, 2, 2)).index_add(0, i, ee)
+    affine = -stress_scale(ctx)[:, None, None] * saturate(M)  # - f_t of eq. 11
+    return Contribution(force=force, affine=affine)

@@ -1,0 +1,172 @@
+"""The static scene of a run: grid, walls and obstacles, exits, goals, body forces (never changes).
+
+Geometry is shapely polygons (or WKT), the JuPedSim / PedPy convention: a walkable area with
+obstacles as holes, exits where people leave, goals people head for. Everything is rasterised once
+onto the grid nodes (flat [ny * nx] tensors, the layout of `Stencil.index`), so a step only indexes.
+
+Resolution: walls and exits are seen at the grid's spacing; walls thinner than a cell are not
+resolved, so draw obstacles at least one cell thick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+import torch
+from shapely.geometry.base import BaseGeometry
+
+from crowdflow.errors import BadInput
+from crowdflow.mpm.forces import check_terms
+from crowdflow.mpm.grid import GridSpec
+
+NO_WALL = 1e30  # |signed distance| where a scene has no walls (walkable everywhere)
+
+
+def as_geometry(geom, what: str) -> BaseGeometry | None:
+    """A shapely geometry from a geometry or WKT string (None stays None)."""
+    if geom is None or isinstance(geom, BaseGeometry):
+        return geom
+    if isinstance(geom, str):
+        try:
+            return shapely.from_wkt(geom)
+        except shapely.errors.GEOSException as exc:
+            raise BadInput(f"{what} is not valid WKT: {exc}", "write it as POLYGON ((x y, ...))") from None
+    raise BadInput(f"{what} must be a shapely geometry or a WKT string, not {type(geom).__name__}")
+
+
+def signed_distance(area: BaseGeometry, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance to the boundary of `area` (< 0 inside) and the unit normal pointing out of it.
+
+    Args:
+        area: polygon (with holes) of the walkable region.
+        xs, ys: [M] query points.
+
+    Returns:
+        sdf [M] (space units), normal [M, 2] (direction of increasing sdf; 0 where undefined).
+    """
+    pts = shapely.points(xs, ys)
+    boundary = area.boundary
+    dist = shapely.distance(pts, boundary)
+    inside = shapely.contains_xy(area, xs, ys)
+    sdf = np.where(inside, -dist, dist)
+    nearest = shapely.get_coordinates(shapely.shortest_line(pts, boundary)).reshape(-1, 2, 2)[:, 1]
+    away = np.stack((xs, ys), axis=-1) - nearest  # from the boundary to the point
+    norm = np.linalg.norm(away, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normal = np.where(norm > 1e-12, away / norm, 0.0)
+    normal = np.where(inside[:, None], -normal, normal)
+    return sdf, normal
+
+
+def cells_inside(geoms: list[BaseGeometry], xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """[M] bool, points inside any of the geometries."""
+    out = np.zeros(xs.shape, dtype=bool)
+    for g in geoms:
+        out |= shapely.contains_xy(g, xs, ys) | shapely.intersects_xy(g.boundary, xs, ys)
+    return out
+
+
+def direction_to(geoms: list[BaseGeometry], xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """[M, 2] unit direction from each point to the nearest point of the geometries (0 inside)."""
+    union = shapely.union_all(geoms)
+    pts = shapely.points(xs, ys)
+    nearest = shapely.get_coordinates(shapely.shortest_line(pts, union)).reshape(-1, 2, 2)[:, 1]
+    to = nearest - np.stack((xs, ys), axis=-1)
+    norm = np.linalg.norm(to, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(norm > 1e-12, to / norm, 0.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scene:
+    """Static model of a scene, on the grid's nodes (flat index j * nx + i).
+
+    Attributes:
+        grid: the grid (spacing dx, origin, size).
+        sdf: [n_cells] signed distance to the walls (< 0 walkable, > 0 in walls / obstacles),
+            space units; -NO_WALL everywhere when the scene has no walls.
+        wall_normal: [n_cells, 2] unit normal into the walls at nodes within `band` of a wall
+            (0 elsewhere): eq. 4 acts where it is non-zero.
+        exit_cell: [n_cells] bool, cells whose centre lies in an exit: people there leave.
+        goal_dir: [n_cells, 2] unit direction to the nearest goal (0 where no goal).
+        static: [n_cells, 3] (goal_dir, sdf) stacked: gathered once per step.
+        centre: (x, y) of the centripetal force, or None.
+        body_forces: names of the body-force terms the scene uses (`goal`, `centripetal`).
+        has_walls, walkable, exits, goals: the geometry it came from.
+    """
+
+    grid: GridSpec
+    sdf: torch.Tensor
+    wall_normal: torch.Tensor
+    exit_cell: torch.Tensor
+    goal_dir: torch.Tensor
+    static: torch.Tensor
+    centre: tuple[float, float] | None = None
+    body_forces: tuple[str, ...] = ()
+    has_walls: bool = False
+    walkable: BaseGeometry | None = field(default=None, repr=False)
+    exits: tuple = field(default=(), repr=False)
+    goals: tuple = field(default=(), repr=False)
+
+    @classmethod
+    def build(cls, grid: GridSpec, *, walkable=None, obstacles=(), exits=(), goals=(), centre=None,
+              body_forces=(), band_cells: float = 1.0, dtype=torch.float32, device=None) -> Scene:
+        """Rasterise the geometry onto the grid.
+
+        Args:
+            grid: the grid (cells of the scene's space units).
+            walkable: polygon (holes = obstacles) where people can be; None = no walls at all.
+            obstacles: extra polygons removed from the walkable area.
+            exits: polygons where people leave (cells whose centre is inside).
+            goals: polygons people head for (goal attraction).
+            centre: (x, y) centre of the centripetal force.
+            body_forces: which body forces apply: any of `goal`, `centripetal`.
+            band_cells: eq. 4 acts at nodes closer than this many cells to a wall (or inside it).
+        """
+        body_forces = tuple(body_forces)
+        check_terms(body_forces)
+        walk = as_geometry(walkable, "walkable area")
+        obst = [as_geometry(o, "obstacle") for o in obstacles]
+        exit_g = tuple(as_geometry(e, "exit") for e in exits)
+        goal_g = tuple(as_geometry(g, "goal") for g in goals)
+        if walk is None and obst:
+            walk = shapely.box(grid.x0, grid.y0, grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx)
+        if walk is not None and obst:
+            walk = walk.difference(shapely.union_all(obst))
+        if walk is not None and (walk.is_empty or walk.area <= 0):
+            raise BadInput("the walkable area is empty", "check the scene's polygons (obstacles cover it all?)")
+        if "goal" in body_forces and not goal_g:
+            raise BadInput("the scene uses the goal force but has no goals", "add goal polygons or drop `goal`")
+        if "centripetal" in body_forces and centre is None:
+            raise BadInput("the scene uses the centripetal force but has no centre", "pass centre=(x, y)")
+
+        gx, gy = np.meshgrid(grid.x_centres(), grid.y_centres())
+        xs, ys = gx.ravel(), gy.ravel()
+        if walk is not None:
+            sdf, normal = signed_distance(walk, xs, ys)
+            normal = np.where((sdf > -band_cells * grid.dx)[:, None], normal, 0.0)
+        else:
+            sdf, normal = np.full(xs.shape, -NO_WALL), np.zeros((xs.size, 2))
+        exit_cell = cells_inside(list(exit_g), xs, ys) if exit_g else np.zeros(xs.shape, dtype=bool)
+        goal_dir = direction_to(list(goal_g), xs, ys) if goal_g else np.zeros((xs.size, 2))
+
+        def t(a):
+            return torch.as_tensor(a, dtype=dtype, device=device)
+        sdf_t, goal_t = t(sdf), t(goal_dir)
+        return cls(grid=grid, sdf=sdf_t, wall_normal=t(normal),
+                   exit_cell=torch.as_tensor(exit_cell, device=device), goal_dir=goal_t,
+                   static=torch.cat((goal_t, sdf_t.unsqueeze(-1)), dim=-1),
+                   centre=None if centre is None else (float(centre[0]), float(centre[1])),
+                   body_forces=body_forces, has_walls=walk is not None, walkable=walk, exits=exit_g,
+                   goals=goal_g)
+
+    def to(self, device=None, dtype: torch.dtype | None = None) -> Scene:
+        """The same scene with its float tensors in dtype on device."""
+        def mv(a):
+            return a.to(device=device, dtype=dtype if a.is_floating_point() else None)
+        return Scene(grid=self.grid, sdf=mv(self.sdf), wall_normal=mv(self.wall_normal),
+                     exit_cell=mv(self.exit_cell), goal_dir=mv(self.goal_dir), static=mv(self.static),
+                     centre=self.centre, body_forces=self.body_forces, has_walls=self.has_walls,
+                     walkable=self.walkable, exits=self.exits, goals=self.goals)

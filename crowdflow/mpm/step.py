@@ -1,0 +1,181 @@
+"""One CrowdMPM step as a composition of small pure functions (METHOD.md steps 1-9).
+
+    particle forces -> P2G (eq. 2, 11) -> grid forces and update (eq. 3) -> boundary (eq. 4)
+    -> G2P (eq. 5-7) -> walls, exits, entries
+
+The stencil of x^n is computed once and serves P2G, the scene lookup and G2P (eq. 5-6 use w^n).
+All forces ride on one scatter: node i receives w_ip [m_p v_p + dt f_p + (m_p C_p + dt A_p)(x_i - x_p)]
+where f_p sums the per-particle forces and A_p the affine ones (the stress G_p, eq. 8).
+No tensor autograd needs is written in place.
+
+Grid-force callbacks (NN_alpha, the CVAE of the learning issue) are called as
+`grid_force(velocity [ny, nx, 2], mass [ny, nx]) -> force [ny, nx, 2]` with the P2G velocity
+(momentum / mass, 0 in empty cells) and add dt * force to the momentum before eq. 3's division.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from contextlib import contextmanager, nullcontext
+from typing import Callable, Sequence
+
+import torch
+
+from crowdflow.mpm.boundary import grid_boundary, leaving, wall_projection
+from crowdflow.mpm.forces import Contribution, ForceContext, terms_in_order
+from crowdflow.mpm.params import GOAL, MaterialParams
+from crowdflow.mpm.scene import Scene
+from crowdflow.mpm.state import GridState, ParticleState
+from crowdflow.mpm.transfer import Stencil, g2p_affine, p2g_per_node, stencil, velocity_from_momentum
+
+GridForce = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+J_MIN, J_MAX = 0.1, 10.0  # safe range of the volume ratio
+MAX_MOVE = 0.5  # largest move per step, in cells (a limiter; CFL substepping keeps moves far below)
+WALL_MARGIN = 0.05  # people's centres kept this many cells inside the walkable area
+
+
+class PhaseTimer:
+    """Wall time per phase of the step (for `bench engine`'s shares); CPU ops are synchronous."""
+
+    def __init__(self, sync: Callable[[], None] | None = None) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+        self.sync = sync or (lambda: None)
+
+    @contextmanager
+    def phase(self, name: str):
+        self.sync()
+        t0 = time.perf_counter()
+        yield
+        self.sync()
+        self.seconds[name] += time.perf_counter() - t0
+
+
+def _phase(timer: PhaseTimer | None, name: str):
+    return timer.phase(name) if timer is not None else nullcontext()
+
+
+def alive_now(state: ParticleState) -> torch.Tensor:
+    """[N] bool: entered by state.t and not left."""
+    return ~state.left & (state.entry_time <= state.t)
+
+
+def scene_at_particles(st: Stencil, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
+    """Interpolate the scene's (goal direction, sdf) at the particles, and the sdf's gradient.
+
+    Returns:
+        static_p [N, 3]; grad_sdf [N, 2] = 4 / dx^2 sum_i w_ip sdf_i (x_i - x_p) (exact for linear sdf).
+    """
+    wg = st.weight.unsqueeze(-1) * scene.static[st.index]  # [N, 9, 3]
+    grad = (4.0 / scene.grid.dx**2) * (wg[..., 2:3] * st.offset).sum(1)
+    return wg.sum(1), grad
+
+
+def particle_forces(ctx: ForceContext, names: Sequence[str], timer: PhaseTimer | None) -> Contribution:
+    """Sum of the listed terms' contributions (unlisted terms are never called)."""
+    force = affine = None
+    for term in terms_in_order(names):
+        with _phase(timer, term.name):
+            c = term.contribution(ctx)
+        if c.force is not None:
+            force = c.force if force is None else force + c.force
+        if c.affine is not None:
+            affine = c.affine if affine is None else affine + c.affine
+    return Contribution(force=force, affine=affine)
+
+
+def p2g_with_forces(st: Stencil, state: ParticleState, mass: torch.Tensor, forces: Contribution,
+                    dt: float) -> torch.Tensor:
+    """Eq. 2 with the impulses of eq. 11: [n_cells, 3] = (m_i, (m v)_i)."""
+    momentum = mass.unsqueeze(-1) * state.v
+    affine = mass[:, None, None] * state.C
+    if forces.force is not None:
+        momentum = momentum + dt * forces.force
+    if forces.affine is not None:
+        affine = affine + dt * forces.affine
+    node = momentum.unsqueeze(1) + torch.einsum("pab,pkb->pka", affine, st.offset)  # [N, 9, 2]
+    contrib = st.weight.unsqueeze(-1) * torch.cat((mass.unsqueeze(-1).expand(-1, 9).unsqueeze(-1), node), -1)
+    return p2g_per_node(st, contrib)
+
+
+def grid_update(grid_sums: torch.Tensor, scene: Scene, params: MaterialParams, dt: float,
+                grid_force: GridForce | Sequence[GridForce] | None) -> GridState:
+    """Grid forces, eq. 3 (v = (m v) / m, 0 where empty) and eq. 4."""
+    ny, nx = scene.grid.shape
+    mass, momentum = grid_sums[:, 0], grid_sums[:, 1:]
+    if grid_force is not None:
+        callbacks = [grid_force] if callable(grid_force) else list(grid_force)
+        v0 = velocity_from_momentum(momentum, mass).reshape(ny, nx, 2)
+        m2 = mass.reshape(ny, nx)
+        for cb in callbacks:
+            momentum = momentum + dt * cb(v0, m2).reshape(-1, 2)
+    velocity = grid_boundary(velocity_from_momentum(momentum, mass), scene, params.gamma)
+    return GridState(mass=mass.reshape(ny, nx), momentum=momentum.reshape(ny, nx, 2),
+                     velocity=velocity.reshape(ny, nx, 2))
+
+
+def g2p_move(st: Stencil, state: ParticleState, grid: GridState, scene: Scene, dt: float,
+             phi: torch.Tensor | None, grad_phi: torch.Tensor | None):
+    """Eq. 5-7: new v, C, J, x; then the move limiter and the wall projection.
+
+    Returns:
+        x, v, C, J: [N, 2], [N, 2], [N, 2, 2], [N].
+    """
+    dx = scene.grid.dx
+    v, C = g2p_affine(st, grid.velocity.reshape(-1, 2), dx)
+    trace = C[:, 0, 0] + C[:, 1, 1]
+    J = (state.J * (1.0 + dt * trace).clamp_min(J_MIN)).clamp(J_MIN, J_MAX)  # eq. 7, det of (I + dt C) F
+    move = dt * v
+    limit = MAX_MOVE * dx
+    length = move.norm(dim=-1, keepdim=True)
+    move = move * (limit / length.clamp_min(limit))  # identity unless a move exceeds half a cell
+    x = state.x + move
+    if scene.has_walls:
+        x, v = wall_projection(x, v, state.x, phi, grad_phi, WALL_MARGIN * dx)
+    return x, v, C, J
+
+
+def step_full(state: ParticleState, scene: Scene, params: MaterialParams, dt: float, *,
+              grid_force: GridForce | Sequence[GridForce] | None = None,
+              timer: PhaseTimer | None = None) -> tuple[ParticleState, GridState]:
+    """One step of dt seconds; returns the new particle state and the grid it went through.
+
+    Args:
+        state: particles at time t.
+        scene: the static scene (terms in scene.body_forces are applied).
+        params: material parameters (terms in params.terms are applied).
+        dt: step (s); keep it under `crowdflow.mpm.cfl.stable_dt` (`advance` does).
+        grid_force: optional grid-force callback(s), see the module docstring.
+        timer: optional PhaseTimer collecting the time of each phase.
+    """
+    alive = alive_now(state)
+    mass = torch.where(alive, state.mass, torch.zeros_like(state.mass))
+    with _phase(timer, "stencil"):
+        st = stencil(state.x, scene.grid)
+        need_scene = scene.has_walls or GOAL in scene.body_forces
+        static_p, grad_phi = scene_at_particles(st, scene) if need_scene else (None, None)
+    ctx = ForceContext(state=state, scene=scene, params=params, dt=dt, st=st, alive=alive, mass=mass,
+                       static_p=static_p)
+    forces = particle_forces(ctx, params.terms + scene.body_forces, timer)
+    with _phase(timer, "p2g"):
+        sums = p2g_with_forces(st, state, mass, forces, dt)
+    with _phase(timer, "grid"):
+        grid = grid_update(sums, scene, params, dt, grid_force)
+    with _phase(timer, "g2p"):
+        phi = static_p[:, 2] if static_p is not None else None
+        x, v, C, J = g2p_move(st, state, grid, scene, dt, phi, grad_phi)
+        left = state.left | (alive & leaving(x, scene))
+        keep = alive.unsqueeze(-1)
+        new = state.replace(
+            x=torch.where(keep, x, state.x), v=torch.where(keep, v, state.v),
+            C=torch.where(keep.unsqueeze(-1), C, state.C), J=torch.where(alive, J, state.J),
+            left=left, t=state.t + dt)
+        new = new.replace(alive=alive_now(new))
+    return new, grid
+
+
+def step(state: ParticleState, scene: Scene, params: MaterialParams, dt: float, *,
+         grid_force: GridForce | Sequence[GridForce] | None = None) -> ParticleState:
+    """`step_full` without the grid: the particle state after dt seconds."""
+    return step_full(state, scene, params, dt, grid_force=grid_force)[0]
