@@ -1,0 +1,165 @@
+"""The stage cache: hits, misses, incomplete and corrupt entries, concurrent runs."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+import pytest
+
+from crowdflow.cache import Stage, Store, run_stage
+from crowdflow.cache.stage import FileInput, StageContext, stage_key, upstream
+from crowdflow.cache.store import MANIFEST
+from crowdflow.errors import BadInput
+
+CALLS: list[dict] = []
+
+
+def _double(ctx: StageContext) -> dict:
+    text = Path(ctx.inputs["src"]).read_text()
+    CALLS.append(dict(ctx.params))
+    (ctx.out_dir / "out.txt").write_text(text * ctx.params["times"])
+    return {"chars": len(text)}
+
+
+DOUBLE = Stage(name="double", version=1, fn=_double, outputs=("out.txt",), ignore=("workers",))
+
+
+def run(store, src, **params):
+    return run_stage(DOUBLE, inputs={"src": FileInput(src)}, params={"times": 2, "workers": 1, **params},
+                     store=store, label=src.name)
+
+
+@pytest.fixture
+def src(tmp_path):
+    p = tmp_path / "in.txt"
+    p.write_text("abc")
+    return p
+
+
+def test_second_run_is_a_hit_and_ignored_params_stay_out_of_the_key(tmp_path, src):
+    store = Store(tmp_path / "cache")
+    CALLS.clear()
+    a = run(store, src)
+    b = run(store, src, workers=8)
+    assert not a.cached and b.cached and a.entry.key == b.entry.key
+    assert len(CALLS) == 1
+    assert a.primary.read_text() == "abcabc"
+    assert a.entry.path == store.entry_path("double", a.entry.key)
+    assert a.entry.path.parent.name == a.entry.key[:2]
+
+
+def test_changed_parameter_misses(tmp_path, src):
+    store = Store(tmp_path / "cache")
+    a = run(store, src)
+    b = run(store, src, times=3)
+    assert not b.cached and a.entry.key != b.entry.key
+    assert b.primary.read_text() == "abcabcabc"
+
+
+def test_changed_content_at_the_same_path_misses(tmp_path, src):
+    store = Store(tmp_path / "cache")
+    a = run(store, src)
+    src.write_text("xyz")
+    b = run(store, src)
+    assert not b.cached and b.primary.read_text() == "xyzxyz" and a.entry.key != b.entry.key
+
+
+def test_entry_without_manifest_is_recomputed(tmp_path, src):
+    store = Store(tmp_path / "cache")
+    a = run(store, src)
+    (a.entry.path / MANIFEST).unlink()
+    CALLS.clear()
+    b = run(store, src)
+    assert not b.cached and len(CALLS) == 1 and (b.entry.path / MANIFEST).is_file()
+
+
+def test_corrupt_entry_is_reported_removed_and_recomputed(tmp_path, src):
+    store = Store(tmp_path / "cache")
+    a = run(store, src)
+    a.primary.write_text("truncated-and-longer")  # another size than the manifest says
+    lines: list[str] = []
+    b = run_stage(DOUBLE, inputs={"src": FileInput(src)}, params={"times": 2, "workers": 1}, store=store,
+                  report=lines.append)
+    assert not b.cached and b.primary.read_text() == "abcabc"
+    assert any("corrupt" in line for line in lines)
+
+
+def test_failed_stage_leaves_nothing(tmp_path, src):
+    def boom(ctx):
+        (ctx.out_dir / "out.txt").write_text("half")
+        raise RuntimeError("killed")
+
+    st = Stage(name="boom", version=1, fn=boom, outputs=("out.txt",))
+    store = Store(tmp_path / "cache")
+    with pytest.raises(RuntimeError):
+        run_stage(st, inputs={"src": FileInput(src)}, params={}, store=store)
+    assert store.entries("boom") == []
+    assert not any(p.is_dir() for p in (tmp_path / "cache" / "boom").glob("*/*"))
+
+
+def test_output_placed_with_o_and_unwritable_o_fails_before_computing(tmp_path, src):
+    store = Store(tmp_path / "cache")
+    out = tmp_path / "copy.txt"
+    run_stage(DOUBLE, inputs={"src": FileInput(src)}, params={"times": 2}, store=store, out=out)
+    assert out.read_text() == "abcabc"
+    CALLS.clear()
+    with pytest.raises(BadInput, match="does not exist"):
+        run_stage(DOUBLE, inputs={"src": FileInput(src)}, params={"times": 5}, store=store,
+                  out=tmp_path / "no" / "such" / "x.txt")
+    assert CALLS == []
+
+
+def test_manifest_records_stage_params_inputs_and_versions(tmp_path, src):
+    store = Store(tmp_path / "cache")
+    a = run(store, src)
+    m = json.loads((a.entry.path / MANIFEST).read_text())
+    assert m["stage"] == "double" and m["params"] == {"times": 2} and m["ignored_params"] == {"workers": 1}
+    assert m["inputs"]["src"]["key"] == FileInput(src).key()
+    assert "crowdflow" in m["versions"] and m["outputs"]["out.txt"]["size"] == 6
+    assert m["key"] == stage_key(DOUBLE, {"times": 2, "workers": 1}, {"src": FileInput(src).key()})
+
+
+def test_upstream_takes_the_latest_and_says_which(tmp_path, src):
+    store = Store(tmp_path / "cache")
+    with pytest.raises(BadInput, match="no double artifact"):
+        upstream(store, "double", for_stage="next")
+    run(store, src)
+    time.sleep(0.01)
+    b = run(store, src, times=4)
+    lines: list[str] = []
+    assert upstream(store, "double", for_stage="next", report=lines.append).key == b.entry.key
+    assert lines == [f"next     <- double {b.entry.short} (in.txt)"]
+
+
+def _slow(ctx: StageContext) -> dict:
+    marker = Path(ctx.params["marker"])
+    with open(marker, "a") as f:
+        f.write("x")
+    time.sleep(0.5)
+    (ctx.out_dir / "out.txt").write_text("done")
+    return {}
+
+
+SLOW = Stage(name="slow", version=1, fn=_slow, outputs=("out.txt",))
+
+
+def _run_slow(root: str, src: str, marker: str, q) -> None:
+    r = run_stage(SLOW, inputs={"src": FileInput(Path(src))}, params={"marker": marker}, store=Store(Path(root)))
+    q.put((r.cached, r.primary.read_text()))
+
+
+def test_two_concurrent_runs_of_one_key_compute_once(tmp_path, src):
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    marker = tmp_path / "calls"
+    procs = [ctx.Process(target=_run_slow, args=(str(tmp_path / "cache"), str(src), str(marker), q)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(30)
+    results = sorted(q.get(timeout=5) for _ in procs)
+    assert results == [(False, "done"), (True, "done")]
+    assert marker.read_text() == "x"

@@ -1,0 +1,184 @@
+"""The real CLI on bad input: one clear line, exit 2, no traceback, nothing left behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from crowdflow.cache import Store
+from crowdflow.cli.main import app
+from crowdflow.io.flowfile import write_flow
+from tests.conftest import write_translation_video
+
+runner = CliRunner()
+
+
+def invoke(*args: str):
+    return runner.invoke(app, list(args), catch_exceptions=False)
+
+
+def assert_one_clear_line(result, *words: str) -> None:
+    assert result.exit_code == 2, result.output
+    text = result.output.strip()
+    assert "Traceback" not in text
+    err = [line for line in text.splitlines() if line.startswith("error:")]
+    assert len(err) == 1, text
+    for w in words:
+        assert w in err[0], err[0]
+
+
+def _nothing_cached(cache: Path) -> None:
+    assert Store(cache).entries() == []
+    assert not list(cache.glob("*/*/.tmp-*"))
+
+
+@pytest.fixture
+def cache(tmp_path) -> Path:
+    return tmp_path / "cache"
+
+
+def test_version_and_help_list_the_stages():
+    r = invoke("--version")
+    assert r.exit_code == 0 and r.output.startswith("crowdflow ")
+    r = invoke("--help")
+    for verb in ("extract", "grid", "cache"):
+        assert verb in r.output
+
+
+def test_missing_video(cache):
+    assert_one_clear_line(invoke("extract", "nope.mp4", "--cache-dir", str(cache)), "not found", "nope.mp4")
+
+
+@pytest.mark.parametrize("name,content,words", [
+    ("text.mp4", b"hello, not a video", ("cannot open",)),
+    ("empty.mp4", b"", ("empty",)),
+])
+def test_not_a_video(tmp_path, cache, name, content, words):
+    p = tmp_path / name
+    p.write_bytes(content)
+    assert_one_clear_line(invoke("extract", str(p), "--cache-dir", str(cache)), *words)
+    _nothing_cached(cache)
+
+
+def test_one_frame_video(tmp_path, cache):
+    p = tmp_path / "one.avi"
+    write_translation_video(p, n=1)
+    assert_one_clear_line(invoke("extract", str(p), "--cache-dir", str(cache)), "1 frame")
+    _nothing_cached(cache)
+
+
+def test_truncated_video(tmp_path, cache):
+    p = tmp_path / "v.avi"
+    write_translation_video(p, n=30)
+    data = p.read_bytes()
+    t = tmp_path / "trunc.avi"
+    t.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "flow.h5"
+    assert_one_clear_line(invoke("extract", str(t), "-o", str(out), "--cache-dir", str(cache)), "truncated")
+    _nothing_cached(cache)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("opt", [["--stride", "0"], ["--scale", "1.5"], ["--preset", "slow"],
+                                 ["--method", "lucas"], ["--finest-scale", "9"], ["--duration", "-1"]])
+def test_impossible_extract_parameters(translation_video, cache, opt):
+    video, _ = translation_video
+    assert_one_clear_line(invoke("extract", str(video), *opt, "--cache-dir", str(cache)))
+    _nothing_cached(cache)
+
+
+def test_unwritable_output(translation_video, cache, tmp_path):
+    video, _ = translation_video
+    r = invoke("extract", str(video), "-o", str(tmp_path / "no" / "dir" / "flow.h5"), "--cache-dir", str(cache))
+    assert_one_clear_line(r, "cannot write")
+    _nothing_cached(cache)
+
+
+def test_grid_without_upstream_says_what_to_run(cache):
+    assert_one_clear_line(invoke("grid", "--cache-dir", str(cache)), "no extract artifact")
+
+
+def test_extract_then_bare_grid_chains_through_the_cache(translation_video, cache, tmp_path):
+    video, _ = translation_video
+    r = invoke("extract", str(video), "--cache-dir", str(cache))
+    assert r.exit_code == 0 and "extract  computed" in r.output
+    r = invoke("grid", "--cache-dir", str(cache), "--dx", "16", "-o", str(tmp_path / "f.nc"))
+    assert r.exit_code == 0, r.output
+    assert "grid     <- extract" in r.output and "(shift.avi)" in r.output and "grid     computed" in r.output
+    assert (tmp_path / "f.nc").is_file()
+    r = invoke("grid", "--cache-dir", str(cache), "--dx", "16")
+    assert "grid     cached" in r.output
+    r = invoke("cache", "list", "--cache-dir", str(cache))
+    assert "2 artifact(s)" in r.output
+    r = invoke("cache", "verify", "--cache-dir", str(cache))
+    assert r.exit_code == 0 and "2 artifact(s) verified" in r.output
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--dx", "0"], ("--dx",)),
+    (["--dx", "1000"], ("larger than",)),
+    (["--roi", "0,0,500,20"], ("outside",)),
+    (["--roi", "1,2,3"], ("X0,Y0,X1,Y1",)),
+    (["--mask", "missing.png"], ("not found",)),
+])
+def test_bad_grid_parameters(tmp_path, cache, args, words):
+    flow = tmp_path / "flow.h5"
+    write_flow(flow, np.zeros((2, 40, 60, 2), np.float32), time=[0, 0.1], fps=10)
+    assert_one_clear_line(invoke("grid", str(flow), "--mask", "none", *args, "--cache-dir", str(cache)) if
+                          "--mask" not in args else invoke("grid", str(flow), *args, "--cache-dir", str(cache)), *words)
+    _nothing_cached(cache)
+
+
+def test_flow_of_another_layout(tmp_path, cache):
+    p = tmp_path / "other.h5"
+    with h5py.File(p, "w") as h:
+        h["flow"] = np.zeros((3, 10, 10))
+        h["time"] = np.zeros(3)
+    assert_one_clear_line(invoke("grid", str(p), "--cache-dir", str(cache)), "shape")
+    q = tmp_path / "notflow.h5"
+    q.write_text("plain text")
+    assert_one_clear_line(invoke("grid", str(q), "--cache-dir", str(cache)), "not an HDF5 file")
+
+
+def test_nan_flow(tmp_path, cache):
+    flow = np.zeros((3, 20, 20, 2), np.float32)
+    flow[2] = np.nan
+    p = tmp_path / "nan.h5"
+    write_flow(p, flow, time=[0, 0.1, 0.2], fps=10)
+    assert_one_clear_line(invoke("grid", str(p), "--mask", "none", "--cache-dir", str(cache)), "NaN")
+    _nothing_cached(cache)
+
+
+def test_grid_background_mask_needs_a_mask_in_the_flow(tmp_path, cache):
+    p = tmp_path / "nomask.h5"
+    write_flow(p, np.zeros((2, 20, 20, 2), np.float32), time=[0, 0.1], fps=10)
+    assert_one_clear_line(invoke("grid", str(p), "--cache-dir", str(cache)), "no crowd mask")
+
+
+def test_killed_mid_stage_leaves_nothing_valid(tmp_path):
+    video = tmp_path / "long.avi"
+    write_translation_video(video, n=120, h=240, w=320)
+    cache = tmp_path / "cache"
+    env = {**os.environ, "CROWDFLOW_CACHE": str(cache)}
+    cmd = [sys.executable, "-m", "crowdflow.cli.main", "extract", str(video), "--finest-scale", "0"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while time.time() < deadline and not list(cache.glob("extract/*/.tmp-*/flow.h5")):
+        time.sleep(0.05)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert Store(cache).entries() == []  # the half-written flow is in a temporary folder, not an entry
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True)  # the same key: recomputed, not taken
+    assert r.returncode == 0 and "computed" in r.stdout, r.stdout + r.stderr
+    assert not list(cache.glob("extract/*/.tmp-*"))  # the killed run's leftover was swept under the key's lock
+    assert len(Store(cache).entries()) == 1

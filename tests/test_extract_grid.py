@@ -1,0 +1,163 @@
+"""extract and grid: known motion, the flow.h5 and fields.nc layouts, real video, round trips."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+import xarray as xr
+
+from crowdflow.cache import Store
+from crowdflow.flow.extract import ExtractParams, compute_flow, run_extract
+from crowdflow.gridding import GridParams, fields_to_flow, grid_flow, run_grid
+from crowdflow.io import names as N
+from crowdflow.io.fields import grid_of, open_fields
+from crowdflow.io.flowfile import open_flow, write_flow
+
+
+def test_known_translation_is_recovered_with_subpixel_error(tmp_path, translation_video):
+    video, (sx, sy) = translation_video
+    out = tmp_path / "flow.h5"
+    compute_flow(video, out, ExtractParams(preset="medium", finest_scale=0, mask="none"), show_progress=False)
+    with open_flow(out) as f:
+        flow = np.stack([f.read(i) for i in range(f.n)])
+        assert f.n == 11 and np.allclose(f.dt, 1 / 25)
+    inner = flow[:, 16:-16, 16:-16]
+    epe = np.sqrt((inner[..., 0] - sx) ** 2 + (inner[..., 1] - sy) ** 2).mean()
+    assert epe < 0.1, f"end-point error {epe:.3f} px on a known {sx}, {sy} px/frame translation"
+
+
+def test_stride_divides_by_k_so_flow_stays_per_frame(tmp_path, translation_video):
+    video, (sx, sy) = translation_video
+    out = tmp_path / "flow.h5"
+    compute_flow(video, out, ExtractParams(stride=3, finest_scale=0, mask="none"), show_progress=False)
+    with open_flow(out) as f:
+        assert f.n == 12 - 3
+        med = np.median(f.read(0)[16:-16, 16:-16], axis=(0, 1))
+    assert abs(med[0] - sx) < 0.1 and abs(med[1] - sy) < 0.1
+
+
+def test_flow_h5_layout_is_as_designed(tmp_path, translation_video):
+    video, _ = translation_video
+    out = tmp_path / "flow.h5"
+    compute_flow(video, out, ExtractParams(every=2), source_sha="abc", show_progress=False)
+    with h5py.File(out) as h:
+        ds = h[N.H5_FLOW]
+        assert ds.dtype == np.float16 and ds.shape[1:] == (96, 128, 2) and ds.chunks == (1, 96, 128, 2)
+        assert ds.compression == "gzip" and ds.shuffle
+        assert h[N.H5_TIME].shape == (ds.shape[0],) and h[N.H5_TIME].attrs["units"] == "s"
+        for a in ("fps", "units", "method", "params", "source_sha", "source_name", "crowdflow_version"):
+            assert a in h.attrs, a
+        assert h.attrs["source_sha"] == "abc" and h.attrs["units"] == "px frame-1"
+        assert list(h[N.H5_FRAME][()]) == [0, 2, 4, 6, 8, 10]
+        assert h[N.H5_MASK].shape == (6, 96, 128)
+
+
+def test_start_and_duration_select_a_window(tmp_path, translation_video):
+    video, _ = translation_video
+    out = tmp_path / "flow.h5"
+    compute_flow(video, out, ExtractParams(start=0.1, duration=0.2, mask="none"), show_progress=False)
+    with open_flow(out) as f:
+        assert f.time[0] == pytest.approx(0.12) and f.n == 4  # frames 3..7 -> 4 pairs
+
+
+def _uniform_flow(tmp_path, u=0.5, v=-0.25, n=3, h=60, w=80):
+    flow = np.zeros((n, h, w, 2), np.float32)
+    flow[..., 0], flow[..., 1] = u, v
+    path = tmp_path / "uniform.h5"
+    write_flow(path, flow, time=np.arange(n) / 10, fps=10)
+    return path
+
+
+def test_grid_of_uniform_flow_is_uniform_in_px_per_second(tmp_path):
+    path = _uniform_flow(tmp_path)
+    out = tmp_path / "fields.nc"
+    grid_flow(path, out, GridParams(dx=8, mask="none"), show_progress=False)
+    ds = xr.open_dataset(out)  # a plain xarray open works
+    assert ds.u.dims == ("time", "y", "x") and ds.u.attrs["units"] == "px s-1"
+    assert np.allclose(ds.u, 5.0, atol=1e-3) and np.allclose(ds.v, -2.5, atol=1e-3)
+    assert ds.attrs["Conventions"] == "CF-1.12" and ds.attrs["dx"] == 8
+    assert ds.sizes == {"time": 3, "y": 8, "x": 10} and ds.x.attrs["units"] == "px"
+    assert float(ds.mass.sum()) == pytest.approx(3 * 60 * 80, rel=1e-5)  # P2G conserves mass
+    ds.close()
+
+
+def test_mask_keeps_the_floor_from_diluting_the_crowd(tmp_path):
+    n, h, w = 2, 64, 64
+    flow = np.zeros((n, h, w, 2), np.float32)
+    mask = np.zeros((n, h, w), np.uint8)
+    flow[:, :, :32, 0] = 1.0  # the left half moves (crowd), the right half is floor
+    mask[:, :, :32] = 1
+    path = tmp_path / "half.h5"
+    write_flow(path, flow, time=np.arange(n) / 25, fps=25, mask=mask)
+    grid_flow(path, tmp_path / "none.nc", GridParams(dx=32, mask="none"), show_progress=False)
+    grid_flow(path, tmp_path / "bg.nc", GridParams(dx=32, mask="background"), show_progress=False)
+    none, bg = open_fields(tmp_path / "none.nc"), open_fields(tmp_path / "bg.nc")
+    assert float(bg.u[0, 0, 0]) == pytest.approx(25.0, rel=1e-3)  # 1 px/frame at 25 fps
+    assert float(none.u[0, 0, 0]) < 25.0 * 0.9  # diluted by still floor pixels
+    assert float(bg.occupancy[0, 0, 0]) > 0.75 and float(bg.occupancy[0, 0, 1]) < 0.25  # B-spline weighted
+    assert float(bg.u[0, 0, 1]) == pytest.approx(25.0, rel=1e-3)  # floor cells still see only crowd pixels
+
+
+def test_grid_then_g2p_round_trips_a_smooth_field(tmp_path):
+    n, h, w = 1, 96, 128
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    flow = np.zeros((n, h, w, 2), np.float32)
+    flow[0, ..., 0] = 0.2 + 0.004 * xx  # affine
+    flow[0, ..., 1] = -0.1 + 0.003 * yy
+    path = tmp_path / "affine.h5"
+    write_flow(path, flow, time=[0.0], fps=10)
+    out = tmp_path / "fields.nc"
+    grid_flow(path, out, GridParams(dx=8, mask="none"), show_progress=False)
+    ds = open_fields(out)
+    back = fields_to_flow(ds.u.values[0], ds.v.values[0], grid_of(ds), height=h, width=w, dt=0.1)
+    err = np.abs(back - flow[0])[16:-16, 16:-16]
+    assert err.max() < 5e-3  # affine fields survive P2G + G2P in the interior (float16 quantum 1/128 px)
+
+
+def test_roi_grids_only_the_region(tmp_path):
+    path = _uniform_flow(tmp_path)
+    out = tmp_path / "roi.nc"
+    grid_flow(path, out, GridParams(dx=10, mask="none", roi=(20, 10, 60, 50)), show_progress=False)
+    ds = open_fields(out)
+    assert ds.sizes["x"] == 4 and ds.sizes["y"] == 4 and float(ds.x[0]) == 25.0 and float(ds.y[0]) == 15.0
+
+
+def test_nan_frames_fail_unless_allowed_as_missing(tmp_path):
+    flow = np.ones((3, 32, 32, 2), np.float32)
+    flow[1] = np.nan
+    path = tmp_path / "nan.h5"
+    write_flow(path, flow, time=np.arange(3) / 10, fps=10)
+    from crowdflow.errors import BadInput
+
+    with pytest.raises(BadInput, match="NaN flow"):
+        grid_flow(path, tmp_path / "x.nc", GridParams(dx=8, mask="none"), show_progress=False)
+    grid_flow(path, tmp_path / "y.nc", GridParams(dx=8, mask="none", allow_missing=True), show_progress=False)
+    ds = open_fields(tmp_path / "y.nc")
+    assert np.isnan(ds.u[1]).all() and np.isfinite(ds.u[[0, 2]]).all()
+
+
+def test_extract_then_grid_through_the_cache(tmp_path, translation_video):
+    video, _ = translation_video
+    store = Store(tmp_path / "cache")
+    e = run_extract(video, ExtractParams(), store=store)
+    g = run_grid(e.entry, GridParams(dx=16), store=store)
+    assert not g.cached and run_grid(e.entry, GridParams(dx=16), store=store).cached
+    assert not run_grid(e.entry, GridParams(dx=32), store=store).cached
+    assert g.entry.manifest["inputs"]["flow"]["key"] == e.entry.key
+
+
+def test_real_video_clip(tmp_path, vtest):
+    out = tmp_path / "flow.h5"
+    info = compute_flow(vtest, out, ExtractParams(preset="fast", duration=1.0), show_progress=False)
+    assert info["pairs"] == 9 and info["timestamps"] == "container"
+    with open_flow(out) as f:
+        assert (f.height, f.width) == (576, 768) and f.has_mask
+        fl = f.read(5)
+        assert np.isfinite(fl).all()
+        speed = np.hypot(fl[..., 0], fl[..., 1])
+        moving = f.read_mask(5)
+        assert speed[moving].mean() > 2 * speed[~moving].mean()  # people move, the plaza does not
+    grid_flow(out, tmp_path / "fields.nc", GridParams(dx=32), show_progress=False)
+    ds = open_fields(tmp_path / "fields.nc")
+    assert ds.sizes == {"time": 9, "y": 18, "x": 24} and np.isfinite(ds.u).all()
