@@ -37,7 +37,8 @@ class MaterialConfig:
         r_a_factor: incompressible radius r_a / r_p.
         r_b_factor: comfort radius r_b / r_p (> r_a_factor); d_c = 2 (r_b - r_a).
         gamma: wall damping of eq. 4.
-        traction_projection: subtract f_t along each neighbour direction (eq. 11).
+        refine_sampling: correct the sampled people's G2P velocities so that their P2G gives back
+            the observed field (a few fixed-point iterations; 0 = plain G2P).
     """
 
     eps_scale: float = 5.0
@@ -45,7 +46,7 @@ class MaterialConfig:
     r_a_factor: float = 0.6
     r_b_factor: float = 1.0
     gamma: float = 1.0
-    traction_projection: bool = True
+    refine_sampling: int = 0
 
 
 @dataclass(frozen=True, kw_only=True)

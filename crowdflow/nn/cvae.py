@@ -1,12 +1,12 @@
 """The stochastic residual of the active force: a conditional VAE on the grid (eq. 14, supp. 1.4).
 
-x is the residual the deterministic model leaves, as an acceleration per cell (dimensionless:
-in units of velocity_scale per second); the condition y is the Toner-Tu terms
+x is the residual the deterministic model leaves per cell (dimensionless: a velocity change per
+frame interval in units of velocity_scale); the condition y is the Toner-Tu terms
 (|v|^2 v, grad(div v), laplacian v, (v . grad) v) of the grid velocity, embedded by a small
 CNN. The encoder q(z | x, y) gives a latent map (z channels per cell, so any grid size works);
 the decoder is a softmax-weighted sum of several decoders D_k(z, y) with weights w_k(y) per
 cell (the paper's D0, D1, ... with omega_0, omega_1, ...). Trained with reconstruction + KL
-(weight 0.1); at prediction z ~ N(0, I) and the force on the grid is m_i * velocity_scale * x^.
+(weight 0.1); at prediction z ~ N(0, I) and the force on the grid is m_i * (velocity_scale / frame interval) * x^.
 """
 
 from __future__ import annotations
@@ -109,6 +109,7 @@ class ResidualCVAE(nn.Module):
         return self.decode(z, cond)
 
 
-def residual_force(residual: torch.Tensor, grid_mass: torch.Tensor, velocity_scale: float) -> torch.Tensor:
-    """The residual as a grid force m_i * velocity_scale * x^ ([ny, nx, 2] momentum per second)."""
-    return grid_mass.unsqueeze(-1) * velocity_scale * residual
+def residual_force(residual: torch.Tensor, grid_mass: torch.Tensor, rate: float) -> torch.Tensor:
+    """The residual as a grid force m_i * rate * x^ ([ny, nx, 2] momentum per second), where
+    rate = velocity_scale / frame interval turns the dimensionless x^ into an acceleration."""
+    return grid_mass.unsqueeze(-1) * rate * residual

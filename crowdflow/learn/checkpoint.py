@@ -1,0 +1,125 @@
+"""model.pt: a trained CrowdMPM variant with everything needed to use it and to resume training.
+
+Holds the variant's name and full config, the data scales (particle radius, velocity scale, space
+units), the dataset, the grid it was trained on, the versions, the weights of the best epoch and
+(for `--resume`) the last epoch's weights, optimiser state and history. Loading a checkpoint of
+another variant or grid than the one asked for is a BadInput that names both.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from crowdflow import __version__
+from crowdflow.errors import BadInput
+from crowdflow.learn.model import CrowdMPM, DataScales
+from crowdflow.learn.variants import Variant, variant_from_dict
+from crowdflow.mpm.grid import GridSpec
+
+FORMAT = "crowdflow-model"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class Checkpoint:
+    """Attributes:
+        variant: the model variant (config included).
+        scales: the data scales.
+        grid: the grid trained on.
+        dataset: dataset name or the fields' labels.
+        weights: state_dict of the best epoch.
+        last: state_dict, optimiser and scheduler of the last epoch (for resume), or None.
+        epoch: last finished epoch (0-based; -1 before training).
+        best_epoch, best_val: epoch and validation loss of `weights`.
+        history: per-epoch records (train loss, val loss, val Errvel, seconds, stage).
+        train_params: the training parameters (seed, epochs, ...).
+        versions: crowdflow, torch, python.
+    """
+
+    variant: Variant
+    scales: DataScales
+    grid: GridSpec
+    dataset: str
+    weights: dict
+    last: dict | None = None
+    epoch: int = -1
+    best_epoch: int = -1
+    best_val: float = float("inf")
+    history: list = field(default_factory=list)
+    train_params: dict = field(default_factory=dict)
+    versions: dict = field(default_factory=dict)
+
+    def model(self) -> CrowdMPM:
+        """The model with the best weights."""
+        m = CrowdMPM(self.variant, self.scales)
+        m.load_state_dict(self.weights)
+        m.eval()
+        return m
+
+    def check(self, *, variant: str | None = None, grid: GridSpec | None = None, where: str = "checkpoint") -> None:
+        """BadInput if this is not a checkpoint of `variant` or not on `grid`."""
+        if variant is not None and variant != self.variant.name:
+            raise BadInput(f"{where} is a '{self.variant.name}' model, not '{variant}'",
+                           f"pass --model {self.variant.name} or train a '{variant}' model")
+        if grid is not None and not same_grid(grid, self.grid):
+            raise BadInput(f"{where} was trained on grid {describe(self.grid)}, the fields are on {describe(grid)}",
+                           "grid the video with the model's --dx and region, or train on these fields")
+
+
+def same_grid(a: GridSpec, b: GridSpec, tol: float = 1e-6) -> bool:
+    return (a.nx, a.ny) == (b.nx, b.ny) and all(abs(x - y) <= tol * max(1.0, abs(x))
+                                                for x, y in ((a.dx, b.dx), (a.x0, b.x0), (a.y0, b.y0)))
+
+
+def describe(g: GridSpec) -> str:
+    return f"{g.nx} x {g.ny} cells of {g.dx:g} at ({g.x0:g}, {g.y0:g})"
+
+
+def save_checkpoint(ck: Checkpoint, path: Path) -> None:
+    """Write model.pt atomically (temporary file, then os.replace)."""
+    path = Path(path)
+    data = {
+        "format": FORMAT, "format_version": FORMAT_VERSION,
+        "variant": ck.variant.to_dict(), "scales": asdict(ck.scales), "grid": ck.grid.to_dict(),
+        "dataset": ck.dataset, "weights": ck.weights, "last": ck.last, "epoch": ck.epoch,
+        "best_epoch": ck.best_epoch, "best_val": ck.best_val, "history": ck.history,
+        "train_params": ck.train_params,
+        "versions": ck.versions or {"crowdflow": __version__, "torch": torch.__version__,
+                                    "python": platform.python_version()},
+    }
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        torch.save(data, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | None = None) -> Checkpoint:
+    """Read model.pt; BadInput for a missing or foreign file, another variant or another grid."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"model checkpoint not found: {path}", "train one with `crowdflow train`")
+    try:
+        data: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # pickle, zip and torch errors alike
+        raise BadInput(f"{path} is not a readable model checkpoint ({type(exc).__name__})",
+                       "pass a model.pt written by `crowdflow train`") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise BadInput(f"{path} is not a crowdflow model checkpoint", "pass a model.pt written by `crowdflow train`")
+    if data.get("format_version", 0) > FORMAT_VERSION:
+        raise BadInput(f"{path} was written by a newer crowdflow (format {data['format_version']})",
+                       "upgrade crowdflow")
+    ck = Checkpoint(variant=variant_from_dict(data["variant"], where=f"{path.name} variant"),
+                    scales=DataScales(**data["scales"]), grid=GridSpec(**data["grid"]), dataset=data["dataset"],
+                    weights=data["weights"], last=data.get("last"), epoch=data["epoch"],
+                    best_epoch=data["best_epoch"], best_val=data["best_val"], history=data["history"],
+                    train_params=data.get("train_params", {}), versions=data.get("versions", {}))
+    ck.check(variant=variant, grid=grid, where=str(path))
+    return ck

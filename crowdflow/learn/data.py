@@ -1,0 +1,106 @@
+"""Training data from fields: clips of observed frames as tensors, frames dropped at random.
+
+A clip starts at an observed frame (the people are sampled there) and runs `length` frames on;
+its target is the observed grid velocity of those frames, and `keep` says which frames count
+(missing ones - NaN in the fields or dropped with `--drop-frames` - drop out of the loss: the
+model is continuous in time, so nothing else changes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import xarray as xr
+
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+from crowdflow.io.fields import grid_of
+from crowdflow.learn.sampling import reference_mass
+from crowdflow.mpm.grid import GridSpec
+
+
+@dataclass
+class FieldSeries:
+    """One fields file as tensors.
+
+    Attributes:
+        fields: the Dataset (for sampling).
+        grid: its grid.
+        time: [T] s.
+        velocity: [T, ny, nx, 2] observed (u, v), NaN replaced by 0.
+        valid: [T] bool, frames that are observed (finite and not dropped).
+        ref_mass: typical full-cell mass (for the occupied-cell threshold).
+        label: where it came from.
+    """
+
+    fields: xr.Dataset
+    grid: GridSpec
+    time: torch.Tensor
+    velocity: torch.Tensor
+    valid: torch.Tensor
+    ref_mass: float
+    label: str = ""
+
+    @property
+    def n(self) -> int:
+        return int(self.time.shape[0])
+
+    @property
+    def frame_dt(self) -> float:
+        return float(torch.diff(self.time).median()) if self.n > 1 else 1.0
+
+
+def series_from_fields(ds: xr.Dataset, *, label: str = "", drop_frames: float = 0.0, seed: int = 0) -> FieldSeries:
+    """Tensors of a fields Dataset; `drop_frames` of its frames (at random, by seed) marked missing."""
+    if not 0.0 <= drop_frames < 1.0:
+        raise BadInput(f"--drop-frames {drop_frames} must be in [0, 1)", "e.g. --drop-frames 0.5")
+    u = np.asarray(ds[N.VAR_U].values, dtype=np.float32)
+    v = np.asarray(ds[N.VAR_V].values, dtype=np.float32)
+    vel = np.stack((u, v), axis=-1)
+    valid = np.isfinite(vel).reshape(len(vel), -1).any(-1)
+    if drop_frames > 0:
+        rng = np.random.default_rng(seed)
+        drop = rng.random(len(vel)) < drop_frames
+        valid &= ~drop
+    return FieldSeries(fields=ds, grid=grid_of(ds), time=torch.as_tensor(np.array(ds[N.DIM_TIME].values), dtype=torch.float64),
+                       velocity=torch.as_tensor(np.nan_to_num(vel)), valid=torch.as_tensor(valid),
+                       ref_mass=reference_mass(ds), label=label)
+
+
+def velocity_scale(series: list[FieldSeries]) -> float:
+    """RMS speed over occupied nodes of the training fields (space units s-1)."""
+    tot, cnt = 0.0, 0
+    for s in series:
+        sp2 = (s.velocity**2).sum(-1)
+        occ = sp2 > 0
+        tot += float(sp2[occ].sum())
+        cnt += int(occ.sum())
+    if cnt == 0:
+        raise BadInput("the training fields hold no motion (every velocity is 0 or missing)",
+                       "train on fields of a moving crowd")
+    return float(np.sqrt(tot / cnt))
+
+
+@dataclass(frozen=True)
+class Clip:
+    """A clip: series index, start frame, and the frames after it that it predicts."""
+
+    series: int
+    start: int
+    frames: tuple[int, ...]
+
+
+def clips_of(series: list[FieldSeries], length: int, *, stride: int = 1) -> list[Clip]:
+    """Every clip of `length` frames whose start frame is observed and which has an observed target."""
+    out = []
+    for k, s in enumerate(series):
+        for start in range(0, s.n - 1, stride):
+            frames = tuple(range(start + 1, min(start + 1 + length, s.n)))
+            if len(frames) < 1 or not bool(s.valid[start]):
+                continue
+            if not bool(s.valid[list(frames)].any()):
+                continue
+            out.append(Clip(k, start, frames))
+    return out

@@ -1,0 +1,210 @@
+"""CrowdMPM as a learnable model: a variant's networks wired into the engine's step.
+
+`CrowdMPM` holds the learned parts of one variant and the data scales they need (particle
+radius r_p, a typical speed); `rollout` advances people from one observed frame through
+`crowdflow.mpm.step.step_full`, substepping each frame interval under a CFL bound, and
+returns the grid velocity at every asked time (P2G of the people's velocities: the field the
+observation is compared with). Per step: eps_p = eps0 (1 + 0.8 tanh NN_eps) and
+k_p = k0 (1 + 0.8 tanh NN_k) (METHOD.md step 1), the grid callbacks alpha (m v) (step 7) and the
+CVAE residual m * velocity_scale * x^ (eq. 14).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from crowdflow.learn.variants import EPS_GLOBAL, Variant
+from crowdflow.mpm.neighbours import neighbour_pairs
+from crowdflow.mpm.params import REPULSION, STRESS, MaterialParams
+from crowdflow.mpm.scene import Scene
+from crowdflow.mpm.state import ParticleState
+from crowdflow.mpm.step import step_full
+from crowdflow.mpm.transfer import p2g, stencil, velocity_from_momentum
+from crowdflow.nn.alpha import AlphaNet, alignment_force
+from crowdflow.nn.cvae import ResidualCVAE, residual_force
+from crowdflow.nn.eps_k import ParticleParameterNet
+
+MAX_SUBSTEPS = 64
+
+
+@dataclass(frozen=True, kw_only=True)
+class DataScales:
+    """Scales of the data a model is trained on (kept in the checkpoint).
+
+    Attributes:
+        radius: particle radius r_p (space units).
+        velocity_scale: typical speed of the crowd (space units s-1): inputs are divided by it.
+        space_units: `px` or `m`.
+        frame_dt: the training fields' frame interval (s): the CVAE's residual is a velocity
+            change per frame interval in units of velocity_scale.
+    """
+
+    radius: float
+    velocity_scale: float
+    space_units: str = "px"
+    frame_dt: float = 1.0
+
+
+class CrowdMPM(nn.Module):
+    """The learned parts of a variant.
+
+    Attributes:
+        variant: the configuration.
+        scales: the data scales.
+        log_eps: scalar log(eps / eps0) (the `fluid` variant's one parameter), else None.
+        eps_net, k_net, alpha_net, cvae: the variant's networks (None where absent).
+    """
+
+    def __init__(self, variant: Variant, scales: DataScales) -> None:
+        super().__init__()
+        self.variant = variant
+        self.scales = scales
+        m = variant.material
+        self.eps0 = m.eps_scale * scales.radius**2  # eq. 9's eps0, space units^2 s-2 (density 1)
+        self.k0 = m.k_scale * scales.radius**3  # eq. 10's k0, force units (density 1)
+        self.log_eps = nn.Parameter(torch.zeros(())) if variant.eps == EPS_GLOBAL else None
+        self.eps_net = ParticleParameterNet(variant.eps_net) if variant.eps != EPS_GLOBAL else None
+        self.k_net = ParticleParameterNet(variant.k_net) if variant.repulsion else None
+        self.alpha_net = AlphaNet(variant.alpha_net) if variant.alignment else None
+        self.cvae = ResidualCVAE(variant.cvae) if variant.residual else None
+
+    @property
+    def n_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def deterministic_parameters(self) -> list[nn.Parameter]:
+        mods = [self.eps_net, self.k_net, self.alpha_net]
+        out = [self.log_eps] if self.log_eps is not None else []
+        return out + [p for m in mods if m is not None for p in m.parameters()]
+
+    def residual_parameters(self) -> list[nn.Parameter]:
+        return list(self.cvae.parameters()) if self.cvae is not None else []
+
+    def material(self, state: ParticleState) -> MaterialParams:
+        """Per-particle eps and k for this step (METHOD.md step 1)."""
+        m = self.variant.material
+        r = self.scales.radius
+        dtype = state.x.dtype
+        need_pairs = self.eps_net is not None or self.k_net is not None
+        if need_pairs:
+            reach = max(self.variant.eps_net.radius_factor, self.variant.k_net.radius_factor) * r
+            alive = torch.nonzero(state.alive).squeeze(1)
+            i, j = neighbour_pairs(state.x[alive], reach)
+            pairs = (alive[i], alive[j])
+        if self.log_eps is not None:
+            eps = self.eps0 * torch.exp(self.log_eps.to(dtype))
+        else:
+            eps = self.eps0 * self.eps_net(positions=state.x, velocity=state.v, pairs=pairs, particle_radius=r,
+                                           velocity_scale=self.scales.velocity_scale)
+        if self.k_net is not None:
+            k = self.k0 * self.k_net(positions=state.x, velocity=state.v, pairs=pairs, particle_radius=r,
+                                     velocity_scale=self.scales.velocity_scale)
+        else:
+            k = torch.zeros((), dtype=dtype)
+        return MaterialParams(eps=eps, k=k, r_a=torch.tensor(m.r_a_factor * r, dtype=dtype),
+                              r_b=torch.tensor(m.r_b_factor * r, dtype=dtype), gamma=m.gamma,
+                              terms=(STRESS, REPULSION) if self.k_net is not None else (STRESS,))
+
+    def grid_forces(self, *, residual: bool, generator: torch.Generator | None) -> list:
+        """The grid callbacks of this variant (alignment; the CVAE's prior sample when residual)."""
+        vs = self.scales.velocity_scale
+        out = []
+        if self.alpha_net is not None:
+            net = self.alpha_net
+            out.append(lambda v, m: alignment_force(net(v, m, velocity_scale=vs), v, m))
+        if residual and self.cvae is not None:
+            cvae = self.cvae
+
+            def residual_cb(v, m):
+                x = cvae.sample(v.unsqueeze(0), m.unsqueeze(0), velocity_scale=vs, generator=generator)[0]
+                return residual_force(x, m, vs / self.scales.frame_dt)
+            out.append(residual_cb)
+        return out
+
+
+def observe(state: ParticleState, grid) -> tuple[torch.Tensor, torch.Tensor]:
+    """The field of the people: P2G of their velocities ([ny, nx, 2]) and mass ([ny, nx])."""
+    mass = torch.where(state.alive, state.mass, torch.zeros_like(state.mass))
+    st = stencil(state.x, grid)
+    sums = p2g(st, torch.cat((mass.unsqueeze(-1), mass.unsqueeze(-1) * state.v), dim=-1))
+    v = velocity_from_momentum(sums[:, 1:], sums[:, 0])
+    return v.reshape(grid.ny, grid.nx, 2), sums[:, 0].reshape(grid.ny, grid.nx)
+
+
+def substeps(interval: float, speed: float, dx: float, cfl: float) -> int:
+    """Substeps of one interval so a person moves at most `cfl` cells per step."""
+    n = math.ceil(interval * max(speed, 1e-12) / (cfl * dx))
+    return int(min(max(n, 1), MAX_SUBSTEPS))
+
+
+@dataclass
+class Rollout:
+    """Attributes:
+        velocity: [T, ny, nx, 2] predicted grid velocity at the asked times.
+        mass: [T, ny, nx] the people's grid mass then.
+        positions: [T, N, 2] people's positions then (detached); alive: [T, N] bool.
+        state: the final particle state.
+    """
+
+    velocity: torch.Tensor
+    mass: torch.Tensor
+    positions: torch.Tensor
+    alive: torch.Tensor
+    state: ParticleState
+
+
+def rollout(model: CrowdMPM, state: ParticleState, scene: Scene, times: torch.Tensor | list[float], *,
+            residual: bool = True, generator: torch.Generator | None = None,
+            joins: dict[int, ParticleState] | None = None, checkpoint: bool = False) -> Rollout:
+    """Roll the people forward to each of `times` (absolute, s, increasing, > state.t).
+
+    Args:
+        model: the learned parts.
+        state: people at the start (state.t).
+        scene: the static scene (grid, walls, exits).
+        times: [T] times to report the field at (continuous: any values).
+        residual: use the CVAE residual (where the variant has one).
+        generator: random source of the CVAE's latent samples.
+        joins: people joining at the start of interval k (key k: before reaching times[k]).
+        checkpoint: recompute each interval in the backward pass (bounded memory).
+    """
+    grid = scene.grid
+    cfl = model.variant.train.max_substep_cfl
+    speed = max(float(state.v.detach().norm(dim=-1).max()) if state.n else 0.0, model.scales.velocity_scale)
+    forces = model.grid_forces(residual=residual, generator=generator)
+    vels, masses, pos, alive = [], [], [], []
+    t = state.t
+    for k, t_next in enumerate([float(x) for x in times]):
+        if joins and k in joins:
+            state = join(state, joins[k])
+        n = substeps(t_next - t, speed, grid.dx, cfl)
+        dt = (t_next - t) / n
+
+        def advance(s: ParticleState, n=n, dt=dt) -> ParticleState:
+            for _ in range(n):
+                s = step_full(s, scene, model.material(s), dt, grid_force=forces or None)[0]
+            return s
+        state = advance(state)
+        v, m = observe(state, grid)
+        vels.append(v)
+        masses.append(m)
+        pos.append(state.x.detach())
+        alive.append(state.alive)
+        t = t_next
+    return Rollout(velocity=torch.stack(vels), mass=torch.stack(masses), positions=torch.stack(pos),
+                   alive=torch.stack(alive), state=state)
+
+
+def join(state: ParticleState, new: ParticleState) -> ParticleState:
+    """People `new` join `state` now (their tensors appended; they are alive from now on)."""
+    if new.n == 0:
+        return state
+    new = new.replace(entry_time=torch.full_like(new.entry_time, state.t), t=state.t,
+                      alive=torch.ones_like(new.alive))
+    cat = {name: torch.cat((getattr(state, name), getattr(new, name))) for name in
+           ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "entry_time")}
+    return state.replace(**cat)

@@ -1,0 +1,308 @@
+"""Training CrowdMPM on observed fields (supp. 1.1, 1.6, 3).
+
+Loss: the mean squared error between predicted and observed grid velocities over the observed
+frames of each clip (divided by velocity_scale^2, so it is dimensionless); missing frames drop
+out. Adam with lr = lr0 0.9^(epoch / 50) (LambdaLR), batches of 4 clips. The default schedule
+has three stages (METHOD.md "Learning"): the deterministic terms (eps, k, alpha) first, then the
+CVAE on the residual they leave (one frame ahead of each observed frame, the simulator fixed),
+then everything jointly. Validation each epoch on the validation fields; the best epoch's
+weights are kept. Deterministic for a seed (clip order, sampling jitter, latent draws).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from crowdflow.errors import BadInput, NumericalError
+from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
+from crowdflow.learn.data import Clip, FieldSeries, clips_of, velocity_scale
+from crowdflow.learn.model import CrowdMPM, DataScales, observe, rollout
+from crowdflow.learn.sampling import sample_from_frame
+from crowdflow.learn.variants import Variant
+from crowdflow.mpm.scene import Scene
+
+STAGE_DETERMINISTIC = "deterministic"
+STAGE_RESIDUAL = "residual"
+STAGE_JOINT = "joint"
+VAL_CLIPS = 6
+BOUNDARY_CELLS = 3
+
+
+@dataclass(kw_only=True)
+class TrainOptions:
+    """Attributes:
+        epochs: number of epochs.
+        seed: random seed.
+        radius: particle radius (space units of the fields).
+        clip_s: training clip length (s); None = the variant's.
+        clips_per_epoch: clips per epoch; None = the variant's.
+        val_horizon_s: validation rollout length (s); None = clip_s.
+        device: cpu or cuda.
+        threads: torch CPU threads.
+        dataset: a name for the checkpoint.
+        walkable: optional shapely polygon for the scene (walls).
+    """
+
+    epochs: int = 10
+    seed: int = 0
+    radius: float = 10.0
+    clip_s: float | None = None
+    clips_per_epoch: int | None = None
+    val_horizon_s: float | None = None
+    device: str = "cpu"
+    threads: int = 2
+    dataset: str = ""
+    walkable: object = None
+    sample_threshold: float = 0.2
+    extra: dict = field(default_factory=dict)
+
+
+def stage_of(epoch: int, epochs: int, variant: Variant) -> str:
+    """Which stage epoch `epoch` (0-based) is in under the variant's schedule."""
+    if not variant.residual:
+        return STAGE_DETERMINISTIC
+    shares = np.asarray(variant.train.stages, dtype=float)
+    ends = np.cumsum(shares / shares.sum()) * epochs
+    if epoch < ends[0]:
+        return STAGE_DETERMINISTIC
+    return STAGE_RESIDUAL if epoch < ends[1] else STAGE_JOINT
+
+
+def clip_seed(seed: int, epoch: int, index: int) -> int:
+    return (seed * 1_000_003 + epoch * 10_007 + index) % (2**31 - 1)
+
+
+def scene_for(s: FieldSeries, walkable=None) -> Scene:
+    return Scene.build(s.grid, walkable=walkable)
+
+
+def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts: TrainOptions, seed: int,
+              residual: bool) -> tuple[torch.Tensor, int]:
+    """Mean squared velocity error over the clip's observed frames (dimensionless) and their count."""
+    state = sample_from_frame(s.fields, clip.start, radius=opts.radius, seed=seed, threshold=opts.sample_threshold,
+                              ref_mass=s.ref_mass, walkable=opts.walkable)
+    if state.n == 0:
+        return torch.zeros(()), 0
+    times = s.time[list(clip.frames)]
+    gen = torch.Generator().manual_seed(seed)
+    out = rollout(model, state, scene, times, residual=residual, generator=gen)
+    keep = s.valid[list(clip.frames)]
+    if not bool(keep.any()):
+        return torch.zeros(()), 0
+    target = s.velocity[list(clip.frames)]
+    err = ((out.velocity - target) ** 2).sum(-1)[keep]  # [T_kept, ny, nx]
+    loss = err.mean() / model.scales.velocity_scale**2
+    if not torch.isfinite(loss):
+        raise NumericalError(f"training loss is not finite on clip {s.label}:{clip.start} ({state.n} people)",
+                             "lower the learning rate or check the fields' units")
+    return loss, int(keep.sum())
+
+
+def errvel(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clips: list[Clip], *,
+           opts: TrainOptions) -> tuple[float, float]:
+    """Validation: (loss, Errvel) over fixed clips; Errvel = mean |v - v^|^2 over interior nodes (data units^2)."""
+    if not clips:
+        return float("nan"), float("nan")
+    losses, errs = [], []
+    with torch.no_grad():
+        for k, clip in enumerate(clips):
+            s = series[clip.series]
+            state = sample_from_frame(s.fields, clip.start, radius=opts.radius, seed=clip_seed(opts.seed, -1, k),
+                                      threshold=opts.sample_threshold, ref_mass=s.ref_mass, walkable=opts.walkable)
+            if state.n == 0:
+                continue
+            out = rollout(model, state, scenes[clip.series], s.time[list(clip.frames)], residual=True,
+                          generator=torch.Generator().manual_seed(k))
+            keep = s.valid[list(clip.frames)]
+            if not bool(keep.any()):
+                continue
+            d2 = ((out.velocity - s.velocity[list(clip.frames)]) ** 2).sum(-1)[keep]
+            losses.append(float(d2.mean()) / model.scales.velocity_scale**2)
+            c = BOUNDARY_CELLS if min(d2.shape[1:]) > 2 * BOUNDARY_CELLS else 0
+            errs.append(float(d2[:, c:d2.shape[1] - c, c:d2.shape[2] - c].mean()))
+    return float(np.mean(losses)) if losses else float("nan"), float(np.mean(errs)) if errs else float("nan")
+
+
+def validation_clips(series: list[FieldSeries], length: int) -> list[Clip]:
+    """Up to VAL_CLIPS clips spread evenly over the validation fields (fixed: the same every epoch)."""
+    every = clips_of(series, length)
+    full = [c for c in every if len(c.frames) == length] or every
+    if len(full) <= VAL_CLIPS:
+        return full
+    idx = np.linspace(0, len(full) - 1, VAL_CLIPS).round().astype(int)
+    return [full[i] for i in idx]
+
+
+def residual_targets(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clips: list[Clip], *,
+                     opts: TrainOptions, epoch: int):
+    """One-frame residuals of the deterministic model: (v_obs, mass_obs, residual) per clip start.
+
+    residual = (v_obs(t + 1) - v_model(t + 1)) / velocity_scale * (frame_dt / interval): the
+    dimensionless velocity change per training frame interval; the condition is the observed field at t.
+    """
+    out = []
+    vs = model.scales.velocity_scale
+    with torch.no_grad():
+        for k, clip in enumerate(clips):
+            s = series[clip.series]
+            nxt = clip.frames[0]
+            if not bool(s.valid[nxt]):
+                continue
+            state = sample_from_frame(s.fields, clip.start, radius=opts.radius, seed=clip_seed(opts.seed, epoch, k),
+                                      threshold=opts.sample_threshold, ref_mass=s.ref_mass, walkable=opts.walkable)
+            if state.n == 0:
+                continue
+            v0, m0 = observe(state, s.grid)
+            pred = rollout(model, state, scenes[clip.series], s.time[[nxt]], residual=False)
+            interval = float(s.time[nxt] - s.time[clip.start])
+            res = (s.velocity[nxt] - pred.velocity[0]) / vs * (model.scales.frame_dt / interval)
+            res = torch.where((m0 > 1e-6).unsqueeze(-1), res, torch.zeros_like(res))
+            out.append((v0, m0, res))
+    return out
+
+
+def cvae_step(model: CrowdMPM, batch, optimiser, *, seed: int) -> float:
+    """One optimiser step of the CVAE on a batch of residual targets: recon + kl_weight KL."""
+    v = torch.stack([b[0] for b in batch])
+    m = torch.stack([b[1] for b in batch])
+    x = torch.stack([b[2] for b in batch])
+    out = model.cvae(x, v, m, velocity_scale=model.scales.velocity_scale,
+                     generator=torch.Generator().manual_seed(seed))
+    occ = (m > 1e-6).to(x.dtype)
+    recon = (((out.recon - x) ** 2).sum(-1) * occ).sum() / occ.sum().clamp(min=1.0)
+    loss = recon + model.variant.cvae.kl_weight * out.kl(occ)
+    optimiser.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), model.variant.train.grad_clip)
+    optimiser.step()
+    return float(loss)
+
+
+ProgressFn = Callable[[int, int, str, float], None]
+
+
+def make_checkpoint(model: CrowdMPM, grid, opts: TrainOptions) -> Checkpoint:
+    return Checkpoint(variant=model.variant, scales=model.scales, grid=grid, dataset=opts.dataset,
+                      weights={k: v.clone() for k, v in model.state_dict().items()},
+                      train_params={"epochs": opts.epochs, "seed": opts.seed, "radius": opts.radius,
+                                    "clip_s": opts.clip_s, **opts.extra})
+
+
+def train(variant: Variant, train_series: list[FieldSeries], val_series: list[FieldSeries], *,
+          opts: TrainOptions, out_path=None, resume: Checkpoint | None = None,
+          on_clip: ProgressFn | None = None, on_epoch: Callable[[dict], None] | None = None) -> Checkpoint:
+    """Train a variant; returns the checkpoint (best weights + last state), also saved to out_path each epoch.
+
+    Args:
+        variant: the model variant.
+        train_series, val_series: training and validation fields (same grid).
+        opts: training options.
+        out_path: where to save the checkpoint after every epoch (None: not saved).
+        resume: continue from this checkpoint's last epoch.
+        on_clip: progress callback (done, total, stage, loss).
+        on_epoch: called with each epoch's record.
+    """
+    if not train_series:
+        raise BadInput("no training fields", "pass --fields or --dataset")
+    grid = train_series[0].grid
+    from crowdflow.learn.checkpoint import same_grid
+    for s in train_series + val_series:
+        if not same_grid(s.grid, grid):
+            raise BadInput(f"fields {s.label} are on another grid than {train_series[0].label}",
+                           "grid every video of a dataset with the same --dx and region")
+    torch.manual_seed(opts.seed)
+    torch.set_num_threads(opts.threads)
+    frame_dt = train_series[0].frame_dt
+    clip_s = opts.clip_s or variant.train.clip_s
+    length = max(1, int(round(clip_s / frame_dt)))
+    val_len = max(1, int(round((opts.val_horizon_s or clip_s) / frame_dt)))
+    scales = resume.scales if resume else DataScales(
+        radius=opts.radius, velocity_scale=velocity_scale(train_series), frame_dt=frame_dt,
+        space_units=str(train_series[0].fields.attrs.get("space_units", "px")))
+    model = CrowdMPM(variant, scales)
+    optimiser = torch.optim.Adam(model.parameters(), lr=variant.train.lr)
+    decay = variant.train.lr_decay_epochs
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda e: 0.9 ** (e / decay))
+    ck = resume or make_checkpoint(model, grid, opts)
+    start_epoch = 0
+    if resume is not None:
+        model.load_state_dict(resume.last["weights"] if resume.last else resume.weights)
+        if resume.last:
+            optimiser.load_state_dict(resume.last["optimiser"])
+            scheduler.load_state_dict(resume.last["scheduler"])
+        start_epoch = resume.epoch + 1
+    scenes = [scene_for(s, opts.walkable) for s in train_series]
+    val_scenes = [scene_for(s, opts.walkable) for s in val_series]
+    all_clips = clips_of(train_series, length)
+    if not all_clips:
+        raise BadInput(f"the training fields have no clip of observed frames ({length} frames each)",
+                       "pass longer fields or a shorter --clip")
+    val_clips = validation_clips(val_series, val_len)
+    per_epoch = min(opts.clips_per_epoch or variant.train.clips_per_epoch or len(all_clips), len(all_clips))
+    batch = variant.train.batch
+    for epoch in range(start_epoch, opts.epochs):
+        t0 = time.perf_counter()
+        stage = stage_of(epoch, opts.epochs, variant)
+        rng = np.random.default_rng(clip_seed(opts.seed, epoch, 0))
+        chosen = [all_clips[i] for i in rng.choice(len(all_clips), size=per_epoch, replace=False)]
+        model.train()
+        losses = []
+        if stage == STAGE_RESIDUAL:
+            for p in model.deterministic_parameters():
+                p.requires_grad_(False)
+            targets = residual_targets(model, train_series, scenes, chosen, opts=opts, epoch=epoch)
+            for b in range(0, len(targets), batch):
+                losses.append(cvae_step(model, targets[b:b + batch], optimiser, seed=clip_seed(opts.seed, epoch, b)))
+                if on_clip:
+                    on_clip(min(b + batch, len(targets)), len(targets), stage, losses[-1])
+            for p in model.deterministic_parameters():
+                p.requires_grad_(True)
+        else:
+            residual = stage == STAGE_JOINT
+            if stage == STAGE_DETERMINISTIC:
+                for p in model.residual_parameters():
+                    p.requires_grad_(False)
+            for b in range(0, len(chosen), batch):
+                optimiser.zero_grad()
+                total, count = torch.zeros(()), 0
+                for k, clip in enumerate(chosen[b:b + batch]):
+                    loss, n = clip_loss(model, train_series[clip.series], scenes[clip.series], clip, opts=opts,
+                                        seed=clip_seed(opts.seed, epoch, b + k), residual=residual)
+                    if n:
+                        total = total + loss
+                        count += 1
+                if count and total.requires_grad:
+                    (total / count).backward()
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), variant.train.grad_clip)
+                    optimiser.step()
+                losses.append(float(total.detach()) / max(count, 1))
+                if on_clip:
+                    on_clip(min(b + batch, len(chosen)), len(chosen), stage, losses[-1])
+            for p in model.residual_parameters():
+                p.requires_grad_(True)
+        scheduler.step()
+        model.eval()
+        val_loss, val_err = errvel(model, val_series, val_scenes, val_clips, opts=opts)
+        record = {"epoch": epoch, "stage": stage, "train_loss": float(np.mean(losses)) if losses else float("nan"),
+                  "val_loss": val_loss, "val_errvel": val_err, "seconds": round(time.perf_counter() - t0, 3),
+                  "lr": optimiser.param_groups[0]["lr"]}
+        ck.history.append(record)
+        better = math.isfinite(val_loss) and val_loss < ck.best_val
+        if better or ck.best_epoch < 0:
+            ck.best_val = val_loss if math.isfinite(val_loss) else ck.best_val
+            ck.best_epoch = epoch
+            ck.weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        ck.epoch = epoch
+        ck.last = {"weights": {k: v.detach().clone() for k, v in model.state_dict().items()},
+                   "optimiser": optimiser.state_dict(), "scheduler": scheduler.state_dict()}
+        if out_path is not None:
+            save_checkpoint(ck, out_path)
+        if on_epoch:
+            on_epoch(record)
+    return ck
