@@ -24,7 +24,22 @@ def is_finite(state: ParticleState) -> bool:
 def bad_rows(t: torch.Tensor) -> torch.Tensor:
     """[N] bool, rows with any non-finite entry."""
     t = t.detach()
-    return ~torch.isfinite(t.reshape(t.shape[0], -1)).all(-1) if t.ndim > 1 else ~torch.isfinite(t)
+    return ~torch.isfinite(t.flatten(1)).all(-1) if t.ndim > 1 else ~torch.isfinite(t)
+
+
+def check_inputs(state: ParticleState, params: MaterialParams, step_index: int) -> NumericalError | None:
+    """The error for a non-finite input of the alive particles (state or eps / k), or None."""
+    alive = ~state.left & (state.entry_time <= state.t)
+    inputs = {"position": state.x, "velocity": state.v, "C": state.C, "J": state.J}
+    for name in ("eps", "k"):
+        val = torch.as_tensor(getattr(params, name))
+        inputs[name] = val.expand(state.n) if val.ndim == 0 else val
+    for name, val in inputs.items():
+        bad = bad_rows(val) & alive
+        if bool(bad.any()):
+            return NumericalError(f"step {step_index} (t={state.t:.4g} s): input {name} is non-finite for "
+                                  f"{int(bad.sum())} particles", "check the initial state and parameters")
+    return None
 
 
 def diagnose(state: ParticleState, scene: Scene, params: MaterialParams, dt: float, step_index: int,
@@ -34,16 +49,10 @@ def diagnose(state: ParticleState, scene: Scene, params: MaterialParams, dt: flo
     from crowdflow.mpm.transfer import stencil
 
     where = f"step {step_index} (t={state.t:.4g} s)"
+    bad_input = check_inputs(state, params, step_index)
+    if bad_input is not None:
+        return bad_input
     alive = alive_now(state)
-    inputs = {"position": state.x, "velocity": state.v, "C": state.C, "J": state.J}
-    for name in ("eps", "k"):
-        val = torch.as_tensor(getattr(params, name))
-        inputs[name] = val.expand(state.n) if val.ndim == 0 else val
-    for name, val in inputs.items():
-        bad = bad_rows(val) & alive
-        if bool(bad.any()):
-            return NumericalError(f"{where}: input {name} is non-finite for {int(bad.sum())} particles",
-                                  "check the initial state and parameters")
     st = stencil(state.x, scene.grid)
     static_p, _ = scene_at_particles(st, scene)
     mass = torch.where(alive, state.mass, torch.zeros_like(state.mass))

@@ -15,7 +15,7 @@ from torch.utils.checkpoint import checkpoint
 
 from crowdflow.errors import BadInput
 from crowdflow.mpm.cfl import CFL, stable_dt, substeps
-from crowdflow.mpm.checks import diagnose, is_finite
+from crowdflow.mpm.checks import check_inputs, diagnose, is_finite
 from crowdflow.mpm.params import MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import GridState, ParticleState
@@ -47,6 +47,8 @@ def advance(state: ParticleState, scene: Scene, params: Params, duration: float,
             the frame needs more than 100000 substeps.
     """
     p0 = resolve(params, state)
+    if check and (bad := check_inputs(state, p0, step_index)) is not None:
+        raise bad
     n = substeps(duration, stable_dt(state, scene, p0, cfl=cfl))
     dt = duration / n if n else 0.0
     grid = None

@@ -1,0 +1,42 @@
+"""The cell-list neighbour search against brute force."""
+
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as hs
+
+from crowdflow.mpm.neighbours import neighbour_pairs
+
+
+def brute_force(x, radius):
+    d = torch.cdist(x, x)
+    i, j = torch.nonzero((d < radius) & ~torch.eye(len(x), dtype=torch.bool), as_tuple=True)
+    return set(zip(i.tolist(), j.tolist()))
+
+
+def as_set(i, j):
+    pairs = list(zip(i.tolist(), j.tolist()))
+    assert len(pairs) == len(set(pairs)), "a pair is listed twice"
+    return set(pairs)
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=hs.integers(0, 120), radius=hs.floats(0.05, 3.0), spread=hs.floats(0.1, 50.0), seed=hs.integers(0, 999))
+def test_cell_list_finds_exactly_the_brute_force_pairs(n, radius, spread, seed):
+    g = torch.Generator().manual_seed(seed)
+    x = (torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * spread
+    assert as_set(*neighbour_pairs(x, radius)) == brute_force(x, radius)
+
+
+def test_people_at_the_same_spot_are_neighbours_of_each_other():
+    x = torch.tensor([[1.0, 1.0], [1.0, 1.0], [1.0, 1.0], [5.0, 5.0]])
+    assert as_set(*neighbour_pairs(x, 0.5)) == {(a, b) for a in range(3) for b in range(3) if a != b}
+
+
+def test_negative_coordinates_and_float32_work():
+    x = torch.tensor([[-10.0, -10.0], [-10.2, -10.0], [10.0, 10.0]], dtype=torch.float32)
+    assert as_set(*neighbour_pairs(x, 0.3)) == {(0, 1), (1, 0)}
+
+
+def test_sparse_crowd_over_a_huge_area_costs_no_dense_bins():
+    x = torch.tensor([[0.0, 0.0], [1e6, 1e6], [1e6 + 0.1, 1e6]], dtype=torch.float64)
+    assert as_set(*neighbour_pairs(x, 0.5)) == {(1, 2), (2, 1)}

@@ -1,0 +1,79 @@
+"""P2G / G2P invariants of the quadratic B-spline transfers (crowdflow.mpm.transfer)."""
+
+import torch
+
+from crowdflow.mpm.grid import GridSpec
+from crowdflow.mpm.transfer import g2p, g2p_affine, p2g, p2g_per_node, stencil, velocity_from_momentum
+
+GRID = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=12, ny=10)
+
+
+def _particles(n=200, seed=0, margin=0.0):
+    g = torch.Generator().manual_seed(seed)
+    lo = torch.tensor([margin, margin], dtype=torch.float64)
+    size = torch.tensor([GRID.nx * GRID.dx - 2 * margin, GRID.ny * GRID.dx - 2 * margin], dtype=torch.float64)
+    x = lo + torch.rand(n, 2, generator=g, dtype=torch.float64) * size
+    return x, torch.rand(n, generator=g, dtype=torch.float64) + 0.5, torch.randn(n, 2, generator=g, dtype=torch.float64)
+
+
+def test_p2g_conserves_mass_and_momentum_even_at_the_edges():
+    x, m, v = _particles()
+    x = torch.cat((x, torch.tensor([[-3.0, 1.0], [100.0, 100.0]], dtype=torch.float64)))  # off the grid
+    m = torch.cat((m, torch.tensor([1.0, 2.0], dtype=torch.float64)))
+    v = torch.cat((v, torch.tensor([[1.0, 0.0], [0.0, -1.0]], dtype=torch.float64)))
+    st = stencil(x, GRID)
+    grid = p2g(st, torch.cat((m[:, None], m[:, None] * v), 1))
+    assert torch.allclose(grid[:, 0].sum(), m.sum())
+    assert torch.allclose(grid[:, 1:].sum(0), (m[:, None] * v).sum(0))
+
+
+def test_apic_affine_part_adds_no_momentum():
+    x, m, _ = _particles(margin=1.0)
+    C = torch.randn(x.shape[0], 2, 2, dtype=torch.float64)
+    st = stencil(x, GRID)
+    contrib = st.weight.unsqueeze(-1) * m[:, None, None] * torch.einsum("pab,pkb->pka", C, st.offset)
+    assert torch.allclose(p2g_per_node(st, contrib).sum(0), torch.zeros(2, dtype=torch.float64), atol=1e-10)
+
+
+def test_g2p_conserves_momentum_of_the_grid():
+    """sum_p m_p v_p after G2P = sum_i m_i v_i (the weights of each particle sum to one)."""
+    x, m, v = _particles()
+    st = stencil(x, GRID)
+    sums = p2g(st, torch.cat((m[:, None], m[:, None] * v), 1))
+    vg = velocity_from_momentum(sums[:, 1:], sums[:, 0])
+    vp = g2p(st, vg)
+    w_m = p2g(st, m[:, None])[:, 0]
+    assert torch.allclose((m[:, None] * vp).sum(0), (w_m[:, None] * vg).sum(0))
+
+
+def test_g2p_after_p2g_reproduces_a_uniform_field():
+    x, m, _ = _particles(n=2000)
+    u = torch.tensor([1.5, -0.7], dtype=torch.float64)
+    st = stencil(x, GRID)
+    sums = p2g(st, torch.cat((m[:, None], m[:, None] * u), 1))
+    vg = velocity_from_momentum(sums[:, 1:], sums[:, 0])
+    v, C = g2p_affine(st, vg, GRID.dx)
+    assert torch.allclose(v, u.expand_as(v), atol=1e-12)
+    assert torch.allclose(C, torch.zeros_like(C), atol=1e-9)
+
+
+def test_g2p_after_apic_p2g_reproduces_an_affine_field_in_the_interior():
+    x, m, _ = _particles(n=4000)
+    A = torch.tensor([[0.3, -0.8], [0.5, 0.1]], dtype=torch.float64)
+    b = torch.tensor([1.0, 2.0], dtype=torch.float64)
+    v_p = x @ A.T + b
+    st = stencil(x, GRID)
+    node = m[:, None, None] * (v_p.unsqueeze(1) + torch.einsum("ab,pkb->pka", A, st.offset))
+    contrib = torch.cat((st.weight.unsqueeze(-1) * m[:, None, None], st.weight.unsqueeze(-1) * node), -1)
+    sums = p2g_per_node(st, contrib)
+    vg = velocity_from_momentum(sums[:, 1:], sums[:, 0])
+    ys, xs = torch.meshgrid(torch.as_tensor(GRID.y_centres()), torch.as_tensor(GRID.x_centres()), indexing="ij")
+    xs, ys = xs.reshape(-1), ys.reshape(-1)  # flat node order j * nx + i
+    exact = torch.stack((xs, ys), -1) @ A.T + b
+    interior = ((xs > 2 * GRID.dx) & (xs < (GRID.nx - 2) * GRID.dx)
+                & (ys > 2 * GRID.dx) & (ys < (GRID.ny - 2) * GRID.dx))
+    assert torch.allclose(vg[interior], exact[interior], atol=1e-9)
+    inner = (x > 2.5 * GRID.dx).all(1) & (x[:, 0] < (GRID.nx - 2.5) * GRID.dx) & (x[:, 1] < (GRID.ny - 2.5) * GRID.dx)
+    v, C = g2p_affine(stencil(x[inner], GRID), vg, GRID.dx)
+    assert torch.allclose(v, v_p[inner], atol=1e-9)
+    assert torch.allclose(C, A.expand_as(C), atol=1e-8)
