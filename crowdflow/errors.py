@@ -13,10 +13,10 @@ class CrowdflowError(Exception):
     """
 
     def __init__(self, message: str, hint: str | None = None, *, exit_code: int = 2) -> None:
-        super().__init__(message)
         self.message = message
         self.hint = hint
         self.exit_code = exit_code
+        super().__init__(self.line())
 
     def line(self) -> str:
         """The one line shown to the user."""

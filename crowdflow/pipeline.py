@@ -1,0 +1,144 @@
+"""Pipelines: a chain of stages from a TOML file, each fed by the one before, through the cache.
+
+    [[stage]]
+    name = "extract"        # the verb
+    preset = "medium"       # that stage's parameters, as on its command line
+
+A stage takes its input from the latest earlier stage that produces what it reads (extract reads
+synth's video, grid reads extract's flow, ...). Every stage runs through the cache, so a second
+run is all cache hits and a changed parameter reruns only that stage and those after it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from crowdflow.cache import StageResult, Store
+from crowdflow.errors import BadInput
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PIPELINES = REPO_ROOT / "pipelines"
+
+
+@dataclass
+class RunContext:
+    """What a stage adapter gets: the store, the results so far (by stage name), flags."""
+
+    store: Store
+    results: dict[str, StageResult]
+    force: bool
+    report: Callable[[str], None]
+    base: Path  # folder of the pipeline file, for relative paths
+
+
+Adapter = Callable[[dict[str, Any], RunContext], StageResult]
+
+
+def take_params(cls: type, params: dict[str, Any], stage: str) -> Any:
+    """Build a parameter dataclass from a TOML table; unknown keys are a BadInput listing valid ones."""
+    valid = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(params) - valid)
+    if unknown:
+        raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage '{stage}'",
+                       f"valid keys: {', '.join(sorted(valid))}")
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in params.items()}
+    return cls(**kw)
+
+
+def _need(ctx: RunContext, stage: str, for_stage: str) -> StageResult:
+    if stage not in ctx.results:
+        raise BadInput(f"stage '{for_stage}' needs a '{stage}' stage before it in the pipeline",
+                       f"add a [[stage]] with name = \"{stage}\" earlier, or give its input path")
+    return ctx.results[stage]
+
+
+def _path(ctx: RunContext, p: str | None) -> Path | None:
+    if p is None:
+        return None
+    q = Path(p)
+    return q if q.is_absolute() else ctx.base / q
+
+
+def _synth(params: dict[str, Any], ctx: RunContext) -> StageResult:
+    from crowdflow.synth.stage import run_synth
+
+    params = dict(params)
+    source = params.pop("source", "demo")
+    path = _path(ctx, source)
+    if path is not None and path.exists():
+        source = path
+    geometry = _path(ctx, params.pop("geometry", None))
+    return run_synth(source, store=ctx.store, force=ctx.force, report=ctx.report, geometry=geometry, **params)
+
+
+def _extract(params: dict[str, Any], ctx: RunContext) -> StageResult:
+    from crowdflow.flow.extract import ExtractParams, run_extract
+
+    params = dict(params)
+    video = _path(ctx, params.pop("video", None))
+    if video is None:
+        video = _need(ctx, "synth", "extract").output("video.mp4")
+    return run_extract(video, take_params(ExtractParams, params, "extract"), store=ctx.store, force=ctx.force,
+                       report=ctx.report)
+
+
+def _grid(params: dict[str, Any], ctx: RunContext) -> StageResult:
+    from crowdflow.gridding import GridParams, run_grid
+
+    params = dict(params)
+    png = _path(ctx, params.pop("mask_png", None))
+    if png is not None:
+        params["mask"] = "png"
+    flow = _path(ctx, params.pop("flow", None)) or _need(ctx, "extract", "grid").entry
+    return run_grid(flow, take_params(GridParams, params, "grid"), png_mask=png, store=ctx.store, force=ctx.force,
+                    report=ctx.report)
+
+
+ADAPTERS: dict[str, Adapter] = {"synth": _synth, "extract": _extract, "grid": _grid}
+
+
+def load_pipeline(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    """Read a pipeline TOML: a list of (stage name, parameters)."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"pipeline file not found: {path}", f"see the pipelines in {PIPELINES}")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise BadInput(f"{path} is not valid TOML ({exc})", "fix the file") from exc
+    unknown = sorted(set(doc) - {"stage", "description"})
+    if unknown:
+        raise BadInput(f"{path}: unknown top-level key(s) {', '.join(unknown)}", "valid: description, [[stage]]")
+    stages = doc.get("stage", [])
+    if not stages:
+        raise BadInput(f"{path} has no [[stage]] tables", "add at least one [[stage]] with a name")
+    out = []
+    for i, table in enumerate(stages):
+        table = dict(table)
+        name = table.pop("name", None)
+        if name not in ADAPTERS:
+            raise BadInput(f"{path}: stage {i + 1} has name {name!r}",
+                           f"valid stage names: {', '.join(sorted(ADAPTERS))}")
+        out.append((name, table))
+    return out
+
+
+def run_pipeline(path: Path, *, store: Store, force: bool = False,
+                 report: Callable[[str], None] = lambda s: None) -> dict[str, StageResult]:
+    """Run every stage of a pipeline file in order; returns the results by stage name."""
+    path = Path(path)
+    stages = load_pipeline(path)
+    ctx = RunContext(store=store, results={}, force=force, report=report, base=path.parent)
+    t0 = time.perf_counter()
+    for name, params in stages:
+        ctx.results[name] = ADAPTERS[name](params, ctx)
+    n_cached = sum(r.cached for r in ctx.results.values())
+    report(f"[bold]pipeline[/] {path.name}: {len(stages)} stage(s), {n_cached} cached, "
+           f"{len(stages) - n_cached} computed, {time.perf_counter() - t0:.1f} s")
+    return ctx.results

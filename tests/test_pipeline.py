@@ -1,0 +1,64 @@
+"""`crowdflow run`: a chain of stages through the cache; reruns only what changed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from crowdflow.cache import Store
+from crowdflow.cli.main import app
+from crowdflow.errors import BadInput
+from crowdflow.pipeline import load_pipeline, run_pipeline
+from tests.conftest import write_translation_video
+
+
+def _pipeline(tmp_path: Path, dx: int = 16) -> Path:
+    write_translation_video(tmp_path / "v.avi", n=10)
+    p = tmp_path / "p.toml"
+    p.write_text(f'[[stage]]\nname = "extract"\nvideo = "v.avi"\npreset = "fast"\n\n'
+                 f'[[stage]]\nname = "grid"\ndx = {dx}\n')
+    return p
+
+
+def test_second_run_is_all_hits_and_a_changed_parameter_reruns_only_downstream(tmp_path):
+    store = Store(tmp_path / "cache")
+    p = _pipeline(tmp_path)
+    first = run_pipeline(p, store=store)
+    assert not first["extract"].cached and not first["grid"].cached
+    second = run_pipeline(p, store=store)
+    assert second["extract"].cached and second["grid"].cached
+    p.write_text(p.read_text().replace("dx = 16", "dx = 32"))
+    third = run_pipeline(p, store=store)
+    assert third["extract"].cached and not third["grid"].cached
+    assert third["grid"].entry.manifest["inputs"]["flow"]["key"] == first["extract"].entry.key
+
+
+def test_unknown_stage_and_key_are_named(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text('[[stage]]\nname = "extrakt"\n')
+    with pytest.raises(BadInput, match="valid stage names"):
+        load_pipeline(p)
+    write_translation_video(tmp_path / "v.avi", n=4)
+    p.write_text('[[stage]]\nname = "extract"\nvideo = "v.avi"\npresett = "fast"\n')
+    with pytest.raises(BadInput, match="unknown key.*presett.*valid keys"):
+        run_pipeline(p, store=Store(tmp_path / "cache"))
+
+
+def test_stage_without_its_upstream_says_what_to_add(tmp_path):
+    p = tmp_path / "p.toml"
+    p.write_text('[[stage]]\nname = "grid"\n')
+    with pytest.raises(BadInput, match="needs a 'extract' stage"):
+        run_pipeline(p, store=Store(tmp_path / "cache"))
+
+
+def test_run_through_the_cli(tmp_path):
+    p = _pipeline(tmp_path)
+    r = CliRunner().invoke(app, ["run", str(p), "--cache-dir", str(tmp_path / "c")])
+    assert r.exit_code == 0, r.output
+    assert "2 stage(s), 0 cached, 2 computed" in r.output
+    r = CliRunner().invoke(app, ["run", str(p), "--cache-dir", str(tmp_path / "c")])
+    assert "2 stage(s), 2 cached, 0 computed" in r.output
+    r = CliRunner().invoke(app, ["run", str(tmp_path / "missing.toml")])
+    assert r.exit_code == 2 and "pipeline file not found" in r.output
