@@ -1,0 +1,55 @@
+"""`crowdflow synth SOURCE`: render trajectories (or a named scene) to a video with known true motion."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from crowdflow.cli.options import CacheDir, Force
+from crowdflow.ui import say
+
+ORDER = 5
+
+
+def synth(
+    source: Annotated[str, typer.Argument(
+        help="Trajectory file (PeTrack .txt[.gz] with `id frame x y z`, JuPedSim .sqlite) or a scene: demo, "
+             "bottleneck.", show_default=False)],
+    output: Annotated[Optional[Path], typer.Option(
+        "-o", "--output", help="Also copy all outputs (video.mp4, flow_truth.h5, truth.nc, trajectories) "
+                               "into this folder.", show_default=False)] = None,
+    px_per_m: Annotated[Optional[float], typer.Option(
+        help="Image scale in px per metre [default: the scene's, else 40].", show_default=False)] = None,
+    fps: Annotated[Optional[float], typer.Option(
+        help="Video frame rate; trajectories are resampled to it [default: theirs].", show_default=False)] = None,
+    camera: Annotated[str, typer.Option(help="clean, or cctv (blur, sensor noise, JPEG compression).")] = "clean",
+    dx: Annotated[Optional[float], typer.Option(
+        help="Cell size of truth.nc in px, as `grid --dx` [default: the scene's, else 20].",
+        show_default=False)] = None,
+    start: Annotated[float, typer.Option(help="First second of the trajectories to render.")] = 0.0,
+    duration: Annotated[Optional[float], typer.Option(help="Seconds to render [default: to the end].",
+                                                      show_default=False)] = None,
+    geometry: Annotated[Optional[Path], typer.Option(
+        help="Scene geometry: `walkable: WKT`, `obstacle: WKT`, `exit: WKT` lines, metres.",
+        show_default=False)] = None,
+    traj_fps: Annotated[Optional[float], typer.Option(
+        help="Frame rate of a trajectory file without a `# framerate` header.", show_default=False)] = None,
+    unit: Annotated[Optional[str], typer.Option(
+        help="Unit (m or cm) of a trajectory file whose header does not say.", show_default=False)] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the people's looks, the floor and the camera noise.")] = 0,
+    force: Force = False,
+    cache_dir: CacheDir = None,
+) -> None:
+    """Render a top-down video of people whose true motion is known, with the true flow and fields."""
+    from crowdflow.cache import default_store
+    from crowdflow.synth.stage import run_synth
+
+    run_synth(source, store=default_store(cache_dir), force=force, out=output, report=say, geometry=geometry,
+              traj_fps=traj_fps, unit=unit, px_per_m=px_per_m, fps=fps, camera=camera, dx=dx, start=start,
+              duration=duration, seed=seed)
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(synth)

@@ -1,0 +1,270 @@
+"""Datasets: `configs/datasets/NAME.toml`, where their files are, and a check that they are there.
+
+A dataset names its files (videos, or trajectories for a scene rendered by `synth`), its scale
+(px_per_m, where known), the particle radius (px), frame rate, prediction horizon, splits
+(fractions of frames or lists of videos), body force and geometry. Unknown keys are errors.
+
+Files are given relative to a data root and looked for, in order, in `$CROWDFLOW_DATA`, the
+repository's `data/` and `../shared/data` beside the repository; `package:NAME` is a file shipped
+in `crowdflow/data`. `data/README.md` says where each dataset comes from.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import crowdflow
+from crowdflow.errors import BadInput
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+REPO = Path(crowdflow.__file__).resolve().parents[1]
+CONFIG_DIR = REPO / "configs" / "datasets"
+PACKAGE_DATA = Path(crowdflow.__file__).resolve().parent / "data"
+ENV_DATA = "CROWDFLOW_DATA"
+PACKAGE_PREFIX = "package:"
+BODY_FORCES = ("goal", "centripetal", "none")
+KINDS = ("video", "trajectories")
+SPLIT_NAMES = ("train", "val", "test")
+
+_TOP_KEYS = {
+    "description": str, "source": str, "url": str, "licence": str, "kind": str, "videos": list,
+    "trajectories": str, "traj_fps": (int, float), "unit": str, "geometry": str, "geometry_file": str,
+    "px_per_m": (int, float), "particle_radius": (int, float), "fps": (int, float), "horizon": (int, float),
+    "body_force": str, "goal": list, "splits": dict, "synth": dict,
+}
+_SYNTH_KEYS = {"px_per_m": (int, float), "fps": (int, float), "camera": str, "dx": (int, float),
+               "start": (int, float), "duration": (int, float), "margin": (int, float), "seed": int}
+_REQUIRED = ("description", "kind", "particle_radius", "horizon", "splits", "body_force")
+
+
+def data_roots() -> list[Path]:
+    """Where dataset files are looked for, in order."""
+    roots = [Path(os.environ[ENV_DATA])] if os.environ.get(ENV_DATA) else []
+    return roots + [REPO / "data", REPO.parent / "shared" / "data"]
+
+
+@dataclass(frozen=True)
+class Splits:
+    """Train / val / test: fractions of the frames (summing to 1) or lists of video files."""
+
+    train: float | tuple[str, ...]
+    val: float | tuple[str, ...]
+    test: float | tuple[str, ...]
+
+    @property
+    def by_video(self) -> bool:
+        return isinstance(self.train, tuple)
+
+    def fractions(self) -> tuple[float, float, float]:
+        if self.by_video:
+            raise ValueError("splits are lists of videos")
+        return (float(self.train), float(self.val), float(self.test))
+
+    def describe(self) -> str:
+        if self.by_video:
+            return "/".join(str(len(s)) for s in (self.train, self.val, self.test)) + " videos"
+        return "/".join(f"{100 * f:.0f}" for f in self.fractions()) + " % frames"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Dataset:
+    """One dataset config (see configs/datasets/*.toml).
+
+    Attributes:
+        name: the config's file stem.
+        kind: `video` (files are videos) or `trajectories` (a scene that `synth` renders).
+        videos: video files (relative to a data root); trajectories: the trajectory file.
+        px_per_m: image scale where known (None: uncalibrated pixels).
+        particle_radius: CrowdMPM particle radius (px); fps: frame rate (None: the video's).
+        horizon: prediction horizon (s); splits: train / val / test.
+        body_force: goal, centripetal or none; goal: [x, y] px of the goal, where given.
+        geometry: WKT lines of the scene (metres, see crowdflow.synth.scene), where given.
+        synth: parameters `synth` uses for a trajectory scene.
+    """
+
+    name: str
+    description: str
+    kind: str
+    particle_radius: float
+    horizon: float
+    splits: Splits
+    body_force: str
+    source: str = ""
+    url: str = ""
+    licence: str = ""
+    videos: tuple[str, ...] = ()
+    trajectories: str | None = None
+    traj_fps: float | None = None
+    unit: str | None = None
+    geometry: str | None = None
+    geometry_file: str | None = None
+    px_per_m: float | None = None
+    fps: float | None = None
+    goal: tuple[float, float] | None = None
+    synth: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def files(self) -> tuple[str, ...]:
+        """Every file the dataset needs."""
+        out = list(self.videos)
+        if self.trajectories:
+            out.append(self.trajectories)
+        if self.geometry_file:
+            out.append(self.geometry_file)
+        return tuple(out)
+
+    def file_path(self, rel: str) -> Path:
+        """Where a file is (the first data root holding it), or where it should go if absent."""
+        if rel.startswith(PACKAGE_PREFIX):
+            return PACKAGE_DATA / rel[len(PACKAGE_PREFIX):]
+        for root in data_roots():
+            if (root / rel).is_file():
+                return root / rel
+        return expected_path(rel)
+
+    def missing(self) -> list[str]:
+        return [f for f in self.files if not self.file_path(f).is_file()]
+
+    def geometry_text(self) -> str | None:
+        """The scene geometry as `name: WKT` lines, from `geometry` or `geometry_file`."""
+        if self.geometry:
+            return self.geometry
+        if self.geometry_file:
+            return self.file_path(self.geometry_file).read_text()
+        return None
+
+    def video_paths(self) -> list[Path]:
+        return [self.file_path(v) for v in self.videos]
+
+
+def expected_path(rel: str) -> Path:
+    """Where a missing dataset file should be put: the first data root ($CROWDFLOW_DATA or data/)."""
+    return data_roots()[0] / rel
+
+
+def _check_type(where: str, key: str, value: Any, kind) -> None:
+    if isinstance(value, bool) or not isinstance(value, kind):
+        names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise BadInput(f"{where}: '{key}' must be a {names}, not {value!r}", "fix the config")
+
+
+def _check_keys(where: str, table: dict, valid: dict) -> None:
+    unknown = sorted(set(table) - set(valid))
+    if unknown:
+        raise BadInput(f"{where}: unknown key(s) {', '.join(unknown)}", f"valid keys: {', '.join(sorted(valid))}")
+    for k, v in table.items():
+        _check_type(where, k, v, valid[k])
+
+
+def _parse_splits(where: str, raw: dict, videos: tuple[str, ...]) -> Splits:
+    unknown = sorted(set(raw) - set(SPLIT_NAMES))
+    missing = [s for s in SPLIT_NAMES if s not in raw]
+    if unknown or missing:
+        raise BadInput(f"{where}: [splits] needs exactly train, val, test"
+                       + (f" (unknown: {', '.join(unknown)})" if unknown else "")
+                       + (f" (missing: {', '.join(missing)})" if missing else ""),
+                       "give fractions (train = 0.6) or lists of videos (train = [\"a.mp4\"])")
+    vals = [raw[s] for s in SPLIT_NAMES]
+    if all(isinstance(v, list) for v in vals):
+        lists = [tuple(str(x) for x in v) for v in vals]
+        extra = sorted({x for lst in lists for x in lst} - set(videos))
+        if extra:
+            raise BadInput(f"{where}: splits name videos not in `videos`: {', '.join(extra)}", "list them in videos")
+        return Splits(*lists)
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+        if any(v < 0 for v in vals) or not math.isclose(sum(vals), 1.0, abs_tol=1e-6):
+            raise BadInput(f"{where}: split fractions {vals} must be >= 0 and sum to 1", "e.g. 0.6, 0.2, 0.2")
+        return Splits(*(float(v) for v in vals))
+    raise BadInput(f"{where}: splits must all be fractions or all lists of videos", "fix [splits]")
+
+
+def parse_dataset(name: str, raw: dict, *, where: str | None = None, path: Path | None = None) -> Dataset:
+    """Validate a dataset table (unknown keys are a BadInput listing the valid ones)."""
+    where = where or f"dataset {name}"
+    _check_keys(where, raw, _TOP_KEYS)
+    missing = [k for k in _REQUIRED if k not in raw]
+    if missing:
+        raise BadInput(f"{where}: missing key(s) {', '.join(missing)}", "add them to the config")
+    if raw["kind"] not in KINDS:
+        raise BadInput(f"{where}: kind '{raw['kind']}' is not one of {', '.join(KINDS)}", "fix the config")
+    if raw["body_force"] not in BODY_FORCES:
+        raise BadInput(f"{where}: body_force '{raw['body_force']}' is not one of {', '.join(BODY_FORCES)}",
+                       "fix the config")
+    videos = tuple(str(v) for v in raw.get("videos", []))
+    if raw["kind"] == "video" and not videos:
+        raise BadInput(f"{where}: a video dataset needs `videos`", "list its video files")
+    if raw["kind"] == "trajectories" and "trajectories" not in raw:
+        raise BadInput(f"{where}: a trajectories dataset needs `trajectories`", "name its trajectory file")
+    for k in ("particle_radius", "horizon", "px_per_m", "fps", "traj_fps"):
+        if k in raw and not raw[k] > 0:
+            raise BadInput(f"{where}: '{k}' must be > 0, not {raw[k]}", "fix the config")
+    synth = dict(raw.get("synth", {}))
+    _check_keys(f"{where} [synth]", synth, _SYNTH_KEYS)
+    goal = raw.get("goal")
+    if goal is not None and (len(goal) != 2 or not all(isinstance(g, (int, float)) for g in goal)):
+        raise BadInput(f"{where}: goal must be [x, y] in px", "fix the config")
+    if "geometry" in raw:
+        from crowdflow.synth.scene import parse_geometry
+
+        parse_geometry(raw["geometry"], source=f"{where} geometry")
+    kw = {k: raw[k] for k in ("description", "source", "url", "licence", "kind", "trajectories", "unit",
+                              "geometry", "geometry_file", "body_force") if k in raw}
+    kw.update({k: float(raw[k]) for k in ("px_per_m", "fps", "traj_fps") if k in raw})
+    return Dataset(name=name, videos=videos, particle_radius=float(raw["particle_radius"]),
+                   horizon=float(raw["horizon"]), splits=_parse_splits(where, raw["splits"], videos),
+                   goal=tuple(goal) if goal is not None else None, synth=synth, path=path, **kw)
+
+
+def dataset_names() -> list[str]:
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+
+
+def load_dataset(name: str) -> Dataset:
+    """The dataset config `configs/datasets/NAME.toml`."""
+    path = CONFIG_DIR / f"{name}.toml"
+    if not path.is_file():
+        raise BadInput(f"unknown dataset '{name}'", f"use one of: {', '.join(dataset_names())} "
+                                                    "(see `crowdflow datasets`)")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise BadInput(f"{path} is not valid TOML ({exc})", "fix the config") from exc
+    return parse_dataset(name, raw, where=str(path), path=path)
+
+
+def require_dataset(name: str) -> Dataset:
+    """The dataset, with all its files present; else a BadInput naming the first missing file,
+    where to put it and where it comes from."""
+    ds = load_dataset(name)
+    missing = ds.missing()
+    if missing:
+        more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+        origin = f" from {ds.url or ds.source}" if (ds.url or ds.source) else ""
+        raise BadInput(f"dataset '{name}' is missing {missing[0]}{more}",
+                       f"put it at {expected_path(missing[0])}{origin} (see data/README.md)")
+    return ds
+
+
+@dataclass(frozen=True)
+class DatasetStatus:
+    dataset: Dataset
+    present: int
+    total: int
+
+
+def list_datasets() -> list[DatasetStatus]:
+    """Every dataset with how many of its files are present."""
+    out = []
+    for name in dataset_names():
+        ds = load_dataset(name)
+        out.append(DatasetStatus(ds, len(ds.files) - len(ds.missing()), len(ds.files)))
+    return out

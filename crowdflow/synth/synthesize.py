@@ -1,0 +1,218 @@
+"""Trajectories in metres -> video.mp4, flow_truth.h5, truth.nc and the trajectories in px and m.
+
+One pass over the frames: each frame's bodies are evaluated once and give the image (through
+the camera) and the owner map, from which the true flow, the true mask and the true fields
+follow.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from crowdflow.errors import BadInput
+from crowdflow.io.flowfile import FlowWriter
+from crowdflow.io.fields import write_fields
+from crowdflow.io.trajectories import Trajectories, make_trajectories, write_juelich_text
+from crowdflow.synth.render import CAMERAS, Body, Ownership, apply_camera, composite, floor_image, make_people, sprites
+from crowdflow.synth.scene import Geometry
+from crowdflow.synth.truth import TruthGridder, frame_index, pixel_flow, truth_grid
+from crowdflow.synth.view import View
+from crowdflow.ui import progress
+
+VIDEO = "video.mp4"
+FLOW_TRUTH = "flow_truth.h5"
+TRUTH = "truth.nc"
+TRAJ_PX = "trajectories_px.txt"
+TRAJ_M = "trajectories_m.txt"
+OUTPUTS = (VIDEO, FLOW_TRUTH, TRUTH, TRAJ_PX, TRAJ_M)
+MAX_FRAMES = 100_000
+
+
+@dataclass(frozen=True, kw_only=True)
+class SynthParams:
+    """Parameters of `synth`.
+
+    Attributes:
+        px_per_m: image scale (px per metre).
+        fps: video frame rate; None keeps the trajectories' own (others resample them linearly).
+        camera: `clean` (quantised only) or `cctv` (blur, sensor noise, JPEG compression).
+        dx: cell size of truth.nc in px (as `grid --dx`).
+        start, duration: time window of the trajectories to render (s); None = to the end.
+        margin: metres of the scene shown around the geometry (or the trajectories).
+        seed: people's looks, floor texture and camera noise.
+    """
+
+    px_per_m: float = 40.0
+    fps: float | None = None
+    camera: str = "clean"
+    dx: float = 20.0
+    start: float = 0.0
+    duration: float | None = None
+    margin: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.camera not in CAMERAS:
+            raise BadInput(f"unknown camera '{self.camera}'", f"use --camera {' or '.join(CAMERAS)}")
+        if self.fps is not None and not (math.isfinite(self.fps) and self.fps > 0):
+            raise BadInput(f"--fps {self.fps:g} must be a positive number")
+        if not (math.isfinite(self.dx) and self.dx > 0):
+            raise BadInput(f"--dx {self.dx:g} must be a positive number of pixels")
+        if self.start < 0 or (self.duration is not None and self.duration <= 0):
+            raise BadInput("--start must be >= 0 and --duration > 0")
+
+
+def window(traj: Trajectories, start: float, duration: float | None) -> Trajectories:
+    """The rows within [start, start + duration) s of the first frame, frames renumbered from 0."""
+    t = (traj.frame - traj.frame.min()) / traj.fps
+    keep = (t >= start - 1e-9) & ((t < start + duration - 1e-9) if duration is not None else True)
+    if not keep.any():
+        raise BadInput(f"no trajectory rows between {start:g} s and "
+                       f"{'the end' if duration is None else f'{start + duration:g} s'}",
+                       f"the trajectories last {t.max():g} s")
+    f = traj.frame[keep]
+    return replace(traj, id=traj.id[keep], frame=f - f.min(), x=traj.x[keep], y=traj.y[keep],
+                   vx=traj.vx[keep], vy=traj.vy[keep])
+
+
+def resample(traj: Trajectories, fps: float) -> Trajectories:
+    """Trajectories at another frame rate, positions linearly interpolated within each person's span."""
+    if abs(fps - traj.fps) < 1e-9:
+        return traj
+    ids, first, counts = np.unique(traj.id, return_index=True, return_counts=True)
+    rank = np.repeat(np.arange(ids.size), counts)
+    t = traj.frame / traj.fps
+    span = float(t.max() - t.min()) + 1.0
+    key = rank * span + (t - t.min())
+    t0, t1 = t[first], t[first + counts - 1]
+    f0 = np.ceil(t0 * fps - 1e-9).astype(np.int64)
+    f1 = np.floor(t1 * fps + 1e-9).astype(np.int64)
+    n = np.maximum(f1 - f0 + 1, 0)
+    if n.sum() == 0:
+        raise BadInput(f"no frames left at {fps:g} fps", "choose a higher --fps")
+    new_rank = np.repeat(np.arange(ids.size), n)
+    new_frame = np.repeat(f0, n) + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
+    new_key = new_rank * span + (new_frame / fps - t.min())
+    x = np.interp(new_key, key, traj.x)
+    y = np.interp(new_key, key, traj.y)
+    return make_trajectories(id=ids[new_rank], frame=new_frame, x=x, y=y, fps=fps, units=traj.units)
+
+
+class Renderer:
+    """The static scene (view, floor, people's looks) and the per-frame drawing."""
+
+    def __init__(self, traj_px: Trajectories, view: View, geometry: Geometry | None, *, body: Body = Body(),
+                 seed: int = 0) -> None:
+        self.traj, self.view, self.body = traj_px, view, body
+        self.people = make_people(traj_px, body, px_per_m=view.px_per_m, seed=seed)
+        if geometry is not None:
+            walk = view.rasterise(geometry.walkable)
+            exits = None
+            if geometry.exits:
+                exits = np.zeros_like(walk)
+                for e in geometry.exits:
+                    exits |= view.rasterise(e)
+        else:
+            walk, exits = np.ones((view.height, view.width), bool), None
+        self.floor = floor_image(walk, px_per_m=view.px_per_m, exit_mask=exits, seed=seed)
+
+    def _sprites(self, rows: np.ndarray, with_color: bool):
+        k = self.people.index(self.traj.id[rows])
+        sp = sprites(self.traj.x[rows], self.traj.y[rows], k, self.people, self.body,
+                     px_per_m=self.view.px_per_m, height=self.view.height, width=self.view.width,
+                     with_color=with_color)
+        return sp, self.people.depth[k]
+
+    def frame(self, rows: np.ndarray) -> tuple[np.ndarray, Ownership]:
+        """The frame's image [H, W, 3] float BGR in [0, 1] and its owner map."""
+        sp, depth = self._sprites(rows, with_color=True)
+        return composite(self.floor, sp, depth), _owner_of(sp, depth, self.view)
+
+    def owner(self, i: int, rows: np.ndarray) -> np.ndarray:
+        """Owner map of the people `rows` (for `compute_truth_fields`)."""
+        sp, depth = self._sprites(rows, with_color=False)
+        return _owner_of(sp, depth, self.view).owner
+
+
+def _owner_of(sp, depth: np.ndarray, view: View) -> Ownership:
+    from crowdflow.synth.render import front_two
+
+    owner = np.full(view.height * view.width, -1, dtype=np.int64)
+    keep = sp.alpha >= 0.5
+    if keep.any():
+        person = sp.person[keep]
+        covered, top, _ = front_two(sp.pix[keep], depth[person])
+        owner[covered] = person[top]
+    return Ownership(owner=owner.reshape(view.height, view.width))
+
+
+def scene_view(traj_m: Trajectories, geometry: Geometry | None, p: SynthParams) -> View:
+    bounds = geometry.bounds() if geometry is not None else traj_m.bounds()
+    margin = p.margin if geometry is not None else max(p.margin, 0.5)
+    return View.covering(bounds, px_per_m=p.px_per_m, margin=margin)
+
+
+def open_video_writer(path: Path, fps: float, view: View) -> cv2.VideoWriter:
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (view.width, view.height))
+    if not vw.isOpened():
+        raise BadInput(f"cannot write the video {path} (OpenCV has no mp4v encoder here)",
+                       "install opencv-python-headless with FFmpeg")
+    return vw
+
+
+def synthesize(traj_m: Trajectories, geometry: Geometry | None, p: SynthParams, out_dir: Path, *,
+               source_name: str = "", source_sha: str = "", show_progress: bool = True) -> dict:
+    """Render a scene into out_dir (see OUTPUTS). Returns a summary for the manifest."""
+    traj_m = window(traj_m, p.start, p.duration)
+    if p.fps is not None:
+        traj_m = resample(traj_m, p.fps)
+    fps = traj_m.fps
+    view = scene_view(traj_m, geometry, p)
+    traj_px = view.trajectories(traj_m)
+    idx = frame_index(traj_px)
+    if idx.n_frames < 2:
+        raise BadInput("the trajectories span a single frame", "a video needs at least two frames")
+    if idx.n_frames > MAX_FRAMES:
+        raise BadInput(f"{idx.n_frames} frames is too long a video", "pass --duration")
+    renderer = Renderer(traj_px, view, geometry, seed=p.seed)
+    grid = truth_grid(width=view.width, height=view.height, dx_px=p.dx)
+    gridder = TruthGridder(grid, width=view.width, height=view.height, px_per_m=view.px_per_m, fps=fps)
+    rng = np.random.default_rng(p.seed + 2)
+    params = asdict(p)
+    video = open_video_writer(out_dir / VIDEO, fps, view)
+    bar = progress("frames")
+    try:
+        with FlowWriter(out_dir / FLOW_TRUTH, height=view.height, width=view.width, fps=fps, method="truth",
+                        params=params, source_sha=source_sha, source_name=source_name, with_mask=True,
+                        extra_attrs={"px_per_m": view.px_per_m}) as flow_out, bar:
+            task = bar.add_task(f"synth {source_name}", total=idx.n_frames, visible=show_progress)
+            for i in range(idx.n_frames):
+                rows = idx.rows(i)
+                img, own = renderer.frame(rows)
+                video.write(apply_camera(img, p.camera, rng))
+                if i < idx.n_frames - 1:
+                    d = idx.disp[rows]
+                    flow = pixel_flow(own.owner, d)
+                    flow_out.append(flow, time=i / fps, frame=i, dt=1.0 / fps, mask=own.mask)
+                    gridder.add(mask=own.mask, flow=flow, velocities=d * fps,
+                                positions=np.stack((traj_px.x[rows], traj_px.y[rows]), axis=-1))
+                bar.advance(task)
+    finally:
+        video.release()
+    geom_wkt = geometry.to_text() if geometry is not None else ""
+    ds = gridder.dataset(time=np.arange(idx.n_frames - 1) / fps, source=source_name, params=params,
+                         attrs={"view": json.dumps(view.to_dict()), "geometry_wkt": geom_wkt,
+                                "camera": p.camera, "n_people": traj_px.n_people})
+    write_fields(ds, out_dir / TRUTH)
+    note = (f"crowdflow synth of {source_name}: top-down view, {view.px_per_m:g} px/m, image origin (top-left) "
+            f"at x={view.origin[0]:g} m, y={view.origin[1]:g} m; y_px = (y_top - y_m) * px_per_m")
+    write_juelich_text(traj_m, out_dir / TRAJ_M, comment=note)
+    write_juelich_text(traj_px, out_dir / TRAJ_PX, comment=note)
+    return {"frames": idx.n_frames, "people": traj_px.n_people, "width": view.width, "height": view.height,
+            "fps": fps, "px_per_m": view.px_per_m, "grid": grid.to_dict()}
