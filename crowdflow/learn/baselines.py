@@ -16,7 +16,7 @@ from collections.abc import Callable
 import numpy as np
 import xarray as xr
 
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, CrowdflowError
 from crowdflow.io import names as N
 from crowdflow.learn.metrics import velocity_of
 from crowdflow.learn.predictor import Predictor
@@ -122,10 +122,103 @@ def _simvp() -> Predictor:
     return SimVP()
 
 
-def _fluid() -> Predictor:
-    from crowdflow.learn.fluid import FluidBaseline
+class Fluid:
+    """BaselineI: a weakly compressible fluid MPM (eq. 8-9) with one global eps, by grid search.
 
-    return FluidBaseline()
+    The engine and the `fluid` variant of the ablation ladder (configs/models/fluid.toml) with
+    its learned scalar replaced by a grid search: each factor f of `EPS_FACTORS` sets
+    eps = f eps0; the one with the lowest Errvel (interior nodes) over `VAL_STARTS` rollouts of
+    `VAL_HORIZON_S` from evenly spaced frames of the validation split is kept.
+
+    Args:
+        radius: particle radius r_p (space units); default `RADIUS_CELLS` grid cells.
+    """
+
+    name = "fluid"
+    n_input_frames = 1
+    stochastic = False
+    EPS_FACTORS = (0.01, 0.1, 0.3, 1.0, 3.0, 10.0, 100.0)
+    VAL_STARTS = 4
+    VAL_HORIZON_S = 1.0
+    RADIUS_CELLS = 0.4
+
+    def __init__(self, radius: float | None = None) -> None:
+        self.radius = radius
+        self.checkpoint = None
+        self.search: dict[float, float] = {}
+        self.n_params = 1
+
+    def _checkpoint(self, train: list[xr.Dataset], factor: float):
+        import torch
+
+        from crowdflow.io.fields import grid_of
+        from crowdflow.learn.checkpoint import Checkpoint
+        from crowdflow.learn.data import series_from_fields, velocity_scale
+        from crowdflow.learn.model import CrowdMPM, DataScales
+        from crowdflow.learn.variants import load_variant
+
+        grid = grid_of(train[0])
+        fps = float(train[0].attrs.get(N.ATTR_FPS, 0.0)) or 1.0
+        scales = DataScales(radius=self.radius or self.RADIUS_CELLS * grid.dx,
+                            velocity_scale=velocity_scale([series_from_fields(d) for d in train]),
+                            space_units=str(train[0].attrs.get(N.ATTR_SPACE_UNITS, "px")), frame_dt=1.0 / fps)
+        model = CrowdMPM(load_variant("fluid"), scales)
+        with torch.no_grad():
+            model.log_eps.fill_(float(np.log(factor)))
+        return Checkpoint(variant=model.variant, scales=scales, grid=grid, dataset="",
+                          weights={k: v.detach().clone() for k, v in model.state_dict().items()})
+
+    def _rollout(self, ck, fields: xr.Dataset, start: int, times: np.ndarray, seed: int) -> np.ndarray:
+        from crowdflow.learn.predict import rollout_trials
+
+        vel, _, _ = rollout_trials(ck, fields, start, np.asarray(times, dtype=float), trials=1, seed=seed)
+        return vel[0]
+
+    def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
+        from crowdflow.learn.metrics import compute_errvel
+
+        if not train:
+            raise BadInput("fluid needs training frames", "give a training split")
+        search_on = val[0] if val and val[0].sizes[N.DIM_TIME] > 1 else train[-1]
+        t = search_on[N.DIM_TIME].values
+        fps = float(search_on.attrs.get(N.ATTR_FPS, 0.0)) or 1.0 / float(np.median(np.diff(t)))
+        steps = max(1, min(int(round(self.VAL_HORIZON_S * fps)), len(t) - 1))
+        starts = np.unique(np.linspace(0, len(t) - 1 - steps, self.VAL_STARTS).astype(int))
+        best = (np.inf, 1.0)
+        for f in self.EPS_FACTORS:
+            ck = self._checkpoint(train, f)
+            errs = []
+            for s in starts:
+                sl = slice(s + 1, s + 1 + steps)
+                try:
+                    pred = self._rollout(ck, search_on, int(s), t[sl] - t[s], seed=0)
+                except CrowdflowError:  # no crowd in that frame, or the fluid blew up at this eps
+                    continue
+                err, _ = compute_errvel(predicted=pred[None], truth=velocity_of(search_on, sl))
+                errs.append(err[0, -1])
+            score = float(np.mean(errs)) if errs and np.isfinite(errs).all() else np.inf
+            self.search[f] = score
+            if score < best[0]:
+                best = (score, f)
+        self.checkpoint = self._checkpoint(train, best[1])
+        self.eps_factor = best[1]
+
+    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
+                seed: int = 0) -> np.ndarray:
+        if self.checkpoint is None:
+            raise BadInput("fluid was not fitted", "call fit(train, val) first")
+        check_start(fields, start, self.n_input_frames, self.name)
+        try:
+            pred = self._rollout(self.checkpoint, fields, start, times, seed)
+        except BadInput as exc:
+            if "no crowd" not in exc.message:
+                raise
+            pred = np.zeros((len(times), fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2))
+        return repeat_trials(pred, trials)
+
+
+def _fluid() -> Predictor:
+    return Fluid()
 
 
 BASELINES: dict[str, Callable[[], Predictor]] = {

@@ -16,7 +16,7 @@ import math
 import re
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ import xarray as xr
 from crowdflow.errors import BadInput, NumericalError
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
+from crowdflow.cache.stage import Stage, StageResult, run_stage
 from crowdflow.io.flowfile import FlowFile
 from crowdflow.learn import metrics as M
 from crowdflow.learn.noise import add_noise
@@ -458,7 +459,38 @@ class EvalOptions:
     noise: tuple[str, ...] = ()
     drop_frames: tuple[float, ...] = ()
     split: tuple[float, float, float] = (0.6, 0.2, 0.2)
-    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_params(self) -> dict[str, Any]:
+        """The stage parameters (JSON-able)."""
+        return {"horizon_s": self.horizon_s, "trials": self.trials, "seed": self.seed,
+                "baselines": list(self.baselines), "cut": self.cut, "stride": self.stride,
+                "noise": list(self.noise), "drop_frames": list(self.drop_frames), "split": list(self.split)}
+
+    @classmethod
+    def from_params(cls, p: dict[str, Any]) -> EvalOptions:
+        return cls(horizon_s=float(p["horizon_s"]), trials=int(p["trials"]), seed=int(p["seed"]),
+                   baselines=tuple(p["baselines"]), cut=int(p["cut"]), stride=int(p["stride"]),
+                   noise=tuple(p["noise"]), drop_frames=tuple(float(x) for x in p["drop_frames"]),
+                   split=tuple(float(x) for x in p["split"]))
+
+    def check(self) -> EvalOptions:
+        """A BadInput for any option out of range (before anything is computed)."""
+        from crowdflow.learn.baselines import parse_baselines
+        from crowdflow.learn.noise import parse_noise
+
+        if self.trials < 1:
+            raise BadInput(f"--trials {self.trials} must be at least 1", "e.g. --trials 10")
+        if self.stride < 1:
+            raise BadInput(f"--stride {self.stride} must be at least 1", "e.g. --stride 1 (every start frame)")
+        if self.cut < 0:
+            raise BadInput(f"--boundary-cells {self.cut} must be >= 0", "the paper cuts 3")
+        parse_baselines(",".join(self.baselines) or "none")
+        for spec in self.noise:
+            parse_noise(spec)
+        for f in self.drop_frames:
+            if not 0.0 <= f < 1.0:
+                raise BadInput(f"--drop-frames {f:g} must be in [0, 1)", "e.g. --drop-frames 0.5")
+        return self
 
 
 # --- one evaluation run: fit, evaluate, robustness ------------------------------------------
@@ -506,11 +538,11 @@ def run_evaluation(*, fields: xr.Dataset, options: EvalOptions, models: Sequence
     baselines = [make_baseline(n) for n in options.baselines]
     if not models and not baselines:
         raise BadInput("nothing to evaluate: no model and no baseline", "pass --model or --baselines")
-    fit_s = fit_predictors(baselines, train, val, report=say)
     predictors = [*models, *baselines]
     need = max(p.n_input_frames for p in predictors)
     starts = start_frames(test, steps, n_input_frames=max(need, 1), stride=options.stride)
     truth = FlowTruth.open(flow, fields, cut=options.cut) if flow is not None else None
+    fit_s = fit_predictors(baselines, train, val, report=say)
     say(f"{'eval':<9}{len(predictors)} predictors x {len(starts)} start frames x {steps} frames "
         f"({steps / frame_rate(fields):g} s)")
     kw = dict(fields=fields, starts=starts, steps=steps, trials=options.trials, seed=options.seed, cut=options.cut,
@@ -529,3 +561,137 @@ def run_evaluation(*, fields: xr.Dataset, options: EvalOptions, models: Sequence
         dropped = evaluate_predictors(refit, progress_label=f"drop {frac:g}", **kw)
         out["robustness"].append(robustness_entry(f"drop-frames {frac:g} (training)", dropped, out))
     return out
+
+
+# --- the cached `eval` stage ----------------------------------------------------------------
+
+EVAL_FILES = ("metrics.json", "metrics.csv", "curves.csv", "curves.png")
+
+
+def _input_path(value: Any) -> Path:
+    """A stage input as a file path: a Path as is, a cache Entry as its primary output."""
+    from crowdflow.cache.store import Entry
+
+    if isinstance(value, Entry):
+        return value.path / value.manifest["primary"]
+    return Path(value)
+
+
+class TrainedModel:
+    """A trained CrowdMPM variant (model.pt) as a Predictor: rolled out from one observed frame.
+
+    Uses the training stage's own rollout (`crowdflow.learn.predict.rollout_trials`), so eval
+    and `crowdflow predict` give the same fields.
+    """
+
+    n_input_frames = 1
+
+    def __init__(self, path: Path) -> None:
+        from crowdflow.learn.checkpoint import load_checkpoint
+
+        self.path = Path(path)
+        self.checkpoint = load_checkpoint(self.path)
+        self.name = self.checkpoint.variant.name
+        self.stochastic = bool(self.checkpoint.variant.stochastic)
+        self.n_params = int(self.checkpoint.model().n_params)
+
+    def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
+        """Trained already (by `crowdflow train`)."""
+
+    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
+                seed: int = 0) -> np.ndarray:
+        from crowdflow.learn.predict import rollout_trials
+
+        try:
+            vel, _, _ = rollout_trials(self.checkpoint, fields, start, np.asarray(times, dtype=float),
+                                       trials=trials, seed=seed)
+        except BadInput as exc:
+            if "no crowd" not in exc.message:
+                raise
+            vel = np.zeros((trials, len(times), fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2))
+        return vel
+
+
+def load_model(path: Path) -> Predictor:
+    """A trained CrowdMPM variant from its model.pt, as a Predictor."""
+    return TrainedModel(path)
+
+
+def _unique_names(models: list[Predictor]) -> list[Predictor]:
+    """Two models of one variant get their file's folder in the row name."""
+    seen: dict[str, int] = {}
+    for m in models:
+        seen[m.name] = seen.get(m.name, 0) + 1
+    for m in models:
+        if seen[m.name] > 1 and isinstance(m, TrainedModel):
+            m.name = f"{m.name} ({m.path.parent.name[:8]})"
+    return models
+
+
+def _eval_fn(ctx) -> dict[str, Any]:
+    from crowdflow.io.fields import open_fields
+    from crowdflow.io.flowfile import open_flow
+
+    fields = open_fields(_input_path(ctx.inputs["fields"]))
+    train = ctx.inputs.get("train_fields")
+    train_fields = open_fields(_input_path(train)) if train is not None else None
+    models = _unique_names([load_model(_input_path(m)) for m in ctx.inputs.get("models", [])])
+    flow = open_flow(_input_path(ctx.inputs["flow"])) if "flow" in ctx.inputs else None
+    source = {k: (str(_input_path(v)) if not isinstance(v, list) else [str(_input_path(x)) for x in v])
+              for k, v in ctx.inputs.items()}
+    try:
+        rep = run_evaluation(fields=fields, options=EvalOptions.from_params(ctx.params), models=models,
+                             train_fields=train_fields, flow=flow, source=source, report=ctx.params.get("_say"))
+    finally:
+        if flow is not None:
+            flow.close()
+    write_report(rep, ctx.out_dir)
+    return {"rows": {r["name"]: (r["errvel"] or {}).get("mean") for r in rep["rows"]},
+            "horizon_s": rep["horizon_s"], "n_starts": rep["n_starts"]}
+
+
+EVAL = Stage(name="eval", version=1, fn=_eval_fn, outputs=EVAL_FILES)
+
+
+def run_eval(*, fields: Path | Any, options: EvalOptions, store, flow: Path | Any | None = None,
+             models: Sequence[Path | Any] = (), train_fields: Path | Any | None = None, force: bool = False,
+             out: Path | None = None, label: str = "", report=None) -> StageResult:
+    """Run `eval` through the cache (what the CLI and the pipeline call).
+
+    Args:
+        fields: the fields to evaluate on (a fields.nc path or a cache Entry of grid / synth).
+        options: what to evaluate (horizon, trials, baselines, robustness conditions).
+        store: the cache; flow: flow.h5 (path or extract Entry) for Errflow, or None.
+        models: trained models (model.pt paths or train Entries), each a row.
+        train_fields: fields to fit the baselines on (cross-behaviour), or None (same recording).
+        out: also place metrics.json here.
+    """
+    from crowdflow.cache.stage import Artifact, FileInput
+    from crowdflow.cache.store import Entry
+
+    def wrap(v):
+        return Artifact(v) if isinstance(v, Entry) else FileInput(Path(v))
+
+    options.check()
+    inputs: dict[str, Any] = {"fields": wrap(fields)}
+    if flow is not None:
+        inputs["flow"] = wrap(flow)
+    if models:
+        inputs["models"] = [wrap(m) for m in models]
+    if train_fields is not None:
+        inputs["train_fields"] = wrap(train_fields)
+    if not label:
+        label = fields.manifest.get("label", "") if isinstance(fields, Entry) else Path(fields).name
+    params = options.to_params()
+    stage = Stage(name=EVAL.name, version=EVAL.version, fn=_with_reporter(report), outputs=EVAL.outputs,
+                  ignore=EVAL.ignore)
+    return run_stage(stage, inputs=inputs, params=params, store=store, force=force, out=out, label=label,
+                     report=report)
+
+
+def _with_reporter(report):
+    """The eval stage function with progress lines going to `report` (not part of the key)."""
+    def fn(ctx):
+        ctx.params = {**ctx.params, "_say": report}
+        return _eval_fn(ctx)
+    return fn

@@ -1,0 +1,100 @@
+"""`crowdflow eval`: trained models and baselines side by side on the test split (Errvel, Errflow)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from crowdflow.cli.options import CacheDir, Force
+from crowdflow.errors import BadInput
+from crowdflow.ui import say
+
+ORDER = 50
+
+
+def parse_split(text: str) -> tuple[float, float, float]:
+    """`0.6,0.2,0.2` -> fractions (checked by split_frames later)."""
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3:
+        raise BadInput(f"--split {text!r} is not three fractions TRAIN,VAL,TEST", "e.g. --split 0.6,0.2,0.2")
+    return vals  # type: ignore[return-value]
+
+
+def eval_(
+    dataset: Annotated[Optional[str], typer.Option(help="Dataset name: evaluate on its test split.",
+                                                   show_default=False)] = None,
+    model: Annotated[Optional[list[Path]], typer.Option(
+        help="Trained model.pt (repeat for several; default: the latest train artifact).",
+        show_default=False)] = None,
+    fields: Annotated[Optional[Path], typer.Option(help="fields.nc to evaluate on (its test split in time).",
+                                                   show_default=False)] = None,
+    flow: Annotated[Optional[Path], typer.Option(help="flow.h5 the fields came from, for Errflow.",
+                                                 show_default=False)] = None,
+    train_fields: Annotated[Optional[Path], typer.Option(
+        help="Cross-behaviour: fit the baselines on this fields.nc and test on every frame of --fields.",
+        show_default=False)] = None,
+    horizon: Annotated[str, typer.Option(help="Longest horizon: 2s, 500ms, 1.5 (s).")] = "2s",
+    trials: Annotated[int, typer.Option(help="Stochastic trials (mean and best are reported).")] = 10,
+    baselines: Annotated[str, typer.Option(
+        help="Baselines, comma-separated: persistence, constant-acceleration, mean-field, fluid, simvp; "
+             "'all' or 'none'.")] = "all",
+    noise: Annotated[Optional[list[str]], typer.Option(
+        help="Also evaluate with noisy observations: gaussian:STD, uniform:P, or 0.3*gaussian:1+0.7*uniform:0.7 "
+             "(repeatable).", show_default=False)] = None,
+    drop_frames: Annotated[Optional[list[float]], typer.Option(
+        help="Also refit the baselines with this fraction of training frames dropped (repeatable).",
+        show_default=False)] = None,
+    split: Annotated[str, typer.Option(help="TRAIN,VAL,TEST fractions of the frames, in time.")] = "0.6,0.2,0.2",
+    stride: Annotated[int, typer.Option(help="Use every STRIDE-th start frame of the test split.")] = 1,
+    boundary_cells: Annotated[int, typer.Option(help="Boundary cells left out of the errors.")] = 3,
+    seed: Annotated[int, typer.Option(help="Random seed (trials, noise).")] = 0,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Also write metrics.json here.",
+                                                     show_default=False)] = None,
+    csv_out: Annotated[Optional[Path], typer.Option("--csv", help="Also write metrics.csv here.",
+                                                    show_default=False)] = None,
+    plot: Annotated[Optional[Path], typer.Option(help="Also write the error-against-horizon PNG here.",
+                                                 show_default=False)] = None,
+    force: Force = False,
+    cache_dir: CacheDir = None,
+) -> None:
+    """Evaluate trained models and baselines on every start frame of the test split."""
+    from crowdflow.cache import default_store
+    from crowdflow.cache.stage import check_writable_output, place_output
+    from crowdflow.learn.baselines import parse_baselines
+    from crowdflow.learn.evaluate import EvalOptions, parse_duration, render_robustness, render_table, run_eval
+    from crowdflow.learn.eval_inputs import resolve_eval_inputs
+    from crowdflow.ui import console
+
+    options = EvalOptions(horizon_s=parse_duration(horizon), trials=trials, seed=seed,
+                          baselines=tuple(parse_baselines(baselines)), cut=boundary_cells, stride=stride,
+                          noise=tuple(noise or ()), drop_frames=tuple(drop_frames or ()),
+                          split=parse_split(split)).check()
+    for p in (csv_out, plot):
+        if p is not None:
+            check_writable_output(p)
+    store = default_store(cache_dir)
+    inputs = resolve_eval_inputs(store, dataset=dataset, models=model or [], fields=fields, flow=flow,
+                                 train_fields=train_fields, report=say)
+    result = run_eval(fields=inputs.fields, flow=inputs.flow, models=inputs.models,
+                      train_fields=inputs.train_fields, options=options, store=store, force=force,
+                      out=json_out, label=inputs.label, report=say)
+    report = json.loads(result.primary.read_text())
+    console.print(render_table(report))
+    rob = render_robustness(report)
+    if rob is not None:
+        console.print(rob)
+    for p, name in ((csv_out, "metrics.csv"), (plot, "curves.png")):
+        if p is not None:
+            place_output(result.output(name), p)
+            say(f"{'':<9}-> {p}")
+    say(f"{'':<9}report in {result.entry.path}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("eval")(eval_)

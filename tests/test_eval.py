@@ -1,0 +1,123 @@
+"""`crowdflow eval` end to end on a tiny scene: table, JSON schema, CSV, PNG, errors, robustness."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from crowdflow.cli.main import app
+from crowdflow.errors import BadInput
+from crowdflow.io.fields import make_fields, write_fields
+from crowdflow.io.flowfile import write_flow
+from crowdflow.learn.evaluate import REPORT_SCHEMA, REPORT_VERSION, parse_duration
+from crowdflow.mpm.grid import GridSpec
+
+runner = CliRunner()
+
+# The keys of the report are a contract (pipelines and the closing notes read them): a change
+# here needs REPORT_VERSION bumped.
+TOP_KEYS = {"schema", "schema_version", "units", "convention", "horizon_s", "horizon_frames", "fps", "trials",
+            "boundary_cells", "n_starts", "first_start", "last_start", "split", "source", "noise", "horizons_s",
+            "rows", "robustness"}
+ROW_KEYS = {"name", "n_params", "n_input_frames", "stochastic", "trials", "fit_s", "s_per_predicted_s",
+            "errvel", "errvel_occupied", "errflow", "errflow_occupied", "curves"}
+
+
+def scene(tmp_path, *, n=60, fps=10.0, dx=4.0, ny=8, nx=10):
+    """A drifting wave in px: fields.nc and the flow.h5 it would be gridded from."""
+    grid = GridSpec(x0=0.0, y0=0.0, dx=dx, nx=nx, ny=ny)
+    t = np.arange(n) / fps
+    xx = grid.x_centres()[None, None, :]
+    u = np.broadcast_to(5.0 + 3.0 * np.sin(0.3 * xx - 2.0 * t[:, None, None]), (n, ny, nx)).astype("f4")
+    v = np.zeros_like(u) + 1.0
+    ds = make_fields(grid=grid, time=t, fps=fps, space_units="px", u=u, v=v, mass=np.ones_like(u),
+                     source="wave")
+    write_fields(ds, tmp_path / "fields.nc")
+    h, w = int(ny * dx), int(nx * dx)
+    px = (np.arange(w) + 0.5)[None, None, :]
+    fu = (5.0 + 3.0 * np.sin(0.3 * px - 2.0 * t[:, None, None])) / fps
+    flow = np.stack((np.broadcast_to(fu, (n, h, w)), np.full((n, h, w), 1.0 / fps)), axis=-1).astype("f4")
+    write_flow(tmp_path / "flow.h5", flow, time=t, fps=fps)
+    return tmp_path / "fields.nc", tmp_path / "flow.h5"
+
+
+def run_eval_cli(tmp_path, *args):
+    f, fl = scene(tmp_path)
+    return runner.invoke(app, ["eval", "--fields", str(f), "--flow", str(fl), "--cache-dir", str(tmp_path / "c"),
+                               *args])
+
+
+def test_eval_writes_table_json_csv_png(tmp_path):
+    res = run_eval_cli(tmp_path, "--baselines", "persistence,constant-acceleration,mean-field",
+                       "--horizon", "500ms", "--trials", "3", "--json", str(tmp_path / "m.json"),
+                       "--csv", str(tmp_path / "m.csv"), "--plot", str(tmp_path / "c.png"))
+    assert res.exit_code == 0, res.output
+    assert "persistence" in res.output and "mean-field" in res.output and "Errflow" in res.output
+    rep = json.loads((tmp_path / "m.json").read_text())
+    assert set(rep) == TOP_KEYS
+    assert rep["schema"] == REPORT_SCHEMA and rep["schema_version"] == REPORT_VERSION
+    assert rep["horizon_frames"] == 5 and rep["units"]["errvel"] == "(px s-1)^2"
+    # test split = frames 48..59; starts with 5 frames ahead inside it: 48..54
+    assert (rep["n_starts"], rep["first_start"], rep["last_start"]) == (7, 48, 54)
+    for row in rep["rows"]:
+        assert set(row) == ROW_KEYS
+        assert len(row["curves"]["errvel"]["mean"]) == 5
+    by = {r["name"]: r for r in rep["rows"]}
+    assert by["persistence"]["errvel"]["mean"] > 0 and by["persistence"]["errflow"]["mean"] > 0
+    assert by["mean-field"]["n_params"] == 8 * 10 * 2
+    assert (tmp_path / "m.csv").read_text().startswith("predictor,n_params")
+    assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_eval_second_run_is_cached(tmp_path):
+    args = ("--baselines", "persistence", "--horizon", "0.3")
+    assert run_eval_cli(tmp_path, *args).exit_code == 0
+    res = run_eval_cli(tmp_path, *args)
+    assert res.exit_code == 0 and "cached" in res.output
+
+
+def test_eval_noise_reports_change(tmp_path):
+    res = run_eval_cli(tmp_path, "--baselines", "persistence,mean-field", "--horizon", "0.3s",
+                       "--noise", "gaussian:1", "--noise", "0.5*gaussian:1+0.5*uniform:0.7",
+                       "--drop-frames", "0.5", "--json", str(tmp_path / "m.json"))
+    assert res.exit_code == 0, res.output
+    rep = json.loads((tmp_path / "m.json").read_text())
+    conds = [c["condition"] for c in rep["robustness"]]
+    assert conds == ["noise gaussian:1", "noise 0.5*gaussian:1+0.5*uniform:0.7", "drop-frames 0.5 (training)"]
+    noisy = {r["name"]: r for r in rep["robustness"][0]["rows"]}
+    assert noisy["persistence"]["errvel_change_pct"] > 0  # noise on the last frame hurts persistence
+    assert noisy["mean-field"]["errvel_change_pct"] == pytest.approx(0.0)  # it never reads the test frames
+    assert "change against clean" in res.output
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--horizon", "2 parsecs"), "--horizon '2 parsecs' is not a duration"),
+    (("--horizon", "10s"), "too short for a horizon of 100 frames"),
+    (("--baselines", "oracle"), "unknown baseline(s) oracle"),
+    (("--noise", "pink:3"), "unknown noise term"),
+    (("--trials", "0"), "--trials 0 must be at least 1"),
+    (("--split", "0.5,0.5"), "is not three fractions"),
+])
+def test_eval_bad_options_are_one_line(tmp_path, args, message):
+    res = run_eval_cli(tmp_path, *args)
+    assert res.exit_code == 2
+    assert message in res.output
+    assert "Traceback" not in res.output
+
+
+def test_eval_with_empty_cache_says_what_to_run(tmp_path):
+    res = runner.invoke(app, ["eval", "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "run `crowdflow train`" in res.output
+
+
+def test_parse_duration():
+    assert parse_duration("2s") == 2.0
+    assert parse_duration("500ms") == 0.5
+    assert parse_duration("1.5") == 1.5
+    assert parse_duration("0.5min") == 30.0
+    for bad in ("", "-1s", "0", "2h", "s"):
+        with pytest.raises(BadInput):
+            parse_duration(bad)
