@@ -89,3 +89,40 @@ def test_parse_baselines_names_the_valid_ones():
     with pytest.raises(BadInput, match="oracle") as exc:
         parse_baselines("persistence,oracle")
     assert "choose from persistence" in exc.value.line()
+
+
+def test_simvp_trains_and_predicts_on_a_tiny_scene():
+    from crowdflow.learn.simvp import N_IN, SimVP, SimVPConfig
+
+    ds = tiny_scene(80)
+    p = SimVP(SimVPConfig(channels=4, hidden=8, epochs=3, max_seconds=20))
+    p.fit([ds.isel(time=slice(0, 50))], [ds.isel(time=slice(50, 64))])
+    assert p.n_params > 0 and p.n_input_frames == N_IN == 10
+    assert p.log["epochs"] >= 1 and p.log["windows"] == 50 - 20 + 1
+    err = rollout_error(p, ds, 64, 15)  # longer than one 10-frame block: rolls on its own output
+    assert np.isfinite(err)
+    with pytest.raises(BadInput, match="needs 10 observed frames"):
+        p.predict(ds, 5, np.array([0.1]))
+
+
+def test_simvp_cannot_train_across_dropped_frames():
+    from crowdflow.learn.noise import drop_frames
+    from crowdflow.learn.simvp import SimVP, SimVPConfig
+
+    ds = drop_frames(tiny_scene(60), 0.7, seed=1)
+    with pytest.raises(BadInput, match="evenly spaced training frames"):
+        SimVP(SimVPConfig(epochs=1)).fit([ds], [])
+
+
+def test_fluid_grid_search_picks_an_eps_and_predicts():
+    from crowdflow.learn.baselines import Fluid
+
+    ds = tiny_scene(40)
+    p = Fluid()
+    p.EPS_FACTORS = (0.1, 1.0, 10.0)
+    p.VAL_STARTS = 2
+    p.VAL_HORIZON_S = 0.3
+    p.fit([ds.isel(time=slice(0, 24))], [ds.isel(time=slice(24, 32))])
+    assert set(p.search) == {0.1, 1.0, 10.0}
+    assert p.eps_factor == min(p.search, key=p.search.get)
+    assert np.isfinite(rollout_error(p, ds, 32, 5))
