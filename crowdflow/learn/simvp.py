@@ -162,7 +162,7 @@ class SimVP:
                     break
             sched.step()
             epochs = epoch + 1
-            score = _val_loss(net, x_va, i_va) if len(i_va) else float(loss)
+            score = _val_loss(net, x_va, i_va) if len(i_va) else float(loss.detach())
             if score < best:
                 best, best_state = score, {k: v.detach().clone() for k, v in net.state_dict().items()}
             if time.perf_counter() - t0 > cfg.max_seconds:
