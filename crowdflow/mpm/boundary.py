@@ -3,8 +3,9 @@
 - Grid (eq. 4): at nodes near or inside a wall, v <- v - gamma n <n, v> where v moves into the
   wall (<n, v> > 0); moving away or along is free (a dampened no-slip boundary in the paper's words).
 - Particles: the B-spline interpolation of the grid velocity near a wall can still point into it,
-  so after G2P a particle whose new position would be within `margin` of a wall is projected back
-  along the interpolated normal and loses its velocity into the wall. This is what makes "walls
+  so after G2P a particle whose new position is within `margin` of a wall is projected back along
+  the wall's normal and loses its velocity into the wall; the signed distance is looked up
+  bilinearly on a grid a few times finer than the MPM grid, so pillars of a cell or two hold. This is what makes "walls
   are never crossed" hold, not the grid alone.
 - Exits and the edge: a particle whose cell is an exit cell, or who is outside the grid, leaves
   (alive = False for good); its tensors keep their shape.
@@ -27,28 +28,47 @@ def grid_boundary(velocity: torch.Tensor, scene: Scene, gamma: float) -> torch.T
     return velocity - gamma * into * n
 
 
-def wall_projection(x_new: torch.Tensor, v: torch.Tensor, x_old: torch.Tensor, phi_old: torch.Tensor,
-                    grad_old: torch.Tensor, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
+def wall_lookup(x: torch.Tensor, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinear sdf and unit normal of the scene's fine wall grid at positions x [N, 2].
+
+    Returns:
+        phi [N] (< 0 walkable), normal [N, 2] (into the wall).
+    """
+    g = scene.grid
+    f = scene.fine
+    h = g.dx / f
+    nxf, nyf = g.nx * f, g.ny * f
+    fx = (x[:, 0] - g.x0) / h - 0.5
+    fy = (x[:, 1] - g.y0) / h - 0.5
+    ix = fx.detach().floor().clamp(0, max(nxf - 2, 0))
+    iy = fy.detach().floor().clamp(0, max(nyf - 2, 0))
+    tx = (fx - ix).clamp(0.0, 1.0).unsqueeze(-1)
+    ty = (fy - iy).clamp(0.0, 1.0).unsqueeze(-1)
+    i0 = (iy * nxf + ix).long()
+    dx1 = 1 if nxf > 1 else 0
+    dy1 = nxf if nyf > 1 else 0
+    w = scene.wall_fine
+    val = ((1 - ty) * ((1 - tx) * w[i0] + tx * w[i0 + dx1])
+           + ty * ((1 - tx) * w[i0 + dy1] + tx * w[i0 + dy1 + dx1]))
+    nrm = val[:, 1:]
+    return val[:, 0], nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+
+
+def wall_projection(x: torch.Tensor, v: torch.Tensor, scene: Scene, margin: float
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Push positions back inside the walkable area and drop their velocity into the wall.
 
-    The signed distance at the new position is extrapolated from the old one along its gradient
-    (exact for flat walls; the B-spline interpolant of a distance to a convex set overestimates
-    it, so the projection errs on the safe side).
-
     Args:
-        x_new: [N, 2] positions after the move; v: [N, 2] their velocities.
-        x_old: [N, 2] positions before; phi_old [N], grad_old [N, 2]: sdf and gradient there.
+        x: [N, 2] positions after the move; v: [N, 2] their velocities.
         margin: how far inside the walkable area people's centres are kept (space units).
 
     Returns:
-        (x, v) corrected.
+        (x, v) corrected: x moved by (phi + margin) against the normal where phi > -margin.
     """
-    nrm = grad_old / grad_old.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-    phi_new = phi_old + ((x_new - x_old) * grad_old).sum(-1)
-    depth = torch.relu(phi_new + margin).unsqueeze(-1)  # how far past the margin
-    x = x_new - depth * nrm
+    phi, nrm = wall_lookup(x, scene)
+    depth = torch.relu(phi + margin).unsqueeze(-1)  # how far past the margin
     into = torch.where(depth > 0, torch.relu((v * nrm).sum(-1, keepdim=True)), torch.zeros_like(depth))
-    return x, v - into * nrm
+    return x - depth * nrm, v - into * nrm
 
 
 def leaving(x: torch.Tensor, scene: Scene) -> torch.Tensor:

@@ -4,8 +4,8 @@ Geometry is shapely polygons (or WKT), the JuPedSim / PedPy convention: a walkab
 obstacles as holes, exits where people leave, goals people head for. Everything is rasterised once
 onto the grid nodes (flat [ny * nx] tensors, the layout of `Stencil.index`), so a step only indexes.
 
-Resolution: walls and exits are seen at the grid's spacing; walls thinner than a cell are not
-resolved, so draw obstacles at least one cell thick.
+Resolution: exits and the grid boundary (eq. 4) see the grid's spacing; people are kept out of walls
+through a signed distance a few times finer (`wall_fine`), so obstacles down to about half a cell hold.
 """
 
 from __future__ import annotations
@@ -94,6 +94,9 @@ class Scene:
         static: [n_cells, 3] (goal_dir, sdf) stacked: gathered once per step.
         centre: (x, y) of the centripetal force, or None.
         body_forces: names of the body-force terms the scene uses (`goal`, `centripetal`).
+        wall_fine: [nyf * nxf, 3] (sdf, normal) on nodes `fine` times finer than the grid, where
+            people are kept inside (bilinear lookups resolve obstacles down to a fraction of a cell).
+        fine: refinement factor of wall_fine (4, less for very large grids).
         has_walls, walkable, exits, goals: the geometry it came from.
     """
 
@@ -103,6 +106,8 @@ class Scene:
     exit_cell: torch.Tensor
     goal_dir: torch.Tensor
     static: torch.Tensor
+    wall_fine: torch.Tensor | None = None
+    fine: int = 1
     centre: tuple[float, float] | None = None
     body_forces: tuple[str, ...] = ()
     has_walls: bool = False
@@ -149,6 +154,14 @@ class Scene:
             normal = np.where((sdf > -band_cells * grid.dx)[:, None], normal, 0.0)
         else:
             sdf, normal = np.full(xs.shape, -NO_WALL), np.zeros((xs.size, 2))
+        fine = next(f for f in (4, 2, 1) if grid.n_cells * f * f <= 4_000_000 or f == 1)
+        wall_fine = None
+        if walk is not None:
+            h = grid.dx / fine
+            fx, fy = np.meshgrid(grid.x0 + (np.arange(grid.nx * fine) + 0.5) * h,
+                                 grid.y0 + (np.arange(grid.ny * fine) + 0.5) * h)
+            f_sdf, f_normal = signed_distance(walk, fx.ravel(), fy.ravel())
+            wall_fine = np.concatenate((f_sdf[:, None], f_normal), axis=1)
         exit_cell = cells_inside(list(exit_g), xs, ys) if exit_g else np.zeros(xs.shape, dtype=bool)
         goal_dir = direction_to(list(goal_g), xs, ys) if goal_g else np.zeros((xs.size, 2))
 
@@ -158,6 +171,7 @@ class Scene:
         return cls(grid=grid, sdf=sdf_t, wall_normal=t(normal),
                    exit_cell=torch.as_tensor(exit_cell, device=device), goal_dir=goal_t,
                    static=torch.cat((goal_t, sdf_t.unsqueeze(-1)), dim=-1),
+                   wall_fine=None if wall_fine is None else t(wall_fine), fine=fine,
                    centre=None if centre is None else (float(centre[0]), float(centre[1])),
                    body_forces=body_forces, has_walls=walk is not None, walkable=walk, exits=exit_g,
                    goals=goal_g)
@@ -168,5 +182,6 @@ class Scene:
             return a.to(device=device, dtype=dtype if a.is_floating_point() else None)
         return Scene(grid=self.grid, sdf=mv(self.sdf), wall_normal=mv(self.wall_normal),
                      exit_cell=mv(self.exit_cell), goal_dir=mv(self.goal_dir), static=mv(self.static),
+                     wall_fine=None if self.wall_fine is None else mv(self.wall_fine), fine=self.fine,
                      centre=self.centre, body_forces=self.body_forces, has_walls=self.has_walls,
                      walkable=self.walkable, exits=self.exits, goals=self.goals)

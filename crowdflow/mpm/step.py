@@ -33,7 +33,7 @@ GridForce = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 J_MIN, J_MAX = 0.1, 10.0  # safe range of the volume ratio
 MAX_MOVE = 0.5  # largest move per step, in cells (a limiter; CFL substepping keeps moves far below)
-WALL_MARGIN = 0.05  # people's centres kept this many cells inside the walkable area
+WALL_MARGIN = 0.1  # people's centres kept this many cells inside the walkable area
 
 
 class PhaseTimer:
@@ -115,8 +115,7 @@ def grid_update(grid_sums: torch.Tensor, scene: Scene, params: MaterialParams, d
                      velocity=velocity.reshape(ny, nx, 2))
 
 
-def g2p_move(st: Stencil, state: ParticleState, grid: GridState, scene: Scene, dt: float,
-             phi: torch.Tensor | None, grad_phi: torch.Tensor | None):
+def g2p_move(st: Stencil, state: ParticleState, grid: GridState, scene: Scene, dt: float):
     """Eq. 5-7: new v, C, J, x; then the move limiter and the wall projection.
 
     Returns:
@@ -132,7 +131,8 @@ def g2p_move(st: Stencil, state: ParticleState, grid: GridState, scene: Scene, d
     move = move * (limit / length.clamp_min(limit))  # identity unless a move exceeds half a cell
     x = state.x + move
     if scene.has_walls:
-        x, v = wall_projection(x, v, state.x, phi, grad_phi, WALL_MARGIN * dx)
+        for _ in range(2):  # a second pass settles corners, where one normal is not enough
+            x, v = wall_projection(x, v, scene, WALL_MARGIN * dx)
     return x, v, C, J
 
 
@@ -153,8 +153,7 @@ def step_full(state: ParticleState, scene: Scene, params: MaterialParams, dt: fl
     mass = torch.where(alive, state.mass, torch.zeros_like(state.mass))
     with _phase(timer, "stencil"):
         st = stencil(state.x, scene.grid)
-        need_scene = scene.has_walls or GOAL in scene.body_forces
-        static_p, grad_phi = scene_at_particles(st, scene) if need_scene else (None, None)
+        static_p = scene_at_particles(st, scene)[0] if GOAL in scene.body_forces else None
     ctx = ForceContext(state=state, scene=scene, params=params, dt=dt, st=st, alive=alive, mass=mass,
                        static_p=static_p)
     forces = particle_forces(ctx, params.terms + scene.body_forces, timer)
@@ -163,8 +162,7 @@ def step_full(state: ParticleState, scene: Scene, params: MaterialParams, dt: fl
     with _phase(timer, "grid"):
         grid = grid_update(sums, scene, params, dt, grid_force)
     with _phase(timer, "g2p"):
-        phi = static_p[:, 2] if static_p is not None else None
-        x, v, C, J = g2p_move(st, state, grid, scene, dt, phi, grad_phi)
+        x, v, C, J = g2p_move(st, state, grid, scene, dt)
         left = state.left | (alive & leaving(x, scene))
         keep = alive.unsqueeze(-1)
         new = state.replace(
