@@ -61,3 +61,11 @@ VAR_STRESS = "stress"  # crowd-material stress magnitude on the grid
 ATTR_SIGNED = "signed"  # 1 where a variable is signed (diverging colour map centred on zero)
 ATTR_THRESHOLD = "danger_threshold"  # the level above which a variable is outlined as dangerous
 ATTR_QUANTITY = "quantity"  # which quantity an analysis.nc holds
+
+# --- prediction.nc (added by the learning issue) --------------------------------------------
+VAR_U_TRIAL = "u_trial"  # per-trial x velocity, dims (trial, time, y, x)
+VAR_V_TRIAL = "v_trial"
+VAR_MASS_TRIAL = "mass_trial"
+ATTR_START_TIME = "start_time"  # s, time of the observed frame the rollout starts from
+ATTR_START_FRAME = "start_frame"
+ATTR_MODEL = "model"  # the variant name

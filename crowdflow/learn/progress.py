@@ -1,0 +1,35 @@
+"""A rich progress bar for training: clips of the epoch, loss, stage, validation, ETA."""
+
+from __future__ import annotations
+
+from crowdflow.ui import progress, say
+
+
+class TrainProgress:
+    """Context manager; `clip(done, total, stage, loss)` and `epoch(record)` are the train callbacks."""
+
+    def __init__(self, epochs: int, *, variant_name: str) -> None:
+        self.epochs = epochs
+        self.name = variant_name
+        self.bar = progress("clips")
+        self.task = None
+        self.total_epochs_done = 0
+
+    def __enter__(self) -> TrainProgress:
+        self.bar.__enter__()
+        self.task = self.bar.add_task(f"train {self.name}", total=None)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.__exit__(*exc)
+
+    def clip(self, done: int, total: int, stage: str, loss: float) -> None:
+        self.bar.update(self.task, total=total * self.epochs, completed=self.total_epochs_done * total + done,
+                        description=f"train {self.name} [{stage}] epoch {self.total_epochs_done + 1}/{self.epochs} "
+                                    f"loss {loss:.4f}")
+        self._per_epoch = total
+
+    def epoch(self, r: dict) -> None:
+        self.total_epochs_done = r["epoch"] + 1
+        self.bar.console.print(f"epoch {r['epoch'] + 1:>3}  {r['stage']:<13} train {r['train_loss']:.4f}  "
+                               f"val {r['val_loss']:.4f}  Errvel {r['val_errvel']:.4g}  {r['seconds']:.1f} s")
