@@ -71,7 +71,7 @@ class Splits:
     def describe(self) -> str:
         if self.by_video:
             return "/".join(str(len(s)) for s in (self.train, self.val, self.test)) + " videos"
-        return "/".join(f"{100 * f:.0f}" for f in self.fractions()) + " % frames"
+        return "/".join(f"{100 * f:.0f}" for f in self.fractions()) + " %"
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -36,13 +36,14 @@ def datasets(
             console.print(f"  {mark}  {f}  ({p})")
         return
     table = Table(title="datasets", title_justify="left")
-    for col in ("name", "kind", "files", "px/m", "radius px", "fps", "horizon s", "splits", "body force"):
-        table.add_column(col)
+    table.add_column("name", no_wrap=True)
+    for col in ("kind", "files", "px/m", "radius px", "fps", "horizon", "splits", "force"):
+        table.add_column(col, overflow="fold")
     for st in list_datasets():
         ds = st.dataset
         files = f"[green]{st.present}/{st.total}[/]" if st.present == st.total else f"[red]{st.present}/{st.total}[/]"
         table.add_row(ds.name, ds.kind, files, f"{ds.px_per_m:g}" if ds.px_per_m else "-",
-                      f"{ds.particle_radius:g}", f"{ds.fps:g}" if ds.fps else "video", f"{ds.horizon:g}",
+                      f"{ds.particle_radius:g}", f"{ds.fps:g}" if ds.fps else "video", f"{ds.horizon:g} s",
                       ds.splits.describe(), ds.body_force)
     console.print(table)
     console.print("files are looked for in " + ", ".join(str(r) for r in data_roots())

@@ -165,8 +165,11 @@ def _resolve(name: str, parsed, given, path: Path, option: str):
 
 
 def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None = None,
-                      frame_step: int = DEFAULT_FRAME_STEP) -> Trajectories:
-    """Read a PeTrack / Juelich text file (`id frame x y [z]`, optional `.gz`), positions in metres."""
+                      frame_step: int = DEFAULT_FRAME_STEP, fps_option: str = "--fps") -> Trajectories:
+    """Read a PeTrack / Juelich text file (`id frame x y [z]`, optional `.gz`), positions in metres.
+
+    fps_option names the caller's option for the frame rate in error messages.
+    """
     import pandas as pd
 
     path = Path(path)
@@ -187,7 +190,7 @@ def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None 
         raise BadInput(f"cannot read trajectories from {path} ({exc})",
                        "pass a PeTrack text file with columns `id frame x y z`") from exc
     parsed_fps, parsed_unit = parse_header(header)
-    fps = float(_resolve("frame rate", parsed_fps, fps, path, "--fps"))
+    fps = float(_resolve("frame rate", parsed_fps, fps, path, fps_option))
     unit = _resolve("unit", parsed_unit, unit, path, "--unit")
     if df.shape[1] < 4:
         raise BadInput(f"{path} has {df.shape[1]} columns, expected `id frame x y [z]`",
@@ -228,14 +231,14 @@ def read_jupedsim_geometry(path: Path) -> str:
 
 
 def read_trajectories(path: Path, *, fps: float | None = None, unit: str | None = None,
-                      frame_step: int = DEFAULT_FRAME_STEP) -> Trajectories:
+                      frame_step: int = DEFAULT_FRAME_STEP, fps_option: str = "--fps") -> Trajectories:
     """Read trajectories from a PeTrack text file (`.txt`, `.txt.gz`, ...) or a JuPedSim sqlite file."""
     path = Path(path)
     if not path.is_file():
         raise BadInput(f"trajectory file not found: {path}", "check the path")
     if path.suffix.lower() in SQLITE_SUFFIXES or _is_sqlite(path):
         return read_jupedsim_sqlite(path, frame_step=frame_step)
-    return read_juelich_text(path, fps=fps, unit=unit, frame_step=frame_step)
+    return read_juelich_text(path, fps=fps, unit=unit, frame_step=frame_step, fps_option=fps_option)
 
 
 def _is_sqlite(path: Path) -> bool:

@@ -61,7 +61,7 @@ def resolve_source(source: str | Path, *, geometry: Path | None = None, traj_fps
 
 def _synth(ctx: StageContext) -> dict:
     p = ctx.params
-    traj = read_trajectories(ctx.inputs["trajectories"], fps=p["traj_fps"], unit=p["unit"])
+    traj = read_trajectories(ctx.inputs["trajectories"], fps=p["traj_fps"], unit=p["unit"], fps_option="--traj-fps")
     geometry = parse_geometry(p["geometry"], source="geometry") if p["geometry"] else None
     sp = SynthParams(**{k: p[k] for k in SYNTH_PARAMS})
     return synthesize(traj, geometry, sp, ctx.out_dir, source_name=p.get("label", ""),
