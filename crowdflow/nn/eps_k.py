@@ -29,13 +29,14 @@ class ParticleNetConfig:
     Attributes:
         channels: hidden sizes per layer (paper: (32, 64, 128, 256)).
         kernel: continuous-convolution filter cells per axis (paper: 4).
-        radius_factor: neighbourhood ball radius in particle radii (paper: 10).
+        radius_factor: neighbourhood ball radius in particle radii (paper: 10; 6 here: a dense
+            crowd has ~3x fewer pairs, the continuous convolution is ~3x cheaper).
         output_range: the 0.8 of eps0 (1 + 0.8 tanh(.)).
     """
 
     channels: tuple[int, ...] = (16, 32, 32)
     kernel: int = 4
-    radius_factor: float = 10.0
+    radius_factor: float = 6.0
     output_range: float = 0.8
 
 

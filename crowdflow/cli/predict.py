@@ -1,0 +1,36 @@
+"""`crowdflow predict`: roll a trained model out from one observed frame."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from crowdflow.cli.options import CacheDir, Force, Output
+
+ORDER = 40
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("predict")
+    def predict_cmd(
+        model: Annotated[Optional[Path], typer.Option("--model", help="model.pt (default: the latest trained).")] = None,
+        fields: Annotated[Optional[Path], typer.Option("--fields", help="fields.nc holding the start frame "
+                                                       "(default: the latest grid).")] = None,
+        start: Annotated[str, typer.Option("--start", help="Time of the observed start frame (e.g. 4s).")] = "0",
+        horizon: Annotated[str, typer.Option("--horizon", help="Predict every frame interval up to this.")] = "2s",
+        times: Annotated[Optional[str], typer.Option("--times", help="Exact times after the start instead, "
+                                                     "e.g. 0.5s,1s,2s.")] = None,
+        trials: Annotated[int, typer.Option("--trials", help="Stochastic trials (mean and spread written).")] = 10,
+        flow: Annotated[bool, typer.Option("--flow", help="Also write the predicted per-pixel flow (G2P).")] = False,
+        seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
+        cache_dir: CacheDir = None,
+        force: Force = False,
+        output: Output = None,
+    ) -> None:
+        """Predict u, v, mass at any times from ONE observed frame; trajectories of the people too."""
+        from crowdflow.cache import default_store
+        from crowdflow.learn.cli_support import predict_from_cli
+        predict_from_cli(model=model, fields=fields, start=start, horizon=horizon, times=times, trials=trials,
+                         flow=flow, seed=seed, store=default_store(cache_dir), force=force, output=output)

@@ -1,0 +1,45 @@
+"""`crowdflow train`: learn a CrowdMPM variant from fields (or a dataset's videos)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from crowdflow.cli.options import CacheDir, Force, Output
+
+ORDER = 30
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("train")
+    def train_cmd(
+        fields: Annotated[Optional[list[Path]], typer.Option("--fields", help="fields.nc to train on (repeatable); "
+                                                             "each is split 60/20/20 % in time.")] = None,
+        dataset: Annotated[Optional[str], typer.Option("--dataset", help="Train on a dataset's gridded videos.")] = None,
+        model: Annotated[str, typer.Option("--model", help="Variant: fluid, fluid-learned, crowd, crowd-active, "
+                                           "full, or a .toml.")] = "full",
+        epochs: Annotated[int, typer.Option("--epochs", help="Number of epochs.")] = 10,
+        clip: Annotated[Optional[str], typer.Option("--clip", help="Training clip length (e.g. 2s); "
+                                                    "default: the variant's.")] = None,
+        radius: Annotated[Optional[float], typer.Option("--radius", help="Particle radius in the fields' space "
+                                                        "units (default: the dataset's, or 0.2 m).")] = None,
+        drop_frames: Annotated[float, typer.Option("--drop-frames", help="Share of training frames removed at "
+                                                   "random (missing frames drop out of the loss).")] = 0.0,
+        lr: Annotated[Optional[float], typer.Option("--lr", help="Adam learning rate (default: the variant's, "
+                                                    "1e-4).")] = None,
+        clips_per_epoch: Annotated[Optional[int], typer.Option("--clips-per-epoch", help="Clips per epoch.")] = None,
+        device: Annotated[str, typer.Option("--device", help="cpu or cuda.")] = "cpu",
+        seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same model).")] = 0,
+        resume: Annotated[Optional[Path], typer.Option("--resume", help="Continue training this model.pt.")] = None,
+        cache_dir: CacheDir = None,
+        force: Force = False,
+        output: Output = None,
+    ) -> None:
+        """Train CrowdMPM: MSE on grid velocities over observed frames, staged, best checkpoint kept."""
+        from crowdflow.cache import default_store
+        from crowdflow.learn.cli_support import train_from_cli
+        train_from_cli(fields=fields or [], dataset=dataset, model=model, epochs=epochs, clip=clip, radius=radius,
+                       drop_frames=drop_frames, lr=lr, clips_per_epoch=clips_per_epoch, device=device, seed=seed,
+                       resume=resume, store=default_store(cache_dir), force=force, output=output)

@@ -1,0 +1,65 @@
+"""The one library call behind each of `crowdflow train` and `crowdflow predict`: resolve inputs, run the stage."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from crowdflow.cache.stage import upstream
+from crowdflow.errors import BadInput
+from crowdflow.learn.stages import run_predict, run_train
+from crowdflow.learn.variants import load_variant
+from crowdflow.ui import say
+
+
+def dataset_fields(name: str, store) -> tuple[list, float | None]:
+    """Grid artifacts for every video of a dataset (found in the cache or computed), and its radius."""
+    from crowdflow.datasets import require_dataset
+    ds = require_dataset(name)
+    try:
+        from crowdflow.pipeline import dataset_grids  # the lead's chain resolver, where it exists
+    except ImportError:
+        raise BadInput(f"--dataset {name}: resolving a dataset's extract and grid chain is not available yet",
+                       "run `crowdflow extract` and `crowdflow grid` on its videos and pass --fields") from None
+    return dataset_grids(ds, store=store, report=say), ds.particle_radius
+
+
+def train_from_cli(*, fields: list[Path], dataset: str | None, model: str, epochs: int, clip: str | None,
+                   radius: float | None, drop_frames: float, lr: float | None, clips_per_epoch: int | None,
+                   device: str, seed: int, resume: Path | None, store, force: bool, output: Path | None):
+    from crowdflow.learn.model import CrowdMPM, DataScales
+    from crowdflow.learn.predict import parse_seconds
+    variant = load_variant(model)
+    if epochs < 1:
+        raise BadInput(f"--epochs {epochs} must be >= 1")
+    if device not in ("cpu", "cuda"):
+        raise BadInput(f"--device {device}", "use cpu or cuda")
+    inputs: list = list(fields)
+    if dataset:
+        grids, ds_radius = dataset_fields(dataset, store)
+        inputs += grids
+        radius = radius or ds_radius
+    if not inputs:
+        raise BadInput("nothing to train on", "pass --fields FIELDS.nc or --dataset NAME")
+    clip_s = parse_seconds(clip, what="--clip") if clip else None
+    if clip_s is not None and clip_s <= 0:
+        raise BadInput(f"--clip {clip} must be > 0")
+    n = CrowdMPM(variant, DataScales(radius=1.0, velocity_scale=1.0)).n_params
+    say(f"train    {variant.name}: {n:,} parameters (the paper's full model: 3.06 M)")
+    params = {"model": model, "epochs": epochs, "seed": seed, "radius": radius, "clip": clip_s,
+              "drop_frames": drop_frames, "lr": lr, "clips_per_epoch": clips_per_epoch, "dataset": dataset or "",
+              "device": device}
+    if resume:
+        params["resume"] = str(resume)
+    result = run_train(inputs, params, store=store, force=force, out=output, report=say)
+    meta = result.entry.manifest.get("meta", {})
+    say(f"train    best epoch {meta.get('best_epoch', -1) + 1}: val loss {meta.get('best_val', float('nan')):.4g}, "
+        f"Errvel {meta.get('val_errvel') or float('nan'):.4g}")
+    return result
+
+
+def predict_from_cli(*, model: Path | None, fields: Path | None, start: str, horizon: str, times: str | None,
+                     trials: int, flow: bool, seed: int, store, force: bool, output: Path | None):
+    model_in = model if model is not None else upstream(store, "train", for_stage="predict", report=say)
+    fields_in = fields if fields is not None else upstream(store, "grid", for_stage="predict", report=say)
+    params = {"start": start, "horizon": horizon, "times": times, "trials": trials, "seed": seed, "flow": flow}
+    return run_predict(model_in, fields_in, params, store=store, force=force, out=output, report=say)
