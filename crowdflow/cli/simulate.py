@@ -1,0 +1,83 @@
+"""`crowdflow simulate --scene SCENE`: what-if crowd simulation on the CrowdMPM engine."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from crowdflow.cli.options import CacheDir, Force
+
+ORDER = 70
+
+
+def parse_seconds(text: str | None) -> float | None:
+    """`20s`, `20`, `1.5 min` -> seconds."""
+    from crowdflow.errors import BadInput
+
+    if text is None:
+        return None
+    s = text.strip().lower().replace(" ", "")
+    scale = 60.0 if s.endswith("min") else 1.0
+    s = s[:-3] if s.endswith("min") else s.rstrip("s")
+    try:
+        return float(s) * scale
+    except ValueError:
+        raise BadInput(f"--duration '{text}' is not a time", "write it as 20s, 20 or 1.5min") from None
+
+
+def simulate_command(
+    scene: Annotated[str, typer.Option("--scene", help="Scene file (.toml) or the name of one in configs/scenes "
+                                       "(bottleneck, enclosed-push, evacuation, ...).", show_default=False)],
+    model: Annotated[Optional[Path], typer.Option("--model", help="model.pt of `crowdflow train` (fields in metres) "
+                                                  "for the crowd material.", show_default=False)] = None,
+    set_values: Annotated[Optional[str], typer.Option("--set", help="Hand-set material, e.g. eps=100,k=0 "
+                                                      "(eps: mass s-2, k: force; 0 switches a term off; also r_a, "
+                                                      "r_b, desired_speed, goal_weight, goal_tau, gamma).",
+                                                      show_default=False)] = None,
+    people: Annotated[Optional[int], typer.Option("--people", help="Head count spread over the spawn areas.",
+                                                  show_default=False)] = None,
+    density: Annotated[Optional[float], typer.Option("--density", help="Persons per m2 in the spawn areas.",
+                                                     show_default=False)] = None,
+    duration: Annotated[Optional[str], typer.Option("--duration", help="Run length, e.g. 20s (default: the "
+                                                    "scene's).", show_default=False)] = None,
+    fps: Annotated[Optional[float], typer.Option("--fps", help="Recorded frames per second (default: the "
+                                                 "scene's).", show_default=False)] = None,
+    exit_width: Annotated[Optional[str], typer.Option("--exit-width", help="What-if: exits with a door line "
+                                                      "this wide, e.g. 2m.", show_default=False)] = None,
+    exit_name: Annotated[Optional[str], typer.Option("--exit", help="Only resize this exit (by name).",
+                                                     show_default=False)] = None,
+    add_obstacle: Annotated[Optional[list[str]], typer.Option("--add-obstacle", help="What-if: an obstacle, "
+                                                              "\"POINT (x y)\" (a pillar of --radius) or a "
+                                                              "POLYGON; repeatable.", show_default=False)] = None,
+    radius: Annotated[float, typer.Option("--radius", help="Radius (m) of point obstacles.")] = 0.5,
+    event: Annotated[Optional[list[str]], typer.Option("--event", help="Timed event KIND@TIME WKT [key=value]: "
+                                                       "add-obstacle, remove-obstacle, repel (an explosion), "
+                                                       "attract (an evacuation call), e.g. \"repel@5 POINT (3 4) "
+                                                       "radius=1.5 strength=4\"; repeatable.",
+                                                       show_default=False)] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Random seed of the initial positions.")] = 0,
+    video: Annotated[bool, typer.Option("--video/--no-video", help="Write simulate.mp4.")] = True,
+    threads: Annotated[int, typer.Option("--threads", help="Torch CPU threads (1 is fastest below a few "
+                                         "thousand people).")] = 1,
+    output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Also copy every output into this "
+                                                   "folder.", show_default=False)] = None,
+    cache_dir: CacheDir = None,
+    force: Force = False,
+) -> None:
+    """What-if simulation: trajectories, fields.nc, stress map and MP4; people out per exit, peak density and stress."""
+    from crowdflow.cache.store import default_store
+    from crowdflow.sim.edits import parse_length
+    from crowdflow.sim.run import parse_set
+    from crowdflow.sim.stage import WhatIf, simulate
+
+    what_if = WhatIf(exit_width=parse_length(exit_width) if exit_width is not None else None, exit_name=exit_name,
+                     obstacles=tuple((o, radius) for o in (add_obstacle or [])), events=tuple(event or []))
+    simulate(scene, store=default_store(cache_dir), what_if=what_if, set_values=parse_set(set_values), model=model,
+             people=people, density=density, duration=parse_seconds(duration), fps=fps, seed=seed, video=video,
+             threads=threads, out_dir=output, force=force)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("simulate")(simulate_command)

@@ -1,0 +1,115 @@
+"""What-if edits of a scene's geometry: a wider (or narrower) exit, an added obstacle.
+
+Exit width: an exit with a `door` (the opening's centre line) and a `depth` is resized about the
+door's centre along the door line. The opening is the rectangle door x depth; the new walkable
+area is (walkable + new opening) - (old opening - new opening), so walls move to the new
+edges, and the exit's area is stretched along the door line by new / old width.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import shapely
+from shapely import affinity
+from shapely.geometry import Polygon
+from shapely.geometry.base import BaseGeometry
+
+from crowdflow.errors import BadInput
+from crowdflow.sim.scene_file import Exit, SceneConfig
+
+
+def opening(door: BaseGeometry, width: float, depth: float) -> Polygon:
+    """The rectangle of an opening: `width` along the door line, `depth` across it, centred on it."""
+    (x0, y0), (x1, y1) = np.asarray(door.coords)[[0, -1]]
+    c = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+    u = np.array([x1 - x0, y1 - y0]) / math.hypot(x1 - x0, y1 - y0)
+    n = np.array([-u[1], u[0]])
+    hw, hd = width / 2, depth / 2
+    corners = [c + su * hw * u + sn * hd * n for su, sn in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    return Polygon(corners)
+
+
+def stretch_along(geom: BaseGeometry, door: BaseGeometry, factor: float) -> BaseGeometry:
+    """Scale a geometry by `factor` along the door line, about the door's centre."""
+    (x0, y0), (x1, y1) = np.asarray(door.coords)[[0, -1]]
+    angle = math.degrees(math.atan2(y1 - y0, x1 - x0))
+    c = ((x0 + x1) / 2, (y0 + y1) / 2)
+    g = affinity.rotate(geom, -angle, origin=c)
+    g = affinity.scale(g, xfact=factor, yfact=1.0, origin=c)
+    return affinity.rotate(g, angle, origin=c)
+
+
+def resize_exit(ex: Exit, walkable: BaseGeometry, width: float) -> tuple[Exit, BaseGeometry]:
+    """The exit at `width` (m) and the walkable area with its opening resized."""
+    old = ex.width
+    old_open = opening(ex.door, old, ex.depth)
+    new_open = opening(ex.door, width, ex.depth)
+    walk = walkable.union(new_open).difference(old_open.difference(new_open))
+    door = stretch_along(ex.door, ex.door, width / old)
+    area = stretch_along(ex.area, ex.door, width / old)
+    return Exit(name=ex.name, area=area, door=door, depth=ex.depth), walk
+
+
+def with_exit_width(cfg: SceneConfig, width: float, *, name: str | None = None) -> SceneConfig:
+    """The scene with its exit (the named one, or every exit with a door) `width` metres wide."""
+    if not (width > 0 and math.isfinite(width)):
+        raise BadInput(f"--exit-width {width} must be a positive width in metres", "e.g. --exit-width 2m")
+    doors = [e for e in cfg.exits if e.door is not None and (name is None or e.name == name)]
+    if not doors:
+        names = ", ".join(e.name for e in cfg.exits if e.door is not None) or "none"
+        what = f"no exit named '{name}' with a door" if name else "no exit with a door line"
+        raise BadInput(f"scene {cfg.name} has {what} to resize (exits with doors: {names})",
+                       "add door = \"LINESTRING (...)\" and depth to the exit in the scene file")
+    walk, exits = cfg.walkable, []
+    for e in cfg.exits:
+        if e in doors:
+            e, walk = resize_exit(e, walk, width)
+        exits.append(e)
+    if walk.geom_type != "Polygon":
+        walk = max(getattr(walk, "geoms", [walk]), key=lambda g: g.area)
+    return cfg.replace(walkable=walk, exits=tuple(exits))
+
+
+def parse_length(text: str | float) -> float:
+    """`2m`, `2 m`, `2.5`, `50cm` -> metres."""
+    if isinstance(text, (int, float)):
+        return float(text)
+    s = str(text).strip().lower().replace(" ", "")
+    scale = 1.0
+    if s.endswith("cm"):
+        s, scale = s[:-2], 0.01
+    elif s.endswith("m"):
+        s = s[:-1]
+    try:
+        return float(s) * scale
+    except ValueError:
+        raise BadInput(f"'{text}' is not a length", "write it as 2m, 1.5 or 80cm") from None
+
+
+def parse_geometry(text: str, what: str) -> BaseGeometry:
+    try:
+        return shapely.from_wkt(text)
+    except shapely.errors.GEOSException as exc:
+        raise BadInput(f"{what} '{text}' is not valid WKT ({exc})", 'write it as "POINT (x y)" or "POLYGON ((...))"') \
+            from None
+
+
+def with_obstacle(cfg: SceneConfig, geom: BaseGeometry | str, *, radius: float = 0.5) -> SceneConfig:
+    """The scene with one more obstacle: a polygon, or a point (a pillar) of `radius` metres."""
+    g = parse_geometry(geom, "--add-obstacle") if isinstance(geom, str) else geom
+    if g.geom_type == "Point":
+        if not (radius > 0 and math.isfinite(radius)):
+            raise BadInput(f"--radius {radius} must be a positive length in metres", "e.g. --radius 0.5")
+        g = g.buffer(radius)
+    if g.geom_type not in ("Polygon", "MultiPolygon") or g.area <= 0:
+        raise BadInput(f"--add-obstacle must be a POINT or a POLYGON, not a {g.geom_type}",
+                       'write it as "POINT (x y)" with --radius, or "POLYGON ((...))"')
+    walk = cfg.walkable_now()
+    if not g.intersects(walk):
+        raise BadInput(f"the obstacle at {g.centroid.x:.3g}, {g.centroid.y:.3g} lies outside the walkable area "
+                       f"{tuple(round(b, 3) for b in walk.bounds)}", "place it inside the scene")
+    if walk.difference(g).is_empty:
+        raise BadInput("the obstacle covers the whole walkable area", "make it smaller")
+    return cfg.replace(obstacles=cfg.obstacles + (g,))

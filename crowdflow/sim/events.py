@@ -1,0 +1,149 @@
+"""Timed events of a what-if run: obstacles added or removed, a repulsive point, an attraction.
+
+- `add-obstacle` / `remove-obstacle` at `time`: the scene is rasterised again (walls, normals),
+  people inside a new obstacle are pushed out by the wall projection of the next step.
+- `repel` from `time` (an explosion, a fire): everyone within `radius` of `at` accelerates away
+  from it, a = strength (1 - d / radius) (m s-2), until `until`.
+- `attract` from `time` (an evacuation call): everyone (within `radius`, default everywhere)
+  relaxes towards walking at `speed` towards `at`, a = strength (speed e - v) / 1 s.
+
+On the command line: `--event "repel@5 POINT (3 4) radius=1.5 strength=4"`, i.e.
+`KIND@TIME WKT [key=value ...]`. The accelerations of the active events are applied to the
+particles' velocities before each frame's steps (operator splitting of an external body force).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+import shapely
+import torch
+from shapely.geometry.base import BaseGeometry
+
+from crowdflow.errors import BadInput
+
+KINDS = ("add-obstacle", "remove-obstacle", "repel", "attract")
+EVENT_KEYS = {"time", "kind", "at", "radius", "strength", "speed", "until"}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Event:
+    """One timed event.
+
+    Attributes:
+        time: s, when it starts; until: s, when it stops (repel / attract; inf = never).
+        kind: one of KINDS.
+        at: geometry (a point, or a polygon for an obstacle); an obstacle point is buffered by radius.
+        radius: m (obstacle radius, or the reach of repel / attract; inf = everywhere).
+        strength: m s-2 (repel) or 1 (attract: fraction of the gap to the wanted velocity per second).
+        speed: m s-1 wanted by attract.
+    """
+
+    time: float
+    kind: str
+    at: BaseGeometry
+    radius: float = 0.5
+    strength: float = 3.0
+    speed: float = 1.5
+    until: float = math.inf
+
+    @property
+    def obstacle(self) -> BaseGeometry:
+        """The obstacle polygon of an add / remove event."""
+        return self.at.buffer(self.radius) if self.at.geom_type == "Point" else self.at
+
+    @property
+    def is_force(self) -> bool:
+        return self.kind in ("repel", "attract")
+
+    def active(self, t: float) -> bool:
+        return self.time <= t < self.until
+
+
+def _check(ev: Event, fail) -> Event:
+    if ev.kind not in KINDS:
+        raise fail(f"unknown event kind '{ev.kind}'", f"valid kinds: {', '.join(KINDS)}")
+    if ev.time < 0 or not math.isfinite(ev.time):
+        raise fail(f"event time {ev.time} must be >= 0", "give the time in seconds from the start")
+    if not ev.radius > 0:
+        raise fail(f"event radius {ev.radius} must be > 0", "give radius in metres")
+    if ev.is_force and ev.at.geom_type != "Point":
+        raise fail(f"a {ev.kind} event acts from a point, not a {ev.at.geom_type}", 'give at = "POINT (x y)"')
+    if ev.until <= ev.time:
+        raise fail(f"event until={ev.until} is not after its time {ev.time}", "give until > time")
+    return ev
+
+
+def event_from_table(t: dict, *, where: str, fail, valid: set[str] = EVENT_KEYS) -> Event:
+    """An Event from a scene file's [[events]] table (`fail(message, hint)` makes the error)."""
+    if not isinstance(t, dict):
+        raise fail(f"{where} must be a table", "write it as [[events]]")
+    unknown = sorted(set(t) - valid)
+    if unknown:
+        raise fail(f"unknown key {', '.join(map(repr, unknown))} in {where}", f"valid keys: {', '.join(sorted(valid))}")
+    for key in ("time", "kind", "at"):
+        if key not in t:
+            raise fail(f"{where} has no {key}", "an event needs time, kind and at")
+    try:
+        at = shapely.from_wkt(str(t["at"]))
+    except shapely.errors.GEOSException as exc:
+        raise fail(f"{where}.at is not valid WKT ({exc})", 'write at = "POINT (x y)"') from None
+    nums = {}
+    for key in ("time", "radius", "strength", "speed", "until"):
+        if key in t:
+            val = t[key]
+            if isinstance(val, bool) or not isinstance(val, (int, float)):
+                raise fail(f"{where}.{key} = {val!r} is not a number", f"write {key} as a number")
+            nums[key] = float(val)
+    if "radius" not in nums and str(t["kind"]) in ("repel", "attract"):
+        nums["radius"] = 1.5 if t["kind"] == "repel" else math.inf
+    return _check(Event(kind=str(t["kind"]), at=at, **nums), lambda m, h: fail(f"{where}: {m}", h))
+
+
+_CLI = re.compile(r"^\s*(?P<kind>[a-z-]+)\s*@\s*(?P<time>[0-9.eE+-]+)\s*s?\s+(?P<rest>.+)$")
+
+
+def parse_event(text: str) -> Event:
+    """An Event from `KIND@TIME WKT [key=value ...]`, e.g. `repel@5 POINT (3 4) radius=1.5 strength=4`."""
+    hint = 'write --event "KIND@TIME WKT [radius=R strength=S speed=V until=T]", e.g. "repel@5 POINT (3 4) radius=1.5"'
+    m = _CLI.match(text)
+    if not m:
+        raise BadInput(f"cannot read the event '{text}'", hint)
+    rest = m["rest"]
+    close = rest.rfind(")")
+    if close < 0:
+        raise BadInput(f"the event '{text}' has no WKT geometry", hint)
+    wkt, opts = rest[: close + 1], rest[close + 1:].split()
+    table: dict = {"kind": m["kind"], "at": wkt}
+    try:
+        table["time"] = float(m["time"])
+        for kv in opts:
+            key, _, val = kv.partition("=")
+            table[key] = float(val.rstrip("sm"))
+    except ValueError:
+        raise BadInput(f"the event '{text}' has a value that is not a number", hint) from None
+
+    def fail(message: str, h: str) -> BadInput:
+        return BadInput(f"--event '{text}': {message}", h)
+    return event_from_table(table, where="event", fail=fail)
+
+
+def event_acceleration(x: torch.Tensor, v: torch.Tensor, events: tuple[Event, ...], t: float) -> torch.Tensor | None:
+    """[N, 2] acceleration (m s-2) of the repel / attract events active at time t, None when none is."""
+    acc = None
+    for ev in events:
+        if not (ev.is_force and ev.active(t)):
+            continue
+        p = torch.tensor([ev.at.x, ev.at.y], dtype=x.dtype, device=x.device)
+        away = x - p
+        d = away.norm(dim=-1, keepdim=True)
+        e = away / d.clamp_min(1e-6)
+        if ev.kind == "repel":
+            a = ev.strength * torch.clamp(1.0 - d / ev.radius, min=0.0) * e
+        else:
+            reach = (d <= ev.radius).to(x.dtype)
+            a = reach * ev.strength * (-ev.speed * e - v)
+        acc = a if acc is None else acc + a
+    return acc

@@ -1,0 +1,304 @@
+"""A what-if run: people spawned into a scene, rolled forward on the CrowdMPM engine, recorded per frame.
+
+`simulate_scene` is a pure function of the scene, the parameters and the seed. Each recorded frame
+is advanced in CFL substeps (`crowdflow.mpm.cfl`); before each substep the accelerations of the
+active events are added to the velocities; obstacle events rebuild the static scene at their frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Union
+
+import numpy as np
+import shapely
+import torch
+
+from crowdflow.analysis.density import compute_density_from_particles
+from crowdflow.analysis.stress import compute_particle_stress, stress_on_grid
+from crowdflow.errors import BadInput
+from crowdflow.mpm.cfl import CFL, stable_dt, substeps
+from crowdflow.mpm.checks import diagnose, is_finite
+from crowdflow.mpm.grid import GridSpec
+from crowdflow.mpm.params import GOAL, REPULSION, STRESS, MaterialParams
+from crowdflow.mpm.scene import Scene
+from crowdflow.mpm.state import ParticleState
+from crowdflow.mpm.step import step_full
+from crowdflow.sim.events import Event, event_acceleration
+from crowdflow.sim.navigation import goal_field
+from crowdflow.sim.scene_file import SceneConfig
+from crowdflow.sim.spawn import place_people, random_points
+
+Params = Union[MaterialParams, Callable[[ParticleState], MaterialParams]]
+SET_KEYS = ("eps", "k", "r_a", "r_b", "desired_speed", "goal_weight", "goal_tau", "centripetal_weight", "gamma")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Material:
+    """Hand-set crowd material, scene units (m, s; mass = area at density 1).
+
+    Attributes:
+        eps: Young's modulus of eq. 9 (mass s-2; wave speed sqrt(eps) m s-1); 0 = no stress term.
+        k: strength of the exponential resistance, eq. 10 (force units); 0 = no resistance term.
+        r_a, r_b: incompressible and comfort radius (m); default 0.75 and 1.25 person radii.
+        desired_speed: v_d of the goal attraction (m s-1).
+        goal_weight, goal_tau: w and tau of the goal attraction (tau in s).
+        centripetal_weight: weight of the centripetal force.
+        gamma: wall damping of eq. 4.
+    """
+
+    eps: float = 1.0
+    k: float = 0.02
+    r_a: float | None = None
+    r_b: float | None = None
+    desired_speed: float = 1.3
+    goal_weight: float = 0.03
+    goal_tau: float = 0.02
+    centripetal_weight: float = 1.0
+    gamma: float = 1.0
+
+    @classmethod
+    def from_values(cls, values: dict[str, float]) -> Material:
+        unknown = sorted(set(values) - set(SET_KEYS))
+        if unknown:
+            raise BadInput(f"unknown parameter {', '.join(map(repr, unknown))}", f"valid: {', '.join(SET_KEYS)}")
+        return cls(**{k: float(v) for k, v in values.items()})
+
+    def params(self, radius: float, dtype=torch.float32) -> MaterialParams:
+        r_a = self.r_a if self.r_a is not None else 0.75 * radius
+        r_b = self.r_b if self.r_b is not None else 1.25 * radius
+        if not r_b > r_a > 0:
+            raise BadInput(f"comfort radius r_b={r_b:g} must exceed the incompressible radius r_a={r_a:g} > 0",
+                           "set r_a < r_b (metres)")
+        terms = tuple(t for t, on in ((STRESS, self.eps > 0), (REPULSION, self.k > 0)) if on)
+        return MaterialParams.uniform(eps=self.eps, k=self.k, r_a=r_a, r_b=r_b, dtype=dtype,
+                                      goal_weight=self.goal_weight, goal_tau=self.goal_tau,
+                                      desired_speed=self.desired_speed, centripetal_weight=self.centripetal_weight,
+                                      gamma=self.gamma, terms=terms)
+
+
+def parse_set(text: str | None) -> dict[str, float]:
+    """`eps=100,k=0.5` -> {"eps": 100.0, "k": 0.5}."""
+    out: dict[str, float] = {}
+    if not text:
+        return out
+    for item in text.split(","):
+        key, sep, val = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise BadInput(f"--set '{item}' is not key=value", f"write --set eps=100,k=0.5 (keys: {', '.join(SET_KEYS)})")
+        if key not in SET_KEYS:
+            raise BadInput(f"--set: unknown parameter '{key}'", f"valid: {', '.join(SET_KEYS)}")
+        try:
+            num = float(val)
+        except ValueError:
+            raise BadInput(f"--set {key}={val}: not a number", "give a number") from None
+        if not (math.isfinite(num) and num >= 0):
+            raise BadInput(f"--set {key}={val} must be a number >= 0", "give a non-negative value")
+        out[key] = num
+    return out
+
+
+@dataclass(frozen=True, kw_only=True)
+class Crowd:
+    """The people of a run and when they join."""
+
+    state: ParticleState
+    spawned: int
+    entering: int
+
+
+def make_crowd(cfg: SceneConfig, *, duration: float, people: int | None = None, density: float | None = None,
+               rng: np.random.Generator, dtype=torch.float32) -> Crowd:
+    """People of the spawn areas (counts overridden by --people or --density) and of the entrances."""
+    walk = cfg.walkable_now()
+    spawns = list(cfg.spawn)
+    if (people is not None or density is not None) and not spawns:
+        raise BadInput(f"scene {cfg.name} has no spawn area for --people / --density", "add [[spawn]] to the scene")
+    areas = [s.area.intersection(walk) for s in spawns]
+    total_area = sum(a.area for a in areas)
+    xs, vs, ts = [], [], []
+    for s, area in zip(spawns, areas):
+        if people is not None:
+            n = round(people * area.area / total_area)
+        elif density is not None:
+            n = round(density * area.area)
+        else:
+            n = s.people if s.people is not None else round(s.density * area.area)
+        pts = place_people(area, n, radius=0.5 * cfg.radius, rng=rng)
+        xs.append(pts), vs.append(np.tile(s.velocity, (len(pts), 1))), ts.append(np.full(len(pts), -math.inf))
+    spawned = sum(len(p) for p in xs)
+    entering = 0
+    for e in cfg.entrances:
+        stop = min(e.stop, duration)
+        n = max(0, math.floor((stop - e.start) * e.rate))
+        pts = random_points(e.area.intersection(walk), n, rng=rng)
+        xs.append(pts), vs.append(np.tile(e.velocity, (n, 1))), ts.append(e.start + np.arange(n) / e.rate)
+        entering += n
+    x = np.concatenate(xs) if xs else np.zeros((0, 2))
+    if len(x) == 0:
+        raise BadInput(f"scene {cfg.name} has nobody in it", "give --people N, --density D or a spawn area")
+    state = ParticleState.create(torch.as_tensor(x, dtype=dtype), torch.as_tensor(np.concatenate(vs), dtype=dtype),
+                                 radius=cfg.radius, entry_time=torch.as_tensor(np.concatenate(ts), dtype=dtype),
+                                 dtype=dtype)
+    return Crowd(state=state, spawned=spawned, entering=entering)
+
+
+def scene_grid(cfg: SceneConfig) -> GridSpec:
+    """The grid covering the walkable area and the exits, one cell of margin around."""
+    geoms = [cfg.walkable] + [e.area for e in cfg.exits]
+    x0, y0, x1, y1 = shapely.union_all(geoms).bounds
+    m = cfg.dx
+    return GridSpec.covering(x0=x0 - m, y0=y0 - m, width=x1 - x0 + 2 * m, height=y1 - y0 + 2 * m, dx=cfg.dx)
+
+
+def build_scene(cfg: SceneConfig, grid: GridSpec, *, added: tuple = (), removed: tuple = (),
+                dtype=torch.float32) -> Scene:
+    """The engine's static scene for the config, with event obstacles added / removed."""
+    obst = [o for o in cfg.obstacles if not any(o.intersects(r) for r in removed)] + list(added)
+    walk = cfg.walkable.difference(shapely.union_all(obst)) if obst else cfg.walkable
+    scene = Scene.build(grid, walkable=walk, exits=[e.area for e in cfg.exits], goals=cfg.goal_areas(),
+                        centre=cfg.centre, body_forces=cfg.body_forces, dtype=dtype)
+    if GOAL not in cfg.body_forces:
+        return scene
+    g = torch.as_tensor(goal_field(grid, walk, cfg.goal_areas(), scene.goal_dir.numpy()), dtype=dtype)
+    return dataclasses.replace(scene, goal_dir=g, static=torch.cat((g, scene.sdf.unsqueeze(-1)), dim=-1))
+
+
+@dataclass
+class SimRecord:
+    """Per recorded frame (T frames, N people).
+
+    Attributes:
+        time: [T] s; x: [T, N, 2] m; v: [T, N, 2] m s-1; alive: [T, N] bool; stress: [T, N] pressure.
+        u, v_grid, mass, density, stress_grid: [T, ny, nx] fields.
+        exit_of: [N] index of the exit each person left through (-1: still in, -2: left elsewhere).
+        left_time: [N] s (nan: did not leave).
+        steps: total engine steps; seconds: wall time of the stepping alone.
+        walls: walkable area at each obstacle change, [(time, polygon)].
+    """
+
+    time: list = field(default_factory=list)
+    x: list = field(default_factory=list)
+    v: list = field(default_factory=list)
+    alive: list = field(default_factory=list)
+    stress: list = field(default_factory=list)
+    u: list = field(default_factory=list)
+    v_grid: list = field(default_factory=list)
+    mass: list = field(default_factory=list)
+    density: list = field(default_factory=list)
+    stress_grid: list = field(default_factory=list)
+    exit_of: np.ndarray | None = None
+    left_time: np.ndarray | None = None
+    steps: int = 0
+    seconds: float = 0.0
+    walls: list = field(default_factory=list)
+
+
+def _params_now(params: Params, state: ParticleState) -> MaterialParams:
+    return params(state) if callable(params) else params
+
+
+def assign_exits(x: np.ndarray, cfg: SceneConfig) -> np.ndarray:
+    """[M] index of the nearest exit to each position (-2 where the scene has none)."""
+    if not cfg.exits:
+        return np.full(len(x), -2)
+    pts = shapely.points(x[:, 0], x[:, 1])
+    d = np.stack([shapely.distance(pts, e.area) for e in cfg.exits], axis=-1)
+    return np.where(d.min(-1) <= 2 * cfg.dx, d.argmin(-1), -2)
+
+
+def simulate_scene(cfg: SceneConfig, params: Params, *, duration: float, fps: float, crowd: Crowd,
+                   grid_force=None, cfl: float = CFL, on_frame: Callable[[int, int], None] | None = None
+                   ) -> tuple[SimRecord, GridSpec]:
+    """Roll the crowd forward `duration` seconds, recording `fps` frames per second."""
+    grid = scene_grid(cfg)
+    dtype = crowd.state.x.dtype
+    events = tuple(sorted(cfg.events, key=lambda e: e.time))
+    added: tuple = ()
+    removed: tuple = ()
+    scene = build_scene(cfg, grid, dtype=dtype)
+    rec = SimRecord(walls=[(0.0, scene.walkable)])
+    state = crowd.state
+    n_frames = max(1, round(duration * fps))
+    frame_dt = 1.0 / fps
+    exit_of = np.full(state.n, -1)
+    left_time = np.full(state.n, np.nan)
+    record(rec, state, scene, _params_now(params, state))
+    done_events: set[int] = set()
+    for k in range(n_frames):
+        t = state.t
+        changed = False
+        for idx, ev in enumerate(events):
+            if idx in done_events or ev.is_force or ev.time > t + 1e-9:
+                continue
+            done_events.add(idx)
+            if ev.kind == "add-obstacle":
+                added = added + (ev.obstacle,)
+            else:
+                removed = removed + (ev.obstacle,)
+                added = tuple(a for a in added if not a.intersects(ev.obstacle))
+            changed = True
+        if changed:
+            scene = build_scene(cfg, grid, added=added, removed=removed, dtype=dtype)
+            rec.walls.append((t, scene.walkable))
+        was_left = state.left.clone()
+        t0 = time.perf_counter()
+        state, n_steps = advance_frame(state, scene, params, frame_dt, events=events, grid_force=grid_force, cfl=cfl,
+                                       step_index=rec.steps)
+        rec.seconds += time.perf_counter() - t0
+        rec.steps += n_steps
+        new_left = (state.left & ~was_left).numpy()
+        if new_left.any():
+            exit_of[new_left] = assign_exits(state.x.numpy()[new_left], cfg)
+            left_time[new_left] = state.t
+        record(rec, state, scene, _params_now(params, state))
+        if on_frame is not None:
+            on_frame(k, n_steps)
+    rec.exit_of, rec.left_time = exit_of, left_time
+    return rec, grid
+
+
+def advance_frame(state: ParticleState, scene: Scene, params: Params, frame_dt: float, *,
+                  events: tuple[Event, ...], grid_force, cfl: float, step_index: int) -> tuple[ParticleState, int]:
+    """One recorded frame in CFL substeps, event accelerations added before each."""
+    with torch.no_grad():
+        p = _params_now(params, state)
+        n = substeps(frame_dt, stable_dt(state, scene, p, cfl=cfl))
+        dt = frame_dt / n
+        for s in range(n):
+            if s:
+                p = _params_now(params, state)
+            acc = event_acceleration(state.x, state.v, events, state.t)
+            if acc is not None:
+                state = state.replace(v=torch.where(state.alive.unsqueeze(-1), state.v + dt * acc, state.v))
+            new, _ = step_full(state, scene, p, dt, grid_force=grid_force)
+            if not is_finite(new):
+                raise diagnose(state, scene, p, dt, step_index + s, new)
+            state = new
+    return state, n
+
+
+def record(rec: SimRecord, state: ParticleState, scene: Scene, params: MaterialParams) -> None:
+    """Append one frame: positions, velocities, stress per person and the fields on the grid."""
+    from crowdflow.mpm.transfer import p2g, stencil, velocity_from_momentum
+
+    g = scene.grid
+    alive = state.alive
+    ps = compute_particle_stress(state, scene, params).pressure
+    mass = torch.where(alive, state.mass, torch.zeros_like(state.mass))
+    sums = p2g(stencil(state.x, g), torch.cat((mass.unsqueeze(-1), mass.unsqueeze(-1) * state.v), dim=-1))
+    vel = velocity_from_momentum(sums[:, 1:], sums[:, 0]).reshape(g.ny, g.nx, 2)
+    rec.time.append(state.t)
+    rec.x.append(state.x.numpy().copy())
+    rec.v.append(state.v.numpy().copy())
+    rec.alive.append(alive.numpy().copy())
+    rec.stress.append(ps.numpy().copy())
+    rec.u.append(vel[..., 0].numpy())
+    rec.v_grid.append(vel[..., 1].numpy())
+    rec.mass.append(sums[:, 0].reshape(g.ny, g.nx).numpy())
+    rec.density.append(compute_density_from_particles(positions=state.x, grid=g, alive=alive))
+    rec.stress_grid.append(stress_on_grid(state, scene, ps).numpy())

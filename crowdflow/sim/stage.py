@@ -1,0 +1,181 @@
+"""The cached `simulate` stage and the one library call behind `crowdflow simulate`.
+
+    scene file + edits + events + material (hand-set or model.pt) -> trajectories.txt, fields.nc,
+    geometry.wkt, stress.png, summary.json (+ simulate.mp4)
+
+The key holds the scene file's content, the edits, events, parameters and seed, so a repeated
+what-if is a cache hit; `--threads` stays out of it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.table import Table
+
+from crowdflow.analysis.stage import place_outputs
+from crowdflow.cache.stage import FileInput, Stage, StageContext, run_stage
+from crowdflow.cache.store import Entry, Store
+from crowdflow.errors import BadInput
+from crowdflow.sim import outputs as O
+from crowdflow.sim.edits import parse_geometry, with_exit_width, with_obstacle
+from crowdflow.sim.events import parse_event
+from crowdflow.sim.run import Material, make_crowd, simulate_scene
+from crowdflow.sim.scene_file import SceneConfig, load_scene, scene_path
+from crowdflow.ui import console, progress, say
+
+
+@dataclass(frozen=True, kw_only=True)
+class WhatIf:
+    """Edits of a scene from the command line.
+
+    Attributes:
+        exit_width: new width (m) of the exits with a door line, or None.
+        exit_name: only this exit (default: all with a door).
+        obstacles: (WKT, radius m) added at t = 0.
+        events: `KIND@TIME WKT [key=value ...]` strings.
+    """
+
+    exit_width: float | None = None
+    exit_name: str | None = None
+    obstacles: tuple[tuple[str, float], ...] = ()
+    events: tuple[str, ...] = ()
+
+    def to_params(self) -> dict:
+        return {"exit_width": self.exit_width, "exit_name": self.exit_name,
+                "obstacles": [list(o) for o in self.obstacles], "events": list(self.events)}
+
+
+def apply_what_if(cfg: SceneConfig, what: WhatIf) -> SceneConfig:
+    """The scene with the edits applied (each checked: a bad edit is one BadInput)."""
+    if what.exit_width is not None:
+        cfg = with_exit_width(cfg, what.exit_width, name=what.exit_name)
+    for wkt, radius in what.obstacles:
+        cfg = with_obstacle(cfg, parse_geometry(wkt, "--add-obstacle"), radius=radius)
+    if what.events:
+        cfg = cfg.replace(events=cfg.events + tuple(parse_event(e) for e in what.events))
+    return cfg
+
+
+def model_params(model_path: Path, cfg: SceneConfig, material: Material):
+    """(params callable, grid forces, person radius) of a trained model, in the scene's metres."""
+    from crowdflow.learn.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(model_path)
+    if ck.scales.space_units != "m":
+        raise BadInput(f"{model_path} was trained on fields in {ck.scales.space_units}; scenes are in metres",
+                       "train on fields gridded in metres (grid with --px-per-m) to simulate with it")
+    model = ck.model()
+    body = dict(goal_weight=material.goal_weight, goal_tau=material.goal_tau, desired_speed=material.desired_speed,
+                centripetal_weight=material.centripetal_weight)
+
+    def params(state):
+        return model.material(state).replace(**body)
+    forces = model.grid_forces(residual=False, generator=None)
+    return params, (forces or None), ck.scales.radius
+
+
+def _simulate_fn(ctx: StageContext) -> dict[str, Any]:
+    p = ctx.params
+    torch.set_num_threads(max(1, int(p["threads"])))
+    cfg = apply_what_if(load_scene(Path(ctx.inputs["scene"])), WhatIf(
+        exit_width=p["what_if"]["exit_width"], exit_name=p["what_if"]["exit_name"],
+        obstacles=tuple(tuple(o) for o in p["what_if"]["obstacles"]), events=tuple(p["what_if"]["events"])))
+    material = Material.from_values({**cfg.material, **p["set"]})
+    grid_force = None
+    if "model" in ctx.inputs:
+        params, grid_force, radius = model_params(Path(ctx.inputs["model"]), cfg, material)
+        if abs(radius - cfg.radius) > 1e-9:
+            say(f"{'':<9}people take the model's radius {radius:g} m (the scene says {cfg.radius:g} m)")
+            cfg = cfg.replace(radius=radius)
+    else:
+        params = material.params(cfg.radius)
+    duration = p["duration"] if p["duration"] is not None else cfg.duration
+    fps = p["fps"] if p["fps"] is not None else cfg.fps
+    cfg = cfg.replace(fps=fps)
+    crowd = make_crowd(cfg, duration=duration, people=p["people"], density=p["density"],
+                       rng=np.random.default_rng(p["seed"]))
+    n_frames = max(1, round(duration * fps))
+    say(f"{'':<9}{crowd.spawned} people" + (f" + {crowd.entering} entering" if crowd.entering else "")
+        + f", {duration:g} s at {fps:g} fps")
+    with progress("frames") as bar:
+        task = bar.add_task(f"simulate {cfg.name}", total=n_frames)
+        rec, grid = simulate_scene(cfg, params, duration=duration, fps=fps, crowd=crowd, grid_force=grid_force,
+                                   on_frame=lambda k, n: bar.advance(task))
+    summary = O.write_outputs(rec, cfg, grid, ctx.out_dir, params=p, people=crowd.spawned, entering=crowd.entering,
+                              video=p["video"])
+    return {"summary": summary}
+
+
+SIMULATE = Stage(name="simulate", version=1, fn=_simulate_fn,
+                 outputs=(O.FIELDS, O.TRAJECTORIES, O.GEOMETRY, O.STRESS_MAP, O.SUMMARY), ignore=("threads",))
+
+
+def summary_tables(summary: dict) -> list[Table]:
+    """People out per exit; peak density and stress; speed of the run."""
+    exits = Table(title=f"{summary['scene']}: people out")
+    for col in ("exit", "width (m)", "people out", "first (s)", "last (s)", "flow (persons s-1)"):
+        exits.add_column(col)
+    for e in summary["exits"]:
+        f = (lambda v, fmt: "" if v is None else format(v, fmt))
+        exits.add_row(e["name"], f(e["width"], ".3g"), str(e["people"]), f(e["first"], ".2f"), f(e["last"], ".2f"),
+                      f(e["flow"], ".3g"))
+    peaks = Table(title=f"{summary['scene']}: peaks")
+    for col in ("quantity", "value", "where (x, y) m", "when (s)"):
+        peaks.add_column(col)
+    for name, key, units in (("density", "peak_density", "m-2"), ("stress", "peak_stress", summary["stress_units"])):
+        pk = summary[key]
+        peaks.add_row(name, f"{pk['value']:.4g} {units}", f"({pk['x']:.3g}, {pk['y']:.3g})", f"{pk['time']:.2f}")
+    return [exits, peaks]
+
+
+@dataclass(frozen=True)
+class SimulateResult:
+    entry: Entry
+    summary: dict
+
+
+def simulate(scene: str | Path, *, store: Store, what_if: WhatIf = WhatIf(), set_values: dict[str, float] | None = None,
+             model: Path | None = None, people: int | None = None, density: float | None = None,
+             duration: float | None = None, fps: float | None = None, seed: int = 0, video: bool = True,
+             threads: int = 1, out_dir: Path | None = None, force: bool = False) -> SimulateResult:
+    """Run (or find in the cache) a what-if simulation and print what came out of it."""
+    path = scene_path(scene)
+    if model is not None and set_values:
+        raise BadInput("--model and --set both give the material", "pass one of them")
+    if model is not None and not Path(model).is_file():
+        raise BadInput(f"model not found: {model}", "pass a model.pt written by `crowdflow train`")
+    if people is not None and density is not None:
+        raise BadInput("--people and --density both set the crowd", "pass one of them")
+    if people is not None and people < 1:
+        raise BadInput(f"--people {people} must be >= 1", "give a head count")
+    if density is not None and not density > 0:
+        raise BadInput(f"--density {density} must be > 0", "give persons per m2")
+    if duration is not None and not duration > 0:
+        raise BadInput(f"--duration {duration} must be > 0", "give seconds, e.g. --duration 20s")
+    if fps is not None and not fps > 0:
+        raise BadInput(f"--fps {fps} must be > 0", "give frames per second")
+    # check the scene and the edits before anything is computed or cached
+    cfg = apply_what_if(load_scene(path), what_if)
+    Material.from_values({**cfg.material, **(set_values or {})}).params(cfg.radius)
+    inputs: dict[str, Any] = {"scene": FileInput(path)}
+    if model is not None:
+        inputs["model"] = FileInput(Path(model))
+    params = {"what_if": what_if.to_params(), "set": dict(set_values or {}), "people": people, "density": density,
+              "duration": duration, "fps": fps, "seed": int(seed), "video": bool(video), "threads": int(threads)}
+    result = run_stage(SIMULATE, inputs=inputs, params=params, store=store, force=force, label=cfg.name, report=say)
+    summary = json.loads(result.entry.output(O.SUMMARY).read_text())
+    for table in summary_tables(summary):
+        console.print(table)
+    if summary.get("ms_per_step"):
+        say(f"{'':<9}{summary['steps']} engine steps, {summary['ms_per_step']:.3g} ms per step "
+            f"({summary['steps_per_s']:.0f} steps/s)")
+    if out_dir is not None:
+        place_outputs(result.entry, out_dir)
+        say(f"{'':<9}-> {out_dir}/")
+    return SimulateResult(entry=result.entry, summary=summary)
