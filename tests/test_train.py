@@ -1,0 +1,134 @@
+"""Training: the loss goes down on a tiny scene, checkpoints round-trip and resume, bad inputs are one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from crowdflow.cli.main import app
+from crowdflow.errors import BadInput
+from crowdflow.io.fields import make_fields, write_fields
+from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
+from crowdflow.learn.data import clips_of, series_from_fields
+from crowdflow.learn.model import CrowdMPM, DataScales
+from crowdflow.learn.train import TrainOptions, stage_of, train
+from crowdflow.learn.variants import available_variants, load_variant, variant_from_dict
+from crowdflow.mpm.grid import GridSpec
+
+GRID = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=12, ny=10)
+
+
+def drifting_blob(n: int = 30, *, speed: float = 1.0, grid: GridSpec = GRID):
+    """A disc of crowd drifting right and slowing down: the velocity field a model can learn."""
+    yy, xx = np.meshgrid(grid.y_centres(), grid.x_centres(), indexing="ij")
+    u = np.zeros((n, grid.ny, grid.nx))
+    m = np.zeros_like(u)
+    for t in range(n):
+        blob = ((xx - 4 - 0.03 * t) ** 2 + (yy - 5) ** 2) < 9
+        m[t] = 2.0 * blob
+        u[t] = blob * speed * (1 - 0.015 * t)
+    return make_fields(grid=grid, time=np.arange(n) / 10, fps=10, space_units="m", u=u, v=np.zeros_like(u), mass=m)
+
+
+def test_every_variant_config_loads_and_counts_parameters():
+    assert available_variants() == ["crowd", "crowd-active", "fluid", "fluid-learned", "full"]
+    counts = {name: CrowdMPM(load_variant(name), DataScales(radius=1.0, velocity_scale=1.0)).n_params
+              for name in available_variants()}
+    assert counts["fluid"] == 1
+    assert counts["fluid"] < counts["fluid-learned"] < counts["crowd"] < counts["crowd-active"] < counts["full"]
+
+
+def test_unknown_config_keys_are_errors_naming_the_valid_ones():
+    with pytest.raises(BadInput, match="unknown key.*colour.*valid keys"):
+        variant_from_dict({"name": "x", "colour": "red"})
+    with pytest.raises(BadInput, match=r"\[eps_net\].*unknown key.*width"):
+        variant_from_dict({"name": "x", "eps_net": {"width": 3}})
+    with pytest.raises(BadInput, match="unknown model variant 'nope'.*fluid"):
+        load_variant("nope")
+
+
+def test_staged_schedule():
+    full = load_variant("full")
+    stages = [stage_of(e, 8, full) for e in range(8)]
+    assert stages == ["deterministic"] * 4 + ["residual"] * 2 + ["joint"] * 2
+    assert {stage_of(e, 8, load_variant("crowd")) for e in range(8)} == {"deterministic"}
+
+
+def test_missing_and_dropped_frames_leave_the_loss():
+    ds = drifting_blob(20)
+    s = series_from_fields(ds, drop_frames=0.5, seed=1)
+    assert 0 < int(s.valid.sum()) < 20
+    again = series_from_fields(ds, drop_frames=0.5, seed=1)
+    assert torch.equal(s.valid, again.valid)
+    for c in clips_of([s], 4):
+        assert s.valid[c.start]  # people are only sampled from observed frames
+    with pytest.raises(BadInput, match="drop-frames"):
+        series_from_fields(ds, drop_frames=1.0)
+
+
+def small_training(tmp_path: Path, epochs: int, *, resume=None, name="fluid", lr=0.1):
+    from dataclasses import replace
+    ds = drifting_blob(30)
+    tr = series_from_fields(ds.isel(time=slice(0, 20)), label="train")
+    va = series_from_fields(ds.isel(time=slice(20, 30)), label="val")
+    v = load_variant(name)
+    v = replace(v, train=replace(v.train, lr=lr))
+    return train(v, [tr], [va], opts=TrainOptions(epochs=epochs, radius=0.3, clip_s=0.3, clips_per_epoch=4, seed=3),
+                 out_path=tmp_path / "model.pt", resume=resume)
+
+
+def test_a_few_epochs_lower_the_validation_loss(tmp_path):
+    ck = small_training(tmp_path, 4)
+    val = [r["val_loss"] for r in ck.history]
+    assert min(val[1:]) < val[0]
+    assert ck.best_val == min(val)
+
+
+def test_checkpoint_round_trip_resume_and_determinism(tmp_path):
+    ck = small_training(tmp_path, 2)
+    loaded = load_checkpoint(tmp_path / "model.pt", variant="fluid", grid=GRID)
+    assert loaded.epoch == 1 and loaded.variant == ck.variant and loaded.scales == ck.scales
+    for k, v in ck.weights.items():
+        assert torch.equal(v, loaded.weights[k])
+    # resuming 2 -> 3 epochs gives the same model as 3 epochs straight
+    (tmp_path / "r").mkdir()
+    resumed = small_training(tmp_path / "r", 3, resume=loaded)
+    (tmp_path / "s").mkdir()
+    straight = small_training(tmp_path / "s", 3)
+    assert [r["val_loss"] for r in resumed.history] == pytest.approx([r["val_loss"] for r in straight.history],
+                                                                     rel=1e-5)
+    for k, v in straight.last["weights"].items():
+        assert torch.allclose(v, resumed.last["weights"][k], atol=1e-6)
+
+
+def test_checkpoint_of_another_variant_or_grid_is_an_error(tmp_path):
+    small_training(tmp_path, 1)
+    with pytest.raises(BadInput, match="is a 'fluid' model, not 'crowd'"):
+        load_checkpoint(tmp_path / "model.pt", variant="crowd")
+    other = GridSpec(x0=0.0, y0=0.0, dx=2.0, nx=6, ny=5)
+    with pytest.raises(BadInput, match="trained on grid 12 x 10 cells"):
+        load_checkpoint(tmp_path / "model.pt", grid=other)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(BadInput, match="not a readable model checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+
+
+def test_cli_train_is_cached_and_bad_inputs_are_one_line(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_fields(drifting_blob(30), tmp_path / "f.nc")
+    runner = CliRunner()
+    args = ["train", "--fields", "f.nc", "--model", "fluid", "--epochs", "1", "--radius", "0.3", "--clip", "0.3s",
+            "--clips-per-epoch", "2", "-o", "model.pt"]
+    first = runner.invoke(app, args)
+    assert first.exit_code == 0, first.output
+    assert "1 parameters" in first.output and "computed" in first.output and (tmp_path / "model.pt").is_file()
+    second = runner.invoke(app, args)
+    assert second.exit_code == 0 and "cached" in second.output
+    bad = runner.invoke(app, ["train", "--fields", "f.nc", "--model", "nope"])
+    assert bad.exit_code == 2 and "unknown model variant 'nope'" in bad.output and "Traceback" not in bad.output
+    none = runner.invoke(app, ["train"])
+    assert none.exit_code == 2 and "nothing to train on" in none.output
