@@ -181,7 +181,7 @@ def cvae_step(model: CrowdMPM, batch, optimiser, *, seed: int) -> float:
     loss.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), model.variant.train.grad_clip)
     optimiser.step()
-    return float(loss)
+    return float(loss.detach())
 
 
 ProgressFn = Callable[[int, int, str, float], None]

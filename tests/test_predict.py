@@ -1,0 +1,76 @@
+"""Prediction: from one frame to any times, reproducible for a seed, trials, trajectories; bad inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import xarray as xr
+from typer.testing import CliRunner
+
+from crowdflow.cli.main import app
+from crowdflow.io.fields import write_fields
+from crowdflow.learn.predict import parse_seconds, prediction_times
+from crowdflow.mpm.grid import GridSpec
+from tests.test_train import drifting_blob
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pred")
+    write_fields(drifting_blob(30), d / "f.nc")
+    runner = CliRunner()
+    res = runner.invoke(app, ["train", "--fields", str(d / "f.nc"), "--model", "full", "--epochs", "2",
+                              "--radius", "0.3", "--clip", "0.2s", "--clips-per-epoch", "2", "--cache-dir",
+                              str(d / "cache"), "-o", str(d / "model.pt")])
+    assert res.exit_code == 0, res.output
+    return d
+
+
+def predict(d, *extra):
+    return CliRunner().invoke(app, ["predict", "--model", str(d / "model.pt"), "--fields", str(d / "f.nc"),
+                                    "--cache-dir", str(d / "cache"), *extra])
+
+
+def test_times_are_continuous():
+    assert parse_seconds("500ms", what="x") == 0.5 and parse_seconds("2s", what="x") == 2.0
+    assert np.allclose(prediction_times(horizon="0.25s", times=None, frame_dt=0.1), [0.1, 0.2, 0.25])
+    assert np.allclose(prediction_times(horizon=None, times="0.33s,0.05", frame_dt=0.1), [0.05, 0.33])
+
+
+def test_predict_writes_trials_mean_spread_and_trajectories_reproducibly(trained, tmp_path):
+    out1, out2 = tmp_path / "a.nc", tmp_path / "b.nc"
+    r1 = predict(trained, "--start", "1.0", "--times", "0.05s,0.3s", "--trials", "3", "--seed", "5", "-o", str(out1))
+    assert r1.exit_code == 0, r1.output
+    r2 = predict(trained, "--start", "1.0", "--times", "0.05s,0.3s", "--trials", "3", "--seed", "5", "--force",
+                 "-o", str(out2))
+    assert r2.exit_code == 0 and "computed" in r2.output
+    a, b = xr.open_dataset(out1).load(), xr.open_dataset(out2).load()
+    assert np.allclose(a.time.values, [1.05, 1.3])
+    assert a.u_trial.shape == (3, 2, 10, 12)
+    np.testing.assert_array_equal(a.u_trial.values, b.u_trial.values)
+    assert np.allclose(a.u.values, a.u_trial.values.mean(0), atol=1e-6)
+    assert np.isfinite(a.u.values).all() and (a.u_std.values >= 0).all()
+    assert a.u.values.max() > 0.3  # the crowd still moves right
+    entry = next((trained / "cache" / "predict").rglob("trajectories.csv"))
+    rows = np.loadtxt(entry, delimiter=",", skiprows=1)
+    assert rows.shape[1] == 5 and set(np.unique(rows[:, 0])) == {0, 1, 2}
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--start", "99s"], "outside the video"),
+    (["--start", "1", "--horizon", "0s"], "--horizon 0s must be > 0"),
+    (["--start", "1", "--horizon", "-1s"], "must be > 0"),
+    (["--start", "1", "--times", "abc"], "not a duration"),
+])
+def test_bad_inputs_are_one_line(trained, args, message):
+    r = predict(trained, *args)
+    assert r.exit_code == 2, r.output
+    assert message in r.output and "Traceback" not in r.output
+
+
+def test_fields_of_another_grid_are_refused(trained, tmp_path):
+    other = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=24, ny=20)
+    write_fields(drifting_blob(10, grid=other), tmp_path / "g.nc")
+    r = CliRunner().invoke(app, ["predict", "--model", str(trained / "model.pt"), "--fields", str(tmp_path / "g.nc"),
+                                 "--cache-dir", str(trained / "cache")])
+    assert r.exit_code == 2 and "trained on grid 12 x 10" in r.output
