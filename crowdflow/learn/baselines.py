@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextlib import contextmanager
 
 import numpy as np
 import xarray as xr
@@ -20,6 +21,19 @@ from crowdflow.errors import BadInput, CrowdflowError
 from crowdflow.io import names as N
 from crowdflow.learn.metrics import velocity_of
 from crowdflow.learn.predictor import Predictor
+
+
+@contextmanager
+def torch_threads(n: int = 1):
+    """Run torch on n threads inside the block (small tensors: more threads only contend)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def check_start(fields: xr.Dataset, start: int, n_input_frames: int, name: str) -> None:
@@ -171,7 +185,8 @@ class Fluid:
     def _rollout(self, ck, fields: xr.Dataset, start: int, times: np.ndarray, seed: int) -> np.ndarray:
         from crowdflow.learn.predict import rollout_trials
 
-        vel, _, _ = rollout_trials(ck, fields, start, np.asarray(times, dtype=float), trials=1, seed=seed)
+        with torch_threads(1):
+            vel, _, _ = rollout_trials(ck, fields, start, np.asarray(times, dtype=float), trials=1, seed=seed)
         return vel[0]
 
     def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:

@@ -174,8 +174,10 @@ def pixel_lattice(fields: xr.Dataset, grid: GridSpec, *, height: int, width: int
                   cut: int = BOUNDARY_CELLS) -> PixelLattice:
     """The pixel lattice of a flow file in the fields' space units.
 
-    Fields in px: pixel (r, c) centre at (c + 0.5, r + 0.5). Fields in metres need the attribute
-    `px_per_m` (a plain scale, origin at the image corner); anything else is a BadInput.
+    Fields in px: flow pixel (r, c) centre at ((c + 0.5) s, (r + 0.5) s) with s the fields'
+    `pixel_size` (video px per flow pixel, 1 by default), flow vectors as `grid` reads them
+    (velocity x dt). Fields in metres need the attribute `px_per_m` (a plain scale, origin at
+    the image corner); anything else is a BadInput.
     """
     units = str(fields.attrs.get(N.ATTR_SPACE_UNITS, "px"))
     if units == "px":
@@ -185,7 +187,7 @@ def pixel_lattice(fields: xr.Dataset, grid: GridSpec, *, height: int, width: int
     else:
         raise BadInput(f"fields are in {units} with no '{N.ATTR_PX_PER_M}' attribute, so the flow's pixels "
                        "cannot be placed on the grid for Errflow", "drop --flow, or grid the flow in px")
-    step = 1.0 / scale
+    step = float(fields.attrs.get("pixel_size", 1.0)) / scale
     transfer = LatticeTransfer.for_image(grid, height=height, width=width, x_first=0.5 * step,
                                          y_first=0.5 * step, step=step)
     xs = (np.arange(width) + 0.5) * step

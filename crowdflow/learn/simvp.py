@@ -26,6 +26,7 @@ import xarray as xr
 from torch import nn
 
 from crowdflow.errors import BadInput
+from crowdflow.learn.baselines import torch_threads
 from crowdflow.io import names as N
 from crowdflow.learn.metrics import velocity_of
 
@@ -128,6 +129,10 @@ class SimVP:
         return torch.from_numpy(np.concatenate(frames)) / self.scale, np.concatenate(index)
 
     def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
+        with torch_threads(1):  # its tensors are small: extra threads only contend
+            self._fit(train, val)
+
+    def _fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
         cfg = self.cfg
         if not train:
             raise BadInput("simvp needs training frames", "give a training split")
@@ -177,6 +182,7 @@ class SimVP:
                 seed: int = 0) -> np.ndarray:
         from crowdflow.learn.baselines import check_start, repeat_trials
 
+
         if self.net is None:
             raise BadInput("simvp was not fitted", "call fit(train, val) first")
         check_start(fields, start, N_IN, self.name)
@@ -188,7 +194,7 @@ class SimVP:
         x = torch.from_numpy(_as_frames(fields.isel({N.DIM_TIME: slice(start - N_IN + 1, start + 1)})))[None]
         x = x / self.scale
         out = []
-        with torch.no_grad():
+        with torch.no_grad(), torch_threads(1):
             while len(out) * N_OUT < steps.max():
                 y = self.net(x)
                 out.append(y[0])
