@@ -1,0 +1,248 @@
+"""What-if simulation: people conserved but for exits, walls never crossed, edits change the geometry
+as asked, events act, bad scene files give one clear line, and the outputs can be read back."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+import torch
+from typer.testing import CliRunner
+
+from crowdflow.cli.main import app
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+from crowdflow.sim.edits import with_exit_width, with_obstacle
+from crowdflow.sim.events import parse_event
+from crowdflow.sim.run import Material, make_crowd, simulate_scene
+from crowdflow.sim.scene_file import SCENE_DIR, load_scene
+
+runner = CliRunner()
+
+
+def _run(cfg, *, people=None, duration=3.0, seed=0, **material):
+    mat = Material.from_values({**cfg.material, **material})
+    crowd = make_crowd(cfg, duration=duration, people=people, rng=np.random.default_rng(seed))
+    rec, grid = simulate_scene(cfg, mat.params(cfg.radius), duration=duration, fps=cfg.fps, crowd=crowd)
+    return rec, crowd
+
+
+def _inside(walkable, x, tol):
+    return shapely.contains_xy(walkable.buffer(tol), x[:, 0], x[:, 1])
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+# --- invariants -------------------------------------------------------------------------------
+
+def test_bottleneck_conserves_people_but_for_the_exit_and_never_crosses_walls():
+    cfg = load_scene("bottleneck").replace(fps=5.0)
+    rec, crowd = _run(cfg, people=80, duration=6.0)
+    n = crowd.state.n
+    alive = np.asarray(rec.alive)
+    left_by = np.array([np.sum(rec.left_time <= t + 1e-6) for t in rec.time])
+    np.testing.assert_array_equal(alive.sum(1) + left_by, n)  # nobody appears or vanishes
+    assert left_by[-1] > 0  # some got out in 6 s
+    assert (rec.exit_of[np.isfinite(rec.left_time)] == 0).all()  # ... all through the exit
+    walk = cfg.walkable_now()
+    for x, a in zip(rec.x, rec.alive):
+        assert _inside(walk, x[a], 0.02 * cfg.dx).all()
+
+
+def test_enclosed_push_keeps_everyone_inside_the_closed_corridor():
+    cfg = load_scene("enclosed-push").replace(fps=5.0)
+    rec, crowd = _run(cfg, duration=3.0)
+    alive = np.asarray(rec.alive)
+    entered = np.array([(crowd.state.entry_time.numpy() <= t + 1e-6).sum() for t in rec.time])
+    np.testing.assert_array_equal(alive.sum(1), entered)  # no exits: all who entered are still there
+    assert not np.isfinite(rec.left_time).any()
+    for x, a in zip(rec.x, rec.alive):
+        assert _inside(cfg.walkable, x[a], 0.02 * cfg.dx).all()
+    # pushed into the closed end: the crowd's front reaches it and the density rises there
+    assert np.asarray(rec.x[-1])[alive[-1], 0].max() > 11.0
+    assert np.asarray(rec.density[-1])[:, -8:].max() > np.asarray(rec.density[0])[:, -8:].max()
+
+
+def test_stress_is_compressive_where_people_are_packed():
+    cfg = load_scene("enclosed-push").replace(fps=5.0)
+    rec, _ = _run(cfg, duration=3.0)
+    s = np.asarray(rec.stress[-1])[rec.alive[-1]]
+    x = np.asarray(rec.x[-1])[rec.alive[-1]]
+    assert s[x[:, 0] > 10.0].mean() > max(s[x[:, 0] < 6.0].mean(), 0.0)  # tension (< 0) only where people spread
+
+
+# --- what-if edits ------------------------------------------------------------------------------
+
+def test_exit_width_edit_matches_the_wide_exit_scene():
+    base, wide = load_scene("evacuation"), load_scene("evacuation-wide-exit")
+    edited = with_exit_width(base, 2.4)
+    assert edited.walkable.symmetric_difference(wide.walkable).area < 1e-9
+    assert edited.exits[0].area.symmetric_difference(wide.exits[0].area).area < 1e-9
+    assert edited.exits[0].width == pytest.approx(2.4)
+    narrow = with_exit_width(base, 0.6)
+    assert base.walkable.area - narrow.walkable.area == pytest.approx((1.2 - 0.6) * 1.5)
+    assert narrow.exits[0].area.area == pytest.approx(base.exits[0].area.area / 2)
+
+
+def test_added_pillar_removes_its_area_and_people_avoid_it():
+    base = load_scene("evacuation")
+    cfg = with_obstacle(base, "POINT (9.2 4)", radius=0.4)
+    assert base.walkable_now().area - cfg.walkable_now().area == pytest.approx(math.pi * 0.16, rel=0.01)
+    rec, _ = _run(cfg.replace(fps=5.0), people=120, duration=4.0)
+    for x, a in zip(rec.x, rec.alive):
+        d = np.hypot(x[a, 0] - 9.2, x[a, 1] - 4.0)
+        assert (d > 0.4 - 0.02 * cfg.dx).all()
+
+
+def test_pillar_file_and_edit_agree():
+    a = load_scene("evacuation-pillar").walkable_now()
+    b = with_obstacle(load_scene("evacuation"), "POLYGON ((8.8 3.6, 9.6 3.6, 9.6 4.4, 8.8 4.4, 8.8 3.6))")
+    assert a.symmetric_difference(b.walkable_now()).area < 1e-9
+
+
+def test_edit_errors_name_the_problem():
+    base = load_scene("evacuation")
+    with pytest.raises(BadInput, match="lies outside the walkable area"):
+        with_obstacle(base, "POINT (50 50)", radius=0.5)
+    with pytest.raises(BadInput, match="positive width"):
+        with_exit_width(base, -1.0)
+    with pytest.raises(BadInput, match="no exit with a door line"):
+        with_exit_width(load_scene("enclosed-push"), 2.0)
+
+
+# --- timed events -------------------------------------------------------------------------------
+
+def test_repel_event_pushes_people_away_from_the_point():
+    base = load_scene("enclosed-push").replace(fps=5.0, entrances=())
+    ev = parse_event("repel@0.4 POINT (6 1.5) radius=3 strength=6")
+    quiet, _ = _run(base, duration=2.0)
+    blast, _ = _run(base.replace(events=(ev,)), duration=2.0)
+
+    def near(rec):
+        x = np.asarray(rec.x[-1])
+        return int((np.hypot(x[:, 0] - 6, x[:, 1] - 1.5) < 1.5).sum())
+    assert near(blast) < near(quiet)
+
+
+def test_attract_event_draws_people_to_the_call():
+    base = load_scene("enclosed-push").replace(fps=5.0, entrances=(), body_forces=())
+    ev = parse_event("attract@0 POINT (3 1.5) strength=2 speed=1.5")
+    rec, _ = _run(base.replace(events=(ev,)), duration=2.0)
+    x0, x1 = np.asarray(rec.x[0])[:, 0], np.asarray(rec.x[-1])[:, 0]
+    assert np.mean(np.abs(x1 - 3)) < np.mean(np.abs(x0 - 3))
+
+
+def test_obstacle_added_at_a_time_changes_the_walls_then():
+    base = load_scene("evacuation").replace(fps=5.0)
+    ev = parse_event("add-obstacle@1 POINT (5 4) radius=0.6")
+    rec, _ = _run(base.replace(events=(ev,)), people=100, duration=2.0)
+    assert [round(t, 3) for t, _ in rec.walls] == [0.0, 1.0]
+    assert rec.walls[0][1].area - rec.walls[1][1].area == pytest.approx(math.pi * 0.36, rel=0.01)
+    x = np.asarray(rec.x[-1])[rec.alive[-1]]
+    assert (np.hypot(x[:, 0] - 5, x[:, 1] - 4) > 0.6 - 0.05).all()  # pushed out of it within a second
+
+
+@pytest.mark.parametrize("text, message", [
+    ("boom@3 POINT (1 1)", "unknown event kind 'boom'"),
+    ("repel POINT (1 1)", "cannot read the event"),
+    ("repel@3 POLYGON ((0 0, 1 0, 1 1, 0 0))", "acts from a point"),
+    ("repel@3 POINT (1 1) radius=-2", "radius -2.0 must be > 0"),
+    ("repel@3 POINT (1 1) until=2", "is not after its time"),
+])
+def test_bad_events_are_one_clear_error(text, message):
+    with pytest.raises(BadInput, match=message.replace("(", r"\(").replace(")", r"\)")):
+        parse_event(text)
+
+
+# --- bad scene files through the real CLI -------------------------------------------------------
+
+GOOD = (SCENE_DIR / "bottleneck.toml").read_text()
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda s: "speed = 3\n" + s, "unknown key 'speed' in the top level; valid keys: description, duration, dx"),
+    (lambda s: s.replace("[geometry]", "[geometry]\nwalls = []"), "unknown key 'walls' in geometry"),
+    (lambda s: s.replace("POLYGON ((0 2, 0 7", "POLYGN ((0 2, 0 7"), "geometry.walkable is not valid WKT"),
+    (lambda s: s.replace('walkable = "POLYGON', 'walk = "POLYGON'), "unknown key 'walk' in geometry"),
+    (lambda s: s.replace('body = ["goal"]', 'body = ["gravity"]'), "unknown body force 'gravity'; valid body forces: goal, centripetal"),
+    (lambda s: s.replace("people = 170", "people = 170\ncolour = 1"), "unknown key 'colour' in spawn[0]"),
+    (lambda s: s.replace("POLYGON ((0 2, 7 2, 7 7, 0 7, 0 2))", "POLYGON ((20 20, 27 20, 27 27, 20 27, 20 20))"),
+     "spawn[0].area lies outside the walkable area"),
+    (lambda s: s.replace("dx = 0.25", "dx = -1"), "dx = -1 must be > 0"),
+    (lambda s: s.replace("dx = 0.25", ""), "has no dx"),
+    (lambda s: s.replace("depth = 2.1", "depth = 2.1\nwidth = 3"), "unknown key 'width' in geometry.exits[0]"),
+    (lambda s: s + "\n[[events]]\ntime = 1\nkind = \"boom\"\nat = \"POINT (1 1)\"\n", "unknown event kind 'boom'"),
+    (lambda s: s.replace("[material]", "[material]\nviscosity = 2"), "unknown key 'viscosity' in material"),
+    (lambda s: s.replace("name = ", "name == "), "is not valid TOML"),
+    (lambda s: s.replace('door = "LINESTRING (3 1.05, 4 1.05)"', 'door = "POINT (3 1)"'),
+     "geometry.exits[0].door is a Point, expected LineString"),
+])
+def test_each_bad_scene_file_gives_one_clear_line(tmp_path, change, message):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(change(GOOD))
+    res = runner.invoke(app, ["simulate", "--scene", str(bad), "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2, res.output
+    out = " ".join(res.output.split())
+    assert out.startswith("error: scene ") and message in out, res.output
+    assert len(res.output.strip().splitlines()) <= 3 and "Traceback" not in res.output  # one (wrapped) line
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--scene", "nowhere"], "unknown scene 'nowhere'; pass a .toml file or one of: bottleneck"),
+    (["--scene", "missing.toml"], "scene file not found: missing.toml"),
+    (["--scene", "bottleneck", "--set", "viscosity=2"], "--set: unknown parameter 'viscosity'"),
+    (["--scene", "bottleneck", "--set", "eps"], "--set 'eps' is not key=value"),
+    (["--scene", "bottleneck", "--add-obstacle", "POINT (50 50)"], "lies outside the walkable area"),
+    (["--scene", "enclosed-push", "--exit-width", "2m"], "has no exit with a door line"),
+    (["--scene", "bottleneck", "--exit-width", "wide"], "'wide' is not a length"),
+    (["--scene", "bottleneck", "--event", "boom@1 POINT (1 1)"], "unknown event kind 'boom'"),
+    (["--scene", "bottleneck", "--people", "3", "--density", "2"], "--people and --density both set the crowd"),
+    (["--scene", "bottleneck", "--duration", "soon"], "--duration 'soon' is not a time"),
+    (["--scene", "bottleneck", "--model", "nope.pt"], "model not found: nope.pt"),
+])
+def test_bad_options_give_one_clear_line(tmp_path, args, message):
+    res = runner.invoke(app, ["simulate", *args, "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2, res.output
+    assert message in " ".join(res.output.split()) and "Traceback" not in res.output
+
+
+# --- end to end through the CLI -----------------------------------------------------------------
+
+def test_cli_writes_trajectories_pedpy_reads_fields_and_video_then_caches(tmp_path):
+    import pedpy
+    import xarray as xr
+
+    out = tmp_path / "out"
+    args = ["simulate", "--scene", "bottleneck", "--people", "60", "--duration", "3s", "--fps", "5",
+            "--exit-width", "1.5m", "-o", str(out), "--cache-dir", str(tmp_path / "c")]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    for name in ("trajectories.txt", "fields.nc", "geometry.wkt", "stress.png", "summary.json", "simulate.mp4"):
+        assert (out / name).stat().st_size > 0, name
+    assert "people out" in res.output and "corridor end" in res.output and "ms per step" in res.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["people"] == 60 and summary["exits"][0]["width"] == pytest.approx(1.5)
+    traj = pedpy.load_trajectory(trajectory_file=out / "trajectories.txt")
+    assert traj.frame_rate == 5 and traj.data["id"].nunique() == 60
+    ds = xr.open_dataset(out / "fields.nc")
+    assert {N.VAR_U, N.VAR_V, N.VAR_DENSITY, N.VAR_STRESS} <= set(ds.data_vars) and ds.attrs["space_units"] == "m"
+    counted = ds[N.VAR_DENSITY].isel(time=0).sum().item() * ds.attrs["dx"] ** 2
+    assert counted == pytest.approx(60, rel=1e-4)
+    ds.close()
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0 and "cached" in again.output
+    # the fields are an analyze input: stress and density maps straight from a simulation
+    res = runner.invoke(app, ["analyze", "stress", str(out / "fields.nc"), "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["analyze", "density", str(out / "fields.nc"), "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0 and "density max" in res.output, res.output
