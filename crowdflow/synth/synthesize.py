@@ -7,6 +7,7 @@ follow.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from dataclasses import asdict, dataclass, replace
@@ -186,12 +187,12 @@ def synthesize(traj_m: Trajectories, geometry: Geometry | None, p: SynthParams, 
     rng = np.random.default_rng(p.seed + 2)
     params = asdict(p)
     video = open_video_writer(out_dir / VIDEO, fps, view)
-    bar = progress("frames")
+    bar = progress("frames") if show_progress else contextlib.nullcontext()
     try:
         with FlowWriter(out_dir / FLOW_TRUTH, height=view.height, width=view.width, fps=fps, method="truth",
                         params=params, source_sha=source_sha, source_name=source_name, with_mask=True,
                         extra_attrs={"px_per_m": view.px_per_m}) as flow_out, bar:
-            task = bar.add_task(f"synth {source_name}", total=idx.n_frames, visible=show_progress)
+            task = bar.add_task(f"synth {source_name}", total=idx.n_frames) if show_progress else None
             for i in range(idx.n_frames):
                 rows = idx.rows(i)
                 img, own = renderer.frame(rows)
@@ -202,7 +203,8 @@ def synthesize(traj_m: Trajectories, geometry: Geometry | None, p: SynthParams, 
                     flow_out.append(flow, time=i / fps, frame=i, dt=1.0 / fps, mask=own.mask)
                     gridder.add(mask=own.mask, flow=flow, velocities=d * fps,
                                 positions=np.stack((traj_px.x[rows], traj_px.y[rows]), axis=-1))
-                bar.advance(task)
+                if task is not None:
+                    bar.advance(task)
     finally:
         video.release()
     geom_wkt = geometry.to_text() if geometry is not None else ""

@@ -146,16 +146,25 @@ def compute_truth_fields(traj_px: Trajectories, *, width: int, height: int, px_p
         width, height: frame size (px); px_per_m: scale.
         dx_px: cell size (px), any value: benchmarks compare several.
         owners: callable(i, rows) -> [H, W] owner map of video frame i (row into `rows`, -1 floor),
-            e.g. `Scene.owner` of the renderer.
+            e.g. `Renderer.owner`.
     """
+    return compute_truth_fields_at(traj_px, width=width, height=height, px_per_m=px_per_m, dxs_px=(dx_px,),
+                                   owners=owners, source=source)[dx_px]
+
+
+def compute_truth_fields_at(traj_px: Trajectories, *, width: int, height: int, px_per_m: float, dxs_px,
+                            owners, source: str = "") -> dict[float, xr.Dataset]:
+    """`compute_truth_fields` on several cell sizes at once (each frame's owner map drawn once)."""
     idx = frame_index(traj_px)
-    grid = truth_grid(width=width, height=height, dx_px=dx_px)
-    g = TruthGridder(grid, width=width, height=height, px_per_m=px_per_m, fps=traj_px.fps)
+    gridders = {dx: TruthGridder(truth_grid(width=width, height=height, dx_px=dx), width=width, height=height,
+                                 px_per_m=px_per_m, fps=traj_px.fps) for dx in dxs_px}
     for i in range(idx.n_frames - 1):
         rows = idx.rows(i)
         owner = owners(i, rows)
         d = idx.disp[rows]
-        g.add(mask=owner >= 0, flow=pixel_flow(owner, d),
-              positions=np.stack((traj_px.x[rows], traj_px.y[rows]), axis=-1), velocities=d * traj_px.fps)
+        flow = pixel_flow(owner, d)
+        pos = np.stack((traj_px.x[rows], traj_px.y[rows]), axis=-1)
+        for g in gridders.values():
+            g.add(mask=owner >= 0, flow=flow, positions=pos, velocities=d * traj_px.fps)
     time = np.arange(idx.n_frames - 1) / traj_px.fps
-    return g.dataset(time=time, source=source, params={"dx": dx_px})
+    return {dx: g.dataset(time=time, source=source, params={"dx": dx}) for dx, g in gridders.items()}
