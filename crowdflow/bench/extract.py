@@ -1,0 +1,116 @@
+"""Speed against error of flow extraction: method, preset and scale against the true flow.
+
+The scenes are rendered by `synth` (cached), whose flow_truth.h5 holds what perfect optical
+flow would give. Each configuration runs `crowdflow.flow.extract.compute_flow` on the video
+(no crowd mask: the bench times the flow alone) and is compared with the truth, per pixel, at
+the extracted resolution (the truth area-averaged down where --scale < 1):
+- EPE: mean end-point error |o - o^| in px per frame, over every pixel and over crowd pixels;
+- Errflow: mean of squared components, (px frame-1)^2, over crowd pixels.
+Cost: seconds per frame pair on this machine.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from crowdflow.errors import BadInput
+
+QUICK_CONFIGS = (("dis", "ultrafast", 1.0), ("dis", "medium", 1.0), ("dis", "medium", 0.5))
+FULL_CONFIGS = tuple((m, p, s) for m, presets in (("dis", ("ultrafast", "fast", "medium")), ("farneback", ("medium",)))
+                     for p in presets for s in (1.0, 0.5))
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExtractBenchOptions:
+    """Attributes:
+        quick: three configurations on 2 s of the demo scene; else every configuration on 8 s of
+            the demo and of the Juelich bottleneck.
+        scenes: dataset names rendered by synth.
+    """
+
+    quick: bool = False
+    scenes: tuple[str, ...] = ("demo", "bottleneck")
+
+
+def _truth_at(truth: np.ndarray, height: int, width: int) -> np.ndarray:
+    """[H, W, 2] true flow resized (area average) to the extracted flow's size."""
+    if truth.shape[:2] == (height, width):
+        return truth
+    return cv2.resize(truth, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def flow_errors(extracted_path: Path, truth_path: Path) -> dict[str, float]:
+    """EPE (all pixels, crowd pixels) and Errflow (crowd pixels) of a flow.h5 against the truth."""
+    from crowdflow.io.flowfile import open_flow
+
+    with open_flow(extracted_path) as ex, open_flow(truth_path) as tr:
+        index = {int(f): i for i, f in enumerate(tr.frame)}
+        epe_all, epe_crowd, sq_crowd, n_all, n_crowd = 0.0, 0.0, 0.0, 0, 0
+        for i, f in enumerate(ex.frame):
+            j = index.get(int(f))
+            if j is None:
+                continue
+            o = ex.read(i)
+            t = _truth_at(tr.read(j), ex.height, ex.width)
+            crowd = (_truth_at(tr.read_mask(j).astype(np.float32), ex.height, ex.width) >= 0.5
+                     if tr.has_mask else np.ones(o.shape[:2], bool))
+            d = o - t
+            epe = np.sqrt((d**2).sum(-1))
+            epe_all += float(epe.sum())
+            n_all += epe.size
+            epe_crowd += float(epe[crowd].sum())
+            sq_crowd += float((d[crowd] ** 2).mean(-1).sum())
+            n_crowd += int(crowd.sum())
+    if n_all == 0:
+        raise BadInput(f"{extracted_path.name} shares no frame with the true flow", "bench the same video")
+    return {"epe": epe_all / n_all, "epe_crowd": epe_crowd / max(n_crowd, 1),
+            "errflow_crowd": sq_crowd / max(n_crowd, 1)}
+
+
+def bench_extract_scene(name: str, opts: ExtractBenchOptions, *, store, report=None) -> list[dict[str, Any]]:
+    """Rows (seconds per pair, EPE) of every configuration on one synth scene."""
+    from crowdflow.flow.extract import ExtractParams, compute_flow
+    from crowdflow.synth.stage import run_synth
+
+    synth = run_synth(name, store=store, duration=2.0 if opts.quick else 8.0, quiet=True, report=report)
+    video, truth = synth.output("video.mp4"), synth.output("flow_truth.h5")
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="crowdflow-bench-") as tmp:
+        for method, preset, scale in QUICK_CONFIGS if opts.quick else FULL_CONFIGS:
+            out = Path(tmp) / f"{method}-{preset}-{scale}.h5"
+            p = ExtractParams(method=method, preset=preset, scale=scale, mask="none")
+            t0 = time.perf_counter()
+            info = compute_flow(video, out, p, show_progress=False)
+            seconds = time.perf_counter() - t0
+            err = flow_errors(out, truth)
+            rows.append({"group": "extract", "scene": name,
+                         "name": f"{method} {preset} x{scale:g}" if method == "dis" else f"{method} x{scale:g}",
+                         "config": {"method": method, "preset": preset, "scale": scale, "pairs": info["pairs"],
+                                    "width": info["width"], "height": info["height"]},
+                         "cost": seconds / max(info["pairs"], 1), "cost_unit": "s per frame pair",
+                         "error": err["epe_crowd"], "error_unit": "EPE on crowd pixels (px frame-1)",
+                         "epe_all": err["epe"], "errflow_crowd": err["errflow_crowd"]})
+            out.unlink(missing_ok=True)
+    if report:
+        report(f"{'bench':<9}extract on {name}: {len(rows)} configurations")
+    return rows
+
+
+def bench_extract(opts: ExtractBenchOptions, *, store, report=None) -> list[dict[str, Any]]:
+    """Extract rows for every scene (the demo only in quick mode); a missing dataset is skipped."""
+    scenes = ("demo",) if opts.quick else opts.scenes
+    rows = []
+    for name in scenes:
+        try:
+            rows.extend(bench_extract_scene(name, opts, store=store, report=report))
+        except BadInput as exc:
+            if report:
+                report(f"{'bench':<9}[yellow]skipped[/] extract on {name}: {exc.line()}")
+    return rows

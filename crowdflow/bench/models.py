@@ -1,0 +1,148 @@
+"""Speed against error of the predictors: time per predicted second against Errvel.
+
+The scenes are the datasets with trajectories (the embedded `demo` and the Juelich
+`bottleneck`): their true fields are P2G of the people's own velocities (central differences
+over +-1 frame) on a grid of `DX_M` over the walkable area, in metres, so no rendering or flow
+is needed and the error is against ground truth. Each scene is split 60 / 20 / 20 % in time
+and every predictor (the baselines, and any trained model.pt on that grid) is evaluated at the
+dataset's horizon through `crowdflow.learn.evaluate`, one row per predictor and scene.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from crowdflow.errors import BadInput
+from crowdflow.io.fields import make_fields
+from crowdflow.mpm.grid import GridSpec
+
+DX_M = 0.5
+SCENES = ("demo", "bottleneck")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelBenchOptions:
+    """Attributes:
+        quick: fewer start frames, a cheaper SimVP and fluid search, the demo scene only.
+        scenes: dataset names; stride: every stride-th start frame; trials: stochastic trials.
+        models: trained model.pt files to add as rows (on a scene whose grid they match).
+    """
+
+    quick: bool = False
+    scenes: tuple[str, ...] = SCENES
+    stride: int = 1
+    trials: int = 10
+    models: tuple[Path, ...] = ()
+
+
+def trajectory_fields(name: str, *, dx: float = DX_M) -> xr.Dataset:
+    """The true fields of a trajectory dataset: P2G of the people's velocities, metres (eq. 2)."""
+    from crowdflow.datasets import require_dataset
+    from crowdflow.io.trajectories import read_trajectories
+    from crowdflow.synth.scene import parse_geometry
+    from crowdflow.synth.truth import people_fields
+
+    ds = require_dataset(name)
+    if ds.kind != "trajectories" or not ds.trajectories:
+        raise BadInput(f"dataset '{name}' has no trajectories to take true fields from",
+                       f"bench a trajectory dataset: {', '.join(SCENES)}")
+    tr = read_trajectories(ds.file_path(ds.trajectories), fps=ds.traj_fps, unit=ds.unit, frame_step=1)
+    geom = ds.geometry_text()
+    x0, y0, x1, y1 = parse_geometry(geom).bounds() if geom else tr.bounds()
+    grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=dx)
+    first, last = tr.frame_range
+    n = last - first + 1
+    u, v, m = (np.zeros((n, grid.ny, grid.nx), np.float32) for _ in range(3))
+    order = np.argsort(tr.frame, kind="stable")
+    bounds = np.searchsorted(tr.frame[order], np.arange(first, last + 2))
+    for k in range(n):  # one P2G per frame (vectorised over its people)
+        rows = order[bounds[k]:bounds[k + 1]]
+        u[k], v[k], m[k] = people_fields(np.stack((tr.x[rows], tr.y[rows]), -1),
+                                         np.stack((tr.vx[rows], tr.vy[rows]), -1), grid)
+    return make_fields(grid=grid, time=np.arange(n) / tr.fps, frame=np.arange(first, last + 1), fps=tr.fps,
+                       space_units="m", u=u, v=v, mass=m, source=f"{name} trajectories",
+                       attrs={"particle_radius_m": 0.2, "horizon_s": float(ds.horizon)})
+
+
+def quick_baselines():
+    """The baselines, with a SimVP budget and a fluid search small enough for `--quick`."""
+    from crowdflow.learn.baselines import ConstantAcceleration, Fluid, MeanField, Persistence
+    from crowdflow.learn.simvp import SimVP, SimVPConfig
+
+    fluid = Fluid(radius=0.2)
+    fluid.EPS_FACTORS = (0.1, 1.0, 10.0)
+    fluid.VAL_STARTS = 2
+    return [Persistence(), ConstantAcceleration(), MeanField(), fluid,
+            SimVP(SimVPConfig(channels=8, hidden=32, epochs=4, max_seconds=4.0))]
+
+
+def full_baselines():
+    from crowdflow.learn.baselines import ConstantAcceleration, Fluid, MeanField, Persistence
+    from crowdflow.learn.simvp import SimVP
+
+    return [Persistence(), ConstantAcceleration(), MeanField(), Fluid(radius=0.2), SimVP()]
+
+
+def _models_on(fields: xr.Dataset, paths: tuple[Path, ...]) -> list:
+    from crowdflow.io.fields import grid_of
+    from crowdflow.learn.checkpoint import same_grid
+    from crowdflow.learn.evaluate import TrainedModel
+
+    out = []
+    for p in paths:
+        m = TrainedModel(p)
+        if same_grid(m.checkpoint.grid, grid_of(fields)):
+            out.append(m)
+    return out
+
+
+def bench_scene(name: str, opts: ModelBenchOptions, *, report=None) -> list[dict[str, Any]]:
+    """Rows (speed, error) of every predictor on one scene."""
+    from crowdflow.learn.evaluate import (fit_predictors, frame_rate, horizon_steps, row_summary, split_for,
+                                          start_frames, evaluate_predictors)
+
+    fields = trajectory_fields(name)
+    train, val, test, _ = split_for(fields, None, (0.6, 0.2, 0.2))
+    horizon = float(fields.attrs["horizon_s"])
+    steps = horizon_steps(fields, horizon)
+    baselines = quick_baselines() if opts.quick else full_baselines()
+    fit_s = fit_predictors(baselines, train, val, report=report)
+    predictors = [*_models_on(fields, opts.models), *baselines]
+    stride = max(opts.stride, 10 if opts.quick else 1)
+    starts = start_frames(test, steps, n_input_frames=max(p.n_input_frames for p in predictors), stride=stride)
+    t0 = time.perf_counter()
+    rows = evaluate_predictors(predictors, fields=fields, starts=starts, steps=steps,
+                               trials=2 if opts.quick else opts.trials, progress_label=f"bench {name}")
+    out = []
+    for r in rows:
+        r.fit_s = fit_s.get(r.name, 0.0)
+        s = row_summary(r)
+        out.append({"group": "models", "scene": name, "name": r.name,
+                    "config": {"n_params": r.n_params, "n_input_frames": r.n_input_frames, "dx_m": DX_M,
+                               "horizon_s": round(steps / frame_rate(fields), 6), "starts": int(len(starts))},
+                    "cost": s["s_per_predicted_s"], "cost_unit": "s per predicted s",
+                    "error": (s["errvel"] or {}).get("mean"), "error_unit": "Errvel (m s-1)^2",
+                    "error_occupied": (s["errvel_occupied"] or {}).get("mean"), "fit_s": s["fit_s"]})
+    if report:
+        report(f"{'bench':<9}models on {name}: {len(rows)} predictors x {len(starts)} starts "
+               f"in {time.perf_counter() - t0:.1f} s")
+    return out
+
+
+def bench_models(opts: ModelBenchOptions, *, report=None) -> list[dict[str, Any]]:
+    """Model rows for every scene (the bottleneck only in quick mode); a missing dataset is skipped."""
+    scenes = ("demo",) if opts.quick and opts.scenes == SCENES else opts.scenes
+    rows = []
+    for name in scenes:
+        try:
+            rows.extend(bench_scene(name, opts, report=report))
+        except BadInput as exc:
+            if report:
+                report(f"{'bench':<9}[yellow]skipped[/] models on {name}: {exc.line()}")
+    return rows

@@ -1,0 +1,83 @@
+"""The `bench` subcommands of the evaluation side: `bench models`, `bench extract`, and bare `bench`.
+
+`crowdflow/cli/bench.py` (the engine's) owns the `bench` group; it calls `register_into(group)`
+to add these subcommands and `aggregate(...)` from its callback when no subcommand is given.
+Where this build has no such group, `register(app)` below makes one (no `engine` subcommand then).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from crowdflow.cli.options import CacheDir
+from crowdflow.ui import say
+
+ORDER = 95
+
+Quick = Annotated[bool, typer.Option("--quick", help="A small configuration of each row (under a minute).")]
+OutDir = Annotated[Optional[Path], typer.Option("-o", "--output", help="Folder for bench.json, bench.csv, "
+                                                "bench.png (default: .crowdflow/bench).", show_default=False)]
+JsonOut = Annotated[Optional[Path], typer.Option("--json", help="Also write bench.json here.", show_default=False)]
+Models = Annotated[Optional[list[Path]], typer.Option("--model", help="Trained model.pt to add as a row "
+                                                      "(repeatable).", show_default=False)]
+
+
+def aggregate(*, quick: bool, output: Path | None, json_out: Path | None, cache_dir: Path | None,
+              groups: tuple[str, ...] = ("engine", "extract", "models"), models: list[Path] | None = None) -> None:
+    """Run bench groups, print the table, write the report files (one library call)."""
+    from crowdflow.bench.aggregate import render_bench, run_bench
+    from crowdflow.cache import default_store
+    from crowdflow.cache.stage import check_writable_output, place_output
+    from crowdflow.ui import console
+
+    if json_out is not None:
+        check_writable_output(json_out)
+    store = default_store(cache_dir)
+    out_dir = output or store.root.parent / "bench"
+    report = run_bench(quick=quick, out_dir=out_dir, store=store, groups=groups, models=models or [], report=say)
+    console.print(render_bench(report))
+    say(f"{'bench':<9}-> {out_dir}/bench.json, bench.csv, bench.png")
+    if json_out is not None:
+        place_output(Path(out_dir) / "bench.json", json_out)
+        say(f"{'':<9}-> {json_out}")
+
+
+def bench_models_cmd(quick: Quick = False, output: OutDir = None, json_out: JsonOut = None, model: Models = None,
+                     cache_dir: CacheDir = None) -> None:
+    """Predictors: time per predicted second against Errvel on the demo and the Juelich bottleneck."""
+    aggregate(quick=quick, output=output, json_out=json_out, cache_dir=cache_dir, groups=("models",), models=model)
+
+
+def bench_extract_cmd(quick: Quick = False, output: OutDir = None, json_out: JsonOut = None,
+                      cache_dir: CacheDir = None) -> None:
+    """Flow extraction: seconds per frame pair against end-point error on rendered scenes."""
+    aggregate(quick=quick, output=output, json_out=json_out, cache_dir=cache_dir, groups=("extract",))
+
+
+def register_into(group: typer.Typer) -> None:
+    """Add `models` and `extract` to an existing `bench` group."""
+    group.command("models")(bench_models_cmd)
+    group.command("extract")(bench_extract_cmd)
+
+
+def register(app: typer.Typer) -> None:
+    """Make the `bench` group here only where the engine's cli/bench.py has not made one."""
+    import importlib.util
+
+    if importlib.util.find_spec("crowdflow.cli.bench") is not None:
+        return  # cli/bench.py owns the group and calls register_into
+    group = typer.Typer(help="Speed against error: extract and the models (CSV, PNG, Pareto front).",
+                        invoke_without_command=True, no_args_is_help=False)
+
+    @group.callback()
+    def bench(ctx: typer.Context, quick: Quick = False, output: OutDir = None, json_out: JsonOut = None,
+              cache_dir: CacheDir = None) -> None:
+        """Speed against error of every group in one report."""
+        if ctx.invoked_subcommand is None:
+            aggregate(quick=quick, output=output, json_out=json_out, cache_dir=cache_dir)
+
+    register_into(group)
+    app.add_typer(group, name="bench")
