@@ -169,3 +169,25 @@ def test_a_headerless_trajectory_file_needs_its_frame_rate(tmp_path):
     assert r.exit_code == 2 and "--traj-fps" in r.output
     r = runner.invoke(app, ["synth", str(p), "--traj-fps", "25", "--unit", "m", "--cache-dir", str(tmp_path / "c")])
     assert r.exit_code == 0, r.output
+
+
+def test_a_jupedsim_sqlite_renders_with_its_walkable_area(tmp_path):
+    import sqlite3
+
+    traj = _march(n_frames=4)
+    db = tmp_path / "sim.sqlite"
+    with sqlite3.connect(db) as con:
+        con.execute("CREATE TABLE trajectory_data (frame INTEGER, id INTEGER, pos_x REAL, pos_y REAL, ori_x REAL, "
+                    "ori_y REAL)")
+        con.execute("CREATE TABLE metadata(key TEXT NOT NULL UNIQUE PRIMARY KEY, value TEXT NOT NULL)")
+        con.execute("CREATE TABLE geometry(hash INTEGER NOT NULL, wkt TEXT NOT NULL)")
+        con.executemany("INSERT INTO metadata VALUES(?, ?)", [("version", "2"), ("fps", "25")])
+        con.execute("INSERT INTO geometry VALUES(1, 'POLYGON ((0 0, 6 0, 6 4, 0 4, 0 0))')")
+        con.executemany("INSERT INTO trajectory_data VALUES(?, ?, ?, ?, 1, 0)",
+                        [(int(f), int(i), float(x), float(y)) for f, i, x, y in zip(traj.frame, traj.id, traj.x, traj.y)])
+    r = runner.invoke(app, ["synth", str(db), "-o", str(tmp_path / "o"), "--cache-dir", str(tmp_path / "c")])
+    assert r.exit_code == 0, r.output
+    ds = open_fields(tmp_path / "o" / "truth.nc")
+    walkable = parse_geometry(ds.attrs["geometry_wkt"]).walkable
+    assert walkable.bounds == (0.0, 0.0, 6.0, 4.0) and walkable.area == 24.0
+    assert (ds.sizes["x"], ds.sizes["y"]) == (12, 8)  # 6 x 4 m at 40 px/m in 20 px cells

@@ -236,12 +236,13 @@ def read_trajectories(path: Path, *, fps: float | None = None, unit: str | None 
     path = Path(path)
     if not path.is_file():
         raise BadInput(f"trajectory file not found: {path}", "check the path")
-    if path.suffix.lower() in SQLITE_SUFFIXES or _is_sqlite(path):
+    if path.suffix.lower() in SQLITE_SUFFIXES or is_sqlite(path):
         return read_jupedsim_sqlite(path, frame_step=frame_step)
     return read_juelich_text(path, fps=fps, unit=unit, frame_step=frame_step, fps_option=fps_option)
 
 
-def _is_sqlite(path: Path) -> bool:
+def is_sqlite(path: Path) -> bool:
+    """Whether a file is an SQLite database (by its magic bytes)."""
     with open(path, "rb") as f:
         return f.read(16) == b"SQLite format 3\x00"
 

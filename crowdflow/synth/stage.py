@@ -15,9 +15,10 @@ from typing import Any
 from crowdflow.cache import Stage, StageResult, Store, run_stage
 from crowdflow.cache.stage import FileInput, StageContext
 from crowdflow.errors import BadInput
-from crowdflow.io.trajectories import read_trajectories
+from crowdflow.io.trajectories import is_sqlite, read_jupedsim_geometry, read_trajectories
 from crowdflow.synth.scene import parse_geometry, read_geometry
 from crowdflow.synth.synthesize import OUTPUTS, SynthParams, synthesize
+from crowdflow.ui import warn
 
 SYNTH_PARAMS = tuple(f.name for f in fields(SynthParams))
 SOURCE_PARAMS = ("geometry", "traj_fps", "unit")
@@ -40,7 +41,16 @@ def resolve_source(source: str | Path, *, geometry: Path | None = None, traj_fps
     """A trajectory file path, or the name of a dataset with trajectories (`demo`, `bottleneck`)."""
     path = Path(source)
     if path.is_file():
-        geom = read_geometry(geometry).to_text() if geometry is not None else ""
+        if geometry is not None:
+            geom = read_geometry(geometry).to_text()
+        elif is_sqlite(path):  # JuPedSim stores its walkable area beside the trajectories
+            try:
+                geom = f"walkable: {read_jupedsim_geometry(path)}\n"
+            except BadInput as exc:
+                warn(f"{exc.message}: rendering without walls")
+                geom = ""
+        else:
+            geom = ""
         return Source(path, geom, traj_fps, unit, path.name)
     from crowdflow.datasets import dataset_names, load_dataset, require_dataset
 
