@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from crowdflow.cache.store import Entry, Store
 from crowdflow.errors import BadInput
@@ -32,16 +31,30 @@ class EvalInputs:
     label: str = ""
 
 
-def _artifact_inputs(store: Store, entry: Entry, stages: tuple[str, ...]) -> list[Entry]:
-    """The upstream artifacts of an entry that come from the given stages (from its manifest)."""
-    found = []
-    for desc in entry.manifest.get("inputs", {}).values():
+def _artifact_inputs(store: Store, entry: Entry, stages: tuple[str, ...], *, name: str | None = None,
+                     files: bool = False) -> list[Entry | Path]:
+    """The upstream artifacts of an entry that come from the given stages (from its manifest).
+
+    With files=True, user files it read (still present, under input `name`) count as well.
+    """
+    found: list[Entry | Path] = []
+    for key, desc in entry.manifest.get("inputs", {}).items():
+        if name is not None and key != name:
+            continue
         for d in desc if isinstance(desc, list) else [desc]:
-            if isinstance(d, dict) and d.get("kind") == "artifact" and d.get("stage") in stages:
+            if not isinstance(d, dict):
+                continue
+            if d.get("kind") == "artifact" and d.get("stage") in stages:
                 e = store.load(d["stage"], d["key"])
                 if e is not None:
                     found.append(e)
+            elif files and d.get("kind") == "file" and Path(d.get("path", "")).is_file():
+                found.append(Path(d["path"]))
     return found
+
+
+def _describe(v: Entry | Path) -> str:
+    return f"{v.stage} {v.short}" if isinstance(v, Entry) else str(v)
 
 
 def flow_of(store: Store, fields_entry: Entry) -> Entry | None:
@@ -53,15 +66,19 @@ def flow_of(store: Store, fields_entry: Entry) -> Entry | None:
 def _from_cache(store: Store, report) -> EvalInputs:
     model = store.latest("train")
     if model is not None:
-        fields = _artifact_inputs(store, model, FIELD_STAGES)
+        fields = _artifact_inputs(store, model, FIELD_STAGES, name="fields", files=True)
         if not fields:
-            raise BadInput(f"train artifact {model.short} names no fields artifact that is still in the cache",
+            raise BadInput(f"train artifact {model.short} names no fields that are still there",
                            "pass --fields FIELDS.nc, or retrain")
         fe = fields[-1]
+        if len(fields) > 1:
+            report(f"{'eval':<9}[yellow]the model was trained on {len(fields)} fields; evaluating on the last[/]")
         report(f"{'eval':<9}<- train {model.short}" + (f" ({model.manifest.get('label')})"
                                                         if model.manifest.get("label") else "")
-               + f", its fields {fe.stage} {fe.short}, test split")
-        return EvalInputs(fields=fe, flow=flow_of(store, fe), models=[model], label=fe.manifest.get("label", ""))
+               + f", its fields {_describe(fe)}, test split")
+        flow = flow_of(store, fe) if isinstance(fe, Entry) else None
+        label = fe.manifest.get("label", "") if isinstance(fe, Entry) else fe.name
+        return EvalInputs(fields=fe, flow=flow, models=[model], label=label)
     for stage in FIELD_STAGES:
         fe = store.latest(stage)
         if fe is not None:
@@ -73,18 +90,28 @@ def _from_cache(store: Store, report) -> EvalInputs:
 
 
 def _from_dataset(store: Store, name: str, report) -> EvalInputs:
+    """The dataset's gridded videos (its chain found in the cache or run) and its latest trained model."""
+    from crowdflow.datasets import require_dataset
+
+    ds = require_dataset(name)
     try:
-        from crowdflow import datasets
-    except ImportError as exc:
-        raise BadInput(f"--dataset {name}: this build has no dataset registry ({exc})",
-                       "pass --fields FIELDS.nc instead") from exc
-    resolve = getattr(datasets, "eval_inputs", None)
-    if resolve is None:
-        raise BadInput(f"--dataset {name}: the dataset registry cannot resolve eval inputs yet",
-                       "pass --fields FIELDS.nc (and --flow FLOW.h5) instead")
-    got: dict[str, Any] = resolve(name, store=store, report=report)
-    return EvalInputs(fields=got["fields"], flow=got.get("flow"), models=list(got.get("models", [])),
-                      label=name)
+        from crowdflow.pipeline import dataset_grids  # the lead's chain resolver, where it exists
+    except ImportError:
+        raise BadInput(f"--dataset {name}: resolving a dataset's extract and grid chain is not available yet",
+                       "run `crowdflow extract` and `crowdflow grid` on its videos and pass --fields") from None
+    grids = list(dataset_grids(ds, store=store, report=report))
+    if not grids:
+        raise BadInput(f"--dataset {name} resolved to no gridded video", "check `crowdflow datasets`")
+    fe = grids[-1]
+    if len(grids) > 1:
+        report(f"{'eval':<9}[yellow]{name} has {len(grids)} videos; evaluating on the last[/]")
+    models = [e for e in store.entries("train") if e.manifest.get("params", {}).get("dataset") == name]
+    if models:
+        report(f"{'eval':<9}<- train {models[-1].short} ({models[-1].manifest.get('label', '')})")
+    else:
+        report(f"{'eval':<9}no model trained on {name} in the cache: baselines only")
+    flow = flow_of(store, fe) if isinstance(fe, Entry) else None
+    return EvalInputs(fields=fe, flow=flow, models=models[-1:], label=name)
 
 
 def resolve_eval_inputs(store: Store, *, dataset: str | None, models: list[Path], fields: Path | None,

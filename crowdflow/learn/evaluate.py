@@ -573,6 +573,9 @@ def _input_path(value: Any) -> Path:
     from crowdflow.cache.store import Entry
 
     if isinstance(value, Entry):
+        for name in ("fields.nc", "truth.nc"):  # grid's and synth's fields, where the entry has them
+            if (value.path / name).is_file():
+                return value.path / name
         return value.path / value.manifest["primary"]
     return Path(value)
 
