@@ -196,15 +196,13 @@ class Ownership:
         return self.owner >= 0
 
 
-def ownership(x: np.ndarray, y: np.ndarray, k: np.ndarray, people: People, body: Body, *, px_per_m: float,
-              height: int, width: int) -> Ownership:
-    """The front person of each pixel that a body covers at least half."""
-    sp = sprites(x, y, k, people, body, px_per_m=px_per_m, height=height, width=width, with_color=False)
-    keep = sp.alpha >= 0.5
+def owner_map(sp: Sprites, depth: np.ndarray, *, height: int, width: int) -> Ownership:
+    """The front person of each pixel that a body covers at least half (depth: [n] drawing order)."""
     owner = np.full(height * width, -1, dtype=np.int64)
+    keep = sp.alpha >= 0.5
     if keep.any():
         person = sp.person[keep]
-        covered, top, _ = front_two(sp.pix[keep], people.depth[k][person])
+        covered, top, _ = front_two(sp.pix[keep], depth[person])
         owner[covered] = person[top]
     return Ownership(owner=owner.reshape(height, width))
 

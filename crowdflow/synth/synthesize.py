@@ -20,7 +20,8 @@ from crowdflow.errors import BadInput
 from crowdflow.io.flowfile import FlowWriter
 from crowdflow.io.fields import write_fields
 from crowdflow.io.trajectories import Trajectories, make_trajectories, write_juelich_text
-from crowdflow.synth.render import CAMERAS, Body, Ownership, apply_camera, composite, floor_image, make_people, sprites
+from crowdflow.synth.render import (CAMERAS, Body, Ownership, apply_camera, composite, floor_image, make_people,
+                                    owner_map, sprites)
 from crowdflow.synth.scene import Geometry
 from crowdflow.synth.truth import TruthGridder, frame_index, pixel_flow, truth_grid
 from crowdflow.synth.view import View
@@ -133,24 +134,12 @@ class Renderer:
     def frame(self, rows: np.ndarray) -> tuple[np.ndarray, Ownership]:
         """The frame's image [H, W, 3] float BGR in [0, 1] and its owner map."""
         sp, depth = self._sprites(rows, with_color=True)
-        return composite(self.floor, sp, depth), _owner_of(sp, depth, self.view)
+        return composite(self.floor, sp, depth), owner_map(sp, depth, height=self.view.height, width=self.view.width)
 
     def owner(self, i: int, rows: np.ndarray) -> np.ndarray:
         """Owner map of the people `rows` (for `compute_truth_fields`)."""
         sp, depth = self._sprites(rows, with_color=False)
-        return _owner_of(sp, depth, self.view).owner
-
-
-def _owner_of(sp, depth: np.ndarray, view: View) -> Ownership:
-    from crowdflow.synth.render import front_two
-
-    owner = np.full(view.height * view.width, -1, dtype=np.int64)
-    keep = sp.alpha >= 0.5
-    if keep.any():
-        person = sp.person[keep]
-        covered, top, _ = front_two(sp.pix[keep], depth[person])
-        owner[covered] = person[top]
-    return Ownership(owner=owner.reshape(view.height, view.width))
+        return owner_map(sp, depth, height=self.view.height, width=self.view.width).owner
 
 
 def scene_view(traj_m: Trajectories, geometry: Geometry | None, p: SynthParams) -> View:
