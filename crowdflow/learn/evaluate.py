@@ -334,7 +334,7 @@ def render_table(report: dict):
     title = (f"Errvel {u['errvel']}, Errflow {u['errflow']} at {report['horizon_s']:g} s "
              f"({report['n_starts']} start frames, mean / best of {report['trials']} trials)")
     table = Table(title=title, title_justify="left")
-    for col in ("predictor", "params", "input frames"):
+    for col in ("predictor", "params", "inputs"):
         table.add_column(col, justify="left" if col == "predictor" else "right", no_wrap=col == "predictor")
     shown = [m for m in METRICS if any(r.get(m) for r in report["rows"])]
     for m in shown:
@@ -351,7 +351,8 @@ def render_table(report: dict):
                 continue
             text = _fmt(v["mean"]) if not r["stochastic"] else f"{_fmt(v['mean'])} / {_fmt(v['best'])}"
             cells.append(f"[bold]{text}[/]" if v["mean"] is not None and v["mean"] == best[m] else text)
-        cells.append(_fmt(r["s_per_predicted_s"]))
+        cost = r["s_per_predicted_s"]
+        cells.append("-" if cost is None else f"{cost:.2g}")
         table.add_row(*cells)
     return table
 
