@@ -35,7 +35,8 @@ SUMMARY = "summary.json"
 
 @dataclass(frozen=True, kw_only=True)
 class ExitFlow:
-    """People out through one exit: count, first and last leaving time (s), flow (persons s-1)."""
+    """People out through one exit: count, first and last leaving time (s), flow (persons s-1), and the
+    peak crowd-material stress near it."""
 
     name: str
     width: float | None
@@ -43,17 +44,23 @@ class ExitFlow:
     first: float | None
     last: float | None
     flow: float | None
+    peak_stress_near: float | None = None
 
 
-def exit_flows(rec: SimRecord, cfg: SceneConfig) -> list[ExitFlow]:
-    """Per exit: how many left and the flow (n - 1) / (last - first), the bottleneck flow of PedPy's N-t method."""
+def exit_flows(rec: SimRecord, cfg: SceneConfig, grid: GridSpec) -> list[ExitFlow]:
+    """Per exit: how many left, the flow (n - 1) / (last - first) (the N-t method of bottleneck
+    studies), and the peak grid stress within the exit's opening depth + 1 m of its area."""
     out = []
+    gx, gy = np.meshgrid(grid.x_centres(), grid.y_centres())
+    stress = np.asarray(rec.stress_grid)
     for k, e in enumerate(cfg.exits):
         times = np.sort(rec.left_time[rec.exit_of == k])
         n = len(times)
         flow = (n - 1) / (times[-1] - times[0]) if n > 1 and times[-1] > times[0] else None
+        near = shapely.distance(shapely.points(gx, gy), e.area) <= e.depth + 1.0
         out.append(ExitFlow(name=e.name, width=e.width, people=n, first=float(times[0]) if n else None,
-                            last=float(times[-1]) if n else None, flow=flow))
+                            last=float(times[-1]) if n else None, flow=flow,
+                            peak_stress_near=float(stress[:, near].max()) if near.any() else None))
     return out
 
 
@@ -74,7 +81,7 @@ def summarise(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, *, people: int, 
     return {
         "scene": cfg.name, "people": people, "entering": entering, "left": left, "in_scene_at_end": alive_end,
         "left_elsewhere": int((rec.exit_of == -2).sum()),
-        "exits": [asdict(f) for f in exit_flows(rec, cfg)],
+        "exits": [asdict(f) for f in exit_flows(rec, cfg, grid)],
         "peak_density": peak_of(density, grid, times), "peak_stress": peak_of(stress, grid, times),
         "density_over_5_s": float((density.max(axis=(1, 2)) > DANGER_DENSITY).sum() / max(cfg.fps, 1e-9)),
         "steps": rec.steps, "step_seconds": rec.seconds,

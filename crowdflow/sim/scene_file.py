@@ -230,10 +230,10 @@ class _Reader:
 def scene_path(name_or_path: str | Path) -> Path:
     """A scene file path, or a scene name looked up in configs/scenes."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise BadInput(f"scene file not found: {p}", f"pass a .toml scene or one of: {', '.join(scene_names())}")
+    if p.is_file():
         return p
+    if p.suffix == ".toml" or len(p.parts) > 1:
+        raise BadInput(f"scene file not found: {p}", f"pass a .toml scene or one of: {', '.join(scene_names())}")
     named = SCENE_DIR / f"{name_or_path}.toml"
     if not named.is_file():
         raise BadInput(f"unknown scene '{name_or_path}'", f"pass a .toml file or one of: {', '.join(scene_names())}")
