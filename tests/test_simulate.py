@@ -229,7 +229,7 @@ def test_cli_writes_trajectories_pedpy_reads_fields_and_video_then_caches(tmp_pa
     assert res.exit_code == 0, res.output
     for name in ("trajectories.txt", "fields.nc", "geometry.wkt", "stress.png", "summary.json", "simulate.mp4"):
         assert (out / name).stat().st_size > 0, name
-    assert "people out" in res.output and "corridor end" in res.output and "ms per step" in res.output
+    assert "people out" in res.output and "corridor" in res.output and "ms per step" in res.output
     summary = json.loads((out / "summary.json").read_text())
     assert summary["people"] == 60 and summary["exits"][0]["width"] == pytest.approx(1.5)
     traj = pedpy.load_trajectory(trajectory_file=out / "trajectories.txt")

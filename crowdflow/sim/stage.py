@@ -119,13 +119,13 @@ SIMULATE = Stage(name="simulate", version=2, fn=_simulate_fn,
 def summary_tables(summary: dict) -> list[Table]:
     """People out per exit; peak density and stress; speed of the run."""
     exits = Table(title=f"{summary['scene']}: people out")
-    for col in ("exit", "width (m)", "people out", "first (s)", "last (s)", "flow (persons s-1)",
-                "peak stress near"):
+    for col in ("exit", "width m", "out", "between (s)", "persons/s", "peak stress near"):
         exits.add_column(col)
     for e in summary["exits"]:
         f = (lambda v, fmt: "" if v is None else format(v, fmt))
-        exits.add_row(e["name"], f(e["width"], ".3g"), str(e["people"]), f(e["first"], ".2f"), f(e["last"], ".2f"),
-                      f(e["flow"], ".3g"), f(e.get("peak_stress_near"), ".3g"))
+        between = "" if e["first"] is None else f"{e['first']:.1f}-{e['last']:.1f}"
+        exits.add_row(e["name"], f(e["width"], ".3g"), str(e["people"]), between, f(e["flow"], ".3g"),
+                      f(e.get("peak_stress_near"), ".3g"))
     peaks = Table(title=f"{summary['scene']}: peaks")
     for col in ("quantity", "value", "where (x, y) m", "when (s)"):
         peaks.add_column(col)
