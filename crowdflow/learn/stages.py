@@ -35,7 +35,7 @@ SPLIT = (0.6, 0.2, 0.2)
 
 TRAIN_DEFAULTS: dict[str, Any] = {"model": "full", "epochs": 10, "seed": 0, "radius": None, "clip": None,
                                   "drop_frames": 0.0, "lr": None, "clips_per_epoch": None, "dataset": "",
-                                  "device": "cpu", "threads": 2}
+                                  "device": "cpu", "threads": 1}
 PREDICT_DEFAULTS: dict[str, Any] = {"start": 0.0, "horizon": "2s", "times": None, "trials": 10, "seed": 0,
                                     "flow": False}
 
@@ -120,6 +120,8 @@ def run_train(fields: list[Path | Entry], params: dict[str, Any], *, store: Stor
 
 def _predict(ctx: StageContext) -> dict:
     p = {**PREDICT_DEFAULTS, **ctx.params}
+    import torch
+    torch.set_num_threads(1)  # many small ops: one thread is fastest (see TrainOptions.threads)
     model = ctx.inputs["model"]
     model_path = model.output(MODEL_FILE) if isinstance(model, Entry) else Path(model)
     ck = load_checkpoint(model_path)

@@ -44,7 +44,8 @@ class TrainOptions:
         clips_per_epoch: clips per epoch; None = the variant's.
         val_horizon_s: validation rollout length (s); None = clip_s.
         device: cpu or cuda.
-        threads: torch CPU threads.
+        threads: torch CPU threads (1: the step is many small ops; on a loaded 2-core machine 2 threads
+            made the continuous convolution ~80x slower).
         dataset: a name for the checkpoint.
         walkable: optional shapely polygon for the scene (walls).
     """
@@ -56,7 +57,7 @@ class TrainOptions:
     clips_per_epoch: int | None = None
     val_horizon_s: float | None = None
     device: str = "cpu"
-    threads: int = 2
+    threads: int = 1
     dataset: str = ""
     walkable: object = None
     sample_threshold: float = 0.2
