@@ -235,3 +235,61 @@ def test_cli_without_a_file_takes_the_latest_grid_artifact(tmp_path):
     res = runner.invoke(app, ["analyze", "divergence", "--cache-dir", str(tmp_path / "c")])
     assert res.exit_code == 0, res.output
     assert f"<- grid {made.entry.short} (demo.mp4)" in res.output
+
+
+# --- predictions and model rollouts ---------------------------------------------------------
+
+def _checkpoint(path: Path, grid: GridSpec) -> Path:
+    """A model.pt of the `crowd` variant with untrained weights (what `crowdflow train` writes)."""
+    from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
+    from crowdflow.learn.model import CrowdMPM, DataScales
+    from crowdflow.learn.variants import load_variant
+
+    variant = load_variant("crowd")
+    scales = DataScales(radius=0.2, velocity_scale=1.0, space_units="m", frame_dt=0.1)
+    model = CrowdMPM(variant, scales)
+    save_checkpoint(Checkpoint(variant=variant, scales=scales, grid=grid, dataset="test",
+                               weights=model.state_dict()), path)
+    return path
+
+
+def test_cli_stress_of_a_model_rollout_on_observed_fields(tmp_path):
+    x, y = _xy(GRID)
+    u = np.stack([np.full_like(x, 0.8)] * 3)
+    v = np.stack([-0.3 * y] * 3)
+    occ = np.zeros_like(u)
+    occ[:, 3:9, 3:12] = 1.0
+    write_fields(make_fields(grid=GRID, time=np.arange(3) * 0.1, fps=10.0, space_units="m", u=u, v=v,
+                             mass=occ * GRID.dx**2, occupancy=occ, mask="true"), tmp_path / "obs.nc")
+    model = _checkpoint(tmp_path / "model.pt", GRID)
+    res = runner.invoke(app, ["analyze", "stress", str(tmp_path / "obs.nc"), "--model", str(model),
+                              "-o", str(tmp_path / "o"), "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    ds = xr.open_dataset(tmp_path / "o" / "analysis.nc")
+    s = ds[N.VAR_STRESS].values
+    ds.close()
+    assert s.shape == (3, GRID.ny, GRID.nx) and np.isfinite(s).all()
+    assert np.abs(s[:, occ[0] > 0]).sum() > 0 and np.abs(s[:, :, :2]).max() == 0  # stress only where people are
+    other = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=8, ny=6)
+    bad = _checkpoint(tmp_path / "other.pt", other)
+    res = runner.invoke(app, ["analyze", "stress", str(tmp_path / "obs.nc"), "--model", str(bad),
+                              "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "was trained on grid" in " ".join(res.output.split())
+
+
+def test_cli_analyses_a_prediction_with_trials(tmp_path):
+    x, y = _xy(GRID)
+    T = 3
+    u = np.stack([-(y) * 0.5] * T)
+    v = np.stack([x * 0.5] * T)
+    ds = make_fields(grid=GRID, time=1.0 + np.arange(T) * 0.1, frame=np.full(T, -1), fps=10.0, space_units="m",
+                     u=u, v=v, mass=np.ones_like(u))
+    ds["u_trial"] = ((N.DIM_TRIAL, N.DIM_TIME, N.DIM_Y, N.DIM_X), np.stack([u + 1, u - 1]).astype("f4"))
+    write_fields(ds, tmp_path / "prediction.nc")
+    res = runner.invoke(app, ["analyze", "curl", str(tmp_path / "prediction.nc"), "--png", "-o", str(tmp_path / "o"),
+                              "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (tmp_path / "o").glob("*.png")) == [f"curl_{k:05d}.png" for k in range(T)]
+    out = xr.open_dataset(tmp_path / "o" / "analysis.nc")
+    np.testing.assert_allclose(out[N.VAR_CURL].values, 1.0, atol=1e-5)
+    out.close()

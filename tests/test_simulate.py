@@ -246,3 +246,31 @@ def test_cli_writes_trajectories_pedpy_reads_fields_and_video_then_caches(tmp_pa
     assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["analyze", "density", str(out / "fields.nc"), "--cache-dir", str(tmp_path / "c")])
     assert res.exit_code == 0 and "density max" in res.output, res.output
+
+
+def _checkpoint(path: Path, *, space_units: str = "m") -> Path:
+    from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
+    from crowdflow.learn.model import CrowdMPM, DataScales
+    from crowdflow.learn.variants import load_variant
+    from crowdflow.mpm.grid import GridSpec
+
+    variant = load_variant("crowd")
+    scales = DataScales(radius=0.2, velocity_scale=1.0, space_units=space_units, frame_dt=0.1)
+    save_checkpoint(Checkpoint(variant=variant, scales=scales, grid=GridSpec(x0=0, y0=0, dx=0.25, nx=8, ny=8),
+                               dataset="test", weights=CrowdMPM(variant, scales).state_dict()), path)
+    return path
+
+
+def test_cli_simulates_with_a_trained_model(tmp_path):
+    model = _checkpoint(tmp_path / "model.pt")
+    args = ["simulate", "--scene", "bottleneck", "--model", str(model), "--people", "40", "--duration", "1s",
+            "--no-video", "-o", str(tmp_path / "o"), "--cache-dir", str(tmp_path / "c")]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["people"] == 40 and summary["in_scene_at_end"] + summary["left"] == 40
+    px = _checkpoint(tmp_path / "px.pt", space_units="px")
+    res = runner.invoke(app, [*args[:4], str(px), *args[5:]])
+    assert res.exit_code == 2 and "trained on fields in px; scenes are in metres" in " ".join(res.output.split())
+    res = runner.invoke(app, [*args, "--set", "eps=2"])
+    assert res.exit_code == 2 and "--model and --set both give the material" in res.output

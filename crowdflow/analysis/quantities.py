@@ -18,6 +18,7 @@ from crowdflow.analysis.density import (DANGER_DENSITY, compute_density_from_mas
                                         compute_density_from_occupancy)
 from crowdflow.analysis.differential import compute_curl, compute_divergence, compute_speed
 from crowdflow.analysis.pressure import DANGER_PRESSURE, DEFAULT_RADIUS_M, compute_crowd_pressure
+from crowdflow.analysis.stress import STRESS_UNITS
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 
@@ -57,8 +58,13 @@ def check_quantity(name: str) -> str:
 
 
 def mean_over_trials(ds: xr.Dataset) -> xr.Dataset:
-    """A prediction with stochastic trials is analysed through its mean over trials."""
-    return ds.mean(N.DIM_TRIAL, keep_attrs=True) if N.DIM_TRIAL in ds.dims else ds
+    """A prediction with stochastic trials is analysed through its mean over trials (`u`, `v` of
+    prediction.nc already are that mean: the per-trial variables are then dropped)."""
+    if N.DIM_TRIAL not in ds.dims:
+        return ds
+    if N.DIM_TRIAL not in ds[N.VAR_U].dims:
+        return ds.drop_vars([n for n, da in ds.data_vars.items() if N.DIM_TRIAL in da.dims])
+    return ds.mean(N.DIM_TRIAL, keep_attrs=True)
 
 
 def space_units(ds: xr.Dataset) -> str:
@@ -178,5 +184,5 @@ def _stress_variable(ds: xr.Dataset, stress: np.ndarray | None) -> xr.Variable:
     if stress is None:
         raise BadInput("stress needs a model rollout: these fields carry no stress variable",
                        "pass --model model.pt (or analyse the fields.nc that `crowdflow simulate` wrote)")
-    return _variable(stress, units="Pa-like (mass s-2)", signed=False,
+    return _variable(stress, units=STRESS_UNITS, signed=False,
                      long_name="crowd-material stress of a model rollout")

@@ -66,7 +66,12 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
     grid = grid_of(analysis)
     renderer = MapRenderer(grid=grid, style=_style(da), space_units=space_units(analysis))
     frames = analysis[N.COORD_FRAME].values if N.COORD_FRAME in analysis.coords else np.arange(da.shape[0])
+    if over is None and (len(np.unique(frames)) < len(frames) or (frames < 0).any()):
+        frames = np.arange(da.shape[0])  # predictions carry no frame index: number the maps by step
     times = analysis[N.DIM_TIME].values
+    if over is not None and ((frames < 0).any() or (np.diff(frames) < 0).any()):
+        raise BadInput("--over needs fields whose time steps are video frames (a prediction's are not)",
+                       "draw predictions without --over, or analyse the observed fields.nc over the video")
     background = video_frames(over, frames) if over is not None else None
     extent = None
     if over is not None:

@@ -163,7 +163,10 @@ def simulate(scene: str | Path, *, store: Store, what_if: WhatIf = WhatIf(), set
         raise BadInput(f"--fps {fps} must be > 0", "give frames per second")
     # check the scene and the edits before anything is computed or cached
     cfg = apply_what_if(load_scene(path), what_if)
-    Material.from_values({**cfg.material, **(set_values or {})}).params(cfg.radius)
+    material = Material.from_values({**cfg.material, **(set_values or {})})
+    material.params(cfg.radius)
+    if model is not None:
+        model_params(Path(model), cfg, material)  # a foreign or pixel-trained model fails here, before the run
     inputs: dict[str, Any] = {"scene": FileInput(path)}
     if model is not None:
         inputs["model"] = FileInput(Path(model))
