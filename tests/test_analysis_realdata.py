@@ -66,3 +66,32 @@ def test_crowd_pressure_is_finite_and_highest_near_the_bottleneck(juelich_fields
     assert np.isfinite(p).all() and p.max() > 0
     t, j, i = np.unravel_index(np.argmax(p), p.shape)
     assert abs(float(out.x[i])) < 2.5 and float(out.y[j]) < 4.0
+
+
+VTEST = DATA / "video" / "vtest.avi"
+
+
+def test_real_video_extract_grid_analyze_over_the_video(tmp_path):
+    """The README chain on real footage: extract -> grid -> `analyze divergence` with no file, over the video."""
+    if not VTEST.is_file():
+        pytest.skip(f"real data absent: {VTEST} (see ../shared/data/README.md)")
+    import cv2
+    import xarray as xr
+    from typer.testing import CliRunner
+
+    from crowdflow.cli.main import app
+
+    runner = CliRunner()
+    cache = ["--cache-dir", str(tmp_path / "c")]
+    assert runner.invoke(app, ["extract", str(VTEST), "--duration", "1.5", *cache]).exit_code == 0
+    assert runner.invoke(app, ["grid", "--dx", "16", *cache]).exit_code == 0
+    res = runner.invoke(app, ["analyze", "divergence", "--over", str(VTEST), "-o", str(tmp_path / "o"), *cache])
+    assert res.exit_code == 0, res.output
+    assert "analyze  <- grid" in res.output and "divergence max" in res.output
+    ds = xr.open_dataset(tmp_path / "o" / "analysis.nc")
+    div = ds[N.VAR_DIVERGENCE].values
+    ds.close()
+    assert np.isfinite(div).any() and np.isnan(div).any()  # crowd cells analysed, empty floor blank
+    cap = cv2.VideoCapture(str(tmp_path / "o" / "analysis.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == div.shape[0]
+    cap.release()
