@@ -47,9 +47,9 @@ def wall_lookup(x: torch.Tensor, scene: Scene) -> tuple[torch.Tensor, torch.Tens
     i0 = (iy * nxf + ix).long()
     dx1 = 1 if nxf > 1 else 0
     dy1 = nxf if nyf > 1 else 0
-    w = scene.wall_fine
-    val = ((1 - ty) * ((1 - tx) * w[i0] + tx * w[i0 + dx1])
-           + ty * ((1 - tx) * w[i0 + dy1] + tx * w[i0 + dy1 + dx1]))
+    corners = scene.wall_fine.index_select(0, torch.cat((i0, i0 + dx1, i0 + dy1, i0 + dy1 + dx1)))
+    c00, c10, c01, c11 = corners.reshape(4, -1, 3)
+    val = (1 - ty) * ((1 - tx) * c00 + tx * c10) + ty * ((1 - tx) * c01 + tx * c11)
     nrm = val[:, 1:]
     return val[:, 0], nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-6)
 

@@ -1,16 +1,57 @@
 """All pairs of particles closer than a radius, through a cell list: O(N + E) time and memory.
 
-Particles are binned into square bins of side `radius`, sorted by bin; each particle scans the
-3 x 3 bins around its own. Only occupied bins exist (sorted keys and `searchsorted`), so a sparse
-crowd over a huge area costs no more than a dense one. Never an N x N tensor, never a Python loop
-over particles. Used by the repulsion (eq. 10) and by the continuous convolutions of NN_eps / NN_k.
+Particles are binned into square bins of side `radius` and sorted by bin; each particle scans its
+own bin and the four bins "after" it (half of the 3 x 3 neighbourhood), so every unordered pair
+is met once, then both orders are returned. Bins are a dense table when the crowd covers its
+bounding box reasonably (bincount + cumsum), or only the occupied bins (sorted keys and
+`searchsorted`) when it is sparse over a huge area, so memory stays O(N) either way. Never an
+N x N tensor, never a Python loop over particles. Used by the repulsion (eq. 10) and by the
+continuous convolutions of NN_eps / NN_k.
 """
 
 from __future__ import annotations
 
 import torch
 
-_OFFSETS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+# own bin, then the bins after it in (row, column) order: (0, +1), (+1, -1), (+1, 0), (+1, +1)
+_HALF = [(0, 0), (0, 1), (1, -1), (1, 0), (1, 1)]
+
+
+def _bins(x: torch.Tensor, radius: float):
+    """Bin keys [N] (row-major, one empty bin of padding around), row width, number of bins."""
+    lo = x.amin(0)  # (min(dim=) with indices enters a parallel region: it stalls on a loaded machine)
+    b = ((x - lo) / radius).floor().long()
+    width = int(b[:, 0].max()) + 3  # a free column each side: dx = +-1 never wraps a row
+    rows = int(b[:, 1].max()) + 3
+    return (b[:, 1] + 1) * width + (b[:, 0] + 1), width, width * rows
+
+
+def _bin_lookup(skey: torch.Tensor, nkey: torch.Tensor, n_bins: int):
+    """For neighbour bin keys nkey [N, 5]: (count, first sorted index) of each bin."""
+    n = skey.numel()
+    if n_bins <= 8 * n + 4096:  # dense table
+        counts = torch.bincount(skey, minlength=n_bins)
+        starts = torch.cumsum(counts, 0) - counts
+        flat = nkey.reshape(-1)
+        return counts.index_select(0, flat), starts.index_select(0, flat)
+    ukey, counts = torch.unique_consecutive(skey, return_counts=True)  # sparse: occupied bins only
+    starts = torch.cumsum(counts, 0) - counts
+    flat = nkey.reshape(-1)
+    slot = torch.searchsorted(ukey, flat).clamp_max(ukey.numel() - 1)
+    found = ukey.index_select(0, slot) == flat
+    return torch.where(found, counts.index_select(0, slot), 0), starts.index_select(0, slot)
+
+
+def block_of_each(block_start: torch.Tensor, total: int) -> torch.Tensor:
+    """[total] index of the block each slot belongs to, blocks laid end to end from block_start.
+
+    The same as repeat_interleave(arange(B), counts), as a scatter of block starts and a cumsum:
+    empty blocks share their start with the next one and are skipped by the double count.
+    (torch's repeat_interleave always enters a parallel region, which stalls on a loaded machine.)
+    """
+    marks = torch.zeros(total + 1, dtype=torch.long, device=block_start.device)
+    marks = marks.index_add(0, block_start, torch.ones_like(block_start))
+    return torch.cumsum(marks[:total], 0) - 1
 
 
 def neighbour_pairs(positions: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -21,7 +62,7 @@ def neighbour_pairs(positions: torch.Tensor, radius: float) -> tuple[torch.Tenso
         radius: search radius (same units), > 0.
 
     Returns:
-        i, j: [E] long tensors, both orders of every pair, sorted by i's bin (not by i).
+        i, j: [E] long tensors holding both orders of every pair (order otherwise unspecified).
     """
     x = positions.detach()
     n = x.shape[0]
@@ -30,26 +71,19 @@ def neighbour_pairs(positions: torch.Tensor, radius: float) -> tuple[torch.Tenso
         empty = torch.empty(0, dtype=torch.long, device=dev)
         return empty, empty
     radius = float(radius)
-    lo = x.min(dim=0).values
-    b = ((x - lo) / radius).floor().long()  # [N, 2] bin (bx, by), >= 0
-    width = int(b[:, 0].max()) + 3  # one free column each side so dx = +-1 never wraps a row
-    key = (b[:, 1] + 1) * width + (b[:, 0] + 1)
+    key, width, n_bins = _bins(x, radius)
     skey, order = torch.sort(key)
-    ukey, counts = torch.unique_consecutive(skey, return_counts=True)
-    starts = torch.cumsum(counts, 0) - counts
-    offs = torch.tensor([dy * width + dx for dy, dx in _OFFSETS], device=dev)
-    nkey = skey.unsqueeze(1) + offs  # [N, 9] neighbour bins of each (sorted) particle
-    slot = torch.searchsorted(ukey, nkey).clamp_max(ukey.numel() - 1)
-    found = ukey[slot] == nkey
-    cnt = torch.where(found, counts[slot], 0).reshape(-1)  # [N * 9]
-    first = starts[slot].reshape(-1)
+    offs = torch.tensor([dy * width + dx for dy, dx in _HALF], device=dev)
+    nkey = skey.unsqueeze(1) + offs  # [N, 5]
+    cnt, first = _bin_lookup(skey, nkey, n_bins)
     total = int(cnt.sum())
-    src = torch.repeat_interleave(torch.arange(n * 9, device=dev), cnt, output_size=total)
     block_start = torch.cumsum(cnt, 0) - cnt
-    within = torch.arange(total, device=dev) - block_start[src]
-    a = src // 9  # sorted index of the scanning particle
-    c = first[src] + within  # sorted index of the candidate
-    i, j = order[a], order[c]
-    d2 = ((x[i] - x[j]) ** 2).sum(-1)
-    keep = (d2 < radius * radius) & (i != j)
-    return i[keep], j[keep]
+    src = block_of_each(block_start, total)
+    c = first.index_select(0, src) + torch.arange(total, device=dev) - block_start.index_select(0, src)
+    a = src // len(_HALF)  # sorted index of the scanning particle; c: of the candidate
+    xs = x.index_select(0, order)
+    d2 = ((xs.index_select(0, a) - xs.index_select(0, c)) ** 2).sum(-1)
+    keep = torch.nonzero((c > a) & (d2 < radius * radius)).squeeze(1)  # later bins have larger keys
+    i = order.index_select(0, a.index_select(0, keep))
+    j = order.index_select(0, c.index_select(0, keep))
+    return torch.cat((i, j)), torch.cat((j, i))

@@ -21,6 +21,7 @@ from crowdflow.errors import BadInput
 from crowdflow.mpm.forces import check_terms
 from crowdflow.mpm.grid import GridSpec
 
+NEAR_WALL_CELLS = 1.5  # a particle within 0.71 dx of its nearest node moves < 0.5 dx: 1.21 + margin
 NO_WALL = 1e30  # |signed distance| where a scene has no walls (walkable everywhere)
 
 
@@ -97,6 +98,8 @@ class Scene:
         wall_fine: [nyf * nxf, 3] (sdf, normal) on nodes `fine` times finer than the grid, where
             people are kept inside (bilinear lookups resolve obstacles down to a fraction of a cell).
         fine: refinement factor of wall_fine (4, less for very large grids).
+        near_wall: [n_cells] bool, nodes from which a particle can reach a wall within one step
+            (sdf > -NEAR_WALL_CELLS dx); only particles nearest to these are projected.
         has_walls, walkable, exits, goals: the geometry it came from.
     """
 
@@ -108,6 +111,7 @@ class Scene:
     static: torch.Tensor
     wall_fine: torch.Tensor | None = None
     fine: int = 1
+    near_wall: torch.Tensor | None = None
     centre: tuple[float, float] | None = None
     body_forces: tuple[str, ...] = ()
     has_walls: bool = False
@@ -172,6 +176,7 @@ class Scene:
                    exit_cell=torch.as_tensor(exit_cell, device=device), goal_dir=goal_t,
                    static=torch.cat((goal_t, sdf_t.unsqueeze(-1)), dim=-1),
                    wall_fine=None if wall_fine is None else t(wall_fine), fine=fine,
+                   near_wall=torch.as_tensor(sdf > -NEAR_WALL_CELLS * grid.dx, device=device),
                    centre=None if centre is None else (float(centre[0]), float(centre[1])),
                    body_forces=body_forces, has_walls=walk is not None, walkable=walk, exits=exit_g,
                    goals=goal_g)
@@ -183,5 +188,6 @@ class Scene:
         return Scene(grid=self.grid, sdf=mv(self.sdf), wall_normal=mv(self.wall_normal),
                      exit_cell=mv(self.exit_cell), goal_dir=mv(self.goal_dir), static=mv(self.static),
                      wall_fine=None if self.wall_fine is None else mv(self.wall_fine), fine=self.fine,
+                     near_wall=None if self.near_wall is None else mv(self.near_wall),
                      centre=self.centre, body_forces=self.body_forces, has_walls=self.has_walls,
                      walkable=self.walkable, exits=self.exits, goals=self.goals)

@@ -27,7 +27,8 @@ from crowdflow.mpm.forces import Contribution, ForceContext, terms_in_order
 from crowdflow.mpm.params import GOAL, MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import GridState, ParticleState
-from crowdflow.mpm.transfer import Stencil, g2p_affine, p2g_per_node, stencil, velocity_from_momentum
+from crowdflow.mpm.transfer import (Stencil, g2p_affine, gather_nodes, p2g_per_node, stencil,
+                                    velocity_from_momentum)
 
 GridForce = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -67,7 +68,7 @@ def scene_at_particles(st: Stencil, scene: Scene) -> tuple[torch.Tensor, torch.T
     Returns:
         static_p [N, 3]; grad_sdf [N, 2] = 4 / dx^2 sum_i w_ip sdf_i (x_i - x_p) (exact for linear sdf).
     """
-    wg = st.weight.unsqueeze(-1) * scene.static[st.index]  # [N, 9, 3]
+    wg = st.weight.unsqueeze(-1) * gather_nodes(st, scene.static)  # [N, 9, 3]
     grad = (4.0 / scene.grid.dx**2) * (wg[..., 2:3] * st.offset).sum(1)
     return wg.sum(1), grad
 
@@ -94,8 +95,11 @@ def p2g_with_forces(st: Stencil, state: ParticleState, mass: torch.Tensor, force
         momentum = momentum + dt * forces.force
     if forces.affine is not None:
         affine = affine + dt * forces.affine
-    node = momentum.unsqueeze(1) + torch.einsum("pab,pkb->pka", affine, st.offset)  # [N, 9, 2]
-    contrib = st.weight.unsqueeze(-1) * torch.cat((mass.unsqueeze(-1).expand(-1, 9).unsqueeze(-1), node), -1)
+    off = st.offset
+    # (A (x_i - x_p))_a = A_a0 dx + A_a1 dy, written out: a batched 2 x 2 matmul is slower on CPU
+    node = momentum.unsqueeze(1) + affine[:, None, :, 0] * off[..., 0:1] + affine[:, None, :, 1] * off[..., 1:2]
+    w = st.weight.unsqueeze(-1)
+    contrib = torch.cat((w * mass[:, None, None], w * node), -1)  # [N, 9, 3]: mass, momentum
     return p2g_per_node(st, contrib)
 
 
@@ -131,9 +135,24 @@ def g2p_move(st: Stencil, state: ParticleState, grid: GridState, scene: Scene, d
     move = move * (limit / length.clamp_min(limit))  # identity unless a move exceeds half a cell
     x = state.x + move
     if scene.has_walls:
-        for _ in range(2):  # a second pass settles corners, where one normal is not enough
-            x, v = wall_projection(x, v, scene, WALL_MARGIN * dx)
+        x, v = keep_inside(x, v, st, scene)
     return x, v, C, J
+
+
+def keep_inside(x: torch.Tensor, v: torch.Tensor, st: Stencil, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
+    """The wall projection for the particles whose nearest node is near a wall (the others cannot
+    reach one this step); a second pass settles corners, where one normal is not enough."""
+    near = scene.near_wall.index_select(0, st.index[:, 4])  # the stencil's centre is the nearest node
+    idx = torch.nonzero(near).squeeze(1)
+    if idx.numel() == 0:
+        return x, v
+    whole = idx.numel() == x.shape[0]
+    xs, vs = (x, v) if whole else (x.index_select(0, idx), v.index_select(0, idx))
+    for _ in range(2):
+        xs, vs = wall_projection(xs, vs, scene, WALL_MARGIN * scene.grid.dx)
+    if whole:
+        return xs, vs
+    return x.index_copy(0, idx, xs), v.index_copy(0, idx, vs)
 
 
 def step_full(state: ParticleState, scene: Scene, params: MaterialParams, dt: float, *,

@@ -67,18 +67,18 @@ def stencil(positions: torch.Tensor, grid: GridSpec) -> Stencil:
         positions: [N, 2] particle positions (x, y) in space units.
         grid: the grid.
     """
-    fx = (positions[:, 0] - grid.x0) / grid.dx - 0.5
-    fy = (positions[:, 1] - grid.y0) / grid.dx - 0.5
-    bx, wx, ox = bspline_1d(fx)
-    by, wy, oy = bspline_1d(fy)
-    k = torch.arange(3, device=positions.device)
-    ix = (bx.unsqueeze(-1) + k).clamp(0, grid.nx - 1)  # [N, 3]
-    iy = (by.unsqueeze(-1) + k).clamp(0, grid.ny - 1)
+    # both axes at once ([N, 2] -> [N, 2, 3]): half the kernel launches of one axis at a time
+    f = (positions - positions.new_tensor([grid.x0, grid.y0])) / grid.dx - 0.5
+    base, w, o = bspline_1d(f)
+    idx = base.unsqueeze(-1) + torch.arange(3, device=positions.device)  # [N, 2, 3]
+    ix = idx[:, 0].clamp(0, grid.nx - 1)
+    iy = idx[:, 1].clamp(0, grid.ny - 1)
     index = (iy.unsqueeze(-1) * grid.nx + ix.unsqueeze(-2)).reshape(-1, 9)  # [N, 3(y), 3(x)]
-    weight = (wy.unsqueeze(-1) * wx.unsqueeze(-2)).reshape(-1, 9)
+    weight = (w[:, 1].unsqueeze(-1) * w[:, 0].unsqueeze(-2)).reshape(-1, 9)
+    o = o * grid.dx
     offset = torch.stack(
-        (ox.unsqueeze(-2).expand(-1, 3, 3), oy.unsqueeze(-1).expand(-1, 3, 3)), dim=-1
-    ).reshape(-1, 9, 2) * grid.dx
+        (o[:, 0].unsqueeze(-2).expand(-1, 3, 3), o[:, 1].unsqueeze(-1).expand(-1, 3, 3)), dim=-1
+    ).reshape(-1, 9, 2)
     return Stencil(index=index, weight=weight, offset=offset, n_cells=grid.n_cells)
 
 
@@ -110,6 +110,16 @@ def p2g_per_node(st: Stencil, contrib: torch.Tensor) -> torch.Tensor:
     return out.index_add(0, st.index.reshape(-1), contrib.reshape(-1, contrib.shape[-1]))
 
 
+def gather_nodes(st: Stencil, grid_values: torch.Tensor) -> torch.Tensor:
+    """The grid values at each particle's 9 nodes: [n_cells, C] -> [N, 9, C].
+
+    The same as grid_values[st.index], through index_select (3-4x faster on CPU, and its backward
+    is an index_add rather than an accumulating index_put).
+    """
+    n = st.index.shape[0]
+    return grid_values.index_select(0, st.index.reshape(-1)).reshape(n, 9, *grid_values.shape[1:])
+
+
 def g2p(st: Stencil, grid_values: torch.Tensor) -> torch.Tensor:
     """Gather grid values to particles: out_p = sum_i w_ip grid_i.
 
@@ -119,7 +129,7 @@ def g2p(st: Stencil, grid_values: torch.Tensor) -> torch.Tensor:
     Returns:
         [N, C].
     """
-    return (st.weight.unsqueeze(-1) * grid_values[st.index]).sum(dim=1)
+    return (st.weight.unsqueeze(-1) * gather_nodes(st, grid_values)).sum(dim=1)
 
 
 def g2p_affine(st: Stencil, grid_velocity: torch.Tensor, dx: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -132,10 +142,10 @@ def g2p_affine(st: Stencil, grid_velocity: torch.Tensor, dx: float) -> tuple[tor
     Returns:
         v: [N, 2]; C: [N, 2, 2] with C[p, a, b] = d v_a / d x_b.
     """
-    vi = grid_velocity[st.index]  # [N, 9, 2]
+    vi = gather_nodes(st, grid_velocity)  # [N, 9, 2]
     wv = st.weight.unsqueeze(-1) * vi
     v = wv.sum(dim=1)
-    C = (4.0 / dx**2) * torch.einsum("pka,pkb->pab", wv, st.offset)
+    C = (4.0 / dx**2) * (wv.unsqueeze(-1) * st.offset.unsqueeze(-2)).sum(dim=1)
     return v, C
 
 

@@ -28,7 +28,7 @@ _GOLDEN = 2.399963229728653  # golden angle, spreads fallback directions
 def per_pair(value, index: torch.Tensor) -> torch.Tensor:
     """A scalar stays a scalar; an [N] tensor is gathered at index."""
     value = torch.as_tensor(value)
-    return value if value.ndim == 0 else value[index]
+    return value if value.ndim == 0 else value.index_select(0, index)
 
 
 def alive_pairs(ctx: ForceContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -36,8 +36,8 @@ def alive_pairs(ctx: ForceContext) -> tuple[torch.Tensor, torch.Tensor]:
     def make():
         idx = torch.nonzero(ctx.alive).squeeze(1)
         reach = 2.0 * float(torch.as_tensor(ctx.params.r_b).max())
-        i, j = neighbour_pairs(ctx.state.x[idx], reach)
-        return idx[i], idx[j]
+        i, j = neighbour_pairs(ctx.state.x.index_select(0, idx), reach)
+        return idx.index_select(0, i), idx.index_select(0, j)
     return ctx.shared("pairs", make)
 
 
@@ -47,15 +47,23 @@ def pair_geometry(x: torch.Tensor, i: torch.Tensor, j: torch.Tensor, tiny: float
     Returns:
         e: [E, 2]; dist: [E].
     """
-    r = x[i] - x[j]
+    r = x.index_select(0, i) - x.index_select(0, j)
     d2 = (r * r).sum(-1)
     close = d2 < tiny * tiny
     dist = torch.sqrt(torch.where(close, torch.full_like(d2, tiny * tiny), d2))
-    ang = _GOLDEN * (i + j).to(x.dtype)
-    sign = torch.where(i > j, 1.0, -1.0).to(x.dtype)
-    fallback = sign.unsqueeze(-1) * torch.stack((torch.cos(ang), torch.sin(ang)), dim=-1)
-    e = torch.where(close.unsqueeze(-1), fallback, r / dist.unsqueeze(-1))
+    e = r / dist.unsqueeze(-1)
+    if bool(close.any()):  # rare: people at one spot get a fixed direction, opposite for (j, i)
+        table = _directions(x)
+        sign = torch.where(i > j, 1.0, -1.0).to(x.dtype).unsqueeze(-1)
+        fallback = sign * table.index_select(0, (i + j) % table.shape[0])
+        e = torch.where(close.unsqueeze(-1), fallback, e)
     return e, dist
+
+
+def _directions(x: torch.Tensor, n: int = 16) -> torch.Tensor:
+    """[n, 2] unit vectors at golden-angle steps (spread directions for coincident people)."""
+    ang = _GOLDEN * torch.arange(n, dtype=torch.float64)
+    return torch.stack((torch.cos(ang), torch.sin(ang)), -1).to(dtype=x.dtype, device=x.device)
 
 
 def saturate(M: torch.Tensor) -> torch.Tensor:
@@ -76,10 +84,11 @@ def contribution(ctx: ForceContext) -> Contribution:
     contact = d < 1.0
     push = -k * torch.log(d.clamp(p.log_floor, 1.0))  # eq. 10, >= 0, bounded
     push = torch.where(contact, push, torch.zeros_like(push))
-    force = s.x.new_zeros((n, 2)).index_add(0, i, push.unsqueeze(-1) * e)
     if "stress" not in p.terms:
-        return Contribution(force=force)
-    ee = e.unsqueeze(-1) * e.unsqueeze(-2) * contact.to(e.dtype)[:, None, None]
-    M = s.x.new_zeros((n, 2, 2)).index_add(0, i, ee)
+        return Contribution(force=s.x.new_zeros((n, 2)).index_add(0, i, push.unsqueeze(-1) * e))
+    c = contact.to(e.dtype).unsqueeze(-1)
+    rows = torch.cat((push.unsqueeze(-1) * e, c * e * e[:, :1], c * e * e[:, 1:]), -1)  # f, e e^T
+    sums = s.x.new_zeros((n, 6)).index_add(0, i, rows)  # one scatter for both
+    force, M = sums[:, :2], sums[:, 2:].reshape(n, 2, 2)
     affine = -stress_scale(ctx)[:, None, None] * saturate(M)  # - f_t of eq. 11
     return Contribution(force=force, affine=affine)

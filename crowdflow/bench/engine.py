@@ -1,0 +1,204 @@
+"""`crowdflow bench engine`: speed and memory of the CrowdMPM step.
+
+For each crowd size N and density (people per cell), a fresh subprocess builds the reference
+scene (`crowdflow.mpm.testing.bench_case`: a walled room, stress, repulsion, goal attraction) and
+measures
+- forward: steps per second and ms per step (median of repeated blocks of steps),
+- forward + backward: ms per step of a rollout of T steps and the backward of a loss on its grid
+  velocities w.r.t. eps, k, the goal weight and the initial velocities,
+- peak memory: the subprocess's peak RSS (resource.getrusage; torch allocations are invisible to
+  tracemalloc), with the RSS before the scene was built beside it; on CUDA, torch's peak allocation,
+- the share of each phase of the step (stencil, each force term, P2G, grid, G2P).
+One subprocess per size keeps each peak its own. The numbers depend on the machine and its load:
+they are reported, never asserted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from crowdflow.errors import BadInput, NumericalError
+
+FULL_SIZES = (75, 1_000, 10_000, 100_000)
+QUICK_SIZES = (75, 1_000)
+PER_CELL = (1.0, 4.0)
+
+
+@dataclass
+class EngineResult:
+    """One measured configuration (times in ms, memory in MiB)."""
+
+    n: int
+    per_cell: float
+    device: str
+    threads: int
+    steps_fwd: int
+    ms_fwd: float
+    steps_per_s: float
+    ms_fwd_bwd: float | None
+    steps_bwd: int
+    peak_mib: float
+    base_mib: float
+    cuda_peak_mib: float | None
+    pairs: int
+    shares: dict[str, float] = field(default_factory=dict)
+
+
+def _rss_mib() -> float:
+    """Peak RSS of this process so far, MiB (Linux reports KiB, macOS bytes)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 1024**2 if sys.platform == "darwin" else peak / 1024
+
+
+def _plan(n: int, quick: bool) -> tuple[int, int, int]:
+    """(forward steps per block, blocks, backward steps) sized to take about a second each."""
+    if quick:
+        return 10, 3, 3
+    if n <= 1_000:
+        return 50, 5, 10
+    if n <= 10_000:
+        return 10, 3, 5
+    return 4, 2, 3
+
+
+def measure(n: int, per_cell: float, *, device: str = "cpu", threads: int = 2, quick: bool = False) -> EngineResult:
+    """Measure one size in this process (call it in a fresh process for a clean peak RSS)."""
+    import torch
+
+    from crowdflow.mpm.forces.base import ForceContext
+    from crowdflow.mpm.forces.repulsion import alive_pairs
+    from crowdflow.mpm.params import MaterialParams
+    from crowdflow.mpm.step import PhaseTimer, alive_now, step_full
+    from crowdflow.mpm.testing import bench_case
+    from crowdflow.mpm.transfer import stencil
+
+    torch.set_num_threads(threads)
+    base = _rss_mib()
+    dev = torch.device(device)
+    cuda = dev.type == "cuda"
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
+    state, scene, params = bench_case(n, per_cell=per_cell)
+    state, scene = state.to(dev), scene.to(dev)
+    params = MaterialParams(**{k: (v.to(dev) if isinstance(v, torch.Tensor) else v)
+                               for k, v in params.__dict__.items()})
+    dt = 0.01
+    steps, blocks, steps_bwd = _plan(n, quick)
+
+    with torch.no_grad():
+        s = state
+        for _ in range(3):
+            s, _ = step_full(s, scene, params, dt)
+        sync()
+        if cuda:
+            torch.cuda.reset_peak_memory_stats()
+        per_step = []
+        for _ in range(blocks):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                s, _ = step_full(s, scene, params, dt)
+            sync()
+            per_step.append((time.perf_counter() - t0) / steps)
+        timer = PhaseTimer(sync=sync)
+        for _ in range(steps):
+            s, _ = step_full(s, scene, params, dt, timer=timer)
+        alive = alive_now(s)
+        ctx = ForceContext(state=s, scene=scene, params=params, dt=dt, st=stencil(s.x, scene.grid), alive=alive,
+                           mass=s.mass, static_p=None)
+        pairs = int(alive_pairs(ctx)[0].numel())
+    ms_fwd = 1e3 * statistics.median(per_step)
+    total = sum(timer.seconds.values())
+    shares = {k: round(v / total, 4) for k, v in timer.seconds.items()}
+
+    eps = params.eps.detach().clone().requires_grad_(True)
+    k = params.k.detach().clone().requires_grad_(True)
+    w = torch.tensor(0.03, dtype=eps.dtype, device=dev, requires_grad=True)
+    v0 = state.v.detach().clone().requires_grad_(True)
+    p = params.replace(eps=eps, k=k, goal_weight=w)
+    sync()
+    t0 = time.perf_counter()
+    s = state.replace(v=v0)
+    loss = 0.0
+    for _ in range(steps_bwd):
+        s, grid = step_full(s, scene, p, dt)
+        loss = loss + (grid.velocity**2).mean()
+    loss.backward()
+    sync()
+    ms_bwd = 1e3 * (time.perf_counter() - t0) / steps_bwd
+    if not all(t.grad is not None and bool(torch.isfinite(t.grad).all()) for t in (eps, k, w, v0)):
+        raise NumericalError(f"bench engine: gradients at N={n} are missing or non-finite")
+    return EngineResult(
+        n=n, per_cell=per_cell, device=str(dev), threads=threads, steps_fwd=steps * blocks, ms_fwd=round(ms_fwd, 4),
+        steps_per_s=round(1e3 / ms_fwd, 2), ms_fwd_bwd=round(ms_bwd, 3), steps_bwd=steps_bwd,
+        peak_mib=round(_rss_mib(), 1), base_mib=round(base, 1),
+        cuda_peak_mib=round(torch.cuda.max_memory_allocated() / 2**20, 1) if cuda else None, pairs=pairs,
+        shares=shares)
+
+
+def measure_in_subprocess(n: int, per_cell: float, *, device: str, threads: int, quick: bool,
+                          timeout: float = 900.0) -> EngineResult:
+    """`measure` in a fresh interpreter, so each size's peak memory is its own."""
+    cmd = [sys.executable, "-m", "crowdflow.bench.engine", str(n), str(per_cell), device, str(threads),
+           "1" if quick else "0"]
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    except subprocess.TimeoutExpired:
+        raise NumericalError(f"bench engine: N={n} took longer than {timeout:.0f} s", "run with --quick") from None
+    if out.returncode != 0:
+        last = (out.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise NumericalError(f"bench engine: N={n} per_cell={per_cell:g} failed: {last}")
+    return EngineResult(**json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def run_engine_bench(*, quick: bool = False, sizes=None, per_cell=None, devices=None, threads: int = 2,
+                     json_path: Path | None = None, report=None) -> list[EngineResult]:
+    """Measure every (device, N, density) and write the results as JSON when asked.
+
+    Args:
+        quick: small N only and few steps (a few seconds; what the tests run).
+        sizes, per_cell: override the N and people-per-cell lists.
+        devices: default cpu, plus cuda when present.
+        report: called with each result as it is measured.
+    """
+    import torch
+
+    sizes = tuple(sizes or (QUICK_SIZES if quick else FULL_SIZES))
+    per_cell = tuple(per_cell or ((2.0,) if quick else PER_CELL))
+    if any(n < 2 for n in sizes) or any(d <= 0 for d in per_cell):
+        raise BadInput("bench sizes must be >= 2 people and densities > 0 people per cell")
+    devices = tuple(devices or (("cpu", "cuda") if torch.cuda.is_available() else ("cpu",)))
+    results = []
+    for device in devices:
+        for d in per_cell:
+            for n in sizes:
+                r = measure_in_subprocess(n, d, device=device, threads=threads, quick=quick)
+                results.append(r)
+                if report is not None:
+                    report(r)
+    if json_path is not None:
+        json_path = Path(json_path)
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        payload = {"bench": "engine", "quick": quick, "torch": torch.__version__, "threads": threads,
+                   "cpu_count": os.cpu_count(), "load_avg": os.getloadavg(),
+                   "results": [asdict(r) for r in results]}
+        tmp = json_path.with_suffix(json_path.suffix + ".tmp")
+        tmp.write_text(json.dumps(payload, indent=2))
+        os.replace(tmp, json_path)
+    return results
+
+
+def _worker(argv: list[str]) -> None:
+    n, per_cell, device, threads, quick = int(argv[0]), float(argv[1]), argv[2], int(argv[3]), argv[4] == "1"
+    print(json.dumps(asdict(measure(n, per_cell, device=device, threads=threads, quick=quick))))
+
+
+if __name__ == "__main__":
+    _worker(sys.argv[1:])

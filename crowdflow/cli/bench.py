@@ -1,0 +1,79 @@
+"""`crowdflow bench`: measure and report (speed, memory); never asserted in tests.
+
+A group: `bench engine` now; later `bench extract` / `bench models` join it, and a bare
+`crowdflow bench` runs every registered benchmark in turn (each in `BENCHES`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+ORDER = 95
+
+bench_app = typer.Typer(help="Measure speed and memory (engine, ...); numbers are reported, not asserted.",
+                        no_args_is_help=False, invoke_without_command=True)
+
+Quick = Annotated[bool, typer.Option("--quick", help="Small sizes only, a few seconds.")]
+JsonOut = Annotated[Optional[Path], typer.Option("--json", help="Also write the results as JSON here.",
+                                                 show_default=False)]
+
+
+def engine_table(results) -> None:
+    from rich.table import Table
+
+    from crowdflow.ui import console
+
+    t = Table(title="CrowdMPM engine: stress + repulsion + goal + walls")
+    for col in ("device", "N", "per cell", "pairs", "ms/step fwd", "steps/s", "ms/step fwd+bwd", "peak MiB",
+                "top phases"):
+        t.add_column(col, justify="right" if col not in ("device", "top phases") else "left")
+    for r in results:
+        top = sorted(r.shares.items(), key=lambda kv: -kv[1])[:4]
+        t.add_row(f"{r.device} x{r.threads}", f"{r.n:,}", f"{r.per_cell:g}", f"{r.pairs:,}", f"{r.ms_fwd:.3f}",
+                  f"{r.steps_per_s:.1f}", "-" if r.ms_fwd_bwd is None else f"{r.ms_fwd_bwd:.2f}",
+                  f"{r.peak_mib:.0f} ({r.base_mib:.0f} idle)" + (f", cuda {r.cuda_peak_mib:.0f}" if r.cuda_peak_mib else ""),
+                  ", ".join(f"{k} {100 * v:.0f}%" for k, v in top))
+    console.print(t)
+
+
+def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Optional[str] = None,
+               threads: int = 2) -> None:
+    from crowdflow.bench.engine import run_engine_bench
+    from crowdflow.ui import say
+
+    say(f"bench engine  {'quick' if quick else 'full'}: one subprocess per size, {threads} threads")
+    results = run_engine_bench(quick=quick, json_path=json_path, threads=threads,
+                               devices=None if device is None else (device,),
+                               report=lambda r: say(f"  N={r.n:>7,} per cell {r.per_cell:g}: {r.ms_fwd:.3f} ms/step "
+                                                    f"({r.steps_per_s:.1f} steps/s), peak {r.peak_mib:.0f} MiB"))
+    engine_table(results)
+    if json_path is not None:
+        say(f"bench engine  wrote {json_path}")
+
+
+@bench_app.command("engine")
+def engine(quick: Quick = False, json_path: JsonOut = None,
+           device: Annotated[Optional[str], typer.Option(help="cpu or cuda (default: cpu, and cuda when present).",
+                                                         show_default=False)] = None,
+           threads: Annotated[int, typer.Option(help="CPU threads (torch.set_num_threads).")] = 2) -> None:
+    """Steps/s forward and forward+backward, peak memory and phase shares of the CrowdMPM step."""
+    run_engine(quick=quick, json_path=json_path, device=device, threads=threads)
+
+
+# every benchmark a bare `crowdflow bench` runs, in order: name -> fn(quick, json_path)
+BENCHES = {"engine": lambda quick, json_path: run_engine(quick=quick, json_path=json_path)}
+
+
+@bench_app.callback()
+def bench(ctx: typer.Context, quick: Quick = False) -> None:
+    """Run every benchmark when no subcommand is given."""
+    if ctx.invoked_subcommand is None:
+        for name, fn in BENCHES.items():
+            fn(quick, None)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(bench_app, name="bench")
