@@ -175,6 +175,11 @@ def run_engine_bench(*, quick: bool = False, sizes=None, per_cell=None, devices=
     if any(n < 2 for n in sizes) or any(d <= 0 for d in per_cell):
         raise BadInput("bench sizes must be >= 2 people and densities > 0 people per cell")
     devices = tuple(devices or (("cpu", "cuda") if torch.cuda.is_available() else ("cpu",)))
+    for d in devices:
+        if d not in ("cpu", "cuda"):
+            raise BadInput(f"unknown device '{d}'", "use --device cpu or --device cuda")
+        if d == "cuda" and not torch.cuda.is_available():
+            raise BadInput("--device cuda but torch sees no CUDA device", "use --device cpu")
     results = []
     for device in devices:
         for d in per_cell:

@@ -1,0 +1,35 @@
+"""`crowdflow bench engine --quick` runs through the real CLI and writes its figures (never timed here)."""
+
+import json
+
+from typer.testing import CliRunner
+
+from crowdflow.cli.main import app
+
+
+def test_bench_engine_quick_writes_json_with_every_figure(tmp_path):
+    out = tmp_path / "bench" / "engine.json"
+    res = CliRunner().invoke(app, ["bench", "engine", "--quick", "--json", str(out), "--device", "cpu"])
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    assert data["bench"] == "engine" and data["quick"] is True
+    sizes = [r["n"] for r in data["results"]]
+    assert sizes == [75, 1000]
+    for r in data["results"]:
+        assert r["ms_fwd"] > 0 and r["steps_per_s"] > 0 and r["ms_fwd_bwd"] > 0
+        assert r["peak_mib"] >= r["base_mib"] > 0
+        assert r["pairs"] > 0  # the repulsion had neighbours to work on
+        assert abs(sum(r["shares"].values()) - 1.0) < 0.01
+        assert {"stencil", "stress", "repulsion", "goal", "p2g", "grid", "g2p"} <= set(r["shares"])
+    assert "steps/s" in res.output and "wrote" in res.output
+
+
+def test_bench_is_a_group_listing_engine():
+    res = CliRunner().invoke(app, ["bench", "--help"])
+    assert res.exit_code == 0 and "engine" in res.output
+
+
+def test_bench_engine_rejects_an_unknown_device_in_one_line():
+    res = CliRunner().invoke(app, ["bench", "engine", "--quick", "--device", "tpu"])
+    assert res.exit_code == 2
+    assert "unknown device 'tpu'; use --device cpu or --device cuda" in res.output
