@@ -89,3 +89,24 @@ def test_from_trajectories_drops_missing_people():
     v = np.array([[0.1, 0.0], [0.0, 0.0], [0.0, 0.2]])
     s = sample_from_trajectories(x, v, radius=0.2)
     assert s.n == 2 and torch.allclose(s.v[1], torch.tensor([0.0, 0.2]))
+
+
+def test_refined_velocities_give_back_the_observed_field():
+    from crowdflow.learn.sampling import grid_velocity, refine_velocities
+    yy, xx = np.meshgrid(GRID.y_centres(), GRID.x_centres(), indexing="ij")
+    wave = np.sin(2 * np.pi * xx / 5.0)[None].repeat(2, 0)  # a short wave G2P + P2G blurs
+    ds = make_fields(grid=GRID, time=np.array([0.0, 0.04]), fps=25, space_units="m", u=wave,
+                     v=np.zeros_like(wave), mass=np.ones_like(wave))
+    s = sample_from_frame(ds, 0, radius=0.2)
+    target = torch.as_tensor(grid_velocity(ds, 0), dtype=torch.float32).reshape(-1, 2)
+    inner = torch.tensor([j * GRID.nx + i for j in range(2, 8) for i in range(2, 18)])
+
+    def field_error(state):
+        st = stencil(state.x, GRID)
+        m = p2g(st, state.mass[:, None])[:, 0]
+        vel = p2g(st, state.mass[:, None] * state.v) / m[:, None]
+        return float(((vel[inner] - target[inner]) ** 2).mean())
+
+    refined = refine_velocities(s, grid_velocity(ds, 0), GRID, iterations=3)
+    assert field_error(refined) < 0.3 * field_error(s)
+    assert torch.equal(refine_velocities(s, grid_velocity(ds, 0), GRID, iterations=0).v, s.v)

@@ -3,7 +3,8 @@
 True fields: P2G (crowdflow.mpm.transfer) of the people's velocities (central differences of the
 PeTrack trajectories) on 0.5 m cells, every second frame (12.5 fps); frames split 60/20/20 % in
 time. Errvel = mean over predicted frames and interior nodes (3 boundary cells cut) of
-|v_pred - v_obs|^2, over 1 s rollouts from start frames spread over the validation split.
+|v_pred - v_obs|^2, over 2 s rollouts (the paper's horizon for dense crowds, 1.6-2.4 s) from
+start frames spread over the validation split.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def test_trained_model_beats_persistence_on_the_validation_split():
     ck = train(variant, [tr], [va], opts=TrainOptions(epochs=3, radius=RADIUS, clip_s=1.0, clips_per_epoch=4))
     model = ck.model()
     scene = scene_for(va)
-    horizon = 12  # frames: ~1 s
+    horizon = 25  # frames: 2 s
     e_model, e_hold = [], []
     with torch.no_grad():
         for s in range(0, va.n - horizon, 10):
@@ -74,5 +75,5 @@ def test_trained_model_beats_persistence_on_the_validation_split():
             e_model.append(errvel(out.velocity, obs))
             e_hold.append(errvel(va.velocity[s].expand_as(obs), obs))
     model_err, hold_err = float(np.mean(e_model)), float(np.mean(e_hold))
-    print(f"Juelich val Errvel (1 s): model {model_err:.5f}, persistence {hold_err:.5f} (m/s)^2")
+    print(f"Juelich val Errvel (2 s): model {model_err:.5f}, persistence {hold_err:.5f} (m/s)^2")
     assert model_err < hold_err

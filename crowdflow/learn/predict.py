@@ -22,7 +22,7 @@ from crowdflow.io.fields import grid_of, make_fields
 from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.model import rollout
-from crowdflow.learn.sampling import reference_mass, sample_from_frame
+from crowdflow.learn.sampling import grid_velocity, reference_mass, refine_velocities, sample_from_frame
 from crowdflow.mpm.scene import Scene
 
 PREDICTION_FILE = "prediction.nc"
@@ -84,6 +84,8 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
         for k in range(n_trials):
             state = sample_from_frame(fields, start, radius=ck.scales.radius, seed=seed, threshold=threshold,
                                       ref_mass=ref, walkable=walkable)
+            state = refine_velocities(state, grid_velocity(fields, start), grid,
+                                      iterations=ck.variant.material.refine_sampling)
             if state.n == 0:
                 raise BadInput(f"frame {start} (t = {t0:g} s) shows no crowd to start from",
                                "pick a --start where the fields have people")

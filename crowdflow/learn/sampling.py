@@ -22,7 +22,7 @@ from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.mpm.grid import GridSpec
 from crowdflow.mpm.state import ParticleState
-from crowdflow.mpm.transfer import g2p, stencil
+from crowdflow.mpm.transfer import g2p, p2g, stencil, velocity_from_momentum
 
 DEFAULT_OCCUPIED = 0.2  # share of the reference cell mass (or occupancy) above which a cell has crowd
 
@@ -159,3 +159,25 @@ def sample_from_trajectories(x: np.ndarray, v: np.ndarray, *, radius: float, t: 
     keep = np.isfinite(x).all(-1) & np.isfinite(v).all(-1)
     return ParticleState.create(torch.as_tensor(x[keep], dtype=dtype), torch.as_tensor(v[keep], dtype=dtype),
                                 radius=radius, t=t, dtype=dtype)
+
+
+def refine_velocities(state: ParticleState, velocity_grid: np.ndarray, grid: GridSpec, *,
+                      iterations: int) -> ParticleState:
+    """Correct G2P velocities so that P2G of the people gives back the observed field.
+
+    G2P then P2G smooths a field twice with the B-spline; a few fixed-point iterations
+    v_p <- v_p + G2P(v_obs - P2G(v_p)) undo that on the nodes the people cover, so a rollout
+    starts from the observed field rather than from a blurred copy of it.
+    """
+    if iterations <= 0 or state.n == 0:
+        return state
+    st = stencil(state.x, grid)
+    target = torch.as_tensor(velocity_grid, dtype=state.v.dtype).reshape(-1, 2)
+    m = state.mass.unsqueeze(-1)
+    node_mass = p2g(st, m)[:, 0]
+    covered = (node_mass > 0.05 * float(state.mass.max())).unsqueeze(-1)
+    v = state.v
+    for _ in range(iterations):  # iterations of the whole field, not a loop over particles
+        model = velocity_from_momentum(p2g(st, m * v), node_mass)
+        v = v + g2p(st, torch.where(covered, target - model, torch.zeros_like(target)))
+    return state.replace(v=v)

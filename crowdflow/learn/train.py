@@ -23,7 +23,7 @@ from crowdflow.errors import BadInput, NumericalError
 from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
 from crowdflow.learn.data import Clip, FieldSeries, clips_of, velocity_scale
 from crowdflow.learn.model import CrowdMPM, DataScales, observe, rollout
-from crowdflow.learn.sampling import sample_from_frame
+from crowdflow.learn.sampling import refine_velocities, sample_from_frame
 from crowdflow.learn.variants import Variant
 from crowdflow.mpm.scene import Scene
 
@@ -83,11 +83,18 @@ def scene_for(s: FieldSeries, walkable=None) -> Scene:
     return Scene.build(s.grid, walkable=walkable)
 
 
+def start_people(model: CrowdMPM, s: FieldSeries, index: int, *, opts: TrainOptions, seed: int):
+    """People sampled from observed frame `index` (refined where the variant asks for it)."""
+    state = sample_from_frame(s.fields, index, radius=opts.radius, seed=seed, threshold=opts.sample_threshold,
+                              ref_mass=s.ref_mass, walkable=opts.walkable)
+    return refine_velocities(state, s.velocity[index].numpy(), s.grid,
+                             iterations=model.variant.material.refine_sampling)
+
+
 def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts: TrainOptions, seed: int,
               residual: bool) -> tuple[torch.Tensor, int]:
     """Mean squared velocity error over the clip's observed frames (dimensionless) and their count."""
-    state = sample_from_frame(s.fields, clip.start, radius=opts.radius, seed=seed, threshold=opts.sample_threshold,
-                              ref_mass=s.ref_mass, walkable=opts.walkable)
+    state = start_people(model, s, clip.start, opts=opts, seed=seed)
     if state.n == 0:
         return torch.zeros(()), 0
     times = s.time[list(clip.frames)]
@@ -114,8 +121,7 @@ def errvel(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clip
     with torch.no_grad():
         for k, clip in enumerate(clips):
             s = series[clip.series]
-            state = sample_from_frame(s.fields, clip.start, radius=opts.radius, seed=clip_seed(opts.seed, -1, k),
-                                      threshold=opts.sample_threshold, ref_mass=s.ref_mass, walkable=opts.walkable)
+            state = start_people(model, s, clip.start, opts=opts, seed=clip_seed(opts.seed, -1, k))
             if state.n == 0:
                 continue
             out = rollout(model, state, scenes[clip.series], s.time[list(clip.frames)], residual=True,
@@ -155,8 +161,7 @@ def residual_targets(model: CrowdMPM, series: list[FieldSeries], scenes: list[Sc
             nxt = clip.frames[0]
             if not bool(s.valid[nxt]):
                 continue
-            state = sample_from_frame(s.fields, clip.start, radius=opts.radius, seed=clip_seed(opts.seed, epoch, k),
-                                      threshold=opts.sample_threshold, ref_mass=s.ref_mass, walkable=opts.walkable)
+            state = start_people(model, s, clip.start, opts=opts, seed=clip_seed(opts.seed, epoch, k))
             if state.n == 0:
                 continue
             v0, m0 = observe(state, s.grid)
