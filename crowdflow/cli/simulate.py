@@ -40,6 +40,9 @@ def simulate_command(
                                                   show_default=False)] = None,
     density: Annotated[Optional[float], typer.Option("--density", help="Persons per m2 in the spawn areas.",
                                                      show_default=False)] = None,
+    start_from: Annotated[Optional[Path], typer.Option("--start-from", help="Start everyone where and when a "
+                                                       "trajectory file (PeTrack text, JuPedSim sqlite; metres) "
+                                                       "first sees them.", show_default=False)] = None,
     duration: Annotated[Optional[str], typer.Option("--duration", help="Run length, e.g. 20s (default: the "
                                                     "scene's).", show_default=False)] = None,
     fps: Annotated[Optional[float], typer.Option("--fps", help="Recorded frames per second (default: the "
@@ -75,7 +78,7 @@ def simulate_command(
     what_if = WhatIf(exit_width=parse_length(exit_width) if exit_width is not None else None, exit_name=exit_name,
                      obstacles=tuple((o, radius) for o in (add_obstacle or [])), events=tuple(event or []))
     simulate(scene, store=default_store(cache_dir), what_if=what_if, set_values=parse_set(set_values), model=model,
-             people=people, density=density, duration=parse_seconds(duration), fps=fps, seed=seed, video=video,
+             people=people, density=density, start_from=start_from, duration=parse_seconds(duration), fps=fps, seed=seed, video=video,
              threads=threads, out_dir=output, force=force)
 
 

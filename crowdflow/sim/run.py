@@ -302,3 +302,27 @@ def record(rec: SimRecord, state: ParticleState, scene: Scene, params: MaterialP
     rec.mass.append(sums[:, 0].reshape(g.ny, g.nx).numpy())
     rec.density.append(compute_density_from_particles(positions=state.x, grid=g, alive=alive))
     rec.stress_grid.append(stress_on_grid(state, scene, ps).numpy())
+
+
+def crowd_from_trajectories(traj, cfg: SceneConfig, *, dtype=torch.float32) -> Crowd:
+    """The people of a trajectory file (metres), each where and when it was first seen.
+
+    Everyone seen in the first frame starts there with their measured velocity; the others join at
+    their first frame (their entry time, s after the first frame). Rows outside the walkable area are
+    dropped, with the count in the BadInput if nobody is left.
+    """
+    if traj.units != "m":
+        raise BadInput(f"the trajectories are in {traj.units}; scenes are in metres", "pass trajectories in metres")
+    first = np.r_[True, np.diff(traj.id) != 0]  # rows are sorted by (id, frame)
+    x = np.column_stack((traj.x[first], traj.y[first]))
+    v = np.column_stack((traj.vx[first], traj.vy[first]))
+    t = (traj.frame[first] - traj.frame.min()) / traj.fps
+    inside = shapely.contains_xy(cfg.walkable_now(), x[:, 0], x[:, 1])
+    if not inside.any():
+        raise BadInput(f"none of the {len(x)} people of the trajectories starts inside scene {cfg.name}",
+                       "pass trajectories recorded in this scene's coordinates")
+    x, v, t = x[inside], v[inside], t[inside]
+    entry = np.where(t <= 0, -math.inf, t)
+    state = ParticleState.create(torch.as_tensor(x, dtype=dtype), torch.as_tensor(v, dtype=dtype), radius=cfg.radius,
+                                 entry_time=torch.as_tensor(entry, dtype=dtype), dtype=dtype)
+    return Crowd(state=state, spawned=int((t <= 0).sum()), entering=int((t > 0).sum()))

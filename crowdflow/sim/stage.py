@@ -25,7 +25,7 @@ from crowdflow.errors import BadInput
 from crowdflow.sim import outputs as O
 from crowdflow.sim.edits import parse_geometry, with_exit_width, with_obstacle
 from crowdflow.sim.events import parse_event
-from crowdflow.sim.run import Material, make_crowd, simulate_scene
+from crowdflow.sim.run import Material, crowd_from_trajectories, make_crowd, simulate_scene
 from crowdflow.sim.scene_file import SceneConfig, load_scene, scene_path
 from crowdflow.ui import console, progress, say
 
@@ -98,8 +98,12 @@ def _simulate_fn(ctx: StageContext) -> dict[str, Any]:
     duration = p["duration"] if p["duration"] is not None else cfg.duration
     fps = p["fps"] if p["fps"] is not None else cfg.fps
     cfg = cfg.replace(fps=fps)
-    crowd = make_crowd(cfg, duration=duration, people=p["people"], density=p["density"],
-                       rng=np.random.default_rng(p["seed"]))
+    if "start_from" in ctx.inputs:
+        from crowdflow.io.trajectories import read_trajectories
+        crowd = crowd_from_trajectories(read_trajectories(Path(ctx.inputs["start_from"])), cfg)
+    else:
+        crowd = make_crowd(cfg, duration=duration, people=p["people"], density=p["density"],
+                           rng=np.random.default_rng(p["seed"]))
     n_frames = max(1, round(duration * fps))
     say(f"{'':<9}{crowd.spawned} people" + (f" + {crowd.entering} entering" if crowd.entering else "")
         + f", {duration:g} s at {fps:g} fps")
@@ -143,6 +147,7 @@ class SimulateResult:
 
 def simulate(scene: str | Path, *, store: Store, what_if: WhatIf = WhatIf(), set_values: dict[str, float] | None = None,
              model: Path | None = None, people: int | None = None, density: float | None = None,
+             start_from: Path | None = None,
              duration: float | None = None, fps: float | None = None, seed: int = 0, video: bool = True,
              threads: int = 1, out_dir: Path | None = None, force: bool = False) -> SimulateResult:
     """Run (or find in the cache) a what-if simulation and print what came out of it."""
@@ -151,6 +156,10 @@ def simulate(scene: str | Path, *, store: Store, what_if: WhatIf = WhatIf(), set
         raise BadInput("--model and --set both give the material", "pass one of them")
     if model is not None and not Path(model).is_file():
         raise BadInput(f"model not found: {model}", "pass a model.pt written by `crowdflow train`")
+    if start_from is not None and (people is not None or density is not None):
+        raise BadInput("--start-from gives the people; --people / --density cannot change them", "pass one of them")
+    if start_from is not None and not Path(start_from).is_file():
+        raise BadInput(f"trajectory file not found: {start_from}", "pass a PeTrack text or JuPedSim sqlite file")
     if people is not None and density is not None:
         raise BadInput("--people and --density both set the crowd", "pass one of them")
     if people is not None and people < 1:
@@ -170,6 +179,8 @@ def simulate(scene: str | Path, *, store: Store, what_if: WhatIf = WhatIf(), set
     inputs: dict[str, Any] = {"scene": FileInput(path)}
     if model is not None:
         inputs["model"] = FileInput(Path(model))
+    if start_from is not None:
+        inputs["start_from"] = FileInput(Path(start_from))
     params = {"what_if": what_if.to_params(), "set": dict(set_values or {}), "people": people, "density": density,
               "duration": duration, "fps": fps, "seed": int(seed), "video": bool(video), "threads": int(threads)}
     result = run_stage(SIMULATE, inputs=inputs, params=params, store=store, force=force, label=cfg.name, report=say)
