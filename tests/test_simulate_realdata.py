@@ -27,7 +27,7 @@ def test_juelich_from_real_starts_conserves_people_and_leaves_through_the_entran
     crowd = crowd_from_trajectories(traj, cfg)
     assert crowd.state.n == traj.n_people == 75
     mat = Material.from_values(cfg.material)
-    rec, _ = simulate_scene(cfg, mat.params(cfg.radius), duration=12.0, fps=cfg.fps, crowd=crowd)
+    rec, _ = simulate_scene(cfg, mat.params(cfg.radius), duration=20.0, fps=cfg.fps, crowd=crowd)
     alive = np.asarray(rec.alive)
     left_by = np.array([np.sum(rec.left_time <= t + 1e-6) for t in rec.time])
     entered = np.array([(crowd.state.entry_time.numpy() <= t + 1e-6).sum() for t in rec.time])
@@ -36,7 +36,9 @@ def test_juelich_from_real_starts_conserves_people_and_leaves_through_the_entran
     walk = cfg.walkable_now().buffer(0.02 * cfg.dx)
     for x, a in zip(rec.x, rec.alive):
         assert shapely.contains_xy(walk, x[a, 0], x[a, 1]).all()  # nobody through the barriers
-    # the real first person passes y = -1.1 m after 2.1 s; 12 s see about 12 of them out (1.15 persons/s)
-    first = np.nanmin(rec.left_time)
-    assert 0.5 < first < 5.0
-    assert 5 <= left_by[-1] <= 40
+    # the scene's material is calibrated on this run: as many out in the first 20 s as in the experiment
+    f0 = traj.frame.min()
+    passed = (traj.y < -1.1) & ((traj.frame - f0) / traj.fps <= 20.0)
+    real_out = np.unique(traj.id[passed]).size  # 23
+    assert abs(int(left_by[-1]) - real_out) <= 6
+    assert 0.5 < np.nanmin(rec.left_time) < 5.0  # the first one is out after 2.1 s in the experiment
