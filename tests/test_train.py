@@ -132,3 +132,11 @@ def test_cli_train_is_cached_and_bad_inputs_are_one_line(tmp_path, monkeypatch):
     assert bad.exit_code == 2 and "unknown model variant 'nope'" in bad.output and "Traceback" not in bad.output
     none = runner.invoke(app, ["train"])
     assert none.exit_code == 2 and "nothing to train on" in none.output
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_cuda_without_a_gpu_is_one_line(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_fields(drifting_blob(10), tmp_path / "f.nc")
+    r = CliRunner().invoke(app, ["train", "--fields", "f.nc", "--device", "cuda"])
+    assert r.exit_code == 2 and "no CUDA device" in r.output and "--device cpu" in r.output

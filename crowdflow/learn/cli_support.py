@@ -31,8 +31,8 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, model: str, epoch
     variant = load_variant(model)
     if epochs < 1:
         raise BadInput(f"--epochs {epochs} must be >= 1")
-    if device not in ("cpu", "cuda"):
-        raise BadInput(f"--device {device}", "use cpu or cuda")
+    from crowdflow.learn.train import resolve_device
+    resolve_device(device)
     inputs: list = list(fields)
     if dataset:
         grids, ds_radius = dataset_fields(dataset, store)

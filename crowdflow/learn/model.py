@@ -88,7 +88,7 @@ class CrowdMPM(nn.Module):
         """Per-particle eps and k for this step (METHOD.md step 1)."""
         m = self.variant.material
         r = self.scales.radius
-        dtype = state.x.dtype
+        dtype, dev = state.x.dtype, state.x.device
         need_pairs = self.eps_net is not None or self.k_net is not None
         if need_pairs:
             reach = max(self.variant.eps_net.radius_factor, self.variant.k_net.radius_factor) * r
@@ -104,9 +104,9 @@ class CrowdMPM(nn.Module):
             k = self.k0 * self.k_net(positions=state.x, velocity=state.v, pairs=pairs, particle_radius=r,
                                      velocity_scale=self.scales.velocity_scale)
         else:
-            k = torch.zeros((), dtype=dtype)
-        return MaterialParams(eps=eps, k=k, r_a=torch.tensor(m.r_a_factor * r, dtype=dtype),
-                              r_b=torch.tensor(m.r_b_factor * r, dtype=dtype), gamma=m.gamma,
+            k = torch.zeros((), dtype=dtype, device=dev)
+        return MaterialParams(eps=eps, k=k, r_a=torch.tensor(m.r_a_factor * r, dtype=dtype, device=dev),
+                              r_b=torch.tensor(m.r_b_factor * r, dtype=dtype, device=dev), gamma=m.gamma,
                               terms=(STRESS, REPULSION) if self.k_net is not None else (STRESS,))
 
     def grid_forces(self, *, residual: bool, generator: torch.Generator | None) -> list:

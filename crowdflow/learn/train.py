@@ -79,16 +79,36 @@ def clip_seed(seed: int, epoch: int, index: int) -> int:
     return (seed * 1_000_003 + epoch * 10_007 + index) % (2**31 - 1)
 
 
-def scene_for(s: FieldSeries, walkable=None) -> Scene:
-    return Scene.build(s.grid, walkable=walkable)
+def scene_for(s: FieldSeries, walkable=None, device: str = "cpu") -> Scene:
+    return Scene.build(s.grid, walkable=walkable, device=device)
+
+
+def resolve_device(name: str) -> torch.device:
+    """`cpu` or `cuda` (BadInput where CUDA is asked for and absent)."""
+    if name not in ("cpu", "cuda"):
+        raise BadInput(f"--device {name}", "use cpu or cuda")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise BadInput("--device cuda: this machine has no CUDA device (or torch was built without CUDA)",
+                       "use --device cpu")
+    return torch.device(name)
+
+
+def generator(seed: int, device: torch.device) -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(seed)
 
 
 def start_people(model: CrowdMPM, s: FieldSeries, index: int, *, opts: TrainOptions, seed: int):
     """People sampled from observed frame `index` (refined where the variant asks for it)."""
     state = sample_from_frame(s.fields, index, radius=opts.radius, seed=seed, threshold=opts.sample_threshold,
                               ref_mass=s.ref_mass, walkable=opts.walkable)
-    return refine_velocities(state, s.velocity[index].numpy(), s.grid,
-                             iterations=model.variant.material.refine_sampling)
+    state = refine_velocities(state, s.velocity[index].numpy(), s.grid,
+                              iterations=model.variant.material.refine_sampling)
+    return state.to(device=model_device(model))
+
+
+def model_device(model: CrowdMPM) -> torch.device:
+    p = next(model.parameters(), None)
+    return p.device if p is not None else torch.device("cpu")
 
 
 def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts: TrainOptions, seed: int,
@@ -98,13 +118,13 @@ def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts
     if state.n == 0:
         return torch.zeros(()), 0
     times = s.time[list(clip.frames)]
-    gen = torch.Generator().manual_seed(seed)
+    gen = generator(seed, state.x.device)
     out = rollout(model, state, scene, times, residual=residual, generator=gen)
     keep = s.valid[list(clip.frames)]
     if not bool(keep.any()):
         return torch.zeros(()), 0
-    target = s.velocity[list(clip.frames)]
-    err = ((out.velocity - target) ** 2).sum(-1)[keep]  # [T_kept, ny, nx]
+    target = s.velocity[list(clip.frames)].to(out.velocity.device)
+    err = ((out.velocity - target) ** 2).sum(-1)[keep.to(out.velocity.device)]  # [T_kept, ny, nx]
     loss = err.mean() / model.scales.velocity_scale**2
     if not torch.isfinite(loss):
         raise NumericalError(f"training loss is not finite on clip {s.label}:{clip.start} ({state.n} people)",
@@ -125,11 +145,12 @@ def errvel(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clip
             if state.n == 0:
                 continue
             out = rollout(model, state, scenes[clip.series], s.time[list(clip.frames)], residual=True,
-                          generator=torch.Generator().manual_seed(k))
+                          generator=generator(k, state.x.device))
             keep = s.valid[list(clip.frames)]
             if not bool(keep.any()):
                 continue
-            d2 = ((out.velocity - s.velocity[list(clip.frames)]) ** 2).sum(-1)[keep]
+            d2 = ((out.velocity - s.velocity[list(clip.frames)].to(out.velocity.device)) ** 2).sum(-1)
+            d2 = d2[keep.to(d2.device)]
             losses.append(float(d2.mean()) / model.scales.velocity_scale**2)
             c = BOUNDARY_CELLS if min(d2.shape[1:]) > 2 * BOUNDARY_CELLS else 0
             errs.append(float(d2[:, c:d2.shape[1] - c, c:d2.shape[2] - c].mean()))
@@ -167,7 +188,7 @@ def residual_targets(model: CrowdMPM, series: list[FieldSeries], scenes: list[Sc
             v0, m0 = observe(state, s.grid)
             pred = rollout(model, state, scenes[clip.series], s.time[[nxt]], residual=False)
             interval = float(s.time[nxt] - s.time[clip.start])
-            res = (s.velocity[nxt] - pred.velocity[0]) / vs * (model.scales.frame_dt / interval)
+            res = (s.velocity[nxt].to(v0.device) - pred.velocity[0]) / vs * (model.scales.frame_dt / interval)
             res = torch.where((m0 > 1e-6).unsqueeze(-1), res, torch.zeros_like(res))
             out.append((v0, m0, res))
     return out
@@ -179,7 +200,7 @@ def cvae_step(model: CrowdMPM, batch, optimiser, *, seed: int) -> float:
     m = torch.stack([b[1] for b in batch])
     x = torch.stack([b[2] for b in batch])
     out = model.cvae(x, v, m, velocity_scale=model.scales.velocity_scale,
-                     generator=torch.Generator().manual_seed(seed))
+                     generator=generator(seed, x.device))
     occ = (m > 1e-6).to(x.dtype)
     recon = (((out.recon - x) ** 2).sum(-1) * occ).sum() / occ.sum().clamp(min=1.0)
     loss = recon + model.variant.cvae.kl_weight * out.kl(occ)
@@ -195,7 +216,7 @@ ProgressFn = Callable[[int, int, str, float], None]
 
 def make_checkpoint(model: CrowdMPM, grid, opts: TrainOptions) -> Checkpoint:
     return Checkpoint(variant=model.variant, scales=model.scales, grid=grid, dataset=opts.dataset,
-                      weights={k: v.clone() for k, v in model.state_dict().items()},
+                      weights={k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
                       train_params={"epochs": opts.epochs, "seed": opts.seed, "radius": opts.radius,
                                     "clip_s": opts.clip_s, **opts.extra})
 
@@ -222,6 +243,7 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
         if not same_grid(s.grid, grid):
             raise BadInput(f"fields {s.label} are on another grid than {train_series[0].label}",
                            "grid every video of a dataset with the same --dx and region")
+    device = resolve_device(opts.device)
     torch.manual_seed(opts.seed)
     torch.set_num_threads(opts.threads)
     frame_dt = train_series[0].frame_dt
@@ -231,7 +253,7 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     scales = resume.scales if resume else DataScales(
         radius=opts.radius, velocity_scale=velocity_scale(train_series), frame_dt=frame_dt,
         space_units=str(train_series[0].fields.attrs.get("space_units", "px")))
-    model = CrowdMPM(variant, scales)
+    model = CrowdMPM(variant, scales).to(device)
     optimiser = torch.optim.Adam(model.parameters(), lr=variant.train.lr)
     decay = variant.train.lr_decay_epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda e: 0.9 ** (e / decay))
@@ -243,8 +265,8 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
             optimiser.load_state_dict(resume.last["optimiser"])
             scheduler.load_state_dict(resume.last["scheduler"])
         start_epoch = resume.epoch + 1
-    scenes = [scene_for(s, opts.walkable) for s in train_series]
-    val_scenes = [scene_for(s, opts.walkable) for s in val_series]
+    scenes = [scene_for(s, opts.walkable, device.type) for s in train_series]
+    val_scenes = [scene_for(s, opts.walkable, device.type) for s in val_series]
     all_clips = clips_of(train_series, length)
     if not all_clips:
         raise BadInput(f"the training fields have no clip of observed frames ({length} frames each)",
@@ -303,9 +325,9 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
         if better or ck.best_epoch < 0:
             ck.best_val = val_loss if math.isfinite(val_loss) else ck.best_val
             ck.best_epoch = epoch
-            ck.weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            ck.weights = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
         ck.epoch = epoch
-        ck.last = {"weights": {k: v.detach().clone() for k, v in model.state_dict().items()},
+        ck.last = {"weights": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
                    "optimiser": optimiser.state_dict(), "scheduler": scheduler.state_dict()}
         if out_path is not None:
             save_checkpoint(ck, out_path)
