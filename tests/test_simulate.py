@@ -274,3 +274,23 @@ def test_cli_simulates_with_a_trained_model(tmp_path):
     assert res.exit_code == 2 and "trained on fields in px; scenes are in metres" in " ".join(res.output.split())
     res = runner.invoke(app, [*args, "--set", "eps=2"])
     assert res.exit_code == 2 and "--model and --set both give the material" in res.output
+
+
+def test_bottleneck_material_matches_the_demo_jupedsim_run_from_its_starts():
+    """The scene's hand-set material is calibrated on the embedded demo (JuPedSim, 170 people): as
+    many leave in 30 s from the same starting positions (JuPedSim: 83)."""
+    from crowdflow.io.trajectories import read_trajectories
+    from crowdflow.sim.run import crowd_from_trajectories
+
+    demo = Path(__file__).parents[1] / "crowdflow" / "data" / "demo_bottleneck.txt.gz"
+    traj = read_trajectories(demo)
+    f0 = traj.frame.min()
+    last = np.array([traj.frame[traj.id == i].max() for i in np.unique(traj.id)])
+    jupedsim_out = int((last < traj.frame.max()).sum())
+    cfg = load_scene("bottleneck").replace(fps=5.0)
+    crowd = crowd_from_trajectories(traj, cfg)
+    mat = Material.from_values(cfg.material)
+    rec, _ = simulate_scene(cfg, mat.params(cfg.radius), duration=float(traj.frame.max() - f0) / traj.fps,
+                            fps=cfg.fps, crowd=crowd)
+    out = int(np.isfinite(rec.left_time).sum())
+    assert abs(out - jupedsim_out) <= 10, (out, jupedsim_out)
