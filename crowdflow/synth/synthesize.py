@@ -190,8 +190,9 @@ def synthesize(traj_m: Trajectories, geometry: Geometry | None, p: SynthParams, 
                     d = idx.disp[rows]
                     flow = pixel_flow(own.owner, d)
                     flow_out.append(flow, time=i / fps, frame=i, dt=1.0 / fps, mask=own.mask)
-                    gridder.add(mask=own.mask, flow=flow, velocities=d * fps,
-                                positions=np.stack((traj_px.x[rows], traj_px.y[rows]), axis=-1))
+                    gridder.add(mask=own.mask, flow=flow,
+                                positions=np.stack((traj_px.x[rows], traj_px.y[rows]), axis=-1),
+                                velocities=np.stack((traj_px.vx[rows], traj_px.vy[rows]), axis=-1))
                 if task is not None:
                     bar.advance(task)
     finally:

@@ -7,8 +7,10 @@ flow would give, and the mask is what a perfect crowd mask would give.
 On the grid (px units, like `grid`), per pair:
 - `u`, `v`: P2G of the true per-pixel motion over the crowd pixels, each a particle of unit mass,
   with the lattice transfer `grid` uses (velocity = momentum / mass, eq. 2-3; px s-1);
-- `u_people`, `v_people`: P2G of the people's own velocities at their positions, one unit of
-  mass per person (`stencil` / `p2g`): the field CrowdMPM models;
+- `u_people`, `v_people`: P2G of the people's own velocities (PedPy's central differences over
+  +-5 frames, `crowdflow.io.trajectories`) at their positions in frame f, one unit of mass per
+  person (`stencil` / `p2g`): the field CrowdMPM models. Tracking jitter moves the rendered
+  bodies (and so `u`, `v`) but is smoothed out of this field;
 - `mass_people`: the people's P2G weight sum; `density` = mass_people / cell area (persons m-2);
 - `mass`: crowd pixels' P2G weight sum; `occupancy`: the weighted fraction of crowd pixels.
 """
@@ -165,6 +167,7 @@ def compute_truth_fields_at(traj_px: Trajectories, *, width: int, height: int, p
         flow = pixel_flow(owner, d)
         pos = np.stack((traj_px.x[rows], traj_px.y[rows]), axis=-1)
         for g in gridders.values():
-            g.add(mask=owner >= 0, flow=flow, positions=pos, velocities=d * traj_px.fps)
+            g.add(mask=owner >= 0, flow=flow, positions=pos,
+                  velocities=np.stack((traj_px.vx[rows], traj_px.vy[rows]), axis=-1))
     time = np.arange(idx.n_frames - 1) / traj_px.fps
     return {dx: g.dataset(time=time, source=source, params={"dx": dx}) for dx, g in gridders.items()}
