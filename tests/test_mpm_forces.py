@@ -13,7 +13,7 @@ from crowdflow.mpm.forces.repulsion import saturate
 from crowdflow.mpm.grid import GridSpec
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
-from crowdflow.mpm.step import alive_now, scene_at_particles, step_full
+from crowdflow.mpm.step import alive_now, goal_direction_at, step_full
 from crowdflow.mpm.testing import crowd_params
 from crowdflow.mpm.transfer import stencil
 
@@ -26,7 +26,7 @@ def context(state, scene=OPEN, params=None):
     st = stencil(state.x, scene.grid)
     alive = alive_now(state)
     return ForceContext(state=state, scene=scene, params=params, dt=0.01, st=st, alive=alive,
-                        mass=torch.where(alive, state.mass, 0.0), static_p=scene_at_particles(st, scene)[0])
+                        mass=torch.where(alive, state.mass, 0.0), static_p=goal_direction_at(st, scene))
 
 
 def test_unknown_term_lists_the_valid_ones():

@@ -40,3 +40,32 @@ def test_negative_coordinates_and_float32_work():
 def test_sparse_crowd_over_a_huge_area_costs_no_dense_bins():
     x = torch.tensor([[0.0, 0.0], [1e6, 1e6], [1e6 + 0.1, 1e6]], dtype=torch.float64)
     assert as_set(*neighbour_pairs(x, 0.5)) == {(1, 2), (2, 1)}
+
+
+def test_verlet_list_gives_the_same_steps_as_a_fresh_cell_list_every_step():
+    from crowdflow.mpm.step import step_full
+    from crowdflow.mpm.testing import bench_case
+
+    s0, scene, params = bench_case(400, per_cell=4.0, dtype=torch.float64)
+    cached, fresh = s0, s0
+    rebuilt = 0
+    for _ in range(60):
+        before = cached.neighbours
+        cached, _ = step_full(cached, scene, params, 0.02)
+        rebuilt += cached.neighbours is not before
+        fresh, _ = step_full(fresh.replace(neighbours=None), scene, params, 0.02)
+    assert 1 <= rebuilt < 30  # reused most steps, rebuilt when people moved
+    assert torch.allclose(cached.x, fresh.x, atol=1e-12) and torch.allclose(cached.v, fresh.v, atol=1e-12)
+
+
+def test_verlet_list_is_rebuilt_when_people_join():
+    from crowdflow.mpm.neighbours import cached_pairs
+
+    x = torch.rand(50, 2) * 3
+    alive = torch.ones(50, dtype=torch.bool)
+    i, j, cache = cached_pairs(x, alive, 0.5, None)
+    assert cache.valid_for(x, alive, 0.5)
+    assert not cache.valid_for(torch.cat((x, x[:2])), torch.ones(52, dtype=torch.bool), 0.5)
+    assert not cache.valid_for(x + 0.2, alive, 0.5)
+    within = brute_force(x, 0.5)
+    assert within <= as_set(i, j)

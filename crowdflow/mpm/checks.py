@@ -45,7 +45,7 @@ def check_inputs(state: ParticleState, params: MaterialParams, step_index: int) 
 def diagnose(state: ParticleState, scene: Scene, params: MaterialParams, dt: float, step_index: int,
              after: ParticleState) -> NumericalError:
     """The error for a step that produced non-finite values: replay it, name the first bad part."""
-    from crowdflow.mpm.step import alive_now, scene_at_particles
+    from crowdflow.mpm.step import alive_now, goal_direction_at
     from crowdflow.mpm.transfer import stencil
 
     where = f"step {step_index} (t={state.t:.4g} s)"
@@ -54,7 +54,7 @@ def diagnose(state: ParticleState, scene: Scene, params: MaterialParams, dt: flo
         return bad_input
     alive = alive_now(state)
     st = stencil(state.x, scene.grid)
-    static_p, _ = scene_at_particles(st, scene)
+    static_p = goal_direction_at(st, scene)
     mass = torch.where(alive, state.mass, torch.zeros_like(state.mass))
     ctx = ForceContext(state=state, scene=scene, params=params, dt=dt, st=st, alive=alive, mass=mass,
                        static_p=static_p)

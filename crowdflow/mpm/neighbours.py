@@ -11,6 +11,8 @@ continuous convolutions of NN_eps / NN_k.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 # own bin, then the bins after it in (row, column) order: (0, +1), (+1, -1), (+1, 0), (+1, +1)
@@ -87,3 +89,43 @@ def neighbour_pairs(positions: torch.Tensor, radius: float) -> tuple[torch.Tenso
     i = order.index_select(0, a.index_select(0, keep))
     j = order.index_select(0, c.index_select(0, keep))
     return torch.cat((i, j)), torch.cat((j, i))
+
+
+@dataclass(frozen=True)
+class PairCache:
+    """A Verlet list: every pair within reach * (1 + skin) of the positions it was built at.
+
+    While no listed particle has moved more than reach * skin / 2 since, every pair now within
+    `reach` is in the list (two people close in by at most reach * skin together), so the list
+    can be reused; callers mask pairs by their actual distance. Not differentiated through.
+
+    Attributes:
+        i, j: [E] ordered pairs (particle indices of the full state).
+        x_ref: [N, 2] positions at build (detached); alive: [N] bool mask at build.
+        reach: the radius asked for; skin: extra fraction listed.
+    """
+
+    i: torch.Tensor
+    j: torch.Tensor
+    x_ref: torch.Tensor
+    alive: torch.Tensor
+    reach: float
+    skin: float
+
+    def valid_for(self, x: torch.Tensor, alive: torch.Tensor, reach: float) -> bool:
+        if reach != self.reach or alive.shape != self.alive.shape or not torch.equal(alive, self.alive):
+            return False
+        moved = ((x.detach() - self.x_ref) ** 2).sum(-1) * alive
+        return bool(moved.amax() < (0.5 * self.skin * reach) ** 2) if moved.numel() else True
+
+
+def cached_pairs(x: torch.Tensor, alive: torch.Tensor, reach: float, cache: PairCache | None, *,
+                 skin: float = 0.3) -> tuple[torch.Tensor, torch.Tensor, PairCache]:
+    """Pairs of alive particles that include every pair closer than reach (maybe a few farther),
+    from the cache while it is valid, else from a fresh cell list with a skin."""
+    if cache is not None and cache.valid_for(x, alive, reach):
+        return cache.i, cache.j, cache
+    idx = torch.nonzero(alive).squeeze(1)
+    i, j = neighbour_pairs(x.detach().index_select(0, idx), reach * (1.0 + skin))
+    i, j = idx.index_select(0, i), idx.index_select(0, j)
+    return i, j, PairCache(i=i, j=j, x_ref=x.detach(), alive=alive, reach=reach, skin=skin)

@@ -92,7 +92,6 @@ class Scene:
             (0 elsewhere): eq. 4 acts where it is non-zero.
         exit_cell: [n_cells] bool, cells whose centre lies in an exit: people there leave.
         goal_dir: [n_cells, 2] unit direction to the nearest goal (0 where no goal).
-        static: [n_cells, 3] (goal_dir, sdf) stacked: gathered once per step.
         centre: (x, y) of the centripetal force, or None.
         body_forces: names of the body-force terms the scene uses (`goal`, `centripetal`).
         wall_fine: [nyf * nxf, 3] (sdf, normal) on nodes `fine` times finer than the grid, where
@@ -108,7 +107,6 @@ class Scene:
     wall_normal: torch.Tensor
     exit_cell: torch.Tensor
     goal_dir: torch.Tensor
-    static: torch.Tensor
     wall_fine: torch.Tensor | None = None
     fine: int = 1
     near_wall: torch.Tensor | None = None
@@ -174,7 +172,6 @@ class Scene:
         sdf_t, goal_t = t(sdf), t(goal_dir)
         return cls(grid=grid, sdf=sdf_t, wall_normal=t(normal),
                    exit_cell=torch.as_tensor(exit_cell, device=device), goal_dir=goal_t,
-                   static=torch.cat((goal_t, sdf_t.unsqueeze(-1)), dim=-1),
                    wall_fine=None if wall_fine is None else t(wall_fine), fine=fine,
                    near_wall=torch.as_tensor(sdf > -NEAR_WALL_CELLS * grid.dx, device=device),
                    centre=None if centre is None else (float(centre[0]), float(centre[1])),
@@ -186,7 +183,7 @@ class Scene:
         def mv(a):
             return a.to(device=device, dtype=dtype if a.is_floating_point() else None)
         return Scene(grid=self.grid, sdf=mv(self.sdf), wall_normal=mv(self.wall_normal),
-                     exit_cell=mv(self.exit_cell), goal_dir=mv(self.goal_dir), static=mv(self.static),
+                     exit_cell=mv(self.exit_cell), goal_dir=mv(self.goal_dir),
                      wall_fine=None if self.wall_fine is None else mv(self.wall_fine), fine=self.fine,
                      near_wall=None if self.near_wall is None else mv(self.near_wall),
                      centre=self.centre, body_forces=self.body_forces, has_walls=self.has_walls,

@@ -31,6 +31,8 @@ class ParticleState:
         left: [N] bool, has left through an exit or the domain edge (for good).
         entry_time: [N] s, time the person joins the scene (not alive before it).
         t: scene time, s.
+        neighbours: a Verlet list of the repulsion's pairs carried between steps (a cache: None
+            is always correct, it is rebuilt when stale or when N or the alive set changed).
     """
 
     x: torch.Tensor
@@ -44,6 +46,7 @@ class ParticleState:
     left: torch.Tensor
     entry_time: torch.Tensor
     t: float = 0.0
+    neighbours: object | None = None
 
     @classmethod
     def create(cls, x, v=None, *, radius, density: float = 1.0, entry_time=None, t: float = 0.0,
@@ -82,8 +85,10 @@ class ParticleState:
 
     def to(self, device=None, dtype: torch.dtype | None = None) -> ParticleState:
         """Float tensors to dtype, every tensor to device."""
-        out = {}
+        out = {"neighbours": None}
         for f in fields(self):
+            if f.name == "neighbours":
+                continue
             val = getattr(self, f.name)
             if isinstance(val, torch.Tensor):
                 val = val.to(device=device, dtype=dtype if (dtype and val.is_floating_point()) else None)

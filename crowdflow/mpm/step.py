@@ -27,7 +27,7 @@ from crowdflow.mpm.forces import Contribution, ForceContext, terms_in_order
 from crowdflow.mpm.params import GOAL, MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import GridState, ParticleState
-from crowdflow.mpm.transfer import (Stencil, g2p_affine, gather_nodes, p2g_per_node, stencil,
+from crowdflow.mpm.transfer import (Stencil, g2p, g2p_affine, stencil,
                                     velocity_from_momentum)
 
 GridForce = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -62,15 +62,9 @@ def alive_now(state: ParticleState) -> torch.Tensor:
     return ~state.left & (state.entry_time <= state.t)
 
 
-def scene_at_particles(st: Stencil, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
-    """Interpolate the scene's (goal direction, sdf) at the particles, and the sdf's gradient.
-
-    Returns:
-        static_p [N, 3]; grad_sdf [N, 2] = 4 / dx^2 sum_i w_ip sdf_i (x_i - x_p) (exact for linear sdf).
-    """
-    wg = st.weight.unsqueeze(-1) * gather_nodes(st, scene.static)  # [N, 9, 3]
-    grad = (4.0 / scene.grid.dx**2) * (wg[..., 2:3] * st.offset).sum(1)
-    return wg.sum(1), grad
+def goal_direction_at(st: Stencil, scene: Scene) -> torch.Tensor:
+    """[N, 2] the scene's goal direction field interpolated at the particles (G2P, eq. 5's weights)."""
+    return g2p(st, scene.goal_dir)
 
 
 def particle_forces(ctx: ForceContext, names: Sequence[str], timer: PhaseTimer | None) -> Contribution:
@@ -87,27 +81,33 @@ def particle_forces(ctx: ForceContext, names: Sequence[str], timer: PhaseTimer |
 
 
 def p2g_with_forces(st: Stencil, state: ParticleState, mass: torch.Tensor, forces: Contribution,
-                    dt: float) -> torch.Tensor:
-    """Eq. 2 with the impulses of eq. 11: [n_cells, 3] = (m_i, (m v)_i)."""
+                    dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 2 with the impulses of eq. 11: grid mass [n_cells] and momentum [n_cells, 2].
+
+    Node i of particle p gets w_ip [m v + dt f + (m C + dt A)(x_i - x_p)], built one component at
+    a time on [N, 9] tensors (contiguous, the fast layout for torch's CPU kernels).
+    """
     momentum = mass.unsqueeze(-1) * state.v
     affine = mass[:, None, None] * state.C
     if forces.force is not None:
         momentum = momentum + dt * forces.force
     if forces.affine is not None:
         affine = affine + dt * forces.affine
-    off = st.offset
-    # (A (x_i - x_p))_a = A_a0 dx + A_a1 dy, written out: a batched 2 x 2 matmul is slower on CPU
-    node = momentum.unsqueeze(1) + affine[:, None, :, 0] * off[..., 0:1] + affine[:, None, :, 1] * off[..., 1:2]
-    w = st.weight.unsqueeze(-1)
-    contrib = torch.cat((w * mass[:, None, None], w * node), -1)  # [N, 9, 3]: mass, momentum
-    return p2g_per_node(st, contrib)
+    ofx, ofy = st.offset[..., 0], st.offset[..., 1]
+    w = st.weight
+    idx = st.index.reshape(-1)
+    grid_mass = mass.new_zeros(st.n_cells).index_add(0, idx, (w * mass.unsqueeze(-1)).reshape(-1))
+    comps = []
+    for a in range(2):
+        node = momentum[:, a:a + 1] + affine[:, a, 0:1] * ofx + affine[:, a, 1:2] * ofy  # [N, 9]
+        comps.append(mass.new_zeros(st.n_cells).index_add(0, idx, (w * node).reshape(-1)))
+    return grid_mass, torch.stack(comps, -1)
 
 
-def grid_update(grid_sums: torch.Tensor, scene: Scene, params: MaterialParams, dt: float,
+def grid_update(mass: torch.Tensor, momentum: torch.Tensor, scene: Scene, params: MaterialParams, dt: float,
                 grid_force: GridForce | Sequence[GridForce] | None) -> GridState:
-    """Grid forces, eq. 3 (v = (m v) / m, 0 where empty) and eq. 4."""
+    """Grid forces, eq. 3 (v = (m v) / m, 0 where empty) and eq. 4 on flat [n_cells] grids."""
     ny, nx = scene.grid.shape
-    mass, momentum = grid_sums[:, 0], grid_sums[:, 1:]
     if grid_force is not None:
         callbacks = [grid_force] if callable(grid_force) else list(grid_force)
         v0 = velocity_from_momentum(momentum, mass).reshape(ny, nx, 2)
@@ -172,14 +172,14 @@ def step_full(state: ParticleState, scene: Scene, params: MaterialParams, dt: fl
     mass = torch.where(alive, state.mass, torch.zeros_like(state.mass))
     with _phase(timer, "stencil"):
         st = stencil(state.x, scene.grid)
-        static_p = scene_at_particles(st, scene)[0] if GOAL in scene.body_forces else None
+        static_p = goal_direction_at(st, scene) if GOAL in scene.body_forces else None
     ctx = ForceContext(state=state, scene=scene, params=params, dt=dt, st=st, alive=alive, mass=mass,
                        static_p=static_p)
     forces = particle_forces(ctx, params.terms + scene.body_forces, timer)
     with _phase(timer, "p2g"):
-        sums = p2g_with_forces(st, state, mass, forces, dt)
+        grid_mass, grid_momentum = p2g_with_forces(st, state, mass, forces, dt)
     with _phase(timer, "grid"):
-        grid = grid_update(sums, scene, params, dt, grid_force)
+        grid = grid_update(grid_mass, grid_momentum, scene, params, dt, grid_force)
     with _phase(timer, "g2p"):
         x, v, C, J = g2p_move(st, state, grid, scene, dt)
         left = state.left | (alive & leaving(x, scene))
@@ -187,7 +187,7 @@ def step_full(state: ParticleState, scene: Scene, params: MaterialParams, dt: fl
         new = state.replace(
             x=torch.where(keep, x, state.x), v=torch.where(keep, v, state.v),
             C=torch.where(keep.unsqueeze(-1), C, state.C), J=torch.where(alive, J, state.J),
-            left=left, t=state.t + dt)
+            left=left, t=state.t + dt, neighbours=ctx.cache.get("pair_cache", state.neighbours))
         new = new.replace(alive=alive_now(new))
     return new, grid
 

@@ -129,7 +129,11 @@ def g2p(st: Stencil, grid_values: torch.Tensor) -> torch.Tensor:
     Returns:
         [N, C].
     """
-    return (st.weight.unsqueeze(-1) * gather_nodes(st, grid_values)).sum(dim=1)
+    n = st.index.shape[0]
+    idx = st.index.reshape(-1)
+    cols = [(st.weight * grid_values[:, c].index_select(0, idx).reshape(n, 9)).sum(-1)
+            for c in range(grid_values.shape[1])]  # per component: [N, 9] is the fast layout on CPU
+    return torch.stack(cols, -1)
 
 
 def g2p_affine(st: Stencil, grid_velocity: torch.Tensor, dx: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -142,11 +146,18 @@ def g2p_affine(st: Stencil, grid_velocity: torch.Tensor, dx: float) -> tuple[tor
     Returns:
         v: [N, 2]; C: [N, 2, 2] with C[p, a, b] = d v_a / d x_b.
     """
-    vi = gather_nodes(st, grid_velocity)  # [N, 9, 2]
-    wv = st.weight.unsqueeze(-1) * vi
-    v = wv.sum(dim=1)
-    C = (4.0 / dx**2) * (wv.unsqueeze(-1) * st.offset.unsqueeze(-2)).sum(dim=1)
-    return v, C
+    # one component at a time on [N, 9] tensors: torch's CPU kernels are much faster on a
+    # contiguous last axis of 9 than on [N, 9, 2] with reductions over the middle axis
+    n = st.index.shape[0]
+    idx = st.index.reshape(-1)
+    ofx, ofy = st.offset[..., 0], st.offset[..., 1]
+    s = 4.0 / dx**2
+    v, rows = [], []
+    for a in range(2):
+        wva = st.weight * grid_velocity[:, a].index_select(0, idx).reshape(n, 9)
+        v.append(wva.sum(-1))
+        rows.append(torch.stack(((wva * ofx).sum(-1), (wva * ofy).sum(-1)), -1))
+    return torch.stack(v, -1), s * torch.stack(rows, -2)
 
 
 def velocity_from_momentum(momentum: torch.Tensor, mass: torch.Tensor, min_mass: float = 1e-12) -> torch.Tensor:

@@ -41,7 +41,8 @@ class ForceContext:
         state, scene, params: the step's inputs; dt: the step, s.
         st: the particles' stencil at x^n.
         alive: [N] bool; mass: [N] mass of the alive (0 for the others).
-        static_p: [N, 3] scene's (goal direction, sdf) interpolated at each particle.
+        static_p: [N, 2] the scene's goal direction interpolated at each particle (None when the
+            scene has no goal force).
         cache: values shared between terms (neighbour pairs, stress scale), filled on first use.
     """
 
@@ -52,7 +53,7 @@ class ForceContext:
     st: Stencil
     alive: torch.Tensor
     mass: torch.Tensor
-    static_p: torch.Tensor
+    static_p: torch.Tensor | None
     cache: dict = field(default_factory=dict)
 
     def shared(self, key: str, make: Callable[[], object]):

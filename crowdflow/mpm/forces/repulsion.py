@@ -20,7 +20,7 @@ import torch
 
 from crowdflow.mpm.forces.base import Contribution, ForceContext
 from crowdflow.mpm.forces.stress import stress_scale
-from crowdflow.mpm.neighbours import neighbour_pairs
+from crowdflow.mpm.neighbours import cached_pairs
 
 _GOLDEN = 2.399963229728653  # golden angle, spreads fallback directions
 
@@ -32,12 +32,13 @@ def per_pair(value, index: torch.Tensor) -> torch.Tensor:
 
 
 def alive_pairs(ctx: ForceContext) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ordered pairs of alive particles closer than 2 max r_b (shared by every user of neighbours)."""
+    """Ordered pairs of alive particles including all closer than 2 max r_b (a Verlet list: some
+    may be a little farther; users mask by distance), shared by every user in the step."""
     def make():
-        idx = torch.nonzero(ctx.alive).squeeze(1)
         reach = 2.0 * float(torch.as_tensor(ctx.params.r_b).max())
-        i, j = neighbour_pairs(ctx.state.x.index_select(0, idx), reach)
-        return idx.index_select(0, i), idx.index_select(0, j)
+        i, j, cache = cached_pairs(ctx.state.x, ctx.alive, reach, ctx.state.neighbours)
+        ctx.cache["pair_cache"] = cache  # the step hands it on to the next state
+        return i, j
     return ctx.shared("pairs", make)
 
 
