@@ -165,7 +165,10 @@ def build_scene(cfg: SceneConfig, grid: GridSpec, *, added: tuple = (), removed:
     if GOAL not in cfg.body_forces:
         return scene
     g = torch.as_tensor(goal_field(grid, walk, cfg.goal_areas(), scene.goal_dir.numpy()), dtype=dtype)
-    return dataclasses.replace(scene, goal_dir=g, static=torch.cat((g, scene.sdf.unsqueeze(-1)), dim=-1))
+    changes = {"goal_dir": g}
+    if "static" in {f.name for f in dataclasses.fields(scene)}:  # engines that stack (goal_dir, sdf)
+        changes["static"] = torch.cat((g, scene.sdf.unsqueeze(-1)), dim=-1)
+    return dataclasses.replace(scene, **changes)
 
 
 @dataclass
