@@ -294,3 +294,22 @@ def test_bottleneck_material_matches_the_demo_jupedsim_run_from_its_starts():
                             fps=cfg.fps, crowd=crowd)
     out = int(np.isfinite(rec.left_time).sum())
     assert abs(out - jupedsim_out) <= 10, (out, jupedsim_out)
+
+
+def test_exit_width_edit_is_monotonic_and_valid_for_any_width():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    base = load_scene("evacuation")
+
+    @settings(max_examples=25, deadline=None)
+    @given(st.floats(0.3, 3.0), st.floats(0.3, 3.0))
+    def check(w1, w2):
+        a, b = with_exit_width(base, min(w1, w2)), with_exit_width(base, max(w1, w2))
+        for cfg, w in ((a, min(w1, w2)), (b, max(w1, w2))):
+            assert cfg.walkable.is_valid and cfg.walkable.geom_type == "Polygon"
+            assert cfg.exits[0].width == pytest.approx(w)
+            assert cfg.exits[0].area.within(cfg.walkable.buffer(1e-9))
+        assert a.walkable.area <= b.walkable.area + 1e-9
+        assert b.walkable.area - a.walkable.area == pytest.approx((max(w1, w2) - min(w1, w2)) * 1.5, abs=1e-6)
+    check()
