@@ -200,6 +200,25 @@ def run_engine_bench(*, quick: bool = False, sizes=None, per_cell=None, devices=
     return results
 
 
+def bench_rows(*, quick: bool, report=None) -> list[dict]:
+    """The engine's rows for `crowdflow bench`'s report (crowdflow.bench.aggregate): cost = ms per
+    forward step; the engine has no error of its own (None), the other figures ride along."""
+    say = report or (lambda line: None)
+
+    def one(r: EngineResult) -> None:
+        say(f"{'bench':<9}engine N={r.n:,} {r.per_cell:g}/cell: {r.ms_fwd:.3f} ms/step, peak {r.peak_mib:.0f} MiB")
+
+    rows = []
+    for r in run_engine_bench(quick=quick, report=one):
+        rows.append({"group": "engine", "scene": f"room {r.per_cell:g}/cell", "name": f"N={r.n:,}",
+                     "config": {"n": r.n, "per_cell": r.per_cell, "device": r.device, "threads": r.threads,
+                                "terms": "stress+repulsion+goal+walls"},
+                     "cost": r.ms_fwd, "cost_unit": "ms/step", "error": None, "error_unit": "-",
+                     "steps_per_s": r.steps_per_s, "ms_fwd_bwd": r.ms_fwd_bwd, "peak_mib": r.peak_mib,
+                     "shares": r.shares})
+    return rows
+
+
 def _worker(argv: list[str]) -> None:
     n, per_cell, device, threads, quick = int(argv[0]), float(argv[1]), argv[2], int(argv[3]), argv[4] == "1"
     print(json.dumps(asdict(measure(n, per_cell, device=device, threads=threads, quick=quick))))

@@ -1,7 +1,8 @@
 """`crowdflow bench`: measure and report (speed, memory); never asserted in tests.
 
-A group: `bench engine` now; later `bench extract` / `bench models` join it, and a bare
-`crowdflow bench` runs every registered benchmark in turn (each in `BENCHES`).
+This module owns the group and its `engine` subcommand; the evaluation side's
+`crowdflow/cli/bench_parts.py` adds `bench models` / `bench extract` into it, and a bare
+`crowdflow bench` runs them all into one report (engine rows from `bench_rows`).
 """
 
 from __future__ import annotations
@@ -11,9 +12,11 @@ from typing import Annotated, Optional
 
 import typer
 
+from crowdflow.cli.options import CacheDir
+
 ORDER = 95
 
-bench_app = typer.Typer(help="Measure speed and memory (engine, ...); numbers are reported, not asserted.",
+bench_app = typer.Typer(help="Measure speed, memory and error: engine, extract, models (reported, never asserted).",
                         no_args_is_help=False, invoke_without_command=True)
 
 Quick = Annotated[bool, typer.Option("--quick", help="Small sizes only, a few seconds.")]
@@ -63,17 +66,33 @@ def engine(quick: Quick = False, json_path: JsonOut = None,
     run_engine(quick=quick, json_path=json_path, device=device, threads=threads)
 
 
-# every benchmark a bare `crowdflow bench` runs, in order: name -> fn(quick, json_path)
-BENCHES = {"engine": lambda quick, json_path: run_engine(quick=quick, json_path=json_path)}
+def _parts():
+    """The evaluation side's `bench` subcommands (models, extract, the aggregate report), if built."""
+    try:
+        from crowdflow.cli import bench_parts
+    except ImportError:
+        return None
+    return bench_parts
 
 
 @bench_app.callback()
-def bench(ctx: typer.Context, quick: Quick = False) -> None:
-    """Run every benchmark when no subcommand is given."""
-    if ctx.invoked_subcommand is None:
-        for name, fn in BENCHES.items():
-            fn(quick, None)
+def bench(ctx: typer.Context, quick: Quick = False,
+          output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Folder for bench.json, bench.csv, "
+                                                         "bench.png (default: .crowdflow/bench).",
+                                                         show_default=False)] = None,
+          json_path: JsonOut = None, cache_dir: CacheDir = None) -> None:
+    """Run every benchmark (engine, extract, models) into one report when no subcommand is given."""
+    if ctx.invoked_subcommand is not None:
+        return
+    parts = _parts()
+    if parts is None:
+        run_engine(quick=quick, json_path=json_path)
+    else:
+        parts.aggregate(quick=quick, output=output, json_out=json_path, cache_dir=cache_dir)
 
 
 def register(app: typer.Typer) -> None:
+    parts = _parts()
+    if parts is not None:
+        parts.register_into(bench_app)  # bench models, bench extract
     app.add_typer(bench_app, name="bench")
