@@ -9,6 +9,7 @@ import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import shapely
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -141,11 +142,13 @@ class SceneRenderer:
                                       edgecolors="none")
         cb = self.fig.colorbar(self.people, ax=self.ax, fraction=0.04, pad=0.02)
         cb.set_label(f"stress ({STRESS_UNITS})")
-        self.title = self.ax.set_title(f"{cfg.name}  t = 0.00 s")
+        self.ax.set_title(cfg.description or cfg.name, fontsize=10)
         self.fig.tight_layout()
         self.radius = cfg.radius
+        self.background = None  # the figure without people and title, drawn once (blitting)
 
     def draw_walls(self, walkable) -> None:
+        self.background = None
         for artist in self.walls:
             artist.remove()
         self.walls = []
@@ -161,9 +164,17 @@ class SceneRenderer:
         # marker size in points^2 of a disc of the person's radius
         ppm = self.ax.transData.transform([(1, 0)])[0][0] - self.ax.transData.transform([(0, 0)])[0][0]
         self.people.set_sizes(np.full(len(x), (2 * self.radius * ppm * 72 / self.fig.dpi) ** 2))
-        self.title.set_text(title)
-        self.fig.canvas.draw()
-        return np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
+        canvas = self.fig.canvas
+        if self.background is None:
+            self.people.set_visible(False)
+            canvas.draw()
+            self.background = canvas.copy_from_bbox(self.fig.bbox)
+            self.people.set_visible(True)
+        canvas.restore_region(self.background)
+        self.ax.draw_artist(self.people)
+        rgb = np.ascontiguousarray(np.asarray(canvas.buffer_rgba())[..., :3])
+        cv2.putText(rgb, title, (12, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (20, 20, 20), 1, cv2.LINE_AA)
+        return rgb
 
 
 def write_video_and_map(rec: SimRecord, cfg: SceneConfig, out_dir: Path, *, video: bool) -> None:
