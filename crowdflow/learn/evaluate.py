@@ -202,7 +202,11 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
     t = fields[N.DIM_TIME].values
     frames = fields[N.COORD_FRAME].values
     inner = M.interior_mask(fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], cut=cut)
-    with progress("starts", transient=True) as bar:
+    from crowdflow.learn.baselines import torch_threads
+
+    # One torch thread: rollouts are many small ops, and on 2 shared cores a second thread made a
+    # 2 s CrowdMPM rollout 25x slower (13 s against 0.5 s).
+    with progress("starts", transient=True) as bar, torch_threads(1):
         task = bar.add_task(progress_label, total=len(starts))
         for s in starts:
             sl = slice(int(s) + 1, int(s) + 1 + steps)

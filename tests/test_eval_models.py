@@ -1,0 +1,83 @@
+"""Trained CrowdMPM variants as rows of `crowdflow eval`, explicit or the latest train artifact."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from crowdflow.cache import Stage, default_store, run_stage
+from crowdflow.cache.stage import FileInput
+from crowdflow.cli.main import app
+from crowdflow.io.fields import make_fields, write_fields
+from crowdflow.mpm.grid import GridSpec
+
+runner = CliRunner()
+
+
+def crowd_fields(path, n=40, fps=10.0):
+    """A slow uniform drift (0.3 m/s, breathing in time) of a dense crowd filling a 5 x 4 m room."""
+    grid = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=10, ny=8)
+    t = np.arange(n) / fps
+    u = np.full((n, 8, 10), 0.3, np.float32) * (1 + 0.2 * np.sin(t))[:, None, None]
+    ds = make_fields(grid=grid, time=t, fps=fps, space_units="m", u=u, v=np.zeros_like(u),
+                     mass=np.full_like(u, 6.0))
+    write_fields(ds, path)
+    return grid
+
+
+def fluid_checkpoint(path, grid):
+    from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
+    from crowdflow.learn.model import CrowdMPM, DataScales
+    from crowdflow.learn.variants import load_variant
+
+    model = CrowdMPM(load_variant("fluid"), DataScales(radius=0.2, velocity_scale=0.3, space_units="m",
+                                                       frame_dt=0.1))
+    save_checkpoint(Checkpoint(variant=model.variant, scales=model.scales, grid=grid, dataset="test",
+                               weights=model.state_dict()), path)
+
+
+def test_explicit_models_are_rows_with_distinct_names(tmp_path):
+    grid = crowd_fields(tmp_path / "f.nc")
+    for k in ("a", "b"):
+        (tmp_path / k).mkdir()
+        fluid_checkpoint(tmp_path / k / "model.pt", grid)
+    res = runner.invoke(app, ["eval", "--fields", str(tmp_path / "f.nc"), "--model", str(tmp_path / "a/model.pt"),
+                              "--model", str(tmp_path / "b/model.pt"), "--baselines", "persistence",
+                              "--horizon", "0.3s", "--trials", "2", "--json", str(tmp_path / "m.json"),
+                              "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    rows = json.loads((tmp_path / "m.json").read_text())["rows"]
+    assert [r["name"] for r in rows] == ["fluid (a)", "fluid (b)", "persistence"]
+    assert rows[0]["n_params"] == 1 and rows[0]["n_input_frames"] == 1
+    assert rows[0]["errvel"]["mean"] == pytest.approx(rows[1]["errvel"]["mean"])  # same weights, same seed
+
+
+def test_bare_eval_takes_the_latest_train_artifact_and_its_fields(tmp_path):
+    grid = crowd_fields(tmp_path / "f.nc")
+    fluid_checkpoint(tmp_path / "model.pt", grid)
+    store = default_store(tmp_path / "c")
+
+    def fake_train(ctx):
+        shutil.copyfile(tmp_path / "model.pt", ctx.output("model.pt"))
+
+    run_stage(Stage(name="train", version=1, fn=fake_train, outputs=("model.pt",)),
+              inputs={"fields": [FileInput(tmp_path / "f.nc")]}, params={"model": "fluid"}, store=store,
+              label="fluid on f.nc")
+    res = runner.invoke(app, ["eval", "--horizon", "0.3s", "--baselines", "mean-field", "--trials", "1",
+                              "--json", str(tmp_path / "m.json"), "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    assert "<- train" in res.output and "f.nc" in res.output
+    names = [r["name"] for r in json.loads((tmp_path / "m.json").read_text())["rows"]]
+    assert names == ["fluid", "mean-field"]
+
+
+def test_model_on_another_grid_is_one_line(tmp_path):
+    crowd_fields(tmp_path / "f.nc")
+    fluid_checkpoint(tmp_path / "model.pt", GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=10, ny=8))
+    res = runner.invoke(app, ["eval", "--fields", str(tmp_path / "f.nc"), "--model", str(tmp_path / "model.pt"),
+                              "--baselines", "none", "--horizon", "0.3s", "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "trained on grid" in res.output
