@@ -227,11 +227,14 @@ def test_cli_writes_trajectories_pedpy_reads_fields_and_video_then_caches(tmp_pa
             "--exit-width", "1.5m", "-o", str(out), "--cache-dir", str(tmp_path / "c")]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
-    for name in ("trajectories.txt", "fields.nc", "geometry.wkt", "stress.png", "summary.json", "simulate.mp4"):
+    for name in ("trajectories.txt", "people.csv", "fields.nc", "geometry.wkt", "stress.png", "summary.json",
+                 "simulate.mp4"):
         assert (out / name).stat().st_size > 0, name
     assert "people out" in res.output and "corridor" in res.output and "ms per step" in res.output
     summary = json.loads((out / "summary.json").read_text())
     assert summary["people"] == 60 and summary["exits"][0]["width"] == pytest.approx(1.5)
+    people = np.loadtxt(out / "people.csv", delimiter=",", skiprows=1)
+    assert people.shape[1] == 8 and np.unique(people[:, 0]).size == 60 and np.isfinite(people).all()
     traj = pedpy.load_trajectory(trajectory_file=out / "trajectories.txt")
     assert traj.frame_rate == 5 and traj.data["id"].nunique() == 60
     ds = xr.open_dataset(out / "fields.nc")

@@ -1,5 +1,6 @@
-"""What a run writes: trajectories (PeTrack text, read by PedPy), fields.nc with density and stress,
-the walkable geometry as WKT, a stress map, an MP4 of the people coloured by stress, summary.json.
+"""What a run writes: trajectories (PeTrack text, read by PedPy), people.csv (positions, velocities and
+stress per person and frame), fields.nc with density and stress, the walkable geometry as WKT, a
+stress map, an MP4 of the people coloured by stress, summary.json.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ GEOMETRY = "geometry.wkt"
 STRESS_MAP = "stress.png"
 VIDEO = "simulate.mp4"
 SUMMARY = "summary.json"
+PEOPLE = "people.csv"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -104,6 +106,17 @@ def write_trajectories(rec: SimRecord, path: Path, fps: float, comment: str) -> 
     traj = make_trajectories(id=p_idx + 1, frame=t_idx, x=x[t_idx, p_idx, 0].astype(np.float64),
                              y=x[t_idx, p_idx, 1].astype(np.float64), fps=fps, frame_step=1)
     write_juelich_text(traj, path, comment=comment)
+
+
+def write_people(rec: SimRecord, path: Path) -> None:
+    """people.csv: id, frame, time (s), x, y (m), vx, vy (m s-1), stress (the crowd material's, per person)."""
+    alive = np.asarray(rec.alive)
+    t_idx, p_idx = np.nonzero(alive)
+    x, v, st = np.asarray(rec.x), np.asarray(rec.v), np.asarray(rec.stress)
+    table = np.column_stack((p_idx + 1, t_idx, np.asarray(rec.time)[t_idx], x[t_idx, p_idx], v[t_idx, p_idx],
+                             st[t_idx, p_idx]))
+    np.savetxt(path, table, delimiter=",", header=f"id,frame,time,x,y,vx,vy,stress_{STRESS_UNITS.replace(' ', '_')}",
+               comments="", fmt=("%d", "%d", "%.3f", "%.4f", "%.4f", "%.4f", "%.4f", "%.5g"))
 
 
 def write_fields_nc(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, path: Path, params: dict) -> None:
@@ -210,6 +223,7 @@ def write_outputs(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, out_dir: Pat
     out_dir = Path(out_dir)
     summary = summarise(rec, cfg, grid, people=people, entering=entering)
     write_trajectories(rec, out_dir / TRAJECTORIES, cfg.fps, comment=f"crowdflow simulate {cfg.name}")
+    write_people(rec, out_dir / PEOPLE)
     write_fields_nc(rec, cfg, grid, out_dir / FIELDS, params)
     walk = rec.walls[-1][1]
     lines = [f"# crowdflow simulate {cfg.name} (metres); walkable area at the end of the run",

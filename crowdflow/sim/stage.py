@@ -116,8 +116,8 @@ def _simulate_fn(ctx: StageContext) -> dict[str, Any]:
     return {"summary": summary}
 
 
-SIMULATE = Stage(name="simulate", version=2, fn=_simulate_fn,
-                 outputs=(O.FIELDS, O.TRAJECTORIES, O.GEOMETRY, O.STRESS_MAP, O.SUMMARY), ignore=("threads",))
+SIMULATE = Stage(name="simulate", version=3, fn=_simulate_fn,
+                 outputs=(O.FIELDS, O.TRAJECTORIES, O.PEOPLE, O.GEOMETRY, O.STRESS_MAP, O.SUMMARY), ignore=("threads",))
 
 
 def summary_tables(summary: dict) -> list[Table]:
