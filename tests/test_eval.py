@@ -121,3 +121,17 @@ def test_parse_duration():
     for bad in ("", "-1s", "0", "2h", "s"):
         with pytest.raises(BadInput):
             parse_duration(bad)
+
+
+def test_cross_behaviour_fits_on_one_run_and_tests_on_every_frame_of_another(tmp_path):
+    f, _ = scene(tmp_path)
+    other = tmp_path / "other"
+    other.mkdir()
+    g, _ = scene(other, n=30)
+    res = runner.invoke(app, ["eval", "--fields", str(g), "--train-fields", str(f), "--baselines", "mean-field",
+                              "--horizon", "0.5s", "--trials", "1", "--json", str(tmp_path / "m.json"),
+                              "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    rep = json.loads((tmp_path / "m.json").read_text())
+    assert rep["split"]["kind"] == "cross" and rep["split"]["test"] == [0, 30]
+    assert (rep["first_start"], rep["last_start"]) == (0, 24)  # every start of the target with 5 frames ahead
