@@ -316,3 +316,12 @@ def test_exit_width_edit_is_monotonic_and_valid_for_any_width():
         assert a.walkable.area <= b.walkable.area + 1e-9
         assert b.walkable.area - a.walkable.area == pytest.approx((max(w1, w2) - min(w1, w2)) * 1.5, abs=1e-6)
     check()
+
+
+def test_bench_runs_on_the_scaled_bottleneck():
+    from crowdflow.sim.bench import bench_bottleneck, scaled_scene
+
+    big = scaled_scene(load_scene("bottleneck"), 680)  # 4x the people, 2x every length: same density
+    assert big.walkable.area == pytest.approx(4 * load_scene("bottleneck").walkable.area)
+    r = bench_bottleneck(75, seconds=0.3)
+    assert r.people == 75 and r.steps >= 3 and r.ms_per_step > 0

@@ -78,7 +78,8 @@ def main() -> None:
         for th in args.threads:
             r = bench_bottleneck(n, seconds=args.seconds, threads=th)
             print(f"N={r.people:>6} threads={th} cells={r.cells:>6} steps={r.steps:>4} "
-                  f"{r.ms_per_step:8.3f} ms/step {r.steps_per_s:8.1f} steps/s")
+                  f"(dt {args.seconds / r.steps * 1e3:.1f} ms) {r.ms_per_step:8.3f} ms/step {r.steps_per_s:8.1f} "
+                  f"steps/s, {r.seconds / args.seconds:.3f} s per simulated s")
 
 
 if __name__ == "__main__":
