@@ -55,7 +55,7 @@ def wall_lookup(x: torch.Tensor, scene: Scene) -> tuple[torch.Tensor, torch.Tens
 
 
 def wall_projection(x: torch.Tensor, v: torch.Tensor, scene: Scene, margin: float
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
+                    ) -> tuple[torch.Tensor, torch.Tensor, bool]:
     """Push positions back inside the walkable area and drop their velocity into the wall.
 
     Args:
@@ -63,12 +63,14 @@ def wall_projection(x: torch.Tensor, v: torch.Tensor, scene: Scene, margin: floa
         margin: how far inside the walkable area people's centres are kept (space units).
 
     Returns:
-        (x, v) corrected: x moved by (phi + margin) against the normal where phi > -margin.
+        (x, v, moved): x moved by (phi + margin) against the normal where phi > -margin, v without
+        its part into the wall, and whether anyone was moved.
     """
     phi, nrm = wall_lookup(x, scene)
     depth = torch.relu(phi + margin).unsqueeze(-1)  # how far past the margin
-    into = torch.where(depth > 0, torch.relu((v * nrm).sum(-1, keepdim=True)), torch.zeros_like(depth))
-    return x - depth * nrm, v - into * nrm
+    hit = depth > 0
+    into = torch.where(hit, torch.relu((v * nrm).sum(-1, keepdim=True)), torch.zeros_like(depth))
+    return x - depth * nrm, v - into * nrm, bool(hit.any())
 
 
 def leaving(x: torch.Tensor, scene: Scene) -> torch.Tensor:

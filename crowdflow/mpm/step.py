@@ -148,8 +148,10 @@ def keep_inside(x: torch.Tensor, v: torch.Tensor, st: Stencil, scene: Scene) -> 
         return x, v
     whole = idx.numel() == x.shape[0]
     xs, vs = (x, v) if whole else (x.index_select(0, idx), v.index_select(0, idx))
-    for _ in range(2):
-        xs, vs = wall_projection(xs, vs, scene, WALL_MARGIN * scene.grid.dx)
+    margin = WALL_MARGIN * scene.grid.dx
+    xs, vs, moved = wall_projection(xs, vs, scene, margin)
+    if moved:  # only a projected particle can still be in a wall (at a corner)
+        xs, vs, _ = wall_projection(xs, vs, scene, margin)
     if whole:
         return xs, vs
     return x.index_copy(0, idx, xs), v.index_copy(0, idx, vs)
