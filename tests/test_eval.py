@@ -135,3 +135,14 @@ def test_cross_behaviour_fits_on_one_run_and_tests_on_every_frame_of_another(tmp
     rep = json.loads((tmp_path / "m.json").read_text())
     assert rep["split"]["kind"] == "cross" and rep["split"]["test"] == [0, 30]
     assert (rep["first_start"], rep["last_start"]) == (0, 24)  # every start of the target with 5 frames ahead
+
+
+def test_pipeline_table_to_options():
+    from crowdflow.learn.evaluate import options_from_table
+
+    o = options_from_table({"horizon": "500ms", "trials": 3, "baselines": ["persistence", "mean-field"],
+                            "noise": "gaussian:0.1", "drop_frames": 0.5})
+    assert (o.horizon_s, o.trials, o.baselines, o.noise, o.drop_frames) == (
+        0.5, 3, ("persistence", "mean-field"), ("gaussian:0.1",), (0.5,))
+    with pytest.raises(BadInput, match="unknown key"):
+        options_from_table({"horizont": "2s"})

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -67,9 +66,8 @@ def eval_(
     from crowdflow.cache import default_store
     from crowdflow.cache.stage import check_writable_output, place_output
     from crowdflow.learn.baselines import parse_baselines
-    from crowdflow.learn.evaluate import EvalOptions, parse_duration, render_robustness, render_table, run_eval
+    from crowdflow.learn.evaluate import EvalOptions, parse_duration, print_report, run_eval
     from crowdflow.learn.eval_inputs import resolve_eval_inputs
-    from crowdflow.ui import console
 
     options = EvalOptions(horizon_s=parse_duration(horizon), trials=trials, seed=seed,
                           baselines=tuple(parse_baselines(baselines)), cut=boundary_cells, stride=stride,
@@ -84,11 +82,7 @@ def eval_(
     result = run_eval(fields=inputs.fields, flow=inputs.flow, models=inputs.models,
                       train_fields=inputs.train_fields, options=options, store=store, force=force,
                       out=json_out, label=inputs.label, report=say)
-    report = json.loads(result.primary.read_text())
-    console.print(render_table(report))
-    rob = render_robustness(report)
-    if rob is not None:
-        console.print(rob)
+    print_report(result)
     for p, name in ((csv_out, "metrics.csv"), (plot, "curves.png")):
         if p is not None:
             place_output(result.output(name), p)

@@ -703,3 +703,42 @@ def _with_reporter(report):
         ctx.params = {**ctx.params, "_say": report}
         return _eval_fn(ctx)
     return fn
+
+
+# --- for pipelines: a [[stage]] table -> options; the printed report ---------------------------
+
+_TABLE_KEYS = ("horizon", "trials", "seed", "baselines", "boundary_cells", "stride", "noise", "drop_frames", "split")
+
+
+def options_from_table(table: dict[str, Any]) -> EvalOptions:
+    """EvalOptions from a pipeline's eval table (keys as the CLI's options; unknown keys are a BadInput).
+
+    Example: `{"horizon": "2s", "trials": 10, "baselines": "all", "noise": ["gaussian:0.1"]}`.
+    """
+    from crowdflow.learn.baselines import parse_baselines
+
+    unknown = sorted(set(table) - set(_TABLE_KEYS))
+    if unknown:
+        raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage 'eval'", f"valid keys: {', '.join(_TABLE_KEYS)}")
+    base = table.get("baselines", "all")
+    base = ",".join(base) if isinstance(base, (list, tuple)) else base
+    noise = table.get("noise", ())
+    drop = table.get("drop_frames", ())
+    return EvalOptions(horizon_s=parse_duration(table.get("horizon", "2s")), trials=int(table.get("trials", 10)),
+                       seed=int(table.get("seed", 0)), baselines=tuple(parse_baselines(base)),
+                       cut=int(table.get("boundary_cells", M.BOUNDARY_CELLS)), stride=int(table.get("stride", 1)),
+                       noise=tuple([noise] if isinstance(noise, str) else noise),
+                       drop_frames=tuple(float(x) for x in ([drop] if isinstance(drop, (int, float)) else drop)),
+                       split=tuple(float(x) for x in table.get("split", (0.6, 0.2, 0.2)))).check()
+
+
+def print_report(result: StageResult) -> dict[str, Any]:
+    """Print an eval artifact's table (and robustness table); returns the report."""
+    from crowdflow.ui import console
+
+    report = json.loads(result.primary.read_text())
+    console.print(render_table(report))
+    rob = render_robustness(report)
+    if rob is not None:
+        console.print(rob)
+    return report
