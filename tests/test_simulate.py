@@ -325,3 +325,19 @@ def test_bench_runs_on_the_scaled_bottleneck():
     assert big.walkable.area == pytest.approx(4 * load_scene("bottleneck").walkable.area)
     r = bench_bottleneck(75, seconds=0.3)
     assert r.people == 75 and r.steps >= 3 and r.ms_per_step > 0
+
+
+def test_wider_exit_lowers_the_peak_stress_near_it_and_raises_the_flow():
+    """The paper's Fig. 7 (middle): a wider exit relieves the crush in front of it."""
+    from crowdflow.sim.outputs import exit_flows
+
+    out = {}
+    for name in ("evacuation", "evacuation-wide-exit"):
+        cfg = load_scene(name).replace(fps=5.0)
+        crowd = make_crowd(cfg, duration=15.0, rng=np.random.default_rng(0))
+        rec, grid = simulate_scene(cfg, Material.from_values(cfg.material).params(cfg.radius), duration=15.0,
+                                   fps=cfg.fps, crowd=crowd)
+        out[name] = exit_flows(rec, cfg, grid)[0]
+    base, wide = out["evacuation"], out["evacuation-wide-exit"]
+    assert wide.peak_stress_near < 0.85 * base.peak_stress_near
+    assert wide.flow > 1.3 * base.flow and wide.people > base.people
