@@ -139,6 +139,17 @@ def video_frames(path: Path, frames: np.ndarray) -> Iterator[np.ndarray]:
         cap.release()
 
 
+def video_size(path: Path) -> tuple[int, int]:
+    """(width, height) in pixels of a video."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        if not cap.isOpened():
+            raise BadInput(f"cannot open the video {path}", "pass a readable video file to --over")
+        return int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    finally:
+        cap.release()
+
+
 class Mp4Writer:
     """MP4 through OpenCV's VideoWriter (mp4v), frames of any size padded to even dimensions."""
 

@@ -17,8 +17,8 @@ import numpy as np
 import xarray as xr
 
 from crowdflow.analysis.quantities import AnalysisOptions, analyze_fields, check_quantity, space_units
-from crowdflow.analysis.render import MapRenderer, MapStyle, Mp4Writer, frame_title, robust_limits, video_frames, \
-    write_png
+from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, robust_limits, video_frames,
+                                       video_size, write_png)
 from crowdflow.analysis.summary import Peak, compute_peaks, peaks_table
 from crowdflow.cache.stage import Artifact, FileInput, Stage, StageContext, run_stage, upstream
 from crowdflow.cache.store import MANIFEST, Entry, Store
@@ -75,12 +75,9 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
     background = video_frames(over, frames) if over is not None else None
     extent = None
     if over is not None:
-        import cv2
-        cap = cv2.VideoCapture(str(over))
-        w, h = cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT)
-        cap.release()
+        w, h = video_size(over)
         per_px = 1.0 if space_units(analysis) == "px" else 1.0 / float(analysis.attrs.get(N.ATTR_PX_PER_M, 1.0))
-        extent = (0.0, w * per_px, h * per_px, 0.0)
+        extent = (0.0, w * per_px, h * per_px, 0.0)  # the video's pixels in the fields' space units
     written: list[str] = []
     fps = float(analysis.attrs.get(N.ATTR_FPS, 10.0)) or 10.0
     writer = Mp4Writer(out_dir / VIDEO_FILE, fps) if video else None
