@@ -435,6 +435,7 @@ def plot_curves(report: dict, path: Path) -> None:
         unit = report["units"]["errflow" if m.startswith("errflow") else "errvel"]
         ax.set_xlabel("horizon (s)")
         ax.set_ylabel(f"{METRIC_LABELS[m]} {unit}")
+        ax.set_yscale("log")  # rows differ by orders of magnitude (constant acceleration diverges)
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"error against horizon, {report['n_starts']} start frames", fontsize=9)
@@ -600,6 +601,9 @@ class TrainedModel:
         self.path = Path(path)
         self.checkpoint = load_checkpoint(self.path)
         self.name = self.checkpoint.variant.name
+        dropped = float(self.checkpoint.train_params.get("drop_frames", 0.0) or 0.0)
+        if dropped > 0:  # a robustness row (paper table 2): say how it was trained
+            self.name = f"{self.name} (drop {dropped:g})"
         self.stochastic = bool(self.checkpoint.variant.stochastic)
         self.n_params = int(self.checkpoint.model().n_params)
 
