@@ -26,6 +26,7 @@ from crowdflow.mpm.step import step_full
 from crowdflow.mpm.transfer import p2g, stencil, velocity_from_momentum
 from crowdflow.nn.alpha import AlphaNet, alignment_force
 from crowdflow.nn.cvae import ResidualCVAE, residual_force
+from crowdflow.nn.contconv import pair_stencil
 from crowdflow.nn.eps_k import ParticleParameterNet
 
 MAX_SUBSTEPS = 64
@@ -89,20 +90,34 @@ class CrowdMPM(nn.Module):
         m = self.variant.material
         r = self.scales.radius
         dtype, dev = state.x.dtype, state.x.device
-        need_pairs = self.eps_net is not None or self.k_net is not None
-        if need_pairs:
-            reach = max(self.variant.eps_net.radius_factor, self.variant.k_net.radius_factor) * r
+        nets = [n for n in (self.eps_net, self.k_net) if n is not None]
+        stencils: dict = {}
+        if nets:
             alive = torch.nonzero(state.alive).squeeze(1)
+            reach = max(n.config.radius_factor for n in nets) * r
             i, j = neighbour_pairs(state.x[alive], reach)
             pairs = (alive[i], alive[j])
+        vs = self.scales.velocity_scale
+
+        def factor(net: ParticleParameterNet) -> torch.Tensor:
+            key = (net.config.radius_factor, net.config.kernel)  # one geometry per ball and filter size
+            if key not in stencils:
+                ii, jj = pairs
+                radius = net.config.radius_factor * r
+                if net.config.radius_factor < reach / r:
+                    d2 = ((state.x[ii] - state.x[jj]) ** 2).sum(-1).detach()
+                    inside = d2 < radius * radius
+                    ii, jj = ii[inside], jj[inside]
+                stencils[key] = pair_stencil(state.x, (ii, jj), radius, kernel=net.config.kernel)
+            return net(positions=state.x, velocity=state.v, particle_radius=r, velocity_scale=vs,
+                       stencil=stencils[key])
+
         if self.log_eps is not None:
             eps = self.eps0 * torch.exp(self.log_eps.to(dtype))
         else:
-            eps = self.eps0 * self.eps_net(positions=state.x, velocity=state.v, pairs=pairs, particle_radius=r,
-                                           velocity_scale=self.scales.velocity_scale)
+            eps = self.eps0 * factor(self.eps_net)
         if self.k_net is not None:
-            k = self.k0 * self.k_net(positions=state.x, velocity=state.v, pairs=pairs, particle_radius=r,
-                                     velocity_scale=self.scales.velocity_scale)
+            k = self.k0 * factor(self.k_net)
         else:
             k = torch.zeros((), dtype=dtype, device=dev)
         return MaterialParams(eps=eps, k=k, r_a=torch.tensor(m.r_a_factor * r, dtype=dtype, device=dev),

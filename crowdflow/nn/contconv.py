@@ -11,12 +11,15 @@ square [-1, 1]^2 around i). The pairs come from a cell list
 (`crowdflow.mpm.neighbours.neighbour_pairs`), never from a particles x particles tensor.
 
 Cost: the pair features are scattered into [N, K*K, C_in] with one index_add (O(pairs *
-C_in)), then one matmul [N, K*K*C_in] @ [K*K*C_in, C_out].
+C_in)), then one matmul [N, K*K*C_in] @ [K*K*C_in, C_out]. The pairs' geometry (window,
+filter cells) is computed once per step (`pair_stencil`) and shared by every layer and by
+NN_eps and NN_k.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -52,6 +55,40 @@ def bilinear_cells(d: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]
     return cell, weight
 
 
+@dataclass(frozen=True)
+class PairStencil:
+    """The geometry of one neighbourhood, shared by every layer (and every network) that convolves over it.
+
+    Attributes:
+        i, j: [E] receiving and sending particle of each ordered pair.
+        slots: [E * 4] flat (receiver, filter cell) index i * K^2 + c of each bilinear corner.
+        coef: [E, 4, 1] window(|d|) * bilinear weight of each corner.
+        density: [N] sum of the window over each particle's neighbours (a smooth neighbour count).
+        n: number of particles; kernel: filter cells per axis.
+    """
+
+    i: torch.Tensor
+    j: torch.Tensor
+    slots: torch.Tensor
+    coef: torch.Tensor
+    density: torch.Tensor
+    n: int
+    kernel: int
+
+
+def pair_stencil(positions: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor], radius: float, *,
+                 kernel: int = 4) -> PairStencil:
+    """Relative positions of the pairs in the ball of `radius`, their window and filter cells, once."""
+    i, j = pairs
+    d = (positions[j] - positions[i]) / radius  # [E, 2]
+    win = window((d * d).sum(-1))  # [E]
+    cell, bw = bilinear_cells(d, kernel)  # [E, 4]
+    n = positions.shape[0]
+    density = positions.new_zeros(n).index_add(0, i, win)
+    return PairStencil(i=i, j=j, slots=(i.unsqueeze(-1) * kernel * kernel + cell).reshape(-1),
+                       coef=(bw * win.unsqueeze(-1)).unsqueeze(-1), density=density, n=n, kernel=kernel)
+
+
 class ContConv(nn.Module):
     """One continuous convolution layer.
 
@@ -68,37 +105,36 @@ class ContConv(nn.Module):
         self.kernel = kernel
         self.weight = nn.Parameter(torch.empty(kernel * kernel * in_channels, out_channels))
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
-        # Fan-in of a typical neighbourhood: a few neighbours per filter cell.
         nn.init.normal_(self.weight, std=1.0 / math.sqrt(kernel * kernel * in_channels))
 
-    def forward(self, features: torch.Tensor, positions: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor],
-                radius: float, normaliser: torch.Tensor | None = None, relative: bool = False) -> torch.Tensor:
+    def forward(self, features: torch.Tensor, positions: torch.Tensor | None = None,
+                pairs: tuple[torch.Tensor, torch.Tensor] | None = None, radius: float | None = None,
+                normaliser: torch.Tensor | None = None, relative: bool = False, *,
+                stencil: PairStencil | None = None) -> torch.Tensor:
         """Convolve neighbour features.
 
         Args:
             features: [N, C_in] per-particle features f_j.
-            positions: [N, 2] particle positions (space units).
+            positions: [N, 2] particle positions (space units) (or pass `stencil`).
             pairs: (i [E], j [E]) ordered neighbour pairs within `radius` (i receives from j).
             radius: the ball radius (space units).
             normaliser: optional [N] divisor per receiving particle (e.g. its window sum + 1).
             relative: convolve f_j - f_i (the neighbours' features relative to the receiver).
+            stencil: the pairs' geometry computed once by `pair_stencil` (then positions, pairs
+                and radius are not needed).
 
         Returns:
             [N, C_out].
         """
-        i, j = pairs
-        n = features.shape[0]
+        if stencil is None:
+            stencil = pair_stencil(positions, pairs, radius, kernel=self.kernel)
+        i, j = stencil.i, stencil.j
         kk = self.kernel * self.kernel
-        d = (positions[j] - positions[i]) / radius  # [E, 2]
-        win = window((d * d).sum(-1))  # [E]
-        cell, bw = bilinear_cells(d, self.kernel)  # [E, 4]
-        coef = (bw * win.unsqueeze(-1)).unsqueeze(-1)  # [E, 4, 1]
         fj = features[j] - features[i] if relative else features[j]
-        contrib = coef * fj.unsqueeze(1)  # [E, 4, C_in]
-        slots = (i.unsqueeze(-1) * kk + cell).reshape(-1)  # [E * 4]
-        gathered = features.new_zeros((n * kk, self.in_channels))
-        gathered = gathered.index_add(0, slots, contrib.reshape(-1, self.in_channels))
-        out = gathered.reshape(n, kk * self.in_channels) @ self.weight
+        contrib = stencil.coef * fj.unsqueeze(1)  # [E, 4, C_in]
+        gathered = features.new_zeros((stencil.n * kk, self.in_channels))
+        gathered = gathered.index_add(0, stencil.slots, contrib.reshape(-1, self.in_channels))
+        out = gathered.reshape(stencil.n, kk * self.in_channels) @ self.weight
         if normaliser is not None:
             out = out / normaliser.unsqueeze(-1)
         if self.bias is not None:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from crowdflow.nn.contconv import ContConv, window_sum
+from crowdflow.nn.contconv import ContConv, PairStencil, pair_stencil
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -69,8 +69,8 @@ class ParticleParameterNet(nn.Module):
         nn.init.zeros_(self.head.bias)
 
     def forward(self, *, positions: torch.Tensor, velocity: torch.Tensor,
-                pairs: tuple[torch.Tensor, torch.Tensor], particle_radius: float,
-                velocity_scale: float) -> torch.Tensor:
+                pairs: tuple[torch.Tensor, torch.Tensor] | None = None, particle_radius: float,
+                velocity_scale: float, stencil: PairStencil | None = None) -> torch.Tensor:
         """Per-particle factor 1 + range * tanh(NN(x, v, N)).
 
         Args:
@@ -79,16 +79,20 @@ class ParticleParameterNet(nn.Module):
             pairs: (i, j) ordered neighbour pairs within radius_factor * particle_radius.
             particle_radius: r_p (space units).
             velocity_scale: typical speed (space units s-1) to make inputs dimensionless.
+            stencil: the pairs' geometry over the ball radius_factor * r_p, if already computed
+                (`pair_stencil`, shared with the other network); else built from `pairs`.
 
         Returns:
             [N] factor in (1 - range, 1 + range).
         """
-        radius = self.config.radius_factor * particle_radius
-        density = window_sum(positions, pairs, radius)
-        norm = 1.0 + density  # average over the neighbourhood: the same scale sparse or packed
-        h = torch.cat((particle_features(velocity, velocity_scale), torch.log1p(density).unsqueeze(-1)), dim=-1)
+        if stencil is None:
+            stencil = pair_stencil(positions, pairs, self.config.radius_factor * particle_radius,
+                                   kernel=self.config.kernel)
+        norm = 1.0 + stencil.density  # average over the neighbourhood: the same scale sparse or packed
+        h = torch.cat((particle_features(velocity, velocity_scale), torch.log1p(stencil.density).unsqueeze(-1)),
+                      dim=-1)
         for layer, (conv, dense) in enumerate(zip(self.convs, self.denses)):
             # First layer: the neighbours' motion relative to the person (local deformation rate).
-            out = torch.relu(conv(h, positions, pairs, radius, norm, relative=layer == 0) + dense(h))
+            out = torch.relu(conv(h, normaliser=norm, relative=layer == 0, stencil=stencil) + dense(h))
             h = out + h if out.shape == h.shape else out  # residual where the sizes agree
         return 1.0 + self.config.output_range * torch.tanh(self.head(h).squeeze(-1))
