@@ -16,7 +16,7 @@ def test_bench_engine_quick_writes_json_with_every_figure(tmp_path):
     sizes = [r["n"] for r in data["results"]]
     assert sizes == [75, 1000]
     for r in data["results"]:
-        assert r["ms_fwd"] > 0 and r["steps_per_s"] > 0 and r["ms_fwd_bwd"] > 0
+        assert r["ms_fwd"] >= r["ms_fwd_best"] > 0 and r["cpu_ms_fwd"] > 0 and r["steps_per_s"] > 0 and r["ms_fwd_bwd"] > 0
         assert r["peak_mib"] >= r["base_mib"] > 0
         assert r["pairs"] > 0  # the repulsion had neighbours to work on
         assert abs(sum(r["shares"].values()) - 1.0) < 0.01

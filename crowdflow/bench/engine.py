@@ -3,12 +3,15 @@
 For each crowd size N and density (people per cell), a fresh subprocess builds the reference
 scene (`crowdflow.mpm.testing.bench_case`: a walled room, stress, repulsion, goal attraction) and
 measures
-- forward: steps per second and ms per step (median of repeated blocks of steps),
+- forward: steps per second and ms per step (median and best of repeated blocks of steps), and
+  the CPU time per step (process time: what the step costs, less sensitive to other processes
+  on the machine than wall time; with several threads it counts them all),
 - forward + backward: ms per step of a rollout of T steps and the backward of a loss on its grid
   velocities w.r.t. eps, k, the goal weight and the initial velocities,
 - peak memory: the subprocess's peak RSS (resource.getrusage; torch allocations are invisible to
   tracemalloc), with the RSS before the scene was built beside it; on CUDA, torch's peak allocation,
-- the share of each phase of the step (stencil, each force term, P2G, grid, G2P).
+- the share of each phase of the step (stencil, each force term, P2G, grid, G2P), in CPU time
+  (wall time with a synchronize on CUDA).
 One subprocess per size keeps each peak its own. The numbers depend on the machine and its load:
 they are reported, never asserted.
 """
@@ -42,6 +45,8 @@ class EngineResult:
     threads: int
     steps_fwd: int
     ms_fwd: float
+    ms_fwd_best: float
+    cpu_ms_fwd: float
     steps_per_s: float
     ms_fwd_bwd: float | None
     steps_bwd: int
@@ -99,14 +104,15 @@ def measure(n: int, per_cell: float, *, device: str = "cpu", threads: int = 2, q
         sync()
         if cuda:
             torch.cuda.reset_peak_memory_stats()
-        per_step = []
+        per_step, cpu_step = [], []
         for _ in range(blocks):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for _ in range(steps):
                 s, _ = step_full(s, scene, params, dt)
             sync()
             per_step.append((time.perf_counter() - t0) / steps)
-        timer = PhaseTimer(sync=sync)
+            cpu_step.append((time.process_time() - c0) / steps)
+        timer = PhaseTimer(sync=sync, clock=time.perf_counter if cuda else time.process_time)
         for _ in range(steps):
             s, _ = step_full(s, scene, params, dt, timer=timer)
         alive = alive_now(s)
@@ -114,6 +120,8 @@ def measure(n: int, per_cell: float, *, device: str = "cpu", threads: int = 2, q
                            mass=s.mass, static_p=None)
         pairs = int(alive_pairs(ctx)[0].numel())
     ms_fwd = 1e3 * statistics.median(per_step)
+    ms_fwd_best = 1e3 * min(per_step)
+    cpu_ms = 1e3 * statistics.median(cpu_step)
     total = sum(timer.seconds.values())
     shares = {k: round(v / total, 4) for k, v in timer.seconds.items()}
 
@@ -136,6 +144,7 @@ def measure(n: int, per_cell: float, *, device: str = "cpu", threads: int = 2, q
         raise NumericalError(f"bench engine: gradients at N={n} are missing or non-finite")
     return EngineResult(
         n=n, per_cell=per_cell, device=str(dev), threads=threads, steps_fwd=steps * blocks, ms_fwd=round(ms_fwd, 4),
+        ms_fwd_best=round(ms_fwd_best, 4), cpu_ms_fwd=round(cpu_ms, 4),
         steps_per_s=round(1e3 / ms_fwd, 2), ms_fwd_bwd=round(ms_bwd, 3), steps_bwd=steps_bwd,
         peak_mib=round(_rss_mib(), 1), base_mib=round(base, 1),
         cuda_peak_mib=round(torch.cuda.max_memory_allocated() / 2**20, 1) if cuda else None, pairs=pairs,

@@ -30,12 +30,13 @@ def engine_table(results) -> None:
     from crowdflow.ui import console
 
     t = Table(title="CrowdMPM engine: stress + repulsion + goal + walls")
-    for col in ("device", "N", "per cell", "pairs", "ms/step fwd", "steps/s", "ms/step fwd+bwd", "peak MiB",
-                "top phases"):
+    for col in ("device", "N", "per cell", "pairs", "ms/step fwd", "best", "cpu ms", "steps/s", "ms/step fwd+bwd",
+                "peak MiB", "top phases"):
         t.add_column(col, justify="right" if col not in ("device", "top phases") else "left")
     for r in results:
         top = sorted(r.shares.items(), key=lambda kv: -kv[1])[:4]
         t.add_row(f"{r.device} x{r.threads}", f"{r.n:,}", f"{r.per_cell:g}", f"{r.pairs:,}", f"{r.ms_fwd:.3f}",
+                  f"{r.ms_fwd_best:.3f}", f"{r.cpu_ms_fwd:.3f}",
                   f"{r.steps_per_s:.1f}", "-" if r.ms_fwd_bwd is None else f"{r.ms_fwd_bwd:.2f}",
                   f"{r.peak_mib:.0f} ({r.base_mib:.0f} idle)" + (f", cuda {r.cuda_peak_mib:.0f}" if r.cuda_peak_mib else ""),
                   ", ".join(f"{k} {100 * v:.0f}%" for k, v in top))
@@ -51,7 +52,9 @@ def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Op
     results = run_engine_bench(quick=quick, json_path=json_path, threads=threads,
                                devices=None if device is None else (device,),
                                report=lambda r: say(f"  N={r.n:>7,} per cell {r.per_cell:g}: {r.ms_fwd:.3f} ms/step "
-                                                    f"({r.steps_per_s:.1f} steps/s), peak {r.peak_mib:.0f} MiB"))
+                                                    f"(best {r.ms_fwd_best:.3f}, cpu {r.cpu_ms_fwd:.3f}; "
+                                                    f"{r.steps_per_s:.1f} steps/s), fwd+bwd {r.ms_fwd_bwd:.2f} ms/step, "
+                                                    f"peak {r.peak_mib:.0f} MiB"))
     engine_table(results)
     if json_path is not None:
         say(f"bench engine  wrote {json_path}")

@@ -40,17 +40,18 @@ WALL_MARGIN = 0.1  # people's centres kept this many cells inside the walkable a
 class PhaseTimer:
     """Wall time per phase of the step (for `bench engine`'s shares); CPU ops are synchronous."""
 
-    def __init__(self, sync: Callable[[], None] | None = None) -> None:
+    def __init__(self, sync: Callable[[], None] | None = None, clock: Callable[[], float] = time.perf_counter) -> None:
         self.seconds: dict[str, float] = defaultdict(float)
         self.sync = sync or (lambda: None)
+        self.clock = clock  # time.process_time: CPU time, much less sensitive to a loaded machine
 
     @contextmanager
     def phase(self, name: str):
         self.sync()
-        t0 = time.perf_counter()
+        t0 = self.clock()
         yield
         self.sync()
-        self.seconds[name] += time.perf_counter() - t0
+        self.seconds[name] += self.clock() - t0
 
 
 def _phase(timer: PhaseTimer | None, name: str):
