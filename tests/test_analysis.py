@@ -293,3 +293,20 @@ def test_cli_analyses_a_prediction_with_trials(tmp_path):
     out = xr.open_dataset(tmp_path / "o" / "analysis.nc")
     np.testing.assert_allclose(out[N.VAR_CURL].values, 1.0, atol=1e-5)
     out.close()
+
+
+def test_any_affine_field_has_exact_divergence_and_curl():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    coef = st.floats(-3.0, 3.0, allow_nan=False)
+
+    @settings(max_examples=40, deadline=None)
+    @given(coef, coef, coef, coef, coef, coef, st.floats(0.05, 2.0), st.integers(3, 9), st.integers(3, 9))
+    def check(a, b, c, d, e, f, dx, nx, ny):
+        g = GridSpec(x0=-1.0, y0=2.0, dx=dx, nx=nx, ny=ny)
+        x, y = _xy(g)
+        u, v = a + b * x + c * y, d + e * x + f * y
+        np.testing.assert_allclose(compute_divergence(u=u, v=v, dx=dx), b + f, atol=1e-9 * (1 + abs(b) + abs(f)) / dx)
+        np.testing.assert_allclose(compute_curl(u=u, v=v, dx=dx), e - c, atol=1e-9 * (1 + abs(e) + abs(c)) / dx)
+    check()
