@@ -100,7 +100,47 @@ def _grid(params: dict[str, Any], ctx: RunContext) -> StageResult:
                     report=ctx.report)
 
 
-ADAPTERS: dict[str, Adapter] = {"synth": _synth, "extract": _extract, "grid": _grid}
+def _check_keys(params: dict[str, Any], valid, stage: str) -> None:
+    unknown = sorted(set(params) - set(valid))
+    if unknown:
+        raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage '{stage}'",
+                       f"valid keys: {', '.join(sorted(valid))}")
+
+
+def _train(params: dict[str, Any], ctx: RunContext) -> StageResult:
+    from crowdflow.learn.stages import TRAIN_DEFAULTS, run_train
+
+    params = dict(params)
+    fields = [_path(ctx, f) for f in params.pop("fields", [])] or [_need(ctx, "grid", "train").entry]
+    _check_keys(params, TRAIN_DEFAULTS, "train")
+    return run_train(fields, params, store=ctx.store, force=ctx.force, report=ctx.report)
+
+
+def _predict(params: dict[str, Any], ctx: RunContext) -> StageResult:
+    from crowdflow.learn.stages import PREDICT_DEFAULTS, run_predict
+
+    params = dict(params)
+    model = _path(ctx, params.pop("model", None)) or _need(ctx, "train", "predict").entry
+    fields = _path(ctx, params.pop("fields", None)) or _need(ctx, "grid", "predict").entry
+    _check_keys(params, PREDICT_DEFAULTS, "predict")
+    return run_predict(model, fields, params, store=ctx.store, force=ctx.force, report=ctx.report)
+
+
+def _eval(params: dict[str, Any], ctx: RunContext) -> StageResult:
+    from crowdflow.learn.evaluate import EvalOptions, run_eval
+
+    params = dict(params)
+    fields = _path(ctx, params.pop("fields", None)) or _need(ctx, "grid", "eval").entry
+    flow = _path(ctx, params.pop("flow", None)) or (ctx.results["extract"].entry if "extract" in ctx.results else None)
+    models = [_path(ctx, m) for m in params.pop("models", [])] or (
+        [ctx.results["train"].entry] if "train" in ctx.results else [])
+    opts = take_params(EvalOptions, params, "eval")
+    return run_eval(fields=fields, options=opts, store=ctx.store, flow=flow, models=models, force=ctx.force,
+                    report=ctx.report)
+
+
+ADAPTERS: dict[str, Adapter] = {"synth": _synth, "extract": _extract, "grid": _grid, "train": _train,
+                                "predict": _predict, "eval": _eval}
 
 
 def load_pipeline(path: Path) -> list[tuple[str, dict[str, Any]]]:
