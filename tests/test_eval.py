@@ -12,7 +12,8 @@ from crowdflow.cli.main import app
 from crowdflow.errors import BadInput
 from crowdflow.io.fields import make_fields, write_fields
 from crowdflow.io.flowfile import write_flow
-from crowdflow.learn.evaluate import REPORT_SCHEMA, REPORT_VERSION, parse_duration
+from crowdflow.learn.eval_report import REPORT_SCHEMA, REPORT_VERSION
+from crowdflow.learn.evaluate import parse_duration
 from crowdflow.mpm.grid import GridSpec
 
 runner = CliRunner()

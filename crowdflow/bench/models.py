@@ -92,7 +92,7 @@ def full_baselines():
 def _models_on(fields: xr.Dataset, paths: tuple[Path, ...]) -> list:
     from crowdflow.io.fields import grid_of
     from crowdflow.learn.checkpoint import same_grid
-    from crowdflow.learn.evaluate import TrainedModel
+    from crowdflow.learn.trained import TrainedModel
 
     out = []
     for p in paths:
@@ -104,8 +104,9 @@ def _models_on(fields: xr.Dataset, paths: tuple[Path, ...]) -> list:
 
 def bench_scene(name: str, opts: ModelBenchOptions, *, report=None) -> list[dict[str, Any]]:
     """Rows (speed, error) of every predictor on one scene."""
-    from crowdflow.learn.evaluate import (fit_predictors, frame_rate, horizon_steps, row_summary, split_for,
-                                          start_frames, evaluate_predictors)
+    from crowdflow.learn.eval_report import row_summary
+    from crowdflow.learn.evaluate import (evaluate_predictors, fit_predictors, frame_rate, horizon_steps, split_for,
+                                          start_frames)
 
     fields = trajectory_fields(name)
     train, val, test, _ = split_for(fields, None, (0.6, 0.2, 0.2))

@@ -3,14 +3,13 @@
 `evaluate_predictors` rolls each (already fitted) predictor out from every start frame s of the
 test split whose horizon fits in it (frames s+1 .. s+n predicted, n = horizon x fps), and pools
 the squared errors (see `crowdflow.learn.metrics`) into curves over horizons, per trial.
-`build_report` turns the rows into a versioned JSON-able dict (`REPORT_SCHEMA`,
-`REPORT_VERSION`); `write_report` writes metrics.json, metrics.csv, curves.csv and curves.png.
-`eval_stage_fn` is the cached `eval` stage; `run_eval` is what the CLI and the pipeline call.
+`run_evaluation` fits the baselines, evaluates them beside the trained models and adds the
+robustness conditions; the report itself (JSON, CSV, PNG, tables) is `crowdflow.learn.eval_report`.
+`EVAL` is the cached `eval` stage; `run_eval` is what the CLI and the pipeline call.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import re
@@ -23,21 +22,18 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
+from crowdflow.cache.stage import Stage, StageResult, run_stage
 from crowdflow.errors import BadInput, NumericalError
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
-from crowdflow.cache.stage import Stage, StageResult, run_stage
 from crowdflow.io.flowfile import FlowFile
 from crowdflow.learn import metrics as M
+from crowdflow.learn.baselines import DEFAULT_BASELINES
+from crowdflow.learn.eval_report import (METRICS, RowResult, build_report, render_robustness, render_table,
+                                         robustness_entry, write_report)
 from crowdflow.learn.noise import add_noise
 from crowdflow.learn.predictor import Predictor
-
-REPORT_SCHEMA = "crowdflow.eval"
-REPORT_VERSION = 1
-METRICS = ("errvel", "errvel_occupied", "errflow", "errflow_occupied")
-METRIC_LABELS = {
-    "errvel": "Errvel", "errvel_occupied": "Errvel occ.", "errflow": "Errflow", "errflow_occupied": "Errflow crowd",
-}
+from crowdflow.learn.trained import load_model, unique_names
 
 _DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(ms|s|sec|min)?\s*$")
 
@@ -127,27 +123,6 @@ class FlowTruth:
             if crowd is not None:
                 crowd[k] = f.read_mask(i)
         return out, dt, crowd
-
-
-@dataclass
-class RowResult:
-    """One predictor's evaluation.
-
-    Attributes:
-        name, n_params, n_input_frames, stochastic: from the predictor.
-        errors: metric name -> pooled squared-error sums over every start frame.
-        fit_s: seconds to fit; predict_s: seconds spent in predict; predicted_s: seconds predicted
-            (starts x horizon x trials), so predict_s / predicted_s is the cost per predicted second.
-    """
-
-    name: str
-    n_params: int
-    n_input_frames: int
-    stochastic: bool
-    errors: dict[str, M.ErrorSums]
-    fit_s: float = 0.0
-    predict_s: float = 0.0
-    predicted_s: float = 0.0
 
 
 def fit_predictors(predictors: Sequence[Predictor], train: list[xr.Dataset], val: list[xr.Dataset],
@@ -242,215 +217,13 @@ def _add_flow_errors(row: RowResult, flow: FlowTruth, pred: np.ndarray, truth_fl
         row.errors["errflow_occupied"].counts[j] += on_crowd[1][0]
 
 
-# --- the report -----------------------------------------------------------------------------
-
-
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None
-
-
-def row_summary(row: RowResult) -> dict[str, Any]:
-    """One row of the report: errors at the horizon (mean and best over trials) and curves."""
-    out: dict[str, Any] = {
-        "name": row.name, "n_params": row.n_params, "n_input_frames": row.n_input_frames,
-        "stochastic": row.stochastic, "trials": int(row.errors["errvel"].sums.shape[0]),
-        "fit_s": round(row.fit_s, 3),
-        "s_per_predicted_s": _finite_or_none(row.predict_s / row.predicted_s) if row.predicted_s else None,
-    }
-    curves = {}
-    for m in METRICS:
-        acc = row.errors.get(m)
-        if acc is None or acc.counts.sum() == 0:
-            out[m] = None
-            curves[m] = None
-            continue
-        c = acc.curve()  # [trials, T]
-        out[m] = {k: _finite_or_none(v) for k, v in M.summarise_trials(c[:, -1]).items()}
-        curves[m] = {"mean": [_finite_or_none(v) for v in np.nanmean(c, axis=0)],
-                     "best": [_finite_or_none(v) for v in np.nanmin(c, axis=0)]}
-    out["curves"] = curves
-    return out
-
-
-def value_at(row: dict, metric: str, horizon_s: float, horizons: Sequence[float], which: str = "mean") -> float | None:
-    """A row's error at the predicted frame closest to horizon_s (from its curves)."""
-    curve = (row.get("curves") or {}).get(metric)
-    if not curve:
-        return None
-    k = int(np.argmin(np.abs(np.asarray(horizons) - horizon_s)))
-    return curve[which][k]
-
-
-def build_report(rows: Sequence[RowResult], *, fields: xr.Dataset, steps: int, starts: np.ndarray, trials: int,
-                 cut: int, split: dict[str, Any], source: dict[str, Any], noise: str | None = None,
-                 robustness: list[dict] | None = None) -> dict[str, Any]:
-    """The versioned report (schema `crowdflow.eval`, version `REPORT_VERSION`)."""
-    fps = frame_rate(fields)
-    units = str(fields.attrs.get(N.ATTR_UNITS, "px s-1"))
-    horizons = [round((k + 1) / fps, 6) for k in range(steps)]
-    return {
-        "schema": REPORT_SCHEMA, "schema_version": REPORT_VERSION,
-        "units": {"errvel": f"({units})^2", "errflow": "(px frame-1)^2"},
-        "convention": M.COMPONENT_CONVENTION + "; interior nodes, " + f"{cut} boundary cells cut off; "
-                      "pooled over predicted frames 1..T, nodes and start frames; occupied = true mass or "
-                      "occupancy > 0; mean and best over trials",
-        "horizon_s": horizons[-1], "horizon_frames": steps, "fps": fps, "trials": trials, "boundary_cells": cut,
-        "n_starts": int(len(starts)), "first_start": int(starts[0]), "last_start": int(starts[-1]),
-        "split": split, "source": source, "noise": noise,
-        "horizons_s": horizons,
-        "rows": [row_summary(r) for r in rows],
-        "robustness": robustness or [],
-    }
-
-
-def best_baseline(report: dict, names: Sequence[str], metric: str = "errvel") -> dict | None:
-    """The row with the lowest mean error among the named rows."""
-    rows = [r for r in report["rows"] if r["name"] in names and r.get(metric)]
-    return min(rows, key=lambda r: r[metric]["mean"]) if rows else None
-
-
-def robustness_entry(condition: str, rows: Sequence[RowResult], clean: dict) -> dict[str, Any]:
-    """How much a condition (noise or dropped frames) changes each row's Errvel and Errflow."""
-    base = {r["name"]: r for r in clean["rows"]}
-    out = []
-    for r in rows:
-        s = row_summary(r)
-        item: dict[str, Any] = {"name": r.name}
-        for m in ("errvel", "errflow"):
-            now = s[m]["mean"] if s.get(m) else None
-            ref = base.get(r.name, {}).get(m)
-            ref = ref["mean"] if ref else None
-            item[m] = now
-            item[f"{m}_change_pct"] = (100.0 * (now - ref) / ref) if (now is not None and ref) else None
-        out.append(item)
-    return {"condition": condition, "rows": out}
-
-
-def _fmt(x: float | None) -> str:
-    return "-" if x is None else f"{x:.4g}"
-
-
-def render_table(report: dict):
-    """The report as a rich Table (one row per predictor; errors at the horizon, mean / best)."""
-    from rich.table import Table
-
-    u = report["units"]
-    title = (f"Errvel {u['errvel']}, Errflow {u['errflow']} at {report['horizon_s']:g} s "
-             f"({report['n_starts']} start frames, mean / best of {report['trials']} trials)")
-    table = Table(title=title, title_justify="left")
-    for col in ("predictor", "params", "inputs"):
-        table.add_column(col, justify="left" if col == "predictor" else "right", no_wrap=col == "predictor")
-    shown = [m for m in METRICS if any(r.get(m) for r in report["rows"])]
-    for m in shown:
-        table.add_column(METRIC_LABELS[m], justify="right")
-    table.add_column("s / pred. s", justify="right")
-    best = {m: min((r[m]["mean"] for r in report["rows"] if r.get(m) and r[m]["mean"] is not None), default=None)
-            for m in shown}
-    for r in report["rows"]:
-        cells = [r["name"], f"{r['n_params']:,}", str(r["n_input_frames"])]
-        for m in shown:
-            v = r.get(m)
-            if not v:
-                cells.append("-")
-                continue
-            text = _fmt(v["mean"]) if not r["stochastic"] else f"{_fmt(v['mean'])} / {_fmt(v['best'])}"
-            cells.append(f"[bold]{text}[/]" if v["mean"] is not None and v["mean"] == best[m] else text)
-        cost = r["s_per_predicted_s"]
-        cells.append("-" if cost is None else f"{cost:.2g}")
-        table.add_row(*cells)
-    return table
-
-
-def render_robustness(report: dict):
-    """The robustness conditions as a rich Table of % changes, or None."""
-    from rich.table import Table
-
-    if not report["robustness"]:
-        return None
-    table = Table(title="change against clean (Errvel / Errflow, %)", title_justify="left")
-    table.add_column("condition")
-    names = [r["name"] for r in report["rows"]]
-    for n in names:
-        table.add_column(n, justify="right")
-    for cond in report["robustness"]:
-        by = {r["name"]: r for r in cond["rows"]}
-        cells = [cond["condition"]]
-        for n in names:
-            r = by.get(n)
-            if r is None:
-                cells.append("-")
-                continue
-            a, b = r["errvel_change_pct"], r["errflow_change_pct"]
-            cells.append(f"{a:+.1f}" + ("" if b is None else f" / {b:+.1f}") if a is not None else "-")
-        table.add_row(*cells)
-    return table
-
-
-def write_report(report: dict, out_dir: Path) -> dict[str, Path]:
-    """metrics.json, metrics.csv (one row per predictor), curves.csv (long) and curves.png."""
-    out_dir = Path(out_dir)
-    paths = {k: out_dir / f for k, f in (("json", "metrics.json"), ("csv", "metrics.csv"),
-                                           ("curves", "curves.csv"), ("png", "curves.png"))}
-    paths["json"].write_text(json.dumps(report, indent=2, sort_keys=False) + "\n")
-    with open(paths["csv"], "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["predictor", "n_params", "n_input_frames", "stochastic", "horizon_s"]
-                   + [f"{m}_{k}" for m in METRICS for k in ("mean", "best")] + ["fit_s", "s_per_predicted_s"])
-        for r in report["rows"]:
-            w.writerow([r["name"], r["n_params"], r["n_input_frames"], r["stochastic"], report["horizon_s"]]
-                       + [("" if not r.get(m) or r[m][k] is None else f"{r[m][k]:.6g}")
-                          for m in METRICS for k in ("mean", "best")]
-                       + [r["fit_s"], "" if r["s_per_predicted_s"] is None else f"{r['s_per_predicted_s']:.4g}"])
-    with open(paths["curves"], "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["predictor", "metric", "horizon_s", "mean", "best"])
-        for r in report["rows"]:
-            for m, c in r["curves"].items():
-                if not c:
-                    continue
-                for h, a, b in zip(report["horizons_s"], c["mean"], c["best"]):
-                    w.writerow([r["name"], m, h, "" if a is None else f"{a:.6g}", "" if b is None else f"{b:.6g}"])
-    plot_curves(report, paths["png"])
-    return paths
-
-
-def plot_curves(report: dict, path: Path) -> None:
-    """Error against horizon per predictor (the paper's Fig. 4): Errvel and, if any, Errflow."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    shown = [m for m in ("errvel", "errvel_occupied", "errflow") if any(r["curves"].get(m) for r in report["rows"])]
-    fig, axes = plt.subplots(1, len(shown), figsize=(4.6 * len(shown), 3.6), squeeze=False)
-    h = report["horizons_s"]
-    for ax, m in zip(axes[0], shown):
-        for r in report["rows"]:
-            c = r["curves"].get(m)
-            if not c:
-                continue
-            line, = ax.plot(h, [np.nan if v is None else v for v in c["mean"]], label=r["name"])
-            if r["stochastic"]:
-                ax.plot(h, [np.nan if v is None else v for v in c["best"]], ls="--", color=line.get_color(), lw=0.8)
-        unit = report["units"]["errflow" if m.startswith("errflow") else "errvel"]
-        ax.set_xlabel("horizon (s)")
-        ax.set_ylabel(f"{METRIC_LABELS[m]} {unit}")
-        ax.set_yscale("log")  # rows differ by orders of magnitude (constant acceleration diverges)
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
-    fig.suptitle(f"error against horizon, {report['n_starts']} start frames", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 @dataclass(frozen=True, kw_only=True)
 class EvalOptions:
     """What `eval` is asked (all result-changing: they make the stage key).
 
     Attributes:
         horizon_s: longest horizon (s); trials: stochastic trials; seed: base seed.
-        baselines: baseline names; cut: boundary cells left out; stride: every stride-th start.
+        baselines: baseline names (default: all of them); cut: boundary cells left out; stride: every stride-th start.
         noise: noise specs, each an extra robustness condition at evaluation.
         drop_frames: fractions of training frames dropped, each an extra condition (baselines refit).
         split: (train, val, test) fractions of the fields' frames in time.
@@ -459,7 +232,7 @@ class EvalOptions:
     horizon_s: float = 2.0
     trials: int = 10
     seed: int = 0
-    baselines: tuple[str, ...] = ()
+    baselines: tuple[str, ...] = DEFAULT_BASELINES
     cut: int = M.BOUNDARY_CELLS
     stride: int = 1
     noise: tuple[str, ...] = ()
@@ -586,60 +359,6 @@ def _input_path(value: Any) -> Path:
     return Path(value)
 
 
-class TrainedModel:
-    """A trained CrowdMPM variant (model.pt) as a Predictor: rolled out from one observed frame.
-
-    Uses the training stage's own rollout (`crowdflow.learn.predict.rollout_trials`), so eval
-    and `crowdflow predict` give the same fields.
-    """
-
-    n_input_frames = 1
-
-    def __init__(self, path: Path) -> None:
-        from crowdflow.learn.checkpoint import load_checkpoint
-
-        self.path = Path(path)
-        self.checkpoint = load_checkpoint(self.path)
-        self.name = self.checkpoint.variant.name
-        dropped = float(self.checkpoint.train_params.get("drop_frames", 0.0) or 0.0)
-        if dropped > 0:  # a robustness row (paper table 2): say how it was trained
-            self.name = f"{self.name} (drop {dropped:g})"
-        self.stochastic = bool(self.checkpoint.variant.stochastic)
-        self.n_params = int(self.checkpoint.model().n_params)
-
-    def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
-        """Trained already (by `crowdflow train`)."""
-
-    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
-                seed: int = 0) -> np.ndarray:
-        from crowdflow.learn.predict import rollout_trials
-
-        try:
-            vel, _, _ = rollout_trials(self.checkpoint, fields, start, np.asarray(times, dtype=float),
-                                       trials=trials, seed=seed)
-        except BadInput as exc:
-            if "no crowd" not in exc.message:
-                raise
-            vel = np.zeros((trials, len(times), fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2))
-        return vel
-
-
-def load_model(path: Path) -> Predictor:
-    """A trained CrowdMPM variant from its model.pt, as a Predictor."""
-    return TrainedModel(path)
-
-
-def _unique_names(models: list[Predictor]) -> list[Predictor]:
-    """Two models of one variant get their file's folder in the row name."""
-    seen: dict[str, int] = {}
-    for m in models:
-        seen[m.name] = seen.get(m.name, 0) + 1
-    for m in models:
-        if seen[m.name] > 1 and isinstance(m, TrainedModel):
-            m.name = f"{m.name} ({m.path.parent.name[:8]})"
-    return models
-
-
 def _eval_fn(ctx) -> dict[str, Any]:
     from crowdflow.io.fields import open_fields
     from crowdflow.io.flowfile import open_flow
@@ -647,7 +366,7 @@ def _eval_fn(ctx) -> dict[str, Any]:
     fields = open_fields(_input_path(ctx.inputs["fields"]))
     train = ctx.inputs.get("train_fields")
     train_fields = open_fields(_input_path(train)) if train is not None else None
-    models = _unique_names([load_model(_input_path(m)) for m in ctx.inputs.get("models", [])])
+    models = unique_names([load_model(_input_path(m)) for m in ctx.inputs.get("models", [])])
     flow = open_flow(_input_path(ctx.inputs["flow"])) if "flow" in ctx.inputs else None
     source = {k: (str(_input_path(v)) if not isinstance(v, list) else [str(_input_path(x)) for x in v])
               for k, v in ctx.inputs.items()}

@@ -1,0 +1,66 @@
+"""A trained CrowdMPM variant (model.pt) as a `Predictor`, so `eval` and `bench` can give it a row."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+from crowdflow.learn.predictor import Predictor
+
+
+class TrainedModel:
+    """A trained CrowdMPM variant (model.pt) as a Predictor: rolled out from one observed frame.
+
+    Uses the training stage's own rollout (`crowdflow.learn.predict.rollout_trials`), so eval
+    and `crowdflow predict` give the same fields.
+    """
+
+    n_input_frames = 1
+
+    def __init__(self, path: Path) -> None:
+        from crowdflow.learn.checkpoint import load_checkpoint
+
+        self.path = Path(path)
+        self.checkpoint = load_checkpoint(self.path)
+        self.name = self.checkpoint.variant.name
+        dropped = float(self.checkpoint.train_params.get("drop_frames", 0.0) or 0.0)
+        if dropped > 0:  # a robustness row (paper table 2): say how it was trained
+            self.name = f"{self.name} (drop {dropped:g})"
+        self.stochastic = bool(self.checkpoint.variant.stochastic)
+        self.n_params = int(self.checkpoint.model().n_params)
+
+    def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
+        """Trained already (by `crowdflow train`)."""
+
+    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
+                seed: int = 0) -> np.ndarray:
+        from crowdflow.learn.predict import rollout_trials
+
+        try:
+            vel, _, _ = rollout_trials(self.checkpoint, fields, start, np.asarray(times, dtype=float),
+                                       trials=trials, seed=seed)
+        except BadInput as exc:
+            if "no crowd" not in exc.message:
+                raise
+            vel = np.zeros((trials, len(times), fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2))
+        return vel
+
+
+def load_model(path: Path) -> Predictor:
+    """A trained CrowdMPM variant from its model.pt, as a Predictor."""
+    return TrainedModel(path)
+
+
+def unique_names(models: list[Predictor]) -> list[Predictor]:
+    """Two models of one variant get their file's folder in the row name."""
+    seen: dict[str, int] = {}
+    for m in models:
+        seen[m.name] = seen.get(m.name, 0) + 1
+    for m in models:
+        if seen[m.name] > 1 and isinstance(m, TrainedModel):
+            m.name = f"{m.name} ({m.path.parent.name[:8]})"
+    return models
