@@ -137,7 +137,7 @@ def test_divergence_grad_div_and_advection_of_known_fields():
 
 
 @pytest.mark.parametrize("shape", [(6, 9), (13, 4)])
-def test_cvae_shapes_kl_and_prior_samples(shape):
+def test_cvae_shapes_kl_and_prior_samples(shape, one_thread):
     ny, nx = shape
     cfg = CVAEConfig(embed=8, hidden=8, latent=2, decoders=3)
     net = ResidualCVAE(cfg)
@@ -157,15 +157,24 @@ def test_cvae_shapes_kl_and_prior_samples(shape):
     assert torch.equal(s1, s2) and not torch.equal(s1, s3)
 
 
-def test_cvae_learns_to_reconstruct_a_residual():
+@pytest.fixture
+def one_thread():
+    """Small convolutions run fastest on one thread (two fight each other on a busy machine)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_cvae_learns_to_reconstruct_a_residual(one_thread):
     torch.manual_seed(0)
     net = ResidualCVAE(CVAEConfig(embed=8, hidden=16, latent=2, decoders=2))
     v = torch.randn(4, 8, 8, 2)
     m = torch.ones(4, 8, 8)
     target = 0.5 * v  # a residual that the condition explains
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
     first = None
-    for _ in range(150):
+    for _ in range(60):
         out = net(target, v, m, velocity_scale=1.0)
         loss = (out.recon - target).pow(2).mean() + 0.01 * out.kl()
         first = first if first is not None else loss.item()
