@@ -38,7 +38,8 @@ SET_KEYS = ("eps", "k", "r_a", "r_b", "desired_speed", "goal_weight", "goal_tau"
 
 @dataclass(frozen=True, kw_only=True)
 class Material:
-    """Hand-set crowd material, scene units (m, s; mass = area at density 1).
+    """Hand-set crowd material, scene units (m, s; mass = area at density 1). The defaults are the
+    bottleneck scene's, calibrated on the embedded JuPedSim demo (configs/scenes/README.md).
 
     Attributes:
         eps: Young's modulus of eq. 9 (mass s-2; wave speed sqrt(eps) m s-1); 0 = no stress term.
@@ -51,10 +52,10 @@ class Material:
     """
 
     eps: float = 1.0
-    k: float = 0.02
+    k: float = 1.0
     r_a: float | None = None
     r_b: float | None = None
-    desired_speed: float = 1.3
+    desired_speed: float = 0.6
     goal_weight: float = 0.03
     goal_tau: float = 0.02
     centripetal_weight: float = 1.0

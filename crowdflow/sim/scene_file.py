@@ -116,8 +116,8 @@ class SceneConfig:
         name, description: for tables and file names.
         dx: grid spacing (m); radius: person radius (m).
         duration: default run length (s); fps: recorded frames per second; seed: random seed.
-        walkable: walkable area (obstacles already removed from it is not required: see obstacles).
-        obstacles: polygons removed from the walkable area.
+        walkable: walkable area as given (its holes are obstacles too).
+        obstacles: further polygons removed from the walkable area (see `walkable_now`).
         exits, entrances, goals: see the classes; goals default to the exits' areas.
         body_forces: body-force terms (`goal`, `centripetal`); centre: of the centripetal force.
         spawn: initial crowd; material: hand-set parameter values; events: timed events.
