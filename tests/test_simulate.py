@@ -341,3 +341,31 @@ def test_wider_exit_lowers_the_peak_stress_near_it_and_raises_the_flow():
     base, wide = out["evacuation"], out["evacuation-wide-exit"]
     assert wide.peak_stress_near < 0.85 * base.peak_stress_near
     assert wide.flow > 1.3 * base.flow and wide.people > base.people
+
+
+def test_random_rooms_conserve_people_and_keep_them_inside():
+    """Fuzz the sim layer (spawn, path-distance goals, exits) over random rooms with a door."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+    from shapely.geometry import box
+
+    from crowdflow.sim.scene_file import Exit, SceneConfig, Spawn
+
+    @settings(max_examples=6, deadline=None)
+    @given(st.floats(3.0, 8.0), st.floats(3.0, 6.0), st.floats(0.6, 2.0), st.floats(0.2, 0.8), st.integers(10, 60))
+    def check(w, h, door, where, n):
+        y0 = 0.2 + where * (h - door - 0.4)
+        room, corridor = box(0, 0, w, h), box(w, y0, w + 1.0, y0 + door)
+        walk = shapely.Polygon(room.union(corridor).simplify(1e-9).exterior)
+        cfg = SceneConfig(name="fuzz", dx=0.25, radius=0.2, fps=5.0, walkable=walk,
+                          exits=(Exit(name="door", area=box(w + 0.7, y0, w + 1.0, y0 + door)),),
+                          body_forces=("goal",), spawn=(Spawn(area=room, people=n),))
+        rec, crowd = _run(cfg, duration=1.6)
+        alive = np.asarray(rec.alive)
+        left_by = np.array([np.sum(rec.left_time <= t + 1e-6) for t in rec.time])
+        np.testing.assert_array_equal(alive.sum(1) + left_by, crowd.state.n)
+        assert (rec.exit_of[np.isfinite(rec.left_time)] == 0).all()
+        for x, a in zip(rec.x, rec.alive):
+            assert _inside(walk, x[a], 0.02 * cfg.dx).all()
+        assert np.isfinite(np.asarray(rec.stress)).all()
+    check()
