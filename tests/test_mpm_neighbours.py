@@ -27,6 +27,17 @@ def test_cell_list_finds_exactly_the_brute_force_pairs(n, radius, spread, seed):
     assert as_set(*neighbour_pairs(x, radius)) == brute_force(x, radius)
 
 
+def test_pairs_once_lists_each_unordered_pair_once():
+    from crowdflow.mpm.neighbours import neighbour_pairs_once
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(300, 2, generator=g, dtype=torch.float64) * 5
+    i, j = neighbour_pairs_once(x, 0.4)
+    listed = [tuple(sorted(p)) for p in zip(i.tolist(), j.tolist())]
+    assert len(listed) == len(set(listed))
+    assert set(listed) == {p for p in brute_force(x, 0.4) if p[0] < p[1]}
+
+
 def test_people_at_the_same_spot_are_neighbours_of_each_other():
     x = torch.tensor([[1.0, 1.0], [1.0, 1.0], [1.0, 1.0], [5.0, 5.0]])
     assert as_set(*neighbour_pairs(x, 0.5)) == {(a, b) for a in range(3) for b in range(3) if a != b}
@@ -67,5 +78,6 @@ def test_verlet_list_is_rebuilt_when_people_join():
     assert cache.valid_for(x, alive, 0.5)
     assert not cache.valid_for(torch.cat((x, x[:2])), torch.ones(52, dtype=torch.bool), 0.5)
     assert not cache.valid_for(x + 0.2, alive, 0.5)
-    within = brute_force(x, 0.5)
-    assert within <= as_set(i, j)
+    within = {tuple(sorted(pair)) for pair in brute_force(x, 0.5)}
+    listed = [tuple(sorted(pair)) for pair in zip(i.tolist(), j.tolist())]
+    assert len(listed) == len(set(listed)) and within <= set(listed)  # each pair once, none missed

@@ -66,6 +66,15 @@ def neighbour_pairs(positions: torch.Tensor, radius: float) -> tuple[torch.Tenso
     Returns:
         i, j: [E] long tensors holding both orders of every pair (order otherwise unspecified).
     """
+    i, j = neighbour_pairs_once(positions, radius)
+    return torch.cat((i, j)), torch.cat((j, i))
+
+
+def neighbour_pairs_once(positions: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every unordered pair closer than radius, once, as (i, j) in either orientation: [E / 2] each.
+
+    Symmetric interactions compute each pair once and scatter to both ends (half the work).
+    """
     x = positions.detach()
     n = x.shape[0]
     dev = x.device
@@ -86,21 +95,20 @@ def neighbour_pairs(positions: torch.Tensor, radius: float) -> tuple[torch.Tenso
     xs = x.index_select(0, order)
     d2 = ((xs.index_select(0, a) - xs.index_select(0, c)) ** 2).sum(-1)
     keep = torch.nonzero((c > a) & (d2 < radius * radius)).squeeze(1)  # later bins have larger keys
-    i = order.index_select(0, a.index_select(0, keep))
-    j = order.index_select(0, c.index_select(0, keep))
-    return torch.cat((i, j)), torch.cat((j, i))
+    return order.index_select(0, a.index_select(0, keep)), order.index_select(0, c.index_select(0, keep))
 
 
 @dataclass(frozen=True)
 class PairCache:
-    """A Verlet list: every pair within reach * (1 + skin) of the positions it was built at.
+    """A Verlet list: every unordered pair (once) within reach * (1 + skin) of the positions it
+    was built at.
 
     While no listed particle has moved more than reach * skin / 2 since, every pair now within
     `reach` is in the list (two people close in by at most reach * skin together), so the list
     can be reused; callers mask pairs by their actual distance. Not differentiated through.
 
     Attributes:
-        i, j: [E] ordered pairs (particle indices of the full state).
+        i, j: [E] pairs, each once (particle indices of the full state).
         x_ref: [N, 2] positions at build (detached); alive: [N] bool mask at build.
         reach: the radius asked for; skin: extra fraction listed.
     """
@@ -120,12 +128,12 @@ class PairCache:
 
 
 def cached_pairs(x: torch.Tensor, alive: torch.Tensor, reach: float, cache: PairCache | None, *,
-                 skin: float = 0.3) -> tuple[torch.Tensor, torch.Tensor, PairCache]:
-    """Pairs of alive particles that include every pair closer than reach (maybe a few farther),
-    from the cache while it is valid, else from a fresh cell list with a skin."""
+                 skin: float = 0.2) -> tuple[torch.Tensor, torch.Tensor, PairCache]:
+    """Unordered pairs (each once) of alive particles, including every pair closer than reach
+    (maybe a few farther), from the cache while it is valid, else from a fresh cell list."""
     if cache is not None and cache.valid_for(x, alive, reach):
         return cache.i, cache.j, cache
     idx = torch.nonzero(alive).squeeze(1)
-    i, j = neighbour_pairs(x.detach().index_select(0, idx), reach * (1.0 + skin))
+    i, j = neighbour_pairs_once(x.detach().index_select(0, idx), reach * (1.0 + skin))
     i, j = idx.index_select(0, i), idx.index_select(0, j)
     return i, j, PairCache(i=i, j=j, x_ref=x.detach(), alive=alive, reach=reach, skin=skin)

@@ -31,15 +31,21 @@ def per_pair(value, index: torch.Tensor) -> torch.Tensor:
     return value if value.ndim == 0 else value.index_select(0, index)
 
 
-def alive_pairs(ctx: ForceContext) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ordered pairs of alive particles including all closer than 2 max r_b (a Verlet list: some
-    may be a little farther; users mask by distance), shared by every user in the step."""
+def alive_pairs_once(ctx: ForceContext) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unordered pairs (each once) of alive particles, including all closer than 2 max r_b
+    (a Verlet list: some may be a little farther; users mask by distance), shared in the step."""
     def make():
         reach = 2.0 * float(torch.as_tensor(ctx.params.r_b).max())
         i, j, cache = cached_pairs(ctx.state.x, ctx.alive, reach, ctx.state.neighbours)
         ctx.cache["pair_cache"] = cache  # the step hands it on to the next state
         return i, j
-    return ctx.shared("pairs", make)
+    return ctx.shared("pairs_once", make)
+
+
+def alive_pairs(ctx: ForceContext) -> tuple[torch.Tensor, torch.Tensor]:
+    """The same pairs in both orders (i, j) and (j, i), for per-particle sums over neighbours."""
+    i, j = alive_pairs_once(ctx)
+    return torch.cat((i, j)), torch.cat((j, i))
 
 
 def pair_geometry(x: torch.Tensor, i: torch.Tensor, j: torch.Tensor, tiny: float):
@@ -74,22 +80,31 @@ def saturate(M: torch.Tensor) -> torch.Tensor:
     return M / lam.clamp_min(1.0)[:, None, None]
 
 
-def contribution(ctx: ForceContext) -> Contribution:
-    s, p = ctx.state, ctx.params
-    i, j = alive_pairs(ctx)
-    n = s.n
-    r_a, r_b, k = per_pair(p.r_a, i), per_pair(p.r_b, i), per_pair(p.k, i)
-    tiny = 1e-4 * float(torch.as_tensor(p.r_a).min().clamp_min(1e-12))
-    e, dist = pair_geometry(s.x, i, j, tiny)
+def resistance(params, index: torch.Tensor, dist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 10 seen from the particles `index`: (push = -k log d >= 0, bounded; contact d < 1)."""
+    r_a, r_b, k = per_pair(params.r_a, index), per_pair(params.r_b, index), per_pair(params.k, index)
     d = (dist - 2.0 * r_a) / (2.0 * (r_b - r_a))
     contact = d < 1.0
-    push = -k * torch.log(d.clamp(p.log_floor, 1.0))  # eq. 10, >= 0, bounded
-    push = torch.where(contact, push, torch.zeros_like(push))
+    push = -k * torch.log(d.clamp(params.log_floor, 1.0))
+    return torch.where(contact, push, torch.zeros_like(push)), contact
+
+
+def contribution(ctx: ForceContext) -> Contribution:
+    s, p = ctx.state, ctx.params
+    i, j = alive_pairs_once(ctx)  # each pair once: geometry once, scattered to both ends
+    n = s.n
+    tiny = 1e-4 * float(torch.as_tensor(p.r_a).min().clamp_min(1e-12))
+    e, dist = pair_geometry(s.x, i, j, tiny)  # e points from j to i
+    push_i, contact_i = resistance(p, i, dist)
+    shared = all(torch.as_tensor(v).ndim == 0 for v in (p.r_a, p.r_b, p.k))
+    push_j, contact_j = (push_i, contact_i) if shared else resistance(p, j, dist)
+    ends = torch.cat((i, j))
+    f = torch.cat((push_i.unsqueeze(-1) * e, -push_j.unsqueeze(-1) * e))  # i pushed along e, j against
     if "stress" not in p.terms:
-        return Contribution(force=s.x.new_zeros((n, 2)).index_add(0, i, push.unsqueeze(-1) * e))
-    c = contact.to(e.dtype).unsqueeze(-1)
-    rows = torch.cat((push.unsqueeze(-1) * e, c * e * e[:, :1], c * e * e[:, 1:]), -1)  # f, e e^T
-    sums = s.x.new_zeros((n, 6)).index_add(0, i, rows)  # one scatter for both
+        return Contribution(force=s.x.new_zeros((n, 2)).index_add(0, ends, f))
+    ee = torch.cat((e * e[:, :1], e * e[:, 1:]), -1)  # e e^T, the same seen from both ends
+    c = torch.cat((contact_i, contact_j)).to(e.dtype).unsqueeze(-1)
+    sums = s.x.new_zeros((n, 6)).index_add(0, ends, torch.cat((f, c * ee.repeat(2, 1)), -1))  # one scatter
     force, M = sums[:, :2], sums[:, 2:].reshape(n, 2, 2)
     affine = -stress_scale(ctx)[:, None, None] * saturate(M)  # - f_t of eq. 11
     return Contribution(force=force, affine=affine)
