@@ -143,15 +143,25 @@ def plot_bench(report: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def render_bench(report: dict[str, Any]):
-    """The rows as a rich Table, Pareto rows marked."""
+def render_bench(report: dict[str, Any]) -> list:
+    """One rich Table per (group, scene), its units in the title, Pareto rows marked."""
     from rich.table import Table
 
-    t = Table(title=f"speed against error ({'quick' if report['quick'] else 'full'}, {report['seconds']:g} s)",
-              title_justify="left")
-    for col in ("group", "scene", "row", "cost", "error", "front"):
-        t.add_column(col, justify="right" if col in ("cost", "error") else "left", no_wrap=col == "row")
-    for r in report["rows"]:
-        t.add_row(r["group"], r["scene"], r["name"], f"{_num(r.get('cost'))} {r['cost_unit']}",
-                  f"{_num(r.get('error'))} {r['error_unit']}", "[bold red]*[/]" if r["pareto"] else "")
-    return t
+    tables = []
+    panels = list(dict.fromkeys((r["group"], r["scene"]) for r in report["rows"]))
+    for g, s in panels:
+        rows = [r for r in report["rows"] if (r["group"], r["scene"]) == (g, s)]
+        t = Table(title=f"{g} on {s}: cost in {rows[0]['cost_unit']}, error {rows[0]['error_unit']}",
+                  title_justify="left")
+        t.add_column("row", no_wrap=True)
+        t.add_column("cost", justify="right")
+        t.add_column("error", justify="right")
+        t.add_column("Pareto")
+        for r in rows:
+            t.add_row(r["name"], _short(r.get("cost")), _short(r.get("error")), "[bold red]*[/]" if r["pareto"] else "")
+        tables.append(t)
+    return tables
+
+
+def _short(x) -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.3g}"

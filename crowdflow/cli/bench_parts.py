@@ -38,7 +38,10 @@ def aggregate(*, quick: bool, output: Path | None, json_out: Path | None, cache_
     store = default_store(cache_dir)
     out_dir = output or store.root.parent / "bench"
     report = run_bench(quick=quick, out_dir=out_dir, store=store, groups=groups, models=models or [], report=say)
-    console.print(render_bench(report))
+    for table in render_bench(report):
+        console.print(table)
+    say(f"{'bench':<9}{len(report['rows'])} rows in {report['seconds']:g} s "
+        f"({', '.join(f'{g} {t:g} s' for g, t in report['group_seconds'].items())})")
     say(f"{'bench':<9}-> {out_dir}/bench.json, bench.csv, bench.png")
     if json_out is not None:
         place_output(Path(out_dir) / "bench.json", json_out)
