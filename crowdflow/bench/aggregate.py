@@ -125,6 +125,13 @@ def plot_bench(report: dict[str, Any], path: Path) -> None:
         for r in rs:
             ax.scatter(r["cost"], r["error"], color="C3" if r["pareto"] else "C0", s=22, zorder=3)
             ax.annotate(r["name"], (r["cost"], r["error"]), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        if not rs:  # rows measured for speed only (no error against ground truth): cost per row
+            only = [r for r in report["rows"] if (r["group"], r["scene"]) == (g, s) and r.get("cost")]
+            ax.barh([r["name"] for r in only], [r["cost"] for r in only], color="C0")
+            ax.set_xlabel(only[0]["cost_unit"] if only else "", fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.set_title(f"{g} on {s}", fontsize=9)
+            continue
         front = sorted((r for r in rs if r["pareto"]), key=lambda r: r["cost"])
         if front:
             ax.plot([r["cost"] for r in front], [r["error"] for r in front], color="C3", lw=1, label="Pareto front")

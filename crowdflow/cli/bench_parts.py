@@ -37,7 +37,11 @@ def aggregate(*, quick: bool, output: Path | None, json_out: Path | None, cache_
         check_writable_output(json_out)
     store = default_store(cache_dir)
     out_dir = output or store.root.parent / "bench"
-    report = run_bench(quick=quick, out_dir=out_dir, store=store, groups=groups, models=models or [], report=say)
+    if models is None:  # every trained model in the cache; each is a row on the scene whose grid it matches
+        models = [e.output("model.pt") for e in store.entries("train") if e.output("model.pt").is_file()]
+        if models:
+            say(f"{'bench':<9}<- {len(models)} trained model(s) from the cache")
+    report = run_bench(quick=quick, out_dir=out_dir, store=store, groups=groups, models=models, report=say)
     for table in render_bench(report):
         console.print(table)
     say(f"{'bench':<9}{len(report['rows'])} rows in {report['seconds']:g} s "
