@@ -369,3 +369,11 @@ def test_random_rooms_conserve_people_and_keep_them_inside():
             assert _inside(walk, x[a], 0.02 * cfg.dx).all()
         assert np.isfinite(np.asarray(rec.stress)).all()
     check()
+
+
+def test_device_option_is_checked(tmp_path):
+    res = runner.invoke(app, ["simulate", "--scene", "bottleneck", "--device", "tpu9", "--cache-dir", str(tmp_path)])
+    assert res.exit_code == 2 and "unknown device 'tpu9'" in res.output
+    if not torch.cuda.is_available():
+        res = runner.invoke(app, ["simulate", "--scene", "bottleneck", "--device", "cuda", "--cache-dir", str(tmp_path)])
+        assert res.exit_code == 2 and "no CUDA GPU is available here" in res.output

@@ -41,12 +41,12 @@ def compute_density_from_particles(*, positions: np.ndarray | torch.Tensor, grid
         [ny, nx] persons m-2.
     """
     pos = torch.as_tensor(positions, dtype=torch.float64).reshape(-1, 2)
-    ones = torch.ones((pos.shape[0], 1), dtype=torch.float64)
+    ones = torch.ones((pos.shape[0], 1), dtype=torch.float64, device=pos.device)
     if alive is not None:
-        ones = ones * torch.as_tensor(alive, dtype=torch.float64).reshape(-1, 1)
+        ones = ones * torch.as_tensor(alive, dtype=torch.float64, device=pos.device).reshape(-1, 1)
     counts = p2g(stencil(pos, grid), ones)[:, 0].reshape(grid.ny, grid.nx)
     cell_area_m2 = (grid.dx * m_per_unit) ** 2
-    return (counts / cell_area_m2).numpy()
+    return (counts / cell_area_m2).cpu().numpy()
 
 
 def compute_density_from_mass(*, mass: np.ndarray, dx: float, radius: float, m_per_unit: float) -> np.ndarray:

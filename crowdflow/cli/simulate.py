@@ -64,6 +64,7 @@ def simulate_command(
     video: Annotated[bool, typer.Option("--video/--no-video", help="Write simulate.mp4.")] = True,
     threads: Annotated[int, typer.Option("--threads", help="Torch CPU threads (1 is fastest below a few "
                                          "thousand people).")] = 1,
+    device: Annotated[str, typer.Option("--device", help="Torch device: cpu or cuda.")] = "cpu",
     output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Also copy every output into this "
                                                    "folder.", show_default=False)] = None,
     cache_dir: CacheDir = None,
@@ -79,7 +80,7 @@ def simulate_command(
                      obstacles=tuple((o, radius) for o in (add_obstacle or [])), events=tuple(event or []))
     simulate(scene, store=default_store(cache_dir), what_if=what_if, set_values=parse_set(set_values), model=model,
              people=people, density=density, start_from=start_from, duration=parse_seconds(duration), fps=fps, seed=seed, video=video,
-             threads=threads, out_dir=output, force=force)
+             threads=threads, device=device, out_dir=output, force=force)
 
 
 def register(app: typer.Typer) -> None:

@@ -68,14 +68,14 @@ class Material:
             raise BadInput(f"unknown parameter {', '.join(map(repr, unknown))}", f"valid: {', '.join(SET_KEYS)}")
         return cls(**{k: float(v) for k, v in values.items()})
 
-    def params(self, radius: float, dtype=torch.float32) -> MaterialParams:
+    def params(self, radius: float, dtype=torch.float32, device=None) -> MaterialParams:
         r_a = self.r_a if self.r_a is not None else 0.75 * radius
         r_b = self.r_b if self.r_b is not None else 1.25 * radius
         if not r_b > r_a > 0:
             raise BadInput(f"comfort radius r_b={r_b:g} must exceed the incompressible radius r_a={r_a:g} > 0",
                            "set r_a < r_b (metres)")
         terms = tuple(t for t, on in ((STRESS, self.eps > 0), (REPULSION, self.k > 0)) if on)
-        return MaterialParams.uniform(eps=self.eps, k=self.k, r_a=r_a, r_b=r_b, dtype=dtype,
+        return MaterialParams.uniform(eps=self.eps, k=self.k, r_a=r_a, r_b=r_b, dtype=dtype, device=device,
                                       goal_weight=self.goal_weight, goal_tau=self.goal_tau,
                                       desired_speed=self.desired_speed, centripetal_weight=self.centripetal_weight,
                                       gamma=self.gamma, terms=terms)
@@ -157,15 +157,16 @@ def scene_grid(cfg: SceneConfig) -> GridSpec:
 
 
 def build_scene(cfg: SceneConfig, grid: GridSpec, *, added: tuple = (), removed: tuple = (),
-                dtype=torch.float32) -> Scene:
+                dtype=torch.float32, device=None) -> Scene:
     """The engine's static scene for the config, with event obstacles added / removed."""
     obst = [o for o in cfg.obstacles if not any(o.intersects(r) for r in removed)] + list(added)
     walk = cfg.walkable.difference(shapely.union_all(obst)) if obst else cfg.walkable
     scene = Scene.build(grid, walkable=walk, exits=[e.area for e in cfg.exits], goals=cfg.goal_areas(),
-                        centre=cfg.centre, body_forces=cfg.body_forces, dtype=dtype)
+                        centre=cfg.centre, body_forces=cfg.body_forces, dtype=dtype, device=device)
     if GOAL not in cfg.body_forces:
         return scene
-    g = torch.as_tensor(goal_field(grid, walk, cfg.goal_areas(), scene.goal_dir.numpy()), dtype=dtype)
+    g = torch.as_tensor(goal_field(grid, walk, cfg.goal_areas(), scene.goal_dir.cpu().numpy()), dtype=dtype,
+                        device=device)
     changes = {"goal_dir": g}
     if "static" in {f.name for f in dataclasses.fields(scene)}:  # engines that stack (goal_dir, sdf)
         changes["static"] = torch.cat((g, scene.sdf.unsqueeze(-1)), dim=-1)
@@ -224,7 +225,8 @@ def simulate_scene(cfg: SceneConfig, params: Params, *, duration: float, fps: fl
     events = tuple(sorted(cfg.events, key=lambda e: e.time))
     added: tuple = ()
     removed: tuple = ()
-    scene = build_scene(cfg, grid, dtype=dtype)
+    device = crowd.state.x.device
+    scene = build_scene(cfg, grid, dtype=dtype, device=device)
     rec = SimRecord(walls=[(0.0, scene.walkable)])
     state = crowd.state
     n_frames = max(1, round(duration * fps))
@@ -247,7 +249,7 @@ def simulate_scene(cfg: SceneConfig, params: Params, *, duration: float, fps: fl
                 added = tuple(a for a in added if not a.intersects(ev.obstacle))
             changed = True
         if changed:
-            scene = build_scene(cfg, grid, added=added, removed=removed, dtype=dtype)
+            scene = build_scene(cfg, grid, added=added, removed=removed, dtype=dtype, device=device)
             rec.walls.append((t, scene.walkable))
         was_left = state.left.clone()
         t0 = time.perf_counter()
@@ -255,9 +257,9 @@ def simulate_scene(cfg: SceneConfig, params: Params, *, duration: float, fps: fl
                                        step_index=rec.steps)
         rec.seconds += time.perf_counter() - t0
         rec.steps += n_steps
-        new_left = (state.left & ~was_left).numpy()
+        new_left = (state.left & ~was_left).cpu().numpy()
         if new_left.any():
-            exit_of[new_left] = assign_exits(state.x.numpy()[new_left], cfg)
+            exit_of[new_left] = assign_exits(state.x.cpu().numpy()[new_left], cfg)
             left_time[new_left] = state.t
         record(rec, state, scene, _params_now(params, state))
         if on_frame is not None:
@@ -297,15 +299,15 @@ def record(rec: SimRecord, state: ParticleState, scene: Scene, params: MaterialP
     sums = p2g(stencil(state.x, g), torch.cat((mass.unsqueeze(-1), mass.unsqueeze(-1) * state.v), dim=-1))
     vel = velocity_from_momentum(sums[:, 1:], sums[:, 0]).reshape(g.ny, g.nx, 2)
     rec.time.append(state.t)
-    rec.x.append(state.x.numpy().copy())
-    rec.v.append(state.v.numpy().copy())
-    rec.alive.append(alive.numpy().copy())
-    rec.stress.append(ps.numpy().copy())
-    rec.u.append(vel[..., 0].numpy())
-    rec.v_grid.append(vel[..., 1].numpy())
-    rec.mass.append(sums[:, 0].reshape(g.ny, g.nx).numpy())
+    rec.x.append(state.x.cpu().numpy().copy())
+    rec.v.append(state.v.cpu().numpy().copy())
+    rec.alive.append(alive.cpu().numpy().copy())
+    rec.stress.append(ps.cpu().numpy().copy())
+    rec.u.append(vel[..., 0].cpu().numpy())
+    rec.v_grid.append(vel[..., 1].cpu().numpy())
+    rec.mass.append(sums[:, 0].reshape(g.ny, g.nx).cpu().numpy())
     rec.density.append(compute_density_from_particles(positions=state.x, grid=g, alive=alive))
-    rec.stress_grid.append(stress_on_grid(state, scene, ps).numpy())
+    rec.stress_grid.append(stress_on_grid(state, scene, ps).cpu().numpy())
 
 
 def crowd_from_trajectories(traj, cfg: SceneConfig, *, dtype=torch.float32) -> Crowd:

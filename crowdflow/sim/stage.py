@@ -9,6 +9,7 @@ what-if is a cache hit; `--threads` stays out of it.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,7 +63,7 @@ def apply_what_if(cfg: SceneConfig, what: WhatIf) -> SceneConfig:
     return cfg
 
 
-def model_params(model_path: Path, cfg: SceneConfig, material: Material):
+def model_params(model_path: Path, cfg: SceneConfig, material: Material, device=None):
     """(params callable, grid forces, person radius) of a trained model, in the scene's metres."""
     from crowdflow.learn.checkpoint import load_checkpoint
 
@@ -70,7 +71,7 @@ def model_params(model_path: Path, cfg: SceneConfig, material: Material):
     if ck.scales.space_units != "m":
         raise BadInput(f"{model_path} was trained on fields in {ck.scales.space_units}; scenes are in metres",
                        "train on fields gridded in metres (grid with --px-per-m) to simulate with it")
-    model = ck.model()
+    model = ck.model().to(device) if device is not None else ck.model()
     body = dict(goal_weight=material.goal_weight, goal_tau=material.goal_tau, desired_speed=material.desired_speed,
                 centripetal_weight=material.centripetal_weight)
 
@@ -83,18 +84,19 @@ def model_params(model_path: Path, cfg: SceneConfig, material: Material):
 def _simulate_fn(ctx: StageContext) -> dict[str, Any]:
     p = ctx.params
     torch.set_num_threads(max(1, int(p["threads"])))
+    device = torch.device(p["device"])
     cfg = apply_what_if(load_scene(Path(ctx.inputs["scene"])), WhatIf(
         exit_width=p["what_if"]["exit_width"], exit_name=p["what_if"]["exit_name"],
         obstacles=tuple(tuple(o) for o in p["what_if"]["obstacles"]), events=tuple(p["what_if"]["events"])))
     material = Material.from_values({**cfg.material, **p["set"]})
     grid_force = None
     if "model" in ctx.inputs:
-        params, grid_force, radius = model_params(Path(ctx.inputs["model"]), cfg, material)
+        params, grid_force, radius = model_params(Path(ctx.inputs["model"]), cfg, material, device)
         if abs(radius - cfg.radius) > 1e-9:
             say(f"{'':<9}people take the model's radius {radius:g} m (the scene says {cfg.radius:g} m)")
             cfg = cfg.replace(radius=radius)
     else:
-        params = material.params(cfg.radius)
+        params = material.params(cfg.radius, device=device)
     duration = p["duration"] if p["duration"] is not None else cfg.duration
     fps = p["fps"] if p["fps"] is not None else cfg.fps
     cfg = cfg.replace(fps=fps)
@@ -104,6 +106,7 @@ def _simulate_fn(ctx: StageContext) -> dict[str, Any]:
     else:
         crowd = make_crowd(cfg, duration=duration, people=p["people"], density=p["density"],
                            rng=np.random.default_rng(p["seed"]))
+    crowd = dataclasses.replace(crowd, state=crowd.state.to(device))
     n_frames = max(1, round(duration * fps))
     say(f"{'':<9}{crowd.spawned} people" + (f" + {crowd.entering} entering" if crowd.entering else "")
         + f", {duration:g} s at {fps:g} fps")
@@ -117,7 +120,8 @@ def _simulate_fn(ctx: StageContext) -> dict[str, Any]:
 
 
 SIMULATE = Stage(name="simulate", version=3, fn=_simulate_fn,
-                 outputs=(O.FIELDS, O.TRAJECTORIES, O.PEOPLE, O.GEOMETRY, O.STRESS_MAP, O.SUMMARY), ignore=("threads",))
+                 outputs=(O.FIELDS, O.TRAJECTORIES, O.PEOPLE, O.GEOMETRY, O.STRESS_MAP, O.SUMMARY),
+                 ignore=("threads", "device"))
 
 
 def summary_tables(summary: dict) -> list[Table]:
@@ -139,6 +143,16 @@ def summary_tables(summary: dict) -> list[Table]:
     return [exits, peaks]
 
 
+def check_device(device: str) -> None:
+    """BadInput unless the torch device exists here."""
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise BadInput(f"unknown device '{device}'", "pass --device cpu or --device cuda") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise BadInput("--device cuda: no CUDA GPU is available here", "run with --device cpu")
+
+
 @dataclass(frozen=True)
 class SimulateResult:
     entry: Entry
@@ -149,9 +163,10 @@ def simulate(scene: str | Path, *, store: Store, what_if: WhatIf = WhatIf(), set
              model: Path | None = None, people: int | None = None, density: float | None = None,
              start_from: Path | None = None,
              duration: float | None = None, fps: float | None = None, seed: int = 0, video: bool = True,
-             threads: int = 1, out_dir: Path | None = None, force: bool = False) -> SimulateResult:
+             threads: int = 1, device: str = "cpu", out_dir: Path | None = None, force: bool = False) -> SimulateResult:
     """Run (or find in the cache) a what-if simulation and print what came out of it."""
     path = scene_path(scene)
+    check_device(device)
     if model is not None and set_values:
         raise BadInput("--model and --set both give the material", "pass one of them")
     if model is not None and not Path(model).is_file():
@@ -182,7 +197,8 @@ def simulate(scene: str | Path, *, store: Store, what_if: WhatIf = WhatIf(), set
     if start_from is not None:
         inputs["start_from"] = FileInput(Path(start_from))
     params = {"what_if": what_if.to_params(), "set": dict(set_values or {}), "people": people, "density": density,
-              "duration": duration, "fps": fps, "seed": int(seed), "video": bool(video), "threads": int(threads)}
+              "duration": duration, "fps": fps, "seed": int(seed), "video": bool(video), "threads": int(threads),
+              "device": device}
     result = run_stage(SIMULATE, inputs=inputs, params=params, store=store, force=force, label=cfg.name, report=say)
     summary = json.loads(result.entry.output(O.SUMMARY).read_text())
     for table in summary_tables(summary):
