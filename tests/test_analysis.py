@@ -207,6 +207,7 @@ def test_cli_over_video_draws_on_the_source_frames(tmp_path):
     (["analyze", "curl", "{d}/notnc.nc"], "is not a readable netCDF file"),
     (["analyze", "curl"], "no grid artifact in the cache"),
     (["analyze", "curl", "--prediction"], "no predict artifact in the cache"),
+    (["analyze", "curl", "{f}", "--prediction"], "--prediction picks the cache's latest prediction"),
     (["analyze", "curl", "{f}", "--over", "{d}/nope.mp4"], "video not found"),
 ])
 def test_cli_bad_input_is_one_clear_line(tmp_path, args, message):

@@ -162,6 +162,9 @@ def analyze(quantity: str, fields: Path | None, *, store: Store, prediction: boo
             force: bool = False) -> AnalyzeResult:
     """Analyse one quantity of a fields / prediction file (or the cache's latest), through the cache."""
     check_quantity(quantity)
+    if prediction and fields is not None:
+        raise BadInput("--prediction picks the cache's latest prediction, but a file was given too",
+                       "pass the prediction.nc itself, or drop the file to use the cache's")
     if over is not None and not Path(over).is_file():
         raise BadInput(f"video not found: {over}", "pass the source video to --over")
     if model is not None and not Path(model).is_file():
