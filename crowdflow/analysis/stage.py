@@ -20,7 +20,7 @@ from crowdflow.analysis.quantities import AnalysisOptions, analyze_fields, check
 from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, robust_limits, video_frames,
                                        video_size, write_png)
 from crowdflow.analysis.summary import Peak, compute_peaks, peaks_table
-from crowdflow.cache.stage import Artifact, FileInput, Stage, StageContext, run_stage, upstream
+from crowdflow.cache.stage import Artifact, FileInput, Stage, StageContext, StageResult, run_stage, upstream
 from crowdflow.cache.store import MANIFEST, Entry, Store
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
@@ -156,36 +156,46 @@ def place_outputs(entry: Entry, out_dir: Path) -> None:
         raise BadInput(f"cannot write into -o {out_dir} ({exc.strerror})", "choose another folder") from exc
 
 
-def analyze(quantity: str, fields: Path | None, *, store: Store, prediction: bool = False, png: bool = False,
-            video: bool = False, over: Path | None = None, model: Path | None = None,
-            options: AnalysisOptions = AnalysisOptions(), out_dir: Path | None = None,
-            force: bool = False) -> AnalyzeResult:
-    """Analyse one quantity of a fields / prediction file (or the cache's latest), through the cache."""
+def run_analyze(fields: Path | Entry, *, quantity: str, store: Store, png: bool = False, video: bool = False,
+                over: Path | None = None, model: Path | None = None,
+                options: AnalysisOptions = AnalysisOptions(), force: bool = False) -> StageResult:
+    """The analyze stage on a fields / prediction file or a `grid` / `predict` cache entry (for pipelines)."""
     check_quantity(quantity)
-    if prediction and fields is not None:
-        raise BadInput("--prediction picks the cache's latest prediction, but a file was given too",
-                       "pass the prediction.nc itself, or drop the file to use the cache's")
     if over is not None and not Path(over).is_file():
         raise BadInput(f"video not found: {over}", "pass the source video to --over")
     if model is not None and not Path(model).is_file():
         raise BadInput(f"model not found: {model}", "pass a model.pt written by `crowdflow train`")
     if over is not None and not (png or video):
         video = True  # --over only makes sense drawn: it implies --video
-    if fields is not None:
-        src: FileInput | Artifact = FileInput(Path(fields))
-        label = Path(fields).name
+    if isinstance(fields, Entry):
+        src: FileInput | Artifact = Artifact(fields)
+        label = fields.manifest.get("label", "")
     else:
-        stage_name = "predict" if prediction else "grid"
-        entry = upstream(store, stage_name, for_stage="analyze", report=say)
-        src, label = Artifact(entry), entry.manifest.get("label", "")
+        src, label = FileInput(Path(fields)), Path(fields).name
     inputs: dict[str, Any] = {"fields": src}
     if over is not None:
         inputs["over"] = FileInput(Path(over))
     if model is not None:
         inputs["model"] = FileInput(Path(model))
     params = {"quantity": quantity, "png": bool(png), "video": bool(video), "options": options.to_params()}
-    result = run_stage(ANALYZE, inputs=inputs, params=params, store=store, force=force,
-                       label=f"{quantity} {label}".strip(), report=say)
+    return run_stage(ANALYZE, inputs=inputs, params=params, store=store, force=force,
+                     label=f"{quantity} {label}".strip(), report=say)
+
+
+def analyze(quantity: str, fields: Path | None, *, store: Store, prediction: bool = False, png: bool = False,
+            video: bool = False, over: Path | None = None, model: Path | None = None,
+            options: AnalysisOptions = AnalysisOptions(), out_dir: Path | None = None,
+            force: bool = False) -> AnalyzeResult:
+    """Analyse one quantity of a fields / prediction file (or the cache's latest, named on a line), through
+    the cache; print where and when it peaks; copy the outputs to out_dir."""
+    check_quantity(quantity)
+    if prediction and fields is not None:
+        raise BadInput("--prediction picks the cache's latest prediction, but a file was given too",
+                       "pass the prediction.nc itself, or drop the file to use the cache's")
+    src: Path | Entry = fields if fields is not None else upstream(
+        store, "predict" if prediction else "grid", for_stage="analyze", report=say)
+    result = run_analyze(src, quantity=quantity, store=store, png=png, video=video, over=over, model=model,
+                         options=options, force=force)
     analysis = open_fields(result.entry.output(ANALYSIS_FILE), require=())
     thresholds = {name: float(da.attrs[N.ATTR_THRESHOLD]) for name, da in analysis.data_vars.items()
                   if N.ATTR_THRESHOLD in da.attrs}
