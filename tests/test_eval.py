@@ -147,3 +147,31 @@ def test_pipeline_table_to_options():
         0.5, 3, ("persistence", "mean-field"), ("gaussian:0.1",), (0.5,))
     with pytest.raises(BadInput, match="unknown key"):
         options_from_table({"horizont": "2s"})
+
+
+def test_noise_terms_follow_the_paper_definitions():
+    from crowdflow.learn.noise import UNIFORM_BOX, parse_noise, sample_noise
+
+    rng = np.random.default_rng(0)
+    assert not sample_noise(parse_noise("uniform:0"), (1000,), rng).any()
+    u = sample_noise(parse_noise("uniform:1"), (20000,), rng)
+    assert (np.abs(u) <= np.asarray(UNIFORM_BOX)).all() and (u != 0).all(axis=-1).all()
+    half = sample_noise(parse_noise("uniform:0.5"), (20000,), rng)
+    assert (half != 0).any(axis=-1).mean() == pytest.approx(0.5, abs=0.02)
+    g = sample_noise(parse_noise("gaussian:2"), (20000,), rng)
+    assert g.std() == pytest.approx(2.0, rel=0.03)
+    mix = sample_noise(parse_noise("0.3*gaussian:1+0.7*uniform:0"), (20000,), rng)
+    assert mix.std() == pytest.approx(0.3, rel=0.05)
+    with pytest.raises(BadInput, match="above 1"):
+        parse_noise("uniform:1.5")
+
+
+def test_dropped_frames_keep_the_span_and_the_times():
+    from crowdflow.learn.noise import drop_frames
+
+    ds = make_fields(grid=GridSpec(x0=0, y0=0, dx=1, nx=2, ny=2), time=np.arange(101) * 0.1, fps=10.0,
+                     u=np.zeros((101, 2, 2)), v=np.zeros((101, 2, 2)))
+    kept = drop_frames(ds, 0.7, seed=3)
+    t = kept.time.values
+    assert len(t) == 2 + round(99 * 0.3) and t[0] == 0.0 and t[-1] == pytest.approx(10.0)
+    assert np.all(np.diff(t) > 0)
