@@ -377,3 +377,13 @@ def test_device_option_is_checked(tmp_path):
     if not torch.cuda.is_available():
         res = runner.invoke(app, ["simulate", "--scene", "bottleneck", "--device", "cuda", "--cache-dir", str(tmp_path)])
         assert res.exit_code == 2 and "no CUDA GPU is available here" in res.output
+
+
+def test_scene_file_events_load_with_their_defaults(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text(GOOD + '\n[[events]]\ntime = 2\nkind = "repel"\nat = "POINT (3.5 4)"\n'
+                 '\n[[events]]\ntime = 4\nkind = "add-obstacle"\nat = "POINT (3.5 3)"\nradius = 0.3\n')
+    cfg = load_scene(f)
+    repel, pillar = cfg.events
+    assert (repel.kind, repel.time, repel.radius, repel.is_force) == ("repel", 2.0, 1.5, True)
+    assert pillar.obstacle.area == pytest.approx(math.pi * 0.09, rel=0.01) and not pillar.is_force
