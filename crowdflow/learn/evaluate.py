@@ -10,6 +10,8 @@ robustness conditions; the report itself (JSON, CSV, PNG, tables) is `crowdflow.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 import math
 import re
@@ -359,7 +361,8 @@ def _input_path(value: Any) -> Path:
     return Path(value)
 
 
-def _eval_fn(ctx) -> dict[str, Any]:
+def _eval_fn(ctx, report=None) -> dict[str, Any]:
+    """The stage function: read the inputs, evaluate, write the report files (report: status lines)."""
     from crowdflow.io.fields import open_fields
     from crowdflow.io.flowfile import open_flow
 
@@ -372,7 +375,7 @@ def _eval_fn(ctx) -> dict[str, Any]:
               for k, v in ctx.inputs.items()}
     try:
         rep = run_evaluation(fields=fields, options=EvalOptions.from_params(ctx.params), models=models,
-                             train_fields=train_fields, flow=flow, source=source, report=ctx.params.get("_say"))
+                             train_fields=train_fields, flow=flow, source=source, report=report)
     finally:
         if flow is not None:
             flow.close()
@@ -414,18 +417,9 @@ def run_eval(*, fields: Path | Any, options: EvalOptions, store, flow: Path | An
     if not label:
         label = fields.manifest.get("label", "") if isinstance(fields, Entry) else Path(fields).name
     params = options.to_params()
-    stage = Stage(name=EVAL.name, version=EVAL.version, fn=_with_reporter(report), outputs=EVAL.outputs,
-                  ignore=EVAL.ignore)
+    stage = dataclasses.replace(EVAL, fn=functools.partial(_eval_fn, report=report))  # same name, version: same key
     return run_stage(stage, inputs=inputs, params=params, store=store, force=force, out=out, label=label,
                      report=report)
-
-
-def _with_reporter(report):
-    """The eval stage function with progress lines going to `report` (not part of the key)."""
-    def fn(ctx):
-        ctx.params = {**ctx.params, "_say": report}
-        return _eval_fn(ctx)
-    return fn
 
 
 # --- for pipelines: a [[stage]] table -> options; the printed report ---------------------------
