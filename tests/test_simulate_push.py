@@ -16,11 +16,23 @@ MATERIALS = {"mpm-eps1": dict(eps=1.0, k=0.0), "mpm-eps100": dict(eps=100.0, k=0
              "crowd": dict(eps=1.0, k=1.0)}
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread (fastest for a few hundred people), restored afterwards for the other tests."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def resistance():
+    n = torch.get_num_threads()
     torch.set_num_threads(1)
     cfg = load_scene("enclosed-push")
-    return {name: measure_resistance(Material.from_values(vals).params(cfg.radius)) for name, vals in MATERIALS.items()}
+    out = {name: measure_resistance(Material.from_values(vals).params(cfg.radius)) for name, vals in MATERIALS.items()}
+    torch.set_num_threads(n)
+    return out
 
 
 def test_standard_mpm_has_no_shear_resistance_and_eps_sets_its_compression_resistance(resistance):
@@ -38,7 +50,6 @@ def test_crowd_material_resists_compression_and_lets_people_slide(resistance):
 
 
 def test_pushed_into_the_closed_end_only_the_crowd_material_keeps_a_human_density():
-    torch.set_num_threads(1)
     cfg = load_scene("enclosed-push").replace(fps=5.0)
     peak = {}
     for name, vals in MATERIALS.items():

@@ -16,12 +16,20 @@ JUELICH = Path(__file__).parents[1].parent / "shared" / "data" / "juelich" / "04
 pytestmark = pytest.mark.realdata
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread (fastest for a few hundred people), restored afterwards for the other tests."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def test_juelich_from_real_starts_conserves_people_and_leaves_through_the_entrance():
     if not JUELICH.is_file():
         pytest.skip(f"real data absent: {JUELICH} (see ../shared/data/README.md)")
     from crowdflow.io.trajectories import read_trajectories
 
-    torch.set_num_threads(1)
     traj = read_trajectories(JUELICH)
     cfg = load_scene("juelich-bottleneck").replace(fps=5.0)
     crowd = crowd_from_trajectories(traj, cfg)
