@@ -233,6 +233,7 @@ def test_cli_writes_trajectories_pedpy_reads_fields_and_video_then_caches(tmp_pa
     assert "people out" in res.output and "corridor" in res.output and "ms per step" in res.output
     summary = json.loads((out / "summary.json").read_text())
     assert summary["people"] == 60 and summary["exits"][0]["width"] == pytest.approx(1.5)
+    assert sum(summary["exits"][0]["per_second"]) == summary["exits"][0]["people"] == summary["left"]
     people = np.loadtxt(out / "people.csv", delimiter=",", skiprows=1)
     assert people.shape[1] == 8 and np.unique(people[:, 0]).size == 60 and np.isfinite(people).all()
     traj = pedpy.load_trajectory(trajectory_file=out / "trajectories.txt")

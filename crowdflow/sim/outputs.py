@@ -48,6 +48,7 @@ class ExitFlow:
     last: float | None
     flow: float | None
     peak_stress_near: float | None = None
+    per_second: tuple[int, ...] = ()  # people out in each second of the run (the N-t curve's steps)
 
 
 def exit_flows(rec: SimRecord, cfg: SceneConfig, grid: GridSpec) -> list[ExitFlow]:
@@ -61,9 +62,12 @@ def exit_flows(rec: SimRecord, cfg: SceneConfig, grid: GridSpec) -> list[ExitFlo
         n = len(times)
         flow = (n - 1) / (times[-1] - times[0]) if n > 1 and times[-1] > times[0] else None
         near = shapely.distance(shapely.points(gx, gy), e.area) <= e.depth + 1.0
+        t_end = float(rec.time[-1])
+        per_second = np.histogram(times, bins=np.arange(0.0, math.ceil(t_end) + 1.0))[0] if t_end > 0 else []
         out.append(ExitFlow(name=e.name, width=e.width, people=n, first=float(times[0]) if n else None,
                             last=float(times[-1]) if n else None, flow=flow,
-                            peak_stress_near=float(stress[:, near].max()) if near.any() else None))
+                            peak_stress_near=float(stress[:, near].max()) if near.any() else None,
+                            per_second=tuple(int(c) for c in per_second)))
     return out
 
 
