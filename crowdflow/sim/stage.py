@@ -119,7 +119,7 @@ def _simulate_fn(ctx: StageContext) -> dict[str, Any]:
     return {"summary": summary}
 
 
-SIMULATE = Stage(name="simulate", version=3, fn=_simulate_fn,
+SIMULATE = Stage(name="simulate", version=4, fn=_simulate_fn,
                  outputs=(O.FIELDS, O.TRAJECTORIES, O.PEOPLE, O.GEOMETRY, O.STRESS_MAP, O.SUMMARY),
                  ignore=("threads", "device"))
 
