@@ -67,6 +67,24 @@ def pair_geometry(x: torch.Tensor, i: torch.Tensor, j: torch.Tensor, tiny: float
     return e, dist
 
 
+def pair_axes(x: torch.Tensor, i: torch.Tensor, j: torch.Tensor, tiny: float):
+    """`pair_geometry` one component at a time: (e_x [E], e_y [E], dist [E]), contiguous."""
+    x0, x1 = x[:, 0], x[:, 1]
+    rx = x0.index_select(0, i) - x0.index_select(0, j)
+    ry = x1.index_select(0, i) - x1.index_select(0, j)
+    d2 = rx * rx + ry * ry
+    close = d2 < tiny * tiny
+    dist = torch.sqrt(torch.where(close, torch.full_like(d2, tiny * tiny), d2))
+    ex, ey = rx / dist, ry / dist
+    if bool(close.any()):  # rare: people at one spot get a fixed direction, opposite for (j, i)
+        table = _directions(x)
+        sign = torch.where(i > j, 1.0, -1.0).to(x.dtype)
+        pick = table.index_select(0, (i + j) % table.shape[0])
+        ex = torch.where(close, sign * pick[:, 0], ex)
+        ey = torch.where(close, sign * pick[:, 1], ey)
+    return ex, ey, dist
+
+
 def _directions(x: torch.Tensor, n: int = 16) -> torch.Tensor:
     """[n, 2] unit vectors at golden-angle steps (spread directions for coincident people)."""
     ang = _GOLDEN * torch.arange(n, dtype=torch.float64)
@@ -94,17 +112,21 @@ def contribution(ctx: ForceContext) -> Contribution:
     i, j = alive_pairs_once(ctx)  # each pair once: geometry once, scattered to both ends
     n = s.n
     tiny = 1e-4 * float(torch.as_tensor(p.r_a).min().clamp_min(1e-12))
-    e, dist = pair_geometry(s.x, i, j, tiny)  # e points from j to i
+    ex, ey, dist = pair_axes(s.x, i, j, tiny)  # e points from j to i
     push_i, contact_i = resistance(p, i, dist)
     shared = all(torch.as_tensor(v).ndim == 0 for v in (p.r_a, p.r_b, p.k))
     push_j, contact_j = (push_i, contact_i) if shared else resistance(p, j, dist)
-    ends = torch.cat((i, j))
-    f = torch.cat((push_i.unsqueeze(-1) * e, -push_j.unsqueeze(-1) * e))  # i pushed along e, j against
+
+    def scatter(on_i: torch.Tensor, on_j: torch.Tensor) -> torch.Tensor:
+        # one channel at a time: 1D index_add is much faster on CPU than [E, C] with a small C
+        return s.x.new_zeros(n).index_add(0, i, on_i).index_add(0, j, on_j)
+
+    force = torch.stack((scatter(push_i * ex, -push_j * ex), scatter(push_i * ey, -push_j * ey)), -1)
     if "stress" not in p.terms:
-        return Contribution(force=s.x.new_zeros((n, 2)).index_add(0, ends, f))
-    ee = torch.cat((e * e[:, :1], e * e[:, 1:]), -1)  # e e^T, the same seen from both ends
-    c = torch.cat((contact_i, contact_j)).to(e.dtype).unsqueeze(-1)
-    sums = s.x.new_zeros((n, 6)).index_add(0, ends, torch.cat((f, c * ee.repeat(2, 1)), -1))  # one scatter
-    force, M = sums[:, :2], sums[:, 2:].reshape(n, 2, 2)
+        return Contribution(force=force)
+    ci, cj = contact_i.to(ex.dtype), contact_j.to(ex.dtype)
+    xx, xy, yy = ex * ex, ex * ey, ey * ey  # e e^T, the same seen from both ends
+    mxx, mxy, myy = scatter(ci * xx, cj * xx), scatter(ci * xy, cj * xy), scatter(ci * yy, cj * yy)
+    M = torch.stack((torch.stack((mxx, mxy), -1), torch.stack((mxy, myy), -1)), -2)
     affine = -stress_scale(ctx)[:, None, None] * saturate(M)  # - f_t of eq. 11
     return Contribution(force=force, affine=affine)
