@@ -89,12 +89,15 @@ def neighbour_pairs_once(positions: torch.Tensor, radius: float) -> tuple[torch.
     cnt, first = _bin_lookup(skey, nkey, n_bins)
     total = int(cnt.sum())
     block_start = torch.cumsum(cnt, 0) - cnt
-    src = block_of_each(block_start, total)
+    src = block_of_each(block_start, total)  # the (particle, bin) block of each candidate
     c = first.index_select(0, src) + torch.arange(total, device=dev) - block_start.index_select(0, src)
-    a = src // len(_HALF)  # sorted index of the scanning particle; c: of the candidate
+    per_particle = cnt.reshape(n, len(_HALF)).sum(1)
+    a = block_of_each(torch.cumsum(per_particle, 0) - per_particle, total)  # sorted index of the scanner
     xs = x.index_select(0, order)
-    d2 = ((xs.index_select(0, a) - xs.index_select(0, c)) ** 2).sum(-1)
-    keep = torch.nonzero((c > a) & (d2 < radius * radius)).squeeze(1)  # later bins have larger keys
+    x0, x1 = xs[:, 0].contiguous(), xs[:, 1].contiguous()  # one component at a time: 1D gathers
+    dx = x0.index_select(0, a) - x0.index_select(0, c)
+    dy = x1.index_select(0, a) - x1.index_select(0, c)
+    keep = torch.nonzero((c > a) & (dx * dx + dy * dy < radius * radius)).squeeze(1)  # later bins: larger keys
     return order.index_select(0, a.index_select(0, keep)), order.index_select(0, c.index_select(0, keep))
 
 
