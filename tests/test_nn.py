@@ -151,6 +151,11 @@ def test_cvae_shapes_kl_and_prior_samples(shape, one_thread):
     loss.backward()
     for name, p in net.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    untrained = net.sample(v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(untrained, torch.zeros_like(untrained))  # no residual force before training
+    with torch.no_grad():
+        for d in net.decoders:
+            d[-1].weight.normal_(std=0.3)
     s1 = net.sample(v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(3))
     s2 = net.sample(v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(3))
     s3 = net.sample(v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(4))

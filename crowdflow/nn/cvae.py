@@ -73,6 +73,9 @@ class ResidualCVAE(nn.Module):
         self.encoder = _conv_block(2 + config.embed, config.hidden, 2 * config.latent)
         self.decoders = nn.ModuleList(_conv_block(config.latent + config.embed, config.hidden, 2)
                                       for _ in range(config.decoders))
+        for d in self.decoders:  # an untrained residual is no force at all, not random forcing
+            nn.init.zeros_(d[-1].weight)
+            nn.init.zeros_(d[-1].bias)
         self.mix = nn.Conv2d(config.embed, config.decoders, 3, padding=1)
 
     def condition(self, grid_velocity: torch.Tensor, grid_mass: torch.Tensor, velocity_scale: float) -> torch.Tensor:
