@@ -38,18 +38,18 @@ def wall_lookup(x: torch.Tensor, scene: Scene) -> tuple[torch.Tensor, torch.Tens
     f = scene.fine
     h = g.dx / f
     nxf, nyf = g.nx * f, g.ny * f
-    fx = (x[:, 0] - g.x0) / h - 0.5
-    fy = (x[:, 1] - g.y0) / h - 0.5
-    ix = fx.detach().floor().clamp(0, max(nxf - 2, 0))
-    iy = fy.detach().floor().clamp(0, max(nyf - 2, 0))
-    tx = (fx - ix).clamp(0.0, 1.0).unsqueeze(-1)
-    ty = (fy - iy).clamp(0.0, 1.0).unsqueeze(-1)
-    i0 = (iy * nxf + ix).long()
-    dx1 = 1 if nxf > 1 else 0
-    dy1 = nxf if nyf > 1 else 0
-    corners = scene.wall_fine.index_select(0, torch.cat((i0, i0 + dx1, i0 + dy1, i0 + dy1 + dx1)))
-    c00, c10, c01, c11 = corners.reshape(4, -1, 3)
-    val = (1 - ty) * ((1 - tx) * c00 + tx * c10) + ty * ((1 - tx) * c01 + tx * c11)
+    u = (x - x.new_tensor([g.x0, g.y0])) / h - 0.5  # [N, 2] in fine-node units, both axes at once
+    base = torch.minimum(u.detach().floor().clamp_min(0), u.new_tensor([max(nxf - 2, 0), max(nyf - 2, 0)]))
+    t = (u - base).clamp(0.0, 1.0)
+    b = base.long()
+    step = torch.tensor([0, 1 if nxf > 1 else 0, nxf if nyf > 1 else 0, 0], device=x.device)
+    step[3] = step[1] + step[2]
+    corner = (b[:, 1] * nxf + b[:, 0]).unsqueeze(1) + step  # [N, 4]: (x0 y0), (x1 y0), (x0 y1), (x1 y1)
+    vals = scene.wall_fine.index_select(0, corner.reshape(-1)).reshape(-1, 4, 3)
+    wx = torch.stack((1 - t[:, 0], t[:, 0]), -1)
+    wy = torch.stack((1 - t[:, 1], t[:, 1]), -1)
+    w = (wy.unsqueeze(-1) * wx.unsqueeze(-2)).reshape(-1, 4, 1)
+    val = (w * vals).sum(1)
     nrm = val[:, 1:]
     return val[:, 0], nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-6)
 
@@ -76,10 +76,9 @@ def wall_projection(x: torch.Tensor, v: torch.Tensor, scene: Scene, margin: floa
 def leaving(x: torch.Tensor, scene: Scene) -> torch.Tensor:
     """[N] bool: outside the grid or in an exit cell."""
     g: GridSpec = scene.grid
-    cx = torch.floor((x[:, 0] - g.x0) / g.dx)
-    cy = torch.floor((x[:, 1] - g.y0) / g.dx)
-    outside = (cx < 0) | (cx >= g.nx) | (cy < 0) | (cy >= g.ny) | ~torch.isfinite(cx + cy)
+    c = torch.floor((x - x.new_tensor([g.x0, g.y0])) / g.dx)  # [N, 2] cell (column, row)
+    outside = ((c < 0) | (c >= c.new_tensor([g.nx, g.ny]))).any(-1)
     if not scene.exits:
         return outside
-    cell = (cy.clamp(0, g.ny - 1) * g.nx + cx.clamp(0, g.nx - 1)).long()
-    return outside | scene.exit_cell[cell]
+    cl = torch.minimum(c.clamp_min(0), c.new_tensor([g.nx - 1, g.ny - 1])).long()
+    return outside | scene.exit_cell.index_select(0, cl[:, 1] * g.nx + cl[:, 0])
