@@ -1,12 +1,13 @@
 """extract + grid of a rendered video recovers the true people field (relative error over occupied cells).
 
-Bounds (relative squared error against the people field, 40 px/m, clean camera, 0.5 m cells, the
-2 s windows below; measured values in brackets):
-- perfect flow with the true mask: < 0.02 (0.001: only the body's pixels spread over cells);
-- perfect flow over every pixel (no mask): > 0.3 (0.68 demo, 0.77 Juelich: the still floor dilutes);
-- Farneback + the background mask: < 0.15, the issue's target (0.092 demo, 0.085 Juelich; on 4 s
-  windows 0.057 and 0.050, as the background median is better over a longer clip);
-- `extract` and `grid` at their defaults: < 0.15 on the demo (DIS medium: 0.117; it is 0.17 on the
+Relative squared error against the people field (PedPy-smoothed velocities), 40 px/m, clean camera,
+0.5 m cells, on the 2 s windows below (measured values in brackets; the 4 s table is in
+crowdflow.synth.accuracy and the issue's closing note):
+- perfect flow with the true mask: < 0.15 (0.096 demo, 0.033 Juelich): the frame-to-frame motion
+  the video shows is not the smoothed velocity, and a body's pixels spread over cells;
+- perfect flow over every pixel (no mask): > 0.3 (0.69 demo, 0.77 Juelich): the floor dilutes it;
+- Farneback, stride 2, background mask: < 0.15, the issue's target (0.078 demo, 0.065 Juelich);
+- `extract` and `grid` at their defaults: < 0.15 on the demo (DIS medium: 0.106; 0.19 on the
   Juelich run, where DIS's finest scale 1 misses the slow motion, so that one is not asserted).
 """
 
@@ -41,13 +42,13 @@ def _errors(scene, tmp_path: Path, extracts: dict[str, ExtractParams]) -> dict[s
     return out
 
 
-FARNEBACK = ExtractParams(method="farneback", mask="median")
+FARNEBACK = ExtractParams(method="farneback", stride=2, mask="median")
 
 
 def test_extract_and_grid_recover_the_demo_people_field(tmp_path):
     scene = render_scene("demo", camera="clean", folder=tmp_path / "demo", dxs_m=(0.5,), start=8.0, duration=2.0)
     err = _errors(scene, tmp_path, {"farneback": FARNEBACK, "defaults": ExtractParams()})
-    assert err["truth_truemask"] < 0.02, err
+    assert err["truth_truemask"] < BOUND, err
     assert err["truth_nomask"] > 0.3, err
     assert err["farneback"] < BOUND, err
     assert err["defaults"] < BOUND, err
@@ -59,6 +60,6 @@ def test_extract_and_grid_recover_the_juelich_people_field(tmp_path):
         pytest.skip(f"real data not found at {JUELICH}")
     scene = render_scene("bottleneck", camera="clean", folder=tmp_path / "b", dxs_m=(0.5,), start=20.0, duration=2.0)
     err = _errors(scene, tmp_path, {"farneback": FARNEBACK})
-    assert err["truth_truemask"] < 0.02, err
+    assert err["truth_truemask"] < BOUND, err
     assert err["truth_nomask"] > 0.3, err
     assert err["farneback"] < BOUND, err
