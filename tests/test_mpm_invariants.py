@@ -116,3 +116,32 @@ def test_gradients_reach_eps_k_velocities_and_weights_through_a_checkpointed_rol
     for a, b in zip(plain, ckpt):
         assert a is not None and torch.isfinite(a).all() and a.abs().sum() > 0
         assert torch.allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_a_uniform_grid_force_accelerates_everyone_equally():
+    """grid_force(velocity, mass) -> force: F = m a on every node gives every person dv = a dt."""
+    s = random_crowd(50, OPEN, speed=0.0, seed=7)
+    a = torch.tensor([0.5, -0.25])
+    seen = []
+
+    def push(velocity, mass):
+        seen.append((velocity.shape, mass.shape))
+        return mass.unsqueeze(-1) * a
+
+    out, grid = step_full(s, OPEN, crowd_params(terms=()), 0.1, grid_force=[push])
+    assert seen == [((12, 12, 2), (12, 12))]
+    assert torch.allclose(out.v, (0.1 * a).expand_as(out.v), atol=1e-6)
+
+
+def test_parameters_may_come_from_a_function_of_the_state_each_step():
+    scene = room(6.0)
+    s = random_crowd(40, scene, seed=8)
+    calls = []
+
+    def params_now(state):
+        calls.append(state.t)
+        return crowd_params().replace(eps=torch.full_like(state.J, 2.0))  # per-particle eps [N], as NN_eps gives
+
+    out = advance(s, scene, params_now, 0.2)
+    assert len(calls) == out.substeps and calls == sorted(calls)
+    assert torch.isfinite(out.state.x).all()
