@@ -139,8 +139,21 @@ def _eval(params: dict[str, Any], ctx: RunContext) -> StageResult:
                     report=ctx.report)
 
 
+def _analyze(params: dict[str, Any], ctx: RunContext) -> StageResult:
+    from crowdflow.analysis.stage import run_analyze
+
+    params = dict(params)
+    source = "predict" if params.pop("prediction", False) else "grid"
+    fields = _path(ctx, params.pop("fields", None)) or _need(ctx, source, "analyze").entry
+    quantity = params.pop("quantity", "divergence")
+    over = _path(ctx, params.pop("over", None))
+    _check_keys(params, ("png", "video"), "analyze")
+    return run_analyze(fields, quantity=quantity, store=ctx.store, png=bool(params.get("png", False)),
+                       video=bool(params.get("video", False)), over=over, force=ctx.force)
+
+
 ADAPTERS: dict[str, Adapter] = {"synth": _synth, "extract": _extract, "grid": _grid, "train": _train,
-                                "predict": _predict, "eval": _eval}
+                                "predict": _predict, "eval": _eval, "analyze": _analyze}
 
 
 def load_pipeline(path: Path) -> list[tuple[str, dict[str, Any]]]:
