@@ -3,10 +3,16 @@
     particle forces -> P2G (eq. 2, 11) -> grid forces and update (eq. 3) -> boundary (eq. 4)
     -> G2P (eq. 5-7) -> walls, exits, entries
 
-The stencil of x^n is computed once and serves P2G, the scene lookup and G2P (eq. 5-6 use w^n).
-All forces ride on one scatter: node i receives w_ip [m_p v_p + dt f_p + (m_p C_p + dt A_p)(x_i - x_p)]
-where f_p sums the per-particle forces and A_p the affine ones (the stress G_p, eq. 8).
-No tensor autograd needs is written in place.
+The stencil of x^n is computed once and serves P2G, the goal lookup and G2P (eq. 5-6 use w^n).
+All forces ride on the P2G scatter: node i receives
+w_ip [m_p v_p + dt f_p + (m_p C_p + dt A_p)(x_i - x_p)], where f_p sums the per-particle forces and
+A_p the affine ones (the stress G_p, eq. 8, less its traction along contacts, eq. 11).
+No tensor autograd needs is written in place. The repulsion's neighbour list (a Verlet list) rides
+along in `ParticleState.neighbours` and is rebuilt when stale; it changes no result.
+
+Performance notes (CPU): transfers work one velocity component at a time on contiguous [N, 9]
+tensors, and pair terms one component at a time on [E] tensors; torch's kernels on [N, 9, 2] or
+[E, 6] layouts with reductions over small middle axes were 2-3x slower.
 
 Grid-force callbacks (NN_alpha, the CVAE of the learning issue) are called as
 `grid_force(velocity [ny, nx, 2], mass [ny, nx]) -> force [ny, nx, 2]` with the P2G velocity
