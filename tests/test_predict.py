@@ -74,3 +74,30 @@ def test_fields_of_another_grid_are_refused(trained, tmp_path):
     r = CliRunner().invoke(app, ["predict", "--model", str(trained / "model.pt"), "--fields", str(tmp_path / "g.nc"),
                                  "--cache-dir", str(trained / "cache")])
     assert r.exit_code == 2 and "trained on grid 12 x 10" in r.output
+
+
+def test_predicted_flow_has_the_flow_h5_layout(tmp_path):
+    from crowdflow.io.flowfile import open_flow
+    from tests.test_train import drifting_blob
+    grid = GridSpec(x0=0.0, y0=0.0, dx=10.0, nx=12, ny=10)
+    ds = drifting_blob(30, speed=40.0, grid=grid)
+    ds.attrs.update({"space_units": "px", "units": "px s-1", "pixel_size": 1.0, "frame_width": 120.0,
+                     "frame_height": 100.0})
+    write_fields(ds, tmp_path / "f.nc")
+    runner = CliRunner()
+    common = ["--cache-dir", str(tmp_path / "cache")]
+    r = runner.invoke(app, ["train", "--fields", str(tmp_path / "f.nc"), "--model", "fluid", "--epochs", "1",
+                            "--radius", "3", "--clip", "0.2s", "--clips-per-epoch", "1", "-o",
+                            str(tmp_path / "m.pt"), *common])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["predict", "--model", str(tmp_path / "m.pt"), "--fields", str(tmp_path / "f.nc"),
+                            "--start", "1", "--horizon", "0.3s", "--flow", "--trials", "2", *common])
+    assert r.exit_code == 0, r.output
+    path = next((tmp_path / "cache" / "predict").rglob("flow_pred.h5"))
+    flow = open_flow(path)
+    pred = xr.open_dataset(next((tmp_path / "cache" / "predict").rglob("prediction.nc"))).load()
+    assert (flow.n, flow.height, flow.width) == (3, 100, 120)
+    arr = np.stack([flow.read(i) for i in range(flow.n)])
+    # G2P of the grid prediction, in px per frame: where the crowd moves right, so does the flow
+    assert np.nanmax(arr[..., 0]) == pytest.approx(pred.u.values.max() / 10.0, rel=0.2)
+    assert "trial" not in pred.dims  # a deterministic model writes no per-trial copies
