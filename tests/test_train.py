@@ -140,3 +140,31 @@ def test_cuda_without_a_gpu_is_one_line(tmp_path, monkeypatch):
     write_fields(drifting_blob(10), tmp_path / "f.nc")
     r = CliRunner().invoke(app, ["train", "--fields", "f.nc", "--device", "cuda"])
     assert r.exit_code == 2 and "no CUDA device" in r.output and "--device cpu" in r.output
+
+
+def test_people_entering_the_view_join_the_rollout():
+    from crowdflow.learn.data import Clip
+    from crowdflow.learn.train import entries_of, scene_for, start_people
+    from crowdflow.learn.model import rollout
+    # a crowd that fills the left edge from frame 3 on
+    grid = GRID
+    n = 8
+    m = np.zeros((n, grid.ny, grid.nx))
+    u = np.zeros_like(m)
+    m[:, 3:7, 5:8] = 2.0  # the crowd present from the start
+    u[:, 3:7, 5:8] = 0.5
+    m[3:, 2:8, 0:2] = 2.0  # people walking in at the left edge
+    u[3:, 2:8, 0:2] = 1.0
+    ds = make_fields(grid=grid, time=np.arange(n) / 10, fps=10, space_units="m", u=u, v=np.zeros_like(u), mass=m)
+    s = series_from_fields(ds)
+    model = CrowdMPM(load_variant("fluid"), DataScales(radius=0.3, velocity_scale=1.0, frame_dt=0.1))
+    opts = TrainOptions(radius=0.3)
+    clip = Clip(0, 0, tuple(range(1, n)))
+    people = start_people(model, s, 0, opts=opts, seed=0)
+    with torch.no_grad():
+        without = rollout(model, people, scene_for(s), s.time[1:])
+        with_entries = rollout(model, people, scene_for(s), s.time[1:], entries=entries_of(s, clip, opts=opts, seed=0))
+    assert without.mass[-1][2:8, 0:2].sum() < 1e-3
+    assert with_entries.mass[-1][2:8, 0:2].sum() > 0.5 * np.pi * 0.3**2
+    assert with_entries.positions.shape[1] > without.positions.shape[1]
+    assert not with_entries.alive[0, people.n:].any()  # the newcomers are not there at the start

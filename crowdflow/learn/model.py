@@ -12,6 +12,7 @@ CVAE residual m * velocity_scale * x^ (eq. 14).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -174,7 +175,7 @@ class Rollout:
 
 def rollout(model: CrowdMPM, state: ParticleState, scene: Scene, times: torch.Tensor | list[float], *,
             residual: bool = True, generator: torch.Generator | None = None,
-            joins: dict[int, ParticleState] | None = None, checkpoint: bool = False) -> Rollout:
+            entries: Callable[[int, torch.Tensor], ParticleState | None] | None = None) -> Rollout:
     """Roll the people forward to each of `times` (absolute, s, increasing, > state.t).
 
     Args:
@@ -184,8 +185,8 @@ def rollout(model: CrowdMPM, state: ParticleState, scene: Scene, times: torch.Te
         times: [T] times to report the field at (continuous: any values).
         residual: use the CVAE residual (where the variant has one).
         generator: random source of the CVAE's latent samples.
-        joins: people joining at the start of interval k (key k: before reaching times[k]).
-        checkpoint: recompute each interval in the backward pass (bounded memory).
+        entries: people who enter the view: called after reaching times[k] with k and the people's
+            grid mass then ([ny, nx]); the people it returns join from that time on.
     """
     grid = scene.grid
     cfl = model.variant.train.max_substep_cfl
@@ -194,8 +195,6 @@ def rollout(model: CrowdMPM, state: ParticleState, scene: Scene, times: torch.Te
     vels, masses, pos, alive = [], [], [], []
     t = state.t
     for k, t_next in enumerate([float(x) for x in times]):
-        if joins and k in joins:
-            state = join(state, joins[k])
         n = substeps(t_next - t, speed, grid.dx, cfl)
         dt = (t_next - t) / n
 
@@ -210,6 +209,14 @@ def rollout(model: CrowdMPM, state: ParticleState, scene: Scene, times: torch.Te
         pos.append(state.x.detach())
         alive.append(state.alive)
         t = t_next
+        if entries is not None and k + 1 < len(times):
+            new = entries(k, m.detach())
+            if new is not None and new.n:
+                state = join(state, new.to(device=state.x.device))
+    if len({p.shape[0] for p in pos}) > 1:  # people joined: pad the earlier frames' tensors
+        n_all = pos[-1].shape[0]
+        pos = [torch.cat((p, p.new_full((n_all - p.shape[0], 2), float("nan")))) for p in pos]
+        alive = [torch.cat((a, a.new_zeros(n_all - a.shape[0]))) for a in alive]
     return Rollout(velocity=torch.stack(vels), mass=torch.stack(masses), positions=torch.stack(pos),
                    alive=torch.stack(alive), state=state)
 

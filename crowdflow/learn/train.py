@@ -23,7 +23,7 @@ from crowdflow.errors import BadInput, NumericalError
 from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
 from crowdflow.learn.data import Clip, FieldSeries, clips_of, velocity_scale
 from crowdflow.learn.model import CrowdMPM, DataScales, observe, rollout
-from crowdflow.learn.sampling import refine_velocities, sample_from_frame
+from crowdflow.learn.sampling import refine_velocities, sample_entries, sample_from_frame
 from crowdflow.learn.variants import Variant
 from crowdflow.mpm.scene import Scene
 
@@ -48,6 +48,8 @@ class TrainOptions:
             made the continuous convolution ~80x slower).
         dataset: a name for the checkpoint.
         walkable: optional shapely polygon for the scene (walls).
+        sample_threshold: occupied-cell threshold of the sampling.
+        entries: people entering the view during a clip join where the observed field shows them.
     """
 
     epochs: int = 10
@@ -61,6 +63,7 @@ class TrainOptions:
     dataset: str = ""
     walkable: object = None
     sample_threshold: float = 0.2
+    entries: bool = True
     extra: dict = field(default_factory=dict)
 
 
@@ -111,6 +114,17 @@ def model_device(model: CrowdMPM) -> torch.device:
     return p.device if p is not None else torch.device("cpu")
 
 
+def entries_of(s: FieldSeries, clip: Clip, *, opts: TrainOptions, seed: int):
+    """The rollout's entry callback: people the observed frame clip.frames[k] shows arriving."""
+    def entries(k: int, model_mass: torch.Tensor):
+        frame = clip.frames[k]
+        if not bool(s.valid[frame]):
+            return None
+        return sample_entries(s.fields, frame, model_mass.cpu().numpy(), radius=opts.radius, seed=seed,
+                              threshold=opts.sample_threshold, ref_mass=s.ref_mass, walkable=opts.walkable)
+    return entries
+
+
 def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts: TrainOptions, seed: int,
               residual: bool) -> tuple[torch.Tensor, int]:
     """Mean squared velocity error over the clip's observed frames (dimensionless) and their count."""
@@ -119,7 +133,8 @@ def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts
         return torch.zeros(()), 0
     times = s.time[list(clip.frames)]
     gen = generator(seed, state.x.device)
-    out = rollout(model, state, scene, times, residual=residual, generator=gen)
+    out = rollout(model, state, scene, times, residual=residual, generator=gen,
+                  entries=entries_of(s, clip, opts=opts, seed=seed) if opts.entries else None)
     keep = s.valid[list(clip.frames)]
     if not bool(keep.any()):
         return torch.zeros(()), 0
