@@ -101,3 +101,16 @@ def test_predicted_flow_has_the_flow_h5_layout(tmp_path):
     # G2P of the grid prediction, in px per frame: where the crowd moves right, so does the flow
     assert np.nanmax(arr[..., 0]) == pytest.approx(pred.u.values.max() / 10.0, rel=0.2)
     assert "trial" not in pred.dims  # a deterministic model writes no per-trial copies
+
+
+def test_crowdmpm_is_a_predictor_like_any_baseline():
+    from crowdflow.learn.crowdmpm_predictor import CrowdMPMPredictor
+    from crowdflow.learn.predictor import Predictor
+    from tests.test_train import drifting_blob
+    ds = drifting_blob(30)
+    p = CrowdMPMPredictor.from_variant("fluid", radius=0.3, epochs=1, clip_s=0.2, clips_per_epoch=1)
+    assert isinstance(p, Predictor) and p.n_params == 1 and not p.stochastic
+    p.fit([ds.isel(time=slice(0, 18))], [ds.isel(time=slice(18, 24))])
+    out = p.predict(ds, 20, np.array([0.1, 0.25]), trials=2, seed=1)
+    assert out.shape == (2, 2, 10, 12, 2) and np.isfinite(out).all()
+    np.testing.assert_array_equal(out, p.predict(ds, 20, np.array([0.1, 0.25]), trials=2, seed=1))
