@@ -206,17 +206,22 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
     return rows
 
 
+FLOW_CHUNK_VALUES = 8_000_000  # predicted flow values held at once (32 MB of float32)
+
+
 def _add_flow_errors(row: RowResult, flow: FlowTruth, pred: np.ndarray, truth_flow) -> None:
-    """Errflow sums frame by frame (a [trials, H, W, 2] prediction at a time bounds memory)."""
+    """Errflow sums, a chunk of frames at a time ([trials, chunk, H, W, 2] bounds the memory)."""
     true, dt, crowd = truth_flow
-    for j in range(pred.shape[1]):
-        every, on_crowd = M.compute_flow_sums(
-            lattice=flow.lattice, predicted=pred[:, j:j + 1], truth_flow=true[j:j + 1], dt=dt[j:j + 1],
-            crowd=None if crowd is None else crowd[j:j + 1])
-        row.errors["errflow"].sums[:, j] += every[0][:, 0]
-        row.errors["errflow"].counts[j] += every[1][0]
-        row.errors["errflow_occupied"].sums[:, j] += on_crowd[0][:, 0]
-        row.errors["errflow_occupied"].counts[j] += on_crowd[1][0]
+    k, n = pred.shape[:2]
+    step = max(1, FLOW_CHUNK_VALUES // (k * true[0].size))
+    for j in range(0, n, step):
+        sl = slice(j, min(n, j + step))
+        every, on_crowd = M.compute_flow_sums(lattice=flow.lattice, predicted=pred[:, sl], truth_flow=true[sl],
+                                              dt=dt[sl], crowd=None if crowd is None else crowd[sl])
+        row.errors["errflow"].sums[:, sl] += every[0]
+        row.errors["errflow"].counts[sl] += every[1]
+        row.errors["errflow_occupied"].sums[:, sl] += on_crowd[0]
+        row.errors["errflow_occupied"].counts[sl] += on_crowd[1]
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -75,11 +75,14 @@ def compute_frame_sums(*, predicted: np.ndarray, truth: np.ndarray,
     """
     if predicted.shape[1:] != truth.shape:
         raise ValueError(f"predicted {predicted.shape} does not match truth {truth.shape}")
-    finite = np.isfinite(truth)
-    keep = np.broadcast_to(region, truth.shape[:-1]) & finite.all(axis=-1)
-    sq = ((predicted - np.where(finite, truth, 0.0)) ** 2).mean(axis=-1)  # mean of squared components
-    sq = np.where(keep, sq, 0.0)
-    return sq.reshape(sq.shape[0], sq.shape[1], -1).sum(axis=-1), keep.reshape(keep.shape[0], -1).sum(axis=-1)
+    finite = np.isfinite(truth[..., 0]) & np.isfinite(truth[..., 1])
+    keep = np.broadcast_to(region, truth.shape[:-1]) & finite  # [T, ...]
+    clean = np.nan_to_num(truth)
+    du = predicted[..., 0] - clean[..., 0]
+    dv = predicted[..., 1] - clean[..., 1]
+    sq = 0.5 * (du * du + dv * dv) * keep  # mean of squared components, 0 outside the region
+    k, t = sq.shape[:2]
+    return sq.reshape(k, t, -1).sum(axis=-1, dtype=np.float64), keep.reshape(t, -1).sum(axis=-1)
 
 
 def compute_frame_errors(*, predicted: np.ndarray, truth: np.ndarray, region: np.ndarray) -> np.ndarray:
