@@ -25,7 +25,7 @@ REPORT_SCHEMA = "crowdflow.eval"
 REPORT_VERSION = 1
 METRICS = ("errvel", "errvel_occupied", "errflow", "errflow_occupied")
 METRIC_LABELS = {
-    "errvel": "Errvel", "errvel_occupied": "Errvel occ.", "errflow": "Errflow", "errflow_occupied": "Errflow crowd",
+    "errvel": "Errvel", "errvel_occupied": "occupied", "errflow": "Errflow", "errflow_occupied": "crowd px",
 }
 
 
@@ -134,27 +134,38 @@ def robustness_entry(condition: str, rows: Sequence[RowResult], clean: dict) -> 
 
 
 def _fmt(x: float | None) -> str:
-    return "-" if x is None else f"{x:.4g}"
+    return "-" if x is None else f"{x:.3g}"
+
+
+def _count(n: int) -> str:
+    """1234 -> 1.2k, 263986 -> 264k, 3060000 -> 3.06M."""
+    if n < 1000:
+        return str(n)
+    if n < 1_000_000:
+        return f"{n / 1000:.3g}k"
+    return f"{n / 1e6:.3g}M"
 
 
 def render_table(report: dict):
     """The report as a rich Table (one row per predictor; errors at the horizon, mean / best)."""
+    from rich import box
     from rich.table import Table
 
     u = report["units"]
-    title = (f"Errvel {u['errvel']}, Errflow {u['errflow']} at {report['horizon_s']:g} s "
-             f"({report['n_starts']} start frames, mean / best of {report['trials']} trials)")
-    table = Table(title=title, title_justify="left")
+    title = (f"at {report['horizon_s']:g} s over {report['n_starts']} start frames: Errvel {u['errvel']} (interior, "
+             f"occupied), Errflow {u['errflow']} (interior, crowd pixels); stochastic rows: mean / best of "
+             f"{report['trials']} trials; cost: s per predicted s")
+    table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
     for col in ("predictor", "params", "inputs"):
         table.add_column(col, justify="left" if col == "predictor" else "right", no_wrap=col == "predictor")
     shown = [m for m in METRICS if any(r.get(m) for r in report["rows"])]
     for m in shown:
-        table.add_column(METRIC_LABELS[m], justify="right")
-    table.add_column("s / pred. s", justify="right")
+        table.add_column(METRIC_LABELS[m], justify="right", min_width=len(METRIC_LABELS[m]))
+    table.add_column("cost", justify="right")
     best = {m: min((r[m]["mean"] for r in report["rows"] if r.get(m) and r[m]["mean"] is not None), default=None)
             for m in shown}
     for r in report["rows"]:
-        cells = [r["name"], f"{r['n_params']:,}", str(r["n_input_frames"])]
+        cells = [r["name"], _count(r["n_params"]), str(r["n_input_frames"])]
         for m in shown:
             v = r.get(m)
             if not v:
@@ -163,7 +174,7 @@ def render_table(report: dict):
             text = _fmt(v["mean"]) if not r["stochastic"] else f"{_fmt(v['mean'])} / {_fmt(v['best'])}"
             cells.append(f"[bold]{text}[/]" if v["mean"] is not None and v["mean"] == best[m] else text)
         cost = r["s_per_predicted_s"]
-        cells.append("-" if cost is None else f"{cost:.2g}")
+        cells.append("-" if cost is None else f"{cost:.2g}" if cost >= 0.01 else f"{cost:.0e}")
         table.add_row(*cells)
     return table
 
