@@ -126,10 +126,11 @@ def sprites(x: np.ndarray, y: np.ndarray, k: np.ndarray, people: People, body: B
     off = np.arange(s)
     cols = c0[:, None, None] + off[None, None, :]  # [n, 1, s]
     rows = r0[:, None, None] + off[None, :, None]  # [n, s, 1]
-    dx = (cols + 0.5 - x[:, None, None]) / px_per_m  # m, image frame
-    dy = (rows + 0.5 - y[:, None, None]) / px_per_m
-    h = people.heading[k]
-    sc = people.scale[k][:, None, None]
+    f32 = np.float32  # offsets within a sprite: float32 is exact to ~1e-6 px
+    dx = ((c0 - x + 0.5).astype(f32)[:, None, None] + off.astype(f32)[None, None, :]) / f32(px_per_m)  # m
+    dy = ((r0 - y + 0.5).astype(f32)[:, None, None] + off.astype(f32)[None, :, None]) / f32(px_per_m)
+    h = people.heading[k].astype(f32)
+    sc = people.scale[k].astype(f32)[:, None, None]
     fwd = (dx * h[:, 0, None, None] + dy * h[:, 1, None, None]) / sc  # body frame, m
     lat = (-dx * h[:, 1, None, None] + dy * h[:, 0, None, None]) / sc
     q = np.sqrt((fwd / body.shoulder_half_depth) ** 2 + (lat / body.shoulder_half_width) ** 2)
