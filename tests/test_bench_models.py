@@ -43,3 +43,9 @@ def test_bench_quick_runs_extract_and_models(tmp_path):
     assert len(extract) == 3 and all(0 < r["error"] < 5 for r in extract)  # EPE in px/frame
     assert (out / "bench.csv").read_text().startswith("group,scene,name")
     assert (out / "bench.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_bench_group_lists_models_and_extract():
+    res = runner.invoke(app, ["bench", "--help"])
+    assert res.exit_code == 0
+    assert "models" in res.output and "extract" in res.output and "engine" in res.output
