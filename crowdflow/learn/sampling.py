@@ -34,21 +34,25 @@ def reference_mass(fields: xr.Dataset) -> float:
     return float(np.percentile(pos, 95)) if pos.size else 1.0
 
 
-def occupied_cells(fields: xr.Dataset, index: int, *, threshold: float = DEFAULT_OCCUPIED,
-                   ref_mass: float | None = None) -> np.ndarray:
-    """[ny, nx] bool: cells of frame `index` with crowd.
+def crowd_share(fields: xr.Dataset, index: int, *, ref_mass: float | None = None) -> np.ndarray:
+    """[ny, nx] in [0, 1]: how much of each cell of frame `index` is crowd.
 
-    Occupancy above `threshold` where the fields carry it (a crowd mask was used), else mass
-    above `threshold` times the reference full-cell mass.
+    The occupancy where the fields carry it (a crowd mask was used), else the mass relative to
+    the reference full-cell mass.
     """
     if N.VAR_OCCUPANCY in fields.data_vars:
-        occ = np.nan_to_num(np.asarray(fields[N.VAR_OCCUPANCY].values[index], dtype=float))
-        return occ > threshold
+        return np.clip(np.nan_to_num(np.asarray(fields[N.VAR_OCCUPANCY].values[index], dtype=float)), 0.0, 1.0)
     if N.VAR_MASS not in fields.data_vars:
         raise BadInput("the fields have neither mass nor occupancy", "grid the flow with `crowdflow grid`")
     ref = reference_mass(fields) if ref_mass is None else ref_mass
     m = np.nan_to_num(np.asarray(fields[N.VAR_MASS].values[index], dtype=float))
-    return m > threshold * ref
+    return np.clip(m / ref, 0.0, 1.0)
+
+
+def occupied_cells(fields: xr.Dataset, index: int, *, threshold: float = DEFAULT_OCCUPIED,
+                   ref_mass: float | None = None) -> np.ndarray:
+    """[ny, nx] bool: cells of frame `index` whose crowd share is above `threshold`."""
+    return crowd_share(fields, index, ref_mass=ref_mass) > threshold
 
 
 def lattice_points(grid: GridSpec, spacing: float, *, rng: np.random.Generator, jitter: float = 0.25) -> np.ndarray:
