@@ -22,6 +22,7 @@ from crowdflow.mpm.forces import check_terms
 from crowdflow.mpm.grid import GridSpec
 
 NEAR_WALL_CELLS = 1.5  # a particle within 0.71 dx of its nearest node moves < 0.5 dx: 1.21 + margin
+CHUNK = 65_536  # points per shapely call while rasterising
 NO_WALL = 1e30  # |signed distance| where a scene has no walls (walkable everywhere)
 
 
@@ -47,6 +48,9 @@ def signed_distance(area: BaseGeometry, xs: np.ndarray, ys: np.ndarray) -> tuple
     Returns:
         sdf [M] (space units), normal [M, 2] (direction of increasing sdf; 0 where undefined).
     """
+    if xs.size > CHUNK:  # shapely geometries cost ~100 bytes each: bound the peak memory
+        parts = [signed_distance(area, xs[k:k + CHUNK], ys[k:k + CHUNK]) for k in range(0, xs.size, CHUNK)]
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
     pts = shapely.points(xs, ys)
     boundary = area.boundary
     dist = shapely.distance(pts, boundary)
