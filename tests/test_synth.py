@@ -7,6 +7,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from crowdflow.cli.main import app
@@ -191,3 +193,21 @@ def test_a_jupedsim_sqlite_renders_with_its_walkable_area(tmp_path):
     walkable = parse_geometry(ds.attrs["geometry_wkt"]).walkable
     assert walkable.bounds == (0.0, 0.0, 6.0, 4.0) and walkable.area == 24.0
     assert (ds.sizes["x"], ds.sizes["y"]) == (12, 8)  # 6 x 4 m at 40 px/m in 20 px cells
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 40), seed=st.integers(0, 10_000), dx=st.sampled_from([7.0, 10.0, 20.0, 33.0]),
+       vel=st.tuples(st.floats(-50, 50), st.floats(-50, 50)))
+def test_people_field_conserves_heads_and_reproduces_a_uniform_velocity(n, seed, dx, vel):
+    from crowdflow.synth.truth import people_fields, truth_grid
+
+    rng = np.random.default_rng(seed)
+    grid = truth_grid(width=200, height=120, dx_px=dx)
+    pos = rng.uniform([0, 0], [200, 120], (n, 2))  # anywhere, edges included
+    u, v, mass = people_fields(pos, np.broadcast_to(np.asarray(vel), (n, 2)), grid)
+    np.testing.assert_allclose(mass.sum(), n, rtol=1e-5)
+    has = mass > 1e-6
+    np.testing.assert_allclose(u[has], vel[0], atol=1e-3 + 1e-5 * abs(vel[0]))
+    np.testing.assert_allclose(v[has], vel[1], atol=1e-3 + 1e-5 * abs(vel[1]))
+    empty = mass == 0
+    assert np.all(u[empty] == 0) and np.all(v[empty] == 0)  # empty cells never divide by zero

@@ -128,8 +128,8 @@ def people_fields(positions: np.ndarray, velocities: np.ndarray, grid: GridSpec
     if positions.shape[0] == 0:
         z = np.zeros(grid.shape, np.float32)
         return z, z, z
-    pos = torch.as_tensor(positions, dtype=torch.float64)
-    vel = torch.as_tensor(velocities, dtype=torch.float64)
+    pos = torch.from_numpy(np.array(positions, dtype=np.float64))
+    vel = torch.from_numpy(np.array(velocities, dtype=np.float64))
     st = stencil(pos, grid)
     out = p2g(st, torch.cat((torch.ones_like(vel[:, :1]), vel), dim=1))  # [cells, 3]
     mass = out[:, 0]
