@@ -154,8 +154,7 @@ def test_cvae_shapes_kl_and_prior_samples(shape, one_thread):
     untrained = net.sample(v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(3))
     assert torch.equal(untrained, torch.zeros_like(untrained))  # no residual force before training
     with torch.no_grad():
-        for d in net.decoders:
-            d[-1].weight.normal_(std=0.3)
+        net.decoders[-1].weight.normal_(std=0.3)
     s1 = net.sample(v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(3))
     s2 = net.sample(v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(3))
     s3 = net.sample(v, m, velocity_scale=1.0, generator=torch.Generator().manual_seed(4))
@@ -187,3 +186,25 @@ def test_cvae_learns_to_reconstruct_a_residual(one_thread):
         loss.backward()
         opt.step()
     assert loss.item() < 0.3 * first
+
+
+def test_cvae_decoders_are_independent_and_mixed_by_softmax_weights():
+    torch.manual_seed(1)
+    net = ResidualCVAE(CVAEConfig(embed=4, hidden=4, latent=2, decoders=3))
+    with torch.no_grad():
+        net.decoders[-1].weight.normal_()
+        net.decoders[-1].bias.normal_()
+    v, m = torch.randn(1, 5, 6, 2), torch.ones(1, 5, 6)
+    cond = net.condition(v, m, 1.0)
+    z = torch.randn(1, 2, 5, 6)
+    full = net.decode(z, cond)
+    # zeroing decoder 0's output layer changes the mix only by its weighted share
+    w = torch.softmax(net.mix(cond), dim=1)  # [1, K, ny, nx]
+    outs = net.decoders(torch.cat((z, cond), 1).repeat(1, 3, 1, 1)).reshape(1, 3, 2, 5, 6)
+    with torch.no_grad():
+        net.decoders[-1].weight[:2] = 0.0
+        net.decoders[-1].bias[:2] = 0.0
+    without0 = net.decode(z, cond)
+    expected = full - (w[:, 0:1] * outs[:, 0]).permute(0, 2, 3, 1)
+    assert torch.allclose(without0, expected, atol=1e-5)
+    assert torch.allclose(w.sum(1), torch.ones(1, 5, 6))

@@ -71,11 +71,14 @@ class ResidualCVAE(nn.Module):
         self.embed = nn.Sequential(nn.Conv2d(8 + 1, config.embed, 3, padding=1), nn.Tanh(),
                                    nn.Conv2d(config.embed, config.embed, 3, padding=1), nn.Tanh())
         self.encoder = _conv_block(2 + config.embed, config.hidden, 2 * config.latent)
-        self.decoders = nn.ModuleList(_conv_block(config.latent + config.embed, config.hidden, 2)
-                                      for _ in range(config.decoders))
-        for d in self.decoders:  # an untrained residual is no force at all, not random forcing
-            nn.init.zeros_(d[-1].weight)
-            nn.init.zeros_(d[-1].bias)
+        # The K decoders D_k as one grouped convolution stack (groups = K): the same K independent
+        # networks, evaluated in three convolutions instead of 3 K.
+        k, c_in, h = config.decoders, config.latent + config.embed, config.hidden
+        self.decoders = nn.Sequential(nn.Conv2d(k * c_in, k * h, 3, padding=1, groups=k), nn.Tanh(),
+                                      nn.Conv2d(k * h, k * h, 3, padding=1, groups=k), nn.Tanh(),
+                                      nn.Conv2d(k * h, k * 2, 3, padding=1, groups=k))
+        nn.init.zeros_(self.decoders[-1].weight)  # an untrained residual is no force, not random forcing
+        nn.init.zeros_(self.decoders[-1].bias)
         self.mix = nn.Conv2d(config.embed, config.decoders, 3, padding=1)
 
     def condition(self, grid_velocity: torch.Tensor, grid_mass: torch.Tensor, velocity_scale: float) -> torch.Tensor:
@@ -88,7 +91,9 @@ class ResidualCVAE(nn.Module):
     def decode(self, z: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """Softmax-weighted sum of the decoders: [B, ny, nx, 2]."""
         zc = torch.cat((z, cond), dim=1)
-        outs = torch.stack([d(zc) for d in self.decoders], dim=1)  # [B, K, 2, ny, nx]
+        k = self.config.decoders
+        b, _, ny, nx = zc.shape
+        outs = self.decoders(zc.repeat(1, k, 1, 1)).reshape(b, k, 2, ny, nx)  # x^_k of every decoder
         w = torch.softmax(self.mix(cond), dim=1).unsqueeze(2)  # [B, K, 1, ny, nx]
         return (w * outs).sum(1).permute(0, 2, 3, 1)
 
