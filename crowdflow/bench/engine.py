@@ -30,7 +30,7 @@ from pathlib import Path
 
 from crowdflow.errors import BadInput, NumericalError
 
-FULL_SIZES = (75, 1_000, 10_000, 100_000)
+FULL_SIZES = (75, 1_000, 2_000, 10_000, 100_000)  # 2e3: where JuPedSim takes 22 ms per step
 QUICK_SIZES = (75, 1_000)
 PER_CELL = (1.0, 4.0)
 
