@@ -168,3 +168,23 @@ def test_people_entering_the_view_join_the_rollout():
     assert with_entries.mass[-1][2:8, 0:2].sum() > 0.5 * np.pi * 0.3**2
     assert with_entries.positions.shape[1] > without.positions.shape[1]
     assert not with_entries.alive[0, people.n:].any()  # the newcomers are not there at the start
+
+
+def test_a_masked_frame_drops_out_of_the_loss():
+    from crowdflow.learn.data import Clip
+    from crowdflow.learn.train import clip_loss, scene_for
+    ds = drifting_blob(12)
+    garbage = ds.copy(deep=True)
+    garbage["u"][5] = 1e3  # a frame of nonsense...
+    s_clean, s_bad = series_from_fields(ds), series_from_fields(garbage)
+    s_bad.valid[5] = False  # ...marked missing
+    s_clean.valid[5] = False
+    model = CrowdMPM(load_variant("fluid"), DataScales(radius=0.3, velocity_scale=1.0, frame_dt=0.1))
+    opts = TrainOptions(radius=0.3)
+    clip = Clip(0, 2, (3, 4, 5, 6))
+    a, n_a = clip_loss(model, s_clean, scene_for(s_clean), clip, opts=opts, seed=0, residual=False)
+    b, n_b = clip_loss(model, s_bad, scene_for(s_bad), clip, opts=opts, seed=0, residual=False)
+    assert n_a == n_b == 3 and torch.allclose(a, b)
+    s_bad.valid[5] = True
+    c, _ = clip_loss(model, s_bad, scene_for(s_bad), clip, opts=opts, seed=0, residual=False)
+    assert c > 100 * a
