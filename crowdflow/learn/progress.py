@@ -13,7 +13,7 @@ class TrainProgress:
         self.name = variant_name
         self.bar = progress("clips")
         self.task = None
-        self.total_epochs_done = 0
+        self.total_epochs_done = 0  # epochs finished (of this run, counted from 0 or the resumed epoch)
 
     def __enter__(self) -> TrainProgress:
         self.bar.__enter__()
@@ -27,7 +27,6 @@ class TrainProgress:
         self.bar.update(self.task, total=total * self.epochs, completed=self.total_epochs_done * total + done,
                         description=f"train {self.name} [{stage}] epoch {self.total_epochs_done + 1}/{self.epochs} "
                                     f"loss {loss:.4f}")
-        self._per_epoch = total
 
     def epoch(self, r: dict) -> None:
         self.total_epochs_done = r["epoch"] + 1

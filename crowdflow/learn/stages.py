@@ -92,9 +92,9 @@ def _train(ctx: StageContext) -> dict:
                    on_clip=prog.clip, on_epoch=prog.epoch)
     save_checkpoint(ck, ctx.output(MODEL_FILE))
     ctx.output(LOG_FILE).write_text(json.dumps(ck.history, indent=1))
+    best = next((r for r in ck.history if r["epoch"] == ck.best_epoch), {})
     return {"variant": variant.name, "n_params": sum(v.numel() for v in ck.weights.values()),
-            "best_epoch": ck.best_epoch, "best_val": ck.best_val,
-            "val_errvel": ck.history[ck.best_epoch - (ck.history[0]["epoch"])]["val_errvel"] if ck.history else None}
+            "best_epoch": ck.best_epoch, "best_val": ck.best_val, "val_errvel": best.get("val_errvel")}
 
 
 TRAIN = Stage(name="train", version=1, fn=_train, outputs=(MODEL_FILE, LOG_FILE), ignore=("device", "threads"))

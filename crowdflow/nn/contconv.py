@@ -141,9 +141,3 @@ class ContConv(nn.Module):
             out = out + self.bias
         return out
 
-
-def window_sum(positions: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor], radius: float) -> torch.Tensor:
-    """[N] sum of the window over each particle's neighbours: a smooth neighbour count (density)."""
-    i, j = pairs
-    d = (positions[j] - positions[i]) / radius
-    return positions.new_zeros(positions.shape[0]).index_add(0, i, window((d * d).sum(-1)))
