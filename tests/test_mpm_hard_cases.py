@@ -156,3 +156,16 @@ def test_unknown_scene_body_force_lists_the_valid_ones():
     with pytest.raises(BadInput) as err:
         Scene.build(OPEN.grid, body_forces=("goal", "wind"))
     assert "'wind'" in err.value.line() and "stress, repulsion, goal, centripetal" in err.value.line()
+
+
+def test_walls_through_the_fine_nodes_still_hold():
+    """A wall exactly on the nodes of the fine wall grid (no nearest-point normal there)."""
+    grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=6, ny=6)
+    scene = Scene.build(grid, walkable=shapely.box(0.125, 0.125, 5.875, 5.875))
+    assert (scene.wall_fine[:, 1:].abs().sum(-1) > 0).all()
+    g = torch.Generator().manual_seed(2)
+    x = 0.5 + torch.rand(30, 2, generator=g) * 5.0
+    s = ParticleState.create(x, torch.tensor([-3.0, -3.0]).expand(30, 2).clone(), radius=0.2)
+    for _ in range(10):
+        s = advance(s, scene, crowd_params(), 0.1).state
+    assert shapely.contains_xy(scene.walkable, s.x[:, 0].numpy(), s.x[:, 1].numpy()).all()

@@ -29,7 +29,10 @@ def grid_boundary(velocity: torch.Tensor, scene: Scene, gamma: float) -> torch.T
 
 
 def wall_lookup(x: torch.Tensor, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bilinear sdf and unit normal of the scene's fine wall grid at positions x [N, 2].
+    """Signed distance and unit normal at positions x [N, 2] from the fine wall grid.
+
+    Taylor from the nearest fine node: phi(x) = phi_k + n_k . (x - x_k), exact for flat walls
+    (the fine spacing is dx / 4, so near corners the error is a small part of the margin).
 
     Returns:
         phi [N] (< 0 walkable), normal [N, 2] (into the wall).
@@ -38,20 +41,12 @@ def wall_lookup(x: torch.Tensor, scene: Scene) -> tuple[torch.Tensor, torch.Tens
     f = scene.fine
     h = g.dx / f
     nxf, nyf = g.nx * f, g.ny * f
-    u = (x - x.new_tensor([g.x0, g.y0])) / h - 0.5  # [N, 2] in fine-node units, both axes at once
-    base = torch.minimum(u.detach().floor().clamp_min(0), u.new_tensor([max(nxf - 2, 0), max(nyf - 2, 0)]))
-    t = (u - base).clamp(0.0, 1.0)
-    b = base.long()
-    step = torch.tensor([0, 1 if nxf > 1 else 0, nxf if nyf > 1 else 0, 0], device=x.device)
-    step[3] = step[1] + step[2]
-    corner = (b[:, 1] * nxf + b[:, 0]).unsqueeze(1) + step  # [N, 4]: (x0 y0), (x1 y0), (x0 y1), (x1 y1)
-    vals = scene.wall_fine.index_select(0, corner.reshape(-1)).reshape(-1, 4, 3)
-    wx = torch.stack((1 - t[:, 0], t[:, 0]), -1)
-    wy = torch.stack((1 - t[:, 1], t[:, 1]), -1)
-    w = (wy.unsqueeze(-1) * wx.unsqueeze(-2)).reshape(-1, 4, 1)
-    val = (w * vals).sum(1)
-    nrm = val[:, 1:]
-    return val[:, 0], nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    origin = x.new_tensor([g.x0, g.y0])
+    k = torch.minimum(((x.detach() - origin) / h - 0.5).round().clamp_min(0), x.new_tensor([nxf - 1, nyf - 1]))
+    node = scene.wall_fine.index_select(0, (k[:, 1] * nxf + k[:, 0]).long())  # [N, 3] (sdf, normal)
+    nrm = node[:, 1:]
+    phi = node[:, 0] + (nrm * (x - origin - (k + 0.5) * h)).sum(-1)
+    return phi, nrm
 
 
 def wall_projection(x: torch.Tensor, v: torch.Tensor, scene: Scene, margin: float

@@ -65,6 +65,23 @@ def signed_distance(area: BaseGeometry, xs: np.ndarray, ys: np.ndarray) -> tuple
     return sdf, normal
 
 
+def fill_normals(sdf: np.ndarray, normal: np.ndarray, h: float) -> np.ndarray:
+    """Where a node lies on the boundary itself (no nearest-point direction), use the sdf gradient.
+
+    Args:
+        sdf: [ny, nx]; normal: [ny, nx, 2]; h: node spacing.
+    """
+    missing = ~np.any(normal != 0, axis=-1)
+    if not missing.any():
+        return normal
+    gy, gx = np.gradient(sdf, h)
+    grad = np.stack((gx, gy), axis=-1)
+    norm = np.linalg.norm(grad, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        grad = np.where(norm > 1e-12, grad / norm, 0.0)
+    return np.where(missing[..., None], grad, normal)
+
+
 def cells_inside(geoms: list[BaseGeometry], xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     """[M] bool, points inside any of the geometries."""
     out = np.zeros(xs.shape, dtype=bool)
@@ -167,6 +184,12 @@ class Scene:
             fx, fy = np.meshgrid(grid.x0 + (np.arange(grid.nx * fine) + 0.5) * h,
                                  grid.y0 + (np.arange(grid.ny * fine) + 0.5) * h)
             f_sdf, f_normal = signed_distance(walk, fx.ravel(), fy.ravel())
+            f_normal = fill_normals(f_sdf.reshape(fx.shape), f_normal.reshape(*fx.shape, 2), h).reshape(-1, 2)
+            still = ~np.any(f_normal != 0, axis=-1)  # a corner of the area exactly on an edge node
+            if still.any():
+                c = np.array(walk.centroid.coords[0])
+                away = np.stack((fx.ravel()[still], fy.ravel()[still]), -1) - c
+                f_normal[still] = away / np.maximum(np.linalg.norm(away, axis=-1, keepdims=True), 1e-12)
             wall_fine = np.concatenate((f_sdf[:, None], f_normal), axis=1)
         exit_cell = cells_inside(list(exit_g), xs, ys) if exit_g else np.zeros(xs.shape, dtype=bool)
         goal_dir = direction_to(list(goal_g), xs, ys) if goal_g else np.zeros((xs.size, 2))
