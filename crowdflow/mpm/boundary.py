@@ -4,8 +4,8 @@
   wall (<n, v> > 0); moving away or along is free (a dampened no-slip boundary in the paper's words).
 - Particles: the B-spline interpolation of the grid velocity near a wall can still point into it,
   so after G2P a particle whose new position is within `margin` of a wall is projected back along
-  the wall's normal and loses its velocity into the wall; the signed distance is looked up
-  bilinearly on a grid a few times finer than the MPM grid, so pillars of a cell or two hold. This is what makes "walls
+  the wall's normal and loses its velocity into the wall; the signed distance comes from a grid
+  four times finer than the MPM grid (nearest node plus its normal), so pillars of a cell hold. This is what makes "walls
   are never crossed" hold, not the grid alone.
 - Exits and the edge: a particle whose cell is an exit cell, or who is outside the grid, leaves
   (alive = False for good); its tensors keep their shape.
