@@ -15,13 +15,17 @@ from crowdflow.io.fields import grid_of, open_fields
 from crowdflow.io.flowfile import open_flow, write_flow
 
 
-def test_known_translation_is_recovered_with_subpixel_error(tmp_path, translation_video):
+@pytest.mark.parametrize("params,n_pairs", [
+    (dict(method="dis", preset="medium", finest_scale=0, stride=1), 11),
+    (dict(), 10),  # the defaults: Farneback, stride 2
+])
+def test_known_translation_is_recovered_with_subpixel_error(tmp_path, translation_video, params, n_pairs):
     video, (sx, sy) = translation_video
     out = tmp_path / "flow.h5"
-    compute_flow(video, out, ExtractParams(preset="medium", finest_scale=0, mask="none"), show_progress=False)
+    compute_flow(video, out, ExtractParams(mask="none", **params), show_progress=False)
     with open_flow(out) as f:
         flow = np.stack([f.read(i) for i in range(f.n)])
-        assert f.n == 11 and np.allclose(f.dt, 1 / 25)
+        assert f.n == n_pairs and np.allclose(f.dt, 1 / 25)
     inner = flow[:, 16:-16, 16:-16]
     epe = np.sqrt((inner[..., 0] - sx) ** 2 + (inner[..., 1] - sy) ** 2).mean()
     assert epe < 0.1, f"end-point error {epe:.3f} px on a known {sx}, {sy} px/frame translation"
@@ -30,7 +34,8 @@ def test_known_translation_is_recovered_with_subpixel_error(tmp_path, translatio
 def test_stride_divides_by_k_so_flow_stays_per_frame(tmp_path, translation_video):
     video, (sx, sy) = translation_video
     out = tmp_path / "flow.h5"
-    compute_flow(video, out, ExtractParams(stride=3, finest_scale=0, mask="none"), show_progress=False)
+    compute_flow(video, out, ExtractParams(method="dis", stride=3, finest_scale=0, mask="none"),
+                 show_progress=False)
     with open_flow(out) as f:
         assert f.n == 12 - 3
         med = np.median(f.read(0)[16:-16, 16:-16], axis=(0, 1))
@@ -40,7 +45,7 @@ def test_stride_divides_by_k_so_flow_stays_per_frame(tmp_path, translation_video
 def test_flow_h5_layout_is_as_designed(tmp_path, translation_video):
     video, _ = translation_video
     out = tmp_path / "flow.h5"
-    compute_flow(video, out, ExtractParams(every=2), source_sha="abc", show_progress=False)
+    compute_flow(video, out, ExtractParams(every=2, stride=1), source_sha="abc", show_progress=False)
     with h5py.File(out) as h:
         ds = h[N.H5_FLOW]
         assert ds.dtype == np.float16 and ds.shape[1:] == (96, 128, 2) and ds.chunks == (1, 96, 128, 2)
@@ -56,7 +61,7 @@ def test_flow_h5_layout_is_as_designed(tmp_path, translation_video):
 def test_start_and_duration_select_a_window(tmp_path, translation_video):
     video, _ = translation_video
     out = tmp_path / "flow.h5"
-    compute_flow(video, out, ExtractParams(start=0.1, duration=0.2, mask="none"), show_progress=False)
+    compute_flow(video, out, ExtractParams(start=0.1, duration=0.2, stride=1, mask="none"), show_progress=False)
     with open_flow(out) as f:
         assert f.time[0] == pytest.approx(0.12) and f.n == 4  # frames 3..7 -> 4 pairs
 
@@ -149,7 +154,8 @@ def test_extract_then_grid_through_the_cache(tmp_path, translation_video):
 
 def test_real_video_clip(tmp_path, vtest):
     out = tmp_path / "flow.h5"
-    info = compute_flow(vtest, out, ExtractParams(preset="fast", duration=1.0), show_progress=False)
+    info = compute_flow(vtest, out, ExtractParams(method="dis", preset="fast", stride=1, duration=1.0),
+                        show_progress=False)
     assert info["pairs"] == 9 and info["timestamps"] == "container"
     with open_flow(out) as f:
         assert (f.height, f.width) == (576, 768) and f.has_mask

@@ -16,11 +16,13 @@ ORDER = 10
 def extract(
     video: Annotated[Path, typer.Argument(help="Video file (mp4, avi, ...).", show_default=False)],
     output: Output = None,
-    method: Annotated[str, typer.Option(help="Flow method: dis or farneback.")] = "dis",
+    method: Annotated[str, typer.Option(help="Flow method: farneback or dis (farneback measured best on "
+                                             "dense crowds).")] = "farneback",
     preset: Annotated[str, typer.Option(help="DIS preset: ultrafast, fast or medium.")] = "medium",
     finest_scale: Annotated[Optional[int], typer.Option(
         help="DIS finest pyramid level (0 = full resolution; default: the preset's).", show_default=False)] = None,
-    stride: Annotated[int, typer.Option(help="Flow between frames t and t+K, stored per frame.")] = 1,
+    stride: Annotated[int, typer.Option(help="Flow between frames t and t+K, stored per frame (2 measured "
+                                             "best: slow crowds move a fraction of a pixel per frame).")] = 2,
     scale: Annotated[float, typer.Option(help="Resize frames by this factor before flow (0, 1].")] = 1.0,
     start: Annotated[float, typer.Option(help="First second of the video to use.")] = 0.0,
     duration: Annotated[Optional[float], typer.Option(help="Seconds to use (default: to the end).",

@@ -27,6 +27,11 @@ from crowdflow.io.flowfile import FlowWriter
 from crowdflow.ui import progress, warn
 
 FLOW_FILE = "flow.h5"
+# DEFAULTS, from the speed-against-error table of `python -m crowdflow.synth.accuracy` (40 px/m,
+# 0.5 m cells, estimated mask; relative error against the people's own field): Farneback with
+# stride 2 scored 0.045-0.058 on the demo and the Juelich run, clean and CCTV camera; DIS medium
+# at its preset finest scale 0.09-0.20 (it computes its finest flow at half resolution and misses
+# the sub-pixel motion of dense crowds), DIS at finest scale 0 0.08-0.15 at 2-3x Farneback's cost.
 BACKGROUND_SAMPLES = 31
 
 
@@ -45,10 +50,10 @@ class ExtractParams:
         mask_threshold: grey-level difference for the mask.
     """
 
-    method: str = "dis"
+    method: str = "farneback"  # measured best on dense crowds (issue 3's table): see DEFAULTS below
     preset: str = "medium"
     finest_scale: int | None = None
-    stride: int = 1
+    stride: int = 2
     scale: float = 1.0
     start: float = 0.0
     duration: float | None = None

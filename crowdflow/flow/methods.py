@@ -40,7 +40,7 @@ class FlowMethod:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise BadInput(f"unknown flow method '{self.method}'", f"choose one of {', '.join(METHODS)}")
-        if self.method == "dis" and self.preset not in DIS_PRESETS:
+        if self.preset not in DIS_PRESETS:
             raise BadInput(f"unknown DIS preset '{self.preset}'", f"choose one of {', '.join(DIS_PRESETS)}")
         if self.finest_scale is not None and not 0 <= self.finest_scale <= 6:
             raise BadInput(f"--finest-scale {self.finest_scale} is out of range", "use 0 (full resolution) to 6")
