@@ -8,12 +8,16 @@ Definitions (as the paper's reference code computes them):
 - the region for Errvel is the interior of the grid: `BOUNDARY_CELLS` = 3 cells cut off each
   side. The "occupied" variant keeps, per frame, the interior nodes the true field has people
   in (mass above `OCCUPIED_MASS`, or occupancy > 0 where the fields carry it).
-- Errvel at horizon T = mean over the predicted frames 1..T of the per-frame error (eq. 16);
-  the curve over horizons is that running mean, frame by frame.
+- Errvel at horizon T = mean over the predicted frames 1..T (eq. 16) and the region's nodes,
+  pooled: the sum of squared errors over every (node, frame) counted, divided by their number
+  (over all interior nodes that is the mean of per-frame means; over occupied nodes, a frame
+  with few people weighs less). `eval` pools over start frames the same way. The curve over
+  horizons is that mean up to each predicted frame.
 - Errflow is the same on pixels (eq. 17): the predicted flow is G2P of the predicted grid
   velocity (`LatticeTransfer.g2p`) converted to px per frame; pixels whose centre lies in the
   interior of the grid and whose true flow is finite count.
-- over stochastic trials: `mean` is the mean of the trials' errors, `best` the smallest.
+- over stochastic trials: `mean` is the mean of the trials' errors, `best` the smallest (each
+  trial's error pooled over every start frame first).
 """
 
 from __future__ import annotations
