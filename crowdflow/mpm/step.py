@@ -178,12 +178,13 @@ def step_full(state: ParticleState, scene: Scene, params: MaterialParams, dt: fl
         timer: optional PhaseTimer collecting the time of each phase.
     """
     alive = alive_now(state)
-    mass = torch.where(alive, state.mass, torch.zeros_like(state.mass))
+    everyone = bool(alive.all())  # the common case: no masking needed
+    mass = state.mass if everyone else torch.where(alive, state.mass, torch.zeros_like(state.mass))
     with _phase(timer, "stencil"):
         st = stencil(state.x, scene.grid)
         static_p = goal_direction_at(st, scene) if GOAL in scene.body_forces else None
     ctx = ForceContext(state=state, scene=scene, params=params, dt=dt, st=st, alive=alive, mass=mass,
-                       static_p=static_p)
+                       static_p=static_p, all_alive=everyone)
     forces = particle_forces(ctx, params.terms + scene.body_forces, timer)
     with _phase(timer, "p2g"):
         grid_mass, grid_momentum = p2g_with_forces(st, state, mass, forces, dt)
@@ -192,12 +193,13 @@ def step_full(state: ParticleState, scene: Scene, params: MaterialParams, dt: fl
     with _phase(timer, "g2p"):
         x, v, C, J = g2p_move(st, state, grid, scene, dt)
         left = state.left | (alive & leaving(x, scene))
-        keep = alive.unsqueeze(-1)
-        new = state.replace(
-            x=torch.where(keep, x, state.x), v=torch.where(keep, v, state.v),
-            C=torch.where(keep.unsqueeze(-1), C, state.C), J=torch.where(alive, J, state.J),
-            left=left, t=state.t + dt, neighbours=ctx.cache.get("pair_cache", state.neighbours))
-        new = new.replace(alive=alive_now(new))
+        if not everyone:  # people not in the scene keep their state
+            keep = alive.unsqueeze(-1)
+            x, v = torch.where(keep, x, state.x), torch.where(keep, v, state.v)
+            C, J = torch.where(keep.unsqueeze(-1), C, state.C), torch.where(alive, J, state.J)
+        t = state.t + dt
+        new = state.replace(x=x, v=v, C=C, J=J, left=left, t=t, alive=~left & (state.entry_time <= t),
+                            neighbours=ctx.cache.get("pair_cache", state.neighbours))
     return new, grid
 
 

@@ -44,6 +44,7 @@ class ForceContext:
         static_p: [N, 2] the scene's goal direction interpolated at each particle (None when the
             scene has no goal force).
         cache: values shared between terms (neighbour pairs, stress scale), filled on first use.
+        all_alive: True when every particle is alive (lets terms skip their masking).
     """
 
     state: ParticleState
@@ -55,6 +56,7 @@ class ForceContext:
     mass: torch.Tensor
     static_p: torch.Tensor | None
     cache: dict = field(default_factory=dict)
+    all_alive: bool = False
 
     def shared(self, key: str, make: Callable[[], object]):
         """The value under key, made on first use (e.g. the stress scale both stress and repulsion use)."""

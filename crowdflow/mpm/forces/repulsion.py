@@ -23,6 +23,7 @@ from crowdflow.mpm.forces.stress import stress_scale
 from crowdflow.mpm.neighbours import cached_pairs
 
 _GOLDEN = 2.399963229728653  # golden angle, spreads fallback directions
+SMALL = 4096  # below this many pairs, one stacked scatter beats five 1D ones
 
 
 def per_pair(value, index: torch.Tensor) -> torch.Tensor:
@@ -111,22 +112,38 @@ def contribution(ctx: ForceContext) -> Contribution:
     s, p = ctx.state, ctx.params
     i, j = alive_pairs_once(ctx)  # each pair once: geometry once, scattered to both ends
     n = s.n
-    tiny = 1e-4 * float(torch.as_tensor(p.r_a).min().clamp_min(1e-12))
+    r_a = torch.as_tensor(p.r_a)
+    tiny = 1e-4 * max(float(r_a) if r_a.ndim == 0 else float(r_a.min()), 1e-12)
     ex, ey, dist = pair_axes(s.x, i, j, tiny)  # e points from j to i
     push_i, contact_i = resistance(p, i, dist)
     shared = all(torch.as_tensor(v).ndim == 0 for v in (p.r_a, p.r_b, p.k))
     push_j, contact_j = (push_i, contact_i) if shared else resistance(p, j, dist)
 
-    def scatter(on_i: torch.Tensor, on_j: torch.Tensor) -> torch.Tensor:
-        # one channel at a time: 1D index_add is much faster on CPU than [E, C] with a small C
-        return s.x.new_zeros(n).index_add(0, i, on_i).index_add(0, j, on_j)
+    with_stress = "stress" in p.terms
+    if i.numel() < SMALL:  # few pairs: one stacked scatter (kernel launches dominate)
+        on_i, on_j = [push_i * ex, push_i * ey], [-push_j * ex, -push_j * ey]
+        if with_stress:
+            ci, cj = contact_i.to(ex.dtype), contact_j.to(ex.dtype)
+            ee = (ex * ex, ex * ey, ey * ey)
+            on_i += [ci * q for q in ee]
+            on_j += [cj * q for q in ee]
+        sums = s.x.new_zeros((n, len(on_i))).index_add(0, torch.cat((i, j)),
+                                                      torch.cat((torch.stack(on_i, -1), torch.stack(on_j, -1))))
+        force = sums[:, :2]
+        if not with_stress:
+            return Contribution(force=force)
+        mxx, mxy, myy = sums[:, 2], sums[:, 3], sums[:, 4]
+    else:
+        def scatter(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+            # one channel at a time: 1D index_add is much faster on CPU than [E, C] with a small C
+            return s.x.new_zeros(n).index_add(0, i, a).index_add(0, j, b)
 
-    force = torch.stack((scatter(push_i * ex, -push_j * ex), scatter(push_i * ey, -push_j * ey)), -1)
-    if "stress" not in p.terms:
-        return Contribution(force=force)
-    ci, cj = contact_i.to(ex.dtype), contact_j.to(ex.dtype)
-    xx, xy, yy = ex * ex, ex * ey, ey * ey  # e e^T, the same seen from both ends
-    mxx, mxy, myy = scatter(ci * xx, cj * xx), scatter(ci * xy, cj * xy), scatter(ci * yy, cj * yy)
+        force = torch.stack((scatter(push_i * ex, -push_j * ex), scatter(push_i * ey, -push_j * ey)), -1)
+        if not with_stress:
+            return Contribution(force=force)
+        ci, cj = contact_i.to(ex.dtype), contact_j.to(ex.dtype)
+        xx, xy, yy = ex * ex, ex * ey, ey * ey  # e e^T, the same seen from both ends
+        mxx, mxy, myy = scatter(ci * xx, cj * xx), scatter(ci * xy, cj * xy), scatter(ci * yy, cj * yy)
     M = torch.stack((torch.stack((mxx, mxy), -1), torch.stack((mxy, myy), -1)), -2)
     affine = -stress_scale(ctx)[:, None, None] * saturate(M)  # - f_t of eq. 11
     return Contribution(force=force, affine=affine)

@@ -16,7 +16,7 @@ def stress_scale(ctx: ForceContext) -> torch.Tensor:
     def make():
         s = ctx.state
         g = -(4.0 / ctx.scene.grid.dx**2) * ctx.params.eps * s.vol0 * (s.J - 1.0)
-        return torch.where(ctx.alive, g, torch.zeros_like(g))
+        return g if ctx.all_alive else torch.where(ctx.alive, g, torch.zeros_like(g))
     return ctx.shared("stress_scale", make)
 
 
