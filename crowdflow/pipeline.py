@@ -156,6 +156,38 @@ ADAPTERS: dict[str, Adapter] = {"synth": _synth, "extract": _extract, "grid": _g
                                 "predict": _predict, "eval": _eval, "analyze": _analyze}
 
 
+def dataset_grids(ds, *, store: Store, report: Callable[[str], None] = lambda s: None, force: bool = False,
+                  extract=None, grid=None) -> list:
+    """The `grid` artifacts of every video of a dataset, found in the cache or computed.
+
+    A video dataset runs extract -> grid on each of its videos; a trajectory scene (demo,
+    bottleneck) first renders its video with `synth`. Returns the grid cache entries in the
+    order of the dataset's videos (DESIGN.md "Chaining without paths").
+
+    Args:
+        ds: a `crowdflow.datasets.Dataset` whose files are present (see `require_dataset`).
+        extract, grid: ExtractParams / GridParams (defaults: the stages' defaults; grid's dx
+            from the dataset's synth settings where it has them).
+    """
+    from crowdflow.flow.extract import ExtractParams, run_extract
+    from crowdflow.gridding import GridParams, run_grid
+
+    extract = extract or ExtractParams()
+    if grid is None:
+        grid = GridParams(dx=float(ds.synth["dx"])) if "dx" in ds.synth else GridParams()
+    if ds.kind == "trajectories":
+        from crowdflow.synth.stage import run_synth
+
+        videos = [run_synth(ds.name, store=store, force=force, report=report, quiet=True).output("video.mp4")]
+    else:
+        videos = ds.video_paths()
+    out = []
+    for video in videos:
+        e = run_extract(video, extract, store=store, force=force, report=report)
+        out.append(run_grid(e.entry, grid, store=store, force=force, report=report).entry)
+    return out
+
+
 def load_pipeline(path: Path) -> list[tuple[str, dict[str, Any]]]:
     """Read a pipeline TOML: a list of (stage name, parameters)."""
     path = Path(path)
