@@ -127,16 +127,17 @@ def _predict(params: dict[str, Any], ctx: RunContext) -> StageResult:
 
 
 def _eval(params: dict[str, Any], ctx: RunContext) -> StageResult:
-    from crowdflow.learn.evaluate import EvalOptions, run_eval
+    from crowdflow.learn.evaluate import options_from_table, print_report, run_eval
 
     params = dict(params)
     fields = _path(ctx, params.pop("fields", None)) or _need(ctx, "grid", "eval").entry
     flow = _path(ctx, params.pop("flow", None)) or (ctx.results["extract"].entry if "extract" in ctx.results else None)
     models = [_path(ctx, m) for m in params.pop("models", [])] or (
         [ctx.results["train"].entry] if "train" in ctx.results else [])
-    opts = take_params(EvalOptions, params, "eval")
-    return run_eval(fields=fields, options=opts, store=ctx.store, flow=flow, models=models, force=ctx.force,
-                    report=ctx.report)
+    result = run_eval(fields=fields, options=options_from_table(params), store=ctx.store, flow=flow, models=models,
+                      force=ctx.force, report=ctx.report)
+    print_report(result)
+    return result
 
 
 def _analyze(params: dict[str, Any], ctx: RunContext) -> StageResult:
