@@ -33,6 +33,8 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option("--device", help="cpu or cuda.")] = "cpu",
         seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same model).")] = 0,
         resume: Annotated[Optional[Path], typer.Option("--resume", help="Continue training this model.pt.")] = None,
+        select: Annotated[bool, typer.Option("--select", help="Train the whole ladder (fluid .. full) and keep the "
+                                             "simplest variant within 2 % of the best validation Errvel.")] = False,
         cache_dir: CacheDir = None,
         force: Force = False,
         output: Output = None,
@@ -42,4 +44,4 @@ def register(app: typer.Typer) -> None:
         from crowdflow.learn.cli_support import train_from_cli
         train_from_cli(fields=fields or [], dataset=dataset, model=model, epochs=epochs, clip=clip, radius=radius,
                        drop_frames=drop_frames, lr=lr, clips_per_epoch=clips_per_epoch, device=device, seed=seed,
-                       resume=resume, store=default_store(cache_dir), force=force, output=output)
+                       resume=resume, store=default_store(cache_dir), force=force, output=output, select=select)

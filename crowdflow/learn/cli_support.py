@@ -25,7 +25,8 @@ def dataset_fields(name: str, store) -> tuple[list, float | None]:
 
 def train_from_cli(*, fields: list[Path], dataset: str | None, model: str, epochs: int, clip: str | None,
                    radius: float | None, drop_frames: float, lr: float | None, clips_per_epoch: int | None,
-                   device: str, seed: int, resume: Path | None, store, force: bool, output: Path | None):
+                   device: str, seed: int, resume: Path | None, store, force: bool, output: Path | None,
+                   select: bool = False):
     from crowdflow.learn.model import CrowdMPM, DataScales
     from crowdflow.learn.predict import parse_seconds
     variant = load_variant(model)
@@ -50,11 +51,35 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, model: str, epoch
               "device": device}
     if resume:
         params["resume"] = str(resume)
+    if select:
+        return select_from_cli(inputs, params, store=store, force=force, output=output)
     result = run_train(inputs, params, store=store, force=force, out=output, report=say)
     meta = result.entry.manifest.get("meta", {})
     say(f"train    best epoch {meta.get('best_epoch', -1) + 1}: val loss {meta.get('best_val', float('nan')):.4g}, "
         f"Errvel {meta.get('val_errvel') or float('nan'):.4g}")
     return result
+
+
+def select_from_cli(inputs: list, params: dict, *, store, force: bool, output: Path | None):
+    """`train --select`: train every variant of the ladder, keep the simplest within 2 % of the best."""
+    from crowdflow.cache.stage import place_output
+    from crowdflow.learn.select import LADDER, render_selection, select_variant
+    from crowdflow.ui import console
+
+    results, errvel, n_params = {}, {}, {}
+    for name in LADDER:
+        r = run_train(inputs, {**params, "model": name}, store=store, force=force, report=say)
+        meta = r.entry.manifest.get("meta", {})
+        results[name] = r
+        errvel[name] = meta.get("val_errvel") if meta.get("val_errvel") is not None else float("nan")
+        n_params[name] = meta.get("n_params")
+    sel = select_variant(errvel, n_params=n_params)
+    console.print(render_selection(sel))
+    say(f"train    --select keeps [bold]{sel.chosen}[/] ({results[sel.chosen].entry.short}): {sel.reason}")
+    if output is not None:
+        place_output(results[sel.chosen].primary, output)
+        say(f"{'':<9}-> {output}")
+    return results[sel.chosen]
 
 
 def predict_from_cli(*, model: Path | None, fields: Path | None, start: str, horizon: str, times: str | None,
