@@ -77,3 +77,21 @@ def test_g2p_after_apic_p2g_reproduces_an_affine_field_in_the_interior():
     v, C = g2p_affine(stencil(x[inner], GRID), vg, GRID.dx)
     assert torch.allclose(v, v_p[inner], atol=1e-9)
     assert torch.allclose(C, A.expand_as(C), atol=1e-8)
+
+
+def test_stencil_matches_its_per_axis_definition():
+    """index, weight and offset equal the quadratic B-spline written out one node at a time."""
+    from crowdflow.mpm.transfer import bspline_1d
+
+    x, _, _ = _particles(n=300, seed=4)
+    x = torch.cat((x, torch.tensor([[-1.0, 0.2], [30.0, 30.0]], dtype=torch.float64)))  # clamped nodes too
+    st = stencil(x, GRID)
+    bx, wx, ox = bspline_1d((x[:, 0] - GRID.x0) / GRID.dx - 0.5)
+    by, wy, oy = bspline_1d((x[:, 1] - GRID.y0) / GRID.dx - 0.5)
+    for row in range(3):
+        for col in range(3):
+            k = 3 * row + col
+            node = (by + row).clamp(0, GRID.ny - 1) * GRID.nx + (bx + col).clamp(0, GRID.nx - 1)
+            assert torch.equal(st.index[:, k], node)
+            assert torch.allclose(st.weight[:, k], wy[:, row] * wx[:, col], atol=0, rtol=1e-15)
+            assert torch.allclose(st.offset[:, k], torch.stack((ox[:, col], oy[:, row]), -1) * GRID.dx)
