@@ -1,7 +1,7 @@
 """model.pt: a trained CrowdMPM variant with everything needed to use it and to resume training.
 
 Holds the variant's name and full config, the data scales (particle radius, velocity scale, space
-units), the dataset, the grid it was trained on, the versions, the weights of the best epoch and
+units), the dataset and its scene (walls, exits, body force in the grid's units), the grid it was trained on, the versions, the weights of the best epoch and
 (for `--resume`) the last epoch's weights, optimiser state and history. Loading a checkpoint of
 another variant or grid than the one asked for is a BadInput that names both.
 """
@@ -19,6 +19,7 @@ import torch
 from crowdflow import __version__
 from crowdflow.errors import BadInput
 from crowdflow.learn.model import CrowdMPM, DataScales
+from crowdflow.learn.scene import SceneSpec
 from crowdflow.learn.variants import Variant, variant_from_dict
 from crowdflow.mpm.grid import GridSpec
 
@@ -33,6 +34,7 @@ class Checkpoint:
         scales: the data scales.
         grid: the grid trained on.
         dataset: dataset name or the fields' labels.
+        scene: the dataset's scene trained with (predict and eval rebuild it), or None (none).
         weights: state_dict of the best epoch.
         last: state_dict, optimiser and scheduler of the last epoch (for resume), or None.
         epoch: last finished epoch (0-based; -1 before training).
@@ -47,6 +49,7 @@ class Checkpoint:
     grid: GridSpec
     dataset: str
     weights: dict
+    scene: SceneSpec | None = None
     last: dict | None = None
     epoch: int = -1
     best_epoch: int = -1
@@ -87,7 +90,7 @@ def save_checkpoint(ck: Checkpoint, path: Path) -> None:
     data = {
         "format": FORMAT, "format_version": FORMAT_VERSION,
         "variant": ck.variant.to_dict(), "scales": asdict(ck.scales), "grid": ck.grid.to_dict(),
-        "dataset": ck.dataset, "weights": ck.weights, "last": ck.last, "epoch": ck.epoch,
+        "dataset": ck.dataset, "scene": None if ck.scene is None else ck.scene.to_dict(), "weights": ck.weights, "last": ck.last, "epoch": ck.epoch,
         "best_epoch": ck.best_epoch, "best_val": ck.best_val, "history": ck.history,
         "train_params": ck.train_params,
         "versions": ck.versions or {"crowdflow": __version__, "torch": torch.__version__,
@@ -118,7 +121,7 @@ def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | 
                        "upgrade crowdflow")
     ck = Checkpoint(variant=variant_from_dict(data["variant"], where=f"{path.name} variant"),
                     scales=DataScales(**data["scales"]), grid=GridSpec(**data["grid"]), dataset=data["dataset"],
-                    weights=data["weights"], last=data.get("last"), epoch=data["epoch"],
+                    scene=SceneSpec.from_dict(data.get("scene")), weights=data["weights"], last=data.get("last"), epoch=data["epoch"],
                     best_epoch=data["best_epoch"], best_val=data["best_val"], history=data["history"],
                     train_params=data.get("train_params", {}), versions=data.get("versions", {}))
     ck.check(variant=variant, grid=grid, where=str(path))

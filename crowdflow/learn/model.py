@@ -123,6 +123,7 @@ class CrowdMPM(nn.Module):
             k = torch.zeros((), dtype=dtype, device=dev)
         return MaterialParams(eps=eps, k=k, r_a=torch.tensor(m.r_a_factor * r, dtype=dtype, device=dev),
                               r_b=torch.tensor(m.r_b_factor * r, dtype=dtype, device=dev), gamma=m.gamma,
+                              desired_speed=vs,  # goal attraction (sec. 3.5): the crowd's typical speed
                               terms=(STRESS, REPULSION) if self.k_net is not None else (STRESS,))
 
     def grid_forces(self, *, residual: bool, generator: torch.Generator | None) -> list:

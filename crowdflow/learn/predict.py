@@ -75,7 +75,13 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
     grid = grid_of(fields)
     ck.check(grid=grid, where="the model")
     model = ck.model()
-    scene = Scene.build(grid, walkable=walkable)
+    if ck.scene is not None:  # the scene the model was trained with (walls, exits, body force)
+        from crowdflow.learn.scene import build_scene, check_overlap
+        check_overlap(ck.scene, fields, where="the fields")
+        scene = build_scene(ck.scene, grid)
+        walkable = ck.scene.walkable_geometry() if walkable is None else walkable
+    else:
+        scene = Scene.build(grid, walkable=walkable)
     t0 = float(fields[N.DIM_TIME].values[start])
     ref = reference_mass(fields.isel({N.DIM_TIME: slice(0, start + 1)}))
     vel, mass, traj = [], [], []

@@ -72,6 +72,24 @@ def default_radius(paths: list[Path]) -> float:
         ds.close()
 
 
+def scene_of_dataset(name: str, paths: list[Path]):
+    """The dataset's scene (walls, exits, body force) in the fields' units; None without a dataset or geometry.
+
+    Every fields file must take the same placement (BadInput where the walls cannot be placed).
+    """
+    if not name:
+        return None
+    from crowdflow.learn.scene import dataset_scene
+    specs = []
+    for path in paths:
+        ds = open_fields(path)
+        specs.append(dataset_scene(name, ds, where=f"fields {path.name}"))
+    if any(sp != specs[0] for sp in specs[1:]):
+        raise BadInput(f"the fields of dataset '{name}' place its geometry differently",
+                       "grid every video of the dataset on the same frame and units")
+    return specs[0]
+
+
 def _train(ctx: StageContext) -> dict:
     p = {**TRAIN_DEFAULTS, **ctx.params}
     paths = [_fields_path(v) for v in ctx.inputs["fields"]]
@@ -81,9 +99,10 @@ def _train(ctx: StageContext) -> dict:
         variant = replace(variant, train=replace(variant.train, lr=float(p["lr"])))
     radius = float(p["radius"] or default_radius(paths))
     tr, va = split_series(paths, drop_frames=float(p["drop_frames"]), seed=int(p["seed"]))
+    scene = scene_of_dataset(p["dataset"], paths)
     resume = load_checkpoint(Path(p["resume"]), variant=variant.name) if p.get("resume") else None
     opts = TrainOptions(epochs=int(p["epochs"]), seed=int(p["seed"]), radius=radius, clip_s=p["clip"],
-                        clips_per_epoch=p["clips_per_epoch"], device=p["device"], threads=int(p["threads"]),
+                        clips_per_epoch=p["clips_per_epoch"], device=p["device"], threads=int(p["threads"]), scene=scene,
                         dataset=p["dataset"] or ",".join(x.name for x in paths),
                         extra={"drop_frames": p["drop_frames"], "model": variant.name})
     from crowdflow.learn.progress import TrainProgress
@@ -97,7 +116,7 @@ def _train(ctx: StageContext) -> dict:
             "best_epoch": ck.best_epoch, "best_val": ck.best_val, "val_errvel": best.get("val_errvel")}
 
 
-TRAIN = Stage(name="train", version=1, fn=_train, outputs=(MODEL_FILE, LOG_FILE), ignore=("device", "threads"))
+TRAIN = Stage(name="train", version=2, fn=_train, outputs=(MODEL_FILE, LOG_FILE), ignore=("device", "threads"))
 
 
 def _as_input(value: Path | Entry):
@@ -111,6 +130,7 @@ def run_train(fields: list[Path | Entry], params: dict[str, Any], *, store: Stor
         raise BadInput("no fields to train on", "pass --fields FIELDS.nc or --dataset NAME")
     p = {**TRAIN_DEFAULTS, **params}
     load_variant(p["model"])  # a bad name fails before anything runs
+    scene_of_dataset(p["dataset"], [_fields_path(f) for f in fields])  # walls that cannot be placed: fail now
     inputs: dict[str, Any] = {"fields": [_as_input(f) for f in fields]}
     if p.get("resume"):
         inputs["resume"] = FileInput(Path(p["resume"]))

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -47,7 +47,9 @@ class TrainOptions:
         threads: torch CPU threads (1: the step is many small ops; on a loaded 2-core machine 2 threads
             made the continuous convolution ~80x slower).
         dataset: a name for the checkpoint.
-        walkable: optional shapely polygon for the scene (walls).
+        walkable: optional shapely polygon for the scene (walls); superseded by `scene`.
+        scene: the dataset's scene (crowdflow.learn.scene.SceneSpec: walls, exits, body force) in
+            the fields' units, or None (no walls, no body force); kept in the checkpoint.
         sample_threshold: occupied-cell threshold of the sampling.
         entries: people entering the view during a clip join where the observed field shows them.
     """
@@ -62,6 +64,7 @@ class TrainOptions:
     threads: int = 1
     dataset: str = ""
     walkable: object = None
+    scene: object = None
     sample_threshold: float = 0.2
     entries: bool = True
     extra: dict = field(default_factory=dict)
@@ -82,8 +85,17 @@ def clip_seed(seed: int, epoch: int, index: int) -> int:
     return (seed * 1_000_003 + epoch * 10_007 + index) % (2**31 - 1)
 
 
-def scene_for(s: FieldSeries, walkable=None, device: str = "cpu") -> Scene:
+def scene_for(s: FieldSeries, walkable=None, device: str = "cpu", spec=None) -> Scene:
+    """The engine scene of a series: the dataset's (spec), else walls of `walkable` alone."""
+    if spec is not None:
+        from crowdflow.learn.scene import build_scene
+        return build_scene(spec, s.grid, device=device)
     return Scene.build(s.grid, walkable=walkable, device=device)
+
+
+def walkable_of(opts: TrainOptions):
+    """Where people may be sampled: the scene's walkable area, else opts.walkable."""
+    return opts.scene.walkable_geometry() if opts.scene is not None else opts.walkable
 
 
 def resolve_device(name: str) -> torch.device:
@@ -103,7 +115,7 @@ def generator(seed: int, device: torch.device) -> torch.Generator:
 def start_people(model: CrowdMPM, s: FieldSeries, index: int, *, opts: TrainOptions, seed: int):
     """People sampled from observed frame `index` (refined where the variant asks for it)."""
     state = sample_from_frame(s.fields, index, radius=opts.radius, seed=seed, threshold=opts.sample_threshold,
-                              ref_mass=s.ref_mass, walkable=opts.walkable)
+                              ref_mass=s.ref_mass, walkable=walkable_of(opts))
     state = refine_velocities(state, s.velocity[index].numpy(), s.grid,
                               iterations=model.variant.material.refine_sampling)
     return state.to(device=model_device(model))
@@ -121,7 +133,7 @@ def entries_of(s: FieldSeries, clip: Clip, *, opts: TrainOptions, seed: int):
         if not bool(s.valid[frame]):
             return None
         return sample_entries(s.fields, frame, model_mass.cpu().numpy(), radius=opts.radius, seed=seed,
-                              threshold=opts.sample_threshold, ref_mass=s.ref_mass, walkable=opts.walkable)
+                              threshold=opts.sample_threshold, ref_mass=s.ref_mass, walkable=walkable_of(opts))
     return entries
 
 
@@ -230,7 +242,7 @@ ProgressFn = Callable[[int, int, str, float], None]
 
 
 def make_checkpoint(model: CrowdMPM, grid, opts: TrainOptions) -> Checkpoint:
-    return Checkpoint(variant=model.variant, scales=model.scales, grid=grid, dataset=opts.dataset,
+    return Checkpoint(variant=model.variant, scales=model.scales, grid=grid, dataset=opts.dataset, scene=opts.scene,
                       weights={k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
                       train_params={"epochs": opts.epochs, "seed": opts.seed, "radius": opts.radius,
                                     "clip_s": opts.clip_s, **opts.extra})
@@ -280,8 +292,10 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
             optimiser.load_state_dict(resume.last["optimiser"])
             scheduler.load_state_dict(resume.last["scheduler"])
         start_epoch = resume.epoch + 1
-    scenes = [scene_for(s, opts.walkable, device.type) for s in train_series]
-    val_scenes = [scene_for(s, opts.walkable, device.type) for s in val_series]
+    if resume is not None and opts.scene is None:
+        opts = replace(opts, scene=resume.scene)
+    scenes = [scene_for(s, opts.walkable, device.type, opts.scene) for s in train_series]
+    val_scenes = [scene_for(s, opts.walkable, device.type, opts.scene) for s in val_series]
     all_clips = clips_of(train_series, length)
     if not all_clips:
         raise BadInput(f"the training fields have no clip of observed frames ({length} frames each)",
