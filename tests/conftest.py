@@ -22,6 +22,17 @@ def need(path: Path) -> Path:
 
 
 @pytest.fixture
+def one_torch_thread():
+    """Run a test on one torch thread (fastest for small scenes on 2 shared cores), then restore."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture
 def vtest() -> Path:
     return need(VTEST)
 

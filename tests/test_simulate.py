@@ -36,11 +36,8 @@ def _inside(walkable, x, tol):
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_torch_thread):
+    """One torch thread (fastest for a few hundred people), restored afterwards."""
 
 
 # --- invariants -------------------------------------------------------------------------------

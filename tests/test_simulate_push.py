@@ -17,12 +17,8 @@ MATERIALS = {"mpm-eps1": dict(eps=1.0, k=0.0), "mpm-eps100": dict(eps=100.0, k=0
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread (fastest for a few hundred people), restored afterwards for the other tests."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_torch_thread):
+    """One torch thread (fastest for a few hundred people), restored afterwards."""
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
-import torch
 
 from crowdflow.sim.run import Material, crowd_from_trajectories, simulate_scene
 from crowdflow.sim.scene_file import load_scene
@@ -17,12 +16,8 @@ pytestmark = pytest.mark.realdata
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread (fastest for a few hundred people), restored afterwards for the other tests."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_torch_thread):
+    """One torch thread (fastest for a few hundred people), restored afterwards."""
 
 
 def test_juelich_from_real_starts_conserves_people_and_leaves_through_the_entrance():
