@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from crowdflow.ui import progress, say
+from crowdflow.ui import progress
 
 
 class TrainProgress:

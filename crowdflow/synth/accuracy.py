@@ -116,7 +116,7 @@ def render_scene(name: str, *, camera: str, folder: Path, dxs_m: tuple[float, ..
     from crowdflow.datasets import require_dataset
     from crowdflow.io.trajectories import read_trajectories
     from crowdflow.synth.scene import parse_geometry
-    from crowdflow.synth.synthesize import (Renderer, SynthParams, resample, scene_view, synthesize,
+    from crowdflow.synth.synthesize import (Renderer, SynthParams, scene_view, synthesize,
                                             window)
     from crowdflow.synth.truth import compute_truth_fields_at
 
