@@ -35,6 +35,7 @@ class Checkpoint:
         grid: the grid trained on.
         dataset: dataset name or the fields' labels.
         scene: the dataset's scene trained with (predict and eval rebuild it), or None (none).
+        desired_speed: [ny][nx] the goal force's desired speed field on `grid` (scenes with `goal`), or None.
         weights: state_dict of the best epoch.
         last: state_dict, optimiser and scheduler of the last epoch (for resume), or None.
         epoch: last finished epoch (0-based; -1 before training).
@@ -50,6 +51,7 @@ class Checkpoint:
     dataset: str
     weights: dict
     scene: SceneSpec | None = None
+    desired_speed: list | None = None
     last: dict | None = None
     epoch: int = -1
     best_epoch: int = -1
@@ -62,6 +64,8 @@ class Checkpoint:
         """The model with the best weights."""
         m = CrowdMPM(self.variant, self.scales)
         m.load_state_dict(self.weights)
+        if self.desired_speed is not None:
+            m.set_desired_speed(self.grid, self.desired_speed)
         m.eval()
         return m
 
@@ -90,7 +94,8 @@ def save_checkpoint(ck: Checkpoint, path: Path) -> None:
     data = {
         "format": FORMAT, "format_version": FORMAT_VERSION,
         "variant": ck.variant.to_dict(), "scales": asdict(ck.scales), "grid": ck.grid.to_dict(),
-        "dataset": ck.dataset, "scene": None if ck.scene is None else ck.scene.to_dict(), "weights": ck.weights, "last": ck.last, "epoch": ck.epoch,
+        "dataset": ck.dataset, "scene": None if ck.scene is None else ck.scene.to_dict(),
+        "desired_speed": ck.desired_speed, "weights": ck.weights, "last": ck.last, "epoch": ck.epoch,
         "best_epoch": ck.best_epoch, "best_val": ck.best_val, "history": ck.history,
         "train_params": ck.train_params,
         "versions": ck.versions or {"crowdflow": __version__, "torch": torch.__version__,
@@ -121,7 +126,8 @@ def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | 
                        "upgrade crowdflow")
     ck = Checkpoint(variant=variant_from_dict(data["variant"], where=f"{path.name} variant"),
                     scales=DataScales(**data["scales"]), grid=GridSpec(**data["grid"]), dataset=data["dataset"],
-                    scene=SceneSpec.from_dict(data.get("scene")), weights=data["weights"], last=data.get("last"), epoch=data["epoch"],
+                    scene=SceneSpec.from_dict(data.get("scene")),
+                    desired_speed=data.get("desired_speed"), weights=data["weights"], last=data.get("last"), epoch=data["epoch"],
                     best_epoch=data["best_epoch"], best_val=data["best_val"], history=data["history"],
                     train_params=data.get("train_params", {}), versions=data.get("versions", {}))
     ck.check(variant=variant, grid=grid, where=str(path))

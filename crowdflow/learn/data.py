@@ -104,3 +104,13 @@ def clips_of(series: list[FieldSeries], length: int, *, stride: int = 1) -> list
                 continue
             out.append(Clip(k, start, frames))
     return out
+
+
+def mean_speed(series: list[FieldSeries]) -> np.ndarray:
+    """[ny, nx] mean speed per cell over the observed frames of the series (space units s-1)."""
+    tot, cnt = 0.0, 0
+    for s in series:
+        keep = s.valid.numpy()
+        tot = tot + np.sqrt((s.velocity.numpy()[keep] ** 2).sum(-1)).sum(0)
+        cnt += int(keep.sum())
+    return np.asarray(tot, dtype=np.float64) / max(cnt, 1)

@@ -21,10 +21,11 @@ import torch
 
 from crowdflow.errors import BadInput, NumericalError
 from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
-from crowdflow.learn.data import Clip, FieldSeries, clips_of, velocity_scale
+from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, velocity_scale
 from crowdflow.learn.model import CrowdMPM, DataScales, observe, rollout
 from crowdflow.learn.sampling import refine_velocities, sample_entries, sample_from_frame
 from crowdflow.learn.variants import Variant
+from crowdflow.mpm.params import GOAL
 from crowdflow.mpm.scene import Scene
 
 STAGE_DETERMINISTIC = "deterministic"
@@ -242,7 +243,9 @@ ProgressFn = Callable[[int, int, str, float], None]
 
 
 def make_checkpoint(model: CrowdMPM, grid, opts: TrainOptions) -> Checkpoint:
+    speed = None if model.desired_speed is None else model.desired_speed[1].reshape(grid.ny, grid.nx).tolist()
     return Checkpoint(variant=model.variant, scales=model.scales, grid=grid, dataset=opts.dataset, scene=opts.scene,
+                      desired_speed=speed,
                       weights={k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
                       train_params={"epochs": opts.epochs, "seed": opts.seed, "radius": opts.radius,
                                     "clip_s": opts.clip_s, **opts.extra})
@@ -281,6 +284,11 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
         radius=opts.radius, velocity_scale=velocity_scale(train_series), frame_dt=frame_dt,
         space_units=str(train_series[0].fields.attrs.get("space_units", "px")))
     model = CrowdMPM(variant, scales).to(device)
+    if resume is not None and opts.scene is None:
+        opts = replace(opts, scene=resume.scene)
+    if opts.scene is not None and GOAL in opts.scene.body_forces:
+        speed = resume.desired_speed if resume is not None and resume.desired_speed else mean_speed(train_series)
+        model.set_desired_speed(grid, speed)
     optimiser = torch.optim.Adam(model.parameters(), lr=variant.train.lr)
     decay = variant.train.lr_decay_epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda e: 0.9 ** (e / decay))
@@ -292,8 +300,6 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
             optimiser.load_state_dict(resume.last["optimiser"])
             scheduler.load_state_dict(resume.last["scheduler"])
         start_epoch = resume.epoch + 1
-    if resume is not None and opts.scene is None:
-        opts = replace(opts, scene=resume.scene)
     scenes = [scene_for(s, opts.walkable, device.type, opts.scene) for s in train_series]
     val_scenes = [scene_for(s, opts.walkable, device.type, opts.scene) for s in val_series]
     all_clips = clips_of(train_series, length)
