@@ -1,4 +1,4 @@
-"""Training and prediction in the dataset's scene: the demo's walls hold, its door attracts, bad placements are one line.
+"""Training and prediction in the dataset's scene: the demo's walls hold, its door attracts, misplaced walls fail.
 
 The demo (configs/datasets/demo.toml) is a 7 x 5 m room with a 1 m door, rendered by synth at 40 px/m
 into a 280 x 280 px video: the room is y in [0, 200) px, the door x in [120, 160) px below it.
@@ -12,11 +12,11 @@ import shapely
 
 from crowdflow.errors import BadInput
 from crowdflow.io.fields import make_fields, write_fields
+from crowdflow.cache import default_store
 from crowdflow.learn.checkpoint import load_checkpoint
 from crowdflow.learn.predict import rollout_trials
 from crowdflow.learn.scene import build_scene, dataset_scene
 from crowdflow.learn.stages import run_train
-from crowdflow.cache import default_store
 from crowdflow.mpm.grid import GridSpec
 
 GRID = GridSpec(x0=0.0, y0=0.0, dx=20.0, nx=14, ny=14)  # `grid --dx 20` of the demo video

@@ -1,7 +1,8 @@
 """model.pt: a trained CrowdMPM variant with everything needed to use it and to resume training.
 
 Holds the variant's name and full config, the data scales (particle radius, velocity scale, space
-units), the dataset and its scene (walls, exits, body force in the grid's units), the grid it was trained on, the versions, the weights of the best epoch and
+units), the dataset and its scene (walls, exits, body force in the grid's units; the goal force's
+desired-speed field), the grid it was trained on, the versions, the weights of the best epoch and
 (for `--resume`) the last epoch's weights, optimiser state and history. Loading a checkpoint of
 another variant or grid than the one asked for is a BadInput that names both.
 """
@@ -127,7 +128,8 @@ def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | 
     ck = Checkpoint(variant=variant_from_dict(data["variant"], where=f"{path.name} variant"),
                     scales=DataScales(**data["scales"]), grid=GridSpec(**data["grid"]), dataset=data["dataset"],
                     scene=SceneSpec.from_dict(data.get("scene")),
-                    desired_speed=data.get("desired_speed"), weights=data["weights"], last=data.get("last"), epoch=data["epoch"],
+                    desired_speed=data.get("desired_speed"), weights=data["weights"], last=data.get("last"),
+                    epoch=data["epoch"],
                     best_epoch=data["best_epoch"], best_val=data["best_val"], history=data["history"],
                     train_params=data.get("train_params", {}), versions=data.get("versions", {}))
     ck.check(variant=variant, grid=grid, where=str(path))

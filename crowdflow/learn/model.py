@@ -20,7 +20,7 @@ from torch import nn
 
 from crowdflow.learn.variants import EPS_GLOBAL, Variant
 from crowdflow.mpm.neighbours import neighbour_pairs
-from crowdflow.mpm.params import REPULSION, STRESS, MaterialParams
+from crowdflow.mpm.params import GOAL, REPULSION, STRESS, MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
 from crowdflow.mpm.step import step_full
@@ -31,10 +31,13 @@ from crowdflow.nn.contconv import pair_stencil
 from crowdflow.nn.eps_k import ParticleParameterNet
 
 MAX_SUBSTEPS = 64
-# w of the goal attraction f = w m (v_d e - v) / tau (sec. 3.5; tau = MaterialParams.goal_tau = 0.02 s): a
-# relaxation rate of 5 s-1 towards the desired velocity. Demo, 2 s Errvel (px/s)^2 of one checkpoint over
-# the test starts: w 0.01 17.9, 0.03 14.7, 0.1 13.1 (the reference code's 0.03 with the crowd's RMS speed: 36).
-GOAL_WEIGHT = 0.1
+# Goal attraction f = w m (v_d e - v) / tau (sec. 3.5): a relaxation rate w / tau towards the desired velocity.
+# Chosen on the demo's VALIDATION frames (2 s Errvel (px/s)^2, one checkpoint, desired speed = the training
+# fields' mean speed per cell): w 0.03 13.3, 0.1 12.0, 0.2 10.9, 0.3 10.3 (persistence 10.1); with one speed
+# for everyone (the crowd's RMS speed) and w 0.03 the test Errvel was 36.
+GOAL_WEIGHT = 0.3
+GOAL_TAU = 0.02  # s
+GOAL_STEP = 0.6  # most of the way to v_d the explicit relaxation may go in one substep (rate * dt)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -144,7 +147,7 @@ class CrowdMPM(nn.Module):
             k = torch.zeros((), dtype=dtype, device=dev)
         return MaterialParams(eps=eps, k=k, r_a=torch.tensor(m.r_a_factor * r, dtype=dtype, device=dev),
                               r_b=torch.tensor(m.r_b_factor * r, dtype=dtype, device=dev), gamma=m.gamma,
-                              desired_speed=self.desired_speed_at(state.x), goal_weight=GOAL_WEIGHT,
+                              desired_speed=self.desired_speed_at(state.x), goal_weight=GOAL_WEIGHT, goal_tau=GOAL_TAU,
                               terms=(STRESS, REPULSION) if self.k_net is not None else (STRESS,))
 
     def grid_forces(self, *, residual: bool, generator: torch.Generator | None) -> list:
@@ -218,6 +221,8 @@ def rollout(model: CrowdMPM, state: ParticleState, scene: Scene, times: torch.Te
     t = state.t
     for k, t_next in enumerate([float(x) for x in times]):
         n = substeps(t_next - t, speed, grid.dx, cfl)
+        if GOAL in scene.body_forces:  # the explicit relaxation stays stable: rate * dt <= GOAL_STEP
+            n = min(max(n, math.ceil((t_next - t) * GOAL_WEIGHT / GOAL_TAU / GOAL_STEP - 1e-9)), MAX_SUBSTEPS)
         dt = (t_next - t) / n
 
         def advance(s: ParticleState, n=n, dt=dt) -> ParticleState:

@@ -102,7 +102,8 @@ def _train(ctx: StageContext) -> dict:
     scene = scene_of_dataset(p["dataset"], paths)
     resume = load_checkpoint(Path(p["resume"]), variant=variant.name) if p.get("resume") else None
     opts = TrainOptions(epochs=int(p["epochs"]), seed=int(p["seed"]), radius=radius, clip_s=p["clip"],
-                        clips_per_epoch=p["clips_per_epoch"], device=p["device"], threads=int(p["threads"]), scene=scene,
+                        clips_per_epoch=p["clips_per_epoch"], device=p["device"], threads=int(p["threads"]),
+                        scene=scene,
                         dataset=p["dataset"] or ",".join(x.name for x in paths),
                         extra={"drop_frames": p["drop_frames"], "model": variant.name})
     from crowdflow.learn.progress import TrainProgress
