@@ -137,7 +137,7 @@ def test_divergence_grad_div_and_advection_of_known_fields():
 
 
 @pytest.mark.parametrize("shape", [(6, 9), (13, 4)])
-def test_cvae_shapes_kl_and_prior_samples(shape, one_thread):
+def test_cvae_shapes_kl_and_prior_samples(shape, one_torch_thread):
     ny, nx = shape
     cfg = CVAEConfig(embed=8, hidden=8, latent=2, decoders=3)
     net = ResidualCVAE(cfg)
@@ -161,16 +161,7 @@ def test_cvae_shapes_kl_and_prior_samples(shape, one_thread):
     assert torch.equal(s1, s2) and not torch.equal(s1, s3)
 
 
-@pytest.fixture
-def one_thread():
-    """Small convolutions run fastest on one thread (two fight each other on a busy machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def test_cvae_learns_to_reconstruct_a_residual(one_thread):
+def test_cvae_learns_to_reconstruct_a_residual(one_torch_thread):
     torch.manual_seed(0)
     net = ResidualCVAE(CVAEConfig(embed=8, hidden=16, latent=2, decoders=2))
     v = torch.randn(4, 8, 8, 2)
