@@ -130,8 +130,24 @@ def test_cli_train_is_cached_and_bad_inputs_are_one_line(tmp_path, monkeypatch):
     assert second.exit_code == 0 and "cached" in second.output
     bad = runner.invoke(app, ["train", "--fields", "f.nc", "--model", "nope"])
     assert bad.exit_code == 2 and "unknown model variant 'nope'" in bad.output and "Traceback" not in bad.output
-    none = runner.invoke(app, ["train"])
-    assert none.exit_code == 2 and "nothing to train on" in none.output
+    none = runner.invoke(app, ["train"])  # nothing in this cache to chain from: one line naming what to run
+    assert none.exit_code == 2 and "no grid artifact" in none.output and "crowdflow grid" in none.output
+
+
+def test_bare_train_chains_from_the_latest_grid_artifact(tmp_path, monkeypatch):
+    from crowdflow.cache import Store
+    from crowdflow.gridding import GridParams, run_grid
+    from crowdflow.io.flowfile import write_flow
+
+    monkeypatch.chdir(tmp_path)
+    flow = np.zeros((12, 40, 48, 2), np.float32)
+    flow[..., 0] = 0.3
+    write_flow(tmp_path / "flow.h5", flow, time=np.arange(12) / 10, fps=10)
+    g = run_grid(tmp_path / "flow.h5", GridParams(dx=8, mask="none"), store=Store(tmp_path / ".crowdflow" / "cache"))
+    r = CliRunner().invoke(app, ["train", "--model", "fluid", "--epochs", "1", "--radius", "3", "--clip", "0.3s",
+                                 "--clips-per-epoch", "1"])
+    assert r.exit_code == 0, r.output
+    assert f"train    <- grid {g.entry.short}" in r.output and "computed" in r.output
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")

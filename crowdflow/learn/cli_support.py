@@ -39,8 +39,9 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, model: str, epoch
         grids, ds_radius = dataset_fields(dataset, store)
         inputs += grids
         radius = radius or ds_radius
-    if not inputs:
-        raise BadInput("nothing to train on", "pass --fields FIELDS.nc or --dataset NAME")
+    if not inputs:  # a bare `crowdflow train` takes the latest grid artifact and says which
+        inputs = [upstream(store, "grid", for_stage="train", report=say,
+                           hint="run `crowdflow grid` first, or pass --fields FIELDS.nc or --dataset NAME")]
     clip_s = parse_seconds(clip, what="--clip") if clip else None
     if clip_s is not None and clip_s <= 0:
         raise BadInput(f"--clip {clip} must be > 0")
