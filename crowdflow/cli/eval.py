@@ -7,8 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from crowdflow.cli.options import CacheDir, Force
-from crowdflow.errors import BadInput
+from crowdflow.cli.options import CacheDir, Force, parse_floats
 from crowdflow.ui import say
 
 ORDER = 50
@@ -16,13 +15,8 @@ ORDER = 50
 
 def parse_split(text: str) -> tuple[float, float, float]:
     """`0.6,0.2,0.2` -> fractions (checked by split_frames later)."""
-    try:
-        vals = tuple(float(x) for x in text.split(","))
-    except ValueError:
-        vals = ()
-    if len(vals) != 3:
-        raise BadInput(f"--split {text!r} is not three fractions TRAIN,VAL,TEST", "e.g. --split 0.6,0.2,0.2")
-    return vals  # type: ignore[return-value]
+    return parse_floats(text, 3, option="--split", meaning="three fractions TRAIN,VAL,TEST",  # type: ignore
+                        example="0.6,0.2,0.2")
 
 
 def eval_(

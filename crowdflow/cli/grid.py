@@ -7,8 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from crowdflow.cli.options import CacheDir, Force, Output
-from crowdflow.errors import BadInput
+from crowdflow.cli.options import CacheDir, Force, Output, parse_floats
 from crowdflow.ui import say
 
 ORDER = 20
@@ -18,14 +17,7 @@ def parse_roi(text: str | None) -> tuple[float, float, float, float] | None:
     """`X0,Y0,X1,Y1` in px -> a tuple; a malformed ROI is a BadInput."""
     if text is None:
         return None
-    parts = text.split(",")
-    try:
-        vals = tuple(float(p) for p in parts)
-    except ValueError:
-        vals = ()
-    if len(vals) != 4:
-        raise BadInput(f"--roi '{text}' is not X0,Y0,X1,Y1", "give four numbers in px, e.g. --roi 0,0,640,480")
-    return vals  # type: ignore[return-value]
+    return parse_floats(text, 4, option="--roi", meaning="X0,Y0,X1,Y1 in px", example="0,0,640,480")  # type: ignore
 
 
 def grid(

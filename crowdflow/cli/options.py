@@ -7,9 +7,22 @@ from typing import Annotated, Optional
 
 import typer
 
+from crowdflow.errors import BadInput
+
 CacheDir = Annotated[Optional[Path], typer.Option(
     "--cache-dir", help="Cache root (default: $CROWDFLOW_CACHE or .crowdflow/cache here).",
     show_default=False)]
 Force = Annotated[bool, typer.Option("--force", help="Recompute even where the cache has the result.")]
 Output = Annotated[Optional[Path], typer.Option("-o", "--output", help="Also place the artifact here.",
                                                show_default=False)]
+
+
+def parse_floats(text: str, n: int, *, option: str, meaning: str, example: str) -> tuple[float, ...]:
+    """`a,b,c` -> n floats; anything else is one BadInput line naming the option and an example."""
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != n:
+        raise BadInput(f"{option} {text!r} is not {meaning}", f"e.g. {option} {example}")
+    return vals
