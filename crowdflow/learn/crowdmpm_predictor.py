@@ -6,7 +6,7 @@ So `eval` (and anyone else) can run a CrowdMPM variant exactly like a baseline:
     p.fit(train_fields, val_fields)
     p.predict(fields, start, times, trials=10, seed=0)  # [trials, T, ny, nx, 2]
 
-or wrap an existing checkpoint with `CrowdMPMPredictor.from_checkpoint(ck)` (fit is then a no-op).
+A model.pt that `crowdflow train` already wrote is wrapped by `crowdflow.learn.trained.TrainedModel`.
 """
 
 from __future__ import annotations
@@ -39,10 +39,6 @@ class CrowdMPMPredictor:
     def from_variant(cls, name: str, *, radius: float, epochs: int = 10, seed: int = 0, **options) -> CrowdMPMPredictor:
         return cls(load_variant(name), options=TrainOptions(radius=radius, epochs=epochs, seed=seed, **options))
 
-    @classmethod
-    def from_checkpoint(cls, ck: Checkpoint) -> CrowdMPMPredictor:
-        return cls(ck.variant, options=TrainOptions(radius=ck.scales.radius), checkpoint=ck)
-
     @property
     def n_params(self) -> int:
         if self.checkpoint is not None:
@@ -50,7 +46,7 @@ class CrowdMPMPredictor:
         return CrowdMPM(self.variant, DataScales(radius=1.0, velocity_scale=1.0)).n_params
 
     def fit(self, train_fields: list[xr.Dataset], val_fields: list[xr.Dataset]) -> None:
-        """Train the variant (a wrapped checkpoint is kept as it is)."""
+        """Train the variant (once: a fitted predictor keeps its checkpoint)."""
         if self.checkpoint is not None:
             return
         tr = [series_from_fields(ds, label=f"train{k}") for k, ds in enumerate(train_fields)]
