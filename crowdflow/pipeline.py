@@ -89,7 +89,7 @@ def _extract(params: dict[str, Any], ctx: RunContext) -> StageResult:
 
 
 def _grid(params: dict[str, Any], ctx: RunContext) -> StageResult:
-    from crowdflow.gridding import GridParams, run_grid
+    from crowdflow.flow.gridding import GridParams, run_grid
 
     params = dict(params)
     png = _path(ctx, params.pop("mask_png", None))
@@ -127,7 +127,7 @@ def _predict(params: dict[str, Any], ctx: RunContext) -> StageResult:
 
 
 def _eval(params: dict[str, Any], ctx: RunContext) -> StageResult:
-    from crowdflow.learn.evaluate import options_from_table, print_report, run_eval
+    from crowdflow.evaluate.run import options_from_table, print_report, run_eval
 
     params = dict(params)
     fields = _path(ctx, params.pop("fields", None)) or _need(ctx, "grid", "eval").entry
@@ -171,7 +171,7 @@ def dataset_grids(ds, *, store: Store, report: Callable[[str], None] = lambda s:
             from the dataset's synth settings where it has them).
     """
     from crowdflow.flow.extract import ExtractParams, run_extract
-    from crowdflow.gridding import GridParams, run_grid
+    from crowdflow.flow.gridding import GridParams, run_grid
 
     extract = extract or ExtractParams()
     if grid is None:

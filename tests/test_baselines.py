@@ -7,10 +7,10 @@ import pytest
 
 from crowdflow.errors import BadInput
 from crowdflow.io.fields import make_fields
-from crowdflow.learn import metrics as M
-from crowdflow.learn.baselines import (BASELINES, ConstantAcceleration, MeanField, Persistence, make_baseline,
+from crowdflow.evaluate import metrics as M
+from crowdflow.evaluate.baselines import (BASELINES, ConstantAcceleration, MeanField, Persistence, make_baseline,
                                        parse_baselines)
-from crowdflow.learn.predictor import Predictor
+from crowdflow.evaluate.predictor import Predictor
 from crowdflow.mpm.grid import GridSpec
 
 
@@ -92,7 +92,7 @@ def test_parse_baselines_names_the_valid_ones():
 
 
 def test_simvp_trains_and_predicts_on_a_tiny_scene():
-    from crowdflow.learn.simvp import N_IN, SimVP, SimVPConfig
+    from crowdflow.evaluate.simvp import N_IN, SimVP, SimVPConfig
 
     ds = tiny_scene(80)
     p = SimVP(SimVPConfig(channels=4, hidden=8, epochs=3, max_seconds=20))
@@ -106,8 +106,8 @@ def test_simvp_trains_and_predicts_on_a_tiny_scene():
 
 
 def test_simvp_cannot_train_across_dropped_frames():
-    from crowdflow.learn.noise import drop_frames
-    from crowdflow.learn.simvp import SimVP, SimVPConfig
+    from crowdflow.evaluate.noise import drop_frames
+    from crowdflow.evaluate.simvp import SimVP, SimVPConfig
 
     ds = drop_frames(tiny_scene(60), 0.7, seed=1)
     with pytest.raises(BadInput, match="evenly spaced training frames"):
@@ -115,7 +115,7 @@ def test_simvp_cannot_train_across_dropped_frames():
 
 
 def test_fluid_grid_search_picks_an_eps_and_predicts():
-    from crowdflow.learn.baselines import Fluid
+    from crowdflow.evaluate.baselines import Fluid
 
     ds = tiny_scene(40)
     p = Fluid()

@@ -12,8 +12,8 @@ from crowdflow.cli.main import app
 from crowdflow.errors import BadInput
 from crowdflow.io.fields import make_fields, write_fields
 from crowdflow.io.flowfile import write_flow
-from crowdflow.learn.eval_report import REPORT_SCHEMA, REPORT_VERSION
-from crowdflow.learn.evaluate import parse_duration
+from crowdflow.evaluate.report import REPORT_SCHEMA, REPORT_VERSION
+from crowdflow.evaluate.run import parse_duration
 from crowdflow.mpm.grid import GridSpec
 
 runner = CliRunner()
@@ -139,7 +139,7 @@ def test_cross_behaviour_fits_on_one_run_and_tests_on_every_frame_of_another(tmp
 
 
 def test_pipeline_table_to_options():
-    from crowdflow.learn.evaluate import options_from_table
+    from crowdflow.evaluate.run import options_from_table
 
     o = options_from_table({"horizon": "500ms", "trials": 3, "baselines": ["persistence", "mean-field"],
                             "noise": "gaussian:0.1", "drop_frames": 0.5})
@@ -150,7 +150,7 @@ def test_pipeline_table_to_options():
 
 
 def test_noise_terms_follow_the_paper_definitions():
-    from crowdflow.learn.noise import UNIFORM_BOX, parse_noise, sample_noise
+    from crowdflow.evaluate.noise import UNIFORM_BOX, parse_noise, sample_noise
 
     rng = np.random.default_rng(0)
     assert not sample_noise(parse_noise("uniform:0"), (1000,), rng).any()
@@ -167,7 +167,7 @@ def test_noise_terms_follow_the_paper_definitions():
 
 
 def test_dropped_frames_keep_the_span_and_the_times():
-    from crowdflow.learn.noise import drop_frames
+    from crowdflow.evaluate.noise import drop_frames
 
     ds = make_fields(grid=GridSpec(x0=0, y0=0, dx=1, nx=2, ny=2), time=np.arange(101) * 0.1, fps=10.0,
                      u=np.zeros((101, 2, 2)), v=np.zeros((101, 2, 2)))

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from crowdflow.io.fields import make_fields
-from crowdflow.learn.evaluate import EvalOptions, run_evaluation
+from crowdflow.evaluate.run import EvalOptions, run_evaluation
 from crowdflow.mpm.grid import GridSpec
 
 DATA = Path(__file__).parents[1].parent / "shared" / "data" / "juelich" / "040_c_56_h-.txt"

@@ -9,7 +9,7 @@ import xarray as xr
 
 from crowdflow.cache import Store
 from crowdflow.flow.extract import ExtractParams, compute_flow, run_extract
-from crowdflow.gridding import GridParams, fields_to_flow, grid_flow, run_grid
+from crowdflow.flow.gridding import GridParams, fields_to_flow, grid_flow, run_grid
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, open_fields
 from crowdflow.io.flowfile import open_flow, write_flow

@@ -7,7 +7,7 @@ import pytest
 
 from crowdflow.errors import BadInput
 from crowdflow.io.fields import make_fields
-from crowdflow.learn import metrics as M
+from crowdflow.evaluate import metrics as M
 from crowdflow.mpm.grid import GridSpec
 
 

@@ -105,7 +105,7 @@ def test_predicted_flow_has_the_flow_h5_layout(tmp_path):
 
 def test_crowdmpm_is_a_predictor_like_any_baseline():
     from crowdflow.learn.crowdmpm_predictor import CrowdMPMPredictor
-    from crowdflow.learn.predictor import Predictor
+    from crowdflow.evaluate.predictor import Predictor
     from tests.test_train import drifting_blob
     ds = drifting_blob(30)
     p = CrowdMPMPredictor.from_variant("fluid", radius=0.3, epochs=1, clip_s=0.2, clips_per_epoch=1)

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from crowdflow.errors import BadInput, NumericalError
-from crowdflow.learn.select import render_selection, select_variant
+from crowdflow.evaluate.select import render_selection, select_variant
 
 
 def test_picks_the_simpler_variant_when_two_score_alike():

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from crowdflow.flow.extract import ExtractParams, compute_flow
-from crowdflow.gridding import GridParams, grid_flow
+from crowdflow.flow.gridding import GridParams, grid_flow
 from crowdflow.io.fields import open_fields
 from crowdflow.synth.accuracy import field_error, render_scene
 

@@ -136,7 +136,7 @@ def test_cli_train_is_cached_and_bad_inputs_are_one_line(tmp_path, monkeypatch):
 
 def test_bare_train_chains_from_the_latest_grid_artifact(tmp_path, monkeypatch):
     from crowdflow.cache import Store
-    from crowdflow.gridding import GridParams, run_grid
+    from crowdflow.flow.gridding import GridParams, run_grid
     from crowdflow.io.flowfile import write_flow
 
     monkeypatch.chdir(tmp_path)

@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 from crowdflow.cli.main import app
 from crowdflow.io.fields import write_fields
 from crowdflow.learn.checkpoint import load_checkpoint
-from crowdflow.learn.select import LADDER
+from crowdflow.evaluate.select import LADDER
 from tests.test_train import drifting_blob
 
 

@@ -5,7 +5,7 @@ The scenes are the datasets with trajectories (the embedded `demo` and the Jueli
 over +-1 frame) on a grid of `DX_M` over the walkable area, in metres, so no rendering or flow
 is needed and the error is against ground truth. Each scene is split 60 / 20 / 20 % in time
 and every predictor (the baselines, and any trained model.pt on that grid) is evaluated at the
-dataset's horizon through `crowdflow.learn.evaluate`, one row per predictor and scene.
+dataset's horizon through `crowdflow.evaluate.run`, one row per predictor and scene.
 """
 
 from __future__ import annotations
@@ -72,8 +72,8 @@ def trajectory_fields(name: str, *, dx: float = DX_M) -> xr.Dataset:
 
 def quick_baselines():
     """The baselines, with a SimVP budget and a fluid search small enough for `--quick`."""
-    from crowdflow.learn.baselines import ConstantAcceleration, Fluid, MeanField, Persistence
-    from crowdflow.learn.simvp import SimVP, SimVPConfig
+    from crowdflow.evaluate.baselines import ConstantAcceleration, Fluid, MeanField, Persistence
+    from crowdflow.evaluate.simvp import SimVP, SimVPConfig
 
     fluid = Fluid(radius=0.2)
     fluid.EPS_FACTORS = (0.1, 1.0, 10.0)
@@ -83,8 +83,8 @@ def quick_baselines():
 
 
 def full_baselines():
-    from crowdflow.learn.baselines import ConstantAcceleration, Fluid, MeanField, Persistence
-    from crowdflow.learn.simvp import SimVP
+    from crowdflow.evaluate.baselines import ConstantAcceleration, Fluid, MeanField, Persistence
+    from crowdflow.evaluate.simvp import SimVP
 
     return [Persistence(), ConstantAcceleration(), MeanField(), Fluid(radius=0.2), SimVP()]
 
@@ -92,7 +92,7 @@ def full_baselines():
 def _models_on(fields: xr.Dataset, paths: tuple[Path, ...]) -> list:
     from crowdflow.io.fields import grid_of
     from crowdflow.learn.checkpoint import same_grid
-    from crowdflow.learn.trained import TrainedModel
+    from crowdflow.evaluate.trained import TrainedModel
 
     out = []
     for p in paths:
@@ -104,8 +104,8 @@ def _models_on(fields: xr.Dataset, paths: tuple[Path, ...]) -> list:
 
 def bench_scene(name: str, opts: ModelBenchOptions, *, report=None) -> list[dict[str, Any]]:
     """Rows (speed, error) of every predictor on one scene."""
-    from crowdflow.learn.eval_report import row_summary
-    from crowdflow.learn.evaluate import (evaluate_predictors, fit_predictors, frame_rate, horizon_steps, split_for,
+    from crowdflow.evaluate.report import row_summary
+    from crowdflow.evaluate.run import (evaluate_predictors, fit_predictors, frame_rate, horizon_steps, split_for,
                                           start_frames)
 
     fields = trajectory_fields(name)

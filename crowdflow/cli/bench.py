@@ -1,7 +1,7 @@
 """`crowdflow bench`: measure and report (speed, memory); never asserted in tests.
 
 This module owns the group and its `engine` subcommand; the evaluation side's
-`crowdflow/cli/bench_parts.py` adds `bench models` / `bench extract` into it, and a bare
+`crowdflow/cli/_bench_parts.py` adds `bench models` / `bench extract` into it, and a bare
 `crowdflow bench` runs them all into one report (engine rows from `bench_rows`).
 """
 
@@ -12,6 +12,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from crowdflow.cli import _bench_parts
 from crowdflow.cli.options import CacheDir
 
 ORDER = 95
@@ -69,15 +70,6 @@ def engine(quick: Quick = False, json_path: JsonOut = None,
     run_engine(quick=quick, json_path=json_path, device=device, threads=threads)
 
 
-def _parts():
-    """The evaluation side's `bench` subcommands (models, extract, the aggregate report), if built."""
-    try:
-        from crowdflow.cli import bench_parts
-    except ImportError:
-        return None
-    return bench_parts
-
-
 @bench_app.callback()
 def bench(ctx: typer.Context, quick: Quick = False,
           output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Folder for bench.json, bench.csv, "
@@ -87,15 +79,9 @@ def bench(ctx: typer.Context, quick: Quick = False,
     """Run every benchmark (engine, extract, models) into one report when no subcommand is given."""
     if ctx.invoked_subcommand is not None:
         return
-    parts = _parts()
-    if parts is None:
-        run_engine(quick=quick, json_path=json_path)
-    else:
-        parts.aggregate(quick=quick, output=output, json_out=json_path, cache_dir=cache_dir)
+    _bench_parts.aggregate(quick=quick, output=output, json_out=json_path, cache_dir=cache_dir)
 
 
 def register(app: typer.Typer) -> None:
-    parts = _parts()
-    if parts is not None:
-        parts.register_into(bench_app)  # bench models, bench extract
+    _bench_parts.register_into(bench_app)  # bench models, bench extract
     app.add_typer(bench_app, name="bench")

@@ -59,9 +59,9 @@ def eval_(
     """Evaluate trained models and baselines on every start frame of the test split."""
     from crowdflow.cache import default_store
     from crowdflow.cache.stage import check_writable_output, place_output
-    from crowdflow.learn.baselines import parse_baselines
-    from crowdflow.learn.evaluate import EvalOptions, parse_duration, print_report, run_eval
-    from crowdflow.learn.eval_inputs import resolve_eval_inputs
+    from crowdflow.evaluate.baselines import parse_baselines
+    from crowdflow.evaluate.run import EvalOptions, parse_duration, print_report, run_eval
+    from crowdflow.cli._eval_inputs import resolve_eval_inputs
 
     options = EvalOptions(horizon_s=parse_duration(horizon), trials=trials, seed=seed,
                           baselines=tuple(parse_baselines(baselines)), cut=boundary_cells, stride=stride,

@@ -36,7 +36,7 @@ def grid(
     """Grid per-pixel flow into velocity fields u, v (px/s), mass and occupancy on (time, y, x)."""
     from crowdflow.cache import default_store
     from crowdflow.cache.stage import upstream
-    from crowdflow.gridding import GridParams, run_grid
+    from crowdflow.flow.gridding import GridParams, run_grid
 
     png = None
     mode = mask

@@ -31,6 +31,6 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Predict u, v, mass at any times from ONE observed frame; trajectories of the people too."""
         from crowdflow.cache import default_store
-        from crowdflow.learn.cli_support import predict_from_cli
+        from crowdflow.cli._train_support import predict_from_cli
         predict_from_cli(model=model, fields=fields, start=start, horizon=horizon, times=times, trials=trials,
                          flow=flow, seed=seed, store=default_store(cache_dir), force=force, output=output)

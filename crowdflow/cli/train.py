@@ -41,7 +41,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Train CrowdMPM: MSE on grid velocities over observed frames, staged, best checkpoint kept."""
         from crowdflow.cache import default_store
-        from crowdflow.learn.cli_support import train_from_cli
+        from crowdflow.cli._train_support import train_from_cli
         train_from_cli(fields=fields or [], dataset=dataset, model=model, epochs=epochs, clip=clip, radius=radius,
                        drop_frames=drop_frames, lr=lr, clips_per_epoch=clips_per_epoch, device=device, seed=seed,
                        resume=resume, store=default_store(cache_dir), force=force, output=output, select=select)

@@ -6,7 +6,7 @@ So `eval` (and anyone else) can run a CrowdMPM variant exactly like a baseline:
     p.fit(train_fields, val_fields)
     p.predict(fields, start, times, trials=10, seed=0)  # [trials, T, ny, nx, 2]
 
-A model.pt that `crowdflow train` already wrote is wrapped by `crowdflow.learn.trained.TrainedModel`.
+A model.pt that `crowdflow train` already wrote is wrapped by `crowdflow.evaluate.trained.TrainedModel`.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from crowdflow.learn.variants import Variant, load_variant
 
 
 class CrowdMPMPredictor:
-    """A CrowdMPM variant as a Predictor (see crowdflow.learn.predictor)."""
+    """A CrowdMPM variant as a Predictor (see crowdflow.evaluate.predictor)."""
 
     n_input_frames = 1
 

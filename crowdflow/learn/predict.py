@@ -146,7 +146,7 @@ def write_trajectories(path: Path, traj, times_abs: np.ndarray) -> None:
 
 def write_predicted_flow(path: Path, ds: xr.Dataset, fields: xr.Dataset) -> None:
     """flow_pred.h5: G2P of the mean predicted velocity to every flow pixel, px per frame."""
-    from crowdflow.gridding import fields_to_flow
+    from crowdflow.flow.gridding import fields_to_flow
     from crowdflow.io.flowfile import write_flow
 
     if fields.attrs.get(N.ATTR_SPACE_UNITS, "px") != "px" or "frame_width" not in fields.attrs:

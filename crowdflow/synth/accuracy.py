@@ -162,7 +162,7 @@ def evaluate(scene: RenderedScene, m: Method, *, masks: tuple[str, ...] = MASKS,
     dxs_m: cell sizes (m) to grid at, a subset of the scene's truths (None: all of them).
     """
     from crowdflow.flow.extract import ExtractParams, compute_flow
-    from crowdflow.gridding import GridParams, grid_flow
+    from crowdflow.flow.gridding import GridParams, grid_flow
 
     flow = workdir / "flow.h5"
     p = ExtractParams(method=m.method, preset=m.preset, finest_scale=m.finest_scale, stride=m.stride,
@@ -192,7 +192,7 @@ def evaluate(scene: RenderedScene, m: Method, *, masks: tuple[str, ...] = MASKS,
 
 def truth_flow_rows(scene: RenderedScene, *, workdir: Path) -> list[dict]:
     """Perfect flow (flow_truth.h5) gridded without and with the true mask: the floor of the error."""
-    from crowdflow.gridding import GridParams, grid_flow
+    from crowdflow.flow.gridding import GridParams, grid_flow
 
     rows = []
     for mask in ("none", "true"):

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import xarray as xr
 
-from crowdflow.gridding import MIN_MASS_FRACTION
+from crowdflow.flow.gridding import MIN_MASS_FRACTION
 from crowdflow.io.fields import make_fields
 from crowdflow.io.trajectories import Trajectories
 from crowdflow.mpm.grid import GridSpec

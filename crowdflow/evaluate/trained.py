@@ -9,7 +9,7 @@ import xarray as xr
 
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.learn.predictor import Predictor
+from crowdflow.evaluate.predictor import Predictor
 
 
 class TrainedModel:

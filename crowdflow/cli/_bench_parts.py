@@ -1,8 +1,7 @@
 """The `bench` subcommands of the evaluation side: `bench models`, `bench extract`, and bare `bench`.
 
-`crowdflow/cli/bench.py` (the engine's) owns the `bench` group; it calls `register_into(group)`
-to add these subcommands and `aggregate(...)` from its callback when no subcommand is given.
-Where this build has no such group, `register(app)` below makes one (no `engine` subcommand then).
+`crowdflow/cli/bench.py` owns the `bench` group; it calls `register_into(group)` to add these
+subcommands and `aggregate(...)` from its callback when no subcommand is given.
 """
 
 from __future__ import annotations
@@ -14,8 +13,6 @@ import typer
 
 from crowdflow.cli.options import CacheDir
 from crowdflow.ui import say
-
-ORDER = 95
 
 Quick = Annotated[bool, typer.Option("--quick", help="A small configuration of each row (under a minute).")]
 OutDir = Annotated[Optional[Path], typer.Option("-o", "--output", help="Folder for bench.json, bench.csv, "
@@ -69,22 +66,3 @@ def register_into(group: typer.Typer) -> None:
     group.command("models")(bench_models_cmd)
     group.command("extract")(bench_extract_cmd)
 
-
-def register(app: typer.Typer) -> None:
-    """Make the `bench` group here only where the engine's cli/bench.py has not made one."""
-    import importlib.util
-
-    if importlib.util.find_spec("crowdflow.cli.bench") is not None:
-        return  # cli/bench.py owns the group and calls register_into
-    group = typer.Typer(help="Speed against error: extract and the models (CSV, PNG, Pareto front).",
-                        invoke_without_command=True, no_args_is_help=False)
-
-    @group.callback()
-    def bench(ctx: typer.Context, quick: Quick = False, output: OutDir = None, json_out: JsonOut = None,
-              cache_dir: CacheDir = None) -> None:
-        """Speed against error of every group in one report."""
-        if ctx.invoked_subcommand is None:
-            aggregate(quick=quick, output=output, json_out=json_out, cache_dir=cache_dir)
-
-    register_into(group)
-    app.add_typer(group, name="bench")

@@ -1,6 +1,6 @@
 """The evaluation report: rows of pooled errors -> a versioned dict, tables, JSON, CSV, PNG.
 
-`RowResult` holds one predictor's pooled squared-error sums (see `crowdflow.learn.metrics`);
+`RowResult` holds one predictor's pooled squared-error sums (see `crowdflow.evaluate.metrics`);
 `build_report` turns rows into the report (schema `REPORT_SCHEMA`, version `REPORT_VERSION`: a
 change of its keys bumps the version); `render_table` / `render_robustness` print it;
 `write_report` writes metrics.json, metrics.csv, curves.csv and curves.png (paper Fig. 4).
@@ -19,7 +19,7 @@ import numpy as np
 import xarray as xr
 
 from crowdflow.io import names as N
-from crowdflow.learn import metrics as M
+from crowdflow.evaluate import metrics as M
 
 REPORT_SCHEMA = "crowdflow.eval"
 REPORT_VERSION = 1
@@ -90,7 +90,7 @@ def build_report(rows: Sequence[RowResult], *, fields: xr.Dataset, steps: int, s
                  cut: int, split: dict[str, Any], source: dict[str, Any], noise: str | None = None,
                  robustness: list[dict] | None = None) -> dict[str, Any]:
     """The versioned report (schema `crowdflow.eval`, version `REPORT_VERSION`)."""
-    from crowdflow.learn.evaluate import frame_rate
+    from crowdflow.evaluate.run import frame_rate
 
     fps = frame_rate(fields)
     units = str(fields.attrs.get(N.ATTR_UNITS, "px s-1"))

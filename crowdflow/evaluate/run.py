@@ -2,9 +2,9 @@
 
 `evaluate_predictors` rolls each (already fitted) predictor out from every start frame s of the
 test split whose horizon fits in it (frames s+1 .. s+n predicted, n = horizon x fps), and pools
-the squared errors (see `crowdflow.learn.metrics`) into curves over horizons, per trial.
+the squared errors (see `crowdflow.evaluate.metrics`) into curves over horizons, per trial.
 `run_evaluation` fits the baselines, evaluates them beside the trained models and adds the
-robustness conditions; the report itself (JSON, CSV, PNG, tables) is `crowdflow.learn.eval_report`.
+robustness conditions; the report itself (JSON, CSV, PNG, tables) is `crowdflow.evaluate.report`.
 `EVAL` is the cached `eval` stage; `run_eval` is what the CLI and the pipeline call.
 """
 
@@ -29,13 +29,13 @@ from crowdflow.errors import BadInput, NumericalError
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.io.flowfile import FlowFile
-from crowdflow.learn import metrics as M
-from crowdflow.learn.baselines import DEFAULT_BASELINES
-from crowdflow.learn.eval_report import (METRICS, RowResult, build_report, render_robustness, render_table,
+from crowdflow.evaluate import metrics as M
+from crowdflow.evaluate.baselines import DEFAULT_BASELINES
+from crowdflow.evaluate.report import (METRICS, RowResult, build_report, render_robustness, render_table,
                                          robustness_entry, write_report)
-from crowdflow.learn.noise import add_noise
-from crowdflow.learn.predictor import Predictor
-from crowdflow.learn.trained import load_model, unique_names
+from crowdflow.evaluate.noise import add_noise
+from crowdflow.evaluate.predictor import Predictor
+from crowdflow.evaluate.trained import load_model, unique_names
 
 _DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(ms|s|sec|min)?\s*$")
 
@@ -179,7 +179,7 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
     t = fields[N.DIM_TIME].values
     frames = fields[N.COORD_FRAME].values
     inner = M.interior_mask(fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], cut=cut)
-    from crowdflow.learn.baselines import torch_threads
+    from crowdflow.evaluate.baselines import torch_threads
 
     # One torch thread: rollouts are many small ops, and on 2 shared cores a second thread made a
     # 2 s CrowdMPM rollout 25x slower (13 s against 0.5 s).
@@ -261,8 +261,8 @@ class EvalOptions:
 
     def check(self) -> EvalOptions:
         """A BadInput for any option out of range (before anything is computed)."""
-        from crowdflow.learn.baselines import parse_baselines
-        from crowdflow.learn.noise import parse_noise
+        from crowdflow.evaluate.baselines import parse_baselines
+        from crowdflow.evaluate.noise import parse_noise
 
         if self.trials < 1:
             raise BadInput(f"--trials {self.trials} must be at least 1", "e.g. --trials 10")
@@ -315,8 +315,8 @@ def run_evaluation(*, fields: xr.Dataset, options: EvalOptions, models: Sequence
     Returns:
         the report dict (see `build_report`).
     """
-    from crowdflow.learn.baselines import make_baseline
-    from crowdflow.learn.noise import drop_frames
+    from crowdflow.evaluate.baselines import make_baseline
+    from crowdflow.evaluate.noise import drop_frames
 
     say = report or (lambda line: None)
     train, val, test, split = split_for(fields, train_fields, options.split)
@@ -437,7 +437,7 @@ def options_from_table(table: dict[str, Any]) -> EvalOptions:
 
     Example: `{"horizon": "2s", "trials": 10, "baselines": "all", "noise": ["gaussian:0.1"]}`.
     """
-    from crowdflow.learn.baselines import parse_baselines
+    from crowdflow.evaluate.baselines import parse_baselines
 
     unknown = sorted(set(table) - set(_TABLE_KEYS))
     if unknown:

@@ -19,8 +19,8 @@ import xarray as xr
 
 from crowdflow.errors import BadInput, CrowdflowError
 from crowdflow.io import names as N
-from crowdflow.learn.metrics import velocity_of
-from crowdflow.learn.predictor import Predictor
+from crowdflow.evaluate.metrics import velocity_of
+from crowdflow.evaluate.predictor import Predictor
 
 
 @contextmanager
@@ -131,7 +131,7 @@ class MeanField:
 
 
 def _simvp() -> Predictor:
-    from crowdflow.learn.simvp import SimVP
+    from crowdflow.evaluate.simvp import SimVP
 
     return SimVP()
 
@@ -190,7 +190,7 @@ class Fluid:
         return vel[0]
 
     def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
-        from crowdflow.learn.metrics import compute_errvel
+        from crowdflow.evaluate.metrics import compute_errvel
 
         if not train:
             raise BadInput("fluid needs training frames", "give a training split")

@@ -64,7 +64,7 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, model: str, epoch
 def select_from_cli(inputs: list, params: dict, *, store, force: bool, output: Path | None):
     """`train --select`: train every variant of the ladder, keep the simplest within 2 % of the best."""
     from crowdflow.cache.stage import place_output
-    from crowdflow.learn.select import LADDER, render_selection, select_variant
+    from crowdflow.evaluate.select import LADDER, render_selection, select_variant
     from crowdflow.ui import console
 
     results, errvel, n_params = {}, {}, {}

@@ -26,9 +26,9 @@ import xarray as xr
 from torch import nn
 
 from crowdflow.errors import BadInput
-from crowdflow.learn.baselines import torch_threads
+from crowdflow.evaluate.baselines import torch_threads
 from crowdflow.io import names as N
-from crowdflow.learn.metrics import velocity_of
+from crowdflow.evaluate.metrics import velocity_of
 
 N_IN = 10
 N_OUT = 10
@@ -180,7 +180,7 @@ class SimVP:
 
     def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
                 seed: int = 0) -> np.ndarray:
-        from crowdflow.learn.baselines import check_start, repeat_trials
+        from crowdflow.evaluate.baselines import check_start, repeat_trials
 
 
         if self.net is None:

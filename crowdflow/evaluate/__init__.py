@@ -1,0 +1,1 @@
+"""Evaluation: the predictor protocol, baselines, metrics, noise, reports, variant selection."""
