@@ -86,7 +86,7 @@ class Dataset:
         particle_radius: CrowdMPM particle radius (px); fps: frame rate (None: the video's).
         horizon: prediction horizon (s); splits: train / val / test.
         body_force: goal, centripetal or none; goal: [x, y] px of the goal, where given.
-        geometry: WKT lines of the scene (metres, see crowdflow.synth.scene), where given.
+        geometry: WKT lines of the scene (metres, see crowdflow.io.geometry), where given.
         synth: parameters `synth` uses for a trajectory scene.
     """
 
@@ -213,9 +213,9 @@ def parse_dataset(name: str, raw: dict, *, where: str | None = None, path: Path 
     if goal is not None and (len(goal) != 2 or not all(isinstance(g, (int, float)) for g in goal)):
         raise BadInput(f"{where}: goal must be [x, y] in px", "fix the config")
     if "geometry" in raw:
-        from crowdflow.synth.scene import parse_geometry
+        from crowdflow.io.geometry import parse_lines
 
-        parse_geometry(raw["geometry"], source=f"{where} geometry")
+        parse_lines(raw["geometry"], source=f"{where} geometry")
     kw = {k: raw[k] for k in ("description", "source", "url", "licence", "kind", "trajectories", "unit",
                               "geometry", "geometry_file", "body_force") if k in raw}
     kw.update({k: float(raw[k]) for k in ("px_per_m", "fps", "traj_fps") if k in raw})

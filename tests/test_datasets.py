@@ -33,7 +33,7 @@ def test_paper_settings(name, radius, horizon, splits, force):
 
 
 def test_trajectory_scenes_carry_scale_and_geometry():
-    from crowdflow.synth.scene import parse_geometry
+    from crowdflow.io.geometry import parse_lines as parse_geometry
 
     for name in ("demo", "bottleneck"):
         ds = load_dataset(name)

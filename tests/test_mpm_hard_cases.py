@@ -155,7 +155,7 @@ def test_a_term_going_non_finite_is_named():
 def test_unknown_scene_body_force_lists_the_valid_ones():
     with pytest.raises(BadInput) as err:
         Scene.build(OPEN.grid, body_forces=("goal", "wind"))
-    assert "'wind'" in err.value.line() and "stress, repulsion, goal, centripetal" in err.value.line()
+    assert "'wind'" in err.value.line() and "goal, centripetal" in err.value.line()
 
 
 def test_walls_through_the_fine_nodes_still_hold():

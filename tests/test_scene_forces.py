@@ -2,6 +2,7 @@
 
 The demo (configs/datasets/demo.toml) is a 7 x 5 m room with a 1 m door, rendered by synth at 40 px/m
 into a 280 x 280 px video: the room is y in [0, 200) px, the door x in [120, 160) px below it.
+Synth writes that camera as the fields' `world_to_px` attribute (x_px = 40 x, y_px = 280 - 40 y).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from crowdflow.learn.stages import run_train
 from crowdflow.mpm.grid import GridSpec
 
 GRID = GridSpec(x0=0.0, y0=0.0, dx=20.0, nx=14, ny=14)  # `grid --dx 20` of the demo video
-FRAME = {"frame_width": 280.0, "frame_height": 280.0}
+FRAME = {"frame_width": 280.0, "frame_height": 280.0, "world_to_px": [40.0, 0.0, 0.0, -40.0, 0.0, 280.0]}
 
 
 def room_fields(u: float, v: float, *, n: int = 40, frame=FRAME):
@@ -44,7 +45,7 @@ def trained(tmp_path_factory):
 
 def test_demo_geometry_lands_on_the_video_pixels():
     spec = dataset_scene("demo", room_fields(0.0, 1.0, n=2))
-    walk = spec.walkable_geometry()
+    walk = spec.walkable_area()
     assert walk.bounds == (0.0, 0.0, 280.0, 280.0)
     assert walk.contains(shapely.Point(140, 240)) and not walk.contains(shapely.Point(60, 240))  # door, wall
     assert spec.body_forces == ("goal",)
@@ -57,11 +58,11 @@ def test_demo_geometry_lands_on_the_video_pixels():
 
 
 def test_the_checkpoint_keeps_the_scene_and_its_people_stay_out_of_the_walls(trained):
-    assert trained.scene is not None and trained.scene.dataset == "demo"
+    assert trained.scene is not None and trained.scene.name == "demo"
     times = np.arange(1, 51) / 25  # 2 s: at 40 px/s people would walk 80 px into the wall without it
     vel, mass, traj = rollout_trials(trained, room_fields(30.0, 40.0), 0, times)
     pos, alive = traj[0]
-    walk = trained.scene.walkable_geometry().buffer(2.0)  # px: the projection's margin
+    walk = trained.scene.walkable_area().buffer(2.0)  # px: the projection's margin
     pts = pos[alive]
     assert len(pts) > 100
     inside = shapely.contains_xy(walk, pts[:, 0], pts[:, 1])
@@ -90,5 +91,5 @@ def test_metres_fields_take_the_geometry_as_it_is():
     ds = make_fields(grid=grid, time=np.arange(2) / 25, fps=25, space_units="m", u=np.zeros((2, 20, 14)),
                      v=np.zeros((2, 20, 14)), mass=np.ones((2, 20, 14)))
     spec = dataset_scene("bottleneck", ds)
-    assert shapely.from_wkt(spec.walkable).bounds == (-3.5, -2.0, 3.5, 8.0)
+    assert spec.walkable.bounds == (-3.5, -2.0, 3.5, 8.0)
     assert spec.body_forces == ("goal",)

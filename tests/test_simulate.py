@@ -51,7 +51,7 @@ def test_bottleneck_conserves_people_but_for_the_exit_and_never_crosses_walls():
     np.testing.assert_array_equal(alive.sum(1) + left_by, n)  # nobody appears or vanishes
     assert left_by[-1] > 0  # some got out in 6 s
     assert (rec.exit_of[np.isfinite(rec.left_time)] == 0).all()  # ... all through the exit
-    walk = cfg.walkable_now()
+    walk = cfg.geometry.walkable_area()
     for x, a in zip(rec.x, rec.alive):
         assert _inside(walk, x[a], 0.02 * cfg.dx).all()
 
@@ -64,7 +64,7 @@ def test_enclosed_push_keeps_everyone_inside_the_closed_corridor():
     np.testing.assert_array_equal(alive.sum(1), entered)  # no exits: all who entered are still there
     assert not np.isfinite(rec.left_time).any()
     for x, a in zip(rec.x, rec.alive):
-        assert _inside(cfg.walkable, x[a], 0.02 * cfg.dx).all()
+        assert _inside(cfg.geometry.walkable, x[a], 0.02 * cfg.dx).all()
     # pushed into the closed end: the crowd's front reaches it and the density rises there
     assert np.asarray(rec.x[-1])[alive[-1], 0].max() > 11.0
     assert np.asarray(rec.density[-1])[:, -8:].max() > np.asarray(rec.density[0])[:, -8:].max()
@@ -83,18 +83,18 @@ def test_stress_is_compressive_where_people_are_packed():
 def test_exit_width_edit_matches_the_wide_exit_scene():
     base, wide = load_scene("evacuation"), load_scene("evacuation-wide-exit")
     edited = with_exit_width(base, 2.4)
-    assert edited.walkable.symmetric_difference(wide.walkable).area < 1e-9
-    assert edited.exits[0].area.symmetric_difference(wide.exits[0].area).area < 1e-9
-    assert edited.exits[0].width == pytest.approx(2.4)
+    assert edited.geometry.walkable.symmetric_difference(wide.geometry.walkable).area < 1e-9
+    assert edited.geometry.exits[0].area.symmetric_difference(wide.geometry.exits[0].area).area < 1e-9
+    assert edited.geometry.exits[0].width == pytest.approx(2.4)
     narrow = with_exit_width(base, 0.6)
-    assert base.walkable.area - narrow.walkable.area == pytest.approx((1.2 - 0.6) * 1.5)
-    assert narrow.exits[0].area.area == pytest.approx(base.exits[0].area.area / 2)
+    assert base.geometry.walkable.area - narrow.geometry.walkable.area == pytest.approx((1.2 - 0.6) * 1.5)
+    assert narrow.geometry.exits[0].area.area == pytest.approx(base.geometry.exits[0].area.area / 2)
 
 
 def test_added_pillar_removes_its_area_and_people_avoid_it():
     base = load_scene("evacuation")
     cfg = with_obstacle(base, "POINT (9.2 4)", radius=0.4)
-    assert base.walkable_now().area - cfg.walkable_now().area == pytest.approx(math.pi * 0.16, rel=0.01)
+    assert base.geometry.walkable_area().area - cfg.geometry.walkable_area().area == pytest.approx(math.pi * 0.16, rel=0.01)
     rec, _ = _run(cfg.replace(fps=5.0), people=120, duration=4.0)
     for x, a in zip(rec.x, rec.alive):
         d = np.hypot(x[a, 0] - 9.2, x[a, 1] - 4.0)
@@ -102,9 +102,9 @@ def test_added_pillar_removes_its_area_and_people_avoid_it():
 
 
 def test_pillar_file_and_edit_agree():
-    a = load_scene("evacuation-pillar").walkable_now()
+    a = load_scene("evacuation-pillar").geometry.walkable_area()
     b = with_obstacle(load_scene("evacuation"), "POLYGON ((8.8 3.6, 9.6 3.6, 9.6 4.4, 8.8 4.4, 8.8 3.6))")
-    assert a.symmetric_difference(b.walkable_now()).area < 1e-9
+    assert a.symmetric_difference(b.geometry.walkable_area()).area < 1e-9
 
 
 def test_edit_errors_name_the_problem():
@@ -120,7 +120,7 @@ def test_edit_errors_name_the_problem():
 # --- timed events -------------------------------------------------------------------------------
 
 def test_repel_event_pushes_people_away_from_the_point():
-    base = load_scene("enclosed-push").replace(fps=5.0, entrances=())
+    base = load_scene("enclosed-push").replace(fps=5.0).with_geometry(entrances=())
     ev = parse_event("repel@0.4 POINT (6 1.5) radius=3 strength=6")
     quiet, _ = _run(base, duration=2.0)
     blast, _ = _run(base.replace(events=(ev,)), duration=2.0)
@@ -132,7 +132,7 @@ def test_repel_event_pushes_people_away_from_the_point():
 
 
 def test_attract_event_draws_people_to_the_call():
-    base = load_scene("enclosed-push").replace(fps=5.0, entrances=(), body_forces=())
+    base = load_scene("enclosed-push").replace(fps=5.0).with_geometry(entrances=(), body_forces=())
     ev = parse_event("attract@0 POINT (3 1.5) strength=2 speed=1.5")
     rec, _ = _run(base.replace(events=(ev,)), duration=2.0)
     x0, x1 = np.asarray(rec.x[0])[:, 0], np.asarray(rec.x[-1])[:, 0]
@@ -308,11 +308,11 @@ def test_exit_width_edit_is_monotonic_and_valid_for_any_width():
     def check(w1, w2):
         a, b = with_exit_width(base, min(w1, w2)), with_exit_width(base, max(w1, w2))
         for cfg, w in ((a, min(w1, w2)), (b, max(w1, w2))):
-            assert cfg.walkable.is_valid and cfg.walkable.geom_type == "Polygon"
-            assert cfg.exits[0].width == pytest.approx(w)
-            assert cfg.exits[0].area.within(cfg.walkable.buffer(1e-9))
-        assert a.walkable.area <= b.walkable.area + 1e-9
-        assert b.walkable.area - a.walkable.area == pytest.approx((max(w1, w2) - min(w1, w2)) * 1.5, abs=1e-6)
+            assert cfg.geometry.walkable.is_valid and cfg.geometry.walkable.geom_type == "Polygon"
+            assert cfg.geometry.exits[0].width == pytest.approx(w)
+            assert cfg.geometry.exits[0].area.within(cfg.geometry.walkable.buffer(1e-9))
+        assert a.geometry.walkable.area <= b.geometry.walkable.area + 1e-9
+        assert b.geometry.walkable.area - a.geometry.walkable.area == pytest.approx((max(w1, w2) - min(w1, w2)) * 1.5, abs=1e-6)
     check()
 
 
@@ -320,7 +320,7 @@ def test_bench_runs_on_the_scaled_bottleneck():
     from crowdflow.sim.bench import bench_bottleneck, scaled_scene
 
     big = scaled_scene(load_scene("bottleneck"), 680)  # 4x the people, 2x every length: same density
-    assert big.walkable.area == pytest.approx(4 * load_scene("bottleneck").walkable.area)
+    assert big.geometry.walkable.area == pytest.approx(4 * load_scene("bottleneck").geometry.walkable.area)
     r = bench_bottleneck(75, seconds=0.3)
     assert r.people == 75 and r.steps >= 3 and r.ms_per_step > 0
 
@@ -347,7 +347,8 @@ def test_random_rooms_conserve_people_and_keep_them_inside():
     from hypothesis import strategies as st
     from shapely.geometry import box
 
-    from crowdflow.sim.scene_file import Exit, SceneConfig, Spawn
+    from crowdflow.io.geometry import Exit, SceneGeometry
+    from crowdflow.sim.scene_file import SceneConfig, Spawn
 
     @settings(max_examples=6, deadline=None)
     @given(st.floats(3.0, 8.0), st.floats(3.0, 6.0), st.floats(0.6, 2.0), st.floats(0.2, 0.8), st.integers(10, 60))
@@ -355,9 +356,10 @@ def test_random_rooms_conserve_people_and_keep_them_inside():
         y0 = 0.2 + where * (h - door - 0.4)
         room, corridor = box(0, 0, w, h), box(w, y0, w + 1.0, y0 + door)
         walk = shapely.Polygon(room.union(corridor).simplify(1e-9).exterior)
-        cfg = SceneConfig(name="fuzz", dx=0.25, radius=0.2, fps=5.0, walkable=walk,
-                          exits=(Exit(name="door", area=box(w + 0.7, y0, w + 1.0, y0 + door)),),
-                          body_forces=("goal",), spawn=(Spawn(area=room, people=n),))
+        geometry = SceneGeometry(walkable=walk, exits=(Exit(name="door", area=box(w + 0.7, y0, w + 1.0, y0 + door)),),
+                                 body_forces=("goal",))
+        cfg = SceneConfig(name="fuzz", dx=0.25, radius=0.2, fps=5.0, geometry=geometry,
+                          spawn=(Spawn(area=room, people=n),))
         rec, crowd = _run(cfg, duration=1.6)
         alive = np.asarray(rec.alive)
         left_by = np.array([np.sum(rec.left_time <= t + 1e-6) for t in rec.time])

@@ -36,7 +36,7 @@ def test_juelich_from_real_starts_conserves_people_and_leaves_through_the_entran
     entered = np.array([(crowd.state.entry_time.numpy() <= t + 1e-6).sum() for t in rec.time])
     np.testing.assert_array_equal(alive.sum(1) + left_by, entered)
     assert (rec.exit_of[np.isfinite(rec.left_time)] == 0).all()
-    walk = cfg.walkable_now().buffer(0.02 * cfg.dx)
+    walk = cfg.geometry.walkable_area().buffer(0.02 * cfg.dx)
     for x, a in zip(rec.x, rec.alive):
         assert shapely.contains_xy(walk, x[a, 0], x[a, 1]).all()  # nobody through the barriers
     # the scene's material is calibrated on this run: as many out in the first 20 s as in the experiment

@@ -14,7 +14,7 @@ from crowdflow.cli.main import app
 from crowdflow.io.fields import open_fields
 from crowdflow.io.flowfile import open_flow
 from crowdflow.io.trajectories import make_trajectories, read_trajectories, write_juelich_text
-from crowdflow.synth.scene import parse_geometry
+from crowdflow.io.geometry import parse_lines as parse_geometry
 from crowdflow.synth.synthesize import OUTPUTS, Renderer, SynthParams, resample, synthesize
 from crowdflow.synth.truth import compute_truth_fields
 from crowdflow.synth.view import View

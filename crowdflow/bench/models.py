@@ -45,7 +45,7 @@ def trajectory_fields(name: str, *, dx: float = DX_M) -> xr.Dataset:
     """The true fields of a trajectory dataset: P2G of the people's velocities, metres (eq. 2)."""
     from crowdflow.datasets import require_dataset
     from crowdflow.io.trajectories import read_trajectories
-    from crowdflow.synth.scene import parse_geometry
+    from crowdflow.io.geometry import parse_lines
     from crowdflow.synth.truth import people_fields
 
     ds = require_dataset(name)
@@ -54,7 +54,7 @@ def trajectory_fields(name: str, *, dx: float = DX_M) -> xr.Dataset:
                        f"bench a trajectory dataset: {', '.join(SCENES)}")
     tr = read_trajectories(ds.file_path(ds.trajectories), fps=ds.traj_fps, unit=ds.unit, frame_step=1)
     geom = ds.geometry_text()
-    x0, y0, x1, y1 = parse_geometry(geom).bounds() if geom else tr.bounds()
+    x0, y0, x1, y1 = parse_lines(geom).bounds() if geom else tr.bounds()
     grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=dx)
     first, last = tr.frame_range
     n = last - first + 1

@@ -5,6 +5,10 @@ writer thread) overlap, and at most a few frames are in memory whatever the vide
 With `stride` K the flow of pair t is between frames t and t + K, divided by K, so it is always
 in px per frame of the video's time base; `dt` holds the seconds per frame of each pair
 (from the container's timestamps, so variable frame rates are handled).
+
+A video with a world-to-pixel transform beside it (`video.world_to_px.json`, written by `synth`
+or by hand for a calibrated camera, crowdflow.io.geometry) gets it into flow.h5's attributes,
+and `grid` carries it on into fields.nc: the stages after never need the camera.
 """
 
 from __future__ import annotations
@@ -23,7 +27,9 @@ from crowdflow.errors import BadInput
 from crowdflow.flow.mask import MASK_METHODS, BackgroundMask
 from crowdflow.flow.methods import FlowMethod
 from crowdflow.flow.video import FrameStream, VideoInfo, probe, sample_frames
+from crowdflow.io import names as N
 from crowdflow.io.flowfile import FlowWriter
+from crowdflow.io.geometry import WorldToPixel, read_transform, transform_path
 from crowdflow.ui import progress, warn
 
 FLOW_FILE = "flow.h5"
@@ -89,8 +95,11 @@ def _expected_pairs(info: VideoInfo, p: ExtractParams) -> int | None:
     return max(0, math.ceil(max(0, n - p.stride) / p.every))
 
 
-def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = "", show_progress: bool = True) -> dict:
+def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = "", show_progress: bool = True,
+                 world_to_px: WorldToPixel | None = None) -> dict:
     """Compute flow.h5 for a video. Returns a summary (pairs, frames, seconds, rates).
+
+    world_to_px: the video's world-to-pixel transform, written into flow.h5's attributes (None: none).
 
     Raises BadInput for an unreadable, empty, one-frame or truncated video.
     """
@@ -108,6 +117,9 @@ def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = 
     n_frames = 0
     writer: FlowWriter | None = None
     params = {**asdict(p), "flow": p.flow_method().params(), "pixel_size": 1.0 / p.scale}
+    extra = {"pixel_size": 1.0 / p.scale, "stride": p.stride}
+    if world_to_px is not None:
+        extra[N.H5_ATTR_WORLD_TO_PX] = world_to_px.to_attr()
     bar = progress("pairs", transient=False)
     try:
         with bar:
@@ -125,7 +137,7 @@ def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = 
                     writer = FlowWriter(out, height=h, width=w, fps=info.fps if info.fps > 0 else 1.0,
                                         method=p.method, params=params, source_sha=source_sha,
                                         source_name=Path(video).name, with_mask=mask_fn is not None,
-                                        extra_attrs={"pixel_size": 1.0 / p.scale, "stride": p.stride})
+                                        extra_attrs=extra)
                 flow = flow_fn(first.gray, last.gray)
                 flow *= np.float32(1.0 / (p.stride * p.scale))  # px of the original video, per frame
                 dt = (last.time - first.time) / p.stride
@@ -159,7 +171,8 @@ def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = 
 
 def _extract(ctx: StageContext) -> dict:
     p = ExtractParams(**ctx.params)
-    return compute_flow(ctx.inputs["video"], ctx.output(FLOW_FILE), p, source_sha=ctx.keys["video"])
+    t = read_transform(ctx.inputs["world_to_px"]) if "world_to_px" in ctx.inputs else None
+    return compute_flow(ctx.inputs["video"], ctx.output(FLOW_FILE), p, source_sha=ctx.keys["video"], world_to_px=t)
 
 
 EXTRACT = Stage(name="extract", version=1, fn=_extract, outputs=(FLOW_FILE,))
@@ -167,8 +180,12 @@ EXTRACT = Stage(name="extract", version=1, fn=_extract, outputs=(FLOW_FILE,))
 
 def run_extract(video: Path, params: ExtractParams, *, store: Store, force: bool = False,
                 out: Path | None = None, report=None) -> StageResult:
-    """Run `extract` through the cache."""
+    """Run `extract` through the cache (the world-to-pixel transform beside the video is an input too)."""
     video = Path(video)
     probe(video)  # fail fast, before hashing, on a missing or unreadable file
-    return run_stage(EXTRACT, inputs={"video": FileInput(video)}, params=asdict(params), store=store,
+    inputs = {"video": FileInput(video)}
+    if transform_path(video).is_file():
+        read_transform(transform_path(video))  # a broken file fails here, before hashing
+        inputs["world_to_px"] = FileInput(transform_path(video))
+    return run_stage(EXTRACT, inputs=inputs, params=asdict(params), store=store,
                      force=force, out=out, label=video.name, report=report)

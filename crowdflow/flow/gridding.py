@@ -170,13 +170,16 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                 v[s:e][bad] = np.nan
                 mass[s:e][bad] = 0.0
                 bar.advance(task, e - s)
+        carried = {}
+        if N.H5_ATTR_WORLD_TO_PX in flow.attrs:  # the video's camera, for the stages after (io.geometry)
+            carried[N.ATTR_WORLD_TO_PX] = [float(v) for v in np.ravel(flow.attrs[N.H5_ATTR_WORLD_TO_PX])]
         ds = make_fields(grid=grid, time=flow.time, frame=flow.frame, fps=flow.fps, space_units="px",
                          source=str(flow.attrs.get("source_name", Path(flow_path).name)),
                          params={**asdict(p), "png_mask": str(png_mask) if png_mask else None},
                          mask=p.mask, u=u, v=v, mass=mass, occupancy=occ,
                          attrs={"pixel_size": lat.pixel_size, "flow_method": str(flow.attrs.get("method", "")),
                                 "frame_width": flow.width * lat.pixel_size,
-                                "frame_height": flow.height * lat.pixel_size})
+                                "frame_height": flow.height * lat.pixel_size, **carried})
     write_fields(ds, out)
     return {"frames": nt, "nx": nx, "ny": ny, "missing_frames": missing}
 

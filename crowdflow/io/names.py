@@ -30,6 +30,8 @@ ATTR_SOURCE = "source"
 ATTR_MASK = "mask"
 ATTR_PX_PER_M = "px_per_m"
 ATTR_ORIGIN = "origin"  # (x0, y0) of the gridded region, in space units
+ATTR_WORLD_TO_PX = "world_to_px"  # (a, b, d, e, xoff, yoff): metres (y up) -> px of the video (io.geometry)
+ATTR_GEOMETRY_WKT = "geometry_wkt"  # the rendered scene's geometry, WKT lines in metres (truth.nc)
 ATTR_CONVENTIONS = "Conventions"
 CONVENTIONS = "CF-1.12"
 ATTR_VERSION = "crowdflow_version"
@@ -49,6 +51,10 @@ H5_ATTR_SOURCE_SHA = "source_sha"
 H5_ATTR_SOURCE_NAME = "source_name"
 H5_ATTR_VERSION = "crowdflow_version"
 H5_ATTR_MASK_METHOD = "mask_method"
+H5_ATTR_WORLD_TO_PX = ATTR_WORLD_TO_PX  # the video's world-to-pixel transform, carried to fields.nc
+
+# --- beside a video ---------------------------------------------------------------------------
+WORLD_TO_PX_SUFFIX = ".world_to_px.json"  # video.mp4 -> video.world_to_px.json: {"world_to_px": [6 numbers]}
 FLOW_UNITS = "px frame-1"
 
 # --- analysis.nc (crowdflow analyze) and simulation outputs --------------------------------

@@ -20,7 +20,7 @@ import torch
 from crowdflow import __version__
 from crowdflow.errors import BadInput
 from crowdflow.learn.model import CrowdMPM, DataScales
-from crowdflow.learn.scene import SceneSpec
+from crowdflow.io.geometry import SceneGeometry
 from crowdflow.learn.variants import Variant, variant_from_dict
 from crowdflow.mpm.grid import GridSpec
 
@@ -51,7 +51,7 @@ class Checkpoint:
     grid: GridSpec
     dataset: str
     weights: dict
-    scene: SceneSpec | None = None
+    scene: SceneGeometry | None = None
     desired_speed: list | None = None
     last: dict | None = None
     epoch: int = -1
@@ -127,7 +127,7 @@ def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | 
                        "upgrade crowdflow")
     ck = Checkpoint(variant=variant_from_dict(data["variant"], where=f"{path.name} variant"),
                     scales=DataScales(**data["scales"]), grid=GridSpec(**data["grid"]), dataset=data["dataset"],
-                    scene=SceneSpec.from_dict(data.get("scene")),
+                    scene=SceneGeometry.from_dict(data.get("scene")),
                     desired_speed=data.get("desired_speed"), weights=data["weights"], last=data.get("last"),
                     epoch=data["epoch"],
                     best_epoch=data["best_epoch"], best_val=data["best_val"], history=data["history"],

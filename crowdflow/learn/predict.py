@@ -79,7 +79,7 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
         from crowdflow.learn.scene import build_scene, check_overlap
         check_overlap(ck.scene, fields, where="the fields")
         scene = build_scene(ck.scene, grid)
-        walkable = ck.scene.walkable_geometry() if walkable is None else walkable
+        walkable = ck.scene.walkable_area() if walkable is None else walkable
     else:
         scene = Scene.build(grid, walkable=walkable)
     t0 = float(fields[N.DIM_TIME].values[start])

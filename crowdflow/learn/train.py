@@ -49,7 +49,7 @@ class TrainOptions:
             made the continuous convolution ~80x slower).
         dataset: a name for the checkpoint.
         walkable: optional shapely polygon for the scene (walls); superseded by `scene`.
-        scene: the dataset's scene (crowdflow.learn.scene.SceneSpec: walls, exits, body force) in
+        scene: the dataset's scene (crowdflow.io.geometry.SceneGeometry: walls, exits, body force) in
             the fields' units, or None (no walls, no body force); kept in the checkpoint.
         sample_threshold: occupied-cell threshold of the sampling.
         entries: people entering the view during a clip join where the observed field shows them.
@@ -96,7 +96,7 @@ def scene_for(s: FieldSeries, walkable=None, device: str = "cpu", spec=None) -> 
 
 def walkable_of(opts: TrainOptions):
     """Where people may be sampled: the scene's walkable area, else opts.walkable."""
-    return opts.scene.walkable_geometry() if opts.scene is not None else opts.walkable
+    return opts.scene.walkable_area() if opts.scene is not None else opts.walkable
 
 
 def resolve_device(name: str) -> torch.device:

@@ -4,6 +4,9 @@ Geometry is shapely polygons (or WKT), the JuPedSim / PedPy convention: a walkab
 obstacles as holes, exits where people leave, goals people head for. Everything is rasterised once
 onto the grid nodes (flat [ny * nx] tensors, the layout of `Stencil.index`), so a step only indexes.
 
+The goal direction is the straight line to the nearest goal (`goal="straight"`) or the shortest
+walkable path (`goal="path"`, crowdflow.mpm.navigation), the one simulate, train and predict use.
+
 Resolution: exits and the grid boundary (eq. 4) see the grid's spacing; people are kept out of walls
 through a signed distance a few times finer (`wall_fine`), so obstacles down to about half a cell hold.
 """
@@ -18,24 +21,16 @@ import torch
 from shapely.geometry.base import BaseGeometry
 
 from crowdflow.errors import BadInput
-from crowdflow.mpm.forces import check_terms
+from crowdflow.io.geometry import SceneGeometry, as_geometry
 from crowdflow.mpm.grid import GridSpec
+from crowdflow.mpm.navigation import goal_field
+from crowdflow.mpm.params import CENTRIPETAL, GOAL
 
 NEAR_WALL_CELLS = 1.5  # a particle within 0.71 dx of its nearest node moves < 0.5 dx: 1.21 + margin
 CHUNK = 65_536  # points per shapely call while rasterising
 NO_WALL = 1e30  # |signed distance| where a scene has no walls (walkable everywhere)
-
-
-def as_geometry(geom, what: str) -> BaseGeometry | None:
-    """A shapely geometry from a geometry or WKT string (None stays None)."""
-    if geom is None or isinstance(geom, BaseGeometry):
-        return geom
-    if isinstance(geom, str):
-        try:
-            return shapely.from_wkt(geom)
-        except shapely.errors.GEOSException as exc:
-            raise BadInput(f"{what} is not valid WKT: {exc}", "write it as POLYGON ((x y, ...))") from None
-    raise BadInput(f"{what} must be a shapely geometry or a WKT string, not {type(geom).__name__}")
+BODY_FORCES = (GOAL, CENTRIPETAL)
+GOAL_MODES = ("straight", "path")
 
 
 def signed_distance(area: BaseGeometry, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -140,7 +135,8 @@ class Scene:
 
     @classmethod
     def build(cls, grid: GridSpec, *, walkable=None, obstacles=(), exits=(), goals=(), centre=None,
-              body_forces=(), band_cells: float = 1.0, dtype=torch.float32, device=None) -> Scene:
+              body_forces=(), goal: str = "straight", band_cells: float = 1.0, dtype=torch.float32,
+              device=None) -> Scene:
         """Rasterise the geometry onto the grid.
 
         Args:
@@ -151,10 +147,17 @@ class Scene:
             goals: polygons people head for (goal attraction).
             centre: (x, y) centre of the centripetal force.
             body_forces: which body forces apply: any of `goal`, `centripetal`.
+            goal: the goal direction: `straight` (to the nearest goal point) or `path` (along the
+                shortest walkable path, crowdflow.mpm.navigation; straight where no path exists).
             band_cells: eq. 4 acts at nodes closer than this many cells to a wall (or inside it).
         """
         body_forces = tuple(body_forces)
-        check_terms(body_forces)
+        bad = [b for b in body_forces if b not in BODY_FORCES]
+        if bad:
+            raise BadInput(f"unknown body force {', '.join(repr(b) for b in bad)}",
+                           f"valid body forces: {', '.join(BODY_FORCES)}")
+        if goal not in GOAL_MODES:
+            raise BadInput(f"unknown goal direction '{goal}'", f"use one of {', '.join(GOAL_MODES)}")
         walk = as_geometry(walkable, "walkable area")
         obst = [as_geometry(o, "obstacle") for o in obstacles]
         exit_g = tuple(as_geometry(e, "exit") for e in exits)
@@ -193,6 +196,8 @@ class Scene:
             wall_fine = np.concatenate((f_sdf[:, None], f_normal), axis=1)
         exit_cell = cells_inside(list(exit_g), xs, ys) if exit_g else np.zeros(xs.shape, dtype=bool)
         goal_dir = direction_to(list(goal_g), xs, ys) if goal_g else np.zeros((xs.size, 2))
+        if goal == "path" and GOAL in body_forces and walk is not None:
+            goal_dir = goal_field(grid, walk, goal_g, goal_dir)
 
         def t(a):
             return torch.as_tensor(a, dtype=dtype, device=device)
@@ -204,6 +209,23 @@ class Scene:
                    centre=None if centre is None else (float(centre[0]), float(centre[1])),
                    body_forces=body_forces, has_walls=walk is not None, walkable=walk, exits=exit_g,
                    goals=goal_g)
+
+    @classmethod
+    def from_geometry(cls, grid: GridSpec, geometry: SceneGeometry | None, *, extra_obstacles: tuple = (),
+                      removed: tuple = (), goal: str = "path", dtype=torch.float32, device=None) -> Scene:
+        """The scene of a SceneGeometry (no walls where None), goal direction along walkable paths.
+
+        Args:
+            extra_obstacles: polygons added to the geometry's obstacles (events).
+            removed: obstacles that intersect any of these are left out (events).
+        """
+        if geometry is None:
+            return cls.build(grid, dtype=dtype, device=device)
+        obst = tuple(o for o in geometry.obstacles if not any(o.intersects(r) for r in removed))
+        walk = geometry.replace(obstacles=obst).walkable_area(tuple(extra_obstacles))
+        return cls.build(grid, walkable=walk, exits=[e.area for e in geometry.exits], goals=geometry.goal_areas(),
+                         centre=geometry.centre, body_forces=geometry.body_forces, goal=goal, dtype=dtype,
+                         device=device)
 
     def to(self, device=None, dtype: torch.dtype | None = None) -> Scene:
         """The same scene with its float tensors in dtype on device."""

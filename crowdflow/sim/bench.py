@@ -16,7 +16,7 @@ import torch
 from shapely import affinity
 
 from crowdflow.sim.run import Material, make_crowd, simulate_scene
-from crowdflow.sim.scene_file import Entrance, Exit, SceneConfig, Spawn, load_scene
+from crowdflow.sim.scene_file import SceneConfig, Spawn, load_scene
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -44,14 +44,10 @@ def scaled_scene(cfg: SceneConfig, people: int) -> SceneConfig:
 
     def sc(g):
         return affinity.scale(g, xfact=f, yfact=f, origin=(0, 0))
-    exits = tuple(Exit(name=e.name, area=sc(e.area), door=sc(e.door) if e.door is not None else None,
-                       depth=e.depth * f) for e in cfg.exits)
     spawn = tuple(Spawn(area=sc(s.area), people=people if len(cfg.spawn) == 1 else s.people, density=s.density,
                         velocity=s.velocity) for s in cfg.spawn)
-    return cfg.replace(walkable=sc(cfg.walkable), obstacles=tuple(sc(o) for o in cfg.obstacles), exits=exits,
-                       goals=tuple(sc(g) for g in cfg.goals), spawn=spawn,
-                       entrances=tuple(Entrance(name=e.name, area=sc(e.area), rate=e.rate, velocity=e.velocity,
-                                                start=e.start, stop=e.stop) for e in cfg.entrances))
+    geometry = cfg.geometry.mapped(sc, scale=f).replace(centre=cfg.geometry.centre)
+    return cfg.replace(geometry=geometry, spawn=spawn)
 
 
 def bench_bottleneck(people: int, *, seconds: float = 2.0, threads: int = 1, scene: str = "bottleneck",

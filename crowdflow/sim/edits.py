@@ -11,13 +11,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import shapely
 from shapely import affinity
 from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
 from crowdflow.errors import BadInput
-from crowdflow.sim.scene_file import Exit, SceneConfig
+from crowdflow.io.geometry import Exit, parse_wkt
+from crowdflow.sim.scene_file import SceneConfig
 
 
 def opening(door: BaseGeometry, width: float, depth: float) -> Polygon:
@@ -56,20 +56,21 @@ def with_exit_width(cfg: SceneConfig, width: float, *, name: str | None = None) 
     """The scene with its exit (the named one, or every exit with a door) `width` metres wide."""
     if not (width > 0 and math.isfinite(width)):
         raise BadInput(f"--exit-width {width} must be a positive width in metres", "e.g. --exit-width 2m")
-    doors = [e for e in cfg.exits if e.door is not None and (name is None or e.name == name)]
+    geo = cfg.geometry
+    doors = [e for e in geo.exits if e.door is not None and (name is None or e.name == name)]
     if not doors:
-        names = ", ".join(e.name for e in cfg.exits if e.door is not None) or "none"
+        names = ", ".join(e.name for e in geo.exits if e.door is not None) or "none"
         what = f"no exit named '{name}' with a door" if name else "no exit with a door line"
         raise BadInput(f"scene {cfg.name} has {what} to resize (exits with doors: {names})",
                        "add door = \"LINESTRING (...)\" and depth to the exit in the scene file")
-    walk, exits = cfg.walkable, []
-    for e in cfg.exits:
+    walk, exits = geo.walkable, []
+    for e in geo.exits:
         if e in doors:
             e, walk = resize_exit(e, walk, width)
         exits.append(e)
     if walk.geom_type != "Polygon":
         walk = max(getattr(walk, "geoms", [walk]), key=lambda g: g.area)
-    return cfg.replace(walkable=walk, exits=tuple(exits))
+    return cfg.with_geometry(walkable=walk, exits=tuple(exits))
 
 
 def parse_length(text: str | float) -> float:
@@ -88,17 +89,9 @@ def parse_length(text: str | float) -> float:
         raise BadInput(f"'{text}' is not a length", "write it as 2m, 1.5 or 80cm") from None
 
 
-def parse_geometry(text: str, what: str) -> BaseGeometry:
-    try:
-        return shapely.from_wkt(text)
-    except shapely.errors.GEOSException as exc:
-        raise BadInput(f"{what} '{text}' is not valid WKT ({exc})", 'write it as "POINT (x y)" or "POLYGON ((...))"') \
-            from None
-
-
 def with_obstacle(cfg: SceneConfig, geom: BaseGeometry | str, *, radius: float = 0.5) -> SceneConfig:
     """The scene with one more obstacle: a polygon, or a point (a pillar) of `radius` metres."""
-    g = parse_geometry(geom, "--add-obstacle") if isinstance(geom, str) else geom
+    g = parse_wkt(geom, "--add-obstacle") if isinstance(geom, str) else geom
     if g.geom_type == "Point":
         if not (radius > 0 and math.isfinite(radius)):
             raise BadInput(f"--radius {radius} must be a positive length in metres", "e.g. --radius 0.5")
@@ -106,10 +99,10 @@ def with_obstacle(cfg: SceneConfig, geom: BaseGeometry | str, *, radius: float =
     if g.geom_type not in ("Polygon", "MultiPolygon") or g.area <= 0:
         raise BadInput(f"--add-obstacle must be a POINT or a POLYGON, not a {g.geom_type}",
                        'write it as "POINT (x y)" with --radius, or "POLYGON ((...))"')
-    walk = cfg.walkable_now()
+    walk = cfg.geometry.walkable_area()
     if not g.intersects(walk):
         raise BadInput(f"the obstacle at {g.centroid.x:.3g}, {g.centroid.y:.3g} lies outside the walkable area "
                        f"{tuple(round(b, 3) for b in walk.bounds)}", "place it inside the scene")
     if walk.difference(g).is_empty:
         raise BadInput("the obstacle covers the whole walkable area", "make it smaller")
-    return cfg.replace(obstacles=cfg.obstacles + (g,))
+    return cfg.with_geometry(obstacles=cfg.geometry.obstacles + (g,))

@@ -23,6 +23,7 @@ import torch
 from shapely.geometry.base import BaseGeometry
 
 from crowdflow.errors import BadInput
+from crowdflow.io.geometry import parse_wkt
 
 KINDS = ("add-obstacle", "remove-obstacle", "repel", "attract")
 EVENT_KEYS = {"time", "kind", "at", "radius", "strength", "speed", "until"}
@@ -86,10 +87,7 @@ def event_from_table(t: dict, *, where: str, fail, valid: set[str] = EVENT_KEYS)
     for key in ("time", "kind", "at"):
         if key not in t:
             raise fail(f"{where} has no {key}", "an event needs time, kind and at")
-    try:
-        at = shapely.from_wkt(str(t["at"]))
-    except shapely.errors.GEOSException as exc:
-        raise fail(f"{where}.at is not valid WKT ({exc})", 'write at = "POINT (x y)"') from None
+    at = parse_wkt(str(t["at"]), f"{where}.at", fail=fail)
     nums = {}
     for key in ("time", "radius", "strength", "speed", "until"):
         if key in t:

@@ -57,7 +57,7 @@ def exit_flows(rec: SimRecord, cfg: SceneConfig, grid: GridSpec) -> list[ExitFlo
     out = []
     gx, gy = np.meshgrid(grid.x_centres(), grid.y_centres())
     stress = np.asarray(rec.stress_grid)
-    for k, e in enumerate(cfg.exits):
+    for k, e in enumerate(cfg.geometry.exits):
         times = np.sort(rec.left_time[rec.exit_of == k])
         n = len(times)
         flow = (n - 1) / (times[-1] - times[0]) if n > 1 and times[-1] > times[0] else None
@@ -137,7 +137,7 @@ class SceneRenderer:
     """Walls, obstacles and exits drawn once; people as discs coloured by their stress, per frame."""
 
     def __init__(self, cfg: SceneConfig, walkable, *, vmax: float, width_px: int = 900) -> None:
-        x0, y0, x1, y1 = shapely.union_all([walkable] + [e.area for e in cfg.exits]).bounds
+        x0, y0, x1, y1 = shapely.union_all([walkable] + [e.area for e in cfg.geometry.exits]).bounds
         pad = 0.3
         aspect = (y1 - y0 + 2 * pad) / (x1 - x0 + 2 * pad)
         w = width_px / 100
@@ -151,7 +151,7 @@ class SceneRenderer:
         self.ax.set_ylabel("y (m, down)")
         self.walls = []
         self.draw_walls(walkable)
-        for e in cfg.exits:
+        for e in cfg.geometry.exits:
             ex, ey = e.area.exterior.xy
             self.ax.fill(ex, ey, color="#2ca02c", alpha=0.35, zorder=1)
         self.norm = Normalize(0.0, vmax if vmax > 0 else 1.0)
@@ -231,7 +231,7 @@ def write_outputs(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, out_dir: Pat
     write_fields_nc(rec, cfg, grid, out_dir / FIELDS, params)
     walk = rec.walls[-1][1]
     lines = [f"# crowdflow simulate {cfg.name} (metres); walkable area at the end of the run",
-             f"walkable: {walk.wkt}"] + [f"exit {e.name}: {e.area.wkt}" for e in cfg.exits]
+             f"walkable: {walk.wkt}"] + [f"exit {e.name}: {e.area.wkt}" for e in cfg.geometry.exits]
     (out_dir / GEOMETRY).write_text("\n".join(lines) + "\n")
     write_video_and_map(rec, cfg, out_dir, video=video)
     text = json.dumps(summary, indent=2, default=float)  # numpy scalars as plain numbers

@@ -28,7 +28,6 @@ from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
 from crowdflow.mpm.step import step_full
 from crowdflow.sim.events import Event, event_acceleration
-from crowdflow.sim.navigation import goal_field
 from crowdflow.sim.scene_file import SceneConfig
 from crowdflow.sim.spawn import place_people, random_points
 
@@ -115,7 +114,7 @@ class Crowd:
 def make_crowd(cfg: SceneConfig, *, duration: float, people: int | None = None, density: float | None = None,
                rng: np.random.Generator, dtype=torch.float32) -> Crowd:
     """People of the spawn areas (counts overridden by --people or --density) and of the entrances."""
-    walk = cfg.walkable_now()
+    walk = cfg.geometry.walkable_area()
     spawns = list(cfg.spawn)
     if (people is not None or density is not None) and not spawns:
         raise BadInput(f"scene {cfg.name} has no spawn area for --people / --density", "add [[spawn]] to the scene")
@@ -133,7 +132,7 @@ def make_crowd(cfg: SceneConfig, *, duration: float, people: int | None = None, 
         xs.append(pts), vs.append(np.tile(s.velocity, (len(pts), 1))), ts.append(np.full(len(pts), -math.inf))
     spawned = sum(len(p) for p in xs)
     entering = 0
-    for e in cfg.entrances:
+    for e in cfg.geometry.entrances:
         stop = min(e.stop, duration)
         n = max(0, math.floor((stop - e.start) * e.rate))
         pts = random_points(e.area.intersection(walk), n, rng=rng)
@@ -150,7 +149,7 @@ def make_crowd(cfg: SceneConfig, *, duration: float, people: int | None = None, 
 
 def scene_grid(cfg: SceneConfig) -> GridSpec:
     """The grid covering the walkable area and the exits, one cell of margin around."""
-    geoms = [cfg.walkable] + [e.area for e in cfg.exits]
+    geoms = [cfg.geometry.walkable] + [e.area for e in cfg.geometry.exits]
     x0, y0, x1, y1 = shapely.union_all(geoms).bounds
     m = cfg.dx
     return GridSpec.covering(x0=x0 - m, y0=y0 - m, width=x1 - x0 + 2 * m, height=y1 - y0 + 2 * m, dx=cfg.dx)
@@ -159,18 +158,8 @@ def scene_grid(cfg: SceneConfig) -> GridSpec:
 def build_scene(cfg: SceneConfig, grid: GridSpec, *, added: tuple = (), removed: tuple = (),
                 dtype=torch.float32, device=None) -> Scene:
     """The engine's static scene for the config, with event obstacles added / removed."""
-    obst = [o for o in cfg.obstacles if not any(o.intersects(r) for r in removed)] + list(added)
-    walk = cfg.walkable.difference(shapely.union_all(obst)) if obst else cfg.walkable
-    scene = Scene.build(grid, walkable=walk, exits=[e.area for e in cfg.exits], goals=cfg.goal_areas(),
-                        centre=cfg.centre, body_forces=cfg.body_forces, dtype=dtype, device=device)
-    if GOAL not in cfg.body_forces:
-        return scene
-    g = torch.as_tensor(goal_field(grid, walk, cfg.goal_areas(), scene.goal_dir.cpu().numpy()), dtype=dtype,
-                        device=device)
-    changes = {"goal_dir": g}
-    if "static" in {f.name for f in dataclasses.fields(scene)}:  # engines that stack (goal_dir, sdf)
-        changes["static"] = torch.cat((g, scene.sdf.unsqueeze(-1)), dim=-1)
-    return dataclasses.replace(scene, **changes)
+    return Scene.from_geometry(grid, cfg.geometry, extra_obstacles=tuple(added), removed=tuple(removed),
+                               goal="path", dtype=dtype, device=device)
 
 
 @dataclass
@@ -209,10 +198,10 @@ def _params_now(params: Params, state: ParticleState) -> MaterialParams:
 
 def assign_exits(x: np.ndarray, cfg: SceneConfig) -> np.ndarray:
     """[M] index of the nearest exit to each position (-2 where the scene has none)."""
-    if not cfg.exits:
+    if not cfg.geometry.exits:
         return np.full(len(x), -2)
     pts = shapely.points(x[:, 0], x[:, 1])
-    d = np.stack([shapely.distance(pts, e.area) for e in cfg.exits], axis=-1)
+    d = np.stack([shapely.distance(pts, e.area) for e in cfg.geometry.exits], axis=-1)
     return np.where(d.min(-1) <= 2 * cfg.dx, d.argmin(-1), -2)
 
 
@@ -323,7 +312,7 @@ def crowd_from_trajectories(traj, cfg: SceneConfig, *, dtype=torch.float32) -> C
     x = np.column_stack((traj.x[first], traj.y[first]))
     v = np.column_stack((traj.vx[first], traj.vy[first]))
     t = (traj.frame[first] - traj.frame.min()) / traj.fps
-    inside = shapely.contains_xy(cfg.walkable_now(), x[:, 0], x[:, 1])
+    inside = shapely.contains_xy(cfg.geometry.walkable_area(), x[:, 0], x[:, 1])
     if not inside.any():
         raise BadInput(f"none of the {len(x)} people of the trajectories starts inside scene {cfg.name}",
                        "pass trajectories recorded in this scene's coordinates")

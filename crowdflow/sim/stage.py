@@ -24,7 +24,7 @@ from crowdflow.cache.stage import FileInput, Stage, StageContext, run_stage
 from crowdflow.cache.store import Entry, Store
 from crowdflow.errors import BadInput
 from crowdflow.sim import outputs as O
-from crowdflow.sim.edits import parse_geometry, with_exit_width, with_obstacle
+from crowdflow.sim.edits import with_exit_width, with_obstacle
 from crowdflow.sim.events import parse_event
 from crowdflow.sim.run import Material, crowd_from_trajectories, make_crowd, simulate_scene
 from crowdflow.sim.scene_file import SceneConfig, load_scene, scene_path
@@ -57,7 +57,7 @@ def apply_what_if(cfg: SceneConfig, what: WhatIf) -> SceneConfig:
     if what.exit_width is not None:
         cfg = with_exit_width(cfg, what.exit_width, name=what.exit_name)
     for wkt, radius in what.obstacles:
-        cfg = with_obstacle(cfg, parse_geometry(wkt, "--add-obstacle"), radius=radius)
+        cfg = with_obstacle(cfg, wkt, radius=radius)
     if what.events:
         cfg = cfg.replace(events=cfg.events + tuple(parse_event(e) for e in what.events))
     return cfg

@@ -115,7 +115,7 @@ def render_scene(name: str, *, camera: str, folder: Path, dxs_m: tuple[float, ..
     """Render a dataset scene (demo, bottleneck) and its truth fields at each cell size (m)."""
     from crowdflow.datasets import require_dataset
     from crowdflow.io.trajectories import read_trajectories
-    from crowdflow.synth.scene import parse_geometry
+    from crowdflow.io.geometry import parse_lines
     from crowdflow.synth.synthesize import (Renderer, SynthParams, scene_view, synthesize,
                                             window)
     from crowdflow.synth.truth import compute_truth_fields_at
@@ -123,7 +123,7 @@ def render_scene(name: str, *, camera: str, folder: Path, dxs_m: tuple[float, ..
     ds = require_dataset(name)
     traj = read_trajectories(ds.file_path(ds.trajectories), fps=ds.traj_fps, unit=ds.unit)
     geom_text = ds.geometry_text()
-    geom = parse_geometry(geom_text) if geom_text else None
+    geom = parse_lines(geom_text) if geom_text else None
     p = SynthParams(px_per_m=px_per_m, camera=camera, dx=dxs_m[0] * px_per_m, start=start, duration=duration)
     folder.mkdir(parents=True, exist_ok=True)
     synthesize(traj, geom, p, folder, source_name=name, show_progress=False)

@@ -1,7 +1,8 @@
 """The cached `synth` stage: a trajectory file or a named scene in, ground truth out.
 
 Outputs (in the cache entry, and copied into `-o DIR` when asked): video.mp4 (primary: what
-`extract` reads), flow_truth.h5, truth.nc, trajectories_px.txt, trajectories_m.txt.
+`extract` reads), flow_truth.h5, truth.nc, trajectories_px.txt, trajectories_m.txt and
+video.world_to_px.json (the camera's world-to-pixel transform, which `extract` reads beside the video).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from crowdflow.cache import Stage, StageResult, Store, run_stage
 from crowdflow.cache.stage import FileInput, StageContext
 from crowdflow.errors import BadInput
 from crowdflow.io.trajectories import is_sqlite, read_jupedsim_geometry, read_trajectories
-from crowdflow.synth.scene import parse_geometry, read_geometry
+from crowdflow.io.geometry import parse_lines, read_lines
 from crowdflow.synth.synthesize import OUTPUTS, SynthParams, synthesize
 from crowdflow.ui import warn
 
@@ -42,7 +43,7 @@ def resolve_source(source: str | Path, *, geometry: Path | None = None, traj_fps
     path = Path(source)
     if path.is_file():
         if geometry is not None:
-            geom = read_geometry(geometry).to_text()
+            geom = read_lines(geometry).to_text()
         elif is_sqlite(path):  # JuPedSim stores its walkable area beside the trajectories
             try:
                 geom = f"walkable: {read_jupedsim_geometry(path)}\n"
@@ -61,7 +62,7 @@ def resolve_source(source: str | Path, *, geometry: Path | None = None, traj_fps
             raise BadInput(f"dataset '{name}' has videos, not trajectories: nothing to synthesize",
                            "pass a trajectory file or a scene with trajectories (demo, bottleneck)")
         require_dataset(name)
-        geom = read_geometry(geometry).to_text() if geometry is not None else (ds.geometry_text() or "")
+        geom = read_lines(geometry).to_text() if geometry is not None else (ds.geometry_text() or "")
         return Source(ds.file_path(ds.trajectories), geom, traj_fps or ds.traj_fps, unit or ds.unit, name,
                       defaults=dict(ds.synth))
     raise BadInput(f"'{source}' is neither a file nor a scene",
@@ -72,14 +73,14 @@ def resolve_source(source: str | Path, *, geometry: Path | None = None, traj_fps
 def _synth(ctx: StageContext) -> dict:
     p = ctx.params
     traj = read_trajectories(ctx.inputs["trajectories"], fps=p["traj_fps"], unit=p["unit"], fps_option="--traj-fps")
-    geometry = parse_geometry(p["geometry"], source="geometry") if p["geometry"] else None
+    geometry = parse_lines(p["geometry"], source="geometry") if p["geometry"] else None
     sp = SynthParams(**{k: p[k] for k in SYNTH_PARAMS})
     return synthesize(traj, geometry, sp, ctx.out_dir, source_name=p.get("label", ""),
                       source_sha=str(ctx.keys.get("trajectories", "")),
                       show_progress=not p.get("quiet", False))
 
 
-SYNTH = Stage(name="synth", version=1, fn=_synth, outputs=OUTPUTS, ignore=("quiet",))
+SYNTH = Stage(name="synth", version=2, fn=_synth, outputs=OUTPUTS, ignore=("quiet",))
 
 
 def check_output_dir(out: Path) -> Path:
@@ -115,7 +116,7 @@ def run_synth(source: str | Path, *, store: Store, force: bool = False, out: Pat
     Args:
         source: a trajectory file or a scene name (`demo`, `bottleneck`).
         out: a folder to copy all outputs into.
-        geometry: a WKT geometry file (see `crowdflow.synth.scene`), overriding the scene's.
+        geometry: a WKT-lines geometry file (see `crowdflow.io.geometry`), overriding the scene's.
         traj_fps, unit: frame rate and unit of a headerless trajectory file.
         params: SynthParams fields (px_per_m, fps, camera, dx, start, duration, margin, seed); None or
             absent = the scene's setting ([synth] of its dataset config), else SynthParams' default.

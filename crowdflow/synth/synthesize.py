@@ -1,5 +1,8 @@
 """Trajectories in metres -> video.mp4, flow_truth.h5, truth.nc and the trajectories in px and m.
 
+The camera's world-to-pixel transform goes with them: beside the video (video.world_to_px.json,
+which `extract` carries into flow.h5) and in the attributes of flow_truth.h5 and truth.nc.
+
 One pass over the frames: each frame's bodies are evaluated once and give the image (through
 the camera) and the owner map, from which the true flow, the true mask and the true fields
 follow.
@@ -18,11 +21,12 @@ import numpy as np
 
 from crowdflow.errors import BadInput
 from crowdflow.io.flowfile import FlowWriter
+from crowdflow.io import names as N
 from crowdflow.io.fields import write_fields
+from crowdflow.io.geometry import SceneGeometry, transform_path, write_transform
 from crowdflow.io.trajectories import Trajectories, make_trajectories, write_juelich_text
 from crowdflow.synth.render import (CAMERAS, Body, Ownership, apply_camera, composite, floor_image, make_people,
                                     owner_map, sprites)
-from crowdflow.synth.scene import Geometry
 from crowdflow.synth.truth import TruthGridder, frame_index, pixel_flow, truth_grid
 from crowdflow.synth.view import View
 from crowdflow.ui import progress
@@ -32,7 +36,8 @@ FLOW_TRUTH = "flow_truth.h5"
 TRUTH = "truth.nc"
 TRAJ_PX = "trajectories_px.txt"
 TRAJ_M = "trajectories_m.txt"
-OUTPUTS = (VIDEO, FLOW_TRUTH, TRUTH, TRAJ_PX, TRAJ_M)
+VIDEO_TRANSFORM = transform_path(VIDEO).name  # the video's world-to-pixel transform, read by `extract`
+OUTPUTS = (VIDEO, FLOW_TRUTH, TRUTH, TRAJ_PX, TRAJ_M, VIDEO_TRANSFORM)
 MAX_FRAMES = 100_000
 
 
@@ -109,7 +114,7 @@ def resample(traj: Trajectories, fps: float) -> Trajectories:
 class Renderer:
     """The static scene (view, floor, people's looks) and the per-frame drawing."""
 
-    def __init__(self, traj_px: Trajectories, view: View, geometry: Geometry | None, *, body: Body = Body(),
+    def __init__(self, traj_px: Trajectories, view: View, geometry: SceneGeometry | None, *, body: Body = Body(),
                  seed: int = 0) -> None:
         self.traj, self.view, self.body = traj_px, view, body
         self.people = make_people(traj_px, body, px_per_m=view.px_per_m, seed=seed)
@@ -119,7 +124,7 @@ class Renderer:
             if geometry.exits:
                 exits = np.zeros_like(walk)
                 for e in geometry.exits:
-                    exits |= view.rasterise(e)
+                    exits |= view.rasterise(e.area)
         else:
             walk, exits = np.ones((view.height, view.width), bool), None
         self.floor = floor_image(walk, px_per_m=view.px_per_m, exit_mask=exits, seed=seed)
@@ -142,7 +147,7 @@ class Renderer:
         return owner_map(sp, depth, height=self.view.height, width=self.view.width).owner
 
 
-def scene_view(traj_m: Trajectories, geometry: Geometry | None, p: SynthParams) -> View:
+def scene_view(traj_m: Trajectories, geometry: SceneGeometry | None, p: SynthParams) -> View:
     bounds = geometry.bounds() if geometry is not None else traj_m.bounds()
     margin = p.margin if geometry is not None else max(p.margin, 0.5)
     return View.covering(bounds, px_per_m=p.px_per_m, margin=margin)
@@ -156,7 +161,7 @@ def open_video_writer(path: Path, fps: float, view: View) -> cv2.VideoWriter:
     return vw
 
 
-def synthesize(traj_m: Trajectories, geometry: Geometry | None, p: SynthParams, out_dir: Path, *,
+def synthesize(traj_m: Trajectories, geometry: SceneGeometry | None, p: SynthParams, out_dir: Path, *,
                source_name: str = "", source_sha: str = "", show_progress: bool = True) -> dict:
     """Render a scene into out_dir (see OUTPUTS). Returns a summary for the manifest."""
     traj_m = window(traj_m, p.start, p.duration)
@@ -180,7 +185,8 @@ def synthesize(traj_m: Trajectories, geometry: Geometry | None, p: SynthParams, 
     try:
         with FlowWriter(out_dir / FLOW_TRUTH, height=view.height, width=view.width, fps=fps, method="truth",
                         params=params, source_sha=source_sha, source_name=source_name, with_mask=True,
-                        extra_attrs={"px_per_m": view.px_per_m}) as flow_out, bar:
+                        extra_attrs={"px_per_m": view.px_per_m,
+                                     N.H5_ATTR_WORLD_TO_PX: view.transform.to_attr()}) as flow_out, bar:
             task = bar.add_task(f"synth {source_name}", total=idx.n_frames) if show_progress else None
             for i in range(idx.n_frames):
                 rows = idx.rows(i)
@@ -199,9 +205,11 @@ def synthesize(traj_m: Trajectories, geometry: Geometry | None, p: SynthParams, 
         video.release()
     geom_wkt = geometry.to_text() if geometry is not None else ""
     ds = gridder.dataset(time=np.arange(idx.n_frames - 1) / fps, source=source_name, params=params,
-                         attrs={"view": json.dumps(view.to_dict()), "geometry_wkt": geom_wkt,
+                         attrs={"view": json.dumps(view.to_dict()), N.ATTR_GEOMETRY_WKT: geom_wkt,
+                                N.ATTR_WORLD_TO_PX: view.transform.to_attr(),
                                 "camera": p.camera, "n_people": traj_px.n_people})
     write_fields(ds, out_dir / TRUTH)
+    write_transform(out_dir / VIDEO, view.transform)
     note = (f"crowdflow synth of {source_name}: top-down view, {view.px_per_m:g} px/m, image origin (top-left) "
             f"at x={view.origin[0]:g} m, y={view.origin[1]:g} m; y_px = (y_top - y_m) * px_per_m")
     write_juelich_text(traj_m, out_dir / TRAJ_M, comment=note)

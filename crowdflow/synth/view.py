@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from crowdflow.errors import BadInput
+from crowdflow.io.geometry import WorldToPixel
 from crowdflow.io.trajectories import Trajectories, to_image
 
 MAX_SIDE_PX = 4096
@@ -49,8 +50,13 @@ class View:
             raise BadInput(f"the scene would be a {w} x {h} px video at {px_per_m:g} px/m", "raise --px-per-m")
         return cls(px_per_m=float(px_per_m), origin=(xmin, ymax), width=w, height=h)
 
+    @property
+    def transform(self) -> WorldToPixel:
+        """Metres (y up) -> this view's px (y down), the transform written beside the video."""
+        return WorldToPixel.top_down(self.px_per_m, self.origin)
+
     def to_px(self, xy: np.ndarray) -> np.ndarray:
-        """[..., 2] metres -> [..., 2] px."""
+        """[..., 2] metres -> [..., 2] px (`transform`, written as (x - x_left) s for exact pixels)."""
         xy = np.asarray(xy, dtype=np.float64)
         return np.stack(((xy[..., 0] - self.origin[0]) * self.px_per_m,
                          (self.origin[1] - xy[..., 1]) * self.px_per_m), axis=-1)

@@ -7,7 +7,7 @@ is computed through the walkable cells only (8-neighbour Dijkstra-like relaxatio
 over the grid: each sweep relaxes every cell at once, as many sweeps as the longest path has
 cells), and each cell's direction points to its lowest neighbour, corrected by the central
 difference gradient where that is defined. Cells outside the walkable area keep the engine's
-straight-line direction.
+straight-line direction. `Scene.build(..., goal="path")` uses it.
 """
 
 from __future__ import annotations

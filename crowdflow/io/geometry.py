@@ -1,0 +1,428 @@
+"""Scene geometry: the one description of where people can be, leave, head for and join.
+
+Shapely underneath, the JuPedSim / PedPy convention: a walkable area with obstacles as holes
+(and further obstacles cut out of it), exits where people leave (optionally with the door line
+of the opening, for what-if widths), goals people head for (default: the exits' areas),
+entrances where people join later, and the body forces the scene applies (`goal`,
+`centripetal` about `centre`). Coordinates are the scene's space units: metres (world, y up)
+for scene files and dataset configs, px (x right, y down) once placed through a
+`WorldToPixel` transform on a video.
+
+Three forms, each read and written here:
+- WKT lines (`name: WKT` per shape, `#` comments; a bare WKT polygon is the walkable area):
+
+      walkable: POLYGON ((...))
+      obstacle: POLYGON ((...))
+      exit: POLYGON ((...))
+
+- the `[geometry]` table of a scene file (see crowdflow.sim.scene_file), `to_toml` / `from_table`;
+- a dict of WKT strings (`to_dict` / `from_dict`, kept in model checkpoints).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import shapely
+from shapely import affinity
+from shapely.geometry.base import BaseGeometry
+
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+
+AREA_KINDS = ("Polygon", "MultiPolygon")
+LINE_KINDS = ("walkable", "obstacle", "exit")
+EXIT_KEYS = {"name", "area", "door", "depth"}
+ENTRANCE_KEYS = {"name", "area", "rate", "velocity", "start", "stop"}
+GEOMETRY_KEYS = {"walkable", "obstacles", "goals", "exits", "entrances"}
+
+Fail = Callable[[str, str], BadInput]
+
+
+def _fail(message: str, hint: str) -> BadInput:
+    return BadInput(message, hint)
+
+
+# --- WKT ---------------------------------------------------------------------------------------
+
+def parse_wkt(text: Any, what: str, *, kinds: tuple[str, ...] | None = None, fail: Fail = _fail) -> BaseGeometry:
+    """A shapely geometry from WKT text, checked: valid WKT, of one of `kinds`, non-empty and valid.
+
+    Args:
+        text: the WKT string.
+        what: how the error names it (`geometry.walkable`, `--add-obstacle`).
+        kinds: allowed geometry types (None: any).
+        fail: fn(message, hint) -> BadInput (a reader that names its file).
+    """
+    if not isinstance(text, str):
+        raise fail(f"{what} must be a WKT string", 'write it as "POLYGON ((x y, ...))"')
+    try:
+        geom = shapely.from_wkt(text)
+    except shapely.errors.GEOSException as exc:
+        raise fail(f"{what} is not valid WKT ({exc})", 'write it as "POINT (x y)" or "POLYGON ((x y, ...))"') from None
+    if kinds is not None and geom.geom_type not in kinds:
+        raise fail(f"{what} is a {geom.geom_type}, expected {' or '.join(kinds)}", "give the right kind of geometry")
+    if geom.is_empty or ("Polygon" in geom.geom_type and geom.area <= 0):
+        raise fail(f"{what} is empty", "give a polygon with an area")
+    if "Polygon" in geom.geom_type and not geom.is_valid:
+        raise fail(f"{what} is not a valid polygon ({shapely.is_valid_reason(geom)})", "fix its self-intersections")
+    return geom
+
+
+def as_geometry(geom: BaseGeometry | str | None, what: str) -> BaseGeometry | None:
+    """A shapely geometry from a geometry or WKT string (None stays None)."""
+    if geom is None or isinstance(geom, BaseGeometry):
+        return geom
+    if isinstance(geom, str):
+        return parse_wkt(geom, what)
+    raise BadInput(f"{what} must be a shapely geometry or a WKT string, not {type(geom).__name__}")
+
+
+# --- the world-to-pixel transform ----------------------------------------------------------------
+
+@dataclass(frozen=True)
+class WorldToPixel:
+    """An affine map from world coordinates (m, y up) to a video's pixels (x right, y down).
+
+    Attributes:
+        matrix: (a, b, d, e, xoff, yoff), shapely's affine_transform order:
+            x_px = a x + b y + xoff, y_px = d x + e y + yoff.
+    """
+
+    matrix: tuple[float, float, float, float, float, float]
+
+    @classmethod
+    def top_down(cls, px_per_m: float, origin: tuple[float, float]) -> WorldToPixel:
+        """A top-down camera: world point `origin` = (x_left, y_top) at the image's top-left corner.
+
+        x_px = (x - x_left) s, y_px = (y_top - y) s with s = px_per_m.
+        """
+        s = float(px_per_m)
+        return cls((s, 0.0, 0.0, -s, -float(origin[0]) * s, float(origin[1]) * s))
+
+    @property
+    def px_per_m(self) -> float:
+        """Scale (px per metre): the square root of the map's area factor."""
+        a, b, d, e = self.matrix[:4]
+        return math.sqrt(abs(a * e - b * d))
+
+    def apply(self, geom: BaseGeometry) -> BaseGeometry:
+        """A shapely geometry in pixels."""
+        return affinity.affine_transform(geom, list(self.matrix))
+
+    def apply_xy(self, xy: np.ndarray) -> np.ndarray:
+        """[..., 2] world -> [..., 2] px."""
+        a, b, d, e, xo, yo = self.matrix
+        xy = np.asarray(xy, dtype=np.float64)
+        return np.stack((a * xy[..., 0] + b * xy[..., 1] + xo, d * xy[..., 0] + e * xy[..., 1] + yo), axis=-1)
+
+    def to_attr(self) -> list[float]:
+        """The six numbers stored as the `world_to_px` attribute of flow.h5 / fields.nc."""
+        return [float(v) for v in self.matrix]
+
+    @classmethod
+    def from_attr(cls, value: Any, *, where: str) -> WorldToPixel:
+        vals = np.asarray(value, dtype=np.float64).ravel()
+        if vals.size != 6 or not np.isfinite(vals).all():
+            raise BadInput(f"{where}: world_to_px = {value!r} is not six finite numbers",
+                           "re-create the file (crowdflow synth / extract / grid --force)")
+        return cls(tuple(float(v) for v in vals))
+
+
+def transform_path(video) -> Path:
+    """The file beside a video holding its world-to-pixel transform (synth writes it; a user may)."""
+    video = Path(video)
+    return video.with_name(video.stem + N.WORLD_TO_PX_SUFFIX)
+
+
+def write_transform(video, t: WorldToPixel) -> Path:
+    path = transform_path(video)
+    path.write_text(json.dumps({N.ATTR_WORLD_TO_PX: t.to_attr()}) + "\n")
+    return path
+
+
+def read_transform(path) -> WorldToPixel:
+    """The transform of a `*.world_to_px.json` file."""
+    path = Path(path)
+    try:
+        value = json.loads(path.read_text())[N.ATTR_WORLD_TO_PX]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise BadInput(f"{path} holds no world_to_px transform ({exc})",
+                       'write {"world_to_px": [a, b, d, e, xoff, yoff]} or remove the file') from None
+    return WorldToPixel.from_attr(value, where=str(path))
+
+
+# --- the scene geometry ----------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True)
+class Exit:
+    """An exit: people whose cell lies in `area` leave.
+
+    Attributes:
+        name: shown in the people-out table.
+        area: polygon.
+        door: the opening's centre line (for what-if widths), or None.
+        depth: depth of the opening across the door line (space units).
+    """
+
+    name: str
+    area: BaseGeometry
+    door: BaseGeometry | None = None
+    depth: float = 1.0
+
+    @property
+    def width(self) -> float | None:
+        return None if self.door is None else float(self.door.length)
+
+    def mapped(self, fn: Callable[[BaseGeometry], BaseGeometry], scale: float = 1.0) -> Exit:
+        return Exit(name=self.name, area=fn(self.area), door=None if self.door is None else fn(self.door),
+                    depth=self.depth * scale)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Entrance:
+    """People joining at `rate` persons s-1 between `start` and `stop` (s), at random spots of `area`."""
+
+    name: str
+    area: BaseGeometry
+    rate: float
+    velocity: tuple[float, float] = (0.0, 0.0)
+    start: float = 0.0
+    stop: float = math.inf
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneGeometry:
+    """The static scene: walkable area, obstacles, exits, goals, entrances and body forces.
+
+    Attributes:
+        walkable: walkable area as given (its holes are obstacles too).
+        obstacles: further polygons removed from it (see `walkable_area`).
+        exits, entrances: see the classes.
+        goals: polygons people head for; empty = the exits' areas (`goal_areas`).
+        body_forces: body-force terms (`goal`, `centripetal`).
+        centre: (x, y) of the centripetal force, or None.
+        name: where it came from (a dataset or scene name), for messages.
+    """
+
+    walkable: BaseGeometry
+    obstacles: tuple[BaseGeometry, ...] = ()
+    exits: tuple[Exit, ...] = ()
+    goals: tuple[BaseGeometry, ...] = ()
+    entrances: tuple[Entrance, ...] = ()
+    body_forces: tuple[str, ...] = ()
+    centre: tuple[float, float] | None = None
+    name: str = ""
+
+    def replace(self, **changes) -> SceneGeometry:
+        return replace(self, **changes)
+
+    def walkable_area(self, extra_obstacles: tuple[BaseGeometry, ...] = ()) -> BaseGeometry:
+        """The walkable area minus every obstacle."""
+        obst = list(self.obstacles) + list(extra_obstacles)
+        return self.walkable.difference(shapely.union_all(obst)) if obst else self.walkable
+
+    def goal_areas(self) -> tuple[BaseGeometry, ...]:
+        return self.goals or tuple(e.area for e in self.exits)
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of the walkable area."""
+        return tuple(float(v) for v in self.walkable.bounds)
+
+    def mapped(self, fn: Callable[[BaseGeometry], BaseGeometry], *, scale: float = 1.0) -> SceneGeometry:
+        """Every shape through fn (lengths such as exit depths times `scale`); the centre too."""
+        centre = None
+        if self.centre is not None:
+            c = fn(shapely.Point(self.centre))
+            centre = (float(c.x), float(c.y))
+        return replace(self, walkable=fn(self.walkable), obstacles=tuple(fn(o) for o in self.obstacles),
+                       exits=tuple(e.mapped(fn, scale) for e in self.exits), goals=tuple(fn(g) for g in self.goals),
+                       entrances=tuple(replace(e, area=fn(e.area)) for e in self.entrances), centre=centre)
+
+    def transformed(self, t: WorldToPixel) -> SceneGeometry:
+        """The geometry in a video's pixels (exit depths scaled by px_per_m)."""
+        return self.mapped(t.apply, scale=t.px_per_m)
+
+    # --- WKT lines -------------------------------------------------------------------------------
+    def to_text(self) -> str:
+        """`name: WKT` lines (walkable, obstacles, exits), read back by `parse_lines`."""
+        lines = ([f"walkable: {self.walkable.wkt}"] + [f"obstacle: {o.wkt}" for o in self.obstacles]
+                 + [f"exit: {e.area.wkt}" for e in self.exits])
+        return "\n".join(lines) + "\n"
+
+    # --- dict of WKT (checkpoints) -----------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return {"walkable": self.walkable.wkt, "obstacles": [o.wkt for o in self.obstacles],
+                "exits": [{"name": e.name, "area": e.area.wkt, "door": None if e.door is None else e.door.wkt,
+                           "depth": e.depth} for e in self.exits],
+                "goals": [g.wkt for g in self.goals], "body_forces": list(self.body_forces),
+                "centre": None if self.centre is None else list(self.centre), "name": self.name}
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> SceneGeometry | None:
+        """Read `to_dict`'s form; also the older form with exits as bare WKT and `dataset` for the name."""
+        if not d:
+            return None
+
+        def exit_of(i: int, e) -> Exit:
+            if isinstance(e, str):
+                return Exit(name=f"exit{i}", area=shapely.from_wkt(e))
+            return Exit(name=e["name"], area=shapely.from_wkt(e["area"]),
+                        door=None if e.get("door") is None else shapely.from_wkt(e["door"]), depth=float(e["depth"]))
+
+        return cls(walkable=shapely.from_wkt(d["walkable"]),
+                   obstacles=tuple(shapely.from_wkt(o) for o in d.get("obstacles", ())),
+                   exits=tuple(exit_of(i, e) for i, e in enumerate(d.get("exits", ()))),
+                   goals=tuple(shapely.from_wkt(g) for g in d.get("goals", ())),
+                   body_forces=tuple(d.get("body_forces", ())),
+                   centre=None if d.get("centre") is None else tuple(float(c) for c in d["centre"]),
+                   name=d.get("name", d.get("dataset", "")))
+
+    # --- TOML ------------------------------------------------------------------------------------
+    def to_toml(self) -> str:
+        """The `[geometry]` table of a scene file (read back by `from_table`)."""
+        def q(g) -> str:
+            return '"' + g.wkt + '"'
+        out = ["[geometry]", f"walkable = {q(self.walkable)}"]
+        if self.obstacles:
+            out.append(f"obstacles = [{', '.join(q(o) for o in self.obstacles)}]")
+        if self.goals:
+            out.append(f"goals = [{', '.join(q(g) for g in self.goals)}]")
+        for e in self.exits:
+            out += ["", "[[geometry.exits]]", f'name = "{e.name}"', f"area = {q(e.area)}", f"depth = {e.depth!r}"]
+            if e.door is not None:
+                out.append(f"door = {q(e.door)}")
+        for e in self.entrances:
+            out += ["", "[[geometry.entrances]]", f'name = "{e.name}"', f"area = {q(e.area)}", f"rate = {e.rate!r}",
+                    f"velocity = [{e.velocity[0]!r}, {e.velocity[1]!r}]", f"start = {e.start!r}"]
+            if math.isfinite(e.stop):
+                out.append(f"stop = {e.stop!r}")
+        return "\n".join(out) + "\n"
+
+    @classmethod
+    def from_table(cls, geo: Any, *, reader: TableReader | None = None, **rest) -> SceneGeometry:
+        """The geometry of a scene file's `[geometry]` table (rest: body_forces, centre, name)."""
+        r = reader or TableReader("geometry")
+        r.keys(geo, GEOMETRY_KEYS, "geometry")
+        if "walkable" not in geo:
+            raise r.fail("geometry has no walkable area", 'add walkable = "POLYGON ((...))" under [geometry]')
+        exits = []
+        for i, t in enumerate(r.table_list(geo.get("exits", []), "geometry.exits")):
+            where = f"geometry.exits[{i}]"
+            r.keys(t, EXIT_KEYS, where)
+            if "area" not in t:
+                raise r.fail(f"{where} has no area", 'add area = "POLYGON ((...))"')
+            door = r.geometry(t["door"], f"{where}.door", kinds=("LineString",)) if "door" in t else None
+            exits.append(Exit(name=str(t.get("name", f"exit{i}")), area=r.geometry(t["area"], f"{where}.area"),
+                              door=door, depth=r.number(t, "depth", where, default=1.0, positive=True)))
+        entrances = []
+        for i, t in enumerate(r.table_list(geo.get("entrances", []), "geometry.entrances")):
+            where = f"geometry.entrances[{i}]"
+            r.keys(t, ENTRANCE_KEYS, where)
+            if "area" not in t or "rate" not in t:
+                raise r.fail(f"{where} needs an area and a rate",
+                             'add area = "POLYGON ((...))" and rate = persons per s')
+            entrances.append(Entrance(name=str(t.get("name", f"entrance{i}")),
+                                      area=r.geometry(t["area"], f"{where}.area"),
+                                      rate=r.number(t, "rate", where, positive=True),
+                                      velocity=r.vector(t, "velocity", where),
+                                      start=r.number(t, "start", where, default=0.0, minimum=0.0),
+                                      stop=r.number(t, "stop", where, default=math.inf)))
+        return cls(walkable=r.geometry(geo["walkable"], "geometry.walkable"),
+                   obstacles=r.geometry_list(geo.get("obstacles", []), "geometry.obstacles"),
+                   goals=r.geometry_list(geo.get("goals", []), "geometry.goals"),
+                   exits=tuple(exits), entrances=tuple(entrances), **rest)
+
+
+def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
+    """`name: WKT` lines (or one bare WKT polygon) -> SceneGeometry (walkable = union minus obstacles)."""
+    shapes: dict[str, list] = {k: [] for k in LINE_KINDS}
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+    if len(lines) == 1 and ":" not in lines[0]:
+        lines = [f"walkable: {lines[0]}"]
+    for ln in lines:
+        kind, _, body = ln.partition(":")
+        kind = kind.strip().lower()
+        if kind not in LINE_KINDS:
+            raise BadInput(f"{source}: unknown shape '{kind}'", f"use one of {', '.join(LINE_KINDS)}")
+        shapes[kind].append(parse_wkt(body.strip(), f"{source}: '{kind}'"))
+    if not shapes["walkable"]:
+        raise BadInput(f"{source} has no walkable area", "add a line `walkable: POLYGON ((...))`")
+    walkable = shapely.union_all(shapes["walkable"])
+    for ob in shapes["obstacle"]:
+        walkable = walkable.difference(ob)
+    if walkable.is_empty or walkable.area <= 0:
+        raise BadInput(f"{source}: the walkable area is empty", "check the polygons")
+    return SceneGeometry(walkable=walkable, exits=tuple(Exit(name=f"exit{i}", area=e)
+                                                        for i, e in enumerate(shapes["exit"])))
+
+
+def read_lines(path) -> SceneGeometry:
+    """A WKT-lines geometry file."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"geometry file not found: {path}", "check the path")
+    return parse_lines(path.read_text(), source=str(path))
+
+
+# --- checked reading of TOML tables ----------------------------------------------------------------
+
+class TableReader:
+    """Checks the tables of one TOML file, naming the file and the key in every error."""
+
+    def __init__(self, label: str) -> None:
+        self.label = label
+
+    def fail(self, message: str, hint: str) -> BadInput:
+        return BadInput(f"{self.label}: {message}", hint)
+
+    def keys(self, table: Any, valid: set[str], where: str) -> dict:
+        if not isinstance(table, dict):
+            raise self.fail(f"{where} must be a table", f"write it as [{where}] with keys {', '.join(sorted(valid))}")
+        unknown = sorted(set(table) - valid)
+        if unknown:
+            raise self.fail(f"unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} in {where}",
+                            f"valid keys: {', '.join(sorted(valid))}")
+        return table
+
+    def number(self, table: dict, key: str, where: str, *, default=None, positive: bool = False,
+               minimum: float | None = None) -> float | None:
+        if key not in table:
+            return default
+        val = table[key]
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(float(val)):
+            raise self.fail(f"{where}.{key} = {val!r} is not a number", f"write {key} as a number")
+        if positive and not float(val) > 0:
+            raise self.fail(f"{where}.{key} = {val} must be > 0", f"give a positive {key}")
+        if minimum is not None and float(val) < minimum:
+            raise self.fail(f"{where}.{key} = {val} must be >= {minimum:g}", f"give {key} >= {minimum:g}")
+        return float(val)
+
+    def geometry(self, value: Any, where: str, *, kinds: tuple[str, ...] = AREA_KINDS) -> BaseGeometry:
+        return parse_wkt(value, where, kinds=kinds, fail=self.fail)
+
+    def vector(self, table: dict, key: str, where: str) -> tuple[float, float]:
+        val = table.get(key, [0.0, 0.0])
+        if (not isinstance(val, list) or len(val) != 2
+                or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in val)):
+            raise self.fail(f"{where}.{key} = {val!r} is not a pair of numbers", f"write {key} = [x, y]")
+        return float(val[0]), float(val[1])
+
+    def table_list(self, value: Any, where: str) -> list[dict]:
+        if isinstance(value, dict):
+            return [value]
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            raise self.fail(f"{where} must be a list of tables", f"write each as [[{where}]]")
+        return value
+
+    def geometry_list(self, value: Any, where: str) -> tuple[BaseGeometry, ...]:
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, list):
+            raise self.fail(f"{where} must be a list of WKT strings", f'write {where} = ["POLYGON ((...))"]')
+        return tuple(self.geometry(v, f"{where}[{i}]") for i, v in enumerate(value))
