@@ -94,7 +94,8 @@ def test_exit_width_edit_matches_the_wide_exit_scene():
 def test_added_pillar_removes_its_area_and_people_avoid_it():
     base = load_scene("evacuation")
     cfg = with_obstacle(base, "POINT (9.2 4)", radius=0.4)
-    assert base.geometry.walkable_area().area - cfg.geometry.walkable_area().area == pytest.approx(math.pi * 0.16, rel=0.01)
+    removed = base.geometry.walkable_area().area - cfg.geometry.walkable_area().area
+    assert removed == pytest.approx(math.pi * 0.16, rel=0.01)
     rec, _ = _run(cfg.replace(fps=5.0), people=120, duration=4.0)
     for x, a in zip(rec.x, rec.alive):
         d = np.hypot(x[a, 0] - 9.2, x[a, 1] - 4.0)
@@ -312,7 +313,8 @@ def test_exit_width_edit_is_monotonic_and_valid_for_any_width():
             assert cfg.geometry.exits[0].width == pytest.approx(w)
             assert cfg.geometry.exits[0].area.within(cfg.geometry.walkable.buffer(1e-9))
         assert a.geometry.walkable.area <= b.geometry.walkable.area + 1e-9
-        assert b.geometry.walkable.area - a.geometry.walkable.area == pytest.approx((max(w1, w2) - min(w1, w2)) * 1.5, abs=1e-6)
+        gain = b.geometry.walkable.area - a.geometry.walkable.area
+        assert gain == pytest.approx((max(w1, w2) - min(w1, w2)) * 1.5, abs=1e-6)
     check()
 
 

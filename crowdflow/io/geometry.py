@@ -260,7 +260,11 @@ class SceneGeometry:
         return {"walkable": self.walkable.wkt, "obstacles": [o.wkt for o in self.obstacles],
                 "exits": [{"name": e.name, "area": e.area.wkt, "door": None if e.door is None else e.door.wkt,
                            "depth": e.depth} for e in self.exits],
-                "goals": [g.wkt for g in self.goals], "body_forces": list(self.body_forces),
+                "goals": [g.wkt for g in self.goals],
+                "entrances": [{"name": e.name, "area": e.area.wkt, "rate": e.rate, "velocity": list(e.velocity),
+                               "start": e.start, "stop": e.stop if math.isfinite(e.stop) else None}
+                              for e in self.entrances],
+                "body_forces": list(self.body_forces),
                 "centre": None if self.centre is None else list(self.centre), "name": self.name}
 
     @classmethod
@@ -279,6 +283,10 @@ class SceneGeometry:
                    obstacles=tuple(shapely.from_wkt(o) for o in d.get("obstacles", ())),
                    exits=tuple(exit_of(i, e) for i, e in enumerate(d.get("exits", ()))),
                    goals=tuple(shapely.from_wkt(g) for g in d.get("goals", ())),
+                   entrances=tuple(Entrance(name=e["name"], area=shapely.from_wkt(e["area"]), rate=float(e["rate"]),
+                                            velocity=tuple(float(v) for v in e["velocity"]), start=float(e["start"]),
+                                            stop=math.inf if e["stop"] is None else float(e["stop"]))
+                                   for e in d.get("entrances", ())),
                    body_forces=tuple(d.get("body_forces", ())),
                    centre=None if d.get("centre") is None else tuple(float(c) for c in d["centre"]),
                    name=d.get("name", d.get("dataset", "")))

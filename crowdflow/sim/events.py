@@ -18,7 +18,6 @@ import math
 import re
 from dataclasses import dataclass
 
-import shapely
 import torch
 from shapely.geometry.base import BaseGeometry
 

@@ -7,7 +7,6 @@ active events are added to the velocities; obstacle events rebuild the static sc
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -23,7 +22,7 @@ from crowdflow.errors import BadInput
 from crowdflow.mpm.cfl import CFL, stable_dt, substeps
 from crowdflow.mpm.checks import diagnose, is_finite
 from crowdflow.mpm.grid import GridSpec
-from crowdflow.mpm.params import GOAL, REPULSION, STRESS, MaterialParams
+from crowdflow.mpm.params import REPULSION, STRESS, MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
 from crowdflow.mpm.step import step_full

@@ -48,7 +48,7 @@ from pathlib import Path
 from shapely.geometry.base import BaseGeometry
 
 from crowdflow.errors import BadInput
-from crowdflow.io.geometry import Entrance, Exit, SceneGeometry, TableReader  # noqa: F401 (re-exported)
+from crowdflow.io.geometry import SceneGeometry, TableReader
 from crowdflow.mpm.scene import BODY_FORCES
 from crowdflow.sim.events import EVENT_KEYS, Event, event_from_table
 
