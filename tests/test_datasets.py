@@ -33,12 +33,12 @@ def test_paper_settings(name, radius, horizon, splits, force):
 
 
 def test_trajectory_scenes_carry_scale_and_geometry():
-    from crowdflow.io.geometry import parse_lines as parse_geometry
+    from crowdflow.io.geometry import parse_lines
 
     for name in ("demo", "bottleneck"):
         ds = load_dataset(name)
         assert ds.kind == "trajectories" and ds.px_per_m == 40 and ds.fps == 25
-    g = parse_geometry(load_dataset("bottleneck").geometry_text())
+    g = parse_lines(load_dataset("bottleneck").geometry_text())
     # walkable 7 x 10 m minus the two barriers
     assert 55 < g.walkable.area < 70 and len(g.exits) == 1
     assert not load_dataset("demo").missing()  # shipped in the package

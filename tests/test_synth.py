@@ -14,13 +14,13 @@ from crowdflow.cli.main import app
 from crowdflow.io.fields import open_fields
 from crowdflow.io.flowfile import open_flow
 from crowdflow.io.trajectories import make_trajectories, read_trajectories, write_juelich_text
-from crowdflow.io.geometry import parse_lines as parse_geometry
+from crowdflow.io.geometry import parse_lines
 from crowdflow.synth.synthesize import OUTPUTS, Renderer, SynthParams, resample, synthesize
 from crowdflow.synth.truth import compute_truth_fields
 from crowdflow.synth.view import View
 
 runner = CliRunner()
-GEOM = parse_geometry("walkable: POLYGON ((0 0, 6 0, 6 4, 0 4, 0 0))\n"
+GEOM = parse_lines("walkable: POLYGON ((0 0, 6 0, 6 4, 0 4, 0 0))\n"
                       "obstacle: POLYGON ((5 3, 5.5 3, 5.5 3.5, 5 3.5, 5 3))\n"
                       "exit: POLYGON ((0 0, 0.3 0, 0.3 4, 0 4, 0 0))")
 
@@ -53,7 +53,7 @@ def test_people_are_drawn_where_the_trajectories_say():
     changed = np.abs(img - floor).max(axis=-1) > 0.02
     assert (changed[own.mask]).mean() > 0.95
     # outside the walkable area (the obstacle) is darker than the floor
-    ob = view.rasterise(parse_geometry("walkable: POLYGON ((5.1 3.1, 5.4 3.1, 5.4 3.4, 5.1 3.4, 5.1 3.1))").walkable)
+    ob = view.rasterise(parse_lines("walkable: POLYGON ((5.1 3.1, 5.4 3.1, 5.4 3.4, 5.1 3.4, 5.1 3.1))").walkable)
     assert floor[ob].mean() < 0.4 < floor[~ob & ~own.mask].mean()
 
 
@@ -189,7 +189,7 @@ def test_a_jupedsim_sqlite_renders_with_its_walkable_area(tmp_path):
     r = runner.invoke(app, ["synth", str(db), "-o", str(tmp_path / "o"), "--cache-dir", str(tmp_path / "c")])
     assert r.exit_code == 0, r.output
     ds = open_fields(tmp_path / "o" / "truth.nc")
-    walkable = parse_geometry(ds.attrs["geometry_wkt"]).walkable
+    walkable = parse_lines(ds.attrs["geometry_wkt"]).walkable
     assert walkable.bounds == (0.0, 0.0, 6.0, 4.0) and walkable.area == 24.0
     assert (ds.sizes["x"], ds.sizes["y"]) == (12, 8)  # 6 x 4 m at 40 px/m in 20 px cells
 
