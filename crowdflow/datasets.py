@@ -1,23 +1,24 @@
-"""Datasets: `configs/datasets/NAME.toml`, where their files are, and a check that they are there.
+"""Datasets: `configs/datasets/NAME.toml` (built in, or a user's: see crowdflow.resources), where
+their files are, and a check that they are there.
 
 A dataset names its files (videos, or trajectories for a scene rendered by `synth`), its scale
 (px_per_m, where known), the particle radius (px), frame rate, prediction horizon, splits
 (fractions of frames or lists of videos), body force and geometry. Unknown keys are errors.
 
 Files are given relative to a data root and looked for, in order, in `$CROWDFLOW_DATA`, the
-repository's `data/` and `../shared/data` beside the repository; `package:NAME` is a file shipped
-in `crowdflow/data`. `data/README.md` says where each dataset comes from.
+source checkout's `data/` (an editable install), `./data` in the working directory and
+`../shared/data` beside the checkout; `package:NAME` is a file shipped in `crowdflow/data`. `data/README.md` says where each dataset comes from.
 """
 
 from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import crowdflow
+from crowdflow import resources
 from crowdflow.errors import BadInput
 
 try:
@@ -25,9 +26,6 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
-REPO = Path(crowdflow.__file__).resolve().parents[1]
-CONFIG_DIR = REPO / "configs" / "datasets"
-PACKAGE_DATA = Path(crowdflow.__file__).resolve().parent / "data"
 ENV_DATA = "CROWDFLOW_DATA"
 PACKAGE_PREFIX = "package:"
 BODY_FORCES = ("goal", "centripetal", "none")
@@ -48,7 +46,11 @@ _REQUIRED = ("description", "kind", "particle_radius", "horizon", "splits", "bod
 def data_roots() -> list[Path]:
     """Where dataset files are looked for, in order."""
     roots = [Path(os.environ[ENV_DATA])] if os.environ.get(ENV_DATA) else []
-    return roots + [REPO / "data", REPO.parent / "shared" / "data"]
+    checkout = resources.checkout_root()
+    local = [checkout / "data"] if checkout else []
+    if Path.cwd() / "data" not in local:
+        local.append(Path.cwd() / "data")
+    return roots + local + ([checkout.parent / "shared" / "data"] if checkout else [])
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,7 @@ class Dataset:
         body_force: goal, centripetal or none; goal: [x, y] px of the goal, where given.
         geometry: WKT lines of the scene (metres, see crowdflow.synth.scene), where given.
         synth: parameters `synth` uses for a trajectory scene.
+        path: the config file; origin: `built-in` or the user folder it came from.
     """
 
     name: str
@@ -111,6 +114,7 @@ class Dataset:
     goal: tuple[float, float] | None = None
     synth: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None
+    origin: str = resources.BUILTIN
 
     @property
     def files(self) -> tuple[str, ...]:
@@ -125,7 +129,7 @@ class Dataset:
     def file_path(self, rel: str) -> Path:
         """Where a file is (the first data root holding it), or where it should go if absent."""
         if rel.startswith(PACKAGE_PREFIX):
-            return PACKAGE_DATA / rel[len(PACKAGE_PREFIX):]
+            return Path(str(resources.package_data(rel[len(PACKAGE_PREFIX):])))
         for root in data_roots():
             if (root / rel).is_file():
                 return root / rel
@@ -225,20 +229,22 @@ def parse_dataset(name: str, raw: dict, *, where: str | None = None, path: Path 
 
 
 def dataset_names() -> list[str]:
-    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+    return resources.names("datasets")
 
 
 def load_dataset(name: str) -> Dataset:
-    """The dataset config `configs/datasets/NAME.toml`."""
-    path = CONFIG_DIR / f"{name}.toml"
-    if not path.is_file():
+    """The dataset config `configs/datasets/NAME.toml` (a user's folder first, see crowdflow.resources)."""
+    entry = resources.find("datasets", name)
+    if entry is None:
         raise BadInput(f"unknown dataset '{name}'", f"use one of: {', '.join(dataset_names())} "
                                                     "(see `crowdflow datasets`)")
+    path = entry.path
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(entry.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise BadInput(f"{path} is not valid TOML ({exc})", "fix the config") from exc
-    return parse_dataset(name, raw, where=str(path), path=path)
+    ds = parse_dataset(name, raw, where=str(path), path=Path(str(path)))
+    return replace(ds, origin=entry.origin)
 
 
 def require_dataset(name: str) -> Dataset:

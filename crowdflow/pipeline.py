@@ -20,10 +20,10 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow.cache import StageResult, Store
+from crowdflow import resources
 from crowdflow.errors import BadInput
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-PIPELINES = REPO_ROOT / "pipelines"
+PIPELINES = Path(str(resources.builtin_folder(resources.PIPELINES)))  # the built-in pipelines
 
 
 @dataclass
@@ -189,11 +189,21 @@ def dataset_grids(ds, *, store: Store, report: Callable[[str], None] = lambda s:
     return out
 
 
+def pipeline_path(name_or_path: str | Path) -> Path:
+    """A pipeline file, or the name of a built-in or user pipeline (`demo`: pipelines/demo.toml)."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    entry = resources.find(resources.PIPELINES, str(name_or_path)) if path.suffix != ".toml" else None
+    if entry is None:
+        known = ", ".join(resources.names(resources.PIPELINES))
+        raise BadInput(f"pipeline file not found: {path}", f"pass a pipeline .toml or one of: {known}")
+    return Path(str(entry.path))
+
+
 def load_pipeline(path: Path) -> list[tuple[str, dict[str, Any]]]:
-    """Read a pipeline TOML: a list of (stage name, parameters)."""
-    path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"pipeline file not found: {path}", f"see the pipelines in {PIPELINES}")
+    """Read a pipeline TOML (or a named pipeline, see `pipeline_path`): a list of (stage name, parameters)."""
+    path = pipeline_path(path)
     try:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
@@ -218,7 +228,7 @@ def load_pipeline(path: Path) -> list[tuple[str, dict[str, Any]]]:
 def run_pipeline(path: Path, *, store: Store, force: bool = False,
                  report: Callable[[str], None] = lambda s: None) -> dict[str, StageResult]:
     """Run every stage of a pipeline file in order; returns the results by stage name."""
-    path = Path(path)
+    path = pipeline_path(path)
     stages = load_pipeline(path)
     ctx = RunContext(store=store, results={}, force=force, report=report, base=path.parent)
     t0 = time.perf_counter()

@@ -13,9 +13,11 @@ def datasets(
     name: Annotated[Optional[str], typer.Argument(help="Show one dataset's settings and files.",
                                                   show_default=False)] = None,
 ) -> None:
-    """List the datasets (configs/datasets/*.toml) with their settings and whether their files are present."""
+    """List the datasets (configs/datasets/*.toml, built in or your own) with their settings and whether their
+    files are present."""
     from rich.table import Table
 
+    from crowdflow import resources
     from crowdflow.datasets import data_roots, list_datasets, load_dataset
     from crowdflow.ui import console
 
@@ -27,7 +29,7 @@ def datasets(
                              ("particle radius", f"{ds.particle_radius:g} px"),
                              ("fps", ds.fps or "the video's"), ("horizon", f"{ds.horizon:g} s"),
                              ("splits", ds.splits.describe()), ("body force", ds.body_force),
-                             ("config", ds.path)):
+                             ("config", f"{ds.path} ({ds.origin})")):
             if value:
                 console.print(f"  {label:<16}{value}")
         for f in ds.files:
@@ -37,15 +39,16 @@ def datasets(
         return
     table = Table(title="datasets", title_justify="left")
     table.add_column("name", no_wrap=True)
-    for col in ("kind", "files", "px/m", "radius px", "fps", "horizon", "splits", "force"):
+    for col in ("kind", "files", "px/m", "radius px", "fps", "horizon", "splits", "force", "config"):
         table.add_column(col, overflow="fold")
     for st in list_datasets():
         ds = st.dataset
         files = f"[green]{st.present}/{st.total}[/]" if st.present == st.total else f"[red]{st.present}/{st.total}[/]"
         table.add_row(ds.name, ds.kind, files, f"{ds.px_per_m:g}" if ds.px_per_m else "-",
                       f"{ds.particle_radius:g}", f"{ds.fps:g}" if ds.fps else "video", f"{ds.horizon:g} s",
-                      ds.splits.describe(), ds.body_force)
+                      ds.splits.describe(), ds.body_force, "built-in" if ds.origin == resources.BUILTIN else ds.origin)
     console.print(table)
+    console.print(resources.describe_folders())
     console.print("files are looked for in " + ", ".join(str(r) for r in data_roots())
                   + "; see data/README.md for where to get them")
 

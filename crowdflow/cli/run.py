@@ -13,7 +13,7 @@ from crowdflow.ui import say
 ORDER = 80
 
 
-def run(pipeline: Annotated[Path, typer.Argument(help="Pipeline TOML file (see pipelines/).")],
+def run(pipeline: Annotated[Path, typer.Argument(help="Pipeline TOML file, or the name of a built-in one (demo).")],
         force: Force = False, cache_dir: CacheDir = None) -> None:
     """Run a pipeline of stages; each reruns only where its inputs or parameters changed."""
     from crowdflow.cache import default_store
@@ -23,11 +23,13 @@ def run(pipeline: Annotated[Path, typer.Argument(help="Pipeline TOML file (see p
 
 
 def demo(force: Force = False, cache_dir: CacheDir = None) -> None:
-    """Run the embedded demo end to end (pipelines/demo.toml): no data of yours needed."""
+    """Run the embedded demo end to end (the built-in pipelines/demo.toml): no data of yours needed."""
     from crowdflow.cache import default_store
-    from crowdflow.pipeline import PIPELINES, run_pipeline
+    from crowdflow import resources
+    from crowdflow.pipeline import run_pipeline
 
-    run_pipeline(PIPELINES / "demo.toml", store=default_store(cache_dir), force=force, report=say)
+    demo_file = Path(str(resources.find(resources.PIPELINES, "demo").path))  # a user's demo.toml first
+    run_pipeline(demo_file, store=default_store(cache_dir), force=force, report=say)
 
 
 def register(app: typer.Typer) -> None:

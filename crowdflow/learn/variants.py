@@ -1,4 +1,5 @@
-"""Model variants of CrowdMPM, the paper's ablation ladder, read from `configs/models/*.toml`.
+"""Model variants of CrowdMPM, the paper's ablation ladder, read from `configs/models/*.toml`
+(built in, or a user's: see crowdflow.resources).
 
     fluid          BaselineI: weakly compressible fluid, one global eps (learned scalar)
     fluid-learned  II: eps per particle and step from NN_eps
@@ -19,12 +20,12 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from crowdflow import resources
 from crowdflow.errors import BadInput
 from crowdflow.nn.alpha import AlphaNetConfig
 from crowdflow.nn.cvae import CVAEConfig
 from crowdflow.nn.eps_k import ParticleNetConfig
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "models"
 EPS_GLOBAL = "global"
 EPS_LEARNED = "learned"
 
@@ -166,15 +167,19 @@ def variant_from_dict(data: dict[str, Any], *, where: str = "model config") -> V
     return variant
 
 
-def available_variants(config_dir: Path = CONFIG_DIR) -> list[str]:
-    return sorted(p.stem for p in Path(config_dir).glob("*.toml"))
+def available_variants(config_dir: Path | None = None) -> list[str]:
+    """Variant names: those of `config_dir`, else the built-in and user ones (crowdflow.resources)."""
+    if config_dir is not None:
+        return sorted(p.stem for p in Path(config_dir).glob("*.toml"))
+    return resources.names("models")
 
 
-def load_variant(name_or_path: str | Path, *, config_dir: Path = CONFIG_DIR) -> Variant:
-    """A variant by name (`full`) or from a TOML file path."""
+def load_variant(name_or_path: str | Path, *, config_dir: Path | None = None) -> Variant:
+    """A variant by name (`full`: configs/models/full.toml, a user's first) or from a TOML file path."""
     path = Path(name_or_path)
     if path.suffix != ".toml":
-        path = Path(config_dir) / f"{name_or_path}.toml"
+        entry = resources.find("models", str(name_or_path)) if config_dir is None else None
+        path = Path(str(entry.path)) if entry else Path(config_dir or ".") / f"{name_or_path}.toml"
         if not path.is_file():
             names = ", ".join(available_variants(config_dir)) or "(none found)"
             raise BadInput(f"unknown model variant '{name_or_path}'", f"choose one of: {names}")

@@ -49,10 +49,11 @@ from typing import Any
 import shapely
 from shapely.geometry.base import BaseGeometry
 
+from crowdflow import resources
 from crowdflow.errors import BadInput
 from crowdflow.sim.events import EVENT_KEYS, Event, event_from_table
 
-SCENE_DIR = Path(__file__).resolve().parents[2] / "configs" / "scenes"
+SCENE_DIR = Path(str(resources.builtin_folder("scenes")))  # the built-in scenes
 
 TOP_KEYS = {"name", "description", "units", "dx", "radius", "duration", "fps", "seed", "geometry", "forces",
             "spawn", "material", "events"}
@@ -228,20 +229,20 @@ class _Reader:
 
 
 def scene_path(name_or_path: str | Path) -> Path:
-    """A scene file path, or a scene name looked up in configs/scenes."""
+    """A scene file path, or a scene name looked up in configs/scenes (a user's first, see crowdflow.resources)."""
     p = Path(name_or_path)
     if p.is_file():
         return p
     if p.suffix == ".toml" or len(p.parts) > 1:
         raise BadInput(f"scene file not found: {p}", f"pass a .toml scene or one of: {', '.join(scene_names())}")
-    named = SCENE_DIR / f"{name_or_path}.toml"
-    if not named.is_file():
+    named = resources.find("scenes", str(name_or_path))
+    if named is None:
         raise BadInput(f"unknown scene '{name_or_path}'", f"pass a .toml file or one of: {', '.join(scene_names())}")
-    return named
+    return Path(str(named.path))
 
 
 def scene_names() -> list[str]:
-    return sorted(p.stem for p in SCENE_DIR.glob("*.toml"))
+    return resources.names("scenes")
 
 
 def load_scene(name_or_path: str | Path) -> SceneConfig:

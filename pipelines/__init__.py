@@ -1,0 +1,1 @@
+"""Built-in pipelines (NAME.toml), shipped as crowdflow.pipelines; see crowdflow.resources."""
