@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
@@ -46,11 +47,23 @@ def datasets(
         files = f"[green]{st.present}/{st.total}[/]" if st.present == st.total else f"[red]{st.present}/{st.total}[/]"
         table.add_row(ds.name, ds.kind, files, f"{ds.px_per_m:g}" if ds.px_per_m else "-",
                       f"{ds.particle_radius:g}", f"{ds.fps:g}" if ds.fps else "video", f"{ds.horizon:g} s",
-                      ds.splits.describe(), ds.body_force, "built-in" if ds.origin == resources.BUILTIN else ds.origin)
+                      ds.splits.describe(), ds.body_force, _origin(ds.origin))
     console.print(table)
     console.print(resources.describe_folders())
     console.print("files are looked for in " + ", ".join(str(r) for r in data_roots())
                   + "; see data/README.md for where to get them")
+
+
+def _origin(origin: str) -> str:
+    """`built-in`, or the user folder a config came from (relative to the working directory where inside it)."""
+    from crowdflow import resources
+
+    if origin == resources.BUILTIN:
+        return origin
+    try:
+        return str(Path(origin).relative_to(Path.cwd()))
+    except ValueError:
+        return origin
 
 
 def register(app: typer.Typer) -> None:
