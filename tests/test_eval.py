@@ -13,7 +13,6 @@ from crowdflow.errors import BadInput
 from crowdflow.io.fields import make_fields, write_fields
 from crowdflow.io.flowfile import write_flow
 from crowdflow.evaluate.report import REPORT_SCHEMA, REPORT_VERSION
-from crowdflow.evaluate.run import parse_duration
 from crowdflow.mpm.grid import GridSpec
 
 runner = CliRunner()
@@ -112,16 +111,6 @@ def test_eval_bad_options_are_one_line(tmp_path, args, message):
 def test_eval_with_empty_cache_says_what_to_run(tmp_path):
     res = runner.invoke(app, ["eval", "--cache-dir", str(tmp_path / "c")])
     assert res.exit_code == 2 and "run `crowdflow train`" in res.output
-
-
-def test_parse_duration():
-    assert parse_duration("2s") == 2.0
-    assert parse_duration("500ms") == 0.5
-    assert parse_duration("1.5") == 1.5
-    assert parse_duration("0.5min") == 30.0
-    for bad in ("", "-1s", "0", "2h", "s"):
-        with pytest.raises(BadInput):
-            parse_duration(bad)
 
 
 def test_cross_behaviour_fits_on_one_run_and_tests_on_every_frame_of_another(tmp_path):

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from crowdflow.cli.main import app
 from crowdflow.io.fields import write_fields
-from crowdflow.learn.predict import parse_seconds, prediction_times
+from crowdflow.learn.predict import prediction_times
 from crowdflow.mpm.grid import GridSpec
 from tests.test_train import drifting_blob
 
@@ -32,7 +32,6 @@ def predict(d, *extra):
 
 
 def test_times_are_continuous():
-    assert parse_seconds("500ms", what="x") == 0.5 and parse_seconds("2s", what="x") == 2.0
     assert np.allclose(prediction_times(horizon="0.25s", times=None, frame_dt=0.1), [0.1, 0.2, 0.25])
     assert np.allclose(prediction_times(horizon=None, times="0.33s,0.05", frame_dt=0.1), [0.05, 0.33])
 
@@ -58,7 +57,7 @@ def test_predict_writes_trials_mean_spread_and_trajectories_reproducibly(trained
 
 @pytest.mark.parametrize("args, message", [
     (["--start", "99s"], "outside the video"),
-    (["--start", "1", "--horizon", "0s"], "--horizon 0s must be > 0"),
+    (["--start", "1", "--horizon", "0s"], "--horizon '0s' must be > 0 seconds"),
     (["--start", "1", "--horizon", "-1s"], "must be > 0"),
     (["--start", "1", "--times", "abc"], "not a duration"),
 ])

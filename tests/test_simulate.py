@@ -204,7 +204,7 @@ def test_each_bad_scene_file_gives_one_clear_line(tmp_path, change, message):
     (["--scene", "bottleneck", "--exit-width", "wide"], "'wide' is not a length"),
     (["--scene", "bottleneck", "--event", "boom@1 POINT (1 1)"], "unknown event kind 'boom'"),
     (["--scene", "bottleneck", "--people", "3", "--density", "2"], "--people and --density both set the crowd"),
-    (["--scene", "bottleneck", "--duration", "soon"], "--duration 'soon' is not a time"),
+    (["--scene", "bottleneck", "--duration", "soon"], "--duration 'soon' is not a duration"),
     (["--scene", "bottleneck", "--model", "nope.pt"], "model not found: nope.pt"),
 ])
 def test_bad_options_give_one_clear_line(tmp_path, args, message):

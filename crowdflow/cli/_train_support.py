@@ -28,8 +28,9 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, model: str, epoch
                    device: str, seed: int, resume: Path | None, store, force: bool, output: Path | None,
                    select: bool = False):
     from crowdflow.learn.model import CrowdMPM, DataScales
-    from crowdflow.learn.predict import parse_seconds
+    from crowdflow.durations import optional_duration
     variant = load_variant(model)
+    clip_s = optional_duration(clip, what="--clip")
     if epochs < 1:
         raise BadInput(f"--epochs {epochs} must be >= 1")
     from crowdflow.learn.train import resolve_device
@@ -42,9 +43,6 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, model: str, epoch
     if not inputs:  # a bare `crowdflow train` takes the latest grid artifact and says which
         inputs = [upstream(store, "grid", for_stage="train", report=say,
                            hint="run `crowdflow grid` first, or pass --fields FIELDS.nc or --dataset NAME")]
-    clip_s = parse_seconds(clip, what="--clip") if clip else None
-    if clip_s is not None and clip_s <= 0:
-        raise BadInput(f"--clip {clip} must be > 0")
     n = CrowdMPM(variant, DataScales(radius=1.0, velocity_scale=1.0)).n_params
     say(f"train    {variant.name}: {n:,} parameters (the paper's full model: 3.06 M)")
     params = {"model": model, "epochs": epochs, "seed": seed, "radius": radius, "clip": clip_s,
@@ -85,6 +83,11 @@ def select_from_cli(inputs: list, params: dict, *, store, force: bool, output: P
 
 def predict_from_cli(*, model: Path | None, fields: Path | None, start: str, horizon: str, times: str | None,
                      trials: int, flow: bool, seed: int, store, force: bool, output: Path | None):
+    from crowdflow.durations import parse_duration
+    from crowdflow.learn.predict import prediction_times
+
+    parse_duration(start, what="--start", zero=True)  # bad times are reported before inputs are looked for
+    prediction_times(horizon=horizon, times=times, frame_dt=1.0)
     model_in = model if model is not None else upstream(store, "train", for_stage="predict", report=say)
     fields_in = fields if fields is not None else upstream(store, "grid", for_stage="predict", report=say)
     params = {"start": start, "horizon": horizon, "times": times, "trials": trials, "seed": seed, "flow": flow}

@@ -60,10 +60,11 @@ def eval_(
     from crowdflow.cache import default_store
     from crowdflow.cache.stage import check_writable_output, place_output
     from crowdflow.evaluate.baselines import parse_baselines
-    from crowdflow.evaluate.run import EvalOptions, parse_duration, print_report, run_eval
+    from crowdflow.durations import parse_duration
+    from crowdflow.evaluate.run import EvalOptions, print_report, run_eval
     from crowdflow.cli._eval_inputs import resolve_eval_inputs
 
-    options = EvalOptions(horizon_s=parse_duration(horizon), trials=trials, seed=seed,
+    options = EvalOptions(horizon_s=parse_duration(horizon, what="--horizon"), trials=trials, seed=seed,
                           baselines=tuple(parse_baselines(baselines)), cut=boundary_cells, stride=stride,
                           noise=tuple(noise or ()), drop_frames=tuple(drop_frames or ()),
                           split=parse_split(split)).check()

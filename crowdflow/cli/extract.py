@@ -24,9 +24,9 @@ def extract(
     stride: Annotated[int, typer.Option(help="Flow between frames t and t+K, stored per frame (2 measured "
                                              "best: slow crowds move a fraction of a pixel per frame).")] = 2,
     scale: Annotated[float, typer.Option(help="Resize frames by this factor before flow (0, 1].")] = 1.0,
-    start: Annotated[float, typer.Option(help="First second of the video to use.")] = 0.0,
-    duration: Annotated[Optional[float], typer.Option(help="Seconds to use (default: to the end).",
-                                                      show_default=False)] = None,
+    start: Annotated[str, typer.Option(help="Where in the video to begin: 10s, 500ms, 2min or seconds.")] = "0",
+    duration: Annotated[Optional[str], typer.Option(help="How much of the video to use, e.g. 10s "
+                                                         "(default: to the end).", show_default=False)] = None,
     every: Annotated[int, typer.Option(help="Keep every N-th frame pair.")] = 1,
     mask: Annotated[str, typer.Option(help="Crowd mask stored beside the flow: median (background "
                                            "difference) or none.")] = "median",

@@ -8,23 +8,9 @@ from typing import Annotated, Optional
 import typer
 
 from crowdflow.cli.options import CacheDir, Force
+from crowdflow.durations import optional_duration
 
 ORDER = 70
-
-
-def parse_seconds(text: str | None) -> float | None:
-    """`20s`, `20`, `1.5 min` -> seconds."""
-    from crowdflow.errors import BadInput
-
-    if text is None:
-        return None
-    s = text.strip().lower().replace(" ", "")
-    scale = 60.0 if s.endswith("min") else 1.0
-    s = s[:-3] if s.endswith("min") else s.rstrip("s")
-    try:
-        return float(s) * scale
-    except ValueError:
-        raise BadInput(f"--duration '{text}' is not a time", "write it as 20s, 20 or 1.5min") from None
 
 
 def simulate_command(
@@ -79,7 +65,8 @@ def simulate_command(
     what_if = WhatIf(exit_width=parse_length(exit_width) if exit_width is not None else None, exit_name=exit_name,
                      obstacles=tuple((o, radius) for o in (add_obstacle or [])), events=tuple(event or []))
     simulate(scene, store=default_store(cache_dir), what_if=what_if, set_values=parse_set(set_values), model=model,
-             people=people, density=density, start_from=start_from, duration=parse_seconds(duration), fps=fps, seed=seed, video=video,
+             people=people, density=density, start_from=start_from,
+             duration=optional_duration(duration, what="--duration"), fps=fps, seed=seed, video=video,
              threads=threads, device=device, out_dir=output, force=force)
 
 

@@ -28,9 +28,10 @@ def synth(
     dx: Annotated[Optional[float], typer.Option(
         help="Cell size of truth.nc in px, as `grid --dx` [default: the scene's, else 20].",
         show_default=False)] = None,
-    start: Annotated[float, typer.Option(help="First second of the trajectories to render.")] = 0.0,
-    duration: Annotated[Optional[float], typer.Option(help="Seconds to render [default: to the end].",
-                                                      show_default=False)] = None,
+    start: Annotated[str, typer.Option(help="Where in the trajectories to begin: 10s, 500ms, 2min or "
+                                            "seconds.")] = "0",
+    duration: Annotated[Optional[str], typer.Option(help="How much to render, e.g. 10s [default: to the end].",
+                                                    show_default=False)] = None,
     geometry: Annotated[Optional[Path], typer.Option(
         help="Scene geometry: `walkable: WKT`, `obstacle: WKT`, `exit: WKT` lines, metres.",
         show_default=False)] = None,

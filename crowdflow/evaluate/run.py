@@ -13,8 +13,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import math
-import re
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -25,6 +23,7 @@ import numpy as np
 import xarray as xr
 
 from crowdflow.cache.stage import Stage, StageResult, run_stage
+from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput, NumericalError
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
@@ -36,24 +35,6 @@ from crowdflow.evaluate.report import (METRICS, RowResult, build_report, render_
 from crowdflow.evaluate.noise import add_noise
 from crowdflow.evaluate.predictor import Predictor
 from crowdflow.evaluate.trained import load_model, unique_names
-
-_DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(ms|s|sec|min)?\s*$")
-
-
-def parse_duration(text: str | float, *, what: str = "--horizon") -> float:
-    """`2s`, `500ms`, `1.5` (seconds), `0.5min` -> seconds (> 0); anything else a BadInput."""
-    if isinstance(text, (int, float)):
-        value, unit = float(text), "s"
-    else:
-        m = _DURATION.match(str(text))
-        if not m:
-            raise BadInput(f"{what} {text!r} is not a duration", "write e.g. 2s, 500ms or 1.5 (seconds)")
-        value, unit = float(m.group(1)), m.group(2) or "s"
-    seconds = value * {"ms": 1e-3, "s": 1.0, "sec": 1.0, "min": 60.0}[unit]
-    if not (seconds > 0 and math.isfinite(seconds)):
-        raise BadInput(f"{what} {text!r} must be a positive duration", "write e.g. 2s, 500ms or 1.5 (seconds)")
-    return seconds
-
 
 def frame_rate(fields: xr.Dataset) -> float:
     """Frames per second of the fields (attribute `fps`, else from the time axis)."""
@@ -446,7 +427,7 @@ def options_from_table(table: dict[str, Any]) -> EvalOptions:
     base = ",".join(base) if isinstance(base, (list, tuple)) else base
     noise = table.get("noise", ())
     drop = table.get("drop_frames", ())
-    return EvalOptions(horizon_s=parse_duration(table.get("horizon", "2s")), trials=int(table.get("trials", 10)),
+    return EvalOptions(horizon_s=parse_duration(table.get("horizon", "2s"), what="horizon"), trials=int(table.get("trials", 10)),
                        seed=int(table.get("seed", 0)), baselines=tuple(parse_baselines(base)),
                        cut=int(table.get("boundary_cells", M.BOUNDARY_CELLS)), stride=int(table.get("stride", 1)),
                        noise=tuple([noise] if isinstance(noise, str) else noise),

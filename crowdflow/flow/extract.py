@@ -19,6 +19,7 @@ import numpy as np
 
 from crowdflow.cache import Stage, StageResult, Store, run_stage
 from crowdflow.cache.stage import FileInput, StageContext
+from crowdflow.durations import optional_duration, parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.flow.mask import MASK_METHODS, BackgroundMask
 from crowdflow.flow.methods import FlowMethod
@@ -44,7 +45,8 @@ class ExtractParams:
         stride: K, flow between frames t and t + K (>= 1).
         scale: resize factor of frames before flow (0 < scale <= 1); flow is stored at that
             resolution but in px of the original video.
-        start: first second of the video to use; duration: seconds to use (None = to the end).
+        start: first second of the video to use; duration: seconds to use (None = to the end);
+            either may be given as a duration text (`10s`, `500ms`), stored in seconds.
         every: keep every N-th pair.
         mask: crowd mask method (`median` background difference, or `none`).
         mask_threshold: grey-level difference for the mask.
@@ -69,10 +71,9 @@ class ExtractParams:
             raise BadInput(f"--every {self.every} must be at least 1")
         if not (0 < self.scale <= 1) or not math.isfinite(self.scale):
             raise BadInput(f"--scale {self.scale} must be in (0, 1]")
-        if self.start < 0 or not math.isfinite(self.start):
-            raise BadInput(f"--start {self.start} must be >= 0 seconds")
-        if self.duration is not None and not self.duration > 0:
-            raise BadInput(f"--duration {self.duration} must be > 0 seconds")
+        # `10s`, `500ms`, `2min` or seconds, from the command line or a pipeline table
+        object.__setattr__(self, "start", parse_duration(self.start, what="--start", zero=True))
+        object.__setattr__(self, "duration", optional_duration(self.duration, what="--duration"))
         if self.mask not in MASK_METHODS:
             raise BadInput(f"unknown mask method '{self.mask}'", f"choose one of {', '.join(MASK_METHODS)}")
 

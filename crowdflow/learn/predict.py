@@ -9,13 +9,13 @@ with `flow`, the predicted optical flow per pixel by G2P (`flow_pred.h5`, the fl
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
 import torch
 import xarray as xr
 
+from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, make_fields
@@ -30,27 +30,14 @@ TRAJECTORIES_FILE = "trajectories.csv"
 FLOW_FILE = "flow_pred.h5"
 
 
-def parse_seconds(text: str | float, *, what: str) -> float:
-    """`2s`, `1.5`, `500ms`, `0.5 s` -> seconds."""
-    if isinstance(text, (int, float)):
-        return float(text)
-    m = re.fullmatch(r"\s*([-+]?\d*\.?\d+(?:[eE][-+]?\d+)?)\s*(ms|s)?\s*", str(text))
-    if not m:
-        raise BadInput(f"{what} '{text}' is not a duration", "write it as 2s, 1.5 or 500ms")
-    value = float(m.group(1))
-    return value / 1000.0 if m.group(2) == "ms" else value
-
-
 def prediction_times(*, horizon: str | float | None, times: str | None, frame_dt: float) -> np.ndarray:
     """[T] seconds after the start: the listed `times`, else every frame interval up to `horizon`."""
     if times:
-        out = np.array([parse_seconds(t, what="--times entry") for t in str(times).split(",") if t.strip()])
-        if out.size == 0 or (out <= 0).any():
+        out = np.array([parse_duration(t, what="--times entry") for t in str(times).split(",") if t.strip()])
+        if out.size == 0:
             raise BadInput(f"--times {times} must list durations > 0", "e.g. --times 0.5s,1s,2s")
         return np.sort(out)
-    h = parse_seconds(horizon if horizon is not None else "2s", what="--horizon")
-    if not h > 0:
-        raise BadInput(f"--horizon {horizon} must be > 0", "e.g. --horizon 2s")
+    h = parse_duration(horizon if horizon is not None else "2s", what="--horizon")
     n = max(1, int(np.floor(h / frame_dt + 1e-9)))
     out = frame_dt * np.arange(1, n + 1)
     return out if abs(out[-1] - h) < 1e-9 else np.append(out, h)
@@ -59,7 +46,7 @@ def prediction_times(*, horizon: str | float | None, times: str | None, frame_dt
 def start_index(fields: xr.Dataset, start: str | float) -> int:
     """The frame at time `start` (s) of the fields (nearest frame; outside the video is an error)."""
     t = np.asarray(fields[N.DIM_TIME].values, dtype=float)
-    s = parse_seconds(start, what="--start")
+    s = parse_duration(start, what="--start", zero=True)
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
     if s < t[0] - 0.5 * dt or s > t[-1] + 0.5 * dt:
         raise BadInput(f"--start {s:g} s is outside the video ({t[0]:g} .. {t[-1]:g} s)",

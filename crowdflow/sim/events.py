@@ -22,6 +22,7 @@ import shapely
 import torch
 from shapely.geometry.base import BaseGeometry
 
+from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
 
 KINDS = ("add-obstacle", "remove-obstacle", "repel", "attract")
@@ -102,7 +103,8 @@ def event_from_table(t: dict, *, where: str, fail, valid: set[str] = EVENT_KEYS)
     return _check(Event(kind=str(t["kind"]), at=at, **nums), lambda m, h: fail(f"{where}: {m}", h))
 
 
-_CLI = re.compile(r"^\s*(?P<kind>[a-z-]+)\s*@\s*(?P<time>[0-9.eE+-]+)\s*s?\s+(?P<rest>.+)$")
+_CLI = re.compile(r"^\s*(?P<kind>[a-z-]+)\s*@\s*(?P<time>[0-9.eE+-]+\s*(?:ms|min|s)?)\s+(?P<rest>.+)$")
+_TIMES = ("until",)  # event options that are times: 10s, 500ms, 2min or seconds
 
 
 def parse_event(text: str) -> Event:
@@ -117,11 +119,12 @@ def parse_event(text: str) -> Event:
         raise BadInput(f"the event '{text}' has no WKT geometry", hint)
     wkt, opts = rest[: close + 1], rest[close + 1:].split()
     table: dict = {"kind": m["kind"], "at": wkt}
+    table["time"] = parse_duration(m["time"], what=f"the time of --event '{text}'", zero=True)
     try:
-        table["time"] = float(m["time"])
         for kv in opts:
             key, _, val = kv.partition("=")
-            table[key] = float(val.rstrip("sm"))
+            table[key] = (parse_duration(val, what=f"{key} of --event '{text}'", zero=True) if key in _TIMES
+                          else float(val.rstrip("sm")))
     except ValueError:
         raise BadInput(f"the event '{text}' has a value that is not a number", hint) from None
 

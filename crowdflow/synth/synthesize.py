@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from crowdflow.durations import optional_duration, parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.io.flowfile import FlowWriter
 from crowdflow.io.fields import write_fields
@@ -66,8 +67,8 @@ class SynthParams:
             raise BadInput(f"--fps {self.fps:g} must be a positive number")
         if not (math.isfinite(self.dx) and self.dx > 0):
             raise BadInput(f"--dx {self.dx:g} must be a positive number of pixels")
-        if self.start < 0 or (self.duration is not None and self.duration <= 0):
-            raise BadInput("--start must be >= 0 and --duration > 0")
+        object.__setattr__(self, "start", parse_duration(self.start, what="--start", zero=True))
+        object.__setattr__(self, "duration", optional_duration(self.duration, what="--duration"))
 
 
 def window(traj: Trajectories, start: float, duration: float | None) -> Trajectories:
