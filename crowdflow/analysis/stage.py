@@ -25,6 +25,7 @@ from crowdflow.cache.store import MANIFEST, Entry, Store
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, open_fields, write_fields
+from crowdflow.io.framerate import frame_rate
 from crowdflow.ui import console, progress, say
 
 ANALYSIS_FILE = "analysis.nc"
@@ -79,7 +80,7 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
         per_px = 1.0 if space_units(analysis) == "px" else 1.0 / float(analysis.attrs.get(N.ATTR_PX_PER_M, 1.0))
         extent = (0.0, w * per_px, h * per_px, 0.0)  # the video's pixels in the fields' space units
     written: list[str] = []
-    fps = float(analysis.attrs.get(N.ATTR_FPS, 10.0)) or 10.0
+    fps = frame_rate(analysis)
     writer = Mp4Writer(out_dir / VIDEO_FILE, fps) if video else None
     try:
         with progress("frames") as bar:

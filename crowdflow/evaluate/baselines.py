@@ -19,6 +19,7 @@ import xarray as xr
 
 from crowdflow.errors import BadInput, CrowdflowError
 from crowdflow.io import names as N
+from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.evaluate.metrics import velocity_of
 from crowdflow.evaluate.predictor import Predictor
 
@@ -172,10 +173,10 @@ class Fluid:
         from crowdflow.learn.variants import load_variant
 
         grid = grid_of(train[0])
-        fps = float(train[0].attrs.get(N.ATTR_FPS, 0.0)) or 1.0
         scales = DataScales(radius=self.radius or self.RADIUS_CELLS * grid.dx,
                             velocity_scale=velocity_scale([series_from_fields(d) for d in train]),
-                            space_units=str(train[0].attrs.get(N.ATTR_SPACE_UNITS, "px")), frame_dt=1.0 / fps)
+                            space_units=str(train[0].attrs.get(N.ATTR_SPACE_UNITS, "px")),
+                            frame_dt=frame_interval(train[0], where="the training fields"))
         model = CrowdMPM(load_variant("fluid"), scales)
         with torch.no_grad():
             model.log_eps.fill_(float(np.log(factor)))
@@ -196,7 +197,7 @@ class Fluid:
             raise BadInput("fluid needs training frames", "give a training split")
         search_on = val[0] if val and val[0].sizes[N.DIM_TIME] > 1 else train[-1]
         t = search_on[N.DIM_TIME].values
-        fps = float(search_on.attrs.get(N.ATTR_FPS, 0.0)) or 1.0 / float(np.median(np.diff(t)))
+        fps = frame_rate(search_on, where="the validation fields")
         steps = max(1, min(int(round(self.VAL_HORIZON_S * fps)), len(t) - 1))
         starts = np.unique(np.linspace(0, len(t) - 1 - steps, self.VAL_STARTS).astype(int))
         best = (np.inf, 1.0)

@@ -19,6 +19,7 @@ import numpy as np
 import xarray as xr
 
 from crowdflow.io import names as N
+from crowdflow.io.framerate import frame_rate
 from crowdflow.evaluate import metrics as M
 
 REPORT_SCHEMA = "crowdflow.eval"
@@ -90,8 +91,6 @@ def build_report(rows: Sequence[RowResult], *, fields: xr.Dataset, steps: int, s
                  cut: int, split: dict[str, Any], source: dict[str, Any], noise: str | None = None,
                  robustness: list[dict] | None = None) -> dict[str, Any]:
     """The versioned report (schema `crowdflow.eval`, version `REPORT_VERSION`)."""
-    from crowdflow.evaluate.run import frame_rate
-
     fps = frame_rate(fields)
     units = str(fields.attrs.get(N.ATTR_UNITS, "px s-1"))
     horizons = [round((k + 1) / fps, 6) for k in range(steps)]

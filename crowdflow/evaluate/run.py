@@ -28,6 +28,7 @@ from crowdflow.errors import BadInput, NumericalError
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.io.flowfile import FlowFile
+from crowdflow.io.framerate import frame_rate
 from crowdflow.evaluate import metrics as M
 from crowdflow.evaluate.baselines import DEFAULT_BASELINES
 from crowdflow.evaluate.report import (METRICS, RowResult, build_report, render_robustness, render_table,
@@ -35,17 +36,6 @@ from crowdflow.evaluate.report import (METRICS, RowResult, build_report, render_
 from crowdflow.evaluate.noise import add_noise
 from crowdflow.evaluate.predictor import Predictor
 from crowdflow.evaluate.trained import load_model, unique_names
-
-def frame_rate(fields: xr.Dataset) -> float:
-    """Frames per second of the fields (attribute `fps`, else from the time axis)."""
-    fps = float(fields.attrs.get(N.ATTR_FPS, 0.0) or 0.0)
-    if fps > 0:
-        return fps
-    t = fields[N.DIM_TIME].values
-    if len(t) > 1 and np.median(np.diff(t)) > 0:
-        return float(1.0 / np.median(np.diff(t)))
-    raise BadInput("the fields have no frame rate (attribute 'fps') and no time step", "grid them again")
-
 
 def horizon_steps(fields: xr.Dataset, horizon_s: float) -> int:
     """Number of predicted frames of a horizon in seconds (at least one)."""

@@ -28,6 +28,7 @@ from torch import nn
 from crowdflow.errors import BadInput
 from crowdflow.evaluate.baselines import torch_threads
 from crowdflow.io import names as N
+from crowdflow.io.framerate import frame_rate
 from crowdflow.evaluate.metrics import velocity_of
 
 N_IN = 10
@@ -140,7 +141,7 @@ class SimVP:
         if len(shapes) > 1:
             raise BadInput(f"simvp needs every split on one grid, got {sorted(shapes)}", "grid them alike")
         self.shape = shapes.pop()
-        self.fps = float(train[0].attrs.get(N.ATTR_FPS, 0.0)) or float(1.0 / np.median(np.diff(train[0].time.values)))
+        self.fps = frame_rate(train[0], where="the training fields")
         allv = np.concatenate([_as_frames(ds).ravel() for ds in train])
         self.scale = float(np.sqrt(np.mean(allv**2))) or 1.0
         x_tr, i_tr = self._dataset(train)

@@ -1,6 +1,6 @@
 """`flow.h5`: dense optical flow per frame pair (h5py).
 
-Layout (DESIGN.md "Formats and names"): dataset `flow` [n_pairs, H, W, 2] (u, v) in px per
+Layout (README "Files"): dataset `flow` [n_pairs, H, W, 2] (u, v) in px per
 frame, float16 on disk, one chunk per frame, gzip + shuffle; datasets `time` [n_pairs] (s, first
 frame of each pair), `frame` [n_pairs] and `dt` [n_pairs] (s per frame over the pair, for
 variable frame rates); optional `mask` [n_pairs, H, W] uint8 (1 = crowd pixel); attributes
@@ -27,6 +27,7 @@ import numpy as np
 from crowdflow import __version__
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
+from crowdflow.io.framerate import fps_from
 
 GZIP_LEVEL = 1
 # Flow is rounded to 1/128 px before float16 (error <= 0.004 px, far below any flow method's
@@ -218,9 +219,7 @@ def open_flow(path: Path) -> FlowFile:
         time = h5[N.H5_TIME][()]
         if time.shape != (n,):
             raise BadInput(f"{path}: '{N.H5_TIME}' has {time.shape} values for {n} flow frames", hint)
-        fps = float(h5.attrs.get(N.H5_ATTR_FPS, np.nan))
-        if not np.isfinite(fps) or fps <= 0:
-            raise BadInput(f"{path}: attribute '{N.H5_ATTR_FPS}' is missing or not positive", hint)
+        fps = fps_from(h5.attrs, time, where=str(path))
         frame = h5[N.H5_FRAME][()] if N.H5_FRAME in h5 else np.arange(n)
         dt = h5[N.H5_DT][()] if N.H5_DT in h5 else np.full(n, 1.0 / fps)
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in h5.attrs.items()}

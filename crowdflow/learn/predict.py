@@ -19,6 +19,7 @@ from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, make_fields
+from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.model import rollout
@@ -47,7 +48,7 @@ def start_index(fields: xr.Dataset, start: str | float) -> int:
     """The frame at time `start` (s) of the fields (nearest frame; outside the video is an error)."""
     t = np.asarray(fields[N.DIM_TIME].values, dtype=float)
     s = parse_duration(start, what="--start", zero=True)
-    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    dt = frame_interval(fields)
     if s < t[0] - 0.5 * dt or s > t[-1] + 0.5 * dt:
         raise BadInput(f"--start {s:g} s is outside the video ({t[0]:g} .. {t[-1]:g} s)",
                        f"pass a --start between {t[0]:g} and {t[-1]:g}")
@@ -100,7 +101,7 @@ def prediction_dataset(ck: Checkpoint, fields: xr.Dataset, start: int, times: np
     """prediction.nc: mean and spread over trials, and the trials of a stochastic model."""
     grid = grid_of(fields)
     t0 = float(fields[N.DIM_TIME].values[start])
-    fps = float(fields.attrs.get(N.ATTR_FPS, 1.0))
+    fps = frame_rate(fields)
     mean, std = vel.mean(0), vel.std(0)
     attrs = {k: v for k, v in fields.attrs.items() if k in ("pixel_size", "frame_width", "frame_height",
                                                              N.ATTR_PX_PER_M)}
@@ -142,7 +143,7 @@ def write_predicted_flow(path: Path, ds: xr.Dataset, fields: xr.Dataset) -> None
     ps = float(fields.attrs.get("pixel_size", 1.0))
     width = int(round(float(fields.attrs["frame_width"]) / ps))
     height = int(round(float(fields.attrs["frame_height"]) / ps))
-    fps = float(fields.attrs.get(N.ATTR_FPS, 25.0))
+    fps = frame_rate(fields)
     flow = fields_to_flow(ds[N.VAR_U].values, ds[N.VAR_V].values, grid_of(fields), height=height, width=width,
                           dt=1.0 / fps, pixel_size=ps)
     write_flow(path, flow.astype(np.float32), time=ds[N.DIM_TIME].values, fps=fps, method="crowdmpm",

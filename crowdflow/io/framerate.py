@@ -1,0 +1,62 @@
+"""The one frame-rate reader of crowdflow's artifacts: fields.nc, prediction.nc, analysis.nc, flow.h5.
+
+Rule, the same for every artifact:
+1. the `fps` attribute, where it is a finite number > 0;
+2. else (the one fallback) 1 / the median step of the time axis (s), where there are two or
+   more times and that step is finite and > 0;
+3. else a BadInput that names the artifact and says how to fix it.
+
+A frame rate is never guessed: no artifact is read at an assumed 1, 10 or 25 fps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+
+
+def fps_from(attrs: Mapping[str, Any], times: Any, *, where: str = "the fields") -> float:
+    """Frames per second from an attribute mapping and a time axis [T] (s), by the rule above."""
+    raw = attrs.get(N.ATTR_FPS)
+    try:
+        fps = float(raw) if raw is not None else math.nan
+    except (TypeError, ValueError):
+        fps = math.nan
+    if math.isfinite(fps) and fps > 0:
+        return fps
+    t = np.asarray(times if times is not None else [], dtype=float).ravel()
+    if t.size > 1:
+        step = float(np.median(np.diff(t)))
+        if math.isfinite(step) and step > 0:
+            return 1.0 / step
+    raise BadInput(f"{where} has no frame rate (no '{N.ATTR_FPS}' attribute > 0 and no time step)",
+                   f"set the '{N.ATTR_FPS}' attribute, or write them again with crowdflow")
+
+
+def frame_rate(source: Any, *, where: str | None = None) -> float:
+    """Frames per second of an xarray Dataset (fields / prediction / analysis) or a FlowFile.
+
+    Args:
+        source: an `xarray.Dataset` with a `time` coordinate, or anything with `attrs` and `time`
+            (a `crowdflow.io.flowfile.FlowFile`).
+        where: how to name the source in the error (default: its `source` attribute or "the fields").
+    """
+    attrs = getattr(source, "attrs", {}) or {}
+    times = None
+    if hasattr(source, "coords") and N.DIM_TIME in getattr(source, "coords", {}):
+        times = source[N.DIM_TIME].values
+    elif hasattr(source, "time"):
+        times = source.time
+    name = where or (f"{getattr(source, 'path')}" if getattr(source, "path", None) else "the fields")
+    return fps_from(attrs, times, where=name)
+
+
+def frame_interval(source: Any, *, where: str | None = None) -> float:
+    """Seconds between frames, 1 / `frame_rate`."""
+    return 1.0 / frame_rate(source, where=where)
