@@ -163,7 +163,7 @@ def dataset_grids(ds, *, store: Store, report: Callable[[str], None] = lambda s:
 
     A video dataset runs extract -> grid on each of its videos; a trajectory scene (demo,
     bottleneck) first renders its video with `synth`. Returns the grid cache entries in the
-    order of the dataset's videos (DESIGN.md "Chaining without paths").
+    order of the dataset's videos (README "The stages": a stage without an input takes the latest upstream artifact).
 
     Args:
         ds: a `crowdflow.datasets.Dataset` whose files are present (see `require_dataset`).

@@ -1,4 +1,4 @@
-"""Errvel / Errflow against hand-computed values (METHOD.md "Evaluation", paper eq. 16-17)."""
+"""Errvel / Errflow against hand-computed values (docs/METHOD.md "Evaluation", paper eq. 16-17)."""
 
 from __future__ import annotations
 

@@ -52,7 +52,7 @@ class ExtractParams:
         mask_threshold: grey-level difference for the mask.
     """
 
-    method: str = "farneback"  # measured best on dense crowds (issue 3's table): see DEFAULTS below
+    method: str = "farneback"  # measured best on dense crowds (python -m crowdflow.synth.accuracy): see DEFAULTS below
     preset: str = "medium"
     finest_scale: int | None = None
     stride: int = 2

@@ -5,7 +5,7 @@ radius r_p, a typical speed); `rollout` advances people from one observed frame 
 `crowdflow.mpm.step.step_full`, substepping each frame interval under a CFL bound, and
 returns the grid velocity at every asked time (P2G of the people's velocities: the field the
 observation is compared with). Per step: eps_p = eps0 (1 + 0.8 tanh NN_eps) and
-k_p = k0 (1 + 0.8 tanh NN_k) (METHOD.md step 1), the grid callbacks alpha (m v) (step 7) and the
+k_p = k0 (1 + 0.8 tanh NN_k) (docs/METHOD.md step 1), the grid callbacks alpha (m v) (step 7) and the
 CVAE residual m * velocity_scale * x^ (eq. 14).
 """
 
@@ -111,7 +111,7 @@ class CrowdMPM(nn.Module):
         return list(self.cvae.parameters()) if self.cvae is not None else []
 
     def material(self, state: ParticleState) -> MaterialParams:
-        """Per-particle eps and k for this step (METHOD.md step 1)."""
+        """Per-particle eps and k for this step (docs/METHOD.md step 1)."""
         m = self.variant.material
         r = self.scales.radius
         dtype, dev = state.x.dtype, state.x.device

@@ -106,7 +106,7 @@ def particles_at(points: np.ndarray, velocity_grid: np.ndarray, grid: GridSpec, 
 def sample_from_frame(fields: xr.Dataset, index: int, *, radius: float, threshold: float = DEFAULT_OCCUPIED,
                       walkable=None, seed: int = 0, ref_mass: float | None = None,
                       dtype: torch.dtype = torch.float32) -> ParticleState:
-    """People from the observed frame `index` (METHOD.md "Data flow": sample particles).
+    """People from the observed frame `index` (docs/METHOD.md "Data flow": sample particles).
 
     Args:
         fields: observed fields (u, v, mass; occupancy where a mask was used).

@@ -3,7 +3,7 @@
 Loss: the mean squared error between predicted and observed grid velocities over the observed
 frames of each clip (divided by velocity_scale^2, so it is dimensionless); missing frames drop
 out. Adam with lr = lr0 0.9^(epoch / 50) (LambdaLR), batches of 4 clips. The default schedule
-has three stages (METHOD.md "Learning"): the deterministic terms (eps, k, alpha) first, then the
+has three stages (docs/METHOD.md "Learning"): the deterministic terms (eps, k, alpha) first, then the
 CVAE on the residual they leave (one frame ahead of each observed frame, the simulator fixed),
 then everything jointly. Validation each epoch on the validation fields; the best epoch's
 weights are kept. Deterministic for a seed (clip order, sampling jitter, latent draws).

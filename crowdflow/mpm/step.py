@@ -1,4 +1,4 @@
-"""One CrowdMPM step as a composition of small pure functions (METHOD.md steps 1-9).
+"""One CrowdMPM step as a composition of small pure functions (docs/METHOD.md steps 1-9).
 
     particle forces -> P2G (eq. 2, 11) -> grid forces and update (eq. 3) -> boundary (eq. 4)
     -> G2P (eq. 5-7) -> walls, exits, entries

@@ -1,6 +1,6 @@
 """NN_alpha: the alignment coefficient of the active force, a small CNN on the grid velocity.
 
-METHOD.md step 7 and supp. 1.4 (Toner-Tu's alpha v term, eq. 13): alpha = NN_alpha(v), six
+docs/METHOD.md step 7 and supp. 1.4 (Toner-Tu's alpha v term, eq. 13): alpha = NN_alpha(v), six
 3 x 3 convolutions (stride 1, padding 1), Tanh between layers; the paper's channels are
 32-64-128-64-32-1. The force on the grid is alpha_i (m v)_i (momentum per second), so alpha is
 a rate (s-1): the output is alpha_max * tanh(out), which starts at 0 (no alignment) and stays

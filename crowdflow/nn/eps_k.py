@@ -1,6 +1,6 @@
 """NN_eps and NN_k: per-particle material parameters from the motion of each person and its neighbours.
 
-METHOD.md step 1 and eq. 12: k_p = NN_k(x_p, v_p, N_p), eps_p = NN_eps(x_p, v_p, N_p), with the
+docs/METHOD.md step 1 and eq. 12: k_p = NN_k(x_p, v_p, N_p), eps_p = NN_eps(x_p, v_p, N_p), with the
 output scaling eps_p = eps0 (1 + 0.8 tanh(out)) so a parameter stays within 20 %..180 % of its
 base value. Both networks share one architecture (supp. fig. 8): at each layer a continuous
 convolution over the neighbours (the relative motion of the neighbourhood) plus a dense
