@@ -2,8 +2,8 @@
 
 `CrowdMPM` holds the learned parts of one variant and the data scales they need (particle
 radius r_p, a typical speed); `rollout` advances people from one observed frame through
-`crowdflow.mpm.step.step_full`, substepping each frame interval under a CFL bound, and
-returns the grid velocity at every asked time (P2G of the people's velocities: the field the
+the engine's loop (`crowdflow.mpm.rollout`: CFL substeps over every active term, the finiteness
+check, people entering between frames), and returns the grid velocity at every asked time (P2G of the people's velocities: the field the
 observation is compared with). Per step: eps_p = eps0 (1 + 0.8 tanh NN_eps) and
 k_p = k0 (1 + 0.8 tanh NN_k) (docs/METHOD.md step 1), the grid callbacks alpha (m v) (step 7) and the
 CVAE residual m * velocity_scale * x^ (eq. 14).
@@ -11,33 +11,30 @@ CVAE residual m * velocity_scale * x^ (eq. 14).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
 from crowdflow.learn.variants import EPS_GLOBAL, Variant
 from crowdflow.mpm.neighbours import neighbour_pairs
-from crowdflow.mpm.params import GOAL, REPULSION, STRESS, MaterialParams
+from crowdflow.mpm.params import REPULSION, STRESS, MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
-from crowdflow.mpm.step import step_full
+from crowdflow.mpm import rollout as engine
 from crowdflow.mpm.transfer import g2p, p2g, stencil, velocity_from_momentum
 from crowdflow.nn.alpha import AlphaNet, alignment_force
 from crowdflow.nn.cvae import ResidualCVAE, residual_force
 from crowdflow.nn.contconv import pair_stencil
 from crowdflow.nn.eps_k import ParticleParameterNet
 
-MAX_SUBSTEPS = 64
 # Goal attraction f = w m (v_d e - v) / tau (sec. 3.5): a relaxation rate w / tau towards the desired velocity.
 # Chosen on the demo's VALIDATION frames (2 s Errvel (px/s)^2, one checkpoint, desired speed = the training
 # fields' mean speed per cell): w 0.03 13.3, 0.1 12.0, 0.2 10.9, 0.3 10.3 (persistence 10.1); with one speed
 # for everyone (the crowd's RMS speed) and w 0.03 the test Errvel was 36.
 GOAL_WEIGHT = 0.3
 GOAL_TAU = 0.02  # s
-GOAL_STEP = 0.6  # most of the way to v_d the explicit relaxation may go in one substep (rate * dt)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -176,12 +173,6 @@ def observe(state: ParticleState, grid) -> tuple[torch.Tensor, torch.Tensor]:
     return v.reshape(grid.ny, grid.nx, 2), sums[:, 0].reshape(grid.ny, grid.nx)
 
 
-def substeps(interval: float, speed: float, dx: float, cfl: float) -> int:
-    """Substeps of one interval so a person moves at most `cfl` cells per step."""
-    n = math.ceil(interval * max(speed, 1e-12) / (cfl * dx))
-    return int(min(max(n, 1), MAX_SUBSTEPS))
-
-
 @dataclass
 class Rollout:
     """Attributes:
@@ -189,6 +180,7 @@ class Rollout:
         mass: [T, ny, nx] the people's grid mass then.
         positions: [T, N, 2] people's positions then (detached); alive: [T, N] bool.
         state: the final particle state.
+        substeps: [T] engine steps taken to reach each time.
     """
 
     velocity: torch.Tensor
@@ -196,6 +188,7 @@ class Rollout:
     positions: torch.Tensor
     alive: torch.Tensor
     state: ParticleState
+    substeps: list[int] = field(default_factory=list)
 
 
 def rollout(model: CrowdMPM, state: ParticleState, scene: Scene, times: torch.Tensor | list[float], *,
@@ -213,39 +206,22 @@ def rollout(model: CrowdMPM, state: ParticleState, scene: Scene, times: torch.Te
         entries: people who enter the view: called after reaching times[k] with k and the people's
             grid mass then ([ny, nx]); the people it returns join from that time on.
     """
-    grid = scene.grid
-    cfl = model.variant.train.max_substep_cfl
-    speed = max(float(state.v.detach().norm(dim=-1).max()) if state.n else 0.0, model.scales.velocity_scale)
     forces = model.grid_forces(residual=residual, generator=generator)
-    vels, masses, pos, alive = [], [], [], []
-    t = state.t
-    for k, t_next in enumerate([float(x) for x in times]):
-        n = substeps(t_next - t, speed, grid.dx, cfl)
-        if GOAL in scene.body_forces:  # the explicit relaxation stays stable: rate * dt <= GOAL_STEP
-            n = min(max(n, math.ceil((t_next - t) * GOAL_WEIGHT / GOAL_TAU / GOAL_STEP - 1e-9)), MAX_SUBSTEPS)
-        dt = (t_next - t) / n
 
-        def advance(s: ParticleState, n=n, dt=dt) -> ParticleState:
-            for _ in range(n):
-                s = step_full(s, scene, model.material(s), dt, grid_force=forces or None)[0]
-            return s
-        state = advance(state)
-        v, m = observe(state, grid)
-        vels.append(v)
-        masses.append(m)
-        pos.append(state.x.detach())
-        alive.append(state.alive)
-        t = t_next
-        if entries is not None and k + 1 < len(times):
-            new = entries(k, m.detach())
-            if new is not None and new.n:
-                state = join(state, new.to(device=state.x.device))
+    def between(k: int, s: ParticleState, mass: torch.Tensor) -> ParticleState:
+        new = entries(k, mass) if entries is not None else None
+        return join(s, new.to(device=s.x.device)) if new is not None and new.n else s
+
+    out = engine.rollout(state, scene, model.material, times=times, grid_force=forces or None,
+                         cfl=model.variant.train.max_substep_cfl, observe=lambda s, _: observe(s, scene.grid),
+                         between=between if entries is not None else None)
+    pos, alive = out.positions, out.alive
     if len({p.shape[0] for p in pos}) > 1:  # people joined: pad the earlier frames' tensors
         n_all = pos[-1].shape[0]
         pos = [torch.cat((p, p.new_full((n_all - p.shape[0], 2), float("nan")))) for p in pos]
         alive = [torch.cat((a, a.new_zeros(n_all - a.shape[0]))) for a in alive]
-    return Rollout(velocity=torch.stack(vels), mass=torch.stack(masses), positions=torch.stack(pos),
-                   alive=torch.stack(alive), state=state)
+    return Rollout(velocity=out.velocity, mass=out.mass, positions=torch.stack(pos), alive=torch.stack(alive),
+                   state=out.state, substeps=out.substeps)
 
 
 def join(state: ParticleState, new: ParticleState) -> ParticleState:

@@ -1,8 +1,19 @@
-"""Time integration over frames: CFL substeps, the finiteness check, checkpointed blocks.
+"""Time integration, the one loop every caller steps time with: CFL substeps, the finiteness check,
+checkpointed blocks, and hooks for what callers add between steps and frames.
 
 `advance` covers one interval (a frame) with as many equal steps as the CFL bound needs and says
-how many; `rollout` records the grid velocity at every frame for losses against observed fields.
+how many; `rollout` goes through a list of output times (or n equal frames), observes the grid at
+each and lets a hook change the people between frames.
 `params` may be a MaterialParams or a callable state -> MaterialParams (NN_eps / NN_k each step).
+
+Hooks:
+- `before_substep(state, dt) -> state`: called before every substep (e.g. timed event
+  accelerations added to the velocities);
+- `observe(state, grid) -> (velocity [ny, nx, 2], mass [ny, nx])`: the field recorded at each output
+  time (default: the last step's grid velocity and mass);
+- `between(k, state, mass) -> state`: after output time k (not the last), with the observed mass;
+  e.g. people entering from an observed frame;
+- `grid_force`: grid-force callbacks added in every step (see `crowdflow.mpm.step`).
 """
 
 from __future__ import annotations
@@ -14,7 +25,7 @@ import torch
 from torch.utils.checkpoint import checkpoint
 
 from crowdflow.errors import BadInput
-from crowdflow.mpm.cfl import CFL, stable_dt, substeps
+from crowdflow.mpm.cfl import CFL, MAX_SUBSTEPS, stable_dt, substeps
 from crowdflow.mpm.checks import check_inputs, diagnose, is_finite
 from crowdflow.mpm.params import MaterialParams
 from crowdflow.mpm.scene import Scene
@@ -22,6 +33,9 @@ from crowdflow.mpm.state import GridState, ParticleState
 from crowdflow.mpm.step import GridForce, step_full
 
 Params = Union[MaterialParams, Callable[[ParticleState], MaterialParams]]
+BeforeSubstep = Callable[[ParticleState, float], ParticleState]
+Observe = Callable[[ParticleState, "GridState | None"], tuple[torch.Tensor, torch.Tensor]]
+Between = Callable[[int, ParticleState, torch.Tensor], ParticleState]
 
 
 def resolve(params: Params, state: ParticleState) -> MaterialParams:
@@ -39,21 +53,28 @@ class Advanced:
 
 def advance(state: ParticleState, scene: Scene, params: Params, duration: float, *,
             grid_force: GridForce | Sequence[GridForce] | None = None, cfl: float = CFL,
-            step_index: int = 0, check: bool = True) -> Advanced:
+            step_index: int = 0, check: bool = True, before_substep: BeforeSubstep | None = None,
+            max_substeps: int = MAX_SUBSTEPS) -> Advanced:
     """Advance by `duration` seconds in n equal steps, n = ceil(duration / stable_dt).
+
+    The bound (`crowdflow.mpm.cfl.stable_dt`) is taken from the state and the material at the
+    start of the interval: advection, stress and repulsion wave speeds of the (possibly learned,
+    per-particle) eps and k, and the goal relaxation.
 
     Raises:
         NumericalError: a value went non-finite (naming the step, term and particle count) or
-            the frame needs more than 100000 substeps.
+            the interval needs more than `max_substeps` substeps (naming the figure).
     """
     p0 = resolve(params, state)
     if check and (bad := check_inputs(state, p0, step_index)) is not None:
         raise bad
-    n = substeps(duration, stable_dt(state, scene, p0, cfl=cfl))
+    n = substeps(duration, stable_dt(state, scene, p0, cfl=cfl), max_substeps=max_substeps)
     dt = duration / n if n else 0.0
     grid = None
     for k in range(n):
         p = p0 if k == 0 else resolve(params, state)
+        if before_substep is not None:
+            state = before_substep(state, dt)
         new, grid = step_full(state, scene, p, dt, grid_force=grid_force)
         if check and not is_finite(new):
             raise diagnose(state, scene, p, dt, step_index + k, new)
@@ -63,68 +84,98 @@ def advance(state: ParticleState, scene: Scene, params: Params, duration: float,
 
 @dataclass(frozen=True)
 class Rollout:
-    """A recorded rollout.
+    """A recorded rollout (T output times).
 
     Attributes:
-        velocity: [T, ny, nx, 2] grid velocity at the end of each frame (space units s-1).
-        mass: [T, ny, nx] grid mass at the end of each frame.
-        state: particle state after the last frame.
-        substeps: [T] steps taken per frame.
+        velocity: [T, ny, nx, 2] observed grid velocity at each output time (space units s-1).
+        mass: [T, ny, nx] observed grid mass then.
+        state: particle state after the last output time.
+        substeps: [T] steps taken to reach each output time.
+        positions: T tensors [N_k, 2] of the positions then (detached; N_k grows where people join).
+        alive: T tensors [N_k] bool, who was in the scene then.
     """
 
     velocity: torch.Tensor
     mass: torch.Tensor
     state: ParticleState
     substeps: list[int]
+    positions: list[torch.Tensor]
+    alive: list[torch.Tensor]
 
 
-def rollout(state: ParticleState, scene: Scene, params: Params, *, frame_dt: float, n_frames: int,
-            grid_force: GridForce | Sequence[GridForce] | None = None, cfl: float = CFL,
-            checkpoint_frames: int | None = None, report: Callable[[str], None] | None = None) -> Rollout:
-    """Roll forward n_frames frames of frame_dt seconds from `state`.
+def last_grid(state: ParticleState, grid: GridState | None, shape: tuple[int, int]):
+    """The default observation: the last step's grid velocity and mass (zeros before any step)."""
+    if grid is None:
+        return state.x.new_zeros((*shape, 2)), state.x.new_zeros(shape)
+    return grid.velocity, grid.mass
+
+
+def intervals(state: ParticleState, times, frame_dt: float | None, n_frames: int | None) -> list[float]:
+    """Seconds from one output time to the next: between `times` (absolute, the first from state.t),
+    else n_frames frames of frame_dt."""
+    if times is None:
+        if frame_dt is None or not (frame_dt > 0):
+            raise BadInput(f"frame time {frame_dt} s must be > 0")
+        if n_frames is None or n_frames < 1:
+            raise BadInput(f"n_frames={n_frames} must be >= 1")
+        return [float(frame_dt)] * n_frames
+    ts = [float(t) for t in times]
+    if not ts:
+        raise BadInput("no output times", "give at least one time after the start")
+    out = [b - a for a, b in zip([state.t] + ts[:-1], ts)]
+    if min(out) < -1e-9:
+        raise BadInput(f"output times {ts[0]:g}..{ts[-1]:g} s are not increasing from the start {state.t:g} s",
+                       "give increasing times after the start")
+    return out
+
+
+def rollout(state: ParticleState, scene: Scene, params: Params, *, frame_dt: float | None = None,
+            n_frames: int | None = None, times=None, grid_force: GridForce | Sequence[GridForce] | None = None,
+            cfl: float = CFL, checkpoint_frames: int | None = None, report: Callable[[str], None] | None = None,
+            observe: Observe | None = None, between: Between | None = None,
+            before_substep: BeforeSubstep | None = None, max_substeps: int = MAX_SUBSTEPS) -> Rollout:
+    """Roll forward to each output time: `times` (absolute, s, increasing) or n_frames of frame_dt.
 
     Args:
         checkpoint_frames: recompute blocks of this many frames in the backward pass
             (torch.utils.checkpoint), so memory grows with n_frames / block, not n_frames.
         report: called with one line when frames need substeps (e.g. `crowdflow.ui.say`).
+        observe, between, before_substep, grid_force: the hooks of the module docstring.
+        max_substeps: most substeps one interval may take (more is a NumericalError naming it).
     """
-    if not (frame_dt > 0):
-        raise BadInput(f"frame time {frame_dt} s must be > 0")
-    if n_frames < 1:
-        raise BadInput(f"n_frames={n_frames} must be >= 1")
-    ny, nx = scene.grid.shape
-    vels, masses, counts = [], [], []
-    steps_done = 0
+    ts = intervals(state, times, frame_dt, n_frames)
+    shape = scene.grid.shape
+    see = observe or (lambda s, g: last_grid(s, g, shape))
+    vels, masses, counts, pos, alive = [], [], [], [], []
 
-    def run_block(st: ParticleState, n_block: int, first_step: int):
-        vs, ms, cs = [], [], []
-        for _ in range(n_block):
-            out = advance(st, scene, params, frame_dt, grid_force=grid_force, cfl=cfl,
-                          step_index=first_step + sum(cs))
+    def run_block(st: ParticleState, first: int, n_block: int, first_step: int):
+        vs, ms, cs, ps, al = [], [], [], [], []
+        for k in range(first, first + n_block):
+            out = advance(st, scene, params, ts[k], grid_force=grid_force, cfl=cfl,
+                          step_index=first_step + sum(cs), before_substep=before_substep,
+                          max_substeps=max_substeps)
             st = out.state
-            if out.grid is None:
-                vs.append(st.x.new_zeros((ny, nx, 2)))
-                ms.append(st.x.new_zeros((ny, nx)))
-            else:
-                vs.append(out.grid.velocity)
-                ms.append(out.grid.mass)
-            cs.append(out.substeps)
-        return st, torch.stack(vs), torch.stack(ms), cs
+            v, m = see(st, out.grid)
+            vs.append(v), ms.append(m), cs.append(out.substeps)
+            ps.append(st.x.detach()), al.append(st.alive)
+            if between is not None and k + 1 < len(ts):
+                st = between(k, st, m.detach())
+        return st, torch.stack(vs), torch.stack(ms), cs, ps, al
 
-    block = checkpoint_frames or n_frames
-    frame = 0
-    while frame < n_frames:
-        nb = min(block, n_frames - frame)
+    block = checkpoint_frames or len(ts)
+    frame = steps_done = 0
+    while frame < len(ts):
+        nb = min(block, len(ts) - frame)
         if checkpoint_frames and torch.is_grad_enabled():
-            state, v, m, cs = checkpoint(run_block, state, nb, steps_done, use_reentrant=False)
+            state, v, m, cs, ps, al = checkpoint(run_block, state, frame, nb, steps_done, use_reentrant=False)
         else:
-            state, v, m, cs = run_block(state, nb, steps_done)
-        vels.append(v)
-        masses.append(m)
+            state, v, m, cs, ps, al = run_block(state, frame, nb, steps_done)
+        vels.append(v), masses.append(m), pos.extend(ps), alive.extend(al)
         counts += cs
         steps_done += sum(cs)
         frame += nb
     if report is not None and max(counts) > 1:
-        report(f"substepping: frames of {frame_dt:g} s took {min(counts)}-{max(counts)} CFL steps "
-               f"({steps_done} steps for {n_frames} frames)")
-    return Rollout(velocity=torch.cat(vels), mass=torch.cat(masses), state=state, substeps=counts)
+        report(f"substepping: intervals took {min(counts)}-{max(counts)} CFL steps "
+               f"({steps_done} steps for {len(ts)} output times)")
+    return Rollout(velocity=torch.cat(vels), mass=torch.cat(masses), state=state, substeps=counts,
+                   positions=pos, alive=alive)

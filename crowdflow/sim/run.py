@@ -1,8 +1,8 @@
 """A what-if run: people spawned into a scene, rolled forward on the CrowdMPM engine, recorded per frame.
 
 `simulate_scene` is a pure function of the scene, the parameters and the seed. Each recorded frame
-is advanced in CFL substeps (`crowdflow.mpm.cfl`); before each substep the accelerations of the
-active events are added to the velocities; obstacle events rebuild the static scene at their frame.
+is advanced by the engine's loop (`crowdflow.mpm.rollout.advance`: CFL substeps, the finiteness
+check); its before-substep hook adds the accelerations of the active events to the velocities; obstacle events rebuild the static scene at their frame.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Union
+from typing import Callable
 
 import numpy as np
 import shapely
@@ -19,18 +19,17 @@ import torch
 from crowdflow.analysis.density import compute_density_from_particles
 from crowdflow.analysis.stress import compute_particle_stress, stress_on_grid
 from crowdflow.errors import BadInput
-from crowdflow.mpm.cfl import CFL, stable_dt, substeps
-from crowdflow.mpm.checks import diagnose, is_finite
+from crowdflow.mpm import rollout as engine
+from crowdflow.mpm.cfl import CFL
 from crowdflow.mpm.grid import GridSpec
 from crowdflow.mpm.params import REPULSION, STRESS, MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
-from crowdflow.mpm.step import step_full
 from crowdflow.sim.events import Event, event_acceleration
 from crowdflow.sim.scene_file import SceneConfig
 from crowdflow.sim.spawn import place_people, random_points
 
-Params = Union[MaterialParams, Callable[[ParticleState], MaterialParams]]
+Params = engine.Params
 SET_KEYS = ("eps", "k", "r_a", "r_b", "desired_speed", "goal_weight", "goal_tau", "centripetal_weight", "gamma")
 
 
@@ -191,10 +190,6 @@ class SimRecord:
     walls: list = field(default_factory=list)
 
 
-def _params_now(params: Params, state: ParticleState) -> MaterialParams:
-    return params(state) if callable(params) else params
-
-
 def assign_exits(x: np.ndarray, cfg: SceneConfig) -> np.ndarray:
     """[M] index of the nearest exit to each position (-2 where the scene has none)."""
     if not cfg.geometry.exits:
@@ -221,7 +216,7 @@ def simulate_scene(cfg: SceneConfig, params: Params, *, duration: float, fps: fl
     frame_dt = 1.0 / fps
     exit_of = np.full(state.n, -1)
     left_time = np.full(state.n, np.nan)
-    record(rec, state, scene, _params_now(params, state))
+    record(rec, state, scene, engine.resolve(params, state))
     done_events: set[int] = set()
     for k in range(n_frames):
         t = state.t
@@ -249,31 +244,30 @@ def simulate_scene(cfg: SceneConfig, params: Params, *, duration: float, fps: fl
         if new_left.any():
             exit_of[new_left] = assign_exits(state.x.cpu().numpy()[new_left], cfg)
             left_time[new_left] = state.t
-        record(rec, state, scene, _params_now(params, state))
+        record(rec, state, scene, engine.resolve(params, state))
         if on_frame is not None:
             on_frame(k, n_steps)
     rec.exit_of, rec.left_time = exit_of, left_time
     return rec, grid
 
 
+def event_forces(events: tuple[Event, ...]):
+    """The engine loop's before-substep hook: the active events' accelerations added to the velocities."""
+    def before_substep(state: ParticleState, dt: float) -> ParticleState:
+        acc = event_acceleration(state.x, state.v, events, state.t)
+        if acc is None:
+            return state
+        return state.replace(v=torch.where(state.alive.unsqueeze(-1), state.v + dt * acc, state.v))
+    return before_substep
+
+
 def advance_frame(state: ParticleState, scene: Scene, params: Params, frame_dt: float, *,
                   events: tuple[Event, ...], grid_force, cfl: float, step_index: int) -> tuple[ParticleState, int]:
-    """One recorded frame in CFL substeps, event accelerations added before each."""
+    """One recorded frame through the engine's loop (CFL substeps, event accelerations before each)."""
     with torch.no_grad():
-        p = _params_now(params, state)
-        n = substeps(frame_dt, stable_dt(state, scene, p, cfl=cfl))
-        dt = frame_dt / n
-        for s in range(n):
-            if s:
-                p = _params_now(params, state)
-            acc = event_acceleration(state.x, state.v, events, state.t)
-            if acc is not None:
-                state = state.replace(v=torch.where(state.alive.unsqueeze(-1), state.v + dt * acc, state.v))
-            new, _ = step_full(state, scene, p, dt, grid_force=grid_force)
-            if not is_finite(new):
-                raise diagnose(state, scene, p, dt, step_index + s, new)
-            state = new
-    return state, n
+        out = engine.advance(state, scene, params, frame_dt, grid_force=grid_force, cfl=cfl, step_index=step_index,
+                             before_substep=event_forces(events))
+    return out.state, out.substeps
 
 
 def record(rec: SimRecord, state: ParticleState, scene: Scene, params: MaterialParams) -> None:
