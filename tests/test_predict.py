@@ -102,14 +102,21 @@ def test_predicted_flow_has_the_flow_h5_layout(tmp_path):
     assert "trial" not in pred.dims  # a deterministic model writes no per-trial copies
 
 
-def test_crowdmpm_is_a_predictor_like_any_baseline():
-    from crowdflow.learn.crowdmpm_predictor import CrowdMPMPredictor
+def test_a_trained_crowdmpm_is_a_predictor_like_any_baseline(tmp_path):
     from crowdflow.evaluate.predictor import Predictor
+    from crowdflow.evaluate.trained import TrainedModel
+    from crowdflow.learn.checkpoint import save_checkpoint
+    from crowdflow.learn.data import series_from_fields
+    from crowdflow.learn.train import TrainOptions, train
+    from crowdflow.learn.variants import load_variant
     from tests.test_train import drifting_blob
     ds = drifting_blob(30)
-    p = CrowdMPMPredictor.from_variant("fluid", radius=0.3, epochs=1, clip_s=0.2, clips_per_epoch=1)
+    ck = train(load_variant("fluid"), [series_from_fields(ds.isel(time=slice(0, 18)))],
+               [series_from_fields(ds.isel(time=slice(18, 24)))],
+               opts=TrainOptions(radius=0.3, epochs=1, clip_s=0.2, clips_per_epoch=1))
+    save_checkpoint(ck, tmp_path / "model.pt")
+    p = TrainedModel(tmp_path / "model.pt")
     assert isinstance(p, Predictor) and p.n_params == 1 and not p.stochastic
-    p.fit([ds.isel(time=slice(0, 18))], [ds.isel(time=slice(18, 24))])
     out = p.predict(ds, 20, np.array([0.1, 0.25]), trials=2, seed=1)
     assert out.shape == (2, 2, 10, 12, 2) and np.isfinite(out).all()
     np.testing.assert_array_equal(out, p.predict(ds, 20, np.array([0.1, 0.25]), trials=2, seed=1))

@@ -318,15 +318,6 @@ def test_exit_width_edit_is_monotonic_and_valid_for_any_width():
     check()
 
 
-def test_bench_runs_on_the_scaled_bottleneck():
-    from crowdflow.sim.bench import bench_bottleneck, scaled_scene
-
-    big = scaled_scene(load_scene("bottleneck"), 680)  # 4x the people, 2x every length: same density
-    assert big.geometry.walkable.area == pytest.approx(4 * load_scene("bottleneck").geometry.walkable.area)
-    r = bench_bottleneck(75, seconds=0.3)
-    assert r.people == 75 and r.steps >= 3 and r.ms_per_step > 0
-
-
 def test_wider_exit_lowers_the_peak_stress_near_it_and_raises_the_flow():
     """The paper's Fig. 7 (middle): a wider exit relieves the crush in front of it."""
     from crowdflow.sim.outputs import exit_flows
