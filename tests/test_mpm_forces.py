@@ -8,25 +8,20 @@ import torch
 
 from crowdflow.errors import BadInput
 from crowdflow.mpm import forces
-from crowdflow.mpm.forces import ForceContext, check_terms, registry
+from crowdflow.mpm.forces import check_terms, force_context, registry
 from crowdflow.mpm.forces.repulsion import saturate
 from crowdflow.mpm.grid import GridSpec
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
-from crowdflow.mpm.step import alive_now, goal_direction_at, step_full
+from crowdflow.mpm.step import step_full
 from crowdflow.mpm.testing import crowd_params
-from crowdflow.mpm.transfer import stencil
 
 GRID = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=10, ny=10)
 OPEN = Scene.build(GRID)
 
 
 def context(state, scene=OPEN, params=None):
-    params = params or crowd_params()
-    st = stencil(state.x, scene.grid)
-    alive = alive_now(state)
-    return ForceContext(state=state, scene=scene, params=params, dt=0.01, st=st, alive=alive,
-                        mass=torch.where(alive, state.mass, 0.0), static_p=goal_direction_at(st, scene))
+    return force_context(state, scene, params or crowd_params(), 0.01)
 
 
 def test_unknown_term_lists_the_valid_ones():

@@ -3,7 +3,10 @@
 import torch
 
 from crowdflow.mpm.grid import GridSpec
-from crowdflow.mpm.transfer import g2p, g2p_affine, p2g, p2g_per_node, stencil, velocity_from_momentum
+from crowdflow.mpm.forces import Contribution
+from crowdflow.mpm.state import ParticleState
+from crowdflow.mpm.step import p2g_with_forces
+from crowdflow.mpm.transfer import g2p, g2p_affine, p2g, stencil, velocity_from_momentum
 
 GRID = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=12, ny=10)
 
@@ -30,9 +33,9 @@ def test_p2g_conserves_mass_and_momentum_even_at_the_edges():
 def test_apic_affine_part_adds_no_momentum():
     x, m, _ = _particles(margin=1.0)
     C = torch.randn(x.shape[0], 2, 2, dtype=torch.float64)
-    st = stencil(x, GRID)
-    contrib = st.weight.unsqueeze(-1) * m[:, None, None] * torch.einsum("pab,pkb->pka", C, st.offset)
-    assert torch.allclose(p2g_per_node(st, contrib).sum(0), torch.zeros(2, dtype=torch.float64), atol=1e-10)
+    s = ParticleState.create(x, torch.zeros_like(x), radius=0.1, dtype=torch.float64).replace(C=C)
+    _, momentum = p2g_with_forces(stencil(x, GRID), s, m, Contribution(), 0.01)  # the step's P2G
+    assert torch.allclose(momentum.sum(0), torch.zeros(2, dtype=torch.float64), atol=1e-10)
 
 
 def test_g2p_conserves_momentum_of_the_grid():
@@ -62,11 +65,9 @@ def test_g2p_after_apic_p2g_reproduces_an_affine_field_in_the_interior():
     A = torch.tensor([[0.3, -0.8], [0.5, 0.1]], dtype=torch.float64)
     b = torch.tensor([1.0, 2.0], dtype=torch.float64)
     v_p = x @ A.T + b
-    st = stencil(x, GRID)
-    node = m[:, None, None] * (v_p.unsqueeze(1) + torch.einsum("ab,pkb->pka", A, st.offset))
-    contrib = torch.cat((st.weight.unsqueeze(-1) * m[:, None, None], st.weight.unsqueeze(-1) * node), -1)
-    sums = p2g_per_node(st, contrib)
-    vg = velocity_from_momentum(sums[:, 1:], sums[:, 0])
+    s = ParticleState.create(x, v_p, radius=0.1, dtype=torch.float64).replace(C=A.expand(x.shape[0], 2, 2).clone())
+    mass, momentum = p2g_with_forces(stencil(x, GRID), s, m, Contribution(), 0.01)  # the step's APIC P2G
+    vg = velocity_from_momentum(momentum, mass)
     ys, xs = torch.meshgrid(torch.as_tensor(GRID.y_centres()), torch.as_tensor(GRID.x_centres()), indexing="ij")
     xs, ys = xs.reshape(-1), ys.reshape(-1)  # flat node order j * nx + i
     exact = torch.stack((xs, ys), -1) @ A.T + b

@@ -18,6 +18,7 @@ they are reported, never asserted.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import resource
@@ -25,8 +26,11 @@ import statistics
 import subprocess
 import sys
 import time
+from collections import defaultdict
+from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from crowdflow.errors import BadInput, NumericalError
 
@@ -57,6 +61,50 @@ class EngineResult:
     shares: dict[str, float] = field(default_factory=dict)
 
 
+class PhaseTimer:
+    """Wall time per phase of the step (for the shares); CPU ops are synchronous."""
+
+    def __init__(self, sync: Callable[[], None] | None = None, clock: Callable[[], float] = time.perf_counter) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+        self.sync = sync or (lambda: None)
+        self.clock = clock  # time.process_time: CPU time, much less sensitive to a loaded machine
+
+    def wrap(self, name: str, fn: Callable) -> Callable:
+        """fn, with its time added to phase `name`."""
+        def timed(*args, **kw):
+            self.sync()
+            t0 = self.clock()
+            try:
+                return fn(*args, **kw)
+            finally:
+                self.sync()
+                self.seconds[name] += self.clock() - t0
+        return timed
+
+
+STEP_PHASES = {"stencil": "force_context", "p2g": "p2g_with_forces", "grid": "grid_update", "g2p": "g2p_move"}
+
+
+@contextmanager
+def timed_phases(timer: PhaseTimer):
+    """While inside, every `crowdflow.mpm.step.step_full` adds the time of its phases (the
+    step's functions of STEP_PHASES and each force term) to `timer`; the physics is not touched."""
+    from crowdflow.mpm import step
+
+    real_terms = step.terms_in_order
+
+    def timed_terms(names):
+        return [dataclasses.replace(t, contribution=timer.wrap(t.name, t.contribution)) for t in real_terms(names)]
+    with ExitStack() as stack:
+        for phase, name in STEP_PHASES.items():
+            real = getattr(step, name)
+            setattr(step, name, timer.wrap(phase, real))
+            stack.callback(setattr, step, name, real)
+        step.terms_in_order = timed_terms
+        stack.callback(setattr, step, "terms_in_order", real_terms)
+        yield timer
+
+
 def _rss_mib() -> float:
     """Peak RSS of this process so far, MiB (Linux reports KiB, macOS bytes)."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -78,12 +126,11 @@ def measure(n: int, per_cell: float, *, device: str = "cpu", threads: int = 2, q
     """Measure one size in this process (call it in a fresh process for a clean peak RSS)."""
     import torch
 
-    from crowdflow.mpm.forces.base import ForceContext
+    from crowdflow.mpm.forces.base import force_context
     from crowdflow.mpm.forces.repulsion import alive_pairs
     from crowdflow.mpm.params import MaterialParams
-    from crowdflow.mpm.step import PhaseTimer, alive_now, step_full
+    from crowdflow.mpm.step import step_full
     from crowdflow.mpm.testing import bench_case
-    from crowdflow.mpm.transfer import stencil
 
     torch.set_num_threads(threads)
     base = _rss_mib()
@@ -112,13 +159,10 @@ def measure(n: int, per_cell: float, *, device: str = "cpu", threads: int = 2, q
             sync()
             per_step.append((time.perf_counter() - t0) / steps)
             cpu_step.append((time.process_time() - c0) / steps)
-        timer = PhaseTimer(sync=sync, clock=time.perf_counter if cuda else time.process_time)
-        for _ in range(steps):
-            s, _ = step_full(s, scene, params, dt, timer=timer)
-        alive = alive_now(s)
-        ctx = ForceContext(state=s, scene=scene, params=params, dt=dt, st=stencil(s.x, scene.grid), alive=alive,
-                           mass=s.mass, static_p=None)
-        pairs = int(alive_pairs(ctx)[0].numel())
+        with timed_phases(PhaseTimer(sync=sync, clock=time.perf_counter if cuda else time.process_time)) as timer:
+            for _ in range(steps):
+                s, _ = step_full(s, scene, params, dt)
+        pairs = int(alive_pairs(force_context(s, scene, params, dt))[0].numel())
     ms_fwd = 1e3 * statistics.median(per_step)
     ms_fwd_best = 1e3 * min(per_step)
     cpu_ms = 1e3 * statistics.median(cpu_step)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 from crowdflow.errors import NumericalError
-from crowdflow.mpm.forces import ForceContext, terms_in_order
+from crowdflow.mpm.forces import force_context, terms_in_order
 from crowdflow.mpm.params import MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
@@ -45,22 +45,14 @@ def check_inputs(state: ParticleState, params: MaterialParams, step_index: int) 
 def diagnose(state: ParticleState, scene: Scene, params: MaterialParams, dt: float, step_index: int,
              after: ParticleState) -> NumericalError:
     """The error for a step that produced non-finite values: replay it, name the first bad part."""
-    from crowdflow.mpm.step import alive_now, goal_direction_at
-    from crowdflow.mpm.transfer import stencil
-
     where = f"step {step_index} (t={state.t:.4g} s)"
     bad_input = check_inputs(state, params, step_index)
     if bad_input is not None:
         return bad_input
-    alive = alive_now(state)
-    st = stencil(state.x, scene.grid)
-    static_p = goal_direction_at(st, scene)
-    mass = torch.where(alive, state.mass, torch.zeros_like(state.mass))
-    ctx = ForceContext(state=state, scene=scene, params=params, dt=dt, st=st, alive=alive, mass=mass,
-                       static_p=static_p)
+    ctx = force_context(state, scene, params, dt)
     for term in terms_in_order(params.terms + scene.body_forces):
         c = term.contribution(ctx)
-        bad = torch.zeros_like(alive)
+        bad = torch.zeros_like(ctx.alive)
         for part in (c.force, c.affine):
             if part is not None:
                 bad = bad | bad_rows(part)

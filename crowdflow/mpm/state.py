@@ -109,3 +109,8 @@ class GridState:
     mass: torch.Tensor
     momentum: torch.Tensor
     velocity: torch.Tensor
+
+
+def alive_now(state: ParticleState) -> torch.Tensor:
+    """[N] bool: entered by state.t and not left."""
+    return ~state.left & (state.entry_time <= state.t)

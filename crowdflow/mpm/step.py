@@ -21,20 +21,16 @@ Grid-force callbacks (NN_alpha, the CVAE of the learning issue) are called as
 
 from __future__ import annotations
 
-import time
-from collections import defaultdict
-from contextlib import contextmanager, nullcontext
 from typing import Callable, Sequence
 
 import torch
 
 from crowdflow.mpm.boundary import grid_boundary, leaving, wall_projection
-from crowdflow.mpm.forces import Contribution, ForceContext, terms_in_order
-from crowdflow.mpm.params import GOAL, MaterialParams
+from crowdflow.mpm.forces import Contribution, ForceContext, force_context, terms_in_order
+from crowdflow.mpm.params import MaterialParams
 from crowdflow.mpm.scene import Scene
-from crowdflow.mpm.state import GridState, ParticleState
-from crowdflow.mpm.transfer import (Stencil, g2p, g2p_affine, stencil,
-                                    velocity_from_momentum)
+from crowdflow.mpm.state import GridState, ParticleState, alive_now  # noqa: F401 (alive_now: re-exported)
+from crowdflow.mpm.transfer import Stencil, g2p_affine, velocity_from_momentum
 
 GridForce = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -43,48 +39,19 @@ MAX_MOVE = 0.5  # largest move per step, in cells (a limiter; CFL substepping ke
 WALL_MARGIN = 0.1  # people's centres kept this many cells inside the walkable area
 
 
-class PhaseTimer:
-    """Wall time per phase of the step (for `bench engine`'s shares); CPU ops are synchronous."""
-
-    def __init__(self, sync: Callable[[], None] | None = None, clock: Callable[[], float] = time.perf_counter) -> None:
-        self.seconds: dict[str, float] = defaultdict(float)
-        self.sync = sync or (lambda: None)
-        self.clock = clock  # time.process_time: CPU time, much less sensitive to a loaded machine
-
-    @contextmanager
-    def phase(self, name: str):
-        self.sync()
-        t0 = self.clock()
-        yield
-        self.sync()
-        self.seconds[name] += self.clock() - t0
-
-
-def _phase(timer: PhaseTimer | None, name: str):
-    return timer.phase(name) if timer is not None else nullcontext()
-
-
-def alive_now(state: ParticleState) -> torch.Tensor:
-    """[N] bool: entered by state.t and not left."""
-    return ~state.left & (state.entry_time <= state.t)
-
-
-def goal_direction_at(st: Stencil, scene: Scene) -> torch.Tensor:
-    """[N, 2] the scene's goal direction field interpolated at the particles (G2P, eq. 5's weights)."""
-    return g2p(st, scene.goal_dir)
-
-
-def particle_forces(ctx: ForceContext, names: Sequence[str], timer: PhaseTimer | None) -> Contribution:
-    """Sum of the listed terms' contributions (unlisted terms are never called)."""
-    force = affine = None
+def particle_forces(ctx: ForceContext, names: Sequence[str]) -> Contribution:
+    """Sum of the listed terms' contributions (unlisted terms are never called), with the
+    neighbour list a pair term returned."""
+    force = affine = neighbours = None
     for term in terms_in_order(names):
-        with _phase(timer, term.name):
-            c = term.contribution(ctx)
+        c = term.contribution(ctx)
         if c.force is not None:
             force = c.force if force is None else force + c.force
         if c.affine is not None:
             affine = c.affine if affine is None else affine + c.affine
-    return Contribution(force=force, affine=affine)
+        if c.neighbours is not None:
+            neighbours = c.neighbours
+    return Contribution(force=force, affine=affine, neighbours=neighbours)
 
 
 def p2g_with_forces(st: Stencil, state: ParticleState, mass: torch.Tensor, forces: Contribution,
@@ -165,45 +132,29 @@ def keep_inside(x: torch.Tensor, v: torch.Tensor, st: Stencil, scene: Scene) -> 
 
 
 def step_full(state: ParticleState, scene: Scene, params: MaterialParams, dt: float, *,
-              grid_force: GridForce | Sequence[GridForce] | None = None,
-              timer: PhaseTimer | None = None) -> tuple[ParticleState, GridState]:
+              grid_force: GridForce | Sequence[GridForce] | None = None) -> tuple[ParticleState, GridState]:
     """One step of dt seconds; returns the new particle state and the grid it went through.
 
     Args:
         state: particles at time t.
         scene: the static scene (terms in scene.body_forces are applied).
         params: material parameters (terms in params.terms are applied).
-        dt: step (s); keep it under `crowdflow.mpm.cfl.stable_dt` (`advance` does).
+        dt: step (s); keep it under `crowdflow.mpm.cfl.stable_dt` (`crowdflow.mpm.rollout.advance` does).
         grid_force: optional grid-force callback(s), see the module docstring.
-        timer: optional PhaseTimer collecting the time of each phase.
     """
-    alive = alive_now(state)
-    everyone = bool(alive.all())  # the common case: no masking needed
-    mass = state.mass if everyone else torch.where(alive, state.mass, torch.zeros_like(state.mass))
-    with _phase(timer, "stencil"):
-        st = stencil(state.x, scene.grid)
-        static_p = goal_direction_at(st, scene) if GOAL in scene.body_forces else None
-    ctx = ForceContext(state=state, scene=scene, params=params, dt=dt, st=st, alive=alive, mass=mass,
-                       static_p=static_p, all_alive=everyone)
-    forces = particle_forces(ctx, params.terms + scene.body_forces, timer)
-    with _phase(timer, "p2g"):
-        grid_mass, grid_momentum = p2g_with_forces(st, state, mass, forces, dt)
-    with _phase(timer, "grid"):
-        grid = grid_update(grid_mass, grid_momentum, scene, params, dt, grid_force)
-    with _phase(timer, "g2p"):
-        x, v, C, J = g2p_move(st, state, grid, scene, dt)
-        left = state.left | (alive & leaving(x, scene))
-        if not everyone:  # people not in the scene keep their state
-            keep = alive.unsqueeze(-1)
-            x, v = torch.where(keep, x, state.x), torch.where(keep, v, state.v)
-            C, J = torch.where(keep.unsqueeze(-1), C, state.C), torch.where(alive, J, state.J)
-        t = state.t + dt
-        new = state.replace(x=x, v=v, C=C, J=J, left=left, t=t, alive=~left & (state.entry_time <= t),
-                            neighbours=ctx.cache.get("pair_cache", state.neighbours))
+    ctx = force_context(state, scene, params, dt)
+    alive, everyone = ctx.alive, ctx.all_alive
+    forces = particle_forces(ctx, params.terms + scene.body_forces)
+    grid_mass, grid_momentum = p2g_with_forces(ctx.st, state, ctx.mass, forces, dt)
+    grid = grid_update(grid_mass, grid_momentum, scene, params, dt, grid_force)
+    x, v, C, J = g2p_move(ctx.st, state, grid, scene, dt)
+    left = state.left | (alive & leaving(x, scene))
+    if not everyone:  # people not in the scene keep their state
+        keep = alive.unsqueeze(-1)
+        x, v = torch.where(keep, x, state.x), torch.where(keep, v, state.v)
+        C, J = torch.where(keep.unsqueeze(-1), C, state.C), torch.where(alive, J, state.J)
+    t = state.t + dt
+    neighbours = forces.neighbours if forces.neighbours is not None else state.neighbours
+    new = state.replace(x=x, v=v, C=C, J=J, left=left, t=t, alive=~left & (state.entry_time <= t),
+                        neighbours=neighbours)
     return new, grid
-
-
-def step(state: ParticleState, scene: Scene, params: MaterialParams, dt: float, *,
-         grid_force: GridForce | Sequence[GridForce] | None = None) -> ParticleState:
-    """`step_full` without the grid: the particle state after dt seconds."""
-    return step_full(state, scene, params, dt, grid_force=grid_force)[0]

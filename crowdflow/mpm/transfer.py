@@ -97,29 +97,6 @@ def p2g(st: Stencil, values: torch.Tensor) -> torch.Tensor:
     return out.index_add(0, st.index.reshape(-1), contrib.reshape(-1, values.shape[-1]))
 
 
-def p2g_per_node(st: Stencil, contrib: torch.Tensor) -> torch.Tensor:
-    """Scatter per-(particle, node) contributions already weighted: out_i = sum_p contrib_ip.
-
-    Args:
-        contrib: [N, 9, C].
-
-    Returns:
-        [n_cells, C].
-    """
-    out = contrib.new_zeros((st.n_cells, contrib.shape[-1]))
-    return out.index_add(0, st.index.reshape(-1), contrib.reshape(-1, contrib.shape[-1]))
-
-
-def gather_nodes(st: Stencil, grid_values: torch.Tensor) -> torch.Tensor:
-    """The grid values at each particle's 9 nodes: [n_cells, C] -> [N, 9, C].
-
-    The same as grid_values[st.index], through index_select (3-4x faster on CPU, and its backward
-    is an index_add rather than an accumulating index_put).
-    """
-    n = st.index.shape[0]
-    return grid_values.index_select(0, st.index.reshape(-1)).reshape(n, 9, *grid_values.shape[1:])
-
-
 def g2p(st: Stencil, grid_values: torch.Tensor) -> torch.Tensor:
     """Gather grid values to particles: out_p = sum_i w_ip grid_i.
 

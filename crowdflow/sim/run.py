@@ -17,7 +17,7 @@ import shapely
 import torch
 
 from crowdflow.analysis.density import compute_density_from_particles
-from crowdflow.analysis.stress import compute_particle_stress, stress_on_grid
+from crowdflow.analysis.stress import stress_on_grid
 from crowdflow.errors import BadInput
 from crowdflow.mpm import rollout as engine
 from crowdflow.mpm.cfl import CFL
@@ -25,6 +25,7 @@ from crowdflow.mpm.grid import GridSpec
 from crowdflow.mpm.params import REPULSION, STRESS, MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
+from crowdflow.mpm.stress import particle_stress
 from crowdflow.sim.events import Event, event_acceleration
 from crowdflow.sim.scene_file import SceneConfig
 from crowdflow.sim.spawn import place_people, random_points
@@ -276,7 +277,7 @@ def record(rec: SimRecord, state: ParticleState, scene: Scene, params: MaterialP
 
     g = scene.grid
     alive = state.alive
-    ps = compute_particle_stress(state, scene, params).pressure
+    ps = particle_stress(state, scene, params).pressure
     mass = torch.where(alive, state.mass, torch.zeros_like(state.mass))
     sums = p2g(stencil(state.x, g), torch.cat((mass.unsqueeze(-1), mass.unsqueeze(-1) * state.v), dim=-1))
     vel = velocity_from_momentum(sums[:, 1:], sums[:, 0]).reshape(g.ny, g.nx, 2)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from crowdflow.errors import BadInput
-from crowdflow.mpm.forces.base import Contribution, ForceContext
+from crowdflow.mpm.forces.base import Contribution, ForceContext, force_context
 
 
 @dataclass(frozen=True)
@@ -80,4 +80,4 @@ def terms_in_order(names) -> list[Term]:
     return [t for n, t in registry().items() if n in wanted]
 
 
-__all__ = ["Contribution", "ForceContext", "Term", "check_terms", "registry", "terms_in_order", "valid_names"]
+__all__ = ["Contribution", "ForceContext", "force_context", "Term", "check_terms", "registry", "terms_in_order", "valid_names"]

@@ -32,15 +32,20 @@ def per_pair(value, index: torch.Tensor) -> torch.Tensor:
     return value if value.ndim == 0 else value.index_select(0, index)
 
 
-def alive_pairs_once(ctx: ForceContext) -> tuple[torch.Tensor, torch.Tensor]:
-    """Unordered pairs (each once) of alive particles, including all closer than 2 max r_b
-    (a Verlet list: some may be a little farther; users mask by distance), shared in the step."""
+def neighbour_list(ctx: ForceContext):
+    """(i, j, list): unordered pairs (each once) of alive particles, including all closer than
+    2 max r_b (a Verlet list: some may be a little farther; users mask by distance), and the list
+    they came from (`crowdflow.mpm.neighbours`, kept or rebuilt), made once per step."""
     def make():
         reach = 2.0 * float(torch.as_tensor(ctx.params.r_b).max())
-        i, j, cache = cached_pairs(ctx.state.x, ctx.alive, reach, ctx.state.neighbours)
-        ctx.cache["pair_cache"] = cache  # the step hands it on to the next state
-        return i, j
+        return cached_pairs(ctx.state.x, ctx.alive, reach, ctx.state.neighbours)
     return ctx.shared("pairs_once", make)
+
+
+def alive_pairs_once(ctx: ForceContext) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pairs of `neighbour_list`, each once."""
+    i, j, _ = neighbour_list(ctx)
+    return i, j
 
 
 def alive_pairs(ctx: ForceContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -110,7 +115,7 @@ def resistance(params, index: torch.Tensor, dist: torch.Tensor) -> tuple[torch.T
 
 def contribution(ctx: ForceContext) -> Contribution:
     s, p = ctx.state, ctx.params
-    i, j = alive_pairs_once(ctx)  # each pair once: geometry once, scattered to both ends
+    i, j, neighbours = neighbour_list(ctx)  # each pair once: geometry once, scattered to both ends
     n = s.n
     r_a = torch.as_tensor(p.r_a)
     tiny = 1e-4 * max(float(r_a) if r_a.ndim == 0 else float(r_a.min()), 1e-12)
@@ -131,7 +136,7 @@ def contribution(ctx: ForceContext) -> Contribution:
                                                       torch.cat((torch.stack(on_i, -1), torch.stack(on_j, -1))))
         force = sums[:, :2]
         if not with_stress:
-            return Contribution(force=force)
+            return Contribution(force=force, neighbours=neighbours)
         mxx, mxy, myy = sums[:, 2], sums[:, 3], sums[:, 4]
     else:
         def scatter(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -140,10 +145,10 @@ def contribution(ctx: ForceContext) -> Contribution:
 
         force = torch.stack((scatter(push_i * ex, -push_j * ex), scatter(push_i * ey, -push_j * ey)), -1)
         if not with_stress:
-            return Contribution(force=force)
+            return Contribution(force=force, neighbours=neighbours)
         ci, cj = contact_i.to(ex.dtype), contact_j.to(ex.dtype)
         xx, xy, yy = ex * ex, ex * ey, ey * ey  # e e^T, the same seen from both ends
         mxx, mxy, myy = scatter(ci * xx, cj * xx), scatter(ci * xy, cj * xy), scatter(ci * yy, cj * yy)
     M = torch.stack((torch.stack((mxx, mxy), -1), torch.stack((mxy, myy), -1)), -2)
     affine = -stress_scale(ctx)[:, None, None] * saturate(M)  # - f_t of eq. 11
-    return Contribution(force=force, affine=affine)
+    return Contribution(force=force, affine=affine, neighbours=neighbours)
