@@ -1,7 +1,7 @@
 """Material and force parameters of a step, passed by the caller (hand-set or from networks).
 
 Every per-particle field may be a scalar tensor (one value for everyone) or an [N] tensor; the
-learning issue's NN_eps / NN_k give new [N] tensors every step, so nothing here is cached.
+learned model's NN_eps / NN_k give new [N] tensors every step, so nothing here is cached.
 """
 
 from __future__ import annotations

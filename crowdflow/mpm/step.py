@@ -14,7 +14,7 @@ Performance notes (CPU): transfers work one velocity component at a time on cont
 tensors, and pair terms one component at a time on [E] tensors; torch's kernels on [N, 9, 2] or
 [E, 6] layouts with reductions over small middle axes were 2-3x slower.
 
-Grid-force callbacks (NN_alpha, the CVAE of the learning issue) are called as
+Grid-force callbacks (the learned model's NN_alpha and CVAE residual) are called as
 `grid_force(velocity [ny, nx, 2], mass [ny, nx]) -> force [ny, nx, 2]` with the P2G velocity
 (momentum / mass, 0 in empty cells) and add dt * force to the momentum before eq. 3's division.
 """
