@@ -2,7 +2,8 @@
 
 `simulate_scene` is a pure function of the scene, the parameters and the seed. Each recorded frame
 is advanced by the engine's loop (`crowdflow.mpm.rollout.advance`: CFL substeps, the finiteness
-check); its before-substep hook adds the accelerations of the active events to the velocities; obstacle events rebuild the static scene at their frame.
+check); its before-substep hook adds the accelerations of the active events to the velocities;
+obstacle events rebuild the static scene at their frame.
 """
 
 from __future__ import annotations
