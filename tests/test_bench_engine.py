@@ -33,3 +33,19 @@ def test_bench_engine_rejects_an_unknown_device_in_one_line():
     res = CliRunner().invoke(app, ["bench", "engine", "--quick", "--device", "tpu"])
     assert res.exit_code == 2
     assert "unknown device 'tpu'; use --device cpu or --device cuda" in res.output
+
+
+def test_phase_timing_wraps_the_step_from_outside_and_changes_nothing():
+    import torch
+
+    from crowdflow.bench.engine import PhaseTimer, timed_phases
+    from crowdflow.mpm import step
+    from crowdflow.mpm.testing import bench_case
+    state, scene, params = bench_case(60, per_cell=2.0)
+    real = step.p2g_with_forces
+    plain, _ = step.step_full(state, scene, params, 0.01)
+    with timed_phases(PhaseTimer()) as timer:
+        timed, _ = step.step_full(state, scene, params, 0.01)
+    assert torch.equal(plain.x, timed.x) and torch.equal(plain.v, timed.v)
+    assert {"stencil", "p2g", "grid", "g2p", "stress", "repulsion", "goal"} <= set(timer.seconds)
+    assert step.p2g_with_forces is real  # the step's functions are restored
