@@ -60,3 +60,29 @@ def test_random_scenes_stay_finite_inside_and_keep_their_mass(case, terms, frame
     assert (per_frame[1:] <= per_frame[:-1] * (1 + 1e-5) + 1e-6).all()  # only exits take mass away
     if not scene.exits:
         assert not f.left.any()
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(case=scenes(), variant=hs.sampled_from(["fluid", "crowd", "full"]), frame_dt=hs.sampled_from([0.02, 0.2]),
+       seed=hs.integers(0, 100))
+def test_random_scenes_under_a_learned_model_stay_finite_inside_and_keep_their_mass(case, variant, frame_dt, seed):
+    """The loop train and predict run (`crowdflow.learn.model.rollout`), with untrained networks."""
+    from crowdflow.learn.model import CrowdMPM, DataScales
+    from crowdflow.learn.model import rollout as model_rollout
+    from crowdflow.learn.variants import load_variant
+    scene, s = case
+    if s.n == 0:
+        return
+    torch.manual_seed(seed)
+    model = CrowdMPM(load_variant(variant), DataScales(radius=0.2 * scene.grid.dx, velocity_scale=1.0,
+                                                       frame_dt=frame_dt))
+    with torch.no_grad():
+        out = model_rollout(model, s, scene, [s.t + k * frame_dt for k in (1, 2, 3)],
+                            generator=torch.Generator().manual_seed(seed))
+    f = out.state
+    for t in (f.x, f.v, f.C, f.J, out.velocity):
+        assert torch.isfinite(t).all()
+    assert shapely.contains_xy(scene.walkable, f.x[:, 0].numpy(), f.x[:, 1].numpy()).all()
+    assert len(out.substeps) == 3 and min(out.substeps) >= 1
+    per_frame = out.mass.sum((1, 2))
+    assert (per_frame[1:] <= per_frame[:-1] * (1 + 1e-5) + 1e-6).all()  # only exits take mass away
