@@ -2,191 +2,30 @@
 
     [[stage]]
     name = "extract"        # the verb
-    preset = "medium"       # that stage's parameters, as on its command line
+    preset = "medium"       # that stage's parameters, as its Params dataclass names them
+    video = "clip.mp4"      # an input, as a path relative to this file (else the earlier stage's)
 
-A stage takes its input from the latest earlier stage that produces what it reads (extract reads
-synth's video, grid reads extract's flow, ...). Every stage runs through the cache, so a second
-run is all cache hits and a changed parameter reruns only that stage and those after it.
+Every table is read the same way: keys that name one of the stage's inputs (its `Slot`s) are
+paths, the other keys build its `Params`. An input not given comes from the latest earlier
+stage that produces it (extract reads synth's video, grid reads extract's flow, ...). Every stage
+runs through the cache, so a second run is all cache hits and a changed parameter reruns only
+that stage and those after it.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from crowdflow.cache import StageResult, Store
 from crowdflow import resources
+from crowdflow.cache import StageResult, Store
 from crowdflow.errors import BadInput
+from crowdflow.stages import NAMES, make_params, run, spec
 
 PIPELINES = Path(str(resources.builtin_folder(resources.PIPELINES)))  # the built-in pipelines
-
-
-@dataclass
-class RunContext:
-    """What a stage adapter gets: the store, the results so far (by stage name), flags."""
-
-    store: Store
-    results: dict[str, StageResult]
-    force: bool
-    report: Callable[[str], None]
-    base: Path  # folder of the pipeline file, for relative paths
-
-
-Adapter = Callable[[dict[str, Any], RunContext], StageResult]
-
-
-def take_params(cls: type, params: dict[str, Any], stage: str) -> Any:
-    """Build a parameter dataclass from a TOML table; unknown keys are a BadInput listing valid ones."""
-    valid = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(params) - valid)
-    if unknown:
-        raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage '{stage}'",
-                       f"valid keys: {', '.join(sorted(valid))}")
-    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in params.items()}
-    return cls(**kw)
-
-
-def _need(ctx: RunContext, stage: str, for_stage: str) -> StageResult:
-    if stage not in ctx.results:
-        raise BadInput(f"stage '{for_stage}' needs a '{stage}' stage before it in the pipeline",
-                       f"add a [[stage]] with name = \"{stage}\" earlier, or give its input path")
-    return ctx.results[stage]
-
-
-def _path(ctx: RunContext, p: str | None) -> Path | None:
-    if p is None:
-        return None
-    q = Path(p)
-    return q if q.is_absolute() else ctx.base / q
-
-
-def _synth(params: dict[str, Any], ctx: RunContext) -> StageResult:
-    from crowdflow.synth.stage import run_synth
-
-    params = dict(params)
-    source = params.pop("source", "demo")
-    path = _path(ctx, source)
-    if path is not None and path.exists():
-        source = path
-    geometry = _path(ctx, params.pop("geometry", None))
-    return run_synth(source, store=ctx.store, force=ctx.force, report=ctx.report, geometry=geometry, **params)
-
-
-def _extract(params: dict[str, Any], ctx: RunContext) -> StageResult:
-    from crowdflow.flow.extract import ExtractParams, run_extract
-
-    params = dict(params)
-    video = _path(ctx, params.pop("video", None))
-    if video is None:
-        video = _need(ctx, "synth", "extract").output("video.mp4")
-    return run_extract(video, take_params(ExtractParams, params, "extract"), store=ctx.store, force=ctx.force,
-                       report=ctx.report)
-
-
-def _grid(params: dict[str, Any], ctx: RunContext) -> StageResult:
-    from crowdflow.flow.gridding import GridParams, run_grid
-
-    params = dict(params)
-    png = _path(ctx, params.pop("mask_png", None))
-    if png is not None:
-        params["mask"] = "png"
-    flow = _path(ctx, params.pop("flow", None)) or _need(ctx, "extract", "grid").entry
-    return run_grid(flow, take_params(GridParams, params, "grid"), png_mask=png, store=ctx.store, force=ctx.force,
-                    report=ctx.report)
-
-
-def _check_keys(params: dict[str, Any], valid, stage: str) -> None:
-    unknown = sorted(set(params) - set(valid))
-    if unknown:
-        raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage '{stage}'",
-                       f"valid keys: {', '.join(sorted(valid))}")
-
-
-def _train(params: dict[str, Any], ctx: RunContext) -> StageResult:
-    from crowdflow.learn.stages import TRAIN_DEFAULTS, run_train
-
-    params = dict(params)
-    fields = [_path(ctx, f) for f in params.pop("fields", [])] or [_need(ctx, "grid", "train").entry]
-    _check_keys(params, TRAIN_DEFAULTS, "train")
-    return run_train(fields, params, store=ctx.store, force=ctx.force, report=ctx.report)
-
-
-def _predict(params: dict[str, Any], ctx: RunContext) -> StageResult:
-    from crowdflow.learn.stages import PREDICT_DEFAULTS, run_predict
-
-    params = dict(params)
-    model = _path(ctx, params.pop("model", None)) or _need(ctx, "train", "predict").entry
-    fields = _path(ctx, params.pop("fields", None)) or _need(ctx, "grid", "predict").entry
-    _check_keys(params, PREDICT_DEFAULTS, "predict")
-    return run_predict(model, fields, params, store=ctx.store, force=ctx.force, report=ctx.report)
-
-
-def _eval(params: dict[str, Any], ctx: RunContext) -> StageResult:
-    from crowdflow.evaluate.run import options_from_table, print_report, run_eval
-
-    params = dict(params)
-    fields = _path(ctx, params.pop("fields", None)) or _need(ctx, "grid", "eval").entry
-    flow = _path(ctx, params.pop("flow", None)) or (ctx.results["extract"].entry if "extract" in ctx.results else None)
-    models = [_path(ctx, m) for m in params.pop("models", [])] or (
-        [ctx.results["train"].entry] if "train" in ctx.results else [])
-    result = run_eval(fields=fields, options=options_from_table(params), store=ctx.store, flow=flow, models=models,
-                      force=ctx.force, report=ctx.report)
-    print_report(result)
-    return result
-
-
-def _analyze(params: dict[str, Any], ctx: RunContext) -> StageResult:
-    from crowdflow.analysis.stage import run_analyze
-
-    params = dict(params)
-    source = "predict" if params.pop("prediction", False) else "grid"
-    fields = _path(ctx, params.pop("fields", None)) or _need(ctx, source, "analyze").entry
-    quantity = params.pop("quantity", "divergence")
-    over = _path(ctx, params.pop("over", None))
-    _check_keys(params, ("png", "video"), "analyze")
-    return run_analyze(fields, quantity=quantity, store=ctx.store, png=bool(params.get("png", False)),
-                       video=bool(params.get("video", False)), over=over, force=ctx.force)
-
-
-ADAPTERS: dict[str, Adapter] = {"synth": _synth, "extract": _extract, "grid": _grid, "train": _train,
-                                "predict": _predict, "eval": _eval, "analyze": _analyze}
-
-
-def dataset_grids(ds, *, store: Store, report: Callable[[str], None] = lambda s: None, force: bool = False,
-                  extract=None, grid=None) -> list:
-    """The `grid` artifacts of every video of a dataset, found in the cache or computed.
-
-    A video dataset runs extract -> grid on each of its videos; a trajectory scene (demo,
-    bottleneck) first renders its video with `synth`. Returns the grid cache entries in the
-    order of the dataset's videos (README "The stages": a stage without an input takes the latest upstream artifact).
-
-    Args:
-        ds: a `crowdflow.datasets.Dataset` whose files are present (see `require_dataset`).
-        extract, grid: ExtractParams / GridParams (defaults: the stages' defaults; grid's dx
-            from the dataset's synth settings where it has them).
-    """
-    from crowdflow.flow.extract import ExtractParams, run_extract
-    from crowdflow.flow.gridding import GridParams, run_grid
-
-    extract = extract or ExtractParams()
-    if grid is None:
-        grid = GridParams(dx=float(ds.synth["dx"])) if "dx" in ds.synth else GridParams()
-    if ds.kind == "trajectories":
-        from crowdflow.synth.stage import run_synth
-
-        videos = [run_synth(ds.name, store=store, force=force, report=report, quiet=True).output("video.mp4")]
-    else:
-        videos = ds.video_paths()
-    out = []
-    for video in videos:
-        e = run_extract(video, extract, store=store, force=force, report=report)
-        out.append(run_grid(e.entry, grid, store=store, force=force, report=report).entry)
-    return out
 
 
 def pipeline_path(name_or_path: str | Path) -> Path:
@@ -202,7 +41,7 @@ def pipeline_path(name_or_path: str | Path) -> Path:
 
 
 def load_pipeline(path: Path) -> list[tuple[str, dict[str, Any]]]:
-    """Read a pipeline TOML (or a named pipeline, see `pipeline_path`): a list of (stage name, parameters)."""
+    """Read a pipeline TOML (or a named pipeline, see `pipeline_path`): a list of (stage name, table)."""
     path = pipeline_path(path)
     try:
         doc = tomllib.loads(path.read_text())
@@ -218,23 +57,47 @@ def load_pipeline(path: Path) -> list[tuple[str, dict[str, Any]]]:
     for i, table in enumerate(stages):
         table = dict(table)
         name = table.pop("name", None)
-        if name not in ADAPTERS:
-            raise BadInput(f"{path}: stage {i + 1} has name {name!r}",
-                           f"valid stage names: {', '.join(sorted(ADAPTERS))}")
+        if name not in NAMES:
+            raise BadInput(f"{path}: stage {i + 1} has name {name!r}", f"valid stage names: {', '.join(NAMES)}")
         out.append((name, table))
     return out
+
+
+def _as_path(value: Any, base: Path) -> Any:
+    """A table's input value: a path relative to the pipeline file where such a file exists, else as written."""
+    if isinstance(value, list):
+        return [_as_path(v, base) for v in value]
+    if not isinstance(value, str):
+        raise BadInput(f"input {value!r} is not a path", "write inputs as paths in quotes")
+    q = Path(value)
+    if q.is_absolute():
+        return q
+    return base / q if (base / q).exists() else value
+
+
+def split_table(name: str, table: dict[str, Any], base: Path) -> tuple[dict[str, Any], Any]:
+    """A stage table -> (inputs by slot name, the stage's Params)."""
+    sp = spec(name)
+    slots = {s.name for s in sp.slots}
+    inputs = {k: _as_path(v, base) for k, v in table.items() if k in slots}
+    params = make_params(sp.params, {k: v for k, v in table.items() if k not in slots}, stage=name)
+    return inputs, params
 
 
 def run_pipeline(path: Path, *, store: Store, force: bool = False,
                  report: Callable[[str], None] = lambda s: None) -> dict[str, StageResult]:
     """Run every stage of a pipeline file in order; returns the results by stage name."""
     path = pipeline_path(path)
-    stages = load_pipeline(path)
-    ctx = RunContext(store=store, results={}, force=force, report=report, base=path.parent)
+    tables = load_pipeline(path)
+    steps = [(name, *split_table(name, table, path.parent)) for name, table in tables]  # all checked first
+    results: dict[str, StageResult] = {}
     t0 = time.perf_counter()
-    for name, params in stages:
-        ctx.results[name] = ADAPTERS[name](params, ctx)
-    n_cached = sum(r.cached for r in ctx.results.values())
-    report(f"[bold]pipeline[/] {path.name}: {len(stages)} stage(s), {n_cached} cached, "
-           f"{len(stages) - n_cached} computed, {time.perf_counter() - t0:.1f} s")
-    return ctx.results
+    for name, inputs, params in steps:
+        sp = spec(name)
+        results[name] = run(sp, inputs, params, store=store, force=force, report=report, earlier=results)
+        if sp.show is not None:
+            sp.show(results[name])
+    n_cached = sum(r.cached for r in results.values())
+    report(f"[bold]pipeline[/] {path.name}: {len(steps)} stage(s), {n_cached} cached, "
+           f"{len(steps) - n_cached} computed, {time.perf_counter() - t0:.1f} s")
+    return results

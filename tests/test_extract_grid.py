@@ -8,8 +8,11 @@ import pytest
 import xarray as xr
 
 from crowdflow.cache import Store
-from crowdflow.flow.extract import ExtractParams, compute_flow, run_extract
-from crowdflow.flow.gridding import GridParams, fields_to_flow, grid_flow, run_grid
+from crowdflow.flow.extract import ExtractParams, compute_flow
+from crowdflow.flow.gridding import GridParams, fields_to_flow, grid_flow
+from crowdflow.stages import extract as extract_stage
+from crowdflow.stages import grid as grid_stage
+from crowdflow.stages import run
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, open_fields
 from crowdflow.io.flowfile import open_flow, write_flow
@@ -145,10 +148,10 @@ def test_nan_frames_fail_unless_allowed_as_missing(tmp_path):
 def test_extract_then_grid_through_the_cache(tmp_path, translation_video):
     video, _ = translation_video
     store = Store(tmp_path / "cache")
-    e = run_extract(video, ExtractParams(), store=store)
-    g = run_grid(e.entry, GridParams(dx=16), store=store)
-    assert not g.cached and run_grid(e.entry, GridParams(dx=16), store=store).cached
-    assert not run_grid(e.entry, GridParams(dx=32), store=store).cached
+    e = run(extract_stage.SPEC, {"video": video}, ExtractParams(), store=store)
+    g = run(grid_stage.SPEC, {"flow": e.entry}, GridParams(dx=16), store=store)
+    assert not g.cached and run(grid_stage.SPEC, {"flow": e.entry}, GridParams(dx=16), store=store).cached
+    assert not run(grid_stage.SPEC, {"flow": e.entry}, GridParams(dx=32), store=store).cached
     assert g.entry.manifest["inputs"]["flow"]["key"] == e.entry.key
 
 

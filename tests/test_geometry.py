@@ -105,21 +105,19 @@ def test_path_goal_goes_round_the_wall_the_straight_one_runs_into():
 
 
 def test_the_camera_travels_from_synth_through_extract_and_grid_to_the_dataset_scene(tmp_path):
-    from crowdflow.flow.extract import ExtractParams, run_extract
-    from crowdflow.flow.gridding import GridParams, run_grid
     from crowdflow.learn.scene import dataset_scene
-    from crowdflow.synth.stage import run_synth
+    from crowdflow.stages import extract, grid, run, synth
 
     store = Store(tmp_path / "c")
-    s = run_synth("demo", store=store, duration=0.4, quiet=True)
+    s = run(synth.SPEC, {}, synth.Params(scene="demo", duration=0.4, quiet=True), store=store)
     video = s.output("video.mp4")
     t = read_transform(transform_path(video))
     assert t.to_attr() == [40.0, 0.0, 0.0, -40.0, 0.0, 280.0]  # the 7 x 7 m demo at 40 px/m, y up -> down
     assert list(open_fields(s.output("truth.nc")).attrs[N.ATTR_WORLD_TO_PX]) == t.to_attr()
-    e = run_extract(video, ExtractParams(), store=store)
+    e = run(extract.SPEC, {"video": video}, extract.Params(), store=store)
     with open_flow(e.output("flow.h5")) as f:
         assert list(f.attrs[N.H5_ATTR_WORLD_TO_PX]) == t.to_attr()
-    g = run_grid(e.entry, GridParams(dx=20), store=store)
+    g = run(grid.SPEC, {"flow": e.entry}, grid.Params(dx=20), store=store)
     fields = open_fields(g.output("fields.nc"))
     assert list(fields.attrs[N.ATTR_WORLD_TO_PX]) == t.to_attr()
     scene = dataset_scene("demo", fields)

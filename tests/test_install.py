@@ -94,7 +94,7 @@ def test_the_config_path_wins_over_the_working_directory_and_lists_folders_in_or
 def test_user_scenes_and_pipelines_are_found_by_name(elsewhere):
     scene = (REPO / "configs" / "scenes" / "bottleneck.toml").read_text()
     _write(elsewhere / "configs", "scenes", "my-hall", scene)
-    _write(elsewhere / "configs", "pipelines", "short", '[[stage]]\nname = "synth"\nsource = "demo"\n')
+    _write(elsewhere / "configs", "pipelines", "short", '[[stage]]\nname = "synth"\nscene = "demo"\n')
     assert "my-hall" in scene_names() and load_scene("my-hall").dx > 0
     assert pipeline_path("short").parent == elsewhere / "configs" / "pipelines"
     assert load_pipeline(Path("short")) == [("synth", {"source": "demo"})]

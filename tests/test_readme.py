@@ -36,7 +36,7 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
 MINI = """
 [[stage]]
 name = "synth"
-source = "demo"
+scene = "demo"
 start = 10.0
 duration = 3.0
 

@@ -136,14 +136,17 @@ def test_cli_train_is_cached_and_bad_inputs_are_one_line(tmp_path, monkeypatch):
 
 def test_bare_train_chains_from_the_latest_grid_artifact(tmp_path, monkeypatch):
     from crowdflow.cache import Store
-    from crowdflow.flow.gridding import GridParams, run_grid
+    from crowdflow.flow.gridding import GridParams
+    from crowdflow.stages import grid as grid_stage
+    from crowdflow.stages import run
     from crowdflow.io.flowfile import write_flow
 
     monkeypatch.chdir(tmp_path)
     flow = np.zeros((12, 40, 48, 2), np.float32)
     flow[..., 0] = 0.3
     write_flow(tmp_path / "flow.h5", flow, time=np.arange(12) / 10, fps=10)
-    g = run_grid(tmp_path / "flow.h5", GridParams(dx=8, mask="none"), store=Store(tmp_path / ".crowdflow" / "cache"))
+    g = run(grid_stage.SPEC, {"flow": tmp_path / "flow.h5"}, GridParams(dx=8, mask="none"),
+            store=Store(tmp_path / ".crowdflow" / "cache"))
     r = CliRunner().invoke(app, ["train", "--model", "fluid", "--epochs", "1", "--radius", "3", "--clip", "0.3s",
                                  "--clips-per-epoch", "1"])
     assert r.exit_code == 0, r.output

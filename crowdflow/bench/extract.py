@@ -77,9 +77,11 @@ def flow_errors(extracted_path: Path, truth_path: Path) -> dict[str, float]:
 def bench_extract_scene(name: str, opts: ExtractBenchOptions, *, store, report=None) -> list[dict[str, Any]]:
     """Rows (seconds per pair, EPE) of every configuration on one synth scene."""
     from crowdflow.flow.extract import ExtractParams, compute_flow
-    from crowdflow.synth.stage import run_synth
+    from crowdflow.stages import run
+    from crowdflow.stages import synth as synth_stage
 
-    synth = run_synth(name, store=store, duration=2.0 if opts.quick else 8.0, quiet=True, report=report)
+    synth = run(synth_stage.SPEC, {}, synth_stage.Params(scene=name, duration=2.0 if opts.quick else 8.0, quiet=True),
+                store=store, report=report)
     video, truth = synth.output("video.mp4"), synth.output("flow_truth.h5")
     rows = []
     with tempfile.TemporaryDirectory(prefix="crowdflow-bench-") as tmp:

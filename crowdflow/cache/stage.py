@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Union
 
 from crowdflow.cache.hashing import canonical_json, hash_file, hash_text
-from crowdflow.cache.store import CorruptEntry, Entry, Store
+from crowdflow.cache.store import MANIFEST, CorruptEntry, Entry, Store
 from crowdflow.errors import BadInput
 
 
@@ -170,6 +170,31 @@ def check_writable_output(out: Path) -> Path:
     return out
 
 
+def check_output_folder(out: Path) -> Path:
+    """Fail before computing where `-o DIR` cannot be created or written."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"-o {out} is a file", "give a folder for -o")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not out.exists() and not parent.is_dir():
+        raise BadInput(f"cannot create -o {out}: folder {parent} does not exist", "create it or choose another -o")
+    if not os.access(out if out.exists() else parent, os.W_OK):
+        raise BadInput(f"cannot write into -o {out}", "choose another -o")
+    return out
+
+
+def place_output_folder(entry: Entry, out: Path) -> None:
+    """Copy every output of an entry into the folder `out` (created), each file atomically."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"cannot create -o {out} ({exc.strerror})", "choose another -o") from exc
+    for f in sorted(entry.path.iterdir()):
+        if f.is_file() and f.name != MANIFEST:
+            place_output(f, out / f.name)
+
+
 def place_output(src: Path, out: Path) -> None:
     """Copy an artifact to where the user asked, atomically (temporary file, then os.replace)."""
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
@@ -188,7 +213,6 @@ def run_stage(
     params: Mapping[str, Any],
     store: Store,
     force: bool = False,
-    out: Path | None = None,
     label: str = "",
     report: Reporter | None = None,
 ) -> StageResult:
@@ -200,13 +224,10 @@ def run_stage(
         params: stage parameters; those in stage.ignore stay out of the key.
         store: the cache.
         force: recompute even where an entry exists.
-        out: also place the primary output here (checked before computing).
         label: a short human description kept in the manifest (e.g. the video's name).
         report: called with the one status line (`extract  cached  ab12cd34`).
     """
     say = report or (lambda line: None)
-    if out is not None:
-        out = check_writable_output(out)
     input_keys, described = _input_keys(inputs)
     params = dict(params)
     key = stage_key(stage, params, input_keys)
@@ -248,9 +269,6 @@ def run_stage(
                 raise
             result = StageResult(entry=entry, cached=False, seconds=seconds)
             say(f"{stage.name:<9}[cyan]computed[/]  {seconds:.1f} s  {entry.short}  {label}".rstrip())
-    if out is not None:
-        place_output(result.primary, out)
-        say(f"{'':<9}-> {out}")
     return result
 
 

@@ -16,7 +16,7 @@ def dataset_fields(name: str, store) -> tuple[list, float | None]:
     from crowdflow.datasets import require_dataset
     ds = require_dataset(name)
     try:
-        from crowdflow.pipeline import dataset_grids  # the lead's chain resolver, where it exists
+        from crowdflow.stages.chain import dataset_grids
     except ImportError:
         raise BadInput(f"--dataset {name}: resolving a dataset's extract and grid chain is not available yet",
                        "run `crowdflow extract` and `crowdflow grid` on its videos and pass --fields") from None

@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from crowdflow.cli.options import CacheDir, Force
+from crowdflow.ui import say
 
 ORDER = 60
 
@@ -44,15 +45,20 @@ def analyze_command(
     force: Force = False,
 ) -> None:
     """Maps of divergence, curl, speed, density, crowd pressure or stress: analysis.nc (+ PNG / MP4)."""
-    from crowdflow.analysis.quantities import AnalysisOptions
-    from crowdflow.analysis.stage import analyze
     from crowdflow.cache.store import default_store
+    from crowdflow.errors import BadInput
+    from crowdflow.stages import analyze as stage
+    from crowdflow.stages import run
 
-    opts = AnalysisOptions(radius=radius, px_per_m=px_per_m, density_threshold=density_threshold,
-                           pressure_threshold=pressure_threshold, pressure_radius_m=pressure_radius)
-    analyze(quantity, fields, store=default_store(cache_dir), prediction=prediction, png=png, video=video,
-            over=over, model=model, options=opts, out_dir=output, force=force)
-
+    if prediction and fields is not None:
+        raise BadInput("--prediction picks the cache's latest prediction, but a file was given too",
+                       "pass the prediction.nc itself, or drop the file to use the cache's")
+    params = stage.Params(quantity=quantity, png=png, video=video, prediction=prediction, radius=radius,
+                          px_per_m=px_per_m, density_threshold=density_threshold,
+                          pressure_threshold=pressure_threshold, pressure_radius_m=pressure_radius)
+    result = run(stage.SPEC, {"fields": fields, "over": over, "model": model}, params,
+                 store=default_store(cache_dir), force=force, out=output, report=say)
+    stage.SPEC.show(result)
 
 def register(app: typer.Typer) -> None:
     app.command("analyze")(analyze_command)

@@ -37,12 +37,12 @@ def extract(
 ) -> None:
     """Compute dense optical flow per frame pair (px/frame) and write flow.h5."""
     from crowdflow.cache import default_store
-    from crowdflow.flow.extract import ExtractParams, run_extract
+    from crowdflow.stages import extract as stage
+    from crowdflow.stages import run
 
-    params = ExtractParams(method=method, preset=preset, finest_scale=finest_scale, stride=stride, scale=scale,
-                           start=start, duration=duration, every=every, mask=mask, mask_threshold=mask_threshold)
-    run_extract(video, params, store=default_store(cache_dir), force=force, out=output, report=say)
-
+    params = stage.Params(method=method, preset=preset, finest_scale=finest_scale, stride=stride, scale=scale,
+                          start=start, duration=duration, every=every, mask=mask, mask_threshold=mask_threshold)
+    run(stage.SPEC, {"video": video}, params, store=default_store(cache_dir), force=force, out=output, report=say)
 
 def register(app: typer.Typer) -> None:
     app.command()(extract)

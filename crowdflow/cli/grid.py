@@ -35,19 +35,16 @@ def grid(
 ) -> None:
     """Grid per-pixel flow into velocity fields u, v (px/s), mass and occupancy on (time, y, x)."""
     from crowdflow.cache import default_store
-    from crowdflow.cache.stage import upstream
-    from crowdflow.flow.gridding import GridParams, run_grid
+    from crowdflow.stages import grid as stage
+    from crowdflow.stages import run
 
     png = None
     mode = mask
     if mask not in ("none", "background"):
         png, mode = Path(mask), "png"
-    params = GridParams(dx=dx, roi=parse_roi(roi), mask=mode, allow_missing=allow_missing)
-    store = default_store(cache_dir)
-    source = flow if flow is not None else upstream(store, "extract", for_stage="grid", report=say,
-                                                   hint="run `crowdflow extract VIDEO` first, or pass FLOW")
-    run_grid(source, params, png_mask=png, store=store, force=force, out=output, report=say)
-
+    params = stage.Params(dx=dx, roi=parse_roi(roi), mask=mode, allow_missing=allow_missing)
+    run(stage.SPEC, {"flow": flow, "mask_png": png}, params, store=default_store(cache_dir), force=force,
+        out=output, report=say)
 
 def register(app: typer.Typer) -> None:
     app.command()(grid)

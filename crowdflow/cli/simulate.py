@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from crowdflow.cli.options import CacheDir, Force
-from crowdflow.durations import optional_duration
+from crowdflow.ui import say
 
 ORDER = 70
 
@@ -58,17 +58,17 @@ def simulate_command(
 ) -> None:
     """What-if simulation: trajectories, fields.nc, stress map and MP4; people out per exit, peak density and stress."""
     from crowdflow.cache.store import default_store
-    from crowdflow.sim.edits import parse_length
     from crowdflow.sim.run import parse_set
-    from crowdflow.sim.stage import WhatIf, simulate
+    from crowdflow.stages import run
+    from crowdflow.stages import simulate as stage
 
-    what_if = WhatIf(exit_width=parse_length(exit_width) if exit_width is not None else None, exit_name=exit_name,
-                     obstacles=tuple((o, radius) for o in (add_obstacle or [])), events=tuple(event or []))
-    simulate(scene, store=default_store(cache_dir), what_if=what_if, set_values=parse_set(set_values), model=model,
-             people=people, density=density, start_from=start_from,
-             duration=optional_duration(duration, what="--duration"), fps=fps, seed=seed, video=video,
-             threads=threads, device=device, out_dir=output, force=force)
-
+    params = stage.Params(exit_width=exit_width, exit_name=exit_name,
+                          obstacles=tuple((o, radius) for o in (add_obstacle or [])), events=tuple(event or []),
+                          set=parse_set(set_values), people=people, density=density, duration=duration, fps=fps,
+                          seed=seed, video=video, threads=threads, device=device)
+    result = run(stage.SPEC, {"scene": scene, "model": model, "start_from": start_from}, params,
+                 store=default_store(cache_dir), force=force, out=output, report=say)
+    stage.SPEC.show(result)
 
 def register(app: typer.Typer) -> None:
     app.command("simulate")(simulate_command)

@@ -45,12 +45,14 @@ def synth(
 ) -> None:
     """Render a top-down video of people whose true motion is known, with the true flow and fields."""
     from crowdflow.cache import default_store
-    from crowdflow.synth.stage import run_synth
+    from crowdflow.stages import run
+    from crowdflow.stages import synth as stage
 
-    run_synth(source, store=default_store(cache_dir), force=force, out=output, report=say, geometry=geometry,
-              traj_fps=traj_fps, unit=unit, px_per_m=px_per_m, fps=fps, camera=camera, dx=dx, start=start,
-              duration=duration, seed=seed)
-
+    is_file = Path(source).is_file()
+    params = stage.Params(scene=None if is_file else source, px_per_m=px_per_m, fps=fps, camera=camera, dx=dx,
+                          start=start, duration=duration, traj_fps=traj_fps, unit=unit, seed=seed)
+    run(stage.SPEC, {"trajectories": Path(source) if is_file else None, "geometry": geometry}, params,
+        store=default_store(cache_dir), force=force, out=output, report=say)
 
 def register(app: typer.Typer) -> None:
     app.command()(synth)

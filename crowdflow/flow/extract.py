@@ -21,8 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-from crowdflow.cache import Stage, StageResult, Store, run_stage
-from crowdflow.cache.stage import FileInput, StageContext
 from crowdflow.durations import optional_duration, parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.flow.mask import MASK_METHODS, BackgroundMask
@@ -30,7 +28,7 @@ from crowdflow.flow.methods import FlowMethod
 from crowdflow.flow.video import FrameStream, VideoInfo, probe, sample_frames
 from crowdflow.io import names as N
 from crowdflow.io.flowfile import FlowWriter
-from crowdflow.io.geometry import WorldToPixel, read_transform, transform_path
+from crowdflow.io.geometry import WorldToPixel
 from crowdflow.ui import progress, warn
 
 FLOW_FILE = "flow.h5"
@@ -169,24 +167,3 @@ def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = 
     return {"pairs": n_pairs, "frames": n_frames, "fps": info.fps, "width": info.width, "height": info.height,
             "timestamps": "container" if stream.timestamps_ok else "nominal fps"}
 
-
-def _extract(ctx: StageContext) -> dict:
-    p = ExtractParams(**ctx.params)
-    t = read_transform(ctx.inputs["world_to_px"]) if "world_to_px" in ctx.inputs else None
-    return compute_flow(ctx.inputs["video"], ctx.output(FLOW_FILE), p, source_sha=ctx.keys["video"], world_to_px=t)
-
-
-EXTRACT = Stage(name="extract", version=1, fn=_extract, outputs=(FLOW_FILE,))
-
-
-def run_extract(video: Path, params: ExtractParams, *, store: Store, force: bool = False,
-                out: Path | None = None, report=None) -> StageResult:
-    """Run `extract` through the cache (the world-to-pixel transform beside the video is an input too)."""
-    video = Path(video)
-    probe(video)  # fail fast, before hashing, on a missing or unreadable file
-    inputs = {"video": FileInput(video)}
-    if transform_path(video).is_file():
-        read_transform(transform_path(video))  # a broken file fails here, before hashing
-        inputs["world_to_px"] = FileInput(transform_path(video))
-    return run_stage(EXTRACT, inputs=inputs, params=asdict(params), store=store,
-                     force=force, out=out, label=video.name, report=report)

@@ -17,9 +17,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from crowdflow.cache import Stage, StageResult, Store, run_stage
-from crowdflow.cache.stage import Artifact, FileInput, StageContext
-from crowdflow.cache.store import Entry
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, make_fields, write_fields
@@ -202,36 +199,4 @@ def fields_to_flow(u: np.ndarray, v: np.ndarray, grid: GridSpec, *, height: int,
     return np.stack((tr.g2p(u), tr.g2p(v)), axis=-1) * np.float32(dt)
 
 
-def _grid(ctx: StageContext) -> dict:
-    params = {k: v for k, v in ctx.params.items()}
-    if params.get("roi") is not None:
-        params["roi"] = tuple(params["roi"])
-    p = GridParams(**params)
-    flow_in = ctx.inputs["flow"]
-    flow_path = flow_in.output("flow.h5") if isinstance(flow_in, Entry) else flow_in
-    return grid_flow(flow_path, ctx.output(FIELDS_FILE), p, png_mask=ctx.inputs.get("mask_png"))
-
-
-GRID = Stage(name="grid", version=1, fn=_grid, outputs=(FIELDS_FILE,))
-
-
-def run_grid(flow: Entry | Path, params: GridParams, *, png_mask: Path | None = None, store: Store,
-             force: bool = False, out: Path | None = None, report=None) -> StageResult:
-    """Run `grid` through the cache, on an extract artifact or a flow.h5 file."""
-    if isinstance(flow, Entry):
-        inputs: dict = {"flow": Artifact(flow)}
-        label = flow.manifest.get("label", "")
-    else:
-        with open_flow(flow) as ff:  # validate before hashing
-            plan_grid(ff, params)
-        inputs = {"flow": FileInput(Path(flow))}
-        label = Path(flow).name
-    if png_mask is not None:
-        if not Path(png_mask).is_file():
-            raise BadInput(f"mask image not found: {png_mask}", "check the path")
-        inputs["mask_png"] = FileInput(Path(png_mask))
-    return run_stage(GRID, inputs=inputs, params=asdict(params), store=store, force=force, out=out,
-                     label=label, report=report)
-
-
-__all__ = ["GRID", "GridParams", "fields_to_flow", "grid_flow", "grid_of", "run_grid"]
+__all__ = ["FIELDS_FILE", "GridParams", "fields_to_flow", "grid_flow", "grid_of", "plan_grid"]

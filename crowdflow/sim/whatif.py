@@ -1,0 +1,108 @@
+"""What-if edits of a scene, a trained model's material in a scene, and the tables of a run.
+
+The stage itself is crowdflow.stages.simulate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from rich.table import Table
+
+from crowdflow.errors import BadInput
+from crowdflow.sim.edits import with_exit_width, with_obstacle
+from crowdflow.sim.events import parse_event
+from crowdflow.sim.run import Material
+from crowdflow.sim.scene_file import SceneConfig
+from crowdflow.ui import console, say
+
+
+@dataclass(frozen=True, kw_only=True)
+class WhatIf:
+    """Edits of a scene from the command line.
+
+    Attributes:
+        exit_width: new width (m) of the exits with a door line, or None.
+        exit_name: only this exit (default: all with a door).
+        obstacles: (WKT, radius m) added at t = 0.
+        events: `KIND@TIME WKT [key=value ...]` strings.
+    """
+
+    exit_width: float | None = None
+    exit_name: str | None = None
+    obstacles: tuple[tuple[str, float], ...] = ()
+    events: tuple[str, ...] = ()
+
+    def to_params(self) -> dict:
+        return {"exit_width": self.exit_width, "exit_name": self.exit_name,
+                "obstacles": [list(o) for o in self.obstacles], "events": list(self.events)}
+
+
+def apply_what_if(cfg: SceneConfig, what: WhatIf) -> SceneConfig:
+    """The scene with the edits applied (each checked: a bad edit is one BadInput)."""
+    if what.exit_width is not None:
+        cfg = with_exit_width(cfg, what.exit_width, name=what.exit_name)
+    for wkt, radius in what.obstacles:
+        cfg = with_obstacle(cfg, wkt, radius=radius)
+    if what.events:
+        cfg = cfg.replace(events=cfg.events + tuple(parse_event(e) for e in what.events))
+    return cfg
+
+
+def model_params(model_path: Path, cfg: SceneConfig, material: Material, device=None):
+    """(params callable, grid forces, person radius) of a trained model, in the scene's metres."""
+    from crowdflow.learn.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(model_path)
+    if ck.scales.space_units != "m":
+        raise BadInput(f"{model_path} was trained on fields in {ck.scales.space_units}; scenes are in metres",
+                       "train on fields gridded in metres (grid with --px-per-m) to simulate with it")
+    model = ck.model().to(device) if device is not None else ck.model()
+    body = dict(goal_weight=material.goal_weight, goal_tau=material.goal_tau, desired_speed=material.desired_speed,
+                centripetal_weight=material.centripetal_weight)
+
+    def params(state):
+        return model.material(state).replace(**body)
+    forces = model.grid_forces(residual=False, generator=None)
+    return params, (forces or None), ck.scales.radius
+
+
+def summary_tables(summary: dict) -> list[Table]:
+    """People out per exit; peak density and stress; speed of the run."""
+    exits = Table(title=f"{summary['scene']}: people out")
+    for col in ("exit", "width m", "out", "between (s)", "persons/s", "peak stress near"):
+        exits.add_column(col)
+    for e in summary["exits"]:
+        f = (lambda v, fmt: "" if v is None else format(v, fmt))
+        between = "" if e["first"] is None else f"{e['first']:.1f}-{e['last']:.1f}"
+        exits.add_row(e["name"], f(e["width"], ".3g"), str(e["people"]), between, f(e["flow"], ".3g"),
+                      f(e.get("peak_stress_near"), ".3g"))
+    peaks = Table(title=f"{summary['scene']}: peaks")
+    for col in ("quantity", "value", "where (x, y) m", "when (s)"):
+        peaks.add_column(col)
+    for name, key, units in (("density", "peak_density", "m-2"), ("stress", "peak_stress", summary["stress_units"])):
+        pk = summary[key]
+        peaks.add_row(name, f"{pk['value']:.4g} {units}", f"({pk['x']:.3g}, {pk['y']:.3g})", f"{pk['time']:.2f}")
+    return [exits, peaks]
+
+
+def check_device(device: str) -> None:
+    """BadInput unless the torch device exists here."""
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise BadInput(f"unknown device '{device}'", "pass --device cpu or --device cuda") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise BadInput("--device cuda: no CUDA GPU is available here", "run with --device cpu")
+
+
+
+def print_summary(summary: dict) -> None:
+    """The tables of a simulate run and its engine speed."""
+    for table in summary_tables(summary):
+        console.print(table)
+    if summary.get("ms_per_step"):
+        say(f"{'':<9}{summary['steps']} engine steps, {summary['ms_per_step']:.3g} ms per step "
+            f"({summary['steps_per_s']:.0f} steps/s)")

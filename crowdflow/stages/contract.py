@@ -1,0 +1,192 @@
+"""The one shape of every stage: declared inputs, a frozen parameter dataclass, the store.
+
+A stage module declares a `StageSpec`: the cache `Stage` (name, version, outputs, the pure
+function that computes them), its parameter dataclass, its input slots (each naming the
+upstream stages whose artifact it takes when none is given), whether `-o` receives one file
+or a folder, and `prepare`, which validates inputs and parameters before anything is hashed.
+`run(spec, inputs, params, store=...)` is how every stage runs: from its CLI verb, from a
+pipeline file and from a `--dataset` chain alike. The two chores every stage shares live here
+once: `resolve_inputs` (a given path, the pipeline's earlier result, or the cache's latest
+upstream artifact, named on a status line) and the placement of the outputs at `-o`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from crowdflow.cache.stage import (Artifact, FileInput, Stage, StageResult, check_output_folder,
+                                   check_writable_output, place_output, place_output_folder, run_stage, upstream)
+from crowdflow.cache.store import Entry, Store
+from crowdflow.errors import BadInput
+
+Reporter = Callable[[str], None]
+Value = Path | Entry  # a user's file or an upstream cache entry
+
+
+@dataclass(frozen=True)
+class Slot:
+    """One input of a stage.
+
+    Attributes:
+        name: the input's name (a pipeline table key, the cache key's input name).
+        upstream: stages whose artifact this input takes where none is given, the preferred first.
+        many: a list of values (train's fields).
+        required: a missing value is an error (else the input is left out).
+        file: the file of an upstream entry the stage reads (None: the entry's primary output).
+        hint: how to give it, for the error where it is missing.
+    """
+
+    name: str
+    upstream: tuple[str, ...] = ()
+    many: bool = False
+    required: bool = True
+    file: str | None = None
+    hint: str = ""
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """What `prepare` hands the cache: inputs to hash, parameters of the key, a label."""
+
+    inputs: dict[str, Any]
+    params: dict[str, Any]
+    label: str = ""
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A stage: the cache declaration, its parameter dataclass, its input slots and `prepare`.
+
+    Attributes:
+        stage: the cache declaration (name, version, outputs, compute function).
+        params: the frozen parameter dataclass (validated in its __post_init__).
+        slots: the inputs.
+        prepare: (resolved inputs, params) -> Prepared; raises BadInput before anything is hashed.
+        folder_output: `-o` is a folder that receives every output (else the primary output file).
+        route: params -> {slot name: upstream stages} where a parameter picks another upstream
+            (analyze's `prediction` takes predict's fields instead of grid's).
+        show: prints what a user reads of a result (eval's table, analyze's peaks), from the CLI
+            and the pipeline alike.
+    """
+
+    stage: Stage
+    params: type
+    slots: tuple[Slot, ...]
+    prepare: Callable[[dict[str, Any], Any], Prepared]
+    folder_output: bool = False
+    route: Callable[[Any], dict[str, tuple[str, ...]]] | None = None
+    show: Callable[[StageResult], Any] | None = None
+
+    @property
+    def name(self) -> str:
+        return self.stage.name
+
+    def slot(self, name: str) -> Slot:
+        return next(s for s in self.slots if s.name == name)
+
+
+def as_input(value: Value) -> FileInput | Artifact:
+    """A cache entry as an Artifact (keyed by its key), a path as a FileInput (keyed by its content)."""
+    return Artifact(value) if isinstance(value, Entry) else FileInput(Path(value))
+
+
+def as_path(value: Value, file: str | None = None) -> Path:
+    """The file a stage reads: a path as is, an entry's `file` (default: its primary output)."""
+    if isinstance(value, Entry):
+        return value.path / (file or value.manifest["primary"])
+    return Path(value)
+
+
+def label_of(value: Value) -> str:
+    """A short description of an input for the status line: the entry's label or the file's name."""
+    return value.manifest.get("label", "") if isinstance(value, Entry) else Path(value).name
+
+
+def _from_earlier(slot: Slot, earlier: Mapping[str, StageResult], for_stage: str) -> Entry | None:
+    for name in slot.upstream:
+        if name in earlier:
+            return earlier[name].entry
+    if slot.required:
+        need = " or ".join(f"'{n}'" for n in slot.upstream)
+        raise BadInput(f"stage '{for_stage}' needs a {need} stage before it in the pipeline",
+                       f"add that [[stage]] earlier, or give its input `{slot.name}` as a path")
+    return None
+
+
+def resolve_inputs(spec: StageSpec, given: Mapping[str, Any], params: Any, *, store: Store,
+                   report: Reporter | None = None, earlier: Mapping[str, StageResult] | None = None) -> dict[str, Any]:
+    """Every slot's value: the given one, else the pipeline's earlier result, else the cache's latest.
+
+    Args:
+        given: slot name -> Path | Entry (a list for `many` slots); None or absent = not given.
+        earlier: a pipeline's results so far, by stage name (None outside a pipeline: the cache's
+            latest upstream artifact is taken and named on a status line).
+    """
+    unknown = sorted(set(given) - {s.name for s in spec.slots})
+    if unknown:
+        raise BadInput(f"unknown input(s) {', '.join(unknown)} for stage '{spec.name}'",
+                       f"valid inputs: {', '.join(s.name for s in spec.slots)}")
+    routes = spec.route(params) if spec.route is not None else {}
+    out: dict[str, Any] = {}
+    for slot in spec.slots:
+        if slot.name in routes:
+            slot = dataclasses.replace(slot, upstream=routes[slot.name])
+        value = given.get(slot.name)
+        if slot.many and value is not None and not isinstance(value, (list, tuple)):
+            value = [value]
+        if value is None or (slot.many and not value):
+            if not slot.upstream:
+                if slot.required:
+                    raise BadInput(f"stage '{spec.name}' needs its input `{slot.name}`", slot.hint or "give its path")
+                continue
+            if earlier is not None:
+                value = _from_earlier(slot, earlier, spec.name)
+            elif slot.required:
+                value = upstream(store, slot.upstream[0], for_stage=spec.name, report=report, hint=slot.hint or None)
+            if value is None:
+                continue
+            if slot.many:
+                value = [value]
+        out[slot.name] = list(value) if slot.many else value
+    return out
+
+
+def make_params(cls: type, table: Mapping[str, Any], *, stage: str) -> Any:
+    """A parameter dataclass from a table of values (TOML, CLI); unknown keys list the valid ones."""
+    valid = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(table) - set(valid))
+    if unknown:
+        raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage '{stage}'", f"valid keys: {', '.join(valid)}")
+    try:
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in table.items()})
+    except TypeError as exc:  # a value of the wrong type deep in a check
+        raise BadInput(f"stage '{stage}': {exc}", "check the values' types against the stage's options") from exc
+
+
+def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store, force: bool = False,
+        out: Path | None = None, report: Reporter | None = None,
+        earlier: Mapping[str, StageResult] | None = None) -> StageResult:
+    """Run a stage through the cache: resolve its inputs, prepare, find or compute, place at `-o`."""
+    if not isinstance(params, spec.params):
+        raise TypeError(f"stage {spec.name} takes {spec.params.__name__}, not {type(params).__name__}")
+    if out is not None:  # an unwritable -o is found out before anything is computed
+        out = check_output_folder(out) if spec.folder_output else check_writable_output(out)
+    resolved = resolve_inputs(spec, inputs, params, store=store, report=report, earlier=earlier)
+    prep = spec.prepare(resolved, params)
+    result = run_stage(spec.stage, inputs=prep.inputs, params=prep.params, store=store, force=force,
+                       label=prep.label, report=report)
+    if out is not None:
+        if spec.folder_output:
+            place_output_folder(result.entry, out)
+            names = ", ".join(spec.stage.outputs)
+            if report:
+                report(f"{'':<9}-> {out}/ ({names})")
+        else:
+            place_output(result.primary, out)
+            if report:
+                report(f"{'':<9}-> {out}")
+    return result

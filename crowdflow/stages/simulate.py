@@ -1,0 +1,158 @@
+"""`simulate`: a scene (+ what-if edits, events, a material or a trained model) in, a crowd's run out.
+
+    scene file + edits + events + material (hand-set or model.pt) -> trajectories.txt, fields.nc,
+    geometry.wkt, stress.png, summary.json (+ simulate.mp4)
+
+The key holds the scene file's content, the edits, events, parameters and seed, so a repeated
+what-if is a cache hit; `threads` and `device` stay out of it. `-o DIR` receives every output.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
+from crowdflow.durations import optional_duration
+from crowdflow.errors import BadInput
+from crowdflow.sim import outputs as O
+from crowdflow.sim.edits import parse_length
+from crowdflow.sim.run import Material, crowd_from_trajectories, make_crowd, simulate_scene
+from crowdflow.sim.scene_file import load_scene, scene_path
+from crowdflow.sim.whatif import WhatIf, apply_what_if, check_device, model_params, print_summary
+from crowdflow.stages.contract import Prepared, Slot, StageSpec
+from crowdflow.ui import progress, say
+
+
+@dataclass(frozen=True, kw_only=True)
+class Params:
+    """Parameters of `simulate` (None: the scene's setting).
+
+    Attributes:
+        exit_width: what-if width of the exits with a door line (m, or `2m`, `50cm`); exit_name: only this exit.
+        obstacles: (WKT, radius m) added at t = 0; events: `KIND@TIME WKT [key=value ...]` strings.
+        set: hand-set material values (eps, k, r_a, r_b, desired_speed, goal_weight, goal_tau, gamma).
+        people, density: the crowd (a head count, or persons m-2 in the spawn areas).
+        duration (s), fps: run length and recorded frame rate.
+        seed: initial positions; video: write simulate.mp4; threads, device: where it runs.
+    """
+
+    exit_width: float | str | None = None
+    exit_name: str | None = None
+    obstacles: tuple[tuple[str, float], ...] = ()
+    events: tuple[str, ...] = ()
+    set: dict[str, float] = field(default_factory=dict)
+    people: int | None = None
+    density: float | None = None
+    duration: float | str | None = None
+    fps: float | None = None
+    seed: int = 0
+    video: bool = True
+    threads: int = 1
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.exit_width is not None:
+            object.__setattr__(self, "exit_width", parse_length(self.exit_width))
+        object.__setattr__(self, "obstacles", tuple(tuple(o) for o in self.obstacles))
+        object.__setattr__(self, "duration", optional_duration(self.duration, what="--duration"))
+        check_device(self.device)
+        if self.people is not None and self.density is not None:
+            raise BadInput("--people and --density both set the crowd", "pass one of them")
+        if self.people is not None and self.people < 1:
+            raise BadInput(f"--people {self.people} must be >= 1", "give a head count")
+        if self.density is not None and not self.density > 0:
+            raise BadInput(f"--density {self.density} must be > 0", "give persons per m2")
+        if self.fps is not None and not self.fps > 0:
+            raise BadInput(f"--fps {self.fps} must be > 0", "give frames per second")
+
+    def what_if(self) -> WhatIf:
+        return WhatIf(exit_width=self.exit_width, exit_name=self.exit_name, obstacles=self.obstacles,
+                      events=self.events)
+
+
+def _compute(ctx: StageContext) -> dict[str, Any]:
+    p = ctx.params
+    torch.set_num_threads(max(1, int(p["threads"])))
+    device = torch.device(p["device"])
+    cfg = apply_what_if(load_scene(Path(ctx.inputs["scene"])), WhatIf(
+        exit_width=p["what_if"]["exit_width"], exit_name=p["what_if"]["exit_name"],
+        obstacles=tuple(tuple(o) for o in p["what_if"]["obstacles"]), events=tuple(p["what_if"]["events"])))
+    material = Material.from_values({**cfg.material, **p["set"]})
+    grid_force = None
+    if "model" in ctx.inputs:
+        params, grid_force, radius = model_params(Path(ctx.inputs["model"]), cfg, material, device)
+        if abs(radius - cfg.radius) > 1e-9:
+            say(f"{'':<9}people take the model's radius {radius:g} m (the scene says {cfg.radius:g} m)")
+            cfg = cfg.replace(radius=radius)
+    else:
+        params = material.params(cfg.radius, device=device)
+    duration = p["duration"] if p["duration"] is not None else cfg.duration
+    fps = p["fps"] if p["fps"] is not None else cfg.fps
+    cfg = cfg.replace(fps=fps)
+    if "start_from" in ctx.inputs:
+        from crowdflow.io.trajectories import read_trajectories
+        crowd = crowd_from_trajectories(read_trajectories(Path(ctx.inputs["start_from"])), cfg)
+    else:
+        crowd = make_crowd(cfg, duration=duration, people=p["people"], density=p["density"],
+                           rng=np.random.default_rng(p["seed"]))
+    crowd = dataclasses.replace(crowd, state=crowd.state.to(device))
+    n_frames = max(1, round(duration * fps))
+    say(f"{'':<9}{crowd.spawned} people" + (f" + {crowd.entering} entering" if crowd.entering else "")
+        + f", {duration:g} s at {fps:g} fps")
+    with progress("frames") as bar:
+        task = bar.add_task(f"simulate {cfg.name}", total=n_frames)
+        rec, grid = simulate_scene(cfg, params, duration=duration, fps=fps, crowd=crowd, grid_force=grid_force,
+                                   on_frame=lambda k, n: bar.advance(task))
+    summary = O.write_outputs(rec, cfg, grid, ctx.out_dir, params=p, people=crowd.spawned, entering=crowd.entering,
+                              video=p["video"])
+    return {"summary": summary}
+
+
+def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
+    path = scene_path(inputs["scene"])
+    model, start_from = inputs.get("model"), inputs.get("start_from")
+    if model is not None and params.set:
+        raise BadInput("--model and --set both give the material", "pass one of them")
+    if model is not None and not Path(model).is_file():
+        raise BadInput(f"model not found: {model}", "pass a model.pt written by `crowdflow train`")
+    if start_from is not None and (params.people is not None or params.density is not None):
+        raise BadInput("--start-from gives the people; --people / --density cannot change them", "pass one of them")
+    if start_from is not None and not Path(start_from).is_file():
+        raise BadInput(f"trajectory file not found: {start_from}", "pass a PeTrack text or JuPedSim sqlite file")
+    # the scene and the edits are checked before anything is computed or cached
+    cfg = apply_what_if(load_scene(path), params.what_if())
+    material = Material.from_values({**cfg.material, **params.set})
+    material.params(cfg.radius)
+    if model is not None:
+        model_params(Path(model), cfg, material)  # a foreign or pixel-trained model fails here, before the run
+    cache_inputs: dict[str, Any] = {"scene": FileInput(path)}
+    if model is not None:
+        cache_inputs["model"] = FileInput(Path(model))
+    if start_from is not None:
+        cache_inputs["start_from"] = FileInput(Path(start_from))
+    cache_params = {"what_if": params.what_if().to_params(), "set": dict(params.set), "people": params.people,
+                    "density": params.density, "duration": params.duration, "fps": params.fps,
+                    "seed": int(params.seed), "video": bool(params.video), "threads": int(params.threads),
+                    "device": params.device}
+    return Prepared(inputs=cache_inputs, params=cache_params, label=cfg.name)
+
+
+def show(result: StageResult) -> None:
+    """People out per exit, peak density and stress, the engine's speed."""
+    print_summary(json.loads(result.output(O.SUMMARY).read_text()))
+
+
+SPEC = StageSpec(stage=Stage(name="simulate", version=4, fn=_compute,
+                             outputs=(O.FIELDS, O.TRAJECTORIES, O.PEOPLE, O.GEOMETRY, O.STRESS_MAP, O.SUMMARY),
+                             ignore=("threads", "device")),
+                 params=Params,
+                 slots=(Slot("scene", hint="pass --scene NAME or a scene file (.toml)"),
+                        Slot("model", required=False), Slot("start_from", required=False)),
+                 prepare=_prepare, folder_output=True, show=show)
