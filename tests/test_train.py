@@ -176,7 +176,7 @@ def test_people_entering_the_view_join_the_rollout():
     model = CrowdMPM(load_variant("fluid"), DataScales(radius=0.3, velocity_scale=1.0, frame_dt=0.1))
     opts = TrainOptions(radius=0.3)
     clip = Clip(0, 0, tuple(range(1, n)))
-    people = start_people(model, s, 0, opts=opts, seed=0)
+    people = start_people(model, s, scene_for(s), 0, opts=opts, seed=0)
     with torch.no_grad():
         without = rollout(model, people, scene_for(s), s.time[1:])
         with_entries = rollout(model, people, scene_for(s), s.time[1:], entries=entries_of(s, clip, opts=opts, seed=0))

@@ -13,15 +13,15 @@ from crowdflow.evaluate.predictor import Predictor
 
 
 class TrainedModel:
-    """A trained CrowdMPM variant (model.pt) as a Predictor: rolled out from one observed frame.
+    """A trained CrowdMPM variant (model.pt) as a Predictor: rolled out from the people estimated
+    from the K observed frames up to the start (K of its training, `n_input_frames`).
 
     Uses the training stage's own rollout (`crowdflow.learn.predict.rollout_trials`), so eval
     and `crowdflow predict` give the same fields.
     """
 
-    n_input_frames = 1
-
     def __init__(self, path: Path) -> None:
+        from crowdflow.learn.assimilate import assimilation_of
         from crowdflow.learn.checkpoint import load_checkpoint
 
         self.path = Path(path)
@@ -32,6 +32,7 @@ class TrainedModel:
             self.name = f"{self.name} (drop {dropped:g})"
         self.stochastic = bool(self.checkpoint.variant.stochastic)
         self.n_params = int(self.checkpoint.model().n_params)
+        self.n_input_frames = assimilation_of(self.checkpoint.train_params).k
 
     def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
         """Trained already (by `crowdflow train`)."""
@@ -41,8 +42,8 @@ class TrainedModel:
         from crowdflow.learn.predict import rollout_trials
 
         try:
-            vel, _, _ = rollout_trials(self.checkpoint, fields, start, np.asarray(times, dtype=float),
-                                       trials=trials, seed=seed)
+            vel, _, _ = rollout_trials(self.checkpoint, fields.isel({N.DIM_TIME: slice(0, start + 1)}), start,
+                                       np.asarray(times, dtype=float), trials=trials, seed=seed)
         except BadInput as exc:
             if "no crowd" not in exc.message:
                 raise

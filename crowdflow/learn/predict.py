@@ -1,4 +1,7 @@
-"""Prediction: roll a trained CrowdMPM out from ONE observed frame to any times (continuous time).
+"""Prediction: roll a trained CrowdMPM out from the last observed frame to any times (continuous time).
+
+The people at the start frame are estimated from the K observed frames up to it
+(`crowdflow.learn.assimilate.estimate_state`, with the window and gain the model was trained with).
 
 Writes `prediction.nc` (the fields layout): `u`, `v`, `mass` = the mean over trials at the asked
 times (s after the start frame, any values, whatever the video's frame rate), `u_std`, `v_std`
@@ -21,8 +24,9 @@ from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, make_fields
 from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
+from crowdflow.learn.assimilate import assimilation_of, estimate_state
 from crowdflow.learn.model import rollout
-from crowdflow.learn.sampling import grid_velocity, reference_mass, refine_velocities, sample_from_frame
+from crowdflow.learn.sampling import reference_mass
 from crowdflow.mpm.scene import Scene
 
 PREDICTION_FILE = "prediction.nc"
@@ -68,8 +72,11 @@ def start_index(fields: xr.Dataset, start: str | float) -> int:
 
 
 def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
-                   seed: int = 0, walkable=None, threshold: float = 0.2):
-    """Roll out `trials` times; returns velocity [trials, T, ny, nx, 2], mass [trials, T, ny, nx], trajectories."""
+                   seed: int = 0, walkable=None, threshold: float | None = None):
+    """Roll out `trials` times from the people estimated at frame `start` (frames <= start are read).
+
+    Returns velocity [trials, T, ny, nx, 2], mass [trials, T, ny, nx], trajectories.
+    """
     if trials < 1:
         raise BadInput(f"--trials {trials} must be >= 1")
     grid = grid_of(fields)
@@ -84,17 +91,19 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
         scene = Scene.build(grid, walkable=walkable)
     t0 = float(fields[N.DIM_TIME].values[start])
     ref = reference_mass(fields.isel({N.DIM_TIME: slice(0, start + 1)}))
+    if threshold is None:
+        threshold = ck.train_params.get("sample_threshold")  # None: sampling.default_threshold
+    a = assimilation_of(ck.train_params)
     vel, mass, traj = [], [], []
     n_trials = trials if ck.variant.stochastic else 1
     with torch.no_grad():
+        state = estimate_state(model, fields, scene, end_frame=start, k=a.k, gain=a.gain,
+                               final_iterations=a.final_iterations, fill=a.fill, radius=ck.scales.radius,
+                               threshold=threshold, walkable=walkable, seed=seed, ref_mass=ref)
+        if state.n == 0:
+            raise BadInput(f"frame {start} (t = {t0:g} s) shows no crowd to start from",
+                           "pick a --start where the fields have people")
         for k in range(n_trials):
-            state = sample_from_frame(fields, start, radius=ck.scales.radius, seed=seed, threshold=threshold,
-                                      ref_mass=ref, walkable=walkable)
-            state = refine_velocities(state, grid_velocity(fields, start), grid,
-                                      iterations=ck.variant.material.refine_sampling)
-            if state.n == 0:
-                raise BadInput(f"frame {start} (t = {t0:g} s) shows no crowd to start from",
-                               "pick a --start where the fields have people")
             gen = torch.Generator().manual_seed(seed * 1000 + k)
             out = rollout(model, state, scene, torch.as_tensor(t0 + times, dtype=torch.float64), generator=gen)
             vel.append(out.velocity.numpy())

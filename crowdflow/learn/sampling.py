@@ -24,7 +24,20 @@ from crowdflow.mpm.grid import GridSpec
 from crowdflow.mpm.state import ParticleState
 from crowdflow.mpm.transfer import g2p, p2g, stencil, velocity_from_momentum
 
-DEFAULT_OCCUPIED = 0.2  # share of the reference cell mass (or occupancy) above which a cell has crowd
+# Share of the reference cell mass (or occupancy) above which a cell has crowd. The crowd's fast
+# edge lives in thinly occupied cells: on the demo's fields (every 25th frame of 400..700, interior
+# cells) cells of occupancy 0.05..0.2 hold a mean |v|^2 of 383 (px/s)^2 against 43 in cells above
+# 0.5, and people sampled above 0.2 gave back their own frame with a P2G error of 5.9 (px/s)^2
+# (4.6 of it in those cells) against 2.1 above 0.05, 2.0 above 0.01.
+DEFAULT_OCCUPIED = 0.05
+# Without occupancy the share is the mass over a full cell's; a P2G-like mass spreads a cell beyond the
+# crowd, so thin cells there are its tail, not people: a higher threshold keeps the crowd its size.
+DEFAULT_OCCUPIED_MASS = 0.2
+
+
+def default_threshold(fields: xr.Dataset) -> float:
+    """The occupied-cell threshold for these fields: DEFAULT_OCCUPIED on occupancy, else DEFAULT_OCCUPIED_MASS."""
+    return DEFAULT_OCCUPIED if N.VAR_OCCUPANCY in fields.data_vars else DEFAULT_OCCUPIED_MASS
 
 
 def reference_mass(fields: xr.Dataset) -> float:
@@ -49,9 +62,10 @@ def crowd_share(fields: xr.Dataset, index: int, *, ref_mass: float | None = None
     return np.clip(m / ref, 0.0, 1.0)
 
 
-def occupied_cells(fields: xr.Dataset, index: int, *, threshold: float = DEFAULT_OCCUPIED,
+def occupied_cells(fields: xr.Dataset, index: int, *, threshold: float | None = None,
                    ref_mass: float | None = None) -> np.ndarray:
-    """[ny, nx] bool: cells of frame `index` whose crowd share is above `threshold`."""
+    """[ny, nx] bool: cells of frame `index` whose crowd share is above `threshold` (default_threshold)."""
+    threshold = default_threshold(fields) if threshold is None else threshold
     return crowd_share(fields, index, ref_mass=ref_mass) > threshold
 
 
@@ -103,7 +117,7 @@ def particles_at(points: np.ndarray, velocity_grid: np.ndarray, grid: GridSpec, 
                                 torch.as_tensor(entry_time, dtype=dtype), t=t, dtype=dtype)
 
 
-def sample_from_frame(fields: xr.Dataset, index: int, *, radius: float, threshold: float = DEFAULT_OCCUPIED,
+def sample_from_frame(fields: xr.Dataset, index: int, *, radius: float, threshold: float | None = None,
                       walkable=None, seed: int = 0, ref_mass: float | None = None,
                       dtype: torch.dtype = torch.float32) -> ParticleState:
     """People from the observed frame `index` (METHOD.md "Data flow": sample particles).
@@ -112,7 +126,8 @@ def sample_from_frame(fields: xr.Dataset, index: int, *, radius: float, threshol
         fields: observed fields (u, v, mass; occupancy where a mask was used).
         index: frame index along time.
         radius: particle radius r_p (the fields' space units).
-        threshold: occupied-cell threshold (share of occupancy or of the reference cell mass).
+        threshold: occupied-cell threshold (share of occupancy or of the reference cell mass;
+            None: default_threshold).
         walkable: optional shapely polygon; people only inside it.
         seed: lattice jitter seed.
 
@@ -138,7 +153,7 @@ def edge_band(grid: GridSpec, cells: int) -> np.ndarray:
 
 
 def sample_entries(fields: xr.Dataset, index: int, model_mass: np.ndarray, *, radius: float,
-                   threshold: float = DEFAULT_OCCUPIED, band_cells: int = 2, walkable=None, seed: int = 0,
+                   threshold: float | None = None, band_cells: int = 2, walkable=None, seed: int = 0,
                    ref_mass: float | None = None, dtype: torch.dtype = torch.float32) -> ParticleState:
     """People who enter the view by frame `index`: crowd the field shows near the edge of the view
     where the model has nobody (model_mass [ny, nx] below the threshold share of one person's mass).
@@ -147,6 +162,7 @@ def sample_entries(fields: xr.Dataset, index: int, model_mass: np.ndarray, *, ra
     """
     grid = grid_of(fields)
     person_mass = np.pi * radius**2
+    threshold = default_threshold(fields) if threshold is None else threshold
     observed = occupied_cells(fields, index, threshold=threshold, ref_mass=ref_mass)
     empty = np.asarray(model_mass) < threshold * person_mass
     cells = observed & empty & edge_band(grid, band_cells)

@@ -117,7 +117,7 @@ def _train(ctx: StageContext) -> dict:
             "best_epoch": ck.best_epoch, "best_val": ck.best_val, "val_errvel": best.get("val_errvel")}
 
 
-TRAIN = Stage(name="train", version=2, fn=_train, outputs=(MODEL_FILE, LOG_FILE), ignore=("device", "threads"))
+TRAIN = Stage(name="train", version=3, fn=_train, outputs=(MODEL_FILE, LOG_FILE), ignore=("device", "threads"))
 
 
 def _as_input(value: Path | Entry):

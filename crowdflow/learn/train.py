@@ -23,7 +23,8 @@ from crowdflow.errors import BadInput, NumericalError
 from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
 from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, velocity_scale
 from crowdflow.learn.model import CrowdMPM, DataScales, observe, rollout
-from crowdflow.learn.sampling import refine_velocities, sample_entries, sample_from_frame
+from crowdflow.learn.assimilate import ASSIMILATION_KEY, Assimilation, estimate_state
+from crowdflow.learn.sampling import sample_entries
 from crowdflow.learn.variants import Variant
 from crowdflow.mpm.params import GOAL
 from crowdflow.mpm.scene import Scene
@@ -51,8 +52,10 @@ class TrainOptions:
         walkable: optional shapely polygon for the scene (walls); superseded by `scene`.
         scene: the dataset's scene (crowdflow.learn.scene.SceneSpec: walls, exits, body force) in
             the fields' units, or None (no walls, no body force); kept in the checkpoint.
-        sample_threshold: occupied-cell threshold of the sampling.
+        sample_threshold: occupied-cell threshold of the sampling (None: sampling.default_threshold).
         entries: people entering the view during a clip join where the observed field shows them.
+        assimilation: how a clip's start state is estimated from the frames before it (the window
+            and gain `predict` and `eval` then use: kept in the checkpoint).
     """
 
     epochs: int = 10
@@ -66,8 +69,9 @@ class TrainOptions:
     dataset: str = ""
     walkable: object = None
     scene: object = None
-    sample_threshold: float = 0.2
+    sample_threshold: float | None = None
     entries: bool = True
+    assimilation: Assimilation = field(default_factory=Assimilation)
     extra: dict = field(default_factory=dict)
 
 
@@ -113,13 +117,13 @@ def generator(seed: int, device: torch.device) -> torch.Generator:
     return torch.Generator(device=device).manual_seed(seed)
 
 
-def start_people(model: CrowdMPM, s: FieldSeries, index: int, *, opts: TrainOptions, seed: int):
-    """People sampled from observed frame `index` (refined where the variant asks for it)."""
-    state = sample_from_frame(s.fields, index, radius=opts.radius, seed=seed, threshold=opts.sample_threshold,
-                              ref_mass=s.ref_mass, walkable=walkable_of(opts))
-    state = refine_velocities(state, s.velocity[index].numpy(), s.grid,
-                              iterations=model.variant.material.refine_sampling)
-    return state.to(device=model_device(model))
+def start_people(model: CrowdMPM, s: FieldSeries, scene: Scene, index: int, *, opts: TrainOptions, seed: int):
+    """People at observed frame `index`, estimated from the frames before it as `predict` does."""
+    a = opts.assimilation
+    return estimate_state(model, s.fields, scene, end_frame=index, k=a.k, gain=a.gain,
+                          final_iterations=a.final_iterations, fill=a.fill, radius=opts.radius,
+                          threshold=opts.sample_threshold, walkable=walkable_of(opts), seed=seed,
+                          ref_mass=s.ref_mass, velocity=s.velocity, valid=s.valid.numpy())
 
 
 def model_device(model: CrowdMPM) -> torch.device:
@@ -141,7 +145,7 @@ def entries_of(s: FieldSeries, clip: Clip, *, opts: TrainOptions, seed: int):
 def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts: TrainOptions, seed: int,
               residual: bool) -> tuple[torch.Tensor, int]:
     """Mean squared velocity error over the clip's observed frames (dimensionless) and their count."""
-    state = start_people(model, s, clip.start, opts=opts, seed=seed)
+    state = start_people(model, s, scene, clip.start, opts=opts, seed=seed)
     if state.n == 0:
         return torch.zeros(()), 0
     times = s.time[list(clip.frames)]
@@ -169,7 +173,7 @@ def errvel(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clip
     with torch.no_grad():
         for k, clip in enumerate(clips):
             s = series[clip.series]
-            state = start_people(model, s, clip.start, opts=opts, seed=clip_seed(opts.seed, -1, k))
+            state = start_people(model, s, scenes[clip.series], clip.start, opts=opts, seed=clip_seed(opts.seed, -1, k))
             if state.n == 0:
                 continue
             out = rollout(model, state, scenes[clip.series], s.time[list(clip.frames)], residual=True,
@@ -210,7 +214,8 @@ def residual_targets(model: CrowdMPM, series: list[FieldSeries], scenes: list[Sc
             nxt = clip.frames[0]
             if not bool(s.valid[nxt]):
                 continue
-            state = start_people(model, s, clip.start, opts=opts, seed=clip_seed(opts.seed, epoch, k))
+            state = start_people(model, s, scenes[clip.series], clip.start, opts=opts,
+                                 seed=clip_seed(opts.seed, epoch, k))
             if state.n == 0:
                 continue
             v0, m0 = observe(state, s.grid)
@@ -248,7 +253,8 @@ def make_checkpoint(model: CrowdMPM, grid, opts: TrainOptions) -> Checkpoint:
                       desired_speed=speed,
                       weights={k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
                       train_params={"epochs": opts.epochs, "seed": opts.seed, "radius": opts.radius,
-                                    "clip_s": opts.clip_s, **opts.extra})
+                                    "clip_s": opts.clip_s, "sample_threshold": opts.sample_threshold,
+                                    ASSIMILATION_KEY: opts.assimilation.to_params(), **opts.extra})
 
 
 def train(variant: Variant, train_series: list[FieldSeries], val_series: list[FieldSeries], *,
