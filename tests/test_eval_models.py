@@ -52,7 +52,7 @@ def test_explicit_models_are_rows_with_distinct_names(tmp_path):
     assert res.exit_code == 0, res.output
     rows = json.loads((tmp_path / "m.json").read_text())["rows"]
     assert [r["name"] for r in rows] == ["fluid (a)", "fluid (b)", "persistence"]
-    assert rows[0]["n_params"] == 1 and rows[0]["n_input_frames"] == 1
+    assert rows[0]["n_params"] == 1 and rows[0]["n_input_frames"] == 10  # the assimilation window
     assert rows[0]["errvel"]["mean"] == pytest.approx(rows[1]["errvel"]["mean"])  # same weights, same seed
 
 

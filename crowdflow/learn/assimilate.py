@@ -139,7 +139,11 @@ def estimate_state(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fra
         final_iterations: full corrections at the end frame.
         fill: people join where a frame shows crowd and the model has nobody.
         radius: particle radius (default the model's).
-        threshold, walkable, seed, ref_mass: as in `sampling.sample_from_frame`.
+        threshold, seed, ref_mass: as in `sampling.sample_from_frame`.
+        walkable: where people may be placed (None: wherever the frames show crowd, the scene's walls
+            then keep them in; on the demo's validation frames restricting the people to the walkable
+            area raised the first predicted frame's Errvel from 8.9 to 13.0 (px/s)^2: the flow shows fast
+            people at the exit and along walls, partly outside the polygon).
         velocity: [T, ny, nx, 2] the fields' velocity with NaN as 0 (computed where None).
         valid: [T] bool, frames that are observed (default: frames with a finite velocity).
 
