@@ -110,3 +110,18 @@ def test_refined_velocities_give_back_the_observed_field():
     refined = refine_velocities(s, grid_velocity(ds, 0), GRID, iterations=3)
     assert field_error(refined) < 0.3 * field_error(s)
     assert torch.equal(refine_velocities(s, grid_velocity(ds, 0), GRID, iterations=0).v, s.v)
+
+
+def test_thinly_occupied_cells_get_people_where_the_fields_carry_occupancy():
+    from crowdflow.learn.sampling import DEFAULT_OCCUPIED, DEFAULT_OCCUPIED_MASS, default_threshold, occupied_cells
+    ds = block_fields(occupancy=True)
+    ds["occupancy"].values[:, 2:8, 12] = 0.1  # the crowd's thin, fast edge: a tenth of the cell
+    assert default_threshold(ds) == DEFAULT_OCCUPIED
+    assert occupied_cells(ds, 0)[2:8, 12].all()
+    s = sample_from_frame(ds, 0, radius=0.25, seed=1)
+    assert ((s.x[:, 0] > 12) & (s.x[:, 0] < 13)).any()
+    # a mass-only share spreads beyond the crowd: its tail is no crowd
+    mass_only = block_fields(occupancy=False)
+    assert default_threshold(mass_only) == DEFAULT_OCCUPIED_MASS
+    mass_only["mass"].values[:, 2:8, 12] = 0.4  # a tenth of the full cell's 4.0
+    assert not occupied_cells(mass_only, 0)[2:8, 12].any()
