@@ -1,8 +1,10 @@
 """Datasets: `configs/datasets/NAME.toml`, where their files are, and a check that they are there.
 
-A dataset names its files (videos, or trajectories for a scene rendered by `synth`), its scale
-(px_per_m, where known), the particle radius (px), frame rate, prediction horizon, splits
-(fractions of frames or lists of videos), body force and geometry. Unknown keys are errors.
+A dataset names its files (videos, or trajectories for a scene rendered by `synth`: one file, or
+a list of runs of one experiment), its scale (px_per_m, where known), the particle radius (px),
+frame rate, prediction horizon, splits (fractions of each file's frames in time, or lists of
+whole videos / runs: train on some, validate on one, test on another), body force and geometry.
+Unknown keys are errors.
 
 Files are given relative to a data root and looked for, in order, in `$CROWDFLOW_DATA`, the
 repository's `data/` and `../shared/data` beside the repository; `package:NAME` is a file shipped
@@ -36,7 +38,7 @@ SPLIT_NAMES = ("train", "val", "test")
 
 _TOP_KEYS = {
     "description": str, "source": str, "url": str, "licence": str, "kind": str, "videos": list,
-    "trajectories": str, "traj_fps": (int, float), "unit": str, "geometry": str, "geometry_file": str,
+    "trajectories": (str, list), "traj_fps": (int, float), "unit": str, "geometry": str, "geometry_file": str,
     "px_per_m": (int, float), "particle_radius": (int, float), "fps": (int, float), "horizon": (int, float),
     "body_force": str, "goal": list, "splits": dict, "synth": dict,
 }
@@ -53,7 +55,7 @@ def data_roots() -> list[Path]:
 
 @dataclass(frozen=True)
 class Splits:
-    """Train / val / test: fractions of the frames (summing to 1) or lists of video files."""
+    """Train / val / test: fractions of the frames (summing to 1) or lists of files (videos or runs)."""
 
     train: float | tuple[str, ...]
     val: float | tuple[str, ...]
@@ -61,7 +63,12 @@ class Splits:
 
     @property
     def by_video(self) -> bool:
+        """True where the splits are lists of whole files (videos or trajectory runs)."""
         return isinstance(self.train, tuple)
+
+    def role_of(self, rel: str) -> str | None:
+        """`train`, `val` or `test` for a file of a by-file split (None: in no split)."""
+        return next((n for n in SPLIT_NAMES if rel in getattr(self, n)), None)
 
     def fractions(self) -> tuple[float, float, float]:
         if self.by_video:
@@ -70,7 +77,8 @@ class Splits:
 
     def describe(self) -> str:
         if self.by_video:
-            return "/".join(str(len(s)) for s in (self.train, self.val, self.test)) + " videos"
+            runs = all(Path(f).suffix in (".txt", ".sqlite", ".gz") for f in self.train)
+            return "/".join(str(len(s)) for s in (self.train, self.val, self.test)) + (" runs" if runs else " videos")
         return "/".join(f"{100 * f:.0f}" for f in self.fractions()) + " %"
 
 
@@ -81,7 +89,8 @@ class Dataset:
     Attributes:
         name: the config's file stem.
         kind: `video` (files are videos) or `trajectories` (a scene that `synth` renders).
-        videos: video files (relative to a data root); trajectories: the trajectory file.
+        videos: video files (relative to a data root); trajectories: the (first) trajectory file;
+        runs: every trajectory file (several runs of one experiment, one scene each).
         px_per_m: image scale where known (None: uncalibrated pixels).
         particle_radius: CrowdMPM particle radius (px); fps: frame rate (None: the video's).
         horizon: prediction horizon (s); splits: train / val / test.
@@ -102,6 +111,7 @@ class Dataset:
     licence: str = ""
     videos: tuple[str, ...] = ()
     trajectories: str | None = None
+    runs: tuple[str, ...] = ()
     traj_fps: float | None = None
     unit: str | None = None
     geometry: str | None = None
@@ -115,9 +125,7 @@ class Dataset:
     @property
     def files(self) -> tuple[str, ...]:
         """Every file the dataset needs."""
-        out = list(self.videos)
-        if self.trajectories:
-            out.append(self.trajectories)
+        out = list(self.videos) + list(self.runs)
         if self.geometry_file:
             out.append(self.geometry_file)
         return tuple(out)
@@ -145,6 +153,11 @@ class Dataset:
     def video_paths(self) -> list[Path]:
         return [self.file_path(v) for v in self.videos]
 
+    @property
+    def sources(self) -> tuple[str, ...]:
+        """The files each of which becomes one gridded video: the videos, or the trajectory runs."""
+        return self.videos if self.kind == "video" else self.runs
+
 
 def expected_path(rel: str) -> Path:
     """Where a missing dataset file should be put: the first data root ($CROWDFLOW_DATA or data/)."""
@@ -165,26 +178,33 @@ def _check_keys(where: str, table: dict, valid: dict) -> None:
         _check_type(where, k, v, valid[k])
 
 
-def _parse_splits(where: str, raw: dict, videos: tuple[str, ...]) -> Splits:
+def _parse_splits(where: str, raw: dict, files: tuple[str, ...]) -> Splits:
     unknown = sorted(set(raw) - set(SPLIT_NAMES))
     missing = [s for s in SPLIT_NAMES if s not in raw]
     if unknown or missing:
         raise BadInput(f"{where}: [splits] needs exactly train, val, test"
                        + (f" (unknown: {', '.join(unknown)})" if unknown else "")
                        + (f" (missing: {', '.join(missing)})" if missing else ""),
-                       "give fractions (train = 0.6) or lists of videos (train = [\"a.mp4\"])")
+                       "give fractions (train = 0.6) or lists of files (train = [\"a.mp4\"])")
     vals = [raw[s] for s in SPLIT_NAMES]
     if all(isinstance(v, list) for v in vals):
         lists = [tuple(str(x) for x in v) for v in vals]
-        extra = sorted({x for lst in lists for x in lst} - set(videos))
+        extra = sorted({x for lst in lists for x in lst} - set(files))
         if extra:
-            raise BadInput(f"{where}: splits name videos not in `videos`: {', '.join(extra)}", "list them in videos")
+            raise BadInput(f"{where}: splits name files not in `videos` / `trajectories`: {', '.join(extra)}",
+                           "list them there")
+        seen = [x for lst in lists for x in lst]
+        twice = sorted({x for x in seen if seen.count(x) > 1})
+        if twice:
+            raise BadInput(f"{where}: {', '.join(twice)} in more than one split", "put each file in one split")
+        if not lists[0]:
+            raise BadInput(f"{where}: the train split names no file", "list at least one file in train")
         return Splits(*lists)
     if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
         if any(v < 0 for v in vals) or not math.isclose(sum(vals), 1.0, abs_tol=1e-6):
             raise BadInput(f"{where}: split fractions {vals} must be >= 0 and sum to 1", "e.g. 0.6, 0.2, 0.2")
         return Splits(*(float(v) for v in vals))
-    raise BadInput(f"{where}: splits must all be fractions or all lists of videos", "fix [splits]")
+    raise BadInput(f"{where}: splits must all be fractions or all lists of files", "fix [splits]")
 
 
 def parse_dataset(name: str, raw: dict, *, where: str | None = None, path: Path | None = None) -> Dataset:
@@ -216,12 +236,26 @@ def parse_dataset(name: str, raw: dict, *, where: str | None = None, path: Path 
         from crowdflow.synth.scene import parse_geometry
 
         parse_geometry(raw["geometry"], source=f"{where} geometry")
-    kw = {k: raw[k] for k in ("description", "source", "url", "licence", "kind", "trajectories", "unit",
+    runs = _runs(where, raw.get("trajectories"))
+    kw = {k: raw[k] for k in ("description", "source", "url", "licence", "kind", "unit",
                               "geometry", "geometry_file", "body_force") if k in raw}
     kw.update({k: float(raw[k]) for k in ("px_per_m", "fps", "traj_fps") if k in raw})
-    return Dataset(name=name, videos=videos, particle_radius=float(raw["particle_radius"]),
-                   horizon=float(raw["horizon"]), splits=_parse_splits(where, raw["splits"], videos),
+    return Dataset(name=name, videos=videos, runs=runs, trajectories=runs[0] if runs else None,
+                   particle_radius=float(raw["particle_radius"]),
+                   horizon=float(raw["horizon"]), splits=_parse_splits(where, raw["splits"], videos + runs),
                    goal=tuple(goal) if goal is not None else None, synth=synth, path=path, **kw)
+
+
+def _runs(where: str, value) -> tuple[str, ...]:
+    """`trajectories`: one file or a list of runs -> the runs."""
+    if value is None:
+        return ()
+    runs = (value,) if isinstance(value, str) else tuple(value)
+    if not runs or not all(isinstance(r, str) and r for r in runs):
+        raise BadInput(f"{where}: trajectories must be a file or a list of files", "fix the config")
+    if len(set(runs)) != len(runs):
+        raise BadInput(f"{where}: trajectories lists a file twice", "list each run once")
+    return runs
 
 
 def dataset_names() -> list[str]:

@@ -162,8 +162,9 @@ def dataset_grids(ds, *, store: Store, report: Callable[[str], None] = lambda s:
     """The `grid` artifacts of every video of a dataset, found in the cache or computed.
 
     A video dataset runs extract -> grid on each of its videos; a trajectory scene (demo,
-    bottleneck) first renders its video with `synth`. Returns the grid cache entries in the
-    order of the dataset's videos (DESIGN.md "Chaining without paths").
+    bottleneck) first renders its video with `synth`, one video per run where it has several.
+    Returns the grid cache entries in the order of `ds.sources` (its videos or runs), so that
+    entry k is the file `ds.splits.role_of(ds.sources[k])` places (DESIGN.md "Chaining without paths").
 
     Args:
         ds: a `crowdflow.datasets.Dataset` whose files are present (see `require_dataset`).
@@ -179,7 +180,9 @@ def dataset_grids(ds, *, store: Store, report: Callable[[str], None] = lambda s:
     if ds.kind == "trajectories":
         from crowdflow.synth.stage import run_synth
 
-        videos = [run_synth(ds.name, store=store, force=force, report=report, quiet=True).output("video.mp4")]
+        runs = ds.runs if len(ds.runs) > 1 else (None,)
+        videos = [run_synth(ds.name, run=r, store=store, force=force, report=report, quiet=True).output("video.mp4")
+                  for r in runs]
     else:
         videos = ds.video_paths()
     out = []

@@ -2,9 +2,12 @@
 
 Resolution, each choice said on a status line:
 - `--fields F.nc [--flow F.h5] [--model M.pt ...]`: those files;
-- `--dataset NAME`: the dataset's fields (and flow) through its pipeline (`crowdflow.datasets`);
-- nothing: the latest `train` artifact and the fields it was trained on; where no model was
-  trained yet, the latest `grid` (or `synth`) artifact with the baselines alone.
+- `--dataset NAME`: the dataset's fields (and flow) through its pipeline (`crowdflow.datasets`),
+  in its own split: whole files (train on its train files, fit nothing on its test files) or each
+  file in time by its fractions;
+- nothing: the latest `train` artifact; trained with `--dataset`, that dataset as above, else the
+  fields it was trained on; where no model was trained yet, the latest `grid` (or `synth`)
+  artifact with the baselines alone.
 The flow for Errflow is found the same way: the `extract` artifact a `grid` artifact came from.
 """
 
@@ -21,14 +24,18 @@ FIELD_STAGES = ("grid", "synth")
 
 @dataclass
 class EvalInputs:
-    """Attributes: fields / flow / train_fields: Path or Entry (flow, train_fields optional);
-    models: model.pt paths or train Entries; label: a short description for the status line."""
+    """Attributes: fields / flow / train_fields: Path or Entry (flow, train_fields optional), fields and
+    train_fields a list of them for a dataset's split of files; val_fields: its validation files;
+    models: model.pt paths or train Entries; label: a short description for the status line;
+    dataset: the dataset evaluated on ("" for plain files)."""
 
-    fields: Path | Entry
+    fields: Path | Entry | list
     flow: Path | Entry | None = None
     models: list[Path | Entry] = field(default_factory=list)
-    train_fields: Path | Entry | None = None
+    train_fields: Path | Entry | list | None = None
+    val_fields: list = field(default_factory=list)
     label: str = ""
+    dataset: str = ""
 
 
 def _artifact_inputs(store: Store, entry: Entry, stages: tuple[str, ...], *, name: str | None = None,
@@ -65,6 +72,11 @@ def flow_of(store: Store, fields_entry: Entry) -> Entry | None:
 
 def _from_cache(store: Store, report) -> EvalInputs:
     model = store.latest("train")
+    trained_on = model.manifest.get("params", {}).get("dataset") if model is not None else None
+    if trained_on:
+        report(f"{'eval':<9}<- train {model.short} ({model.manifest.get('label', '')}), trained on dataset "
+               f"{trained_on}")
+        return _from_dataset(store, trained_on, report, models=[model])
     if model is not None:
         fields = _artifact_inputs(store, model, FIELD_STAGES, name="fields", files=True)
         if not fields:
@@ -89,8 +101,9 @@ def _from_cache(store: Store, report) -> EvalInputs:
                    "run `crowdflow train` (or `crowdflow grid`) first, or pass --fields FIELDS.nc")
 
 
-def _from_dataset(store: Store, name: str, report) -> EvalInputs:
-    """The dataset's gridded videos (its chain found in the cache or run) and its latest trained model."""
+def _from_dataset(store: Store, name: str, report, models: list | None = None) -> EvalInputs:
+    """The dataset's gridded videos (its chain found in the cache or run) in its own split, and its
+    latest trained model (or `models`)."""
     from crowdflow.datasets import require_dataset
 
     ds = require_dataset(name)
@@ -102,16 +115,26 @@ def _from_dataset(store: Store, name: str, report) -> EvalInputs:
     grids = list(dataset_grids(ds, store=store, report=report))
     if not grids:
         raise BadInput(f"--dataset {name} resolved to no gridded video", "check `crowdflow datasets`")
-    fe = grids[-1]
-    if len(grids) > 1:
-        report(f"{'eval':<9}[yellow]{name} has {len(grids)} videos; evaluating on the last[/]")
-    models = [e for e in store.entries("train") if e.manifest.get("params", {}).get("dataset") == name]
-    if models:
-        report(f"{'eval':<9}<- train {models[-1].short} ({models[-1].manifest.get('label', '')})")
-    else:
-        report(f"{'eval':<9}no model trained on {name} in the cache: baselines only")
-    flow = flow_of(store, fe) if isinstance(fe, Entry) else None
-    return EvalInputs(fields=fe, flow=flow, models=models[-1:], label=name)
+    if models is None:
+        found = [e for e in store.entries("train") if e.manifest.get("params", {}).get("dataset") == name]
+        if found:
+            report(f"{'eval':<9}<- train {found[-1].short} ({found[-1].manifest.get('label', '')})")
+        else:
+            report(f"{'eval':<9}no model trained on {name} in the cache: baselines only")
+        models = found[-1:]
+    if ds.splits.by_video:
+        role = {r: [g for g, f in zip(grids, ds.sources) if ds.splits.role_of(f) == r] for r in ("train", "val", "test")}
+        if not role["test"]:
+            raise BadInput(f"dataset {name} has no test file", "list one under [splits] test")
+        report(f"{'eval':<9}{name}: fit on " + ", ".join(Path(f).name for f in ds.splits.train)
+               + (", validate on " + ", ".join(Path(f).name for f in ds.splits.val) if ds.splits.val else "")
+               + ", test on " + ", ".join(Path(f).name for f in ds.splits.test))
+        flow = flow_of(store, role["test"][0]) if len(role["test"]) == 1 else None
+        return EvalInputs(fields=role["test"], flow=flow, models=models, train_fields=role["train"],
+                          val_fields=role["val"], label=name, dataset=name)
+    fe = grids if len(grids) > 1 else grids[0]
+    flow = flow_of(store, grids[0]) if len(grids) == 1 else None
+    return EvalInputs(fields=fe, flow=flow, models=models, label=name, dataset=name)
 
 
 def resolve_eval_inputs(store: Store, *, dataset: str | None, models: list[Path], fields: Path | None,

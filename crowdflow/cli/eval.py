@@ -32,10 +32,12 @@ def eval_(
     train_fields: Annotated[Optional[Path], typer.Option(
         help="Cross-behaviour: fit the baselines on this fields.nc and test on every frame of --fields.",
         show_default=False)] = None,
-    horizon: Annotated[str, typer.Option(help="Longest horizon: 2s, 500ms, 1.5 (s).")] = "2s",
+    horizon: Annotated[Optional[str], typer.Option(
+        help="Longest horizon: 2s, 500ms, 1.5 (s); default 4 s or the longest the test split allows.",
+        show_default=False)] = None,
     trials: Annotated[int, typer.Option(help="Stochastic trials (mean and best are reported).")] = 10,
     baselines: Annotated[str, typer.Option(
-        help="Baselines, comma-separated: persistence, constant-acceleration, mean-field, fluid, simvp; "
+        help="Baselines, comma-separated: persistence, damped, constant-acceleration, mean-field, fluid, simvp; "
              "'all' or 'none'.")] = "all",
     noise: Annotated[Optional[list[str]], typer.Option(
         help="Also evaluate with noisy observations: gaussian:STD, uniform:P, or 0.3*gaussian:1+0.7*uniform:0.7 "
@@ -43,7 +45,10 @@ def eval_(
     drop_frames: Annotated[Optional[list[float]], typer.Option(
         help="Also refit the baselines with this fraction of training frames dropped (repeatable).",
         show_default=False)] = None,
-    split: Annotated[str, typer.Option(help="TRAIN,VAL,TEST fractions of the frames, in time.")] = "0.6,0.2,0.2",
+    split: Annotated[Optional[str], typer.Option(
+        help="TRAIN,VAL,TEST fractions of the frames, in time (default: the model's own split, else the "
+             "dataset's, else 0.6,0.2,0.2); test frames a model was trained on are refused.",
+        show_default=False)] = None,
     stride: Annotated[int, typer.Option(help="Use every STRIDE-th start frame of the test split.")] = 1,
     boundary_cells: Annotated[int, typer.Option(help="Boundary cells left out of the errors.")] = 3,
     seed: Annotated[int, typer.Option(help="Random seed (trials, noise).")] = 0,
@@ -63,18 +68,22 @@ def eval_(
     from crowdflow.evaluate.run import EvalOptions, parse_duration, print_report, run_eval
     from crowdflow.cli._eval_inputs import resolve_eval_inputs
 
-    options = EvalOptions(horizon_s=parse_duration(horizon), trials=trials, seed=seed,
+    options = EvalOptions(horizon_s=None if horizon is None else parse_duration(horizon), trials=trials, seed=seed,
                           baselines=tuple(parse_baselines(baselines)), cut=boundary_cells, stride=stride,
                           noise=tuple(noise or ()), drop_frames=tuple(drop_frames or ()),
-                          split=parse_split(split)).check()
+                          split=None if split is None else parse_split(split)).check()
     for p in (csv_out, plot):
         if p is not None:
             check_writable_output(p)
     store = default_store(cache_dir)
     inputs = resolve_eval_inputs(store, dataset=dataset, models=model or [], fields=fields, flow=flow,
                                  train_fields=train_fields, report=say)
+    if inputs.dataset:
+        from dataclasses import replace
+        options = replace(options, dataset=inputs.dataset)
     result = run_eval(fields=inputs.fields, flow=inputs.flow, models=inputs.models,
-                      train_fields=inputs.train_fields, options=options, store=store, force=force,
+                      train_fields=inputs.train_fields, val_fields=inputs.val_fields, options=options,
+                      store=store, force=force,
                       out=json_out, label=inputs.label, report=say)
     print_report(result)
     for p, name in ((csv_out, "metrics.csv"), (plot, "curves.png")):

@@ -3,8 +3,12 @@
 - `persistence`: the last observed field, held.
 - `constant-acceleration`: v(t) = v_s + t a, a = (v_s - v_(s-1)) / (t_s - t_(s-1)), the
   acceleration of the last two observed frames, per node.
+- `damped`: damped persistence, an AR(1) forecast: the last observed field times a factor
+  per horizon, phi(h) = sum <v(t+h), v(t)> / sum <v(t), v(t)> over every pair of training frames
+  h apart (least squares, pooled over nodes and training files; linear in h between frames).
 - `mean-field`: the time-mean velocity field of the training frames, per node (in a
-  bottleneck the flow is nearly stationary, so this is a strong baseline).
+  bottleneck the flow is nearly stationary, so this is a strong baseline); on another grid,
+  the training mean under each cell centre (0 outside the training grid).
 - `fluid` (the paper's BaselineI) and `simvp` live in their own modules; `make_baseline`
   builds any of them by name.
 """
@@ -19,6 +23,7 @@ import xarray as xr
 
 from crowdflow.errors import BadInput, CrowdflowError
 from crowdflow.io import names as N
+from crowdflow.io.fields import grid_of
 from crowdflow.evaluate.metrics import velocity_of
 from crowdflow.evaluate.predictor import Predictor
 
@@ -93,6 +98,63 @@ class ConstantAcceleration:
         return repeat_trials(v[1][None] + tt * accel[None], trials)
 
 
+class DampedPersistence:
+    """The last observed field shrunk by a factor per horizon fitted on the training frames (AR(1)).
+
+    phi(h) for a lag of h frames minimises sum_t |v(t+h) - phi v(t)|^2 over the training pairs:
+    phi(h) = sum <v(t+h), v(t)> / sum <v(t), v(t)> (nodes and components pooled, NaN nodes left
+    out); phi(0) = 1 and times between frames interpolate linearly in the lag.
+    """
+
+    name = "damped"
+    n_input_frames = 1
+    stochastic = False
+
+    def __init__(self) -> None:
+        self.train: list[np.ndarray] = []  # each [T, ny * nx * 2] training velocities (NaN -> 0)
+        self.fps: float | None = None
+        self.phi: dict[int, float] = {0: 1.0}
+
+    @property
+    def n_params(self) -> int:
+        return max(0, len(self.phi) - 1)
+
+    def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
+        from crowdflow.evaluate.run import frame_rate
+
+        if not train:
+            raise BadInput("damped needs training frames", "give a training split with at least two frames")
+        self.train = [np.nan_to_num(velocity_of(ds, slice(None))).reshape(ds.sizes[N.DIM_TIME], -1) for ds in train]
+        self.fps = frame_rate(train[0])
+        self.phi = {0: 1.0}
+        if max(len(v) for v in self.train) < 2:
+            raise BadInput("damped needs at least two consecutive training frames", "give a longer training split")
+
+    def factor(self, lag: int) -> float:
+        """phi(lag) for a lag in training frames (the longest fitted lag beyond the training length)."""
+        if lag not in self.phi:
+            num = sum(float(np.einsum("tk,tk->", v[lag:], v[:-lag])) for v in self.train if len(v) > lag)
+            den = sum(float(np.einsum("tk,tk->", v[:-lag], v[:-lag])) for v in self.train if len(v) > lag)
+            if den > 0:
+                self.phi[lag] = num / den
+            else:  # no pair that far apart: the longest lag that has one
+                self.phi[lag] = self.factor(lag - 1) if lag > 1 else 1.0
+        return self.phi[lag]
+
+    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
+                seed: int = 0) -> np.ndarray:
+        if self.fps is None:
+            raise BadInput("damped was not fitted", "call fit(train, val) first")
+        check_start(fields, start, self.n_input_frames, self.name)
+        last = velocity_of(fields, slice(start, start + 1))[0]
+        lag = np.asarray(times, dtype=np.float64) * self.fps  # in training frames
+        lo = np.floor(lag).astype(int)
+        w = lag - lo
+        phi = np.array([(1 - a) * self.factor(int(k)) + (a * self.factor(int(k) + 1) if a > 0 else 0.0)
+                        for k, a in zip(lo, w)])
+        return repeat_trials(phi[:, None, None, None] * last[None], trials)
+
+
 class MeanField:
     """The time-mean velocity of the training frames, per node: the same for every start."""
 
@@ -114,6 +176,7 @@ class MeanField:
         if len(shapes) > 1:
             raise BadInput(f"mean-field needs training fields on one grid, got shapes {sorted(shapes)}",
                            "grid every training run at the same region and spacing")
+        self.grid = grid_of(train[0])
         total = sum(np.nansum(velocity_of(ds, slice(None)), axis=0) for ds in train)
         count = sum(np.isfinite(velocity_of(ds, slice(None))).sum(axis=0) for ds in train)
         self.mean = np.where(count > 0, total / np.maximum(count, 1), 0.0)
@@ -123,11 +186,15 @@ class MeanField:
         if self.mean is None:
             raise BadInput("mean-field was not fitted", "call fit(train, val) first")
         shape = (fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2)
-        if self.mean.shape != shape:
-            raise BadInput(f"mean-field was fitted on a {self.mean.shape[1]} x {self.mean.shape[0]} grid, "
-                           f"the fields are {shape[1]} x {shape[0]}",
-                           "evaluate on fields gridded like the training ones")
-        return repeat_trials(np.broadcast_to(self.mean, (len(times), *shape)), trials)
+        mean = self.mean if self.mean.shape == shape else self._on(grid_of(fields))
+        return repeat_trials(np.broadcast_to(mean, (len(times), *shape)), trials)
+
+    def _on(self, grid) -> np.ndarray:
+        """The training mean under each cell centre of another grid (0 outside the training grid)."""
+        from crowdflow.learn.checkpoint import resample_cells
+
+        out = [resample_cells(self.mean[..., c], self.grid, grid, fill=0.0) for c in range(2)]
+        return np.stack(out, axis=-1)
 
 
 def _simvp() -> Predictor:
@@ -238,12 +305,13 @@ def _fluid() -> Predictor:
 
 BASELINES: dict[str, Callable[[], Predictor]] = {
     "persistence": Persistence,
+    "damped": DampedPersistence,
     "constant-acceleration": ConstantAcceleration,
     "mean-field": MeanField,
     "fluid": _fluid,
     "simvp": _simvp,
 }
-DEFAULT_BASELINES = ("persistence", "constant-acceleration", "mean-field", "fluid", "simvp")
+DEFAULT_BASELINES = ("persistence", "damped", "constant-acceleration", "mean-field", "fluid", "simvp")
 
 
 def parse_baselines(spec: str | None) -> list[str]:

@@ -22,7 +22,8 @@ from crowdflow.io import names as N
 from crowdflow.evaluate import metrics as M
 
 REPORT_SCHEMA = "crowdflow.eval"
-REPORT_VERSION = 1
+REPORT_VERSION = 2
+REPORT_HORIZONS_S = (0.5, 1.0, 2.0, 4.0)  # Errvel shown at these horizons (those the run reaches) and at its longest
 METRICS = ("errvel", "errvel_occupied", "errflow", "errflow_occupied")
 METRIC_LABELS = {
     "errvel": "Errvel", "errvel_occupied": "occupied", "errflow": "Errflow", "errflow_occupied": "crowd px",
@@ -86,6 +87,21 @@ def value_at(row: dict, metric: str, horizon_s: float, horizons: Sequence[float]
     return curve[which][k]
 
 
+def report_horizons(horizons: Sequence[float]) -> list[float]:
+    """The horizons a table shows: `REPORT_HORIZONS_S` up to the longest evaluated, and the longest."""
+    top = horizons[-1]
+    fps_step = horizons[0]
+    out = [h for h in REPORT_HORIZONS_S if h <= top + 1e-9 and h >= fps_step - 1e-9]
+    if not out or abs(out[-1] - top) > 0.5 * fps_step:
+        out.append(top)
+    return out
+
+
+def errvel_at(row: dict, horizons: Sequence[float], shown: Sequence[float]) -> dict[str, dict[str, float | None]]:
+    """{metric: {"0.5": mean Errvel at 0.5 s, ...}} for interior and occupied cells."""
+    return {m: {f"{h:g}": value_at(row, m, h, horizons) for h in shown} for m in ("errvel", "errvel_occupied")}
+
+
 def build_report(rows: Sequence[RowResult], *, fields: xr.Dataset, steps: int, starts: np.ndarray, trials: int,
                  cut: int, split: dict[str, Any], source: dict[str, Any], noise: str | None = None,
                  robustness: list[dict] | None = None) -> dict[str, Any]:
@@ -95,9 +111,17 @@ def build_report(rows: Sequence[RowResult], *, fields: xr.Dataset, steps: int, s
     fps = frame_rate(fields)
     units = str(fields.attrs.get(N.ATTR_UNITS, "px s-1"))
     horizons = [round((k + 1) / fps, 6) for k in range(steps)]
+    shown = report_horizons(horizons)
+    summaries = [row_summary(r) for r in rows]
+    for r in summaries:
+        r["at"] = errvel_at(r, horizons, shown)
+    ppm = fields.attrs.get(N.ATTR_PX_PER_M)
+    space = str(fields.attrs.get(N.ATTR_SPACE_UNITS, "px"))
     return {
         "schema": REPORT_SCHEMA, "schema_version": REPORT_VERSION,
         "units": {"errvel": f"({units})^2", "errflow": "(px frame-1)^2"},
+        "px_per_m": float(ppm) if ppm and space == "px" else None,
+        "report_horizons_s": shown,
         "convention": M.COMPONENT_CONVENTION + "; interior nodes, " + f"{cut} boundary cells cut off; "
                       "pooled over predicted frames 1..T, nodes and start frames; occupied = true mass or "
                       "occupancy > 0; mean and best over trials",
@@ -105,7 +129,7 @@ def build_report(rows: Sequence[RowResult], *, fields: xr.Dataset, steps: int, s
         "n_starts": int(len(starts)), "first_start": int(starts[0]), "last_start": int(starts[-1]),
         "split": split, "source": source, "noise": noise,
         "horizons_s": horizons,
-        "rows": [row_summary(r) for r in rows],
+        "rows": summaries,
         "robustness": robustness or [],
     }
 
@@ -147,32 +171,53 @@ def _count(n: int) -> str:
 
 
 def render_table(report: dict):
-    """The report as a rich Table (one row per predictor; errors at the horizon, mean / best)."""
+    """The report as a rich Table, one row per predictor: Errvel over interior / occupied cells at
+    each of `report_horizons_s`, Errflow at the longest horizon (mean / best of a stochastic row's trials)."""
     from rich import box
     from rich.table import Table
 
     u = report["units"]
-    title = (f"at {report['horizon_s']:g} s over {report['n_starts']} start frames: Errvel {u['errvel']} (interior, "
-             f"occupied), Errflow {u['errflow']} (interior, crowd pixels); stochastic rows: mean / best of "
-             f"{report['trials']} trials; cost: s per predicted s")
+    shown_h = report.get("report_horizons_s") or [report["horizon_s"]]
+    scale = (f"; in (m s-1)^2 divide by {report['px_per_m'] ** 2:g} ({report['px_per_m']:g} px per m)"
+             if report.get("px_per_m") else "")
+    title = (f"{report['n_starts']} start frames, horizons to {report['horizon_s']:g} s: Errvel {u['errvel']} "
+             f"interior / occupied cells{scale}; Errflow {u['errflow']} at {report['horizon_s']:g} s (interior, "
+             f"crowd pixels); stochastic rows: mean (Errflow mean / best of {report['trials']} trials); "
+             "cost: s per predicted s")
     table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
     for col in ("predictor", "params", "inputs"):
         table.add_column(col, justify="left" if col == "predictor" else "right", no_wrap=col == "predictor")
-    shown = [m for m in METRICS if any(r.get(m) for r in report["rows"])]
-    for m in shown:
+    for h in shown_h:
+        table.add_column(f"{h:g} s", justify="right")
+    flows = [m for m in METRICS[2:] if any(r.get(m) for r in report["rows"])]
+    for m in flows:
         table.add_column(METRIC_LABELS[m], justify="right", min_width=len(METRIC_LABELS[m]))
     table.add_column("cost", justify="right")
+
+    def at(r, m, h):
+        return ((r.get("at") or {}).get(m) or {}).get(f"{h:g}")
+
+    best_at = {(m, h): min((v for r in report["rows"] if (v := at(r, m, h)) is not None), default=None)
+               for m in ("errvel", "errvel_occupied") for h in shown_h}
     best = {m: min((r[m]["mean"] for r in report["rows"] if r.get(m) and r[m]["mean"] is not None), default=None)
-            for m in shown}
+            for m in flows}
+
+    def mark(text, v, b):
+        return f"[bold]{text}[/]" if v is not None and v == b else text
+
     for r in report["rows"]:
         cells = [r["name"], _count(r["n_params"]), str(r["n_input_frames"])]
-        for m in shown:
+        for h in shown_h:
+            a, o = at(r, "errvel", h), at(r, "errvel_occupied", h)
+            cells.append(mark(_fmt(a), a, best_at[("errvel", h)]) + " / "
+                         + mark(_fmt(o), o, best_at[("errvel_occupied", h)]))
+        for m in flows:
             v = r.get(m)
             if not v:
                 cells.append("-")
                 continue
             text = _fmt(v["mean"]) if not r["stochastic"] else f"{_fmt(v['mean'])} / {_fmt(v['best'])}"
-            cells.append(f"[bold]{text}[/]" if v["mean"] is not None and v["mean"] == best[m] else text)
+            cells.append(mark(text, v["mean"], best[m]))
         cost = r["s_per_predicted_s"]
         cells.append("-" if cost is None else f"{cost:.2g}" if cost >= 0.01 else f"{cost:.0e}")
         table.add_row(*cells)

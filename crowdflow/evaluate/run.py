@@ -224,19 +224,26 @@ def _add_flow_errors(row: RowResult, flow: FlowTruth, pred: np.ndarray, truth_fl
         row.errors["errflow_occupied"].counts[sl] += on_crowd[1]
 
 
+DEFAULT_HORIZON_S = 4.0  # without --horizon: 4 s, or the longest the test split allows
+
+
 @dataclass(frozen=True, kw_only=True)
 class EvalOptions:
     """What `eval` is asked (all result-changing: they make the stage key).
 
     Attributes:
-        horizon_s: longest horizon (s); trials: stochastic trials; seed: base seed.
+        horizon_s: longest horizon (s); None: `DEFAULT_HORIZON_S`, shortened to what the test split allows.
+        trials: stochastic trials; seed: base seed.
         baselines: baseline names (default: all of them); cut: boundary cells left out; stride: every stride-th start.
         noise: noise specs, each an extra robustness condition at evaluation.
         drop_frames: fractions of training frames dropped, each an extra condition (baselines refit).
-        split: (train, val, test) fractions of the fields' frames in time.
+        split: (train, val, test) fractions of the fields' frames in time; None: the model's own
+            split (saved in model.pt), else the dataset's, else 0.6 / 0.2 / 0.2.
+        dataset: the dataset evaluated on ("" for plain files): its split fractions and its scene,
+            which trained models run in (the target's own walls and exits).
     """
 
-    horizon_s: float = 2.0
+    horizon_s: float | None = None
     trials: int = 10
     seed: int = 0
     baselines: tuple[str, ...] = DEFAULT_BASELINES
@@ -244,25 +251,29 @@ class EvalOptions:
     stride: int = 1
     noise: tuple[str, ...] = ()
     drop_frames: tuple[float, ...] = ()
-    split: tuple[float, float, float] = (0.6, 0.2, 0.2)
+    split: tuple[float, float, float] | None = None
+    dataset: str = ""
 
     def to_params(self) -> dict[str, Any]:
         """The stage parameters (JSON-able)."""
         return {"horizon_s": self.horizon_s, "trials": self.trials, "seed": self.seed,
                 "baselines": list(self.baselines), "cut": self.cut, "stride": self.stride,
-                "noise": list(self.noise), "drop_frames": list(self.drop_frames), "split": list(self.split)}
+                "noise": list(self.noise), "drop_frames": list(self.drop_frames),
+                "split": None if self.split is None else list(self.split), "dataset": self.dataset}
 
     @classmethod
     def from_params(cls, p: dict[str, Any]) -> EvalOptions:
-        return cls(horizon_s=float(p["horizon_s"]), trials=int(p["trials"]), seed=int(p["seed"]),
-                   baselines=tuple(p["baselines"]), cut=int(p["cut"]), stride=int(p["stride"]),
+        return cls(horizon_s=None if p.get("horizon_s") is None else float(p["horizon_s"]), trials=int(p["trials"]),
+                   seed=int(p["seed"]), baselines=tuple(p["baselines"]), cut=int(p["cut"]), stride=int(p["stride"]),
                    noise=tuple(p["noise"]), drop_frames=tuple(float(x) for x in p["drop_frames"]),
-                   split=tuple(float(x) for x in p["split"]))
+                   split=None if p.get("split") is None else tuple(float(x) for x in p["split"]),
+                   dataset=str(p.get("dataset", "")))
 
     def check(self) -> EvalOptions:
         """A BadInput for any option out of range (before anything is computed)."""
         from crowdflow.evaluate.baselines import parse_baselines
         from crowdflow.evaluate.noise import parse_noise
+        from crowdflow.learn.splits import split_frames
 
         if self.trials < 1:
             raise BadInput(f"--trials {self.trials} must be at least 1", "e.g. --trials 10")
@@ -276,6 +287,8 @@ class EvalOptions:
         for f in self.drop_frames:
             if not 0.0 <= f < 1.0:
                 raise BadInput(f"--drop-frames {f:g} must be in [0, 1)", "e.g. --drop-frames 0.5")
+        if self.split is not None:
+            split_frames(10, self.split)
         return self
 
 
@@ -307,46 +320,185 @@ def split_for(fields: xr.Dataset, train_fields: xr.Dataset | None, fractions: tu
     return ([train_fields.isel({N.DIM_TIME: tr})], [train_fields.isel({N.DIM_TIME: va})], slice(0, n), desc)
 
 
-def run_evaluation(*, fields: xr.Dataset, options: EvalOptions, models: Sequence[Predictor] = (),
-                   train_fields: xr.Dataset | None = None, flow: FlowFile | None = None,
-                   source: dict[str, Any] | None = None, report=None) -> dict[str, Any]:
+@dataclass
+class EvalData:
+    """What one evaluation runs on.
+
+    Attributes:
+        tests: the test fields (one or more files); ids: their content hashes (or "" unknown);
+            names: their file names for messages.
+        train_fields, val_fields: whole files to fit on (a dataset's split of files), or
+            train_fields alone (cross-behaviour: one file cut in time), or neither (each test file
+            cut in time).
+    """
+
+    tests: list[xr.Dataset]
+    ids: list[str] = dataclasses.field(default_factory=list)
+    names: list[str] = dataclasses.field(default_factory=list)
+    train_fields: list[xr.Dataset] = dataclasses.field(default_factory=list)
+    val_fields: list[xr.Dataset] = dataclasses.field(default_factory=list)
+
+
+def _model_records(models: Sequence[Predictor]) -> list[tuple[str, Any]]:
+    out = []
+    for m in models:
+        ck = getattr(m, "checkpoint", None)
+        rec = ck.split_record() if ck is not None and hasattr(ck, "split_record") else None
+        out.append((m.name, rec))
+    return out
+
+
+def resolve_fractions(options: EvalOptions, data: EvalData, models: Sequence[Predictor], say) -> tuple:
+    """The time split: --split, else the model's own (for a file it was split in), else the dataset's, else 60/20/20."""
+    from crowdflow.learn.splits import DEFAULT_FRACTIONS
+
+    if options.split is not None:
+        return tuple(options.split)
+    for name, rec in _model_records(models):
+        if rec is not None and rec.kind == "time" and rec.fractions and any(rec.fitted(i) for i in data.ids if i):
+            say(f"{'eval':<9}split {','.join(f'{f:g}' for f in rec.fractions)} in time: {name}'s own")
+            return tuple(rec.fractions)
+    if options.dataset:
+        from crowdflow.datasets import load_dataset
+
+        sp = load_dataset(options.dataset).splits
+        if not sp.by_video:
+            return sp.fractions()
+    return DEFAULT_FRACTIONS
+
+
+def plan_split(data: EvalData, fractions: tuple) -> tuple[list, list, list[slice], dict]:
+    """(train fields, val fields, test slice per test file, description)."""
+    if data.val_fields or (data.train_fields and len(data.train_fields) > 1):
+        desc = {"kind": "files", "train": [str(d.attrs.get(N.ATTR_SOURCE, "")) for d in data.train_fields],
+                "val": [str(d.attrs.get(N.ATTR_SOURCE, "")) for d in data.val_fields],
+                "test": [[0, d.sizes[N.DIM_TIME]] for d in data.tests], "test_files": data.names}
+        return list(data.train_fields), list(data.val_fields), [slice(0, d.sizes[N.DIM_TIME]) for d in data.tests], desc
+    train, val, tests, descs = [], [], [], []
+    for d in data.tests:
+        tr, va, te, desc = split_for(d, data.train_fields[0] if data.train_fields else None, fractions)
+        if not data.train_fields or not train:
+            train += tr
+            val += va
+        tests.append(te)
+        descs.append(desc)
+    desc = dict(descs[0])
+    if len(descs) > 1:
+        desc["test"] = [x["test"] for x in descs]
+    desc["test_files"] = data.names
+    return train, val, tests, desc
+
+
+def check_unseen(models: Sequence[Predictor], data: EvalData, tests: list[slice]) -> None:
+    """BadInput where a model would be scored on frames it was trained or validated on."""
+    from crowdflow.learn.splits import check_not_fitted
+
+    for name, rec in _model_records(models):
+        for sha, fname, te in zip(data.ids, data.names, tests):
+            if sha:
+                check_not_fitted(rec, sha, (te.start, te.stop), model=name, fields=fname)
+
+
+def longest_steps(tests: list[xr.Dataset], slices: list[slice], need: int) -> int:
+    """The most predicted frames any test file leaves room for (from one start frame)."""
+    return max(sl.stop - 1 - max(sl.start, need - 1) for sl in slices)
+
+
+def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options: EvalOptions,
+                   models: Sequence[Predictor] = (), train_fields: xr.Dataset | None = None,
+                   flow: FlowFile | None = None, source: dict[str, Any] | None = None, report=None) -> dict[str, Any]:
     """Fit the baselines, evaluate them and the (trained) models, add the robustness conditions.
 
+    Args:
+        fields: the test fields, several test files, or an `EvalData` (with its train / val files).
+        train_fields: cross-behaviour (fit on this file's train part; test on every frame of fields).
+
     Returns:
-        the report dict (see `build_report`).
+        the report dict (see `build_report`); errors are pooled over every test file.
     """
     from crowdflow.evaluate.baselines import make_baseline
     from crowdflow.evaluate.noise import drop_frames
 
     say = report or (lambda line: None)
-    train, val, test, split = split_for(fields, train_fields, options.split)
-    steps = horizon_steps(fields, options.horizon_s)
+    data = fields if isinstance(fields, EvalData) else EvalData(
+        tests=list(fields) if isinstance(fields, (list, tuple)) else [fields],
+        train_fields=[train_fields] if train_fields is not None else [])
+    data.ids = data.ids or [""] * len(data.tests)
+    data.names = data.names or [str(d.attrs.get(N.ATTR_SOURCE, f"test {k}")) for k, d in enumerate(data.tests)]
+    train, val, tests, split = plan_split(data, resolve_fractions(options, data, models, say))
+    check_unseen(models, data, tests)
     baselines = [make_baseline(n) for n in options.baselines]
     if not models and not baselines:
         raise BadInput("nothing to evaluate: no model and no baseline", "pass --model or --baselines")
     predictors = [*models, *baselines]
-    need = max(p.n_input_frames for p in predictors)
-    starts = start_frames(test, steps, n_input_frames=max(need, 1), stride=options.stride)
-    truth = FlowTruth.open(flow, fields, cut=options.cut) if flow is not None else None
+    need = max(max(p.n_input_frames for p in predictors), 1)
+    ref = data.tests[0]
+    if options.horizon_s is None:
+        room = longest_steps(data.tests, tests, need)
+        steps = min(horizon_steps(ref, DEFAULT_HORIZON_S), max(room, 1))
+        if steps < horizon_steps(ref, DEFAULT_HORIZON_S):
+            say(f"{'eval':<9}[yellow]the test split allows {steps / frame_rate(ref):g} s at most: "
+                f"evaluating to that horizon[/]")
+    else:
+        steps = horizon_steps(ref, options.horizon_s)
+    rows, starts_all = None, []
     fit_s = fit_predictors(baselines, train, val, report=say)
-    say(f"{'eval':<9}{len(predictors)} predictors x {len(starts)} start frames x {steps} frames "
-        f"({steps / frame_rate(fields):g} s)")
-    kw = dict(fields=fields, starts=starts, steps=steps, trials=options.trials, seed=options.seed, cut=options.cut,
-              flow=truth)
-    rows = evaluate_predictors(predictors, **kw)
+    runs = []
+    for d, te, name in zip(data.tests, tests, data.names):
+        if longest_steps([d], [te], need) < steps and len(data.tests) > 1:
+            say(f"{'eval':<9}[yellow]{name} is too short for {steps} frames: left out[/]")
+            continue
+        starts = start_frames(te, steps, n_input_frames=need, stride=options.stride)
+        truth = FlowTruth.open(flow, d, cut=options.cut) if flow is not None and len(data.tests) == 1 else None
+        kw = dict(fields=d, starts=starts, steps=steps, trials=options.trials, seed=options.seed, cut=options.cut,
+                  flow=truth)
+        runs.append(kw)
+        starts_all.append(starts)
+    say(f"{'eval':<9}{len(predictors)} predictors x {sum(len(s) for s in starts_all)} start frames x {steps} "
+        f"frames ({steps / frame_rate(ref):g} s)" + (f" on {len(runs)} test files" if len(runs) > 1 else ""))
+
+    def evaluate(preds, **extra):
+        out = None
+        for kw in runs:
+            for p in preds:
+                scene_for(p, kw["fields"], options.dataset)
+            got = evaluate_predictors(preds, **kw, **extra)
+            out = got if out is None else [merge_rows(a, b) for a, b in zip(out, got)]
+        return out
+
+    rows = evaluate(predictors)
     for r in rows:
         r.fit_s = fit_s.get(r.name, 0.0)
-    out = build_report(rows, fields=fields, steps=steps, starts=starts, trials=options.trials, cut=options.cut,
+    starts = np.concatenate(starts_all)
+    out = build_report(rows, fields=ref, steps=steps, starts=starts, trials=options.trials, cut=options.cut,
                        split=split, source=source or {})
     for spec in options.noise:
-        noisy = evaluate_predictors(predictors, noise=spec, progress_label=f"noise {spec}", **kw)
+        noisy = evaluate(predictors, noise=spec, progress_label=f"noise {spec}")
         out["robustness"].append(robustness_entry(f"noise {spec}", noisy, out))
     for frac in options.drop_frames:
         refit = [make_baseline(n) for n in options.baselines]
         fit_predictors(refit, [drop_frames(d, frac, seed=options.seed) for d in train], val)
-        dropped = evaluate_predictors(refit, progress_label=f"drop {frac:g}", **kw)
+        dropped = evaluate(refit, progress_label=f"drop {frac:g}")
         out["robustness"].append(robustness_entry(f"drop-frames {frac:g} (training)", dropped, out))
     return out
+
+
+def merge_rows(a: RowResult, b: RowResult) -> RowResult:
+    """One predictor's errors pooled over two test files."""
+    for m, acc in a.errors.items():
+        acc.add(b.errors[m].sums, b.errors[m].counts)
+    a.predict_s += b.predict_s
+    a.predicted_s += b.predicted_s
+    return a
+
+
+def scene_for(p: Predictor, fields: xr.Dataset, dataset: str) -> None:
+    """Give a trained model the target's own scene (the dataset's walls and exits on these fields)."""
+    if not dataset or not hasattr(p, "scene_spec"):
+        return
+    from crowdflow.learn.scene import dataset_scene
+
+    p.scene_spec = dataset_scene(dataset, fields, where="the test fields")
 
 
 # --- the cached `eval` stage ----------------------------------------------------------------
@@ -366,21 +518,28 @@ def _input_path(value: Any) -> Path:
     return Path(value)
 
 
+def _as_list(value: Any) -> list:
+    return [] if value is None else list(value) if isinstance(value, list) else [value]
+
+
 def _eval_fn(ctx, report=None) -> dict[str, Any]:
     """The stage function: read the inputs, evaluate, write the report files (report: status lines)."""
+    from crowdflow.cache.hashing import hash_file
     from crowdflow.io.fields import open_fields
     from crowdflow.io.flowfile import open_flow
 
-    fields = open_fields(_input_path(ctx.inputs["fields"]))
-    train = ctx.inputs.get("train_fields")
-    train_fields = open_fields(_input_path(train)) if train is not None else None
+    tests = [_input_path(v) for v in _as_list(ctx.inputs["fields"])]
+    data = EvalData(tests=[open_fields(p) for p in tests], ids=[hash_file(p) for p in tests],
+                    names=[_name(p) for p in tests],
+                    train_fields=[open_fields(_input_path(v)) for v in _as_list(ctx.inputs.get("train_fields"))],
+                    val_fields=[open_fields(_input_path(v)) for v in _as_list(ctx.inputs.get("val_fields"))])
     models = unique_names([load_model(_input_path(m)) for m in ctx.inputs.get("models", [])])
     flow = open_flow(_input_path(ctx.inputs["flow"])) if "flow" in ctx.inputs else None
     source = {k: (str(_input_path(v)) if not isinstance(v, list) else [str(_input_path(x)) for x in v])
               for k, v in ctx.inputs.items()}
     try:
-        rep = run_evaluation(fields=fields, options=EvalOptions.from_params(ctx.params), models=models,
-                             train_fields=train_fields, flow=flow, source=source, report=report)
+        rep = run_evaluation(fields=data, options=EvalOptions.from_params(ctx.params), models=models,
+                             flow=flow, source=source, report=report)
     finally:
         if flow is not None:
             flow.close()
@@ -389,20 +548,29 @@ def _eval_fn(ctx, report=None) -> dict[str, Any]:
             "horizon_s": rep["horizon_s"], "n_starts": rep["n_starts"]}
 
 
-EVAL = Stage(name="eval", version=1, fn=_eval_fn, outputs=EVAL_FILES)
+def _name(path: Path) -> str:
+    """A fields file's name for messages: a cache entry's fields.nc as `KEY8/fields.nc`."""
+    return f"{path.parent.name[:8]}/{path.name}" if path.name in ("fields.nc", "truth.nc") else path.name
+
+
+EVAL = Stage(name="eval", version=2, fn=_eval_fn, outputs=EVAL_FILES)
 
 
 def run_eval(*, fields: Path | Any, options: EvalOptions, store, flow: Path | Any | None = None,
-             models: Sequence[Path | Any] = (), train_fields: Path | Any | None = None, force: bool = False,
-             out: Path | None = None, label: str = "", report=None) -> StageResult:
+             models: Sequence[Path | Any] = (), train_fields: Path | Any | None = None,
+             val_fields: Sequence[Path | Any] = (), force: bool = False, out: Path | None = None, label: str = "",
+             report=None) -> StageResult:
     """Run `eval` through the cache (what the CLI and the pipeline call).
 
     Args:
-        fields: the fields to evaluate on (a fields.nc path or a cache Entry of grid / synth).
-        options: what to evaluate (horizon, trials, baselines, robustness conditions).
+        fields: the fields to evaluate on (a fields.nc path or a cache Entry of grid / synth), or a
+            list of them (a dataset's test files: errors pooled over them).
+        options: what to evaluate (horizon, trials, baselines, robustness conditions, split).
         store: the cache; flow: flow.h5 (path or extract Entry) for Errflow, or None.
         models: trained models (model.pt paths or train Entries), each a row.
-        train_fields: fields to fit the baselines on (cross-behaviour), or None (same recording).
+        train_fields: fields to fit the baselines on: one file (cross-behaviour: its train part in
+            time) or, with val_fields, a list of whole training files (a dataset's split of files).
+        val_fields: whole validation files of a dataset's split of files.
         out: also place metrics.json here.
     """
     from crowdflow.cache.stage import Artifact, FileInput
@@ -411,16 +579,22 @@ def run_eval(*, fields: Path | Any, options: EvalOptions, store, flow: Path | An
     def wrap(v):
         return Artifact(v) if isinstance(v, Entry) else FileInput(Path(v))
 
+    def wrap_all(v):
+        return [wrap(x) for x in v] if isinstance(v, (list, tuple)) else wrap(v)
+
     options.check()
-    inputs: dict[str, Any] = {"fields": wrap(fields)}
+    inputs: dict[str, Any] = {"fields": wrap_all(fields)}
     if flow is not None:
         inputs["flow"] = wrap(flow)
     if models:
         inputs["models"] = [wrap(m) for m in models]
     if train_fields is not None:
-        inputs["train_fields"] = wrap(train_fields)
+        inputs["train_fields"] = wrap_all(train_fields)
+    if val_fields:
+        inputs["val_fields"] = [wrap(v) for v in val_fields]
     if not label:
-        label = fields.manifest.get("label", "") if isinstance(fields, Entry) else Path(fields).name
+        first = fields[0] if isinstance(fields, (list, tuple)) else fields
+        label = first.manifest.get("label", "") if isinstance(first, Entry) else Path(first).name
     params = options.to_params()
     stage = dataclasses.replace(EVAL, fn=functools.partial(_eval_fn, report=report))  # same name, version: same key
     return run_stage(stage, inputs=inputs, params=params, store=store, force=force, out=out, label=label,
@@ -446,12 +620,15 @@ def options_from_table(table: dict[str, Any]) -> EvalOptions:
     base = ",".join(base) if isinstance(base, (list, tuple)) else base
     noise = table.get("noise", ())
     drop = table.get("drop_frames", ())
-    return EvalOptions(horizon_s=parse_duration(table.get("horizon", "2s")), trials=int(table.get("trials", 10)),
+    horizon = table.get("horizon")
+    split = table.get("split")
+    return EvalOptions(horizon_s=None if horizon is None else parse_duration(horizon),
+                       trials=int(table.get("trials", 10)),
                        seed=int(table.get("seed", 0)), baselines=tuple(parse_baselines(base)),
                        cut=int(table.get("boundary_cells", M.BOUNDARY_CELLS)), stride=int(table.get("stride", 1)),
                        noise=tuple([noise] if isinstance(noise, str) else noise),
                        drop_frames=tuple(float(x) for x in ([drop] if isinstance(drop, (int, float)) else drop)),
-                       split=tuple(float(x) for x in table.get("split", (0.6, 0.2, 0.2)))).check()
+                       split=None if split is None else tuple(float(x) for x in split)).check()
 
 
 def print_report(result: StageResult) -> dict[str, Any]:

@@ -22,6 +22,7 @@ class TrainedModel:
     n_input_frames = 1
 
     def __init__(self, path: Path) -> None:
+        self.scene_spec = None  # the target's scene (eval sets it from the dataset), else the one trained with
         from crowdflow.learn.checkpoint import load_checkpoint
 
         self.path = Path(path)
@@ -42,7 +43,7 @@ class TrainedModel:
 
         try:
             vel, _, _ = rollout_trials(self.checkpoint, fields, start, np.asarray(times, dtype=float),
-                                       trials=trials, seed=seed)
+                                       trials=trials, seed=seed, scene_spec=self.scene_spec)
         except BadInput as exc:
             if "no crowd" not in exc.message:
                 raise

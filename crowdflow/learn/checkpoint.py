@@ -2,9 +2,14 @@
 
 Holds the variant's name and full config, the data scales (particle radius, velocity scale, space
 units), the dataset and its scene (walls, exits, body force in the grid's units; the goal force's
-desired-speed field), the grid it was trained on, the versions, the weights of the best epoch and
-(for `--resume`) the last epoch's weights, optimiser state and history. Loading a checkpoint of
-another variant or grid than the one asked for is a BadInput that names both.
+desired-speed field), the grid it was trained on, the split it was trained with (files by content
+hash, roles and frame ranges: `crowdflow.learn.splits.SplitRecord`), the versions, the weights of
+the best epoch and (for `--resume`) the last epoch's weights, optimiser state and history. Loading
+a checkpoint of another variant than the one asked for is a BadInput that names both.
+
+The networks are convolutions over particles and cells, so a model applies to fields of any size
+and origin in the same space units (`model(grid)`, `check_units`); fields in other units are a
+BadInput.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from crowdflow import __version__
@@ -44,6 +50,8 @@ class Checkpoint:
         history: per-epoch records (train loss, val loss, val Errvel, seconds, stage).
         train_params: the training parameters (seed, epochs, ...).
         versions: crowdflow, torch, python.
+        split: the split trained with (`SplitRecord.to_dict()`), or None (checkpoints before it was saved).
+        px_per_m: the training fields' image scale where they had one (px fields), else None.
     """
 
     variant: Variant
@@ -60,15 +68,35 @@ class Checkpoint:
     history: list = field(default_factory=list)
     train_params: dict = field(default_factory=dict)
     versions: dict = field(default_factory=dict)
+    split: dict | None = None
+    px_per_m: float | None = None
 
-    def model(self) -> CrowdMPM:
-        """The model with the best weights."""
+    def model(self, grid: GridSpec | None = None) -> CrowdMPM:
+        """The model with the best weights, to run on `grid` (default: the training grid)."""
         m = CrowdMPM(self.variant, self.scales)
         m.load_state_dict(self.weights)
         if self.desired_speed is not None:
-            m.set_desired_speed(self.grid, self.desired_speed)
+            grid = grid or self.grid
+            m.set_desired_speed(grid, self.desired_speed if same_grid(grid, self.grid) else
+                                resample_cells(np.asarray(self.desired_speed, dtype=float), self.grid, grid))
         m.eval()
         return m
+
+    def split_record(self):
+        """The split trained with, or None."""
+        from crowdflow.learn.splits import SplitRecord
+
+        return SplitRecord.from_dict(self.split)
+
+    def check_units(self, space_units: str, px_per_m: float | None = None, *, where: str = "the fields") -> None:
+        """BadInput where fields in `space_units` (and image scale) are not in the units trained on."""
+        mine = self.scales.space_units
+        if space_units != mine:
+            raise BadInput(f"the model was trained on fields in {mine}, {where} are in {space_units}",
+                           f"grid {where} in {mine} (the same units and scale as the training fields)")
+        if mine == "px" and self.px_per_m and px_per_m and abs(px_per_m / self.px_per_m - 1.0) > 0.01:
+            raise BadInput(f"the model was trained on fields at {self.px_per_m:g} px per m, {where} are at "
+                           f"{px_per_m:g} px per m", "render or calibrate them at the training scale")
 
     def check(self, *, variant: str | None = None, grid: GridSpec | None = None, where: str = "checkpoint") -> None:
         """BadInput if this is not a checkpoint of `variant` or not on `grid`."""
@@ -78,6 +106,21 @@ class Checkpoint:
         if grid is not None and not same_grid(grid, self.grid):
             raise BadInput(f"{where} was trained on grid {describe(self.grid)}, the fields are on {describe(grid)}",
                            "grid the video with the model's --dx and region, or train on these fields")
+
+
+def resample_cells(values: np.ndarray, src: GridSpec, dst: GridSpec, *, fill: float | None = None) -> np.ndarray:
+    """[src.ny, src.nx] cell values -> [dst.ny, dst.nx]: the src cell under each dst cell centre;
+    outside src, `fill` (default: the mean of src's non-zero cells; units as given)."""
+    xs = dst.x0 + (np.arange(dst.nx) + 0.5) * dst.dx
+    ys = dst.y0 + (np.arange(dst.ny) + 0.5) * dst.dx
+    i = np.floor((ys - src.y0) / src.dx).astype(int)
+    j = np.floor((xs - src.x0) / src.dx).astype(int)
+    inside = ((i >= 0) & (i < src.ny))[:, None] & ((j >= 0) & (j < src.nx))[None, :]
+    if fill is None:
+        nonzero = values[values > 0]
+        fill = float(nonzero.mean()) if nonzero.size else 0.0
+    picked = values[np.clip(i, 0, src.ny - 1)[:, None], np.clip(j, 0, src.nx - 1)[None, :]]
+    return np.where(inside, picked, fill)
 
 
 def same_grid(a: GridSpec, b: GridSpec, tol: float = 1e-6) -> bool:
@@ -98,7 +141,7 @@ def save_checkpoint(ck: Checkpoint, path: Path) -> None:
         "dataset": ck.dataset, "scene": None if ck.scene is None else ck.scene.to_dict(),
         "desired_speed": ck.desired_speed, "weights": ck.weights, "last": ck.last, "epoch": ck.epoch,
         "best_epoch": ck.best_epoch, "best_val": ck.best_val, "history": ck.history,
-        "train_params": ck.train_params,
+        "train_params": ck.train_params, "split": ck.split, "px_per_m": ck.px_per_m,
         "versions": ck.versions or {"crowdflow": __version__, "torch": torch.__version__,
                                     "python": platform.python_version()},
     }
@@ -131,6 +174,7 @@ def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | 
                     desired_speed=data.get("desired_speed"), weights=data["weights"], last=data.get("last"),
                     epoch=data["epoch"],
                     best_epoch=data["best_epoch"], best_val=data["best_val"], history=data["history"],
-                    train_params=data.get("train_params", {}), versions=data.get("versions", {}))
+                    train_params=data.get("train_params", {}), versions=data.get("versions", {}),
+                    split=data.get("split"), px_per_m=data.get("px_per_m"))
     ck.check(variant=variant, grid=grid, where=str(path))
     return ck

@@ -68,18 +68,22 @@ def start_index(fields: xr.Dataset, start: str | float) -> int:
 
 
 def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
-                   seed: int = 0, walkable=None, threshold: float = 0.2):
-    """Roll out `trials` times; returns velocity [trials, T, ny, nx, 2], mass [trials, T, ny, nx], trajectories."""
+                   seed: int = 0, walkable=None, threshold: float = 0.2, scene_spec=None):
+    """Roll out `trials` times; returns velocity [trials, T, ny, nx, 2], mass [trials, T, ny, nx], trajectories.
+
+    On the fields' own grid (any size and origin, the training units); scene_spec: the target's
+    scene (walls, exits, body force in the fields' units), default the one trained with."""
     if trials < 1:
         raise BadInput(f"--trials {trials} must be >= 1")
     grid = grid_of(fields)
-    ck.check(grid=grid, where="the model")
-    model = ck.model()
-    if ck.scene is not None:  # the scene the model was trained with (walls, exits, body force)
+    ck.check_units(str(fields.attrs.get(N.ATTR_SPACE_UNITS, "px")), fields.attrs.get(N.ATTR_PX_PER_M))
+    model = ck.model(grid)
+    spec = scene_spec if scene_spec is not None else ck.scene
+    if spec is not None:  # the scene (walls, exits, body force): the target's, else the one trained with
         from crowdflow.learn.scene import build_scene, check_overlap
-        check_overlap(ck.scene, fields, where="the fields")
-        scene = build_scene(ck.scene, grid)
-        walkable = ck.scene.walkable_geometry() if walkable is None else walkable
+        check_overlap(spec, fields, where="the fields")
+        scene = build_scene(spec, grid)
+        walkable = spec.walkable_geometry() if walkable is None else walkable
     else:
         scene = Scene.build(grid, walkable=walkable)
     t0 = float(fields[N.DIM_TIME].values[start])

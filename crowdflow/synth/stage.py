@@ -37,8 +37,9 @@ class Source:
 
 
 def resolve_source(source: str | Path, *, geometry: Path | None = None, traj_fps: float | None = None,
-                   unit: str | None = None) -> Source:
-    """A trajectory file path, or the name of a dataset with trajectories (`demo`, `bottleneck`)."""
+                   unit: str | None = None, run: str | None = None) -> Source:
+    """A trajectory file path, or the name of a dataset with trajectories (`demo`, `bottleneck`);
+    `run` picks one trajectory file of a dataset of several runs."""
     path = Path(source)
     if path.is_file():
         if geometry is not None:
@@ -60,9 +61,15 @@ def resolve_source(source: str | Path, *, geometry: Path | None = None, traj_fps
         if ds.trajectories is None:
             raise BadInput(f"dataset '{name}' has videos, not trajectories: nothing to synthesize",
                            "pass a trajectory file or a scene with trajectories (demo, bottleneck)")
+        if run is None and len(ds.runs) > 1:
+            raise BadInput(f"dataset '{name}' has {len(ds.runs)} runs: which one to render?",
+                           f"name one: {', '.join(ds.runs)} (`crowdflow train --dataset {name}` renders all)")
+        if run is not None and run not in ds.runs:
+            raise BadInput(f"dataset '{name}' has no run {run}", f"use one of: {', '.join(ds.runs)}")
         require_dataset(name)
         geom = read_geometry(geometry).to_text() if geometry is not None else (ds.geometry_text() or "")
-        return Source(ds.file_path(ds.trajectories), geom, traj_fps or ds.traj_fps, unit or ds.unit, name,
+        label = name if run is None or len(ds.runs) == 1 else f"{name}/{Path(run).stem}"
+        return Source(ds.file_path(run or ds.trajectories), geom, traj_fps or ds.traj_fps, unit or ds.unit, label,
                       defaults=dict(ds.synth))
     raise BadInput(f"'{source}' is neither a file nor a scene",
                    f"pass a trajectory file (PeTrack .txt, JuPedSim .sqlite) or one of: "
@@ -109,11 +116,12 @@ def place_outputs(result: StageResult, out: Path) -> None:
 
 def run_synth(source: str | Path, *, store: Store, force: bool = False, out: Path | None = None, report=None,
               geometry: Path | None = None, traj_fps: float | None = None, unit: str | None = None,
-              quiet: bool = False, **params: Any) -> StageResult:
+              quiet: bool = False, run: str | None = None, **params: Any) -> StageResult:
     """Run `synth` through the cache.
 
     Args:
         source: a trajectory file or a scene name (`demo`, `bottleneck`).
+        run: one trajectory file of a dataset of several runs (see `crowdflow.datasets.Dataset.runs`).
         out: a folder to copy all outputs into.
         geometry: a WKT geometry file (see `crowdflow.synth.scene`), overriding the scene's.
         traj_fps, unit: frame rate and unit of a headerless trajectory file.
@@ -127,7 +135,7 @@ def run_synth(source: str | Path, *, store: Store, force: bool = False, out: Pat
     SynthParams(**params)  # validates before hashing
     if out is not None:
         out = check_output_dir(out)
-    src = resolve_source(source, geometry=geometry, traj_fps=traj_fps, unit=unit)
+    src = resolve_source(source, geometry=geometry, traj_fps=traj_fps, unit=unit, run=run)
     sp = SynthParams(**{**src.defaults, **params})  # the scene's settings, then the caller's
     all_params = {**{f.name: getattr(sp, f.name) for f in fields(SynthParams)}, "geometry": src.geometry,
                   "traj_fps": src.traj_fps, "unit": src.unit, "label": src.label, "quiet": quiet}
