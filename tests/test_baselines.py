@@ -61,11 +61,30 @@ def test_mean_field_predicts_the_training_mean_per_node():
     assert p.n_params == 10 * 12 * 2 and p.n_input_frames == 0
 
 
-def test_mean_field_on_another_grid_is_bad_input():
+def test_mean_field_on_another_grid_takes_the_training_mean_under_each_cell():
     p = MeanField()
-    p.fit([tiny_scene()], [])
-    with pytest.raises(BadInput, match="fitted on a 12 x 10 grid"):
-        p.predict(tiny_scene(nx=8), 5, np.array([0.1]))
+    small = tiny_scene(nx=8)
+    p.fit([small], [])
+    pred = p.predict(tiny_scene(nx=12), 5, np.array([0.1]))  # same origin and cells, 4 more columns
+    np.testing.assert_allclose(pred[0, 0, :, :8, 0], small.u.mean("time").values, rtol=1e-5)
+    assert (pred[0, 0, :, 8:] == 0).all()
+
+
+def test_damped_persistence_recovers_the_decay_of_an_ar1_field():
+    from crowdflow.evaluate.baselines import DampedPersistence
+
+    ds = tiny_scene(stationary=True)
+    decay = 0.97 ** np.arange(ds.sizes["time"])  # v(t + h) = 0.97^h v(t): phi(h) = 0.97^h exactly
+    ds["u"] = ds["u"] * decay[:, None, None]
+    ds["v"] = ds["v"] * decay[:, None, None]
+    p = make_baseline("damped")
+    assert isinstance(p, DampedPersistence)
+    p.fit([ds.isel(time=slice(0, 20))], [])
+    assert [p.factor(h) for h in (1, 2, 5)] == pytest.approx([0.97, 0.97 ** 2, 0.97 ** 5], rel=1e-4)
+    assert rollout_error(p, ds, 25, 10) == pytest.approx(0.0, abs=1e-8)
+    assert rollout_error(Persistence(), ds, 25, 10) > 1e-4
+    half = p.predict(ds, 25, np.array([0.05]))[0, 0]  # half a frame: phi between 1 and 0.97
+    np.testing.assert_allclose(half, 0.985 * M.velocity_of(ds, slice(25, 26))[0], rtol=1e-4)
 
 
 def test_constant_acceleration_needs_two_frames():
@@ -73,7 +92,7 @@ def test_constant_acceleration_needs_two_frames():
         ConstantAcceleration().predict(tiny_scene(), 0, np.array([0.1]))
 
 
-@pytest.mark.parametrize("name", ["persistence", "constant-acceleration", "mean-field"])
+@pytest.mark.parametrize("name", ["persistence", "damped", "constant-acceleration", "mean-field"])
 def test_each_rule_baseline_trains_and_predicts(name):
     ds = tiny_scene()
     p = make_baseline(name)

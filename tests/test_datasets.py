@@ -62,6 +62,8 @@ def test_unknown_keys_are_an_error_listing_the_valid_ones():
 @pytest.mark.parametrize("over, match", [
     ({"splits": {"train": 0.6, "val": 0.3, "test": 0.3}}, "sum to 1"),
     ({"splits": {"train": ["b.mp4"], "val": [], "test": []}}, "not in `videos`"),
+    ({"videos": ["a.mp4", "b.mp4"], "splits": {"train": ["a.mp4"], "val": ["a.mp4"], "test": ["b.mp4"]}},
+     "in more than one split"),
     ({"splits": {"train": 0.6, "val": 0.4}}, "missing: test"),
     ({"body_force": "gravity"}, "body_force"),
     ({"particle_radius": 0}, "particle_radius"),
@@ -98,3 +100,32 @@ def test_datasets_command_lists_them_with_presence(tmp_path, monkeypatch):
 def test_unknown_dataset_is_exit_2():
     r = runner.invoke(app, ["datasets", "atlantis"])
     assert r.exit_code == 2 and "unknown dataset 'atlantis'" in r.output and "hajj" in r.output
+
+
+def test_a_dataset_of_several_runs_splits_them_whole():
+    ds = load_dataset("juelich-uo")
+    assert ds.kind == "trajectories" and len(ds.runs) == 4 and ds.sources == ds.runs
+    assert (ds.traj_fps, ds.unit, ds.splits.describe()) == (16.0, "cm", "2/1/1 runs")
+    assert ds.splits.role_of("juelich/uo/uo-180-180-095.txt") == "test"  # the most congested exit is held out
+    assert ds.splits.role_of("juelich/uo/uo-180-180-120.txt") == "val"
+    assert set(ds.files) == set(ds.runs)
+
+
+def test_the_runs_are_found_in_the_shared_data():
+    from crowdflow.datasets import data_roots
+
+    ds = load_dataset("juelich-uo")
+    if not any((r / ds.runs[0]).is_file() for r in data_roots()):
+        pytest.skip("real data juelich/uo is absent (../shared/data is not laid beside this clone)")
+    assert require_dataset("juelich-uo").missing() == []
+    r = runner.invoke(app, ["datasets"])
+    assert r.exit_code == 0 and "juelich-uo" in r.output and "4/4" in r.output
+
+
+def test_synth_of_a_dataset_of_runs_asks_which_run(tmp_path):
+    from crowdflow.synth.stage import resolve_source
+
+    with pytest.raises(BadInput, match="has 4 runs: which one"):
+        resolve_source("juelich-uo")
+    with pytest.raises(BadInput, match="has no run"):
+        resolve_source("juelich-uo", run="juelich/uo/nope.txt")

@@ -18,12 +18,12 @@ from crowdflow.mpm.grid import GridSpec
 runner = CliRunner()
 
 
-def crowd_fields(path, n=40, fps=10.0):
+def crowd_fields(path, n=40, fps=10.0, units="m"):
     """A slow uniform drift (0.3 m/s, breathing in time) of a dense crowd filling a 5 x 4 m room."""
     grid = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=10, ny=8)
     t = np.arange(n) / fps
     u = np.full((n, 8, 10), 0.3, np.float32) * (1 + 0.2 * np.sin(t))[:, None, None]
-    ds = make_fields(grid=grid, time=t, fps=fps, space_units="m", u=u, v=np.zeros_like(u),
+    ds = make_fields(grid=grid, time=t, fps=fps, space_units=units, u=u, v=np.zeros_like(u),
                      mass=np.full_like(u, 6.0))
     write_fields(ds, path)
     return grid
@@ -75,9 +75,59 @@ def test_bare_eval_takes_the_latest_train_artifact_and_its_fields(tmp_path):
     assert names == ["fluid", "mean-field"]
 
 
-def test_model_on_another_grid_is_one_line(tmp_path):
-    crowd_fields(tmp_path / "f.nc")
+def test_model_on_fields_in_other_units_is_one_line(tmp_path):
+    crowd_fields(tmp_path / "f.nc", units="px")
     fluid_checkpoint(tmp_path / "model.pt", GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=10, ny=8))
     res = runner.invoke(app, ["eval", "--fields", str(tmp_path / "f.nc"), "--model", str(tmp_path / "model.pt"),
                               "--baselines", "none", "--horizon", "0.3s", "--cache-dir", str(tmp_path / "c")])
-    assert res.exit_code == 2 and "trained on grid" in res.output
+    assert res.exit_code == 2 and "trained on fields in m, the fields are in px" in res.output
+
+
+def trained_record(path, fractions=(0.6, 0.2, 0.2)):
+    """A split record saying the model was trained on fields `path` split in time by `fractions`."""
+    from crowdflow.cache.hashing import hash_file
+    from crowdflow.io.fields import open_fields
+    from crowdflow.learn.splits import time_record
+
+    n = open_fields(path).sizes["time"]
+    return time_record([(path.name, hash_file(path), n)], fractions).to_dict()
+
+
+def test_eval_refuses_to_score_a_model_on_frames_it_trained_on(tmp_path):
+    from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
+
+    grid = crowd_fields(tmp_path / "f.nc")
+    fluid_checkpoint(tmp_path / "model.pt", grid)
+    ck = load_checkpoint(tmp_path / "model.pt")
+    ck.split = trained_record(tmp_path / "f.nc")
+    save_checkpoint(ck, tmp_path / "model.pt")
+    args = ["eval", "--fields", str(tmp_path / "f.nc"), "--model", str(tmp_path / "model.pt"), "--baselines",
+            "persistence", "--horizon", "0.3s", "--trials", "1", "--cache-dir", str(tmp_path / "c")]
+    res = runner.invoke(app, [*args, "--split", "0.3,0.2,0.5"])
+    assert res.exit_code == 2, res.output
+    assert "trained on frames 0..23 of f.nc" in res.output and "--split 0.6,0.2,0.2" in res.output
+    res = runner.invoke(app, [*args, "--json", str(tmp_path / "m.json")])  # default: the model's own split
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "m.json").read_text())["split"]["test"] == [32, 40]
+
+
+def test_a_model_trained_on_one_grid_predicts_on_a_larger_one(tmp_path):
+    from crowdflow.errors import BadInput
+    from crowdflow.evaluate.trained import TrainedModel
+    from crowdflow.io.fields import make_fields
+
+    grid = crowd_fields(tmp_path / "f.nc")
+    fluid_checkpoint(tmp_path / "model.pt", grid)
+    big = GridSpec(x0=-1.0, y0=0.5, dx=0.5, nx=16, ny=11)  # another size and origin, same units
+    t = np.arange(12) / 10.0
+    u = np.full((12, 11, 16), 0.3, np.float32)
+    fields = make_fields(grid=big, time=t, fps=10.0, space_units="m", u=u, v=np.zeros_like(u),
+                         mass=np.full_like(u, 6.0))
+    m = TrainedModel(tmp_path / "model.pt")
+    pred = m.predict(fields, 2, np.array([0.1, 0.2]))
+    assert pred.shape == (1, 2, 11, 16, 2) and np.isfinite(pred).all()
+    assert abs(pred[0, 0, 3:-3, 3:-3, 0].mean() - 0.3) < 0.1  # the drift carries over
+    in_px = make_fields(grid=big, time=t, fps=10.0, space_units="px", u=u, v=np.zeros_like(u),
+                        mass=np.full_like(u, 6.0))
+    with pytest.raises(BadInput, match="trained on fields in m, the fields are in px"):
+        m.predict(in_px, 2, np.array([0.1]))

@@ -102,3 +102,11 @@ def test_metric_fields_need_a_pixel_scale_for_errflow():
     ds.attrs["px_per_m"] = 10.0
     lat = M.pixel_lattice(ds, grid, height=80, width=80)
     assert lat.interior.sum() == 20 * 20
+
+
+def test_report_horizons_are_half_one_two_four_seconds_and_the_longest():
+    from crowdflow.evaluate.report import report_horizons
+
+    assert report_horizons([k / 25 for k in range(1, 101)]) == [0.5, 1.0, 2.0, 4.0]
+    assert report_horizons([k / 25 for k in range(1, 56)]) == [0.5, 1.0, 2.0, 2.2]
+    assert report_horizons([0.1, 0.2, 0.3]) == [0.3]

@@ -68,12 +68,15 @@ def test_bad_inputs_are_one_line(trained, args, message):
     assert message in r.output and "Traceback" not in r.output
 
 
-def test_fields_of_another_grid_are_refused(trained, tmp_path):
+def test_a_model_predicts_on_fields_of_another_grid(trained, tmp_path):
     other = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=24, ny=20)
     write_fields(drifting_blob(10, grid=other), tmp_path / "g.nc")
     r = CliRunner().invoke(app, ["predict", "--model", str(trained / "model.pt"), "--fields", str(tmp_path / "g.nc"),
+                                 "--horizon", "0.2s", "--trials", "1", "-o", str(tmp_path / "p.nc"),
                                  "--cache-dir", str(trained / "cache")])
-    assert r.exit_code == 2 and "trained on grid 12 x 10" in r.output
+    assert r.exit_code == 0, r.output
+    pred = xr.open_dataset(tmp_path / "p.nc")
+    assert (pred.sizes["y"], pred.sizes["x"]) == (20, 24)
 
 
 def test_predicted_flow_has_the_flow_h5_layout(tmp_path):
