@@ -131,3 +131,19 @@ def test_a_model_trained_on_one_grid_predicts_on_a_larger_one(tmp_path):
                         mass=np.full_like(u, 6.0))
     with pytest.raises(BadInput, match="trained on fields in m, the fields are in px"):
         m.predict(in_px, 2, np.array([0.1]))
+
+
+def test_a_split_of_whole_files_fits_on_train_runs_and_pools_the_test_runs(tmp_path):
+    from crowdflow.evaluate.run import EvalData, EvalOptions, run_evaluation
+    from crowdflow.io.fields import open_fields
+
+    for k in range(4):
+        crowd_fields(tmp_path / f"r{k}.nc", n=30 + 5 * k)
+    runs = [open_fields(tmp_path / f"r{k}.nc") for k in range(4)]
+    data = EvalData(tests=runs[2:], names=["r2.nc", "r3.nc"], train_fields=runs[:1], val_fields=runs[1:2])
+    rep = run_evaluation(fields=data, options=EvalOptions(horizon_s=0.5, trials=1, cut=1,
+                                                          baselines=("persistence", "damped", "mean-field")))
+    assert rep["split"]["kind"] == "files" and rep["split"]["test"] == [[0, 40], [0, 45]]
+    assert rep["n_starts"] == (40 - 5) + (45 - 5)  # every start of both test runs, pooled
+    assert rep["report_horizons_s"] == [0.5]
+    assert {r["name"] for r in rep["rows"]} == {"persistence", "damped", "mean-field"}

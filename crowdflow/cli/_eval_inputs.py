@@ -5,8 +5,8 @@ Resolution, each choice said on a status line:
 - `--dataset NAME`: the dataset's fields (and flow) through its pipeline (`crowdflow.datasets`),
   in its own split: whole files (train on its train files, fit nothing on its test files) or each
   file in time by its fractions;
-- nothing: the latest `train` artifact; trained with `--dataset`, that dataset as above, else the
-  fields it was trained on; where no model was trained yet, the latest `grid` (or `synth`)
+- nothing: the latest `train` artifact; trained on a dataset's split of whole files, that dataset
+  as above, else the fields it was trained on; where no model was trained yet, the latest `grid` (or `synth`)
   artifact with the baselines alone.
 The flow for Errflow is found the same way: the `extract` artifact a `grid` artifact came from.
 """
@@ -73,7 +73,7 @@ def flow_of(store: Store, fields_entry: Entry) -> Entry | None:
 def _from_cache(store: Store, report) -> EvalInputs:
     model = store.latest("train")
     trained_on = model.manifest.get("params", {}).get("dataset") if model is not None else None
-    if trained_on:
+    if trained_on and model.manifest.get("params", {}).get("roles"):  # a dataset's split of whole files
         report(f"{'eval':<9}<- train {model.short} ({model.manifest.get('label', '')}), trained on dataset "
                f"{trained_on}")
         return _from_dataset(store, trained_on, report, models=[model])

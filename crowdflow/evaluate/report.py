@@ -104,8 +104,10 @@ def errvel_at(row: dict, horizons: Sequence[float], shown: Sequence[float]) -> d
 
 def build_report(rows: Sequence[RowResult], *, fields: xr.Dataset, steps: int, starts: np.ndarray, trials: int,
                  cut: int, split: dict[str, Any], source: dict[str, Any], noise: str | None = None,
-                 robustness: list[dict] | None = None) -> dict[str, Any]:
-    """The versioned report (schema `crowdflow.eval`, version `REPORT_VERSION`)."""
+                 robustness: list[dict] | None = None, px_per_m: float | None = None) -> dict[str, Any]:
+    """The versioned report (schema `crowdflow.eval`, version `REPORT_VERSION`).
+
+    px_per_m: the image scale of px fields (default: their attribute), for the metric conversion."""
     from crowdflow.evaluate.run import frame_rate
 
     fps = frame_rate(fields)
@@ -115,7 +117,7 @@ def build_report(rows: Sequence[RowResult], *, fields: xr.Dataset, steps: int, s
     summaries = [row_summary(r) for r in rows]
     for r in summaries:
         r["at"] = errvel_at(r, horizons, shown)
-    ppm = fields.attrs.get(N.ATTR_PX_PER_M)
+    ppm = px_per_m or fields.attrs.get(N.ATTR_PX_PER_M)
     space = str(fields.attrs.get(N.ATTR_SPACE_UNITS, "px"))
     return {
         "schema": REPORT_SCHEMA, "schema_version": REPORT_VERSION,

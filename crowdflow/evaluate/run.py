@@ -399,9 +399,36 @@ def check_unseen(models: Sequence[Predictor], data: EvalData, tests: list[slice]
                 check_not_fitted(rec, sha, (te.start, te.stop), model=name, fields=fname)
 
 
-def longest_steps(tests: list[xr.Dataset], slices: list[slice], need: int) -> int:
-    """The most predicted frames any test file leaves room for (from one start frame)."""
+def longest_steps(slices: list[slice], need: int) -> int:
+    """The most predicted frames any test part leaves room for (from one start frame, need observed frames)."""
     return max(sl.stop - 1 - max(sl.start, need - 1) for sl in slices)
+
+
+def choose_steps(horizon_s: float | None, ref: xr.Dataset, tests: list[slice], need: int, say) -> int:
+    """Predicted frames: of --horizon, else of `DEFAULT_HORIZON_S` shortened to what the test split allows."""
+    if horizon_s is not None:
+        return horizon_steps(ref, horizon_s)
+    want = horizon_steps(ref, DEFAULT_HORIZON_S)
+    steps = min(want, max(longest_steps(tests, need), 1))
+    if steps < want:
+        say(f"{'eval':<9}[yellow]the test split allows {steps / frame_rate(ref):g} s at most: "
+            f"evaluating to that horizon[/]")
+    return steps
+
+
+def plan_runs(data: EvalData, tests: list[slice], *, steps: int, need: int, options: EvalOptions,
+              flow: FlowFile | None, say) -> list[dict[str, Any]]:
+    """`evaluate_predictors` arguments per test file (files too short for the horizon left out)."""
+    runs = []
+    for d, te, name in zip(data.tests, tests, data.names):
+        if longest_steps([te], need) < steps and len(data.tests) > 1:
+            say(f"{'eval':<9}[yellow]{name} is too short for {steps} frames: left out[/]")
+            continue
+        starts = start_frames(te, steps, n_input_frames=need, stride=options.stride)
+        truth = FlowTruth.open(flow, d, cut=options.cut) if flow is not None and len(data.tests) == 1 else None
+        runs.append(dict(fields=d, starts=starts, steps=steps, trials=options.trials, seed=options.seed,
+                         cut=options.cut, flow=truth))
+    return runs
 
 
 def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options: EvalOptions,
@@ -433,28 +460,11 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
     predictors = [*models, *baselines]
     need = max(max(p.n_input_frames for p in predictors), 1)
     ref = data.tests[0]
-    if options.horizon_s is None:
-        room = longest_steps(data.tests, tests, need)
-        steps = min(horizon_steps(ref, DEFAULT_HORIZON_S), max(room, 1))
-        if steps < horizon_steps(ref, DEFAULT_HORIZON_S):
-            say(f"{'eval':<9}[yellow]the test split allows {steps / frame_rate(ref):g} s at most: "
-                f"evaluating to that horizon[/]")
-    else:
-        steps = horizon_steps(ref, options.horizon_s)
-    rows, starts_all = None, []
+    steps = choose_steps(options.horizon_s, ref, tests, need, say)
     fit_s = fit_predictors(baselines, train, val, report=say)
-    runs = []
-    for d, te, name in zip(data.tests, tests, data.names):
-        if longest_steps([d], [te], need) < steps and len(data.tests) > 1:
-            say(f"{'eval':<9}[yellow]{name} is too short for {steps} frames: left out[/]")
-            continue
-        starts = start_frames(te, steps, n_input_frames=need, stride=options.stride)
-        truth = FlowTruth.open(flow, d, cut=options.cut) if flow is not None and len(data.tests) == 1 else None
-        kw = dict(fields=d, starts=starts, steps=steps, trials=options.trials, seed=options.seed, cut=options.cut,
-                  flow=truth)
-        runs.append(kw)
-        starts_all.append(starts)
-    say(f"{'eval':<9}{len(predictors)} predictors x {sum(len(s) for s in starts_all)} start frames x {steps} "
+    runs = plan_runs(data, tests, steps=steps, need=need, options=options, flow=flow, say=say)
+    n_starts = sum(len(kw["starts"]) for kw in runs)
+    say(f"{'eval':<9}{len(predictors)} predictors x {n_starts} start frames x {steps} "
         f"frames ({steps / frame_rate(ref):g} s)" + (f" on {len(runs)} test files" if len(runs) > 1 else ""))
 
     def evaluate(preds, **extra):
@@ -469,9 +479,9 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
     rows = evaluate(predictors)
     for r in rows:
         r.fit_s = fit_s.get(r.name, 0.0)
-    starts = np.concatenate(starts_all)
+    starts = np.concatenate([kw["starts"] for kw in runs])
     out = build_report(rows, fields=ref, steps=steps, starts=starts, trials=options.trials, cut=options.cut,
-                       split=split, source=source or {})
+                       split=split, source=source or {}, px_per_m=dataset_scale(options.dataset))
     for spec in options.noise:
         noisy = evaluate(predictors, noise=spec, progress_label=f"noise {spec}")
         out["robustness"].append(robustness_entry(f"noise {spec}", noisy, out))
@@ -481,6 +491,17 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
         dropped = evaluate(refit, progress_label=f"drop {frac:g}")
         out["robustness"].append(robustness_entry(f"drop-frames {frac:g} (training)", dropped, out))
     return out
+
+
+def dataset_scale(name: str) -> float | None:
+    """px per m of the videos a dataset's scenes are rendered at (None: no dataset or uncalibrated)."""
+    if not name:
+        return None
+    from crowdflow.datasets import load_dataset
+
+    ds = load_dataset(name)
+    ppm = ds.synth.get("px_per_m", ds.px_per_m) if ds.kind == "trajectories" else ds.px_per_m
+    return float(ppm) if ppm else None
 
 
 def merge_rows(a: RowResult, b: RowResult) -> RowResult:
