@@ -24,6 +24,8 @@ class TrainedModel:
         from crowdflow.learn.assimilate import assimilation_of
         from crowdflow.learn.checkpoint import load_checkpoint
 
+        self.scene_spec = None  # the target's scene (eval sets it from the dataset), else the one trained with
+
         self.path = Path(path)
         self.checkpoint = load_checkpoint(self.path)
         self.name = self.checkpoint.variant.name
@@ -43,7 +45,8 @@ class TrainedModel:
 
         try:
             vel, _, _ = rollout_trials(self.checkpoint, fields.isel({N.DIM_TIME: slice(0, start + 1)}), start,
-                                       np.asarray(times, dtype=float), trials=trials, seed=seed)
+                                       np.asarray(times, dtype=float), trials=trials, seed=seed,
+                                       scene_spec=self.scene_spec)
         except BadInput as exc:
             if "no crowd" not in exc.message:
                 raise
