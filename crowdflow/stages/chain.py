@@ -14,8 +14,9 @@ def dataset_grids(ds, *, store: Store, report: Callable[[str], None] = lambda s:
     """The `grid` artifacts of every video of a dataset, found in the cache or computed.
 
     A video dataset runs extract -> grid on each of its videos; a trajectory scene (demo,
-    bottleneck) first renders its video with `synth`. Returns the grid cache entries in the
-    order of the dataset's videos.
+    bottleneck) first renders its video with `synth`, one video per run where it has several.
+    Returns the grid cache entries in the order of `ds.sources` (its videos or runs), so that
+    entry k is the file `ds.splits.role_of(ds.sources[k])` places.
 
     Args:
         ds: a `crowdflow.datasets.Dataset` whose files are present (see `require_dataset`).
@@ -26,9 +27,9 @@ def dataset_grids(ds, *, store: Store, report: Callable[[str], None] = lambda s:
     if grid_params is None:
         grid_params = grid.Params(dx=float(ds.synth["dx"])) if "dx" in ds.synth else grid.Params()
     if ds.kind == "trajectories":
-        rendered = run(synth.SPEC, {}, synth.Params(scene=ds.name, quiet=True), store=store, force=force,
-                       report=report)
-        videos: list = [rendered.entry]
+        runs = ds.runs if len(ds.runs) > 1 else (None,)
+        videos: list = [run(synth.SPEC, {}, synth.Params(scene=ds.name, run=r, quiet=True), store=store, force=force,
+                            report=report).entry for r in runs]
     else:
         videos = ds.video_paths()
     out = []

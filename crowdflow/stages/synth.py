@@ -27,12 +27,14 @@ class Params:
 
     Attributes:
         scene: a named scene with trajectories (`demo`, `bottleneck`), where no trajectory file is given.
+        run: one trajectory file of a scene of several runs (see `crowdflow.datasets.Dataset.runs`).
         px_per_m, fps, camera, dx, start, duration, margin, seed: see SynthParams.
         traj_fps, unit: frame rate and unit of a headerless trajectory file.
         quiet: no progress bar (does not change the result).
     """
 
     scene: str | None = None
+    run: str | None = None
     px_per_m: float | None = None
     fps: float | None = None
     camera: str | None = None
@@ -70,7 +72,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     geometry = inputs.get("geometry")
     src = resolve_source(traj if traj is not None else params.scene,
                          geometry=Path(geometry) if geometry is not None else None,
-                         traj_fps=params.traj_fps, unit=params.unit)
+                         traj_fps=params.traj_fps, unit=params.unit, run=params.run)
     sp = SynthParams(**{**src.defaults, **params.render()})  # the scene's settings, then the caller's
     cache_params = {**{f: getattr(sp, f) for f in RENDER_PARAMS}, "geometry": src.geometry,
                     "traj_fps": src.traj_fps, "unit": src.unit, "label": src.label, "quiet": params.quiet}
