@@ -129,14 +129,15 @@ def test_cross_behaviour_fits_on_one_run_and_tests_on_every_frame_of_another(tmp
 
 
 def test_pipeline_table_to_options():
-    from crowdflow.evaluate.run import options_from_table
+    from crowdflow.stages import eval as stage
+    from crowdflow.stages import make_params
 
-    o = options_from_table({"horizon": "500ms", "trials": 3, "baselines": ["persistence", "mean-field"],
-                            "noise": "gaussian:0.1", "drop_frames": 0.5})
+    o = make_params(stage.Params, {"horizon": "500ms", "trials": 3, "baselines": ["persistence", "mean-field"],
+                                   "noise": "gaussian:0.1", "drop_frames": 0.5}, stage="eval").options()
     assert (o.horizon_s, o.trials, o.baselines, o.noise, o.drop_frames) == (
         0.5, 3, ("persistence", "mean-field"), ("gaussian:0.1",), (0.5,))
     with pytest.raises(BadInput, match="unknown key"):
-        options_from_table({"horizont": "2s"})
+        make_params(stage.Params, {"horizont": "2s"}, stage="eval")
 
 
 def test_noise_terms_follow_the_paper_definitions():

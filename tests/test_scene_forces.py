@@ -17,7 +17,8 @@ from crowdflow.cache import default_store
 from crowdflow.learn.checkpoint import load_checkpoint
 from crowdflow.learn.predict import rollout_trials
 from crowdflow.learn.scene import build_scene, dataset_scene
-from crowdflow.learn.stages import run_train
+from crowdflow.stages import run
+from crowdflow.stages import train as train_stage
 from crowdflow.mpm.grid import GridSpec
 
 GRID = GridSpec(x0=0.0, y0=0.0, dx=20.0, nx=14, ny=14)  # `grid --dx 20` of the demo video
@@ -38,8 +39,9 @@ def trained(tmp_path_factory):
     """A `fluid` model trained on the demo scene (the people push down into the wall beside the door)."""
     tmp = tmp_path_factory.mktemp("scene")
     write_fields(room_fields(30.0, 40.0), tmp / "fields.nc")
-    res = run_train([tmp / "fields.nc"], {"model": "fluid", "epochs": 1, "clips_per_epoch": 2, "clip": 0.4,
-                                          "radius": 8, "dataset": "demo"}, store=default_store(tmp / "cache"))
+    res = run(train_stage.SPEC, {"fields": [tmp / "fields.nc"]},
+              train_stage.Params(model="fluid", epochs=1, clips_per_epoch=2, clip=0.4, radius=8, dataset="demo"),
+              store=default_store(tmp / "cache"))
     return load_checkpoint(res.output("model.pt"))
 
 
@@ -83,7 +85,8 @@ def test_fields_of_another_video_are_one_line(tmp_path):
     write_fields(room_fields(30.0, 40.0, n=10, frame={"frame_width": 320.0, "frame_height": 240.0}),
                  tmp_path / "other.nc")
     with pytest.raises(BadInput, match="not of the video synth renders for dataset 'demo'.*cannot be placed"):
-        run_train([tmp_path / "other.nc"], {"model": "fluid", "dataset": "demo"}, store=default_store(tmp_path / "c"))
+        run(train_stage.SPEC, {"fields": [tmp_path / "other.nc"]}, train_stage.Params(model="fluid", dataset="demo"),
+            store=default_store(tmp_path / "c"))
 
 
 def test_metres_fields_take_the_geometry_as_it_is():

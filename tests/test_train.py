@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -212,19 +213,21 @@ def test_a_masked_frame_drops_out_of_the_loss():
 def test_the_split_trained_with_is_saved_in_the_model(tmp_path):
     from crowdflow.cache import default_store
     from crowdflow.cache.hashing import hash_file
-    from crowdflow.learn.stages import run_train
+    from crowdflow.stages import run
+    from crowdflow.stages import train as stage
 
     paths = []
     for k in range(3):
         paths.append(tmp_path / f"run{k}.nc")
         write_fields(drifting_blob(20 + 5 * k), paths[-1])
     store = default_store(tmp_path / "cache")
-    params = {"model": "fluid", "epochs": 1, "radius": 0.3, "clip": 0.3, "clips_per_epoch": 2}
-    by_time = load_checkpoint(run_train(paths[:1], params, store=store).primary).split_record()
+    params = stage.Params(model="fluid", epochs=1, radius=0.3, clip=0.3, clips_per_epoch=2)
+    by_time = load_checkpoint(run(stage.SPEC, {"fields": paths[:1]}, params, store=store).primary).split_record()
     assert by_time.kind == "time" and [(p.role, p.start, p.stop) for p in by_time.parts] == [
         ("train", 0, 12), ("val", 12, 16), ("test", 16, 20)]
     assert by_time.parts[0].sha == hash_file(paths[0])
-    by_run = load_checkpoint(run_train(paths, {**params, "roles": ["train", "val", "test"]}, store=store).primary)
+    by_run = load_checkpoint(run(stage.SPEC, {"fields": paths}, replace(params, roles=("train", "val", "test")),
+                                 store=store).primary)
     rec = by_run.split_record()
     assert rec.kind == "files" and [(p.name, p.role, p.stop) for p in rec.parts] == [
         ("run0.nc", "train", 20), ("run1.nc", "val", 25), ("run2.nc", "test", 30)]

@@ -67,12 +67,14 @@ class StageContext:
         params: the stage parameters (result-changing and not).
         out_dir: the (temporary) folder to write the outputs into.
         keys: name -> content hash or cache key of each input.
+        report: the status-line printer of the run (lines a long stage says while it works).
     """
 
     inputs: dict[str, Any]
     params: dict[str, Any]
     out_dir: Path
     keys: dict[str, Any] = field(default_factory=dict)
+    report: Callable[[str], None] = lambda line: None
 
     def output(self, name: str) -> Path:
         return self.out_dir / name
@@ -248,7 +250,7 @@ def run_stage(
             tmp = store.tempdir(stage.name, key)
             try:
                 ctx = StageContext(inputs={k: _resolve(v) for k, v in inputs.items()}, params=params, out_dir=tmp,
-                                   keys=input_keys)
+                                   keys=input_keys, report=say)
                 meta = stage.fn(ctx) or {}
                 missing = [name for name in stage.outputs if not (tmp / name).is_file()]
                 if missing:

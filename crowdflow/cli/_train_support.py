@@ -1,73 +1,51 @@
-"""The one library call behind each of `crowdflow train` and `crowdflow predict`: resolve inputs, run the stage."""
+"""`crowdflow train` beyond one stage run: a dataset's whole chain first, and `--select` over the ladder."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
-from crowdflow.cache.stage import upstream
-from crowdflow.errors import BadInput
-from crowdflow.learn.stages import run_predict, run_train
-from crowdflow.learn.variants import load_variant
 from crowdflow.ui import say
 
 
-def dataset_fields(name: str, store) -> tuple[list, float | None]:
-    """Grid artifacts for every video of a dataset (found in the cache or computed), and its radius."""
-    from crowdflow.datasets import require_dataset
-    ds = require_dataset(name)
-    try:
-        from crowdflow.stages.chain import dataset_grids
-    except ImportError:
-        raise BadInput(f"--dataset {name}: resolving a dataset's extract and grid chain is not available yet",
-                       "run `crowdflow extract` and `crowdflow grid` on its videos and pass --fields") from None
-    return dataset_grids(ds, store=store, report=say), ds.particle_radius
-
-
-def train_from_cli(*, fields: list[Path], dataset: str | None, model: str, epochs: int, clip: str | None,
-                   radius: float | None, drop_frames: float, lr: float | None, clips_per_epoch: int | None,
-                   device: str, seed: int, resume: Path | None, store, force: bool, output: Path | None,
-                   select: bool = False):
+def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: Path | None, store, force: bool,
+                   output: Path | None, select: bool = False):
+    """Train on --fields and/or a dataset's gridded videos (its chain found in the cache or run)."""
     from crowdflow.learn.model import CrowdMPM, DataScales
-    from crowdflow.durations import optional_duration
-    variant = load_variant(model)
-    clip_s = optional_duration(clip, what="--clip")
-    if epochs < 1:
-        raise BadInput(f"--epochs {epochs} must be >= 1")
-    from crowdflow.learn.train import resolve_device
-    resolve_device(device)
+    from crowdflow.learn.variants import load_variant
+    from crowdflow.stages import run
+    from crowdflow.stages import train as stage
+
     inputs: list = list(fields)
     if dataset:
-        grids, ds_radius = dataset_fields(dataset, store)
-        inputs += grids
-        radius = radius or ds_radius
-    if not inputs:  # a bare `crowdflow train` takes the latest grid artifact and says which
-        inputs = [upstream(store, "grid", for_stage="train", report=say,
-                           hint="run `crowdflow grid` first, or pass --fields FIELDS.nc or --dataset NAME")]
+        from crowdflow.datasets import require_dataset
+        from crowdflow.stages.chain import dataset_grids
+        ds = require_dataset(dataset)
+        inputs += dataset_grids(ds, store=store, report=say)
+        if params.radius is None and ds.particle_radius:
+            params = replace(params, radius=ds.particle_radius)
+    variant = load_variant(params.model)
     n = CrowdMPM(variant, DataScales(radius=1.0, velocity_scale=1.0)).n_params
     say(f"train    {variant.name}: {n:,} parameters (the paper's full model: 3.06 M)")
-    params = {"model": model, "epochs": epochs, "seed": seed, "radius": radius, "clip": clip_s,
-              "drop_frames": drop_frames, "lr": lr, "clips_per_epoch": clips_per_epoch, "dataset": dataset or "",
-              "device": device}
-    if resume:
-        params["resume"] = str(resume)
+    given = {"fields": inputs or None, "resume": resume}
     if select:
-        return select_from_cli(inputs, params, store=store, force=force, output=output)
-    result = run_train(inputs, params, store=store, force=force, out=output, report=say)
-    meta = result.entry.manifest.get("meta", {})
-    say(f"train    best epoch {meta.get('best_epoch', -1) + 1}: val loss {meta.get('best_val', float('nan')):.4g}, "
-        f"Errvel {meta.get('val_errvel') or float('nan'):.4g}")
+        return select_from_cli(given, params, store=store, force=force, output=output)
+    result = run(stage.SPEC, given, params, store=store, force=force, out=output, report=say)
+    stage.SPEC.show(result)
     return result
 
 
-def select_from_cli(inputs: list, params: dict, *, store, force: bool, output: Path | None):
+def select_from_cli(given: dict, params, *, store, force: bool, output: Path | None):
     """`train --select`: train every variant of the ladder, keep the simplest within 2 % of the best."""
     from crowdflow.cache.stage import place_output
     from crowdflow.evaluate.select import LADDER, render_selection, select_variant
+    from crowdflow.stages import run
+    from crowdflow.stages import train as stage
     from crowdflow.ui import console
 
     results, errvel, n_params = {}, {}, {}
     for name in LADDER:
-        r = run_train(inputs, {**params, "model": name}, store=store, force=force, report=say)
+        r = run(stage.SPEC, given, replace(params, model=name), store=store, force=force, report=say)
         meta = r.entry.manifest.get("meta", {})
         results[name] = r
         errvel[name] = meta.get("val_errvel") if meta.get("val_errvel") is not None else float("nan")
@@ -79,16 +57,3 @@ def select_from_cli(inputs: list, params: dict, *, store, force: bool, output: P
         place_output(results[sel.chosen].primary, output)
         say(f"{'':<9}-> {output}")
     return results[sel.chosen]
-
-
-def predict_from_cli(*, model: Path | None, fields: Path | None, start: str, horizon: str, times: str | None,
-                     trials: int, flow: bool, seed: int, store, force: bool, output: Path | None):
-    from crowdflow.durations import parse_duration
-    from crowdflow.learn.predict import prediction_times
-
-    parse_duration(start, what="--start", zero=True)  # bad times are reported before inputs are looked for
-    prediction_times(horizon=horizon, times=times, frame_dt=1.0)
-    model_in = model if model is not None else upstream(store, "train", for_stage="predict", report=say)
-    fields_in = fields if fields is not None else upstream(store, "grid", for_stage="predict", report=say)
-    params = {"start": start, "horizon": horizon, "times": times, "trials": trials, "seed": seed, "flow": flow}
-    return run_predict(model_in, fields_in, params, store=store, force=force, out=output, report=say)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -64,36 +65,30 @@ def eval_(
     """Evaluate trained models and baselines on every start frame of the test split."""
     from crowdflow.cache import default_store
     from crowdflow.cache.stage import check_writable_output, place_output
-    from crowdflow.evaluate.baselines import parse_baselines
-    from crowdflow.durations import parse_duration
-    from crowdflow.evaluate.run import EvalOptions, print_report, run_eval
-    from crowdflow.cli._eval_inputs import resolve_eval_inputs
+    from crowdflow.stages import eval as stage
+    from crowdflow.stages import run
+    from crowdflow.stages.eval_inputs import resolve_eval_inputs
 
-    options = EvalOptions(horizon_s=None if horizon is None else parse_duration(horizon, what="--horizon"),
-                          trials=trials, seed=seed,
-                          baselines=tuple(parse_baselines(baselines)), cut=boundary_cells, stride=stride,
-                          noise=tuple(noise or ()), drop_frames=tuple(drop_frames or ()),
-                          split=None if split is None else parse_split(split)).check()
+    params = stage.Params(horizon=horizon, trials=trials, seed=seed, baselines=baselines, boundary_cells=boundary_cells,
+                          stride=stride, noise=tuple(noise or ()), drop_frames=tuple(drop_frames or ()),
+                          split=None if split is None else parse_split(split))
     for p in (csv_out, plot):
         if p is not None:
             check_writable_output(p)
     store = default_store(cache_dir)
-    inputs = resolve_eval_inputs(store, dataset=dataset, models=model or [], fields=fields, flow=flow,
-                                 train_fields=train_fields, report=say)
-    if inputs.dataset:
-        from dataclasses import replace
-        options = replace(options, dataset=inputs.dataset)
-    result = run_eval(fields=inputs.fields, flow=inputs.flow, models=inputs.models,
-                      train_fields=inputs.train_fields, val_fields=inputs.val_fields, options=options,
-                      store=store, force=force,
-                      out=json_out, label=inputs.label, report=say)
-    print_report(result)
+    found = resolve_eval_inputs(store, dataset=dataset, models=model or [], fields=fields, flow=flow,
+                                train_fields=train_fields, report=say)
+    if found.dataset:
+        params = replace(params, dataset=found.dataset)
+    inputs = {"fields": found.fields, "flow": found.flow, "models": found.models,
+              "train_fields": found.train_fields, "val_fields": found.val_fields}
+    result = run(stage.SPEC, inputs, params, store=store, force=force, out=json_out, report=say)
+    stage.SPEC.show(result)
     for p, name in ((csv_out, "metrics.csv"), (plot, "curves.png")):
         if p is not None:
             place_output(result.output(name), p)
             say(f"{'':<9}-> {p}")
     say(f"{'':<9}report in {result.entry.path}")
-
 
 def register(app: typer.Typer) -> None:
     app.command("eval")(eval_)

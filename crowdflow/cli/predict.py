@@ -7,6 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from crowdflow.ui import say
 from crowdflow.cli.options import CacheDir, Force, Output
 
 ORDER = 40
@@ -31,6 +32,9 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Predict u, v, mass at any times from ONE observed frame; trajectories of the people too."""
         from crowdflow.cache import default_store
-        from crowdflow.cli._train_support import predict_from_cli
-        predict_from_cli(model=model, fields=fields, start=start, horizon=horizon, times=times, trials=trials,
-                         flow=flow, seed=seed, store=default_store(cache_dir), force=force, output=output)
+        from crowdflow.stages import predict as stage
+        from crowdflow.stages import run
+
+        params = stage.Params(start=start, horizon=horizon, times=times, trials=trials, seed=seed, flow=flow)
+        run(stage.SPEC, {"model": model, "fields": fields}, params, store=default_store(cache_dir), force=force,
+            out=output, report=say)

@@ -42,6 +42,9 @@ def register(app: typer.Typer) -> None:
         """Train CrowdMPM: MSE on grid velocities over observed frames, staged, best checkpoint kept."""
         from crowdflow.cache import default_store
         from crowdflow.cli._train_support import train_from_cli
-        train_from_cli(fields=fields or [], dataset=dataset, model=model, epochs=epochs, clip=clip, radius=radius,
-                       drop_frames=drop_frames, lr=lr, clips_per_epoch=clips_per_epoch, device=device, seed=seed,
-                       resume=resume, store=default_store(cache_dir), force=force, output=output, select=select)
+        from crowdflow.stages import train as stage
+
+        params = stage.Params(model=model, epochs=epochs, seed=seed, radius=radius, clip=clip, drop_frames=drop_frames,
+                              lr=lr, clips_per_epoch=clips_per_epoch, dataset=dataset or "", device=device)
+        train_from_cli(fields=fields or [], dataset=dataset, params=params, resume=resume,
+                       store=default_store(cache_dir), force=force, output=output, select=select)

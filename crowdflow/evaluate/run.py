@@ -5,25 +5,20 @@ test split whose horizon fits in it (frames s+1 .. s+n predicted, n = horizon x 
 the squared errors (see `crowdflow.evaluate.metrics`) into curves over horizons, per trial.
 `run_evaluation` fits the baselines, evaluates them beside the trained models and adds the
 robustness conditions; the report itself (JSON, CSV, PNG, tables) is `crowdflow.evaluate.report`.
-`EVAL` is the cached `eval` stage; `run_eval` is what the CLI and the pipeline call.
+The cached `eval` stage is crowdflow.stages.eval.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
-import json
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import xarray as xr
 
-from crowdflow.cache.stage import Stage, StageResult, run_stage
-from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput, NumericalError
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
@@ -31,11 +26,9 @@ from crowdflow.io.flowfile import FlowFile
 from crowdflow.io.framerate import frame_rate
 from crowdflow.evaluate import metrics as M
 from crowdflow.evaluate.baselines import DEFAULT_BASELINES
-from crowdflow.evaluate.report import (METRICS, RowResult, build_report, render_robustness, render_table,
-                                         robustness_entry, write_report)
+from crowdflow.evaluate.report import METRICS, RowResult, build_report, robustness_entry
 from crowdflow.evaluate.noise import add_noise
 from crowdflow.evaluate.predictor import Predictor
-from crowdflow.evaluate.trained import load_model, unique_names
 
 def horizon_steps(fields: xr.Dataset, horizon_s: float) -> int:
     """Number of predicted frames of a horizon in seconds (at least one)."""
@@ -492,144 +485,3 @@ def scene_for(p: Predictor, fields: xr.Dataset, dataset: str) -> None:
 
     p.scene_spec = dataset_scene(dataset, fields, where="the test fields")
 
-
-# --- the cached `eval` stage ----------------------------------------------------------------
-
-EVAL_FILES = ("metrics.json", "metrics.csv", "curves.csv", "curves.png")
-
-
-def _input_path(value: Any) -> Path:
-    """A stage input as a file path: a Path as is, a cache Entry as its primary output."""
-    from crowdflow.cache.store import Entry
-
-    if isinstance(value, Entry):
-        for name in ("fields.nc", "truth.nc"):  # grid's and synth's fields, where the entry has them
-            if (value.path / name).is_file():
-                return value.path / name
-        return value.path / value.manifest["primary"]
-    return Path(value)
-
-
-def _as_list(value: Any) -> list:
-    return [] if value is None else list(value) if isinstance(value, list) else [value]
-
-
-def _eval_fn(ctx, report=None) -> dict[str, Any]:
-    """The stage function: read the inputs, evaluate, write the report files (report: status lines)."""
-    from crowdflow.cache.hashing import hash_file
-    from crowdflow.io.fields import open_fields
-    from crowdflow.io.flowfile import open_flow
-
-    tests = [_input_path(v) for v in _as_list(ctx.inputs["fields"])]
-    data = EvalData(tests=[open_fields(p) for p in tests], ids=[hash_file(p) for p in tests],
-                    names=[_name(p) for p in tests],
-                    train_fields=[open_fields(_input_path(v)) for v in _as_list(ctx.inputs.get("train_fields"))],
-                    val_fields=[open_fields(_input_path(v)) for v in _as_list(ctx.inputs.get("val_fields"))])
-    models = unique_names([load_model(_input_path(m)) for m in ctx.inputs.get("models", [])])
-    flow = open_flow(_input_path(ctx.inputs["flow"])) if "flow" in ctx.inputs else None
-    source = {k: (str(_input_path(v)) if not isinstance(v, list) else [str(_input_path(x)) for x in v])
-              for k, v in ctx.inputs.items()}
-    try:
-        rep = run_evaluation(fields=data, options=EvalOptions.from_params(ctx.params), models=models,
-                             flow=flow, source=source, report=report)
-    finally:
-        if flow is not None:
-            flow.close()
-    write_report(rep, ctx.out_dir)
-    return {"rows": {r["name"]: (r["errvel"] or {}).get("mean") for r in rep["rows"]},
-            "horizon_s": rep["horizon_s"], "n_starts": rep["n_starts"]}
-
-
-def _name(path: Path) -> str:
-    """A fields file's name for messages: a cache entry's fields.nc as `KEY8/fields.nc`."""
-    return f"{path.parent.name[:8]}/{path.name}" if path.name in ("fields.nc", "truth.nc") else path.name
-
-
-EVAL = Stage(name="eval", version=2, fn=_eval_fn, outputs=EVAL_FILES)
-
-
-def run_eval(*, fields: Path | Any, options: EvalOptions, store, flow: Path | Any | None = None,
-             models: Sequence[Path | Any] = (), train_fields: Path | Any | None = None,
-             val_fields: Sequence[Path | Any] = (), force: bool = False, out: Path | None = None, label: str = "",
-             report=None) -> StageResult:
-    """Run `eval` through the cache (what the CLI and the pipeline call).
-
-    Args:
-        fields: the fields to evaluate on (a fields.nc path or a cache Entry of grid / synth), or a
-            list of them (a dataset's test files: errors pooled over them).
-        options: what to evaluate (horizon, trials, baselines, robustness conditions, split).
-        store: the cache; flow: flow.h5 (path or extract Entry) for Errflow, or None.
-        models: trained models (model.pt paths or train Entries), each a row.
-        train_fields: fields to fit the baselines on: one file (cross-behaviour: its train part in
-            time) or, with val_fields, a list of whole training files (a dataset's split of files).
-        val_fields: whole validation files of a dataset's split of files.
-        out: also place metrics.json here.
-    """
-    from crowdflow.cache.stage import Artifact, FileInput
-    from crowdflow.cache.store import Entry
-
-    def wrap(v):
-        return Artifact(v) if isinstance(v, Entry) else FileInput(Path(v))
-
-    def wrap_all(v):
-        return [wrap(x) for x in v] if isinstance(v, (list, tuple)) else wrap(v)
-
-    options.check()
-    inputs: dict[str, Any] = {"fields": wrap_all(fields)}
-    if flow is not None:
-        inputs["flow"] = wrap(flow)
-    if models:
-        inputs["models"] = [wrap(m) for m in models]
-    if train_fields is not None:
-        inputs["train_fields"] = wrap_all(train_fields)
-    if val_fields:
-        inputs["val_fields"] = [wrap(v) for v in val_fields]
-    if not label:
-        first = fields[0] if isinstance(fields, (list, tuple)) else fields
-        label = first.manifest.get("label", "") if isinstance(first, Entry) else Path(first).name
-    params = options.to_params()
-    stage = dataclasses.replace(EVAL, fn=functools.partial(_eval_fn, report=report))  # same name, version: same key
-    return run_stage(stage, inputs=inputs, params=params, store=store, force=force, out=out, label=label,
-                     report=report)
-
-
-# --- for pipelines: a [[stage]] table -> options; the printed report ---------------------------
-
-_TABLE_KEYS = ("horizon", "trials", "seed", "baselines", "boundary_cells", "stride", "noise", "drop_frames", "split")
-
-
-def options_from_table(table: dict[str, Any]) -> EvalOptions:
-    """EvalOptions from a pipeline's eval table (keys as the CLI's options; unknown keys are a BadInput).
-
-    Example: `{"horizon": "2s", "trials": 10, "baselines": "all", "noise": ["gaussian:0.1"]}`.
-    """
-    from crowdflow.evaluate.baselines import parse_baselines
-
-    unknown = sorted(set(table) - set(_TABLE_KEYS))
-    if unknown:
-        raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage 'eval'", f"valid keys: {', '.join(_TABLE_KEYS)}")
-    base = table.get("baselines", "all")
-    base = ",".join(base) if isinstance(base, (list, tuple)) else base
-    noise = table.get("noise", ())
-    drop = table.get("drop_frames", ())
-    horizon = table.get("horizon")
-    split = table.get("split")
-    return EvalOptions(horizon_s=None if horizon is None else parse_duration(horizon, what="horizon"),
-                       trials=int(table.get("trials", 10)),
-                       seed=int(table.get("seed", 0)), baselines=tuple(parse_baselines(base)),
-                       cut=int(table.get("boundary_cells", M.BOUNDARY_CELLS)), stride=int(table.get("stride", 1)),
-                       noise=tuple([noise] if isinstance(noise, str) else noise),
-                       drop_frames=tuple(float(x) for x in ([drop] if isinstance(drop, (int, float)) else drop)),
-                       split=None if split is None else tuple(float(x) for x in split)).check()
-
-
-def print_report(result: StageResult) -> dict[str, Any]:
-    """Print an eval artifact's table (and robustness table); returns the report."""
-    from crowdflow.ui import console
-
-    report = json.loads(result.primary.read_text())
-    console.print(render_table(report))
-    rob = render_robustness(report)
-    if rob is not None:
-        console.print(rob)
-    return report

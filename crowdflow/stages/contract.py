@@ -50,11 +50,13 @@ class Slot:
 
 @dataclass(frozen=True)
 class Prepared:
-    """What `prepare` hands the cache: inputs to hash, parameters of the key, a label."""
+    """What `prepare` hands the cache: inputs to hash, parameters of the key, a label, and the
+    outputs where a parameter decides them (predict's optional flow; None: the stage's)."""
 
     inputs: dict[str, Any]
     params: dict[str, Any]
     label: str = ""
+    outputs: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -139,14 +141,13 @@ def resolve_inputs(spec: StageSpec, given: Mapping[str, Any], params: Any, *, st
         if slot.many and value is not None and not isinstance(value, (list, tuple)):
             value = [value]
         if value is None or (slot.many and not value):
-            if not slot.upstream:
-                if slot.required:
-                    raise BadInput(f"stage '{spec.name}' needs its input `{slot.name}`", slot.hint or "give its path")
-                continue
-            if earlier is not None:
+            value = None
+            if slot.upstream and earlier is not None:
                 value = _from_earlier(slot, earlier, spec.name)
-            elif slot.required:
+            elif slot.upstream and slot.required:
                 value = upstream(store, slot.upstream[0], for_stage=spec.name, report=report, hint=slot.hint or None)
+            elif slot.required:
+                raise BadInput(f"stage '{spec.name}' needs its input `{slot.name}`", slot.hint or "give its path")
             if value is None:
                 continue
             if slot.many:
@@ -177,7 +178,8 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
         out = check_output_folder(out) if spec.folder_output else check_writable_output(out)
     resolved = resolve_inputs(spec, inputs, params, store=store, report=report, earlier=earlier)
     prep = spec.prepare(resolved, params)
-    result = run_stage(spec.stage, inputs=prep.inputs, params=prep.params, store=store, force=force,
+    stage = spec.stage if prep.outputs is None else dataclasses.replace(spec.stage, outputs=prep.outputs)
+    result = run_stage(stage, inputs=prep.inputs, params=prep.params, store=store, force=force,
                        label=prep.label, report=report)
     if out is not None:
         if spec.folder_output:

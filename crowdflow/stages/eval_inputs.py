@@ -107,11 +107,8 @@ def _from_dataset(store: Store, name: str, report, models: list | None = None) -
     from crowdflow.datasets import require_dataset
 
     ds = require_dataset(name)
-    try:
-        from crowdflow.stages.chain import dataset_grids
-    except ImportError:
-        raise BadInput(f"--dataset {name}: resolving a dataset's extract and grid chain is not available yet",
-                       "run `crowdflow extract` and `crowdflow grid` on its videos and pass --fields") from None
+    from crowdflow.stages.chain import dataset_grids
+
     grids = list(dataset_grids(ds, store=store, report=report))
     if not grids:
         raise BadInput(f"--dataset {name} resolved to no gridded video", "check `crowdflow datasets`")

@@ -1,0 +1,110 @@
+"""What training reads from its fields files: the split, the default radius, the dataset's scene.
+
+Train/validation split (`crowdflow.learn.splits`): a dataset with splits of whole files (the drill
+datasets' videos, the runs of `juelich-uo`) trains on its train files and validates on its val
+files; otherwise each fields file is split in time by the dataset's fractions (default 60 % / 20 %
+/ 20 %: train, validation, test; the test part is left for `eval`). The split is saved in model.pt
+(files by content hash, roles, frame ranges) so `eval` never scores a model on frames it was
+fitted on. Same inputs and parameters: a cache hit.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import xarray as xr
+
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+from crowdflow.io.fields import open_fields
+from crowdflow.learn.data import series_from_fields
+from crowdflow.learn.splits import DEFAULT_FRACTIONS, SplitRecord, files_record, time_record
+
+FIELDS_FILE = "fields.nc"
+SPLIT = DEFAULT_FRACTIONS
+
+
+def split_record(paths: list[Path], *, fractions=SPLIT, roles: list[str] | None = None,
+                 dataset: str = "") -> SplitRecord:
+    """The split of these fields files: whole files by `roles` (one per file), else each cut in time."""
+    from crowdflow.cache.hashing import hash_file
+
+    files = []
+    for p in paths:
+        ds = open_fields(p)
+        name = f"{p.parent.name[:8]}/{p.name}" if p.name == FIELDS_FILE else p.name  # a cache entry's fields.nc
+        files.append((name, hash_file(p), int(ds.sizes[N.DIM_TIME])))
+    if roles:
+        if "train" not in roles:
+            raise BadInput("the split has no training file", "put at least one file in the dataset's train split")
+        return files_record(files, list(roles), dataset=dataset)
+    return time_record(files, tuple(float(f) for f in fractions), dataset=dataset)
+
+
+def split_series(paths: list[Path], *, drop_frames: float, seed: int, record: SplitRecord | None = None):
+    """(train, val) FieldSeries of the record's train and val parts (default: each file split in time 60/20/20)."""
+    from crowdflow.cache.hashing import hash_file
+
+    record = record or split_record(paths)
+    by_sha = {hash_file(p): p for p in paths}
+    tr, va = [], []
+    for k, part in enumerate(record.parts):
+        if part.role == "test":
+            continue
+        p = by_sha[part.sha]
+        ds = open_fields(p).isel({N.DIM_TIME: slice(part.start, part.stop)})
+        if part.role == "train":
+            if part.stop - part.start < 2:
+                raise BadInput(f"{p} has {part.stop - part.start} training frames: too few to train on",
+                               "grid a longer video (at least 5 frames)")
+            tr.append(series_from_fields(ds, label=f"{part.name}[train]", drop_frames=drop_frames, seed=seed + k))
+        elif part.stop - part.start >= 2:
+            va.append(series_from_fields(ds, label=f"{part.name}[val]"))
+    return tr, va
+
+
+def dataset_split(name: str, n_fields: int) -> tuple[tuple[float, float, float], list[str] | None]:
+    """A dataset's own split for its `n_fields` gridded files (in `Dataset.sources` order):
+    (time fractions, roles per file or None)."""
+    if not name:
+        return SPLIT, None
+    from crowdflow.datasets import load_dataset
+    ds = load_dataset(name)
+    if not ds.splits.by_video:
+        return ds.splits.fractions(), None
+    if n_fields != len(ds.sources):
+        raise BadInput(f"dataset '{name}' splits {len(ds.sources)} files into train / val / test, "
+                       f"but train was given {n_fields} fields files",
+                       f"train with --dataset {name} alone (its files in order), or pass --fields without --dataset")
+    return SPLIT, [ds.splits.role_of(s) or "test" for s in ds.sources]
+
+
+def default_radius(paths: list[Path]) -> float:
+    """Without --radius: 0.2 m in metres, else 0.2 m at the fields' px_per_m, else 10 px."""
+    ds = xr.open_dataset(paths[0], engine="netcdf4")
+    try:
+        if ds.attrs.get(N.ATTR_SPACE_UNITS) == "m":
+            return 0.2
+        ppm = ds.attrs.get(N.ATTR_PX_PER_M)
+        return 0.2 * float(ppm) if ppm else 10.0
+    finally:
+        ds.close()
+
+
+def scene_of_dataset(name: str, paths: list[Path]):
+    """The dataset's scene (walls, exits, body force) in the fields' units; None without a dataset or geometry.
+
+    Every fields file must take the same placement (BadInput where the walls cannot be placed).
+    """
+    if not name:
+        return None
+    from crowdflow.learn.scene import dataset_scene
+    specs = []
+    for path in paths:
+        ds = open_fields(path)
+        specs.append(dataset_scene(name, ds, where=f"fields {path.name}"))
+    if any(sp != specs[0] for sp in specs[1:]):
+        raise BadInput(f"the fields of dataset '{name}' place its geometry differently",
+                       "grid every video of the dataset on the same frame and units")
+    return specs[0]
+

@@ -1,0 +1,148 @@
+"""`eval`: fields (and flow, models) in, Errvel / Errflow of every predictor out.
+
+Outputs: metrics.json (primary), metrics.csv, curves.csv, curves.png (crowdflow.evaluate). Where
+the user names little, `crowdflow.stages.eval_inputs` finds what to evaluate (a dataset, the
+latest model and the fields it was trained on, or the latest fields).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from crowdflow.cache.hashing import hash_file
+from crowdflow.cache.stage import Stage, StageContext, StageResult
+from crowdflow.durations import parse_duration
+from crowdflow.evaluate import metrics as M
+from crowdflow.evaluate.baselines import parse_baselines
+from crowdflow.evaluate.report import render_robustness, render_table, write_report
+from crowdflow.evaluate.run import EvalData, EvalOptions, run_evaluation
+from crowdflow.evaluate.trained import load_model, unique_names
+from crowdflow.io.fields import open_fields
+from crowdflow.io.flowfile import open_flow
+from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, label_of
+
+EVAL_FILES = ("metrics.json", "metrics.csv", "curves.csv", "curves.png")
+FIELD_FILES = ("fields.nc", "truth.nc")  # grid's and synth's fields
+
+
+@dataclass(frozen=True, kw_only=True)
+class Params:
+    """Parameters of `eval`, named as its options.
+
+    Attributes:
+        horizon: longest horizon (s, or `2s`; None: 4 s or the longest the test split allows).
+        trials: stochastic trials; seed: base seed.
+        baselines: `all`, `none` or comma-separated names (or a list of them).
+        boundary_cells: cells left out at the boundary; stride: every stride-th start frame.
+        noise: noise specs (robustness conditions); drop_frames: fractions of training frames dropped.
+        split: (train, val, test) fractions in time (None: the model's own, else the dataset's).
+        dataset: the dataset evaluated on ("" for plain files).
+    """
+
+    horizon: float | str | None = None
+    trials: int = 10
+    seed: int = 0
+    baselines: str | tuple[str, ...] = "all"
+    boundary_cells: int = M.BOUNDARY_CELLS
+    stride: int = 1
+    noise: str | tuple[str, ...] = ()
+    drop_frames: float | tuple[float, ...] = ()
+    split: tuple[float, ...] | None = None
+    dataset: str = ""
+
+    def __post_init__(self) -> None:
+        self.options()  # every value checked before anything is hashed
+
+    def options(self) -> EvalOptions:
+        base = ",".join(self.baselines) if isinstance(self.baselines, (list, tuple)) else self.baselines
+        noise = (self.noise,) if isinstance(self.noise, str) else tuple(self.noise)
+        drop = (self.drop_frames,) if isinstance(self.drop_frames, (int, float)) else tuple(self.drop_frames)
+        return EvalOptions(horizon_s=None if self.horizon is None else parse_duration(self.horizon, what="--horizon"),
+                           trials=int(self.trials), seed=int(self.seed), baselines=tuple(parse_baselines(base)),
+                           cut=int(self.boundary_cells), stride=int(self.stride), noise=noise,
+                           drop_frames=tuple(float(x) for x in drop),
+                           split=None if self.split is None else tuple(float(x) for x in self.split),
+                           dataset=self.dataset).check()
+
+
+def _path(value: Any) -> Path:
+    """A stage input as a file: a Path as is, a cache entry's fields (grid, synth) or primary output."""
+    if isinstance(value, Path):
+        return value
+    for name in FIELD_FILES:
+        if (value.path / name).is_file():
+            return value.path / name
+    return value.path / value.manifest["primary"]
+
+
+def _as_list(value: Any) -> list:
+    return [] if value is None else list(value) if isinstance(value, list) else [value]
+
+
+def _name(path: Path) -> str:
+    """A fields file's name for messages: a cache entry's fields.nc as `KEY8/fields.nc`."""
+    return f"{path.parent.name[:8]}/{path.name}" if path.name in FIELD_FILES else path.name
+
+
+def _compute(ctx: StageContext) -> dict[str, Any]:
+    """Read the inputs, evaluate, write the report files."""
+    tests = [_path(v) for v in _as_list(ctx.inputs["fields"])]
+    data = EvalData(tests=[open_fields(p) for p in tests], ids=[hash_file(p) for p in tests],
+                    names=[_name(p) for p in tests],
+                    train_fields=[open_fields(_path(v)) for v in _as_list(ctx.inputs.get("train_fields"))],
+                    val_fields=[open_fields(_path(v)) for v in _as_list(ctx.inputs.get("val_fields"))])
+    models = unique_names([load_model(_path(m)) for m in ctx.inputs.get("models", [])])
+    flow = open_flow(_path(ctx.inputs["flow"])) if "flow" in ctx.inputs else None
+    source = {k: (str(_path(v)) if not isinstance(v, list) else [str(_path(x)) for x in v])
+              for k, v in ctx.inputs.items()}
+    try:
+        rep = run_evaluation(fields=data, options=EvalOptions.from_params(ctx.params), models=models,
+                             flow=flow, source=source, report=ctx.report)
+    finally:
+        if flow is not None:
+            flow.close()
+    write_report(rep, ctx.out_dir)
+    return {"rows": {r["name"]: (r["errvel"] or {}).get("mean") for r in rep["rows"]},
+            "horizon_s": rep["horizon_s"], "n_starts": rep["n_starts"]}
+
+
+def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
+    cache_inputs: dict[str, Any] = {"fields": [as_input(v) for v in inputs["fields"]]}
+    if len(cache_inputs["fields"]) == 1:
+        cache_inputs["fields"] = cache_inputs["fields"][0]
+    if inputs.get("flow") is not None:
+        cache_inputs["flow"] = as_input(inputs["flow"])
+    if inputs.get("models"):
+        cache_inputs["models"] = [as_input(m) for m in inputs["models"]]
+    if inputs.get("train_fields"):
+        tf = [as_input(v) for v in inputs["train_fields"]]
+        cache_inputs["train_fields"] = tf[0] if len(tf) == 1 and not inputs.get("val_fields") else tf
+    if inputs.get("val_fields"):
+        cache_inputs["val_fields"] = [as_input(v) for v in inputs["val_fields"]]
+    label = params.dataset or label_of(inputs["fields"][0])
+    return Prepared(inputs=cache_inputs, params=params.options().to_params(), label=label)
+
+
+def show(result: StageResult) -> dict[str, Any]:
+    """Print an eval artifact's table (and robustness table); returns the report."""
+    from crowdflow.ui import console
+
+    report = json.loads(result.primary.read_text())
+    console.print(render_table(report))
+    rob = render_robustness(report)
+    if rob is not None:
+        console.print(rob)
+    return report
+
+
+SPEC = StageSpec(stage=Stage(name="eval", version=2, fn=_compute, outputs=EVAL_FILES), params=Params,
+                 slots=(Slot("fields", upstream=("grid", "synth"), many=True,
+                             hint="run `crowdflow grid` first, or pass --fields FIELDS.nc or --dataset NAME"),
+                        Slot("flow", upstream=("extract",), required=False),
+                        Slot("models", upstream=("train",), many=True, required=False),
+                        Slot("train_fields", many=True, required=False),
+                        Slot("val_fields", many=True, required=False)),
+                 prepare=_prepare, show=show)

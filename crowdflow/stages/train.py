@@ -1,0 +1,143 @@
+"""`train`: fields (one or more files) in, a CrowdMPM checkpoint out (model.pt, train_log.json).
+
+The split (crowdflow.learn.inputs): a dataset's own split of whole files, else each file cut in
+time; it is saved in model.pt so `eval` never scores a model on frames it was fitted on.
+Same inputs and parameters: a cache hit.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
+from crowdflow.durations import optional_duration
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+from crowdflow.io.fields import open_fields
+from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
+from crowdflow.learn.inputs import (FIELDS_FILE, SPLIT, dataset_split, default_radius, scene_of_dataset,
+                                    split_record, split_series)
+from crowdflow.learn.train import TrainOptions, resolve_device, train
+from crowdflow.learn.variants import load_variant
+from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path
+from crowdflow.ui import say
+
+MODEL_FILE = "model.pt"
+LOG_FILE = "train_log.json"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Params:
+    """Parameters of `train`.
+
+    Attributes:
+        model: the variant (fluid, fluid-learned, crowd, crowd-active, full, or a .toml).
+        epochs: number of epochs (>= 1); seed: same seed, same model.
+        radius: particle radius in the fields' space units (None: the dataset's, else 0.2 m).
+        clip: training clip length (s, or `2s`; None: the variant's).
+        drop_frames: share of training frames removed at random, in [0, 1).
+        lr: Adam learning rate (None: the variant's); clips_per_epoch: None = the variant's.
+        dataset: the dataset the fields come from (its scene and split), "" for plain files.
+        split: time fractions (train, val, test); roles: a role per file (a split of whole files);
+            None: the dataset's own, else 60/20/20.
+        device, threads: where it runs (not in the key).
+    """
+
+    model: str = "full"
+    epochs: int = 10
+    seed: int = 0
+    radius: float | None = None
+    clip: float | str | None = None
+    drop_frames: float = 0.0
+    lr: float | None = None
+    clips_per_epoch: int | None = None
+    dataset: str = ""
+    split: tuple[float, ...] | None = None
+    roles: tuple[str, ...] | None = None
+    device: str = "cpu"
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "clip", optional_duration(self.clip, what="--clip"))
+        load_variant(self.model)  # a bad name lists the variants
+        if self.epochs < 1:
+            raise BadInput(f"--epochs {self.epochs} must be >= 1", "e.g. --epochs 10")
+        if self.seed < 0:
+            raise BadInput(f"--seed {self.seed} must be >= 0", "e.g. --seed 0")
+        if self.radius is not None and not (math.isfinite(self.radius) and self.radius > 0):
+            raise BadInput(f"--radius {self.radius} must be a positive number", "e.g. --radius 8 (px)")
+        if not 0.0 <= self.drop_frames < 1.0:
+            raise BadInput(f"--drop-frames {self.drop_frames} must be in [0, 1)", "e.g. --drop-frames 0.5")
+        if self.lr is not None and not (math.isfinite(self.lr) and self.lr > 0):
+            raise BadInput(f"--lr {self.lr} must be a positive number", "e.g. --lr 1e-4")
+        if self.clips_per_epoch is not None and self.clips_per_epoch < 1:
+            raise BadInput(f"--clips-per-epoch {self.clips_per_epoch} must be >= 1", "e.g. --clips-per-epoch 16")
+        if self.threads < 1:
+            raise BadInput(f"--threads {self.threads} must be >= 1")
+        resolve_device(self.device)
+
+
+def _compute(ctx: StageContext) -> dict:
+    p = ctx.params
+    paths = [as_path(v, FIELDS_FILE) for v in ctx.inputs["fields"]]
+    variant = load_variant(p["model"])
+    if p["lr"]:
+        variant = replace(variant, train=replace(variant.train, lr=float(p["lr"])))
+    radius = float(p["radius"] or default_radius(paths))
+    record = split_record(paths, fractions=p["split"] or SPLIT, roles=p["roles"], dataset=p["dataset"])
+    tr, va = split_series(paths, drop_frames=float(p["drop_frames"]), seed=int(p["seed"]), record=record)
+    scene = scene_of_dataset(p["dataset"], paths)
+    resume = load_checkpoint(Path(ctx.inputs["resume"]), variant=variant.name) if "resume" in ctx.inputs else None
+    opts = TrainOptions(epochs=int(p["epochs"]), seed=int(p["seed"]), radius=radius, clip_s=p["clip"],
+                        clips_per_epoch=p["clips_per_epoch"], device=p["device"], threads=int(p["threads"]),
+                        scene=scene, dataset=p["dataset"] or ",".join(x.name for x in paths),
+                        extra={"drop_frames": p["drop_frames"], "model": variant.name})
+    from crowdflow.learn.progress import TrainProgress
+    with TrainProgress(opts.epochs, variant_name=variant.name) as prog:
+        ck = train(variant, tr, va, opts=opts, out_path=ctx.output(MODEL_FILE), resume=resume,
+                   on_clip=prog.clip, on_epoch=prog.epoch)
+    ck.split = record.to_dict()
+    ppm = open_fields(paths[0]).attrs.get(N.ATTR_PX_PER_M)
+    ck.px_per_m = float(ppm) if ppm else None
+    save_checkpoint(ck, ctx.output(MODEL_FILE))
+    ctx.output(LOG_FILE).write_text(json.dumps(ck.history, indent=1))
+    best = next((r for r in ck.history if r["epoch"] == ck.best_epoch), {})
+    return {"variant": variant.name, "n_params": sum(v.numel() for v in ck.weights.values()),
+            "split": record.describe(),
+            "best_epoch": ck.best_epoch, "best_val": ck.best_val, "val_errvel": best.get("val_errvel")}
+
+
+def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
+    fields = inputs["fields"]
+    p = asdict(params)
+    if params.roles is None and params.split is None:  # the dataset's own split, in the key
+        fractions, roles = dataset_split(params.dataset, len(fields))
+        p["split"], p["roles"] = list(fractions), roles
+    scene_of_dataset(params.dataset, [as_path(f, FIELDS_FILE) for f in fields])  # walls that cannot be placed
+    cache_inputs: dict[str, Any] = {"fields": [as_input(f) for f in fields]}
+    if inputs.get("resume") is not None:
+        if not Path(inputs["resume"]).is_file():
+            raise BadInput(f"model not found: {inputs['resume']}", "pass a model.pt written by `crowdflow train`")
+        cache_inputs["resume"] = FileInput(Path(inputs["resume"]))
+    label = f"{params.model} on " + ", ".join(f.short if hasattr(f, "short") else Path(f).name for f in fields)
+    return Prepared(inputs=cache_inputs, params=p, label=label)
+
+
+def show(result: StageResult) -> None:
+    """The best epoch and its validation error."""
+    meta = result.entry.manifest.get("meta", {})
+    say(f"train    best epoch {meta.get('best_epoch', -1) + 1}: val loss {meta.get('best_val', float('nan')):.4g}, "
+        f"Errvel {meta.get('val_errvel') or float('nan'):.4g}")
+
+
+SPEC = StageSpec(stage=Stage(name="train", version=3, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
+                             ignore=("device", "threads")),
+                 params=Params,
+                 slots=(Slot("fields", upstream=("grid",), many=True,
+                             hint="run `crowdflow grid` first, or pass --fields FIELDS.nc or --dataset NAME"),
+                        Slot("resume", required=False)),
+                 prepare=_prepare, show=show)
