@@ -20,7 +20,7 @@ from crowdflow.analysis.summary import compute_peaks
 from crowdflow.cli.main import app
 from crowdflow.io import names as N
 from crowdflow.io.fields import make_fields, write_fields
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 runner = CliRunner()
 GRID = GridSpec(x0=-2.0, y0=-1.5, dx=0.25, nx=16, ny=12)

@@ -13,7 +13,7 @@ from crowdflow.analysis.quantities import AnalysisOptions, analyze_fields
 from crowdflow.analysis.summary import compute_peaks
 from crowdflow.io import names as N
 from crowdflow.io.fields import make_fields
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import p2g, stencil, velocity_from_momentum
 
 DATA = Path(__file__).parents[1].parent / "shared" / "data"

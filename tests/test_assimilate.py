@@ -11,7 +11,7 @@ from crowdflow.io.fields import make_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state, nudge
 from crowdflow.learn.model import CrowdMPM, DataScales, observe, rollout
 from crowdflow.learn.variants import load_variant
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
 

@@ -11,7 +11,7 @@ from crowdflow.evaluate import metrics as M
 from crowdflow.evaluate.baselines import (BASELINES, ConstantAcceleration, MeanField, Persistence, make_baseline,
                                        parse_baselines)
 from crowdflow.evaluate.predictor import Predictor
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 
 def tiny_scene(n: int = 40, *, ny: int = 10, nx: int = 12, fps: float = 10.0, stationary: bool = False):

@@ -13,7 +13,7 @@ from crowdflow.errors import BadInput
 from crowdflow.io.fields import make_fields, write_fields
 from crowdflow.io.flowfile import write_flow
 from crowdflow.evaluate.report import REPORT_SCHEMA, REPORT_VERSION
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 runner = CliRunner()
 

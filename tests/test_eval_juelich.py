@@ -14,7 +14,7 @@ import pytest
 
 from crowdflow.io.fields import make_fields
 from crowdflow.evaluate.run import EvalOptions, run_evaluation
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 DATA = Path(__file__).parents[1].parent / "shared" / "data" / "juelich" / "040_c_56_h-.txt"
 pytestmark = pytest.mark.realdata

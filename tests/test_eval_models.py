@@ -13,7 +13,7 @@ from crowdflow.cache import Stage, default_store, run_stage
 from crowdflow.cache.stage import FileInput
 from crowdflow.cli.main import app
 from crowdflow.io.fields import make_fields, write_fields
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 runner = CliRunner()
 

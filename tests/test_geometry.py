@@ -19,7 +19,7 @@ from crowdflow.io.fields import open_fields
 from crowdflow.io.flowfile import open_flow
 from crowdflow.io.geometry import (SceneGeometry, WorldToPixel, parse_lines, parse_wkt, read_transform,
                                    transform_path)
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.scene import Scene
 from crowdflow.sim.scene_file import load_scene
 

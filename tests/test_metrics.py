@@ -8,7 +8,7 @@ import pytest
 from crowdflow.errors import BadInput
 from crowdflow.io.fields import make_fields
 from crowdflow.evaluate import metrics as M
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 
 def test_interior_cuts_three_cells_each_side():

@@ -10,7 +10,7 @@ from crowdflow.errors import BadInput
 from crowdflow.mpm import forces
 from crowdflow.mpm.forces import check_terms, force_context, registry
 from crowdflow.mpm.forces.repulsion import saturate
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
 from crowdflow.mpm.step import step_full

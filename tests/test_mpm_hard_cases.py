@@ -8,7 +8,7 @@ import torch
 
 from crowdflow.errors import BadInput, NumericalError
 from crowdflow.mpm.cfl import stable_dt
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.rollout import advance, rollout
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState

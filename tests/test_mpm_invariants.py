@@ -3,7 +3,7 @@
 import shapely
 import torch
 
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.params import MaterialParams
 from crowdflow.mpm.rollout import advance, rollout
 from crowdflow.mpm.scene import Scene

@@ -14,7 +14,7 @@ import torch
 import crowdflow.mpm.rollout as engine
 from crowdflow.errors import NumericalError
 from crowdflow.mpm.cfl import GOAL_STEP, stable_dt
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.params import MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from crowdflow.cli.main import app
 from crowdflow.io.fields import write_fields
 from crowdflow.learn.predict import prediction_times
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from tests.test_train import drifting_blob
 
 

@@ -10,7 +10,7 @@ import torch
 from crowdflow.errors import BadInput
 from crowdflow.io.fields import make_fields
 from crowdflow.learn.sampling import sample_entries, sample_from_frame, sample_from_trajectories
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import p2g, stencil
 
 GRID = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=20, ny=10)

@@ -19,7 +19,7 @@ from crowdflow.learn.predict import rollout_trials
 from crowdflow.learn.scene import build_scene, dataset_scene
 from crowdflow.stages import run
 from crowdflow.stages import train as train_stage
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 GRID = GridSpec(x0=0.0, y0=0.0, dx=20.0, nx=14, ny=14)  # `grid --dx 20` of the demo video
 FRAME = {"frame_width": 280.0, "frame_height": 280.0, "world_to_px": [40.0, 0.0, 0.0, -40.0, 0.0, 280.0]}

@@ -254,7 +254,7 @@ def _checkpoint(path: Path, *, space_units: str = "m") -> Path:
     from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
     from crowdflow.learn.model import CrowdMPM, DataScales
     from crowdflow.learn.variants import load_variant
-    from crowdflow.mpm.grid import GridSpec
+    from crowdflow.io.grid import GridSpec
 
     variant = load_variant("crowd")
     scales = DataScales(radius=0.2, velocity_scale=1.0, space_units=space_units, frame_dt=0.1)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.params import MaterialParams
 from crowdflow.mpm.rollout import advance
 from crowdflow.mpm.scene import Scene

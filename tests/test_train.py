@@ -18,7 +18,7 @@ from crowdflow.learn.data import clips_of, series_from_fields
 from crowdflow.learn.model import CrowdMPM, DataScales
 from crowdflow.learn.train import TrainOptions, stage_of, train
 from crowdflow.learn.variants import available_variants, load_variant, variant_from_dict
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 GRID = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=12, ny=10)
 

@@ -23,7 +23,7 @@ from crowdflow.learn.sampling import sample_from_frame
 from crowdflow.learn.splits import split_frames
 from crowdflow.learn.train import TrainOptions, scene_for, train
 from crowdflow.learn.variants import load_variant
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import stencil, velocity_from_momentum
 
 DATA = Path(__file__).parents[1].parent / "shared" / "data" / "juelich" / "040_c_56_h-.txt"

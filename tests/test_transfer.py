@@ -2,7 +2,7 @@
 
 import torch
 
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.forces import Contribution
 from crowdflow.mpm.state import ParticleState
 from crowdflow.mpm.step import p2g_with_forces

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from crowdflow.errors import BadInput
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import p2g, stencil
 
 DANGER_DENSITY = 5.0  # persons m-2, the usual threshold of a dangerous crowd (Fruin level F and above)

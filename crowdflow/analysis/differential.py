@@ -3,7 +3,7 @@
 Central differences in the interior and second-order one-sided differences at the edges
 (`numpy.gradient`, edge_order=2), so every linear field (uniform, solid rotation, radial
 expansion) is differentiated exactly, edges included. Arrays are [..., ny, nx] with x to the
-right and y down (the grid convention of `crowdflow.mpm.grid`); velocities in space units per
+right and y down (the grid convention of `crowdflow.io.grid`); velocities in space units per
 second and dx in space units give rates in s-1.
 
 Because y points down, the curl w = dv/dx - du/dy is positive for a rotation that is clockwise

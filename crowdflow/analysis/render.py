@@ -20,7 +20,7 @@ from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
 from crowdflow.errors import BadInput
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 DIVERGING = "RdBu_r"
 SEQUENTIAL = "magma"

@@ -20,7 +20,7 @@ import xarray as xr
 
 from crowdflow.errors import BadInput
 from crowdflow.io.fields import make_fields
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 DX_M = 0.5
 SCENES = ("demo", "bottleneck")

@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from contextlib import contextmanager
 
 import numpy as np
 import xarray as xr
@@ -26,35 +25,8 @@ from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.evaluate.metrics import velocity_of
+from crowdflow.evaluate.predictor import check_start, repeat_trials, torch_threads
 from crowdflow.evaluate.predictor import Predictor
-
-
-@contextmanager
-def torch_threads(n: int = 1):
-    """Run torch on n threads inside the block (small tensors: more threads only contend)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-def check_start(fields: xr.Dataset, start: int, n_input_frames: int, name: str) -> None:
-    """A BadInput where `start` leaves fewer than n_input_frames observed frames."""
-    n = fields.sizes[N.DIM_TIME]
-    if not 0 <= start < n:
-        raise BadInput(f"start frame {start} is outside the fields' {n} frames", "pick a start in range")
-    if start + 1 < n_input_frames:
-        raise BadInput(f"{name} needs {n_input_frames} observed frames, start frame {start} has {start + 1}",
-                       f"start at frame {n_input_frames - 1} or later")
-
-
-def repeat_trials(pred: np.ndarray, trials: int) -> np.ndarray:
-    """[T, ny, nx, 2] -> [trials, T, ny, nx, 2] float32 (deterministic predictors)."""
-    return np.broadcast_to(pred.astype(np.float32), (max(1, trials), *pred.shape)).copy()
 
 
 class Persistence:

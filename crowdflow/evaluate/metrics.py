@@ -29,7 +29,7 @@ import xarray as xr
 
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import LatticeTransfer
 
 BOUNDARY_CELLS = 3  # cells cut off each side of the grid (ref. code)

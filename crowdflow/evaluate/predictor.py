@@ -6,10 +6,14 @@ variant is one class. Velocities are in the fields' units (px s-1 or m s-1); tim
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 import xarray as xr
+
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
 
 
 @runtime_checkable
@@ -46,3 +50,31 @@ class Predictor(Protocol):
             [trials, T, ny, nx, 2] predicted (u, v).
         """
         ...
+
+
+@contextmanager
+def torch_threads(n: int = 1):
+    """Run torch on n threads inside the block (small tensors: more threads only contend)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def check_start(fields: xr.Dataset, start: int, n_input_frames: int, name: str) -> None:
+    """A BadInput where `start` leaves fewer than n_input_frames observed frames."""
+    n = fields.sizes[N.DIM_TIME]
+    if not 0 <= start < n:
+        raise BadInput(f"start frame {start} is outside the fields' {n} frames", "pick a start in range")
+    if start + 1 < n_input_frames:
+        raise BadInput(f"{name} needs {n_input_frames} observed frames, start frame {start} has {start + 1}",
+                       f"start at frame {n_input_frames - 1} or later")
+
+
+def repeat_trials(pred: np.ndarray, trials: int) -> np.ndarray:
+    """[T, ny, nx, 2] -> [trials, T, ny, nx, 2] float32 (deterministic predictors)."""
+    return np.broadcast_to(pred.astype(np.float32), (max(1, trials), *pred.shape)).copy()

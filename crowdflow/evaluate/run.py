@@ -143,7 +143,7 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
     t = fields[N.DIM_TIME].values
     frames = fields[N.COORD_FRAME].values
     inner = M.interior_mask(fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], cut=cut)
-    from crowdflow.evaluate.baselines import torch_threads
+    from crowdflow.evaluate.predictor import torch_threads
 
     # One torch thread: rollouts are many small ops, and on 2 shared cores a second thread made a
     # 2 s CrowdMPM rollout 25x slower (13 s against 0.5 s).

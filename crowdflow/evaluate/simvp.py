@@ -26,7 +26,7 @@ import xarray as xr
 from torch import nn
 
 from crowdflow.errors import BadInput
-from crowdflow.evaluate.baselines import torch_threads
+from crowdflow.evaluate.predictor import torch_threads
 from crowdflow.io import names as N
 from crowdflow.io.framerate import frame_rate
 from crowdflow.evaluate.metrics import velocity_of
@@ -181,7 +181,7 @@ class SimVP:
 
     def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
                 seed: int = 0) -> np.ndarray:
-        from crowdflow.evaluate.baselines import check_start, repeat_trials
+        from crowdflow.evaluate.predictor import check_start, repeat_trials
 
 
         if self.net is None:

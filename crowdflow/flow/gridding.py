@@ -21,7 +21,7 @@ from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, make_fields, write_fields
 from crowdflow.io.flowfile import FlowFile, open_flow
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import LatticeTransfer
 from crowdflow.ui import progress
 

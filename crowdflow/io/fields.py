@@ -20,7 +20,7 @@ import xarray as xr
 from crowdflow import __version__
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 _VAR_META = {
     N.VAR_U: ("x velocity", "velocity"),

@@ -32,7 +32,7 @@ from crowdflow.io.fields import grid_of
 from crowdflow.learn.model import CrowdMPM, join, rollout
 from crowdflow.learn.sampling import (default_threshold, grid_velocity, occupied_cells, reference_mass,
                                       refine_velocities, sample_entries, sample_from_frame)
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
 from crowdflow.mpm.transfer import g2p_affine, p2g, stencil, velocity_from_momentum

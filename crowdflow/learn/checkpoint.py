@@ -28,7 +28,7 @@ from crowdflow.errors import BadInput
 from crowdflow.learn.model import CrowdMPM, DataScales
 from crowdflow.io.geometry import SceneGeometry
 from crowdflow.learn.variants import Variant, variant_from_dict
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 FORMAT = "crowdflow-model"
 FORMAT_VERSION = 1

@@ -18,7 +18,7 @@ from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.learn.sampling import reference_mass
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 
 @dataclass

@@ -20,7 +20,7 @@ import xarray as xr
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.state import ParticleState
 from crowdflow.mpm.transfer import g2p, p2g, stencil, velocity_from_momentum
 

@@ -23,7 +23,7 @@ import xarray as xr
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.geometry import SceneGeometry, WorldToPixel, parse_lines
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.params import CENTRIPETAL, GOAL
 from crowdflow.mpm.scene import Scene
 

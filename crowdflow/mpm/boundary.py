@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.scene import Scene
 
 

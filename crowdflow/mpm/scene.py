@@ -22,7 +22,7 @@ from shapely.geometry.base import BaseGeometry
 
 from crowdflow.errors import BadInput
 from crowdflow.io.geometry import SceneGeometry, as_geometry
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.navigation import goal_field
 from crowdflow.mpm.params import CENTRIPETAL, GOAL
 

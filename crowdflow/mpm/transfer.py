@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 
 def bspline_1d(fx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

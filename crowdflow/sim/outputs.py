@@ -23,7 +23,7 @@ from crowdflow.analysis.stress import STRESS_UNITS
 from crowdflow.io import names as N
 from crowdflow.io.fields import make_fields, write_fields
 from crowdflow.io.trajectories import make_trajectories, write_juelich_text
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.sim.run import SimRecord
 from crowdflow.sim.scene_file import SceneConfig
 

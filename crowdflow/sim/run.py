@@ -22,7 +22,7 @@ from crowdflow.analysis.stress import stress_on_grid
 from crowdflow.errors import BadInput
 from crowdflow.mpm import rollout as engine
 from crowdflow.mpm.cfl import CFL
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.params import REPULSION, STRESS, MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState

@@ -26,7 +26,7 @@ import xarray as xr
 from crowdflow.flow.gridding import MIN_MASS_FRACTION
 from crowdflow.io.fields import make_fields
 from crowdflow.io.trajectories import Trajectories
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import LatticeTransfer, p2g, stencil, velocity_from_momentum
 
 

@@ -1,4 +1,4 @@
-"""The Eulerian grid: a static description of nodes shared by `grid`, the engine and fields.nc.
+"""The Eulerian grid: a static description of nodes shared by `grid`, fields.nc and the engine.
 
 Nodes sit at cell centres: node (j, i) is at x = x0 + (i + 0.5) dx, y = y0 + (j + 0.5) dx,
 x to the right, y down (image convention). Arrays on the grid are [ny, nx] (row = y).
