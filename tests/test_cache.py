@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,8 @@ from crowdflow.cache import Stage, Store, run_stage
 from crowdflow.cache.stage import FileInput, StageContext, stage_key, upstream
 from crowdflow.cache.store import MANIFEST
 from crowdflow.errors import BadInput
+from crowdflow.stages.contract import Prepared, Slot, StageSpec
+from crowdflow.stages.contract import run as run_spec
 
 CALLS: list[dict] = []
 
@@ -100,16 +103,42 @@ def test_failed_stage_leaves_nothing(tmp_path, src):
     assert not any(p.is_dir() for p in (tmp_path / "cache" / "boom").glob("*/*"))
 
 
+@dataclass(frozen=True, kw_only=True)
+class DoubleParams:
+    times: int = 2
+
+
+DOUBLE_SPEC = StageSpec(stage=DOUBLE, params=DoubleParams, slots=(Slot("src"),),
+                        prepare=lambda inputs, p: Prepared(inputs={"src": FileInput(inputs["src"])},
+                                                           params={"times": p.times}))
+
+
 def test_output_placed_with_o_and_unwritable_o_fails_before_computing(tmp_path, src):
     store = Store(tmp_path / "cache")
     out = tmp_path / "copy.txt"
-    run_stage(DOUBLE, inputs={"src": FileInput(src)}, params={"times": 2}, store=store, out=out)
+    run_spec(DOUBLE_SPEC, {"src": src}, DoubleParams(times=2), store=store, out=out)
     assert out.read_text() == "abcabc"
     CALLS.clear()
     with pytest.raises(BadInput, match="does not exist"):
-        run_stage(DOUBLE, inputs={"src": FileInput(src)}, params={"times": 5}, store=store,
-                  out=tmp_path / "no" / "such" / "x.txt")
+        run_spec(DOUBLE_SPEC, {"src": src}, DoubleParams(times=5), store=store, out=tmp_path / "no" / "such" / "x.txt")
     assert CALLS == []
+
+
+def test_a_stage_input_not_given_is_the_latest_upstream_artifact_and_a_missing_one_says_what_to_run(tmp_path, src):
+    store = Store(tmp_path / "cache")
+    after = StageSpec(stage=Stage(name="after", version=1, fn=_double, outputs=("out.txt",)), params=DoubleParams,
+                      slots=(Slot("src", upstream=("double",), hint="run double first"),),
+                      prepare=lambda inputs, p: Prepared(inputs={"src": FileInput(inputs["src"].output("out.txt"))},
+                                                         params={"times": p.times}))
+    with pytest.raises(BadInput, match="no double artifact.*run double first"):
+        run_spec(after, {}, DoubleParams(), store=store)
+    first = run_spec(DOUBLE_SPEC, {"src": src}, DoubleParams(times=2), store=store)
+    lines: list[str] = []
+    res = run_spec(after, {}, DoubleParams(times=2), store=store, report=lines.append)
+    assert res.output("out.txt").read_text() == "abcabc" * 2
+    assert any(f"<- double {first.entry.short}" in line for line in lines)
+    with pytest.raises(BadInput, match="needs a 'double' stage before it"):
+        run_spec(after, {}, DoubleParams(), store=store, earlier={})
 
 
 def test_manifest_records_stage_params_inputs_and_versions(tmp_path, src):
