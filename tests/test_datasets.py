@@ -123,7 +123,7 @@ def test_the_runs_are_found_in_the_shared_data():
 
 
 def test_synth_of_a_dataset_of_runs_asks_which_run(tmp_path):
-    from crowdflow.synth.stage import resolve_source
+    from crowdflow.synth.source import resolve_source
 
     with pytest.raises(BadInput, match="has 4 runs: which one"):
         resolve_source("juelich-uo")

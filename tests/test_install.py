@@ -97,7 +97,7 @@ def test_user_scenes_and_pipelines_are_found_by_name(elsewhere):
     _write(elsewhere / "configs", "pipelines", "short", '[[stage]]\nname = "synth"\nscene = "demo"\n')
     assert "my-hall" in scene_names() and load_scene("my-hall").dx > 0
     assert pipeline_path("short").parent == elsewhere / "configs" / "pipelines"
-    assert load_pipeline(Path("short")) == [("synth", {"source": "demo"})]
+    assert load_pipeline(Path("short")) == [("synth", {"scene": "demo"})]
     assert pipeline_path("demo").resolve() == (REPO / "pipelines" / "demo.toml").resolve()
 
 
