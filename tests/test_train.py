@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from crowdflow.learn.data import clips_of, series_from_fields
 from crowdflow.learn.model import CrowdMPM, DataScales
 from crowdflow.learn.train import TrainOptions, stage_of, train
 from crowdflow.learn.variants import available_variants, load_variant, variant_from_dict
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 
 GRID = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=12, ny=10)
 
@@ -136,14 +137,17 @@ def test_cli_train_is_cached_and_bad_inputs_are_one_line(tmp_path, monkeypatch):
 
 def test_bare_train_chains_from_the_latest_grid_artifact(tmp_path, monkeypatch):
     from crowdflow.cache import Store
-    from crowdflow.flow.gridding import GridParams, run_grid
+    from crowdflow.flow.gridding import GridParams
+    from crowdflow.stages import grid as grid_stage
+    from crowdflow.stages import run
     from crowdflow.io.flowfile import write_flow
 
     monkeypatch.chdir(tmp_path)
     flow = np.zeros((12, 40, 48, 2), np.float32)
     flow[..., 0] = 0.3
     write_flow(tmp_path / "flow.h5", flow, time=np.arange(12) / 10, fps=10)
-    g = run_grid(tmp_path / "flow.h5", GridParams(dx=8, mask="none"), store=Store(tmp_path / ".crowdflow" / "cache"))
+    g = run(grid_stage.SPEC, {"flow": tmp_path / "flow.h5"}, GridParams(dx=8, mask="none"),
+            store=Store(tmp_path / ".crowdflow" / "cache"))
     r = CliRunner().invoke(app, ["train", "--model", "fluid", "--epochs", "1", "--radius", "3", "--clip", "0.3s",
                                  "--clips-per-epoch", "1"])
     assert r.exit_code == 0, r.output
@@ -209,19 +213,21 @@ def test_a_masked_frame_drops_out_of_the_loss():
 def test_the_split_trained_with_is_saved_in_the_model(tmp_path):
     from crowdflow.cache import default_store
     from crowdflow.cache.hashing import hash_file
-    from crowdflow.learn.stages import run_train
+    from crowdflow.stages import run
+    from crowdflow.stages import train as stage
 
     paths = []
     for k in range(3):
         paths.append(tmp_path / f"run{k}.nc")
         write_fields(drifting_blob(20 + 5 * k), paths[-1])
     store = default_store(tmp_path / "cache")
-    params = {"model": "fluid", "epochs": 1, "radius": 0.3, "clip": 0.3, "clips_per_epoch": 2}
-    by_time = load_checkpoint(run_train(paths[:1], params, store=store).primary).split_record()
+    params = stage.Params(model="fluid", epochs=1, radius=0.3, clip=0.3, clips_per_epoch=2)
+    by_time = load_checkpoint(run(stage.SPEC, {"fields": paths[:1]}, params, store=store).primary).split_record()
     assert by_time.kind == "time" and [(p.role, p.start, p.stop) for p in by_time.parts] == [
         ("train", 0, 12), ("val", 12, 16), ("test", 16, 20)]
     assert by_time.parts[0].sha == hash_file(paths[0])
-    by_run = load_checkpoint(run_train(paths, {**params, "roles": ["train", "val", "test"]}, store=store).primary)
+    by_run = load_checkpoint(run(stage.SPEC, {"fields": paths}, replace(params, roles=("train", "val", "test")),
+                                 store=store).primary)
     rec = by_run.split_record()
     assert rec.kind == "files" and [(p.name, p.role, p.stop) for p in rec.parts] == [
         ("run0.nc", "train", 20), ("run1.nc", "val", 25), ("run2.nc", "test", 30)]
