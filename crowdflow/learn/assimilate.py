@@ -20,6 +20,7 @@ through `crowdflow.learn.model.rollout`, one observed frame interval per call.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,19 +30,23 @@ import xarray as xr
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
-from crowdflow.learn.model import CrowdMPM, join, rollout
+from crowdflow.learn.model import CrowdMPM, join, observe, rollout
 from crowdflow.learn.sampling import (default_threshold, grid_velocity, occupied_cells, reference_mass,
-                                      refine_velocities, sample_entries, sample_from_frame)
+                                      sample_entries, sample_from_frame)
+from crowdflow.mpm import rollout as engine
+from crowdflow.mpm.boundary import grid_boundary
 from crowdflow.mpm.grid import GridSpec
+from crowdflow.mpm.params import MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
-from crowdflow.mpm.transfer import g2p_affine, p2g, stencil, velocity_from_momentum
+from crowdflow.mpm.transfer import g2p_affine, stencil
 
 DEFAULT_K = 10  # observed frames (the SimVP-style row's input length)
 DEFAULT_GAIN = 0.5  # share of the grid misfit corrected after each observed frame
 FINAL_ITERATIONS = 3  # full corrections at the end frame
 COVERED = 0.05
 PRUNE = 1.0  # people leave cells below this share of the sampling threshold
+SETTLE = 0  # corrections of the end state through one force-free step (`settle`; off, see there)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -53,12 +58,14 @@ class Assimilation:
         gain: nudging gain in [0, 1] after each frame of the window before the end frame.
         final_iterations: full corrections at the end frame (0: none).
         fill: people join where a frame shows crowd and the model has nobody (anywhere in the view).
+        settle: corrections of the end state so that one force-free step gives back the end frame (0: none).
     """
 
     k: int = DEFAULT_K
     gain: float = DEFAULT_GAIN
     final_iterations: int = FINAL_ITERATIONS
     fill: bool = True
+    settle: int = SETTLE
 
     def check(self) -> Assimilation:
         if self.k < 1:
@@ -67,10 +74,13 @@ class Assimilation:
             raise BadInput(f"nudging gain {self.gain} must be in [0, 1]", "use a gain of 0.5")
         if self.final_iterations < 0:
             raise BadInput(f"final_iterations {self.final_iterations} must be >= 0")
+        if self.settle < 0:
+            raise BadInput(f"settle {self.settle} must be >= 0", f"use settle = {SETTLE}")
         return self
 
     def to_params(self) -> dict:
-        return {"k": self.k, "gain": self.gain, "final_iterations": self.final_iterations, "fill": self.fill}
+        return {"k": self.k, "gain": self.gain, "final_iterations": self.final_iterations, "fill": self.fill,
+                "settle": self.settle}
 
 
 ASSIMILATION_KEY = "assimilation"  # where a checkpoint's train_params keep the Assimilation
@@ -79,7 +89,7 @@ ASSIMILATION_KEY = "assimilation"  # where a checkpoint's train_params keep the 
 def assimilation_of(train_params: dict) -> Assimilation:
     """The Assimilation a model was trained with (the defaults for a checkpoint that has none)."""
     p = dict(train_params.get(ASSIMILATION_KEY) or {})
-    known = {"k", "gain", "final_iterations", "fill"}
+    known = {"k", "gain", "final_iterations", "fill", "settle"}
     return Assimilation(**{k: v for k, v in p.items() if k in known}).check()
 
 
@@ -96,24 +106,73 @@ def nudge(state: ParticleState, observed: torch.Tensor, grid: GridSpec, *, gain:
 
     Returns:
         the state with v_p += gain G2P(dv) and C_p += gain G2P_C(dv) (eq. 5-6's gather of the grid misfit
-        dv = v_obs - P2G(m v) / P2G(m) on nodes the alive people cover).
+        dv = v_obs - observe(state) (the APIC P2G) on nodes the alive people cover).
     """
     if state.n == 0 or gain <= 0 or iterations <= 0:
         return state
     st = stencil(state.x, grid)
-    mass = torch.where(state.alive, state.mass, torch.zeros_like(state.mass)).unsqueeze(-1)
-    node_mass = p2g(st, mass)[:, 0]
-    covered = (node_mass > COVERED * float(state.mass.max())).unsqueeze(-1)
+    _, node_mass = observe(state, grid)
+    covered = (node_mass.reshape(-1) > COVERED * float(state.mass.max())).unsqueeze(-1)
     target = observed.to(dtype=state.v.dtype, device=state.x.device).reshape(-1, 2)
-    v, C = state.v, state.C
     alive = state.alive.unsqueeze(-1)
     for _ in range(iterations):  # whole-field corrections, not a loop over particles
-        model = velocity_from_momentum(p2g(st, mass * v), node_mass)
-        dv = torch.where(covered, target - model, torch.zeros_like(target))
+        model, _ = observe(state, grid)  # APIC P2G: the field the next step starts from
+        dv = torch.where(covered, target - model.reshape(-1, 2), torch.zeros_like(target))
         dvp, dC = g2p_affine(st, dv, grid.dx)
-        v = torch.where(alive, v + gain * dvp, v)
-        C = torch.where(alive.unsqueeze(-1), C + gain * dC, C)
-    return state.replace(v=v, C=C)
+        state = state.replace(v=torch.where(alive, state.v + gain * dvp, state.v),
+                              C=torch.where(alive.unsqueeze(-1), state.C + gain * dC, state.C))
+    return state
+
+
+def free_params(model: CrowdMPM, state: ParticleState) -> MaterialParams:
+    """No material force (no stress, no repulsion), the model's wall damping gamma (eq. 4)."""
+    return MaterialParams.uniform(eps=0.0, k=0.0, r_a=1.0, r_b=2.0, dtype=state.x.dtype, device=state.x.device,
+                                  gamma=model.variant.material.gamma, terms=())
+
+
+def free_step(model: CrowdMPM, state: ParticleState, scene: Scene, dt: float) -> torch.Tensor:
+    """[ny, nx, 2] the field the people show after dt s of the engine's loop without any force.
+
+    What remains of a step is its transport: the APIC round trip P2G -> G2P (eq. 2, 5-6), the wall
+    boundary (eq. 4), the move, the wall projection and the exits. The state is not advanced.
+    """
+    free = dataclasses.replace(scene, body_forces=())
+    out = engine.advance(state, free, free_params(model, state), dt, cfl=model.variant.train.max_substep_cfl)
+    return observe(out.state, scene.grid)[0]
+
+
+def settle(model: CrowdMPM, state: ParticleState, observed: torch.Tensor, scene: Scene, dt: float, *,
+           iterations: int) -> ParticleState:
+    """Correct v and C so that one force-free step of dt gives back the observed field.
+
+    Each step's transport loses part of the field: on the demo's validation frames one force-free
+    step took a state whose APIC P2G matched its frame to 0.13 (px/s)^2 to 3.7 off that frame, more
+    than the 2.2 by which the next frame differs from it (persistence); the loss is the same at
+    1.6, 6 and 25 people per cell (the round trip alone: 0.82, 0.89, 0.85), so more particles do not
+    remove it. Iterating v_p <- v_p + G2P(dv), C_p <- C_p + G2P_C(dv) with dv = v_obs - free_step(state)
+    on covered nodes (the misfit of the rollout's own map, with G2P as its approximate inverse) leaves
+    what the forces change in the first step as the model's forecast of it.
+
+    Args:
+        observed: [ny, nx, 2] the observed field at state.t (0 where unknown).
+        dt: the step to the next frame (s).
+        iterations: corrections (0: the state as it is).
+    """
+    if state.n == 0 or iterations <= 0 or not dt > 0:
+        return state
+    grid = scene.grid
+    st = stencil(state.x, grid)
+    _, node_mass = observe(state, grid)
+    covered = (node_mass.reshape(-1) > COVERED * float(state.mass.max())).unsqueeze(-1)
+    target = observed.to(dtype=state.v.dtype, device=state.x.device).reshape(-1, 2)
+    target = grid_boundary(target, scene, model.variant.material.gamma)  # no step keeps a flow into a wall
+    alive = state.alive.unsqueeze(-1)
+    for _ in range(iterations):  # whole-field corrections, not a loop over particles
+        dv = torch.where(covered, target - free_step(model, state, scene, dt).reshape(-1, 2), torch.zeros_like(target))
+        dvp, dC = g2p_affine(st, dv, grid.dx)
+        state = state.replace(v=torch.where(alive, state.v + dvp, state.v),
+                              C=torch.where(alive.unsqueeze(-1), state.C + dC, state.C))
+    return state
 
 
 def window(end_frame: int, k: int, valid: np.ndarray) -> list[int]:
@@ -126,7 +185,7 @@ def estimate_state(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fra
                    gain: float = DEFAULT_GAIN, final_iterations: int = FINAL_ITERATIONS, fill: bool = True,
                    radius: float | None = None, threshold: float | None = None, walkable=None, seed: int = 0,
                    ref_mass: float | None = None, velocity: torch.Tensor | None = None,
-                   valid: np.ndarray | None = None) -> ParticleState:
+                   valid: np.ndarray | None = None, settle_iterations: int = SETTLE) -> ParticleState:
     """The people at fields.time[end_frame], estimated from the frames end_frame - k + 1 .. end_frame.
 
     Args:
@@ -146,11 +205,13 @@ def estimate_state(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fra
             people at the exit and along walls, partly outside the polygon).
         velocity: [T, ny, nx, 2] the fields' velocity with NaN as 0 (computed where None).
         valid: [T] bool, frames that are observed (default: frames with a finite velocity).
+        settle_iterations: corrections of the end state through one force-free step of the frame
+            interval (`settle`), after the end frame's nudging.
 
     Returns:
         the people at t = fields.time[end_frame] (on the model's device); none where the window shows no crowd.
     """
-    Assimilation(k=k, gain=gain, final_iterations=final_iterations, fill=fill).check()
+    Assimilation(k=k, gain=gain, final_iterations=final_iterations, fill=fill, settle=settle_iterations).check()
     n = fields.sizes[N.DIM_TIME]
     if not 0 <= end_frame < n:
         raise BadInput(f"frame {end_frame} is outside the fields (0..{n - 1})")
@@ -174,8 +235,7 @@ def estimate_state(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fra
     sample = dict(radius=r, threshold=sample_threshold, ref_mass=ref, walkable=walkable)
     with torch.no_grad():
         state = sample_from_frame(fields, frames[0], seed=seed, **sample)
-        state = refine_velocities(state, observed(frames[0]).numpy(), grid, iterations=final_iterations)
-        state = state.to(device=device)
+        state = nudge(state, observed(frames[0]), grid, gain=1.0, iterations=final_iterations).to(device=device)
         for f in frames[1:]:
             if state.n:
                 state = rollout(model, state, scene, torch.tensor([times[f]], dtype=torch.float64),
@@ -190,13 +250,19 @@ def estimate_state(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fra
         if fill and len(frames) == 1:
             state = join_missing(state, fields, end_frame, grid, seed=seed, **sample)
         state = nudge(state, observed(end_frame), grid, gain=1.0, iterations=final_iterations)
+        state = settle(model, drop_gone(state), observed(end_frame), scene, frame_interval(times),
+                       iterations=settle_iterations)
     return drop_gone(state)
+
+
+def frame_interval(times: np.ndarray) -> float:
+    """The fields' typical frame interval (s): the median step of their times (0 for a single frame)."""
+    steps = np.diff(np.asarray(times, dtype=float))
+    return float(np.median(steps)) if steps.size else 0.0
 
 
 def join_missing(state: ParticleState, fields: xr.Dataset, f: int, grid: GridSpec, *, seed: int, **sample) -> ParticleState:
     """People join where frame f shows crowd and the model's people have (almost) no mass."""
-    from crowdflow.learn.model import observe
-
     _, mass = observe(state, grid)
     band = max(grid.nx, grid.ny)  # the whole view: in a history, holes open anywhere
     new = sample_entries(fields, f, mass.cpu().numpy(), band_cells=band, seed=seed, **sample)

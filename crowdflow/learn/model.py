@@ -23,7 +23,9 @@ from crowdflow.mpm.params import REPULSION, STRESS, MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
 from crowdflow.mpm import rollout as engine
-from crowdflow.mpm.transfer import g2p, p2g, stencil, velocity_from_momentum
+from crowdflow.mpm.forces import Contribution
+from crowdflow.mpm.step import p2g_with_forces
+from crowdflow.mpm.transfer import g2p, stencil, velocity_from_momentum
 from crowdflow.nn.alpha import AlphaNet, alignment_force
 from crowdflow.nn.cvae import ResidualCVAE, residual_force
 from crowdflow.nn.contconv import pair_stencil
@@ -165,12 +167,21 @@ class CrowdMPM(nn.Module):
 
 
 def observe(state: ParticleState, grid) -> tuple[torch.Tensor, torch.Tensor]:
-    """The field of the people: P2G of their velocities ([ny, nx, 2]) and mass ([ny, nx])."""
+    """The field of the people as the engine's next step sees it: APIC P2G (eq. 2) of their momentum.
+
+    Node i gets sum_p w_ip m_p (v_p + C_p (x_i - x_p)) / sum_p w_ip m_p: the grid velocity a step starts
+    from before its forces (the engine's own scatter, `mpm.step.p2g_with_forces`, without forces). The
+    affine term makes the observation exact for an affine velocity field whatever the people's spacing;
+    P2G of v alone smooths a gathered field a second time.
+
+    Returns:
+        velocity [ny, nx, 2] (0 where no one is) and mass [ny, nx].
+    """
     mass = torch.where(state.alive, state.mass, torch.zeros_like(state.mass))
     st = stencil(state.x, grid)
-    sums = p2g(st, torch.cat((mass.unsqueeze(-1), mass.unsqueeze(-1) * state.v), dim=-1))
-    v = velocity_from_momentum(sums[:, 1:], sums[:, 0])
-    return v.reshape(grid.ny, grid.nx, 2), sums[:, 0].reshape(grid.ny, grid.nx)
+    node_mass, momentum = p2g_with_forces(st, state, mass, Contribution(), 0.0)
+    v = velocity_from_momentum(momentum, node_mass)
+    return v.reshape(grid.ny, grid.nx, 2), node_mass.reshape(grid.ny, grid.nx)
 
 
 @dataclass
