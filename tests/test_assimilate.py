@@ -8,7 +8,7 @@ import torch
 
 from crowdflow.errors import BadInput
 from crowdflow.io.fields import make_fields
-from crowdflow.learn.assimilate import assimilation_of, estimate_state, nudge
+from crowdflow.learn.assimilate import assimilation_of, estimate_state, nudge, settle
 from crowdflow.learn.model import CrowdMPM, DataScales, observe, rollout
 from crowdflow.learn.variants import load_variant
 from crowdflow.mpm.grid import GridSpec
@@ -82,6 +82,50 @@ def test_first_frame_error_is_no_larger_than_persistence(one_torch_thread):
     assert first_frames(model, scene, ds, vel, est, end, n=1)[0] <= persistence
 
 
+@pytest.mark.xfail(strict=True, reason="open: at a moving crowd's edge the estimate's first predicted frame is "
+                   "0.0127 against persistence's 0.0086 (m/s)^2, the excess in cells the frame shows empty")
+def test_first_frame_error_with_crowd_edges_is_no_larger_than_persistence(one_torch_thread):
+    # a crowd block inside the view that moves into empty cells: its edges are part of the forecast
+    grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=24, ny=16)
+    model, scene, ds, vel = history(grid, (4, 16, 4, 12))
+    end = 11
+    persistence = ((vel[end + 1] - vel[end]) ** 2).sum(-1).mean()
+    est = estimate_state(model, ds, scene, end_frame=end, k=10, gain=0.5)
+    assert first_frames(model, scene, ds, vel, est, end, n=1)[0] <= persistence
+
+
+def test_observe_with_C_reproduces_an_affine_field_exactly():
+    grid = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=12, ny=10)
+    rng = np.random.default_rng(3)
+    x = torch.tensor(rng.uniform([0.5, 0.5], [5.5, 4.5], (300, 2)), dtype=torch.float64)  # irregular, ~2.4 per cell
+    a = torch.tensor([0.7, -0.2], dtype=torch.float64)
+    B = torch.tensor([[0.3, -1.1], [0.8, 0.4]], dtype=torch.float64)  # d v_a / d x_b
+    state = ParticleState.create(x, a + x @ B.T, radius=0.1, dtype=torch.float64)
+    state = state.replace(C=B.expand(300, 2, 2).clone())
+    v, m = observe(state, grid)
+    nodes = torch.stack(torch.meshgrid(torch.arange(12) * 0.5 + 0.25, torch.arange(10) * 0.5 + 0.25, indexing="xy"), -1)
+    exact = a + nodes.to(torch.float64) @ B.T  # [ny, nx, 2]
+    covered = m > 0
+    assert int(covered.sum()) > 80
+    assert float((v - exact)[covered].abs().max()) < 1e-9
+    # without C the same people give a field off the affine one (their mean position, not the node's)
+    pic, _ = observe(state.replace(C=torch.zeros_like(state.C)), grid)
+    assert float((pic - exact)[covered].abs().max()) > 1e-2
+
+
+def test_settle_makes_one_force_free_step_give_back_the_frame(one_torch_thread):
+    grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=16, ny=12)
+    model, scene, ds, vel = history(grid, (0, 16, 0, 12))
+    end = 11
+    est = estimate_state(model, ds, scene, end_frame=end, k=10, gain=0.5)
+    from crowdflow.learn.assimilate import free_step
+    obs = torch.as_tensor(vel[end], dtype=torch.float32)
+    misfit = lambda s: float(((free_step(model, s, scene, DT) - obs) ** 2).sum(-1).mean())  # noqa: E731
+    settled = settle(model, est, obs, scene, DT, iterations=3)
+    assert misfit(settled) < 0.5 * misfit(est)
+    assert settle(model, est, obs, scene, DT, iterations=0) is est
+
+
 def test_nudge_moves_the_field_towards_the_observation():
     grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=8, ny=8)
     xs, ys = np.meshgrid(np.arange(2, 6, 0.5) + 0.25, np.arange(2, 6, 0.5) + 0.25)
@@ -108,3 +152,5 @@ def test_bad_window_and_gain_are_bad_input():
     with pytest.raises(BadInput, match="outside"):
         estimate_state(model, ds, scene, end_frame=9)
     assert assimilation_of({}).k == 10 and assimilation_of({"assimilation": {"k": 4, "gain": 0.3}}).gain == 0.3
+    with pytest.raises(BadInput, match="settle"):
+        estimate_state(model, ds, scene, end_frame=2, settle_iterations=-1)

@@ -10,12 +10,19 @@ earlier and runs the model through the history, nudging the people towards each 
         state <- rollout(model, state, scene, [t_f])            # the model's own step (C, J follow)
         people in cells the frame shows empty leave              # below the occupied-cell threshold
         people the frame shows where the model has nobody join   # sample_entries over the whole view
-        v_p <- v_p + gain G2P(dv),  C_p <- C_p + gain G2P_C(dv)  # dv = v_obs - P2G(v_p) on covered nodes
+        v_p <- v_p + gain G2P(dv),  C_p <- C_p + gain G2P_C(dv)  # dv = v_obs - observe(state) on covered nodes
 
-and at the end frame the correction is applied in full, `final_iterations` times (the fixed point
-v_p <- v_p + G2P(v_obs - P2G(v_p)) of `sampling.refine_velocities`), so the state's P2G gives back
-the frame it ends at while positions, C and J carry the model's history. Time advances only
+where `observe` is the engine's APIC P2G of m (v + C (x_i - x_p)), the field the next step starts
+from. At the end frame the correction is applied in full, `final_iterations` times, so the state's
+field gives back the frame it ends at (on the demo's validation frames to 0.13 (px/s)^2, against
+1.2 with P2G of v alone) while positions, C and J carry the model's history. Time advances only
 through `crowdflow.learn.model.rollout`, one observed frame interval per call.
+
+`settle` (off by default) can then correct the end state through one force-free step of the engine,
+so that the step's transport (round trip, walls, move) gives back the end frame: on the demo's
+validation frames it lowered the first predicted frame's error from 9.6 to 8.4 (px/s)^2 (persistence
+2.4), but where the model's transport is the truth (a state rolled out by the model itself) it turns a
+first-frame error 14x below persistence's into persistence's: it makes the start aim at persistence.
 """
 
 from __future__ import annotations

@@ -131,6 +131,36 @@ def model_device(model: CrowdMPM) -> torch.device:
     return p.device if p is not None else torch.device("cpu")
 
 
+class DeterministicCache:
+    """Values that depend only on the deterministic parameters (eps, k, alpha) and a key, e.g. estimated
+    start states (`estimate_state` runs the deterministic model) and residual targets.
+
+    Valid while those parameters are unchanged: every `get` compares them with the ones the stored values
+    were made with and empties the cache when they moved (an optimiser step on them). The CVAE's
+    parameters are not part of it: during the residual stage the deterministic ones are frozen, so a clip
+    start's target is estimated once for the whole stage, and the validation's start states once for the
+    residual stage and the epoch before it.
+    """
+
+    def __init__(self) -> None:
+        self.values: dict = {}
+        self.params: list[torch.Tensor] | None = None
+
+    def valid_for(self, model: CrowdMPM) -> None:
+        now = [p.detach() for p in model.deterministic_parameters()]
+        if self.params is None or len(now) != len(self.params) or not all(
+                torch.equal(a, b) for a, b in zip(now, self.params)):
+            self.values.clear()
+            self.params = [p.clone() for p in now]
+
+    def get(self, model: CrowdMPM, key, make: Callable[[], object]):
+        """The value stored under key for the model's current deterministic parameters, else make()."""
+        self.valid_for(model)
+        if key not in self.values:
+            self.values[key] = make()
+        return self.values[key]
+
+
 def entries_of(s: FieldSeries, clip: Clip, *, opts: TrainOptions, seed: int):
     """The rollout's entry callback: people the observed frame clip.frames[k] shows arriving."""
     def entries(k: int, model_mass: torch.Tensor):
@@ -165,15 +195,21 @@ def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts
 
 
 def errvel(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clips: list[Clip], *,
-           opts: TrainOptions) -> tuple[float, float]:
-    """Validation: (loss, Errvel) over fixed clips; Errvel = mean |v - v^|^2 over interior nodes (data units^2)."""
+           opts: TrainOptions, cache: DeterministicCache | None = None) -> tuple[float, float]:
+    """Validation: (loss, Errvel) over fixed clips; Errvel = mean |v - v^|^2 over interior nodes (data units^2).
+
+    cache: keeps the clips' start states while the deterministic parameters do not change.
+    """
     if not clips:
         return float("nan"), float("nan")
     losses, errs = [], []
+    cache = cache or DeterministicCache()
     with torch.no_grad():
         for k, clip in enumerate(clips):
             s = series[clip.series]
-            state = start_people(model, s, scenes[clip.series], clip.start, opts=opts, seed=clip_seed(opts.seed, -1, k))
+            seed = clip_seed(opts.seed, -1, k)
+            state = cache.get(model, ("val", clip.series, clip.start, seed), lambda: start_people(
+                model, s, scenes[clip.series], clip.start, opts=opts, seed=seed))
             if state.n == 0:
                 continue
             out = rollout(model, state, scenes[clip.series], s.time[list(clip.frames)], residual=True,
@@ -200,31 +236,43 @@ def validation_clips(series: list[FieldSeries], length: int) -> list[Clip]:
 
 
 def residual_targets(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clips: list[Clip], *,
-                     opts: TrainOptions, epoch: int):
+                     opts: TrainOptions, epoch: int, cache: DeterministicCache | None = None):
     """One-frame residuals of the deterministic model: (v_obs, mass_obs, residual) per clip start.
 
     residual = (v_obs(t + 1) - v_model(t + 1)) / velocity_scale * (frame_dt / interval): the
-    dimensionless velocity change per training frame interval; the condition is the observed field at t.
+    dimensionless velocity change per training frame interval; the condition is the model's field at t.
+    A target depends on the deterministic parameters, the clip start and its sampling seed alone (one
+    seed per clip start, not per epoch): `cache` keeps it for the epochs those parameters stay frozen.
+    `epoch` is kept for callers; the targets do not depend on it.
     """
     out = []
-    vs = model.scales.velocity_scale
-    with torch.no_grad():
-        for k, clip in enumerate(clips):
-            s = series[clip.series]
-            nxt = clip.frames[0]
-            if not bool(s.valid[nxt]):
-                continue
-            state = start_people(model, s, scenes[clip.series], clip.start, opts=opts,
-                                 seed=clip_seed(opts.seed, epoch, k))
-            if state.n == 0:
-                continue
-            v0, m0 = observe(state, s.grid)
-            pred = rollout(model, state, scenes[clip.series], s.time[[nxt]], residual=False)
-            interval = float(s.time[nxt] - s.time[clip.start])
-            res = (s.velocity[nxt].to(v0.device) - pred.velocity[0]) / vs * (model.scales.frame_dt / interval)
-            res = torch.where((m0 > 1e-6).unsqueeze(-1), res, torch.zeros_like(res))
-            out.append((v0, m0, res))
+    cache = cache or DeterministicCache()
+    for clip in clips:
+        s = series[clip.series]
+        if not bool(s.valid[clip.frames[0]]):
+            continue
+        seed = clip_seed(opts.seed, -2, clip.start + 1_000 * clip.series)
+        target = cache.get(model, ("residual", clip.series, clip.start, seed),
+                           lambda: residual_target(model, s, scenes[clip.series], clip, opts=opts, seed=seed))
+        if target is not None:
+            out.append(target)
     return out
+
+
+def residual_target(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts: TrainOptions, seed: int):
+    """(v0, m0, residual) of one clip start (see `residual_targets`), None where the start shows nobody."""
+    vs = model.scales.velocity_scale
+    nxt = clip.frames[0]
+    with torch.no_grad():
+        state = start_people(model, s, scene, clip.start, opts=opts, seed=seed)
+        if state.n == 0:
+            return None
+        v0, m0 = observe(state, s.grid)
+        pred = rollout(model, state, scene, s.time[[nxt]], residual=False)
+    interval = float(s.time[nxt] - s.time[clip.start])
+    res = (s.velocity[nxt].to(v0.device) - pred.velocity[0]) / vs * (model.scales.frame_dt / interval)
+    res = torch.where((m0 > 1e-6).unsqueeze(-1), res, torch.zeros_like(res))
+    return v0, m0, res
 
 
 def cvae_step(model: CrowdMPM, batch, optimiser, *, seed: int) -> float:
@@ -315,6 +363,7 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     val_clips = validation_clips(val_series, val_len)
     per_epoch = min(opts.clips_per_epoch or variant.train.clips_per_epoch or len(all_clips), len(all_clips))
     batch = variant.train.batch
+    fixed = DeterministicCache()  # start states and residual targets while eps, k, alpha do not move
     for epoch in range(start_epoch, opts.epochs):
         t0 = time.perf_counter()
         stage = stage_of(epoch, opts.epochs, variant)
@@ -325,7 +374,7 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
         if stage == STAGE_RESIDUAL:
             for p in model.deterministic_parameters():
                 p.requires_grad_(False)
-            targets = residual_targets(model, train_series, scenes, chosen, opts=opts, epoch=epoch)
+            targets = residual_targets(model, train_series, scenes, chosen, opts=opts, epoch=epoch, cache=fixed)
             for b in range(0, len(targets), batch):
                 losses.append(cvae_step(model, targets[b:b + batch], optimiser, seed=clip_seed(opts.seed, epoch, b)))
                 if on_clip:
@@ -357,7 +406,7 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
                 p.requires_grad_(True)
         scheduler.step()
         model.eval()
-        val_loss, val_err = errvel(model, val_series, val_scenes, val_clips, opts=opts)
+        val_loss, val_err = errvel(model, val_series, val_scenes, val_clips, opts=opts, cache=fixed)
         record = {"epoch": epoch, "stage": stage, "train_loss": float(np.mean(losses)) if losses else float("nan"),
                   "val_loss": val_loss, "val_errvel": val_err, "seconds": round(time.perf_counter() - t0, 3),
                   "lr": optimiser.param_groups[0]["lr"]}
