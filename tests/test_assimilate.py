@@ -82,8 +82,6 @@ def test_first_frame_error_is_no_larger_than_persistence(one_torch_thread):
     assert first_frames(model, scene, ds, vel, est, end, n=1)[0] <= persistence
 
 
-@pytest.mark.xfail(strict=True, reason="open: at a moving crowd's edge the estimate's first predicted frame is "
-                   "0.0127 against persistence's 0.0086 (m/s)^2, the excess in cells the frame shows empty")
 def test_first_frame_error_with_crowd_edges_is_no_larger_than_persistence(one_torch_thread):
     # a crowd block inside the view that moves into empty cells: its edges are part of the forecast
     grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=24, ny=16)

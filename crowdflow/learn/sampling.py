@@ -138,10 +138,37 @@ def sample_from_frame(fields: xr.Dataset, index: int, *, radius: float, threshol
     if not 0 <= index < n:
         raise BadInput(f"frame {index} is outside the fields (0..{n - 1})")
     grid = grid_of(fields)
-    cells = occupied_cells(fields, index, threshold=threshold, ref_mass=ref_mass)
+    share = crowd_share(fields, index, ref_mass=ref_mass)
+    cells = share > (default_threshold(fields) if threshold is None else threshold)
     pts = people_in_cells(cells, grid, radius=radius, seed=seed, walkable=walkable)
+    if N.VAR_OCCUPANCY not in fields.data_vars:
+        pts = inside_the_edge(pts, share, grid)
     t = float(fields[N.DIM_TIME].values[index])
     return particles_at(pts, grid_velocity(fields, index), grid, radius=radius, t=t, dtype=dtype)
+
+
+EDGE_SHARE = 0.5  # a P2G-like mass of a crowd with a sharp edge falls to half its level at the edge
+
+
+def inside_the_edge(points: np.ndarray, share: np.ndarray, grid: GridSpec) -> np.ndarray:
+    """The points where the crowd share interpolated at them (eq. 5's weights) is above EDGE_SHARE,
+    and every point of cells whose 3 x 3 neighbourhood never reaches it (a thin crowd keeps its people).
+
+    A mass gridded like P2G spreads a crowd 1.5 cells beyond its edge, and a cell the edge crosses is
+    filled whole by `people_in_cells`: the people then stand up to a cell beyond the crowd. On a block
+    of people rolled out by the model (the test of estimate_state with crowd edges) this put the first
+    predicted frame's error at 1.5 x persistence's, and at 0.93 x with the points inside the edge. On
+    occupancy fields (a crowd mask's share of each cell, the demo) it raised the error of one
+    force-free step from 6.1 to 6.6 (px/s)^2: it is applied to mass shares only.
+    """
+    if len(points) == 0:
+        return points
+    st = stencil(torch.as_tensor(points, dtype=torch.float64), grid)
+    at = g2p(st, torch.as_tensor(share, dtype=torch.float64).reshape(-1, 1))[:, 0].numpy()
+    padded = np.pad(share, 1)
+    neighbourhood = np.max([padded[i:i + grid.ny, j:j + grid.nx] for i in range(3) for j in range(3)], axis=0)
+    row, col, _ = cell_of(points, grid)
+    return points[(at > EDGE_SHARE) | (neighbourhood[row, col] < EDGE_SHARE)]
 
 
 def edge_band(grid: GridSpec, cells: int) -> np.ndarray:
