@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+
 
 class CrowdflowError(Exception):
     """A problem the user can fix: the message names it, the hint says how.
@@ -32,3 +34,49 @@ class NumericalError(CrowdflowError):
 
     def __init__(self, message: str, hint: str | None = None) -> None:
         super().__init__(message, hint, exit_code=1)
+
+
+_DISK_FULL = {errno.ENOSPC, errno.EDQUOT}
+
+
+def _oserror_in_chain(exc: BaseException) -> OSError | None:
+    """The first OSError with an errno in exc's cause / context chain (h5py, netCDF4 and torch wrap them)."""
+    seen = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        seen.add(id(cur))
+        if isinstance(cur, OSError) and cur.errno is not None:
+            return cur
+        cur = cur.__cause__ or cur.__context__
+    return None
+
+
+def _mentions_disk_full(exc: BaseException) -> bool:
+    text = str(exc).lower()
+    return "no space left" in text or "errno 28" in text or "errno = 28" in text or "disk quota" in text
+
+
+def from_unexpected(exc: BaseException, stage: str) -> CrowdflowError:
+    """The one line for an exception no stage turned into a CrowdflowError.
+
+    A full disk (ENOSPC, EDQUOT, also as wrapped by h5py / netCDF4 / torch) and other failed writes
+    are exit 2 with what to do; MemoryError says how to ask for less; anything else is exit 1 and
+    names the stage and the exception.
+    """
+    os_exc = _oserror_in_chain(exc)
+    where = f" writing {os_exc.filename}" if os_exc is not None and os_exc.filename else ""
+    if (os_exc is not None and os_exc.errno in _DISK_FULL) or _mentions_disk_full(exc):
+        return CrowdflowError(f"{stage}: no space left on device{where}",
+                              "free space or choose another --cache-dir / -o")
+    if os_exc is not None:
+        return CrowdflowError(f"{stage}: {os_exc.strerror or os_exc}{where or ' (operating-system error)'}",
+                              "check the path and its permissions, or choose another --cache-dir / -o")
+    if isinstance(exc, MemoryError):
+        return CrowdflowError(f"{stage}: out of memory",
+                              "ask for less (a coarser --dx, a shorter horizon or duration, fewer people)",
+                              exit_code=1)
+    name = type(exc).__name__
+    detail = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return CrowdflowError(f"{stage} failed unexpectedly: {name}" + (f": {detail}" if detail else ""),
+                          "report this: `crowdflow --debug ...` (or CROWDFLOW_DEBUG=1) shows the traceback",
+                          exit_code=1)

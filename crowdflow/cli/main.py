@@ -8,22 +8,45 @@ line on stderr and an exit code here, at the boundary, never a traceback.
 from __future__ import annotations
 
 import importlib
+import os
 import pkgutil
 import sys
+import traceback
 
 import typer
+from rich.markup import escape
 from typer.core import TyperGroup
+from typer.exceptions import TyperException
 
 import crowdflow.cli as cli_pkg
 from crowdflow import __version__
-from crowdflow.errors import CrowdflowError
+from crowdflow.errors import CrowdflowError, from_unexpected
 from crowdflow.ui import err_console
 
 _NOT_COMMANDS = {"main", "options"}
 
 
+ENV_DEBUG = "CROWDFLOW_DEBUG"
+_PASS_THROUGH = (typer.Exit, typer.Abort, TyperException, SystemExit)  # usage errors keep exit 2
+
+
+def debug_enabled() -> bool:
+    """`--debug` or CROWDFLOW_DEBUG=1: show the traceback of an unexpected error."""
+    return os.environ.get(ENV_DEBUG, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def print_error(line: str) -> None:
+    """The one `error:` line on stderr; the text is escaped, so `[n, H, W, 2]` prints as written."""
+    err_console.print(f"[bold red]error:[/] {escape(line)}", soft_wrap=True)
+
+
 class CrowdflowGroup(TyperGroup):
-    """Turns domain errors raised by any subcommand into one line and an exit code."""
+    """Turns every error raised by any subcommand into one line and an exit code.
+
+    Domain errors keep their exit code (2 bad input, 1 computation); a full disk or failed write is
+    exit 2; anything unexpected is exit 1 with one line naming the stage and the exception (the
+    traceback only with --debug). Click's own usage errors pass through (exit 2).
+    """
 
     def list_commands(self, ctx: typer.Context) -> list[str]:
         return list(self.commands)  # registration order = pipeline order
@@ -31,12 +54,22 @@ class CrowdflowGroup(TyperGroup):
     def invoke(self, ctx: typer.Context):
         try:
             return super().invoke(ctx)
+        except _PASS_THROUGH:
+            raise
         except CrowdflowError as exc:
-            err_console.print(f"[bold red]error:[/] {exc.line()}", soft_wrap=True)
+            print_error(exc.line())
             raise typer.Exit(exc.exit_code) from None
         except KeyboardInterrupt:
             err_console.print("[bold red]interrupted[/]: nothing was written to the cache")
             raise typer.Exit(130) from None
+        except BaseException as exc:  # noqa: BLE001 - the boundary: never a bare traceback
+            if not isinstance(exc, Exception) and not isinstance(exc, MemoryError):
+                raise
+            err = from_unexpected(exc, ctx.invoked_subcommand or "crowdflow")
+            if debug_enabled():
+                traceback.print_exception(exc, file=sys.stderr)
+            print_error(err.line())
+            raise typer.Exit(err.exit_code) from None
 
 
 app = typer.Typer(
@@ -59,8 +92,12 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
-                                       help="Show the version and exit.")) -> None:
+                                       help="Show the version and exit."),
+          debug: bool = typer.Option(False, "--debug", help="Show the traceback of an unexpected error "
+                                     "(also CROWDFLOW_DEBUG=1).")) -> None:
     """crowdflow: dense-crowd dynamics from video."""
+    if debug:
+        os.environ[ENV_DEBUG] = "1"
 
 
 def _register_all() -> None:
