@@ -142,19 +142,11 @@ class AnalyzeResult:
 
 
 def place_outputs(entry: Entry, out_dir: Path) -> None:
-    """Copy every output of an entry into out_dir (created), each file atomically."""
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise BadInput(f"-o {out_dir} is a file", "give a folder for -o")
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        for f in sorted(entry.path.iterdir()):
-            if f.is_file() and f.name != MANIFEST:
-                tmp = out_dir / f".{f.name}.tmp"
-                shutil.copyfile(f, tmp)
-                tmp.replace(out_dir / f.name)
-    except OSError as exc:
-        raise BadInput(f"cannot write into -o {out_dir} ({exc.strerror})", "choose another folder") from exc
+    """Copy every output of an entry into out_dir, all or nothing (see crowdflow.cache.stage)."""
+    from crowdflow.cache.stage import entry_files
+    from crowdflow.cache.stage import place_outputs as place_all
+
+    place_all(entry_files(entry), Path(out_dir))
 
 
 def run_analyze(fields: Path | Entry, *, quantity: str, store: Store, png: bool = False, video: bool = False,
@@ -190,6 +182,10 @@ def analyze(quantity: str, fields: Path | None, *, store: Store, prediction: boo
     """Analyse one quantity of a fields / prediction file (or the cache's latest, named on a line), through
     the cache; print where and when it peaks; copy the outputs to out_dir."""
     check_quantity(quantity)
+    if out_dir is not None:
+        from crowdflow.cache.stage import check_output_dir
+
+        check_output_dir(out_dir)
     if prediction and fields is not None:
         raise BadInput("--prediction picks the cache's latest prediction, but a file was given too",
                        "pass the prediction.nc itself, or drop the file to use the cache's")

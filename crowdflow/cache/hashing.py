@@ -21,6 +21,33 @@ def hash_file(path: Path) -> str:
     return h.hexdigest()
 
 
+_EDGE = 1 << 16
+_FULL_BELOW = 32 << 20
+_SAMPLES = 64
+
+
+def fast_hash(path: Path) -> str:
+    """A cheap fingerprint checked on every cache hit: xxh3-64 of the size and the bytes.
+
+    Files up to 32 MiB are hashed whole (milliseconds from the page cache); larger ones by their
+    first and last 64 KiB and 64 evenly spaced 64 KiB blocks, which catches truncation, a file
+    replaced by another and damage to headers (HDF5 superblock, zip directory) and most of the
+    body. `cache verify` re-hashes every byte.
+    """
+    size = Path(path).stat().st_size
+    h = xxhash.xxh3_64(str(size).encode())
+    with open(path, "rb") as f:
+        if size <= _FULL_BELOW:
+            while chunk := f.read(_CHUNK):
+                h.update(chunk)
+            return h.hexdigest()
+        step = (size - _EDGE) // (_SAMPLES + 1)
+        for off in [0, *(step * i for i in range(1, _SAMPLES + 1)), size - _EDGE]:
+            f.seek(off)
+            h.update(f.read(_EDGE))
+    return h.hexdigest()
+
+
 def _canonical(value: Any) -> Any:
     if isinstance(value, dict):
         return {str(k): _canonical(v) for k, v in sorted(value.items())}

@@ -9,6 +9,7 @@ No stage builds a cache path by hand.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import platform
@@ -157,28 +158,119 @@ def _resolve(value: InputValue) -> Any:
     return Path(value.path) if isinstance(value, FileInput) else value.entry
 
 
+def _writable_folder(folder: Path, what: str) -> None:
+    if not folder.is_dir():
+        raise BadInput(f"cannot write {what}: folder {folder} does not exist", "create it or choose another -o")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise BadInput(f"cannot write {what}: folder {folder} is not writable", "choose another -o")
+
+
 def check_writable_output(out: Path) -> Path:
-    """Fail before computing where `-o PATH` cannot be written."""
+    """Fail before computing where `-o FILE` cannot be written."""
     out = Path(out)
     parent = out.parent if str(out.parent) else Path(".")
     if out.is_dir():
         raise BadInput(f"-o {out} is a folder", "give a file path for -o")
-    if not parent.is_dir():
-        raise BadInput(f"cannot write -o {out}: folder {parent} does not exist", "create it or choose another -o")
-    if not os.access(parent, os.W_OK):
-        raise BadInput(f"cannot write -o {out}: folder {parent} is not writable", "choose another -o")
+    if out.exists() and not os.access(out, os.W_OK):
+        raise BadInput(f"cannot write -o {out}: the file is read-only", "choose another -o")
+    _writable_folder(parent, f"-o {out}")
     return out
 
 
+def check_output_dir(out: Path) -> Path:
+    """Fail before computing where `-o FOLDER` cannot be created or written into."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"-o {out} is a file", "give a folder for -o")
+    if out.is_dir():
+        _writable_folder(out, f"into -o {out}")
+    else:
+        _writable_folder(out.parent if str(out.parent) else Path("."), f"-o {out}")
+    return out
+
+
+_OUT_TMP = ".tmp-crowdflow-"
+
+
+def _tmp_beside(out: Path) -> Path:
+    return out.with_name(f"{_OUT_TMP}{os.getpid()}-{out.name}")
+
+
+def sweep_beside(out: Path) -> None:
+    """Remove what a killed copy to `out` left beside it (`.tmp-crowdflow-<pid>-<name>`, process gone)."""
+    from crowdflow.cache.store import _alive
+
+    parent = out.parent if str(out.parent) else Path(".")
+    for p in parent.glob(f"{_OUT_TMP}*-{out.name}"):
+        pid = p.name[len(_OUT_TMP):].split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+
+
+def _write_failed(exc: OSError, out: Path) -> BadInput:
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return BadInput(f"no space left on device writing -o {out}", "free space or choose another -o")
+    return BadInput(f"cannot write -o {out} ({exc.strerror})", "choose another -o")
+
+
 def place_output(src: Path, out: Path) -> None:
-    """Copy an artifact to where the user asked, atomically (temporary file, then os.replace)."""
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    """Copy an artifact to where the user asked, atomically (a temporary file, then os.replace).
+
+    The temporary name carries the process id; one left by a killed copy is swept by the next.
+    """
+    out = Path(out)
+    sweep_beside(out)
+    tmp = _tmp_beside(out)
     try:
         shutil.copyfile(src, tmp)
         os.replace(tmp, out)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        raise BadInput(f"cannot write -o {out} ({exc.strerror})", "choose another -o") from exc
+        raise _write_failed(exc, out) from exc
+
+
+def place_outputs(files: list[Path], out_dir: Path) -> None:
+    """Copy files into the folder out_dir, all or nothing.
+
+    A new folder is filled under a temporary name and renamed into place; into an existing one,
+    every file is first copied to a temporary name, then all are renamed. A failure (full disk)
+    removes what was copied, so no partial folder or file is left.
+    """
+    out_dir = check_output_dir(out_dir)
+    sweep_beside(out_dir)
+    if not out_dir.exists():
+        tmp = _tmp_beside(out_dir)
+        try:
+            tmp.mkdir()
+            for f in files:
+                shutil.copyfile(f, tmp / f.name)
+            os.replace(tmp, out_dir)
+        except OSError as exc:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise _write_failed(exc, out_dir) from exc
+        return
+    staged: list[tuple[Path, Path]] = []
+    try:
+        for f in files:
+            sweep_beside(out_dir / f.name)
+            t = _tmp_beside(out_dir / f.name)
+            staged.append((t, out_dir / f.name))
+            shutil.copyfile(f, t)
+        for t, dest in staged:
+            os.replace(t, dest)
+    except OSError as exc:
+        for t, _ in staged:
+            t.unlink(missing_ok=True)
+        raise _write_failed(exc, out_dir) from exc
+
+
+def entry_files(entry: Entry, names: tuple[str, ...] | None = None) -> list[Path]:
+    """An entry's output files (all but the manifest, or the given names), for place_outputs."""
+    from crowdflow.cache.store import MANIFEST
+
+    if names is not None:
+        return [entry.path / n for n in names]
+    return sorted(f for f in entry.path.iterdir() if f.is_file() and f.name != MANIFEST)
 
 
 def run_stage(

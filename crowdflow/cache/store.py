@@ -2,8 +2,10 @@
 
 An entry becomes visible in one `os.replace` of a finished temporary folder that already holds
 its manifest, so a folder without a manifest is never a valid entry (a run killed mid-stage
-leaves only a temporary folder, which is ignored and swept). A lock file per key serialises
-two processes computing the same key: the second waits, then finds the first one's entry.
+leaves only a temporary folder `.tmp-<key8>-<pid>-*`, which is ignored and swept by the next
+run of any key of its stage once its process is gone). A lock file per key serialises two
+processes computing the same key: the second waits, then finds the first one's entry; the lock
+file is removed on release (under the lock, so a waiter that opened it retries on a fresh one).
 """
 
 from __future__ import annotations
@@ -90,6 +92,11 @@ class Store:
             f = path / name
             if not f.is_file() or f.stat().st_size != info["size"]:
                 raise CorruptEntry(f"output {name} of {stage} {key[:8]} is missing or truncated")
+            if not deep and "fast" in info:
+                from crowdflow.cache.hashing import fast_hash
+
+                if fast_hash(f) != info["fast"]:
+                    raise CorruptEntry(f"output {name} of {stage} {key[:8]} has changed since it was written")
             if deep:
                 from crowdflow.cache.hashing import hash_file
 
@@ -131,35 +138,79 @@ class Store:
 
     @contextlib.contextmanager
     def lock(self, stage: str, key: str) -> Iterator[None]:
-        """An exclusive lock on one key, across processes (flock on `<key>.lock`)."""
+        """An exclusive lock on one key, across processes (flock on `<key>.lock`, removed on release)."""
         path = self.entry_path(stage, key)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise BadInput(f"cannot create the cache folder {path.parent} ({exc.strerror})",
-                           "pass a writable --cache-dir or set CROWDFLOW_CACHE") from exc
         lock_path = path.parent / f"{key}.lock"
-        with open(lock_path, "a+") as fh:
+        while True:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                fh = open(lock_path, "a+")
+            except FileNotFoundError:
+                continue  # another process removed the empty folder between the two calls
+            except OSError as exc:
+                raise BadInput(f"cannot create the cache folder {path.parent} ({exc.strerror})",
+                               "pass a writable --cache-dir or set CROWDFLOW_CACHE") from exc
             fcntl.flock(fh, fcntl.LOCK_EX)
             try:
-                yield
-            finally:
-                fcntl.flock(fh, fcntl.LOCK_UN)
+                same = os.fstat(fh.fileno()).st_ino == os.stat(lock_path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            fh.close()  # the holder removed this file on release: lock the fresh one
+        try:
+            self.sweep_stage_temporaries(stage)
+            yield
+        finally:
+            with contextlib.suppress(OSError):
+                os.unlink(lock_path)
+            with contextlib.suppress(OSError):
+                path.parent.rmdir()  # only where empty: a failed run leaves no folder either
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            fh.close()
 
     def tempdir(self, stage: str, key: str) -> Path:
-        """A fresh temporary folder next to the entry's destination."""
+        """A fresh temporary folder next to the entry's destination, named with this process id."""
         parent = self.entry_path(stage, key).parent
         parent.mkdir(parents=True, exist_ok=True)
-        return Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{key[:8]}-", dir=parent))
+        return Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{key[:8]}-{os.getpid()}-", dir=parent))
+
+    def temporaries(self, stage: str | None = None) -> list[Path]:
+        """Temporary folders whose process is gone (left by a killed run), of one stage or all."""
+        if not self.root.is_dir():
+            return []
+        pattern = f"{stage}/*/{_TMP_PREFIX}*" if stage else f"*/*/{_TMP_PREFIX}*"
+        return sorted(p for p in self.root.glob(pattern) if p.is_dir() and not _alive(_tmp_pid(p)))
+
+    def stale_locks(self) -> list[Path]:
+        """Lock files no process holds (left by older versions, which kept them)."""
+        found = []
+        if self.root.is_dir():
+            for p in self.root.glob("*/*/*.lock"):
+                try:
+                    with open(p, "a+") as fh:
+                        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                        fcntl.flock(fh, fcntl.LOCK_UN)
+                    found.append(p)
+                except OSError:
+                    continue
+        return sorted(found)
+
+    def sweep_stage_temporaries(self, stage: str) -> list[Path]:
+        """Remove the temporary folders of killed runs of any key of a stage; returns them."""
+        gone = self.temporaries(stage)
+        for p in gone:
+            shutil.rmtree(p, ignore_errors=True)
+        return gone
 
     def commit(self, tmp: Path, stage: str, key: str, manifest: dict) -> Entry:
         """Write the manifest into tmp, then move tmp into place in one os.replace."""
-        from crowdflow.cache.hashing import hash_file
+        from crowdflow.cache.hashing import fast_hash, hash_file
 
         outputs = {}
         for f in sorted(tmp.iterdir()):
             if f.is_file() and f.name != MANIFEST:
-                outputs[f.name] = {"size": f.stat().st_size, "hash": hash_file(f)}
+                outputs[f.name] = {"size": f.stat().st_size, "hash": hash_file(f), "fast": fast_hash(f)}
         manifest = {**manifest, "outputs": outputs, "created": time.time()}
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
         dest = self.entry_path(stage, key)
@@ -187,3 +238,24 @@ class Store:
         if target.exists():
             shutil.rmtree(target)
         return n
+
+
+def _tmp_pid(path: Path) -> int | None:
+    """The process id in a temporary folder's name (`.tmp-<key8>-<pid>-<random>`), None for older names."""
+    parts = path.name[len(_TMP_PREFIX):].split("-")
+    return int(parts[1]) if len(parts) >= 3 and parts[1].isdigit() else None
+
+
+def _alive(pid: int | None) -> bool:
+    """Whether a process with this id runs on this machine (None: unknown, taken as gone)."""
+    if pid is None or pid <= 0:
+        return False
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -80,6 +80,11 @@ def plan_grid(flow: FlowFile, p: GridParams) -> tuple[GridSpec, Lattice]:
     if x0 < 0 or y0 < 0 or x1 > width + 1e-9 or y1 > height + 1e-9:
         raise BadInput(f"--roi {x0:g},{y0:g},{x1:g},{y1:g} is outside the {width:g} x {height:g} px frame",
                        "give a region inside the frame")
+    from crowdflow.limits import check_memory
+
+    cells = math.ceil((x1 - x0) / p.dx) * math.ceil((y1 - y0) / p.dx)
+    check_memory(f"grid --dx {p.dx:g} ({cells:.3g} cells x {flow.n} frames)", 4.0 * 4 * cells * flow.n,
+                 "choose a larger --dx or a smaller --roi")
     grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=p.dx)
     c0, c1 = int(math.floor(x0 / ps)), int(math.ceil(x1 / ps))
     r0, r1 = int(math.floor(y0 / ps)), int(math.ceil(y1 / ps))

@@ -99,6 +99,9 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
     if not path.is_file():
         raise BadInput(f"fields file not found: {path}", "run `crowdflow grid` to make one")
     hint = "pass a fields.nc written by `crowdflow grid` (dims time, y, x; variables u, v)"
+    from crowdflow.io.kinds import check_fields_file
+
+    check_fields_file(path, require)  # before netCDF4, which crashes on a flow.h5
     try:
         ds = xr.open_dataset(path, engine="netcdf4").load()
     except Exception as exc:  # netCDF4 raises OSError, ValueError, RuntimeError...
@@ -115,4 +118,29 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
             raise BadInput(f"{path} lacks the attribute '{a}'", hint)
     if ds.sizes[N.DIM_TIME] == 0:
         raise BadInput(f"{path} holds no time steps", "grid a flow file with at least one frame")
+    check_values(ds, path, require)
     return ds
+
+
+def check_values(ds: xr.Dataset, path: Path, names: tuple[str, ...]) -> None:
+    """BadInput where a required variable holds +-inf or no finite value, or the mass is all zero.
+
+    NaN frames are allowed (frames that could not be computed); infinite velocities or a crowd of
+    zero mass everywhere would only give inf or empty results downstream.
+    """
+    for v in names:
+        a = np.asarray(ds[v].values)
+        if np.isinf(a).any():
+            raise BadInput(f"{path}: variable {v} holds infinite values",
+                           "grid the flow again (a zero time step makes infinite velocities)")
+        if a.size and not np.isfinite(a).any():
+            raise BadInput(f"{path}: variable {v} holds no finite value (every frame is NaN)",
+                           "grid a flow whose frames could be computed")
+    if N.VAR_MASS in ds.data_vars and N.VAR_U in names:
+        m = np.asarray(ds[N.VAR_MASS].values, dtype=float)
+        if np.isinf(m).any() or (m < 0).any():
+            raise BadInput(f"{path}: variable {N.VAR_MASS} holds infinite or negative values",
+                           "grid the flow again with `crowdflow grid`")
+        if not (np.nansum(m) > 0):
+            raise BadInput(f"{path}: the mass is zero everywhere (no crowd was gridded)",
+                           "grid with --mask none, or check the crowd mask and the --roi")

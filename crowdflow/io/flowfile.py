@@ -202,6 +202,9 @@ def open_flow(path: Path) -> FlowFile:
     path = Path(path)
     if not path.is_file():
         raise BadInput(f"flow file not found: {path}", "run `crowdflow extract VIDEO` to make one")
+    from crowdflow.io.kinds import require_kind
+
+    require_kind(path, "flow")
     try:
         h5 = h5py.File(path, "r")
     except OSError as exc:
@@ -222,6 +225,9 @@ def open_flow(path: Path) -> FlowFile:
         fps = fps_from(h5.attrs, time, where=str(path))
         frame = h5[N.H5_FRAME][()] if N.H5_FRAME in h5 else np.arange(n)
         dt = h5[N.H5_DT][()] if N.H5_DT in h5 else np.full(n, 1.0 / fps)
+        if np.shape(dt) != (n,) or not (np.all(np.isfinite(dt)) and np.all(dt > 0)):
+            raise BadInput(f"{path}: '{N.H5_DT}' (seconds per pair) must be {n} finite values > 0, "
+                           "a zero or NaN step makes infinite velocities", hint)
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in h5.attrs.items()}
         return FlowFile(path=path, h5=h5, n=n, height=flow.shape[1], width=flow.shape[2], fps=fps, time=time,
                         frame=frame, dt=dt, attrs=attrs)

@@ -115,6 +115,9 @@ def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | 
     path = Path(path)
     if not path.is_file():
         raise BadInput(f"model checkpoint not found: {path}", "train one with `crowdflow train`")
+    from crowdflow.io.kinds import require_kind
+
+    require_kind(path, "model")
     try:
         data: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # pickle, zip and torch errors alike
@@ -125,12 +128,20 @@ def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | 
     if data.get("format_version", 0) > FORMAT_VERSION:
         raise BadInput(f"{path} was written by a newer crowdflow (format {data['format_version']})",
                        "upgrade crowdflow")
-    ck = Checkpoint(variant=variant_from_dict(data["variant"], where=f"{path.name} variant"),
+    try:
+        ck = _from_dict(data, path)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise BadInput(f"{path} is a crowdflow checkpoint with a missing or damaged field ({type(exc).__name__}: "
+                       f"{exc})", "train the model again with `crowdflow train`") from None
+    ck.check(variant=variant, grid=grid, where=str(path))
+    return ck
+
+
+def _from_dict(data: dict[str, Any], path: Path) -> Checkpoint:
+    return Checkpoint(variant=variant_from_dict(data["variant"], where=f"{path.name} variant"),
                     scales=DataScales(**data["scales"]), grid=GridSpec(**data["grid"]), dataset=data["dataset"],
                     scene=SceneGeometry.from_dict(data.get("scene")),
                     desired_speed=data.get("desired_speed"), weights=data["weights"], last=data.get("last"),
                     epoch=data["epoch"],
                     best_epoch=data["best_epoch"], best_val=data["best_val"], history=data["history"],
                     train_params=data.get("train_params", {}), versions=data.get("versions", {}))
-    ck.check(variant=variant, grid=grid, where=str(path))
-    return ck

@@ -11,9 +11,11 @@ test; the test part is left for `eval`). Same inputs and parameters: a cache hit
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import xarray as xr
 
 from crowdflow.cache.stage import Artifact, FileInput, Stage, StageContext, StageResult, run_stage
@@ -62,6 +64,9 @@ def split_series(paths: list[Path], *, drop_frames: float, seed: int):
 
 def default_radius(paths: list[Path]) -> float:
     """Without --radius: 0.2 m in metres, else 0.2 m at the fields' px_per_m, else 10 px."""
+    from crowdflow.io.kinds import check_fields_file
+
+    check_fields_file(paths[0])  # netCDF4 crashes on a flow.h5, a text or zero-byte file
     ds = xr.open_dataset(paths[0], engine="netcdf4")
     try:
         if ds.attrs.get(N.ATTR_SPACE_UNITS) == "m":
@@ -124,12 +129,28 @@ def _as_input(value: Path | Entry):
     return Artifact(value) if isinstance(value, Entry) else FileInput(Path(value))
 
 
+def check_train_params(p: dict[str, Any]) -> None:
+    """BadInput for a seed, epoch count, learning rate or clip count that cannot train."""
+    from crowdflow.limits import check_seed
+
+    check_seed(p["seed"])
+    if not (isinstance(p["epochs"], int) and not isinstance(p["epochs"], bool) and p["epochs"] >= 1):
+        raise BadInput(f"epochs = {p['epochs']!r} must be a whole number >= 1", "e.g. --epochs 10")
+    lr = p.get("lr")
+    if lr is not None and not (isinstance(lr, (int, float)) and math.isfinite(lr) and 0 < lr < 1):
+        raise BadInput(f"--lr {lr!r} must be a learning rate > 0 and < 1", "e.g. --lr 1e-3, or leave it out")
+    cpe = p.get("clips_per_epoch")
+    if cpe is not None and not (isinstance(cpe, int) and not isinstance(cpe, bool) and cpe >= 1):
+        raise BadInput(f"--clips-per-epoch {cpe!r} must be a whole number >= 1", "or leave it out for the variant's")
+
+
 def run_train(fields: list[Path | Entry], params: dict[str, Any], *, store: Store, force: bool = False,
               out: Path | None = None, report=None) -> StageResult:
     """Train (or find in the cache) a model on fields files / grid artifacts."""
     if not fields:
         raise BadInput("no fields to train on", "pass --fields FIELDS.nc or --dataset NAME")
     p = {**TRAIN_DEFAULTS, **params}
+    check_train_params(p)
     load_variant(p["model"])  # a bad name fails before anything runs
     scene_of_dataset(p["dataset"], [_fields_path(f) for f in fields])  # walls that cannot be placed: fail now
     inputs: dict[str, Any] = {"fields": [_as_input(f) for f in fields]}
@@ -159,14 +180,29 @@ def check_predict_inputs(model: Path | Entry, fields: Path | Entry, params: dict
     """Fail fast (before the cache) on a foreign checkpoint, another grid, a bad horizon or start."""
     from crowdflow.io.fields import grid_of
     from crowdflow.learn.predict import prediction_times, start_index
+    from crowdflow.limits import check_count, check_memory, check_seed
     p = {**PREDICT_DEFAULTS, **params}
+    check_seed(p["seed"])
     model_path = model.output(MODEL_FILE) if isinstance(model, Entry) else Path(model)
     ds = open_fields(_fields_path(fields))
     load_checkpoint(model_path, grid=grid_of(ds))
-    start_index(ds, p["start"])
-    prediction_times(horizon=p["horizon"], times=p["times"], frame_dt=series_from_fields(ds).frame_dt)
+    i = start_index(ds, p["start"])
+    frame_dt = series_from_fields(ds).frame_dt
     if int(p["trials"]) < 1:
         raise BadInput(f"--trials {p['trials']} must be >= 1")
+    if p["times"] is None:  # the horizon's frame count, before prediction_times allocates it
+        from crowdflow.durations import parse_duration
+
+        n = parse_duration(p["horizon"] if p["horizon"] is not None else "2s", what="--horizon") / frame_dt
+        check_count(f"--horizon {p['horizon']}", n, unit="frames", limit=1e6, hint="predict a shorter horizon")
+        cells = ds.sizes[N.DIM_Y] * ds.sizes[N.DIM_X]
+        check_memory(f"predict --horizon {p['horizon']}", n * cells * 4 * 4 * (1 + int(p["trials"])),
+                     "predict a shorter horizon or fewer --trials")
+    prediction_times(horizon=p["horizon"], times=p["times"], frame_dt=frame_dt)
+    start = [ds[v].isel({N.DIM_TIME: i}).values for v in (N.VAR_U, N.VAR_V)]
+    if not all(np.isfinite(a).all() for a in start):
+        raise BadInput(f"the start frame at {float(ds[N.DIM_TIME][i]):g} s has NaN velocities (a frame that "
+                       "could not be computed)", "pass another --start")
 
 
 def run_predict(model: Path | Entry, fields: Path | Entry, params: dict[str, Any], *, store: Store,

@@ -63,6 +63,11 @@ def with_exit_width(cfg: SceneConfig, width: float, *, name: str | None = None) 
         what = f"no exit named '{name}' with a door" if name else "no exit with a door line"
         raise BadInput(f"scene {cfg.name} has {what} to resize (exits with doors: {names})",
                        "add door = \"LINESTRING (...)\" and depth to the exit in the scene file")
+    for e in doors:
+        span = _wall_span(geo.walkable, e.door)
+        if width > span + 1e-9:
+            raise BadInput(f"--exit-width {width:g} m is wider than the {span:.3g} m wall of exit {e.name}",
+                           f"give a width up to {span:.3g} m")
     walk, exits = geo.walkable, []
     for e in geo.exits:
         if e in doors:
@@ -71,6 +76,17 @@ def with_exit_width(cfg: SceneConfig, width: float, *, name: str | None = None) 
     if walk.geom_type != "Polygon":
         walk = max(getattr(walk, "geoms", [walk]), key=lambda g: g.area)
     return cfg.with_geometry(walkable=walk, exits=tuple(exits))
+
+
+def _wall_span(walkable: BaseGeometry, door: BaseGeometry) -> float:
+    """The walkable area's extent (m) along the door line's direction: the widest a door can be."""
+    xy = np.asarray(door.coords, dtype=float)
+    d = xy[-1] - xy[0]
+    d = d / max(float(np.hypot(*d)), 1e-12)
+    pts = np.asarray(walkable.envelope.exterior.coords if walkable.geom_type != "Polygon"
+                     else walkable.exterior.coords, dtype=float)
+    proj = pts @ d
+    return float(proj.max() - proj.min())
 
 
 def parse_length(text: str | float) -> float:

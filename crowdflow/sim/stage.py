@@ -159,6 +159,21 @@ class SimulateResult:
     summary: dict
 
 
+def check_run_size(cfg: SceneConfig, *, people: int | None, density: float | None, duration: float | None,
+                   fps: float | None) -> None:
+    """Refuse a run too long or too large to finish, with its figure, before it starts."""
+    from crowdflow.limits import check_count, check_memory
+
+    frames = (duration if duration is not None else cfg.duration) * (fps if fps is not None else cfg.fps)
+    check_count("the recording", frames, unit="frames", limit=1e6, hint="give a shorter --duration or a lower --fps")
+    n = people if people is not None else (density * cfg.geometry.walkable.area if density is not None else 0)
+    if n:
+        check_count(f"{n:.3g} people x {frames:.3g} frames", n * frames, unit="person-frames", limit=1e9,
+                    hint="simulate fewer people or a shorter --duration")
+        check_memory(f"simulate with {n:.3g} people", n * (frames * 64 + 16384),
+                     "simulate fewer people or a shorter --duration")
+
+
 def simulate(scene: str | Path, *, store: Store, what_if: WhatIf = WhatIf(), set_values: dict[str, float] | None = None,
              model: Path | None = None, people: int | None = None, density: float | None = None,
              start_from: Path | None = None,
@@ -185,8 +200,16 @@ def simulate(scene: str | Path, *, store: Store, what_if: WhatIf = WhatIf(), set
         raise BadInput(f"--duration {duration} must be > 0", "give seconds, e.g. --duration 20s")
     if fps is not None and not fps > 0:
         raise BadInput(f"--fps {fps} must be > 0", "give frames per second")
+    from crowdflow.limits import check_seed
+
+    check_seed(seed)
+    if out_dir is not None:
+        from crowdflow.cache.stage import check_output_dir
+
+        check_output_dir(out_dir)
     # check the scene and the edits before anything is computed or cached
     cfg = apply_what_if(load_scene(path), what_if)
+    check_run_size(cfg, people=people, density=density, duration=duration, fps=fps)
     material = Material.from_values({**cfg.material, **(set_values or {})})
     material.params(cfg.radius)
     if model is not None:

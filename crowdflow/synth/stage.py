@@ -84,28 +84,16 @@ SYNTH = Stage(name="synth", version=2, fn=_synth, outputs=OUTPUTS, ignore=("quie
 
 
 def check_output_dir(out: Path) -> Path:
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise BadInput(f"-o {out} is a file", "give a folder for synth's outputs")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not out.exists() and not parent.is_dir():
-        raise BadInput(f"cannot create -o {out}: folder {parent} does not exist", "create it or choose another -o")
-    target = out if out.exists() else parent
-    if not os.access(target, os.W_OK):
-        raise BadInput(f"cannot write into -o {out}", "choose another -o")
-    return out
+    from crowdflow.cache.stage import check_output_dir as check
+
+    return check(out)
 
 
 def place_outputs(result: StageResult, out: Path) -> None:
-    out.mkdir(exist_ok=True)
-    for name in OUTPUTS:
-        tmp = out / f".{name}.tmp-{os.getpid()}"
-        try:
-            shutil.copyfile(result.output(name), tmp)
-            os.replace(tmp, out / name)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            raise BadInput(f"cannot write {out / name} ({exc.strerror})", "choose another -o") from exc
+    from crowdflow.cache.stage import entry_files
+    from crowdflow.cache.stage import place_outputs as place_all
+
+    place_all(entry_files(result.entry, OUTPUTS), Path(out))
 
 
 def run_synth(source: str | Path, *, store: Store, force: bool = False, out: Path | None = None, report=None,

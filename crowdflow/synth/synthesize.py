@@ -66,6 +66,9 @@ class SynthParams:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        from crowdflow.limits import check_seed
+
+        check_seed(self.seed)
         if self.camera not in CAMERAS:
             raise BadInput(f"unknown camera '{self.camera}'", f"use --camera {' or '.join(CAMERAS)}")
         if self.fps is not None and not (math.isfinite(self.fps) and self.fps > 0):

@@ -1,0 +1,74 @@
+"""Size checks before allocating: an impossible request is refused with its figure, not tried.
+
+`check_memory("grid", nbytes, hint)` refuses where the estimate exceeds the memory this machine
+has available (MemAvailable of /proc/meminfo, else os.sysconf), or CROWDFLOW_MAX_MEMORY (bytes,
+e.g. `8e9`) where set. `check_count` refuses a step / frame count above a fixed ceiling, saying
+how long it would take. `check_seed` keeps seeds in the range numpy and torch accept.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+from crowdflow.errors import BadInput
+
+ENV_MAX_MEMORY = "CROWDFLOW_MAX_MEMORY"
+MAX_SEED = 2**32 - 1
+MAX_STEPS = 10_000_000
+
+
+def available_memory() -> int:
+    """Bytes this process may allocate: CROWDFLOW_MAX_MEMORY, else MemAvailable, else free pages."""
+    env = os.environ.get(ENV_MAX_MEMORY)
+    if env:
+        try:
+            return int(float(env))
+        except ValueError:
+            raise BadInput(f"{ENV_MAX_MEMORY}={env!r} is not a number of bytes", "e.g. 8e9, or unset it") from None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (OSError, ValueError, AttributeError):
+        return 1 << 62
+
+
+def gib(nbytes: float) -> str:
+    """A byte count as `286 GiB` / `12.5 MiB`."""
+    for unit, size in (("TiB", 1 << 40), ("GiB", 1 << 30), ("MiB", 1 << 20)):
+        if nbytes >= size:
+            return f"{nbytes / size:.3g} {unit}"
+    return f"{nbytes / 1024:.3g} KiB"
+
+
+def check_memory(what: str, nbytes: float, hint: str) -> None:
+    """BadInput where `what` would need more than the available memory; nbytes: the estimate."""
+    avail = available_memory()
+    if not math.isfinite(nbytes) or nbytes > avail:
+        size = gib(nbytes) if math.isfinite(nbytes) else "unbounded memory"
+        raise BadInput(f"{what} would need about {size}, more than the {gib(avail)} available", hint)
+
+
+def check_count(what: str, n: float, *, unit: str = "steps", limit: float = MAX_STEPS, hint: str) -> None:
+    """BadInput where a count (steps, frames) is not finite or above limit."""
+    if not math.isfinite(n) or n > limit:
+        shown = f"{n:.3g}" if math.isfinite(n) else "infinitely many"
+        raise BadInput(f"{what} is {shown} {unit}, more than the limit of {limit:.3g}", hint)
+
+
+def check_seed(seed: object, option: str = "--seed") -> int:
+    """The seed as an int in [0, 2^32 - 1] (numpy's and torch's range), else a BadInput."""
+    try:
+        value = int(seed)  # type: ignore[arg-type]
+        ok = value == seed and 0 <= value <= MAX_SEED
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise BadInput(f"{option} {seed!r} must be a whole number from 0 to {MAX_SEED}", f"e.g. {option} 0")
+    return value
