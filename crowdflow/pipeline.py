@@ -48,7 +48,38 @@ def take_params(cls: type, params: dict[str, Any], stage: str) -> Any:
         raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage '{stage}'",
                        f"valid keys: {', '.join(sorted(valid))}")
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in params.items()}
-    return cls(**kw)
+    for f in dataclasses.fields(cls):
+        if f.name in kw:
+            kw[f.name] = _typed(kw[f.name], f.default, f"{f.name} of stage '{stage}'")
+    try:
+        return cls(**kw)
+    except (TypeError, ValueError) as exc:  # e.g. dx = "twenty": a word where a number goes
+        bad = ", ".join(f"{k} = {v!r}" for k, v in kw.items() if isinstance(v, str))
+        raise BadInput(f"stage '{stage}' cannot use its values ({bad or exc})",
+                       "give numbers as numbers in the pipeline file, e.g. dx = 20") from None
+
+
+def _typed(value: Any, default: Any, what: str) -> Any:
+    """value checked against the type of the field's default (an int is a float; bool is not a number)."""
+    if default is None or default is dataclasses.MISSING or value is None:
+        return value
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, (int, float)):
+        if isinstance(value, str):
+            return value  # durations ("10s") are parsed by the parameter class
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if ok and isinstance(default, float):
+            value = float(value)
+        ok = ok and (isinstance(default, float) or float(value).is_integer())
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
+    else:
+        return value
+    if not ok:
+        raise BadInput(f"{what} = {value!r} must be {type(default).__name__} like the default {default!r}",
+                       "fix the value in the pipeline file")
+    return value
 
 
 def _need(ctx: RunContext, stage: str, for_stage: str) -> StageResult:
@@ -153,6 +184,29 @@ def _analyze(params: dict[str, Any], ctx: RunContext) -> StageResult:
                        video=bool(params.get("video", False)), over=over, force=ctx.force)
 
 
+def prevalidate(name: str, params: dict[str, Any]) -> None:
+    """Check a stage's own parameters (not its inputs) before any stage of the pipeline runs."""
+    p = dict(params)
+    if name == "extract":
+        from crowdflow.flow.extract import ExtractParams
+
+        p.pop("video", None)
+        take_params(ExtractParams, p, "extract")
+    elif name == "grid":
+        from crowdflow.flow.gridding import GridParams
+
+        p.pop("flow", None)
+        if p.pop("mask_png", None) is not None:
+            p["mask"] = "png"
+        take_params(GridParams, p, "grid")
+    elif name == "train":
+        from crowdflow.learn.stages import TRAIN_DEFAULTS, check_train_params
+
+        p.pop("fields", None)
+        _check_keys(p, TRAIN_DEFAULTS, "train")
+        check_train_params({**TRAIN_DEFAULTS, **p})
+
+
 ADAPTERS: dict[str, Adapter] = {"synth": _synth, "extract": _extract, "grid": _grid, "train": _train,
                                 "predict": _predict, "eval": _eval, "analyze": _analyze}
 
@@ -231,6 +285,8 @@ def run_pipeline(path: Path, *, store: Store, force: bool = False,
     path = pipeline_path(path)
     stages = load_pipeline(path)
     ctx = RunContext(store=store, results={}, force=force, report=report, base=path.parent)
+    for name, params in stages:
+        prevalidate(name, params)  # a bad value in a late stage fails before the first one runs
     t0 = time.perf_counter()
     for name, params in stages:
         ctx.results[name] = ADAPTERS[name](params, ctx)

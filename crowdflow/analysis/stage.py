@@ -47,6 +47,9 @@ def open_any_fields(path: Path) -> xr.Dataset:
     if not {N.DIM_TIME, N.DIM_Y, N.DIM_X} <= dims or not dims <= {N.DIM_TIME, N.DIM_Y, N.DIM_X, N.DIM_TRIAL}:
         raise BadInput(f"{path}: variable u has dims {ds[N.VAR_U].dims}, expected (time, y, x)",
                        "pass a fields.nc from `crowdflow grid`")
+    from crowdflow.io.fields import check_values
+
+    check_values(ds, path, (N.VAR_U, N.VAR_V))
     return ds
 
 

@@ -23,7 +23,7 @@ from typing import Any, Union
 
 from crowdflow.cache.hashing import canonical_json, hash_file, hash_text
 from crowdflow.cache.store import CorruptEntry, Entry, Store
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, CrowdflowError
 
 
 @dataclass(frozen=True)
@@ -207,8 +207,23 @@ def sweep_beside(out: Path) -> None:
             shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
 
 
+_LOW_SPACE = 1 << 20
+
+
+def disk_full(path: Path) -> bool:
+    """Whether the filesystem holding path (or its nearest existing parent) has under 1 MiB free."""
+    p = Path(path)
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    try:
+        st = os.statvfs(p)
+    except OSError:
+        return False
+    return st.f_bavail * st.f_frsize < _LOW_SPACE
+
+
 def _write_failed(exc: OSError, out: Path) -> BadInput:
-    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT) or disk_full(out):
         return BadInput(f"no space left on device writing -o {out}", "free space or choose another -o")
     return BadInput(f"cannot write -o {out} ({exc.strerror})", "choose another -o")
 
@@ -225,8 +240,9 @@ def place_output(src: Path, out: Path) -> None:
         shutil.copyfile(src, tmp)
         os.replace(tmp, out)
     except OSError as exc:
+        err = _write_failed(exc, out)  # before the cleanup frees the space
         tmp.unlink(missing_ok=True)
-        raise _write_failed(exc, out) from exc
+        raise err from exc
 
 
 def place_outputs(files: list[Path], out_dir: Path) -> None:
@@ -246,8 +262,9 @@ def place_outputs(files: list[Path], out_dir: Path) -> None:
                 shutil.copyfile(f, tmp / f.name)
             os.replace(tmp, out_dir)
         except OSError as exc:
+            err = _write_failed(exc, out_dir)
             shutil.rmtree(tmp, ignore_errors=True)
-            raise _write_failed(exc, out_dir) from exc
+            raise err from exc
         return
     staged: list[tuple[Path, Path]] = []
     try:
@@ -259,9 +276,10 @@ def place_outputs(files: list[Path], out_dir: Path) -> None:
         for t, dest in staged:
             os.replace(t, dest)
     except OSError as exc:
+        err = _write_failed(exc, out_dir)
         for t, _ in staged:
             t.unlink(missing_ok=True)
-        raise _write_failed(exc, out_dir) from exc
+        raise err from exc
 
 
 def entry_files(entry: Entry, names: tuple[str, ...] | None = None) -> list[Path]:
@@ -335,8 +353,12 @@ def run_stage(
                 }
                 manifest = json.loads(canonical_json(manifest))
                 entry = store.commit(tmp, stage.name, key, manifest)
-            except BaseException:
+            except BaseException as exc:
+                full = not isinstance(exc, CrowdflowError) and isinstance(exc, Exception) and disk_full(tmp)
                 shutil.rmtree(tmp, ignore_errors=True)
+                if full:  # libraries (netCDF4, torch) often lose the errno of a full disk
+                    raise BadInput(f"{stage.name}: no space left on device writing into the cache {store.root}",
+                                   "free space or choose another --cache-dir") from exc
                 raise
             result = StageResult(entry=entry, cached=False, seconds=seconds)
             say(f"{stage.name:<9}[cyan]computed[/]  {seconds:.1f} s  {entry.short}  {label}".rstrip())

@@ -85,7 +85,15 @@ def verify(cache_dir: CacheDir = None) -> None:
                 bad += 1
                 say(f"[red]corrupt[/] {stage} {key[:8]}: {exc}; removed")
                 store.remove(stage, key)
-    say(f"{ok} artifact(s) verified, {bad} corrupt removed")
+    import shutil
+
+    left = store.temporaries()
+    for t in left:
+        say(f"[yellow]leftover[/] temporary folder of a killed run {t.relative_to(store.root)}; removed")
+        shutil.rmtree(t, ignore_errors=True)
+    for lock in store.stale_locks():
+        lock.unlink(missing_ok=True)
+    say(f"{ok} artifact(s) verified, {bad} corrupt removed, {len(left)} leftover temporary folder(s) removed")
     if bad:
         raise typer.Exit(1)
 

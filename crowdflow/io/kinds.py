@@ -78,7 +78,7 @@ def hdf5_layout(path: Path) -> tuple[set[str], bool]:
             names = {k for k, v in h5.items() if isinstance(v, h5py.Dataset)}
             is_nc = "_NCProperties" in h5.attrs or any("DIMENSION_LIST" in h5[k].attrs or "CLASS" in h5[k].attrs
                                                        for k in names)
-    except OSError as exc:
+    except Exception as exc:  # h5py raises OSError, RuntimeError, KeyError on damaged metadata
         raise BadInput(f"{path} is a damaged or truncated HDF5 file ({str(exc).split('(')[0].strip()})",
                        "write it again, or pass another file") from exc
     return names, is_nc

@@ -1,0 +1,464 @@
+"""Nothing breaks: every stage, fed bad files, bad values and a full disk, ends in one clear line.
+
+Each case runs through the CLI and must give: exit code 2 (1 where a computation fails), exactly
+one `error:` line, no traceback, nothing new in the cache (no entry, lock or temporary folder)
+and nothing at `-o`. Failures are tagged TRACEBACK, CRASH, SILENT (exit 0 on bad input),
+LEFTOVER or LINES, so a run of the sweep counts each kind.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from typer.testing import CliRunner
+
+from crowdflow.cli.main import app
+from crowdflow.io.fields import make_fields, write_fields
+from crowdflow.io.flowfile import write_flow
+from crowdflow.mpm.grid import GridSpec
+from tests.conftest import write_translation_video
+from tests.test_train import drifting_blob
+
+runner = CliRunner()
+STAGES = ("synth", "extract", "grid", "train", "predict", "eval", "analyze", "simulate", "run")
+
+
+# --- the world of good and bad files ------------------------------------------------------------
+
+def _fields(path: Path, *, u_value=None, mass_value=None, nan_frame: int | None = None) -> Path:
+    ds = drifting_blob(30)
+    if u_value is not None:
+        ds["u"].values[...] = u_value
+    if mass_value is not None and "mass" in ds:
+        ds["mass"].values[...] = mass_value
+    if nan_frame is not None:
+        ds["u"].values[nan_frame] = np.nan
+        ds["v"].values[nan_frame] = np.nan
+    write_fields(ds, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("world")
+    w: dict[str, Path] = {"dir": d}
+    write_translation_video(d / "v.avi", n=8)
+    w["video"] = d / "v.avi"
+    w["fields"] = _fields(d / "f.nc")
+    w["fields_inf"] = _fields(d / "f_inf.nc", u_value=np.inf)
+    w["fields_nan"] = _fields(d / "f_nan.nc", u_value=np.nan)
+    w["fields_nan0"] = _fields(d / "f_nan0.nc", nan_frame=0)
+    w["fields_zero_mass"] = _fields(d / "f_m0.nc", mass_value=0.0)
+    t = np.arange(6) / 10.0
+    flow = np.full((6, 32, 48, 2), 0.1, np.float32)
+    write_flow(d / "flow.h5", flow, time=t, fps=10.0)
+    w["flow"] = d / "flow.h5"
+    write_flow(d / "flow_dt0.h5", flow, time=t, fps=10.0, dt=np.zeros(6))
+    w["flow_dt0"] = d / "flow_dt0.h5"
+    res = runner.invoke(app, ["train", "--fields", str(w["fields"]), "--model", "full", "--epochs", "1",
+                              "--radius", "0.3", "--clip", "0.2s", "--clips-per-epoch", "1", "--cache-dir",
+                              str(d / "trcache"), "-o", str(d / "model.pt")])
+    assert res.exit_code == 0, res.output
+    w["model"] = d / "model.pt"
+    (d / "empty").write_bytes(b"")
+    w["empty"] = d / "empty"
+    (d / "text.txt").write_text("hello [n, H, W, 2]\n")
+    w["text"] = d / "text.txt"
+    torch.save({"a": 1}, d / "other.pt")
+    w["torch_other"] = d / "other.pt"
+    from crowdflow.learn.checkpoint import FORMAT
+    torch.save({"format": FORMAT}, d / "half.pt")
+    w["torch_half"] = d / "half.pt"
+    for name in ("fields", "flow", "model", "video"):
+        data = w[name].read_bytes()
+        (d / f"trunc_{w[name].name}").write_bytes(data[: len(data) // 2])
+        w[f"trunc_{name}"] = d / f"trunc_{w[name].name}"
+        damaged = bytearray(data)
+        mid = len(data) // 2
+        damaged[mid - 8192: mid + 8192] = bytes(min(16384, len(data)))[: len(damaged[mid - 8192: mid + 8192])]
+        (d / f"dmg_{w[name].name}").write_bytes(bytes(damaged))
+        w[f"dmg_{name}"] = d / f"dmg_{w[name].name}"
+    (d / "a_file").write_text("x")
+    w["a_file"] = d / "a_file"
+    return w
+
+
+# --- the promise ---------------------------------------------------------------------------------
+
+def _files(root: Path) -> set[str]:
+    return {str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()} if root.exists() else set()
+
+
+def check_promise(res, cache: Path, before: set[str], outs: list[Path], *, codes=(2,)) -> None:
+    """One `error:` line, an exit code in codes, no traceback, nothing new in the cache or at -o."""
+    text = res.output
+    if res.exit_code == 0:
+        raise AssertionError(f"SILENT: exit 0 on bad input\n{text}")
+    if "Traceback" in text or (res.exception is not None and not isinstance(res.exception, SystemExit)):
+        raise AssertionError(f"TRACEBACK: {res.exception!r}\n{text}")
+    errors = [ln for ln in text.splitlines() if ln.startswith("error:")]
+    if len(errors) != 1 or res.exit_code not in codes:
+        raise AssertionError(f"LINES: exit {res.exit_code}, {len(errors)} error lines\n{text}")
+    new = _files(cache) - before
+    if new:
+        raise AssertionError(f"LEFTOVER: new in the cache {sorted(new)}\n{text}")
+    for o in outs:
+        if o.exists() or any(p.name.startswith((".", ".tmp")) and o.name in p.name for p in o.parent.glob("*")
+                             if o.parent.is_dir()):
+            raise AssertionError(f"LEFTOVER: at -o {o}\n{text}")
+
+
+def run_case(tmp_path: Path, args: list[str], *, out: bool = True, codes=(2,), env=None, outs=()):
+    cache = tmp_path / "cache"
+    before = _files(cache)
+    out_path = tmp_path / "out" / "o"
+    (tmp_path / "out").mkdir(exist_ok=True)
+    extra = ["--cache-dir", str(cache)] + (["-o", str(out_path)] if out else [])
+    res = runner.invoke(app, args + extra, env=env)
+    check_promise(res, cache, before, [out_path, *outs] if out else list(outs), codes=codes)
+    return res
+
+
+def _pipeline(tmp_path: Path, body: str) -> Path:
+    p = tmp_path / "p.toml"
+    p.write_text(body)
+    return p
+
+
+# stage -> list of (case id, args with {placeholders}, whether -o applies)
+CASES: list[tuple[str, list[str], bool]] = [
+    # extract
+    ("extract-text", ["extract", "{text}"], True),
+    ("extract-empty", ["extract", "{empty}"], True),
+    ("extract-fields", ["extract", "{fields}"], True),
+    ("extract-trunc", ["extract", "{trunc_video}"], True),
+    ("extract-inf", ["extract", "{video}", "--duration", "inf"], True),
+    ("extract-start", ["extract", "{video}", "--start", "100"], True),
+    ("extract-stride", ["extract", "{video}", "--stride", "0"], True),
+    ("extract-scale", ["extract", "{video}", "--scale", "2"], True),
+    # grid
+    ("grid-fields", ["grid", "{fields}"], True),
+    ("grid-text", ["grid", "{text}"], True),
+    ("grid-empty", ["grid", "{empty}"], True),
+    ("grid-trunc", ["grid", "{trunc_flow}"], True),
+    ("grid-model", ["grid", "{model}"], True),
+    ("grid-dt0", ["grid", "{flow_dt0}", "--mask", "none"], True),
+    ("grid-dx-tiny", ["grid", "{flow}", "--mask", "none", "--dx", "0.0001"], True),
+    ("grid-dx-neg", ["grid", "{flow}", "--mask", "none", "--dx", "-1"], True),
+    ("grid-dx-nan", ["grid", "{flow}", "--mask", "none", "--dx", "nan"], True),
+    # train
+    ("train-flow", ["train", "--fields", "{flow}", "--epochs", "1"], True),
+    ("train-text", ["train", "--fields", "{text}", "--epochs", "1"], True),
+    ("train-empty", ["train", "--fields", "{empty}", "--epochs", "1"], True),
+    ("train-model", ["train", "--fields", "{model}", "--epochs", "1"], True),
+    ("train-trunc", ["train", "--fields", "{trunc_fields}", "--epochs", "1"], True),
+    ("train-inf", ["train", "--fields", "{fields_inf}", "--epochs", "1"], True),
+    ("train-lr", ["train", "--fields", "{fields}", "--lr", "-1", "--epochs", "1"], True),
+    ("train-cpe", ["train", "--fields", "{fields}", "--clips-per-epoch", "0", "--epochs", "1"], True),
+    ("train-epochs", ["train", "--fields", "{fields}", "--epochs", "0"], True),
+    ("train-seed", ["train", "--fields", "{fields}", "--seed", "-1", "--epochs", "1"], True),
+    # predict
+    ("predict-model-fields", ["predict", "--model", "{fields}", "--fields", "{fields}"], True),
+    ("predict-model-text", ["predict", "--model", "{text}", "--fields", "{fields}"], True),
+    ("predict-model-other", ["predict", "--model", "{torch_other}", "--fields", "{fields}"], True),
+    ("predict-model-half", ["predict", "--model", "{torch_half}", "--fields", "{fields}"], True),
+    ("predict-model-trunc", ["predict", "--model", "{trunc_model}", "--fields", "{fields}"], True),
+    ("predict-fields-flow", ["predict", "--model", "{model}", "--fields", "{flow}"], True),
+    ("predict-fields-dmg", ["predict", "--model", "{model}", "--fields", "{dmg_fields}"], True),
+    ("predict-horizon", ["predict", "--model", "{model}", "--fields", "{fields}", "--horizon", "1e9s"], True),
+    ("predict-seed", ["predict", "--model", "{model}", "--fields", "{fields}", "--seed", "-1"], True),
+    ("predict-nan-start", ["predict", "--model", "{model}", "--fields", "{fields_nan0}"], True),
+    # eval
+    ("eval-fields-flow", ["eval", "--model", "{model}", "--fields", "{flow}", "--baselines", "none"], False),
+    ("eval-model-text", ["eval", "--model", "{text}", "--fields", "{fields}", "--baselines", "none"], False),
+    ("eval-zero-mass", ["eval", "--model", "{model}", "--fields", "{fields_zero_mass}"], False),
+    ("eval-all-nan", ["eval", "--model", "{model}", "--fields", "{fields_nan}"], False),
+    ("eval-trials", ["eval", "--model", "{model}", "--fields", "{fields}", "--trials", "0"], False),
+    ("eval-horizon", ["eval", "--model", "{model}", "--fields", "{fields}", "--horizon", "-1"], False),
+    # analyze
+    ("analyze-flow", ["analyze", "divergence", "{flow}"], True),
+    ("analyze-empty", ["analyze", "divergence", "{empty}"], True),
+    ("analyze-model", ["analyze", "divergence", "{model}"], True),
+    ("analyze-trunc", ["analyze", "divergence", "{trunc_fields}"], True),
+    ("analyze-zero-mass", ["analyze", "divergence", "{fields_zero_mass}"], True),
+    ("analyze-inf", ["analyze", "divergence", "{fields_inf}"], True),
+    ("analyze-quantity", ["analyze", "vorticityy", "{fields}"], True),
+    # simulate
+    ("simulate-people", ["simulate", "--scene", "bottleneck", "--people", "1000000", "--no-video"], True),
+    ("simulate-duration", ["simulate", "--scene", "bottleneck", "--duration", "1e9s", "--no-video"], True),
+    ("simulate-exit", ["simulate", "--scene", "bottleneck", "--exit-width", "100m", "--no-video"], True),
+    ("simulate-seed", ["simulate", "--scene", "bottleneck", "--seed", "-1", "--no-video"], True),
+    ("simulate-people0", ["simulate", "--scene", "bottleneck", "--people", "0", "--no-video"], True),
+    ("simulate-fps", ["simulate", "--scene", "bottleneck", "--fps", "0", "--no-video"], True),
+    ("simulate-model", ["simulate", "--scene", "bottleneck", "--model", "{text}", "--no-video"], True),
+    ("simulate-scene", ["simulate", "--scene", "{text}", "--no-video"], True),
+    # synth
+    ("synth-seed", ["synth", "demo", "--seed", "-1"], True),
+    ("synth-text", ["synth", "{text}"], True),
+    ("synth-empty", ["synth", "{empty}"], True),
+    ("synth-dx", ["synth", "demo", "--dx", "0"], True),
+    ("synth-fps", ["synth", "demo", "--fps", "-1"], True),
+]
+
+PIPELINES = {
+    "run-dx-word": '[[stage]]\nname = "extract"\nvideo = "{video}"\n\n[[stage]]\nname = "grid"\ndx = "twenty"\n',
+    "run-epochs0": '[[stage]]\nname = "extract"\nvideo = "{video}"\n\n[[stage]]\nname = "grid"\nmask = "none"\n\n'
+                   '[[stage]]\nname = "train"\nepochs = 0\n',
+    "run-garbage": 'this is [not toml',
+    "run-empty": '',
+    "run-unknown": '[[stage]]\nname = "extrakt"\n',
+    "run-video-text": '[[stage]]\nname = "extract"\nvideo = "{text}"\n',
+}
+
+
+def _fill(args: list[str], w: dict[str, Path]) -> list[str]:
+    return [a.format(**{k: str(v) for k, v in w.items()}) for a in args]
+
+
+@pytest.mark.parametrize("case,args,out", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_is_one_line_and_leaves_nothing(world, tmp_path, case, args, out):
+    run_case(tmp_path, _fill(args, world), out=out)
+
+
+@pytest.mark.parametrize("case", sorted(PIPELINES))
+def test_bad_pipeline_is_one_line_and_leaves_nothing(world, tmp_path, case):
+    p = _pipeline(tmp_path, PIPELINES[case].format(**{k: str(v) for k, v in world.items()}))
+    run_case(tmp_path, ["run", str(p)], out=False)
+
+
+def test_every_stage_is_swept():
+    swept = {c[1][0] for c in CASES} | {"run"}
+    assert swept == set(STAGES)
+
+
+# --- -o that cannot be written: refused before computing, for file and folder outputs -----------
+
+@pytest.mark.parametrize("args", [
+    ["grid", "{flow}", "--mask", "none"],
+    ["train", "--fields", "{fields}", "--epochs", "1", "--clips-per-epoch", "1", "--clip", "0.2s"],
+    ["analyze", "divergence", "{fields}"],
+    ["simulate", "--scene", "bottleneck", "--people", "5", "--duration", "1s", "--no-video"],
+    ["synth", "demo", "--duration", "1s"],
+], ids=["grid", "train", "analyze", "simulate", "synth"])
+@pytest.mark.parametrize("where", ["missing-folder", "under-a-file"])
+def test_unwritable_o_fails_before_computing(world, tmp_path, args, where):
+    target = tmp_path / "nope" / "x" if where == "missing-folder" else world["a_file"] / "x"
+    cache = tmp_path / "cache"
+    res = runner.invoke(app, _fill(args, world) + ["--cache-dir", str(cache), "-o", str(target)])
+    check_promise(res, cache, set(), [])
+
+
+# --- a full disk --------------------------------------------------------------------------------
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """A folder on a tiny filesystem with ~8 KiB free (a tmpfs, where this process may mount one)."""
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("mounting a tmpfs needs root; the monkeypatched ENOSPC test covers this")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mnt)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({r.stderr.decode().strip()})")
+    try:
+        with open(mnt / "filler", "wb") as f:
+            try:
+                f.write(b"\0" * (256 * 1024 - 8192))
+            except OSError:
+                pass
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+DISK_CASES = [
+    ["extract", "{video}"],
+    ["grid", "{flow}", "--mask", "none"],
+    ["train", "--fields", "{fields}", "--epochs", "1", "--clips-per-epoch", "1", "--clip", "0.2s",
+     "--radius", "0.3"],
+    ["predict", "--model", "{model}", "--fields", "{fields}", "--trials", "1", "--horizon", "0.2s"],
+    ["eval", "--model", "{model}", "--fields", "{fields}", "--trials", "1", "--baselines", "persistence",
+     "--horizon", "0.2s"],
+    ["analyze", "divergence", "{fields}"],
+    ["simulate", "--scene", "bottleneck", "--people", "5", "--duration", "1s", "--no-video"],
+    ["synth", "demo", "--duration", "1s"],
+]
+
+
+@pytest.mark.parametrize("args", DISK_CASES, ids=[a[0] for a in DISK_CASES])
+def test_full_cache_disk_is_one_line_and_leaves_nothing(world, full_disk, args):
+    cache = full_disk / "cache"
+    before = _files(full_disk)
+    res = runner.invoke(app, _fill(args, world) + ["--cache-dir", str(cache)])
+    check_promise(res, full_disk, before, [])
+    assert "no space left on device" in res.output
+
+
+@pytest.mark.parametrize("args", [a for a in DISK_CASES if a[0] in ("analyze", "simulate", "synth", "grid")],
+                         ids=["grid", "analyze", "simulate", "synth"])
+def test_full_o_disk_is_one_line_and_leaves_no_partial_output(world, full_disk, tmp_path, args):
+    out = full_disk / "out"
+    res = runner.invoke(app, _fill(args, world) + ["--cache-dir", str(tmp_path / "cache"), "-o", str(out)])
+    check_promise(res, full_disk, _files(full_disk), [out])
+    assert "no space left on device" in res.output
+
+
+def test_enospc_from_any_write_is_one_line(world, tmp_path, monkeypatch):
+    """Without a tmpfs: the write of the manifest raises ENOSPC; the stage's temporary folder goes."""
+    from crowdflow.cache.store import Store
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", "manifest.json")
+
+    monkeypatch.setattr(Store, "commit", full)
+    res = run_case(tmp_path, _fill(["grid", "{flow}", "--mask", "none"], world))
+    assert "no space left on device writing manifest.json" in res.output
+
+
+def test_unexpected_error_is_one_line_naming_the_stage_and_debug_shows_the_traceback(world, tmp_path,
+                                                                                     monkeypatch):
+    import crowdflow.flow.gridding as gridding
+
+    def boom(*a, **k):
+        raise ZeroDivisionError("planted")
+
+    monkeypatch.setattr(gridding, "grid_flow", boom)
+    res = run_case(tmp_path, _fill(["grid", "{flow}", "--mask", "none"], world), codes=(1,))
+    assert "grid failed unexpectedly: ZeroDivisionError: planted" in res.output and "--debug" in res.output
+    res = runner.invoke(app, ["--debug", *_fill(["grid", "{flow}", "--mask", "none"], world),
+                              "--cache-dir", str(tmp_path / "c2")])
+    assert res.exit_code == 1 and "ZeroDivisionError" in res.output
+    assert "Traceback" in res.output or "Traceback" in (res.stderr if hasattr(res, "stderr") else "")
+
+
+def test_bracketed_text_survives_the_error_line(tmp_path):
+    from crowdflow.cli.main import print_error
+    from crowdflow.ui import err_console
+
+    with err_console.capture() as cap:
+        print_error("dataset 'flow' has shape (3,), expected [n, H, W, 2]; has no [] tables")
+    assert "expected [n, H, W, 2]" in cap.get() and "no [] tables" in cap.get()
+
+
+def test_usage_errors_keep_exit_code_2():
+    assert runner.invoke(app, ["grid", "--dx", "abc"]).exit_code == 2
+    assert runner.invoke(app, ["no-such-verb"]).exit_code == 2
+
+
+# --- the cache after errors, kills and damage ---------------------------------------------------
+
+def test_normal_run_leaves_no_lock_and_a_killed_runs_temporary_is_swept_and_reported(world, tmp_path):
+    cache = tmp_path / "cache"
+    args = _fill(["grid", "{flow}", "--mask", "none", "--cache-dir", str(cache)], world)
+    assert runner.invoke(app, args).exit_code == 0
+    assert not list(cache.rglob("*.lock"))
+    # a run killed mid-stage: a temporary folder of a process that is gone
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    tmp = next(cache.glob("grid/*")) / f".tmp-deadbeef-{dead.pid}-x"
+    tmp.mkdir()
+    (tmp / "fields.nc").write_bytes(b"partial")
+    res = runner.invoke(app, ["cache", "verify", "--cache-dir", str(cache)])
+    assert res.exit_code == 0 and "leftover" in res.output and "1 leftover" in res.output
+    assert not tmp.exists()
+    tmp.mkdir()
+    res = runner.invoke(app, args[:-2] + ["--dx", "10", "--cache-dir", str(cache)])  # another key of grid
+    assert res.exit_code == 0 and not tmp.exists()
+
+
+def test_a_hit_whose_file_was_damaged_is_recomputed(world, tmp_path):
+    cache = tmp_path / "cache"
+    args = _fill(["grid", "{flow}", "--mask", "none", "--cache-dir", str(cache)], world)
+    assert runner.invoke(app, args).exit_code == 0
+    f = next(cache.glob("grid/*/*/fields.nc"))
+    data = bytearray(f.read_bytes())
+    mid = len(data) // 2
+    data[mid: mid + 512] = bytes(512)
+    f.write_bytes(bytes(data))
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0 and "corrupt entry" in res.output and "computed" in res.output
+
+
+def test_a_killed_o_copy_is_swept_by_the_next(world, tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    out = tmp_path / "f.nc"
+    stale = tmp_path / f".tmp-crowdflow-{dead.pid}-f.nc"
+    stale.write_bytes(b"partial")
+    res = runner.invoke(app, _fill(["grid", "{flow}", "--mask", "none", "--cache-dir", str(tmp_path / "c"),
+                                    "-o", str(out)], world))
+    assert res.exit_code == 0 and out.is_file() and not stale.exists()
+
+
+# --- property-based: option values and damaged bytes --------------------------------------------
+
+_BAD_NUMBERS = st.sampled_from(["-1", "0", "nan", "inf", "-inf", "1e400", "abc", "", "1e9", "-0"])
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(option=st.sampled_from(["--dx", "--roi"]), value=_BAD_NUMBERS)
+def test_grid_options(world, tmp_path, option, value):
+    args = ["grid", str(world["flow"]), "--mask", "none", option, value]
+    res = runner.invoke(app, args + ["--cache-dir", str(tmp_path / "c")], env={"CROWDFLOW_MAX_MEMORY": "2e9"})
+    if res.exit_code != 0:
+        assert "Traceback" not in res.output and res.exit_code == 2
+        assert sum(ln.startswith("error:") or "Error" in ln for ln in res.output.splitlines()) >= 1
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(option=st.sampled_from(["--horizon", "--trials", "--seed", "--start"]), value=_BAD_NUMBERS)
+def test_predict_options(world, tmp_path, option, value):
+    args = ["predict", "--model", str(world["model"]), "--fields", str(world["fields"]), "--trials", "1",
+            "--horizon", "0.2s", option, value]
+    res = runner.invoke(app, args + ["--cache-dir", str(tmp_path / "c")])
+    assert "Traceback" not in res.output and res.exit_code in (0, 2), res.output
+    if value in ("nan", "inf", "-inf", "1e400", "abc", "-1") and option != "--start":
+        assert res.exit_code == 2, res.output
+
+
+def _damage(data: bytes, offset: float, length: int, mode: str) -> bytes:
+    b = bytearray(data)
+    at = int(offset * max(len(b) - 1, 0))
+    if mode == "truncate":
+        return bytes(b[:at])
+    if mode == "zero":
+        b[at: at + length] = bytes(len(b[at: at + length]))
+    else:
+        b[at: at + length] = bytes((x ^ 0xFF) for x in b[at: at + length])
+    return bytes(b)
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(["fields", "flow", "model"]), offset=st.floats(0, 1), length=st.integers(1, 16384),
+       mode=st.sampled_from(["truncate", "zero", "flip"]))
+def test_damaged_files_never_crash(world, tmp_path, kind, offset, length, mode):
+    """A damaged file, fed to the stages that read its kind, in a child process (a segfault shows)."""
+    bad = tmp_path / f"bad_{world[kind].name}"
+    bad.write_bytes(_damage(world[kind].read_bytes(), offset, length, mode))
+    stage = {"fields": ["analyze", "divergence", str(bad)], "flow": ["grid", str(bad), "--mask", "none"],
+             "model": ["predict", "--model", str(bad), "--fields", str(world["fields"]), "--trials", "1",
+                       "--horizon", "0.2s"]}[kind]
+    r = subprocess.run([sys.executable, "-m", "crowdflow.cli.main", *stage, "--cache-dir", str(tmp_path / "c")],
+                       capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode >= 0, f"CRASH: signal {-r.returncode}\n{r.stderr}"
+    assert "Traceback" not in r.stderr, f"TRACEBACK\n{r.stderr}"
+    if r.returncode != 0:
+        assert r.returncode in (1, 2) and sum(ln.startswith("error:") for ln in r.stderr.splitlines()) == 1, r.stderr
+
+
+@pytest.mark.slow
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(["fields", "flow", "model"]), offset=st.floats(0, 1), length=st.integers(1, 65536),
+       mode=st.sampled_from(["truncate", "zero", "flip"]))
+def test_damaged_files_never_crash_wide(world, tmp_path, kind, offset, length, mode):
+    test_damaged_files_never_crash.hypothesis.inner_test(world, tmp_path, kind, offset, length, mode)
