@@ -204,7 +204,7 @@ def test_cli_over_video_draws_on_the_source_frames(tmp_path):
     (["analyze", "density", "{f}", "--radius", "20"], "density needs a crowd mask"),
     (["analyze", "stress", "{f}"], "stress needs a model rollout"),
     (["analyze", "curl", "{d}/missing.nc"], "file not found"),
-    (["analyze", "curl", "{d}/notnc.nc"], "is a text file, not a fields.nc"),
+    (["analyze", "curl", "{d}/notnc.nc"], "is a text file, not a readable netCDF file"),
     (["analyze", "curl"], "no grid artifact in the cache"),
     (["analyze", "curl", "--prediction"], "no predict artifact in the cache"),
     (["analyze", "curl", "{f}", "--prediction"], "--prediction picks the cache's latest prediction"),

@@ -383,7 +383,7 @@ def test_a_hit_whose_file_was_damaged_is_recomputed(world, tmp_path):
     f = next(cache.glob("grid/*/*/fields.nc"))
     data = bytearray(f.read_bytes())
     mid = len(data) // 2
-    data[mid: mid + 512] = bytes(512)
+    data[mid: mid + 512] = bytes(x ^ 0xFF for x in data[mid: mid + 512])
     f.write_bytes(bytes(data))
     res = runner.invoke(app, args)
     assert res.exit_code == 0 and "corrupt entry" in res.output and "computed" in res.output

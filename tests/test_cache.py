@@ -163,3 +163,32 @@ def test_two_concurrent_runs_of_one_key_compute_once(tmp_path, src):
     results = sorted(q.get(timeout=5) for _ in procs)
     assert results == [(False, "done"), (True, "done")]
     assert marker.read_text() == "x"
+
+
+def _marking(ctx: StageContext) -> None:
+    with open(ctx.params["marker"], "a") as f:
+        f.write(f"{ctx.params['i']}\n")
+    time.sleep(0.01)
+    (ctx.out_dir / "o.txt").write_text("x")
+
+
+MARKING = Stage(name="marking", version=1, fn=_marking, outputs=("o.txt",))
+
+
+def _run_keys(root, src, marker):
+    for i in range(10):
+        run_stage(MARKING, inputs={"src": FileInput(Path(src))}, params={"i": i, "marker": marker},
+                  store=Store(Path(root)))
+
+
+def test_lock_files_go_on_release_and_racing_processes_still_compute_each_key_once(tmp_path, src):
+    ctx = mp.get_context("fork")
+    marker = tmp_path / "calls"
+    procs = [ctx.Process(target=_run_keys, args=(str(tmp_path / "cache"), str(src), str(marker))) for _ in range(3)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+    assert [p.exitcode for p in procs] == [0, 0, 0]
+    assert sorted(marker.read_text().split(), key=int) == [str(i) for i in range(10)]
+    assert not list((tmp_path / "cache").rglob("*.lock"))

@@ -148,6 +148,10 @@ def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = 
                               mask=None if mask_fn is None else functools.partial(mask_fn, first.gray))
                 n_pairs += 1
                 bar.advance(task)
+        length = info.n_frames / info.fps if info.fps > 0 and info.n_frames > 0 else None
+        if n_frames == 0 and p.start > 0 and (length is None or p.start >= length):
+            raise BadInput(f"--start {p.start:g} s is at or after the end of {Path(video).name}"
+                           + (f" ({length:g} s long)" if length else ""), "pass an earlier --start")
         if n_frames == 0:
             raise BadInput(f"video {Path(video).name} has no readable frames",
                            "the file is corrupt or its codec is unsupported; re-encode it")

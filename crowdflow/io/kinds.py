@@ -20,9 +20,9 @@ _MAGIC = [
 _HDF5_OFFSETS = (0, 512, 1024, 2048)  # the superblock may follow a user block of 512 * 2^k bytes
 
 _EXPECT = {
-    "fields": ("a fields.nc (netCDF)", ("hdf5", "netcdf3"), "pass a fields.nc written by `crowdflow grid`"),
-    "flow": ("a flow.h5 (HDF5)", ("hdf5",), "pass a flow.h5 written by `crowdflow extract`"),
-    "model": ("a model.pt (torch)", ("zip", "pickle"), "pass a model.pt written by `crowdflow train`"),
+    "fields": ("a readable netCDF file (fields.nc)", ("hdf5", "netcdf3"), "pass a fields.nc written by `crowdflow grid`"),
+    "flow": ("an HDF5 file (flow.h5)", ("hdf5",), "pass a flow.h5 written by `crowdflow extract`"),
+    "model": ("a readable model checkpoint (model.pt)", ("zip", "pickle"), "pass a model.pt written by `crowdflow train`"),
 }
 
 
