@@ -73,11 +73,12 @@ class Store:
 
     # --- reading ---------------------------------------------------------------------------
 
-    def load(self, stage: str, key: str, *, deep: bool = False) -> Entry | None:
+    def load(self, stage: str, key: str, *, deep: bool = False, fast: bool = True) -> Entry | None:
         """The entry for (stage, key), None where there is none or it is incomplete.
 
         Raises CorruptEntry where the manifest is unreadable or an output is missing or has
-        another size (or, with deep=True, another content hash).
+        another size, or another fast hash (fast=True, see `hashing.fast_hash`), or with deep=True
+        another content hash.
         """
         path = self.entry_path(stage, key)
         mpath = path / MANIFEST
@@ -92,7 +93,7 @@ class Store:
             f = path / name
             if not f.is_file() or f.stat().st_size != info["size"]:
                 raise CorruptEntry(f"output {name} of {stage} {key[:8]} is missing or truncated")
-            if not deep and "fast" in info:
+            if fast and not deep and "fast" in info:
                 from crowdflow.cache.hashing import fast_hash
 
                 if fast_hash(f) != info["fast"]:
@@ -117,7 +118,7 @@ class Store:
             for mpath in sdir.glob(f"*/*/{MANIFEST}"):
                 key = mpath.parent.name
                 try:
-                    e = self.load(st, key)
+                    e = self.load(st, key, fast=False)  # sizes only: listing stays cheap
                 except CorruptEntry:
                     continue
                 if e is not None:
@@ -127,8 +128,13 @@ class Store:
 
     def latest(self, stage: str) -> Entry | None:
         """The most recently created entry of a stage."""
-        es = self.entries(stage)
-        return es[-1] if es else None
+        for e in reversed(self.entries(stage)):
+            try:
+                if self.load(stage, e.key) is not None:  # the one handed over: its fast hash too
+                    return e
+            except CorruptEntry:
+                self.remove(stage, e.key)
+        return None
 
     def find(self, prefix: str) -> list[Entry]:
         """Entries whose key starts with prefix (any stage)."""
