@@ -405,7 +405,8 @@ def test_a_killed_o_copy_is_swept_by_the_next(world, tmp_path):
 _BAD_NUMBERS = st.sampled_from(["-1", "0", "nan", "inf", "-inf", "1e400", "abc", "", "1e9", "-0"])
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=12, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(option=st.sampled_from(["--dx", "--roi"]), value=_BAD_NUMBERS)
 def test_grid_options(world, tmp_path, option, value):
     args = ["grid", str(world["flow"]), "--mask", "none", option, value]
@@ -415,7 +416,8 @@ def test_grid_options(world, tmp_path, option, value):
         assert sum(ln.startswith("error:") or "Error" in ln for ln in res.output.splitlines()) >= 1
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=12, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(option=st.sampled_from(["--horizon", "--trials", "--seed", "--start"]), value=_BAD_NUMBERS)
 def test_predict_options(world, tmp_path, option, value):
     args = ["predict", "--model", str(world["model"]), "--fields", str(world["fields"]), "--trials", "1",
@@ -438,7 +440,8 @@ def _damage(data: bytes, offset: float, length: int, mode: str) -> bytes:
     return bytes(b)
 
 
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=10, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(kind=st.sampled_from(["fields", "flow", "model"]), offset=st.floats(0, 1), length=st.integers(1, 16384),
        mode=st.sampled_from(["truncate", "zero", "flip"]))
 def test_damaged_files_never_crash(world, tmp_path, kind, offset, length, mode):
