@@ -9,6 +9,7 @@ No stage builds a cache path by hand.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import platform
@@ -22,7 +23,7 @@ from typing import Any, Union
 
 from crowdflow.cache.hashing import canonical_json, hash_file, hash_text
 from crowdflow.cache.store import MANIFEST, CorruptEntry, Entry, Store
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, CrowdflowError
 
 
 @dataclass(frozen=True)
@@ -159,53 +160,145 @@ def _resolve(value: InputValue) -> Any:
     return Path(value.path) if isinstance(value, FileInput) else value.entry
 
 
+def _writable_folder(folder: Path, what: str) -> None:
+    if not folder.is_dir():
+        raise BadInput(f"cannot write {what}: folder {folder} does not exist", "create it or choose another -o")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise BadInput(f"cannot write {what}: folder {folder} is not writable", "choose another -o")
+
+
 def check_writable_output(out: Path) -> Path:
-    """Fail before computing where `-o PATH` cannot be written."""
+    """Fail before computing where `-o FILE` cannot be written."""
     out = Path(out)
     parent = out.parent if str(out.parent) else Path(".")
     if out.is_dir():
         raise BadInput(f"-o {out} is a folder", "give a file path for -o")
-    if not parent.is_dir():
-        raise BadInput(f"cannot write -o {out}: folder {parent} does not exist", "create it or choose another -o")
-    if not os.access(parent, os.W_OK):
-        raise BadInput(f"cannot write -o {out}: folder {parent} is not writable", "choose another -o")
+    if out.exists() and not os.access(out, os.W_OK):
+        raise BadInput(f"cannot write -o {out}: the file is read-only", "choose another -o")
+    _writable_folder(parent, f"-o {out}")
     return out
 
 
-def check_output_folder(out: Path) -> Path:
-    """Fail before computing where `-o DIR` cannot be created or written."""
+def check_output_dir(out: Path) -> Path:
+    """Fail before computing where `-o FOLDER` cannot be created or written into."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise BadInput(f"-o {out} is a file", "give a folder for -o")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not out.exists() and not parent.is_dir():
-        raise BadInput(f"cannot create -o {out}: folder {parent} does not exist", "create it or choose another -o")
-    if not os.access(out if out.exists() else parent, os.W_OK):
-        raise BadInput(f"cannot write into -o {out}", "choose another -o")
+    if out.is_dir():
+        _writable_folder(out, f"into -o {out}")
+    else:
+        _writable_folder(out.parent if str(out.parent) else Path("."), f"-o {out}")
     return out
 
 
-def place_output_folder(entry: Entry, out: Path) -> None:
-    """Copy every output of an entry into the folder `out` (created), each file atomically."""
-    out = Path(out)
+_OUT_TMP = ".tmp-crowdflow-"
+
+
+def _tmp_beside(out: Path) -> Path:
+    return out.with_name(f"{_OUT_TMP}{os.getpid()}-{out.name}")
+
+
+def sweep_beside(out: Path) -> None:
+    """Remove what a killed copy to `out` left beside it (`.tmp-crowdflow-<pid>-<name>`, process gone)."""
+    from crowdflow.cache.store import _alive
+
+    parent = out.parent if str(out.parent) else Path(".")
+    for p in parent.glob(f"{_OUT_TMP}*-{out.name}"):
+        pid = p.name[len(_OUT_TMP):].split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+
+
+_LOW_SPACE = 1 << 20
+
+
+def disk_full(path: Path) -> bool:
+    """Whether the filesystem holding path (or its nearest existing parent) has under 1 MiB free."""
+    p = Path(path)
+    while not p.exists() and p != p.parent:
+        p = p.parent
     try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise BadInput(f"cannot create -o {out} ({exc.strerror})", "choose another -o") from exc
-    for f in sorted(entry.path.iterdir()):
-        if f.is_file() and f.name != MANIFEST:
-            place_output(f, out / f.name)
+        st = os.statvfs(p)
+    except OSError:
+        return False
+    return st.f_bavail * st.f_frsize < _LOW_SPACE
+
+
+def _write_failed(exc: OSError, out: Path) -> BadInput:
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT) or disk_full(out):
+        return BadInput(f"no space left on device writing -o {out}", "free space or choose another -o")
+    return BadInput(f"cannot write -o {out} ({exc.strerror})", "choose another -o")
 
 
 def place_output(src: Path, out: Path) -> None:
-    """Copy an artifact to where the user asked, atomically (temporary file, then os.replace)."""
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    """Copy an artifact to where the user asked, atomically (a temporary file, then os.replace).
+
+    The temporary name carries the process id; one left by a killed copy is swept by the next.
+    """
+    out = Path(out)
+    sweep_beside(out)
+    tmp = _tmp_beside(out)
     try:
         shutil.copyfile(src, tmp)
         os.replace(tmp, out)
     except OSError as exc:
+        err = _write_failed(exc, out)  # before the cleanup frees the space
         tmp.unlink(missing_ok=True)
-        raise BadInput(f"cannot write -o {out} ({exc.strerror})", "choose another -o") from exc
+        raise err from exc
+
+
+def place_outputs(files: list[Path], out_dir: Path) -> None:
+    """Copy files into the folder out_dir, all or nothing.
+
+    A new folder is filled under a temporary name and renamed into place; into an existing one,
+    every file is first copied to a temporary name, then all are renamed. A failure (full disk)
+    removes what was copied, so no partial folder or file is left.
+    """
+    out_dir = check_output_dir(out_dir)
+    sweep_beside(out_dir)
+    if not out_dir.exists():
+        tmp = _tmp_beside(out_dir)
+        try:
+            tmp.mkdir()
+            for f in files:
+                shutil.copyfile(f, tmp / f.name)
+            os.replace(tmp, out_dir)
+        except OSError as exc:
+            err = _write_failed(exc, out_dir)
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise err from exc
+        return
+    staged: list[tuple[Path, Path]] = []
+    try:
+        for f in files:
+            sweep_beside(out_dir / f.name)
+            t = _tmp_beside(out_dir / f.name)
+            staged.append((t, out_dir / f.name))
+            shutil.copyfile(f, t)
+        for t, dest in staged:
+            os.replace(t, dest)
+    except OSError as exc:
+        err = _write_failed(exc, out_dir)
+        for t, _ in staged:
+            t.unlink(missing_ok=True)
+        raise err from exc
+
+
+def check_output_folder(out: Path) -> Path:
+    """Fail before computing where `-o DIR` cannot be created or written (the contract's name)."""
+    return check_output_dir(out)
+
+
+def place_output_folder(entry: Entry, out: Path) -> None:
+    """Copy every output of an entry into the folder `out`, all or nothing (see place_outputs)."""
+    place_outputs(entry_files(entry), Path(out))
+
+
+def entry_files(entry: Entry, names: tuple[str, ...] | None = None) -> list[Path]:
+    """An entry's output files (all but the manifest, or the given names), for place_outputs."""
+    if names is not None:
+        return [entry.path / n for n in names]
+    return sorted(f for f in entry.path.iterdir() if f.is_file() and f.name != MANIFEST)
 
 
 def run_stage(
@@ -266,8 +359,12 @@ def run_stage(
                 }
                 manifest = json.loads(canonical_json(manifest))
                 entry = store.commit(tmp, stage.name, key, manifest)
-            except BaseException:
+            except BaseException as exc:
+                full = not isinstance(exc, CrowdflowError) and isinstance(exc, Exception) and disk_full(tmp)
                 shutil.rmtree(tmp, ignore_errors=True)
+                if full:  # libraries (netCDF4, torch) often lose the errno of a full disk
+                    raise BadInput(f"{stage.name}: no space left on device writing into the cache {store.root}",
+                                   "free space or choose another --cache-dir") from exc
                 raise
             result = StageResult(entry=entry, cached=False, seconds=seconds)
             say(f"{stage.name:<9}[cyan]computed[/]  {seconds:.1f} s  {entry.short}  {label}".rstrip())

@@ -81,6 +81,9 @@ def dataset_split(name: str, n_fields: int) -> tuple[tuple[float, float, float],
 
 def default_radius(paths: list[Path]) -> float:
     """Without --radius: 0.2 m in metres, else 0.2 m at the fields' px_per_m, else 10 px."""
+    from crowdflow.io.kinds import check_fields_file
+
+    check_fields_file(paths[0])  # netCDF4 crashes on a flow.h5, a text or zero-byte file
     ds = xr.open_dataset(paths[0], engine="netcdf4")
     try:
         if ds.attrs.get(N.ATTR_SPACE_UNITS) == "m":

@@ -162,10 +162,41 @@ def make_params(cls: type, table: Mapping[str, Any], *, stage: str) -> Any:
     unknown = sorted(set(table) - set(valid))
     if unknown:
         raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage '{stage}'", f"valid keys: {', '.join(valid)}")
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in table.items()}
+    for f in dataclasses.fields(cls):
+        if f.name in kw:
+            kw[f.name] = _typed(kw[f.name], f.default, f"{f.name} of stage '{stage}'")
     try:
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in table.items()})
-    except TypeError as exc:  # a value of the wrong type deep in a check
-        raise BadInput(f"stage '{stage}': {exc}", "check the values' types against the stage's options") from exc
+        return cls(**kw)
+    except (TypeError, ValueError) as exc:  # e.g. dx = "twenty": a word where a number goes
+        bad = ", ".join(f"{k} = {v!r}" for k, v in kw.items() if isinstance(v, str))
+        raise BadInput(f"stage '{stage}' cannot use its values ({bad or exc})",
+                       "give numbers as numbers in the pipeline file, e.g. dx = 20") from None
+
+
+def _typed(value: Any, default: Any, what: str) -> Any:
+    """value checked against the type of the field's default (an int is a float; bool is not a number)."""
+    if default is None or default is dataclasses.MISSING or value is None or isinstance(value, tuple):
+        return value  # a list (eval's baselines, noise terms) is the parameter class's to check
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, (int, float)):
+        if isinstance(value, str):
+            return value  # durations ("10s") are parsed by the parameter class
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if ok and isinstance(default, float):
+            value = float(value)
+        ok = ok and (isinstance(default, float) or float(value).is_integer())
+        if ok and not isinstance(default, float):
+            value = int(value)
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
+    else:
+        return value
+    if not ok:
+        raise BadInput(f"{what} = {value!r} must be {type(default).__name__} like the default {default!r}",
+                       "fix the value in the pipeline file")
+    return value
 
 
 def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store, force: bool = False,

@@ -9,7 +9,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import numpy as np
+
 from crowdflow.cache.stage import Stage, StageContext
+from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import open_fields
@@ -18,6 +21,7 @@ from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.inputs import FIELDS_FILE
 from crowdflow.learn.predict import (FLOW_FILE, PREDICTION_FILE, TRAJECTORIES_FILE, prediction_times,
                                      predict_to_files, start_index)
+from crowdflow.limits import check_count, check_memory, check_seed
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path
 from crowdflow.stages.train import MODEL_FILE
 
@@ -43,9 +47,11 @@ class Params:
     def __post_init__(self) -> None:
         if self.trials < 1:
             raise BadInput(f"--trials {self.trials} must be >= 1", "e.g. --trials 10")
-        if self.seed < 0:
-            raise BadInput(f"--seed {self.seed} must be >= 0", "e.g. --seed 0")
-        prediction_times(horizon=self.horizon, times=self.times, frame_dt=1.0)  # parses both
+        check_seed(self.seed)
+        if self.times:
+            prediction_times(horizon=self.horizon, times=self.times, frame_dt=1.0)
+        else:  # the horizon alone: its frame count is checked against the fields' frame interval
+            parse_duration(self.horizon, what="--horizon")
 
 
 def _compute(ctx: StageContext) -> dict:
@@ -64,8 +70,19 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     ds = open_fields(as_path(fields, FIELDS_FILE))
     load_checkpoint(as_path(model, MODEL_FILE)).check_units(str(ds.attrs.get(N.ATTR_SPACE_UNITS, "px")),
                                                             ds.attrs.get(N.ATTR_PX_PER_M))
-    start_index(ds, params.start)
-    prediction_times(horizon=params.horizon, times=params.times, frame_dt=series_from_fields(ds).frame_dt)
+    i = start_index(ds, params.start)
+    frame_dt = series_from_fields(ds).frame_dt
+    if not params.times:  # the horizon's frame count and memory, before prediction_times allocates them
+        n = parse_duration(params.horizon, what="--horizon") / frame_dt
+        check_count(f"--horizon {params.horizon}", n, unit="frames", limit=1e6, hint="predict a shorter horizon")
+        cells = ds.sizes[N.DIM_Y] * ds.sizes[N.DIM_X]
+        check_memory(f"predict --horizon {params.horizon}", n * cells * 4 * 4 * (1 + params.trials),
+                     "predict a shorter horizon or fewer --trials")
+    prediction_times(horizon=params.horizon, times=params.times, frame_dt=frame_dt)
+    start = [ds[v].isel({N.DIM_TIME: i}).values for v in (N.VAR_U, N.VAR_V)]
+    if not all(np.isfinite(a).all() for a in start):
+        raise BadInput(f"the start frame at {float(ds[N.DIM_TIME][i]):g} s has NaN velocities (a frame that "
+                       "could not be computed)", "pass another --start")
     outputs = (PREDICTION_FILE, TRAJECTORIES_FILE) + ((FLOW_FILE,) if params.flow else ())
     return Prepared(inputs={"model": as_input(model), "fields": as_input(fields)}, params=asdict(params),
                     label=f"start {params.start}", outputs=outputs)

@@ -21,10 +21,11 @@ import torch
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.durations import optional_duration
 from crowdflow.errors import BadInput
+from crowdflow.limits import check_count, check_memory, check_seed
 from crowdflow.sim import outputs as O
 from crowdflow.sim.edits import parse_length
 from crowdflow.sim.run import Material, crowd_from_trajectories, make_crowd, simulate_scene
-from crowdflow.sim.scene_file import load_scene, scene_path
+from crowdflow.sim.scene_file import SceneConfig, load_scene, scene_path
 from crowdflow.sim.whatif import WhatIf, apply_what_if, check_device, model_params, print_summary
 from crowdflow.stages.contract import Prepared, Slot, StageSpec
 from crowdflow.ui import progress, say
@@ -63,6 +64,7 @@ class Params:
         object.__setattr__(self, "obstacles", tuple(tuple(o) for o in self.obstacles))
         object.__setattr__(self, "duration", optional_duration(self.duration, what="--duration"))
         check_device(self.device)
+        check_seed(self.seed)
         if self.people is not None and self.density is not None:
             raise BadInput("--people and --density both set the crowd", "pass one of them")
         if self.people is not None and self.people < 1:
@@ -115,6 +117,19 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     return {"summary": summary}
 
 
+def check_run_size(cfg: SceneConfig, *, people: int | None, density: float | None, duration: float | None,
+                   fps: float | None) -> None:
+    """Refuse a run too long or too large to finish, with its figure, before it starts."""
+    frames = (duration if duration is not None else cfg.duration) * (fps if fps is not None else cfg.fps)
+    check_count("the recording", frames, unit="frames", limit=1e6, hint="give a shorter --duration or a lower --fps")
+    n = people if people is not None else (density * cfg.geometry.walkable.area if density is not None else 0)
+    if n:
+        check_count(f"{n:.3g} people x {frames:.3g} frames", n * frames, unit="person-frames", limit=1e9,
+                    hint="simulate fewer people or a shorter --duration")
+        check_memory(f"simulate with {n:.3g} people", n * (frames * 64 + 16384),
+                     "simulate fewer people or a shorter --duration")
+
+
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     path = scene_path(inputs["scene"])
     model, start_from = inputs.get("model"), inputs.get("start_from")
@@ -128,6 +143,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
         raise BadInput(f"trajectory file not found: {start_from}", "pass a PeTrack text or JuPedSim sqlite file")
     # the scene and the edits are checked before anything is computed or cached
     cfg = apply_what_if(load_scene(path), params.what_if())
+    check_run_size(cfg, people=params.people, density=params.density, duration=params.duration, fps=params.fps)
     material = Material.from_values({**cfg.material, **params.set})
     material.params(cfg.radius)
     if model is not None:

@@ -23,11 +23,16 @@ from crowdflow.learn.inputs import (FIELDS_FILE, SPLIT, dataset_split, default_r
                                     split_record, split_series)
 from crowdflow.learn.train import TrainOptions, resolve_device, train
 from crowdflow.learn.variants import load_variant
+from crowdflow.limits import check_seed
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path
 from crowdflow.ui import say
 
 MODEL_FILE = "model.pt"
 LOG_FILE = "train_log.json"
+
+
+def _whole(n: Any) -> bool:
+    return isinstance(n, int) and not isinstance(n, bool)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -64,18 +69,19 @@ class Params:
     def __post_init__(self) -> None:
         object.__setattr__(self, "clip", optional_duration(self.clip, what="--clip"))
         load_variant(self.model)  # a bad name lists the variants
-        if self.epochs < 1:
-            raise BadInput(f"--epochs {self.epochs} must be >= 1", "e.g. --epochs 10")
-        if self.seed < 0:
-            raise BadInput(f"--seed {self.seed} must be >= 0", "e.g. --seed 0")
+        check_seed(self.seed)
+        if not (_whole(self.epochs) and self.epochs >= 1):
+            raise BadInput(f"--epochs {self.epochs!r} must be a whole number >= 1", "e.g. --epochs 10")
         if self.radius is not None and not (math.isfinite(self.radius) and self.radius > 0):
             raise BadInput(f"--radius {self.radius} must be a positive number", "e.g. --radius 8 (px)")
         if not 0.0 <= self.drop_frames < 1.0:
             raise BadInput(f"--drop-frames {self.drop_frames} must be in [0, 1)", "e.g. --drop-frames 0.5")
-        if self.lr is not None and not (math.isfinite(self.lr) and self.lr > 0):
-            raise BadInput(f"--lr {self.lr} must be a positive number", "e.g. --lr 1e-4")
-        if self.clips_per_epoch is not None and self.clips_per_epoch < 1:
-            raise BadInput(f"--clips-per-epoch {self.clips_per_epoch} must be >= 1", "e.g. --clips-per-epoch 16")
+        if self.lr is not None and not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr)
+                                        and 0 < self.lr < 1):
+            raise BadInput(f"--lr {self.lr!r} must be a learning rate > 0 and < 1", "e.g. --lr 1e-4, or leave it out")
+        if self.clips_per_epoch is not None and not (_whole(self.clips_per_epoch) and self.clips_per_epoch >= 1):
+            raise BadInput(f"--clips-per-epoch {self.clips_per_epoch!r} must be a whole number >= 1",
+                           "e.g. --clips-per-epoch 16, or leave it out for the variant's")
         if self.threads < 1:
             raise BadInput(f"--threads {self.threads} must be >= 1")
         resolve_device(self.device)
