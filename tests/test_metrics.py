@@ -110,3 +110,24 @@ def test_report_horizons_are_half_one_two_four_seconds_and_the_longest():
     assert report_horizons([k / 25 for k in range(1, 101)]) == [0.5, 1.0, 2.0, 4.0]
     assert report_horizons([k / 25 for k in range(1, 56)]) == [0.5, 1.0, 2.0, 2.2]
     assert report_horizons([0.1, 0.2, 0.3]) == [0.3]
+
+
+def test_errflow_from_flow_stats_equals_per_pixel_g2p():
+    # a random grid field, random true flow with NaN pixels and a random crowd mask, on an image
+    # whose lattice is offset from the grid (edge clamping included): the grid-side Gram form
+    # gives the per-pixel sums of `compute_flow_sums`.
+    rng = np.random.default_rng(3)
+    grid = GridSpec(x0=-3.0, y0=2.0, dx=5.0, nx=9, ny=7)
+    ds = make_fields(grid=grid, time=[0.0], fps=10.0, u=np.zeros((1, 7, 9)), v=np.zeros((1, 7, 9)))
+    lat = M.pixel_lattice(ds, grid, height=37, width=41, cut=1)
+    pred = rng.normal(size=(3, 4, 7, 9, 2)) * 10
+    truth = rng.normal(size=(4, 37, 41, 2))
+    truth[rng.random((4, 37, 41)) < 0.1] = np.nan
+    crowd = rng.random((4, 37, 41)) < 0.4
+    dt = np.array([0.1, 0.1, 0.2, 0.1])
+    (s, c), (sc, cc) = M.compute_flow_sums(lattice=lat, predicted=pred, truth_flow=truth, dt=dt, crowd=crowd)
+    for region, (want_s, want_c) in ((lat.interior, (s, c)), (lat.interior & crowd, (sc, cc))):
+        stats = M.flow_stats(lat, truth, region)
+        got_s, got_c = M.flow_sums_from_stats(lattice=lat, predicted=pred, stats=stats, dt=dt)
+        np.testing.assert_array_equal(got_c, want_c)
+        np.testing.assert_allclose(got_s, want_s, rtol=1e-4)

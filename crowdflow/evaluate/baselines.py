@@ -74,6 +74,20 @@ class Persistence:
         last = velocity_of(fields, slice(start, start + 1))[0]
         return repeat_trials(np.broadcast_to(last, (len(times), *last.shape)), trials)
 
+    def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
+                       trials: int = 1) -> np.ndarray:
+        """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
+        for s in starts:
+            check_start(fields, int(s), self.n_input_frames, self.name)
+        last = velocity_of(fields, np.asarray(starts)).astype(np.float32)  # [S, ny, nx, 2]
+        return repeat_starts(np.broadcast_to(last[:, None], (len(starts), times.shape[1], *last.shape[1:])), trials)
+
+
+def repeat_starts(pred: np.ndarray, trials: int) -> np.ndarray:
+    """[S, T, ny, nx, 2] -> [S, trials, T, ny, nx, 2] float32 (deterministic predictors)."""
+    p = pred.astype(np.float32)[:, None]
+    return np.broadcast_to(p, (p.shape[0], max(1, trials), *p.shape[2:])).copy()
+
 
 class ConstantAcceleration:
     """The velocity extrapolated linearly in time from the last two observed frames, per node."""
@@ -98,13 +112,31 @@ class ConstantAcceleration:
         tt = np.asarray(times, dtype=np.float64)[:, None, None, None]
         return repeat_trials(v[1][None] + tt * accel[None], trials)
 
+    def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
+                       trials: int = 1) -> np.ndarray:
+        """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
+        starts = np.asarray(starts)
+        for s in starts:
+            check_start(fields, int(s), self.n_input_frames, self.name)
+        t = fields[N.DIM_TIME].values
+        gap = (t[starts] - t[starts - 1]).astype(np.float64)
+        if not (gap > 0).all():
+            s = int(starts[np.argmin(gap > 0)])
+            raise BadInput(f"frames {s - 1} and {s} have the same time", "fix the fields' time axis")
+        last, before = velocity_of(fields, starts), velocity_of(fields, starts - 1)  # [S, ny, nx, 2]
+        accel = (last - before) / gap[:, None, None, None]
+        tt = np.asarray(times, dtype=np.float64)[:, :, None, None, None]
+        return repeat_starts(last[:, None] + tt * accel[:, None], trials)
+
 
 class DampedPersistence:
     """The last observed field shrunk by a factor per horizon fitted on the training frames (AR(1)).
 
     phi(h) for a lag of h frames minimises sum_t |v(t+h) - phi v(t)|^2 over the training pairs:
     phi(h) = sum <v(t+h), v(t)> / sum <v(t), v(t)> (nodes and components pooled, NaN nodes left
-    out); phi(0) = 1 and times between frames interpolate linearly in the lag.
+    out); phi(0) = 1 and times between frames interpolate linearly in the lag. Every lag of the
+    training runs is fitted at once (the numerators are autocorrelations, by FFT in time); beyond
+    the longest run, the longest lag's factor.
     """
 
     name = "damped"
@@ -112,33 +144,57 @@ class DampedPersistence:
     stochastic = False
 
     def __init__(self) -> None:
-        self.train: list[np.ndarray] = []  # each [T, ny * nx * 2] training velocities (NaN -> 0)
         self.fps: float | None = None
-        self.phi: dict[int, float] = {0: 1.0}
+        self.phi = np.ones(1)  # [L] phi(0..L-1)
+        self.used: set[int] = set()  # lags > 0 predictions asked for (n_params)
 
     @property
     def n_params(self) -> int:
-        return max(0, len(self.phi) - 1)
+        return len(self.used)
 
     def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
         if not train:
             raise BadInput("damped needs training frames", "give a training split with at least two frames")
-        self.train = [np.nan_to_num(velocity_of(ds, slice(None))).reshape(ds.sizes[N.DIM_TIME], -1) for ds in train]
-        self.fps = frame_rate(train[0])
-        self.phi = {0: 1.0}
-        if max(len(v) for v in self.train) < 2:
+        runs = [np.nan_to_num(velocity_of(ds, slice(None))).reshape(ds.sizes[N.DIM_TIME], -1) for ds in train]
+        if max(len(v) for v in runs) < 2:
             raise BadInput("damped needs at least two consecutive training frames", "give a longer training split")
+        self.fps = frame_rate(train[0])
+        n = max(len(v) for v in runs)
+        num, den = np.zeros(n), np.zeros(n)
+        for v in runs:
+            num[:len(v)] += _autocorrelation(v)
+            energy = np.concatenate(([0.0], np.cumsum((v * v).sum(axis=1))))  # [T + 1]: frames < t
+            den[:len(v)] += energy[len(v) - np.arange(len(v))]  # pairs (t, t + h), t < T - h
+        phi = np.ones(n)
+        for h in range(1, n):  # no pair that far apart (all-zero frames): the previous lag's factor
+            phi[h] = num[h] / den[h] if den[h] > 0 else phi[h - 1]
+        self.phi = phi
+        self.used = set()
+
+    def fit_params(self) -> dict:
+        return {"version": 1}
+
+    def fit_state(self) -> dict:
+        return {"fps": float(self.fps), "phi": torch_tensor(self.phi)}
+
+    def load_fit_state(self, state: dict) -> None:
+        self.fps = float(state["fps"])
+        self.phi = state["phi"].numpy().astype(np.float64)
+        self.used = set()
 
     def factor(self, lag: int) -> float:
         """phi(lag) for a lag in training frames (the longest fitted lag beyond the training length)."""
-        if lag not in self.phi:
-            num = sum(float(np.einsum("tk,tk->", v[lag:], v[:-lag])) for v in self.train if len(v) > lag)
-            den = sum(float(np.einsum("tk,tk->", v[:-lag], v[:-lag])) for v in self.train if len(v) > lag)
-            if den > 0:
-                self.phi[lag] = num / den
-            else:  # no pair that far apart: the longest lag that has one
-                self.phi[lag] = self.factor(lag - 1) if lag > 1 else 1.0
-        return self.phi[lag]
+        if lag > 0:
+            self.used.add(int(lag))
+        return float(self.phi[min(int(lag), len(self.phi) - 1)])
+
+    def _factors(self, times: np.ndarray) -> np.ndarray:
+        lag = np.asarray(times, dtype=np.float64) * self.fps  # in training frames
+        lo = np.floor(lag).astype(int)
+        w = lag - lo
+        last = len(self.phi) - 1
+        self.used.update(int(k) for k in np.unique(np.concatenate((lo.ravel(), lo[w > 0] + 1))) if k > 0)
+        return (1 - w) * self.phi[np.minimum(lo, last)] + np.where(w > 0, w * self.phi[np.minimum(lo + 1, last)], 0.0)
 
     def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
                 seed: int = 0) -> np.ndarray:
@@ -146,12 +202,36 @@ class DampedPersistence:
             raise BadInput("damped was not fitted", "call fit(train, val) first")
         check_start(fields, start, self.n_input_frames, self.name)
         last = velocity_of(fields, slice(start, start + 1))[0]
-        lag = np.asarray(times, dtype=np.float64) * self.fps  # in training frames
-        lo = np.floor(lag).astype(int)
-        w = lag - lo
-        phi = np.array([(1 - a) * self.factor(int(k)) + (a * self.factor(int(k) + 1) if a > 0 else 0.0)
-                        for k, a in zip(lo, w)])
+        phi = self._factors(times)
         return repeat_trials(phi[:, None, None, None] * last[None], trials)
+
+    def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
+                       trials: int = 1) -> np.ndarray:
+        """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
+        if self.fps is None:
+            raise BadInput("damped was not fitted", "call fit(train, val) first")
+        for s in starts:
+            check_start(fields, int(s), self.n_input_frames, self.name)
+        last = velocity_of(fields, np.asarray(starts))  # [S, ny, nx, 2]
+        phi = self._factors(times)  # [S, T]
+        return repeat_starts(phi[:, :, None, None, None] * last[:, None], trials)
+
+
+def _autocorrelation(v: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """[T, K] -> [T]: entry h is sum_t <v(t + h), v(t)> (by FFT in time, K in chunks)."""
+    t = len(v)
+    n = 1 << int(np.ceil(np.log2(2 * t)))
+    power = np.zeros(n // 2 + 1)
+    for k in range(0, v.shape[1], chunk):
+        f = np.fft.rfft(v[:, k:k + chunk], n=n, axis=0)
+        power += (f.real ** 2 + f.imag ** 2).sum(axis=1)
+    return np.fft.irfft(power, n=n)[:t]
+
+
+def torch_tensor(a: np.ndarray):
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(a))
 
 
 class MeanField:
@@ -179,6 +259,26 @@ class MeanField:
         total = sum(np.nansum(velocity_of(ds, slice(None)), axis=0) for ds in train)
         count = sum(np.isfinite(velocity_of(ds, slice(None))).sum(axis=0) for ds in train)
         self.mean = np.where(count > 0, total / np.maximum(count, 1), 0.0)
+
+    def fit_params(self) -> dict:
+        return {"version": 1}
+
+    def fit_state(self) -> dict:
+        g = self.grid
+        return {"mean": torch_tensor(self.mean), "grid": [float(g.x0), float(g.y0), float(g.dx), int(g.nx), int(g.ny)]}
+
+    def load_fit_state(self, state: dict) -> None:
+        from crowdflow.mpm.grid import GridSpec
+
+        x0, y0, dx, nx, ny = state["grid"]
+        self.grid = GridSpec(x0=float(x0), y0=float(y0), dx=float(dx), nx=int(nx), ny=int(ny))
+        self.mean = state["mean"].numpy()
+
+    def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
+                       trials: int = 1) -> np.ndarray:
+        """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
+        one = self.predict(fields, int(starts[0]), times[0], trials=trials)  # the same for every start
+        return np.broadcast_to(one[None], (len(starts), *one.shape)).copy()
 
     def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
                 seed: int = 0) -> np.ndarray:

@@ -243,3 +243,91 @@ def summarise_trials(errors: np.ndarray) -> dict[str, float]:
     if not np.isfinite(e).any():
         return {"mean": float("nan"), "best": float("nan")}
     return {"mean": float(np.nanmean(e)), "best": float(np.nanmin(e))}
+
+
+# --- Errflow from grid-side statistics of the true flow (exact, no per-pixel work per prediction) ----
+#
+# G2P is linear and separable: pixel (r, c) of a grid field P is g_rc = sum_ij wy[i, r] P_ij wx[j, c]
+# (`LatticeTransfer.g2p`). Over a region R of pixels, with a = px-per-s x dt of the frame,
+#   sum_R 0.5 |a g - F|^2 = 0.5 (a^2 sum_c P_c^T M_R P_c - 2 a sum_c <P_c, b_R,c> + sum_R |F|^2),
+# b_R,c = G^T (R F_c) (P2G of the masked true flow) and M_R the banded Gram matrix of the weights on
+# R: node (i, j) meets only nodes within 2 cells on each axis (quadratic B-splines), so M_R is 5 x 5
+# diagonals of [ny, nx], M_R[dy, dx, i, j] = sum_R wy[i, r] wy[i+dy, r] wx[j, c] wx[j+dx, c].
+# The per-pixel work (b, M, |F|^2) is done once per true frame and shared by every prediction.
+
+GRAM_OFFSETS = 5  # offsets -2..2 along each axis
+
+
+def _shifted_products(w: np.ndarray) -> np.ndarray:
+    """[n, P] weights -> [5 n, P]: row (d, i) is w[i] * w[i + d - 2] (0 where i + d - 2 is off the grid)."""
+    n = w.shape[0]
+    out = np.zeros((GRAM_OFFSETS, n, w.shape[1]), dtype=np.float64)
+    for d in range(GRAM_OFFSETS):
+        s = d - 2
+        lo, hi = max(0, -s), min(n, n - s)
+        out[d, lo:hi] = w[lo:hi] * w[lo + s:hi + s]
+    return out.reshape(GRAM_OFFSETS * n, w.shape[1])
+
+
+@dataclass(frozen=True)
+class FlowStats:
+    """Grid-side statistics of true flow frames over one region each (see the comment above).
+
+    Attributes:
+        gram: [F, 5, 5, ny, nx] M_R; proj: [F, 2, ny, nx] b_R (px per frame, summed with weights);
+        energy: [F] sum_R |F|^2 (px per frame)^2; count: [F] pixels in R.
+    """
+
+    gram: np.ndarray
+    proj: np.ndarray
+    energy: np.ndarray
+    count: np.ndarray
+
+
+def flow_stats(lattice: PixelLattice, truth_flow: np.ndarray, region: np.ndarray) -> FlowStats:
+    """FlowStats of frames [F, H, W, 2] of true flow (NaN: left out) over region [F, H, W] or [H, W]."""
+    f = truth_flow.shape[0]
+    finite = np.isfinite(truth_flow[..., 0]) & np.isfinite(truth_flow[..., 1])
+    keep = (np.broadcast_to(region, finite.shape) & finite).astype(np.float64)  # [F, H, W]
+    clean = np.where(keep[..., None] > 0, np.nan_to_num(truth_flow), 0.0).astype(np.float64)
+    wy = lattice.transfer.wy.astype(np.float64)
+    wx = lattice.transfer.wx.astype(np.float64)
+    ny, nx = wy.shape[0], wx.shape[0]
+    from crowdflow.mpm.transfer import _sandwich
+
+    gram = _sandwich(_shifted_products(wy), keep, _shifted_products(wx))  # [F, 5 ny, 5 nx]
+    gram = gram.reshape(f, GRAM_OFFSETS, ny, GRAM_OFFSETS, nx).transpose(0, 1, 3, 2, 4)
+    proj = _sandwich(wy, np.moveaxis(clean, -1, 1), wx)  # [F, 2, ny, nx]
+    energy = (clean * clean).sum(axis=(1, 2, 3))
+    return FlowStats(gram=np.ascontiguousarray(gram), proj=proj, energy=energy, count=keep.sum(axis=(1, 2)))
+
+
+def _gram_form(p: np.ndarray, gram: np.ndarray) -> np.ndarray:
+    """sum_c P_c^T M P_c: p [..., 2, ny, nx], gram [..., 5, 5, ny, nx] (broadcast) -> [...]."""
+    ny, nx = p.shape[-2:]
+    pad = np.pad(p, [(0, 0)] * (p.ndim - 2) + [(2, 2), (2, 2)])
+    total = 0.0
+    for dy in range(GRAM_OFFSETS):
+        for dx in range(GRAM_OFFSETS):
+            shifted = pad[..., dy:dy + ny, dx:dx + nx]  # P[i + dy - 2, j + dx - 2]
+            total = total + ((p * shifted).sum(axis=-3) * gram[..., dy, dx, :, :]).sum(axis=(-2, -1))
+    return total
+
+
+def flow_sums_from_stats(*, lattice: PixelLattice, predicted: np.ndarray, stats: FlowStats,
+                         dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Errflow sums per trial and frame (eq. 17) from FlowStats: as `compute_flow_sums`, exactly.
+
+    Args:
+        predicted: [trials, T, ny, nx, 2] grid velocities (field units per s).
+        stats: FlowStats of the T true frames; dt: [T] s per frame.
+
+    Returns:
+        sums [trials, T] ((px per frame)^2 summed over the region's pixels), counts [T].
+    """
+    p = np.moveaxis(np.asarray(predicted, dtype=np.float64), -1, -3)  # [trials, T, 2, ny, nx]
+    a = lattice.to_px_per_s * np.asarray(dt, dtype=np.float64)  # [T]
+    quad = _gram_form(p, stats.gram[None])  # [trials, T]
+    cross = np.einsum("ktcyx,tcyx->kt", p, stats.proj)
+    sums = 0.5 * (a * a * quad - 2.0 * a * cross + stats.energy[None])
+    return np.maximum(sums, 0.0), stats.count.astype(np.int64)

@@ -65,11 +65,14 @@ class FlowTruth:
     Attributes:
         flow: the open flow.h5; index: frame index -> pair index in the flow file.
         lattice: the fields' grid on the flow's pixels.
+        cache: field frame index -> (FlowStats over interior pixels, over interior crowd pixels or
+            None, dt): each true frame is read and reduced once, however many rollouts cover it.
     """
 
     flow: FlowFile
     index: dict[int, int]
     lattice: M.PixelLattice
+    cache: dict[int, tuple] = dataclasses.field(default_factory=dict)
 
     @classmethod
     def open(cls, flow: FlowFile, fields: xr.Dataset, *, cut: int) -> FlowTruth:
@@ -97,23 +100,58 @@ class FlowTruth:
                 crowd[k] = f.read_mask(i)
         return out, dt, crowd
 
+    def stats(self, field_frames: np.ndarray) -> tuple[M.FlowStats, M.FlowStats | None, np.ndarray]:
+        """FlowStats of frames [n] (interior pixels; interior crowd pixels or None) and their dt [n]."""
+        todo = [int(f) for f in dict.fromkeys(int(f) for f in field_frames) if int(f) not in self.cache]
+        for k in range(0, len(todo), FLOW_READ_FRAMES):
+            part = np.asarray(todo[k:k + FLOW_READ_FRAMES])
+            true, dt, crowd = self.frames(part)
+            every = M.flow_stats(self.lattice, true, self.lattice.interior)
+            on_crowd = None if crowd is None else M.flow_stats(self.lattice, true, self.lattice.interior & crowd)
+            for j, fr in enumerate(part):
+                self.cache[int(fr)] = (_take(every, j), None if on_crowd is None else _take(on_crowd, j), dt[j])
+        got = [self.cache[int(f)] for f in field_frames]
+        crowd_stats = None if got[0][1] is None else _stack([g[1] for g in got])
+        return _stack([g[0] for g in got]), crowd_stats, np.array([g[2] for g in got])
+
+    def forget_before(self, frame: int) -> None:
+        """Drop the cached frames before `frame` (rollouts run in order of start frame)."""
+        for f in [f for f in self.cache if f < frame]:
+            del self.cache[f]
+
+
+FLOW_READ_FRAMES = 16  # true flow frames read and reduced at once
+
+
+def _take(st: M.FlowStats, j: int) -> M.FlowStats:
+    return M.FlowStats(gram=st.gram[j], proj=st.proj[j], energy=st.energy[j], count=st.count[j])
+
+
+def _stack(parts: list[M.FlowStats]) -> M.FlowStats:
+    return M.FlowStats(gram=np.stack([p.gram for p in parts]), proj=np.stack([p.proj for p in parts]),
+                       energy=np.array([p.energy for p in parts]), count=np.array([p.count for p in parts]))
+
 
 def fit_predictors(predictors: Sequence[Predictor], train: list[xr.Dataset], val: list[xr.Dataset],
-                   *, report=None) -> dict[str, float]:
-    """Fit each predictor on the training split; seconds per predictor."""
+                   *, report=None, store=None) -> dict[str, float]:
+    """Fit each predictor on the training split; seconds per predictor.
+
+    store: a cache Store, where fitted baselines are kept and found again (`crowdflow.evaluate.fitted`).
+    """
+    from crowdflow.evaluate.fitted import fit_cached
+
     seconds = {}
     for p in predictors:
         t0 = time.perf_counter()
-        p.fit(train, val)
+        cached = fit_cached(p, train, val, store=store)
         seconds[p.name] = time.perf_counter() - t0
-        if report and seconds[p.name] > 1.0:
-            report(f"{'eval':<9}fitted {p.name} in {seconds[p.name]:.1f} s")
+        if report and (seconds[p.name] > 1.0 or cached):
+            how = "found fitted" if cached else "fitted"
+            report(f"{'eval':<9}{how} {p.name} in {seconds[p.name]:.1f} s")
     return seconds
 
 
-def _predict(p: Predictor, fields: xr.Dataset, s: int, times: np.ndarray, trials: int, seed: int) -> np.ndarray:
-    pred = np.asarray(p.predict(fields, int(s), times, trials=trials, seed=seed))
-    want = (trials, len(times), fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2)
+def _check(p: Predictor, pred: np.ndarray, want: tuple, s) -> np.ndarray:
     if pred.shape != want:
         raise NumericalError(f"{p.name} predicted shape {pred.shape} from frame {s}, expected {want}")
     if not np.isfinite(pred).all():
@@ -122,11 +160,44 @@ def _predict(p: Predictor, fields: xr.Dataset, s: int, times: np.ndarray, trials
     return pred
 
 
+def _predict(p: Predictor, fields: xr.Dataset, s: int, times: np.ndarray, trials: int, seed: int) -> np.ndarray:
+    pred = np.asarray(p.predict(fields, int(s), times, trials=trials, seed=seed))
+    return _check(p, pred, (trials, len(times), fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2), s)
+
+
+def predict_starts(p: Predictor, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, trials: int,
+                   seed: int) -> np.ndarray:
+    """[S, trials, T, ny, nx, 2] rollouts from starts [S] at times [S, T] after each start.
+
+    One call of the predictor's `predict_starts` where it has one (all starts in one array op),
+    else `predict` per start with seed + start.
+    """
+    if hasattr(p, "predict_starts"):
+        pred = np.asarray(p.predict_starts(fields, np.asarray(starts), times, trials=trials))
+        want = (len(starts), trials, times.shape[1], fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2)
+        return _check(p, pred, want, f"{int(starts[0])}..{int(starts[-1])}")
+    return np.stack([_predict(p, fields, int(s), times[i], trials, seed + int(s)) for i, s in enumerate(starts)])
+
+
+BATCH_VALUES = 4_000_000  # predicted values of one predictor held at once (a batch of start frames)
+
+
+def start_batches(starts: np.ndarray, steps: int, ny: int, nx: int, trials: int) -> list[np.ndarray]:
+    """Consecutive batches of start frames, each small enough to hold its rollouts and Gram statistics."""
+    per_start = steps * ny * nx * max(2 * trials, M.GRAM_OFFSETS ** 2)
+    size = max(1, BATCH_VALUES // per_start)
+    return [starts[k:k + size] for k in range(0, len(starts), size)]
+
+
 def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, starts: np.ndarray, steps: int,
                         trials: int = 10, seed: int = 0, cut: int = M.BOUNDARY_CELLS,
                         flow: FlowTruth | None = None, noise: str | None = None,
                         observed: xr.Dataset | None = None, progress_label: str = "eval") -> list[RowResult]:
     """Roll every predictor out from every start frame and pool its errors.
+
+    Start frames go in batches (`start_batches`): a predictor with `predict_starts` predicts a
+    batch in one call; the errors of a batch are one array op; Errflow comes from grid-side
+    statistics of each true flow frame (`metrics.flow_stats`), computed once per frame.
 
     Args:
         predictors: fitted predictors (deterministic ones run one trial).
@@ -149,50 +220,53 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
                               stochastic=bool(p.stochastic), errors={m: M.ErrorSums.empty(k, steps) for m in names}))
     t = fields[N.DIM_TIME].values
     frames = fields[N.COORD_FRAME].values
-    inner = M.interior_mask(fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], cut=cut)
+    ny, nx = fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X]
+    inner = M.interior_mask(ny, nx, cut=cut)
     from crowdflow.evaluate.baselines import torch_threads
 
     # One torch thread: rollouts are many small ops, and on 2 shared cores a second thread made a
     # 2 s CrowdMPM rollout 25x slower (13 s against 0.5 s).
     with progress("starts", transient=True) as bar, torch_threads(1):
         task = bar.add_task(progress_label, total=len(starts))
-        for s in starts:
-            sl = slice(int(s) + 1, int(s) + 1 + steps)
-            times = t[sl] - t[s]
-            truth = M.velocity_of(fields, sl)
-            occupied = M.occupied_mask(fields, sl)
-            truth_flow = flow.frames(frames[sl]) if flow is not None else None
+        for batch in start_batches(np.asarray(starts), steps, ny, nx, trials):
+            idx = batch[:, None] + 1 + np.arange(steps)[None]  # [S, T] predicted frame indices
+            times = t[idx] - t[batch][:, None]
+            truth = M.velocity_of(fields, idx.ravel())  # [S T, ny, nx, 2]
+            occupied = M.occupied_mask(fields, idx.ravel())
+            if flow is not None:
+                flow.forget_before(int(frames[idx[0, 0]]))
+                truth_flow = flow.stats(frames[idx.ravel()])
             for p, row in zip(predictors, rows):
                 k = row.errors["errvel"].sums.shape[0]
                 t0 = time.perf_counter()
-                pred = _predict(p, observed, int(s), times, k, seed + int(s))
+                pred = predict_starts(p, observed, batch, times, k, seed)  # [S, k, T, ny, nx, 2]
                 row.predict_s += time.perf_counter() - t0
-                row.predicted_s += float(times[-1]) * k
-                row.errors["errvel"].add(*M.compute_frame_sums(predicted=pred, truth=truth, region=inner))
-                row.errors["errvel_occupied"].add(
-                    *M.compute_frame_sums(predicted=pred, truth=truth, region=inner & occupied))
-                if truth_flow is not None:
-                    _add_flow_errors(row, flow, pred, truth_flow)
-            bar.advance(task)
+                row.predicted_s += float(times[:, -1].sum()) * k
+                flat = np.swapaxes(pred, 0, 1).reshape(k, len(batch) * steps, ny, nx, 2)
+                _add(row.errors["errvel"], M.compute_frame_sums(predicted=flat, truth=truth, region=inner), batch)
+                _add(row.errors["errvel_occupied"],
+                     M.compute_frame_sums(predicted=flat, truth=truth, region=inner & occupied), batch)
+                if flow is not None:
+                    _add_flow_errors(row, flow, flat, truth_flow, batch)
+            bar.advance(task, len(batch))
     return rows
 
 
-FLOW_CHUNK_VALUES = 8_000_000  # predicted flow values held at once (32 MB of float32)
+def _add(acc: M.ErrorSums, sums_counts: tuple[np.ndarray, np.ndarray], batch: np.ndarray) -> None:
+    """Pool sums [k, S T] and counts [S T] of a batch of S starts into [k, T] / [T]."""
+    sums, counts = sums_counts
+    s = len(batch)
+    acc.add(sums.reshape(sums.shape[0], s, -1).sum(axis=1), counts.reshape(s, -1).sum(axis=0))
 
 
-def _add_flow_errors(row: RowResult, flow: FlowTruth, pred: np.ndarray, truth_flow) -> None:
-    """Errflow sums, a chunk of frames at a time ([trials, chunk, H, W, 2] bounds the memory)."""
-    true, dt, crowd = truth_flow
-    k, n = pred.shape[:2]
-    step = max(1, FLOW_CHUNK_VALUES // (k * true[0].size))
-    for j in range(0, n, step):
-        sl = slice(j, min(n, j + step))
-        every, on_crowd = M.compute_flow_sums(lattice=flow.lattice, predicted=pred[:, sl], truth_flow=true[sl],
-                                              dt=dt[sl], crowd=None if crowd is None else crowd[sl])
-        row.errors["errflow"].sums[:, sl] += every[0]
-        row.errors["errflow"].counts[sl] += every[1]
-        row.errors["errflow_occupied"].sums[:, sl] += on_crowd[0]
-        row.errors["errflow_occupied"].counts[sl] += on_crowd[1]
+def _add_flow_errors(row: RowResult, flow: FlowTruth, flat: np.ndarray, truth_flow, batch: np.ndarray) -> None:
+    """Errflow sums of a batch of rollouts flat [k, S T, ny, nx, 2] (eq. 17), from the frames' FlowStats."""
+    every, on_crowd, dt = truth_flow
+    _add(row.errors["errflow"], M.flow_sums_from_stats(lattice=flow.lattice, predicted=flat, stats=every, dt=dt),
+         batch)
+    if on_crowd is not None:
+        _add(row.errors["errflow_occupied"],
+             M.flow_sums_from_stats(lattice=flow.lattice, predicted=flat, stats=on_crowd, dt=dt), batch)
 
 
 DEFAULT_HORIZON_S = 4.0  # without --horizon: 4 s, or the longest the test split allows
@@ -404,12 +478,14 @@ def plan_runs(data: EvalData, tests: list[slice], *, steps: int, need: int, opti
 
 def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options: EvalOptions,
                    models: Sequence[Predictor] = (), train_fields: xr.Dataset | None = None,
-                   flow: FlowFile | None = None, source: dict[str, Any] | None = None, report=None) -> dict[str, Any]:
+                   flow: FlowFile | None = None, source: dict[str, Any] | None = None, report=None,
+                   store=None) -> dict[str, Any]:
     """Fit the baselines, evaluate them and the (trained) models, add the robustness conditions.
 
     Args:
         fields: the test fields, several test files, or an `EvalData` (with its train / val files).
         train_fields: cross-behaviour (fit on this file's train part; test on every frame of fields).
+        store: a cache Store for the fitted baselines (found again by a later eval), or None.
 
     Returns:
         the report dict (see `build_report`); errors are pooled over every test file.
@@ -432,7 +508,7 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
     need = max(max(p.n_input_frames for p in predictors), 1)
     ref = data.tests[0]
     steps = choose_steps(options.horizon_s, ref, tests, need, say)
-    fit_s = fit_predictors(baselines, train, val, report=say)
+    fit_s = fit_predictors(baselines, train, val, report=say, store=store)
     runs = plan_runs(data, tests, steps=steps, need=need, options=options, flow=flow, say=say)
     n_starts = sum(len(kw["starts"]) for kw in runs)
     say(f"{'eval':<9}{len(predictors)} predictors x {n_starts} start frames x {steps} "
@@ -458,7 +534,7 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
         out["robustness"].append(robustness_entry(f"noise {spec}", noisy, out))
     for frac in options.drop_frames:
         refit = [make_baseline(n) for n in options.baselines]
-        fit_predictors(refit, [drop_frames(d, frac, seed=options.seed) for d in train], val)
+        fit_predictors(refit, [drop_frames(d, frac, seed=options.seed) for d in train], val, store=store)
         dropped = evaluate(refit, progress_label=f"drop {frac:g}")
         out["robustness"].append(robustness_entry(f"drop-frames {frac:g} (training)", dropped, out))
     return out

@@ -183,25 +183,62 @@ class SimVP:
                 seed: int = 0) -> np.ndarray:
         from crowdflow.evaluate.baselines import check_start, repeat_trials
 
+        self._check(fields)
+        check_start(fields, start, N_IN, self.name)
+        pred = self._roll(fields, np.array([start]), np.asarray(times)[None])
+        return repeat_trials(pred[0], trials)
 
+    def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
+                       trials: int = 1) -> np.ndarray:
+        """`predict` from every start in one forward pass per N_OUT frames: -> [S, trials, T, ny, nx, 2]."""
+        from crowdflow.evaluate.baselines import check_start, repeat_starts
+
+        self._check(fields)
+        for s in starts:
+            check_start(fields, int(s), N_IN, self.name)
+        return repeat_starts(self._roll(fields, np.asarray(starts), np.asarray(times)), trials)
+
+    def _check(self, fields: xr.Dataset) -> None:
         if self.net is None:
             raise BadInput("simvp was not fitted", "call fit(train, val) first")
-        check_start(fields, start, N_IN, self.name)
         shape = (fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X])
         if shape != self.shape:
             raise BadInput(f"simvp was trained on a {self.shape[1]} x {self.shape[0]} grid, the fields are "
                            f"{shape[1]} x {shape[0]}", "evaluate on fields gridded like the training ones")
-        steps = np.maximum(1, np.round(np.asarray(times) * self.fps).astype(int))  # frames ahead
-        x = torch.from_numpy(_as_frames(fields.isel({N.DIM_TIME: slice(start - N_IN + 1, start + 1)})))[None]
-        x = x / self.scale
+
+    def _roll(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray) -> np.ndarray:
+        """[S, T, ny, nx, 2] predictions from starts [S] at times [S, T] (the nearest whole frames)."""
+        steps = np.maximum(1, np.round(times * self.fps).astype(int))  # [S, T] frames ahead
+        window = (starts[:, None] - N_IN + 1 + np.arange(N_IN)[None]).ravel()  # [S N_IN]
+        frames = np.nan_to_num(np.moveaxis(velocity_of(fields, window), -1, 1)).astype(np.float32)
+        x = torch.from_numpy(frames.reshape(len(starts), N_IN, *frames.shape[1:])) / self.scale  # [S, N_IN, 2, ny, nx]
         out = []
         with torch.no_grad(), torch_threads(1):
             while len(out) * N_OUT < steps.max():
                 y = self.net(x)
-                out.append(y[0])
+                out.append(y)
                 x = y[:, -N_IN:] if N_OUT >= N_IN else torch.cat((x[:, N_OUT:], y), dim=1)
-        seq = torch.cat(out).numpy() * self.scale  # [k N_OUT, 2, ny, nx]
-        return repeat_trials(np.moveaxis(seq[steps - 1], 1, -1), trials)
+        seq = torch.cat(out, dim=1).numpy() * self.scale  # [S, k N_OUT, 2, ny, nx]
+        picked = seq[np.arange(len(starts))[:, None], steps - 1]  # [S, T, 2, ny, nx]
+        return np.moveaxis(picked, 2, -1)
+
+    def fit_params(self) -> dict:
+        import dataclasses
+
+        return {"version": 1, "config": dataclasses.asdict(self.cfg), "n_in": N_IN, "n_out": N_OUT}
+
+    def fit_state(self) -> dict:
+        return {"weights": self.net.state_dict(), "scale": float(self.scale), "fps": float(self.fps),
+                "shape": list(self.shape), "log": {k: float(v) for k, v in self.log.items()}}
+
+    def load_fit_state(self, state: dict) -> None:
+        net = SimVPNet(self.cfg)
+        net.load_state_dict(state["weights"])
+        net.eval()
+        self.net = net
+        self.scale, self.fps = float(state["scale"]), float(state["fps"])
+        self.shape = tuple(int(v) for v in state["shape"])
+        self.log = dict(state["log"])
 
 
 def _batch(x: torch.Tensor, idx: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:

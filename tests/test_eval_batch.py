@@ -1,0 +1,108 @@
+"""Batched evaluation: all start frames in one call give what one start at a time gives; fits are cached."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from crowdflow.evaluate import metrics as M
+from crowdflow.evaluate.baselines import make_baseline
+from crowdflow.evaluate.run import evaluate_predictors, predict_starts
+
+from tests.test_baselines import tiny_scene
+
+
+def _times(ds, starts, steps):
+    t = ds.time.values
+    idx = np.asarray(starts)[:, None] + 1 + np.arange(steps)[None]
+    return t[idx] - t[np.asarray(starts)][:, None]
+
+
+def _fitted(name, ds):
+    if name == "simvp":
+        from crowdflow.evaluate.simvp import SimVP, SimVPConfig
+
+        p = SimVP(SimVPConfig(channels=4, hidden=8, epochs=1, max_seconds=20))
+    else:
+        p = make_baseline(name)
+    p.fit([ds.isel(time=slice(0, 50))], [ds.isel(time=slice(50, 60))])
+    return p
+
+
+@pytest.mark.parametrize("name", ["persistence", "damped", "constant-acceleration", "mean-field", "simvp"])
+def test_predict_starts_equals_predict_per_start(name):
+    ds = tiny_scene(90)
+    ds["u"] = ds["u"] + 0.05 * np.random.default_rng(0).normal(size=ds["u"].shape)  # nodes differ per frame
+    p = _fitted(name, ds)
+    starts = np.array([60, 61, 67, 75])
+    times = _times(ds, starts, 13)
+    times[1] *= 0.9  # one start between frames: damped interpolates its lag, simvp takes the nearest frame
+    batched = p.predict_starts(ds, starts, times, trials=2)
+    one = np.stack([p.predict(ds, int(s), times[i], trials=2) for i, s in enumerate(starts)])
+    assert batched.shape == (4, 2, 13, ds.sizes["y"], ds.sizes["x"], 2)
+    np.testing.assert_allclose(batched, one, rtol=1e-5, atol=1e-6)
+
+
+class _PerStart:
+    """A predictor without predict_starts: the per-start path."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.name, self.n_params, self.n_input_frames, self.stochastic = (
+            inner.name, inner.n_params, inner.n_input_frames, inner.stochastic)
+
+    def predict(self, *a, **kw):
+        return self.inner.predict(*a, **kw)
+
+
+def test_evaluate_predictors_in_batches_equals_one_start_at_a_time(monkeypatch):
+    import crowdflow.evaluate.run as R
+
+    ds = tiny_scene(90)
+    ds["u"] = ds["u"] + 0.05 * np.random.default_rng(1).normal(size=ds["u"].shape)
+    preds = [_fitted(n, ds) for n in ("persistence", "damped", "constant-acceleration", "mean-field")]
+    starts = np.arange(60, 80, 3)
+    rows = evaluate_predictors(preds, fields=ds, starts=starts, steps=8, trials=1)
+    monkeypatch.setattr(R, "BATCH_VALUES", 1)  # batches of one start
+    ref = evaluate_predictors([_PerStart(p) for p in preds], fields=ds, starts=starts, steps=8, trials=1)
+    inner = M.interior_mask(ds.sizes["y"], ds.sizes["x"])
+    for row, want, p in zip(rows, ref, preds):
+        for m in ("errvel", "errvel_occupied"):
+            np.testing.assert_allclose(row.errors[m].sums, want.errors[m].sums, rtol=1e-6)
+            np.testing.assert_array_equal(row.errors[m].counts, want.errors[m].counts)
+        # and against the plain per-rollout definition
+        total = np.zeros(8)
+        for s in starts:
+            sl = slice(s + 1, s + 9)
+            pred = p.predict(ds, int(s), ds.time.values[sl] - ds.time.values[s])
+            total += M.compute_frame_sums(predicted=pred, truth=M.velocity_of(ds, sl), region=inner)[0][0]
+        np.testing.assert_allclose(row.errors["errvel"].sums[0], total, rtol=1e-6)
+
+
+def test_predict_starts_falls_back_to_predict_with_seed_per_start():
+    ds = tiny_scene(40)
+    p = _PerStart(make_baseline("persistence"))
+    starts = np.array([10, 12])
+    out = predict_starts(p, ds, starts, _times(ds, starts, 3), 1, 0)
+    assert out.shape == (2, 1, 3, ds.sizes["y"], ds.sizes["x"], 2)
+    np.testing.assert_allclose(out[1, 0, 0], M.velocity_of(ds, slice(12, 13))[0], rtol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["damped", "mean-field", "simvp"])
+def test_a_second_fit_on_the_same_training_fields_is_found_in_the_store(tmp_path, name):
+    from crowdflow.cache.store import Store
+    from crowdflow.evaluate.fitted import fit_cached
+
+    ds = tiny_scene(90)
+    store = Store(tmp_path)
+    first = _fitted(name, ds)  # fitted in place, for the reference predictions
+    a = _fitted(name, ds) if name != "simvp" else first
+    train, val = [ds.isel(time=slice(0, 50))], [ds.isel(time=slice(50, 60))]
+    cfg_copy = (lambda: type(a)(a.cfg)) if name == "simvp" else (lambda: make_baseline(name))
+    p1, p2 = cfg_copy(), cfg_copy()
+    assert fit_cached(p1, train, val, store=store) is False
+    assert fit_cached(p2, train, val, store=store) is True
+    times = _times(ds, np.array([70]), 5)[0]
+    np.testing.assert_allclose(p2.predict(ds, 70, times), p1.predict(ds, 70, times), rtol=1e-6)
+    other = make_baseline(name) if name != "simvp" else type(a)(a.cfg)
+    assert fit_cached(other, [ds.isel(time=slice(0, 40))], val, store=store) is False  # other training frames
