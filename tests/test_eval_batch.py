@@ -88,6 +88,14 @@ def test_predict_starts_falls_back_to_predict_with_seed_per_start():
     np.testing.assert_allclose(out[1, 0, 0], M.velocity_of(ds, slice(12, 13))[0], rtol=1e-6)
 
 
+def _fresh(name):
+    if name == "simvp":
+        from crowdflow.evaluate.simvp import SimVP, SimVPConfig
+
+        return SimVP(SimVPConfig(channels=4, hidden=8, epochs=1, max_seconds=20))
+    return make_baseline(name)
+
+
 @pytest.mark.parametrize("name", ["damped", "mean-field", "simvp"])
 def test_a_second_fit_on_the_same_training_fields_is_found_in_the_store(tmp_path, name):
     from crowdflow.cache.store import Store
@@ -95,14 +103,29 @@ def test_a_second_fit_on_the_same_training_fields_is_found_in_the_store(tmp_path
 
     ds = tiny_scene(90)
     store = Store(tmp_path)
-    first = _fitted(name, ds)  # fitted in place, for the reference predictions
-    a = _fitted(name, ds) if name != "simvp" else first
     train, val = [ds.isel(time=slice(0, 50))], [ds.isel(time=slice(50, 60))]
-    cfg_copy = (lambda: type(a)(a.cfg)) if name == "simvp" else (lambda: make_baseline(name))
-    p1, p2 = cfg_copy(), cfg_copy()
+    p1, p2 = _fresh(name), _fresh(name)
     assert fit_cached(p1, train, val, store=store) is False
     assert fit_cached(p2, train, val, store=store) is True
-    times = _times(ds, np.array([70]), 5)[0]
+    times = _times(ds, np.array([70]), 12)[0]
     np.testing.assert_allclose(p2.predict(ds, 70, times), p1.predict(ds, 70, times), rtol=1e-6)
-    other = make_baseline(name) if name != "simvp" else type(a)(a.cfg)
-    assert fit_cached(other, [ds.isel(time=slice(0, 40))], val, store=store) is False  # other training frames
+    assert fit_cached(_fresh(name), [ds.isel(time=slice(0, 40))], val, store=store) is False  # other frames
+
+
+def test_a_fitted_fluid_is_found_in_the_store_and_predicts_the_same(tmp_path):
+    from crowdflow.cache.store import Store
+    from crowdflow.evaluate.baselines import Fluid
+    from crowdflow.evaluate.fitted import fit_cached
+
+    ds = tiny_scene(40)
+    train, val = [ds.isel(time=slice(0, 24))], [ds.isel(time=slice(24, 32))]
+    fitted = []
+    for _ in range(2):
+        p = Fluid()
+        p.EPS_FACTORS, p.VAL_STARTS, p.VAL_HORIZON_S = (0.1, 1.0), 2, 0.3
+        fitted.append((p, fit_cached(p, train, val, store=Store(tmp_path))))
+    (a, found_a), (b, found_b) = fitted
+    assert (found_a, found_b) == (False, True)
+    assert b.eps_factor == a.eps_factor and b.search == a.search
+    times = _times(ds, np.array([32]), 4)[0]
+    np.testing.assert_allclose(b.predict(ds, 32, times), a.predict(ds, 32, times), rtol=1e-6)

@@ -329,24 +329,52 @@ class Fluid:
         self.n_params = 1
 
     def _checkpoint(self, train: list[xr.Dataset], factor: float):
-        import torch
-
-        from crowdflow.io.fields import grid_of
-        from crowdflow.learn.checkpoint import Checkpoint
         from crowdflow.learn.data import series_from_fields, velocity_scale
-        from crowdflow.learn.model import CrowdMPM, DataScales
-        from crowdflow.learn.variants import load_variant
+        from crowdflow.learn.model import DataScales
 
         grid = grid_of(train[0])
         scales = DataScales(radius=self.radius or self.RADIUS_CELLS * grid.dx,
                             velocity_scale=velocity_scale([series_from_fields(d) for d in train]),
                             space_units=str(train[0].attrs.get(N.ATTR_SPACE_UNITS, "px")),
                             frame_dt=frame_interval(train[0], where="the training fields"))
+        return self._checkpoint_of(scales, grid, factor)
+
+    @staticmethod
+    def _checkpoint_of(scales, grid, factor: float):
+        import torch
+
+        from crowdflow.learn.checkpoint import Checkpoint
+        from crowdflow.learn.model import CrowdMPM
+        from crowdflow.learn.variants import load_variant
+
         model = CrowdMPM(load_variant("fluid"), scales)
         with torch.no_grad():
             model.log_eps.fill_(float(np.log(factor)))
         return Checkpoint(variant=model.variant, scales=scales, grid=grid, dataset="",
                           weights={k: v.detach().clone() for k, v in model.state_dict().items()})
+
+    def fit_params(self) -> dict:
+        return {"version": 1, "radius": self.radius, "eps_factors": list(self.EPS_FACTORS),
+                "val_starts": self.VAL_STARTS, "val_horizon_s": self.VAL_HORIZON_S,
+                "radius_cells": self.RADIUS_CELLS}
+
+    def fit_state(self) -> dict:
+        import dataclasses
+
+        g = self.checkpoint.grid
+        return {"eps_factor": float(self.eps_factor), "search": [[float(k), float(v)] for k, v in self.search.items()],
+                "scales": dataclasses.asdict(self.checkpoint.scales),
+                "grid": [float(g.x0), float(g.y0), float(g.dx), int(g.nx), int(g.ny)]}
+
+    def load_fit_state(self, state: dict) -> None:
+        from crowdflow.learn.model import DataScales
+        from crowdflow.mpm.grid import GridSpec
+
+        x0, y0, dx, nx, ny = state["grid"]
+        grid = GridSpec(x0=float(x0), y0=float(y0), dx=float(dx), nx=int(nx), ny=int(ny))
+        self.eps_factor = float(state["eps_factor"])
+        self.search = {float(k): float(v) for k, v in state["search"]}
+        self.checkpoint = self._checkpoint_of(DataScales(**state["scales"]), grid, self.eps_factor)
 
     def _rollout(self, ck, fields: xr.Dataset, start: int, times: np.ndarray, seed: int) -> np.ndarray:
         from crowdflow.learn.predict import rollout_trials
