@@ -15,7 +15,9 @@ Definitions (as the paper's reference code computes them):
   horizons is that mean up to each predicted frame.
 - Errflow is the same on pixels (eq. 17): the predicted flow is G2P of the predicted grid
   velocity (`LatticeTransfer.g2p`) converted to px per frame; pixels whose centre lies in the
-  interior of the grid and whose true flow is finite count.
+  interior of the grid and whose true flow is finite count. `eval` computes the same sums from
+  grid-side statistics of each true frame (`flow_stats`, `flow_sums_from_stats`): exact, with
+  no per-pixel work per prediction.
 - over stochastic trials: `mean` is the mean of the trials' errors, `best` the smallest (each
   trial's error pooled over every start frame first).
 """
