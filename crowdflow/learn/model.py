@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from crowdflow.learn.variants import EPS_GLOBAL, Variant
-from crowdflow.mpm.neighbours import neighbour_pairs
+from crowdflow.mpm.neighbours import apart, neighbour_pairs, tile_span
 from crowdflow.mpm.params import REPULSION, STRESS, MaterialParams
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
@@ -117,7 +117,9 @@ class CrowdMPM(nn.Module):
         if nets:
             alive = torch.nonzero(state.alive).squeeze(1)
             reach = max(n.config.radius_factor for n in nets) * r
-            i, j = neighbour_pairs(state.x[alive], reach)
+            xa = state.x[alive]
+            i, j = neighbour_pairs(apart(xa, None if state.tile is None else state.tile[alive], tile_span(xa, reach)),
+                                   reach)
             pairs = (alive[i], alive[j])
         vs = self.scales.velocity_scale
 
@@ -157,20 +159,24 @@ class CrowdMPM(nn.Module):
         if residual and self.cvae is not None:
             cvae = self.cvae
 
-            def residual_cb(v, m):
-                x = cvae.sample(v.unsqueeze(0), m.unsqueeze(0), velocity_scale=vs, generator=generator)[0]
-                return residual_force(x, m, vs / self.scales.frame_dt)
+            def residual_cb(v, m):  # [ny, nx, 2] or a batch [B, ny, nx, 2] of a tiled scene
+                one = v.dim() == 3
+                x = cvae.sample(v.unsqueeze(0) if one else v, m.unsqueeze(0) if one else m, velocity_scale=vs,
+                                generator=generator)
+                return residual_force(x[0] if one else x, m, vs / self.scales.frame_dt)
             out.append(residual_cb)
         return out
 
 
-def observe(state: ParticleState, grid) -> tuple[torch.Tensor, torch.Tensor]:
-    """The field of the people: P2G of their velocities ([ny, nx, 2]) and mass ([ny, nx])."""
+def observe(state: ParticleState, grid, tiles: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """The field of the people: P2G of their velocities ([ny, nx, 2]) and mass ([ny, nx]); on a
+    scene tiled `tiles` > 1 times (people on copy state.tile), [B, ny, nx, 2] and [B, ny, nx]."""
     mass = torch.where(state.alive, state.mass, torch.zeros_like(state.mass))
-    st = stencil(state.x, grid)
+    st = stencil(state.x, grid, state.tile, tiles)
     sums = p2g(st, torch.cat((mass.unsqueeze(-1), mass.unsqueeze(-1) * state.v), dim=-1))
     v = velocity_from_momentum(sums[:, 1:], sums[:, 0])
-    return v.reshape(grid.ny, grid.nx, 2), sums[:, 0].reshape(grid.ny, grid.nx)
+    shape = (grid.ny, grid.nx) if tiles == 1 else (tiles, grid.ny, grid.nx)
+    return v.reshape(*shape, 2), sums[:, 0].reshape(shape)
 
 
 @dataclass
@@ -213,7 +219,7 @@ def rollout(model: CrowdMPM, state: ParticleState, scene: Scene, times: torch.Te
         return join(s, new.to(device=s.x.device)) if new is not None and new.n else s
 
     out = engine.rollout(state, scene, model.material, times=times, grid_force=forces or None,
-                         cfl=model.variant.train.max_substep_cfl, observe=lambda s, _: observe(s, scene.grid),
+                         cfl=model.variant.train.max_substep_cfl, observe=lambda s, _: observe(s, scene.grid, scene.tiles),
                          between=between if entries is not None else None)
     pos, alive = out.positions, out.alive
     if len({p.shape[0] for p in pos}) > 1:  # people joined: pad the earlier frames' tensors
@@ -232,4 +238,8 @@ def join(state: ParticleState, new: ParticleState) -> ParticleState:
                       alive=torch.ones_like(new.alive))
     cat = {name: torch.cat((getattr(state, name), getattr(new, name))) for name in
            ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "entry_time")}
+    if state.tile is not None or new.tile is not None:
+        def tile_of(s: ParticleState):
+            return s.tile if s.tile is not None else s.x.new_zeros(s.n, dtype=torch.long)
+        cat["tile"] = torch.cat((tile_of(state), tile_of(new)))
     return state.replace(**cat)

@@ -21,6 +21,7 @@ import torch
 
 from crowdflow.errors import BadInput, NumericalError
 from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
+from crowdflow.learn.batch import Item, batch_errors
 from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, velocity_scale
 from crowdflow.learn.model import CrowdMPM, DataScales, observe, rollout
 from crowdflow.learn.sampling import refine_velocities, sample_entries, sample_from_frame
@@ -160,25 +161,44 @@ def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts
     return loss, int(keep.sum())
 
 
+def batch_loss(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clips: list[Clip], *,
+               opts: TrainOptions, seeds: list[int], residual: bool) -> tuple[torch.Tensor, int]:
+    """The sum of `clip_loss` over the clips and how many count, from batched engine runs
+    (`crowdflow.learn.batch`: the clips side by side in one run, the same loss of the same clips)."""
+    items = [Item(series[c.series], c, start_people(model, series[c.series], c.start, opts=opts, seed=sd),
+                  entries_of(series[c.series], c, opts=opts, seed=sd) if opts.entries else None)
+             for c, sd in zip(clips, seeds)]
+    dev = model_device(model)
+    errs = batch_errors(model, items, [scenes[c.series] for c in clips], residual=residual,
+                        generator=lambda k: generator(seeds[k], dev))
+    total, count = torch.zeros((), device=dev), 0
+    for err, it in zip(errs, items):
+        if err is None:
+            continue
+        loss = err.mean() / model.scales.velocity_scale**2
+        if not torch.isfinite(loss):
+            raise NumericalError(f"training loss is not finite on clip {it.series.label}:{it.clip.start} "
+                                 f"({it.state.n} people)", "lower the learning rate or check the fields' units")
+        total, count = total + loss, count + 1
+    return total, count
+
+
 def errvel(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clips: list[Clip], *,
            opts: TrainOptions) -> tuple[float, float]:
     """Validation: (loss, Errvel) over fixed clips; Errvel = mean |v - v^|^2 over interior nodes (data units^2)."""
     if not clips:
         return float("nan"), float("nan")
     losses, errs = [], []
+    dev = model_device(model)
     with torch.no_grad():
-        for k, clip in enumerate(clips):
-            s = series[clip.series]
-            state = start_people(model, s, clip.start, opts=opts, seed=clip_seed(opts.seed, -1, k))
-            if state.n == 0:
+        items = [Item(series[c.series], c, start_people(model, series[c.series], c.start, opts=opts,
+                                                        seed=clip_seed(opts.seed, -1, k)))
+                 for k, c in enumerate(clips)]
+        all_d2 = batch_errors(model, items, [scenes[c.series] for c in clips], residual=True,
+                              generator=lambda k: generator(k, dev))
+        for d2 in all_d2:
+            if d2 is None:
                 continue
-            out = rollout(model, state, scenes[clip.series], s.time[list(clip.frames)], residual=True,
-                          generator=generator(k, state.x.device))
-            keep = s.valid[list(clip.frames)]
-            if not bool(keep.any()):
-                continue
-            d2 = ((out.velocity - s.velocity[list(clip.frames)].to(out.velocity.device)) ** 2).sum(-1)
-            d2 = d2[keep.to(d2.device)]
             losses.append(float(d2.mean()) / model.scales.velocity_scale**2)
             c = BOUNDARY_CELLS if min(d2.shape[1:]) > 2 * BOUNDARY_CELLS else 0
             errs.append(float(d2[:, c:d2.shape[1] - c, c:d2.shape[2] - c].mean()))
@@ -300,8 +320,8 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
             optimiser.load_state_dict(resume.last["optimiser"])
             scheduler.load_state_dict(resume.last["scheduler"])
         start_epoch = resume.epoch + 1
-    scenes = [scene_for(s, opts.walkable, device.type, opts.scene) for s in train_series]
-    val_scenes = [scene_for(s, opts.walkable, device.type, opts.scene) for s in val_series]
+    scene = scene_for(train_series[0], opts.walkable, device.type, opts.scene)  # every series has this grid
+    scenes, val_scenes = [scene] * len(train_series), [scene] * len(val_series)
     all_clips = clips_of(train_series, length)
     if not all_clips:
         raise BadInput(f"the training fields have no clip of observed frames ({length} frames each)",
@@ -333,13 +353,9 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
                     p.requires_grad_(False)
             for b in range(0, len(chosen), batch):
                 optimiser.zero_grad()
-                total, count = torch.zeros(()), 0
-                for k, clip in enumerate(chosen[b:b + batch]):
-                    loss, n = clip_loss(model, train_series[clip.series], scenes[clip.series], clip, opts=opts,
-                                        seed=clip_seed(opts.seed, epoch, b + k), residual=residual)
-                    if n:
-                        total = total + loss
-                        count += 1
+                part = chosen[b:b + batch]
+                total, count = batch_loss(model, train_series, scenes, part, opts=opts, residual=residual,
+                                          seeds=[clip_seed(opts.seed, epoch, b + k) for k in range(len(part))])
                 if count and total.requires_grad:
                     (total / count).backward()
                     torch.nn.utils.clip_grad_norm_(model.parameters(), variant.train.grad_clip)

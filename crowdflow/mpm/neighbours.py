@@ -56,6 +56,24 @@ def block_of_each(block_start: torch.Tensor, total: int) -> torch.Tensor:
     return torch.cumsum(marks[:total], 0) - 1
 
 
+def apart(positions: torch.Tensor, tile: torch.Tensor | None, span: float) -> torch.Tensor:
+    """Positions for a neighbour search over the copies of a tiled scene: copy b moved by b * span
+    along x, so that no pair joins two copies when span exceeds the copies' width plus the search
+    radius ([N, 2]; the positions themselves where tile is None)."""
+    if tile is None:
+        return positions
+    shift = (tile.to(positions.dtype) * span).unsqueeze(-1) * positions.new_tensor([1.0, 0.0])
+    return positions.detach() + shift
+
+
+def tile_span(positions: torch.Tensor, radius: float) -> float:
+    """A span for `apart` from the positions themselves: their extent along x plus twice the radius."""
+    if positions.shape[0] == 0:
+        return 1.0
+    x = positions.detach()[:, 0]
+    return float(x.max() - x.min()) + 2.0 * float(radius) + 1.0
+
+
 def neighbour_pairs(positions: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Every ordered pair (i, j), i != j, with |x_i - x_j| < radius.
 

@@ -103,7 +103,7 @@ class Rollout:
     alive: list[torch.Tensor]
 
 
-def last_grid(state: ParticleState, grid: GridState | None, shape: tuple[int, int]):
+def last_grid(state: ParticleState, grid: GridState | None, shape: tuple[int, ...]):
     """The default observation: the last step's grid velocity and mass (zeros before any step)."""
     if grid is None:
         return state.x.new_zeros((*shape, 2)), state.x.new_zeros(shape)
@@ -144,7 +144,7 @@ def rollout(state: ParticleState, scene: Scene, params: Params, *, frame_dt: flo
         max_substeps: most substeps one interval may take (more is a NumericalError naming it).
     """
     ts = intervals(state, times, frame_dt, n_frames)
-    shape = scene.grid.shape
+    shape = scene.grid_shape
     see = observe or (lambda s, g: last_grid(s, g, shape))
     vels, masses, counts, pos, alive = [], [], [], [], []
 

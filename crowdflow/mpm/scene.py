@@ -13,7 +13,7 @@ through a signed distance a few times finer (`wall_fine`), so obstacles down to 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import shapely
@@ -116,6 +116,9 @@ class Scene:
         near_wall: [n_cells] bool, nodes from which a particle can reach a wall within one step
             (sdf > -NEAR_WALL_CELLS dx); only particles nearest to these are projected.
         has_walls, walkable, exits, goals: the geometry it came from.
+        tiles: copies of the scene side by side in one run (`tiled`): the node arrays above then
+            hold tiles * n_cells rows (copy b at rows b * n_cells ...), wall_fine and the geometry
+            stay one copy (looked up from positions in the scene's own coordinates).
     """
 
     grid: GridSpec
@@ -132,6 +135,28 @@ class Scene:
     walkable: BaseGeometry | None = field(default=None, repr=False)
     exits: tuple = field(default=(), repr=False)
     goals: tuple = field(default=(), repr=False)
+    tiles: int = 1
+
+    @property
+    def grid_shape(self) -> tuple[int, ...]:
+        """Shape of the grid arrays of a step: (ny, nx), or (tiles, ny, nx) for a tiled scene."""
+        return self.grid.shape if self.tiles == 1 else (self.tiles, *self.grid.shape)
+
+    def tiled(self, tiles: int) -> Scene:
+        """B = tiles independent copies of this scene in one run (particles say which by
+        `ParticleState.tile`): one P2G, grid update and G2P serve B runs at the cost of one with
+        B times the particles and cells; each copy's results are those of a run on its own."""
+        if tiles < 1:
+            raise BadInput(f"tiles={tiles} must be >= 1")
+        if self.tiles != 1:
+            raise BadInput("the scene is already tiled", "tile the scene of one run")
+        if tiles == 1:
+            return self
+
+        def rep(a):
+            return None if a is None else a.repeat(tiles, *([1] * (a.dim() - 1)))
+        return replace(self, sdf=rep(self.sdf), wall_normal=rep(self.wall_normal), exit_cell=rep(self.exit_cell),
+                       goal_dir=rep(self.goal_dir), near_wall=rep(self.near_wall), tiles=tiles)
 
     @classmethod
     def build(cls, grid: GridSpec, *, walkable=None, obstacles=(), exits=(), goals=(), centre=None,
@@ -236,4 +261,4 @@ class Scene:
                      wall_fine=None if self.wall_fine is None else mv(self.wall_fine), fine=self.fine,
                      near_wall=None if self.near_wall is None else mv(self.near_wall),
                      centre=self.centre, body_forces=self.body_forces, has_walls=self.has_walls,
-                     walkable=self.walkable, exits=self.exits, goals=self.goals)
+                     walkable=self.walkable, exits=self.exits, goals=self.goals, tiles=self.tiles)

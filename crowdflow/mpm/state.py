@@ -33,6 +33,9 @@ class ParticleState:
         t: scene time, s.
         neighbours: a Verlet list of the repulsion's pairs carried between steps (a cache: None
             is always correct, it is rebuilt when stale or when N or the alive set changed).
+        tile: [N] long, which tile of a tiled scene (`Scene.tiled`) each particle lives on, or None
+            (one scene). Positions stay in the scene's own coordinates; the transfers offset each
+            particle's nodes by tile * n_cells, so B independent runs share one step.
     """
 
     x: torch.Tensor
@@ -47,6 +50,7 @@ class ParticleState:
     entry_time: torch.Tensor
     t: float = 0.0
     neighbours: object | None = None
+    tile: torch.Tensor | None = None
 
     @classmethod
     def create(cls, x, v=None, *, radius, density: float = 1.0, entry_time=None, t: float = 0.0,

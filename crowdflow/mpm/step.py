@@ -80,17 +80,20 @@ def p2g_with_forces(st: Stencil, state: ParticleState, mass: torch.Tensor, force
 
 def grid_update(mass: torch.Tensor, momentum: torch.Tensor, scene: Scene, params: MaterialParams, dt: float,
                 grid_force: GridForce | Sequence[GridForce] | None) -> GridState:
-    """Grid forces, eq. 3 (v = (m v) / m, 0 where empty) and eq. 4 on flat [n_cells] grids."""
-    ny, nx = scene.grid.shape
+    """Grid forces, eq. 3 (v = (m v) / m, 0 where empty) and eq. 4 on flat [n_cells] grids.
+
+    The grid state's arrays are [ny, nx] (one scene) or [B, ny, nx] (a scene tiled B times), and
+    the callbacks see that shape too (a batch of B grids for the networks)."""
+    shape = scene.grid_shape
     if grid_force is not None:
         callbacks = [grid_force] if callable(grid_force) else list(grid_force)
-        v0 = velocity_from_momentum(momentum, mass).reshape(ny, nx, 2)
-        m2 = mass.reshape(ny, nx)
+        v0 = velocity_from_momentum(momentum, mass).reshape(*shape, 2)
+        m2 = mass.reshape(shape)
         for cb in callbacks:
             momentum = momentum + dt * cb(v0, m2).reshape(-1, 2)
     velocity = grid_boundary(velocity_from_momentum(momentum, mass), scene, params.gamma)
-    return GridState(mass=mass.reshape(ny, nx), momentum=momentum.reshape(ny, nx, 2),
-                     velocity=velocity.reshape(ny, nx, 2))
+    return GridState(mass=mass.reshape(shape), momentum=momentum.reshape(*shape, 2),
+                     velocity=velocity.reshape(*shape, 2))
 
 
 def g2p_move(st: Stencil, state: ParticleState, grid: GridState, scene: Scene, dt: float):

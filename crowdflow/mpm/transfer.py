@@ -60,12 +60,15 @@ class Stencil:
     n_cells: int
 
 
-def stencil(positions: torch.Tensor, grid: GridSpec) -> Stencil:
-    """The quadratic B-spline stencil of particles on a grid.
+def stencil(positions: torch.Tensor, grid: GridSpec, tile: torch.Tensor | None = None, tiles: int = 1) -> Stencil:
+    """The quadratic B-spline stencil of particles on a grid (or on `tiles` copies of it).
 
     Args:
         positions: [N, 2] particle positions (x, y) in space units.
         grid: the grid.
+        tile: [N] long, the copy each particle lives on (None: all on copy 0); its nodes are
+            clamped into its own copy, then offset by tile * grid.n_cells.
+        tiles: number of copies (the stencil's n_cells is tiles * grid.n_cells).
     """
     # both axes at once ([N, 2] -> [N, 2, 3]): half the kernel launches of one axis at a time
     f = (positions - positions.new_tensor([grid.x0, grid.y0])) / grid.dx - 0.5
@@ -74,12 +77,14 @@ def stencil(positions: torch.Tensor, grid: GridSpec) -> Stencil:
     ix = idx[:, 0].clamp(0, grid.nx - 1)
     iy = idx[:, 1].clamp(0, grid.ny - 1)
     index = (iy.unsqueeze(-1) * grid.nx + ix.unsqueeze(-2)).reshape(-1, 9)  # [N, 3(y), 3(x)]
+    if tile is not None:
+        index = index + (tile * grid.n_cells).unsqueeze(-1)
     weight = (w[:, 1].unsqueeze(-1) * w[:, 0].unsqueeze(-2)).reshape(-1, 9)
     o = o * grid.dx
     offset = torch.stack(
         (o[:, 0].unsqueeze(-2).expand(-1, 3, 3), o[:, 1].unsqueeze(-1).expand(-1, 3, 3)), dim=-1
     ).reshape(-1, 9, 2)
-    return Stencil(index=index, weight=weight, offset=offset, n_cells=grid.n_cells)
+    return Stencil(index=index, weight=weight, offset=offset, n_cells=grid.n_cells * tiles)
 
 
 def p2g(st: Stencil, values: torch.Tensor) -> torch.Tensor:

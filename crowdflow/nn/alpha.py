@@ -44,16 +44,19 @@ class AlphaNet(nn.Module):
 
     def forward(self, grid_velocity: torch.Tensor, grid_mass: torch.Tensor, *, velocity_scale: float) -> torch.Tensor:
         """Args:
-            grid_velocity: [ny, nx, 2] (space units s-1).
-            grid_mass: [ny, nx].
+            grid_velocity: [ny, nx, 2] (space units s-1), or a batch [B, ny, nx, 2].
+            grid_mass: [ny, nx] (or [B, ny, nx]).
             velocity_scale: typical speed, to make the input dimensionless.
 
         Returns:
-            [ny, nx] alpha (s-1).
+            [ny, nx] alpha (s-1) (or [B, ny, nx]).
         """
+        one = grid_velocity.dim() == 3
         occupied = (grid_mass > 1e-6).to(grid_velocity.dtype).unsqueeze(-1)
-        x = torch.cat((grid_velocity / velocity_scale, occupied), dim=-1).permute(2, 0, 1).unsqueeze(0)
-        return self.config.alpha_max * torch.tanh(self.body(x)[0, 0])
+        x = torch.cat((grid_velocity / velocity_scale, occupied), dim=-1)
+        x = (x.unsqueeze(0) if one else x).permute(0, 3, 1, 2)
+        out = self.config.alpha_max * torch.tanh(self.body(x)[:, 0])
+        return out[0] if one else out
 
 
 def alignment_force(alpha: torch.Tensor, grid_velocity: torch.Tensor, grid_mass: torch.Tensor) -> torch.Tensor:

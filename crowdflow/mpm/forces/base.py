@@ -78,7 +78,7 @@ def force_context(state: ParticleState, scene: Scene, params: MaterialParams, dt
     alive = alive_now(state)
     everyone = bool(alive.all())  # the common case: no masking needed
     mass = state.mass if everyone else torch.where(alive, state.mass, torch.zeros_like(state.mass))
-    st = stencil(state.x, scene.grid)
+    st = stencil(state.x, scene.grid, state.tile, scene.tiles)
     static_p = g2p(st, scene.goal_dir) if GOAL in scene.body_forces else None  # eq. 5's weights
     return ForceContext(state=state, scene=scene, params=params, dt=dt, st=st, alive=alive, mass=mass,
                         static_p=static_p, all_alive=everyone)

@@ -20,7 +20,7 @@ import torch
 
 from crowdflow.mpm.forces.base import Contribution, ForceContext
 from crowdflow.mpm.forces.stress import stress_scale
-from crowdflow.mpm.neighbours import cached_pairs
+from crowdflow.mpm.neighbours import apart, cached_pairs
 
 _GOLDEN = 2.399963229728653  # golden angle, spreads fallback directions
 SMALL = 4096  # below this many pairs, one stacked scatter beats five 1D ones
@@ -38,7 +38,9 @@ def neighbour_list(ctx: ForceContext):
     they came from (`crowdflow.mpm.neighbours`, kept or rebuilt), made once per step."""
     def make():
         reach = 2.0 * float(torch.as_tensor(ctx.params.r_b).max())
-        return cached_pairs(ctx.state.x, ctx.alive, reach, ctx.state.neighbours)
+        g = ctx.scene.grid
+        x = apart(ctx.state.x, ctx.state.tile, g.nx * g.dx + 4.0 * reach + g.dx)  # copies of a tiled scene apart
+        return cached_pairs(x, ctx.alive, reach, ctx.state.neighbours)
     return ctx.shared("pairs_once", make)
 
 
