@@ -199,3 +199,31 @@ def test_cvae_decoders_are_independent_and_mixed_by_softmax_weights():
     expected = full - (w[:, 0:1] * outs[:, 0]).permute(0, 2, 3, 1)
     assert torch.allclose(without0, expected, atol=1e-5)
     assert torch.allclose(w.sum(1), torch.ones(1, 5, 6))
+
+
+@pytest.mark.parametrize("relative", [False, True])
+def test_contconv_neighbour_table_equals_the_pair_scatter(relative):
+    """The batched-matmul path over the neighbour table gives the scatter over pairs' corners,
+    values and gradients (features, positions, weights)."""
+    from dataclasses import replace as dc_replace
+
+    from crowdflow.mpm.neighbours import neighbour_pairs
+    from crowdflow.nn.contconv import pair_stencil
+    torch.manual_seed(2)
+    x = (torch.rand(60, 2, dtype=torch.float64) * 4).requires_grad_(True)
+    f = torch.randn(60, 3, dtype=torch.float64, requires_grad=True)
+    conv = ContConv(3, 5, kernel=4).double()
+    pairs = neighbour_pairs(x, 1.0)
+    outs = []
+    for table in (True, False):
+        st = pair_stencil(x, pairs, 1.0, kernel=4)
+        assert st.basis is not None and st.table.shape[1] == int(torch.bincount(pairs[0]).max())
+        if not table:
+            st = dc_replace(st, basis=None, table=None)
+        y = conv(f, stencil=st, relative=relative, normaliser=1.0 + st.density)
+        grads = torch.autograd.grad((y * torch.linspace(-1, 1, 5, dtype=torch.float64)).sum(), (x, f, conv.weight))
+        outs.append((y, grads))
+    assert torch.allclose(outs[0][0], outs[1][0], atol=1e-12)
+    for a, b in zip(outs[0][1], outs[1][1]):
+        assert torch.allclose(a, b, atol=1e-10)
+    assert float(outs[0][1][0].abs().max()) > 0

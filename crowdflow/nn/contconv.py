@@ -10,10 +10,13 @@ where b_c are the bilinear weights of d among the K x K filter cells (the filter
 square [-1, 1]^2 around i). The pairs come from a cell list
 (`crowdflow.mpm.neighbours.neighbour_pairs`), never from a particles x particles tensor.
 
-Cost: the pair features are scattered into [N, K*K, C_in] with one index_add (O(pairs *
-C_in)), then one matmul [N, K*K*C_in] @ [K*K*C_in, C_out]. The pairs' geometry (window,
-filter cells) is computed once per step (`pair_stencil`) and shared by every layer and by
-NN_eps and NN_k.
+Cost: the pairs' geometry is computed once per step (`pair_stencil`) and shared by every
+layer and by NN_eps and NN_k, as a neighbour table: each particle's neighbours j in M slots
+(M the largest neighbour count) and the dense basis B [N, K*K, M] of window * bilinear weight of
+each neighbour in each filter cell. A layer gathers the neighbours' features [N, M, C_in], sums
+them into the filter cells with one batched matmul B @ F -> [N, K*K, C_in], then one matmul
+[N, K*K*C_in] @ [K*K*C_in, C_out]: O(N M (K*K + C_in)) per layer, with no [pairs, 4, C_in]
+intermediate (on CPU about half the time of scattering the pairs' corners per layer).
 """
 
 from __future__ import annotations
@@ -65,6 +68,8 @@ class PairStencil:
         coef: [E, 4, 1] window(|d|) * bilinear weight of each corner.
         density: [N] sum of the window over each particle's neighbours (a smooth neighbour count).
         n: number of particles; kernel: filter cells per axis.
+        table: [N, M] long, the neighbours j of each particle in slots (N in empty slots).
+        basis: [N, K*K, M] window * bilinear weight of each slot's neighbour in each filter cell.
     """
 
     i: torch.Tensor
@@ -74,6 +79,23 @@ class PairStencil:
     density: torch.Tensor
     n: int
     kernel: int
+    table: torch.Tensor | None = None
+    basis: torch.Tensor | None = None
+
+
+def neighbour_table(i: torch.Tensor, j: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Slots of the pairs by receiver: (slot [E] of each pair in its receiver's row, table [N, M]
+    of senders with N in empty slots, M the largest neighbour count)."""
+    e = i.shape[0]
+    count = torch.bincount(i, minlength=n)
+    m = int(count.max()) if n and e else 0
+    order = torch.argsort(i, stable=True)
+    first = torch.cumsum(count, 0) - count
+    slot = torch.empty_like(i)
+    slot[order] = torch.arange(e, device=i.device) - first.index_select(0, i.index_select(0, order))
+    table = torch.full((n, m), n, dtype=torch.long, device=i.device)
+    table[i, slot] = j
+    return slot, table, m
 
 
 def pair_stencil(positions: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor], radius: float, *,
@@ -84,9 +106,14 @@ def pair_stencil(positions: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tenso
     win = window((d * d).sum(-1))  # [E]
     cell, bw = bilinear_cells(d, kernel)  # [E, 4]
     n = positions.shape[0]
+    kk = kernel * kernel
     density = positions.new_zeros(n).index_add(0, i, win)
-    return PairStencil(i=i, j=j, slots=(i.unsqueeze(-1) * kernel * kernel + cell).reshape(-1),
-                       coef=(bw * win.unsqueeze(-1)).unsqueeze(-1), density=density, n=n, kernel=kernel)
+    coef = bw * win.unsqueeze(-1)  # [E, 4]
+    slot, table, m = neighbour_table(i, j, n)
+    where = ((i * kk).unsqueeze(-1) + cell) * m + slot.unsqueeze(-1)  # [E, 4] into [N, K*K, M]
+    basis = coef.new_zeros(n * kk * m).index_add(0, where.reshape(-1), coef.reshape(-1)).reshape(n, kk, m)
+    return PairStencil(i=i, j=j, slots=(i.unsqueeze(-1) * kk + cell).reshape(-1), coef=coef.unsqueeze(-1),
+                       density=density, n=n, kernel=kernel, table=table, basis=basis)
 
 
 class ContConv(nn.Module):
@@ -128,12 +155,19 @@ class ContConv(nn.Module):
         """
         if stencil is None:
             stencil = pair_stencil(positions, pairs, radius, kernel=self.kernel)
-        i, j = stencil.i, stencil.j
         kk = self.kernel * self.kernel
-        fj = features[j] - features[i] if relative else features[j]
-        contrib = stencil.coef * fj.unsqueeze(1)  # [E, 4, C_in]
-        gathered = features.new_zeros((stencil.n * kk, self.in_channels))
-        gathered = gathered.index_add(0, stencil.slots, contrib.reshape(-1, self.in_channels))
+        if stencil.basis is not None:  # the neighbour table: one batched matmul per layer
+            padded = torch.cat((features, features.new_zeros((1, features.shape[1]))))
+            near = padded[stencil.table]  # [N, M, C_in]
+            gathered = torch.bmm(stencil.basis, near)  # [N, K*K, C_in]
+            if relative:  # sum_j b (f_j - f_i) = B F - (sum_j b) f_i
+                gathered = gathered - stencil.basis.sum(-1, keepdim=True) * features.unsqueeze(1)
+        else:
+            i, j = stencil.i, stencil.j
+            fj = features[j] - features[i] if relative else features[j]
+            contrib = stencil.coef * fj.unsqueeze(1)  # [E, 4, C_in]
+            gathered = features.new_zeros((stencil.n * kk, self.in_channels))
+            gathered = gathered.index_add(0, stencil.slots, contrib.reshape(-1, self.in_channels))
         out = gathered.reshape(stencil.n, kk * self.in_channels) @ self.weight
         if normaliser is not None:
             out = out / normaliser.unsqueeze(-1)
