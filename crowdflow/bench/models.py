@@ -105,8 +105,8 @@ def _models_on(fields: xr.Dataset, paths: tuple[Path, ...]) -> list:
 def bench_scene(name: str, opts: ModelBenchOptions, *, report=None) -> list[dict[str, Any]]:
     """Rows (speed, error) of every predictor on one scene."""
     from crowdflow.evaluate.report import row_summary
-    from crowdflow.evaluate.run import (evaluate_predictors, fit_predictors, frame_rate, horizon_steps, split_for,
-                                          start_frames)
+    from crowdflow.evaluate.run import evaluate_predictors, fit_predictors, horizon_steps, split_for, start_frames
+    from crowdflow.io.framerate import frame_rate
 
     fields = trajectory_fields(name)
     train, val, test, _ = split_for(fields, None, (0.6, 0.2, 0.2))
