@@ -108,7 +108,29 @@ def test_validation_items_start_where_single_clips_start():
     s = series_from_fields(swirling_blob(), label="v")
     model = CrowdMPM(load_variant("fluid"), DataScales(radius=0.3, velocity_scale=1.0, space_units="m"))
     c = clips_of([s], 4)[3]
-    st = start_people(model, s, c.start, opts=TrainOptions(radius=0.3), seed=5)
+    st = start_people(model, s, walled_scene(), c.start, opts=TrainOptions(radius=0.3), seed=5)
     stacked = stack([st, st])
     assert stacked.t == 0.0 and stacked.n == 2 * st.n
     assert torch.equal(stacked.tile, torch.repeat_interleave(torch.tensor([0, 1]), st.n))
+
+
+def test_early_stop_moves_stages_on_and_says_why():
+    from crowdflow.errors import BadInput
+    from crowdflow.learn.train import EarlyStop
+    stop = EarlyStop(["deterministic", "residual", "joint"], 2, None)
+    seen = []
+    for val in [1.0, 0.9, 0.95, 0.93, 0.5, 0.6, 0.7, 0.4, 0.41, 0.42]:
+        st = stop.stage("deterministic")
+        seen.append((st, stop.update(st, val, 1.0, last_epoch=False)))
+        if stop.done:
+            break
+    stages = [s for s, _ in seen]
+    assert stages == ["deterministic"] * 4 + ["residual"] * 3 + ["joint"] * 3
+    assert "on to residual" in seen[3][1] and "on to joint" in seen[6][1]
+    assert seen[-1][1].startswith("stopped: no better validation loss in 2 epochs") and stop.done
+    budget = EarlyStop(["deterministic"], None, 10.0)
+    assert budget.update("deterministic", 1.0, 4.0, last_epoch=False) == ""
+    assert "time budget" in budget.update("deterministic", 0.5, 4.0, last_epoch=False)
+    assert "last epoch" in EarlyStop(["deterministic"], None, None).update("deterministic", 1.0, 1.0, last_epoch=True)
+    with pytest.raises(BadInput, match="patience"):
+        EarlyStop(["deterministic"], 0, None)

@@ -26,13 +26,16 @@ def dataset_fields(name: str, store) -> tuple[list, float | None]:
 def train_from_cli(*, fields: list[Path], dataset: str | None, model: str, epochs: int, clip: str | None,
                    radius: float | None, drop_frames: float, lr: float | None, clips_per_epoch: int | None,
                    device: str, seed: int, resume: Path | None, store, force: bool, output: Path | None,
-                   select: bool = False):
+                   select: bool = False, patience: int | None = None, time_budget: str | None = None):
     from crowdflow.learn.model import CrowdMPM, DataScales
     from crowdflow.durations import optional_duration
     variant = load_variant(model)
     clip_s = optional_duration(clip, what="--clip")
     if epochs < 1:
         raise BadInput(f"--epochs {epochs} must be >= 1")
+    if patience is not None and patience < 1:
+        raise BadInput(f"--patience {patience} must be >= 1")
+    budget_s = optional_duration(time_budget, what="--time-budget")
     from crowdflow.learn.train import resolve_device
     resolve_device(device)
     inputs: list = list(fields)
@@ -47,7 +50,7 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, model: str, epoch
     say(f"train    {variant.name}: {n:,} parameters (the paper's full model: 3.06 M)")
     params = {"model": model, "epochs": epochs, "seed": seed, "radius": radius, "clip": clip_s,
               "drop_frames": drop_frames, "lr": lr, "clips_per_epoch": clips_per_epoch, "dataset": dataset or "",
-              "device": device}
+              "device": device, "patience": patience, "time_budget": budget_s}
     if resume:
         params["resume"] = str(resume)
     if select:

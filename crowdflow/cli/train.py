@@ -20,7 +20,12 @@ def register(app: typer.Typer) -> None:
         dataset: Annotated[Optional[str], typer.Option("--dataset", help="Train on a dataset's gridded videos.")] = None,
         model: Annotated[str, typer.Option("--model", help="Variant: fluid, fluid-learned, crowd, crowd-active, "
                                            "full, or a .toml.")] = "full",
-        epochs: Annotated[int, typer.Option("--epochs", help="Number of epochs.")] = 10,
+        epochs: Annotated[int, typer.Option("--epochs", help="Most epochs (training stops earlier once the "
+                                            "validation loss stops improving, see --patience).")] = 100,
+        patience: Annotated[int, typer.Option("--patience", help="Epochs without a better validation loss "
+                                              "before a stage ends (the last stage: training stops).")] = 8,
+        time_budget: Annotated[Optional[str], typer.Option("--time-budget", help="Stop after the epoch that "
+                                                           "leaves no time for another (e.g. 15min).")] = None,
         clip: Annotated[Optional[str], typer.Option("--clip", help="Training clip length (e.g. 2s); "
                                                     "default: the variant's.")] = None,
         radius: Annotated[Optional[float], typer.Option("--radius", help="Particle radius in the fields' space "
@@ -44,4 +49,5 @@ def register(app: typer.Typer) -> None:
         from crowdflow.cli._train_support import train_from_cli
         train_from_cli(fields=fields or [], dataset=dataset, model=model, epochs=epochs, clip=clip, radius=radius,
                        drop_frames=drop_frames, lr=lr, clips_per_epoch=clips_per_epoch, device=device, seed=seed,
-                       resume=resume, store=default_store(cache_dir), force=force, output=output, select=select)
+                       resume=resume, store=default_store(cache_dir), force=force, output=output, select=select,
+                       patience=patience, time_budget=time_budget)

@@ -95,8 +95,11 @@ def rollout_batch(model: CrowdMPM, items: list[Item], scene: Scene, *, residual:
     """
     times = relative_times(items[0])
     state = stack([it.state for it in items])
-    return rollout(model, state, scene.tiled(len(items)), list(times), residual=residual,
-                   generator=generator, entries=batch_entries(items))
+    out = rollout(model, state, scene.tiled(len(items)), list(times), residual=residual,
+                  generator=generator, entries=batch_entries(items))
+    if len(items) == 1:  # a scene of one copy has [ny, nx] grids
+        out.velocity, out.mass = out.velocity.unsqueeze(1), out.mass.unsqueeze(1)
+    return out
 
 
 def clip_errors(out_velocity: torch.Tensor, item: Item) -> torch.Tensor | None:

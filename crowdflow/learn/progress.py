@@ -32,3 +32,5 @@ class TrainProgress:
         self.total_epochs_done = r["epoch"] + 1
         self.bar.console.print(f"epoch {r['epoch'] + 1:>3}  {r['stage']:<13} train {r['train_loss']:.4f}  "
                                f"val {r['val_loss']:.4f}  Errvel {r['val_errvel']:.4g}  {r['seconds']:.1f} s")
+        if r.get("stopped"):
+            self.bar.console.print(f"           {r['stopped']}")

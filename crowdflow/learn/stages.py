@@ -39,7 +39,8 @@ SPLIT = DEFAULT_FRACTIONS
 
 TRAIN_DEFAULTS: dict[str, Any] = {"model": "full", "epochs": 10, "seed": 0, "radius": None, "clip": None,
                                   "drop_frames": 0.0, "lr": None, "clips_per_epoch": None, "dataset": "",
-                                  "device": "cpu", "threads": 1, "split": None, "roles": None}
+                                  "device": "cpu", "threads": 1, "split": None, "roles": None,
+                                  "patience": None, "time_budget": None}
 PREDICT_DEFAULTS: dict[str, Any] = {"start": 0.0, "horizon": "2s", "times": None, "trials": 10, "seed": 0,
                                     "flow": False}
 
@@ -147,7 +148,7 @@ def _train(ctx: StageContext) -> dict:
     resume = load_checkpoint(Path(p["resume"]), variant=variant.name) if p.get("resume") else None
     opts = TrainOptions(epochs=int(p["epochs"]), seed=int(p["seed"]), radius=radius, clip_s=p["clip"],
                         clips_per_epoch=p["clips_per_epoch"], device=p["device"], threads=int(p["threads"]),
-                        scene=scene,
+                        scene=scene, patience=p["patience"], time_budget_s=p["time_budget"],
                         dataset=p["dataset"] or ",".join(x.name for x in paths),
                         extra={"drop_frames": p["drop_frames"], "model": variant.name})
     from crowdflow.learn.progress import TrainProgress

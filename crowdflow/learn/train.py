@@ -55,11 +55,16 @@ class TrainOptions:
             the fields' units, or None (no walls, no body force); kept in the checkpoint.
         sample_threshold: occupied-cell threshold of the sampling (None: sampling.default_threshold).
         entries: people entering the view during a clip join where the observed field shows them.
+        patience: epochs without a better validation loss after which a stage ends (a staged variant
+            goes on to its next stage, the last stage stops training); None: every epoch is run.
+        time_budget_s: training stops after the epoch that would not leave time for another one.
         assimilation: how a clip's start state is estimated from the frames before it (the window
             and gain `predict` and `eval` then use: kept in the checkpoint).
     """
 
     epochs: int = 10
+    patience: int | None = None
+    time_budget_s: float | None = None
     seed: int = 0
     radius: float = 10.0
     clip_s: float | None = None
@@ -85,6 +90,59 @@ def stage_of(epoch: int, epochs: int, variant: Variant) -> str:
     if epoch < ends[0]:
         return STAGE_DETERMINISTIC
     return STAGE_RESIDUAL if epoch < ends[1] else STAGE_JOINT
+
+
+def stage_names(variant: Variant) -> list[str]:
+    """The variant's stages in order."""
+    return [STAGE_DETERMINISTIC, STAGE_RESIDUAL, STAGE_JOINT] if variant.residual else [STAGE_DETERMINISTIC]
+
+
+class EarlyStop:
+    """Early stopping with patience per stage, and a time budget; says why training stopped.
+
+    `stage(scheduled)` is the stage an epoch runs: the schedule's (`stage_of`), or a later one where
+    the scheduled stage ran out of patience. `update` takes the epoch's validation loss and seconds
+    and returns the reason training stops after it ('' while it goes on); `done` then holds.
+    """
+
+    def __init__(self, stages: list[str], patience: int | None, budget_s: float | None) -> None:
+        if patience is not None and patience < 1:
+            raise BadInput(f"--patience {patience} must be >= 1")
+        if budget_s is not None and not budget_s > 0:
+            raise BadInput(f"--time-budget {budget_s} s must be > 0")
+        self.stages, self.patience, self.budget_s = stages, patience, budget_s
+        self.forced = 0
+        self.best = math.inf
+        self.waited = 0
+        self.elapsed = 0.0
+        self.done = False
+        self.current = stages[0]
+
+    def stage(self, scheduled: str) -> str:
+        k = max(self.stages.index(scheduled), self.forced)
+        if self.stages[k] != self.current:
+            self.current, self.best, self.waited = self.stages[k], math.inf, 0
+        return self.current
+
+    def update(self, stage: str, val_loss: float, seconds: float, *, last_epoch: bool) -> str:
+        self.elapsed += seconds
+        if math.isfinite(val_loss) and val_loss < self.best:
+            self.best, self.waited = val_loss, 0
+        else:
+            self.waited += 1
+        reason = ""
+        k = self.stages.index(stage)
+        if self.patience is not None and self.waited >= self.patience:
+            if k + 1 < len(self.stages):
+                self.forced = k + 1
+                return f"{stage}: no better validation loss in {self.patience} epochs: on to {self.stages[k + 1]}"
+            reason = f"stopped: no better validation loss in {self.patience} epochs"
+        elif self.budget_s is not None and self.elapsed + seconds > self.budget_s:
+            reason = f"stopped: the time budget ({self.budget_s:g} s) leaves no time for another epoch"
+        elif last_epoch:
+            reason = "stopped: the last epoch (--epochs)"
+        self.done = bool(reason)
+        return reason
 
 
 def clip_seed(seed: int, epoch: int, index: int) -> int:
@@ -336,9 +394,10 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     val_clips = validation_clips(val_series, val_len)
     per_epoch = min(opts.clips_per_epoch or variant.train.clips_per_epoch or len(all_clips), len(all_clips))
     batch = variant.train.batch
+    stopper = EarlyStop(stage_names(variant), opts.patience, opts.time_budget_s)
     for epoch in range(start_epoch, opts.epochs):
         t0 = time.perf_counter()
-        stage = stage_of(epoch, opts.epochs, variant)
+        stage = stopper.stage(stage_of(epoch, opts.epochs, variant))
         rng = np.random.default_rng(clip_seed(opts.seed, epoch, 0))
         chosen = [all_clips[i] for i in rng.choice(len(all_clips), size=per_epoch, replace=False)]
         model.train()
@@ -378,6 +437,9 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
         record = {"epoch": epoch, "stage": stage, "train_loss": float(np.mean(losses)) if losses else float("nan"),
                   "val_loss": val_loss, "val_errvel": val_err, "seconds": round(time.perf_counter() - t0, 3),
                   "lr": optimiser.param_groups[0]["lr"]}
+        stop = stopper.update(stage, val_loss, record["seconds"], last_epoch=epoch + 1 == opts.epochs)
+        if stop:
+            record["stopped"] = stop
         ck.history.append(record)
         better = math.isfinite(val_loss) and val_loss < ck.best_val
         if better or ck.best_epoch < 0:
@@ -391,4 +453,6 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
             save_checkpoint(ck, out_path)
         if on_epoch:
             on_epoch(record)
+        if stopper.done:
+            break
     return ck
