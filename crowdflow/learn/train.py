@@ -7,6 +7,12 @@ has three stages (docs/METHOD.md "Learning"): the deterministic terms (eps, k, a
 CVAE on the residual they leave (one frame ahead of each observed frame, the simulator fixed),
 then everything jointly. Validation each epoch on the validation fields; the best epoch's
 weights are kept. Deterministic for a seed (clip order, sampling jitter, latent draws).
+
+The clips of a batch (and the validation clips) run side by side in one engine call
+(`crowdflow.learn.batch`): the same loss of the same clips, one P2G / G2P / network call per
+step for all of them. With `patience`, a stage ends once its validation loss has not improved
+for that many epochs (the last stage ends training); `time_budget_s` bounds the wall time; the
+last epoch's record says why training stopped.
 """
 
 from __future__ import annotations
