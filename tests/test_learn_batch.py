@@ -119,7 +119,7 @@ def test_early_stop_moves_stages_on_and_says_why():
     from crowdflow.learn.train import EarlyStop
     stop = EarlyStop(["deterministic", "residual", "joint"], 2, None)
     seen = []
-    for val in [1.0, 0.9, 0.95, 0.93, 0.5, 0.6, 0.7, 0.4, 0.41, 0.42]:
+    for val in [1.0, 0.9, 0.95, 0.8996, 0.5, 0.6, 0.7, 0.4, 0.41, 0.42]:  # 0.8996: not 0.1 % better
         st = stop.stage("deterministic")
         seen.append((st, stop.update(st, val, 1.0, last_epoch=False)))
         if stop.done:

@@ -41,6 +41,7 @@ STAGE_RESIDUAL = "residual"
 STAGE_JOINT = "joint"
 VAL_CLIPS = 6
 BOUNDARY_CELLS = 3
+MIN_IMPROVEMENT = 1e-3  # early stopping: a validation loss this share below the stage's best counts as better
 
 
 @dataclass(kw_only=True)
@@ -106,7 +107,8 @@ def stage_names(variant: Variant) -> list[str]:
 class EarlyStop:
     """Early stopping with patience per stage, and a time budget; says why training stopped.
 
-    `stage(scheduled)` is the stage an epoch runs: the schedule's (`stage_of`), or a later one where
+    An epoch counts as better where its validation loss is MIN_IMPROVEMENT (relative) below the
+    stage's best so far. `stage(scheduled)` is the stage an epoch runs: the schedule's (`stage_of`), or a later one where
     the scheduled stage ran out of patience. `update` takes the epoch's validation loss and seconds
     and returns the reason training stops after it ('' while it goes on); `done` then holds.
     """
@@ -132,7 +134,7 @@ class EarlyStop:
 
     def update(self, stage: str, val_loss: float, seconds: float, *, last_epoch: bool) -> str:
         self.elapsed += seconds
-        if math.isfinite(val_loss) and val_loss < self.best:
+        if math.isfinite(val_loss) and val_loss < self.best * (1.0 - MIN_IMPROVEMENT):
             self.best, self.waited = val_loss, 0
         else:
             self.waited += 1
