@@ -13,7 +13,7 @@ from crowdflow.learn.data import clips_of, series_from_fields, velocity_scale
 from crowdflow.learn.model import CrowdMPM, DataScales, rollout
 from crowdflow.learn.train import TrainOptions, batch_loss, clip_loss, start_people
 from crowdflow.learn.variants import load_variant
-from crowdflow.mpm.grid import GridSpec
+from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
 
