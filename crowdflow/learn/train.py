@@ -7,6 +7,12 @@ has three stages (docs/METHOD.md "Learning"): the deterministic terms (eps, k, a
 CVAE on the residual they leave (one frame ahead of each observed frame, the simulator fixed),
 then everything jointly. Validation each epoch on the validation fields; the best epoch's
 weights are kept. Deterministic for a seed (clip order, sampling jitter, latent draws).
+
+The clips of a batch (and the validation clips) run side by side in one engine call
+(`crowdflow.learn.batch`): the same loss of the same clips, one P2G / G2P / network call per
+step for all of them. With `patience`, a stage ends once its validation loss has not improved
+for that many epochs (the last stage ends training); `time_budget_s` bounds the wall time; the
+last epoch's record says why training stopped.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import torch
 
 from crowdflow.errors import BadInput, NumericalError
 from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
+from crowdflow.learn.batch import Item, batch_errors
 from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, velocity_scale
 from crowdflow.learn.model import CrowdMPM, DataScales, observe, rollout
 from crowdflow.learn.assimilate import ASSIMILATION_KEY, Assimilation, estimate_state
@@ -34,6 +41,7 @@ STAGE_RESIDUAL = "residual"
 STAGE_JOINT = "joint"
 VAL_CLIPS = 6
 BOUNDARY_CELLS = 3
+MIN_IMPROVEMENT = 1e-3  # early stopping: a validation loss this share below the stage's best counts as better
 
 
 @dataclass(kw_only=True)
@@ -54,11 +62,16 @@ class TrainOptions:
             the fields' units, or None (no walls, no body force); kept in the checkpoint.
         sample_threshold: occupied-cell threshold of the sampling (None: sampling.default_threshold).
         entries: people entering the view during a clip join where the observed field shows them.
+        patience: epochs without a better validation loss after which a stage ends (a staged variant
+            goes on to its next stage, the last stage stops training); None: every epoch is run.
+        time_budget_s: training stops after the epoch that would not leave time for another one.
         assimilation: how a clip's start state is estimated from the frames before it (the window
             and gain `predict` and `eval` then use: kept in the checkpoint).
     """
 
     epochs: int = 10
+    patience: int | None = None
+    time_budget_s: float | None = None
     seed: int = 0
     radius: float = 10.0
     clip_s: float | None = None
@@ -84,6 +97,60 @@ def stage_of(epoch: int, epochs: int, variant: Variant) -> str:
     if epoch < ends[0]:
         return STAGE_DETERMINISTIC
     return STAGE_RESIDUAL if epoch < ends[1] else STAGE_JOINT
+
+
+def stage_names(variant: Variant) -> list[str]:
+    """The variant's stages in order."""
+    return [STAGE_DETERMINISTIC, STAGE_RESIDUAL, STAGE_JOINT] if variant.residual else [STAGE_DETERMINISTIC]
+
+
+class EarlyStop:
+    """Early stopping with patience per stage, and a time budget; says why training stopped.
+
+    An epoch counts as better where its validation loss is MIN_IMPROVEMENT (relative) below the
+    stage's best so far. `stage(scheduled)` is the stage an epoch runs: the schedule's (`stage_of`), or a later one where
+    the scheduled stage ran out of patience. `update` takes the epoch's validation loss and seconds
+    and returns the reason training stops after it ('' while it goes on); `done` then holds.
+    """
+
+    def __init__(self, stages: list[str], patience: int | None, budget_s: float | None) -> None:
+        if patience is not None and patience < 1:
+            raise BadInput(f"--patience {patience} must be >= 1")
+        if budget_s is not None and not budget_s > 0:
+            raise BadInput(f"--time-budget {budget_s} s must be > 0")
+        self.stages, self.patience, self.budget_s = stages, patience, budget_s
+        self.forced = 0
+        self.best = math.inf
+        self.waited = 0
+        self.elapsed = 0.0
+        self.done = False
+        self.current = stages[0]
+
+    def stage(self, scheduled: str) -> str:
+        k = max(self.stages.index(scheduled), self.forced)
+        if self.stages[k] != self.current:
+            self.current, self.best, self.waited = self.stages[k], math.inf, 0
+        return self.current
+
+    def update(self, stage: str, val_loss: float, seconds: float, *, last_epoch: bool) -> str:
+        self.elapsed += seconds
+        if math.isfinite(val_loss) and val_loss < self.best * (1.0 - MIN_IMPROVEMENT):
+            self.best, self.waited = val_loss, 0
+        else:
+            self.waited += 1
+        reason = ""
+        k = self.stages.index(stage)
+        if self.patience is not None and self.waited >= self.patience:
+            if k + 1 < len(self.stages):
+                self.forced = k + 1
+                return f"{stage}: no better validation loss in {self.patience} epochs: on to {self.stages[k + 1]}"
+            reason = f"stopped: no better validation loss in {self.patience} epochs"
+        elif self.budget_s is not None and self.elapsed + seconds > self.budget_s:
+            reason = f"stopped: the time budget ({self.budget_s:g} s) leaves no time for another epoch"
+        elif last_epoch:
+            reason = "stopped: the last epoch (--epochs)"
+        self.done = bool(reason)
+        return reason
 
 
 def clip_seed(seed: int, epoch: int, index: int) -> int:
@@ -131,6 +198,36 @@ def model_device(model: CrowdMPM) -> torch.device:
     return p.device if p is not None else torch.device("cpu")
 
 
+class DeterministicCache:
+    """Values that depend only on the deterministic parameters (eps, k, alpha) and a key, e.g. estimated
+    start states (`estimate_state` runs the deterministic model) and residual targets.
+
+    Valid while those parameters are unchanged: every `get` compares them with the ones the stored values
+    were made with and empties the cache when they moved (an optimiser step on them). The CVAE's
+    parameters are not part of it: during the residual stage the deterministic ones are frozen, so a clip
+    start's target is estimated once for the whole stage, and the validation's start states once for the
+    residual stage and the epoch before it.
+    """
+
+    def __init__(self) -> None:
+        self.values: dict = {}
+        self.params: list[torch.Tensor] | None = None
+
+    def valid_for(self, model: CrowdMPM) -> None:
+        now = [p.detach() for p in model.deterministic_parameters()]
+        if self.params is None or len(now) != len(self.params) or not all(
+                torch.equal(a, b) for a, b in zip(now, self.params)):
+            self.values.clear()
+            self.params = [p.clone() for p in now]
+
+    def get(self, model: CrowdMPM, key, make: Callable[[], object]):
+        """The value stored under key for the model's current deterministic parameters, else make()."""
+        self.valid_for(model)
+        if key not in self.values:
+            self.values[key] = make()
+        return self.values[key]
+
+
 def entries_of(s: FieldSeries, clip: Clip, *, opts: TrainOptions, seed: int):
     """The rollout's entry callback: people the observed frame clip.frames[k] shows arriving."""
     def entries(k: int, model_mass: torch.Tensor):
@@ -164,25 +261,52 @@ def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts
     return loss, int(keep.sum())
 
 
+def batch_loss(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clips: list[Clip], *,
+               opts: TrainOptions, seeds: list[int], residual: bool) -> tuple[torch.Tensor, int]:
+    """The sum of `clip_loss` over the clips and how many count, from batched engine runs
+    (`crowdflow.learn.batch`: the clips side by side in one run, the same loss of the same clips)."""
+    items = [Item(series[c.series], c, start_people(model, series[c.series], scenes[c.series], c.start,
+                                                    opts=opts, seed=sd),
+                  entries_of(series[c.series], c, opts=opts, seed=sd) if opts.entries else None)
+             for c, sd in zip(clips, seeds)]
+    dev = model_device(model)
+    errs = batch_errors(model, items, [scenes[c.series] for c in clips], residual=residual,
+                        generator=lambda k: generator(seeds[k], dev))
+    total, count = torch.zeros((), device=dev), 0
+    for err, it in zip(errs, items):
+        if err is None:
+            continue
+        loss = err.mean() / model.scales.velocity_scale**2
+        if not torch.isfinite(loss):
+            raise NumericalError(f"training loss is not finite on clip {it.series.label}:{it.clip.start} "
+                                 f"({it.state.n} people)", "lower the learning rate or check the fields' units")
+        total, count = total + loss, count + 1
+    return total, count
+
+
 def errvel(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clips: list[Clip], *,
-           opts: TrainOptions) -> tuple[float, float]:
-    """Validation: (loss, Errvel) over fixed clips; Errvel = mean |v - v^|^2 over interior nodes (data units^2)."""
+           opts: TrainOptions, cache: DeterministicCache | None = None) -> tuple[float, float]:
+    """Validation: (loss, Errvel) over fixed clips; Errvel = mean |v - v^|^2 over interior nodes (data units^2).
+
+    cache: keeps the clips' start states while the deterministic parameters do not change.
+    """
     if not clips:
         return float("nan"), float("nan")
     losses, errs = [], []
+    dev = model_device(model)
+    cache = cache or DeterministicCache()
     with torch.no_grad():
-        for k, clip in enumerate(clips):
-            s = series[clip.series]
-            state = start_people(model, s, scenes[clip.series], clip.start, opts=opts, seed=clip_seed(opts.seed, -1, k))
-            if state.n == 0:
+        items = []
+        for k, c in enumerate(clips):
+            seed = clip_seed(opts.seed, -1, k)
+            state = cache.get(model, ("val", c.series, c.start, seed), lambda c=c, seed=seed: start_people(
+                model, series[c.series], scenes[c.series], c.start, opts=opts, seed=seed))
+            items.append(Item(series[c.series], c, state))
+        all_d2 = batch_errors(model, items, [scenes[c.series] for c in clips], residual=True,
+                              generator=lambda k: generator(k, dev))
+        for d2 in all_d2:
+            if d2 is None:
                 continue
-            out = rollout(model, state, scenes[clip.series], s.time[list(clip.frames)], residual=True,
-                          generator=generator(k, state.x.device))
-            keep = s.valid[list(clip.frames)]
-            if not bool(keep.any()):
-                continue
-            d2 = ((out.velocity - s.velocity[list(clip.frames)].to(out.velocity.device)) ** 2).sum(-1)
-            d2 = d2[keep.to(d2.device)]
             losses.append(float(d2.mean()) / model.scales.velocity_scale**2)
             c = BOUNDARY_CELLS if min(d2.shape[1:]) > 2 * BOUNDARY_CELLS else 0
             errs.append(float(d2[:, c:d2.shape[1] - c, c:d2.shape[2] - c].mean()))
@@ -200,31 +324,43 @@ def validation_clips(series: list[FieldSeries], length: int) -> list[Clip]:
 
 
 def residual_targets(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clips: list[Clip], *,
-                     opts: TrainOptions, epoch: int):
+                     opts: TrainOptions, epoch: int, cache: DeterministicCache | None = None):
     """One-frame residuals of the deterministic model: (v_obs, mass_obs, residual) per clip start.
 
     residual = (v_obs(t + 1) - v_model(t + 1)) / velocity_scale * (frame_dt / interval): the
-    dimensionless velocity change per training frame interval; the condition is the observed field at t.
+    dimensionless velocity change per training frame interval; the condition is the model's field at t.
+    A target depends on the deterministic parameters, the clip start and its sampling seed alone (one
+    seed per clip start, not per epoch): `cache` keeps it for the epochs those parameters stay frozen.
+    `epoch` is kept for callers; the targets do not depend on it.
     """
     out = []
-    vs = model.scales.velocity_scale
-    with torch.no_grad():
-        for k, clip in enumerate(clips):
-            s = series[clip.series]
-            nxt = clip.frames[0]
-            if not bool(s.valid[nxt]):
-                continue
-            state = start_people(model, s, scenes[clip.series], clip.start, opts=opts,
-                                 seed=clip_seed(opts.seed, epoch, k))
-            if state.n == 0:
-                continue
-            v0, m0 = observe(state, s.grid)
-            pred = rollout(model, state, scenes[clip.series], s.time[[nxt]], residual=False)
-            interval = float(s.time[nxt] - s.time[clip.start])
-            res = (s.velocity[nxt].to(v0.device) - pred.velocity[0]) / vs * (model.scales.frame_dt / interval)
-            res = torch.where((m0 > 1e-6).unsqueeze(-1), res, torch.zeros_like(res))
-            out.append((v0, m0, res))
+    cache = cache or DeterministicCache()
+    for clip in clips:
+        s = series[clip.series]
+        if not bool(s.valid[clip.frames[0]]):
+            continue
+        seed = clip_seed(opts.seed, -2, clip.start + 1_000 * clip.series)
+        target = cache.get(model, ("residual", clip.series, clip.start, seed),
+                           lambda: residual_target(model, s, scenes[clip.series], clip, opts=opts, seed=seed))
+        if target is not None:
+            out.append(target)
     return out
+
+
+def residual_target(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts: TrainOptions, seed: int):
+    """(v0, m0, residual) of one clip start (see `residual_targets`), None where the start shows nobody."""
+    vs = model.scales.velocity_scale
+    nxt = clip.frames[0]
+    with torch.no_grad():
+        state = start_people(model, s, scene, clip.start, opts=opts, seed=seed)
+        if state.n == 0:
+            return None
+        v0, m0 = observe(state, s.grid)
+        pred = rollout(model, state, scene, s.time[[nxt]], residual=False)
+    interval = float(s.time[nxt] - s.time[clip.start])
+    res = (s.velocity[nxt].to(v0.device) - pred.velocity[0]) / vs * (model.scales.frame_dt / interval)
+    res = torch.where((m0 > 1e-6).unsqueeze(-1), res, torch.zeros_like(res))
+    return v0, m0, res
 
 
 def cvae_step(model: CrowdMPM, batch, optimiser, *, seed: int) -> float:
@@ -306,8 +442,8 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
             optimiser.load_state_dict(resume.last["optimiser"])
             scheduler.load_state_dict(resume.last["scheduler"])
         start_epoch = resume.epoch + 1
-    scenes = [scene_for(s, opts.walkable, device.type, opts.scene) for s in train_series]
-    val_scenes = [scene_for(s, opts.walkable, device.type, opts.scene) for s in val_series]
+    scene = scene_for(train_series[0], opts.walkable, device.type, opts.scene)  # every series has this grid
+    scenes, val_scenes = [scene] * len(train_series), [scene] * len(val_series)
     all_clips = clips_of(train_series, length)
     if not all_clips:
         raise BadInput(f"the training fields have no clip of observed frames ({length} frames each)",
@@ -315,9 +451,11 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     val_clips = validation_clips(val_series, val_len)
     per_epoch = min(opts.clips_per_epoch or variant.train.clips_per_epoch or len(all_clips), len(all_clips))
     batch = variant.train.batch
+    stopper = EarlyStop(stage_names(variant), opts.patience, opts.time_budget_s)
+    fixed = DeterministicCache()  # start states and residual targets while eps, k, alpha do not move
     for epoch in range(start_epoch, opts.epochs):
         t0 = time.perf_counter()
-        stage = stage_of(epoch, opts.epochs, variant)
+        stage = stopper.stage(stage_of(epoch, opts.epochs, variant))
         rng = np.random.default_rng(clip_seed(opts.seed, epoch, 0))
         chosen = [all_clips[i] for i in rng.choice(len(all_clips), size=per_epoch, replace=False)]
         model.train()
@@ -325,7 +463,7 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
         if stage == STAGE_RESIDUAL:
             for p in model.deterministic_parameters():
                 p.requires_grad_(False)
-            targets = residual_targets(model, train_series, scenes, chosen, opts=opts, epoch=epoch)
+            targets = residual_targets(model, train_series, scenes, chosen, opts=opts, epoch=epoch, cache=fixed)
             for b in range(0, len(targets), batch):
                 losses.append(cvae_step(model, targets[b:b + batch], optimiser, seed=clip_seed(opts.seed, epoch, b)))
                 if on_clip:
@@ -339,13 +477,9 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
                     p.requires_grad_(False)
             for b in range(0, len(chosen), batch):
                 optimiser.zero_grad()
-                total, count = torch.zeros(()), 0
-                for k, clip in enumerate(chosen[b:b + batch]):
-                    loss, n = clip_loss(model, train_series[clip.series], scenes[clip.series], clip, opts=opts,
-                                        seed=clip_seed(opts.seed, epoch, b + k), residual=residual)
-                    if n:
-                        total = total + loss
-                        count += 1
+                part = chosen[b:b + batch]
+                total, count = batch_loss(model, train_series, scenes, part, opts=opts, residual=residual,
+                                          seeds=[clip_seed(opts.seed, epoch, b + k) for k in range(len(part))])
                 if count and total.requires_grad:
                     (total / count).backward()
                     torch.nn.utils.clip_grad_norm_(model.parameters(), variant.train.grad_clip)
@@ -357,10 +491,13 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
                 p.requires_grad_(True)
         scheduler.step()
         model.eval()
-        val_loss, val_err = errvel(model, val_series, val_scenes, val_clips, opts=opts)
+        val_loss, val_err = errvel(model, val_series, val_scenes, val_clips, opts=opts, cache=fixed)
         record = {"epoch": epoch, "stage": stage, "train_loss": float(np.mean(losses)) if losses else float("nan"),
                   "val_loss": val_loss, "val_errvel": val_err, "seconds": round(time.perf_counter() - t0, 3),
                   "lr": optimiser.param_groups[0]["lr"]}
+        stop = stopper.update(stage, val_loss, record["seconds"], last_epoch=epoch + 1 == opts.epochs)
+        if stop:
+            record["stopped"] = stop
         ck.history.append(record)
         better = math.isfinite(val_loss) and val_loss < ck.best_val
         if better or ck.best_epoch < 0:
@@ -374,4 +511,6 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
             save_checkpoint(ck, out_path)
         if on_epoch:
             on_epoch(record)
+        if stopper.done:
+            break
     return ck
