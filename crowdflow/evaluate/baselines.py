@@ -240,7 +240,7 @@ class MeanField:
         return {"mean": torch_tensor(self.mean), "grid": [float(g.x0), float(g.y0), float(g.dx), int(g.nx), int(g.ny)]}
 
     def load_fit_state(self, state: dict) -> None:
-        from crowdflow.mpm.grid import GridSpec
+        from crowdflow.io.grid import GridSpec
 
         x0, y0, dx, nx, ny = state["grid"]
         self.grid = GridSpec(x0=float(x0), y0=float(y0), dx=float(dx), nx=int(nx), ny=int(ny))
@@ -340,7 +340,7 @@ class Fluid:
 
     def load_fit_state(self, state: dict) -> None:
         from crowdflow.learn.model import DataScales
-        from crowdflow.mpm.grid import GridSpec
+        from crowdflow.io.grid import GridSpec
 
         x0, y0, dx, nx, ny = state["grid"]
         grid = GridSpec(x0=float(x0), y0=float(y0), dx=float(dx), nx=int(nx), ny=int(ny))
