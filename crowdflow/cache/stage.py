@@ -68,6 +68,7 @@ class StageContext:
         out_dir: the (temporary) folder to write the outputs into.
         keys: name -> content hash or cache key of each input.
         report: the status-line printer of the run (lines a long stage says while it works).
+        store: the cache the stage runs in (for artifacts of its own, e.g. eval's fitted baselines).
     """
 
     inputs: dict[str, Any]
@@ -75,6 +76,7 @@ class StageContext:
     out_dir: Path
     keys: dict[str, Any] = field(default_factory=dict)
     report: Callable[[str], None] = lambda line: None
+    store: Any = None
 
     def output(self, name: str) -> Path:
         return self.out_dir / name
@@ -250,7 +252,7 @@ def run_stage(
             tmp = store.tempdir(stage.name, key)
             try:
                 ctx = StageContext(inputs={k: _resolve(v) for k, v in inputs.items()}, params=params, out_dir=tmp,
-                                   keys=input_keys, report=say)
+                                   keys=input_keys, report=say, store=store)
                 meta = stage.fn(ctx) or {}
                 missing = [name for name in stage.outputs if not (tmp / name).is_file()]
                 if missing:

@@ -25,7 +25,7 @@ from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.evaluate.metrics import velocity_of
-from crowdflow.evaluate.predictor import check_start, repeat_trials, torch_threads
+from crowdflow.evaluate.predictor import check_start, repeat_starts, repeat_trials, torch_threads
 from crowdflow.evaluate.predictor import Predictor
 
 
@@ -53,12 +53,6 @@ class Persistence:
             check_start(fields, int(s), self.n_input_frames, self.name)
         last = velocity_of(fields, np.asarray(starts)).astype(np.float32)  # [S, ny, nx, 2]
         return repeat_starts(np.broadcast_to(last[:, None], (len(starts), times.shape[1], *last.shape[1:])), trials)
-
-
-def repeat_starts(pred: np.ndarray, trials: int) -> np.ndarray:
-    """[S, T, ny, nx, 2] -> [S, trials, T, ny, nx, 2] float32 (deterministic predictors)."""
-    p = pred.astype(np.float32)[:, None]
-    return np.broadcast_to(p, (p.shape[0], max(1, trials), *p.shape[2:])).copy()
 
 
 class ConstantAcceleration:

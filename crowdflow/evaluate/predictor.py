@@ -78,3 +78,9 @@ def check_start(fields: xr.Dataset, start: int, n_input_frames: int, name: str) 
 def repeat_trials(pred: np.ndarray, trials: int) -> np.ndarray:
     """[T, ny, nx, 2] -> [trials, T, ny, nx, 2] float32 (deterministic predictors)."""
     return np.broadcast_to(pred.astype(np.float32), (max(1, trials), *pred.shape)).copy()
+
+
+def repeat_starts(pred: np.ndarray, trials: int) -> np.ndarray:
+    """[S, T, ny, nx, 2] -> [S, trials, T, ny, nx, 2] float32 (deterministic predictors)."""
+    p = pred.astype(np.float32)[:, None]
+    return np.broadcast_to(p, (p.shape[0], max(1, trials), *p.shape[2:])).copy()

@@ -100,7 +100,7 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
               for k, v in ctx.inputs.items()}
     try:
         rep = run_evaluation(fields=data, options=EvalOptions.from_params(ctx.params), models=models,
-                             flow=flow, source=source, report=ctx.report)
+                             flow=flow, source=source, report=ctx.report, store=ctx.store)
     finally:
         if flow is not None:
             flow.close()
