@@ -49,6 +49,8 @@ class Params:
         dataset: the dataset the fields come from (its scene and split), "" for plain files.
         split: time fractions (train, val, test); roles: a role per file (a split of whole files);
             None: the dataset's own, else 60/20/20.
+        patience: epochs without a better validation loss before a stage ends (the last stage: training
+            stops); None: every epoch runs. time_budget: s (or `15min`) of training at most (None: no bound).
         device, threads: where it runs (not in the key).
     """
 
@@ -63,11 +65,16 @@ class Params:
     dataset: str = ""
     split: tuple[float, ...] | None = None
     roles: tuple[str, ...] | None = None
+    patience: int | None = None
+    time_budget: float | str | None = None
     device: str = "cpu"
     threads: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "clip", optional_duration(self.clip, what="--clip"))
+        object.__setattr__(self, "time_budget", optional_duration(self.time_budget, what="--time-budget"))
+        if self.patience is not None and self.patience < 1:
+            raise BadInput(f"--patience {self.patience} must be >= 1", "e.g. --patience 8")
         load_variant(self.model)  # a bad name lists the variants
         check_seed(self.seed)
         if not (_whole(self.epochs) and self.epochs >= 1):
@@ -101,6 +108,7 @@ def _compute(ctx: StageContext) -> dict:
     opts = TrainOptions(epochs=int(p["epochs"]), seed=int(p["seed"]), radius=radius, clip_s=p["clip"],
                         clips_per_epoch=p["clips_per_epoch"], device=p["device"], threads=int(p["threads"]),
                         scene=scene, dataset=p["dataset"] or ",".join(x.name for x in paths),
+                        patience=p.get("patience"), time_budget_s=p.get("time_budget"),
                         extra={"drop_frames": p["drop_frames"], "model": variant.name})
     from crowdflow.learn.progress import TrainProgress
     with TrainProgress(opts.epochs, variant_name=variant.name) as prog:
