@@ -72,20 +72,13 @@ def test_estimate_reproduces_a_known_state_from_its_own_p2g_history(one_torch_th
     assert first_frames(model, scene, ds, vel, est, end)[1:].mean() < first_frames(model, scene, ds, vel, one, end)[1:].mean()
 
 
-def test_first_frame_error_is_no_larger_than_persistence(one_torch_thread):
-    # a crowd that fills the view: the start state is all the model needs to get right
-    grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=16, ny=12)
-    model, scene, ds, vel = history(grid, (0, 16, 0, 12))
-    end = 11
-    persistence = ((vel[end + 1] - vel[end]) ** 2).sum(-1).mean()
-    est = estimate_state(model, ds, scene, end_frame=end, k=10, gain=0.5)
-    assert first_frames(model, scene, ds, vel, est, end, n=1)[0] <= persistence
-
-
-def test_first_frame_error_with_crowd_edges_is_no_larger_than_persistence(one_torch_thread):
-    # a crowd block inside the view that moves into empty cells: its edges are part of the forecast
-    grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=24, ny=16)
-    model, scene, ds, vel = history(grid, (4, 16, 4, 12))
+@pytest.mark.parametrize("nx, ny, block", [
+    (16, 12, (0, 16, 0, 12)),  # a crowd that fills the view: the start state is all the model needs to get right
+    (24, 16, (4, 16, 4, 12)),  # a crowd block that moves into empty cells: its edges are part of the forecast
+], ids=["fills-the-view", "with-edges"])
+def test_first_frame_error_is_no_larger_than_persistence(one_torch_thread, nx, ny, block):
+    grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=nx, ny=ny)
+    model, scene, ds, vel = history(grid, block)
     end = 11
     persistence = ((vel[end + 1] - vel[end]) ** 2).sum(-1).mean()
     est = estimate_state(model, ds, scene, end_frame=end, k=10, gain=0.5)

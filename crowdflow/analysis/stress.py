@@ -15,7 +15,7 @@ import xarray as xr
 
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState, alive_now
-from crowdflow.mpm.stress import ParticleStress, particle_stress  # noqa: F401 (ParticleStress: re-exported)
+from crowdflow.mpm.stress import particle_stress
 from crowdflow.mpm.transfer import p2g, stencil
 
 STRESS_UNITS = "mass s-2"  # 2D stress, mass = area at density 1 (kg s-2 for 1 kg m-2)

@@ -42,9 +42,8 @@ class Persistence:
 
     def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
                 seed: int = 0) -> np.ndarray:
-        check_start(fields, start, self.n_input_frames, self.name)
-        last = velocity_of(fields, slice(start, start + 1))[0]
-        return repeat_trials(np.broadcast_to(last, (len(times), *last.shape)), trials)
+        """From one start: `predict_starts` of that start alone -> [trials, T, ny, nx, 2]."""
+        return self.predict_starts(fields, np.array([start]), np.asarray(times)[None], trials=trials)[0]
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                        trials: int = 1) -> np.ndarray:
@@ -68,15 +67,8 @@ class ConstantAcceleration:
 
     def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
                 seed: int = 0) -> np.ndarray:
-        check_start(fields, start, self.n_input_frames, self.name)
-        v = velocity_of(fields, slice(start - 1, start + 1))  # [2, ny, nx, 2]
-        t = fields[N.DIM_TIME].values
-        gap = float(t[start] - t[start - 1])
-        if not gap > 0:
-            raise BadInput(f"frames {start - 1} and {start} have the same time", "fix the fields' time axis")
-        accel = (v[1] - v[0]) / gap
-        tt = np.asarray(times, dtype=np.float64)[:, None, None, None]
-        return repeat_trials(v[1][None] + tt * accel[None], trials)
+        """From one start: `predict_starts` of that start alone -> [trials, T, ny, nx, 2]."""
+        return self.predict_starts(fields, np.array([start]), np.asarray(times)[None], trials=trials)[0]
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                        trials: int = 1) -> np.ndarray:
@@ -164,12 +156,8 @@ class DampedPersistence:
 
     def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
                 seed: int = 0) -> np.ndarray:
-        if self.fps is None:
-            raise BadInput("damped was not fitted", "call fit(train, val) first")
-        check_start(fields, start, self.n_input_frames, self.name)
-        last = velocity_of(fields, slice(start, start + 1))[0]
-        phi = self._factors(times)
-        return repeat_trials(phi[:, None, None, None] * last[None], trials)
+        """From one start: `predict_starts` of that start alone -> [trials, T, ny, nx, 2]."""
+        return self.predict_starts(fields, np.array([start]), np.asarray(times)[None], trials=trials)[0]
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                        trials: int = 1) -> np.ndarray:

@@ -29,7 +29,7 @@ from crowdflow.mpm.boundary import grid_boundary, leaving, wall_projection
 from crowdflow.mpm.forces import Contribution, ForceContext, force_context, terms_in_order
 from crowdflow.mpm.params import MaterialParams
 from crowdflow.mpm.scene import Scene
-from crowdflow.mpm.state import GridState, ParticleState, alive_now  # noqa: F401 (alive_now: re-exported)
+from crowdflow.mpm.state import GridState, ParticleState
 from crowdflow.mpm.transfer import Stencil, g2p_affine, velocity_from_momentum
 
 GridForce = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
