@@ -72,3 +72,8 @@ def check_seed(seed: object, option: str = "--seed") -> int:
     if not ok:
         raise BadInput(f"{option} {seed!r} must be a whole number from 0 to {MAX_SEED}", f"e.g. {option} 0")
     return value
+
+
+def is_whole(n: object) -> bool:
+    """A whole number (an int, not a bool): counts such as epochs or people."""
+    return isinstance(n, int) and not isinstance(n, bool)

@@ -25,9 +25,6 @@ from crowdflow.cache import StageResult, Store
 from crowdflow.errors import BadInput
 from crowdflow.stages import NAMES, make_params, run, spec
 
-PIPELINES = Path(str(resources.builtin_folder(resources.PIPELINES)))  # the built-in pipelines
-
-
 def pipeline_path(name_or_path: str | Path) -> Path:
     """A pipeline file, or the name of a built-in or user pipeline (`demo`: pipelines/demo.toml)."""
     path = Path(name_or_path)

@@ -286,20 +286,13 @@ def place_outputs(files: list[Path], out_dir: Path) -> None:
         raise err from exc
 
 
-def check_output_folder(out: Path) -> Path:
-    """Fail before computing where `-o DIR` cannot be created or written (the contract's name)."""
-    return check_output_dir(out)
-
-
 def place_output_folder(entry: Entry, out: Path) -> None:
     """Copy every output of an entry into the folder `out`, all or nothing (see place_outputs)."""
     place_outputs(entry_files(entry), Path(out))
 
 
-def entry_files(entry: Entry, names: tuple[str, ...] | None = None) -> list[Path]:
-    """An entry's output files (all but the manifest, or the given names), for place_outputs."""
-    if names is not None:
-        return [entry.path / n for n in names]
+def entry_files(entry: Entry) -> list[Path]:
+    """An entry's output files (all but the manifest), for place_outputs."""
     return sorted(f for f in entry.path.iterdir() if f.is_file() and f.name != MANIFEST)
 
 

@@ -46,13 +46,9 @@ def analyze_command(
 ) -> None:
     """Maps of divergence, curl, speed, density, crowd pressure or stress: analysis.nc (+ PNG / MP4)."""
     from crowdflow.cache.store import default_store
-    from crowdflow.errors import BadInput
     from crowdflow.stages import analyze as stage
     from crowdflow.stages import run
 
-    if prediction and fields is not None:
-        raise BadInput("--prediction picks the cache's latest prediction, but a file was given too",
-                       "pass the prediction.nc itself, or drop the file to use the cache's")
     params = stage.Params(quantity=quantity, png=png, video=video, prediction=prediction, radius=radius,
                           px_per_m=px_per_m, density_threshold=density_threshold,
                           pressure_threshold=pressure_threshold, pressure_radius_m=pressure_radius)

@@ -25,11 +25,9 @@ def run(pipeline: Annotated[Path, typer.Argument(help="Pipeline TOML file, or th
 def demo(force: Force = False, cache_dir: CacheDir = None) -> None:
     """Run the embedded demo end to end (the built-in pipelines/demo.toml): no data of yours needed."""
     from crowdflow.cache import default_store
-    from crowdflow import resources
     from crowdflow.pipeline import run_pipeline
 
-    demo_file = Path(str(resources.find(resources.PIPELINES, "demo").path))  # a user's demo.toml first
-    run_pipeline(demo_file, store=default_store(cache_dir), force=force, report=say)
+    run_pipeline("demo", store=default_store(cache_dir), force=force, report=say)  # a user's demo.toml first
 
 
 def register(app: typer.Typer) -> None:

@@ -65,7 +65,13 @@ class Material:
         unknown = sorted(set(values) - set(SET_KEYS))
         if unknown:
             raise BadInput(f"unknown parameter {', '.join(map(repr, unknown))}", f"valid: {', '.join(SET_KEYS)}")
-        return cls(**{k: float(v) for k, v in values.items()})
+        out = {}
+        for k, v in values.items():
+            try:
+                out[k] = float(v)
+            except (TypeError, ValueError):
+                raise BadInput(f"--set {k}={v!r} is not a number", f"e.g. --set {k}=0.5") from None
+        return cls(**out)
 
     def params(self, radius: float, dtype=torch.float32, device=None) -> MaterialParams:
         r_a = self.r_a if self.r_a is not None else 0.75 * radius

@@ -94,4 +94,7 @@ SPEC = StageSpec(stage=Stage(name="analyze", version=1, fn=_compute, outputs=(AN
                  slots=(Slot("fields", upstream=("grid",), hint="run `crowdflow grid` first, or pass FIELDS.nc"),
                         Slot("over", required=False), Slot("model", required=False)),
                  prepare=_prepare, folder_output=True,
-                 route=lambda p: {"fields": ("predict",)} if p.prediction else {}, show=show)
+                 route=lambda p: {"fields": ("predict",)} if p.prediction else {},
+                 route_conflict=("--prediction picks the cache's latest prediction, but a file was given too",
+                                 "pass the prediction.nc itself, or drop the file to use the cache's"),
+                 show=show)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from crowdflow.cache.stage import (Artifact, FileInput, Stage, StageResult, check_output_folder,
+from crowdflow.cache.stage import (Artifact, FileInput, Stage, StageResult, check_output_dir,
                                    check_writable_output, place_output, place_output_folder, run_stage, upstream)
 from crowdflow.cache.store import Entry, Store
 from crowdflow.errors import BadInput
@@ -36,7 +36,6 @@ class Slot:
         upstream: stages whose artifact this input takes where none is given, the preferred first.
         many: a list of values (train's fields).
         required: a missing value is an error (else the input is left out).
-        file: the file of an upstream entry the stage reads (None: the entry's primary output).
         hint: how to give it, for the error where it is missing.
     """
 
@@ -44,7 +43,6 @@ class Slot:
     upstream: tuple[str, ...] = ()
     many: bool = False
     required: bool = True
-    file: str | None = None
     hint: str = ""
 
 
@@ -70,7 +68,8 @@ class StageSpec:
         prepare: (resolved inputs, params) -> Prepared; raises BadInput before anything is hashed.
         folder_output: `-o` is a folder that receives every output (else the primary output file).
         route: params -> {slot name: upstream stages} where a parameter picks another upstream
-            (analyze's `prediction` takes predict's fields instead of grid's).
+            (analyze's `prediction` takes predict's fields instead of grid's); route_conflict: the
+            (problem, fix) line where such a slot is given too.
         show: prints what a user reads of a result (eval's table, analyze's peaks), from the CLI
             and the pipeline alike.
     """
@@ -81,6 +80,8 @@ class StageSpec:
     prepare: Callable[[dict[str, Any], Any], Prepared]
     folder_output: bool = False
     route: Callable[[Any], dict[str, tuple[str, ...]]] | None = None
+    route_conflict: tuple[str, str] = ("an input was given where the parameters pick the latest upstream artifact",
+                                       "give the input or the parameter, not both")
     show: Callable[[StageResult], Any] | None = None
 
     @property
@@ -136,6 +137,8 @@ def resolve_inputs(spec: StageSpec, given: Mapping[str, Any], params: Any, *, st
     out: dict[str, Any] = {}
     for slot in spec.slots:
         if slot.name in routes:
+            if given.get(slot.name) is not None:
+                raise BadInput(*spec.route_conflict)
             slot = dataclasses.replace(slot, upstream=routes[slot.name])
         value = given.get(slot.name)
         if slot.many and value is not None and not isinstance(value, (list, tuple)):
@@ -206,7 +209,7 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
     if not isinstance(params, spec.params):
         raise TypeError(f"stage {spec.name} takes {spec.params.__name__}, not {type(params).__name__}")
     if out is not None:  # an unwritable -o is found out before anything is computed
-        out = check_output_folder(out) if spec.folder_output else check_writable_output(out)
+        out = check_output_dir(out) if spec.folder_output else check_writable_output(out)
     resolved = resolve_inputs(spec, inputs, params, store=store, report=report, earlier=earlier)
     prep = spec.prepare(resolved, params)
     stage = spec.stage if prep.outputs is None else dataclasses.replace(spec.stage, outputs=prep.outputs)

@@ -36,6 +36,5 @@ def _prepare(inputs: dict[str, Any], params: ExtractParams) -> Prepared:
 
 
 SPEC = StageSpec(stage=Stage(name="extract", version=1, fn=_compute, outputs=(FLOW_FILE,)), params=ExtractParams,
-                 slots=(Slot("video", upstream=("synth",), file=VIDEO_FILE,
-                             hint="pass the video: crowdflow extract VIDEO"),),
+                 slots=(Slot("video", upstream=("synth",), hint="pass the video: crowdflow extract VIDEO"),),
                  prepare=_prepare)

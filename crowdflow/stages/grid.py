@@ -42,7 +42,7 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
 
 
 SPEC = StageSpec(stage=Stage(name="grid", version=1, fn=_compute, outputs=(FIELDS_FILE,)), params=GridParams,
-                 slots=(Slot("flow", upstream=("extract",), file=FLOW_FILE,
+                 slots=(Slot("flow", upstream=("extract",),
                              hint="run `crowdflow extract VIDEO` first, or pass FLOW"),
                         Slot("mask_png", required=False)),
                  prepare=_prepare)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +22,7 @@ import torch
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.durations import optional_duration
 from crowdflow.errors import BadInput
-from crowdflow.limits import check_count, check_memory, check_seed
+from crowdflow.limits import check_count, check_memory, check_seed, is_whole
 from crowdflow.sim import outputs as O
 from crowdflow.sim.edits import parse_length
 from crowdflow.sim.run import Material, crowd_from_trajectories, make_crowd, simulate_scene
@@ -62,13 +63,20 @@ class Params:
         if self.exit_width is not None:
             object.__setattr__(self, "exit_width", parse_length(self.exit_width))
         object.__setattr__(self, "obstacles", tuple(tuple(o) for o in self.obstacles))
+        for o in self.obstacles:
+            if len(o) != 2 or not isinstance(o[0], str) or isinstance(o[1], bool) \
+                    or not isinstance(o[1], (int, float)) or not (math.isfinite(o[1]) and o[1] > 0):
+                raise BadInput(f"obstacle {o!r} is not (WKT, radius m > 0)", 'e.g. ["POINT (3 4)", 0.5]')
+        for e in self.events:
+            if not isinstance(e, str):
+                raise BadInput(f"event {e!r} is not a string", 'e.g. "repel@5 POINT (3 4) radius=1.5"')
         object.__setattr__(self, "duration", optional_duration(self.duration, what="--duration"))
         check_device(self.device)
         check_seed(self.seed)
         if self.people is not None and self.density is not None:
             raise BadInput("--people and --density both set the crowd", "pass one of them")
-        if self.people is not None and self.people < 1:
-            raise BadInput(f"--people {self.people} must be >= 1", "give a head count")
+        if self.people is not None and not (is_whole(self.people) and self.people >= 1):
+            raise BadInput(f"--people {self.people} must be a whole number >= 1", "give a head count")
         if self.density is not None and not self.density > 0:
             raise BadInput(f"--density {self.density} must be > 0", "give persons per m2")
         if self.fps is not None and not self.fps > 0:

@@ -23,16 +23,12 @@ from crowdflow.learn.inputs import (FIELDS_FILE, SPLIT, dataset_split, default_r
                                     split_record, split_series)
 from crowdflow.learn.train import TrainOptions, resolve_device, train
 from crowdflow.learn.variants import load_variant
-from crowdflow.limits import check_seed
+from crowdflow.limits import check_seed, is_whole
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path
 from crowdflow.ui import say
 
 MODEL_FILE = "model.pt"
 LOG_FILE = "train_log.json"
-
-
-def _whole(n: Any) -> bool:
-    return isinstance(n, int) and not isinstance(n, bool)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -77,7 +73,7 @@ class Params:
             raise BadInput(f"--patience {self.patience} must be >= 1", "e.g. --patience 8")
         load_variant(self.model)  # a bad name lists the variants
         check_seed(self.seed)
-        if not (_whole(self.epochs) and self.epochs >= 1):
+        if not (is_whole(self.epochs) and self.epochs >= 1):
             raise BadInput(f"--epochs {self.epochs!r} must be a whole number >= 1", "e.g. --epochs 10")
         if self.radius is not None and not (math.isfinite(self.radius) and self.radius > 0):
             raise BadInput(f"--radius {self.radius} must be a positive number", "e.g. --radius 8 (px)")
@@ -86,7 +82,7 @@ class Params:
         if self.lr is not None and not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr)
                                         and 0 < self.lr < 1):
             raise BadInput(f"--lr {self.lr!r} must be a learning rate > 0 and < 1", "e.g. --lr 1e-4, or leave it out")
-        if self.clips_per_epoch is not None and not (_whole(self.clips_per_epoch) and self.clips_per_epoch >= 1):
+        if self.clips_per_epoch is not None and not (is_whole(self.clips_per_epoch) and self.clips_per_epoch >= 1):
             raise BadInput(f"--clips-per-epoch {self.clips_per_epoch!r} must be a whole number >= 1",
                            "e.g. --clips-per-epoch 16, or leave it out for the variant's")
         if self.threads < 1:
