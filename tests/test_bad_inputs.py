@@ -218,6 +218,11 @@ PIPELINES = {
     "run-empty": '',
     "run-unknown": '[[stage]]\nname = "extrakt"\n',
     "run-video-text": '[[stage]]\nname = "extract"\nvideo = "{text}"\n',
+    "run-event-number": '[[stage]]\nname = "simulate"\nscene = "evacuation"\nevents = [3]\n',
+    "run-obstacle-radius": '[[stage]]\nname = "simulate"\nscene = "evacuation"\nobstacles = [["POINT (1 1)", "x"]]\n',
+    "run-people-fraction": '[[stage]]\nname = "simulate"\nscene = "evacuation"\npeople = 2.5\n',
+    "run-set-word": '[[stage]]\nname = "simulate"\nscene = "evacuation"\nset = {{eps = "x"}}\n',
+    "run-prediction-and-fields": '[[stage]]\nname = "analyze"\nprediction = true\nfields = "{fields}"\n',
 }
 
 
