@@ -232,3 +232,15 @@ def test_the_split_trained_with_is_saved_in_the_model(tmp_path):
     assert rec.kind == "files" and [(p.name, p.role, p.stop) for p in rec.parts] == [
         ("run0.nc", "train", 20), ("run1.nc", "val", 25), ("run2.nc", "test", 30)]
     assert rec.fitted(hash_file(paths[2])) == []  # the test run was never seen
+
+
+def test_training_steps_reach_every_layer_of_eps_and_k_nets(tmp_path):
+    """The heads start at zero (factor 1): the first step moves them, the next ones every layer behind."""
+    ck = small_training(tmp_path, 2, name="crowd", lr=1e-3)
+    torch.manual_seed(3)
+    init = CrowdMPM(load_variant("crowd"), ck.scales).state_dict()
+    last = ck.last["weights"]
+    nets = [k for k in init if k.startswith(("eps_net.", "k_net."))]
+    assert any(k.startswith("eps_net.") for k in nets) and any(k.startswith("k_net.") for k in nets)
+    unmoved = [k for k in nets if torch.equal(init[k], last[k])]
+    assert not unmoved, f"parameters no step changed: {unmoved}"
