@@ -71,9 +71,9 @@ def test_missing_and_dropped_frames_leave_the_loss():
         series_from_fields(ds, drop_frames=1.0)
 
 
-def small_training(tmp_path: Path, epochs: int, *, resume=None, name="fluid", lr=0.1):
+def small_training(tmp_path: Path, epochs: int, *, resume=None, name="fluid", lr=0.1, grid: GridSpec = GRID):
     from dataclasses import replace
-    ds = drifting_blob(30)
+    ds = drifting_blob(30, grid=grid)
     tr = series_from_fields(ds.isel(time=slice(0, 20)), label="train")
     va = series_from_fields(ds.isel(time=slice(20, 30)), label="val")
     v = load_variant(name)
@@ -83,7 +83,8 @@ def small_training(tmp_path: Path, epochs: int, *, resume=None, name="fluid", lr
 
 
 def test_a_few_epochs_lower_the_validation_loss(tmp_path):
-    ck = small_training(tmp_path, 4)
+    # A grid whose interior (the cells the loss and Errvel score, BOUNDARY_CELLS in) holds the blob.
+    ck = small_training(tmp_path, 4, grid=GridSpec(x0=-3.0, y0=0.0, dx=1.0, nx=16, ny=12))
     val = [r["val_loss"] for r in ck.history]
     assert min(val[1:]) < val[0]
     assert ck.best_val == min(val)

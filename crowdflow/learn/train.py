@@ -1,8 +1,8 @@
 """Training CrowdMPM on observed fields (supp. 1.1, 1.6, 3).
 
 Loss: the mean squared error between predicted and observed grid velocities over the observed
-frames of each clip (divided by velocity_scale^2, so it is dimensionless); missing frames drop
-out. Adam with lr = lr0 0.9^(epoch / 50) (LambdaLR), batches of 4 clips. The default schedule
+frames of each clip and the interior cells Errvel is scored on (BOUNDARY_CELLS left out; divided by
+velocity_scale^2, so it is dimensionless); missing frames drop out. Adam with lr = lr0 0.9^(epoch / 50) (LambdaLR), batches of 4 clips. The default schedule
 has three stages (docs/METHOD.md "Learning"): the deterministic terms (eps, k, alpha) first, then the
 CVAE on the residual they leave (one frame ahead of each observed frame, the simulator fixed),
 then everything jointly. Validation each epoch on the validation fields; the best epoch's
@@ -239,6 +239,13 @@ def entries_of(s: FieldSeries, clip: Clip, *, opts: TrainOptions, seed: int):
     return entries
 
 
+def interior(d2: torch.Tensor) -> torch.Tensor:
+    """[T, ny, nx] errors without the BOUNDARY_CELLS outermost cells, the cells Errvel is scored on (where the
+    grid is large enough), so the loss and the validation Errvel ask for the same field."""
+    c = BOUNDARY_CELLS if min(d2.shape[1:]) > 2 * BOUNDARY_CELLS else 0
+    return d2[:, c:d2.shape[1] - c, c:d2.shape[2] - c]
+
+
 def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts: TrainOptions, seed: int,
               residual: bool) -> tuple[torch.Tensor, int]:
     """Mean squared velocity error over the clip's observed frames (dimensionless) and their count."""
@@ -254,7 +261,7 @@ def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts
         return torch.zeros(()), 0
     target = s.velocity[list(clip.frames)].to(out.velocity.device)
     err = ((out.velocity - target) ** 2).sum(-1)[keep.to(out.velocity.device)]  # [T_kept, ny, nx]
-    loss = err.mean() / model.scales.velocity_scale**2
+    loss = interior(err).mean() / model.scales.velocity_scale**2
     if not torch.isfinite(loss):
         raise NumericalError(f"training loss is not finite on clip {s.label}:{clip.start} ({state.n} people)",
                              "lower the learning rate or check the fields' units")
@@ -276,7 +283,7 @@ def batch_loss(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], 
     for err, it in zip(errs, items):
         if err is None:
             continue
-        loss = err.mean() / model.scales.velocity_scale**2
+        loss = interior(err).mean() / model.scales.velocity_scale**2
         if not torch.isfinite(loss):
             raise NumericalError(f"training loss is not finite on clip {it.series.label}:{it.clip.start} "
                                  f"({it.state.n} people)", "lower the learning rate or check the fields' units")
@@ -307,9 +314,9 @@ def errvel(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clip
         for d2 in all_d2:
             if d2 is None:
                 continue
-            losses.append(float(d2.mean()) / model.scales.velocity_scale**2)
-            c = BOUNDARY_CELLS if min(d2.shape[1:]) > 2 * BOUNDARY_CELLS else 0
-            errs.append(float(d2[:, c:d2.shape[1] - c, c:d2.shape[2] - c].mean()))
+            inner = interior(d2)
+            losses.append(float(inner.mean()) / model.scales.velocity_scale**2)
+            errs.append(float(inner.mean()))
     return float(np.mean(losses)) if losses else float("nan"), float(np.mean(errs)) if errs else float("nan")
 
 
