@@ -33,7 +33,7 @@ def register(app: typer.Typer) -> None:
         drop_frames: Annotated[float, typer.Option("--drop-frames", help="Share of training frames removed at "
                                                    "random (missing frames drop out of the loss).")] = 0.0,
         lr: Annotated[Optional[float], typer.Option("--lr", help="Adam learning rate (default: the variant's, "
-                                                    "1e-4).")] = None,
+                                                    "3e-3).")] = None,
         clips_per_epoch: Annotated[Optional[int], typer.Option("--clips-per-epoch", help="Clips per epoch.")] = None,
         device: Annotated[str, typer.Option("--device", help="cpu or cuda.")] = "cpu",
         seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same model).")] = 0,

@@ -55,7 +55,9 @@ class TrainConfig:
     """Attributes:
         clip_s: training clip length, s (paper: 60 frames at 50 fps = 1.2 s).
         batch: clips per optimiser step (paper: 4).
-        lr: Adam learning rate (paper: 1e-4), decayed as lr 0.9^(epoch / lr_decay_epochs).
+        lr: Adam learning rate, decayed as lr 0.9^(epoch / lr_decay_epochs). The paper's 1e-4 left
+            NN_eps / NN_k where they started in tens of steps (demo, `crowd`, 10 epochs of 8 clips:
+            validation Errvel 21.12 -> 21.12 at 1e-4, 20.95 at 1e-3, 20.80 at 3e-3).
         lr_decay_epochs: the 50 of 0.9^(epoch / 50).
         stages: share of the epochs for (deterministic terms, CVAE on their residual, joint);
             variants without the CVAE train the deterministic terms all along.
@@ -66,7 +68,7 @@ class TrainConfig:
 
     clip_s: float = 1.2
     batch: int = 4
-    lr: float = 1e-4
+    lr: float = 3e-3
     lr_decay_epochs: float = 50.0
     stages: tuple[float, float, float] = (0.5, 0.25, 0.25)
     max_substep_cfl: float = 0.25
