@@ -71,9 +71,9 @@ def test_missing_and_dropped_frames_leave_the_loss():
         series_from_fields(ds, drop_frames=1.0)
 
 
-def small_training(tmp_path: Path, epochs: int, *, resume=None, name="fluid", lr=0.1):
+def small_training(tmp_path: Path, epochs: int, *, resume=None, name="fluid", lr=0.1, grid: GridSpec = GRID):
     from dataclasses import replace
-    ds = drifting_blob(30)
+    ds = drifting_blob(30, grid=grid)
     tr = series_from_fields(ds.isel(time=slice(0, 20)), label="train")
     va = series_from_fields(ds.isel(time=slice(20, 30)), label="val")
     v = load_variant(name)
@@ -83,7 +83,8 @@ def small_training(tmp_path: Path, epochs: int, *, resume=None, name="fluid", lr
 
 
 def test_a_few_epochs_lower_the_validation_loss(tmp_path):
-    ck = small_training(tmp_path, 4)
+    # A grid whose interior (the cells the loss and Errvel score, BOUNDARY_CELLS in) holds the blob.
+    ck = small_training(tmp_path, 4, grid=GridSpec(x0=-3.0, y0=0.0, dx=1.0, nx=16, ny=12))
     val = [r["val_loss"] for r in ck.history]
     assert min(val[1:]) < val[0]
     assert ck.best_val == min(val)
@@ -232,3 +233,15 @@ def test_the_split_trained_with_is_saved_in_the_model(tmp_path):
     assert rec.kind == "files" and [(p.name, p.role, p.stop) for p in rec.parts] == [
         ("run0.nc", "train", 20), ("run1.nc", "val", 25), ("run2.nc", "test", 30)]
     assert rec.fitted(hash_file(paths[2])) == []  # the test run was never seen
+
+
+def test_training_steps_reach_every_layer_of_eps_and_k_nets(tmp_path):
+    """The heads start at zero (factor 1): the first step moves them, the next ones every layer behind."""
+    ck = small_training(tmp_path, 2, name="crowd", lr=1e-3)
+    torch.manual_seed(3)
+    init = CrowdMPM(load_variant("crowd"), ck.scales).state_dict()
+    last = ck.last["weights"]
+    nets = [k for k in init if k.startswith(("eps_net.", "k_net."))]
+    assert any(k.startswith("eps_net.") for k in nets) and any(k.startswith("k_net.") for k in nets)
+    unmoved = [k for k in nets if torch.equal(init[k], last[k])]
+    assert not unmoved, f"parameters no step changed: {unmoved}"
