@@ -59,7 +59,7 @@ def test_batched_loss_and_gradient_are_the_per_clip_sum(name):
         assert n > 0
         per_clip = per_clip + loss
     per_clip.backward()
-    g_ref = [p.grad.clone() for p in model.parameters()]
+    g_ref = [None if p.grad is None else p.grad.clone() for p in model.parameters()]  # None: unused here (goal)
 
     model.zero_grad()
     batched, count = batch_loss(model, [s], [scene], clips, opts=opts, seeds=seeds, residual=False)
@@ -67,8 +67,10 @@ def test_batched_loss_and_gradient_are_the_per_clip_sum(name):
     batched.backward()
     assert float(batched.detach()) == pytest.approx(float(per_clip.detach()), rel=1e-4)
     for g, r in zip((p.grad for p in model.parameters()), g_ref):
-        assert torch.allclose(g, r, rtol=1e-3, atol=1e-6 * float(r.abs().max()) + 1e-9)
-    assert any(float(r.abs().max()) > 0 for r in g_ref)  # the gradient is not trivially zero
+        assert (g is None) == (r is None)
+        if r is not None:
+            assert torch.allclose(g, r, rtol=1e-3, atol=1e-6 * float(r.abs().max()) + 1e-9)
+    assert any(r is not None and float(r.abs().max()) > 0 for r in g_ref)  # the gradient is not trivially zero
 
 
 def test_tiled_run_keeps_each_copy_to_itself():

@@ -39,7 +39,7 @@ def test_every_variant_config_loads_and_counts_parameters():
     assert available_variants() == ["crowd", "crowd-active", "fluid", "fluid-learned", "full"]
     counts = {name: CrowdMPM(load_variant(name), DataScales(radius=1.0, velocity_scale=1.0)).n_params
               for name in available_variants()}
-    assert counts["fluid"] == 1
+    assert counts["fluid"] == 1  # one eps; the goal relaxation stays as set (goal = "fixed")
     assert counts["fluid"] < counts["fluid-learned"] < counts["crowd"] < counts["crowd-active"] < counts["full"]
 
 
@@ -245,3 +245,31 @@ def test_training_steps_reach_every_layer_of_eps_and_k_nets(tmp_path):
     assert any(k.startswith("eps_net.") for k in nets) and any(k.startswith("k_net.") for k in nets)
     unmoved = [k for k in nets if torch.equal(init[k], last[k])]
     assert not unmoved, f"parameters no step changed: {unmoved}"
+
+
+def test_the_goal_relaxation_is_learned_and_old_checkpoints_keep_its_fixed_values(tmp_path):
+    """Variants above `fluid` learn 1/tau and a desired-speed factor; weights saved without them load
+    with the fixed values (w / tau = GOAL_WEIGHT / GOAL_TAU, factor 1), and other missing weights are refused."""
+    import math
+
+    from crowdflow.errors import BadInput
+    from crowdflow.learn.checkpoint import load_weights
+    from crowdflow.learn.model import GOAL_PARAMETERS, GOAL_TAU, GOAL_WEIGHT
+
+    scales = DataScales(radius=1.0, velocity_scale=1.0)
+    crowd = CrowdMPM(load_variant("crowd"), scales)
+    assert {id(p) for p in crowd.goal_parameters()} <= {id(p) for p in crowd.deterministic_parameters()}
+    assert len(crowd.goal_parameters()) == 2 and not CrowdMPM(load_variant("fluid"), scales).goal_parameters()
+    assert float(crowd.goal_rate.detach()) == pytest.approx(GOAL_WEIGHT / GOAL_TAU)
+    old = {k: v for k, v in crowd.state_dict().items() if k not in GOAL_PARAMETERS}
+    fresh = CrowdMPM(load_variant("crowd"), scales)
+    with torch.no_grad():
+        fresh.log_goal_rate.fill_(0.0)
+    load_weights(fresh, old)
+    assert float(fresh.log_goal_rate) == 0.0  # missing: left as the module has it (built with the fixed rate)
+    load_weights(fresh, crowd.state_dict())
+    assert float(fresh.log_goal_rate) == pytest.approx(math.log(GOAL_WEIGHT / GOAL_TAU))
+    broken = dict(old)
+    broken.pop(next(iter(broken)))
+    with pytest.raises(BadInput, match="do not fit its variant"):
+        load_weights(fresh, broken)

@@ -74,7 +74,7 @@ class Checkpoint:
     def model(self, grid: GridSpec | None = None) -> CrowdMPM:
         """The model with the best weights, to run on `grid` (default: the training grid)."""
         m = CrowdMPM(self.variant, self.scales)
-        m.load_state_dict(self.weights)
+        load_weights(m, self.weights)
         if self.desired_speed is not None:
             grid = grid or self.grid
             m.set_desired_speed(grid, self.desired_speed if same_grid(grid, self.grid) else
@@ -189,3 +189,15 @@ def _from_dict(data: dict[str, Any], path: Path) -> Checkpoint:
                     best_epoch=data["best_epoch"], best_val=data["best_val"], history=data["history"],
                     train_params=data.get("train_params", {}), versions=data.get("versions", {}),
                     split=data.get("split"), px_per_m=data.get("px_per_m"))
+
+
+def load_weights(model: CrowdMPM, weights: dict) -> None:
+    """Load a state dict; one saved before the goal relaxation was learned keeps its fixed rate and speed."""
+    from crowdflow.learn.model import GOAL_PARAMETERS
+
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    bad = [k for k in missing if k not in GOAL_PARAMETERS]
+    if bad or unexpected:
+        raise BadInput(f"the model file's weights do not fit its variant {model.variant.name!r} "
+                       f"(missing {bad[:3]}, unexpected {list(unexpected)[:3]})",
+                       "retrain it with `crowdflow train` (the file is damaged or from another version)")

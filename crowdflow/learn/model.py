@@ -11,13 +11,14 @@ CVAE residual m * velocity_scale * x^ (eq. 14).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
-from crowdflow.learn.variants import EPS_GLOBAL, Variant
+from crowdflow.learn.variants import EPS_GLOBAL, GOAL_LEARNED, Variant
 from crowdflow.mpm.neighbours import apart, neighbour_pairs, tile_span
 from crowdflow.mpm.params import REPULSION, STRESS, MaterialParams
 from crowdflow.mpm.scene import Scene
@@ -37,6 +38,11 @@ from crowdflow.nn.eps_k import ParticleParameterNet
 # for everyone (the crowd's RMS speed) and w 0.03 the test Errvel was 36.
 GOAL_WEIGHT = 0.3
 GOAL_TAU = 0.02  # s
+# The relaxation rate w / tau and a factor on the desired speed are learned (log-parameters, starting at the values
+# above and 1): the social force model's (v0 e - v) / tau with tau and v0 fitted to the scene, on their own
+# Adam rate (the networks' rate moves a log-scalar by ~1e-3 per step).
+GOAL_PARAMETERS = ("log_goal_rate", "log_goal_speed")
+GOAL_LR = 0.02
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -79,6 +85,13 @@ class CrowdMPM(nn.Module):
         self.k_net = ParticleParameterNet(variant.k_net) if variant.repulsion else None
         self.alpha_net = AlphaNet(variant.alpha_net) if variant.alignment else None
         self.cvae = ResidualCVAE(variant.cvae) if variant.residual else None
+        goal = {"log_goal_rate": torch.tensor(math.log(GOAL_WEIGHT / GOAL_TAU)),  # log(1/tau), tau in s
+                "log_goal_speed": torch.zeros(())}  # log of the factor on the desired speed field
+        for name, value in goal.items():
+            if variant.goal == GOAL_LEARNED:
+                setattr(self, name, nn.Parameter(value))
+            else:
+                self.register_buffer(name, value, persistent=False)
         self.desired_speed: tuple | None = None  # (grid, [ny * nx] speed) of the goal force, see set_desired_speed
 
     def set_desired_speed(self, grid, speed) -> None:
@@ -104,7 +117,16 @@ class CrowdMPM(nn.Module):
     def deterministic_parameters(self) -> list[nn.Parameter]:
         mods = [self.eps_net, self.k_net, self.alpha_net]
         out = [self.log_eps] if self.log_eps is not None else []
-        return out + [p for m in mods if m is not None for p in m.parameters()]
+        return out + [p for m in mods if m is not None for p in m.parameters()] + self.goal_parameters()
+
+    def goal_parameters(self) -> list[nn.Parameter]:
+        """The goal relaxation's learned log-rate and log speed factor (used where the scene has the goal force)."""
+        return [getattr(self, name) for name in GOAL_PARAMETERS] if self.variant.goal == GOAL_LEARNED else []
+
+    @property
+    def goal_rate(self) -> torch.Tensor:
+        """1 / tau of the goal relaxation (s-1)."""
+        return torch.exp(self.log_goal_rate)
 
     def residual_parameters(self) -> list[nn.Parameter]:
         return list(self.cvae.parameters()) if self.cvae is not None else []
@@ -148,7 +170,8 @@ class CrowdMPM(nn.Module):
             k = torch.zeros((), dtype=dtype, device=dev)
         return MaterialParams(eps=eps, k=k, r_a=torch.tensor(m.r_a_factor * r, dtype=dtype, device=dev),
                               r_b=torch.tensor(m.r_b_factor * r, dtype=dtype, device=dev), gamma=m.gamma,
-                              desired_speed=self.desired_speed_at(state.x), goal_weight=GOAL_WEIGHT, goal_tau=GOAL_TAU,
+                              desired_speed=self.desired_speed_at(state.x) * torch.exp(self.log_goal_speed.to(dtype)),
+                              goal_weight=self.goal_rate.to(dtype), goal_tau=1.0,
                               terms=(STRESS, REPULSION) if self.k_net is not None else (STRESS,))
 
     def grid_forces(self, *, residual: bool, generator: torch.Generator | None) -> list:

@@ -91,7 +91,7 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
     with torch.no_grad():
         state = estimate_state(model, fields, scene, end_frame=start, k=a.k, gain=a.gain,
                                final_iterations=a.final_iterations, fill=a.fill, radius=ck.scales.radius,
-                               threshold=threshold, seed=seed, ref_mass=ref)
+                               threshold=threshold, seed=seed, ref_mass=ref, settle_iterations=a.settle)
         if state.n == 0:
             raise BadInput(f"frame {start} (t = {t0:g} s) shows no crowd to start from",
                            "pick a --start where the fields have people")

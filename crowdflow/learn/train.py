@@ -26,10 +26,10 @@ import numpy as np
 import torch
 
 from crowdflow.errors import BadInput, NumericalError
-from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
+from crowdflow.learn.checkpoint import Checkpoint, load_weights, save_checkpoint
 from crowdflow.learn.batch import Item, batch_errors
 from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, velocity_scale
-from crowdflow.learn.model import CrowdMPM, DataScales, observe, rollout
+from crowdflow.learn.model import GOAL_LR, CrowdMPM, DataScales, observe, rollout
 from crowdflow.learn.assimilate import ASSIMILATION_KEY, Assimilation, estimate_state
 from crowdflow.learn.sampling import sample_entries
 from crowdflow.learn.variants import Variant
@@ -438,14 +438,16 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     if opts.scene is not None and GOAL in opts.scene.body_forces:
         speed = resume.desired_speed if resume is not None and resume.desired_speed else mean_speed(train_series)
         model.set_desired_speed(grid, speed)
-    optimiser = torch.optim.Adam(model.parameters(), lr=variant.train.lr)
+    goal = {id(p) for p in model.goal_parameters()}
+    optimiser = torch.optim.Adam([{"params": [p for p in model.parameters() if id(p) not in goal]},
+                                  {"params": model.goal_parameters(), "lr": GOAL_LR}], lr=variant.train.lr)
     decay = variant.train.lr_decay_epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda e: 0.9 ** (e / decay))
     ck = resume or make_checkpoint(model, grid, opts)
     start_epoch = 0
     if resume is not None:
-        model.load_state_dict(resume.last["weights"] if resume.last else resume.weights)
-        if resume.last:
+        load_weights(model, resume.last["weights"] if resume.last else resume.weights)
+        if resume.last and len(resume.last["optimiser"]["param_groups"]) == len(optimiser.param_groups):
             optimiser.load_state_dict(resume.last["optimiser"])
             scheduler.load_state_dict(resume.last["scheduler"])
         start_epoch = resume.epoch + 1

@@ -28,6 +28,8 @@ from crowdflow.nn.eps_k import ParticleNetConfig
 
 EPS_GLOBAL = "global"
 EPS_LEARNED = "learned"
+GOAL_FIXED = "fixed"  # the goal relaxation's rate and desired speed as set (crowdflow.learn.model.GOAL_*)
+GOAL_LEARNED = "learned"  # both learned (log-scalars) where the scene has the goal force
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -87,6 +89,8 @@ class Variant:
         repulsion: exponential resistance with k from NN_k (eq. 10-11).
         alignment: NN_alpha's alignment force (eq. 13).
         residual: the CVAE's stochastic residual (eq. 14).
+        goal: `learned` (the goal relaxation's rate 1/tau and a factor on its desired speed are learned)
+            or `fixed` (as set in crowdflow.learn.model).
     """
 
     name: str
@@ -95,6 +99,7 @@ class Variant:
     repulsion: bool = False
     alignment: bool = False
     residual: bool = False
+    goal: str = GOAL_LEARNED
     material: MaterialConfig = field(default_factory=MaterialConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eps_net: ParticleNetConfig = field(default_factory=ParticleNetConfig)
@@ -157,6 +162,8 @@ def variant_from_dict(data: dict[str, Any], *, where: str = "model config") -> V
             raise BadInput(f"{where}: {key} must be true or false, not {data[key]!r}")
     if data.get("eps", EPS_LEARNED) not in (EPS_GLOBAL, EPS_LEARNED):
         raise BadInput(f"{where}: eps = {data['eps']!r}", f"use \"{EPS_GLOBAL}\" or \"{EPS_LEARNED}\"")
+    if data.get("goal", GOAL_LEARNED) not in (GOAL_FIXED, GOAL_LEARNED):
+        raise BadInput(f"{where}: goal = {data['goal']!r}", f"use \"{GOAL_FIXED}\" or \"{GOAL_LEARNED}\"")
     variant = Variant(**data, **sections)
     m = variant.material
     if not (m.r_b_factor > m.r_a_factor > 0):

@@ -28,6 +28,12 @@ from crowdflow.mpm.params import CENTRIPETAL, GOAL
 
 NEAR_WALL_CELLS = 1.5  # a particle within 0.71 dx of its nearest node moves < 0.5 dx: 1.21 + margin
 CHUNK = 65_536  # points per shapely call while rasterising
+# Eq. 4 acts at the nodes inside walls only (0 cells of band): the particles' wall projection keeps people
+# out, and a node beside a wall carries the people walking along it. On the demo's validation frames a
+# force-free step from a state whose P2G matches its frame (0.13 (px/s)^2) moved it 4.67 off that frame with a
+# band of 1 cell and 2.04 with none (the P2G -> G2P round trip alone: 1.25); a trained model's Errvel at the
+# first predicted frame fell from 4.81 to 3.81 and at 2 s from 10.1 to 9.4. A one-cell door stays open.
+WALL_BAND_CELLS = 0.0
 NO_WALL = 1e30  # |signed distance| where a scene has no walls (walkable everywhere)
 BODY_FORCES = (GOAL, CENTRIPETAL)
 GOAL_MODES = ("straight", "path")
@@ -160,7 +166,7 @@ class Scene:
 
     @classmethod
     def build(cls, grid: GridSpec, *, walkable=None, obstacles=(), exits=(), goals=(), centre=None,
-              body_forces=(), goal: str = "straight", band_cells: float = 1.0, dtype=torch.float32,
+              body_forces=(), goal: str = "straight", band_cells: float = WALL_BAND_CELLS, dtype=torch.float32,
               device=None) -> Scene:
         """Rasterise the geometry onto the grid.
 
@@ -174,7 +180,8 @@ class Scene:
             body_forces: which body forces apply: any of `goal`, `centripetal`.
             goal: the goal direction: `straight` (to the nearest goal point) or `path` (along the
                 shortest walkable path, crowdflow.mpm.navigation; straight where no path exists).
-            band_cells: eq. 4 acts at nodes closer than this many cells to a wall (or inside it).
+            band_cells: eq. 4 acts at nodes closer than this many cells to a wall, and inside it
+                (default `WALL_BAND_CELLS`).
         """
         body_forces = tuple(body_forces)
         bad = [b for b in body_forces if b not in BODY_FORCES]
