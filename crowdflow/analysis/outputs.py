@@ -5,11 +5,14 @@ The stage itself is crowdflow.stages.analyze.
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
 import xarray as xr
 
+from crowdflow.analysis.overview import (FIGURE_FILE, SERIES_FILE, draw_summary, peak_map, peak_series, save_figure,
+                                         write_series_csv)
 from crowdflow.analysis.quantities import space_units
 from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, robust_limits, video_frames,
                                        video_size, write_png)
@@ -51,20 +54,62 @@ def _style(da: xr.DataArray) -> MapStyle:
                     threshold_label=units)
 
 
+def scene_line(analysis: xr.Dataset, width: int = 110) -> str:
+    """What the maps are of: the file's title (a simulated scene as edited), else its source; wrapped."""
+    text = str(analysis.attrs.get(N.ATTR_TITLE) or analysis.attrs.get(N.ATTR_SOURCE) or "")
+    return "\n".join(textwrap.wrap(text, width)) if text else ""
+
+
+def map_frames(analysis: xr.Dataset, n: int, *, over: Path | None = None) -> np.ndarray:
+    """[n] the frame index of each time step (the step index for a prediction, which has none)."""
+    frames = analysis[N.COORD_FRAME].values if N.COORD_FRAME in analysis.coords else np.arange(n)
+    if over is None and (len(np.unique(frames)) < len(frames) or (frames < 0).any()):
+        frames = np.arange(n)  # predictions carry no frame index: number the maps by step
+    return frames
+
+
+def check_every(every: int) -> int:
+    """BadInput unless `every` (render every Nth time step) is a whole number >= 1."""
+    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
+        raise BadInput(f"--every {every!r} must be a whole number >= 1", "e.g. --every 5 draws every 5th frame")
+    return int(every)
+
+
+def write_summary(analysis: xr.Dataset, *, out_dir: Path, name: str) -> tuple[str, str]:
+    """The summary figure of the variable `name` (peak map, peak and share above the danger level over
+    time, every time step) and its series as CSV; returns their file names."""
+    da = analysis[name]
+    style = _style(da)
+    frames = map_frames(analysis, da.shape[0])
+    series = peak_series(da.values, time=analysis[N.DIM_TIME].values, frame=frames, signed=style.signed,
+                         threshold=style.threshold)
+    write_series_csv(out_dir / SERIES_FILE, series, name=name, units=str(da.attrs.get("units", "")).replace(" ", "_"))
+    grid = grid_of(analysis)
+    extent = (grid.x0, grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx, grid.y0)
+    title = scene_line(analysis)
+    fig = draw_summary(peak_map(da.values, signed=style.signed), series, style=style, extent=extent,
+                       space_units=space_units(analysis), title=f"{title}\n{name}" if title else name)
+    save_figure(fig, out_dir / FIGURE_FILE)
+    return FIGURE_FILE, SERIES_FILE
+
+
 def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, over: Path | None,
-                name: str) -> list[str]:
-    """PNG per time step and/or one MP4 of the variable `name`; returns the PNG file names."""
+                name: str, every: int = 1) -> list[str]:
+    """PNG per time step and/or one MP4 of the variable `name`, every `every`-th step (the MP4 at
+    fps / every, so it plays in real time); returns the PNG file names."""
+    every = check_every(every)
     da = analysis[name]
     grid = grid_of(analysis)
-    renderer = MapRenderer(grid=grid, style=_style(da), space_units=space_units(analysis))
-    frames = analysis[N.COORD_FRAME].values if N.COORD_FRAME in analysis.coords else np.arange(da.shape[0])
-    if over is None and (len(np.unique(frames)) < len(frames) or (frames < 0).any()):
-        frames = np.arange(da.shape[0])  # predictions carry no frame index: number the maps by step
+    scene = scene_line(analysis)
+    frames = map_frames(analysis, da.shape[0], over=over)
     times = analysis[N.DIM_TIME].values
+    renderer = MapRenderer(grid=grid, style=_style(da), space_units=space_units(analysis),
+                           title=frame_title(name, float(times[0]), int(frames[0]), scene=scene))
+    steps = np.arange(0, da.shape[0], every)
     if over is not None and ((frames < 0).any() or (np.diff(frames) < 0).any()):
         raise BadInput("--over needs fields whose time steps are video frames (a prediction's are not)",
                        "draw predictions without --over, or analyse the observed fields.nc over the video")
-    background = video_frames(over, frames) if over is not None else None
+    background = video_frames(over, frames[steps]) if over is not None else None
     extent = None
     if over is not None:
         w, h = video_size(over)
@@ -72,14 +117,14 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
         extent = (0.0, w * per_px, h * per_px, 0.0)  # the video's pixels in the fields' space units
     written: list[str] = []
     fps = frame_rate(analysis)
-    writer = Mp4Writer(out_dir / VIDEO_FILE, fps) if video else None
+    writer = Mp4Writer(out_dir / VIDEO_FILE, fps / every) if video else None
     try:
         with progress("frames") as bar:
-            task = bar.add_task(f"maps of {name}", total=da.shape[0])
-            for t in range(da.shape[0]):
+            task = bar.add_task(f"maps of {name}", total=len(steps))
+            for t in steps:
                 bg = next(background) if background is not None else None
-                rgb = renderer.frame(da.values[t], title=frame_title(name, float(times[t]), int(frames[t])),
-                                     background=bg, background_extent=extent)
+                title = frame_title(name, float(times[t]), int(frames[t]), scene=scene)
+                rgb = renderer.frame(da.values[t], title=title, background=bg, background_extent=extent)
                 if png:
                     fname = f"{name}_{int(frames[t]):05d}.png"
                     write_png(out_dir / fname, rgb)

@@ -67,17 +67,20 @@ class MapRenderer:
         space_units: axis unit.
         width_px: figure width in pixels.
         alpha: opacity of the map over a background.
+        extent: (x_left, x_right, y_bottom, y_top) of the map in space units (default: the grid's).
+        title: a title as long as the frames' (lays out room for its lines).
     """
 
     def __init__(self, *, grid: GridSpec, style: MapStyle, space_units: str, width_px: int = 960,
-                 alpha: float = 0.6) -> None:
+                 alpha: float = 0.6, extent: tuple[float, float, float, float] | None = None,
+                 title: str = "quantity  t = 0.00 s  frame 0") -> None:
         self.grid, self.style, self.alpha = grid, style, alpha
         aspect = grid.ny / grid.nx
         w_in = width_px / 100
         self.fig = Figure(figsize=(w_in, max(2.0, w_in * aspect * 0.82 + 0.6)), dpi=100)
         FigureCanvasAgg(self.fig)
         self.ax = self.fig.add_subplot(1, 1, 1)
-        self.extent = (grid.x0, grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx, grid.y0)
+        self.extent = extent or (grid.x0, grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx, grid.y0)
         norm = Normalize(vmin=style.vmin, vmax=style.vmax)
         self.image = self.ax.imshow(np.zeros(grid.shape), cmap=DIVERGING if style.signed else SEQUENTIAL,
                                     norm=norm, extent=self.extent, interpolation="nearest", zorder=1)
@@ -86,7 +89,7 @@ class MapRenderer:
         cbar.set_label(style.label)
         self.ax.set_xlabel(f"x ({space_units})")
         self.ax.set_ylabel(f"y ({space_units}, down)")
-        self.title = self.ax.set_title("quantity  t = 0.00 s  frame 0")
+        self.title = self.ax.set_title(title, fontsize=10)
         if style.threshold is not None:
             self.ax.text(1.0, 1.01, f"outlined: > {style.threshold:g} {style.threshold_label}".rstrip(),
                          transform=self.ax.transAxes, ha="right", va="bottom", fontsize=9, color="#007c8a")
@@ -186,6 +189,8 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
         raise BadInput(f"cannot write {path}", "check that the folder is writable")
 
 
-def frame_title(name: str, time_s: float, frame: int) -> str:
-    return f"{name}   t = {time_s:.2f} s   frame {frame}"
+def frame_title(name: str, time_s: float, frame: int, scene: str = "") -> str:
+    """`name   t = ... s   frame ...`, under a line naming the scene where given."""
+    line = f"{name}   t = {time_s:.2f} s   frame {frame}"
+    return f"{scene}\n{line}" if scene else line
 

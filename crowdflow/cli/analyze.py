@@ -23,6 +23,8 @@ def analyze_command(
                                                    "into this folder.", show_default=False)] = None,
     png: Annotated[bool, typer.Option("--png", help="A colour map per time step (PNG).")] = False,
     video: Annotated[bool, typer.Option("--video", help="An MP4 of the maps.")] = False,
+    every: Annotated[int, typer.Option("--every", help="Draw the PNGs and MP4 of every Nth time step only "
+                                       "(summary.png always uses every step).")] = 1,
     over: Annotated[Optional[Path], typer.Option("--over", help="Draw the maps over this source video "
                                                  "(implies --video).", show_default=False)] = None,
     model: Annotated[Optional[Path], typer.Option("--model", help="model.pt whose rollout gives the stress.",
@@ -49,7 +51,7 @@ def analyze_command(
     from crowdflow.stages import analyze as stage
     from crowdflow.stages import run
 
-    params = stage.Params(quantity=quantity, png=png, video=video, prediction=prediction, radius=radius,
+    params = stage.Params(quantity=quantity, png=png, video=video, every=every, prediction=prediction, radius=radius,
                           px_per_m=px_per_m, density_threshold=density_threshold,
                           pressure_threshold=pressure_threshold, pressure_radius_m=pressure_radius)
     result = run(stage.SPEC, {"fields": fields, "over": over, "model": model}, params,

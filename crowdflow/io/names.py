@@ -27,6 +27,7 @@ ATTR_FPS = "fps"
 ATTR_UNITS = "units"
 ATTR_SPACE_UNITS = "space_units"
 ATTR_SOURCE = "source"
+ATTR_TITLE = "title"  # CF global attribute: what the file holds (a simulated scene as edited)
 ATTR_MASK = "mask"
 ATTR_PX_PER_M = "px_per_m"
 ATTR_ORIGIN = "origin"  # (x0, y0) of the gridded region, in space units

@@ -86,7 +86,8 @@ def summarise(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, *, people: int, 
     alive_end = int(np.asarray(rec.alive[-1]).sum())
     left = int(np.isfinite(rec.left_time).sum())
     return {
-        "scene": cfg.name, "people": people, "entering": entering, "left": left, "in_scene_at_end": alive_end,
+        "scene": cfg.name, "description": cfg.description,
+        "exit_widths": {e.name: e.width for e in cfg.geometry.exits}, "people": people, "entering": entering, "left": left, "in_scene_at_end": alive_end,
         "left_elsewhere": int((rec.exit_of == -2).sum()),
         "exits": [asdict(f) for f in exit_flows(rec, cfg, grid)],
         "peak_density": peak_of(density, grid, times), "peak_stress": peak_of(stress, grid, times),
@@ -123,10 +124,15 @@ def write_people(rec: SimRecord, path: Path) -> None:
                comments="", fmt=("%d", "%d", "%.3f", "%.4f", "%.4f", "%.4f", "%.4f", "%.5g"))
 
 
+def scene_title(cfg: SceneConfig) -> str:
+    """What a run's maps and files are titled with: the scene's name and its description as edited."""
+    return f"{cfg.name}: {cfg.description}" if cfg.description else cfg.name
+
+
 def write_fields_nc(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, path: Path, params: dict) -> None:
     times = np.asarray(rec.time, dtype=np.float64)
     ds = make_fields(grid=grid, time=times, fps=cfg.fps, space_units="m", source=f"crowdflow simulate {cfg.name}",
-                     params=params, mask="people", u=np.asarray(rec.u), v=np.asarray(rec.v_grid),
+                     params=params, mask="people", attrs={N.ATTR_TITLE: scene_title(cfg)}, u=np.asarray(rec.u), v=np.asarray(rec.v_grid),
                      mass=np.asarray(rec.mass), density=np.asarray(rec.density))
     ds[N.VAR_STRESS] = ((N.DIM_TIME, N.DIM_Y, N.DIM_X), np.asarray(rec.stress_grid, dtype=np.float32),
                         {"long_name": "crowd-material stress (2D pressure, volume-weighted)", "units": STRESS_UNITS})
@@ -159,7 +165,7 @@ class SceneRenderer:
                                       edgecolors="none")
         cb = self.fig.colorbar(self.people, ax=self.ax, fraction=0.04, pad=0.02)
         cb.set_label(f"stress ({STRESS_UNITS})")
-        self.ax.set_title(cfg.description or cfg.name, fontsize=10)
+        self.ax.set_title(scene_title(cfg), fontsize=10)
         self.fig.tight_layout()
         self.radius = cfg.radius
         self.background = None  # the figure without people and title, drawn once (blitting)

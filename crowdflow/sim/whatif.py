@@ -41,14 +41,36 @@ class WhatIf:
 
 
 def apply_what_if(cfg: SceneConfig, what: WhatIf) -> SceneConfig:
-    """The scene with the edits applied (each checked: a bad edit is one BadInput)."""
+    """The scene with the edits applied (each checked: a bad edit is one BadInput), its description
+    rewritten to describe the edited scene (see `edited_description`)."""
+    before = cfg
     if what.exit_width is not None:
         cfg = with_exit_width(cfg, what.exit_width, name=what.exit_name)
     for wkt, radius in what.obstacles:
         cfg = with_obstacle(cfg, wkt, radius=radius)
     if what.events:
         cfg = cfg.replace(events=cfg.events + tuple(parse_event(e) for e in what.events))
-    return cfg
+    return cfg.replace(description=edited_description(before, cfg, what))
+
+
+def edited_description(before: SceneConfig, after: SceneConfig, what: WhatIf) -> str:
+    """The scene's description as edited: an exit width it names (`1.2 m`) becomes the new one, and a
+    `what-if:` clause lists the edits, e.g. "hall evacuation through a 2 m exit (what-if: exit 2 m wide,
+    was 1.2 m)". The unedited description where there are no edits."""
+    text = before.description or before.name
+    edits = []
+    old = {e.name: e.width for e in before.geometry.exits}
+    for e in after.geometry.exits:
+        w0, w1 = old.get(e.name), e.width
+        if w0 is None or w1 is None or abs(w1 - w0) < 1e-9:
+            continue
+        text = text.replace(f"{w0:g} m", f"{w1:g} m")
+        which = f"exit {e.name}" if len(after.geometry.exits) > 1 else "exit"
+        edits.append(f"{which} {w1:g} m wide, was {w0:g} m")
+    edits += [f"obstacle r {r:g} m at {wkt}" if wkt.lstrip().upper().startswith("POINT") else f"obstacle {wkt}"
+              for wkt, r in what.obstacles]
+    edits += [f"event {e}" for e in what.events]
+    return f"{text} (what-if: {'; '.join(edits)})" if edits else text
 
 
 def model_params(model_path: Path, cfg: SceneConfig, material: Material, device=None):

@@ -1,7 +1,9 @@
 """`analyze`: fields.nc or prediction.nc in, analysis.nc out (+ PNG maps, MP4; crowdflow.analysis).
 
 Quantities: curl, divergence, speed, density, crowd pressure, stress (from a model's rollout
-where `model` is given). `-o DIR` receives analysis.nc and every map.
+where `model` is given). Every run writes summary.png (the peak map, the peak and the share of
+cells above the danger level over time, from every time step) and summary.csv (those series);
+the per-frame maps may be thinned to every Nth step. `-o DIR` receives analysis.nc and every map.
 """
 
 from __future__ import annotations
@@ -10,12 +12,15 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from crowdflow.analysis.outputs import open_any_fields, primary_variable, print_peaks, render_maps
+from crowdflow.analysis.outputs import (check_every, open_any_fields, primary_variable, print_peaks, render_maps,
+                                        write_summary)
+from crowdflow.analysis.overview import FIGURE_FILE, SERIES_FILE
 from crowdflow.analysis.quantities import AnalysisOptions, analyze_fields, check_quantity
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.errors import BadInput
 from crowdflow.io.fields import write_fields
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
+from crowdflow.ui import say
 
 ANALYSIS_FILE = "analysis.nc"
 VIDEO_FILE = "analysis.mp4"
@@ -28,6 +33,7 @@ class Params:
     Attributes:
         quantity: divergence, curl, speed, density, pressure or stress.
         png, video: a colour map per time step (PNG) / an MP4 of the maps (`over` implies video).
+        every: draw the PNGs and the MP4 of every Nth time step only (the summary uses them all).
         prediction: without a fields input, take the latest `predict` artifact instead of `grid`.
         radius, px_per_m, density_threshold, pressure_threshold, pressure_radius_m: see AnalysisOptions.
     """
@@ -35,6 +41,7 @@ class Params:
     quantity: str = "divergence"
     png: bool = False
     video: bool = False
+    every: int = 1
     prediction: bool = False
     radius: float | None = None
     px_per_m: float | None = None
@@ -44,6 +51,7 @@ class Params:
 
     def __post_init__(self) -> None:
         check_quantity(self.quantity)
+        check_every(self.every)
 
     def options(self) -> AnalysisOptions:
         return AnalysisOptions(radius=self.radius, px_per_m=self.px_per_m, density_threshold=self.density_threshold,
@@ -59,11 +67,13 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
         stress = stress_of_model_rollout(ds, Path(ctx.inputs["model"]))
     analysis = analyze_fields(ds, p["quantity"], AnalysisOptions(**p["options"]), stress=stress)
     write_fields(analysis, ctx.output(ANALYSIS_FILE))
+    name = primary_variable(p["quantity"])
+    write_summary(analysis, out_dir=ctx.out_dir, name=name)
     pngs: list[str] = []
     if p["png"] or p["video"]:
         pngs = render_maps(analysis, out_dir=ctx.out_dir, png=p["png"], video=p["video"],
                            over=Path(ctx.inputs["over"]) if "over" in ctx.inputs else None,
-                           name=primary_variable(p["quantity"]))
+                           name=name, every=p["every"])
     return {"png": pngs, "video": VIDEO_FILE if p["video"] else None}
 
 
@@ -81,16 +91,18 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
         if inputs.get(name) is not None:
             cache_inputs[name] = FileInput(Path(inputs[name]))
     cache_params = {"quantity": params.quantity, "png": bool(params.png), "video": bool(params.video),
-                    "options": params.options().to_params()}
+                    "every": int(params.every), "options": params.options().to_params()}
     return Prepared(inputs=cache_inputs, params=cache_params, label=f"{params.quantity} {label_of(fields)}".strip())
 
 
 def show(result: StageResult) -> None:
-    """Where and when the analysed quantity peaks."""
+    """Where and when the analysed quantity peaks, and where its summary figure is."""
     print_peaks(result.output(ANALYSIS_FILE), quantity=result.entry.manifest["params"]["quantity"])
+    say(f"{'':<9}summary: {result.output(FIGURE_FILE)} (series: {SERIES_FILE})")
 
 
-SPEC = StageSpec(stage=Stage(name="analyze", version=1, fn=_compute, outputs=(ANALYSIS_FILE,)), params=Params,
+SPEC = StageSpec(stage=Stage(name="analyze", version=2, fn=_compute, outputs=(ANALYSIS_FILE, FIGURE_FILE, SERIES_FILE)),
+                 params=Params,
                  slots=(Slot("fields", upstream=("grid",), hint="run `crowdflow grid` first, or pass FIELDS.nc"),
                         Slot("over", required=False), Slot("model", required=False)),
                  prepare=_prepare, folder_output=True,
