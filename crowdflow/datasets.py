@@ -14,8 +14,10 @@ source checkout's `data/` (an editable install), `./data` in the working directo
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -308,3 +310,128 @@ def list_datasets() -> list[DatasetStatus]:
         ds = load_dataset(name)
         out.append(DatasetStatus(ds, len(ds.files) - len(ds.missing()), len(ds.files)))
     return out
+
+
+# --- a user's own video as a dataset (`crowdflow datasets add`) -----------------------------------
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+DEFAULT_RADIUS_M = 0.2  # a body's radius (m)
+DEFAULT_RADIUS_PX = 10.0  # where the scale is unknown (as `train` without one)
+
+
+def user_dataset_path(name: str) -> Path:
+    """Where `datasets add` writes the config of `name`: the user config folder's datasets/NAME.toml."""
+    return resources.user_config_dir() / "datasets" / f"{name}{resources.SUFFIX}"
+
+
+def _positive(value: float | None, what: str, example: str) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+        raise BadInput(f"{what} {value!r} must be a number > 0", f"e.g. {what} {example}")
+    return float(value)
+
+
+@dataclass(frozen=True, kw_only=True)
+class NewVideoDataset:
+    """A dataset of a user's own videos, as `crowdflow datasets add` writes it.
+
+    Attributes:
+        name: the dataset's name (letters, digits, `_.-`; not a built-in one).
+        videos: the video files (absolute paths are written).
+        fps: frame rate where the user gives it (None: the video's own).
+        px_per_m: image scale (None: uncalibrated px).
+        particle_radius: px (None: 0.2 m at px_per_m, else 10 px).
+        horizon: prediction horizon (s); body_force: goal, centripetal or none.
+        geometry: the scene as `name: WKT` lines in metres (x right, y up), placed on the video by the
+            world-to-pixel transform beside it (`datasets add` writes a top-down one at px_per_m with
+            the origin at the video's bottom-left corner), or None.
+        description: free text (default: the videos' names).
+    """
+
+    name: str
+    videos: tuple[Path, ...]
+    fps: float | None = None
+    px_per_m: float | None = None
+    particle_radius: float | None = None
+    horizon: float = 2.0
+    body_force: str = "none"
+    geometry: str | None = None
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if not _NAME_RE.match(self.name) or self.name == "add":
+            raise BadInput(f"dataset name '{self.name}' is not a plain name",
+                           "use letters, digits, '_', '.' or '-' (e.g. mine, concourse-2024)")
+        if self.name in resources.builtin_names("datasets"):
+            raise BadInput(f"dataset name '{self.name}' is a built-in dataset",
+                           "pick another name (see `crowdflow datasets`)")
+        if not self.videos:
+            raise BadInput("a dataset needs a video", "pass --video clip.mp4")
+        for v in self.videos:
+            if not Path(v).is_file():
+                raise BadInput(f"video not found: {v}", "pass an existing video file to --video")
+        _positive(self.fps, "--fps", "25")
+        _positive(self.px_per_m, "--px-per-m", "40")
+        _positive(self.particle_radius, "--radius", "8 (px)")
+        _positive(self.horizon, "--horizon", "2")
+        if self.body_force not in BODY_FORCES:
+            raise BadInput(f"--body-force '{self.body_force}' is not one of {', '.join(BODY_FORCES)}",
+                           "pass goal, centripetal or none")
+        if self.body_force == "goal" and self.geometry is None:
+            raise BadInput("--body-force goal needs a scene with an exit", "pass --scene scene.wkt with an exit line")
+
+    @property
+    def radius_px(self) -> float:
+        if self.particle_radius is not None:
+            return float(self.particle_radius)
+        return DEFAULT_RADIUS_M * self.px_per_m if self.px_per_m else DEFAULT_RADIUS_PX
+
+    def to_toml(self) -> str:
+        """The config text (keys of configs/datasets/*.toml; strings as TOML basic strings)."""
+        q = json.dumps  # a JSON string is a TOML basic string
+        videos = [str(Path(v).resolve()) for v in self.videos]
+        lines = [f"# {self.name}: a user's video dataset, written by `crowdflow datasets add`",
+                 f"description = {q(self.description or 'your video: ' + ', '.join(Path(v).name for v in videos))}",
+                 f"source = {q('crowdflow datasets add')}",
+                 'kind = "video"',
+                 f"videos = [{', '.join(q(v) for v in videos)}]",
+                 f"particle_radius = {self.radius_px:g}  # px",
+                 f"horizon = {self.horizon:g}  # s",
+                 f"body_force = {q(self.body_force)}"]
+        if self.px_per_m is not None:
+            lines.append(f"px_per_m = {self.px_per_m:g}")
+        if self.fps is not None:
+            lines.append(f"fps = {self.fps:g}")
+        if self.geometry is not None:
+            lines.append(f"geometry = {q(self.geometry.strip())}  # metres, y up; on the video by its world_to_px.json")
+        lines += ["", "[splits]  # fractions of each video's frames, in time order",
+                  "train = 0.6", "val = 0.2", "test = 0.2", ""]
+        return "\n".join(lines)
+
+
+def write_user_dataset(new: NewVideoDataset, *, replace_existing: bool = False) -> Dataset:
+    """Write the config into the user config folder (atomically) and return it as loaded.
+
+    BadInput where a config of that name is there already (unless replace_existing) or the folder
+    cannot be written."""
+    path = user_dataset_path(new.name)
+    if path.exists() and not replace_existing:
+        raise BadInput(f"dataset '{new.name}' exists already ({path})",
+                       "pass --replace to overwrite it, or pick another name")
+    text = new.to_toml()
+    parse_dataset(new.name, tomllib.loads(text), where=f"dataset {new.name}")  # what is written loads
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise BadInput(f"cannot write {path} ({exc.strerror or exc})",
+                       f"set ${resources.ENV_CONFIG_DIR} to a folder you can write") from None
+    entry = resources.find("datasets", new.name)
+    if entry is None or Path(str(entry.path)).resolve() != path.resolve():
+        where = "another config folder" if entry is None else str(entry.path)
+        raise BadInput(f"dataset '{new.name}' written to {path} is shadowed by {where}",
+                       "remove that file, or pick another name")
+    return load_dataset(new.name)

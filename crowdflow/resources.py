@@ -12,7 +12,9 @@ package as `crowdflow.configs` and `crowdflow.pipelines` (see setup.py) and read
 `importlib.resources`, so a wheel and an editable install find the same files.
 
 A user's folders add to them: each folder of `$CROWDFLOW_CONFIG_PATH` (separated by `os.pathsep`),
-then `./configs` in the working directory. A user folder is laid out like `configs/` (`datasets/`,
+then `./configs` in the working directory, then the user config folder (`$CROWDFLOW_CONFIG_DIR`,
+else `$XDG_CONFIG_HOME/crowdflow`, else `~/.config/crowdflow`; `%APPDATA%\\crowdflow` on Windows),
+where `crowdflow datasets add` writes. A user folder is laid out like `configs/` (`datasets/`,
 `models/`, `scenes/`, and `pipelines/` for pipelines). A user file overrides the built-in file of
 the same kind and name; between user folders the first one listed wins.
 """
@@ -26,6 +28,7 @@ from importlib.resources.abc import Traversable
 from pathlib import Path
 
 ENV_CONFIG_PATH = "CROWDFLOW_CONFIG_PATH"
+ENV_CONFIG_DIR = "CROWDFLOW_CONFIG_DIR"
 LOCAL_CONFIGS = "configs"
 BUILTIN = "built-in"
 CONFIG_KINDS = ("datasets", "models", "scenes")
@@ -74,13 +77,25 @@ def _same(a: Path, b: Traversable) -> bool:
     return isinstance(b, Path) and a.resolve() == b.resolve()
 
 
+def user_config_dir() -> Path:
+    """The user config folder crowdflow writes to (`crowdflow datasets add`); it may not exist yet."""
+    if os.environ.get(ENV_CONFIG_DIR, "").strip():
+        return Path(os.environ[ENV_CONFIG_DIR]).expanduser()
+    if os.environ.get("XDG_CONFIG_HOME", "").strip():
+        return Path(os.environ["XDG_CONFIG_HOME"]).expanduser() / "crowdflow"
+    if os.name == "nt" and os.environ.get("APPDATA"):
+        return Path(os.environ["APPDATA"]) / "crowdflow"
+    return Path.home() / ".config" / "crowdflow"
+
+
 def user_folders() -> list[Path]:
-    """The user's config folders, highest precedence first: `$CROWDFLOW_CONFIG_PATH`, then ./configs.
+    """The user's config folders, highest precedence first: `$CROWDFLOW_CONFIG_PATH`, ./configs, then
+    the user config folder (`user_config_dir`).
 
     Folders that do not exist are left out, and so is ./configs where it is the built-in folder
     itself (the working directory is the repository of an editable install)."""
     raw = [p for p in os.environ.get(ENV_CONFIG_PATH, "").split(os.pathsep) if p.strip()]
-    candidates = [Path(p).expanduser() for p in raw] + [Path.cwd() / LOCAL_CONFIGS]
+    candidates = [Path(p).expanduser() for p in raw] + [Path.cwd() / LOCAL_CONFIGS, user_config_dir()]
     builtin = resources.files("crowdflow.configs")
     out: list[Path] = []
     for folder in candidates:
@@ -122,8 +137,13 @@ def describe_folders() -> str:
     builtin = Path(str(builtin_folder("datasets"))).parent
     user = [str(f) for f in user_folders()]
     mine = f"yours in {', '.join(user)} over " if user else ""
-    return (f"configs: {mine}the built-in ones in {builtin}; a file of yours (./configs/KIND/NAME.toml or "
-            f"${ENV_CONFIG_PATH}) adds to them or overrides the built-in one of that name")
+    return (f"configs: {mine}the built-in ones in {builtin}; a file of yours (./configs/KIND/NAME.toml, "
+            f"${ENV_CONFIG_PATH} or {user_config_dir()}) adds to them or overrides the built-in one of that name")
+
+
+def builtin_names(kind: str) -> list[str]:
+    """The names of the package's own files of `kind`, sorted."""
+    return sorted(f.name[: -len(SUFFIX)] for f in _files(builtin_folder(kind)))
 
 
 def package_data(name: str) -> Traversable:

@@ -21,6 +21,12 @@ def need(path: Path) -> Path:
     return path
 
 
+@pytest.fixture(autouse=True)
+def no_user_config_dir(tmp_path_factory, monkeypatch):
+    """Tests never read (or write) the user's own config folder: it points at a folder that does not exist."""
+    monkeypatch.setenv("CROWDFLOW_CONFIG_DIR", str(tmp_path_factory.getbasetemp() / "no-user-config"))
+
+
 @pytest.fixture
 def one_torch_thread():
     """Run a test on one torch thread (fastest for small scenes on 2 shared cores), then restore."""

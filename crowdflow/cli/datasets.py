@@ -11,11 +11,46 @@ ORDER = 85
 
 
 def datasets(
-    name: Annotated[Optional[str], typer.Argument(help="Show one dataset's settings and files.",
+    name: Annotated[Optional[str], typer.Argument(help="Show one dataset's settings and files; or `add`.",
                                                   show_default=False)] = None,
+    new_name: Annotated[Optional[str], typer.Argument(help="With `add`: the new dataset's name.",
+                                                      show_default=False)] = None,
+    video: Annotated[Optional[list[Path]], typer.Option("--video", help="add: a video of the dataset "
+                                                        "(repeat for several).", show_default=False)] = None,
+    fps: Annotated[Optional[float], typer.Option("--fps", help="add: frame rate (default: the video's).",
+                                                 show_default=False)] = None,
+    px_per_m: Annotated[Optional[float], typer.Option("--px-per-m", help="add: pixels per metre of a top-down "
+                                                      "camera.", show_default=False)] = None,
+    scene: Annotated[Optional[Path], typer.Option("--scene", help="add: the scene's walls and exits, `name: WKT` "
+                                                  "lines in metres (x right, y up, origin at the video's "
+                                                  "bottom-left corner); needs --px-per-m.", show_default=False)] = None,
+    radius: Annotated[Optional[float], typer.Option("--radius", help="add: particle radius in px (default: "
+                                                    "0.2 m at --px-per-m, else 10 px).", show_default=False)] = None,
+    horizon: Annotated[float, typer.Option("--horizon", help="add: prediction horizon (s).")] = 2.0,
+    body_force: Annotated[str, typer.Option("--body-force", help="add: goal | centripetal | none.")] = "none",
+    description: Annotated[str, typer.Option("--description", help="add: one line about the footage.")] = "",
+    replace: Annotated[bool, typer.Option("--replace", help="add: overwrite your dataset of that name.")] = False,
 ) -> None:
     """List the datasets (configs/datasets/*.toml, built in or your own) with their settings and whether their
-    files are present."""
+    files are present. `crowdflow datasets add NAME --video clip.mp4 [--fps F] [--px-per-m S] [--scene
+    scene.wkt]` makes your own video a dataset (in your config folder), so `crowdflow train --dataset NAME`
+    and `crowdflow eval --dataset NAME` work on it like on the built-in ones."""
+    from crowdflow.errors import BadInput
+
+    add_only = {"--video": video, "--fps": fps, "--px-per-m": px_per_m, "--scene": scene, "--radius": radius}
+    if name == "add":
+        if not new_name:
+            raise BadInput("`crowdflow datasets add` needs the new dataset's name", "e.g. crowdflow datasets add "
+                                                                                   "mine --video clip.mp4")
+        from crowdflow.cli._dataset_add import add_video_dataset
+
+        add_video_dataset(new_name, videos=video or [], fps=fps, px_per_m=px_per_m, scene=scene, radius=radius,
+                          horizon=horizon, body_force=body_force, description=description, replace=replace)
+        return
+    given = [k for k, v in add_only.items() if v] + (["a second name"] if new_name else [])
+    if given:
+        raise BadInput(f"{', '.join(given)} belong(s) to `crowdflow datasets add NAME`",
+                       "write crowdflow datasets add NAME --video clip.mp4 ...")
     from rich.table import Table
 
     from crowdflow import resources

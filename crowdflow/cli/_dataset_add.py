@@ -1,0 +1,97 @@
+"""`crowdflow datasets add NAME --video clip.mp4 ...`: a user's video as a dataset config in the user config folder.
+
+With a scene (metres) and a scale, the video's top-down world-to-pixel transform is written beside it
+(`clip.world_to_px.json`, unless one is there), so extract and grid carry it to the fields and
+`train --dataset NAME` places the walls on the video's pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import shapely
+
+from crowdflow.errors import BadInput
+from crowdflow.ui import say, warn
+
+
+def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path], sizes: list[tuple[int, int]]) -> str:
+    """The scene file's text, checked: it parses, and it lies on every video at the scale (or its transform)."""
+    from crowdflow.io.geometry import WorldToPixel, parse_lines, read_transform, transform_path, write_transform
+
+    if not scene.is_file():
+        raise BadInput(f"scene file not found: {scene}", "pass `name: WKT` lines in metres to --scene")
+    text = scene.read_text(encoding="utf-8")
+    geom = parse_lines(text, source=str(scene))
+    for v, (w, h) in zip(videos, sizes):
+        beside = transform_path(v)
+        if beside.is_file():
+            t = read_transform(beside)
+            say(f"{'':<9}{v.name}: its scene is placed with {beside.name}")
+        elif px_per_m is None:
+            raise BadInput(f"--scene needs the video's scale: {v.name} has no --px-per-m and no {beside.name}",
+                           "pass --px-per-m (a top-down camera), or write the transform beside the video")
+        else:
+            t = WorldToPixel.top_down(px_per_m, (0.0, h / px_per_m))  # world origin at the bottom-left pixel
+        walk = t.apply(geom.walkable_area())
+        frame = shapely.box(0, 0, w, h)
+        if walk.intersection(frame).area < 0.25 * min(walk.area, frame.area):
+            raise BadInput(f"the scene's walkable area lies mostly outside {v.name} ({w} x {h} px at the scale)",
+                           "give its coordinates in metres from the video's bottom-left corner, or fix --px-per-m")
+        if not beside.is_file():
+            try:
+                write_transform(v, t)
+            except OSError as exc:
+                raise BadInput(f"cannot write {beside} ({exc.strerror or exc})",
+                               "put the video in a folder you can write") from None
+            say(f"{'':<9}wrote {beside} (top-down, {px_per_m:g} px/m)")
+    return text
+
+
+def _scale_beside(videos: list[Path]) -> float | None:
+    """The one scale (px per m) the transforms beside every video give, or None."""
+    from crowdflow.io.geometry import read_transform, transform_path
+
+    if not all(transform_path(v).is_file() for v in videos):
+        return None
+    scales = {round(read_transform(transform_path(v)).px_per_m, 9) for v in videos}
+    return scales.pop() if len(scales) == 1 else None
+
+
+def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_per_m: float | None,
+                      scene: Path | None, radius: float | None, horizon: float, body_force: str, description: str,
+                      replace: bool) -> None:
+    """Check the videos and options, write the config, and say where it went and how to use it."""
+    from crowdflow.datasets import NewVideoDataset, write_user_dataset
+    from crowdflow.flow.video import probe
+    from crowdflow.io.geometry import parse_lines
+
+    videos = [Path(v).expanduser() for v in videos]
+    new = NewVideoDataset(name=name, videos=tuple(videos), fps=fps, px_per_m=px_per_m, particle_radius=radius,
+                          horizon=horizon, body_force=body_force, description=description,
+                          geometry="" if scene is not None else None)  # every option checked before any file
+    infos = [probe(v) for v in videos]  # an unreadable video is one line
+    for v, info in zip(videos, infos):
+        if fps is None and not info.fps > 0:
+            raise BadInput(f"{v.name} has no usable frame rate in its header", "pass --fps")
+        if fps is not None and info.fps > 0 and abs(fps - info.fps) > 0.01 * info.fps:
+            warn(f"--fps {fps:g} differs from the {info.fps:g} fps {v.name} says: extract times frames by the "
+                 "video's own timestamps; the config records --fps")
+    if px_per_m is None:
+        scale = _scale_beside(videos)
+        if scale is not None:
+            say(f"{'':<9}scale {scale:g} px/m from the world_to_px.json beside the video(s)")
+            new = dataclasses.replace(new, px_per_m=scale)
+            px_per_m = scale
+    if scene is not None:
+        text = _scene_text(Path(scene), px_per_m=px_per_m, videos=videos, sizes=[(i.width, i.height) for i in infos])
+        if body_force == "goal" and not parse_lines(text, source=str(scene)).exits:
+            raise BadInput(f"--body-force goal needs an exit in {scene}", "add an `exit: POLYGON ((...))` line")
+        new = dataclasses.replace(new, geometry=text)
+    ds = write_user_dataset(new, replace_existing=replace)
+    n = sum(i.n_frames for i in infos)
+    say(f"dataset  {ds.name}  -> {ds.path}")
+    say(f"{'':<9}{len(videos)} video(s), {n} frames, radius {ds.particle_radius:g} px, splits {ds.splits.describe()}"
+        + (f", {ds.px_per_m:g} px/m" if ds.px_per_m else ", uncalibrated px"))
+    say(f"{'':<9}next: crowdflow train --dataset {ds.name}; crowdflow eval --dataset {ds.name}")

@@ -1,0 +1,137 @@
+"""`crowdflow datasets add`: a user's own video becomes a dataset that train and eval take by name."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from crowdflow import resources
+from crowdflow.cli.main import app
+from crowdflow.datasets import load_dataset, user_dataset_path
+
+runner = CliRunner()
+DEMO_WKT = Path(str(resources.package_data("demo_bottleneck.wkt")))
+
+
+@pytest.fixture
+def user_dir(tmp_path, monkeypatch):
+    """An empty user config folder and working directory."""
+    monkeypatch.setenv(resources.ENV_CONFIG_DIR, str(tmp_path / "user-config"))
+    monkeypatch.delenv(resources.ENV_CONFIG_PATH, raising=False)
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    return tmp_path / "user-config"
+
+
+@pytest.fixture(scope="module")
+def tiny_render(tmp_path_factory):
+    """A tiny rendered video of the demo scene: 12 px/m (84 x 84 px), 6 fps, 7 s, with its transform."""
+    root = tmp_path_factory.mktemp("tiny")
+    res = runner.invoke(app, ["synth", "demo", "--px-per-m", "12", "--fps", "6", "--start", "8s", "--duration", "7s",
+                              "-o", str(root / "scene"), "--cache-dir", str(root / "c")])
+    assert res.exit_code == 0, res.output
+    return root / "scene"
+
+
+def _ok(args):
+    res = runner.invoke(app, args, terminal_width=300)
+    assert res.exit_code == 0, res.output
+    return res.output
+
+
+def _fails(args):
+    res = runner.invoke(app, args, terminal_width=300)
+    assert res.exit_code != 0 and "Traceback" not in res.output, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) <= 3, res.output  # one clear line (and its fix)
+    return res.output
+
+
+def test_add_then_train_and_eval_by_name(user_dir, tiny_render, tmp_path):
+    clip = tmp_path / "footage" / "clip.mp4"  # the user's video alone: no transform beside it
+    clip.parent.mkdir()
+    shutil.copy(tiny_render / "video.mp4", clip)
+    out = _ok(["datasets", "add", "mine", "--video", str(clip), "--px-per-m", "12", "--scene", str(DEMO_WKT),
+               "--body-force", "goal"])
+    assert "mine" in out and str(user_dataset_path("mine")) in out.replace("\n", "")
+    assert user_dataset_path("mine").is_file() and user_dataset_path("mine").parent.parent == user_dir
+    # the transform written beside the clip is the one synth rendered with (top-down, origin bottom-left)
+    written = json.loads(clip.with_name("clip.world_to_px.json").read_text())
+    assert written == json.loads((tiny_render / "video.world_to_px.json").read_text())
+    ds = load_dataset("mine")
+    assert ds.origin == str(user_dir) and ds.px_per_m == 12 and ds.particle_radius == pytest.approx(2.4)
+    assert ds.videos == (str(clip.resolve()),) and not ds.missing() and "exit: POLYGON" in ds.geometry_text()
+    listing = _ok(["datasets"])
+    row = next(ln for ln in listing.splitlines() if ln.startswith("│ mine"))
+    assert "1/1" in row and "built-in" not in row and "/" in row.split("│")[-2]  # a folder, not built-in
+    assert f"{user_dataset_path('mine')} ({user_dir})" in _ok(["datasets", "mine"]).replace("\n", "")
+    assert "built-in" in next(ln for ln in listing.splitlines() if ln.startswith("│ hajj"))
+    cache = ["--cache-dir", str(tmp_path / "c")]
+    out = _ok(["train", "--dataset", "mine", "--model", "fluid", "--epochs", "1", "--clips-per-epoch", "2", *cache])
+    assert "extract  computed" in out and "clip.mp4" in out and "train    computed" in out
+    out = _ok(["eval", "--dataset", "mine", "--horizon", "1s", "--baselines", "persistence", "--boundary-cells", "1",
+               *cache])
+    assert "extract  cached" in out and "persistence" in out and "fluid" in out
+
+
+def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(user_dir, tiny_render, tmp_path):
+    clip = tmp_path / "clip.mp4"
+    shutil.copy(tiny_render / "video.mp4", clip)
+    _ok(["datasets", "add", "plain", "--video", str(clip), "--fps", "6"])
+    ds = load_dataset("plain")
+    assert ds.fps == 6 and ds.px_per_m is None and ds.particle_radius == 10 and ds.geometry is None
+    assert ds.body_force == "none" and ds.splits.describe() == "60/20/20 %"
+    assert "plain" in _ok(["datasets", "plain"])
+    out = _ok(["datasets", "add", "rendered", "--video", str(tiny_render / "video.mp4"), "--fps", "8"])
+    assert "scale 12 px/m" in out and "differs from the 6 fps" in out.replace("\n", " ")
+    assert load_dataset("rendered").px_per_m == 12 and load_dataset("rendered").particle_radius == pytest.approx(2.4)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["demo"], "built-in"),
+    (["mine", "--video", "nowhere.mp4"], "video not found: nowhere.mp4"),
+    (["mine", "--fps", "0"], "--fps 0.0 must be a number > 0"),
+    (["mine", "--fps", "nan"], "--fps nan must be a number > 0"),
+    (["mine", "--px-per-m", "-3"], "--px-per-m -3.0 must be a number > 0"),
+    (["my data"], "is not a plain name"),
+    (["mine", "--body-force", "wind"], "--body-force 'wind' is not one of"),
+    (["mine", "--body-force", "goal"], "needs a scene with an exit"),
+    (["mine", "--scene", "no.wkt", "--px-per-m", "12"], "scene file not found"),
+    ([], "needs the new dataset's name"),
+])
+def test_bad_adds_are_one_line(user_dir, tiny_render, tmp_path, args, says):
+    args = list(args)
+    if args and "--video" not in args:
+        args += ["--video", str(tiny_render / "video.mp4")]
+    assert says in _fails(["datasets", "add", *args]).replace("\n", " ")
+    assert not (user_dir / "datasets").exists() or not list((user_dir / "datasets").iterdir())
+
+
+def test_a_scene_without_a_scale_or_off_the_video_is_one_line(user_dir, tiny_render, tmp_path):
+    clip = tmp_path / "clip.mp4"
+    shutil.copy(tiny_render / "video.mp4", clip)
+    assert "--scene needs the video's scale" in _fails(["datasets", "add", "mine", "--video", str(clip),
+                                                        "--scene", str(DEMO_WKT)])
+    far = tmp_path / "far.wkt"
+    far.write_text("walkable: POLYGON ((100 100, 110 100, 110 110, 100 110, 100 100))\n")
+    assert "lies mostly outside clip.mp4" in _fails(["datasets", "add", "mine", "--video", str(clip), "--scene",
+                                                     str(far), "--px-per-m", "12"])
+    assert not clip.with_name("clip.world_to_px.json").exists()
+    bad = tmp_path / "bad.wkt"
+    bad.write_text("walkable: POLYGON ((0 0, 1 0\n")
+    _fails(["datasets", "add", "mine", "--video", str(clip), "--scene", str(bad), "--px-per-m", "12"])
+
+
+def test_an_existing_name_needs_replace_and_add_options_need_add(user_dir, tiny_render):
+    video = str(tiny_render / "video.mp4")
+    _ok(["datasets", "add", "mine", "--video", video])
+    assert "exists already" in _fails(["datasets", "add", "mine", "--video", video, "--horizon", "3"])
+    _ok(["datasets", "add", "mine", "--video", video, "--horizon", "3", "--replace"])
+    assert load_dataset("mine").horizon == 3
+    assert "belong(s) to `crowdflow datasets add NAME`" in _fails(["datasets", "mine", "--video", video])
+    assert "unreadable" not in _ok(["datasets", "mine"])
