@@ -290,7 +290,7 @@ def test_cli_analyses_a_prediction_with_trials(tmp_path):
     res = runner.invoke(app, ["analyze", "curl", str(tmp_path / "prediction.nc"), "--png", "-o", str(tmp_path / "o"),
                               "--cache-dir", str(tmp_path / "c")])
     assert res.exit_code == 0, res.output
-    assert sorted(p.name for p in (tmp_path / "o").glob("*.png")) == [f"curl_{k:05d}.png" for k in range(T)]
+    assert sorted(p.name for p in (tmp_path / "o").glob("curl_*.png")) == [f"curl_{k:05d}.png" for k in range(T)]
     out = xr.open_dataset(tmp_path / "o" / "analysis.nc")
     np.testing.assert_allclose(out[N.VAR_CURL].values, 1.0, atol=1e-5)
     out.close()

@@ -6,6 +6,7 @@ The stage itself is crowdflow.stages.analyze.
 from __future__ import annotations
 
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -87,7 +88,9 @@ def write_summary(analysis: xr.Dataset, *, out_dir: Path, name: str) -> tuple[st
     grid = grid_of(analysis)
     extent = (grid.x0, grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx, grid.y0)
     title = scene_line(analysis)
-    fig = draw_summary(peak_map(da.values, signed=style.signed), series, style=style, extent=extent,
+    peak = peak_map(da.values, signed=style.signed)
+    vmin, vmax = robust_limits(peak, signed=style.signed, threshold=style.threshold)  # the peaks' own range
+    fig = draw_summary(peak, series, style=replace(style, vmin=vmin, vmax=vmax), extent=extent,
                        space_units=space_units(analysis), title=f"{title}\n{name}" if title else name)
     save_figure(fig, out_dir / FIGURE_FILE)
     return FIGURE_FILE, SERIES_FILE
