@@ -273,3 +273,38 @@ def test_the_goal_relaxation_is_learned_and_old_checkpoints_keep_its_fixed_value
     broken.pop(next(iter(broken)))
     with pytest.raises(BadInput, match="do not fit its variant"):
         load_weights(fresh, broken)
+
+
+def test_the_desired_motion_term_turns_a_stationary_field_into_its_own_steady_state():
+    """A corridor whose crowd walks at 0.8 m/s towards its exit: with the training fields' speed as the goal
+    force's desired speed and the scene's navigation towards the exit, people started at rest (or twice too
+    fast) relax to the observed field, and a state started on it stays there."""
+    import shapely
+
+    from crowdflow.learn.data import mean_speed
+    from crowdflow.learn.model import observe, rollout
+    from crowdflow.learn.sampling import sample_from_frame
+    from crowdflow.mpm.scene import Scene
+
+    grid = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=16, ny=6)
+    n, speed = 10, 0.8
+    u = np.full((n, grid.ny, grid.nx), speed)
+    fields = make_fields(grid=grid, time=np.arange(n) / 10, fps=10, space_units="m", u=u, v=np.zeros_like(u),
+                         mass=np.ones_like(u))
+    series = series_from_fields(fields, label="train")
+    model = CrowdMPM(load_variant("crowd"), DataScales(radius=0.2, velocity_scale=1.5, space_units="m"))  # not the speed
+    model.set_desired_speed(grid, mean_speed([series]))
+    walk = shapely.box(0.0, 0.0, 8.0, 3.0)
+    goal = shapely.box(7.5, 0.0, 8.0, 3.0)
+    scene = Scene.build(grid, walkable=walk, goals=[goal], body_forces=("goal",))
+    start = sample_from_frame(fields, 0, radius=0.2)
+    inner = (slice(1, -1), slice(1, 9))  # interior cells upstream of the exit, where people stay
+    with torch.no_grad():
+        for factor in (0.0, 1.0, 2.0):
+            state = start.replace(v=start.v * factor)
+            out = rollout(model, state, scene, torch.tensor([0.5, 1.0], dtype=torch.float64), residual=False)
+            v = out.velocity[-1][inner]
+            assert float((v[..., 0] - speed).abs().max()) < 0.08 * speed, factor
+            assert float(v[..., 1].abs().max()) < 0.05 * speed
+        at_start, _ = observe(start, grid)
+        assert float((at_start[inner][..., 0] - speed).abs().max()) < 0.05 * speed
