@@ -21,7 +21,7 @@ runner = CliRunner()
 # here needs REPORT_VERSION bumped.
 TOP_KEYS = {"schema", "schema_version", "units", "convention", "horizon_s", "horizon_frames", "fps", "trials",
             "boundary_cells", "n_starts", "first_start", "last_start", "split", "source", "noise", "horizons_s",
-            "px_per_m", "report_horizons_s",
+            "px_per_m", "report_horizons_s", "danger",
             "rows", "robustness"}
 ROW_KEYS = {"name", "n_params", "n_input_frames", "stochastic", "trials", "fit_s", "s_per_predicted_s",
             "errvel", "errvel_occupied", "errflow", "errflow_occupied", "curves", "at"}

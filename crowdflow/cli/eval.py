@@ -53,6 +53,11 @@ def eval_(
     stride: Annotated[int, typer.Option(help="Use every STRIDE-th start frame of the test split.")] = 1,
     boundary_cells: Annotated[int, typer.Option(help="Boundary cells left out of the errors.")] = 3,
     seed: Annotated[int, typer.Option(help="Random seed (trials, noise).")] = 0,
+    danger: Annotated[str, typer.Option(
+        help="Density thresholds (persons per m^2) of the danger forecast: precision / recall of the cells "
+             "predicted above each; 'none' to skip.")] = "5,6",
+    danger_pressure: Annotated[float, typer.Option(
+        help="Crowd-pressure threshold (s-2, Helbing et al. 2007) of the danger forecast.")] = 0.02,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Also write metrics.json here.",
                                                      show_default=False)] = None,
     csv_out: Annotated[Optional[Path], typer.Option("--csv", help="Also write metrics.csv here.",
@@ -71,7 +76,8 @@ def eval_(
 
     params = stage.Params(horizon=horizon, trials=trials, seed=seed, baselines=baselines, boundary_cells=boundary_cells,
                           stride=stride, noise=tuple(noise or ()), drop_frames=tuple(drop_frames or ()),
-                          split=None if split is None else parse_split(split))
+                          split=None if split is None else parse_split(split), danger=danger,
+                          danger_pressure=danger_pressure)
     for p in (csv_out, plot):
         if p is not None:
             check_writable_output(p)

@@ -26,6 +26,9 @@ def register(app: typer.Typer) -> None:
         trials: Annotated[int, typer.Option("--trials", help="Stochastic trials (mean and spread written).")] = 10,
         flow: Annotated[bool, typer.Option("--flow", help="Also write the predicted per-pixel flow (G2P).")] = False,
         seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
+        alarm: Annotated[Optional[float], typer.Option(
+            "--alarm", help="Also write alarm.nc / alarm.png: the cells whose predicted density exceeds this "
+                            "many persons per m^2, per predicted time.", show_default=False)] = None,
         cache_dir: CacheDir = None,
         force: Force = False,
         output: Output = None,
@@ -35,6 +38,17 @@ def register(app: typer.Typer) -> None:
         from crowdflow.stages import predict as stage
         from crowdflow.stages import run
 
-        params = stage.Params(start=start, horizon=horizon, times=times, trials=trials, seed=seed, flow=flow)
-        run(stage.SPEC, {"model": model, "fields": fields}, params, store=default_store(cache_dir), force=force,
-            out=output, report=say)
+        params = stage.Params(start=start, horizon=horizon, times=times, trials=trials, seed=seed, flow=flow,
+                              alarm=alarm)
+        result = run(stage.SPEC, {"model": model, "fields": fields}, params, store=default_store(cache_dir),
+                     force=force, out=output, report=say)
+        if alarm is not None:
+            from crowdflow.analysis.danger import ALARM_FILE, ALARM_PNG
+            from crowdflow.cache.stage import place_output
+
+            for name in (ALARM_FILE, ALARM_PNG):  # beside -o PRED.nc: PRED.alarm.nc, PRED.alarm.png
+                where = (output.with_name(f"{output.stem}.{name}") if output is not None
+                         else result.entry.path / name)
+                if output is not None:
+                    place_output(result.output(name), where)
+                say(f"{'':<9}-> {where}")

@@ -25,6 +25,10 @@ class Predictor(Protocol):
         n_params: number of learned parameters (0 for a fixed rule).
         n_input_frames: how many observed frames a prediction needs (1 for CrowdMPM).
         stochastic: whether trials differ.
+
+    Optional: `predict_mass(fields, start, times, *, trials, seed)` -> (velocity as `predict`,
+    mass [trials, T, ny, nx]) and `person_radius` (space units), for a predictor that predicts
+    where the people are (a trained CrowdMPM); the danger forecast uses its mass.
     """
 
     name: str

@@ -23,7 +23,7 @@ from crowdflow.io.framerate import frame_rate
 from crowdflow.evaluate import metrics as M
 
 REPORT_SCHEMA = "crowdflow.eval"
-REPORT_VERSION = 2
+REPORT_VERSION = 3  # 3: the `danger` entry (crowdflow.analysis.danger)
 REPORT_HORIZONS_S = (0.5, 1.0, 2.0, 4.0)  # Errvel shown at these horizons (those the run reaches) and at its longest
 METRICS = ("errvel", "errvel_occupied", "errflow", "errflow_occupied")
 METRIC_LABELS = {

@@ -158,6 +158,18 @@ def _predict(p: Predictor, fields: xr.Dataset, s: int, times: np.ndarray, trials
     return _check(p, pred, (trials, len(times), fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2), s)
 
 
+def predict_with_mass(p: Predictor, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, trials: int,
+                      seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """([S, trials, T, ny, nx, 2], [S, trials, T, ny, nx]) rollouts and predicted mass of a predictor
+    with the optional `predict_mass` (same seeds as `predict_starts`)."""
+    vel, mass = [], []
+    for i, s in enumerate(starts):
+        v, m = p.predict_mass(fields, int(s), times[i], trials=trials, seed=seed + int(s))
+        vel.append(_check(p, np.asarray(v), (trials, times.shape[1], fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2), s))
+        mass.append(np.asarray(m))
+    return np.stack(vel), np.stack(mass)
+
+
 def predict_starts(p: Predictor, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, trials: int,
                    seed: int) -> np.ndarray:
     """[S, trials, T, ny, nx, 2] rollouts from starts [S] at times [S, T] after each start.
@@ -185,7 +197,8 @@ def start_batches(starts: np.ndarray, steps: int, ny: int, nx: int, trials: int)
 def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, starts: np.ndarray, steps: int,
                         trials: int = 10, seed: int = 0, cut: int = M.BOUNDARY_CELLS,
                         flow: FlowTruth | None = None, noise: str | None = None,
-                        observed: xr.Dataset | None = None, progress_label: str = "eval") -> list[RowResult]:
+                        observed: xr.Dataset | None = None, progress_label: str = "eval",
+                        scorers: Sequence[Any] = ()) -> list[RowResult]:
     """Roll every predictor out from every start frame and pool its errors.
 
     Start frames go in batches (`start_batches`): a predictor with `predict_starts` predicts a
@@ -201,6 +214,10 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
         flow: the observed flow for Errflow, or None.
         noise: noise spec added to the observations the predictors see (never to the truth).
         observed: the observations the predictors see (default: the fields, plus noise).
+        scorers: extra scores of the same rollouts (e.g. `crowdflow.analysis.danger.DangerScorer`):
+            `begin(truth=, observed=, batch=, idx=, times=, steps=, cut=)` per batch, then
+            `add(name, pred, mass, mass_radius)` per predictor; where a scorer `wants_mass`, a
+            predictor with `predict_mass` gives its predicted mass too.
     """
     from crowdflow.ui import progress
 
@@ -229,11 +246,20 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
             if flow is not None:
                 flow.forget_before(int(frames[idx[0, 0]]))
                 truth_flow = flow.stats(frames[idx.ravel()])
+            for sc in scorers:
+                sc.begin(truth=fields, observed=observed, batch=batch, idx=idx, times=times, steps=steps, cut=cut)
+            want_mass = any(getattr(sc, "wants_mass", False) for sc in scorers)
             for p, row in zip(predictors, rows):
                 k = row.errors["errvel"].sums.shape[0]
                 t0 = time.perf_counter()
-                pred = predict_starts(p, observed, batch, times, k, seed)  # [S, k, T, ny, nx, 2]
+                mass = None
+                if want_mass and hasattr(p, "predict_mass"):
+                    pred, mass = predict_with_mass(p, observed, batch, times, k, seed)
+                else:
+                    pred = predict_starts(p, observed, batch, times, k, seed)  # [S, k, T, ny, nx, 2]
                 row.predict_s += time.perf_counter() - t0
+                for sc in scorers:
+                    sc.add(p.name, pred, mass, getattr(p, "person_radius", None))
                 row.predicted_s += float(times[:, -1].sum()) * k
                 flat = np.swapaxes(pred, 0, 1).reshape(k, len(batch) * steps, ny, nx, 2)
                 _add(row.errors["errvel"], M.compute_frame_sums(predicted=flat, truth=truth, region=inner), batch)
@@ -472,13 +498,15 @@ def plan_runs(data: EvalData, tests: list[slice], *, steps: int, need: int, opti
 def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options: EvalOptions,
                    models: Sequence[Predictor] = (), train_fields: xr.Dataset | None = None,
                    flow: FlowFile | None = None, source: dict[str, Any] | None = None, report=None,
-                   store=None) -> dict[str, Any]:
+                   store=None, scorers: Sequence[Any] = ()) -> dict[str, Any]:
     """Fit the baselines, evaluate them and the (trained) models, add the robustness conditions.
 
     Args:
         fields: the test fields, several test files, or an `EvalData` (with its train / val files).
         train_fields: cross-behaviour (fit on this file's train part; test on every frame of fields).
         store: a cache Store for the fitted baselines (found again by a later eval), or None.
+        scorers: extra scores of the clean rollouts (see `evaluate_predictors`); each one's
+            `section()` goes into the report under its `key`.
 
     Returns:
         the report dict (see `build_report`); errors are pooled over every test file.
@@ -516,12 +544,14 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
             out = got if out is None else [merge_rows(a, b) for a, b in zip(out, got)]
         return out
 
-    rows = evaluate(predictors)
+    rows = evaluate(predictors, scorers=scorers)
     for r in rows:
         r.fit_s = fit_s.get(r.name, 0.0)
     starts = np.concatenate([kw["starts"] for kw in runs])
     out = build_report(rows, fields=ref, steps=steps, starts=starts, trials=options.trials, cut=options.cut,
                        split=split, source=source or {}, px_per_m=dataset_scale(options.dataset))
+    for sc in scorers:
+        out[sc.key] = sc.section()
     for spec in options.noise:
         noisy = evaluate(predictors, noise=spec, progress_label=f"noise {spec}")
         out["robustness"].append(robustness_entry(f"noise {spec}", noisy, out))

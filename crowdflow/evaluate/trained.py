@@ -41,17 +41,29 @@ class TrainedModel:
 
     def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
                 seed: int = 0) -> np.ndarray:
+        return self.predict_mass(fields, start, times, trials=trials, seed=seed)[0]
+
+    @property
+    def person_radius(self) -> float:
+        """The particle radius r_p (space units): a predicted mass / (pi r_p^2) is its people."""
+        return float(self.checkpoint.scales.radius)
+
+    def predict_mass(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
+                     seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(velocity [trials, T, ny, nx, 2], mass [trials, T, ny, nx]): the people's P2G mass too
+        (crowd area per cell, space units^2), for the danger forecast."""
         from crowdflow.learn.predict import rollout_trials
 
         try:
-            vel, _, _ = rollout_trials(self.checkpoint, fields.isel({N.DIM_TIME: slice(0, start + 1)}), start,
-                                       np.asarray(times, dtype=float), trials=trials, seed=seed,
-                                       scene_spec=self.scene_spec)
+            vel, mass, _ = rollout_trials(self.checkpoint, fields.isel({N.DIM_TIME: slice(0, start + 1)}), start,
+                                          np.asarray(times, dtype=float), trials=trials, seed=seed,
+                                          scene_spec=self.scene_spec)
         except BadInput as exc:
             if "no crowd" not in exc.message:
                 raise
             vel = np.zeros((trials, len(times), fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2))
-        return vel
+            mass = np.zeros(vel.shape[:-1])
+        return vel, mass
 
 
 def load_model(path: Path) -> Predictor:

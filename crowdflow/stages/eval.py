@@ -12,6 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from crowdflow.analysis.danger import (DEFAULT_DANGER, DangerScorer, check_pressure_threshold, parse_thresholds,
+                                       render_danger)
+from crowdflow.analysis.pressure import DANGER_PRESSURE
 from crowdflow.cache.hashing import hash_file
 from crowdflow.cache.stage import Stage, StageContext, StageResult
 from crowdflow.durations import parse_duration
@@ -40,6 +43,8 @@ class Params:
         noise: noise specs (robustness conditions); drop_frames: fractions of training frames dropped.
         split: (train, val, test) fractions in time (None: the model's own, else the dataset's).
         dataset: the dataset evaluated on ("" for plain files).
+        danger: density thresholds (persons m-2, `5,6`, or `none`) of the danger forecast
+            (`crowdflow.analysis.danger`); danger_pressure: its crowd-pressure threshold (s-2).
     """
 
     horizon: float | str | None = None
@@ -52,9 +57,17 @@ class Params:
     drop_frames: float | tuple[float, ...] = ()
     split: tuple[float, ...] | None = None
     dataset: str = ""
+    danger: str | float | tuple[float, ...] = DEFAULT_DANGER
+    danger_pressure: float = DANGER_PRESSURE
 
     def __post_init__(self) -> None:
         self.options()  # every value checked before anything is hashed
+        self.danger_params()
+
+    def danger_params(self) -> dict[str, Any]:
+        """The danger forecast's stage parameters (checked: one BadInput line for a bad threshold)."""
+        return {"danger": list(parse_thresholds(self.danger)),
+                "danger_pressure": check_pressure_threshold(self.danger_pressure)}
 
     def options(self) -> EvalOptions:
         base = ",".join(self.baselines) if isinstance(self.baselines, (list, tuple)) else self.baselines
@@ -98,15 +111,32 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     flow = open_flow(_path(ctx.inputs["flow"])) if "flow" in ctx.inputs else None
     source = {k: (str(_path(v)) if not isinstance(v, list) else [str(_path(x)) for x in v])
               for k, v in ctx.inputs.items()}
+    options = EvalOptions.from_params(ctx.params)
+    scorer = danger_scorer(ctx.params, options.dataset)
     try:
-        rep = run_evaluation(fields=data, options=EvalOptions.from_params(ctx.params), models=models,
-                             flow=flow, source=source, report=ctx.report, store=ctx.store)
+        rep = run_evaluation(fields=data, options=options, models=models, flow=flow, source=source,
+                             report=ctx.report, store=ctx.store, scorers=[scorer])
     finally:
         if flow is not None:
             flow.close()
+    if rep["danger"]["status"] == "skipped":
+        ctx.report(f"{'eval':<9}[yellow]danger forecast skipped: {rep['danger']['reason']}[/]")
     write_report(rep, ctx.out_dir)
     return {"rows": {r["name"]: (r["errvel"] or {}).get("mean") for r in rep["rows"]},
             "horizon_s": rep["horizon_s"], "n_starts": rep["n_starts"]}
+
+
+def danger_scorer(params: dict[str, Any], dataset: str) -> DangerScorer:
+    """The danger forecast's scorer: the stage's thresholds, the dataset's pixel scale and person radius."""
+    ppm, radius = None, None
+    if dataset:
+        from crowdflow.datasets import load_dataset
+        from crowdflow.evaluate.run import dataset_scale
+
+        ppm, radius = dataset_scale(dataset), float(load_dataset(dataset).particle_radius)
+    return DangerScorer(thresholds=tuple(params.get("danger", DEFAULT_DANGER)),
+                        pressure_threshold=float(params.get("danger_pressure", DANGER_PRESSURE)),
+                        px_per_m=ppm, radius_px=radius)
 
 
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
@@ -123,7 +153,8 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     if inputs.get("val_fields"):
         cache_inputs["val_fields"] = [as_input(v) for v in inputs["val_fields"]]
     label = params.dataset or label_of(inputs["fields"][0])
-    return Prepared(inputs=cache_inputs, params=params.options().to_params(), label=label)
+    return Prepared(inputs=cache_inputs, params={**params.options().to_params(), **params.danger_params()},
+                    label=label)
 
 
 def show(result: StageResult) -> dict[str, Any]:
@@ -132,13 +163,16 @@ def show(result: StageResult) -> dict[str, Any]:
 
     report = json.loads(result.primary.read_text())
     console.print(render_table(report))
+    danger = render_danger(report)
+    if danger is not None:
+        console.print(danger)
     rob = render_robustness(report)
     if rob is not None:
         console.print(rob)
     return report
 
 
-SPEC = StageSpec(stage=Stage(name="eval", version=2, fn=_compute, outputs=EVAL_FILES), params=Params,
+SPEC = StageSpec(stage=Stage(name="eval", version=3, fn=_compute, outputs=EVAL_FILES), params=Params,
                  slots=(Slot("fields", upstream=("grid", "synth"), many=True,
                              hint="run `crowdflow grid` first, or pass --fields FIELDS.nc or --dataset NAME"),
                         Slot("flow", upstream=("extract",), required=False),

@@ -11,6 +11,10 @@ from typing import Any
 
 import numpy as np
 
+from pathlib import Path
+
+from crowdflow.analysis.danger import (ALARM_FILE, ALARM_PNG, alarm_dataset, density_scale, parse_thresholds,
+                                       plot_alarm)
 from crowdflow.cache.stage import Stage, StageContext
 from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
@@ -35,6 +39,8 @@ class Params:
         horizon: predict every frame interval up to this (s, or `2s`); times: exact times after the
             start instead (`0.5s,1s,2s`).
         trials: stochastic trials (>= 1); seed: random seed (>= 0); flow: also the per-pixel flow.
+        alarm: also the alarm map (alarm.nc, alarm.png) of the cells whose predicted density
+            exceeds this many persons m-2 (`crowdflow.analysis.danger.alarm_dataset`); None: none.
     """
 
     start: float | str = 0.0
@@ -43,8 +49,11 @@ class Params:
     trials: int = 10
     seed: int = 0
     flow: bool = False
+    alarm: float | None = None
 
     def __post_init__(self) -> None:
+        if self.alarm is not None:
+            parse_thresholds(self.alarm, option="--alarm", allow_none=False)
         if self.trials < 1:
             raise BadInput(f"--trials {self.trials} must be >= 1", "e.g. --trials 10")
         check_seed(self.seed)
@@ -60,8 +69,21 @@ def _compute(ctx: StageContext) -> dict:
     p = ctx.params
     ck = load_checkpoint(as_path(ctx.inputs["model"], MODEL_FILE))
     fields = open_fields(as_path(ctx.inputs["fields"], FIELDS_FILE))
-    return predict_to_files(ck, fields, ctx.out_dir, start=p["start"], horizon=p["horizon"], times=p["times"],
-                            trials=int(p["trials"]), seed=int(p["seed"]), flow=bool(p["flow"]))
+    out = predict_to_files(ck, fields, ctx.out_dir, start=p["start"], horizon=p["horizon"], times=p["times"],
+                           trials=int(p["trials"]), seed=int(p["seed"]), flow=bool(p["flow"]))
+    if p.get("alarm") is not None:
+        out["alarm_cells"] = write_alarm(ck, fields, ctx.out_dir, float(p["alarm"]))
+    return out
+
+
+def write_alarm(ck, fields, out_dir: Path, threshold: float) -> list[int]:
+    """alarm.nc and alarm.png beside prediction.nc; the number of alarm cells per predicted time."""
+    pred = open_fields(Path(out_dir) / PREDICTION_FILE).load()
+    scale, _ = density_scale(fields)
+    ds = alarm_dataset(pred, threshold=threshold, radius=float(ck.scales.radius), scale=scale)
+    ds.to_netcdf(Path(out_dir) / ALARM_FILE, engine="netcdf4")
+    plot_alarm(ds, Path(out_dir) / ALARM_PNG)
+    return [int(n) for n in ds["alarm"].values.sum(axis=(1, 2))]
 
 
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
@@ -83,7 +105,13 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     if not all(np.isfinite(a).all() for a in start):
         raise BadInput(f"the start frame at {float(ds[N.DIM_TIME][i]):g} s has NaN velocities (a frame that "
                        "could not be computed)", "pass another --start")
-    outputs = (PREDICTION_FILE, TRAJECTORIES_FILE) + ((FLOW_FILE,) if params.flow else ())
+    if params.alarm is not None:
+        _, why = density_scale(ds)
+        if why:
+            raise BadInput(f"--alarm needs persons per m^2: {why}",
+                           "grid fields whose flow.h5 carries world_to_px, or fields in metres")
+    outputs = ((PREDICTION_FILE, TRAJECTORIES_FILE) + ((FLOW_FILE,) if params.flow else ())
+               + ((ALARM_FILE, ALARM_PNG) if params.alarm is not None else ()))
     return Prepared(inputs={"model": as_input(model), "fields": as_input(fields)}, params=asdict(params),
                     label=f"start {params.start}", outputs=outputs)
 
