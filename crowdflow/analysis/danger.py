@@ -11,8 +11,10 @@ Every predictor gets a real density forecast:
   (`compute_density_from_mass`), the people it rolled out;
 - a velocity-only predictor (the rule baselines, SimVP) gets the last observed density carried
   by its own predicted velocity: the continuity equation d rho / dt + div(rho u) = 0 on the grid,
-  a first-order upwind finite-volume step (conservative, zero flux through the grid's edge), in
-  CFL-limited sub-steps, the velocity of each interval the mean of its two ends (`advect_density`).
+  a flux-limited upwind finite-volume step (minmod slopes: conservative, no new extrema, zero
+  flux through the grid's edge; plain first-order upwind smears a dense core: on the demo it took
+  the persistence row's recall of cells above 6 m-2 at 2 s from 82 to 78 %),
+  in CFL-limited sub-steps, the velocity of each interval the mean of its two ends (`advect_density`).
   Its density error is then its velocity error integrated over the horizon;
 - the baseline row `density persistence` holds the observed density (and pressure) of the start
   frame. It is not the `persistence` row, whose density is the start density carried by the
@@ -151,8 +153,40 @@ def pressure_of(density: np.ndarray, velocity: np.ndarray, *, dx: float, scale: 
 # --- a density forecast from a velocity forecast ---------------------------------------------
 
 
+def _minmod(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.where(a * b > 0, np.sign(a) * np.minimum(np.abs(a), np.abs(b)), 0.0)
+
+
+def _limited_slopes(rho: np.ndarray, axis: int) -> np.ndarray:
+    """Minmod slopes of rho along axis (per cell; zero at the grid's edge)."""
+    d = np.diff(rho, axis=axis)
+    n = rho.shape[axis]
+    s = np.zeros_like(rho)
+    inner = [slice(None)] * rho.ndim
+    inner[axis] = slice(1, n - 1)
+    lo, hi = [slice(None)] * rho.ndim, [slice(None)] * rho.ndim
+    lo[axis], hi[axis] = slice(0, n - 2), slice(1, n - 1)
+    s[tuple(inner)] = _minmod(d[tuple(lo)], d[tuple(hi)])
+    return s
+
+
+def _face_flux(rho: np.ndarray, vel: np.ndarray, courant: np.ndarray, axis: int) -> np.ndarray:
+    """Flux through the faces between neighbours along axis: vel [faces] times the upwind cell's
+    density reconstructed at the face with a minmod-limited slope (Sweby's flux-limited upwind,
+    second order where smooth, no new extrema)."""
+    s = _limited_slopes(rho, axis)
+    n = rho.shape[axis]
+    left = [slice(None)] * rho.ndim
+    right = [slice(None)] * rho.ndim
+    left[axis], right[axis] = slice(0, n - 1), slice(1, n)
+    left, right = tuple(left), tuple(right)
+    from_left = rho[left] + 0.5 * (1.0 - courant) * s[left]
+    from_right = rho[right] - 0.5 * (1.0 + courant) * s[right]
+    return vel * np.where(vel > 0, from_left, from_right)
+
+
 def upwind_step(rho: np.ndarray, vel: np.ndarray, dt: np.ndarray, dx: float) -> np.ndarray:
-    """One conservative first-order upwind step of d rho / dt + div(rho u) = 0.
+    """One conservative flux-limited upwind step of d rho / dt + div(rho u) = 0.
 
     Args:
         rho: [B, ny, nx] density (any unit per area); vel: [B, ny, nx, 2] (u, v) at cell centres
@@ -160,19 +194,21 @@ def upwind_step(rho: np.ndarray, vel: np.ndarray, dt: np.ndarray, dx: float) -> 
 
     Returns:
         [B, ny, nx]; the face velocity is the mean of its two cells, the flux takes the upwind
-        cell's density, and no flux crosses the grid's edge (the total is conserved).
+        cell's density (with a limited slope), and no flux crosses the grid's edge (the total is
+        conserved).
     """
     u, v = vel[..., 0], vel[..., 1]
+    k = (dt / dx)[:, None, None]
     uf = 0.5 * (u[:, :, 1:] + u[:, :, :-1])  # [B, ny, nx-1] faces between columns
     vf = 0.5 * (v[:, 1:, :] + v[:, :-1, :])  # [B, ny-1, nx] faces between rows
-    fx = np.where(uf > 0, uf * rho[:, :, :-1], uf * rho[:, :, 1:])
-    fy = np.where(vf > 0, vf * rho[:, :-1, :], vf * rho[:, 1:, :])
+    fx = _face_flux(rho, uf, np.abs(uf) * k, axis=2)
+    fy = _face_flux(rho, vf, np.abs(vf) * k, axis=1)
     div = np.zeros_like(rho)
     div[:, :, :-1] += fx
     div[:, :, 1:] -= fx
     div[:, :-1, :] += fy
     div[:, 1:, :] -= fy
-    return np.clip(rho - (dt[:, None, None] / dx) * div, 0.0, None)
+    return np.clip(rho - k * div, 0.0, None)
 
 
 def advect_density(rho0: np.ndarray, start_vel: np.ndarray, vel: np.ndarray, times: np.ndarray,
@@ -384,12 +420,12 @@ class DangerScorer:
 
 def _pr(x: dict) -> str:
     def f(v):
-        return "n/a" if v is None else f"{v:.2f}"
+        return "-" if v is None else f"{100 * v:.0f}"
     return f"{f(x['precision'])}/{f(x['recall'])}"
 
 
 def render_danger(report: dict):
-    """The danger section as a rich Table (precision / recall per threshold and horizon), or a status line."""
+    """The danger section as a rich Table (precision / recall in % per threshold and horizon), or a status line."""
     from rich import box
     from rich.table import Table
 
@@ -400,16 +436,17 @@ def render_danger(report: dict):
         return f"danger   {d['status']}: {d['reason']}"
     hs = [f"{h:g}" for h in d["horizons_s"]]
     obs = d["observed_cells"]
-    title = (f"danger forecast, precision/recall of the interior cells above each threshold "
-             f"(density m-2, crowd pressure s-2; person radius {d['person_radius_m']:g} m); observed cells: "
-             + ", ".join(f"{k} {q}: " + "/".join(str(v[h]) for h in hs)
-                         for q in ("density", "pressure") for k, v in obs[q].items()))
+    title = (f"danger forecast: precision / recall (%) of the interior cells above a density (m-2, person radius "
+             f"{d['person_radius_m']:g} m) or crowd pressure (P, s-2) threshold, at {', '.join(hs)} s; - = n/a; "
+             "observed cells above: " + ", ".join(f"{'P ' if q == 'pressure' else ''}{k}: "
+                                                   + "/".join(str(v[h]) for h in hs)
+                                                   for q in ("density", "pressure") for k, v in obs[q].items()))
     table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
     table.add_column("predictor", no_wrap=True)
     cols = [("density", k) for k in obs["density"]] + [("pressure", k) for k in obs["pressure"]]
     for q, k in cols:
         for h in hs:
-            table.add_column(f"{'>' if q == 'density' else 'P>'}{k} {h}s", justify="right")
+            table.add_column(f"{'P' if q == 'pressure' else ''}>{k} {h}s", justify="right", no_wrap=True)
     for r in d["rows"]:
         table.add_row(r["name"], *[_pr(r[q][k][h]) for q, k in cols for h in hs])
     return table
