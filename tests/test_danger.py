@@ -158,7 +158,7 @@ def test_eval_without_a_pixel_scale_skips_the_danger_section_in_one_line(tmp_pat
     assert res.exit_code == 0, res.output
     d = json.loads((tmp_path / "m.json").read_text())["danger"]
     assert d["status"] == "skipped" and "pixel scale" in d["reason"]
-    assert sum("danger forecast skipped" in line for line in res.output.splitlines()) == 1
+    assert sum("forecast skipped" in line for line in res.output.splitlines()) == 1
 
 
 def test_alarm_map_holds_the_cells_above_the_threshold_of_the_predicted_density():

@@ -122,7 +122,8 @@ def density_scale(fields: xr.Dataset, *, px_per_m: float | None = None,
         from crowdflow.io.geometry import WorldToPixel
 
         m = np.asarray(fields.attrs[N.ATTR_WORLD_TO_PX], dtype=float).ravel()
-        ppm, source = (WorldToPixel(tuple(m)).px_per_m, f"the fields' {N.ATTR_WORLD_TO_PX}") if m.size == 6 else (None, "")
+        if m.size == 6:
+            ppm, source = WorldToPixel(tuple(m)).px_per_m, f"the fields' {N.ATTR_WORLD_TO_PX}"
     if not ppm or not math.isfinite(float(ppm)) or float(ppm) <= 0:
         return None, (f"the fields are in {units} with no pixel scale ({N.ATTR_PX_PER_M} or {N.ATTR_WORLD_TO_PX}), "
                       "so their density in persons per m^2 is unknown")
@@ -358,7 +359,8 @@ class DangerScorer:
         p_held = np.repeat(pressure_of(b["rho0"], start_vel, dx=dx, scale=scale)[:, None], len(at), axis=1)
         self._count(DENSITY_PERSISTENCE, held[None], p_held[None], "the start frame's density held")
 
-    def add(self, name: str, pred: np.ndarray, mass: np.ndarray | None = None, mass_radius: float | None = None) -> None:
+    def add(self, name: str, pred: np.ndarray, mass: np.ndarray | None = None,
+            mass_radius: float | None = None) -> None:
         """One predictor's rollouts of the batch: pred [S, K, T, ny, nx, 2]; mass [S, K, T, ny, nx] or None."""
         b = self._batch
         if not b:
@@ -433,7 +435,7 @@ def render_danger(report: dict):
     if not d:
         return None
     if d["status"] != "ok":
-        return f"danger   {d['status']}: {d['reason']}"
+        return f"danger   [yellow]forecast {d['status']}: {d['reason']}[/]"
     hs = [f"{h:g}" for h in d["horizons_s"]]
     obs = d["observed_cells"]
     title = (f"danger forecast: precision / recall (%) of the interior cells above a density (m-2, person radius "

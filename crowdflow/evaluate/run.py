@@ -165,7 +165,8 @@ def predict_with_mass(p: Predictor, fields: xr.Dataset, starts: np.ndarray, time
     vel, mass = [], []
     for i, s in enumerate(starts):
         v, m = p.predict_mass(fields, int(s), times[i], trials=trials, seed=seed + int(s))
-        vel.append(_check(p, np.asarray(v), (trials, times.shape[1], fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2), s))
+        want = (trials, times.shape[1], fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2)
+        vel.append(_check(p, np.asarray(v), want, s))
         mass.append(np.asarray(m))
     return np.stack(vel), np.stack(mass)
 

@@ -119,8 +119,6 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     finally:
         if flow is not None:
             flow.close()
-    if rep["danger"]["status"] == "skipped":
-        ctx.report(f"{'eval':<9}[yellow]danger forecast skipped: {rep['danger']['reason']}[/]")
     write_report(rep, ctx.out_dir)
     return {"rows": {r["name"]: (r["errvel"] or {}).get("mean") for r in rep["rows"]},
             "horizon_s": rep["horizon_s"], "n_starts": rep["n_starts"]}

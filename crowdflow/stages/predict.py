@@ -7,11 +7,10 @@ people), and with `flow` the predicted per-pixel flow flow_pred.h5 (crowdflow.le
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from pathlib import Path
 
 from crowdflow.analysis.danger import (ALARM_FILE, ALARM_PNG, alarm_dataset, density_scale, parse_thresholds,
                                        plot_alarm)
@@ -112,7 +111,8 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
                            "grid fields whose flow.h5 carries world_to_px, or fields in metres")
     outputs = ((PREDICTION_FILE, TRAJECTORIES_FILE) + ((FLOW_FILE,) if params.flow else ())
                + ((ALARM_FILE, ALARM_PNG) if params.alarm is not None else ()))
-    return Prepared(inputs={"model": as_input(model), "fields": as_input(fields)}, params=asdict(params),
+    key = {k: v for k, v in asdict(params).items() if k != "alarm" or v is not None}  # no alarm: the key as before
+    return Prepared(inputs={"model": as_input(model), "fields": as_input(fields)}, params=key,
                     label=f"start {params.start}", outputs=outputs)
 
 
