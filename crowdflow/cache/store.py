@@ -2,8 +2,11 @@
 
 An entry becomes visible in one `os.replace` of a finished temporary folder that already holds
 its manifest, so a folder without a manifest is never a valid entry (a run killed mid-stage
-leaves only a temporary folder `.tmp-<key8>-<pid>-*`, which is ignored and swept by the next
-run of any key of its stage once its process is gone). A lock file per key serialises two
+leaves only a temporary folder `.tmp-<key8>-<pid>-h<host>-*`, which is ignored and swept by the
+next run of any key of its stage once its process is gone). On a filesystem shared by several
+machines (cluster workers) the host tag keeps one machine from sweeping a folder another machine
+is still writing: a process id means something only on its own host, so another host's folder is
+swept only once nothing in it has changed for REMOTE_STALE_S. A lock file per key serialises two
 processes computing the same key: the second waits, then finds the first one's entry; the lock
 file is removed on release (under the lock, so a waiter that opened it retries on a fresh one).
 """
@@ -12,9 +15,11 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import json
 import os
 import shutil
+import socket
 import tempfile
 import time
 from collections.abc import Iterator
@@ -27,6 +32,15 @@ MANIFEST = "manifest.json"
 ENV_CACHE = "CROWDFLOW_CACHE"
 DEFAULT_ROOT = Path(".crowdflow") / "cache"
 _TMP_PREFIX = ".tmp-"
+REMOTE_STALE_S = 6 * 3600.0  # another host's temporary folder untouched this long is left by a dead run
+
+
+@functools.cache
+def host_tag() -> str:
+    """`h` + 8 hex digits naming this machine in temporary folder names."""
+    from crowdflow.cache.hashing import hash_text
+
+    return "h" + hash_text(socket.gethostname())[:8]
 
 
 def default_root(cache_dir: Path | None = None) -> Path:
@@ -179,14 +193,14 @@ class Store:
         """A fresh temporary folder next to the entry's destination, named with this process id."""
         parent = self.entry_path(stage, key).parent
         parent.mkdir(parents=True, exist_ok=True)
-        return Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{key[:8]}-{os.getpid()}-", dir=parent))
+        return Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{key[:8]}-{os.getpid()}-{host_tag()}-", dir=parent))
 
     def temporaries(self, stage: str | None = None) -> list[Path]:
         """Temporary folders whose process is gone (left by a killed run), of one stage or all."""
         if not self.root.is_dir():
             return []
         pattern = f"{stage}/*/{_TMP_PREFIX}*" if stage else f"*/*/{_TMP_PREFIX}*"
-        return sorted(p for p in self.root.glob(pattern) if p.is_dir() and not _alive(_tmp_pid(p)))
+        return sorted(p for p in self.root.glob(pattern) if p.is_dir() and _abandoned(p))
 
     def stale_locks(self) -> list[Path]:
         """Lock files no process holds (left by older versions, which kept them)."""
@@ -244,6 +258,20 @@ class Store:
         if target.exists():
             shutil.rmtree(target)
         return n
+
+
+def _abandoned(path: Path) -> bool:
+    """Whether a temporary folder's writer is gone: its process on this host, or (another host's)
+    nothing in it changed for REMOTE_STALE_S."""
+    parts = path.name[len(_TMP_PREFIX):].split("-")
+    tag = parts[2] if len(parts) >= 4 and len(parts[2]) == 9 and parts[2].startswith("h") else None
+    if tag is None or tag == host_tag():
+        return not _alive(_tmp_pid(path))
+    try:
+        newest = max([path.stat().st_mtime] + [f.stat().st_mtime for f in path.iterdir()])
+    except OSError:
+        return False
+    return time.time() - newest > REMOTE_STALE_S
 
 
 def _tmp_pid(path: Path) -> int | None:

@@ -1,9 +1,13 @@
-"""`crowdflow run PIPELINE.toml` and `crowdflow demo`: chains of stages through the cache."""
+"""`crowdflow run PIPELINE.toml [MORE.toml ...]` and `crowdflow demo`: chains of stages through the cache.
+
+With `--scheduler ADDRESS` or `--workers N` the stages go to a dask.distributed cluster
+(crowdflow.cluster, the `cluster` extra); without them nothing of dask is imported.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
@@ -13,13 +17,27 @@ from crowdflow.ui import say
 ORDER = 80
 
 
-def run(pipeline: Annotated[Path, typer.Argument(help="Pipeline TOML file, or the name of a built-in one (demo).")],
-        force: Force = False, cache_dir: CacheDir = None) -> None:
-    """Run a pipeline of stages; each reruns only where its inputs or parameters changed."""
+def run(pipelines: Annotated[list[Path], typer.Argument(
+            help="Pipeline TOML file(s), or the name of a built-in one (demo).")],
+        force: Force = False, cache_dir: CacheDir = None,
+        scheduler: Annotated[Optional[str], typer.Option(
+            "--scheduler", help="Run the stages on the dask.distributed scheduler at this address "
+            "(tcp://HOST:8786); the cache folder must be one every worker reaches.")] = None,
+        workers: Annotated[Optional[int], typer.Option(
+            "--workers", help="Run the stages on a local dask cluster of N worker processes.")] = None) -> None:
+    """Run pipelines of stages; each reruns only where its inputs or parameters changed."""
     from crowdflow.cache import default_store
+
+    store = default_store(cache_dir)
+    if scheduler is not None or workers is not None:
+        from crowdflow.cluster.submit import run_on_cluster
+
+        run_on_cluster(pipelines, store=store, scheduler=scheduler, workers=workers, force=force, report=say)
+        return
     from crowdflow.pipeline import run_pipeline
 
-    run_pipeline(pipeline, store=default_store(cache_dir), force=force, report=say)
+    for pipeline in pipelines:
+        run_pipeline(pipeline, store=store, force=force, report=say)
 
 
 def demo(force: Force = False, cache_dir: CacheDir = None) -> None:
