@@ -45,6 +45,18 @@ def _need_distributed():
 
 
 @contextlib.contextmanager
+def _quiet_client_logs() -> Iterator[None]:
+    """A lost scheduler is our one error line, not distributed's tracebacks on the client's log."""
+    log = logging.getLogger("distributed")
+    level = log.level
+    log.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
+
+
+@contextlib.contextmanager
 def connect(scheduler: str | None, workers: int | None) -> Iterator[object]:
     """A dask Client of the scheduler at `scheduler`, or of a LocalCluster of `workers` processes here."""
     distributed = _need_distributed()
@@ -153,7 +165,7 @@ def run_on_cluster(pipelines: list[Path | str], *, store: Store, scheduler: str 
     tasks = plan(pipelines, force=force)
     root = store.root.absolute()
     t0 = time.perf_counter()
-    with connect(scheduler, workers) as client:
+    with _quiet_client_logs(), connect(scheduler, workers) as client:
         n = len(client.scheduler_info().get("workers", {}))
         report(f"cluster  {client.dashboard_link}  ({n} worker(s); cache {root})")
         futures = submit(client, tasks, root, force=force, retries=retries)
