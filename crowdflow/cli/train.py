@@ -52,5 +52,8 @@ def register(app: typer.Typer) -> None:
         params = stage.Params(model=model, epochs=epochs, seed=seed, radius=radius, clip=clip, drop_frames=drop_frames,
                               lr=lr, clips_per_epoch=clips_per_epoch, dataset=dataset or "", device=device,
                               patience=patience, time_budget=time_budget)
+        from crowdflow.learn.distributed import for_this_rank
+
+        store, output = for_this_rank(default_store(cache_dir), output, device)  # torchrun: rank 0 writes
         train_from_cli(fields=fields or [], dataset=dataset, params=params, resume=resume,
-                       store=default_store(cache_dir), force=force, output=output, select=select)
+                       store=store, force=force, output=output, select=select)

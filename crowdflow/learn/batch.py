@@ -75,6 +75,8 @@ def batch_entries(items: list[Item]) -> Entries | None:
         return None
 
     def entries(k: int, mass: torch.Tensor) -> ParticleState | None:  # mass [B, ny, nx]
+        if mass.dim() == 2:  # a scene of one copy has [ny, nx] grids: the one clip's, not its first row
+            mass = mass.unsqueeze(0)
         new = None
         for b, it in enumerate(items):  # between frames, not inside a step
             s = it.entries(k, mass[b]) if it.entries is not None else None

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from crowdflow.errors import BadInput, NumericalError
+from crowdflow.learn import distributed
 from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
 from crowdflow.learn.batch import Item, batch_errors
 from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, velocity_scale
@@ -442,6 +443,8 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
             optimiser.load_state_dict(resume.last["optimiser"])
             scheduler.load_state_dict(resume.last["scheduler"])
         start_epoch = resume.epoch + 1
+    ranks = distributed.init(opts.device)  # under torchrun: each batch's clips dealt over the ranks
+    ranks.sync(model)
     scene = scene_for(train_series[0], opts.walkable, device.type, opts.scene)  # every series has this grid
     scenes, val_scenes = [scene] * len(train_series), [scene] * len(val_series)
     all_clips = clips_of(train_series, length)
@@ -478,13 +481,14 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
             for b in range(0, len(chosen), batch):
                 optimiser.zero_grad()
                 part = chosen[b:b + batch]
-                total, count = batch_loss(model, train_series, scenes, part, opts=opts, residual=residual,
-                                          seeds=[clip_seed(opts.seed, epoch, b + k) for k in range(len(part))])
-                if count and total.requires_grad:
-                    (total / count).backward()
+                mine = ranks.mine(len(part))
+                total, count = batch_loss(model, train_series, scenes, [part[k] for k in mine], opts=opts,
+                                          residual=residual, seeds=[clip_seed(opts.seed, epoch, b + k) for k in mine])
+                total, count, stepped = ranks.backward(model, total, count)  # gradients of the whole batch
+                if stepped:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), variant.train.grad_clip)
                     optimiser.step()
-                losses.append(float(total.detach()) / max(count, 1))
+                losses.append(total / max(count, 1))
                 if on_clip:
                     on_clip(min(b + batch, len(chosen)), len(chosen), stage, losses[-1])
             for p in model.residual_parameters():
