@@ -112,6 +112,18 @@ def test_cli_workers_runs_a_local_cluster(tmp_path):
     assert len(Store(tmp_path / "c").entries()) == 2
 
 
+def test_a_bad_input_on_a_worker_is_the_local_line(tmp_path, cluster):
+    from crowdflow.cluster.submit import run_on_cluster
+    from crowdflow.errors import BadInput
+
+    bad = tmp_path / "notes.avi"
+    bad.write_text("not a video")
+    p = _pipeline(tmp_path, 0, video=bad)
+    with pytest.raises(BadInput, match="notes.avi"):
+        run_on_cluster([p], store=Store(tmp_path / "cache"), scheduler=cluster)
+    assert not Store(tmp_path / "cache").entries()
+
+
 def test_unreachable_scheduler_is_one_line(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 

@@ -44,6 +44,7 @@ def _grads_on_rank(rank: int, world: int, port: int, out: str) -> None:
     torch.distributed.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_gradients_of_the_ranks_shares_are_the_whole_batchs(tmp_path):
     import socket
 

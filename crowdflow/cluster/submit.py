@@ -168,13 +168,15 @@ def run_on_cluster(pipelines: list[Path | str], *, store: Store, scheduler: str 
     with _quiet_client_logs(), connect(scheduler, workers) as client:
         n = len(client.scheduler_info().get("workers", {}))
         report(f"cluster  {client.dashboard_link}  ({n} worker(s); cache {root})")
+        t1 = time.perf_counter()
         futures = submit(client, tasks, root, force=force, retries=retries)
         done = gather(client, tasks, futures, scheduler=scheduler, report=report)
-    _summary(tasks, done, Store(root), seconds=time.perf_counter() - t0, report=report)
+        t2 = time.perf_counter()
+    _summary(tasks, done, Store(root), seconds=t2 - t1, started=t1 - t0, report=report)
     return done
 
 
-def _summary(tasks: list[Task], done: dict[str, Done], store: Store, *, seconds: float,
+def _summary(tasks: list[Task], done: dict[str, Done], store: Store, *, seconds: float, started: float,
              report: Callable[[str], None]) -> None:
     """Each stage's `show` (eval's table, ...) in pipeline order, then one line per pipeline."""
     by_pipeline: dict[str, list[Task]] = {}
@@ -188,4 +190,6 @@ def _summary(tasks: list[Task], done: dict[str, Done], store: Store, *, seconds:
                 sp.show(StageResult(entry=store.load(d.stage, d.key), cached=d.cached, seconds=d.seconds))
         n_cached = sum(done[t.id].cached for t in ts)
         report(f"[bold]pipeline[/] {name}: {len(ts)} stage(s), {n_cached} cached, {len(ts) - n_cached} computed")
-    report(f"[bold]cluster[/]  {len(tasks)} task(s) in {seconds:.1f} s")
+    busy = sum(d.seconds for d in done.values())
+    report(f"[bold]cluster[/]  {len(tasks)} task(s) in {seconds:.1f} s ({busy:.1f} s of stage time; "
+           f"{started:.1f} s to start or reach the cluster)")
