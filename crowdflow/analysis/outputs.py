@@ -11,8 +11,8 @@ import numpy as np
 import xarray as xr
 
 from crowdflow.analysis.quantities import space_units
-from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, robust_limits, video_frames,
-                                       video_size, write_png)
+from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, rectified, robust_limits,
+                                       video_frames, video_size, write_png)
 from crowdflow.analysis.summary import Peak, compute_peaks, peaks_table
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
@@ -57,6 +57,10 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
     da = analysis[name]
     grid = grid_of(analysis)
     renderer = MapRenderer(grid=grid, style=_style(da), space_units=space_units(analysis))
+    if N.ATTR_GEOMETRY_WKT in analysis.attrs:  # the scene's walls, in the fields' metres
+        from crowdflow.io.geometry import parse_lines
+
+        renderer.walls(parse_lines(str(analysis.attrs[N.ATTR_GEOMETRY_WKT]), source="the fields' scene").walkable)
     frames = analysis[N.COORD_FRAME].values if N.COORD_FRAME in analysis.coords else np.arange(da.shape[0])
     if over is None and (len(np.unique(frames)) < len(frames) or (frames < 0).any()):
         frames = np.arange(da.shape[0])  # predictions carry no frame index: number the maps by step
@@ -66,7 +70,9 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
                        "draw predictions without --over, or analyse the observed fields.nc over the video")
     background = video_frames(over, frames) if over is not None else None
     extent = None
-    if over is not None:
+    if over is not None and N.ATTR_IMAGE_TO_GROUND in analysis.attrs:  # the frame rectified onto the ground
+        background = rectified(background, np.asarray(analysis.attrs[N.ATTR_IMAGE_TO_GROUND]), grid)
+    elif over is not None:
         w, h = video_size(over)
         per_px = 1.0 if space_units(analysis) == "px" else 1.0 / float(analysis.attrs.get(N.ATTR_PX_PER_M, 1.0))
         extent = (0.0, w * per_px, h * per_px, 0.0)  # the video's pixels in the fields' space units

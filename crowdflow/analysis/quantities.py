@@ -9,7 +9,7 @@ stopping: derivatives at the crowd's edge are kept, empty floor is blank.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import xarray as xr
@@ -23,6 +23,7 @@ from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 
 QUANTITIES = ("divergence", "curl", "speed", "density", "pressure", "stress")
+PERSON_RADIUS_M = 0.2  # the particle radius of fields in metres where none is given (as train)
 EMPTY_OCCUPANCY = 0.05  # a cell with less crowd than this fraction is empty floor
 EMPTY_MASS_FRACTION = 0.05  # without occupancy: less than this fraction of the largest cell mass
 
@@ -102,6 +103,8 @@ def compute_density(ds: xr.Dataset, opts: AnalysisOptions) -> np.ndarray:
         return ds[N.VAR_DENSITY].values.astype(np.float64)
     hint = ("pass --radius (the person radius in the fields' units, e.g. 20 for 20 px) and a pixel scale, "
             "on fields gridded with a crowd mask (`crowdflow grid --mask ...`)")
+    if opts.radius is None and space_units(ds) == "m":
+        opts = replace(opts, radius=PERSON_RADIUS_M)
     if opts.radius is None:
         raise BadInput("density needs the person radius: the fields carry no density variable", hint)
     masked = str(ds.attrs.get(N.ATTR_MASK, "none")) != "none" and N.VAR_MASS in ds
@@ -171,7 +174,8 @@ def analyze_fields(ds: xr.Dataset, quantity: str, opts: AnalysisOptions,
             out[name] = var.copy(data=np.where(crowd, var.values, np.nan).astype(np.float32))
     coords = {name: ds.coords[name] for name in (N.DIM_TIME, N.COORD_FRAME, N.DIM_Y, N.DIM_X) if name in ds.coords}
     attrs = {k: ds.attrs[k] for k in (N.ATTR_CONVENTIONS, N.ATTR_DX, N.ATTR_FPS, N.ATTR_SPACE_UNITS, N.ATTR_ORIGIN,
-                                      N.ATTR_SOURCE, N.ATTR_MASK, N.ATTR_PX_PER_M) if k in ds.attrs}
+                                      N.ATTR_SOURCE, N.ATTR_MASK, N.ATTR_PX_PER_M,
+                                      N.ATTR_IMAGE_TO_GROUND, N.ATTR_CALIBRATION, N.ATTR_GEOMETRY_WKT) if k in ds.attrs}
     attrs[N.ATTR_QUANTITY] = quantity
     return xr.Dataset(out, coords=coords, attrs=attrs)
 

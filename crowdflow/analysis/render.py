@@ -25,6 +25,8 @@ from crowdflow.io.grid import GridSpec
 DIVERGING = "RdBu_r"
 SEQUENTIAL = "magma"
 OUTLINE = "#00e5ff"
+WALL = "#202020"
+RECTIFIED_PX_PER_CELL = 8  # resolution of a video frame rectified onto the ground grid
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -93,6 +95,16 @@ class MapRenderer:
         self.contours = None
         self.fig.tight_layout()
 
+    def walls(self, walkable) -> None:
+        """Outline a walkable area (a shapely polygon or multipolygon in the grid's units) as walls."""
+        polys = getattr(walkable, "geoms", [walkable])
+        for poly in polys:
+            for ring in (poly.exterior, *poly.interiors):
+                xs, ys = ring.xy
+                self.ax.plot(xs, ys, color=WALL, linewidth=1.5, zorder=3)
+        self.ax.set_xlim(self.extent[0], self.extent[1])
+        self.ax.set_ylim(self.extent[2], self.extent[3])
+
     def frame(self, values: np.ndarray, *, title: str, background: np.ndarray | None = None,
               background_extent: tuple[float, float, float, float] | None = None) -> np.ndarray:
         """Draw one map and return the figure as an RGB uint8 image [H, W, 3]."""
@@ -137,6 +149,17 @@ def video_frames(path: Path, frames: np.ndarray) -> Iterator[np.ndarray]:
             yield cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     finally:
         cap.release()
+
+
+def rectified(frames: Iterator[np.ndarray], image_to_ground: np.ndarray, grid: GridSpec,
+              px_per_cell: int = RECTIFIED_PX_PER_CELL) -> Iterator[np.ndarray]:
+    """Video frames warped onto the ground grid's extent (cv2.warpPerspective through image_to_ground)."""
+    k = px_per_cell / grid.dx
+    to_out = np.array([[k, 0.0, -grid.x0 * k], [0.0, k, -grid.y0 * k], [0.0, 0.0, 1.0]])
+    m = to_out @ np.asarray(image_to_ground, dtype=np.float64).reshape(3, 3)
+    size = (grid.nx * px_per_cell, grid.ny * px_per_cell)
+    for img in frames:
+        yield cv2.warpPerspective(img, m, size, flags=cv2.INTER_LINEAR)
 
 
 def video_size(path: Path) -> tuple[int, int]:

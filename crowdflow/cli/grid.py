@@ -14,7 +14,7 @@ ORDER = 20
 
 
 def parse_roi(text: str | None) -> tuple[float, float, float, float] | None:
-    """`X0,Y0,X1,Y1` in px -> a tuple; a malformed ROI is a BadInput."""
+    """`X0,Y0,X1,Y1` (px, or m once calibrated) -> a tuple; a malformed ROI is a BadInput."""
     if text is None:
         return None
     return parse_floats(text, 4, option="--roi", meaning="X0,Y0,X1,Y1 in px", example="0,0,640,480")  # type: ignore
@@ -24,16 +24,25 @@ def grid(
     flow: Annotated[Optional[Path], typer.Argument(
         help="flow.h5 (default: the latest extract artifact in the cache).", show_default=False)] = None,
     output: Output = None,
-    dx: Annotated[float, typer.Option(help="Cell size in px.")] = 20.0,
-    roi: Annotated[Optional[str], typer.Option(help="Region X0,Y0,X1,Y1 in px (default: whole frame).",
-                                               show_default=False)] = None,
+    dx: Annotated[Optional[float], typer.Option(help="Cell size in px (in m once calibrated). [default: 20 px, "
+                                                  "0.5 m]", show_default=False)] = None,
+    roi: Annotated[Optional[str], typer.Option(help="Region X0,Y0,X1,Y1 in px, in m once calibrated (default: "
+                                                    "the whole frame or its ground).", show_default=False)] = None,
+    calibration: Annotated[Optional[Path], typer.Option(
+        help="Grid on the ground in metres: a CSV of 4+ image-to-ground points (header u_px,v_px,x_m,y_m) "
+             "or a JSON with image_to_ground (9 numbers).", show_default=False)] = None,
+    px_per_m: Annotated[Optional[float], typer.Option("--px-per-m", help="Grid a top-down camera in metres at "
+                                                      "this scale (px per m).", show_default=False)] = None,
+    scene: Annotated[Optional[Path], typer.Option(help="Scene in metres (WKT lines): bounds the ground region, "
+                                                       "walls on the maps.", show_default=False)] = None,
     mask: Annotated[str, typer.Option(help="Crowd mask: background (estimated by extract), none (every "
                                            "pixel, the paper's way) or a PNG file (white = crowd).")] = "background",
     allow_missing: Annotated[bool, typer.Option(help="Grid frames with NaN flow as missing frames.")] = False,
     force: Force = False,
     cache_dir: CacheDir = None,
 ) -> None:
-    """Grid per-pixel flow into velocity fields u, v (px/s), mass and occupancy on (time, y, x)."""
+    """Grid per-pixel flow into velocity fields u, v (px/s, or m/s on the ground once calibrated), mass and
+    occupancy on (time, y, x)."""
     from crowdflow.cache import default_store
     from crowdflow.stages import grid as stage
     from crowdflow.stages import run
@@ -42,8 +51,10 @@ def grid(
     mode = mask
     if mask not in ("none", "background"):
         png, mode = Path(mask), "png"
-    params = stage.Params(dx=dx, roi=parse_roi(roi), mask=mode, allow_missing=allow_missing)
-    run(stage.SPEC, {"flow": flow, "mask_png": png}, params, store=default_store(cache_dir), force=force,
+    metric = calibration is not None or px_per_m is not None
+    params = stage.Params(dx=dx if dx is not None else (0.5 if metric else 20.0), roi=parse_roi(roi), mask=mode,
+                          allow_missing=allow_missing, px_per_m=px_per_m)
+    run(stage.SPEC, {"flow": flow, "mask_png": png, "calibration": calibration, "scene": scene}, params, store=default_store(cache_dir), force=force,
         out=output, report=say)
 
 def register(app: typer.Typer) -> None:

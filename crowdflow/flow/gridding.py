@@ -6,6 +6,11 @@ factored per axis because pixels form a lattice: mass = Wy M Wx^T, momentum = Wy
 velocity = momentum / mass where a cell has mass. With a crowd mask, M is 1 on crowd pixels
 and 0 on floor (so the still floor does not dilute the crowd's velocity) and `occupancy` is the
 B-spline-weighted fraction of crowd pixels per cell; without a mask (the paper's way) M = 1.
+
+With a calibration (a scale or a ground-plane homography, crowdflow.io.calibration) the grid is on
+the ground in metres: `dx` and `roi` are in m, each pixel and its displacement are mapped to the
+ground first (crowdflow.flow.calibration), and the fields are in m and m s-1 with the matrix kept
+in the attribute `image_to_ground`.
 """
 
 from __future__ import annotations
@@ -18,7 +23,9 @@ import cv2
 import numpy as np
 
 from crowdflow.errors import BadInput
+from crowdflow.flow.calibration import GroundTransfer, ground_grid, pixel_centres
 from crowdflow.io import names as N
+from crowdflow.io.calibration import Calibration
 from crowdflow.io.fields import grid_of, make_fields, write_fields
 from crowdflow.io.flowfile import FlowFile, open_flow
 from crowdflow.io.grid import GridSpec
@@ -40,14 +47,19 @@ class GridParams:
         roi: (x0, y0, x1, y1) region to grid in px, None = the whole frame.
         mask: `none` (every pixel), `background` (the mask extract stored), `png` (a fixed region).
         allow_missing: grid frames with NaN flow as missing (NaN fields) instead of failing.
+        px_per_m: a top-down camera's scale: grid on the ground in metres (dx, roi in m). A
+            homography comes as the stage's `calibration` file instead.
     """
 
     dx: float = 20.0
     roi: tuple[float, float, float, float] | None = None
     mask: str = "background"
     allow_missing: bool = False
+    px_per_m: float | None = None
 
     def __post_init__(self) -> None:
+        if self.px_per_m is not None and not (math.isfinite(self.px_per_m) and self.px_per_m > 0):
+            raise BadInput(f"--px-per-m {self.px_per_m:g} must be a positive number", "give pixels per metre, e.g. 40")
         if not (math.isfinite(self.dx) and self.dx > 0):
             raise BadInput(f"--dx {self.dx:g} must be a positive number of pixels")
         if self.mask not in MASK_MODES:
@@ -69,10 +81,22 @@ class Lattice:
     pixel_size: float
 
 
-def plan_grid(flow: FlowFile, p: GridParams) -> tuple[GridSpec, Lattice]:
-    """The grid and the pixel lattice for a flow file and parameters (validates dx and ROI)."""
+def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None = None,
+              scene_bounds: tuple[float, float, float, float] | None = None) -> tuple[GridSpec, Lattice]:
+    """The grid and the pixel lattice for a flow file and parameters (validates dx and ROI).
+
+    With a calibration the grid is on the ground (m; the ROI, else scene_bounds, else the frame's
+    ground footprint) and the lattice is the whole frame."""
     ps = float(flow.attrs.get("pixel_size", 1.0))
     width, height = flow.width * ps, flow.height * ps
+    if calibration is not None:
+        grid = ground_grid(calibration, dx=p.dx, roi=p.roi, scene_bounds=scene_bounds, frame_width=width,
+                           frame_height=height)
+        from crowdflow.limits import check_memory
+
+        check_memory(f"grid --dx {p.dx:g} m ({grid.n_cells:.3g} cells x {flow.n} frames)",
+                     4.0 * 4 * grid.n_cells * flow.n, "choose a larger --dx or a smaller --roi")
+        return grid, Lattice(r0=0, r1=flow.height, c0=0, c1=flow.width, pixel_size=ps)
     x0, y0, x1, y1 = p.roi if p.roi is not None else (0.0, 0.0, width, height)
     if x0 < 0 or y0 < 0 or x1 > width + 1e-9 or y1 > height + 1e-9:
         raise BadInput(f"--roi {x0:g},{y0:g},{x1:g},{y1:g} is outside the {width:g} x {height:g} px frame",
@@ -110,11 +134,29 @@ def read_png_mask(path: Path, height: int, width: int) -> np.ndarray:
 
 
 def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | None = None,
-              show_progress: bool = True) -> dict:
-    """Grid a flow.h5 into fields.nc. Returns a summary."""
+              show_progress: bool = True, calibration: Calibration | None = None,
+              scene_wkt: str | None = None) -> dict:
+    """Grid a flow.h5 into fields.nc. Returns a summary.
+
+    calibration: image-to-ground homography (None: p.px_per_m's top-down scale, else pixels).
+    scene_wkt: the scene in metres (WKT lines, crowdflow.io.geometry): its bounds are the default
+        ground region, and it is kept in fields.nc for the maps' walls.
+    """
+    if calibration is None and p.px_per_m is not None:
+        calibration = Calibration.from_scale(p.px_per_m)
+    bounds = None
+    if scene_wkt is not None:
+        from crowdflow.io.geometry import parse_lines
+
+        bounds = parse_lines(scene_wkt, source="the scene").bounds()
     with open_flow(flow_path) as flow:
-        grid, lat = plan_grid(flow, p)
-        transfer = lattice_transfer(grid, lat)
+        grid, lat = plan_grid(flow, p, calibration=calibration, scene_bounds=bounds)
+        ground = None
+        if calibration is not None:  # the hook: pixels and displacements on the ground, then the same deposit
+            centres = pixel_centres(lat.r1 - lat.r0, lat.c1 - lat.c0, r0=lat.r0, c0=lat.c0, pixel_size=lat.pixel_size)
+            transfer = ground = GroundTransfer.build(calibration, grid, centres, pixel_size=lat.pixel_size)
+        else:
+            transfer = lattice_transfer(grid, lat)
         fixed = None
         if p.mask == "png":
             if png_mask is None:
@@ -128,8 +170,12 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
         v = np.zeros_like(u)
         mass = np.zeros_like(u)
         occ = np.zeros_like(u) if p.mask != "none" else None
-        full = transfer.p2g(np.ones((lat.r1 - lat.r0, lat.c1 - lat.c0), np.float32))  # [ny, nx]
-        min_mass = MIN_MASS_FRACTION * (grid.dx / lat.pixel_size) ** 2
+        if ground is not None:
+            full = ground.full()  # [ny, nx] m^2 of ground seen
+            min_mass = MIN_MASS_FRACTION * grid.dx**2
+        else:
+            full = transfer.p2g(np.ones((lat.r1 - lat.r0, lat.c1 - lat.c0), np.float32))  # [ny, nx]
+            min_mass = MIN_MASS_FRACTION * (grid.dx / lat.pixel_size) ** 2
         ds_flow = flow.h5[N.H5_FLOW]
         missing: list[int] = []
         bar = progress("frames")
@@ -144,10 +190,13 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                     w = np.broadcast_to(fixed, f.shape[:3])
                 else:
                     w = np.ones(f.shape[:3], np.float32)
-                x = np.empty((3, *f.shape[:3]), np.float32)
-                x[0] = w
-                np.multiply(w, f[..., 0], out=x[1])
-                np.multiply(w, f[..., 1], out=x[2])
+                if ground is not None:
+                    x = ground.particles(w, f)  # m^2 and m^2 * m per frame
+                else:
+                    x = np.empty((3, *f.shape[:3]), np.float32)
+                    x[0] = w
+                    np.multiply(w, f[..., 0], out=x[1])
+                    np.multiply(w, f[..., 1], out=x[2])
                 if np.isnan(x[1:]).any():
                     bad = np.isnan(x[1:]).any(axis=(0, 2, 3))
                     missing.extend((s + np.flatnonzero(bad)).tolist())
@@ -167,15 +216,17 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                 v[s:e] = np.where(has, mv / safe, 0.0)
                 mass[s:e] = m
                 if occ is not None:
-                    occ[s:e] = m / full
+                    occ[s:e] = np.where(full > 0, m / np.where(full > 0, full, 1.0), 0.0)
                 u[s:e][bad] = np.nan
                 v[s:e][bad] = np.nan
                 mass[s:e][bad] = 0.0
                 bar.advance(task, e - s)
         carried = {}
-        if N.H5_ATTR_WORLD_TO_PX in flow.attrs:  # the video's camera, for the stages after (io.geometry)
+        if calibration is not None:
+            carried.update(ground_attrs(calibration, scene_wkt))
+        elif N.H5_ATTR_WORLD_TO_PX in flow.attrs:  # the video's camera, for the stages after (io.geometry)
             carried[N.ATTR_WORLD_TO_PX] = [float(v) for v in np.ravel(flow.attrs[N.H5_ATTR_WORLD_TO_PX])]
-        ds = make_fields(grid=grid, time=flow.time, frame=flow.frame, fps=flow.fps, space_units="px",
+        ds = make_fields(grid=grid, time=flow.time, frame=flow.frame, fps=flow.fps, space_units="px" if calibration is None else "m",
                          source=str(flow.attrs.get("source_name", Path(flow_path).name)),
                          params={**asdict(p), "png_mask": str(png_mask) if png_mask else None},
                          mask=p.mask, u=u, v=v, mass=mass, occupancy=occ,
@@ -184,6 +235,16 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                                 "frame_height": flow.height * lat.pixel_size, **carried})
     write_fields(ds, out)
     return {"frames": nt, "nx": nx, "ny": ny, "missing_frames": missing}
+
+
+def ground_attrs(cal: Calibration, scene_wkt: str | None) -> dict:
+    """fields.nc attributes of a calibrated grid: the matrix, how it was found, the scene's walls."""
+    out = {N.ATTR_IMAGE_TO_GROUND: cal.to_attr(), N.ATTR_CALIBRATION: cal.describe()}
+    if cal.kind == "scale":
+        out[N.ATTR_PX_PER_M] = float(1.0 / cal.matrix[0, 0])
+    if scene_wkt is not None:
+        out[N.ATTR_GEOMETRY_WKT] = scene_wkt
+    return out
 
 
 def fields_to_flow(u: np.ndarray, v: np.ndarray, grid: GridSpec, *, height: int, width: int, dt: float,

@@ -1,4 +1,11 @@
-"""`grid`: flow.h5 in, `fields.nc` out (P2G of the crowd's per-pixel flow; crowdflow.flow.gridding)."""
+"""`grid`: flow.h5 in, `fields.nc` out (P2G of the crowd's per-pixel flow; crowdflow.flow.gridding).
+
+Calibration is part of `grid`, not a stage of its own: it is a handful of numbers fitted in
+milliseconds from a file the user writes by hand, and what it changes is where the pixels are
+deposited. Given as an input file (a points CSV or a calibration JSON, crowdflow.io.calibration),
+its content is in grid's cache key like the flow's; a top-down scale is the parameter `px_per_m`.
+An optional scene (WKT lines in metres) bounds the ground region and gives the maps their walls.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +17,7 @@ from crowdflow.cache.stage import FileInput, Stage, StageContext
 from crowdflow.errors import BadInput
 from crowdflow.flow.extract import FLOW_FILE
 from crowdflow.flow.gridding import FIELDS_FILE, GridParams, grid_flow, plan_grid
+from crowdflow.io.calibration import Calibration, read_calibration
 from crowdflow.io.flowfile import open_flow
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
 
@@ -20,8 +28,36 @@ def _compute(ctx: StageContext) -> dict:
     params = dict(ctx.params)
     if params.get("roi") is not None:
         params["roi"] = tuple(params["roi"])
+    cal = read_calibration(ctx.inputs["calibration"]) if "calibration" in ctx.inputs else None
+    scene = Path(ctx.inputs["scene"]).read_text() if "scene" in ctx.inputs else None
     return grid_flow(as_path(ctx.inputs["flow"], FLOW_FILE), ctx.output(FIELDS_FILE), GridParams(**params),
-                     png_mask=ctx.inputs.get("mask_png"))
+                     png_mask=ctx.inputs.get("mask_png"), calibration=cal, scene_wkt=scene)
+
+
+MAX_DX_M = 5.0  # a cell size of metres above this was meant in px
+
+
+def _calibration(inputs: dict[str, Any], params: GridParams) -> tuple[Calibration | None, tuple | None]:
+    """The calibration and the scene's bounds a grid run uses, validated (None, None: pixels)."""
+    path, scene = inputs.get("calibration"), inputs.get("scene")
+    if path is not None and params.px_per_m is not None:
+        raise BadInput("both a calibration file and px_per_m were given", "give one of them")
+    cal = read_calibration(Path(path)) if path is not None else (
+        Calibration.from_scale(params.px_per_m) if params.px_per_m is not None else None)
+    bounds = None
+    if scene is not None:
+        if cal is None:
+            raise BadInput("a scene in metres needs a calibration to grid on the ground",
+                           "give --calibration POINTS.csv or --px-per-m as well")
+        if not Path(scene).is_file():
+            raise BadInput(f"scene file not found: {scene}", "give a WKT file of the scene in metres")
+        from crowdflow.io.geometry import read_lines
+
+        bounds = read_lines(Path(scene)).bounds()
+    if cal is not None and params.dx > MAX_DX_M:
+        raise BadInput(f"--dx {params.dx:g} is in metres once the video is calibrated",
+                       "give a cell size in metres, e.g. --dx 0.5")
+    return cal, bounds
 
 
 def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
@@ -33,16 +69,22 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
     elif params.mask == "png":
         raise BadInput("mask = png needs the mask image", "pass the PNG (white = crowd) as the mask")
     flow = inputs["flow"]
+    cal, bounds = _calibration(inputs, params)
     with open_flow(as_path(flow, FLOW_FILE)) as ff:  # validate before hashing
-        plan_grid(ff, params)
+        plan_grid(ff, params, calibration=cal, scene_bounds=bounds)
     cache_inputs = {"flow": as_input(flow)}
     if png is not None:
         cache_inputs["mask_png"] = FileInput(Path(png))
-    return Prepared(inputs=cache_inputs, params=asdict(params), label=label_of(flow))
+    for name in ("calibration", "scene"):
+        if inputs.get(name) is not None:
+            cache_inputs[name] = FileInput(Path(inputs[name]))
+    label = label_of(flow) if cal is None else f"{label_of(flow)}, on the ground: {cal.describe()}"
+    return Prepared(inputs=cache_inputs, params=asdict(params), label=label)
 
 
 SPEC = StageSpec(stage=Stage(name="grid", version=1, fn=_compute, outputs=(FIELDS_FILE,)), params=GridParams,
                  slots=(Slot("flow", upstream=("extract",),
                              hint="run `crowdflow extract VIDEO` first, or pass FLOW"),
-                        Slot("mask_png", required=False)),
+                        Slot("mask_png", required=False), Slot("calibration", required=False),
+                        Slot("scene", required=False)),
                  prepare=_prepare)

@@ -1,0 +1,135 @@
+"""Gridding on the ground plane: pixels and their flow mapped through the camera's homography.
+
+Each pixel centre p (px of the video) maps to the ground point G(p) (m, crowdflow.io.calibration)
+and its flow f (px per frame) to the ground displacement G(p + f) - G(p) (m per frame): the
+displacement of the start and end points, exact for any homography (not the Jacobian's linear
+estimate). A pixel is a particle at G(p) whose weight is its crowd mask times its ground area
+|det dG/dp| (m^2), so `mass` is the crowd area per cell in m^2, as for fields of trajectories,
+and `occupancy` the crowd share of the ground area seen. The pixels no longer form a lattice on
+the ground, so the P2G is the engine's scattered quadratic B-spline stencil (crowdflow.mpm.transfer),
+built once as a sparse [cells, pixels] matrix (9 entries per pixel) and applied per frame.
+Pixels whose ground point falls outside the gridded region, or beyond the horizon, are dropped.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from crowdflow.errors import BadInput
+from crowdflow.io.calibration import Calibration
+from crowdflow.io.grid import GridSpec
+from crowdflow.mpm.transfer import stencil
+
+MAX_CELLS_PER_PIXEL = 1e3  # a region that is mostly beyond the pixels' reach is a mistake
+
+
+def pixel_centres(height: int, width: int, *, r0: int = 0, c0: int = 0, pixel_size: float = 1.0) -> np.ndarray:
+    """[h, w, 2] (x, y) px of the original video at the centres of flow pixels rows r0.., cols c0.."""
+    xs = (c0 + np.arange(width) + 0.5) * pixel_size
+    ys = (r0 + np.arange(height) + 0.5) * pixel_size
+    gx, gy = np.meshgrid(xs, ys)
+    return np.stack((gx, gy), -1)
+
+
+def ground_region(cal: Calibration, frame_width: float, frame_height: float) -> tuple[float, float, float, float]:
+    """(x0, y0, x1, y1) m: the bounding box of the frame's ground footprint (BadInput if the horizon is in view)."""
+    corners = np.array([[0, 0], [frame_width, 0], [frame_width, frame_height], [0, frame_height]], np.float64)
+    w = cal.w(corners)
+    if not (np.all(w > 0) or np.all(w < 0)):
+        raise BadInput("the horizon of this calibration is inside the frame: the frame's ground is unbounded",
+                       "give --roi X0,Y0,X1,Y1 in metres or a --scene whose bounds are the area to grid")
+    g = cal.to_ground(corners)
+    return float(g[:, 0].min()), float(g[:, 1].min()), float(g[:, 0].max()), float(g[:, 1].max())
+
+
+@dataclass(frozen=True)
+class GroundTransfer:
+    """P2G from a pixel lattice's ground points to a metric grid.
+
+    Attributes:
+        cal: the image-to-ground homography.
+        centres: [h, w, 2] px, the lattice's pixel centres in the original video.
+        ground: [h, w, 2] m, their ground points.
+        area: [h, w] m^2 ground area of each pixel (0 where dropped).
+        matrix: sparse [n_cells, h * w] B-spline weights (float32, CSR).
+        grid: the metric grid.
+    """
+
+    cal: Calibration
+    centres: np.ndarray
+    ground: np.ndarray
+    area: np.ndarray
+    matrix: torch.Tensor
+    grid: GridSpec
+
+    @classmethod
+    def build(cls, cal: Calibration, grid: GridSpec, centres: np.ndarray, *, pixel_size: float = 1.0) -> GroundTransfer:
+        """centres: [h, w, 2] px of the original video; pixel_size: px of the video per flow pixel."""
+        h, w = centres.shape[:2]
+        wsign = np.sign(np.median(cal.w(centres)))
+        ground = cal.to_ground(centres)
+        area = cal.pixel_area(centres) * pixel_size**2
+        x1, y1 = grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx
+        keep = ((np.sign(cal.w(centres)) == wsign) & (ground[..., 0] >= grid.x0) & (ground[..., 0] < x1)
+                & (ground[..., 1] >= grid.y0) & (ground[..., 1] < y1) & np.isfinite(area))
+        if not keep.any():
+            raise BadInput("no pixel of the video lies on the gridded ground region",
+                           "check the calibration points and the --roi (in metres)")
+        area = np.where(keep, area, 0.0)
+        flat = np.flatnonzero(keep.ravel())
+        st = stencil(torch.as_tensor(ground.reshape(-1, 2)[flat]), grid)
+        rows = st.index.reshape(-1)
+        cols = torch.as_tensor(flat).repeat_interleave(9)
+        vals = st.weight.reshape(-1).to(torch.float32)
+        with warnings.catch_warnings():  # torch's beta notice for sparse CSR
+            warnings.simplefilter("ignore", UserWarning)
+            mat = torch.sparse_coo_tensor(torch.stack((rows, cols)), vals, (grid.n_cells, h * w)).coalesce()
+            mat = mat.to_sparse_csr()
+        return cls(cal=cal, centres=centres, ground=ground, area=area.astype(np.float32), matrix=mat, grid=grid)
+
+    def particles(self, weight: np.ndarray, flow: np.ndarray) -> np.ndarray:
+        """Per-pixel values to deposit: [3, B, h, w] = (a m, a m dX, a m dY) with a the ground area (m^2).
+
+        Args:
+            weight: [B, h, w] crowd mask (1 crowd, 0 floor).
+            flow: [B, h, w, 2] flow (px of the original video per frame).
+
+        Returns:
+            float32 [3, B, h, w]: mass (m^2) and momentum (m^2 * m per frame) per pixel.
+        """
+        end = self.centres[None] + flow.astype(np.float64)
+        disp = self.cal.to_ground(end) - self.ground[None]  # m per frame, start and end points mapped
+        x = np.empty((3, *weight.shape), np.float32)
+        x[0] = weight * self.area
+        x[1] = x[0] * disp[..., 0]
+        x[2] = x[0] * disp[..., 1]
+        return x
+
+    def p2g(self, values: np.ndarray) -> np.ndarray:
+        """[..., h, w] per-pixel values -> [..., ny, nx] grid sums (sum_p w_ip values_p)."""
+        lead = values.shape[:-2]
+        h, w = values.shape[-2:]
+        x = torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32).reshape(-1, h * w).T)
+        out = (self.matrix @ x).T.numpy()
+        return out.reshape(*lead, self.grid.ny, self.grid.nx)
+
+    def full(self) -> np.ndarray:
+        """[ny, nx] P2G of every pixel's ground area: the ground seen by the camera per cell (m^2)."""
+        return self.p2g(self.area)
+
+
+def ground_grid(cal: Calibration, *, dx: float, roi: tuple[float, float, float, float] | None,
+                scene_bounds: tuple[float, float, float, float] | None, frame_width: float,
+                frame_height: float) -> GridSpec:
+    """The metric grid: the ROI (m), else the scene's bounds, else the frame's ground footprint."""
+    x0, y0, x1, y1 = roi or scene_bounds or ground_region(cal, frame_width, frame_height)
+    grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=dx)
+    if grid.n_cells > MAX_CELLS_PER_PIXEL * frame_width * frame_height or not math.isfinite(x1 - x0):
+        raise BadInput(f"the ground region {x0:.3g},{y0:.3g},{x1:.3g},{y1:.3g} m is far larger than the frame sees",
+                       "give --roi X0,Y0,X1,Y1 in metres or a --scene, or check the calibration points")
+    return grid

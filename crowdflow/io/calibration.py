@@ -1,0 +1,198 @@
+"""Ground-plane calibration of a camera: a 3 x 3 homography from image pixels to metres.
+
+An image point (x right, y down, px of the original video) maps to the ground (metres, in the
+frame of the points or scene the user gives) by
+
+    [X, Y, W]^T = H [x, y, 1]^T,   ground = (X / W, Y / W).
+
+Two ways to get H: a scale for a top-down camera (`from_scale`, H = diag(1/s, 1/s, 1) with an
+optional origin), or four or more image-to-ground point pairs (`from_points`, least squares via
+OpenCV's findHomography). The points file is a CSV a user writes by hand:
+
+    u_px,v_px,x_m,y_m
+    102,388,0,0
+    611,379,8,0
+    ...
+
+A calibration JSON (`{"image_to_ground": [9 numbers, row-major]}`) is read as well. The matrix
+is kept in fields.nc as the attribute `image_to_ground` (9 numbers, row-major).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from crowdflow.errors import BadInput
+
+POINTS_HEADER = ("u_px", "v_px", "x_m", "y_m")
+MIN_POINTS = 4
+COLLINEAR_RATIO = 1e-3  # smaller / larger spread of a point set below which it is a line
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Image (px) -> ground (m) homography.
+
+    Attributes:
+        matrix: [3, 3] float64, ground ~ matrix @ (x, y, 1).
+        kind: `scale` (top-down camera) or `points` (fitted homography).
+        rms_m: root-mean-square ground error of the fitted points (m); 0 for a scale.
+        n_points: number of point pairs fitted (0 for a scale).
+    """
+
+    matrix: np.ndarray
+    kind: str = "points"
+    rms_m: float = 0.0
+    n_points: int = 0
+
+    def __post_init__(self) -> None:
+        m = np.asarray(self.matrix, dtype=np.float64)
+        if m.shape != (3, 3) or not np.isfinite(m).all() or abs(np.linalg.det(m)) < 1e-300:
+            raise BadInput("the image-to-ground matrix is not an invertible 3 x 3 matrix of finite numbers",
+                           "give 9 finite numbers of an invertible homography, or fit one from points")
+        object.__setattr__(self, "matrix", m / (m[2, 2] if abs(m[2, 2]) > 1e-12 else 1.0))
+
+    @classmethod
+    def from_scale(cls, px_per_m: float, origin_px: tuple[float, float] = (0.0, 0.0)) -> Calibration:
+        """A top-down camera: x_m = (x - ox) / s, y_m = (y - oy) / s (y down, as the image)."""
+        s = float(px_per_m)
+        if not (math.isfinite(s) and s > 0):
+            raise BadInput(f"--px-per-m {px_per_m!r} must be a positive number", "give pixels per metre, e.g. 40")
+        ox, oy = origin_px
+        return cls(np.array([[1 / s, 0, -ox / s], [0, 1 / s, -oy / s], [0, 0, 1.0]]), kind="scale")
+
+    @classmethod
+    def from_points(cls, image_px: np.ndarray, ground_m: np.ndarray, *, where: str = "the points") -> Calibration:
+        """Fit H to N >= 4 pairs: image_px [N, 2] (px), ground_m [N, 2] (m)."""
+        import cv2
+
+        img = np.asarray(image_px, dtype=np.float64).reshape(-1, 2)
+        gnd = np.asarray(ground_m, dtype=np.float64).reshape(-1, 2)
+        fix = "give at least 4 image-to-ground pairs that span an area (no three of four on one line)"
+        if len(img) != len(gnd) or len(img) < MIN_POINTS:
+            raise BadInput(f"{where}: {min(len(img), len(gnd))} point pair(s), a homography needs {MIN_POINTS}", fix)
+        if not (np.isfinite(img).all() and np.isfinite(gnd).all()):
+            raise BadInput(f"{where}: a coordinate is not a finite number", fix)
+        for name, pts in (("image", img), ("ground", gnd)):
+            if _degenerate(pts):
+                raise BadInput(f"{where}: the {name} points are collinear or repeated", fix)
+        h, _ = cv2.findHomography(img, gnd, 0)
+        if h is None or not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-12 * np.abs(h).max() ** 3:
+            raise BadInput(f"{where}: no homography fits these points (degenerate configuration)", fix)
+        cal = cls(h, kind="points", n_points=len(img))
+        rms = float(np.sqrt(np.mean(np.sum((cal.to_ground(img) - gnd) ** 2, axis=1))))
+        return cls(cal.matrix, kind="points", rms_m=rms, n_points=len(img))
+
+    def to_ground(self, xy: np.ndarray) -> np.ndarray:
+        """[..., 2] image px -> [..., 2] ground m."""
+        return _apply(self.matrix, xy)
+
+    def to_image(self, xy: np.ndarray) -> np.ndarray:
+        """[..., 2] ground m -> [..., 2] image px."""
+        return _apply(np.linalg.inv(self.matrix), xy)
+
+    def w(self, xy: np.ndarray) -> np.ndarray:
+        """[...] the homogeneous coordinate of image points (one sign on the ground side of the horizon)."""
+        xy = np.asarray(xy, dtype=np.float64)
+        return self.matrix[2, 0] * xy[..., 0] + self.matrix[2, 1] * xy[..., 1] + self.matrix[2, 2]
+
+    def pixel_area(self, xy: np.ndarray) -> np.ndarray:
+        """[...] ground area (m^2) of one square pixel at image points xy: |det dG/dx| = |det H| / w^3."""
+        return np.abs(np.linalg.det(self.matrix) / self.w(xy) ** 3)
+
+    def to_attr(self) -> list[float]:
+        """The 9 numbers (row-major) of the `image_to_ground` attribute."""
+        return [float(v) for v in self.matrix.ravel()]
+
+    @classmethod
+    def from_attr(cls, value: Any, *, where: str) -> Calibration:
+        try:
+            m = np.asarray(value, dtype=np.float64).reshape(3, 3)
+        except (TypeError, ValueError):
+            raise BadInput(f"{where}: image_to_ground = {value!r} is not 9 numbers",
+                           'write {"image_to_ground": [9 numbers, row-major]}') from None
+        return cls(m, kind="matrix")
+
+    def describe(self) -> str:
+        if self.kind == "scale":
+            return f"top-down scale {1 / self.matrix[0, 0]:g} px/m"
+        if self.kind == "points":
+            return f"homography from {self.n_points} points, rms {self.rms_m:.3g} m"
+        return "homography"
+
+
+def _apply(m: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    xy = np.asarray(xy, dtype=np.float64)
+    x, y = xy[..., 0], xy[..., 1]
+    w = m[2, 0] * x + m[2, 1] * y + m[2, 2]
+    return np.stack(((m[0, 0] * x + m[0, 1] * y + m[0, 2]) / w, (m[1, 0] * x + m[1, 1] * y + m[1, 2]) / w), -1)
+
+
+def _degenerate(pts: np.ndarray) -> bool:
+    """True where the points lie on one line (or coincide), or 4 points have 3 on one line."""
+    c = pts - pts.mean(axis=0)
+    s = np.linalg.svd(c, compute_uv=False)
+    if s[0] <= 1e-12 or s[1] / s[0] < COLLINEAR_RATIO:
+        return True
+    if len(pts) == MIN_POINTS:  # four points fix H exactly only in general position
+        scale = s[0] ** 2
+        for k in range(4):
+            a, b, d = (pts[j] for j in range(4) if j != k)
+            cross = (b[0] - a[0]) * (d[1] - a[1]) - (b[1] - a[1]) * (d[0] - a[0])
+            if abs(cross) < COLLINEAR_RATIO * scale:
+                return True
+    return False
+
+
+def read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A points CSV (header u_px,v_px,x_m,y_m; `#` comments) -> (image [N, 2] px, ground [N, 2] m)."""
+    path = Path(path)
+    fix = f"write a CSV with the header {','.join(POINTS_HEADER)} and one image-to-ground pair per line"
+    rows = [r for r in path.read_text().splitlines() if r.strip() and not r.lstrip().startswith("#")]
+    reader = list(csv.reader(rows))
+    if not reader or tuple(c.strip() for c in reader[0]) != POINTS_HEADER:
+        raise BadInput(f"{path}: the first line must be the header {','.join(POINTS_HEADER)}", fix)
+    vals = []
+    for i, r in enumerate(reader[1:], start=2):
+        try:
+            if len(r) != 4:
+                raise ValueError
+            vals.append([float(c) for c in r])
+        except ValueError:
+            raise BadInput(f"{path}: line {i} ({','.join(r)}) is not four numbers", fix) from None
+    a = np.asarray(vals, dtype=np.float64).reshape(-1, 4)
+    return a[:, :2], a[:, 2:]
+
+
+def read_calibration(path: Path) -> Calibration:
+    """A calibration from a points CSV or a JSON holding `image_to_ground` (or `px_per_m`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"calibration file not found: {path}", "give a points CSV (u_px,v_px,x_m,y_m) or a JSON")
+    if path.suffix.lower() == ".json":
+        try:
+            data = json.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise BadInput(f"{path} is not JSON ({exc})", 'write {"image_to_ground": [9 numbers]}') from None
+        if isinstance(data, dict) and "image_to_ground" in data:
+            return Calibration.from_attr(data["image_to_ground"], where=str(path))
+        if isinstance(data, dict) and "px_per_m" in data:
+            return Calibration.from_scale(data["px_per_m"], tuple(data.get("origin_px", (0.0, 0.0))))
+        raise BadInput(f"{path} holds neither image_to_ground nor px_per_m",
+                       'write {"image_to_ground": [9 numbers, row-major]} or {"px_per_m": 40}')
+    img, gnd = read_points(path)
+    return Calibration.from_points(img, gnd, where=str(path))
+
+
+def write_calibration(path: Path, cal: Calibration) -> Path:
+    """The calibration as JSON (`image_to_ground`, row-major) for reuse with another video."""
+    Path(path).write_text(json.dumps({"image_to_ground": cal.to_attr(), "kind": cal.kind, "rms_m": cal.rms_m,
+                                      "n_points": cal.n_points}, indent=1) + "\n")
+    return Path(path)

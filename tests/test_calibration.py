@@ -1,0 +1,162 @@
+"""Ground-plane calibration: the homography round trip, bad point sets, and gridding in metres.
+
+The oblique test warps a top-down render of the demo scene by a known homography (the far side
+shrunk to 60 % as a tilted camera sees it), extracts and grids it with the calibration, and scores
+the recovered people field in metres against the truth with the top-down case's bound (0.15
+relative squared error; measured 0.074 oblique, 0.077 top-down, 0.18 without a mask).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import xarray as xr
+from typer.testing import CliRunner
+
+from crowdflow.errors import BadInput
+from crowdflow.flow.gridding import GridParams, grid_flow
+from crowdflow.io import names as N
+from crowdflow.io.calibration import Calibration, read_calibration, read_points
+from crowdflow.io.fields import open_fields
+from crowdflow.io.flowfile import write_flow
+from crowdflow.synth.oblique import oblique_calibration, tilt_homography, warp_video
+
+BOUND = 0.15  # the top-down case's bound (tests/test_synth_accuracy.py)
+
+
+def test_points_to_matrix_to_points_round_trip():
+    cal = oblique_calibration(tilt_homography(280, 280), 40.0)
+    img = np.array([[30.0, 80.0], [250.0, 75.0], [270.0, 270.0], [10.0, 260.0], [140.0, 150.0], [200.0, 120.0]])
+    ground = cal.to_ground(img)
+    fit = Calibration.from_points(img, ground)
+    assert fit.n_points == 6 and fit.rms_m < 1e-4
+    np.testing.assert_allclose(fit.matrix, cal.matrix, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(fit.to_image(fit.to_ground(img)), img, atol=1e-6)
+    other = np.array([[5.0, 200.0], [111.0, 222.0]])
+    np.testing.assert_allclose(fit.to_ground(other), cal.to_ground(other), atol=1e-5)
+
+
+@pytest.mark.parametrize("pts", [
+    [[0, 0], [1, 0], [0, 1]],  # fewer than 4
+    [[0, 0], [1, 1], [2, 2], [3, 3]],  # collinear
+    [[0, 0], [1, 0], [2, 0], [0, 1]],  # three of four on a line
+    [[5, 5], [5, 5], [5, 5], [5, 5], [5, 5]],  # repeated
+])
+def test_a_degenerate_point_set_is_one_line(pts):
+    pts = np.asarray(pts, dtype=float)
+    with pytest.raises(BadInput) as exc:
+        Calibration.from_points(pts * 100, pts)
+    assert "\n" not in str(exc.value) and "4" in str(exc.value)
+
+
+def test_points_csv_and_calibration_json(tmp_path):
+    f = tmp_path / "points.csv"
+    f.write_text("u_px,v_px,x_m,y_m\n# corners of the hall\n0,0,0,0\n400,0,10,0\n400,300,10,7.5\n0,300,0,7.5\n")
+    img, gnd = read_points(f)
+    assert img.shape == (4, 2) and gnd[2].tolist() == [10.0, 7.5]
+    cal = read_calibration(f)
+    np.testing.assert_allclose(cal.to_ground(np.array([[200.0, 150.0]])), [[5.0, 3.75]], atol=1e-9)
+    j = tmp_path / "cal.json"
+    j.write_text(json.dumps({"image_to_ground": cal.to_attr()}))
+    np.testing.assert_allclose(read_calibration(j).matrix, cal.matrix)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("u,v,x,y\n1,2,3,4\n")
+    with pytest.raises(BadInput, match="header"):
+        read_calibration(bad)
+    bad.write_text("u_px,v_px,x_m,y_m\n1,2,three,4\n")
+    with pytest.raises(BadInput, match="line 2"):
+        read_calibration(bad)
+
+
+def test_a_scale_grids_the_same_field_as_pixels_in_metres(tmp_path):
+    """Uniform flow on a top-down camera: px fields / px_per_m are the metric fields, cell by cell."""
+    rng = np.random.default_rng(0)
+    flow = np.zeros((3, 60, 80, 2), np.float32)
+    flow[..., 0], flow[..., 1] = 0.8, -0.4
+    mask = (rng.random((3, 60, 80)) > 0.5).astype(np.uint8)
+    write_flow(tmp_path / "f.h5", flow, time=np.arange(3) / 25, fps=25.0, mask=mask)
+    grid_flow(tmp_path / "f.h5", tmp_path / "px.nc", GridParams(dx=10.0), show_progress=False)
+    grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, px_per_m=20.0, roi=(0, 0, 4, 3)),
+              show_progress=False)
+    px, m = open_fields(tmp_path / "px.nc"), open_fields(tmp_path / "m.nc")
+    assert m.attrs[N.ATTR_SPACE_UNITS] == "m" and m[N.VAR_U].attrs["units"] == "m s-1"
+    assert m[N.DIM_X].attrs["units"] == "m" and m.sizes == px.sizes
+    assert len(m.attrs[N.ATTR_IMAGE_TO_GROUND]) == 9 and float(m.attrs[N.ATTR_PX_PER_M]) == 20.0
+    np.testing.assert_allclose(m[N.VAR_U].values, px[N.VAR_U].values / 20.0, atol=1e-5)
+    np.testing.assert_allclose(m[N.VAR_U].values, 0.8 * 25 / 20.0, rtol=5e-3)  # float16 flow on disk
+    np.testing.assert_allclose(m[N.VAR_OCCUPANCY].values, px[N.VAR_OCCUPANCY].values, atol=1e-4)
+    np.testing.assert_allclose(m[N.VAR_MASS].values, px[N.VAR_MASS].values / 400.0, rtol=1e-4)  # m^2 of crowd
+
+
+def test_oblique_velocity_is_the_ground_displacement_over_dt(tmp_path):
+    """A uniform ground motion seen obliquely: the image flow varies over the frame, the metric field does not."""
+    tilt = tilt_homography(200, 160)
+    cal = oblique_calibration(tilt, 20.0)
+    ground = cal.to_ground(np.stack(np.meshgrid(np.arange(200) + 0.5, np.arange(160) + 0.5), -1))
+    step = np.array([0.03, 0.02])  # m per frame
+    end = cal.to_image(ground + step)
+    flow = np.repeat((end - cal.to_image(ground))[None], 2, 0).astype(np.float32)
+    write_flow(tmp_path / "f.h5", flow, time=np.arange(2) / 25, fps=25.0)
+    j = tmp_path / "cal.json"
+    j.write_text(json.dumps({"image_to_ground": cal.to_attr()}))
+    grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, mask="none", roi=(0.5, 0.5, 9.5, 7.5)),
+              calibration=read_calibration(j), show_progress=False)
+    m = open_fields(tmp_path / "m.nc")
+    full = m[N.VAR_MASS].values > 0.5 * 0.25  # cells the camera sees whole
+    assert full.mean() > 0.8
+    np.testing.assert_allclose(m[N.VAR_U].values[full], 0.03 * 25, rtol=5e-3)  # float16 flow on disk
+    np.testing.assert_allclose(m[N.VAR_V].values[full], 0.02 * 25, rtol=5e-3)
+
+
+def test_grid_cli_on_the_ground(tmp_path, monkeypatch):
+    from crowdflow.cli.main import app
+
+    monkeypatch.chdir(tmp_path)
+    flow = np.full((2, 60, 80, 2), 0.5, np.float32)
+    write_flow(tmp_path / "f.h5", flow, time=np.arange(2) / 25, fps=25.0)
+    pts = tmp_path / "points.csv"
+    pts.write_text("u_px,v_px,x_m,y_m\n0,0,0,0\n80,0,4,0\n80,60,4,3\n0,60,0,3\n")
+    scene = tmp_path / "scene.wkt"
+    scene.write_text("walkable: POLYGON ((0 0, 4 0, 4 3, 0 3, 0 0))\n")
+    runner = CliRunner()
+    r = runner.invoke(app, ["grid", "f.h5", "--mask", "none", "--calibration", str(pts), "--scene", str(scene),
+                            "-o", "fields.nc"])
+    assert r.exit_code == 0, r.output
+    assert "homography from 4 points" in r.output
+    ds = xr.open_dataset(tmp_path / "fields.nc")
+    assert ds.attrs[N.ATTR_SPACE_UNITS] == "m" and N.ATTR_GEOMETRY_WKT in ds.attrs and ds.attrs[N.ATTR_DX] == 0.5
+    ds.close()
+    r = runner.invoke(app, ["grid", "f.h5", "--mask", "none", "--calibration", str(pts), "--dx", "20"])
+    assert r.exit_code != 0 and "metres" in r.output and "Traceback" not in r.output
+    pts.write_text("u_px,v_px,x_m,y_m\n0,0,0,0\n80,0,4,0\n40,0,2,0\n")
+    r = runner.invoke(app, ["grid", "f.h5", "--calibration", str(pts)])
+    assert r.exit_code != 0 and "needs 4" in r.output and "Traceback" not in r.output
+
+
+def test_oblique_view_of_a_render_recovers_the_people_field_in_metres(tmp_path):
+    import cv2
+
+    from crowdflow.flow.extract import ExtractParams, compute_flow
+    from crowdflow.synth.accuracy import field_error, render_scene
+
+    scene = render_scene("demo", camera="clean", folder=tmp_path / "demo", dxs_m=(0.5,), start=8.0, duration=2.0)
+    truth = scene.truths[20.0]
+    cap = cv2.VideoCapture(str(scene.folder / "video.mp4"))
+    w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    cap.release()
+    tilt = tilt_homography(w, h)
+    warp_video(scene.folder / "video.mp4", tmp_path / "oblique.mp4", tilt)
+    compute_flow(tmp_path / "oblique.mp4", tmp_path / "oblique.h5", ExtractParams(method="farneback", stride=2),
+                 show_progress=False)
+    roi = (0.0, 0.0, w / scene.px_per_m, h / scene.px_per_m)  # the truth's grid, in metres
+    grid_flow(tmp_path / "oblique.h5", tmp_path / "m.nc", GridParams(dx=0.5, roi=roi),
+              calibration=oblique_calibration(tilt, scene.px_per_m), show_progress=False)
+    fields = open_fields(tmp_path / "m.nc")
+    assert fields[N.VAR_U].attrs["units"] == "m s-1"
+    truth_m = truth.copy()
+    for k in (N.VAR_U_PEOPLE, N.VAR_V_PEOPLE):
+        truth_m[k] = truth[k] / scene.px_per_m
+    err = field_error(fields, truth_m, stride=2)
+    assert err.rel < BOUND, err
