@@ -23,7 +23,7 @@ import numpy as np
 
 from crowdflow.durations import optional_duration, parse_duration
 from crowdflow.errors import BadInput
-from crowdflow.flow.mask import MASK_METHODS, BackgroundMask
+from crowdflow.flow.mask import MASK_METHODS, choose_mask
 from crowdflow.flow.methods import FlowMethod
 from crowdflow.flow.video import FrameStream, VideoInfo, probe, sample_frames
 from crowdflow.io import names as N
@@ -52,7 +52,8 @@ class ExtractParams:
         start: first second of the video to use; duration: seconds to use (None = to the end);
             either may be given as a duration text (`10s`, `500ms`), stored in seconds.
         every: keep every N-th pair.
-        mask: crowd mask method (`median` background difference, or `none`).
+        mask: crowd mask method (`auto`: the median background where the floor shows, motion
+            where it never does; `median`, `motion` or `none`; crowdflow.flow.mask).
         mask_threshold: grey-level difference for the mask.
     """
 
@@ -64,7 +65,7 @@ class ExtractParams:
     start: float = 0.0
     duration: float | None = None
     every: int = 1
-    mask: str = "median"
+    mask: str = "auto"
     mask_threshold: float = 18.0
 
     def __post_init__(self) -> None:
@@ -104,11 +105,10 @@ def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = 
     """
     info = probe(video)
     flow_fn = p.flow_method().build()
-    mask_fn = None
-    if p.mask == "median":
+    frames = None
+    if p.mask in ("median", "auto"):
         frames = sample_frames(info, n=BACKGROUND_SAMPLES, start=p.start, duration=p.duration, scale=p.scale)
-        if len(frames) >= 2:
-            mask_fn = BackgroundMask.from_frames(frames, threshold=p.mask_threshold)
+    mask_fn, mask_used = choose_mask(p.mask, frames, threshold=p.mask_threshold)
     expected = _expected_pairs(info, p)
     stream = FrameStream(info, start=p.start, duration=p.duration, scale=p.scale)
     window: collections.deque = collections.deque(maxlen=p.stride + 1)
@@ -116,7 +116,7 @@ def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = 
     n_frames = 0
     writer: FlowWriter | None = None
     params = {**asdict(p), "flow": p.flow_method().params(), "pixel_size": 1.0 / p.scale}
-    extra = {"pixel_size": 1.0 / p.scale, "stride": p.stride}
+    extra = {"pixel_size": 1.0 / p.scale, "stride": p.stride, N.H5_ATTR_MASK_METHOD: mask_used}
     if world_to_px is not None:
         extra[N.H5_ATTR_WORLD_TO_PX] = world_to_px.to_attr()
     bar = progress("pairs", transient=False)
@@ -143,7 +143,7 @@ def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = 
                 if not dt > 0:
                     dt = 1.0 / info.fps if info.fps > 0 else 1.0
                 writer.append(flow, time=first.time, frame=first.index, dt=dt,
-                              mask=None if mask_fn is None else functools.partial(mask_fn, first.gray))
+                              mask=None if mask_fn is None else functools.partial(mask_fn, first.gray, last.gray, flow))
                 n_pairs += 1
                 bar.advance(task)
         length = info.n_frames / info.fps if info.fps > 0 and info.n_frames > 0 else None
@@ -168,6 +168,6 @@ def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = 
         if writer is not None:
             writer.__exit__(RuntimeError, None, None)
         raise
-    return {"pairs": n_pairs, "frames": n_frames, "fps": info.fps, "width": info.width, "height": info.height,
+    return {"pairs": n_pairs, "frames": n_frames, "mask": mask_used, "fps": info.fps, "width": info.width, "height": info.height,
             "timestamps": "container" if stream.timestamps_ok else "nominal fps"}
 

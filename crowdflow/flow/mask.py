@@ -1,9 +1,25 @@
 """Crowd masks for a static camera: which pixels are crowd, which are floor.
 
 Gridding every pixel (the paper's way) lets the still floor dilute the crowd's velocity; with a
-mask only crowd pixels are particles of the P2G. The background is the temporal median of frames
-sampled over the clip; a pixel is crowd where the (blurred) frame differs from it by more than a
-threshold, cleaned with a morphological opening and closing.
+mask only crowd pixels are particles of the P2G. Three masks:
+
+- `median`: the background is the temporal median of frames sampled over the clip; a pixel is
+  crowd where the (blurred) frame differs from it by more than a threshold, cleaned with a
+  morphological opening and closing. It needs the floor to be seen in more than half the samples:
+  where a crowd never leaves, the median is a blend of people and marks them as floor.
+- `motion`: needs no floor. A pixel is crowd where its pair moves: flow speed above a few tenths
+  of a pixel per frame, or the grey level changing between the pair's frames, closed over a
+  person-sized kernel (a dense crowd shuffles; the floor does not move).
+- `auto` (the default): the background is the mode of the sampled frames instead of their median:
+  per pixel, the sampled value that most other samples agree with (within MODE_THRESHOLD grey
+  levels, far tighter than the mask's threshold: dark heads of different people are alike within
+  18 levels, the static floor is alike within 3), and the mean of those. The floor is static and looks the same in every sample that shows it, while the
+  people covering a pixel differ from one another, so the floor wins as soon as it shows in more
+  samples than any one look of a person, not only in more than half of them (where it does, the
+  mode is the median's floor). Where even the mode is backed by fewer than MIN_SUPPORT of the
+  samples, the floor shows in fewer than that share of the frames (were it seen more, its samples
+  would back it): those pixels are crowd in every frame, wrong in under MIN_SUPPORT of them.
+  (The motion mask there measured worse: a dense crowd shuffles too slowly for it.)
 """
 
 from __future__ import annotations
@@ -13,7 +29,20 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-MASK_METHODS = ("median", "none")
+MASK_METHODS = ("auto", "median", "motion", "none")
+MIN_SUPPORT = 0.2  # share of sampled frames that must agree with the mode for it to be the floor
+MODE_THRESHOLD = 3.0  # grey levels: samples of the static floor agree this closely (blurred), people's looks do not
+MIN_UNRELIABLE_SHARE = 0.005  # of the frame: below it `auto` is the plain median mask
+
+
+def _clean(m: np.ndarray, kernel: int) -> np.ndarray:
+    """Morphological opening (drops specks) then closing (fills bodies) of a 0/1 mask."""
+    if kernel > 1:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel))
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
+        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(
+            cv2.MORPH_ELLIPSE, (3 * kernel, 3 * kernel)))
+    return m
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -36,13 +65,95 @@ class BackgroundMask:
         bg = np.median(frames, axis=0).astype(np.uint8)
         return cls(background=cv2.GaussianBlur(bg, (3, 3), 0), threshold=threshold, kernel=kernel)
 
-    def __call__(self, gray: np.ndarray) -> np.ndarray:
-        """[H, W] uint8 grey frame -> [H, W] uint8 mask (1 = crowd)."""
+    def __call__(self, gray: np.ndarray, last: np.ndarray | None = None, flow: np.ndarray | None = None) -> np.ndarray:
+        """[H, W] uint8 grey frame -> [H, W] uint8 mask (1 = crowd); the pair's other frame and flow are unused."""
         diff = cv2.absdiff(cv2.GaussianBlur(gray, (3, 3), 0), self.background)
-        m = (diff > self.threshold).astype(np.uint8)
-        if self.kernel > 1:
-            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (self.kernel, self.kernel))
-            m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
-            m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(
-                cv2.MORPH_ELLIPSE, (3 * self.kernel, 3 * self.kernel)))
+        return _clean((diff > self.threshold).astype(np.uint8), self.kernel)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MotionMask:
+    """Crowd mask from the motion of one pair, no floor needed.
+
+    Attributes:
+        speed: flow speed (px per frame) above which a pixel moves.
+        threshold: grey-level change between the pair's frames above which a pixel moves.
+        kernel: size (px) of the clean-up; the closing spans three times it (a body's size).
+    """
+
+    speed: float = 0.2
+    threshold: float = 12.0
+    kernel: int = 5
+
+    def __call__(self, gray: np.ndarray, last: np.ndarray, flow: np.ndarray) -> np.ndarray:
+        """gray, last: [H, W] uint8 frames of the pair; flow: [H, W, 2] px per frame -> [H, W] uint8 (1 = crowd)."""
+        moving = np.hypot(flow[..., 0], flow[..., 1]) > self.speed
+        change = cv2.absdiff(cv2.GaussianBlur(gray, (5, 5), 0), cv2.GaussianBlur(last, (5, 5), 0)) > self.threshold
+        return _clean((moving | change).astype(np.uint8), self.kernel)
+
+
+def mode_background(frames: np.ndarray, *, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """The per-pixel mode of sampled frames: ([H, W] uint8 background, [H, W] share of samples backing it).
+
+    Each blurred sample's support is the number of samples within `threshold` of it (n^2 frame
+    differences, no loop over pixels); the background is the mean of the samples that agree with
+    the best-supported one.
+    """
+    b = np.stack([cv2.GaussianBlur(f, (3, 3), 0) for f in frames]).astype(np.int16)  # [n, H, W]
+    support = np.stack([(np.abs(b - bi) <= threshold).sum(axis=0, dtype=np.int16) for bi in b])  # [n, H, W]
+    best = np.argmax(support, axis=0)
+    mode = np.take_along_axis(b, best[None], axis=0)[0]
+    agree = np.abs(b - mode) <= threshold
+    bg = (np.where(agree, b, 0).sum(axis=0) / np.maximum(agree.sum(axis=0), 1)).round().astype(np.uint8)
+    return bg, np.take_along_axis(support, best[None], axis=0)[0] / len(frames)
+
+
+@dataclass(frozen=True, kw_only=True)
+class AutoMask:
+    """Background difference against the mode where the floor was seen, crowd where it hardly ever was.
+
+    Attributes:
+        background: the mode background's mask.
+        unreliable: [H, W] bool, pixels whose mode fewer than MIN_SUPPORT of the samples agree with.
+    """
+
+    background: BackgroundMask
+    unreliable: np.ndarray
+
+    @classmethod
+    def from_frames(cls, frames: np.ndarray, *, threshold: float = 18.0) -> AutoMask:
+        """frames: [n, H, W] uint8 grey frames sampled over the clip."""
+        bg, support = mode_background(frames, threshold=MODE_THRESHOLD)
+        return cls(background=BackgroundMask(background=bg, threshold=threshold), unreliable=support < MIN_SUPPORT)
+
+    @property
+    def covered_share(self) -> float:
+        """Share of the frame's pixels whose floor hardly ever shows (crowd in every frame)."""
+        return float(self.unreliable.mean())
+
+    def __call__(self, gray: np.ndarray, last: np.ndarray | None = None, flow: np.ndarray | None = None) -> np.ndarray:
+        """[H, W] uint8 grey frame -> [H, W] uint8 mask (1 = crowd)."""
+        m = self.background(gray)
+        m[self.unreliable] = 1
         return m
+
+
+def choose_mask(method: str, frames: np.ndarray | None, *, threshold: float = 18.0):
+    """(mask function or None, what was used) for a mask method and the frames sampled over the clip.
+
+    `auto` is the plain mode background where the floor shows everywhere (pixels without it under
+    MIN_UNRELIABLE_SHARE of the frame); `median` and `auto` need two sampled frames at least.
+    """
+    if method == "none":
+        return None, "none"
+    if method == "motion":
+        return MotionMask(), "motion"
+    if frames is None or len(frames) < 2:
+        return None, "none (too few frames for a background)"
+    if method == "median":
+        return BackgroundMask.from_frames(frames, threshold=threshold), "median"
+    auto = AutoMask.from_frames(frames, threshold=threshold)
+    if auto.covered_share < MIN_UNRELIABLE_SHARE:
+        return auto.background, "auto: mode background (the floor shows everywhere)"
+    return auto, (f"auto: mode background; {100 * auto.covered_share:.1f} % of the pixels crowd throughout "
+                  f"(floor in under {100 * MIN_SUPPORT:.0f} % of the samples)")
