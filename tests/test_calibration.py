@@ -160,3 +160,22 @@ def test_oblique_view_of_a_render_recovers_the_people_field_in_metres(tmp_path):
         truth_m[k] = truth[k] / scene.px_per_m
     err = field_error(fields, truth_m, stride=2)
     assert err.rel < BOUND, err
+
+
+def test_a_horizon_in_the_frame_and_a_scene_without_calibration_are_one_line(tmp_path):
+    from crowdflow.stages import grid as stage
+    from crowdflow.stages.grid import _calibration
+
+    flow = np.zeros((1, 40, 40, 2), np.float32)
+    write_flow(tmp_path / "f.h5", flow, time=np.zeros(1), fps=25.0)
+    tilt = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0.05, -1.0]])  # w changes sign at y = 20 px
+    with pytest.raises(BadInput, match="horizon") as exc:
+        grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, mask="none"),
+                  calibration=Calibration(tilt), show_progress=False)
+    assert "\n" not in str(exc.value)
+    scene = tmp_path / "s.wkt"
+    scene.write_text("walkable: POLYGON ((0 0, 4 0, 4 3, 0 3, 0 0))\n")
+    with pytest.raises(BadInput, match="needs a calibration"):
+        _calibration({"scene": scene}, stage.Params(dx=0.5))
+    with pytest.raises(BadInput, match="one of them"):
+        _calibration({"calibration": scene}, stage.Params(dx=0.5, px_per_m=40.0))
