@@ -15,8 +15,8 @@ import xarray as xr
 from crowdflow.analysis.overview import (FIGURE_FILE, SERIES_FILE, draw_summary, peak_map, peak_series, save_figure,
                                          write_series_csv)
 from crowdflow.analysis.quantities import space_units
-from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, robust_limits, video_frames,
-                                       video_size, write_png)
+from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, rectified, robust_limits,
+                                       video_frames, video_size, write_png)
 from crowdflow.analysis.summary import Peak, compute_peaks, peaks_table
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
@@ -108,13 +108,19 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
     times = analysis[N.DIM_TIME].values
     renderer = MapRenderer(grid=grid, style=_style(da), space_units=space_units(analysis),
                            title=frame_title(name, float(times[0]), int(frames[0]), scene=scene))
+    if N.ATTR_GEOMETRY_WKT in analysis.attrs:  # the scene's walls, in the fields' metres
+        from crowdflow.io.geometry import parse_lines
+
+        renderer.walls(parse_lines(str(analysis.attrs[N.ATTR_GEOMETRY_WKT]), source="the fields' scene").walkable)
     steps = np.arange(0, da.shape[0], every)
     if over is not None and ((frames < 0).any() or (np.diff(frames) < 0).any()):
         raise BadInput("--over needs fields whose time steps are video frames (a prediction's are not)",
                        "draw predictions without --over, or analyse the observed fields.nc over the video")
     background = video_frames(over, frames[steps]) if over is not None else None
     extent = None
-    if over is not None:
+    if over is not None and N.ATTR_IMAGE_TO_GROUND in analysis.attrs:  # the frame rectified onto the ground
+        background = rectified(background, np.asarray(analysis.attrs[N.ATTR_IMAGE_TO_GROUND]), grid)
+    elif over is not None:
         w, h = video_size(over)
         per_px = 1.0 if space_units(analysis) == "px" else 1.0 / float(analysis.attrs.get(N.ATTR_PX_PER_M, 1.0))
         extent = (0.0, w * per_px, h * per_px, 0.0)  # the video's pixels in the fields' space units
