@@ -29,7 +29,7 @@ def _fitted(name, ds):
     return p
 
 
-@pytest.mark.parametrize("name", ["persistence", "damped", "constant-acceleration", "mean-field", "simvp"])
+@pytest.mark.parametrize("name", ["persistence", "damped", "constant-acceleration", "mean-field", "simvp", "fluid"])
 def test_predict_starts_equals_predict_per_start(name):
     ds = tiny_scene(90)
     ds["u"] = ds["u"] + 0.05 * np.random.default_rng(0).normal(size=ds["u"].shape)  # nodes differ per frame
@@ -38,7 +38,7 @@ def test_predict_starts_equals_predict_per_start(name):
     times = _times(ds, starts, 13)
     times[1] *= 0.9  # one start between frames: damped interpolates its lag, simvp takes the nearest frame
     batched = p.predict_starts(ds, starts, times, trials=2)
-    one = np.stack([p.predict(ds, int(s), times[i], trials=2) for i, s in enumerate(starts)])
+    one = np.stack([p.predict(ds, int(s), times[i], trials=2, seed=int(s)) for i, s in enumerate(starts)])  # eval: seed + s
     assert batched.shape == (4, 2, 13, ds.sizes["y"], ds.sizes["x"], 2)
     np.testing.assert_allclose(batched, one, rtol=1e-5, atol=1e-6)
 

@@ -46,7 +46,7 @@ class Persistence:
         return self.predict_starts(fields, np.array([start]), np.asarray(times)[None], trials=trials)[0]
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
-                       trials: int = 1) -> np.ndarray:
+                       trials: int = 1, seed: int = 0) -> np.ndarray:
         """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
         for s in starts:
             check_start(fields, int(s), self.n_input_frames, self.name)
@@ -71,7 +71,7 @@ class ConstantAcceleration:
         return self.predict_starts(fields, np.array([start]), np.asarray(times)[None], trials=trials)[0]
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
-                       trials: int = 1) -> np.ndarray:
+                       trials: int = 1, seed: int = 0) -> np.ndarray:
         """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
         starts = np.asarray(starts)
         for s in starts:
@@ -160,7 +160,7 @@ class DampedPersistence:
         return self.predict_starts(fields, np.array([start]), np.asarray(times)[None], trials=trials)[0]
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
-                       trials: int = 1) -> np.ndarray:
+                       trials: int = 1, seed: int = 0) -> np.ndarray:
         """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
         if self.fps is None:
             raise BadInput("damped was not fitted", "call fit(train, val) first")
@@ -229,7 +229,7 @@ class MeanField:
         self.mean = state["mean"].numpy()
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
-                       trials: int = 1) -> np.ndarray:
+                       trials: int = 1, seed: int = 0) -> np.ndarray:
         """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
         one = self.predict(fields, int(starts[0]), times[0], trials=trials)  # the same for every start
         return np.broadcast_to(one[None], (len(starts), *one.shape)).copy()
@@ -337,6 +337,26 @@ class Fluid:
             vel, _, _ = rollout_trials(ck, fields, start, np.asarray(times, dtype=float), trials=1, seed=seed)
         return vel[0]
 
+    def _rollouts(self, ck, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, seeds: np.ndarray):
+        """[S, T, ny, nx, 2] rollouts from starts [S] (seeded seeds [S]) in batched engine calls, and
+        [S] bool: the start frame shows a crowd (else its rollout is zeros)."""
+        from crowdflow.learn.predict import rollout_starts
+
+        with torch_threads(1):
+            vel, _, live = rollout_starts(ck, fields, starts, np.asarray(times, dtype=float), trials=1,
+                                          seeds=seeds)
+        return vel[:, 0], live
+
+    def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
+                       trials: int = 1, seed: int = 0) -> np.ndarray:
+        """`predict` from every start (start s seeded seed + s) in batched engine calls: [S, trials, T, ny, nx, 2]."""
+        if self.checkpoint is None:
+            raise BadInput("fluid was not fitted", "call fit(train, val) first")
+        for s in starts:
+            check_start(fields, int(s), self.n_input_frames, self.name)
+        starts = np.asarray(starts, dtype=int)
+        return repeat_starts(self._rollouts(self.checkpoint, fields, starts, times, seed + starts)[0], trials)
+
     def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
         from crowdflow.evaluate.metrics import compute_errvel
 
@@ -348,15 +368,26 @@ class Fluid:
         steps = max(1, min(int(round(self.VAL_HORIZON_S * fps)), len(t) - 1))
         starts = np.unique(np.linspace(0, len(t) - 1 - steps, self.VAL_STARTS).astype(int))
         best = (np.inf, 1.0)
+        idx = starts[:, None] + 1 + np.arange(steps)[None]  # [S, steps] predicted frames
         for f in self.EPS_FACTORS:
             ck = self._checkpoint(train, f)
+            try:  # every start in batched engine calls
+                preds, live = self._rollouts(ck, search_on, starts, t[idx] - t[starts][:, None],
+                                             seeds=np.zeros_like(starts))
+            except CrowdflowError:  # the fluid blew up at this eps from some start: each start alone
+                preds, live = None, None
             errs = []
-            for s in starts:
+            for i, s in enumerate(starts):
                 sl = slice(s + 1, s + 1 + steps)
-                try:
-                    pred = self._rollout(ck, search_on, int(s), t[sl] - t[s], seed=0)
-                except CrowdflowError:  # no crowd in that frame, or the fluid blew up at this eps
-                    continue
+                if preds is not None:
+                    if not live[i]:  # no crowd in that frame
+                        continue
+                    pred = preds[i]
+                else:
+                    try:
+                        pred = self._rollout(ck, search_on, int(s), t[sl] - t[s], seed=0)
+                    except CrowdflowError:  # no crowd in that frame, or the fluid blew up at this eps
+                        continue
                 err, _ = compute_errvel(predicted=pred[None], truth=velocity_of(search_on, sl))
                 errs.append(err[0, -1])
             score = float(np.mean(errs)) if errs and np.isfinite(errs).all() else np.inf

@@ -162,11 +162,11 @@ def predict_starts(p: Predictor, fields: xr.Dataset, starts: np.ndarray, times: 
                    seed: int) -> np.ndarray:
     """[S, trials, T, ny, nx, 2] rollouts from starts [S] at times [S, T] after each start.
 
-    One call of the predictor's `predict_starts` where it has one (all starts in one array op),
-    else `predict` per start with seed + start.
+    One call of the predictor's `predict_starts` where it has one (all starts in one array op; start
+    s seeded seed + s), else `predict` per start with seed + start.
     """
     if hasattr(p, "predict_starts"):
-        pred = np.asarray(p.predict_starts(fields, np.asarray(starts), times, trials=trials))
+        pred = np.asarray(p.predict_starts(fields, np.asarray(starts), times, trials=trials, seed=seed))
         want = (len(starts), trials, times.shape[1], fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2)
         return _check(p, pred, want, f"{int(starts[0])}..{int(starts[-1])}")
     return np.stack([_predict(p, fields, int(s), times[i], trials, seed + int(s)) for i, s in enumerate(starts)])

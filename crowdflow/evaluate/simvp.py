@@ -189,7 +189,7 @@ class SimVP:
         return repeat_trials(pred[0], trials)
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
-                       trials: int = 1) -> np.ndarray:
+                       trials: int = 1, seed: int = 0) -> np.ndarray:
         """`predict` from every start in one forward pass per N_OUT frames: -> [S, trials, T, ny, nx, 2]."""
         from crowdflow.evaluate.predictor import repeat_starts
         from crowdflow.evaluate.predictor import check_start

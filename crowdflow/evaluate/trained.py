@@ -53,6 +53,18 @@ class TrainedModel:
             vel = np.zeros((trials, len(times), fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2))
         return vel
 
+    def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *, trials: int = 1,
+                       seed: int = 0) -> np.ndarray:
+        """`predict` from every start (start s seeded seed + s, as eval seeds `predict`), the model and
+        scene built once and the rollouts batched (`crowdflow.learn.predict.rollout_starts`):
+        -> [S, trials, T, ny, nx, 2]."""
+        from crowdflow.learn.predict import rollout_starts
+
+        starts = np.asarray(starts, dtype=int)
+        vel, _, _ = rollout_starts(self.checkpoint, fields, starts, np.asarray(times, dtype=float), trials=trials,
+                                seeds=seed + starts, scene_spec=self.scene_spec)
+        return vel
+
 
 def load_model(path: Path) -> Predictor:
     """A trained CrowdMPM variant from its model.pt, as a Predictor."""

@@ -86,6 +86,25 @@ def batch_entries(items: list[Item]) -> Entries | None:
     return entries
 
 
+def rollout_states(model: CrowdMPM, states: list[ParticleState], scene: Scene, times: list[float], *,
+                   residual: bool, generator: torch.Generator | list[torch.Generator] | None = None,
+                   entries: Entries | None = None) -> Rollout:
+    """One engine run of B states on B copies of the scene, to `times` (s after each state's start).
+
+    Args:
+        generator: the CVAE's random source: one for the batch, or B (run b draws from the b-th,
+            as its run alone would).
+
+    Returns:
+        the model's Rollout with velocity [T, B, ny, nx, 2] and mass [T, B, ny, nx].
+    """
+    out = rollout(model, stack(states), scene.tiled(len(states)), list(times), residual=residual,
+                  generator=generator, entries=entries)
+    if len(states) == 1:  # a scene of one copy has [ny, nx] grids
+        out.velocity, out.mass = out.velocity.unsqueeze(1), out.mass.unsqueeze(1)
+    return out
+
+
 def rollout_batch(model: CrowdMPM, items: list[Item], scene: Scene, *, residual: bool,
                   generator: torch.Generator | None = None) -> Rollout:
     """One engine run of B clips with the same relative frame times (see `groups`).
@@ -93,13 +112,8 @@ def rollout_batch(model: CrowdMPM, items: list[Item], scene: Scene, *, residual:
     Returns:
         the model's Rollout with velocity [T, B, ny, nx, 2] and mass [T, B, ny, nx].
     """
-    times = relative_times(items[0])
-    state = stack([it.state for it in items])
-    out = rollout(model, state, scene.tiled(len(items)), list(times), residual=residual,
-                  generator=generator, entries=batch_entries(items))
-    if len(items) == 1:  # a scene of one copy has [ny, nx] grids
-        out.velocity, out.mass = out.velocity.unsqueeze(1), out.mass.unsqueeze(1)
-    return out
+    return rollout_states(model, [it.state for it in items], scene, list(relative_times(items[0])),
+                          residual=residual, generator=generator, entries=batch_entries(items))
 
 
 def clip_errors(out_velocity: torch.Tensor, item: Item) -> torch.Tensor | None:
@@ -131,3 +145,78 @@ def batch_errors(model: CrowdMPM, items: list[Item], scenes: list[Scene], *, res
         for b, k in enumerate(idx):
             out[k] = clip_errors(ro.velocity[:, b], items[k])
     return out
+
+
+MAX_ROUNDS = 3  # batched reruns of the copies whose substeps differed, before they run one by one
+
+
+def rollout_own_substeps(model: CrowdMPM, states: list[ParticleState], scene: Scene, times: list[float], *,
+                         generators: Callable[[int], torch.Generator] | None = None
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+    """B rollouts (residual on) in batched engine calls, each exactly as its run alone would go.
+
+    A tiled call takes the CFL substeps the finest copy needs; a copy whose own bound
+    (`crowdflow.mpm.cfl.stable_dt_tiles`, checked at the start of every interval) asks for fewer
+    in some interval went otherwise than alone, and is rerun with the other such copies (after
+    `MAX_ROUNDS` calls, or where a call made no progress, one by one). The copies that agree all
+    the way keep their results: equal states, equal steps, equal results.
+
+    Args:
+        states: B start states; times: [T] s after each state's start.
+        generators: b -> a fresh generator of run b's CVAE draws (None: the variant has no CVAE).
+
+    Returns:
+        velocity [T, B, ny, nx, 2] and mass [T, B, ny, nx] (detached).
+    """
+    b_all = len(states)
+    vel: list[torch.Tensor | None] = [None] * b_all
+    mass: list[torch.Tensor | None] = [None] * b_all
+    todo, rounds = list(range(b_all)), 0
+    while todo:
+        one_by_one = rounds >= MAX_ROUNDS
+        runs = [[b] for b in todo] if one_by_one else [todo]
+        left = []
+        for run in runs:
+            v, m, ok = _own_substeps_call(model, [states[b] for b in run], scene, times,
+                                          None if generators is None else [generators(b) for b in run])
+            for j, b in enumerate(run):
+                if ok[j] or len(run) == 1:
+                    vel[b], mass[b] = v[:, j], m[:, j]
+                else:
+                    left.append(b)
+        rounds = MAX_ROUNDS if len(left) == len(todo) else rounds + 1
+        todo = left
+    return torch.stack(vel, dim=1), torch.stack(mass, dim=1)
+
+
+def _own_substeps_call(model: CrowdMPM, states: list[ParticleState], scene: Scene, times: list[float],
+                       gens: list[torch.Generator] | None):
+    """One tiled call: velocity [T, B, ...], mass, and per copy whether its own substeps were taken."""
+    from crowdflow.learn.model import observe
+    from crowdflow.mpm import rollout as engine
+    from crowdflow.mpm.cfl import stable_dt_tiles, substeps
+
+    b = len(states)
+    tiled = scene.tiled(b)
+    cfl = model.variant.train.max_substep_cfl
+    bounds: list[list[float]] = []  # per call of the material (every substep), each copy's own CFL dt
+
+    def params(s: ParticleState):
+        p = model.material(s)
+        bounds.append(stable_dt_tiles(s, tiled, p, cfl=cfl))
+        return p
+
+    forces = model.grid_forces(residual=True, generator=gens)
+    out = engine.rollout(stack(states), tiled, params, times=list(times), grid_force=forces or None, cfl=cfl,
+                         observe=lambda s, _: observe(s, scene.grid, b))
+    durations = [b1 - a1 for a1, b1 in zip([0.0, *list(times)[:-1]], list(times))]
+    ok = [True] * b
+    call = 0
+    for n, duration in zip(out.substeps, durations):  # interval j's bound: its first material call
+        for j, dt in enumerate(bounds[call]):
+            ok[j] = ok[j] and substeps(duration, dt) == n
+        call += max(n, 1)
+    v, m = out.velocity.detach(), out.mass.detach()
+    if b == 1:
+        v, m = v.unsqueeze(1), m.unsqueeze(1)
+    return v, m, ok

@@ -12,6 +12,7 @@ with `flow`, the predicted optical flow per pixel by G2P (`flow_pred.h5`, the fl
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +27,10 @@ from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state
-from crowdflow.learn.model import rollout
+from crowdflow.learn.model import CrowdMPM, rollout
 from crowdflow.learn.sampling import reference_mass
 from crowdflow.mpm.scene import Scene
+from crowdflow.mpm.state import ParticleState
 
 PREDICTION_FILE = "prediction.nc"
 TRAJECTORIES_FILE = "trajectories.csv"
@@ -59,17 +61,27 @@ def start_index(fields: xr.Dataset, start: str | float) -> int:
     return int(np.argmin(np.abs(t - s)))
 
 
-def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
-                   seed: int = 0, walkable=None, threshold: float | None = None, scene_spec=None):
-    """Roll out `trials` times from the people estimated at frame `start` (frames <= start are read).
+@dataclass(frozen=True)
+class Setup:
+    """What every start of one prediction on these fields shares (built once, used by every start).
 
-    On the fields' own grid (any size and origin, the training units); scene_spec: the target's
-    scene (walls, exits, body force in the fields' units), default the one trained with.
-
-    Returns velocity [trials, T, ny, nx, 2], mass [trials, T, ny, nx], trajectories.
+    Attributes:
+        model: the checkpoint's model on the fields' grid.
+        scene: the engine scene (the target's walls and exits, else the one trained with, else none).
+        walkable: where people may be placed (None: wherever the frames show crowd).
+        threshold: the occupied-cell threshold of the sampling (None: `sampling.default_threshold`).
     """
-    if trials < 1:
-        raise BadInput(f"--trials {trials} must be >= 1")
+
+    model: CrowdMPM
+    scene: Scene
+    walkable: object
+    threshold: float | None
+
+
+def setup(ck: Checkpoint, fields: xr.Dataset, *, walkable=None, threshold: float | None = None,
+          scene_spec=None) -> Setup:
+    """The model, scene and sampling settings of a prediction on the fields' grid (any size and
+    origin, the training units); scene_spec: the target's scene, default the one trained with."""
     grid = grid_of(fields)
     ck.check_units(str(fields.attrs.get(N.ATTR_SPACE_UNITS, "px")), fields.attrs.get(N.ATTR_PX_PER_M))
     model = ck.model(grid)
@@ -81,23 +93,55 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
         walkable = spec.walkable_area() if walkable is None else walkable
     else:
         scene = Scene.build(grid, walkable=walkable)
-    t0 = float(fields[N.DIM_TIME].values[start])
-    ref = reference_mass(fields.isel({N.DIM_TIME: slice(0, start + 1)}))
     if threshold is None:
         threshold = ck.train_params.get("sample_threshold")  # None: sampling.default_threshold
+    return Setup(model=model, scene=scene, walkable=walkable, threshold=threshold)
+
+
+def start_state(ck: Checkpoint, su: Setup, fields: xr.Dataset, start: int, *, seed: int) -> ParticleState:
+    """The people at frame `start`, estimated from the frames up to it (frames after it are never read).
+
+    Raises:
+        BadInput: the frame shows no crowd to start from.
+    """
+    seen = fields.isel({N.DIM_TIME: slice(0, start + 1)})
     a = assimilation_of(ck.train_params)
+    with torch.no_grad():
+        state = estimate_state(su.model, seen, su.scene, end_frame=start, k=a.k, gain=a.gain,
+                               final_iterations=a.final_iterations, fill=a.fill, radius=ck.scales.radius,
+                               threshold=su.threshold, seed=seed, ref_mass=reference_mass(seen))
+    if state.n == 0:
+        t0 = float(fields[N.DIM_TIME].values[start])
+        raise BadInput(f"frame {start} (t = {t0:g} s) shows no crowd to start from",
+                       "pick a --start where the fields have people")
+    return state
+
+
+def trial_generator(seed: int, trial: int) -> torch.Generator:
+    """The CVAE's random source of one trial of a rollout seeded `seed`."""
+    return torch.Generator().manual_seed(seed * 1000 + trial)
+
+
+def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
+                   seed: int = 0, walkable=None, threshold: float | None = None, scene_spec=None):
+    """Roll out `trials` times from the people estimated at frame `start` (frames <= start are read).
+
+    On the fields' own grid (any size and origin, the training units); scene_spec: the target's
+    scene (walls, exits, body force in the fields' units), default the one trained with.
+
+    Returns velocity [trials, T, ny, nx, 2], mass [trials, T, ny, nx], trajectories.
+    """
+    if trials < 1:
+        raise BadInput(f"--trials {trials} must be >= 1")
+    su = setup(ck, fields, walkable=walkable, threshold=threshold, scene_spec=scene_spec)
+    state = start_state(ck, su, fields, start, seed=seed)
+    t0 = float(fields[N.DIM_TIME].values[start])
     vel, mass, traj = [], [], []
     n_trials = trials if ck.variant.stochastic else 1
     with torch.no_grad():
-        state = estimate_state(model, fields, scene, end_frame=start, k=a.k, gain=a.gain,
-                               final_iterations=a.final_iterations, fill=a.fill, radius=ck.scales.radius,
-                               threshold=threshold, seed=seed, ref_mass=ref)
-        if state.n == 0:
-            raise BadInput(f"frame {start} (t = {t0:g} s) shows no crowd to start from",
-                           "pick a --start where the fields have people")
         for k in range(n_trials):
-            gen = torch.Generator().manual_seed(seed * 1000 + k)
-            out = rollout(model, state, scene, torch.as_tensor(t0 + times, dtype=torch.float64), generator=gen)
+            out = rollout(su.model, state, su.scene, torch.as_tensor(t0 + times, dtype=torch.float64),
+                          generator=trial_generator(seed, k))
             vel.append(out.velocity.numpy())
             mass.append(out.mass.numpy())
             traj.append((out.positions.numpy(), out.alive.numpy()))
@@ -107,6 +151,68 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
         vel = np.repeat(vel, trials, axis=0)
         mass = np.repeat(mass, trials, axis=0)
     return vel, mass, traj
+
+
+TILES = 64  # rollouts (start frames x trials) run as copies of the scene in one engine call
+
+
+def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
+                   trials: int = 1, seeds: np.ndarray | None = None, scene_spec=None,
+                   tiles: int = TILES) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`rollout_trials` from every start frame, the rollouts batched into engine calls.
+
+    The model and scene are built once; each start's people are estimated from its own frames
+    (`start_state`); then the rollouts of all starts and trials with the same relative times run
+    `tiles` at a time on copies of the scene (`crowdflow.learn.batch.rollout_own_substeps`), each
+    trial drawing the CVAE's latents from its own generator and taking its own CFL substeps, as it
+    does alone: each rollout's result is its own run's.
+
+    Args:
+        starts: [S] start frame indices; times: [S, T] seconds after each start (> 0).
+        seeds: [S] the seed of each start (default 0 for every start): the seed of `rollout_trials`.
+
+    Returns:
+        velocity [S, trials, T, ny, nx, 2], mass [S, trials, T, ny, nx] (float32) and live [S] bool:
+        the start frame shows a crowd (else its velocity and mass are zeros).
+    """
+    from crowdflow.learn.batch import rollout_own_substeps
+
+    if trials < 1:
+        raise BadInput(f"--trials {trials} must be >= 1")
+    starts = np.asarray(starts, dtype=int)
+    times = np.asarray(times, dtype=float).reshape(len(starts), -1)
+    seeds = np.zeros(len(starts), dtype=int) if seeds is None else np.asarray(seeds, dtype=int)
+    ny, nx = fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X]
+    vel = np.zeros((len(starts), trials, times.shape[1], ny, nx, 2), dtype=np.float32)
+    mass = np.zeros(vel.shape[:-1], dtype=np.float32)
+    su = setup(ck, fields, scene_spec=scene_spec)
+    n_trials = trials if ck.variant.stochastic else 1
+    live = np.zeros(len(starts), dtype=bool)
+    runs: dict[tuple, list[tuple[int, int, ParticleState]]] = {}  # relative times -> (start, trial, people)
+    for i, s in enumerate(starts):
+        try:
+            state = start_state(ck, su, fields, int(s), seed=int(seeds[i]))
+        except BadInput as exc:
+            if "no crowd" not in exc.message:
+                raise
+            continue
+        live[i] = True
+        key = tuple(np.round(times[i], 9))
+        runs.setdefault(key, []).extend((i, k, state) for k in range(n_trials))
+    with torch.no_grad():
+        for key, group in runs.items():
+            for c in range(0, len(group), max(1, tiles)):
+                part = group[c:c + max(1, tiles)]
+                def gens(b: int, part=part) -> torch.Generator:
+                    return trial_generator(int(seeds[part[b][0]]), part[b][1])
+                v, m = rollout_own_substeps(su.model, [st for _, _, st in part], su.scene, list(times[part[0][0]]),
+                                            generators=gens if ck.variant.stochastic else None)
+                v, m = v.numpy(), m.numpy()  # [T, B, ny, nx, 2], [T, B, ny, nx]
+                for b, (i, k, _) in enumerate(part):
+                    vel[i, k], mass[i, k] = v[:, b], m[:, b]
+    if n_trials < trials:  # a deterministic model: every trial is the same
+        vel[:, 1:], mass[:, 1:] = vel[:, :1], mass[:, :1]
+    return vel, mass, live
 
 
 def prediction_dataset(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.ndarray, vel: np.ndarray,

@@ -69,3 +69,51 @@ def substeps(duration: float, dt_max: float, *, max_substeps: int = MAX_SUBSTEPS
                              f"more than the limit of {max_substeps}",
                              "check for outlier velocities or lower eps / k")
     return n
+
+
+def _per_tile(values: torch.Tensor, tile: torch.Tensor, tiles: int, keep: torch.Tensor, reduce: str,
+              empty: float) -> torch.Tensor:
+    """[tiles] amax / amin of values [N] (or a scalar: the same for every tile) over the kept particles."""
+    values = torch.as_tensor(values).detach()
+    if values.dim() == 0:
+        return values.to(torch.float64).expand(tiles).clone()
+    out = torch.full((tiles,), empty, dtype=torch.float64, device=values.device)
+    return out.scatter_reduce(0, tile[keep], values[keep].to(torch.float64), reduce=reduce)
+
+
+def stable_dt_tiles(state: ParticleState, scene: Scene, params: MaterialParams, *, cfl: float = CFL) -> list[float]:
+    """`stable_dt` of each copy of a tiled scene on its own ([tiles] s; one value on an untiled scene).
+
+    Each copy's bound is the one `stable_dt` gives the state of that copy's people alone (their
+    largest speed, eps, k and goal weight, their smallest density and mass): what a run of that
+    copy alone would step with. The bound of the whole tiled state is at most their minimum.
+    """
+    b = scene.tiles
+    if b == 1 or state.tile is None:
+        return [stable_dt(state, scene, params, cfl=cfl)]
+    tile, every = state.tile, torch.ones_like(state.alive)
+    alive = ~state.left & (state.entry_time <= state.t)
+    dx = scene.grid.dx
+    inf = math.inf
+    bound = torch.full((b,), inf, dtype=torch.float64)
+    vmax = _per_tile(state.v.detach().norm(dim=-1), tile, b, alive, "amax", 0.0)
+    bound = torch.where(vmax > 0, torch.minimum(bound, cfl * dx / vmax), bound)
+    rho_min = _per_tile(state.mass / state.vol0, tile, b, alive, "amin", inf)
+    if STRESS in params.terms:
+        eps = _per_tile(params.eps, tile, b, every, "amax", -inf)
+        bound = torch.where(eps > 0, torch.minimum(bound, cfl * dx / torch.sqrt(eps / rho_min)), bound)
+    if REPULSION in params.terms:
+        k = _per_tile(params.k, tile, b, every, "amax", -inf)
+        gap = torch.as_tensor(params.r_b) - torch.as_tensor(params.r_a)
+        dc = 2.0 * _per_tile(gap, tile, b, every, "amin", inf)
+        m_min = _per_tile(state.mass, tile, b, alive, "amin", inf)
+        bound = torch.where(k > 0, torch.minimum(bound, cfl * torch.sqrt(m_min * dc / (2.0 * k))), bound)
+    if GOAL in scene.body_forces:
+        w = _per_tile(torch.as_tensor(params.goal_weight), tile, b, every, "amax", -inf)
+        bound = torch.where(w > 0, torch.minimum(bound, GOAL_STEP * params.goal_tau / w), bound)
+    anyone = _per_tile(alive.to(torch.float64), tile, b, every, "amax", 0.0) > 0
+    bound = torch.where(anyone, bound, torch.full_like(bound, inf))
+    if bool(torch.isnan(bound).any()):
+        raise NumericalError(f"the CFL bound is not finite at t={state.t:g} s",
+                             "check the initial velocities and parameters for NaN / inf")
+    return bound.tolist()

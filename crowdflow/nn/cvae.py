@@ -11,6 +11,7 @@ cell (the paper's D0, D1, ... with omega_0, omega_1, ...). Trained with reconstr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -109,11 +110,21 @@ class ResidualCVAE(nn.Module):
         return CVAEOutput(recon=self.decode(z, cond), mu=mu, logvar=logvar)
 
     def sample(self, grid_velocity: torch.Tensor, grid_mass: torch.Tensor, *, velocity_scale: float,
-               generator: torch.Generator | None = None) -> torch.Tensor:
-        """A residual drawn from the prior, z ~ N(0, I): [B, ny, nx, 2] (dimensionless)."""
+               generator: torch.Generator | Sequence[torch.Generator] | None = None) -> torch.Tensor:
+        """A residual drawn from the prior, z ~ N(0, I): [B, ny, nx, 2] (dimensionless).
+
+        generator: one random source for the batch, or B of them (entry b draws its z from the
+        b-th: a batch of independent runs draws what each run alone would).
+        """
         cond = self.condition(grid_velocity, grid_mass, velocity_scale)
         b, _, ny, nx = cond.shape
-        z = torch.randn((b, self.config.latent, ny, nx), generator=generator, dtype=cond.dtype, device=cond.device)
+        like = dict(dtype=cond.dtype, device=cond.device)
+        if isinstance(generator, Sequence):
+            if len(generator) != b:
+                raise ValueError(f"{len(generator)} generators for a batch of {b}")
+            z = torch.cat([torch.randn((1, self.config.latent, ny, nx), generator=g, **like) for g in generator])
+        else:
+            z = torch.randn((b, self.config.latent, ny, nx), generator=generator, **like)
         return self.decode(z, cond)
 
 

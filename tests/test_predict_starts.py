@@ -1,0 +1,90 @@
+"""A trained CrowdMPM predicts many start frames in batched engine calls: what one start at a time gives."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tests.test_eval_models import crowd_fields
+
+
+def _checkpoint(path, grid, variant: str):
+    """An untrained model of `variant`; its CVAE's last decoder layer random, so trials differ."""
+    from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
+    from crowdflow.learn.model import CrowdMPM, DataScales
+    from crowdflow.learn.variants import load_variant
+
+    torch.manual_seed(0)
+    model = CrowdMPM(load_variant(variant), DataScales(radius=0.2, velocity_scale=0.3, space_units="m",
+                                                       frame_dt=0.1))
+    if model.cvae is not None:
+        with torch.no_grad():
+            last = model.cvae.decoders[-1]
+            last.weight.normal_(0.0, 0.3)
+            last.bias.normal_(0.0, 0.3)
+    save_checkpoint(Checkpoint(variant=model.variant, scales=model.scales, grid=grid, dataset="test",
+                               weights=model.state_dict()), path)
+
+
+@pytest.mark.parametrize("variant", ["fluid", "full"])
+def test_batched_starts_equal_one_start_at_a_time(tmp_path, variant, one_torch_thread):
+    import xarray as xr
+
+    from crowdflow.evaluate.trained import TrainedModel
+
+    grid = crowd_fields(tmp_path / "f.nc", n=40)
+    _checkpoint(tmp_path / "model.pt", grid, variant)
+    ds = xr.open_dataset(tmp_path / "f.nc").load()
+    p = TrainedModel(tmp_path / "model.pt")
+    starts = np.array([12, 15, 16, 22])
+    times = np.tile(np.arange(1, 6) * 0.1, (len(starts), 1))
+    batched = p.predict_starts(ds, starts, times, trials=2, seed=3)
+    one = np.stack([p.predict(ds, int(s), times[i], trials=2, seed=3 + int(s)) for i, s in enumerate(starts)])
+    assert batched.shape == (4, 2, 5, grid.ny, grid.nx, 2)
+    np.testing.assert_allclose(batched, one, rtol=1e-4, atol=1e-5)
+    if p.stochastic:  # the comparison covers the CVAE's draws: trials and starts differ
+        assert np.abs(batched[:, 0] - batched[:, 1]).max() > 1e-3
+    assert np.abs(batched[0] - batched[3]).max() > 1e-3
+
+
+def test_batched_starts_in_several_calls_equal_one_call(tmp_path, one_torch_thread):
+    import xarray as xr
+
+    from crowdflow.learn.checkpoint import load_checkpoint
+    from crowdflow.learn.predict import rollout_starts
+
+    grid = crowd_fields(tmp_path / "f.nc", n=40)
+    _checkpoint(tmp_path / "model.pt", grid, "full")
+    ds = xr.open_dataset(tmp_path / "f.nc").load()
+    ck = load_checkpoint(tmp_path / "model.pt")
+    starts = np.array([12, 20, 30])
+    times = np.tile(np.arange(1, 4) * 0.1, (3, 1))
+    whole, _, live = rollout_starts(ck, ds, starts, times, trials=2, seeds=starts)
+    parts, _, _ = rollout_starts(ck, ds, starts, times, trials=2, seeds=starts, tiles=2)
+    np.testing.assert_allclose(parts, whole, rtol=1e-4, atol=1e-5)
+    assert live.all()
+
+
+def test_each_copy_of_a_tiled_scene_gets_the_cfl_bound_of_its_own_people():
+    from crowdflow.io.grid import GridSpec
+    from crowdflow.learn.batch import stack
+    from crowdflow.mpm.cfl import stable_dt, stable_dt_tiles
+    from crowdflow.mpm.params import MaterialParams
+    from crowdflow.mpm.scene import Scene
+    from crowdflow.mpm.state import ParticleState
+
+    scene = Scene.build(GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=8, ny=6))
+    gen = torch.Generator().manual_seed(0)
+    states = [ParticleState.create(torch.rand(n, 2, generator=gen) * 5 + 0.5,
+                                   v=torch.randn(n, 2, generator=gen) * speed, radius=r)
+              for n, speed, r in ((7, 1.0, 0.2), (5, 4.0, 0.1), (9, 0.5, 0.3))]
+    both = stack(states)
+    eps = torch.rand(both.n, generator=gen) * 3 + 1  # per particle, like NN_eps
+    p = MaterialParams.uniform(eps=1.0, k=0.5, r_a=0.1, r_b=0.3)
+    own = stable_dt_tiles(both, scene.tiled(3), p.replace(eps=eps), cfl=0.3)
+    cut = np.cumsum([0] + [s.n for s in states])
+    alone = [stable_dt(s, scene, p.replace(eps=eps[cut[b]:cut[b + 1]]), cfl=0.3) for b, s in enumerate(states)]
+    assert own == pytest.approx(alone, rel=1e-12)
+    assert len(set(own)) == 3  # the copies' bounds differ: the check can tell them apart
+    assert stable_dt(both, scene.tiled(3), p.replace(eps=eps), cfl=0.3) <= min(own) + 1e-15
