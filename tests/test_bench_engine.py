@@ -21,6 +21,7 @@ def test_bench_engine_quick_writes_json_with_every_figure(tmp_path):
         assert r["pairs"] > 0  # the repulsion had neighbours to work on
         assert abs(sum(r["shares"].values()) - 1.0) < 0.01
         assert {"stencil", "stress", "repulsion", "goal", "p2g", "grid", "g2p"} <= set(r["shares"])
+        assert r["floor_ms"] > 0 and r["floor_ratio"] > 0 and r["floor_cpu_ratio"] > 0  # against the bare APIC step
     assert "steps/s" in res.output and "wrote" in res.output
 
 
@@ -49,3 +50,14 @@ def test_phase_timing_wraps_the_step_from_outside_and_changes_nothing():
     assert torch.equal(plain.x, timed.x) and torch.equal(plain.v, timed.v)
     assert {"stencil", "p2g", "grid", "g2p", "stress", "repulsion", "goal"} <= set(timer.seconds)
     assert step.p2g_with_forces is real  # the step's functions are restored
+
+
+def test_step_settings_converge_to_the_reference_run():
+    from crowdflow.bench.engine_error import error_rows
+
+    rows = error_rows(quick=True)
+    errors = [r["error"] for r in rows]
+    assert [r["config"]["substeps"] for r in rows] == [1, 2, 4]
+    assert all(e > 0 for e in errors) and errors[-1] < errors[0]  # a smaller step is nearer the tiny-dt run
+    assert rows[0]["cost_ratio"] == 1.0 and all(r["cost"] > 0 for r in rows)
+    assert len({r["scene"] for r in rows}) == 1  # one Pareto front per scene

@@ -11,7 +11,10 @@ measures
 - peak memory: the subprocess's peak RSS (resource.getrusage; torch allocations are invisible to
   tracemalloc), with the RSS before the scene was built beside it; on CUDA, torch's peak allocation,
 - the share of each phase of the step (stencil, each force term, P2G, grid, G2P), in CPU time
-  (wall time with a synchronize on CUDA).
+  (wall time with a synchronize on CUDA),
+- the floor: a bare APIC step of the same N (`crowdflow.bench.floor`: P2G + G2P with the affine
+  term, no forces, no walls), its blocks interleaved with the engine's, and the engine's step as
+  a ratio to it (wall and CPU time): a figure that holds across machines and loads.
 One subprocess per size keeps each peak its own. The numbers depend on the machine and its load:
 they are reported, never asserted.
 """
@@ -59,6 +62,10 @@ class EngineResult:
     cuda_peak_mib: float | None
     pairs: int
     shares: dict[str, float] = field(default_factory=dict)
+    floor_ms: float | None = None
+    floor_cpu_ms: float | None = None
+    floor_ratio: float | None = None
+    floor_cpu_ratio: float | None = None
 
 
 class PhaseTimer:
@@ -126,6 +133,7 @@ def measure(n: int, per_cell: float, *, device: str = "cpu", threads: int = 2, q
     """Measure one size in this process (call it in a fresh process for a clean peak RSS)."""
     import torch
 
+    from crowdflow.bench.floor import floor_case
     from crowdflow.mpm.forces.base import force_context
     from crowdflow.mpm.forces.repulsion import alive_pairs
     from crowdflow.mpm.params import MaterialParams
@@ -151,19 +159,29 @@ def measure(n: int, per_cell: float, *, device: str = "cpu", threads: int = 2, q
         sync()
         if cuda:
             torch.cuda.reset_peak_memory_stats()
-        per_step, cpu_step = [], []
-        for _ in range(blocks):
+        per_step, cpu_step, floor_step, floor_cpu = [], [], [], []
+        floor = floor_case(n) if not cuda else None
+        for _ in range(blocks):  # engine and floor blocks interleaved: both see the same load
             t0, c0 = time.perf_counter(), time.process_time()
             for _ in range(steps):
                 s, _ = step_full(s, scene, params, dt)
             sync()
             per_step.append((time.perf_counter() - t0) / steps)
             cpu_step.append((time.process_time() - c0) / steps)
+            if floor is not None:
+                step, fx, fv, fC = floor
+                t0, c0 = time.perf_counter(), time.process_time()
+                for _ in range(steps):
+                    step(fx, fv, fC)
+                floor_step.append((time.perf_counter() - t0) / steps)
+                floor_cpu.append((time.process_time() - c0) / steps)
         with timed_phases(PhaseTimer(sync=sync, clock=time.perf_counter if cuda else time.process_time)) as timer:
             for _ in range(steps):
                 s, _ = step_full(s, scene, params, dt)
         pairs = int(alive_pairs(force_context(s, scene, params, dt))[0].numel())
     ms_fwd = 1e3 * statistics.median(per_step)
+    floor_ms = 1e3 * statistics.median(floor_step) if floor_step else None
+    floor_cpu_ms = 1e3 * statistics.median(floor_cpu) if floor_cpu else None
     ms_fwd_best = 1e3 * min(per_step)
     cpu_ms = 1e3 * statistics.median(cpu_step)
     total = sum(timer.seconds.values())
@@ -192,7 +210,10 @@ def measure(n: int, per_cell: float, *, device: str = "cpu", threads: int = 2, q
         steps_per_s=round(1e3 / ms_fwd, 2), ms_fwd_bwd=round(ms_bwd, 3), steps_bwd=steps_bwd,
         peak_mib=round(_rss_mib(), 1), base_mib=round(base, 1),
         cuda_peak_mib=round(torch.cuda.max_memory_allocated() / 2**20, 1) if cuda else None, pairs=pairs,
-        shares=shares)
+        shares=shares, floor_ms=None if floor_ms is None else round(floor_ms, 4),
+        floor_cpu_ms=None if floor_cpu_ms is None else round(floor_cpu_ms, 4),
+        floor_ratio=None if not floor_ms else round(ms_fwd / floor_ms, 3),
+        floor_cpu_ratio=None if not floor_cpu_ms else round(cpu_ms / floor_cpu_ms, 3))
 
 
 def measure_in_subprocess(n: int, per_cell: float, *, device: str, threads: int, quick: bool,
@@ -254,8 +275,9 @@ def run_engine_bench(*, quick: bool = False, sizes=None, per_cell=None, devices=
 
 
 def bench_rows(*, quick: bool, report=None) -> list[dict]:
-    """The engine's rows for `crowdflow bench`'s report (crowdflow.bench.aggregate): cost = ms per
-    forward step; the engine has no error of its own (None), the other figures ride along."""
+    """The engine's rows for `crowdflow bench`'s report (crowdflow.bench.aggregate): speed rows (cost =
+    ms per forward step, no error: None; the ratio to the bare APIC step rides along), then the step
+    settings' error against a converged reference beside their cost (`crowdflow.bench.engine_error`)."""
     say = report or (lambda line: None)
 
     def one(r: EngineResult) -> None:
@@ -268,8 +290,11 @@ def bench_rows(*, quick: bool, report=None) -> list[dict]:
                                 "terms": "stress+repulsion+goal+walls"},
                      "cost": r.ms_fwd, "cost_unit": "ms/step", "error": None, "error_unit": "-",
                      "steps_per_s": r.steps_per_s, "ms_fwd_bwd": r.ms_fwd_bwd, "peak_mib": r.peak_mib,
-                     "shares": r.shares})
-    return rows
+                     "shares": r.shares, "floor_ms": r.floor_ms, "floor_ratio": r.floor_ratio,
+                     "floor_cpu_ratio": r.floor_cpu_ratio})
+    from crowdflow.bench.engine_error import error_rows
+
+    return rows + error_rows(quick=quick, report=say)
 
 
 def _worker(argv: list[str]) -> None:

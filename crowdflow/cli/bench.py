@@ -31,17 +31,24 @@ def engine_table(results) -> None:
     from crowdflow.ui import console
 
     t = Table(title="CrowdMPM engine: stress + repulsion + goal + walls")
-    for col in ("device", "N", "per cell", "pairs", "ms/step fwd", "best", "cpu ms", "steps/s", "ms/step fwd+bwd",
-                "peak MiB", "top phases"):
+    for col in ("device", "N", "per cell", "pairs", "ms/step fwd", "best", "cpu ms", "x APIC floor", "steps/s",
+                "ms/step fwd+bwd", "peak MiB", "top phases"):
         t.add_column(col, justify="right" if col not in ("device", "top phases") else "left")
     for r in results:
         top = sorted(r.shares.items(), key=lambda kv: -kv[1])[:4]
         t.add_row(f"{r.device} x{r.threads}", f"{r.n:,}", f"{r.per_cell:g}", f"{r.pairs:,}", f"{r.ms_fwd:.3f}",
-                  f"{r.ms_fwd_best:.3f}", f"{r.cpu_ms_fwd:.3f}",
+                  f"{r.ms_fwd_best:.3f}", f"{r.cpu_ms_fwd:.3f}", _floor_cell(r),
                   f"{r.steps_per_s:.1f}", "-" if r.ms_fwd_bwd is None else f"{r.ms_fwd_bwd:.2f}",
                   f"{r.peak_mib:.0f} ({r.base_mib:.0f} idle)" + (f", cuda {r.cuda_peak_mib:.0f}" if r.cuda_peak_mib else ""),
                   ", ".join(f"{k} {100 * v:.0f}%" for k, v in top))
     console.print(t)
+
+
+def _floor_cell(r) -> str:
+    """The step as a ratio to the bare APIC step of the same N (wall; CPU), '-' where not measured."""
+    if r.floor_ratio is None:
+        return "-"
+    return f"{r.floor_ratio:.2f} (cpu {r.floor_cpu_ratio:.2f})"
 
 
 def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Optional[str] = None,
