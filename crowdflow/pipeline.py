@@ -89,12 +89,17 @@ def run_pipeline(path: Path, *, store: Store, force: bool = False,
     steps = [(name, *split_table(name, table, path.parent)) for name, table in tables]  # all checked first
     results: dict[str, StageResult] = {}
     t0 = time.perf_counter()
+    profile = []
     for name, inputs, params in steps:
         sp = spec(name)
+        w0, c0 = time.perf_counter(), time.process_time()
         results[name] = run(sp, inputs, params, store=store, force=force, report=report, earlier=results)
+        profile.append(f"{name} {time.perf_counter() - w0:.1f}/{time.process_time() - c0:.1f}")
         if sp.show is not None:
             sp.show(results[name])
     n_cached = sum(r.cached for r in results.values())
     report(f"[bold]pipeline[/] {path.name}: {len(steps)} stage(s), {n_cached} cached, "
            f"{len(steps) - n_cached} computed, {time.perf_counter() - t0:.1f} s")
+    # wall / CPU seconds of this process per stage: on a loaded machine the CPU time is the stage's cost
+    report(f"[bold]pipeline[/] wall/cpu s: {', '.join(profile)}")
     return results

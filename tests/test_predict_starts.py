@@ -88,3 +88,15 @@ def test_each_copy_of_a_tiled_scene_gets_the_cfl_bound_of_its_own_people():
     assert own == pytest.approx(alone, rel=1e-12)
     assert len(set(own)) == 3  # the copies' bounds differ: the check can tell them apart
     assert stable_dt(both, scene.tiled(3), p.replace(eps=eps), cfl=0.3) <= min(own) + 1e-15
+
+
+def test_a_copys_substeps_are_those_of_its_run_alone_at_the_edge_of_a_bound():
+    from crowdflow.learn.batch import stack
+    from crowdflow.mpm.cfl import stable_dt, stable_dt_tiles, substeps
+    from crowdflow.mpm.testing import bench_case
+
+    state, scene, p = bench_case(20, per_cell=1.0)
+    p = p.replace(goal_weight=0.3, goal_tau=0.02, terms=())  # the goal bound 0.6 * 0.02 / 0.3 = 0.04 s: one frame
+    alone = substeps(0.04, stable_dt(state, scene, p))
+    own = [substeps(0.04, d) for d in stable_dt_tiles(stack([state, state]), scene.tiled(2), p)]
+    assert own == [alone, alone] == [1, 1]

@@ -147,76 +147,95 @@ def batch_errors(model: CrowdMPM, items: list[Item], scenes: list[Scene], *, res
     return out
 
 
-MAX_ROUNDS = 3  # batched reruns of the copies whose substeps differed, before they run one by one
+STATE_FIELDS = ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "entry_time")
+
+
+def select_tiles(state: ParticleState, tiles: list[int]) -> ParticleState:
+    """The people of copies `tiles` (ascending) of a tiled state, renumbered 0 .. len(tiles) - 1."""
+    remap = torch.full((int(state.tile.max()) + 1,), -1, dtype=torch.long, device=state.x.device)
+    remap[torch.as_tensor(tiles, device=state.x.device)] = torch.arange(len(tiles), device=state.x.device)
+    keep = remap[state.tile] >= 0
+    return state.replace(neighbours=None, tile=remap[state.tile[keep]],
+                         **{n: getattr(state, n)[keep] for n in STATE_FIELDS})
+
+
+def merge_tiles(parts: list[tuple[list[int], ParticleState]]) -> ParticleState:
+    """Copies run apart (`select_tiles`) as one tiled state again, copy-major, each copy's people in order."""
+    tile = torch.cat([torch.as_tensor(idx, device=s.x.device)[s.tile] for idx, s in parts])
+    order = torch.argsort(tile, stable=True)
+    cat = {n: torch.cat([getattr(s, n) for _, s in parts])[order] for n in STATE_FIELDS}
+    return parts[0][1].replace(neighbours=None, tile=tile[order], **cat)
+
+
+def select_params(p, state: ParticleState, tiles: list[int]):
+    """The MaterialParams of copies `tiles` (per-particle [N] tensors cut like `select_tiles`)."""
+    keep = torch.isin(state.tile, torch.as_tensor(tiles, device=state.x.device))
+    n = state.n
+
+    def cut(value):
+        return value[keep] if isinstance(value, torch.Tensor) and value.dim() >= 1 and value.shape[0] == n else value
+    return p.replace(**{f: cut(getattr(p, f)) for f in ("eps", "k", "r_a", "r_b", "goal_weight", "desired_speed",
+                                                         "centripetal_weight")})
+
+
+def _first_then(first, material: Callable):
+    """state -> MaterialParams: `first` at the first call (None: computed), `material` after."""
+    calls = [0]
+
+    def params(s: ParticleState):
+        calls[0] += 1
+        return first if calls[0] == 1 and first is not None else material(s)
+    return params
 
 
 def rollout_own_substeps(model: CrowdMPM, states: list[ParticleState], scene: Scene, times: list[float], *,
                          generators: Callable[[int], torch.Generator] | None = None
                          ) -> tuple[torch.Tensor, torch.Tensor]:
-    """B rollouts (residual on) in batched engine calls, each exactly as its run alone would go.
+    """B rollouts (residual on) on copies of the scene, each exactly as its run alone would go.
 
-    A tiled call takes the CFL substeps the finest copy needs; a copy whose own bound
-    (`crowdflow.mpm.cfl.stable_dt_tiles`, checked at the start of every interval) asks for fewer
-    in some interval went otherwise than alone, and is rerun with the other such copies (after
-    `MAX_ROUNDS` calls, or where a call made no progress, one by one). The copies that agree all
-    the way keep their results: equal states, equal steps, equal results.
+    Alone, a run takes at each output interval the CFL substeps its own people need. Here, at the
+    start of every interval each copy's own bound (`crowdflow.mpm.cfl.stable_dt_tiles`) gives its
+    count; the copies with the same count advance together in one engine call of that count,
+    the others in their own, and they join again for the next interval. Each copy's CVAE draws
+    come from its own generator, advanced only when that copy steps.
 
     Args:
         states: B start states; times: [T] s after each state's start.
         generators: b -> a fresh generator of run b's CVAE draws (None: the variant has no CVAE).
 
     Returns:
-        velocity [T, B, ny, nx, 2] and mass [T, B, ny, nx] (detached).
+        velocity [T, B, ny, nx, 2] and mass [T, B, ny, nx], the observed field (`model.observe`)
+        of each copy at each time.
     """
-    b_all = len(states)
-    vel: list[torch.Tensor | None] = [None] * b_all
-    mass: list[torch.Tensor | None] = [None] * b_all
-    todo, rounds = list(range(b_all)), 0
-    while todo:
-        one_by_one = rounds >= MAX_ROUNDS
-        runs = [[b] for b in todo] if one_by_one else [todo]
-        left = []
-        for run in runs:
-            v, m, ok = _own_substeps_call(model, [states[b] for b in run], scene, times,
-                                          None if generators is None else [generators(b) for b in run])
-            for j, b in enumerate(run):
-                if ok[j] or len(run) == 1:
-                    vel[b], mass[b] = v[:, j], m[:, j]
-                else:
-                    left.append(b)
-        rounds = MAX_ROUNDS if len(left) == len(todo) else rounds + 1
-        todo = left
-    return torch.stack(vel, dim=1), torch.stack(mass, dim=1)
-
-
-def _own_substeps_call(model: CrowdMPM, states: list[ParticleState], scene: Scene, times: list[float],
-                       gens: list[torch.Generator] | None):
-    """One tiled call: velocity [T, B, ...], mass, and per copy whether its own substeps were taken."""
     from crowdflow.learn.model import observe
     from crowdflow.mpm import rollout as engine
     from crowdflow.mpm.cfl import stable_dt_tiles, substeps
 
     b = len(states)
-    tiled = scene.tiled(b)
+    gens = None if generators is None else [generators(k) for k in range(b)]
     cfl = model.variant.train.max_substep_cfl
-    bounds: list[list[float]] = []  # per call of the material (every substep), each copy's own CFL dt
-
-    def params(s: ParticleState):
-        p = model.material(s)
-        bounds.append(stable_dt_tiles(s, tiled, p, cfl=cfl))
-        return p
-
-    forces = model.grid_forces(residual=True, generator=gens)
-    out = engine.rollout(stack(states), tiled, params, times=list(times), grid_force=forces or None, cfl=cfl,
-                         observe=lambda s, _: observe(s, scene.grid, b))
-    durations = [b1 - a1 for a1, b1 in zip([0.0, *list(times)[:-1]], list(times))]
-    ok = [True] * b
-    call = 0
-    for n, duration in zip(out.substeps, durations):  # interval j's bound: its first material call
-        for j, dt in enumerate(bounds[call]):
-            ok[j] = ok[j] and substeps(duration, dt) == n
-        call += max(n, 1)
-    v, m = out.velocity.detach(), out.mass.detach()
-    if b == 1:
-        v, m = v.unsqueeze(1), m.unsqueeze(1)
-    return v, m, ok
+    state = stack(states)
+    ts = [float(t) for t in times]
+    vel, mass = [], []
+    for a, z in zip([0.0, *ts[:-1]], ts):
+        duration = z - a
+        p0 = model.material(state) if b > 1 else None  # the interval's first material, for the bounds and the steps
+        own = stable_dt_tiles(state, scene.tiled(b), p0, cfl=cfl) if b > 1 else [None]
+        counts = [None] * b if b == 1 else [substeps(duration, d) for d in own]
+        v_t = state.x.new_zeros((b, scene.grid.ny, scene.grid.nx, 2))
+        m_t = state.x.new_zeros((b, scene.grid.ny, scene.grid.nx))
+        parts = []
+        for n in dict.fromkeys(counts):
+            idx = [k for k in range(b) if counts[k] == n]
+            sub = select_tiles(state, idx) if len(idx) < b else state
+            forces = model.grid_forces(residual=True, generator=None if gens is None else [gens[k] for k in idx])
+            first = None if p0 is None else p0 if len(idx) == b else select_params(p0, state, idx)
+            out = engine.advance(sub, scene.tiled(len(idx)), _first_then(first, model.material), duration,
+                                 grid_force=forces or None, cfl=cfl, steps=n)
+            v, m = observe(out.state, scene.grid, len(idx))
+            v_t[idx], m_t[idx] = (v, m) if len(idx) > 1 else (v[None], m[None])
+            parts.append((idx, out.state))
+        state = parts[0][1] if len(parts) == 1 else merge_tiles(parts)
+        vel.append(v_t)
+        mass.append(m_t)
+    return torch.stack(vel).detach(), torch.stack(mass).detach()

@@ -74,6 +74,8 @@ def substeps(duration: float, dt_max: float, *, max_substeps: int = MAX_SUBSTEPS
 def _per_tile(values: torch.Tensor, tile: torch.Tensor, tiles: int, keep: torch.Tensor, reduce: str,
               empty: float) -> torch.Tensor:
     """[tiles] amax / amin of values [N] (or a scalar: the same for every tile) over the kept particles."""
+    if isinstance(values, (int, float)):  # a Python number stays exact, as in `stable_dt`
+        return torch.full((tiles,), float(values), dtype=torch.float64)
     values = torch.as_tensor(values).detach()
     if values.dim() == 0:
         return values.to(torch.float64).expand(tiles).clone()
@@ -109,7 +111,7 @@ def stable_dt_tiles(state: ParticleState, scene: Scene, params: MaterialParams, 
         m_min = _per_tile(state.mass, tile, b, alive, "amin", inf)
         bound = torch.where(k > 0, torch.minimum(bound, cfl * torch.sqrt(m_min * dc / (2.0 * k))), bound)
     if GOAL in scene.body_forces:
-        w = _per_tile(torch.as_tensor(params.goal_weight), tile, b, every, "amax", -inf)
+        w = _per_tile(params.goal_weight, tile, b, every, "amax", -inf)
         bound = torch.where(w > 0, torch.minimum(bound, GOAL_STEP * params.goal_tau / w), bound)
     anyone = _per_tile(alive.to(torch.float64), tile, b, every, "amax", 0.0) > 0
     bound = torch.where(anyone, bound, torch.full_like(bound, inf))

@@ -54,8 +54,9 @@ class Advanced:
 def advance(state: ParticleState, scene: Scene, params: Params, duration: float, *,
             grid_force: GridForce | Sequence[GridForce] | None = None, cfl: float = CFL,
             step_index: int = 0, check: bool = True, before_substep: BeforeSubstep | None = None,
-            max_substeps: int = MAX_SUBSTEPS) -> Advanced:
-    """Advance by `duration` seconds in n equal steps, n = ceil(duration / stable_dt).
+            max_substeps: int = MAX_SUBSTEPS, steps: int | None = None) -> Advanced:
+    """Advance by `duration` seconds in n equal steps, n = ceil(duration / stable_dt) (or `steps`:
+    the count a caller took from the bound of each copy of a tiled scene, see `cfl.stable_dt_tiles`).
 
     The bound (`crowdflow.mpm.cfl.stable_dt`) is taken from the state and the material at the
     start of the interval: advection, stress and repulsion wave speeds of the (possibly learned,
@@ -68,7 +69,7 @@ def advance(state: ParticleState, scene: Scene, params: Params, duration: float,
     p0 = resolve(params, state)
     if check and (bad := check_inputs(state, p0, step_index)) is not None:
         raise bad
-    n = substeps(duration, stable_dt(state, scene, p0, cfl=cfl), max_substeps=max_substeps)
+    n = substeps(duration, stable_dt(state, scene, p0, cfl=cfl), max_substeps=max_substeps) if steps is None else steps
     dt = duration / n if n else 0.0
     grid = None
     for k in range(n):
