@@ -65,6 +65,18 @@ class TrainedModel:
             mass = np.zeros(vel.shape[:-1])
         return vel, mass
 
+    def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *, trials: int = 1,
+                       seed: int = 0) -> np.ndarray:
+        """`predict` from every start (start s seeded seed + s, as eval seeds `predict`), the model and
+        scene built once and the rollouts batched (`crowdflow.learn.predict.rollout_starts`):
+        -> [S, trials, T, ny, nx, 2]."""
+        from crowdflow.learn.predict import rollout_starts
+
+        starts = np.asarray(starts, dtype=int)
+        vel, _, _ = rollout_starts(self.checkpoint, fields, starts, np.asarray(times, dtype=float), trials=trials,
+                                seeds=seed + starts, scene_spec=self.scene_spec)
+        return vel
+
 
 def load_model(path: Path) -> Predictor:
     """A trained CrowdMPM variant from its model.pt, as a Predictor."""
