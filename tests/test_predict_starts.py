@@ -43,6 +43,10 @@ def test_batched_starts_equal_one_start_at_a_time(tmp_path, variant, one_torch_t
     one = np.stack([p.predict(ds, int(s), times[i], trials=2, seed=3 + int(s)) for i, s in enumerate(starts)])
     assert batched.shape == (4, 2, 5, grid.ny, grid.nx, 2)
     np.testing.assert_allclose(batched, one, rtol=1e-4, atol=1e-5)
+    _, mass = p.predict_starts_mass(ds, starts[:2], times[:2], trials=2, seed=3)  # the danger forecast's mass
+    one_mass = np.stack([p.predict_mass(ds, int(s), times[i], trials=2, seed=3 + int(s))[1] for i, s in
+                         enumerate(starts[:2])])
+    np.testing.assert_allclose(mass, one_mass, rtol=1e-4, atol=1e-5)
     if p.stochastic:  # the comparison covers the CVAE's draws: trials and starts differ
         assert np.abs(batched[:, 0] - batched[:, 1]).max() > 1e-3
     assert np.abs(batched[0] - batched[3]).max() > 1e-3

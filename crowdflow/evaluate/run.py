@@ -161,7 +161,12 @@ def _predict(p: Predictor, fields: xr.Dataset, s: int, times: np.ndarray, trials
 def predict_with_mass(p: Predictor, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, trials: int,
                       seed: int) -> tuple[np.ndarray, np.ndarray]:
     """([S, trials, T, ny, nx, 2], [S, trials, T, ny, nx]) rollouts and predicted mass of a predictor
-    with the optional `predict_mass` (same seeds as `predict_starts`)."""
+    with the optional `predict_mass` (same seeds as `predict_starts`); in one call where it has
+    `predict_starts_mass` (all starts batched)."""
+    if hasattr(p, "predict_starts_mass"):
+        v, m = p.predict_starts_mass(fields, np.asarray(starts), times, trials=trials, seed=seed)
+        want = (len(starts), trials, times.shape[1], fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2)
+        return _check(p, np.asarray(v), want, starts[0]), np.asarray(m)
     vel, mass = [], []
     for i, s in enumerate(starts):
         v, m = p.predict_mass(fields, int(s), times[i], trials=trials, seed=seed + int(s))

@@ -70,12 +70,18 @@ class TrainedModel:
         """`predict` from every start (start s seeded seed + s, as eval seeds `predict`), the model and
         scene built once and the rollouts batched (`crowdflow.learn.predict.rollout_starts`):
         -> [S, trials, T, ny, nx, 2]."""
+        return self.predict_starts_mass(fields, starts, times, trials=trials, seed=seed)[0]
+
+    def predict_starts_mass(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *, trials: int = 1,
+                            seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """`predict_mass` from every start, batched like `predict_starts`: ([S, trials, T, ny, nx, 2],
+        [S, trials, T, ny, nx])."""
         from crowdflow.learn.predict import rollout_starts
 
         starts = np.asarray(starts, dtype=int)
-        vel, _, _ = rollout_starts(self.checkpoint, fields, starts, np.asarray(times, dtype=float), trials=trials,
-                                seeds=seed + starts, scene_spec=self.scene_spec)
-        return vel
+        vel, mass, _ = rollout_starts(self.checkpoint, fields, starts, np.asarray(times, dtype=float), trials=trials,
+                                      seeds=seed + starts, scene_spec=self.scene_spec)
+        return vel, mass
 
 
 def load_model(path: Path) -> Predictor:
