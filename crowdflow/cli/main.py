@@ -56,6 +56,9 @@ class CrowdflowGroup(TyperGroup):
             return super().invoke(ctx)
         except _PASS_THROUGH:
             raise
+        except BrokenPipeError:
+            silence_stdout()  # the reader (`| head`) has gone: nothing is wrong, stop quietly
+            raise typer.Exit(1) from None
         except CrowdflowError as exc:
             print_error(exc.line())
             raise typer.Exit(exc.exit_code) from None
@@ -115,9 +118,35 @@ def _register_all() -> None:
 _register_all()
 
 
+def silence_stdout() -> None:
+    """Point stdout at /dev/null after a broken pipe, so the interpreter's last flush cannot fail.
+
+    The recipe of the Python docs (signal module, "Note on SIGPIPE"): `crowdflow ... | head`
+    ends quietly with exit code 1 instead of a BrokenPipeError traceback.
+    """
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # stdout already closed or not a real file
+        pass
+
+
 def main() -> None:
     """Console-script entry point."""
-    sys.exit(app())
+    try:
+        code = app()
+    except SystemExit as exc:
+        code = exc.code
+    except BrokenPipeError:
+        code = 1
+        silence_stdout()
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:  # the output was cut off after the command had finished
+        silence_stdout()
+        code = 1
+    sys.exit(code)
 
 
 if __name__ == "__main__":
