@@ -58,6 +58,7 @@ def world(tmp_path_factory) -> dict[str, Path]:
     w["fields_inf"] = _fields(d / "f_inf.nc", u_value=np.inf)
     w["fields_nan"] = _fields(d / "f_nan.nc", u_value=np.nan)
     w["fields_nan0"] = _fields(d / "f_nan0.nc", nan_frame=0)
+    w["fields_nan_test"] = _fields(d / "f_nan27.nc", nan_frame=27)  # inside the test split (last 20 %)
     w["fields_zero_mass"] = _fields(d / "f_m0.nc", mass_value=0.0)
     t = np.arange(6) / 10.0
     flow = np.full((6, 32, 48, 2), 0.1, np.float32)
@@ -183,6 +184,7 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("eval-model-text", ["eval", "--model", "{text}", "--fields", "{fields}", "--baselines", "none"], False),
     ("eval-zero-mass", ["eval", "--model", "{model}", "--fields", "{fields_zero_mass}"], False),
     ("eval-all-nan", ["eval", "--model", "{model}", "--fields", "{fields_nan}"], False),
+    ("eval-nan-test", ["eval", "--model", "{model}", "--fields", "{fields_nan_test}", "--horizon", "0.1s"], False),
     ("eval-trials", ["eval", "--model", "{model}", "--fields", "{fields}", "--trials", "0"], False),
     ("eval-horizon", ["eval", "--model", "{model}", "--fields", "{fields}", "--horizon", "-1"], False),
     # analyze

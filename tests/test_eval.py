@@ -166,3 +166,29 @@ def test_dropped_frames_keep_the_span_and_the_times():
     t = kept.time.values
     assert len(t) == 2 + round(99 * 0.3) and t[0] == 0.0 and t[-1] == pytest.approx(10.0)
     assert np.all(np.diff(t) > 0)
+
+
+@pytest.mark.parametrize("where,frame,refused", [("a start frame", 50, True), ("a scored frame", 59, True),
+                                                 ("one cell of a scored frame", 55, True),
+                                                 ("the training part only", 5, False)])
+def test_nan_in_the_test_split_is_named_not_blamed_on_a_predictor(tmp_path, where, frame, refused):
+    from crowdflow.io.fields import open_fields
+
+    f, _ = scene(tmp_path)
+    ds = open_fields(f)
+    if where.startswith("one cell"):
+        ds["v"].values[frame, 3, 4] = np.nan
+    else:
+        ds["u"].values[frame] = np.nan
+    write_fields(ds, tmp_path / "nan.nc")
+    res = runner.invoke(app, ["eval", "--fields", str(tmp_path / "nan.nc"), "--baselines", "persistence",
+                              "--horizon", "0.3s", "--trials", "1", "--cache-dir", str(tmp_path / "c")])
+    text = " ".join(res.output.split())
+    if not refused:
+        assert res.exit_code == 0, res.output
+        return
+    var = "v" if where.startswith("one cell") else "u"
+    assert res.exit_code == 2, res.output
+    assert f"nan.nc: variable {var} is NaN at time {frame / 10:g} s (frame {frame})" in text
+    assert "diverged" not in text and "persistence" not in text and "--split" in text
+    assert sum(ln.startswith("error:") for ln in res.output.splitlines()) == 1

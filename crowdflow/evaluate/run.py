@@ -463,10 +463,38 @@ def plan_runs(data: EvalData, tests: list[slice], *, steps: int, need: int, opti
             say(f"{'eval':<9}[yellow]{name} is too short for {steps} frames: left out[/]")
             continue
         starts = start_frames(te, steps, n_input_frames=need, stride=options.stride)
+        check_finite(d, name, first=int(starts[0]) - need + 1, last=int(starts[-1]) + steps)
         truth = FlowTruth.open(flow, d, cut=options.cut) if flow is not None and len(data.tests) == 1 else None
         runs.append(dict(fields=d, starts=starts, steps=steps, trials=options.trials, seed=options.seed,
                          cut=options.cut, flow=truth))
     return runs
+
+
+FINITE_VARIABLES = (N.VAR_U, N.VAR_V, N.VAR_MASS)
+
+
+def check_finite(fields: xr.Dataset, name: str, *, first: int, last: int) -> None:
+    """BadInput naming the first non-finite value among frames first..last (inclusive) of the fields.
+
+    Those are the frames eval predicts from (each start and the frames before it a predictor reads)
+    and scores against: a NaN there would make every predictor, the persistence baseline first,
+    look as if it diverged.
+    """
+    first, last = max(first, 0), min(last, fields.sizes[N.DIM_TIME] - 1)
+    for var in FINITE_VARIABLES:
+        if var not in fields.data_vars:
+            continue
+        a = np.asarray(fields[var].values[first:last + 1])
+        bad = ~np.isfinite(a).reshape(len(a), -1).all(axis=1)
+        if bad.any():
+            k = first + int(np.argmax(bad))
+            t = float(fields[N.DIM_TIME].values[k])
+            what = "NaN" if np.isnan(a[k - first]).any() else "infinite"
+            frame = int(fields[N.COORD_FRAME].values[k]) if N.COORD_FRAME in fields.coords else k
+            raise BadInput(f"{name}: variable {var} is {what} at time {t:g} s (frame {frame}), a frame eval "
+                           "predicts from or scores against",
+                           "grid the flow again without --allow-missing (re-extract the missing frames), "
+                           "or pass a --split whose test part leaves those frames out")
 
 
 def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options: EvalOptions,
@@ -501,8 +529,8 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
     need = max(max(p.n_input_frames for p in predictors), 1)
     ref = data.tests[0]
     steps = choose_steps(options.horizon_s, ref, tests, need, say)
+    runs = plan_runs(data, tests, steps=steps, need=need, options=options, flow=flow, say=say)  # checks first
     fit_s = fit_predictors(baselines, train, val, report=say, store=store)
-    runs = plan_runs(data, tests, steps=steps, need=need, options=options, flow=flow, say=say)
     n_starts = sum(len(kw["starts"]) for kw in runs)
     say(f"{'eval':<9}{len(predictors)} predictors x {n_starts} start frames x {steps} "
         f"frames ({steps / frame_rate(ref):g} s)" + (f" on {len(runs)} test files" if len(runs) > 1 else ""))
