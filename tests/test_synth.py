@@ -210,3 +210,30 @@ def test_people_field_conserves_heads_and_reproduces_a_uniform_velocity(n, seed,
     np.testing.assert_allclose(v[has], vel[1], atol=1e-3 + 1e-5 * abs(vel[1]))
     empty = mass == 0
     assert np.all(u[empty] == 0) and np.all(v[empty] == 0)  # empty cells never divide by zero
+
+
+def test_pixel_trajectories_cannot_be_read_as_metres(tmp_path):
+    """trajectories_px.csv names its unit in every column; PedPy's text loaders refuse it, even when told to
+    assume metres, and crowdflow's reader says what it holds."""
+    import pandas as pd
+    import pedpy
+
+    from crowdflow.errors import BadInput
+    from crowdflow.synth.synthesize import TRAJ_PX
+
+    traj = _march(v=(0.8, -0.3))
+    synthesize(traj, GEOM, SynthParams(px_per_m=40, dx=20), tmp_path, show_progress=False)
+    table = pd.read_csv(tmp_path / TRAJ_PX)
+    metres = read_trajectories(tmp_path / "trajectories_m.txt")
+    assert list(table.columns) == ["id", "frame", "time_s", "x_px", "y_px"] and len(table) == len(metres.id)
+    span = lambda a: float(np.max(a) - np.min(a))  # noqa: E731
+    assert span(table["x_px"]) == pytest.approx(40 * span(metres.x), abs=0.01)  # pixels at 40 px/m
+    assert span(table["y_px"]) == pytest.approx(40 * span(metres.y), abs=0.01)
+    for load in (pedpy.load_trajectory_from_txt, pedpy.load_trajectory):
+        with pytest.raises(Exception) as info:
+            load(trajectory_file=tmp_path / TRAJ_PX, default_frame_rate=25.0,
+                 default_unit=pedpy.TrajectoryUnit.METER)
+        assert "could not be parsed" in str(info.value)
+    with pytest.raises(BadInput, match="image pixels"):
+        read_trajectories(tmp_path / TRAJ_PX, fps=25.0, unit="m")
+    assert metres.n_people == traj.n_people

@@ -9,6 +9,10 @@ Text format (PeTrack, the Juelich experiments, PedPy's demo data): columns `id f
 `#` comment lines; a `# framerate: 25 fps` line gives the frame rate and `x/m` / `x/cm` (or
 `in m` / `in cm`) in a comment the unit. A file without them needs `fps` and `unit`
 explicitly. Files ending `.gz` are read and written gzip-compressed.
+
+Trajectories in image pixels are written as CSV with named columns (`id,frame,time_s,x_px,y_px`,
+`write_pixel_csv`), never in the text format: a metre reader (PedPy's text loader with a default
+unit) would take a pixel text file for metres, while it refuses this CSV.
 """
 
 from __future__ import annotations
@@ -177,11 +181,14 @@ def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None 
         raise BadInput(f"unknown unit '{unit}'", f"pass --unit {' or '.join(UNITS)}")
     try:
         with _open_text(path) as f:
-            header = []
+            header, line = [], ""
             for line in f:
                 if not line.startswith("#"):
                     break
                 header.append(line)
+        if PIXEL_COLUMNS[3] in line.strip().split(","):
+            raise BadInput(f"{path} holds trajectories in image pixels ({', '.join(PIXEL_COLUMNS[3:])}), not metres",
+                           "pass the trajectories in metres (synth writes trajectories_m.txt beside it)")
         with _open_text(path) as f:
             df = pd.read_csv(f, comment="#", sep=r"\s+", header=None, engine="c")
     except (OSError, UnicodeDecodeError, EOFError, ValueError) as exc:
@@ -282,3 +289,20 @@ def to_image(traj: Trajectories, *, px_per_m: float, origin: tuple[float, float]
     s = float(px_per_m)
     return replace(traj, x=(traj.x - x_left) * s, y=(y_top - traj.y) * s, vx=traj.vx * s, vy=-traj.vy * s,
                    units="px")
+
+
+PIXEL_COLUMNS = ("id", "frame", "time_s", "x_px", "y_px")
+
+
+def write_pixel_csv(traj: Trajectories, path: Path) -> None:
+    """Trajectories in image pixels (x right, y down) as CSV with the columns `PIXEL_COLUMNS`.
+
+    The unit is in every column name, so no reader can mistake the positions for metres.
+    """
+    if traj.units != "px":
+        raise ValueError(f"trajectories are in {traj.units}, not px")
+    body = np.column_stack((traj.id, traj.frame, traj.time, traj.x, traj.y))
+    buf = io.StringIO()
+    np.savetxt(buf, body, fmt=("%d", "%d", "%.6g", "%.3f", "%.3f"), delimiter=",", header=",".join(PIXEL_COLUMNS),
+               comments="")
+    Path(path).write_text(buf.getvalue())

@@ -1,6 +1,6 @@
 """`synth`: trajectories (a file, or a named scene's) in, a video with known true motion out.
 
-Outputs: video.mp4 (primary: what `extract` reads), flow_truth.h5, truth.nc, trajectories_px.txt,
+Outputs: video.mp4 (primary: what `extract` reads), flow_truth.h5, truth.nc, trajectories_px.csv,
 trajectories_m.txt and video.world_to_px.json; `-o DIR` receives all of them.
 """
 
@@ -79,7 +79,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     return Prepared(inputs={"trajectories": FileInput(src.trajectories)}, params=cache_params, label=src.label)
 
 
-SPEC = StageSpec(stage=Stage(name="synth", version=2, fn=_compute, outputs=OUTPUTS, ignore=("quiet",)),
+SPEC = StageSpec(stage=Stage(name="synth", version=3, fn=_compute, outputs=OUTPUTS, ignore=("quiet",)),
                  params=Params,
                  slots=(Slot("trajectories", required=False), Slot("geometry", required=False)),
                  prepare=_prepare, folder_output=True)

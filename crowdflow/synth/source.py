@@ -1,7 +1,7 @@
 """What `synth` renders: a trajectory file, or the trajectories of a named scene, with its geometry.
 
 The stage itself (crowdflow.stages.synth) writes video.mp4 (primary: what `extract` reads),
-flow_truth.h5, truth.nc, trajectories_px.txt, trajectories_m.txt and video.world_to_px.json
+flow_truth.h5, truth.nc, trajectories_px.csv, trajectories_m.txt and video.world_to_px.json
 (the camera's world-to-pixel transform, which `extract` reads beside the video).
 """
 

@@ -25,7 +25,7 @@ from crowdflow.io.flowfile import FlowWriter
 from crowdflow.io import names as N
 from crowdflow.io.fields import write_fields
 from crowdflow.io.geometry import SceneGeometry, transform_path, write_transform
-from crowdflow.io.trajectories import Trajectories, make_trajectories, write_juelich_text
+from crowdflow.io.trajectories import Trajectories, make_trajectories, write_juelich_text, write_pixel_csv
 from crowdflow.synth.render import (CAMERAS, Body, Ownership, apply_camera, composite, floor_image, make_people,
                                     owner_map, sprites)
 from crowdflow.synth.truth import TruthGridder, frame_index, pixel_flow, truth_grid
@@ -35,7 +35,7 @@ from crowdflow.ui import progress
 VIDEO = "video.mp4"
 FLOW_TRUTH = "flow_truth.h5"
 TRUTH = "truth.nc"
-TRAJ_PX = "trajectories_px.txt"
+TRAJ_PX = "trajectories_px.csv"  # columns id,frame,time_s,x_px,y_px (no metre reader takes it)
 TRAJ_M = "trajectories_m.txt"
 VIDEO_TRANSFORM = transform_path(VIDEO).name  # the video's world-to-pixel transform, read by `extract`
 OUTPUTS = (VIDEO, FLOW_TRUTH, TRUTH, TRAJ_PX, TRAJ_M, VIDEO_TRANSFORM)
@@ -217,6 +217,6 @@ def synthesize(traj_m: Trajectories, geometry: SceneGeometry | None, p: SynthPar
     note = (f"crowdflow synth of {source_name}: top-down view, {view.px_per_m:g} px/m, image origin (top-left) "
             f"at x={view.origin[0]:g} m, y={view.origin[1]:g} m; y_px = (y_top - y_m) * px_per_m")
     write_juelich_text(traj_m, out_dir / TRAJ_M, comment=note)
-    write_juelich_text(traj_px, out_dir / TRAJ_PX, comment=note)
+    write_pixel_csv(traj_px, out_dir / TRAJ_PX)
     return {"frames": idx.n_frames, "people": traj_px.n_people, "width": view.width, "height": view.height,
             "fps": fps, "px_per_m": view.px_per_m, "grid": grid.to_dict()}
