@@ -82,10 +82,11 @@ def test_grid_of_uniform_flow_is_uniform_in_px_per_second(tmp_path):
     out = tmp_path / "fields.nc"
     grid_flow(path, out, GridParams(dx=8, mask="none"), show_progress=False)
     ds = xr.open_dataset(out)  # a plain xarray open works
-    assert ds.u.dims == ("time", "y", "x") and ds.u.attrs["units"] == "px s-1"
+    assert ds.u.dims == ("time", "y", "x") and ds.u.attrs["units"] == "s-1"  # px s-1: UDUNITS has no pixel
+    assert "pixels per second" in ds.u.attrs["long_name"] and ds.attrs["space_units"] == "px"
     assert np.allclose(ds.u, 5.0, atol=1e-3) and np.allclose(ds.v, -2.5, atol=1e-3)
     assert ds.attrs["Conventions"] == "CF-1.12" and ds.attrs["dx"] == 8
-    assert ds.sizes == {"time": 3, "y": 8, "x": 10} and ds.x.attrs["units"] == "px"
+    assert ds.sizes == {"time": 3, "y": 8, "x": 10} and ds.x.attrs["units"] == "1" and "pixels" in ds.x.attrs["long_name"]
     assert float(ds.mass.sum()) == pytest.approx(3 * 60 * 80, rel=1e-5)  # P2G conserves mass
     ds.close()
 

@@ -43,8 +43,9 @@ def test_predict_writes_trials_mean_spread_and_trajectories_reproducibly(trained
     r2 = predict(trained, "--start", "1.0", "--times", "0.05s,0.3s", "--trials", "3", "--seed", "5", "--force",
                  "-o", str(out2))
     assert r2.exit_code == 0 and "computed" in r2.output
-    a, b = xr.open_dataset(out1).load(), xr.open_dataset(out2).load()
-    assert np.allclose(a.time.values, [1.05, 1.3])
+    a, b = xr.open_dataset(out1, decode_times=False).load(), xr.open_dataset(out2).load()
+    assert np.allclose(a.time.values, [1.05, 1.3]) and a.time.attrs["units"].startswith("seconds since")
+    assert (b.time.values - np.datetime64("1970-01-01")) / np.timedelta64(1, "ms") == pytest.approx([1050, 1300])
     assert a.u_trial.shape == (3, 2, 10, 12)
     np.testing.assert_array_equal(a.u_trial.values, b.u_trial.values)
     assert np.allclose(a.u.values, a.u_trial.values.mean(0), atol=1e-6)

@@ -15,6 +15,7 @@ from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_t
                                        video_size, write_png)
 from crowdflow.analysis.summary import Peak, compute_peaks, peaks_table
 from crowdflow.errors import BadInput
+from crowdflow.io import cf
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, open_fields
 from crowdflow.io.framerate import frame_rate
@@ -41,12 +42,12 @@ def open_any_fields(path: Path) -> xr.Dataset:
     return ds
 
 
-def _style(da: xr.DataArray) -> MapStyle:
+def _style(da: xr.DataArray, su: str) -> MapStyle:
     signed = bool(da.attrs.get(N.ATTR_SIGNED, 0))
     thr = da.attrs.get(N.ATTR_THRESHOLD)
     thr = None if thr is None else float(thr)
     vmin, vmax = robust_limits(da.values, signed=signed, threshold=thr)
-    units = str(da.attrs.get("units", ""))
+    units = cf.display_units(str(da.attrs.get("units", "")), su, kind=cf.kind_of(str(da.name)))
     return MapStyle(label=f"{da.name} ({units})", signed=signed, vmin=vmin, vmax=vmax, threshold=thr,
                     threshold_label=units)
 
@@ -56,7 +57,8 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
     """PNG per time step and/or one MP4 of the variable `name`; returns the PNG file names."""
     da = analysis[name]
     grid = grid_of(analysis)
-    renderer = MapRenderer(grid=grid, style=_style(da), space_units=space_units(analysis))
+    renderer = MapRenderer(grid=grid, style=_style(da, space_units(analysis)),
+                           space_units=space_units(analysis))
     frames = analysis[N.COORD_FRAME].values if N.COORD_FRAME in analysis.coords else np.arange(da.shape[0])
     if over is None and (len(np.unique(frames)) < len(frames) or (frames < 0).any()):
         frames = np.arange(da.shape[0])  # predictions carry no frame index: number the maps by step

@@ -18,8 +18,8 @@ from crowdflow.analysis.density import (DANGER_DENSITY, compute_density_from_mas
                                         compute_density_from_occupancy)
 from crowdflow.analysis.differential import compute_curl, compute_divergence, compute_speed
 from crowdflow.analysis.pressure import DANGER_PRESSURE, DEFAULT_RADIUS_M, compute_crowd_pressure
-from crowdflow.analysis.stress import STRESS_UNITS
 from crowdflow.errors import BadInput
+from crowdflow.io import cf
 from crowdflow.io import names as N
 
 QUANTITIES = ("divergence", "curl", "speed", "density", "pressure", "stress")
@@ -148,7 +148,8 @@ def analyze_fields(ds: xr.Dataset, quantity: str, opts: AnalysisOptions,
         out[N.VAR_CURL] = _variable(compute_curl(u=u, v=v, dx=dx), units="s-1", signed=True,
                                     long_name="curl of velocity dv/dx - du/dy (x right, y down)")
     elif quantity == "speed":
-        out[N.VAR_SPEED] = _variable(compute_speed(u=u, v=v), units=f"{su} s-1", signed=False, long_name="speed")
+        out[N.VAR_SPEED] = _variable(compute_speed(u=u, v=v), units=cf.velocity_units(su), signed=False,
+                                     long_name=f"speed, in {cf.unit_words(su)} per second")
     elif quantity == "density":
         out[N.VAR_DENSITY] = _variable(compute_density(ds, opts), units="m-2", signed=False,
                                        long_name="crowd density (persons per square metre)",
@@ -164,7 +165,7 @@ def analyze_fields(ds: xr.Dataset, quantity: str, opts: AnalysisOptions,
         out[N.VAR_DENSITY] = _variable(rho, units="m-2", signed=False, threshold=opts.density_threshold,
                                        long_name="crowd density (persons per square metre)")
     else:
-        out[N.VAR_STRESS] = _stress_variable(ds, stress)
+        out[N.VAR_STRESS] = _stress_variable(ds, stress, su)
     crowd = crowd_cells(ds)
     if crowd is not None and quantity in ("divergence", "curl", "speed"):
         for name, var in out.items():
@@ -176,7 +177,7 @@ def analyze_fields(ds: xr.Dataset, quantity: str, opts: AnalysisOptions,
     return xr.Dataset(out, coords=coords, attrs=attrs)
 
 
-def _stress_variable(ds: xr.Dataset, stress: np.ndarray | None) -> xr.Variable:
+def _stress_variable(ds: xr.Dataset, stress: np.ndarray | None, su: str) -> xr.Variable:
     if stress is None and N.VAR_STRESS in ds:
         da = ds[N.VAR_STRESS]
         return _variable(da.values.astype(np.float64), units=str(da.attrs.get("units", "")), signed=False,
@@ -184,5 +185,6 @@ def _stress_variable(ds: xr.Dataset, stress: np.ndarray | None) -> xr.Variable:
     if stress is None:
         raise BadInput("stress needs a model rollout: these fields carry no stress variable",
                        "pass --model model.pt (or analyse the fields.nc that `crowdflow simulate` wrote)")
-    return _variable(stress, units=STRESS_UNITS, signed=False,
-                     long_name="crowd-material stress of a model rollout")
+    return _variable(stress, units=cf.stress_units(su), signed=False,
+                     long_name=f"crowd-material stress of a model rollout (2D, mass = area at density 1, "
+                               f"{cf.display_units(cf.stress_units(su), su, kind='stress')})")

@@ -18,7 +18,7 @@ from crowdflow.mpm.state import ParticleState, alive_now
 from crowdflow.mpm.stress import particle_stress
 from crowdflow.mpm.transfer import p2g, stencil
 
-STRESS_UNITS = "mass s-2"  # 2D stress, mass = area at density 1 (kg s-2 for 1 kg m-2)
+STRESS_UNITS = "m2 s-2"  # 2D stress in metres, mass = area at density 1 (kg s-2 per kg m-2 of crowd)
 
 
 compute_particle_stress = particle_stress  # the stress of each person now

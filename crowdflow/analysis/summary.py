@@ -8,6 +8,7 @@ import numpy as np
 import xarray as xr
 from rich.table import Table
 
+from crowdflow.io import cf
 from crowdflow.io import names as N
 
 
@@ -70,7 +71,9 @@ def compute_peaks(ds: xr.Dataset, *, thresholds: dict[str, float] | None = None)
                 hit = np.flatnonzero(above.any(axis=(1, 2)))
                 first = float(ds[N.DIM_TIME].values[hit[0]]) if hit.size else None
             frame = int(ds[N.COORD_FRAME].values[t]) if N.COORD_FRAME in ds.coords else int(t)
-            peaks.append(Peak(name=name, kind=kind, value=value, units=str(da.attrs.get("units", "")),
+            units = cf.display_units(str(da.attrs.get("units", "")), str(ds.attrs.get(N.ATTR_SPACE_UNITS, "")),
+                                     kind=cf.kind_of(str(name)))
+            peaks.append(Peak(name=name, kind=kind, value=value, units=units,
                               time=float(ds[N.DIM_TIME].values[t]), frame=frame,
                               x=float(ds[N.DIM_X].values[i]), y=float(ds[N.DIM_Y].values[j]),
                               threshold=thr, over_threshold=over, first_over=first))

@@ -19,6 +19,7 @@ import xarray as xr
 
 from crowdflow import __version__
 from crowdflow.errors import BadInput
+from crowdflow.io import cf
 from crowdflow.io import names as N
 from crowdflow.io.grid import GridSpec
 
@@ -32,11 +33,13 @@ _VAR_META = {
     N.VAR_MASS: ("P2G weight sum", "1"),
     N.VAR_MASS_PEOPLE: ("P2G weight sum of the people", "1"),
     N.VAR_OCCUPANCY: ("fraction of crowd pixels per cell", "1"),
-    N.VAR_DENSITY: ("crowd density", "m-2"),
+    N.VAR_DENSITY: ("crowd density (persons per square metre)", "m-2"),
 }
+_SAID: set[tuple[str, float]] = set()  # foreign grids whose status line was shown (path, mtime)
 
 
 def velocity_units(space_units: str) -> str:
+    """The dataset's `units` attribute (`px s-1`, `m s-1`); variables carry CF's (`crowdflow.io.cf`)."""
     return f"{space_units} s-1"
 
 
@@ -55,14 +58,14 @@ def make_fields(*, grid: GridSpec, time: np.ndarray, frame: np.ndarray | None = 
         if arr.shape != (len(time), grid.ny, grid.nx):
             raise ValueError(f"{name} has shape {arr.shape}, expected {(len(time), grid.ny, grid.nx)}")
         long_name, kind = _VAR_META.get(name, (name, "1"))
-        units = velocity_units(space_units) if kind == "velocity" else kind
-        data_vars[name] = ((N.DIM_TIME, N.DIM_Y, N.DIM_X), arr, {"long_name": long_name, "units": units})
+        if kind == "velocity":
+            long_name, kind = f"{long_name}, in {cf.unit_words(space_units)} per second", cf.velocity_units(space_units)
+        data_vars[name] = ((N.DIM_TIME, N.DIM_Y, N.DIM_X), arr, {"long_name": long_name, "units": kind})
     coords = {
-        N.DIM_TIME: (N.DIM_TIME, time, {"units": "s", "long_name": "time of the first frame of the pair",
-                                        "axis": "T"}),
+        N.DIM_TIME: (N.DIM_TIME, time, cf.time_attrs()),
         N.COORD_FRAME: (N.DIM_TIME, frame.astype("i8"), {"long_name": "frame index"}),
-        N.DIM_Y: (N.DIM_Y, grid.y_centres(), {"units": space_units, "long_name": "cell centre y (down)", "axis": "Y"}),
-        N.DIM_X: (N.DIM_X, grid.x_centres(), {"units": space_units, "long_name": "cell centre x (right)", "axis": "X"}),
+        N.DIM_Y: (N.DIM_Y, grid.y_centres(), cf.coordinate_attrs("y", space_units)),
+        N.DIM_X: (N.DIM_X, grid.x_centres(), cf.coordinate_attrs("x", space_units)),
     }
     ds_attrs = {
         N.ATTR_CONVENTIONS: N.CONVENTIONS, N.ATTR_DX: float(grid.dx), N.ATTR_FPS: float(fps),
@@ -94,19 +97,24 @@ def grid_of(ds: xr.Dataset) -> GridSpec:
 
 
 def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) -> xr.Dataset:
-    """Open and validate a fields.nc (loaded into memory); another layout is a BadInput."""
+    """Open and validate a fields.nc (loaded into memory); another layout is a BadInput.
+
+    Any CF velocity grid is accepted (`crowdflow.io.foreign`: what was derived is said on one
+    status line); time is float seconds (`crowdflow.io.cf.decode_time`) whatever the file wrote.
+    """
     path = Path(path)
     if not path.is_file():
         raise BadInput(f"fields file not found: {path}", "run `crowdflow grid` to make one")
     hint = "pass a fields.nc written by `crowdflow grid` (dims time, y, x; variables u, v)"
     from crowdflow.io.kinds import check_fields_file
 
-    check_fields_file(path, require)  # before netCDF4, which crashes on a flow.h5
+    check_fields_file(path)  # before netCDF4, which crashes on a flow.h5
     try:
-        ds = xr.open_dataset(path, engine="netcdf4").load()
+        ds = xr.open_dataset(path, engine="netcdf4", decode_times=False, decode_timedelta=False).load()
     except Exception as exc:  # netCDF4 raises OSError, ValueError, RuntimeError...
         raise BadInput(f"{path} is not a readable netCDF file ({type(exc).__name__}: {exc})", hint) from exc
     ds.close()
+    ds = _normalise(ds, path, require)
     missing = [v for v in require if v not in ds.data_vars]
     if missing:
         raise BadInput(f"{path} has no variable(s) {', '.join(missing)}", hint)
@@ -119,6 +127,36 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
     if ds.sizes[N.DIM_TIME] == 0:
         raise BadInput(f"{path} holds no time steps", "grid a flow file with at least one frame")
     check_values(ds, path, require)
+    return ds
+
+
+def _normalise(ds: xr.Dataset, path: Path, require: tuple[str, ...]) -> xr.Dataset:
+    """A foreign grid in crowdflow's layout (when it has velocities), and time in float seconds."""
+    from crowdflow.io import foreign
+
+    notes: list[str] = []
+    if foreign.is_foreign(ds) and (require or any(foreign._component(da) for da in ds.data_vars.values())):
+        ds, notes = foreign.adapt(ds, path.name)
+    if N.DIM_TIME in ds.coords:
+        t = ds[N.DIM_TIME]
+        secs, ref = cf.decode_time(t.values, dict(t.attrs), where=path.name)
+        if secs.size > 1 and not (np.diff(secs) > 0).all():
+            raise BadInput(f"{path.name}: time does not increase", "sort the file by time and drop repeated times")
+        attrs = {**t.attrs, **cf.time_attrs(str(t.attrs.get("long_name", "time")).split(",")[0],
+                                            ref or cf.TIME_REFERENCE)}
+        if "calendar" in t.attrs:
+            attrs["calendar"] = t.attrs["calendar"]
+        ds = ds.assign_coords({N.DIM_TIME: (N.DIM_TIME, secs, attrs)})
+    if notes:
+        if N.ATTR_FPS not in ds.attrs and ds.sizes.get(N.DIM_TIME, 0) > 1:
+            ds.attrs[N.ATTR_FPS] = float(1.0 / np.median(np.diff(ds[N.DIM_TIME].values)))
+            notes.append(f"{ds.attrs[N.ATTR_FPS]:.4g} fps from its time step")
+        key = (str(path.resolve()), path.stat().st_mtime)
+        if key not in _SAID:
+            _SAID.add(key)
+            from crowdflow.ui import say
+
+            say(f"{'fields':<9}{path.name}: a CF grid without crowdflow's attributes: " + "; ".join(notes))
     return ds
 
 

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import xarray as xr
-
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import open_fields
@@ -81,17 +79,11 @@ def dataset_split(name: str, n_fields: int) -> tuple[tuple[float, float, float],
 
 def default_radius(paths: list[Path]) -> float:
     """Without --radius: 0.2 m in metres, else 0.2 m at the fields' px_per_m, else 10 px."""
-    from crowdflow.io.kinds import check_fields_file
-
-    check_fields_file(paths[0])  # netCDF4 crashes on a flow.h5, a text or zero-byte file
-    ds = xr.open_dataset(paths[0], engine="netcdf4")
-    try:
-        if ds.attrs.get(N.ATTR_SPACE_UNITS) == "m":
-            return 0.2
-        ppm = ds.attrs.get(N.ATTR_PX_PER_M)
-        return 0.2 * float(ppm) if ppm else 10.0
-    finally:
-        ds.close()
+    ds = open_fields(paths[0])  # a foreign grid's space units come from its coordinates
+    if ds.attrs.get(N.ATTR_SPACE_UNITS) == "m":
+        return 0.2
+    ppm = ds.attrs.get(N.ATTR_PX_PER_M)
+    return 0.2 * float(ppm) if ppm else 10.0
 
 
 def scene_of_dataset(name: str, paths: list[Path]):
