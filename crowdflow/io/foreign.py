@@ -149,9 +149,9 @@ def adapt(ds: xr.Dataset, where: str) -> tuple[xr.Dataset, list[str]]:
                             N.DIM_Y: (N.DIM_Y, y, cf.coordinate_attrs("y", space))})
     for var in (N.VAR_U, N.VAR_V):
         k = _velocity_scale(ds[var].attrs.get("units"), space, scale, where, var)
-        out[var] = (ds[var] * k).astype("f4")
-        out[var].attrs = {"long_name": f"{var} velocity, in {cf.unit_words(space)} per second",
-                          "units": cf.velocity_units(space)}
+        out[var] = (ds[var].dims, (ds[var].values * k).astype("f4"),  # values: x, y were rescaled above
+                    {"long_name": f"{'x' if var == N.VAR_U else 'y'} velocity, in {cf.unit_words(space)} per second",
+                     "units": cf.velocity_units(space)})
     if "units" not in ds[N.VAR_U].attrs:
         notes.append(f"u, v without units taken as {space} s-1")
     if N.COORD_FRAME not in out.coords:
