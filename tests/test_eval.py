@@ -170,13 +170,16 @@ def test_dropped_frames_keep_the_span_and_the_times():
 
 @pytest.mark.parametrize("where,frame,refused", [("a start frame", 50, True), ("a scored frame", 59, True),
                                                  ("one cell of a scored frame", 55, True),
-                                                 ("the training part only", 5, False)])
+                                                 ("the training part only", 5, False),
+                                                 ("one cell in every frame", None, True)])
 def test_nan_in_the_test_split_is_named_not_blamed_on_a_predictor(tmp_path, where, frame, refused):
     from crowdflow.io.fields import open_fields
 
     f, _ = scene(tmp_path)
     ds = open_fields(f)
-    if where.startswith("one cell"):
+    if frame is None:
+        ds["u"].values[:, 2, 2] = np.nan
+    elif where.startswith("one cell"):
         ds["v"].values[frame, 3, 4] = np.nan
     else:
         ds["u"].values[frame] = np.nan
@@ -187,8 +190,11 @@ def test_nan_in_the_test_split_is_named_not_blamed_on_a_predictor(tmp_path, wher
     if not refused:
         assert res.exit_code == 0, res.output
         return
-    var = "v" if where.startswith("one cell") else "u"
+    var = "v" if where.startswith("one cell of") else "u"
     assert res.exit_code == 2, res.output
+    if frame is None:
+        assert "nan.nc: variable u has no finite value in any frame in 1 cell(s)" in text and "crop the grid" in text
+        return
     assert f"nan.nc: variable {var} is NaN at time {frame / 10:g} s (frame {frame})" in text
     assert "diverged" not in text and "persistence" not in text and "--split" in text
     assert sum(ln.startswith("error:") for ln in res.output.splitlines()) == 1

@@ -487,14 +487,19 @@ def check_finite(fields: xr.Dataset, name: str, *, first: int, last: int) -> Non
         a = np.asarray(fields[var].values[first:last + 1])
         bad = ~np.isfinite(a).reshape(len(a), -1).all(axis=1)
         if bad.any():
+            never = ~np.isfinite(np.asarray(fields[var].values)).reshape(fields.sizes[N.DIM_TIME], -1).any(axis=0)
+            if never.any():
+                raise BadInput(f"{name}: variable {var} has no finite value in any frame in "
+                               f"{int(never.sum())} cell(s) (outside the measured region?)",
+                               "crop the grid to the cells that have velocities, or fill those cells with 0")
             k = first + int(np.argmax(bad))
             t = float(fields[N.DIM_TIME].values[k])
             what = "NaN" if np.isnan(a[k - first]).any() else "infinite"
             frame = int(fields[N.COORD_FRAME].values[k]) if N.COORD_FRAME in fields.coords else k
             raise BadInput(f"{name}: variable {var} is {what} at time {t:g} s (frame {frame}), a frame eval "
                            "predicts from or scores against",
-                           "grid the flow again without --allow-missing (re-extract the missing frames), "
-                           "or pass a --split whose test part leaves those frames out")
+                           "fill or drop those frames (for crowdflow's fields: grid the flow again without "
+                           "--allow-missing), or pass a --split whose test part leaves them out")
 
 
 def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options: EvalOptions,
