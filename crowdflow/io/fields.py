@@ -135,7 +135,8 @@ def _normalise(ds: xr.Dataset, path: Path, require: tuple[str, ...]) -> xr.Datas
     from crowdflow.io import foreign
 
     notes: list[str] = []
-    if foreign.is_foreign(ds) and (require or any(foreign._component(da) for da in ds.data_vars.values())):
+    has_velocity = any(foreign.velocity_component(da) for da in ds.data_vars.values())
+    if foreign.is_foreign(ds) and (require or has_velocity):
         ds, notes = foreign.adapt(ds, path.name)
     if N.DIM_TIME in ds.coords:
         t = ds[N.DIM_TIME]

@@ -54,7 +54,8 @@ def _dim_for(ds: xr.Dataset, role: str, where: str) -> str:
     return str(found[0])
 
 
-def _component(da: xr.DataArray) -> str | None:
+def velocity_component(da: xr.DataArray) -> str | None:
+    """`u` or `v` where a variable's standard name or name says it is that velocity component, else None."""
     sn = str(da.attrs.get("standard_name", "")).lower()
     name = str(da.name).lower()
     if sn.endswith("x_velocity") or sn.endswith("x_wind") or sn.startswith("eastward_"):
@@ -73,7 +74,7 @@ def _velocity_names(ds: xr.Dataset, where: str) -> dict[str, str]:
         return {}
     picks: dict[str, list[str]] = {N.VAR_U: [], N.VAR_V: []}
     for name, da in ds.data_vars.items():
-        comp = _component(da)
+        comp = velocity_component(da)
         if comp is not None:
             picks[comp].append(str(name))
     if any(len(v) != 1 for v in picks.values()):
