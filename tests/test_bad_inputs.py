@@ -60,6 +60,8 @@ def world(tmp_path_factory) -> dict[str, Path]:
     w["fields_nan0"] = _fields(d / "f_nan0.nc", nan_frame=0)
     w["fields_nan_test"] = _fields(d / "f_nan27.nc", nan_frame=27)  # inside the test split (last 20 %)
     w["fields_zero_mass"] = _fields(d / "f_m0.nc", mass_value=0.0)
+    from tests.test_foreign_fields import piv_export
+    w["foreign_irregular"] = piv_export(d / "piv_irregular.nc", irregular=True)  # a CF grid, x not regular
     t = np.arange(6) / 10.0
     flow = np.full((6, 32, 48, 2), 0.1, np.float32)
     write_flow(d / "flow.h5", flow, time=t, fps=10.0)
@@ -187,7 +189,10 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("eval-nan-test", ["eval", "--model", "{model}", "--fields", "{fields_nan_test}", "--horizon", "0.1s"], False),
     ("eval-trials", ["eval", "--model", "{model}", "--fields", "{fields}", "--trials", "0"], False),
     ("eval-horizon", ["eval", "--model", "{model}", "--fields", "{fields}", "--horizon", "-1"], False),
+    ("eval-foreign-irregular", ["eval", "--fields", "{foreign_irregular}", "--baselines", "persistence"], False),
+    ("train-foreign-irregular", ["train", "--fields", "{foreign_irregular}", "--epochs", "1"], True),
     # analyze
+    ("analyze-foreign-irregular", ["analyze", "divergence", "{foreign_irregular}"], True),
     ("analyze-flow", ["analyze", "divergence", "{flow}"], True),
     ("analyze-empty", ["analyze", "divergence", "{empty}"], True),
     ("analyze-model", ["analyze", "divergence", "{model}"], True),
