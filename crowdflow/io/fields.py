@@ -4,7 +4,9 @@ Dims (`time`, `y`, `x`); variables `u`, `v` (velocity, px s-1 or m s-1), `mass` 
 `occupancy` (fraction of crowd pixels per cell, where a mask was used), optional `density`
 (persons m-2) and ground-truth extras; coords `x`, `y` (cell centres), `time` (s) with `frame`
 beside it; attributes `dx`, `fps`, `units`, `space_units`, `source`, `mask` and the stage
-parameters as JSON. Every name comes from `crowdflow.io.names`.
+parameters as JSON. Every name comes from `crowdflow.io.names`; unit strings, standard names and
+the time reference are CF's (`crowdflow.io.cf`), and a foreign CF grid is read through
+`crowdflow.io.foreign`.
 """
 
 from __future__ import annotations
