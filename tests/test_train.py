@@ -39,7 +39,7 @@ def test_every_variant_config_loads_and_counts_parameters():
     assert available_variants() == ["crowd", "crowd-active", "fluid", "fluid-learned", "full"]
     counts = {name: CrowdMPM(load_variant(name), DataScales(radius=1.0, velocity_scale=1.0)).n_params
               for name in available_variants()}
-    assert counts["fluid"] == 1
+    assert counts["fluid"] == 1  # one eps; the goal relaxation stays as set (goal = "fixed")
     assert counts["fluid"] < counts["fluid-learned"] < counts["crowd"] < counts["crowd-active"] < counts["full"]
 
 
@@ -71,9 +71,9 @@ def test_missing_and_dropped_frames_leave_the_loss():
         series_from_fields(ds, drop_frames=1.0)
 
 
-def small_training(tmp_path: Path, epochs: int, *, resume=None, name="fluid", lr=0.1):
+def small_training(tmp_path: Path, epochs: int, *, resume=None, name="fluid", lr=0.1, grid: GridSpec = GRID):
     from dataclasses import replace
-    ds = drifting_blob(30)
+    ds = drifting_blob(30, grid=grid)
     tr = series_from_fields(ds.isel(time=slice(0, 20)), label="train")
     va = series_from_fields(ds.isel(time=slice(20, 30)), label="val")
     v = load_variant(name)
@@ -83,7 +83,8 @@ def small_training(tmp_path: Path, epochs: int, *, resume=None, name="fluid", lr
 
 
 def test_a_few_epochs_lower_the_validation_loss(tmp_path):
-    ck = small_training(tmp_path, 4)
+    # A grid whose interior (the cells the loss and Errvel score, BOUNDARY_CELLS in) holds the blob.
+    ck = small_training(tmp_path, 4, grid=GridSpec(x0=-3.0, y0=0.0, dx=1.0, nx=16, ny=12))
     val = [r["val_loss"] for r in ck.history]
     assert min(val[1:]) < val[0]
     assert ck.best_val == min(val)
@@ -232,3 +233,78 @@ def test_the_split_trained_with_is_saved_in_the_model(tmp_path):
     assert rec.kind == "files" and [(p.name, p.role, p.stop) for p in rec.parts] == [
         ("run0.nc", "train", 20), ("run1.nc", "val", 25), ("run2.nc", "test", 30)]
     assert rec.fitted(hash_file(paths[2])) == []  # the test run was never seen
+
+
+def test_training_steps_reach_every_layer_of_eps_and_k_nets(tmp_path):
+    """The heads start at zero (factor 1): the first step moves them, the next ones every layer behind."""
+    ck = small_training(tmp_path, 2, name="crowd", lr=1e-3)
+    torch.manual_seed(3)
+    init = CrowdMPM(load_variant("crowd"), ck.scales).state_dict()
+    last = ck.last["weights"]
+    nets = [k for k in init if k.startswith(("eps_net.", "k_net."))]
+    assert any(k.startswith("eps_net.") for k in nets) and any(k.startswith("k_net.") for k in nets)
+    unmoved = [k for k in nets if torch.equal(init[k], last[k])]
+    assert not unmoved, f"parameters no step changed: {unmoved}"
+
+
+def test_the_goal_relaxation_is_learned_and_old_checkpoints_keep_its_fixed_values(tmp_path):
+    """Variants above `fluid` learn 1/tau and a desired-speed factor; weights saved without them load
+    with the fixed values (w / tau = GOAL_WEIGHT / GOAL_TAU, factor 1), and other missing weights are refused."""
+    import math
+
+    from crowdflow.errors import BadInput
+    from crowdflow.learn.checkpoint import load_weights
+    from crowdflow.learn.model import GOAL_PARAMETERS, GOAL_TAU, GOAL_WEIGHT
+
+    scales = DataScales(radius=1.0, velocity_scale=1.0)
+    crowd = CrowdMPM(load_variant("crowd"), scales)
+    assert {id(p) for p in crowd.goal_parameters()} <= {id(p) for p in crowd.deterministic_parameters()}
+    assert len(crowd.goal_parameters()) == 2 and not CrowdMPM(load_variant("fluid"), scales).goal_parameters()
+    assert float(crowd.goal_rate.detach()) == pytest.approx(GOAL_WEIGHT / GOAL_TAU)
+    old = {k: v for k, v in crowd.state_dict().items() if k not in GOAL_PARAMETERS}
+    fresh = CrowdMPM(load_variant("crowd"), scales)
+    with torch.no_grad():
+        fresh.log_goal_rate.fill_(0.0)
+    load_weights(fresh, old)
+    assert float(fresh.log_goal_rate) == 0.0  # missing: left as the module has it (built with the fixed rate)
+    load_weights(fresh, crowd.state_dict())
+    assert float(fresh.log_goal_rate) == pytest.approx(math.log(GOAL_WEIGHT / GOAL_TAU))
+    broken = dict(old)
+    broken.pop(next(iter(broken)))
+    with pytest.raises(BadInput, match="do not fit its variant"):
+        load_weights(fresh, broken)
+
+
+def test_the_desired_motion_term_turns_a_stationary_field_into_its_own_steady_state():
+    """A corridor whose crowd walks at 0.8 m/s towards its exit: with the training fields' speed as the goal
+    force's desired speed and the scene's navigation towards the exit, people started at rest (or twice too
+    fast) relax to the observed field, and a state started on it stays there."""
+    import shapely
+
+    from crowdflow.learn.data import mean_speed
+    from crowdflow.learn.model import observe, rollout
+    from crowdflow.learn.sampling import sample_from_frame
+    from crowdflow.mpm.scene import Scene
+
+    grid = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=16, ny=6)
+    n, speed = 10, 0.8
+    u = np.full((n, grid.ny, grid.nx), speed)
+    fields = make_fields(grid=grid, time=np.arange(n) / 10, fps=10, space_units="m", u=u, v=np.zeros_like(u),
+                         mass=np.ones_like(u))
+    series = series_from_fields(fields, label="train")
+    model = CrowdMPM(load_variant("crowd"), DataScales(radius=0.2, velocity_scale=1.5, space_units="m"))  # not the speed
+    model.set_desired_speed(grid, mean_speed([series]))
+    walk = shapely.box(0.0, 0.0, 8.0, 3.0)
+    goal = shapely.box(7.5, 0.0, 8.0, 3.0)
+    scene = Scene.build(grid, walkable=walk, goals=[goal], body_forces=("goal",))
+    start = sample_from_frame(fields, 0, radius=0.2)
+    inner = (slice(1, -1), slice(1, 9))  # interior cells upstream of the exit, where people stay
+    with torch.no_grad():
+        for factor in (0.0, 1.0, 2.0):
+            state = start.replace(v=start.v * factor)
+            out = rollout(model, state, scene, torch.tensor([0.5, 1.0], dtype=torch.float64), residual=False)
+            v = out.velocity[-1][inner]
+            assert float((v[..., 0] - speed).abs().max()) < 0.08 * speed, factor
+            assert float(v[..., 1].abs().max()) < 0.05 * speed
+        at_start, _ = observe(start, grid)
+        assert float((at_start[inner][..., 0] - speed).abs().max()) < 0.05 * speed

@@ -1,8 +1,8 @@
 """Training CrowdMPM on observed fields (supp. 1.1, 1.6, 3).
 
 Loss: the mean squared error between predicted and observed grid velocities over the observed
-frames of each clip (divided by velocity_scale^2, so it is dimensionless); missing frames drop
-out. Adam with lr = lr0 0.9^(epoch / 50) (LambdaLR), batches of 4 clips. The default schedule
+frames of each clip and the interior cells Errvel is scored on (BOUNDARY_CELLS left out; divided by
+velocity_scale^2, so it is dimensionless); missing frames drop out. Adam with lr = lr0 0.9^(epoch / 50) (LambdaLR), batches of 4 clips. The default schedule
 has three stages (docs/METHOD.md "Learning"): the deterministic terms (eps, k, alpha) first, then the
 CVAE on the residual they leave (one frame ahead of each observed frame, the simulator fixed),
 then everything jointly. Validation each epoch on the validation fields; the best epoch's
@@ -26,10 +26,10 @@ import numpy as np
 import torch
 
 from crowdflow.errors import BadInput, NumericalError
-from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
+from crowdflow.learn.checkpoint import Checkpoint, load_weights, save_checkpoint
 from crowdflow.learn.batch import Item, batch_errors
 from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, velocity_scale
-from crowdflow.learn.model import CrowdMPM, DataScales, observe, rollout
+from crowdflow.learn.model import GOAL_LR, CrowdMPM, DataScales, observe, rollout
 from crowdflow.learn.assimilate import ASSIMILATION_KEY, Assimilation, estimate_state
 from crowdflow.learn.sampling import sample_entries
 from crowdflow.learn.variants import Variant
@@ -239,6 +239,13 @@ def entries_of(s: FieldSeries, clip: Clip, *, opts: TrainOptions, seed: int):
     return entries
 
 
+def interior(d2: torch.Tensor) -> torch.Tensor:
+    """[T, ny, nx] errors without the BOUNDARY_CELLS outermost cells, the cells Errvel is scored on (where the
+    grid is large enough), so the loss and the validation Errvel ask for the same field."""
+    c = BOUNDARY_CELLS if min(d2.shape[1:]) > 2 * BOUNDARY_CELLS else 0
+    return d2[:, c:d2.shape[1] - c, c:d2.shape[2] - c]
+
+
 def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts: TrainOptions, seed: int,
               residual: bool) -> tuple[torch.Tensor, int]:
     """Mean squared velocity error over the clip's observed frames (dimensionless) and their count."""
@@ -254,7 +261,7 @@ def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts
         return torch.zeros(()), 0
     target = s.velocity[list(clip.frames)].to(out.velocity.device)
     err = ((out.velocity - target) ** 2).sum(-1)[keep.to(out.velocity.device)]  # [T_kept, ny, nx]
-    loss = err.mean() / model.scales.velocity_scale**2
+    loss = interior(err).mean() / model.scales.velocity_scale**2
     if not torch.isfinite(loss):
         raise NumericalError(f"training loss is not finite on clip {s.label}:{clip.start} ({state.n} people)",
                              "lower the learning rate or check the fields' units")
@@ -276,7 +283,7 @@ def batch_loss(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], 
     for err, it in zip(errs, items):
         if err is None:
             continue
-        loss = err.mean() / model.scales.velocity_scale**2
+        loss = interior(err).mean() / model.scales.velocity_scale**2
         if not torch.isfinite(loss):
             raise NumericalError(f"training loss is not finite on clip {it.series.label}:{it.clip.start} "
                                  f"({it.state.n} people)", "lower the learning rate or check the fields' units")
@@ -307,9 +314,9 @@ def errvel(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clip
         for d2 in all_d2:
             if d2 is None:
                 continue
-            losses.append(float(d2.mean()) / model.scales.velocity_scale**2)
-            c = BOUNDARY_CELLS if min(d2.shape[1:]) > 2 * BOUNDARY_CELLS else 0
-            errs.append(float(d2[:, c:d2.shape[1] - c, c:d2.shape[2] - c].mean()))
+            inner = interior(d2)
+            losses.append(float(inner.mean()) / model.scales.velocity_scale**2)
+            errs.append(float(inner.mean()))
     return float(np.mean(losses)) if losses else float("nan"), float(np.mean(errs)) if errs else float("nan")
 
 
@@ -431,14 +438,16 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     if opts.scene is not None and GOAL in opts.scene.body_forces:
         speed = resume.desired_speed if resume is not None and resume.desired_speed else mean_speed(train_series)
         model.set_desired_speed(grid, speed)
-    optimiser = torch.optim.Adam(model.parameters(), lr=variant.train.lr)
+    goal = {id(p) for p in model.goal_parameters()}
+    optimiser = torch.optim.Adam([{"params": [p for p in model.parameters() if id(p) not in goal]},
+                                  {"params": model.goal_parameters(), "lr": GOAL_LR}], lr=variant.train.lr)
     decay = variant.train.lr_decay_epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda e: 0.9 ** (e / decay))
     ck = resume or make_checkpoint(model, grid, opts)
     start_epoch = 0
     if resume is not None:
-        model.load_state_dict(resume.last["weights"] if resume.last else resume.weights)
-        if resume.last:
+        load_weights(model, resume.last["weights"] if resume.last else resume.weights)
+        if resume.last and len(resume.last["optimiser"]["param_groups"]) == len(optimiser.param_groups):
             optimiser.load_state_dict(resume.last["optimiser"])
             scheduler.load_state_dict(resume.last["scheduler"])
         start_epoch = resume.epoch + 1

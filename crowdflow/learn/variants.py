@@ -28,6 +28,8 @@ from crowdflow.nn.eps_k import ParticleNetConfig
 
 EPS_GLOBAL = "global"
 EPS_LEARNED = "learned"
+GOAL_FIXED = "fixed"  # the goal relaxation's rate and desired speed as set (crowdflow.learn.model.GOAL_*)
+GOAL_LEARNED = "learned"  # both learned (log-scalars) where the scene has the goal force
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -55,7 +57,9 @@ class TrainConfig:
     """Attributes:
         clip_s: training clip length, s (paper: 60 frames at 50 fps = 1.2 s).
         batch: clips per optimiser step (paper: 4).
-        lr: Adam learning rate (paper: 1e-4), decayed as lr 0.9^(epoch / lr_decay_epochs).
+        lr: Adam learning rate, decayed as lr 0.9^(epoch / lr_decay_epochs). The paper's 1e-4 left
+            NN_eps / NN_k where they started in tens of steps (demo, `crowd`, 10 epochs of 8 clips:
+            validation Errvel 21.12 -> 21.12 at 1e-4, 20.95 at 1e-3, 20.80 at 3e-3).
         lr_decay_epochs: the 50 of 0.9^(epoch / 50).
         stages: share of the epochs for (deterministic terms, CVAE on their residual, joint);
             variants without the CVAE train the deterministic terms all along.
@@ -66,7 +70,7 @@ class TrainConfig:
 
     clip_s: float = 1.2
     batch: int = 4
-    lr: float = 1e-4
+    lr: float = 3e-3
     lr_decay_epochs: float = 50.0
     stages: tuple[float, float, float] = (0.5, 0.25, 0.25)
     max_substep_cfl: float = 0.25
@@ -85,6 +89,8 @@ class Variant:
         repulsion: exponential resistance with k from NN_k (eq. 10-11).
         alignment: NN_alpha's alignment force (eq. 13).
         residual: the CVAE's stochastic residual (eq. 14).
+        goal: `learned` (the goal relaxation's rate 1/tau and a factor on its desired speed are learned)
+            or `fixed` (as set in crowdflow.learn.model).
     """
 
     name: str
@@ -93,6 +99,7 @@ class Variant:
     repulsion: bool = False
     alignment: bool = False
     residual: bool = False
+    goal: str = GOAL_LEARNED
     material: MaterialConfig = field(default_factory=MaterialConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eps_net: ParticleNetConfig = field(default_factory=ParticleNetConfig)
@@ -155,6 +162,8 @@ def variant_from_dict(data: dict[str, Any], *, where: str = "model config") -> V
             raise BadInput(f"{where}: {key} must be true or false, not {data[key]!r}")
     if data.get("eps", EPS_LEARNED) not in (EPS_GLOBAL, EPS_LEARNED):
         raise BadInput(f"{where}: eps = {data['eps']!r}", f"use \"{EPS_GLOBAL}\" or \"{EPS_LEARNED}\"")
+    if data.get("goal", GOAL_LEARNED) not in (GOAL_FIXED, GOAL_LEARNED):
+        raise BadInput(f"{where}: goal = {data['goal']!r}", f"use \"{GOAL_FIXED}\" or \"{GOAL_LEARNED}\"")
     variant = Variant(**data, **sections)
     m = variant.material
     if not (m.r_b_factor > m.r_a_factor > 0):
