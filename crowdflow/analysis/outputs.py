@@ -19,6 +19,7 @@ from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_t
                                        video_frames, video_size, write_png)
 from crowdflow.analysis.summary import Peak, compute_peaks, peaks_table
 from crowdflow.errors import BadInput
+from crowdflow.io import cf
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, open_fields
 from crowdflow.io.framerate import frame_rate
@@ -45,12 +46,12 @@ def open_any_fields(path: Path) -> xr.Dataset:
     return ds
 
 
-def _style(da: xr.DataArray) -> MapStyle:
+def _style(da: xr.DataArray, su: str) -> MapStyle:
     signed = bool(da.attrs.get(N.ATTR_SIGNED, 0))
     thr = da.attrs.get(N.ATTR_THRESHOLD)
     thr = None if thr is None else float(thr)
     vmin, vmax = robust_limits(da.values, signed=signed, threshold=thr)
-    units = str(da.attrs.get("units", ""))
+    units = cf.display_units(str(da.attrs.get("units", "")), su, kind=cf.kind_of(str(da.name)))
     return MapStyle(label=f"{da.name} ({units})", signed=signed, vmin=vmin, vmax=vmax, threshold=thr,
                     threshold_label=units)
 
@@ -80,11 +81,12 @@ def write_summary(analysis: xr.Dataset, *, out_dir: Path, name: str) -> tuple[st
     """The summary figure of the variable `name` (peak map, peak and share above the danger level over
     time, every time step) and its series as CSV; returns their file names."""
     da = analysis[name]
-    style = _style(da)
+    style = _style(da, space_units(analysis))
     frames = map_frames(analysis, da.shape[0])
     series = peak_series(da.values, time=analysis[N.DIM_TIME].values, frame=frames, signed=style.signed,
                          threshold=style.threshold)
-    write_series_csv(out_dir / SERIES_FILE, series, name=name, units=str(da.attrs.get("units", "")).replace(" ", "_"))
+    units = cf.display_units(str(da.attrs.get("units", "")), space_units(analysis), kind=cf.kind_of(name))
+    write_series_csv(out_dir / SERIES_FILE, series, name=name, units=units.replace(" ", "_"))
     grid = grid_of(analysis)
     extent = (grid.x0, grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx, grid.y0)
     title = scene_line(analysis)
@@ -106,7 +108,8 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
     scene = scene_line(analysis)
     frames = map_frames(analysis, da.shape[0], over=over)
     times = analysis[N.DIM_TIME].values
-    renderer = MapRenderer(grid=grid, style=_style(da), space_units=space_units(analysis),
+    su = space_units(analysis)
+    renderer = MapRenderer(grid=grid, style=_style(da, su), space_units=su,
                            title=frame_title(name, float(times[0]), int(frames[0]), scene=scene))
     if N.ATTR_GEOMETRY_WKT in analysis.attrs:  # the scene's walls, in the fields' metres
         from crowdflow.io.geometry import parse_lines
