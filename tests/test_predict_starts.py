@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from crowdflow.io.fields import open_fields
 from tests.test_eval_models import crowd_fields
 
 
@@ -29,13 +30,12 @@ def _checkpoint(path, grid, variant: str):
 
 @pytest.mark.parametrize("variant", ["fluid", "full"])
 def test_batched_starts_equal_one_start_at_a_time(tmp_path, variant, one_torch_thread):
-    import xarray as xr
 
     from crowdflow.evaluate.trained import TrainedModel
 
     grid = crowd_fields(tmp_path / "f.nc", n=40)
     _checkpoint(tmp_path / "model.pt", grid, variant)
-    ds = xr.open_dataset(tmp_path / "f.nc").load()
+    ds = open_fields(tmp_path / "f.nc").load()  # time in seconds (a plain open decodes the CF epoch)
     p = TrainedModel(tmp_path / "model.pt")
     starts = np.array([12, 15, 16, 22])
     times = np.tile(np.arange(1, 6) * 0.1, (len(starts), 1))
@@ -53,14 +53,13 @@ def test_batched_starts_equal_one_start_at_a_time(tmp_path, variant, one_torch_t
 
 
 def test_batched_starts_in_several_calls_equal_one_call(tmp_path, one_torch_thread):
-    import xarray as xr
 
     from crowdflow.learn.checkpoint import load_checkpoint
     from crowdflow.learn.predict import rollout_starts
 
     grid = crowd_fields(tmp_path / "f.nc", n=40)
     _checkpoint(tmp_path / "model.pt", grid, "full")
-    ds = xr.open_dataset(tmp_path / "f.nc").load()
+    ds = open_fields(tmp_path / "f.nc").load()  # time in seconds (a plain open decodes the CF epoch)
     ck = load_checkpoint(tmp_path / "model.pt")
     starts = np.array([12, 20, 30])
     times = np.tile(np.arange(1, 4) * 0.1, (3, 1))
