@@ -70,6 +70,8 @@ class StageContext:
         keys: name -> content hash or cache key of each input.
         report: the status-line printer of the run (lines a long stage says while it works).
         store: the cache the stage runs in (for artifacts of its own, e.g. eval's fitted baselines).
+        work_dir: a folder of this key that survives a killed or failed run (extract's finished
+            segments), removed once the entry is committed; never an entry itself.
     """
 
     inputs: dict[str, Any]
@@ -78,6 +80,7 @@ class StageContext:
     keys: dict[str, Any] = field(default_factory=dict)
     report: Callable[[str], None] = lambda line: None
     store: Any = None
+    work_dir: Path | None = None
 
     def output(self, name: str) -> Path:
         return self.out_dir / name
@@ -336,9 +339,12 @@ def run_stage(
             say(f"{stage.name:<9}[green]cached[/]    {entry.short}  {label}".rstrip())
         else:
             tmp = store.tempdir(stage.name, key)
+            work = store.work_path(stage.name, key)
+            if force:
+                shutil.rmtree(work, ignore_errors=True)
             try:
                 ctx = StageContext(inputs={k: _resolve(v) for k, v in inputs.items()}, params=params, out_dir=tmp,
-                                   keys=input_keys, report=say, store=store)
+                                   keys=input_keys, report=say, store=store, work_dir=work)
                 meta = stage.fn(ctx) or {}
                 missing = [name for name in stage.outputs if not (tmp / name).is_file()]
                 if missing:
@@ -354,6 +360,7 @@ def run_stage(
                 }
                 manifest = json.loads(canonical_json(manifest))
                 entry = store.commit(tmp, stage.name, key, manifest)
+                shutil.rmtree(work, ignore_errors=True)
             except BaseException as exc:
                 full = not isinstance(exc, CrowdflowError) and isinstance(exc, Exception) and disk_full(tmp)
                 shutil.rmtree(tmp, ignore_errors=True)

@@ -27,6 +27,7 @@ MANIFEST = "manifest.json"
 ENV_CACHE = "CROWDFLOW_CACHE"
 DEFAULT_ROOT = Path(".crowdflow") / "cache"
 _TMP_PREFIX = ".tmp-"
+WORK_SUFFIX = ".work"
 
 
 def default_root(cache_dir: Path | None = None) -> Path:
@@ -174,6 +175,12 @@ class Store:
                 path.parent.rmdir()  # only where empty: a failed run leaves no folder either
             fcntl.flock(fh, fcntl.LOCK_UN)
             fh.close()
+
+    def work_path(self, stage: str, key: str) -> Path:
+        """`<key>.work/` beside the entry: a stage's partial results that outlive a killed run
+        (not swept like temporaries, never an entry: it holds no manifest); created by the stage."""
+        path = self.entry_path(stage, key)
+        return path.with_name(f"{key}{WORK_SUFFIX}")
 
     def tempdir(self, stage: str, key: str) -> Path:
         """A fresh temporary folder next to the entry's destination, named with this process id."""

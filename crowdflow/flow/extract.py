@@ -1,7 +1,10 @@
 """The `extract` stage: a video in, `flow.h5` out (dense optical flow per frame pair).
 
 Decoding (a reader thread), flow (OpenCV, multi-threaded) and compression + HDF5 writing (a
-writer thread) overlap, and at most a few frames are in memory whatever the video's length.
+writer thread) overlap, and at most a few frames are in memory whatever the video's length. Long videos are cut into
+segments (crowdflow.flow.segments): each is a finished flow.h5 of its own in the stage's work
+folder, a killed run resumes after its last finished segment, and the segments' compressed
+chunks are joined into flow.h5 at the end. `compute_segment` is the pure per-segment task.
 With `stride` K the flow of pair t is between frames t and t + K, divided by K, so it is always
 in px per frame of the video's time base; `dt` holds the seconds per frame of each pair
 (from the container's timestamps, so variable frame rates are handled).
@@ -16,6 +19,10 @@ from __future__ import annotations
 import collections
 import functools
 import math
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -25,9 +32,12 @@ from crowdflow.durations import optional_duration, parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.flow.mask import MASK_METHODS, BackgroundMask
 from crowdflow.flow.methods import FlowMethod
-from crowdflow.flow.video import FrameStream, VideoInfo, probe, sample_frames
+from crowdflow.flow.segments import (ATTR_SEGMENT, ATTR_SEGMENT_PAIRS, SegmentPlan, check_space, expected_bytes,
+                                     load_background, open_work, save_background, segment_path, temporary_path)
+from crowdflow.flow.video import Frame, FrameStream, VideoInfo, probe, sample_frames
 from crowdflow.io import names as N
-from crowdflow.io.flowfile import FlowWriter
+from crowdflow.io.codecs import DEFAULT_CODEC, get_codec
+from crowdflow.io.flowfile import FlowWriter, join_flow_files
 from crowdflow.io.geometry import WorldToPixel
 from crowdflow.ui import progress, warn
 
@@ -54,6 +64,9 @@ class ExtractParams:
         every: keep every N-th pair.
         mask: crowd mask method (`median` background difference, or `none`).
         mask_threshold: grey-level difference for the mask.
+        codec: how flow.h5 is compressed (crowdflow.io.codecs; changes the file, not the flow).
+        segment: seconds of video per segment (a duration text or seconds); does not change
+            the result, only how much a killed run has to redo.
     """
 
     method: str = "farneback"  # measured best on dense crowds (python -m crowdflow.synth.accuracy): see DEFAULTS below
@@ -66,8 +79,12 @@ class ExtractParams:
     every: int = 1
     mask: str = "median"
     mask_threshold: float = 18.0
+    codec: str = DEFAULT_CODEC
+    segment: float = 60.0
 
     def __post_init__(self) -> None:
+        get_codec(self.codec)
+        object.__setattr__(self, "segment", parse_duration(self.segment, what="--segment"))
         FlowMethod(method=self.method, preset=self.preset, finest_scale=self.finest_scale)
         if self.stride < 1:
             raise BadInput(f"--stride {self.stride} must be at least 1")
@@ -94,80 +111,213 @@ def _expected_pairs(info: VideoInfo, p: ExtractParams) -> int | None:
     return max(0, math.ceil(max(0, n - p.stride) / p.every))
 
 
-def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = "", show_progress: bool = True,
-                 world_to_px: WorldToPixel | None = None) -> dict:
-    """Compute flow.h5 for a video. Returns a summary (pairs, frames, seconds, rates).
+class PairStream:
+    """The kept frame pairs of a video's window, streamed: (j, first, last) with j the first
+    frame's place in the window; after iteration `n_frames`, `n_read`, `timestamps_ok` as FrameStream."""
 
-    world_to_px: the video's world-to-pixel transform, written into flow.h5's attributes (None: none).
+    def __init__(self, info: VideoInfo, p: ExtractParams) -> None:
+        self.p = p
+        self.frames = FrameStream(info, start=p.start, duration=p.duration, scale=p.scale)
+        self.n_frames = 0
 
-    Raises BadInput for an unreadable, empty, one-frame or truncated video.
-    """
+    def __iter__(self) -> Iterator[tuple[int, Frame, Frame]]:
+        window: collections.deque = collections.deque(maxlen=self.p.stride + 1)
+        for frame in self.frames:
+            self.n_frames += 1
+            window.append(frame)
+            j = self.n_frames - 1 - self.p.stride
+            if j >= 0 and j % self.p.every == 0:
+                yield j, window[0], window[-1]
+
+
+@dataclass
+class _Setup:
+    """What every segment of one run shares: the flow and mask functions and the file attributes."""
+
+    info: VideoInfo
+    flow_fn: Callable
+    mask_fn: BackgroundMask | None
+    params: dict
+    extra: dict
+    source_sha: str
+    source_name: str
+
+
+def _setup(video: Path, p: ExtractParams, *, source_sha: str, world_to_px: WorldToPixel | None,
+           work: Path | None) -> _Setup:
     info = probe(video)
-    flow_fn = p.flow_method().build()
     mask_fn = None
     if p.mask == "median":
-        frames = sample_frames(info, n=BACKGROUND_SAMPLES, start=p.start, duration=p.duration, scale=p.scale)
-        if len(frames) >= 2:
-            mask_fn = BackgroundMask.from_frames(frames, threshold=p.mask_threshold)
-    expected = _expected_pairs(info, p)
-    stream = FrameStream(info, start=p.start, duration=p.duration, scale=p.scale)
-    window: collections.deque = collections.deque(maxlen=p.stride + 1)
-    n_pairs = 0
-    n_frames = 0
-    writer: FlowWriter | None = None
-    params = {**asdict(p), "flow": p.flow_method().params(), "pixel_size": 1.0 / p.scale}
+        background = load_background(work)
+        if background is None:
+            frames = sample_frames(info, n=BACKGROUND_SAMPLES, start=p.start, duration=p.duration, scale=p.scale)
+            if len(frames) >= 2:
+                background = BackgroundMask.from_frames(frames, threshold=p.mask_threshold).background
+                if work is not None:
+                    save_background(work, background)
+        if background is not None:
+            mask_fn = BackgroundMask(background=background, threshold=p.mask_threshold)
+    params = {k: v for k, v in asdict(p).items() if k != "segment"}
+    params = {**params, "flow": p.flow_method().params(), "pixel_size": 1.0 / p.scale}
     extra = {"pixel_size": 1.0 / p.scale, "stride": p.stride}
     if world_to_px is not None:
         extra[N.H5_ATTR_WORLD_TO_PX] = world_to_px.to_attr()
-    bar = progress("pairs", transient=False)
-    try:
-        with bar:
-            task = bar.add_task(f"extract {Path(video).name}", total=expected, visible=show_progress)
-            for frame in stream:
-                n_frames += 1
-                window.append(frame)
-                if len(window) <= p.stride:
-                    continue
-                first, last = window[0], window[-1]
-                if (n_frames - 1 - p.stride) % p.every:
-                    continue
-                if writer is None:
-                    h, w = first.gray.shape
-                    writer = FlowWriter(out, height=h, width=w, fps=info.fps if info.fps > 0 else 1.0,
-                                        method=p.method, params=params, source_sha=source_sha,
-                                        source_name=Path(video).name, with_mask=mask_fn is not None,
-                                        extra_attrs=extra)
-                flow = flow_fn(first.gray, last.gray)
-                flow *= np.float32(1.0 / (p.stride * p.scale))  # px of the original video, per frame
-                dt = (last.time - first.time) / p.stride
-                if not dt > 0:
-                    dt = 1.0 / info.fps if info.fps > 0 else 1.0
-                writer.append(flow, time=first.time, frame=first.index, dt=dt,
-                              mask=None if mask_fn is None else functools.partial(mask_fn, first.gray))
-                n_pairs += 1
-                bar.advance(task)
-        length = info.n_frames / info.fps if info.fps > 0 and info.n_frames > 0 else None
-        if n_frames == 0 and p.start > 0 and (length is None or p.start >= length):
-            raise BadInput(f"--start {p.start:g} s is at or after the end of {Path(video).name}"
-                           + (f" ({length:g} s long)" if length else ""), "pass an earlier --start")
-        if n_frames == 0:
-            raise BadInput(f"video {Path(video).name} has no readable frames",
-                           "the file is corrupt or its codec is unsupported; re-encode it")
-        if n_frames <= p.stride:
-            raise BadInput(f"video {Path(video).name} has {n_frames} frame(s) in the chosen window: "
-                           f"flow with stride {p.stride} needs at least {p.stride + 1}",
-                           "use a longer video, a later --duration or a smaller --stride")
-        if p.duration is None and p.start == 0 and info.n_frames > 0 and stream.n_read < 0.9 * info.n_frames - 2:
-            raise BadInput(f"video {Path(video).name} ends after {stream.n_read} of its {info.n_frames} frames: "
-                           "the file is truncated or corrupt", "re-encode or re-download it")
-        if not stream.timestamps_ok:
-            warn(f"{Path(video).name}: container timestamps unusable, using the nominal {info.fps:g} fps")
-        writer.close()
-        writer = None
-    except BaseException:
-        if writer is not None:
-            writer.__exit__(RuntimeError, None, None)
-        raise
-    return {"pairs": n_pairs, "frames": n_frames, "fps": info.fps, "width": info.width, "height": info.height,
-            "timestamps": "container" if stream.timestamps_ok else "nominal fps"}
+    return _Setup(info=info, flow_fn=p.flow_method().build(), mask_fn=mask_fn, params=params, extra=extra,
+                  source_sha=source_sha, source_name=Path(video).name)
 
+
+class _SegmentWriter:
+    """Writes the pairs of one segment into a temporary file, renamed into place on finish."""
+
+    def __init__(self, s: _Setup, p: ExtractParams, i: int, path: Path, shape: tuple[int, int]) -> None:
+        self.i, self.path, self.tmp, self.n = i, path, temporary_path(path), 0
+        self.writer = FlowWriter(self.tmp, height=shape[0], width=shape[1], fps=s.info.fps if s.info.fps > 0 else 1.0,
+                                 method=p.method, params=s.params, source_sha=s.source_sha,
+                                 source_name=s.source_name, with_mask=s.mask_fn is not None,
+                                 extra_attrs={**s.extra, ATTR_SEGMENT: i}, codec=p.codec)
+
+    def append(self, s: _Setup, p: ExtractParams, first: Frame, last: Frame) -> None:
+        flow = s.flow_fn(first.gray, last.gray)
+        flow *= np.float32(1.0 / (p.stride * p.scale))  # px of the original video, per frame
+        dt = (last.time - first.time) / p.stride
+        if not dt > 0:
+            dt = 1.0 / s.info.fps if s.info.fps > 0 else 1.0
+        self.writer.append(flow, time=first.time, frame=first.index, dt=dt,
+                           mask=None if s.mask_fn is None else functools.partial(s.mask_fn, first.gray))
+        self.n += 1
+
+    def finish(self) -> Path:
+        self.writer.f.attrs[ATTR_SEGMENT_PAIRS] = self.n
+        self.writer.close()
+        os.replace(self.tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        self.writer.__exit__(RuntimeError, None, None)
+        self.tmp.unlink(missing_ok=True)
+
+
+def _run_segments(s: _Setup, p: ExtractParams, plan: SegmentPlan, *, wanted: Callable[[int], bool],
+                  path_of: Callable[[int], Path], last: int | None = None,
+                  on_pair: Callable[[], None] = lambda: None) -> PairStream:
+    """Stream the window once, computing and finishing every wanted segment (up to `last`)."""
+    stream = PairStream(s.info, p)
+    current: _SegmentWriter | None = None
+    try:
+        for j, first, second in stream:
+            i = plan.index(j)
+            if current is not None and current.i != i:
+                current.finish()
+                current = None
+            if last is not None and i > last:
+                break
+            if not wanted(i):
+                continue
+            if current is None:
+                current = _SegmentWriter(s, p, i, path_of(i), first.gray.shape)
+            current.append(s, p, first, second)
+            on_pair()
+        if current is not None:
+            current.finish()
+            current = None
+    except BaseException:
+        if current is not None:
+            current.abort()
+        raise
+    return stream
+
+
+def compute_segment(video: Path, p: ExtractParams, i: int, out: Path, *, source_sha: str = "",
+                    world_to_px: WorldToPixel | None = None, background: np.ndarray | None = None) -> Path | None:
+    """Segment i of a video's flow into the flow.h5 `out` (a task of a distributed runner).
+
+    background: the crowd mask's background [H, W] uint8 (from a first task), None to sample it.
+    Returns `out`, or None where the window has no segment i. join_flow_files joins the results.
+    """
+    work = None
+    if background is not None:
+        work = Path(tempfile.mkdtemp(prefix="crowdflow-bg-"))
+        save_background(work, background)
+    try:
+        s = _setup(video, p, source_sha=source_sha, world_to_px=world_to_px, work=work)
+    finally:
+        if work is not None:
+            shutil.rmtree(work, ignore_errors=True)
+    plan = SegmentPlan.make(p.segment, s.info.fps, p.every)
+    _run_segments(s, p, plan, wanted=lambda k: k == i, path_of=lambda k: Path(out), last=i)
+    return Path(out) if Path(out).is_file() else None
+
+
+def _check_stream(video: Path, info: VideoInfo, p: ExtractParams, stream: PairStream) -> None:
+    n_frames = stream.n_frames
+    length = info.n_frames / info.fps if info.fps > 0 and info.n_frames > 0 else None
+    if n_frames == 0 and p.start > 0 and (length is None or p.start >= length):
+        raise BadInput(f"--start {p.start:g} s is at or after the end of {Path(video).name}"
+                       + (f" ({length:g} s long)" if length else ""), "pass an earlier --start")
+    if n_frames == 0:
+        raise BadInput(f"video {Path(video).name} has no readable frames",
+                       "the file is corrupt or its codec is unsupported; re-encode it")
+    if n_frames <= p.stride:
+        raise BadInput(f"video {Path(video).name} has {n_frames} frame(s) in the chosen window: "
+                       f"flow with stride {p.stride} needs at least {p.stride + 1}",
+                       "use a longer video, a later --duration or a smaller --stride")
+    n_read = stream.frames.n_read
+    if p.duration is None and p.start == 0 and info.n_frames > 0 and n_read < 0.9 * info.n_frames - 2:
+        raise BadInput(f"video {Path(video).name} ends after {n_read} of its {info.n_frames} frames: "
+                       "the file is truncated or corrupt", "re-encode or re-download it")
+
+
+def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = "", show_progress: bool = True,
+                 world_to_px: WorldToPixel | None = None, work_dir: Path | None = None,
+                 report: Callable[[str], None] | None = None) -> dict:
+    """Compute flow.h5 for a video, segment by segment. Returns a summary (pairs, frames, seconds, rates).
+
+    world_to_px: the video's world-to-pixel transform, written into flow.h5's attributes (None: none).
+    work_dir: where finished segments are kept across runs (a killed run resumes from them);
+        None: a temporary folder beside `out`, removed at the end.
+
+    Raises BadInput for an unreadable, empty, one-frame or truncated video, and before any
+    work where the output will not fit on the disk.
+    """
+    own_work = work_dir is None
+    work = Path(tempfile.mkdtemp(prefix=".segments-", dir=Path(out).parent)) if own_work else Path(work_dir)
+    try:
+        return _compute_flow(video, Path(out), p, work, source_sha=source_sha, show_progress=show_progress,
+                             world_to_px=world_to_px, report=report)
+    finally:
+        if own_work:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def _compute_flow(video: Path, out: Path, p: ExtractParams, work: Path, *, source_sha: str, show_progress: bool,
+                  world_to_px: WorldToPixel | None, report: Callable[[str], None] | None) -> dict:
+    info = probe(video)
+    plan = SegmentPlan.make(p.segment, info.fps, p.every)
+    done = open_work(work, plan)
+    expected = _expected_pairs(info, p)
+    if expected:
+        h, w = round(info.height * p.scale), round(info.width * p.scale)
+        todo = max(0, expected - len(done) * (plan.frames // p.every))
+        check_space(work, expected_bytes(todo, h, w, codec=p.codec, with_mask=p.mask == "median"),
+                    what=f"the flow of {Path(video).name} ({expected} pairs of {w} x {h} px, {p.codec})")
+    if done and report:
+        report(f"{'extract':<9}resuming: {len(done)} finished segment(s) of {plan.seconds:g} s kept")
+    s = _setup(video, p, source_sha=source_sha, world_to_px=world_to_px, work=work)
+    bar = progress("pairs", transient=False)
+    with bar:
+        task = bar.add_task(f"extract {Path(video).name}", total=expected, visible=show_progress)
+        stream = _run_segments(s, p, plan, wanted=lambda i: i not in done, path_of=lambda i: segment_path(work, i),
+                               on_pair=lambda: bar.advance(task))
+    _check_stream(video, info, p, stream)
+    if not stream.frames.timestamps_ok:
+        warn(f"{Path(video).name}: container timestamps unusable, using the nominal {info.fps:g} fps")
+    last = plan.index(stream.n_frames - 1 - p.stride)
+    parts = [segment_path(work, i) for i in range(last + 1)]
+    missing = [i for i, q in enumerate(parts) if not q.is_file()]
+    if missing:
+        raise BadInput(f"flow segment {missing[0]} of {Path(video).name} is missing after the run",
+                       "run extract again (finished segments are kept)")
+    n_pairs = join_flow_files(parts, out, after_each=lambda q: q.unlink(), drop_attrs=(ATTR_SEGMENT, ATTR_SEGMENT_PAIRS))
+    return {"pairs": n_pairs, "frames": stream.n_frames, "fps": info.fps, "width": info.width,
+            "height": info.height, "segments": last + 1, "resumed_segments": len(done),
+            "timestamps": "container" if stream.frames.timestamps_ok else "nominal fps"}

@@ -1,14 +1,16 @@
 """`flow.h5`: dense optical flow per frame pair (h5py).
 
 Layout (README "Files"): dataset `flow` [n_pairs, H, W, 2] (u, v) in px per
-frame, float16 on disk, one chunk per frame, gzip + shuffle; datasets `time` [n_pairs] (s, first
+frame, float16 on disk, one chunk per frame, compressed by the codec named in the `codec`
+attribute (crowdflow.io.codecs: Blosc-LZ4 by default, gzip + shuffle the portable one); datasets `time` [n_pairs] (s, first
 frame of each pair), `frame` [n_pairs] and `dt` [n_pairs] (s per frame over the pair, for
 variable frame rates); optional `mask` [n_pairs, H, W] uint8 (1 = crowd pixel); attributes
 `fps`, `units`, `method`, `params` (JSON), `source_sha`, `source_name`, `crowdflow_version`.
 Frames that could not be computed are NaN, never silently zero.
 
-Writing compresses each chunk in a background thread (zlib releases the GIL) and stores it with
-`write_direct_chunk`, so HDF5 output overlaps the flow computation.
+Writing rounds, casts and compresses each chunk in a background thread (numpy's cast, zlib and
+Blosc release the GIL), so HDF5 output overlaps the flow computation. `copy_chunks` moves
+compressed chunks from one file to another unchanged (joining extract's segments).
 """
 
 from __future__ import annotations
@@ -16,7 +18,6 @@ from __future__ import annotations
 import json
 import queue
 import threading
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,58 +28,57 @@ import numpy as np
 from crowdflow import __version__
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
+from crowdflow.io.codecs import DEFAULT_CODEC, get_codec
 from crowdflow.io.framerate import fps_from
 
-GZIP_LEVEL = 1
 # Flow is rounded to 1/128 px before float16 (error <= 0.004 px, far below any flow method's
 # 0.08 px end-point error): the shuffled bytes then compress 3x better and 3x faster
 # (measured on vtest.avi: 35 ms -> 10 ms per 768 x 576 frame with deflate's RLE strategy).
 FLOW_QUANTUM = 1.0 / 128.0
 
 
-def _shuffle(a: np.ndarray) -> bytes:
-    """HDF5's shuffle filter: byte k of every element, for k = 0..itemsize-1, in turn."""
-    b = np.ascontiguousarray(a).view(np.uint8).reshape(-1, a.dtype.itemsize)
-    return b.T.tobytes()
-
-
-def _encode(a: np.ndarray) -> bytes:
-    """Shuffle + deflate, exactly what HDF5's shuffle and gzip filters decode."""
-    c = zlib.compressobj(GZIP_LEVEL, zlib.DEFLATED, 15, 8, zlib.Z_RLE)
-    return c.compress(_shuffle(a)) + c.flush()
+_ROUNDER = np.float32(1.5 * 2**16)  # x + R - R rounds float32 x to a multiple of 2**-7 (half to even)
 
 
 def quantize_flow(flow: np.ndarray) -> np.ndarray:
-    """Round flow to FLOW_QUANTUM px and cast to float16 (NaN stays NaN)."""
-    return (np.round(flow * (1.0 / FLOW_QUANTUM)) * FLOW_QUANTUM).astype(np.float16)
+    """Round flow to FLOW_QUANTUM px and cast to float16 (NaN stays NaN).
+
+    Equal to round(flow / FLOW_QUANTUM) * FLOW_QUANTUM for |flow| < 2**15 px, in two passes.
+    """
+    a = np.add(np.asarray(flow, np.float32), _ROUNDER)
+    a -= _ROUNDER
+    return a.astype(np.float16)
 
 
 class FlowWriter:
     """Append flow frames to a new flow.h5, compressing in a background thread.
 
     Use as a context manager; `append` one frame pair at a time; memory stays bounded by the
-    queue (a few frames).
+    queue (a few frames). codec: a name of crowdflow.io.codecs.CODECS.
     """
 
     def __init__(self, path: Path, *, height: int, width: int, fps: float, method: str,
                  params: dict[str, Any], source_sha: str, source_name: str, with_mask: bool = False,
-                 extra_attrs: dict[str, Any] | None = None, queue_size: int = 4) -> None:
+                 extra_attrs: dict[str, Any] | None = None, queue_size: int = 4,
+                 codec: str = DEFAULT_CODEC) -> None:
         self.path = Path(path)
         self.h, self.w = height, width
+        self.codec = get_codec(codec)
         self.f = h5py.File(self.path, "w")
         self.flow = self.f.create_dataset(
             N.H5_FLOW, shape=(0, height, width, 2), maxshape=(None, height, width, 2), dtype="f2",
-            chunks=(1, height, width, 2), compression="gzip", compression_opts=GZIP_LEVEL, shuffle=True)
+            chunks=(1, height, width, 2), **self.codec.dataset_options())
         self.flow.attrs[N.H5_ATTR_UNITS] = N.FLOW_UNITS
         self.flow.attrs["quantum"] = FLOW_QUANTUM
         self.mask = None
         if with_mask:
             self.mask = self.f.create_dataset(
                 N.H5_MASK, shape=(0, height, width), maxshape=(None, height, width), dtype="u1",
-                chunks=(1, height, width), compression="gzip", compression_opts=GZIP_LEVEL, shuffle=True)
+                chunks=(1, height, width), **self.codec.dataset_options())
         attrs = {N.H5_ATTR_FPS: float(fps), N.H5_ATTR_UNITS: N.FLOW_UNITS, N.H5_ATTR_METHOD: method,
                  N.H5_ATTR_PARAMS: json.dumps(params, sort_keys=True), N.H5_ATTR_SOURCE_SHA: source_sha,
-                 N.H5_ATTR_SOURCE_NAME: source_name, N.H5_ATTR_VERSION: __version__}
+                 N.H5_ATTR_SOURCE_NAME: source_name, N.H5_ATTR_VERSION: __version__,
+                 N.H5_ATTR_CODEC: self.codec.name}
         attrs.update(extra_attrs or {})
         for k, v in attrs.items():
             self.f.attrs[k] = v
@@ -101,9 +101,9 @@ class FlowWriter:
                 i, flow, mask = item
                 if callable(mask):  # a deferred mask, computed here off the main thread
                     mask = mask()
-                self.flow.id.write_direct_chunk((i, 0, 0, 0), _encode(quantize_flow(flow)))
+                self.codec.write(self.flow, i, quantize_flow(flow))
                 if mask is not None and self.mask is not None:
-                    self.mask.id.write_direct_chunk((i, 0, 0), _encode(mask.astype(np.uint8)))
+                    self.codec.write(self.mask, i, mask.astype(np.uint8))
             except BaseException as exc:  # surfaced in append / close
                 self._error = exc
 
@@ -236,14 +236,73 @@ def open_flow(path: Path) -> FlowFile:
         raise
 
 
+def join_flow_files(parts: list[Path], out: Path, *, after_each=None, drop_attrs: tuple[str, ...] = ()) -> int:
+    """Concatenate flow.h5 files of one video (extract's segments, in order) into `out`.
+
+    Compressed chunks are copied unchanged (read_direct_chunk / write_direct_chunk), so the
+    joined flow is byte-equal to the parts' and no chunk is decoded. Attributes are the first
+    part's; every part must have the same frame size, codec and mask. after_each(path) is called
+    once a part is copied (e.g. to delete it); drop_attrs: file attributes not carried over.
+    Returns the number of pairs.
+    """
+    parts = [Path(p) for p in parts]
+    if not parts:
+        raise BadInput("no flow segments to join", "extract at least one segment")
+    with h5py.File(parts[0], "r") as first:
+        attrs = {k: v for k, v in first.attrs.items() if k not in drop_attrs}
+        shape = first[N.H5_FLOW].shape[1:]
+        with_mask = N.H5_MASK in first
+        flow_attrs = dict(first[N.H5_FLOW].attrs)
+    codec = get_codec(str(attrs.get(N.H5_ATTR_CODEC, "gzip")))
+    times, frames, dts = [], [], []
+    with h5py.File(out, "w") as f:
+        for k, v in attrs.items():
+            f.attrs[k] = v
+        flow = f.create_dataset(N.H5_FLOW, shape=(0, *shape), maxshape=(None, *shape), dtype="f2",
+                                chunks=(1, *shape), **codec.dataset_options())
+        for k, v in flow_attrs.items():
+            flow.attrs[k] = v
+        mask = (f.create_dataset(N.H5_MASK, shape=(0, *shape[:2]), maxshape=(None, *shape[:2]), dtype="u1",
+                                 chunks=(1, *shape[:2]), **codec.dataset_options()) if with_mask else None)
+        n = 0
+        for part in parts:
+            with h5py.File(part, "r") as g:
+                src = g[N.H5_FLOW]
+                if src.shape[1:] != shape or (N.H5_MASK in g) != with_mask or g.attrs.get(N.H5_ATTR_CODEC) != codec.name:
+                    raise BadInput(f"flow segment {part.name} does not match {parts[0].name} (size, mask or codec)",
+                                   "extract the segments with the same parameters")
+                m = src.shape[0]
+                flow.resize(n + m, axis=0)
+                if mask is not None:
+                    mask.resize(n + m, axis=0)
+                for i in range(m):
+                    fm, data = src.id.read_direct_chunk((i, 0, 0, 0))
+                    flow.id.write_direct_chunk((n + i, 0, 0, 0), data, fm)
+                    if mask is not None:
+                        fm, data = g[N.H5_MASK].id.read_direct_chunk((i, 0, 0))
+                        mask.id.write_direct_chunk((n + i, 0, 0), data, fm)
+                times.append(g[N.H5_TIME][()])
+                frames.append(g[N.H5_FRAME][()])
+                dts.append(g[N.H5_DT][()])
+                n += m
+            if after_each is not None:
+                after_each(part)
+        t = f.create_dataset(N.H5_TIME, data=np.concatenate(times).astype("f8"))
+        t.attrs[N.H5_ATTR_UNITS] = "s"
+        f.create_dataset(N.H5_FRAME, data=np.concatenate(frames).astype("i8"))
+        d = f.create_dataset(N.H5_DT, data=np.concatenate(dts).astype("f8"))
+        d.attrs[N.H5_ATTR_UNITS] = "s"
+    return n
+
+
 def write_flow(path: Path, flow: np.ndarray, *, time: np.ndarray, fps: float, method: str = "truth",
                params: dict | None = None, source_sha: str = "", source_name: str = "",
-               mask: np.ndarray | None = None, dt: np.ndarray | None = None) -> None:
+               mask: np.ndarray | None = None, dt: np.ndarray | None = None, codec: str = DEFAULT_CODEC) -> None:
     """Write a whole flow array [n, H, W, 2] (px/frame) at once (ground truth, tests)."""
     n, h, w, _ = flow.shape
     dt = np.full(n, 1.0 / fps) if dt is None else dt
     with FlowWriter(path, height=h, width=w, fps=fps, method=method, params=params or {}, source_sha=source_sha,
-                    source_name=source_name, with_mask=mask is not None) as wr:
+                    source_name=source_name, with_mask=mask is not None, codec=codec) as wr:
         for i in range(n):
             wr.append(flow[i], time=float(time[i]), frame=i, dt=float(dt[i]),
                       mask=None if mask is None else mask[i])

@@ -51,6 +51,7 @@ H5_ATTR_SOURCE_SHA = "source_sha"
 H5_ATTR_SOURCE_NAME = "source_name"
 H5_ATTR_VERSION = "crowdflow_version"
 H5_ATTR_MASK_METHOD = "mask_method"
+H5_ATTR_CODEC = "codec"  # how the chunks are compressed (crowdflow.io.codecs)
 H5_ATTR_WORLD_TO_PX = ATTR_WORLD_TO_PX  # the video's world-to-pixel transform, carried to fields.nc
 
 # --- beside a video ---------------------------------------------------------------------------

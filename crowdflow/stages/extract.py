@@ -1,7 +1,9 @@
 """`extract`: a video in, `flow.h5` out (dense optical flow per frame pair; crowdflow.flow.extract).
 
 The world-to-pixel transform a rendered video carries beside it (`video.world_to_px.json`) is
-an input too, so its numbers reach flow.h5's attributes and the cache key.
+an input too, so its numbers reach flow.h5's attributes and the cache key. The codec is in the
+key (a portable gzip file is not a Blosc one); the segment length is not (the flow is the same,
+segment by segment), and the finished segments of a killed run wait in the key's work folder.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ VIDEO_FILE = "video.mp4"  # what synth renders
 def _compute(ctx: StageContext) -> dict:
     t = read_transform(ctx.inputs["world_to_px"]) if "world_to_px" in ctx.inputs else None
     return compute_flow(ctx.inputs["video"], ctx.output(FLOW_FILE), ExtractParams(**ctx.params),
-                        source_sha=ctx.keys["video"], world_to_px=t)
+                        source_sha=ctx.keys["video"], world_to_px=t, work_dir=ctx.work_dir, report=ctx.report)
 
 
 def _prepare(inputs: dict[str, Any], params: ExtractParams) -> Prepared:
@@ -35,6 +37,7 @@ def _prepare(inputs: dict[str, Any], params: ExtractParams) -> Prepared:
     return Prepared(inputs=cache_inputs, params=asdict(params), label=video.name)
 
 
-SPEC = StageSpec(stage=Stage(name="extract", version=1, fn=_compute, outputs=(FLOW_FILE,)), params=ExtractParams,
+SPEC = StageSpec(stage=Stage(name="extract", version=1, fn=_compute, outputs=(FLOW_FILE,), ignore=("segment",)),
+                 params=ExtractParams,
                  slots=(Slot("video", upstream=("synth",), hint="pass the video: crowdflow extract VIDEO"),),
                  prepare=_prepare)

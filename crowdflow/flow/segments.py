@@ -1,0 +1,153 @@
+"""Long videos in segments: the plan, the segment files in a work folder, the disk-space estimate.
+
+A video's kept frame pairs are numbered by their first frame's place j in the chosen window
+(0-based, j = 0, every, 2 every, ...). Segment i holds the pairs with i S <= j < (i + 1) S,
+S = `frames` of the plan (a multiple of `every`, so no segment is empty). Each segment is a
+small flow.h5 of its own, written under a temporary name and renamed into place once complete,
+so a segment file that exists is finished; it is checked (its index and pair count) before it
+is trusted. A killed run leaves its finished segments in the work folder and the next run
+computes only the rest; `join_flow_files` copies their compressed chunks into one flow.h5.
+
+Everything here is a pure function of (video, parameters, segment index), so a distributed
+runner can hand segments out as tasks and join them afterwards.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from crowdflow.errors import BadInput
+from crowdflow.io import names as N
+from crowdflow.io.codecs import get_codec
+
+SEGMENT_PREFIX = "segment-"
+PLAN_FILE = "segments.json"
+BACKGROUND_FILE = "background.npy"
+ATTR_SEGMENT = "segment"  # flow.h5 attribute of a segment file: its index
+ATTR_SEGMENT_PAIRS = "segment_pairs"  # and its pair count, checked before the file is trusted
+MASK_RATIO = 10.0  # expected compression of a 0/1 crowd mask (measured 20-60 on vtest.avi and renders)
+SPACE_MARGIN = 1.05
+
+
+@dataclass(frozen=True)
+class SegmentPlan:
+    """How a window of a video is cut.
+
+    Attributes:
+        frames: S, window frames per segment (a multiple of `every`).
+        seconds: the segment length asked for (s).
+    """
+
+    frames: int
+    seconds: float
+
+    @classmethod
+    def make(cls, seconds: float, fps: float, every: int) -> SegmentPlan:
+        """S = seconds x fps frames (25 fps where the container gives none), rounded up to a multiple of every."""
+        per = max(1, round(seconds * (fps if fps > 0 else 25.0)))
+        return cls(frames=every * math.ceil(per / every), seconds=float(seconds))
+
+    def index(self, j: int) -> int:
+        """The segment of the pair whose first frame is window frame j."""
+        return j // self.frames
+
+    def to_json(self) -> str:
+        return json.dumps({"frames": self.frames, "seconds": self.seconds}, sort_keys=True)
+
+
+def segment_path(work: Path, i: int) -> Path:
+    return Path(work) / f"{SEGMENT_PREFIX}{i:06d}.h5"
+
+
+def temporary_path(final: Path) -> Path:
+    """Where a segment is written before it is complete (renamed to `final` when it is)."""
+    return final.with_name(f".tmp-{os.getpid()}-{final.name}")
+
+
+def segment_ok(path: Path, i: int) -> bool:
+    """Whether a segment file is complete: readable, its index i, as many pairs as it says."""
+    try:
+        with h5py.File(path, "r") as f:
+            n = int(f.attrs.get(ATTR_SEGMENT_PAIRS, -1))
+            return (int(f.attrs.get(ATTR_SEGMENT, -1)) == i and n > 0 and f[N.H5_FLOW].shape[0] == n
+                    and f[N.H5_TIME].shape == (n,) and f[N.H5_DT].shape == (n,))
+    except (OSError, KeyError, ValueError):
+        return False
+
+
+def open_work(work: Path, plan: SegmentPlan) -> dict[int, Path]:
+    """The finished segments in a work folder, {index: path}; a folder of another plan is emptied.
+
+    Temporary files of killed writers and segments that fail `segment_ok` are removed.
+    """
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    plan_file = work / PLAN_FILE
+    if plan_file.is_file() and plan_file.read_text() != plan.to_json():
+        for p in work.iterdir():
+            p.unlink() if p.is_file() else shutil.rmtree(p, ignore_errors=True)
+    if not plan_file.is_file():
+        tmp = work / f".tmp-{os.getpid()}-{PLAN_FILE}"
+        tmp.write_text(plan.to_json())
+        os.replace(tmp, plan_file)
+    done: dict[int, Path] = {}
+    for p in sorted(work.glob(f".tmp-*-{SEGMENT_PREFIX}*.h5")):
+        p.unlink(missing_ok=True)
+    for p in sorted(work.glob(f"{SEGMENT_PREFIX}*.h5")):
+        stem = p.stem[len(SEGMENT_PREFIX):]
+        if stem.isdigit() and segment_ok(p, int(stem)):
+            done[int(stem)] = p
+        else:
+            p.unlink(missing_ok=True)
+    return done
+
+
+def save_background(work: Path, background: np.ndarray) -> None:
+    """Keep the crowd mask's background [H, W] uint8 (sampling it decodes the whole window)."""
+    tmp = Path(work) / f".tmp-{os.getpid()}-{BACKGROUND_FILE}"
+    with open(tmp, "wb") as fh:
+        np.save(fh, background)
+    os.replace(tmp, Path(work) / BACKGROUND_FILE)
+
+
+def load_background(work: Path | None) -> np.ndarray | None:
+    p = None if work is None else Path(work) / BACKGROUND_FILE
+    if p is None or not p.is_file():
+        return None
+    try:
+        return np.load(p)
+    except (OSError, ValueError):
+        p.unlink(missing_ok=True)
+        return None
+
+
+def expected_bytes(pairs: int, height: int, width: int, *, codec: str, with_mask: bool) -> float:
+    """Bytes on disk of `pairs` flow frames [H, W, 2] float16 (+ masks) at the codec's expected ratio."""
+    per = height * width * 2 * 2 / get_codec(codec).expected_ratio
+    if with_mask:
+        per += height * width / MASK_RATIO
+    return pairs * per
+
+
+def check_space(folder: Path, need: float, *, what: str) -> None:
+    """Fail early where the filesystem of `folder` has less free space than `need` bytes (x a margin)."""
+    p = Path(folder)
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    free = shutil.disk_usage(p).free
+    if need * SPACE_MARGIN > free:
+        raise BadInput(f"{what} needs about {_gb(need)} in {p}, which has {_gb(free)} free",
+                       "free space, pass --cache-dir on a larger disk, or extract less "
+                       "(--duration, --every 2, --scale 0.5, --codec blosc-zstd)")
+
+
+def _gb(n: float) -> str:
+    return f"{n / 1e9:.1f} GB" if n >= 1e8 else f"{n / 1e6:.1f} MB"
