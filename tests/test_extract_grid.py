@@ -52,7 +52,7 @@ def test_flow_h5_layout_is_as_designed(tmp_path, translation_video):
     with h5py.File(out) as h:
         ds = h[N.H5_FLOW]
         assert ds.dtype == np.float16 and ds.shape[1:] == (96, 128, 2) and ds.chunks == (1, 96, 128, 2)
-        assert ds.compression == "gzip" and ds.shuffle
+        assert h.attrs["codec"] == "blosc-lz4" and "32001" in ds._filters  # Blosc through hdf5plugin
         assert h[N.H5_TIME].shape == (ds.shape[0],) and h[N.H5_TIME].attrs["units"] == "s"
         for a in ("fps", "units", "method", "params", "source_sha", "source_name", "crowdflow_version"):
             assert a in h.attrs, a

@@ -364,6 +364,8 @@ def run_stage(
             except BaseException as exc:
                 full = not isinstance(exc, CrowdflowError) and isinstance(exc, Exception) and disk_full(tmp)
                 shutil.rmtree(tmp, ignore_errors=True)
+                if full or isinstance(exc, CrowdflowError):  # a bad input fails again: its partial work is no use
+                    shutil.rmtree(work, ignore_errors=True)
                 if full:  # libraries (netCDF4, torch) often lose the errno of a full disk
                     raise BadInput(f"{stage.name}: no space left on device writing into the cache {store.root}",
                                    "free space or choose another --cache-dir") from exc

@@ -32,6 +32,11 @@ def extract(
                                            "difference) or none.")] = "median",
     mask_threshold: Annotated[float, typer.Option(help="Grey-level difference from the background "
                                                        "that marks crowd.")] = 18.0,
+    codec: Annotated[str, typer.Option(help="How flow.h5 is compressed: blosc-lz4 (fast; h5py needs "
+                                            "`import hdf5plugin`), blosc-zstd, lz4, gzip (portable) or none.")
+                     ] = "blosc-lz4",
+    segment: Annotated[str, typer.Option(help="Video per segment, e.g. 60s: a killed run resumes after its "
+                                              "last finished segment.")] = "60s",
     force: Force = False,
     cache_dir: CacheDir = None,
 ) -> None:
@@ -41,7 +46,8 @@ def extract(
     from crowdflow.stages import run
 
     params = stage.Params(method=method, preset=preset, finest_scale=finest_scale, stride=stride, scale=scale,
-                          start=start, duration=duration, every=every, mask=mask, mask_threshold=mask_threshold)
+                          start=start, duration=duration, every=every, mask=mask, mask_threshold=mask_threshold,
+                          codec=codec, segment=segment)
     run(stage.SPEC, {"video": video}, params, store=default_store(cache_dir), force=force, out=output, report=say)
 
 def register(app: typer.Typer) -> None:

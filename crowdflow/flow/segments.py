@@ -144,10 +144,11 @@ def check_space(folder: Path, need: float, *, what: str) -> None:
         p = p.parent
     free = shutil.disk_usage(p).free
     if need * SPACE_MARGIN > free:
-        raise BadInput(f"{what} needs about {_gb(need)} in {p}, which has {_gb(free)} free",
+        raise BadInput(f"no space left on device for {what}: it needs about {_gb(need)} in {p}, "
+                       f"which has {_gb(free)} free",
                        "free space, pass --cache-dir on a larger disk, or extract less "
                        "(--duration, --every 2, --scale 0.5, --codec blosc-zstd)")
 
 
 def _gb(n: float) -> str:
-    return f"{n / 1e9:.1f} GB" if n >= 1e8 else f"{n / 1e6:.1f} MB"
+    return f"{n / 1e9:.1f} GB" if n >= 1e8 else f"{n / 1e6:.2f} MB"

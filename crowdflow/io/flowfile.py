@@ -64,7 +64,9 @@ class FlowWriter:
         self.path = Path(path)
         self.h, self.w = height, width
         self.codec = get_codec(codec)
-        self.f = h5py.File(self.path, "w")
+        # no chunk cache: each chunk is written once, straight to disk, so a write error (a full
+        # disk) surfaces in append / close rather than in a later flush when h5py frees the file
+        self.f = h5py.File(self.path, "w", rdcc_nbytes=0)
         self.flow = self.f.create_dataset(
             N.H5_FLOW, shape=(0, height, width, 2), maxshape=(None, height, width, 2), dtype="f2",
             chunks=(1, height, width, 2), **self.codec.dataset_options())
@@ -255,7 +257,7 @@ def join_flow_files(parts: list[Path], out: Path, *, after_each=None, drop_attrs
         flow_attrs = dict(first[N.H5_FLOW].attrs)
     codec = get_codec(str(attrs.get(N.H5_ATTR_CODEC, "gzip")))
     times, frames, dts = [], [], []
-    with h5py.File(out, "w") as f:
+    with h5py.File(out, "w", rdcc_nbytes=0) as f:
         for k, v in attrs.items():
             f.attrs[k] = v
         flow = f.create_dataset(N.H5_FLOW, shape=(0, *shape), maxshape=(None, *shape), dtype="f2",
