@@ -1,0 +1,235 @@
+"""flow.h5 codecs (round trips, h5dump with hdf5plugin's filters, the cache key) and segmented extract
+(resume after a failure, byte-equal flow, early refusal of a too-small disk, a real VFR file)."""
+
+from __future__ import annotations
+
+import inspect
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from crowdflow.cache.store import Store
+from crowdflow.errors import BadInput
+from crowdflow.flow import extract as fx
+from crowdflow.flow import segments as fs
+from crowdflow.flow.extract import ExtractParams, PairStream, compute_flow
+from crowdflow.flow.methods import FlowMethod
+from crowdflow.flow.video import probe
+from crowdflow.io.codecs import CODECS, plugin_path
+from crowdflow.io.flowfile import open_flow, quantize_flow, write_flow
+from crowdflow.stages import extract as stage
+from crowdflow.stages import run
+from tests.conftest import textured
+
+
+def _flow(n=4, h=24, w=32, seed=0) -> np.ndarray:
+    f = (np.random.default_rng(seed).normal(size=(n, h, w, 2)) * 3).astype(np.float32)
+    f[2, 3:5, 4:9] = np.nan  # not computed: stays NaN through every codec
+    return f
+
+
+@pytest.mark.parametrize("codec", list(CODECS))
+def test_every_codec_writes_and_reads_back_the_same_flow(tmp_path, codec):
+    flow = _flow()
+    mask = flow[..., 0] > 0
+    path = tmp_path / f"{codec}.h5"
+    write_flow(path, flow, time=np.arange(4) / 10, fps=10, mask=mask, codec=codec)
+    with open_flow(path) as f:
+        assert f.attrs["codec"] == codec
+        for i in range(4):
+            back = f.h5["flow"][i]
+            assert np.array_equal(back.view(np.uint16), quantize_flow(flow[i]).view(np.uint16))
+            assert np.array_equal(f.read_mask(i), mask[i])
+
+
+def test_quantize_is_round_to_the_quantum():
+    x = np.random.default_rng(1).normal(size=(1000, 2)).astype(np.float32) * 50
+    x[::97] = np.float32(0.5 / 128) * np.arange(1, 12)[:, None][: len(x[::97])]  # ties: half to even
+    ref = (np.round(x * 128) / 128).astype(np.float16)
+    assert np.array_equal(quantize_flow(x).view(np.uint16), ref.view(np.uint16))
+
+
+@pytest.mark.skipif(shutil.which("h5dump") is None, reason="h5dump not installed (apt install hdf5-tools)")
+@pytest.mark.parametrize("codec", list(CODECS))
+def test_h5dump_reads_every_codec_with_the_plugin_path(tmp_path, codec):
+    flow = _flow()
+    path = tmp_path / f"{codec}.h5"
+    write_flow(path, flow, time=np.arange(4) / 10, fps=10, codec=codec)
+    env = {**os.environ, "HDF5_PLUGIN_PATH": plugin_path()}
+    r = subprocess.run(["h5dump", "-d", "/flow", "-s", "1,0,0,0", "-c", "1,1,3,2", str(path)],
+                       capture_output=True, text=True, env=env, timeout=60)
+    assert r.returncode == 0, r.stderr
+    data = r.stdout.split("DATA {", 1)[1].split("}", 1)[0]
+    values = [float(v) for v in re.findall(r"-?\d+\.?\d*(?:e[-+]?\d+)?", re.sub(r"\([\d,]+\):", "", data))]
+    assert np.allclose(values, quantize_flow(flow[1, 0, :3]).astype(float).ravel(), atol=1e-4)
+
+
+def _stage(video: Path, store: Store, **kw):
+    return run(stage.SPEC, {"video": video}, stage.Params(**kw), store=store)
+
+
+def test_codec_is_in_the_cache_key_and_segment_is_not(tmp_path, translation_video):
+    video, _ = translation_video
+    store = Store(tmp_path / "cache")
+    a = _stage(video, store, codec="gzip", mask="none")
+    b = _stage(video, store, codec="blosc-lz4", mask="none")
+    c = _stage(video, store, codec="gzip", mask="none", segment="0.2s")
+    assert a.entry.key != b.entry.key  # a portable gzip file is not a Blosc one
+    assert c.cached and c.entry.key == a.entry.key  # the same flow, whatever the segments
+    with h5py.File(a.primary) as fa, h5py.File(b.primary) as fb:
+        assert fa.attrs["codec"] == "gzip" and fb.attrs["codec"] == "blosc-lz4"
+        assert np.array_equal(fa["flow"][()].view(np.uint16), fb["flow"][()].view(np.uint16))
+
+
+class _CountingFlow:
+    """FlowMethod.build replaced: counts flow calls, raises on call number `fail_at`."""
+
+    def __init__(self, fail_at: int | None = None):
+        self.calls, self.fail_at = 0, fail_at
+        self.real = FlowMethod.build
+
+    def __call__(self, method):
+        fn = self.real(method)
+
+        def calc(a, b):
+            self.calls += 1
+            if self.calls == self.fail_at:
+                raise RuntimeError("killed inside a segment")
+            return fn(a, b)
+
+        return calc
+
+
+def test_a_failed_segmented_extract_resumes_and_gives_the_same_flow(tmp_path, translation_video, monkeypatch):
+    video, _ = translation_video  # 12 frames at 25 fps, stride 2: pairs j = 0..9
+    store = Store(tmp_path / "cache")
+    kw = dict(segment=0.12, mask="median", codec="blosc-lz4")  # 3 frames per segment: 4 segments
+    failing = _CountingFlow(fail_at=8)  # pair j = 7, inside segment 2
+    monkeypatch.setattr(FlowMethod, "build", lambda self: failing(self))
+    with pytest.raises(RuntimeError, match="killed inside a segment"):
+        _stage(video, store, **kw)
+    assert store.latest("extract") is None  # the entry only ever appears complete
+    work = list((tmp_path / "cache" / "extract").glob("*/*.work"))
+    assert len(work) == 1 and sorted(p.name for p in work[0].glob("segment-*.h5")) == [
+        "segment-000000.h5", "segment-000001.h5"]
+    resumed = _CountingFlow()
+    monkeypatch.setattr(FlowMethod, "build", lambda self: resumed(self))
+    res = _stage(video, store, **kw)
+    assert resumed.calls == 10 - 6  # segments 0 and 1 (6 pairs) were not computed again
+    assert res.entry.manifest["meta"]["resumed_segments"] == 2 and not work[0].exists()
+    whole = tmp_path / "whole.h5"
+    compute_flow(video, whole, ExtractParams(**{**kw, "segment": 100.0}), show_progress=False)
+    with h5py.File(res.primary) as a, h5py.File(whole) as b:
+        for name in ("flow", "mask", "time", "frame", "dt"):
+            assert a[name].shape == b[name].shape and a[name][()].tobytes() == b[name][()].tobytes(), name
+        assert "segment" not in a.attrs
+
+
+def test_a_segment_is_a_pure_task_and_the_segments_join(tmp_path, translation_video):
+    video, _ = translation_video
+    p = ExtractParams(segment=0.12, mask="none")
+    parts = [fx.compute_segment(video, p, i, tmp_path / f"s{i}.h5") for i in range(5)]
+    assert parts[4] is None and all(q is not None for q in parts[:4])  # 10 pairs in segments of 3
+    from crowdflow.io.flowfile import join_flow_files
+
+    join_flow_files(parts[:4], tmp_path / "joined.h5")
+    compute_flow(video, tmp_path / "whole.h5", p, show_progress=False)
+    with h5py.File(tmp_path / "joined.h5") as a, h5py.File(tmp_path / "whole.h5") as b:
+        assert a["flow"][()].tobytes() == b["flow"][()].tobytes()
+        assert list(a["frame"][()]) == list(range(10))
+
+
+def test_memory_is_one_segment_at_a_time(tmp_path, translation_video, monkeypatch):
+    video, _ = translation_video
+    p = ExtractParams(segment=0.12, mask="none")
+    stream = PairStream(probe(video), p)
+    assert inspect.isgenerator(iter(stream))  # frames are streamed, never a whole-video array
+    assert stream.frames._q.maxsize <= 8
+    open_now, most = [0], [0]
+    real_init, real_finish = fx._SegmentWriter.__init__, fx._SegmentWriter.finish
+
+    def init(self, *a, **k):
+        real_init(self, *a, **k)
+        open_now[0] += 1
+        most[0] = max(most[0], open_now[0])
+
+    def finish(self):
+        open_now[0] -= 1
+        return real_finish(self)
+
+    monkeypatch.setattr(fx._SegmentWriter, "__init__", init)
+    monkeypatch.setattr(fx._SegmentWriter, "finish", finish)
+    info = compute_flow(video, tmp_path / "f.h5", p, show_progress=False)
+    assert info["segments"] == 4 and most[0] == 1 and open_now[0] == 0
+
+
+def test_a_video_larger_than_the_free_space_fails_before_any_flow(tmp_path, translation_video, monkeypatch):
+    video, _ = translation_video
+    counting = _CountingFlow()
+    monkeypatch.setattr(FlowMethod, "build", lambda self: counting(self))
+    monkeypatch.setattr(fs.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9 - 5000, 5000))
+    store = Store(tmp_path / "cache")
+    with pytest.raises(BadInput, match="no space left on device for the flow of shift.avi") as e:
+        _stage(video, store, mask="none")
+    assert "free" in e.value.line() and counting.calls == 0
+    assert store.entries("extract") == [] and not list((tmp_path / "cache").glob("extract/*/*.work"))
+
+
+def test_space_estimate_follows_the_codec():
+    raw = fs.expected_bytes(1000, 576, 768, codec="none", with_mask=False)
+    assert raw == 1000 * 576 * 768 * 4
+    assert fs.expected_bytes(1000, 576, 768, codec="blosc-lz4", with_mask=False) == raw / 2.0
+
+
+def _vfr_video(path: Path, times: list[float], speed: tuple[float, float]) -> None:
+    """A real variable-frame-rate mp4 (PyAV): a texture moving at `speed` px/s, frames at `times` s."""
+    av = pytest.importorskip("av", reason="PyAV writes the VFR test file")
+    from fractions import Fraction
+
+    import cv2
+
+    h, w = 96, 128
+    base = textured(h + 40, w + 40, seed=3)
+    with av.open(str(path), "w") as out:
+        s = out.add_stream("mpeg4", rate=25)
+        s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+        s.time_base = Fraction(1, 1000)
+        s.codec_context.time_base = Fraction(1, 1000)
+        s.options = {"qscale": "2"}
+        s.codec_context.qmin = 1
+        s.codec_context.qmax = 2
+        for t in times:
+            m = np.float32([[1, 0, -20 + speed[0] * t], [0, 1, -20 + speed[1] * t]])
+            g = cv2.warpAffine(base, m, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+            frame = av.VideoFrame.from_ndarray(cv2.cvtColor(g, cv2.COLOR_GRAY2RGB), format="rgb24")
+            frame.pts = round(t * 1000)
+            frame.time_base = Fraction(1, 1000)
+            for pkt in s.encode(frame):
+                out.mux(pkt)
+        for pkt in s.encode():
+            out.mux(pkt)
+
+
+def test_a_real_variable_frame_rate_file(tmp_path):
+    gaps = [0.04, 0.08] * 7  # 25 and 12.5 fps in turn
+    times = list(np.concatenate([[0.0], np.cumsum(gaps)]))
+    video = tmp_path / "vfr.mp4"
+    speed = (30.0, -15.0)  # px/s: 1.2 / 2.4 px per frame in turn (u)
+    _vfr_video(video, times, speed)
+    out = tmp_path / "flow.h5"
+    info = compute_flow(video, out, ExtractParams(method="dis", finest_scale=0, stride=1, mask="none",
+                                                 segment=0.2), show_progress=False)
+    assert info["timestamps"] == "container" and info["segments"] > 1
+    with open_flow(out) as f:
+        assert np.allclose(f.time, times[:-1], atol=2e-3)
+        assert np.allclose(f.dt, gaps, atol=2e-3)  # each pair's own step, not 1 / nominal fps
+        vel = np.array([np.median(f.velocity(i)[16:-16, 16:-16], axis=(0, 1)) for i in range(f.n)])
+    assert np.allclose(vel, speed, atol=4.0)  # px/s the same at both rates (1 / nominal fps: off by 2x)
+    per_frame = vel * np.asarray(gaps)[:, None]
+    assert abs(per_frame[1::2, 0].mean() / per_frame[0::2, 0].mean() - 2.0) < 0.2
