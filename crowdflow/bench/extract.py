@@ -7,6 +7,12 @@ the extracted resolution (the truth area-averaged down where --scale < 1):
 - EPE: mean end-point error |o - o^| in px per frame, over every pixel and over crowd pixels;
 - Errflow: mean of squared components, (px frame-1)^2, over crowd pixels.
 Cost: seconds per frame pair on this machine.
+
+Overhead rows put the whole stage (decoding thread, flow, float16 rounding, compression with each
+codec, segment files and their join) beside bare OpenCV (VideoCapture, cvtColor and the same
+flow call on the same frame pairs, nothing written) on a real 768 x 576 video (vtest.avi of the
+shared data, skipped where absent); runs alternate and the faster of `repeats` is kept, so a
+loaded machine slows both alike. error = stage time / bare time (1.10 = 10 % slower).
 """
 
 from __future__ import annotations
@@ -37,6 +43,8 @@ class ExtractBenchOptions:
 
     quick: bool = False
     scenes: tuple[str, ...] = ("demo", "bottleneck")
+    overhead_video: Path | None = None
+    repeats: int = 2
 
 
 def _truth_at(truth: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -105,10 +113,89 @@ def bench_extract_scene(name: str, opts: ExtractBenchOptions, *, store, report=N
     return rows
 
 
+OVERHEAD_METHODS = (("dis", "ultrafast"), ("dis", "fast"), ("dis", "medium"), ("farneback", "medium"))
+QUICK_OVERHEAD = (("dis", "ultrafast"),)
+OVERHEAD_CODECS = ("blosc-lz4", "gzip", "none")
+
+
+def bare_opencv(video: Path, method: str, preset: str, *, stride: int, duration: float) -> tuple[float, float, int]:
+    """Wall seconds, CPU seconds (all threads) and pairs of the plain OpenCV loop: read, grey,
+    flow(t, t + stride); nothing kept."""
+    import collections
+
+    from crowdflow.flow.methods import FlowMethod
+
+    fn = FlowMethod(method=method, preset=preset).build()
+    cap = cv2.VideoCapture(str(video))
+    fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
+    window: collections.deque = collections.deque(maxlen=stride + 1)
+    pairs = 0
+    t0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(int(round(duration * fps))):
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        window.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
+        if len(window) > stride:
+            fn(window[0], window[-1])
+            pairs += 1
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    cap.release()
+    return seconds, cpu, pairs
+
+
+def _default_overhead_video() -> Path | None:
+    from crowdflow.datasets import data_roots
+
+    found = [r / "video" / "vtest.avi" for r in data_roots() if (r / "video" / "vtest.avi").is_file()]
+    return found[0] if found else None
+
+
+def bench_overhead(opts: ExtractBenchOptions, report=None) -> list[dict[str, Any]]:
+    """The stage against bare OpenCV, per method and codec (see the module docstring)."""
+    from crowdflow.flow.extract import ExtractParams, compute_flow
+
+    video = opts.overhead_video or _default_overhead_video()
+    if video is None:
+        if report:
+            report(f"{'bench':<9}[yellow]skipped[/] extract overhead: no vtest.avi in the shared data folder")
+        return []
+    duration = 1.0 if opts.quick else 4.0
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="crowdflow-bench-") as tmp:
+        for method, preset in QUICK_OVERHEAD if opts.quick else OVERHEAD_METHODS:
+            codecs = OVERHEAD_CODECS[:1] if opts.quick else OVERHEAD_CODECS
+            bare, bare_cpu, stage, cpu, size = float("inf"), float("inf"), {c: float("inf") for c in codecs}, {}, {}
+            for _ in range(opts.repeats):
+                seconds, used, pairs = bare_opencv(video, method, preset, stride=2, duration=duration)
+                bare, bare_cpu = min(bare, seconds / max(pairs, 1)), min(bare_cpu, used / max(pairs, 1))
+                for codec in codecs:
+                    out = Path(tmp) / f"{codec}.h5"
+                    p = ExtractParams(method=method, preset=preset, codec=codec, mask="none", duration=duration)
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    info = compute_flow(video, out, p, show_progress=False)
+                    stage[codec] = min(stage[codec], (time.perf_counter() - t0) / max(info["pairs"], 1))
+                    cpu[codec] = min(cpu.get(codec, float("inf")), (time.process_time() - c0) / max(info["pairs"], 1))
+                    size[codec] = out.stat().st_size / max(info["pairs"], 1)
+                    out.unlink()
+            label = method if method == "farneback" else f"dis {preset}"
+            for codec in codecs:
+                rows.append({"group": "extract", "scene": f"{video.name} against bare OpenCV",
+                             "name": f"{label} + {codec} ({stage[codec] * 1e3:.1f} vs {bare * 1e3:.1f} ms)",
+                             "config": {"method": method, "preset": preset, "codec": codec, "pairs": info["pairs"],
+                                        "bare_s": bare, "kb_per_pair": size[codec] / 1e3,
+                                        "cpu_s": cpu[codec], "bare_cpu_s": bare_cpu, "cpu_ratio": cpu[codec] / bare_cpu},
+                             "cost": stage[codec], "cost_unit": "s per frame pair",
+                             "error": stage[codec] / bare, "error_unit": "stage time / bare OpenCV time"})
+    if report:
+        report(f"{'bench':<9}extract against bare OpenCV on {video.name}: {len(rows)} rows")
+    return rows
+
+
 def bench_extract(opts: ExtractBenchOptions, *, store, report=None) -> list[dict[str, Any]]:
     """Extract rows for every scene (the demo only in quick mode); a missing dataset is skipped."""
     scenes = ("demo",) if opts.quick else opts.scenes
-    rows = []
+    rows = bench_overhead(opts, report)
     for name in scenes:
         try:
             rows.extend(bench_extract_scene(name, opts, store=store, report=report))

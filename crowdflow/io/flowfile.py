@@ -40,14 +40,29 @@ FLOW_QUANTUM = 1.0 / 128.0
 _ROUNDER = np.float32(1.5 * 2**16)  # x + R - R rounds float32 x to a multiple of 2**-7 (half to even)
 
 
+def _to_float16(a: np.ndarray) -> np.ndarray:
+    """float32 -> float16 through torch, in slices below torch's parallel grain (32768 elements):
+    0.4 ms of CPU per 768 x 576 x 2 frame, against numpy's 2-3 ms and torch's own threads' spinning."""
+    import torch
+
+    src = torch.from_numpy(np.ascontiguousarray(a).reshape(-1))
+    out = torch.empty(src.shape, dtype=torch.float16)
+    for s in range(0, src.numel(), _SLICE):
+        out[s:s + _SLICE].copy_(src[s:s + _SLICE])
+    return out.numpy().reshape(a.shape)
+
+
+_SLICE = 32768
+
+
 def quantize_flow(flow: np.ndarray) -> np.ndarray:
     """Round flow to FLOW_QUANTUM px and cast to float16 (NaN stays NaN).
 
-    Equal to round(flow / FLOW_QUANTUM) * FLOW_QUANTUM for |flow| < 2**15 px, in two passes.
+    Equal to round(flow / FLOW_QUANTUM) * FLOW_QUANTUM (half to even) for |flow| < 2**15 px.
     """
     a = np.add(np.asarray(flow, np.float32), _ROUNDER)
     a -= _ROUNDER
-    return a.astype(np.float16)
+    return _to_float16(a)
 
 
 class FlowWriter:
