@@ -233,3 +233,40 @@ def test_a_real_variable_frame_rate_file(tmp_path):
     assert np.allclose(vel, speed, atol=4.0)  # px/s the same at both rates (1 / nominal fps: off by 2x)
     per_frame = vel * np.asarray(gaps)[:, None]
     assert abs(per_frame[1::2, 0].mean() / per_frame[0::2, 0].mean() - 2.0) < 0.2
+
+
+def test_a_failed_segmented_grid_resumes_and_gives_the_same_fields(tmp_path, monkeypatch):
+    import xarray as xr
+
+    from crowdflow.flow import grid_segments as gs
+    from crowdflow.flow.gridding import GridParams, grid_flow
+    from crowdflow.stages import grid as grid_stage
+
+    flow = (np.random.default_rng(4).normal(size=(40, 40, 60, 2))).astype(np.float32)
+    path = tmp_path / "flow.h5"
+    write_flow(path, flow, time=np.arange(40) / 10, fps=10, mask=flow[..., 0] > 0)
+    store = Store(tmp_path / "cache")
+    params = grid_stage.Params(dx=8, segment=1.6)  # 16 pairs per segment: 3 segments
+    calls: list[range] = []
+    real = gs.grid_flow
+
+    def failing(*a, frames=None, **k):
+        calls.append(frames)
+        if len(calls) == 3:
+            raise RuntimeError("killed inside a segment")
+        return real(*a, frames=frames, **k)
+
+    monkeypatch.setattr(gs, "grid_flow", failing)
+    with pytest.raises(RuntimeError):
+        run(grid_stage.SPEC, {"flow": path}, params, store=store)
+    assert store.latest("grid") is None
+    assert max(len(r) for r in calls) == 16  # one segment's fields in memory at a time
+    calls.clear()
+    res = run(grid_stage.SPEC, {"flow": path}, params, store=store)
+    assert [(r.start, r.stop) for r in calls] == [(32, 40)]  # only the unfinished segment
+    assert res.entry.manifest["meta"]["resumed_segments"] == 2
+    grid_flow(path, tmp_path / "whole.nc", GridParams(dx=8), show_progress=False)
+    with xr.open_dataset(res.primary) as a, xr.open_dataset(tmp_path / "whole.nc") as b:
+        assert a.sizes == b.sizes
+        for name in ("u", "v", "mass", "occupancy", "time", "frame"):
+            assert a[name].values.tobytes() == b[name].values.tobytes(), name

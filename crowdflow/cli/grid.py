@@ -30,6 +30,8 @@ def grid(
     mask: Annotated[str, typer.Option(help="Crowd mask: background (estimated by extract), none (every "
                                            "pixel, the paper's way) or a PNG file (white = crowd).")] = "background",
     allow_missing: Annotated[bool, typer.Option(help="Grid frames with NaN flow as missing frames.")] = False,
+    segment: Annotated[str, typer.Option(help="Video per segment, e.g. 60s: memory holds one segment, a killed "
+                                              "run resumes after the last finished one.")] = "60s",
     force: Force = False,
     cache_dir: CacheDir = None,
 ) -> None:
@@ -42,7 +44,8 @@ def grid(
     mode = mask
     if mask not in ("none", "background"):
         png, mode = Path(mask), "png"
-    params = stage.Params(dx=dx, roi=parse_roi(roi), mask=mode, allow_missing=allow_missing)
+    params = stage.Params(dx=dx, roi=parse_roi(roi), mask=mode, allow_missing=allow_missing,
+                          segment=segment)
     run(stage.SPEC, {"flow": flow, "mask_png": png}, params, store=default_store(cache_dir), force=force,
         out=output, report=say)
 

@@ -40,14 +40,20 @@ class GridParams:
         roi: (x0, y0, x1, y1) region to grid in px, None = the whole frame.
         mask: `none` (every pixel), `background` (the mask extract stored), `png` (a fixed region).
         allow_missing: grid frames with NaN flow as missing (NaN fields) instead of failing.
+        segment: seconds of video per segment (crowdflow.flow.grid_segments); does not change the
+            result, bounds the memory (one segment's fields at a time) and what a killed run redoes.
     """
 
     dx: float = 20.0
     roi: tuple[float, float, float, float] | None = None
     mask: str = "background"
     allow_missing: bool = False
+    segment: float = 60.0
 
     def __post_init__(self) -> None:
+        from crowdflow.durations import parse_duration
+
+        object.__setattr__(self, "segment", parse_duration(self.segment, what="--segment"))
         if not (math.isfinite(self.dx) and self.dx > 0):
             raise BadInput(f"--dx {self.dx:g} must be a positive number of pixels")
         if self.mask not in MASK_MODES:
@@ -69,6 +75,12 @@ class Lattice:
     pixel_size: float
 
 
+def segment_frames(flow: FlowFile, p: GridParams) -> int:
+    """Frames of flow per grid segment: p.segment seconds at the flow's frame rate, rounded up to
+    whole batches, so batches fall alike with and without segments (the same products, the same bits)."""
+    return BATCH * max(1, math.ceil(p.segment * flow.fps / BATCH))
+
+
 def plan_grid(flow: FlowFile, p: GridParams) -> tuple[GridSpec, Lattice]:
     """The grid and the pixel lattice for a flow file and parameters (validates dx and ROI)."""
     ps = float(flow.attrs.get("pixel_size", 1.0))
@@ -80,7 +92,8 @@ def plan_grid(flow: FlowFile, p: GridParams) -> tuple[GridSpec, Lattice]:
     from crowdflow.limits import check_memory
 
     cells = math.ceil((x1 - x0) / p.dx) * math.ceil((y1 - y0) / p.dx)
-    check_memory(f"grid --dx {p.dx:g} ({cells:.3g} cells x {flow.n} frames)", 4.0 * 4 * cells * flow.n,
+    frames = min(flow.n, segment_frames(flow, p))  # one segment's fields are in memory at a time
+    check_memory(f"grid --dx {p.dx:g} ({cells:.3g} cells x {frames} frames)", 4.0 * 4 * cells * frames,
                  "choose a larger --dx or a smaller --roi")
     grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=p.dx)
     c0, c1 = int(math.floor(x0 / ps)), int(math.ceil(x1 / ps))
@@ -110,8 +123,8 @@ def read_png_mask(path: Path, height: int, width: int) -> np.ndarray:
 
 
 def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | None = None,
-              show_progress: bool = True) -> dict:
-    """Grid a flow.h5 into fields.nc. Returns a summary."""
+              show_progress: bool = True, frames: range | None = None) -> dict:
+    """Grid a flow.h5 (its pairs `frames`, default all) into fields.nc. Returns a summary."""
     with open_flow(flow_path) as flow:
         grid, lat = plan_grid(flow, p)
         transfer = lattice_transfer(grid, lat)
@@ -123,7 +136,8 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
         elif p.mask == "background" and not flow.has_mask:
             raise BadInput(f"{Path(flow_path).name} has no crowd mask",
                            "re-run `crowdflow extract` with --mask median, or grid with --mask none")
-        nt, (ny, nx) = flow.n, grid.shape
+        frames = range(flow.n) if frames is None else frames
+        nt, (ny, nx), f0 = len(frames), grid.shape, frames.start
         u = np.zeros((nt, ny, nx), np.float32)
         v = np.zeros_like(u)
         mass = np.zeros_like(u)
@@ -137,9 +151,9 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
             task = bar.add_task(f"grid {Path(flow_path).name}", total=nt, visible=show_progress)
             for s in range(0, nt, BATCH):
                 e = min(nt, s + BATCH)
-                f = ds_flow[s:e, lat.r0:lat.r1, lat.c0:lat.c1, :]  # float16, px/frame
+                f = ds_flow[f0 + s:f0 + e, lat.r0:lat.r1, lat.c0:lat.c1, :]  # float16, px/frame
                 if p.mask == "background":
-                    w = flow.h5[N.H5_MASK][s:e, lat.r0:lat.r1, lat.c0:lat.c1].astype(np.float32)
+                    w = flow.h5[N.H5_MASK][f0 + s:f0 + e, lat.r0:lat.r1, lat.c0:lat.c1].astype(np.float32)
                 elif fixed is not None:
                     w = np.broadcast_to(fixed, f.shape[:3])
                 else:
@@ -150,7 +164,7 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                 np.multiply(w, f[..., 1], out=x[2])
                 if np.isnan(x[1:]).any():
                     bad = np.isnan(x[1:]).any(axis=(0, 2, 3))
-                    missing.extend((s + np.flatnonzero(bad)).tolist())
+                    missing.extend((f0 + s + np.flatnonzero(bad)).tolist())
                     if not p.allow_missing:
                         raise BadInput(f"{Path(flow_path).name} has NaN flow (frame {missing[0]})",
                                        "re-extract, or pass --allow-missing to grid NaN frames as missing")
@@ -158,7 +172,7 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                 else:
                     bad = np.zeros(e - s, bool)
                 m, mu, mv = transfer.p2g(x)
-                inv_dt = (1.0 / flow.dt[s:e]).astype(np.float32)[:, None, None]  # P2G is linear: px/s after
+                inv_dt = (1.0 / flow.dt[f0 + s:f0 + e]).astype(np.float32)[:, None, None]  # P2G is linear: px/s after
                 mu *= inv_dt
                 mv *= inv_dt
                 has = m > min_mass
@@ -175,9 +189,10 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
         carried = {}
         if N.H5_ATTR_WORLD_TO_PX in flow.attrs:  # the video's camera, for the stages after (io.geometry)
             carried[N.ATTR_WORLD_TO_PX] = [float(v) for v in np.ravel(flow.attrs[N.H5_ATTR_WORLD_TO_PX])]
-        ds = make_fields(grid=grid, time=flow.time, frame=flow.frame, fps=flow.fps, space_units="px",
-                         source=str(flow.attrs.get("source_name", Path(flow_path).name)),
-                         params={**asdict(p), "png_mask": str(png_mask) if png_mask else None},
+        kept = {k: v for k, v in asdict(p).items() if k != "segment"}
+        ds = make_fields(grid=grid, time=flow.time[f0:f0 + nt], frame=flow.frame[f0:f0 + nt], fps=flow.fps,
+                         space_units="px", source=str(flow.attrs.get("source_name", Path(flow_path).name)),
+                         params={**kept, "png_mask": str(png_mask) if png_mask else None},
                          mask=p.mask, u=u, v=v, mass=mass, occupancy=occ,
                          attrs={"pixel_size": lat.pixel_size, "flow_method": str(flow.attrs.get("method", "")),
                                 "frame_width": flow.width * lat.pixel_size,

@@ -1,0 +1,132 @@
+"""`grid` in segments: one fields file per segment of pairs, resumable, joined by streaming.
+
+Segment i holds pairs [i F, (i + 1) F) of flow.h5, F = GridParams.segment seconds at the flow's
+frame rate. Each is gridded by `grid_flow(..., frames=)` (so only one segment's [F, ny, nx]
+fields are in memory), written under a temporary name and renamed into place when complete; a
+killed run keeps the finished ones in the stage's work folder. `join_fields` appends them, one
+at a time, to one fields.nc along an unlimited time axis (netCDF4, raw values, no re-gridding).
+`grid_segment` is the pure per-segment task a distributed runner can hand out.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import netCDF4
+import xarray as xr
+
+from crowdflow.flow.gridding import GridParams, grid_flow, segment_frames
+from crowdflow.io import names as N
+from crowdflow.io.flowfile import open_flow
+
+PLAN_FILE = "grid-segments.json"
+
+
+def _segment_path(work: Path, i: int) -> Path:
+    return Path(work) / f"fields-{i:06d}.nc"
+
+
+def grid_segment(flow_path: Path, p: GridParams, i: int, out: Path, *, png_mask: Path | None = None) -> dict | None:
+    """Segment i of a flow.h5 gridded into the fields file `out`; None where there is no segment i."""
+    with open_flow(flow_path) as flow:
+        f, n = segment_frames(flow, p), flow.n
+    if i * f >= n:
+        return None
+    tmp = Path(out).with_name(f".tmp-{os.getpid()}-{Path(out).name}")
+    try:
+        info = grid_flow(flow_path, tmp, p, png_mask=png_mask, show_progress=False,
+                         frames=range(i * f, min(n, (i + 1) * f)))
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return info
+
+
+def join_fields(parts: list[Path], out: Path, *, after_each=None) -> int:
+    """Append fields files of one grid (segments, in order) into `out` along time; returns frames.
+
+    The first part is rewritten with an unlimited time axis, then every later part's time-
+    dependent variables are appended as stored (no mask or scale applied, so values are exact).
+    """
+    parts = [Path(p) for p in parts]
+    with xr.open_dataset(parts[0]) as first:
+        ds = first.load()
+    enc = {name: {"zlib": True, "complevel": 1} for name in ds.data_vars}
+    ds.to_netcdf(out, engine="netcdf4", encoding=enc, unlimited_dims=[N.DIM_TIME])
+    if after_each is not None:
+        after_each(parts[0])
+    with netCDF4.Dataset(out, "a") as dst:
+        dst.set_auto_maskandscale(False)
+        n = len(dst.dimensions[N.DIM_TIME])
+        for part in parts[1:]:
+            with netCDF4.Dataset(part) as src:
+                src.set_auto_maskandscale(False)
+                m = len(src.dimensions[N.DIM_TIME])
+                for name, var in src.variables.items():
+                    if var.dimensions and var.dimensions[0] == N.DIM_TIME:
+                        dst.variables[name][n:n + m] = var[:]
+                n += m
+            if after_each is not None:
+                after_each(part)
+    return n
+
+
+def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Path | None = None,
+                     png_mask: Path | None = None, report=None) -> dict:
+    """Grid a flow.h5 into fields.nc segment by segment, resuming from finished segments in work_dir.
+
+    work_dir None: a temporary folder beside `out`, removed at the end.
+    """
+    own = work_dir is None
+    work = Path(tempfile.mkdtemp(prefix=".grid-segments-", dir=Path(out).parent)) if own else Path(work_dir)
+    try:
+        with open_flow(flow_path) as flow:
+            f, n = segment_frames(flow, p), flow.n
+        count = -(-n // f)
+        work.mkdir(parents=True, exist_ok=True)
+        plan = json.dumps({"frames": f, "pairs": n}, sort_keys=True)
+        if (work / PLAN_FILE).is_file() and (work / PLAN_FILE).read_text() != plan:
+            shutil.rmtree(work)
+            work.mkdir(parents=True)
+        (work / PLAN_FILE).write_text(plan)
+        for t in work.glob(".tmp-*"):
+            t.unlink(missing_ok=True)
+        done = [i for i in range(count) if _segment_ok(_segment_path(work, i))]
+        if done and report:
+            report(f"{'grid':<9}resuming: {len(done)} of {count} segment(s) of {p.segment:g} s kept")
+        missing: list[int] = []
+        nx = ny = 0
+        for i in range(count):
+            if i in done:
+                continue
+            info = grid_segment(flow_path, p, i, _segment_path(work, i), png_mask=png_mask)
+            missing.extend(info["missing_frames"])
+            nx, ny = info["nx"], info["ny"]
+        parts = [_segment_path(work, i) for i in range(count)]
+        frames = join_fields(parts, out, after_each=lambda q: q.unlink())
+        if not nx:
+            with xr.open_dataset(out) as ds:
+                ny, nx = ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]
+        return {"frames": frames, "nx": nx, "ny": ny, "missing_frames": missing, "segments": count,
+                "resumed_segments": len(done)}
+    finally:
+        if own:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def _segment_ok(path: Path) -> bool:
+    if not path.is_file():
+        return False
+    try:
+        with netCDF4.Dataset(path) as ds:
+            return N.VAR_U in ds.variables and len(ds.dimensions[N.DIM_TIME]) > 0
+    except (OSError, KeyError):
+        path.unlink(missing_ok=True)
+        return False
+
+
+__all__ = ["grid_in_segments", "grid_segment", "join_fields"]
