@@ -238,7 +238,6 @@ def test_a_real_variable_frame_rate_file(tmp_path):
 def test_a_failed_segmented_grid_resumes_and_gives_the_same_fields(tmp_path, monkeypatch):
     import xarray as xr
 
-    from crowdflow.flow import grid_segments as gs
     from crowdflow.flow.gridding import GridParams, grid_flow
     from crowdflow.stages import grid as grid_stage
 
@@ -248,7 +247,7 @@ def test_a_failed_segmented_grid_resumes_and_gives_the_same_fields(tmp_path, mon
     store = Store(tmp_path / "cache")
     params = grid_stage.Params(dx=8, segment=1.6)  # 16 pairs per segment: 3 segments
     calls: list[range] = []
-    real = gs.grid_flow
+    real = grid_stage.grid_flow
 
     def failing(*a, frames=None, **k):
         calls.append(frames)
@@ -256,7 +255,7 @@ def test_a_failed_segmented_grid_resumes_and_gives_the_same_fields(tmp_path, mon
             raise RuntimeError("killed inside a segment")
         return real(*a, frames=frames, **k)
 
-    monkeypatch.setattr(gs, "grid_flow", failing)
+    monkeypatch.setattr(grid_stage, "grid_flow", failing)
     with pytest.raises(RuntimeError):
         run(grid_stage.SPEC, {"flow": path}, params, store=store)
     assert store.latest("grid") is None

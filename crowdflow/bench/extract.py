@@ -12,7 +12,8 @@ Overhead rows put the whole stage (decoding thread, flow, float16 rounding, comp
 codec, segment files and their join) beside bare OpenCV (VideoCapture, cvtColor and the same
 flow call on the same frame pairs, nothing written) on a real 768 x 576 video (vtest.avi of the
 shared data, skipped where absent); runs alternate and the faster of `repeats` is kept, so a
-loaded machine slows both alike. error = stage time / bare time (1.10 = 10 % slower).
+loaded machine slows both alike. Costs are per further pair (a run of 0.5 s taken off a longer
+one), as for an hours-long video. error = stage time / bare time (1.10 = 10 % slower).
 """
 
 from __future__ import annotations
@@ -144,6 +145,17 @@ def bare_opencv(video: Path, method: str, preset: str, *, stride: int, duration:
     return seconds, cpu, pairs
 
 
+SHORT = 0.5  # s: the short run whose time is taken off, leaving the cost of each further pair
+
+
+def _marginal(runs: list[tuple[float, float, int]]) -> tuple[float, float]:
+    """(wall, CPU) seconds per further pair between a short and a long run: the cost per pair of an
+    hours-long video, without the start-up (opening the video and files, threads, imports)."""
+    (w0, c0, n0), (w1, c1, n1) = runs
+    n = max(n1 - n0, 1)
+    return (w1 - w0) / n, (c1 - c0) / n
+
+
 def _default_overhead_video() -> Path | None:
     from crowdflow.datasets import data_roots
 
@@ -167,17 +179,21 @@ def bench_overhead(opts: ExtractBenchOptions, report=None) -> list[dict[str, Any
             codecs = OVERHEAD_CODECS[:1] if opts.quick else OVERHEAD_CODECS
             bare, bare_cpu, stage, cpu, size = float("inf"), float("inf"), {c: float("inf") for c in codecs}, {}, {}
             for _ in range(opts.repeats):
-                seconds, used, pairs = bare_opencv(video, method, preset, stride=2, duration=duration)
-                bare, bare_cpu = min(bare, seconds / max(pairs, 1)), min(bare_cpu, used / max(pairs, 1))
+                runs = [bare_opencv(video, method, preset, stride=2, duration=d) for d in (SHORT, duration)]
+                w, c = _marginal(runs)
+                bare, bare_cpu = min(bare, w), min(bare_cpu, c)
                 for codec in codecs:
-                    out = Path(tmp) / f"{codec}.h5"
-                    p = ExtractParams(method=method, preset=preset, codec=codec, mask="none", duration=duration)
-                    t0, c0 = time.perf_counter(), time.process_time()
-                    info = compute_flow(video, out, p, show_progress=False)
-                    stage[codec] = min(stage[codec], (time.perf_counter() - t0) / max(info["pairs"], 1))
-                    cpu[codec] = min(cpu.get(codec, float("inf")), (time.process_time() - c0) / max(info["pairs"], 1))
-                    size[codec] = out.stat().st_size / max(info["pairs"], 1)
-                    out.unlink()
+                    runs = []
+                    for d in (SHORT, duration):
+                        out = Path(tmp) / f"{codec}-{d}.h5"
+                        p = ExtractParams(method=method, preset=preset, codec=codec, mask="none", duration=d)
+                        t0, c0 = time.perf_counter(), time.process_time()
+                        info = compute_flow(video, out, p, show_progress=False)
+                        runs.append((time.perf_counter() - t0, time.process_time() - c0, info["pairs"]))
+                        size[codec] = out.stat().st_size / max(info["pairs"], 1)
+                        out.unlink()
+                    w, c = _marginal(runs)
+                    stage[codec], cpu[codec] = min(stage[codec], w), min(cpu.get(codec, float("inf")), c)
             label = method if method == "farneback" else f"dis {preset}"
             for codec in codecs:
                 rows.append({"group": "extract", "scene": f"{video.name} against bare OpenCV",

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Union
 
 from crowdflow.cache.hashing import canonical_json, hash_file, hash_text
-from crowdflow.cache.store import MANIFEST, CorruptEntry, Entry, Store
+from crowdflow.cache.store import MANIFEST, WORK_KEEP, CorruptEntry, Entry, Store
 from crowdflow.errors import BadInput, CrowdflowError
 
 
@@ -364,7 +364,8 @@ def run_stage(
             except BaseException as exc:
                 full = not isinstance(exc, CrowdflowError) and isinstance(exc, Exception) and disk_full(tmp)
                 shutil.rmtree(tmp, ignore_errors=True)
-                if full or isinstance(exc, CrowdflowError):  # a bad input fails again: its partial work is no use
+                # a bad input fails again, so its partial work is no use; else only finished segments are kept
+                if full or isinstance(exc, CrowdflowError) or not any(work.glob(WORK_KEEP)):
                     shutil.rmtree(work, ignore_errors=True)
                 if full:  # libraries (netCDF4, torch) often lose the errno of a full disk
                     raise BadInput(f"{stage.name}: no space left on device writing into the cache {store.root}",

@@ -28,6 +28,7 @@ ENV_CACHE = "CROWDFLOW_CACHE"
 DEFAULT_ROOT = Path(".crowdflow") / "cache"
 _TMP_PREFIX = ".tmp-"
 WORK_SUFFIX = ".work"
+WORK_KEEP = "segment-*"  # a failed run's work folder is kept only where it holds such a finished file
 
 
 def default_root(cache_dir: Path | None = None) -> Path:

@@ -19,7 +19,8 @@ from pathlib import Path
 import netCDF4
 import xarray as xr
 
-from crowdflow.flow.gridding import GridParams, grid_flow, segment_frames
+from crowdflow.flow import gridding
+from crowdflow.flow.gridding import GridParams, segment_frames
 from crowdflow.io import names as N
 from crowdflow.io.flowfile import open_flow
 
@@ -27,18 +28,21 @@ PLAN_FILE = "grid-segments.json"
 
 
 def _segment_path(work: Path, i: int) -> Path:
-    return Path(work) / f"fields-{i:06d}.nc"
+    return Path(work) / f"segment-{i:06d}.nc"
 
 
-def grid_segment(flow_path: Path, p: GridParams, i: int, out: Path, *, png_mask: Path | None = None) -> dict | None:
-    """Segment i of a flow.h5 gridded into the fields file `out`; None where there is no segment i."""
+def grid_segment(flow_path: Path, p: GridParams, i: int, out: Path, *, png_mask: Path | None = None,
+                 grid_fn=None) -> dict | None:
+    """Segment i of a flow.h5 gridded into the fields file `out`; None where there is no segment i.
+
+    grid_fn: the gridding function (default crowdflow.flow.gridding.grid_flow)."""
     with open_flow(flow_path) as flow:
         f, n = segment_frames(flow, p), flow.n
     if i * f >= n:
         return None
     tmp = Path(out).with_name(f".tmp-{os.getpid()}-{Path(out).name}")
     try:
-        info = grid_flow(flow_path, tmp, p, png_mask=png_mask, show_progress=False,
+        info = (grid_fn or gridding.grid_flow)(flow_path, tmp, p, png_mask=png_mask, show_progress=False,
                          frames=range(i * f, min(n, (i + 1) * f)))
         os.replace(tmp, out)
     finally:
@@ -76,7 +80,7 @@ def join_fields(parts: list[Path], out: Path, *, after_each=None) -> int:
 
 
 def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Path | None = None,
-                     png_mask: Path | None = None, report=None) -> dict:
+                     png_mask: Path | None = None, report=None, grid_fn=None) -> dict:
     """Grid a flow.h5 into fields.nc segment by segment, resuming from finished segments in work_dir.
 
     work_dir None: a temporary folder beside `out`, removed at the end.
@@ -103,7 +107,7 @@ def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Pat
         for i in range(count):
             if i in done:
                 continue
-            info = grid_segment(flow_path, p, i, _segment_path(work, i), png_mask=png_mask)
+            info = grid_segment(flow_path, p, i, _segment_path(work, i), png_mask=png_mask, grid_fn=grid_fn)
             missing.extend(info["missing_frames"])
             nx, ny = info["nx"], info["ny"]
         parts = [_segment_path(work, i) for i in range(count)]

@@ -15,7 +15,7 @@ from crowdflow.cache.stage import FileInput, Stage, StageContext
 from crowdflow.errors import BadInput
 from crowdflow.flow.extract import FLOW_FILE
 from crowdflow.flow.grid_segments import grid_in_segments
-from crowdflow.flow.gridding import FIELDS_FILE, GridParams, plan_grid
+from crowdflow.flow.gridding import FIELDS_FILE, GridParams, grid_flow, plan_grid
 from crowdflow.io.flowfile import open_flow
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
 
@@ -27,7 +27,8 @@ def _compute(ctx: StageContext) -> dict:
     if params.get("roi") is not None:
         params["roi"] = tuple(params["roi"])
     return grid_in_segments(as_path(ctx.inputs["flow"], FLOW_FILE), ctx.output(FIELDS_FILE), GridParams(**params),
-                            png_mask=ctx.inputs.get("mask_png"), work_dir=ctx.work_dir, report=ctx.report)
+                            png_mask=ctx.inputs.get("mask_png"), work_dir=ctx.work_dir, report=ctx.report,
+                            grid_fn=grid_flow)
 
 
 def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
