@@ -175,6 +175,7 @@ def bench_overhead(opts: ExtractBenchOptions, report=None) -> list[dict[str, Any
     duration = 1.0 if opts.quick else 4.0
     rows = []
     with tempfile.TemporaryDirectory(prefix="crowdflow-bench-") as tmp:
+        compute_flow(video, Path(tmp) / "warm.h5", ExtractParams(mask="none", duration=SHORT), show_progress=False)
         for method, preset in QUICK_OVERHEAD if opts.quick else OVERHEAD_METHODS:
             codecs = OVERHEAD_CODECS[:1] if opts.quick else OVERHEAD_CODECS
             bare, bare_cpu, stage, cpu, size = float("inf"), float("inf"), {c: float("inf") for c in codecs}, {}, {}

@@ -26,6 +26,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from crowdflow.durations import optional_duration, parse_duration
@@ -317,7 +318,14 @@ def _compute_flow(video: Path, out: Path, p: ExtractParams, work: Path, *, sourc
     if missing:
         raise BadInput(f"flow segment {missing[0]} of {Path(video).name} is missing after the run",
                        "run extract again (finished segments are kept)")
-    n_pairs = join_flow_files(parts, out, after_each=lambda q: q.unlink(), drop_attrs=(ATTR_SEGMENT, ATTR_SEGMENT_PAIRS))
+    if len(parts) == 1:  # one segment is the whole flow.h5: no copy
+        with h5py.File(parts[0], "r+") as f:
+            n_pairs = int(f.attrs[ATTR_SEGMENT_PAIRS])
+            del f.attrs[ATTR_SEGMENT], f.attrs[ATTR_SEGMENT_PAIRS]
+        os.replace(parts[0], out)
+    else:
+        n_pairs = join_flow_files(parts, out, after_each=lambda q: q.unlink(),
+                                  drop_attrs=(ATTR_SEGMENT, ATTR_SEGMENT_PAIRS))
     return {"pairs": n_pairs, "frames": stream.n_frames, "fps": info.fps, "width": info.width,
             "height": info.height, "segments": last + 1, "resumed_segments": len(done),
             "timestamps": "container" if stream.frames.timestamps_ok else "nominal fps"}
