@@ -172,7 +172,10 @@ def test_killed_mid_stage_leaves_nothing_valid(tmp_path):
     cmd = [sys.executable, "-m", "crowdflow.cli.main", "extract", str(video), "--finest-scale", "0"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 60
-    while time.time() < deadline and not list(cache.glob("extract/*/.tmp-*/flow.h5")):
+    def writing():  # the flow being written: a segment in the key's work folder (or flow.h5 in .tmp-)
+        return list(cache.glob("extract/*/*.work/.tmp-*segment-*.h5")) + list(cache.glob("extract/*/.tmp-*/flow.h5"))
+
+    while time.time() < deadline and not writing():
         time.sleep(0.05)
     time.sleep(0.3)
     proc.send_signal(signal.SIGKILL)

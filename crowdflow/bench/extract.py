@@ -197,7 +197,7 @@ def bench_overhead(opts: ExtractBenchOptions, report=None) -> list[dict[str, Any
                     stage[codec], cpu[codec] = min(stage[codec], w), min(cpu.get(codec, float("inf")), c)
             label = method if method == "farneback" else f"dis {preset}"
             for codec in codecs:
-                rows.append({"group": "extract", "scene": f"{video.name} against bare OpenCV",
+                rows.append({"group": "extract-overhead", "scene": f"{video.name} against bare OpenCV",
                              "name": f"{label} + {codec} ({stage[codec] * 1e3:.1f} vs {bare * 1e3:.1f} ms)",
                              "config": {"method": method, "preset": preset, "codec": codec, "pairs": info["pairs"],
                                         "bare_s": bare, "kb_per_pair": size[codec] / 1e3,

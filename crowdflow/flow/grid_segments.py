@@ -16,7 +16,6 @@ import shutil
 import tempfile
 from pathlib import Path
 
-import netCDF4
 import xarray as xr
 
 from crowdflow.flow import gridding
@@ -56,6 +55,8 @@ def join_fields(parts: list[Path], out: Path, *, after_each=None) -> int:
     The first part is rewritten with an unlimited time axis, then every later part's time-
     dependent variables are appended as stored (no mask or scale applied, so values are exact).
     """
+    import netCDF4  # after h5py and hdf5plugin (crowdflow.io)
+
     parts = [Path(p) for p in parts]
     with xr.open_dataset(parts[0]) as first:
         ds = first.load()
@@ -123,6 +124,8 @@ def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Pat
 
 
 def _segment_ok(path: Path) -> bool:
+    import netCDF4
+
     if not path.is_file():
         return False
     try:
