@@ -269,3 +269,14 @@ def test_a_failed_segmented_grid_resumes_and_gives_the_same_fields(tmp_path, mon
         assert a.sizes == b.sizes
         for name in ("u", "v", "mass", "occupancy", "time", "frame"):
             assert a[name].values.tobytes() == b[name].values.tobytes(), name
+
+
+def test_writing_works_with_the_plugin_path_set_as_the_readme_says(tmp_path):
+    import sys
+
+    env = {**os.environ, "HDF5_PLUGIN_PATH": plugin_path()}
+    code = ("import numpy as np; from crowdflow.io.flowfile import write_flow, open_flow; "
+            "write_flow('x.h5', np.ones((2, 8, 8, 2), np.float32), time=[0, 0.1], fps=10); "
+            "f = open_flow('x.h5'); assert f.read(1).sum() == 128")
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

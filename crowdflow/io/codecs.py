@@ -11,8 +11,8 @@ for the portable gzip file must not be handed a Blosc one) and in flow.h5's `cod
   and other HDF5 tools with `HDF5_PLUGIN_PATH=$(python -c "import hdf5plugin; print(hdf5plugin.PLUGIN_PATH)")`.
 - `none`: raw chunks, any HDF5 reader, 3-4x the size of gzip.
 
-Measured with `crowdflow bench extract` (see README "Speed"): gzip costs 20-30 ms of CPU per
-768 x 576 frame, Blosc-LZ4 5-7 ms, none about 1 ms (plus 5 ms for the float16 cast of every codec).
+Measured with `crowdflow bench extract` (rows `extract-overhead`, vtest.avi 768 x 576, DIS fast, CPU of
+all threads per pair): the stage with none 16.2 ms, Blosc-LZ4 18.0 ms, gzip 25.3 ms, bare OpenCV 11.7 ms.
 """
 
 from __future__ import annotations
