@@ -33,6 +33,8 @@ ENV_CACHE = "CROWDFLOW_CACHE"
 DEFAULT_ROOT = Path(".crowdflow") / "cache"
 _TMP_PREFIX = ".tmp-"
 REMOTE_STALE_S = 6 * 3600.0  # another host's temporary folder untouched this long is left by a dead run
+WORK_SUFFIX = ".work"
+WORK_KEEP = "segment-*"  # a failed run's work folder is kept only where it holds such a finished file
 
 
 @functools.cache
@@ -188,6 +190,12 @@ class Store:
                 path.parent.rmdir()  # only where empty: a failed run leaves no folder either
             fcntl.flock(fh, fcntl.LOCK_UN)
             fh.close()
+
+    def work_path(self, stage: str, key: str) -> Path:
+        """`<key>.work/` beside the entry: a stage's partial results that outlive a killed run
+        (not swept like temporaries, never an entry: it holds no manifest); created by the stage."""
+        path = self.entry_path(stage, key)
+        return path.with_name(f"{key}{WORK_SUFFIX}")
 
     def tempdir(self, stage: str, key: str) -> Path:
         """A fresh temporary folder next to the entry's destination, named with this process id."""

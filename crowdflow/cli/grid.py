@@ -38,6 +38,8 @@ def grid(
     mask: Annotated[str, typer.Option(help="Crowd mask: background (estimated by extract), none (every "
                                            "pixel, the paper's way) or a PNG file (white = crowd).")] = "background",
     allow_missing: Annotated[bool, typer.Option(help="Grid frames with NaN flow as missing frames.")] = False,
+    segment: Annotated[str, typer.Option(help="Video per segment, e.g. 60s: memory holds one segment, a killed "
+                                              "run resumes after the last finished one.")] = "60s",
     force: Force = False,
     cache_dir: CacheDir = None,
 ) -> None:
@@ -53,7 +55,7 @@ def grid(
         png, mode = Path(mask), "png"
     metric = calibration is not None or px_per_m is not None
     params = stage.Params(dx=dx if dx is not None else (0.5 if metric else 20.0), roi=parse_roi(roi), mask=mode,
-                          allow_missing=allow_missing, px_per_m=px_per_m)
+                          allow_missing=allow_missing, px_per_m=px_per_m, segment=segment)
     run(stage.SPEC, {"flow": flow, "mask_png": png, "calibration": calibration, "scene": scene}, params, store=default_store(cache_dir), force=force,
         out=output, report=say)
 

@@ -5,10 +5,15 @@ milliseconds from a file the user writes by hand, and what it changes is where t
 deposited. Given as an input file (a points CSV or a calibration JSON, crowdflow.io.calibration),
 its content is in grid's cache key like the flow's; a top-down scale is the parameter `px_per_m`.
 An optional scene (WKT lines in metres) bounds the ground region and gives the maps their walls.
+
+Gridded in segments (crowdflow.flow.grid_segments): memory is one segment's fields whatever the
+video's length, and a killed run resumes from the key's work folder. The segment length is not
+in the key: the fields are the same.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -16,6 +21,7 @@ from typing import Any
 from crowdflow.cache.stage import FileInput, Stage, StageContext
 from crowdflow.errors import BadInput
 from crowdflow.flow.extract import FLOW_FILE
+from crowdflow.flow.grid_segments import grid_in_segments
 from crowdflow.flow.gridding import FIELDS_FILE, GridParams, grid_flow, plan_grid
 from crowdflow.io.calibration import Calibration, read_calibration
 from crowdflow.io.flowfile import open_flow
@@ -30,8 +36,9 @@ def _compute(ctx: StageContext) -> dict:
         params["roi"] = tuple(params["roi"])
     cal = read_calibration(ctx.inputs["calibration"]) if "calibration" in ctx.inputs else None
     scene = Path(ctx.inputs["scene"]).read_text() if "scene" in ctx.inputs else None
-    return grid_flow(as_path(ctx.inputs["flow"], FLOW_FILE), ctx.output(FIELDS_FILE), GridParams(**params),
-                     png_mask=ctx.inputs.get("mask_png"), calibration=cal, scene_wkt=scene)
+    return grid_in_segments(as_path(ctx.inputs["flow"], FLOW_FILE), ctx.output(FIELDS_FILE), GridParams(**params),
+                            png_mask=ctx.inputs.get("mask_png"), work_dir=ctx.work_dir, report=ctx.report,
+                            grid_fn=functools.partial(grid_flow, calibration=cal, scene_wkt=scene))
 
 
 MAX_DX_M = 5.0  # a cell size of metres above this was meant in px
@@ -82,7 +89,8 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
     return Prepared(inputs=cache_inputs, params=asdict(params), label=label)
 
 
-SPEC = StageSpec(stage=Stage(name="grid", version=1, fn=_compute, outputs=(FIELDS_FILE,)), params=GridParams,
+SPEC = StageSpec(stage=Stage(name="grid", version=1, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",)),
+                 params=GridParams,
                  slots=(Slot("flow", upstream=("extract",),
                              hint="run `crowdflow extract VIDEO` first, or pass FLOW"),
                         Slot("mask_png", required=False), Slot("calibration", required=False),
