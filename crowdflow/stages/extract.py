@@ -23,16 +23,11 @@ VIDEO_FILE = "video.mp4"  # what synth renders
 
 def _compute(ctx: StageContext) -> dict:
     t = read_transform(ctx.inputs["world_to_px"]) if "world_to_px" in ctx.inputs else None
-<<<<<<< HEAD
     summary = compute_flow(ctx.inputs["video"], ctx.output(FLOW_FILE), ExtractParams(**ctx.params),
-                           source_sha=ctx.keys["video"], world_to_px=t)
+                           source_sha=ctx.keys["video"], world_to_px=t, work_dir=ctx.work_dir, report=ctx.report)
     if ctx.report is not None:
         ctx.report(f"{'extract':<9}mask      {summary['mask']}")
     return summary
-=======
-    return compute_flow(ctx.inputs["video"], ctx.output(FLOW_FILE), ExtractParams(**ctx.params),
-                        source_sha=ctx.keys["video"], world_to_px=t, work_dir=ctx.work_dir, report=ctx.report)
->>>>>>> segments
 
 
 def _prepare(inputs: dict[str, Any], params: ExtractParams) -> Prepared:
