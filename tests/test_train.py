@@ -266,9 +266,9 @@ def test_the_goal_relaxation_is_learned_and_old_checkpoints_keep_its_fixed_value
     with torch.no_grad():
         fresh.log_goal_rate.fill_(0.0)
     load_weights(fresh, old)
-    assert float(fresh.log_goal_rate) == 0.0  # missing: left as the module has it (built with the fixed rate)
+    assert float(fresh.log_goal_rate.detach()) == 0.0  # missing: left as the module has it (built with the fixed rate)
     load_weights(fresh, crowd.state_dict())
-    assert float(fresh.log_goal_rate) == pytest.approx(math.log(GOAL_WEIGHT / GOAL_TAU))
+    assert float(fresh.log_goal_rate.detach()) == pytest.approx(math.log(GOAL_WEIGHT / GOAL_TAU))
     broken = dict(old)
     broken.pop(next(iter(broken)))
     with pytest.raises(BadInput, match="do not fit its variant"):
