@@ -77,3 +77,15 @@ def test_extract_records_the_mask_used(tmp_path: Path, mask: str):
     with h5py.File(tmp_path / "f.h5") as f:
         assert f.attrs[N.H5_ATTR_MASK_METHOD] == info["mask"] and info["mask"].startswith(mask)
         assert f[N.H5_MASK].shape[0] == info["pairs"]
+
+
+def test_background_samples_spread_over_the_window_after_a_late_start(tmp_path):
+    """A window that starts half-way still gets its n samples (spaced over the frames left, not the whole video)."""
+    from crowdflow.flow.video import probe, sample_frames
+    from tests.conftest import write_translation_video
+
+    path = tmp_path / "v.avi"
+    write_translation_video(path, n=60, h=32, w=48, fps=10.0)
+    info = probe(path)
+    assert len(sample_frames(info, n=10)) == 10
+    assert len(sample_frames(info, n=10, start=3.0)) == 10

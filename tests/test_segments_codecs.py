@@ -243,7 +243,8 @@ def test_a_failed_segmented_grid_resumes_and_gives_the_same_fields(tmp_path, mon
 
     flow = (np.random.default_rng(4).normal(size=(40, 40, 60, 2))).astype(np.float32)
     path = tmp_path / "flow.h5"
-    write_flow(path, flow, time=np.arange(40) / 10, fps=10, mask=flow[..., 0] > 0)
+    times = np.arange(40) / 10 + 1 / 7  # times a trip through datetimes would round
+    write_flow(path, flow, time=times, fps=10, mask=flow[..., 0] > 0)
     store = Store(tmp_path / "cache")
     params = grid_stage.Params(dx=8, segment=1.6)  # 16 pairs per segment: 3 segments
     calls: list[range] = []
@@ -265,7 +266,8 @@ def test_a_failed_segmented_grid_resumes_and_gives_the_same_fields(tmp_path, mon
     assert [(r.start, r.stop) for r in calls] == [(32, 40)]  # only the unfinished segment
     assert res.entry.manifest["meta"]["resumed_segments"] == 2
     grid_flow(path, tmp_path / "whole.nc", GridParams(dx=8), show_progress=False)
-    with xr.open_dataset(res.primary) as a, xr.open_dataset(tmp_path / "whole.nc") as b:
+    with xr.open_dataset(res.primary, decode_times=False) as a, \
+            xr.open_dataset(tmp_path / "whole.nc", decode_times=False) as b:  # the times as stored
         assert a.sizes == b.sizes
         for name in ("u", "v", "mass", "occupancy", "time", "frame"):
             assert a[name].values.tobytes() == b[name].values.tobytes(), name

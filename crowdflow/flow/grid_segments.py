@@ -58,8 +58,8 @@ def join_fields(parts: list[Path], out: Path, *, after_each=None) -> int:
     import netCDF4  # after h5py and hdf5plugin (crowdflow.io)
 
     parts = [Path(p) for p in parts]
-    with xr.open_dataset(parts[0]) as first:
-        ds = first.load()
+    with xr.open_dataset(parts[0], decode_times=False, decode_timedelta=False) as first:
+        ds = first.load()  # time as stored (seconds since the CF epoch): no round trip through dates
     enc = {name: {"zlib": True, "complevel": 1} for name in ds.data_vars}
     ds.to_netcdf(out, engine="netcdf4", encoding=enc, unlimited_dims=[N.DIM_TIME])
     if after_each is not None:

@@ -150,7 +150,8 @@ def sample_frames(info: VideoInfo, *, n: int, start: float = 0.0, duration: floa
     Only n frames are kept at a time; used for the background estimate.
     """
     if info.n_frames > 0 and info.fps > 0:
-        total = info.n_frames if duration is None else min(info.n_frames, int(np.ceil(duration * info.fps)) + 1)
+        left = max(0, info.n_frames - int(round(start * info.fps)))  # frames from `start` to the end
+        total = left if duration is None else min(left, int(np.ceil(duration * info.fps)) + 1)
     else:
         total = 0
     every = max(1, total // n) if total else 1

@@ -191,7 +191,8 @@ def start_people(model: CrowdMPM, s: FieldSeries, scene: Scene, index: int, *, o
     return estimate_state(model, s.fields, scene, end_frame=index, k=a.k, gain=a.gain,
                           final_iterations=a.final_iterations, fill=a.fill, radius=opts.radius,
                           threshold=opts.sample_threshold, seed=seed,
-                          ref_mass=s.ref_mass, velocity=s.velocity, valid=s.valid.numpy())
+                          ref_mass=s.ref_mass, velocity=s.velocity, valid=s.valid.numpy(),
+                          settle_iterations=a.settle)
 
 
 def model_device(model: CrowdMPM) -> torch.device:
