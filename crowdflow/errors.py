@@ -12,12 +12,15 @@ class CrowdflowError(Exception):
         message: what is wrong, naming the file, option or value.
         hint: what to do about it (optional).
         exit_code: 2 for bad input (the default), 1 for a failure while computing.
+        keep_work: a rerun can go on from the stage's finished segments (a full disk, a lost
+            segment): the cache keeps its work folder instead of dropping it with the error.
     """
 
-    def __init__(self, message: str, hint: str | None = None, *, exit_code: int = 2) -> None:
+    def __init__(self, message: str, hint: str | None = None, *, exit_code: int = 2, keep_work: bool = False) -> None:
         self.message = message
         self.hint = hint
         self.exit_code = exit_code
+        self.keep_work = keep_work
         super().__init__(self.line())
 
     def line(self) -> str:

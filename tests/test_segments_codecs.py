@@ -282,3 +282,25 @@ def test_writing_works_with_the_plugin_path_set_as_the_readme_says(tmp_path):
             "f = open_flow('x.h5'); assert f.read(1).sum() == 128")
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def test_a_resumed_extract_refused_for_space_keeps_its_finished_segments(tmp_path, translation_video, monkeypatch):
+    """The disk check of a rerun says to free space and run again: the segments already done stay for it."""
+    video, _ = translation_video
+    store = Store(tmp_path / "cache")
+    kw = dict(segment=0.12, mask="none")
+    failing = _CountingFlow(fail_at=8)
+    monkeypatch.setattr(FlowMethod, "build", lambda self: failing(self))
+    with pytest.raises(RuntimeError):
+        _stage(video, store, **kw)
+    work = list((tmp_path / "cache" / "extract").glob("*/*.work"))
+    assert len(work) == 1 and len(list(work[0].glob("segment-*.h5"))) == 2
+    monkeypatch.setattr(fs.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9 - 5000, 5000))
+    with pytest.raises(BadInput, match="no space left on device"):
+        _stage(video, store, **kw)
+    assert len(list(work[0].glob("segment-*.h5"))) == 2 and store.entries("extract") == []
+    monkeypatch.undo()
+    resumed = _CountingFlow()
+    monkeypatch.setattr(FlowMethod, "build", lambda self: resumed(self))
+    res = _stage(video, store, **kw)
+    assert resumed.calls == 10 - 6 and res.entry.manifest["meta"]["resumed_segments"] == 2

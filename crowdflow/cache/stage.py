@@ -364,8 +364,10 @@ def run_stage(
             except BaseException as exc:
                 full = not isinstance(exc, CrowdflowError) and isinstance(exc, Exception) and disk_full(tmp)
                 shutil.rmtree(tmp, ignore_errors=True)
-                # a bad input fails again, so its partial work is no use; else only finished segments are kept
-                if full or isinstance(exc, CrowdflowError) or not any(work.glob(WORK_KEEP)):
+                # a bad input fails again, so its partial work is no use (unless it says a rerun goes on
+                # from it); else only finished segments are kept
+                dropped = isinstance(exc, CrowdflowError) and not exc.keep_work
+                if full or dropped or not any(work.glob(WORK_KEEP)):
                     shutil.rmtree(work, ignore_errors=True)
                 if full:  # libraries (netCDF4, torch) often lose the errno of a full disk
                     raise BadInput(f"{stage.name}: no space left on device writing into the cache {store.root}",

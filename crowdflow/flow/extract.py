@@ -320,7 +320,7 @@ def _compute_flow(video: Path, out: Path, p: ExtractParams, work: Path, *, sourc
     missing = [i for i, q in enumerate(parts) if not q.is_file()]
     if missing:
         raise BadInput(f"flow segment {missing[0]} of {Path(video).name} is missing after the run",
-                       "run extract again (finished segments are kept)")
+                       "run extract again (finished segments are kept)", keep_work=True)
     if len(parts) == 1:  # one segment is the whole flow.h5: no copy
         with h5py.File(parts[0], "r+") as f:
             n_pairs = int(f.attrs[ATTR_SEGMENT_PAIRS])

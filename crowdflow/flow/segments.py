@@ -147,7 +147,7 @@ def check_space(folder: Path, need: float, *, what: str) -> None:
         raise BadInput(f"no space left on device for {what}: it needs about {_gb(need)} in {p}, "
                        f"which has {_gb(free)} free",
                        "free space, pass --cache-dir on a larger disk, or extract less "
-                       "(--duration, --every 2, --scale 0.5, --codec blosc-zstd)")
+                       "(--duration, --every 2, --scale 0.5, --codec blosc-zstd)", keep_work=True)
 
 
 def _gb(n: float) -> str:
