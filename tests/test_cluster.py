@@ -30,29 +30,9 @@ def _pipeline(folder: Path, k: int, *, video: Path | None = None) -> Path:
 
 
 def _outputs(store: Store) -> dict[str, bytes]:
-    """Every artifact file of a cache by `<stage>/<key>/<name>` (the manifests aside); a flow.h5 by its
-    datasets and attributes (its HDF5 layout differs in a few header bytes between runs; see the note
-    in `_h5_content`)."""
-    return {f"{e.stage}/{e.key}/{f.name}": _h5_content(f) if f.suffix == ".h5" else f.read_bytes()
-            for e in store.entries() for f in e.path.iterdir() if f.name != "manifest.json"}
-
-
-def _h5_content(path) -> bytes:
-    """Every dataset's bytes and every attribute of an HDF5 file, in name order.
-
-    Two extract runs of one video write equal datasets and attributes, but the file's bytes can
-    differ (a few object-header bytes at 80-byte spacing; the cause is not pinned down), so the
-    cluster's flow.h5 is compared by content."""
-    import h5py
-
-    out = []
-    with h5py.File(path, "r") as f:
-        for k in sorted(f.attrs):
-            out.append(f"{k}={f.attrs[k]!r}".encode())
-        for name in sorted(f):
-            out += [name.encode(), f[name][()].tobytes()]
-            out += [f"{k}={f[name].attrs[k]!r}".encode() for k in sorted(f[name].attrs)]
-    return b"\0".join(out)
+    """Every artifact file of a cache by `<stage>/<key>/<name>` (the manifests aside)."""
+    return {f"{e.stage}/{e.key}/{f.name}": f.read_bytes() for e in store.entries()
+            for f in e.path.iterdir() if f.name != "manifest.json"}
 
 
 @pytest.fixture(scope="module")

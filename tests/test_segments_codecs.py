@@ -304,3 +304,31 @@ def test_a_resumed_extract_refused_for_space_keeps_its_finished_segments(tmp_pat
     monkeypatch.setattr(FlowMethod, "build", lambda self: resumed(self))
     res = _stage(video, store, **kw)
     assert resumed.calls == 10 - 6 and res.entry.manifest["meta"]["resumed_segments"] == 2
+
+
+@pytest.mark.parametrize("codec", ["blosc-lz4", "gzip"])
+def test_flow_files_are_the_same_bytes_however_the_writer_thread_lags(tmp_path, codec):
+    """The writer thread may run behind the pairs appended (a slow mask): the file's bytes must not
+    depend on it (a cluster's flow.h5 is compared byte for byte with a local run's)."""
+    import time
+
+    from crowdflow.io.flowfile import FlowWriter
+
+    rng = np.random.default_rng(1)
+    flows = rng.normal(size=(6, 24, 32, 2)).astype(np.float32)
+
+    def write(path, delay):
+        def mask_of(f):
+            def slow():
+                time.sleep(delay)
+                return (f[..., 0] > 0).astype(np.uint8)
+            return slow
+
+        w = FlowWriter(path, height=24, width=32, fps=10.0, method="farneback", params={}, source_sha="",
+                       source_name="v.avi", with_mask=True, codec=codec)
+        for i, f in enumerate(flows):
+            w.append(f, time=i / 10, frame=i, dt=0.1, mask=mask_of(f))
+        w.close(attrs={"segment_pairs": len(flows)})
+        return path.read_bytes()
+
+    assert write(tmp_path / "fast.h5", 0.0) == write(tmp_path / "slow.h5", 0.05)

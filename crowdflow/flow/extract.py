@@ -191,8 +191,7 @@ class _SegmentWriter:
         self.n += 1
 
     def finish(self) -> Path:
-        self.writer.f.attrs[ATTR_SEGMENT_PAIRS] = self.n
-        self.writer.close()
+        self.writer.close(attrs={ATTR_SEGMENT_PAIRS: self.n})  # written once the writer thread is done
         os.replace(self.tmp, self.path)
         return self.path
 

@@ -118,6 +118,11 @@ class FlowWriter:
                 i, flow, mask = item
                 if callable(mask):  # a deferred mask, computed here off the main thread
                     mask = mask()
+                # every HDF5 call of the pairs in this one thread, in one order: where the chunks and
+                # their index land in the file does not depend on how the two threads interleave
+                self.flow.resize(i + 1, axis=0)
+                if self.mask is not None:
+                    self.mask.resize(i + 1, axis=0)
                 self.codec.write(self.flow, i, quantize_flow(flow))
                 if mask is not None and self.mask is not None:
                     self.codec.write(self.mask, i, mask.astype(np.uint8))
@@ -133,21 +138,22 @@ class FlowWriter:
         if self._error is not None:
             raise self._error
         i = len(self.times)
-        self.flow.resize(i + 1, axis=0)
-        if self.mask is not None:
-            self.mask.resize(i + 1, axis=0)
         self.times.append(float(time))
         self.frames.append(int(frame))
         self.dts.append(float(dt))
         self._q.put((i, flow, mask))
 
-    def close(self) -> None:
+    def close(self, attrs: dict[str, Any] | None = None) -> None:
+        """Finish the file: the pairs written, then `attrs` (file attributes known only now) and the
+        time, frame and dt arrays, all after the writer thread is done (the same bytes every run)."""
         if self._thread.is_alive():
             self._q.put(None)
             self._thread.join()
         try:
             if self._error is not None:
                 raise self._error
+            for k, v in (attrs or {}).items():
+                self.f.attrs[k] = v
             t = self.f.create_dataset(N.H5_TIME, data=np.asarray(self.times, dtype="f8"))
             t.attrs[N.H5_ATTR_UNITS] = "s"
             self.f.create_dataset(N.H5_FRAME, data=np.asarray(self.frames, dtype="i8"))
