@@ -39,14 +39,17 @@ N_OUT = 10
 class SimVPConfig:
     """Attributes:
         channels: feature channels per frame (C); hidden: translator channels (H).
-        epochs: most passes over the training windows; max_seconds: wall-clock budget for fit.
+        epochs: passes over the training windows (a fixed amount of work, so a fit is the same on a
+            busy machine as on a quiet one: at 60 s of wall clock the fit used to stop after 21 of 40
+            epochs on the demo, and fewer under load); max_seconds: a guard against runaway fits only
+            (the log says when it stopped a fit).
         lr: Adam learning rate; batch: windows per step; seed: initialisation and shuffling.
     """
 
     channels: int = 16
     hidden: int = 64
-    epochs: int = 40
-    max_seconds: float = 60.0
+    epochs: int = 20
+    max_seconds: float = 900.0
     lr: float = 2e-3
     batch: int = 16
     seed: int = 0
@@ -177,7 +180,7 @@ class SimVP:
         net.eval()
         self.net = net
         self.log = {"epochs": epochs, "val_loss": best, "seconds": time.perf_counter() - t0,
-                    "windows": int(len(i_tr))}
+                    "windows": int(len(i_tr)), "stopped_by_time": epochs < cfg.epochs}
 
     def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
                 seed: int = 0) -> np.ndarray:
