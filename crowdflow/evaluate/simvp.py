@@ -48,7 +48,7 @@ class SimVPConfig:
 
     channels: int = 16
     hidden: int = 64
-    epochs: int = 20
+    epochs: int = 40
     max_seconds: float = 900.0
     lr: float = 2e-3
     batch: int = 16
