@@ -25,7 +25,7 @@ from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.evaluate.metrics import velocity_of
-from crowdflow.evaluate.predictor import check_start, repeat_starts, repeat_trials, torch_threads
+from crowdflow.evaluate.predictor import check_start, check_starts, repeat_starts, repeat_trials, torch_threads
 from crowdflow.evaluate.predictor import Predictor
 
 
@@ -48,9 +48,8 @@ class Persistence:
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                        trials: int = 1, seed: int = 0) -> np.ndarray:
         """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
-        for s in starts:
-            check_start(fields, int(s), self.n_input_frames, self.name)
-        last = velocity_of(fields, np.asarray(starts)).astype(np.float32)  # [S, ny, nx, 2]
+        starts = check_starts(fields, starts, self.n_input_frames, self.name)
+        last = velocity_of(fields, starts).astype(np.float32)  # [S, ny, nx, 2]
         return repeat_starts(np.broadcast_to(last[:, None], (len(starts), times.shape[1], *last.shape[1:])), trials)
 
 
@@ -73,9 +72,7 @@ class ConstantAcceleration:
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                        trials: int = 1, seed: int = 0) -> np.ndarray:
         """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
-        starts = np.asarray(starts)
-        for s in starts:
-            check_start(fields, int(s), self.n_input_frames, self.name)
+        starts = check_starts(fields, starts, self.n_input_frames, self.name)
         t = fields[N.DIM_TIME].values
         gap = (t[starts] - t[starts - 1]).astype(np.float64)
         if not (gap > 0).all():
@@ -164,9 +161,8 @@ class DampedPersistence:
         """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
         if self.fps is None:
             raise BadInput("damped was not fitted", "call fit(train, val) first")
-        for s in starts:
-            check_start(fields, int(s), self.n_input_frames, self.name)
-        last = velocity_of(fields, np.asarray(starts))  # [S, ny, nx, 2]
+        starts = check_starts(fields, starts, self.n_input_frames, self.name)
+        last = velocity_of(fields, starts)  # [S, ny, nx, 2]
         phi = self._factors(times)  # [S, T]
         return repeat_starts(phi[:, :, None, None, None] * last[:, None], trials)
 
@@ -352,9 +348,7 @@ class Fluid:
         """`predict` from every start (start s seeded seed + s) in batched engine calls: [S, trials, T, ny, nx, 2]."""
         if self.checkpoint is None:
             raise BadInput("fluid was not fitted", "call fit(train, val) first")
-        for s in starts:
-            check_start(fields, int(s), self.n_input_frames, self.name)
-        starts = np.asarray(starts, dtype=int)
+        starts = check_starts(fields, starts, self.n_input_frames, self.name)
         return repeat_starts(self._rollouts(self.checkpoint, fields, starts, times, seed + starts)[0], trials)
 
     def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:

@@ -79,6 +79,14 @@ def check_start(fields: xr.Dataset, start: int, n_input_frames: int, name: str) 
                        f"start at frame {n_input_frames - 1} or later")
 
 
+def check_starts(fields: xr.Dataset, starts, n_input_frames: int, name: str) -> np.ndarray:
+    """`check_start` for every start of a batch; returns the starts as an int array [S]."""
+    starts = np.asarray(starts, dtype=int).reshape(-1)
+    for s in starts:
+        check_start(fields, int(s), n_input_frames, name)
+    return starts
+
+
 def repeat_trials(pred: np.ndarray, trials: int) -> np.ndarray:
     """[T, ny, nx, 2] -> [trials, T, ny, nx, 2] float32 (deterministic predictors)."""
     return np.broadcast_to(pred.astype(np.float32), (max(1, trials), *pred.shape)).copy()

@@ -194,13 +194,11 @@ class SimVP:
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                        trials: int = 1, seed: int = 0) -> np.ndarray:
         """`predict` from every start in one forward pass per N_OUT frames: -> [S, trials, T, ny, nx, 2]."""
-        from crowdflow.evaluate.predictor import repeat_starts
-        from crowdflow.evaluate.predictor import check_start
+        from crowdflow.evaluate.predictor import check_starts, repeat_starts
 
         self._check(fields)
-        for s in starts:
-            check_start(fields, int(s), N_IN, self.name)
-        return repeat_starts(self._roll(fields, np.asarray(starts), np.asarray(times)), trials)
+        starts = check_starts(fields, starts, N_IN, self.name)
+        return repeat_starts(self._roll(fields, starts, np.asarray(times)), trials)
 
     def _check(self, fields: xr.Dataset) -> None:
         if self.net is None:
