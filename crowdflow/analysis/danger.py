@@ -62,27 +62,24 @@ def parse_thresholds(value: str | float | Sequence[float] | None, *, option: str
         parts = [p.strip() for p in value.split(",")]
     else:
         parts = list(value)
-    out = []
-    for p in parts:
-        try:
-            x = float(p)
-        except (TypeError, ValueError):
-            x = math.nan
-        if not (math.isfinite(x) and x > 0):
-            raise BadInput(f"{option} {p!r} must be a positive number of persons per m^2",
-                           f"e.g. {option} 5,6" + (" (or none)" if allow_none else ""))
-        out.append(x)
-    return tuple(sorted(set(out)))
+    hint = f"e.g. {option} 5,6" + (" (or none)" if allow_none else "")
+    out = {_positive(p, f"{option} {p!r} must be a positive number of persons per m^2", hint) for p in parts}
+    return tuple(sorted(out))
 
 
 def check_pressure_threshold(value: float) -> float:
+    return _positive(value, f"--danger-pressure {value!r} must be a positive crowd pressure in s-2",
+                     f"e.g. --danger-pressure {DANGER_PRESSURE:g} (Helbing et al. 2007)")
+
+
+def _positive(value: Any, message: str, hint: str) -> float:
+    """float(value), or BadInput(message, hint) unless it is a finite number > 0."""
     try:
         x = float(value)
     except (TypeError, ValueError):
         x = math.nan
     if not (math.isfinite(x) and x > 0):
-        raise BadInput(f"--danger-pressure {value!r} must be a positive crowd pressure in s-2",
-                       f"e.g. --danger-pressure {DANGER_PRESSURE:g} (Helbing et al. 2007)")
+        raise BadInput(message, hint)
     return x
 
 
