@@ -106,10 +106,11 @@ class _CountingFlow:
         return calc
 
 
-def test_a_failed_segmented_extract_resumes_and_gives_the_same_flow(tmp_path, translation_video, monkeypatch):
+@pytest.mark.parametrize("mask", ["median", "auto"])
+def test_a_failed_segmented_extract_resumes_and_gives_the_same_flow(tmp_path, translation_video, monkeypatch, mask):
     video, _ = translation_video  # 12 frames at 25 fps, stride 2: pairs j = 0..9
     store = Store(tmp_path / "cache")
-    kw = dict(segment=0.12, mask="median", codec="blosc-lz4")  # 3 frames per segment: 4 segments
+    kw = dict(segment=0.12, mask=mask, codec="blosc-lz4")  # 3 frames per segment: 4 segments
     failing = _CountingFlow(fail_at=8)  # pair j = 7, inside segment 2
     monkeypatch.setattr(FlowMethod, "build", lambda self: failing(self))
     with pytest.raises(RuntimeError, match="killed inside a segment"):
@@ -120,7 +121,11 @@ def test_a_failed_segmented_extract_resumes_and_gives_the_same_flow(tmp_path, tr
         "segment-000000.h5", "segment-000001.h5"]
     resumed = _CountingFlow()
     monkeypatch.setattr(FlowMethod, "build", lambda self: resumed(self))
+    sampled = []
+    real_sample = fx.sample_frames
+    monkeypatch.setattr(fx, "sample_frames", lambda *a, **k: sampled.append(1) or real_sample(*a, **k))
     res = _stage(video, store, **kw)
+    assert not sampled  # the resumed run masks with the mask its first run sampled, kept in the work folder
     assert resumed.calls == 10 - 6  # segments 0 and 1 (6 pairs) were not computed again
     assert res.entry.manifest["meta"]["resumed_segments"] == 2 and not work[0].exists()
     whole = tmp_path / "whole.h5"

@@ -31,10 +31,10 @@ import numpy as np
 
 from crowdflow.durations import optional_duration, parse_duration
 from crowdflow.errors import BadInput
-from crowdflow.flow.mask import MASK_METHODS, BackgroundMask, choose_mask
+from crowdflow.flow.mask import MASK_METHODS, SAMPLED_MASKS, choose_mask
 from crowdflow.flow.methods import FlowMethod
 from crowdflow.flow.segments import (ATTR_SEGMENT, ATTR_SEGMENT_PAIRS, SegmentPlan, check_space, expected_bytes,
-                                     load_background, open_work, save_background, segment_path, temporary_path)
+                                     load_mask, open_work, save_mask, segment_path, temporary_path)
 from crowdflow.flow.video import Frame, FrameStream, VideoInfo, probe, sample_frames
 from crowdflow.io import names as N
 from crowdflow.io.codecs import DEFAULT_CODEC, get_codec
@@ -149,17 +149,18 @@ class _Setup:
 def _setup(video: Path, p: ExtractParams, *, source_sha: str, world_to_px: WorldToPixel | None,
            work: Path | None) -> _Setup:
     info = probe(video)
-    mask_fn, mask_used = None, "none"
-    background = load_background(work) if p.mask == "median" else None
-    if background is not None:  # a resumed run: the background its finished segments were masked with
-        mask_fn, mask_used = BackgroundMask(background=background, threshold=p.mask_threshold), "median"
-    elif p.mask != "none":
+    saved = load_mask(work, threshold=p.mask_threshold) if p.mask in SAMPLED_MASKS else None
+    if saved is not None:  # a resumed run: the mask its finished segments were made with
+        mask_fn, mask_used = saved
+    elif p.mask == "none":
+        mask_fn, mask_used = None, "none"
+    else:
         frames = None
-        if p.mask in ("median", "auto"):
+        if p.mask in SAMPLED_MASKS:
             frames = sample_frames(info, n=BACKGROUND_SAMPLES, start=p.start, duration=p.duration, scale=p.scale)
         mask_fn, mask_used = choose_mask(p.mask, frames, threshold=p.mask_threshold)
-        if p.mask == "median" and isinstance(mask_fn, BackgroundMask) and work is not None:
-            save_background(work, mask_fn.background)
+        if work is not None:
+            save_mask(work, mask_fn, mask_used)
     params = {k: v for k, v in asdict(p).items() if k != "segment"}
     params = {**params, "flow": p.flow_method().params(), "pixel_size": 1.0 / p.scale}
     extra = {"pixel_size": 1.0 / p.scale, "stride": p.stride, N.H5_ATTR_MASK_METHOD: mask_used}
@@ -231,16 +232,17 @@ def _run_segments(s: _Setup, p: ExtractParams, plan: SegmentPlan, *, wanted: Cal
 
 
 def compute_segment(video: Path, p: ExtractParams, i: int, out: Path, *, source_sha: str = "",
-                    world_to_px: WorldToPixel | None = None, background: np.ndarray | None = None) -> Path | None:
+                    world_to_px: WorldToPixel | None = None, mask: tuple | None = None) -> Path | None:
     """Segment i of a video's flow into the flow.h5 `out` (a task of a distributed runner).
 
-    background: the crowd mask's background [H, W] uint8 (from a first task), None to sample it.
+    mask: (crowd mask, its description) from a first task (`flow.mask.choose_mask`), so the tasks
+        do not each decode the window to sample it; None to sample it here.
     Returns `out`, or None where the window has no segment i. join_flow_files joins the results.
     """
     work = None
-    if background is not None:
-        work = Path(tempfile.mkdtemp(prefix="crowdflow-bg-"))
-        save_background(work, background)
+    if mask is not None:
+        work = Path(tempfile.mkdtemp(prefix="crowdflow-mask-"))
+        save_mask(work, *mask)
     try:
         s = _setup(video, p, source_sha=source_sha, world_to_px=world_to_px, work=work)
     finally:

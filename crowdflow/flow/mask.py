@@ -138,6 +138,9 @@ class AutoMask:
         return m
 
 
+SAMPLED_MASKS = ("median", "auto")  # masks estimated from frames sampled over the window (kept for a resume)
+
+
 def choose_mask(method: str, frames: np.ndarray | None, *, threshold: float = 18.0):
     """(mask function or None, what was used) for a mask method and the frames sampled over the clip.
 
@@ -157,3 +160,23 @@ def choose_mask(method: str, frames: np.ndarray | None, *, threshold: float = 18
         return auto.background, "auto: mode background (the floor shows everywhere)"
     return auto, (f"auto: mode background; {100 * auto.covered_share:.1f} % of the pixels crowd throughout "
                   f"(floor in under {100 * MIN_SUPPORT:.0f} % of the samples)")
+
+
+def mask_state(mask) -> dict[str, np.ndarray] | None:
+    """The arrays a sampled mask is rebuilt from (`mask_from_state`): its background, and where the
+    floor hardly ever shows for `AutoMask`; None for a mask with no state (motion, none)."""
+    if isinstance(mask, AutoMask):
+        return {"background": mask.background.background, "kernel": np.asarray(mask.background.kernel),
+                "unreliable": mask.unreliable}
+    if isinstance(mask, BackgroundMask):
+        return {"background": mask.background, "kernel": np.asarray(mask.kernel)}
+    return None
+
+
+def mask_from_state(state: dict[str, np.ndarray], *, threshold: float):
+    """The mask `mask_state` was taken from (the same threshold gives the same masks)."""
+    bg = BackgroundMask(background=np.asarray(state["background"], dtype=np.uint8), threshold=threshold,
+                        kernel=int(state["kernel"]))
+    if "unreliable" in state:
+        return AutoMask(background=bg, unreliable=np.asarray(state["unreliable"], dtype=bool))
+    return bg

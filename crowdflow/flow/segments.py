@@ -30,7 +30,7 @@ from crowdflow.io.codecs import get_codec
 
 SEGMENT_PREFIX = "segment-"
 PLAN_FILE = "segments.json"
-BACKGROUND_FILE = "background.npy"
+MASK_FILE = "mask.npz"  # the sampled crowd mask of a run, kept for its resumed segments
 ATTR_SEGMENT = "segment"  # flow.h5 attribute of a segment file: its index
 ATTR_SEGMENT_PAIRS = "segment_pairs"  # and its pair count, checked before the file is trusted
 MASK_RATIO = 10.0  # expected compression of a 0/1 crowd mask (measured 20-60 on vtest.avi and renders)
@@ -110,21 +110,33 @@ def open_work(work: Path, plan: SegmentPlan) -> dict[int, Path]:
     return done
 
 
-def save_background(work: Path, background: np.ndarray) -> None:
-    """Keep the crowd mask's background [H, W] uint8 (sampling it decodes the whole window)."""
-    tmp = Path(work) / f".tmp-{os.getpid()}-{BACKGROUND_FILE}"
+def save_mask(work: Path, mask, used: str) -> None:
+    """Keep a sampled crowd mask and its description (sampling it decodes the whole window), so a
+    resumed run masks its segments as the first run did; masks without state are not kept."""
+    from crowdflow.flow.mask import mask_state
+
+    state = mask_state(mask)
+    if state is None:
+        return
+    tmp = Path(work) / f".tmp-{os.getpid()}-{MASK_FILE}"
     with open(tmp, "wb") as fh:
-        np.save(fh, background)
-    os.replace(tmp, Path(work) / BACKGROUND_FILE)
+        np.savez(fh, used=np.asarray(used), **state)
+    os.replace(tmp, Path(work) / MASK_FILE)
 
 
-def load_background(work: Path | None) -> np.ndarray | None:
-    p = None if work is None else Path(work) / BACKGROUND_FILE
+def load_mask(work: Path | None, *, threshold: float):
+    """(mask, description) kept by `save_mask`, or None (none kept, or unreadable: then sampled again)."""
+    from crowdflow.flow.mask import mask_from_state
+
+    p = None if work is None else Path(work) / MASK_FILE
     if p is None or not p.is_file():
         return None
     try:
-        return np.load(p)
-    except (OSError, ValueError):
+        with np.load(p) as z:
+            state = {k: z[k] for k in z.files if k != "used"}
+            used = str(z["used"])
+        return mask_from_state(state, threshold=threshold), used
+    except (OSError, ValueError, KeyError):
         p.unlink(missing_ok=True)
         return None
 
