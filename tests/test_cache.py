@@ -221,3 +221,39 @@ def test_lock_files_go_on_release_and_racing_processes_still_compute_each_key_on
     assert [p.exitcode for p in procs] == [0, 0, 0]
     assert sorted(marker.read_text().split(), key=int) == [str(i) for i in range(10)]
     assert not list((tmp_path / "cache").rglob("*.lock"))
+
+
+def test_verify_removes_work_folders_no_run_will_resume(tmp_path):
+    """A key's work folder stays while a rerun may resume from it; once its entry exists, or nothing
+    in it changed for a week (its parameters were changed), `cache verify` removes it; a held key keeps it."""
+    import fcntl
+    import os
+
+    from typer.testing import CliRunner
+
+    from crowdflow.cache.store import WORK_STALE_S
+    from crowdflow.cli.main import app
+
+    store = Store(tmp_path / "c")
+
+    def work(key: str, age: float = 0.0) -> Path:
+        w = store.work_path("extract", key)
+        w.mkdir(parents=True)
+        (w / "segment-000000.h5").write_bytes(b"x")
+        old = time.time() - age
+        for p in (w / "segment-000000.h5", w):
+            os.utime(p, (old, old))
+        return w
+
+    fresh, old, held = work("a" * 32), work("b" * 32, WORK_STALE_S + 60), work("c" * 32, WORK_STALE_S + 60)
+    done = work("d" * 32)
+    tmp = store.tempdir("extract", "d" * 32)
+    (tmp / "flow.h5").write_bytes(b"flow")
+    store.commit(tmp, "extract", "d" * 32, {"stage": "extract", "key": "d" * 32, "primary": "flow.h5"})
+    assert store.idle_work() == sorted([old, held, done])
+    with open(held.parent / f"{'c' * 32}.lock", "a+") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        assert store.idle_work() == sorted([old, done])
+        r = CliRunner().invoke(app, ["cache", "verify", "--cache-dir", str(tmp_path / "c")])
+        assert "2 idle work folder(s) removed" in r.output
+    assert fresh.is_dir() and held.is_dir() and not old.exists() and not done.exists()

@@ -34,6 +34,7 @@ DEFAULT_ROOT = Path(".crowdflow") / "cache"
 _TMP_PREFIX = ".tmp-"
 REMOTE_STALE_S = 6 * 3600.0  # another host's temporary folder untouched this long is left by a dead run
 WORK_SUFFIX = ".work"
+WORK_STALE_S = 7 * 24 * 3600.0  # a work folder unchanged this long belongs to a run nobody resumed
 WORK_KEEP = "segment-*"  # a failed run's work folder is kept only where it holds such a finished file
 
 
@@ -193,7 +194,8 @@ class Store:
 
     def work_path(self, stage: str, key: str) -> Path:
         """`<key>.work/` beside the entry: a stage's partial results that outlive a killed run
-        (not swept like temporaries, never an entry: it holds no manifest); created by the stage."""
+        (never an entry: it holds no manifest); created by the stage, removed when the entry is
+        committed, and by `cache verify` once idle (`idle_work`)."""
         path = self.entry_path(stage, key)
         return path.with_name(f"{key}{WORK_SUFFIX}")
 
@@ -209,6 +211,24 @@ class Store:
             return []
         pattern = f"{stage}/*/{_TMP_PREFIX}*" if stage else f"*/*/{_TMP_PREFIX}*"
         return sorted(p for p in self.root.glob(pattern) if p.is_dir() and _abandoned(p))
+
+    def idle_work(self) -> list[Path]:
+        """Work folders no run will resume: of a key whose entry exists, or unchanged for WORK_STALE_S
+        (a killed run whose parameters were then changed), and not in use (the key's lock free)."""
+        if not self.root.is_dir():
+            return []
+        found = []
+        for p in self.root.glob(f"*/*/*{WORK_SUFFIX}"):
+            key = p.name[:-len(WORK_SUFFIX)]
+            if not p.is_dir() or _held(p.parent / f"{key}.lock"):
+                continue
+            try:
+                newest = max([p.stat().st_mtime] + [f.stat().st_mtime for f in p.iterdir()])
+            except OSError:
+                continue
+            if (p.parent / key / MANIFEST).is_file() or time.time() - newest > WORK_STALE_S:
+                found.append(p)
+        return sorted(found)
 
     def stale_locks(self) -> list[Path]:
         """Lock files no process holds (left by older versions, which kept them)."""
@@ -280,6 +300,19 @@ def _abandoned(path: Path) -> bool:
     except OSError:
         return False
     return time.time() - newest > REMOTE_STALE_S
+
+
+def _held(lock: Path) -> bool:
+    """Whether a process holds this key lock now (a missing lock file: nobody)."""
+    if not lock.exists():
+        return False
+    try:
+        with open(lock, "a") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fh, fcntl.LOCK_UN)
+        return False
+    except OSError:
+        return True
 
 
 def _tmp_pid(path: Path) -> int | None:

@@ -91,9 +91,14 @@ def verify(cache_dir: CacheDir = None) -> None:
     for t in left:
         say(f"[yellow]leftover[/] temporary folder of a killed run {t.relative_to(store.root)}; removed")
         shutil.rmtree(t, ignore_errors=True)
+    idle = store.idle_work()
+    for w in idle:
+        say(f"[yellow]leftover[/] work folder no run will resume {w.relative_to(store.root)}; removed")
+        shutil.rmtree(w, ignore_errors=True)
     for lock in store.stale_locks():
         lock.unlink(missing_ok=True)
-    say(f"{ok} artifact(s) verified, {bad} corrupt removed, {len(left)} leftover temporary folder(s) removed")
+    say(f"{ok} artifact(s) verified, {bad} corrupt removed, {len(left)} leftover temporary folder(s) removed"
+        + (f", {len(idle)} idle work folder(s) removed" if idle else ""))
     if bad:
         raise typer.Exit(1)
 
