@@ -308,3 +308,26 @@ def test_the_desired_motion_term_turns_a_stationary_field_into_its_own_steady_st
             assert float(v[..., 1].abs().max()) < 0.05 * speed
         at_start, _ = observe(start, grid)
         assert float((at_start[inner][..., 0] - speed).abs().max()) < 0.05 * speed
+
+
+def test_resuming_an_optimiser_state_of_one_group_keeps_the_schedule():
+    """A last-epoch state saved before the goal parameters had their own Adam group: the rates go on
+    from its epoch (0.9^(e / decay)), not from the start."""
+    from crowdflow.learn.train import resume_optimiser
+
+    a, b = torch.nn.Parameter(torch.zeros(2)), torch.nn.Parameter(torch.zeros(()))
+    old_opt = torch.optim.Adam([a], lr=1e-3)
+    old_sched = torch.optim.lr_scheduler.LambdaLR(old_opt, lambda e: 0.9 ** (e / 50))
+    for _ in range(10):
+        old_opt.step()
+        old_sched.step()
+    last = {"optimiser": old_opt.state_dict(), "scheduler": old_sched.state_dict()}
+    opt = torch.optim.Adam([{"params": [a]}, {"params": [b], "lr": 0.02}], lr=1e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 0.9 ** (e / 50))
+    resume_optimiser(opt, sched, last)
+    assert sched.last_epoch == 10
+    assert [g["lr"] for g in opt.param_groups] == pytest.approx([1e-3 * 0.9 ** 0.2, 0.02 * 0.9 ** 0.2])
+    same = torch.optim.Adam([a], lr=1e-3)
+    same_sched = torch.optim.lr_scheduler.LambdaLR(same, lambda e: 0.9 ** (e / 50))
+    resume_optimiser(same, same_sched, last)
+    assert same_sched.last_epoch == 10 and same.param_groups[0]["lr"] == pytest.approx(1e-3 * 0.9 ** 0.2)

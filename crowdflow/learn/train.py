@@ -195,6 +195,18 @@ def start_people(model: CrowdMPM, s: FieldSeries, scene: Scene, index: int, *, o
                           settle_iterations=a.settle)
 
 
+def resume_optimiser(optimiser: torch.optim.Optimizer, scheduler, last: dict) -> None:
+    """Adam's state and the learning-rate schedule of a checkpoint's last epoch. A state saved before
+    the goal parameters had their own group restarts Adam's moments but keeps the schedule's epoch."""
+    if len(last["optimiser"]["param_groups"]) == len(optimiser.param_groups):
+        optimiser.load_state_dict(last["optimiser"])
+        scheduler.load_state_dict(last["scheduler"])
+        return
+    scheduler.last_epoch = int(last["scheduler"]["last_epoch"])
+    for group, base, f in zip(optimiser.param_groups, scheduler.base_lrs, scheduler.lr_lambdas):
+        group["lr"] = base * f(scheduler.last_epoch)
+
+
 def model_device(model: CrowdMPM) -> torch.device:
     p = next(model.parameters(), None)
     return p.device if p is not None else torch.device("cpu")
@@ -449,9 +461,8 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     start_epoch = 0
     if resume is not None:
         load_weights(model, resume.last["weights"] if resume.last else resume.weights)
-        if resume.last and len(resume.last["optimiser"]["param_groups"]) == len(optimiser.param_groups):
-            optimiser.load_state_dict(resume.last["optimiser"])
-            scheduler.load_state_dict(resume.last["scheduler"])
+        if resume.last:
+            resume_optimiser(optimiser, scheduler, resume.last)
         start_epoch = resume.epoch + 1
     ranks = distributed.init(opts.device)  # under torchrun: each batch's clips dealt over the ranks
     ranks.sync(model)
