@@ -40,6 +40,9 @@ def register(app: typer.Typer) -> None:
         resume: Annotated[Optional[Path], typer.Option("--resume", help="Continue training this model.pt.")] = None,
         select: Annotated[bool, typer.Option("--select", help="Train the whole ladder (fluid .. full) and keep the "
                                              "simplest variant within 2 % of the best validation Errvel.")] = False,
+        correction: Annotated[bool, typer.Option("--correction/--no-correction", help="Fit on the validation "
+                                                 "frames how far forecasts carry the start's innovation (the "
+                                                 "observed frame minus the model's one-frame forecast).")] = True,
         cache_dir: CacheDir = None,
         force: Force = False,
         output: Output = None,
@@ -51,7 +54,7 @@ def register(app: typer.Typer) -> None:
 
         params = stage.Params(model=model, epochs=epochs, seed=seed, radius=radius, clip=clip, drop_frames=drop_frames,
                               lr=lr, clips_per_epoch=clips_per_epoch, dataset=dataset or "", device=device,
-                              patience=patience, time_budget=time_budget)
+                              patience=patience, time_budget=time_budget, correction=correction)
         from crowdflow.learn.distributed import for_this_rank
 
         store, output = for_this_rank(default_store(cache_dir), output, device)  # torchrun: rank 0 writes

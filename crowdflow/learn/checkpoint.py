@@ -25,6 +25,7 @@ import torch
 
 from crowdflow import __version__
 from crowdflow.errors import BadInput
+from crowdflow.learn.correction import Correction
 from crowdflow.learn.model import CrowdMPM, DataScales
 from crowdflow.io.geometry import SceneGeometry
 from crowdflow.learn.variants import Variant, variant_from_dict
@@ -52,6 +53,8 @@ class Checkpoint:
         versions: crowdflow, torch, python.
         split: the split trained with (`SplitRecord.to_dict()`), or None (checkpoints before it was saved).
         px_per_m: the training fields' image scale where they had one (px fields), else None.
+        correction: the start innovation's factors fitted on the validation frames
+            (`crowdflow.learn.correction.Correction.to_dict()`), or None (none: the people's field alone).
     """
 
     variant: Variant
@@ -70,6 +73,12 @@ class Checkpoint:
     versions: dict = field(default_factory=dict)
     split: dict | None = None
     px_per_m: float | None = None
+    correction: dict | None = None
+
+    @property
+    def innovation(self) -> Correction | None:
+        """The fitted innovation factors the forecast carries the start's misfit with, or None."""
+        return Correction.from_dict(self.correction)
 
     def model(self, grid: GridSpec | None = None) -> CrowdMPM:
         """The model with the best weights, to run on `grid` (default: the training grid)."""
@@ -142,6 +151,7 @@ def save_checkpoint(ck: Checkpoint, path: Path) -> None:
         "desired_speed": ck.desired_speed, "weights": ck.weights, "last": ck.last, "epoch": ck.epoch,
         "best_epoch": ck.best_epoch, "best_val": ck.best_val, "history": ck.history,
         "train_params": ck.train_params, "split": ck.split, "px_per_m": ck.px_per_m,
+        "correction": ck.correction,
         "versions": ck.versions or {"crowdflow": __version__, "torch": torch.__version__,
                                     "python": platform.python_version()},
     }
@@ -181,6 +191,7 @@ def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | 
 
 
 def _from_dict(data: dict[str, Any], path: Path) -> Checkpoint:
+    Correction.from_dict(data.get("correction"))  # a damaged one fails here, with the other fields
     return Checkpoint(variant=variant_from_dict(data["variant"], where=f"{path.name} variant"),
                     scales=DataScales(**data["scales"]), grid=GridSpec(**data["grid"]), dataset=data["dataset"],
                     scene=SceneGeometry.from_dict(data.get("scene")),
@@ -188,7 +199,8 @@ def _from_dict(data: dict[str, Any], path: Path) -> Checkpoint:
                     epoch=data["epoch"],
                     best_epoch=data["best_epoch"], best_val=data["best_val"], history=data["history"],
                     train_params=data.get("train_params", {}), versions=data.get("versions", {}),
-                    split=data.get("split"), px_per_m=data.get("px_per_m"))
+                    split=data.get("split"), px_per_m=data.get("px_per_m"),
+                    correction=data.get("correction"))
 
 
 def load_weights(model: CrowdMPM, weights: dict) -> None:

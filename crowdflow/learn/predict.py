@@ -27,6 +27,7 @@ from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state
+from crowdflow.learn.correction import MAX_STARTS, Correction, least_squares_factors, observed_velocity, spread_starts
 from crowdflow.learn.model import CrowdMPM, rollout
 from crowdflow.learn.sampling import reference_mass
 from crowdflow.mpm.scene import Scene
@@ -124,11 +125,14 @@ def trial_generator(seed: int, trial: int) -> torch.Generator:
 
 
 def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
-                   seed: int = 0, walkable=None, threshold: float | None = None, scene_spec=None):
+                   seed: int = 0, walkable=None, threshold: float | None = None, scene_spec=None,
+                   corrected: bool = True):
     """Roll out `trials` times from the people estimated at frame `start` (frames <= start are read).
 
     On the fields' own grid (any size and origin, the training units); scene_spec: the target's
-    scene (walls, exits, body force in the fields' units), default the one trained with.
+    scene (walls, exits, body force in the fields' units), default the one trained with. With
+    `corrected` and a checkpoint that has fitted innovation factors, the velocity carries the start's
+    innovation (`crowdflow.learn.correction`); mass and trajectories are the people's.
 
     Returns velocity [trials, T, ny, nx, 2], mass [trials, T, ny, nx], trajectories.
     """
@@ -137,13 +141,19 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
     su = setup(ck, fields, walkable=walkable, threshold=threshold, scene_spec=scene_spec)
     state = start_state(ck, su, fields, start, seed=seed)
     t0 = float(fields[N.DIM_TIME].values[start])
+    corr = ck.innovation if corrected else None
     vel, mass, traj = [], [], []
     n_trials = trials if ck.variant.stochastic else 1
     with torch.no_grad():
         for k in range(n_trials):
             out = rollout(su.model, state, su.scene, torch.as_tensor(t0 + times, dtype=torch.float64),
                           generator=trial_generator(seed, k))
-            vel.append(out.velocity.numpy())
+            v = out.velocity.numpy()
+            if corr is not None:
+                first = rollout(su.model, state, su.scene, torch.tensor([t0 + corr.lag_s], dtype=torch.float64),
+                                generator=trial_generator(seed, k)).velocity[0].numpy()
+                v = corr.apply(v, first, observed_velocity(fields, np.array([start]))[0], times)
+            vel.append(v)
             mass.append(out.mass.numpy())
             traj.append((out.positions.numpy(), out.alive.numpy()))
     vel = np.stack(vel)
@@ -159,7 +169,8 @@ TILES = 64  # rollouts (start frames x trials) run as copies of the scene in one
 
 def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                    trials: int = 1, seeds: np.ndarray | None = None, scene_spec=None,
-                   tiles: int = TILES) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   tiles: int = TILES, corrected: bool = True,
+                   first_s: float | None = None) -> tuple[np.ndarray, ...]:
     """`rollout_trials` from every start frame, the rollouts batched into engine calls.
 
     The model and scene are built once; each start's people are estimated from its own frames
@@ -171,13 +182,15 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
     Args:
         starts: [S] start frame indices; times: [S, T] seconds after each start (> 0).
         seeds: [S] the seed of each start (default 0 for every start): the seed of `rollout_trials`.
+        corrected: carry the start's innovation where the checkpoint has fitted factors.
+        first_s: also return each rollout's one-frame forecast this long after its start (uncorrected;
+            what `crowdflow.learn.correction` fits with).
 
     Returns:
         velocity [S, trials, T, ny, nx, 2], mass [S, trials, T, ny, nx] (float32) and live [S] bool:
-        the start frame shows a crowd (else its velocity and mass are zeros).
+        the start frame shows a crowd (else its velocity and mass are zeros); with first_s, a fourth
+        [S, trials, ny, nx, 2]: the velocity first_s after each start.
     """
-    from crowdflow.learn.batch import rollout_own_substeps
-
     if trials < 1:
         raise BadInput(f"--trials {trials} must be >= 1")
     starts = np.asarray(starts, dtype=int)
@@ -189,7 +202,7 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
     su = setup(ck, fields, scene_spec=scene_spec)
     n_trials = trials if ck.variant.stochastic else 1
     live = np.zeros(len(starts), dtype=bool)
-    runs: dict[tuple, list[tuple[int, int, ParticleState]]] = {}  # relative times -> (start, trial, people)
+    people: list[tuple[int, int, ParticleState]] = []  # (start, trial, people) of every rollout
     for i, s in enumerate(starts):
         try:
             state = start_state(ck, su, fields, int(s), seed=int(seeds[i]))
@@ -198,22 +211,90 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
                 raise
             continue
         live[i] = True
-        key = tuple(np.round(times[i], 9))
-        runs.setdefault(key, []).extend((i, k, state) for k in range(n_trials))
-    with torch.no_grad():
-        for key, group in runs.items():
-            for c in range(0, len(group), max(1, tiles)):
-                part = group[c:c + max(1, tiles)]
-                def gens(b: int, part=part) -> torch.Generator:
-                    return trial_generator(int(seeds[part[b][0]]), part[b][1])
-                v, m = rollout_own_substeps(su.model, [st for _, _, st in part], su.scene, list(times[part[0][0]]),
-                                            generators=gens if ck.variant.stochastic else None)
-                v, m = v.numpy(), m.numpy()  # [T, B, ny, nx, 2], [T, B, ny, nx]
-                for b, (i, k, _) in enumerate(part):
-                    vel[i, k], mass[i, k] = v[:, b], m[:, b]
+        people.extend((i, k, state) for k in range(n_trials))
+    runs: dict[tuple, list] = {}  # relative times -> rollouts
+    for run in people:
+        runs.setdefault(tuple(np.round(times[run[0]], 9)), []).append(run)
+    for key, group in runs.items():
+        v, m = _batched(ck, su, group, list(key), seeds, tiles)
+        for b, (i, k, _) in enumerate(group):
+            vel[i, k], mass[i, k] = v[:, b], m[:, b]
+    corr = ck.innovation if corrected else None
+    lag = first_s if first_s is not None else (corr.lag_s if corr is not None else None)
+    first = np.zeros((len(starts), trials, ny, nx, 2), dtype=np.float32)
+    if lag is not None and people:
+        v, _ = _batched(ck, su, people, [float(lag)], seeds, tiles)
+        for b, (i, k, _) in enumerate(people):
+            first[i, k] = v[0, b]
     if n_trials < trials:  # a deterministic model: every trial is the same
-        vel[:, 1:], mass[:, 1:] = vel[:, :1], mass[:, :1]
-    return vel, mass, live
+        vel[:, 1:], mass[:, 1:], first[:, 1:] = vel[:, :1], mass[:, :1], first[:, :1]
+    if corr is not None:
+        observed = observed_velocity(fields, starts)  # [S, ny, nx, 2]
+        for i in np.flatnonzero(live):
+            vel[i] = corr.apply(vel[i], first[i], observed[i], times[i])
+    return (vel, mass, live, first) if first_s is not None else (vel, mass, live)
+
+
+def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: np.ndarray,
+             tiles: int = TILES) -> tuple[np.ndarray, np.ndarray]:
+    """The rollouts (start, trial, people) of `group` to the same relative times, `tiles` per engine call:
+    velocity [T, B, ny, nx, 2], mass [T, B, ny, nx] (B = len(group))."""
+    from crowdflow.learn.batch import rollout_own_substeps
+
+    vs, ms = [], []
+    with torch.no_grad():
+        for c in range(0, len(group), max(1, tiles)):
+            part = group[c:c + max(1, tiles)]
+
+            def gens(b: int, part=part) -> torch.Generator:
+                return trial_generator(int(seeds[part[b][0]]), part[b][1])
+            v, m = rollout_own_substeps(su.model, [st for _, _, st in part], su.scene, times,
+                                        generators=gens if ck.variant.stochastic else None)
+            vs.append(v.numpy())
+            ms.append(m.numpy())
+    return np.concatenate(vs, axis=1), np.concatenate(ms, axis=1)
+
+
+def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
+                   max_starts: int = MAX_STARTS) -> Correction | None:
+    """The innovation factors a(tau) of `crowdflow.learn.correction`, fitted on the validation fields.
+
+    Starts are spread evenly over every file (at most `max_starts` in all, each with its K observed
+    frames before it and `horizon_s` after it); each is rolled out once (seed = its frame, the CVAE's
+    sample where the variant has one) to every frame up to the horizon, without a correction.
+
+    Returns:
+        the Correction (lags of the first file's frame interval up to the horizon), or None where no
+        validation start fits (too short a validation split).
+    """
+    k = assimilation_of(ck.train_params).k
+    errors, innovations, observed_mask = [], [], []
+    per_file = max(1, max_starts // max(1, len(fields)))
+    lags = None
+    for ds in fields:
+        dt = frame_interval(ds)
+        steps = max(1, min(int(np.floor(horizon_s / dt + 1e-9)), ds.sizes[N.DIM_TIME] - k))
+        starts = spread_starts(ds.sizes[N.DIM_TIME], first=k - 1, steps=steps, count=per_file)
+        if starts.size == 0:
+            continue
+        rel = dt * np.arange(1, steps + 1)
+        lags = rel if lags is None else lags
+        if len(rel) != len(lags) or not np.allclose(rel, lags):
+            continue  # another frame rate: its frames are not these lags
+        vel, _, live, first = rollout_starts(ck, ds, starts, np.tile(rel, (len(starts), 1)), seeds=starts,
+                                             scene_spec=scene_spec, corrected=False, first_s=ck.scales.frame_dt)
+        starts, vel, first = starts[live], vel[live, 0], first[live, 0]
+        frames = starts[:, None] + np.arange(1, steps + 1)[None]  # [S, T]
+        target = observed_velocity(ds, frames.ravel()).reshape(vel.shape)
+        u = np.asarray(ds[N.VAR_U].values)
+        observed_mask.append(np.isfinite(u[frames]).reshape(*frames.shape, -1).any(-1))
+        errors.append(target - vel)
+        innovations.append(observed_velocity(ds, starts) - first)
+    if not errors:
+        return None
+    a = least_squares_factors(np.concatenate(errors), np.concatenate(innovations), np.concatenate(observed_mask))
+    return Correction(lag_s=float(ck.scales.frame_dt), times_s=tuple(float(t) for t in lags),
+                      factors=tuple(float(x) for x in a), n_starts=int(sum(len(e) for e in errors)))
 
 
 def prediction_dataset(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.ndarray, vel: np.ndarray,

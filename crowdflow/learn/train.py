@@ -68,6 +68,8 @@ class TrainOptions:
         time_budget_s: training stops after the epoch that would not leave time for another one.
         assimilation: how a clip's start state is estimated from the frames before it (the window
             and gain `predict` and `eval` then use: kept in the checkpoint).
+        correction_horizon_s: after training, the start innovation's factors are fitted on the
+            validation fields up to this horizon (`crowdflow.learn.correction`); None: no correction.
     """
 
     epochs: int = 10
@@ -86,6 +88,7 @@ class TrainOptions:
     sample_threshold: float | None = None
     entries: bool = True
     assimilation: Assimilation = field(default_factory=Assimilation)
+    correction_horizon_s: float | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -538,4 +541,12 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
             on_epoch(record)
         if stopper.done:
             break
+    if opts.correction_horizon_s and val_series:
+        from crowdflow.learn.predict import fit_correction
+
+        corr = fit_correction(ck, [s.fields for s in val_series], horizon_s=opts.correction_horizon_s,
+                              scene_spec=opts.scene)
+        ck.correction = None if corr is None else corr.to_dict()
+        if out_path is not None:
+            save_checkpoint(ck, out_path)
     return ck

@@ -47,6 +47,8 @@ class Params:
             None: the dataset's own, else 60/20/20.
         patience: epochs without a better validation loss before a stage ends (the last stage: training
             stops); None: every epoch runs. time_budget: s (or `15min`) of training at most (None: no bound).
+        correction: after training, fit the factors with which forecasts carry the start's innovation
+            (`crowdflow.learn.correction`) on the validation fields, up to the dataset's horizon (else 4 s).
         device, threads: where it runs (not in the key).
     """
 
@@ -63,6 +65,7 @@ class Params:
     roles: tuple[str, ...] | None = None
     patience: int | None = None
     time_budget: float | str | None = None
+    correction: bool = True
     device: str = "cpu"
     threads: int = 1
 
@@ -105,6 +108,7 @@ def _compute(ctx: StageContext) -> dict:
                         clips_per_epoch=p["clips_per_epoch"], device=p["device"], threads=int(p["threads"]),
                         scene=scene, dataset=p["dataset"] or ",".join(x.name for x in paths),
                         patience=p.get("patience"), time_budget_s=p.get("time_budget"),
+                        correction_horizon_s=correction_horizon(p["dataset"]) if p.get("correction", True) else None,
                         extra={"drop_frames": p["drop_frames"], "model": variant.name})
     from crowdflow.learn.progress import TrainProgress
     with TrainProgress(opts.epochs, variant_name=variant.name) as prog:
@@ -119,6 +123,18 @@ def _compute(ctx: StageContext) -> dict:
     return {"variant": variant.name, "n_params": sum(v.numel() for v in ck.weights.values()),
             "split": record.describe(),
             "best_epoch": ck.best_epoch, "best_val": ck.best_val, "val_errvel": best.get("val_errvel")}
+
+
+CORRECTION_HORIZON_S = 4.0  # eval's default horizon: where the dataset names none
+
+
+def correction_horizon(dataset: str) -> float:
+    """The horizon (s) the innovation factors are fitted to: the dataset's forecast horizon, else eval's default."""
+    if dataset:
+        from crowdflow.datasets import load_dataset
+
+        return float(load_dataset(dataset).horizon or CORRECTION_HORIZON_S)
+    return CORRECTION_HORIZON_S
 
 
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
@@ -144,7 +160,7 @@ def show(result: StageResult) -> None:
         f"Errvel {meta.get('val_errvel') or float('nan'):.4g}")
 
 
-SPEC = StageSpec(stage=Stage(name="train", version=3, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
+SPEC = StageSpec(stage=Stage(name="train", version=4, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
                              ignore=("device", "threads")),
                  params=Params,
                  slots=(Slot("fields", upstream=("grid",), many=True,
