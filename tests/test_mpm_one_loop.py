@@ -115,3 +115,27 @@ def test_hitting_the_substep_limit_is_an_error_naming_the_figure():
     with pytest.raises(NumericalError, match="limit of 10"):
         engine.rollout(s, scene, p, frame_dt=1.0, n_frames=2, max_substeps=10)
     assert engine.advance(s, scene, p, 1.0, max_substeps=need).substeps == need  # at the limit: no error
+
+
+def test_a_held_material_is_evaluated_once_per_hold_and_otherwise_every_substep():
+    """`hold_s` (a learned material held over a frame interval's CFL substeps) calls the material
+    again only once that long has passed; without it, every substep calls it."""
+    s, scene = _crowd(speed=5.0)
+    p = MaterialParams(eps=0.0, k=0.0, r_a=0.15, r_b=0.25, terms=())
+    calls: list[float] = []
+
+    def material(state):
+        calls.append(state.t)
+        return p
+    n = engine.advance(s, scene, material, 1.0).substeps
+    assert n > 4 and len(calls) == n
+    calls.clear()
+    assert engine.advance(s, scene, material, 1.0, hold_s=1.0).substeps == n
+    assert len(calls) == 1  # the interval's first material, held to its end
+    calls.clear()
+    dt = 1.0 / n
+    engine.advance(s, scene, material, 1.0, hold_s=2 * dt)
+    assert len(calls) == math.ceil(n / 2)  # every second substep
+    calls.clear()
+    engine.rollout(s, scene, material, frame_dt=0.5, n_frames=2, hold_s=0.5)
+    assert len(calls) == 2  # one per frame interval

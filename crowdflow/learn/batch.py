@@ -233,7 +233,7 @@ def rollout_own_substeps(model: CrowdMPM, states: list[ParticleState], scene: Sc
             forces = model.grid_forces(residual=True, generator=None if gens is None else [gens[k] for k in idx])
             first = None if p0 is None else p0 if len(idx) == b else select_params(p0, state, idx)
             out = engine.advance(sub, scene.tiled(len(idx)), _first_then(first, model.material), duration,
-                                 grid_force=forces or None, cfl=cfl, steps=n)
+                                 grid_force=forces or None, cfl=cfl, steps=n, hold_s=model.material_hold_s)
             v, m = observe(out.state, scene.grid, len(idx))
             v_t[idx], m_t[idx] = (v, m) if len(idx) > 1 else (v[None], m[None])
             parts.append((idx, out.state))

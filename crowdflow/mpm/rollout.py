@@ -54,9 +54,14 @@ class Advanced:
 def advance(state: ParticleState, scene: Scene, params: Params, duration: float, *,
             grid_force: GridForce | Sequence[GridForce] | None = None, cfl: float = CFL,
             step_index: int = 0, check: bool = True, before_substep: BeforeSubstep | None = None,
-            max_substeps: int = MAX_SUBSTEPS, steps: int | None = None) -> Advanced:
+            max_substeps: int = MAX_SUBSTEPS, steps: int | None = None,
+            hold_s: float | None = None) -> Advanced:
     """Advance by `duration` seconds in n equal steps, n = ceil(duration / stable_dt) (or `steps`:
     the count a caller took from the bound of each copy of a tiled scene, see `cfl.stable_dt_tiles`).
+
+    A callable `params` (a learned material) is evaluated at the start and then every substep, or,
+    with `hold_s`, again only once `hold_s` seconds have passed since it was last evaluated (operator
+    splitting: the material of a frame interval held over its CFL substeps).
 
     The bound (`crowdflow.mpm.cfl.stable_dt`) is taken from the state and the material at the
     start of the interval: advection, stress and repulsion wave speeds of the (possibly learned,
@@ -72,8 +77,12 @@ def advance(state: ParticleState, scene: Scene, params: Params, duration: float,
     n = substeps(duration, stable_dt(state, scene, p0, cfl=cfl), max_substeps=max_substeps) if steps is None else steps
     dt = duration / n if n else 0.0
     grid = None
+    p, held = p0, 0.0
     for k in range(n):
-        p = p0 if k == 0 else resolve(params, state)
+        if k > 0:
+            held += dt
+            if hold_s is None or held >= hold_s * (1.0 - 1e-6):
+                p, held = resolve(params, state), 0.0
         if before_substep is not None:
             state = before_substep(state, dt)
         new, grid = step_full(state, scene, p, dt, grid_force=grid_force)
@@ -134,7 +143,8 @@ def rollout(state: ParticleState, scene: Scene, params: Params, *, frame_dt: flo
             n_frames: int | None = None, times=None, grid_force: GridForce | Sequence[GridForce] | None = None,
             cfl: float = CFL, checkpoint_frames: int | None = None, report: Callable[[str], None] | None = None,
             observe: Observe | None = None, between: Between | None = None,
-            before_substep: BeforeSubstep | None = None, max_substeps: int = MAX_SUBSTEPS) -> Rollout:
+            before_substep: BeforeSubstep | None = None, max_substeps: int = MAX_SUBSTEPS,
+            hold_s: float | None = None) -> Rollout:
     """Roll forward to each output time: `times` (absolute, s, increasing) or n_frames of frame_dt.
 
     Args:
@@ -143,6 +153,7 @@ def rollout(state: ParticleState, scene: Scene, params: Params, *, frame_dt: flo
         report: called with one line when frames need substeps (e.g. `crowdflow.ui.say`).
         observe, between, before_substep, grid_force: the hooks of the module docstring.
         max_substeps: most substeps one interval may take (more is a NumericalError naming it).
+        hold_s: a learned material is evaluated again only after this many seconds (see `advance`).
     """
     ts = intervals(state, times, frame_dt, n_frames)
     shape = scene.grid_shape
@@ -154,7 +165,7 @@ def rollout(state: ParticleState, scene: Scene, params: Params, *, frame_dt: flo
         for k in range(first, first + n_block):
             out = advance(st, scene, params, ts[k], grid_force=grid_force, cfl=cfl,
                           step_index=first_step + sum(cs), before_substep=before_substep,
-                          max_substeps=max_substeps)
+                          max_substeps=max_substeps, hold_s=hold_s)
             st = out.state
             v, m = see(st, out.grid)
             vs.append(v), ms.append(m), cs.append(out.substeps)
