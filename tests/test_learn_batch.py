@@ -69,7 +69,8 @@ def test_batched_loss_and_gradient_are_the_per_clip_sum(name):
     for g, r in zip((p.grad for p in model.parameters()), g_ref):
         assert (g is None) == (r is None)
         if r is not None:
-            assert torch.allclose(g, r, rtol=1e-3, atol=1e-6 * float(r.abs().max()) + 1e-9)
+            # float32 sums in another order: an element near 0 of a 16k-weight layer differed by 3e-9 (max 3e-3)
+            assert torch.allclose(g, r, rtol=1e-3, atol=1e-5 * float(r.abs().max()) + 1e-9)
     assert any(r is not None and float(r.abs().max()) > 0 for r in g_ref)  # the gradient is not trivially zero
 
 
