@@ -17,7 +17,12 @@ Definitions (as the paper's reference code computes them):
   velocity (`LatticeTransfer.g2p`) converted to px per frame; pixels whose centre lies in the
   interior of the grid and whose true flow is finite count. `eval` computes the same sums from
   grid-side statistics of each true frame (`flow_stats`, `flow_sums_from_stats`): exact, with
-  no per-pixel work per prediction.
+  no per-pixel work per prediction. Fields on the ground through a homography (`image_to_ground`,
+  not a plain scale) have no pixel lattice on the grid: each flow pixel p (centre) maps to
+  X = H(p), the predicted ground velocity V(X) is the same quadratic B-spline G2P at X, and the
+  predicted flow is H^-1(X + V dt) - p (px per frame, exact for any homography); the pixels whose
+  X lies in the grid's interior count (`GroundPixels`, `ground_flow_sums`: per-pixel work per
+  prediction, about 30 ms per predicted frame of 140k pixels).
 - over stochastic trials: `mean` is the mean of the trials' errors, `best` the smallest (each
   trial's error pooled over every start frame first).
 """
@@ -27,9 +32,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 import xarray as xr
 
 from crowdflow.errors import BadInput
+from crowdflow.io.calibration import Calibration
 from crowdflow.io import names as N
 from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import LatticeTransfer
@@ -194,8 +201,9 @@ def pixel_lattice(fields: xr.Dataset, grid: GridSpec, *, height: int, width: int
     elif N.ATTR_PX_PER_M in fields.attrs:
         scale = float(fields.attrs[N.ATTR_PX_PER_M])
     else:
-        raise BadInput(f"fields are in {units} with no '{N.ATTR_PX_PER_M}' attribute, so the flow's pixels "
-                       "cannot be placed on the grid for Errflow", "drop --flow, or grid the flow in px")
+        raise BadInput(f"fields are in {units} with neither '{N.ATTR_PX_PER_M}' nor '{N.ATTR_IMAGE_TO_GROUND}', "
+                       "so the flow's pixels cannot be placed on the grid for Errflow",
+                       "drop --flow, or grid the flow with its calibration (`grid --calibration`)")
     step = float(fields.attrs.get("pixel_size", 1.0)) / scale
     transfer = LatticeTransfer.for_image(grid, height=height, width=width, x_first=0.5 * step,
                                          y_first=0.5 * step, step=step)
@@ -204,6 +212,129 @@ def pixel_lattice(fields: xr.Dataset, grid: GridSpec, *, height: int, width: int
     inx = (xs >= grid.x0 + cut * grid.dx) & (xs < grid.x0 + (grid.nx - cut) * grid.dx)
     iny = (ys >= grid.y0 + cut * grid.dx) & (ys < grid.y0 + (grid.ny - cut) * grid.dx)
     return PixelLattice(transfer=transfer, interior=iny[:, None] & inx[None, :], to_px_per_s=scale)
+
+
+def homography_of(fields: xr.Dataset) -> Calibration | None:
+    """The fields' image-to-ground homography where the flow's pixels need it for Errflow, else None.
+
+    None for px fields and for a plain top-down scale (`px_per_m`, origin at the image corner):
+    those take the separable `PixelLattice` (exact, and no per-pixel work per prediction).
+    """
+    if str(fields.attrs.get(N.ATTR_SPACE_UNITS, "px")) == "px" or N.ATTR_IMAGE_TO_GROUND not in fields.attrs:
+        return None
+    cal = Calibration.from_attr(fields.attrs[N.ATTR_IMAGE_TO_GROUND], where="the fields")
+    if N.ATTR_PX_PER_M in fields.attrs:
+        s = float(fields.attrs[N.ATTR_PX_PER_M])
+        if np.allclose(cal.matrix, np.diag([1.0 / s, 1.0 / s, 1.0]), rtol=1e-9, atol=1e-12):
+            return None
+    return cal
+
+
+@dataclass(frozen=True)
+class GroundPixels:
+    """The flow's pixels seen on a ground-plane grid (fields with `image_to_ground`), for Errflow.
+
+    Flow pixel (r, c) has its centre p = ((c + 0.5) s, (r + 0.5) s) px of the video (s the fields'
+    `pixel_size`) and its ground point X = H(p) (m). A pixel counts where X lies in the interior of
+    the grid (and on the ground side of the horizon), the ground analogue of `PixelLattice.interior`.
+
+    Attributes:
+        cal: the image-to-ground homography H.
+        interior: [H, W] bool, the pixels that count; flat: [P] their flat indices (r W + c).
+        centres: [P, 2] p (px of the video); ground: [P, 2] X (m).
+        g2p: sparse CSR [P, ny nx] float64, the quadratic B-spline G2P weights at X (the same
+            weights as the px path's `LatticeTransfer`).
+    """
+
+    cal: Calibration
+    interior: np.ndarray
+    flat: np.ndarray
+    centres: np.ndarray
+    ground: np.ndarray
+    g2p: torch.Tensor
+
+
+def ground_pixels(fields: xr.Dataset, grid: GridSpec, cal: Calibration, *, height: int, width: int,
+                  cut: int = BOUNDARY_CELLS) -> GroundPixels:
+    """GroundPixels of a flow of height x width pixels (BadInput where none lies in the grid's interior)."""
+    import warnings
+
+    from crowdflow.mpm.transfer import stencil
+
+    interior_mask(grid.ny, grid.nx, cut=cut)  # BadInput for a grid without interior
+    step = float(fields.attrs.get("pixel_size", 1.0))
+    xs, ys = (np.arange(width) + 0.5) * step, (np.arange(height) + 0.5) * step
+    centres = np.stack(np.meshgrid(xs, ys), -1)  # [H, W, 2] px
+    w = cal.w(centres)
+    ground = cal.to_ground(centres)
+    lo_x, hi_x = grid.x0 + cut * grid.dx, grid.x0 + (grid.nx - cut) * grid.dx
+    lo_y, hi_y = grid.y0 + cut * grid.dx, grid.y0 + (grid.ny - cut) * grid.dx
+    with np.errstate(invalid="ignore"):
+        inside = ((np.sign(w) == np.sign(np.median(w))) & (ground[..., 0] >= lo_x) & (ground[..., 0] < hi_x)
+                  & (ground[..., 1] >= lo_y) & (ground[..., 1] < hi_y))
+    if not inside.any():
+        raise BadInput("no pixel of the flow sees the interior of the fields' ground grid",
+                       "pass the flow.h5 the fields were gridded from")
+    flat = np.flatnonzero(inside.ravel())
+    pts, at = centres.reshape(-1, 2)[flat], ground.reshape(-1, 2)[flat]
+    st = stencil(torch.as_tensor(at), grid)
+    rows = torch.arange(len(flat)).repeat_interleave(9)
+    with warnings.catch_warnings():  # torch's beta notice for sparse CSR
+        warnings.simplefilter("ignore", UserWarning)
+        mat = torch.sparse_coo_tensor(torch.stack((rows, st.index.reshape(-1))), st.weight.reshape(-1).double(),
+                                      (len(flat), grid.n_cells)).coalesce().to_sparse_csr()
+    return GroundPixels(cal=cal, interior=inside, flat=flat, centres=pts, ground=at, g2p=mat)
+
+
+GROUND_CHUNK_VALUES = 2_000_000  # pixel values of predicted flow held at once (per component)
+
+
+def predicted_ground_flow(gp: GroundPixels, predicted: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """Predicted pixel flow of ground velocities: H^-1(X + V(X) dt) - p, px of the video per frame.
+
+    Args:
+        predicted: [trials, T, ny, nx, 2] grid velocities (m s-1, x and y of the ground).
+        dt: [T] s per frame of the flow pairs compared.
+
+    Returns:
+        [trials, T, P, 2] float64: V(X) is G2P of the grid at each pixel's ground point.
+    """
+    k, t, ny, nx, _ = predicted.shape
+    g = np.ascontiguousarray(np.moveaxis(np.asarray(predicted, np.float64), (0, 1), (-2, -1)))  # [ny, nx, 2, k, T]
+    vel = (gp.g2p @ torch.from_numpy(g.reshape(ny * nx, 2 * k * t))).numpy()  # [P, 2 k T] m s-1
+    vel = np.moveaxis(vel.reshape(-1, 2, k, t), (0, 1), (-2, -1))  # [k, T, P, 2]
+    end = gp.ground + vel * np.asarray(dt, np.float64)[None, :, None, None]
+    return gp.cal.to_image(end) - gp.centres
+
+
+def ground_flow_sums(*, gp: GroundPixels, predicted: np.ndarray, truth: np.ndarray, dt: np.ndarray,
+                     crowd: np.ndarray | None = None) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """Errflow sums per trial and frame (eq. 17) of ground-plane fields on the pixels `gp` counts.
+
+    Args:
+        predicted: [trials, T, ny, nx, 2] grid velocities (m s-1).
+        truth: [T, P, 2] true flow at gp's pixels (px per frame; NaN: left out); dt: [T] s.
+        crowd: [T, P] bool crowd mask at gp's pixels, or None (no crowd pixels).
+
+    Returns:
+        ((sums [trials, T], counts [T]) over the pixels, the same over their crowd pixels).
+    """
+    k, t = predicted.shape[:2]
+    n_px = max(1, len(gp.flat))
+    step = max(1, GROUND_CHUNK_VALUES // (n_px * k))
+    every = (np.zeros((k, t)), np.zeros(t, np.int64))
+    on_crowd = (np.zeros((k, t)), np.zeros(t, np.int64))
+    for a in range(0, t, step):
+        b = min(t, a + step)
+        pf = predicted_ground_flow(gp, predicted[:, a:b], dt[a:b])
+        for (sums, counts), region in ((every, np.ones((b - a, 1), bool)),
+                                       (on_crowd, None if crowd is None else crowd[a:b])):
+            if region is None:
+                continue
+            s, c = compute_frame_sums(predicted=pf, truth=truth[a:b], region=region)
+            sums[:, a:b] = s
+            counts[a:b] = c
+    return every, on_crowd
 
 
 def predicted_flow(lattice: PixelLattice, predicted: np.ndarray, dt: np.ndarray) -> np.ndarray:

@@ -57,19 +57,25 @@ class FlowTruth:
 
     Attributes:
         flow: the open flow.h5; index: frame index -> pair index in the flow file.
-        lattice: the fields' grid on the flow's pixels.
+        lattice: the fields' grid on the flow's pixels: a separable `PixelLattice` (px fields, a
+            top-down scale), or `GroundPixels` (fields on the ground through a homography).
         cache: field frame index -> (FlowStats over interior pixels, over interior crowd pixels or
             None, dt): each true frame is read and reduced once, however many rollouts cover it.
+            For GroundPixels: (true flow [P, 2] at the pixels counted, crowd [P] or None, dt).
     """
 
     flow: FlowFile
     index: dict[int, int]
-    lattice: M.PixelLattice
+    lattice: M.PixelLattice | M.GroundPixels
     cache: dict[int, tuple] = dataclasses.field(default_factory=dict)
 
     @classmethod
     def open(cls, flow: FlowFile, fields: xr.Dataset, *, cut: int) -> FlowTruth:
-        lattice = M.pixel_lattice(fields, grid_of(fields), height=flow.height, width=flow.width, cut=cut)
+        cal = M.homography_of(fields)
+        if cal is not None:
+            lattice = M.ground_pixels(fields, grid_of(fields), cal, height=flow.height, width=flow.width, cut=cut)
+        else:
+            lattice = M.pixel_lattice(fields, grid_of(fields), height=flow.height, width=flow.width, cut=cut)
         index = {int(f): i for i, f in enumerate(flow.frame)}
         frames = fields[N.COORD_FRAME].values
         if not any(int(f) in index for f in frames):
@@ -96,6 +102,8 @@ class FlowTruth:
     def stats(self, field_frames: np.ndarray) -> tuple[M.FlowStats, M.FlowStats | None, np.ndarray]:
         """FlowStats of frames [n] (interior pixels; interior crowd pixels or None) and their dt [n]."""
         todo = [int(f) for f in dict.fromkeys(int(f) for f in field_frames) if int(f) not in self.cache]
+        if isinstance(self.lattice, M.GroundPixels):
+            return self._ground_frames(todo, field_frames)
         for k in range(0, len(todo), FLOW_READ_FRAMES):
             part = np.asarray(todo[k:k + FLOW_READ_FRAMES])
             true, dt, crowd = self.frames(part)
@@ -106,6 +114,20 @@ class FlowTruth:
         got = [self.cache[int(f)] for f in field_frames]
         crowd_stats = None if got[0][1] is None else _stack([g[1] for g in got])
         return _stack([g[0] for g in got]), crowd_stats, np.array([g[2] for g in got])
+
+    def _ground_frames(self, todo: list[int], field_frames: np.ndarray):
+        """True flow [n, P, 2] at the GroundPixels' pixels, crowd [n, P] or None, dt [n] of frames [n]."""
+        flat = self.lattice.flat
+        for k in range(0, len(todo), FLOW_READ_FRAMES):
+            part = np.asarray(todo[k:k + FLOW_READ_FRAMES])
+            true, dt, crowd = self.frames(part)
+            true = true.reshape(len(part), -1, 2)[:, flat]
+            crowd = None if crowd is None else crowd.reshape(len(part), -1)[:, flat]
+            for j, fr in enumerate(part):
+                self.cache[int(fr)] = (true[j], None if crowd is None else crowd[j], dt[j])
+        got = [self.cache[int(f)] for f in field_frames]
+        crowd = None if got[0][1] is None else np.stack([g[1] for g in got])
+        return np.stack([g[0] for g in got]), crowd, np.array([g[2] for g in got])
 
     def forget_before(self, frame: int) -> None:
         """Drop the cached frames before `frame` (rollouts run in order of start frame)."""
@@ -285,7 +307,15 @@ def _add(acc: M.ErrorSums, sums_counts: tuple[np.ndarray, np.ndarray], batch: np
 
 
 def _add_flow_errors(row: RowResult, flow: FlowTruth, flat: np.ndarray, truth_flow, batch: np.ndarray) -> None:
-    """Errflow sums of a batch of rollouts flat [k, S T, ny, nx, 2] (eq. 17), from the frames' FlowStats."""
+    """Errflow sums of a batch of rollouts flat [k, S T, ny, nx, 2] (eq. 17), from the frames' FlowStats
+    (or, on the ground, from the true flow at the pixels counted: `metrics.ground_flow_sums`)."""
+    if isinstance(flow.lattice, M.GroundPixels):
+        true, crowd, dt = truth_flow
+        every, on_crowd = M.ground_flow_sums(gp=flow.lattice, predicted=flat, truth=true, dt=dt, crowd=crowd)
+        _add(row.errors["errflow"], every, batch)
+        if crowd is not None:
+            _add(row.errors["errflow_occupied"], on_crowd, batch)
+        return
     every, on_crowd, dt = truth_flow
     _add(row.errors["errflow"], M.flow_sums_from_stats(lattice=flow.lattice, predicted=flat, stats=every, dt=dt),
          batch)
