@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import inspect
+import math
 import os
 import re
 import shutil
@@ -337,3 +338,77 @@ def test_flow_files_are_the_same_bytes_however_the_writer_thread_lags(tmp_path, 
         return path.read_bytes()
 
     assert write(tmp_path / "fast.h5", 0.0) == write(tmp_path / "slow.h5", 0.05)
+
+
+def _long_video(path: Path, kind: str, n: int) -> None:
+    """n frames of a translating texture: MJPG (every frame a keyframe), mp4v (keyframes every 12),
+    or H.264 with B-frames (PyAV; keyframes every 25)."""
+    import cv2
+
+    h, w = 64, 96
+    base = textured(h + 40, w + 40, seed=5)
+    frames = [cv2.warpAffine(base, np.float32([[1, 0, -20 + 0.4 * k % 15], [0, 1, -20 + 0.2 * k % 9]]), (w, h),
+                             flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT) for k in range(n)]
+    if kind == "h264":
+        av = pytest.importorskip("av", reason="PyAV writes the H.264 test file")
+        with av.open(str(path), "w") as out:
+            s = out.add_stream("libx264", rate=25)
+            s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+            s.options = {"g": "25", "bf": "2", "crf": "18"}
+            for g in frames:
+                for pkt in s.encode(av.VideoFrame.from_ndarray(cv2.cvtColor(g, cv2.COLOR_GRAY2RGB), format="rgb24")):
+                    out.mux(pkt)
+            for pkt in s.encode():
+                out.mux(pkt)
+        return
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*("MJPG" if kind == "mjpg" else "mp4v")), 25.0, (w, h))
+    for g in frames:
+        wr.write(cv2.cvtColor(g, cv2.COLOR_GRAY2BGR))
+    wr.release()
+
+
+@pytest.mark.parametrize("kind, suffix", [("mjpg", "avi"), ("mp4v", "mp4"), ("h264", "mp4")])
+@pytest.mark.parametrize("start", [0.0, 0.5])
+def test_a_late_segment_seeks_and_gives_the_same_bytes(tmp_path, monkeypatch, kind, suffix, start):
+    video = tmp_path / f"long.{suffix}"
+    _long_video(video, kind, n=120)
+    p = ExtractParams(method="dis", preset="ultrafast", segment=0.4, mask="none", start=start)  # 10 frames each
+    streams = []
+
+    class Spy(fx.FrameStream):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            streams.append(self)
+
+    monkeypatch.setattr(fx, "FrameStream", Spy)
+    compute_flow(video, tmp_path / "whole.h5", p, show_progress=False)
+    n_seg = math.ceil((120 - round(start * 25) - p.stride) / 10)
+    assert not streams[-1].seeked and streams[-1].n_decoded == 120  # the whole run decodes from the start
+    for i in (n_seg - 1, n_seg // 2):
+        out = fx.compute_segment(video, p, i, tmp_path / f"s{i}.h5")
+        assert out is not None
+        # not the frames before it (the reader thread decodes at most its queue ahead of a finished segment)
+        assert streams[-1].seeked and streams[-1].n_decoded <= 10 + p.stride + streams[-1]._q.maxsize + 2
+        with h5py.File(out) as a, h5py.File(tmp_path / "whole.h5") as b:
+            k = int(a.attrs["segment_pairs"])
+            for name in ("flow", "time", "frame", "dt"):
+                assert a[name][()].tobytes() == b[name][i * 10:i * 10 + k].tobytes(), name
+    assert fx.compute_segment(video, p, n_seg, tmp_path / "none.h5") is None
+
+
+def test_a_variable_frame_rate_file_is_never_sought(tmp_path, monkeypatch):
+    from crowdflow.flow.video import seek_index
+
+    gaps = [0.04, 0.08] * 7
+    times = list(np.concatenate([[0.0], np.cumsum(gaps)]))
+    video = tmp_path / "vfr.mp4"
+    _vfr_video(video, times, (30.0, -15.0))
+    assert seek_index(probe(video)) is None  # frame numbers from timestamps x fps are not the decode order
+    p = ExtractParams(method="dis", preset="ultrafast", stride=1, mask="none", segment=0.2)
+    compute_flow(video, tmp_path / "whole.h5", p, show_progress=False)
+    out = fx.compute_segment(video, p, 2, tmp_path / "s2.h5")
+    per = fx.SegmentPlan.make(p.segment, probe(video).fps, 1).frames
+    with h5py.File(out) as a, h5py.File(tmp_path / "whole.h5") as b:
+        k = int(a.attrs["segment_pairs"])
+        for name in ("flow", "time", "frame", "dt"):
+            assert a[name][()].tobytes() == b[name][2 * per:2 * per + k].tobytes(), name

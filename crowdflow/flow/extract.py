@@ -35,7 +35,8 @@ from crowdflow.flow.mask import MASK_METHODS, SAMPLED_MASKS, choose_mask
 from crowdflow.flow.methods import FlowMethod
 from crowdflow.flow.segments import (ATTR_SEGMENT, ATTR_SEGMENT_PAIRS, SegmentPlan, check_space, expected_bytes,
                                      load_mask, open_work, save_mask, segment_path, temporary_path)
-from crowdflow.flow.video import Frame, FrameStream, VideoInfo, probe, sample_frames
+from crowdflow.flow.video import (Frame, FrameStream, SeekIndex, VideoInfo, first_frame_at, probe, sample_frames,
+                                  seek_index)
 from crowdflow.io import names as N
 from crowdflow.io.codecs import DEFAULT_CODEC, get_codec
 from crowdflow.io.flowfile import FlowWriter, join_flow_files
@@ -113,22 +114,56 @@ def _expected_pairs(info: VideoInfo, p: ExtractParams) -> int | None:
     return max(0, math.ceil(max(0, n - p.stride) / p.every))
 
 
+@dataclass(frozen=True)
+class WindowSeek:
+    """Where the window starts in a video that can be sought (`video.seek_index`).
+
+    Attributes:
+        index: the video's SeekIndex; first: the video frame that is window frame 0.
+    """
+
+    index: SeekIndex
+    first: int
+
+    @classmethod
+    def of(cls, info: VideoInfo, p: ExtractParams) -> WindowSeek | None:
+        """None where the video cannot be sought (then the window is decoded from the start)."""
+        index = seek_index(info)
+        if index is None:
+            return None
+        first = 0 if p.start <= 0 else first_frame_at(info, index, p.start)
+        return None if first is None else cls(index=index, first=first)
+
+
 class PairStream:
     """The kept frame pairs of a video's window, streamed: (j, first, last) with j the first
-    frame's place in the window; after iteration `n_frames`, `n_read`, `timestamps_ok` as FrameStream."""
+    frame's place in the window; after iteration `n_frames` (window frames up to the last one
+    read), `n_read`, `timestamps_ok` as FrameStream.
 
-    def __init__(self, info: VideoInfo, p: ExtractParams) -> None:
+    from_j: the first window frame wanted; with `seek` the stream starts there by a seek (pairs
+        before it are not made), where the seek checks out; else every frame is decoded from the
+        start (and pairs before from_j are yielded as always: callers skip them).
+    """
+
+    def __init__(self, info: VideoInfo, p: ExtractParams, *, from_j: int = 0, seek: WindowSeek | None = None) -> None:
         self.p = p
-        self.frames = FrameStream(info, start=p.start, duration=p.duration, scale=p.scale)
+        self.seek = seek if from_j > 0 else None
+        to = 0 if self.seek is None else self.seek.first + from_j
+        self.frames = FrameStream(info, start=p.start, duration=p.duration, scale=p.scale, seek_to=to,
+                                  seek=None if self.seek is None else self.seek.index)
         self.n_frames = 0
 
     def __iter__(self) -> Iterator[tuple[int, Frame, Frame]]:
         window: collections.deque = collections.deque(maxlen=self.p.stride + 1)
+        first = None  # the video frame that is window frame 0
         for frame in self.frames:
-            self.n_frames += 1
+            if first is None:
+                first = self.seek.first if self.frames.seeked else frame.index
+            place = frame.index - first
+            self.n_frames = place + 1
             window.append(frame)
-            j = self.n_frames - 1 - self.p.stride
-            if j >= 0 and j % self.p.every == 0:
+            j = place - self.p.stride
+            if j >= 0 and j % self.p.every == 0 and len(window) == self.p.stride + 1:
                 yield j, window[0], window[-1]
 
 
@@ -202,10 +237,15 @@ class _SegmentWriter:
 
 
 def _run_segments(s: _Setup, p: ExtractParams, plan: SegmentPlan, *, wanted: Callable[[int], bool],
-                  path_of: Callable[[int], Path], last: int | None = None,
+                  path_of: Callable[[int], Path], last: int | None = None, first: int = 0,
                   on_pair: Callable[[], None] = lambda: None) -> PairStream:
-    """Stream the window once, computing and finishing every wanted segment (up to `last`)."""
-    stream = PairStream(s.info, p)
+    """Stream the window once, computing and finishing every wanted segment (from `first`, up to `last`).
+
+    Segments before `first` are reached by a seek where the video allows it (`WindowSeek`), so a
+    late segment costs about what an early one does; else by decoding from the start.
+    """
+    seek = WindowSeek.of(s.info, p) if first > 0 else None
+    stream = PairStream(s.info, p, from_j=first * plan.frames, seek=seek)
     current: _SegmentWriter | None = None
     try:
         for j, first, second in stream:
@@ -249,7 +289,7 @@ def compute_segment(video: Path, p: ExtractParams, i: int, out: Path, *, source_
         if work is not None:
             shutil.rmtree(work, ignore_errors=True)
     plan = SegmentPlan.make(p.segment, s.info.fps, p.every)
-    _run_segments(s, p, plan, wanted=lambda k: k == i, path_of=lambda k: Path(out), last=i)
+    _run_segments(s, p, plan, wanted=lambda k: k == i, path_of=lambda k: Path(out), last=i, first=i)
     return Path(out) if Path(out).is_file() else None
 
 
@@ -311,8 +351,9 @@ def _compute_flow(video: Path, out: Path, p: ExtractParams, work: Path, *, sourc
     bar = progress("pairs", transient=False)
     with bar:
         task = bar.add_task(f"extract {Path(video).name}", total=expected, visible=show_progress)
+        first = next(i for i in range(len(done) + 1) if i not in done)  # a resumed run seeks past its done head
         stream = _run_segments(s, p, plan, wanted=lambda i: i not in done, path_of=lambda i: segment_path(work, i),
-                               on_pair=lambda: bar.advance(task))
+                               first=first, on_pair=lambda: bar.advance(task))
     _check_stream(video, info, p, stream)
     if not stream.frames.timestamps_ok:
         warn(f"{Path(video).name}: container timestamps unusable, using the nominal {info.fps:g} fps")

@@ -3,6 +3,14 @@
 Frames are decoded in a background thread (OpenCV releases the GIL while decoding) into a small
 queue, so decoding overlaps the flow computation and memory stays at a few frames whatever
 the video's length.
+
+Seeking (a late segment of a long video): OpenCV's CAP_PROP_POS_FRAMES seeks to the keyframe
+before a frame and decodes forward to it, numbering frames by timestamp x fps. That numbering is
+the decode order's only where the frame rate is constant, so `seek_index` trusts it only where
+the container's frame count, its first timestamp and its last frame's timestamp agree with the
+nominal rate; `FrameStream(seek_to=k)` then checks the frame it lands on (its number and its
+timestamp) and otherwise decodes from the start as before. A variable-frame-rate file (or one
+of unknown length) is always decoded from the start: slower for a late segment, never wrong.
 """
 
 from __future__ import annotations
@@ -70,6 +78,83 @@ def probe(path: Path) -> VideoInfo:
     return VideoInfo(path=path, width=w, height=h, fps=fps, n_frames=max(n, 0))
 
 
+SEEK_TOLERANCE = 0.25  # frames: how far a timestamp may be from where a constant rate puts it
+
+
+@dataclass(frozen=True)
+class SeekIndex:
+    """Where frame k of a constant-frame-rate video is: at t0 + k / fps (s).
+
+    Attributes:
+        t0: timestamp of frame 0 (s); fps: the nominal rate; n_frames: the container's frame count.
+    """
+
+    t0: float
+    fps: float
+    n_frames: int
+
+    def time_of(self, k: int) -> float:
+        return self.t0 + k / self.fps
+
+    def fits(self, k: int, t: float) -> bool:
+        """Whether a frame numbered k with timestamp t (s) sits where the constant rate puts it."""
+        return bool(np.isfinite(t)) and abs(t - self.time_of(k)) <= SEEK_TOLERANCE / self.fps
+
+
+def _read_at(cap: cv2.VideoCapture, k: int) -> float | None:
+    """Seek to frame k and read it: its timestamp (s), or None where OpenCV lands elsewhere or fails."""
+    if k > 0 and not cap.set(cv2.CAP_PROP_POS_FRAMES, k):
+        return None
+    if k > 0 and int(round(cap.get(cv2.CAP_PROP_POS_FRAMES))) != k:
+        return None
+    ok = cap.grab()
+    return cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0 if ok else None
+
+
+def seek_index(info: VideoInfo) -> SeekIndex | None:
+    """A SeekIndex where seeking by frame number can be trusted, else None (then decode from the start).
+
+    Trusted where the container gives a frame count and a rate, frame 1 and the last frame have
+    the timestamps a constant rate gives them, and no frame follows the last one.
+    """
+    if info.n_frames < 2 or not info.fps > 0:
+        return None
+    cap = cv2.VideoCapture(str(info.path))
+    try:
+        t0 = _read_at(cap, 0)
+        ok = cap.grab()
+        t1 = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0 if ok else None
+        if t0 is None or t1 is None:
+            return None
+        index = SeekIndex(t0=t0, fps=info.fps, n_frames=info.n_frames)
+        last = info.n_frames - 1
+        t_last = _read_at(cap, last)
+        if not index.fits(1, t1) or t_last is None or not index.fits(last, t_last) or cap.grab():
+            return None
+        return index
+    finally:
+        cap.release()
+
+
+def first_frame_at(info: VideoInfo, index: SeekIndex, t: float) -> int | None:
+    """The first frame whose timestamp is at or after t (s), by a seek just before it (None: seek failed)."""
+    k = max(0, int(np.floor((t - index.t0) * index.fps)) - 2)
+    cap = cv2.VideoCapture(str(info.path))
+    try:
+        got = _read_at(cap, k)
+        while got is not None:
+            if not index.fits(k, got):
+                return None
+            if got >= t - 1e-9:
+                return k
+            ok = cap.grab()
+            got = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0 if ok else None
+            k += 1
+        return None
+    finally:
+        cap.release()
+
+
 def _to_gray(bgr: np.ndarray, scale: float) -> np.ndarray:
     gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
     if scale != 1.0:
@@ -80,17 +165,27 @@ def _to_gray(bgr: np.ndarray, scale: float) -> np.ndarray:
 class FrameStream:
     """Frames of [start, start + duration) s, grey and rescaled, decoded in a background thread.
 
-    After iteration, `n_read` says how many frames were decoded in total and `timestamps_ok`
-    whether the container's timestamps were usable (else the nominal fps was used).
+    After iteration, `n_read` says how far into the video frames were read (frames decoded, and
+    those a seek skipped), `n_decoded` how many were decoded, and `timestamps_ok` whether the container's timestamps were usable (else
+    the nominal fps was used).
+
+    seek_to: the first frame to decode, reached by a seek where `seek` (a `seek_index`) trusts it
+        and OpenCV lands on that frame with its expected timestamp; else (and with 0) decoding
+        starts at frame 0. `seeked` says, before the first frame is yielded, which happened.
     """
 
     def __init__(self, info: VideoInfo, *, start: float = 0.0, duration: float | None = None,
-                 scale: float = 1.0, queue_size: int = 8) -> None:
+                 scale: float = 1.0, queue_size: int = 8, seek_to: int = 0,
+                 seek: SeekIndex | None = None) -> None:
         self.info = info
         self.start = start
         self.end = None if duration is None else start + duration
         self.scale = scale
+        self.seek_to = seek_to if seek is not None else 0
+        self.seek = seek
+        self.seeked = False
         self.n_read = 0
+        self.n_decoded = 0
         self.timestamps_ok = True
         self._q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
@@ -99,17 +194,44 @@ class FrameStream:
     def _fallback_time(self, index: int) -> float:
         return index / self.info.fps if self.info.fps > 0 else float(index)
 
-    def _read(self) -> None:
+    def _open(self) -> tuple[cv2.VideoCapture, int]:
+        """The capture and the number of its next frame: seek_to where OpenCV's seek lands there, else 0."""
         cap = cv2.VideoCapture(str(self.info.path))
+        k = self.seek_to
+        if k > 0 and cap.set(cv2.CAP_PROP_POS_FRAMES, k) and int(round(cap.get(cv2.CAP_PROP_POS_FRAMES))) == k:
+            self.seeked = True
+            self.n_read = k
+            return cap, k
+        if k > 0:  # decode from the start
+            cap.release()
+            cap = cv2.VideoCapture(str(self.info.path))
+        return cap, 0
+
+    def _read(self) -> None:
+        cap = None
         last_t = -np.inf
         try:
-            index = 0
+            if self.seek_to > 0 and self.seek_to >= self.seek.n_frames:  # past the last frame (the count is checked)
+                self.seeked, self.n_read = True, self.seek.n_frames
+                return
+            cap, index = self._open()
             while not self._stop.is_set():
                 ok, bgr = cap.read()
                 if not ok or bgr is None:
+                    if self.seeked and index == self.seek_to:  # nothing yielded yet: decode from the start
+                        cap.release()
+                        self.seeked, self.seek_to, self.n_read = False, 0, 0
+                        cap, index = self._open()
+                        continue
                     break
                 self.n_read += 1
+                self.n_decoded += 1
                 t = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+                if self.seeked and index == self.seek_to and not self.seek.fits(index, t):
+                    cap.release()  # landed off the constant rate's frame, nothing yielded yet
+                    self.seeked, self.seek_to, self.n_read = False, 0, 0
+                    cap, index = self._open()
+                    continue
                 if not self.timestamps_ok or not np.isfinite(t) or t <= last_t or (index > 0 and t == 0.0):
                     self.timestamps_ok = False
                     t = self._fallback_time(index)
@@ -122,7 +244,8 @@ class FrameStream:
         except BaseException as exc:  # surfaced to the consumer
             self._error = exc
         finally:
-            cap.release()
+            if cap is not None:
+                cap.release()
             self._q.put(None)
 
     def __iter__(self) -> Iterator[Frame]:
