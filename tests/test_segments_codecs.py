@@ -412,3 +412,32 @@ def test_a_variable_frame_rate_file_is_never_sought(tmp_path, monkeypatch):
         k = int(a.attrs["segment_pairs"])
         for name in ("flow", "time", "frame", "dt"):
             assert a[name][()].tobytes() == b[name][2 * per:2 * per + k].tobytes(), name
+
+
+def test_a_resumed_grid_reports_the_kept_segments_missing_frames(tmp_path, monkeypatch):
+    from crowdflow.stages import grid as grid_stage
+
+    flow = (np.random.default_rng(5).normal(size=(40, 24, 32, 2))).astype(np.float32)
+    flow[[3, 5, 20, 37], 4:6, 7:9] = np.nan  # NaN pairs in segments 0, 1 and 2 (16 pairs each)
+    path = tmp_path / "flow.h5"
+    write_flow(path, flow, time=np.arange(40) / 10, fps=10)
+    params = grid_stage.Params(dx=8, segment=1.6, mask="none", allow_missing=True)
+    whole = run(grid_stage.SPEC, {"flow": path}, params, store=Store(tmp_path / "whole"))
+    assert whole.entry.manifest["meta"]["missing_frames"] == [3, 5, 20, 37]
+    store = Store(tmp_path / "cache")
+    calls: list[range] = []
+    real = grid_stage.grid_flow
+
+    def failing(*a, frames=None, **k):
+        calls.append(frames)
+        if len(calls) == 3:
+            raise RuntimeError("killed inside a segment")
+        return real(*a, frames=frames, **k)
+
+    monkeypatch.setattr(grid_stage, "grid_flow", failing)
+    with pytest.raises(RuntimeError):
+        run(grid_stage.SPEC, {"flow": path}, params, store=store)
+    monkeypatch.undo()
+    res = run(grid_stage.SPEC, {"flow": path}, params, store=store)
+    assert res.entry.manifest["meta"]["resumed_segments"] == 2
+    assert res.entry.manifest["meta"]["missing_frames"] == whole.entry.manifest["meta"]["missing_frames"]

@@ -106,7 +106,8 @@ def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Pat
         missing: list[int] = []
         nx = ny = 0
         for i in range(count):
-            if i in done:
+            if i in done:  # a kept segment's NaN frames are reported as a run that gridded it would
+                missing.extend(missing_pairs(_segment_path(work, i), first=i * f))
                 continue
             info = grid_segment(flow_path, p, i, _segment_path(work, i), png_mask=png_mask, grid_fn=grid_fn)
             missing.extend(info["missing_frames"])
@@ -121,6 +122,19 @@ def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Pat
     finally:
         if own:
             shutil.rmtree(work, ignore_errors=True)
+
+
+def missing_pairs(path: Path, *, first: int) -> list[int]:
+    """The flow pairs a fields file of pairs first.. gridded as missing (`grid --allow-missing`:
+    their u is NaN, which a gridded frame never is), as `grid_flow`'s `missing_frames` lists them."""
+    import netCDF4
+    import numpy as np
+
+    with netCDF4.Dataset(path) as ds:
+        ds.set_auto_maskandscale(False)
+        u = ds.variables[N.VAR_U]
+        bad = [k for k in range(u.shape[0]) if np.isnan(u[k]).any()]
+    return [first + k for k in bad]
 
 
 def _segment_ok(path: Path) -> bool:
