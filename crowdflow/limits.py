@@ -4,12 +4,17 @@
 has available (MemAvailable of /proc/meminfo, else os.sysconf), or CROWDFLOW_MAX_MEMORY (bytes,
 e.g. `8e9`) where set. `check_count` refuses a step / frame count above a fixed ceiling, saying
 how long it would take. `check_seed` keeps seeds in the range numpy and torch accept.
+`check_disk(folder, nbytes, what=, hint=)` refuses, before anything is written, an output that will
+not fit in the free space of the folder's filesystem (the stages that write in proportion to the
+input's length: extract, grid, analyze).
 """
 
 from __future__ import annotations
 
 import math
 import os
+import shutil
+from pathlib import Path
 
 from crowdflow.errors import BadInput
 
@@ -53,6 +58,25 @@ def check_memory(what: str, nbytes: float, hint: str) -> None:
     if not math.isfinite(nbytes) or nbytes > avail:
         size = gib(nbytes) if math.isfinite(nbytes) else "unbounded memory"
         raise BadInput(f"{what} would need about {size}, more than the {gib(avail)} available", hint)
+
+
+SPACE_MARGIN = 1.05  # free space wanted beyond an output's estimate
+
+
+def check_disk(folder: Path, nbytes: float, *, what: str, hint: str, keep_work: bool = False) -> None:
+    """BadInput where `folder`'s filesystem (its nearest existing parent) has less free space than
+    nbytes (x SPACE_MARGIN): `no space left on device for WHAT: it needs about N in DIR, which has F free`."""
+    p = Path(folder)
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    free = shutil.disk_usage(p).free
+    if nbytes * SPACE_MARGIN > free:
+        raise BadInput(f"no space left on device for {what}: it needs about {_gb(nbytes)} in {p}, "
+                       f"which has {_gb(free)} free", hint, keep_work=keep_work)
+
+
+def _gb(n: float) -> str:
+    return f"{n / 1e9:.1f} GB" if n >= 1e8 else f"{n / 1e6:.2f} MB"
 
 
 def check_count(what: str, n: float, *, unit: str = "steps", limit: float = MAX_STEPS, hint: str) -> None:

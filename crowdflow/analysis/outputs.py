@@ -151,6 +151,33 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
 
 
 
+PNG_RATIO = 4.0  # raw RGB bytes per PNG byte of a map (measured 4.5 for noise on 160 x 120 cells, 13 on 40 x 30)
+MP4_RATIO = 8.0  # and per MP4 (mp4v) byte, per frame (measured 9.7 and 20)
+
+
+def map_pixels(grid) -> int:
+    """Pixels of one rendered map (MapRenderer's figure: 960 px wide, its height from the grid's aspect)."""
+    w_in = 9.6
+    return int(960 * 100 * max(2.0, w_in * grid.ny / grid.nx * 0.82 + 0.6))
+
+
+def output_bytes(fields: xr.Dataset, quantity: str, *, png: bool, video: bool, every: int = 1) -> float:
+    """Bytes `analyze` will write for these fields: analysis.nc (float32 per cell and frame of each
+    variable the quantity makes: two for pressure, which keeps its density), the PNG maps and the MP4
+    (every `every`-th step, at the measured PNG_RATIO / MP4_RATIO) and the summary (small, left out)."""
+    grid = grid_of(fields)
+    frames = fields.sizes[N.DIM_TIME]
+    variables = 2 if quantity == "pressure" else 1
+    total = frames * (variables * 4.0 * grid.n_cells + 16.0)
+    steps = -(-frames // max(1, every))
+    raw = 3.0 * map_pixels(grid)
+    if png:
+        total += steps * raw / PNG_RATIO
+    if video:
+        total += steps * raw / MP4_RATIO
+    return total
+
+
 def primary_variable(quantity: str) -> str:
     """The analysis variable a quantity's maps show."""
     return {"divergence": N.VAR_DIVERGENCE, "curl": N.VAR_CURL, "speed": N.VAR_SPEED, "density": N.VAR_DENSITY,

@@ -19,7 +19,7 @@ from pathlib import Path
 import xarray as xr
 
 from crowdflow.flow import gridding
-from crowdflow.flow.gridding import GridParams, segment_frames
+from crowdflow.flow.gridding import GridParams, fields_bytes, plan_grid, segment_frames
 from crowdflow.io import names as N
 from crowdflow.io.flowfile import open_flow
 
@@ -81,16 +81,22 @@ def join_fields(parts: list[Path], out: Path, *, after_each=None) -> int:
 
 
 def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Path | None = None,
-                     png_mask: Path | None = None, report=None, grid_fn=None) -> dict:
+                     png_mask: Path | None = None, report=None, grid_fn=None, cells: int | None = None) -> dict:
     """Grid a flow.h5 into fields.nc segment by segment, resuming from finished segments in work_dir.
 
     work_dir None: a temporary folder beside `out`, removed at the end.
+    cells: grid cells per frame, for the disk-space check before any segment (None: the pixel grid
+        `plan_grid` makes of p; a calibrated grid's caller gives its own).
+
+    Raises BadInput, before any segment is gridded, where the fields will not fit in the free space.
     """
     own = work_dir is None
     work = Path(tempfile.mkdtemp(prefix=".grid-segments-", dir=Path(out).parent)) if own else Path(work_dir)
     try:
         with open_flow(flow_path) as flow:
             f, n = segment_frames(flow, p), flow.n
+            if cells is None:
+                cells = plan_grid(flow, p)[0].n_cells
         count = -(-n // f)
         work.mkdir(parents=True, exist_ok=True)
         plan = json.dumps({"frames": f, "pairs": n}, sort_keys=True)
@@ -101,6 +107,8 @@ def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Pat
         for t in work.glob(".tmp-*"):
             t.unlink(missing_ok=True)
         done = [i for i in range(count) if _segment_ok(_segment_path(work, i))]
+        todo = sum(min(n, (i + 1) * f) - i * f for i in range(count) if i not in done)
+        check_space(work, out, p, cells=cells, frames=n, todo=todo, segment=min(n, f), name=Path(flow_path).name)
         if done and report:
             report(f"{'grid':<9}resuming: {len(done)} of {count} segment(s) of {p.segment:g} s kept")
         missing: list[int] = []
@@ -122,6 +130,34 @@ def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Pat
     finally:
         if own:
             shutil.rmtree(work, ignore_errors=True)
+
+
+def check_space(work: Path, out: Path, p: GridParams, *, cells: int, frames: int, todo: int, segment: int,
+                name: str) -> None:
+    """BadInput where the segments still to grid and the joined fields.nc will not fit on the disk.
+
+    The segments to grid land in `work`; the join then writes fields.nc while it deletes the
+    segments one by one, so the disk holds at most every segment, the output so far and one segment
+    more: todo + one segment's fields beyond what is there already (`gridding.fields_bytes`; where
+    out is on another filesystem, the whole of it there).
+    """
+    from crowdflow.limits import check_disk
+
+    per = fields_bytes(1, cells, mask=p.mask)
+    what = f"the fields of {name} ({frames} frames x {cells} cells)"
+    hint = "free space, pass --cache-dir on a larger disk, or grid less (a larger --dx, a smaller --roi)"
+    w, o = _existing(work), _existing(Path(out).parent)
+    if os.stat(w).st_dev == os.stat(o).st_dev:
+        check_disk(w, per * (todo + segment), what=what, hint=hint, keep_work=True)
+    else:
+        check_disk(w, per * todo, what=what, hint=hint, keep_work=True)
+        check_disk(o, per * frames, what=what, hint=hint, keep_work=True)
+
+
+def _existing(p: Path) -> Path:
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
 
 
 def missing_pairs(path: Path, *, first: int) -> list[int]:

@@ -93,6 +93,16 @@ def segment_frames(flow: FlowFile, p: GridParams) -> int:
     return BATCH * max(1, math.ceil(p.segment * flow.fps / BATCH))
 
 
+FIELDS_RATIO = 1.0  # zlib level 1 on float32 fields: assumed to save nothing (a moving crowd's velocities hardly compress)
+
+
+def fields_bytes(frames: int, cells: int, *, mask: str) -> float:
+    """Bytes on disk of a fields.nc: u, v, mass (and occupancy where a mask is used) float32 per
+    cell and frame, and its time and frame coordinates (8 bytes each per frame)."""
+    variables = 3 + (mask != "none")
+    return frames * (variables * 4.0 * cells / FIELDS_RATIO + 16.0)
+
+
 def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None = None,
               scene_bounds: tuple[float, float, float, float] | None = None) -> tuple[GridSpec, Lattice]:
     """The grid and the pixel lattice for a flow file and parameters (validates dx and ROI).

@@ -34,7 +34,6 @@ MASK_FILE = "mask.npz"  # the sampled crowd mask of a run, kept for its resumed 
 ATTR_SEGMENT = "segment"  # flow.h5 attribute of a segment file: its index
 ATTR_SEGMENT_PAIRS = "segment_pairs"  # and its pair count, checked before the file is trusted
 MASK_RATIO = 10.0  # expected compression of a 0/1 crowd mask (measured 20-60 on vtest.avi and renders)
-SPACE_MARGIN = 1.05
 
 
 @dataclass(frozen=True)
@@ -151,16 +150,8 @@ def expected_bytes(pairs: int, height: int, width: int, *, codec: str, with_mask
 
 def check_space(folder: Path, need: float, *, what: str) -> None:
     """Fail early where the filesystem of `folder` has less free space than `need` bytes (x a margin)."""
-    p = Path(folder)
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    free = shutil.disk_usage(p).free
-    if need * SPACE_MARGIN > free:
-        raise BadInput(f"no space left on device for {what}: it needs about {_gb(need)} in {p}, "
-                       f"which has {_gb(free)} free",
-                       "free space, pass --cache-dir on a larger disk, or extract less "
-                       "(--duration, --every 2, --scale 0.5, --codec blosc-zstd)", keep_work=True)
+    from crowdflow.limits import check_disk
 
-
-def _gb(n: float) -> str:
-    return f"{n / 1e9:.1f} GB" if n >= 1e8 else f"{n / 1e6:.2f} MB"
+    check_disk(folder, need, what=what, keep_work=True,
+               hint="free space, pass --cache-dir on a larger disk, or extract less "
+                    "(--duration, --every 2, --scale 0.5, --codec blosc-zstd)")

@@ -12,13 +12,14 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from crowdflow.analysis.outputs import (check_every, open_any_fields, primary_variable, print_peaks, render_maps,
-                                        write_summary)
+from crowdflow.analysis.outputs import (check_every, open_any_fields, output_bytes, primary_variable, print_peaks,
+                                        render_maps, write_summary)
 from crowdflow.analysis.overview import FIGURE_FILE, SERIES_FILE
 from crowdflow.analysis.quantities import AnalysisOptions, analyze_fields, check_quantity
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.errors import BadInput
 from crowdflow.io.fields import write_fields
+from crowdflow.limits import check_disk
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
 from crowdflow.ui import say
 
@@ -61,6 +62,11 @@ class Params:
 def _compute(ctx: StageContext) -> dict[str, Any]:
     p = ctx.params
     ds = open_any_fields(as_path(ctx.inputs["fields"]))
+    video = p["video"] or "over" in ctx.inputs
+    check_disk(ctx.out_dir, output_bytes(ds, p["quantity"], png=p["png"], video=video, every=p["every"]),
+               what=f"the {p['quantity']} analysis of {ds.sizes['time']} frames"
+                    + (" with its maps" if p["png"] or video else ""),
+               hint="free space, pass --cache-dir on a larger disk, or draw fewer maps (--every 10, no --png)")
     stress = None
     if p["quantity"] == "stress" and "model" in ctx.inputs:
         from crowdflow.analysis.stress import stress_of_model_rollout

@@ -36,9 +36,18 @@ def _compute(ctx: StageContext) -> dict:
         params["roi"] = tuple(params["roi"])
     cal = read_calibration(ctx.inputs["calibration"]) if "calibration" in ctx.inputs else None
     scene = Path(ctx.inputs["scene"]).read_text() if "scene" in ctx.inputs else None
-    return grid_in_segments(as_path(ctx.inputs["flow"], FLOW_FILE), ctx.output(FIELDS_FILE), GridParams(**params),
+    gp = GridParams(**params)
+    on_ground = cal if cal is not None or gp.px_per_m is None else Calibration.from_scale(gp.px_per_m)
+    bounds = None
+    if scene is not None:
+        from crowdflow.io.geometry import parse_lines
+
+        bounds = parse_lines(scene, source="the scene").bounds()
+    with open_flow(as_path(ctx.inputs["flow"], FLOW_FILE)) as ff:  # the grid's cells, for the disk-space check
+        cells = plan_grid(ff, gp, calibration=on_ground, scene_bounds=bounds)[0].n_cells
+    return grid_in_segments(as_path(ctx.inputs["flow"], FLOW_FILE), ctx.output(FIELDS_FILE), gp,
                             png_mask=ctx.inputs.get("mask_png"), work_dir=ctx.work_dir, report=ctx.report,
-                            grid_fn=functools.partial(grid_flow, calibration=cal, scene_wkt=scene))
+                            grid_fn=functools.partial(grid_flow, calibration=cal, scene_wkt=scene), cells=cells)
 
 
 MAX_DX_M = 5.0  # a cell size of metres above this was meant in px
