@@ -311,3 +311,49 @@ def test_any_affine_field_has_exact_divergence_and_curl():
         np.testing.assert_allclose(compute_divergence(u=u, v=v, dx=dx), b + f, atol=1e-9 * (1 + abs(b) + abs(f)) / dx)
         np.testing.assert_allclose(compute_curl(u=u, v=v, dx=dx), e - c, atol=1e-9 * (1 + abs(e) + abs(c)) / dx)
     check()
+
+
+def _drawn_rows(draw) -> np.ndarray:
+    """Mean image row (0 = top) of the pixels a field non-zero only at large y changes, against zeros."""
+    a, b = draw(False), draw(True)
+    rows = np.flatnonzero(np.abs(a.astype(int) - b.astype(int)).sum(axis=(1, 2)) > 0)
+    assert len(rows) > 0
+    return rows.mean() / a.shape[0]
+
+
+@pytest.mark.parametrize("y_up", [False, True])
+def test_a_floor_plan_with_y_up_is_drawn_with_y_up(tmp_path, y_up):
+    """A camera whose ground frame (points fitted on a floor plan, y up) is mirrored against the image's:
+    a field non-zero only at large y shows at the top of the map and of the summary's peak map."""
+    from crowdflow.analysis.outputs import write_summary
+    from crowdflow.analysis.render import MapRenderer, MapStyle, map_extent, y_is_up
+    from crowdflow.analysis.overview import draw_summary, peak_series
+
+    s, h = 20.0, 120.0  # px per m, frame height (px)
+    flip = np.array([[1 / s, 0, 0], [0, -1 / s, h / s], [0, 0, 1]]) if y_up else np.diag([1 / s, 1 / s, 1.0])
+    grid = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=16, ny=12)
+    attrs = {N.ATTR_IMAGE_TO_GROUND: flip.ravel().tolist(), "frame_width": 160.0, "frame_height": h}
+    assert y_is_up({**attrs, N.ATTR_SPACE_UNITS: "m"}) is y_up and not y_is_up({**attrs, N.ATTR_SPACE_UNITS: "px"})
+    field = np.zeros((12, 16), np.float32)
+    field[grid.y_centres() > 4.5] = 1.0  # y above 4.5 m: the last rows
+    style = MapStyle(label="speed (m s-1)", signed=False, vmin=0.0, vmax=1.0)
+    r = MapRenderer(grid=grid, style=style, space_units="m", y_up=y_is_up({**attrs, N.ATTR_SPACE_UNITS: "m"}))
+    where = _drawn_rows(lambda on: r.frame(field if on else 0 * field, title="t"))
+    assert (where < 0.4) if y_up else (where > 0.6)
+    series = peak_series(field[None], time=np.zeros(1), frame=np.zeros(1, int), signed=False, threshold=None)
+
+    def summary(on):
+        fig = draw_summary(field if on else 0 * field, series, style=style, extent=map_extent(grid, y_up=y_up),
+                           space_units="m", title="t", y_up=y_up)
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+    where = _drawn_rows(summary)
+    assert (where < 0.45) if y_up else (where > 0.55)
+    # and through analyze: the attributes of the fields reach the maps
+    ds = make_fields(grid=grid, time=[0.0, 0.1], fps=10.0, space_units="m", u=np.stack([field, field]),
+                     v=np.zeros((2, 12, 16)), mass=np.ones((2, 12, 16)), attrs=attrs)
+    analysis = analyze_fields(ds, "speed", AnalysisOptions())
+    assert y_is_up(analysis.attrs) is y_up
+    write_summary(analysis, out_dir=tmp_path, name="speed")
+    assert (tmp_path / "summary.png").is_file()

@@ -15,8 +15,8 @@ import xarray as xr
 from crowdflow.analysis.overview import (FIGURE_FILE, SERIES_FILE, draw_summary, peak_map, peak_series, save_figure,
                                          write_series_csv)
 from crowdflow.analysis.quantities import space_units
-from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, rectified, robust_limits,
-                                       video_frames, video_size, write_png)
+from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, map_extent, rectified,
+                                       robust_limits, video_frames, video_size, write_png, y_is_up)
 from crowdflow.analysis.summary import Peak, compute_peaks, peaks_table
 from crowdflow.errors import BadInput
 from crowdflow.io import cf
@@ -88,12 +88,13 @@ def write_summary(analysis: xr.Dataset, *, out_dir: Path, name: str) -> tuple[st
     units = cf.display_units(str(da.attrs.get("units", "")), space_units(analysis), kind=cf.kind_of(name))
     write_series_csv(out_dir / SERIES_FILE, series, name=name, units=units.replace(" ", "_"))
     grid = grid_of(analysis)
-    extent = (grid.x0, grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx, grid.y0)
+    y_up = y_is_up(analysis.attrs)
+    extent = map_extent(grid, y_up=y_up)
     title = scene_line(analysis)
     peak = peak_map(da.values, signed=style.signed)
     vmin, vmax = robust_limits(peak, signed=style.signed, threshold=style.threshold)  # the peaks' own range
     fig = draw_summary(peak, series, style=replace(style, vmin=vmin, vmax=vmax), extent=extent,
-                       space_units=space_units(analysis), title=f"{title}\n{name}" if title else name)
+                       space_units=space_units(analysis), title=f"{title}\n{name}" if title else name, y_up=y_up)
     save_figure(fig, out_dir / FIGURE_FILE)
     return FIGURE_FILE, SERIES_FILE
 
@@ -109,7 +110,7 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
     frames = map_frames(analysis, da.shape[0], over=over)
     times = analysis[N.DIM_TIME].values
     su = space_units(analysis)
-    renderer = MapRenderer(grid=grid, style=_style(da, su), space_units=su,
+    renderer = MapRenderer(grid=grid, style=_style(da, su), space_units=su, y_up=y_is_up(analysis.attrs),
                            title=frame_title(name, float(times[0]), int(frames[0]), scene=scene))
     if N.ATTR_GEOMETRY_WKT in analysis.attrs:  # the scene's walls, in the fields' metres
         from crowdflow.io.geometry import parse_lines

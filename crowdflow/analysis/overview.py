@@ -18,7 +18,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
-from crowdflow.analysis.render import DIVERGING, OUTLINE, SEQUENTIAL, MapStyle
+from crowdflow.analysis.render import DIVERGING, OUTLINE, SEQUENTIAL, MapStyle, image_origin
 from crowdflow.errors import BadInput
 
 FIGURE_FILE = "summary.png"
@@ -91,24 +91,26 @@ def read_series_csv(path: Path) -> dict[str, np.ndarray]:
 
 
 def draw_summary(peak: np.ndarray, s: PeakSeries, *, style: MapStyle, extent: tuple[float, float, float, float],
-                 space_units: str, title: str, width_px: int = 1280) -> Figure:
-    """The figure: the peak map (left; `extent` = (x_left, x_right, y_bottom, y_top) in space units) and
-    the peak and share-above series over time (right)."""
+                 space_units: str, title: str, width_px: int = 1280, y_up: bool = False) -> Figure:
+    """The figure: the peak map (left; `extent` = (x_left, x_right, y_bottom, y_top) in space units,
+    row 0 of `peak` at the top, or at the bottom where y_up: `render.map_extent`) and the peak and
+    share-above series over time (right)."""
     w_in = width_px / 100
     fig = Figure(figsize=(w_in, w_in * 0.42), dpi=100)
     FigureCanvasAgg(fig)
     grid = fig.add_gridspec(2, 2, width_ratios=(1.15, 1.0))
     ax_map = fig.add_subplot(grid[:, 0])
     image = ax_map.imshow(np.ma.masked_invalid(peak), cmap=DIVERGING if style.signed else SEQUENTIAL,
-                          norm=Normalize(style.vmin, style.vmax), extent=extent, interpolation="nearest")
+                          norm=Normalize(style.vmin, style.vmax), extent=extent, interpolation="nearest",
+                          origin=image_origin(y_up))
     fig.colorbar(image, ax=ax_map, fraction=0.04, pad=0.02).set_label(f"peak {style.label}")
     if s.threshold is not None and np.nanmax(peak, initial=-np.inf) > s.threshold:
         ny, nx = peak.shape
         xs = extent[0] + (np.arange(nx) + 0.5) * (extent[1] - extent[0]) / nx
-        ys = extent[3] + (np.arange(ny) + 0.5) * (extent[2] - extent[3]) / ny
+        ys = min(extent[2], extent[3]) + (np.arange(ny) + 0.5) * abs(extent[2] - extent[3]) / ny  # row i: y0 + (i + 0.5) dy
         ax_map.contour(xs, ys, np.nan_to_num(peak, nan=-np.inf), levels=[s.threshold], colors=OUTLINE, linewidths=1.5)
     ax_map.set_xlabel(f"x ({space_units})")
-    ax_map.set_ylabel(f"y ({space_units}, down)")
+    ax_map.set_ylabel(f"y ({space_units}, {'up' if y_up else 'down'})")
     ax_map.set_title("peak over the run" + (f" (outlined: > {s.threshold:g})" if s.threshold is not None else ""),
                      fontsize=10)
     ax_peak = fig.add_subplot(grid[0, 1])

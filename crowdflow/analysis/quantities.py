@@ -176,7 +176,8 @@ def analyze_fields(ds: xr.Dataset, quantity: str, opts: AnalysisOptions,
     coords = {name: ds.coords[name] for name in (N.DIM_TIME, N.COORD_FRAME, N.DIM_Y, N.DIM_X) if name in ds.coords}
     attrs = {k: ds.attrs[k] for k in (N.ATTR_CONVENTIONS, N.ATTR_DX, N.ATTR_FPS, N.ATTR_SPACE_UNITS, N.ATTR_ORIGIN,
                                       N.ATTR_SOURCE, N.ATTR_TITLE, N.ATTR_MASK, N.ATTR_PX_PER_M,
-                                      N.ATTR_IMAGE_TO_GROUND, N.ATTR_CALIBRATION, N.ATTR_GEOMETRY_WKT) if k in ds.attrs}
+                                      N.ATTR_IMAGE_TO_GROUND, N.ATTR_CALIBRATION, N.ATTR_GEOMETRY_WKT,
+                                      "frame_width", "frame_height") if k in ds.attrs}  # the frame: maps' y axis
     attrs[N.ATTR_QUANTITY] = quantity
     return xr.Dataset(out, coords=coords, attrs=attrs)
 

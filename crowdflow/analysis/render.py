@@ -5,6 +5,11 @@ limits; the others a sequential one from zero. The limits are fixed over the who
 percentile of the data, so one outlier does not wash the maps out), so colours compare across
 frames. A colour bar carries the quantity and its unit; cells above a danger threshold are
 outlined. One matplotlib figure is drawn per run and updated per frame (no pyplot state).
+
+Orientation: the grid's y grows down the image (pixels, and metres of a top-down scale), unless
+the fields are on the ground through a homography whose ground frame is mirrored against the
+image's (`y_is_up`: a floor plan's x right, y up, seen by a camera); such maps are drawn with y
+up (origin lower), so the map is the floor plan and not its mirror image.
 """
 
 from __future__ import annotations
@@ -27,6 +32,30 @@ SEQUENTIAL = "magma"
 OUTLINE = "#00e5ff"
 WALL = "#202020"
 RECTIFIED_PX_PER_CELL = 8  # resolution of a video frame rectified onto the ground grid
+
+
+def y_is_up(attrs: dict) -> bool:
+    """Whether maps of fields with these attributes draw y up: on the ground (m) through an
+    `image_to_ground` homography that turns the image's x right, y down frame over (det of its
+    Jacobian < 0 at the frame's centre, where `frame_width` / `frame_height` say, else at the
+    image origin): the ground's y then points up the camera's view, as on a floor plan."""
+    if str(attrs.get("space_units", "px")) != "m" or "image_to_ground" not in attrs:
+        return False
+    h = np.asarray(attrs["image_to_ground"], dtype=np.float64).reshape(3, 3)
+    x, y = 0.5 * float(attrs.get("frame_width", 0.0)), 0.5 * float(attrs.get("frame_height", 0.0))
+    w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+    return bool(np.linalg.det(h) * w < 0)  # det dG/dp = det(H) / w^3: the sign of det(H) w
+
+
+def map_extent(grid: GridSpec, *, y_up: bool = False) -> tuple[float, float, float, float]:
+    """(x_left, x_right, y_bottom, y_top) of the grid as drawn (imshow with origin `lower` where y_up)."""
+    x1, y1 = grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx
+    return (grid.x0, x1, grid.y0, y1) if y_up else (grid.x0, x1, y1, grid.y0)
+
+
+def image_origin(y_up: bool) -> str:
+    """imshow's origin for a grid's row 0 (y0): at the bottom where y is up, else at the top."""
+    return "lower" if y_up else "upper"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -75,22 +104,23 @@ class MapRenderer:
 
     def __init__(self, *, grid: GridSpec, style: MapStyle, space_units: str, width_px: int = 960,
                  alpha: float = 0.6, extent: tuple[float, float, float, float] | None = None,
-                 title: str = "quantity  t = 0.00 s  frame 0") -> None:
-        self.grid, self.style, self.alpha = grid, style, alpha
+                 title: str = "quantity  t = 0.00 s  frame 0", y_up: bool = False) -> None:
+        self.grid, self.style, self.alpha, self.y_up = grid, style, alpha, y_up
         aspect = grid.ny / grid.nx
         w_in = width_px / 100
         self.fig = Figure(figsize=(w_in, max(2.0, w_in * aspect * 0.82 + 0.6)), dpi=100)
         FigureCanvasAgg(self.fig)
         self.ax = self.fig.add_subplot(1, 1, 1)
-        self.extent = extent or (grid.x0, grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx, grid.y0)
+        self.extent = extent or map_extent(grid, y_up=y_up)
         norm = Normalize(vmin=style.vmin, vmax=style.vmax)
         self.image = self.ax.imshow(np.zeros(grid.shape), cmap=DIVERGING if style.signed else SEQUENTIAL,
-                                    norm=norm, extent=self.extent, interpolation="nearest", zorder=1)
+                                    norm=norm, extent=self.extent, interpolation="nearest", zorder=1,
+                                    origin=image_origin(y_up))
         self.background = None
         cbar = self.fig.colorbar(self.image, ax=self.ax, fraction=0.04, pad=0.02)
         cbar.set_label(style.label)
         self.ax.set_xlabel(f"x ({space_units})")
-        self.ax.set_ylabel(f"y ({space_units}, down)")
+        self.ax.set_ylabel(f"y ({space_units}, {'up' if y_up else 'down'})")
         self.title = self.ax.set_title(title, fontsize=10)
         if style.threshold is not None:
             self.ax.text(1.0, 1.01, f"outlined: > {style.threshold:g} {style.threshold_label}".rstrip(),
@@ -115,7 +145,9 @@ class MapRenderer:
         self.image.set_data(shown)
         if background is not None:
             if self.background is None:
-                self.background = self.ax.imshow(background, extent=background_extent or self.extent, zorder=0)
+                # a rectified frame's row 0 is y0 as the grid's; a video frame's own extent is pixels, y down
+                self.background = self.ax.imshow(background, extent=background_extent or self.extent, zorder=0,
+                                                 origin="upper" if background_extent else image_origin(self.y_up))
                 self.ax.set_xlim(self.extent[0], self.extent[1])
                 self.ax.set_ylim(self.extent[2], self.extent[3])
             else:
