@@ -441,3 +441,28 @@ def test_a_resumed_grid_reports_the_kept_segments_missing_frames(tmp_path, monke
     res = run(grid_stage.SPEC, {"flow": path}, params, store=store)
     assert res.entry.manifest["meta"]["resumed_segments"] == 2
     assert res.entry.manifest["meta"]["missing_frames"] == whole.entry.manifest["meta"]["missing_frames"]
+
+
+@pytest.mark.parametrize("kind, suffix", [("mjpg", "avi"), ("h264", "mp4")])
+@pytest.mark.parametrize("start, duration", [(0.0, None), (0.5, 3.0)])
+def test_mask_samples_far_apart_are_sought_and_are_the_same_frames(tmp_path, monkeypatch, kind, suffix, start,
+                                                                   duration):
+    from crowdflow.flow import video as fv
+
+    video = tmp_path / f"long.{suffix}"
+    _long_video(video, kind, n=120)
+    info = probe(video)
+    monkeypatch.setattr(fv, "SEEK_SAMPLES_FROM", 10**9)
+    decoded = fv.sample_frames(info, n=7, start=start, duration=duration)
+    monkeypatch.setattr(fv, "SEEK_SAMPLES_FROM", 2)
+    reads = []
+    real = fv._sample_by_seeking
+
+    def spy(*a, **k):
+        got = real(*a, **k)
+        reads.append(got is not None)
+        return got
+
+    monkeypatch.setattr(fv, "_sample_by_seeking", spy)
+    sought = fv.sample_frames(info, n=7, start=start, duration=duration)
+    assert reads == [True] and sought.shape == decoded.shape and sought.tobytes() == decoded.tobytes()

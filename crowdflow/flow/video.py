@@ -266,9 +266,43 @@ class FrameStream:
             raise self._error
 
 
+SEEK_SAMPLES_FROM = 50  # frames between samples from which a seek to each beats decoding them all
+
+
+def _sample_by_seeking(info: VideoInfo, *, places: range, start: float, end: float | None,
+                       scale: float) -> list[np.ndarray] | None:
+    """The window frames at `places` (window frame numbers) by one seek each, or None where a seek
+    cannot be trusted (`seek_index`) or lands off its frame: then the caller decodes them in order."""
+    index = seek_index(info)
+    first = None if index is None else (0 if start <= 0 else first_frame_at(info, index, start))
+    if first is None:
+        return None
+    cap = cv2.VideoCapture(str(info.path))
+    kept: list[np.ndarray] = []
+    try:
+        for j in places:
+            k = first + j
+            if k >= index.n_frames:
+                break
+            if k > 0 and (not cap.set(cv2.CAP_PROP_POS_FRAMES, k) or int(round(cap.get(cv2.CAP_PROP_POS_FRAMES))) != k):
+                return None
+            ok, bgr = cap.read()
+            t = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0 if ok else float("nan")
+            if not ok or bgr is None or not index.fits(k, t):
+                return None
+            if end is not None and t >= end - 1e-9:
+                break
+            kept.append(_to_gray(bgr, scale))
+    finally:
+        cap.release()
+    return kept
+
+
 def sample_frames(info: VideoInfo, *, n: int, start: float = 0.0, duration: float | None = None,
                   scale: float = 1.0) -> np.ndarray:
-    """Up to n grey frames spread evenly over the window, [n, H, W] uint8 (decodes sequentially).
+    """Up to n grey frames spread evenly over the window, [n, H, W] uint8: window frames 0, every,
+    2 every, ... Reached by one seek each where the samples are far apart (SEEK_SAMPLES_FROM) and
+    the video can be sought (`seek_index`), else decoded in order: the same frames either way.
 
     Only n frames are kept at a time; used for the background estimate.
     """
@@ -278,6 +312,11 @@ def sample_frames(info: VideoInfo, *, n: int, start: float = 0.0, duration: floa
     else:
         total = 0
     every = max(1, total // n) if total else 1
+    if total and every >= SEEK_SAMPLES_FROM:
+        got = _sample_by_seeking(info, places=range(0, n * every, every), start=start,
+                                 end=None if duration is None else start + duration, scale=scale)
+        if got is not None:
+            return np.stack(got) if got else np.zeros((0, 1, 1), np.uint8)
     kept: list[np.ndarray] = []
     for k, fr in enumerate(FrameStream(info, start=start, duration=duration, scale=scale)):
         if k % every == 0:
