@@ -289,6 +289,15 @@ def ground_pixels(fields: xr.Dataset, grid: GridSpec, cal: Calibration, *, heigh
 GROUND_CHUNK_VALUES = 2_000_000  # pixel values of predicted flow held at once (per component)
 
 
+def _ground_flow_pkt(gp: GroundPixels, predicted: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """`predicted_ground_flow` laid out [P, trials, T, 2] (the layout the sparse G2P gives)."""
+    k, t, ny, nx, _ = predicted.shape
+    g = np.ascontiguousarray(np.transpose(np.asarray(predicted, np.float64), (2, 3, 0, 1, 4)))  # [ny, nx, k, T, 2]
+    vel = (gp.g2p @ torch.from_numpy(g.reshape(ny * nx, k * t * 2))).numpy().reshape(-1, k, t, 2)  # m s-1
+    end = gp.ground[:, None, None, :] + vel * np.asarray(dt, np.float64)[None, None, :, None]
+    return gp.cal.to_image(end) - gp.centres[:, None, None, :]
+
+
 def predicted_ground_flow(gp: GroundPixels, predicted: np.ndarray, dt: np.ndarray) -> np.ndarray:
     """Predicted pixel flow of ground velocities: H^-1(X + V(X) dt) - p, px of the video per frame.
 
@@ -299,12 +308,7 @@ def predicted_ground_flow(gp: GroundPixels, predicted: np.ndarray, dt: np.ndarra
     Returns:
         [trials, T, P, 2] float64: V(X) is G2P of the grid at each pixel's ground point.
     """
-    k, t, ny, nx, _ = predicted.shape
-    g = np.ascontiguousarray(np.moveaxis(np.asarray(predicted, np.float64), (0, 1), (-2, -1)))  # [ny, nx, 2, k, T]
-    vel = (gp.g2p @ torch.from_numpy(g.reshape(ny * nx, 2 * k * t))).numpy()  # [P, 2 k T] m s-1
-    vel = np.moveaxis(vel.reshape(-1, 2, k, t), (0, 1), (-2, -1))  # [k, T, P, 2]
-    end = gp.ground + vel * np.asarray(dt, np.float64)[None, :, None, None]
-    return gp.cal.to_image(end) - gp.centres
+    return np.moveaxis(_ground_flow_pkt(gp, predicted, dt), 0, 2)
 
 
 def ground_flow_sums(*, gp: GroundPixels, predicted: np.ndarray, truth: np.ndarray, dt: np.ndarray,
@@ -317,7 +321,8 @@ def ground_flow_sums(*, gp: GroundPixels, predicted: np.ndarray, truth: np.ndarr
         crowd: [T, P] bool crowd mask at gp's pixels, or None (no crowd pixels).
 
     Returns:
-        ((sums [trials, T], counts [T]) over the pixels, the same over their crowd pixels).
+        ((sums [trials, T], counts [T]) over the pixels, the same over their crowd pixels); the
+        same mean of squared components as `compute_frame_sums`.
     """
     k, t = predicted.shape[:2]
     n_px = max(1, len(gp.flat))
@@ -326,14 +331,17 @@ def ground_flow_sums(*, gp: GroundPixels, predicted: np.ndarray, truth: np.ndarr
     on_crowd = (np.zeros((k, t)), np.zeros(t, np.int64))
     for a in range(0, t, step):
         b = min(t, a + step)
-        pf = predicted_ground_flow(gp, predicted[:, a:b], dt[a:b])
-        for (sums, counts), region in ((every, np.ones((b - a, 1), bool)),
-                                       (on_crowd, None if crowd is None else crowd[a:b])):
-            if region is None:
-                continue
-            s, c = compute_frame_sums(predicted=pf, truth=truth[a:b], region=region)
-            sums[:, a:b] = s
-            counts[a:b] = c
+        pf = _ground_flow_pkt(gp, predicted[:, a:b], dt[a:b])  # [P, k, T', 2]
+        true = np.transpose(truth[a:b], (1, 0, 2))  # [P, T', 2]
+        finite = np.isfinite(true).all(axis=-1)  # [P, T']
+        d = pf - np.where(finite[..., None], true, 0.0)[:, None]
+        sq = 0.5 * (d * d).sum(axis=-1) * finite[:, None]  # [P, k, T'] mean of squared components
+        every[0][:, a:b] = sq.sum(axis=0)
+        every[1][a:b] = finite.sum(axis=0)
+        if crowd is not None:
+            on = finite & crowd[a:b].T
+            on_crowd[0][:, a:b] = np.einsum("pkt,pt->kt", sq, on.astype(np.float64))
+            on_crowd[1][a:b] = on.sum(axis=0)
     return every, on_crowd
 
 
