@@ -15,8 +15,8 @@ import xarray as xr
 from crowdflow.analysis.overview import (FIGURE_FILE, SERIES_FILE, draw_summary, peak_map, peak_series, save_figure,
                                          write_series_csv)
 from crowdflow.analysis.quantities import space_units
-from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, rectified, robust_limits,
-                                       video_frames, video_size, write_png)
+from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, map_extent, rectified,
+                                       robust_limits, video_frames, video_size, write_png, y_is_up)
 from crowdflow.analysis.summary import Peak, compute_peaks, peaks_table
 from crowdflow.errors import BadInput
 from crowdflow.io import cf
@@ -88,12 +88,13 @@ def write_summary(analysis: xr.Dataset, *, out_dir: Path, name: str) -> tuple[st
     units = cf.display_units(str(da.attrs.get("units", "")), space_units(analysis), kind=cf.kind_of(name))
     write_series_csv(out_dir / SERIES_FILE, series, name=name, units=units.replace(" ", "_"))
     grid = grid_of(analysis)
-    extent = (grid.x0, grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx, grid.y0)
+    y_up = y_is_up(analysis.attrs)
+    extent = map_extent(grid, y_up=y_up)
     title = scene_line(analysis)
     peak = peak_map(da.values, signed=style.signed)
     vmin, vmax = robust_limits(peak, signed=style.signed, threshold=style.threshold)  # the peaks' own range
     fig = draw_summary(peak, series, style=replace(style, vmin=vmin, vmax=vmax), extent=extent,
-                       space_units=space_units(analysis), title=f"{title}\n{name}" if title else name)
+                       space_units=space_units(analysis), title=f"{title}\n{name}" if title else name, y_up=y_up)
     save_figure(fig, out_dir / FIGURE_FILE)
     return FIGURE_FILE, SERIES_FILE
 
@@ -109,7 +110,7 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
     frames = map_frames(analysis, da.shape[0], over=over)
     times = analysis[N.DIM_TIME].values
     su = space_units(analysis)
-    renderer = MapRenderer(grid=grid, style=_style(da, su), space_units=su,
+    renderer = MapRenderer(grid=grid, style=_style(da, su), space_units=su, y_up=y_is_up(analysis.attrs),
                            title=frame_title(name, float(times[0]), int(frames[0]), scene=scene))
     if N.ATTR_GEOMETRY_WKT in analysis.attrs:  # the scene's walls, in the fields' metres
         from crowdflow.io.geometry import parse_lines
@@ -149,6 +150,33 @@ def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, 
             writer.close()
     return written
 
+
+
+PNG_RATIO = 4.0  # raw RGB bytes per PNG byte of a map (measured 4.5 for noise on 160 x 120 cells, 13 on 40 x 30)
+MP4_RATIO = 8.0  # and per MP4 (mp4v) byte, per frame (measured 9.7 and 20)
+
+
+def map_pixels(grid) -> int:
+    """Pixels of one rendered map (MapRenderer's figure: 960 px wide, its height from the grid's aspect)."""
+    w_in = 9.6
+    return int(960 * 100 * max(2.0, w_in * grid.ny / grid.nx * 0.82 + 0.6))
+
+
+def output_bytes(fields: xr.Dataset, quantity: str, *, png: bool, video: bool, every: int = 1) -> float:
+    """Bytes `analyze` will write for these fields: analysis.nc (float32 per cell and frame of each
+    variable the quantity makes: two for pressure, which keeps its density), the PNG maps and the MP4
+    (every `every`-th step, at the measured PNG_RATIO / MP4_RATIO) and the summary (small, left out)."""
+    grid = grid_of(fields)
+    frames = fields.sizes[N.DIM_TIME]
+    variables = 2 if quantity == "pressure" else 1
+    total = frames * (variables * 4.0 * grid.n_cells + 16.0)
+    steps = -(-frames // max(1, every))
+    raw = 3.0 * map_pixels(grid)
+    if png:
+        total += steps * raw / PNG_RATIO
+    if video:
+        total += steps * raw / MP4_RATIO
+    return total
 
 
 def primary_variable(quantity: str) -> str:
