@@ -96,3 +96,49 @@ def test_metres_fields_take_the_geometry_as_it_is():
     spec = dataset_scene("bottleneck", ds)
     assert spec.walkable.bounds == (-3.5, -2.0, 3.5, 8.0)
     assert spec.body_forces == ("goal",)
+
+
+def test_the_desired_speed_is_what_the_crowd_showed_before_the_start(trained):
+    """goal_speed = "observed": a queue that stood still through the frames before the start keeps standing,
+    where the training field's speed (people walked 50 px/s there) walks it to the door."""
+    import dataclasses
+
+    from crowdflow.learn.variants import SPEED_OBSERVED, SPEED_TRAINING
+
+    assert trained.variant.goal_speed == SPEED_OBSERVED
+    times = np.arange(1, 26) / 25
+    still = room_fields(0.0, 0.0, n=12)
+    speeds = {}
+    for source in (SPEED_OBSERVED, SPEED_TRAINING):
+        ck = dataclasses.replace(trained, variant=dataclasses.replace(trained.variant, goal_speed=source),
+                                 correction=None)
+        vel, mass, _ = rollout_trials(ck, still, 11, times)
+        occ = mass[0, -1] > 0.05 * mass[0, -1].max()
+        speeds[source] = float(np.hypot(vel[0, -1, ..., 0], vel[0, -1, ..., 1])[occ].mean())
+    assert speeds[SPEED_OBSERVED] < 3.0 < 20.0 < speeds[SPEED_TRAINING]
+
+
+def test_batched_starts_each_take_their_own_observed_speed(trained, one_torch_thread):
+    """Starts whose windows show a standing and a walking crowd share one tiled engine call and each
+    rolls out as it does alone."""
+    from crowdflow.evaluate.trained import TrainedModel
+
+    still, walking = room_fields(0.0, 0.0, n=20), room_fields(30.0, 40.0, n=40)
+    mixed = walking.copy(deep=True)
+    for name in ("u", "v"):
+        mixed[name].values[:20] = still[name].values
+    import tempfile
+    from pathlib import Path
+
+    from crowdflow.learn.checkpoint import save_checkpoint
+
+    with tempfile.TemporaryDirectory() as tmp:
+        save_checkpoint(trained, Path(tmp) / "model.pt")
+        p = TrainedModel(Path(tmp) / "model.pt")
+        starts = np.array([15, 35])
+        times = np.tile(np.arange(1, 6) / 25, (2, 1))
+        batched = p.predict_starts(mixed, starts, times, seed=1)
+        one = np.stack([p.predict(mixed, int(s), times[i], seed=1 + int(s)) for i, s in enumerate(starts)])
+    np.testing.assert_allclose(batched, one, rtol=1e-4, atol=1e-4)
+    speed = np.hypot(batched[..., 0], batched[..., 1]).mean(axis=(1, 2, 3, 4))
+    assert speed[0] < 0.3 * speed[1]

@@ -37,6 +37,7 @@ import xarray as xr
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
+from crowdflow.learn.desired import start_speeds
 from crowdflow.learn.model import CrowdMPM, join, observe, rollout
 from crowdflow.learn.sampling import (default_threshold, grid_velocity, occupied_cells, reference_mass,
                                       sample_entries, sample_from_frame)
@@ -240,7 +241,7 @@ def estimate_state(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fra
     frames = window(end_frame, k, np.asarray(valid))
     sample_threshold = default_threshold(fields) if threshold is None else threshold
     sample = dict(radius=r, threshold=sample_threshold, ref_mass=ref, walkable=walkable)
-    with torch.no_grad():
+    with torch.no_grad(), model.speeds(grid, start_speeds(model.variant, fields, [end_frame])):
         state = sample_from_frame(fields, frames[0], seed=seed, **sample)
         state = nudge(state, observed(frames[0]), grid, gain=1.0, iterations=final_iterations).to(device=device)
         for f in frames[1:]:

@@ -128,6 +128,16 @@ def clip_errors(out_velocity: torch.Tensor, item: Item) -> torch.Tensor | None:
     return ((out_velocity - target) ** 2).sum(-1)[keep.to(out_velocity.device)]
 
 
+def items_speeds(model: CrowdMPM, items: list[Item]) -> torch.Tensor | None:
+    """[B, ny, nx] the observed desired speed at each clip's start (`crowdflow.learn.desired`), or None."""
+    from crowdflow.learn.desired import start_speeds
+
+    if not items:
+        return None
+    parts = [start_speeds(model.variant, it.series.fields, [it.clip.start]) for it in items]
+    return None if parts[0] is None else torch.cat(parts)
+
+
 def batch_errors(model: CrowdMPM, items: list[Item], scenes: list[Scene], *, residual: bool,
                  generator: Callable[[int], torch.Generator | None] = lambda k: None
                  ) -> list[torch.Tensor | None]:
@@ -142,8 +152,9 @@ def batch_errors(model: CrowdMPM, items: list[Item], scenes: list[Scene], *, res
     live = [k for k, it in enumerate(items) if it.state.n > 0]
     for g in groups([items[k] for k in live], [scenes[k] for k in live]):
         idx = [live[k] for k in g]
-        ro = rollout_batch(model, [items[k] for k in idx], scenes[idx[0]], residual=residual,
-                           generator=generator(idx[0]))
+        with model.speeds(scenes[idx[0]].grid, items_speeds(model, [items[k] for k in idx])):
+            ro = rollout_batch(model, [items[k] for k in idx], scenes[idx[0]], residual=residual,
+                               generator=generator(idx[0]))
         for b, k in enumerate(idx):
             out[k] = clip_errors(ro.velocity[:, b], items[k])
     return out
@@ -232,8 +243,9 @@ def rollout_own_substeps(model: CrowdMPM, states: list[ParticleState], scene: Sc
             sub = select_tiles(state, idx) if len(idx) < b else state
             forces = model.grid_forces(residual=True, generator=None if gens is None else [gens[k] for k in idx])
             first = None if p0 is None else p0 if len(idx) == b else select_params(p0, state, idx)
-            out = engine.advance(sub, scene.tiled(len(idx)), _first_then(first, model.material), duration,
-                                 grid_force=forces or None, cfl=cfl, steps=n, hold_s=model.material_hold_s)
+            with model.speeds_of_copies(idx):
+                out = engine.advance(sub, scene.tiled(len(idx)), _first_then(first, model.material), duration,
+                                     grid_force=forces or None, cfl=cfl, steps=n, hold_s=model.material_hold_s)
             v, m = observe(out.state, scene.grid, len(idx))
             v_t[idx], m_t[idx] = (v, m) if len(idx) > 1 else (v[None], m[None])
             parts.append((idx, out.state))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
@@ -93,6 +94,7 @@ class CrowdMPM(nn.Module):
             else:
                 self.register_buffer(name, value, persistent=False)
         self.desired_speed: tuple | None = None  # (grid, [ny * nx] speed) of the goal force, see set_desired_speed
+        self.start_speed: tuple | None = None  # (grid, [B * ny * nx, 1], B) of the rollouts now running, see `speeds`
 
     def set_desired_speed(self, grid, speed) -> None:
         """The goal force's desired speed v_d as a field (space units s-1, [ny, nx] on `grid`).
@@ -103,12 +105,52 @@ class CrowdMPM(nn.Module):
         """
         self.desired_speed = (grid, torch.as_tensor(speed, dtype=torch.float32).reshape(-1, 1))
 
-    def desired_speed_at(self, x: torch.Tensor) -> torch.Tensor | float:
-        """[N] v_d at the people's positions (the velocity scale where no field is set)."""
+    def desired_speed_at(self, x: torch.Tensor, tile: torch.Tensor | None = None) -> torch.Tensor | float:
+        """[N] v_d at the people's positions: the running rollouts' own field (`speeds`), else the
+        training field, else the velocity scale."""
+        if self.start_speed is not None:
+            grid, speed, copies = self.start_speed
+            st = stencil(x.detach(), grid, tile if copies > 1 else None, copies)
+            return g2p(st, speed.to(device=x.device, dtype=x.dtype))[:, 0]
         if self.desired_speed is None:
             return self.scales.velocity_scale
         grid, speed = self.desired_speed
         return g2p(stencil(x.detach(), grid), speed.to(device=x.device, dtype=x.dtype))[:, 0]
+
+    @contextmanager
+    def speeds(self, grid, observed: torch.Tensor | None):
+        """Within the block, rollouts take their desired speed from `observed` ([B, ny, nx], one field
+        per copy of a tiled scene, NaN where unseen: the training field's, else the velocity scale).
+        None leaves the desired speed as it is."""
+        if observed is None:
+            yield
+            return
+        fallback = torch.full((grid.ny * grid.nx,), float(self.scales.velocity_scale))
+        if self.desired_speed is not None and self.desired_speed[1].numel() == grid.ny * grid.nx:
+            fallback = self.desired_speed[1].reshape(-1).float()
+        field = observed.reshape(observed.shape[0], -1).float()
+        field = torch.where(torch.isnan(field), fallback.expand_as(field), field)
+        before = self.start_speed
+        self.start_speed = (grid, field.reshape(-1, 1), int(observed.shape[0]))
+        try:
+            yield
+        finally:
+            self.start_speed = before
+
+    @contextmanager
+    def speeds_of_copies(self, copies: list[int]):
+        """Within the block, only the fields of these copies (renumbered 0..), for a rollout of a
+        subset of a tiled scene's copies (`crowdflow.learn.batch.select_tiles`)."""
+        if self.start_speed is None or len(copies) == self.start_speed[2]:
+            yield
+            return
+        grid, speed, n = self.start_speed
+        before = self.start_speed
+        self.start_speed = (grid, speed.reshape(n, -1)[copies].reshape(-1, 1), len(copies))
+        try:
+            yield
+        finally:
+            self.start_speed = before
 
     @property
     def material_hold_s(self) -> float:
@@ -181,7 +223,8 @@ class CrowdMPM(nn.Module):
             k = torch.zeros((), dtype=dtype, device=dev)
         return MaterialParams(eps=eps, k=k, r_a=torch.tensor(m.r_a_factor * r, dtype=dtype, device=dev),
                               r_b=torch.tensor(m.r_b_factor * r, dtype=dtype, device=dev), gamma=m.gamma,
-                              desired_speed=self.desired_speed_at(state.x) * torch.exp(self.log_goal_speed.to(dtype)),
+                              desired_speed=self.desired_speed_at(state.x, state.tile) * torch.exp(
+                                  self.log_goal_speed.to(dtype)),
                               goal_weight=self.goal_rate.to(dtype), goal_tau=1.0,
                               terms=(STRESS, REPULSION) if self.k_net is not None else (STRESS,))
 

@@ -27,6 +27,7 @@ from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state
+from crowdflow.learn.desired import start_speeds
 from crowdflow.learn.correction import MAX_STARTS, Correction, least_squares_factors, observed_velocity, spread_starts
 from crowdflow.learn.model import CrowdMPM, rollout
 from crowdflow.learn.sampling import reference_mass
@@ -144,7 +145,7 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
     corr = ck.innovation if corrected else None
     vel, mass, traj = [], [], []
     n_trials = trials if ck.variant.stochastic else 1
-    with torch.no_grad():
+    with torch.no_grad(), su.model.speeds(grid_of(fields), start_speeds(ck.variant, fields, [start])):
         for k in range(n_trials):
             out = rollout(su.model, state, su.scene, torch.as_tensor(t0 + times, dtype=torch.float64),
                           generator=trial_generator(seed, k))
@@ -216,14 +217,14 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
     for run in people:
         runs.setdefault(tuple(np.round(times[run[0]], 9)), []).append(run)
     for key, group in runs.items():
-        v, m = _batched(ck, su, group, list(key), seeds, tiles)
+        v, m = _batched(ck, su, group, list(key), seeds, tiles, fields=fields, starts=starts)
         for b, (i, k, _) in enumerate(group):
             vel[i, k], mass[i, k] = v[:, b], m[:, b]
     corr = ck.innovation if corrected else None
     lag = first_s if first_s is not None else (corr.lag_s if corr is not None else None)
     first = np.zeros((len(starts), trials, ny, nx, 2), dtype=np.float32)
     if lag is not None and people:
-        v, _ = _batched(ck, su, people, [float(lag)], seeds, tiles)
+        v, _ = _batched(ck, su, people, [float(lag)], seeds, tiles, fields=fields, starts=starts)
         for b, (i, k, _) in enumerate(people):
             first[i, k] = v[0, b]
     if n_trials < trials:  # a deterministic model: every trial is the same
@@ -236,9 +237,9 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
 
 
 def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: np.ndarray,
-             tiles: int = TILES) -> tuple[np.ndarray, np.ndarray]:
+             tiles: int = TILES, *, fields: xr.Dataset, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The rollouts (start, trial, people) of `group` to the same relative times, `tiles` per engine call:
-    velocity [T, B, ny, nx, 2], mass [T, B, ny, nx] (B = len(group))."""
+    velocity [T, B, ny, nx, 2], mass [T, B, ny, nx] (B = len(group)); start i is frame starts[i] of fields."""
     from crowdflow.learn.batch import rollout_own_substeps
 
     vs, ms = [], []
@@ -248,8 +249,10 @@ def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: 
 
             def gens(b: int, part=part) -> torch.Generator:
                 return trial_generator(int(seeds[part[b][0]]), part[b][1])
-            v, m = rollout_own_substeps(su.model, [st for _, _, st in part], su.scene, times,
-                                        generators=gens if ck.variant.stochastic else None)
+            speeds = start_speeds(ck.variant, fields, [starts[i] for i, _, _ in part])
+            with su.model.speeds(grid_of(fields), speeds):
+                v, m = rollout_own_substeps(su.model, [st for _, _, st in part], su.scene, times,
+                                            generators=gens if ck.variant.stochastic else None)
             vs.append(v.numpy())
             ms.append(m.numpy())
     return np.concatenate(vs, axis=1), np.concatenate(ms, axis=1)

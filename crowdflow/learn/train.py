@@ -29,6 +29,7 @@ from crowdflow.errors import BadInput, NumericalError
 from crowdflow.learn import distributed
 from crowdflow.learn.checkpoint import Checkpoint, load_weights, save_checkpoint
 from crowdflow.learn.batch import Item, batch_errors
+from crowdflow.learn.desired import start_speeds
 from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, velocity_scale
 from crowdflow.learn.model import GOAL_LR, CrowdMPM, DataScales, observe, rollout
 from crowdflow.learn.assimilate import ASSIMILATION_KEY, Assimilation, estimate_state
@@ -271,8 +272,9 @@ def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts
         return torch.zeros(()), 0
     times = s.time[list(clip.frames)]
     gen = generator(seed, state.x.device)
-    out = rollout(model, state, scene, times, residual=residual, generator=gen,
-                  entries=entries_of(s, clip, opts=opts, seed=seed) if opts.entries else None)
+    with model.speeds(s.grid, start_speeds(model.variant, s.fields, [clip.start])):
+        out = rollout(model, state, scene, times, residual=residual, generator=gen,
+                      entries=entries_of(s, clip, opts=opts, seed=seed) if opts.entries else None)
     keep = s.valid[list(clip.frames)]
     if not bool(keep.any()):
         return torch.zeros(()), 0
@@ -380,7 +382,8 @@ def residual_target(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *
         if state.n == 0:
             return None
         v0, m0 = observe(state, s.grid)
-        pred = rollout(model, state, scene, s.time[[nxt]], residual=False)
+        with model.speeds(s.grid, start_speeds(model.variant, s.fields, [clip.start])):
+            pred = rollout(model, state, scene, s.time[[nxt]], residual=False)
     interval = float(s.time[nxt] - s.time[clip.start])
     res = (s.velocity[nxt].to(v0.device) - pred.velocity[0]) / vs * (model.scales.frame_dt / interval)
     res = torch.where((m0 > 1e-6).unsqueeze(-1), res, torch.zeros_like(res))

@@ -30,6 +30,8 @@ EPS_GLOBAL = "global"
 EPS_LEARNED = "learned"
 GOAL_FIXED = "fixed"  # the goal relaxation's rate and desired speed as set (crowdflow.learn.model.GOAL_*)
 GOAL_LEARNED = "learned"  # both learned (log-scalars) where the scene has the goal force
+SPEED_TRAINING = "training"  # the goal's desired speed: the training fields' mean speed per cell
+SPEED_OBSERVED = "observed"  # ... what the crowd did in the frames before the start (the training field where unseen)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -91,6 +93,10 @@ class Variant:
         residual: the CVAE's stochastic residual (eq. 14).
         goal: `learned` (the goal relaxation's rate 1/tau and a factor on its desired speed are learned)
             or `fixed` (as set in crowdflow.learn.model).
+        goal_speed: where the goal force's desired speed field comes from: `training` (the training
+            fields' mean speed per cell) or `observed` (each rollout's own: the mean speed per cell of
+            the observed frames up to its start, `crowdflow.learn.desired`; the training field where
+            they show nothing).
     """
 
     name: str
@@ -100,6 +106,7 @@ class Variant:
     alignment: bool = False
     residual: bool = False
     goal: str = GOAL_LEARNED
+    goal_speed: str = SPEED_TRAINING
     material: MaterialConfig = field(default_factory=MaterialConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eps_net: ParticleNetConfig = field(default_factory=ParticleNetConfig)
@@ -164,6 +171,9 @@ def variant_from_dict(data: dict[str, Any], *, where: str = "model config") -> V
         raise BadInput(f"{where}: eps = {data['eps']!r}", f"use \"{EPS_GLOBAL}\" or \"{EPS_LEARNED}\"")
     if data.get("goal", GOAL_LEARNED) not in (GOAL_FIXED, GOAL_LEARNED):
         raise BadInput(f"{where}: goal = {data['goal']!r}", f"use \"{GOAL_FIXED}\" or \"{GOAL_LEARNED}\"")
+    if data.get("goal_speed", SPEED_TRAINING) not in (SPEED_TRAINING, SPEED_OBSERVED):
+        raise BadInput(f"{where}: goal_speed = {data['goal_speed']!r}",
+                       f"use \"{SPEED_TRAINING}\" or \"{SPEED_OBSERVED}\"")
     variant = Variant(**data, **sections)
     m = variant.material
     if not (m.r_b_factor > m.r_a_factor > 0):
