@@ -9,7 +9,8 @@ Every table is read the same way: keys that name one of the stage's inputs (its 
 paths, the other keys build its `Params`. An input not given comes from the latest earlier
 stage that produces it (extract reads synth's video, grid reads extract's flow, ...). Every stage
 runs through the cache, so a second run is all cache hits and a changed parameter reruns only
-that stage and those after it.
+that stage and those after it. A stage with a `prefetch` may start work in a background process
+before its turn (eval fits its baselines while train runs; `crowdflow.stages.prefetch`).
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ from crowdflow import resources
 from crowdflow.cache import StageResult, Store
 from crowdflow.errors import BadInput
 from crowdflow.stages import NAMES, make_params, run, spec
+from crowdflow.stages.prefetch import Prefetcher, Step
+from crowdflow.stages.prefetch import enabled as prefetch_enabled
 
 def pipeline_path(name_or_path: str | Path) -> Path:
     """A pipeline file, or the name of a built-in or user pipeline (`demo`: pipelines/demo.toml)."""
@@ -82,21 +85,34 @@ def split_table(name: str, table: dict[str, Any], base: Path) -> tuple[dict[str,
 
 
 def run_pipeline(path: Path, *, store: Store, force: bool = False,
-                 report: Callable[[str], None] = lambda s: None) -> dict[str, StageResult]:
-    """Run every stage of a pipeline file in order; returns the results by stage name."""
+                 report: Callable[[str], None] = lambda s: None, prefetch: bool | None = None) -> dict[str, StageResult]:
+    """Run every stage of a pipeline file in order; returns the results by stage name.
+
+    prefetch: let stages with a `prefetch` start work in the background before their turn (eval's
+    baseline fits beside train; `crowdflow.stages.prefetch`); None: unless `$CROWDFLOW_PREFETCH` is 0.
+    """
     path = pipeline_path(path)
     tables = load_pipeline(path)
     steps = [(name, *split_table(name, table, path.parent)) for name, table in tables]  # all checked first
     results: dict[str, StageResult] = {}
     t0 = time.perf_counter()
     profile = []
-    for name, inputs, params in steps:
-        sp = spec(name)
-        w0, c0 = time.perf_counter(), time.process_time()
-        results[name] = run(sp, inputs, params, store=store, force=force, report=report, earlier=results)
-        profile.append(f"{name} {time.perf_counter() - w0:.1f}/{time.process_time() - c0:.1f}")
-        if sp.show is not None:
-            sp.show(results[name])
+    ahead = (Prefetcher({n: spec(n) for n, _, _ in steps}, [Step(*s) for s in steps], store=store, report=report,
+                        force=force) if prefetch_enabled(prefetch) else None)
+    try:
+        for k, (name, inputs, params) in enumerate(steps):
+            sp = spec(name)
+            if ahead is not None:
+                ahead.before(k, results)
+            w0, c0 = time.perf_counter(), time.process_time()
+            results[name] = run(sp, inputs, params, store=store, force=force, report=report, earlier=results)
+            profile.append(f"{name} {time.perf_counter() - w0:.1f}/{time.process_time() - c0:.1f}")
+            if sp.show is not None:
+                sp.show(results[name])
+    finally:
+        if ahead is not None:
+            ahead.close()
+    profile += ahead.profile if ahead is not None else []
     n_cached = sum(r.cached for r in results.values())
     report(f"[bold]pipeline[/] {path.name}: {len(steps)} stage(s), {n_cached} cached, "
            f"{len(steps) - n_cached} computed, {time.perf_counter() - t0:.1f} s")

@@ -378,6 +378,16 @@ def run_stage(
     return result
 
 
+def find_entry(stage: Stage, *, inputs: Mapping[str, InputValue], params: Mapping[str, Any],
+               store: Store) -> Entry | None:
+    """The entry `run_stage` would find for these inputs and parameters, or None (none, or a corrupt one)."""
+    key = stage_key(stage, dict(params), _input_keys(inputs)[0])
+    try:
+        return store.load(stage.name, key)
+    except CorruptEntry:
+        return None
+
+
 def upstream(store: Store, stage_name: str, *, for_stage: str, report: Reporter | None = None,
              hint: str | None = None) -> Entry:
     """The latest artifact of an upstream stage in this cache, named on a status line.

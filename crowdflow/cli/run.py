@@ -16,6 +16,10 @@ from crowdflow.ui import say
 
 ORDER = 80
 
+NoPrefetch = Annotated[bool, typer.Option(
+    "--no-prefetch", help="Run every stage's work in its turn: no background fits of eval's baselines while "
+    "train runs (also CROWDFLOW_PREFETCH=0).")]
+
 
 def run(pipelines: Annotated[list[Path], typer.Argument(
             help="Pipeline TOML file(s), or the name of a built-in one (demo).")],
@@ -24,7 +28,8 @@ def run(pipelines: Annotated[list[Path], typer.Argument(
             "--scheduler", help="Run the stages on the dask.distributed scheduler at this address "
             "(tcp://HOST:8786); the cache folder must be one every worker reaches.")] = None,
         workers: Annotated[Optional[int], typer.Option(
-            "--workers", help="Run the stages on a local dask cluster of N worker processes.")] = None) -> None:
+            "--workers", help="Run the stages on a local dask cluster of N worker processes.")] = None,
+        no_prefetch: NoPrefetch = False) -> None:
     """Run pipelines of stages; each reruns only where its inputs or parameters changed."""
     from crowdflow.cache import default_store
 
@@ -37,15 +42,16 @@ def run(pipelines: Annotated[list[Path], typer.Argument(
     from crowdflow.pipeline import run_pipeline
 
     for pipeline in pipelines:
-        run_pipeline(pipeline, store=store, force=force, report=say)
+        run_pipeline(pipeline, store=store, force=force, report=say, prefetch=False if no_prefetch else None)
 
 
-def demo(force: Force = False, cache_dir: CacheDir = None) -> None:
+def demo(force: Force = False, cache_dir: CacheDir = None, no_prefetch: NoPrefetch = False) -> None:
     """Run the embedded demo end to end (the built-in pipelines/demo.toml): no data of yours needed."""
     from crowdflow.cache import default_store
     from crowdflow.pipeline import run_pipeline
 
-    run_pipeline("demo", store=default_store(cache_dir), force=force, report=say)  # a user's demo.toml first
+    run_pipeline("demo", store=default_store(cache_dir), force=force, report=say,  # a user's demo.toml first
+                 prefetch=False if no_prefetch else None)
 
 
 def register(app: typer.Typer) -> None:

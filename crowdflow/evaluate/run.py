@@ -418,13 +418,16 @@ def _model_records(models: Sequence[Predictor]) -> list[tuple[str, Any]]:
     return out
 
 
-def resolve_fractions(options: EvalOptions, data: EvalData, models: Sequence[Predictor], say) -> tuple:
-    """The time split: --split, else the model's own (for a file it was split in), else the dataset's, else 60/20/20."""
+def resolve_fractions(options: EvalOptions, data: EvalData, records: Sequence[tuple[str, Any]], say) -> tuple:
+    """The time split: --split, else a model's own (for a file it was split in), else the dataset's, else 60/20/20.
+
+    records: (model name, its `SplitRecord` or None) per model (`_model_records`).
+    """
     from crowdflow.learn.splits import DEFAULT_FRACTIONS
 
     if options.split is not None:
         return tuple(options.split)
-    for name, rec in _model_records(models):
+    for name, rec in records:
         if rec is not None and rec.kind == "time" and rec.fractions and any(rec.fitted(i) for i in data.ids if i):
             say(f"{'eval':<9}split {','.join(f'{f:g}' for f in rec.fractions)} in time: {name}'s own")
             return tuple(rec.fractions)
@@ -554,12 +557,10 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
     from crowdflow.evaluate.noise import drop_frames
 
     say = report or (lambda line: None)
-    data = fields if isinstance(fields, EvalData) else EvalData(
+    data = _complete(fields if isinstance(fields, EvalData) else EvalData(
         tests=list(fields) if isinstance(fields, (list, tuple)) else [fields],
-        train_fields=[train_fields] if train_fields is not None else [])
-    data.ids = data.ids or [""] * len(data.tests)
-    data.names = data.names or [str(d.attrs.get(N.ATTR_SOURCE, f"test {k}")) for k, d in enumerate(data.tests)]
-    train, val, tests, split = plan_split(data, resolve_fractions(options, data, models, say))
+        train_fields=[train_fields] if train_fields is not None else []))
+    train, val, tests, split = plan_split(data, resolve_fractions(options, data, _model_records(models), say))
     check_unseen(models, data, tests)
     baselines = [make_baseline(n) for n in options.baselines]
     if not models and not baselines:
@@ -600,6 +601,40 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
         dropped = evaluate(refit, progress_label=f"drop {frac:g}")
         out["robustness"].append(robustness_entry(f"drop-frames {frac:g} (training)", dropped, out))
     return out
+
+
+def _complete(data: EvalData) -> EvalData:
+    """The data with its ids and names filled in where not given ("" ids: unknown)."""
+    data.ids = data.ids or [""] * len(data.tests)
+    data.names = data.names or [str(d.attrs.get(N.ATTR_SOURCE, f"test {k}")) for k, d in enumerate(data.tests)]
+    return data
+
+
+def fit_ahead(data: EvalData, options: EvalOptions, records: Sequence[tuple[str, Any]], *,
+              store) -> list[tuple[str, bool, float]]:
+    """Fit the cacheable baselines into the store as `run_evaluation` will fit them, before it runs.
+
+    The same split (`resolve_fractions` of the models' split records, which may be the records the
+    models will have) and the same training sets (the drop-frames conditions' too) give the same
+    fit keys, so `run_evaluation` later finds every fit (`crowdflow.evaluate.fitted`); a wrong guess
+    of a record only costs a fit it does itself. Returns (baseline, found in the store, seconds) per fit.
+    """
+    from crowdflow.evaluate.baselines import make_baseline
+    from crowdflow.evaluate.fitted import cacheable, fit_cached
+    from crowdflow.evaluate.noise import drop_frames
+
+    data = _complete(data)
+    train, val, _, _ = plan_split(data, resolve_fractions(options, data, records, lambda line: None))
+    sets = [train] + [[drop_frames(d, frac, seed=options.seed) for d in train] for frac in options.drop_frames]
+    done = []
+    for part in sets:
+        for name in options.baselines:
+            p = make_baseline(name)
+            if cacheable(p):
+                t0 = time.perf_counter()
+                found = fit_cached(p, part, val, store=store)
+                done.append((name, found, time.perf_counter() - t0))
+    return done
 
 
 def dataset_scale(name: str) -> float | None:

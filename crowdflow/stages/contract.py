@@ -19,7 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow.cache.stage import (Artifact, FileInput, Stage, StageResult, check_output_dir,
-                                   check_writable_output, place_output, place_output_folder, run_stage, upstream)
+                                   check_writable_output, find_entry, place_output, place_output_folder, run_stage,
+                                   upstream)
 from crowdflow.cache.store import Entry, Store
 from crowdflow.errors import BadInput
 
@@ -72,6 +73,9 @@ class StageSpec:
             (problem, fix) line where such a slot is given too.
         show: prints what a user reads of a result (eval's table, analyze's peaks), from the CLI
             and the pipeline alike.
+        prefetch: `Lookahead -> Job | None`: work a pipeline may start in the background before the
+            stage's turn, once the inputs it needs are known (eval fits its baselines beside train;
+            `crowdflow.stages.prefetch`). None: not yet known, or nothing to do.
     """
 
     stage: Stage
@@ -83,6 +87,7 @@ class StageSpec:
     route_conflict: tuple[str, str] = ("an input was given where the parameters pick the latest upstream artifact",
                                        "give the input or the parameter, not both")
     show: Callable[[StageResult], Any] | None = None
+    prefetch: Callable[[Any], Any] | None = None
 
     @property
     def name(self) -> str:
@@ -200,6 +205,15 @@ def _typed(value: Any, default: Any, what: str) -> Any:
         raise BadInput(f"{what} = {value!r} must be {type(default).__name__} like the default {default!r}",
                        "fix the value in the pipeline file")
     return value
+
+
+def is_cached(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store,
+              earlier: Mapping[str, StageResult] | None = None) -> bool:
+    """Whether `run` would find the stage's entry in the cache (nothing computed, nothing said)."""
+    resolved = resolve_inputs(spec, inputs, params, store=store, earlier=earlier)
+    prep = spec.prepare(resolved, params)
+    stage = spec.stage if prep.outputs is None else dataclasses.replace(spec.stage, outputs=prep.outputs)
+    return find_entry(stage, inputs=prep.inputs, params=prep.params, store=store) is not None
 
 
 def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store, force: bool = False,

@@ -7,6 +7,7 @@ latest model and the fields it was trained on, or the latest fields).
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,7 @@ from crowdflow.evaluate.trained import load_model, unique_names
 from crowdflow.io.fields import open_fields
 from crowdflow.io.flowfile import open_flow
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, label_of
+from crowdflow.stages.prefetch import Job, Lookahead
 
 EVAL_FILES = ("metrics.json", "metrics.csv", "curves.csv", "curves.png")
 FIELD_FILES = ("fields.nc", "truth.nc")  # grid's and synth's fields
@@ -100,13 +102,18 @@ def _name(path: Path) -> str:
     return f"{path.parent.name[:8]}/{path.name}" if path.name in FIELD_FILES else path.name
 
 
+def eval_data(inputs: dict[str, Any]) -> EvalData:
+    """The fields eval reads from its inputs (fields, train_fields, val_fields: Paths or entries)."""
+    tests = [_path(v) for v in _as_list(inputs["fields"])]
+    return EvalData(tests=[open_fields(p) for p in tests], ids=[hash_file(p) for p in tests],
+                    names=[_name(p) for p in tests],
+                    train_fields=[open_fields(_path(v)) for v in _as_list(inputs.get("train_fields"))],
+                    val_fields=[open_fields(_path(v)) for v in _as_list(inputs.get("val_fields"))])
+
+
 def _compute(ctx: StageContext) -> dict[str, Any]:
     """Read the inputs, evaluate, write the report files."""
-    tests = [_path(v) for v in _as_list(ctx.inputs["fields"])]
-    data = EvalData(tests=[open_fields(p) for p in tests], ids=[hash_file(p) for p in tests],
-                    names=[_name(p) for p in tests],
-                    train_fields=[open_fields(_path(v)) for v in _as_list(ctx.inputs.get("train_fields"))],
-                    val_fields=[open_fields(_path(v)) for v in _as_list(ctx.inputs.get("val_fields"))])
+    data = eval_data(ctx.inputs)
     models = unique_names([load_model(_path(m)) for m in ctx.inputs.get("models", [])])
     flow = open_flow(_path(ctx.inputs["flow"])) if "flow" in ctx.inputs else None
     source = {k: (str(_path(v)) if not isinstance(v, list) else [str(_path(x)) for x in v])
@@ -155,6 +162,56 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
                     label=label)
 
 
+FIELD_SLOTS = ("fields", "train_fields", "val_fields")
+
+
+def _prefetch(look: Lookahead) -> Job | None:
+    """Fit the cacheable baselines while the stages before eval run (`crowdflow.stages.prefetch`).
+
+    Needs the fields (all three slots final) and each model's split: a model still to be trained is
+    split as its `train` step will split it (`train.planned_split`), a given one as its model.pt says.
+    None: not known yet (a later call may know), or nothing to fit.
+    """
+    from crowdflow.evaluate.baselines import make_baseline
+    from crowdflow.evaluate.fitted import cacheable
+
+    if "fields" not in look.inputs or any(s in look.pending for s in FIELD_SLOTS):
+        return None
+    options = look.params.options()
+    names = [n for n in options.baselines if cacheable(make_baseline(n))]
+    if not names:
+        return None
+    splits = [functools.partial(model_split, m) for m in look.inputs.get("models", [])]
+    step = look.pending.get("models")
+    if step is not None:
+        if step.name != "train" or "fields" not in step.inputs:
+            return None
+        from crowdflow.stages.train import planned_split
+
+        splits.append(functools.partial(planned_split, step.inputs["fields"], step.params))
+    inputs = {k: look.inputs[k] for k in FIELD_SLOTS if k in look.inputs}
+    return Job(what="fitting " + ", ".join(names), fn=fit_ahead_job, args=(inputs, look.params, tuple(splits)))
+
+
+def model_split(model: Any):
+    """The split a model.pt (a path or a train entry) was trained with (a `SplitRecord` or None)."""
+    from crowdflow.learn.checkpoint import load_checkpoint
+
+    return load_checkpoint(_path(model)).split_record()
+
+
+def fit_ahead_job(store, inputs: dict[str, Any], params: Params, splits: tuple) -> str:
+    """The prefetch's work (in its own process): each model's split, then every cacheable fit -> summary."""
+    from crowdflow.evaluate.run import fit_ahead
+
+    records = [(f"model {k + 1}", split()) for k, split in enumerate(splits)]
+    done = fit_ahead(eval_data(inputs), params.options(), records, store=store)
+    fitted = [f"{n} {s:.1f} s" for n, found, s in done if not found]
+    found = [n for n, hit, _ in done if hit]
+    return ", ".join(filter(None, [f"fitted {', '.join(fitted)}" if fitted else "",
+                                   f"found {', '.join(found)} fitted already" if found else ""]))
+
+
 def show(result: StageResult) -> dict[str, Any]:
     """Print an eval artifact's table (and robustness table); returns the report."""
     from crowdflow.ui import console
@@ -177,4 +234,4 @@ SPEC = StageSpec(stage=Stage(name="eval", version=3, fn=_compute, outputs=EVAL_F
                         Slot("models", upstream=("train",), many=True, required=False),
                         Slot("train_fields", many=True, required=False),
                         Slot("val_fields", many=True, required=False)),
-                 prepare=_prepare, show=show)
+                 prepare=_prepare, show=show, prefetch=_prefetch)

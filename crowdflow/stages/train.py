@@ -97,7 +97,7 @@ def _compute(ctx: StageContext) -> dict:
     if p["lr"]:
         variant = replace(variant, train=replace(variant.train, lr=float(p["lr"])))
     radius = float(p["radius"] or default_radius(paths))
-    record = split_record(paths, fractions=p["split"] or SPLIT, roles=p["roles"], dataset=p["dataset"])
+    record = _record(paths, p)
     tr, va = split_series(paths, drop_frames=float(p["drop_frames"]), seed=int(p["seed"]), record=record)
     scene = scene_of_dataset(p["dataset"], paths)
     resume = load_checkpoint(Path(ctx.inputs["resume"]), variant=variant.name) if "resume" in ctx.inputs else None
@@ -121,12 +121,28 @@ def _compute(ctx: StageContext) -> dict:
             "best_epoch": ck.best_epoch, "best_val": ck.best_val, "val_errvel": best.get("val_errvel")}
 
 
+def _split_params(params: Params, n_fields: int) -> dict[str, Any]:
+    """The parameters with the split filled in: the given split or roles, else the dataset's own (in the key)."""
+    p = asdict(params)
+    if params.roles is None and params.split is None:
+        fractions, roles = dataset_split(params.dataset, n_fields)
+        p["split"], p["roles"] = list(fractions), roles
+    return p
+
+
+def _record(paths: list[Path], p: dict[str, Any]):
+    return split_record(paths, fractions=p["split"] or SPLIT, roles=p["roles"], dataset=p["dataset"])
+
+
+def planned_split(fields: list, params: Params):
+    """The `SplitRecord` a train step of these fields (Paths or entries) and params will save in model.pt,
+    before it runs (eval's prefetch fits its baselines on the split it implies)."""
+    return _record([as_path(v, FIELDS_FILE) for v in fields], _split_params(params, len(fields)))
+
+
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     fields = inputs["fields"]
-    p = asdict(params)
-    if params.roles is None and params.split is None:  # the dataset's own split, in the key
-        fractions, roles = dataset_split(params.dataset, len(fields))
-        p["split"], p["roles"] = list(fractions), roles
+    p = _split_params(params, len(fields))
     scene_of_dataset(params.dataset, [as_path(f, FIELDS_FILE) for f in fields])  # walls that cannot be placed
     cache_inputs: dict[str, Any] = {"fields": [as_input(f) for f in fields]}
     if inputs.get("resume") is not None:
