@@ -287,10 +287,13 @@ class Prefetcher:
         wait = self.force or not self._cached(k, results)
         if wait and run.alive():
             self.report(f"{step.name:<9}waiting for its prefetch ({run.job.what})")
+        w0 = time.perf_counter()
         line = run.finish(wait=wait)
         del self.running[k]
         self.report(f"{step.name:<9}prefetch: {line}")
-        self.profile.append(f"{step.name}-prefetch {run.wall_s:.1f}/{run.cpu_s:.1f}")
+        # the job's own wall/cpu, and how long its stage waited for it (in the pipeline's time, in no stage's)
+        self.profile.append(f"{step.name}-prefetch {run.wall_s:.1f}/{run.cpu_s:.1f} "
+                            f"(waited {time.perf_counter() - w0:.1f})")
 
     def close(self) -> None:
         """Stop and reap every job still running (a step that never came, the pipeline failed)."""
