@@ -41,7 +41,7 @@ def test_a_factor_of_one_at_the_lag_turns_the_first_frame_into_the_observed_one(
     later frames move by a(tau) times the same innovation."""
     from crowdflow.evaluate.trained import TrainedModel
     from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
-    from crowdflow.learn.correction import observed_velocity
+    from crowdflow.learn.sampling import grid_velocities
 
     grid = crowd_fields(tmp_path / "f.nc", n=40)
     _checkpoint(tmp_path / "model.pt", grid, "crowd")
@@ -57,7 +57,7 @@ def test_a_factor_of_one_at_the_lag_turns_the_first_frame_into_the_observed_one(
     batched = p.predict_starts(ds, starts, times, seed=3)
     one = np.stack([p.predict(ds, int(s), times[i], seed=3 + int(s)) for i, s in enumerate(starts)])
     np.testing.assert_allclose(batched, one, rtol=1e-4, atol=1e-4)
-    observed = observed_velocity(ds, starts)
+    observed = grid_velocities(ds, starts)
     np.testing.assert_allclose(batched[:, 0, 0], observed, atol=1e-4)
     innovation = observed - plain[:, 0, 0]
     a = np.array([1.0, 0.75, 0.5, 0.25])

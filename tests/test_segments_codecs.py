@@ -241,6 +241,23 @@ def test_a_real_variable_frame_rate_file(tmp_path):
     assert abs(per_frame[1::2, 0].mean() / per_frame[0::2, 0].mean() - 2.0) < 0.2
 
 
+def fail_grid_at_segment(monkeypatch, n: int) -> list:
+    """Make grid's n-th segment raise (a run killed inside it); returns the frames each segment was asked for."""
+    from crowdflow.stages import grid as grid_stage
+
+    calls: list[range] = []
+    real = grid_stage.grid_flow
+
+    def failing(*a, frames=None, **k):
+        calls.append(frames)
+        if len(calls) == n:
+            raise RuntimeError("killed inside a segment")
+        return real(*a, frames=frames, **k)
+
+    monkeypatch.setattr(grid_stage, "grid_flow", failing)
+    return calls
+
+
 def test_a_failed_segmented_grid_resumes_and_gives_the_same_fields(tmp_path, monkeypatch):
     import xarray as xr
 
@@ -253,16 +270,7 @@ def test_a_failed_segmented_grid_resumes_and_gives_the_same_fields(tmp_path, mon
     write_flow(path, flow, time=times, fps=10, mask=flow[..., 0] > 0)
     store = Store(tmp_path / "cache")
     params = grid_stage.Params(dx=8, segment=1.6)  # 16 pairs per segment: 3 segments
-    calls: list[range] = []
-    real = grid_stage.grid_flow
-
-    def failing(*a, frames=None, **k):
-        calls.append(frames)
-        if len(calls) == 3:
-            raise RuntimeError("killed inside a segment")
-        return real(*a, frames=frames, **k)
-
-    monkeypatch.setattr(grid_stage, "grid_flow", failing)
+    calls = fail_grid_at_segment(monkeypatch, 3)
     with pytest.raises(RuntimeError):
         run(grid_stage.SPEC, {"flow": path}, params, store=store)
     assert store.latest("grid") is None
@@ -425,16 +433,7 @@ def test_a_resumed_grid_reports_the_kept_segments_missing_frames(tmp_path, monke
     whole = run(grid_stage.SPEC, {"flow": path}, params, store=Store(tmp_path / "whole"))
     assert whole.entry.manifest["meta"]["missing_frames"] == [3, 5, 20, 37]
     store = Store(tmp_path / "cache")
-    calls: list[range] = []
-    real = grid_stage.grid_flow
-
-    def failing(*a, frames=None, **k):
-        calls.append(frames)
-        if len(calls) == 3:
-            raise RuntimeError("killed inside a segment")
-        return real(*a, frames=frames, **k)
-
-    monkeypatch.setattr(grid_stage, "grid_flow", failing)
+    calls = fail_grid_at_segment(monkeypatch, 3)
     with pytest.raises(RuntimeError):
         run(grid_stage.SPEC, {"flow": path}, params, store=store)
     monkeypatch.undo()

@@ -27,9 +27,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import xarray as xr
-
-from crowdflow.io import names as N
 
 MAX_STARTS = 24  # validation starts the factors are fitted on, spread evenly over the validation fields
 CUT = 3  # boundary cells left out of the fit (Errvel's interior, evaluate.metrics.BOUNDARY_CELLS)
@@ -107,10 +104,3 @@ def spread_starts(n_frames: int, *, first: int, steps: int, count: int) -> np.nd
     if last < first:
         return np.zeros(0, dtype=int)
     return np.unique(np.linspace(first, last, min(count, last - first + 1)).round().astype(int))
-
-
-def observed_velocity(fields: xr.Dataset, frames: np.ndarray) -> np.ndarray:
-    """[len(frames), ny, nx, 2] the fields' (u, v) at frame indices, NaN as 0."""
-    u = np.asarray(fields[N.VAR_U].values[frames], dtype=np.float64)
-    v = np.asarray(fields[N.VAR_V].values[frames], dtype=np.float64)
-    return np.nan_to_num(np.stack((u, v), axis=-1))

@@ -28,9 +28,9 @@ from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state
 from crowdflow.learn.desired import start_speeds
-from crowdflow.learn.correction import MAX_STARTS, Correction, least_squares_factors, observed_velocity, spread_starts
+from crowdflow.learn.correction import MAX_STARTS, Correction, least_squares_factors, spread_starts
 from crowdflow.learn.model import CrowdMPM, rollout
-from crowdflow.learn.sampling import reference_mass
+from crowdflow.learn.sampling import grid_velocities, reference_mass
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
 
@@ -153,7 +153,7 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
             if corr is not None:
                 first = rollout(su.model, state, su.scene, torch.tensor([t0 + corr.lag_s], dtype=torch.float64),
                                 generator=trial_generator(seed, k)).velocity[0].numpy()
-                v = corr.apply(v, first, observed_velocity(fields, np.array([start]))[0], times)
+                v = corr.apply(v, first, grid_velocities(fields, start), times)
             vel.append(v)
             mass.append(out.mass.numpy())
             traj.append((out.positions.numpy(), out.alive.numpy()))
@@ -230,7 +230,7 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
     if n_trials < trials:  # a deterministic model: every trial is the same
         vel[:, 1:], mass[:, 1:], first[:, 1:] = vel[:, :1], mass[:, :1], first[:, :1]
     if corr is not None:
-        observed = observed_velocity(fields, starts)  # [S, ny, nx, 2]
+        observed = grid_velocities(fields, starts)  # [S, ny, nx, 2]
         for i in np.flatnonzero(live):
             vel[i] = corr.apply(vel[i], first[i], observed[i], times[i])
     return (vel, mass, live, first) if first_s is not None else (vel, mass, live)
@@ -288,11 +288,11 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
                                              scene_spec=scene_spec, corrected=False, first_s=ck.scales.frame_dt)
         starts, vel, first = starts[live], vel[live, 0], first[live, 0]
         frames = starts[:, None] + np.arange(1, steps + 1)[None]  # [S, T]
-        target = observed_velocity(ds, frames.ravel()).reshape(vel.shape)
+        target = grid_velocities(ds, frames.ravel()).reshape(vel.shape)
         u = np.asarray(ds[N.VAR_U].values)
         observed_mask.append(np.isfinite(u[frames]).reshape(*frames.shape, -1).any(-1))
         errors.append(target - vel)
-        innovations.append(observed_velocity(ds, starts) - first)
+        innovations.append(grid_velocities(ds, starts) - first)
     if not errors:
         return None
     a = least_squares_factors(np.concatenate(errors), np.concatenate(innovations), np.concatenate(observed_mask))

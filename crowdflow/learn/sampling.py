@@ -86,11 +86,16 @@ def cell_of(points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndarray,
     return row.clip(0, grid.ny - 1), col.clip(0, grid.nx - 1), inside
 
 
+def grid_velocities(fields: xr.Dataset, frames) -> np.ndarray:
+    """[..., ny, nx, 2] (u, v) of the frame indices `frames` (an int or an array of them), NaN as 0."""
+    u = np.asarray(fields[N.VAR_U].values[frames], dtype=np.float64)
+    v = np.asarray(fields[N.VAR_V].values[frames], dtype=np.float64)
+    return np.nan_to_num(np.stack((u, v), axis=-1))
+
+
 def grid_velocity(fields: xr.Dataset, index: int) -> np.ndarray:
     """[ny, nx, 2] (u, v) of frame `index`, NaN as 0."""
-    u = np.asarray(fields[N.VAR_U].values[index], dtype=np.float64)
-    v = np.asarray(fields[N.VAR_V].values[index], dtype=np.float64)
-    return np.nan_to_num(np.stack((u, v), axis=-1))
+    return grid_velocities(fields, int(index))
 
 
 def people_in_cells(cells: np.ndarray, grid: GridSpec, *, radius: float, seed: int, walkable=None) -> np.ndarray:
