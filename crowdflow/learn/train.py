@@ -544,7 +544,7 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
             on_epoch(record)
         if stopper.done:
             break
-    if opts.correction_horizon_s and val_series:
+    if opts.correction_horizon_s and val_series and ranks.writer:  # under torchrun, the rank that writes fits it
         from crowdflow.learn.predict import fit_correction
 
         corr = fit_correction(ck, [s.fields for s in val_series], horizon_s=opts.correction_horizon_s,
