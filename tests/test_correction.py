@@ -1,13 +1,18 @@
-"""The start's innovation carried into the forecast: the least-squares factors, their use in predict and
-eval (batched and one start at a time alike), the checkpoint round trip, and the fit after training."""
+"""What the observed frames say about the forecast's error: the observation gain and the innovation
+regression (least squares that recover known maps, a moving field kept moving), the older per-lag factor,
+their use in predict and eval (batched and one start at a time alike), the checkpoint round trip, and
+the fit after training."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 
 from crowdflow.io.fields import open_fields
-from crowdflow.learn.correction import Correction, least_squares_factors, spread_starts
+from crowdflow.learn.correction import (NEIGHBOURHOOD, Correction, fit_gains, fit_regression, least_squares_factors,
+                                       n_regressors, regressors, shifted, spread_starts)
 from tests.test_eval_models import crowd_fields
 from tests.test_predict_starts import _checkpoint
 
@@ -92,6 +97,85 @@ def test_training_fits_the_factors_on_the_validation_frames(tmp_path, one_torch_
     assert c is not None and c.lag_s == pytest.approx(tr.frame_dt) and c.n_starts > 0
     np.testing.assert_allclose(c.times_s, tr.frame_dt * np.arange(1, len(c.times_s) + 1))
     assert c.times_s[-1] == pytest.approx(0.5)
-    assert all(0.0 <= a <= 1.5 for a in c.factors) and max(c.factors) > 0
+    assert c.design == NEIGHBOURHOOD and c.history == 10 and c.weights.shape == (len(c.times_s), 2, 58)
+    assert np.isfinite(c.weights).all() and c.mass_ref > 0 and len(c.gains) == 10
+    assert Correction.from_dict(c.to_dict()) == c
     none = train(load_variant("fluid"), [tr], [va], opts=TrainOptions(epochs=1, radius=0.2, clips_per_epoch=2))
     assert none.innovation is None
+
+
+def test_the_regression_recovers_known_weights_and_skips_unobserved_lags():
+    rng = np.random.default_rng(1)
+    r = rng.normal(size=(20, 12, 14, 2))
+    frames = rng.normal(size=(20, 10, 12, 14, 2))
+    x = regressors(r, frames, design=NEIGHBOURHOOD)
+    assert x.shape == (20, 12, 14, 2, n_regressors(NEIGHBOURHOOD, 10)) == (20, 12, 14, 2, 58)
+    w_true = rng.normal(size=(3, 2, 58)) * 0.3
+    error = np.einsum("syxcj,tcj->styxc", x, w_true) + 0.01 * rng.normal(size=(20, 3, 12, 14, 2))
+    observed = np.ones((20, 3), dtype=bool)
+    np.testing.assert_allclose(fit_regression(error, x, observed, ridge=1e-9), w_true, atol=0.01)
+    error[:5, 1] = 1e6  # frames that are not observed do not count
+    observed[:5, 1] = False
+    np.testing.assert_allclose(fit_regression(error, x, observed, ridge=1e-9)[1], w_true[1], atol=0.01)
+
+
+def test_a_field_that_moves_keeps_moving():
+    """Where the truth is the start's misfit moved by one cell per lag, the regression puts its weight on
+    the innovation's shifted copies: the forecast moves the pattern the people's field left behind."""
+    rng = np.random.default_rng(2)
+    r = rng.normal(size=(30, 16, 12, 2))
+    frames = np.zeros((30, 10, 16, 12, 2))
+    error = np.stack([shifted(r, 1, 0), shifted(r, 2, 0)], axis=1)  # lag 1: one cell down in y, lag 2: two
+    x = regressors(r, frames, design=NEIGHBOURHOOD)
+    w = fit_regression(error, x, np.ones((30, 2), dtype=bool))
+    offsets = [(dy, dx) for dy in range(-2, 3) for dx in range(-2, 3)]
+    assert np.argmax(w[0, 0, :25]) == offsets.index((1, 0)) and w[0, 0, offsets.index((1, 0))] > 0.95
+    assert np.argmax(w[1, 1, :25]) == offsets.index((2, 0)) and w[1, 1, offsets.index((2, 0))] > 0.95
+
+
+def test_the_gain_recovers_a_known_curve():
+    """Observed = g(m) P with g small in nearly empty cells: the fitted gain gives it back at its knots."""
+    rng = np.random.default_rng(3)
+    mass = rng.uniform(0, 100, size=(10, 4, 12, 14))
+    p = rng.normal(size=(10, 4, 12, 14, 2))
+    true = Correction(lag_s=0.1, times_s=(), factors=(), design=NEIGHBOURHOOD, history=10, mass_ref=90.0,
+                      gains=(0.2, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.0, 1.0, 1.0))
+    target = p * true.gain(mass)[..., None]
+    mass_ref, gains = fit_gains(p, mass, target, np.ones((10, 4), dtype=bool))
+    fitted = dataclasses.replace(true, mass_ref=mass_ref, gains=gains)
+    np.testing.assert_allclose(fitted.gain(mass), true.gain(mass), atol=0.01)  # its knots sit at its own m_ref
+
+
+def test_a_regression_applies_alike_batched_and_one_start_at_a_time(tmp_path, one_torch_thread):
+    from crowdflow.evaluate.trained import TrainedModel
+    from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
+    from crowdflow.learn.predict import observed_history
+
+    grid = crowd_fields(tmp_path / "f.nc", n=40)
+    _checkpoint(tmp_path / "model.pt", grid, "crowd")
+    ds = open_fields(tmp_path / "f.nc").load()
+    starts = np.array([12, 20])
+    times = np.tile(np.arange(1, 4) * 0.1, (2, 1))
+    plain = TrainedModel(tmp_path / "model.pt").predict_starts(ds, starts, times, seed=3)
+    ck = load_checkpoint(tmp_path / "model.pt")
+    w = np.zeros((2, 2, 58))
+    w[:, :, 25 + 2] = 0.5  # half of h_3 = v(t0 - 3 dt) - v(t0), every lag, both components
+    ck.correction = Correction(lag_s=0.1, times_s=(0.1, 0.3), factors=tuple(w.ravel()), design=NEIGHBOURHOOD,
+                               history=10).to_dict()
+    save_checkpoint(ck, tmp_path / "model.pt")
+    p = TrainedModel(tmp_path / "model.pt")
+    batched = p.predict_starts(ds, starts, times, seed=3)
+    one = np.stack([p.predict(ds, int(s), times[i], seed=3 + int(s)) for i, s in enumerate(starts)])
+    np.testing.assert_allclose(batched, one, rtol=1e-4, atol=1e-4)
+    h = observed_history(ds, starts, 10)  # [S, 10, ny, nx, 2]
+    want = np.broadcast_to(0.5 * (h[:, 3] - h[:, 0])[:, None], batched[:, 0].shape)
+    np.testing.assert_allclose(batched[:, 0] - plain[:, 0], want, atol=1e-4)
+
+
+def test_a_regression_of_the_wrong_shape_is_refused():
+
+    c = Correction(lag_s=0.1, times_s=(0.1, 0.2), factors=tuple(np.zeros(2 * 2 * 58)), design=NEIGHBOURHOOD,
+                   history=10)
+    assert Correction.from_dict(c.to_dict()) == c
+    with pytest.raises(ValueError):
+        Correction.from_dict({**c.to_dict(), "factors": [0.0] * 7})

@@ -1,25 +1,44 @@
-"""The start's innovation, carried into the forecast with a factor per horizon fitted on validation frames.
+"""What the observed frames still say about the forecast's error: model output statistics fitted on validation frames.
 
 The people's field (the APIC P2G of their momentum) cannot hold all of an observed frame: each
 step's transfer P2G -> G2P smooths what varies from cell to cell, so a rollout from a state that
 reproduces its start frame (`assimilate.estimate_state`) is already off that frame by the next
 one (on the demo's test split 4.5 (px/s)^2 at the first predicted frame against persistence's
-1.4). What the people cannot carry is the innovation of the start,
+1.4). Two linear maps, fitted by least squares on validation starts after training, turn the
+people's field P into the forecast F (as model output statistics turn a weather model's fields
+into a station's forecast):
 
-    r = v_obs(t0) - P(t0 + dt)        [ny, nx, 2], dt the training frame interval,
+1. The observation gain g(m): the fields show velocity where crowd pixels are, and the people's
+   P2G spreads mass (and its full velocity) into the cells around them. g is piecewise linear in
+   the predicted P2G mass m over `GAIN_KNOTS` x m_ref (m_ref: the 90th percentile of the positive
+   predicted mass on the validation starts); the observed field is g(m) P. On the held-out Juelich
+   corridor run it fitted to 0.66 in the emptiest cells and about 1 in crowded ones.
 
-the observed frame minus the model's own one-frame forecast from the start state. The forecast
-at a time tau after the start is then
+2. The innovation regression. With the start's innovation
 
-    F(tau) = P(t0 + tau) + a(tau) r,
+       r = v_obs(t0) - g(m') P(t0 + dt)        [ny, nx, 2], dt the training frame interval,
 
-with a(tau) the least-squares factor over the validation starts of every fitted lag,
-a(tau) = sum <v_obs(t0 + tau) - P(t0 + tau), r> / sum <r, r> (interior cells, components pooled),
-linear in tau between fitted lags and held beyond them. As in model output statistics of weather
-forecasts, a(tau) is what the observation still says about the resolved forecast's error; where
-the model's transport carries everything, it fits to 0. At tau = dt, F = v_obs(t0) + (1 - a) (P - v_obs):
-between persistence and the model. The people themselves (trajectories, mass, danger) are the
-model's; only the reported velocity field carries the innovation.
+   (the observed frame minus the model's own one-frame forecast) and the observed history
+   h_k = v_obs(t0 - k dt) - v_obs(t0), k = 1 .. K-1 (the frames the state was estimated from), the
+   forecast at a lag tau after the start is
+
+       F_c(tau) = g(m) P_c(tau) + sum_j W_cj(tau) X_cj,        c = u, v,
+
+   where the regressors X of a cell are r on its 5 x 5 neighbourhood, h_k at the cell for every k,
+   and h_1, h_2, h_4 on its 3 x 3 neighbourhood (`neighbourhood` design, 58 per component; grid
+   edges repeat the edge cell). W(tau) is least squares per fitted lag and component (ridge
+   `RIDGE` of the Gram's mean diagonal), linear in tau between lags and held beyond them. A field
+   that moves keeps moving (r shifted by its neighbours), and what oscillates over the window (a
+   walker's sway) keeps its phase.
+
+   Checkpoints before the regression hold the `innovation` design: F = P + a(tau) r, one factor per
+   lag pooled over components (clipped to `FACTOR_RANGE`), no gain.
+
+Held-out Juelich corridor run (0.95 m exit; trained on the two open runs, fitted on the 1.20 m one),
+76 starts, Errvel (px/s)^2 at 0.5 / 1 / 2 / 4 s: the people's field alone 45.9 / 54.5 / 66.5 / 80.7,
+with the innovation factor 42.7 / 52.9 / 65.7 / 80.3, with the gain and the regression 34.1 / 46.7 /
+61.2 / 76.8 (24 fitting starts). The people themselves (trajectories, mass, danger) are the model's;
+only the reported velocity field is corrected.
 """
 
 from __future__ import annotations
@@ -28,74 +47,218 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MAX_STARTS = 24  # validation starts the factors are fitted on, spread evenly over the validation fields
+MAX_STARTS = 24  # validation starts the maps are fitted on, spread evenly over the validation fields
 CUT = 3  # boundary cells left out of the fit (Errvel's interior, evaluate.metrics.BOUNDARY_CELLS)
-FACTOR_RANGE = (0.0, 1.5)  # a fitted factor outside is clipped (a factor < 0 would reverse the observation)
+FACTOR_RANGE = (0.0, 1.5)  # an `innovation` factor outside is clipped (a factor < 0 would reverse the observation)
+GAIN_KNOTS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.5)  # x m_ref; g is held beyond the last
+RIDGE = 1e-3  # ridge of the regression, a share of the Gram matrix's mean diagonal
+INNOVATION, NEIGHBOURHOOD = "innovation", "neighbourhood"
+HISTORY_NEIGHBOURS = (1, 2, 4)  # history lags whose 3 x 3 neighbourhood is a regressor
+
+
+def shifted(a: np.ndarray, dy: int, dx: int) -> np.ndarray:
+    """out[..., y, x, :] = a[..., y - dy, x - dx, :] on [..., ny, nx, C], edges repeating the edge cell."""
+    ny, nx = a.shape[-3:-1]
+    rows = np.clip(np.arange(ny) - dy, 0, ny - 1)
+    cols = np.clip(np.arange(nx) - dx, 0, nx - 1)
+    return a[..., rows[:, None], cols[None, :], :]
+
+
+def n_regressors(design: str, history: int) -> int:
+    """Regressors per cell and component of a design (history: the K observed frames read)."""
+    if design == INNOVATION:
+        return 1
+    lags = [k for k in HISTORY_NEIGHBOURS if k < history]
+    return 25 + (history - 1) + 8 * len(lags)
+
+
+def regressors(innovation: np.ndarray, frames: np.ndarray | None, *, design: str) -> np.ndarray:
+    """[..., ny, nx, 2, J] regressors of each cell and component.
+
+    Args:
+        innovation: [..., ny, nx, 2] r.
+        frames: [..., K, ny, nx, 2] the observed frames t0, t0 - dt, ... (index 0 the start; NaN as 0),
+            unused by the `innovation` design.
+    """
+    if design == INNOVATION:
+        return innovation[..., None]
+    out = [shifted(innovation, dy, dx) for dy in range(-2, 3) for dx in range(-2, 3)]
+    k_frames = frames.shape[-4]
+    diffs = [np.broadcast_to(frames[..., k, :, :, :] - frames[..., 0, :, :, :], innovation.shape)
+             for k in range(1, k_frames)]
+    out += diffs
+    for k in HISTORY_NEIGHBOURS:
+        if k < k_frames:
+            out += [shifted(diffs[k - 1], dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+    return np.stack(out, axis=-1)
+
+
+def gain_basis(mass: np.ndarray, mass_ref: float) -> np.ndarray:
+    """[..., B] hat functions of m / m_ref at `GAIN_KNOTS` (the last held beyond it): g(m) = basis @ gains."""
+    knots = np.asarray(GAIN_KNOTS)
+    x = np.clip(np.asarray(mass, dtype=np.float64) / max(mass_ref, 1e-12), 0.0, knots[-1])
+    return np.stack([np.interp(x, knots, np.eye(len(knots))[b]) for b in range(len(knots))], axis=-1)
 
 
 @dataclass(frozen=True, kw_only=True)
 class Correction:
-    """The fitted innovation factors of a model.
+    """The fitted maps from the people's field to the forecast.
 
     Attributes:
         lag_s: dt of the innovation (s): the model's one-frame forecast it is taken against.
         times_s: [L] the fitted lags tau (s, increasing).
-        factors: [L] a(tau) at those lags (dimensionless).
+        factors: the regression weights W, flattened from [L, 2, J] (`neighbourhood`) or [L] a(tau)
+            (`innovation`, shared by both components).
         n_starts: validation starts fitted on.
+        design: `neighbourhood` or `innovation` (checkpoints before the regression).
+        history: K, the observed frames the regressors read (1 for `innovation`).
+        mass_ref: m_ref of the gain (space units^2); gains: g at GAIN_KNOTS x m_ref, () for no gain.
     """
 
     lag_s: float
     times_s: tuple[float, ...]
     factors: tuple[float, ...]
     n_starts: int = 0
+    design: str = INNOVATION
+    history: int = 1
+    mass_ref: float = 0.0
+    gains: tuple[float, ...] = ()
+
+    @property
+    def weights(self) -> np.ndarray:
+        """[L, 2, J] W at the fitted lags."""
+        w = np.asarray(self.factors, dtype=np.float64)
+        if self.design == INNOVATION:
+            return np.repeat(w[:, None, None], 2, axis=1)
+        return w.reshape(len(self.times_s), 2, n_regressors(self.design, self.history))
 
     def factors_at(self, times: np.ndarray) -> np.ndarray:
-        """a(tau) at any times after the start (s): linear between fitted lags, held beyond them."""
-        return np.interp(np.asarray(times, dtype=float), self.times_s, self.factors)
+        """W at any times after the start (s), [T, 2, J]: linear between fitted lags, held beyond them
+        ([T] a(tau) for the `innovation` design)."""
+        t = np.asarray(times, dtype=float)
+        if self.design == INNOVATION:
+            return np.interp(t, self.times_s, self.factors)
+        w = self.weights
+        flat = w.reshape(len(w), -1)
+        return np.stack([np.interp(t, self.times_s, flat[:, j]) for j in range(flat.shape[1])], -1).reshape(
+            len(t), *w.shape[1:])
 
-    def apply(self, velocity: np.ndarray, first: np.ndarray, observed: np.ndarray, times: np.ndarray) -> np.ndarray:
-        """F = P + a(tau) r.
+    def gain(self, mass: np.ndarray) -> np.ndarray | float:
+        """g(m), the shape of mass (1.0 without a fitted gain)."""
+        if not self.gains:
+            return 1.0
+        return gain_basis(mass, self.mass_ref) @ np.asarray(self.gains)
+
+    def apply(self, velocity: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
+              mass: np.ndarray | None = None, first_mass: np.ndarray | None = None) -> np.ndarray:
+        """F = g(m) P + W(tau) X.
 
         Args:
-            velocity: [..., T, ny, nx, 2] the model's forecast P at `times`.
-            first: [..., ny, nx, 2] its one-frame forecast P(t0 + lag_s) from the same start.
-            observed: [ny, nx, 2] or [..., ny, nx, 2] the observed start frame (NaN as 0).
+            velocity: [..., T, ny, nx, 2] the model's forecast P at `times`; mass: [..., T, ny, nx] its mass.
+            first: [..., ny, nx, 2] its one-frame forecast P(t0 + lag_s) from the same start; first_mass its mass.
+            frames: [..., K', ny, nx, 2] the observed frames t0, t0 - dt, ... (NaN as 0; K' >= `history`;
+                K' = 1, the start frame alone, for the `innovation` design).
             times: [T] seconds after the start.
         """
-        a = self.factors_at(times).astype(velocity.dtype)
-        r = (observed - first).astype(velocity.dtype)
-        return velocity + a[:, None, None, None] * r[..., None, :, :, :]
+        dtype = velocity.dtype
+        if self.gains:
+            velocity = velocity * self.gain(mass)[..., None]
+            first = first * self.gain(first_mass)[..., None]
+        r = frames[..., 0, :, :, :] - first
+        x = regressors(r, frames[..., :self.history, :, :, :], design=self.design)  # [..., ny, nx, 2, J]
+        if self.design == INNOVATION:
+            a = self.factors_at(times)
+            return (velocity + a[:, None, None, None] * r[..., None, :, :, :]).astype(dtype)
+        w = self.factors_at(times)  # [T, 2, J]
+        return (velocity + np.einsum("...yxcj,tcj->...tyxc", x, w)).astype(dtype)
 
     def to_dict(self) -> dict:
         return {"lag_s": self.lag_s, "times_s": list(self.times_s), "factors": list(self.factors),
-                "n_starts": self.n_starts}
+                "n_starts": self.n_starts, "design": self.design, "history": self.history,
+                "mass_ref": self.mass_ref, "gains": list(self.gains)}
 
     @classmethod
     def from_dict(cls, d: dict | None) -> Correction | None:
         if not d:
             return None
-        return cls(lag_s=float(d["lag_s"]), times_s=tuple(float(t) for t in d["times_s"]),
-                   factors=tuple(float(a) for a in d["factors"]), n_starts=int(d.get("n_starts", 0)))
+        c = cls(lag_s=float(d["lag_s"]), times_s=tuple(float(t) for t in d["times_s"]),
+                factors=tuple(float(a) for a in d["factors"]), n_starts=int(d.get("n_starts", 0)),
+                design=str(d.get("design", INNOVATION)), history=int(d.get("history", 1)),
+                mass_ref=float(d.get("mass_ref", 0.0)), gains=tuple(float(g) for g in d.get("gains", ())))
+        if c.design not in (INNOVATION, NEIGHBOURHOOD):
+            raise KeyError("design")
+        c.weights  # noqa: B018  (a damaged shape fails here)
+        return c
 
 
 def least_squares_factors(error: np.ndarray, innovation: np.ndarray, observed: np.ndarray, *,
                           cut: int = CUT) -> np.ndarray:
-    """[T] a(tau_k) minimising sum |error_k - a_k r|^2 over starts, interior cells and components.
+    """[T] a(tau_k) minimising sum |error_k - a_k r|^2 over starts, interior cells and components
+    (the `innovation` design).
 
     Args:
         error: [S, T, ny, nx, 2] v_obs(t0 + tau_k) - P(t0 + tau_k).
         innovation: [S, ny, nx, 2] r of each start.
         observed: [S, T] bool, the frame at t0 + tau_k is observed (others are left out).
     """
-    ny, nx = innovation.shape[1:3]
-    c = cut if min(ny, nx) > 2 * cut else 0
-    e = error[:, :, c:ny - c, c:nx - c].astype(np.float64)
-    r = innovation[:, c:ny - c, c:nx - c].astype(np.float64)
+    e, r = interior(error, cut, 2), interior(innovation, cut, 1)
     w = np.asarray(observed, dtype=np.float64)  # [S, T]
     num = np.einsum("st,styxc,syxc->t", w, e, r)
     den = w.T @ (r * r).sum(axis=(1, 2, 3))  # [T]
     a = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
     return np.clip(a, *FACTOR_RANGE)
+
+
+def interior(a: np.ndarray, cut: int, axis: int) -> np.ndarray:
+    """a without `cut` cells at each side of its grid axes (axis, axis + 1), as float64; all of it on small grids."""
+    ny, nx = a.shape[axis], a.shape[axis + 1]
+    c = cut if min(ny, nx) > 2 * cut else 0
+    index = [slice(None)] * a.ndim
+    index[axis], index[axis + 1] = slice(c, ny - c), slice(c, nx - c)
+    return a[tuple(index)].astype(np.float64)
+
+
+def fit_gains(velocity: np.ndarray, mass: np.ndarray, target: np.ndarray, observed: np.ndarray, *,
+              cut: int = CUT) -> tuple[float, tuple[float, ...]]:
+    """(m_ref, gains): g(m) P closest to the observed frames in least squares, pooled over lags and components.
+
+    Args:
+        velocity: [S, T, ny, nx, 2] P; mass: [S, T, ny, nx]; target: [S, T, ny, nx, 2] v_obs;
+        observed: [S, T] bool.
+    """
+    m = interior(mass, cut, 2)
+    positive = m[observed][m[observed] > 0]
+    if positive.size == 0:
+        return 0.0, ()
+    mass_ref = float(np.percentile(positive, 90))
+    b = gain_basis(m, mass_ref)[observed]  # [n, ny', nx', B]
+    p, t = interior(velocity, cut, 2)[observed], interior(target, cut, 2)[observed]
+    design = np.einsum("nyxb,nyxc->nyxcb", b, p).reshape(-1, b.shape[-1])
+    gram = design.T @ design
+    gram += 1e-9 * max(np.trace(gram) / len(gram), 1e-12) * np.eye(len(gram))
+    gains = np.linalg.solve(gram, design.T @ t.reshape(-1))
+    return mass_ref, tuple(float(g) for g in gains)
+
+
+def fit_regression(error: np.ndarray, x: np.ndarray, observed: np.ndarray, *, cut: int = CUT,
+                   ridge: float = RIDGE) -> np.ndarray:
+    """[T, 2, J] W(tau_k) minimising |error_k,c - X_c W_kc|^2 per lag and component over starts and interior cells.
+
+    Args:
+        error: [S, T, ny, nx, 2] v_obs(t0 + tau_k) - g P(t0 + tau_k); x: [S, ny, nx, 2, J] the regressors;
+        observed: [S, T] bool (unobserved frames left out).
+    """
+    e, xs = interior(error, cut, 2), interior(x, cut, 1)
+    w = np.asarray(observed, dtype=np.float64)
+    grams = np.einsum("syxcj,syxck->scjk", xs, xs)  # [S, 2, J, J], the same for every lag
+    rhs = np.einsum("st,styxc,syxcj->tcj", w, e, xs)  # [T, 2, J]
+    out = np.zeros(rhs.shape)
+    for t in range(rhs.shape[0]):  # a J x J solve per lag and component
+        g = np.einsum("s,scjk->cjk", w[:, t], grams)
+        for c in range(2):
+            lam = ridge * max(np.trace(g[c]) / len(g[c]), 1e-12)
+            out[t, c] = np.linalg.solve(g[c] + lam * np.eye(len(g[c])), rhs[t, c])
+    return out
 
 
 def spread_starts(n_frames: int, *, first: int, steps: int, count: int) -> np.ndarray:

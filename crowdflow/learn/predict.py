@@ -28,7 +28,8 @@ from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state
 from crowdflow.learn.desired import start_speeds
-from crowdflow.learn.correction import MAX_STARTS, Correction, least_squares_factors, spread_starts
+from crowdflow.learn.correction import (MAX_STARTS, NEIGHBOURHOOD, Correction, fit_gains, fit_regression,
+                                       regressors, spread_starts)
 from crowdflow.learn.model import CrowdMPM, rollout
 from crowdflow.learn.sampling import grid_velocities, reference_mass
 from crowdflow.mpm.scene import Scene
@@ -151,9 +152,10 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
                           generator=trial_generator(seed, k))
             v = out.velocity.numpy()
             if corr is not None:
-                first = rollout(su.model, state, su.scene, torch.tensor([t0 + corr.lag_s], dtype=torch.float64),
-                                generator=trial_generator(seed, k)).velocity[0].numpy()
-                v = corr.apply(v, first, grid_velocities(fields, start), times)
+                one = rollout(su.model, state, su.scene, torch.tensor([t0 + corr.lag_s], dtype=torch.float64),
+                              generator=trial_generator(seed, k))
+                v = corr.apply(v, one.velocity[0].numpy(), observed_history(fields, start, corr.history), times,
+                               mass=out.mass.numpy(), first_mass=one.mass[0].numpy())
             vel.append(v)
             mass.append(out.mass.numpy())
             traj.append((out.positions.numpy(), out.alive.numpy()))
@@ -185,12 +187,12 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
         seeds: [S] the seed of each start (default 0 for every start): the seed of `rollout_trials`.
         corrected: carry the start's innovation where the checkpoint has fitted factors.
         first_s: also return each rollout's one-frame forecast this long after its start (uncorrected;
-            what `crowdflow.learn.correction` fits with).
+            what `crowdflow.learn.correction` fits with), and its mass.
 
     Returns:
         velocity [S, trials, T, ny, nx, 2], mass [S, trials, T, ny, nx] (float32) and live [S] bool:
         the start frame shows a crowd (else its velocity and mass are zeros); with first_s, a fourth
-        [S, trials, ny, nx, 2]: the velocity first_s after each start.
+        [S, trials, ny, nx, 2] and a fifth [S, trials, ny, nx]: the velocity and mass first_s after each start.
     """
     if trials < 1:
         raise BadInput(f"--trials {trials} must be >= 1")
@@ -223,17 +225,26 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
     corr = ck.innovation if corrected else None
     lag = first_s if first_s is not None else (corr.lag_s if corr is not None else None)
     first = np.zeros((len(starts), trials, ny, nx, 2), dtype=np.float32)
+    first_mass = np.zeros(first.shape[:-1], dtype=np.float32)
     if lag is not None and people:
-        v, _ = _batched(ck, su, people, [float(lag)], seeds, tiles, fields=fields, starts=starts)
+        v, m = _batched(ck, su, people, [float(lag)], seeds, tiles, fields=fields, starts=starts)
         for b, (i, k, _) in enumerate(people):
-            first[i, k] = v[0, b]
+            first[i, k], first_mass[i, k] = v[0, b], m[0, b]
     if n_trials < trials:  # a deterministic model: every trial is the same
-        vel[:, 1:], mass[:, 1:], first[:, 1:] = vel[:, :1], mass[:, :1], first[:, :1]
+        vel[:, 1:], mass[:, 1:], first[:, 1:], first_mass[:, 1:] = (vel[:, :1], mass[:, :1], first[:, :1],
+                                                                     first_mass[:, :1])
     if corr is not None:
-        observed = grid_velocities(fields, starts)  # [S, ny, nx, 2]
         for i in np.flatnonzero(live):
-            vel[i] = corr.apply(vel[i], first[i], observed[i], times[i])
-    return (vel, mass, live, first) if first_s is not None else (vel, mass, live)
+            vel[i] = corr.apply(vel[i], first[i], observed_history(fields, int(starts[i]), corr.history), times[i],
+                                mass=mass[i], first_mass=first_mass[i])
+    return (vel, mass, live, first, first_mass) if first_s is not None else (vel, mass, live)
+
+
+def observed_history(fields: xr.Dataset, start, k: int) -> np.ndarray:
+    """[..., k, ny, nx, 2] the observed frames start, start - 1, ..., start - k + 1 (NaN as 0; frame 0 repeats
+    before the first), for start an int or an array of start frames."""
+    frames = np.clip(np.asarray(start)[..., None] - np.arange(k), 0, None)
+    return grid_velocities(fields, frames)
 
 
 def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: np.ndarray,
@@ -260,18 +271,20 @@ def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: 
 
 def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
                    max_starts: int = MAX_STARTS) -> Correction | None:
-    """The innovation factors a(tau) of `crowdflow.learn.correction`, fitted on the validation fields.
+    """The observation gain and innovation regression of `crowdflow.learn.correction`, fitted on the
+    validation fields.
 
     Starts are spread evenly over every file (at most `max_starts` in all, each with its K observed
     frames before it and `horizon_s` after it); each is rolled out once (seed = its frame, the CVAE's
-    sample where the variant has one) to every frame up to the horizon, without a correction.
+    sample where the variant has one) to every frame up to the horizon, without a correction. The gain
+    is fitted first; the regression then fits what the gained field still misses.
 
     Returns:
         the Correction (lags of the first file's frame interval up to the horizon), or None where no
         validation start fits (too short a validation split).
     """
     k = assimilation_of(ck.train_params).k
-    errors, innovations, observed_mask = [], [], []
+    parts: list[tuple[np.ndarray, ...]] = []  # (P, mass, P first, its mass, target, history, observed) per file
     per_file = max(1, max_starts // max(1, len(fields)))
     lags = None
     for ds in fields:
@@ -284,20 +297,27 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
         lags = rel if lags is None else lags
         if len(rel) != len(lags) or not np.allclose(rel, lags):
             continue  # another frame rate: its frames are not these lags
-        vel, _, live, first = rollout_starts(ck, ds, starts, np.tile(rel, (len(starts), 1)), seeds=starts,
-                                             scene_spec=scene_spec, corrected=False, first_s=ck.scales.frame_dt)
-        starts, vel, first = starts[live], vel[live, 0], first[live, 0]
+        vel, mass, live, first, first_mass = rollout_starts(
+            ck, ds, starts, np.tile(rel, (len(starts), 1)), seeds=starts, scene_spec=scene_spec, corrected=False,
+            first_s=ck.scales.frame_dt)
+        starts = starts[live]
         frames = starts[:, None] + np.arange(1, steps + 1)[None]  # [S, T]
-        target = grid_velocities(ds, frames.ravel()).reshape(vel.shape)
         u = np.asarray(ds[N.VAR_U].values)
-        observed_mask.append(np.isfinite(u[frames]).reshape(*frames.shape, -1).any(-1))
-        errors.append(target - vel)
-        innovations.append(grid_velocities(ds, starts) - first)
-    if not errors:
+        parts.append((vel[live, 0], mass[live, 0], first[live, 0], first_mass[live, 0],
+                      grid_velocities(ds, frames.ravel()).reshape(vel[live, 0].shape),
+                      observed_history(ds, starts, k), np.isfinite(u[frames]).reshape(*frames.shape, -1).any(-1)))
+    if not parts:
         return None
-    a = least_squares_factors(np.concatenate(errors), np.concatenate(innovations), np.concatenate(observed_mask))
+    vel, mass, first, first_mass, target, history, observed = (np.concatenate(x) for x in zip(*parts))
+    mass_ref, gains = fit_gains(vel, mass, target, observed)
+    draft = Correction(lag_s=float(ck.scales.frame_dt), times_s=(), factors=(), design=NEIGHBOURHOOD, history=k,
+                       mass_ref=mass_ref, gains=gains)
+    gained, first = vel * draft.gain(mass)[..., None], first * draft.gain(first_mass)[..., None]
+    x = regressors(history[:, 0] - first, history, design=NEIGHBOURHOOD)
+    w = fit_regression(target - gained, x, observed)
     return Correction(lag_s=float(ck.scales.frame_dt), times_s=tuple(float(t) for t in lags),
-                      factors=tuple(float(x) for x in a), n_starts=int(sum(len(e) for e in errors)))
+                      factors=tuple(float(a) for a in w.ravel()), n_starts=len(vel), design=NEIGHBOURHOOD,
+                      history=k, mass_ref=mass_ref, gains=gains)
 
 
 def prediction_dataset(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.ndarray, vel: np.ndarray,
