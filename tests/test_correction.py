@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from crowdflow.io.fields import open_fields
-from crowdflow.learn.correction import (NEIGHBOURHOOD, Correction, fit_gains, fit_regression, least_squares_factors,
+from crowdflow.learn.correction import (INNOVATION, NEIGHBOURHOOD, Correction, FitData, fit_gains, select_and_fit, fit_regression, least_squares_factors,
                                        n_regressors, regressors, shifted, spread_starts)
 from tests.test_eval_models import crowd_fields
 from tests.test_predict_starts import _checkpoint
@@ -97,9 +97,8 @@ def test_training_fits_the_factors_on_the_validation_frames(tmp_path, one_torch_
     assert c is not None and c.lag_s == pytest.approx(tr.frame_dt) and c.n_starts > 0
     np.testing.assert_allclose(c.times_s, tr.frame_dt * np.arange(1, len(c.times_s) + 1))
     assert c.times_s[-1] == pytest.approx(0.5)
-    assert c.design == NEIGHBOURHOOD and c.history == 10 and c.weights.shape == (len(c.times_s), 2, 58)
-    assert np.isfinite(c.weights).all() and c.mass_ref > 0 and len(c.gains) == 10
-    assert Correction.from_dict(c.to_dict()) == c
+    assert c.selection.startswith("kept ") and c.weights.shape[:2] == (len(c.times_s), 2)
+    assert np.isfinite(c.weights).all() and Correction.from_dict(c.to_dict()) == c
     none = train(load_variant("fluid"), [tr], [va], opts=TrainOptions(epochs=1, radius=0.2, clips_per_epoch=2))
     assert none.innovation is None
 
@@ -141,7 +140,7 @@ def test_the_gain_recovers_a_known_curve():
     true = Correction(lag_s=0.1, times_s=(), factors=(), design=NEIGHBOURHOOD, history=10, mass_ref=90.0,
                       gains=(0.2, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.0, 1.0, 1.0))
     target = p * true.gain(mass)[..., None]
-    mass_ref, gains = fit_gains(p, mass, target, np.ones((10, 4), dtype=bool))
+    mass_ref, gains = fit_gains(p, mass, target, np.ones((10, 4), dtype=bool), ridge=1e-9)
     fitted = dataclasses.replace(true, mass_ref=mass_ref, gains=gains)
     np.testing.assert_allclose(fitted.gain(mass), true.gain(mass), atol=0.01)  # its knots sit at its own m_ref
 
@@ -179,3 +178,26 @@ def test_a_regression_of_the_wrong_shape_is_refused():
     assert Correction.from_dict(c.to_dict()) == c
     with pytest.raises(ValueError):
         Correction.from_dict({**c.to_dict(), "factors": [0.0] * 7})
+
+
+def _fit_data(rng, truth, noise: float, s: int = 16) -> FitData:
+    """Rollouts P = 0 from s starts whose observed future is truth(r) + noise, r the start frame's innovation."""
+    history = rng.normal(size=(s, 10, 14, 12, 2))
+    first = np.zeros((s, 14, 12, 2))
+    target = truth(history[:, 0] - first) + noise * rng.normal(size=(s, 3, 14, 12, 2))
+    return FitData(velocity=np.zeros_like(target), mass=np.ones(target.shape[:-1]), first=first,
+                   first_mass=np.ones(first.shape[:-1]), target=target, observed=np.ones((s, 3), dtype=bool),
+                   history=history)
+
+
+def test_cross_validation_keeps_the_form_the_data_carry():
+    """A misfit that moves is the regression's; a misfit that only fades, under heavy noise, the single factor's
+    (58 weights a lag would fit the noise)."""
+    rng = np.random.default_rng(4)
+    moving = _fit_data(rng, lambda r: np.stack([shifted(r, k, 0) for k in (1, 2, 2)], axis=1), noise=0.1)
+    c = select_and_fit(moving, lag_s=0.1, times_s=(0.1, 0.2, 0.3))
+    assert c.design == NEIGHBOURHOOD and "kept neighbourhood" in c.selection
+    fading = _fit_data(rng, lambda r: np.stack([0.8 * r, 0.5 * r, 0.2 * r], axis=1), noise=2.0, s=8)
+    c = select_and_fit(fading, lag_s=0.1, times_s=(0.1, 0.2, 0.3))
+    assert c.design == INNOVATION
+    np.testing.assert_allclose(c.factors, [0.8, 0.5, 0.2], atol=0.2)  # 8 noisy starts

@@ -31,18 +31,24 @@ into a station's forecast):
    that moves keeps moving (r shifted by its neighbours), and what oscillates over the window (a
    walker's sway) keeps its phase.
 
-   Checkpoints before the regression hold the `innovation` design: F = P + a(tau) r, one factor per
-   lag pooled over components (clipped to `FACTOR_RANGE`), no gain.
+   The `innovation` design is the simplest form: F = P + a(tau) r, one factor per lag pooled over
+   components (clipped to `FACTOR_RANGE`); checkpoints before the regression hold it, without gain.
+
+Which form a model gets is chosen on its validation starts (`select_and_fit`, two-fold
+cross-validation over `CANDIDATES`): 58 weights per lag and component fit a long, varied validation
+run, and overfit a short one (the demo's 6 s, where the single factor is better).
 
 Held-out Juelich corridor run (0.95 m exit; trained on the two open runs, fitted on the 1.20 m one),
-76 starts, Errvel (px/s)^2 at 0.5 / 1 / 2 / 4 s: the people's field alone 45.9 / 54.5 / 66.5 / 80.7,
-with the innovation factor 42.7 / 52.9 / 65.7 / 80.3, with the gain and the regression 34.1 / 46.7 /
-61.2 / 76.8 (24 fitting starts). The people themselves (trajectories, mass, danger) are the model's;
+76 starts, Errvel (px/s)^2 at 0.5 / 1 / 2 / 4 s, one trained model: the people's field alone 45.9 /
+54.5 / 66.5 / 80.7, with the innovation factor 42.7 / 52.9 / 65.7 / 80.3, with the gain and the
+regression 34.1 / 46.9 / 61.4 / 77.0 (`crowdflow eval`, 24 fitting starts; the SimVP-style row
+21.2 / 29.8 / 42.9 / 70.3). The people themselves (trajectories, mass, danger) are the model's;
 only the reported velocity field is corrected.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,6 +57,8 @@ MAX_STARTS = 24  # validation starts the maps are fitted on, spread evenly over 
 CUT = 3  # boundary cells left out of the fit (Errvel's interior, evaluate.metrics.BOUNDARY_CELLS)
 FACTOR_RANGE = (0.0, 1.5)  # an `innovation` factor outside is clipped (a factor < 0 would reverse the observation)
 GAIN_KNOTS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.5)  # x m_ref; g is held beyond the last
+GAIN_RIDGE = 1e-2  # ridge of the gain towards 1, a share of the Gram matrix's mean diagonal
+GAIN_RANGE = (0.0, 1.5)
 RIDGE = 1e-3  # ridge of the regression, a share of the Gram matrix's mean diagonal
 INNOVATION, NEIGHBOURHOOD = "innovation", "neighbourhood"
 HISTORY_NEIGHBOURS = (1, 2, 4)  # history lags whose 3 x 3 neighbourhood is a regressor
@@ -113,6 +121,7 @@ class Correction:
         design: `neighbourhood` or `innovation` (checkpoints before the regression).
         history: K, the observed frames the regressors read (1 for `innovation`).
         mass_ref: m_ref of the gain (space units^2); gains: g at GAIN_KNOTS x m_ref, () for no gain.
+        selection: each candidate's cross-validated error on the fitting starts (`select_and_fit`), for the log.
     """
 
     lag_s: float
@@ -123,6 +132,7 @@ class Correction:
     history: int = 1
     mass_ref: float = 0.0
     gains: tuple[float, ...] = ()
+    selection: str = ""
 
     @property
     def weights(self) -> np.ndarray:
@@ -143,10 +153,10 @@ class Correction:
         return np.stack([np.interp(t, self.times_s, flat[:, j]) for j in range(flat.shape[1])], -1).reshape(
             len(t), *w.shape[1:])
 
-    def gain(self, mass: np.ndarray) -> np.ndarray | float:
-        """g(m), the shape of mass (1.0 without a fitted gain)."""
+    def gain(self, mass: np.ndarray) -> np.ndarray:
+        """g(m), the shape of mass (ones without a fitted gain)."""
         if not self.gains:
-            return 1.0
+            return np.ones(np.shape(mass))
         return gain_basis(mass, self.mass_ref) @ np.asarray(self.gains)
 
     def apply(self, velocity: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
@@ -175,7 +185,7 @@ class Correction:
     def to_dict(self) -> dict:
         return {"lag_s": self.lag_s, "times_s": list(self.times_s), "factors": list(self.factors),
                 "n_starts": self.n_starts, "design": self.design, "history": self.history,
-                "mass_ref": self.mass_ref, "gains": list(self.gains)}
+                "mass_ref": self.mass_ref, "gains": list(self.gains), "selection": self.selection}
 
     @classmethod
     def from_dict(cls, d: dict | None) -> Correction | None:
@@ -184,7 +194,8 @@ class Correction:
         c = cls(lag_s=float(d["lag_s"]), times_s=tuple(float(t) for t in d["times_s"]),
                 factors=tuple(float(a) for a in d["factors"]), n_starts=int(d.get("n_starts", 0)),
                 design=str(d.get("design", INNOVATION)), history=int(d.get("history", 1)),
-                mass_ref=float(d.get("mass_ref", 0.0)), gains=tuple(float(g) for g in d.get("gains", ())))
+                mass_ref=float(d.get("mass_ref", 0.0)), gains=tuple(float(g) for g in d.get("gains", ())),
+                selection=str(d.get("selection", "")))
         if c.design not in (INNOVATION, NEIGHBOURHOOD):
             raise KeyError("design")
         c.weights  # noqa: B018  (a damaged shape fails here)
@@ -219,8 +230,10 @@ def interior(a: np.ndarray, cut: int, axis: int) -> np.ndarray:
 
 
 def fit_gains(velocity: np.ndarray, mass: np.ndarray, target: np.ndarray, observed: np.ndarray, *,
-              cut: int = CUT) -> tuple[float, tuple[float, ...]]:
-    """(m_ref, gains): g(m) P closest to the observed frames in least squares, pooled over lags and components.
+              cut: int = CUT, ridge: float = GAIN_RIDGE) -> tuple[float, tuple[float, ...]]:
+    """(m_ref, gains): g(m) P closest to the observed frames in least squares, pooled over lags and components,
+    with a ridge towards g = 1 (`ridge` of the Gram's mean diagonal: a mass bin the starts barely fill stays
+    near 1) and clipped to `GAIN_RANGE`.
 
     Args:
         velocity: [S, T, ny, nx, 2] P; mass: [S, T, ny, nx]; target: [S, T, ny, nx, 2] v_obs;
@@ -235,9 +248,9 @@ def fit_gains(velocity: np.ndarray, mass: np.ndarray, target: np.ndarray, observ
     p, t = interior(velocity, cut, 2)[observed], interior(target, cut, 2)[observed]
     design = np.einsum("nyxb,nyxc->nyxcb", b, p).reshape(-1, b.shape[-1])
     gram = design.T @ design
-    gram += 1e-9 * max(np.trace(gram) / len(gram), 1e-12) * np.eye(len(gram))
-    gains = np.linalg.solve(gram, design.T @ t.reshape(-1))
-    return mass_ref, tuple(float(g) for g in gains)
+    lam = max(ridge, 1e-9) * max(np.trace(gram) / len(gram), 1e-12)
+    gains = np.linalg.solve(gram + lam * np.eye(len(gram)), design.T @ t.reshape(-1) + lam)
+    return mass_ref, tuple(float(g) for g in np.clip(gains, *GAIN_RANGE))
 
 
 def fit_regression(error: np.ndarray, x: np.ndarray, observed: np.ndarray, *, cut: int = CUT,
@@ -259,6 +272,96 @@ def fit_regression(error: np.ndarray, x: np.ndarray, observed: np.ndarray, *, cu
             lam = ridge * max(np.trace(g[c]) / len(g[c]), 1e-12)
             out[t, c] = np.linalg.solve(g[c] + lam * np.eye(len(g[c])), rhs[t, c])
     return out
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One form of the correction: its design, whether it has a gain, and the regression's ridge."""
+
+    design: str
+    gain: bool
+    ridge: float = RIDGE
+
+    def label(self) -> str:
+        return self.design + (" + gain" if self.gain else "") + (f", ridge {self.ridge:g}" if self.design != INNOVATION
+                                                                  else "")
+
+
+# from the simplest up; `select_and_fit` keeps the one with the lowest cross-validated error
+CANDIDATES = (Candidate(INNOVATION, False), Candidate(INNOVATION, True), Candidate(NEIGHBOURHOOD, True, 1e-3),
+              Candidate(NEIGHBOURHOOD, True, 1e-1))
+
+
+@dataclass(frozen=True, kw_only=True)
+class FitData:
+    """Uncorrected rollouts from the fitting starts, with what was observed.
+
+    Attributes:
+        velocity: [S, T, ny, nx, 2] P at the fitted lags; mass: [S, T, ny, nx] its P2G mass.
+        first: [S, ny, nx, 2] the one-frame forecast P(t0 + lag_s); first_mass: [S, ny, nx].
+        target: [S, T, ny, nx, 2] the observed frames at the lags (NaN as 0); observed: [S, T] bool.
+        history: [S, K, ny, nx, 2] the observed frames t0, t0 - dt, ... before each start.
+    """
+
+    velocity: np.ndarray
+    mass: np.ndarray
+    first: np.ndarray
+    first_mass: np.ndarray
+    target: np.ndarray
+    observed: np.ndarray
+    history: np.ndarray
+
+    def subset(self, index: np.ndarray) -> FitData:
+        return FitData(**{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)})
+
+
+def fit_candidate(data: FitData, cand: Candidate, *, lag_s: float, times_s: tuple[float, ...]) -> Correction:
+    """The candidate's maps fitted by least squares on `data`: the gain first, then what the gained field misses."""
+    k = data.history.shape[1] if cand.design == NEIGHBOURHOOD else 1
+    mass_ref, gains = fit_gains(data.velocity, data.mass, data.target, data.observed) if cand.gain else (0.0, ())
+    draft = Correction(lag_s=lag_s, times_s=times_s, factors=(), design=cand.design, history=k, mass_ref=mass_ref,
+                       gains=gains)
+    velocity, first = data.velocity * draft.gain(data.mass)[..., None], data.first * draft.gain(data.first_mass)[..., None]
+    r = data.history[:, 0] - first
+    if cand.design == INNOVATION:
+        w = least_squares_factors(data.target - velocity, r, data.observed)
+    else:
+        w = fit_regression(data.target - velocity, regressors(r, data.history, design=cand.design), data.observed,
+                           ridge=cand.ridge)
+    return dataclasses.replace(draft, factors=tuple(float(x) for x in np.ravel(w)), n_starts=len(data.velocity))
+
+
+def forecast_error(corr: Correction, data: FitData, *, cut: int = CUT) -> float:
+    """Errvel of the corrected forecast on `data`: squared-component mean over observed lags and interior cells."""
+    f = corr.apply(data.velocity, data.first, data.history[:, :corr.history], np.asarray(corr.times_s),
+                   mass=data.mass, first_mass=data.first_mass)
+    e = (interior(f, cut, 2) - interior(data.target, cut, 2)) ** 2  # [S, T, ny', nx', 2]
+    w = np.asarray(data.observed, dtype=np.float64)
+    return float((e.mean(axis=(2, 3, 4)) * w).sum() / max(w.sum(), 1.0) / 2.0)
+
+
+def select_and_fit(data: FitData, *, lag_s: float, times_s: tuple[float, ...],
+                   candidates: tuple[Candidate, ...] = CANDIDATES) -> Correction:
+    """The candidate with the lowest two-fold cross-validated error, refitted on all starts.
+
+    The folds are the first and the second half of the starts (in time order within each file, files
+    in order): each half is scored with the maps fitted on the other. On the demo's validation frames
+    this keeps the per-lag innovation factor (CV 5.64 against 6.56 for the regression), on the Juelich
+    corridor's the regression with the gain (87.1 against 91.5): the forms the test splits prefer too.
+    """
+    n = len(data.velocity)
+    if n < 4:  # too few starts to cross-validate: the simplest form
+        return fit_candidate(data, candidates[0], lag_s=lag_s, times_s=times_s)
+    halves = (np.arange(n // 2), np.arange(n // 2, n))
+    scores = []
+    for cand in candidates:
+        err = [forecast_error(fit_candidate(data.subset(a), cand, lag_s=lag_s, times_s=times_s), data.subset(b))
+               for a, b in (halves, halves[::-1])]
+        scores.append(float(np.mean(err)))
+    best = int(np.argmin(scores))
+    corr = fit_candidate(data, candidates[best], lag_s=lag_s, times_s=times_s)
+    note = "; ".join(f"{c.label()} {s:.4g}" for c, s in zip(candidates, scores))
+    return dataclasses.replace(corr, selection=f"kept {candidates[best].label()} (2-fold CV Errvel: {note})")
 
 
 def spread_starts(n_frames: int, *, first: int, steps: int, count: int) -> np.ndarray:

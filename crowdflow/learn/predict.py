@@ -28,8 +28,7 @@ from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state
 from crowdflow.learn.desired import start_speeds
-from crowdflow.learn.correction import (MAX_STARTS, NEIGHBOURHOOD, Correction, fit_gains, fit_regression,
-                                       regressors, spread_starts)
+from crowdflow.learn.correction import MAX_STARTS, Correction, FitData, select_and_fit, spread_starts
 from crowdflow.learn.model import CrowdMPM, rollout
 from crowdflow.learn.sampling import grid_velocities, reference_mass
 from crowdflow.mpm.scene import Scene
@@ -271,13 +270,13 @@ def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: 
 
 def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
                    max_starts: int = MAX_STARTS) -> Correction | None:
-    """The observation gain and innovation regression of `crowdflow.learn.correction`, fitted on the
+    """The correction of `crowdflow.learn.correction` (its form chosen by cross-validation), fitted on the
     validation fields.
 
     Starts are spread evenly over every file (at most `max_starts` in all, each with its K observed
     frames before it and `horizon_s` after it); each is rolled out once (seed = its frame, the CVAE's
-    sample where the variant has one) to every frame up to the horizon, without a correction. The gain
-    is fitted first; the regression then fits what the gained field still misses.
+    sample where the variant has one) to every frame up to the horizon, without a correction; then
+    `select_and_fit` keeps the form with the lowest two-fold cross-validated error over those starts.
 
     Returns:
         the Correction (lags of the first file's frame interval up to the horizon), or None where no
@@ -309,15 +308,9 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     if not parts:
         return None
     vel, mass, first, first_mass, target, history, observed = (np.concatenate(x) for x in zip(*parts))
-    mass_ref, gains = fit_gains(vel, mass, target, observed)
-    draft = Correction(lag_s=float(ck.scales.frame_dt), times_s=(), factors=(), design=NEIGHBOURHOOD, history=k,
-                       mass_ref=mass_ref, gains=gains)
-    gained, first = vel * draft.gain(mass)[..., None], first * draft.gain(first_mass)[..., None]
-    x = regressors(history[:, 0] - first, history, design=NEIGHBOURHOOD)
-    w = fit_regression(target - gained, x, observed)
-    return Correction(lag_s=float(ck.scales.frame_dt), times_s=tuple(float(t) for t in lags),
-                      factors=tuple(float(a) for a in w.ravel()), n_starts=len(vel), design=NEIGHBOURHOOD,
-                      history=k, mass_ref=mass_ref, gains=gains)
+    data = FitData(velocity=vel, mass=mass, first=first, first_mass=first_mass, target=target, observed=observed,
+                   history=history)
+    return select_and_fit(data, lag_s=float(ck.scales.frame_dt), times_s=tuple(float(t) for t in lags))
 
 
 def prediction_dataset(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.ndarray, vel: np.ndarray,
