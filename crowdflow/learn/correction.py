@@ -41,7 +41,7 @@ run, and overfit a short one (the demo's 6 s, where the single factor is better)
 Held-out Juelich corridor run (0.95 m exit; trained on the two open runs, fitted on the 1.20 m one),
 76 starts, Errvel (px/s)^2 at 0.5 / 1 / 2 / 4 s, one trained model: the people's field alone 45.9 /
 54.5 / 66.5 / 80.7, with the innovation factor 42.7 / 52.9 / 65.7 / 80.3, with the gain and the
-regression 34.1 / 46.9 / 61.4 / 77.0 (`crowdflow eval`, 24 fitting starts; the SimVP-style row
+regression 34.2 / 46.7 / 61.2 / 76.7 (`crowdflow eval`, 24 fitting starts; the SimVP-style row
 21.2 / 29.8 / 42.9 / 70.3). The people themselves (trajectories, mass, danger) are the model's;
 only the reported velocity field is corrected.
 """
