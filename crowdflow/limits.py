@@ -6,7 +6,7 @@ e.g. `8e9`) where set. `check_count` refuses a step / frame count above a fixed 
 how long it would take. `check_seed` keeps seeds in the range numpy and torch accept.
 `check_disk(folder, nbytes, what=, hint=)` refuses, before anything is written, an output that will
 not fit in the free space of the folder's filesystem (the stages that write in proportion to the
-input's length: extract, grid, analyze).
+input's length: extract, grid, analyze, predict, simulate).
 """
 
 from __future__ import annotations

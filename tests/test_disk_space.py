@@ -1,5 +1,6 @@
 """The early disk-space check of the stages that write in proportion to the input's length:
-`grid` (fields.nc, on pixels and on the ground) and `analyze` (analysis.nc, per-frame PNGs, MP4).
+`grid` (fields.nc, on pixels and on the ground), `analyze` (analysis.nc, per-frame PNGs, MP4), `predict`
+(prediction.nc, trajectories.csv) and `simulate` (fields.nc, trajectories, the video).
 Free space is monkeypatched (shutil.disk_usage), as for extract (tests/test_segments_codecs.py)."""
 
 from __future__ import annotations
@@ -88,3 +89,75 @@ def test_analyze_maps_that_will_not_fit_fail_before_any_is_drawn(tmp_path, monke
     assert not (tmp_path / "o").exists() and not list((tmp_path / "c").glob("analyze/*/*/*.png"))
     res = runner.invoke(app, ["analyze", "speed", str(path), "--cache-dir", cache])
     assert res.exit_code == 0, res.output  # the analysis alone fits
+
+
+# --- predict and simulate: refused before the rollout / the run ----------------------------------
+
+from tests.test_predict import trained  # noqa: E402,F401  (the module's trained model, a fixture)
+
+
+def _refusal(res, what: str, need: float, free: int) -> None:
+    """One line naming the output, its estimate and the free space; exit 2, no traceback."""
+    from crowdflow.limits import _gb
+
+    assert res.exit_code == 2, res.output
+    assert f"no space left on device for {what}: it needs about {_gb(need)}" in res.output, res.output
+    assert f"which has {_gb(free)} free" in res.output and "Traceback" not in res.output
+
+
+def test_a_prediction_that_will_not_fit_fails_before_the_rollout(trained, tmp_path, monkeypatch):
+    from crowdflow.learn.checkpoint import load_checkpoint
+    from crowdflow.learn.predict import prediction_bytes
+    from crowdflow.stages import predict as predict_stage
+
+    ck, fields = load_checkpoint(trained / "model.pt"), open_fields(trained / "f.nc")
+    need = prediction_bytes(fields, times=3, trials=2, stochastic=ck.variant.stochastic,
+                            radius=float(ck.scales.radius), flow=False)
+    assert need > 3 * 5 * 4 * fields.sizes["x"] * fields.sizes["y"]  # the fields and the trajectories
+    calls = []
+    real = predict_stage.predict_to_files
+    monkeypatch.setattr(predict_stage, "predict_to_files", lambda *a, **k: calls.append(1) or real(*a, **k))
+    args = ["predict", "--model", str(trained / "model.pt"), "--fields", str(trained / "f.nc"), "--start", "1",
+            "--horizon", "0.3s", "--trials", "2", "--cache-dir", str(tmp_path / "c"), "-o", str(tmp_path / "p.nc")]
+    free = int(need * 0.9)
+    _free(monkeypatch, free)
+    res = CliRunner().invoke(app, args)
+    _refusal(res, "the prediction of 3 times x 2 trials", need, free)
+    assert calls == [] and not (tmp_path / "p.nc").exists() and not list((tmp_path / "c").rglob("*.nc"))
+    _free(monkeypatch, int(need * 2))
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0 and calls, res.output
+    written = sum(f.stat().st_size for f in next((tmp_path / "c" / "predict").rglob("prediction.nc")).parent.iterdir())
+    assert written <= need  # the estimate is an upper bound of what is written
+
+
+def _simulate(tmp_path, *extra):
+    return CliRunner().invoke(app, ["simulate", "--scene", "bottleneck", "--people", "30", "--duration", "1s",
+                                    "--cache-dir", str(tmp_path / "c"), *extra])
+
+
+def test_a_simulation_that_will_not_fit_fails_before_the_run(tmp_path, monkeypatch):
+    from crowdflow.sim import outputs as O
+    from crowdflow.sim.run import scene_grid
+    from crowdflow.sim.scene_file import load_scene, scene_path
+    from crowdflow.stages import simulate as simulate_stage
+
+    cfg = load_scene(scene_path("bottleneck"))
+    frames = round(1.0 * cfg.fps) + 1
+    need = O.output_bytes(cfg, scene_grid(cfg), frames=frames, people=30, video=True)
+    assert need > 2 * O.output_bytes(cfg, scene_grid(cfg), frames=frames, people=30, video=False)  # the video's share
+    calls = []
+    real = simulate_stage.simulate_scene
+    monkeypatch.setattr(simulate_stage, "simulate_scene", lambda *a, **k: calls.append(1) or real(*a, **k))
+    free = int(need * 0.9)
+    _free(monkeypatch, free)
+    res = _simulate(tmp_path, "-o", str(tmp_path / "o"))
+    _refusal(res, f"the run of 30 people x {frames} frames with its video", need, free)
+    assert calls == [] and not (tmp_path / "o").exists() and not list((tmp_path / "c").rglob("*.nc"))
+    res = _simulate(tmp_path, "--no-video")  # without the video it fits
+    assert res.exit_code == 0 and calls, res.output
+    _free(monkeypatch, int(need * 2))
+    res = _simulate(tmp_path, "-o", str(tmp_path / "o"))
+    assert res.exit_code == 0, res.output
+    written = sum(f.stat().st_size for f in (tmp_path / "o").iterdir())
+    assert need / 10 < written <= need  # an upper bound, not a wild one

@@ -354,6 +354,29 @@ def write_predicted_flow(path: Path, ds: xr.Dataset, fields: xr.Dataset) -> None
                params={"model": ds.attrs.get(N.ATTR_MODEL, "")})
 
 
+TRAJECTORY_ROW_BYTES = 48.0  # one trajectories.csv row: "%d,%d,%.6f,%.5f,%.5f" of a few-digit id and positions
+
+
+def prediction_bytes(fields: xr.Dataset, *, times: int, trials: int, stochastic: bool, radius: float,
+                     flow: bool) -> float:
+    """Bytes `predict` will write for `times` predicted times: prediction.nc (u, v, mass, u_std,
+    v_std float32 per cell and time, and u, v, mass per trial of a stochastic model), trajectories.csv
+    (a row per person, time and trial, the people at most as many as discs of `radius` fill the grid,
+    in the fields' units) and with `flow` flow_pred.h5 (frame-sized float16 at the default codec)."""
+    from crowdflow.io.codecs import DEFAULT_CODEC, get_codec
+
+    grid = grid_of(fields)
+    variables = 5 + (3 * trials if stochastic else 0)
+    total = times * (variables * 4.0 * grid.n_cells + 16.0)
+    people = grid.n_cells * grid.dx ** 2 / (np.pi * radius ** 2) if radius > 0 else grid.n_cells
+    total += people * times * trials * TRAJECTORY_ROW_BYTES
+    if flow and "frame_width" in fields.attrs:
+        ps = float(fields.attrs.get("pixel_size", 1.0))
+        pixels = float(fields.attrs["frame_width"]) * float(fields.attrs["frame_height"]) / ps ** 2
+        total += times * pixels * 2 * 2 / get_codec(DEFAULT_CODEC).expected_ratio
+    return total
+
+
 def predict_to_files(ck: Checkpoint, fields: xr.Dataset, out_dir: Path, *, start: str | float,
                      horizon: str | float | None = None, times: str | None = None, trials: int = 1, seed: int = 0,
                      flow: bool = False) -> dict:

@@ -139,15 +139,38 @@ def write_fields_nc(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, path: Path
     write_fields(ds, path)
 
 
+MAP_PAD = 0.3  # m around the scene in a drawn frame
+ROW_BYTES = {TRAJECTORIES: 32.0, PEOPLE: 56.0}  # bytes of one person-frame row (measured 28 and 44-48)
+FRAME_RATIOS = {STRESS_MAP: 4.0, VIDEO: 20.0}  # raw RGB bytes of a drawn frame per byte written (measured
+# on the bottleneck: PNG 9.3 with 300 people, 23 with 20; MP4 per frame 25 with 300 people, 190 with 20)
+
+
+def figure_inches(cfg: SceneConfig, walkable, *, width_px: int = 900) -> tuple[float, float]:
+    """(width, height) in inches (100 dpi) of a drawn frame of the scene: width_px wide."""
+    x0, y0, x1, y1 = shapely.union_all([walkable] + [e.area for e in cfg.geometry.exits]).bounds
+    aspect = (y1 - y0 + 2 * MAP_PAD) / (x1 - x0 + 2 * MAP_PAD)
+    w = width_px / 100
+    return w, max(2.5, w * aspect * 0.85 + 0.5)
+
+
+def output_bytes(cfg: SceneConfig, grid: GridSpec, *, frames: int, people: int, video: bool) -> float:
+    """Bytes a run of `frames` recorded frames and at most `people` people will write: fields.nc
+    (u, v, mass, density, stress float32 per cell and frame), trajectories.txt and people.csv (a row
+    per person and frame), stress.png and with `video` simulate.mp4 (the drawn frames at the measured
+    FRAME_RATIOS); geometry.wkt and summary.json are small."""
+    total = frames * (5 * 4.0 * grid.n_cells + 16.0) + frames * people * sum(ROW_BYTES.values())
+    w, h = figure_inches(cfg, cfg.geometry.walkable)
+    raw = 3.0 * (w * 100) * (h * 100)
+    return total + raw / FRAME_RATIOS[STRESS_MAP] + (frames * raw / FRAME_RATIOS[VIDEO] if video else 0.0)
+
+
 class SceneRenderer:
     """Walls, obstacles and exits drawn once; people as discs coloured by their stress, per frame."""
 
     def __init__(self, cfg: SceneConfig, walkable, *, vmax: float, width_px: int = 900) -> None:
         x0, y0, x1, y1 = shapely.union_all([walkable] + [e.area for e in cfg.geometry.exits]).bounds
-        pad = 0.3
-        aspect = (y1 - y0 + 2 * pad) / (x1 - x0 + 2 * pad)
-        w = width_px / 100
-        self.fig = Figure(figsize=(w, max(2.5, w * aspect * 0.85 + 0.5)), dpi=100)
+        pad = MAP_PAD
+        self.fig = Figure(figsize=figure_inches(cfg, walkable, width_px=width_px), dpi=100)
         FigureCanvasAgg(self.fig)
         self.ax = self.fig.add_subplot(1, 1, 1)
         self.ax.set_xlim(x0 - pad, x1 + pad)

@@ -18,13 +18,13 @@ from crowdflow.cache.stage import Stage, StageContext
 from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.io.fields import open_fields
+from crowdflow.io.fields import grid_of, open_fields
 from crowdflow.learn.checkpoint import load_checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.inputs import FIELDS_FILE
 from crowdflow.learn.predict import (FLOW_FILE, PREDICTION_FILE, TRAJECTORIES_FILE, prediction_times,
-                                     predict_to_files, start_index)
-from crowdflow.limits import check_count, check_memory, check_seed
+                                     prediction_bytes, predict_to_files, start_index)
+from crowdflow.limits import check_count, check_disk, check_memory, check_seed
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path
 from crowdflow.stages.train import MODEL_FILE
 
@@ -68,11 +68,25 @@ def _compute(ctx: StageContext) -> dict:
     p = ctx.params
     ck = load_checkpoint(as_path(ctx.inputs["model"], MODEL_FILE))
     fields = open_fields(as_path(ctx.inputs["fields"], FIELDS_FILE))
+    check_space(ctx.out_dir, ck, fields, p)
     out = predict_to_files(ck, fields, ctx.out_dir, start=p["start"], horizon=p["horizon"], times=p["times"],
                            trials=int(p["trials"]), seed=int(p["seed"]), flow=bool(p["flow"]))
     if p.get("alarm") is not None:
         out["alarm_cells"] = write_alarm(ck, fields, ctx.out_dir, float(p["alarm"]))
     return out
+
+
+def check_space(out_dir: Path, ck, fields, p: dict) -> None:
+    """Refuse, before the rollout, a prediction whose files will not fit in out_dir's free space."""
+    n = len(prediction_times(horizon=p["horizon"], times=p["times"], frame_dt=series_from_fields(fields).frame_dt))
+    trials = int(p["trials"])
+    need = prediction_bytes(fields, times=n, trials=trials, stochastic=ck.variant.stochastic,
+                            radius=float(ck.scales.radius), flow=bool(p["flow"]))
+    if p.get("alarm") is not None:
+        need += n * 5.0 * grid_of(fields).n_cells  # alarm.nc: a byte and a float per cell and time (+ the PNG)
+    check_disk(out_dir, need, what=f"the prediction of {n} times x {trials} trials",
+               hint="free space, pass --cache-dir on a larger disk, or predict less (a shorter --horizon, "
+                    "fewer --trials, no --flow)")
 
 
 def write_alarm(ck, fields, out_dir: Path, threshold: float) -> list[int]:

@@ -22,10 +22,10 @@ import torch
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.durations import optional_duration
 from crowdflow.errors import BadInput
-from crowdflow.limits import check_count, check_memory, check_seed, is_whole
+from crowdflow.limits import check_count, check_disk, check_memory, check_seed, is_whole
 from crowdflow.sim import outputs as O
 from crowdflow.sim.edits import parse_length
-from crowdflow.sim.run import Material, crowd_from_trajectories, make_crowd, simulate_scene
+from crowdflow.sim.run import Material, crowd_from_trajectories, make_crowd, scene_grid, simulate_scene
 from crowdflow.sim.scene_file import SceneConfig, load_scene, scene_path
 from crowdflow.sim.whatif import WhatIf, apply_what_if, check_device, model_params, print_summary
 from crowdflow.stages.contract import Prepared, Slot, StageSpec
@@ -114,6 +114,7 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
                            rng=np.random.default_rng(p["seed"]))
     crowd = dataclasses.replace(crowd, state=crowd.state.to(device))
     n_frames = max(1, round(duration * fps))
+    check_space(ctx.out_dir, cfg, frames=n_frames + 1, people=crowd.spawned + crowd.entering, video=p["video"])
     say(f"{'':<9}{crowd.spawned} people" + (f" + {crowd.entering} entering" if crowd.entering else "")
         + f", {duration:g} s at {fps:g} fps")
     with progress("frames") as bar:
@@ -123,6 +124,14 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     summary = O.write_outputs(rec, cfg, grid, ctx.out_dir, params=p, people=crowd.spawned, entering=crowd.entering,
                               video=p["video"])
     return {"summary": summary}
+
+
+def check_space(out_dir: Path, cfg: SceneConfig, *, frames: int, people: int, video: bool) -> None:
+    """Refuse, before the run, one whose files will not fit in out_dir's free space."""
+    check_disk(out_dir, O.output_bytes(cfg, scene_grid(cfg), frames=frames, people=people, video=video),
+               what=f"the run of {people} people x {frames} frames" + (" with its video" if video else ""),
+               hint="free space, pass --cache-dir on a larger disk, or simulate less (a shorter --duration, "
+                    "a lower --fps, --no-video)")
 
 
 def check_run_size(cfg: SceneConfig, *, people: int | None, density: float | None, duration: float | None,
