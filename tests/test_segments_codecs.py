@@ -1,5 +1,5 @@
 """flow.h5 codecs (round trips, h5dump with hdf5plugin's filters, the cache key) and segmented extract
-(resume after a failure, byte-equal flow, early refusal of a too-small disk, a real VFR file)."""
+(resume after a failure and after a SIGKILL of the process, byte-equal flow, early refusal of a too-small disk, a real VFR file)."""
 
 from __future__ import annotations
 
@@ -465,3 +465,73 @@ def test_mask_samples_far_apart_are_sought_and_are_the_same_frames(tmp_path, mon
     monkeypatch.setattr(fv, "_sample_by_seeking", spy)
     sought = fv.sample_frames(info, n=7, start=start, duration=duration)
     assert reads == [True] and sought.shape == decoded.shape and sought.tobytes() == decoded.tobytes()
+
+
+_STALLING_EXTRACT = """
+import sys, threading
+from crowdflow.flow.methods import FlowMethod
+from crowdflow.cli.main import main
+
+real, calls, last = FlowMethod.build, [0], int(sys.argv[1])
+
+def build(method):
+    fn = real(method)
+
+    def calc(a, b):
+        calls[0] += 1
+        if calls[0] > last:  # inside a later segment: wait here to be killed
+            threading.Event().wait()
+        return fn(a, b)
+
+    return calc
+
+FlowMethod.build = build
+sys.argv = ["crowdflow"] + sys.argv[2:]
+main()
+"""
+
+
+def test_a_killed_extract_subprocess_resumes_and_gives_the_same_flow(tmp_path, translation_video):
+    """SIGKILL a `crowdflow extract` process once a segment is finished (it stalls in a later one,
+    so the kill never races the end of the run), run it again: it resumes, and the flow is the same
+    bytes as an uninterrupted run's."""
+    import signal
+    import sys
+    import time
+
+    video, _ = translation_video  # 12 frames at 25 fps, stride 2: pairs j = 0..9; segments of 3 pairs
+    cache = tmp_path / "cache"
+    args = ["extract", str(video), "--segment", "0.12s", "--mask", "none", "--cache-dir", str(cache)]
+    child = subprocess.Popen([sys.executable, "-c", _STALLING_EXTRACT, "7", *args],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120  # a guard against a hang, not a timing
+        while not list(cache.glob("extract/*/*.work/segment-*.h5")):
+            assert child.poll() is None, child.stderr.read().decode()
+            assert time.monotonic() < deadline, "no segment finished"
+            time.sleep(0.02)
+        child.send_signal(signal.SIGKILL)
+    finally:
+        child.kill()
+        child.wait()
+        child.stderr.close()
+    assert child.returncode == -signal.SIGKILL
+    work = list(cache.glob("extract/*/*.work"))
+    done = sorted(p.name for p in work[0].glob("segment-*.h5"))
+    assert len(work) == 1 and done[0] == "segment-000000.h5" and len(done) < 4  # killed before the end
+    assert Store(cache).latest("extract") is None
+    res = subprocess.run([sys.executable, "-m", "crowdflow.cli.main", *args], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert f"resuming: {len(done)} finished segment(s) of 0.12 s kept" in res.stdout + res.stderr
+    flow = Store(cache).latest("extract")
+    assert flow.manifest["meta"]["resumed_segments"] == len(done) and not work[0].exists()
+    from typer.testing import CliRunner
+    from crowdflow.cli.main import app
+
+    other = tmp_path / "uninterrupted"
+    assert CliRunner().invoke(app, args[:3] + ["100s", "--mask", "none", "--cache-dir", str(other)]).exit_code == 0
+    whole = Store(other).latest("extract")
+    assert whole.key == flow.key
+    with h5py.File(flow.output("flow.h5")) as a, h5py.File(whole.output("flow.h5")) as b:
+        for name in ("flow", "time", "frame", "dt"):
+            assert a[name].shape == b[name].shape and a[name][()].tobytes() == b[name][()].tobytes(), name
