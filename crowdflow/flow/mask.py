@@ -12,7 +12,7 @@ mask only crowd pixels are particles of the P2G. Three masks:
   person-sized kernel (a dense crowd shuffles; the floor does not move).
 - `auto` (the default): the background is the mode of the sampled frames instead of their median:
   per pixel, the sampled value that most other samples agree with (within MODE_THRESHOLD grey
-  levels, far tighter than the mask's threshold: dark heads of different people are alike within
+  levels, or three times the camera's noise where that is more, far tighter than the mask's threshold: dark heads of different people are alike within
   18 levels, the static floor is alike within 3), and the mean of those. The floor is static and looks the same in every sample that shows it, while the
   people covering a pixel differ from one another, so the floor wins as soon as it shows in more
   samples than any one look of a person, not only in more than half of them (where it does, the
@@ -32,6 +32,8 @@ import numpy as np
 MASK_METHODS = ("auto", "median", "motion", "none")
 MIN_SUPPORT = 0.2  # share of sampled frames that must agree with the mode for it to be the floor
 MODE_THRESHOLD = 3.0  # grey levels: samples of the static floor agree this closely (blurred), people's looks do not
+NOISE_FACTOR = 3.0  # and on a noisy camera within this many times its noise (rendered CCTV camera: 1.9 levels)
+NOISE_PERCENTILE = 20.0  # of the pixels, ranked by their spread over the samples: where the noise is measured
 MIN_UNRELIABLE_SHARE = 0.005  # of the frame: below it `auto` is the plain median mask
 
 
@@ -108,6 +110,23 @@ def mode_background(frames: np.ndarray, *, threshold: float) -> tuple[np.ndarray
     return bg, np.take_along_axis(support, best[None], axis=0)[0] / len(frames)
 
 
+def sample_noise(frames: np.ndarray) -> float:
+    """The camera's noise (grey levels, one sigma, blurred as the mode compares them) in sampled
+    frames: 1.4826 x each pixel's median absolute deviation over the samples, at the NOISE_PERCENTILE
+    of the pixels (those that show the floor in nearly every sample, whose deviation is the noise
+    alone, even where a crowd covers most of the frame most of the time); 0 for a clean camera."""
+    b = np.stack([cv2.GaussianBlur(f.astype(np.float32), (3, 3), 0) for f in frames])
+    mad = np.median(np.abs(b - np.median(b, axis=0)), axis=0)
+    return float(1.4826 * np.percentile(mad, NOISE_PERCENTILE))
+
+
+def mode_threshold(frames: np.ndarray) -> float:
+    """How closely samples of the floor agree: MODE_THRESHOLD, or NOISE_FACTOR x the noise where more.
+    With the fixed 3 levels the floor of a noisy camera agreed with too few of its own samples: 23 %
+    of the area in front of the rendered bottleneck's entrance was crowd throughout, the empty floor too."""
+    return max(MODE_THRESHOLD, NOISE_FACTOR * sample_noise(frames))
+
+
 @dataclass(frozen=True, kw_only=True)
 class AutoMask:
     """Background difference against the mode where the floor was seen, crowd where it hardly ever was.
@@ -123,7 +142,7 @@ class AutoMask:
     @classmethod
     def from_frames(cls, frames: np.ndarray, *, threshold: float = 18.0) -> AutoMask:
         """frames: [n, H, W] uint8 grey frames sampled over the clip."""
-        bg, support = mode_background(frames, threshold=MODE_THRESHOLD)
+        bg, support = mode_background(frames, threshold=mode_threshold(frames))
         return cls(background=BackgroundMask(background=bg, threshold=threshold), unreliable=support < MIN_SUPPORT)
 
     @property

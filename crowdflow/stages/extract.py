@@ -40,7 +40,7 @@ def _prepare(inputs: dict[str, Any], params: ExtractParams) -> Prepared:
     return Prepared(inputs=cache_inputs, params=asdict(params), label=video.name)
 
 
-SPEC = StageSpec(stage=Stage(name="extract", version=1, fn=_compute, outputs=(FLOW_FILE,), ignore=("segment",)),
+SPEC = StageSpec(stage=Stage(name="extract", version=2, fn=_compute, outputs=(FLOW_FILE,), ignore=("segment",)),
                  params=ExtractParams,
                  slots=(Slot("video", upstream=("synth",), hint="pass the video: crowdflow extract VIDEO"),),
                  prepare=_prepare)
