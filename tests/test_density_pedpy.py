@@ -1,15 +1,22 @@
 """`analyze density` of the rendered Juelich bottleneck against PedPy's Voronoi density of the same
 trajectories, in the 1.6 x 1.6 m in front of the entrance (x in -0.8..0.8 m, y in 0..1.6 m).
 
-Whole run (66 s), clean camera, Farneback stride 2, 0.4 m cells over the area, person radius 0.2 m;
-measured (frames of the video against PedPy's frames):
-- `--mask auto`: r 0.979, mean absolute difference 0.56 persons/m^2, bias +0.47 (filling 0.56,
-  dense 0.46, emptying 0.85); the empty floor at the end reads 0.49;
-- `--mask median`: r 0.914, MAE 1.71, bias +1.65 (filling 2.94, dense 0.89, emptying 4.17); the
-  empty floor reads 5.15, because the median of a pixel people keep covering is a person.
-The test runs the whole run too and asserts the auto mask's MAE below 0.8 and below half the
-median mask's. (Over the last 26 s alone the median does far better, 0.71 against auto's 0.61: its
-31 samples then show the emptied floor.)
+Whole run (66 s), Farneback stride 2, `--mask auto`, 0.4 m cells over the whole frame (the area is
+4 x 4 of them), person radius 0.2 m; the mean of the area's cells against PedPy's density, frame by
+frame, over the run and in its phases (filling: until PedPy's density first reaches 5 m-2; dense:
+until it last does; emptying: after). Mean absolute difference (persons m-2), measured:
+
+    camera  density        whole  filling  dense  emptying
+    clean   Voronoi        0.38   0.41     0.37   0.40
+    clean   count per cell 0.49   0.50     0.34   0.78
+    cctv    Voronoi        0.51   0.81     0.40   0.69
+    cctv    count per cell 0.65   0.91     0.38   1.15
+
+(Before the Voronoi density and the noise-adaptive mode background of `crowdflow.flow.mask`: clean
+0.49 / 0.50 / 0.34 / 0.78, cctv 0.94 / 1.42 / 0.44 / 1.87; on a grid of the area alone, as this test
+ran then, clean 0.56 and cctv 1.06.) The counts overestimate the emptying: the last people's bodies
+fill the area while their Voronoi cells reach far into the emptied room. The test asserts the clean
+camera within 0.5 everywhere, the CCTV camera within 0.6 over the run, and Voronoi below the counts.
 """
 
 from __future__ import annotations
@@ -21,7 +28,8 @@ import pytest
 
 SHARED = Path(__file__).parents[1].parent / "shared" / "data"
 JUELICH = SHARED / "juelich" / "040_c_56_h-.txt"
-START = 0.0  # s
+AREA_M = (-0.8, 0.0, 0.8, 1.6)  # x0, y0, x1, y1
+DX_PX = 16.0  # 0.4 m at 40 px/m
 
 
 def _pedpy_density(traj_file: Path, walkable) -> dict[int, float]:
@@ -31,10 +39,33 @@ def _pedpy_density(traj_file: Path, walkable) -> dict[int, float]:
     tr = pedpy.load_trajectory_from_txt(trajectory_file=traj_file, default_frame_rate=25.0,
                                         default_unit=pedpy.TrajectoryUnit.METER)
     ind = pedpy.compute_individual_voronoi_polygons(traj_data=tr, walkable_area=pedpy.WalkableArea(walkable))
-    area = pedpy.MeasurementArea(shapely.box(-0.8, 0.0, 0.8, 1.6))
+    area = pedpy.MeasurementArea(shapely.box(*AREA_M))
     dens, _ = pedpy.compute_voronoi_density(individual_voronoi_data=ind, measurement_area=area)
     first = int(tr.data.frame.min())
     return {int(f) - first: float(v) for f, v in zip(dens["frame"], dens["density"])}
+
+
+def phase_errors(estimate: np.ndarray, truth: np.ndarray, *, dense: float = 5.0) -> dict[str, float]:
+    """Mean absolute difference over the run and in its filling, dense and emptying phases (the
+    truth before it first reaches `dense`, up to when it last does, after)."""
+    ok = np.isfinite(truth)
+    above = np.flatnonzero(ok & (truth >= dense))
+    k = np.arange(len(truth))
+    phase = {"filling": k < above[0], "dense": (k >= above[0]) & (k <= above[-1]), "emptying": k > above[-1]}
+    err = np.abs(estimate - truth)
+    return {"whole": float(err[ok].mean()), **{p: float(err[ok & m].mean()) for p, m in phase.items()}}
+
+
+def _area_grid(t, width: int, height: int) -> tuple[tuple[float, float, float, float], slice, slice]:
+    """A grid ROI (px) over the whole frame whose cells fit the area exactly, and the area's cells."""
+    (x0, y0), (x1, y1) = t.apply_xy(np.array([[AREA_M[0], AREA_M[3]], [AREA_M[2], AREA_M[1]]]))
+    ax0, ay0, ax1, ay1 = min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1)
+    gx0, gy0 = ax0 - DX_PX * (ax0 // DX_PX), ay0 - DX_PX * (ay0 // DX_PX)
+    gx1 = ax1 + DX_PX * ((width - ax1) // DX_PX)
+    gy1 = ay1 + DX_PX * ((height - ay1) // DX_PX)
+    cx, cy = int(round((ax0 - gx0) / DX_PX)), int(round((ay0 - gy0) / DX_PX))
+    n = int(round((ax1 - ax0) / DX_PX))
+    return (gx0, gy0, gx1, gy1), slice(cy, cy + n), slice(cx, cx + n)
 
 
 @pytest.mark.slow
@@ -47,26 +78,28 @@ def test_video_density_follows_pedpy_voronoi_density(tmp_path, monkeypatch):
     from crowdflow.datasets import require_dataset
     from crowdflow.flow.extract import ExtractParams, compute_flow
     from crowdflow.flow.gridding import GridParams, grid_flow
+    from crowdflow.flow.video import probe
     from crowdflow.io.fields import open_fields
     from crowdflow.io.geometry import parse_lines, read_transform
     from crowdflow.synth.accuracy import render_scene
 
-    scene = render_scene("bottleneck", camera="clean", folder=tmp_path / "b", dxs_m=(0.4,), start=START,
-                         duration=None)
     ds = require_dataset("bottleneck")
     ref = _pedpy_density(ds.file_path(ds.trajectories), parse_lines(ds.geometry_text()).walkable)
-    t = read_transform(scene.folder / "video.world_to_px.json")
-    (x0, y0), (x1, y1) = t.apply_xy(np.array([[-0.8, 1.6], [0.8, 0.0]]))
-    roi = (min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1))
     mae = {}
-    for mask in ("auto", "median"):
-        compute_flow(scene.folder / "video.mp4", tmp_path / f"{mask}.h5",
-                     ExtractParams(method="farneback", stride=2, mask=mask), show_progress=False)
-        grid_flow(tmp_path / f"{mask}.h5", tmp_path / f"{mask}.nc", GridParams(dx=16.0, roi=roi), show_progress=False)
-        fields = open_fields(tmp_path / f"{mask}.nc")
-        rho = compute_density(fields, AnalysisOptions(radius=8.0, px_per_m=40.0)).mean(axis=(1, 2))
-        frames = fields["frame"].values + int(round(START * 25))
-        truth = np.array([ref.get(int(f), np.nan) for f in frames])
-        ok = np.isfinite(truth)
-        mae[mask] = float(np.abs(rho[ok] - truth[ok]).mean())
-    assert mae["auto"] < 0.8 and mae["auto"] < 0.5 * mae["median"], mae
+    for camera in ("clean", "cctv"):
+        scene = render_scene("bottleneck", camera=camera, folder=tmp_path / camera, dxs_m=(0.4,), duration=None)
+        video = scene.folder / "video.mp4"
+        info = probe(video)
+        roi, ys, xs = _area_grid(read_transform(scene.folder / "video.world_to_px.json"), info.width, info.height)
+        compute_flow(video, tmp_path / f"{camera}.h5", ExtractParams(method="farneback", stride=2, mask="auto"),
+                     show_progress=False)
+        grid_flow(tmp_path / f"{camera}.h5", tmp_path / f"{camera}.nc", GridParams(dx=DX_PX, roi=roi),
+                  show_progress=False)
+        fields = open_fields(tmp_path / f"{camera}.nc")
+        truth = np.array([ref.get(int(f), np.nan) for f in fields["frame"].values])
+        for voronoi in (True, False):
+            rho = compute_density(fields, AnalysisOptions(radius=8.0, px_per_m=40.0, voronoi=voronoi))
+            mae[camera, voronoi] = phase_errors(rho[:, ys, xs].mean(axis=(1, 2)), truth)
+    assert max(mae["clean", True].values()) <= 0.5, mae
+    assert mae["cctv", True]["whole"] <= 0.6, mae
+    assert all(mae[c, True]["whole"] < mae[c, False]["whole"] for c in ("clean", "cctv")), mae

@@ -132,7 +132,7 @@ def observed_density(fields: xr.Dataset, scale: DensityScale) -> np.ndarray:
     """[time, ny, nx] persons m-2 of the fields (`quantities.compute_density`; NaN -> 0)."""
     from crowdflow.analysis.quantities import AnalysisOptions, compute_density
 
-    opts = AnalysisOptions(radius=scale.radius, px_per_m=scale.px_per_m)
+    opts = AnalysisOptions(radius=scale.radius, px_per_m=scale.px_per_m, voronoi=False)  # counts, as predicted
     return np.nan_to_num(compute_density(fields, opts))
 
 

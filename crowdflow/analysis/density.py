@@ -10,6 +10,14 @@ of the particle radius r (the paper's calibration: density 1, mass pi r^2; 20 px
 videos, 5 px for Hajj), so persons per cell = mass / (pi r^2). Where the fields carry an
 `occupancy` (fraction of crowd pixels per cell) the density is occupancy / (pi r^2) with r in
 metres, which needs no pixel scale of the cell itself.
+
+Those are counts per cell: a person's body lands in the cells it covers. PedPy's Voronoi density
+(what crowd studies report) gives each person the whole of its Voronoi cell instead, so a few
+people at the edge of an emptying crowd, whose cells reach far into the empty floor, make a low
+density where their bodies alone make a high count. `voronoi_density` does the same on the grid:
+every cell where someone is (VORONOI_MIN_DENSITY) is a generator, every cell the crowd uses is
+given to its nearest generator, and each generator's people spread evenly over the cells it got.
+Where the crowd is dense every cell is its own generator and the count stays as it was.
 """
 
 from __future__ import annotations
@@ -24,6 +32,8 @@ from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import p2g, stencil
 
 DANGER_DENSITY = 5.0  # persons m-2, the usual threshold of a dangerous crowd (Fruin level F and above)
+VORONOI_MIN_DENSITY = 1.0  # persons m-2: a cell with less is nobody's, only the mask's noise at a body's edge
+WALKED_SHARE = 0.01  # of the frames: a cell at VORONOI_MIN_DENSITY in at least these is floor the crowd uses
 
 
 def compute_density_from_particles(*, positions: np.ndarray | torch.Tensor, grid: GridSpec,
@@ -78,3 +88,39 @@ def _check_radius(radius: float) -> None:
     if not (radius > 0 and math.isfinite(radius)):
         raise BadInput(f"particle radius {radius} must be a positive number",
                        "pass --radius (the person radius in the fields' space units, e.g. 20 px)")
+
+
+def walked_cells(density: np.ndarray) -> np.ndarray:
+    """[ny, nx] bool, the cells the crowd uses: at VORONOI_MIN_DENSITY or more in WALKED_SHARE of the
+    frames (at least one), from density [T, ny, nx]. Walls and floor nobody crosses are left out,
+    as PedPy's Voronoi cells stop at the walkable area."""
+    hits = (np.nan_to_num(density) >= VORONOI_MIN_DENSITY).sum(axis=0)
+    return hits >= max(1.0, WALKED_SHARE * density.shape[0])
+
+
+def voronoi_density(density: np.ndarray, *, walked: np.ndarray | None = None) -> np.ndarray:
+    """Count density [T, ny, nx] (persons m-2 per cell, equal cells) -> Voronoi density on the grid.
+
+    Per frame: the generators are the walked cells at VORONOI_MIN_DENSITY or more; every walked
+    cell goes to its nearest generator (Euclidean, between cell centres), its people too; each
+    generator's people are spread evenly over its cells. The people on walked cells are conserved;
+    a frame without a generator keeps its counts. walked: [ny, nx] bool (default `walked_cells`).
+    """
+    from scipy import ndimage
+
+    rho = np.nan_to_num(np.asarray(density, dtype=np.float64))
+    walked = walked_cells(rho) if walked is None else np.asarray(walked, bool)
+    out = np.where(walked, rho, 0.0)
+    cells = walked.ravel()
+    for t in range(rho.shape[0]):
+        gen = walked & (out[t] >= VORONOI_MIN_DENSITY)
+        if not gen.any() or gen.sum() == walked.sum():
+            continue  # nobody, or a generator in every cell: the counts are the Voronoi density already
+        _, (iy, ix) = ndimage.distance_transform_edt(~gen, return_indices=True)
+        owner = (iy * walked.shape[1] + ix).ravel()[cells]  # the generator of each walked cell
+        people = np.bincount(owner, weights=out[t].ravel()[cells], minlength=cells.size)
+        share = np.bincount(owner, minlength=cells.size)
+        frame = np.zeros(cells.size)
+        frame[cells] = people[owner] / share[owner]
+        out[t] = frame.reshape(walked.shape)
+    return out

@@ -15,7 +15,7 @@ import numpy as np
 import xarray as xr
 
 from crowdflow.analysis.density import (DANGER_DENSITY, compute_density_from_mass,
-                                        compute_density_from_occupancy)
+                                        compute_density_from_occupancy, voronoi_density)
 from crowdflow.analysis.differential import compute_curl, compute_divergence, compute_speed
 from crowdflow.analysis.pressure import DANGER_PRESSURE, DEFAULT_RADIUS_M, compute_crowd_pressure
 from crowdflow.errors import BadInput
@@ -39,6 +39,8 @@ class AnalysisOptions:
         density_threshold: persons m-2 above which a cell is outlined (5 by default).
         pressure_threshold: s-2 above which crowd pressure is outlined (0.02, Helbing et al. 2007).
         pressure_radius_m: R of the Gaussian neighbourhood of the velocity variance (m).
+        voronoi: density from a crowd mask as PedPy's Voronoi density (`density.voronoi_density`),
+            else the count per cell.
     """
 
     radius: float | None = None
@@ -46,10 +48,12 @@ class AnalysisOptions:
     density_threshold: float = DANGER_DENSITY
     pressure_threshold: float = DANGER_PRESSURE
     pressure_radius_m: float = DEFAULT_RADIUS_M
+    voronoi: bool = True
 
     def to_params(self) -> dict:
         return {"radius": self.radius, "px_per_m": self.px_per_m, "density_threshold": self.density_threshold,
-                "pressure_threshold": self.pressure_threshold, "pressure_radius_m": self.pressure_radius_m}
+                "pressure_threshold": self.pressure_threshold, "pressure_radius_m": self.pressure_radius_m,
+                "voronoi": self.voronoi}
 
 
 def check_quantity(name: str) -> str:
@@ -98,7 +102,9 @@ def crowd_cells(ds: xr.Dataset) -> np.ndarray | None:
 
 
 def compute_density(ds: xr.Dataset, opts: AnalysisOptions) -> np.ndarray:
-    """Persons m-2 on (time, y, x): the fields' own density, else calibrated occupancy or masked mass."""
+    """Persons m-2 on (time, y, x): the fields' own density, else calibrated occupancy or masked mass
+    (as Voronoi density where `opts.voronoi`: the grid should then cover the floor around the area
+    of interest, into which the cells of the people at a crowd's edge reach)."""
     if N.VAR_DENSITY in ds:
         return ds[N.VAR_DENSITY].values.astype(np.float64)
     hint = ("pass --radius (the person radius in the fields' units, e.g. 20 for 20 px) and a pixel scale, "
@@ -113,10 +119,11 @@ def compute_density(ds: xr.Dataset, opts: AnalysisOptions) -> np.ndarray:
                        "floor's area, not the crowd's", hint)
     m_per_unit = metres_per_unit(ds, opts, needed_for="density")
     if N.VAR_OCCUPANCY in ds:
-        return compute_density_from_occupancy(occupancy=ds[N.VAR_OCCUPANCY].values,
-                                              radius_m=opts.radius * m_per_unit)
-    return compute_density_from_mass(mass=ds[N.VAR_MASS].values, dx=float(ds.attrs[N.ATTR_DX]),
-                                     radius=opts.radius, m_per_unit=m_per_unit)
+        rho = compute_density_from_occupancy(occupancy=ds[N.VAR_OCCUPANCY].values, radius_m=opts.radius * m_per_unit)
+    else:
+        rho = compute_density_from_mass(mass=ds[N.VAR_MASS].values, dx=float(ds.attrs[N.ATTR_DX]),
+                                        radius=opts.radius, m_per_unit=m_per_unit)
+    return voronoi_density(rho) if opts.voronoi else rho
 
 
 def _variable(values: np.ndarray, *, long_name: str, units: str, signed: bool,

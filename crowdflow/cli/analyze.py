@@ -43,6 +43,10 @@ def analyze_command(
                                                       "Helbing et al. 2007).")] = 0.02,
     pressure_radius: Annotated[float, typer.Option("--pressure-radius", help="R of the Gaussian "
                                                    "neighbourhood of the velocity variance (m).")] = 1.0,
+    voronoi: Annotated[bool, typer.Option("--voronoi/--cells", help="Density from a crowd mask as PedPy's "
+                                          "Voronoi density (each person's share reaches into the empty floor "
+                                          "around it; grid the floor around the area), or the count per cell.")
+                       ] = True,
     cache_dir: CacheDir = None,
     force: Force = False,
 ) -> None:
@@ -53,7 +57,7 @@ def analyze_command(
 
     params = stage.Params(quantity=quantity, png=png, video=video, every=every, prediction=prediction, radius=radius,
                           px_per_m=px_per_m, density_threshold=density_threshold,
-                          pressure_threshold=pressure_threshold, pressure_radius_m=pressure_radius)
+                          pressure_threshold=pressure_threshold, pressure_radius_m=pressure_radius, voronoi=voronoi)
     result = run(stage.SPEC, {"fields": fields, "over": over, "model": model}, params,
                  store=default_store(cache_dir), force=force, out=output, report=say)
     stage.SPEC.show(result)

@@ -36,7 +36,7 @@ class Params:
         png, video: a colour map per time step (PNG) / an MP4 of the maps (`over` implies video).
         every: draw the PNGs and the MP4 of every Nth time step only (the summary uses them all).
         prediction: without a fields input, take the latest `predict` artifact instead of `grid`.
-        radius, px_per_m, density_threshold, pressure_threshold, pressure_radius_m: see AnalysisOptions.
+        radius, px_per_m, density_threshold, pressure_threshold, pressure_radius_m, voronoi: see AnalysisOptions.
     """
 
     quantity: str = "divergence"
@@ -49,6 +49,7 @@ class Params:
     density_threshold: float = AnalysisOptions.density_threshold
     pressure_threshold: float = AnalysisOptions.pressure_threshold
     pressure_radius_m: float = AnalysisOptions.pressure_radius_m
+    voronoi: bool = AnalysisOptions.voronoi
 
     def __post_init__(self) -> None:
         check_quantity(self.quantity)
@@ -56,7 +57,8 @@ class Params:
 
     def options(self) -> AnalysisOptions:
         return AnalysisOptions(radius=self.radius, px_per_m=self.px_per_m, density_threshold=self.density_threshold,
-                               pressure_threshold=self.pressure_threshold, pressure_radius_m=self.pressure_radius_m)
+                               pressure_threshold=self.pressure_threshold, pressure_radius_m=self.pressure_radius_m,
+                               voronoi=self.voronoi)
 
 
 def _compute(ctx: StageContext) -> dict[str, Any]:
