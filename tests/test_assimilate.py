@@ -145,3 +145,29 @@ def test_bad_window_and_gain_are_bad_input():
     assert assimilation_of({}).k == 10 and assimilation_of({"assimilation": {"k": 4, "gain": 0.3}}).gain == 0.3
     with pytest.raises(BadInput, match="settle"):
         estimate_state(model, ds, scene, end_frame=2, settle_iterations=-1)
+
+
+def test_states_estimated_together_are_each_starts_own(one_torch_thread):
+    """estimate_states runs the windows of many starts as copies of the scene: each start's people
+    are the ones estimate_state gives it alone, whatever else is in the batch (a short window at the
+    video's start, a frame that shows nobody, a window through that frame)."""
+    from crowdflow.learn.assimilate import estimate_states
+    from crowdflow.learn.sampling import reference_mass
+
+    grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=24, ny=16)
+    model, scene, ds, _ = history(grid, (4, 16, 4, 12), frames=22)
+    ds = ds.copy(deep=True)
+    ds["mass"].values[15] = 0.0  # frame 15 shows nobody: everyone leaves there, others join after it
+    ends = np.array([19, 3, 11, 15, 12, 20])
+    seeds = np.array([5, 1, 2, 3, 4, 0])
+    refs = [reference_mass(ds.isel(time=slice(0, e + 1))) for e in ends]
+    together = estimate_states(model, ds, scene, end_frames=ends, seeds=seeds, ref_masses=refs, k=10, gain=0.5)
+    for e, s, r, got in zip(ends, seeds, refs, together):
+        alone = estimate_state(model, ds, scene, end_frame=int(e), k=10, gain=0.5, seed=int(s), ref_mass=r)
+        assert got.n == alone.n and got.tile is None
+        assert got.t == pytest.approx(alone.t)
+        for name in ("x", "v", "C", "J", "mass"):
+            np.testing.assert_allclose(getattr(got, name).numpy(), getattr(alone, name).numpy(), rtol=1e-5, atol=1e-5)
+        assert torch.equal(got.entry_time <= got.t, alone.entry_time <= alone.t)
+    assert together[3].n == 0 and together[0].n > 0
+    assert together[2].n != together[4].n or not torch.allclose(together[2].x, together[4].x)  # the starts differ

@@ -64,6 +64,7 @@ def test_evaluate_predictors_in_batches_equals_one_start_at_a_time(monkeypatch):
     starts = np.arange(60, 80, 3)
     rows = evaluate_predictors(preds, fields=ds, starts=starts, steps=8, trials=1)
     monkeypatch.setattr(R, "BATCH_VALUES", 1)  # batches of one start
+    monkeypatch.setattr(R, "PREDICT_VALUES", 1)
     ref = evaluate_predictors([_PerStart(p) for p in preds], fields=ds, starts=starts, steps=8, trials=1)
     inner = M.interior_mask(ds.sizes["y"], ds.sizes["x"])
     for row, want, p in zip(rows, ref, preds):

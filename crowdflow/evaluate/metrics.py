@@ -436,11 +436,23 @@ def flow_stats(lattice: PixelLattice, truth_flow: np.ndarray, region: np.ndarray
     ny, nx = wy.shape[0], wx.shape[0]
     from crowdflow.mpm.transfer import _sandwich
 
-    gram = _sandwich(_shifted_products(wy), keep, _shifted_products(wx))  # [F, 5 ny, 5 nx]
+    gram = _region_grams(_shifted_products(wy), keep, _shifted_products(wx))  # [F, 5 ny, 5 nx]
     gram = gram.reshape(f, GRAM_OFFSETS, ny, GRAM_OFFSETS, nx).transpose(0, 1, 3, 2, 4)
     proj = _sandwich(wy, np.moveaxis(clean, -1, 1), wx)  # [F, 2, ny, nx]
     energy = (clean * clean).sum(axis=(1, 2, 3))
     return FlowStats(gram=np.ascontiguousarray(gram), proj=proj, energy=energy, count=keep.sum(axis=(1, 2)))
+
+
+def _region_grams(left: np.ndarray, keep: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """[F, 5 ny, 5 nx] weight products summed over each frame's region keep [F, H, W] (0 / 1): one
+    sandwich where every frame has the same region (the interior of a flow finite everywhere)."""
+    from crowdflow.mpm.transfer import _sandwich
+
+    flat = keep.reshape(keep.shape[0], -1)
+    if keep.shape[0] > 1 and bool((flat == flat[:1]).all()):
+        one = _sandwich(left, keep[:1], right)
+        return np.repeat(one, keep.shape[0], axis=0)
+    return _sandwich(left, keep, right)
 
 
 def _gram_form(p: np.ndarray, gram: np.ndarray) -> np.ndarray:

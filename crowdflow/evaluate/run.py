@@ -212,14 +212,28 @@ def predict_starts(p: Predictor, fields: xr.Dataset, starts: np.ndarray, times: 
     return np.stack([_predict(p, fields, int(s), times[i], trials, seed + int(s)) for i, s in enumerate(starts)])
 
 
-BATCH_VALUES = 4_000_000  # predicted values of one predictor held at once (a batch of start frames)
+BATCH_VALUES = 4_000_000  # predicted values of one predictor scored at once (a chunk of start frames)
+PREDICT_VALUES = 40_000_000  # predicted values of all predictors held at once (a batch of start frames)
 
 
 def start_batches(starts: np.ndarray, steps: int, ny: int, nx: int, trials: int) -> list[np.ndarray]:
-    """Consecutive batches of start frames, each small enough to hold its rollouts and Gram statistics."""
+    """Consecutive chunks of start frames, each small enough to hold its rollouts and Gram statistics."""
     per_start = steps * ny * nx * max(2 * trials, M.GRAM_OFFSETS ** 2)
     size = max(1, BATCH_VALUES // per_start)
     return [starts[k:k + size] for k in range(0, len(starts), size)]
+
+
+def predict_batches(starts: np.ndarray, steps: int, ny: int, nx: int, trials: Sequence[int]) -> list[np.ndarray]:
+    """Consecutive batches of start frames of about equal size, each predicted by every predictor at once.
+
+    trials: the trials of each predictor; a batch holds every predictor's rollouts [S, k, T, ny, nx, 2]
+    (`PREDICT_VALUES` values at most, or one start), so a batched predictor (a trained model's tiled
+    engine calls) sees many starts in one call.
+    """
+    per_start = steps * ny * nx * 2 * max(1, sum(trials))
+    size = max(1, PREDICT_VALUES // per_start)
+    n = -(-len(starts) // size)  # batches
+    return [part for part in np.array_split(starts, max(1, n)) if len(part)]
 
 
 def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, starts: np.ndarray, steps: int,
@@ -229,9 +243,10 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
                         scorers: Sequence[Any] = ()) -> list[RowResult]:
     """Roll every predictor out from every start frame and pool its errors.
 
-    Start frames go in batches (`start_batches`): a predictor with `predict_starts` predicts a
-    batch in one call; the errors of a batch are one array op; Errflow comes from grid-side
-    statistics of each true flow frame (`metrics.flow_stats`), computed once per frame.
+    Start frames go in batches (`predict_batches`): a predictor with `predict_starts` predicts a
+    batch in one call; the errors are scored in chunks of the batch (`start_batches`), each one
+    array op; Errflow comes from grid-side statistics of each true flow frame (`metrics.flow_stats`),
+    computed once per frame.
 
     Args:
         predictors: fitted predictors (deterministic ones run one trial).
@@ -257,28 +272,22 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
         rows.append(RowResult(name=p.name, n_params=int(p.n_params), n_input_frames=int(p.n_input_frames),
                               stochastic=bool(p.stochastic), errors={m: M.ErrorSums.empty(k, steps) for m in names}))
     t = fields[N.DIM_TIME].values
-    frames = fields[N.COORD_FRAME].values
     ny, nx = fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X]
-    inner = M.interior_mask(ny, nx, cut=cut)
     from crowdflow.evaluate.predictor import torch_threads
 
+    ks = [row.errors["errvel"].sums.shape[0] for row in rows]
+    want_mass = any(getattr(sc, "wants_mass", False) for sc in scorers)
     # One torch thread: rollouts are many small ops, and on 2 shared cores a second thread made a
     # 2 s CrowdMPM rollout 25x slower (13 s against 0.5 s).
     with progress("starts", transient=True) as bar, torch_threads(1):
         task = bar.add_task(progress_label, total=len(starts))
-        for batch in start_batches(np.asarray(starts), steps, ny, nx, trials):
+        for batch in predict_batches(np.asarray(starts), steps, ny, nx, ks):
             idx = batch[:, None] + 1 + np.arange(steps)[None]  # [S, T] predicted frame indices
             times = t[idx] - t[batch][:, None]
-            truth = M.velocity_of(fields, idx.ravel())  # [S T, ny, nx, 2]
-            occupied = M.occupied_mask(fields, idx.ravel())
-            if flow is not None:
-                flow.forget_before(int(frames[idx[0, 0]]))
-                truth_flow = flow.stats(frames[idx.ravel()])
             for sc in scorers:
                 sc.begin(truth=fields, observed=observed, batch=batch, idx=idx, times=times, steps=steps, cut=cut)
-            want_mass = any(getattr(sc, "wants_mass", False) for sc in scorers)
-            for p, row in zip(predictors, rows):
-                k = row.errors["errvel"].sums.shape[0]
+            preds = []
+            for p, row, k in zip(predictors, rows, ks):
                 t0 = time.perf_counter()
                 mass = None
                 if want_mass and hasattr(p, "predict_mass"):
@@ -289,14 +298,37 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
                 for sc in scorers:
                     sc.add(p.name, pred, mass, getattr(p, "person_radius", None))
                 row.predicted_s += float(times[:, -1].sum()) * k
-                flat = np.swapaxes(pred, 0, 1).reshape(k, len(batch) * steps, ny, nx, 2)
-                _add(row.errors["errvel"], M.compute_frame_sums(predicted=flat, truth=truth, region=inner), batch)
-                _add(row.errors["errvel_occupied"],
-                     M.compute_frame_sums(predicted=flat, truth=truth, region=inner & occupied), batch)
-                if flow is not None:
-                    _add_flow_errors(row, flow, flat, truth_flow, batch)
+                preds.append(pred)
+            score_batch(rows, preds, fields=fields, batch=batch, steps=steps, cut=cut, flow=flow, trials=trials)
             bar.advance(task, len(batch))
     return rows
+
+
+def score_batch(rows: list[RowResult], preds: list[np.ndarray], *, fields: xr.Dataset, batch: np.ndarray,
+                steps: int, cut: int, flow: FlowTruth | None, trials: int) -> None:
+    """Add the errors of every predictor's rollouts preds [S, k, T, ny, nx, 2] from starts batch [S] to its row,
+    chunk by chunk of starts (`start_batches`), the truth of each chunk read once for every predictor."""
+    frames = fields[N.COORD_FRAME].values
+    ny, nx = fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X]
+    inner = M.interior_mask(ny, nx, cut=cut)
+    first = 0
+    for chunk in start_batches(batch, steps, ny, nx, trials):
+        at = slice(first, first + len(chunk))
+        first += len(chunk)
+        idx = chunk[:, None] + 1 + np.arange(steps)[None]  # [S, T] predicted frame indices
+        truth = M.velocity_of(fields, idx.ravel())  # [S T, ny, nx, 2]
+        occupied = M.occupied_mask(fields, idx.ravel())
+        if flow is not None:
+            flow.forget_before(int(frames[idx[0, 0]]))
+            truth_flow = flow.stats(frames[idx.ravel()])
+        for row, pred in zip(rows, preds):
+            k = pred.shape[1]
+            flat = np.swapaxes(pred[at], 0, 1).reshape(k, len(chunk) * steps, ny, nx, 2)
+            _add(row.errors["errvel"], M.compute_frame_sums(predicted=flat, truth=truth, region=inner), chunk)
+            _add(row.errors["errvel_occupied"],
+                 M.compute_frame_sums(predicted=flat, truth=truth, region=inner & occupied), chunk)
+            if flow is not None:
+                _add_flow_errors(row, flow, flat, truth_flow, chunk)
 
 
 def _add(acc: M.ErrorSums, sums_counts: tuple[np.ndarray, np.ndarray], batch: np.ndarray) -> None:

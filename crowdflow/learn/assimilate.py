@@ -39,8 +39,8 @@ from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.learn.desired import start_speeds
 from crowdflow.learn.model import CrowdMPM, join, observe, rollout
-from crowdflow.learn.sampling import (default_threshold, grid_velocity, occupied_cells, reference_mass,
-                                      sample_entries, sample_from_frame)
+from crowdflow.learn.sampling import (default_threshold, grid_velocities, grid_velocity, occupied_cells,
+                                      reference_mass, sample_entries, sample_from_frame)
 from crowdflow.io.grid import GridSpec
 from crowdflow.mpm import rollout as engine
 from crowdflow.mpm.boundary import grid_boundary
@@ -102,15 +102,17 @@ def assimilation_of(train_params: dict) -> Assimilation:
 
 
 def nudge(state: ParticleState, observed: torch.Tensor, grid: GridSpec, *, gain: float,
-          iterations: int = 1) -> ParticleState:
+          iterations: int = 1, tiles: int = 1) -> ParticleState:
     """Move the people's velocities (and C) towards an observed grid velocity.
 
     Args:
         state: the people.
-        observed: [ny, nx, 2] observed velocity (0 where unknown).
+        observed: [ny, nx, 2] observed velocity (0 where unknown); [B, ny, nx, 2] on `tiles` = B
+            copies of the grid (people on copy state.tile), each copy nudged towards its own.
         grid: the grid.
         gain: share of the misfit corrected per iteration.
         iterations: corrections applied one after another.
+        tiles: copies of the grid the people live on.
 
     Returns:
         the state with v_p += gain G2P(dv) and C_p += gain G2P_C(dv) (eq. 5-6's gather of the grid misfit
@@ -118,13 +120,17 @@ def nudge(state: ParticleState, observed: torch.Tensor, grid: GridSpec, *, gain:
     """
     if state.n == 0 or gain <= 0 or iterations <= 0:
         return state
-    st = stencil(state.x, grid)
-    _, node_mass = observe(state, grid)
-    covered = (node_mass.reshape(-1) > COVERED * float(state.mass.max())).unsqueeze(-1)
+    st = stencil(state.x, grid, state.tile if tiles > 1 else None, tiles)
+    _, node_mass = observe(state, grid, tiles)
+    if tiles > 1:  # each copy's own largest mass
+        top = state.mass.new_zeros(tiles).scatter_reduce(0, state.tile, state.mass, "amax", include_self=False)
+        covered = (node_mass.reshape(tiles, -1) > COVERED * top[:, None]).reshape(-1, 1)
+    else:
+        covered = (node_mass.reshape(-1) > COVERED * float(state.mass.max())).unsqueeze(-1)
     target = observed.to(dtype=state.v.dtype, device=state.x.device).reshape(-1, 2)
     alive = state.alive.unsqueeze(-1)
     for _ in range(iterations):  # whole-field corrections, not a loop over particles
-        model, _ = observe(state, grid)  # APIC P2G: the field the next step starts from
+        model, _ = observe(state, grid, tiles)  # APIC P2G: the field the next step starts from
         dv = torch.where(covered, target - model.reshape(-1, 2), torch.zeros_like(target))
         dvp, dC = g2p_affine(st, dv, grid.dx)
         state = state.replace(v=torch.where(alive, state.v + gain * dvp, state.v),
@@ -263,6 +269,158 @@ def estimate_state(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fra
     return drop_gone(state)
 
 
+def estimate_states(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_frames, seeds, ref_masses,
+                    k: int = DEFAULT_K, gain: float = DEFAULT_GAIN, final_iterations: int = FINAL_ITERATIONS,
+                    fill: bool = True, radius: float | None = None, threshold: float | None = None,
+                    walkable=None, settle_iterations: int = SETTLE) -> list[ParticleState]:
+    """`estimate_state` at every frame of end_frames, the windows of many starts run as copies of the scene.
+
+    Starts whose windows have the same relative frame times share the engine calls: their people
+    live on copies of the scene (`crowdflow.learn.batch`), each copy taking the CFL substeps its
+    own people need (`crowdflow.learn.batch.advance_copies`), its own prune, joins and nudges, so
+    each start's people are those `estimate_state` gives it alone (to float rounding).
+
+    Args:
+        end_frames: [S] the last observed frame of each start; seeds: [S] its seed; ref_masses: [S]
+            its reference cell mass (`sampling.reference_mass` of its frames up to it).
+        the rest: as `estimate_state`.
+
+    Returns:
+        S states, the people at fields.time[end_frames[i]] (on the model's device).
+    """
+    Assimilation(k=k, gain=gain, final_iterations=final_iterations, fill=fill, settle=settle_iterations).check()
+    ends = np.asarray(end_frames, dtype=int).reshape(-1)
+    n = fields.sizes[N.DIM_TIME]
+    if ends.size and not (0 <= ends.min() and ends.max() < n):
+        raise BadInput(f"frames {ends.min()}..{ends.max()} are outside the fields (0..{n - 1})")
+    grid = grid_of(fields)
+    if grid.shape != scene.grid.shape:
+        raise BadInput(f"the scene's grid {scene.grid.shape} is not the fields' {grid.shape}",
+                       "build the scene on the fields' grid")
+    times = np.asarray(fields[N.DIM_TIME].values, dtype=float)
+    u = np.asarray(fields[N.VAR_U].values)
+    valid = np.isfinite(u).reshape(n, -1).any(-1)
+    wins = [window(int(e), k, valid) for e in ends]
+    groups: dict[tuple, list[int]] = {}  # relative window times -> starts
+    for i, w in enumerate(wins):
+        groups.setdefault(tuple(np.round(times[w] - times[w[0]], 9)), []).append(i)
+    out: list[ParticleState | None] = [None] * len(ends)
+    sample = dict(radius=float(model.scales.radius if radius is None else radius),
+                  threshold=default_threshold(fields) if threshold is None else threshold, walkable=walkable)
+    with torch.no_grad():
+        for rel, members in groups.items():
+            frames = np.array([wins[i] for i in members])  # [B, W]
+            states = _estimate_copies(model, fields, scene, frames, np.asarray(rel), seeds=[int(seeds[i]) for i in members],
+                                      refs=[float(ref_masses[i]) for i in members], gain=gain,
+                                      final_iterations=final_iterations, fill=fill, sample=sample)
+            for i, st in zip(members, states):
+                out[i] = st
+    if settle_iterations > 0:  # the end state through one force-free step: each start alone
+        dt = frame_interval(times)
+        with torch.no_grad():
+            for i, e in enumerate(ends):
+                with model.speeds(grid, start_speeds(model.variant, fields, [int(e)])):
+                    out[i] = drop_gone(settle(model, out[i], torch.as_tensor(grid_velocity(fields, int(e)),
+                                                                             dtype=torch.float32),
+                                              scene, dt, iterations=settle_iterations))
+    return out
+
+
+def _estimate_copies(model: CrowdMPM, fields: xr.Dataset, scene: Scene, frames: np.ndarray, rel: np.ndarray, *,
+                     seeds: list[int], refs: list[float], gain: float, final_iterations: int, fill: bool,
+                     sample: dict) -> list[ParticleState]:
+    """`estimate_state`'s loop (without settle) for B windows frames [B, W] with the same relative times rel [W]
+    (s after each window's first frame), copy b's people on copy b of the scene."""
+    from crowdflow.learn.batch import select_tiles, stack
+
+    b = len(frames)
+    grid = grid_of(fields)
+    times = np.asarray(fields[N.DIM_TIME].values, dtype=float)
+    device = next(model.parameters(), torch.empty(0)).device
+    threshold = sample["threshold"]
+
+    def observed(col: int) -> torch.Tensor:  # [B, ny, nx, 2] the frames of window column col
+        return torch.as_tensor(grid_velocities(fields, frames[:, col]), dtype=torch.float32)
+
+    ends = frames[:, -1]
+    with model.speeds(grid, start_speeds(model.variant, fields, ends)):
+        state = stack([sample_from_frame(fields, int(frames[j, 0]), seed=seeds[j], ref_mass=refs[j], **sample)
+                       for j in range(b)])
+        state = nudge(state, observed(0), grid, gain=1.0, iterations=final_iterations, tiles=b).to(device=device)
+        last = frames.shape[1] - 1
+        for col in range(1, frames.shape[1]):
+            state = _advance_people(model, state, scene, b, float(rel[col]))
+            if fill:
+                state = drop_gone(prune_copies(state, fields, frames[:, col], grid, threshold=PRUNE * threshold,
+                                               ref_masses=refs, tiles=b))
+                state = join_copies(state, fields, frames[:, col], grid, seeds=seeds, refs=refs, tiles=b, **sample)
+            if col != last:
+                state = nudge(state, observed(col), grid, gain=gain, tiles=b)
+        if fill and frames.shape[1] == 1:
+            state = join_copies(state, fields, frames[:, 0], grid, seeds=seeds, refs=refs, tiles=b, **sample)
+        state = drop_gone(nudge(state, observed(last), grid, gain=1.0, iterations=final_iterations, tiles=b))
+    out = []
+    for j in range(b):
+        one = select_tiles(state, [j]) if b > 1 else state
+        t_end = float(times[ends[j]])
+        # entry times back in the start's own clock (people who joined at its end frame: exactly t_end)
+        shifted = one.entry_time - torch.tensor(float(rel[-1]), dtype=one.entry_time.dtype) + torch.tensor(
+            t_end, dtype=one.entry_time.dtype)
+        out.append(one.replace(tile=None, t=t_end, entry_time=shifted))
+    return out
+
+
+def _advance_people(model: CrowdMPM, state: ParticleState, scene: Scene, b: int, t: float) -> ParticleState:
+    """The copies that have people, advanced by the engine to time t (s, the copies' relative clock)."""
+    from crowdflow.learn.batch import advance_copies, merge_tiles, select_tiles
+
+    have = torch.zeros(b, dtype=torch.bool)
+    if state.n:
+        have[state.tile.unique()] = True
+    active = torch.nonzero(have).squeeze(1).tolist()
+    duration = t - state.t
+    if not active:
+        return state.replace(t=t)
+    sub = state if len(active) == b else select_tiles(state, active)
+    with model.speeds_of_copies(active):
+        moved, _, _ = advance_copies(model, sub, scene, len(active), duration, residual=False)
+    moved = moved if len(active) == b else merge_tiles([(active, moved)])
+    return moved.replace(t=t)
+
+
+def prune_copies(state: ParticleState, fields: xr.Dataset, frames: np.ndarray, grid: GridSpec, *, threshold: float,
+                 ref_masses: list[float], tiles: int) -> ParticleState:
+    """`prune` of the people of each copy b of the grid by its own frame frames[b]."""
+    if state.n == 0:
+        return state
+    cells = torch.as_tensor(np.stack([occupied_cells(fields, int(f), threshold=threshold, ref_mass=r)
+                                      for f, r in zip(frames, ref_masses)]), device=state.x.device)
+    col = torch.floor((state.x[:, 0] - grid.x0) / grid.dx).long().clamp(0, grid.nx - 1)
+    row = torch.floor((state.x[:, 1] - grid.y0) / grid.dx).long().clamp(0, grid.ny - 1)
+    return state.replace(alive=state.alive & cells[state.tile, row, col])
+
+
+def join_copies(state: ParticleState, fields: xr.Dataset, frames: np.ndarray, grid: GridSpec, *, seeds: list[int],
+                refs: list[float], tiles: int, **sample) -> ParticleState:
+    """`join_missing` on each copy b of the grid from its own frame frames[b]: each copy's people
+    stay together (copy-major), the ones joining after its own, as they join a run alone."""
+    _, mass = observe(state, grid, tiles)
+    mass = mass.reshape(tiles, grid.ny, grid.nx).cpu().numpy()
+    band = max(grid.nx, grid.ny)
+    new = None
+    for j in range(tiles):  # one sampling per copy (its frame's cells), not a loop over particles
+        s = sample_entries(fields, int(frames[j]), mass[j], band_cells=band, seed=seeds[j], ref_mass=refs[j], **sample)
+        if s.n:
+            s = s.replace(tile=torch.full((s.n,), j, dtype=torch.long))
+            new = s if new is None else join(new, s)
+    if new is None:
+        return state
+    out = join(state, new.to(device=state.x.device))
+    order = torch.argsort(out.tile, stable=True)
+    names = ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "entry_time")
+    return out.replace(neighbours=None, tile=out.tile[order], **{n: getattr(out, n)[order] for n in names})
+
+
 def frame_interval(times: np.ndarray) -> float:
     """The fields' typical frame interval (s): the median step of their times (0 for a single frame)."""
     steps = np.diff(np.asarray(times, dtype=float))
@@ -299,4 +457,5 @@ def drop_gone(state: ParticleState) -> ParticleState:
         return state
     keep = state.alive
     names = ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "entry_time")
-    return state.replace(neighbours=None, **{name: getattr(state, name)[keep] for name in names})
+    tile = None if state.tile is None else state.tile[keep]  # people on copies of a tiled scene keep theirs
+    return state.replace(neighbours=None, tile=tile, **{name: getattr(state, name)[keep] for name in names})

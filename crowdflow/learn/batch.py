@@ -201,16 +201,59 @@ def _first_then(first, material: Callable):
     return params
 
 
+def advance_copies(model: CrowdMPM, state: ParticleState, scene: Scene, tiles: int, duration: float, *,
+                   residual: bool, generators: list[torch.Generator] | None = None
+                   ) -> tuple[ParticleState, torch.Tensor, torch.Tensor]:
+    """One interval of `duration` s of the people of `tiles` copies of the scene, each copy with its own CFL substeps.
+
+    Alone, a run takes the substeps its own people need; here each copy's own bound
+    (`crowdflow.mpm.cfl.stable_dt_tiles`) at the start of the interval gives its count, the copies
+    with the same count advance together in one engine call of that count, the others in their own,
+    and they join again after it.
+
+    Args:
+        state: the people of every copy (state.tile), time relative to the copies' common start.
+        residual: the CVAE's residual force (where the variant has one).
+        generators: [tiles] the CVAE's random source of each copy, advanced only when that copy steps.
+
+    Returns:
+        the state after the interval, velocity [B, ny, nx, 2] and mass [B, ny, nx] of each copy
+        (`model.observe`) then.
+    """
+    from crowdflow.learn.model import observe
+    from crowdflow.mpm import rollout as engine
+    from crowdflow.mpm.cfl import stable_dt_tiles, substeps
+
+    b = tiles
+    cfl = model.variant.train.max_substep_cfl
+    p0 = model.material(state) if b > 1 else None  # the interval's first material, for the bounds and the steps
+    own = stable_dt_tiles(state, scene.tiled(b), p0, cfl=cfl) if b > 1 else [None]
+    counts = [None] * b if b == 1 else [substeps(duration, d) for d in own]
+    v_t = state.x.new_zeros((b, scene.grid.ny, scene.grid.nx, 2))
+    m_t = state.x.new_zeros((b, scene.grid.ny, scene.grid.nx))
+    parts = []
+    for n in dict.fromkeys(counts):
+        idx = [k for k in range(b) if counts[k] == n]
+        sub = select_tiles(state, idx) if len(idx) < b else state
+        forces = model.grid_forces(residual=residual,
+                                   generator=None if generators is None else [generators[k] for k in idx])
+        first = None if p0 is None else p0 if len(idx) == b else select_params(p0, state, idx)
+        with model.speeds_of_copies(idx):
+            out = engine.advance(sub, scene.tiled(len(idx)), _first_then(first, model.material), duration,
+                                 grid_force=forces or None, cfl=cfl, steps=n, hold_s=model.material_hold_s)
+        v, m = observe(out.state, scene.grid, len(idx))
+        v_t[idx], m_t[idx] = (v, m) if len(idx) > 1 else (v[None], m[None])
+        parts.append((idx, out.state))
+    return (parts[0][1] if len(parts) == 1 else merge_tiles(parts)), v_t, m_t
+
+
 def rollout_own_substeps(model: CrowdMPM, states: list[ParticleState], scene: Scene, times: list[float], *,
                          generators: Callable[[int], torch.Generator] | None = None
                          ) -> tuple[torch.Tensor, torch.Tensor]:
     """B rollouts (residual on) on copies of the scene, each exactly as its run alone would go.
 
-    Alone, a run takes at each output interval the CFL substeps its own people need. Here, at the
-    start of every interval each copy's own bound (`crowdflow.mpm.cfl.stable_dt_tiles`) gives its
-    count; the copies with the same count advance together in one engine call of that count,
-    the others in their own, and they join again for the next interval. Each copy's CVAE draws
-    come from its own generator, advanced only when that copy steps.
+    Each output interval is one `advance_copies`: every copy takes the CFL substeps its own people
+    need, and each copy's CVAE draws come from its own generator, advanced only when that copy steps.
 
     Args:
         states: B start states; times: [T] s after each state's start.
@@ -220,36 +263,13 @@ def rollout_own_substeps(model: CrowdMPM, states: list[ParticleState], scene: Sc
         velocity [T, B, ny, nx, 2] and mass [T, B, ny, nx], the observed field (`model.observe`)
         of each copy at each time.
     """
-    from crowdflow.learn.model import observe
-    from crowdflow.mpm import rollout as engine
-    from crowdflow.mpm.cfl import stable_dt_tiles, substeps
-
     b = len(states)
     gens = None if generators is None else [generators(k) for k in range(b)]
-    cfl = model.variant.train.max_substep_cfl
     state = stack(states)
     ts = [float(t) for t in times]
     vel, mass = [], []
     for a, z in zip([0.0, *ts[:-1]], ts):
-        duration = z - a
-        p0 = model.material(state) if b > 1 else None  # the interval's first material, for the bounds and the steps
-        own = stable_dt_tiles(state, scene.tiled(b), p0, cfl=cfl) if b > 1 else [None]
-        counts = [None] * b if b == 1 else [substeps(duration, d) for d in own]
-        v_t = state.x.new_zeros((b, scene.grid.ny, scene.grid.nx, 2))
-        m_t = state.x.new_zeros((b, scene.grid.ny, scene.grid.nx))
-        parts = []
-        for n in dict.fromkeys(counts):
-            idx = [k for k in range(b) if counts[k] == n]
-            sub = select_tiles(state, idx) if len(idx) < b else state
-            forces = model.grid_forces(residual=True, generator=None if gens is None else [gens[k] for k in idx])
-            first = None if p0 is None else p0 if len(idx) == b else select_params(p0, state, idx)
-            with model.speeds_of_copies(idx):
-                out = engine.advance(sub, scene.tiled(len(idx)), _first_then(first, model.material), duration,
-                                     grid_force=forces or None, cfl=cfl, steps=n, hold_s=model.material_hold_s)
-            v, m = observe(out.state, scene.grid, len(idx))
-            v_t[idx], m_t[idx] = (v, m) if len(idx) > 1 else (v[None], m[None])
-            parts.append((idx, out.state))
-        state = parts[0][1] if len(parts) == 1 else merge_tiles(parts)
+        state, v_t, m_t = advance_copies(model, state, scene, b, z - a, residual=True, generators=gens)
         vel.append(v_t)
         mass.append(m_t)
     return torch.stack(vel).detach(), torch.stack(mass).detach()

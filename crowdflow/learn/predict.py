@@ -26,7 +26,7 @@ from crowdflow.io.fields import grid_of, make_fields
 from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
-from crowdflow.learn.assimilate import assimilation_of, estimate_state
+from crowdflow.learn.assimilate import assimilation_of, estimate_state, estimate_states
 from crowdflow.learn.desired import start_speeds
 from crowdflow.learn.correction import MAX_STARTS, Correction, least_squares_factors, spread_starts
 from crowdflow.learn.model import CrowdMPM, rollout
@@ -120,6 +120,24 @@ def start_state(ck: Checkpoint, su: Setup, fields: xr.Dataset, start: int, *, se
     return state
 
 
+def start_states(ck: Checkpoint, su: Setup, fields: xr.Dataset, starts: np.ndarray, *,
+                 seeds: np.ndarray) -> list[ParticleState]:
+    """`start_state` at every start [S] (start i seeded seeds[i]), the windows of all starts estimated
+    together on copies of the scene (`crowdflow.learn.assimilate.estimate_states`); a start whose
+    frame shows no crowd gets a state of no people (where `start_state` raises)."""
+    a = assimilation_of(ck.train_params)
+    starts = np.asarray(starts, dtype=int)
+    refs = prefix_reference_masses(fields, starts)
+    return estimate_states(su.model, fields, su.scene, end_frames=starts, seeds=np.asarray(seeds, dtype=int),
+                           ref_masses=refs, k=a.k, gain=a.gain, final_iterations=a.final_iterations, fill=a.fill,
+                           radius=ck.scales.radius, threshold=su.threshold, settle_iterations=a.settle)
+
+
+def prefix_reference_masses(fields: xr.Dataset, ends: np.ndarray) -> np.ndarray:
+    """[S] `sampling.reference_mass` of the frames 0 .. ends[i] (what `start_state` samples start i with)."""
+    return np.array([reference_mass(fields.isel({N.DIM_TIME: slice(0, int(e) + 1)})) for e in ends])
+
+
 def trial_generator(seed: int, trial: int) -> torch.Generator:
     """The CVAE's random source of one trial of a rollout seeded `seed`."""
     return torch.Generator().manual_seed(seed * 1000 + trial)
@@ -204,12 +222,8 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
     n_trials = trials if ck.variant.stochastic else 1
     live = np.zeros(len(starts), dtype=bool)
     people: list[tuple[int, int, ParticleState]] = []  # (start, trial, people) of every rollout
-    for i, s in enumerate(starts):
-        try:
-            state = start_state(ck, su, fields, int(s), seed=int(seeds[i]))
-        except BadInput as exc:
-            if "no crowd" not in exc.message:
-                raise
+    for i, state in enumerate(start_states(ck, su, fields, starts, seeds=seeds)):
+        if state.n == 0:  # the start frame shows no crowd: zeros
             continue
         live[i] = True
         people.extend((i, k, state) for k in range(n_trials))
@@ -224,9 +238,12 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
     lag = first_s if first_s is not None else (corr.lag_s if corr is not None else None)
     first = np.zeros((len(starts), trials, ny, nx, 2), dtype=np.float32)
     if lag is not None and people:
-        v, _ = _batched(ck, su, people, [float(lag)], seeds, tiles, fields=fields, starts=starts)
-        for b, (i, k, _) in enumerate(people):
-            first[i, k] = v[0, b]
+        if np.allclose(times[live, 0], lag, rtol=0.0, atol=1e-9):  # every first output is that forecast already
+            first[live] = vel[live, :, 0]
+        else:
+            v, _ = _batched(ck, su, people, [float(lag)], seeds, tiles, fields=fields, starts=starts)
+            for b, (i, k, _) in enumerate(people):
+                first[i, k] = v[0, b]
     if n_trials < trials:  # a deterministic model: every trial is the same
         vel[:, 1:], mass[:, 1:], first[:, 1:] = vel[:, :1], mass[:, :1], first[:, :1]
     if corr is not None:
