@@ -455,32 +455,52 @@ def _region_grams(left: np.ndarray, keep: np.ndarray, right: np.ndarray) -> np.n
     return _sandwich(left, keep, right)
 
 
-def _gram_form(p: np.ndarray, gram: np.ndarray) -> np.ndarray:
-    """sum_c P_c^T M P_c: p [..., 2, ny, nx], gram [..., 5, 5, ny, nx] (broadcast) -> [...]."""
+def shifted_pairs(p: np.ndarray) -> np.ndarray:
+    """[..., 2, ny, nx] grid fields -> [..., 5, 5, ny, nx]: sum_c P_c[i, j] P_c[i + dy - 2, j + dx - 2]
+    (0 off the grid), what `_gram_form` contracts with a region's Gram (the same for every region)."""
     ny, nx = p.shape[-2:]
     pad = np.pad(p, [(0, 0)] * (p.ndim - 2) + [(2, 2), (2, 2)])
-    total = 0.0
+    out = np.empty((*p.shape[:-3], GRAM_OFFSETS, GRAM_OFFSETS, ny, nx), dtype=np.result_type(p, np.float64))
+    u, v = p[..., 0, :, :], p[..., 1, :, :]
     for dy in range(GRAM_OFFSETS):
         for dx in range(GRAM_OFFSETS):
-            shifted = pad[..., dy:dy + ny, dx:dx + nx]  # P[i + dy - 2, j + dx - 2]
-            total = total + ((p * shifted).sum(axis=-3) * gram[..., dy, dx, :, :]).sum(axis=(-2, -1))
-    return total
+            o = out[..., dy, dx, :, :]
+            np.multiply(u, pad[..., 0, dy:dy + ny, dx:dx + nx], out=o)
+            o += v * pad[..., 1, dy:dy + ny, dx:dx + nx]
+    return out
+
+
+def _gram_form(p: np.ndarray, gram: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
+    """sum_c P_c^T M P_c: p [..., 2, ny, nx], gram [..., 5, 5, ny, nx] (broadcast) -> [...]; pairs: its
+    `shifted_pairs` where computed already."""
+    pairs = shifted_pairs(p) if pairs is None else pairs
+    flat = pairs.reshape(*pairs.shape[:-4], -1)
+    return np.einsum("...f,...f->...", flat, np.ascontiguousarray(gram).reshape(*gram.shape[:-4], -1))
+
+
+def predicted_pairs(predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p [trials, T, 2, ny, nx] float64, its `shifted_pairs`) of predicted [trials, T, ny, nx, 2]:
+    the part of `flow_sums_from_stats` that does not depend on the region."""
+    p = np.moveaxis(np.asarray(predicted, dtype=np.float64), -1, -3)
+    return p, shifted_pairs(p)
 
 
 def flow_sums_from_stats(*, lattice: PixelLattice, predicted: np.ndarray, stats: FlowStats,
-                         dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                         dt: np.ndarray, pairs: tuple[np.ndarray, np.ndarray] | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
     """Errflow sums per trial and frame (eq. 17) from FlowStats: as `compute_flow_sums`, exactly.
 
     Args:
         predicted: [trials, T, ny, nx, 2] grid velocities (field units per s).
         stats: FlowStats of the T true frames; dt: [T] s per frame.
+        pairs: (`predicted_pairs` of the same prediction), to score it over several regions once.
 
     Returns:
         sums [trials, T] ((px per frame)^2 summed over the region's pixels), counts [T].
     """
-    p = np.moveaxis(np.asarray(predicted, dtype=np.float64), -1, -3)  # [trials, T, 2, ny, nx]
+    p, pp = predicted_pairs(predicted) if pairs is None else pairs
     a = lattice.to_px_per_s * np.asarray(dt, dtype=np.float64)  # [T]
-    quad = _gram_form(p, stats.gram[None])  # [trials, T]
+    quad = _gram_form(p, stats.gram[None], pp)  # [trials, T]
     cross = np.einsum("ktcyx,tcyx->kt", p, stats.proj)
     sums = 0.5 * (a * a * quad - 2.0 * a * cross + stats.energy[None])
     return np.maximum(sums, 0.0), stats.count.astype(np.int64)

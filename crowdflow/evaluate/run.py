@@ -349,11 +349,12 @@ def _add_flow_errors(row: RowResult, flow: FlowTruth, flat: np.ndarray, truth_fl
             _add(row.errors["errflow_occupied"], on_crowd, batch)
         return
     every, on_crowd, dt = truth_flow
-    _add(row.errors["errflow"], M.flow_sums_from_stats(lattice=flow.lattice, predicted=flat, stats=every, dt=dt),
-         batch)
+    pairs = M.predicted_pairs(flat)  # shared by both regions
+    _add(row.errors["errflow"],
+         M.flow_sums_from_stats(lattice=flow.lattice, predicted=flat, stats=every, dt=dt, pairs=pairs), batch)
     if on_crowd is not None:
         _add(row.errors["errflow_occupied"],
-             M.flow_sums_from_stats(lattice=flow.lattice, predicted=flat, stats=on_crowd, dt=dt), batch)
+             M.flow_sums_from_stats(lattice=flow.lattice, predicted=flat, stats=on_crowd, dt=dt, pairs=pairs), batch)
 
 
 DEFAULT_HORIZON_S = 4.0  # without --horizon: 4 s, or the longest the test split allows
