@@ -112,6 +112,22 @@ def test_advection_carries_a_blob_at_the_flow_speed_and_keeps_its_people():
     assert centre == pytest.approx(6.5 + 2.0 * 2.0, abs=0.3)  # started at x = 6.5 m, 2 s at 2 m/s
 
 
+def test_a_rollout_advected_in_a_batch_is_the_one_advected_alone():
+    """Each rollout takes the sub-steps of its own speed: a fast one beside it changes nothing (eval's
+    danger counts do not depend on how its start frames are batched)."""
+    rng = np.random.default_rng(3)
+    rho0 = rng.uniform(0.0, 6.0, (3, NY, 30))
+    vel = rng.normal(0.0, 1.0, (3, 6, NY, 30, 2))
+    vel[1] *= 8.0  # many more sub-steps than the others
+    times = np.tile(np.arange(1, 7) / 10.0, (3, 1))
+    times[2] *= 0.5
+    both = advect_density(rho0, vel[:, 0], vel, times, dx=1.0)
+    for b in range(3):
+        alone = advect_density(rho0[b:b + 1], vel[b:b + 1, 0], vel[b:b + 1], times[b:b + 1], dx=1.0)
+        np.testing.assert_allclose(both[b], alone[0], rtol=1e-12, atol=1e-12)
+    assert np.abs(both[0] - both[2]).max() > 1e-3
+
+
 @pytest.mark.parametrize("bad", ["-5", "abc", "nan", "5,0", "inf"])
 def test_a_bad_threshold_is_one_bad_input(bad):
     with pytest.raises(BadInput, match="--danger .* must be a positive number"):

@@ -220,7 +220,8 @@ def advect_density(rho0: np.ndarray, start_vel: np.ndarray, vel: np.ndarray, tim
 
     Returns:
         [B, T, ny, nx]: over each interval the velocity is the mean of its two ends, in sub-steps
-        with |u| dt / dx <= CFL.
+        with |u| dt / dx <= CFL, each rollout b the sub-steps of its own velocity (its result is
+        the one it gets alone, whatever else is in the batch).
     """
     vel = np.nan_to_num(np.asarray(vel, dtype=np.float64))
     rho = np.nan_to_num(np.asarray(rho0, dtype=np.float64))
@@ -230,10 +231,12 @@ def advect_density(rho0: np.ndarray, start_vel: np.ndarray, vel: np.ndarray, tim
     for k in range(vel.shape[1]):  # a loop over predicted frames, each one array op over the grid
         mid = 0.5 * (prev_v + vel[:, k])
         dt = times[:, k] - prev_t
-        fastest = float(np.abs(mid).max(initial=0.0))
-        n_sub = max(1, int(math.ceil(fastest * float(dt.max(initial=0.0)) / (CFL * dx))))
-        for _ in range(n_sub):
-            rho = upwind_step(rho, mid, dt / n_sub, dx)
+        fastest = np.abs(mid).reshape(len(mid), -1).max(axis=1, initial=0.0)  # [B] each rollout its own
+        n_sub = np.maximum(1, np.ceil(fastest * np.maximum(dt, 0.0) / (CFL * dx)).astype(int))
+        for i in range(int(n_sub.max(initial=1))):  # rollout b takes its own n_sub[b] steps, as alone
+            going = i < n_sub
+            step = upwind_step(rho, mid, dt / n_sub, dx)
+            rho = step if going.all() else np.where(going[:, None, None], step, rho)
         out[:, k] = rho
         prev_v, prev_t = vel[:, k], times[:, k]
     return out
