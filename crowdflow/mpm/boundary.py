@@ -13,9 +13,12 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from crowdflow.io.grid import GridSpec
+from crowdflow.mpm.memo import once_per
 from crowdflow.mpm.scene import Scene
 
 
@@ -24,8 +27,40 @@ def grid_boundary(velocity: torch.Tensor, scene: Scene, gamma: float) -> torch.T
     if not scene.has_walls:
         return velocity
     n = scene.wall_normal
-    into = torch.relu((velocity * n).sum(-1, keepdim=True))
-    return velocity - gamma * into * n
+    into = (velocity * n).sum(-1, keepdim=True).clamp_min(0.0)
+    return torch.addcmul(velocity, into, n, value=-gamma)
+
+
+@dataclass(frozen=True)
+class WallConstants:
+    """A scene's fixed tensors for the wall lookup, made once per scene, dtype and device.
+
+    Attributes:
+        inv_h: 1 / fine spacing; shift: [2] origin / h + 0.5 (u = x / h - shift is in fine node units
+            with fine node k at u = k); kmax: [2] last fine node (x, y); zero: [2] zeros;
+        row: [2] (1, nxf), the flat index of fine node k as sum(k * row); h: fine spacing.
+    """
+
+    inv_h: float
+    shift: torch.Tensor
+    kmax: torch.Tensor
+    zero: torch.Tensor
+    row: torch.Tensor
+    h: float
+
+
+def wall_constants(scene: Scene, like: torch.Tensor) -> WallConstants:
+    """The scene's `WallConstants` for tensors like `like`, cached on the scene (it never changes)."""
+    def make():
+        g, f = scene.grid, scene.fine
+        h = g.dx / f
+
+        def t(vals):
+            return torch.tensor(vals, dtype=like.dtype, device=like.device)
+        return WallConstants(inv_h=1.0 / h, shift=t([g.x0 / h + 0.5, g.y0 / h + 0.5]),
+                             kmax=t([g.nx * f - 1.0, g.ny * f - 1.0]), zero=t([0.0, 0.0]),
+                             row=t([1.0, float(g.nx * f)]), h=h)
+    return once_per(scene, f"wall_constants {like.dtype} {like.device}", make)
 
 
 def wall_lookup(x: torch.Tensor, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
@@ -37,15 +72,12 @@ def wall_lookup(x: torch.Tensor, scene: Scene) -> tuple[torch.Tensor, torch.Tens
     Returns:
         phi [N] (< 0 walkable), normal [N, 2] (into the wall).
     """
-    g = scene.grid
-    f = scene.fine
-    h = g.dx / f
-    nxf, nyf = g.nx * f, g.ny * f
-    origin = x.new_tensor([g.x0, g.y0])
-    k = torch.minimum(((x.detach() - origin) / h - 0.5).round().clamp_min(0), x.new_tensor([nxf - 1, nyf - 1]))
-    node = scene.wall_fine.index_select(0, (k[:, 1] * nxf + k[:, 0]).long())  # [N, 3] (sdf, normal)
+    c = wall_constants(scene, x)
+    u = x * c.inv_h - c.shift  # fine node units
+    k = torch.clamp(u.detach().round(), min=c.zero, max=c.kmax)
+    node = scene.wall_fine.index_select(0, (k * c.row).sum(-1).long())  # [N, 3] (sdf, normal)
     nrm = node[:, 1:]
-    phi = node[:, 0] + (nrm * (x - origin - (k + 0.5) * h)).sum(-1)
+    phi = torch.add(node[:, 0], (nrm * (u - k)).sum(-1), alpha=c.h)
     return phi, nrm
 
 
@@ -62,10 +94,10 @@ def wall_projection(x: torch.Tensor, v: torch.Tensor, scene: Scene, margin: floa
         its part into the wall, and whether anyone was moved.
     """
     phi, nrm = wall_lookup(x, scene)
-    depth = torch.relu(phi + margin).unsqueeze(-1)  # how far past the margin
+    depth = (phi + margin).clamp_min(0.0).unsqueeze(-1)  # how far past the margin
     hit = depth > 0
-    into = torch.where(hit, torch.relu((v * nrm).sum(-1, keepdim=True)), torch.zeros_like(depth))
-    return x - depth * nrm, v - into * nrm, bool(hit.any())
+    into = (v * nrm).sum(-1, keepdim=True).clamp_min(0.0) * hit
+    return torch.addcmul(x, depth, nrm, value=-1.0), torch.addcmul(v, into, nrm, value=-1.0), bool(hit.any())
 
 
 def leaving(x: torch.Tensor, scene: Scene) -> torch.Tensor:

@@ -140,12 +140,16 @@ class PairCache:
     alive: torch.Tensor
     reach: float
     skin: float
+    both: torch.Tensor | None = None  # [2 E] cat(i, j): the scatter index of per-pair sums to both ends
 
     def valid_for(self, x: torch.Tensor, alive: torch.Tensor, reach: float) -> bool:
         if reach != self.reach or alive.shape != self.alive.shape or not torch.equal(alive, self.alive):
             return False
-        moved = ((x.detach() - self.x_ref) ** 2).sum(-1) * alive
-        return bool(moved.amax() < (0.5 * self.skin * reach) ** 2) if moved.numel() else True
+        if not x.shape[0]:
+            return True
+        # particles not alive do not move (the step keeps their state), so no mask is needed
+        d = x.detach() - self.x_ref
+        return bool((d * d).sum(-1).amax() < (0.5 * self.skin * reach) ** 2)
 
 
 def cached_pairs(x: torch.Tensor, alive: torch.Tensor, reach: float, cache: PairCache | None, *,
@@ -157,4 +161,4 @@ def cached_pairs(x: torch.Tensor, alive: torch.Tensor, reach: float, cache: Pair
     idx = torch.nonzero(alive).squeeze(1)
     i, j = neighbour_pairs_once(x.detach().index_select(0, idx), reach * (1.0 + skin))
     i, j = idx.index_select(0, i), idx.index_select(0, j)
-    return i, j, PairCache(i=i, j=j, x_ref=x.detach(), alive=alive, reach=reach, skin=skin)
+    return i, j, PairCache(i=i, j=j, x_ref=x.detach(), alive=alive, reach=reach, skin=skin, both=torch.cat((i, j)))

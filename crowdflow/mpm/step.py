@@ -67,13 +67,22 @@ def p2g_with_forces(st: Stencil, state: ParticleState, mass: torch.Tensor, force
         momentum = momentum + dt * forces.force
     if forces.affine is not None:
         affine = affine + dt * forces.affine
-    ofx, ofy = st.offset[..., 0], st.offset[..., 1]
-    w = st.weight
+    n = momentum.shape[0]
     idx = st.index.reshape(-1)
+    if st.basis is not None:  # small N: node values [N, 9, 3] (mass, momentum) = basis^T @ Q, one scatter
+        q = torch.cat((torch.cat((mass.unsqueeze(-1), momentum), -1).unsqueeze(1),
+                       torch.nn.functional.pad(affine.transpose(1, 2), (1, 0))), 1)  # [N, 3, 3]
+        nodes = torch.bmm(st.basis.transpose(1, 2), q)
+        sums = mass.new_zeros((st.n_cells, 3)).index_add(0, idx, nodes.reshape(n * 9, 3))
+        return sums[:, 0], sums[:, 1:]
+    # large N, one component at a time: node (j, i) gets w_ji (p + A_1 oy_j + A_0 ox_i)
+    w = st.weight
     grid_mass = mass.new_zeros(st.n_cells).index_add(0, idx, (w * mass.unsqueeze(-1)).reshape(-1))
     comps = []
     for a in range(2):
-        node = momentum[:, a:a + 1] + affine[:, a, 0:1] * ofx + affine[:, a, 1:2] * ofy  # [N, 9]
+        along_y = torch.addcmul(momentum[:, a:a + 1], affine[:, a, 1:2], st.oy)  # [N, 3(j)]
+        along_x = affine[:, a, 0:1] * st.ox  # [N, 3(i)]
+        node = (along_y.unsqueeze(-1) + along_x.unsqueeze(-2)).reshape(n, 9)
         comps.append(mass.new_zeros(st.n_cells).index_add(0, idx, (w * node).reshape(-1)))
     return grid_mass, torch.stack(comps, -1)
 
@@ -106,11 +115,9 @@ def g2p_move(st: Stencil, state: ParticleState, grid: GridState, scene: Scene, d
     v, C = g2p_affine(st, grid.velocity.reshape(-1, 2), dx)
     trace = C[:, 0, 0] + C[:, 1, 1]
     J = (state.J * (1.0 + dt * trace).clamp_min(J_MIN)).clamp(J_MIN, J_MAX)  # eq. 7, det of (I + dt C) F
-    move = dt * v
-    limit = MAX_MOVE * dx
-    length = move.norm(dim=-1, keepdim=True)
-    move = move * (limit / length.clamp_min(limit))  # identity unless a move exceeds half a cell
-    x = state.x + move
+    # the move dt v, scaled down where it exceeds half a cell (the identity otherwise)
+    shrink = (v.norm(dim=-1, keepdim=True) * (dt / (MAX_MOVE * dx))).clamp_min(1.0)
+    x = torch.addcmul(state.x, v, shrink.reciprocal(), value=dt)
     if scene.has_walls:
         x, v = keep_inside(x, v, st, scene)
     return x, v, C, J

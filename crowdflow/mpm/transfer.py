@@ -43,21 +43,58 @@ def bspline_1d(fx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
     return base.long(), w, offset
 
 
+SMALL_N = 2048  # below this many particles, the transfers are batched matrix products (fewer kernel launches)
+
+# with g = position / dx - 1 in node units and r = g - floor(g) in [0, 1), the three weights are
+# w_k = a_k (r - knot_k)^2 + b_k (= 0.5 (1.5 - frac)^2, 0.75 - (frac - 1)^2, 0.5 (frac - 0.5)^2 with
+# frac = r + 0.5) and node k lies at (k - 0.5 - r) dx from the particle
+_KNOTS = (1.0, 0.5, 0.0)
+_A, _B = (0.5, -1.0, 0.5), (0.0, 0.75, 0.0)
+_NODES = (-0.5, 0.5, 1.5)
+
+
 @dataclass(frozen=True)
 class Stencil:
     """The 3 x 3 nodes of each particle and their weights.
 
+    Node (j, i) of the 3 x 3 (row j along y, column i along x) is entry 3 j + i of the last axis.
+
     Attributes:
         index: [N, 9] long, flat node index j * nx + i (clamped into the grid).
-        weight: [N, 9] B-spline weight w_ip.
-        offset: [N, 9, 2] x_i - x_p in space units (x, y).
+        weight: [N, 9] B-spline weight w_ip = wy_j wx_i.
+        ox, oy: [N, 3] x_i - x_p along x (per column i) and y (per row j), in space units.
         n_cells: number of grid nodes.
+        basis: [N, 3, 9] rows w, w ox, w oy (the APIC moments) for small N (`SMALL_N`), else None:
+            P2G and G2P are then one batched matrix product each.
     """
 
     index: torch.Tensor
     weight: torch.Tensor
-    offset: torch.Tensor
+    ox: torch.Tensor
+    oy: torch.Tensor
     n_cells: int
+    basis: torch.Tensor | None = None
+
+    @property
+    def offset(self) -> torch.Tensor:
+        """[N, 9, 2] x_i - x_p in space units (x, y), materialised on demand."""
+        n = self.ox.shape[0]
+        return torch.stack((self.ox.unsqueeze(-2).expand(n, 3, 3), self.oy.unsqueeze(-1).expand(n, 3, 3)),
+                           dim=-1).reshape(n, 9, 2)
+
+
+def _knots(like: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """(knots, a, b, node offsets) as [3] tensors of like's dtype and device, and arange(3) (long)."""
+    key = (like.dtype, like.device)
+    out = _KNOT_CACHE.get(key)
+    if out is None:
+        out = tuple(torch.tensor(v, dtype=like.dtype, device=like.device) for v in (_KNOTS, _A, _B, _NODES))
+        out = out + (torch.arange(3, device=like.device),)
+        _KNOT_CACHE[key] = out
+    return out
+
+
+_KNOT_CACHE: dict = {}
 
 
 def stencil(positions: torch.Tensor, grid: GridSpec, tile: torch.Tensor | None = None, tiles: int = 1) -> Stencil:
@@ -70,21 +107,33 @@ def stencil(positions: torch.Tensor, grid: GridSpec, tile: torch.Tensor | None =
             clamped into its own copy, then offset by tile * grid.n_cells.
         tiles: number of copies (the stencil's n_cells is tiles * grid.n_cells).
     """
-    # both axes at once ([N, 2] -> [N, 2, 3]): half the kernel launches of one axis at a time
-    f = (positions - positions.new_tensor([grid.x0, grid.y0])) / grid.dx - 0.5
-    base, w, o = bspline_1d(f)
-    idx = base.unsqueeze(-1) + torch.arange(3, device=positions.device)  # [N, 2, 3]
+    # both axes at once ([N, 2] -> [N, 2, 3]), each B-spline piece as a (frac - knot)^2 + b: few launches
+    knots, a, b, nodes, k3 = _knots(positions)
+    n = positions.shape[0]
+    g = (positions - positions.new_tensor([grid.x0 + grid.dx, grid.y0 + grid.dx])) / grid.dx
+    base = torch.floor(g)
+    r = (g - base).unsqueeze(-1)  # [N, 2, 1] in [0, 1)
+    t = r - knots
+    w = torch.addcmul(b, a, t * t)  # [N, 2, 3]
+    o = (nodes - r) * grid.dx  # [N, 2, 3] node minus particle, space units
+    idx = base.long().unsqueeze(-1) + k3  # [N, 2, 3]
     ix = idx[:, 0].clamp(0, grid.nx - 1)
     iy = idx[:, 1].clamp(0, grid.ny - 1)
-    index = (iy.unsqueeze(-1) * grid.nx + ix.unsqueeze(-2)).reshape(-1, 9)  # [N, 3(y), 3(x)]
+    index = (iy.unsqueeze(-1) * grid.nx + ix.unsqueeze(-2)).reshape(n, 9)  # [N, 3(y), 3(x)]
     if tile is not None:
         index = index + (tile * grid.n_cells).unsqueeze(-1)
-    weight = (w[:, 1].unsqueeze(-1) * w[:, 0].unsqueeze(-2)).reshape(-1, 9)
-    o = o * grid.dx
-    offset = torch.stack(
-        (o[:, 0].unsqueeze(-2).expand(-1, 3, 3), o[:, 1].unsqueeze(-1).expand(-1, 3, 3)), dim=-1
-    ).reshape(-1, 9, 2)
-    return Stencil(index=index, weight=weight, offset=offset, n_cells=grid.n_cells * tiles)
+    wx, wy = w[:, 0], w[:, 1]
+    ox, oy = o[:, 0], o[:, 1]
+    basis = None
+    if n < SMALL_N:  # rows (w, w ox, w oy) = (wy, wy, wy oy)_j (wx, wx ox, wx)_i
+        wo = w * o
+        ry = torch.stack((wy, wy, wo[:, 1]), 1)  # [N, 3, 3(j)]
+        rx = torch.stack((wx, wo[:, 0], wx), 1)  # [N, 3, 3(i)]
+        basis = (ry.unsqueeze(-1) * rx.unsqueeze(-2)).reshape(n, 3, 9)
+        weight = basis[:, 0]
+    else:
+        weight = (wy.unsqueeze(-1) * wx.unsqueeze(-2)).reshape(n, 9)
+    return Stencil(index=index, weight=weight, ox=ox, oy=oy, n_cells=grid.n_cells * tiles, basis=basis)
 
 
 def p2g(st: Stencil, values: torch.Tensor) -> torch.Tensor:
@@ -113,6 +162,9 @@ def g2p(st: Stencil, grid_values: torch.Tensor) -> torch.Tensor:
     """
     n = st.index.shape[0]
     idx = st.index.reshape(-1)
+    if st.basis is not None:  # small N: one gather and one batched product
+        g = grid_values.index_select(0, idx).reshape(n, 9, grid_values.shape[1])
+        return torch.bmm(st.basis[:, :1], g).squeeze(1)
     cols = [(st.weight * grid_values[:, c].index_select(0, idx).reshape(n, 9)).sum(-1)
             for c in range(grid_values.shape[1])]  # per component: [N, 9] is the fast layout on CPU
     return torch.stack(cols, -1)
@@ -128,17 +180,20 @@ def g2p_affine(st: Stencil, grid_velocity: torch.Tensor, dx: float) -> tuple[tor
     Returns:
         v: [N, 2]; C: [N, 2, 2] with C[p, a, b] = d v_a / d x_b.
     """
-    # one component at a time on [N, 9] tensors: torch's CPU kernels are much faster on a
-    # contiguous last axis of 9 than on [N, 9, 2] with reductions over the middle axis
     n = st.index.shape[0]
     idx = st.index.reshape(-1)
-    ofx, ofy = st.offset[..., 0], st.offset[..., 1]
     s = 4.0 / dx**2
+    if st.basis is not None:  # small N: [N, 3, 9] @ [N, 9, 2] gives sum w v, sum w ox v, sum w oy v
+        moments = torch.bmm(st.basis, grid_velocity.index_select(0, idx).reshape(n, 9, 2))
+        return moments[:, 0], s * moments[:, 1:].transpose(1, 2)
+    # large N: one component at a time on contiguous [N, 9]; ox depends on the column only and oy
+    # on the row only, so the moments are sums of the 3 x 3 block's column and row sums
     v, rows = [], []
     for a in range(2):
-        wva = st.weight * grid_velocity[:, a].index_select(0, idx).reshape(n, 9)
-        v.append(wva.sum(-1))
-        rows.append(torch.stack(((wva * ofx).sum(-1), (wva * ofy).sum(-1)), -1))
+        wv = (st.weight * grid_velocity[:, a].index_select(0, idx).reshape(n, 9)).reshape(n, 3, 3)
+        col, row = wv.sum(-2), wv.sum(-1)  # [N, 3(i)], [N, 3(j)]
+        v.append(row.sum(-1))
+        rows.append(torch.stack(((col * st.ox).sum(-1), (row * st.oy).sum(-1)), -1))
     return torch.stack(v, -1), s * torch.stack(rows, -2)
 
 
@@ -148,9 +203,8 @@ def velocity_from_momentum(momentum: torch.Tensor, mass: torch.Tensor, min_mass:
     Args:
         momentum: [..., C]; mass: [...].
     """
-    safe = mass > min_mass
-    denom = torch.where(safe, mass, torch.ones_like(mass))
-    return torch.where(safe.unsqueeze(-1), momentum / denom.unsqueeze(-1), torch.zeros_like(momentum))
+    inv = (mass > min_mass) / mass.clamp_min(min_mass)  # 1 / m, or 0: finite values and gradients everywhere
+    return momentum * inv.unsqueeze(-1)
 
 
 # --- regular lattices (every pixel of an image a particle) ---------------------------------

@@ -14,9 +14,9 @@ from crowdflow.mpm.forces.base import Contribution, ForceContext
 def contribution(ctx: ForceContext) -> Contribution:
     p, s = ctx.params, ctx.state
     e = ctx.static_p[:, :2]
-    e = e / e.norm(dim=-1, keepdim=True).clamp_min(1e-6)  # interpolated unit vectors shrink
-    vd = torch.as_tensor(p.desired_speed, dtype=s.x.dtype, device=s.x.device)
-    w = torch.as_tensor(p.goal_weight, dtype=s.x.dtype, device=s.x.device)
-    desired = vd.reshape(-1, 1) * e if vd.ndim else vd * e
-    w_m = (w * ctx.mass / p.goal_tau).unsqueeze(-1)
+    vd = p.desired_speed
+    if isinstance(vd, torch.Tensor) and vd.ndim:
+        vd = vd.unsqueeze(-1)
+    desired = e * (vd / e.norm(dim=-1, keepdim=True).clamp_min(1e-6))  # interpolated unit vectors shrink
+    w_m = (ctx.mass * (p.goal_weight / p.goal_tau)).unsqueeze(-1)
     return Contribution(force=w_m * (desired - s.v))

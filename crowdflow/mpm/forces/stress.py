@@ -22,5 +22,15 @@ def stress_scale(ctx: ForceContext) -> torch.Tensor:
 
 def contribution(ctx: ForceContext) -> Contribution:
     g = stress_scale(ctx)
-    eye = torch.eye(2, dtype=g.dtype, device=g.device)
-    return Contribution(affine=g[:, None, None] * eye)
+    return Contribution(affine=g[:, None, None] * _eye(g))
+
+
+_EYES: dict = {}
+
+
+def _eye(like: torch.Tensor) -> torch.Tensor:
+    """The 2 x 2 identity in like's dtype and device (made once)."""
+    key = (like.dtype, like.device)
+    if key not in _EYES:
+        _EYES[key] = torch.eye(2, dtype=like.dtype, device=like.device)
+    return _EYES[key]
