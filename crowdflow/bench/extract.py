@@ -1,4 +1,4 @@
-"""Speed against error of flow extraction: method, preset and scale against the true flow.
+"""Speed against error of flow extraction: method, preset, scale and stride against the true flow.
 
 The scenes are rendered by `synth` (cached), whose flow_truth.h5 holds what perfect optical
 flow would give. Each configuration runs `crowdflow.flow.extract.compute_flow` on the video
@@ -29,9 +29,11 @@ import numpy as np
 
 from crowdflow.errors import BadInput
 
-QUICK_CONFIGS = (("dis", "ultrafast", 1.0), ("dis", "medium", 1.0), ("dis", "medium", 0.5))
-FULL_CONFIGS = tuple((m, p, s) for m, presets in (("dis", ("ultrafast", "fast", "medium")), ("farneback", ("medium",)))
-                     for p in presets for s in (1.0, 0.5))
+# (method, preset, scale, stride): stride K is the flow between frames t and t + K over K (extract's --stride)
+QUICK_CONFIGS = (("dis", "ultrafast", 1.0, 2), ("dis", "medium", 1.0, 2), ("dis", "medium", 0.5, 2))
+FULL_STRIDES = (1, 2)
+FULL_CONFIGS = tuple((m, p, s, k) for m, presets in (("dis", ("ultrafast", "fast", "medium")), ("farneback", ("medium",)))
+                     for p in presets for s in (1.0, 0.5) for k in FULL_STRIDES)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -94,16 +96,18 @@ def bench_extract_scene(name: str, opts: ExtractBenchOptions, *, store, report=N
     video, truth = synth.output("video.mp4"), synth.output("flow_truth.h5")
     rows = []
     with tempfile.TemporaryDirectory(prefix="crowdflow-bench-") as tmp:
-        for method, preset, scale in QUICK_CONFIGS if opts.quick else FULL_CONFIGS:
-            out = Path(tmp) / f"{method}-{preset}-{scale}.h5"
-            p = ExtractParams(method=method, preset=preset, scale=scale, mask="none")
+        for method, preset, scale, stride in QUICK_CONFIGS if opts.quick else FULL_CONFIGS:
+            out = Path(tmp) / f"{method}-{preset}-{scale}-{stride}.h5"
+            p = ExtractParams(method=method, preset=preset, scale=scale, stride=stride, mask="none")
             t0 = time.perf_counter()
             info = compute_flow(video, out, p, show_progress=False)
             seconds = time.perf_counter() - t0
             err = flow_errors(out, truth)
             rows.append({"group": "extract", "scene": name,
-                         "name": f"{method} {preset} x{scale:g}" if method == "dis" else f"{method} x{scale:g}",
-                         "config": {"method": method, "preset": preset, "scale": scale, "pairs": info["pairs"],
+                         "name": (f"{method} {preset} x{scale:g}" if method == "dis" else f"{method} x{scale:g}")
+                         + f" k{stride}",
+                         "config": {"method": method, "preset": preset, "scale": scale, "stride": stride,
+                                    "pairs": info["pairs"],
                                     "width": info["width"], "height": info["height"]},
                          "cost": seconds / max(info["pairs"], 1), "cost_unit": "s per frame pair",
                          "error": err["epe_crowd"], "error_unit": "EPE on crowd pixels (px frame-1)",

@@ -24,6 +24,12 @@ from crowdflow.io.grid import GridSpec
 
 DX_M = 0.5
 SCENES = ("demo", "bottleneck")
+# the full bench trains every CrowdMPM variant of the ablation ladder on each scene's own training
+# split (wall time bounded: a short training, so a row measures the variant's cost and an early error)
+VARIANT_TRAIN_S = 45.0
+VARIANT_EPOCHS = 8
+VARIANT_STRIDE = 10  # every 10th test start: a learned rollout costs the most per start
+VARIANT_TRIALS = 3
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -32,6 +38,10 @@ class ModelBenchOptions:
         quick: fewer start frames, a cheaper SimVP and fluid search, the demo scene only.
         scenes: dataset names; stride: every stride-th start frame; trials: stochastic trials.
         models: trained model.pt files to add as rows (on a scene whose grid they match).
+        variants: train each variant of the ablation ladder (fluid ... full) on the scene's training
+            split for `VARIANT_TRAIN_S` and give it a row (None: in the full bench only), scored on
+            every `VARIANT_STRIDE`-th test start with `VARIANT_TRIALS` trials; variant_dir: their
+            model.pt files (None: a temporary folder).
     """
 
     quick: bool = False
@@ -39,6 +49,8 @@ class ModelBenchOptions:
     stride: int = 1
     trials: int = 10
     models: tuple[Path, ...] = ()
+    variants: bool | None = None  # train each CrowdMPM variant as a row (None: in the full bench)
+    variant_dir: Path | None = None  # where their model.pt files go (None: a temporary folder)
 
 
 def trajectory_fields(name: str, *, dx: float = DX_M) -> xr.Dataset:
@@ -102,11 +114,60 @@ def _models_on(fields: xr.Dataset, paths: tuple[Path, ...]) -> list:
     return out
 
 
+def train_variants(name: str, train: list[xr.Dataset], val: list[xr.Dataset], folder: Path, *,
+                   report=None) -> tuple[list, dict[str, float]]:
+    """Every variant of the ablation ladder trained on the scene's training split, as predictors
+    named `CrowdMPM <variant>`, and the training seconds of each."""
+    from crowdflow.evaluate.select import LADDER
+    from crowdflow.evaluate.trained import TrainedModel
+    from crowdflow.learn.checkpoint import save_checkpoint
+    from crowdflow.learn.data import series_from_fields
+    from crowdflow.learn.scene import dataset_scene
+    from crowdflow.learn.train import TrainOptions, train as fit
+    from crowdflow.learn.variants import load_variant
+
+    scene = dataset_scene(name, train[0])
+    tr = [series_from_fields(ds, label=f"{name} train") for ds in train]
+    va = [series_from_fields(ds, label=f"{name} val") for ds in val]
+    models, seconds = [], {}
+    for v in LADDER:
+        path = Path(folder) / f"{name}-{v}.pt"
+        opts = TrainOptions(epochs=VARIANT_EPOCHS, time_budget_s=VARIANT_TRAIN_S, radius=float(
+            train[0].attrs.get("particle_radius_m", 0.2)), dataset=name, scene=scene, threads=1)
+        t0 = time.perf_counter()
+        save_checkpoint(fit(load_variant(v), tr, va, opts=opts, out_path=path), path)
+        m = TrainedModel(path)
+        m.name = f"CrowdMPM {v}"
+        seconds[m.name] = time.perf_counter() - t0
+        if report:
+            report(f"{'bench':<9}trained {m.name} on {name} in {seconds[m.name]:.0f} s")
+        models.append(m)
+    return models, seconds
+
+
+def _rows_of(results, name: str, starts, steps: int, fields, fit_s: dict, trials: int) -> list[dict[str, Any]]:
+    from crowdflow.evaluate.report import row_summary
+    from crowdflow.io.framerate import frame_rate
+
+    out = []
+    for r in results:
+        r.fit_s = fit_s.get(r.name, 0.0)
+        s = row_summary(r)
+        out.append({"group": "models", "scene": name, "name": r.name,
+                    "config": {"n_params": r.n_params, "n_input_frames": r.n_input_frames, "dx_m": DX_M,
+                               "horizon_s": round(steps / frame_rate(fields), 6), "starts": int(len(starts)),
+                               "trials": trials},
+                    "cost": s["s_per_predicted_s"], "cost_unit": "s per predicted s",
+                    "error": (s["errvel"] or {}).get("mean"), "error_unit": "Errvel (m s-1)^2",
+                    "error_occupied": (s["errvel_occupied"] or {}).get("mean"), "fit_s": s["fit_s"]})
+    return out
+
+
 def bench_scene(name: str, opts: ModelBenchOptions, *, report=None) -> list[dict[str, Any]]:
     """Rows (speed, error) of every predictor on one scene."""
-    from crowdflow.evaluate.report import row_summary
+    import tempfile
+
     from crowdflow.evaluate.run import evaluate_predictors, fit_predictors, horizon_steps, split_for, start_frames
-    from crowdflow.io.framerate import frame_rate
 
     fields = trajectory_fields(name)
     train, val, test, _ = split_for(fields, None, (0.6, 0.2, 0.2))
@@ -116,23 +177,29 @@ def bench_scene(name: str, opts: ModelBenchOptions, *, report=None) -> list[dict
     fit_s = fit_predictors(baselines, train, val, report=report)
     predictors = [*_models_on(fields, opts.models), *baselines]
     stride = max(opts.stride, 10 if opts.quick else 1)
+    trials = 2 if opts.quick else opts.trials
     starts = start_frames(test, steps, n_input_frames=max(p.n_input_frames for p in predictors), stride=stride)
     t0 = time.perf_counter()
     rows = evaluate_predictors(predictors, fields=fields, starts=starts, steps=steps,
-                               trials=2 if opts.quick else opts.trials, progress_label=f"bench {name}")
-    out = []
-    for r in rows:
-        r.fit_s = fit_s.get(r.name, 0.0)
-        s = row_summary(r)
-        out.append({"group": "models", "scene": name, "name": r.name,
-                    "config": {"n_params": r.n_params, "n_input_frames": r.n_input_frames, "dx_m": DX_M,
-                               "horizon_s": round(steps / frame_rate(fields), 6), "starts": int(len(starts))},
-                    "cost": s["s_per_predicted_s"], "cost_unit": "s per predicted s",
-                    "error": (s["errvel"] or {}).get("mean"), "error_unit": "Errvel (m s-1)^2",
-                    "error_occupied": (s["errvel_occupied"] or {}).get("mean"), "fit_s": s["fit_s"]})
+                               trials=trials, progress_label=f"bench {name}")
+    out = _rows_of(rows, name, starts, steps, fields, fit_s, trials)
     if report:
         report(f"{'bench':<9}models on {name}: {len(rows)} predictors x {len(starts)} starts "
                f"in {time.perf_counter() - t0:.1f} s")
+    if opts.variants if opts.variants is not None else not opts.quick:
+        with tempfile.TemporaryDirectory(prefix="crowdflow-bench-variants-") as tmp:
+            folder = Path(opts.variant_dir or tmp)
+            folder.mkdir(parents=True, exist_ok=True)
+            variants, train_s = train_variants(name, train, val, folder, report=report)
+            vstarts = start_frames(test, steps, n_input_frames=max(p.n_input_frames for p in variants),
+                                   stride=max(stride, VARIANT_STRIDE))
+            t0 = time.perf_counter()
+            vrows = evaluate_predictors(variants, fields=fields, starts=vstarts, steps=steps,
+                                        trials=min(trials, VARIANT_TRIALS), progress_label=f"bench {name} variants")
+            out += _rows_of(vrows, name, vstarts, steps, fields, train_s, min(trials, VARIANT_TRIALS))
+        if report:
+            report(f"{'bench':<9}variants on {name}: {len(vrows)} x {len(vstarts)} starts "
+                   f"in {time.perf_counter() - t0:.1f} s")
     return out
 
 
