@@ -40,6 +40,9 @@ from crowdflow.errors import BadInput, NumericalError
 FULL_SIZES = (75, 1_000, 2_000, 10_000, 100_000)  # 2e3: where JuPedSim takes 22 ms per step
 QUICK_SIZES = (75, 1_000)
 PER_CELL = (1.0, 4.0)
+# one torch thread: the step is many small ops, and on a loaded 2-core machine a second thread made
+# the full bench's steps 10-60x slower (N = 1e3: 124 ms against 2.3 ms at one thread, same load)
+THREADS = 1
 
 
 @dataclass
@@ -129,7 +132,7 @@ def _plan(n: int, quick: bool) -> tuple[int, int, int]:
     return 4, 2, 3
 
 
-def measure(n: int, per_cell: float, *, device: str = "cpu", threads: int = 2, quick: bool = False) -> EngineResult:
+def measure(n: int, per_cell: float, *, device: str = "cpu", threads: int = THREADS, quick: bool = False) -> EngineResult:
     """Measure one size in this process (call it in a fresh process for a clean peak RSS)."""
     import torch
 
@@ -232,7 +235,7 @@ def measure_in_subprocess(n: int, per_cell: float, *, device: str, threads: int,
     return EngineResult(**json.loads(out.stdout.strip().splitlines()[-1]))
 
 
-def run_engine_bench(*, quick: bool = False, sizes=None, per_cell=None, devices=None, threads: int = 2,
+def run_engine_bench(*, quick: bool = False, sizes=None, per_cell=None, devices=None, threads: int = THREADS,
                      json_path: Path | None = None, report=None) -> list[EngineResult]:
     """Measure every (device, N, density) and write the results as JSON when asked.
 

@@ -187,7 +187,9 @@ def bench_scene(name: str, opts: ModelBenchOptions, *, report=None) -> list[dict
         report(f"{'bench':<9}models on {name}: {len(rows)} predictors x {len(starts)} starts "
                f"in {time.perf_counter() - t0:.1f} s")
     if opts.variants if opts.variants is not None else not opts.quick:
-        with tempfile.TemporaryDirectory(prefix="crowdflow-bench-variants-") as tmp:
+        from crowdflow.evaluate.predictor import torch_threads
+
+        with tempfile.TemporaryDirectory(prefix="crowdflow-bench-variants-") as tmp, torch_threads(1):
             folder = Path(opts.variant_dir or tmp)
             folder.mkdir(parents=True, exist_ok=True)
             variants, train_s = train_variants(name, train, val, folder, report=report)

@@ -52,7 +52,7 @@ def _floor_cell(r) -> str:
 
 
 def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Optional[str] = None,
-               threads: int = 2) -> None:
+               threads: int = 1) -> None:
     from crowdflow.bench.engine import run_engine_bench
     from crowdflow.ui import say
 
@@ -72,7 +72,9 @@ def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Op
 def engine(quick: Quick = False, json_path: JsonOut = None,
            device: Annotated[Optional[str], typer.Option(help="cpu or cuda (default: cpu, and cuda when present).",
                                                          show_default=False)] = None,
-           threads: Annotated[int, typer.Option(help="CPU threads (torch.set_num_threads).")] = 2) -> None:
+           threads: Annotated[int, typer.Option(help="CPU threads (torch.set_num_threads; 1: the step is many "
+                                                "small ops, and on a loaded machine a second thread stalls it).")] = 1
+           ) -> None:
     """Steps/s forward and forward+backward, peak memory and phase shares of the CrowdMPM step."""
     run_engine(quick=quick, json_path=json_path, device=device, threads=threads)
 

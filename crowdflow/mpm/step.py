@@ -75,14 +75,12 @@ def p2g_with_forces(st: Stencil, state: ParticleState, mass: torch.Tensor, force
         nodes = torch.bmm(st.basis.transpose(1, 2), q)
         sums = mass.new_zeros((st.n_cells, 3)).index_add(0, idx, nodes.reshape(n * 9, 3))
         return sums[:, 0], sums[:, 1:]
-    # large N, one component at a time: node (j, i) gets w_ji (p + A_1 oy_j + A_0 ox_i)
+    # large N, one component at a time on contiguous [N, 9]: node i gets w_i (p + A (x_i - x_p))
     w = st.weight
     grid_mass = mass.new_zeros(st.n_cells).index_add(0, idx, (w * mass.unsqueeze(-1)).reshape(-1))
     comps = []
     for a in range(2):
-        along_y = torch.addcmul(momentum[:, a:a + 1], affine[:, a, 1:2], st.oy)  # [N, 3(j)]
-        along_x = affine[:, a, 0:1] * st.ox  # [N, 3(i)]
-        node = (along_y.unsqueeze(-1) + along_x.unsqueeze(-2)).reshape(n, 9)
+        node = torch.addcmul(torch.addcmul(momentum[:, a:a + 1], affine[:, a, 0:1], st.ofx), affine[:, a, 1:2], st.ofy)
         comps.append(mass.new_zeros(st.n_cells).index_add(0, idx, (w * node).reshape(-1)))
     return grid_mass, torch.stack(comps, -1)
 

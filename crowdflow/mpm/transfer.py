@@ -66,6 +66,8 @@ class Stencil:
         n_cells: number of grid nodes.
         basis: [N, 3, 9] rows w, w ox, w oy (the APIC moments) for small N (`SMALL_N`), else None:
             P2G and G2P are then one batched matrix product each.
+        ofx, ofy: [N, 9] contiguous x_i - x_p per node for large N (else None): torch's CPU kernels on
+            [N, 3, 1] x [N, 1, 3] broadcasts are 2x slower than on two contiguous [N, 9] tensors.
     """
 
     index: torch.Tensor
@@ -74,6 +76,8 @@ class Stencil:
     oy: torch.Tensor
     n_cells: int
     basis: torch.Tensor | None = None
+    ofx: torch.Tensor | None = None
+    ofy: torch.Tensor | None = None
 
     @property
     def offset(self) -> torch.Tensor:
@@ -124,7 +128,7 @@ def stencil(positions: torch.Tensor, grid: GridSpec, tile: torch.Tensor | None =
         index = index + (tile * grid.n_cells).unsqueeze(-1)
     wx, wy = w[:, 0], w[:, 1]
     ox, oy = o[:, 0], o[:, 1]
-    basis = None
+    basis = ofx = ofy = None
     if n < SMALL_N:  # rows (w, w ox, w oy) = (wy, wy, wy oy)_j (wx, wx ox, wx)_i
         wo = w * o
         ry = torch.stack((wy, wy, wo[:, 1]), 1)  # [N, 3, 3(j)]
@@ -133,7 +137,10 @@ def stencil(positions: torch.Tensor, grid: GridSpec, tile: torch.Tensor | None =
         weight = basis[:, 0]
     else:
         weight = (wy.unsqueeze(-1) * wx.unsqueeze(-2)).reshape(n, 9)
-    return Stencil(index=index, weight=weight, ox=ox, oy=oy, n_cells=grid.n_cells * tiles, basis=basis)
+        ofx = ox.unsqueeze(-2).expand(n, 3, 3).reshape(n, 9)
+        ofy = oy.unsqueeze(-1).expand(n, 3, 3).reshape(n, 9)
+    return Stencil(index=index, weight=weight, ox=ox, oy=oy, n_cells=grid.n_cells * tiles, basis=basis,
+                   ofx=ofx, ofy=ofy)
 
 
 def p2g(st: Stencil, values: torch.Tensor) -> torch.Tensor:
@@ -186,14 +193,13 @@ def g2p_affine(st: Stencil, grid_velocity: torch.Tensor, dx: float) -> tuple[tor
     if st.basis is not None:  # small N: [N, 3, 9] @ [N, 9, 2] gives sum w v, sum w ox v, sum w oy v
         moments = torch.bmm(st.basis, grid_velocity.index_select(0, idx).reshape(n, 9, 2))
         return moments[:, 0], s * moments[:, 1:].transpose(1, 2)
-    # large N: one component at a time on contiguous [N, 9]; ox depends on the column only and oy
-    # on the row only, so the moments are sums of the 3 x 3 block's column and row sums
+    # large N: one component at a time on contiguous [N, 9] tensors (much faster on CPU than [N, 9, 2]
+    # with reductions over the middle axis, or [N, 3, 3] with reductions over either)
     v, rows = [], []
     for a in range(2):
-        wv = (st.weight * grid_velocity[:, a].index_select(0, idx).reshape(n, 9)).reshape(n, 3, 3)
-        col, row = wv.sum(-2), wv.sum(-1)  # [N, 3(i)], [N, 3(j)]
-        v.append(row.sum(-1))
-        rows.append(torch.stack(((col * st.ox).sum(-1), (row * st.oy).sum(-1)), -1))
+        wv = st.weight * grid_velocity[:, a].index_select(0, idx).reshape(n, 9)
+        v.append(wv.sum(-1))
+        rows.append(torch.stack(((wv * st.ofx).sum(-1), (wv * st.ofy).sum(-1)), -1))
     return torch.stack(v, -1), s * torch.stack(rows, -2)
 
 
