@@ -103,9 +103,15 @@ def wall_projection(x: torch.Tensor, v: torch.Tensor, scene: Scene, margin: floa
 def leaving(x: torch.Tensor, scene: Scene) -> torch.Tensor:
     """[N] bool: outside the grid or in an exit cell."""
     g: GridSpec = scene.grid
-    c = torch.floor((x - x.new_tensor([g.x0, g.y0])) / g.dx)  # [N, 2] cell (column, row)
-    outside = ((c < 0) | (c >= c.new_tensor([g.nx, g.ny]))).any(-1)
+
+    def make():
+        def t(vals):
+            return torch.tensor(vals, dtype=x.dtype, device=x.device)
+        return t([g.x0, g.y0]), t([float(g.nx), float(g.ny)]), t([g.nx - 1.0, g.ny - 1.0]), t([1.0, float(g.nx)])
+    origin, size, last, row = once_per(scene, f"leaving {x.dtype} {x.device}", make)
+    c = torch.floor((x - origin) / g.dx)  # [N, 2] cell (column, row)
+    outside = ((c < 0) | (c >= size)).any(-1)
     if not scene.exits:
         return outside
-    cl = torch.minimum(c.clamp_min(0), c.new_tensor([g.nx - 1, g.ny - 1])).long()
-    return outside | scene.exit_cell.index_select(0, cl[:, 1] * g.nx + cl[:, 0])
+    cl = torch.minimum(c.clamp_min(0), last)
+    return outside | scene.exit_cell.index_select(0, (cl * row).sum(-1).long())

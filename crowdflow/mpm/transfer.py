@@ -99,6 +99,18 @@ def _knots(like: torch.Tensor) -> tuple[torch.Tensor, ...]:
 
 
 _KNOT_CACHE: dict = {}
+_ORIGINS: dict = {}
+
+
+def _origin(grid: GridSpec, like: torch.Tensor) -> torch.Tensor:
+    """[2] the grid's origin plus one cell (x0 + dx, y0 + dx) as a tensor like `like` (made once per grid)."""
+    key = (grid.x0, grid.y0, grid.dx, like.dtype, like.device)
+    out = _ORIGINS.get(key)
+    if out is None:
+        if len(_ORIGINS) > 256:  # many grids (tests): keep the table small
+            _ORIGINS.clear()
+        out = _ORIGINS[key] = torch.tensor([grid.x0 + grid.dx, grid.y0 + grid.dx], dtype=like.dtype, device=like.device)
+    return out
 
 
 def stencil(positions: torch.Tensor, grid: GridSpec, tile: torch.Tensor | None = None, tiles: int = 1) -> Stencil:
@@ -114,7 +126,7 @@ def stencil(positions: torch.Tensor, grid: GridSpec, tile: torch.Tensor | None =
     # both axes at once ([N, 2] -> [N, 2, 3]), each B-spline piece as a (frac - knot)^2 + b: few launches
     knots, a, b, nodes, k3 = _knots(positions)
     n = positions.shape[0]
-    g = (positions - positions.new_tensor([grid.x0 + grid.dx, grid.y0 + grid.dx])) / grid.dx
+    g = (positions - _origin(grid, positions)) / grid.dx
     base = torch.floor(g)
     r = (g - base).unsqueeze(-1)  # [N, 2, 1] in [0, 1)
     t = r - knots
