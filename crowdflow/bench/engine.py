@@ -277,6 +277,87 @@ def run_engine_bench(*, quick: bool = False, sizes=None, per_cell=None, devices=
     return results
 
 
+RESEARCH_STEP_MS = 15.2  # the research code's full learned step at N = 75 (issue 15's reference)
+
+
+@dataclass
+class LearnedStepResult:
+    """A full learned step (the variant's networks, then the engine step with its grid forces) at N.
+
+    Attributes:
+        ms: CPU ms per step (median of blocks); floor_ms: the bare APIC step's, blocks interleaved;
+        ratio: ms / floor_ms; vs_research: RESEARCH_STEP_MS / ms (> 1: faster);
+        shares: CPU share of the material networks (NN_eps, NN_k), each grid force and the engine.
+    """
+
+    variant: str
+    n: int
+    ms: float
+    floor_ms: float
+    ratio: float
+    vs_research: float
+    shares: dict[str, float] = field(default_factory=dict)
+
+
+def measure_learned(n: int = 75, *, variant: str = "full", blocks: int = 7, steps: int = 20) -> LearnedStepResult:
+    """A full learned step of an untrained `variant` (the cost does not depend on the weights) in
+    the benchmark room at 1 person per cell: model.material, then step_full with the variant's grid
+    forces (alignment, the CVAE's prior sample), every step (no holding of eps and k over substeps)."""
+    import torch
+
+    from crowdflow.bench.floor import floor_case
+    from crowdflow.learn.model import CrowdMPM, DataScales
+    from crowdflow.learn.variants import load_variant
+    from crowdflow.mpm.step import step_full
+    from crowdflow.mpm.testing import RADIUS, bench_case
+
+    state, scene, _ = bench_case(n, per_cell=1.0)
+    model = CrowdMPM(load_variant(variant), DataScales(radius=RADIUS, velocity_scale=0.5, space_units="m",
+                                                       frame_dt=0.04)).eval()
+    spent: dict[str, float] = defaultdict(float)
+
+    def timed(name, fn):
+        def run(*args):
+            t0 = time.process_time()
+            try:
+                return fn(*args)
+            finally:
+                spent[name] += time.process_time() - t0
+        return run
+    names = (["alignment"] if model.alpha_net is not None else []) + (["residual"] if model.cvae is not None else [])
+    forces = [timed(nm, f) for nm, f in zip(names, model.grid_forces(residual=True,
+                                                                      generator=torch.Generator().manual_seed(0)))]
+    material = timed("networks", model.material)
+
+    def one(s):
+        t0 = time.process_time()
+        s, _ = step_full(s, scene, material(s), 0.01, grid_force=forces or None)
+        spent["total"] += time.process_time() - t0
+        return s
+    step, fx, fv, fC = floor_case(n)
+    eng, flo = [], []
+    with torch.no_grad():
+        s = state
+        for _ in range(3):
+            s = one(s)
+        spent.clear()
+        for _ in range(blocks):
+            t0 = time.process_time()
+            for _ in range(steps):
+                s = one(s)
+            eng.append((time.process_time() - t0) / steps)
+            t0 = time.process_time()
+            for _ in range(steps):
+                step(fx, fv, fC)
+            flo.append((time.process_time() - t0) / steps)
+    ms, floor_ms = 1e3 * statistics.median(eng), 1e3 * statistics.median(flo)
+    total = spent.pop("total")
+    shares = {k: round(v / total, 3) for k, v in spent.items()}
+    shares["engine"] = round(1.0 - sum(shares.values()), 3)
+    return LearnedStepResult(variant=variant, n=n, ms=round(ms, 3), floor_ms=round(floor_ms, 4),
+                             ratio=round(ms / floor_ms, 2), vs_research=round(RESEARCH_STEP_MS / ms, 2), shares=shares)
+
+
 def bench_rows(*, quick: bool, report=None) -> list[dict]:
     """The engine's rows for `crowdflow bench`'s report (crowdflow.bench.aggregate): speed rows (cost =
     ms per forward step, no error: None; the ratio to the bare APIC step rides along), then the step
@@ -295,6 +376,23 @@ def bench_rows(*, quick: bool, report=None) -> list[dict]:
                      "steps_per_s": r.steps_per_s, "ms_fwd_bwd": r.ms_fwd_bwd, "peak_mib": r.peak_mib,
                      "shares": r.shares, "floor_ms": r.floor_ms, "floor_ratio": r.floor_ratio,
                      "floor_cpu_ratio": r.floor_cpu_ratio})
+    import torch
+
+    with_threads = torch.get_num_threads()
+    torch.set_num_threads(THREADS)
+    try:
+        learned = measure_learned(blocks=3 if quick else 7)
+    finally:
+        torch.set_num_threads(with_threads)
+    say(f"{'bench':<9}engine learned step ({learned.variant}, N={learned.n}): {learned.ms:.2f} ms CPU, "
+        f"{learned.ratio:.1f}x the APIC floor, {learned.vs_research:.2f}x faster than the research code's "
+        f"{RESEARCH_STEP_MS} ms")
+    rows.append({"group": "engine", "scene": "room 1/cell", "name": f"learned {learned.variant} N={learned.n}",
+                 "config": {"n": learned.n, "variant": learned.variant, "threads": THREADS,
+                            "terms": "networks + stress+repulsion+goal+walls + grid forces"},
+                 "cost": learned.ms, "cost_unit": "ms/step", "error": None, "error_unit": "-",
+                 "floor_ms": learned.floor_ms, "floor_ratio": learned.ratio, "vs_research": learned.vs_research,
+                 "shares": learned.shares})
     from crowdflow.bench.engine_error import error_rows
 
     return rows + error_rows(quick=quick, report=say)
