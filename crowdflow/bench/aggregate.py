@@ -118,8 +118,12 @@ def plot_bench(report: dict[str, Any], path: Path) -> None:
 
     panels = sorted({(r["group"], r["scene"]) for r in report["rows"]})
     n = max(1, len(panels))
-    fig, axes = plt.subplots(1, n, figsize=(4.4 * n, 3.8), squeeze=False)
-    for ax, (g, s) in zip(axes[0], panels):
+    cols = min(n, 4)  # wrapped into rows of four: the full bench has a dozen panels
+    rows_ = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows_, cols, figsize=(4.4 * cols, 3.8 * rows_), squeeze=False)
+    for ax in axes.flat[n:]:
+        ax.axis("off")
+    for ax, (g, s) in zip(axes.flat, panels):
         rs = [r for r in report["rows"] if (r["group"], r["scene"]) == (g, s) and r["cost"] and r["error"] is not None
               and r["cost"] > 0 and r["error"] > 0]
         for r in rs:
@@ -144,7 +148,7 @@ def plot_bench(report: dict[str, Any], path: Path) -> None:
         ax.set_title(f"{g} on {s}", fontsize=9)
         ax.grid(alpha=0.3, which="both")
     if not panels:
-        axes[0][0].text(0.5, 0.5, "no rows", ha="center")
+        axes.flat[0].text(0.5, 0.5, "no rows", ha="center")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -94,11 +94,16 @@ def quick_baselines():
             SimVP(SimVPConfig(channels=8, hidden=32, epochs=4, max_seconds=4.0))]
 
 
-def full_baselines():
-    from crowdflow.evaluate.baselines import ConstantAcceleration, Fluid, MeanField, Persistence
-    from crowdflow.evaluate.simvp import SimVP
+BENCH_SIMVP_S = 300.0  # the full bench's SimVP fit at most this long: at load 8-10 its 40 epochs took 628 s of 2012
 
-    return [Persistence(), ConstantAcceleration(), MeanField(), Fluid(radius=0.2), SimVP()]
+
+def full_baselines():
+    """The baselines as eval fits them, SimVP's fit bounded to `BENCH_SIMVP_S` (its fit_s is in its row)."""
+    from crowdflow.evaluate.baselines import ConstantAcceleration, Fluid, MeanField, Persistence
+    from crowdflow.evaluate.simvp import SimVP, SimVPConfig
+
+    return [Persistence(), ConstantAcceleration(), MeanField(), Fluid(radius=0.2),
+            SimVP(SimVPConfig(max_seconds=BENCH_SIMVP_S))]
 
 
 def _models_on(fields: xr.Dataset, paths: tuple[Path, ...]) -> list:
