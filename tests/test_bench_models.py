@@ -49,3 +49,22 @@ def test_bench_group_lists_models_and_extract():
     res = runner.invoke(app, ["bench", "--help"])
     assert res.exit_code == 0
     assert "models" in res.output and "extract" in res.output and "engine" in res.output
+
+
+def test_trained_variants_get_rows_named_by_variant(tmp_path, monkeypatch):
+    """The full bench's variant rows: each ladder variant trained (here: two, one epoch) and scored."""
+    from crowdflow.bench import models as bm
+    from crowdflow.evaluate import select
+    from crowdflow.evaluate.baselines import Persistence
+
+    monkeypatch.setattr(select, "LADDER", ("fluid", "crowd"))
+    monkeypatch.setattr(bm, "VARIANT_TRAIN_S", 1.0)
+    monkeypatch.setattr(bm, "VARIANT_EPOCHS", 1)
+    monkeypatch.setattr(bm, "quick_baselines", lambda: [Persistence()])
+    rows = bm.bench_scene("demo", bm.ModelBenchOptions(quick=True, variants=True, variant_dir=tmp_path))
+    got = {r["name"]: r for r in rows}
+    assert {"persistence", "CrowdMPM fluid", "CrowdMPM crowd"} <= set(got)
+    assert sorted(p.name for p in tmp_path.glob("*.pt")) == ["demo-crowd.pt", "demo-fluid.pt"]
+    for name in ("CrowdMPM fluid", "CrowdMPM crowd"):
+        assert got[name]["cost"] > 0 and got[name]["error"] > 0 and got[name]["fit_s"] > 0
+        assert got[name]["config"]["trials"] <= bm.VARIANT_TRIALS
