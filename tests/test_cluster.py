@@ -108,7 +108,7 @@ def test_cli_workers_runs_a_local_cluster(tmp_path):
                           "--cache-dir", str(tmp_path / "c")], capture_output=True, text=True,
                          cwd=tmp_path, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert "/status" in out.stdout and "2 task(s)" in out.stdout
+    assert "/status" in out.stdout and "2 stage(s), 2 segment task(s)" in out.stdout
     assert len(Store(tmp_path / "c").entries()) == 2
 
 

@@ -87,6 +87,29 @@ class StageContext:
 
 
 @dataclass(frozen=True)
+class Segmented:
+    """A stage's work as independent segments and a join: the tasks of a distributed runner
+    (crowdflow.cache.segmented). `fn` stays the one-process way to the same outputs.
+
+    Attributes:
+        open: ctx -> how many segment tasks; checks the inputs and the disk space and leaves in
+            ctx.work_dir what every segment shares (the plan, extract's crowd mask). Runs under the
+            key's lock.
+        segment: (ctx, i, last) -> a picklable record of segment i (None: the input has no such
+            segment), its file finished in ctx.work_dir with the atomic protocol (a temporary
+            name, one os.replace); a segment already finished there is kept, not recomputed.
+            `last`: the last task, which goes on to the input's end (a container's frame count
+            may be short). Runs under the segment's lock, not the key's.
+        join: (ctx, records by index) -> the manifest's meta; writes the outputs into ctx.out_dir
+            from the finished segments. Runs under the key's lock.
+    """
+
+    open: Callable[[StageContext], int]
+    segment: Callable[[StageContext, int, bool], Any]
+    join: Callable[[StageContext, list], Mapping[str, Any]]
+
+
+@dataclass(frozen=True)
 class Stage:
     """A cached stage.
 
@@ -96,6 +119,7 @@ class Stage:
         fn: the pure function `fn(ctx: StageContext) -> dict | None` (extra manifest fields).
         outputs: the files fn writes into ctx.out_dir; the first is the primary artifact.
         ignore: parameters that do not change the result (device, workers, verbosity).
+        segments: the same work as segment tasks and a join (extract, grid), for a cluster.
     """
 
     name: str
@@ -103,6 +127,7 @@ class Stage:
     fn: Callable[[StageContext], Mapping[str, Any] | None]
     outputs: tuple[str, ...]
     ignore: tuple[str, ...] = ()
+    segments: Segmented | None = None
 
     @property
     def primary(self) -> str:
@@ -350,32 +375,57 @@ def run_stage(
                 if missing:
                     raise RuntimeError(f"stage {stage.name} did not write {', '.join(missing)}")
                 seconds = time.perf_counter() - t0
-                manifest = {
-                    "stage": stage.name, "version": stage.version, "key": key, "label": label,
-                    "primary": stage.primary,
-                    "params": {k: v for k, v in params.items() if k not in stage.ignore},
-                    "ignored_params": {k: v for k, v in params.items() if k in stage.ignore},
-                    "inputs": described, "versions": _versions(), "duration_s": round(seconds, 3),
-                    "meta": dict(meta),
-                }
-                manifest = json.loads(canonical_json(manifest))
+                manifest = make_manifest(stage, key, label=label, params=params, described=described,
+                                         seconds=seconds, meta=meta)
                 entry = store.commit(tmp, stage.name, key, manifest)
                 shutil.rmtree(work, ignore_errors=True)
             except BaseException as exc:
-                full = not isinstance(exc, CrowdflowError) and isinstance(exc, Exception) and disk_full(tmp)
-                shutil.rmtree(tmp, ignore_errors=True)
-                # a bad input fails again, so its partial work is no use (unless it says a rerun goes on
-                # from it); else only finished segments are kept
-                dropped = isinstance(exc, CrowdflowError) and not exc.keep_work
-                if full or dropped or not any(work.glob(WORK_KEEP)):
-                    shutil.rmtree(work, ignore_errors=True)
-                if full:  # libraries (netCDF4, torch) often lose the errno of a full disk
-                    raise BadInput(f"{stage.name}: no space left on device writing into the cache {store.root}",
-                                   "free space or choose another --cache-dir") from exc
+                failed(exc, stage.name, tmp=tmp, work=work, store=store)
                 raise
             result = StageResult(entry=entry, cached=False, seconds=seconds)
             say(f"{stage.name:<9}[cyan]computed[/]  {seconds:.1f} s  {entry.short}  {label}".rstrip())
     return result
+
+
+def make_manifest(stage: Stage, key: str, *, label: str, params: Mapping[str, Any], described: Mapping[str, Any],
+                  seconds: float, meta: Mapping[str, Any]) -> dict:
+    """The manifest of a computed entry (`Store.commit` adds its outputs and time)."""
+    manifest = {
+        "stage": stage.name, "version": stage.version, "key": key, "label": label,
+        "primary": stage.primary,
+        "params": {k: v for k, v in params.items() if k not in stage.ignore},
+        "ignored_params": {k: v for k, v in params.items() if k in stage.ignore},
+        "inputs": described, "versions": _versions(), "duration_s": round(seconds, 3),
+        "meta": dict(meta),
+    }
+    return json.loads(canonical_json(manifest))
+
+
+def failed(exc: BaseException, stage: str, *, tmp: Path | None, work: Path, store: Store) -> None:
+    """Clean up after a stage's computation raised: its temporary folder goes (None: none yet), and
+    its work folder too unless it holds finished segments a rerun goes on from; raises BadInput for
+    a full disk."""
+    full = not isinstance(exc, CrowdflowError) and isinstance(exc, Exception) and disk_full(tmp or work)
+    if tmp is not None:
+        shutil.rmtree(tmp, ignore_errors=True)
+    # a bad input fails again, so its partial work is no use (unless it says a rerun goes on
+    # from it); else only finished segments are kept
+    dropped = isinstance(exc, CrowdflowError) and not exc.keep_work
+    if full or dropped or not any(work.glob(WORK_KEEP)):
+        shutil.rmtree(work, ignore_errors=True)
+    if full:  # libraries (netCDF4, torch) often lose the errno of a full disk
+        raise BadInput(f"{stage}: no space left on device writing into the cache {store.root}",
+                       "free space or choose another --cache-dir") from exc
+
+
+def input_keys(inputs: Mapping[str, InputValue]) -> tuple[dict, dict]:
+    """(input name -> content hash or cache key, input name -> its description for the manifest)."""
+    return _input_keys(inputs)
+
+
+def resolve(value: InputValue) -> Any:
+    """An input as a stage function gets it: a Path for a file, an Entry for an artifact."""
+    return _resolve(value)
 
 
 def find_entry(stage: Stage, *, inputs: Mapping[str, InputValue], params: Mapping[str, Any],

@@ -163,34 +163,15 @@ class Store:
     def lock(self, stage: str, key: str) -> Iterator[None]:
         """An exclusive lock on one key, across processes (flock on `<key>.lock`, removed on release)."""
         path = self.entry_path(stage, key)
-        lock_path = path.parent / f"{key}.lock"
-        while True:
+        with locked(path.parent / f"{key}.lock"):
             try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                fh = open(lock_path, "a+")
-            except FileNotFoundError:
-                continue  # another process removed the empty folder between the two calls
-            except OSError as exc:
-                raise BadInput(f"cannot create the cache folder {path.parent} ({exc.strerror})",
-                               "pass a writable --cache-dir or set CROWDFLOW_CACHE") from exc
-            fcntl.flock(fh, fcntl.LOCK_EX)
-            try:
-                same = os.fstat(fh.fileno()).st_ino == os.stat(lock_path).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
-            fh.close()  # the holder removed this file on release: lock the fresh one
-        try:
-            self.sweep_stage_temporaries(stage)
-            yield
-        finally:
-            with contextlib.suppress(OSError):
-                os.unlink(lock_path)
-            with contextlib.suppress(OSError):
-                path.parent.rmdir()  # only where empty: a failed run leaves no folder either
-            fcntl.flock(fh, fcntl.LOCK_UN)
-            fh.close()
+                self.sweep_stage_temporaries(stage)
+                yield
+            finally:
+                with contextlib.suppress(OSError):
+                    os.unlink(path.parent / f"{key}.lock")
+                with contextlib.suppress(OSError):
+                    path.parent.rmdir()  # only where empty: a failed run leaves no folder either
 
     def work_path(self, stage: str, key: str) -> Path:
         """`<key>.work/` beside the entry: a stage's partial results that outlive a killed run
@@ -286,6 +267,39 @@ class Store:
         if target.exists():
             shutil.rmtree(target)
         return n
+
+
+@contextlib.contextmanager
+def locked(lock_path: Path) -> Iterator[None]:
+    """An exclusive flock on `lock_path` across processes (its folder created); the file is removed on
+    release, under the lock, so a waiter that opened the removed file retries on a fresh one.
+
+    A caller that removes the folder too does so inside the block (Store.lock)."""
+    lock_path = Path(lock_path)
+    while True:
+        try:
+            lock_path.parent.mkdir(parents=True, exist_ok=True)
+            fh = open(lock_path, "a+")
+        except FileNotFoundError:
+            continue  # another process removed the empty folder between the two calls
+        except OSError as exc:
+            raise BadInput(f"cannot create the cache folder {lock_path.parent} ({exc.strerror})",
+                           "pass a writable --cache-dir or set CROWDFLOW_CACHE") from exc
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            same = os.fstat(fh.fileno()).st_ino == os.stat(lock_path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        fh.close()  # the holder removed this file on release: lock the fresh one
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(lock_path)
+        fcntl.flock(fh, fcntl.LOCK_UN)
+        fh.close()
 
 
 def _abandoned(path: Path) -> bool:

@@ -1,5 +1,8 @@
 """Pipelines as tasks: one per stage of each pipeline, each naming the earlier tasks it reads.
 
+A segmented stage's task (extract, grid) becomes, on the cluster, an open task, a task per
+segment and a join (crowdflow.cluster.submit): how many segments is known only once its input is.
+
 A task's upstream artifacts are chosen as `run_pipeline` chooses them (`resolve_inputs` with the
 pipeline's earlier stages), so a stage runs on the cluster with the same inputs as on one machine.
 A task's id is a hash of its recipe (stage, parameters, inputs, upstream ids): the same stage of
@@ -38,6 +41,11 @@ class Task:
     params: Any
     deps: dict[str, str]
     pipeline: str
+
+    @property
+    def segmented(self) -> bool:
+        """Computed as segment tasks and a join (extract, grid), not as one task."""
+        return spec(self.stage).stage.segments is not None
 
 
 @dataclass(frozen=True)

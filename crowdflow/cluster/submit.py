@@ -2,9 +2,9 @@
 
 `run_on_cluster` connects to a scheduler (`--scheduler ADDRESS`) or starts a LocalCluster of N
 single-threaded worker processes on this machine (`--workers N`), prints the dashboard link,
-submits one task per stage of every pipeline (its upstream tasks as dask futures, so a stage
-starts once its inputs are in the cache), and shows a progress bar of the tasks done across the
-cluster. Faults: a task that raises is retried `retries` times; a task whose worker dies is
+submits each stage of every pipeline once the entries it reads are in the cache: a plain stage
+as one task, a segmented one (extract, grid) as an open task, one task per segment (so one long
+video spreads over the workers) and a join; a bar counts the segments done across the cluster. Faults: a task that raises is retried `retries` times; a task whose worker dies is
 rescheduled on another worker by the scheduler (up to `distributed.scheduler.allowed-failures`);
 what a dead worker left is only a temporary folder. A lost scheduler is one line: the entries
 finished so far are in the cache, and the same command run again finds them.
@@ -20,7 +20,8 @@ from pathlib import Path
 
 from crowdflow.cache import StageResult, Store
 from crowdflow.cluster.plan import Task, plan
-from crowdflow.cluster.task import Done, compute_entry
+from crowdflow.cache.segmented import Opened
+from crowdflow.cluster.task import Done, compute_entry, join_task, open_stage, segment_task
 from crowdflow.errors import BadInput, CrowdflowError, from_unexpected
 from crowdflow.stages import spec
 
@@ -86,20 +87,87 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def submit(client, tasks: list[Task], root: Path, *, force: bool, retries: int = RETRIES) -> dict[str, object]:
-    """One future per task, each given its upstream tasks' futures (dask passes their Done)."""
-    futures: dict[str, object] = {}
-    for t in tasks:
-        deps = {name: futures[tid] for name, tid in t.deps.items()}
-        futures[t.id] = client.submit(compute_entry, t.stage, t.inputs, t.params, str(root), force, deps,
-                                      key=t.id, retries=retries)
-    return futures
+def segment_key(opened: Opened, i: int) -> str:
+    """The dask key of segment i of an entry: by its cache key, so two clients (two pipelines, two
+    paths to one video) on one scheduler share the task."""
+    return f"{opened.stage}-{opened.key[:16]}-segment-{i:06d}" + ("-force" if opened.force else "")
+
+
+class Driver:
+    """Submits each task once the entries it reads are done: a plain stage as one task, a segmented
+    stage as an open task, then (its segment count known) one task per segment and a join.
+
+    The bar counts segments across the cluster (a stage run as one task, or found in the cache,
+    counts one); its total grows as open tasks say how many segments there are.
+    """
+
+    def __init__(self, client, tasks: list[Task], root: Path, *, force: bool, retries: int, bar, job) -> None:
+        from distributed import as_completed
+
+        self.client, self.root, self.force, self.retries = client, str(root), force, retries
+        self.bar, self.job = bar, job
+        self.waiting = list(tasks)
+        self.done: dict[str, Done] = {}
+        self.role: dict[str, tuple[str, Task]] = {}  # dask key -> (what, task)
+        self.futures: list = []  # held, so the scheduler keeps every result until the run ends
+        self.ac = as_completed()
+
+    def _submit(self, what: str, t: Task, fn, *args, key: str):
+        fut = self.client.submit(fn, *args, key=key, retries=self.retries, pure=False)
+        self.role[fut.key] = (what, t)
+        self.futures.append(fut)
+        self.ac.add(fut)
+        return fut
+
+    def submit_ready(self) -> None:
+        """Submit every waiting task whose upstream entries are done."""
+        for t in list(self.waiting):
+            if not all(tid in self.done for tid in t.deps.values()):
+                continue
+            deps = {name: self.done[tid] for name, tid in t.deps.items()}
+            fn = open_stage if t.segmented else compute_entry
+            self._submit("open" if t.segmented else "entry", t, fn, t.stage, t.inputs, t.params, self.root,
+                         self.force, deps, key=f"{t.id}-open" if t.segmented else t.id)
+            self.waiting.remove(t)
+
+    def handle(self, fut) -> None:
+        """One finished future: its stage done, or its segments and join submitted."""
+        what, t = self.role[fut.key]
+        result = fut.result()
+        if what == "segment":
+            self.bar.advance(self.job)
+            return
+        if what == "open" and isinstance(result, Opened):
+            n = result.count
+            self.bar.update(self.job, total=self.bar.tasks[0].total + n - 1)
+            parts = [self._submit("segment", t, segment_task, t.stage, result, i, i == n - 1,
+                                  key=segment_key(result, i)) for i in range(n)]
+            self._submit("join", t, join_task, t.stage, result, *parts, key=f"{t.id}-join")
+            return
+        self.done[t.id] = result
+        for line in result.lines:
+            self.bar.console.print(f"{line}  [dim]({result.worker})[/]")
+        if what != "join":
+            self.bar.advance(self.job)
+        self.submit_ready()
+
+    def run(self) -> dict[str, Done]:
+        self.submit_ready()
+        for fut in self.ac:
+            if fut.status == "error":
+                exc = fut.exception()
+                self.client.cancel(self.futures)
+                raise _failed(exc, self.role[fut.key][1])
+            if fut.status == "cancelled":
+                raise ClusterLost("cancelled")
+            self.handle(fut)
+        return self.done
 
 
 def _lost(client, scheduler: str, n_done: int, n_all: int) -> ClusterLost:
     where = scheduler or "the local cluster"
-    return ClusterLost(f"lost the dask scheduler at {where} after {n_done} of {n_all} task(s); "
-                       "the finished entries are in the cache",
+    return ClusterLost(f"lost the dask scheduler at {where} after {n_done} of {n_all} stage(s); "
+                       "the finished entries and segments are in the cache",
                        "rerun the same command: it picks up from the cache")
 
 
@@ -112,38 +180,25 @@ def _failed(exc: BaseException, task: Task) -> CrowdflowError:
     return from_unexpected(exc, task.stage)
 
 
-def gather(client, tasks: list[Task], futures: dict[str, object], *, scheduler: str | None,
-           report: Callable[[str], None]) -> dict[str, Done]:
-    """Wait for every task, printing each one's status lines as it ends, under a bar of tasks done."""
-    from distributed import as_completed
-
+def gather(client, tasks: list[Task], root: Path, *, force: bool, retries: int = RETRIES,
+           scheduler: str | None) -> dict[str, Done]:
+    """Run every task on the cluster, printing each stage's status lines as it ends, under a bar of
+    segments done across the cluster."""
     from crowdflow.ui import progress
 
-    by_id = {t.id: t for t in tasks}
-    done: dict[str, Done] = {}
-    with progress("tasks") as bar:
+    with progress("segments") as bar:
         job = bar.add_task("cluster", total=len(tasks))
+        driver = Driver(client, tasks, root, force=force, retries=retries, bar=bar, job=job)
         try:
-            for fut in as_completed(list(futures.values())):
-                t = by_id[fut.key]
-                if fut.status == "error":
-                    exc = fut.exception()
-                    client.cancel(list(futures.values()))
-                    raise _failed(exc, t)
-                if fut.status == "cancelled":
-                    raise _lost(client, scheduler, len(done), len(tasks))
-                result: Done = fut.result()
-                done[t.id] = result
-                for line in result.lines:
-                    bar.console.print(f"{line}  [dim]({result.worker})[/]")
-                bar.advance(job)
+            return driver.run()
+        except ClusterLost:
+            raise _lost(client, scheduler, len(driver.done), len(tasks)) from None
         except CrowdflowError:
             raise
         except Exception as exc:  # noqa: BLE001 - comm errors, cancelled futures: the scheduler is gone
             if client.status in ("running", "connecting") and not _is_comm_error(exc):
                 raise
-            raise _lost(client, scheduler, len(done), len(tasks)) from None
-    return done
+            raise _lost(client, scheduler, len(driver.done), len(tasks)) from None
 
 
 def _is_comm_error(exc: BaseException) -> bool:
@@ -169,8 +224,7 @@ def run_on_cluster(pipelines: list[Path | str], *, store: Store, scheduler: str 
         n = len(client.scheduler_info().get("workers", {}))
         report(f"cluster  {client.dashboard_link}  ({n} worker(s); cache {root})")
         t1 = time.perf_counter()
-        futures = submit(client, tasks, root, force=force, retries=retries)
-        done = gather(client, tasks, futures, scheduler=scheduler, report=report)
+        done = gather(client, tasks, root, force=force, retries=retries, scheduler=scheduler)
         t2 = time.perf_counter()
     _summary(tasks, done, Store(root), seconds=t2 - t1, started=t1 - t0, report=report)
     return done
@@ -191,5 +245,6 @@ def _summary(tasks: list[Task], done: dict[str, Done], store: Store, *, seconds:
         n_cached = sum(done[t.id].cached for t in ts)
         report(f"[bold]pipeline[/] {name}: {len(ts)} stage(s), {n_cached} cached, {len(ts) - n_cached} computed")
     busy = sum(d.seconds for d in done.values())
-    report(f"[bold]cluster[/]  {len(tasks)} task(s) in {seconds:.1f} s ({busy:.1f} s of stage time; "
-           f"{started:.1f} s to start or reach the cluster)")
+    segments = sum(len(d.segment_workers) for d in done.values())
+    report(f"[bold]cluster[/]  {len(tasks)} stage(s), {segments} segment task(s) in {seconds:.1f} s "
+           f"({busy:.1f} s of stage time; {started:.1f} s to start or reach the cluster)")

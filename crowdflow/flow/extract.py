@@ -33,8 +33,9 @@ from crowdflow.durations import optional_duration, parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.flow.mask import MASK_METHODS, SAMPLED_MASKS, choose_mask
 from crowdflow.flow.methods import FlowMethod
-from crowdflow.flow.segments import (ATTR_SEGMENT, ATTR_SEGMENT_PAIRS, SegmentPlan, check_space, expected_bytes,
-                                     load_mask, open_work, save_mask, segment_path, temporary_path)
+from crowdflow.flow.segments import (ATTR_SEGMENT, ATTR_SEGMENT_PAIRS, SEGMENT_PREFIX, SegmentPlan, check_space,
+                                     expected_bytes, load_mask, open_work, save_mask, segment_ok, segment_path,
+                                     temporary_path)
 from crowdflow.flow.video import (Frame, FrameStream, SeekIndex, VideoInfo, first_frame_at, probe, sample_frames,
                                   seek_index)
 from crowdflow.io import names as N
@@ -294,7 +295,13 @@ def compute_segment(video: Path, p: ExtractParams, i: int, out: Path, *, source_
 
 
 def _check_stream(video: Path, info: VideoInfo, p: ExtractParams, stream: PairStream) -> None:
-    n_frames = stream.n_frames
+    _check_window(video, info, p, n_frames=stream.n_frames, n_read=stream.frames.n_read)
+
+
+def _check_window(video: Path, info: VideoInfo, p: ExtractParams, *, n_frames: int, n_read: int) -> None:
+    """BadInput for a window with no frames, too few for the stride, or a video that ends early.
+
+    n_frames: window frames up to the last one read; n_read: how far into the video frames were read."""
     length = info.n_frames / info.fps if info.fps > 0 and info.n_frames > 0 else None
     if n_frames == 0 and p.start > 0 and (length is None or p.start >= length):
         raise BadInput(f"--start {p.start:g} s is at or after the end of {Path(video).name}"
@@ -306,7 +313,6 @@ def _check_stream(video: Path, info: VideoInfo, p: ExtractParams, stream: PairSt
         raise BadInput(f"video {Path(video).name} has {n_frames} frame(s) in the chosen window: "
                        f"flow with stride {p.stride} needs at least {p.stride + 1}",
                        "use a longer video, a later --duration or a smaller --stride")
-    n_read = stream.frames.n_read
     if p.duration is None and p.start == 0 and info.n_frames > 0 and n_read < 0.9 * info.n_frames - 2:
         raise BadInput(f"video {Path(video).name} ends after {n_read} of its {info.n_frames} frames: "
                        "the file is truncated or corrupt", "re-encode or re-download it")
@@ -363,14 +369,124 @@ def _compute_flow(video: Path, out: Path, p: ExtractParams, work: Path, *, sourc
     if missing:
         raise BadInput(f"flow segment {missing[0]} of {Path(video).name} is missing after the run",
                        "run extract again (finished segments are kept)", keep_work=True)
+    n_pairs = _join_parts(parts, out)
+    return {"pairs": n_pairs, "frames": stream.n_frames, "mask": s.mask_used, "fps": info.fps, "width": info.width,
+            "height": info.height, "segments": last + 1, "resumed_segments": len(done),
+            "timestamps": "container" if stream.frames.timestamps_ok else "nominal fps"}
+
+
+def _join_parts(parts: list[Path], out: Path) -> int:
+    """The finished segment files, in order, joined into flow.h5 `out` (each removed); returns its pairs."""
     if len(parts) == 1:  # one segment is the whole flow.h5: no copy
         with h5py.File(parts[0], "r+") as f:
             n_pairs = int(f.attrs[ATTR_SEGMENT_PAIRS])
             del f.attrs[ATTR_SEGMENT], f.attrs[ATTR_SEGMENT_PAIRS]
         os.replace(parts[0], out)
-    else:
-        n_pairs = join_flow_files(parts, out, after_each=lambda q: q.unlink(),
-                                  drop_attrs=(ATTR_SEGMENT, ATTR_SEGMENT_PAIRS))
-    return {"pairs": n_pairs, "frames": stream.n_frames, "mask": s.mask_used, "fps": info.fps, "width": info.width,
-            "height": info.height, "segments": last + 1, "resumed_segments": len(done),
-            "timestamps": "container" if stream.frames.timestamps_ok else "nominal fps"}
+        return n_pairs
+    return join_flow_files(parts, out, after_each=lambda q: q.unlink(), drop_attrs=(ATTR_SEGMENT, ATTR_SEGMENT_PAIRS))
+
+
+# --- the same flow.h5 as segment tasks and a join (crowdflow.cache.segmented, for a cluster) ---------------
+
+
+def open_segments(video: Path, p: ExtractParams, work: Path, *, source_sha: str = "",
+                  world_to_px: WorldToPixel | None = None) -> int:
+    """Ready the work folder for segment tasks (run once, under the key's lock); returns how many tasks.
+
+    Checks the disk space as `compute_flow` does, and samples the crowd mask once and keeps it in
+    the work folder, where every segment task reads it. The count comes from the container's
+    frame count (1 where it gives none); the last task goes on to the video's end, so a short count
+    loses nothing. Temporary files are left: each segment task sweeps its own under its lock.
+    """
+    info = probe(video)
+    plan = SegmentPlan.make(p.segment, info.fps, p.every)
+    done = open_work(work, plan, temporaries=False)
+    expected = _expected_pairs(info, p)
+    if expected:
+        h, w = round(info.height * p.scale), round(info.width * p.scale)
+        todo = max(0, expected - len(done) * (plan.frames // p.every))
+        check_space(work, expected_bytes(todo, h, w, codec=p.codec, with_mask=p.mask != "none"),
+                    what=f"the flow of {Path(video).name} ({expected} pairs of {w} x {h} px, {p.codec})")
+    _setup(video, p, source_sha=source_sha, world_to_px=world_to_px, work=work)  # the mask, kept in work
+    return plan.index((expected - 1) * p.every) + 1 if expected else 1
+
+
+def _finished(work: Path, i: int) -> bool:
+    path = segment_path(work, i)
+    return path.is_file() and segment_ok(path, i)
+
+
+def flow_segment(video: Path, p: ExtractParams, work: Path, i: int, *, last: bool, source_sha: str = "",
+                 world_to_px: WorldToPixel | None = None) -> dict:
+    """Segment i of the flow into the work folder (kept where it is finished there); the last task
+    (`last`) goes on to the window's end and checks the window as `compute_flow` does.
+
+    Run under segment i's lock: this segment's temporary files (and, for the last task, those of
+    every later segment) are a killed writer's and are removed first.
+
+    Returns {"kept": indices found finished, "made": indices computed, "reach": window frames up
+    to the last one read (0: nothing read), "read": how far into the video, "timestamps_ok"}.
+    """
+    work = Path(work)
+    for t in work.glob(f".tmp-*-{SEGMENT_PREFIX}*.h5"):
+        k = t.name.rsplit(SEGMENT_PREFIX, 1)[-1].split(".")[0]
+        if k.isdigit() and (int(k) == i or (last and int(k) > i)):
+            t.unlink(missing_ok=True)
+    if not last and _finished(work, i):
+        return {"kept": [i], "made": [], "reach": 0, "read": 0, "timestamps_ok": True}
+    info = probe(video)
+    plan = SegmentPlan.make(p.segment, info.fps, p.every)
+    kept = {i} if _finished(work, i) else set()
+    if last:
+        kept |= {k for k in _indices(work) if k > i and _finished(work, k)}
+    s = _setup(video, p, source_sha=source_sha, world_to_px=world_to_px, work=work)
+    made: set[int] = set()
+
+    def wanted(k: int) -> bool:
+        ok = (k == i or (last and k > i)) and k not in kept
+        if ok:
+            made.add(k)
+        return ok
+
+    stream = _run_segments(s, p, plan, wanted=wanted, path_of=lambda k: segment_path(work, k),
+                           last=None if last else i, first=i)
+    if last:
+        _check_window(video, info, p, n_frames=stream.n_frames, n_read=stream.frames.n_read)
+    return {"kept": sorted(kept), "made": sorted(made), "reach": stream.n_frames, "read": stream.frames.n_read,
+            "timestamps_ok": bool(stream.frames.timestamps_ok)}
+
+
+def _indices(work: Path) -> list[int]:
+    stems = (q.stem[len(SEGMENT_PREFIX):] for q in Path(work).glob(f"{SEGMENT_PREFIX}*.h5"))
+    return sorted(int(k) for k in stems if k.isdigit())
+
+
+def join_segments(video: Path, p: ExtractParams, work: Path, out: Path, records: list[dict | None], *,
+                  source_sha: str = "", world_to_px: WorldToPixel | None = None) -> dict:
+    """flow.h5 `out` from the finished segments of the work folder; the summary `compute_flow` returns.
+
+    records: every segment task's record (`flow_segment`), by index.
+    """
+    info = probe(video)
+    plan = SegmentPlan.make(p.segment, info.fps, p.every)
+    records = [r for r in records if r is not None]
+    # a segment found finished had pairs, so the window reaches at least its first pair's second frame
+    reach = max([r["reach"] for r in records]
+                + [k * plan.frames + p.stride + 1 for r in records for k in r["kept"]] + [0])
+    tail = records[-1] if records else {"reach": 0, "read": 0}
+    _check_window(video, info, p, n_frames=reach, n_read=max(tail["read"], reach))
+    count = plan.index(reach - 1 - p.stride) + 1
+    parts = [segment_path(work, i) for i in range(count)]
+    missing = [i for i in range(count) if not _finished(work, i)]
+    if missing:
+        raise BadInput(f"flow segment {missing[0]} of {Path(video).name} is missing after the run",
+                       "run extract again (finished segments are kept)", keep_work=True)
+    ok = all(r["timestamps_ok"] for r in records)
+    if not ok:
+        warn(f"{Path(video).name}: container timestamps unusable, using the nominal {info.fps:g} fps")
+    s = _setup(video, p, source_sha=source_sha, world_to_px=world_to_px, work=work)
+    n_pairs = _join_parts(parts, out)
+    resumed = len({k for r in records for k in r["kept"]} - {k for r in records for k in r["made"]})
+    return {"pairs": n_pairs, "frames": reach, "mask": s.mask_used, "fps": info.fps, "width": info.width,
+            "height": info.height, "segments": count, "resumed_segments": resumed,
+            "timestamps": "container" if ok else "nominal fps"}

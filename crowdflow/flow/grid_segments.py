@@ -132,6 +132,70 @@ def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Pat
             shutil.rmtree(work, ignore_errors=True)
 
 
+# --- the same fields.nc as segment tasks and a join (crowdflow.cache.segmented, for a cluster) -------------
+
+
+def open_grid(flow_path: Path, out_dir: Path, p: GridParams, work: Path, *, cells: int) -> int:
+    """Ready the work folder for segment tasks (run once, under the key's lock); returns how many.
+
+    The plan is written (a folder of another plan is emptied) and the disk space checked as
+    `grid_in_segments` does; temporary files are left: each segment task sweeps its own.
+    """
+    work = Path(work)
+    with open_flow(flow_path) as flow:
+        f, n = segment_frames(flow, p), flow.n
+    count = -(-n // f)
+    plan = json.dumps({"frames": f, "pairs": n}, sort_keys=True)
+    if (work / PLAN_FILE).is_file() and (work / PLAN_FILE).read_text() != plan:
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    tmp = work / f".tmp-{os.getpid()}-{PLAN_FILE}"
+    tmp.write_text(plan)
+    os.replace(tmp, work / PLAN_FILE)
+    done = [i for i in range(count) if _segment_ok(_segment_path(work, i))]
+    todo = sum(min(n, (i + 1) * f) - i * f for i in range(count) if i not in done)
+    check_space(work, Path(out_dir) / "fields.nc", p, cells=cells, frames=n, todo=todo, segment=min(n, f),
+                name=Path(flow_path).name)
+    return count
+
+
+def grid_one(flow_path: Path, p: GridParams, work: Path, i: int, *, png_mask: Path | None = None,
+             grid_fn=None) -> dict:
+    """Segment i gridded into the work folder (kept where it is finished there), under its lock.
+
+    Returns {"kept": bool, "missing": the flow pairs gridded as missing, "nx", "ny" (0 where kept)}.
+    """
+    path = _segment_path(work, i)
+    for t in Path(work).glob(f".tmp-*-{path.name}"):  # a killed writer's: this task holds the segment's lock
+        t.unlink(missing_ok=True)
+    with open_flow(flow_path) as flow:
+        f = segment_frames(flow, p)
+    if _segment_ok(path):
+        return {"kept": True, "missing": missing_pairs(path, first=i * f), "nx": 0, "ny": 0}
+    info = grid_segment(flow_path, p, i, path, png_mask=png_mask, grid_fn=grid_fn)
+    return {"kept": False, "missing": list(info["missing_frames"]), "nx": info["nx"], "ny": info["ny"]}
+
+
+def join_grid(work: Path, out: Path, records: list[dict]) -> dict:
+    """fields.nc `out` from the finished segments (every task's `grid_one` record, by index); the
+    summary `grid_in_segments` returns."""
+    from crowdflow.errors import BadInput
+
+    parts = [_segment_path(work, i) for i in range(len(records))]
+    gone = [i for i, q in enumerate(parts) if not _segment_ok(q)]
+    if gone:
+        raise BadInput(f"grid segment {gone[0]} is missing after the run",
+                       "run grid again (finished segments are kept)", keep_work=True)
+    frames = join_fields(parts, out, after_each=lambda q: q.unlink())
+    made = [r for r in records if not r["kept"]]
+    nx, ny = (made[-1]["nx"], made[-1]["ny"]) if made else (0, 0)
+    if not nx:
+        with xr.open_dataset(out) as ds:
+            ny, nx = ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]
+    return {"frames": frames, "nx": nx, "ny": ny, "missing_frames": [k for r in records for k in r["missing"]],
+            "segments": len(records), "resumed_segments": len(records) - len(made)}
+
+
 def check_space(work: Path, out: Path, p: GridParams, *, cells: int, frames: int, todo: int, segment: int,
                 name: str) -> None:
     """BadInput where the segments still to grid and the joined fields.nc will not fit on the disk.
@@ -186,4 +250,4 @@ def _segment_ok(path: Path) -> bool:
         return False
 
 
-__all__ = ["grid_in_segments", "grid_segment", "join_fields"]
+__all__ = ["grid_in_segments", "grid_one", "grid_segment", "join_fields", "join_grid", "open_grid"]

@@ -82,10 +82,11 @@ def segment_ok(path: Path, i: int) -> bool:
         return False
 
 
-def open_work(work: Path, plan: SegmentPlan) -> dict[int, Path]:
+def open_work(work: Path, plan: SegmentPlan, *, temporaries: bool = True) -> dict[int, Path]:
     """The finished segments in a work folder, {index: path}; a folder of another plan is emptied.
 
-    Temporary files of killed writers and segments that fail `segment_ok` are removed.
+    Temporary files of killed writers (temporaries=False: left, for segment tasks that may be
+    writing them now to sweep under their locks) and segments that fail `segment_ok` are removed.
     """
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
@@ -98,7 +99,7 @@ def open_work(work: Path, plan: SegmentPlan) -> dict[int, Path]:
         tmp.write_text(plan.to_json())
         os.replace(tmp, plan_file)
     done: dict[int, Path] = {}
-    for p in sorted(work.glob(f".tmp-*-{SEGMENT_PREFIX}*.h5")):
+    for p in sorted(work.glob(f".tmp-*-{SEGMENT_PREFIX}*.h5")) if temporaries else []:
         p.unlink(missing_ok=True)
     for p in sorted(work.glob(f"{SEGMENT_PREFIX}*.h5")):
         stem = p.stem[len(SEGMENT_PREFIX):]

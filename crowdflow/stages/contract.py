@@ -216,6 +216,15 @@ def is_cached(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store:
     return find_entry(stage, inputs=prep.inputs, params=prep.params, store=store) is not None
 
 
+def prepared(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store, report: Reporter | None = None,
+             earlier: Mapping[str, StageResult] | None = None) -> tuple[Stage, Prepared]:
+    """The cache Stage (with the outputs `prepare` picks) and the Prepared inputs and parameters of a run."""
+    resolved = resolve_inputs(spec, inputs, params, store=store, report=report, earlier=earlier)
+    prep = spec.prepare(resolved, params)
+    stage = spec.stage if prep.outputs is None else dataclasses.replace(spec.stage, outputs=prep.outputs)
+    return stage, prep
+
+
 def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store, force: bool = False,
         out: Path | None = None, report: Reporter | None = None,
         earlier: Mapping[str, StageResult] | None = None) -> StageResult:
@@ -224,9 +233,7 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
         raise TypeError(f"stage {spec.name} takes {spec.params.__name__}, not {type(params).__name__}")
     if out is not None:  # an unwritable -o is found out before anything is computed
         out = check_output_dir(out) if spec.folder_output else check_writable_output(out)
-    resolved = resolve_inputs(spec, inputs, params, store=store, report=report, earlier=earlier)
-    prep = spec.prepare(resolved, params)
-    stage = spec.stage if prep.outputs is None else dataclasses.replace(spec.stage, outputs=prep.outputs)
+    stage, prep = prepared(spec, inputs, params, store=store, report=report, earlier=earlier)
     result = run_stage(stage, inputs=prep.inputs, params=prep.params, store=store, force=force,
                        label=prep.label, report=report)
     if out is not None:

@@ -4,6 +4,7 @@ The world-to-pixel transform a rendered video carries beside it (`video.world_to
 an input too, so its numbers reach flow.h5's attributes and the cache key. The codec is in the
 key (a portable gzip file is not a Blosc one); the segment length is not (the flow is the same,
 segment by segment), and the finished segments of a killed run wait in the key's work folder.
+On a cluster the segments are tasks of their own (`segments`: open, one task per segment, join).
 """
 
 from __future__ import annotations
@@ -11,8 +12,8 @@ from __future__ import annotations
 from dataclasses import asdict
 from typing import Any
 
-from crowdflow.cache.stage import FileInput, Stage, StageContext
-from crowdflow.flow.extract import FLOW_FILE, ExtractParams, compute_flow
+from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext
+from crowdflow.flow.extract import FLOW_FILE, ExtractParams, compute_flow, flow_segment, join_segments, open_segments
 from crowdflow.flow.video import probe
 from crowdflow.io.geometry import read_transform, transform_path
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_path
@@ -22,9 +23,30 @@ VIDEO_FILE = "video.mp4"  # what synth renders
 
 
 def _compute(ctx: StageContext) -> dict:
-    t = read_transform(ctx.inputs["world_to_px"]) if "world_to_px" in ctx.inputs else None
     summary = compute_flow(ctx.inputs["video"], ctx.output(FLOW_FILE), ExtractParams(**ctx.params),
-                           source_sha=ctx.keys["video"], world_to_px=t, work_dir=ctx.work_dir, report=ctx.report)
+                           work_dir=ctx.work_dir, report=ctx.report, **_source(ctx))
+    if ctx.report is not None:
+        ctx.report(f"{'extract':<9}mask      {summary['mask']}")
+    return summary
+
+
+def _source(ctx: StageContext) -> dict:
+    """What flow.h5's attributes name of the video: its hash and its world-to-pixel transform."""
+    t = read_transform(ctx.inputs["world_to_px"]) if "world_to_px" in ctx.inputs else None
+    return {"source_sha": ctx.keys["video"], "world_to_px": t}
+
+
+def _open(ctx: StageContext) -> int:
+    return open_segments(ctx.inputs["video"], ExtractParams(**ctx.params), ctx.work_dir, **_source(ctx))
+
+
+def _segment(ctx: StageContext, i: int, last: bool) -> dict:
+    return flow_segment(ctx.inputs["video"], ExtractParams(**ctx.params), ctx.work_dir, i, last=last, **_source(ctx))
+
+
+def _join(ctx: StageContext, records: list) -> dict:
+    summary = join_segments(ctx.inputs["video"], ExtractParams(**ctx.params), ctx.work_dir, ctx.output(FLOW_FILE),
+                            records, **_source(ctx))
     if ctx.report is not None:
         ctx.report(f"{'extract':<9}mask      {summary['mask']}")
     return summary
@@ -40,7 +62,8 @@ def _prepare(inputs: dict[str, Any], params: ExtractParams) -> Prepared:
     return Prepared(inputs=cache_inputs, params=asdict(params), label=video.name)
 
 
-SPEC = StageSpec(stage=Stage(name="extract", version=1, fn=_compute, outputs=(FLOW_FILE,), ignore=("segment",)),
+SPEC = StageSpec(stage=Stage(name="extract", version=1, fn=_compute, outputs=(FLOW_FILE,), ignore=("segment",),
+                             segments=Segmented(open=_open, segment=_segment, join=_join)),
                  params=ExtractParams,
                  slots=(Slot("video", upstream=("synth",), hint="pass the video: crowdflow extract VIDEO"),),
                  prepare=_prepare)

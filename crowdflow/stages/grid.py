@@ -8,20 +8,21 @@ An optional scene (WKT lines in metres) bounds the ground region and gives the m
 
 Gridded in segments (crowdflow.flow.grid_segments): memory is one segment's fields whatever the
 video's length, and a killed run resumes from the key's work folder. The segment length is not
-in the key: the fields are the same.
+in the key: the fields are the same. On a cluster the segments are tasks of their own (`segments`).
 """
 
 from __future__ import annotations
 
 import functools
-from dataclasses import asdict, replace
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from crowdflow.cache.stage import FileInput, Stage, StageContext
+from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext
 from crowdflow.errors import BadInput
 from crowdflow.flow.extract import FLOW_FILE
-from crowdflow.flow.grid_segments import grid_in_segments
+from crowdflow.flow.grid_segments import grid_in_segments, grid_one, join_grid, open_grid
 from crowdflow.flow.gridding import FIELDS_FILE, GridParams, grid_flow, plan_grid
 from crowdflow.io.calibration import Calibration, read_calibration
 from crowdflow.io.flowfile import open_flow
@@ -30,7 +31,19 @@ from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_pa
 Params = GridParams
 
 
-def _compute(ctx: StageContext) -> dict:
+@dataclass(frozen=True)
+class _Setup:
+    """What a grid run reads besides the flow: the parameters, the gridding function, the mask image
+    and the cells of a frame (for the disk-space check)."""
+
+    flow: Path
+    params: GridParams
+    grid_fn: Callable
+    png_mask: Path | None
+    cells: int
+
+
+def _setup(ctx: StageContext) -> _Setup:
     params = dict(ctx.params)
     if params.get("roi") is not None:
         params["roi"] = tuple(params["roi"])
@@ -43,11 +56,31 @@ def _compute(ctx: StageContext) -> dict:
         from crowdflow.io.geometry import parse_lines
 
         bounds = parse_lines(scene, source="the scene").bounds()
-    with open_flow(as_path(ctx.inputs["flow"], FLOW_FILE)) as ff:  # the grid's cells, for the disk-space check
+    flow = as_path(ctx.inputs["flow"], FLOW_FILE)
+    with open_flow(flow) as ff:  # the grid's cells, for the disk-space check
         cells = plan_grid(ff, gp, calibration=on_ground, scene_bounds=bounds)[0].n_cells
-    return grid_in_segments(as_path(ctx.inputs["flow"], FLOW_FILE), ctx.output(FIELDS_FILE), gp,
-                            png_mask=ctx.inputs.get("mask_png"), work_dir=ctx.work_dir, report=ctx.report,
-                            grid_fn=functools.partial(grid_flow, calibration=cal, scene_wkt=scene), cells=cells)
+    return _Setup(flow=flow, params=gp, grid_fn=functools.partial(grid_flow, calibration=cal, scene_wkt=scene),
+                  png_mask=ctx.inputs.get("mask_png"), cells=cells)
+
+
+def _compute(ctx: StageContext) -> dict:
+    s = _setup(ctx)
+    return grid_in_segments(s.flow, ctx.output(FIELDS_FILE), s.params, png_mask=s.png_mask, work_dir=ctx.work_dir,
+                            report=ctx.report, grid_fn=s.grid_fn, cells=s.cells)
+
+
+def _open(ctx: StageContext) -> int:
+    s = _setup(ctx)
+    return open_grid(s.flow, ctx.out_dir, s.params, ctx.work_dir, cells=s.cells)
+
+
+def _segment(ctx: StageContext, i: int, last: bool) -> dict:
+    s = _setup(ctx)
+    return grid_one(s.flow, s.params, ctx.work_dir, i, png_mask=s.png_mask, grid_fn=s.grid_fn)
+
+
+def _join(ctx: StageContext, records: list) -> dict:
+    return join_grid(ctx.work_dir, ctx.output(FIELDS_FILE), records)
 
 
 MAX_DX_M = 5.0  # a cell size of metres above this was meant in px
@@ -98,7 +131,8 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
     return Prepared(inputs=cache_inputs, params=asdict(params), label=label)
 
 
-SPEC = StageSpec(stage=Stage(name="grid", version=1, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",)),
+SPEC = StageSpec(stage=Stage(name="grid", version=1, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
+                             segments=Segmented(open=_open, segment=_segment, join=_join)),
                  params=GridParams,
                  slots=(Slot("flow", upstream=("extract",),
                              hint="run `crowdflow extract VIDEO` first, or pass FLOW"),
