@@ -18,14 +18,16 @@ from tests.conftest import write_translation_video
 distributed = pytest.importorskip("distributed", reason="the cluster extra (dask.distributed) is not installed")
 
 
-def _pipeline(folder: Path, k: int, *, video: Path | None = None) -> Path:
-    """extract + grid of a short clip (12 frames, 96 x 128) in `folder`."""
+def _pipeline(folder: Path, k: int, *, video: Path | None = None, frames: int = 12, segment: float | None = None) -> Path:
+    """extract + grid of a short clip (`frames` frames at 25 fps, 96 x 128) in `folder`; `segment` s
+    per segment of both stages (None: the default, one segment)."""
     folder.mkdir(parents=True, exist_ok=True)
     if video is None:
         video = folder / f"clip{k}.avi"
-        write_translation_video(video, shift=(0.6 + 0.2 * k, -0.3))
+        write_translation_video(video, n=frames, shift=(0.6 + 0.2 * k, -0.3))
+    seg = "" if segment is None else f"segment = {segment}\n"
     path = folder / f"p{k}.toml"
-    path.write_text(f'[[stage]]\nname = "extract"\nvideo = "{video}"\n\n[[stage]]\nname = "grid"\ndx = 16\n')
+    path.write_text(f'[[stage]]\nname = "extract"\nvideo = "{video}"\n{seg}\n[[stage]]\nname = "grid"\ndx = 16\n{seg}')
     return path
 
 
@@ -87,18 +89,20 @@ def test_run_without_cluster_needs_no_dask(tmp_path):
 
 
 def test_cluster_gives_the_local_artifacts(tmp_path, cluster):
+    """Two clips of several segments each: a task per segment, the local run's bytes."""
     from crowdflow.cluster.submit import run_on_cluster
     from crowdflow.pipeline import run_pipeline
 
-    pipes = [_pipeline(tmp_path / "in", k) for k in range(2)]
+    pipes = [_pipeline(tmp_path / "in", k, frames=40, segment=0.2) for k in range(2)]
     local, remote = Store(tmp_path / "local"), Store(tmp_path / "remote")
     for p in pipes:
         run_pipeline(p, store=local)
     done = run_on_cluster(pipes, store=remote, scheduler=cluster)
     assert len(done) == 4 and not any(d.cached for d in done.values())
+    assert {d.stage: len(d.segment_workers) for d in done.values()} == {"extract": 8, "grid": 3}
     assert _outputs(remote) == _outputs(local) and len(_outputs(local)) == 4
     again = run_on_cluster(pipes, store=remote, scheduler=cluster)
-    assert all(d.cached for d in again.values())  # an entry in the cache is never recomputed
+    assert all(d.cached for d in again.values()) and not any(d.segment_workers for d in again.values())
 
 
 @pytest.mark.slow
@@ -138,7 +142,7 @@ def test_unreachable_scheduler_is_one_line(tmp_path, monkeypatch):
 
 
 class DieOnce(distributed.WorkerPlugin):
-    """Makes grid's first run, on whichever worker gets it, write half a file and kill its process."""
+    """Makes grid's first segment task, on whichever worker gets it, write half a file and kill its process."""
 
     name = "die-once"
 
@@ -174,10 +178,11 @@ def test_worker_killed_mid_task_is_retried(tmp_path, cluster):
     import cloudpickle
 
     from crowdflow.cluster.submit import run_on_cluster
+    from crowdflow.pipeline import run_pipeline
 
     cloudpickle.register_pickle_by_value(sys.modules[__name__])
     marker = tmp_path / "killed"
-    p = _pipeline(tmp_path / "in", 0)
+    p = _pipeline(tmp_path / "in", 0, frames=40, segment=0.2)
     store = Store(tmp_path / "cache")
     with distributed.Client(cluster) as client:
         client.register_plugin(DieOnce(str(marker)))
@@ -187,10 +192,14 @@ def test_worker_killed_mid_task_is_retried(tmp_path, cluster):
             client.unregister_worker_plugin(DieOnce.name)
     killed = int(marker.read_text())
     grid = next(d for d in done.values() if d.stage == "grid")
-    assert not grid.cached and not grid.worker.endswith(f":{killed}")
+    assert not grid.cached and len(grid.segment_workers) == 3  # the dead worker's segment ran again elsewhere
+    assert not any(w.endswith(f":{killed}") for w in (grid.worker, *grid.segment_workers))
     entry = store.load("grid", grid.key, deep=True)  # complete, every hash as written
     assert entry is not None and entry.output("fields.nc").read_bytes()[:4] != b"half"
-    assert not list(store.root.glob("grid/*/.tmp-*"))  # the dead worker's folder was swept
+    local = Store(tmp_path / "local")
+    run_pipeline(p, store=local)
+    assert _outputs(store) == _outputs(local)  # the half file of the dead worker is in no entry
+    assert not list(store.root.glob("grid/*/.tmp-*")) and not list(store.root.glob("grid/*/*.work"))
 
 
 @pytest.mark.slow
@@ -220,3 +229,87 @@ def test_two_clients_compute_each_entry_once(tmp_path, cluster):
         assert len({d.key for d in mine}) == 1
         assert sorted(d.cached for d in mine) == [False, True]  # computed once, found once
     assert len(store.entries()) == 2
+
+
+GATE = '''"""dask worker --preload: grid's segments after the first wait until the gate file exists."""
+import os, time
+import crowdflow.flow.grid_segments as gs
+
+_orig = gs.grid_segment
+
+
+def _gated(flow_path, p, i, out, **kw):
+    while i > 0 and not os.path.exists({gate!r}):
+        time.sleep(0.1)
+    return _orig(flow_path, p, i, out, **kw)
+
+
+def dask_setup(worker):
+    gs.grid_segment = _gated
+'''
+
+
+def _wait_for(cond, what: str, proc: subprocess.Popen, limit_s: float = 240.0) -> None:
+    """Poll until cond() holds (a generous limit against a hang, not a timing check)."""
+    import time
+
+    t0 = time.monotonic()
+    while not cond():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"{what}: the run ended first (rc {proc.returncode})\n{out}\n{err}")
+        if time.monotonic() - t0 > limit_s:
+            pytest.fail(f"{what}: not seen within {limit_s:g} s")
+        time.sleep(0.2)
+
+
+@pytest.mark.slow
+def test_lost_scheduler_is_one_line_and_a_rerun_resumes(tmp_path):
+    """A scheduler in a process of its own killed while grid's second segment runs: one `error:`
+    line, exit 1, no traceback; extract's entry and grid's first segment are in the cache, and a
+    local rerun finds the one and goes on from the other."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(tmp_path)}
+    (tmp_path / "gate_preload.py").write_text(GATE.format(gate=str(tmp_path / "gate")))
+    p = _pipeline(tmp_path / "in", 0, frames=40, segment=0.2)
+    cache = tmp_path / "cache"
+    sched_file = tmp_path / "scheduler.json"
+    dask = [sys.executable, "-m", "dask"]
+    scheduler = subprocess.Popen(dask + ["scheduler", "--scheduler-file", str(sched_file), "--port", "0",
+                                         "--dashboard-address", ":0"], env=env, cwd=tmp_path,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = client = None
+    try:
+        _wait_for(sched_file.is_file, "the scheduler file", scheduler)
+        import json
+
+        address = json.loads(sched_file.read_text())["address"]
+        worker = subprocess.Popen(dask + ["worker", address, "--nthreads", "1", "--nworkers", "1",
+                                          "--preload", "gate_preload", "--no-dashboard"], env=env, cwd=tmp_path,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        client = subprocess.Popen([sys.executable, "-m", "crowdflow.cli.main", "run", str(p), "--scheduler", address,
+                                   "--cache-dir", str(cache)], env=env, cwd=tmp_path, text=True,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        _wait_for(lambda: any(cache.glob("grid/*/*.work/segment-000000.nc")), "grid's first segment", client)
+        scheduler.kill()
+        out, err = client.communicate(timeout=240)
+    finally:
+        for proc in (client, worker, scheduler):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    text = out + err
+    assert client.returncode == 1, text
+    errors = [line for line in text.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "lost the dask scheduler" in errors[0], text
+    assert "Traceback" not in text
+    store = Store(cache)
+    assert [e.stage for e in store.entries()] == ["extract"]
+    rerun = subprocess.run([sys.executable, "-m", "crowdflow.cli.main", "run", str(p), "--cache-dir", str(cache)],
+                           env=env, cwd=tmp_path, text=True, capture_output=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert "extract  cached" in rerun.stdout and "resuming: 1 of 3 segment(s)" in rerun.stdout, rerun.stdout
+    local = Store(tmp_path / "local")
+    from crowdflow.pipeline import run_pipeline
+
+    run_pipeline(p, store=local)
+    assert _outputs(store) == _outputs(local)

@@ -47,14 +47,29 @@ def _need_distributed():
 
 @contextlib.contextmanager
 def _quiet_client_logs() -> Iterator[None]:
-    """A lost scheduler is our one error line, not distributed's tracebacks on the client's log."""
-    log = logging.getLogger("distributed")
-    level = log.level
-    log.setLevel(logging.CRITICAL)
+    """A lost scheduler is our one error line, not distributed's tracebacks on the client's log.
+
+    distributed sets levels on its own loggers (`distributed.client`, ...), so each is quietened.
+    After a lost scheduler they stay quiet: the client's reconnect task logs its cancellation
+    while the process exits, after this block.
+    """
+    names = ["distributed"] + [n for n in logging.root.manager.loggerDict if n.startswith("distributed.")]
+    levels = {n: logging.getLogger(n).level for n in names}
+    for n in names:
+        logging.getLogger(n).setLevel(logging.CRITICAL)
     try:
         yield
-    finally:
-        log.setLevel(level)
+    except ClusterLost:
+        raise
+    except BaseException:
+        _restore(levels)
+        raise
+    _restore(levels)
+
+
+def _restore(levels: dict[str, int]) -> None:
+    for n, level in levels.items():
+        logging.getLogger(n).setLevel(level)
 
 
 @contextlib.contextmanager
@@ -220,6 +235,7 @@ def run_on_cluster(pipelines: list[Path | str], *, store: Store, scheduler: str 
     tasks = plan(pipelines, force=force)
     root = store.root.absolute()
     t0 = time.perf_counter()
+    _need_distributed()  # importing it configures its loggers: before they are quietened
     with _quiet_client_logs(), connect(scheduler, workers) as client:
         n = len(client.scheduler_info().get("workers", {}))
         report(f"cluster  {client.dashboard_link}  ({n} worker(s); cache {root})")
