@@ -206,11 +206,11 @@ def test_worker_killed_mid_task_is_retried(tmp_path, cluster):
 def test_two_clients_compute_each_entry_once(tmp_path, cluster):
     from crowdflow.cluster.submit import run_on_cluster
 
-    a = _pipeline(tmp_path / "a", 0)
+    a = _pipeline(tmp_path / "a", 0, frames=40, segment=0.2)
     copy = tmp_path / "b" / "same.avi"  # the same bytes by another path: another task, the same cache key
     copy.parent.mkdir()
     shutil.copy(tmp_path / "a" / "clip0.avi", copy)
-    b = _pipeline(tmp_path / "b", 0, video=copy)
+    b = _pipeline(tmp_path / "b", 0, video=copy, frames=40, segment=0.2)
     store = Store(tmp_path / "cache")
     results: dict[str, dict] = {}
 
@@ -228,7 +228,14 @@ def test_two_clients_compute_each_entry_once(tmp_path, cluster):
         mine = [d for d in done if d.stage == stage]
         assert len({d.key for d in mine}) == 1
         assert sorted(d.cached for d in mine) == [False, True]  # computed once, found once
-    assert len(store.entries()) == 2
+    assert len(store.entries()) == 2 and not list(store.root.glob("*/*/*.work"))
+    from crowdflow.pipeline import run_pipeline
+
+    locals_ = []  # flow.h5 names its video's file, which is not in the key: either client's run may be the entry
+    for name, path in (("a", a), ("b", b)):
+        run_pipeline(path, store=Store(tmp_path / f"local-{name}"))
+        locals_.append(_outputs(Store(tmp_path / f"local-{name}")))
+    assert _outputs(store) in locals_
 
 
 GATE = '''"""dask worker --preload: grid's segments after the first wait until the gate file exists."""
