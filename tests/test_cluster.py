@@ -274,7 +274,8 @@ def _wait_for(cond, what: str, proc: subprocess.Popen, limit_s: float = 240.0) -
 def test_lost_scheduler_is_one_line_and_a_rerun_resumes(tmp_path):
     """A scheduler in a process of its own killed while grid's second segment runs: one `error:`
     line, exit 1, no traceback; extract's entry and grid's first segment are in the cache, and a
-    local rerun finds the one and goes on from the other."""
+    rerun on a new cluster finds the one and goes on from the other (the local run's bytes).
+    (A local rerun's resume from kept segments: tests/test_segments_codecs.py.)"""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(tmp_path)}
     (tmp_path / "gate_preload.py").write_text(GATE.format(gate=str(tmp_path / "gate")))
     p = _pipeline(tmp_path / "in", 0, frames=40, segment=0.2)
@@ -311,10 +312,10 @@ def test_lost_scheduler_is_one_line_and_a_rerun_resumes(tmp_path):
     assert "Traceback" not in text
     store = Store(cache)
     assert [e.stage for e in store.entries()] == ["extract"]
-    rerun = subprocess.run([sys.executable, "-m", "crowdflow.cli.main", "run", str(p), "--cache-dir", str(cache)],
-                           env=env, cwd=tmp_path, text=True, capture_output=True, timeout=300)
+    rerun = subprocess.run([sys.executable, "-m", "crowdflow.cli.main", "run", str(p), "--cache-dir", str(cache),
+                            "--workers", "1"], env=env, cwd=tmp_path, text=True, capture_output=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
-    assert "extract  cached" in rerun.stdout and "resuming: 1 of 3 segment(s)" in rerun.stdout, rerun.stdout
+    assert "extract  cached" in rerun.stdout and "(3 segment(s), 1 kept, on 1 worker(s))" in rerun.stdout, rerun.stdout
     local = Store(tmp_path / "local")
     from crowdflow.pipeline import run_pipeline
 

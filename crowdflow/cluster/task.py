@@ -127,7 +127,8 @@ def join_task(stage: str, opened: Opened, *segments: SegmentDone) -> Done:
     if result.cached:
         lines.append(f"{stage:<9}[green]cached[/]    {result.entry.short}  {opened.label}".rstrip())
     else:
+        kept = result.entry.manifest["meta"].get("resumed_segments", 0)
         lines.append(f"{stage:<9}[cyan]computed[/]  {result.seconds:.1f} s  {result.entry.short}  {opened.label}  "
-                     f"[dim]({len(segments)} segment(s) on {len(workers)} worker(s))[/]")
+                     f"[dim]({len(segments)} segment(s), {kept} kept, on {len(workers)} worker(s))[/]")
     return Done(stage=stage, key=result.entry.key, cached=result.cached, seconds=result.seconds, worker=_worker(),
                 lines=tuple(lines), segment_workers=tuple(d.worker for d in sorted(segments, key=lambda d: d.index)))
