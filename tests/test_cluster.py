@@ -321,3 +321,14 @@ def test_lost_scheduler_is_one_line_and_a_rerun_resumes(tmp_path):
 
     run_pipeline(p, store=local)
     assert _outputs(store) == _outputs(local)
+
+
+@pytest.mark.slow
+def test_local_workers_start_without_the_malloc_trim_threshold():
+    """dask's default MALLOC_TRIM_THRESHOLD_ made extract's segments cost 1.6x the CPU on a worker."""
+    from crowdflow.cluster.submit import connect
+
+    with connect(None, 1) as client:
+        env = next(iter(client.run(lambda: {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_",
+                                                                          "OMP_NUM_THREADS")}).values()))
+    assert env == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1"}

@@ -72,18 +72,10 @@ def _restore(levels: dict[str, int]) -> None:
         logging.getLogger(n).setLevel(level)
 
 
-NANNY_ENV = "distributed.nanny.pre-spawn-environ"
 # dask's nannies give workers MALLOC_TRIM_THRESHOLD_=65536; on a worker, extract's segments then took
 # 1.6x the CPU time of the same segments in a plain process (19.4 s against 12.0 s, one 8 s clip of
-# vtest.avi), so the local cluster's workers start without it (the thread caps stay)
-DROPPED_ENV = ("MALLOC_TRIM_THRESHOLD_",)
-
-
-def worker_environ() -> dict:
-    """The environment dask's nannies give the local cluster's workers, less DROPPED_ENV."""
-    import dask
-
-    return {k: v for k, v in (dask.config.get(NANNY_ENV, default={}) or {}).items() if k not in DROPPED_ENV}
+# vtest.avi), so the local cluster's workers start without it (None unsets it; the thread caps stay)
+WORKER_ENV = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 
 @contextlib.contextmanager
@@ -97,7 +89,7 @@ def connect(scheduler: str | None, workers: int | None) -> Iterator[object]:
             raise BadInput(f"--workers {workers} must be >= 1", "e.g. --workers 2")
         import dask
 
-        with dask.config.set({NANNY_ENV: worker_environ()}), \
+        with dask.config.set(WORKER_ENV), \
                 distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                          silence_logs=logging.ERROR) as cluster, distributed.Client(cluster) as client:
             yield client
