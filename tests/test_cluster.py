@@ -324,9 +324,12 @@ def test_lost_scheduler_is_one_line_and_a_rerun_resumes(tmp_path):
 
 
 @pytest.mark.slow
-def test_local_workers_start_without_the_malloc_trim_threshold():
+def test_local_workers_start_without_the_malloc_trim_threshold(monkeypatch):
     """dask's default MALLOC_TRIM_THRESHOLD_ made extract's segments cost 1.6x the CPU on a worker."""
     from crowdflow.cluster.submit import connect
+
+    # a nanny sets it in its own process too, so an earlier cluster of this test process left it here
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
 
     with connect(None, 1) as client:
         env = next(iter(client.run(lambda: {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_",

@@ -80,7 +80,11 @@ WORKER_ENV = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None
 
 @contextlib.contextmanager
 def connect(scheduler: str | None, workers: int | None) -> Iterator[object]:
-    """A dask Client of the scheduler at `scheduler`, or of a LocalCluster of `workers` processes here."""
+    """A dask Client of the scheduler at `scheduler`, or of a LocalCluster of `workers` processes here.
+
+    Not made dask's default scheduler: tasks go by `client.submit` alone, and a process that runs
+    pipelines on a cluster and then on its own (two clients in threads, the tests) keeps dask's
+    own configuration (a default left behind made xarray's dask reads ask for a closed client)."""
     distributed = _need_distributed()
     if (scheduler is None) == (workers is None):
         raise BadInput("give one of --scheduler ADDRESS or --workers N", "e.g. --workers 2 for this machine")
@@ -91,11 +95,12 @@ def connect(scheduler: str | None, workers: int | None) -> Iterator[object]:
 
         with dask.config.set(WORKER_ENV), \
                 distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                         silence_logs=logging.ERROR) as cluster, distributed.Client(cluster) as client:
+                                         silence_logs=logging.ERROR) as cluster, \
+                distributed.Client(cluster, set_as_default=False) as client:
             yield client
         return
     try:
-        client = distributed.Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        client = distributed.Client(scheduler, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
         raise BadInput(f"cannot reach the dask scheduler at {scheduler} ({_first_line(exc)})",
                        "start it (`dask scheduler`) or check --scheduler") from None
@@ -134,7 +139,7 @@ class Driver:
         self.done: dict[str, Done] = {}
         self.role: dict[str, tuple[str, Task]] = {}  # dask key -> (what, task)
         self.futures: list = []  # held, so the scheduler keeps every result until the run ends
-        self.ac = as_completed()
+        self.ac = as_completed(loop=client.loop)  # not the default client: none is made default
 
     def _submit(self, what: str, t: Task, fn, *args, key: str):
         fut = self.client.submit(fn, *args, key=key, retries=self.retries, pure=False)
