@@ -41,23 +41,31 @@ def test_factors_interpolate_in_time_and_hold_beyond_the_fitted_lags():
     assert spread_starts(20, first=9, steps=50, count=5).size == 0
 
 
-def test_a_factor_of_one_at_the_lag_turns_the_first_frame_into_the_observed_one(tmp_path, one_torch_thread):
-    """F(dt) = P(dt) + 1 * (v_obs(t0) - P(dt)) = v_obs(t0), in predict and in eval's batched rows alike;
-    later frames move by a(tau) times the same innovation."""
+def _with_correction(tmp_path, correction: Correction, *, steps: int):
+    """(fields, starts [2], times [2, steps], the uncorrected rows, the predictor with `correction` in its model.pt)
+    of a `crowd` model on crowd fields."""
     from crowdflow.evaluate.trained import TrainedModel
     from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
-    from crowdflow.learn.sampling import grid_velocities
 
     grid = crowd_fields(tmp_path / "f.nc", n=40)
     _checkpoint(tmp_path / "model.pt", grid, "crowd")
     ds = open_fields(tmp_path / "f.nc").load()
     starts = np.array([12, 20])
-    times = np.tile(np.arange(1, 5) * 0.1, (2, 1))
+    times = np.tile(np.arange(1, steps + 1) * 0.1, (2, 1))
     plain = TrainedModel(tmp_path / "model.pt").predict_starts(ds, starts, times, seed=3)
     ck = load_checkpoint(tmp_path / "model.pt")
-    ck.correction = Correction(lag_s=0.1, times_s=(0.1, 0.4), factors=(1.0, 0.25)).to_dict()
+    ck.correction = correction.to_dict()
     save_checkpoint(ck, tmp_path / "model.pt")
-    p = TrainedModel(tmp_path / "model.pt")
+    return ds, starts, times, plain, TrainedModel(tmp_path / "model.pt")
+
+
+def test_a_factor_of_one_at_the_lag_turns_the_first_frame_into_the_observed_one(tmp_path, one_torch_thread):
+    """F(dt) = P(dt) + 1 * (v_obs(t0) - P(dt)) = v_obs(t0), in predict and in eval's batched rows alike;
+    later frames move by a(tau) times the same innovation."""
+    from crowdflow.learn.sampling import grid_velocities
+
+    ds, starts, times, plain, p = _with_correction(
+        tmp_path, Correction(lag_s=0.1, times_s=(0.1, 0.4), factors=(1.0, 0.25)), steps=4)
     assert p.checkpoint.innovation.factors == (1.0, 0.25)
     batched = p.predict_starts(ds, starts, times, seed=3)
     one = np.stack([p.predict(ds, int(s), times[i], seed=3 + int(s)) for i, s in enumerate(starts)])
@@ -146,23 +154,13 @@ def test_the_gain_recovers_a_known_curve():
 
 
 def test_a_regression_applies_alike_batched_and_one_start_at_a_time(tmp_path, one_torch_thread):
-    from crowdflow.evaluate.trained import TrainedModel
-    from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
     from crowdflow.learn.predict import observed_history
 
-    grid = crowd_fields(tmp_path / "f.nc", n=40)
-    _checkpoint(tmp_path / "model.pt", grid, "crowd")
-    ds = open_fields(tmp_path / "f.nc").load()
-    starts = np.array([12, 20])
-    times = np.tile(np.arange(1, 4) * 0.1, (2, 1))
-    plain = TrainedModel(tmp_path / "model.pt").predict_starts(ds, starts, times, seed=3)
-    ck = load_checkpoint(tmp_path / "model.pt")
     w = np.zeros((2, 2, 58))
     w[:, :, 25 + 2] = 0.5  # half of h_3 = v(t0 - 3 dt) - v(t0), every lag, both components
-    ck.correction = Correction(lag_s=0.1, times_s=(0.1, 0.3), factors=tuple(w.ravel()), design=NEIGHBOURHOOD,
-                               history=10).to_dict()
-    save_checkpoint(ck, tmp_path / "model.pt")
-    p = TrainedModel(tmp_path / "model.pt")
+    ds, starts, times, plain, p = _with_correction(
+        tmp_path, Correction(lag_s=0.1, times_s=(0.1, 0.3), factors=tuple(w.ravel()), design=NEIGHBOURHOOD,
+                             history=10), steps=3)
     batched = p.predict_starts(ds, starts, times, seed=3)
     one = np.stack([p.predict(ds, int(s), times[i], seed=3 + int(s)) for i, s in enumerate(starts)])
     np.testing.assert_allclose(batched, one, rtol=1e-4, atol=1e-4)

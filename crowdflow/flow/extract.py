@@ -340,17 +340,21 @@ def compute_flow(video: Path, out: Path, p: ExtractParams, *, source_sha: str = 
             shutil.rmtree(work, ignore_errors=True)
 
 
+def _check_space_for(video: Path, info, p: ExtractParams, work: Path, *, pairs: int, done: int) -> None:
+    """Refuse, before any flow, a run whose pairs still to do will not fit the cache's free space."""
+    if pairs:
+        h, w = round(info.height * p.scale), round(info.width * p.scale)
+        check_space(work, expected_bytes(max(0, pairs - done), h, w, codec=p.codec, with_mask=p.mask != "none"),
+                    what=f"the flow of {Path(video).name} ({pairs} pairs of {w} x {h} px, {p.codec})")
+
+
 def _compute_flow(video: Path, out: Path, p: ExtractParams, work: Path, *, source_sha: str, show_progress: bool,
                   world_to_px: WorldToPixel | None, report: Callable[[str], None] | None) -> dict:
     info = probe(video)
     plan = SegmentPlan.make(p.segment, info.fps, p.every)
     done = open_work(work, plan)
     expected = _expected_pairs(info, p)
-    if expected:
-        h, w = round(info.height * p.scale), round(info.width * p.scale)
-        todo = max(0, expected - len(done) * (plan.frames // p.every))
-        check_space(work, expected_bytes(todo, h, w, codec=p.codec, with_mask=p.mask != "none"),
-                    what=f"the flow of {Path(video).name} ({expected} pairs of {w} x {h} px, {p.codec})")
+    _check_space_for(video, info, p, work, pairs=expected, done=len(done) * (plan.frames // p.every))
     if done and report:
         report(f"{'extract':<9}resuming: {len(done)} finished segment(s) of {plan.seconds:g} s kept")
     s = _setup(video, p, source_sha=source_sha, world_to_px=world_to_px, work=work)
@@ -402,11 +406,7 @@ def open_segments(video: Path, p: ExtractParams, work: Path, *, source_sha: str 
     plan = SegmentPlan.make(p.segment, info.fps, p.every)
     done = open_work(work, plan, temporaries=False)
     expected = _expected_pairs(info, p)
-    if expected:
-        h, w = round(info.height * p.scale), round(info.width * p.scale)
-        todo = max(0, expected - len(done) * (plan.frames // p.every))
-        check_space(work, expected_bytes(todo, h, w, codec=p.codec, with_mask=p.mask != "none"),
-                    what=f"the flow of {Path(video).name} ({expected} pairs of {w} x {h} px, {p.codec})")
+    _check_space_for(video, info, p, work, pairs=expected, done=len(done) * (plan.frames // p.every))
     _setup(video, p, source_sha=source_sha, world_to_px=world_to_px, work=work)  # the mask, kept in work
     return plan.index((expected - 1) * p.every) + 1 if expected else 1
 
