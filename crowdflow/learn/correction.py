@@ -12,7 +12,7 @@ into a station's forecast):
    P2G spreads mass (and its full velocity) into the cells around them. g is piecewise linear in
    the predicted P2G mass m over `GAIN_KNOTS` x m_ref (m_ref: the 90th percentile of the positive
    predicted mass on the validation starts); the observed field is g(m) P. On the held-out Juelich
-   corridor run it fitted to 0.66 in the emptiest cells and about 1 in crowded ones.
+   corridor run it fitted to 0.70 in the emptiest cells and about 1 in crowded ones.
 
 2. The innovation regression. With the start's innovation
 
