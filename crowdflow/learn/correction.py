@@ -175,10 +175,10 @@ class Correction:
             velocity = velocity * self.gain(mass)[..., None]
             first = first * self.gain(first_mass)[..., None]
         r = frames[..., 0, :, :, :] - first
-        x = regressors(r, frames[..., :self.history, :, :, :], design=self.design)  # [..., ny, nx, 2, J]
         if self.design == INNOVATION:
             a = self.factors_at(times)
             return (velocity + a[:, None, None, None] * r[..., None, :, :, :]).astype(dtype)
+        x = regressors(r, frames[..., :self.history, :, :, :], design=self.design)  # [..., ny, nx, 2, J]
         w = self.factors_at(times)  # [T, 2, J]
         return (velocity + np.einsum("...yxcj,tcj->...tyxc", x, w)).astype(dtype)
 

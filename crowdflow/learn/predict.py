@@ -249,10 +249,10 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
     if n_trials < trials:  # a deterministic model: every trial is the same
         vel[:, 1:], mass[:, 1:], first[:, 1:], first_mass[:, 1:] = (vel[:, :1], mass[:, :1], first[:, :1],
                                                                      first_mass[:, :1])
-    if corr is not None:
-        for i in np.flatnonzero(live):
-            vel[i] = corr.apply(vel[i], first[i], observed_history(fields, int(starts[i]), corr.history), times[i],
-                                mass=mass[i], first_mass=first_mass[i])
+    if corr is not None and live.any():
+        history = observed_history(fields, starts, corr.history)  # [S, K, ny, nx, 2], one read for every start
+        for i in np.flatnonzero(live):  # per start: its own times
+            vel[i] = corr.apply(vel[i], first[i], history[i], times[i], mass=mass[i], first_mass=first_mass[i])
     return (vel, mass, live, first, first_mass) if first_s is not None else (vel, mass, live)
 
 
