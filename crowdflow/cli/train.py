@@ -43,6 +43,9 @@ def register(app: typer.Typer) -> None:
         correction: Annotated[bool, typer.Option("--correction/--no-correction", help="Fit on the validation "
                                                  "frames how far forecasts carry the start's innovation (the "
                                                  "observed frame minus the model's one-frame forecast).")] = True,
+        closure: Annotated[bool, typer.Option("--closure/--no-closure", help="With the correction, also fit a "
+                                              "closure network on rollouts from the training fields; held-out "
+                                              "validation starts decide which the model keeps.")] = True,
         cache_dir: CacheDir = None,
         force: Force = False,
         output: Output = None,
@@ -54,7 +57,8 @@ def register(app: typer.Typer) -> None:
 
         params = stage.Params(model=model, epochs=epochs, seed=seed, radius=radius, clip=clip, drop_frames=drop_frames,
                               lr=lr, clips_per_epoch=clips_per_epoch, dataset=dataset or "", device=device,
-                              patience=patience, time_budget=time_budget, correction=correction)
+                              patience=patience, time_budget=time_budget, correction=correction,
+                              closure=closure)
         from crowdflow.learn.distributed import for_this_rank
 
         store, output = for_this_rank(default_store(cache_dir), output, device)  # torchrun: rank 0 writes

@@ -25,6 +25,7 @@ import torch
 
 from crowdflow import __version__
 from crowdflow.errors import BadInput
+from crowdflow.learn.closure import Closure, output_map_from_dict
 from crowdflow.learn.correction import Correction
 from crowdflow.learn.model import CrowdMPM, DataScales
 from crowdflow.io.geometry import SceneGeometry
@@ -76,9 +77,9 @@ class Checkpoint:
     correction: dict | None = None
 
     @property
-    def innovation(self) -> Correction | None:
-        """The fitted innovation factors the forecast carries the start's misfit with, or None."""
-        return Correction.from_dict(self.correction)
+    def innovation(self) -> Correction | Closure | None:
+        """The fitted map from the people's field to the forecast (linear correction or closure network), or None."""
+        return output_map_from_dict(self.correction)
 
     def model(self, grid: GridSpec | None = None) -> CrowdMPM:
         """The model with the best weights, to run on `grid` (default: the training grid)."""
@@ -191,7 +192,7 @@ def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | 
 
 
 def _from_dict(data: dict[str, Any], path: Path) -> Checkpoint:
-    Correction.from_dict(data.get("correction"))  # a damaged one fails here, with the other fields
+    output_map_from_dict(data.get("correction"))  # a damaged one fails here, with the other fields
     return Checkpoint(variant=variant_from_dict(data["variant"], where=f"{path.name} variant"),
                     scales=DataScales(**data["scales"]), grid=GridSpec(**data["grid"]), dataset=data["dataset"],
                     scene=SceneGeometry.from_dict(data.get("scene")),

@@ -121,6 +121,7 @@ class Correction:
         design: `neighbourhood` or `innovation` (checkpoints before the regression).
         history: K, the observed frames the regressors read (1 for `innovation`).
         mass_ref: m_ref of the gain (space units^2); gains: g at GAIN_KNOTS x m_ref, () for no gain.
+        ridge: the regression's ridge (`neighbourhood`).
         selection: each candidate's cross-validated error on the fitting starts (`select_and_fit`), for the log.
     """
 
@@ -132,6 +133,7 @@ class Correction:
     history: int = 1
     mass_ref: float = 0.0
     gains: tuple[float, ...] = ()
+    ridge: float = RIDGE
     selection: str = ""
 
     @property
@@ -185,7 +187,7 @@ class Correction:
     def to_dict(self) -> dict:
         return {"lag_s": self.lag_s, "times_s": list(self.times_s), "factors": list(self.factors),
                 "n_starts": self.n_starts, "design": self.design, "history": self.history,
-                "mass_ref": self.mass_ref, "gains": list(self.gains), "selection": self.selection}
+                "mass_ref": self.mass_ref, "gains": list(self.gains), "ridge": self.ridge, "selection": self.selection}
 
     @classmethod
     def from_dict(cls, d: dict | None) -> Correction | None:
@@ -195,7 +197,7 @@ class Correction:
                 factors=tuple(float(a) for a in d["factors"]), n_starts=int(d.get("n_starts", 0)),
                 design=str(d.get("design", INNOVATION)), history=int(d.get("history", 1)),
                 mass_ref=float(d.get("mass_ref", 0.0)), gains=tuple(float(g) for g in d.get("gains", ())),
-                selection=str(d.get("selection", "")))
+                ridge=float(d.get("ridge", RIDGE)), selection=str(d.get("selection", "")))
         if c.design not in (INNOVATION, NEIGHBOURHOOD):
             raise KeyError("design")
         c.weights  # noqa: B018  (a damaged shape fails here)
@@ -314,13 +316,23 @@ class FitData:
     def subset(self, index: np.ndarray) -> FitData:
         return FitData(**{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)})
 
+    @staticmethod
+    def concatenate(parts: list[FitData]) -> FitData:
+        """The starts of every part (the same lags and history length) in order."""
+        return FitData(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(FitData)})
+
+
+def linear_candidate(corr: Correction) -> Candidate:
+    """The candidate a fitted correction is of."""
+    return Candidate(corr.design, bool(corr.gains), corr.ridge)
+
 
 def fit_candidate(data: FitData, cand: Candidate, *, lag_s: float, times_s: tuple[float, ...]) -> Correction:
     """The candidate's maps fitted by least squares on `data`: the gain first, then what the gained field misses."""
     k = data.history.shape[1] if cand.design == NEIGHBOURHOOD else 1
     mass_ref, gains = fit_gains(data.velocity, data.mass, data.target, data.observed) if cand.gain else (0.0, ())
     draft = Correction(lag_s=lag_s, times_s=times_s, factors=(), design=cand.design, history=k, mass_ref=mass_ref,
-                       gains=gains)
+                       gains=gains, ridge=cand.ridge)
     velocity, first = data.velocity * draft.gain(data.mass)[..., None], data.first * draft.gain(data.first_mass)[..., None]
     r = data.history[:, 0] - first
     if cand.design == INNOVATION:

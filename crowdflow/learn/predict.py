@@ -12,7 +12,7 @@ with `flow`, the predicted optical flow per pixel by G2P (`flow_pred.h5`, the fl
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,9 @@ from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state, estimate_states
 from crowdflow.learn.desired import start_speeds
-from crowdflow.learn.correction import MAX_STARTS, Correction, FitData, select_and_fit, spread_starts
+from crowdflow.learn.closure import Closure, ClosureConfig, fit_closure
+from crowdflow.learn.correction import (MAX_STARTS, Correction, FitData, fit_candidate, forecast_error, linear_candidate,
+                                        select_and_fit, spread_starts)
 from crowdflow.learn.model import CrowdMPM, rollout
 from crowdflow.learn.sampling import grid_velocities, reference_mass
 from crowdflow.mpm.scene import Scene
@@ -285,22 +287,20 @@ def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: 
     return np.concatenate(vs, axis=1), np.concatenate(ms, axis=1)
 
 
-def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
-                   max_starts: int = MAX_STARTS) -> Correction | None:
-    """The correction of `crowdflow.learn.correction` (its form chosen by cross-validation), fitted on the
-    validation fields.
+def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
+             max_starts: int = MAX_STARTS) -> tuple[FitData | None, np.ndarray | None]:
+    """Uncorrected rollouts from start frames spread evenly over every file, with what was observed.
 
-    Starts are spread evenly over every file (at most `max_starts` in all, each with its K observed
-    frames before it and `horizon_s` after it); each is rolled out once (seed = its frame, the CVAE's
-    sample where the variant has one) to every frame up to the horizon, without a correction; then
-    `select_and_fit` keeps the form with the lowest two-fold cross-validated error over those starts.
+    At most `max_starts` starts in all, each with its K observed frames before it and `horizon_s` after
+    it; each is rolled out once (seed = its frame, the CVAE's sample where the variant has one) to every
+    frame up to the horizon. Files at another frame rate than the first are left out (their frames are
+    not these lags).
 
     Returns:
-        the Correction (lags of the first file's frame interval up to the horizon), or None where no
-        validation start fits (too short a validation split).
+        (FitData, lags [T] s) or (None, None) where no start fits.
     """
     k = assimilation_of(ck.train_params).k
-    parts: list[tuple[np.ndarray, ...]] = []  # (P, mass, P first, its mass, target, history, observed) per file
+    parts: list[FitData] = []
     per_file = max(1, max_starts // max(1, len(fields)))
     lags = None
     for ds in fields:
@@ -312,22 +312,70 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
         rel = dt * np.arange(1, steps + 1)
         lags = rel if lags is None else lags
         if len(rel) != len(lags) or not np.allclose(rel, lags):
-            continue  # another frame rate: its frames are not these lags
+            continue
         vel, mass, live, first, first_mass = rollout_starts(
             ck, ds, starts, np.tile(rel, (len(starts), 1)), seeds=starts, scene_spec=scene_spec, corrected=False,
             first_s=ck.scales.frame_dt)
         starts = starts[live]
         frames = starts[:, None] + np.arange(1, steps + 1)[None]  # [S, T]
         u = np.asarray(ds[N.VAR_U].values)
-        parts.append((vel[live, 0], mass[live, 0], first[live, 0], first_mass[live, 0],
-                      grid_velocities(ds, frames.ravel()).reshape(vel[live, 0].shape),
-                      observed_history(ds, starts, k), np.isfinite(u[frames]).reshape(*frames.shape, -1).any(-1)))
+        parts.append(FitData(velocity=vel[live, 0], mass=mass[live, 0], first=first[live, 0],
+                             first_mass=first_mass[live, 0],
+                             target=grid_velocities(ds, frames.ravel()).reshape(vel[live, 0].shape),
+                             observed=np.isfinite(u[frames]).reshape(*frames.shape, -1).any(-1),
+                             history=observed_history(ds, starts, k)))
     if not parts:
+        return None, None
+    return FitData.concatenate(parts), lags
+
+
+CLOSURE_STARTS = 128  # training starts the closure network is fitted on (with 2/3 of the validation starts)
+CLOSURE_VAL_STARTS = 48  # validation starts where a closure is tried: the linear correction's too
+
+
+def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
+                   max_starts: int = MAX_STARTS, train_fields: list[xr.Dataset] = (),
+                   closure: ClosureConfig | None = None, log=None) -> Correction | Closure | None:
+    """The map from the people's field to the forecast, fitted after training.
+
+    The linear correction of `crowdflow.learn.correction` (its form chosen by two-fold cross-validation
+    over the validation starts) and, with `closure` and training fields, the closure network of
+    `crowdflow.learn.closure`: fitted on rollouts from `CLOSURE_STARTS` training starts and the first two
+    thirds of `CLOSURE_VAL_STARTS` validation starts; the last third, which neither the network nor the
+    linear form it is compared with (refitted on the same first two thirds) has seen, decides which the
+    model keeps. The kept linear form is refitted on every validation start.
+
+    Returns:
+        the Correction or Closure (lags of the first file's frame interval up to the horizon), or None where
+        no validation start fits (too short a validation split).
+    """
+    val, lags = fit_data(ck, fields, horizon_s=horizon_s, scene_spec=scene_spec,
+                         max_starts=CLOSURE_VAL_STARTS if closure is not None and train_fields else max_starts)
+    if val is None:
         return None
-    vel, mass, first, first_mass, target, history, observed = (np.concatenate(x) for x in zip(*parts))
-    data = FitData(velocity=vel, mass=mass, first=first, first_mass=first_mass, target=target, observed=observed,
-                   history=history)
-    return select_and_fit(data, lag_s=float(ck.scales.frame_dt), times_s=tuple(float(t) for t in lags))
+    times_s = tuple(float(t) for t in lags)
+    lag_s = float(ck.scales.frame_dt)
+    linear = select_and_fit(val, lag_s=lag_s, times_s=times_s)
+    if closure is None or not train_fields or len(val.velocity) < 3:
+        return linear
+    train, train_lags = fit_data(ck, train_fields, horizon_s=horizon_s, scene_spec=scene_spec,
+                                 max_starts=CLOSURE_STARTS)
+    n_fit = (2 * len(val.velocity)) // 3
+    seen, held = val.subset(np.arange(n_fit)), val.subset(np.arange(n_fit, len(val.velocity)))
+    if train is None or len(train_lags) != len(lags) or not np.allclose(train_lags, lags):
+        return linear
+    data = FitData.concatenate([train, seen])
+    if len(data.velocity) < closure.min_starts:
+        return linear
+    net = fit_closure(data, lag_s=lag_s, times_s=times_s, cfg=closure, log=log)
+    kept = linear_candidate(linear)
+    linear_score = forecast_error(fit_candidate(seen, kept, lag_s=lag_s, times_s=times_s), held)
+    net_score = forecast_error(net, held)
+    note = (f"closure {net_score:.4g} against {kept.label()} {linear_score:.4g} on {len(held.velocity)} held-out "
+            f"validation starts (fitted on {len(data.velocity)} and {len(seen.velocity)} starts)")
+    if net_score < linear_score:
+        return replace(net, selection=f"kept the closure network: {note}; the linear form's CV: {linear.selection}")
+    return replace(linear, selection=f"kept {kept.label()}: {note}; {linear.selection}")
 
 
 def prediction_dataset(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.ndarray, vel: np.ndarray,

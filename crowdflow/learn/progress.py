@@ -28,6 +28,9 @@ class TrainProgress:
                         description=f"train {self.name} [{stage}] epoch {self.total_epochs_done + 1}/{self.epochs} "
                                     f"loss {loss:.4f}")
 
+    def note(self, line: str) -> None:
+        self.bar.console.print(line)
+
     def epoch(self, r: dict) -> None:
         self.total_epochs_done = r["epoch"] + 1
         self.bar.console.print(f"epoch {r['epoch'] + 1:>3}  {r['stage']:<13} train {r['train_loss']:.4f}  "

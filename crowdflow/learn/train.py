@@ -28,6 +28,7 @@ import torch
 from crowdflow.errors import BadInput, NumericalError
 from crowdflow.learn import distributed
 from crowdflow.learn.checkpoint import Checkpoint, load_weights, save_checkpoint
+from crowdflow.learn.closure import ClosureConfig
 from crowdflow.learn.batch import Item, batch_errors
 from crowdflow.learn.desired import start_speeds
 from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, velocity_scale
@@ -71,6 +72,8 @@ class TrainOptions:
             and gain `predict` and `eval` then use: kept in the checkpoint).
         correction_horizon_s: after training, the start innovation's factors are fitted on the
             validation fields up to this horizon (`crowdflow.learn.correction`); None: no correction.
+        closure: with a correction, also try the closure network (`crowdflow.learn.closure`) fitted on
+            rollouts from the training fields; None: the linear correction only.
     """
 
     epochs: int = 10
@@ -90,6 +93,7 @@ class TrainOptions:
     entries: bool = True
     assimilation: Assimilation = field(default_factory=Assimilation)
     correction_horizon_s: float | None = None
+    closure: ClosureConfig | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -422,7 +426,8 @@ def make_checkpoint(model: CrowdMPM, grid, opts: TrainOptions) -> Checkpoint:
 
 def train(variant: Variant, train_series: list[FieldSeries], val_series: list[FieldSeries], *,
           opts: TrainOptions, out_path=None, resume: Checkpoint | None = None,
-          on_clip: ProgressFn | None = None, on_epoch: Callable[[dict], None] | None = None) -> Checkpoint:
+          on_clip: ProgressFn | None = None, on_epoch: Callable[[dict], None] | None = None,
+          on_note: Callable[[str], None] | None = None) -> Checkpoint:
     """Train a variant; returns the checkpoint (best weights + last state), also saved to out_path each epoch.
 
     Args:
@@ -432,7 +437,7 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
         out_path: where to save the checkpoint after every epoch (None: not saved).
         resume: continue from this checkpoint's last epoch.
         on_clip: progress callback (done, total, stage, loss).
-        on_epoch: called with each epoch's record.
+        on_epoch: called with each epoch's record; on_note: with a line on the correction's fit.
     """
     if not train_series:
         raise BadInput("no training fields", "pass --fields or --dataset")
@@ -548,7 +553,10 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
         from crowdflow.learn.predict import fit_correction
 
         corr = fit_correction(ck, [s.fields for s in val_series], horizon_s=opts.correction_horizon_s,
-                              scene_spec=opts.scene)
+                              scene_spec=opts.scene, train_fields=[s.fields for s in train_series],
+                              closure=opts.closure, log=on_note)
+        if on_note and corr is not None:
+            on_note(f"output map: {corr.selection}")
         ck.correction = None if corr is None else corr.to_dict()
         if out_path is not None:
             save_checkpoint(ck, out_path)

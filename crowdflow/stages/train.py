@@ -19,6 +19,7 @@ from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import open_fields
 from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
+from crowdflow.learn.closure import ClosureConfig
 from crowdflow.learn.inputs import (FIELDS_FILE, SPLIT, dataset_split, default_radius, scene_of_dataset,
                                     split_record, split_series)
 from crowdflow.learn.train import TrainOptions, resolve_device, train
@@ -49,6 +50,8 @@ class Params:
             stops); None: every epoch runs. time_budget: s (or `15min`) of training at most (None: no bound).
         correction: after training, fit the factors with which forecasts carry the start's innovation
             (`crowdflow.learn.correction`) on the validation fields, up to the dataset's horizon (else 4 s).
+        closure: with the correction, also fit the closure network (`crowdflow.learn.closure`) on rollouts
+            from the training fields; held-out validation starts decide which of the two the model keeps.
         device, threads: where it runs (not in the key).
     """
 
@@ -66,6 +69,7 @@ class Params:
     patience: int | None = None
     time_budget: float | str | None = None
     correction: bool = True
+    closure: bool = True
     device: str = "cpu"
     threads: int = 1
 
@@ -109,11 +113,12 @@ def _compute(ctx: StageContext) -> dict:
                         scene=scene, dataset=p["dataset"] or ",".join(x.name for x in paths),
                         patience=p.get("patience"), time_budget_s=p.get("time_budget"),
                         correction_horizon_s=correction_horizon(p["dataset"]) if p.get("correction", True) else None,
+                        closure=ClosureConfig() if p.get("closure", True) else None,
                         extra={"drop_frames": p["drop_frames"], "model": variant.name})
     from crowdflow.learn.progress import TrainProgress
     with TrainProgress(opts.epochs, variant_name=variant.name) as prog:
         ck = train(variant, tr, va, opts=opts, out_path=ctx.output(MODEL_FILE), resume=resume,
-                   on_clip=prog.clip, on_epoch=prog.epoch)
+                   on_clip=prog.clip, on_epoch=prog.epoch, on_note=prog.note)
     ck.split = record.to_dict()
     ppm = open_fields(paths[0]).attrs.get(N.ATTR_PX_PER_M)
     ck.px_per_m = float(ppm) if ppm else None
@@ -176,7 +181,7 @@ def show(result: StageResult) -> None:
         f"Errvel {meta.get('val_errvel') or float('nan'):.4g}")
 
 
-SPEC = StageSpec(stage=Stage(name="train", version=7, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
+SPEC = StageSpec(stage=Stage(name="train", version=8, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
                              ignore=("device", "threads")),
                  params=Params,
                  slots=(Slot("fields", upstream=("grid",), many=True,

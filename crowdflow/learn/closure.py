@@ -1,0 +1,275 @@
+"""A learned closure of the people's field: what their P2G cannot hold, read from the observed history.
+
+The linear output statistics of `crowdflow.learn.correction` carry the start's misfit and the last
+K observed frames forward with one weight per neighbour, lag and component. What they miss is
+nonlinear: the walkers' lateral sway (a period of about 1.4 s on the Juelich corridor runs) whose
+phase the history shows, patterns that travel faster than the mean flow, and how both fade where the
+people's mass thins. The closure is a small convolutional network per predicted frame,
+
+    F(tau) = P(tau) + s N([h_0 .. h_{K-1}, r] / s, P(tau) / s, m(tau) / m_ref, tau / tau_max),
+
+with P, m the people's forecast (velocity, P2G mass) at the lag tau, h_k the observed frames t0 - k dt
+(NaN as 0), r = h_0 - P(t0 + dt) the start's innovation, s the training targets' RMS velocity and
+tau_max the fitted horizon (tau is held there beyond it). N is a 3 x 3 convolution in, `depth`
+residual blocks of two 3 x 3 convolutions (GroupNorm, SiLU) and a 3 x 3 convolution out, initialised
+to zero (an untrained closure is the people's field alone): convolutions only, so a closure fitted on
+one grid applies to any other in the same units, as the people model does.
+
+It is fitted after the people's training on rollouts of the trained model from start frames of the
+training fields (and of part of the validation fields), each to every frame up to the horizon, by
+Adam on the squared error over interior cells of the observed frames: a fixed number of epochs, each
+over `lags_per_start` random lags of every start (the people's rollouts are the cost; the network
+sees each again every epoch). Whether a model keeps it or the linear correction is decided on
+validation starts neither has been fitted on (`crowdflow.learn.predict.fit_correction`).
+
+Held-out Juelich corridor run (the 0.95 m exit), 76 starts, Errvel (px/s)^2 at 0.5 / 1 / 2 / 4 s, the
+same trained people model: the people's field alone 45.9 / 54.5 / 66.5 / 80.7, the linear correction
+34.2 / 46.7 / 61.2 / 76.7, this closure 33.8 / 39.2 / 46.1 / 53.6, the same network without the
+people's forecast (history alone) 39.2 / 43.7 / 50.7 / 55.9 (an experiment on 132 fitting starts).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import torch
+from torch import nn
+
+from crowdflow.learn.correction import CUT, FitData
+
+NETWORK = "network"
+LEAD_CHANNELS = 4  # per lag: P (2), m / m_ref, tau / tau_max
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClosureConfig:
+    """Attributes:
+        hidden: feature channels; depth: residual blocks.
+        epochs: passes over the fitting starts (a fixed amount of work, the same on a busy machine);
+            lags_per_start: random lags of each start per epoch; batch: frames per Adam step; lr: Adam's
+            learning rate (cosine-annealed to 0 over the epochs); seed: initialisation and shuffling.
+        max_seconds: a guard against runaway fits only (the fit says when it stopped one).
+        min_starts: fewer fitting starts than this: no closure (too little to learn a network from).
+    """
+
+    hidden: int = 32
+    depth: int = 3
+    epochs: int = 12
+    lags_per_start: int = 16
+    batch: int = 32
+    lr: float = 2e-3
+    seed: int = 0
+    max_seconds: float = 900.0
+    min_starts: int = 16
+
+
+class ClosureNet(nn.Module):
+    """[B, 2K + 2 + 4, ny, nx] features (normalised) -> [B, 2, ny, nx] the normalised misfit F - P."""
+
+    def __init__(self, history: int, hidden: int, depth: int) -> None:
+        super().__init__()
+        self.inp = nn.Conv2d(2 * history + 2 + LEAD_CHANNELS, hidden, 3, padding=1)
+        self.blocks = nn.ModuleList(
+            nn.Sequential(nn.Conv2d(hidden, hidden, 3, padding=1), nn.GroupNorm(min(4, hidden), hidden), nn.SiLU(),
+                          nn.Conv2d(hidden, hidden, 3, padding=1)) for _ in range(depth))
+        self.out = nn.Conv2d(hidden, 2, 3, padding=1)
+        nn.init.zeros_(self.out.weight)  # an untrained closure adds nothing
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = nn.functional.silu(self.inp(x))
+        for block in self.blocks:
+            z = z + block(z)
+        return self.out(z)
+
+
+@dataclass(frozen=True)
+class Features:
+    """The closure's inputs: base [B, 2K + 2, ny, nx] per start (history and innovation), lead [B, T, 4, ny, nx]
+    per start and lag (the people's forecast, its mass, the lag); float32, normalised."""
+
+    base: np.ndarray
+    lead: np.ndarray
+
+    def frames(self, b: np.ndarray, t: np.ndarray) -> torch.Tensor:
+        """[len(b), C, ny, nx] the network's input for the (start, lag) pairs b, t."""
+        return torch.from_numpy(np.concatenate([self.base[b], self.lead[b, t]], axis=1))
+
+
+def features(velocity: np.ndarray, mass: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
+             scale: float, mass_ref: float, horizon_s: float) -> Features:
+    """Normalised inputs of B starts.
+
+    Args:
+        velocity: [B, T, ny, nx, 2] P at `times`; mass: [B, T, ny, nx]; first: [B, ny, nx, 2] P(t0 + dt);
+        frames: [B, K, ny, nx, 2] the observed frames t0, t0 - dt, ... (NaN as 0); times: [T] s after the start.
+    """
+    b, k = frames.shape[:2]
+    ny, nx = frames.shape[2:4]
+    r = np.nan_to_num(frames[:, 0]) - first
+    hist = np.nan_to_num(frames).transpose(0, 1, 4, 2, 3).reshape(b, 2 * k, ny, nx)
+    base = np.concatenate([hist, r.transpose(0, 3, 1, 2)], axis=1) / scale
+    tau = np.clip(np.asarray(times, dtype=np.float64) / max(horizon_s, 1e-9), 0.0, 1.0)
+    lead = np.concatenate([velocity.transpose(0, 1, 4, 2, 3) / scale, mass[:, :, None] / max(mass_ref, 1e-12),
+                           np.broadcast_to(tau[None, :, None, None, None], (b, len(tau), 1, ny, nx))], axis=2)
+    return Features(base=base.astype(np.float32), lead=lead.astype(np.float32))
+
+
+@dataclass(frozen=True, kw_only=True)
+class Closure:
+    """A fitted closure network and the scales its inputs are normalised with.
+
+    Attributes:
+        lag_s: dt of the innovation (s), the model's one-frame forecast it is taken against.
+        times_s: the fitted lags (s); the last is tau_max.
+        history: K, the observed frames read.
+        velocity_scale: s (velocity units); mass_ref: m_ref (the P2G mass's 90th percentile on the fitting starts).
+        hidden, depth: the network's shape; state: its weights (name -> tensor).
+        n_starts: fitting starts; selection: how it was chosen (for the log).
+    """
+
+    lag_s: float
+    times_s: tuple[float, ...]
+    history: int
+    velocity_scale: float
+    mass_ref: float
+    hidden: int
+    depth: int
+    state: dict
+    n_starts: int = 0
+    selection: str = ""
+    design: str = NETWORK
+
+    @property
+    def horizon_s(self) -> float:
+        return float(self.times_s[-1])
+
+    @cached_property
+    def net(self) -> ClosureNet:
+        net = ClosureNet(self.history, self.hidden, self.depth)
+        net.load_state_dict({k: torch.as_tensor(v) for k, v in self.state.items()})
+        return net.eval()
+
+    def apply(self, velocity: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
+              mass: np.ndarray | None = None, first_mass: np.ndarray | None = None) -> np.ndarray:
+        """F = P + s N(...), the interface of `Correction.apply`.
+
+        Args:
+            velocity: [..., T, ny, nx, 2] P at `times`; mass: [..., T, ny, nx] (required).
+            first: [..., ny, nx, 2] P(t0 + lag_s); first_mass: unused.
+            frames: [..., K', ny, nx, 2] (leading axes broadcast to first's; K' >= `history`).
+            times: [T] seconds after the start.
+        """
+        lead = first.shape[:-3]
+        shape = velocity.shape
+        t, (ny, nx) = shape[-4], shape[-3:-1]
+        v = velocity.reshape(-1, t, ny, nx, 2)
+        m = np.broadcast_to(mass, shape[:-1]).reshape(-1, t, ny, nx)
+        f = np.broadcast_to(frames[..., :self.history, :, :, :], lead + (self.history, ny, nx, 2)).reshape(
+            -1, self.history, ny, nx, 2)
+        feats = features(v, m, first.reshape(-1, ny, nx, 2), f, times, scale=self.velocity_scale,
+                         mass_ref=self.mass_ref, horizon_s=self.horizon_s)
+        out = np.empty(v.shape, dtype=np.float32)
+        pairs = np.stack(np.meshgrid(np.arange(len(v)), np.arange(t), indexing="ij"), -1).reshape(-1, 2)
+        with torch.no_grad():
+            for c in range(0, len(pairs), 64):  # 64 frames per network call
+                b, k = pairs[c:c + 64, 0], pairs[c:c + 64, 1]
+                out[b, k] = self.net(feats.frames(b, k)).numpy().transpose(0, 2, 3, 1)
+        return (v + out * self.velocity_scale).reshape(shape).astype(velocity.dtype)
+
+    def to_dict(self) -> dict:
+        return {"design": NETWORK, "lag_s": self.lag_s, "times_s": list(self.times_s), "history": self.history,
+                "velocity_scale": self.velocity_scale, "mass_ref": self.mass_ref, "hidden": self.hidden,
+                "depth": self.depth, "state": {k: v.detach().cpu().clone() for k, v in self.state.items()},
+                "n_starts": self.n_starts, "selection": self.selection}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Closure:
+        c = cls(lag_s=float(d["lag_s"]), times_s=tuple(float(t) for t in d["times_s"]), history=int(d["history"]),
+                velocity_scale=float(d["velocity_scale"]), mass_ref=float(d["mass_ref"]), hidden=int(d["hidden"]),
+                depth=int(d["depth"]), state=dict(d["state"]), n_starts=int(d.get("n_starts", 0)),
+                selection=str(d.get("selection", "")))
+        try:
+            c.net  # noqa: B018  (weights of another shape fail here)
+        except RuntimeError as exc:
+            raise ValueError(f"closure weights do not fit its network ({str(exc).splitlines()[0]})") from None
+        return c
+
+
+def output_map_from_dict(d: dict | None):
+    """The Correction or Closure a checkpoint's `correction` entry holds, or None."""
+    from crowdflow.learn.correction import Correction
+
+    if d and d.get("design") == NETWORK:
+        return Closure.from_dict(d)
+    return Correction.from_dict(d)
+
+
+def interior_mask(ny: int, nx: int, cut: int = CUT) -> np.ndarray:
+    """[ny, nx] bool: the cells `correction.interior` keeps (all of a small grid)."""
+    c = cut if min(ny, nx) > 2 * cut else 0
+    m = np.zeros((ny, nx), dtype=bool)
+    m[c:ny - c, c:nx - c] = True
+    return m
+
+
+def _scales(data: FitData) -> tuple[float, float]:
+    """(s, m_ref) of fitting data: the RMS observed velocity and the 90th percentile of the positive P2G mass."""
+    w = np.asarray(data.observed, dtype=bool)
+    s = float(np.sqrt(np.mean(data.target[w] ** 2))) if w.any() else 1.0
+    positive = data.mass[w][data.mass[w] > 0]
+    return max(s, 1e-6), float(np.percentile(positive, 90)) if positive.size else 1.0
+
+
+def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg: ClosureConfig = ClosureConfig(),
+                log=None) -> Closure:
+    """The closure fitted on `data` (the fitting starts' uncorrected rollouts), `cfg.epochs` epochs of Adam.
+
+    log: called with a line per epoch (None: quiet).
+    """
+    s, mass_ref = _scales(data)
+    k = data.history.shape[1]
+    times = np.asarray(times_s, dtype=np.float64)
+    horizon = float(times[-1])
+    feats = features(data.velocity, data.mass, data.first, data.history, times, scale=s, mass_ref=mass_ref,
+                     horizon_s=horizon)
+    target = ((data.target - data.velocity).transpose(0, 1, 4, 2, 3) / s).astype(np.float32)  # [S, T, 2, ny, nx]
+    observed = np.asarray(data.observed, dtype=bool)
+    ny, nx = target.shape[-2:]
+    mask = torch.from_numpy(interior_mask(ny, nx)).float()  # Errvel's interior cells
+    torch.manual_seed(cfg.seed)
+    net = ClosureNet(k, cfg.hidden, cfg.depth)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, cfg.epochs))
+    rng = np.random.default_rng(cfg.seed)
+    per_start = min(cfg.lags_per_start, len(times))
+    t0 = time.perf_counter()
+    net.train()
+    for epoch in range(cfg.epochs):
+        pairs = [(b, t) for b in range(len(target)) for t in rng.choice(np.flatnonzero(observed[b]),
+                                                                           min(per_start, int(observed[b].sum())),
+                                                                           replace=False)]
+        order = rng.permutation(len(pairs))
+        pairs_a = np.asarray(pairs, dtype=int).reshape(-1, 2)[order]
+        total = 0.0
+        for j in range(0, len(pairs_a), cfg.batch):
+            b, t = pairs_a[j:j + cfg.batch, 0], pairs_a[j:j + cfg.batch, 1]
+            loss = ((net(feats.frames(b, t)) - torch.from_numpy(target[b, t])) ** 2 * mask).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(b)
+        sched.step()
+        if log:
+            log(f"closure epoch {epoch + 1}/{cfg.epochs}: loss {total / max(len(pairs_a), 1) * s * s:.4g}")
+        if time.perf_counter() - t0 > cfg.max_seconds:
+            if log:
+                log(f"closure fit stopped after {epoch + 1} epochs ({cfg.max_seconds:g} s)")
+            break
+    net.eval()
+    return Closure(lag_s=lag_s, times_s=tuple(float(t) for t in times), history=k, velocity_scale=s, mass_ref=mass_ref,
+                   hidden=cfg.hidden, depth=cfg.depth, state={n: v.detach().clone() for n, v in net.state_dict().items()},
+                   n_starts=len(target))
