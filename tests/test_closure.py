@@ -5,6 +5,8 @@ correction by held-out validation starts."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -119,9 +121,13 @@ def test_training_keeps_the_closure_or_the_linear_form_by_held_out_starts(tmp_pa
     tr, va = series_from_fields(ds.isel(time=slice(0, 40))), series_from_fields(ds.isel(time=slice(40, 70)))
     notes: list[str] = []
     opts = TrainOptions(epochs=1, radius=0.2, clips_per_epoch=2, correction_horizon_s=0.3,
-                        closure=ClosureConfig(hidden=8, depth=1, epochs=2, lags_per_start=2, min_starts=4))
+                        closure=ClosureConfig(hidden=8, depth=1, epochs=2, lags_per_start=2, min_starts=4, min_cells=0))
     ck = train(load_variant("fluid"), [tr], [va], opts=opts, on_note=notes.append)
     c = ck.innovation
     assert c is not None and "held-out validation starts" in c.selection
     assert any(n.startswith("closure epoch 2/2") for n in notes) and notes[-1].startswith("output map: kept ")
     assert output_map_from_dict(c.to_dict()).selection == c.selection
+    small = dataclasses.replace(opts, closure=dataclasses.replace(opts.closure, min_cells=10 ** 6))
+    notes.clear()
+    c = train(load_variant("fluid"), [tr], [va], opts=small, on_note=notes.append).innovation
+    assert "held-out" not in c.selection and not any("closure epoch" in n for n in notes)  # too small a grid

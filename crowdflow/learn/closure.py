@@ -53,6 +53,10 @@ class ClosureConfig:
             learning rate (cosine-annealed to 0 over the epochs); seed: initialisation and shuffling.
         max_seconds: a guard against runaway fits only (the fit says when it stopped one).
         min_starts: fewer fitting starts than this: no closure (too little to learn a network from).
+        min_cells: a grid with fewer interior cells than this gets no closure: each start's frames are then
+            a few dozen cells of 26 channels, which the network memorises (on a 10 x 10 grid, 16 interior
+            cells, 48 random starts: training error 0.005 and held-out 1.18 against 0.76 for no closure;
+            on a 24 x 24 grid it learns the same map, held-out 0.03).
     """
 
     hidden: int = 32
@@ -64,6 +68,7 @@ class ClosureConfig:
     seed: int = 0
     max_seconds: float = 900.0
     min_starts: int = 16
+    min_cells: int = 200
 
 
 class ClosureNet(nn.Module):
@@ -271,5 +276,6 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
             break
     net.eval()
     return Closure(lag_s=lag_s, times_s=tuple(float(t) for t in times), history=k, velocity_scale=s, mass_ref=mass_ref,
-                   hidden=cfg.hidden, depth=cfg.depth, state={n: v.detach().clone() for n, v in net.state_dict().items()},
+                   hidden=cfg.hidden, depth=cfg.depth,
+                   state={n: v.detach().clone() for n, v in net.state_dict().items()},
                    n_starts=len(target))

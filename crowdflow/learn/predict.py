@@ -28,9 +28,9 @@ from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state, estimate_states
 from crowdflow.learn.desired import start_speeds
-from crowdflow.learn.closure import Closure, ClosureConfig, fit_closure
-from crowdflow.learn.correction import (MAX_STARTS, Correction, FitData, fit_candidate, forecast_error, linear_candidate,
-                                        select_and_fit, spread_starts)
+from crowdflow.learn.closure import Closure, ClosureConfig, fit_closure, interior_mask
+from crowdflow.learn.correction import (MAX_STARTS, Correction, FitData, fit_candidate, forecast_error,
+                                        linear_candidate, select_and_fit, spread_starts)
 from crowdflow.learn.model import CrowdMPM, rollout
 from crowdflow.learn.sampling import grid_velocities, reference_mass
 from crowdflow.mpm.scene import Scene
@@ -330,6 +330,7 @@ def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scen
 
 
 CLOSURE_STARTS = 128  # training starts the closure network is fitted on (with 2/3 of the validation starts)
+CLOSURE_VALUES = 2e7  # at most this many cell-lags of rollouts (S x T x ny x nx) for it: ~80 MB per float32 field
 CLOSURE_VAL_STARTS = 48  # validation starts where a closure is tried: the linear correction's too
 
 
@@ -340,26 +341,32 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
 
     The linear correction of `crowdflow.learn.correction` (its form chosen by two-fold cross-validation
     over the validation starts) and, with `closure` and training fields, the closure network of
-    `crowdflow.learn.closure`: fitted on rollouts from `CLOSURE_STARTS` training starts and the first two
-    thirds of `CLOSURE_VAL_STARTS` validation starts; the last third, which neither the network nor the
-    linear form it is compared with (refitted on the same first two thirds) has seen, decides which the
-    model keeps. The kept linear form is refitted on every validation start.
+    `crowdflow.learn.closure` (on grids of at least `min_cells` interior cells): fitted on rollouts from
+    `CLOSURE_STARTS` training starts and the first two thirds of `CLOSURE_VAL_STARTS` validation starts;
+    the last third, which neither the network nor the linear form it is compared with (refitted on the
+    same first two thirds) has seen, decides which the model keeps. The kept linear form is refitted on every validation start.
 
     Returns:
         the Correction or Closure (lags of the first file's frame interval up to the horizon), or None where
         no validation start fits (too short a validation split).
     """
+    if not fields:
+        return None
+    cells = int(interior_mask(fields[0].sizes[N.DIM_Y], fields[0].sizes[N.DIM_X]).sum())
+    if not train_fields or closure is None or cells < closure.min_cells:
+        closure = None  # the linear correction alone
     val, lags = fit_data(ck, fields, horizon_s=horizon_s, scene_spec=scene_spec,
-                         max_starts=CLOSURE_VAL_STARTS if closure is not None and train_fields else max_starts)
+                         max_starts=CLOSURE_VAL_STARTS if closure is not None else max_starts)
     if val is None:
         return None
     times_s = tuple(float(t) for t in lags)
     lag_s = float(ck.scales.frame_dt)
     linear = select_and_fit(val, lag_s=lag_s, times_s=times_s)
-    if closure is None or not train_fields or len(val.velocity) < 3:
+    if closure is None or len(val.velocity) < 3:
         return linear
-    train, train_lags = fit_data(ck, train_fields, horizon_s=horizon_s, scene_spec=scene_spec,
-                                 max_starts=CLOSURE_STARTS)
+    per_start = len(lags) * val.velocity.shape[2] * val.velocity.shape[3]  # cell-lags of one start
+    n_train = int(min(CLOSURE_STARTS, max(closure.min_starts, CLOSURE_VALUES // per_start)))
+    train, train_lags = fit_data(ck, train_fields, horizon_s=horizon_s, scene_spec=scene_spec, max_starts=n_train)
     n_fit = (2 * len(val.velocity)) // 3
     seen, held = val.subset(np.arange(n_fit)), val.subset(np.arange(n_fit, len(val.velocity)))
     if train is None or len(train_lags) != len(lags) or not np.allclose(train_lags, lags):
