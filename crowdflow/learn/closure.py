@@ -22,10 +22,13 @@ over `lags_per_start` random lags of every start (the people's rollouts are the 
 sees each again every epoch). Whether a model keeps it or the linear correction is decided on
 validation starts neither has been fitted on (`crowdflow.learn.predict.fit_correction`).
 
-Held-out Juelich corridor run (the 0.95 m exit), 76 starts, Errvel (px/s)^2 at 0.5 / 1 / 2 / 4 s, the
-same trained people model: the people's field alone 45.9 / 54.5 / 66.5 / 80.7, the linear correction
-34.2 / 46.7 / 61.2 / 76.7, this closure 33.8 / 39.2 / 46.1 / 53.6, the same network without the
-people's forecast (history alone) 39.2 / 43.7 / 50.7 / 55.9 (an experiment on 132 fitting starts).
+Held-out Juelich corridor run (the 0.95 m exit), 76 starts, Errvel (px/s)^2 at 0.5 / 1 / 2 / 4 s.
+One trained people model (the previous release's weights), its output maps fitted on the same starts
+(96 training, 32 validation): the people's field alone 45.9 / 54.5 / 66.5 / 80.7, the linear correction
+34.0 / 46.4 / 60.9 / 76.4, this closure 33.4 / 39.1 / 46.3 / 53.7. On 96 + 36 starts the closure scored
+33.8 / 39.2 / 46.1 / 53.6 and the same network on the history alone (no people's forecast, no mass)
+39.2 / 43.7 / 50.7 / 55.9. With 280 training starts 30.7 / 36.5 / 44.3 / 52.7, with 24 epochs instead of 12 32.0 / 37.7 / 45.4 / 53.2. `crowdflow train` and `eval` of
+this release: 32.8 / 38.3 / 45.2 / 52.8 (the SimVP-style row 21.2 / 29.8 / 42.9 / 70.3).
 """
 
 from __future__ import annotations

@@ -355,8 +355,10 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     cells = int(interior_mask(fields[0].sizes[N.DIM_Y], fields[0].sizes[N.DIM_X]).sum())
     if not train_fields or closure is None or cells < closure.min_cells:
         closure = None  # the linear correction alone
-    val, lags = fit_data(ck, fields, horizon_s=horizon_s, scene_spec=scene_spec,
-                         max_starts=CLOSURE_VAL_STARTS if closure is not None else max_starts)
+    n_val = CLOSURE_VAL_STARTS if closure is not None else max_starts
+    if log:
+        log(f"output map: rolling out up to {n_val} validation starts to {horizon_s:g} s")
+    val, lags = fit_data(ck, fields, horizon_s=horizon_s, scene_spec=scene_spec, max_starts=n_val)
     if val is None:
         return None
     times_s = tuple(float(t) for t in lags)
@@ -366,6 +368,8 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
         return linear
     per_start = len(lags) * val.velocity.shape[2] * val.velocity.shape[3]  # cell-lags of one start
     n_train = int(min(CLOSURE_STARTS, max(closure.min_starts, CLOSURE_VALUES // per_start)))
+    if log:
+        log(f"closure: rolling out up to {n_train} training starts to {horizon_s:g} s")
     train, train_lags = fit_data(ck, train_fields, horizon_s=horizon_s, scene_spec=scene_spec, max_starts=n_train)
     n_fit = (2 * len(val.velocity)) // 3
     seen, held = val.subset(np.arange(n_fit)), val.subset(np.arange(n_fit, len(val.velocity)))
