@@ -131,3 +131,18 @@ def test_training_keeps_the_closure_or_the_linear_form_by_held_out_starts(tmp_pa
     notes.clear()
     c = train(load_variant("fluid"), [tr], [va], opts=small, on_note=notes.append).innovation
     assert "held-out" not in c.selection and not any("closure epoch" in n for n in notes)  # too small a grid
+
+
+def test_lags_the_peoples_field_misses_more_weigh_less():
+    from crowdflow.learn.closure import lag_weights_of
+
+    target = np.ones((4, 3, 2, 6, 6), np.float32) * np.array([1.0, 2.0, 4.0], np.float32)[None, :, None, None, None]
+    observed = np.ones((4, 3), dtype=bool)
+    mask = np.ones((6, 6))
+    w1 = lag_weights_of(target, observed, mask, 1.0)
+    e = np.array([1.0, 4.0, 16.0])
+    np.testing.assert_allclose(w1, e.mean() / e, rtol=1e-6)
+    np.testing.assert_allclose(lag_weights_of(target, observed, mask, 2.0), w1 ** 2, rtol=1e-6)
+    np.testing.assert_array_equal(lag_weights_of(target, observed, mask, 0.0), np.ones(3))
+    observed[:, 2] = False  # an unobserved lag: weight 1, the others as if it were not there
+    np.testing.assert_allclose(lag_weights_of(target, observed, mask, 1.0), [2.5 / 1.0, 2.5 / 4.0, 1.0], rtol=1e-6)

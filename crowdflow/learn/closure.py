@@ -54,6 +54,10 @@ class ClosureConfig:
         epochs: passes over the fitting starts (a fixed amount of work, the same on a busy machine);
             lags_per_start: random lags of each start per epoch; batch: frames per Adam step; lr: Adam's
             learning rate (cosine-annealed to 0 over the epochs); seed: initialisation and shuffling.
+        lag_weight_power: each lag's squared error weighs (e_mean / e_tau)^power in the loss, e_tau the mean
+            squared misfit of the people's field at that lag on the fitting starts: without it the long lags'
+            larger misfits take the gradient (held-out validation starts, Juelich, 0.5 s / 4 s: 30.9 / 41.1
+            unweighted, 26.8 / 40.3 at power 1, 25.3 / 40.2 at power 2).
         max_seconds: a guard against runaway fits only (the fit says when it stopped one).
         min_starts: fewer fitting starts than this: no closure (too little to learn a network from).
         min_cells: a grid with fewer interior cells than this gets no closure: each start's frames are then
@@ -68,6 +72,7 @@ class ClosureConfig:
     lags_per_start: int = 16
     batch: int = 32
     lr: float = 2e-3
+    lag_weight_power: float = 2.0
     seed: int = 0
     max_seconds: float = 900.0
     min_starts: int = 16
@@ -224,6 +229,20 @@ def interior_mask(ny: int, nx: int, cut: int = CUT) -> np.ndarray:
     return m
 
 
+def lag_weights_of(target: np.ndarray, observed: np.ndarray, mask: np.ndarray, power: float) -> np.ndarray:
+    """[T] float32 (e_mean / e_tau)^power, e_tau the mean squared target over the interior of observed frames.
+
+    Args:
+        target: [S, T, 2, ny, nx] the normalised misfit; observed: [S, T] bool; mask: [ny, nx] the interior.
+    """
+    w = np.asarray(observed, dtype=np.float64)
+    sq = (target.astype(np.float64) ** 2 * mask).sum(axis=(2, 3, 4)) / max(2.0 * mask.sum(), 1.0)  # [S, T]
+    e = (sq * w).sum(axis=0) / np.maximum(w.sum(axis=0), 1.0)
+    e = np.where(e > 0, e, np.nan)
+    ratio = np.nan_to_num(np.nanmean(e) / e, nan=1.0) if np.isfinite(e).any() else np.ones(len(e))
+    return (ratio ** power).astype(np.float32)
+
+
 def _scales(data: FitData) -> tuple[float, float]:
     """(s, m_ref) of fitting data: the RMS observed velocity and the 90th percentile of the positive P2G mass."""
     w = np.asarray(data.observed, dtype=bool)
@@ -248,6 +267,7 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     observed = np.asarray(data.observed, dtype=bool)
     ny, nx = target.shape[-2:]
     mask = torch.from_numpy(interior_mask(ny, nx)).float()  # Errvel's interior cells
+    lag_weights = torch.from_numpy(lag_weights_of(target, observed, mask.numpy(), cfg.lag_weight_power))
     torch.manual_seed(cfg.seed)
     net = ClosureNet(k, cfg.hidden, cfg.depth)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -265,7 +285,8 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
         total = 0.0
         for j in range(0, len(pairs_a), cfg.batch):
             b, t = pairs_a[j:j + cfg.batch, 0], pairs_a[j:j + cfg.batch, 1]
-            loss = ((net(feats.frames(b, t)) - torch.from_numpy(target[b, t])) ** 2 * mask).mean()
+            sq = ((net(feats.frames(b, t)) - torch.from_numpy(target[b, t])) ** 2 * mask).mean(dim=(1, 2, 3))
+            loss = (sq * lag_weights[t]).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
