@@ -27,8 +27,10 @@ One trained people model (the previous release's weights), its output maps fitte
 (96 training, 32 validation): the people's field alone 45.9 / 54.5 / 66.5 / 80.7, the linear correction
 34.0 / 46.4 / 60.9 / 76.4, this closure 33.4 / 39.1 / 46.3 / 53.7. On 96 + 36 starts the closure scored
 33.8 / 39.2 / 46.1 / 53.6 and the same network on the history alone (no people's forecast, no mass)
-39.2 / 43.7 / 50.7 / 55.9. With 280 training starts 30.7 / 36.5 / 44.3 / 52.7, with 24 epochs instead of 12 32.0 / 37.7 / 45.4 / 53.2. `crowdflow train` and `eval` of
-this release: 32.8 / 38.3 / 45.2 / 52.8 (the SimVP-style row 21.2 / 29.8 / 42.9 / 70.3).
+39.2 / 43.7 / 50.7 / 55.9. With 280 training starts 30.7 / 36.5 / 44.3 / 52.7, with 24 epochs instead of 12 32.0 / 37.7 / 45.4 / 53.2 (these without the lag weights);
+on the 96 + 36 starts with lag weights of power 1 29.6 / 36.6 / 45.1 / 53.1, power 2 27.6 / 35.3 / 44.8 /
+53.1. `crowdflow train` and `eval` of this release (192 training starts, power 2): 26.4 / 34.0 / 43.5 /
+53.1 (the SimVP-style row 21.2 / 29.8 / 42.9 / 70.3).
 """
 
 from __future__ import annotations
