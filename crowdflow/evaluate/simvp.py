@@ -30,6 +30,7 @@ from crowdflow.evaluate.predictor import torch_threads
 from crowdflow.io import names as N
 from crowdflow.io.framerate import frame_rate
 from crowdflow.evaluate.metrics import velocity_of
+from crowdflow.nn.blocks import conv_block
 
 N_IN = 10
 N_OUT = 10
@@ -55,21 +56,17 @@ class SimVPConfig:
     seed: int = 0
 
 
-def _block(c_in: int, c_out: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.GroupNorm(min(4, c_out), c_out), nn.SiLU())
-
-
 class SimVPNet(nn.Module):
     """[B, N_IN, 2, ny, nx] normalised fields -> [B, N_OUT, 2, ny, nx] normalised fields."""
 
     def __init__(self, cfg: SimVPConfig) -> None:
         super().__init__()
         c, h = cfg.channels, cfg.hidden
-        self.encoder = nn.Sequential(_block(2, c), _block(c, c))
-        self.translator_in = _block(N_IN * c, h)
-        self.translator_mid = nn.Sequential(_block(h, h), nn.Conv2d(h, h, 3, padding=1))
+        self.encoder = nn.Sequential(conv_block(2, c), conv_block(c, c))
+        self.translator_in = conv_block(N_IN * c, h)
+        self.translator_mid = nn.Sequential(conv_block(h, h), nn.Conv2d(h, h, 3, padding=1))
         self.translator_out = nn.Conv2d(h, N_OUT * c, 3, padding=1)
-        self.decoder = nn.Sequential(_block(c, c), nn.Conv2d(c, 2, 3, padding=1))
+        self.decoder = nn.Sequential(conv_block(c, c), nn.Conv2d(c, 2, 3, padding=1))
         self.c = c
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -27,7 +27,8 @@ One trained people model (the previous release's weights), its output maps fitte
 (96 training, 32 validation): the people's field alone 45.9 / 54.5 / 66.5 / 80.7, the linear correction
 34.0 / 46.4 / 60.9 / 76.4, this closure 33.4 / 39.1 / 46.3 / 53.7. On 96 + 36 starts the closure scored
 33.8 / 39.2 / 46.1 / 53.6 and the same network on the history alone (no people's forecast, no mass)
-39.2 / 43.7 / 50.7 / 55.9. With 280 training starts 30.7 / 36.5 / 44.3 / 52.7, with 24 epochs instead of 12 32.0 / 37.7 / 45.4 / 53.2 (these without the lag weights);
+39.2 / 43.7 / 50.7 / 55.9. With 280 training starts 30.7 / 36.5 / 44.3 / 52.7, with 24 epochs instead
+of 12 32.0 / 37.7 / 45.4 / 53.2 (these without the lag weights);
 on the 96 + 36 starts with lag weights of power 1 29.6 / 36.6 / 45.1 / 53.1, power 2 27.6 / 35.3 / 44.8 /
 53.1. `crowdflow train` and `eval` of this release (192 training starts, power 2): 26.4 / 34.0 / 43.5 /
 53.1 (the SimVP-style row 21.2 / 29.8 / 42.9 / 70.3).
@@ -43,7 +44,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from crowdflow.learn.correction import CUT, FitData
+from crowdflow.learn.correction import FitData, interior_mask
+from crowdflow.nn.blocks import conv_block
 
 NETWORK = "network"
 LEAD_CHANNELS = 4  # per lag: P (2), m / m_ref, tau / tau_max
@@ -87,9 +89,8 @@ class ClosureNet(nn.Module):
     def __init__(self, history: int, hidden: int, depth: int) -> None:
         super().__init__()
         self.inp = nn.Conv2d(2 * history + 2 + LEAD_CHANNELS, hidden, 3, padding=1)
-        self.blocks = nn.ModuleList(
-            nn.Sequential(nn.Conv2d(hidden, hidden, 3, padding=1), nn.GroupNorm(min(4, hidden), hidden), nn.SiLU(),
-                          nn.Conv2d(hidden, hidden, 3, padding=1)) for _ in range(depth))
+        self.blocks = nn.ModuleList(  # flat Sequentials: the state's keys are blocks.i.0 (conv) .. blocks.i.3 (conv)
+            nn.Sequential(*conv_block(hidden, hidden), nn.Conv2d(hidden, hidden, 3, padding=1)) for _ in range(depth))
         self.out = nn.Conv2d(hidden, 2, 3, padding=1)
         nn.init.zeros_(self.out.weight)  # an untrained closure adds nothing
         nn.init.zeros_(self.out.bias)
@@ -133,7 +134,7 @@ def features(velocity: np.ndarray, mass: np.ndarray, first: np.ndarray, frames: 
     return Features(base=base.astype(np.float32), lead=lead.astype(np.float32))
 
 
-@dataclass(frozen=True, kw_only=True)
+@dataclass(frozen=True, kw_only=True, eq=False)  # eq=False: its state is a dict of tensors
 class Closure:
     """A fitted closure network and the scales its inputs are normalised with.
 
@@ -178,6 +179,8 @@ class Closure:
             frames: [..., K', ny, nx, 2] (leading axes broadcast to first's; K' >= `history`).
             times: [T] seconds after the start.
         """
+        if mass is None:
+            raise ValueError("a closure reads the people's mass: pass mass=")
         lead = first.shape[:-3]
         shape = velocity.shape
         t, (ny, nx) = shape[-4], shape[-3:-1]
@@ -221,14 +224,6 @@ def output_map_from_dict(d: dict | None):
     if d and d.get("design") == NETWORK:
         return Closure.from_dict(d)
     return Correction.from_dict(d)
-
-
-def interior_mask(ny: int, nx: int, cut: int = CUT) -> np.ndarray:
-    """[ny, nx] bool: the cells `correction.interior` keeps (all of a small grid)."""
-    c = cut if min(ny, nx) > 2 * cut else 0
-    m = np.zeros((ny, nx), dtype=bool)
-    m[c:ny - c, c:nx - c] = True
-    return m
 
 
 def lag_weights_of(target: np.ndarray, observed: np.ndarray, mask: np.ndarray, power: float) -> np.ndarray:

@@ -222,13 +222,24 @@ def least_squares_factors(error: np.ndarray, innovation: np.ndarray, observed: n
     return np.clip(a, *FACTOR_RANGE)
 
 
-def interior(a: np.ndarray, cut: int, axis: int) -> np.ndarray:
-    """a without `cut` cells at each side of its grid axes (axis, axis + 1), as float64; all of it on small grids."""
-    ny, nx = a.shape[axis], a.shape[axis + 1]
+def interior_slices(ny: int, nx: int, cut: int = CUT) -> tuple[slice, slice]:
+    """(rows, columns) of the fitted cells: `cut` cells off each side, all of a grid too small for that."""
     c = cut if min(ny, nx) > 2 * cut else 0
+    return slice(c, ny - c), slice(c, nx - c)
+
+
+def interior(a: np.ndarray, cut: int, axis: int) -> np.ndarray:
+    """a on the `interior_slices` of its grid axes (axis, axis + 1), as float64."""
     index = [slice(None)] * a.ndim
-    index[axis], index[axis + 1] = slice(c, ny - c), slice(c, nx - c)
+    index[axis], index[axis + 1] = interior_slices(a.shape[axis], a.shape[axis + 1], cut)
     return a[tuple(index)].astype(np.float64)
+
+
+def interior_mask(ny: int, nx: int, cut: int = CUT) -> np.ndarray:
+    """[ny, nx] bool, True on the `interior_slices`."""
+    m = np.zeros((ny, nx), dtype=bool)
+    m[interior_slices(ny, nx, cut)] = True
+    return m
 
 
 def fit_gains(velocity: np.ndarray, mass: np.ndarray, target: np.ndarray, observed: np.ndarray, *,

@@ -28,9 +28,9 @@ from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state, estimate_states
 from crowdflow.learn.desired import start_speeds
-from crowdflow.learn.closure import Closure, ClosureConfig, fit_closure, interior_mask
+from crowdflow.learn.closure import Closure, ClosureConfig, fit_closure
 from crowdflow.learn.correction import (MAX_STARTS, Correction, FitData, fit_candidate, forecast_error,
-                                        linear_candidate, select_and_fit, spread_starts)
+                                        interior_mask, linear_candidate, select_and_fit, spread_starts)
 from crowdflow.learn.model import CrowdMPM, rollout
 from crowdflow.learn.sampling import grid_velocities, reference_mass
 from crowdflow.mpm.scene import Scene
