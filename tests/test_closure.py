@@ -146,3 +146,87 @@ def test_lags_the_peoples_field_misses_more_weigh_less():
     np.testing.assert_array_equal(lag_weights_of(target, observed, mask, 0.0), np.ones(3))
     observed[:, 2] = False  # an unobserved lag: weight 1, the others as if it were not there
     np.testing.assert_allclose(lag_weights_of(target, observed, mask, 1.0), [2.5 / 1.0, 2.5 / 4.0, 1.0], rtol=1e-6)
+
+
+def _drifting_fields(rng, n: int, ny: int = 16, nx: int = 16):
+    """Velocity fields of a random pattern that moves one cell along y per frame (dt 0.1 s), as a Dataset."""
+    from crowdflow.io.fields import GridSpec, make_fields
+
+    z = rng.normal(size=(n + ny, nx, 2)).astype(np.float32)
+    frames = np.stack([z[n - t:n - t + ny] for t in range(n)])  # frame t is z shifted by t cells
+    grid = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=nx, ny=ny)
+    return make_fields(grid=grid, time=np.arange(n) * 0.1, fps=10.0, space_units="m", u=frames[..., 0],
+                       v=frames[..., 1], mass=np.ones(frames.shape[:-1], np.float32))
+
+
+def _persistence_starts(ds, starts) -> FitData:
+    """Rollouts whose people's forecast is the last observed frame at every lag, from `starts` of ds."""
+    from crowdflow.learn.predict import observed_history
+    from crowdflow.learn.sampling import grid_velocities
+
+    history = observed_history(ds, np.asarray(starts), 10).astype(np.float32)
+    frames = np.asarray(starts)[:, None] + 1 + np.arange(len(TIMES))[None]
+    target = grid_velocities(ds, frames.ravel()).reshape(len(starts), len(TIMES), *history.shape[2:]).astype(np.float32)
+    velocity = np.repeat(history[:, :1], len(TIMES), axis=1)
+    return FitData(velocity=velocity, mass=np.ones(target.shape[:-1], np.float32), first=history[:, 0],
+                   first_mass=np.ones(history[:, 0].shape[:-1], np.float32), target=target,
+                   observed=np.ones(target.shape[:2], dtype=bool), history=history)
+
+
+def test_a_window_is_the_features_of_a_persistence_rollout_from_its_start():
+    from crowdflow.learn.closure import LEAD_CHANNELS, features, observation_windows
+
+    ds = _drifting_fields(np.random.default_rng(5), 30)
+    windows = observation_windows([ds], history=10, steps=3, scale=2.0, shape=(16, 16), frame_dt=0.1)
+    assert len(windows) == 30 - 10 - 3 + 1 and windows.starts[0, 1] == 9
+    assert observation_windows([ds], history=10, steps=3, scale=2.0, shape=(16, 15), frame_dt=0.1) is None
+    assert observation_windows([ds], history=10, steps=3, scale=2.0, shape=(16, 16), frame_dt=0.2) is None
+    w = np.array([0, 5, 17])
+    t = np.array([2, 0, 1])
+    x, y, seen = windows.batch(w, t, history=10, tau=np.asarray(TIMES) / TIMES[-1])
+    data = _persistence_starts(ds, windows.starts[w, 1])
+    data = dataclasses.replace(data, mass=np.zeros_like(data.mass), first=data.history[:, 0])  # r = 0, no mass
+    want = features(data.velocity, data.mass, data.first, data.history, np.asarray(TIMES), scale=2.0, mass_ref=1.0,
+                    horizon_s=TIMES[-1]).frames(np.arange(3), t).numpy()
+    source = x.shape[1] - 1  # the last channel: 0 for a window, 1 for the people's forecast
+    assert x.shape[1] == 2 * 10 + 2 + LEAD_CHANNELS and np.all(want[:, source] == 1) and np.all(x[:, source].numpy() == 0)
+    np.testing.assert_allclose(x[:, :source].numpy(), want[:, :source], atol=1e-6)
+    np.testing.assert_allclose(y.numpy(), (data.target[np.arange(3), t] - data.velocity[np.arange(3), t]
+                                           ).transpose(0, 3, 1, 2) / 2.0, atol=1e-6)
+    assert seen.all()
+
+
+def test_windows_of_the_training_fields_teach_the_closure_what_few_rollouts_cannot(one_torch_thread):
+    from crowdflow.learn.closure import observation_windows
+
+    rng = np.random.default_rng(6)
+    train_ds, held_ds = _drifting_fields(rng, 200), _drifting_fields(rng, 60)
+    few, held = _persistence_starts(train_ds, [20, 120]), _persistence_starts(held_ds, np.arange(10, 50, 4))
+    cfg = ClosureConfig(hidden=16, depth=1, epochs=12, lags_per_start=3, batch=16, lr=5e-3, window_ratio=40.0)
+
+    def windows_of(scale):
+        return observation_windows([train_ds], history=10, steps=3, scale=scale, shape=(16, 16), frame_dt=0.1)
+
+    alone = fit_closure(few, lag_s=0.1, times_s=TIMES, cfg=cfg)
+    with_windows = fit_closure(few, lag_s=0.1, times_s=TIMES, cfg=cfg, windows_of=windows_of)
+    assert alone.n_windows == 0 and with_windows.n_windows == 200 - 10 - 3 + 1
+    zero = forecast_error(_closure(), held)  # persistence: an untrained closure is the people's field
+    assert forecast_error(with_windows, held) < 0.5 * zero
+    assert forecast_error(with_windows, held) < 0.5 * forecast_error(alone, held)
+    again = output_map_from_dict(with_windows.to_dict())
+    assert again.lead == with_windows.lead and again.n_windows == with_windows.n_windows
+
+
+def test_a_closure_fitted_before_windows_still_loads_and_applies():
+    from crowdflow.learn.closure import LEGACY_LEAD_CHANNELS
+
+    torch.manual_seed(0)
+    net = ClosureNet(10, 8, 1, LEGACY_LEAD_CHANNELS)  # no source channel
+    for p in net.out.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    d = {k: v for k, v in _closure().to_dict().items() if k not in ("lead", "n_windows")}  # an older model.pt's
+    d["state"] = {k: v.clone() for k, v in net.state_dict().items()}
+    old = output_map_from_dict(d)
+    assert old.lead == LEGACY_LEAD_CHANNELS
+    velocity, mass, first, frames = _inputs(np.random.default_rng(7))
+    assert np.abs(old.apply(velocity, first, frames, np.asarray(TIMES), mass=mass) - velocity).max() > 1e-3

@@ -19,7 +19,11 @@ It is fitted after the people's training on rollouts of the trained model from s
 training fields (and of part of the validation fields), each to every frame up to the horizon, by
 Adam on the squared error over interior cells of the observed frames: a fixed number of epochs, each
 over `lags_per_start` random lags of every start (the people's rollouts are the cost; the network
-sees each again every epoch). Whether a model keeps it or the linear correction is decided on
+sees each again every epoch), and beside them over observed windows (`Windows`): every start of the
+training fields, its "forecast" the last observed frame, marked by a source channel. A rollout costs
+about 1.4 s of the people's engine on the Juelich corridor runs; a window costs nothing, so the network
+learns how the observed history moves from every start there is (SimVP's data) and how the people's
+forecast corrects it from the rollouts. Whether a model keeps it or the linear correction is decided on
 validation starts neither has been fitted on (`crowdflow.learn.predict.fit_correction`).
 
 Held-out Juelich corridor run (the 0.95 m exit), 76 starts, Errvel (px/s)^2 at 0.5 / 1 / 2 / 4 s.
@@ -44,11 +48,15 @@ import numpy as np
 import torch
 from torch import nn
 
+from crowdflow.io import names as N
+from crowdflow.io.framerate import frame_interval
 from crowdflow.learn.correction import FitData, interior_mask
+from crowdflow.learn.sampling import grid_velocities
 from crowdflow.nn.blocks import conv_block
 
 NETWORK = "network"
-LEAD_CHANNELS = 4  # per lag: P (2), m / m_ref, tau / tau_max
+LEAD_CHANNELS = 5  # per lag: P (2), m / m_ref, tau / tau_max, source (1: the people's forecast, 0: a window)
+LEGACY_LEAD_CHANNELS = 4  # closures fitted before windows (no source channel)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -62,6 +70,10 @@ class ClosureConfig:
             squared misfit of the people's field at that lag on the fitting starts: without it the long lags'
             larger misfits take the gradient (held-out validation starts, Juelich, 0.5 s / 4 s: 30.9 / 41.1
             unweighted, 26.8 / 40.3 at power 1, 25.3 / 40.2 at power 2).
+        window_ratio: observed windows (`Windows`) drawn per epoch, as a multiple of the rollout samples (0: none).
+            On the Juelich corridor runs (96 rollout starts of the training runs, held-out run, 0.5 / 1 / 2 / 4 s):
+            27.9 / 35.7 / 47.5 / 60.6 at 2 against 30.3 / 38.7 / 50.1 / 59.8 without, for twice the fitting time
+            (12 epochs). Fewer epochs (8) pay for more of them.
         max_seconds: a guard against runaway fits only (the fit says when it stopped one).
         min_starts: fewer fitting starts than this: no closure (too little to learn a network from).
         min_cells: a grid with fewer interior cells than this gets no closure: each start's frames are then
@@ -72,11 +84,12 @@ class ClosureConfig:
 
     hidden: int = 32
     depth: int = 3
-    epochs: int = 12
+    epochs: int = 8
     lags_per_start: int = 16
     batch: int = 32
     lr: float = 2e-3
     lag_weight_power: float = 2.0
+    window_ratio: float = 4.0
     seed: int = 0
     max_seconds: float = 900.0
     min_starts: int = 16
@@ -84,11 +97,11 @@ class ClosureConfig:
 
 
 class ClosureNet(nn.Module):
-    """[B, 2K + 2 + 4, ny, nx] features (normalised) -> [B, 2, ny, nx] the normalised misfit F - P."""
+    """[B, 2K + 2 + lead, ny, nx] features (normalised) -> [B, 2, ny, nx] the normalised misfit F - P."""
 
-    def __init__(self, history: int, hidden: int, depth: int) -> None:
+    def __init__(self, history: int, hidden: int, depth: int, lead: int = LEAD_CHANNELS) -> None:
         super().__init__()
-        self.inp = nn.Conv2d(2 * history + 2 + LEAD_CHANNELS, hidden, 3, padding=1)
+        self.inp = nn.Conv2d(2 * history + 2 + lead, hidden, 3, padding=1)
         self.blocks = nn.ModuleList(  # flat Sequentials: the state's keys are blocks.i.0 (conv) .. blocks.i.3 (conv)
             nn.Sequential(*conv_block(hidden, hidden), nn.Conv2d(hidden, hidden, 3, padding=1)) for _ in range(depth))
         self.out = nn.Conv2d(hidden, 2, 3, padding=1)
@@ -116,12 +129,13 @@ class Features:
 
 
 def features(velocity: np.ndarray, mass: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
-             scale: float, mass_ref: float, horizon_s: float) -> Features:
-    """Normalised inputs of B starts.
+             scale: float, mass_ref: float, horizon_s: float, lead: int = LEAD_CHANNELS) -> Features:
+    """Normalised inputs of B starts of the people's rollouts.
 
     Args:
         velocity: [B, T, ny, nx, 2] P at `times`; mass: [B, T, ny, nx]; first: [B, ny, nx, 2] P(t0 + dt);
         frames: [B, K, ny, nx, 2] the observed frames t0, t0 - dt, ... (NaN as 0); times: [T] s after the start.
+        lead: channels per lag (LEAD_CHANNELS: with the source channel, 1 here; LEGACY_LEAD_CHANNELS: without).
     """
     b, k = frames.shape[:2]
     ny, nx = frames.shape[2:4]
@@ -129,9 +143,69 @@ def features(velocity: np.ndarray, mass: np.ndarray, first: np.ndarray, frames: 
     hist = np.nan_to_num(frames).transpose(0, 1, 4, 2, 3).reshape(b, 2 * k, ny, nx)
     base = np.concatenate([hist, r.transpose(0, 3, 1, 2)], axis=1) / scale
     tau = np.clip(np.asarray(times, dtype=np.float64) / max(horizon_s, 1e-9), 0.0, 1.0)
-    lead = np.concatenate([velocity.transpose(0, 1, 4, 2, 3) / scale, mass[:, :, None] / max(mass_ref, 1e-12),
-                           np.broadcast_to(tau[None, :, None, None, None], (b, len(tau), 1, ny, nx))], axis=2)
-    return Features(base=base.astype(np.float32), lead=lead.astype(np.float32))
+    per_lag = [velocity.transpose(0, 1, 4, 2, 3) / scale, mass[:, :, None] / max(mass_ref, 1e-12),
+               np.broadcast_to(tau[None, :, None, None, None], (b, len(tau), 1, ny, nx))]
+    if lead == LEAD_CHANNELS:
+        per_lag.append(np.ones((b, len(tau), 1, ny, nx)))
+    return Features(base=base.astype(np.float32), lead=np.concatenate(per_lag, axis=2).astype(np.float32))
+
+
+@dataclass(frozen=True)
+class Windows:
+    """Windows of observed fields standing in for the people's rollouts: the closure's cheap samples.
+
+    A rollout costs the people's engine; a window costs nothing but memory, so the network can see every start of
+    the training fields (about 2,500 on the Juelich corridor runs against a few hundred rollouts). A window at t0 has
+    the features of a rollout whose forecast is the last observed frame at every lag (P = h_0), with no innovation
+    (r = 0), no people's mass, and the source channel 0; its target is what a rollout's would be, F - P at the lag.
+
+    Attributes:
+        frames: per file [n, 2, ny, nx] float32 the observed fields / s (NaN as 0); observed: per file [n] bool.
+        starts: [W, 2] int (file, t0): t0 has `history` frames up to it and len(times) after it.
+    """
+
+    frames: tuple[np.ndarray, ...]
+    observed: tuple[np.ndarray, ...]
+    starts: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def batch(self, w: np.ndarray, t: np.ndarray, *, history: int, tau: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        """(inputs [B, C, ny, nx], targets [B, 2, ny, nx], observed [B] bool) of windows w at lag indices t;
+        tau [T] the lags / tau_max."""
+        xs, ys, seen = [], [], []
+        for (f, t0), k in zip(self.starts[w], t):
+            fr = self.frames[f]
+            h = fr[t0 - np.arange(history)].reshape(2 * history, *fr.shape[2:])
+            flat = np.zeros((1, *fr.shape[2:]), np.float32)
+            xs.append(np.concatenate([h, np.zeros_like(fr[t0]), fr[t0], flat, flat + tau[k], flat], axis=0))
+            ys.append(fr[t0 + 1 + k] - fr[t0])
+            seen.append(self.observed[f][t0 + 1 + k])
+        return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys)), np.asarray(seen, dtype=bool)
+
+
+def observation_windows(fields, *, history: int, steps: int, scale: float, shape: tuple[int, int],
+                        frame_dt: float) -> Windows | None:
+    """The windows of `fields` (xarray Datasets of velocity fields) on grids of `shape` (ny, nx) at the frame
+    interval `frame_dt` (s; the lags' spacing): every t0 with `history` frames up to it and `steps` after it.
+    None where no file has one."""
+    frames, observed, starts = [], [], []
+    for ds in fields:
+        n = ds.sizes[N.DIM_TIME]
+        if ((ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]) != tuple(shape) or n < history + steps
+                or not np.isclose(frame_interval(ds), frame_dt, rtol=1e-3)):
+            continue
+        v = grid_velocities(ds, np.arange(n)).transpose(0, 3, 1, 2) / scale  # [n, 2, ny, nx]
+        u = np.asarray(ds[N.VAR_U].values)
+        f = len(frames)
+        frames.append(v.astype(np.float32))
+        observed.append(np.isfinite(u).reshape(n, -1).any(-1))
+        t0 = np.arange(history - 1, n - steps)
+        starts.append(np.stack([np.full_like(t0, f), t0], -1))
+    if not frames:
+        return None
+    return Windows(frames=tuple(frames), observed=tuple(observed), starts=np.concatenate(starts))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)  # eq=False: its state is a dict of tensors
@@ -143,8 +217,10 @@ class Closure:
         times_s: the fitted lags (s); the last is tau_max.
         history: K, the observed frames read.
         velocity_scale: s (velocity units); mass_ref: m_ref (the P2G mass's 90th percentile on the fitting starts).
-        hidden, depth: the network's shape; state: its weights (name -> tensor).
-        n_starts: fitting starts; selection: how it was chosen (for the log).
+        hidden, depth: the network's shape; lead: its input channels per lag (LEGACY_LEAD_CHANNELS: a closure
+            fitted before windows, without the source channel); state: its weights (name -> tensor).
+        n_starts: fitting starts (rollouts); n_windows: observed windows it was fitted on besides them;
+        selection: how it was chosen (for the log).
     """
 
     lag_s: float
@@ -155,7 +231,9 @@ class Closure:
     hidden: int
     depth: int
     state: dict
+    lead: int = LEAD_CHANNELS
     n_starts: int = 0
+    n_windows: int = 0
     selection: str = ""
     design: str = NETWORK
 
@@ -165,7 +243,7 @@ class Closure:
 
     @cached_property
     def net(self) -> ClosureNet:
-        net = ClosureNet(self.history, self.hidden, self.depth)
+        net = ClosureNet(self.history, self.hidden, self.depth, self.lead)
         net.load_state_dict({k: torch.as_tensor(v) for k, v in self.state.items()})
         return net.eval()
 
@@ -189,7 +267,7 @@ class Closure:
         f = np.broadcast_to(frames[..., :self.history, :, :, :], lead + (self.history, ny, nx, 2)).reshape(
             -1, self.history, ny, nx, 2)
         feats = features(v, m, first.reshape(-1, ny, nx, 2), f, times, scale=self.velocity_scale,
-                         mass_ref=self.mass_ref, horizon_s=self.horizon_s)
+                         mass_ref=self.mass_ref, horizon_s=self.horizon_s, lead=self.lead)
         out = np.empty(v.shape, dtype=np.float32)
         pairs = np.stack(np.meshgrid(np.arange(len(v)), np.arange(t), indexing="ij"), -1).reshape(-1, 2)
         with torch.no_grad():
@@ -201,14 +279,16 @@ class Closure:
     def to_dict(self) -> dict:
         return {"design": NETWORK, "lag_s": self.lag_s, "times_s": list(self.times_s), "history": self.history,
                 "velocity_scale": self.velocity_scale, "mass_ref": self.mass_ref, "hidden": self.hidden,
-                "depth": self.depth, "state": {k: v.detach().cpu().clone() for k, v in self.state.items()},
-                "n_starts": self.n_starts, "selection": self.selection}
+                "depth": self.depth, "lead": self.lead,
+                "state": {k: v.detach().cpu().clone() for k, v in self.state.items()},
+                "n_starts": self.n_starts, "n_windows": self.n_windows, "selection": self.selection}
 
     @classmethod
     def from_dict(cls, d: dict) -> Closure:
         c = cls(lag_s=float(d["lag_s"]), times_s=tuple(float(t) for t in d["times_s"]), history=int(d["history"]),
                 velocity_scale=float(d["velocity_scale"]), mass_ref=float(d["mass_ref"]), hidden=int(d["hidden"]),
-                depth=int(d["depth"]), state=dict(d["state"]), n_starts=int(d.get("n_starts", 0)),
+                depth=int(d["depth"]), state=dict(d["state"]), lead=int(d.get("lead", LEGACY_LEAD_CHANNELS)),
+                n_starts=int(d.get("n_starts", 0)), n_windows=int(d.get("n_windows", 0)),
                 selection=str(d.get("selection", "")))
         try:
             c.net  # noqa: B018  (weights of another shape fail here)
@@ -249,15 +329,18 @@ def _scales(data: FitData) -> tuple[float, float]:
 
 
 def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg: ClosureConfig = ClosureConfig(),
-                log=None) -> Closure:
+                windows_of=None, log=None) -> Closure:
     """The closure fitted on `data` (the fitting starts' uncorrected rollouts), `cfg.epochs` epochs of Adam.
 
+    windows_of: `scale -> Windows | None`, the observed windows drawn beside the rollouts (`cfg.window_ratio`
+        of them per rollout sample and epoch), their fields normalised by the rollouts' velocity scale.
     log: called with a line per epoch (None: quiet).
     """
     s, mass_ref = _scales(data)
     k = data.history.shape[1]
     times = np.asarray(times_s, dtype=np.float64)
     horizon = float(times[-1])
+    tau = np.clip(times / max(horizon, 1e-9), 0.0, 1.0).astype(np.float32)
     feats = features(data.velocity, data.mass, data.first, data.history, times, scale=s, mass_ref=mass_ref,
                      horizon_s=horizon)
     target = ((data.target - data.velocity).transpose(0, 1, 4, 2, 3) / s).astype(np.float32)  # [S, T, 2, ny, nx]
@@ -265,6 +348,7 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     ny, nx = target.shape[-2:]
     mask = torch.from_numpy(interior_mask(ny, nx)).float()  # Errvel's interior cells
     lag_weights = torch.from_numpy(lag_weights_of(target, observed, mask.numpy(), cfg.lag_weight_power))
+    windows = windows_of(s) if windows_of is not None and cfg.window_ratio > 0 else None
     torch.manual_seed(cfg.seed)
     net = ClosureNet(k, cfg.hidden, cfg.depth)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -277,20 +361,36 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
         pairs = [(b, t) for b in range(len(target)) for t in rng.choice(np.flatnonzero(observed[b]),
                                                                            min(per_start, int(observed[b].sum())),
                                                                            replace=False)]
-        order = rng.permutation(len(pairs))
-        pairs_a = np.asarray(pairs, dtype=int).reshape(-1, 2)[order]
+        pairs_a = np.asarray(pairs, dtype=int).reshape(-1, 2)
+        n_win = int(round(cfg.window_ratio * len(pairs_a))) if windows is not None else 0
+        # one list of samples: (0, start, lag) a rollout's, (1, window, lag) a window's, in random order
+        samples = np.concatenate([np.column_stack([np.zeros(len(pairs_a), int), pairs_a]),
+                                  np.column_stack([np.ones(n_win, int), rng.integers(0, max(len(windows or ()), 1), n_win),
+                                                   rng.integers(0, len(times), n_win)])])[rng.permutation(len(pairs_a) + n_win)]
         total = 0.0
-        for j in range(0, len(pairs_a), cfg.batch):
-            b, t = pairs_a[j:j + cfg.batch, 0], pairs_a[j:j + cfg.batch, 1]
-            sq = ((net(feats.frames(b, t)) - torch.from_numpy(target[b, t])) ** 2 * mask).mean(dim=(1, 2, 3))
-            loss = (sq * lag_weights[t]).mean()
+        for j in range(0, len(samples), cfg.batch):
+            part = samples[j:j + cfg.batch]
+            roll, win = part[part[:, 0] == 0], part[part[:, 0] == 1]
+            xs, ys, ws = [], [], []
+            if len(roll):
+                xs.append(feats.frames(roll[:, 1], roll[:, 2]))
+                ys.append(torch.from_numpy(target[roll[:, 1], roll[:, 2]]))
+                ws.append(lag_weights[roll[:, 2]])
+            if len(win):
+                x, y, seen = windows.batch(win[:, 1], win[:, 2], history=k, tau=tau)
+                xs.append(x)
+                ys.append(y)
+                ws.append(lag_weights[win[:, 2]] * torch.from_numpy(seen.astype(np.float32)))
+            sq = ((net(torch.cat(xs)) - torch.cat(ys)) ** 2 * mask).mean(dim=(1, 2, 3))
+            loss = (sq * torch.cat(ws)).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += loss.item() * len(b)
+            total += loss.item() * len(part)
         sched.step()
         if log:
-            log(f"closure epoch {epoch + 1}/{cfg.epochs}: loss {total / max(len(pairs_a), 1) * s * s:.4g}")
+            log(f"closure epoch {epoch + 1}/{cfg.epochs}: loss {total / max(len(samples), 1) * s * s:.4g}"
+                + (f" ({len(pairs_a)} rollout and {n_win} window samples)" if n_win else ""))
         if time.perf_counter() - t0 > cfg.max_seconds:
             if log:
                 log(f"closure fit stopped after {epoch + 1} epochs ({cfg.max_seconds:g} s)")
@@ -299,4 +399,4 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     return Closure(lag_s=lag_s, times_s=tuple(float(t) for t in times), history=k, velocity_scale=s, mass_ref=mass_ref,
                    hidden=cfg.hidden, depth=cfg.depth,
                    state={n: v.detach().clone() for n, v in net.state_dict().items()},
-                   n_starts=len(target))
+                   n_starts=len(target), n_windows=len(windows or ()))

@@ -28,7 +28,7 @@ from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state, estimate_states
 from crowdflow.learn.desired import start_speeds
-from crowdflow.learn.closure import Closure, ClosureConfig, fit_closure
+from crowdflow.learn.closure import Closure, ClosureConfig, fit_closure, observation_windows
 from crowdflow.learn.correction import (MAX_STARTS, Correction, FitData, fit_candidate, forecast_error,
                                         interior_mask, linear_candidate, select_and_fit, spread_starts)
 from crowdflow.learn.model import CrowdMPM, rollout
@@ -329,7 +329,8 @@ def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scen
     return FitData.concatenate(parts), lags
 
 
-CLOSURE_STARTS = 192  # training starts the closure network is fitted on (with 2/3 of the validation starts)
+CLOSURE_STARTS = 128  # training starts the closure network is fitted on (with 2/3 of the validation starts and
+#                      every observed window of the training fields)
 CLOSURE_VALUES = 2e7  # at most this many cell-lags of rollouts (S x T x ny x nx) for it: ~80 MB per float32 field
 CLOSURE_VAL_STARTS = 48  # validation starts where a closure is tried: the linear correction's too
 
@@ -342,7 +343,8 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     The linear correction of `crowdflow.learn.correction` (its form chosen by two-fold cross-validation
     over the validation starts) and, with `closure` and training fields, the closure network of
     `crowdflow.learn.closure` (on grids of at least `min_cells` interior cells): fitted on rollouts from
-    `CLOSURE_STARTS` training starts and the first two thirds of `CLOSURE_VAL_STARTS` validation starts;
+    `CLOSURE_STARTS` training starts and the first two thirds of `CLOSURE_VAL_STARTS` validation starts, and on
+    observed windows of every start of the training fields;
     the last third, which neither the network nor the linear form it is compared with (refitted on the
     same first two thirds) has seen, decides which the model keeps. The kept linear form is refitted on every validation start.
 
@@ -378,7 +380,11 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     data = FitData.concatenate([train, seen])
     if len(data.velocity) < closure.min_starts:
         return linear
-    net = fit_closure(data, lag_s=lag_s, times_s=times_s, cfg=closure, log=log)
+    def windows_of(scale: float):  # every start of the training fields (never the validation ones: held decides)
+        return observation_windows(train_fields, history=data.history.shape[1], steps=len(lags), scale=scale,
+                                   shape=data.velocity.shape[2:4], frame_dt=float(lags[0]))
+
+    net = fit_closure(data, lag_s=lag_s, times_s=times_s, cfg=closure, windows_of=windows_of, log=log)
     kept = linear_candidate(linear)
     linear_score = forecast_error(fit_candidate(seen, kept, lag_s=lag_s, times_s=times_s), held)
     net_score = forecast_error(net, held)
