@@ -106,6 +106,8 @@ def run_pipeline(path: Path, *, store: Store, force: bool = False,
                 ahead.before(k, results)
             w0, c0 = time.perf_counter(), time.process_time()
             results[name] = run(sp, inputs, params, store=store, force=force, report=report, earlier=results)
+            if ahead is not None:
+                ahead.after(k, results)
             profile.append(f"{name} {time.perf_counter() - w0:.1f}/{time.process_time() - c0:.1f}")
             if sp.show is not None:
                 sp.show(results[name])

@@ -103,6 +103,33 @@ def test_eval_finds_every_fit_of_the_prefetch_and_reports_the_same_metrics(upstr
     assert _tmp_folders(store) == []
 
 
+def _slow_fits(store: Store, *args) -> str:
+    """Eval's own prefetch, 3 s late: eval's turn comes while it still runs."""
+    time.sleep(3.0)
+    return eval_stage.fit_ahead_job(store, *args)
+
+
+def test_eval_rolls_its_models_out_beside_a_late_prefetch_then_waits_for_the_fits(upstream, tmp_path, monkeypatch):
+    own = eval_stage.SPEC.prefetch
+
+    def late(look):
+        job = own(look)
+        return None if job is None else dataclasses.replace(job, fn=_slow_fits)
+
+    monkeypatch.setattr(eval_stage, "SPEC", dataclasses.replace(eval_stage.SPEC, prefetch=late))
+    path, store = _again(upstream, tmp_path)
+    said: list[str] = []
+    got = run_pipeline(path, store=store, prefetch=True, report=said.append)
+    text = "\n".join(said)
+    assert "eval     starts beside its prefetch (fitting " in text
+    passes = [i for i, line in enumerate(said) if " predictors x " in line]
+    found = next(i for i, line in enumerate(said) if line.startswith("eval     found fitted simvp in"))
+    assert len(passes) == 2 and said[passes[0]].startswith("eval     1 predictors x")  # the model, before the fits
+    assert passes[0] < found < passes[1] and said[passes[1]].startswith("eval     4 predictors x")  # the baselines
+    assert _metrics(got["eval"]) == upstream[2]  # the same report as one pass without prefetch
+    assert _tmp_folders(store) == []
+
+
 def _boom(store: Store) -> str:
     """A prefetch that fails inside a cache stage (its temporary folder exists when it raises)."""
     def fail(ctx):

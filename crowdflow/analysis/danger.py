@@ -328,8 +328,9 @@ class DangerScorer:
         return self._cache[key][:2]
 
     def begin(self, *, truth: xr.Dataset, observed: xr.Dataset, batch: np.ndarray, idx: np.ndarray,
-              times: np.ndarray, steps: int, cut: int) -> None:
-        """A batch of start frames [S], predicted frame indices idx [S, T], times [S, T] (s after each start)."""
+              times: np.ndarray, steps: int, cut: int, again: bool = False) -> None:
+        """A batch of start frames [S], predicted frame indices idx [S, T], times [S, T] (s after each start);
+        again: these start frames were begun before (other predictors' pass): the baseline row is not counted twice."""
         from crowdflow.evaluate import metrics as M
         from crowdflow.evaluate.report import report_horizons
         from crowdflow.io.framerate import frame_rate
@@ -353,6 +354,8 @@ class DangerScorer:
         self._batch = dict(at=at, dx=dx, scale=scale, times=times, region=M.interior_mask(ny, nx, cut=cut),
                            rho_true=true_rho, p_true=pressure_of(true_rho, true_vel, dx=dx, scale=scale),
                            rho0=rho_seen[batch], vel0=start_vel)
+        if again:
+            return
         # the baseline row: the start frame's density and pressure held
         b = self._batch
         held = np.repeat(b["rho0"][:, None], len(at), axis=1)

@@ -240,7 +240,8 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
                         trials: int = 10, seed: int = 0, cut: int = M.BOUNDARY_CELLS,
                         flow: FlowTruth | None = None, noise: str | None = None,
                         observed: xr.Dataset | None = None, progress_label: str = "eval",
-                        scorers: Sequence[Any] = ()) -> list[RowResult]:
+                        scorers: Sequence[Any] = (), again: bool = False,
+                        batch_trials: Sequence[int] | None = None) -> list[RowResult]:
     """Roll every predictor out from every start frame and pool its errors.
 
     Start frames go in batches (`predict_batches`): a predictor with `predict_starts` predicts a
@@ -261,6 +262,11 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
             `begin(truth=, observed=, batch=, idx=, times=, steps=, cut=)` per batch, then
             `add(name, pred, mass, mass_radius)` per predictor; where a scorer `wants_mass`, a
             predictor with `predict_mass` gives its predicted mass too.
+        again: these start frames went through the scorers before (with other predictors): their
+            `begin(..., again=True)` adds no row of its own a second time.
+        batch_trials: the trials of every predictor the start frames are batched for (default these
+            predictors'): the passes of one evaluation batch alike, so each predictor sees the batches it would
+            in one pass.
     """
     from crowdflow.ui import progress
 
@@ -281,11 +287,12 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
     # 2 s CrowdMPM rollout 25x slower (13 s against 0.5 s).
     with progress("starts", transient=True) as bar, torch_threads(1):
         task = bar.add_task(progress_label, total=len(starts))
-        for batch in predict_batches(np.asarray(starts), steps, ny, nx, ks):
+        for batch in predict_batches(np.asarray(starts), steps, ny, nx, ks if batch_trials is None else batch_trials):
             idx = batch[:, None] + 1 + np.arange(steps)[None]  # [S, T] predicted frame indices
             times = t[idx] - t[batch][:, None]
             for sc in scorers:
-                sc.begin(truth=fields, observed=observed, batch=batch, idx=idx, times=times, steps=steps, cut=cut)
+                sc.begin(truth=fields, observed=observed, batch=batch, idx=idx, times=times, steps=steps, cut=cut,
+                         again=again)
             preds = []
             for p, row, k in zip(predictors, rows, ks):
                 t0 = time.perf_counter()
@@ -603,7 +610,7 @@ def check_finite(fields: xr.Dataset, name: str, *, first: int, last: int) -> Non
 def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options: EvalOptions,
                    models: Sequence[Predictor] = (), train_fields: xr.Dataset | None = None,
                    flow: FlowFile | None = None, source: dict[str, Any] | None = None, report=None,
-                   store=None, scorers: Sequence[Any] = ()) -> dict[str, Any]:
+                   store=None, scorers: Sequence[Any] = (), before_fits=None) -> dict[str, Any]:
     """Fit the baselines, evaluate them and the (trained) models, add the robustness conditions.
 
     Args:
@@ -612,6 +619,9 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
         store: a cache Store for the fitted baselines (found again by a later eval), or None.
         scorers: extra scores of the clean rollouts (see `evaluate_predictors`); each one's
             `section()` goes into the report under its `key`.
+        before_fits: called before the baselines are fitted; with it the models are rolled out and scored
+            first, so a pipeline's background fits of the baselines (`crowdflow.stages.prefetch`) finish
+            beside them (the report is the same).
 
     Returns:
         the report dict (see `build_report`); errors are pooled over every test file.
@@ -633,10 +643,7 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
     ref = data.tests[0]
     steps = choose_steps(options.horizon_s, ref, tests, need, say)
     runs = plan_runs(data, tests, steps=steps, need=need, options=options, flow=flow, say=say)  # checks first
-    fit_s = fit_predictors(baselines, train, val, report=say, store=store)
     n_starts = sum(len(kw["starts"]) for kw in runs)
-    say(f"{'eval':<9}{len(predictors)} predictors x {n_starts} start frames x {steps} "
-        f"frames ({steps / frame_rate(ref):g} s)" + (f" on {len(runs)} test files" if len(runs) > 1 else ""))
 
     def evaluate(preds, **extra):
         out = None
@@ -647,7 +654,22 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
             out = got if out is None else [merge_rows(a, b) for a, b in zip(out, got)]
         return out
 
-    rows = evaluate(predictors, scorers=scorers)
+    def announce(preds) -> None:
+        say(f"{'eval':<9}{len(preds)} predictors x {n_starts} start frames x {steps} "
+            f"frames ({steps / frame_rate(ref):g} s)" + (f" on {len(runs)} test files" if len(runs) > 1 else ""))
+
+    if before_fits is not None and models and baselines:  # the models first, while the baselines' fits finish
+        alike = [options.trials if p.stochastic else 1 for p in predictors]  # batched as in one pass
+        announce(models)
+        rows = evaluate(models, scorers=scorers, batch_trials=alike)
+        before_fits()
+        fit_s = fit_predictors(baselines, train, val, report=say, store=store)
+        announce(baselines)
+        rows += evaluate(baselines, scorers=scorers, again=True, batch_trials=alike)
+    else:
+        fit_s = fit_predictors(baselines, train, val, report=say, store=store)
+        announce(predictors)
+        rows = evaluate(predictors, scorers=scorers)
     for r in rows:
         r.fit_s = fit_s.get(r.name, 0.0)
     starts = np.concatenate([kw["starts"] for kw in runs])

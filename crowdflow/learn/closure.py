@@ -71,9 +71,11 @@ class ClosureConfig:
             larger misfits take the gradient (held-out validation starts, Juelich, 0.5 s / 4 s: 30.9 / 41.1
             unweighted, 26.8 / 40.3 at power 1, 25.3 / 40.2 at power 2).
         window_ratio: observed windows (`Windows`) drawn per epoch, as a multiple of the rollout samples (0: none).
-            On the Juelich corridor runs (96 rollout starts of the training runs, held-out run, 0.5 / 1 / 2 / 4 s):
-            27.9 / 35.7 / 47.5 / 60.6 at 2 against 30.3 / 38.7 / 50.1 / 59.8 without, for twice the fitting time
-            (12 epochs). Fewer epochs (8) pay for more of them.
+            Juelich corridor runs, one people model, 96 rollout starts of the training runs, 12 epochs, Errvel
+            at 0.5 / 1 / 2 / 4 s on 48 validation starts: none 39.9 / 50.7 / 66.4 / 77.4, 2: 35.8 / 46.1 / 63.1 /
+            76.1, 6: 32.9 / 42.0 / 61.2 / 76.9 (on the held-out run: 30.3 / 38.7 / 50.1 / 59.8, 27.9 / 35.7 /
+            47.5 / 60.6, 25.7 / 33.3 / 45.2 / 59.5), for 2x and 5x the fitting time. The default, 4 with 8
+            epochs, pays for the windows with fewer passes.
         max_seconds: a guard against runaway fits only (the fit says when it stopped one).
         min_starts: fewer fitting starts than this: no closure (too little to learn a network from).
         min_cells: a grid with fewer interior cells than this gets no closure: each start's frames are then

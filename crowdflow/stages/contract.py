@@ -76,6 +76,9 @@ class StageSpec:
         prefetch: `Lookahead -> Job | None`: work a pipeline may start in the background before the
             stage's turn, once the inputs it needs are known (eval fits its baselines beside train;
             `crowdflow.stages.prefetch`). None: not yet known, or nothing to do.
+        overlap_prefetch: the stage starts while its prefetch still runs, and calls
+            `crowdflow.stages.prefetch.await_own_job()` where it needs the job's results (else the pipeline
+            waits for the job before the stage).
     """
 
     stage: Stage
@@ -88,6 +91,7 @@ class StageSpec:
                                        "give the input or the parameter, not both")
     show: Callable[[StageResult], Any] | None = None
     prefetch: Callable[[Any], Any] | None = None
+    overlap_prefetch: bool = False
 
     @property
     def name(self) -> str:

@@ -27,7 +27,7 @@ from crowdflow.evaluate.trained import load_model, unique_names
 from crowdflow.io.fields import open_fields
 from crowdflow.io.flowfile import open_flow
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, label_of
-from crowdflow.stages.prefetch import Job, Lookahead
+from crowdflow.stages.prefetch import Job, Lookahead, await_own_job
 
 EVAL_FILES = ("metrics.json", "metrics.csv", "curves.csv", "curves.png")
 FIELD_FILES = ("fields.nc", "truth.nc")  # grid's and synth's fields
@@ -122,7 +122,7 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     scorer = danger_scorer(ctx.params, options.dataset)
     try:
         rep = run_evaluation(fields=data, options=options, models=models, flow=flow, source=source,
-                             report=ctx.report, store=ctx.store, scorers=[scorer])
+                             report=ctx.report, store=ctx.store, scorers=[scorer], before_fits=await_own_job)
     finally:
         if flow is not None:
             flow.close()
@@ -234,4 +234,4 @@ SPEC = StageSpec(stage=Stage(name="eval", version=3, fn=_compute, outputs=EVAL_F
                         Slot("models", upstream=("train",), many=True, required=False),
                         Slot("train_fields", many=True, required=False),
                         Slot("val_fields", many=True, required=False)),
-                 prepare=_prepare, show=show, prefetch=_prefetch)
+                 prepare=_prepare, show=show, prefetch=_prefetch, overlap_prefetch=True)

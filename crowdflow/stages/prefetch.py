@@ -8,7 +8,10 @@ writes cache entries only through the cache's own protocol (`run_stage`: a lock 
 temporary folder, one os.replace), so the stage that needs the same key later waits for it or
 finds it done, and never gets anything but what it would have computed itself. A job that
 fails only says so: the stage then computes what is missing. At its stage's turn the pipeline
-waits for the job (or stops it where the stage finds its own entry in the cache); where the
+waits for the job (or stops it where the stage finds its own entry in the cache); a stage with
+`StageSpec.overlap_prefetch` starts beside its still-running job instead and calls
+`await_own_job()` where it needs the job's entries (eval rolls its models out first, then waits
+for its baselines' fits), and the pipeline reaps the job after the stage at the latest; where the
 pipeline fails or is interrupted it stops it (SIGTERM: the job's temporary folders go, its locks
 are released). `CROWDFLOW_PREFETCH=0` (or `--no-prefetch`) turns every prefetch off.
 """
@@ -223,6 +226,15 @@ def lookahead(specs: Mapping[str, Any], steps: Sequence[Step], target: int, done
 
 MAX_RUNNING = 1  # jobs at once: on 2 cores, one stage and one job
 
+_OWN_JOB: list[Callable[[], None]] = []  # the running stage's job, where it started beside it (overlap_prefetch)
+
+
+def await_own_job() -> None:
+    """Wait for the prefetch of the stage that runs now, where the pipeline left it running beside the
+    stage (`StageSpec.overlap_prefetch`); at once otherwise (no pipeline, no prefetch, or done already)."""
+    while _OWN_JOB:
+        _OWN_JOB.pop()()
+
 
 class Prefetcher:
     """The prefetches of one pipeline run.
@@ -243,7 +255,12 @@ class Prefetcher:
 
     def before(self, k: int, results: Mapping[str, Any]) -> None:
         if k in self.running:
-            self._settle(k, results)
+            name = self.steps[k].name
+            if getattr(self.specs[name], "overlap_prefetch", False) and (self.force or not self._cached(k, results)):
+                self.report(f"{name:<9}starts beside its prefetch ({self.running[k].job.what})")
+                _OWN_JOB[:] = [lambda: self._settle(k, results) if k in self.running else None]
+            else:
+                self._settle(k, results)
         self.waiting = [t for t in self.waiting if t > k]
         beside: bool | None = None  # whether step k computes (a job beside a cache hit only delays its stage)
         for t in list(self.waiting):
@@ -269,6 +286,12 @@ class Prefetcher:
                 self.report(f"{name:<9}[yellow]no prefetch (cannot start a process: {exc})[/]")
                 continue
             self.report(f"{name:<9}prefetch: {job.what} beside {self.steps[k].name}")
+
+    def after(self, k: int, results: Mapping[str, Any]) -> None:
+        """Step k has run: its job, where it ran beside the step and the step never waited for it, is waited for."""
+        _OWN_JOB.clear()
+        if k in self.running:
+            self._settle(k, results)
 
     def _cached(self, k: int, results: Mapping[str, Any]) -> bool:
         """Whether step k will find its entry in the cache (True where it cannot run: it fails at once)."""
@@ -297,6 +320,7 @@ class Prefetcher:
 
     def close(self) -> None:
         """Stop and reap every job still running (a step that never came, the pipeline failed)."""
+        _OWN_JOB.clear()
         while self.running:
             _, run = self.running.popitem()
             run.finish(wait=False)
