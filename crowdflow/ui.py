@@ -27,7 +27,7 @@ def warn(line: str) -> None:
 
 
 class RateColumn(ProgressColumn):
-    """Items per second, with the item's unit (`pairs/s`, `frames/s`, `steps/s`)."""
+    """Items per second, with the item's unit (`pairs/s`, `frames/s`, `steps/s`; a task's own `unit` field first)."""
 
     def __init__(self, unit: str) -> None:
         super().__init__()
@@ -35,7 +35,8 @@ class RateColumn(ProgressColumn):
 
     def render(self, task: Task) -> Text:
         speed = task.finished_speed or task.speed
-        return Text(f"{speed:6.1f} {self.unit}/s" if speed else f"   ... {self.unit}/s", style="progress.data.speed")
+        unit = task.fields.get("unit", self.unit)
+        return Text(f"{speed:6.1f} {unit}/s" if speed else f"   ... {unit}/s", style="progress.data.speed")
 
 
 def progress(unit: str = "it", *, transient: bool = False) -> Progress:

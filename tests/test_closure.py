@@ -120,11 +120,20 @@ def test_training_keeps_the_closure_or_the_linear_form_by_held_out_starts(tmp_pa
     ds = open_fields(tmp_path / "f.nc").load()
     tr, va = series_from_fields(ds.isel(time=slice(0, 40))), series_from_fields(ds.isel(time=slice(40, 70)))
     notes: list[str] = []
+    work: list[tuple] = []
     opts = TrainOptions(epochs=1, radius=0.2, clips_per_epoch=2, correction_horizon_s=0.3,
                         closure=ClosureConfig(hidden=8, depth=1, epochs=2, lags_per_start=2, min_starts=4, min_cells=0))
-    ck = train(load_variant("fluid"), [tr], [va], opts=opts, on_note=notes.append)
+    ck = train(load_variant("fluid"), [tr], [va], opts=opts, on_note=notes.append,
+               on_work=lambda *w: work.append(w))
     c = ck.innovation
     assert c is not None and "held-out validation starts" in c.selection
+    assert f" {40 - 10 - 3 + 1} windows of the training fields" in c.selection  # 10 frames before a start, 3 after
+    # the progress bar's phases, each to its end: rollouts of the validation and training starts, the two epochs
+    ends = {what: (done, total, unit) for what, done, total, unit in work}
+    assert list(ends) == ["output map: validation rollouts", "closure: training rollouts", "closure epoch 1/2",
+                          "closure epoch 2/2"]
+    assert all(done == total > 0 for done, total, _ in ends.values())
+    assert [u for _, _, u in ends.values()] == ["starts", "starts", "samples", "samples"]
     assert any(n.startswith("closure epoch 2/2") for n in notes) and notes[-1].startswith("output map: kept ")
     assert output_map_from_dict(c.to_dict()).selection == c.selection
     small = dataclasses.replace(opts, closure=dataclasses.replace(opts.closure, min_cells=10 ** 6))

@@ -331,12 +331,13 @@ def _scales(data: FitData) -> tuple[float, float]:
 
 
 def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg: ClosureConfig = ClosureConfig(),
-                windows_of=None, log=None) -> Closure:
+                windows_of=None, log=None, progress=None) -> Closure:
     """The closure fitted on `data` (the fitting starts' uncorrected rollouts), `cfg.epochs` epochs of Adam.
 
     windows_of: `scale -> Windows | None`, the observed windows drawn beside the rollouts (`cfg.window_ratio`
         of them per rollout sample and epoch), their fields normalised by the rollouts' velocity scale.
-    log: called with a line per epoch (None: quiet).
+    log: called with a line per epoch (None: quiet); progress: with (what, samples done, samples of the epoch,
+        "samples") after each Adam step.
     """
     s, mass_ref = _scales(data)
     k = data.history.shape[1]
@@ -389,6 +390,8 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
             loss.backward()
             opt.step()
             total += loss.item() * len(part)
+            if progress:
+                progress(f"closure epoch {epoch + 1}/{cfg.epochs}", j + len(part), len(samples), "samples")
         sched.step()
         if log:
             log(f"closure epoch {epoch + 1}/{cfg.epochs}: loss {total / max(len(samples), 1) * s * s:.4g}"

@@ -288,7 +288,8 @@ def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: 
 
 
 def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
-             max_starts: int = MAX_STARTS) -> tuple[FitData | None, np.ndarray | None]:
+             max_starts: int = MAX_STARTS, progress=None,
+             what: str = "rollouts") -> tuple[FitData | None, np.ndarray | None]:
     """Uncorrected rollouts from start frames spread evenly over every file, with what was observed.
 
     At most `max_starts` starts in all, each with its K observed frames before it and `horizon_s` after
@@ -296,13 +297,14 @@ def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scen
     frame up to the horizon. Files at another frame rate than the first are left out (their frames are
     not these lags).
 
+    progress: called with (what, starts done, starts in all, "starts") after each engine call's worth (TILES).
+
     Returns:
         (FitData, lags [T] s) or (None, None) where no start fits.
     """
     k = assimilation_of(ck.train_params).k
-    parts: list[FitData] = []
     per_file = max(1, max_starts // max(1, len(fields)))
-    lags = None
+    plan, lags = [], None
     for ds in fields:
         dt = frame_interval(ds)
         steps = max(1, min(int(np.floor(horizon_s / dt + 1e-9)), ds.sizes[N.DIM_TIME] - k))
@@ -311,12 +313,21 @@ def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scen
             continue
         rel = dt * np.arange(1, steps + 1)
         lags = rel if lags is None else lags
-        if len(rel) != len(lags) or not np.allclose(rel, lags):
-            continue
-        vel, mass, live, first, first_mass = rollout_starts(
-            ck, ds, starts, np.tile(rel, (len(starts), 1)), seeds=starts, scene_spec=scene_spec, corrected=False,
-            first_s=ck.scales.frame_dt)
+        if len(rel) == len(lags) and np.allclose(rel, lags):
+            plan.append((ds, starts, rel))
+    total, done = sum(len(st) for _, st, _ in plan), 0
+    parts: list[FitData] = []
+    for ds, starts, rel in plan:
+        outs = []
+        for part in np.array_split(starts, -(-len(starts) // TILES)):  # an engine call's worth at a time
+            outs.append(rollout_starts(ck, ds, part, np.tile(rel, (len(part), 1)), seeds=part, scene_spec=scene_spec,
+                                       corrected=False, first_s=ck.scales.frame_dt))
+            done += len(part)
+            if progress:
+                progress(what, done, total, "starts")
+        vel, mass, live, first, first_mass = (np.concatenate(x) for x in zip(*outs))
         starts = starts[live]
+        steps = len(rel)
         frames = starts[:, None] + np.arange(1, steps + 1)[None]  # [S, T]
         u = np.asarray(ds[N.VAR_U].values)
         parts.append(FitData(velocity=vel[live, 0], mass=mass[live, 0], first=first[live, 0],
@@ -337,7 +348,7 @@ CLOSURE_VAL_STARTS = 48  # validation starts where a closure is tried: the linea
 
 def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
                    max_starts: int = MAX_STARTS, train_fields: list[xr.Dataset] = (),
-                   closure: ClosureConfig | None = None, log=None) -> Correction | Closure | None:
+                   closure: ClosureConfig | None = None, log=None, progress=None) -> Correction | Closure | None:
     """The map from the people's field to the forecast, fitted after training.
 
     The linear correction of `crowdflow.learn.correction` (its form chosen by two-fold cross-validation
@@ -347,6 +358,7 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     observed windows of every start of the training fields;
     the last third, which neither the network nor the linear form it is compared with (refitted on the
     same first two thirds) has seen, decides which the model keeps. The kept linear form is refitted on every validation start.
+    log: called with a line at each step; progress: with (what, done, total, unit) as the rollouts and the fit go.
 
     Returns:
         the Correction or Closure (lags of the first file's frame interval up to the horizon), or None where
@@ -360,7 +372,8 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     n_val = CLOSURE_VAL_STARTS if closure is not None else max_starts
     if log:
         log(f"output map: rolling out up to {n_val} validation starts to {horizon_s:g} s")
-    val, lags = fit_data(ck, fields, horizon_s=horizon_s, scene_spec=scene_spec, max_starts=n_val)
+    val, lags = fit_data(ck, fields, horizon_s=horizon_s, scene_spec=scene_spec, max_starts=n_val, progress=progress,
+                         what="output map: validation rollouts")
     if val is None:
         return None
     times_s = tuple(float(t) for t in lags)
@@ -372,7 +385,8 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     n_train = int(min(CLOSURE_STARTS, max(closure.min_starts, CLOSURE_VALUES // per_start)))
     if log:
         log(f"closure: rolling out up to {n_train} training starts to {horizon_s:g} s")
-    train, train_lags = fit_data(ck, train_fields, horizon_s=horizon_s, scene_spec=scene_spec, max_starts=n_train)
+    train, train_lags = fit_data(ck, train_fields, horizon_s=horizon_s, scene_spec=scene_spec, max_starts=n_train,
+                                 progress=progress, what="closure: training rollouts")
     n_fit = (2 * len(val.velocity)) // 3
     seen, held = val.subset(np.arange(n_fit)), val.subset(np.arange(n_fit, len(val.velocity)))
     if train is None or len(train_lags) != len(lags) or not np.allclose(train_lags, lags):
@@ -384,12 +398,14 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
         return observation_windows(train_fields, history=data.history.shape[1], steps=len(lags), scale=scale,
                                    shape=data.velocity.shape[2:4], frame_dt=float(lags[0]))
 
-    net = fit_closure(data, lag_s=lag_s, times_s=times_s, cfg=closure, windows_of=windows_of, log=log)
+    net = fit_closure(data, lag_s=lag_s, times_s=times_s, cfg=closure, windows_of=windows_of, log=log,
+                      progress=progress)
     kept = linear_candidate(linear)
     linear_score = forecast_error(fit_candidate(seen, kept, lag_s=lag_s, times_s=times_s), held)
     net_score = forecast_error(net, held)
     note = (f"closure {net_score:.4g} against {kept.label()} {linear_score:.4g} on {len(held.velocity)} held-out "
-            f"validation starts (fitted on {len(data.velocity)} and {len(seen.velocity)} starts)")
+            f"validation starts (the closure fitted on {len(data.velocity)} starts and {net.n_windows} windows of the "
+            f"training fields, the linear form on {len(seen.velocity)} starts)")
     if net_score < linear_score:
         return replace(net, selection=f"kept the closure network: {note}; the linear form's CV: {linear.selection}")
     return replace(linear, selection=f"kept {kept.label()}: {note}; {linear.selection}")

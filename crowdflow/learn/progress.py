@@ -6,7 +6,8 @@ from crowdflow.ui import progress
 
 
 class TrainProgress:
-    """Context manager; `clip(done, total, stage, loss)` and `epoch(record)` are the train callbacks."""
+    """Context manager; `clip(done, total, stage, loss)`, `epoch(record)` and `work(what, done, total, unit)` are
+    the train callbacks."""
 
     def __init__(self, epochs: int, *, variant_name: str) -> None:
         self.epochs = epochs
@@ -14,6 +15,7 @@ class TrainProgress:
         self.bar = progress("clips")
         self.task = None
         self.total_epochs_done = 0  # epochs finished (of this run, counted from 0 or the resumed epoch)
+        self.work_task, self.work_unit = None, ""  # the output map's bar, once the epochs are done
 
     def __enter__(self) -> TrainProgress:
         self.bar.__enter__()
@@ -27,6 +29,16 @@ class TrainProgress:
         self.bar.update(self.task, total=total * self.epochs, completed=self.total_epochs_done * total + done,
                         description=f"train {self.name} [{stage}] epoch {self.total_epochs_done + 1}/{self.epochs} "
                                     f"loss {loss:.4f}")
+
+    def work(self, what: str, done: int, total: int, unit: str) -> None:
+        """The output map's fit after the epochs: `what` (rollouts, the closure's epochs) done of total, in units."""
+        if self.work_task is None:
+            self.bar.update(self.task, visible=False)
+            self.work_task = self.bar.add_task(what, total=total, unit=unit)
+        elif self.work_unit != unit or done == 0:
+            self.bar.reset(self.work_task, total=total, description=what, unit=unit)
+        self.work_unit = unit
+        self.bar.update(self.work_task, completed=done, total=total, description=what)
 
     def note(self, line: str) -> None:
         self.bar.console.print(line)

@@ -427,7 +427,8 @@ def make_checkpoint(model: CrowdMPM, grid, opts: TrainOptions) -> Checkpoint:
 def train(variant: Variant, train_series: list[FieldSeries], val_series: list[FieldSeries], *,
           opts: TrainOptions, out_path=None, resume: Checkpoint | None = None,
           on_clip: ProgressFn | None = None, on_epoch: Callable[[dict], None] | None = None,
-          on_note: Callable[[str], None] | None = None) -> Checkpoint:
+          on_note: Callable[[str], None] | None = None,
+          on_work: Callable[[str, int, int, str], None] | None = None) -> Checkpoint:
     """Train a variant; returns the checkpoint (best weights + last state), also saved to out_path each epoch.
 
     Args:
@@ -437,7 +438,8 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
         out_path: where to save the checkpoint after every epoch (None: not saved).
         resume: continue from this checkpoint's last epoch.
         on_clip: progress callback (done, total, stage, loss).
-        on_epoch: called with each epoch's record; on_note: with a line on the correction's fit.
+        on_epoch: called with each epoch's record; on_note: with a line on the correction's fit; on_work: with
+            (what, done, total, unit) as the output map's rollouts and fit go (a progress bar).
     """
     if not train_series:
         raise BadInput("no training fields", "pass --fields or --dataset")
@@ -554,7 +556,7 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
 
         corr = fit_correction(ck, [s.fields for s in val_series], horizon_s=opts.correction_horizon_s,
                               scene_spec=opts.scene, train_fields=[s.fields for s in train_series],
-                              closure=opts.closure, log=on_note)
+                              closure=opts.closure, log=on_note, progress=on_work)
         if on_note and corr is not None:
             on_note(f"output map: {corr.selection}")
         ck.correction = None if corr is None else corr.to_dict()

@@ -118,7 +118,7 @@ def _compute(ctx: StageContext) -> dict:
     from crowdflow.learn.progress import TrainProgress
     with TrainProgress(opts.epochs, variant_name=variant.name) as prog:
         ck = train(variant, tr, va, opts=opts, out_path=ctx.output(MODEL_FILE), resume=resume,
-                   on_clip=prog.clip, on_epoch=prog.epoch, on_note=prog.note)
+                   on_clip=prog.clip, on_epoch=prog.epoch, on_note=prog.note, on_work=prog.work)
     ck.split = record.to_dict()
     ppm = open_fields(paths[0]).attrs.get(N.ATTR_PX_PER_M)
     ck.px_per_m = float(ppm) if ppm else None
