@@ -74,8 +74,9 @@ class ClosureConfig:
             Juelich corridor runs, one people model, 96 rollout starts of the training runs, 12 epochs, Errvel
             at 0.5 / 1 / 2 / 4 s on 48 validation starts: none 39.9 / 50.7 / 66.4 / 77.4, 2: 35.8 / 46.1 / 63.1 /
             76.1, 6: 32.9 / 42.0 / 61.2 / 76.9 (on the held-out run: 30.3 / 38.7 / 50.1 / 59.8, 27.9 / 35.7 /
-            47.5 / 60.6, 25.7 / 33.3 / 45.2 / 59.5), for 2x and 5x the fitting time. The default, 4 with 8
-            epochs, pays for the windows with fewer passes.
+            47.5 / 60.6, 25.7 / 33.3 / 45.2 / 59.5), for 2x and 5x the fitting time. Drawing the windows' lags
+            in proportion to the lag weights (each then weighing their mean) instead of uniformly: at 2, 34.9 /
+            44.5 / 62.0 / 76.1 (held-out run 27.0 / 34.4 / 46.2 / 61.3) for the same time.
         max_seconds: a guard against runaway fits only (the fit says when it stopped one).
         min_starts: fewer fitting starts than this: no closure (too little to learn a network from).
         min_cells: a grid with fewer interior cells than this gets no closure: each start's frames are then
@@ -352,6 +353,10 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     mask = torch.from_numpy(interior_mask(ny, nx)).float()  # Errvel's interior cells
     lag_weights = torch.from_numpy(lag_weights_of(target, observed, mask.numpy(), cfg.lag_weight_power))
     windows = windows_of(s) if windows_of is not None and cfg.window_ratio > 0 else None
+    # windows' lags are drawn in proportion to the lag weights, each then weighing their mean: the same expected
+    # loss as uniform lags weighted, without spending the windows on long lags whose weight is near 0
+    w64 = lag_weights.numpy().astype(np.float64)
+    window_lag_p, window_weight = w64 / w64.sum(), float(w64.mean())
     torch.manual_seed(cfg.seed)
     net = ClosureNet(k, cfg.hidden, cfg.depth)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -367,9 +372,10 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
         pairs_a = np.asarray(pairs, dtype=int).reshape(-1, 2)
         n_win = int(round(cfg.window_ratio * len(pairs_a))) if windows is not None else 0
         # one list of samples: (0, start, lag) a rollout's, (1, window, lag) a window's, in random order
+        win_lags = rng.choice(len(times), n_win, p=window_lag_p)  # where the lag weights put the gradient
         samples = np.concatenate([np.column_stack([np.zeros(len(pairs_a), int), pairs_a]),
                                   np.column_stack([np.ones(n_win, int), rng.integers(0, max(len(windows or ()), 1), n_win),
-                                                   rng.integers(0, len(times), n_win)])])[rng.permutation(len(pairs_a) + n_win)]
+                                                   win_lags])])[rng.permutation(len(pairs_a) + n_win)]
         total = 0.0
         for j in range(0, len(samples), cfg.batch):
             part = samples[j:j + cfg.batch]
@@ -383,7 +389,7 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
                 x, y, seen = windows.batch(win[:, 1], win[:, 2], history=k, tau=tau)
                 xs.append(x)
                 ys.append(y)
-                ws.append(lag_weights[win[:, 2]] * torch.from_numpy(seen.astype(np.float32)))
+                ws.append(window_weight * torch.from_numpy(seen.astype(np.float32)))
             sq = ((net(torch.cat(xs)) - torch.cat(ys)) ** 2 * mask).mean(dim=(1, 2, 3))
             loss = (sq * torch.cat(ws)).mean()
             opt.zero_grad()
