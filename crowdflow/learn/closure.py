@@ -331,6 +331,24 @@ def _scales(data: FitData) -> tuple[float, float]:
     return max(s, 1e-6), float(np.percentile(positive, 90)) if positive.size else 1.0
 
 
+ROLLOUT, WINDOW = 0, 1  # the source of a fitting sample
+
+
+def _epoch_samples(rng: np.random.Generator, observed: np.ndarray, *, per_start: int, ratio: float, n_windows: int,
+                   window_lag_p: np.ndarray) -> np.ndarray:
+    """[n, 3] int (source, index, lag) of one epoch's samples in random order: `per_start` observed lags of every
+    rollout start (observed [S, T] bool), and ratio x as many windows, at lags drawn with window_lag_p [T]."""
+    pairs = np.asarray([(b, t) for b in range(len(observed))
+                        for t in rng.choice(np.flatnonzero(observed[b]), min(per_start, int(observed[b].sum())),
+                                            replace=False)], dtype=int).reshape(-1, 2)
+    n_win = int(round(ratio * len(pairs))) if n_windows else 0
+    lags = rng.choice(len(window_lag_p), n_win, p=window_lag_p)
+    win = np.column_stack([rng.integers(0, max(n_windows, 1), n_win), lags])
+    samples = np.concatenate([np.column_stack([np.full(len(pairs), ROLLOUT), pairs]),
+                              np.column_stack([np.full(n_win, WINDOW), win.reshape(-1, 2)])])
+    return samples[rng.permutation(len(samples))]
+
+
 def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg: ClosureConfig = ClosureConfig(),
                 windows_of=None, log=None, progress=None) -> Closure:
     """The closure fitted on `data` (the fitting starts' uncorrected rollouts), `cfg.epochs` epochs of Adam.
@@ -366,20 +384,12 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     t0 = time.perf_counter()
     net.train()
     for epoch in range(cfg.epochs):
-        pairs = [(b, t) for b in range(len(target)) for t in rng.choice(np.flatnonzero(observed[b]),
-                                                                           min(per_start, int(observed[b].sum())),
-                                                                           replace=False)]
-        pairs_a = np.asarray(pairs, dtype=int).reshape(-1, 2)
-        n_win = int(round(cfg.window_ratio * len(pairs_a))) if windows is not None else 0
-        # one list of samples: (0, start, lag) a rollout's, (1, window, lag) a window's, in random order
-        win_lags = rng.choice(len(times), n_win, p=window_lag_p)  # where the lag weights put the gradient
-        samples = np.concatenate([np.column_stack([np.zeros(len(pairs_a), int), pairs_a]),
-                                  np.column_stack([np.ones(n_win, int), rng.integers(0, max(len(windows or ()), 1), n_win),
-                                                   win_lags])])[rng.permutation(len(pairs_a) + n_win)]
+        samples = _epoch_samples(rng, observed, per_start=per_start, ratio=cfg.window_ratio if windows else 0.0,
+                                 n_windows=len(windows or ()), window_lag_p=window_lag_p)
         total = 0.0
         for j in range(0, len(samples), cfg.batch):
             part = samples[j:j + cfg.batch]
-            roll, win = part[part[:, 0] == 0], part[part[:, 0] == 1]
+            roll, win = part[part[:, 0] == ROLLOUT], part[part[:, 0] == WINDOW]
             xs, ys, ws = [], [], []
             if len(roll):
                 xs.append(feats.frames(roll[:, 1], roll[:, 2]))
@@ -400,8 +410,9 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
                 progress(f"closure epoch {epoch + 1}/{cfg.epochs}", j + len(part), len(samples), "samples")
         sched.step()
         if log:
+            n_win = int((samples[:, 0] == WINDOW).sum())
             log(f"closure epoch {epoch + 1}/{cfg.epochs}: loss {total / max(len(samples), 1) * s * s:.4g}"
-                + (f" ({len(pairs_a)} rollout and {n_win} window samples)" if n_win else ""))
+                + (f" ({len(samples) - n_win} rollout and {n_win} window samples)" if n_win else ""))
         if time.perf_counter() - t0 > cfg.max_seconds:
             if log:
                 log(f"closure fit stopped after {epoch + 1} epochs ({cfg.max_seconds:g} s)")
