@@ -75,8 +75,9 @@ class ClosureConfig:
             at 0.5 / 1 / 2 / 4 s on 48 validation starts: none 39.9 / 50.7 / 66.4 / 77.4, 2: 35.8 / 46.1 / 63.1 /
             76.1, 6: 32.9 / 42.0 / 61.2 / 76.9 (on the held-out run: 30.3 / 38.7 / 50.1 / 59.8, 27.9 / 35.7 /
             47.5 / 60.6, 25.7 / 33.3 / 45.2 / 59.5), for 2x and 5x the fitting time. Drawing the windows' lags
-            in proportion to the lag weights (each then weighing their mean) instead of uniformly: at 2, 34.9 /
-            44.5 / 62.0 / 76.1 (held-out run 27.0 / 34.4 / 46.2 / 61.3) for the same time.
+            in proportion to the lag weights (each then weighing their mean) instead of uniformly scored 34.9 /
+            44.5 / 62.0 / 76.1 there at 2, but `train` on Juelich with it (3 windows per sample, 10 epochs) kept
+            21.88 on its held-out validation starts against 21.70 for the default (2, 12 epochs, uniform lags).
         max_seconds: a guard against runaway fits only (the fit says when it stopped one).
         min_starts: fewer fitting starts than this: no closure (too little to learn a network from).
         min_cells: a grid with fewer interior cells than this gets no closure: each start's frames are then
@@ -87,14 +88,14 @@ class ClosureConfig:
 
     hidden: int = 32
     depth: int = 3
-    epochs: int = 8
+    epochs: int = 12
     lags_per_start: int = 16
     batch: int = 32
     lr: float = 2e-3
     lag_weight_power: float = 2.0
-    window_ratio: float = 4.0
+    window_ratio: float = 2.0
     seed: int = 0
-    max_seconds: float = 900.0
+    max_seconds: float = 1800.0
     min_starts: int = 16
     min_cells: int = 200
 
@@ -334,16 +335,15 @@ def _scales(data: FitData) -> tuple[float, float]:
 ROLLOUT, WINDOW = 0, 1  # the source of a fitting sample
 
 
-def _epoch_samples(rng: np.random.Generator, observed: np.ndarray, *, per_start: int, ratio: float, n_windows: int,
-                   window_lag_p: np.ndarray) -> np.ndarray:
+def _epoch_samples(rng: np.random.Generator, observed: np.ndarray, *, per_start: int, ratio: float,
+                   n_windows: int) -> np.ndarray:
     """[n, 3] int (source, index, lag) of one epoch's samples in random order: `per_start` observed lags of every
-    rollout start (observed [S, T] bool), and ratio x as many windows, at lags drawn with window_lag_p [T]."""
+    rollout start (observed [S, T] bool), and ratio x as many windows at random lags."""
     pairs = np.asarray([(b, t) for b in range(len(observed))
                         for t in rng.choice(np.flatnonzero(observed[b]), min(per_start, int(observed[b].sum())),
                                             replace=False)], dtype=int).reshape(-1, 2)
     n_win = int(round(ratio * len(pairs))) if n_windows else 0
-    lags = rng.choice(len(window_lag_p), n_win, p=window_lag_p)
-    win = np.column_stack([rng.integers(0, max(n_windows, 1), n_win), lags])
+    win = np.column_stack([rng.integers(0, max(n_windows, 1), n_win), rng.integers(0, observed.shape[1], n_win)])
     samples = np.concatenate([np.column_stack([np.full(len(pairs), ROLLOUT), pairs]),
                               np.column_stack([np.full(n_win, WINDOW), win.reshape(-1, 2)])])
     return samples[rng.permutation(len(samples))]
@@ -371,10 +371,6 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     mask = torch.from_numpy(interior_mask(ny, nx)).float()  # Errvel's interior cells
     lag_weights = torch.from_numpy(lag_weights_of(target, observed, mask.numpy(), cfg.lag_weight_power))
     windows = windows_of(s) if windows_of is not None and cfg.window_ratio > 0 else None
-    # windows' lags are drawn in proportion to the lag weights, each then weighing their mean: the same expected
-    # loss as uniform lags weighted, without spending the windows on long lags whose weight is near 0
-    w64 = lag_weights.numpy().astype(np.float64)
-    window_lag_p, window_weight = w64 / w64.sum(), float(w64.mean())
     torch.manual_seed(cfg.seed)
     net = ClosureNet(k, cfg.hidden, cfg.depth)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -385,7 +381,7 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     net.train()
     for epoch in range(cfg.epochs):
         samples = _epoch_samples(rng, observed, per_start=per_start, ratio=cfg.window_ratio if windows else 0.0,
-                                 n_windows=len(windows or ()), window_lag_p=window_lag_p)
+                                 n_windows=len(windows or ()))
         total = 0.0
         for j in range(0, len(samples), cfg.batch):
             part = samples[j:j + cfg.batch]
@@ -399,7 +395,7 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
                 x, y, seen = windows.batch(win[:, 1], win[:, 2], history=k, tau=tau)
                 xs.append(x)
                 ys.append(y)
-                ws.append(window_weight * torch.from_numpy(seen.astype(np.float32)))
+                ws.append(lag_weights[win[:, 2]] * torch.from_numpy(seen.astype(np.float32)))
             sq = ((net(torch.cat(xs)) - torch.cat(ys)) ** 2 * mask).mean(dim=(1, 2, 3))
             loss = (sq * torch.cat(ws)).mean()
             opt.zero_grad()

@@ -340,7 +340,7 @@ def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scen
     return FitData.concatenate(parts), lags
 
 
-CLOSURE_STARTS = 128  # training starts the closure network is fitted on (with 2/3 of the validation starts and
+CLOSURE_STARTS = 192  # training starts the closure network is fitted on (with 2/3 of the validation starts and
 #                      every observed window of the training fields)
 CLOSURE_VALUES = 2e7  # at most this many cell-lags of rollouts (S x T x ny x nx) for it: ~80 MB per float32 field
 CLOSURE_VAL_STARTS = 48  # validation starts where a closure is tried: the linear correction's too
