@@ -239,3 +239,28 @@ def test_a_closure_fitted_before_windows_still_loads_and_applies():
     assert old.lead == LEGACY_LEAD_CHANNELS
     velocity, mass, first, frames = _inputs(np.random.default_rng(7))
     assert np.abs(old.apply(velocity, first, frames, np.asarray(TIMES), mass=mass) - velocity).max() > 1e-3
+
+
+def test_windows_of_a_long_video_are_evenly_spread_blocks_within_the_memory_budget():
+    from crowdflow.learn.closure import observation_windows, window_spans
+
+    assert window_spans(100, need=13, budget=200) == [slice(0, 100)]
+    spans = window_spans(10_000, need=13, budget=1_000)
+    assert sum(s.stop - s.start for s in spans) <= 1_000 and len(spans) > 1
+    assert spans[0].start == 0 and spans[-1].stop == 10_000  # from the first frame to the last
+    assert all(s.stop - s.start >= 4 * 13 for s in spans)
+    ds = _drifting_fields(np.random.default_rng(8), 400)
+    cut = observation_windows([ds], history=10, steps=3, scale=1.0, shape=(16, 16), frame_dt=0.1,
+                              max_values=200 * 2 * 16 * 16)
+    assert sum(len(f) for f in cut.frames) <= 200 and len(cut.frames) > 1
+    every = observation_windows([ds], history=10, steps=3, scale=1.0, shape=(16, 16), frame_dt=0.1)
+    assert len(cut) < len(every)
+    last = window_spans(400, need=13, budget=200)[-1]  # the last block: a window there is that window of the file
+    w = len(cut) - 1
+    f, t0 = cut.starts[w]
+    assert f == len(cut.frames) - 1
+    same = int(np.flatnonzero(every.starts[:, 1] == t0 + last.start)[0])
+    tau = np.asarray(TIMES) / TIMES[-1]
+    for a, b in zip(cut.batch(np.array([w]), np.array([2]), history=10, tau=tau),
+                    every.batch(np.array([same]), np.array([2]), history=10, tau=tau)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

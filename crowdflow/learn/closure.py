@@ -189,24 +189,40 @@ class Windows:
         return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys)), np.asarray(seen, dtype=bool)
 
 
+WINDOW_VALUES = 5e7  # at most this many float32 values of observed frames are held for the windows (~200 MB)
+
+
+def window_spans(n: int, *, need: int, budget: int) -> list[slice]:
+    """The frames of a file of n that windows are read from: all of them, or where more than `budget` frames,
+    evenly spread blocks of them (each of at least 4 x `need`, the frames one window spans) within the budget."""
+    if n <= budget:
+        return [slice(0, n)]
+    length = min(n, max(4 * need, budget // 16))
+    count = max(1, budget // length)
+    return [slice(int(a), int(a) + length) for a in np.linspace(0, n - length, count).round()]
+
+
 def observation_windows(fields, *, history: int, steps: int, scale: float, shape: tuple[int, int],
-                        frame_dt: float) -> Windows | None:
+                        frame_dt: float, max_values: float = WINDOW_VALUES) -> Windows | None:
     """The windows of `fields` (xarray Datasets of velocity fields) on grids of `shape` (ny, nx) at the frame
-    interval `frame_dt` (s; the lags' spacing): every t0 with `history` frames up to it and `steps` after it.
-    None where no file has one."""
+    interval `frame_dt` (s; the lags' spacing): every t0 with `history` frames up to it and `steps` after it,
+    within the frames `window_spans` keeps of each file (at most `max_values` values in all; hours of video are
+    read in evenly spread blocks). None where no file has one."""
+    need = history + steps
+    files = [ds for ds in fields if (ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]) == tuple(shape)
+             and ds.sizes[N.DIM_TIME] >= need and np.isclose(frame_interval(ds), frame_dt, rtol=1e-3)]
+    budget = int(max_values // (2 * shape[0] * shape[1] * max(len(files), 1)))
     frames, observed, starts = [], [], []
-    for ds in fields:
-        n = ds.sizes[N.DIM_TIME]
-        if ((ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]) != tuple(shape) or n < history + steps
-                or not np.isclose(frame_interval(ds), frame_dt, rtol=1e-3)):
-            continue
-        v = grid_velocities(ds, np.arange(n)).transpose(0, 3, 1, 2) / scale  # [n, 2, ny, nx]
-        u = np.asarray(ds[N.VAR_U].values)
-        f = len(frames)
-        frames.append(v.astype(np.float32))
-        observed.append(np.isfinite(u).reshape(n, -1).any(-1))
-        t0 = np.arange(history - 1, n - steps)
-        starts.append(np.stack([np.full_like(t0, f), t0], -1))
+    for ds in files:
+        for span in window_spans(ds.sizes[N.DIM_TIME], need=need, budget=max(budget, need)):
+            index = np.arange(span.start, span.stop)
+            v = grid_velocities(ds, index).transpose(0, 3, 1, 2) / scale  # [n, 2, ny, nx]
+            u = np.asarray(ds[N.VAR_U].values[index])
+            f = len(frames)
+            frames.append(v.astype(np.float32))
+            observed.append(np.isfinite(u).reshape(len(index), -1).any(-1))
+            t0 = np.arange(history - 1, len(index) - steps)
+            starts.append(np.stack([np.full_like(t0, f), t0], -1))
     if not frames:
         return None
     return Windows(frames=tuple(frames), observed=tuple(observed), starts=np.concatenate(starts))
