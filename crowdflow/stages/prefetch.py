@@ -288,7 +288,8 @@ class Prefetcher:
             self.report(f"{name:<9}prefetch: {job.what} beside {self.steps[k].name}")
 
     def after(self, k: int, results: Mapping[str, Any]) -> None:
-        """Step k has run: its job, where it ran beside the step and the step never waited for it, is waited for."""
+        """Step k has run: its job, where it ran beside the step and the step never waited for it, is reaped
+        (stopped where it still runs: the step has its cache entry now, nothing of the job is needed)."""
         _OWN_JOB.clear()
         if k in self.running:
             self._settle(k, results)
