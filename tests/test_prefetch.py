@@ -103,6 +103,16 @@ def test_eval_finds_every_fit_of_the_prefetch_and_reports_the_same_metrics(upstr
     assert _tmp_folders(store) == []
 
 
+def _with_prefetch(prefetch, upstream, tmp_path, monkeypatch):
+    """The tiny pipeline again (train, the fits and eval cleared) with eval's prefetch replaced:
+    (results, store, the lines it said, those lines joined)."""
+    monkeypatch.setattr(eval_stage, "SPEC", dataclasses.replace(eval_stage.SPEC, prefetch=prefetch))
+    path, store = _again(upstream, tmp_path)
+    said: list[str] = []
+    got = run_pipeline(path, store=store, prefetch=True, report=said.append)
+    return got, store, said, "\n".join(said)
+
+
 def _slow_fits(store: Store, *args) -> str:
     """Eval's own prefetch, 3 s late: eval's turn comes while it still runs."""
     time.sleep(3.0)
@@ -116,11 +126,7 @@ def test_eval_rolls_its_models_out_beside_a_late_prefetch_then_waits_for_the_fit
         job = own(look)
         return None if job is None else dataclasses.replace(job, fn=_slow_fits)
 
-    monkeypatch.setattr(eval_stage, "SPEC", dataclasses.replace(eval_stage.SPEC, prefetch=late))
-    path, store = _again(upstream, tmp_path)
-    said: list[str] = []
-    got = run_pipeline(path, store=store, prefetch=True, report=said.append)
-    text = "\n".join(said)
+    got, store, said, text = _with_prefetch(late, upstream, tmp_path, monkeypatch)
     assert "eval     starts beside its prefetch (fitting " in text
     passes = [i for i, line in enumerate(said) if " predictors x " in line]
     found = next(i for i, line in enumerate(said) if line.startswith("eval     found fitted simvp in"))
@@ -145,11 +151,7 @@ def _failing_prefetch(look) -> Job | None:
 
 
 def test_a_failing_prefetch_leaves_the_pipeline_successful_and_eval_fits_itself(upstream, tmp_path, monkeypatch):
-    monkeypatch.setattr(eval_stage, "SPEC", dataclasses.replace(eval_stage.SPEC, prefetch=_failing_prefetch))
-    path, store = _again(upstream, tmp_path)
-    said: list[str] = []
-    got = run_pipeline(path, store=store, prefetch=True, report=said.append)
-    text = "\n".join(said)
+    got, store, _, text = _with_prefetch(_failing_prefetch, upstream, tmp_path, monkeypatch)
     assert "eval     prefetch: failing on purpose beside train" in text
     assert "prefetch broke on purpose" in text and "the stage computes what it needs itself" in text
     assert not any(f"found fitted {n}" in text for n in FITTED)

@@ -121,7 +121,7 @@ class ClosureNet(nn.Module):
 
 @dataclass(frozen=True)
 class Features:
-    """The closure's inputs: base [B, 2K + 2, ny, nx] per start (history and innovation), lead [B, T, 4, ny, nx]
+    """The closure's inputs: base [B, 2K + 2, ny, nx] per start (history and innovation), lead [B, T, lead, ny, nx]
     per start and lag (the people's forecast, its mass, the lag); float32, normalised."""
 
     base: np.ndarray
@@ -178,15 +178,21 @@ class Windows:
     def batch(self, w: np.ndarray, t: np.ndarray, *, history: int, tau: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
         """(inputs [B, C, ny, nx], targets [B, 2, ny, nx], observed [B] bool) of windows w at lag indices t;
         tau [T] the lags / tau_max."""
-        xs, ys, seen = [], [], []
-        for (f, t0), k in zip(self.starts[w], t):
-            fr = self.frames[f]
-            h = fr[t0 - np.arange(history)].reshape(2 * history, *fr.shape[2:])
-            flat = np.zeros((1, *fr.shape[2:]), np.float32)
-            xs.append(np.concatenate([h, np.zeros_like(fr[t0]), fr[t0], flat, flat + tau[k], flat], axis=0))
-            ys.append(fr[t0 + 1 + k] - fr[t0])
-            seen.append(self.observed[f][t0 + 1 + k])
-        return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys)), np.asarray(seen, dtype=bool)
+        files, t0s, t = self.starts[w, 0], self.starts[w, 1], np.asarray(t)
+        ny, nx = self.frames[0].shape[2:]
+        h2 = 2 * history  # channels: the history (2K), r (2), P (2), m, tau, source: features()' layout
+        x = np.zeros((len(w), h2 + 2 + LEAD_CHANNELS, ny, nx), np.float32)  # r, m and the source stay 0
+        y = np.empty((len(w), 2, ny, nx), np.float32)
+        seen = np.empty(len(w), dtype=bool)
+        for f in np.unique(files):  # one gather per file
+            i = np.flatnonzero(files == f)
+            fr, t0, after = self.frames[f], t0s[i], t0s[i] + 1 + t[i]
+            x[i, :h2] = fr[t0[:, None] - np.arange(history)].reshape(len(i), h2, ny, nx)
+            x[i, h2 + 2:h2 + 4] = fr[t0]  # P = h_0
+            y[i] = fr[after] - fr[t0]
+            seen[i] = self.observed[f][after]
+        x[:, h2 + 5] = tau[t][:, None, None]
+        return torch.from_numpy(x), torch.from_numpy(y), seen
 
 
 WINDOW_VALUES = 5e7  # at most this many float32 values of observed frames are held for the windows (~200 MB)

@@ -256,7 +256,7 @@ class Prefetcher:
     def before(self, k: int, results: Mapping[str, Any]) -> None:
         if k in self.running:
             name = self.steps[k].name
-            if getattr(self.specs[name], "overlap_prefetch", False) and (self.force or not self._cached(k, results)):
+            if self.specs[name].overlap_prefetch and (self.force or not self._cached(k, results)):
                 self.report(f"{name:<9}starts beside its prefetch ({self.running[k].job.what})")
                 _OWN_JOB[:] = [lambda: self._settle(k, results) if k in self.running else None]
             else:
