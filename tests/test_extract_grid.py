@@ -61,6 +61,38 @@ def test_flow_h5_layout_is_as_designed(tmp_path, translation_video):
         assert h[N.H5_MASK].shape == (6, 96, 128)
 
 
+@pytest.mark.parametrize("method", ["farneback", "dis"])
+def test_pairs_computed_on_a_pool_are_written_in_order(tmp_path, monkeypatch, method):
+    """Flows computed several at a time, across segments, are the same file as one at a time: an accelerating
+    texture makes every pair's flow differ, so a pair written out of order (or on a shared DIS object) shows."""
+    import cv2
+    from tests.conftest import textured
+    from crowdflow.flow import extract
+
+    video = tmp_path / "accelerating.avi"
+    base = textured(136, 168)
+    wr = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (128, 96))
+    for k in range(30):
+        m = np.float32([[1, 0, -20 + 0.02 * k * k], [0, 1, -20 - 0.01 * k * k]])
+        wr.write(cv2.cvtColor(cv2.warpAffine(base, m, (128, 96), flags=cv2.INTER_CUBIC,
+                                             borderMode=cv2.BORDER_REFLECT), cv2.COLOR_GRAY2BGR))
+    wr.release()
+    p = ExtractParams(method=method, stride=1, segment=0.3)  # 8 frames a segment: 4 segments
+    files = {}
+    for workers in (1, 3):
+        monkeypatch.setattr(extract, "flow_workers", lambda w=workers: w)
+        out = tmp_path / f"flow{workers}.h5"
+        summary = compute_flow(video, out, p, show_progress=False)
+        with h5py.File(out) as h:
+            files[workers] = {k: h[k][()] for k in (N.H5_FLOW, N.H5_MASK, N.H5_FRAME, N.H5_TIME)}
+    assert summary["segments"] == 4 and len(files[1][N.H5_FRAME]) == 29
+    speeds = np.median(files[1][N.H5_FLOW][:, 20:-20, 20:-20, 0].astype(np.float64), axis=(1, 2))
+    truth = 0.02 * (2 * np.arange(29) + 1)  # px per frame between frames k and k + 1
+    assert np.abs(speeds - truth).max() < 0.1, "each pair has its own flow: the texture accelerates"
+    for k, a in files[1].items():
+        assert np.array_equal(a, files[3][k]), k
+
+
 def test_start_and_duration_select_a_window(tmp_path, translation_video):
     video, _ = translation_video
     out = tmp_path / "flow.h5"

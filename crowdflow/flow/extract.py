@@ -17,6 +17,7 @@ and `grid` carries it on into fields.nc: the stages after never need the camera.
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import functools
 import math
 import os
@@ -217,9 +218,8 @@ class _SegmentWriter:
                                  source_name=s.source_name, with_mask=s.mask_fn is not None,
                                  extra_attrs={**s.extra, ATTR_SEGMENT: i}, codec=p.codec)
 
-    def append(self, s: _Setup, p: ExtractParams, first: Frame, last: Frame) -> None:
-        flow = s.flow_fn(first.gray, last.gray)
-        flow *= np.float32(1.0 / (p.stride * p.scale))  # px of the original video, per frame
+    def append(self, s: _Setup, p: ExtractParams, first: Frame, last: Frame, flow: np.ndarray) -> None:
+        """Write the pair (first, last) with its flow (`_pair_flow`)."""
         dt = (last.time - first.time) / p.stride
         if not dt > 0:
             dt = 1.0 / s.info.fps if s.info.fps > 0 else 1.0
@@ -237,38 +237,72 @@ class _SegmentWriter:
         self.tmp.unlink(missing_ok=True)
 
 
+def _pair_flow(s: _Setup, p: ExtractParams, first: Frame, last: Frame) -> np.ndarray:
+    """[H, W, 2] float32 the flow of a pair in px of the original video per frame (run on a worker thread)."""
+    flow = s.flow_fn(first.gray, last.gray)
+    flow *= np.float32(1.0 / (p.stride * p.scale))
+    return flow
+
+
+def flow_workers() -> int:
+    """Threads computing pairs' flows at once: the CPUs this process may use, at most 4. OpenCV's Farneback
+    runs on one core (16 ms per 280 x 280 pair, 8 ms on two threads) and DIS on about 1.5 (5 / 4.5 ms), and
+    both release the GIL, so pairs in flight on a pool use the cores that one call leaves idle."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(4, cpus))
+
+
 def _run_segments(s: _Setup, p: ExtractParams, plan: SegmentPlan, *, wanted: Callable[[int], bool],
                   path_of: Callable[[int], Path], last: int | None = None, first: int = 0,
                   on_pair: Callable[[], None] = lambda: None) -> PairStream:
     """Stream the window once, computing and finishing every wanted segment (from `first`, up to `last`).
 
     Segments before `first` are reached by a seek where the video allows it (`WindowSeek`), so a
-    late segment costs about what an early one does; else by decoding from the start.
+    late segment costs about what an early one does; else by decoding from the start. The pairs' flows
+    are computed `flow_workers()` at a time, a few pairs ahead of the writer, and written in order.
     """
     seek = WindowSeek.of(s.info, p) if first > 0 else None
     stream = PairStream(s.info, p, from_j=first * plan.frames, seek=seek)
     current: _SegmentWriter | None = None
-    try:
-        for j, first, second in stream:
-            i = plan.index(j)
-            if current is not None and current.i != i:
-                current.finish()
-                current = None
-            if last is not None and i > last:
-                break
-            if not wanted(i):
-                continue
-            if current is None:
-                current = _SegmentWriter(s, p, i, path_of(i), first.gray.shape)
-            current.append(s, p, first, second)
-            on_pair()
-        if current is not None:
+    workers = flow_workers()
+    ahead: collections.deque = collections.deque()  # (segment, first frame, last frame, flow future), in order
+
+    def write_next() -> None:
+        nonlocal current
+        i, a, b, flow = ahead.popleft()
+        if current is not None and current.i != i:
             current.finish()
             current = None
-    except BaseException:
-        if current is not None:
-            current.abort()
-        raise
+        if current is None:
+            current = _SegmentWriter(s, p, i, path_of(i), a.gray.shape)
+        current.append(s, p, a, b, flow.result())
+        on_pair()
+
+    with concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="crowdflow-flow") as pool:
+        try:
+            for j, a, b in stream:
+                i = plan.index(j)
+                if last is not None and i > last:
+                    break
+                if not wanted(i):
+                    continue
+                ahead.append((i, a, b, pool.submit(_pair_flow, s, p, a, b)))
+                while len(ahead) > 2 * workers:
+                    write_next()
+            while ahead:
+                write_next()
+            if current is not None:
+                current.finish()
+                current = None
+        except BaseException:
+            for *_, flow in ahead:
+                flow.cancel()
+            if current is not None:
+                current.abort()
+            raise
     return stream
 
 

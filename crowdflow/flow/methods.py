@@ -1,11 +1,13 @@
 """Optical flow backends behind a registry: OpenCV DIS and Farneback.
 
 A backend is built from its parameters once and then called on pairs of grey frames; it returns
-the flow [H, W, 2] (u, v) in px from the first frame to the second, float32.
+the flow [H, W, 2] (u, v) in px from the first frame to the second, float32. A built backend may be
+called from several threads at once (extract computes pairs on a pool).
 """
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -55,11 +57,14 @@ class FlowMethod:
 
 
 def _dis(m: FlowMethod) -> FlowFn:
-    dis = cv2.DISOpticalFlow_create(DIS_PRESETS[m.preset])
-    if m.finest_scale is not None:
-        dis.setFinestScale(int(m.finest_scale))
+    local = threading.local()  # a DIS object holds its buffers: one per thread that calls
 
     def calc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        dis = getattr(local, "dis", None)
+        if dis is None:
+            dis = local.dis = cv2.DISOpticalFlow_create(DIS_PRESETS[m.preset])
+            if m.finest_scale is not None:
+                dis.setFinestScale(int(m.finest_scale))
         return dis.calc(a, b, None)
 
     return calc
