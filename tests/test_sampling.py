@@ -43,19 +43,6 @@ def test_people_fill_the_occupied_cells_at_the_radius_density(occupancy):
     assert s.alive.all() and s.t == 0.0
 
 
-def test_people_stand_at_the_density_the_occupancy_shows():
-    """A cell a third covered by crowd holds a third of a cell's area / (pi r^2) persons, not the lattice's
-    1 / (2 r)^2 (which would be 2.4 x as many); a fully covered cell is the lattice's."""
-    ds = block_fields(occupancy=True)
-    ds["occupancy"].values[:, 2:8, 4:8] = 1.0 / 3.0  # the block's left half thinly covered
-    r = 0.25
-    x = sample_from_frame(ds, 0, radius=r, seed=1).x.numpy()
-    left, right = x[:, 0] < 8, x[:, 0] >= 8
-    thin = 6 * 4 * (1.0 / 3.0) / (np.pi * r**2)  # 40.7 persons in 24 cells
-    assert abs(left.sum() - thin) < 0.2 * thin, (left.sum(), thin)
-    assert abs(right.sum() - 6 * 4 / (2 * r) ** 2) <= 2  # occupancy 1 > pi / 4: every lattice point
-
-
 def test_walkable_area_and_seed():
     ds = block_fields()
     walk = shapely.box(0, 0, 8, 10)

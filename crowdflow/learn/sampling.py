@@ -3,9 +3,8 @@
 CrowdMPM rolls out from ONE observed frame: the people are placed where the field shows crowd
 (occupied cells: occupancy above a threshold where the gridding used a crowd mask, else mass
 above a share of the file's typical full-cell mass; inside the walkable area where the scene
-has one) on a jittered square lattice of spacing 2 r_p (one person per (2 r_p)^2, the densest the
-particle radius implies), thinned where the fields carry occupancy to the density it shows
-(o / (pi r_p^2) in a cell of occupancy o), with velocities interpolated from the grid by G2P. Where a
+has one) at the density the particle radius implies (a jittered square lattice of spacing
+2 r_p: one person per (2 r_p)^2), with velocities interpolated from the grid by G2P. Where a
 dataset has trajectories, people are placed where they are. People entering the view later
 join where and when the observed field shows crowd arriving: cells near the edge of the view
 that are occupied in the observed field but not by the model's people.
@@ -149,27 +148,8 @@ def sample_from_frame(fields: xr.Dataset, index: int, *, radius: float, threshol
     pts = people_in_cells(cells, grid, radius=radius, seed=seed, walkable=walkable)
     if N.VAR_OCCUPANCY not in fields.data_vars:
         pts = inside_the_edge(pts, share, grid)
-    else:
-        pts = at_observed_density(pts, share, grid, radius=radius, seed=seed)
     t = float(fields[N.DIM_TIME].values[index])
     return particles_at(pts, grid_velocity(fields, index), grid, radius=radius, t=t, dtype=dtype)
-
-
-def at_observed_density(points: np.ndarray, share: np.ndarray, grid: GridSpec, *, radius: float,
-                        seed: int) -> np.ndarray:
-    """The lattice points thinned to the observed density: a cell of occupancy o holds o / (pi r^2) persons
-    per unit area, the lattice 1 / (2 r)^2, so each point is kept with probability min(1, 4 o / pi).
-
-    Filling every occupied cell at the lattice's density put 1.6-1.8 x the people of the trajectories into
-    the demo's frames (744 persons-cells against 420 in the truth and 461 in the observed occupancy at
-    frame 600), so the model's density forecast marked twice the cells above 5 m-2 that were (precision
-    55 %). Thinned: precision 82 % at recall 82 %, and the same Errvel (5.73 / 7.59 / 9.32 against
-    5.71 / 7.63 / 9.33 at 0.5 / 1 / 2 s)."""
-    if len(points) == 0:
-        return points
-    row, col, _ = cell_of(points, grid)
-    keep = np.clip(share[row, col] * 4.0 / np.pi, 0.0, 1.0)
-    return points[np.random.default_rng(seed + 104729).random(len(points)) < keep]
 
 
 EDGE_SHARE = 0.5  # a P2G-like mass of a crowd with a sharp edge falls to half its level at the edge
@@ -219,8 +199,6 @@ def sample_entries(fields: xr.Dataset, index: int, model_mass: np.ndarray, *, ra
     empty = np.asarray(model_mass) < threshold * person_mass
     cells = observed & empty & edge_band(grid, band_cells)
     pts = people_in_cells(cells, grid, radius=radius, seed=seed + 7919 * (index + 1), walkable=walkable)
-    if N.VAR_OCCUPANCY in fields.data_vars:
-        pts = at_observed_density(pts, crowd_share(fields, index), grid, radius=radius, seed=seed + 7919 * (index + 1))
     t = float(fields[N.DIM_TIME].values[index])
     return particles_at(pts, grid_velocity(fields, index), grid, radius=radius, t=t, dtype=dtype)
 

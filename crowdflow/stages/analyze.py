@@ -109,7 +109,7 @@ def show(result: StageResult) -> None:
     say(f"{'':<9}summary: {result.output(FIGURE_FILE)} (series: {SERIES_FILE})")
 
 
-SPEC = StageSpec(stage=Stage(name="analyze", version=3, fn=_compute, outputs=(ANALYSIS_FILE, FIGURE_FILE, SERIES_FILE)),
+SPEC = StageSpec(stage=Stage(name="analyze", version=2, fn=_compute, outputs=(ANALYSIS_FILE, FIGURE_FILE, SERIES_FILE)),
                  params=Params,
                  slots=(Slot("fields", upstream=("grid",), hint="run `crowdflow grid` first, or pass FIELDS.nc"),
                         Slot("over", required=False), Slot("model", required=False)),
