@@ -103,3 +103,26 @@ def test_a_copys_substeps_are_those_of_its_run_alone_at_the_edge_of_a_bound():
     alone = substeps(0.04, stable_dt(state, scene, p))
     own = [substeps(0.04, d) for d in stable_dt_tiles(stack([state, state]), scene.tiled(2), p)]
     assert own == [alone, alone] == [1, 1]
+
+
+def test_the_density_forecast_reads_the_persons_and_the_dynamics_do_not(tmp_path, one_torch_thread):
+    """People standing for a fifth of a person each (occupancy 0.157) move exactly as one person each would:
+    the velocities are the same, and the persons' mass is a fifth of the particles' at every time."""
+    from crowdflow.learn.checkpoint import load_checkpoint
+    from crowdflow.learn.predict import rollout_starts, rollout_trials
+
+    grid = crowd_fields(tmp_path / "f.nc", n=40)
+    _checkpoint(tmp_path / "model.pt", grid, "full")
+    ds = open_fields(tmp_path / "f.nc").load()
+    ck = load_checkpoint(tmp_path / "model.pt")
+    starts = np.array([12, 20])
+    times = np.tile(np.arange(1, 6) * 0.1, (len(starts), 1))
+    plain = rollout_starts(ck, ds, starts, times, trials=2, seeds=starts, persons=True)
+    ds["occupancy"] = (ds["u"].dims, np.full(ds["u"].shape, 0.05 * np.pi, np.float32))
+    thin = rollout_starts(ck, ds, starts, times, trials=2, seeds=starts, persons=True)
+    material = rollout_starts(ck, ds, starts, times, trials=2, seeds=starts)
+    np.testing.assert_array_equal(thin[0], material[0])
+    np.testing.assert_allclose(thin[1], 0.2 * material[1], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(plain[1], material[1])  # the same people stand where they stood: only n_p changed
+    vel, mass, _ = rollout_trials(ck, ds, 20, times[0], trials=2, seed=20, persons=True)
+    np.testing.assert_allclose(mass, thin[1][1], rtol=1e-4, atol=1e-5)  # one start alone: the same persons

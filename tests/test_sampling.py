@@ -43,6 +43,21 @@ def test_people_fill_the_occupied_cells_at_the_radius_density(occupancy):
     assert s.alive.all() and s.t == 0.0
 
 
+def test_each_particle_stands_for_the_persons_the_occupancy_shows():
+    """A lattice point where a third of the cell is crowd stands for 4 / (3 pi) persons, so the people's persons
+    add up to occupancy x area / (pi r^2); where the cell is covered, or the fields carry no occupancy, one each."""
+    ds = block_fields(occupancy=True)
+    ds["occupancy"].values[:, 2:8, 4:8] = 1.0 / 3.0  # the block's left half thinly covered
+    r = 0.25
+    s = sample_from_frame(ds, 0, radius=r, seed=1)
+    x, n = s.x.numpy(), s.persons.numpy()
+    left = x[:, 0] < 8
+    assert np.allclose(n[left], 4.0 / (3.0 * np.pi)) and np.allclose(n[~left], 1.0)
+    observed = 6 * 4 * (1.0 / 3.0) / (np.pi * r**2)  # 40.7 persons in the thin half
+    assert abs(n[left].sum() - observed) < 0.1 * observed
+    assert bool((sample_from_frame(block_fields(), 0, radius=r, seed=1).persons == 1).all())
+
+
 def test_walkable_area_and_seed():
     ds = block_fields()
     walk = shapely.box(0, 0, 8, 10)

@@ -50,14 +50,15 @@ class TrainedModel:
 
     def predict_mass(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
                      seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """(velocity [trials, T, ny, nx, 2], mass [trials, T, ny, nx]): the people's P2G mass too
-        (crowd area per cell, space units^2), for the danger forecast."""
+        """(velocity [trials, T, ny, nx, 2], mass [trials, T, ny, nx]): the P2G mass of the persons the people
+        stand for too (crowd area per cell, space units^2, `crowdflow.learn.model.observe_persons`), for the
+        danger forecast."""
         from crowdflow.learn.predict import rollout_trials
 
         try:
             vel, mass, _ = rollout_trials(self.checkpoint, fields.isel({N.DIM_TIME: slice(0, start + 1)}), start,
                                           np.asarray(times, dtype=float), trials=trials, seed=seed,
-                                          scene_spec=self.scene_spec)
+                                          scene_spec=self.scene_spec, persons=True)
         except BadInput as exc:
             if "no crowd" not in exc.message:
                 raise
@@ -80,7 +81,7 @@ class TrainedModel:
 
         starts = np.asarray(starts, dtype=int)
         vel, mass, _ = rollout_starts(self.checkpoint, fields, starts, np.asarray(times, dtype=float), trials=trials,
-                                      seeds=seed + starts, scene_spec=self.scene_spec)
+                                      seeds=seed + starts, scene_spec=self.scene_spec, persons=True)
         return vel, mass
 
 

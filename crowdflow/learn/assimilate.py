@@ -46,7 +46,7 @@ from crowdflow.mpm import rollout as engine
 from crowdflow.mpm.boundary import grid_boundary
 from crowdflow.mpm.params import MaterialParams
 from crowdflow.mpm.scene import Scene
-from crowdflow.mpm.state import ParticleState
+from crowdflow.mpm.state import PER_PARTICLE, ParticleState
 from crowdflow.mpm.transfer import g2p_affine, stencil
 
 DEFAULT_K = 10  # observed frames (the SimVP-style row's input length)
@@ -417,8 +417,7 @@ def join_copies(state: ParticleState, fields: xr.Dataset, frames: np.ndarray, gr
         return state
     out = join(state, new.to(device=state.x.device))
     order = torch.argsort(out.tile, stable=True)
-    names = ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "entry_time")
-    return out.replace(neighbours=None, tile=out.tile[order], **{n: getattr(out, n)[order] for n in names})
+    return out.replace(neighbours=None, tile=out.tile[order], **{n: getattr(out, n)[order] for n in PER_PARTICLE})
 
 
 def frame_interval(times: np.ndarray) -> float:
@@ -456,6 +455,5 @@ def drop_gone(state: ParticleState) -> ParticleState:
     if state.n == 0 or bool(state.alive.all()):
         return state
     keep = state.alive
-    names = ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "entry_time")
     tile = None if state.tile is None else state.tile[keep]  # people on copies of a tiled scene keep theirs
-    return state.replace(neighbours=None, tile=tile, **{name: getattr(state, name)[keep] for name in names})
+    return state.replace(neighbours=None, tile=tile, **{name: getattr(state, name)[keep] for name in PER_PARTICLE})

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import torch
 
 from crowdflow.learn.data import Clip, FieldSeries
-from crowdflow.learn.model import CrowdMPM, Rollout, join, rollout
+from crowdflow.learn.model import CrowdMPM, Rollout, join, observe_persons, rollout
 from crowdflow.mpm.scene import Scene
-from crowdflow.mpm.state import ParticleState
+from crowdflow.mpm.state import PER_PARTICLE, ParticleState
 
 Entries = Callable[[int, torch.Tensor], "ParticleState | None"]
 
@@ -44,8 +44,7 @@ def stack(states: list[ParticleState]) -> ParticleState:
     Args:
         states: B states (their own t is dropped: batched runs count time from their start).
     """
-    names = ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "entry_time")
-    cat = {n: torch.cat([getattr(s, n) for s in states]) for n in names}
+    cat = {n: torch.cat([getattr(s, n) for s in states]) for n in PER_PARTICLE}
     dev = states[0].x.device
     tile = torch.cat([torch.full((s.n,), b, dtype=torch.long, device=dev) for b, s in enumerate(states)])
     shifted = cat["entry_time"] - torch.cat([torch.full((s.n,), s.t, dtype=s.entry_time.dtype, device=dev)
@@ -160,7 +159,6 @@ def batch_errors(model: CrowdMPM, items: list[Item], scenes: list[Scene], *, res
     return out
 
 
-STATE_FIELDS = ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "entry_time")
 
 
 def select_tiles(state: ParticleState, tiles: list[int]) -> ParticleState:
@@ -169,14 +167,14 @@ def select_tiles(state: ParticleState, tiles: list[int]) -> ParticleState:
     remap[torch.as_tensor(tiles, device=state.x.device)] = torch.arange(len(tiles), device=state.x.device)
     keep = remap[state.tile] >= 0
     return state.replace(neighbours=None, tile=remap[state.tile[keep]],
-                         **{n: getattr(state, n)[keep] for n in STATE_FIELDS})
+                         **{n: getattr(state, n)[keep] for n in PER_PARTICLE})
 
 
 def merge_tiles(parts: list[tuple[list[int], ParticleState]]) -> ParticleState:
     """Copies run apart (`select_tiles`) as one tiled state again, copy-major, each copy's people in order."""
     tile = torch.cat([torch.as_tensor(idx, device=s.x.device)[s.tile] for idx, s in parts])
     order = torch.argsort(tile, stable=True)
-    cat = {n: torch.cat([getattr(s, n) for _, s in parts])[order] for n in STATE_FIELDS}
+    cat = {n: torch.cat([getattr(s, n) for _, s in parts])[order] for n in PER_PARTICLE}
     return parts[0][1].replace(neighbours=None, tile=tile[order], **cat)
 
 
@@ -249,7 +247,7 @@ def advance_copies(model: CrowdMPM, state: ParticleState, scene: Scene, tiles: i
 
 def rollout_own_substeps(model: CrowdMPM, states: list[ParticleState], scene: Scene, times: list[float], *,
                          generators: Callable[[int], torch.Generator] | None = None
-                         ) -> tuple[torch.Tensor, torch.Tensor]:
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """B rollouts (residual on) on copies of the scene, each exactly as its run alone would go.
 
     Each output interval is one `advance_copies`: every copy takes the CFL substeps its own people
@@ -261,15 +259,16 @@ def rollout_own_substeps(model: CrowdMPM, states: list[ParticleState], scene: Sc
 
     Returns:
         velocity [T, B, ny, nx, 2] and mass [T, B, ny, nx], the observed field (`model.observe`)
-        of each copy at each time.
+        of each copy at each time, and the persons' mass [T, B, ny, nx] then (`model.observe_persons`).
     """
     b = len(states)
     gens = None if generators is None else [generators(k) for k in range(b)]
     state = stack(states)
     ts = [float(t) for t in times]
-    vel, mass = [], []
+    vel, mass, persons = [], [], []
     for a, z in zip([0.0, *ts[:-1]], ts):
         state, v_t, m_t = advance_copies(model, state, scene, b, z - a, residual=True, generators=gens)
         vel.append(v_t)
         mass.append(m_t)
-    return torch.stack(vel).detach(), torch.stack(mass).detach()
+        persons.append(observe_persons(state, scene.grid, b).reshape(m_t.shape))
+    return torch.stack(vel).detach(), torch.stack(mass).detach(), torch.stack(persons).detach()

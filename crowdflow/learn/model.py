@@ -23,11 +23,11 @@ from crowdflow.learn.variants import EPS_GLOBAL, GOAL_LEARNED, Variant
 from crowdflow.mpm.neighbours import apart, neighbour_pairs, tile_span
 from crowdflow.mpm.params import REPULSION, STRESS, MaterialParams
 from crowdflow.mpm.scene import Scene
-from crowdflow.mpm.state import ParticleState
+from crowdflow.mpm.state import PER_PARTICLE, ParticleState
 from crowdflow.mpm import rollout as engine
 from crowdflow.mpm.forces import Contribution
 from crowdflow.mpm.step import p2g_with_forces
-from crowdflow.mpm.transfer import g2p, stencil, velocity_from_momentum
+from crowdflow.mpm.transfer import g2p, p2g, stencil, velocity_from_momentum
 from crowdflow.nn.alpha import AlphaNet, alignment_force
 from crowdflow.nn.cvae import ResidualCVAE, residual_force
 from crowdflow.nn.contconv import pair_stencil
@@ -267,6 +267,26 @@ def observe(state: ParticleState, grid, tiles: int = 1) -> tuple[torch.Tensor, t
     return v.reshape(*shape, 2), node_mass.reshape(shape)
 
 
+def observe_persons(state: ParticleState, grid, tiles: int = 1) -> torch.Tensor:
+    """[ny, nx] (or [B, ny, nx] on a tiled scene) sum_p w_ip m_p n_p over the people in the scene: the crowd area
+    of the persons they stand for (n_p = state.persons), the mass a density forecast reads; `observe`'s mass
+    where every particle is one person. The step never reads it."""
+    return _persons_mass(state.x, state.alive, state.mass * state.persons, grid, state.tile, tiles)
+
+
+def _persons_mass(x: torch.Tensor, alive: torch.Tensor, weight: torch.Tensor, grid, tile=None, tiles: int = 1):
+    w = torch.where(alive, weight, torch.zeros_like(weight))
+    x = torch.where(alive.unsqueeze(-1), x, torch.zeros_like(x))  # people not in the scene may be NaN-padded
+    shape = (grid.ny, grid.nx) if tiles == 1 else (tiles, grid.ny, grid.nx)
+    return p2g(stencil(x, grid, tile, tiles), w.unsqueeze(-1)).reshape(shape)
+
+
+def persons_along(out: Rollout, grid) -> torch.Tensor:
+    """[T, ny, nx] `observe_persons` at each output time of a one-scene `rollout` (from its recorded positions)."""
+    weight = out.state.mass * out.state.persons
+    return torch.stack([_persons_mass(x, alive, weight, grid) for x, alive in zip(out.positions, out.alive)])
+
+
 @dataclass
 class Rollout:
     """Attributes:
@@ -325,8 +345,7 @@ def join(state: ParticleState, new: ParticleState) -> ParticleState:
         return state
     new = new.replace(entry_time=torch.full_like(new.entry_time, state.t), t=state.t,
                       alive=torch.ones_like(new.alive))
-    cat = {name: torch.cat((getattr(state, name), getattr(new, name))) for name in
-           ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "entry_time")}
+    cat = {name: torch.cat((getattr(state, name), getattr(new, name))) for name in PER_PARTICLE}
     if state.tile is not None or new.tile is not None:
         def tile_of(s: ParticleState):
             return s.tile if s.tile is not None else s.x.new_zeros(s.n, dtype=torch.long)

@@ -31,7 +31,7 @@ from crowdflow.learn.desired import start_speeds
 from crowdflow.learn.closure import Closure, ClosureConfig, fit_closure, observation_windows
 from crowdflow.learn.correction import (MAX_STARTS, Correction, FitData, fit_candidate, forecast_error,
                                         interior_mask, linear_candidate, select_and_fit, spread_starts)
-from crowdflow.learn.model import CrowdMPM, rollout
+from crowdflow.learn.model import CrowdMPM, persons_along, rollout
 from crowdflow.learn.sampling import grid_velocities, reference_mass
 from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
@@ -147,13 +147,14 @@ def trial_generator(seed: int, trial: int) -> torch.Generator:
 
 def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
                    seed: int = 0, walkable=None, threshold: float | None = None, scene_spec=None,
-                   corrected: bool = True):
+                   corrected: bool = True, persons: bool = False):
     """Roll out `trials` times from the people estimated at frame `start` (frames <= start are read).
 
     On the fields' own grid (any size and origin, the training units); scene_spec: the target's
     scene (walls, exits, body force in the fields' units), default the one trained with. With
     `corrected` and a checkpoint that has fitted innovation factors, the velocity carries the start's
-    innovation (`crowdflow.learn.correction`); mass and trajectories are the people's.
+    innovation (`crowdflow.learn.correction`); mass and trajectories are the people's (with `persons`,
+    the mass of the persons they stand for, `model.observe_persons`).
 
     Returns velocity [trials, T, ny, nx, 2], mass [trials, T, ny, nx], trajectories.
     """
@@ -176,7 +177,7 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
                 v = corr.apply(v, one.velocity[0].numpy(), observed_history(fields, start, corr.history), times,
                                mass=out.mass.numpy(), first_mass=one.mass[0].numpy())
             vel.append(v)
-            mass.append(out.mass.numpy())
+            mass.append((persons_along(out, su.scene.grid) if persons else out.mass).numpy())
             traj.append((out.positions.numpy(), out.alive.numpy()))
     vel = np.stack(vel)
     mass = np.stack(mass)
@@ -192,7 +193,7 @@ TILES = 64  # rollouts (start frames x trials) run as copies of the scene in one
 def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                    trials: int = 1, seeds: np.ndarray | None = None, scene_spec=None,
                    tiles: int = TILES, corrected: bool = True,
-                   first_s: float | None = None) -> tuple[np.ndarray, ...]:
+                   first_s: float | None = None, persons: bool = False) -> tuple[np.ndarray, ...]:
     """`rollout_trials` from every start frame, the rollouts batched into engine calls.
 
     The model and scene are built once; each start's people are estimated from its own frames
@@ -207,6 +208,8 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
         corrected: carry the start's innovation where the checkpoint has fitted factors.
         first_s: also return each rollout's one-frame forecast this long after its start (uncorrected;
             what `crowdflow.learn.correction` fits with), and its mass.
+        persons: the mass returned is the persons' (`model.observe_persons`: what a density forecast reads)
+            instead of the particles' (what the output map reads; the first_s mass stays the particles').
 
     Returns:
         velocity [S, trials, T, ny, nx, 2], mass [S, trials, T, ny, nx] (float32) and live [S] bool:
@@ -233,10 +236,13 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
     runs: dict[tuple, list] = {}  # relative times -> rollouts
     for run in people:
         runs.setdefault(tuple(np.round(times[run[0]], 9)), []).append(run)
+    persons_mass = np.zeros_like(mass) if persons else None
     for key, group in runs.items():
-        v, m = _batched(ck, su, group, list(key), seeds, tiles, fields=fields, starts=starts)
+        v, m, p = _batched(ck, su, group, list(key), seeds, tiles, fields=fields, starts=starts)
         for b, (i, k, _) in enumerate(group):
             vel[i, k], mass[i, k] = v[:, b], m[:, b]
+            if persons:
+                persons_mass[i, k] = p[:, b]
     corr = ck.innovation if corrected else None
     lag = first_s if first_s is not None else (corr.lag_s if corr is not None else None)
     first = np.zeros((len(starts), trials, ny, nx, 2), dtype=np.float32)
@@ -245,16 +251,20 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
         if np.allclose(times[live, 0], lag, rtol=0.0, atol=1e-9):  # every first output is that forecast already
             first[live], first_mass[live] = vel[live, :, 0], mass[live, :, 0]
         else:
-            v, m = _batched(ck, su, people, [float(lag)], seeds, tiles, fields=fields, starts=starts)
+            v, m, _ = _batched(ck, su, people, [float(lag)], seeds, tiles, fields=fields, starts=starts)
             for b, (i, k, _) in enumerate(people):
                 first[i, k], first_mass[i, k] = v[0, b], m[0, b]
     if n_trials < trials:  # a deterministic model: every trial is the same
         vel[:, 1:], mass[:, 1:], first[:, 1:], first_mass[:, 1:] = (vel[:, :1], mass[:, :1], first[:, :1],
                                                                      first_mass[:, :1])
+        if persons:
+            persons_mass[:, 1:] = persons_mass[:, :1]
     if corr is not None and live.any():
         history = observed_history(fields, starts, corr.history)  # [S, K, ny, nx, 2], one read for every start
         for i in np.flatnonzero(live):  # per start: its own times
             vel[i] = corr.apply(vel[i], first[i], history[i], times[i], mass=mass[i], first_mass=first_mass[i])
+    if persons:  # the closure above read the people's mass; the caller wants their persons'
+        mass = persons_mass
     return (vel, mass, live, first, first_mass) if first_s is not None else (vel, mass, live)
 
 
@@ -266,12 +276,13 @@ def observed_history(fields: xr.Dataset, start, k: int) -> np.ndarray:
 
 
 def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: np.ndarray,
-             tiles: int = TILES, *, fields: xr.Dataset, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+             tiles: int = TILES, *, fields: xr.Dataset, starts: np.ndarray) -> tuple[np.ndarray, ...]:
     """The rollouts (start, trial, people) of `group` to the same relative times, `tiles` per engine call:
-    velocity [T, B, ny, nx, 2], mass [T, B, ny, nx] (B = len(group)); start i is frame starts[i] of fields."""
+    velocity [T, B, ny, nx, 2], mass and the persons' mass [T, B, ny, nx] (B = len(group)); start i is frame
+    starts[i] of fields."""
     from crowdflow.learn.batch import rollout_own_substeps
 
-    vs, ms = [], []
+    vs, ms, ps = [], [], []
     with torch.no_grad():
         for c in range(0, len(group), max(1, tiles)):
             part = group[c:c + max(1, tiles)]
@@ -280,11 +291,12 @@ def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: 
                 return trial_generator(int(seeds[part[b][0]]), part[b][1])
             speeds = start_speeds(ck.variant, fields, [starts[i] for i, _, _ in part])
             with su.model.speeds(grid_of(fields), speeds):
-                v, m = rollout_own_substeps(su.model, [st for _, _, st in part], su.scene, times,
-                                            generators=gens if ck.variant.stochastic else None)
+                v, m, p = rollout_own_substeps(su.model, [st for _, _, st in part], su.scene, times,
+                                               generators=gens if ck.variant.stochastic else None)
             vs.append(v.numpy())
             ms.append(m.numpy())
-    return np.concatenate(vs, axis=1), np.concatenate(ms, axis=1)
+            ps.append(p.numpy())
+    return np.concatenate(vs, axis=1), np.concatenate(ms, axis=1), np.concatenate(ps, axis=1)
 
 
 def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
@@ -495,7 +507,7 @@ def predict_to_files(ck: Checkpoint, fields: xr.Dataset, out_dir: Path, *, start
     idx = start_index(fields, start)
     series = series_from_fields(fields)
     rel = prediction_times(horizon=horizon, times=times, frame_dt=series.frame_dt)
-    vel, mass, traj = rollout_trials(ck, fields, idx, rel, trials=trials, seed=seed)
+    vel, mass, traj = rollout_trials(ck, fields, idx, rel, trials=trials, seed=seed, persons=True)
     ds = prediction_dataset(ck, fields, idx, rel, vel, mass)
     from crowdflow.io.fields import write_fields
     write_fields(ds, Path(out_dir) / PREDICTION_FILE)

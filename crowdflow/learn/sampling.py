@@ -4,7 +4,8 @@ CrowdMPM rolls out from ONE observed frame: the people are placed where the fiel
 (occupied cells: occupancy above a threshold where the gridding used a crowd mask, else mass
 above a share of the file's typical full-cell mass; inside the walkable area where the scene
 has one) at the density the particle radius implies (a jittered square lattice of spacing
-2 r_p: one person per (2 r_p)^2), with velocities interpolated from the grid by G2P. Where a
+2 r_p: one particle per (2 r_p)^2), with velocities interpolated from the grid by G2P; each stands for
+the persons the frame's occupancy shows there (`with_persons`, read by the density forecast). Where a
 dataset has trajectories, people are placed where they are. People entering the view later
 join where and when the observed field shows crowd arriving: cells near the edge of the view
 that are occupied in the observed field but not by the model's people.
@@ -149,7 +150,25 @@ def sample_from_frame(fields: xr.Dataset, index: int, *, radius: float, threshol
     if N.VAR_OCCUPANCY not in fields.data_vars:
         pts = inside_the_edge(pts, share, grid)
     t = float(fields[N.DIM_TIME].values[index])
-    return particles_at(pts, grid_velocity(fields, index), grid, radius=radius, t=t, dtype=dtype)
+    return with_persons(particles_at(pts, grid_velocity(fields, index), grid, radius=radius, t=t, dtype=dtype),
+                        fields, share, grid)
+
+
+def with_persons(state: ParticleState, fields: xr.Dataset, share: np.ndarray, grid: GridSpec) -> ParticleState:
+    """The people, each standing for the persons the occupancy shows where it stands: a lattice point stands for
+    (2 r)^2 of floor, a cell of occupancy o holds o / (pi r^2) persons per unit area, so n_p = min(1, 4 o / pi).
+    Fields without occupancy (a mass share is no coverage): one person each. The dynamics never read it: only
+    the density forecast does (`crowdflow.learn.model.observe_persons`).
+
+    On the demo's frames the lattice alone stood for 1.6-1.8 x the trajectories' persons (744 persons-cells
+    at frame 600 against 420 in the truth and 461 by occupancy): full's danger forecast above 5 m-2 had
+    precision 55 %. Thinning the lattice to the occupancy instead fixed the demo (82 % / 82 %) but left a
+    Juelich cell (median occupancy 0.22) 0.4 particles and cost 3-5 % Errvel there; weights keep the dynamics."""
+    if N.VAR_OCCUPANCY not in fields.data_vars or state.n == 0:
+        return state
+    row, col, _ = cell_of(state.x.detach().cpu().numpy().astype(np.float64), grid)
+    n = np.clip(share[row, col] * 4.0 / np.pi, 0.0, 1.0)
+    return state.replace(persons=torch.as_tensor(n, dtype=state.x.dtype, device=state.x.device))
 
 
 EDGE_SHARE = 0.5  # a P2G-like mass of a crowd with a sharp edge falls to half its level at the edge
@@ -200,7 +219,8 @@ def sample_entries(fields: xr.Dataset, index: int, model_mass: np.ndarray, *, ra
     cells = observed & empty & edge_band(grid, band_cells)
     pts = people_in_cells(cells, grid, radius=radius, seed=seed + 7919 * (index + 1), walkable=walkable)
     t = float(fields[N.DIM_TIME].values[index])
-    return particles_at(pts, grid_velocity(fields, index), grid, radius=radius, t=t, dtype=dtype)
+    return with_persons(particles_at(pts, grid_velocity(fields, index), grid, radius=radius, t=t, dtype=dtype),
+                        fields, crowd_share(fields, index, ref_mass=ref_mass), grid)
 
 
 def sample_from_trajectories(x: np.ndarray, v: np.ndarray, *, radius: float, t: float = 0.0,

@@ -15,6 +15,10 @@ import torch
 from crowdflow.errors import BadInput
 
 
+PER_PARTICLE = ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "entry_time", "persons")
+"""The [N, ...] tensors of a ParticleState: what joining, stacking or cutting states concatenates or indexes."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class ParticleState:
     """One particle per person.
@@ -36,6 +40,9 @@ class ParticleState:
         tile: [N] long, which tile of a tiled scene (`Scene.tiled`) each particle lives on, or None
             (one scene). Positions stay in the scene's own coordinates; the transfers offset each
             particle's nodes by tile * n_cells, so B independent runs share one step.
+        persons: [N] how many persons each particle stands for (1 by default): read out by the density
+            forecast (`crowdflow.learn.model.observe_persons`), never by a step. People sampled on a
+            lattice where a frame's occupancy shows a sparser crowd stand for less than one person each.
     """
 
     x: torch.Tensor
@@ -51,6 +58,11 @@ class ParticleState:
     t: float = 0.0
     neighbours: object | None = None
     tile: torch.Tensor | None = None
+    persons: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.persons is None:  # frozen: set once, here
+            object.__setattr__(self, "persons", torch.ones_like(self.J))
 
     @classmethod
     def create(cls, x, v=None, *, radius, density: float = 1.0, entry_time=None, t: float = 0.0,
