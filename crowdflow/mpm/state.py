@@ -21,7 +21,7 @@ PER_PARTICLE = ("x", "v", "C", "J", "mass", "vol0", "radius", "alive", "left", "
 
 @dataclass(frozen=True, kw_only=True)
 class ParticleState:
-    """One particle per person.
+    """One particle per person (a lattice point of the crowd that stands for `persons` of them).
 
     Attributes:
         x: [N, 2] position (x, y), space units.
