@@ -126,3 +126,43 @@ def test_the_density_forecast_reads_the_persons_and_the_dynamics_do_not(tmp_path
     np.testing.assert_array_equal(plain[1], material[1])  # the same people stand where they stood: only n_p changed
     vel, mass, _ = rollout_trials(ck, ds, 20, times[0], trials=2, seed=20, persons=True)
     np.testing.assert_allclose(mass, thin[1][1], rtol=1e-4, atol=1e-5)  # one start alone: the same persons
+
+
+def test_a_residual_that_adds_nothing_is_skipped_only_without_gradients(tmp_path, monkeypatch, one_torch_thread):
+    """A CVAE whose output layer is still zero (kept before the residual stage) gives exactly zero: rollouts skip
+    its decoders and give the very same fields; with gradients on (training) it stays, so its last layer learns."""
+    from crowdflow.learn.checkpoint import load_checkpoint
+    from crowdflow.learn.model import CrowdMPM, DataScales
+    from crowdflow.learn.predict import rollout_starts
+    from crowdflow.learn.variants import load_variant
+    from crowdflow.nn.cvae import ResidualCVAE
+
+    model = CrowdMPM(load_variant("full"), DataScales(radius=0.2, velocity_scale=0.3, space_units="m", frame_dt=0.1))
+    assert model.cvae.inert
+    assert len(model.grid_forces(residual=True, generator=None)) == 2  # alignment and the residual, for training
+    with torch.no_grad():
+        assert len(model.grid_forces(residual=True, generator=None)) == 1
+    with torch.no_grad():
+        model.cvae.decoders[-1].bias.fill_(0.1)
+        assert not model.cvae.inert and len(model.grid_forces(residual=True, generator=None)) == 2
+
+    grid = crowd_fields(tmp_path / "f.nc", n=40)
+    from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
+    torch.manual_seed(0)
+    plain = CrowdMPM(load_variant("full"), DataScales(radius=0.2, velocity_scale=0.3, space_units="m", frame_dt=0.1))
+    save_checkpoint(Checkpoint(variant=plain.variant, scales=plain.scales, grid=grid, dataset="test",
+                               weights=plain.state_dict()), tmp_path / "model.pt")
+    ds = open_fields(tmp_path / "f.nc").load()
+    ck = load_checkpoint(tmp_path / "model.pt")
+    starts = np.array([12, 20])
+    times = np.tile(np.arange(1, 6) * 0.1, (len(starts), 1))
+    calls = []
+    real_sample = ResidualCVAE.sample
+    monkeypatch.setattr(ResidualCVAE, "sample", lambda self, *a, **k: calls.append(1) or real_sample(self, *a, **k))
+    skipped = rollout_starts(ck, ds, starts, times, trials=2, seeds=starts)
+    assert not calls
+    monkeypatch.setattr(ResidualCVAE, "inert", property(lambda self: False))
+    kept = rollout_starts(ck, ds, starts, times, trials=2, seeds=starts)
+    assert calls  # the decoders ran, and added exactly nothing
+    for a, b in zip(skipped, kept):
+        np.testing.assert_array_equal(a, b)

@@ -229,13 +229,18 @@ class CrowdMPM(nn.Module):
                               terms=(STRESS, REPULSION) if self.k_net is not None else (STRESS,))
 
     def grid_forces(self, *, residual: bool, generator: torch.Generator | None) -> list:
-        """The grid callbacks of this variant (alignment; the CVAE's prior sample when residual)."""
+        """The grid callbacks of this variant (alignment; the CVAE's prior sample when residual).
+
+        A CVAE whose output layer is still zero (a checkpoint kept before the residual stage trained it) adds
+        exactly nothing: without gradients it is left out, so a rollout skips its decoders (on the held-out
+        Juelich eval, 33.7 s of the model's 67.8 s). With gradients it stays in: training reaches its last layer
+        through it."""
         vs = self.scales.velocity_scale
         out = []
         if self.alpha_net is not None:
             net = self.alpha_net
             out.append(lambda v, m: alignment_force(net(v, m, velocity_scale=vs), v, m))
-        if residual and self.cvae is not None:
+        if residual and self.cvae is not None and (torch.is_grad_enabled() or not self.cvae.inert):
             cvae = self.cvae
 
             def residual_cb(v, m):  # [ny, nx, 2] or a batch [B, ny, nx, 2] of a tiled scene

@@ -82,6 +82,12 @@ class ResidualCVAE(nn.Module):
         nn.init.zeros_(self.decoders[-1].bias)
         self.mix = nn.Conv2d(config.embed, config.decoders, 3, padding=1)
 
+    @property
+    def inert(self) -> bool:
+        """True while the decoders' output layer is all zeros (as initialised): every sample is exactly 0."""
+        last = self.decoders[-1]
+        return not (bool(last.weight.detach().any()) or bool(last.bias.detach().any()))
+
     def condition(self, grid_velocity: torch.Tensor, grid_mass: torch.Tensor, velocity_scale: float) -> torch.Tensor:
         """[B, embed, ny, nx] embedded condition of [B, ny, nx, 2] velocities ([B, ny, nx] mass)."""
         v = grid_velocity / velocity_scale
