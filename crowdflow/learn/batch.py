@@ -159,8 +159,6 @@ def batch_errors(model: CrowdMPM, items: list[Item], scenes: list[Scene], *, res
     return out
 
 
-
-
 def select_tiles(state: ParticleState, tiles: list[int]) -> ParticleState:
     """The people of copies `tiles` (ascending) of a tiled state, renumbered 0 .. len(tiles) - 1."""
     remap = torch.full((int(state.tile.max()) + 1,), -1, dtype=torch.long, device=state.x.device)
@@ -246,8 +244,8 @@ def advance_copies(model: CrowdMPM, state: ParticleState, scene: Scene, tiles: i
 
 
 def rollout_own_substeps(model: CrowdMPM, states: list[ParticleState], scene: Scene, times: list[float], *,
-                         generators: Callable[[int], torch.Generator] | None = None
-                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                         generators: Callable[[int], torch.Generator] | None = None, persons: bool = False
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """B rollouts (residual on) on copies of the scene, each exactly as its run alone would go.
 
     Each output interval is one `advance_copies`: every copy takes the CFL substeps its own people
@@ -259,16 +257,18 @@ def rollout_own_substeps(model: CrowdMPM, states: list[ParticleState], scene: Sc
 
     Returns:
         velocity [T, B, ny, nx, 2] and mass [T, B, ny, nx], the observed field (`model.observe`)
-        of each copy at each time, and the persons' mass [T, B, ny, nx] then (`model.observe_persons`).
+        of each copy at each time, and with `persons` the persons' mass [T, B, ny, nx] then
+        (`model.observe_persons`; else None).
     """
     b = len(states)
     gens = None if generators is None else [generators(k) for k in range(b)]
     state = stack(states)
     ts = [float(t) for t in times]
-    vel, mass, persons = [], [], []
+    vel, mass, crowd = [], [], []
     for a, z in zip([0.0, *ts[:-1]], ts):
         state, v_t, m_t = advance_copies(model, state, scene, b, z - a, residual=True, generators=gens)
         vel.append(v_t)
         mass.append(m_t)
-        persons.append(observe_persons(state, scene.grid, b).reshape(m_t.shape))
-    return torch.stack(vel).detach(), torch.stack(mass).detach(), torch.stack(persons).detach()
+        if persons:
+            crowd.append(observe_persons(state, scene.grid, b).reshape(m_t.shape))
+    return torch.stack(vel).detach(), torch.stack(mass).detach(), torch.stack(crowd).detach() if persons else None

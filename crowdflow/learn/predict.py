@@ -238,7 +238,7 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
         runs.setdefault(tuple(np.round(times[run[0]], 9)), []).append(run)
     persons_mass = np.zeros_like(mass) if persons else None
     for key, group in runs.items():
-        v, m, p = _batched(ck, su, group, list(key), seeds, tiles, fields=fields, starts=starts)
+        v, m, p = _batched(ck, su, group, list(key), seeds, tiles, fields=fields, starts=starts, persons=persons)
         for b, (i, k, _) in enumerate(group):
             vel[i, k], mass[i, k] = v[:, b], m[:, b]
             if persons:
@@ -276,10 +276,10 @@ def observed_history(fields: xr.Dataset, start, k: int) -> np.ndarray:
 
 
 def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: np.ndarray,
-             tiles: int = TILES, *, fields: xr.Dataset, starts: np.ndarray) -> tuple[np.ndarray, ...]:
+             tiles: int = TILES, *, fields: xr.Dataset, starts: np.ndarray, persons: bool = False) -> tuple:
     """The rollouts (start, trial, people) of `group` to the same relative times, `tiles` per engine call:
-    velocity [T, B, ny, nx, 2], mass and the persons' mass [T, B, ny, nx] (B = len(group)); start i is frame
-    starts[i] of fields."""
+    velocity [T, B, ny, nx, 2], mass [T, B, ny, nx] and, with `persons`, the persons' mass [T, B, ny, nx]
+    (else None) (B = len(group)); start i is frame starts[i] of fields."""
     from crowdflow.learn.batch import rollout_own_substeps
 
     vs, ms, ps = [], [], []
@@ -292,11 +292,13 @@ def _batched(ck: Checkpoint, su: Setup, group: list, times: list[float], seeds: 
             speeds = start_speeds(ck.variant, fields, [starts[i] for i, _, _ in part])
             with su.model.speeds(grid_of(fields), speeds):
                 v, m, p = rollout_own_substeps(su.model, [st for _, _, st in part], su.scene, times,
-                                               generators=gens if ck.variant.stochastic else None)
+                                               generators=gens if ck.variant.stochastic else None, persons=persons)
             vs.append(v.numpy())
             ms.append(m.numpy())
-            ps.append(p.numpy())
-    return np.concatenate(vs, axis=1), np.concatenate(ms, axis=1), np.concatenate(ps, axis=1)
+            if persons:
+                ps.append(p.numpy())
+    return (np.concatenate(vs, axis=1), np.concatenate(ms, axis=1),
+            np.concatenate(ps, axis=1) if persons else None)
 
 
 def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
@@ -444,7 +446,7 @@ def prediction_dataset(ck: Checkpoint, fields: xr.Dataset, start: int, times: np
         units = ds[N.VAR_U].attrs["units"]
         ds[N.VAR_U_TRIAL] = (dims, vel[..., 0].astype("f4"), {"long_name": "x velocity per trial", "units": units})
         ds[N.VAR_V_TRIAL] = (dims, vel[..., 1].astype("f4"), {"long_name": "y velocity per trial", "units": units})
-        ds[N.VAR_MASS_TRIAL] = (dims, mass.astype("f4"), {"long_name": "people's grid mass per trial", "units": "1"})
+        ds[N.VAR_MASS_TRIAL] = (dims, mass.astype("f4"), {"long_name": "persons' grid mass per trial", "units": "1"})
     return ds
 
 
