@@ -427,32 +427,67 @@ class FlowStats:
 
 def flow_stats(lattice: PixelLattice, truth_flow: np.ndarray, region: np.ndarray) -> FlowStats:
     """FlowStats of frames [F, H, W, 2] of true flow (NaN: left out) over region [F, H, W] or [H, W]."""
+    return flow_stats_over(lattice, truth_flow, [region])[0]
+
+
+def flow_stats_over(lattice: PixelLattice, truth_flow: np.ndarray, regions: list[np.ndarray]) -> list[FlowStats]:
+    """FlowStats of frames [F, H, W, 2] of true flow (NaN: left out) over each region ([F, H, W] or [H, W]).
+
+    The per-pixel work is shared by the regions and cropped to the pixels any of them holds. The
+    sandwiches run in float32 (sums of at most H W weight products: relative error ~1e-6, far below
+    what Errflow's expansion cancels); energies are summed in float64. A region that is the same in
+    every frame of a flow finite everywhere (the interior) has one Gram, broadcast over the frames.
+    """
     f = truth_flow.shape[0]
-    finite = np.isfinite(truth_flow[..., 0]) & np.isfinite(truth_flow[..., 1])
-    keep = (np.broadcast_to(region, finite.shape) & finite).astype(np.float64)  # [F, H, W]
-    clean = np.where(keep[..., None] > 0, np.nan_to_num(truth_flow), 0.0).astype(np.float64)
-    wy = lattice.transfer.wy.astype(np.float64)
-    wx = lattice.transfer.wx.astype(np.float64)
+    rows, cols = _bounding_box(regions)
+    comps = np.ascontiguousarray(np.moveaxis(truth_flow[:, rows, cols], -1, 1), dtype=np.float32)  # [F, 2, h, w]
+    everywhere = bool(np.isfinite(comps).all())
+    if everywhere:
+        finite = np.ones((f, *comps.shape[2:]), dtype=bool)
+    else:
+        finite = np.isfinite(comps[:, 0]) & np.isfinite(comps[:, 1])  # [F, h, w]
+        comps = np.where(finite[:, None], comps, np.float32(0.0))
+    wy = lattice.transfer.wy[:, rows].astype(np.float32)
+    wx = lattice.transfer.wx[:, cols].astype(np.float32)
     ny, nx = wy.shape[0], wx.shape[0]
+    left, right = _shifted_products(wy).astype(np.float32), _shifted_products(wx).astype(np.float32)
     from crowdflow.mpm.transfer import _sandwich
 
-    gram = _region_grams(_shifted_products(wy), keep, _shifted_products(wx))  # [F, 5 ny, 5 nx]
-    gram = gram.reshape(f, GRAM_OFFSETS, ny, GRAM_OFFSETS, nx).transpose(0, 1, 3, 2, 4)
-    proj = _sandwich(wy, np.moveaxis(clean, -1, 1), wx)  # [F, 2, ny, nx]
-    energy = (clean * clean).sum(axis=(1, 2, 3))
-    return FlowStats(gram=np.ascontiguousarray(gram), proj=proj, energy=energy, count=keep.sum(axis=(1, 2)))
+    out = []
+    for region in regions:
+        part = np.asarray(region)[..., rows, cols]
+        if part.ndim == 2 and everywhere:  # one region in every frame
+            keep = np.broadcast_to(part, finite.shape)
+            gram = _gram_layout(_sandwich(left, part[None].astype(np.float32), right), 1, ny, nx)
+            gram = np.broadcast_to(gram, (f, *gram.shape[1:]))
+        else:
+            keep = part & finite
+            gram = _gram_layout(_sandwich(left, keep.astype(np.float32), right), f, ny, nx)
+        masked = comps * keep.astype(np.float32)[:, None]  # [F, 2, h, w]
+        proj = _sandwich(wy, masked, wx).astype(np.float64)  # [F, 2, ny, nx]
+        energy = np.einsum("fchw,fchw->f", masked, masked, dtype=np.float64)
+        out.append(FlowStats(gram=gram, proj=proj, energy=energy,
+                             count=keep.reshape(f, -1).sum(axis=1).astype(np.float64)))
+    return out
 
 
-def _region_grams(left: np.ndarray, keep: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """[F, 5 ny, 5 nx] weight products summed over each frame's region keep [F, H, W] (0 / 1): one
-    sandwich where every frame has the same region (the interior of a flow finite everywhere)."""
-    from crowdflow.mpm.transfer import _sandwich
+def _bounding_box(regions: list[np.ndarray]) -> tuple[slice, slice]:
+    """Row and column slices of the pixels that any frame of any region [.., H, W] holds (one pixel
+    where none does, so every shape stays valid)."""
+    anywhere = np.zeros(np.asarray(regions[0]).shape[-2:], dtype=bool)
+    for r in regions:
+        r = np.asarray(r)
+        anywhere |= r.reshape(-1, *r.shape[-2:]).any(axis=0)
+    ys, xs = np.flatnonzero(anywhere.any(axis=1)), np.flatnonzero(anywhere.any(axis=0))
+    if len(ys) == 0:
+        return slice(0, 1), slice(0, 1)
+    return slice(int(ys[0]), int(ys[-1]) + 1), slice(int(xs[0]), int(xs[-1]) + 1)
 
-    flat = keep.reshape(keep.shape[0], -1)
-    if keep.shape[0] > 1 and bool((flat == flat[:1]).all()):
-        one = _sandwich(left, keep[:1], right)
-        return np.repeat(one, keep.shape[0], axis=0)
-    return _sandwich(left, keep, right)
+
+def _gram_layout(products: np.ndarray, f: int, ny: int, nx: int) -> np.ndarray:
+    """[F, 5 ny, 5 nx] summed weight products -> the [F, 5, 5, ny, nx] Gram M_R (contiguous)."""
+    g = products.reshape(f, GRAM_OFFSETS, ny, GRAM_OFFSETS, nx).transpose(0, 1, 3, 2, 4)
+    return np.ascontiguousarray(g)
 
 
 def shifted_pairs(p: np.ndarray) -> np.ndarray:

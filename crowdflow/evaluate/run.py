@@ -11,8 +11,10 @@ The cached `eval` stage is crowdflow.stages.eval.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -68,6 +70,7 @@ class FlowTruth:
     index: dict[int, int]
     lattice: M.PixelLattice | M.GroundPixels
     cache: dict[int, tuple] = dataclasses.field(default_factory=dict)
+    pending: Future | None = None  # {frame: cache entry} being reduced beside the rollouts (`ahead`)
 
     @classmethod
     def open(cls, flow: FlowFile, fields: xr.Dataset, *, cut: int) -> FlowTruth:
@@ -99,35 +102,64 @@ class FlowTruth:
                 crowd[k] = f.read_mask(i)
         return out, dt, crowd
 
+    def ahead(self, field_frames: np.ndarray) -> None:
+        """Start reading and reducing the frames [n] not cached yet on a background thread, while the
+        predictors roll out the batch that is scored against them: numpy's array work and the flow's
+        decompression leave the GIL to torch's thread, so the second core does it. At most
+        `AHEAD_BYTES` of statistics are held ahead; `stats` reduces the rest itself."""
+        self._collect()
+        todo = self._todo(field_frames)
+        todo = todo[:max(1, AHEAD_BYTES // self._bytes_per_frame())]
+        if todo:
+            self.pending = _background().submit(self._reduce, todo)
+
     def stats(self, field_frames: np.ndarray) -> tuple[M.FlowStats, M.FlowStats | None, np.ndarray]:
-        """FlowStats of frames [n] (interior pixels; interior crowd pixels or None) and their dt [n]."""
-        todo = [int(f) for f in dict.fromkeys(int(f) for f in field_frames) if int(f) not in self.cache]
-        if isinstance(self.lattice, M.GroundPixels):
-            return self._ground_frames(todo, field_frames)
-        for k in range(0, len(todo), FLOW_READ_FRAMES):
-            part = np.asarray(todo[k:k + FLOW_READ_FRAMES])
-            true, dt, crowd = self.frames(part)
-            every = M.flow_stats(self.lattice, true, self.lattice.interior)
-            on_crowd = None if crowd is None else M.flow_stats(self.lattice, true, self.lattice.interior & crowd)
-            for j, fr in enumerate(part):
-                self.cache[int(fr)] = (_take(every, j), None if on_crowd is None else _take(on_crowd, j), dt[j])
+        """FlowStats of frames [n] (interior pixels; interior crowd pixels or None) and their dt [n];
+        for GroundPixels: the true flow [n, P, 2] at the pixels counted, crowd [n, P] or None, dt [n]."""
+        self._collect()
+        self.cache.update(self._reduce(self._todo(field_frames)))
         got = [self.cache[int(f)] for f in field_frames]
+        if isinstance(self.lattice, M.GroundPixels):
+            crowd = None if got[0][1] is None else np.stack([g[1] for g in got])
+            return np.stack([g[0] for g in got]), crowd, np.array([g[2] for g in got])
         crowd_stats = None if got[0][1] is None else _stack([g[1] for g in got])
         return _stack([g[0] for g in got]), crowd_stats, np.array([g[2] for g in got])
 
-    def _ground_frames(self, todo: list[int], field_frames: np.ndarray):
-        """True flow [n, P, 2] at the GroundPixels' pixels, crowd [n, P] or None, dt [n] of frames [n]."""
-        flat = self.lattice.flat
+    def _todo(self, field_frames: np.ndarray) -> list[int]:
+        return [f for f in dict.fromkeys(int(f) for f in field_frames) if f not in self.cache]
+
+    def _collect(self) -> None:
+        """Take in what the background thread reduced (its error, where it failed, is raised here)."""
+        if self.pending is not None:
+            job, self.pending = self.pending, None
+            self.cache.update(job.result())
+
+    def _bytes_per_frame(self) -> int:
+        """About what one frame's cache entry holds (both regions)."""
+        if isinstance(self.lattice, M.GroundPixels):
+            return 9 * len(self.lattice.flat) + 64
+        ny, nx = self.lattice.transfer.wy.shape[0], self.lattice.transfer.wx.shape[0]
+        return 2 * (M.GRAM_OFFSETS ** 2 + 2) * ny * nx * 8 + 64
+
+    def _reduce(self, todo: list[int]) -> dict[int, tuple]:
+        """Cache entries of frames todo, read and reduced `FLOW_READ_FRAMES` at a time."""
+        out: dict[int, tuple] = {}
         for k in range(0, len(todo), FLOW_READ_FRAMES):
             part = np.asarray(todo[k:k + FLOW_READ_FRAMES])
             true, dt, crowd = self.frames(part)
-            true = true.reshape(len(part), -1, 2)[:, flat]
-            crowd = None if crowd is None else crowd.reshape(len(part), -1)[:, flat]
-            for j, fr in enumerate(part):
-                self.cache[int(fr)] = (true[j], None if crowd is None else crowd[j], dt[j])
-        got = [self.cache[int(f)] for f in field_frames]
-        crowd = None if got[0][1] is None else np.stack([g[1] for g in got])
-        return np.stack([g[0] for g in got]), crowd, np.array([g[2] for g in got])
+            if isinstance(self.lattice, M.GroundPixels):
+                flat = self.lattice.flat
+                true = true.reshape(len(part), -1, 2)[:, flat]
+                crowd = None if crowd is None else crowd.reshape(len(part), -1)[:, flat]
+                out.update((int(fr), (true[j], None if crowd is None else crowd[j], dt[j]))
+                           for j, fr in enumerate(part))
+                continue
+            inner = self.lattice.interior
+            every, *rest = M.flow_stats_over(self.lattice, true, [inner] if crowd is None else [inner, inner & crowd])
+            on_crowd = rest[0] if rest else None
+            out.update((int(fr), (_take(every, j), None if on_crowd is None else _take(on_crowd, j), dt[j]))
+                       for j, fr in enumerate(part))
+        return out
 
     def forget_before(self, frame: int) -> None:
         """Drop the cached frames before `frame` (rollouts run in order of start frame)."""
@@ -136,6 +168,13 @@ class FlowTruth:
 
 
 FLOW_READ_FRAMES = 16  # true flow frames read and reduced at once
+AHEAD_BYTES = 256 * 2 ** 20  # true flow statistics reduced ahead of the scoring, at most
+
+
+@functools.cache
+def _background() -> ThreadPoolExecutor:
+    """The one thread that reduces true flow frames beside the rollouts (`FlowTruth.ahead`)."""
+    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="crowdflow-truth")
 
 
 def _take(st: M.FlowStats, j: int) -> M.FlowStats:
@@ -290,6 +329,8 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
         for batch in predict_batches(np.asarray(starts), steps, ny, nx, ks if batch_trials is None else batch_trials):
             idx = batch[:, None] + 1 + np.arange(steps)[None]  # [S, T] predicted frame indices
             times = t[idx] - t[batch][:, None]
+            if flow is not None:
+                flow.ahead(fields[N.COORD_FRAME].values[idx.ravel()])
             for sc in scorers:
                 sc.begin(truth=fields, observed=observed, batch=batch, idx=idx, times=times, steps=steps, cut=cut,
                          again=again)

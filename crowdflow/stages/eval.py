@@ -27,7 +27,7 @@ from crowdflow.evaluate.trained import load_model, unique_names
 from crowdflow.io.fields import open_fields
 from crowdflow.io.flowfile import open_flow
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, label_of
-from crowdflow.stages.prefetch import Job, Lookahead, await_own_job
+from crowdflow.stages.prefetch import Job, Lookahead, await_own_job, own_job_running
 
 EVAL_FILES = ("metrics.json", "metrics.csv", "curves.csv", "curves.png")
 FIELD_FILES = ("fields.nc", "truth.nc")  # grid's and synth's fields
@@ -120,9 +120,12 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
               for k, v in ctx.inputs.items()}
     options = EvalOptions.from_params(ctx.params)
     scorer = danger_scorer(ctx.params, options.dataset)
+    # The models first, beside the baselines' fits, only where those still run: else one pass scores
+    # every predictor against each true frame once.
+    before_fits = await_own_job if own_job_running() else None
     try:
         rep = run_evaluation(fields=data, options=options, models=models, flow=flow, source=source,
-                             report=ctx.report, store=ctx.store, scorers=[scorer], before_fits=await_own_job)
+                             report=ctx.report, store=ctx.store, scorers=[scorer], before_fits=before_fits)
     finally:
         if flow is not None:
             flow.close()

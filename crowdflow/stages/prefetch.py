@@ -226,14 +226,20 @@ def lookahead(specs: Mapping[str, Any], steps: Sequence[Step], target: int, done
 
 MAX_RUNNING = 1  # jobs at once: on 2 cores, one stage and one job
 
-_OWN_JOB: list[Callable[[], None]] = []  # the running stage's job, where it started beside it (overlap_prefetch)
+# the running stage's job, where it started beside it (overlap_prefetch): (wait for it, whether it still runs)
+_OWN_JOB: list[tuple[Callable[[], None], Callable[[], bool]]] = []
 
 
 def await_own_job() -> None:
     """Wait for the prefetch of the stage that runs now, where the pipeline left it running beside the
     stage (`StageSpec.overlap_prefetch`); at once otherwise (no pipeline, no prefetch, or done already)."""
     while _OWN_JOB:
-        _OWN_JOB.pop()()
+        _OWN_JOB.pop()[0]()
+
+
+def own_job_running() -> bool:
+    """Whether the prefetch of the stage that runs now still runs beside it (`await_own_job` would wait)."""
+    return any(alive() for _, alive in _OWN_JOB)
 
 
 class Prefetcher:
@@ -258,7 +264,8 @@ class Prefetcher:
             name = self.steps[k].name
             if self.specs[name].overlap_prefetch and (self.force or not self._cached(k, results)):
                 self.report(f"{name:<9}starts beside its prefetch ({self.running[k].job.what})")
-                _OWN_JOB[:] = [lambda: self._settle(k, results) if k in self.running else None]
+                _OWN_JOB[:] = [(lambda: self._settle(k, results) if k in self.running else None,
+                                lambda: k in self.running and self.running[k].alive())]
             else:
                 self._settle(k, results)
         self.waiting = [t for t in self.waiting if t > k]
