@@ -130,3 +130,62 @@ def test_a_fitted_fluid_is_found_in_the_store_and_predicts_the_same(tmp_path):
     assert b.eps_factor == a.eps_factor and b.search == a.search
     times = _times(ds, np.array([32]), 4)[0]
     np.testing.assert_allclose(b.predict(ds, 32, times), a.predict(ds, 32, times), rtol=1e-6)
+
+
+def _flow_scene(tmp_path, n=24):
+    """A flow.h5 of random pixel flow with a crowd mask and NaN pixels, and its fields.nc (top-down px)."""
+    from crowdflow.flow.gridding import GridParams, grid_flow
+    from crowdflow.io.flowfile import write_flow
+
+    rng = np.random.default_rng(2)
+    flow = rng.normal(size=(n, 40, 48, 2)).astype(np.float32)
+    mask = (rng.random((n, 40, 48)) < 0.5).astype(np.uint8)
+    write_flow(tmp_path / "clean.h5", flow, time=np.arange(n) / 10.0, fps=10.0, mask=mask)
+    grid_flow(tmp_path / "clean.h5", tmp_path / "m.nc", GridParams(dx=4.0, mask="none"), show_progress=False)
+    flow[rng.random((n, 40, 48)) < 0.05] = np.nan  # pixels the truth leaves out
+    write_flow(tmp_path / "f.h5", flow, time=np.arange(n) / 10.0, fps=10.0, mask=mask)
+    return tmp_path / "f.h5", tmp_path / "m.nc"
+
+
+def test_true_flow_reduced_ahead_on_a_thread_is_what_stats_reduces_itself(tmp_path, monkeypatch):
+    import crowdflow.evaluate.run as R
+    from crowdflow.io.fields import open_fields
+    from crowdflow.io.flowfile import open_flow
+
+    flow_path, fields_path = _flow_scene(tmp_path)
+    fields = open_fields(fields_path)
+    frames = fields["frame"].values[3:20]
+    with open_flow(flow_path) as flow:
+        want = R.FlowTruth.open(flow, fields, cut=1).stats(frames)
+        truth = R.FlowTruth.open(flow, fields, cut=1)
+        one_frame = truth._bytes_per_frame()
+        monkeypatch.setattr(R, "AHEAD_BYTES", 5 * one_frame)  # five frames ahead, the rest by stats itself
+        truth.ahead(frames)
+        assert truth.pending is not None
+        truth._collect()
+        assert len(truth.cache) == 5
+        got = truth.stats(frames)
+    for w, g in zip(want[:2], got[:2]):
+        np.testing.assert_array_equal(w.gram, g.gram)
+        np.testing.assert_array_equal(w.proj, g.proj)
+        np.testing.assert_array_equal(w.energy, g.energy)
+        np.testing.assert_array_equal(w.count, g.count)
+    np.testing.assert_array_equal(want[2], got[2])
+
+
+def test_an_error_reading_the_flow_ahead_is_raised_where_the_stats_are_asked_for(tmp_path, monkeypatch):
+    import crowdflow.evaluate.run as R
+    from crowdflow.io.fields import open_fields
+    from crowdflow.io.flowfile import open_flow
+
+    flow_path, fields_path = _flow_scene(tmp_path)
+    fields = open_fields(fields_path)
+    with open_flow(flow_path) as flow:
+        truth = R.FlowTruth.open(flow, fields, cut=1)
+
+        def broken(field_frames):
+            raise OSError("flow chunk unreadable")
+        monkeypatch.setattr(truth, "frames", broken)
+        truth.ahead(fields["frame"].values[2:6])  # no error here: it happens on the thread
+        with pytest.raises(OSError, match="unreadable"):
+            truth.stats(fields["frame"].values[2:6])

@@ -131,3 +131,24 @@ def test_errflow_from_flow_stats_equals_per_pixel_g2p():
         got_s, got_c = M.flow_sums_from_stats(lattice=lat, predicted=pred, stats=stats, dt=dt)
         np.testing.assert_array_equal(got_c, want_c)
         np.testing.assert_allclose(got_s, want_s, rtol=1e-4)
+
+
+@pytest.mark.parametrize("holes", [0.1, 0.0], ids=["nan-pixels", "finite"])
+def test_errflow_of_both_regions_from_one_pass_equals_per_pixel_g2p(holes):
+    # `flow_stats_over` shares the per-pixel work of the interior and the crowd, crops both to the
+    # pixels they hold and, where the flow is finite everywhere, broadcasts the interior's one Gram
+    rng = np.random.default_rng(5)
+    grid = GridSpec(x0=-3.0, y0=2.0, dx=5.0, nx=9, ny=7)
+    ds = make_fields(grid=grid, time=[0.0], fps=10.0, u=np.zeros((1, 7, 9)), v=np.zeros((1, 7, 9)))
+    lat = M.pixel_lattice(ds, grid, height=37, width=41, cut=2)
+    pred = rng.normal(size=(2, 3, 7, 9, 2)) * 10
+    truth = rng.normal(size=(3, 37, 41, 2)).astype(np.float32)
+    truth[rng.random((3, 37, 41)) < holes] = np.nan
+    crowd = rng.random((3, 37, 41)) < 0.4
+    dt = np.array([0.1, 0.2, 0.1])
+    want = M.compute_flow_sums(lattice=lat, predicted=pred, truth_flow=truth, dt=dt, crowd=crowd)
+    got = M.flow_stats_over(lat, truth, [lat.interior, lat.interior & crowd])
+    for stats, (want_s, want_c) in zip(got, want):
+        got_s, got_c = M.flow_sums_from_stats(lattice=lat, predicted=pred, stats=stats, dt=dt)
+        np.testing.assert_array_equal(got_c, want_c)
+        np.testing.assert_allclose(got_s, want_s, rtol=1e-4)

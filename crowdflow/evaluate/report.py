@@ -289,17 +289,21 @@ def plot_curves(report: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, len(shown), figsize=(4.6 * len(shown), 3.6), squeeze=False)
     h = report["horizons_s"]
     for ax, m in zip(axes[0], shown):
+        positive = False
         for r in report["rows"]:
             c = r["curves"].get(m)
             if not c:
                 continue
-            line, = ax.plot(h, [np.nan if v is None else v for v in c["mean"]], label=r["name"])
+            mean = [np.nan if v is None else v for v in c["mean"]]
+            positive |= bool(np.nanmax(np.asarray(mean, dtype=float), initial=0.0) > 0)
+            line, = ax.plot(h, mean, label=r["name"])
             if r["stochastic"]:
                 ax.plot(h, [np.nan if v is None else v for v in c["best"]], ls="--", color=line.get_color(), lw=0.8)
         unit = report["units"]["errflow" if m.startswith("errflow") else "errvel"]
         ax.set_xlabel("horizon (s)")
         ax.set_ylabel(f"{METRIC_LABELS[m]} {unit}")
-        ax.set_yscale("log")  # rows differ by orders of magnitude (constant acceleration diverges)
+        if positive:  # rows differ by orders of magnitude (constant acceleration diverges); all-zero curves stay linear
+            ax.set_yscale("log")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"error against horizon, {report['n_starts']} start frames", fontsize=9)
