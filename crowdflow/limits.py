@@ -23,6 +23,14 @@ MAX_SEED = 2**32 - 1
 MAX_STEPS = 10_000_000
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the OS tells it, else the machine's count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def available_memory() -> int:
     """Bytes this process may allocate: CROWDFLOW_MAX_MEMORY, else MemAvailable, else free pages."""
     env = os.environ.get(ENV_MAX_MEMORY)

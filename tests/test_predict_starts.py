@@ -69,6 +69,30 @@ def test_batched_starts_in_several_calls_equal_one_call(tmp_path, one_torch_thre
     assert live.all()
 
 
+def test_rollouts_on_two_threads_are_exactly_those_in_turn(tmp_path, monkeypatch, one_torch_thread):
+    # the starts go in the same parts whatever the workers, each part its own model and scene, so a
+    # second thread changes when the work is done, never the result (nor the order of the starts)
+    import crowdflow.learn.predict as P
+    from crowdflow.learn.checkpoint import load_checkpoint
+
+    grid = crowd_fields(tmp_path / "f.nc", n=40)
+    _checkpoint(tmp_path / "model.pt", grid, "full")
+    ds = open_fields(tmp_path / "f.nc").load()
+    ck = load_checkpoint(tmp_path / "model.pt")
+    monkeypatch.setattr(P, "MIN_PART", 2)
+    starts = np.array([12, 14, 17, 20, 24, 30])
+    times = np.tile(np.arange(1, 4) * 0.1, (len(starts), 1))
+    in_turn = P.rollout_starts(ck, ds, starts, times, trials=2, seeds=starts, first_s=0.05, persons=True)
+    threads = P.rollout_starts(ck, ds, starts, times, trials=2, seeds=starts, first_s=0.05, persons=True, workers=2)
+    assert len(in_turn) == len(threads) == 5
+    for a, b in zip(in_turn, threads):
+        np.testing.assert_array_equal(a, b)
+    one = P.rollout_part(ck, ds, starts[3:], times[3:], trials=2, seeds=starts[3:], first_s=0.05, persons=True)
+    for a, b in zip(in_turn, one):  # the second part is the second half's own rollouts
+        np.testing.assert_array_equal(a[3:], b)
+    assert np.abs(in_turn[0][0] - in_turn[0][3]).max() > 1e-3
+
+
 def test_each_copy_of_a_tiled_scene_gets_the_cfl_bound_of_its_own_people():
     from crowdflow.io.grid import GridSpec
     from crowdflow.learn.batch import stack

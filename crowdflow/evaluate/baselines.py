@@ -25,7 +25,8 @@ from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.evaluate.metrics import velocity_of
-from crowdflow.evaluate.predictor import check_start, check_starts, repeat_starts, repeat_trials, torch_threads
+from crowdflow.evaluate.predictor import (check_start, check_starts, repeat_starts, repeat_trials, torch_threads,
+                                          workers_now)
 from crowdflow.evaluate.predictor import Predictor
 
 
@@ -340,7 +341,7 @@ class Fluid:
 
         with torch_threads(1):
             vel, _, live = rollout_starts(ck, fields, starts, np.asarray(times, dtype=float), trials=1,
-                                          seeds=seeds)
+                                          seeds=seeds, workers=workers_now())
         return vel[:, 0], live
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,

@@ -56,6 +56,26 @@ class Predictor(Protocol):
         ...
 
 
+_WORKERS = [1]  # threads a predictor's batched rollouts may use now (`rollout_workers`)
+
+
+@contextmanager
+def rollout_workers(n: int):
+    """Inside the block, a predictor's batched engine rollouts may run on n threads
+    (`crowdflow.learn.predict.rollout_starts`; the result is the same for any n)."""
+    before = _WORKERS[0]
+    _WORKERS[0] = max(1, int(n))
+    try:
+        yield
+    finally:
+        _WORKERS[0] = before
+
+
+def workers_now() -> int:
+    """The threads `rollout_workers` lets batched rollouts use now (1 outside it)."""
+    return _WORKERS[0]
+
+
 @contextmanager
 def torch_threads(n: int = 1):
     """Run torch on n threads inside the block (small tensors: more threads only contend)."""

@@ -280,7 +280,7 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
                         flow: FlowTruth | None = None, noise: str | None = None,
                         observed: xr.Dataset | None = None, progress_label: str = "eval",
                         scorers: Sequence[Any] = (), again: bool = False,
-                        batch_trials: Sequence[int] | None = None) -> list[RowResult]:
+                        batch_trials: Sequence[int] | None = None, workers: int = 1) -> list[RowResult]:
     """Roll every predictor out from every start frame and pool its errors.
 
     Start frames go in batches (`predict_batches`): a predictor with `predict_starts` predicts a
@@ -306,6 +306,8 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
         batch_trials: the trials of every predictor the start frames are batched for (default these
             predictors'): the passes of one evaluation batch alike, so each predictor sees the batches it would
             in one pass.
+        workers: threads a predictor's batched engine rollouts may use (`predictor.rollout_workers`; the
+            result is the same for any number).
     """
     from crowdflow.ui import progress
 
@@ -318,13 +320,13 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
                               stochastic=bool(p.stochastic), errors={m: M.ErrorSums.empty(k, steps) for m in names}))
     t = fields[N.DIM_TIME].values
     ny, nx = fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X]
-    from crowdflow.evaluate.predictor import torch_threads
+    from crowdflow.evaluate.predictor import rollout_workers, torch_threads
 
     ks = [row.errors["errvel"].sums.shape[0] for row in rows]
     want_mass = any(getattr(sc, "wants_mass", False) for sc in scorers)
     # One torch thread: rollouts are many small ops, and on 2 shared cores a second thread made a
     # 2 s CrowdMPM rollout 25x slower (13 s against 0.5 s).
-    with progress("starts", transient=True) as bar, torch_threads(1):
+    with progress("starts", transient=True) as bar, torch_threads(1), rollout_workers(workers):
         task = bar.add_task(progress_label, total=len(starts))
         for batch in predict_batches(np.asarray(starts), steps, ny, nx, ks if batch_trials is None else batch_trials):
             idx = batch[:, None] + 1 + np.arange(steps)[None]  # [S, T] predicted frame indices
@@ -651,7 +653,7 @@ def check_finite(fields: xr.Dataset, name: str, *, first: int, last: int) -> Non
 def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options: EvalOptions,
                    models: Sequence[Predictor] = (), train_fields: xr.Dataset | None = None,
                    flow: FlowFile | None = None, source: dict[str, Any] | None = None, report=None,
-                   store=None, scorers: Sequence[Any] = (), before_fits=None) -> dict[str, Any]:
+                   store=None, scorers: Sequence[Any] = (), before_fits=None, workers: int = 1) -> dict[str, Any]:
     """Fit the baselines, evaluate them and the (trained) models, add the robustness conditions.
 
     Args:
@@ -663,6 +665,7 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
         before_fits: called before the baselines are fitted; with it the models are rolled out and scored
             first, so a pipeline's background fits of the baselines (`crowdflow.stages.prefetch`) finish
             beside them (the report is the same).
+        workers: threads the batched rollouts may use (the models' beside the fits run on one).
 
     Returns:
         the report dict (see `build_report`); errors are pooled over every test file.
@@ -687,6 +690,7 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
     n_starts = sum(len(kw["starts"]) for kw in runs)
 
     def evaluate(preds, **extra):
+        extra.setdefault("workers", workers)
         out = None
         for kw in runs:
             for p in preds:
@@ -702,7 +706,7 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
     if before_fits is not None and models and baselines:  # the models first, while the baselines' fits finish
         alike = [options.trials if p.stochastic else 1 for p in predictors]  # batched as in one pass
         announce(models)
-        rows = evaluate(models, scorers=scorers, batch_trials=alike)
+        rows = evaluate(models, scorers=scorers, batch_trials=alike, workers=1)
         before_fits()
         fit_s = fit_predictors(baselines, train, val, report=say, store=store)
         announce(baselines)

@@ -9,7 +9,7 @@ import xarray as xr
 
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.evaluate.predictor import Predictor
+from crowdflow.evaluate.predictor import Predictor, workers_now
 
 
 class TrainedModel:
@@ -81,7 +81,8 @@ class TrainedModel:
 
         starts = np.asarray(starts, dtype=int)
         vel, mass, _ = rollout_starts(self.checkpoint, fields, starts, np.asarray(times, dtype=float), trials=trials,
-                                      seeds=seed + starts, scene_spec=self.scene_spec, persons=True)
+                                      seeds=seed + starts, scene_spec=self.scene_spec, persons=True,
+                                      workers=workers_now())
         return vel, mass
 
 

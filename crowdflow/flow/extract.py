@@ -43,6 +43,7 @@ from crowdflow.io import names as N
 from crowdflow.io.codecs import DEFAULT_CODEC, get_codec
 from crowdflow.io.flowfile import FlowWriter, join_flow_files
 from crowdflow.io.geometry import WorldToPixel
+from crowdflow.limits import usable_cpus
 from crowdflow.ui import progress, warn
 
 FLOW_FILE = "flow.h5"
@@ -248,11 +249,7 @@ def flow_workers() -> int:
     """Threads computing pairs' flows at once: the CPUs this process may use, at most 4. OpenCV's Farneback
     runs on one core (16 ms per 280 x 280 pair, 8 ms on two threads) and DIS on about 1.5 (5 / 4.5 ms), and
     both release the GIL, so pairs in flight on a pool use the cores that one call leaves idle."""
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cpus = os.cpu_count() or 1
-    return max(1, min(4, cpus))
+    return max(1, min(4, usable_cpus()))
 
 
 def _run_segments(s: _Setup, p: ExtractParams, plan: SegmentPlan, *, wanted: Callable[[int], bool],

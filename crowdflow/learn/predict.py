@@ -190,10 +190,49 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
 TILES = 64  # rollouts (start frames x trials) run as copies of the scene in one engine call
 
 
+PARTS = 2  # a call's start frames go in this many parts, each its own model, scene and engine calls
+MIN_PART = 8  # start frames of a part, at least: fewer go as one part
+
+
 def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                    trials: int = 1, seeds: np.ndarray | None = None, scene_spec=None,
                    tiles: int = TILES, corrected: bool = True,
-                   first_s: float | None = None, persons: bool = False) -> tuple[np.ndarray, ...]:
+                   first_s: float | None = None, persons: bool = False, workers: int = 1) -> tuple[np.ndarray, ...]:
+    """`rollout_trials` from every start frame, the rollouts batched into engine calls.
+
+    The starts go in `PARTS` consecutive parts (one part below 2 x `MIN_PART` starts), the same
+    parts whatever `workers` is, so the result never depends on it: with workers > 1 the parts run
+    on that many threads at once, each with its own model and scene (the engine's ops leave the GIL
+    to each other: 1.4-1.5x on 2 cores at one torch thread each), else in turn.
+    Arguments and results: as `rollout_part`, which rolls out one part.
+    """
+    if trials < 1:
+        raise BadInput(f"--trials {trials} must be >= 1")
+    starts = np.asarray(starts, dtype=int)
+    times = np.asarray(times, dtype=float).reshape(len(starts), -1)
+    seeds = np.zeros(len(starts), dtype=int) if seeds is None else np.asarray(seeds, dtype=int)
+    parts = np.array_split(np.arange(len(starts)), PARTS) if len(starts) >= PARTS * MIN_PART else [None]
+
+    def part(ix: np.ndarray | None) -> tuple[np.ndarray, ...]:
+        if ix is None:
+            return rollout_part(ck, fields, starts, times, trials=trials, seeds=seeds, scene_spec=scene_spec,
+                                tiles=tiles, corrected=corrected, first_s=first_s, persons=persons)
+        return rollout_part(ck, fields, starts[ix], times[ix], trials=trials, seeds=seeds[ix], scene_spec=scene_spec,
+                            tiles=tiles, corrected=corrected, first_s=first_s, persons=persons)
+    if workers > 1 and len(parts) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=min(workers, len(parts)), thread_name_prefix="crowdflow-rollout") as ex:
+            outs = list(ex.map(part, parts))
+    else:
+        outs = [part(ix) for ix in parts]
+    return outs[0] if len(outs) == 1 else tuple(np.concatenate(got, axis=0) for got in zip(*outs))
+
+
+def rollout_part(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
+                 trials: int = 1, seeds: np.ndarray | None = None, scene_spec=None,
+                 tiles: int = TILES, corrected: bool = True,
+                 first_s: float | None = None, persons: bool = False) -> tuple[np.ndarray, ...]:
     """`rollout_trials` from every start frame, the rollouts batched into engine calls.
 
     The model and scene are built once; each start's people are estimated from its own frames
@@ -371,7 +410,8 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     `CLOSURE_STARTS` training starts and the first two thirds of `CLOSURE_VAL_STARTS` validation starts, and on
     observed windows of every start of the training fields;
     the last third, which neither the network nor the linear form it is compared with (refitted on the
-    same first two thirds) has seen, decides which the model keeps. The kept linear form is refitted on every validation start.
+    same first two thirds) has seen, decides which the model keeps. The kept linear form is refitted on
+    every validation start.
     log: called with a line at each step; progress: with (what, done, total, unit) as the rollouts and the fit go.
 
     Returns:

@@ -26,6 +26,7 @@ from crowdflow.evaluate.run import EvalData, EvalOptions, run_evaluation
 from crowdflow.evaluate.trained import load_model, unique_names
 from crowdflow.io.fields import open_fields
 from crowdflow.io.flowfile import open_flow
+from crowdflow.limits import usable_cpus
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, label_of
 from crowdflow.stages.prefetch import Job, Lookahead, await_own_job, own_job_running
 
@@ -121,11 +122,12 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     options = EvalOptions.from_params(ctx.params)
     scorer = danger_scorer(ctx.params, options.dataset)
     # The models first, beside the baselines' fits, only where those still run: else one pass scores
-    # every predictor against each true frame once.
+    # every predictor against each true frame once, its rollouts on every core.
     before_fits = await_own_job if own_job_running() else None
     try:
         rep = run_evaluation(fields=data, options=options, models=models, flow=flow, source=source,
-                             report=ctx.report, store=ctx.store, scorers=[scorer], before_fits=before_fits)
+                             report=ctx.report, store=ctx.store, scorers=[scorer], before_fits=before_fits,
+                             workers=usable_cpus())
     finally:
         if flow is not None:
             flow.close()
@@ -230,7 +232,7 @@ def show(result: StageResult) -> dict[str, Any]:
     return report
 
 
-SPEC = StageSpec(stage=Stage(name="eval", version=5, fn=_compute, outputs=EVAL_FILES), params=Params,
+SPEC = StageSpec(stage=Stage(name="eval", version=6, fn=_compute, outputs=EVAL_FILES), params=Params,
                  slots=(Slot("fields", upstream=("grid", "synth"), many=True,
                              hint="run `crowdflow grid` first, or pass --fields FIELDS.nc or --dataset NAME"),
                         Slot("flow", upstream=("extract",), required=False),
