@@ -335,3 +335,60 @@ def test_local_workers_start_without_the_malloc_trim_threshold(monkeypatch):
         env = next(iter(client.run(lambda: {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_",
                                                                           "OMP_NUM_THREADS")}).values()))
     assert env == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1"}
+
+
+SITE_GATE = '''"""sitecustomize of the test's processes: grid's segments after the first wait for a gate that never opens."""
+import os, time
+
+
+def _gate():
+    import crowdflow.flow.grid_segments as gs
+
+    orig = gs.grid_segment
+
+    def gated(flow_path, p, i, out, **kw):
+        while i > 0 and not os.path.exists({gate!r}):
+            time.sleep(0.1)
+        return orig(flow_path, p, i, out, **kw)
+    gs.grid_segment = gated
+
+
+_gate()
+'''
+
+
+def test_ctrl_c_stops_a_local_cluster_run_at_once_with_one_line(tmp_path):
+    """A terminal's Ctrl-C (SIGINT to the whole foreground group) while a worker is stuck in a grid
+    segment: exit 130 with one `interrupted` line and no traceback (before, every worker printed its
+    KeyboardInterrupt), no process of the run left behind, extract's entry and grid's finished
+    segment kept for the rerun."""
+    import signal
+    import time
+
+    (tmp_path / "site").mkdir()
+    (tmp_path / "site" / "sitecustomize.py").write_text(SITE_GATE.format(gate=str(tmp_path / "gate")))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(tmp_path / "site")}
+    p = _pipeline(tmp_path / "in", 0, frames=40, segment=0.2)
+    cache = tmp_path / "cache"
+    run = subprocess.Popen([sys.executable, "-m", "crowdflow.cli.main", "run", str(p), "--workers", "2",
+                            "--cache-dir", str(cache)], env=env, cwd=tmp_path, text=True, start_new_session=True,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        _wait_for(lambda: any(cache.glob("grid/*/*.work/segment-000000.nc")), "grid's first segment", run)
+        time.sleep(1.0)  # the second segment's task is on a worker, waiting at the gate
+        os.killpg(run.pid, signal.SIGINT)
+        out, err = run.communicate(timeout=120)  # a hang, not a timing check
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+            run.wait()
+    text = out + err
+    assert run.returncode == 130, text
+    assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
+    assert [line for line in err.splitlines() if line.strip()][-1].startswith("interrupted: the entries finished")
+    deadline = time.monotonic() + 30.0
+    while (left := subprocess.run(["pgrep", "-s", str(run.pid)], capture_output=True, text=True).stdout.split()):
+        assert time.monotonic() < deadline, f"processes of the run still alive: {left}"
+        time.sleep(0.2)
+    assert [e.stage for e in Store(cache).entries()] == ["extract"]
+    assert list(cache.glob("grid/*/*.work/segment-000000.nc"))

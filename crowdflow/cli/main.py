@@ -63,7 +63,8 @@ class CrowdflowGroup(TyperGroup):
             print_error(exc.line())
             raise typer.Exit(exc.exit_code) from None
         except KeyboardInterrupt:
-            err_console.print("[bold red]interrupted[/]: nothing was written to the cache")
+            err_console.print("[bold red]interrupted[/]: the entries finished so far are in the cache, none "
+                              "half-written; run the same command again to go on", soft_wrap=True)
             raise typer.Exit(130) from None
         except BaseException as exc:  # noqa: BLE001 - the boundary: never a bare traceback
             if not isinstance(exc, Exception) and not isinstance(exc, MemoryError):

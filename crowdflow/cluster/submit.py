@@ -4,16 +4,20 @@
 single-threaded worker processes on this machine (`--workers N`), prints the dashboard link,
 submits each stage of every pipeline once the entries it reads are in the cache: a plain stage
 as one task, a segmented one (extract, grid) as an open task, one task per segment (so one long
-video spreads over the workers) and a join; a bar counts the segments done across the cluster. Faults: a task that raises is retried `retries` times; a task whose worker dies is
+video spreads over the workers) and a join; a bar counts the segments done across the cluster.
+Faults: a task that raises is retried `retries` times; a task whose worker dies is
 rescheduled on another worker by the scheduler (up to `distributed.scheduler.allowed-failures`);
 what a dead worker left is only a temporary folder. A lost scheduler is one line: the entries
-finished so far are in the cache, and the same command run again finds them.
+finished so far are in the cache, and the same command run again finds them. Ctrl-C stops the
+local cluster's workers with it (they ignore the terminal's SIGINT: the client closes the cluster).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -93,11 +97,12 @@ def connect(scheduler: str | None, workers: int | None) -> Iterator[object]:
             raise BadInput(f"--workers {workers} must be >= 1", "e.g. --workers 2")
         import dask
 
-        with dask.config.set(WORKER_ENV), \
-                distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                         silence_logs=logging.ERROR) as cluster, \
-                distributed.Client(cluster, set_as_default=False) as client:
-            yield client
+        with dask.config.set(WORKER_ENV):
+            with _children_ignore_sigint():
+                cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                                   silence_logs=logging.ERROR)
+            with cluster, distributed.Client(cluster, set_as_default=False) as client:
+                yield client
         return
     try:
         client = distributed.Client(scheduler, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
@@ -109,6 +114,22 @@ def connect(scheduler: str | None, workers: int | None) -> Iterator[object]:
     finally:
         with contextlib.suppress(Exception):
             client.close(timeout=2)
+
+
+@contextlib.contextmanager
+def _children_ignore_sigint() -> Iterator[None]:
+    """Processes started inside the block (the local cluster's nannies, and the workers they start)
+    ignore SIGINT, a disposition they inherit. A terminal's Ctrl-C goes to its whole foreground
+    process group: without this every worker printed its own KeyboardInterrupt traceback, while the
+    client alone decides (it cancels the run and closes the cluster, which stops the workers)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def _first_line(exc: BaseException) -> str:
