@@ -128,6 +128,27 @@ def test_a_bad_input_on_a_worker_is_the_local_line(tmp_path, cluster):
     assert not Store(tmp_path / "cache").entries()
 
 
+def test_a_bad_input_in_the_last_segment_leaves_no_work_folder(tmp_path, cluster):
+    # grid's last 0.2 s segment meets NaN flow: the run fails with the local line, and the segments
+    # finished before it are not kept for a rerun that would fail again (as on one machine)
+    import numpy as np
+
+    from crowdflow.cluster.submit import run_on_cluster
+    from crowdflow.errors import BadInput
+    from crowdflow.io.flowfile import write_flow
+
+    flow = np.random.default_rng(0).normal(size=(30, 48, 64, 2)).astype(np.float32)
+    flow[27, :5, :5] = np.nan
+    write_flow(tmp_path / "f.h5", flow, time=np.arange(30) / 25.0, fps=25.0)
+    p = tmp_path / "p.toml"
+    p.write_text(f'[[stage]]\nname = "grid"\nflow = "{tmp_path / "f.h5"}"\ndx = 16\nmask = "none"\nsegment = 0.2\n')
+    cache = tmp_path / "cache"
+    with pytest.raises(BadInput, match="NaN flow"):
+        run_on_cluster([p], store=Store(cache), scheduler=cluster)
+    assert not Store(cache).entries()
+    assert not list(cache.glob("grid/*/*.work")), list(cache.rglob("*"))
+
+
 def test_unreachable_scheduler_is_one_line(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 

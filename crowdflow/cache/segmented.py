@@ -34,6 +34,7 @@ from typing import Any
 from crowdflow.cache.stage import (InputValue, Stage, StageContext, StageResult, failed, input_keys, make_manifest,
                                    resolve)
 from crowdflow.cache.store import MANIFEST, CorruptEntry, Store, locked
+from crowdflow.errors import CrowdflowError
 
 
 @dataclass(frozen=True)
@@ -152,10 +153,14 @@ def run_segment(stage: Stage, opened: Opened, i: int, *, last: bool) -> SegmentD
     if _committed(store, opened):
         return SegmentDone(index=i, record=None, seconds=0.0, entry_found=True)
     work = store.work_path(opened.stage, opened.key)
-    with segment_lock(work, i):
-        if _committed(store, opened):  # joined while this task waited for the lock
-            return SegmentDone(index=i, record=None, seconds=0.0, entry_found=True)
-        record = stage.segments.segment(_context(opened, store, work), i, last)
+    try:
+        with segment_lock(work, i):
+            if _committed(store, opened):  # joined while this task waited for the lock
+                return SegmentDone(index=i, record=None, seconds=0.0, entry_found=True)
+            record = stage.segments.segment(_context(opened, store, work), i, last)
+    except CrowdflowError as exc:  # a bad input fails again: the work folder goes, as on one machine
+        failed(exc, stage.name, tmp=None, work=work, store=store)
+        raise
     return SegmentDone(index=i, record=record, seconds=time.perf_counter() - t0)
 
 
