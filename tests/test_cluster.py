@@ -149,6 +149,43 @@ def test_a_bad_input_in_the_last_segment_leaves_no_work_folder(tmp_path, cluster
     assert not list(cache.glob("grid/*/*.work")), list(cache.rglob("*"))
 
 
+def test_a_second_client_with_another_segment_length_takes_the_first_ones_plan(tmp_path):
+    # client A opens extract and grid (0.2 s segments) and finishes its first segment of each; client B
+    # opens the same keys asking 0.7 s: it takes A's plan (the same tasks, the same dask keys) instead
+    # of emptying the work folder under A's running tasks, and the entries are the local run's bytes
+    from crowdflow.cluster.task import join_task, open_stage, segment_task
+    from crowdflow.pipeline import run_pipeline
+
+    a = _pipeline(tmp_path / "a", 0, frames=40, segment=0.2)
+    b = _pipeline(tmp_path / "b", 0, video=tmp_path / "a" / "clip0.avi", segment=0.7)
+    root = str(tmp_path / "cache")
+    tasks = {name: {t.stage: t for t in plan([path])} for name, path in (("a", a), ("b", b))}
+    deps: dict[str, dict] = {"a": {}, "b": {}}
+    for stage in ("extract", "grid"):
+        ta, tb = tasks["a"][stage], tasks["b"][stage]
+        opened_a = open_stage(stage, ta.inputs, ta.params, root, False, deps["a"])
+        assert opened_a.count >= 3
+        first = segment_task(stage, opened_a, 0, False)
+        opened_b = open_stage(stage, tb.inputs, tb.params, root, False, deps["b"])
+        assert opened_b.key == opened_a.key and opened_b.count == opened_a.count
+        assert opened_b.params["segment"] != tb.params.segment  # A's length, not its own
+        finished = sorted(Store(tmp_path / "cache").work_path(stage, opened_a.key).glob("segment-000000.*"))
+        assert len(finished) == 1, stage  # A's finished segment, not emptied
+        stamp = finished[0].stat().st_mtime_ns
+        kept = segment_task(stage, opened_b, 0, False)
+        assert finished[0].stat().st_mtime_ns == stamp  # kept, not computed again
+        done_b = [kept] + [segment_task(stage, opened_b, i, i == opened_b.count - 1)
+                           for i in range(1, opened_b.count)]
+        b_done = join_task(stage, opened_b, *done_b)
+        a_done = join_task(stage, opened_a, first, *[segment_task(stage, opened_a, i, i == opened_a.count - 1)
+                                                     for i in range(1, opened_a.count)])
+        assert not b_done.cached and a_done.cached and a_done.key == b_done.key  # computed once
+        deps["a"][stage], deps["b"][stage] = a_done, b_done
+    local = Store(tmp_path / "local")
+    run_pipeline(a, store=local)
+    assert _outputs(Store(tmp_path / "cache")) == _outputs(local)
+
+
 def test_unreachable_scheduler_is_one_line(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 

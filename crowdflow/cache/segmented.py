@@ -125,6 +125,12 @@ def open_entry(stage: Stage, *, inputs: Mapping[str, InputValue], params: Mappin
             shutil.rmtree(work, ignore_errors=True)
         ctx = _context(opened, store, work, report)
         try:
+            adopted = dict(stage.segments.adopt(ctx)) if stage.segments.adopt is not None else {}
+            if adopted:  # another client's plan: its segment tasks, shared by their dask keys
+                if set(adopted) - set(stage.ignore):
+                    raise TypeError(f"stage {stage.name} adopted result-changing parameters {sorted(adopted)}")
+                opened = Opened(**{**opened.__dict__, "params": {**params, **adopted}})
+                ctx = _context(opened, store, work, report)
             count = int(stage.segments.open(ctx))
         except BaseException as exc:
             failed(exc, stage.name, tmp=None, work=work, store=store)

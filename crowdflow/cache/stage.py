@@ -102,11 +102,16 @@ class Segmented:
             may be short). Runs under the segment's lock, not the key's.
         join: (ctx, records by index) -> the manifest's meta; writes the outputs into ctx.out_dir
             from the finished segments. Runs under the key's lock.
+        adopt: ctx -> the parameters (of `Stage.ignore`: the segment length) of the plan already in
+            ctx.work_dir, which another client's tasks may be working to now ({}: none there). A
+            second client with another segment length takes them instead of emptying the folder
+            under the first one's tasks: the segment length changes no result. Runs under the key's lock.
     """
 
     open: Callable[[StageContext], int]
     segment: Callable[[StageContext, int, bool], Any]
     join: Callable[[StageContext, list], Mapping[str, Any]]
+    adopt: Callable[[StageContext], Mapping[str, Any]] | None = None
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,20 @@ from crowdflow.io.flowfile import open_flow
 PLAN_FILE = "grid-segments.json"
 
 
+def planned_segment(work: Path, flow_path: Path, p: GridParams) -> float | None:
+    """A segment length (s) that gives the frames per segment of the plan in a work folder, where
+    that plan is for this flow and differs from p's; else None."""
+    try:
+        plan = json.loads((Path(work) / PLAN_FILE).read_text())
+        frames, pairs = int(plan["frames"]), int(plan["pairs"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    with open_flow(flow_path) as flow:
+        if pairs != flow.n or frames == segment_frames(flow, p):
+            return None
+        return (frames - 0.5) / flow.fps  # segment_frames rounds it up to exactly `frames` (a multiple of BATCH)
+
+
 def _segment_path(work: Path, i: int) -> Path:
     return Path(work) / f"segment-{i:06d}.nc"
 

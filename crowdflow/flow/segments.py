@@ -62,6 +62,14 @@ class SegmentPlan:
         return json.dumps({"frames": self.frames, "seconds": self.seconds}, sort_keys=True)
 
 
+def planned_seconds(work: Path) -> float | None:
+    """The segment length (s) of the plan in a work folder, None where there is none (or unreadable)."""
+    try:
+        return float(json.loads((Path(work) / PLAN_FILE).read_text())["seconds"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def segment_path(work: Path, i: int) -> Path:
     return Path(work) / f"{SEGMENT_PREFIX}{i:06d}.h5"
 

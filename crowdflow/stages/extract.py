@@ -14,6 +14,7 @@ from typing import Any
 
 from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext
 from crowdflow.flow.extract import FLOW_FILE, ExtractParams, compute_flow, flow_segment, join_segments, open_segments
+from crowdflow.flow.segments import planned_seconds
 from crowdflow.flow.video import probe
 from crowdflow.io.geometry import read_transform, transform_path
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_path
@@ -40,6 +41,11 @@ def _open(ctx: StageContext) -> int:
     return open_segments(ctx.inputs["video"], ExtractParams(**ctx.params), ctx.work_dir, **_source(ctx))
 
 
+def _adopt(ctx: StageContext) -> dict:
+    seconds = planned_seconds(ctx.work_dir)
+    return {} if seconds is None or seconds == ExtractParams(**ctx.params).segment else {"segment": seconds}
+
+
 def _segment(ctx: StageContext, i: int, last: bool) -> dict:
     return flow_segment(ctx.inputs["video"], ExtractParams(**ctx.params), ctx.work_dir, i, last=last, **_source(ctx))
 
@@ -63,7 +69,7 @@ def _prepare(inputs: dict[str, Any], params: ExtractParams) -> Prepared:
 
 
 SPEC = StageSpec(stage=Stage(name="extract", version=2, fn=_compute, outputs=(FLOW_FILE,), ignore=("segment",),
-                             segments=Segmented(open=_open, segment=_segment, join=_join)),
+                             segments=Segmented(open=_open, segment=_segment, join=_join, adopt=_adopt)),
                  params=ExtractParams,
                  slots=(Slot("video", upstream=("synth",), hint="pass the video: crowdflow extract VIDEO"),),
                  prepare=_prepare)

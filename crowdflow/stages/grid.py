@@ -22,7 +22,7 @@ from typing import Any
 from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext
 from crowdflow.errors import BadInput
 from crowdflow.flow.extract import FLOW_FILE
-from crowdflow.flow.grid_segments import grid_in_segments, grid_one, join_grid, open_grid
+from crowdflow.flow.grid_segments import grid_in_segments, grid_one, join_grid, open_grid, planned_segment
 from crowdflow.flow.gridding import FIELDS_FILE, GridParams, grid_flow, plan_grid
 from crowdflow.io.calibration import Calibration, read_calibration
 from crowdflow.io.flowfile import open_flow
@@ -72,6 +72,12 @@ def _compute(ctx: StageContext) -> dict:
 def _open(ctx: StageContext) -> int:
     s = _setup(ctx)
     return open_grid(s.flow, ctx.out_dir, s.params, ctx.work_dir, cells=s.cells)
+
+
+def _adopt(ctx: StageContext) -> dict:
+    s = _setup(ctx)
+    seconds = planned_segment(ctx.work_dir, s.flow, s.params)
+    return {} if seconds is None else {"segment": seconds}
 
 
 def _segment(ctx: StageContext, i: int, last: bool) -> dict:
@@ -132,7 +138,7 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
 
 
 SPEC = StageSpec(stage=Stage(name="grid", version=1, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
-                             segments=Segmented(open=_open, segment=_segment, join=_join)),
+                             segments=Segmented(open=_open, segment=_segment, join=_join, adopt=_adopt)),
                  params=GridParams,
                  slots=(Slot("flow", upstream=("extract",),
                              hint="run `crowdflow extract VIDEO` first, or pass FLOW"),
