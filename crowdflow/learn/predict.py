@@ -211,12 +211,10 @@ def rollout_starts(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times
     starts = np.asarray(starts, dtype=int)
     times = np.asarray(times, dtype=float).reshape(len(starts), -1)
     seeds = np.zeros(len(starts), dtype=int) if seeds is None else np.asarray(seeds, dtype=int)
-    parts = np.array_split(np.arange(len(starts)), PARTS) if len(starts) >= PARTS * MIN_PART else [None]
+    every = np.arange(len(starts))
+    parts = np.array_split(every, PARTS) if len(starts) >= PARTS * MIN_PART else [every]
 
-    def part(ix: np.ndarray | None) -> tuple[np.ndarray, ...]:
-        if ix is None:
-            return rollout_part(ck, fields, starts, times, trials=trials, seeds=seeds, scene_spec=scene_spec,
-                                tiles=tiles, corrected=corrected, first_s=first_s, persons=persons)
+    def part(ix: np.ndarray) -> tuple[np.ndarray, ...]:
         return rollout_part(ck, fields, starts[ix], times[ix], trials=trials, seeds=seeds[ix], scene_spec=scene_spec,
                             tiles=tiles, corrected=corrected, first_s=first_s, persons=persons)
     if workers > 1 and len(parts) > 1:
