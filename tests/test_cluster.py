@@ -415,6 +415,20 @@ _gate()
 '''
 
 
+def _session_processes(sid: int) -> list[int]:
+    """The live processes of session sid (from /proc: field 6 of each process's stat)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # ended meanwhile
+        if int(fields[3]) == sid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="needs /proc (Linux) to see the run's processes")
 def test_ctrl_c_stops_a_local_cluster_run_at_once_with_one_line(tmp_path):
     """A terminal's Ctrl-C (SIGINT to the whole foreground group) while a worker is stuck in a grid
     segment: exit 130 with one `interrupted` line and no traceback (before, every worker printed its
@@ -445,7 +459,7 @@ def test_ctrl_c_stops_a_local_cluster_run_at_once_with_one_line(tmp_path):
     assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
     assert [line for line in err.splitlines() if line.strip()][-1].startswith("interrupted: the entries finished")
     deadline = time.monotonic() + 30.0
-    while (left := subprocess.run(["pgrep", "-s", str(run.pid)], capture_output=True, text=True).stdout.split()):
+    while left := _session_processes(run.pid):
         assert time.monotonic() < deadline, f"processes of the run still alive: {left}"
         time.sleep(0.2)
     assert [e.stage for e in Store(cache).entries()] == ["extract"]
