@@ -149,12 +149,15 @@ def test_a_bad_input_in_the_last_segment_leaves_no_work_folder(tmp_path, cluster
     assert not list(cache.glob("grid/*/*.work")), list(cache.rglob("*"))
 
 
-def test_a_second_client_with_another_segment_length_takes_the_first_ones_plan(tmp_path):
+def test_a_second_client_with_another_segment_length_takes_the_first_ones_plan(tmp_path, monkeypatch):
     # client A opens extract and grid (0.2 s segments) and finishes its first segment of each; client B
     # opens the same keys asking 0.7 s: it takes A's plan (the same tasks, the same dask keys) instead
     # of emptying the work folder under A's running tasks, and the entries are the local run's bytes
+    from crowdflow import ui
     from crowdflow.cluster.task import join_task, open_stage, segment_task
     from crowdflow.pipeline import run_pipeline
+
+    monkeypatch.setattr(ui.console, "quiet", ui.console.quiet)  # the tasks quieten the console, as on a worker
 
     a = _pipeline(tmp_path / "a", 0, frames=40, segment=0.2)
     b = _pipeline(tmp_path / "b", 0, video=tmp_path / "a" / "clip0.avi", segment=0.7)
