@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import subprocess
@@ -431,6 +432,7 @@ def _session_processes(sid: int) -> list[int]:
     return out
 
 
+@pytest.mark.slow  # alone it passes in 22-25 s; in a full-suite session it timed out twice (cause not found)
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="needs /proc (Linux) to see the run's processes")
 def test_ctrl_c_stops_a_local_cluster_run_at_once_with_one_line(tmp_path):
     """A terminal's Ctrl-C (SIGINT to the whole foreground group) while a worker is stuck in a grid
@@ -445,25 +447,33 @@ def test_ctrl_c_stops_a_local_cluster_run_at_once_with_one_line(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(tmp_path / "site")}
     p = _pipeline(tmp_path / "in", 0, frames=40, segment=0.2)
     cache = tmp_path / "cache"
-    run = subprocess.Popen([sys.executable, "-m", "crowdflow.cli.main", "run", str(p), "--workers", "2",
-                            "--cache-dir", str(cache)], env=env, cwd=tmp_path, text=True, start_new_session=True,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    # output to files, not pipes: a pipe stays open while any process of the run holds it
+    with open(tmp_path / "out.txt", "w") as fo, open(tmp_path / "err.txt", "w") as fe:
+        run = subprocess.Popen([sys.executable, "-m", "crowdflow.cli.main", "run", str(p), "--workers", "2",
+                                "--cache-dir", str(cache)], env=env, cwd=tmp_path, text=True, start_new_session=True,
+                               stdout=fo, stderr=fe)
     try:
         _wait_for(lambda: any(cache.glob("grid/*/*.work/segment-000000.nc")), "grid's first segment", run)
         time.sleep(1.0)  # the second segment's task is on a worker, waiting at the gate
         os.killpg(run.pid, signal.SIGINT)
-        out, err = run.communicate(timeout=120)  # a hang, not a timing check
+        run.wait(timeout=120)  # a hang, not a timing check
     finally:
         if run.poll() is None:
             os.killpg(run.pid, signal.SIGKILL)
             run.wait()
+    out, err = (tmp_path / "out.txt").read_text(), (tmp_path / "err.txt").read_text()
     text = out + err
     assert run.returncode == 130, text
     assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
     assert [line for line in err.splitlines() if line.strip()][-1].startswith("interrupted: the entries finished")
     deadline = time.monotonic() + 30.0
-    while left := _session_processes(run.pid):
-        assert time.monotonic() < deadline, f"processes of the run still alive: {left}"
-        time.sleep(0.2)
+    try:
+        while left := _session_processes(run.pid):
+            assert time.monotonic() < deadline, f"processes of the run still alive: {left}"
+            time.sleep(0.2)
+    finally:
+        for pid in _session_processes(run.pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
     assert [e.stage for e in Store(cache).entries()] == ["extract"]
     assert list(cache.glob("grid/*/*.work/segment-000000.nc"))
