@@ -165,10 +165,10 @@ def test_true_flow_reduced_ahead_on_a_thread_is_what_stats_reduces_itself(tmp_pa
         truth._collect()
         assert len(truth.cache) == 5
         got = truth.stats(frames)
-    for w, g in zip(want[:2], got[:2]):
-        np.testing.assert_array_equal(w.gram, g.gram)
-        np.testing.assert_array_equal(w.proj, g.proj)
-        np.testing.assert_array_equal(w.energy, g.energy)
+    for w, g in zip(want[:2], got[:2]):  # the same sums up to float32 rounding (5 + 12 frames against 16 + 1 at once)
+        np.testing.assert_allclose(w.gram, g.gram, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(w.proj, g.proj, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(w.energy, g.energy, rtol=1e-6, atol=1e-6)
         np.testing.assert_array_equal(w.count, g.count)
     np.testing.assert_array_equal(want[2], got[2])
 
