@@ -11,20 +11,22 @@ import numpy as np
 import pytest
 import torch
 
-from crowdflow.learn.closure import Closure, ClosureConfig, ClosureNet, fit_closure, output_map_from_dict
+from crowdflow.learn.closure import (LAG_HEADS, PER_LAG, Closure, ClosureConfig, ClosureNet, fit_closure, network,
+                                     output_map_from_dict)
 from crowdflow.learn.correction import FitData, forecast_error, select_and_fit
 
 TIMES = (0.1, 0.2, 0.3)
 
 
-def _closure(history: int = 10, hidden: int = 8, depth: int = 1, seed: int = 0, zero: bool = True) -> Closure:
+def _closure(history: int = 10, hidden: int = 8, depth: int = 1, seed: int = 0, zero: bool = True,
+             form: str = PER_LAG) -> Closure:
     torch.manual_seed(seed)
-    net = ClosureNet(history, hidden, depth)
+    net = network(form, history=history, hidden=hidden, depth=depth)
     if not zero:
         for p in net.out.parameters():
             torch.nn.init.normal_(p, std=0.1)
     return Closure(lag_s=0.1, times_s=TIMES, history=history, velocity_scale=2.0, mass_ref=1.0, hidden=hidden,
-                   depth=depth, state={k: v.clone() for k, v in net.state_dict().items()})
+                   depth=depth, form=form, state={k: v.clone() for k, v in net.state_dict().items()})
 
 
 def _inputs(rng, s: int = 3, ny: int = 9, nx: int = 7):
@@ -35,15 +37,19 @@ def _inputs(rng, s: int = 3, ny: int = 9, nx: int = 7):
     return velocity, mass, first, frames
 
 
-def test_an_untrained_closure_is_the_peoples_field():
+@pytest.mark.parametrize("form", [LAG_HEADS, PER_LAG])
+def test_an_untrained_closure_is_the_peoples_field(form):
     velocity, mass, first, frames = _inputs(np.random.default_rng(0))
-    out = _closure().apply(velocity, first, frames, np.asarray(TIMES), mass=mass)
+    out = _closure(form=form).apply(velocity, first, frames, np.asarray(TIMES), mass=mass)
     np.testing.assert_array_equal(out, velocity)
 
 
-def test_a_closure_applies_alike_batched_one_start_at_a_time_and_on_a_larger_grid():
+@pytest.mark.parametrize("form", [LAG_HEADS, PER_LAG])
+def test_a_closure_applies_alike_batched_one_start_at_a_time_and_on_a_larger_grid(form, monkeypatch):
+    import crowdflow.learn.closure as closure_module
+
     rng = np.random.default_rng(1)
-    c = _closure(zero=False)
+    c = _closure(zero=False, form=form)
     velocity, mass, first, frames = _inputs(rng)
     batched = c.apply(velocity, first, frames, np.asarray(TIMES), mass=mass)
     assert np.abs(batched - velocity).max() > 1e-3  # it does something
@@ -53,8 +59,24 @@ def test_a_closure_applies_alike_batched_one_start_at_a_time_and_on_a_larger_gri
     big = _inputs(rng, s=2, ny=20, nx=15)  # convolutions only: any grid in the same units
     assert c.apply(big[0], big[2], big[3], np.asarray(TIMES), mass=big[1]).shape == big[0].shape
     again = output_map_from_dict(c.to_dict())
-    assert isinstance(again, Closure)
+    assert isinstance(again, Closure) and again.form == form
     np.testing.assert_array_equal(again.apply(velocity, first, frames, np.asarray(TIMES), mass=mass), batched)
+    monkeypatch.setattr(closure_module, "APPLY_FRAMES", 1)  # one start per network call: the same
+    np.testing.assert_allclose(c.apply(velocity, first, frames, np.asarray(TIMES), mass=mass), batched,
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_the_lag_heads_read_each_lag_of_a_start_as_the_whole_network_would():
+    """One lag's misfit depends on its own lead channels only: the lags of a start are independent frames."""
+    rng = np.random.default_rng(11)
+    c = _closure(zero=False, form=LAG_HEADS)
+    velocity, mass, first, frames = _inputs(rng)
+    both = c.apply(velocity, first, frames, np.asarray(TIMES), mass=mass)
+    changed = velocity.copy()
+    changed[:, 2] += 1.0  # the people's forecast at the last lag only
+    again = c.apply(changed, first, frames, np.asarray(TIMES), mass=mass)
+    np.testing.assert_allclose(again[:, :2], both[:, :2], atol=1e-6)
+    assert np.abs(again[:, 2] - both[:, 2]).max() > 1e-3
 
 
 def _fit_data(rng, s: int, ny: int = 24, nx: int = 24) -> FitData:
@@ -69,11 +91,13 @@ def _fit_data(rng, s: int, ny: int = 24, nx: int = 24) -> FitData:
                    target=target, observed=np.ones((s, len(TIMES)), dtype=bool), history=history)
 
 
-def test_the_closure_learns_a_misfit_no_linear_form_carries(one_torch_thread):
+@pytest.mark.parametrize("form", [LAG_HEADS, PER_LAG])
+def test_the_closure_learns_a_misfit_no_linear_form_carries(form, one_torch_thread):
     rng = np.random.default_rng(2)
     train, held = _fit_data(rng, 32), _fit_data(rng, 8)
     net = fit_closure(train, lag_s=0.1, times_s=TIMES,
-                      cfg=ClosureConfig(hidden=16, depth=1, epochs=30, lags_per_start=3, batch=16, lr=5e-3))
+                      cfg=ClosureConfig(form=form, hidden=16, depth=1, epochs=30, lags_per_start=3, batch=16, lr=5e-3))
+    assert net.form == form
     linear = select_and_fit(train, lag_s=0.1, times_s=TIMES)
     net_err, lin_err = forecast_error(net, held), forecast_error(linear, held)
     zero = float((held.target[:, :, 3:-3, 3:-3] ** 2).mean()) / 2.0  # forecast_error of F = P
@@ -157,6 +181,24 @@ def test_lags_the_peoples_field_misses_more_weigh_less():
     np.testing.assert_allclose(lag_weights_of(target, observed, mask, 1.0), [2.5 / 1.0, 2.5 / 4.0, 1.0], rtol=1e-6)
 
 
+def test_an_epoch_samples_each_starts_observed_lags_once_in_whole_samples_and_windows_in_ratio():
+    from crowdflow.learn.closure import ROLLOUT, WINDOW, _epoch_samples
+
+    observed = np.ones((5, 12), dtype=bool)
+    observed[1, 3:] = False  # three observed lags: all of them, topped up to a whole sample with its own
+    observed[2] = False  # nothing observed: no sample
+    s = _epoch_samples(np.random.default_rng(0), observed, per_start=8, per_sample=4, ratio=2.0, n_windows=7)
+    roll, win = s.source == ROLLOUT, s.source == WINDOW
+    assert s.lags.shape[1] == 4 and roll.sum() == 2 + 1 + 2 + 2 and win.sum() == 2 * roll.sum()
+    for b in (0, 3, 4):
+        lags = s.lags[roll & (s.index == b)].ravel()
+        assert len(lags) == 8 and len(set(lags)) == 8  # per_start distinct lags
+    assert set(s.lags[roll & (s.index == 1)].ravel()) == {0, 1, 2} and 2 not in s.index[roll]
+    assert all(len(set(row)) == 4 for row in s.lags[win]) and s.index[win].max() < 7
+    one = _epoch_samples(np.random.default_rng(0), observed, per_start=8, per_sample=1, ratio=0.0, n_windows=7)
+    assert len(one) == 8 * 3 + 3 and not (one.source == WINDOW).any()  # the per-lag form: a sample per lag
+
+
 def _drifting_fields(rng, n: int, ny: int = 16, nx: int = 16):
     """Velocity fields of a random pattern that moves one cell along y per frame (dt 0.1 s), as a Dataset."""
     from crowdflow.io.fields import GridSpec, make_fields
@@ -191,18 +233,21 @@ def test_a_window_is_the_features_of_a_persistence_rollout_from_its_start():
     assert observation_windows([ds], history=10, steps=3, scale=2.0, shape=(16, 15), frame_dt=0.1) is None
     assert observation_windows([ds], history=10, steps=3, scale=2.0, shape=(16, 16), frame_dt=0.2) is None
     w = np.array([0, 5, 17])
-    t = np.array([2, 0, 1])
-    x, y, seen = windows.batch(w, t, history=10, tau=np.asarray(TIMES) / TIMES[-1])
+    t = np.array([[2, 0], [0, 1], [1, 2]])  # two lags of each window
+    base, lead, y, seen = windows.batch(w, t, history=10, tau=np.asarray(TIMES) / TIMES[-1])
     data = _persistence_starts(ds, windows.starts[w, 1])
     data = dataclasses.replace(data, mass=np.zeros_like(data.mass), first=data.history[:, 0])  # r = 0, no mass
-    want = features(data.velocity, data.mass, data.first, data.history, np.asarray(TIMES), scale=2.0, mass_ref=1.0,
-                    horizon_s=TIMES[-1]).frames(np.arange(3), t).numpy()
-    source = x.shape[1] - 1  # the last channel: 0 for a window, 1 for the people's forecast
-    assert x.shape[1] == 2 * 10 + 2 + LEAD_CHANNELS and np.all(want[:, source] == 1) and np.all(x[:, source].numpy() == 0)
-    np.testing.assert_allclose(x[:, :source].numpy(), want[:, :source], atol=1e-6)
-    np.testing.assert_allclose(y.numpy(), (data.target[np.arange(3), t] - data.velocity[np.arange(3), t]
-                                           ).transpose(0, 3, 1, 2) / 2.0, atol=1e-6)
-    assert seen.all()
+    want_base, want_lead = features(data.velocity, data.mass, data.first, data.history, np.asarray(TIMES), scale=2.0,
+                                    mass_ref=1.0, horizon_s=TIMES[-1]).starts(np.arange(3), t)
+    assert lead.shape == (3, 2, LEAD_CHANNELS, 16, 16) and base.shape == (3, 2 * 10 + 2, 16, 16)
+    np.testing.assert_allclose(base.numpy(), want_base.numpy(), atol=1e-6)
+    source = LEAD_CHANNELS - 1  # the last channel: 0 for a window, 1 for the people's forecast
+    assert np.all(want_lead[:, :, source].numpy() == 1) and np.all(lead[:, :, source].numpy() == 0)
+    np.testing.assert_allclose(lead[:, :, :source].numpy(), want_lead[:, :, :source].numpy(), atol=1e-6)
+    rows = np.arange(3)[:, None]
+    want = (data.target[rows, t] - data.velocity[rows, t]).transpose(0, 1, 4, 2, 3) / 2.0
+    np.testing.assert_allclose(y.numpy(), want, atol=1e-6)
+    assert seen.shape == (3, 2) and seen.all()
 
 
 def test_windows_of_the_training_fields_teach_the_closure_what_few_rollouts_cannot(one_torch_thread):
@@ -233,10 +278,11 @@ def test_a_closure_fitted_before_windows_still_loads_and_applies():
     net = ClosureNet(10, 8, 1, LEGACY_LEAD_CHANNELS)  # no source channel
     for p in net.out.parameters():
         torch.nn.init.normal_(p, std=0.1)
-    d = {k: v for k, v in _closure().to_dict().items() if k not in ("lead", "n_windows")}  # an older model.pt's
+    d = {k: v for k, v in _closure().to_dict().items()
+         if k not in ("lead", "n_windows", "form", "head_depth")}  # an older model.pt's
     d["state"] = {k: v.clone() for k, v in net.state_dict().items()}
     old = output_map_from_dict(d)
-    assert old.lead == LEGACY_LEAD_CHANNELS
+    assert old.lead == LEGACY_LEAD_CHANNELS and old.form == PER_LAG
     velocity, mass, first, frames = _inputs(np.random.default_rng(7))
     assert np.abs(old.apply(velocity, first, frames, np.asarray(TIMES), mass=mass) - velocity).max() > 1e-3
 
@@ -261,6 +307,6 @@ def test_windows_of_a_long_video_are_evenly_spread_blocks_within_the_memory_budg
     assert f == len(cut.frames) - 1
     same = int(np.flatnonzero(every.starts[:, 1] == t0 + last.start)[0])
     tau = np.asarray(TIMES) / TIMES[-1]
-    for a, b in zip(cut.batch(np.array([w]), np.array([2]), history=10, tau=tau),
-                    every.batch(np.array([same]), np.array([2]), history=10, tau=tau)):
+    for a, b in zip(cut.batch(np.array([w]), np.array([[2, 0]]), history=10, tau=tau),
+                    every.batch(np.array([same]), np.array([[2, 0]]), history=10, tau=tau)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

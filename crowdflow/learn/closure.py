@@ -4,16 +4,18 @@ The linear output statistics of `crowdflow.learn.correction` carry the start's m
 K observed frames forward with one weight per neighbour, lag and component. What they miss is
 nonlinear: the walkers' lateral sway (a period of about 1.4 s on the Juelich corridor runs) whose
 phase the history shows, patterns that travel faster than the mean flow, and how both fade where the
-people's mass thins. The closure is a small convolutional network per predicted frame,
+people's mass thins. The closure is a small convolutional network of each predicted frame,
 
     F(tau) = P(tau) + s N([h_0 .. h_{K-1}, r] / s, P(tau) / s, m(tau) / m_ref, tau / tau_max),
 
 with P, m the people's forecast (velocity, P2G mass) at the lag tau, h_k the observed frames t0 - k dt
 (NaN as 0), r = h_0 - P(t0 + dt) the start's innovation, s the training targets' RMS velocity and
-tau_max the fitted horizon (tau is held there beyond it). N is a 3 x 3 convolution in, `depth`
-residual blocks of two 3 x 3 convolutions (GroupNorm, SiLU) and a 3 x 3 convolution out, initialised
-to zero (an untrained closure is the people's field alone): convolutions only, so a closure fitted on
-one grid applies to any other in the same units, as the people model does.
+tau_max the fitted horizon (tau is held there beyond it). N is built of 3 x 3 convolutions and residual
+blocks of two of them (GroupNorm, SiLU), its last convolution initialised to zero (an untrained closure is
+the people's field alone): convolutions only, so a closure fitted on one grid applies to any other in the
+same units, as the people model does. In the lag-heads form (`LagHeadNet`, the default) a body reads the
+start's history and innovation once and a light head per lag adds that lag's people's forecast; in the
+per-lag form (`ClosureNet`, closures fitted before it) the whole network reads everything once per lag.
 
 It is fitted after the people's training on rollouts of the trained model from start frames of the
 training fields (and of part of the validation fields), each to every frame up to the horizon, by
@@ -36,6 +38,15 @@ of 12 32.0 / 37.7 / 45.4 / 53.2 (these without the lag weights);
 on the 96 + 36 starts with lag weights of power 1 29.6 / 36.6 / 45.1 / 53.1, power 2 27.6 / 35.3 / 44.8 /
 53.1. `crowdflow train` and `eval` of this release (192 training starts, power 2): 26.4 / 34.0 / 43.5 /
 53.1 (the SimVP-style row 21.2 / 29.8 / 42.9 / 70.3).
+
+The two forms on one `crowdflow train` run's rollouts (people val loss 0.0669; 224 fitting starts, 2,508
+windows), scored on its 16 held-out validation starts (Errvel overall) and, swapped into that model.pt, by
+`eval` on the held-out run (0.5 / 1 / 2 / 4 s): per-lag, 12 epochs 21.10, 23.8 / 31.3 / 41.8 / 52.4;
+lag-heads of 4 lags per body pass, 12 epochs 21.03 (seed 1: 21.03), 25.8 / 33.0 / 43.1 / 52.8; 24 epochs
+20.49, 24.7 / 32.0 / 41.9 / 52.6 (the mean of the two 12-epoch seeds 20.46); one pass per 16 lags, 12 epochs,
+21.54, 27.5 / 34.5 / 44.3 / 53.9. An epoch of the lag-heads form takes 23.1 s against the per-lag form's
+35.7 s (quiet machine, 2 threads), so its 24 epochs cost 1.3x the per-lag form's 12. The default is the
+best on validation; on the held-out run it is no better than the per-lag form (2-4 % behind at 0.5-1 s).
 """
 
 from __future__ import annotations
@@ -57,15 +68,22 @@ from crowdflow.nn.blocks import conv_block
 NETWORK = "network"
 LEAD_CHANNELS = 5  # per lag: P (2), m / m_ref, tau / tau_max, source (1: the people's forecast, 0: a window)
 LEGACY_LEAD_CHANNELS = 4  # closures fitted before windows (no source channel)
+LAG_HEADS, PER_LAG = "lag-heads", "per-lag"  # the network's forms (`LagHeadNet`, `ClosureNet`)
 
 
 @dataclass(frozen=True, kw_only=True)
 class ClosureConfig:
     """Attributes:
-        hidden: feature channels; depth: residual blocks.
+        form: LAG_HEADS (`LagHeadNet`: a body per start, a head per lag) or PER_LAG (`ClosureNet`: the whole
+            network per lag, the form of closures fitted before it).
+        hidden: feature channels; depth: residual blocks (of the body, in the lag-heads form); head_depth: the
+            lag-heads form's residual blocks per lag.
         epochs: passes over the fitting starts (a fixed amount of work, the same on a busy machine);
-            lags_per_start: random lags of each start per epoch; batch: frames per Adam step; lr: Adam's
-            learning rate (cosine-annealed to 0 over the epochs); seed: initialisation and shuffling.
+            lags_per_start: random lags of each start per epoch; lags_per_sample: how many of them share one
+            pass of the lag-heads form's body (the per-lag form: 1); the windows' samples alike; batch:
+            predicted frames per Adam step; lr: Adam's learning rate (cosine-annealed to 0 over the epochs);
+            seed: initialisation and shuffling. A sample of all 16 lags of a start leaves 2 samples per Adam
+            step, and the fit learns slower (held-out validation starts, Juelich: 21.54 against 21.03 for 4).
         lag_weight_power: each lag's squared error weighs (e_mean / e_tau)^power in the loss, e_tau the mean
             squared misfit of the people's field at that lag on the fitting starts: without it the long lags'
             larger misfits take the gradient (held-out validation starts, Juelich, 0.5 s / 4 s: 30.9 / 41.1
@@ -77,7 +95,8 @@ class ClosureConfig:
             47.5 / 60.6, 25.7 / 33.3 / 45.2 / 59.5), for 2x and 5x the fitting time. Drawing the windows' lags
             in proportion to the lag weights (each then weighing their mean) instead of uniformly scored 34.9 /
             44.5 / 62.0 / 76.1 there at 2, but `train` on Juelich with it (3 windows per sample, 10 epochs) kept
-            21.88 on its held-out validation starts against 21.70 for the default (2, 12 epochs, uniform lags).
+            21.88 on its held-out validation starts against 21.70 for the per-lag default then (2, 12 epochs,
+            uniform lags).
         max_seconds: a guard against runaway fits only (the fit says when it stopped one).
         min_starts: fewer fitting starts than this: no closure (too little to learn a network from).
         min_cells: a grid with fewer interior cells than this gets no closure: each start's frames are then
@@ -86,10 +105,13 @@ class ClosureConfig:
             on a 24 x 24 grid it learns the same map, held-out 0.03).
     """
 
+    form: str = LAG_HEADS
     hidden: int = 32
     depth: int = 3
-    epochs: int = 12
+    head_depth: int = 1
+    epochs: int = 24
     lags_per_start: int = 16
+    lags_per_sample: int = 4
     batch: int = 32
     lr: float = 2e-3
     lag_weight_power: float = 2.0
@@ -101,22 +123,81 @@ class ClosureConfig:
 
 
 class ClosureNet(nn.Module):
-    """[B, 2K + 2 + lead, ny, nx] features (normalised) -> [B, 2, ny, nx] the normalised misfit F - P."""
+    """The per-lag form: [B, 2K + 2 + lead, ny, nx] features (normalised) -> [B, 2, ny, nx] the normalised misfit
+    F - P, the whole network run once per (start, lag)."""
 
     def __init__(self, history: int, hidden: int, depth: int, lead: int = LEAD_CHANNELS) -> None:
         super().__init__()
         self.inp = nn.Conv2d(2 * history + 2 + lead, hidden, 3, padding=1)
-        self.blocks = nn.ModuleList(  # flat Sequentials: the state's keys are blocks.i.0 (conv) .. blocks.i.3 (conv)
-            nn.Sequential(*conv_block(hidden, hidden), nn.Conv2d(hidden, hidden, 3, padding=1)) for _ in range(depth))
-        self.out = nn.Conv2d(hidden, 2, 3, padding=1)
-        nn.init.zeros_(self.out.weight)  # an untrained closure adds nothing
-        nn.init.zeros_(self.out.bias)
+        self.blocks = _residual_blocks(hidden, depth)
+        self.out = _zero_conv(hidden)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        z = nn.functional.silu(self.inp(x))
-        for block in self.blocks:
-            z = z + block(z)
-        return self.out(z)
+        return self.out(_through(self.blocks, nn.functional.silu(self.inp(x))))
+
+
+class LagHeadNet(nn.Module):
+    """The lag-heads form: base [B, 2K + 2, ny, nx], lead [B, L, lead, ny, nx] -> [B, L, 2, ny, nx].
+
+    A body reads each start's history and innovation once (a 3 x 3 convolution in, `depth` residual blocks);
+    each lag adds a 3 x 3 convolution of its own lead channels (the people's forecast, its mass, the lag, the
+    source) to the body's features, and a head of `head_depth` residual blocks and a 3 x 3 convolution out
+    (initialised to zero) gives its misfit. Fitting sees many lags of a start for one pass of the body, and
+    applying runs the body once per start instead of once per predicted frame.
+    """
+
+    def __init__(self, history: int, hidden: int, depth: int, head_depth: int = 1, lead: int = LEAD_CHANNELS) -> None:
+        super().__init__()
+        self.inp = nn.Conv2d(2 * history + 2, hidden, 3, padding=1)
+        self.blocks = _residual_blocks(hidden, depth)
+        self.lead = nn.Conv2d(lead, hidden, 3, padding=1)
+        self.head = _residual_blocks(hidden, head_depth)
+        self.out = _zero_conv(hidden)
+
+    def body(self, base: torch.Tensor) -> torch.Tensor:
+        """[B, 2K + 2, ny, nx] -> [B, hidden, ny, nx]."""
+        return _through(self.blocks, nn.functional.silu(self.inp(base)))
+
+    def heads(self, z: torch.Tensor, lead: torch.Tensor) -> torch.Tensor:
+        """z [B, hidden, ny, nx], lead [B, L, lead, ny, nx] -> [B, L, 2, ny, nx]."""
+        b, n = lead.shape[:2]
+        h = nn.functional.silu(z[:, None] + self.lead(lead.flatten(0, 1)).unflatten(0, (b, n))).flatten(0, 1)
+        return self.out(_through(self.head, h)).unflatten(0, (b, n))
+
+    def forward(self, base: torch.Tensor, lead: torch.Tensor) -> torch.Tensor:
+        return self.heads(self.body(base), lead)
+
+
+def _residual_blocks(hidden: int, n: int) -> nn.ModuleList:
+    """n residual branches of two 3 x 3 convolutions (GroupNorm, SiLU between), as flat Sequentials: the state's
+    keys are i.0 (conv) .. i.3 (conv)."""
+    return nn.ModuleList(nn.Sequential(*conv_block(hidden, hidden), nn.Conv2d(hidden, hidden, 3, padding=1))
+                         for _ in range(n))
+
+
+def _through(blocks: nn.ModuleList, z: torch.Tensor) -> torch.Tensor:
+    """z [B, hidden, ny, nx] through the residual blocks: z + block(z), each in turn."""
+    for block in blocks:
+        z = z + block(z)
+    return z
+
+
+def _zero_conv(hidden: int) -> nn.Conv2d:
+    """The 3 x 3 convolution out to the two velocity components, initialised to zero: an untrained closure adds
+    nothing."""
+    out = nn.Conv2d(hidden, 2, 3, padding=1)
+    nn.init.zeros_(out.weight)
+    nn.init.zeros_(out.bias)
+    return out
+
+
+def lag_outputs(net: nn.Module, base: torch.Tensor, lead: torch.Tensor) -> torch.Tensor:
+    """base [B, 2K + 2, ny, nx], lead [B, L, lead, ny, nx] -> [B, L, 2, ny, nx]: either form's normalised misfits."""
+    if isinstance(net, LagHeadNet):
+        return net(base, lead)
+    b, n = lead.shape[:2]
+    x = torch.cat([base[:, None].expand(-1, n, -1, -1, -1), lead], dim=2).flatten(0, 1)
+    return net(x).unflatten(0, (b, n))
 
 
 @dataclass(frozen=True)
@@ -128,8 +209,12 @@ class Features:
     lead: np.ndarray
 
     def frames(self, b: np.ndarray, t: np.ndarray) -> torch.Tensor:
-        """[len(b), C, ny, nx] the network's input for the (start, lag) pairs b, t."""
+        """[len(b), C, ny, nx] the per-lag form's input for the (start, lag) pairs b, t."""
         return torch.from_numpy(np.concatenate([self.base[b], self.lead[b, t]], axis=1))
+
+    def starts(self, b: np.ndarray, t: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """(base [B, 2K + 2, ny, nx], lead [B, L, lead, ny, nx]) of starts b [B] at lag indices t [B, L]."""
+        return torch.from_numpy(self.base[b]), torch.from_numpy(self.lead[np.asarray(b)[:, None], t])
 
 
 def features(velocity: np.ndarray, mass: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
@@ -175,24 +260,26 @@ class Windows:
     def __len__(self) -> int:
         return len(self.starts)
 
-    def batch(self, w: np.ndarray, t: np.ndarray, *, history: int, tau: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-        """(inputs [B, C, ny, nx], targets [B, 2, ny, nx], observed [B] bool) of windows w at lag indices t;
-        tau [T] the lags / tau_max."""
+    def batch(self, w: np.ndarray, t: np.ndarray, *, history: int, tau: np.ndarray
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray]:
+        """(base [B, 2K + 2, ny, nx], lead [B, L, lead, ny, nx], targets [B, L, 2, ny, nx], observed [B, L] bool) of
+        windows w [B] at lag indices t [B, L], in `features()`' layout; tau [T] the lags / tau_max."""
         files, t0s, t = self.starts[w, 0], self.starts[w, 1], np.asarray(t)
         ny, nx = self.frames[0].shape[2:]
-        h2 = 2 * history  # channels: the history (2K), r (2), P (2), m, tau, source: features()' layout
-        x = np.zeros((len(w), h2 + 2 + LEAD_CHANNELS, ny, nx), np.float32)  # r, m and the source stay 0
-        y = np.empty((len(w), 2, ny, nx), np.float32)
-        seen = np.empty(len(w), dtype=bool)
+        n = t.shape[1]
+        base = np.zeros((len(w), 2 * history + 2, ny, nx), np.float32)  # the innovation r stays 0
+        lead = np.zeros((len(w), n, LEAD_CHANNELS, ny, nx), np.float32)  # P, m, tau, source: m and the source stay 0
+        y = np.empty((len(w), n, 2, ny, nx), np.float32)
+        seen = np.empty((len(w), n), dtype=bool)
         for f in np.unique(files):  # one gather per file
             i = np.flatnonzero(files == f)
-            fr, t0, after = self.frames[f], t0s[i], t0s[i] + 1 + t[i]
-            x[i, :h2] = fr[t0[:, None] - np.arange(history)].reshape(len(i), h2, ny, nx)
-            x[i, h2 + 2:h2 + 4] = fr[t0]  # P = h_0
-            y[i] = fr[after] - fr[t0]
+            fr, t0, after = self.frames[f], t0s[i], t0s[i, None] + 1 + t[i]
+            base[i, :2 * history] = fr[t0[:, None] - np.arange(history)].reshape(len(i), 2 * history, ny, nx)
+            lead[i, :, :2] = fr[t0][:, None]  # P = h_0
+            y[i] = fr[after] - fr[t0][:, None]
             seen[i] = self.observed[f][after]
-        x[:, h2 + 5] = tau[t][:, None, None]
-        return torch.from_numpy(x), torch.from_numpy(y), seen
+        lead[:, :, 3] = tau[t][:, :, None, None]
+        return torch.from_numpy(base), torch.from_numpy(lead), torch.from_numpy(y), seen
 
 
 WINDOW_VALUES = 5e7  # at most this many float32 values of observed frames are held for the windows (~200 MB)
@@ -234,6 +321,19 @@ def observation_windows(fields, *, history: int, steps: int, scale: float, shape
     return Windows(frames=tuple(frames), observed=tuple(observed), starts=np.concatenate(starts))
 
 
+APPLY_FRAMES = 64  # predicted frames per network call when a closure is applied
+
+
+def network(form: str, *, history: int, hidden: int, depth: int, head_depth: int = 1,
+            lead: int = LEAD_CHANNELS) -> nn.Module:
+    """The closure network of `form` (LAG_HEADS or PER_LAG) for `history` observed frames."""
+    if form == LAG_HEADS:
+        return LagHeadNet(history, hidden, depth, head_depth, lead)
+    if form == PER_LAG:
+        return ClosureNet(history, hidden, depth, lead)
+    raise ValueError(f"unknown closure form {form!r} (known: {LAG_HEADS}, {PER_LAG})")
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)  # eq=False: its state is a dict of tensors
 class Closure:
     """A fitted closure network and the scales its inputs are normalised with.
@@ -243,8 +343,9 @@ class Closure:
         times_s: the fitted lags (s); the last is tau_max.
         history: K, the observed frames read.
         velocity_scale: s (velocity units); mass_ref: m_ref (the P2G mass's 90th percentile on the fitting starts).
-        hidden, depth: the network's shape; lead: its input channels per lag (LEGACY_LEAD_CHANNELS: a closure
-            fitted before windows, without the source channel); state: its weights (name -> tensor).
+        form: LAG_HEADS or PER_LAG (closures fitted before the lag heads); hidden, depth, head_depth: the network's
+            shape; lead: its input channels per lag (LEGACY_LEAD_CHANNELS: a closure fitted before windows, without
+            the source channel); state: its weights (name -> tensor).
         n_starts: fitting starts (rollouts); n_windows: observed windows it was fitted on besides them;
         selection: how it was chosen (for the log).
     """
@@ -258,6 +359,8 @@ class Closure:
     depth: int
     state: dict
     lead: int = LEAD_CHANNELS
+    form: str = PER_LAG
+    head_depth: int = 1
     n_starts: int = 0
     n_windows: int = 0
     selection: str = ""
@@ -268,8 +371,9 @@ class Closure:
         return float(self.times_s[-1])
 
     @cached_property
-    def net(self) -> ClosureNet:
-        net = ClosureNet(self.history, self.hidden, self.depth, self.lead)
+    def net(self) -> nn.Module:
+        net = network(self.form, history=self.history, hidden=self.hidden, depth=self.depth,
+                      head_depth=self.head_depth, lead=self.lead)
         net.load_state_dict({k: torch.as_tensor(v) for k, v in self.state.items()})
         return net.eval()
 
@@ -295,17 +399,18 @@ class Closure:
         feats = features(v, m, first.reshape(-1, ny, nx, 2), f, times, scale=self.velocity_scale,
                          mass_ref=self.mass_ref, horizon_s=self.horizon_s, lead=self.lead)
         out = np.empty(v.shape, dtype=np.float32)
-        pairs = np.stack(np.meshgrid(np.arange(len(v)), np.arange(t), indexing="ij"), -1).reshape(-1, 2)
+        per_call = max(1, APPLY_FRAMES // t)  # starts per network call, each with all its lags
         with torch.no_grad():
-            for c in range(0, len(pairs), 64):  # 64 frames per network call
-                b, k = pairs[c:c + 64, 0], pairs[c:c + 64, 1]
-                out[b, k] = self.net(feats.frames(b, k)).numpy().transpose(0, 2, 3, 1)
+            for c in range(0, len(v), per_call):
+                b = np.arange(c, min(c + per_call, len(v)))
+                misfit = lag_outputs(self.net, *feats.starts(b, np.broadcast_to(np.arange(t), (len(b), t))))
+                out[b] = misfit.numpy().transpose(0, 1, 3, 4, 2)
         return (v + out * self.velocity_scale).reshape(shape).astype(velocity.dtype)
 
     def to_dict(self) -> dict:
         return {"design": NETWORK, "lag_s": self.lag_s, "times_s": list(self.times_s), "history": self.history,
                 "velocity_scale": self.velocity_scale, "mass_ref": self.mass_ref, "hidden": self.hidden,
-                "depth": self.depth, "lead": self.lead,
+                "depth": self.depth, "lead": self.lead, "form": self.form, "head_depth": self.head_depth,
                 "state": {k: v.detach().cpu().clone() for k, v in self.state.items()},
                 "n_starts": self.n_starts, "n_windows": self.n_windows, "selection": self.selection}
 
@@ -314,11 +419,12 @@ class Closure:
         c = cls(lag_s=float(d["lag_s"]), times_s=tuple(float(t) for t in d["times_s"]), history=int(d["history"]),
                 velocity_scale=float(d["velocity_scale"]), mass_ref=float(d["mass_ref"]), hidden=int(d["hidden"]),
                 depth=int(d["depth"]), state=dict(d["state"]), lead=int(d.get("lead", LEGACY_LEAD_CHANNELS)),
+                form=str(d.get("form", PER_LAG)), head_depth=int(d.get("head_depth", 1)),
                 n_starts=int(d.get("n_starts", 0)), n_windows=int(d.get("n_windows", 0)),
                 selection=str(d.get("selection", "")))
         try:
-            c.net  # noqa: B018  (weights of another shape fail here)
-        except RuntimeError as exc:
+            c.net  # noqa: B018  (weights of another shape, or an unknown form, fail here)
+        except (RuntimeError, ValueError) as exc:
             raise ValueError(f"closure weights do not fit its network ({str(exc).splitlines()[0]})") from None
         return c
 
@@ -357,18 +463,46 @@ def _scales(data: FitData) -> tuple[float, float]:
 ROLLOUT, WINDOW = 0, 1  # the source of a fitting sample
 
 
-def _epoch_samples(rng: np.random.Generator, observed: np.ndarray, *, per_start: int, ratio: float,
-                   n_windows: int) -> np.ndarray:
-    """[n, 3] int (source, index, lag) of one epoch's samples in random order: `per_start` observed lags of every
-    rollout start (observed [S, T] bool), and ratio x as many windows at random lags."""
-    pairs = np.asarray([(b, t) for b in range(len(observed))
-                        for t in rng.choice(np.flatnonzero(observed[b]), min(per_start, int(observed[b].sum())),
-                                            replace=False)], dtype=int).reshape(-1, 2)
-    n_win = int(round(ratio * len(pairs))) if n_windows else 0
-    win = np.column_stack([rng.integers(0, max(n_windows, 1), n_win), rng.integers(0, observed.shape[1], n_win)])
-    samples = np.concatenate([np.column_stack([np.full(len(pairs), ROLLOUT), pairs]),
-                              np.column_stack([np.full(n_win, WINDOW), win.reshape(-1, 2)])])
-    return samples[rng.permutation(len(samples))]
+@dataclass(frozen=True)
+class Samples:
+    """One epoch's fitting samples in random order: source [n] (ROLLOUT or WINDOW), index [n] (the rollout start or
+    the window), lags [n, L] (lag indices)."""
+
+    source: np.ndarray
+    index: np.ndarray
+    lags: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, part: slice) -> Samples:
+        return Samples(self.source[part], self.index[part], self.lags[part])
+
+
+def _epoch_samples(rng: np.random.Generator, observed: np.ndarray, *, per_start: int, per_sample: int, ratio: float,
+                   n_windows: int) -> Samples:
+    """`per_start` observed lags of every rollout start (observed [S, T] bool; all of them where it has fewer),
+    in samples of `per_sample` lags (a start's last sample topped up with its own lags), and ratio x as many
+    window samples at random distinct lags."""
+    n_lags = observed.shape[1]
+    index, lags = [], []
+    for b in range(len(observed)):
+        seen = np.flatnonzero(observed[b])
+        if seen.size == 0:
+            continue
+        chosen = rng.choice(seen, min(per_start, seen.size), replace=False)
+        chosen = np.concatenate([chosen, rng.choice(chosen, -len(chosen) % per_sample)])  # whole samples
+        lags.append(chosen.reshape(-1, per_sample))
+        index.append(np.full(len(lags[-1]), b))
+    rolls = sum(len(i) for i in index)
+    n_win = int(round(ratio * rolls)) if n_windows else 0
+    win_lags = np.argsort(rng.random((n_win, n_lags)), axis=1)[:, :per_sample] if n_lags >= per_sample else \
+        rng.integers(0, n_lags, (n_win, per_sample))
+    source = np.concatenate([np.full(rolls, ROLLOUT), np.full(n_win, WINDOW)])
+    idx = np.concatenate([*index, rng.integers(0, max(n_windows, 1), n_win)]).astype(int)
+    lag = np.concatenate([*lags, win_lags]).astype(int).reshape(-1, per_sample)
+    order = rng.permutation(len(source))
+    return Samples(source[order], idx[order], lag[order])
 
 
 def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg: ClosureConfig = ClosureConfig(),
@@ -376,7 +510,7 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     """The closure fitted on `data` (the fitting starts' uncorrected rollouts), `cfg.epochs` epochs of Adam.
 
     windows_of: `scale -> Windows | None`, the observed windows drawn beside the rollouts (`cfg.window_ratio`
-        of them per rollout sample and epoch), their fields normalised by the rollouts' velocity scale.
+        window samples per rollout sample and epoch), their fields normalised by the rollouts' velocity scale.
     log: called with a line per epoch (None: quiet); progress: with (what, samples done, samples of the epoch,
         "samples") after each Adam step.
     """
@@ -394,32 +528,23 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     lag_weights = torch.from_numpy(lag_weights_of(target, observed, mask.numpy(), cfg.lag_weight_power))
     windows = windows_of(s) if windows_of is not None and cfg.window_ratio > 0 else None
     torch.manual_seed(cfg.seed)
-    net = ClosureNet(k, cfg.hidden, cfg.depth)
+    net = network(cfg.form, history=k, hidden=cfg.hidden, depth=cfg.depth, head_depth=cfg.head_depth)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, cfg.epochs))
     rng = np.random.default_rng(cfg.seed)
     per_start = min(cfg.lags_per_start, len(times))
+    per_sample = min(cfg.lags_per_sample, per_start) if cfg.form == LAG_HEADS else 1
+    per_step = max(1, cfg.batch // per_sample)  # samples per Adam step
     t0 = time.perf_counter()
     net.train()
     for epoch in range(cfg.epochs):
-        samples = _epoch_samples(rng, observed, per_start=per_start, ratio=cfg.window_ratio if windows else 0.0,
-                                 n_windows=len(windows or ()))
+        samples = _epoch_samples(rng, observed, per_start=per_start, per_sample=per_sample,
+                                 ratio=cfg.window_ratio if windows else 0.0, n_windows=len(windows or ()))
         total = 0.0
-        for j in range(0, len(samples), cfg.batch):
-            part = samples[j:j + cfg.batch]
-            roll, win = part[part[:, 0] == ROLLOUT], part[part[:, 0] == WINDOW]
-            xs, ys, ws = [], [], []
-            if len(roll):
-                xs.append(feats.frames(roll[:, 1], roll[:, 2]))
-                ys.append(torch.from_numpy(target[roll[:, 1], roll[:, 2]]))
-                ws.append(lag_weights[roll[:, 2]])
-            if len(win):
-                x, y, seen = windows.batch(win[:, 1], win[:, 2], history=k, tau=tau)
-                xs.append(x)
-                ys.append(y)
-                ws.append(lag_weights[win[:, 2]] * torch.from_numpy(seen.astype(np.float32)))
-            sq = ((net(torch.cat(xs)) - torch.cat(ys)) ** 2 * mask).mean(dim=(1, 2, 3))
-            loss = (sq * torch.cat(ws)).mean()
+        for j in range(0, len(samples), per_step):
+            part = samples[j:j + per_step]
+            loss = _sample_loss(net, part, feats, target, observed, windows, history=k, tau=tau, mask=mask,
+                                lag_weights=lag_weights)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -428,7 +553,7 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
                 progress(f"closure epoch {epoch + 1}/{cfg.epochs}", j + len(part), len(samples), "samples")
         sched.step()
         if log:
-            n_win = int((samples[:, 0] == WINDOW).sum())
+            n_win = int((samples.source == WINDOW).sum())
             log(f"closure epoch {epoch + 1}/{cfg.epochs}: loss {total / max(len(samples), 1) * s * s:.4g}"
                 + (f" ({len(samples) - n_win} rollout and {n_win} window samples)" if n_win else ""))
         if time.perf_counter() - t0 > cfg.max_seconds:
@@ -437,6 +562,30 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
             break
     net.eval()
     return Closure(lag_s=lag_s, times_s=tuple(float(t) for t in times), history=k, velocity_scale=s, mass_ref=mass_ref,
-                   hidden=cfg.hidden, depth=cfg.depth,
+                   form=cfg.form, hidden=cfg.hidden, depth=cfg.depth, head_depth=cfg.head_depth,
                    state={n: v.detach().clone() for n, v in net.state_dict().items()},
                    n_starts=len(target), n_windows=len(windows or ()))
+
+
+def _sample_loss(net: nn.Module, part: Samples, feats: Features, target: np.ndarray, observed: np.ndarray,
+                 windows: Windows | None, *, history: int, tau: np.ndarray, mask: torch.Tensor,
+                 lag_weights: torch.Tensor) -> torch.Tensor:
+    """The weighted mean squared misfit over the interior of one Adam step's samples and their lags."""
+    bases, leads, ys, ws = [], [], [], []
+    roll, win = part.source == ROLLOUT, part.source == WINDOW
+    if roll.any():
+        b, t = part.index[roll], part.lags[roll]
+        base, lead = feats.starts(b, t)
+        bases.append(base)
+        leads.append(lead)
+        ys.append(torch.from_numpy(target[b[:, None], t]))
+        ws.append(lag_weights[t] * torch.from_numpy(observed[b[:, None], t].astype(np.float32)))
+    if win.any():
+        base, lead, y, seen = windows.batch(part.index[win], part.lags[win], history=history, tau=tau)
+        bases.append(base)
+        leads.append(lead)
+        ys.append(y)
+        ws.append(lag_weights[part.lags[win]] * torch.from_numpy(seen.astype(np.float32)))
+    out = lag_outputs(net, torch.cat(bases), torch.cat(leads))  # [B, L, 2, ny, nx]
+    sq = ((out - torch.cat(ys)) ** 2 * mask).mean(dim=(2, 3, 4))  # [B, L]
+    return (sq * torch.cat(ws)).mean()
