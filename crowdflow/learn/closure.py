@@ -208,10 +208,6 @@ class Features:
     base: np.ndarray
     lead: np.ndarray
 
-    def frames(self, b: np.ndarray, t: np.ndarray) -> torch.Tensor:
-        """[len(b), C, ny, nx] the per-lag form's input for the (start, lag) pairs b, t."""
-        return torch.from_numpy(np.concatenate([self.base[b], self.lead[b, t]], axis=1))
-
     def starts(self, b: np.ndarray, t: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(base [B, 2K + 2, ny, nx], lead [B, L, lead, ny, nx]) of starts b [B] at lag indices t [B, L]."""
         return torch.from_numpy(self.base[b]), torch.from_numpy(self.lead[np.asarray(b)[:, None], t])
