@@ -42,11 +42,13 @@ on the 96 + 36 starts with lag weights of power 1 29.6 / 36.6 / 45.1 / 53.1, pow
 The two forms on one `crowdflow train` run's rollouts (people val loss 0.0669; 224 fitting starts, 2,508
 windows), scored on its 16 held-out validation starts (Errvel overall) and, swapped into that model.pt, by
 `eval` on the held-out run (0.5 / 1 / 2 / 4 s): per-lag, 12 epochs 21.10, 23.8 / 31.3 / 41.8 / 52.4;
-lag-heads of 4 lags per body pass, 12 epochs 21.03 (seed 1: 21.03), 25.8 / 33.0 / 43.1 / 52.8; 24 epochs
-20.49, 24.7 / 32.0 / 41.9 / 52.6 (the mean of the two 12-epoch seeds 20.46); one pass per 16 lags, 12 epochs,
-21.54, 27.5 / 34.5 / 44.3 / 53.9. An epoch of the lag-heads form takes 23.1 s against the per-lag form's
-35.7 s (quiet machine, 2 threads), so its 24 epochs cost 1.3x the per-lag form's 12. The default is the
-best on validation; on the held-out run it is no better than the per-lag form (2-4 % behind at 0.5-1 s).
+lag-heads of 4 lags per body pass, 12 epochs 21.03, 25.8 / 33.0 / 43.1 / 52.8 (seed 1: 21.03, 25.5 / 33.0 /
+42.8 / 53.3), 24 epochs 20.49, 24.7 / 32.0 / 41.9 / 52.6 (the mean of the two 12-epoch seeds 20.46); one pass
+per 16 lags, 12 epochs, 21.54, 27.5 / 34.5 / 44.3 / 53.9. An epoch of the lag-heads form takes 23.1 s against
+the per-lag form's 35.7 s (quiet machine, 2 threads), so its 24 epochs cost 1.3x the per-lag form's 12. The
+default is the best on validation; on the held-out run it is no better than the per-lag form (2-4 % behind at
+0.5-1 s, more than the 1-2 % between two seeds): 16 held-out validation starts do not see what the test run
+shows.
 """
 
 from __future__ import annotations
