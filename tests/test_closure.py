@@ -114,12 +114,13 @@ def test_a_damaged_closure_in_model_pt_is_one_line(tmp_path):
     grid = crowd_fields(tmp_path / "f.nc", n=12)
     _checkpoint(tmp_path / "model.pt", grid, "fluid")
     ck = load_checkpoint(tmp_path / "model.pt")
-    d = _closure().to_dict()
-    d["hidden"] = 12  # weights of an 8-channel network
-    ck.correction = d
-    save_checkpoint(ck, tmp_path / "model.pt")
-    with pytest.raises(BadInput, match="missing or damaged field"):
-        load_checkpoint(tmp_path / "model.pt")
+    for damage in ({"hidden": 12}, {"form": "per-frame"}):  # weights of an 8-channel network; a form none knows
+        ck.correction = {**_closure().to_dict(), **damage}
+        save_checkpoint(ck, tmp_path / "model.pt")
+        with pytest.raises(BadInput, match="missing or damaged field") as err:
+            load_checkpoint(tmp_path / "model.pt")
+        assert "\n" not in str(err.value)
+    assert "unknown closure form 'per-frame'" in str(err.value)
 
 
 def test_predict_and_eval_apply_a_closure_alike(tmp_path, one_torch_thread):
