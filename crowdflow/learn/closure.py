@@ -125,8 +125,8 @@ class ClosureConfig:
 
 
 class ClosureNet(nn.Module):
-    """The per-lag form: [B, 2K + 2 + lead, ny, nx] features (normalised) -> [B, 2, ny, nx] the normalised misfit
-    F - P, the whole network run once per (start, lag)."""
+    """The per-lag form: base [B, 2K + 2, ny, nx], lead [B, L, lead, ny, nx] (normalised) -> [B, L, 2, ny, nx] the
+    normalised misfits F - P, the whole network run on base and lead together once per (start, lag)."""
 
     def __init__(self, history: int, hidden: int, depth: int, lead: int = LEAD_CHANNELS) -> None:
         super().__init__()
@@ -134,8 +134,10 @@ class ClosureNet(nn.Module):
         self.blocks = _residual_blocks(hidden, depth)
         self.out = _zero_conv(hidden)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.out(_through(self.blocks, nn.functional.silu(self.inp(x))))
+    def forward(self, base: torch.Tensor, lead: torch.Tensor) -> torch.Tensor:
+        b, n = lead.shape[:2]
+        x = torch.cat([base[:, None].expand(-1, n, -1, -1, -1), lead], dim=2).flatten(0, 1)
+        return self.out(_through(self.blocks, nn.functional.silu(self.inp(x)))).unflatten(0, (b, n))
 
 
 class LagHeadNet(nn.Module):
@@ -191,15 +193,6 @@ def _zero_conv(hidden: int) -> nn.Conv2d:
     nn.init.zeros_(out.weight)
     nn.init.zeros_(out.bias)
     return out
-
-
-def lag_outputs(net: nn.Module, base: torch.Tensor, lead: torch.Tensor) -> torch.Tensor:
-    """base [B, 2K + 2, ny, nx], lead [B, L, lead, ny, nx] -> [B, L, 2, ny, nx]: either form's normalised misfits."""
-    if isinstance(net, LagHeadNet):
-        return net(base, lead)
-    b, n = lead.shape[:2]
-    x = torch.cat([base[:, None].expand(-1, n, -1, -1, -1), lead], dim=2).flatten(0, 1)
-    return net(x).unflatten(0, (b, n))
 
 
 @dataclass(frozen=True)
@@ -401,7 +394,7 @@ class Closure:
         with torch.no_grad():
             for c in range(0, len(v), per_call):
                 b = np.arange(c, min(c + per_call, len(v)))
-                misfit = lag_outputs(self.net, *feats.starts(b, np.broadcast_to(np.arange(t), (len(b), t))))
+                misfit = self.net(*feats.starts(b, np.broadcast_to(np.arange(t), (len(b), t))))
                 out[b] = misfit.numpy().transpose(0, 1, 3, 4, 2)
         return (v + out * self.velocity_scale).reshape(shape).astype(velocity.dtype)
 
@@ -584,6 +577,6 @@ def _sample_loss(net: nn.Module, part: Samples, feats: Features, target: np.ndar
         leads.append(lead)
         ys.append(y)
         ws.append(lag_weights[part.lags[win]] * torch.from_numpy(seen.astype(np.float32)))
-    out = lag_outputs(net, torch.cat(bases), torch.cat(leads))  # [B, L, 2, ny, nx]
+    out = net(torch.cat(bases), torch.cat(leads))  # [B, L, 2, ny, nx], either form
     sq = ((out - torch.cat(ys)) ** 2 * mask).mean(dim=(2, 3, 4))  # [B, L]
     return (sq * torch.cat(ws)).mean()
