@@ -18,15 +18,20 @@ from crowdflow.learn.correction import FitData, forecast_error, select_and_fit
 TIMES = (0.1, 0.2, 0.3)
 
 
+FORMS = [(LAG_HEADS, True), (LAG_HEADS, False), (PER_LAG, False)]  # (form, lag embedding) a release fits or loads
+FORM_IDS = ["lag-heads-embedded", "lag-heads", "per-lag"]
+
+
 def _closure(history: int = 10, hidden: int = 8, depth: int = 1, seed: int = 0, zero: bool = True,
-             form: str = PER_LAG) -> Closure:
+             form: str = PER_LAG, embed: bool = False) -> Closure:
     torch.manual_seed(seed)
-    net = network(form, history=history, hidden=hidden, depth=depth)
+    net = network(form, history=history, hidden=hidden, depth=depth, lag_embedding=embed)
     if not zero:
-        for p in net.out.parameters():
+        for p in [*net.out.parameters(), *(net.embed.parameters() if embed else ())]:
             torch.nn.init.normal_(p, std=0.1)
     return Closure(lag_s=0.1, times_s=TIMES, history=history, velocity_scale=2.0, mass_ref=1.0, hidden=hidden,
-                   depth=depth, form=form, state={k: v.clone() for k, v in net.state_dict().items()})
+                   depth=depth, form=form, lag_embedding=embed,
+                   state={k: v.clone() for k, v in net.state_dict().items()})
 
 
 def _inputs(rng, s: int = 3, ny: int = 9, nx: int = 7):
@@ -37,19 +42,19 @@ def _inputs(rng, s: int = 3, ny: int = 9, nx: int = 7):
     return velocity, mass, first, frames
 
 
-@pytest.mark.parametrize("form", [LAG_HEADS, PER_LAG])
-def test_an_untrained_closure_is_the_peoples_field(form):
+@pytest.mark.parametrize("form,embed", FORMS, ids=FORM_IDS)
+def test_an_untrained_closure_is_the_peoples_field(form, embed):
     velocity, mass, first, frames = _inputs(np.random.default_rng(0))
-    out = _closure(form=form).apply(velocity, first, frames, np.asarray(TIMES), mass=mass)
+    out = _closure(form=form, embed=embed).apply(velocity, first, frames, np.asarray(TIMES), mass=mass)
     np.testing.assert_array_equal(out, velocity)
 
 
-@pytest.mark.parametrize("form", [LAG_HEADS, PER_LAG])
-def test_a_closure_applies_alike_batched_one_start_at_a_time_and_on_a_larger_grid(form, monkeypatch):
+@pytest.mark.parametrize("form,embed", FORMS, ids=FORM_IDS)
+def test_a_closure_applies_alike_batched_one_start_at_a_time_and_on_a_larger_grid(form, embed, monkeypatch):
     import crowdflow.learn.closure as closure_module
 
     rng = np.random.default_rng(1)
-    c = _closure(zero=False, form=form)
+    c = _closure(zero=False, form=form, embed=embed)
     velocity, mass, first, frames = _inputs(rng)
     batched = c.apply(velocity, first, frames, np.asarray(TIMES), mass=mass)
     assert np.abs(batched - velocity).max() > 1e-3  # it does something
@@ -59,17 +64,18 @@ def test_a_closure_applies_alike_batched_one_start_at_a_time_and_on_a_larger_gri
     big = _inputs(rng, s=2, ny=20, nx=15)  # convolutions only: any grid in the same units
     assert c.apply(big[0], big[2], big[3], np.asarray(TIMES), mass=big[1]).shape == big[0].shape
     again = output_map_from_dict(c.to_dict())
-    assert isinstance(again, Closure) and again.form == form
+    assert isinstance(again, Closure) and again.form == form and again.lag_embedding == embed
     np.testing.assert_array_equal(again.apply(velocity, first, frames, np.asarray(TIMES), mass=mass), batched)
     monkeypatch.setattr(closure_module, "APPLY_FRAMES", 1)  # one start per network call: the same
     np.testing.assert_allclose(c.apply(velocity, first, frames, np.asarray(TIMES), mass=mass), batched,
                                rtol=1e-5, atol=1e-5)
 
 
-def test_the_lag_heads_read_each_lag_of_a_start_as_the_whole_network_would():
+@pytest.mark.parametrize("embed", [True, False], ids=["embedded", "plain"])
+def test_the_lag_heads_read_each_lag_of_a_start_as_the_whole_network_would(embed):
     """One lag's misfit depends on its own lead channels only: the lags of a start are independent frames."""
     rng = np.random.default_rng(11)
-    c = _closure(zero=False, form=LAG_HEADS)
+    c = _closure(zero=False, form=LAG_HEADS, embed=embed)
     velocity, mass, first, frames = _inputs(rng)
     both = c.apply(velocity, first, frames, np.asarray(TIMES), mass=mass)
     changed = velocity.copy()
@@ -91,18 +97,90 @@ def _fit_data(rng, s: int, ny: int = 24, nx: int = 24) -> FitData:
                    target=target, observed=np.ones((s, len(TIMES)), dtype=bool), history=history)
 
 
-@pytest.mark.parametrize("form", [LAG_HEADS, PER_LAG])
-def test_the_closure_learns_a_misfit_no_linear_form_carries(form, one_torch_thread):
+@pytest.mark.parametrize("form,embed", FORMS, ids=FORM_IDS)
+def test_the_closure_learns_a_misfit_no_linear_form_carries(form, embed, one_torch_thread):
     rng = np.random.default_rng(2)
     train, held = _fit_data(rng, 32), _fit_data(rng, 8)
-    net = fit_closure(train, lag_s=0.1, times_s=TIMES,
-                      cfg=ClosureConfig(form=form, hidden=16, depth=1, epochs=30, lags_per_start=3, batch=16, lr=5e-3))
-    assert net.form == form
+    net = fit_closure(train, lag_s=0.1, times_s=TIMES, cfg=ClosureConfig(
+        form=form, lag_embedding=embed, hidden=16, depth=1, epochs=30, lags_per_start=3, batch=16, lr=5e-3))
+    assert net.form == form and net.lag_embedding == embed
     linear = select_and_fit(train, lag_s=0.1, times_s=TIMES)
     net_err, lin_err = forecast_error(net, held), forecast_error(linear, held)
     zero = float((held.target[:, :, 3:-3, 3:-3] ** 2).mean()) / 2.0  # forecast_error of F = P
     assert lin_err > 0.9 * zero  # the linear forms find nothing to carry
     assert net_err < 0.3 * zero  # the network does
+
+
+def test_the_lag_embedding_lets_each_lag_read_its_own_frame_of_the_history(one_torch_thread):
+    """Lag i's misfit is another observed frame h_k(i) for each lag: one network serves every lag, and without the
+    embedding a lag can tell its head which frame to read only through its lead channels."""
+    rng = np.random.default_rng(12)
+
+    def data(s):
+        history = rng.normal(size=(s, 10, 16, 16, 2)).astype(np.float32)
+        target = history[:, [2, 7, 4]]  # [S, 3 lags, ny, nx, 2]
+        return FitData(velocity=np.zeros_like(target), mass=np.ones(target.shape[:-1], np.float32),
+                       first=np.zeros_like(history[:, 0]), first_mass=np.ones((s, 16, 16), np.float32),
+                       target=target, observed=np.ones((s, 3), dtype=bool), history=history)
+    train, held = data(32), data(8)
+    cfg = ClosureConfig(hidden=16, depth=1, epochs=20, lags_per_start=3, lags_per_sample=3, batch=12, lr=5e-3,
+                        window_ratio=0.0)
+    err = {embed: forecast_error(fit_closure(train, lag_s=0.1, times_s=TIMES,
+                                             cfg=dataclasses.replace(cfg, lag_embedding=embed)), held)
+           for embed in (True, False)}
+    zero = forecast_error(_closure(), held)
+    assert err[True] < 0.5 * err[False] and err[True] < 0.25 * zero, (err, zero)
+
+
+def test_a_lag_heads_closure_fitted_before_the_lag_embedding_loads_without_it():
+    d = _closure(zero=False, form=LAG_HEADS).to_dict()
+    d.pop("lag_embedding")  # the previous release's model.pt
+    old = output_map_from_dict(d)
+    assert old.form == LAG_HEADS and not old.lag_embedding and old.net.embed is None
+    velocity, mass, first, frames = _inputs(np.random.default_rng(13))
+    np.testing.assert_array_equal(old.apply(velocity, first, frames, np.asarray(TIMES), mass=mass),
+                                  _closure(zero=False, form=LAG_HEADS).apply(velocity, first, frames,
+                                                                            np.asarray(TIMES), mass=mass))
+
+
+def _short_closure(zero: bool = True) -> Closure:
+    """A closure to TIMES[1] (the shorter band of `ClosureBands`)."""
+    return dataclasses.replace(_closure(zero=zero, form=LAG_HEADS, embed=True, seed=5), times_s=TIMES[:2])
+
+
+def test_closure_bands_forecast_each_lag_by_the_part_of_its_band():
+    from crowdflow.learn.closure import ClosureBands
+
+    short, long = _short_closure(zero=False), _closure(zero=False, form=LAG_HEADS, embed=True)
+    bands = ClosureBands(parts=(short, long))
+    assert (bands.lag_s, bands.history, bands.times_s, bands.horizon_s) == (0.1, 10, TIMES, TIMES[-1])
+    velocity, mass, first, frames = _inputs(np.random.default_rng(14))
+    times = np.asarray(TIMES)
+    out = bands.apply(velocity, first, frames, times, mass=mass)
+    np.testing.assert_array_equal(out[:, :2], short.apply(velocity[:, :2], first, frames, times[:2], mass=mass[:, :2]))
+    np.testing.assert_array_equal(out[:, 2:], long.apply(velocity[:, 2:], first, frames, times[2:], mass=mass[:, 2:]))
+    assert np.abs(out[:, :2] - long.apply(velocity, first, frames, times, mass=mass)[:, :2]).max() > 1e-3
+    assert list(bands.part_of([0.05, 0.1, 0.2, 0.2000001, 0.3, 9.0])) == [0, 0, 0, 1, 1, 1]  # beyond: the last part
+    again = output_map_from_dict(bands.to_dict())
+    assert isinstance(again, ClosureBands) and [c.horizon_s for c in again.parts] == [TIMES[1], TIMES[2]]
+    np.testing.assert_array_equal(again.apply(velocity, first, frames, times, mass=mass), out)
+    untrained = ClosureBands(parts=(_short_closure(), _closure(form=LAG_HEADS, embed=True)))
+    np.testing.assert_array_equal(untrained.apply(velocity, first, frames, times, mass=mass), velocity)
+
+
+def test_the_fit_gives_a_closure_per_band_shorter_than_the_horizon(one_torch_thread):
+    from crowdflow.learn.closure import ClosureBands, fit_closure_bands
+
+    train = _fit_data(np.random.default_rng(15), 16)
+    cfg = ClosureConfig(hidden=8, depth=1, epochs=2, lags_per_start=3, batch=16, window_ratio=0.0)
+    notes = []
+    bands = fit_closure_bands(train, lag_s=0.1, times_s=TIMES, cfg=dataclasses.replace(cfg, bands_s=(0.2, 0.25)),
+                              log=notes.append)
+    assert isinstance(bands, ClosureBands) and [c.times_s for c in bands.parts] == [TIMES[:2], TIMES]
+    assert notes[0].startswith("closure to 0.2 s epoch 1/2") and notes[-1].startswith("closure to 0.3 s epoch 2/2")
+    for one_band in ((), (0.3,), (5.0,)):  # none shorter than the horizon: the one closure
+        c = fit_closure_bands(train, lag_s=0.1, times_s=TIMES, cfg=dataclasses.replace(cfg, bands_s=one_band))
+        assert isinstance(c, Closure) and c.times_s == TIMES
 
 
 def test_a_damaged_closure_in_model_pt_is_one_line(tmp_path):
@@ -114,7 +192,9 @@ def test_a_damaged_closure_in_model_pt_is_one_line(tmp_path):
     grid = crowd_fields(tmp_path / "f.nc", n=12)
     _checkpoint(tmp_path / "model.pt", grid, "fluid")
     ck = load_checkpoint(tmp_path / "model.pt")
-    for damage in ({"hidden": 12}, {"form": "per-frame"}):  # weights of an 8-channel network; a form none knows
+    bands_backwards = {"design": "bands", "parts": [_closure().to_dict(), _short_closure().to_dict()]}
+    for damage in ({"hidden": 12}, {"design": "bands"}, bands_backwards, {"form": "per-frame"}):
+        # weights of an 8-channel network; bands without parts, or out of order; a form none knows
         ck.correction = {**_closure().to_dict(), **damage}
         save_checkpoint(ck, tmp_path / "model.pt")
         with pytest.raises(BadInput, match="missing or damaged field") as err:
@@ -161,6 +241,14 @@ def test_training_keeps_the_closure_or_the_linear_form_by_held_out_starts(tmp_pa
     assert [u for _, _, u in ends.values()] == ["starts", "starts", "samples", "samples"]
     assert any(n.startswith("closure epoch 2/2") for n in notes) and notes[-1].startswith("output map: kept ")
     assert output_map_from_dict(c.to_dict()).selection == c.selection
+    banded = dataclasses.replace(opts, closure=dataclasses.replace(opts.closure, bands_s=(0.2,)))
+    work.clear()
+    c = train(load_variant("fluid"), [tr], [va], opts=banded, on_work=lambda *w: work.append(w)).innovation
+    epochs = list(dict.fromkeys(w[0] for w in work if "epoch" in w[0]))  # each band's two epochs, the shorter first
+    assert epochs == ["closure to 0.2 s epoch 1/2", "closure to 0.2 s epoch 2/2", "closure to 0.3 s epoch 1/2",
+                      "closure to 0.3 s epoch 2/2"]
+    assert "held-out validation starts" in c.selection
+    assert output_map_from_dict(c.to_dict()).selection == c.selection  # the bands or the linear form, as kept
     small = dataclasses.replace(opts, closure=dataclasses.replace(opts.closure, min_cells=10 ** 6))
     notes.clear()
     c = train(load_variant("fluid"), [tr], [va], opts=small, on_note=notes.append).innovation
@@ -280,7 +368,7 @@ def test_a_closure_fitted_before_windows_still_loads_and_applies():
     for p in net.out.parameters():
         torch.nn.init.normal_(p, std=0.1)
     d = {k: v for k, v in _closure().to_dict().items()
-         if k not in ("lead", "n_windows", "form", "head_depth")}  # an older model.pt's
+         if k not in ("lead", "n_windows", "form", "head_depth", "lag_embedding")}  # an older model.pt's
     d["state"] = {k: v.clone() for k, v in net.state_dict().items()}
     old = output_map_from_dict(d)
     assert old.lead == LEGACY_LEAD_CHANNELS and old.form == PER_LAG

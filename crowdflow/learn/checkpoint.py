@@ -25,7 +25,7 @@ import torch
 
 from crowdflow import __version__
 from crowdflow.errors import BadInput
-from crowdflow.learn.closure import Closure, output_map_from_dict
+from crowdflow.learn.closure import Closure, ClosureBands, output_map_from_dict
 from crowdflow.learn.correction import Correction
 from crowdflow.learn.model import CrowdMPM, DataScales
 from crowdflow.io.geometry import SceneGeometry
@@ -77,7 +77,7 @@ class Checkpoint:
     correction: dict | None = None
 
     @property
-    def innovation(self) -> Correction | Closure | None:
+    def innovation(self) -> Correction | Closure | ClosureBands | None:
         """The fitted map from the people's field to the forecast (linear correction or closure network), or None."""
         return output_map_from_dict(self.correction)
 

@@ -49,6 +49,23 @@ the per-lag form's 35.7 s (quiet machine, 2 threads), so its 24 epochs cost 1.3x
 default is the best on validation; on the held-out run it is no better than the per-lag form (2-4 % behind at
 0.5-1 s, more than the 1-2 % between two seeds): 16 held-out validation starts do not see what the test run
 shows.
+
+Where a start's forecast falls short is the first second. On those 16 validation starts the default above reached 13.6
+at the first frame, persistence 13.9 and the SimVP-style predictor (the eval's fit, on the same history) 6.6; a closure
+fitted on the first 10 lags alone 8.7. Drawing half the lags from the first second did not move it (13.9): one network
+of 64 lags serves the short ones worst. Two changes, both the default since, each chosen on those validation starts
+(the same run's rollouts, 24 epochs; Errvel overall, then the first frame, then 0.5 / 1 / 2 / 4 s):
+
+| closure | validation | first | 0.5 s | 1 s | 2 s | 4 s | held-out run: 0.5 s | 1 s | 2 s | 4 s |
+|---|---|---|---|---|---|---|---|---|---|---|
+| lag heads (the previous default) | 20.49 | 13.6 | 28.9 | 37.0 | 46.5 | 48.6 | 24.7 | 32.0 | 41.9 | 52.6 |
+| with the lag embedding | 20.22 | 12.3 | 26.2 | 36.4 | 46.6 | 46.4 | 22.1 | 29.6 | 41.1 | 53.7 |
+| and the first second's own (bands) | 19.95 | 9.3 | 24.3 | 33.8 | 46.6 | 46.4 | 19.6 | 27.7 | 40.2 | 53.2 |
+
+The held-out run's columns (76 starts, the closures swapped into that run's model.pt, `crowdflow eval --dataset
+juelich-uo --stride 20 --trials 1`; the SimVP-style row there 19.6 / 28.8 / 43.2 / 81.9, at the first frame 7.6
+against full's 15.1, 13.5 and 10.2) were read after the choice. The bands cost a second closure fit (about 10 minutes
+on the Juelich corridor runs, 2 cores).
 """
 
 from __future__ import annotations
@@ -68,7 +85,9 @@ from crowdflow.learn.sampling import grid_velocities
 from crowdflow.nn.blocks import conv_block
 
 NETWORK = "network"
+BANDS = "bands"  # the design of `ClosureBands` in model.pt
 LEAD_CHANNELS = 5  # per lag: P (2), m / m_ref, tau / tau_max, source (1: the people's forecast, 0: a window)
+TAU_CHANNEL = 3  # the lead channel of tau / tau_max
 LEGACY_LEAD_CHANNELS = 4  # closures fitted before windows (no source channel)
 LAG_HEADS, PER_LAG = "lag-heads", "per-lag"  # the network's forms (`LagHeadNet`, `ClosureNet`)
 
@@ -80,6 +99,11 @@ class ClosureConfig:
             network per lag, the form of closures fitted before it).
         hidden: feature channels; depth: residual blocks (of the body, in the lag-heads form); head_depth: the
             lag-heads form's residual blocks per lag.
+        lag_embedding: the lag-heads form's `LagEmbedding` (each lag scales and shifts its head's features; the
+            module's table has its figures).
+        bands_s: the horizons (s) of the shorter closures besides the one to the fitted horizon (`ClosureBands`;
+            empty: one closure); a band at or beyond the fitted horizon is left out. One second: a closure fitted
+            on the first 16 lags (Juelich, 16 fps) reached 9.3 at the first frame against 8.7 for the first 10.
         epochs: passes over the fitting starts (a fixed amount of work, the same on a busy machine);
             lags_per_start: random lags of each start per epoch; lags_per_sample: how many of them share one
             pass of the lag-heads form's body (the per-lag form: 1); the windows' samples alike; batch:
@@ -89,7 +113,9 @@ class ClosureConfig:
         lag_weight_power: each lag's squared error weighs (e_mean / e_tau)^power in the loss, e_tau the mean
             squared misfit of the people's field at that lag on the fitting starts: without it the long lags'
             larger misfits take the gradient (held-out validation starts, Juelich, 0.5 s / 4 s: 30.9 / 41.1
-            unweighted, 26.8 / 40.3 at power 1, 25.3 / 40.2 at power 2).
+            unweighted, 26.8 / 40.3 at power 1, 25.3 / 40.2 at power 2). Drawing the lags in proportion to the
+            weights instead (half the draws in the first second; an unweighted loss) scored 20.73 against 20.49 on
+            one `train` run's 16 held-out validation starts, and its first frame 13.9 against 13.6.
         window_ratio: observed windows (`Windows`) drawn per epoch, as a multiple of the rollout samples (0: none).
             Juelich corridor runs, one people model, 96 rollout starts of the training runs, 12 epochs, Errvel
             at 0.5 / 1 / 2 / 4 s on 48 validation starts: none 39.9 / 50.7 / 66.4 / 77.4, 2: 35.8 / 46.1 / 63.1 /
@@ -111,6 +137,8 @@ class ClosureConfig:
     hidden: int = 32
     depth: int = 3
     head_depth: int = 1
+    lag_embedding: bool = True
+    bands_s: tuple[float, ...] = (1.0,)
     epochs: int = 24
     lags_per_start: int = 16
     lags_per_sample: int = 4
@@ -150,13 +178,15 @@ class LagHeadNet(nn.Module):
     applying runs the body once per start instead of once per predicted frame.
     """
 
-    def __init__(self, history: int, hidden: int, depth: int, head_depth: int = 1, lead: int = LEAD_CHANNELS) -> None:
+    def __init__(self, history: int, hidden: int, depth: int, head_depth: int = 1, lead: int = LEAD_CHANNELS,
+                 lag_embedding: bool = False) -> None:
         super().__init__()
         self.inp = nn.Conv2d(2 * history + 2, hidden, 3, padding=1)
         self.blocks = _residual_blocks(hidden, depth)
         self.lead = nn.Conv2d(lead, hidden, 3, padding=1)
         self.head = _residual_blocks(hidden, head_depth)
         self.out = _zero_conv(hidden)
+        self.embed = LagEmbedding(hidden) if lag_embedding else None
 
     def body(self, base: torch.Tensor) -> torch.Tensor:
         """[B, 2K + 2, ny, nx] -> [B, hidden, ny, nx]."""
@@ -165,11 +195,42 @@ class LagHeadNet(nn.Module):
     def heads(self, z: torch.Tensor, lead: torch.Tensor) -> torch.Tensor:
         """z [B, hidden, ny, nx], lead [B, L, lead, ny, nx] -> [B, L, 2, ny, nx]."""
         b, n = lead.shape[:2]
-        h = nn.functional.silu(z[:, None] + self.lead(lead.flatten(0, 1)).unflatten(0, (b, n))).flatten(0, 1)
-        return self.out(_through(self.head, h)).unflatten(0, (b, n))
+        h = z[:, None] + self.lead(lead.flatten(0, 1)).unflatten(0, (b, n))  # [B, L, hidden, ny, nx]
+        if self.embed is None:
+            return self.out(_through(self.head, nn.functional.silu(h).flatten(0, 1))).unflatten(0, (b, n))
+        (g_in, b_in), (g_out, b_out) = self.embed(lead[:, :, TAU_CHANNEL].mean(dim=(-2, -1)).flatten())
+        h = _through(self.head, nn.functional.silu(h.flatten(0, 1) * (1 + g_in) + b_in))
+        return self.out(h * (1 + g_out) + b_out).unflatten(0, (b, n))
 
     def forward(self, base: torch.Tensor, lead: torch.Tensor) -> torch.Tensor:
         return self.heads(self.body(base), lead)
+
+
+class LagEmbedding(nn.Module):
+    """A lag's own scale and shift of the head's features (FiLM, Perez et al. 2018) before and after its residual
+    blocks: tau / tau_max [N] -> ((gamma, beta) in, (gamma, beta) out), each [N, hidden, 1, 1], from Fourier features
+    of tau through a small MLP whose last layer starts at zero (no modulation).
+
+    Without it a lag reaches the shared head only through its lead channels, and one network serves 64 lags alike:
+    on the Juelich corridor runs it then stays at persistence's error at the first frame where a closure fitted on
+    the first 10 lags alone (and the SimVP-style predictor) nearly halves it.
+    """
+
+    FREQUENCIES = 5  # sin, cos of pi 2^k tau, k < FREQUENCIES, beside tau and sqrt(tau)
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        width = 2 + 2 * self.FREQUENCIES
+        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.SiLU(), nn.Linear(hidden, 4 * hidden))
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def forward(self, tau: torch.Tensor) -> tuple[tuple[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+        k = torch.pi * 2.0 ** torch.arange(self.FREQUENCIES, dtype=tau.dtype, device=tau.device)
+        t = tau[:, None].clamp(0.0, 1.0)
+        g_in, b_in, g_out, b_out = self.mlp(torch.cat([t, t.sqrt(), torch.sin(k * t), torch.cos(k * t)], dim=1)
+                                            )[..., None, None].chunk(4, dim=1)
+        return (g_in, b_in), (g_out, b_out)
 
 
 def _residual_blocks(hidden: int, n: int) -> nn.ModuleList:
@@ -316,10 +377,11 @@ APPLY_FRAMES = 64  # predicted frames per network call when a closure is applied
 
 
 def network(form: str, *, history: int, hidden: int, depth: int, head_depth: int = 1,
-            lead: int = LEAD_CHANNELS) -> nn.Module:
-    """The closure network of `form` (LAG_HEADS or PER_LAG) for `history` observed frames."""
+            lead: int = LEAD_CHANNELS, lag_embedding: bool = False) -> nn.Module:
+    """The closure network of `form` (LAG_HEADS or PER_LAG) for `history` observed frames (lag_embedding: the
+    lag-heads form's `LagEmbedding`)."""
     if form == LAG_HEADS:
-        return LagHeadNet(history, hidden, depth, head_depth, lead)
+        return LagHeadNet(history, hidden, depth, head_depth, lead, lag_embedding)
     if form == PER_LAG:
         return ClosureNet(history, hidden, depth, lead)
     raise ValueError(f"unknown closure form {form!r} (known: {LAG_HEADS}, {PER_LAG})")
@@ -352,6 +414,7 @@ class Closure:
     lead: int = LEAD_CHANNELS
     form: str = PER_LAG
     head_depth: int = 1
+    lag_embedding: bool = False
     n_starts: int = 0
     n_windows: int = 0
     selection: str = ""
@@ -364,7 +427,7 @@ class Closure:
     @cached_property
     def net(self) -> nn.Module:
         net = network(self.form, history=self.history, hidden=self.hidden, depth=self.depth,
-                      head_depth=self.head_depth, lead=self.lead)
+                      head_depth=self.head_depth, lead=self.lead, lag_embedding=self.lag_embedding)
         net.load_state_dict({k: torch.as_tensor(v) for k, v in self.state.items()})
         return net.eval()
 
@@ -402,6 +465,7 @@ class Closure:
         return {"design": NETWORK, "lag_s": self.lag_s, "times_s": list(self.times_s), "history": self.history,
                 "velocity_scale": self.velocity_scale, "mass_ref": self.mass_ref, "hidden": self.hidden,
                 "depth": self.depth, "lead": self.lead, "form": self.form, "head_depth": self.head_depth,
+                "lag_embedding": self.lag_embedding,
                 "state": {k: v.detach().cpu().clone() for k, v in self.state.items()},
                 "n_starts": self.n_starts, "n_windows": self.n_windows, "selection": self.selection}
 
@@ -411,6 +475,7 @@ class Closure:
                 velocity_scale=float(d["velocity_scale"]), mass_ref=float(d["mass_ref"]), hidden=int(d["hidden"]),
                 depth=int(d["depth"]), state=dict(d["state"]), lead=int(d.get("lead", LEGACY_LEAD_CHANNELS)),
                 form=str(d.get("form", PER_LAG)), head_depth=int(d.get("head_depth", 1)),
+                lag_embedding=bool(d.get("lag_embedding", False)),
                 n_starts=int(d.get("n_starts", 0)), n_windows=int(d.get("n_windows", 0)),
                 selection=str(d.get("selection", "")))
         try:
@@ -420,12 +485,85 @@ class Closure:
         return c
 
 
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ClosureBands:
+    """Closures of nested horizons: part k, fitted on the lags up to its horizon H_k, serves the lags in
+    (H_{k-1}, H_k], the last one every lag beyond H_{K-2} (beyond its own horizon too, as a single closure does).
+
+    One network of 64 lags serves the short ones worst: on one `train` run's Juelich rollouts, a closure fitted on
+    the first second alone reached 9.3 (px/s)^2 at the first frame of its 16 held-out validation starts where the one
+    to 4 s reached 12.3 (SimVP-style: 6.6). The parts share the interface of `Closure`; the fit costs one closure
+    fit per part.
+    """
+
+    parts: tuple[Closure, ...]
+    selection: str = ""
+    design: str = BANDS
+
+    @property
+    def lag_s(self) -> float:
+        return self.parts[0].lag_s
+
+    @property
+    def history(self) -> int:
+        return max(c.history for c in self.parts)
+
+    @property
+    def times_s(self) -> tuple[float, ...]:
+        return self.parts[-1].times_s
+
+    @property
+    def horizon_s(self) -> float:
+        return self.parts[-1].horizon_s
+
+    @property
+    def n_starts(self) -> int:
+        return self.parts[-1].n_starts
+
+    @property
+    def n_windows(self) -> int:
+        return self.parts[-1].n_windows
+
+    def part_of(self, times: np.ndarray) -> np.ndarray:
+        """[T] int: the part that serves each of `times` (s after the start)."""
+        ends = np.array([c.horizon_s for c in self.parts[:-1]]) * (1 + 1e-9)
+        return np.searchsorted(ends, np.asarray(times, dtype=np.float64), side="left")
+
+    def apply(self, velocity: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
+              mass: np.ndarray | None = None, first_mass: np.ndarray | None = None) -> np.ndarray:
+        """`Closure.apply`, each lag by the part of its band."""
+        if mass is None:
+            raise ValueError("a closure reads the people's mass: pass mass=")
+        times = np.asarray(times, dtype=np.float64)
+        mass = np.broadcast_to(mass, velocity.shape[:-1])
+        out = np.empty_like(velocity)
+        part = self.part_of(times)
+        for k, c in enumerate(self.parts):
+            t = np.flatnonzero(part == k)
+            if t.size:
+                out[..., t, :, :, :] = c.apply(velocity[..., t, :, :, :], first, frames, times[t],
+                                               mass=mass[..., t, :, :])
+        return out
+
+    def to_dict(self) -> dict:
+        return {"design": BANDS, "parts": [c.to_dict() for c in self.parts], "selection": self.selection}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ClosureBands:
+        parts = tuple(Closure.from_dict(p) for p in d["parts"])
+        if not parts or any(a.horizon_s >= b.horizon_s for a, b in zip(parts, parts[1:])):
+            raise ValueError("closure bands need one part or more, in increasing horizons")
+        return cls(parts=parts, selection=str(d.get("selection", "")))
+
+
 def output_map_from_dict(d: dict | None):
     """The Correction or Closure a checkpoint's `correction` entry holds, or None."""
     from crowdflow.learn.correction import Correction
 
     if d and d.get("design") == NETWORK:
         return Closure.from_dict(d)
+    if d and d.get("design") == BANDS:
+        return ClosureBands.from_dict(d)
     return Correction.from_dict(d)
 
 
@@ -497,13 +635,13 @@ def _epoch_samples(rng: np.random.Generator, observed: np.ndarray, *, per_start:
 
 
 def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg: ClosureConfig = ClosureConfig(),
-                windows_of=None, log=None, progress=None) -> Closure:
+                windows_of=None, log=None, progress=None, label: str = "closure") -> Closure:
     """The closure fitted on `data` (the fitting starts' uncorrected rollouts), `cfg.epochs` epochs of Adam.
 
     windows_of: `scale -> Windows | None`, the observed windows drawn beside the rollouts (`cfg.window_ratio`
         window samples per rollout sample and epoch), their fields normalised by the rollouts' velocity scale.
     log: called with a line per epoch (None: quiet); progress: with (what, samples done, samples of the epoch,
-        "samples") after each Adam step.
+        "samples") after each Adam step; label: what the lines and the progress call it.
     """
     s, mass_ref = _scales(data)
     k = data.history.shape[1]
@@ -519,7 +657,9 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     lag_weights = torch.from_numpy(lag_weights_of(target, observed, mask.numpy(), cfg.lag_weight_power))
     windows = windows_of(s) if windows_of is not None and cfg.window_ratio > 0 else None
     torch.manual_seed(cfg.seed)
-    net = network(cfg.form, history=k, hidden=cfg.hidden, depth=cfg.depth, head_depth=cfg.head_depth)
+    embed = cfg.lag_embedding and cfg.form == LAG_HEADS
+    net = network(cfg.form, history=k, hidden=cfg.hidden, depth=cfg.depth, head_depth=cfg.head_depth,
+                  lag_embedding=embed)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, cfg.epochs))
     rng = np.random.default_rng(cfg.seed)
@@ -541,21 +681,37 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
             opt.step()
             total += loss.item() * len(part)
             if progress:
-                progress(f"closure epoch {epoch + 1}/{cfg.epochs}", j + len(part), len(samples), "samples")
+                progress(f"{label} epoch {epoch + 1}/{cfg.epochs}", j + len(part), len(samples), "samples")
         sched.step()
         if log:
             n_win = int((samples.source == WINDOW).sum())
-            log(f"closure epoch {epoch + 1}/{cfg.epochs}: loss {total / max(len(samples), 1) * s * s:.4g}"
+            log(f"{label} epoch {epoch + 1}/{cfg.epochs}: loss {total / max(len(samples), 1) * s * s:.4g}"
                 + (f" ({len(samples) - n_win} rollout and {n_win} window samples)" if n_win else ""))
         if time.perf_counter() - t0 > cfg.max_seconds:
             if log:
-                log(f"closure fit stopped after {epoch + 1} epochs ({cfg.max_seconds:g} s)")
+                log(f"{label} fit stopped after {epoch + 1} epochs ({cfg.max_seconds:g} s)")
             break
     net.eval()
     return Closure(lag_s=lag_s, times_s=tuple(float(t) for t in times), history=k, velocity_scale=s, mass_ref=mass_ref,
-                   form=cfg.form, hidden=cfg.hidden, depth=cfg.depth, head_depth=cfg.head_depth,
+                   form=cfg.form, hidden=cfg.hidden, depth=cfg.depth, head_depth=cfg.head_depth, lag_embedding=embed,
                    state={n: v.detach().clone() for n, v in net.state_dict().items()},
                    n_starts=len(target), n_windows=len(windows or ()))
+
+
+def fit_closure_bands(data: FitData, *, lag_s: float, times_s: tuple[float, ...],
+                      cfg: ClosureConfig = ClosureConfig(), windows_of=None, log=None, progress=None
+                      ) -> Closure | ClosureBands:
+    """`fit_closure` once per band of `cfg.bands_s` shorter than the fitted horizon (on the lags up to it), then to the
+    horizon: a `ClosureBands`, or the one `Closure` where no band is shorter."""
+    times = np.asarray(times_s, dtype=np.float64)
+    ends = [int(np.searchsorted(times, b * (1 + 1e-9), side="right")) for b in sorted(cfg.bands_s)]
+    ends = sorted({n for n in ends if 0 < n < len(times)}) + [len(times)]
+    parts = []
+    for n in ends:
+        label = f"closure to {times[n - 1]:g} s" if len(ends) > 1 else "closure"
+        parts.append(fit_closure(data.first_lags(n), lag_s=lag_s, times_s=tuple(times_s[:n]), cfg=cfg,
+                                 windows_of=windows_of, log=log, progress=progress, label=label))
+    return parts[0] if len(parts) == 1 else ClosureBands(parts=tuple(parts))
 
 
 def _sample_loss(net: nn.Module, part: Samples, feats: Features, target: np.ndarray, observed: np.ndarray,

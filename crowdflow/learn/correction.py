@@ -327,6 +327,11 @@ class FitData:
     def subset(self, index: np.ndarray) -> FitData:
         return FitData(**{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)})
 
+    def first_lags(self, n: int) -> FitData:
+        """The same starts, to their n-th lag."""
+        return dataclasses.replace(self, velocity=self.velocity[:, :n], mass=self.mass[:, :n],
+                                   target=self.target[:, :n], observed=self.observed[:, :n])
+
     @staticmethod
     def concatenate(parts: list[FitData]) -> FitData:
         """The starts of every part (the same lags and history length) in order."""

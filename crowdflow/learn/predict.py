@@ -28,7 +28,7 @@ from crowdflow.learn.checkpoint import Checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state, estimate_states
 from crowdflow.learn.desired import start_speeds
-from crowdflow.learn.closure import Closure, ClosureConfig, fit_closure, observation_windows
+from crowdflow.learn.closure import Closure, ClosureBands, ClosureConfig, fit_closure_bands, observation_windows
 from crowdflow.learn.correction import (MAX_STARTS, Correction, FitData, fit_candidate, forecast_error,
                                         interior_mask, linear_candidate, select_and_fit, spread_starts)
 from crowdflow.learn.model import CrowdMPM, persons_along, rollout
@@ -399,7 +399,8 @@ CLOSURE_VAL_STARTS = 48  # validation starts where a closure is tried: the linea
 
 def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
                    max_starts: int = MAX_STARTS, train_fields: list[xr.Dataset] = (),
-                   closure: ClosureConfig | None = None, log=None, progress=None) -> Correction | Closure | None:
+                   closure: ClosureConfig | None = None, log=None,
+                   progress=None) -> Correction | Closure | ClosureBands | None:
     """The map from the people's field to the forecast, fitted after training.
 
     The linear correction of `crowdflow.learn.correction` (its form chosen by two-fold cross-validation
@@ -450,8 +451,8 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
         return observation_windows(train_fields, history=data.history.shape[1], steps=len(lags), scale=scale,
                                    shape=data.velocity.shape[2:4], frame_dt=float(lags[0]))
 
-    net = fit_closure(data, lag_s=lag_s, times_s=times_s, cfg=closure, windows_of=windows_of, log=log,
-                      progress=progress)
+    net = fit_closure_bands(data, lag_s=lag_s, times_s=times_s, cfg=closure, windows_of=windows_of, log=log,
+                            progress=progress)
     kept = linear_candidate(linear)
     linear_score = forecast_error(fit_candidate(seen, kept, lag_s=lag_s, times_s=times_s), held)
     net_score = forecast_error(net, held)
