@@ -13,6 +13,7 @@ import numpy as np
 import xarray as xr
 
 from crowdflow.errors import BadInput
+from crowdflow.limits import torch_threads  # noqa: F401  (the evaluate modules' import of it)
 from crowdflow.io import names as N
 
 
@@ -74,19 +75,6 @@ def rollout_workers(n: int):
 def workers_now() -> int:
     """The threads `rollout_workers` lets batched rollouts use now (1 outside it)."""
     return _WORKERS[0]
-
-
-@contextmanager
-def torch_threads(n: int = 1):
-    """Run torch on n threads inside the block (small tensors: more threads only contend)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def check_start(fields: xr.Dataset, start: int, n_input_frames: int, name: str) -> None:

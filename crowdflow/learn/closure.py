@@ -82,6 +82,7 @@ from crowdflow.io import names as N
 from crowdflow.io.framerate import frame_interval
 from crowdflow.learn.correction import FitData, interior_mask
 from crowdflow.learn.sampling import grid_velocities
+from crowdflow.limits import torch_threads, usable_cpus
 from crowdflow.nn.blocks import conv_block
 
 NETWORK = "network"
@@ -557,7 +558,7 @@ class ClosureBands:
 
 
 def output_map_from_dict(d: dict | None):
-    """The Correction or Closure a checkpoint's `correction` entry holds, or None."""
+    """The Correction, Closure or ClosureBands a checkpoint's `correction` entry holds, or None."""
     from crowdflow.learn.correction import Correction
 
     if d and d.get("design") == NETWORK:
@@ -702,15 +703,21 @@ def fit_closure_bands(data: FitData, *, lag_s: float, times_s: tuple[float, ...]
                       cfg: ClosureConfig = ClosureConfig(), windows_of=None, log=None, progress=None
                       ) -> Closure | ClosureBands:
     """`fit_closure` once per band of `cfg.bands_s` shorter than the fitted horizon (on the lags up to it), then to the
-    horizon: a `ClosureBands`, or the one `Closure` where no band is shorter."""
+    horizon: a `ClosureBands`, or the one `Closure` where no band is shorter.
+
+    On every usable CPU, whatever the caller's torch threads (training steps the engine on one): its batches of
+    convolutions gain from a second core where the engine's small steps do not (an epoch on the Juelich rollouts,
+    2 cores: 25 s against 44 s on one thread).
+    """
     times = np.asarray(times_s, dtype=np.float64)
     ends = [int(np.searchsorted(times, b * (1 + 1e-9), side="right")) for b in sorted(cfg.bands_s)]
     ends = sorted({n for n in ends if 0 < n < len(times)}) + [len(times)]
     parts = []
-    for n in ends:
-        label = f"closure to {times[n - 1]:g} s" if len(ends) > 1 else "closure"
-        parts.append(fit_closure(data.first_lags(n), lag_s=lag_s, times_s=tuple(times_s[:n]), cfg=cfg,
-                                 windows_of=windows_of, log=log, progress=progress, label=label))
+    with torch_threads(usable_cpus()):
+        for n in ends:
+            label = f"closure to {times[n - 1]:g} s" if len(ends) > 1 else "closure"
+            parts.append(fit_closure(data.first_lags(n), lag_s=lag_s, times_s=tuple(times_s[:n]), cfg=cfg,
+                                     windows_of=windows_of, log=log, progress=progress, label=label))
     return parts[0] if len(parts) == 1 else ClosureBands(parts=tuple(parts))
 
 

@@ -414,8 +414,8 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     log: called with a line at each step; progress: with (what, done, total, unit) as the rollouts and the fit go.
 
     Returns:
-        the Correction or Closure (lags of the first file's frame interval up to the horizon), or None where
-        no validation start fits (too short a validation split).
+        the Correction, Closure or ClosureBands (lags of the first file's frame interval up to the horizon), or None
+        where no validation start fits (too short a validation split).
     """
     if not fields:
         return None
