@@ -64,8 +64,8 @@ of 64 lags serves the short ones worst. Two changes, both the default since, eac
 
 The held-out run's columns (76 starts, the closures swapped into that run's model.pt, `crowdflow eval --dataset
 juelich-uo --stride 20 --trials 1`; the SimVP-style row there 19.6 / 28.8 / 43.2 / 81.9, at the first frame 7.6
-against full's 15.1, 13.5 and 10.2) were read after the choice. The bands cost a second closure fit (about 10 minutes
-on the Juelich corridor runs, 2 cores).
+against full's 15.1, 13.5 and 10.2) were read after the choice. The bands cost a second closure fit: 24 epochs of
+27-29 s each on the Juelich corridor runs (2 cores, both used since), about 22 minutes for the two.
 """
 
 from __future__ import annotations
@@ -707,7 +707,7 @@ def fit_closure_bands(data: FitData, *, lag_s: float, times_s: tuple[float, ...]
 
     On every usable CPU, whatever the caller's torch threads (training steps the engine on one): its batches of
     convolutions gain from a second core where the engine's small steps do not (an epoch on the Juelich rollouts,
-    2 cores: 25 s against 44 s on one thread).
+    2 cores: 27-29 s against 42-43 s on one thread).
     """
     times = np.asarray(times_s, dtype=np.float64)
     ends = [int(np.searchsorted(times, b * (1 + 1e-9), side="right")) for b in sorted(cfg.bands_s)]
