@@ -192,7 +192,7 @@ def bench_scene(name: str, opts: ModelBenchOptions, *, report=None) -> list[dict
         report(f"{'bench':<9}models on {name}: {len(rows)} predictors x {len(starts)} starts "
                f"in {time.perf_counter() - t0:.1f} s")
     if opts.variants if opts.variants is not None else not opts.quick:
-        from crowdflow.evaluate.predictor import torch_threads
+        from crowdflow.limits import torch_threads
 
         with tempfile.TemporaryDirectory(prefix="crowdflow-bench-variants-") as tmp, torch_threads(1):
             folder = Path(opts.variant_dir or tmp)

@@ -25,8 +25,8 @@ from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.evaluate.metrics import velocity_of
-from crowdflow.evaluate.predictor import (check_start, check_starts, repeat_starts, repeat_trials, torch_threads,
-                                          workers_now)
+from crowdflow.evaluate.predictor import check_start, check_starts, repeat_starts, repeat_trials, workers_now
+from crowdflow.limits import torch_threads
 from crowdflow.evaluate.predictor import Predictor
 
 

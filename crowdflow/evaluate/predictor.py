@@ -13,7 +13,6 @@ import numpy as np
 import xarray as xr
 
 from crowdflow.errors import BadInput
-from crowdflow.limits import torch_threads  # noqa: F401  (the evaluate modules' import of it)
 from crowdflow.io import names as N
 
 

@@ -320,7 +320,8 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
                               stochastic=bool(p.stochastic), errors={m: M.ErrorSums.empty(k, steps) for m in names}))
     t = fields[N.DIM_TIME].values
     ny, nx = fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X]
-    from crowdflow.evaluate.predictor import rollout_workers, torch_threads
+    from crowdflow.evaluate.predictor import rollout_workers
+    from crowdflow.limits import torch_threads
 
     ks = [row.errors["errvel"].sums.shape[0] for row in rows]
     want_mass = any(getattr(sc, "wants_mass", False) for sc in scorers)

@@ -26,7 +26,7 @@ import xarray as xr
 from torch import nn
 
 from crowdflow.errors import BadInput
-from crowdflow.evaluate.predictor import torch_threads
+from crowdflow.limits import torch_threads
 from crowdflow.io import names as N
 from crowdflow.io.framerate import frame_rate
 from crowdflow.evaluate.metrics import velocity_of

@@ -518,10 +518,6 @@ class ClosureBands:
         return self.parts[-1].horizon_s
 
     @property
-    def n_starts(self) -> int:
-        return self.parts[-1].n_starts
-
-    @property
     def n_windows(self) -> int:
         return self.parts[-1].n_windows
 
