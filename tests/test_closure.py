@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from crowdflow.learn.closure import (LAG_HEADS, PER_LAG, Closure, ClosureConfig, ClosureNet, fit_closure, network,
-                                     output_map_from_dict)
+from crowdflow.learn.closure import (LAG_HEADS, PER_LAG, Closure, ClosureConfig, ClosureNet, features, fit_closure,
+                                     mirror_axes, mirrored, network, output_map_from_dict)
 from crowdflow.learn.correction import FitData, forecast_error, select_and_fit
 
 TIMES = (0.1, 0.2, 0.3)
@@ -109,6 +109,51 @@ def test_the_closure_learns_a_misfit_no_linear_form_carries(form, embed, one_tor
     zero = float((held.target[:, :, 3:-3, 3:-3] ** 2).mean()) / 2.0  # forecast_error of F = P
     assert lin_err > 0.9 * zero  # the linear forms find nothing to carry
     assert net_err < 0.3 * zero  # the network does
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_a_mirrored_sample_is_the_sample_of_the_crowds_mirror_image(axis):
+    """The fit's reflection of a sample (`mirrored`) is what the features and targets of the reflected crowd are:
+    the fields flipped in space and their velocity component across the mirror negated, nothing else."""
+    rng = np.random.default_rng(13)
+    velocity, mass, first, frames = _inputs(rng)
+    target = rng.normal(size=velocity.shape).astype(np.float32)
+    space, comp = (-2, 0) if axis == "x" else (-3, 1)  # the [..., ny, nx, 2] layout of the data
+
+    def reflect(a, vector=True):
+        a = np.flip(a, axis=space if vector else space + 1).copy()
+        if vector:
+            a[..., comp] *= -1
+        return a
+
+    def inputs(v, m, f, h, y):
+        fe = features(v, m, f, h, np.asarray(TIMES), scale=2.0, mass_ref=1.0, horizon_s=TIMES[-1])
+        return (torch.from_numpy(fe.base), torch.from_numpy(fe.lead),
+                torch.from_numpy(((y - v).transpose(0, 1, 4, 2, 3) / 2.0).astype(np.float32)))
+
+    plain = inputs(velocity, mass, first, frames, target)
+    image = inputs(reflect(velocity), reflect(mass, vector=False), reflect(first), reflect(frames), reflect(target))
+    which = torch.tensor([True, False, True])
+    for t, want, lagged in zip(plain, image, (False, True, True)):
+        got = mirrored(t, which, axis, lagged)
+        torch.testing.assert_close(got[which], want[which])
+        torch.testing.assert_close(got[~which], t[~which])
+
+
+@pytest.mark.parametrize("mean,axes", [((0.1, 3.0), ("x",)), ((-2.0, 0.3), ("y",)), ((2.0, 1.5), ()), ((0, 0), ())],
+                         ids=["along-y", "along-x", "diagonal", "standing"])
+def test_the_fit_mirrors_across_the_mean_flow_only(mean, axes):
+    """A reflection that keeps the mean flow is a crowd the closure should also correct; one that turns the flow
+    round is not, so AUTO reflects across the axis the mean flow runs along and not where it runs along neither."""
+    rng = np.random.default_rng(14)
+    target = np.asarray(mean, np.float32) + 0.5 * rng.normal(size=(6, 3, 12, 10, 2)).astype(np.float32)
+    data = FitData(velocity=np.zeros_like(target), mass=np.ones(target.shape[:-1], np.float32),
+                   first=np.zeros_like(target[:, 0]), first_mass=np.ones((6, 12, 10), np.float32), target=target,
+                   observed=np.ones((6, 3), dtype=bool), history=np.zeros((6, 10, 12, 10, 2), np.float32))
+    assert mirror_axes("auto", data) == axes
+    assert mirror_axes("xy", data) == ("x", "y") and mirror_axes("", data) == ()
+    with pytest.raises(ValueError, match="mirror 'z'"):
+        mirror_axes("z", data)
 
 
 def test_the_lag_embedding_lets_each_lag_read_its_own_frame_of_the_history(one_torch_thread):

@@ -91,6 +91,8 @@ LEAD_CHANNELS = 5  # per lag: P (2), m / m_ref, tau / tau_max, source (1: the pe
 TAU_CHANNEL = 3  # the lead channel of tau / tau_max
 LEGACY_LEAD_CHANNELS = 4  # closures fitted before windows (no source channel)
 LAG_HEADS, PER_LAG = "lag-heads", "per-lag"  # the network's forms (`LagHeadNet`, `ClosureNet`)
+AUTO = "auto"  # ClosureConfig.mirror: across the mean flow (`mirror_axes`)
+ACROSS = 0.2  # a mean velocity component at most this share of the other's: the flow runs along the other axis
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -126,6 +128,13 @@ class ClosureConfig:
             44.5 / 62.0 / 76.1 there at 2, but `train` on Juelich with it (3 windows per sample, 10 epochs) kept
             21.88 on its held-out validation starts against 21.70 for the per-lag default then (2, 12 epochs,
             uniform lags).
+        mirror: the axes ("x", "y", "xy" or "" for none) across which each sample is reflected at random (half of
+            them per axis), its velocities' component along the axis negated (`mirrored`): a mirror image of a crowd
+            is a crowd the closure should also correct, unless it turns the flow round. AUTO: the axis across the
+            training fields' mean flow, if it is one of the grid's (`mirror_axes`). Juelich corridor runs (flow
+            along y), the people of one `train` run, held-out validation starts, Errvel overall / first frame / 0.5 s
+            of the closure to 1 s: none 12.27 / 9.34 / 24.3, "x" 11.60 / 9.07 / 23.3, "xy" 12.81 / 10.5 / 24.8; the
+            closure to 4 s: none 20.22, "x" 19.76 (at 1 / 2 / 4 s: 36.4 / 46.6 / 46.4 against 35.1 / 44.1 / 45.2).
         max_seconds: a guard against runaway fits only (the fit says when it stopped one).
         min_starts: fewer fitting starts than this: no closure (too little to learn a network from).
         min_cells: a grid with fewer interior cells than this gets no closure: each start's frames are then
@@ -147,6 +156,7 @@ class ClosureConfig:
     lr: float = 2e-3
     lag_weight_power: float = 2.0
     window_ratio: float = 2.0
+    mirror: str = AUTO
     seed: int = 0
     max_seconds: float = 1800.0
     min_starts: int = 16
@@ -663,6 +673,9 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     per_start = min(cfg.lags_per_start, len(times))
     per_sample = min(cfg.lags_per_sample, per_start) if cfg.form == LAG_HEADS else 1
     per_step = max(1, cfg.batch // per_sample)  # samples per Adam step
+    axes = mirror_axes(cfg.mirror, data)
+    if log and axes:
+        log(f"{label}: samples mirrored across {' and '.join(axes)}")
     t0 = time.perf_counter()
     net.train()
     for epoch in range(cfg.epochs):
@@ -671,8 +684,9 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
         total = 0.0
         for j in range(0, len(samples), per_step):
             part = samples[j:j + per_step]
+            flips = {a: torch.from_numpy(rng.random(len(part)) < 0.5) for a in axes}
             loss = _sample_loss(net, part, feats, target, observed, windows, history=k, tau=tau, mask=mask,
-                                lag_weights=lag_weights)
+                                lag_weights=lag_weights, flips=flips)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -717,10 +731,45 @@ def fit_closure_bands(data: FitData, *, lag_s: float, times_s: tuple[float, ...]
     return parts[0] if len(parts) == 1 else ClosureBands(parts=tuple(parts))
 
 
+def mirror_axes(mirror: str, data: FitData) -> tuple[str, ...]:
+    """The axes a fit reflects its samples across: those of `mirror` ("x", "y", "xy", ""), or for AUTO the axis
+    across the mean observed flow of the fitting starts (flow along y: "x"), none where the mean flow runs along
+    neither axis (its smaller component over ACROSS of the larger) or there is none (its speed under ACROSS of the
+    rms speed: a standing or swaying crowd)."""
+    if mirror != AUTO:
+        if set(mirror) - {"x", "y"}:
+            raise ValueError(f"mirror {mirror!r}: use 'x', 'y', 'xy', '' or {AUTO!r}")
+        return tuple(a for a in "xy" if a in mirror)
+    frames = np.nan_to_num(data.target[np.asarray(data.observed, dtype=bool)])  # [n, ny, nx, 2]
+    mean = np.abs(frames.mean(axis=(0, 1, 2)))  # [2] |mean u|, |mean v|
+    small, large = int(np.argmin(mean)), int(np.argmax(mean))
+    rms = float(np.sqrt((frames ** 2).sum(axis=-1).mean()))  # a mean flow is one above ACROSS of the rms speed
+    if small == large or mean[large] <= ACROSS * rms or mean[small] > ACROSS * mean[large]:
+        return ()
+    return ("xy"[small],)
+
+
+def mirrored(t: torch.Tensor, which: torch.Tensor, axis: str, lagged: bool) -> torch.Tensor:
+    """The samples `which` [B] of t reflected across `axis` ("x": x -> -x, u -> -u; "y" alike), the others as they are.
+
+    t: base [B, 2K + 2, ny, nx] (u, v pairs) or, lagged, lead [B, L, lead, ny, nx] / targets [B, L, 2, ny, nx] (u, v
+    first). The mass, tau and source channels are scalars: only reflected in space.
+    """
+    comp, dim = (0, -1) if axis == "x" else (1, -2)
+    sign = torch.ones(t.shape[-3], dtype=t.dtype)
+    if lagged:
+        sign[comp] = -1.0
+    else:
+        sign[comp::2] = -1.0
+    flipped = torch.flip(t, dims=(dim,)) * sign[:, None, None]
+    return torch.where(which.reshape(-1, *([1] * (t.dim() - 1))), flipped, t)
+
+
 def _sample_loss(net: nn.Module, part: Samples, feats: Features, target: np.ndarray, observed: np.ndarray,
                  windows: Windows | None, *, history: int, tau: np.ndarray, mask: torch.Tensor,
-                 lag_weights: torch.Tensor) -> torch.Tensor:
-    """The weighted mean squared misfit over the interior of one Adam step's samples and their lags."""
+                 lag_weights: torch.Tensor, flips: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+    """The weighted mean squared misfit over the interior of one Adam step's samples and their lags; flips:
+    axis -> [B] bool, the samples reflected across it (`mirrored`)."""
     bases, leads, ys, ws = [], [], [], []
     roll, win = part.source == ROLLOUT, part.source == WINDOW
     if roll.any():
@@ -736,6 +785,9 @@ def _sample_loss(net: nn.Module, part: Samples, feats: Features, target: np.ndar
         leads.append(lead)
         ys.append(y)
         ws.append(lag_weights[part.lags[win]] * torch.from_numpy(seen.astype(np.float32)))
-    out = net(torch.cat(bases), torch.cat(leads))  # [B, L, 2, ny, nx], either form
-    sq = ((out - torch.cat(ys)) ** 2 * mask).mean(dim=(2, 3, 4))  # [B, L]
+    base, lead, y = torch.cat(bases), torch.cat(leads), torch.cat(ys)
+    for axis, which in (flips or {}).items():
+        base, lead, y = (mirrored(t, which, axis, lagged) for t, lagged in ((base, False), (lead, True), (y, True)))
+    out = net(base, lead)  # [B, L, 2, ny, nx], either form
+    sq = ((out - y) ** 2 * mask).mean(dim=(2, 3, 4))  # [B, L]
     return (sq * torch.cat(ws)).mean()
