@@ -134,7 +134,11 @@ class ClosureConfig:
             training fields' mean flow, if it is one of the grid's (`mirror_axes`). Juelich corridor runs (flow
             along y), the people of one `train` run, held-out validation starts, Errvel overall / first frame / 0.5 s
             of the closure to 1 s: none 12.27 / 9.34 / 24.3, "x" 11.60 / 9.07 / 23.3, "xy" 12.81 / 10.5 / 24.8; the
-            closure to 4 s: none 20.22, "x" 19.76 (at 1 / 2 / 4 s: 36.4 / 46.6 / 46.4 against 35.1 / 44.1 / 45.2).
+            closure to 4 s: none 20.22, "x" 19.76 (at 1 / 2 / 4 s: 36.4 / 46.6 / 46.4 against 35.1 / 44.1 / 45.2);
+            both bands: 19.95 -> 19.43, and on the held-out run 19.6 / 27.7 / 40.2 / 53.2 -> 18.6 / 26.1 / 38.1 /
+            50.7 at 0.5 / 1 / 2 / 4 s. Tried beside it, not kept for their cost: the closure to 1 s 1.5x wider
+            (hidden 48: 11.45, 2.2x the fitting time); the mean of two closures, mirrored and not (to 1 s 11.35,
+            to 4 s 19.30: twice the fitting time).
         max_seconds: a guard against runaway fits only (the fit says when it stopped one).
         min_starts: fewer fitting starts than this: no closure (too little to learn a network from).
         min_cells: a grid with fewer interior cells than this gets no closure: each start's frames are then
