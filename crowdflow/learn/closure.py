@@ -92,7 +92,8 @@ TAU_CHANNEL = 3  # the lead channel of tau / tau_max
 LEGACY_LEAD_CHANNELS = 4  # closures fitted before windows (no source channel)
 LAG_HEADS, PER_LAG = "lag-heads", "per-lag"  # the network's forms (`LagHeadNet`, `ClosureNet`)
 AUTO = "auto"  # ClosureConfig.mirror: across the mean flow (`mirror_axes`)
-ACROSS = 0.2  # a mean velocity component at most this share of the other's: the flow runs along the other axis
+ACROSS = 0.2  # `mirror_axes`: a mean flow is over this share of the rms speed, and runs along an axis where
+#   its other component is at most this share of that one
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -137,7 +138,7 @@ class ClosureConfig:
             closure to 4 s: none 20.22, "x" 19.76 (at 1 / 2 / 4 s: 36.4 / 46.6 / 46.4 against 35.1 / 44.1 / 45.2);
             both bands: 19.95 -> 19.43, and on the held-out run 19.6 / 27.7 / 40.2 / 53.2 -> 18.6 / 26.1 / 38.1 /
             50.7 at 0.5 / 1 / 2 / 4 s. Tried beside it, not kept for their cost: the closure to 1 s 1.5x wider
-            (hidden 48: 11.45, 2.2x the fitting time); the mean of two closures, mirrored and not (to 1 s 11.35,
+            (hidden 48: 11.45, 1.7x the fitting time); the mean of two closures, mirrored and not (to 1 s 11.35,
             to 4 s 19.30: twice the fitting time).
         max_seconds: a guard against runaway fits only (the fit says when it stopped one).
         min_starts: fewer fitting starts than this: no closure (too little to learn a network from).
