@@ -145,3 +145,30 @@ def test_parameters_may_come_from_a_function_of_the_state_each_step():
     out = advance(s, scene, params_now, 0.2)
     assert len(calls) == out.substeps and calls == sorted(calls)
     assert torch.isfinite(out.state.x).all()
+
+
+def _free_streaming_error(wavy: bool, steps_per_frame: int, frames: int = 5, frame_s: float = 0.04) -> float:
+    """RMS |v(t) - v(0)| / RMS |v(0)| of a force-free crowd in the open grid after `frames` frames of
+    `steps_per_frame` steps (free streaming keeps every velocity exactly), C the field's own gradient."""
+    s = random_crowd(75, OPEN, speed=0.0, seed=5)
+    x = 3.0 + 0.5 * s.x
+    c = torch.zeros(len(x), 2, 2)  # C[i, j] = dv_i / dx_j
+    if wavy:  # wavelength pi m, about 3 cells
+        v = torch.stack([0.3 + 0.3 * torch.sin(2.0 * x[:, 1]), 0.3 * torch.sin(2.0 * x[:, 0])], 1)
+        c[:, 0, 1], c[:, 1, 0] = 0.6 * torch.cos(2.0 * x[:, 1]), 0.6 * torch.cos(2.0 * x[:, 0])
+    else:  # a drift and a rotation
+        v = torch.stack([0.3 + 0.1 * (x[:, 1] - 5.0), -0.1 * (x[:, 0] - 5.0)], 1)
+        c[:, 0, 1], c[:, 1, 0] = 0.1, -0.1
+    s = s.replace(x=x, v=v, C=c)
+    params = crowd_params(terms=())
+    for _ in range(frames * steps_per_frame):
+        s, _ = step_full(s, OPEN, params, frame_s / steps_per_frame)
+    return float(((s.v - v) ** 2).mean().sqrt() / (v ** 2).mean().sqrt())
+
+
+def test_transfers_keep_an_affine_field_whatever_the_step_and_filter_the_rest_once_per_step():
+    """APIC's P2G -> G2P keeps an affine field exactly, so its free streaming does not depend on the step
+    (what remains is the field's own change as people move, 1e-3); what is not affine within a cell is
+    filtered once per step, so more steps filter more (the README's engine error figures)."""
+    assert _free_streaming_error(False, 1) < 2e-3 and _free_streaming_error(False, 32) < 2e-3
+    assert _free_streaming_error(True, 32) > 1.5 * _free_streaming_error(True, 1) > 0.1
