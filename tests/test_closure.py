@@ -228,6 +228,23 @@ def test_the_fit_gives_a_closure_per_band_shorter_than_the_horizon(one_torch_thr
         assert isinstance(c, Closure) and c.times_s == TIMES
 
 
+def test_a_fit_within_a_time_budget_runs_the_epochs_that_fit_it_and_says_so(one_torch_thread):
+    from crowdflow.learn.closure import epochs_within, fit_closure_bands
+
+    assert [epochs_within(s, 10.0, 24) for s in (0.0, 25.0, 240.0, 1e6)] == [1, 2, 24, 24]
+    train = _fit_data(np.random.default_rng(16), 16)
+    cfg = ClosureConfig(hidden=8, depth=1, epochs=5, lags_per_start=3, batch=16, window_ratio=0.0, bands_s=(0.2,))
+    notes = []
+    bands = fit_closure_bands(train, lag_s=0.1, times_s=TIMES, cfg=cfg, log=notes.append, seconds=0.0)
+    assert [n.split(":")[0] for n in notes] == ["closure to 0.2 s epoch 1/5", "closure to 0.2 s",
+                                                "closure to 0.3 s epoch 1/5", "closure to 0.3 s"]
+    assert "1 of 5 epochs fit its 0 s of the time budget" in notes[1] and len(bands.parts) == 2
+    unbounded = fit_closure(train, lag_s=0.1, times_s=TIMES, cfg=cfg)  # no budget: every epoch, as before
+    again = fit_closure(train, lag_s=0.1, times_s=TIMES, cfg=cfg, seconds=1e6)
+    for k, v in unbounded.state.items():
+        torch.testing.assert_close(again.state[k], v)
+
+
 def test_a_damaged_closure_in_model_pt_is_one_line(tmp_path):
     from crowdflow.errors import BadInput
     from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
@@ -294,6 +311,11 @@ def test_training_keeps_the_closure_or_the_linear_form_by_held_out_starts(tmp_pa
                       "closure to 0.3 s epoch 2/2"]
     assert "held-out validation starts" in c.selection
     assert output_map_from_dict(c.to_dict()).selection == c.selection  # the bands or the linear form, as kept
+    hurried = dataclasses.replace(opts, time_budget_s=1e-3)  # no time for even the closure's fewest rollouts
+    notes.clear()
+    c = train(load_variant("fluid"), [tr], [va], opts=hurried, on_note=notes.append).innovation
+    assert notes[0] == "time budget: 0.0005 s of 0.001 s for the people, the rest for the output map"
+    assert any("the time budget leaves no time for 4 rollouts" in n for n in notes) and "held-out" not in c.selection
     small = dataclasses.replace(opts, closure=dataclasses.replace(opts.closure, min_cells=10 ** 6))
     notes.clear()
     c = train(load_variant("fluid"), [tr], [va], opts=small, on_note=notes.append).innovation

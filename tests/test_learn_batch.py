@@ -137,3 +137,24 @@ def test_early_stop_moves_stages_on_and_says_why():
     assert "last epoch" in EarlyStop(["deterministic"], None, None).update("deterministic", 1.0, 1.0, last_epoch=True)
     with pytest.raises(BadInput, match="patience"):
         EarlyStop(["deterministic"], 0, None)
+
+
+def test_the_people_get_their_share_of_the_time_budget_and_the_output_map_the_rest():
+    from types import SimpleNamespace
+
+    from crowdflow.errors import BadInput
+    from crowdflow.learn.closure import ClosureConfig
+    from dataclasses import replace
+
+    from crowdflow.learn.train import LINEAR_SHARE, PEOPLE_SHARE, people_budget
+
+    def series(n):
+        return [SimpleNamespace(fields=SimpleNamespace(sizes={"y": n, "x": n}))]
+
+    closure = TrainOptions(time_budget_s=900.0, correction_horizon_s=4.0, closure=ClosureConfig())
+    assert people_budget(closure, series(30), series(30)) == PEOPLE_SHARE * 900.0  # 576 interior cells: a closure
+    assert people_budget(closure, series(14), series(14)) == LINEAR_SHARE * 900.0  # the demo's grid: the linear map
+    assert people_budget(replace(closure, correction_horizon_s=None), series(30), series(30)) == 900.0
+    assert people_budget(replace(closure, time_budget_s=None), series(30), series(30)) is None
+    with pytest.raises(BadInput, match="time-budget"):
+        people_budget(replace(closure, time_budget_s=-1.0), series(30), series(30))

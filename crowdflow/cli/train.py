@@ -24,8 +24,9 @@ def register(app: typer.Typer) -> None:
                                             "validation loss stops improving, see --patience).")] = 100,
         patience: Annotated[int, typer.Option("--patience", help="Epochs without a better validation loss "
                                               "before a stage ends (the last stage: training stops).")] = 8,
-        time_budget: Annotated[Optional[str], typer.Option("--time-budget", help="Stop after the epoch that "
-                                                           "leaves no time for another (e.g. 15min).")] = None,
+        time_budget: Annotated[Optional[str], typer.Option("--time-budget", help="Wall time of the whole "
+                                                           "training, the output map's fit included (e.g. 15min): "
+                                                           "the epochs stop within their share of it.")] = None,
         clip: Annotated[Optional[str], typer.Option("--clip", help="Training clip length (e.g. 2s); "
                                                     "default: the variant's.")] = None,
         radius: Annotated[Optional[float], typer.Option("--radius", help="Particle radius in the fields' space "

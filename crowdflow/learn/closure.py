@@ -70,6 +70,7 @@ against full's 15.1, 13.5 and 10.2) were read after the choice. The bands cost a
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from functools import cached_property
@@ -108,7 +109,8 @@ class ClosureConfig:
         bands_s: the horizons (s) of the shorter closures besides the one to the fitted horizon (`ClosureBands`;
             empty: one closure); a band at or beyond the fitted horizon is left out. One second: a closure fitted
             on the first 16 lags (Juelich, 16 fps) reached 9.3 at the first frame against 8.7 for the first 10.
-        epochs: passes over the fitting starts (a fixed amount of work, the same on a busy machine);
+        epochs: passes over the fitting starts (a fixed amount of work, the same on a busy machine; under
+            `train --time-budget`, at most as many as fit in the time left, `fit_closure`'s seconds);
             lags_per_start: random lags of each start per epoch; lags_per_sample: how many of them share one
             pass of the lag-heads form's body (the per-lag form: 1); the windows' samples alike; batch:
             predicted frames per Adam step; lr: Adam's learning rate (cosine-annealed to 0 over the epochs);
@@ -646,9 +648,17 @@ def _epoch_samples(rng: np.random.Generator, observed: np.ndarray, *, per_start:
     return Samples(source[order], idx[order], lag[order])
 
 
+def epochs_within(seconds: float, first_epoch_s: float, most: int) -> int:
+    """How many epochs of `first_epoch_s` each fit in `seconds` (the first included): 1 .. most."""
+    return int(max(1, min(most, seconds // max(first_epoch_s, 1e-9))))
+
+
 def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg: ClosureConfig = ClosureConfig(),
-                windows_of=None, log=None, progress=None, label: str = "closure") -> Closure:
-    """The closure fitted on `data` (the fitting starts' uncorrected rollouts), `cfg.epochs` epochs of Adam.
+                windows_of=None, log=None, progress=None, label: str = "closure", seconds: float | None = None
+                ) -> Closure:
+    """The closure fitted on `data` (the fitting starts' uncorrected rollouts), `cfg.epochs` epochs of Adam, or as many
+    of them as fit in `seconds` of wall time by the first epoch's (at least one; the cosine schedule then runs over
+    that many).
 
     windows_of: `scale -> Windows | None`, the observed windows drawn beside the rollouts (`cfg.window_ratio`
         window samples per rollout sample and epoch), their fields normalised by the rollouts' velocity scale.
@@ -673,7 +683,6 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     net = network(cfg.form, history=k, hidden=cfg.hidden, depth=cfg.depth, head_depth=cfg.head_depth,
                   lag_embedding=embed)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, cfg.epochs))
     rng = np.random.default_rng(cfg.seed)
     per_start = min(cfg.lags_per_start, len(times))
     per_sample = min(cfg.lags_per_sample, per_start) if cfg.form == LAG_HEADS else 1
@@ -683,7 +692,10 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
         log(f"{label}: samples mirrored across {' and '.join(axes)}")
     t0 = time.perf_counter()
     net.train()
-    for epoch in range(cfg.epochs):
+    epochs, epoch = max(1, cfg.epochs), 0
+    while epoch < epochs:
+        for group in opt.param_groups:  # cosine-annealed to 0 over the epochs (torch's CosineAnnealingLR)
+            group["lr"] = cfg.lr * 0.5 * (1.0 + math.cos(math.pi * epoch / epochs))
         samples = _epoch_samples(rng, observed, per_start=per_start, per_sample=per_sample,
                                  ratio=cfg.window_ratio if windows else 0.0, n_windows=len(windows or ()))
         total = 0.0
@@ -697,15 +709,19 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
             opt.step()
             total += loss.item() * len(part)
             if progress:
-                progress(f"{label} epoch {epoch + 1}/{cfg.epochs}", j + len(part), len(samples), "samples")
-        sched.step()
+                progress(f"{label} epoch {epoch + 1}/{epochs}", j + len(part), len(samples), "samples")
+        epoch += 1
         if log:
             n_win = int((samples.source == WINDOW).sum())
-            log(f"{label} epoch {epoch + 1}/{cfg.epochs}: loss {total / max(len(samples), 1) * s * s:.4g}"
+            log(f"{label} epoch {epoch}/{epochs}: loss {total / max(len(samples), 1) * s * s:.4g}"
                 + (f" ({len(samples) - n_win} rollout and {n_win} window samples)" if n_win else ""))
-        if time.perf_counter() - t0 > cfg.max_seconds:
+        if epoch == 1 and seconds is not None:
+            epochs = epochs_within(seconds, time.perf_counter() - t0, epochs)
+            if log and epochs < cfg.epochs:
+                log(f"{label}: {epochs} of {cfg.epochs} epochs fit its {seconds:.0f} s of the time budget")
+        if time.perf_counter() - t0 > cfg.max_seconds and epoch < epochs:
             if log:
-                log(f"{label} fit stopped after {epoch + 1} epochs ({cfg.max_seconds:g} s)")
+                log(f"{label} fit stopped after {epoch} epochs ({cfg.max_seconds:g} s)")
             break
     net.eval()
     return Closure(lag_s=lag_s, times_s=tuple(float(t) for t in times), history=k, velocity_scale=s, mass_ref=mass_ref,
@@ -715,10 +731,11 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
 
 
 def fit_closure_bands(data: FitData, *, lag_s: float, times_s: tuple[float, ...],
-                      cfg: ClosureConfig = ClosureConfig(), windows_of=None, log=None, progress=None
-                      ) -> Closure | ClosureBands:
+                      cfg: ClosureConfig = ClosureConfig(), windows_of=None, log=None, progress=None,
+                      seconds: float | None = None) -> Closure | ClosureBands:
     """`fit_closure` once per band of `cfg.bands_s` shorter than the fitted horizon (on the lags up to it), then to the
-    horizon: a `ClosureBands`, or the one `Closure` where no band is shorter.
+    horizon: a `ClosureBands`, or the one `Closure` where no band is shorter. `seconds`: the wall time of all of
+    them (None: `cfg.epochs` each), shared evenly by the bands still to fit (an epoch costs about the same in each).
 
     On every usable CPU, whatever the caller's torch threads (training steps the engine on one): its batches of
     convolutions gain from a second core where the engine's small steps do not (an epoch on the Juelich rollouts,
@@ -727,12 +744,13 @@ def fit_closure_bands(data: FitData, *, lag_s: float, times_s: tuple[float, ...]
     times = np.asarray(times_s, dtype=np.float64)
     ends = [int(np.searchsorted(times, b * (1 + 1e-9), side="right")) for b in sorted(cfg.bands_s)]
     ends = sorted({n for n in ends if 0 < n < len(times)}) + [len(times)]
-    parts = []
+    parts, t0 = [], time.perf_counter()
     with torch_threads(usable_cpus()):
-        for n in ends:
+        for i, n in enumerate(ends):
             label = f"closure to {times[n - 1]:g} s" if len(ends) > 1 else "closure"
+            share = None if seconds is None else max(0.0, seconds - (time.perf_counter() - t0)) / (len(ends) - i)
             parts.append(fit_closure(data.first_lags(n), lag_s=lag_s, times_s=tuple(times_s[:n]), cfg=cfg,
-                                     windows_of=windows_of, log=log, progress=progress, label=label))
+                                     windows_of=windows_of, log=log, progress=progress, label=label, seconds=share))
     return parts[0] if len(parts) == 1 else ClosureBands(parts=tuple(parts))
 
 

@@ -12,6 +12,7 @@ with `flow`, the predicted optical flow per pixel by G2P (`flow_pred.h5`, the fl
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -395,12 +396,20 @@ CLOSURE_STARTS = 192  # training starts the closure network is fitted on (with 2
 #                      every observed window of the training fields)
 CLOSURE_VALUES = 2e7  # at most this many cell-lags of rollouts (S x T x ny x nx) for it: ~80 MB per float32 field
 CLOSURE_VAL_STARTS = 48  # validation starts where a closure is tried: the linear correction's too
+ROLLOUT_SHARE = 0.25  # under a deadline: the most of the time left the closure's training rollouts may take
+
+
+def closure_applies(fields: list[xr.Dataset], train_fields: list[xr.Dataset], closure: ClosureConfig | None) -> bool:
+    """Whether `fit_correction` tries the closure network on these fields (else the linear correction alone)."""
+    if not fields or not train_fields or closure is None:
+        return False
+    return int(interior_mask(fields[0].sizes[N.DIM_Y], fields[0].sizes[N.DIM_X]).sum()) >= closure.min_cells
 
 
 def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
                    max_starts: int = MAX_STARTS, train_fields: list[xr.Dataset] = (),
-                   closure: ClosureConfig | None = None, log=None,
-                   progress=None) -> Correction | Closure | ClosureBands | None:
+                   closure: ClosureConfig | None = None, log=None, progress=None,
+                   deadline: float | None = None) -> Correction | Closure | ClosureBands | None:
     """The map from the people's field to the forecast, fitted after training.
 
     The linear correction of `crowdflow.learn.correction` (its form chosen by two-fold cross-validation
@@ -412,6 +421,9 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     same first two thirds) has seen, decides which the model keeps. The kept linear form is refitted on
     every validation start.
     log: called with a line at each step; progress: with (what, done, total, unit) as the rollouts and the fit go.
+    deadline: a `time.perf_counter()` by which the closure's training rollouts (at most `ROLLOUT_SHARE` of the time
+        left after the validation rollouts, by their cost per start) and fits are done (None: no limit); where not
+        even `min_starts` rollouts fit, the linear correction alone.
 
     Returns:
         the Correction, Closure or ClosureBands (lags of the first file's frame interval up to the horizon), or None
@@ -419,14 +431,15 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     """
     if not fields:
         return None
-    cells = int(interior_mask(fields[0].sizes[N.DIM_Y], fields[0].sizes[N.DIM_X]).sum())
-    if not train_fields or closure is None or cells < closure.min_cells:
+    if not closure_applies(fields, train_fields, closure):
         closure = None  # the linear correction alone
     n_val = CLOSURE_VAL_STARTS if closure is not None else max_starts
     if log:
         log(f"output map: rolling out up to {n_val} validation starts to {horizon_s:g} s")
+    t_val = time.perf_counter()
     val, lags = fit_data(ck, fields, horizon_s=horizon_s, scene_spec=scene_spec, max_starts=n_val, progress=progress,
                          what="output map: validation rollouts")
+    val_s = time.perf_counter() - t_val
     if val is None:
         return None
     times_s = tuple(float(t) for t in lags)
@@ -436,6 +449,15 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
         return linear
     per_start = len(lags) * val.velocity.shape[2] * val.velocity.shape[3]  # cell-lags of one start
     n_train = int(min(CLOSURE_STARTS, max(closure.min_starts, CLOSURE_VALUES // per_start)))
+    if deadline is not None:
+        per_rollout = val_s / len(val.velocity)
+        affordable = int(ROLLOUT_SHARE * (deadline - time.perf_counter()) / max(per_rollout, 1e-9))
+        if affordable < closure.min_starts:
+            if log:
+                log(f"closure: the time budget leaves no time for {closure.min_starts} rollouts of "
+                    f"{per_rollout:.2g} s: the linear correction alone")
+            return linear
+        n_train = min(n_train, affordable)
     if log:
         log(f"closure: rolling out up to {n_train} training starts to {horizon_s:g} s")
     train, train_lags = fit_data(ck, train_fields, horizon_s=horizon_s, scene_spec=scene_spec, max_starts=n_train,
@@ -451,8 +473,9 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
         return observation_windows(train_fields, history=data.history.shape[1], steps=len(lags), scale=scale,
                                    shape=data.velocity.shape[2:4], frame_dt=float(lags[0]))
 
+    seconds = None if deadline is None else max(0.0, deadline - time.perf_counter())
     net = fit_closure_bands(data, lag_s=lag_s, times_s=times_s, cfg=closure, windows_of=windows_of, log=log,
-                            progress=progress)
+                            progress=progress, seconds=seconds)
     kept = linear_candidate(linear)
     linear_score = forecast_error(fit_candidate(seen, kept, lag_s=lag_s, times_s=times_s), held)
     net_score = forecast_error(net, held)

@@ -11,8 +11,8 @@ weights are kept. Deterministic for a seed (clip order, sampling jitter, latent 
 The clips of a batch (and the validation clips) run side by side in one engine call
 (`crowdflow.learn.batch`): the same loss of the same clips, one P2G / G2P / network call per
 step for all of them. With `patience`, a stage ends once its validation loss has not improved
-for that many epochs (the last stage ends training); `time_budget_s` bounds the wall time; the
-last epoch's record says why training stopped.
+for that many epochs (the last stage ends training); `time_budget_s` bounds the wall time, the output
+map's fit after the epochs included; the last epoch's record says why training stopped.
 """
 
 from __future__ import annotations
@@ -45,6 +45,8 @@ STAGE_JOINT = "joint"
 VAL_CLIPS = 6
 BOUNDARY_CELLS = 3
 MIN_IMPROVEMENT = 1e-3  # early stopping: a validation loss this share below the stage's best counts as better
+PEOPLE_SHARE = 0.5  # of --time-budget for the people's epochs where the closure network's rollouts and fits follow
+LINEAR_SHARE = 0.9  # ... where the linear output map alone does (its validation rollouts take the rest)
 
 
 @dataclass(kw_only=True)
@@ -67,7 +69,9 @@ class TrainOptions:
         entries: people entering the view during a clip join where the observed field shows them.
         patience: epochs without a better validation loss after which a stage ends (a staged variant
             goes on to its next stage, the last stage stops training); None: every epoch is run.
-        time_budget_s: training stops after the epoch that would not leave time for another one.
+        time_budget_s: the wall time of the whole training, the output map's fit included: the people's epochs
+            stop after the one that would not leave time for another within their share (`people_budget`), the
+            output map's rollouts and fits then fit in what is left (`crowdflow.learn.predict.fit_correction`).
         assimilation: how a clip's start state is estimated from the frames before it (the window
             and gain `predict` and `eval` then use: kept in the checkpoint).
         correction_horizon_s: after training, the start innovation's factors are fitted on the
@@ -160,6 +164,20 @@ class EarlyStop:
             reason = "stopped: the last epoch (--epochs)"
         self.done = bool(reason)
         return reason
+
+
+def people_budget(opts: TrainOptions, train_series: list[FieldSeries], val_series: list[FieldSeries]) -> float | None:
+    """The wall time (s) of the people's epochs: `PEOPLE_SHARE` of the time budget where the closure network's
+    rollouts and fits follow them, `LINEAR_SHARE` where the linear output map alone does, all of it without one."""
+    budget = opts.time_budget_s
+    if budget is None or not opts.correction_horizon_s or not val_series:
+        return budget
+    if not budget > 0:
+        raise BadInput(f"--time-budget {budget} s must be > 0")
+    from crowdflow.learn.predict import closure_applies
+
+    fits_closure = closure_applies([s.fields for s in val_series], [s.fields for s in train_series], opts.closure)
+    return (PEOPLE_SHARE if fits_closure else LINEAR_SHARE) * budget
 
 
 def clip_seed(seed: int, epoch: int, index: int) -> int:
@@ -441,6 +459,7 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
         on_epoch: called with each epoch's record; on_note: with a line on the correction's fit; on_work: with
             (what, done, total, unit) as the output map's rollouts and fit go (a progress bar).
     """
+    started = time.perf_counter()
     if not train_series:
         raise BadInput("no training fields", "pass --fields or --dataset")
     grid = train_series[0].grid
@@ -488,7 +507,10 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     val_clips = validation_clips(val_series, val_len)
     per_epoch = min(opts.clips_per_epoch or variant.train.clips_per_epoch or len(all_clips), len(all_clips))
     batch = variant.train.batch
-    stopper = EarlyStop(stage_names(variant), opts.patience, opts.time_budget_s)
+    budget_s = people_budget(opts, train_series, val_series)
+    if on_note and budget_s is not None and budget_s < opts.time_budget_s:
+        on_note(f"time budget: {budget_s:.3g} s of {opts.time_budget_s:.3g} s for the people, the rest for the output map")
+    stopper = EarlyStop(stage_names(variant), opts.patience, budget_s)
     fixed = DeterministicCache()  # start states and residual targets while eps, k, alpha do not move
     for epoch in range(start_epoch, opts.epochs):
         t0 = time.perf_counter()
@@ -556,7 +578,8 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
 
         corr = fit_correction(ck, [s.fields for s in val_series], horizon_s=opts.correction_horizon_s,
                               scene_spec=opts.scene, train_fields=[s.fields for s in train_series],
-                              closure=opts.closure, log=on_note, progress=on_work)
+                              closure=opts.closure, log=on_note, progress=on_work,
+                              deadline=None if opts.time_budget_s is None else started + opts.time_budget_s)
         if on_note and corr is not None:
             on_note(f"output map: {corr.selection}")
         ck.correction = None if corr is None else corr.to_dict()

@@ -47,7 +47,8 @@ class Params:
         split: time fractions (train, val, test); roles: a role per file (a split of whole files);
             None: the dataset's own, else 60/20/20.
         patience: epochs without a better validation loss before a stage ends (the last stage: training
-            stops); None: every epoch runs. time_budget: s (or `15min`) of training at most (None: no bound).
+            stops); None: every epoch runs. time_budget: s (or `15min`) of training at most, the output map included
+            (None: no bound).
         correction: after training, fit the factors with which forecasts carry the start's innovation
             (`crowdflow.learn.correction`) on the validation fields, up to the dataset's horizon (else 4 s).
         closure: with the correction, also fit the closure network (`crowdflow.learn.closure`) on rollouts
@@ -181,7 +182,7 @@ def show(result: StageResult) -> None:
         f"Errvel {meta.get('val_errvel') or float('nan'):.4g}")
 
 
-SPEC = StageSpec(stage=Stage(name="train", version=15, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
+SPEC = StageSpec(stage=Stage(name="train", version=16, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
                              ignore=("device", "threads")),
                  params=Params,
                  slots=(Slot("fields", upstream=("grid",), many=True,
