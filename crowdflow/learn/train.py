@@ -180,6 +180,10 @@ def people_budget(opts: TrainOptions, train_series: list[FieldSeries], val_serie
     return (PEOPLE_SHARE if fits_closure else LINEAR_SHARE) * budget
 
 
+def _seconds(s: float) -> str:
+    return f"{s:.0f} s" if s >= 10 else f"{s:.2g} s"
+
+
 def clip_seed(seed: int, epoch: int, index: int) -> int:
     return (seed * 1_000_003 + epoch * 10_007 + index) % (2**31 - 1)
 
@@ -509,7 +513,8 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     batch = variant.train.batch
     budget_s = people_budget(opts, train_series, val_series)
     if on_note and budget_s is not None and budget_s < opts.time_budget_s:
-        on_note(f"time budget: {budget_s:.3g} s of {opts.time_budget_s:.3g} s for the people, the rest for the output map")
+        on_note(f"time budget: {_seconds(budget_s)} of {_seconds(opts.time_budget_s)} for the people, "
+                "the rest for the output map")
     stopper = EarlyStop(stage_names(variant), opts.patience, budget_s)
     fixed = DeterministicCache()  # start states and residual targets while eps, k, alpha do not move
     for epoch in range(start_epoch, opts.epochs):
