@@ -692,7 +692,7 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
         log(f"{label}: samples mirrored across {' and '.join(axes)}")
     t0 = time.perf_counter()
     net.train()
-    epochs, epoch = max(1, cfg.epochs), 0
+    epochs, epoch = cfg.epochs, 0  # 0: the untrained closure, as before
     while epoch < epochs:
         for group in opt.param_groups:  # cosine-annealed to 0 over the epochs (torch's CosineAnnealingLR)
             group["lr"] = cfg.lr * 0.5 * (1.0 + math.cos(math.pi * epoch / epochs))
