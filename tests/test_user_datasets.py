@@ -74,6 +74,10 @@ def test_add_then_train_and_eval_by_name(user_dir, tiny_render, tmp_path):
     cache = ["--cache-dir", str(tmp_path / "c")]
     out = _ok(["train", "--dataset", "mine", "--model", "fluid", "--epochs", "1", "--clips-per-epoch", "2", *cache])
     assert "extract  computed" in out and "clip.mp4" in out and "train    computed" in out
+    grid = next((tmp_path / "c" / "grid").glob("*/*/fields.nc"))  # the dataset's own grid, named again
+    out = _ok(["train", "--dataset", "mine", "--fields", str(grid), "--model", "fluid", "--epochs", "1",
+               "--clips-per-epoch", "2", *cache])
+    assert "the same fields as an earlier input, trained on once" in out and "train    cached" in out
     out = _ok(["eval", "--dataset", "mine", "--horizon", "1s", "--baselines", "persistence", "--boundary-cells", "1",
                *cache])
     assert "extract  cached" in out and "persistence" in out and "fluid" in out

@@ -8,6 +8,30 @@ from pathlib import Path
 from crowdflow.ui import say
 
 
+def distinct_fields(inputs: list) -> list:
+    """The fields inputs (paths or grid entries) with each file's content once, the first kept.
+
+    `--fields` of a dataset's own grid beside `--dataset` would otherwise train on it twice, and the
+    validation starts of the output map's two-fold cross-validation would then sit in both folds: on
+    the demo that chose the 58-weight regression over the single factor, and the test Errvel at 0.5 /
+    1 / 2 s rose from 5.71 / 7.63 / 9.34 to 6.85 / 9.06 / 11.3.
+    """
+    from crowdflow.cache.hashing import hash_file
+    from crowdflow.learn.inputs import FIELDS_FILE
+    from crowdflow.stages.contract import as_path, label_of
+
+    seen: set[str] = set()
+    out = []
+    for value in inputs:
+        sha = hash_file(as_path(value, FIELDS_FILE))
+        if sha in seen:
+            say(f"train    {label_of(value)}: the same fields as an earlier input, trained on once")
+            continue
+        seen.add(sha)
+        out.append(value)
+    return out
+
+
 def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: Path | None, store, force: bool,
                    output: Path | None, select: bool = False):
     """Train on --fields and/or a dataset's gridded videos (its chain found in the cache or run)."""
@@ -21,7 +45,7 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: P
         from crowdflow.datasets import require_dataset
         from crowdflow.stages.chain import dataset_grids
         ds = require_dataset(dataset)
-        inputs += dataset_grids(ds, store=store, report=say)
+        inputs = distinct_fields(dataset_grids(ds, store=store, report=say) + inputs)
         if params.radius is None and ds.particle_radius:
             params = replace(params, radius=ds.particle_radius)
     variant = load_variant(params.model)
