@@ -199,3 +199,74 @@ def test_cross_validation_keeps_the_form_the_data_carry():
     c = select_and_fit(fading, lag_s=0.1, times_s=(0.1, 0.2, 0.3))
     assert c.design == INNOVATION
     np.testing.assert_allclose(c.factors, [0.8, 0.5, 0.2], atol=0.2)  # 8 noisy starts
+
+
+def _relaxing_data(rng, mean: np.ndarray, pull: tuple[float, ...], s: int = 16) -> FitData:
+    """Rollouts P from s starts whose observed future is P + b(tau) (mean - P) + a little noise: a crowd that
+    falls back into its scene's mean flow, which neither P nor the start's innovation carries."""
+    t = len(pull)
+    velocity = rng.normal(size=(s, t, 14, 12, 2))
+    b = np.asarray(pull)[None, :, None, None, None]
+    target = velocity + b * (mean - velocity) + 0.05 * rng.normal(size=velocity.shape)
+    history = np.concatenate([target[:, :1], rng.normal(size=(s, 9, 14, 12, 2))], axis=1)  # r = 0 at the start
+    return FitData(velocity=velocity, mass=np.ones(target.shape[:-1]), first=target[:, 0],
+                   first_mass=np.ones(target.shape[:-1][:1] + target.shape[2:-1]), target=target,
+                   observed=np.ones((s, t), dtype=bool), history=history)
+
+
+def test_the_scene_mean_is_kept_where_the_crowd_falls_back_into_it_and_only_applied_in_its_scene():
+    rng = np.random.default_rng(5)
+    mean = rng.normal(size=(14, 12, 2))
+    data = _relaxing_data(rng, mean, (0.2, 0.5, 0.8))
+    c = select_and_fit(data, lag_s=0.1, times_s=(0.1, 0.2, 0.3), scene_mean=mean)
+    assert "+ scene mean" in c.selection.split(" (")[0] and c.mean_shape == (14, 12)
+    np.testing.assert_allclose(c.mean_factors, [0.2, 0.5, 0.8], atol=0.03)
+    assert Correction.from_dict(c.to_dict()) == c
+    args = (data.velocity, data.first, data.history[:, :c.history], np.asarray(c.times_s))
+    kw = dict(mass=data.mass, first_mass=data.first_mass)
+    outside, inside = c.apply(*args, **kw), c.apply(*args, **kw, in_scene=True)
+    assert np.abs(inside - data.target).mean() < 0.5 * np.abs(outside - data.target).mean()
+    np.testing.assert_allclose(outside, dataclasses.replace(c, mean_factors=()).apply(*args, **kw, in_scene=True))
+    with pytest.raises(ValueError, match="scene mean"):  # another grid's forecast
+        c.toward_mean(np.zeros((1, 3, 10, 12, 2)), np.asarray(c.times_s))
+    with pytest.raises(ValueError, match="scene mean"):
+        Correction.from_dict({**c.to_dict(), "mean_shape": [14, 11]})
+    # a crowd that does not fall back into the mean gets no pull towards it, whichever form the folds keep
+    c = select_and_fit(_relaxing_data(rng, mean, (0.0, 0.0, 0.0)), lag_s=0.1, times_s=(0.1, 0.2, 0.3),
+                       scene_mean=mean)
+    assert "scene mean" in c.selection and max(c.mean_factors, default=0.0) < 0.02
+    assert "scene mean" not in select_and_fit(data, lag_s=0.1, times_s=(0.1, 0.2, 0.3)).selection
+
+
+def test_train_tries_the_scene_mean_on_one_video_only_and_predict_uses_it_on_its_grid_only(tmp_path):
+    """One fields file cut in time is one scene: its training frames' mean is the scene's. Two files are two
+    scenes (the runs of a corridor, say): no mean of theirs is another's, so none is tried."""
+    from typer.testing import CliRunner
+
+    from crowdflow.cli.main import app
+    from crowdflow.io.fields import write_fields
+    from crowdflow.io.grid import GridSpec
+    from crowdflow.learn.checkpoint import load_checkpoint
+    from crowdflow.learn.predict import in_scene
+    from tests.test_train import GRID, drifting_blob
+
+    def video(n: int, speed: float):  # 300 frames: validation frames for the 4 s output map from many starts
+        ds = drifting_blob(n, speed=speed)
+        return ds.assign(u=ds.u.copy(data=np.where(ds.mass.values > 0, speed * (1 + 0.3 * np.sin(ds.time.values / 2))
+                                                   [:, None, None], 0.0)))
+
+    write_fields(video(300, 0.5), tmp_path / "a.nc")
+    write_fields(video(300, 0.4), tmp_path / "b.nc")
+    args = ["--model", "fluid", "--epochs", "1", "--radius", "0.3", "--clip", "0.2s", "--clips-per-epoch", "1",
+            "--cache-dir", str(tmp_path / "c")]
+    runner = CliRunner()
+    for files, tried in (([tmp_path / "a.nc"], True), ([tmp_path / "a.nc", tmp_path / "b.nc"], False)):
+        out = tmp_path / f"model{len(files)}.pt"
+        res = runner.invoke(app, ["train", *[a for f in files for a in ("--fields", str(f))], *args, "-o", str(out)])
+        assert res.exit_code == 0, res.output
+        ck = load_checkpoint(out)
+        assert ("scene mean" in ck.innovation.selection) is tried, ck.innovation.selection
+    ds = open_fields(tmp_path / "a.nc")
+    assert in_scene(ck, ds)
+    wider = drifting_blob(10, grid=GridSpec(x0=GRID.x0, y0=GRID.y0, dx=GRID.dx, nx=GRID.nx + 2, ny=GRID.ny))
+    assert not in_scene(ck, wider)

@@ -207,9 +207,9 @@ class MeanField:
             raise BadInput(f"mean-field needs training fields on one grid, got shapes {sorted(shapes)}",
                            "grid every training run at the same region and spacing")
         self.grid = grid_of(train[0])
-        total = sum(np.nansum(velocity_of(ds, slice(None)), axis=0) for ds in train)
-        count = sum(np.isfinite(velocity_of(ds, slice(None))).sum(axis=0) for ds in train)
-        self.mean = np.where(count > 0, total / np.maximum(count, 1), 0.0)
+        from crowdflow.learn.data import mean_velocity
+
+        self.mean = mean_velocity(train)
 
     def fit_params(self) -> dict:
         return {"version": 1}

@@ -450,8 +450,9 @@ class Closure:
         return net.eval()
 
     def apply(self, velocity: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
-              mass: np.ndarray | None = None, first_mass: np.ndarray | None = None) -> np.ndarray:
-        """F = P + s N(...), the interface of `Correction.apply`.
+              mass: np.ndarray | None = None, first_mass: np.ndarray | None = None,
+              in_scene: bool = False) -> np.ndarray:
+        """F = P + s N(...), the interface of `Correction.apply` (a closure has no scene mean: in_scene is unused).
 
         Args:
             velocity: [..., T, ny, nx, 2] P at `times`; mass: [..., T, ny, nx] (required).
@@ -544,7 +545,8 @@ class ClosureBands:
         return np.searchsorted(ends, np.asarray(times, dtype=np.float64), side="left")
 
     def apply(self, velocity: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
-              mass: np.ndarray | None = None, first_mass: np.ndarray | None = None) -> np.ndarray:
+              mass: np.ndarray | None = None, first_mass: np.ndarray | None = None,
+              in_scene: bool = False) -> np.ndarray:
         """`Closure.apply`, each lag by the part of its band."""
         if mass is None:
             raise ValueError("a closure reads the people's mass: pass mass=")

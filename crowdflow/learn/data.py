@@ -106,6 +106,24 @@ def clips_of(series: list[FieldSeries], length: int, *, stride: int = 1) -> list
     return out
 
 
+def mean_velocity(fields: list[xr.Dataset]) -> np.ndarray:
+    """[ny, nx, 2] the mean observed (u, v) per cell over every frame of the fields (one grid), 0 where a
+    cell is never observed: the `mean-field` baseline, and the scene's mean of the linear output map
+    (`crowdflow.learn.correction`)."""
+    total = count = 0
+    for ds in fields:
+        v = np.stack((ds[N.VAR_U].values, ds[N.VAR_V].values), axis=-1).astype(np.float64)
+        seen = np.isfinite(v)
+        total = total + np.where(seen, v, 0.0).sum(axis=0)
+        count = count + seen.sum(axis=0)
+    return np.where(count > 0, total / np.maximum(count, 1), 0.0)
+
+
+def observed_mean(series: list[FieldSeries]) -> np.ndarray:
+    """[ny, nx, 2] `mean_velocity` over the frames of the series that count (dropped frames left out)."""
+    return mean_velocity([s.fields.isel({N.DIM_TIME: np.flatnonzero(s.valid.numpy())}) for s in series])
+
+
 def mean_speed(series: list[FieldSeries]) -> np.ndarray:
     """[ny, nx] mean speed per cell over the observed frames of the series (space units s-1)."""
     tot, cnt = 0.0, 0

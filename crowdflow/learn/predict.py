@@ -25,7 +25,7 @@ from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, make_fields
 from crowdflow.io.framerate import frame_interval, frame_rate
-from crowdflow.learn.checkpoint import Checkpoint
+from crowdflow.learn.checkpoint import Checkpoint, same_grid
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state, estimate_states
 from crowdflow.learn.desired import start_speeds
@@ -176,7 +176,7 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
                 one = rollout(su.model, state, su.scene, torch.tensor([t0 + corr.lag_s], dtype=torch.float64),
                               generator=trial_generator(seed, k))
                 v = corr.apply(v, one.velocity[0].numpy(), observed_history(fields, start, corr.history), times,
-                               mass=out.mass.numpy(), first_mass=one.mass[0].numpy())
+                               mass=out.mass.numpy(), first_mass=one.mass[0].numpy(), in_scene=in_scene(ck, fields))
             vel.append(v)
             mass.append((persons_along(out, su.scene.grid) if persons else out.mass).numpy())
             traj.append((out.positions.numpy(), out.alive.numpy()))
@@ -299,11 +299,19 @@ def rollout_part(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times: 
             persons_mass[:, 1:] = persons_mass[:, :1]
     if corr is not None and live.any():
         history = observed_history(fields, starts, corr.history)  # [S, K, ny, nx, 2], one read for every start
+        here = in_scene(ck, fields)
         for i in np.flatnonzero(live):  # per start: its own times
-            vel[i] = corr.apply(vel[i], first[i], history[i], times[i], mass=mass[i], first_mass=first_mass[i])
+            vel[i] = corr.apply(vel[i], first[i], history[i], times[i], mass=mass[i], first_mass=first_mass[i],
+                                in_scene=here)
     if persons:  # the closure above read the people's mass; the caller wants their persons'
         mass = persons_mass
     return (vel, mass, live, first, first_mass) if first_s is not None else (vel, mass, live)
+
+
+def in_scene(ck: Checkpoint, fields: xr.Dataset) -> bool:
+    """Whether a forecast on these fields may use the scene mean of ck's output map: they are on its training
+    grid (the mean is kept only for a model trained on one video cut in time, `fit_correction(scene_mean=)`)."""
+    return same_grid(grid_of(fields), ck.grid)
 
 
 def observed_history(fields: xr.Dataset, start, k: int) -> np.ndarray:
@@ -409,7 +417,8 @@ def closure_applies(fields: list[xr.Dataset], train_fields: list[xr.Dataset], cl
 def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scene_spec=None,
                    max_starts: int = MAX_STARTS, train_fields: list[xr.Dataset] = (),
                    closure: ClosureConfig | None = None, log=None, progress=None,
-                   deadline: float | None = None) -> Correction | Closure | ClosureBands | None:
+                   deadline: float | None = None,
+                   scene_mean: np.ndarray | None = None) -> Correction | Closure | ClosureBands | None:
     """The map from the people's field to the forecast, fitted after training.
 
     The linear correction of `crowdflow.learn.correction` (its form chosen by two-fold cross-validation
@@ -424,6 +433,9 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     deadline: a `time.perf_counter()` by which the closure's training rollouts (at most `ROLLOUT_SHARE` of the time
         left after the validation rollouts, by their cost per start) and fits are done (None: no limit); where not
         even `min_starts` rollouts fit, the linear correction alone.
+    scene_mean: [ny, nx, 2] the training frames' mean velocity where the training and validation frames are one
+        video's (a time split of one file): the linear forms are also tried pulled towards it
+        (`crowdflow.learn.correction.select_and_fit`); forecasts on the training grid then use it.
 
     Returns:
         the Correction, Closure or ClosureBands (lags of the first file's frame interval up to the horizon), or None
@@ -444,7 +456,7 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
         return None
     times_s = tuple(float(t) for t in lags)
     lag_s = float(ck.scales.frame_dt)
-    linear = select_and_fit(val, lag_s=lag_s, times_s=times_s)
+    linear = select_and_fit(val, lag_s=lag_s, times_s=times_s, scene_mean=scene_mean)
     if closure is None or len(val.velocity) < 3:
         return linear
     per_start = len(lags) * val.velocity.shape[2] * val.velocity.shape[3]  # cell-lags of one start
@@ -477,7 +489,8 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     net = fit_closure_bands(data, lag_s=lag_s, times_s=times_s, cfg=closure, windows_of=windows_of, log=log,
                             progress=progress, seconds=seconds)
     kept = linear_candidate(linear)
-    linear_score = forecast_error(fit_candidate(seen, kept, lag_s=lag_s, times_s=times_s), held)
+    linear_score = forecast_error(fit_candidate(seen, kept, lag_s=lag_s, times_s=times_s, scene_mean=scene_mean),
+                                  held)
     net_score = forecast_error(net, held)
     note = (f"closure {net_score:.4g} against {kept.label()} {linear_score:.4g} on {len(held.velocity)} held-out "
             f"validation starts (the closure fitted on {len(data.velocity)} starts and {net.n_windows} windows of the "

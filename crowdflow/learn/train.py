@@ -31,7 +31,7 @@ from crowdflow.learn.checkpoint import Checkpoint, load_weights, save_checkpoint
 from crowdflow.learn.closure import ClosureConfig
 from crowdflow.learn.batch import Item, batch_errors
 from crowdflow.learn.desired import start_speeds
-from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, velocity_scale
+from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, observed_mean, velocity_scale
 from crowdflow.learn.model import GOAL_LR, CrowdMPM, DataScales, observe, rollout
 from crowdflow.learn.assimilate import ASSIMILATION_KEY, Assimilation, estimate_state
 from crowdflow.learn.sampling import sample_entries
@@ -78,6 +78,9 @@ class TrainOptions:
             validation fields up to this horizon (`crowdflow.learn.correction`); None: no correction.
         closure: with a correction, also try the closure network (`crowdflow.learn.closure`) fitted on
             rollouts from the training fields; None: the linear correction only.
+        one_video: the training and validation frames are one video's (a time split of one file): the
+            output map may pull the forecast towards the training frames' mean velocity, the scene's own
+            mean flow (`crowdflow.learn.correction`), where validation says it helps.
     """
 
     epochs: int = 10
@@ -98,6 +101,7 @@ class TrainOptions:
     assimilation: Assimilation = field(default_factory=Assimilation)
     correction_horizon_s: float | None = None
     closure: ClosureConfig | None = None
+    one_video: bool = False
     extra: dict = field(default_factory=dict)
 
 
@@ -584,7 +588,8 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
         corr = fit_correction(ck, [s.fields for s in val_series], horizon_s=opts.correction_horizon_s,
                               scene_spec=opts.scene, train_fields=[s.fields for s in train_series],
                               closure=opts.closure, log=on_note, progress=on_work,
-                              deadline=None if opts.time_budget_s is None else started + opts.time_budget_s)
+                              deadline=None if opts.time_budget_s is None else started + opts.time_budget_s,
+                              scene_mean=observed_mean(train_series) if opts.one_video else None)
         if on_note and corr is not None:
             on_note(f"output map: {corr.selection}")
         ck.correction = None if corr is None else corr.to_dict()

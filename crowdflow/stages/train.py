@@ -115,6 +115,7 @@ def _compute(ctx: StageContext) -> dict:
                         patience=p.get("patience"), time_budget_s=p.get("time_budget"),
                         correction_horizon_s=correction_horizon(p["dataset"]) if p.get("correction", True) else None,
                         closure=ClosureConfig() if p.get("closure", True) else None,
+                        one_video=record.kind == "time" and len({part.sha for part in record.parts}) == 1,
                         extra={"drop_frames": p["drop_frames"], "model": variant.name})
     from crowdflow.learn.progress import TrainProgress
     with TrainProgress(opts.epochs, variant_name=variant.name) as prog:
@@ -182,7 +183,7 @@ def show(result: StageResult) -> None:
         f"Errvel {meta.get('val_errvel') or float('nan'):.4g}")
 
 
-SPEC = StageSpec(stage=Stage(name="train", version=16, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
+SPEC = StageSpec(stage=Stage(name="train", version=17, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
                              ignore=("device", "threads")),
                  params=Params,
                  slots=(Slot("fields", upstream=("grid",), many=True,
