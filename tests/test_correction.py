@@ -6,6 +6,7 @@ the fit after training."""
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -270,3 +271,68 @@ def test_train_tries_the_scene_mean_on_one_video_only_and_predict_uses_it_on_its
     assert in_scene(ck, ds)
     wider = drifting_blob(10, grid=GridSpec(x0=GRID.x0, y0=GRID.y0, dx=GRID.dx, nx=GRID.nx + 2, ny=GRID.ny))
     assert not in_scene(ck, wider)
+
+
+def test_the_recent_mean_is_each_cells_observed_mean_over_the_window_up_to_the_start():
+    from crowdflow.learn.predict import recent_mean, recent_means
+    from crowdflow.learn.correction import RECENT_WINDOWS_S
+
+    rng = np.random.default_rng(6)
+    ds = _fields(rng.normal(size=(40, 8, 10)), rng.normal(size=(40, 8, 10)), fps=10.0)
+    u, v = ds.u.values.copy(), ds.v.values.copy()
+    u[5:9, 2, 3] = v[5:9, 2, 3] = np.nan  # a cell not observed for a while
+    u[:, 0, 0] = v[:, 0, 0] = np.nan  # one never observed
+    ds = ds.assign(u=ds.u.copy(data=u), v=ds.v.copy(data=v))
+    got = recent_mean(ds, [3, 20, 39], 2.0)  # 20 frames: the first start has only 4
+    for i, s in enumerate([3, 20, 39]):
+        window = np.stack([u, v], -1)[max(0, s - 19):s + 1]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # the never observed cell: a mean of nothing
+            want = np.nan_to_num(np.nanmean(window.astype(np.float64), axis=0))
+        np.testing.assert_allclose(got[i], want, atol=1e-6)
+    assert np.all(got[:, 0, 0] == 0.0)
+    assert recent_means(ds, [20]).shape == (1, len(RECENT_WINDOWS_S), 8, 10, 2)
+
+
+def _fields(u, v, fps):
+    from crowdflow.io.fields import make_fields
+    from crowdflow.io.grid import GridSpec
+
+    t = np.arange(len(u)) / fps
+    grid = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=u.shape[2], ny=u.shape[1])
+    return make_fields(grid=grid, time=t, fps=fps, space_units="m", u=u.astype(np.float32), v=v.astype(np.float32),
+                       mass=np.ones_like(u, dtype=np.float32))
+
+
+def test_a_crowd_that_falls_back_into_its_recent_mean_is_pulled_there_in_any_scene():
+    from crowdflow.learn.correction import RECENT_WINDOWS_S
+
+    rng = np.random.default_rng(7)
+    recent = rng.normal(size=(16, len(RECENT_WINDOWS_S), 14, 12, 2))  # per start, its own recent mean flow
+    data = _relaxing_data(rng, recent[:, -1, None], (0.3, 0.6, 0.7))
+    data = dataclasses.replace(data, recent=recent)
+    c = select_and_fit(data, lag_s=0.1, times_s=(0.1, 0.2, 0.3))
+    assert c.recent_window_s == RECENT_WINDOWS_S[-1] and not c.mean_factors
+    assert f"+ last {RECENT_WINDOWS_S[-1]:g} s mean" in c.selection.split(" (")[0]
+    np.testing.assert_allclose(c.recent_factors, [0.3, 0.6, 0.7], atol=0.03)
+    assert Correction.from_dict(c.to_dict()) == c
+    args = (data.velocity, data.first, data.history[:, :c.history], np.asarray(c.times_s))
+    pulled = c.apply(*args, mass=data.mass, first_mass=data.first_mass, recent=recent[:, -1])  # in_scene or not
+    plain = dataclasses.replace(c, recent_factors=()).apply(*args, mass=data.mass, first_mass=data.first_mass)
+    assert np.abs(pulled - data.target).mean() < 0.5 * np.abs(plain - data.target).mean()
+    with pytest.raises(ValueError, match="pass recent="):
+        c.apply(*args, mass=data.mass, first_mass=data.first_mass)
+
+
+def test_a_recent_pull_applies_alike_in_predict_and_eval(tmp_path, one_torch_thread):
+    from crowdflow.learn.predict import recent_mean
+
+    ds, starts, times, plain, p = _with_correction(
+        tmp_path, Correction(lag_s=0.1, times_s=(0.1, 0.3), factors=(0.0, 0.0), recent_window_s=2.0,
+                             recent_factors=(0.5, 1.0)), steps=3)
+    batched = p.predict_starts(ds, starts, times, seed=3)
+    one = np.stack([p.predict(ds, int(s), times[i], seed=3 + int(s)) for i, s in enumerate(starts)])
+    np.testing.assert_allclose(batched, one, rtol=1e-4, atol=1e-4)
+    r = recent_mean(ds, starts, 2.0)[:, None]  # [S, 1, ny, nx, 2]
+    c = np.array([0.5, 0.75, 1.0])[None, :, None, None, None]
+    np.testing.assert_allclose(batched[:, 0], plain[:, 0] + c * (r - plain[:, 0]), atol=1e-4)

@@ -451,8 +451,9 @@ class Closure:
 
     def apply(self, velocity: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
               mass: np.ndarray | None = None, first_mass: np.ndarray | None = None,
-              in_scene: bool = False) -> np.ndarray:
-        """F = P + s N(...), the interface of `Correction.apply` (a closure has no scene mean: in_scene is unused).
+              in_scene: bool = False, recent: np.ndarray | None = None) -> np.ndarray:
+        """F = P + s N(...), the interface of `Correction.apply` (a closure has no pulls: in_scene and recent are
+        unused).
 
         Args:
             velocity: [..., T, ny, nx, 2] P at `times`; mass: [..., T, ny, nx] (required).
@@ -546,7 +547,7 @@ class ClosureBands:
 
     def apply(self, velocity: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
               mass: np.ndarray | None = None, first_mass: np.ndarray | None = None,
-              in_scene: bool = False) -> np.ndarray:
+              in_scene: bool = False, recent: np.ndarray | None = None) -> np.ndarray:
         """`Closure.apply`, each lag by the part of its band."""
         if mass is None:
             raise ValueError("a closure reads the people's mass: pass mass=")

@@ -30,8 +30,8 @@ from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state, estimate_states
 from crowdflow.learn.desired import start_speeds
 from crowdflow.learn.closure import Closure, ClosureBands, ClosureConfig, fit_closure_bands, observation_windows
-from crowdflow.learn.correction import (MAX_STARTS, Correction, FitData, fit_candidate, forecast_error,
-                                        interior_mask, linear_candidate, select_and_fit, spread_starts)
+from crowdflow.learn.correction import (MAX_STARTS, RECENT_WINDOWS_S, Correction, FitData, fit_candidate,
+                                        forecast_error, interior_mask, linear_candidate, select_and_fit, spread_starts)
 from crowdflow.learn.model import CrowdMPM, persons_along, rollout
 from crowdflow.learn.sampling import grid_velocities, reference_mass
 from crowdflow.mpm.scene import Scene
@@ -176,7 +176,8 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
                 one = rollout(su.model, state, su.scene, torch.tensor([t0 + corr.lag_s], dtype=torch.float64),
                               generator=trial_generator(seed, k))
                 v = corr.apply(v, one.velocity[0].numpy(), observed_history(fields, start, corr.history), times,
-                               mass=out.mass.numpy(), first_mass=one.mass[0].numpy(), in_scene=in_scene(ck, fields))
+                               mass=out.mass.numpy(), first_mass=one.mass[0].numpy(), in_scene=in_scene(ck, fields),
+                               recent=recent_of(corr, fields, start, one=True))
             vel.append(v)
             mass.append((persons_along(out, su.scene.grid) if persons else out.mass).numpy())
             traj.append((out.positions.numpy(), out.alive.numpy()))
@@ -299,19 +300,49 @@ def rollout_part(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times: 
             persons_mass[:, 1:] = persons_mass[:, :1]
     if corr is not None and live.any():
         history = observed_history(fields, starts, corr.history)  # [S, K, ny, nx, 2], one read for every start
-        here = in_scene(ck, fields)
+        here, recent = in_scene(ck, fields), recent_of(corr, fields, starts)
         for i in np.flatnonzero(live):  # per start: its own times
             vel[i] = corr.apply(vel[i], first[i], history[i], times[i], mass=mass[i], first_mass=first_mass[i],
-                                in_scene=here)
+                                in_scene=here, recent=None if recent is None else recent[i, None])
     if persons:  # the closure above read the people's mass; the caller wants their persons'
         mass = persons_mass
     return (vel, mass, live, first, first_mass) if first_s is not None else (vel, mass, live)
+
+
+def recent_of(corr, fields: xr.Dataset, starts, *, one: bool = False) -> np.ndarray | None:
+    """[S, ny, nx, 2] (with `one`, [ny, nx, 2] of the one start) the recent mean a linear output map is pulled
+    towards, else None."""
+    if not getattr(corr, "recent_factors", ()):
+        return None
+    r = recent_mean(fields, starts, corr.recent_window_s)
+    return r[0] if one else r
 
 
 def in_scene(ck: Checkpoint, fields: xr.Dataset) -> bool:
     """Whether a forecast on these fields may use the scene mean of ck's output map: they are on its training
     grid (the mean is kept only for a model trained on one video cut in time, `fit_correction(scene_mean=)`)."""
     return same_grid(grid_of(fields), ck.grid)
+
+
+def recent_mean(fields: xr.Dataset, starts, window_s: float) -> np.ndarray:
+    """[S, ny, nx, 2] the observed mean per cell over the frames within window_s up to each start (inclusive; those
+    there are where a start is earlier), 0 where a cell is not observed in them: the recent mean flow an output map
+    may pull its forecast towards (`crowdflow.learn.correction`)."""
+    starts = np.atleast_1d(np.asarray(starts, dtype=int))
+    n = max(1, int(round(window_s / frame_interval(fields))))
+    v = np.stack((fields[N.VAR_U].values, fields[N.VAR_V].values), axis=-1).astype(np.float64)  # [T, ny, nx, 2]
+    seen = np.isfinite(v)
+    zero = np.zeros((1, *v.shape[1:]))
+    total = np.concatenate([zero, np.cumsum(np.where(seen, v, 0.0), axis=0)])
+    count = np.concatenate([zero, np.cumsum(seen, axis=0)])
+    lo = np.clip(starts - n + 1, 0, None)
+    s, c = total[starts + 1] - total[lo], count[starts + 1] - count[lo]
+    return np.where(c > 0, s / np.maximum(c, 1), 0.0)
+
+
+def recent_means(fields: xr.Dataset, starts) -> np.ndarray:
+    """[S, len(RECENT_WINDOWS_S), ny, nx, 2] `recent_mean` over each of the windows an output map may pull towards."""
+    return np.stack([recent_mean(fields, starts, w) for w in RECENT_WINDOWS_S], axis=1)
 
 
 def observed_history(fields: xr.Dataset, start, k: int) -> np.ndarray:
@@ -394,7 +425,7 @@ def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scen
                              first_mass=first_mass[live, 0],
                              target=grid_velocities(ds, frames.ravel()).reshape(vel[live, 0].shape),
                              observed=np.isfinite(u[frames]).reshape(*frames.shape, -1).any(-1),
-                             history=observed_history(ds, starts, k)))
+                             history=observed_history(ds, starts, k), recent=recent_means(ds, starts)))
     if not parts:
         return None, None
     return FitData.concatenate(parts), lags
