@@ -219,7 +219,12 @@ class Correction:
             recent: [..., ny, nx, 2] R, the observed mean over `recent_window_s` up to the start (`recent_mean`);
                 needed where the correction has recent factors.
         """
-        f = self._linear(velocity, first, frames, times, mass=mass, first_mass=first_mass)
+        return self.pulled(self._linear(velocity, first, frames, times, mass=mass, first_mass=first_mass), times,
+                           in_scene=in_scene, recent=recent)
+
+    def pulled(self, f: np.ndarray, times: np.ndarray, *, in_scene: bool = False,
+               recent: np.ndarray | None = None) -> np.ndarray:
+        """The linear forecast f [..., T, ny, nx, 2] with the fitted pulls (`apply`'s last step)."""
         pull = np.zeros(f.shape, dtype=np.float64)
         if in_scene and self.mean_factors:
             pull += self.toward_mean(f, times) - f
@@ -460,10 +465,9 @@ def linear_candidate(corr: Correction) -> Candidate:
                      corr.recent_window_s if corr.recent_factors else 0.0)
 
 
-def fit_candidate(data: FitData, cand: Candidate, *, lag_s: float, times_s: tuple[float, ...],
-                  scene_mean: np.ndarray | None = None) -> Correction:
-    """The candidate's maps fitted by least squares on `data`: the gain first, then what the gained field misses,
-    then (a `mean` candidate, scene_mean [ny, nx, 2] given) the pull towards the scene's mean of what is left."""
+def fit_linear(data: FitData, cand: Candidate, *, lag_s: float, times_s: tuple[float, ...]) -> Correction:
+    """The candidate's linear maps (its pulls left out) fitted by least squares on `data`: the gain first, then what
+    the gained field misses."""
     k = data.history.shape[1] if cand.design == NEIGHBOURHOOD else 1
     mass_ref, gains = fit_gains(data.velocity, data.mass, data.target, data.observed) if cand.gain else (0.0, ())
     draft = Correction(lag_s=lag_s, times_s=times_s, factors=(), design=cand.design, history=k, mass_ref=mass_ref,
@@ -475,13 +479,25 @@ def fit_candidate(data: FitData, cand: Candidate, *, lag_s: float, times_s: tupl
     else:
         w = fit_regression(data.target - velocity, regressors(r, data.history, design=cand.design), data.observed,
                            ridge=cand.ridge)
-    corr = dataclasses.replace(draft, factors=tuple(float(x) for x in np.ravel(w)), n_starts=len(data.velocity))
+    return dataclasses.replace(draft, factors=tuple(float(x) for x in np.ravel(w)), n_starts=len(data.velocity))
+
+
+def linear_forecast(corr: Correction, data: FitData) -> np.ndarray:
+    """[S, T, ny, nx, 2] corr's linear forecast (no pulls) on the fitting starts, float64."""
+    return corr.apply(data.velocity, data.first, data.history[:, :corr.history], np.asarray(corr.times_s),
+                      mass=data.mass, first_mass=data.first_mass).astype(np.float64)
+
+
+def with_pulls(corr: Correction, data: FitData, cand: Candidate, *, scene_mean: np.ndarray | None = None,
+               linear: np.ndarray | None = None) -> Correction:
+    """corr (the candidate's linear form, fitted on `data`) with the candidate's pulls fitted on what it leaves:
+    towards the scene's mean (scene_mean [ny, nx, 2]) and/or the recent mean. linear: corr's `linear_forecast`
+    on data, where already computed."""
     if not (cand.mean or cand.recent_s):
         return corr
     if cand.mean and scene_mean is None:
         raise ValueError(f"{cand.label()} needs the scene's mean")
-    f = corr.apply(data.velocity, data.first, data.history[:, :corr.history], np.asarray(times_s),
-                   mass=data.mass, first_mass=data.first_mass).astype(np.float64)
+    f = linear_forecast(corr, data) if linear is None else linear
     means = ([scene_mean] if cand.mean else []) + ([data.recent_of(cand.recent_s)[:, None]] if cand.recent_s else [])
     k = pull_factors(data.target - f, [m - f for m in means], data.observed)  # [T, P]
     if cand.mean:
@@ -494,11 +510,22 @@ def fit_candidate(data: FitData, cand: Candidate, *, lag_s: float, times_s: tupl
     return corr
 
 
+def fit_candidate(data: FitData, cand: Candidate, *, lag_s: float, times_s: tuple[float, ...],
+                  scene_mean: np.ndarray | None = None) -> Correction:
+    """The candidate fitted on `data`: its linear maps (`fit_linear`), then its pulls (`with_pulls`)."""
+    return with_pulls(fit_linear(data, cand, lag_s=lag_s, times_s=times_s), data, cand, scene_mean=scene_mean)
+
+
 def forecast_error(corr: Correction, data: FitData, *, cut: int = CUT) -> float:
     """Errvel of the corrected forecast on `data`: squared-component mean over observed lags and interior cells."""
     recent = data.recent_of(corr.recent_window_s) if getattr(corr, "recent_factors", ()) else None  # a Closure: none
     f = corr.apply(data.velocity, data.first, data.history[:, :corr.history], np.asarray(corr.times_s),
                    mass=data.mass, first_mass=data.first_mass, in_scene=True, recent=recent)
+    return errvel_of(f, data, cut=cut)
+
+
+def errvel_of(f: np.ndarray, data: FitData, *, cut: int = CUT) -> float:
+    """Errvel of a forecast f [S, T, ny, nx, 2] of the fitting starts, as `forecast_error`."""
     e = (interior(f, cut, 2) - interior(data.target, cut, 2)) ** 2  # [S, T, ny', nx', 2]
     w = np.asarray(data.observed, dtype=np.float64)
     return float((e.mean(axis=(2, 3, 4)) * w).sum() / max(w.sum(), 1.0) / 2.0)
@@ -531,11 +558,20 @@ def select_and_fit(data: FitData, *, lag_s: float, times_s: tuple[float, ...],
         return fit_candidate(data, candidates[0], lag_s=lag_s, times_s=times_s)
     candidates = pulled_candidates(candidates, scene_mean=scene_mean is not None, recent=data.recent is not None)
     halves = (np.arange(n // 2), np.arange(n // 2, n))
-    scores = []
-    for cand in candidates:
-        err = [forecast_error(fit_candidate(data.subset(a), cand, lag_s=lag_s, times_s=times_s, scene_mean=scene_mean),
-                              data.subset(b)) for a, b in (halves, halves[::-1])]
-        scores.append(float(np.mean(err)))
+    errors = np.zeros((2, len(candidates)))
+    for fold, (a, b) in enumerate((halves, halves[::-1])):
+        fit_on, score_on = data.subset(a), data.subset(b)
+        for base in dict.fromkeys(dataclasses.replace(c, mean=False, recent_s=0.0) for c in candidates):
+            linear = fit_linear(fit_on, base, lag_s=lag_s, times_s=times_s)  # shared by the base's pulled forms
+            on_fit, on_score = linear_forecast(linear, fit_on), linear_forecast(linear, score_on)
+            for i, cand in enumerate(candidates):
+                if dataclasses.replace(cand, mean=False, recent_s=0.0) != base:
+                    continue
+                corr = with_pulls(linear, fit_on, cand, scene_mean=scene_mean, linear=on_fit)
+                recent = score_on.recent_of(corr.recent_window_s) if corr.recent_factors else None
+                errors[fold, i] = errvel_of(corr.pulled(on_score, np.asarray(times_s), in_scene=True, recent=recent),
+                                            score_on)
+    scores = [float(x) for x in errors.mean(axis=0)]
     best = int(np.argmin(scores))
     corr = fit_candidate(data, candidates[best], lag_s=lag_s, times_s=times_s, scene_mean=scene_mean)
     note = "; ".join(f"{c.label()} {s:.4g}" for c, s in zip(candidates, scores))
