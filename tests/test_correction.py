@@ -209,8 +209,8 @@ def _relaxing_data(rng, mean: np.ndarray, pull: tuple[float, ...], s: int = 16) 
     velocity = rng.normal(size=(s, t, 14, 12, 2))
     b = np.asarray(pull)[None, :, None, None, None]
     target = velocity + b * (mean - velocity) + 0.05 * rng.normal(size=velocity.shape)
-    history = np.concatenate([target[:, :1], rng.normal(size=(s, 9, 14, 12, 2))], axis=1)  # r = 0 at the start
-    return FitData(velocity=velocity, mass=np.ones(target.shape[:-1]), first=target[:, 0],
+    history = rng.normal(size=(s, 10, 14, 12, 2))  # a start frame that says nothing of the future
+    return FitData(velocity=velocity, mass=np.ones(target.shape[:-1]), first=history[:, 0],  # r = 0 at the start
                    first_mass=np.ones(target.shape[:-1][:1] + target.shape[2:-1]), target=target,
                    observed=np.ones((s, t), dtype=bool), history=history)
 
@@ -336,3 +336,21 @@ def test_a_recent_pull_applies_alike_in_predict_and_eval(tmp_path, one_torch_thr
     r = recent_mean(ds, starts, 2.0)[:, None]  # [S, 1, ny, nx, 2]
     c = np.array([0.5, 0.75, 1.0])[None, :, None, None, None]
     np.testing.assert_allclose(batched[:, 0], plain[:, 0] + c * (r - plain[:, 0]), atol=1e-4)
+
+
+def test_a_forecast_that_stays_where_the_start_frame_was_is_pulled_there():
+    """The people's early dynamics can add more error than they carry: a start frame the crowd holds to at first
+    (and lets go of later) is a pull of its own, d(tau) towards persistence."""
+    rng = np.random.default_rng(8)
+    velocity = rng.normal(size=(16, 3, 14, 12, 2))
+    history = rng.normal(size=(16, 10, 14, 12, 2))
+    d = np.array([0.9, 0.5, 0.2])[None, :, None, None, None]
+    target = velocity + d * (history[:, :1] - velocity) + 0.05 * rng.normal(size=velocity.shape)
+    data = FitData(velocity=velocity, mass=np.ones(target.shape[:-1]), first=velocity[:, 0],
+                   first_mass=np.ones((16, 14, 12)), target=target, observed=np.ones((16, 3), dtype=bool),
+                   history=history)
+    c = select_and_fit(data, lag_s=0.1, times_s=(0.1, 0.2, 0.3))
+    assert "+ start frame" in c.selection.split(" (")[0] and Correction.from_dict(c.to_dict()) == c
+    f = c.apply(velocity, data.first, history[:, :c.history], np.asarray(c.times_s), mass=data.mass,
+                first_mass=data.first_mass)
+    assert np.abs(f - target).mean() < 0.1

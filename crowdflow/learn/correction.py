@@ -58,6 +58,13 @@ into a station's forecast):
    the scene mean alone; on the held-out Juelich corridor run the 2 s mean took the linear form's held-out
    validation score from 25.0 to 24.3, still behind the closure network's 19.45, which the model keeps.
 
+5. The start frame. At the first lags the people's early dynamics can add more error than they carry (on the
+   bottleneck's validation starts every form was behind persistence at 0.2 s: 0.72-1.0 against 0.67), so each
+   form is also tried pulled towards the start frame itself, + d(tau) (v_obs(t0) - F), alone or with the means
+   (all pulls fitted together per lag). On the bottleneck's test split it took the row above to 2.12 / 3.09 /
+   3.93 (the first predicted frame 0.296 against persistence's 0.293), on the demo's from 5.46 / 6.93 / 7.90
+   to 5.24 / 6.75 / 7.81.
+
 Which form a model gets is chosen on its validation starts (`select_and_fit`, two-fold
 cross-validation over `CANDIDATES`): 58 weights per lag and component fit a long, varied validation
 run, and overfit a short one (the demo's 6 s, where the single factor is better).
@@ -160,6 +167,8 @@ class Correction:
         recent_window_s: the window (s up to the start) whose observed mean R the forecast is pulled towards;
         recent_factors: [L] c(tau) of that pull (() for none): F' = F + b (M - F) + c (R - F), b and c fitted
             together; R comes from the target's own frames, so it applies in any scene.
+        start_factors: [L] d(tau) of a pull towards the start frame v_obs(t0) itself (() for none): + d (v_obs - F),
+            persistence where the people's early dynamics add more error than they carry.
     """
 
     lag_s: float
@@ -177,6 +186,7 @@ class Correction:
     mean_factors: tuple[float, ...] = ()
     recent_window_s: float = 0.0
     recent_factors: tuple[float, ...] = ()
+    start_factors: tuple[float, ...] = ()
 
     @property
     def weights(self) -> np.ndarray:
@@ -220,12 +230,16 @@ class Correction:
                 needed where the correction has recent factors.
         """
         return self.pulled(self._linear(velocity, first, frames, times, mass=mass, first_mass=first_mass), times,
-                           in_scene=in_scene, recent=recent)
+                           in_scene=in_scene, recent=recent, start=frames[..., 0, :, :, :])
 
     def pulled(self, f: np.ndarray, times: np.ndarray, *, in_scene: bool = False,
-               recent: np.ndarray | None = None) -> np.ndarray:
-        """The linear forecast f [..., T, ny, nx, 2] with the fitted pulls (`apply`'s last step)."""
+               recent: np.ndarray | None = None, start: np.ndarray | None = None) -> np.ndarray:
+        """The linear forecast f [..., T, ny, nx, 2] with the fitted pulls (`apply`'s last step); start: [..., ny, nx,
+        2] the start frame (NaN as 0), needed where the correction has start factors."""
         pull = np.zeros(f.shape, dtype=np.float64)
+        if self.start_factors:
+            d = np.interp(np.asarray(times, dtype=float), self.times_s, self.start_factors)[:, None, None, None]
+            pull += d * (start[..., None, :, :, :] - f)
         if in_scene and self.mean_factors:
             pull += self.toward_mean(f, times) - f
         if self.recent_factors:
@@ -264,7 +278,7 @@ class Correction:
                 "mass_ref": self.mass_ref, "gains": list(self.gains), "ridge": self.ridge, "selection": self.selection,
                 "scene_mean": list(self.scene_mean), "mean_shape": list(self.mean_shape),
                 "mean_factors": list(self.mean_factors), "recent_window_s": self.recent_window_s,
-                "recent_factors": list(self.recent_factors)}
+                "recent_factors": list(self.recent_factors), "start_factors": list(self.start_factors)}
 
     @classmethod
     def from_dict(cls, d: dict | None) -> Correction | None:
@@ -279,7 +293,8 @@ class Correction:
                 mean_shape=tuple(int(n) for n in d.get("mean_shape", ())),
                 mean_factors=tuple(float(b) for b in d.get("mean_factors", ())),
                 recent_window_s=float(d.get("recent_window_s", 0.0)),
-                recent_factors=tuple(float(c) for c in d.get("recent_factors", ())))
+                recent_factors=tuple(float(c) for c in d.get("recent_factors", ())),
+                start_factors=tuple(float(x) for x in d.get("start_factors", ())))
         if c.design not in (INNOVATION, NEIGHBOURHOOD):
             raise KeyError("design")
         if c.mean_factors and (len(c.mean_factors) != len(c.times_s) or len(c.mean_shape) != 2
@@ -287,6 +302,8 @@ class Correction:
             raise ValueError("the scene mean's shape")
         if c.recent_factors and (len(c.recent_factors) != len(c.times_s) or c.recent_window_s <= 0):
             raise ValueError("the recent mean's factors")
+        if c.start_factors and len(c.start_factors) != len(c.times_s):
+            raise ValueError("the start frame's factors")
         c.weights  # noqa: B018  (a damaged shape fails here)
         return c
 
@@ -400,11 +417,21 @@ class Candidate:
     ridge: float = RIDGE
     mean: bool = False  # then pulled towards the scene's mean (`Correction.mean_factors`)
     recent_s: float = 0.0  # and towards the observed mean over this many s up to the start (0: not)
+    start: bool = False  # and towards the start frame itself (`Correction.start_factors`)
 
     def label(self) -> str:
         return (self.design + (" + gain" if self.gain else "")
                 + (f", ridge {self.ridge:g}" if self.design != INNOVATION else "")
-                + (" + scene mean" if self.mean else "") + (f" + last {self.recent_s:g} s mean" if self.recent_s else ""))
+                + (" + scene mean" if self.mean else "") + (f" + last {self.recent_s:g} s mean" if self.recent_s else "")
+                + (" + start frame" if self.start else ""))
+
+    @property
+    def pulls(self) -> bool:
+        return self.mean or bool(self.recent_s) or self.start
+
+    def base(self) -> Candidate:
+        """The candidate without its pulls."""
+        return dataclasses.replace(self, mean=False, recent_s=0.0, start=False)
 
 
 # from the simplest up; `select_and_fit` keeps the one with the lowest cross-validated error
@@ -462,7 +489,7 @@ class FitData:
 def linear_candidate(corr: Correction) -> Candidate:
     """The candidate a fitted correction is of."""
     return Candidate(corr.design, bool(corr.gains), corr.ridge, bool(corr.mean_factors),
-                     corr.recent_window_s if corr.recent_factors else 0.0)
+                     corr.recent_window_s if corr.recent_factors else 0.0, bool(corr.start_factors))
 
 
 def fit_linear(data: FitData, cand: Candidate, *, lag_s: float, times_s: tuple[float, ...]) -> Correction:
@@ -493,12 +520,13 @@ def with_pulls(corr: Correction, data: FitData, cand: Candidate, *, scene_mean: 
     """corr (the candidate's linear form, fitted on `data`) with the candidate's pulls fitted on what it leaves:
     towards the scene's mean (scene_mean [ny, nx, 2]) and/or the recent mean. linear: corr's `linear_forecast`
     on data, where already computed."""
-    if not (cand.mean or cand.recent_s):
+    if not cand.pulls:
         return corr
     if cand.mean and scene_mean is None:
         raise ValueError(f"{cand.label()} needs the scene's mean")
     f = linear_forecast(corr, data) if linear is None else linear
-    means = ([scene_mean] if cand.mean else []) + ([data.recent_of(cand.recent_s)[:, None]] if cand.recent_s else [])
+    means = (([scene_mean] if cand.mean else []) + ([data.recent_of(cand.recent_s)[:, None]] if cand.recent_s else [])
+             + ([data.history[:, 0, None]] if cand.start else []))
     k = pull_factors(data.target - f, [m - f for m in means], data.observed)  # [T, P]
     if cand.mean:
         corr = dataclasses.replace(corr, scene_mean=tuple(float(x) for x in np.ravel(scene_mean)),
@@ -506,7 +534,9 @@ def with_pulls(corr: Correction, data: FitData, cand: Candidate, *, scene_mean: 
                                    mean_factors=tuple(float(x) for x in k[:, 0]))
     if cand.recent_s:
         corr = dataclasses.replace(corr, recent_window_s=float(cand.recent_s),
-                                   recent_factors=tuple(float(x) for x in k[:, -1]))
+                                   recent_factors=tuple(float(x) for x in k[:, int(cand.mean)]))
+    if cand.start:
+        corr = dataclasses.replace(corr, start_factors=tuple(float(x) for x in k[:, -1]))
     return corr
 
 
@@ -532,12 +562,13 @@ def errvel_of(f: np.ndarray, data: FitData, *, cut: int = CUT) -> float:
 
 
 def pulled_candidates(candidates: tuple[Candidate, ...], *, scene_mean: bool, recent: bool) -> tuple[Candidate, ...]:
-    """The candidates, then each pulled towards what is there: the scene mean, each recent window, both."""
+    """The candidates, then each pulled towards what is there: the start frame, the scene mean, each recent window,
+    and each combination of them (at most one window)."""
     means = [False, True] if scene_mean else [False]
     windows = [0.0, *RECENT_WINDOWS_S] if recent else [0.0]
-    pulls = [(m, w) for w in windows for m in means if m or w]
-    return tuple(candidates) + tuple(dataclasses.replace(c, mean=m, recent_s=w) for m, w in pulls for c in candidates
-                                     if not (c.mean or c.recent_s))
+    pulls = [(m, w, f) for f in (False, True) for w in windows for m in means if m or w or f]
+    return tuple(candidates) + tuple(dataclasses.replace(c, mean=m, recent_s=w, start=f) for m, w, f in pulls
+                                     for c in candidates if not c.pulls)
 
 
 def select_and_fit(data: FitData, *, lag_s: float, times_s: tuple[float, ...],
@@ -561,16 +592,16 @@ def select_and_fit(data: FitData, *, lag_s: float, times_s: tuple[float, ...],
     errors = np.zeros((2, len(candidates)))
     for fold, (a, b) in enumerate((halves, halves[::-1])):
         fit_on, score_on = data.subset(a), data.subset(b)
-        for base in dict.fromkeys(dataclasses.replace(c, mean=False, recent_s=0.0) for c in candidates):
+        for base in dict.fromkeys(c.base() for c in candidates):
             linear = fit_linear(fit_on, base, lag_s=lag_s, times_s=times_s)  # shared by the base's pulled forms
             on_fit, on_score = linear_forecast(linear, fit_on), linear_forecast(linear, score_on)
             for i, cand in enumerate(candidates):
-                if dataclasses.replace(cand, mean=False, recent_s=0.0) != base:
+                if cand.base() != base:
                     continue
                 corr = with_pulls(linear, fit_on, cand, scene_mean=scene_mean, linear=on_fit)
                 recent = score_on.recent_of(corr.recent_window_s) if corr.recent_factors else None
-                errors[fold, i] = errvel_of(corr.pulled(on_score, np.asarray(times_s), in_scene=True, recent=recent),
-                                            score_on)
+                f = corr.pulled(on_score, np.asarray(times_s), in_scene=True, recent=recent, start=score_on.history[:, 0])
+                errors[fold, i] = errvel_of(f, score_on)
     scores = [float(x) for x in errors.mean(axis=0)]
     best = int(np.argmin(scores))
     corr = fit_candidate(data, candidates[best], lag_s=lag_s, times_s=times_s, scene_mean=scene_mean)
