@@ -229,7 +229,7 @@ def test_the_scene_mean_is_kept_where_the_crowd_falls_back_into_it_and_only_appl
     assert np.abs(inside - data.target).mean() < 0.5 * np.abs(outside - data.target).mean()
     np.testing.assert_allclose(outside, dataclasses.replace(c, mean_factors=()).apply(*args, **kw, in_scene=True))
     with pytest.raises(ValueError, match="scene mean"):  # another grid's forecast
-        c.toward_mean(np.zeros((1, 3, 10, 12, 2)), np.asarray(c.times_s))
+        c.mean_on((10, 12))
     with pytest.raises(ValueError, match="scene mean"):
         Correction.from_dict({**c.to_dict(), "mean_shape": [14, 11]})
     # a crowd that does not fall back into the mean gets no pull towards it, whichever form the folds keep

@@ -45,7 +45,8 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: P
         from crowdflow.datasets import require_dataset
         from crowdflow.stages.chain import dataset_grids
         ds = require_dataset(dataset)
-        inputs = distinct_fields(dataset_grids(ds, store=store, report=say) + inputs)
+        grids = dataset_grids(ds, store=store, report=say)
+        inputs = distinct_fields(grids + inputs) if inputs else grids  # hashed only where --fields could repeat one
         if params.radius is None and ds.particle_radius:
             params = replace(params, radius=ds.particle_radius)
     variant = load_variant(params.model)

@@ -39,7 +39,7 @@ into a station's forecast):
    bottleneck it beats every other predictor at 2 s, and neither the people's field nor the start's
    innovation carries it. Each form is then also tried pulled towards it,
 
-       F'(tau) = F(tau) + b(tau) (M - F(tau)),        b in `MEAN_RANGE`, least squares per fitted lag,
+       F'(tau) = F(tau) + b(tau) (M - F(tau)),        b in `PULL_RANGE`, least squares per fitted lag,
 
    as model output statistics use a station's climatology, and the folds decide. The pull applies only on
    the training grid (`apply(in_scene=)`, `crowdflow.learn.predict.in_scene`); a model trained on several
@@ -95,7 +95,7 @@ GAIN_KNOTS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.5)  # x m_ref; 
 GAIN_RIDGE = 1e-2  # ridge of the gain towards 1, a share of the Gram matrix's mean diagonal
 GAIN_RANGE = (0.0, 1.5)
 RIDGE = 1e-3  # ridge of the regression, a share of the Gram matrix's mean diagonal
-MEAN_RANGE = (0.0, 1.0)  # b(tau), c(tau) of the pulls: a forecast between the map's and the mean it is pulled to
+PULL_RANGE = (0.0, 1.0)  # b, c, d(tau) of the pulls: a forecast between the map's and what it is pulled to
 RECENT_WINDOWS_S = (2.0, 6.0)  # the windows (s up to the start) whose observed mean a form may be pulled towards
 INNOVATION, NEIGHBOURHOOD = "innovation", "neighbourhood"
 HISTORY_NEIGHBOURS = (1, 2, 4)  # history lags whose 3 x 3 neighbourhood is a regressor
@@ -216,8 +216,8 @@ class Correction:
     def apply(self, velocity: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
               mass: np.ndarray | None = None, first_mass: np.ndarray | None = None,
               in_scene: bool = False, recent: np.ndarray | None = None) -> np.ndarray:
-        """F = g(m) P + W(tau) X, then the pulls: + b(tau) (M - F) with `in_scene` and a fitted scene mean,
-        + c(tau) (R - F) with a fitted recent mean.
+        """F = g(m) P + W(tau) X, then the fitted pulls: + b(tau) (M - F) with `in_scene`, + c(tau) (R - F),
+        + d(tau) (v_obs(t0) - F).
 
         Args:
             velocity: [..., T, ny, nx, 2] the model's forecast P at `times`; mass: [..., T, ny, nx] its mass.
@@ -234,32 +234,33 @@ class Correction:
 
     def pulled(self, f: np.ndarray, times: np.ndarray, *, in_scene: bool = False,
                recent: np.ndarray | None = None, start: np.ndarray | None = None) -> np.ndarray:
-        """The linear forecast f [..., T, ny, nx, 2] with the fitted pulls (`apply`'s last step); start: [..., ny, nx,
-        2] the start frame (NaN as 0), needed where the correction has start factors."""
-        pull = np.zeros(f.shape, dtype=np.float64)
-        if self.start_factors:
-            d = np.interp(np.asarray(times, dtype=float), self.times_s, self.start_factors)[:, None, None, None]
-            pull += d * (start[..., None, :, :, :] - f)
+        """The linear forecast f [..., T, ny, nx, 2] with the fitted pulls (`apply`'s last step), each k(tau) (target
+        - f) for target [..., ny, nx, 2]: the scene mean (with in_scene), recent, start (the start frame, NaN as 0);
+        recent and start are needed where the correction has their factors."""
+        pulls = [(self.start_factors, start, "the start frame: pass start="),
+                 (self.recent_factors, recent, f"the last {self.recent_window_s:g} s: pass recent=")]
         if in_scene and self.mean_factors:
-            pull += self.toward_mean(f, times) - f
-        if self.recent_factors:
-            if recent is None:
-                raise ValueError(f"this output map is pulled towards the last {self.recent_window_s:g} s: pass recent=")
-            c = np.interp(np.asarray(times, dtype=float), self.times_s, self.recent_factors)[:, None, None, None]
-            pull += c * (recent[..., None, :, :, :] - f)
-        return (f + pull).astype(f.dtype)
+            pulls.append((self.mean_factors, self.mean_on(f.shape[-3:-1]), ""))
+        t = np.asarray(times, dtype=float)
+        out = f.astype(np.float64)
+        for factors, target, missing in pulls:
+            if not factors:
+                continue
+            if target is None:
+                raise ValueError(f"this output map is pulled towards {missing}")
+            k = np.interp(t, self.times_s, factors)[:, None, None, None]
+            out += k * (target[..., None, :, :, :] - f)
+        return out.astype(f.dtype)
 
-    def toward_mean(self, forecast: np.ndarray, times: np.ndarray) -> np.ndarray:
-        """forecast + b(tau) (M - forecast): forecast [..., T, ny, nx, 2] at `times` (s), on M's grid."""
-        if tuple(forecast.shape[-3:-1]) != tuple(self.mean_shape):
-            raise ValueError(f"a forecast on {forecast.shape[-3:-1]} cells, the scene mean on {self.mean_shape}")
-        m = np.asarray(self.scene_mean, dtype=np.float64).reshape(*self.mean_shape, 2)
-        b = np.interp(np.asarray(times, dtype=float), self.times_s, self.mean_factors)[:, None, None, None]
-        return (forecast + b * (m - forecast)).astype(forecast.dtype)
+    def mean_on(self, cells: tuple[int, ...]) -> np.ndarray:
+        """[ny, nx, 2] the scene mean M for a forecast on `cells` = (ny, nx), which must be M's grid."""
+        if tuple(cells) != tuple(self.mean_shape):
+            raise ValueError(f"a forecast on {tuple(cells)} cells, the scene mean on {self.mean_shape}")
+        return np.asarray(self.scene_mean, dtype=np.float64).reshape(*self.mean_shape, 2)
 
     def _linear(self, velocity: np.ndarray, first: np.ndarray, frames: np.ndarray, times: np.ndarray, *,
                 mass: np.ndarray | None, first_mass: np.ndarray | None) -> np.ndarray:
-        """F = g(m) P + W(tau) X (`apply` without the scene mean)."""
+        """F = g(m) P + W(tau) X (`apply` without the pulls)."""
         dtype = velocity.dtype
         if self.gains:
             velocity = velocity * self.gain(mass)[..., None]
@@ -328,7 +329,7 @@ def least_squares_factors(error: np.ndarray, innovation: np.ndarray, observed: n
 
 def pull_factors(error: np.ndarray, pulls: list[np.ndarray], observed: np.ndarray, *, cut: int = CUT) -> np.ndarray:
     """[T, P] the factors k_j(tau) minimising sum |error - sum_j k_j d_j|^2 per lag over starts, interior cells
-    and components (a P x P solve per lag, a tiny ridge), clipped to `MEAN_RANGE`.
+    and components (a P x P solve per lag, a tiny ridge), clipped to `PULL_RANGE`.
 
     Args:
         error: [S, T, ny, nx, 2] v_obs(t0 + tau_k) - F(t0 + tau_k); pulls: P arrays [S, T, ny, nx, 2], d_j = M_j - F
@@ -340,7 +341,7 @@ def pull_factors(error: np.ndarray, pulls: list[np.ndarray], observed: np.ndarra
     gram = np.einsum("st,styxci,styxcj->tij", w, d, d)
     rhs = np.einsum("st,styxc,styxci->ti", w, e, d)
     lam = 1e-9 * np.maximum(np.trace(gram, axis1=1, axis2=2), 1e-12)[:, None, None] * np.eye(len(pulls))
-    return np.clip(np.linalg.solve(gram + lam, rhs[..., None])[..., 0], *MEAN_RANGE)
+    return np.clip(np.linalg.solve(gram + lam, rhs[..., None])[..., 0], *PULL_RANGE)
 
 
 def interior_slices(ny: int, nx: int, cut: int = CUT) -> tuple[slice, slice]:
@@ -576,8 +577,8 @@ def select_and_fit(data: FitData, *, lag_s: float, times_s: tuple[float, ...],
     """The candidate with the lowest two-fold cross-validated error, refitted on all starts.
 
     With scene_mean ([ny, nx, 2], the training frames' mean velocity of the one video the fitting starts
-    are from), each candidate is also tried pulled towards it; where the data have recent means, pulled
-    towards each window's too (and towards both).
+    are from), each candidate is also tried pulled towards it; where the data have recent means, towards each
+    window's too; and towards the start frame; and towards each combination (`pulled_candidates`).
 
     The folds are the first and the second half of the starts (in time order within each file, files
     in order): each half is scored with the maps fitted on the other. On the demo's validation frames

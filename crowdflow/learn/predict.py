@@ -330,13 +330,15 @@ def recent_mean(fields: xr.Dataset, starts, window_s: float) -> np.ndarray:
     may pull its forecast towards (`crowdflow.learn.correction`)."""
     starts = np.atleast_1d(np.asarray(starts, dtype=int))
     n = max(1, int(round(window_s / frame_interval(fields))))
-    v = np.stack((fields[N.VAR_U].values, fields[N.VAR_V].values), axis=-1).astype(np.float64)  # [T, ny, nx, 2]
-    seen = np.isfinite(v)
+    lo = np.clip(starts - n + 1, 0, None)
+    span = slice(int(lo.min()), int(starts.max()) + 1)  # only the frames the windows cover (hours of video: not all)
+    v = np.stack((fields[N.VAR_U][span].values, fields[N.VAR_V][span].values), axis=-1).astype(np.float64)
+    seen = np.isfinite(v)  # [t, ny, nx, 2]
     zero = np.zeros((1, *v.shape[1:]))
     total = np.concatenate([zero, np.cumsum(np.where(seen, v, 0.0), axis=0)])
     count = np.concatenate([zero, np.cumsum(seen, axis=0)])
-    lo = np.clip(starts - n + 1, 0, None)
-    s, c = total[starts + 1] - total[lo], count[starts + 1] - count[lo]
+    hi, lo = starts + 1 - span.start, lo - span.start
+    s, c = total[hi] - total[lo], count[hi] - count[lo]
     return np.where(c > 0, s / np.maximum(c, 1), 0.0)
 
 
