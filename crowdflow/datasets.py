@@ -316,6 +316,9 @@ def list_datasets() -> list[DatasetStatus]:
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 DEFAULT_RADIUS_M = 0.2  # a body's radius (m)
+# m^2: the plan area of an adult's body seen from above, an ellipse over shoulder breadth (0.44 m) and chest depth
+# (0.26 m), the rendered bodies' mean (crowdflow.synth.render.Body): persons = the bodies' area / this
+BODY_AREA_M2 = 0.09
 DEFAULT_RADIUS_PX = 10.0  # where the scale is unknown (as `train` without one)
 
 

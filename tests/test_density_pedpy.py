@@ -6,17 +6,25 @@ Whole run (66 s), Farneback stride 2, `--mask auto`, 0.4 m cells over the whole 
 frame, over the run and in its phases (filling: until PedPy's density first reaches 5 m-2; dense:
 until it last does; emptying: after). Mean absolute difference (persons m-2), measured:
 
-    camera  density        whole  filling  dense  emptying
-    clean   Voronoi        0.38   0.41     0.37   0.40
-    clean   count per cell 0.49   0.50     0.34   0.78
-    cctv    Voronoi        0.51   0.81     0.40   0.69
-    cctv    count per cell 0.65   0.91     0.38   1.15
+    camera  density                   whole  filling  dense  emptying  highest cell
+    clean   bodies, Voronoi           0.49   0.08     0.65   0.23      9.36
+    clean   bodies, count per cell    0.54   0.09     0.54   0.60
+    cctv    bodies, Voronoi           0.45   0.23     0.54   0.31      10.02
+    cctv    bodies, count per cell    0.54   0.33     0.45   0.73
+    clean   crowd occupancy, Voronoi  0.38   0.41     0.37   0.40      7.96
+    cctv    crowd occupancy, Voronoi  0.51   0.81     0.40   0.69      7.96
 
-(Before the Voronoi density and the noise-adaptive mode background of `crowdflow.flow.mask`: clean
-0.49 / 0.50 / 0.34 / 0.78, cctv 0.94 / 1.42 / 0.44 / 1.87; on a grid of the area alone, as this test
-ran then, clean 0.56 and cctv 1.06.) The counts overestimate the emptying: the last people's bodies
-fill the area while their Voronoi cells reach far into the emptied room. The test asserts the clean
-camera within 0.5 everywhere, the CCTV camera within 0.6 over the run, and Voronoi below the counts.
+The density is the share of each cell the bodies' silhouettes cover over a body's area (0.09 m^2,
+`crowdflow.flow.mask.body_silhouette`); before it, the crowd mask's occupancy over a 0.2 m disc, which
+cannot exceed 1 / (pi r^2) = 7.96 (the last two rows). The truth's own per-cell density (truth.nc, the
+trajectories on 0.4 m cells of the whole frame) peaks at 11.2, with a cell above 8 in 57 % of the frames; the bodies put
+one above 8 in 30 % (clean) and 52 % (CCTV) of them. The dense phase reads low: in front of the entrance
+the floor shows in under a fifth of the sampled frames on about a tenth of the area, and the background
+estimate there is then a person's look, so bodies like it are missed (the crowd mask, closed over a body's
+size, does not miss them). The counts overestimate the emptying: the last people's bodies fill the area
+while their Voronoi cells reach far into the emptied room. The test asserts both cameras within 0.55 over
+the run and 0.4 while the area fills and empties, within 0.75 in the dense phase, a cell above 8, and
+Voronoi below the counts.
 """
 
 from __future__ import annotations
@@ -79,13 +87,14 @@ def test_video_density_follows_pedpy_voronoi_density(tmp_path, monkeypatch):
     from crowdflow.flow.extract import ExtractParams, compute_flow
     from crowdflow.flow.gridding import GridParams, grid_flow
     from crowdflow.flow.video import probe
+    from crowdflow.io import names as N
     from crowdflow.io.fields import open_fields
     from crowdflow.io.geometry import parse_lines, read_transform
     from crowdflow.synth.accuracy import render_scene
 
     ds = require_dataset("bottleneck")
     ref = _pedpy_density(ds.file_path(ds.trajectories), parse_lines(ds.geometry_text()).walkable)
-    mae = {}
+    mae, peak = {}, {}
     for camera in ("clean", "cctv"):
         scene = render_scene("bottleneck", camera=camera, folder=tmp_path / camera, dxs_m=(0.4,), duration=None)
         video = scene.folder / "video.mp4"
@@ -97,9 +106,13 @@ def test_video_density_follows_pedpy_voronoi_density(tmp_path, monkeypatch):
                   show_progress=False)
         fields = open_fields(tmp_path / f"{camera}.nc")
         truth = np.array([ref.get(int(f), np.nan) for f in fields["frame"].values])
+        assert N.VAR_BODY in fields
         for voronoi in (True, False):
             rho = compute_density(fields, AnalysisOptions(radius=8.0, px_per_m=40.0, voronoi=voronoi))
             mae[camera, voronoi] = phase_errors(rho[:, ys, xs].mean(axis=(1, 2)), truth)
-    assert max(mae["clean", True].values()) <= 0.5, mae
-    assert mae["cctv", True]["whole"] <= 0.6, mae
-    assert all(mae[c, True]["whole"] < mae[c, False]["whole"] for c in ("clean", "cctv")), mae
+            peak[camera] = max(peak.get(camera, 0.0), float(rho.max()))
+    for c in ("clean", "cctv"):
+        e = mae[c, True]
+        assert e["whole"] <= 0.55 and e["filling"] <= 0.4 and e["emptying"] <= 0.4 and e["dense"] <= 0.75, mae
+        assert e["whole"] < mae[c, False]["whole"], mae
+        assert peak[c] > 8.0, peak

@@ -34,7 +34,8 @@ def _flow(tmp_path, n=40):
 
 
 def test_fields_estimate_is_the_float32_variables():
-    assert fields_bytes(100, 50, mask="background") == 100 * (4 * 4 * 50 + 16)
+    assert fields_bytes(100, 50, mask="background") == 100 * (5 * 4 * 50 + 16)  # u, v, mass, occupancy, body
+    assert fields_bytes(100, 50, mask="png") == 100 * (4 * 4 * 50 + 16)
     assert fields_bytes(100, 50, mask="none") == 100 * (3 * 4 * 50 + 16)
 
 

@@ -113,14 +113,10 @@ def density_scale(fields: xr.Dataset, *, px_per_m: float | None = None,
         r = radius_px / px_per_m if radius_px and px_per_m else PERSON_RADIUS_M
         return DensityScale(1.0, r, None, "fields in metres"), ""
     ppm, source = px_per_m, "the dataset"
-    if not ppm and fields.attrs.get(N.ATTR_PX_PER_M):
-        ppm, source = float(fields.attrs[N.ATTR_PX_PER_M]), f"the fields' {N.ATTR_PX_PER_M}"
-    if not ppm and N.ATTR_WORLD_TO_PX in fields.attrs:
-        from crowdflow.io.geometry import WorldToPixel
+    if not ppm:
+        from crowdflow.io.geometry import own_px_per_m
 
-        m = np.asarray(fields.attrs[N.ATTR_WORLD_TO_PX], dtype=float).ravel()
-        if m.size == 6:
-            ppm, source = WorldToPixel(tuple(m)).px_per_m, f"the fields' {N.ATTR_WORLD_TO_PX}"
+        ppm, source = own_px_per_m(fields.attrs)
     if not ppm or not math.isfinite(float(ppm)) or float(ppm) <= 0:
         return None, (f"the fields are in {units} with no pixel scale ({N.ATTR_PX_PER_M} or {N.ATTR_WORLD_TO_PX}), "
                       "so their density in persons per m^2 is unknown")

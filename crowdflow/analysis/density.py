@@ -11,6 +11,12 @@ videos, 5 px for Hajj), so persons per cell = mass / (pi r^2). Where the fields 
 `occupancy` (fraction of crowd pixels per cell) the density is occupancy / (pi r^2) with r in
 metres, which needs no pixel scale of the cell itself.
 
+Where they carry `body` (the share of the cell the persons' bodies cover, from extract's body
+silhouettes) the density is body / a, a = BODY_AREA_M2 the plan area of one body: a dense crowd reads
+up to 1 / a, about 11 persons m-2, where the disc's occupancy stopped at 1 / (pi r^2) = 7.96. The
+crowd mask is closed over a body's size, so its occupancy holds the floor between people too, and
+the disc larger than a body made up for it where the crowd was dense, not where it thinned.
+
 Those are counts per cell: a person's body lands in the cells it covers. PedPy's Voronoi density
 (what crowd studies report) gives each person the whole of its Voronoi cell instead, so a few
 people at the edge of an emptying crowd, whose cells reach far into the empty floor, make a low
@@ -27,6 +33,7 @@ import math
 import numpy as np
 import torch
 
+from crowdflow.datasets import BODY_AREA_M2
 from crowdflow.errors import BadInput
 from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import p2g, stencil
@@ -82,6 +89,22 @@ def compute_density_from_occupancy(*, occupancy: np.ndarray, radius_m: float) ->
     """
     _check_radius(radius_m)
     return np.asarray(occupancy, dtype=np.float64) / (math.pi * radius_m**2)
+
+
+def compute_density_from_bodies(*, body: np.ndarray, body_area_m2: float = BODY_AREA_M2) -> np.ndarray:
+    """Persons per m^2 from the share of each cell the bodies cover: body / a.
+
+    Args:
+        body: [..., ny, nx] fraction of each cell covered by persons' bodies (0-1).
+        body_area_m2: a, the plan area of one body (m^2).
+    """
+    return np.asarray(body, dtype=np.float64) / check_body_area(body_area_m2)
+
+
+def check_body_area(area_m2: float) -> float:
+    if not (area_m2 > 0 and math.isfinite(area_m2)):
+        raise BadInput(f"body area {area_m2} m^2 must be a positive number", f"pass --body-area, e.g. {BODY_AREA_M2:g}")
+    return area_m2
 
 
 def _check_radius(radius: float) -> None:

@@ -14,10 +14,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 import xarray as xr
 
-from crowdflow.analysis.density import (DANGER_DENSITY, compute_density_from_mass,
-                                        compute_density_from_occupancy, voronoi_density)
+from crowdflow.analysis.density import (DANGER_DENSITY, compute_density_from_bodies,
+                                        compute_density_from_mass, compute_density_from_occupancy, voronoi_density)
 from crowdflow.analysis.differential import compute_curl, compute_divergence, compute_speed
 from crowdflow.analysis.pressure import DANGER_PRESSURE, DEFAULT_RADIUS_M, compute_crowd_pressure
+from crowdflow.datasets import BODY_AREA_M2
 from crowdflow.errors import BadInput
 from crowdflow.io import cf
 from crowdflow.io import names as N
@@ -41,6 +42,7 @@ class AnalysisOptions:
         pressure_radius_m: R of the Gaussian neighbourhood of the velocity variance (m).
         voronoi: density from a crowd mask as PedPy's Voronoi density (`density.voronoi_density`),
             else the count per cell.
+        body_area: the plan area of one body (m^2), for density from the bodies' share of each cell.
     """
 
     radius: float | None = None
@@ -49,11 +51,12 @@ class AnalysisOptions:
     pressure_threshold: float = DANGER_PRESSURE
     pressure_radius_m: float = DEFAULT_RADIUS_M
     voronoi: bool = True
+    body_area: float = BODY_AREA_M2
 
     def to_params(self) -> dict:
         return {"radius": self.radius, "px_per_m": self.px_per_m, "density_threshold": self.density_threshold,
                 "pressure_threshold": self.pressure_threshold, "pressure_radius_m": self.pressure_radius_m,
-                "voronoi": self.voronoi}
+                "voronoi": self.voronoi, "body_area": self.body_area}
 
 
 def check_quantity(name: str) -> str:
@@ -102,11 +105,14 @@ def crowd_cells(ds: xr.Dataset) -> np.ndarray | None:
 
 
 def compute_density(ds: xr.Dataset, opts: AnalysisOptions) -> np.ndarray:
-    """Persons m-2 on (time, y, x): the fields' own density, else calibrated occupancy or masked mass
-    (as Voronoi density where `opts.voronoi`: the grid should then cover the floor around the area
-    of interest, into which the cells of the people at a crowd's edge reach)."""
+    """Persons m-2 on (time, y, x): the fields' own density, else the bodies' share of each cell over a body's
+    area, else calibrated occupancy or masked mass (as Voronoi density where `opts.voronoi`: the grid should then
+    cover the floor around the area of interest, into which the cells of the people at a crowd's edge reach)."""
     if N.VAR_DENSITY in ds:
         return ds[N.VAR_DENSITY].values.astype(np.float64)
+    if N.VAR_BODY in ds:
+        rho = compute_density_from_bodies(body=np.nan_to_num(ds[N.VAR_BODY].values), body_area_m2=opts.body_area)
+        return voronoi_density(rho) if opts.voronoi else rho
     hint = ("pass --radius (the person radius in the fields' units, e.g. 20 for 20 px) and a pixel scale, "
             "on fields gridded with a crowd mask (`crowdflow grid --mask ...`)")
     if opts.radius is None and space_units(ds) == "m":

@@ -47,6 +47,8 @@ def analyze_command(
                                           "Voronoi density (each person's share reaches into the empty floor "
                                           "around it; grid the floor around the area), or the count per cell.")
                        ] = True,
+    body_area: Annotated[float, typer.Option("--body-area", help="The plan area of one person's body (m^2), "
+                                             "for density from the bodies extract marked.")] = 0.09,
     cache_dir: CacheDir = None,
     force: Force = False,
 ) -> None:
@@ -57,7 +59,8 @@ def analyze_command(
 
     params = stage.Params(quantity=quantity, png=png, video=video, every=every, prediction=prediction, radius=radius,
                           px_per_m=px_per_m, density_threshold=density_threshold,
-                          pressure_threshold=pressure_threshold, pressure_radius_m=pressure_radius, voronoi=voronoi)
+                          pressure_threshold=pressure_threshold, pressure_radius_m=pressure_radius, voronoi=voronoi,
+                          body_area=body_area)
     result = run(stage.SPEC, {"fields": fields, "over": over, "model": model}, params,
                  store=default_store(cache_dir), force=force, out=output, report=say)
     stage.SPEC.show(result)

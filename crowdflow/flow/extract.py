@@ -32,7 +32,7 @@ import numpy as np
 
 from crowdflow.durations import optional_duration, parse_duration
 from crowdflow.errors import BadInput
-from crowdflow.flow.mask import MASK_METHODS, SAMPLED_MASKS, choose_mask
+from crowdflow.flow.mask import MASK_METHODS, SAMPLED_MASKS, choose_mask, coded_mask, codes_bodies
 from crowdflow.flow.methods import FlowMethod
 from crowdflow.flow.segments import (ATTR_SEGMENT, ATTR_SEGMENT_PAIRS, SEGMENT_PREFIX, SegmentPlan, check_space,
                                      expected_bytes, load_mask, open_work, save_mask, segment_ok, segment_path,
@@ -201,7 +201,8 @@ def _setup(video: Path, p: ExtractParams, *, source_sha: str, world_to_px: World
             save_mask(work, mask_fn, mask_used)
     params = {k: v for k, v in asdict(p).items() if k != "segment"}
     params = {**params, "flow": p.flow_method().params(), "pixel_size": 1.0 / p.scale}
-    extra = {"pixel_size": 1.0 / p.scale, "stride": p.stride, N.H5_ATTR_MASK_METHOD: mask_used}
+    extra = {"pixel_size": 1.0 / p.scale, "stride": p.stride, N.H5_ATTR_MASK_METHOD: mask_used,
+             N.H5_ATTR_MASK_BODY: int(codes_bodies(mask_fn))}
     if world_to_px is not None:
         extra[N.H5_ATTR_WORLD_TO_PX] = world_to_px.to_attr()
     return _Setup(info=info, flow_fn=p.flow_method().build(), mask_fn=mask_fn, mask_used=mask_used,
@@ -224,8 +225,8 @@ class _SegmentWriter:
         dt = (last.time - first.time) / p.stride
         if not dt > 0:
             dt = 1.0 / s.info.fps if s.info.fps > 0 else 1.0
-        self.writer.append(flow, time=first.time, frame=first.index, dt=dt,
-                           mask=None if s.mask_fn is None else functools.partial(s.mask_fn, first.gray, last.gray, flow))
+        mask = None if s.mask_fn is None else functools.partial(coded_mask(s.mask_fn), first.gray, last.gray, flow)
+        self.writer.append(flow, time=first.time, frame=first.index, dt=dt, mask=mask)
         self.n += 1
 
     def finish(self) -> Path:

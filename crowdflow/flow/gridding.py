@@ -24,6 +24,7 @@ import numpy as np
 
 from crowdflow.errors import BadInput
 from crowdflow.flow.calibration import GroundTransfer, ground_grid, pixel_centres
+from crowdflow.flow.mask import body_of, crowd_of
 from crowdflow.io import names as N
 from crowdflow.io.calibration import Calibration
 from crowdflow.io.fields import grid_of, make_fields, write_fields
@@ -97,9 +98,9 @@ FIELDS_RATIO = 1.0  # zlib level 1 on float32 fields: assumed to save nothing (a
 
 
 def fields_bytes(frames: int, cells: int, *, mask: str) -> float:
-    """Bytes on disk of a fields.nc: u, v, mass (and occupancy where a mask is used) float32 per
-    cell and frame, and its time and frame coordinates (8 bytes each per frame)."""
-    variables = 3 + (mask != "none")
+    """Bytes on disk of a fields.nc: u, v, mass (and occupancy where a mask is used, the bodies' share where it
+    is extract's) float32 per cell and frame, and its time and frame coordinates (8 bytes each per frame)."""
+    variables = 3 + (mask != "none") + (mask == "background")
     return frames * (variables * 4.0 * cells / FIELDS_RATIO + 16.0)
 
 
@@ -157,6 +158,11 @@ def read_png_mask(path: Path, height: int, width: int) -> np.ndarray:
     return (img > 127).astype(np.float32)
 
 
+def _share(area: np.ndarray, full: np.ndarray) -> np.ndarray:
+    """[..., ny, nx] the share of each cell's seen area (`full`) that `area` covers (0 where nothing is seen)."""
+    return np.where(full > 0, area / np.where(full > 0, full, 1.0), 0.0)
+
+
 def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | None = None,
               show_progress: bool = True, calibration: Calibration | None = None,
               scene_wkt: str | None = None, frames: range | None = None) -> dict:
@@ -195,6 +201,7 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
         v = np.zeros_like(u)
         mass = np.zeros_like(u)
         occ = np.zeros_like(u) if p.mask != "none" else None
+        body = np.zeros_like(u) if p.mask == "background" and flow.has_body else None
         if ground is not None:
             full = ground.full()  # [ny, nx] m^2 of ground seen
             min_mass = MIN_MASS_FRACTION * grid.dx**2
@@ -210,7 +217,11 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                 e = min(nt, s + BATCH)
                 f = ds_flow[f0 + s:f0 + e, lat.r0:lat.r1, lat.c0:lat.c1, :]  # float16, px/frame
                 if p.mask == "background":
-                    w = flow.h5[N.H5_MASK][f0 + s:f0 + e, lat.r0:lat.r1, lat.c0:lat.c1].astype(np.float32)
+                    coded = flow.h5[N.H5_MASK][f0 + s:f0 + e, lat.r0:lat.r1, lat.c0:lat.c1]
+                    w = crowd_of(coded).astype(np.float32)
+                    if body is not None:
+                        b = body_of(coded).astype(np.float32)
+                        body[s:e] = _share(transfer.p2g(b * ground.area if ground is not None else b), full)
                 elif fixed is not None:
                     w = np.broadcast_to(fixed, f.shape[:3])
                 else:
@@ -241,7 +252,7 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                 v[s:e] = np.where(has, mv / safe, 0.0)
                 mass[s:e] = m
                 if occ is not None:
-                    occ[s:e] = np.where(full > 0, m / np.where(full > 0, full, 1.0), 0.0)
+                    occ[s:e] = _share(m, full)
                 u[s:e][bad] = np.nan
                 v[s:e][bad] = np.nan
                 mass[s:e][bad] = 0.0
@@ -256,7 +267,7 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                          space_units="px" if calibration is None else "m",
                          source=str(flow.attrs.get("source_name", Path(flow_path).name)),
                          params={**kept, "png_mask": str(png_mask) if png_mask else None},
-                         mask=p.mask, u=u, v=v, mass=mass, occupancy=occ,
+                         mask=p.mask, u=u, v=v, mass=mass, occupancy=occ, **{N.VAR_BODY: body},
                          attrs={"pixel_size": lat.pixel_size, "flow_method": str(flow.attrs.get("method", "")),
                                 "frame_width": flow.width * lat.pixel_size,
                                 "frame_height": flow.height * lat.pixel_size, **carried})

@@ -20,6 +20,12 @@ mask only crowd pixels are particles of the P2G. Three masks:
   samples, the floor shows in fewer than that share of the frames (were it seen more, its samples
   would back it): those pixels are crowd in every frame, wrong in under MIN_SUPPORT of them.
   (The motion mask there measured worse: a dense crowd shuffles too slowly for it.)
+
+The background masks also mark the bodies themselves (`body_silhouette`, bit `BODY` of the coded mask
+extract stores): the crowd mask is closed over a body's size so that the flow of a whole person is
+gridded, which fills the floor between people too (in front of the rendered bottleneck's entrance its
+crowd covered 0.81-0.89 of the area where the bodies covered 0.55-0.64). The silhouette is not closed,
+so its share of a cell over a body's area counts the persons there (`crowdflow.analysis.density`).
 """
 
 from __future__ import annotations
@@ -35,6 +41,14 @@ MODE_THRESHOLD = 3.0  # grey levels: samples of the static floor agree this clos
 NOISE_FACTOR = 3.0  # and on a noisy camera within this many times its noise (rendered CCTV camera: 1.9 levels)
 NOISE_PERCENTILE = 20.0  # of the pixels, ranked by their spread over the samples: where the noise is measured
 MIN_UNRELIABLE_SHARE = 0.005  # of the frame: below it `auto` is the plain median mask
+BODY = 2  # the coded mask's bit of a body pixel (`coded`; bit 0, value 1: crowd)
+# at the floor's edge a body pixel differs from the floor by at least this share of the most in its 3 x 3
+# neighbourhood (`body_silhouette`). Chosen on the rendered demo (clean and CCTV) and the Juelich corridor run with
+# the 1.20 m exit (clean), not on the bottleneck the density is measured on: the mean over those three of the
+# per-cell (0.4 m) body share's mean absolute error against the true masks', in crowded cells, 0.042 (0.052 at 0.5,
+# 0.051 at 0.7, 0.045 testing every pixel at 0.6, 0.074 with no such test)
+BODY_PEAK_SHARE = 0.6
+_KERNEL_3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 
 
 def _clean(m: np.ndarray, kernel: int) -> np.ndarray:
@@ -45,6 +59,22 @@ def _clean(m: np.ndarray, kernel: int) -> np.ndarray:
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(
             cv2.MORPH_ELLIPSE, (3 * kernel, 3 * kernel)))
     return m
+
+
+def body_silhouette(diff: np.ndarray, *, threshold: float, peak_share: float = BODY_PEAK_SHARE) -> np.ndarray:
+    """[H, W] uint8, 1 where a pixel shows a person's body, from its difference to the floor (grey levels).
+
+    A body pixel differs by more than `threshold` (the crowd mask's), and where its 3 x 3 neighbourhood touches
+    the floor (a difference at most `threshold`), by at least `peak_share` of the largest difference in it: the
+    blur of the camera and of the comparison spreads each body's contrast onto the floor around it, and the
+    half-maximum of a blurred edge is where the edge was. Where two people touch, the fainter one's edge pixels
+    stay (a body's edge against another is no halo). Opened (specks dropped), never closed: the floor between
+    people stays floor.
+    """
+    peak = cv2.dilate(diff, _KERNEL_3)
+    halo = (diff.astype(np.float32) < peak_share * peak) & (cv2.erode(diff, _KERNEL_3) <= threshold)
+    body = ((diff > threshold) & ~halo).astype(np.uint8)
+    return cv2.morphologyEx(body, cv2.MORPH_OPEN, _KERNEL_3)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -69,8 +99,17 @@ class BackgroundMask:
 
     def __call__(self, gray: np.ndarray, last: np.ndarray | None = None, flow: np.ndarray | None = None) -> np.ndarray:
         """[H, W] uint8 grey frame -> [H, W] uint8 mask (1 = crowd); the pair's other frame and flow are unused."""
-        diff = cv2.absdiff(cv2.GaussianBlur(gray, (3, 3), 0), self.background)
-        return _clean((diff > self.threshold).astype(np.uint8), self.kernel)
+        return _clean((self.difference(gray) > self.threshold).astype(np.uint8), self.kernel)
+
+    def difference(self, gray: np.ndarray) -> np.ndarray:
+        """[H, W] uint8 |blurred frame - background|."""
+        return cv2.absdiff(cv2.GaussianBlur(gray, (3, 3), 0), self.background)
+
+    def coded(self, gray: np.ndarray, last: np.ndarray | None = None, flow: np.ndarray | None = None) -> np.ndarray:
+        """[H, W] uint8: 1 crowd, 1 + BODY crowd that shows a body (`body_silhouette`), 0 floor."""
+        diff = self.difference(gray)
+        crowd = _clean((diff > self.threshold).astype(np.uint8), self.kernel)
+        return crowd | (BODY * (body_silhouette(diff, threshold=self.threshold) & crowd)).astype(np.uint8)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -156,6 +195,12 @@ class AutoMask:
         m[self.unreliable] = 1
         return m
 
+    def coded(self, gray: np.ndarray, last: np.ndarray | None = None, flow: np.ndarray | None = None) -> np.ndarray:
+        """`BackgroundMask.coded`; where the floor hardly ever shows, crowd and body throughout."""
+        m = self.background.coded(gray)
+        m[self.unreliable] = 1 | BODY
+        return m
+
 
 SAMPLED_MASKS = ("median", "auto")  # masks estimated from frames sampled over the window (kept for a resume)
 
@@ -179,6 +224,26 @@ def choose_mask(method: str, frames: np.ndarray | None, *, threshold: float = 18
         return auto.background, "auto: mode background (the floor shows everywhere)"
     return auto, (f"auto: mode background; {100 * auto.covered_share:.1f} % of the pixels crowd throughout "
                   f"(floor in under {100 * MIN_SUPPORT:.0f} % of the samples)")
+
+
+def coded_mask(mask):
+    """The function extract stores a mask with: a background mask's `coded` (crowd and bodies), else the mask."""
+    return getattr(mask, "coded", mask)
+
+
+def codes_bodies(mask) -> bool:
+    """Whether `coded_mask(mask)` marks the bodies too."""
+    return hasattr(mask, "coded")
+
+
+def crowd_of(coded: np.ndarray) -> np.ndarray:
+    """The crowd bit of a stored mask (0 / 1, its dtype)."""
+    return np.bitwise_and(coded, 1)
+
+
+def body_of(coded: np.ndarray) -> np.ndarray:
+    """The body bit of a stored mask (0 / 1, its dtype)."""
+    return np.right_shift(np.bitwise_and(coded, BODY), 1)
 
 
 def mask_state(mask) -> dict[str, np.ndarray] | None:

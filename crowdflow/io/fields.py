@@ -1,7 +1,8 @@
 """`fields.nc`: Eulerian velocity fields (xarray + netCDF4, CF-1.12 style).
 
 Dims (`time`, `y`, `x`); variables `u`, `v` (velocity, px s-1 or m s-1), `mass` (P2G weight sum),
-`occupancy` (fraction of crowd pixels per cell, where a mask was used), optional `density`
+`occupancy` (fraction of crowd pixels per cell, where a mask was used), `body` (fraction of the cell
+the persons' bodies cover, where extract's mask marked them), optional `density`
 (persons m-2) and ground-truth extras; coords `x`, `y` (cell centres), `time` (s) with `frame`
 beside it; attributes `dx`, `fps`, `units`, `space_units`, `source`, `mask` and the stage
 parameters as JSON. Every name comes from `crowdflow.io.names`; unit strings, standard names and
@@ -35,6 +36,7 @@ _VAR_META = {
     N.VAR_MASS: ("P2G weight sum", "1"),
     N.VAR_MASS_PEOPLE: ("P2G weight sum of the people", "1"),
     N.VAR_OCCUPANCY: ("fraction of crowd pixels per cell", "1"),
+    N.VAR_BODY: ("fraction of the cell covered by persons' bodies", "1"),
     N.VAR_DENSITY: ("crowd density (persons per square metre)", "m-2"),
 }
 _SAID: set[tuple[str, float]] = set()  # foreign grids whose status line was shown (path, mtime)

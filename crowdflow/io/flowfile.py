@@ -4,8 +4,9 @@ Layout (README "Files"): dataset `flow` [n_pairs, H, W, 2] (u, v) in px per
 frame, float16 on disk, one chunk per frame, compressed by the codec named in the `codec`
 attribute (crowdflow.io.codecs: Blosc-LZ4 by default, gzip + shuffle the portable one); datasets `time` [n_pairs] (s, first
 frame of each pair), `frame` [n_pairs] and `dt` [n_pairs] (s per frame over the pair, for
-variable frame rates); optional `mask` [n_pairs, H, W] uint8 (1 = crowd pixel); attributes
-`fps`, `units`, `method`, `params` (JSON), `source_sha`, `source_name`, `crowdflow_version`.
+variable frame rates); optional `mask` [n_pairs, H, W] uint8 (bit 0, 1: crowd pixel; bit 1, 2: a body shows there, where the
+attribute `mask_body` is 1); attributes `fps`, `units`, `method`, `params` (JSON), `source_sha`,
+`source_name`, `crowdflow_version`.
 Frames that could not be computed are NaN, never silently zero.
 
 Writing rounds, casts and compresses each chunk in a background thread (numpy's cast, zlib and
@@ -204,7 +205,12 @@ class FlowFile:
 
     def read_mask(self, i: int) -> np.ndarray:
         """Pair i's crowd mask, bool [H, W]."""
-        return self.h5[N.H5_MASK][i].astype(bool)
+        return (self.h5[N.H5_MASK][i] & 1).astype(bool)
+
+    @property
+    def has_body(self) -> bool:
+        """Whether the mask marks the persons' bodies too (its bit 1, `crowdflow.flow.mask.body_silhouette`)."""
+        return self.has_mask and bool(int(self.attrs.get(N.H5_ATTR_MASK_BODY, 0)))
 
     def velocity(self, i: int) -> np.ndarray:
         """Pair i in px/s, float32 [H, W, 2]."""

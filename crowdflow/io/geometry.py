@@ -434,3 +434,24 @@ class TableReader:
         if not isinstance(value, list):
             raise self.fail(f"{where} must be a list of WKT strings", f'write {where} = ["POLYGON ((...))"]')
         return tuple(self.geometry(v, f"{where}[{i}]") for i, v in enumerate(value))
+
+
+def own_px_per_m(attrs) -> tuple[float | None, str]:
+    """The pixel scale (px per metre) a fields file carries and where it came from: its `px_per_m`, else the
+    scale of its `world_to_px`; (None, "") where it has neither (or a broken one)."""
+    ppm, source = attrs.get(N.ATTR_PX_PER_M), f"the fields' {N.ATTR_PX_PER_M}"
+    if not ppm and N.ATTR_WORLD_TO_PX in attrs:
+        m = np.asarray(attrs[N.ATTR_WORLD_TO_PX], dtype=float).ravel()
+        if m.size == 6:
+            ppm, source = WorldToPixel(tuple(m)).px_per_m, f"the fields' {N.ATTR_WORLD_TO_PX}"
+    if not ppm or not math.isfinite(float(ppm)) or float(ppm) <= 0:
+        return None, ""
+    return float(ppm), source
+
+
+def own_metres_per_unit(attrs) -> float | None:
+    """Metres per space unit of a fields file from its own attributes: 1 in metres, 1 / `own_px_per_m` in px."""
+    if str(attrs.get(N.ATTR_SPACE_UNITS, "px")) == "m":
+        return 1.0
+    ppm, _ = own_px_per_m(attrs)
+    return None if ppm is None else 1.0 / ppm

@@ -5,8 +5,8 @@ CrowdMPM rolls out from ONE observed frame: the people are placed where the fiel
 above a share of the file's typical full-cell mass; inside the walkable area where the scene
 has one) at the density the particle radius implies (a jittered square lattice of spacing
 2 r_p: one particle per (2 r_p)^2), with velocities interpolated from the grid by G2P; each stands for
-the persons the frame's occupancy shows there (`with_persons`, read by the density forecast). Where a
-dataset has trajectories, people are placed where they are. People entering the view later
+the persons the frame shows there (its bodies, else its occupancy: `with_persons`, read by the density
+forecast). Where a dataset has trajectories, people are placed where they are. People entering the view later
 join where and when the observed field shows crowd arriving: cells near the edge of the view
 that are occupied in the observed field but not by the model's people.
 """
@@ -18,9 +18,11 @@ import shapely
 import torch
 import xarray as xr
 
+from crowdflow.datasets import BODY_AREA_M2
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
+from crowdflow.io.geometry import own_metres_per_unit
 from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.state import ParticleState
 from crowdflow.mpm.transfer import g2p, p2g, stencil, velocity_from_momentum
@@ -151,23 +153,39 @@ def sample_from_frame(fields: xr.Dataset, index: int, *, radius: float, threshol
         pts = inside_the_edge(pts, share, grid)
     t = float(fields[N.DIM_TIME].values[index])
     return with_persons(particles_at(pts, grid_velocity(fields, index), grid, radius=radius, t=t, dtype=dtype),
-                        fields, share, grid)
+                        fields, share, grid, body=body_persons(fields, index), radius=radius)
 
 
-def with_persons(state: ParticleState, fields: xr.Dataset, share: np.ndarray, grid: GridSpec) -> ParticleState:
-    """The people, each standing for the persons the occupancy shows where it stands: a lattice point stands for
-    (2 r)^2 of floor, a cell of occupancy o holds o / (pi r^2) persons per unit area, so n_p = min(1, 4 o / pi).
-    Fields without occupancy (a mass share is no coverage): one person each. The dynamics never read it: only
-    the density forecast does (`crowdflow.learn.model.observe_persons`).
+def body_persons(fields: xr.Dataset, index: int) -> np.ndarray | None:
+    """[ny, nx] persons per space unit^2 of frame `index` from the share of each cell the bodies cover (`body`, over
+    BODY_AREA_M2 in the fields' units); None for fields without bodies or without a scale of their own."""
+    m_per_unit = own_metres_per_unit(fields.attrs)
+    if N.VAR_BODY not in fields.data_vars or m_per_unit is None:
+        return None
+    body = np.clip(np.nan_to_num(np.asarray(fields[N.VAR_BODY].values[index], dtype=float)), 0.0, 1.0)
+    return body * m_per_unit**2 / BODY_AREA_M2
+
+
+def with_persons(state: ParticleState, fields: xr.Dataset, share: np.ndarray, grid: GridSpec, *,
+                 body: np.ndarray | None = None, radius: float | None = None) -> ParticleState:
+    """The people, each standing for the persons the frame shows where it stands: a lattice point stands for
+    (2 r)^2 of floor, so n_p = (2 r)^2 rho where the bodies give rho (`body_persons`, persons per unit area;
+    up to (2 r)^2 / a for a cell full of bodies, 1.8 at r = 0.2 m), else, the crowd's occupancy o standing for
+    o / (pi r^2) persons per unit area, n_p = min(1, 4 o / pi). Fields without either (a mass share is no
+    coverage): one person each. The dynamics never read it: only the density forecast does
+    (`crowdflow.learn.model.observe_persons`).
 
     On the demo's frames the lattice alone stood for 1.6-1.8 x the trajectories' persons (744 persons-cells
     at frame 600 against 420 in the truth and 461 by occupancy): full's danger forecast above 5 m-2 had
     precision 55 %. Thinning the lattice to the occupancy instead fixed the demo (82 % / 82 %) but left a
     Juelich cell (median occupancy 0.22) 0.4 particles and cost 3-5 % Errvel there; weights keep the dynamics."""
-    if N.VAR_OCCUPANCY not in fields.data_vars or state.n == 0:
+    if (N.VAR_OCCUPANCY not in fields.data_vars and body is None) or state.n == 0:
         return state
     row, col, _ = cell_of(state.x.detach().cpu().numpy().astype(np.float64), grid)
-    n = np.clip(share[row, col] * 4.0 / np.pi, 0.0, 1.0)
+    if body is not None and radius is not None:
+        n = body[row, col] * (2.0 * radius) ** 2
+    else:
+        n = np.clip(share[row, col] * 4.0 / np.pi, 0.0, 1.0)
     return state.replace(persons=torch.as_tensor(n, dtype=state.x.dtype, device=state.x.device))
 
 
@@ -220,7 +238,8 @@ def sample_entries(fields: xr.Dataset, index: int, model_mass: np.ndarray, *, ra
     pts = people_in_cells(cells, grid, radius=radius, seed=seed + 7919 * (index + 1), walkable=walkable)
     t = float(fields[N.DIM_TIME].values[index])
     return with_persons(particles_at(pts, grid_velocity(fields, index), grid, radius=radius, t=t, dtype=dtype),
-                        fields, crowd_share(fields, index, ref_mass=ref_mass), grid)
+                        fields, crowd_share(fields, index, ref_mass=ref_mass), grid, body=body_persons(fields, index),
+                        radius=radius)
 
 
 def sample_from_trajectories(x: np.ndarray, v: np.ndarray, *, radius: float, t: float = 0.0,

@@ -15,6 +15,7 @@ from typing import Any
 from crowdflow.analysis.outputs import (check_every, open_any_fields, output_bytes, primary_variable, print_peaks,
                                         render_maps, write_summary)
 from crowdflow.analysis.overview import FIGURE_FILE, SERIES_FILE
+from crowdflow.analysis.density import check_body_area
 from crowdflow.analysis.quantities import AnalysisOptions, analyze_fields, check_quantity
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.errors import BadInput
@@ -36,7 +37,8 @@ class Params:
         png, video: a colour map per time step (PNG) / an MP4 of the maps (`over` implies video).
         every: draw the PNGs and the MP4 of every Nth time step only (the summary uses them all).
         prediction: without a fields input, take the latest `predict` artifact instead of `grid`.
-        radius, px_per_m, density_threshold, pressure_threshold, pressure_radius_m, voronoi: see AnalysisOptions.
+        radius, px_per_m, density_threshold, pressure_threshold, pressure_radius_m, voronoi, body_area: see
+            AnalysisOptions.
     """
 
     quantity: str = "divergence"
@@ -50,15 +52,17 @@ class Params:
     pressure_threshold: float = AnalysisOptions.pressure_threshold
     pressure_radius_m: float = AnalysisOptions.pressure_radius_m
     voronoi: bool = AnalysisOptions.voronoi
+    body_area: float = AnalysisOptions.body_area
 
     def __post_init__(self) -> None:
         check_quantity(self.quantity)
         check_every(self.every)
+        check_body_area(self.body_area)
 
     def options(self) -> AnalysisOptions:
         return AnalysisOptions(radius=self.radius, px_per_m=self.px_per_m, density_threshold=self.density_threshold,
                                pressure_threshold=self.pressure_threshold, pressure_radius_m=self.pressure_radius_m,
-                               voronoi=self.voronoi)
+                               voronoi=self.voronoi, body_area=self.body_area)
 
 
 def _compute(ctx: StageContext) -> dict[str, Any]:
@@ -109,7 +113,7 @@ def show(result: StageResult) -> None:
     say(f"{'':<9}summary: {result.output(FIGURE_FILE)} (series: {SERIES_FILE})")
 
 
-SPEC = StageSpec(stage=Stage(name="analyze", version=2, fn=_compute, outputs=(ANALYSIS_FILE, FIGURE_FILE, SERIES_FILE)),
+SPEC = StageSpec(stage=Stage(name="analyze", version=3, fn=_compute, outputs=(ANALYSIS_FILE, FIGURE_FILE, SERIES_FILE)),
                  params=Params,
                  slots=(Slot("fields", upstream=("grid",), hint="run `crowdflow grid` first, or pass FIELDS.nc"),
                         Slot("over", required=False), Slot("model", required=False)),

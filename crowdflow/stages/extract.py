@@ -68,7 +68,7 @@ def _prepare(inputs: dict[str, Any], params: ExtractParams) -> Prepared:
     return Prepared(inputs=cache_inputs, params=asdict(params), label=video.name)
 
 
-SPEC = StageSpec(stage=Stage(name="extract", version=2, fn=_compute, outputs=(FLOW_FILE,), ignore=("segment",),
+SPEC = StageSpec(stage=Stage(name="extract", version=3, fn=_compute, outputs=(FLOW_FILE,), ignore=("segment",),
                              segments=Segmented(open=_open, segment=_segment, join=_join, adopt=_adopt)),
                  params=ExtractParams,
                  slots=(Slot("video", upstream=("synth",), hint="pass the video: crowdflow extract VIDEO"),),

@@ -137,7 +137,7 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
     return Prepared(inputs=cache_inputs, params=asdict(params), label=label)
 
 
-SPEC = StageSpec(stage=Stage(name="grid", version=1, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
+SPEC = StageSpec(stage=Stage(name="grid", version=2, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
                              segments=Segmented(open=_open, segment=_segment, join=_join, adopt=_adopt)),
                  params=GridParams,
                  slots=(Slot("flow", upstream=("extract",),
