@@ -2,13 +2,15 @@
 crowd-pressure) threshold, and the alarm map `predict --alarm` writes.
 
 Density is persons m-2 as `crowdflow.analysis.quantities.compute_density` computes it from the
-fields (their `density`, else occupancy / (pi r^2), else a masked mass / (pi r^2) per m^2);
+fields (their `density`, else the bodies' share / a body's area, else occupancy / (pi r^2), else a
+masked mass / (pi r^2) per m^2);
 crowd pressure is Helbing's rho Var_r(V) (`crowdflow.analysis.pressure`).
 
 Every predictor gets a real density forecast:
 - a predictor that predicts mass (a trained CrowdMPM, optional method `predict_mass`) gives its
   own people: persons m-2 = mass / (pi r_p^2) per m^2 with its particle radius r_p
-  (`compute_density_from_mass`), the people it rolled out;
+  (`compute_density_from_mass`), the people it rolled out, each weighed by the persons it stands for
+  (`crowdflow.learn.sampling.with_persons`: the start frame's bodies, so at t0 the observed density);
 - a velocity-only predictor (the rule baselines, SimVP) gets the last observed density carried
   by its own predicted velocity: the continuity equation d rho / dt + div(rho u) = 0 on the grid,
   a flux-limited upwind finite-volume step (minmod slopes: conservative, no new extrema, zero
