@@ -4,8 +4,8 @@ Layout (README "Files"): dataset `flow` [n_pairs, H, W, 2] (u, v) in px per
 frame, float16 on disk, one chunk per frame, compressed by the codec named in the `codec`
 attribute (crowdflow.io.codecs: Blosc-LZ4 by default, gzip + shuffle the portable one); datasets `time` [n_pairs] (s, first
 frame of each pair), `frame` [n_pairs] and `dt` [n_pairs] (s per frame over the pair, for
-variable frame rates); optional `mask` [n_pairs, H, W] uint8 (bit 0, 1: crowd pixel; bit 1, 2: a body shows there, where the
-attribute `mask_body` is 1); attributes `fps`, `units`, `method`, `params` (JSON), `source_sha`,
+variable frame rates); optional `mask` [n_pairs, H, W] uint8 (bit 0, 1: crowd pixel; bit 1, 2: a body
+shows there, where the attribute `mask_body` is 1); attributes `fps`, `units`, `method`, `params` (JSON), `source_sha`,
 `source_name`, `crowdflow_version`.
 Frames that could not be computed are NaN, never silently zero.
 

@@ -12,10 +12,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from crowdflow.analysis.density import check_body_area
 from crowdflow.analysis.outputs import (check_every, open_any_fields, output_bytes, primary_variable, print_peaks,
                                         render_maps, write_summary)
 from crowdflow.analysis.overview import FIGURE_FILE, SERIES_FILE
-from crowdflow.analysis.density import check_body_area
 from crowdflow.analysis.quantities import AnalysisOptions, analyze_fields, check_quantity
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.errors import BadInput
