@@ -19,9 +19,10 @@ The density is the share of each cell the bodies' silhouettes cover over a body'
 cannot exceed 1 / (pi r^2) = 7.96 (the last two rows). The truth's own per-cell density (truth.nc, the
 trajectories on 0.4 m cells of the whole frame) peaks at 11.2, with a cell above 8 in 57 % of the frames; the bodies put
 one above 8 in 30 % (clean) and 52 % (CCTV) of them. The dense phase reads low: in front of the entrance
-the floor shows in under a fifth of the sampled frames on about a tenth of the area, and the background
-estimate there is then a person's look, so bodies like it are missed (the crowd mask, closed over a body's
-size, does not miss them). The counts overestimate the emptying: the last people's bodies fill the area
+the floor shows in under a fifth of the sampled frames on about a tenth of the area, the background
+estimate there is often a person's look, and bodies like it are missed (most of the CCTV camera's
+shortfall; the crowd mask, closed over a body's size, does not miss them); elsewhere, body pixels within
+the threshold of the floor's grey (most of the clean camera's). The counts overestimate the emptying: the last people's bodies fill the area
 while their Voronoi cells reach far into the emptied room. The test asserts both cameras within 0.55 over
 the run and 0.4 while the area fills and empties, within 0.75 in the dense phase, a cell above 8, and
 Voronoi below the counts.
