@@ -128,3 +128,19 @@ def test_the_people_stand_for_the_persons_the_bodies_show(tmp_path):
     assert persons == pytest.approx(expected, rel=0.1)
     unscaled = sample_from_frame(open_fields(tmp_path / "f.nc"), 0, radius=2.0, threshold=0.05, seed=0)
     assert float(unscaled.persons.max()) <= 1.0  # without a scale of their own: the occupancy's persons, as before
+
+
+def test_extract_marks_the_bodies_and_grid_carries_their_share(tmp_path, translation_video):
+    from crowdflow.flow.extract import ExtractParams, compute_flow
+
+    video, _ = translation_video
+    compute_flow(video, tmp_path / "flow.h5", ExtractParams(), show_progress=False)  # the default mask: auto
+    with open_flow(tmp_path / "flow.h5") as f:
+        assert f.has_body and int(f.attrs[N.H5_ATTR_MASK_BODY]) == 1
+        assert set(np.unique(f.h5[N.H5_MASK][()])) <= {0, 1, 1 | BODY}
+    grid_flow(tmp_path / "flow.h5", tmp_path / "fields.nc", GridParams(dx=16.0), show_progress=False)
+    fields = open_fields(tmp_path / "fields.nc")
+    assert (fields[N.VAR_BODY].values <= fields[N.VAR_OCCUPANCY].values + 1e-6).all()
+    compute_flow(video, tmp_path / "motion.h5", ExtractParams(mask="motion"), show_progress=False)
+    with open_flow(tmp_path / "motion.h5") as f:
+        assert f.has_mask and not f.has_body  # a motion mask has no floor to tell bodies from
