@@ -96,6 +96,10 @@ def test_grid_gives_each_cell_the_share_its_bodies_cover_and_keeps_the_crowds_fi
     assert np.allclose(row[:1], 1.0, atol=1e-5) and np.allclose(row[-2:], 0.0, atol=1e-6)
     assert body.mean() == pytest.approx(0.25, abs=0.02)  # a quarter of the frame is bodies
     assert (a[N.VAR_BODY].values <= a[N.VAR_OCCUPANCY].values + 1e-6).all()
+    grid_flow(coded, tmp_path / "metres.nc", GridParams(dx=0.4, px_per_m=20.0), show_progress=False)
+    m = open_fields(tmp_path / "metres.nc")  # on the ground plane: the bodies' share of the ground each cell sees
+    assert m[N.VAR_BODY].values[0].mean() == pytest.approx(0.25, abs=0.03)
+    assert (m[N.VAR_BODY].values <= m[N.VAR_OCCUPANCY].values + 1e-6).all()
 
 
 def test_density_from_bodies_reads_above_the_discs_ceiling_and_refuses_an_impossible_area(tmp_path):
