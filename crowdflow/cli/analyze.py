@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from crowdflow.cli.options import CacheDir, Force
+from crowdflow.datasets import BODY_AREA_M2
 from crowdflow.ui import say
 
 ORDER = 60
@@ -48,7 +49,7 @@ def analyze_command(
                                           "around it; grid the floor around the area), or the count per cell.")
                        ] = True,
     body_area: Annotated[float, typer.Option("--body-area", help="The plan area of one person's body (m^2), "
-                                             "for density from the bodies extract marked.")] = 0.09,
+                                             "for density from the bodies extract marked.")] = BODY_AREA_M2,
     cache_dir: CacheDir = None,
     force: Force = False,
 ) -> None:

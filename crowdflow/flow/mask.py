@@ -99,16 +99,19 @@ class BackgroundMask:
 
     def __call__(self, gray: np.ndarray, last: np.ndarray | None = None, flow: np.ndarray | None = None) -> np.ndarray:
         """[H, W] uint8 grey frame -> [H, W] uint8 mask (1 = crowd); the pair's other frame and flow are unused."""
-        return _clean((self.difference(gray) > self.threshold).astype(np.uint8), self.kernel)
+        return self._crowd(self.difference(gray))
 
     def difference(self, gray: np.ndarray) -> np.ndarray:
         """[H, W] uint8 |blurred frame - background|."""
         return cv2.absdiff(cv2.GaussianBlur(gray, (3, 3), 0), self.background)
 
+    def _crowd(self, diff: np.ndarray) -> np.ndarray:
+        return _clean((diff > self.threshold).astype(np.uint8), self.kernel)
+
     def coded(self, gray: np.ndarray, last: np.ndarray | None = None, flow: np.ndarray | None = None) -> np.ndarray:
         """[H, W] uint8: 1 crowd, 1 + BODY crowd that shows a body (`body_silhouette`), 0 floor."""
         diff = self.difference(gray)
-        crowd = _clean((diff > self.threshold).astype(np.uint8), self.kernel)
+        crowd = self._crowd(diff)
         return crowd | (BODY * (body_silhouette(diff, threshold=self.threshold) & crowd)).astype(np.uint8)
 
 

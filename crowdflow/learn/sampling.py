@@ -166,8 +166,8 @@ def body_persons(fields: xr.Dataset, index: int) -> np.ndarray | None:
     return body * m_per_unit**2 / BODY_AREA_M2
 
 
-def with_persons(state: ParticleState, fields: xr.Dataset, share: np.ndarray, grid: GridSpec, *,
-                 body: np.ndarray | None = None, radius: float | None = None) -> ParticleState:
+def with_persons(state: ParticleState, fields: xr.Dataset, share: np.ndarray, grid: GridSpec, *, radius: float,
+                 body: np.ndarray | None = None) -> ParticleState:
     """The people, each standing for the persons the frame shows where it stands: a lattice point stands for
     (2 r)^2 of floor, so n_p = (2 r)^2 rho where the bodies give rho (`body_persons`, persons per unit area;
     up to (2 r)^2 / a for a cell full of bodies, 1.8 at r = 0.2 m), else, the crowd's occupancy o standing for
@@ -182,7 +182,7 @@ def with_persons(state: ParticleState, fields: xr.Dataset, share: np.ndarray, gr
     if (N.VAR_OCCUPANCY not in fields.data_vars and body is None) or state.n == 0:
         return state
     row, col, _ = cell_of(state.x.detach().cpu().numpy().astype(np.float64), grid)
-    if body is not None and radius is not None:
+    if body is not None:
         n = body[row, col] * (2.0 * radius) ** 2
     else:
         n = np.clip(share[row, col] * 4.0 / np.pi, 0.0, 1.0)
