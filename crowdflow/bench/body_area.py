@@ -1,0 +1,123 @@
+"""The plan area one person's body silhouette covers, measured on rendered scenes whose people are known.
+
+`analyze density` reads persons m-2 as the share of a cell extract's body silhouettes cover over one
+person's area a (`crowdflow.datasets.BODY_AREA_M2`). This measures a on rendered scenes (a synth folder:
+video.mp4, trajectories_px.csv, video.world_to_px.json): the silhouettes of the frames, as extract marks
+them (`--mask auto`), gridded into cells of `cell_m`, against the persons whose positions fall in each
+cell, a fitted by least squares through the origin (share = a rho, cells of every sampled frame):
+
+    a = sum(s rho) / sum(rho^2).
+
+The cells are large (2 m) because a person is counted in the cell of its centre while its body covers
+the cells it overlaps: with the true masks of the rendered demo that spill alone gave 0.076, 0.086 and
+0.088 m^2 at 0.5, 1 and 2 m cells. Run it as `python -m crowdflow.bench.body_area FOLDER ...`.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+CELL_M = 2.0  # m: cells large against a body, so that few bodies spill out of the cell of their centre
+FRAMES = 300  # frames sampled evenly over the video
+
+
+def fit_body_area(*, share: np.ndarray, density: np.ndarray) -> float:
+    """m^2 per person: the least-squares a of share = a density over cells (through the origin).
+
+    Args:
+        share: [...] share of each cell the body silhouettes cover (0-1).
+        density: [...] persons per m^2 of the same cells.
+    """
+    share, density = np.asarray(share, dtype=np.float64), np.asarray(density, dtype=np.float64)
+    den = float((density * density).sum())
+    if den <= 0:
+        raise ValueError("no cell holds a person: the body area is undetermined")
+    return float((share * density).sum() / den)
+
+
+def cell_share(mask: np.ndarray, cell_px: int) -> np.ndarray:
+    """[H, W] 0/1 mask -> [H // cell, W // cell] share of each whole cell it covers (a partial edge cell is left out)."""
+    ny, nx = mask.shape[0] // cell_px, mask.shape[1] // cell_px
+    a = np.asarray(mask[:ny * cell_px, :nx * cell_px], dtype=np.float32)
+    return a.reshape(ny, cell_px, nx, cell_px).mean(axis=(1, 3))
+
+
+def cell_density(x_px: np.ndarray, y_px: np.ndarray, *, shape: tuple[int, int], cell_px: int,
+                 px_per_m: float) -> np.ndarray:
+    """Persons m-2 of the cells of `cell_share`: persons whose position (px) lies in each, over its area."""
+    ny, nx = shape[0] // cell_px, shape[1] // cell_px
+    ix, iy = np.floor(np.asarray(x_px) / cell_px).astype(int), np.floor(np.asarray(y_px) / cell_px).astype(int)
+    ok = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    counts = np.bincount(iy[ok] * nx + ix[ok], minlength=ny * nx).reshape(ny, nx)
+    return counts / (cell_px / px_per_m) ** 2
+
+
+@dataclass(frozen=True)
+class SceneFit:
+    """A scene's measured body area (m^2 per person), from `frames` frames of `cells` cells of `cell_m`."""
+
+    scene: str
+    area_m2: float
+    frames: int
+    cells: int
+    cell_m: float
+    mask: str
+
+
+def scene_body_area(folder: Path, *, cell_m: float = CELL_M, frames: int = FRAMES) -> SceneFit:
+    """The body area of a rendered scene (a synth folder), its silhouettes marked as extract marks them."""
+    import pandas as pd
+
+    from crowdflow.flow.extract import BACKGROUND_SAMPLES
+    from crowdflow.flow.mask import body_of, choose_mask, coded_mask
+    from crowdflow.flow.video import probe, sample_frames
+    from crowdflow.io.geometry import read_transform
+
+    folder = Path(folder)
+    info = probe(folder / "video.mp4")
+    ppm = read_transform(folder / "video.world_to_px.json").px_per_m
+    cell_px = max(1, int(round(cell_m * ppm)))
+    mask, used = choose_mask("auto", sample_frames(info, n=BACKGROUND_SAMPLES))
+    marks = coded_mask(mask)
+    people = {int(f): g for f, g in pd.read_csv(folder / "trajectories_px.csv").groupby("frame")}
+    last = info.n_frames - 1 if info.n_frames > 0 else max(people, default=0)  # 0: the container does not say
+    wanted = set(np.linspace(0, last, frames).round().astype(int).tolist()) & set(people)
+    shares, densities = [], []
+    cap = cv2.VideoCapture(str(folder / "video.mp4"))
+    try:
+        k = 0
+        while wanted and k <= max(wanted):
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            if k in wanted:
+                gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+                shares.append(cell_share(body_of(marks(gray)), cell_px))
+                p = people[k]
+                densities.append(cell_density(p["x_px"].to_numpy(), p["y_px"].to_numpy(), shape=gray.shape,
+                                              cell_px=cell_px, px_per_m=ppm))
+            k += 1
+    finally:
+        cap.release()
+    if not shares:
+        raise ValueError(f"{folder}: no frame of the video has people in trajectories_px.csv")
+    share, density = np.stack(shares), np.stack(densities)
+    return SceneFit(scene=folder.name, area_m2=fit_body_area(share=share, density=density), frames=len(shares),
+                    cells=int(share[0].size), cell_m=cell_m, mask=used)
+
+
+def main(argv: list[str]) -> None:
+    fits = [scene_body_area(Path(a)) for a in argv]
+    for f in fits:
+        print(json.dumps(f.__dict__))
+    print(f"mean over {len(fits)} scene(s): {np.mean([f.area_m2 for f in fits]):.4f} m^2 per person")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
