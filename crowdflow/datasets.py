@@ -316,9 +316,13 @@ def list_datasets() -> list[DatasetStatus]:
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 DEFAULT_RADIUS_M = 0.2  # a body's radius (m)
-# m^2: the plan area of an adult's body seen from above, an ellipse over shoulder breadth (0.44 m) and chest depth
-# (0.26 m), the rendered bodies' mean (crowdflow.synth.render.Body): persons = the bodies' area / this
-BODY_AREA_M2 = 0.09
+# m^2 per person: the area extract's body silhouettes cover per person seen from above, persons = their area / this.
+# Measured (`python -m crowdflow.bench.body_area`) on rendered scenes other than the bottleneck density is tested on:
+# the demo (clean 0.0872, CCTV 0.0848) and the Juelich corridor run with the 1.20 m exit (0.0797), mean 0.0839. It
+# was 0.09, the rendered bodies' own plan area (an ellipse over shoulder breadth 0.44 m and chest depth 0.26 m,
+# crowdflow.synth.render.Body): in a crowd the bodies hide parts of one another, and the true masks gave 0.0878
+# per person on those scenes
+BODY_AREA_M2 = 0.084
 DEFAULT_RADIUS_PX = 10.0  # where the scale is unknown (as `train` without one)
 
 

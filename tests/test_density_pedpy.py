@@ -6,26 +6,30 @@ Whole run (66 s), Farneback stride 2, `--mask auto`, 0.4 m cells over the whole 
 frame, over the run and in its phases (filling: until PedPy's density first reaches 5 m-2; dense:
 until it last does; emptying: after). Mean absolute difference (persons m-2), measured:
 
-    camera  density                   whole  filling  dense  emptying  highest cell
-    clean   bodies, Voronoi           0.49   0.08     0.65   0.23      9.36
-    clean   bodies, count per cell    0.54   0.09     0.54   0.60
-    cctv    bodies, Voronoi           0.45   0.23     0.54   0.31      10.02
-    cctv    bodies, count per cell    0.54   0.33     0.45   0.73
-    clean   crowd occupancy, Voronoi  0.38   0.41     0.37   0.40      7.96
-    cctv    crowd occupancy, Voronoi  0.51   0.81     0.40   0.69      7.96
+    camera  density                           whole  filling  dense  emptying  highest cell
+    clean   bodies, Voronoi                   0.37   0.23     0.36   0.40      10.03
+    clean   bodies, count per cell            0.46   0.33     0.29   0.79
+    cctv    bodies, Voronoi                   0.40   0.51     0.35   0.50      10.73
+    cctv    bodies, count per cell            0.53   0.62     0.31   0.94
+    clean   bodies over 0.09 m^2, Voronoi     0.49   0.08     0.65   0.23      9.36
+    cctv    bodies over 0.09 m^2, Voronoi     0.45   0.23     0.54   0.31      10.02
+    clean   crowd occupancy, Voronoi          0.38   0.41     0.37   0.40      7.96
+    cctv    crowd occupancy, Voronoi          0.51   0.81     0.40   0.69      7.96
 
-The density is the share of each cell the bodies' silhouettes cover over a body's area (0.09 m^2,
-`crowdflow.flow.mask.body_silhouette`); before it, the crowd mask's occupancy over a 0.2 m disc, which
-cannot exceed 1 / (pi r^2) = 7.96 (the last two rows). The truth's own per-cell density (truth.nc, the
-trajectories on 0.4 m cells of the whole frame) peaks at 11.2, with a cell above 8 in 57 % of the frames; the bodies put
-one above 8 in 30 % (clean) and 52 % (CCTV) of them. The dense phase reads low: in front of the entrance
-the floor shows in under a fifth of the sampled frames on about a tenth of the area, the background
-estimate there is often a person's look, and bodies like it are missed (most of the CCTV camera's
-shortfall; the crowd mask, closed over a body's size, does not miss them); elsewhere, body pixels within
-the threshold of the floor's grey (most of the clean camera's). The counts overestimate the emptying: the last people's bodies fill the area
-while their Voronoi cells reach far into the emptied room. The test asserts both cameras within 0.55 over
-the run and 0.4 while the area fills and empties, within 0.75 in the dense phase, a cell above 8, and
-Voronoi below the counts.
+The density is the share of each cell the bodies' silhouettes cover over the area they cover per person
+(`crowdflow.datasets.BODY_AREA_M2`, 0.084 m^2, measured by `crowdflow.bench.body_area` on the rendered
+demo and a Juelich corridor run, not on this scene; `crowdflow.flow.mask.body_silhouette`). The rows over
+0.09 m^2 are the previous release's, the rendered bodies' own plan area: in a crowd the bodies hide parts of
+one another, and the dense phase read 0.45-0.64 low. Before the silhouettes, the crowd mask's occupancy
+over a 0.2 m disc, which cannot exceed 1 / (pi r^2) = 7.96 (the last two rows). The truth's own per-cell
+density (truth.nc, the trajectories on 0.4 m cells of the whole frame) peaks at 11.2, with a cell above 8 in
+57 % of the frames; the bodies put one above 8 in 58 % (clean) and 65 % (CCTV) of them. What is left: the
+CCTV camera's silhouettes read high where the crowd is thin (its filling phase 0.51: its blur and noise
+widen a lone body more than a packed one's), and in front of the entrance the floor shows in under a fifth
+of the sampled frames on about a tenth of the area, where the background estimate is often a person's look.
+The counts overestimate the emptying: the last people's bodies fill the area while their Voronoi cells reach
+far into the emptied room. The test asserts both cameras within 0.45 over the run and in the dense phase and
+within 0.55 while the area fills and empties, a cell above 8, and Voronoi below the counts.
 """
 
 from __future__ import annotations
@@ -114,6 +118,6 @@ def test_video_density_follows_pedpy_voronoi_density(tmp_path, monkeypatch):
             peak[camera] = max(peak.get(camera, 0.0), float(rho.max()))
     for c in ("clean", "cctv"):
         e = mae[c, True]
-        assert e["whole"] <= 0.55 and e["filling"] <= 0.4 and e["emptying"] <= 0.4 and e["dense"] <= 0.75, mae
+        assert e["whole"] <= 0.45 and e["dense"] <= 0.45 and e["filling"] <= 0.55 and e["emptying"] <= 0.55, mae
         assert e["whole"] < mae[c, False]["whole"], mae
         assert peak[c] > 8.0, peak

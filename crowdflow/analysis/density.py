@@ -12,8 +12,9 @@ videos, 5 px for Hajj), so persons per cell = mass / (pi r^2). Where the fields 
 metres, which needs no pixel scale of the cell itself.
 
 Where they carry `body` (the share of the cell the persons' bodies cover, from extract's body
-silhouettes) the density is body / a, a = BODY_AREA_M2 the plan area of one body: a dense crowd reads
-up to 1 / a, about 11 persons m-2, where the disc's occupancy stopped at 1 / (pi r^2) = 7.96. The
+silhouettes) the density is body / a, a = BODY_AREA_M2 the area the silhouettes cover per person
+(measured on rendered scenes by `crowdflow.bench.body_area`): a dense crowd reads up to 1 / a, about
+12 persons m-2, where the disc's occupancy stopped at 1 / (pi r^2) = 7.96. The
 crowd mask is closed over a body's size, so its occupancy holds the floor between people too, and
 the disc larger than a body made up for it where the crowd was dense, not where it thinned.
 

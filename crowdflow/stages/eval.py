@@ -232,7 +232,7 @@ def show(result: StageResult) -> dict[str, Any]:
     return report
 
 
-SPEC = StageSpec(stage=Stage(name="eval", version=6, fn=_compute, outputs=EVAL_FILES), params=Params,
+SPEC = StageSpec(stage=Stage(name="eval", version=7, fn=_compute, outputs=EVAL_FILES), params=Params,
                  slots=(Slot("fields", upstream=("grid", "synth"), many=True,
                              hint="run `crowdflow grid` first, or pass --fields FIELDS.nc or --dataset NAME"),
                         Slot("flow", upstream=("extract",), required=False),
