@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from crowdflow.bench.body_area import cell_density, cell_share, fit_body_area, scene_body_area
+from crowdflow.bench.body_area import cell_density, cell_share, fit_body_area, main, scene_body_area
 
 PX_PER_M = 40.0
 
@@ -70,3 +70,11 @@ def test_a_scene_of_discs_gives_the_discs_area(tmp_path):
     area = _drawn_area_px(6) / PX_PER_M**2
     assert area > 1.1 * math.pi * 6**2 / PX_PER_M**2
     assert fit.area_m2 == pytest.approx(area, rel=0.05)
+
+
+def test_a_folder_that_is_not_a_scene_is_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([str(tmp_path)])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err == (f"error: {tmp_path} has no video.mp4; pass a synth folder (crowdflow synth "
+                                       "writes one per scene)\n")

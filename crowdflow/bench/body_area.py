@@ -23,6 +23,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from crowdflow.errors import BadInput, CrowdflowError
+
 CELL_M = 2.0  # m: cells large against a body, so that few bodies spill out of the cell of their centre
 FRAMES = 300  # frames sampled evenly over the video
 
@@ -42,7 +44,7 @@ def fit_body_area(*, share: np.ndarray, density: np.ndarray) -> float:
 
 
 def cell_share(mask: np.ndarray, cell_px: int) -> np.ndarray:
-    """[H, W] 0/1 mask -> [H // cell, W // cell] share of each whole cell it covers (a partial edge cell is left out)."""
+    """[H, W] 0/1 mask -> [H // cell, W // cell] share of each whole cell it covers (partial edge cells left out)."""
     ny, nx = mask.shape[0] // cell_px, mask.shape[1] // cell_px
     a = np.asarray(mask[:ny * cell_px, :nx * cell_px], dtype=np.float32)
     return a.reshape(ny, cell_px, nx, cell_px).mean(axis=(1, 3))
@@ -80,6 +82,9 @@ def scene_body_area(folder: Path, *, cell_m: float = CELL_M, frames: int = FRAME
     from crowdflow.io.geometry import read_transform
 
     folder = Path(folder)
+    for name in ("video.mp4", "trajectories_px.csv", "video.world_to_px.json"):
+        if not (folder / name).is_file():
+            raise BadInput(f"{folder} has no {name}", "pass a synth folder (crowdflow synth writes one per scene)")
     info = probe(folder / "video.mp4")
     ppm = read_transform(folder / "video.world_to_px.json").px_per_m
     cell_px = max(1, int(round(cell_m * ppm)))
@@ -106,14 +111,24 @@ def scene_body_area(folder: Path, *, cell_m: float = CELL_M, frames: int = FRAME
     finally:
         cap.release()
     if not shares:
-        raise ValueError(f"{folder}: no frame of the video has people in trajectories_px.csv")
+        raise BadInput(f"{folder}: no frame of the video has people in trajectories_px.csv",
+                       "pass a synth folder whose trajectories are the video's")
     share, density = np.stack(shares), np.stack(densities)
+    if not density.any():
+        raise BadInput(f"{folder}: nobody stands in a whole {cell_m:g} m cell of the frame",
+                       "pass a scene whose people stand in the frame (scene_body_area takes a smaller cell_m)")
     return SceneFit(scene=folder.name, area_m2=fit_body_area(share=share, density=density), frames=len(shares),
                     cells=int(share[0].size), cell_m=cell_m, mask=used)
 
 
 def main(argv: list[str]) -> None:
-    fits = [scene_body_area(Path(a)) for a in argv]
+    if not argv:
+        raise SystemExit("usage: python -m crowdflow.bench.body_area SYNTH_FOLDER ...")
+    try:
+        fits = [scene_body_area(Path(a)) for a in argv]
+    except CrowdflowError as exc:
+        print(f"error: {exc.line()}", file=sys.stderr)
+        raise SystemExit(exc.exit_code) from None
     for f in fits:
         print(json.dumps(f.__dict__))
     print(f"mean over {len(fits)} scene(s): {np.mean([f.area_m2 for f in fits]):.4f} m^2 per person")
