@@ -40,11 +40,12 @@ import xarray as xr
 
 from crowdflow.analysis.density import DANGER_DENSITY, compute_density_from_mass
 from crowdflow.analysis.pressure import DANGER_PRESSURE, DEFAULT_RADIUS_M, compute_crowd_pressure
+from crowdflow.datasets import DEFAULT_RADIUS_M as BODY_RADIUS_M
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 
 DEFAULT_DANGER = (DANGER_DENSITY, 6.0)  # persons m-2
-PERSON_RADIUS_M = 0.2  # m, a body's radius (the datasets' particle_radius: 8 px at 40 px/m)
+PERSON_RADIUS_M = BODY_RADIUS_M  # m, a body's radius (the datasets' particle_radius: 8 px at 40 px/m)
 DENSITY_PERSISTENCE = "density persistence"
 CFL = 0.5  # largest |u| dt / dx of one upwind sub-step
 ALARM_FILE = "alarm.nc"

@@ -18,13 +18,13 @@ from crowdflow.analysis.density import (DANGER_DENSITY, compute_density_from_bod
                                         compute_density_from_mass, compute_density_from_occupancy, voronoi_density)
 from crowdflow.analysis.differential import compute_curl, compute_divergence, compute_speed
 from crowdflow.analysis.pressure import DANGER_PRESSURE, DEFAULT_RADIUS_M, compute_crowd_pressure
-from crowdflow.datasets import BODY_AREA_M2
+from crowdflow.datasets import BODY_AREA_M2, DEFAULT_RADIUS_M
 from crowdflow.errors import BadInput
 from crowdflow.io import cf
 from crowdflow.io import names as N
 
 QUANTITIES = ("divergence", "curl", "speed", "density", "pressure", "stress")
-PERSON_RADIUS_M = 0.2  # the particle radius of fields in metres where none is given (as train)
+PERSON_RADIUS_M = DEFAULT_RADIUS_M  # the particle radius of fields in metres where none is given (as train)
 EMPTY_OCCUPANCY = 0.05  # a cell with less crowd than this fraction is empty floor
 EMPTY_MASS_FRACTION = 0.05  # without occupancy: less than this fraction of the largest cell mass
 

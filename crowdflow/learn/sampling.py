@@ -170,7 +170,7 @@ def with_persons(state: ParticleState, fields: xr.Dataset, share: np.ndarray, gr
                  body: np.ndarray | None = None) -> ParticleState:
     """The people, each standing for the persons the frame shows where it stands: a lattice point stands for
     (2 r)^2 of floor, so n_p = (2 r)^2 rho where the bodies give rho (`body_persons`, persons per unit area;
-    up to (2 r)^2 / a for a cell full of bodies, 1.8 at r = 0.2 m), else, the crowd's occupancy o standing for
+    up to (2 r)^2 / a for a cell full of bodies, 1.9 at r = 0.2 m), else, the crowd's occupancy o standing for
     o / (pi r^2) persons per unit area, n_p = min(1, 4 o / pi). Fields without either (a mass share is no
     coverage): one person each. The dynamics never read it: only the density forecast does
     (`crowdflow.learn.model.observe_persons`).
