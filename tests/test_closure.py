@@ -140,6 +140,49 @@ def test_a_mirrored_sample_is_the_sample_of_the_crowds_mirror_image(axis):
         torch.testing.assert_close(got[~which], t[~which])
 
 
+@pytest.mark.parametrize("axes", [("x",), ("y",), ("x", "y")], ids=["x", "y", "xy"])
+def test_a_closure_fitted_on_mirror_images_corrects_a_mirror_image_as_its_mirror_image(axes):
+    """With the axes its fit reflected samples across, the closure of a crowd's mirror image is the mirror image of
+    its closure (it averages the network over the images); without them, an untrained net's output is not."""
+    rng = np.random.default_rng(15)
+    velocity, mass, first, frames = _inputs(rng)
+
+    def reflect(a, axis, vector=True):
+        space, comp = (-2, 0) if axis == "x" else (-3, 1)
+        a = np.flip(a, axis=space if vector else space + 1).copy()
+        if vector:
+            a[..., comp] *= -1
+        return a
+
+    plain = _closure(zero=False)
+    mirrored_fit = dataclasses.replace(plain, mirror=axes)
+    for c, equivariant in ((mirrored_fit, True), (plain, False)):
+        out = c.apply(velocity, first, frames, np.asarray(TIMES), mass=mass)
+        for axis in axes:
+            image = c.apply(reflect(velocity, axis), reflect(first, axis), reflect(frames, axis), np.asarray(TIMES),
+                            mass=reflect(mass, axis, vector=False))
+            if equivariant:
+                np.testing.assert_allclose(image, reflect(out, axis), rtol=1e-5, atol=1e-5)
+            else:
+                assert np.abs(image - reflect(out, axis)).max() > 1e-3
+    again = output_map_from_dict(mirrored_fit.to_dict())
+    assert again.mirror == axes
+    np.testing.assert_array_equal(again.apply(velocity, first, frames, np.asarray(TIMES), mass=mass),
+                                  mirrored_fit.apply(velocity, first, frames, np.asarray(TIMES), mass=mass))
+    old = {k: v for k, v in plain.to_dict().items() if k != "mirror"}  # a closure fitted before: no images
+    assert output_map_from_dict(old).mirror == ()
+    with pytest.raises(ValueError, match="mirror axes"):
+        output_map_from_dict({**plain.to_dict(), "mirror": ["z"]})
+
+
+def test_the_fit_records_the_axes_it_mirrored_across(one_torch_thread):
+    train = _fit_data(np.random.default_rng(16), 24)
+    for mirror, axes in (("x", ("x",)), ("", ())):
+        net = fit_closure(train, lag_s=0.1, times_s=TIMES, cfg=ClosureConfig(hidden=8, depth=1, epochs=1,
+                                                                              mirror=mirror))
+        assert net.mirror == axes
+
+
 @pytest.mark.parametrize("mean,axes", [((0.1, 3.0), ("x",)), ((-2.0, 0.3), ("y",)), ((2.0, 1.5), ()), ((0, 0), ())],
                          ids=["along-y", "along-x", "diagonal", "standing"])
 def test_the_fit_mirrors_across_the_mean_flow_only(mean, axes):

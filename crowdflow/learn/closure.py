@@ -419,6 +419,12 @@ class Closure:
             the source channel); state: its weights (name -> tensor).
         n_starts: fitting starts (rollouts); n_windows: observed windows it was fitted on besides them;
         selection: how it was chosen (for the log).
+        mirror: the axes its fit reflected samples across (`ClosureConfig.mirror`); `apply` then averages the
+            network's misfit over the forecast and its mirror images, each reflected back, so that the closure of
+            a crowd's mirror image is the mirror image of its closure, as the fit taught it. Juelich, the 40-minute
+            model's closures, its 16 held-out validation starts, Errvel overall / first frame / 0.5 / 1 / 2 / 4 s:
+            19.45 / 8.96 / 23.4 / 32.4 / 44.1 / 45.2 alone, 18.99 / 8.45 / 22.2 / 31.4 / 42.9 / 44.9 averaged with
+            the image across x (across y, which the fit never saw: 36.3). Closures fitted before it record none.
     """
 
     lag_s: float
@@ -437,6 +443,7 @@ class Closure:
     n_windows: int = 0
     selection: str = ""
     design: str = NETWORK
+    mirror: tuple[str, ...] = ()
 
     @property
     def horizon_s(self) -> float:
@@ -477,9 +484,25 @@ class Closure:
         with torch.no_grad():
             for c in range(0, len(v), per_call):
                 b = np.arange(c, min(c + per_call, len(v)))
-                misfit = self.net(*feats.starts(b, np.broadcast_to(np.arange(t), (len(b), t))))
+                misfit = self._misfit(*feats.starts(b, np.broadcast_to(np.arange(t), (len(b), t))))
                 out[b] = misfit.numpy().transpose(0, 1, 3, 4, 2)
         return (v + out * self.velocity_scale).reshape(shape).astype(velocity.dtype)
+
+    def _misfit(self, base: torch.Tensor, lead: torch.Tensor) -> torch.Tensor:
+        """N(base, lead) [B, L, 2, ny, nx], averaged over the mirror images of `mirror` (each reflected back)."""
+        every = torch.ones(len(base), dtype=torch.bool)
+        total, images = None, [()]
+        for axis in self.mirror:  # the group the axes generate: (), (x,), (y,), (x, y)
+            images += [image + (axis,) for image in images]
+        for image in images:
+            b, ld = base, lead
+            for axis in image:
+                b, ld = mirrored(b, every, axis, lagged=False), mirrored(ld, every, axis, lagged=True)
+            m = self.net(b, ld)
+            for axis in image:
+                m = mirrored(m, every, axis, lagged=True)
+            total = m if total is None else total + m
+        return total / len(images)
 
     def to_dict(self) -> dict:
         return {"design": NETWORK, "lag_s": self.lag_s, "times_s": list(self.times_s), "history": self.history,
@@ -487,7 +510,8 @@ class Closure:
                 "depth": self.depth, "lead": self.lead, "form": self.form, "head_depth": self.head_depth,
                 "lag_embedding": self.lag_embedding,
                 "state": {k: v.detach().cpu().clone() for k, v in self.state.items()},
-                "n_starts": self.n_starts, "n_windows": self.n_windows, "selection": self.selection}
+                "n_starts": self.n_starts, "n_windows": self.n_windows, "selection": self.selection,
+                "mirror": list(self.mirror)}
 
     @classmethod
     def from_dict(cls, d: dict) -> Closure:
@@ -497,7 +521,9 @@ class Closure:
                 form=str(d.get("form", PER_LAG)), head_depth=int(d.get("head_depth", 1)),
                 lag_embedding=bool(d.get("lag_embedding", False)),
                 n_starts=int(d.get("n_starts", 0)), n_windows=int(d.get("n_windows", 0)),
-                selection=str(d.get("selection", "")))
+                selection=str(d.get("selection", "")), mirror=tuple(str(a) for a in d.get("mirror", ())))
+        if set(c.mirror) - {"x", "y"}:
+            raise ValueError(f"closure mirror axes {list(c.mirror)} are not 'x' and 'y'")
         try:
             c.net  # noqa: B018  (weights of another shape, or an unknown form, fail here)
         except (RuntimeError, ValueError) as exc:
@@ -730,7 +756,7 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     return Closure(lag_s=lag_s, times_s=tuple(float(t) for t in times), history=k, velocity_scale=s, mass_ref=mass_ref,
                    form=cfg.form, hidden=cfg.hidden, depth=cfg.depth, head_depth=cfg.head_depth, lag_embedding=embed,
                    state={n: v.detach().clone() for n, v in net.state_dict().items()},
-                   n_starts=len(target), n_windows=len(windows or ()))
+                   n_starts=len(target), n_windows=len(windows or ()), mirror=axes)
 
 
 def fit_closure_bands(data: FitData, *, lag_s: float, times_s: tuple[float, ...],

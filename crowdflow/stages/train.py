@@ -183,7 +183,7 @@ def show(result: StageResult) -> None:
         f"Errvel {meta.get('val_errvel') or float('nan'):.4g}")
 
 
-SPEC = StageSpec(stage=Stage(name="train", version=19, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
+SPEC = StageSpec(stage=Stage(name="train", version=20, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
                              ignore=("device", "threads")),
                  params=Params,
                  slots=(Slot("fields", upstream=("grid",), many=True,
