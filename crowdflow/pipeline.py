@@ -53,6 +53,8 @@ def load_pipeline(path: Path) -> list[tuple[str, dict[str, Any]]]:
     stages = doc.get("stage", [])
     if not stages:
         raise BadInput(f"{path} has no [[stage]] tables", "add at least one [[stage]] with a name")
+    if not isinstance(stages, list) or not all(isinstance(t, dict) for t in stages):
+        raise BadInput(f"{path}: 'stage' is not a list of tables", 'write each stage as [[stage]] with name = "..."')
     out = []
     for i, table in enumerate(stages):
         table = dict(table)
@@ -79,6 +81,9 @@ def split_table(name: str, table: dict[str, Any], base: Path) -> tuple[dict[str,
     """A stage table -> (inputs by slot name, the stage's Params)."""
     sp = spec(name)
     slots = {s.name for s in sp.slots}
+    for s in sp.slots:
+        if isinstance(table.get(s.name), list) and not s.many:
+            raise BadInput(f"stage {name}: {s.name} takes one path, not a list", f'write {s.name} = "PATH"')
     inputs = {k: _as_path(v, base) for k, v in table.items() if k in slots}
     params = make_params(sp.params, {k: v for k, v in table.items() if k not in slots}, stage=name)
     return inputs, params

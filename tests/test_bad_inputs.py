@@ -93,6 +93,23 @@ def world(tmp_path_factory) -> dict[str, Path]:
         w[f"dmg_{name}"] = d / f"dmg_{w[name].name}"
     (d / "a_file").write_text("x")
     w["a_file"] = d / "a_file"
+    from crowdflow.io.fields import open_fields
+    good = open_fields(w["fields"])
+    write_fields(good.drop_vars("mass"), d / "f_nomass.nc")
+    w["fields_no_mass"] = d / "f_nomass.nc"
+    write_fields(good.assign_attrs(dx="abc"), d / "f_dxword.nc")
+    w["fields_dx_word"] = d / "f_dxword.nc"
+    write_fields(good.isel(time=0), d / "f_notime.nc")  # time a scalar: no series
+    w["fields_no_time"] = d / "f_notime.nc"
+    write_fields(good.assign(occupancy=good["u"] * 0 + np.inf), d / "f_occinf.nc")
+    w["fields_occ_inf"] = d / "f_occinf.nc"
+    write_flow(d / "flow_back.h5", flow, time=t[::-1].copy(), fps=10.0)
+    w["flow_time_back"] = d / "flow_back.h5"
+    import h5py
+    shutil.copy(d / "flow.h5", d / "flow_mask.h5")
+    with h5py.File(d / "flow_mask.h5", "a") as h5:  # a mask of another frame size than the flow's
+        h5.create_dataset("mask", data=np.ones((6, 8, 8), np.uint8))
+    w["flow_mask_shape"] = d / "flow_mask.h5"
     return w
 
 
@@ -149,6 +166,7 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("extract-start", ["extract", "{video}", "--start", "100"], True),
     ("extract-stride", ["extract", "{video}", "--stride", "0"], True),
     ("extract-scale", ["extract", "{video}", "--scale", "2"], True),
+    ("extract-scale-tiny", ["extract", "{video}", "--scale", "0.001"], True),
     # grid
     ("grid-fields", ["grid", "{fields}"], True),
     ("grid-text", ["grid", "{text}"], True),
@@ -159,6 +177,8 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("grid-dx-tiny", ["grid", "{flow}", "--mask", "none", "--dx", "0.0001"], True),
     ("grid-dx-neg", ["grid", "{flow}", "--mask", "none", "--dx", "-1"], True),
     ("grid-dx-nan", ["grid", "{flow}", "--mask", "none", "--dx", "nan"], True),
+    ("grid-mask-shape", ["grid", "{flow_mask_shape}"], True),
+    ("grid-time-back", ["grid", "{flow_time_back}", "--mask", "none"], True),
     # train
     ("train-flow", ["train", "--fields", "{flow}", "--epochs", "1"], True),
     ("train-text", ["train", "--fields", "{text}", "--epochs", "1"], True),
@@ -170,6 +190,8 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("train-cpe", ["train", "--fields", "{fields}", "--clips-per-epoch", "0", "--epochs", "1"], True),
     ("train-epochs", ["train", "--fields", "{fields}", "--epochs", "0"], True),
     ("train-seed", ["train", "--fields", "{fields}", "--seed", "-1", "--epochs", "1"], True),
+    ("train-radius-huge", ["train", "--fields", "{fields}", "--radius", "1e9", "--epochs", "1"], True),
+    ("train-no-mass", ["train", "--fields", "{fields_no_mass}", "--epochs", "1"], True),
     # predict
     ("predict-model-fields", ["predict", "--model", "{fields}", "--fields", "{fields}"], True),
     ("predict-model-text", ["predict", "--model", "{text}", "--fields", "{fields}"], True),
@@ -181,6 +203,7 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("predict-horizon", ["predict", "--model", "{model}", "--fields", "{fields}", "--horizon", "1e9s"], True),
     ("predict-seed", ["predict", "--model", "{model}", "--fields", "{fields}", "--seed", "-1"], True),
     ("predict-nan-start", ["predict", "--model", "{model}", "--fields", "{fields_nan0}"], True),
+    ("predict-no-mass", ["predict", "--model", "{model}", "--fields", "{fields_no_mass}"], True),
     # eval
     ("eval-fields-flow", ["eval", "--model", "{model}", "--fields", "{flow}", "--baselines", "none"], False),
     ("eval-model-text", ["eval", "--model", "{text}", "--fields", "{fields}", "--baselines", "none"], False),
@@ -189,6 +212,8 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("eval-nan-test", ["eval", "--model", "{model}", "--fields", "{fields_nan_test}", "--horizon", "0.1s"], False),
     ("eval-trials", ["eval", "--model", "{model}", "--fields", "{fields}", "--trials", "0"], False),
     ("eval-horizon", ["eval", "--model", "{model}", "--fields", "{fields}", "--horizon", "-1"], False),
+    ("eval-noise-huge", ["eval", "--model", "{model}", "--fields", "{fields}", "--noise", "gaussian:1e30"], False),
+    ("eval-split-nan", ["eval", "--model", "{model}", "--fields", "{fields}", "--split", "nan,0.2,0.2"], False),
     ("eval-foreign-irregular", ["eval", "--fields", "{foreign_irregular}", "--baselines", "persistence"], False),
     ("train-foreign-irregular", ["train", "--fields", "{foreign_irregular}", "--epochs", "1"], True),
     # analyze
@@ -200,6 +225,9 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("analyze-zero-mass", ["analyze", "divergence", "{fields_zero_mass}"], True),
     ("analyze-inf", ["analyze", "divergence", "{fields_inf}"], True),
     ("analyze-quantity", ["analyze", "vorticityy", "{fields}"], True),
+    ("analyze-dx-word", ["analyze", "divergence", "{fields_dx_word}"], True),
+    ("analyze-no-time", ["analyze", "divergence", "{fields_no_time}"], True),
+    ("analyze-occupancy-inf", ["analyze", "divergence", "{fields_occ_inf}"], True),
     # simulate
     ("simulate-people", ["simulate", "--scene", "bottleneck", "--people", "1000000", "--no-video"], True),
     ("simulate-duration", ["simulate", "--scene", "bottleneck", "--duration", "1e9s", "--no-video"], True),
@@ -209,12 +237,23 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("simulate-fps", ["simulate", "--scene", "bottleneck", "--fps", "0", "--no-video"], True),
     ("simulate-model", ["simulate", "--scene", "bottleneck", "--model", "{text}", "--no-video"], True),
     ("simulate-scene", ["simulate", "--scene", "{text}", "--no-video"], True),
+    ("simulate-event-inf", ["simulate", "--scene", "bottleneck", "--event", "repel@1 POINT (3 4) strength=inf",
+                            "--no-video"], True),
+    ("simulate-event-nan", ["simulate", "--scene", "bottleneck", "--event", "repel@1 POINT (nan 4)", "--no-video"],
+     True),
+    ("simulate-event-line", ["simulate", "--scene", "bottleneck", "--event", "add-obstacle@1 LINESTRING (1 1, 2 2)",
+                             "--no-video"], True),
+    ("simulate-goal-tau", ["simulate", "--scene", "bottleneck", "--set", "goal_tau=0", "--no-video"], True),
+    ("simulate-fps-slow", ["simulate", "--scene", "bottleneck", "--duration", "2s", "--fps", "0.001", "--no-video"],
+     True),
+    ("simulate-threads", ["simulate", "--scene", "bottleneck", "--threads", "0", "--no-video"], True),
     # synth
     ("synth-seed", ["synth", "demo", "--seed", "-1"], True),
     ("synth-text", ["synth", "{text}"], True),
     ("synth-empty", ["synth", "{empty}"], True),
     ("synth-dx", ["synth", "demo", "--dx", "0"], True),
     ("synth-fps", ["synth", "demo", "--fps", "-1"], True),
+    ("synth-fps-huge", ["synth", "demo", "--fps", "1e6"], True),
 ]
 
 PIPELINES = {
@@ -229,6 +268,8 @@ PIPELINES = {
     "run-obstacle-radius": '[[stage]]\nname = "simulate"\nscene = "evacuation"\nobstacles = [["POINT (1 1)", "x"]]\n',
     "run-people-fraction": '[[stage]]\nname = "simulate"\nscene = "evacuation"\npeople = 2.5\n',
     "run-set-word": '[[stage]]\nname = "simulate"\nscene = "evacuation"\nset = {{eps = "x"}}\n',
+    "run-stage-table": '[stage]\nname = "extract"\nvideo = "{video}"\n',
+    "run-fields-list": '[[stage]]\nname = "analyze"\nfields = ["{fields}", "{fields}"]\n',
     "run-prediction-and-fields": '[[stage]]\nname = "analyze"\nprediction = true\nfields = "{fields}"\n',
 }
 

@@ -72,6 +72,17 @@ class SceneFit:
     mask: str
 
 
+def _people(path: Path, pd) -> dict:
+    """frame -> its rows (x_px, y_px finite) of a trajectories_px.csv (id,frame,time_s,x_px,y_px)."""
+    try:
+        tr = pd.read_csv(path)
+        tr = tr[np.isfinite(tr["x_px"].to_numpy(float)) & np.isfinite(tr["y_px"].to_numpy(float))]
+        return {int(f): g for f, g in tr.groupby("frame")}
+    except (ValueError, KeyError, TypeError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+        raise BadInput(f"{path} is not a trajectories file with columns frame, x_px, y_px ({type(exc).__name__})",
+                       "pass a synth folder (crowdflow synth writes trajectories_px.csv)") from None
+
+
 def scene_body_area(folder: Path, *, cell_m: float = CELL_M, frames: int = FRAMES) -> SceneFit:
     """The body area of a rendered scene (a synth folder), its silhouettes marked as extract marks them."""
     import pandas as pd
@@ -90,7 +101,7 @@ def scene_body_area(folder: Path, *, cell_m: float = CELL_M, frames: int = FRAME
     cell_px = max(1, int(round(cell_m * ppm)))
     mask, used = choose_mask("auto", sample_frames(info, n=BACKGROUND_SAMPLES))
     marks = coded_mask(mask)
-    people = {int(f): g for f, g in pd.read_csv(folder / "trajectories_px.csv").groupby("frame")}
+    people = _people(folder / "trajectories_px.csv", pd)
     last = info.n_frames - 1 if info.n_frames > 0 else max(people, default=0)  # 0: the container does not say
     wanted = set(np.linspace(0, last, frames).round().astype(int).tolist()) & set(people)
     shares, densities = [], []
@@ -122,8 +133,10 @@ def scene_body_area(folder: Path, *, cell_m: float = CELL_M, frames: int = FRAME
 
 
 def main(argv: list[str]) -> None:
-    if not argv:
-        raise SystemExit("usage: python -m crowdflow.bench.body_area SYNTH_FOLDER ...")
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: python -m crowdflow.bench.body_area SYNTH_FOLDER ...: the m^2 per person of each scene's "
+              "body silhouettes")
+        raise SystemExit(0 if argv else 2)
     try:
         fits = [scene_body_area(Path(a)) for a in argv]
     except CrowdflowError as exc:

@@ -104,7 +104,10 @@ class Store:
         try:
             manifest = json.loads(mpath.read_text())
             outputs = manifest["outputs"]
-        except (OSError, ValueError, KeyError) as exc:
+            if not (isinstance(outputs, dict) and all(isinstance(i, dict) and isinstance(i.get("size"), int)
+                                                      for i in outputs.values())):
+                raise ValueError("its outputs are not a table of files and sizes")
+        except (OSError, ValueError, KeyError, TypeError) as exc:
             raise CorruptEntry(f"manifest of {stage} {key[:8]} is unreadable ({exc})") from exc
         for name, info in outputs.items():
             f = path / name
@@ -269,6 +272,9 @@ class Store:
         return n
 
 
+LOCK_RETRIES = 1000  # folder-removal races in a row before a missing folder is taken for one that cannot be made
+
+
 @contextlib.contextmanager
 def locked(lock_path: Path) -> Iterator[None]:
     """An exclusive flock on `lock_path` across processes (its folder created); the file is removed on
@@ -276,13 +282,17 @@ def locked(lock_path: Path) -> Iterator[None]:
 
     A caller that removes the folder too does so inside the block (Store.lock)."""
     lock_path = Path(lock_path)
+    races = 0
     while True:
         try:
             lock_path.parent.mkdir(parents=True, exist_ok=True)
             fh = open(lock_path, "a+")
-        except FileNotFoundError:
-            continue  # another process removed the empty folder between the two calls
         except OSError as exc:
+            # FileNotFoundError: another process removed the empty folder between the two calls (retry), or a
+            # filesystem that refuses the folder altogether (/proc): the same error every time
+            races += 1
+            if isinstance(exc, FileNotFoundError) and races < LOCK_RETRIES:
+                continue
             raise BadInput(f"cannot create the cache folder {lock_path.parent} ({exc.strerror})",
                            "pass a writable --cache-dir or set CROWDFLOW_CACHE") from exc
         fcntl.flock(fh, fcntl.LOCK_EX)

@@ -54,8 +54,14 @@ def _floor_cell(r) -> str:
 def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Optional[str] = None,
                threads: int = 1) -> None:
     from crowdflow.bench.engine import run_engine_bench
+    from crowdflow.cache.stage import check_writable_output
+    from crowdflow.errors import BadInput
     from crowdflow.ui import say
 
+    if threads < 1:
+        raise BadInput(f"--threads {threads} must be at least 1", "e.g. --threads 1")
+    if json_path is not None:  # before the minutes of measuring, not after
+        check_writable_output(json_path)
     say(f"bench engine  {'quick' if quick else 'full'}: one subprocess per size, {threads} threads")
     results = run_engine_bench(quick=quick, json_path=json_path, threads=threads,
                                devices=None if device is None else (device,),

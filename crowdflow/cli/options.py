@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -23,6 +24,6 @@ def parse_floats(text: str, n: int, *, option: str, meaning: str, example: str) 
         vals = tuple(float(x) for x in text.split(","))
     except ValueError:
         vals = ()
-    if len(vals) != n:
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
         raise BadInput(f"{option} {text!r} is not {meaning}", f"e.g. {option} {example}")
     return vals

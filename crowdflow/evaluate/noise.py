@@ -17,6 +17,7 @@ import xarray as xr
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 
+MAX_NOISE = 1e6  # a std or weight beyond this is no noise a velocity field can carry (it overflows the engine)
 UNIFORM_BOX = (0.7, 0.8)  # half-widths along x and y of the paper's uniform noise
 _HINT = "write gaussian:STD, uniform:P (0 <= P <= 1) or a mixture such as 0.3*gaussian:1+0.7*uniform:0.7"
 
@@ -37,6 +38,9 @@ def _number(text: str, what: str, spec: str) -> float:
         raise BadInput(f"--noise {spec!r}: {what} {text!r} is not a number", _HINT) from None
     if not np.isfinite(x) or x < 0:
         raise BadInput(f"--noise {spec!r}: {what} {text!r} must be a non-negative number", _HINT)
+    if x > MAX_NOISE:
+        raise BadInput(f"--noise {spec!r}: {what} {text!r} is above {MAX_NOISE:g} (velocities in the fields' units)",
+                       _HINT)
     return x
 
 

@@ -184,9 +184,21 @@ class _Setup:
     source_name: str
 
 
+MIN_FLOW_PX = 8  # frames scaled below this many pixels a side hold no flow a grid can read
+
+
+def check_scaled_size(info, p: ExtractParams) -> None:
+    """BadInput where --scale shrinks the video's frames below MIN_FLOW_PX a side."""
+    h, w = round(info.height * p.scale), round(info.width * p.scale)
+    if min(h, w) < MIN_FLOW_PX:
+        raise BadInput(f"--scale {p.scale:g} shrinks the {info.width} x {info.height} px frames to {w} x {h} px",
+                       f"pass a --scale that keeps at least {MIN_FLOW_PX} px a side, e.g. --scale 0.5")
+
+
 def _setup(video: Path, p: ExtractParams, *, source_sha: str, world_to_px: WorldToPixel | None,
            work: Path | None) -> _Setup:
     info = probe(video)
+    check_scaled_size(info, p)
     saved = load_mask(work, threshold=p.mask_threshold) if p.mask in SAMPLED_MASKS else None
     if saved is not None:  # a resumed run: the mask its finished segments were made with
         mask_fn, mask_used = saved
@@ -435,6 +447,7 @@ def open_segments(video: Path, p: ExtractParams, work: Path, *, source_sha: str 
     loses nothing. Temporary files are left: each segment task sweeps its own under its lock.
     """
     info = probe(video)
+    check_scaled_size(info, p)
     plan = SegmentPlan.make(p.segment, info.fps, p.every)
     done = open_work(work, plan, temporaries=False)
     expected = _expected_pairs(info, p)

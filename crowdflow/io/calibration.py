@@ -62,7 +62,10 @@ class Calibration:
     @classmethod
     def from_scale(cls, px_per_m: float, origin_px: tuple[float, float] = (0.0, 0.0)) -> Calibration:
         """A top-down camera: x_m = (x - ox) / s, y_m = (y - oy) / s (y down, as the image)."""
-        s = float(px_per_m)
+        try:
+            s = float(px_per_m)
+        except (TypeError, ValueError):
+            s = float("nan")
         if not (math.isfinite(s) and s > 0):
             raise BadInput(f"--px-per-m {px_per_m!r} must be a positive number", "give pixels per metre, e.g. 40")
         ox, oy = origin_px

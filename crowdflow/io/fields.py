@@ -13,6 +13,7 @@ the time reference are CF's (`crowdflow.io.cf`), and a foreign CF grid is read t
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -100,6 +101,9 @@ def grid_of(ds: xr.Dataset) -> GridSpec:
     return GridSpec(x0=x0, y0=y0, dx=dx, nx=ds.sizes[N.DIM_X], ny=ds.sizes[N.DIM_Y])
 
 
+MODEL_VARIABLES = (N.VAR_U, N.VAR_V, N.VAR_MASS)  # what a CrowdMPM model reads: the people sit on the mass
+
+
 def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) -> xr.Dataset:
     """Open and validate a fields.nc (loaded into memory); another layout is a BadInput.
 
@@ -128,6 +132,14 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
     for a in (N.ATTR_DX, N.ATTR_ORIGIN):
         if a not in ds.attrs:
             raise BadInput(f"{path} lacks the attribute '{a}'", hint)
+    try:
+        dx = float(ds.attrs[N.ATTR_DX])
+    except (TypeError, ValueError):
+        dx = float("nan")
+    if not (math.isfinite(dx) and dx > 0):
+        raise BadInput(f"{path}: its cell size {N.ATTR_DX}={ds.attrs[N.ATTR_DX]!r} is not a positive number", hint)
+    if N.DIM_TIME not in ds.sizes:
+        raise BadInput(f"{path} has no '{N.DIM_TIME}' dimension", hint)
     if ds.sizes[N.DIM_TIME] == 0:
         raise BadInput(f"{path} holds no time steps", "grid a flow file with at least one frame")
     check_values(ds, path, require)
@@ -142,7 +154,7 @@ def _normalise(ds: xr.Dataset, path: Path, require: tuple[str, ...]) -> xr.Datas
     has_velocity = any(foreign.velocity_component(da) for da in ds.data_vars.values())
     if foreign.is_foreign(ds) and (require or has_velocity):
         ds, notes = foreign.adapt(ds, path.name)
-    if N.DIM_TIME in ds.coords:
+    if N.DIM_TIME in ds.coords and N.DIM_TIME in ds.sizes:  # a scalar time is no series (open_fields says so)
         t = ds[N.DIM_TIME]
         secs, ref = cf.decode_time(t.values, dict(t.attrs), where=path.name)
         if secs.size > 1 and not (np.diff(secs) > 0).all():
@@ -179,6 +191,12 @@ def check_values(ds: xr.Dataset, path: Path, names: tuple[str, ...]) -> None:
         if a.size and not np.isfinite(a).any():
             raise BadInput(f"{path}: variable {v} holds no finite value (every frame is NaN)",
                            "grid a flow whose frames could be computed")
+    for v in (N.VAR_OCCUPANCY, N.VAR_BODY):  # shares of a cell: NaN where not computed, never infinite or negative
+        if v in ds.data_vars:
+            a = np.asarray(ds[v].values, dtype=float)
+            if np.isinf(a).any() or (a < 0).any():
+                raise BadInput(f"{path}: variable {v} holds infinite or negative values",
+                               "grid the flow again with `crowdflow grid`")
     if N.VAR_MASS in ds.data_vars and N.VAR_U in names:
         m = np.asarray(ds[N.VAR_MASS].values, dtype=float)
         if np.isinf(m).any() or (m < 0).any():

@@ -257,6 +257,11 @@ def open_flow(path: Path) -> FlowFile:
         if np.shape(dt) != (n,) or not (np.all(np.isfinite(dt)) and np.all(dt > 0)):
             raise BadInput(f"{path}: '{N.H5_DT}' (seconds per pair) must be {n} finite values > 0, "
                            "a zero or NaN step makes infinite velocities", hint)
+        if N.H5_MASK in h5 and h5[N.H5_MASK].shape != flow.shape[:3]:
+            raise BadInput(f"{path}: dataset '{N.H5_MASK}' has shape {h5[N.H5_MASK].shape} for flow frames of "
+                           f"{flow.shape[:3]}", hint)
+        if not np.all(np.isfinite(time)) or (n > 1 and not np.all(np.diff(time) > 0)):
+            raise BadInput(f"{path}: '{N.H5_TIME}' is not finite and increasing", hint)
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in h5.attrs.items()}
         return FlowFile(path=path, h5=h5, n=n, height=flow.shape[1], width=flow.shape[2], fps=fps, time=time,
                         frame=frame, dt=dt, attrs=attrs)

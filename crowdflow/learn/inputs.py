@@ -14,7 +14,7 @@ from pathlib import Path
 
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.io.fields import open_fields
+from crowdflow.io.fields import MODEL_VARIABLES, open_fields
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.splits import DEFAULT_FRACTIONS, SplitRecord, files_record, time_record
 
@@ -29,7 +29,7 @@ def split_record(paths: list[Path], *, fractions=SPLIT, roles: list[str] | None 
 
     files = []
     for p in paths:
-        ds = open_fields(p)
+        ds = open_fields(p, require=MODEL_VARIABLES)
         name = f"{p.parent.name[:8]}/{p.name}" if p.name == FIELDS_FILE else p.name  # a cache entry's fields.nc
         files.append((name, hash_file(p), int(ds.sizes[N.DIM_TIME])))
     if roles:

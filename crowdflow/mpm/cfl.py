@@ -63,6 +63,9 @@ def substeps(duration: float, dt_max: float, *, max_substeps: int = MAX_SUBSTEPS
     """How many equal steps cover `duration` with each at most dt_max (NumericalError above max_substeps)."""
     if duration <= 0:
         return 0
+    if not dt_max > 0:
+        raise NumericalError(f"the stable step for a frame of {duration:g} s is {dt_max:g} s",
+                             "check for outlier velocities and for forces or parameters far out of range")
     n = 1 if not math.isfinite(dt_max) else max(1, math.ceil(duration / dt_max - 1e-9))
     if n > max_substeps:
         raise NumericalError(f"a frame of {duration:g} s needs {n} substeps (CFL dt {dt_max:.3g} s), "

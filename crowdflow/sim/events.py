@@ -63,6 +63,9 @@ class Event:
         return self.time <= t < self.until
 
 
+MAX_PUSH = 1e3  # m s-2 (a repel's strength) or m s-1 (attract's speed): beyond it no crowd, only overflow
+
+
 def _check(ev: Event, fail) -> Event:
     if ev.kind not in KINDS:
         raise fail(f"unknown event kind '{ev.kind}'", f"valid kinds: {', '.join(KINDS)}")
@@ -74,6 +77,15 @@ def _check(ev: Event, fail) -> Event:
         raise fail(f"a {ev.kind} event acts from a point, not a {ev.at.geom_type}", 'give at = "POINT (x y)"')
     if ev.until <= ev.time:
         raise fail(f"event until={ev.until} is not after its time {ev.time}", "give until > time")
+    for name in ("strength", "speed"):
+        value = getattr(ev, name)
+        if not (math.isfinite(value) and abs(value) <= MAX_PUSH):
+            raise fail(f"{name}={value} is not a number of at most {MAX_PUSH:g}", f"e.g. {name}=3")
+    if ev.at.is_empty or not all(math.isfinite(c) for c in ev.at.bounds):
+        raise fail(f"the event's place {ev.at.wkt} is not a finite point or shape", 'give at = "POINT (x y)" in metres')
+    if ev.kind in ("add-obstacle", "remove-obstacle") and ev.at.geom_type not in ("Point", "Polygon", "MultiPolygon"):
+        raise fail(f"an obstacle is a POINT (with a radius) or a POLYGON, not a {ev.at.geom_type}",
+                   'give at = "POLYGON ((...))" or "POINT (x y)" with radius')
     return ev
 
 

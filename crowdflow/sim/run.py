@@ -86,6 +86,9 @@ class Material:
                                       gamma=self.gamma, terms=terms)
 
 
+POSITIVE_KEYS = ("goal_tau",)  # divisors: zero is no parameter
+
+
 def parse_set(text: str | None) -> dict[str, float]:
     """`eps=100,k=0.5` -> {"eps": 100.0, "k": 0.5}."""
     out: dict[str, float] = {}
@@ -104,6 +107,8 @@ def parse_set(text: str | None) -> dict[str, float]:
             raise BadInput(f"--set {key}={val}: not a number", "give a number") from None
         if not (math.isfinite(num) and num >= 0):
             raise BadInput(f"--set {key}={val} must be a number >= 0", "give a non-negative value")
+        if key in POSITIVE_KEYS and num == 0:
+            raise BadInput(f"--set {key}=0: a relaxation time must be positive", f"e.g. --set {key}=0.5")
         out[key] = num
     return out
 

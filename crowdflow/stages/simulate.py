@@ -60,6 +60,8 @@ class Params:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
+        if int(self.threads) < 1:
+            raise BadInput(f"--threads {self.threads} must be at least 1", "e.g. --threads 1")
         if self.exit_width is not None:
             object.__setattr__(self, "exit_width", parse_length(self.exit_width))
         object.__setattr__(self, "obstacles", tuple(tuple(o) for o in self.obstacles))
@@ -105,6 +107,9 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
         params = material.params(cfg.radius, device=device)
     duration = p["duration"] if p["duration"] is not None else cfg.duration
     fps = p["fps"] if p["fps"] is not None else cfg.fps
+    if duration * fps < 1:
+        raise BadInput(f"--fps {fps:g} records no frame within the {duration:g} s run (one every {1 / fps:g} s)",
+                       f"pass --fps of at least {1 / duration:g}, e.g. --fps 25")
     cfg = cfg.replace(fps=fps)
     if "start_from" in ctx.inputs:
         from crowdflow.io.trajectories import read_trajectories

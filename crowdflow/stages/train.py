@@ -15,7 +15,7 @@ from typing import Any
 
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.durations import optional_duration
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, NumericalError
 from crowdflow.io import names as N
 from crowdflow.io.fields import open_fields
 from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
@@ -98,6 +98,15 @@ class Params:
         resolve_device(self.device)
 
 
+def _check_radius(radius: float, path: Path) -> None:
+    """A particle radius larger than the grid itself is not a person's (the fields' space units)."""
+    ds = open_fields(path)
+    extent = float(ds.attrs.get(N.ATTR_DX, 1.0)) * max(ds.sizes[N.DIM_X], ds.sizes[N.DIM_Y])
+    if radius > extent:
+        raise BadInput(f"--radius {radius:g} is larger than the fields' grid ({extent:g} across, their units)",
+                       "pass a person's radius, e.g. --radius 8 at 40 px per m")
+
+
 def _compute(ctx: StageContext) -> dict:
     p = ctx.params
     paths = [as_path(v, FIELDS_FILE) for v in ctx.inputs["fields"]]
@@ -105,6 +114,7 @@ def _compute(ctx: StageContext) -> dict:
     if p["lr"]:
         variant = replace(variant, train=replace(variant.train, lr=float(p["lr"])))
     radius = float(p["radius"] or default_radius(paths))
+    _check_radius(radius, paths[0])
     record = _record(paths, p)
     tr, va = split_series(paths, drop_frames=float(p["drop_frames"]), seed=int(p["seed"]), record=record)
     scene = scene_of_dataset(p["dataset"], paths)
@@ -121,6 +131,9 @@ def _compute(ctx: StageContext) -> dict:
     with TrainProgress(opts.epochs, variant_name=variant.name) as prog:
         ck = train(variant, tr, va, opts=opts, out_path=ctx.output(MODEL_FILE), resume=resume,
                    on_clip=prog.clip, on_epoch=prog.epoch, on_note=prog.note, on_work=prog.work)
+    if va and not math.isfinite(ck.best_val):
+        raise NumericalError(f"no epoch of {p['model']} reached a finite validation loss (radius {radius:g} in the "
+                             "fields' units)", "check --radius against the grid and the fields for NaN or outliers")
     ck.split = record.to_dict()
     ppm = open_fields(paths[0]).attrs.get(N.ATTR_PX_PER_M)
     ck.px_per_m = float(ppm) if ppm else None

@@ -92,6 +92,9 @@ def window(traj: Trajectories, start: float, duration: float | None) -> Trajecto
                    vx=traj.vx[keep], vy=traj.vy[keep])
 
 
+ROW_BYTES = 160  # per resampled person-frame at its peak (int64 / float64 ids, frames, keys, positions, temporaries)
+
+
 def resample(traj: Trajectories, fps: float) -> Trajectories:
     """Trajectories at another frame rate, positions linearly interpolated within each person's span."""
     if abs(fps - traj.fps) < 1e-9:
@@ -107,6 +110,10 @@ def resample(traj: Trajectories, fps: float) -> Trajectories:
     n = np.maximum(f1 - f0 + 1, 0)
     if n.sum() == 0:
         raise BadInput(f"no frames left at {fps:g} fps", "choose a higher --fps")
+    from crowdflow.limits import check_memory
+
+    check_memory(f"trajectories resampled to {fps:g} fps ({n.sum():.3g} person-frames)",
+                 ROW_BYTES * float(n.sum()), hint="choose a lower --fps (the video's frame rate, e.g. 25)")
     new_rank = np.repeat(np.arange(ids.size), n)
     new_frame = np.repeat(f0, n) + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
     new_key = new_rank * span + (new_frame / fps - t.min())
