@@ -167,6 +167,7 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("extract-stride", ["extract", "{video}", "--stride", "0"], True),
     ("extract-scale", ["extract", "{video}", "--scale", "2"], True),
     ("extract-scale-tiny", ["extract", "{video}", "--scale", "0.001"], True),
+    ("extract-mask-threshold", ["extract", "{video}", "--mask-threshold", "-1"], True),
     # grid
     ("grid-fields", ["grid", "{fields}"], True),
     ("grid-text", ["grid", "{text}"], True),
@@ -204,6 +205,7 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("predict-seed", ["predict", "--model", "{model}", "--fields", "{fields}", "--seed", "-1"], True),
     ("predict-nan-start", ["predict", "--model", "{model}", "--fields", "{fields_nan0}"], True),
     ("predict-no-mass", ["predict", "--model", "{model}", "--fields", "{fields_no_mass}"], True),
+    ("predict-times-twice", ["predict", "--model", "{model}", "--fields", "{fields}", "--times", "1s,1s"], True),
     # eval
     ("eval-fields-flow", ["eval", "--model", "{model}", "--fields", "{flow}", "--baselines", "none"], False),
     ("eval-model-text", ["eval", "--model", "{text}", "--fields", "{fields}", "--baselines", "none"], False),
@@ -226,6 +228,8 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("analyze-inf", ["analyze", "divergence", "{fields_inf}"], True),
     ("analyze-quantity", ["analyze", "vorticityy", "{fields}"], True),
     ("analyze-dx-word", ["analyze", "divergence", "{fields_dx_word}"], True),
+    ("analyze-threshold-nan", ["analyze", "density", "{fields}", "--density-threshold", "nan"], True),
+    ("analyze-radius-zero", ["analyze", "density", "{fields}", "--radius", "0"], True),
     ("analyze-no-time", ["analyze", "divergence", "{fields_no_time}"], True),
     ("analyze-occupancy-inf", ["analyze", "divergence", "{fields_occ_inf}"], True),
     # simulate

@@ -98,6 +98,9 @@ class ExtractParams:
             raise BadInput(f"--every {self.every} must be at least 1")
         if not (0 < self.scale <= 1) or not math.isfinite(self.scale):
             raise BadInput(f"--scale {self.scale} must be in (0, 1]")
+        if not (0 < self.mask_threshold < 255):
+            raise BadInput(f"--mask-threshold {self.mask_threshold} must be a grey-level difference in (0, 255)",
+                           "e.g. --mask-threshold 18")
         # `10s`, `500ms`, `2min` or seconds, from the command line or a pipeline table
         object.__setattr__(self, "start", parse_duration(self.start, what="--start", zero=True))
         object.__setattr__(self, "duration", optional_duration(self.duration, what="--duration"))

@@ -48,6 +48,8 @@ def prediction_times(*, horizon: str | float | None, times: str | None, frame_dt
         out = np.array([parse_duration(t, what="--times entry") for t in str(times).split(",") if t.strip()])
         if out.size == 0:
             raise BadInput(f"--times {times} must list durations > 0", "e.g. --times 0.5s,1s,2s")
+        if np.unique(out).size != out.size:
+            raise BadInput(f"--times {times} lists a time twice", "list each time once, e.g. --times 0.5s,1s,2s")
         return np.sort(out)
     h = parse_duration(horizon if horizon is not None else "2s", what="--horizon")
     n = max(1, int(np.floor(h / frame_dt + 1e-9)))

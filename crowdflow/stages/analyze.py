@@ -8,6 +8,8 @@ the per-frame maps may be thinned to every Nth step. `-o DIR` receives analysis.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -58,11 +60,19 @@ class Params:
         check_quantity(self.quantity)
         check_every(self.every)
         check_body_area(self.body_area)
+        for option, value in (("--density-threshold", self.density_threshold),
+                              ("--pressure-threshold", self.pressure_threshold), ("--radius", self.radius),
+                              ("--px-per-m", self.px_per_m)):
+            if value is not None and not (math.isfinite(float(value)) and float(value) > 0):
+                raise BadInput(f"{option} {value} must be a positive number", f"e.g. {option} {_EXAMPLES[option]}")
 
     def options(self) -> AnalysisOptions:
         return AnalysisOptions(radius=self.radius, px_per_m=self.px_per_m, density_threshold=self.density_threshold,
                                pressure_threshold=self.pressure_threshold, pressure_radius_m=self.pressure_radius_m,
                                voronoi=self.voronoi, body_area=self.body_area)
+
+
+_EXAMPLES = {"--density-threshold": 5, "--pressure-threshold": 0.02, "--radius": 8, "--px-per-m": 40}
 
 
 def _compute(ctx: StageContext) -> dict[str, Any]:
