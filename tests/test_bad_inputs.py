@@ -97,6 +97,8 @@ def world(tmp_path_factory) -> dict[str, Path]:
     good = open_fields(w["fields"])
     write_fields(good.drop_vars("mass"), d / "f_nomass.nc")
     w["fields_no_mass"] = d / "f_nomass.nc"
+    write_fields(good.assign_attrs(space_units="px", units="px s-1"), d / "f_pixels.nc")
+    w["fields_px"] = d / "f_pixels.nc"
     write_fields(good.assign_attrs(dx="abc"), d / "f_dxword.nc")
     w["fields_dx_word"] = d / "f_dxword.nc"
     write_fields(good.isel(time=0), d / "f_notime.nc")  # time a scalar: no series
@@ -193,6 +195,7 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("train-seed", ["train", "--fields", "{fields}", "--seed", "-1", "--epochs", "1"], True),
     ("train-radius-huge", ["train", "--fields", "{fields}", "--radius", "1e9", "--epochs", "1"], True),
     ("train-no-mass", ["train", "--fields", "{fields_no_mass}", "--epochs", "1"], True),
+    ("train-mixed-units", ["train", "--fields", "{fields}", "--fields", "{fields_px}", "--epochs", "1"], True),
     # predict
     ("predict-model-fields", ["predict", "--model", "{fields}", "--fields", "{fields}"], True),
     ("predict-model-text", ["predict", "--model", "{text}", "--fields", "{fields}"], True),
@@ -215,6 +218,8 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("eval-trials", ["eval", "--model", "{model}", "--fields", "{fields}", "--trials", "0"], False),
     ("eval-horizon", ["eval", "--model", "{model}", "--fields", "{fields}", "--horizon", "-1"], False),
     ("eval-noise-huge", ["eval", "--model", "{model}", "--fields", "{fields}", "--noise", "gaussian:1e30"], False),
+    ("eval-mixed-units", ["eval", "--fields", "{fields}", "--train-fields", "{fields_px}", "--baselines", "damped"],
+     False),
     ("eval-split-nan", ["eval", "--model", "{model}", "--fields", "{fields}", "--split", "nan,0.2,0.2"], False),
     ("eval-foreign-irregular", ["eval", "--fields", "{foreign_irregular}", "--baselines", "persistence"], False),
     ("train-foreign-irregular", ["train", "--fields", "{foreign_irregular}", "--epochs", "1"], True),
@@ -522,3 +527,14 @@ def test_damaged_files_never_crash(world, tmp_path, kind, offset, length, mode):
        mode=st.sampled_from(["truncate", "zero", "flip"]))
 def test_damaged_files_never_crash_wide(world, tmp_path, kind, offset, length, mode):
     test_damaged_files_never_crash.hypothesis.inner_test(world, tmp_path, kind, offset, length, mode)
+
+
+def test_a_pseudo_filesystem_is_not_a_full_disk():
+    """/proc has no blocks at all: -o there is a folder that cannot be written, not a full disk."""
+    from crowdflow.cache.stage import disk_full
+
+    if not Path("/proc/self").is_dir():
+        pytest.skip("no /proc on this system")
+    assert not disk_full(Path("/proc/x"))
+    res = runner.invoke(app, ["analyze", "speed", "/nonexistent.nc", "-o", "/proc/x"])
+    assert res.exit_code == 2 and "no space left" not in res.output

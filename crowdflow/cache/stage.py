@@ -256,6 +256,8 @@ def disk_full(path: Path) -> bool:
         st = os.statvfs(p)
     except OSError:
         return False
+    if st.f_blocks == 0:  # a pseudo filesystem (/proc, /sys): no blocks to run out of, only not writable
+        return False
     return st.f_bavail * st.f_frsize < _LOW_SPACE
 
 

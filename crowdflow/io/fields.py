@@ -104,6 +104,14 @@ def grid_of(ds: xr.Dataset) -> GridSpec:
 MODEL_VARIABLES = (N.VAR_U, N.VAR_V, N.VAR_MASS)  # what a CrowdMPM model reads: the people sit on the mass
 
 
+def check_same_units(named: list[tuple[str, xr.Dataset]], *, what: str) -> None:
+    """BadInput where fields that are read together (fitted on one, scored on another) are in other space units."""
+    units = {name: str(ds.attrs.get(N.ATTR_SPACE_UNITS, "px")) for name, ds in named}
+    if len(set(units.values())) > 1:
+        listed = ", ".join(f"{n} in {u}" for n, u in units.items())
+        raise BadInput(f"{what} mix space units: {listed}", "grid them all in px or all on the ground plane (m)")
+
+
 def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) -> xr.Dataset:
     """Open and validate a fields.nc (loaded into memory); another layout is a BadInput.
 

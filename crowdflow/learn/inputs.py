@@ -14,7 +14,7 @@ from pathlib import Path
 
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.io.fields import MODEL_VARIABLES, open_fields
+from crowdflow.io.fields import MODEL_VARIABLES, check_same_units, open_fields
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.splits import DEFAULT_FRACTIONS, SplitRecord, files_record, time_record
 
@@ -27,11 +27,13 @@ def split_record(paths: list[Path], *, fractions=SPLIT, roles: list[str] | None 
     """The split of these fields files: whole files by `roles` (one per file), else each cut in time."""
     from crowdflow.cache.hashing import hash_file
 
-    files = []
+    files, opened = [], []
     for p in paths:
         ds = open_fields(p, require=MODEL_VARIABLES)
         name = f"{p.parent.name[:8]}/{p.name}" if p.name == FIELDS_FILE else p.name  # a cache entry's fields.nc
         files.append((name, hash_file(p), int(ds.sizes[N.DIM_TIME])))
+        opened.append((name, ds))
+    check_same_units(opened, what="the training fields")
     if roles:
         if "train" not in roles:
             raise BadInput("the split has no training file", "put at least one file in the dataset's train split")

@@ -24,7 +24,7 @@ from crowdflow.evaluate.baselines import parse_baselines
 from crowdflow.evaluate.report import render_robustness, render_table, write_report
 from crowdflow.evaluate.run import EvalData, EvalOptions, run_evaluation
 from crowdflow.evaluate.trained import load_model, unique_names
-from crowdflow.io.fields import open_fields
+from crowdflow.io.fields import check_same_units, open_fields
 from crowdflow.io.flowfile import open_flow
 from crowdflow.limits import usable_cpus
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, label_of
@@ -106,10 +106,15 @@ def _name(path: Path) -> str:
 def eval_data(inputs: dict[str, Any]) -> EvalData:
     """The fields eval reads from its inputs (fields, train_fields, val_fields: Paths or entries)."""
     tests = [_path(v) for v in _as_list(inputs["fields"])]
-    return EvalData(tests=[open_fields(p) for p in tests], ids=[hash_file(p) for p in tests],
+    fitted = {k: [_path(v) for v in _as_list(inputs.get(k))] for k in ("train_fields", "val_fields")}
+    data = EvalData(tests=[open_fields(p) for p in tests], ids=[hash_file(p) for p in tests],
                     names=[_name(p) for p in tests],
-                    train_fields=[open_fields(_path(v)) for v in _as_list(inputs.get("train_fields"))],
-                    val_fields=[open_fields(_path(v)) for v in _as_list(inputs.get("val_fields"))])
+                    train_fields=[open_fields(p) for p in fitted["train_fields"]],
+                    val_fields=[open_fields(p) for p in fitted["val_fields"]])
+    named = [(_name(p), ds) for ps, dss in ((tests, data.tests), (fitted["train_fields"], data.train_fields),
+                                            (fitted["val_fields"], data.val_fields)) for p, ds in zip(ps, dss)]
+    check_same_units(named, what="the test, training and validation fields")
+    return data
 
 
 def _compute(ctx: StageContext) -> dict[str, Any]:
