@@ -213,3 +213,14 @@ def test_predict_alarm_writes_the_alarm_map(tmp_path):
     np.testing.assert_array_equal(alarm["alarm"].values, rho > 1.0)
     assert alarm["alarm"].sizes["time"] == 3 and 0 < int(alarm["alarm"].sum()) < alarm["alarm"].size
     assert (tmp_path / "pred.alarm.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_pressure_neighbourhood_and_the_body_radius_are_not_one_constant():
+    """analyze's pressure neighbourhood (1 m) once took the body radius (0.2 m) of an import of the same name."""
+    from crowdflow.analysis.pressure import PRESSURE_RADIUS_M
+    from crowdflow.analysis.quantities import PERSON_RADIUS_M, AnalysisOptions
+    from crowdflow.datasets import DEFAULT_RADIUS_M
+    from crowdflow.stages.analyze import Params
+
+    assert AnalysisOptions().pressure_radius_m == Params().pressure_radius_m == PRESSURE_RADIUS_M == 1.0
+    assert PERSON_RADIUS_M == DEFAULT_RADIUS_M == 0.2

@@ -39,13 +39,13 @@ import numpy as np
 import xarray as xr
 
 from crowdflow.analysis.density import DANGER_DENSITY, compute_density_from_mass
-from crowdflow.analysis.pressure import DANGER_PRESSURE, DEFAULT_RADIUS_M, compute_crowd_pressure
-from crowdflow.datasets import DEFAULT_RADIUS_M as BODY_RADIUS_M
+from crowdflow.analysis.pressure import DANGER_PRESSURE, PRESSURE_RADIUS_M, compute_crowd_pressure
+from crowdflow.datasets import DEFAULT_RADIUS_M
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 
 DEFAULT_DANGER = (DANGER_DENSITY, 6.0)  # persons m-2
-PERSON_RADIUS_M = BODY_RADIUS_M  # m, a body's radius (the datasets' particle_radius: 8 px at 40 px/m)
+PERSON_RADIUS_M = DEFAULT_RADIUS_M  # m, a body's radius (the datasets' particle_radius: 8 px at 40 px/m)
 DENSITY_PERSISTENCE = "density persistence"
 CFL = 0.5  # largest |u| dt / dx of one upwind sub-step
 ALARM_FILE = "alarm.nc"
@@ -144,7 +144,7 @@ def pressure_of(density: np.ndarray, velocity: np.ndarray, *, dx: float, scale: 
     """[..., ny, nx] crowd pressure (s-2) of density [..., ny, nx] and velocity [..., ny, nx, 2]."""
     vel = np.nan_to_num(velocity)
     return compute_crowd_pressure(u=vel[..., 0], v=vel[..., 1], density=density, dx=dx,
-                                  radius=DEFAULT_RADIUS_M / scale.m_per_unit, m_per_unit=scale.m_per_unit)
+                                  radius=PRESSURE_RADIUS_M / scale.m_per_unit, m_per_unit=scale.m_per_unit)
 
 
 # --- a density forecast from a velocity forecast ---------------------------------------------
@@ -413,7 +413,7 @@ class DangerScorer:
             "status": "ok", "density_thresholds": list(self.thresholds), "pressure_threshold": self.pressure_threshold,
             "units": {"density": "m-2", "pressure": "s-2"}, "horizons_s": [float(h) for h in self.horizons],
             "person_radius_m": sc.radius * sc.m_per_unit, "px_per_m": sc.px_per_m, "scale_source": sc.source,
-            "pressure_radius_m": DEFAULT_RADIUS_M,
+            "pressure_radius_m": PRESSURE_RADIUS_M,
             "convention": "cells above the threshold at each horizon, interior cells (Errvel's boundary cut), pooled "
                           "over start frames and trials; precision = TP/(TP+FP), recall = TP/(TP+FN), null = n/a",
             "observed_cells": observed,

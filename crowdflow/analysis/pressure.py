@@ -21,7 +21,7 @@ import numpy as np
 from crowdflow.errors import BadInput
 
 DANGER_PRESSURE = 0.02  # s-2, onset of crowd turbulence in Helbing et al. (2007)
-DEFAULT_RADIUS_M = 1.0  # m, the length R of the Gaussian neighbourhood
+PRESSURE_RADIUS_M = 1.0  # m, the length R of the Gaussian neighbourhood
 
 
 def gaussian_matrix(n: int, sigma_cells: float) -> np.ndarray:

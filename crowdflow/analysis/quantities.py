@@ -17,7 +17,7 @@ import xarray as xr
 from crowdflow.analysis.density import (DANGER_DENSITY, compute_density_from_bodies,
                                         compute_density_from_mass, compute_density_from_occupancy, voronoi_density)
 from crowdflow.analysis.differential import compute_curl, compute_divergence, compute_speed
-from crowdflow.analysis.pressure import DANGER_PRESSURE, DEFAULT_RADIUS_M, compute_crowd_pressure
+from crowdflow.analysis.pressure import DANGER_PRESSURE, PRESSURE_RADIUS_M, compute_crowd_pressure
 from crowdflow.datasets import BODY_AREA_M2, DEFAULT_RADIUS_M
 from crowdflow.errors import BadInput
 from crowdflow.io import cf
@@ -49,7 +49,7 @@ class AnalysisOptions:
     px_per_m: float | None = None
     density_threshold: float = DANGER_DENSITY
     pressure_threshold: float = DANGER_PRESSURE
-    pressure_radius_m: float = DEFAULT_RADIUS_M
+    pressure_radius_m: float = PRESSURE_RADIUS_M
     voronoi: bool = True
     body_area: float = BODY_AREA_M2
 

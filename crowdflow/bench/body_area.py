@@ -100,7 +100,8 @@ def scene_body_area(folder: Path, *, cell_m: float = CELL_M, frames: int = FRAME
     ppm = read_transform(folder / "video.world_to_px.json").px_per_m
     cell_px = max(1, int(round(cell_m * ppm)))
     mask, used = choose_mask("auto", sample_frames(info, n=BACKGROUND_SAMPLES))
-    marks = coded_mask(mask)
+    if mask is None:
+        raise BadInput(f"{folder}/video.mp4 gives no crowd mask ({used})", "render a scene of a few seconds at least")
     people = _people(folder / "trajectories_px.csv", pd)
     last = info.n_frames - 1 if info.n_frames > 0 else max(people, default=0)  # 0: the container does not say
     wanted = set(np.linspace(0, last, frames).round().astype(int).tolist()) & set(people)
@@ -114,7 +115,7 @@ def scene_body_area(folder: Path, *, cell_m: float = CELL_M, frames: int = FRAME
                 break
             if k in wanted:
                 gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
-                shares.append(cell_share(body_of(marks(gray)), cell_px))
+                shares.append(cell_share(body_of(coded_mask(mask)(gray)), cell_px))
                 p = people[k]
                 densities.append(cell_density(p["x_px"].to_numpy(), p["y_px"].to_numpy(), shape=gray.shape,
                                               cell_px=cell_px, px_per_m=ppm))
