@@ -17,7 +17,7 @@ from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.durations import optional_duration
 from crowdflow.errors import BadInput, NumericalError
 from crowdflow.io import names as N
-from crowdflow.io.fields import open_fields
+from crowdflow.io.fields import grid_of, open_fields
 from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
 from crowdflow.learn.closure import ClosureConfig
 from crowdflow.learn.inputs import (FIELDS_FILE, SPLIT, dataset_split, default_radius, scene_of_dataset,
@@ -98,10 +98,10 @@ class Params:
         resolve_device(self.device)
 
 
-def _check_radius(radius: float, path: Path) -> None:
+def _check_radius(radius: float, fields) -> None:
     """A particle radius larger than the grid itself is not a person's (the fields' space units)."""
-    ds = open_fields(path)
-    extent = float(ds.attrs.get(N.ATTR_DX, 1.0)) * max(ds.sizes[N.DIM_X], ds.sizes[N.DIM_Y])
+    g = grid_of(fields)
+    extent = g.dx * max(g.nx, g.ny)
     if radius > extent:
         raise BadInput(f"--radius {radius:g} is larger than the fields' grid ({extent:g} across, their units)",
                        "pass a person's radius, e.g. --radius 8 at 40 px per m")
@@ -114,9 +114,9 @@ def _compute(ctx: StageContext) -> dict:
     if p["lr"]:
         variant = replace(variant, train=replace(variant.train, lr=float(p["lr"])))
     radius = float(p["radius"] or default_radius(paths))
-    _check_radius(radius, paths[0])
     record = _record(paths, p)
     tr, va = split_series(paths, drop_frames=float(p["drop_frames"]), seed=int(p["seed"]), record=record)
+    _check_radius(radius, tr[0].fields)  # the series' own fields: no second read of the file
     scene = scene_of_dataset(p["dataset"], paths)
     resume = load_checkpoint(Path(ctx.inputs["resume"]), variant=variant.name) if "resume" in ctx.inputs else None
     opts = TrainOptions(epochs=int(p["epochs"]), seed=int(p["seed"]), radius=radius, clip_s=p["clip"],
