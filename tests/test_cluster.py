@@ -11,6 +11,7 @@ import threading
 from pathlib import Path
 
 import pytest
+import xarray as xr
 
 from crowdflow.cache import Store
 from crowdflow.cluster.plan import plan
@@ -104,6 +105,29 @@ def test_cluster_gives_the_local_artifacts(tmp_path, cluster):
     assert _outputs(remote) == _outputs(local) and len(_outputs(local)) == 4
     again = run_on_cluster(pipes, store=remote, scheduler=cluster)
     assert all(d.cached for d in again.values()) and not any(d.segment_workers for d in again.values())
+
+
+def test_analyze_draws_its_maps_in_segment_tasks(tmp_path, cluster):
+    """extract + grid + analyze with maps of one clip: analyze's maps are segment tasks over the workers, and
+    every file (analysis.nc, the PNGs, the MP4, the summary) is the local run's."""
+    from crowdflow.cluster.submit import run_on_cluster
+    from crowdflow.pipeline import run_pipeline
+
+    p = _pipeline(tmp_path / "in", 0, frames=40, segment=0.4)
+    p.write_text(p.read_text() + '\n[[stage]]\nname = "analyze"\nquantity = "divergence"\npng = true\n'
+                 'video = true\nsegment = 0.2\n')
+    local, remote = Store(tmp_path / "local"), Store(tmp_path / "remote")
+    run_pipeline(p, store=local)
+    done = run_on_cluster([p], store=remote, scheduler=cluster)
+    analyze = next(d for d in done.values() if d.stage == "analyze")
+    files = _outputs(remote)
+    assert files == _outputs(local)
+    with xr.open_dataset(next(remote.root.glob("analyze/*/*/analysis.nc"))) as ds:
+        steps = ds.sizes["time"]
+    assert not analyze.cached and len(analyze.segment_workers) == -(-steps // 5) > 1  # 5 frames per 0.2 s segment
+    assert sum(k.startswith("analyze/") and k.endswith(".png") for k in files) == steps + 1  # the maps, the summary
+    assert any(k.endswith("/analysis.mp4") for k in files)
+    assert not list((tmp_path / "remote").glob("analyze/*/*.work"))  # the work folder went with the join
 
 
 @pytest.mark.slow

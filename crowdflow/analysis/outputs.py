@@ -1,6 +1,6 @@
-"""What `analyze` writes and shows: fields or predictions opened, maps rendered, peaks printed.
+"""What `analyze` writes and shows: fields or predictions opened, the summary written, peaks printed.
 
-The stage itself is crowdflow.stages.analyze.
+The stage itself is crowdflow.stages.analyze; its maps are drawn in segments (crowdflow.analysis.segments).
 """
 
 from __future__ import annotations
@@ -15,15 +15,13 @@ import xarray as xr
 from crowdflow.analysis.overview import (FIGURE_FILE, SERIES_FILE, draw_summary, peak_map, peak_series, save_figure,
                                          write_series_csv)
 from crowdflow.analysis.quantities import space_units
-from crowdflow.analysis.render import (MapRenderer, MapStyle, Mp4Writer, frame_title, map_extent, rectified,
-                                       robust_limits, video_frames, video_size, write_png, y_is_up)
+from crowdflow.analysis.render import MapStyle, map_extent, robust_limits, y_is_up
 from crowdflow.analysis.summary import Peak, compute_peaks, peaks_table
 from crowdflow.errors import BadInput
 from crowdflow.io import cf
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, open_fields
-from crowdflow.io.framerate import frame_rate
-from crowdflow.ui import console, progress
+from crowdflow.ui import console
 
 ANALYSIS_FILE = "analysis.nc"
 VIDEO_FILE = "analysis.mp4"
@@ -46,7 +44,8 @@ def open_any_fields(path: Path) -> xr.Dataset:
     return ds
 
 
-def _style(da: xr.DataArray, su: str) -> MapStyle:
+def map_style(da: xr.DataArray, su: str) -> MapStyle:
+    """The colour map of a variable: signed or not, its robust range over every time step, its threshold."""
     signed = bool(da.attrs.get(N.ATTR_SIGNED, 0))
     thr = da.attrs.get(N.ATTR_THRESHOLD)
     thr = None if thr is None else float(thr)
@@ -81,7 +80,7 @@ def write_summary(analysis: xr.Dataset, *, out_dir: Path, name: str) -> tuple[st
     """The summary figure of the variable `name` (peak map, peak and share above the danger level over
     time, every time step) and its series as CSV; returns their file names."""
     da = analysis[name]
-    style = _style(da, space_units(analysis))
+    style = map_style(da, space_units(analysis))
     frames = map_frames(analysis, da.shape[0])
     series = peak_series(da.values, time=analysis[N.DIM_TIME].values, frame=frames, signed=style.signed,
                          threshold=style.threshold)
@@ -97,59 +96,6 @@ def write_summary(analysis: xr.Dataset, *, out_dir: Path, name: str) -> tuple[st
                        space_units=space_units(analysis), title=f"{title}\n{name}" if title else name, y_up=y_up)
     save_figure(fig, out_dir / FIGURE_FILE)
     return FIGURE_FILE, SERIES_FILE
-
-
-def render_maps(analysis: xr.Dataset, *, out_dir: Path, png: bool, video: bool, over: Path | None,
-                name: str, every: int = 1) -> list[str]:
-    """PNG per time step and/or one MP4 of the variable `name`, every `every`-th step (the MP4 at
-    fps / every, so it plays in real time); returns the PNG file names."""
-    every = check_every(every)
-    da = analysis[name]
-    grid = grid_of(analysis)
-    scene = scene_line(analysis)
-    frames = map_frames(analysis, da.shape[0], over=over)
-    times = analysis[N.DIM_TIME].values
-    su = space_units(analysis)
-    renderer = MapRenderer(grid=grid, style=_style(da, su), space_units=su, y_up=y_is_up(analysis.attrs),
-                           title=frame_title(name, float(times[0]), int(frames[0]), scene=scene))
-    if N.ATTR_GEOMETRY_WKT in analysis.attrs:  # the scene's walls, in the fields' metres
-        from crowdflow.io.geometry import parse_lines
-
-        renderer.walls(parse_lines(str(analysis.attrs[N.ATTR_GEOMETRY_WKT]), source="the fields' scene").walkable)
-    steps = np.arange(0, da.shape[0], every)
-    if over is not None and ((frames < 0).any() or (np.diff(frames) < 0).any()):
-        raise BadInput("--over needs fields whose time steps are video frames (a prediction's are not)",
-                       "draw predictions without --over, or analyse the observed fields.nc over the video")
-    background = video_frames(over, frames[steps]) if over is not None else None
-    extent = None
-    if over is not None and N.ATTR_IMAGE_TO_GROUND in analysis.attrs:  # the frame rectified onto the ground
-        background = rectified(background, np.asarray(analysis.attrs[N.ATTR_IMAGE_TO_GROUND]), grid)
-    elif over is not None:
-        w, h = video_size(over)
-        per_px = 1.0 if space_units(analysis) == "px" else 1.0 / float(analysis.attrs.get(N.ATTR_PX_PER_M, 1.0))
-        extent = (0.0, w * per_px, h * per_px, 0.0)  # the video's pixels in the fields' space units
-    written: list[str] = []
-    fps = frame_rate(analysis)
-    writer = Mp4Writer(out_dir / VIDEO_FILE, fps / every) if video else None
-    try:
-        with progress("frames") as bar:
-            task = bar.add_task(f"maps of {name}", total=len(steps))
-            for t in steps:
-                bg = next(background) if background is not None else None
-                title = frame_title(name, float(times[t]), int(frames[t]), scene=scene)
-                rgb = renderer.frame(da.values[t], title=title, background=bg, background_extent=extent)
-                if png:
-                    fname = f"{name}_{int(frames[t]):05d}.png"
-                    write_png(out_dir / fname, rgb)
-                    written.append(fname)
-                if writer is not None:
-                    writer.write(rgb)
-                bar.advance(task)
-    finally:
-        if writer is not None:
-            writer.close()
-    return written
-
 
 
 PNG_RATIO = 4.0  # raw RGB bytes per PNG byte of a map (measured 4.5 for noise on 160 x 120 cells, 13 on 40 x 30)

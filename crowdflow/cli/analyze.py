@@ -26,6 +26,9 @@ def analyze_command(
     video: Annotated[bool, typer.Option("--video", help="An MP4 of the maps.")] = False,
     every: Annotated[int, typer.Option("--every", help="Draw the PNGs and MP4 of every Nth time step only "
                                        "(summary.png always uses every step).")] = 1,
+    segment: Annotated[str, typer.Option("--segment", help="Fields' time per segment of maps, e.g. 60s: a killed "
+                                         "run redraws only its last segment; a cluster draws each on a worker.")
+                       ] = "60s",
     over: Annotated[Optional[Path], typer.Option("--over", help="Draw the maps over this source video "
                                                  "(implies --video).", show_default=False)] = None,
     model: Annotated[Optional[Path], typer.Option("--model", help="model.pt whose rollout gives the stress.",
@@ -58,7 +61,8 @@ def analyze_command(
     from crowdflow.stages import analyze as stage
     from crowdflow.stages import run
 
-    params = stage.Params(quantity=quantity, png=png, video=video, every=every, prediction=prediction, radius=radius,
+    params = stage.Params(quantity=quantity, png=png, video=video, every=every, segment=segment,
+                          prediction=prediction, radius=radius,
                           px_per_m=px_per_m, density_threshold=density_threshold,
                           pressure_threshold=pressure_threshold, pressure_radius_m=pressure_radius, voronoi=voronoi,
                           body_area=body_area)

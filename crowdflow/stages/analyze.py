@@ -4,6 +4,10 @@ Quantities: curl, divergence, speed, density, crowd pressure, stress (from a mod
 where `model` is given). Every run writes summary.png (the peak map, the peak and the share of
 cells above the danger level over time, from every time step) and summary.csv (those series);
 the per-frame maps may be thinned to every Nth step. `-o DIR` receives analysis.nc and every map.
+
+The maps are drawn in segments of `segment` seconds (crowdflow.analysis.segments): a killed run
+goes on from the last finished one, and on a cluster each segment's maps are a task of their own
+(`segments`). The segment length is not in the key: the outputs are the same.
 """
 
 from __future__ import annotations
@@ -15,13 +19,14 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow.analysis.density import check_body_area
-from crowdflow.analysis.outputs import (check_every, open_any_fields, output_bytes, primary_variable, print_peaks,
-                                        render_maps, write_summary)
+from crowdflow.analysis.outputs import check_every, open_any_fields, output_bytes, primary_variable, print_peaks
 from crowdflow.analysis.overview import FIGURE_FILE, SERIES_FILE
 from crowdflow.analysis.quantities import AnalysisOptions, analyze_fields, check_quantity
-from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
+from crowdflow.analysis.segments import (MapSource, analyze_in_segments, draw_segment, join_analysis, open_analysis,
+                                         planned_segment)
+from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext, StageResult
+from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
-from crowdflow.io.fields import write_fields
 from crowdflow.limits import check_disk
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
 from crowdflow.ui import say
@@ -38,6 +43,8 @@ class Params:
         quantity: divergence, curl, speed, density, pressure or stress.
         png, video: a colour map per time step (PNG) / an MP4 of the maps (`over` implies video).
         every: draw the PNGs and the MP4 of every Nth time step only (the summary uses them all).
+        segment: seconds of the fields' time per segment of maps (`crowdflow.analysis.segments`): does not
+            change the result, bounds what a killed run redraws and is a cluster's task.
         prediction: without a fields input, take the latest `predict` artifact instead of `grid`.
         radius, px_per_m, density_threshold, pressure_threshold, pressure_radius_m, voronoi, body_area: see
             AnalysisOptions.
@@ -47,6 +54,7 @@ class Params:
     png: bool = False
     video: bool = False
     every: int = 1
+    segment: float = 60.0
     prediction: bool = False
     radius: float | None = None
     px_per_m: float | None = None
@@ -59,6 +67,7 @@ class Params:
     def __post_init__(self) -> None:
         check_quantity(self.quantity)
         check_every(self.every)
+        object.__setattr__(self, "segment", parse_duration(self.segment, what="--segment"))
         check_body_area(self.body_area)
         for option, value in (("--density-threshold", self.density_threshold),
                               ("--pressure-threshold", self.pressure_threshold), ("--radius", self.radius),
@@ -75,28 +84,51 @@ class Params:
 _EXAMPLES = {"--density-threshold": 5, "--pressure-threshold": 0.02, "--radius": 8, "--px-per-m": 40}
 
 
-def _compute(ctx: StageContext) -> dict[str, Any]:
+def _analysis_of(ctx: StageContext):
+    """The analysis Dataset of the stage's fields (the disk space for every output checked first)."""
     p = ctx.params
     ds = open_any_fields(as_path(ctx.inputs["fields"]))
-    video = p["video"] or "over" in ctx.inputs
-    check_disk(ctx.out_dir, output_bytes(ds, p["quantity"], png=p["png"], video=video, every=p["every"]),
-               what=f"the {p['quantity']} analysis of {ds.sizes['time']} frames"
-                    + (" with its maps" if p["png"] or video else ""),
+    draw = p["png"] or p["video"]
+    nbytes = output_bytes(ds, p["quantity"], png=draw, video=p["video"], every=p["every"])  # maps drawn as PNGs
+    check_disk(ctx.work_dir or ctx.out_dir, nbytes,
+               what=f"the {p['quantity']} analysis of {ds.sizes['time']} frames" + (" with its maps" if draw else ""),
                hint="free space, pass --cache-dir on a larger disk, or draw fewer maps (--every 10, no --png)")
     stress = None
     if p["quantity"] == "stress" and "model" in ctx.inputs:
         from crowdflow.analysis.stress import stress_of_model_rollout
         stress = stress_of_model_rollout(ds, Path(ctx.inputs["model"]))
-    analysis = analyze_fields(ds, p["quantity"], AnalysisOptions(**p["options"]), stress=stress)
-    write_fields(analysis, ctx.output(ANALYSIS_FILE))
-    name = primary_variable(p["quantity"])
-    write_summary(analysis, out_dir=ctx.out_dir, name=name)
-    pngs: list[str] = []
-    if p["png"] or p["video"]:
-        pngs = render_maps(analysis, out_dir=ctx.out_dir, png=p["png"], video=p["video"],
-                           over=Path(ctx.inputs["over"]) if "over" in ctx.inputs else None,
-                           name=name, every=p["every"])
-    return {"png": pngs, "video": VIDEO_FILE if p["video"] else None}
+    return analyze_fields(ds, p["quantity"], AnalysisOptions(**p["options"]), stress=stress)
+
+
+def _source(ctx: StageContext) -> MapSource:
+    return MapSource(name=primary_variable(ctx.params["quantity"]),
+                     over=Path(ctx.inputs["over"]) if "over" in ctx.inputs else None)
+
+
+def _compute(ctx: StageContext) -> dict[str, Any]:
+    p = ctx.params
+    return analyze_in_segments(ctx.work_dir, ctx.out_dir, lambda: _analysis_of(ctx), _source(ctx), png=p["png"],
+                               video=p["video"], every=p["every"], segment_s=p["segment"], report=ctx.report)
+
+
+def _open(ctx: StageContext) -> int:
+    p = ctx.params
+    return open_analysis(ctx.work_dir, lambda: _analysis_of(ctx), every=p["every"], segment_s=p["segment"],
+                         draw=p["png"] or p["video"], over=_source(ctx).over).count
+
+
+def _adopt(ctx: StageContext) -> dict:
+    seconds = planned_segment(ctx.work_dir)
+    return {} if seconds is None or seconds == ctx.params["segment"] else {"segment": seconds}
+
+
+def _segment(ctx: StageContext, i: int, last: bool) -> list[str]:
+    return draw_segment(ctx.work_dir, i, _source(ctx))
+
+
+def _join(ctx: StageContext, records: list) -> dict:
+    p = ctx.params
+    return join_analysis(ctx.work_dir, ctx.out_dir, name=_source(ctx).name, png=p["png"], video=p["video"])
 
 
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
@@ -113,7 +145,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
         if inputs.get(name) is not None:
             cache_inputs[name] = FileInput(Path(inputs[name]))
     cache_params = {"quantity": params.quantity, "png": bool(params.png), "video": bool(params.video),
-                    "every": int(params.every), "options": params.options().to_params()}
+                    "every": int(params.every), "options": params.options().to_params(), "segment": params.segment}
     return Prepared(inputs=cache_inputs, params=cache_params, label=f"{params.quantity} {label_of(fields)}".strip())
 
 
@@ -123,7 +155,9 @@ def show(result: StageResult) -> None:
     say(f"{'':<9}summary: {result.output(FIGURE_FILE)} (series: {SERIES_FILE})")
 
 
-SPEC = StageSpec(stage=Stage(name="analyze", version=3, fn=_compute, outputs=(ANALYSIS_FILE, FIGURE_FILE, SERIES_FILE)),
+SPEC = StageSpec(stage=Stage(name="analyze", version=3, fn=_compute, outputs=(ANALYSIS_FILE, FIGURE_FILE, SERIES_FILE),
+                             ignore=("segment",),
+                             segments=Segmented(open=_open, segment=_segment, join=_join, adopt=_adopt)),
                  params=Params,
                  slots=(Slot("fields", upstream=("grid",), hint="run `crowdflow grid` first, or pass FIELDS.nc"),
                         Slot("over", required=False), Slot("model", required=False)),
