@@ -90,3 +90,24 @@ def test_a_killed_analyze_goes_on_from_its_finished_maps(tmp_path, monkeypatch):
     assert "resuming: 3 of 8 segment(s) of maps kept" in res.output
     assert drawn == [3, 4, 5, 6, 7]  # the finished segments' maps were not drawn again
     assert _files(tmp_path / "out") == _files(tmp_path / "whole")
+
+
+@pytest.mark.parametrize("fourcc, suffix", [("mp4v", ".mp4"), ("MJPG", ".avi")])
+def test_a_segment_late_in_the_video_reads_the_frames_decoding_from_the_start_would(tmp_path, fourcc, suffix):
+    # the maps of a segment drawn --over a video start at its own frame (a seek, where the frame rate is
+    # constant), not by decoding every frame before it; the frames are the ones read in order
+    import cv2
+
+    from crowdflow.analysis.render import video_frames
+
+    path = tmp_path / f"v{suffix}"
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 25.0, (64, 48))
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        wr.write(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    wr.release()
+    in_order = list(video_frames(path, np.arange(60)))
+    for first in (1, 17, 41, 59):
+        wanted = np.arange(first, 60, 7)
+        for k, frame in zip(wanted, video_frames(path, wanted)):
+            assert np.array_equal(frame, in_order[k]), (first, k)

@@ -167,13 +167,36 @@ class MapRenderer:
         return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
+def _seek_before(cap: cv2.VideoCapture, path: Path, first: int) -> int:
+    """The frame index the next `cap.read()` gives: `first` where a seek by frame number can be trusted
+    (`crowdflow.flow.video.seek_index`: a constant frame rate the timestamps confirm) and lands there, else 0."""
+    from crowdflow.flow.video import probe, seek_index
+
+    if first <= 0:
+        return 0
+    try:
+        index = seek_index(probe(Path(path)))
+    except BadInput:
+        return 0
+    def lands(k: int) -> bool:  # a seek to frame k lands on k, by its position and by its timestamp
+        return cap.set(cv2.CAP_PROP_POS_FRAMES, k) and int(round(cap.get(cv2.CAP_PROP_POS_FRAMES))) == k
+
+    if index is not None and first < index.n_frames and lands(first) and cap.grab() \
+            and index.fits(first, cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0) and lands(first):
+        return first
+    cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+    return 0
+
+
 def video_frames(path: Path, frames: np.ndarray) -> Iterator[np.ndarray]:
-    """The RGB frames of a video at the given (non-decreasing) frame indices."""
+    """The RGB frames of a video at the given (non-decreasing) frame indices: decoded in order from the
+    first one's keyframe where the video can be seeked by frame number (a segment of maps late in a long
+    video), else from the start."""
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise BadInput(f"cannot open the video {path}", "pass a readable video file to --over")
     try:
-        pos, img = -1, None
+        pos, img = (_seek_before(cap, path, int(frames[0])) - 1 if len(frames) else -1), None
         for want in frames:
             while pos < want:
                 ok, img = cap.read()

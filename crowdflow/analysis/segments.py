@@ -116,8 +116,9 @@ def open_analysis(work: Path, make: Callable[[], xr.Dataset], *, every: int, seg
     With `over`, BadInput where the time steps are not the video's frames (before any map is drawn)."""
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
-    for t in work.glob(".tmp-*"):
-        shutil.rmtree(t) if t.is_dir() else t.unlink(missing_ok=True)
+    for name in (ANALYSIS_FILE, PLAN_FILE):  # what a killed open left (only open writes these, under the key's lock)
+        for t in work.glob(f".tmp-*-{name}"):
+            t.unlink(missing_ok=True)
     kept = _read_plan(work)
     if kept is not None and (work / ANALYSIS_FILE).is_file() and (kept.every, kept.segment_s, kept.draw) == (
             every, segment_s, draw):
@@ -203,8 +204,9 @@ def draw_segment(work: Path, i: int, source: MapSource, *, advance: Callable[[],
     if plan is None:
         raise RuntimeError(f"no analyze plan in {work}")
     steps = plan.drawn(i)
+    for stale in work.glob(f".tmp-*-{final.name}"):  # a killed drawing of this segment (callers hold its lock)
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = work / f".tmp-{os.getpid()}-{final.name}"
-    shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     names: list[str] = []
     try:
@@ -227,7 +229,11 @@ def draw_segment(work: Path, i: int, source: MapSource, *, advance: Callable[[],
                 if advance:
                     advance()
         (tmp / MAPS_FILE).write_text(json.dumps(names))
-        os.replace(tmp, final)
+        try:
+            os.replace(tmp, final)
+        except OSError:
+            if not done.is_file():  # not another process's identical maps, finished first
+                raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return names
@@ -278,6 +284,7 @@ def analyze_in_segments(work: Path, out_dir: Path, make: Callable[[], xr.Dataset
     """The whole analyze in one process: open, every segment in a row (one progress bar over the maps), join.
 
     A killed run's finished segments in `work` are kept (their maps are not drawn again); returns the meta."""
+    from crowdflow.cache.segmented import segment_lock
     from crowdflow.ui import progress
 
     plan = open_analysis(work, make, every=every, segment_s=segment_s, draw=png or video, over=source.over)
@@ -289,5 +296,6 @@ def analyze_in_segments(work: Path, out_dir: Path, make: Callable[[], xr.Dataset
         with progress("maps") as bar:
             task = bar.add_task(f"maps of {source.name}", total=total)
             for i in range(plan.count):
-                draw_segment(work, i, source, advance=lambda: bar.advance(task))
+                with segment_lock(work, i):  # as a cluster's segment task holds it
+                    draw_segment(work, i, source, advance=lambda: bar.advance(task))
     return join_analysis(work, out_dir, name=source.name, png=png, video=video)
