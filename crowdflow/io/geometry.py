@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -50,6 +51,9 @@ def _fail(message: str, hint: str) -> BadInput:
 
 # --- WKT ---------------------------------------------------------------------------------------
 
+_NON_FINITE = re.compile(r"(?<![a-z])[-+]?(nan|inf|infinity)(?![a-z])", re.IGNORECASE)
+
+
 def parse_wkt(text: Any, what: str, *, kinds: tuple[str, ...] | None = None, fail: Fail = _fail) -> BaseGeometry:
     """A shapely geometry from WKT text, checked: valid WKT, of one of `kinds`, non-empty and valid.
 
@@ -60,11 +64,16 @@ def parse_wkt(text: Any, what: str, *, kinds: tuple[str, ...] | None = None, fai
         fail: fn(message, hint) -> BadInput (a reader that names its file).
     """
     if not isinstance(text, str):
-        raise fail(f"{what} must be a WKT string", 'write it as "POLYGON ((x y, ...))"')
+        raise fail(f"{what} must be a WKT string", 'write it as "POINT (x y)" or "POLYGON ((x y, ...))"')
+    finite_hint = 'give finite numbers, e.g. "POINT (3 4)"'
+    if _NON_FINITE.search(text):  # before the parser, whose message for `POINT (nan)` says nothing of it
+        raise fail(f"{what} {text.strip()!r} has non-finite coordinates", finite_hint)
     try:
         geom = shapely.from_wkt(text)
     except shapely.errors.GEOSException as exc:
         raise fail(f"{what} is not valid WKT ({exc})", 'write it as "POINT (x y)" or "POLYGON ((x y, ...))"') from None
+    if not np.isfinite(shapely.get_coordinates(geom)).all():
+        raise fail(f"{what} {text.strip()!r} has non-finite coordinates", finite_hint)
     if kinds is not None and geom.geom_type not in kinds:
         raise fail(f"{what} is a {geom.geom_type}, expected {' or '.join(kinds)}", "give the right kind of geometry")
     if geom.is_empty or ("Polygon" in geom.geom_type and geom.area <= 0):
@@ -399,12 +408,15 @@ class TableReader:
         return table
 
     def number(self, table: dict, key: str, where: str, *, default=None, positive: bool = False,
-               minimum: float | None = None) -> float | None:
+               minimum: float | None = None, whole: bool = False) -> float | None:
         if key not in table:
             return default
         val = table[key]
         if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(float(val)):
             raise self.fail(f"{where}.{key} = {val!r} is not a number", f"write {key} as a number")
+        if whole and float(val) != int(val):
+            raise self.fail(f"{where}.{key} = {val!r} is not a whole number",
+                            f"write {key} as a count, e.g. {int(val)}")
         if positive and not float(val) > 0:
             raise self.fail(f"{where}.{key} = {val} must be > 0", f"give a positive {key}")
         if minimum is not None and float(val) < minimum:

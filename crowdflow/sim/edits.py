@@ -57,6 +57,7 @@ def with_exit_width(cfg: SceneConfig, width: float, *, name: str | None = None) 
     if not (width > 0 and math.isfinite(width)):
         raise BadInput(f"--exit-width {width} must be a positive width in metres", "e.g. --exit-width 2m")
     geo = cfg.geometry
+    check_exit_name(cfg, name)
     doors = [e for e in geo.exits if e.door is not None and (name is None or e.name == name)]
     if not doors:
         names = ", ".join(e.name for e in geo.exits if e.door is not None) or "none"
@@ -76,6 +77,30 @@ def with_exit_width(cfg: SceneConfig, width: float, *, name: str | None = None) 
     if walk.geom_type != "Polygon":
         walk = max(getattr(walk, "geoms", [walk]), key=lambda g: g.area)
     return cfg.with_geometry(walkable=walk, exits=tuple(exits))
+
+
+def check_exit_name(cfg: SceneConfig, name: str | None) -> None:
+    """BadInput where `--exit NAME` names no exit of the scene (None: every exit, nothing to check)."""
+    names = [e.name for e in cfg.geometry.exits]
+    if name is not None and name not in names:
+        listed = ", ".join(repr(n) for n in names) or "none"
+        raise BadInput(f"--exit '{name}': scene {cfg.name} has no exit of that name (its exits: {listed})",
+                       "pass one of its exit names, or leave --exit out to resize every exit with a door")
+
+
+DEFAULT_PILLAR_RADIUS = 0.5  # m: a point obstacle's radius where --radius is not given
+
+
+def point_obstacles(wkts: list[str] | tuple[str, ...] | None, radius: float | None) -> tuple[tuple[str, float], ...]:
+    """(WKT, radius m) of each `--add-obstacle`; `--radius` is checked, and refused where no obstacle is added."""
+    if radius is not None:
+        if not (math.isfinite(radius) and radius > 0):
+            raise BadInput(f"--radius {radius:g} must be a positive length in metres", "e.g. --radius 0.5")
+        if not wkts:
+            raise BadInput("--radius sizes the pillars of --add-obstacle \"POINT (x y)\", and no obstacle is added",
+                           "add --add-obstacle \"POINT (x y)\", or leave --radius out")
+    r = DEFAULT_PILLAR_RADIUS if radius is None else float(radius)
+    return tuple((str(w), r) for w in (wkts or ()))
 
 
 def _wall_span(walkable: BaseGeometry, door: BaseGeometry) -> float:

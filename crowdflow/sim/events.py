@@ -113,6 +113,7 @@ def event_from_table(t: dict, *, where: str, fail, valid: set[str] = EVENT_KEYS)
 
 
 _CLI = re.compile(r"^\s*(?P<kind>[a-z-]+)\s*@\s*(?P<time>[0-9.eE+-]+\s*(?:ms|min|s)?)\s+(?P<rest>.+)$")
+_BARE = re.compile(r"^\s*[a-z-]+\s*@\s*[0-9.eE+-]+\s*(?:ms|min|s)?\s*$")
 _TIMES = ("until",)  # event options that are times: 10s, 500ms, 2min or seconds
 
 
@@ -121,6 +122,9 @@ def parse_event(text: str) -> Event:
     hint = 'write --event "KIND@TIME WKT [radius=R strength=S speed=V until=T]", e.g. "repel@5 POINT (3 4) radius=1.5"'
     m = _CLI.match(text)
     if not m:
+        bare = _BARE.match(text)
+        if bare:  # KIND@TIME alone
+            raise BadInput(f"the event '{text}' has no place: a WKT geometry must follow the time", hint)
         raise BadInput(f"cannot read the event '{text}'", hint)
     rest = m["rest"]
     close = rest.rfind(")")

@@ -28,7 +28,7 @@ from crowdflow.mpm.scene import Scene
 from crowdflow.mpm.state import ParticleState
 from crowdflow.mpm.stress import particle_stress
 from crowdflow.sim.events import Event, event_acceleration
-from crowdflow.sim.scene_file import SceneConfig
+from crowdflow.sim.scene_file import SceneConfig, material_problem
 from crowdflow.sim.spawn import place_people, random_points
 
 Params = engine.Params
@@ -71,6 +71,9 @@ class Material:
                 out[k] = float(v)
             except (TypeError, ValueError):
                 raise BadInput(f"--set {k}={v!r} is not a number", f"e.g. --set {k}=0.5") from None
+            bad = material_problem(k, out[k])  # a pipeline's `set` table, and the scene's [material], come here too
+            if bad:
+                raise BadInput(f"--set {k}={out[k]:g} {bad[0]}", bad[1])
         return cls(**out)
 
     def params(self, radius: float, dtype=torch.float32, device=None) -> MaterialParams:
@@ -109,6 +112,9 @@ def parse_set(text: str | None) -> dict[str, float]:
             raise BadInput(f"--set {key}={val} must be a number >= 0", "give a non-negative value")
         if key in POSITIVE_KEYS and num == 0:
             raise BadInput(f"--set {key}=0: a relaxation time must be positive", f"e.g. --set {key}=0.5")
+        bad = material_problem(key, num)
+        if bad:
+            raise BadInput(f"--set {key}={val.strip()} {bad[0]}", bad[1])
         out[key] = num
     return out
 

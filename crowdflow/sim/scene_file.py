@@ -61,6 +61,26 @@ FORCE_KEYS = {"body", "centre"}
 SPAWN_KEYS = {"area", "people", "density", "velocity"}
 MATERIAL_KEYS = {"eps", "k", "r_a", "r_b", "desired_speed", "goal_weight", "goal_tau", "centripetal_weight",
                  "gamma"}
+# The sane range of each hand-set material value (scene units, m and s): beyond it a run only overflows or
+# needs millions of substeps a frame (eps = 1e30: a CFL step of 1e-16 s). The defaults are eps = k = 1.
+MATERIAL_RANGES: dict[str, tuple[float, float, str]] = {
+    "eps": (0.0, 1e6, "mass s-2: a wave speed sqrt(eps) up to 1000 m s-1; crowds are near 1, stiff MPM 100"),
+    "k": (0.0, 1e6, "force units; the default is 1"),
+    "r_a": (0.0, 10.0, "metres"), "r_b": (0.0, 10.0, "metres"),
+    "desired_speed": (0.0, 10.0, "m s-1; a sprint is 10"),
+    "goal_weight": (0.0, 100.0, "the default is 0.03"),
+    "goal_tau": (1e-3, 1e3, "seconds, a relaxation time; the default is 0.02"),
+    "centripetal_weight": (0.0, 100.0, "the default is 1"),
+    "gamma": (0.0, 2.0, "1 removes the velocity into a wall, 2 reflects it"),
+}
+
+
+def material_problem(key: str, value: float) -> tuple[str, str] | None:
+    """(what is wrong, how to fix it) where a material value lies outside its sane range, else None."""
+    lo, hi, note = MATERIAL_RANGES[key]
+    if lo <= value <= hi:
+        return None
+    return f"is outside {lo:g} .. {hi:g}", f"give {key} from {lo:g} to {hi:g} ({note})"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -159,13 +179,17 @@ def load_scene(name_or_path: str | Path) -> SceneConfig:
         if "area" not in t or ("people" in t) == ("density" in t):
             raise r.fail(f"{where} needs an area and one of people or density",
                          'add area = "POLYGON ((...))" and people = N or density = persons per m2')
-        people = r.number(t, "people", where, minimum=0)
+        people = r.number(t, "people", where, minimum=0, whole=True)
         spawns.append(Spawn(area=r.geometry(t["area"], f"{where}.area"),
                             people=None if people is None else int(people),
                             density=r.number(t, "density", where, positive=True),
                             velocity=r.vector(t, "velocity", where)))
     mat = r.keys(raw.get("material", {}), MATERIAL_KEYS, "material")
     material = {k: r.number(mat, k, "material", minimum=0.0) for k in mat}
+    for k, v in material.items():
+        bad = material_problem(k, v)
+        if bad:
+            raise r.fail(f"material.{k} = {v:g} {bad[0]}", bad[1])
     events = tuple(event_from_table(t, where=f"events[{i}]", fail=r.fail, valid=EVENT_KEYS)
                    for i, t in enumerate(r.table_list(raw.get("events", []), "events")))
     top = {k: raw[k] for k in ("dx", "radius", "duration", "fps", "seed") if k in raw}

@@ -12,7 +12,7 @@ import torch
 from rich.table import Table
 
 from crowdflow.errors import BadInput
-from crowdflow.sim.edits import with_exit_width, with_obstacle
+from crowdflow.sim.edits import check_exit_name, with_exit_width, with_obstacle
 from crowdflow.sim.events import parse_event
 from crowdflow.sim.run import Material
 from crowdflow.sim.scene_file import SceneConfig
@@ -46,6 +46,10 @@ def apply_what_if(cfg: SceneConfig, what: WhatIf) -> SceneConfig:
     before = cfg
     if what.exit_width is not None:
         cfg = with_exit_width(cfg, what.exit_width, name=what.exit_name)
+    elif what.exit_name is not None:
+        check_exit_name(cfg, what.exit_name)
+        raise BadInput(f"--exit '{what.exit_name}' picks the exit that --exit-width resizes, and no --exit-width "
+                       "is given", "add --exit-width (e.g. --exit-width 2m), or leave --exit out")
     for wkt, radius in what.obstacles:
         cfg = with_obstacle(cfg, wkt, radius=radius)
     if what.events:

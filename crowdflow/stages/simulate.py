@@ -25,6 +25,7 @@ from crowdflow.errors import BadInput
 from crowdflow.limits import check_count, check_disk, check_memory, check_seed, is_whole
 from crowdflow.sim import outputs as O
 from crowdflow.sim.edits import parse_length
+from crowdflow.sim.events import parse_event
 from crowdflow.sim.run import Material, crowd_from_trajectories, make_crowd, scene_grid, simulate_scene
 from crowdflow.sim.scene_file import SceneConfig, load_scene, scene_path
 from crowdflow.sim.whatif import WhatIf, apply_what_if, check_device, model_params, print_summary
@@ -152,6 +153,15 @@ def check_run_size(cfg: SceneConfig, *, people: int | None, density: float | Non
                      "simulate fewer people or a shorter --duration")
 
 
+def check_event_times(events: tuple[str, ...], duration: float) -> None:
+    """Refuse an `--event` that starts at or after the end of the run: it would never happen."""
+    for text in events:
+        ev = parse_event(text)
+        if ev.time >= duration:
+            raise BadInput(f"--event '{text}' starts at {ev.time:g} s, at or after the end of the {duration:g} s run",
+                           f"give a time before {duration:g} s, or a longer --duration")
+
+
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     path = scene_path(inputs["scene"])
     model, start_from = inputs.get("model"), inputs.get("start_from")
@@ -166,6 +176,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     # the scene and the edits are checked before anything is computed or cached
     cfg = apply_what_if(load_scene(path), params.what_if())
     check_run_size(cfg, people=params.people, density=params.density, duration=params.duration, fps=params.fps)
+    check_event_times(params.events, params.duration if params.duration is not None else cfg.duration)
     material = Material.from_values({**cfg.material, **params.set})
     material.params(cfg.radius)
     if model is not None:
