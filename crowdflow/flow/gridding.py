@@ -233,13 +233,15 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                     x[0] = w
                     np.multiply(w, f[..., 0], out=x[1])
                     np.multiply(w, f[..., 1], out=x[2])
-                if np.isnan(x[1:]).any():
-                    bad = np.isnan(x[1:]).any(axis=(0, 2, 3))
+                if not np.isfinite(x[1:]).all():  # NaN: a frame that could not be computed; inf: a broken file
+                    bad = ~np.isfinite(x[1:]).all(axis=(0, 2, 3))
                     missing.extend((f0 + s + np.flatnonzero(bad)).tolist())
                     if not p.allow_missing:
-                        raise BadInput(f"{Path(flow_path).name} has NaN flow (frame {missing[0]})",
-                                       "re-extract, or pass --allow-missing to grid NaN frames as missing")
-                    np.nan_to_num(x, copy=False)
+                        first = int(np.flatnonzero(bad)[0])
+                        what = "infinite" if np.isinf(f[first]).any() else "NaN"
+                        raise BadInput(f"{Path(flow_path).name} has {what} flow (frame {f0 + s + first})",
+                                       f"re-extract, or pass --allow-missing to grid {what} frames as missing")
+                    np.nan_to_num(x, copy=False, posinf=0.0, neginf=0.0)
                 else:
                     bad = np.zeros(e - s, bool)
                 m, mu, mv = transfer.p2g(x)
@@ -275,6 +277,26 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
     return {"frames": nt, "nx": nx, "ny": ny, "missing_frames": missing}
 
 
+def check_mask_has_crowd(flow: FlowFile, p: GridParams, lat: Lattice, *, png_mask: Path | None = None) -> None:
+    """BadInput where the crowd mask to grid with marks no crowd pixel (inside the ROI) in any frame:
+    its fields would hold no crowd anywhere. The stored mask is read a batch of frames at a time and
+    only until a crowd pixel shows (one batch for any mask with a crowd in its first frames)."""
+    inside = " inside the --roi" if p.roi is not None else ""
+    if p.mask == "png" and png_mask is not None:
+        img = read_png_mask(png_mask, flow.height, flow.width)[lat.r0:lat.r1, lat.c0:lat.c1]
+        if not img.any():
+            raise BadInput(f"mask image {Path(png_mask).name} marks no crowd{inside} (it is all black)",
+                           "paint the crowd white in the PNG, or grid with --mask none")
+    elif p.mask == "background" and flow.has_mask:
+        coded = flow.h5[N.H5_MASK]
+        for s in range(0, flow.n, BATCH):
+            if crowd_of(coded[s:s + BATCH, lat.r0:lat.r1, lat.c0:lat.c1]).any():
+                return
+        raise BadInput(f"{Path(flow.path).name}: its crowd mask marks no crowd pixel{inside} in any of its "
+                       f"{flow.n} frames (an empty video?)",
+                       "grid with --mask none, or re-extract with a lower --mask-threshold or --mask motion")
+
+
 def ground_attrs(cal: Calibration, scene_wkt: str | None) -> dict:
     """fields.nc attributes of a calibrated grid: the matrix, how it was found, the scene's walls."""
     out = {N.ATTR_IMAGE_TO_GROUND: cal.to_attr(), N.ATTR_CALIBRATION: cal.describe()}
@@ -303,4 +325,4 @@ def fields_to_flow(u: np.ndarray, v: np.ndarray, grid: GridSpec, *, height: int,
     return np.stack((tr.g2p(u), tr.g2p(v)), axis=-1) * np.float32(dt)
 
 
-__all__ = ["FIELDS_FILE", "GridParams", "fields_to_flow", "grid_flow", "grid_of", "plan_grid"]
+__all__ = ["FIELDS_FILE", "GridParams", "check_mask_has_crowd", "fields_to_flow", "grid_flow", "grid_of", "plan_grid"]

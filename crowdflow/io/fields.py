@@ -185,6 +185,23 @@ def _normalise(ds: xr.Dataset, path: Path, require: tuple[str, ...]) -> xr.Datas
     return ds
 
 
+def _check_nan_weights(ds: xr.Dataset, path: Path, name: str, a: np.ndarray) -> None:
+    """BadInput where a weight of the cells (mass, occupancy, body share) is NaN everywhere, or NaN in cells
+    whose velocity is finite: every analysis would drop those cells as empty (crowdflow's grid writes a
+    finite weight in every cell, NaN velocities only in frames that could not be computed)."""
+    nan = np.isnan(a)
+    if not nan.any():
+        return
+    if a.size and nan.all():
+        raise BadInput(f"{path}: variable {name} holds no finite value (it is NaN everywhere)",
+                       f"grid the flow again with `crowdflow grid`, or drop {name} from the file")
+    if N.VAR_U in ds.data_vars and ds[N.VAR_U].shape == a.shape:
+        bad = int((nan & np.isfinite(np.asarray(ds[N.VAR_U].values, dtype=float))).sum())
+        if bad:
+            raise BadInput(f"{path}: variable {name} is NaN in {bad} cells whose velocity is finite",
+                           f"grid the flow again with `crowdflow grid`, or write 0 where {name} is unknown")
+
+
 def check_values(ds: xr.Dataset, path: Path, names: tuple[str, ...]) -> None:
     """BadInput where a required variable holds +-inf or no finite value, or the mass is all zero.
 
@@ -205,11 +222,13 @@ def check_values(ds: xr.Dataset, path: Path, names: tuple[str, ...]) -> None:
             if np.isinf(a).any() or (a < 0).any():
                 raise BadInput(f"{path}: variable {v} holds infinite or negative values",
                                "grid the flow again with `crowdflow grid`")
+            _check_nan_weights(ds, path, v, a)
     if N.VAR_MASS in ds.data_vars and N.VAR_U in names:
         m = np.asarray(ds[N.VAR_MASS].values, dtype=float)
         if np.isinf(m).any() or (m < 0).any():
             raise BadInput(f"{path}: variable {N.VAR_MASS} holds infinite or negative values",
                            "grid the flow again with `crowdflow grid`")
+        _check_nan_weights(ds, path, N.VAR_MASS, m)
         if not (np.nansum(m) > 0):
             raise BadInput(f"{path}: the mass is zero everywhere (no crowd was gridded)",
                            "grid with --mask none, or check the crowd mask and the --roi")

@@ -23,7 +23,7 @@ from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext
 from crowdflow.errors import BadInput
 from crowdflow.flow.extract import FLOW_FILE
 from crowdflow.flow.grid_segments import grid_in_segments, grid_one, join_grid, open_grid, planned_segment
-from crowdflow.flow.gridding import FIELDS_FILE, GridParams, grid_flow, plan_grid
+from crowdflow.flow.gridding import FIELDS_FILE, GridParams, check_mask_has_crowd, grid_flow, plan_grid
 from crowdflow.io.calibration import Calibration, read_calibration
 from crowdflow.io.flowfile import open_flow
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
@@ -126,7 +126,8 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
     flow = inputs["flow"]
     cal, bounds = _calibration(inputs, params)
     with open_flow(as_path(flow, FLOW_FILE)) as ff:  # validate before hashing
-        plan_grid(ff, params, calibration=cal, scene_bounds=bounds)
+        _, lat = plan_grid(ff, params, calibration=cal, scene_bounds=bounds)
+        check_mask_has_crowd(ff, params, lat, png_mask=Path(png) if png is not None else None)
     cache_inputs = {"flow": as_input(flow)}
     if png is not None:
         cache_inputs["mask_png"] = FileInput(Path(png))
