@@ -231,8 +231,9 @@ def parse_dataset(name: str, raw: dict, *, where: str | None = None, path: Path 
     if raw["kind"] == "trajectories" and "trajectories" not in raw:
         raise BadInput(f"{where}: a trajectories dataset needs `trajectories`", "name its trajectory file")
     for k in ("particle_radius", "horizon", "px_per_m", "fps", "traj_fps"):
-        if k in raw and not raw[k] > 0:
-            raise BadInput(f"{where}: '{k}' must be > 0, not {raw[k]}", "fix the config")
+        if k in raw and (isinstance(raw[k], bool) or not isinstance(raw[k], (int, float))
+                         or not (math.isfinite(raw[k]) and raw[k] > 0)):
+            raise BadInput(f"{where}: '{k}' must be a finite number > 0, not {raw[k]!r}", "fix the config")
     synth = dict(raw.get("synth", {}))
     _check_keys(f"{where} [synth]", synth, _SYNTH_KEYS)
     goal = raw.get("goal")

@@ -112,6 +112,30 @@ def world(tmp_path_factory) -> dict[str, Path]:
     with h5py.File(d / "flow_mask.h5", "a") as h5:  # a mask of another frame size than the flow's
         h5.create_dataset("mask", data=np.ones((6, 8, 8), np.uint8))
     w["flow_mask_shape"] = d / "flow_mask.h5"
+    write_fields(good.assign(occupancy=good["u"] * 0 + np.nan), d / "f_occnan.nc")
+    w["fields_occ_nan"] = d / "f_occnan.nc"
+    write_fields(good.assign(mass=good["mass"] * np.nan), d / "f_massnan.nc")
+    w["fields_mass_nan"] = d / "f_massnan.nc"
+    write_fields(good.isel(time=slice(0, 1)), d / "f_one.nc")  # one frame: what predict starts from
+    w["fields_one"] = d / "f_one.nc"
+    inf = flow.copy()
+    inf[2] = np.inf
+    write_flow(d / "flow_inf.h5", inf, time=t, fps=10.0)
+    w["flow_inf"] = d / "flow_inf.h5"
+    shutil.copy(d / "flow.h5", d / "flow_nocrowd.h5")
+    with h5py.File(d / "flow_nocrowd.h5", "a") as h5:  # a crowd mask with no crowd in any frame
+        h5.create_dataset("mask", data=np.zeros((6, 32, 48), np.uint8))
+    w["flow_no_crowd"] = d / "flow_nocrowd.h5"
+    import cv2
+    cv2.imwrite(str(d / "black.png"), np.zeros((32, 48), np.uint8))
+    w["black_png"] = d / "black.png"
+    from crowdflow.sim.scene_file import scene_path
+    scene = scene_path("bottleneck").read_text()
+    assert "people = 170" in scene
+    (d / "frac.toml").write_text(scene.replace("people = 170", "people = 10.5"))
+    w["scene_people_frac"] = d / "frac.toml"
+    (d / "traj_ragged.txt").write_text("# framerate: 16\n1 0 1.0 2.0 0\n1 1 1.0 2.0 0 5 6 7\n")
+    w["traj_ragged"] = d / "traj_ragged.txt"  # pandas' tokenizer error ends in a newline
     return w
 
 
@@ -182,6 +206,9 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("grid-dx-nan", ["grid", "{flow}", "--mask", "none", "--dx", "nan"], True),
     ("grid-mask-shape", ["grid", "{flow_mask_shape}"], True),
     ("grid-time-back", ["grid", "{flow_time_back}", "--mask", "none"], True),
+    ("grid-inf", ["grid", "{flow_inf}", "--mask", "none"], True),
+    ("grid-mask-no-crowd", ["grid", "{flow_no_crowd}"], True),
+    ("grid-png-black", ["grid", "{flow}", "--mask", "{black_png}"], True),
     # train
     ("train-flow", ["train", "--fields", "{flow}", "--epochs", "1"], True),
     ("train-text", ["train", "--fields", "{text}", "--epochs", "1"], True),
@@ -223,6 +250,8 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("eval-split-nan", ["eval", "--model", "{model}", "--fields", "{fields}", "--split", "nan,0.2,0.2"], False),
     ("eval-foreign-irregular", ["eval", "--fields", "{foreign_irregular}", "--baselines", "persistence"], False),
     ("train-foreign-irregular", ["train", "--fields", "{foreign_irregular}", "--epochs", "1"], True),
+    ("train-select-model", ["train", "--fields", "{fields}", "--select", "--model", "fluid", "--epochs", "1"], True),
+    ("predict-alarm-zero", ["predict", "--model", "{model}", "--fields", "{fields}", "--alarm", "0"], True),
     # analyze
     ("analyze-foreign-irregular", ["analyze", "divergence", "{foreign_irregular}"], True),
     ("analyze-flow", ["analyze", "divergence", "{flow}"], True),
@@ -237,6 +266,8 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("analyze-radius-zero", ["analyze", "density", "{fields}", "--radius", "0"], True),
     ("analyze-no-time", ["analyze", "divergence", "{fields_no_time}"], True),
     ("analyze-occupancy-inf", ["analyze", "divergence", "{fields_occ_inf}"], True),
+    ("analyze-occupancy-nan", ["analyze", "divergence", "{fields_occ_nan}"], True),
+    ("analyze-mass-nan", ["analyze", "density", "{fields_mass_nan}"], True),
     # simulate
     ("simulate-people", ["simulate", "--scene", "bottleneck", "--people", "1000000", "--no-video"], True),
     ("simulate-duration", ["simulate", "--scene", "bottleneck", "--duration", "1e9s", "--no-video"], True),
@@ -256,6 +287,17 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("simulate-fps-slow", ["simulate", "--scene", "bottleneck", "--duration", "2s", "--fps", "0.001", "--no-video"],
      True),
     ("simulate-threads", ["simulate", "--scene", "bottleneck", "--threads", "0", "--no-video"], True),
+    ("simulate-set-eps-huge", ["simulate", "--scene", "bottleneck", "--set", "eps=1e30", "--no-video"], True),
+    ("simulate-people-fraction", ["simulate", "--scene", "{scene_people_frac}", "--no-video"], True),
+    ("simulate-exit-unknown", ["simulate", "--scene", "bottleneck", "--exit", "nosuch", "--no-video"], True),
+    ("simulate-radius-alone", ["simulate", "--scene", "bottleneck", "--radius", "-1", "--no-video"], True),
+    ("simulate-event-no-place", ["simulate", "--scene", "bottleneck", "--event", "repel@100", "--no-video"], True),
+    ("simulate-event-after-end", ["simulate", "--scene", "bottleneck", "--duration", "1s", "--event",
+                                  "repel@100 POINT (3 4)", "--no-video"], True),
+    ("simulate-obstacle-nan", ["simulate", "--scene", "bottleneck", "--add-obstacle", "POINT(nan)", "--no-video"],
+     True),
+    ("simulate-traj-ragged", ["simulate", "--scene", "bottleneck", "--start-from", "{traj_ragged}", "--no-video"],
+     True),
     # synth
     ("synth-seed", ["synth", "demo", "--seed", "-1"], True),
     ("synth-text", ["synth", "{text}"], True),
@@ -263,7 +305,28 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("synth-dx", ["synth", "demo", "--dx", "0"], True),
     ("synth-fps", ["synth", "demo", "--fps", "-1"], True),
     ("synth-fps-huge", ["synth", "demo", "--fps", "1e6"], True),
+    ("synth-traj-ragged", ["synth", "{traj_ragged}"], True),
 ]
+
+# case id -> what its one line must say (the line names what is wrong, not a symptom of it)
+SAYS = {
+    "analyze-mass-nan": "variable mass holds no finite value",
+    "analyze-occupancy-nan": "variable occupancy holds no finite value",
+    "grid-inf": "has infinite flow (frame 2)",
+    "grid-mask-no-crowd": "its crowd mask marks no crowd pixel in any of its 6 frames",
+    "grid-png-black": "marks no crowd (it is all black)",
+    "train-select-model": "--model fluid would be ignored",
+    "predict-alarm-zero": "e.g. --alarm 5 (",
+    "simulate-set-eps-huge": "--set eps=1e30 is outside 0 .. 1e+06",
+    "simulate-people-fraction": "spawn[0].people = 10.5 is not a whole number",
+    "simulate-exit-unknown": "--exit 'nosuch': scene bottleneck has no exit of that name (its exits: 'corridor end')",
+    "simulate-radius-alone": "--radius -1 must be a positive length",
+    "simulate-event-no-place": "has no place: a WKT geometry must follow the time",
+    "simulate-event-after-end": "starts at 100 s, at or after the end of the 1 s run",
+    "simulate-obstacle-nan": "--add-obstacle 'POINT(nan)' has non-finite coordinates",
+    "simulate-traj-ragged": "(Expected 5 fields in line 3, saw 8); pass",
+    "synth-traj-ragged": "(Expected 5 fields in line 3, saw 8); pass",
+}
 
 PIPELINES = {
     "run-dx-word": '[[stage]]\nname = "extract"\nvideo = "{video}"\n\n[[stage]]\nname = "grid"\ndx = "twenty"\n',
@@ -289,7 +352,15 @@ def _fill(args: list[str], w: dict[str, Path]) -> list[str]:
 
 @pytest.mark.parametrize("case,args,out", CASES, ids=[c[0] for c in CASES])
 def test_bad_input_is_one_line_and_leaves_nothing(world, tmp_path, case, args, out):
-    run_case(tmp_path, _fill(args, world), out=out)
+    res = run_case(tmp_path, _fill(args, world), out=out)
+    if case in SAYS:
+        line = next(ln for ln in res.output.splitlines() if ln.startswith("error:"))
+        assert SAYS[case] in line, f"LINES: the line does not say {SAYS[case]!r}\n{res.output}"
+        assert res.output.strip().count("\n") == 0, f"LINES: more than the one line\n{res.output}"
+
+
+def test_the_sweep_says_what_is_wrong_only_of_its_cases():
+    assert set(SAYS) <= {c[0] for c in CASES}
 
 
 @pytest.mark.parametrize("case", sorted(PIPELINES))
@@ -538,3 +609,86 @@ def test_a_pseudo_filesystem_is_not_a_full_disk():
     assert not disk_full(Path("/proc/x"))
     res = runner.invoke(app, ["analyze", "speed", "/nonexistent.nc", "-o", "/proc/x"])
     assert res.exit_code == 2 and "no space left" not in res.output
+
+
+# --- options refused where they would be ignored, and outputs that are no path -------------------
+
+@pytest.mark.parametrize("args", [
+    ["extract", "{video}"],
+    ["grid", "{flow}", "--mask", "none"],
+    ["train", "--fields", "{fields}", "--epochs", "1", "--clips-per-epoch", "1", "--clip", "0.2s"],
+    ["predict", "--model", "{model}", "--fields", "{fields}", "--trials", "1", "--horizon", "0.2s"],
+    ["analyze", "divergence", "{fields}"],
+    ["simulate", "--scene", "bottleneck", "--people", "5", "--duration", "1s", "--no-video"],
+    ["synth", "demo", "--duration", "1s"],
+], ids=["extract", "grid", "train", "predict", "analyze", "simulate", "synth"])
+@pytest.mark.parametrize("empty", ["", " "])
+def test_an_empty_o_is_refused_and_nothing_lands_in_the_working_directory(world, tmp_path, monkeypatch, args,
+                                                                            empty):
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)  # Path("") is the working directory: a folder output would land here
+    cache = tmp_path / "cache"
+    res = runner.invoke(app, _fill(args, world) + ["--cache-dir", str(cache), "-o", empty])
+    check_promise(res, cache, set(), [])
+    assert "-o/--output is empty" in res.output and not list(here.iterdir()), res.output
+
+
+@pytest.mark.parametrize("args, says", [
+    (["bench", "-o", "{dir}/b", "engine"], "`bench engine` takes no -o"),
+    (["bench", "--json", "{dir}/b.json", "--quick", "models"], "put --quick --json after the subcommand"),
+], ids=["o-engine", "json-models"])
+def test_bench_group_options_before_a_subcommand_are_refused_not_ignored(world, monkeypatch, args, says):
+    import crowdflow.cli._bench_parts as parts
+    import crowdflow.cli.bench as bench
+
+    def ran(*a, **k):
+        raise AssertionError("SILENT: the benchmark ran with the group's options ignored")
+
+    monkeypatch.setattr(bench, "run_engine", ran)
+    monkeypatch.setattr(parts, "aggregate", ran)
+    res = runner.invoke(app, _fill(args, world))
+    check_promise(res, world["dir"] / "no-cache", set(), [world["dir"] / "b", world["dir"] / "b.json"])
+    assert says in res.output
+
+
+def test_datasets_add_refuses_a_horizon_longer_than_the_video(world, tmp_path, monkeypatch):
+    from crowdflow import resources
+
+    monkeypatch.setenv(resources.ENV_CONFIG_DIR, str(tmp_path / "user-config"))
+    monkeypatch.delenv(resources.ENV_CONFIG_PATH, raising=False)
+    res = runner.invoke(app, ["datasets", "add", "mine", "--video", str(world["video"]), "--horizon", "1e9"])
+    check_promise(res, tmp_path / "cache", set(), [tmp_path / "user-config" / "datasets" / "mine.toml"])
+    assert "--horizon 1e+09 s is not shorter than v.avi" in res.output, res.output
+
+
+def test_a_one_frame_fields_file_predicts_at_its_own_frame_rate(world, tmp_path):
+    """One observed frame is all predict needs: its frame interval is the file's fps, not an assumed 1 s
+    (which made `--horizon 0.5s` an error about "output times 1..0.5 s")."""
+    out = tmp_path / "p.nc"
+    res = runner.invoke(app, ["predict", "--model", str(world["model"]), "--fields", str(world["fields_one"]),
+                              "--trials", "1", "--horizon", "0.5s", "--cache-dir", str(tmp_path / "c"), "-o",
+                              str(out)])
+    assert res.exit_code == 0, res.output
+    from crowdflow.io.fields import open_fields
+
+    assert np.allclose(open_fields(out, require=())["time"].values, [0.1, 0.2, 0.3, 0.4, 0.5])
+
+
+def test_a_truncated_mp4_is_one_line_on_stderr(tmp_path):
+    """FFmpeg's own "moov atom not found" (written by C code to fd 2, unseen by CliRunner) is silenced."""
+    import cv2
+
+    mp4 = tmp_path / "v.mp4"
+    vw = cv2.VideoWriter(str(mp4), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (64, 48))
+    for i in range(8):
+        vw.write(np.full((48, 64, 3), 20 * i, np.uint8))
+    vw.release()
+    data = mp4.read_bytes()
+    (tmp_path / "trunc.mp4").write_bytes(data[: len(data) // 2])  # the index (moov) is at the end: cut off
+    env = {k: v for k, v in os.environ.items() if not k.startswith("OPENCV_")}
+    r = subprocess.run([sys.executable, "-m", "crowdflow.cli.main", "extract", str(tmp_path / "trunc.mp4"),
+                        "--cache-dir", str(tmp_path / "c")], capture_output=True, text=True, timeout=300,
+                       env={**env, "OMP_NUM_THREADS": "1"})
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:"), r.stderr

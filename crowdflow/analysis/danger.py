@@ -70,6 +70,14 @@ def parse_thresholds(value: str | float | Sequence[float] | None, *, option: str
     return tuple(sorted(out))
 
 
+def check_alarm(value: Any) -> float:
+    """The one density (persons m-2) of predict's `--alarm`: a finite number > 0."""
+    hint = f"e.g. --alarm {DANGER_DENSITY:g} (the density from which a crowd is in danger)"
+    if isinstance(value, str) and "," in value:
+        raise BadInput(f"--alarm {value!r} lists several densities; it takes one", hint)
+    return _positive(value, f"--alarm {value!r} must be a density > 0 in persons per m^2", hint)
+
+
 def check_pressure_threshold(value: float) -> float:
     return _positive(value, f"--danger-pressure {value!r} must be a positive crowd pressure in s-2",
                      f"e.g. --danger-pressure {DANGER_PRESSURE:g} (Helbing et al. 2007)")

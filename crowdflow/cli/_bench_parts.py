@@ -11,12 +11,13 @@ from typing import Annotated, Optional
 
 import typer
 
-from crowdflow.cli.options import CacheDir
+from crowdflow.cli.options import CacheDir, output_path
 from crowdflow.ui import say
 
 Quick = Annotated[bool, typer.Option("--quick", help="A small configuration of each row (under a minute).")]
 OutDir = Annotated[Optional[Path], typer.Option("-o", "--output", help="Folder for bench.json, bench.csv, "
-                                                "bench.png (default: .crowdflow/bench).", show_default=False)]
+                                                "bench.png (default: .crowdflow/bench).", show_default=False,
+                                                parser=output_path)]
 JsonOut = Annotated[Optional[Path], typer.Option("--json", help="Also write bench.json here.", show_default=False)]
 Models = Annotated[Optional[list[Path]], typer.Option("--model", help="Trained model.pt to add as a row "
                                                       "(repeatable).", show_default=False)]

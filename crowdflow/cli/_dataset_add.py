@@ -75,6 +75,12 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
     for v, info in zip(videos, infos):
         if fps is None and not info.fps > 0:
             raise BadInput(f"{v.name} has no usable frame rate in its header", "pass --fps")
+        length = info.n_frames / (fps or info.fps)  # 0 where the container does not say
+        if length > 0 and horizon >= length:
+            example = min(2.0, round(0.2 * length, 1)) or 0.1
+            raise BadInput(f"--horizon {horizon:g} s is not shorter than {v.name} ({length:.3g} s): no forecast "
+                           "of it could be checked",
+                           f"give a horizon shorter than the video, e.g. --horizon {example:g}")
         if fps is not None and info.fps > 0 and abs(fps - info.fps) > 0.01 * info.fps:
             warn(f"--fps {fps:g} differs from the {info.fps:g} fps {v.name} says: extract times frames by the "
                  "video's own timestamps; the config records --fps")

@@ -32,6 +32,17 @@ def distinct_fields(inputs: list) -> list:
     return out
 
 
+def check_select(select: bool, *, model: str | None) -> None:
+    """`--select` trains every variant of the ladder and keeps one: a --model beside it would be ignored."""
+    if select and model is not None:
+        from crowdflow.errors import BadInput
+        from crowdflow.evaluate.select import LADDER
+
+        raise BadInput(f"--select trains every variant ({', '.join(LADDER)}) and keeps the simplest good one, so "
+                       f"--model {model} would be ignored", "drop --model to select, or drop --select to train "
+                       f"--model {model} alone")
+
+
 def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: Path | None, store, force: bool,
                    output: Path | None, select: bool = False):
     """Train on --fields and/or a dataset's gridded videos (its chain found in the cache or run)."""

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from crowdflow.cli.options import CacheDir, Force
+from crowdflow.cli.options import CacheDir, Force, output_path
 from crowdflow.datasets import BODY_AREA_M2
 from crowdflow.ui import say
 
@@ -21,7 +21,8 @@ def analyze_command(
         help="fields.nc or prediction.nc (default: the latest `grid` artifact of the cache, "
              "or `predict` with --prediction)", show_default=False)] = None,
     output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Also copy analysis.nc, PNGs and MP4 "
-                                                   "into this folder.", show_default=False)] = None,
+                                                   "into this folder.", show_default=False,
+                                                   parser=output_path)] = None,
     png: Annotated[bool, typer.Option("--png", help="A colour map per time step (PNG).")] = False,
     video: Annotated[bool, typer.Option("--video", help="An MP4 of the maps.")] = False,
     every: Annotated[int, typer.Option("--every", help="Draw the PNGs and MP4 of every Nth time step only "

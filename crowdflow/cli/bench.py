@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 import typer
 
 from crowdflow.cli import _bench_parts
-from crowdflow.cli.options import CacheDir
+from crowdflow.cli.options import CacheDir, output_path
 
 ORDER = 95
 
@@ -95,12 +95,33 @@ def engine(quick: Quick = False, json_path: JsonOut = None,
 def bench(ctx: typer.Context, quick: Quick = False,
           output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Folder for bench.json, bench.csv, "
                                                          "bench.png (default: .crowdflow/bench).",
-                                                         show_default=False)] = None,
+                                                         show_default=False, parser=output_path)] = None,
           json_path: JsonOut = None, cache_dir: CacheDir = None) -> None:
     """Run every benchmark (engine, extract, models) into one report when no subcommand is given."""
     if ctx.invoked_subcommand is not None:
+        _refuse_group_options(ctx)
         return
     _bench_parts.aggregate(quick=quick, output=output, json_out=json_path, cache_dir=cache_dir)
+
+
+def _refuse_group_options(ctx: typer.Context) -> None:
+    """Options written before a subcommand belong to the bare `crowdflow bench`: refused, not ignored."""
+    from crowdflow.errors import BadInput
+
+    given = [p.opts[0] if p.name != "output" else "-o" for p in ctx.command.params  # typer's click or click's
+             if getattr(ctx.get_parameter_source(p.name), "name", "") == "COMMANDLINE"]
+    if not given:
+        return
+    sub = ctx.invoked_subcommand
+    command = ctx.command.get_command(ctx, sub)
+    takes = {o for p in getattr(command, "params", []) for o in p.opts}
+    movable, other = [g for g in given if g in takes], [g for g in given if g not in takes]
+    hint = [f"put {' '.join(movable)} after the subcommand (crowdflow bench {sub} {' '.join(movable)} ...)"] \
+        if movable else []
+    if other:
+        hint.append(f"`bench {sub}` takes no {', '.join(other)} (see crowdflow bench {sub} --help)")
+    raise BadInput(f"{', '.join(given)} before `{sub}` would be ignored: options of the bare `crowdflow bench`, "
+                   "which runs every benchmark into one report", "; ".join(hint))
 
 
 def register(app: typer.Typer) -> None:

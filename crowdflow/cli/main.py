@@ -25,6 +25,12 @@ from crowdflow.ui import err_console
 
 _NOT_COMMANDS = {"main", "options"}
 
+# FFmpeg (inside OpenCV) writes its own complaints to stderr, e.g. "[mov,mp4,...] moov atom not found" for
+# a truncated mp4, beside the one error line. OpenCV reads this at its first capture or writer, so it is set
+# here, before any stage opens a video; a user's own setting wins (-8: AV_LOG_QUIET).
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+
 
 ENV_DEBUG = "CROWDFLOW_DEBUG"
 _PASS_THROUGH = (typer.Exit, typer.Abort, TyperException, SystemExit)  # usage errors keep exit 2
@@ -37,6 +43,7 @@ def debug_enabled() -> bool:
 
 def print_error(line: str) -> None:
     """The one `error:` line on stderr; the text is escaped, so `[n, H, W, 2]` prints as written."""
+    line = " ".join(line.split())  # one line even where a library's message carries newlines
     err_console.print(f"[bold red]error:[/] {escape(line)}", soft_wrap=True)
 
 

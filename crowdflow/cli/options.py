@@ -14,8 +14,19 @@ CacheDir = Annotated[Optional[Path], typer.Option(
     "--cache-dir", help="Cache root (default: $CROWDFLOW_CACHE or .crowdflow/cache here).",
     show_default=False)]
 Force = Annotated[bool, typer.Option("--force", help="Recompute even where the cache has the result.")]
+
+
+def output_path(text: str | Path) -> Path:
+    """The value of an `-o` option: an empty one is refused (Path("") would be the working directory)."""
+    if isinstance(text, Path):
+        return text
+    if not str(text).strip():
+        raise BadInput("-o/--output is empty", "give the file or folder to write, e.g. -o out/, or leave -o out")
+    return Path(text)
+
+
 Output = Annotated[Optional[Path], typer.Option("-o", "--output", help="Also place the artifact here.",
-                                               show_default=False)]
+                                               show_default=False, parser=output_path)]
 
 
 def parse_floats(text: str, n: int, *, option: str, meaning: str, example: str) -> tuple[float, ...]:

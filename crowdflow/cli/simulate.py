@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from crowdflow.cli.options import CacheDir, Force
+from crowdflow.cli.options import CacheDir, Force, output_path
 from crowdflow.ui import say
 
 ORDER = 70
@@ -40,7 +40,8 @@ def simulate_command(
     add_obstacle: Annotated[Optional[list[str]], typer.Option("--add-obstacle", help="What-if: an obstacle, "
                                                               "\"POINT (x y)\" (a pillar of --radius) or a "
                                                               "POLYGON; repeatable.", show_default=False)] = None,
-    radius: Annotated[float, typer.Option("--radius", help="Radius (m) of point obstacles.")] = 0.5,
+    radius: Annotated[Optional[float], typer.Option("--radius", help="Radius (m) of point obstacles "
+                                                    "[default: 0.5].", show_default=False)] = None,
     event: Annotated[Optional[list[str]], typer.Option("--event", help="Timed event KIND@TIME WKT [key=value]: "
                                                        "add-obstacle, remove-obstacle, repel (an explosion), "
                                                        "attract (an evacuation call), e.g. \"repel@5 POINT (3 4) "
@@ -52,18 +53,19 @@ def simulate_command(
                                          "thousand people).")] = 1,
     device: Annotated[str, typer.Option("--device", help="Torch device: cpu or cuda.")] = "cpu",
     output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Also copy every output into this "
-                                                   "folder.", show_default=False)] = None,
+                                                   "folder.", show_default=False, parser=output_path)] = None,
     cache_dir: CacheDir = None,
     force: Force = False,
 ) -> None:
     """What-if simulation: trajectories, fields.nc, stress map and MP4; people out per exit, peak density and stress."""
     from crowdflow.cache.store import default_store
+    from crowdflow.sim.edits import point_obstacles
     from crowdflow.sim.run import parse_set
     from crowdflow.stages import run
     from crowdflow.stages import simulate as stage
 
     params = stage.Params(exit_width=exit_width, exit_name=exit_name,
-                          obstacles=tuple((o, radius) for o in (add_obstacle or [])), events=tuple(event or []),
+                          obstacles=point_obstacles(add_obstacle, radius), events=tuple(event or []),
                           set=parse_set(set_values), people=people, density=density, duration=duration, fps=fps,
                           seed=seed, video=video, threads=threads, device=device)
     result = run(stage.SPEC, {"scene": scene, "model": model, "start_from": start_from}, params,

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from crowdflow.cli.options import CacheDir, Force
+from crowdflow.cli.options import CacheDir, Force, output_path
 from crowdflow.ui import say
 
 ORDER = 5
@@ -19,7 +19,7 @@ def synth(
              "bottleneck.", show_default=False)],
     output: Annotated[Optional[Path], typer.Option(
         "-o", "--output", help="Also copy all outputs (video.mp4, flow_truth.h5, truth.nc, trajectories) "
-                               "into this folder.", show_default=False)] = None,
+                               "into this folder.", show_default=False, parser=output_path)] = None,
     px_per_m: Annotated[Optional[float], typer.Option(
         help="Image scale in px per metre [default: the scene's, else 40].", show_default=False)] = None,
     fps: Annotated[Optional[float], typer.Option(

@@ -18,8 +18,9 @@ def register(app: typer.Typer) -> None:
         fields: Annotated[Optional[list[Path]], typer.Option("--fields", help="fields.nc to train on (repeatable); "
                                                              "each is split 60/20/20 % in time.")] = None,
         dataset: Annotated[Optional[str], typer.Option("--dataset", help="Train on a dataset's gridded videos.")] = None,
-        model: Annotated[str, typer.Option("--model", help="Variant: fluid, fluid-learned, crowd, crowd-active, "
-                                           "full, or a .toml.")] = "full",
+        model: Annotated[Optional[str], typer.Option("--model", help="Variant: fluid, fluid-learned, crowd, "
+                                                     "crowd-active, full, or a .toml [default: full].",
+                                                     show_default=False)] = None,
         epochs: Annotated[int, typer.Option("--epochs", help="Most epochs (training stops earlier once the "
                                             "validation loss stops improving, see --patience).")] = 100,
         patience: Annotated[int, typer.Option("--patience", help="Epochs without a better validation loss "
@@ -53,10 +54,12 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Train CrowdMPM: MSE on grid velocities over observed frames, staged, best checkpoint kept."""
         from crowdflow.cache import default_store
-        from crowdflow.cli._train_support import train_from_cli
+        from crowdflow.cli._train_support import check_select, train_from_cli
         from crowdflow.stages import train as stage
 
-        params = stage.Params(model=model, epochs=epochs, seed=seed, radius=radius, clip=clip, drop_frames=drop_frames,
+        check_select(select, model=model)
+        params = stage.Params(model=model or "full", epochs=epochs, seed=seed, radius=radius, clip=clip,
+                              drop_frames=drop_frames,
                               lr=lr, clips_per_epoch=clips_per_epoch, dataset=dataset or "", device=device,
                               patience=patience, time_budget=time_budget, correction=correction,
                               closure=closure)

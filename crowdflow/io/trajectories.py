@@ -194,7 +194,8 @@ def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None 
     except (OSError, UnicodeDecodeError, EOFError, ValueError) as exc:
         if isinstance(exc, pd.errors.EmptyDataError):
             raise BadInput(f"{path} holds no trajectory rows", "pass a file with rows `id frame x y z`") from exc
-        raise BadInput(f"cannot read trajectories from {path} ({exc})",
+        why = " ".join(str(exc).replace("Error tokenizing data. C error: ", "").split())  # pandas ends it in \n
+        raise BadInput(f"cannot read trajectories from {path} ({why})",
                        "pass a PeTrack text file with columns `id frame x y z`") from exc
     parsed_fps, parsed_unit = parse_header(header)
     fps = float(_resolve("frame rate", parsed_fps, fps, path, fps_option))

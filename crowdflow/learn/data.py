@@ -49,7 +49,13 @@ class FieldSeries:
 
     @property
     def frame_dt(self) -> float:
-        return float(torch.diff(self.time).median()) if self.n > 1 else 1.0
+        """Seconds between frames: the median time step; a single frame's is its file's frame rate
+        (crowdflow.io.framerate, a BadInput where the file has none), never an assumed 1 s."""
+        if self.n > 1:
+            return float(torch.diff(self.time).median())
+        from crowdflow.io.framerate import frame_interval
+
+        return frame_interval(self.fields, where=self.label or None)
 
 
 def series_from_fields(ds: xr.Dataset, *, label: str = "", drop_frames: float = 0.0, seed: int = 0) -> FieldSeries:

@@ -12,8 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from crowdflow.analysis.danger import (ALARM_FILE, ALARM_PNG, alarm_dataset, density_scale, parse_thresholds,
-                                       plot_alarm)
+from crowdflow.analysis.danger import ALARM_FILE, ALARM_PNG, alarm_dataset, check_alarm, density_scale, plot_alarm
 from crowdflow.cache.stage import Stage, StageContext
 from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
@@ -52,7 +51,7 @@ class Params:
 
     def __post_init__(self) -> None:
         if self.alarm is not None:
-            parse_thresholds(self.alarm, option="--alarm", allow_none=False)
+            check_alarm(self.alarm)
         if self.trials < 1:
             raise BadInput(f"--trials {self.trials} must be >= 1", "e.g. --trials 10")
         check_seed(self.seed)
