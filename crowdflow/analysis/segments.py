@@ -24,7 +24,7 @@ import math
 import os
 import shutil
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -74,8 +74,7 @@ class MapPlan:
         return np.arange(first, hi, self.every)
 
     def to_json(self) -> str:
-        return json.dumps({"steps": self.steps, "per_segment": self.per_segment, "every": self.every,
-                           "segment_s": self.segment_s, "draw": self.draw}, sort_keys=True)
+        return json.dumps(asdict(self), sort_keys=True)
 
 
 def plan_maps(analysis: xr.Dataset, *, every: int, segment_s: float, draw: bool) -> MapPlan:
@@ -87,18 +86,14 @@ def plan_maps(analysis: xr.Dataset, *, every: int, segment_s: float, draw: bool)
 
 def planned_segment(work: Path) -> float | None:
     """The segment length (s) of the plan already in a work folder (None: no plan there)."""
-    try:
-        return float(json.loads((Path(work) / PLAN_FILE).read_text())["segment_s"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
+    plan = _read_plan(work)
+    return None if plan is None else plan.segment_s
 
 
 def _read_plan(work: Path) -> MapPlan | None:
     try:
-        d = json.loads((Path(work) / PLAN_FILE).read_text())
-        return MapPlan(steps=int(d["steps"]), per_segment=int(d["per_segment"]), every=int(d["every"]),
-                       segment_s=float(d["segment_s"]), draw=bool(d["draw"]))
-    except (OSError, ValueError, KeyError, TypeError):
+        return MapPlan(**json.loads((Path(work) / PLAN_FILE).read_text()))
+    except (OSError, ValueError, TypeError):
         return None
 
 
