@@ -129,6 +129,8 @@ def world(tmp_path_factory) -> dict[str, Path]:
     import cv2
     cv2.imwrite(str(d / "black.png"), np.zeros((32, 48), np.uint8))
     w["black_png"] = d / "black.png"
+    cv2.imwrite(str(d / "small.png"), np.full((8, 12), 255, np.uint8))  # the flow's aspect, a quarter its size
+    w["small_png"] = d / "small.png"
     from crowdflow.sim.scene_file import scene_path
     scene = scene_path("bottleneck").read_text()
     assert "people = 170" in scene
@@ -136,6 +138,16 @@ def world(tmp_path_factory) -> dict[str, Path]:
     w["scene_people_frac"] = d / "frac.toml"
     (d / "traj_ragged.txt").write_text("# framerate: 16\n1 0 1.0 2.0 0\n1 1 1.0 2.0 0 5 6 7\n")
     w["traj_ragged"] = d / "traj_ragged.txt"  # pandas' tokenizer error ends in a newline
+    write_fields(good.assign_coords(x=good["x"].values * 3), d / "f_x_vs_dx.nc")  # x spaced 3, dx = 1
+    w["fields_x_vs_dx"] = d / "f_x_vs_dx.nc"
+    write_fields(good.isel(x=slice(4, 5), y=slice(5, 6)).assign_attrs(origin=[4.0, 5.0]), d / "f_one_cell.nc")
+    w["fields_one_cell"] = d / "f_one_cell.nc"
+    write_fields(good.isel(x=slice(0, 3), y=slice(0, 3)), d / "f_corner.nc")  # 9 of the 120 cells
+    w["fields_corner"] = d / "f_corner.nc"
+    write_fields(good.transpose("x", "y", "time"), d / "f_transposed.nc")
+    w["fields_transposed"] = d / "f_transposed.nc"
+    write_fields(good.assign(v=good["v"] * 0 + 1e30), d / "f_huge.nc")
+    w["fields_huge"] = d / "f_huge.nc"
     return w
 
 
@@ -298,6 +310,22 @@ CASES: list[tuple[str, list[str], bool]] = [
      True),
     ("simulate-traj-ragged", ["simulate", "--scene", "bottleneck", "--start-from", "{traj_ragged}", "--no-video"],
      True),
+    # fields whose grid or values cannot be used
+    ("analyze-x-vs-dx", ["analyze", "divergence", "{fields_x_vs_dx}"], True),
+    ("predict-x-vs-dx", ["predict", "--model", "{model}", "--fields", "{fields_x_vs_dx}"], True),
+    ("eval-one-cell", ["eval", "--model", "{model}", "--fields", "{fields_one_cell}", "--trials", "1",
+                       "--baselines", "persistence", "--danger", "none", "--horizon", "0.2s"], False),
+    ("train-one-cell", ["train", "--fields", "{fields_one_cell}", "--model", "fluid", "--epochs", "1", "--clip",
+                        "0.2s", "--clips-per-epoch", "1", "--no-closure"], True),
+    ("predict-one-cell", ["predict", "--model", "{model}", "--fields", "{fields_one_cell}"], True),
+    ("eval-mean-field-other-grid", ["eval", "--fields", "{fields}", "--train-fields", "{fields_corner}",
+                                    "--baselines", "mean-field", "--horizon", "0.2s"], False),
+    ("analyze-transposed", ["analyze", "divergence", "{fields_transposed}"], True),
+    ("analyze-huge", ["analyze", "divergence", "{fields_huge}"], True),
+    ("predict-huge", ["predict", "--model", "{model}", "--fields", "{fields_huge}"], True),
+    ("eval-baselines-empty", ["eval", "--fields", "{fields}", "--baselines", ""], False),
+    ("eval-seed", ["eval", "--fields", "{fields}", "--baselines", "persistence", "--seed", "-5"], False),
+    ("grid-png-small", ["grid", "{flow}", "--mask", "{small_png}"], True),
     # synth
     ("synth-seed", ["synth", "demo", "--seed", "-1"], True),
     ("synth-text", ["synth", "{text}"], True),
@@ -326,6 +354,18 @@ SAYS = {
     "simulate-obstacle-nan": "--add-obstacle 'POINT(nan)' has non-finite coordinates",
     "simulate-traj-ragged": "(Expected 5 fields in line 3, saw 8); pass",
     "synth-traj-ragged": "(Expected 5 fields in line 3, saw 8); pass",
+    "analyze-x-vs-dx": "coordinate x is spaced 3 apart but its attribute dx is 1",
+    "predict-x-vs-dx": "coordinate x is spaced 3 apart but its attribute dx is 1",
+    "eval-one-cell": "its grid of 1 x 1 cells is too small to score",
+    "predict-one-cell": "its grid of 1 x 1 cells is too small to predict on",
+    "eval-mean-field-other-grid": "mean-field fits on training fields of 3 x 3 cells of 1 at (0, 0) but would score "
+                                  "fields of 12 x 10 cells",
+    "analyze-transposed": "variable u has dims ('x', 'y', 'time'), expected (time, y, x)",
+    "eval-baselines-empty": "--baselines is empty",
+    "eval-seed": "--seed -5 must be a whole number from 0 to",
+    "grid-png-small": "is 12 x 8 px, smaller than the flow's 48 x 32 px frames",
+    "analyze-huge": "variable v reaches 1e+30 m s-1, beyond any crowd's speed",
+    "predict-huge": "variable v reaches 1e+30 m s-1, beyond any crowd's speed",
 }
 
 PIPELINES = {
@@ -357,6 +397,18 @@ def test_bad_input_is_one_line_and_leaves_nothing(world, tmp_path, case, args, o
         line = next(ln for ln in res.output.splitlines() if ln.startswith("error:"))
         assert SAYS[case] in line, f"LINES: the line does not say {SAYS[case]!r}\n{res.output}"
         assert res.output.strip().count("\n") == 0, f"LINES: more than the one line\n{res.output}"
+
+
+def test_grid_refuses_a_flow_whose_every_frame_is_missing(tmp_path):
+    write_flow(tmp_path / "nan.h5", np.full((4, 32, 48, 2), np.nan, np.float32), time=np.arange(4) / 10.0, fps=10.0)
+    res = run_case(tmp_path, ["grid", str(tmp_path / "nan.h5"), "--mask", "none", "--allow-missing"])
+    assert "every one of its 4 frames has NaN flow (missing)" in res.output
+
+
+def test_train_refuses_a_one_cell_grid_naming_its_size(world, tmp_path):
+    args = next(a for c, a, _ in CASES if c == "train-one-cell")
+    res = run_case(tmp_path, _fill(args, world))  # its status line on the model's size comes first
+    assert "its grid of 1 x 1 cells is too small to train on (at least 3 x 3 cells)" in res.output
 
 
 def test_the_sweep_says_what_is_wrong_only_of_its_cases():

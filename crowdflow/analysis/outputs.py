@@ -34,10 +34,11 @@ def open_any_fields(path: Path) -> xr.Dataset:
     if missing:
         raise BadInput(f"{path} has no variable(s) {', '.join(missing)}",
                        "pass a fields.nc from `crowdflow grid` or a prediction.nc from `crowdflow predict`")
-    dims = set(ds[N.VAR_U].dims)
-    if not {N.DIM_TIME, N.DIM_Y, N.DIM_X} <= dims or not dims <= {N.DIM_TIME, N.DIM_Y, N.DIM_X, N.DIM_TRIAL}:
-        raise BadInput(f"{path}: variable u has dims {ds[N.VAR_U].dims}, expected (time, y, x)",
-                       "pass a fields.nc from `crowdflow grid`")
+    for v in (N.VAR_U, N.VAR_V):
+        dims = ds[v].dims
+        if tuple(d for d in dims if d != N.DIM_TRIAL) != (N.DIM_TIME, N.DIM_Y, N.DIM_X):
+            raise BadInput(f"{path}: variable {v} has dims {dims}, expected (time, y, x)",
+                           "pass a fields.nc from `crowdflow grid` (dims time, y, x) or a prediction.nc")
     from crowdflow.io.fields import check_values
 
     check_values(ds, path, (N.VAR_U, N.VAR_V))

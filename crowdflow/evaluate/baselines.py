@@ -243,8 +243,25 @@ class MeanField:
         """The training mean under each cell centre of another grid (0 outside the training grid)."""
         from crowdflow.learn.checkpoint import resample_cells
 
+        check_covered(self.grid, grid, what=self.name)
         out = [resample_cells(self.mean[..., c], self.grid, grid, fill=0.0) for c in range(2)]
         return np.stack(out, axis=-1)
+
+
+MIN_COVER = 0.5  # share of the scored grid's cells a baseline fitted on another grid must cover
+
+
+def check_covered(fitted, scored, *, what: str) -> None:
+    """BadInput where a baseline fitted per cell on the grid `fitted` covers under MIN_COVER of the cells
+    of the grid `scored` it predicts on (0 outside would be scored, not the baseline)."""
+    from crowdflow.learn.checkpoint import describe, resample_cells
+
+    share = float(resample_cells(np.ones((fitted.ny, fitted.nx)), fitted, scored, fill=0.0).mean())
+    if share < MIN_COVER:
+        raise BadInput(f"{what} fits on training fields of {describe(fitted)} but would score fields of "
+                       f"{describe(scored)}: it covers {share:.0%} of their cells",
+                       f"pass --train-fields gridded on the test fields' region and --dx, or drop {what} "
+                       "from --baselines")
 
 
 def _simvp() -> Predictor:
@@ -423,7 +440,10 @@ DEFAULT_BASELINES = ("persistence", "damped", "constant-acceleration", "mean-fie
 
 def parse_baselines(spec: str | None) -> list[str]:
     """`persistence,mean-field` -> names; `all` or None -> every baseline; `none` -> []."""
-    if spec is None or spec.strip() in ("", "all"):
+    if spec is not None and not spec.strip():
+        raise BadInput("--baselines is empty", "name the baselines (e.g. --baselines persistence,mean-field), "
+                       "'all' or 'none'")
+    if spec is None or spec.strip() == "all":
         return list(DEFAULT_BASELINES)
     if spec.strip() == "none":
         return []

@@ -459,6 +459,9 @@ class EvalOptions:
         from crowdflow.evaluate.noise import parse_noise
         from crowdflow.learn.splits import split_frames
 
+        from crowdflow.limits import check_seed
+
+        check_seed(self.seed)
         if self.trials < 1:
             raise BadInput(f"--trials {self.trials} must be at least 1", "e.g. --trials 10")
         if self.stride < 1:

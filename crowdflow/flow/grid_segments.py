@@ -136,6 +136,7 @@ def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Pat
             nx, ny = info["nx"], info["ny"]
         parts = [_segment_path(work, i) for i in range(count)]
         frames = join_fields(parts, out, after_each=lambda q: q.unlink())
+        check_some_frame(missing, frames, Path(flow_path).name)
         if not nx:
             with xr.open_dataset(out) as ds:
                 ny, nx = ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]
@@ -201,6 +202,7 @@ def join_grid(work: Path, out: Path, records: list[dict]) -> dict:
         raise BadInput(f"grid segment {gone[0]} is missing after the run",
                        "run grid again (finished segments are kept)", keep_work=True)
     frames = join_fields(parts, out, after_each=lambda q: q.unlink())
+    check_some_frame([k for r in records for k in r["missing"]], frames, out.name)
     made = [r for r in records if not r["kept"]]
     nx, ny = (made[-1]["nx"], made[-1]["ny"]) if made else (0, 0)
     if not nx:
@@ -208,6 +210,15 @@ def join_grid(work: Path, out: Path, records: list[dict]) -> dict:
             ny, nx = ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]
     return {"frames": frames, "nx": nx, "ny": ny, "missing_frames": [k for r in records for k in r["missing"]],
             "segments": len(records), "resumed_segments": len(records) - len(made)}
+
+
+def check_some_frame(missing: list[int], frames: int, name: str) -> None:
+    """BadInput where every frame was missing (NaN flow): --allow-missing would write fields of NaN alone."""
+    from crowdflow.errors import BadInput
+
+    if frames and len(set(missing)) >= frames:
+        raise BadInput(f"{name}: every one of its {frames} frames has NaN flow (missing): nothing to grid",
+                       "re-extract the video; --allow-missing grids some missing frames, not all")
 
 
 def check_space(work: Path, out: Path, p: GridParams, *, cells: int, frames: int, todo: int, segment: int,

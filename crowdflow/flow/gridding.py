@@ -153,6 +153,9 @@ def read_png_mask(path: Path, height: int, width: int) -> np.ndarray:
     if abs(h / w - height / width) > 0.02:
         raise BadInput(f"mask {path} is {w} x {h} px, the video {width} x {height}: another aspect ratio",
                        "make the mask the size of the video")
+    if h < height or w < width:  # a larger mask (drawn on the video, the flow scaled down) is resized
+        raise BadInput(f"mask {path} is {w} x {h} px, smaller than the flow's {width} x {height} px frames",
+                       "make the mask the size of the video (or of the flow's frames)")
     if (h, w) != (height, width):
         img = cv2.resize(img, (width, height), interpolation=cv2.INTER_NEAREST)
     return (img > 127).astype(np.float32)

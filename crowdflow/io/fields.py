@@ -150,8 +150,50 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
         raise BadInput(f"{path} has no '{N.DIM_TIME}' dimension", hint)
     if ds.sizes[N.DIM_TIME] == 0:
         raise BadInput(f"{path} holds no time steps", "grid a flow file with at least one frame")
+    check_coordinates(ds, path, dx)
     check_values(ds, path, require)
     return ds
+
+
+COORD_RTOL = 1e-3  # a cell centre may sit this fraction of a cell off its place (float32 coordinates)
+
+
+def _sorted_ascending(ds: xr.Dataset) -> xr.Dataset:
+    """x and y sorted ascending, every variable with them (a y that runs down the file, a reversed x):
+    the velocities keep their sign, which is along the coordinate's direction."""
+    turn = [c for c in (N.DIM_X, N.DIM_Y) if c in ds.coords and ds[c].dims == (c,) and ds.sizes[c] > 1
+            and not (np.diff(np.asarray(ds[c].values, dtype=float)) > 0).all()]
+    return ds.sortby(turn) if turn else ds
+
+
+def check_coordinates(ds: xr.Dataset, path: Path, dx: float) -> None:
+    """BadInput where the x or y cell centres are not regularly spaced, are spaced other than the `dx`
+    attribute says, or do not start where the `origin` attribute puts the first cell."""
+    try:
+        origin = [float(v) for v in np.atleast_1d(ds.attrs[N.ATTR_ORIGIN])]
+    except (TypeError, ValueError):
+        origin = []
+    if len(origin) != 2 or not all(math.isfinite(v) for v in origin):
+        raise BadInput(f"{path}: its attribute {N.ATTR_ORIGIN}={ds.attrs[N.ATTR_ORIGIN]!r} is not two numbers (x0, y0)",
+                       "write origin as the grid's top-left corner [x0, y0]")
+    for c, o in zip((N.DIM_X, N.DIM_Y), origin):
+        if c in ds.coords and ds[c].dims == (c,):
+            _check_axis(np.asarray(ds[c].values, dtype=float), c, o, dx, path)
+
+
+def _check_axis(v: np.ndarray, c: str, origin: float, dx: float, path: Path) -> None:
+    fix = f"write {N.ATTR_DX} and {N.ATTR_ORIGIN} to match the {c} coordinate, or drop both to read the grid from it"
+    steps = np.diff(v)
+    if steps.size and not np.allclose(steps, steps[0], rtol=0, atol=COORD_RTOL * abs(steps[0])):
+        raise BadInput(f"{path}: coordinate {c} is not regularly spaced (steps {steps.min():g} to {steps.max():g})",
+                       "regrid onto a regular grid of square cells first")
+    if steps.size and abs(steps[0] - dx) > COORD_RTOL * dx:
+        raise BadInput(f"{path}: coordinate {c} is spaced {steps[0]:g} apart but its attribute {N.ATTR_DX} is {dx:g}",
+                       fix)
+    first = origin + dx / 2
+    if v.size and not abs(v[0] - first) <= COORD_RTOL * dx:
+        raise BadInput(f"{path}: coordinate {c} starts at {v[0]:g} but the attribute {N.ATTR_ORIGIN} puts the first "
+                       f"cell centre at {first:g}", fix)
 
 
 def _normalise(ds: xr.Dataset, path: Path, require: tuple[str, ...]) -> xr.Dataset:
@@ -162,6 +204,7 @@ def _normalise(ds: xr.Dataset, path: Path, require: tuple[str, ...]) -> xr.Datas
     has_velocity = any(foreign.velocity_component(da) for da in ds.data_vars.values())
     if foreign.is_foreign(ds) and (require or has_velocity):
         ds, notes = foreign.adapt(ds, path.name)
+    ds = _sorted_ascending(ds)
     if N.DIM_TIME in ds.coords and N.DIM_TIME in ds.sizes:  # a scalar time is no series (open_fields says so)
         t = ds[N.DIM_TIME]
         secs, ref = cf.decode_time(t.values, dict(t.attrs), where=path.name)
@@ -202,6 +245,33 @@ def _check_nan_weights(ds: xr.Dataset, path: Path, name: str, a: np.ndarray) -> 
                            f"grid the flow again with `crowdflow grid`, or write 0 where {name} is unknown")
 
 
+MAX_SPEED = 1e6  # space units (px or m) per second: far beyond any crowd, in any unit
+
+
+def _check_speed(ds: xr.Dataset, path: Path, v: str) -> None:
+    """BadInput where a velocity reaches an absurd speed (a wrong unit, a float overflow): the engine
+    would find no stable step, an analysis only numbers of that size."""
+    a = np.abs(np.asarray(ds[v].values, dtype=float))
+    peak = float(np.nanmax(a)) if a.size and np.isfinite(a).any() else 0.0
+    if peak > MAX_SPEED:
+        units = velocity_units(str(ds.attrs.get(N.ATTR_SPACE_UNITS, "px")))
+        raise BadInput(f"{path}: variable {v} reaches {peak:.3g} {units}, beyond any crowd's speed "
+                       f"(at most {MAX_SPEED:g} {units})",
+                       "check the file's velocity units, or grid the flow again with `crowdflow grid`")
+
+
+MIN_MODEL_CELLS = 3  # a model or a score needs cells inside the boundary on each axis
+
+
+def check_model_grid(ds: xr.Dataset, path: Path, *, what: str) -> None:
+    """BadInput where the grid has fewer than MIN_MODEL_CELLS cells along x or y: too small to model or score."""
+    nx, ny = int(ds.sizes.get(N.DIM_X, 0)), int(ds.sizes.get(N.DIM_Y, 0))
+    if min(nx, ny) < MIN_MODEL_CELLS:
+        n = MIN_MODEL_CELLS
+        raise BadInput(f"{path}: its grid of {nx} x {ny} cells is too small to {what} (at least {n} x {n} cells)",
+                       "grid a larger region or a smaller --dx")
+
+
 def check_values(ds: xr.Dataset, path: Path, names: tuple[str, ...]) -> None:
     """BadInput where a required variable holds +-inf or no finite value, or the mass is all zero.
 
@@ -216,6 +286,9 @@ def check_values(ds: xr.Dataset, path: Path, names: tuple[str, ...]) -> None:
         if a.size and not np.isfinite(a).any():
             raise BadInput(f"{path}: variable {v} holds no finite value (every frame is NaN)",
                            "grid a flow whose frames could be computed")
+    for v in (N.VAR_U, N.VAR_V):
+        if v in names:
+            _check_speed(ds, path, v)
     for v in (N.VAR_OCCUPANCY, N.VAR_BODY):  # shares of a cell: NaN where not computed, never infinite or negative
         if v in ds.data_vars:
             a = np.asarray(ds[v].values, dtype=float)

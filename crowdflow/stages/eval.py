@@ -19,12 +19,14 @@ from crowdflow.analysis.pressure import DANGER_PRESSURE
 from crowdflow.cache.hashing import hash_file
 from crowdflow.cache.stage import Stage, StageContext, StageResult
 from crowdflow.durations import parse_duration
+from crowdflow.errors import BadInput
 from crowdflow.evaluate import metrics as M
 from crowdflow.evaluate.baselines import parse_baselines
 from crowdflow.evaluate.report import render_robustness, render_table, write_report
 from crowdflow.evaluate.run import EvalData, EvalOptions, run_evaluation
 from crowdflow.evaluate.trained import load_model, unique_names
-from crowdflow.io.fields import check_same_units, open_fields
+from crowdflow.io import names as N
+from crowdflow.io.fields import check_model_grid, check_same_units, open_fields
 from crowdflow.io.flowfile import open_flow
 from crowdflow.limits import usable_cpus
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, label_of
@@ -114,7 +116,31 @@ def eval_data(inputs: dict[str, Any]) -> EvalData:
     named = [(_name(p), ds) for ps, dss in ((tests, data.tests), (fitted["train_fields"], data.train_fields),
                                             (fitted["val_fields"], data.val_fields)) for p, ds in zip(ps, dss)]
     check_same_units(named, what="the test, training and validation fields")
+    for (name, ds), role in zip(named, ["score"] * len(tests) + ["fit baselines on"] * (len(named) - len(tests))):
+        check_model_grid(ds, Path(name), what=role)
     return data
+
+
+def check_interiors(data: EvalData, cut: int) -> None:
+    """BadInput, naming the file, where a test grid keeps no cell once `cut` boundary cells are cut off."""
+    for name, ds in zip(data.names, data.tests):
+        nx, ny = ds.sizes[N.DIM_X], ds.sizes[N.DIM_Y]
+        if min(nx, ny) <= 2 * cut:
+            raise BadInput(f"{name}: its grid of {nx} x {ny} cells has no interior once --boundary-cells {cut} "
+                           "are cut off each side", f"grid more than {2 * cut} cells each way (a smaller --dx), "
+                                                    "or pass a smaller --boundary-cells")
+
+
+def check_fit_grids(data: EvalData, baselines: tuple[str, ...]) -> None:
+    """BadInput where a baseline fitted per cell (mean-field) would score test fields its training grid
+    hardly covers (`crowdflow.evaluate.baselines.check_covered`)."""
+    from crowdflow.evaluate.baselines import check_covered
+    from crowdflow.io.fields import grid_of
+
+    if "mean-field" not in baselines or not data.train_fields:
+        return
+    for ds in data.tests:
+        check_covered(grid_of(data.train_fields[0]), grid_of(ds), what="mean-field")
 
 
 def _compute(ctx: StageContext) -> dict[str, Any]:
@@ -125,6 +151,8 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     source = {k: (str(_path(v)) if not isinstance(v, list) else [str(_path(x)) for x in v])
               for k, v in ctx.inputs.items()}
     options = EvalOptions.from_params(ctx.params)
+    check_interiors(data, options.cut)
+    check_fit_grids(data, options.baselines)
     scorer = danger_scorer(ctx.params, options.dataset)
     # The models first, beside the baselines' fits, only where those still run: else one pass scores
     # every predictor against each true frame once, its rollouts on every core.

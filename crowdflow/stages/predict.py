@@ -17,7 +17,7 @@ from crowdflow.cache.stage import Stage, StageContext
 from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.io.fields import MODEL_VARIABLES, grid_of, open_fields
+from crowdflow.io.fields import MODEL_VARIABLES, check_model_grid, grid_of, open_fields
 from crowdflow.learn.checkpoint import load_checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.inputs import FIELDS_FILE
@@ -102,6 +102,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     """Fail fast (before the cache) on a foreign checkpoint, other units, a bad horizon or start."""
     model, fields = inputs["model"], inputs["fields"]
     ds = open_fields(as_path(fields, FIELDS_FILE), require=MODEL_VARIABLES)
+    check_model_grid(ds, as_path(fields, FIELDS_FILE), what="predict on")
     load_checkpoint(as_path(model, MODEL_FILE)).check_units(str(ds.attrs.get(N.ATTR_SPACE_UNITS, "px")),
                                                             ds.attrs.get(N.ATTR_PX_PER_M))
     i = start_index(ds, params.start)
