@@ -173,8 +173,9 @@ class Store:
             finally:
                 with contextlib.suppress(OSError):
                     os.unlink(path.parent / f"{key}.lock")
-                with contextlib.suppress(OSError):
-                    path.parent.rmdir()  # only where empty: a failed run leaves no folder either
+                for folder in (path.parent, path.parent.parent):  # <stage>/<ab>/, then <stage>/
+                    with contextlib.suppress(OSError):
+                        folder.rmdir()  # only where empty: a failed run leaves no folder either
 
     def work_path(self, stage: str, key: str) -> Path:
         """`<key>.work/` beside the entry: a stage's partial results that outlive a killed run

@@ -21,7 +21,22 @@ cache_app = typer.Typer(help="Look into and tidy the stage cache.", no_args_is_h
 def _store(cache_dir):
     from crowdflow.cache import default_store
 
-    return default_store(cache_dir)
+    store = default_store(cache_dir)
+    if store.root.exists() and not store.root.is_dir():
+        raise BadInput(f"the cache {store.root} is a file, not a folder",
+                       "pass the cache folder to --cache-dir (or CROWDFLOW_CACHE)")
+    return store
+
+
+def _check_stage(store, stage: str) -> None:
+    """Refuse a stage name the cache cannot hold, listing those it can."""
+    from crowdflow.evaluate.fitted import FIT
+    from crowdflow.stages import NAMES
+
+    here = {p.name for p in store.root.iterdir() if p.is_dir()} if store.root.is_dir() else set()
+    known = [*NAMES, FIT.name, *sorted(here - {*NAMES, FIT.name})]
+    if stage not in known:
+        raise BadInput(f"unknown stage '{stage}'", f"give one of: {', '.join(known)}")
 
 
 def _size(entry) -> int:
@@ -33,6 +48,8 @@ def list_(stage: Annotated[Optional[str], typer.Argument(help="Only this stage."
           cache_dir: CacheDir = None) -> None:
     """List cached artifacts, oldest first."""
     store = _store(cache_dir)
+    if stage is not None:
+        _check_stage(store, stage)
     entries = store.entries(stage)
     table = Table(title=f"cache {store.root}", show_lines=False)
     for col in ("stage", "key", "label", "created", "took", "size"):
@@ -64,7 +81,10 @@ def show(key: Annotated[str, typer.Argument(help="A key or its first characters.
 def clear(stage: Annotated[Optional[str], typer.Argument(help="Only this stage.", show_default=False)] = None,
           cache_dir: CacheDir = None) -> None:
     """Remove cached artifacts (all, or one stage's)."""
-    n = _store(cache_dir).clear(stage)
+    store = _store(cache_dir)
+    if stage is not None:
+        _check_stage(store, stage)
+    n = store.clear(stage)
     say(f"removed {n} artifact(s)")
 
 

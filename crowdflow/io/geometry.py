@@ -76,6 +76,9 @@ def parse_wkt(text: Any, what: str, *, kinds: tuple[str, ...] | None = None, fai
         raise fail(f"{what} {text.strip()!r} has non-finite coordinates", finite_hint)
     if kinds is not None and geom.geom_type not in kinds:
         raise fail(f"{what} is a {geom.geom_type}, expected {' or '.join(kinds)}", "give the right kind of geometry")
+    if "Polygon" in geom.geom_type and not geom.is_empty and geom.area <= 0 and shapely.make_valid(geom).area > 0:
+        raise fail(f"{what} is self-intersecting: its lobes cancel to no area ({shapely.is_valid_reason(geom)})",
+                   "order its corners around the outline, without crossing edges")
     if geom.is_empty or ("Polygon" in geom.geom_type and geom.area <= 0):
         raise fail(f"{what} is empty", "give a polygon with an area")
     if "Polygon" in geom.geom_type and not geom.is_valid:
@@ -384,7 +387,18 @@ def read_lines(path) -> SceneGeometry:
     path = Path(path)
     if not path.is_file():
         raise BadInput(f"geometry file not found: {path}", "check the path")
-    return parse_lines(path.read_text(), source=str(path))
+    return parse_lines(read_text(path, what="a text file of WKT lines"), source=str(path))
+
+
+def read_text(path: Path, *, what: str) -> str:
+    """A scene or geometry file's text (UTF-8); a binary file or an unreadable one is a BadInput naming it."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise BadInput(f"{path} is not {what} (it holds bytes that are not UTF-8 text)",
+                       "pass the scene as `name: WKT` lines in a text file") from None
+    except OSError as exc:
+        raise BadInput(f"cannot read {path} ({exc.strerror})", "check the path and its permissions") from None
 
 
 # --- checked reading of TOML tables ----------------------------------------------------------------

@@ -15,6 +15,7 @@ give eps_scale = 5 s-2. Unknown keys are errors that list the valid ones.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -144,14 +145,38 @@ def _build(cls, data: dict, where: str):
     for name, value in data.items():
         default = getattr(cls(), name) if name not in ("name",) else None
         if isinstance(default, tuple):
-            value = tuple(value)
+            value = tuple(value) if isinstance(value, (list, tuple)) else value
+            if not isinstance(value, tuple):
+                raise BadInput(f"{where}.{name} = {value!r} must be a list", f"e.g. {name} = {list(default)}")
+            if cls in _NETS:
+                _check_sizes(value, f"{where}.{name}", default)
         elif isinstance(default, bool):
             if not isinstance(value, bool):
                 raise BadInput(f"{where}.{name} must be true or false, not {value!r}")
-        elif isinstance(default, (int, float)) and not isinstance(value, (int, float)):
+        elif isinstance(default, (int, float)) and not _is_number(value):
             raise BadInput(f"{where}.{name} must be a number, not {value!r}")
+        elif isinstance(default, int) and cls in _NETS:
+            _check_sizes((value,), f"{where}.{name}", default)
         out[name] = value
     return cls(**out)
+
+
+_NETS = (ParticleNetConfig, AlphaNetConfig, CVAEConfig)  # their whole numbers are layer sizes and counts
+MAX_SIZE = 4096  # channels of one layer (and cells of a kernel, decoders, ...)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_sizes(values: tuple, where: str, default: Any) -> None:
+    """Channel counts and sizes of a network: whole numbers from 1 to MAX_SIZE (a list of them not empty)."""
+    ok = bool(values) and all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= MAX_SIZE for v in values)
+    if not ok:
+        shown = list(values) if isinstance(default, tuple) else values[0]
+        example = list(default) if isinstance(default, tuple) else default
+        raise BadInput(f"{where} = {shown!r} must be {'a list of ' if isinstance(default, tuple) else ''}"
+                       f"whole numbers from 1 to {MAX_SIZE}", f"e.g. {where.rsplit('.', 1)[-1]} = {example}")
 
 
 def variant_from_dict(data: dict[str, Any], *, where: str = "model config") -> Variant:

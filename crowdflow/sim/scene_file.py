@@ -41,10 +41,12 @@ Every unknown key is a `BadInput` that names the file and the key and lists the 
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import shapely
 from shapely.geometry.base import BaseGeometry
 
 from crowdflow import resources
@@ -57,6 +59,8 @@ SCENE_DIR = Path(str(resources.builtin_folder("scenes")))  # the built-in scenes
 
 TOP_KEYS = {"name", "description", "units", "dx", "radius", "duration", "fps", "seed", "geometry", "forces",
             "spawn", "material", "events"}
+MAX_GRID_CELLS = 1e7  # cells of a scene's grid: each holds fields of every recorded frame
+MAX_FPS = 1000.0  # recorded frames per second: each frame costs at least one engine step and a field
 FORCE_KEYS = {"body", "centre"}
 SPAWN_KEYS = {"area", "people", "density", "velocity"}
 MATERIAL_KEYS = {"eps", "k", "r_a", "r_b", "desired_speed", "goal_weight", "goal_tau", "centripetal_weight",
@@ -207,8 +211,24 @@ def load_scene(name_or_path: str | Path) -> SceneConfig:
     return cfg
 
 
+def check_grid_size(cfg: SceneConfig, fail) -> None:
+    """Refuse a dx so fine for the scene's extent that its grid (walkable area and exits) cannot be held."""
+    geoms = [cfg.geometry.walkable] + [e.area for e in cfg.geometry.exits]
+    x0, y0, x1, y1 = shapely.union_all(geoms).bounds
+    nx, ny = (x1 - x0) / cfg.dx + 3, (y1 - y0) / cfg.dx + 3  # one cell of margin each side, as scene_grid
+    if nx * ny > MAX_GRID_CELLS:
+        coarse = cfg.dx * math.sqrt(nx * ny / MAX_GRID_CELLS)
+        raise fail(f"dx = {cfg.dx:g} m makes a grid of {nx:.3g} x {ny:.3g} cells over the "
+                   f"{x1 - x0:g} x {y1 - y0:g} m scene, more than the limit of {MAX_GRID_CELLS:.3g}",
+                   f"give a coarser dx, at least {coarse:.2g} m (crowds use 0.2 to 0.5)")
+
+
 def check_consistent(cfg: SceneConfig, fail) -> None:
-    """Spawn areas, entrances and exits must touch the walkable area."""
+    """A frame rate that can be run; spawn areas, entrances and exits must touch the walkable area."""
+    if cfg.fps > MAX_FPS:
+        raise fail(f"fps = {cfg.fps:g} is above the limit of {MAX_FPS:g} frames per second",
+                   f"give fps up to {MAX_FPS:g}, e.g. fps = 10")
+    check_grid_size(cfg, fail)
     geo = cfg.geometry
     walk = geo.walkable_area()
     if walk.is_empty:

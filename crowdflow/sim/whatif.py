@@ -54,7 +54,22 @@ def apply_what_if(cfg: SceneConfig, what: WhatIf) -> SceneConfig:
         cfg = with_obstacle(cfg, wkt, radius=radius)
     if what.events:
         cfg = cfg.replace(events=cfg.events + tuple(parse_event(e) for e in what.events))
+        for text in what.events:
+            check_removal(cfg, text)
     return cfg.replace(description=edited_description(before, cfg, what))
+
+
+def check_removal(cfg: SceneConfig, text: str) -> None:
+    """Refuse a `remove-obstacle` event where no obstacle is: none of the scene's, nor one an earlier event adds."""
+    ev = parse_event(text)
+    if ev.kind != "remove-obstacle":
+        return
+    there = list(cfg.geometry.obstacles) + [e.obstacle for e in cfg.events
+                                            if e.kind == "add-obstacle" and e.time <= ev.time]
+    if not any(o.intersects(ev.obstacle) for o in there):
+        raise BadInput(f"--event '{text}' removes no obstacle: none of the scene's {len(cfg.geometry.obstacles)} "
+                       "obstacle(s), nor one added before it, lies there",
+                       "give the place (and radius=) of an obstacle of the scene or of an add-obstacle event")
 
 
 def edited_description(before: SceneConfig, after: SceneConfig, what: WhatIf) -> str:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,10 +28,12 @@ from crowdflow.sim import outputs as O
 from crowdflow.sim.edits import parse_length
 from crowdflow.sim.events import parse_event
 from crowdflow.sim.run import Material, crowd_from_trajectories, make_crowd, scene_grid, simulate_scene
-from crowdflow.sim.scene_file import SceneConfig, load_scene, scene_path
+from crowdflow.sim.scene_file import MAX_FPS, SceneConfig, load_scene, scene_path
 from crowdflow.sim.whatif import WhatIf, apply_what_if, check_device, model_params, print_summary
 from crowdflow.stages.contract import Prepared, Slot, StageSpec
 from crowdflow.ui import progress, say
+
+MAX_THREADS = 256
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -61,8 +64,7 @@ class Params:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        if int(self.threads) < 1:
-            raise BadInput(f"--threads {self.threads} must be at least 1", "e.g. --threads 1")
+        check_threads(self.threads)
         if self.exit_width is not None:
             object.__setattr__(self, "exit_width", parse_length(self.exit_width))
         object.__setattr__(self, "obstacles", tuple(tuple(o) for o in self.obstacles))
@@ -82,8 +84,8 @@ class Params:
             raise BadInput(f"--people {self.people} must be a whole number >= 1", "give a head count")
         if self.density is not None and not self.density > 0:
             raise BadInput(f"--density {self.density} must be > 0", "give persons per m2")
-        if self.fps is not None and not self.fps > 0:
-            raise BadInput(f"--fps {self.fps} must be > 0", "give frames per second")
+        if self.fps is not None:
+            check_fps(self.fps, what="--fps")
 
     def what_if(self) -> WhatIf:
         return WhatIf(exit_width=self.exit_width, exit_name=self.exit_name, obstacles=self.obstacles,
@@ -138,6 +140,23 @@ def check_space(out_dir: Path, cfg: SceneConfig, *, frames: int, people: int, vi
                what=f"the run of {people} people x {frames} frames" + (" with its video" if video else ""),
                hint="free space, pass --cache-dir on a larger disk, or simulate less (a shorter --duration, "
                     "a lower --fps, --no-video)")
+
+
+def check_threads(threads: int) -> None:
+    """Refuse a thread count below 1 or beyond what the machine could start."""
+    limit = min(MAX_THREADS, 4 * (os.cpu_count() or 1))
+    if not 1 <= int(threads) <= limit:
+        raise BadInput(f"--threads {threads} must be from 1 to {limit} ({os.cpu_count()} cores here)",
+                       f"e.g. --threads {os.cpu_count() or 1}")
+
+
+def check_fps(fps: float, *, what: str) -> None:
+    """Refuse a frame rate that is not > 0 or above MAX_FPS."""
+    if not fps > 0:
+        raise BadInput(f"{what} {fps:g} must be > 0", "give frames per second")
+    if not fps <= MAX_FPS:
+        raise BadInput(f"{what} {fps:g} is above the limit of {MAX_FPS:g} frames per second",
+                       f"give a frame rate up to {MAX_FPS:g}, e.g. --fps 25")
 
 
 def check_run_size(cfg: SceneConfig, *, people: int | None, density: float | None, duration: float | None,
