@@ -15,16 +15,18 @@ before its turn (eval fits its baselines while train runs; `crowdflow.stages.pre
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import tomllib
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from crowdflow import resources
 from crowdflow.cache import StageResult, Store
 from crowdflow.errors import BadInput
-from crowdflow.stages import NAMES, make_params, run, spec
+from crowdflow.stages import NAMES, make_params, resolve_inputs, run, spec
 from crowdflow.stages.prefetch import Prefetcher, Step
 from crowdflow.stages.prefetch import enabled as prefetch_enabled
 
@@ -50,6 +52,9 @@ def load_pipeline(path: Path) -> list[tuple[str, dict[str, Any]]]:
     unknown = sorted(set(doc) - {"stage", "description"})
     if unknown:
         raise BadInput(f"{path}: unknown top-level key(s) {', '.join(unknown)}", "valid: description, [[stage]]")
+    if not isinstance(doc.get("description", ""), str):
+        raise BadInput(f"{path}: description = {doc['description']!r} is not a string",
+                       'write description = "..." in quotes')
     stages = doc.get("stage", [])
     if not stages:
         raise BadInput(f"{path} has no [[stage]] tables", "add at least one [[stage]] with a name")
@@ -77,28 +82,126 @@ def _as_path(value: Any, base: Path) -> Any:
     return base / q if (base / q).exists() else value
 
 
-def split_table(name: str, table: dict[str, Any], base: Path) -> tuple[dict[str, Any], Any]:
-    """A stage table -> (inputs by slot name, the stage's Params)."""
+def split_table(name: str, table: dict[str, Any], base: Path, *,
+                file: Path | None = None) -> tuple[dict[str, Any], Any]:
+    """A stage table -> (inputs by slot name, the stage's Params); file: the pipeline, for the error lines."""
     sp = spec(name)
     slots = {s.name for s in sp.slots}
     for s in sp.slots:
         if isinstance(table.get(s.name), list) and not s.many:
             raise BadInput(f"stage {name}: {s.name} takes one path, not a list", f'write {s.name} = "PATH"')
     inputs = {k: _as_path(v, base) for k, v in table.items() if k in slots}
-    params = make_params(sp.params, {k: v for k, v in table.items() if k not in slots}, stage=name)
+    values = {k: v for k, v in table.items() if k not in slots}
+    check_value_types(sp.params, values, where=f"{file}: stage '{name}'" if file else f"stage '{name}'")
+    params = make_params(sp.params, values, stage=name)
     return inputs, params
 
 
+def check_value_types(cls: type, values: dict[str, Any], *, where: str) -> None:
+    """Refuse, naming the key, a string where the parameter takes no string, and a non-table where it takes one."""
+    types = {f.name: str(f.type) for f in dataclasses.fields(cls)}
+    for key, value in values.items():
+        kind = types.get(key)
+        if kind is None:
+            continue  # an unknown key: make_params lists the valid ones
+        if kind.startswith("dict") and not isinstance(value, dict):
+            raise BadInput(f"{where}: {key} = {value!r} is not a table",
+                           f"write {key} = {{ name = value, ... }}, e.g. {key} = {{ eps = 1.0 }}")
+        if isinstance(value, str) and "str" not in kind and not kind.startswith("dict"):
+            raise BadInput(f"{where}: {key} = {value!r} is a string, not a {_kind_word(kind)}",
+                           f"write it without quotes, e.g. {key} = {_example(value, kind)}")
+
+
+def _kind_word(kind: str) -> str:
+    return "true/false" if kind.startswith("bool") else "whole number" if kind.startswith("int") else "number"
+
+
+def _example(value: str, kind: str) -> str:
+    if kind.startswith("bool"):
+        return "true"
+    try:
+        number = float(value)
+    except ValueError:
+        return "1" if kind.startswith("int") else "1.0"
+    return f"{int(number)}" if kind.startswith("int") and number.is_integer() else f"{number:g}"
+
+
+def load_steps(path: Path | str) -> tuple[Path, list[tuple[str, dict[str, Any], Any]]]:
+    """A pipeline's file and its (stage, inputs, Params) steps, every table and given input file checked."""
+    path = pipeline_path(path)
+    steps = [(name, *split_table(name, table, path.parent, file=path)) for name, table in load_pipeline(path)]
+    check_given_inputs(steps)
+    return path, steps
+
+
+# slots whose files are of one kind, checked from their first bytes before any stage runs
+SLOT_KINDS = {"fields": "fields", "train_fields": "fields", "val_fields": "fields", "flow": "flow",
+              "model": "model", "models": "model", "resume": "model"}
+
+
+def check_input_file(stage: str, slot: str, value: Any) -> None:
+    """A given input path that does not exist, or whose first bytes are not of the slot's kind: a BadInput."""
+    if not isinstance(value, (str, Path)) or (isinstance(value, str) and not Path(value).exists()):
+        return  # a name (a built-in scene) or a relative path: the stage's prepare decides
+    path = Path(value)
+    if not path.exists():
+        raise BadInput(f"stage '{stage}': {slot} file not found: {path}", f"fix the path of {slot} in the pipeline")
+    if slot not in SLOT_KINDS or path.is_dir():
+        return
+    from crowdflow.io.kinds import check_fields_file, require_kind
+
+    check_fields_file(path) if SLOT_KINDS[slot] == "fields" else require_kind(path, SLOT_KINDS[slot])
+
+
+@dataclass(frozen=True)
+class _Later:
+    """Stands for an earlier stage's entry while the given inputs are checked."""
+
+    stage: str
+
+
+@dataclass(frozen=True)
+class _LaterResult:
+    entry: _Later
+
+
+def check_given_inputs(steps: list[tuple[str, dict[str, Any], Any]]) -> None:
+    """`prepare` every stage whose inputs are all given files (none from an earlier stage), before any runs.
+
+    A bad input file of the pipeline's last stage is then found before its first stage commits an entry.
+    """
+    earlier: dict[str, _LaterResult] = {}
+    for name, inputs, params in steps:
+        sp = spec(name)
+        for slot, value in inputs.items():
+            for v in value if isinstance(value, list) else [value]:
+                check_input_file(name, slot, v)
+        resolved = resolve_inputs(sp, inputs, params, store=None, earlier=earlier)  # type: ignore[arg-type]
+        if not any(isinstance(v, _Later) for value in resolved.values()
+                   for v in (value if isinstance(value, list) else [value])):
+            sp.prepare(resolved, params)
+        earlier[name] = _LaterResult(_Later(name))
+
+
+def run_pipelines(paths: list[Path | str], *, store: Store, force: bool = False,
+                  report: Callable[[str], None] = lambda s: None, prefetch: bool | None = None) -> None:
+    """Run pipeline files one after the other, every one of them checked before the first stage runs."""
+    checked = [load_steps(p) for p in paths]
+    for path, steps in checked:
+        run_pipeline(path, store=store, force=force, report=report, prefetch=prefetch, steps=steps)
+
+
 def run_pipeline(path: Path, *, store: Store, force: bool = False,
-                 report: Callable[[str], None] = lambda s: None, prefetch: bool | None = None) -> dict[str, StageResult]:
+                 report: Callable[[str], None] = lambda s: None, prefetch: bool | None = None,
+                 steps: list | None = None) -> dict[str, StageResult]:
     """Run every stage of a pipeline file in order; returns the results by stage name.
+
+    steps: the pipeline's `load_steps`, where the caller checked it already (with other pipelines).
 
     prefetch: let stages with a `prefetch` start work in the background before their turn (eval's
     baseline fits beside train; `crowdflow.stages.prefetch`); None: unless `$CROWDFLOW_PREFETCH` is 0.
     """
-    path = pipeline_path(path)
-    tables = load_pipeline(path)
-    steps = [(name, *split_table(name, table, path.parent)) for name, table in tables]  # all checked first
+    path, steps = load_steps(path) if steps is None else (pipeline_path(path), steps)  # all checked first
     results: dict[str, StageResult] = {}
     t0 = time.perf_counter()
     profile = []

@@ -76,6 +76,10 @@ class SegmentDone:
             such segment; also where the entry was already in the cache).
         seconds: the task's time; worker: `host:pid` of the process that ran it.
         entry_found: the entry was in the cache already, so nothing was computed.
+        work_gone: the key's work folder was gone (a failed task of the key removed it): nothing was computed,
+            and a join refuses to go on from it.
+        error: the bad input the segment met (a `CrowdflowError`): returned, not raised, so a runner that
+            retries failed tasks does not run it again (it would fail again); a join raises it.
     """
 
     index: int
@@ -83,6 +87,8 @@ class SegmentDone:
     seconds: float
     worker: str = field(default_factory=lambda: f"{socket.gethostname()}:{os.getpid()}")
     entry_found: bool = False
+    work_gone: bool = False
+    error: CrowdflowError | None = None
 
 
 def _context(opened: Opened, store: Store, out_dir: Path, report=None) -> StageContext:
@@ -159,14 +165,19 @@ def run_segment(stage: Stage, opened: Opened, i: int, *, last: bool) -> SegmentD
     if _committed(store, opened):
         return SegmentDone(index=i, record=None, seconds=0.0, entry_found=True)
     work = store.work_path(opened.stage, opened.key)
+    if not work.is_dir():  # a failed task of this key removed its work folder: its lock must not make it again
+        return SegmentDone(index=i, record=None, seconds=0.0, work_gone=True)  # the failure is that task's to say
     try:
         with segment_lock(work, i):
             if _committed(store, opened):  # joined while this task waited for the lock
                 return SegmentDone(index=i, record=None, seconds=0.0, entry_found=True)
             record = stage.segments.segment(_context(opened, store, work), i, last)
     except CrowdflowError as exc:  # a bad input fails again: the work folder goes, as on one machine
-        failed(exc, stage.name, tmp=None, work=work, store=store)
-        raise
+        try:
+            failed(exc, stage.name, tmp=None, work=work, store=store)
+        except CrowdflowError as full:  # a full disk says so
+            exc = full
+        return SegmentDone(index=i, record=None, seconds=time.perf_counter() - t0, error=exc)
     return SegmentDone(index=i, record=record, seconds=time.perf_counter() - t0)
 
 
@@ -181,6 +192,14 @@ def join_entry(stage: Stage, opened: Opened, done: list[SegmentDone], report=Non
         found = None if opened.force else _found(store, opened.stage, opened.key)
         if found is not None:
             return found
+        errors = [d.error for d in sorted(done, key=lambda d: d.index) if d.error is not None]
+        if errors:  # a segment's bad input is the run's error
+            raise errors[0]
+        gone = [d.index for d in done if d.work_gone]
+        if gone:
+            raise CrowdflowError(f"{opened.stage} {opened.short}: its work folder was removed while segment(s) "
+                                 f"{', '.join(map(str, gone))} ran (another of its tasks failed)",
+                                 "run the pipeline again", exit_code=1)
         tmp = store.tempdir(opened.stage, opened.key)
         ctx = _context(opened, store, tmp, report)
         records = [d.record for d in sorted(done, key=lambda d: d.index)]

@@ -39,10 +39,9 @@ def run(pipelines: Annotated[list[Path], typer.Argument(
 
         run_on_cluster(pipelines, store=store, scheduler=scheduler, workers=workers, force=force, report=say)
         return
-    from crowdflow.pipeline import run_pipeline
+    from crowdflow.pipeline import run_pipelines
 
-    for pipeline in pipelines:
-        run_pipeline(pipeline, store=store, force=force, report=say, prefetch=False if no_prefetch else None)
+    run_pipelines(pipelines, store=store, force=force, report=say, prefetch=False if no_prefetch else None)
 
 
 def demo(force: Force = False, cache_dir: CacheDir = None, no_prefetch: NoPrefetch = False) -> None:

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow.cache.hashing import canonical_json, hash_text
-from crowdflow.pipeline import load_pipeline, pipeline_path, split_table
+from crowdflow.pipeline import load_steps
 from crowdflow.stages import resolve_inputs, spec
 
 
@@ -95,10 +95,9 @@ def plan(pipelines: list[Path | str], *, force: bool = False) -> list[Task]:
     """
     tasks: dict[str, Task] = {}
     for name in pipelines:
-        path = pipeline_path(name)
+        path, steps = load_steps(name)  # every table and given input file checked
         earlier: dict[str, str] = {}
-        for stage, table in load_pipeline(path):
-            inputs, params = split_table(stage, table, path.parent)
+        for stage, inputs, params in steps:
             inputs = {k: _absolute(v) for k, v in inputs.items()}
             deps = _deps(stage, inputs, params, earlier)
             tid = task_id(stage, inputs, params, deps, force)

@@ -104,6 +104,7 @@ def connect(scheduler: str | None, workers: int | None) -> Iterator[object]:
             with cluster, distributed.Client(cluster, set_as_default=False) as client:
                 yield client
         return
+    check_address(scheduler)
     try:
         client = distributed.Client(scheduler, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
@@ -114,6 +115,42 @@ def connect(scheduler: str | None, workers: int | None) -> Iterator[object]:
     finally:
         with contextlib.suppress(Exception):
             client.close(timeout=2)
+
+
+SOCKET_SCHEMES = ("tcp", "tls", "ws", "wss")
+
+
+def check_address(scheduler: str) -> None:
+    """Refuse a malformed --scheduler address, or a host:port that refuses a connection, at once.
+
+    dask's Client, given either, waits out its timeout and then, half made, prints a traceback
+    from its __del__ at exit; a socket probe answers a refused port or an unknown host at once."""
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
+    from distributed.comm.registry import backends
+
+    hint = "give tcp://HOST:PORT of a running `dask scheduler`, e.g. --scheduler tcp://127.0.0.1:8786"
+    try:
+        scheme, loc = parse_address(scheduler)
+        host, port = parse_host_port(loc) if scheme in SOCKET_SCHEMES else (None, None)
+    except (ValueError, TypeError) as exc:
+        raise BadInput(f"--scheduler {scheduler!r} is not a scheduler address ({_first_line(exc)})", hint) from None
+    if scheme not in backends:
+        raise BadInput(f"--scheduler {scheduler!r} has an unknown protocol {scheme}://", hint)
+    if scheme in SOCKET_SCHEMES:
+        if not host or not 0 < int(port) < 65536:
+            raise BadInput(f"--scheduler {scheduler!r} needs a host and a port from 1 to 65535", hint)
+        _probe(scheduler, host, int(port))
+
+
+def _probe(scheduler: str, host: str, port: int) -> None:
+    import socket
+
+    try:
+        socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise BadInput(f"cannot reach the dask scheduler at {scheduler} ({exc.strerror or _first_line(exc)})",
+                       "start it (`dask scheduler`) or check --scheduler") from None
 
 
 @contextlib.contextmanager
@@ -185,6 +222,9 @@ class Driver:
         what, t = self.role[fut.key]
         result = fut.result()
         if what == "segment":
+            if result.error is not None:  # a bad input, returned so that it is not retried
+                self.client.cancel(self.futures)
+                raise result.error
             self.bar.advance(self.job)
             return
         if what == "open" and isinstance(result, Opened):
