@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from crowdflow.cli.main import app
 from crowdflow.io.flowfile import write_flow
+from tests.conftest import write_translation_video
 from tests.test_bad_inputs import _fields, run_case
 
 runner = CliRunner()
@@ -30,7 +31,8 @@ def files(tmp_path_factory) -> dict[str, Path]:
                                     '[[spawn]]\narea = "POLYGON ((1 1, 2 1, 2 2, 1 2, 1 1))"\npeople = 2\n')
     (d / "channels.toml").write_text('name = "mine"\neps = "learned"\n[eps_net]\nchannels = [0, -3]\n')
     write_flow(d / "flow.h5", np.full((6, 32, 48, 2), 0.1, np.float32), time=np.arange(6) / 10.0, fps=10.0)
-    return {"dir": d, "flow": d / "flow.h5", "random": d / "random.nc", "bowtie": d / "bowtie.wkt",
+    write_translation_video(d / "clip.avi", n=12)
+    return {"dir": d, "flow": d / "flow.h5", "video": d / "clip.avi", "random": d / "random.nc", "bowtie": d / "bowtie.wkt",
             "dx_tiny": d / "dx_tiny.toml", "channels": d / "channels.toml", "fields": _fields(d / "fields.nc")}
 
 
@@ -130,6 +132,14 @@ def test_every_pipeline_is_checked_before_the_first_runs(tmp_path, files, second
 def test_a_binary_geometry_file_is_named_not_a_crash(tmp_path, files, args):
     args = [a.format(**files) for a in args]
     _says(run_case(tmp_path, args), "is not a text file of WKT lines")
+
+
+def test_datasets_add_names_a_binary_scene_file(tmp_path, files, monkeypatch):
+    monkeypatch.setenv("CROWDFLOW_CONFIG_DIR", str(tmp_path / "configs"))
+    res = CliRunner().invoke(app, ["datasets", "add", "mine", "--video", str(files["video"]), "--horizon", "0.1",
+                                   "--px-per-m", "40", "--scene", str(files["random"])])
+    assert res.exit_code == 2 and "is not a text file of WKT lines" in res.output, res.output
+    assert not (tmp_path / "configs").exists() or not list((tmp_path / "configs").rglob("*.toml"))
 
 
 def test_a_bow_tie_is_self_intersecting_not_empty(tmp_path, files):

@@ -18,11 +18,12 @@ from crowdflow.ui import say, warn
 
 def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path], sizes: list[tuple[int, int]]) -> str:
     """The scene file's text, checked: it parses, and it lies on every video at the scale (or its transform)."""
-    from crowdflow.io.geometry import WorldToPixel, parse_lines, read_transform, transform_path, write_transform
+    from crowdflow.io.geometry import (WorldToPixel, parse_lines, read_text, read_transform, transform_path,
+                                       write_transform)
 
     if not scene.is_file():
         raise BadInput(f"scene file not found: {scene}", "pass `name: WKT` lines in metres to --scene")
-    text = scene.read_text(encoding="utf-8")
+    text = read_text(scene, what="a text file of WKT lines")
     geom = parse_lines(text, source=str(scene))
     for v, (w, h) in zip(videos, sizes):
         beside = transform_path(v)
