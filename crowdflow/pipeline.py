@@ -154,15 +154,17 @@ def check_input_file(stage: str, slot: str, value: Any) -> None:
 
 
 @dataclass(frozen=True)
-class _Later:
-    """Stands for an earlier stage's entry while the given inputs are checked."""
+class Later:
+    """Stands for an earlier stage's entry before it exists (the given inputs checked, a cluster's plan made)."""
 
     stage: str
 
 
 @dataclass(frozen=True)
-class _LaterResult:
-    entry: _Later
+class LaterResult:
+    """What `resolve_inputs` reads an earlier stage's entry from: a `Later` in place of the entry."""
+
+    entry: Later
 
 
 def check_given_inputs(steps: list[tuple[str, dict[str, Any], Any]]) -> None:
@@ -170,17 +172,17 @@ def check_given_inputs(steps: list[tuple[str, dict[str, Any], Any]]) -> None:
 
     A bad input file of the pipeline's last stage is then found before its first stage commits an entry.
     """
-    earlier: dict[str, _LaterResult] = {}
+    earlier: dict[str, LaterResult] = {}
     for name, inputs, params in steps:
         sp = spec(name)
         for slot, value in inputs.items():
             for v in value if isinstance(value, list) else [value]:
                 check_input_file(name, slot, v)
         resolved = resolve_inputs(sp, inputs, params, store=None, earlier=earlier)  # type: ignore[arg-type]
-        if not any(isinstance(v, _Later) for value in resolved.values()
+        if not any(isinstance(v, Later) for value in resolved.values()
                    for v in (value if isinstance(value, list) else [value])):
             sp.prepare(resolved, params)
-        earlier[name] = _LaterResult(_Later(name))
+        earlier[name] = LaterResult(Later(name))
 
 
 def run_pipelines(paths: list[Path | str], *, store: Store, force: bool = False,

@@ -1,6 +1,6 @@
 """Pipelines as tasks: one per stage of each pipeline, each naming the earlier tasks it reads.
 
-A segmented stage's task (extract, grid) becomes, on the cluster, an open task, a task per
+A segmented stage's task (extract, grid, analyze) becomes, on the cluster, an open task, a task per
 segment and a join (crowdflow.cluster.submit): how many segments is known only once its input is.
 
 A task's upstream artifacts are chosen as `run_pipeline` chooses them (`resolve_inputs` with the
@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow.cache.hashing import canonical_json, hash_text
-from crowdflow.pipeline import load_steps
+from crowdflow.pipeline import Later, LaterResult, load_steps
 from crowdflow.stages import resolve_inputs, spec
 
 
@@ -44,20 +44,8 @@ class Task:
 
     @property
     def segmented(self) -> bool:
-        """Computed as segment tasks and a join (extract, grid), not as one task."""
+        """Computed as segment tasks and a join (extract, grid, analyze), not as one task."""
         return spec(self.stage).stage.segments is not None
-
-
-@dataclass(frozen=True)
-class _Pending:
-    """Stands for an earlier stage's entry while the plan is made."""
-
-    stage: str
-
-
-@dataclass(frozen=True)
-class _PendingResult:
-    entry: _Pending
 
 
 def _absolute(value: Any) -> Any:
@@ -69,12 +57,12 @@ def _absolute(value: Any) -> Any:
 
 def _deps(stage: str, inputs: dict[str, Any], params: Any, earlier: dict[str, str]) -> dict[str, str]:
     """The earlier tasks this stage reads, as `resolve_inputs` picks them (its errors included)."""
-    pending = {name: _PendingResult(_Pending(name)) for name in earlier}
+    pending = {name: LaterResult(Later(name)) for name in earlier}
     resolved = resolve_inputs(spec(stage), inputs, params, store=None, earlier=pending)
     picked = set()
     for value in resolved.values():
         for v in value if isinstance(value, list) else [value]:
-            if isinstance(v, _Pending):
+            if isinstance(v, Later):
                 picked.add(v.stage)
     return {name: earlier[name] for name in sorted(picked)}
 
