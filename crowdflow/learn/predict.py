@@ -44,14 +44,18 @@ FLOW_FILE = "flow_pred.h5"
 
 def prediction_times(*, horizon: str | float | None, times: str | None, frame_dt: float) -> np.ndarray:
     """[T] seconds after the start: the listed `times`, else every frame interval up to `horizon`."""
-    if times:
-        out = np.array([parse_duration(t, what="--times entry") for t in str(times).split(",") if t.strip()])
-        if out.size == 0:
-            raise BadInput(f"--times {times} must list durations > 0", "e.g. --times 0.5s,1s,2s")
+    if times is not None:
+        items = str(times).split(",")
+        if not str(times).strip() or any(not t.strip() for t in items):
+            raise BadInput(f"--times {str(times)!r} has an empty entry", "list durations > 0, e.g. --times 0.5s,1s,2s")
+        out = np.array([parse_duration(t, what="--times entry") for t in items])
         if np.unique(out).size != out.size:
             raise BadInput(f"--times {times} lists a time twice", "list each time once, e.g. --times 0.5s,1s,2s")
         return np.sort(out)
     h = parse_duration(horizon if horizon is not None else "2s", what="--horizon")
+    if h < frame_dt * (1 - 1e-9):
+        raise BadInput(f"--horizon {h:g} s is shorter than one frame interval of the fields ({frame_dt:g} s)",
+                       f"give a horizon of at least one frame, e.g. --horizon {frame_dt:g}s")
     n = max(1, int(np.floor(h / frame_dt + 1e-9)))
     out = frame_dt * np.arange(1, n + 1)
     return out if abs(out[-1] - h) < 1e-9 else np.append(out, h)

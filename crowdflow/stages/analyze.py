@@ -70,7 +70,8 @@ class Params:
         object.__setattr__(self, "segment", parse_duration(self.segment, what="--segment"))
         check_body_area(self.body_area)
         for option, value in (("--density-threshold", self.density_threshold),
-                              ("--pressure-threshold", self.pressure_threshold), ("--radius", self.radius),
+                              ("--pressure-threshold", self.pressure_threshold),
+                              ("--pressure-radius", self.pressure_radius_m), ("--radius", self.radius),
                               ("--px-per-m", self.px_per_m)):
             if value is not None and not (math.isfinite(float(value)) and float(value) > 0):
                 raise BadInput(f"{option} {value} must be a positive number", f"e.g. {option} {_EXAMPLES[option]}")
@@ -81,7 +82,8 @@ class Params:
                                voronoi=self.voronoi, body_area=self.body_area)
 
 
-_EXAMPLES = {"--density-threshold": 5, "--pressure-threshold": 0.02, "--radius": 8, "--px-per-m": 40}
+_EXAMPLES = {"--density-threshold": 5, "--pressure-threshold": 0.02, "--pressure-radius": 1, "--radius": 8,
+             "--px-per-m": 40}
 
 
 def _analysis_of(ctx: StageContext):

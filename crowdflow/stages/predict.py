@@ -55,7 +55,7 @@ class Params:
         if self.trials < 1:
             raise BadInput(f"--trials {self.trials} must be >= 1", "e.g. --trials 10")
         check_seed(self.seed)
-        if self.times:
+        if self.times is not None:
             prediction_times(horizon=self.horizon, times=self.times, frame_dt=1.0)
         else:  # the horizon alone: its frame count is checked against the fields' frame interval
             parse_duration(self.horizon, what="--horizon")
