@@ -32,7 +32,8 @@ def files(tmp_path_factory) -> dict[str, Path]:
     (d / "channels.toml").write_text('name = "mine"\neps = "learned"\n[eps_net]\nchannels = [0, -3]\n')
     write_flow(d / "flow.h5", np.full((6, 32, 48, 2), 0.1, np.float32), time=np.arange(6) / 10.0, fps=10.0)
     write_translation_video(d / "clip.avi", n=12)
-    return {"dir": d, "flow": d / "flow.h5", "video": d / "clip.avi", "random": d / "random.nc", "bowtie": d / "bowtie.wkt",
+    return {"dir": d, "flow": d / "flow.h5", "video": d / "clip.avi", "random": d / "random.nc",
+            "bowtie": d / "bowtie.wkt",
             "dx_tiny": d / "dx_tiny.toml", "channels": d / "channels.toml", "fields": _fields(d / "fields.nc")}
 
 

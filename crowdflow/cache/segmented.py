@@ -158,7 +158,9 @@ def _committed(store: Store, opened: Opened) -> bool:
 def run_segment(stage: Stage, opened: Opened, i: int, *, last: bool) -> SegmentDone:
     """Segment i of an opened entry, finished in its work folder (kept where it is there already).
 
-    Nothing is computed where the entry has been committed meanwhile (another client's join).
+    Nothing is computed where the entry has been committed meanwhile (another client's join), or where the
+    work folder is gone (a failed task of the key removed it: `work_gone`). A bad input the segment meets is
+    returned as `error`, the work folder removed as on one machine; `join_entry` raises it.
     """
     t0 = time.perf_counter()
     store = Store(Path(opened.root))

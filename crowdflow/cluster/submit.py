@@ -3,9 +3,10 @@
 `run_on_cluster` connects to a scheduler (`--scheduler ADDRESS`) or starts a LocalCluster of N
 single-threaded worker processes on this machine (`--workers N`), prints the dashboard link,
 submits each stage of every pipeline once the entries it reads are in the cache: a plain stage
-as one task, a segmented one (extract, grid) as an open task, one task per segment (so one long
-video spreads over the workers) and a join; a bar counts the segments done across the cluster.
-Faults: a task that raises is retried `retries` times; a task whose worker dies is
+as one task, a segmented one (extract, grid, analyze) as an open task, one task per segment (so one
+long video spreads over the workers) and a join; a bar counts the segments done across the cluster.
+Faults: a task that raises is retried `retries` times, but a segment's bad input comes back as its
+result (`SegmentDone.error`, raised here) and is not retried: it would fail again; a task whose worker dies is
 rescheduled on another worker by the scheduler (up to `distributed.scheduler.allowed-failures`);
 what a dead worker left is only a temporary folder. A lost scheduler is one line: the entries
 finished so far are in the cache, and the same command run again finds them. Ctrl-C stops the

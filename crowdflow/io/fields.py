@@ -170,11 +170,12 @@ def check_coordinates(ds: xr.Dataset, path: Path, dx: float) -> None:
     """BadInput where the x or y cell centres are not regularly spaced, are spaced other than the `dx`
     attribute says, or do not start where the `origin` attribute puts the first cell."""
     try:
-        origin = [float(v) for v in np.atleast_1d(ds.attrs[N.ATTR_ORIGIN])]
+        origin = [float(v) for v in np.atleast_1d(ds.attrs.get(N.ATTR_ORIGIN))]
     except (TypeError, ValueError):
         origin = []
     if len(origin) != 2 or not all(math.isfinite(v) for v in origin):
-        raise BadInput(f"{path}: its attribute {N.ATTR_ORIGIN}={ds.attrs[N.ATTR_ORIGIN]!r} is not two numbers (x0, y0)",
+        raise BadInput(f"{path}: its attribute {N.ATTR_ORIGIN}={ds.attrs.get(N.ATTR_ORIGIN)!r} is not two numbers "
+                       "(x0, y0)",
                        "write origin as the grid's top-left corner [x0, y0]")
     for c, o in zip((N.DIM_X, N.DIM_Y), origin):
         if c in ds.coords and ds[c].dims == (c,):

@@ -19,7 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow.analysis.density import check_body_area
-from crowdflow.analysis.outputs import check_every, open_any_fields, output_bytes, primary_variable, print_peaks
+from crowdflow.analysis.outputs import (ANALYSIS_FILE, check_every, open_any_fields, output_bytes, primary_variable,
+                                        print_peaks)
 from crowdflow.analysis.overview import FIGURE_FILE, SERIES_FILE
 from crowdflow.analysis.quantities import AnalysisOptions, analyze_fields, check_quantity
 from crowdflow.analysis.segments import (MapSource, analyze_in_segments, draw_segment, join_analysis, open_analysis,
@@ -31,8 +32,6 @@ from crowdflow.limits import check_disk
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
 from crowdflow.ui import say
 
-ANALYSIS_FILE = "analysis.nc"
-VIDEO_FILE = "analysis.mp4"
 
 
 @dataclass(frozen=True, kw_only=True)
