@@ -23,7 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow import resources
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
+from crowdflow.limits import PX_PER_M_RANGE, RADIUS_M_RANGE, RADIUS_PX_RANGE, check_range
 
 try:
     import tomllib
@@ -316,6 +317,7 @@ def list_datasets() -> list[DatasetStatus]:
 # --- a user's own video as a dataset (`crowdflow datasets add`) -----------------------------------
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+RESERVED_NAMES = ("add",)  # the subcommands of `crowdflow datasets`: no dataset can be shown by such a name
 DEFAULT_RADIUS_M = 0.2  # a body's radius (m)
 # m^2 per person: the area extract's body silhouettes cover per person seen from above, persons = their area / this.
 # Measured (`python -m crowdflow.bench.body_area`) on rendered scenes other than the bottleneck density is tested on:
@@ -368,7 +370,10 @@ class NewVideoDataset:
     description: str = ""
 
     def __post_init__(self) -> None:
-        if not _NAME_RE.match(self.name) or self.name == "add":
+        if self.name in RESERVED_NAMES:
+            raise BadInput(f"dataset name '{self.name}' is reserved: `crowdflow datasets {self.name}` is a command, "
+                           "not a dataset", "pick another name (e.g. mine, concourse-2024)")
+        if not _NAME_RE.match(self.name):
             raise BadInput(f"dataset name '{self.name}' is not a plain name",
                            "use letters, digits, '_', '.' or '-' (e.g. mine, concourse-2024)")
         if self.name in resources.builtin_names("datasets"):
@@ -377,17 +382,31 @@ class NewVideoDataset:
         if not self.videos:
             raise BadInput("a dataset needs a video", "pass --video clip.mp4")
         for v in self.videos:
-            if not Path(v).is_file():
-                raise BadInput(f"video not found: {v}", "pass an existing video file to --video")
+            require_file(v, "video", "pass an existing video file to --video")
         _positive(self.fps, "--fps", "25")
         _positive(self.px_per_m, "--px-per-m", "40")
         _positive(self.particle_radius, "--radius", "8 (px)")
         _positive(self.horizon, "--horizon", "2")
+        self._check_scale()
         if self.body_force not in BODY_FORCES:
             raise BadInput(f"--body-force '{self.body_force}' is not one of {', '.join(BODY_FORCES)}",
                            "pass goal, centripetal or none")
         if self.body_force == "goal" and self.geometry is None:
             raise BadInput("--body-force goal needs a scene with an exit", "pass --scene scene.wkt with an exit line")
+
+    def _check_scale(self) -> None:
+        """The scale and the radius within what a camera and a person can be (`crowdflow.limits`)."""
+        ppm, r = self.px_per_m, self.particle_radius
+        if ppm is not None:
+            check_range("--px-per-m", ppm, PX_PER_M_RANGE, unit="px per m",
+                        hint="give the camera's pixels per metre, e.g. --px-per-m 40 (a 0.4 m wide body 16 px wide)")
+        if r is not None:
+            check_range("--radius", r, RADIUS_PX_RANGE, unit="px", hint="give a person's radius in video px, e.g. "
+                                                                        "--radius 8 (0.2 m at 40 px per m)")
+        if r is not None and ppm is not None:
+            check_range(f"--radius {r:g} px at {ppm:g} px per m: a person's radius of", r / ppm, RADIUS_M_RANGE,
+                        unit="m", hint=f"give about 0.2 m in px, e.g. --radius {DEFAULT_RADIUS_M * ppm:.3g}, "
+                                       "or fix --px-per-m")
 
     @property
     def radius_px(self) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+from pathlib import Path
 
 
 class CrowdflowError(Exception):
@@ -37,6 +38,17 @@ class NumericalError(CrowdflowError):
 
     def __init__(self, message: str, hint: str | None = None) -> None:
         super().__init__(message, hint, exit_code=1)
+
+
+def require_file(path: str | Path, what: str, hint: str) -> Path:
+    """The path of an input file, else a BadInput: `WHAT not found: PATH` (hint: how to get one), or
+    `WHAT PATH is a folder, not a file` where a folder was given instead of the file."""
+    path = Path(path)
+    if path.is_dir():
+        raise BadInput(f"{what} {path} is a folder, not a file", "give the path of the file itself, not of a folder")
+    if not path.is_file():
+        raise BadInput(f"{what} not found: {path}", hint)
+    return path
 
 
 _DISK_FULL = {errno.ENOSPC, errno.EDQUOT}

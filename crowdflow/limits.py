@@ -4,6 +4,7 @@
 has available (MemAvailable of /proc/meminfo, else os.sysconf), or CROWDFLOW_MAX_MEMORY (bytes,
 e.g. `8e9`) where set. `check_count` refuses a step / frame count above a fixed ceiling, saying
 how long it would take. `check_seed` keeps seeds in the range numpy and torch accept.
+`check_range` refuses a physical figure outside its sensible range (`PX_PER_M_RANGE`, the radii).
 `check_disk(folder, nbytes, what=, hint=)` refuses, before anything is written, an output that will
 not fit in the free space of the folder's filesystem (the stages that write in proportion to the
 input's length: extract, grid, analyze, predict, simulate).
@@ -106,6 +107,21 @@ def check_count(what: str, n: float, *, unit: str = "steps", limit: float = MAX_
     if not math.isfinite(n) or n > limit:
         shown = f"{n:.3g}" if math.isfinite(n) else "infinitely many"
         raise BadInput(f"{what} is {shown} {unit}, more than the limit of {limit:.3g}", hint)
+
+
+# Sensible ranges of a camera's and a person's figures (`check_range`): outside them a value is a typo or
+# another unit, not a camera or a crowd.
+PX_PER_M_RANGE = (1.0, 1e4)  # video px per metre: a 0.4 m wide body from 0.4 px (far aerial view) to 4000 px wide
+RADIUS_PX_RANGE = (0.5, 1e3)  # a person's radius in video px
+RADIUS_M_RANGE = (0.05, 1.0)  # a person's radius in metres (0.2 m a typical body)
+
+
+def check_range(what: str, value: float, bounds: tuple[float, float], *, unit: str, hint: str) -> None:
+    """BadInput where value lies outside bounds (inclusive): `WHAT V UNIT is outside the sensible range of LO to
+    HI UNIT`."""
+    lo, hi = bounds
+    if not lo <= value <= hi:
+        raise BadInput(f"{what} {value:g} {unit} is outside the sensible range of {lo:g} to {hi:g} {unit}", hint)
 
 
 def check_seed(seed: object, option: str = "--seed") -> int:

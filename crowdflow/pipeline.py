@@ -25,7 +25,7 @@ from typing import Any
 
 from crowdflow import resources
 from crowdflow.cache import StageResult, Store
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.stages import NAMES, make_params, resolve_inputs, run, spec
 from crowdflow.stages.prefetch import Prefetcher, Step
 from crowdflow.stages.prefetch import enabled as prefetch_enabled
@@ -36,9 +36,9 @@ def pipeline_path(name_or_path: str | Path) -> Path:
     if path.is_file():
         return path
     entry = resources.find(resources.PIPELINES, str(name_or_path)) if path.suffix != ".toml" else None
-    if entry is None:
+    if entry is None:  # not a file: require_file says whether it is missing or a folder
         known = ", ".join(resources.names(resources.PIPELINES))
-        raise BadInput(f"pipeline file not found: {path}", f"pass a pipeline .toml or one of: {known}")
+        require_file(path, "pipeline file", f"pass a pipeline .toml or one of: {known}")
     return Path(str(entry.path))
 
 

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from crowdflow.cli.main import app
 from crowdflow.io.flowfile import write_flow
 from tests.conftest import write_translation_video
-from tests.test_bad_inputs import _fields, run_case
+from tests.test_bad_inputs import _fields, check_promise, run_case
 
 runner = CliRunner()
 SIM = ["simulate", "--scene", "bottleneck", "--people", "5", "--duration", "1s", "--no-video"]
@@ -207,3 +207,186 @@ def test_cache_clear_of_an_unknown_stage_lists_the_stages(tmp_path):
 def test_cache_verify_of_a_file_is_refused(tmp_path, files):
     res = runner.invoke(app, ["cache", "verify", "--cache-dir", str(files["random"])])
     assert res.exit_code == 2 and "is a file, not a folder" in res.output, res.output
+
+
+# --- sweep 17: a flow of another video, a missing bench model, absurd datasets, singular maps, clear lines -
+
+@pytest.fixture(scope="module")
+def gridded(tmp_path_factory) -> dict[str, Path]:
+    """fields.nc gridded from a 48 x 32 px flow, and a flow of other (24 x 16 px) frames."""
+    d = tmp_path_factory.mktemp("gridded")
+    t = np.arange(30) / 10.0
+    write_flow(d / "flow.h5", np.full((30, 32, 48, 2), 0.1, np.float32), time=t, fps=10.0)
+    write_flow(d / "small.h5", np.full((30, 16, 24, 2), 0.1, np.float32), time=t, fps=10.0)
+    res = runner.invoke(app, ["grid", str(d / "flow.h5"), "--mask", "none", "--dx", "4", "--cache-dir",
+                              str(d / "c"), "-o", str(d / "fields.nc")])
+    assert res.exit_code == 0, res.output
+    return {"fields": d / "fields.nc", "flow": d / "flow.h5", "small": d / "small.h5"}
+
+
+EVAL = ["eval", "--baselines", "persistence", "--trials", "1", "--horizon", "0.1s", "--danger", "none"]
+
+
+def test_eval_refuses_a_flow_of_frames_of_another_size_than_the_fields_video(tmp_path, gridded):
+    res = run_case(tmp_path, EVAL + ["--fields", str(gridded["fields"]), "--flow", str(gridded["small"])], out=False)
+    _says(res, "the flow small.h5 has frames of 24 x 16 px, the fields were gridded from frames of 48 x 32 px")
+    _says(res, "pass the flow.h5 of the fields' own video")
+
+
+def test_the_flow_check_passes_the_fields_own_flow(gridded):
+    from crowdflow.evaluate.run import check_flow_frame
+    from crowdflow.io.fields import open_fields
+    from crowdflow.io.flowfile import open_flow
+
+    with open_flow(gridded["flow"]) as ff:
+        check_flow_frame(ff, open_fields(gridded["fields"]))
+
+
+@pytest.mark.parametrize("model, says", [
+    ("nope.pt", "--model file not found: "), ("folder", "is a folder, not a file"),
+    ("random", "not a readable model checkpoint"),
+])
+def test_bench_models_refuses_a_bad_model_before_any_benchmark(tmp_path, files, monkeypatch, model, says):
+    import crowdflow.bench.aggregate as aggregate
+
+    def ran(*a, **k):
+        raise AssertionError("SILENT: the benchmark ran, the model only 'skipped'")
+
+    monkeypatch.setattr(aggregate, "run_bench", ran)
+    (tmp_path / "folder").mkdir()
+    path = {"random": files["random"], "folder": tmp_path / "folder"}.get(model, tmp_path / model)
+    res = run_case(tmp_path, ["bench", "models", "--quick", "--model", str(path), "-o", str(tmp_path / "b")],
+                   out=False, outs=[tmp_path / "b"])
+    _says(res, says)
+
+
+@pytest.fixture
+def user_config(tmp_path, monkeypatch) -> Path:
+    from crowdflow import resources
+
+    monkeypatch.setenv(resources.ENV_CONFIG_DIR, str(tmp_path / "user-config"))
+    monkeypatch.delenv(resources.ENV_CONFIG_PATH, raising=False)
+    return tmp_path / "user-config"
+
+
+def _add_fails(tmp_path, user_config, args: list[str]):
+    res = runner.invoke(app, ["datasets", "add", *args])
+    check_promise(res, tmp_path / "cache", set(), [user_config / "datasets" / "mine.toml"])
+    return res
+
+
+@pytest.mark.parametrize("extra, says", [
+    (["--px-per-m", "1e9"], "--px-per-m 1e+09 px per m is outside the sensible range of 1 to 10000 px per m"),
+    (["--px-per-m", "0.01"], "--px-per-m 0.01 px per m is outside the sensible range"),
+    (["--radius", "1e9"], "--radius 1e+09 px is outside the sensible range of 0.5 to 1000 px"),
+    (["--px-per-m", "40", "--radius", "400"], "a person's radius of 10 m is outside the sensible range of 0.05 to 1 m"),
+], ids=["ppm-huge", "ppm-tiny", "radius-huge", "radius-in-metres"])
+def test_datasets_add_refuses_a_physically_impossible_scale_or_radius(tmp_path, files, user_config, extra, says):
+    res = _add_fails(tmp_path, user_config, ["mine", "--video", str(files["video"]), "--horizon", "0.1", *extra])
+    _says(res, says)
+
+
+def test_datasets_add_refuses_a_one_frame_video(tmp_path, user_config):
+    write_translation_video(tmp_path / "one.avi", n=1)
+    res = _add_fails(tmp_path, user_config, ["mine", "--video", str(tmp_path / "one.avi"), "--horizon", "0.01"])
+    _says(res, "video one.avi has 1 frame(s): no flow can be extracted from fewer than 2")
+
+
+def test_datasets_add_says_a_reserved_name_is_reserved(tmp_path, files, user_config):
+    res = runner.invoke(app, ["datasets", "add", "add", "--video", str(files["video"]), "--horizon", "0.1"])
+    check_promise(res, tmp_path / "cache", set(), [user_config / "datasets" / "add.toml"])
+    _says(res, "dataset name 'add' is reserved")
+    assert "not a plain name" not in res.output
+
+
+def test_grid_refuses_a_flows_singular_world_to_px(tmp_path, files):
+    import shutil
+
+    import h5py
+
+    flow = tmp_path / "w2p.h5"
+    shutil.copy(files["flow"], flow)
+    with h5py.File(flow, "a") as h5:
+        h5.attrs["world_to_px"] = np.zeros(6)
+    res = run_case(tmp_path, ["grid", str(flow), "--mask", "none"])
+    _says(res, "w2p.h5: world_to_px = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0] is singular")
+    _says(res, "four or more non-collinear point pairs")
+
+
+def test_a_singular_world_to_px_beside_a_video_is_refused_where_it_is_read(tmp_path):
+    from crowdflow.errors import BadInput
+    from crowdflow.io.geometry import read_transform
+
+    p = tmp_path / "v.world_to_px.json"
+    p.write_text('{"world_to_px": [1, 2, 2, 4, 0, 0]}')  # rows proportional: the ground onto a line
+    with pytest.raises(BadInput, match="is singular"):
+        read_transform(p)
+
+
+def test_grid_refuses_a_singular_calibration_saying_so(tmp_path, files):
+    cal = tmp_path / "cal.json"
+    cal.write_text('{"image_to_ground": [1, 2, 3, 2, 4, 6, 0, 0, 1]}')
+    res = run_case(tmp_path, ["grid", str(files["flow"]), "--mask", "none", "--calibration", str(cal)])
+    _says(res, "is singular (determinant 0)")
+    _says(res, "four or more non-collinear point pairs")
+
+
+@pytest.mark.parametrize("args, says", [
+    (["extract", "{dir}"], "video {dir} is a folder, not a file"),
+    (["grid", "{dir}"], "flow file {dir} is a folder, not a file"),
+    (["grid", "{flow}", "--mask", "none", "--calibration", "{dir}"], "calibration file {dir} is a folder"),
+    (["grid", "{flow}", "--mask", "{dir}"], "mask image {dir} is a folder, not a file"),
+    (["analyze", "divergence", "{dir}"], "{dir} is a folder, not a file"),
+    (["predict", "--model", "{dir}", "--fields", "{dir}"], "fields file {dir} is a folder"),
+    (["simulate", "--scene", "{dir}", "--no-video"], "scene file {dir} is a folder, not a file"),
+    (["run", "{dir}"], "pipeline file {dir} is a folder, not a file"),
+    (["predict", "--model", "{dir}", "--fields", "{fields}"], "model checkpoint {dir} is a folder, not a file"),
+    (["train", "--fields", "{fields}", "--model", "{dir_toml}"], "model config {dir_toml} is a folder, not a file"),
+])
+def test_a_folder_where_a_file_belongs_is_said_to_be_a_folder(tmp_path, files, args, says):
+    folder = tmp_path / "a_folder.nc"
+    folder.mkdir()
+    (tmp_path / "variant.toml").mkdir()
+    fill = {"dir": str(folder), "flow": str(files["flow"]), "fields": str(files["fields"]),
+            "dir_toml": str(tmp_path / "variant.toml")}
+    res = run_case(tmp_path, [a.format(**fill) for a in args], out=args[0] != "run")
+    _says(res, says.format(**fill))
+    assert "not found" not in res.output
+
+
+def test_datasets_add_says_a_video_folder_is_a_folder(tmp_path, user_config):
+    (tmp_path / "clip.mp4").mkdir()
+    res = _add_fails(tmp_path, user_config, ["mine", "--video", str(tmp_path / "clip.mp4")])
+    _says(res, "is a folder, not a file")
+
+
+def test_analyze_prediction_from_an_empty_cache_says_to_run_predict(tmp_path):
+    res = run_case(tmp_path, ["analyze", "divergence", "--prediction"])
+    _says(res, "no predict artifact in the cache")
+    _says(res, "run `crowdflow predict` first")
+    assert "crowdflow grid" not in res.output
+
+
+@pytest.mark.parametrize("word", ["backgrund", "nosuch"])
+def test_grid_names_a_mistyped_mask_mode_with_the_choices(tmp_path, files, word):
+    res = run_case(tmp_path, ["grid", str(files["flow"]), "--mask", word])
+    _says(res, f"unknown mask '{word}'; choose one of none, background, or give a PNG image")
+
+
+@pytest.mark.parametrize("option", ["--json", "--csv", "--plot"])
+def test_eval_output_errors_name_the_option_given(tmp_path, files, option):
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    res = run_case(tmp_path, EVAL + ["--fields", str(files["fields"]), option, str(folder)], out=False)
+    _says(res, f"{option} {folder} is a folder; give a file path for {option}")
+    assert "error: -o" not in res.output and "for -o" not in res.output
+
+
+def test_a_failed_copy_names_the_option_that_gave_the_path(tmp_path):
+    from crowdflow.cache.stage import place_output
+    from crowdflow.errors import BadInput
+
+    src = tmp_path / "metrics.csv"
+    src.write_text("x\n")
+    with pytest.raises(BadInput, match=r"cannot write --csv .*; choose another --csv"):
+        place_output(src, tmp_path / "no" / "such" / "m.csv", "--csv")

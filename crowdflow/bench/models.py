@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.io.fields import make_fields
 from crowdflow.io.grid import GridSpec
 
@@ -104,6 +104,15 @@ def full_baselines():
 
     return [Persistence(), ConstantAcceleration(), MeanField(), Fluid(radius=0.2),
             SimVP(SimVPConfig(max_seconds=BENCH_SIMVP_S))]
+
+
+def check_models(paths: list[Path]) -> None:
+    """BadInput for a given --model that is no trained model.pt (missing, a folder, another file),
+    before any benchmark starts: a row it cannot give is an error, not a skipped scene."""
+    from crowdflow.learn.checkpoint import load_checkpoint
+
+    for p in paths:
+        load_checkpoint(require_file(p, "--model file", "pass a model.pt written by `crowdflow train`"))
 
 
 def _models_on(fields: xr.Dataset, paths: tuple[Path, ...]) -> list:

@@ -23,7 +23,7 @@ from typing import Any, Union
 
 from crowdflow.cache.hashing import canonical_json, hash_file, hash_text
 from crowdflow.cache.store import MANIFEST, WORK_KEEP, CorruptEntry, Entry, Store
-from crowdflow.errors import BadInput, CrowdflowError
+from crowdflow.errors import BadInput, CrowdflowError, require_file
 
 
 @dataclass(frozen=True)
@@ -33,10 +33,7 @@ class FileInput:
     path: Path
 
     def key(self) -> str:
-        p = Path(self.path)
-        if not p.is_file():
-            raise BadInput(f"file not found: {p}", "check the path")
-        return hash_file(p)
+        return hash_file(require_file(self.path, "file", "check the path"))
 
     def describe(self) -> dict:
         return {"kind": "file", "path": str(self.path), "name": Path(self.path).name}
@@ -195,22 +192,22 @@ def _resolve(value: InputValue) -> Any:
     return Path(value.path) if isinstance(value, FileInput) else value.entry
 
 
-def _writable_folder(folder: Path, what: str) -> None:
+def _writable_folder(folder: Path, what: str, option: str = "-o") -> None:
     if not folder.is_dir():
-        raise BadInput(f"cannot write {what}: folder {folder} does not exist", "create it or choose another -o")
+        raise BadInput(f"cannot write {what}: folder {folder} does not exist", f"create it or choose another {option}")
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise BadInput(f"cannot write {what}: folder {folder} is not writable", "choose another -o")
+        raise BadInput(f"cannot write {what}: folder {folder} is not writable", f"choose another {option}")
 
 
-def check_writable_output(out: Path) -> Path:
-    """Fail before computing where `-o FILE` cannot be written."""
+def check_writable_output(out: Path, option: str = "-o") -> Path:
+    """Fail before computing where `-o FILE` (or the file of another option, e.g. `--json`) cannot be written."""
     out = Path(out)
     parent = out.parent if str(out.parent) else Path(".")
     if out.is_dir():
-        raise BadInput(f"-o {out} is a folder", "give a file path for -o")
+        raise BadInput(f"{option} {out} is a folder", f"give a file path for {option}")
     if out.exists() and not os.access(out, os.W_OK):
-        raise BadInput(f"cannot write -o {out}: the file is read-only", "choose another -o")
-    _writable_folder(parent, f"-o {out}")
+        raise BadInput(f"cannot write {option} {out}: the file is read-only", f"choose another {option}")
+    _writable_folder(parent, f"{option} {out}", option)
     return out
 
 
@@ -261,14 +258,15 @@ def disk_full(path: Path) -> bool:
     return st.f_bavail * st.f_frsize < _LOW_SPACE
 
 
-def _write_failed(exc: OSError, out: Path) -> BadInput:
+def _write_failed(exc: OSError, out: Path, option: str = "-o") -> BadInput:
     if exc.errno in (errno.ENOSPC, errno.EDQUOT) or disk_full(out):
-        return BadInput(f"no space left on device writing -o {out}", "free space or choose another -o")
-    return BadInput(f"cannot write -o {out} ({exc.strerror})", "choose another -o")
+        return BadInput(f"no space left on device writing {option} {out}", f"free space or choose another {option}")
+    return BadInput(f"cannot write {option} {out} ({exc.strerror})", f"choose another {option}")
 
 
-def place_output(src: Path, out: Path) -> None:
-    """Copy an artifact to where the user asked, atomically (a temporary file, then os.replace).
+def place_output(src: Path, out: Path, option: str = "-o") -> None:
+    """Copy an artifact to where the user asked (`option`: the option that named it), atomically (a
+    temporary file, then os.replace).
 
     The temporary name carries the process id; one left by a killed copy is swept by the next.
     """
@@ -279,7 +277,7 @@ def place_output(src: Path, out: Path) -> None:
         shutil.copyfile(src, tmp)
         os.replace(tmp, out)
     except OSError as exc:
-        err = _write_failed(exc, out)  # before the cleanup frees the space
+        err = _write_failed(exc, out, option)  # before the cleanup frees the space
         tmp.unlink(missing_ok=True)
         raise err from exc
 

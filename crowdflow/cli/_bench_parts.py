@@ -32,7 +32,11 @@ def aggregate(*, quick: bool, output: Path | None, json_out: Path | None, cache_
     from crowdflow.ui import console
 
     if json_out is not None:
-        check_writable_output(json_out)
+        check_writable_output(json_out, "--json")
+    if models is not None:  # the user's --model files, each checked before minutes of benchmarking
+        from crowdflow.bench.models import check_models
+
+        check_models(models)
     store = default_store(cache_dir)
     out_dir = output or store.root.parent / "bench"
     if models is None:  # every trained model in the cache; each is a row on the scene whose grid it matches
@@ -46,7 +50,7 @@ def aggregate(*, quick: bool, output: Path | None, json_out: Path | None, cache_
         f"({', '.join(f'{g} {t:g} s' for g, t in report['group_seconds'].items())})")
     say(f"{'bench':<9}-> {out_dir}/bench.json, bench.csv, bench.png")
     if json_out is not None:
-        place_output(Path(out_dir) / "bench.json", json_out)
+        place_output(Path(out_dir) / "bench.json", json_out, "--json")
         say(f"{'':<9}-> {json_out}")
 
 

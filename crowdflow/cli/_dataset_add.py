@@ -12,7 +12,7 @@ from pathlib import Path
 
 import shapely
 
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.ui import say, warn
 
 
@@ -21,8 +21,7 @@ def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path], size
     from crowdflow.io.geometry import (WorldToPixel, parse_lines, read_text, read_transform, transform_path,
                                        write_transform)
 
-    if not scene.is_file():
-        raise BadInput(f"scene file not found: {scene}", "pass `name: WKT` lines in metres to --scene")
+    require_file(scene, "scene file", "pass `name: WKT` lines in metres to --scene")
     text = read_text(scene, what="a text file of WKT lines")
     geom = parse_lines(text, source=str(scene))
     for v, (w, h) in zip(videos, sizes):
@@ -65,7 +64,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
                       replace: bool) -> None:
     """Check the videos and options, write the config, and say where it went and how to use it."""
     from crowdflow.datasets import NewVideoDataset, write_user_dataset
-    from crowdflow.flow.video import probe
+    from crowdflow.flow.video import check_frames, probe
     from crowdflow.io.geometry import parse_lines
 
     videos = [Path(v).expanduser() for v in videos]
@@ -74,6 +73,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
                           geometry="" if scene is not None else None)  # every option checked before any file
     infos = [probe(v) for v in videos]  # an unreadable video is one line
     for v, info in zip(videos, infos):
+        check_frames(info)
         if fps is None and not info.fps > 0:
             raise BadInput(f"{v.name} has no usable frame rate in its header", "pass --fps")
         length = info.n_frames / (fps or info.fps)  # 0 where the container does not say

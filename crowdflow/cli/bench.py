@@ -67,7 +67,7 @@ def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Op
             except OSError as exc:
                 raise BadInput(f"cannot create the folder of --json {json_path} ({exc.strerror})",
                                "choose another --json") from None
-        check_writable_output(json_path)
+        check_writable_output(json_path, "--json")
     say(f"bench engine  {'quick' if quick else 'full'}: one subprocess per size, {threads} threads")
     results = run_engine_bench(quick=quick, json_path=json_path, threads=threads,
                                devices=None if device is None else (device,),

@@ -78,9 +78,9 @@ def eval_(
                           stride=stride, noise=tuple(noise or ()), drop_frames=tuple(drop_frames or ()),
                           split=None if split is None else parse_split(split), danger=danger,
                           danger_pressure=danger_pressure)
-    for p in (csv_out, plot):
+    for p, option in ((json_out, "--json"), (csv_out, "--csv"), (plot, "--plot")):
         if p is not None:
-            check_writable_output(p)
+            check_writable_output(p, option)
     store = default_store(cache_dir)
     found = resolve_eval_inputs(store, dataset=dataset, models=model or [], fields=fields, flow=flow,
                                 train_fields=train_fields, report=say)
@@ -88,11 +88,11 @@ def eval_(
         params = replace(params, dataset=found.dataset)
     inputs = {"fields": found.fields, "flow": found.flow, "models": found.models,
               "train_fields": found.train_fields, "val_fields": found.val_fields}
-    result = run(stage.SPEC, inputs, params, store=store, force=force, out=json_out, report=say)
+    result = run(stage.SPEC, inputs, params, store=store, force=force, out=json_out, report=say, out_option="--json")
     stage.SPEC.show(result)
-    for p, name in ((csv_out, "metrics.csv"), (plot, "curves.png")):
+    for p, name, option in ((csv_out, "metrics.csv", "--csv"), (plot, "curves.png", "--plot")):
         if p is not None:
-            place_output(result.output(name), p)
+            place_output(result.output(name), p, option)
             say(f"{'':<9}-> {p}")
     say(f"{'':<9}report in {result.entry.path}")
 

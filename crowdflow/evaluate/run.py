@@ -53,6 +53,19 @@ def start_frames(test: slice, steps: int, *, n_input_frames: int = 1, stride: in
     return starts
 
 
+def check_flow_frame(flow: FlowFile, fields: xr.Dataset) -> None:
+    """BadInput where the flow's frames are not the size of those the fields were gridded from (their
+    `frame_width` / `frame_height` in video px over `pixel_size`): its Errflow would be of other pixels."""
+    if "frame_width" not in fields.attrs or "frame_height" not in fields.attrs:
+        return  # fields that do not say (foreign, simulated): nothing to compare
+    ps = float(fields.attrs.get("pixel_size", 1.0))
+    want = (round(float(fields.attrs["frame_width"]) / ps), round(float(fields.attrs["frame_height"]) / ps))
+    if (flow.width, flow.height) != want:
+        raise BadInput(f"the flow {flow.path.name} has frames of {flow.width} x {flow.height} px, the fields were "
+                       f"gridded from frames of {want[0]} x {want[1]} px: its Errflow would compare other pixels",
+                       "pass the flow.h5 of the fields' own video (the one `crowdflow grid` read), or drop --flow")
+
+
 @dataclass
 class FlowTruth:
     """The observed flow for Errflow, aligned to the fields by frame index.
@@ -74,6 +87,7 @@ class FlowTruth:
 
     @classmethod
     def open(cls, flow: FlowFile, fields: xr.Dataset, *, cut: int) -> FlowTruth:
+        check_flow_frame(flow, fields)
         cal = M.homography_of(fields)
         if cal is not None:
             lattice = M.ground_pixels(fields, grid_of(fields), cal, height=flow.height, width=flow.width, cut=cut)

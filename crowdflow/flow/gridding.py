@@ -29,6 +29,7 @@ from crowdflow.io import names as N
 from crowdflow.io.calibration import Calibration
 from crowdflow.io.fields import grid_of, make_fields, write_fields
 from crowdflow.io.flowfile import FlowFile, open_flow
+from crowdflow.io.geometry import WorldToPixel
 from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import LatticeTransfer
 from crowdflow.ui import progress
@@ -265,8 +266,8 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
         carried = {}
         if calibration is not None:
             carried.update(ground_attrs(calibration, scene_wkt))
-        elif N.H5_ATTR_WORLD_TO_PX in flow.attrs:  # the video's camera, for the stages after (io.geometry)
-            carried[N.ATTR_WORLD_TO_PX] = [float(v) for v in np.ravel(flow.attrs[N.H5_ATTR_WORLD_TO_PX])]
+        elif (camera := world_to_px_of(flow)) is not None:  # the video's camera, for the stages after
+            carried[N.ATTR_WORLD_TO_PX] = camera.to_attr()
         kept = {k: v for k, v in asdict(p).items() if k != "segment"}
         ds = make_fields(grid=grid, time=flow.time[f0:f0 + nt], frame=flow.frame[f0:f0 + nt], fps=flow.fps,
                          space_units="px" if calibration is None else "m",
@@ -298,6 +299,13 @@ def check_mask_has_crowd(flow: FlowFile, p: GridParams, lat: Lattice, *, png_mas
         raise BadInput(f"{Path(flow.path).name}: its crowd mask marks no crowd pixel{inside} in any of its "
                        f"{flow.n} frames (an empty video?)",
                        "grid with --mask none, or re-extract with a lower --mask-threshold or --mask motion")
+
+
+def world_to_px_of(flow: FlowFile) -> WorldToPixel | None:
+    """The video's world-to-pixel transform a flow carries (`io.geometry`), checked; None where it has none."""
+    if N.H5_ATTR_WORLD_TO_PX not in flow.attrs:
+        return None
+    return WorldToPixel.from_attr(flow.attrs[N.H5_ATTR_WORLD_TO_PX], where=Path(flow.path).name)
 
 
 def ground_attrs(cal: Calibration, scene_wkt: str | None) -> dict:

@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 
 
 @dataclass(frozen=True)
@@ -54,11 +54,7 @@ class Frame:
 
 def probe(path: Path) -> VideoInfo:
     """Open a video and read its header; a missing file or unreadable video is a BadInput."""
-    path = Path(path)
-    if not path.exists():
-        raise BadInput(f"video not found: {path}", "check the path")
-    if not path.is_file():
-        raise BadInput(f"{path} is not a file", "pass a video file (mp4, avi, ...)")
+    path = require_file(path, "video", "check the path")
     if path.stat().st_size == 0:
         raise BadInput(f"video {path} is empty (0 bytes)", "pass a complete video file")
     cap = cv2.VideoCapture(str(path))
@@ -76,6 +72,28 @@ def probe(path: Path) -> VideoInfo:
         raise BadInput(f"cannot read the frame size of {path}: the video stream is unreadable",
                        "convert it, e.g. `ffmpeg -i IN -c:v libx264 OUT.mp4`")
     return VideoInfo(path=path, width=w, height=h, fps=fps, n_frames=max(n, 0))
+
+
+MIN_FRAMES = 2  # a flow is between two frames
+
+
+def check_frames(info: VideoInfo) -> None:
+    """BadInput where the video has fewer than MIN_FRAMES frames: no flow can be extracted from it.
+
+    The container's count is trusted where it says enough; else (0: unknown, or 1) the frames are decoded
+    and counted, MIN_FRAMES at most."""
+    if info.n_frames >= MIN_FRAMES:
+        return
+    cap = cv2.VideoCapture(str(info.path))
+    try:
+        n = 0
+        while n < MIN_FRAMES and cap.grab():
+            n += 1
+    finally:
+        cap.release()
+    if n < MIN_FRAMES:
+        raise BadInput(f"video {info.path.name} has {n} frame(s): no flow can be extracted from fewer than "
+                       f"{MIN_FRAMES}", "pass a video of several frames (a few seconds)")
 
 
 SEEK_TOLERANCE = 0.25  # frames: how far a timestamp may be from where a constant rate puts it

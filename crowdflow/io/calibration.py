@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 
 POINTS_HEADER = ("u_px", "v_px", "x_m", "y_m")
 MIN_POINTS = 4
@@ -54,9 +54,13 @@ class Calibration:
 
     def __post_init__(self) -> None:
         m = np.asarray(self.matrix, dtype=np.float64)
-        if m.shape != (3, 3) or not np.isfinite(m).all() or abs(np.linalg.det(m)) < 1e-300:
-            raise BadInput("the image-to-ground matrix is not an invertible 3 x 3 matrix of finite numbers",
+        if m.shape != (3, 3) or not np.isfinite(m).all():
+            raise BadInput("the image-to-ground matrix is not a 3 x 3 matrix of finite numbers",
                            "give 9 finite numbers of an invertible homography, or fit one from points")
+        if abs(np.linalg.det(m)) < 1e-300:
+            raise BadInput(f"the image-to-ground matrix {m.ravel().tolist()} is singular (determinant 0): it maps "
+                           "the image onto a line or a point, not onto the ground",
+                           "fit it from four or more non-collinear point pairs (a CSV of u_px,v_px,x_m,y_m)")
         object.__setattr__(self, "matrix", m / (m[2, 2] if abs(m[2, 2]) > 1e-12 else 1.0))
 
     @classmethod
@@ -176,9 +180,7 @@ def read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def read_calibration(path: Path) -> Calibration:
     """A calibration from a points CSV or a JSON holding `image_to_ground` (or `px_per_m`)."""
-    path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"calibration file not found: {path}", "give a points CSV (u_px,v_px,x_m,y_m) or a JSON")
+    path = require_file(path, "calibration file", "give a points CSV (u_px,v_px,x_m,y_m) or a JSON")
     if path.suffix.lower() == ".json":
         try:
             data = json.loads(path.read_text())

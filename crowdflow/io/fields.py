@@ -22,7 +22,7 @@ import numpy as np
 import xarray as xr
 
 from crowdflow import __version__
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.io import cf
 from crowdflow.io import names as N
 from crowdflow.io.grid import GridSpec
@@ -118,9 +118,7 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
     Any CF velocity grid is accepted (`crowdflow.io.foreign`: what was derived is said on one
     status line); time is float seconds (`crowdflow.io.cf.decode_time`) whatever the file wrote.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"fields file not found: {path}", "run `crowdflow grid` to make one")
+    path = require_file(path, "fields file", "run `crowdflow grid` to make one")
     hint = "pass a fields.nc written by `crowdflow grid` (dims time, y, x; variables u, v)"
     from crowdflow.io.kinds import check_fields_file
 

@@ -27,7 +27,7 @@ import h5py
 import numpy as np
 
 from crowdflow import __version__
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.io import names as N
 from crowdflow.io.codecs import DEFAULT_CODEC, get_codec
 from crowdflow.io.framerate import fps_from
@@ -228,9 +228,7 @@ class FlowFile:
 
 def open_flow(path: Path) -> FlowFile:
     """Open and validate a flow.h5; a file of another layout is a BadInput naming what is wrong."""
-    path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"flow file not found: {path}", "run `crowdflow extract VIDEO` to make one")
+    path = require_file(path, "flow file", "run `crowdflow extract VIDEO` to make one")
     from crowdflow.io.kinds import require_kind
 
     require_kind(path, "flow")

@@ -33,7 +33,7 @@ import shapely
 from shapely import affinity
 from shapely.geometry.base import BaseGeometry
 
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.io import names as N
 
 AREA_KINDS = ("Polygon", "MultiPolygon")
@@ -97,6 +97,9 @@ def as_geometry(geom: BaseGeometry | str | None, what: str) -> BaseGeometry | No
 
 # --- the world-to-pixel transform ----------------------------------------------------------------
 
+SINGULAR_RTOL = 1e-12  # |a e - b d| at most this times the map's squared scale: no inverse, a singular map
+
+
 @dataclass(frozen=True)
 class WorldToPixel:
     """An affine map from world coordinates (m, y up) to a video's pixels (x right, y down).
@@ -143,6 +146,12 @@ class WorldToPixel:
         if vals.size != 6 or not np.isfinite(vals).all():
             raise BadInput(f"{where}: world_to_px = {value!r} is not six finite numbers",
                            "re-create the file (crowdflow synth / extract / grid --force)")
+        a, b, d, e = vals[:4]
+        if not abs(a * e - b * d) > SINGULAR_RTOL * (a * a + b * b + d * d + e * e):
+            raise BadInput(f"{where}: world_to_px = {vals.tolist()} is singular (a e - b d = {a * e - b * d:g}): "
+                           "it maps the ground onto a line or a point, not onto the video",
+                           "fit it from four or more non-collinear point pairs (metres -> video px), or let "
+                           "`crowdflow datasets add --px-per-m` write a top-down one")
         return cls(tuple(float(v) for v in vals))
 
 
@@ -384,9 +393,7 @@ def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
 
 def read_lines(path) -> SceneGeometry:
     """A WKT-lines geometry file."""
-    path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"geometry file not found: {path}", "check the path")
+    path = require_file(path, "geometry file", "check the path")
     return parse_lines(read_text(path, what="a text file of WKT lines"), source=str(path))
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 
 UNITS = {"m": 1.0, "cm": 0.01}
 DEFAULT_FRAME_STEP = 5  # +-5 frames = 0.4 s at 25 fps, PedPy's usual window
@@ -241,9 +241,7 @@ def read_jupedsim_geometry(path: Path) -> str:
 def read_trajectories(path: Path, *, fps: float | None = None, unit: str | None = None,
                       frame_step: int = DEFAULT_FRAME_STEP, fps_option: str = "--fps") -> Trajectories:
     """Read trajectories from a PeTrack text file (`.txt`, `.txt.gz`, ...) or a JuPedSim sqlite file."""
-    path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"trajectory file not found: {path}", "check the path")
+    path = require_file(path, "trajectory file", "check the path")
     if path.suffix.lower() in SQLITE_SUFFIXES or is_sqlite(path):
         return read_jupedsim_sqlite(path, frame_step=frame_step)
     return read_juelich_text(path, fps=fps, unit=unit, frame_step=frame_step, fps_option=fps_option)

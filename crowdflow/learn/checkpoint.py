@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from crowdflow import __version__
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.learn.closure import Closure, ClosureBands, output_map_from_dict
 from crowdflow.learn.correction import Correction
 from crowdflow.learn.model import CrowdMPM, DataScales
@@ -166,9 +166,7 @@ def save_checkpoint(ck: Checkpoint, path: Path) -> None:
 
 def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | None = None) -> Checkpoint:
     """Read model.pt; BadInput for a missing or foreign file, another variant or another grid."""
-    path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"model checkpoint not found: {path}", "train one with `crowdflow train`")
+    path = require_file(path, "model checkpoint", "train one with `crowdflow train`")
     from crowdflow.io.kinds import require_kind
 
     require_kind(path, "model")

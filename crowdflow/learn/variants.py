@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow import resources
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.nn.alpha import AlphaNetConfig
 from crowdflow.nn.cvae import CVAEConfig
 from crowdflow.nn.eps_k import ParticleNetConfig
@@ -227,8 +227,7 @@ def load_variant(name_or_path: str | Path, *, config_dir: Path | None = None) ->
         if not path.is_file():
             names = ", ".join(available_variants(config_dir)) or "(none found)"
             raise BadInput(f"unknown model variant '{name_or_path}'", f"choose one of: {names}")
-    if not path.is_file():
-        raise BadInput(f"model config not found: {path}", "pass a variant name or an existing .toml")
+    require_file(path, "model config", "pass a variant name or an existing .toml")
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:

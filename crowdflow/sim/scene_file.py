@@ -50,7 +50,7 @@ import shapely
 from shapely.geometry.base import BaseGeometry
 
 from crowdflow import resources
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.io.geometry import SceneGeometry, TableReader
 from crowdflow.mpm.scene import BODY_FORCES
 from crowdflow.sim.events import EVENT_KEYS, Event, event_from_table
@@ -137,8 +137,8 @@ def scene_path(name_or_path: str | Path) -> Path:
     p = Path(name_or_path)
     if p.is_file():
         return p
-    if p.suffix == ".toml" or len(p.parts) > 1:
-        raise BadInput(f"scene file not found: {p}", f"pass a .toml scene or one of: {', '.join(scene_names())}")
+    if p.suffix == ".toml" or len(p.parts) > 1:  # a path, not a name: not a file
+        require_file(p, "scene file", f"pass a .toml scene or one of: {', '.join(scene_names())}")
     named = resources.find("scenes", str(name_or_path))
     if named is None:
         raise BadInput(f"unknown scene '{name_or_path}'", f"pass a .toml file or one of: {', '.join(scene_names())}")

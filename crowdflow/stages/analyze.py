@@ -27,7 +27,7 @@ from crowdflow.analysis.segments import (MapSource, analyze_in_segments, draw_se
                                          planned_segment)
 from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext, StageResult
 from crowdflow.durations import parse_duration
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.limits import check_disk
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
 from crowdflow.ui import say
@@ -134,10 +134,10 @@ def _join(ctx: StageContext, records: list) -> dict:
 
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     over, model = inputs.get("over"), inputs.get("model")
-    if over is not None and not Path(over).is_file():
-        raise BadInput(f"video not found: {over}", "pass the source video to --over")
-    if model is not None and not Path(model).is_file():
-        raise BadInput(f"model not found: {model}", "pass a model.pt written by `crowdflow train`")
+    if over is not None:
+        require_file(over, "video", "pass the source video to --over")
+    if model is not None:
+        require_file(model, "model", "pass a model.pt written by `crowdflow train`")
     if over is not None and not (params.png or params.video):
         params = replace(params, video=True)  # --over only makes sense drawn: it implies --video
     fields = inputs["fields"]

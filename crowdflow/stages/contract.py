@@ -148,7 +148,7 @@ def resolve_inputs(spec: StageSpec, given: Mapping[str, Any], params: Any, *, st
         if slot.name in routes:
             if given.get(slot.name) is not None:
                 raise BadInput(*spec.route_conflict)
-            slot = dataclasses.replace(slot, upstream=routes[slot.name])
+            slot = dataclasses.replace(slot, upstream=routes[slot.name], hint="")  # its hint was the default's
         value = given.get(slot.name)
         if slot.many and value is not None and not isinstance(value, (list, tuple)):
             value = [value]
@@ -231,12 +231,13 @@ def prepared(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: 
 
 def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store, force: bool = False,
         out: Path | None = None, report: Reporter | None = None,
-        earlier: Mapping[str, StageResult] | None = None) -> StageResult:
-    """Run a stage through the cache: resolve its inputs, prepare, find or compute, place at `-o`."""
+        earlier: Mapping[str, StageResult] | None = None, out_option: str = "-o") -> StageResult:
+    """Run a stage through the cache: resolve its inputs, prepare, find or compute, place at `-o`
+    (out_option: the option that named `out`, as errors say it; a folder output's is always -o)."""
     if not isinstance(params, spec.params):
         raise TypeError(f"stage {spec.name} takes {spec.params.__name__}, not {type(params).__name__}")
     if out is not None:  # an unwritable -o is found out before anything is computed
-        out = check_output_dir(out) if spec.folder_output else check_writable_output(out)
+        out = check_output_dir(out) if spec.folder_output else check_writable_output(out, out_option)
     stage, prep = prepared(spec, inputs, params, store=store, report=report, earlier=earlier)
     result = run_stage(stage, inputs=prep.inputs, params=prep.params, store=store, force=force,
                        label=prep.label, report=report)
@@ -247,7 +248,7 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
             if report:
                 report(f"{'':<9}-> {out}/ ({names})")
         else:
-            place_output(result.primary, out)
+            place_output(result.primary, out, out_option)
             if report:
                 report(f"{'':<9}-> {out}")
     return result

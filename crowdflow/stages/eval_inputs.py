@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from crowdflow.cache.store import Entry, Store
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 
 FIELD_STAGES = ("grid", "synth")
 
@@ -141,8 +141,8 @@ def resolve_eval_inputs(store: Store, *, dataset: str | None, models: list[Path]
         raise BadInput("--dataset and --fields both name what to evaluate on", "pass one of them")
     for p, opt in ((fields, "--fields"), (flow, "--flow"), (train_fields, "--train-fields"), *[(m, "--model")
                                                                                                  for m in models]):
-        if p is not None and not Path(p).is_file():
-            raise BadInput(f"{opt} {p}: file not found", "check the path")
+        if p is not None:
+            require_file(p, f"{opt} file", "check the path")
     if dataset is not None:
         got = _from_dataset(store, dataset, report)
     elif fields is not None:

@@ -20,10 +20,11 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.flow.extract import FLOW_FILE
 from crowdflow.flow.grid_segments import grid_in_segments, grid_one, join_grid, open_grid, planned_segment
-from crowdflow.flow.gridding import FIELDS_FILE, GridParams, check_mask_has_crowd, grid_flow, plan_grid
+from crowdflow.flow.gridding import (FIELDS_FILE, MASK_MODES, GridParams, check_mask_has_crowd, grid_flow, plan_grid,
+                                     world_to_px_of)
 from crowdflow.io.calibration import Calibration, read_calibration
 from crowdflow.io.flowfile import open_flow
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
@@ -104,8 +105,7 @@ def _calibration(inputs: dict[str, Any], params: GridParams) -> tuple[Calibratio
         if cal is None:
             raise BadInput("a scene in metres needs a calibration to grid on the ground",
                            "give --calibration POINTS.csv or --px-per-m as well")
-        if not Path(scene).is_file():
-            raise BadInput(f"scene file not found: {scene}", "give a WKT file of the scene in metres")
+        require_file(scene, "scene file", "give a WKT file of the scene in metres")
         from crowdflow.io.geometry import read_lines
 
         bounds = read_lines(Path(scene)).bounds()
@@ -115,17 +115,27 @@ def _calibration(inputs: dict[str, Any], params: GridParams) -> tuple[Calibratio
     return cal, bounds
 
 
+def _mask_image(png: str | Path) -> Path:
+    """The mask image `--mask` names; a bare word that is no file is a mistyped mask mode, said as such."""
+    p = Path(png)
+    if not p.exists() and not p.suffix and len(p.parts) == 1:
+        modes = ", ".join(m for m in MASK_MODES if m != "png")
+        raise BadInput(f"unknown mask '{png}'", f"choose one of {modes}, or give a PNG image (white = crowd)")
+    return require_file(p, "mask image", "check the path")
+
+
 def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
     png = inputs.get("mask_png")
     if png is not None:
-        if not Path(png).is_file():
-            raise BadInput(f"mask image not found: {png}", "check the path")
+        _mask_image(png)
         params = replace(params, mask="png")
     elif params.mask == "png":
         raise BadInput("mask = png needs the mask image", "pass the PNG (white = crowd) as the mask")
     flow = inputs["flow"]
     cal, bounds = _calibration(inputs, params)
     with open_flow(as_path(flow, FLOW_FILE)) as ff:  # validate before hashing
+        if cal is None:
+            world_to_px_of(ff)  # the camera the fields will carry: a singular one is refused here
         _, lat = plan_grid(ff, params, calibration=cal, scene_bounds=bounds)
         check_mask_has_crowd(ff, params, lat, png_mask=Path(png) if png is not None else None)
     cache_inputs = {"flow": as_input(flow)}

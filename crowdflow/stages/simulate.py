@@ -22,7 +22,7 @@ import torch
 
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.durations import optional_duration
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.limits import check_count, check_disk, check_memory, check_seed, is_whole
 from crowdflow.sim import outputs as O
 from crowdflow.sim.edits import parse_length
@@ -186,12 +186,12 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     model, start_from = inputs.get("model"), inputs.get("start_from")
     if model is not None and params.set:
         raise BadInput("--model and --set both give the material", "pass one of them")
-    if model is not None and not Path(model).is_file():
-        raise BadInput(f"model not found: {model}", "pass a model.pt written by `crowdflow train`")
+    if model is not None:
+        require_file(model, "model", "pass a model.pt written by `crowdflow train`")
     if start_from is not None and (params.people is not None or params.density is not None):
         raise BadInput("--start-from gives the people; --people / --density cannot change them", "pass one of them")
-    if start_from is not None and not Path(start_from).is_file():
-        raise BadInput(f"trajectory file not found: {start_from}", "pass a PeTrack text or JuPedSim sqlite file")
+    if start_from is not None:
+        require_file(start_from, "trajectory file", "pass a PeTrack text or JuPedSim sqlite file")
     # the scene and the edits are checked before anything is computed or cached
     cfg = apply_what_if(load_scene(path), params.what_if())
     check_run_size(cfg, people=params.people, density=params.density, duration=params.duration, fps=params.fps)

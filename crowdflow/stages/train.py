@@ -15,7 +15,7 @@ from typing import Any
 
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.durations import optional_duration
-from crowdflow.errors import BadInput, NumericalError
+from crowdflow.errors import BadInput, NumericalError, require_file
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, open_fields
 from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
@@ -182,8 +182,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     scene_of_dataset(params.dataset, [as_path(f, FIELDS_FILE) for f in fields])  # walls that cannot be placed
     cache_inputs: dict[str, Any] = {"fields": [as_input(f) for f in fields]}
     if inputs.get("resume") is not None:
-        if not Path(inputs["resume"]).is_file():
-            raise BadInput(f"model not found: {inputs['resume']}", "pass a model.pt written by `crowdflow train`")
+        require_file(inputs["resume"], "model", "pass a model.pt written by `crowdflow train`")
         cache_inputs["resume"] = FileInput(Path(inputs["resume"]))
     label = f"{params.model} on " + ", ".join(f.short if hasattr(f, "short") else Path(f).name for f in fields)
     return Prepared(inputs=cache_inputs, params=p, label=label)

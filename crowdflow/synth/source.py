@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from crowdflow.errors import BadInput
+from crowdflow.errors import BadInput, require_file
 from crowdflow.io.trajectories import is_sqlite, read_jupedsim_geometry
 from crowdflow.io.geometry import read_lines
 from crowdflow.ui import warn
@@ -63,6 +63,8 @@ def resolve_source(source: str | Path, *, geometry: Path | None = None, traj_fps
         label = name if run is None or len(ds.runs) == 1 else f"{name}/{Path(run).stem}"
         return Source(ds.file_path(run or ds.trajectories), geom, traj_fps or ds.traj_fps, unit or ds.unit, label,
                       defaults=dict(ds.synth))
+    if path.is_dir():
+        require_file(path, "trajectory file", "")  # says it is a folder, not a file
     raise BadInput(f"'{source}' is neither a file nor a scene",
                    f"pass a trajectory file (PeTrack .txt, JuPedSim .sqlite) or one of: "
                    f"{', '.join(n for n in dataset_names() if load_dataset(n).trajectories is not None)}")
