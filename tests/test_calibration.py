@@ -56,22 +56,24 @@ def test_points_csv_and_calibration_json(tmp_path):
     f.write_text("u_px,v_px,x_m,y_m\n# corners of the hall\n0,0,0,0\n400,0,10,0\n400,300,10,7.5\n0,300,0,7.5\n")
     img, gnd = read_points(f)
     assert img.shape == (4, 2) and gnd[2].tolist() == [10.0, 7.5]
-    cal = read_calibration(f)
+    cal = read_calibration(f, height_px=300)
     np.testing.assert_allclose(cal.to_ground(np.array([[200.0, 150.0]])), [[5.0, 3.75]], atol=1e-9)
     j = tmp_path / "cal.json"
     j.write_text(json.dumps({"image_to_ground": cal.to_attr()}))
-    np.testing.assert_allclose(read_calibration(j).matrix, cal.matrix)
+    np.testing.assert_allclose(read_calibration(j, height_px=300).matrix, cal.matrix)
     bad = tmp_path / "bad.csv"
     bad.write_text("u,v,x,y\n1,2,3,4\n")
     with pytest.raises(BadInput, match="header"):
-        read_calibration(bad)
+        read_calibration(bad, height_px=300)
     bad.write_text("u_px,v_px,x_m,y_m\n1,2,three,4\n")
     with pytest.raises(BadInput, match="line 2"):
-        read_calibration(bad)
+        read_calibration(bad, height_px=300)
 
 
 def test_a_scale_grids_the_same_field_as_pixels_in_metres(tmp_path):
-    """Uniform flow on a top-down camera: px fields / px_per_m are the metric fields, cell by cell."""
+    """Uniform flow on a top-down camera: px fields / px_per_m are the metric fields, cell by cell, on the
+    ground's y up (a floor plan's, from the frame's bottom-left corner): rows in the other order, v of the
+    other sign."""
     rng = np.random.default_rng(0)
     flow = np.zeros((3, 60, 80, 2), np.float32)
     flow[..., 0], flow[..., 1] = 0.8, -0.4
@@ -84,10 +86,13 @@ def test_a_scale_grids_the_same_field_as_pixels_in_metres(tmp_path):
     assert m.attrs[N.ATTR_SPACE_UNITS] == "m" and m[N.VAR_U].attrs["units"] == "m s-1"
     assert m[N.DIM_X].attrs["units"] == "m" and m.sizes == px.sizes
     assert len(m.attrs[N.ATTR_IMAGE_TO_GROUND]) == 9 and float(m.attrs[N.ATTR_PX_PER_M]) == 20.0
-    np.testing.assert_allclose(m[N.VAR_U].values, px[N.VAR_U].values / 20.0, atol=1e-5)
+    up = slice(None, None, -1)  # row 0 of the metric grid is the bottom of the frame
+    np.testing.assert_allclose(m[N.VAR_U].values, px[N.VAR_U].values[:, up] / 20.0, atol=1e-5)
     np.testing.assert_allclose(m[N.VAR_U].values, 0.8 * 25 / 20.0, rtol=5e-3)  # float16 flow on disk
-    np.testing.assert_allclose(m[N.VAR_OCCUPANCY].values, px[N.VAR_OCCUPANCY].values, atol=1e-4)
-    np.testing.assert_allclose(m[N.VAR_MASS].values, px[N.VAR_MASS].values / 400.0, rtol=1e-4)  # m^2 of crowd
+    np.testing.assert_allclose(m[N.VAR_V].values, 0.4 * 25 / 20.0, rtol=5e-3)  # down the image is -y
+    np.testing.assert_allclose(m[N.VAR_OCCUPANCY].values, px[N.VAR_OCCUPANCY].values[:, up], atol=1e-4)
+    np.testing.assert_allclose(m[N.VAR_MASS].values, px[N.VAR_MASS].values[:, up] / 400.0, rtol=1e-4)
+    assert "(up)" in m[N.DIM_Y].attrs["long_name"] and "(down)" in px[N.DIM_Y].attrs["long_name"]
 
 
 def test_oblique_velocity_is_the_ground_displacement_over_dt(tmp_path):
@@ -102,7 +107,7 @@ def test_oblique_velocity_is_the_ground_displacement_over_dt(tmp_path):
     j = tmp_path / "cal.json"
     j.write_text(json.dumps({"image_to_ground": cal.to_attr()}))
     grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, mask="none", roi=(0.5, 0.5, 9.5, 7.5)),
-              calibration=read_calibration(j), show_progress=False)
+              calibration=read_calibration(j, height_px=160), show_progress=False)
     m = open_fields(tmp_path / "m.nc")
     full = m[N.VAR_MASS].values > 0.5 * 0.25  # cells the camera sees whole
     assert full.mean() > 0.8
@@ -176,6 +181,66 @@ def test_a_horizon_in_the_frame_and_a_scene_without_calibration_are_one_line(tmp
     scene = tmp_path / "s.wkt"
     scene.write_text("walkable: POLYGON ((0 0, 4 0, 4 3, 0 3, 0 0))\n")
     with pytest.raises(BadInput, match="needs a calibration"):
-        _calibration({"scene": scene}, stage.Params(dx=0.5))
+        _calibration({"scene": scene}, stage.Params(dx=0.5), height_px=120)
     with pytest.raises(BadInput, match="one of them"):
-        _calibration({"calibration": scene}, stage.Params(dx=0.5, px_per_m=40.0))
+        _calibration({"calibration": scene}, stage.Params(dx=0.5, px_per_m=40.0), height_px=120)
+
+
+def test_a_top_down_scale_places_the_ground_where_datasets_add_places_a_scene():
+    """One convention for a scene in metres on a top-down video: x right and y up from the frame's bottom-left
+    corner, by `grid --px-per-m` (Calibration.from_scale) as by `datasets add --px-per-m` (WorldToPixel)."""
+    from crowdflow.io.geometry import WorldToPixel
+
+    cal = Calibration.from_scale(40.0, height_px=280)
+    px = np.array([[0.0, 280.0], [280.0, 0.0], [100.0, 60.0]])  # bottom-left, top-right, a point
+    np.testing.assert_allclose(cal.to_ground(px), [[0.0, 0.0], [7.0, 7.0], [2.5, 5.5]], atol=1e-12)
+    back = WorldToPixel.top_down(40.0, (0.0, 280 / 40.0)).apply_xy(cal.to_ground(px))
+    np.testing.assert_allclose(back, px, atol=1e-9)
+    assert cal.mirrors(280, 280)  # the image's y down is the ground's y up: maps draw it as a plan
+    moved = Calibration.from_scale(40.0, height_px=280, origin_px=(140.0, 140.0))
+    np.testing.assert_allclose(moved.to_ground(np.array([[140.0, 100.0]])), [[0.0, 1.0]], atol=1e-12)
+
+
+def test_grid_px_per_m_with_a_scene_keeps_the_half_of_the_frame_the_scene_names(tmp_path):
+    """A crowd in the image's top half only; the scene's walkable area is the top half of the ground
+    (y 2..4 m of a 4 m frame, y up): the grid holds the crowd, not the empty bottom half."""
+    flow = np.full((3, 160, 160, 2), 0.5, np.float32)
+    mask = np.zeros((3, 160, 160), np.uint8)
+    mask[:, :80] = 1  # rows 0-79: the top of the image
+    write_flow(tmp_path / "f.h5", flow, time=np.arange(3) / 25, fps=25.0, mask=mask)
+    scene = "walkable: POLYGON ((0 2, 4 2, 4 4, 0 4, 0 2))\n"
+    grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, px_per_m=40.0), scene_wkt=scene,
+              show_progress=False)
+    m = open_fields(tmp_path / "m.nc")
+    assert float(m[N.DIM_Y].min()) > 2.0 and m.sizes[N.DIM_Y] == 4
+    assert float(m[N.VAR_OCCUPANCY].mean()) > 0.9
+
+
+def test_a_calibration_json_is_read_strictly(tmp_path):
+    """A typo, two ways at once, a true or a string for a number, an origin of the wrong shape: one line each."""
+    j = tmp_path / "cal.json"
+    cases = [({"px_per_m": 40, "orgin_px": [1, 2]}, "unknown key 'orgin_px'"),
+             ({"px_per_m": 40, "image_to_ground": [1, 0, 0, 0, 1, 0, 0, 0, 1]}, "both image_to_ground and px_per_m"),
+             ({"image_to_ground": [True, 0, 0, 0, 1, 0, 0, 0, 1]}, "image_to_ground = [true"),
+             ({"px_per_m": "40"}, 'px_per_m = "40" is not a positive number'),
+             ({"px_per_m": 40, "origin_px": [0]}, "origin_px = [0] is not 2 finite numbers [x_px, y_px]"),
+             ({"px_per_m": 40, "origin_px": 5}, "origin_px = 5 is not 2 finite numbers"),
+             ({"image_to_ground": [1, 0, 0, 0, 1, 0, 0, 0, 1], "origin_px": [1, 2]}, "origin_px goes with px_per_m"),
+             ([1, 2, 3], "not a JSON object")]
+    for data, says in cases:
+        j.write_text(json.dumps(data))
+        with pytest.raises(BadInput, match=None) as exc:
+            read_calibration(j, height_px=100)
+        assert says in str(exc.value) and "\n" not in str(exc.value), (data, str(exc.value))
+    j.write_text('{"px_per_m": 40, "origin_px": [NaN, 2]}')
+    with pytest.raises(BadInput, match="origin_px = "):
+        read_calibration(j, height_px=100)
+    j.write_text(json.dumps({"px_per_m": 40}))
+    np.testing.assert_allclose(read_calibration(j, height_px=100).to_ground(np.array([[40.0, 100.0]])), [[1.0, 0.0]])
+
+
+def test_a_region_of_whole_cells_within_rounding_gets_no_extra_row():
+    from crowdflow.io.grid import GridSpec
+
+    assert GridSpec.covering(x0=-8.9e-16, y0=0.0, width=7.000000000000001, height=7.0, dx=0.5).shape == (14, 14)
+    assert GridSpec.covering(x0=0.0, y0=0.0, width=7.1, height=7.0, dx=0.5).shape == (14, 15)

@@ -61,7 +61,7 @@ def test_a_calibrated_grid_is_estimated_on_its_ground_cells(tmp_path, monkeypatc
     params = grid_stage.Params(dx=0.1, px_per_m=10.0, mask="none")  # cells of 0.1 m on the 6.4 x 4.8 m seen
     need = fields_bytes(40, 64 * 48, mask="none")
     _free(monkeypatch, int(need * 0.9))  # as a pixel grid (dx 0.1 px: 307200 cells) it would be 100x the size
-    with pytest.raises(BadInput, match=r"40 frames x 3136 cells"):  # 64 x 49 cells of 0.1 m
+    with pytest.raises(BadInput, match=r"40 frames x 3072 cells"):  # 64 x 48 cells of 0.1 m
         run(grid_stage.SPEC, {"flow": path}, params, store=Store(tmp_path / "cache"))
 
 

@@ -87,7 +87,7 @@ def test_a_plain_scale_takes_the_lattice_and_both_ways_agree():
     # and the ground-pixel path on the same scale gives the same pixels and the same sums.
     rng = np.random.default_rng(1)
     grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=9, ny=8)
-    cal = Calibration.from_scale(10.0)
+    cal = Calibration(np.diag([0.1, 0.1, 1.0]), kind="scale")  # y down, as the image: a points fit may give it
     ds = make_fields(grid=grid, time=[0.0], fps=10.0, space_units="m", u=np.zeros((1, 8, 9)),
                      v=np.zeros((1, 8, 9)), attrs={N.ATTR_IMAGE_TO_GROUND: cal.to_attr(), N.ATTR_PX_PER_M: 10.0})
     assert M.homography_of(ds) is None

@@ -22,6 +22,7 @@ from crowdflow.datasets import BODY_AREA_M2, DEFAULT_RADIUS_M
 from crowdflow.errors import BadInput
 from crowdflow.io import cf
 from crowdflow.io import names as N
+from crowdflow.io.fields import ground_mirrors_image
 
 QUANTITIES = ("divergence", "curl", "speed", "density", "pressure", "stress")
 PERSON_RADIUS_M = DEFAULT_RADIUS_M  # the particle radius of fields in metres where none is given (as train)
@@ -161,8 +162,10 @@ def analyze_fields(ds: xr.Dataset, quantity: str, opts: AnalysisOptions,
         out[N.VAR_DIVERGENCE] = _variable(compute_divergence(u=u, v=v, dx=dx), units="s-1", signed=True,
                                           long_name="divergence of velocity (> 0 spreading, < 0 compressing)")
     elif quantity == "curl":
+        up = ground_mirrors_image(ds.attrs)  # a ground frame like a floor plan's
+        axes = "x right, y up: > 0 anticlockwise" if up else "x right, y down: > 0 clockwise"
         out[N.VAR_CURL] = _variable(compute_curl(u=u, v=v, dx=dx), units="s-1", signed=True,
-                                    long_name="curl of velocity dv/dx - du/dy (x right, y down)")
+                                    long_name=f"curl of velocity dv/dx - du/dy ({axes})")
     elif quantity == "speed":
         out[N.VAR_SPEED] = _variable(compute_speed(u=u, v=v), units=cf.velocity_units(su), signed=False,
                                      long_name=f"speed, in {cf.unit_words(su)} per second")

@@ -39,12 +39,9 @@ def y_is_up(attrs: dict) -> bool:
     `image_to_ground` homography that turns the image's x right, y down frame over (det of its
     Jacobian < 0 at the frame's centre, where `frame_width` / `frame_height` say, else at the
     image origin): the ground's y then points up the camera's view, as on a floor plan."""
-    if str(attrs.get("space_units", "px")) != "m" or "image_to_ground" not in attrs:
-        return False
-    h = np.asarray(attrs["image_to_ground"], dtype=np.float64).reshape(3, 3)
-    x, y = 0.5 * float(attrs.get("frame_width", 0.0)), 0.5 * float(attrs.get("frame_height", 0.0))
-    w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
-    return bool(np.linalg.det(h) * w < 0)  # det dG/dp = det(H) / w^3: the sign of det(H) w
+    from crowdflow.io.fields import ground_mirrors_image
+
+    return ground_mirrors_image(attrs)
 
 
 def map_extent(grid: GridSpec, *, y_up: bool = False) -> tuple[float, float, float, float]:

@@ -43,7 +43,7 @@ def ground_region(cal: Calibration, frame_width: float, frame_height: float) -> 
     if not (np.all(w > 0) or np.all(w < 0)):
         raise BadInput("the horizon of this calibration is inside the frame: the frame's ground is unbounded",
                        "give --roi X0,Y0,X1,Y1 in metres or a --scene whose bounds are the area to grid")
-    g = cal.to_ground(corners)
+    g = np.round(cal.to_ground(corners), 9)  # nm: a fitted origin of -9e-16 m is no extra row of cells
     return float(g[:, 0].min()), float(g[:, 1].min()), float(g[:, 0].max()), float(g[:, 1].max())
 
 

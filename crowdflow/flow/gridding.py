@@ -176,14 +176,14 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
     scene_wkt: the scene in metres (WKT lines, crowdflow.io.geometry): its bounds are the default
         ground region, and it is kept in fields.nc for the maps' walls.
     """
-    if calibration is None and p.px_per_m is not None:
-        calibration = Calibration.from_scale(p.px_per_m)
     bounds = None
     if scene_wkt is not None:
         from crowdflow.io.geometry import parse_lines
 
         bounds = parse_lines(scene_wkt, source="the scene").bounds()
     with open_flow(flow_path) as flow:
+        if calibration is None and p.px_per_m is not None:
+            calibration = Calibration.from_scale(p.px_per_m, height_px=frame_height_px(flow))
         grid, lat = plan_grid(flow, p, calibration=calibration, scene_bounds=bounds)
         ground = None
         if calibration is not None:  # the hook: pixels and displacements on the ground, then the same deposit
@@ -299,6 +299,12 @@ def check_mask_has_crowd(flow: FlowFile, p: GridParams, lat: Lattice, *, png_mas
         raise BadInput(f"{Path(flow.path).name}: its crowd mask marks no crowd pixel{inside} in any of its "
                        f"{flow.n} frames (an empty video?)",
                        "grid with --mask none, or re-extract with a lower --mask-threshold or --mask motion")
+
+
+def frame_height_px(flow: FlowFile) -> float:
+    """The height (px of the original video) of the frames the flow was extracted from: where a top-down
+    scale's ground origin lies (`Calibration.from_scale`)."""
+    return flow.height * float(flow.attrs.get("pixel_size", 1.0))
 
 
 def world_to_px_of(flow: FlowFile) -> WorldToPixel | None:

@@ -5,17 +5,19 @@ frame of the points or scene the user gives) by
 
     [X, Y, W]^T = H [x, y, 1]^T,   ground = (X / W, Y / W).
 
-Two ways to get H: a scale for a top-down camera (`from_scale`, H = diag(1/s, 1/s, 1) with an
-optional origin), or four or more image-to-ground point pairs (`from_points`, least squares via
-OpenCV's findHomography). The points file is a CSV a user writes by hand:
+Two ways to get H: a scale for a top-down camera (`from_scale`: metres from the frame's bottom-left
+corner, x right and y up, as a floor plan and `crowdflow datasets add --px-per-m` place a scene), or
+four or more image-to-ground point pairs (`from_points`, least squares via OpenCV's findHomography;
+the ground frame is the points'). The points file is a CSV a user writes by hand:
 
     u_px,v_px,x_m,y_m
     102,388,0,0
     611,379,8,0
     ...
 
-A calibration JSON (`{"image_to_ground": [9 numbers, row-major]}`) is read as well. The matrix
-is kept in fields.nc as the attribute `image_to_ground` (9 numbers, row-major).
+A calibration JSON (`{"image_to_ground": [9 numbers, row-major]}`, or `{"px_per_m": 40}` with an
+optional `"origin_px": [x, y]`, the image point of the ground origin) is read as well. The matrix is
+kept in fields.nc as the attribute `image_to_ground` (9 numbers, row-major).
 """
 
 from __future__ import annotations
@@ -64,16 +66,23 @@ class Calibration:
         object.__setattr__(self, "matrix", m / (m[2, 2] if abs(m[2, 2]) > 1e-12 else 1.0))
 
     @classmethod
-    def from_scale(cls, px_per_m: float, origin_px: tuple[float, float] = (0.0, 0.0)) -> Calibration:
-        """A top-down camera: x_m = (x - ox) / s, y_m = (y - oy) / s (y down, as the image)."""
+    def from_scale(cls, px_per_m: float, *, height_px: float,
+                   origin_px: tuple[float, float] | None = None) -> Calibration:
+        """A top-down camera: x_m = (x - ox) / s, y_m = (oy - y) / s, y up as on a floor plan.
+
+        The ground origin is the image point origin_px, by default the frame's bottom-left corner
+        (0, height_px): the frame covers x 0..W / s and y 0..H / s, where `crowdflow datasets add
+        --px-per-m` puts a scene's metres too (`io.geometry.WorldToPixel.top_down`)."""
+        if isinstance(px_per_m, bool):
+            px_per_m = float("nan")
         try:
             s = float(px_per_m)
         except (TypeError, ValueError):
             s = float("nan")
         if not (math.isfinite(s) and s > 0):
             raise BadInput(f"--px-per-m {px_per_m!r} must be a positive number", "give pixels per metre, e.g. 40")
-        ox, oy = origin_px
-        return cls(np.array([[1 / s, 0, -ox / s], [0, 1 / s, -oy / s], [0, 0, 1.0]]), kind="scale")
+        ox, oy = (0.0, float(height_px)) if origin_px is None else origin_px
+        return cls(np.array([[1 / s, 0, -ox / s], [0, -1 / s, oy / s], [0, 0, 1.0]]), kind="scale")
 
     @classmethod
     def from_points(cls, image_px: np.ndarray, ground_m: np.ndarray, *, where: str = "the points") -> Calibration:
@@ -127,6 +136,12 @@ class Calibration:
                            'write {"image_to_ground": [9 numbers, row-major]}') from None
         return cls(m, kind="matrix")
 
+    def mirrors(self, frame_width: float, frame_height: float) -> bool:
+        """Whether the ground frame is the image's mirror image (det dG/dp < 0 at the frame's centre): a
+        floor plan's x right, y up seen by a camera's x right, y down. Maps draw such a ground y up."""
+        x, y = 0.5 * float(frame_width), 0.5 * float(frame_height)
+        return bool(np.linalg.det(self.matrix) * self.w(np.array([x, y])) < 0)  # det dG/dp = det(H) / w^3
+
     def describe(self) -> str:
         if self.kind == "scale":
             return f"top-down scale {1 / self.matrix[0, 0]:g} px/m"
@@ -178,22 +193,53 @@ def read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return a[:, :2], a[:, 2:]
 
 
-def read_calibration(path: Path) -> Calibration:
-    """A calibration from a points CSV or a JSON holding `image_to_ground` (or `px_per_m`)."""
+JSON_KEYS = ("image_to_ground", "px_per_m", "origin_px", "kind", "rms_m", "n_points")  # the last 3: written here
+_JSON_FIX = 'write {"image_to_ground": [9 numbers, row-major]} or {"px_per_m": 40}'
+
+
+def read_calibration(path: Path, *, height_px: float) -> Calibration:
+    """A calibration from a points CSV or a JSON holding `image_to_ground` or `px_per_m` (height_px: the video's
+    frame height, where a scale's ground origin is by default)."""
     path = require_file(path, "calibration file", "give a points CSV (u_px,v_px,x_m,y_m) or a JSON")
-    if path.suffix.lower() == ".json":
-        try:
-            data = json.loads(path.read_text())
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise BadInput(f"{path} is not JSON ({exc})", 'write {"image_to_ground": [9 numbers]}') from None
-        if isinstance(data, dict) and "image_to_ground" in data:
-            return Calibration.from_attr(data["image_to_ground"], where=str(path))
-        if isinstance(data, dict) and "px_per_m" in data:
-            return Calibration.from_scale(data["px_per_m"], tuple(data.get("origin_px", (0.0, 0.0))))
-        raise BadInput(f"{path} holds neither image_to_ground nor px_per_m",
-                       'write {"image_to_ground": [9 numbers, row-major]} or {"px_per_m": 40}')
-    img, gnd = read_points(path)
-    return Calibration.from_points(img, gnd, where=str(path))
+    if path.suffix.lower() != ".json":
+        img, gnd = read_points(path)
+        return Calibration.from_points(img, gnd, where=str(path))
+    try:
+        data = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise BadInput(f"{path} is not JSON ({exc})", _JSON_FIX) from None
+    if not isinstance(data, dict):
+        raise BadInput(f"{path} is not a JSON object of calibration keys", _JSON_FIX)
+    unknown = sorted(set(data) - set(JSON_KEYS))
+    if unknown:
+        raise BadInput(f"{path}: unknown key {unknown[0]!r}", f"the keys are {', '.join(JSON_KEYS[:3])}")
+    if "image_to_ground" in data and "px_per_m" in data:
+        raise BadInput(f"{path} gives both image_to_ground and px_per_m", "give one of them")
+    if "image_to_ground" in data:
+        if "origin_px" in data:
+            raise BadInput(f"{path}: origin_px goes with px_per_m, not with image_to_ground",
+                           "drop origin_px (the matrix places the ground itself)")
+        return Calibration.from_attr(_numbers(data["image_to_ground"], 9, "image_to_ground", path), where=str(path))
+    if "px_per_m" in data:
+        (s,) = _numbers([data["px_per_m"]], 1, "px_per_m", path)
+        if not s > 0:
+            raise BadInput(f"{path}: px_per_m = {s:g} is not a positive number", _JSON_FIX)
+        origin = data.get("origin_px")
+        origin = None if origin is None else tuple(_numbers(origin, 2, "origin_px", path))
+        return Calibration.from_scale(s, height_px=height_px, origin_px=origin)
+    raise BadInput(f"{path} holds neither image_to_ground nor px_per_m", _JSON_FIX)
+
+
+def _numbers(value: Any, n: int, key: str, path: Path) -> list[float]:
+    """value as n finite numbers (JSON numbers, not true / false or strings), else a BadInput naming the key."""
+    ok = (isinstance(value, list) and len(value) == n
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value))
+    if not ok:
+        what = "a positive number" if n == 1 else f"{n} finite numbers"
+        what += " [x_px, y_px]" if key == "origin_px" else ""
+        shown = value[0] if n == 1 and isinstance(value, list) and len(value) == 1 else value
+        raise BadInput(f"{path}: {key} = {json.dumps(shown)} is not {what}", _JSON_FIX)
+    return [float(v) for v in value]
 
 
 def write_calibration(path: Path, cal: Calibration) -> Path:

@@ -52,9 +52,9 @@ def unit_words(space_units: str) -> str:
     return "metres" if space_units == "m" else "pixels" if space_units == "px" else space_units
 
 
-def coordinate_attrs(axis: str, space_units: str) -> dict:
-    """Attributes of the x or y coordinate (cell centres)."""
-    direction = "right" if axis == "x" else "down"
+def coordinate_attrs(axis: str, space_units: str, *, up: bool = False) -> dict:
+    """Attributes of the x or y coordinate (cell centres); up: y points up (a ground frame like a floor plan's)."""
+    direction = "right" if axis == "x" else "up" if up else "down"
     attrs = {"units": length_units(space_units), "axis": axis.upper(),
              "long_name": f"cell centre {axis} ({direction}), in {unit_words(space_units)}"}
     if space_units == "m":

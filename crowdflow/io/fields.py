@@ -48,6 +48,18 @@ def velocity_units(space_units: str) -> str:
     return f"{space_units} s-1"
 
 
+def ground_mirrors_image(attrs: dict[str, Any]) -> bool:
+    """Whether fields with these attributes are on the ground (m) through an `image_to_ground` homography that
+    turns the image's x right, y down frame over (`Calibration.mirrors` at the frame's centre, where
+    `frame_width` / `frame_height` say, else at the image origin): their y then points up, as on a floor plan."""
+    if str(attrs.get(N.ATTR_SPACE_UNITS, "px")) != "m" or N.ATTR_IMAGE_TO_GROUND not in attrs:
+        return False
+    from crowdflow.io.calibration import Calibration
+
+    cal = Calibration(np.asarray(attrs[N.ATTR_IMAGE_TO_GROUND], dtype=np.float64).reshape(3, 3), kind="matrix")
+    return cal.mirrors(float(attrs.get("frame_width", 0.0)), float(attrs.get("frame_height", 0.0)))
+
+
 def make_fields(*, grid: GridSpec, time: np.ndarray, frame: np.ndarray | None = None, fps: float,
                 space_units: str = "px", source: str = "", params: dict[str, Any] | None = None,
                 mask: str = "none", attrs: dict[str, Any] | None = None,
@@ -66,10 +78,11 @@ def make_fields(*, grid: GridSpec, time: np.ndarray, frame: np.ndarray | None = 
         if kind == "velocity":
             long_name, kind = f"{long_name}, in {cf.unit_words(space_units)} per second", cf.velocity_units(space_units)
         data_vars[name] = ((N.DIM_TIME, N.DIM_Y, N.DIM_X), arr, {"long_name": long_name, "units": kind})
+    y_up = ground_mirrors_image({**(attrs or {}), N.ATTR_SPACE_UNITS: space_units})
     coords = {
         N.DIM_TIME: (N.DIM_TIME, time, cf.time_attrs()),
         N.COORD_FRAME: (N.DIM_TIME, frame.astype("i8"), {"long_name": "frame index"}),
-        N.DIM_Y: (N.DIM_Y, grid.y_centres(), cf.coordinate_attrs("y", space_units)),
+        N.DIM_Y: (N.DIM_Y, grid.y_centres(), cf.coordinate_attrs("y", space_units, up=y_up)),
         N.DIM_X: (N.DIM_X, grid.x_centres(), cf.coordinate_attrs("x", space_units)),
     }
     ds_attrs = {

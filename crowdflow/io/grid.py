@@ -46,7 +46,7 @@ class GridSpec:
                 f"grid spacing dx={dx:g} is larger than the region ({width:g} x {height:g})",
                 "pass a smaller --dx",
             )
-        return cls(x0=x0, y0=y0, dx=dx, nx=max(1, math.ceil(width / dx)), ny=max(1, math.ceil(height / dx)))
+        return cls(x0=x0, y0=y0, dx=dx, nx=_cells(width, dx), ny=_cells(height, dx))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -67,3 +67,10 @@ class GridSpec:
 
     def to_dict(self) -> dict:
         return {"x0": self.x0, "y0": self.y0, "dx": self.dx, "nx": self.nx, "ny": self.ny}
+
+
+def _cells(extent: float, dx: float) -> int:
+    """Cells of dx that cover extent: a whole number of them within rounding (7.000000000000001 / 0.5) is that
+    many, not one more."""
+    n = extent / dx
+    return max(1, math.ceil(n - 1e-9 * max(1.0, n)))

@@ -23,8 +23,8 @@ from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext
 from crowdflow.errors import BadInput, require_file
 from crowdflow.flow.extract import FLOW_FILE
 from crowdflow.flow.grid_segments import grid_in_segments, grid_one, join_grid, open_grid, planned_segment
-from crowdflow.flow.gridding import (FIELDS_FILE, MASK_MODES, GridParams, check_mask_has_crowd, grid_flow, plan_grid,
-                                     world_to_px_of)
+from crowdflow.flow.gridding import (FIELDS_FILE, MASK_MODES, GridParams, check_mask_has_crowd, frame_height_px,
+                                     grid_flow, plan_grid, world_to_px_of)
 from crowdflow.io.calibration import Calibration, read_calibration
 from crowdflow.io.flowfile import open_flow
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
@@ -48,10 +48,8 @@ def _setup(ctx: StageContext) -> _Setup:
     params = dict(ctx.params)
     if params.get("roi") is not None:
         params["roi"] = tuple(params["roi"])
-    cal = read_calibration(ctx.inputs["calibration"]) if "calibration" in ctx.inputs else None
     scene = Path(ctx.inputs["scene"]).read_text() if "scene" in ctx.inputs else None
     gp = GridParams(**params)
-    on_ground = cal if cal is not None or gp.px_per_m is None else Calibration.from_scale(gp.px_per_m)
     bounds = None
     if scene is not None:
         from crowdflow.io.geometry import parse_lines
@@ -59,6 +57,10 @@ def _setup(ctx: StageContext) -> _Setup:
         bounds = parse_lines(scene, source="the scene").bounds()
     flow = as_path(ctx.inputs["flow"], FLOW_FILE)
     with open_flow(flow) as ff:  # the grid's cells, for the disk-space check
+        height = frame_height_px(ff)
+        cal = read_calibration(ctx.inputs["calibration"], height_px=height) if "calibration" in ctx.inputs else None
+        on_ground = cal if cal is not None or gp.px_per_m is None else Calibration.from_scale(gp.px_per_m,
+                                                                                              height_px=height)
         cells = plan_grid(ff, gp, calibration=on_ground, scene_bounds=bounds)[0].n_cells
     return _Setup(flow=flow, params=gp, grid_fn=functools.partial(grid_flow, calibration=cal, scene_wkt=scene),
                   png_mask=ctx.inputs.get("mask_png"), cells=cells)
@@ -93,13 +95,15 @@ def _join(ctx: StageContext, records: list) -> dict:
 MAX_DX_M = 5.0  # a cell size of metres above this was meant in px
 
 
-def _calibration(inputs: dict[str, Any], params: GridParams) -> tuple[Calibration | None, tuple | None]:
-    """The calibration and the scene's bounds a grid run uses, validated (None, None: pixels)."""
+def _calibration(inputs: dict[str, Any], params: GridParams, *, height_px: float
+                 ) -> tuple[Calibration | None, tuple | None]:
+    """The calibration and the scene's bounds a grid run uses, validated (None, None: pixels); height_px: the
+    video's frame height (a top-down scale's ground origin is its bottom-left corner)."""
     path, scene = inputs.get("calibration"), inputs.get("scene")
     if path is not None and params.px_per_m is not None:
         raise BadInput("both a calibration file and px_per_m were given", "give one of them")
-    cal = read_calibration(Path(path)) if path is not None else (
-        Calibration.from_scale(params.px_per_m) if params.px_per_m is not None else None)
+    cal = read_calibration(Path(path), height_px=height_px) if path is not None else (
+        Calibration.from_scale(params.px_per_m, height_px=height_px) if params.px_per_m is not None else None)
     bounds = None
     if scene is not None:
         if cal is None:
@@ -132,8 +136,8 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
     elif params.mask == "png":
         raise BadInput("mask = png needs the mask image", "pass the PNG (white = crowd) as the mask")
     flow = inputs["flow"]
-    cal, bounds = _calibration(inputs, params)
     with open_flow(as_path(flow, FLOW_FILE)) as ff:  # validate before hashing
+        cal, bounds = _calibration(inputs, params, height_px=frame_height_px(ff))
         if cal is None:
             world_to_px_of(ff)  # the camera the fields will carry: a singular one is refused here
         _, lat = plan_grid(ff, params, calibration=cal, scene_bounds=bounds)
@@ -148,7 +152,7 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
     return Prepared(inputs=cache_inputs, params=asdict(params), label=label)
 
 
-SPEC = StageSpec(stage=Stage(name="grid", version=2, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
+SPEC = StageSpec(stage=Stage(name="grid", version=3, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
                              segments=Segmented(open=_open, segment=_segment, join=_join, adopt=_adopt)),
                  params=GridParams,
                  slots=(Slot("flow", upstream=("extract",),
