@@ -244,3 +244,37 @@ def test_a_region_of_whole_cells_within_rounding_gets_no_extra_row():
 
     assert GridSpec.covering(x0=-8.9e-16, y0=0.0, width=7.000000000000001, height=7.0, dx=0.5).shape == (14, 14)
     assert GridSpec.covering(x0=0.0, y0=0.0, width=7.1, height=7.0, dx=0.5).shape == (14, 15)
+
+
+def test_a_region_mostly_outside_the_cameras_view_is_refused(tmp_path):
+    """A scene 13 m wide around a 4 m frame, or one 100 m away: its unseen cells would read as empty floor."""
+    write_flow(tmp_path / "f.h5", np.zeros((2, 160, 160, 2), np.float32), time=np.arange(2) / 25, fps=25.0)
+    for scene in ("walkable: POLYGON ((-4.5 -4.5, 8.5 -4.5, 8.5 8.5, -4.5 8.5, -4.5 -4.5))\n",
+                  "walkable: POLYGON ((100 100, 104 100, 104 104, 100 104, 100 100))\n"):
+        with pytest.raises(BadInput, match="outside the camera's view") as exc:
+            grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, px_per_m=40.0, mask="none"),
+                      scene_wkt=scene, show_progress=False)
+        assert "\n" not in str(exc.value) and not (tmp_path / "m.nc").exists()
+    grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, px_per_m=40.0, mask="none", roi=(0, 0, 5, 4)),
+              show_progress=False)  # 80 % in view: gridded
+
+
+def test_a_videos_world_to_px_file_is_a_calibration_in_its_world_metres(tmp_path):
+    """`grid --calibration video.world_to_px.json` (what synth and `datasets add` write) grids in that world."""
+    from crowdflow.io.geometry import WorldToPixel, write_transform
+
+    t = WorldToPixel.top_down(40.0, (-3.5, 8.0))  # the rendered bottleneck's
+    write_transform(tmp_path / "video.mp4", t)
+    cal = read_calibration(tmp_path / "video.world_to_px.json", height_px=400)
+    world = np.array([[-3.5, 8.0], [0.0, 0.0], [1.25, -1.5]])
+    np.testing.assert_allclose(cal.to_ground(t.apply_xy(world)), world, atol=1e-12)
+
+
+def test_a_misplaced_point_that_puts_the_horizon_in_view_is_said_to_be_likely(tmp_path):
+    f = tmp_path / "points.csv"
+    f.write_text("u_px,v_px,x_m,y_m\n0,0,0,7\n280,0,7,7\n280,280,7,0\n0,280,0,0\n140,140,50,-30\n")
+    write_flow(tmp_path / "f.h5", np.zeros((2, 280, 280, 2), np.float32), time=np.arange(2) / 25, fps=25.0)
+    with pytest.raises(BadInput, match="horizon") as exc:
+        grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, mask="none"),
+                  calibration=read_calibration(f, height_px=280), show_progress=False)
+    assert "5 points fit with an rms error of" in str(exc.value) and "check the points" in str(exc.value)

@@ -29,10 +29,12 @@ def grid(
     roi: Annotated[Optional[str], typer.Option(help="Region X0,Y0,X1,Y1 in px, in m once calibrated (default: "
                                                     "the whole frame or its ground).", show_default=False)] = None,
     calibration: Annotated[Optional[Path], typer.Option(
-        help="Grid on the ground in metres: a CSV of 4+ image-to-ground points (header u_px,v_px,x_m,y_m) "
-             "or a JSON with image_to_ground (9 numbers).", show_default=False)] = None,
+        help="Grid on the ground in metres: a CSV of 4+ image-to-ground points (header u_px,v_px,x_m,y_m), "
+             "a JSON with image_to_ground (9 numbers) or px_per_m, or a video's *.world_to_px.json.",
+        show_default=False)] = None,
     px_per_m: Annotated[Optional[float], typer.Option("--px-per-m", help="Grid a top-down camera in metres at "
-                                                      "this scale (px per m).", show_default=False)] = None,
+                                                      "this scale (px per m): x right, y up from the frame's "
+                                                      "bottom-left corner.", show_default=False)] = None,
     scene: Annotated[Optional[Path], typer.Option(help="Scene in metres (WKT lines): bounds the ground region, "
                                                        "walls on the maps.", show_default=False)] = None,
     mask: Annotated[str, typer.Option(help="Crowd mask: background (estimated by extract), none (every "

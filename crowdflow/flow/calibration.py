@@ -26,6 +26,7 @@ from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.transfer import stencil
 
 MAX_CELLS_PER_PIXEL = 1e3  # a region that is mostly beyond the pixels' reach is a mistake
+MIN_SEEN_SHARE = 0.5  # of a given region (--roi, --scene): less in the camera's view, and most cells are unseen floor
 
 
 def pixel_centres(height: int, width: int, *, r0: int = 0, c0: int = 0, pixel_size: float = 1.0) -> np.ndarray:
@@ -41,8 +42,11 @@ def ground_region(cal: Calibration, frame_width: float, frame_height: float) -> 
     corners = np.array([[0, 0], [frame_width, 0], [frame_width, frame_height], [0, frame_height]], np.float64)
     w = cal.w(corners)
     if not (np.all(w > 0) or np.all(w < 0)):
-        raise BadInput("the horizon of this calibration is inside the frame: the frame's ground is unbounded",
-                       "give --roi X0,Y0,X1,Y1 in metres or a --scene whose bounds are the area to grid")
+        fit = (f" (its {cal.n_points} points fit with an rms error of {cal.rms_m:.3g} m: a misplaced point puts "
+               "the horizon anywhere)") if cal.kind == "points" and cal.n_points > 4 and cal.rms_m > 0.05 else ""
+        raise BadInput(f"the horizon of this calibration is inside the frame: the frame's ground is unbounded{fit}",
+                       "check the points, or give --roi X0,Y0,X1,Y1 in metres or a --scene whose bounds are the area "
+                       "to grid")
     g = np.round(cal.to_ground(corners), 9)  # nm: a fitted origin of -9e-16 m is no extra row of cells
     return float(g[:, 0].min()), float(g[:, 1].min()), float(g[:, 0].max()), float(g[:, 1].max())
 
@@ -128,8 +132,31 @@ def ground_grid(cal: Calibration, *, dx: float, roi: tuple[float, float, float, 
                 frame_height: float) -> GridSpec:
     """The metric grid: the ROI (m), else the scene's bounds, else the frame's ground footprint."""
     x0, y0, x1, y1 = roi or scene_bounds or ground_region(cal, frame_width, frame_height)
+    if roi or scene_bounds:
+        check_in_view(cal, (x0, y0, x1, y1), frame_width, frame_height, what="--roi" if roi else "the --scene's bounds")
     grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=dx)
     if grid.n_cells > MAX_CELLS_PER_PIXEL * frame_width * frame_height or not math.isfinite(x1 - x0):
         raise BadInput(f"the ground region {x0:.3g},{y0:.3g},{x1:.3g},{y1:.3g} m is far larger than the frame sees",
                        "give --roi X0,Y0,X1,Y1 in metres or a --scene, or check the calibration points")
     return grid
+
+
+def check_in_view(cal: Calibration, region: tuple[float, float, float, float], frame_width: float,
+                  frame_height: float, *, what: str) -> None:
+    """BadInput where less than MIN_SEEN_SHARE of a ground region (x0, y0, x1, y1 m) lies in the frame's ground
+    footprint: its cells out of view would read as floor nobody stands on. Not checked where the horizon is in
+    view (the footprint is unbounded, and the frame sees far)."""
+    import shapely
+
+    corners = np.array([[0, 0], [frame_width, 0], [frame_width, frame_height], [0, frame_height]], np.float64)
+    w = cal.w(corners)
+    if not (np.all(w > 0) or np.all(w < 0)):
+        return
+    view = shapely.Polygon(cal.to_ground(corners))
+    box = shapely.box(*region)
+    share = view.intersection(box).area / box.area if box.area > 0 else 0.0
+    if share < MIN_SEEN_SHARE:
+        gx0, gy0, gx1, gy1 = (round(v, 3) for v in view.bounds)
+        raise BadInput(f"{what} {', '.join(f'{v:g}' for v in region)} m lies {100 * (1 - share):.0f} % outside the "
+                       f"camera's view (its ground {gx0:g},{gy0:g},{gx1:g},{gy1:g} m): those cells would read as "
+                       "empty floor", "give a --roi (or a --scene) within the camera's view, or check the calibration")

@@ -193,7 +193,9 @@ def read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return a[:, :2], a[:, 2:]
 
 
-JSON_KEYS = ("image_to_ground", "px_per_m", "origin_px", "kind", "rms_m", "n_points")  # the last 3: written here
+# image_to_ground, or px_per_m (and origin_px), or world_to_px (a video's transform file, `io.geometry`); the last
+# three are what `write_calibration` writes beside the matrix
+JSON_KEYS = ("image_to_ground", "px_per_m", "origin_px", "world_to_px", "kind", "rms_m", "n_points")
 _JSON_FIX = 'write {"image_to_ground": [9 numbers, row-major]} or {"px_per_m": 40}'
 
 
@@ -213,8 +215,14 @@ def read_calibration(path: Path, *, height_px: float) -> Calibration:
     unknown = sorted(set(data) - set(JSON_KEYS))
     if unknown:
         raise BadInput(f"{path}: unknown key {unknown[0]!r}", f"the keys are {', '.join(JSON_KEYS[:3])}")
-    if "image_to_ground" in data and "px_per_m" in data:
-        raise BadInput(f"{path} gives both image_to_ground and px_per_m", "give one of them")
+    given = [k for k in ("image_to_ground", "px_per_m", "world_to_px") if k in data]
+    if len(given) > 1:
+        raise BadInput(f"{path} gives both {given[0]} and {given[1]}", "give one of them")
+    if "world_to_px" in data:  # the affine ground (m) -> px a synth or `datasets add` wrote beside a video
+        from crowdflow.io.geometry import WorldToPixel
+
+        a, b, d, e, xo, yo = WorldToPixel.from_attr(data["world_to_px"], where=str(path)).matrix
+        return Calibration(np.linalg.inv(np.array([[a, b, xo], [d, e, yo], [0.0, 0.0, 1.0]])), kind="matrix")
     if "image_to_ground" in data:
         if "origin_px" in data:
             raise BadInput(f"{path}: origin_px goes with px_per_m, not with image_to_ground",
@@ -227,7 +235,7 @@ def read_calibration(path: Path, *, height_px: float) -> Calibration:
         origin = data.get("origin_px")
         origin = None if origin is None else tuple(_numbers(origin, 2, "origin_px", path))
         return Calibration.from_scale(s, height_px=height_px, origin_px=origin)
-    raise BadInput(f"{path} holds neither image_to_ground nor px_per_m", _JSON_FIX)
+    raise BadInput(f"{path} holds none of image_to_ground, px_per_m, world_to_px", _JSON_FIX)
 
 
 def _numbers(value: Any, n: int, key: str, path: Path) -> list[float]:
