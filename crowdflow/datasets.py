@@ -277,12 +277,31 @@ def load_dataset(name: str) -> Dataset:
         raise BadInput(f"unknown dataset '{name}'", f"use one of: {', '.join(dataset_names())} "
                                                     "(see `crowdflow datasets`)")
     path = entry.path
-    try:
-        raw = tomllib.loads(entry.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise BadInput(f"{path} is not valid TOML ({exc})", "fix the config") from exc
-    ds = parse_dataset(name, raw, where=str(path), path=Path(str(path)))
+    ds = parse_dataset(name, _read_config(entry), where=str(path), path=Path(str(path)))
+    if not entry.builtin:
+        check_goal_geometry(str(path), ds)
     return replace(ds, origin=entry.origin)
+
+
+def _read_config(entry: resources.Resource) -> dict:
+    """A dataset config's TOML table; a file that is not UTF-8 text or not TOML is a BadInput naming it."""
+    from crowdflow.io.tomlfile import read_toml
+
+    return read_toml(entry.path, what=f"dataset '{entry.name}' config", hint=f"fix or remove the config ({entry.path})")
+
+
+def check_goal_geometry(where: str, ds: Dataset) -> None:
+    """The rule of `datasets add --body-force goal` for a user's hand-written config: the goal force needs a
+    geometry with an exit to head for (without one, training would drop the force silently)."""
+    if ds.body_force != "goal" or ds.geometry_file:  # a geometry file's exits are checked where it is read
+        return
+    if ds.geometry:
+        from crowdflow.io.geometry import parse_lines
+
+        if parse_lines(ds.geometry, source=f"{where} geometry").exits:
+            return
+    raise BadInput(f'{where}: body_force = "goal" needs a geometry with an exit to head for',
+                   'add a geometry with an `exit: POLYGON ((...))` line, or set body_force = "none"')
 
 
 def require_dataset(name: str) -> Dataset:
@@ -305,11 +324,25 @@ class DatasetStatus:
     total: int
 
 
-def list_datasets() -> list[DatasetStatus]:
-    """Every dataset with how many of its files are present."""
-    out = []
-    for name in dataset_names():
-        ds = load_dataset(name)
+@dataclass(frozen=True)
+class BrokenDataset:
+    """A config that does not load: its name, the folder it came from and the one line saying why."""
+
+    name: str
+    origin: str
+    problem: str
+
+
+def list_datasets() -> list[DatasetStatus | BrokenDataset]:
+    """Every dataset with how many of its files are present, by name; a config that does not load is listed as
+    a BrokenDataset (one broken file of a user's hides none of the others)."""
+    out: list[DatasetStatus | BrokenDataset] = []
+    for name, entry in resources.entries("datasets").items():
+        try:
+            ds = load_dataset(name)
+        except BadInput as exc:
+            out.append(BrokenDataset(name, entry.origin, exc.line()))
+            continue
         out.append(DatasetStatus(ds, len(ds.files) - len(ds.missing()), len(ds.files)))
     return out
 

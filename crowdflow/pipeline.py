@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +25,7 @@ from typing import Any
 from crowdflow import resources
 from crowdflow.cache import StageResult, Store
 from crowdflow.errors import BadInput, require_file
+from crowdflow.io.tomlfile import read_toml
 from crowdflow.stages import NAMES, make_params, resolve_inputs, run, spec
 from crowdflow.stages.prefetch import Prefetcher, Step
 from crowdflow.stages.prefetch import enabled as prefetch_enabled
@@ -45,10 +45,7 @@ def pipeline_path(name_or_path: str | Path) -> Path:
 def load_pipeline(path: Path) -> list[tuple[str, dict[str, Any]]]:
     """Read a pipeline TOML (or a named pipeline, see `pipeline_path`): a list of (stage name, table)."""
     path = pipeline_path(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise BadInput(f"{path} is not valid TOML ({exc})", "fix the file") from exc
+    doc = read_toml(path, what=str(path), hint="fix the file")
     unknown = sorted(set(doc) - {"stage", "description"})
     if unknown:
         raise BadInput(f"{path}: unknown top-level key(s) {', '.join(unknown)}", "valid: description, [[stage]]")

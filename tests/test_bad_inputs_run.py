@@ -390,3 +390,77 @@ def test_a_failed_copy_names_the_option_that_gave_the_path(tmp_path):
     src.write_text("x\n")
     with pytest.raises(BadInput, match=r"cannot write --csv .*; choose another --csv"):
         place_output(src, tmp_path / "no" / "such" / "m.csv", "--csv")
+
+
+# --- sweep 18, 3 and 13: a scene's crowd and its exits ------------------------------------------------
+
+def _scene(tmp_path: Path, files, *, spawn: str = "people = 2", radius: str = "0.2", exits: int = 0) -> Path:
+    """dx_tiny with a usable dx, a 1 m^2 spawn area holding `spawn`, and `exits` exits all named 'e'."""
+    text = files["dx_tiny"].read_text().replace("dx = 1e-6", "dx = 0.4").replace("people = 2", spawn)
+    text = text.replace("radius = 0.2", f"radius = {radius}")
+    text += '[[geometry.exits]]\nname = "e"\narea = "POLYGON ((4.7 2, 5 2, 5 3, 4.7 3, 4.7 2))"\n' * exits
+    path = tmp_path / "scene.toml"
+    path.write_text(text)
+    return path
+
+
+def _no_run(monkeypatch) -> None:
+    from crowdflow.stages import simulate
+
+    def placed(*a, **k):
+        raise AssertionError("people were placed: the check came after allocating")
+
+    monkeypatch.setattr(simulate, "make_crowd", placed)
+
+
+@pytest.mark.parametrize("spawn, says", [
+    ("people = 100000", "spawn[0] asks for 100000 people in 1 m^2 (100000 persons/m^2), more than the 12 persons/m^2 "
+                        "that can stand there (bodies of 0.2 m radius pack 7.2, the densest real crowds 12); lower "
+                        "people or enlarge the area"),
+    ("density = 50.0", "spawn[0] asks for density = 50 persons/m^2, more than the 12 persons/m^2"),
+])
+def test_a_spawn_denser_than_people_can_stand_is_refused_before_placing_anyone(tmp_path, files, monkeypatch, spawn,
+                                                                                says):
+    _no_run(monkeypatch)
+    _says(run_case(tmp_path, ["simulate", "--scene", str(_scene(tmp_path, files, spawn=spawn)), "--no-video"]), says)
+
+
+@pytest.mark.parametrize("spawn, radius", [("people = 12", "0.2"), ("density = 11.5", "0.2"),
+                                           ("people = 110", "0.05")])
+def test_the_densest_real_crowds_and_packed_small_bodies_are_accepted(tmp_path, files, spawn, radius):
+    from crowdflow.sim.scene_file import load_scene
+
+    load_scene(_scene(tmp_path, files, spawn=spawn, radius=radius))  # 12 m-2; 110 of the 115 m-2 r = 0.05 m packs
+
+
+@pytest.mark.parametrize("option, says", [
+    (["--people", "100000"], "--people 100000 puts 2857 persons/m^2 in the 35 m^2 of scene bottleneck's spawn areas, "
+                             "more than the 12 persons/m^2"),
+    (["--density", "1e6"], "--density 1e+06 puts 1000000 persons/m^2"),
+])
+def test_a_crowd_option_denser_than_people_can_stand_is_refused(tmp_path, monkeypatch, option, says):
+    _no_run(monkeypatch)
+    args = [a for a in SIM if a not in ("--people", "5")] + option
+    _says(run_case(tmp_path, args), says)
+
+
+def test_the_memory_guard_counts_the_scene_files_own_people(tmp_path, files, monkeypatch):
+    _no_run(monkeypatch)
+    scene = _scene(tmp_path, files, spawn="people = 10")
+    res = run_case(tmp_path, ["simulate", "--scene", str(scene), "--no-video"], env={"CROWDFLOW_MAX_MEMORY": "1e5"})
+    _says(res, "simulate with 10 people would need about")
+
+
+def test_two_exits_of_one_name_are_refused(tmp_path, files):
+    res = run_case(tmp_path, ["simulate", "--scene", str(_scene(tmp_path, files, exits=2)), "--no-video"])
+    _says(res, "two exits are named 'e'; give each exit its own name")
+
+
+@pytest.mark.parametrize("kind", ["model", "pipeline"])
+def test_a_config_toml_that_is_not_utf8_text_is_one_line(tmp_path, files, kind):
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes('name = "caf\xe9"\n'.encode("latin-1"))
+    args = (["train", "--fields", str(files["fields"]), "--model", str(bad)] if kind == "model" else ["run", str(bad)])
+    res = run_case(tmp_path, args, out=kind != "pipeline")
+    _says(res, "is not UTF-8 text (byte 0xe9 at offset 11)")
+    assert "Traceback" not in res.output and "unexpectedly" not in res.output

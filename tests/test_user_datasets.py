@@ -139,3 +139,53 @@ def test_an_existing_name_needs_replace_and_add_options_need_add(user_dir, tiny_
     assert load_dataset("mine").horizon == 3
     assert "belong(s) to `crowdflow datasets add NAME`" in _fails(["datasets", "mine", "--video", video])
     assert "unreadable" not in _ok(["datasets", "mine"])
+
+
+# --- sweep 18, 12, 15 and 19: a user's hand-written config ---------------------------------------------
+
+MINE = ('description = "mine"\nkind = "video"\nvideos = ["/no/clip.mp4"]\nparticle_radius = 8\nhorizon = 0.2\n'
+        'body_force = "none"\npx_per_m = 40\n[splits]\ntrain = 0.6\nval = 0.2\ntest = 0.2\n')
+
+
+def _write(user_dir: Path, name: str, text: str | bytes) -> Path:
+    path = user_dir / "datasets" / f"{name}.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    return path
+
+
+def _with_geometry(lines: str) -> str:
+    return MINE.replace('"none"', '"goal"').replace("[splits]", f'geometry = "{lines}"\n[splits]')
+
+
+def test_a_hand_written_goal_force_needs_a_geometry_with_an_exit(user_dir, tmp_path):
+    path = _write(user_dir, "mine", MINE.replace('"none"', '"goal"'))
+    says = f'{path}: body_force = "goal" needs a geometry with an exit to head for; add a geometry with an `exit:'
+    assert says in _fails(["datasets", "mine"]).replace("\n", "")
+    assert says in _fails(["train", "--dataset", "mine", "--epochs", "1", "--clips-per-epoch", "1",
+                           "--cache-dir", str(tmp_path / "c")]).replace("\n", "")
+    walls = "walkable: POLYGON ((0 0, 7 0, 7 7, 0 7, 0 0))"
+    _write(user_dir, "mine", _with_geometry(walls))
+    assert "needs a geometry with an exit" in _fails(["datasets", "mine"]).replace("\n", "")
+    _write(user_dir, "mine", _with_geometry(walls + "\\nexit: POLYGON ((6 0, 7 0, 7 1, 6 1, 6 0))"))
+    assert load_dataset("mine").body_force == "goal"
+    assert load_dataset("drill1").body_force == "goal"  # the built-in configs keep their own rule
+
+
+def test_a_config_that_is_not_utf8_is_named(user_dir):
+    path = _write(user_dir, "mine", b"\xff\xfe bad")
+    out = _fails(["datasets", "mine"]).replace("\n", "")
+    assert f"dataset 'mine' config is not UTF-8 text (byte 0xff at offset 0); fix or remove the config ({path})" in out
+
+
+def test_a_broken_config_is_marked_in_the_listing_and_hides_none_of_the_others(user_dir):
+    _write(user_dir, "mine", MINE.replace("horizon", "horizn"))
+    _write(user_dir, "raw", b"\xff\xfe bad")
+    _write(user_dir, "ok", MINE)
+    table = _ok(["datasets"])
+    rows = {ln.split("│")[1].strip(): ln for ln in table.splitlines() if ln.startswith("│")}
+    assert "broken" in rows["mine"] and "broken" in rows["raw"] and "broken" not in rows["ok"]
+    assert "built-in" in rows["hajj"] and "built-in" in rows["drill1"]
+    listing = table.replace("\n", "")
+    assert "broken mine: " in listing and "unknown key(s) horizn; valid keys:" in listing
+    assert "broken raw: dataset 'raw' config is not UTF-8 text" in listing

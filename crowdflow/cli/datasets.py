@@ -51,10 +51,11 @@ def datasets(
     if given:
         raise BadInput(f"{', '.join(given)} belong(s) to `crowdflow datasets add NAME`",
                        "write crowdflow datasets add NAME --video clip.mp4 ...")
+    from rich.markup import escape
     from rich.table import Table
 
     from crowdflow import resources
-    from crowdflow.datasets import data_roots, list_datasets, load_dataset
+    from crowdflow.datasets import BrokenDataset, data_roots, list_datasets, load_dataset
     from crowdflow.ui import console
 
     if name is not None:
@@ -77,13 +78,20 @@ def datasets(
     table.add_column("name", no_wrap=True)
     for col in ("kind", "files", "px/m", "radius px", "fps", "horizon", "splits", "force", "config"):
         table.add_column(col, overflow="fold")
-    for st in list_datasets():
+    listed = list_datasets()
+    broken = [st for st in listed if isinstance(st, BrokenDataset)]
+    for st in listed:
+        if isinstance(st, BrokenDataset):
+            table.add_row(st.name, "[red]broken[/]", *[""] * 7, _origin(st.origin))
+            continue
         ds = st.dataset
         files = f"[green]{st.present}/{st.total}[/]" if st.present == st.total else f"[red]{st.present}/{st.total}[/]"
         table.add_row(ds.name, ds.kind, files, f"{ds.px_per_m:g}" if ds.px_per_m else "-",
                       f"{ds.particle_radius:g}", f"{ds.fps:g}" if ds.fps else "video", f"{ds.horizon:g} s",
                       ds.splits.describe(), ds.body_force, _origin(ds.origin))
     console.print(table)
+    for st in broken:
+        console.print(f"[red]broken[/] {st.name}: {escape(st.problem)}")
     console.print(resources.describe_folders())
     console.print("files are looked for in " + ", ".join(str(r) for r in data_roots())
                   + "; see data/README.md for where to get them")

@@ -16,13 +16,13 @@ give eps_scale = 5 s-2. Unknown keys are errors that list the valid ones.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from crowdflow import resources
 from crowdflow.errors import BadInput, require_file
+from crowdflow.io.tomlfile import read_toml
 from crowdflow.nn.alpha import AlphaNetConfig
 from crowdflow.nn.cvae import CVAEConfig
 from crowdflow.nn.eps_k import ParticleNetConfig
@@ -228,8 +228,5 @@ def load_variant(name_or_path: str | Path, *, config_dir: Path | None = None) ->
             names = ", ".join(available_variants(config_dir)) or "(none found)"
             raise BadInput(f"unknown model variant '{name_or_path}'", f"choose one of: {names}")
     require_file(path, "model config", "pass a variant name or an existing .toml")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise BadInput(f"{path} is not valid TOML: {exc}") from None
+    data = read_toml(path, what=str(path), hint="fix the model config")
     return variant_from_dict(data, where=str(path.name))

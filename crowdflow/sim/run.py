@@ -128,6 +128,22 @@ class Crowd:
     entering: int
 
 
+def crowd_size(cfg: SceneConfig, *, duration: float, people: int | None = None,
+               density: float | None = None) -> float:
+    """About how many people a run holds (as make_crowd places them), before any is placed: the spawns'
+    (or --people / --density over their free space) and those the entrances bring within `duration`."""
+    walk = cfg.geometry.walkable_area()
+    areas = [s.area.intersection(walk).area for s in cfg.spawn]
+    if people is not None:
+        spawned = float(people)
+    elif density is not None:
+        spawned = density * sum(areas)
+    else:
+        spawned = sum(s.people if s.people is not None else s.density * a for s, a in zip(cfg.spawn, areas))
+    entering = sum(max(0.0, (min(e.stop, duration) - e.start) * e.rate) for e in cfg.geometry.entrances)
+    return spawned + entering
+
+
 def make_crowd(cfg: SceneConfig, *, duration: float, people: int | None = None, density: float | None = None,
                rng: np.random.Generator, dtype=torch.float32) -> Crowd:
     """People of the spawn areas (counts overridden by --people or --density) and of the entrances."""

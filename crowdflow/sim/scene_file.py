@@ -10,7 +10,7 @@
     obstacles = ["POLYGON (...)"]
     goals = ["POLYGON (...)"]   # default: the exits' areas
     [[geometry.exits]]          # people who reach an exit leave
-    name = "door"
+    name = "door"               # each exit's own name (--exit NAME, the per-exit counts)
     area = "POLYGON (...)"
     door = "LINESTRING (...)"   # the opening's centre line, for --exit-width
     depth = 2.0                 # how deep the opening is (m), across the door line
@@ -23,7 +23,7 @@
     centre = [0.0, 0.0]         # for centripetal
     [[spawn]]                   # people present at t = 0
     area = "POLYGON (...)"
-    people = 170                # or density = 5.0 (persons m-2)
+    people = 170                # or density = 5.0 (persons m-2); at most max_density(radius) over its free space
     velocity = [0.0, 0.0]
     [material]                  # hand-set parameters (scene units, density 1), overridden by --set
     eps = 1.0
@@ -61,6 +61,9 @@ TOP_KEYS = {"name", "description", "units", "dx", "radius", "duration", "fps", "
             "spawn", "material", "events"}
 MAX_GRID_CELLS = 1e7  # cells of a scene's grid: each holds fields of every recorded frame
 MAX_FPS = 1000.0  # recorded frames per second: each frame costs at least one engine step and a field
+# persons m-2 of the densest crowds measured (crushes: bodies pressed closer than any model radius says); a spawn
+# may be as dense as this or as discs of the scene's radius pack (`max_density`), never denser
+MAX_CROWD_DENSITY = 12.0
 FORCE_KEYS = {"body", "centre"}
 SPAWN_KEYS = {"area", "people", "density", "velocity"}
 MATERIAL_KEYS = {"eps", "k", "r_a", "r_b", "desired_speed", "goal_weight", "goal_tau", "centripetal_weight",
@@ -223,8 +226,57 @@ def check_grid_size(cfg: SceneConfig, fail) -> None:
                    f"give a coarser dx, at least {coarse:.2g} m (crowds use 0.2 to 0.5)")
 
 
+def packing_density(radius: float) -> float:
+    """Persons m-2 of discs of `radius` packed hexagonally, the densest packing there is: 1 / (2 sqrt(3) r^2)."""
+    return 1.0 / (2.0 * math.sqrt(3.0) * radius**2)
+
+
+def max_density(radius: float) -> float:
+    """The most persons m-2 that can stand anywhere: discs of `radius` packed, or the densest real crowds."""
+    return max(packing_density(radius), MAX_CROWD_DENSITY)
+
+
+def per_m2(density: float) -> str:
+    """A density for a message: `11111` or `7.2` (persons/m^2)."""
+    return f"{density:.0f}" if density >= 100 else f"{density:.2g}"
+
+
+def crowding_problem(density: float, radius: float) -> str | None:
+    """Why `density` persons m-2 cannot stand anywhere (above `max_density` at that radius), else None."""
+    limit = max_density(radius)
+    if density <= limit:
+        return None
+    return (f"more than the {per_m2(limit)} persons/m^2 that can stand there (bodies of {radius:g} m radius pack "
+            f"{per_m2(packing_density(radius))}, the densest real crowds {MAX_CROWD_DENSITY:g})")
+
+
+def check_crowding(cfg: SceneConfig, walk: BaseGeometry, fail) -> None:
+    """Refuse a spawn that asks for more people than fit in its free space (spawn area minus obstacles)."""
+    for i, s in enumerate(cfg.spawn):
+        area = s.area.intersection(walk).area
+        if s.density is not None:
+            problem = crowding_problem(s.density, cfg.radius)
+            if problem:
+                raise fail(f"spawn[{i}] asks for density = {s.density:g} persons/m^2, {problem}", "lower density")
+            continue
+        problem = crowding_problem((s.people or 0) / area, cfg.radius)
+        if problem:
+            raise fail(f"spawn[{i}] asks for {s.people} people in {area:.3g} m^2 ({per_m2(s.people / area)} "
+                       f"persons/m^2), {problem}", "lower people or enlarge the area")
+
+
+def check_exit_names(geo: SceneGeometry, fail) -> None:
+    """Refuse two exits of one name: `--exit NAME` and the per-exit counts could not tell them apart."""
+    seen: set[str] = set()
+    for e in geo.exits:
+        if e.name in seen:
+            raise fail(f"two exits are named '{e.name}'", "give each exit its own name")
+        seen.add(e.name)
+
+
 def check_consistent(cfg: SceneConfig, fail) -> None:
-    """A frame rate that can be run; spawn areas, entrances and exits must touch the walkable area."""
+    """A frame rate that can be run; spawn areas, entrances and exits must touch the walkable area; spawns no
+    denser than people can stand; exits of distinct names."""
     if cfg.fps > MAX_FPS:
         raise fail(f"fps = {cfg.fps:g} is above the limit of {MAX_FPS:g} frames per second",
                    f"give fps up to {MAX_FPS:g}, e.g. fps = 10")
@@ -236,9 +288,11 @@ def check_consistent(cfg: SceneConfig, fail) -> None:
     for i, s in enumerate(cfg.spawn):
         if s.area.intersection(walk).area <= 0:
             raise fail(f"spawn[{i}].area lies outside the walkable area", "move it inside geometry.walkable")
+    check_crowding(cfg, walk, fail)
     for i, e in enumerate(geo.entrances):
         if e.area.intersection(walk).area <= 0:
             raise fail(f"geometry.entrances[{i}] lies outside the walkable area", "move it inside geometry.walkable")
     for e in geo.exits:
         if not e.area.buffer(cfg.dx).intersects(walk):
             raise fail(f"exit '{e.name}' does not touch the walkable area", "move it to the walkable area's edge")
+    check_exit_names(geo, fail)

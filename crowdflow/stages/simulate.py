@@ -27,8 +27,8 @@ from crowdflow.limits import check_count, check_disk, check_memory, check_seed, 
 from crowdflow.sim import outputs as O
 from crowdflow.sim.edits import parse_length
 from crowdflow.sim.events import parse_event
-from crowdflow.sim.run import Material, crowd_from_trajectories, make_crowd, scene_grid, simulate_scene
-from crowdflow.sim.scene_file import MAX_FPS, SceneConfig, load_scene, scene_path
+from crowdflow.sim.run import Material, crowd_from_trajectories, crowd_size, make_crowd, scene_grid, simulate_scene
+from crowdflow.sim.scene_file import MAX_FPS, SceneConfig, crowding_problem, load_scene, per_m2, scene_path
 from crowdflow.sim.whatif import WhatIf, apply_what_if, check_device, model_params, print_summary
 from crowdflow.stages.contract import Prepared, Slot, StageSpec
 from crowdflow.ui import progress, say
@@ -162,14 +162,31 @@ def check_fps(fps: float, *, what: str) -> None:
 def check_run_size(cfg: SceneConfig, *, people: int | None, density: float | None, duration: float | None,
                    fps: float | None) -> None:
     """Refuse a run too long or too large to finish, with its figure, before it starts."""
-    frames = (duration if duration is not None else cfg.duration) * (fps if fps is not None else cfg.fps)
+    duration = duration if duration is not None else cfg.duration
+    frames = duration * (fps if fps is not None else cfg.fps)
     check_count("the recording", frames, unit="frames", limit=1e6, hint="give a shorter --duration or a lower --fps")
-    n = people if people is not None else (density * cfg.geometry.walkable.area if density is not None else 0)
+    check_crowd_override(cfg, people=people, density=density)
+    n = crowd_size(cfg, duration=duration, people=people, density=density)
     if n:
         check_count(f"{n:.3g} people x {frames:.3g} frames", n * frames, unit="person-frames", limit=1e9,
                     hint="simulate fewer people or a shorter --duration")
         check_memory(f"simulate with {n:.3g} people", n * (frames * 64 + 16384),
                      "simulate fewer people or a shorter --duration")
+
+
+def check_crowd_override(cfg: SceneConfig, *, people: int | None, density: float | None) -> None:
+    """Refuse a --people / --density that crowds the spawn areas denser than people can stand."""
+    walk = cfg.geometry.walkable_area()
+    area = sum(s.area.intersection(walk).area for s in cfg.spawn)
+    if area <= 0 or (people is None and density is None):
+        return  # no spawn area: make_crowd says so
+    d = density if density is not None else people / area
+    problem = crowding_problem(d, cfg.radius)
+    if problem is None:
+        return
+    option = f"--density {density:g}" if density is not None else f"--people {people}"
+    raise BadInput(f"{option} puts {per_m2(d)} persons/m^2 in the {area:.3g} m^2 of scene {cfg.name}'s spawn "
+                   f"areas, {problem}", f"give a lower {option.split()[0]}")
 
 
 def check_event_times(events: tuple[str, ...], duration: float) -> None:
