@@ -362,7 +362,7 @@ def run_stage(
             try:
                 entry = store.load(stage.name, key)
             except CorruptEntry as exc:
-                say(f"[yellow]{stage.name:<9}corrupt entry: {exc}; recomputing[/]")
+                say(f"[yellow]{stage.name:<9}corrupt entry {key[:8]}: {exc.reason}; recomputing[/]")
                 store.remove(stage.name, key)
         if entry is not None:
             result = StageResult(entry=entry, cached=True, seconds=time.perf_counter() - t0)
@@ -451,9 +451,18 @@ def upstream(store: Store, stage_name: str, *, for_stage: str, report: Reporter 
     """
     entry = store.latest(stage_name)
     if entry is None:
-        raise BadInput(f"no {stage_name} artifact in the cache {store.root}",
+        raise BadInput(f"no {stage_name} artifact in the cache {store.root}{_damaged_note(store, stage_name)}",
                        hint or f"run `crowdflow {stage_name}` first, or pass the input file")
     if report:
         label = entry.manifest.get("label", "")
         report(f"{for_stage:<9}<- {stage_name} {entry.short}" + (f" ({label})" if label else ""))
     return entry
+
+
+def _damaged_note(store: Store, stage_name: str) -> str:
+    """` (only 1 damaged: KEY, why; ...)` where the stage's entries in the cache are all damaged, else ``."""
+    damaged = store.damaged(stage_name)
+    if not damaged:
+        return ""
+    d = damaged[-1]
+    return f" (only {len(damaged)} damaged: {d.short}, {d.reason}; `crowdflow cache clear {d.short}` removes it)"

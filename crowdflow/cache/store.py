@@ -9,6 +9,9 @@ is still writing: a process id means something only on its own host, so another 
 swept only once nothing in it has changed for REMOTE_STALE_S. A lock file per key serialises two
 processes computing the same key: the second waits, then finds the first one's entry; the lock
 file is removed on release (under the lock, so a waiter that opened it retries on a fresh one).
+Only names the store gives are its own (`crowdflow.cache.layout`): a folder with a manifest that
+cannot be used is listed as `Damaged`, and `clear` (`crowdflow.cache.tidy`) never removes a file
+or folder the store did not write, nor the root.
 """
 
 from __future__ import annotations
@@ -26,14 +29,13 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from crowdflow.cache import tidy
+from crowdflow.cache.layout import MANIFEST, TMP_PREFIX, WORK_SUFFIX, is_key, is_temporary
 from crowdflow.errors import BadInput
 
-MANIFEST = "manifest.json"
 ENV_CACHE = "CROWDFLOW_CACHE"
 DEFAULT_ROOT = Path(".crowdflow") / "cache"
-_TMP_PREFIX = ".tmp-"
 REMOTE_STALE_S = 6 * 3600.0  # another host's temporary folder untouched this long is left by a dead run
-WORK_SUFFIX = ".work"
 WORK_STALE_S = 7 * 24 * 3600.0  # a work folder unchanged this long belongs to a run nobody resumed
 WORK_KEEP = "segment-*"  # a failed run's work folder is kept only where it holds such a finished file
 
@@ -76,7 +78,26 @@ class Entry:
 
 
 class CorruptEntry(Exception):
-    """An entry whose manifest is unreadable or whose outputs are missing or changed."""
+    """An entry whose manifest is unreadable or whose outputs are missing or changed; `reason` says
+    what in plain words (`manifest.json is not valid JSON`, `output fields.nc is missing`)."""
+
+    def __init__(self, stage: str, key: str, reason: str) -> None:
+        self.stage, self.key, self.reason = stage, key, reason
+        super().__init__(f"{stage} {key[:8]}: {reason}")
+
+
+@dataclass(frozen=True)
+class Damaged:
+    """A folder named as an entry, with a manifest, that cannot be used, and why (plain words)."""
+
+    stage: str
+    key: str
+    path: Path
+    reason: str
+
+    @property
+    def short(self) -> str:
+        return self.key[:8]
 
 
 class Store:
@@ -102,49 +123,47 @@ class Store:
         if not mpath.is_file():
             return None
         try:
-            manifest = json.loads(mpath.read_text())
-            outputs = manifest["outputs"]
-            if not (isinstance(outputs, dict) and all(isinstance(i, dict) and isinstance(i.get("size"), int)
-                                                      for i in outputs.values())):
-                raise ValueError("its outputs are not a table of files and sizes")
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise CorruptEntry(f"manifest of {stage} {key[:8]} is unreadable ({exc})") from exc
-        for name, info in outputs.items():
-            f = path / name
-            if not f.is_file() or f.stat().st_size != info["size"]:
-                raise CorruptEntry(f"output {name} of {stage} {key[:8]} is missing or truncated")
-            if fast and not deep and "fast" in info:
-                from crowdflow.cache.hashing import fast_hash
-
-                if fast_hash(f) != info["fast"]:
-                    raise CorruptEntry(f"output {name} of {stage} {key[:8]} has changed since it was written")
-            if deep:
-                from crowdflow.cache.hashing import hash_file
-
-                if hash_file(f) != info["hash"]:
-                    raise CorruptEntry(f"output {name} of {stage} {key[:8]} has changed since it was written")
+            manifest = _read_manifest(mpath)
+        except ValueError as exc:
+            raise CorruptEntry(stage, key, str(exc)) from None
+        for name, info in manifest["outputs"].items():
+            problem = _output_problem(path / name, info, fast=fast and not deep, deep=deep)
+            if problem:
+                raise CorruptEntry(stage, key, f"output {name} {problem}")
         return Entry(stage=stage, key=key, path=path, manifest=manifest)
+
+    def keys(self, stage: str | None = None) -> list[tuple[str, str]]:
+        """(stage, key) of every folder filed as an entry (`<stage>/<key[:2]>/<key>/` with a manifest file),
+        whole or damaged."""
+        if not self.root.is_dir():
+            return []
+        pattern = f"{stage}/*/*/{MANIFEST}" if stage else f"*/*/*/{MANIFEST}"
+        return sorted((m.parent.parent.parent.name, m.parent.name) for m in self.root.glob(pattern)
+                      if m.is_file() and is_key(m.parent.name, m.parent.parent.name))
+
+    def scan(self, stage: str | None = None) -> tuple[list[Entry], list[Damaged]]:
+        """The readable complete entries (optionally of one stage), oldest first, and the damaged ones
+        (checking sizes only: listing stays cheap)."""
+        found: list[Entry] = []
+        damaged: list[Damaged] = []
+        for st, key in self.keys(stage):
+            try:
+                e = self.load(st, key, fast=False)
+            except CorruptEntry as exc:
+                damaged.append(Damaged(stage=st, key=key, path=self.entry_path(st, key), reason=exc.reason))
+                continue
+            if e is not None:
+                found.append(e)
+        found.sort(key=lambda e: e.manifest.get("created", 0.0))
+        return found, damaged
 
     def entries(self, stage: str | None = None) -> list[Entry]:
         """All readable complete entries (optionally of one stage), oldest first."""
-        found: list[Entry] = []
-        if not self.root.is_dir():
-            return found
-        stages = [stage] if stage else sorted(p.name for p in self.root.iterdir() if p.is_dir())
-        for st in stages:
-            sdir = self.root / st
-            if not sdir.is_dir():
-                continue
-            for mpath in sdir.glob(f"*/*/{MANIFEST}"):
-                key = mpath.parent.name
-                try:
-                    e = self.load(st, key, fast=False)  # sizes only: listing stays cheap
-                except CorruptEntry:
-                    continue
-                if e is not None:
-                    found.append(e)
-        found.sort(key=lambda e: e.manifest.get("created", 0.0))
-        return found
+        return self.scan(stage)[0]
+
+    def damaged(self, stage: str | None = None) -> list[Damaged]:
+        """The entries (optionally of one stage) whose manifest is unreadable or whose outputs are missing."""
+        return self.scan(stage)[1]
 
     def latest(self, stage: str) -> Entry | None:
         """The most recently created entry of a stage."""
@@ -188,14 +207,14 @@ class Store:
         """A fresh temporary folder next to the entry's destination, named with this process id."""
         parent = self.entry_path(stage, key).parent
         parent.mkdir(parents=True, exist_ok=True)
-        return Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{key[:8]}-{os.getpid()}-{host_tag()}-", dir=parent))
+        return Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{key[:8]}-{os.getpid()}-{host_tag()}-", dir=parent))
 
     def temporaries(self, stage: str | None = None) -> list[Path]:
         """Temporary folders whose process is gone (left by a killed run), of one stage or all."""
         if not self.root.is_dir():
             return []
-        pattern = f"{stage}/*/{_TMP_PREFIX}*" if stage else f"*/*/{_TMP_PREFIX}*"
-        return sorted(p for p in self.root.glob(pattern) if p.is_dir() and _abandoned(p))
+        pattern = f"{stage}/*/{TMP_PREFIX}*" if stage else f"*/*/{TMP_PREFIX}*"
+        return sorted(p for p in self.root.glob(pattern) if p.is_dir() and is_temporary(p) and _abandoned(p))
 
     def idle_work(self) -> list[Path]:
         """Work folders no run will resume: of a key whose entry exists, or unchanged for WORK_STALE_S
@@ -205,7 +224,7 @@ class Store:
         found = []
         for p in self.root.glob(f"*/*/*{WORK_SUFFIX}"):
             key = p.name[:-len(WORK_SUFFIX)]
-            if not p.is_dir() or _held(p.parent / f"{key}.lock"):
+            if not p.is_dir() or not is_key(key, p.parent.name) or _held(p.parent / f"{key}.lock"):
                 continue
             try:
                 newest = max([p.stat().st_mtime] + [f.stat().st_mtime for f in p.iterdir()])
@@ -220,6 +239,8 @@ class Store:
         found = []
         if self.root.is_dir():
             for p in self.root.glob("*/*/*.lock"):
+                if not (p.is_file() and is_key(p.stem, p.parent.name)):
+                    continue
                 try:
                     with open(p, "a+") as fh:
                         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -257,20 +278,17 @@ class Store:
         if path.exists():
             shutil.rmtree(path, ignore_errors=True)
 
+    def clear(self, stage: str | None = None, key: str | None = None) -> tidy.Cleared:
+        """Remove the entries (all, of one stage, or of one key) and their leftovers, never anything the
+        store did not write, nor the root (see `crowdflow.cache.tidy`)."""
+        return tidy.clear(self, stage=stage, key=key)
+
     def sweep_temporaries(self, stage: str, key: str) -> None:
         """Remove temporary folders of a key left by a killed run (called under its lock)."""
         parent = self.entry_path(stage, key).parent
         if parent.is_dir():
-            for p in parent.glob(f"{_TMP_PREFIX}{key[:8]}-*"):
+            for p in parent.glob(f"{TMP_PREFIX}{key[:8]}-*"):
                 shutil.rmtree(p, ignore_errors=True)
-
-    def clear(self, stage: str | None = None) -> int:
-        """Remove all entries (of one stage); returns how many were removed."""
-        n = len(self.entries(stage))
-        target = self.root / stage if stage else self.root
-        if target.exists():
-            shutil.rmtree(target)
-        return n
 
 
 LOCK_RETRIES = 1000  # folder-removal races in a row before a missing folder is taken for one that cannot be made
@@ -313,10 +331,60 @@ def locked(lock_path: Path) -> Iterator[None]:
         fh.close()
 
 
+def _read_manifest(mpath: Path) -> dict:
+    """An entry's manifest; raises ValueError saying in plain words what is wrong with it."""
+    try:
+        text = mpath.read_text()
+    except UnicodeDecodeError:
+        raise ValueError(f"{MANIFEST} is not text") from None
+    except OSError as exc:
+        raise ValueError(f"{MANIFEST} cannot be read ({exc.strerror or exc})") from None
+    if not text.strip():
+        raise ValueError(f"{MANIFEST} is empty")
+    try:
+        manifest = json.loads(text)
+    except json.JSONDecodeError:
+        raise ValueError(f"{MANIFEST} is not valid JSON") from None
+    if not isinstance(manifest, dict):
+        raise ValueError(f"{MANIFEST} is not a JSON object")
+    if "outputs" not in manifest:
+        raise ValueError(f"{MANIFEST} has no 'outputs'")
+    if not isinstance(manifest["outputs"], dict):
+        raise ValueError(f"'outputs' in {MANIFEST} is not a table of files")
+    for name, info in manifest["outputs"].items():
+        if not (isinstance(info, dict) and isinstance(info.get("size"), int)):
+            raise ValueError(f"{MANIFEST} gives no size for output {name}")
+    for field in ("created", "duration_s"):
+        if not isinstance(manifest.get(field, 0.0), (int, float)):
+            raise ValueError(f"'{field}' in {MANIFEST} is not a number")
+    return manifest
+
+
+def _output_problem(f: Path, info: dict, *, fast: bool, deep: bool) -> str | None:
+    """What is wrong with one output file of an entry (plain words), None where it is whole."""
+    from crowdflow.cache.hashing import fast_hash, hash_file
+
+    try:
+        if not f.is_file():
+            return "is missing"
+        size = f.stat().st_size
+        if size != info["size"]:
+            return f"is {size} bytes, not the {info['size']} written (truncated or overwritten)"
+        if fast and "fast" in info and fast_hash(f) != info["fast"]:
+            return "has changed since it was written"
+        if deep and "hash" not in info:
+            return f"has no content hash in {MANIFEST}"
+        if deep and hash_file(f) != info["hash"]:
+            return "has changed since it was written"
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror or exc})"
+    return None
+
+
 def _abandoned(path: Path) -> bool:
     """Whether a temporary folder's writer is gone: its process on this host, or (another host's)
     nothing in it changed for REMOTE_STALE_S."""
-    parts = path.name[len(_TMP_PREFIX):].split("-")
+    parts = path.name[len(TMP_PREFIX):].split("-")
     tag = parts[2] if len(parts) >= 4 and len(parts[2]) == 9 and parts[2].startswith("h") else None
     if tag is None or tag == host_tag():
         return not _alive(_tmp_pid(path))
@@ -342,7 +410,7 @@ def _held(lock: Path) -> bool:
 
 def _tmp_pid(path: Path) -> int | None:
     """The process id in a temporary folder's name (`.tmp-<key8>-<pid>-<random>`), None for older names."""
-    parts = path.name[len(_TMP_PREFIX):].split("-")
+    parts = path.name[len(TMP_PREFIX):].split("-")
     return int(parts[1]) if len(parts) >= 3 and parts[1].isdigit() else None
 
 
