@@ -287,7 +287,7 @@ def _read_config(entry: resources.Resource) -> dict:
     """A dataset config's TOML table; a file that is not UTF-8 text or not TOML is a BadInput naming it."""
     from crowdflow.io.tomlfile import read_toml
 
-    return read_toml(entry.path, what=f"dataset '{entry.name}' config", hint=f"fix or remove the config ({entry.path})")
+    return read_toml(entry.path, what=f"dataset '{entry.name}' config {entry.path}", hint="fix or remove the config")
 
 
 def check_goal_geometry(where: str, ds: Dataset) -> None:

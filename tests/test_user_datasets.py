@@ -175,7 +175,7 @@ def test_a_hand_written_goal_force_needs_a_geometry_with_an_exit(user_dir, tmp_p
 def test_a_config_that_is_not_utf8_is_named(user_dir):
     path = _write(user_dir, "mine", b"\xff\xfe bad")
     out = _fails(["datasets", "mine"]).replace("\n", "")
-    assert f"dataset 'mine' config is not UTF-8 text (byte 0xff at offset 0); fix or remove the config ({path})" in out
+    assert f"dataset 'mine' config {path} is not UTF-8 text (byte 0xff at offset 0); fix or remove the config" in out
 
 
 def test_a_broken_config_is_marked_in_the_listing_and_hides_none_of_the_others(user_dir):
@@ -188,4 +188,4 @@ def test_a_broken_config_is_marked_in_the_listing_and_hides_none_of_the_others(u
     assert "built-in" in rows["hajj"] and "built-in" in rows["drill1"]
     listing = table.replace("\n", "")
     assert "broken mine: " in listing and "unknown key(s) horizn; valid keys:" in listing
-    assert "broken raw: dataset 'raw' config is not UTF-8 text" in listing
+    assert "broken raw: dataset 'raw' config" in listing and "is not UTF-8 text" in listing
