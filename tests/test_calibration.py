@@ -278,3 +278,22 @@ def test_a_misplaced_point_that_puts_the_horizon_in_view_is_said_to_be_likely(tm
         grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, mask="none"),
                   calibration=read_calibration(f, height_px=280), show_progress=False)
     assert "5 points fit with an rms error of" in str(exc.value) and "check the points" in str(exc.value)
+
+
+def test_points_measured_on_a_frame_of_another_size_are_refused(tmp_path, monkeypatch):
+    """Image points at 1000-1280 px for a 280 x 280 px video: measured on another image, said so before gridding."""
+    f = tmp_path / "points.csv"
+    f.write_text("u_px,v_px,x_m,y_m\n1000,1000,0,7\n1280,1000,7,7\n1280,1280,7,0\n1000,1280,0,0\n")
+    with pytest.raises(BadInput, match=r"4 of 4 image points lie outside the 280 x 280 px frame") as exc:
+        read_calibration(f, height_px=280, width_px=280)
+    assert "scale them" in str(exc.value)
+    f.write_text("u_px,v_px,x_m,y_m\n0,0,0,7\n280,0,7,7\n290,280,7,0\n0,280,0,0\n")  # 10 px past the edge: in
+    read_calibration(f, height_px=280, width_px=280)
+    write_flow(tmp_path / "f.h5", np.zeros((2, 280, 280, 2), np.float32), time=np.arange(2) / 25, fps=25.0)
+    f.write_text("u_px,v_px,x_m,y_m\n1000,1000,0,7\n1280,1000,7,7\n1280,1280,7,0\n1000,1280,0,0\n")
+    from crowdflow.cli.main import app
+
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, ["grid", str(tmp_path / "f.h5"), "--mask", "none", "--calibration", str(f),
+                                   "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "lie outside the 280 x 280 px frame" in res.output, res.output

@@ -307,6 +307,11 @@ def frame_height_px(flow: FlowFile) -> float:
     return flow.height * float(flow.attrs.get("pixel_size", 1.0))
 
 
+def frame_width_px(flow: FlowFile) -> float:
+    """The width (px of the original video) of the frames the flow was extracted from."""
+    return flow.width * float(flow.attrs.get("pixel_size", 1.0))
+
+
 def world_to_px_of(flow: FlowFile) -> WorldToPixel | None:
     """The video's world-to-pixel transform a flow carries (`io.geometry`), checked; None where it has none."""
     if N.H5_ATTR_WORLD_TO_PX not in flow.attrs:

@@ -199,12 +199,15 @@ JSON_KEYS = ("image_to_ground", "px_per_m", "origin_px", "world_to_px", "kind", 
 _JSON_FIX = 'write {"image_to_ground": [9 numbers, row-major]} or {"px_per_m": 40}'
 
 
-def read_calibration(path: Path, *, height_px: float) -> Calibration:
+def read_calibration(path: Path, *, height_px: float, width_px: float | None = None) -> Calibration:
     """A calibration from a points CSV or a JSON holding `image_to_ground` or `px_per_m` (height_px: the video's
-    frame height, where a scale's ground origin is by default)."""
+    frame height, where a scale's ground origin is by default); with width_px too, a CSV's image points must
+    mostly lie in the frame (`check_points_in_frame`)."""
     path = require_file(path, "calibration file", "give a points CSV (u_px,v_px,x_m,y_m) or a JSON")
     if path.suffix.lower() != ".json":
         img, gnd = read_points(path)
+        if width_px is not None:
+            check_points_in_frame(img, width_px, height_px, where=str(path))
         return Calibration.from_points(img, gnd, where=str(path))
     try:
         data = json.loads(path.read_text())
@@ -236,6 +239,22 @@ def read_calibration(path: Path, *, height_px: float) -> Calibration:
         origin = None if origin is None else tuple(_numbers(origin, 2, "origin_px", path))
         return Calibration.from_scale(s, height_px=height_px, origin_px=origin)
     raise BadInput(f"{path} holds none of image_to_ground, px_per_m, world_to_px", _JSON_FIX)
+
+
+FRAME_MARGIN = 0.05  # of the frame's size: image points this far beyond its edge still count as in it
+
+
+def check_points_in_frame(img: np.ndarray, width: float, height: float, *, where: str) -> None:
+    """BadInput where half or more of the image points [N, 2] (px) lie outside the frame (beyond FRAME_MARGIN):
+    they were measured on another image (another resolution, a crop), and the homography would be of it."""
+    img = np.asarray(img, dtype=np.float64).reshape(-1, 2)
+    mx, my = FRAME_MARGIN * width, FRAME_MARGIN * height
+    inside = ((img[:, 0] >= -mx) & (img[:, 0] <= width + mx) & (img[:, 1] >= -my) & (img[:, 1] <= height + my))
+    if len(img) and inside.mean() <= 0.5:
+        raise BadInput(f"{where}: {int((~inside).sum())} of {len(img)} image points lie outside the {width:g} x "
+                       f"{height:g} px frame (u {img[:, 0].min():g}..{img[:, 0].max():g}, v {img[:, 1].min():g}.."
+                       f"{img[:, 1].max():g} px)", "give the points in px of this video (measured on a frame of "
+                                                   "another size? scale them to it)")
 
 
 def _numbers(value: Any, n: int, key: str, path: Path) -> list[float]:

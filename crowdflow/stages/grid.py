@@ -24,7 +24,7 @@ from crowdflow.errors import BadInput, require_file
 from crowdflow.flow.extract import FLOW_FILE
 from crowdflow.flow.grid_segments import grid_in_segments, grid_one, join_grid, open_grid, planned_segment
 from crowdflow.flow.gridding import (FIELDS_FILE, MASK_MODES, GridParams, check_mask_has_crowd, frame_height_px,
-                                     grid_flow, plan_grid, world_to_px_of)
+                                     frame_width_px, grid_flow, plan_grid, world_to_px_of)
 from crowdflow.io.calibration import Calibration, read_calibration
 from crowdflow.io.flowfile import open_flow
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
@@ -58,7 +58,8 @@ def _setup(ctx: StageContext) -> _Setup:
     flow = as_path(ctx.inputs["flow"], FLOW_FILE)
     with open_flow(flow) as ff:  # the grid's cells, for the disk-space check
         height = frame_height_px(ff)
-        cal = read_calibration(ctx.inputs["calibration"], height_px=height) if "calibration" in ctx.inputs else None
+        cal = (read_calibration(ctx.inputs["calibration"], height_px=height, width_px=frame_width_px(ff))
+               if "calibration" in ctx.inputs else None)
         on_ground = cal if cal is not None or gp.px_per_m is None else Calibration.from_scale(gp.px_per_m,
                                                                                               height_px=height)
         cells = plan_grid(ff, gp, calibration=on_ground, scene_bounds=bounds)[0].n_cells
@@ -95,14 +96,14 @@ def _join(ctx: StageContext, records: list) -> dict:
 MAX_DX_M = 5.0  # a cell size of metres above this was meant in px
 
 
-def _calibration(inputs: dict[str, Any], params: GridParams, *, height_px: float
+def _calibration(inputs: dict[str, Any], params: GridParams, *, height_px: float, width_px: float | None = None
                  ) -> tuple[Calibration | None, tuple | None]:
-    """The calibration and the scene's bounds a grid run uses, validated (None, None: pixels); height_px: the
-    video's frame height (a top-down scale's ground origin is its bottom-left corner)."""
+    """The calibration and the scene's bounds a grid run uses, validated (None, None: pixels); height_px, width_px:
+    the video's frame size (a top-down scale's ground origin is its bottom-left corner; points lie in the frame)."""
     path, scene = inputs.get("calibration"), inputs.get("scene")
     if path is not None and params.px_per_m is not None:
         raise BadInput("both a calibration file and px_per_m were given", "give one of them")
-    cal = read_calibration(Path(path), height_px=height_px) if path is not None else (
+    cal = read_calibration(Path(path), height_px=height_px, width_px=width_px) if path is not None else (
         Calibration.from_scale(params.px_per_m, height_px=height_px) if params.px_per_m is not None else None)
     bounds = None
     if scene is not None:
@@ -137,7 +138,7 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
         raise BadInput("mask = png needs the mask image", "pass the PNG (white = crowd) as the mask")
     flow = inputs["flow"]
     with open_flow(as_path(flow, FLOW_FILE)) as ff:  # validate before hashing
-        cal, bounds = _calibration(inputs, params, height_px=frame_height_px(ff))
+        cal, bounds = _calibration(inputs, params, height_px=frame_height_px(ff), width_px=frame_width_px(ff))
         if cal is None:
             world_to_px_of(ff)  # the camera the fields will carry: a singular one is refused here
         _, lat = plan_grid(ff, params, calibration=cal, scene_bounds=bounds)
