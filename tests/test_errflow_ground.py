@@ -82,12 +82,14 @@ def test_uniform_ground_velocity_maps_to_the_expected_pixel_flow():
     np.testing.assert_allclose(s0[0, 0] / c0[0], 0.5 * (want ** 2).sum(-1).mean(), rtol=1e-5)
 
 
-def test_a_plain_scale_takes_the_lattice_and_both_ways_agree():
+@pytest.mark.parametrize("y_up", [False, True])
+def test_a_plain_scale_takes_the_lattice_and_both_ways_agree(y_up):
     # fields of a top-down camera at 10 px/m: the separable lattice (no per-pixel work) is used,
-    # and the ground-pixel path on the same scale gives the same pixels and the same sums.
+    # and the ground-pixel path on the same scale gives the same pixels and the same sums; y down as
+    # the image (a points fit may give it), or y up from the bottom-left corner (`grid --px-per-m`)
     rng = np.random.default_rng(1)
     grid = GridSpec(x0=0.0, y0=0.0, dx=1.0, nx=9, ny=8)
-    cal = Calibration(np.diag([0.1, 0.1, 1.0]), kind="scale")  # y down, as the image: a points fit may give it
+    cal = (Calibration.from_scale(10.0, height_px=80) if y_up else Calibration(np.diag([0.1, 0.1, 1.0]), kind="scale"))
     ds = make_fields(grid=grid, time=[0.0], fps=10.0, space_units="m", u=np.zeros((1, 8, 9)),
                      v=np.zeros((1, 8, 9)), attrs={N.ATTR_IMAGE_TO_GROUND: cal.to_attr(), N.ATTR_PX_PER_M: 10.0})
     assert M.homography_of(ds) is None
@@ -101,6 +103,10 @@ def test_a_plain_scale_takes_the_lattice_and_both_ways_agree():
     (got, gc), _ = M.ground_flow_sums(gp=gp, predicted=pred, truth=truth.reshape(3, -1, 2)[:, gp.flat], dt=dt)
     np.testing.assert_array_equal(gc, wc)
     np.testing.assert_allclose(got, want, rtol=1e-5)
+    stats = M.flow_stats(lat, truth, lat.interior)  # eval's grid-side statistics: the same sums
+    sums, counts = M.flow_sums_from_stats(lattice=lat, predicted=pred, stats=stats, dt=dt)
+    np.testing.assert_array_equal(counts, wc)
+    np.testing.assert_allclose(sums, want, rtol=1e-4)
 
 
 def test_metric_fields_with_neither_scale_nor_homography_are_refused_in_one_line():

@@ -18,7 +18,7 @@ Definitions (as the paper's reference code computes them):
   interior of the grid and whose true flow is finite count. `eval` computes the same sums from
   grid-side statistics of each true frame (`flow_stats`, `flow_sums_from_stats`): exact, with
   no per-pixel work per prediction. Fields on the ground through a homography (`image_to_ground`,
-  not a plain scale) have no pixel lattice on the grid: each flow pixel p (centre) maps to
+  not a top-down scale, `scale_form`) have no pixel lattice on the grid: each flow pixel p (centre) maps to
   X = H(p), the predicted ground velocity V(X) is the same quadratic B-spline G2P at X, and the
   predicted flow is H^-1(X + V dt) - p (px per frame, exact for any homography); the pixels whose
   X lies in the grid's interior count (`GroundPixels`, `ground_flow_sums`: per-pixel work per
@@ -179,11 +179,14 @@ class PixelLattice:
         interior: [H, W] bool, pixels whose centre lies in the interior of the grid.
         to_px_per_s: factor from the fields' velocity unit to px s-1 (1 for px fields,
             px_per_m for metric ones); times dt (s per frame) it gives px per frame.
+        y_sign: -1 where the grid's y runs up the image (a top-down scale's ground, y up): the image's
+            y component of a velocity is then -v.
     """
 
     transfer: LatticeTransfer
     interior: np.ndarray
     to_px_per_s: float
+    y_sign: float = 1.0
 
 
 def pixel_lattice(fields: xr.Dataset, grid: GridSpec, *, height: int, width: int,
@@ -192,42 +195,59 @@ def pixel_lattice(fields: xr.Dataset, grid: GridSpec, *, height: int, width: int
 
     Fields in px: flow pixel (r, c) centre at ((c + 0.5) s, (r + 0.5) s) with s the fields'
     `pixel_size` (video px per flow pixel, 1 by default), flow vectors as `grid` reads them
-    (velocity x dt). Fields in metres need the attribute `px_per_m` (a plain scale, origin at
-    the image corner); anything else is a BadInput.
+    (velocity x dt). Fields in metres need a top-down scale: an `image_to_ground` of the axis-aligned
+    form `scale_form` (x = X / s + a, y = b + sign Y / s: `grid --px-per-m`), or `px_per_m` alone (the
+    ground at the image corner, y down); anything else is a BadInput.
     """
     units = str(fields.attrs.get(N.ATTR_SPACE_UNITS, "px"))
+    a, b, y_sign = 0.0, 0.0, 1.0
+    form = scale_form(_matrix(fields)) if units != "px" and N.ATTR_IMAGE_TO_GROUND in fields.attrs else None
     if units == "px":
         scale = 1.0
-    elif N.ATTR_PX_PER_M in fields.attrs:
+    elif form is not None:
+        scale, a, b, y_sign = form
+    elif N.ATTR_PX_PER_M in fields.attrs and N.ATTR_IMAGE_TO_GROUND not in fields.attrs:
         scale = float(fields.attrs[N.ATTR_PX_PER_M])
     else:
         raise BadInput(f"fields are in {units} with neither '{N.ATTR_PX_PER_M}' nor '{N.ATTR_IMAGE_TO_GROUND}', "
                        "so the flow's pixels cannot be placed on the grid for Errflow",
                        "drop --flow, or grid the flow with its calibration (`grid --calibration`)")
     step = float(fields.attrs.get("pixel_size", 1.0)) / scale
-    transfer = LatticeTransfer.for_image(grid, height=height, width=width, x_first=0.5 * step,
-                                         y_first=0.5 * step, step=step)
-    xs = (np.arange(width) + 0.5) * step
-    ys = (np.arange(height) + 0.5) * step
+    x_first, y_first = a + 0.5 * step, b + y_sign * 0.5 * step
+    transfer = LatticeTransfer.for_image(grid, height=height, width=width, x_first=x_first, y_first=y_first,
+                                         step=step, y_step=y_sign * step)
+    xs = x_first + np.arange(width) * step
+    ys = y_first + np.arange(height) * (y_sign * step)
     inx = (xs >= grid.x0 + cut * grid.dx) & (xs < grid.x0 + (grid.nx - cut) * grid.dx)
     iny = (ys >= grid.y0 + cut * grid.dx) & (ys < grid.y0 + (grid.ny - cut) * grid.dx)
-    return PixelLattice(transfer=transfer, interior=iny[:, None] & inx[None, :], to_px_per_s=scale)
+    return PixelLattice(transfer=transfer, interior=iny[:, None] & inx[None, :], to_px_per_s=scale, y_sign=y_sign)
+
+
+def _matrix(fields: xr.Dataset) -> np.ndarray:
+    return Calibration.from_attr(fields.attrs[N.ATTR_IMAGE_TO_GROUND], where="the fields").matrix
+
+
+def scale_form(m: np.ndarray) -> tuple[float, float, float, float] | None:
+    """(s px per m, a, b, y sign) where the image-to-ground matrix is a top-down scale, ground x = X / s + a and
+    y = b + sign Y / s (px X, Y; sign -1: y up, as `grid --px-per-m`); None for any other homography."""
+    m = np.asarray(m, dtype=np.float64)
+    sx, sy = m[0, 0], m[1, 1]
+    plain = np.allclose([m[0, 1], m[1, 0], m[2, 0], m[2, 1]], 0.0, atol=1e-12) and abs(m[2, 2] - 1.0) < 1e-12
+    if not plain or sx <= 0 or not np.isclose(abs(sy), sx, rtol=1e-9):
+        return None
+    return float(1.0 / sx), float(m[0, 2]), float(m[1, 2]), float(np.sign(sy))
 
 
 def homography_of(fields: xr.Dataset) -> Calibration | None:
     """The fields' image-to-ground homography where the flow's pixels need it for Errflow, else None.
 
-    None for px fields and for a plain top-down scale (`px_per_m`, origin at the image corner):
-    those take the separable `PixelLattice` (exact, and no per-pixel work per prediction).
+    None for px fields and for a top-down scale (`scale_form`: `grid --px-per-m`, y up or down, any
+    origin): those take the separable `PixelLattice` (exact, and no per-pixel work per prediction).
     """
     if str(fields.attrs.get(N.ATTR_SPACE_UNITS, "px")) == "px" or N.ATTR_IMAGE_TO_GROUND not in fields.attrs:
         return None
     cal = Calibration.from_attr(fields.attrs[N.ATTR_IMAGE_TO_GROUND], where="the fields")
-    if N.ATTR_PX_PER_M in fields.attrs:
-        s = float(fields.attrs[N.ATTR_PX_PER_M])
-        if np.allclose(cal.matrix, np.diag([1.0 / s, 1.0 / s, 1.0]), rtol=1e-9, atol=1e-12):
-            return None
-    return cal
+    return None if scale_form(cal.matrix) is not None else cal
 
 
 @dataclass(frozen=True)
@@ -357,6 +377,8 @@ def predicted_flow(lattice: PixelLattice, predicted: np.ndarray, dt: np.ndarray)
     """
     g = np.moveaxis(predicted, -1, -3).astype(np.float32)  # [trials, T, 2, ny, nx]
     px = lattice.transfer.g2p(g) * (lattice.to_px_per_s * np.asarray(dt, np.float32))[None, :, None, None, None]
+    if lattice.y_sign < 0:  # the grid's y runs up the image
+        px[..., 1, :, :] *= -1.0
     return np.moveaxis(px, -3, -1)
 
 
@@ -441,6 +463,8 @@ def flow_stats_over(lattice: PixelLattice, truth_flow: np.ndarray, regions: list
     f = truth_flow.shape[0]
     rows, cols = _bounding_box(regions)
     comps = np.ascontiguousarray(np.moveaxis(truth_flow[:, rows, cols], -1, 1), dtype=np.float32)  # [F, 2, h, w]
+    if lattice.y_sign < 0:  # the true flow's y component in the grid's frame (y up the image)
+        comps[:, 1] *= -1.0
     everywhere = bool(np.isfinite(comps).all())
     if everywhere:
         finite = np.ones((f, *comps.shape[2:]), dtype=bool)

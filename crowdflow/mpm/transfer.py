@@ -257,9 +257,11 @@ class LatticeTransfer:
 
     @classmethod
     def for_image(cls, grid: GridSpec, *, height: int, width: int, x_first: float = 0.5, y_first: float = 0.5,
-                  step: float = 1.0) -> LatticeTransfer:
-        """Pixel (r, c) at (x_first + c step, y_first + r step): centres of pixels by default."""
-        wy = lattice_weights(height, y_first, step, grid.y0, grid.dx, grid.ny).astype(np.float32)
+                  step: float = 1.0, y_step: float | None = None) -> LatticeTransfer:
+        """Pixel (r, c) at (x_first + c step, y_first + r y_step), y_step = step by default (negative: rows
+        going up the grid's y): centres of pixels by default."""
+        wy = lattice_weights(height, y_first, step if y_step is None else y_step, grid.y0, grid.dx,
+                             grid.ny).astype(np.float32)
         wx = lattice_weights(width, x_first, step, grid.x0, grid.dx, grid.nx).astype(np.float32)
         return cls(wy=wy, wx=wx)
 
