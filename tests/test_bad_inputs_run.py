@@ -464,3 +464,15 @@ def test_a_config_toml_that_is_not_utf8_text_is_one_line(tmp_path, files, kind):
     res = run_case(tmp_path, args, out=kind != "pipeline")
     _says(res, "is not UTF-8 text (byte 0xe9 at offset 11)")
     assert "Traceback" not in res.output and "unexpectedly" not in res.output
+
+
+@pytest.mark.parametrize("obstacle, says", [
+    ("POLYGON ((-1 1.9, 8 1.9, 8 7.5, -1 7.5, -1 1.9))", "spawn[0].area lies outside the walkable area (or under an"),
+    ("POLYGON ((0 2.5, 7 2.5, 7 7.5, 0 7.5, 0 2.5))", "asks for 170 people in 3.5 m^2 (49 persons/m^2)"),
+])
+def test_an_added_obstacle_over_the_spawn_is_checked_like_the_scene(tmp_path, obstacle, says):
+    """A what-if obstacle over the bottleneck's spawn area: no free space (a ZeroDivisionError) or 170 people in
+    3.5 m^2 (run at 49 persons/m^2) before; refused as a scene file saying so would be."""
+    res = run_case(tmp_path, ["simulate", "--scene", "bottleneck", "--add-obstacle", obstacle, "--no-video"])
+    _says(res, "scene bottleneck with the what-if edits: ")
+    _says(res, says)

@@ -53,7 +53,8 @@ def test_a_folder_that_is_no_cache_is_refused_and_nothing_removed(tmp_path, stag
     (d / "top.txt").write_text("y")
     res = _cli("clear", *stage, "--cache-dir", str(d))
     assert res.exit_code == 2, res.output
-    assert f"error: {d} is not a crowdflow cache (no artifacts in it); nothing removed" in res.output
+    said = f"error: {d} is not a crowdflow cache (no artifacts in it): nothing was removed; check --cache-dir"
+    assert said in res.output
     assert _files(d) == ["grid/myproj/notes.txt", "top.txt"]
 
 
@@ -233,3 +234,27 @@ def test_a_whole_cache_lists_as_before(tmp_path):
     res = _cli("list", "--cache-dir", str(root))
     assert res.exit_code == 0 and "damaged" not in res.output
     assert res.output.rstrip().endswith("2 artifact(s)")
+
+
+def test_a_linked_cache_folder_is_cleared_through_its_link(tmp_path):
+    """`.crowdflow/cache` or ~/.cache as a symlink to another disk: cleared like the folder it points to."""
+    real = tmp_path / "real"
+    _cache(real)
+    link = tmp_path / "link"
+    link.symlink_to(real, target_is_directory=True)
+    res = _cli("clear", "--cache-dir", str(link))
+    assert res.exit_code == 0 and "removed 2 artifact(s)" in res.output, res.output
+    assert real.is_dir() and link.is_symlink()
+
+
+def test_a_short_hex_folder_with_a_manifest_is_not_an_entry(tmp_path):
+    """A web project's docs/ab/abc/manifest.json under the cache folder is the user's, not an artifact."""
+    root = tmp_path / "c"
+    _cache(root)
+    user = root / "docs" / "ab" / "abc"
+    user.mkdir(parents=True)
+    (user / "manifest.json").write_text("{}")
+    (user / "mine.txt").write_text("mine")
+    res = _cli("clear", "--cache-dir", str(root))
+    assert res.exit_code == 0 and "removed 2 artifact(s)" in res.output, res.output
+    assert (user / "mine.txt").is_file() and (user / "manifest.json").is_file()

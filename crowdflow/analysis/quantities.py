@@ -162,8 +162,7 @@ def analyze_fields(ds: xr.Dataset, quantity: str, opts: AnalysisOptions,
         out[N.VAR_DIVERGENCE] = _variable(compute_divergence(u=u, v=v, dx=dx), units="s-1", signed=True,
                                           long_name="divergence of velocity (> 0 spreading, < 0 compressing)")
     elif quantity == "curl":
-        up = ground_mirrors_image(ds.attrs)  # a ground frame like a floor plan's
-        axes = "x right, y up: > 0 anticlockwise" if up else "x right, y down: > 0 clockwise"
+        axes = "x right, y up" if ground_mirrors_image(ds.attrs) else "x right, y down"  # as the grid's y attribute
         out[N.VAR_CURL] = _variable(compute_curl(u=u, v=v, dx=dx), units="s-1", signed=True,
                                     long_name=f"curl of velocity dv/dx - du/dy ({axes})")
     elif quantity == "speed":

@@ -6,10 +6,10 @@ percentile of the data, so one outlier does not wash the maps out), so colours c
 frames. A colour bar carries the quantity and its unit; cells above a danger threshold are
 outlined. One matplotlib figure is drawn per run and updated per frame (no pyplot state).
 
-Orientation: the grid's y grows down the image (pixels, and metres of a top-down scale), unless
-the fields are on the ground through a homography whose ground frame is mirrored against the
-image's (`y_is_up`: a floor plan's x right, y up, seen by a camera); such maps are drawn with y
-up (origin lower), so the map is the floor plan and not its mirror image.
+Orientation: the grid's y grows down the image (pixels), unless the fields are on the ground through
+a homography whose ground frame is mirrored against the image's (`y_is_up`: a floor plan's x right,
+y up, seen by a camera, as `grid --px-per-m` puts it); such maps are drawn with y up (origin lower),
+so the map is the floor plan and not its mirror image.
 """
 
 from __future__ import annotations

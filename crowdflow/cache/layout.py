@@ -16,6 +16,7 @@ MANIFEST = "manifest.json"
 WORK_SUFFIX = ".work"
 TMP_PREFIX = ".tmp-"
 HEX = frozenset("0123456789abcdef")
+KEY_LENGTH = 32  # hex digits of a key (xxh3-128, `crowdflow.cache.hashing`): a shorter hex name is a user's
 
 
 def is_prefix(name: str) -> bool:
@@ -24,8 +25,9 @@ def is_prefix(name: str) -> bool:
 
 
 def is_key(name: str, prefix: str) -> bool:
-    """Whether `name` is a cache key as the store files it under `<stage>/<prefix>/` (hex, starting with prefix)."""
-    return is_prefix(prefix) and len(name) > 2 and name.startswith(prefix) and set(name) <= HEX
+    """Whether `name` is a cache key as the store files it under `<stage>/<prefix>/` (32 hex digits, starting with
+    prefix): `docs/ab/abc/manifest.json` of a web project is not an entry."""
+    return is_prefix(prefix) and len(name) == KEY_LENGTH and name.startswith(prefix) and set(name) <= HEX
 
 
 def is_temporary(path: Path) -> bool:

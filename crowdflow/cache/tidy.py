@@ -59,7 +59,7 @@ class Cleared:
 
 def scan(root: Path) -> list[Item]:
     """Everything directly under the root's stage and `<key[:2]>/` folders, classified."""
-    tops = _children(root)
+    tops = _children(root, links=True)  # a linked cache folder is the cache (its stage folders must be real)
     if tops is None:
         raise BadInput(f"cannot read the cache folder {root}", "check its permissions")
     items: list[Item] = []
@@ -77,9 +77,9 @@ def scan(root: Path) -> list[Item]:
     return items
 
 
-def _children(path: Path) -> list[Path] | None:
-    """A real folder's items, sorted; None for a file, a link or a folder that cannot be read."""
-    if path.is_symlink() or not path.is_dir():
+def _children(path: Path, *, links: bool = False) -> list[Path] | None:
+    """A real folder's items, sorted; None for a file, a link (unless `links`) or a folder that cannot be read."""
+    if (path.is_symlink() and not links) or not path.is_dir():
         return None
     try:
         return sorted(path.iterdir())
@@ -115,7 +115,8 @@ def clear(store: Cache, *, stage: str | None = None, key: str | None = None) -> 
     items = scan(root)
     if all(i.kind == FOREIGN for i in items):
         if any(_holds_file(i.path) for i in items):
-            raise BadInput(f"{root} is not a crowdflow cache (no artifacts in it)", "nothing removed")
+            raise BadInput(f"{root} is not a crowdflow cache (no artifacts in it): nothing was removed",
+                           "check --cache-dir (or $CROWDFLOW_CACHE)")
         done.empty = f"the cache {root} is empty"
         return done
     chosen = [i for i in items if _in_scope(i, stage, key)]

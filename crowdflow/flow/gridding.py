@@ -26,7 +26,7 @@ from crowdflow.errors import BadInput
 from crowdflow.flow.calibration import GroundTransfer, ground_grid, pixel_centres
 from crowdflow.flow.mask import body_of, crowd_of
 from crowdflow.io import names as N
-from crowdflow.io.calibration import Calibration
+from crowdflow.io.calibration import Calibration, calibration_from
 from crowdflow.io.fields import grid_of, make_fields, write_fields
 from crowdflow.io.flowfile import FlowFile, open_flow
 from crowdflow.io.geometry import WorldToPixel
@@ -182,8 +182,8 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
 
         bounds = parse_lines(scene_wkt, source="the scene").bounds()
     with open_flow(flow_path) as flow:
-        if calibration is None and p.px_per_m is not None:
-            calibration = Calibration.from_scale(p.px_per_m, height_px=frame_height_px(flow))
+        if calibration is None:
+            calibration = calibration_from(None, p.px_per_m, height_px=frame_height_px(flow))
         grid, lat = plan_grid(flow, p, calibration=calibration, scene_bounds=bounds)
         ground = None
         if calibration is not None:  # the hook: pixels and displacements on the ground, then the same deposit

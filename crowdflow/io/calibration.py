@@ -16,8 +16,10 @@ the ground frame is the points'). The points file is a CSV a user writes by hand
     ...
 
 A calibration JSON (`{"image_to_ground": [9 numbers, row-major]}`, or `{"px_per_m": 40}` with an
-optional `"origin_px": [x, y]`, the image point of the ground origin) is read as well. The matrix is
-kept in fields.nc as the attribute `image_to_ground` (9 numbers, row-major).
+optional `"origin_px": [x, y]`, the image point of the ground origin, y up from it; or a video's
+`{"world_to_px": [6 numbers]}`) is read as well. Before grid stage version 3 a `px_per_m` ground
+ran y down from `origin_px`. The matrix is kept in fields.nc as the attribute `image_to_ground`
+(9 numbers, row-major).
 """
 
 from __future__ import annotations
@@ -195,6 +197,17 @@ def read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 # image_to_ground, or px_per_m (and origin_px), or world_to_px (a video's transform file, `io.geometry`); the last
 # three are what `write_calibration` writes beside the matrix
+def calibration_from(path: Path | None, px_per_m: float | None, *, height_px: float,
+                     width_px: float | None = None) -> Calibration | None:
+    """The ground calibration of a grid run: the file's (`read_calibration`), else the top-down scale's
+    (`Calibration.from_scale`), else None (pixels); height_px, width_px: the video's frame size."""
+    if path is not None and px_per_m is not None:
+        raise BadInput("both a calibration file and px_per_m were given", "give one of them")
+    if path is not None:
+        return read_calibration(Path(path), height_px=height_px, width_px=width_px)
+    return Calibration.from_scale(px_per_m, height_px=height_px) if px_per_m is not None else None
+
+
 JSON_KEYS = ("image_to_ground", "px_per_m", "origin_px", "world_to_px", "kind", "rms_m", "n_points")
 _JSON_FIX = 'write {"image_to_ground": [9 numbers, row-major]} or {"px_per_m": 40}'
 
@@ -217,19 +230,19 @@ def read_calibration(path: Path, *, height_px: float, width_px: float | None = N
         raise BadInput(f"{path} is not a JSON object of calibration keys", _JSON_FIX)
     unknown = sorted(set(data) - set(JSON_KEYS))
     if unknown:
-        raise BadInput(f"{path}: unknown key {unknown[0]!r}", f"the keys are {', '.join(JSON_KEYS[:3])}")
+        raise BadInput(f"{path}: unknown key {unknown[0]!r}", f"the keys are {', '.join(JSON_KEYS[:4])}")
     given = [k for k in ("image_to_ground", "px_per_m", "world_to_px") if k in data]
     if len(given) > 1:
         raise BadInput(f"{path} gives both {given[0]} and {given[1]}", "give one of them")
+    if "origin_px" in data and "px_per_m" not in data:
+        raise BadInput(f"{path}: origin_px goes with px_per_m, not with {given[0] if given else 'nothing'}",
+                       "drop origin_px (a matrix places the ground itself)")
     if "world_to_px" in data:  # the affine ground (m) -> px a synth or `datasets add` wrote beside a video
         from crowdflow.io.geometry import WorldToPixel
 
         a, b, d, e, xo, yo = WorldToPixel.from_attr(data["world_to_px"], where=str(path)).matrix
         return Calibration(np.linalg.inv(np.array([[a, b, xo], [d, e, yo], [0.0, 0.0, 1.0]])), kind="matrix")
     if "image_to_ground" in data:
-        if "origin_px" in data:
-            raise BadInput(f"{path}: origin_px goes with px_per_m, not with image_to_ground",
-                           "drop origin_px (the matrix places the ground itself)")
         return Calibration.from_attr(_numbers(data["image_to_ground"], 9, "image_to_ground", path), where=str(path))
     if "px_per_m" in data:
         (s,) = _numbers([data["px_per_m"]], 1, "px_per_m", path)

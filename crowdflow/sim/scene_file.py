@@ -42,7 +42,6 @@ Every unknown key is a `BadInput` that names the file and the key and lists the 
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -52,6 +51,7 @@ from shapely.geometry.base import BaseGeometry
 from crowdflow import resources
 from crowdflow.errors import BadInput, require_file
 from crowdflow.io.geometry import SceneGeometry, TableReader
+from crowdflow.io.tomlfile import read_toml
 from crowdflow.mpm.scene import BODY_FORCES
 from crowdflow.sim.events import EVENT_KEYS, Event, event_from_table
 
@@ -156,12 +156,7 @@ def load_scene(name_or_path: str | Path) -> SceneConfig:
     """Read and check a scene file (or a named scene of configs/scenes)."""
     path = scene_path(name_or_path)
     r = TableReader(f"scene {path}")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise r.fail(f"is not valid TOML ({exc})", "fix the syntax") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise r.fail(f"cannot be read ({exc})", "check the file") from None
+    raw = read_toml(path, what=f"scene {path}", hint="fix the scene file")
     r.keys(raw, TOP_KEYS, "the top level")
     if raw.get("units", "m") != "m":
         raise r.fail(f"units = {raw['units']!r} is not supported", 'scenes are in metres: units = "m"')
@@ -238,7 +233,7 @@ def max_density(radius: float) -> float:
 
 def per_m2(density: float) -> str:
     """A density for a message: `11111` or `7.2` (persons/m^2)."""
-    return f"{density:.0f}" if density >= 100 else f"{density:.2g}"
+    return f"{density:.0f}" if density >= 99.5 else f"{density:.2g}"
 
 
 def crowding_problem(density: float, radius: float) -> str | None:
@@ -248,6 +243,16 @@ def crowding_problem(density: float, radius: float) -> str | None:
         return None
     return (f"more than the {per_m2(limit)} persons/m^2 that can stand there (bodies of {radius:g} m radius pack "
             f"{per_m2(packing_density(radius))}, the densest real crowds {MAX_CROWD_DENSITY:g})")
+
+
+def check_spawns(cfg: SceneConfig, walk: BaseGeometry, fail) -> None:
+    """Every spawn has free space (its area inside the walkable area, less the obstacles) and asks for no more
+    people than can stand there (`check_crowding`); also for a scene the what-if edits changed."""
+    for i, s in enumerate(cfg.spawn):
+        if s.area.intersection(walk).area <= 0:
+            raise fail(f"spawn[{i}].area lies outside the walkable area (or under an obstacle)",
+                       "move it inside geometry.walkable, or the obstacle off it")
+    check_crowding(cfg, walk, fail)
 
 
 def check_crowding(cfg: SceneConfig, walk: BaseGeometry, fail) -> None:
@@ -285,10 +290,7 @@ def check_consistent(cfg: SceneConfig, fail) -> None:
     walk = geo.walkable_area()
     if walk.is_empty:
         raise fail("the obstacles cover the whole walkable area", "shrink or remove obstacles")
-    for i, s in enumerate(cfg.spawn):
-        if s.area.intersection(walk).area <= 0:
-            raise fail(f"spawn[{i}].area lies outside the walkable area", "move it inside geometry.walkable")
-    check_crowding(cfg, walk, fail)
+    check_spawns(cfg, walk, fail)
     for i, e in enumerate(geo.entrances):
         if e.area.intersection(walk).area <= 0:
             raise fail(f"geometry.entrances[{i}] lies outside the walkable area", "move it inside geometry.walkable")

@@ -25,7 +25,7 @@ from crowdflow.flow.extract import FLOW_FILE
 from crowdflow.flow.grid_segments import grid_in_segments, grid_one, join_grid, open_grid, planned_segment
 from crowdflow.flow.gridding import (FIELDS_FILE, MASK_MODES, GridParams, check_mask_has_crowd, frame_height_px,
                                      frame_width_px, grid_flow, plan_grid, world_to_px_of)
-from crowdflow.io.calibration import Calibration, read_calibration
+from crowdflow.io.calibration import Calibration, calibration_from
 from crowdflow.io.flowfile import open_flow
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
 
@@ -57,12 +57,9 @@ def _setup(ctx: StageContext) -> _Setup:
         bounds = parse_lines(scene, source="the scene").bounds()
     flow = as_path(ctx.inputs["flow"], FLOW_FILE)
     with open_flow(flow) as ff:  # the grid's cells, for the disk-space check
-        height = frame_height_px(ff)
-        cal = (read_calibration(ctx.inputs["calibration"], height_px=height, width_px=frame_width_px(ff))
-               if "calibration" in ctx.inputs else None)
-        on_ground = cal if cal is not None or gp.px_per_m is None else Calibration.from_scale(gp.px_per_m,
-                                                                                              height_px=height)
-        cells = plan_grid(ff, gp, calibration=on_ground, scene_bounds=bounds)[0].n_cells
+        cal = calibration_from(ctx.inputs.get("calibration"), gp.px_per_m, height_px=frame_height_px(ff),
+                               width_px=frame_width_px(ff))
+        cells = plan_grid(ff, gp, calibration=cal, scene_bounds=bounds)[0].n_cells
     return _Setup(flow=flow, params=gp, grid_fn=functools.partial(grid_flow, calibration=cal, scene_wkt=scene),
                   png_mask=ctx.inputs.get("mask_png"), cells=cells)
 
@@ -100,11 +97,8 @@ def _calibration(inputs: dict[str, Any], params: GridParams, *, height_px: float
                  ) -> tuple[Calibration | None, tuple | None]:
     """The calibration and the scene's bounds a grid run uses, validated (None, None: pixels); height_px, width_px:
     the video's frame size (a top-down scale's ground origin is its bottom-left corner; points lie in the frame)."""
-    path, scene = inputs.get("calibration"), inputs.get("scene")
-    if path is not None and params.px_per_m is not None:
-        raise BadInput("both a calibration file and px_per_m were given", "give one of them")
-    cal = read_calibration(Path(path), height_px=height_px, width_px=width_px) if path is not None else (
-        Calibration.from_scale(params.px_per_m, height_px=height_px) if params.px_per_m is not None else None)
+    scene = inputs.get("scene")
+    cal = calibration_from(inputs.get("calibration"), params.px_per_m, height_px=height_px, width_px=width_px)
     bounds = None
     if scene is not None:
         if cal is None:

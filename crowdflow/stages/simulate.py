@@ -28,7 +28,8 @@ from crowdflow.sim import outputs as O
 from crowdflow.sim.edits import parse_length
 from crowdflow.sim.events import parse_event
 from crowdflow.sim.run import Material, crowd_from_trajectories, crowd_size, make_crowd, scene_grid, simulate_scene
-from crowdflow.sim.scene_file import MAX_FPS, SceneConfig, crowding_problem, load_scene, per_m2, scene_path
+from crowdflow.sim.scene_file import (MAX_FPS, SceneConfig, check_spawns, crowding_problem, load_scene, per_m2,
+                                      scene_path)
 from crowdflow.sim.whatif import WhatIf, apply_what_if, check_device, model_params, print_summary
 from crowdflow.stages.contract import Prepared, Slot, StageSpec
 from crowdflow.ui import progress, say
@@ -165,6 +166,8 @@ def check_run_size(cfg: SceneConfig, *, people: int | None, density: float | Non
     duration = duration if duration is not None else cfg.duration
     frames = duration * (fps if fps is not None else cfg.fps)
     check_count("the recording", frames, unit="frames", limit=1e6, hint="give a shorter --duration or a lower --fps")
+    check_spawns(cfg, cfg.geometry.walkable_area(),
+                 lambda what, hint: BadInput(f"scene {cfg.name} with the what-if edits: {what}", hint))
     check_crowd_override(cfg, people=people, density=density)
     n = crowd_size(cfg, duration=duration, people=people, density=density)
     if n:
@@ -179,7 +182,7 @@ def check_crowd_override(cfg: SceneConfig, *, people: int | None, density: float
     walk = cfg.geometry.walkable_area()
     area = sum(s.area.intersection(walk).area for s in cfg.spawn)
     if area <= 0 or (people is None and density is None):
-        return  # no spawn area: make_crowd says so
+        return  # no spawn at all (check_spawns refused one without free space): make_crowd says so
     d = density if density is not None else people / area
     problem = crowding_problem(d, cfg.radius)
     if problem is None:
@@ -234,7 +237,7 @@ def show(result: StageResult) -> None:
     print_summary(json.loads(result.output(O.SUMMARY).read_text()))
 
 
-SPEC = StageSpec(stage=Stage(name="simulate", version=5, fn=_compute,
+SPEC = StageSpec(stage=Stage(name="simulate", version=6, fn=_compute,
                              outputs=(O.FIELDS, O.TRAJECTORIES, O.PEOPLE, O.GEOMETRY, O.STRESS_MAP, O.SUMMARY),
                              ignore=("threads", "device")),
                  params=Params,

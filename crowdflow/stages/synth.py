@@ -79,7 +79,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     return Prepared(inputs={"trajectories": FileInput(src.trajectories)}, params=cache_params, label=src.label)
 
 
-SPEC = StageSpec(stage=Stage(name="synth", version=3, fn=_compute, outputs=OUTPUTS, ignore=("quiet",)),
+SPEC = StageSpec(stage=Stage(name="synth", version=4, fn=_compute, outputs=OUTPUTS, ignore=("quiet",)),
                  params=Params,
                  slots=(Slot("trajectories", required=False), Slot("geometry", required=False)),
                  prepare=_prepare, folder_output=True)
