@@ -86,6 +86,21 @@ def test_a_bad_scheduler_address_is_one_line_and_no_client_is_made(tmp_path, fil
     _says(res, says)
 
 
+def test_more_local_workers_than_the_machine_runs_are_refused_before_a_cluster_starts(tmp_path, files, monkeypatch):
+    """--workers 12 on 2 CPUs missed heartbeats (a dask traceback); 1000 would need 70 GB of worker processes."""
+    distributed = pytest.importorskip("distributed")
+
+    def no_cluster(*a, **k):
+        raise AssertionError("a LocalCluster was started")
+
+    monkeypatch.setattr(distributed, "LocalCluster", no_cluster)
+    monkeypatch.setattr("crowdflow.limits.usable_cpus", lambda: 2)
+    p = tmp_path / "p.toml"
+    p.write_text(f'[[stage]]\nname = "analyze"\nfields = "{files["fields"]}"\n')
+    res = run_case(tmp_path, ["run", str(p), "--workers", "1000"], out=False)
+    _says(res, "--workers 1000 is more than 4 (2 per CPU of this machine's 2); give --workers 2")
+
+
 # --- 4, 8: pipeline files ----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("body, says, not_said", [

@@ -68,3 +68,13 @@ def test_trained_variants_get_rows_named_by_variant(tmp_path, monkeypatch):
     for name in ("CrowdMPM fluid", "CrowdMPM crowd"):
         assert got[name]["cost"] > 0 and got[name]["error"] > 0 and got[name]["fit_s"] > 0
         assert got[name]["config"]["trials"] <= bm.VARIANT_TRIALS
+
+
+def test_a_users_model_row_is_named_apart_from_the_untrained_fluid_baseline():
+    from pathlib import Path
+
+    from crowdflow.bench.models import model_row_name
+
+    assert model_row_name("fluid", Path("/x/model_m.pt")) == "CrowdMPM fluid (model_m)"
+    assert model_row_name("full", Path("/c/train/c5/c592bb8415dd66ec5684b848b3c93b9b/model.pt")) == \
+        "CrowdMPM full (c592bb84)"

@@ -92,5 +92,5 @@ def peaks_table(peaks: list[Peak], *, space_units: str = "", title: str = "peaks
             danger = f"> {p.threshold:g}: {100 * (p.over_threshold or 0.0):.1f} % of samples"
             danger += f", first at {p.first_over:.2f} s" if p.first_over is not None else ", never"
         table.add_row(f"{p.name} {p.kind}", f"{p.value:.4g} {p.units}", f"({p.x:.4g}, {p.y:.4g})",
-                      f"{p.time:.2f} s (frame {p.frame})", danger)
+                      f"{p.time:.2f} s" + (f" (frame {p.frame})" if p.frame >= 0 else " (predicted)"), danger)
     return table

@@ -124,8 +124,15 @@ def _models_on(fields: xr.Dataset, paths: tuple[Path, ...]) -> list:
     for p in paths:
         m = TrainedModel(p)
         if same_grid(m.checkpoint.grid, grid_of(fields)):
+            m.name = model_row_name(m.name, Path(p))
             out.append(m)
     return out
+
+
+def model_row_name(variant: str, path: Path) -> str:
+    """A trained model's row: `CrowdMPM <variant> (<file>)`, as the ladder's rows, apart from the untrained `fluid`
+    baseline's; a cache entry's model.pt by its key's first 8 digits."""
+    return f"CrowdMPM {variant} ({path.parent.name[:8] if path.stem == 'model' else path.stem})"
 
 
 def train_variants(name: str, train: list[xr.Dataset], val: list[xr.Dataset], folder: Path, *,

@@ -94,8 +94,7 @@ def connect(scheduler: str | None, workers: int | None) -> Iterator[object]:
     if (scheduler is None) == (workers is None):
         raise BadInput("give one of --scheduler ADDRESS or --workers N", "e.g. --workers 2 for this machine")
     if workers is not None:
-        if workers < 1:
-            raise BadInput(f"--workers {workers} must be >= 1", "e.g. --workers 2")
+        check_workers(workers)
         import dask
 
         with dask.config.set(WORKER_ENV):
@@ -116,6 +115,23 @@ def connect(scheduler: str | None, workers: int | None) -> Iterator[object]:
     finally:
         with contextlib.suppress(Exception):
             client.close(timeout=2)
+
+
+WORKERS_PER_CPU = 2  # local worker processes per CPU at most: more only contend (12 on 2 CPUs missed heartbeats)
+
+
+def check_workers(workers: int) -> None:
+    """Refuse a local cluster of fewer than one or more than WORKERS_PER_CPU x this machine's CPUs processes
+    (each is a Python with torch, about 70 MB; 1000 of them would not fit in memory)."""
+    from crowdflow.limits import usable_cpus
+
+    most = WORKERS_PER_CPU * usable_cpus()
+    if workers < 1:
+        raise BadInput(f"--workers {workers} must be >= 1", "e.g. --workers 2")
+    if workers > most:
+        raise BadInput(f"--workers {workers} is more than {most} ({WORKERS_PER_CPU} per CPU of this machine's "
+                       f"{usable_cpus()})",
+                       f"give --workers {usable_cpus()}, or --scheduler ADDRESS of a larger cluster")
 
 
 SOCKET_SCHEMES = ("tcp", "tls", "ws", "wss")
