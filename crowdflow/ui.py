@@ -39,10 +39,23 @@ class RateColumn(ProgressColumn):
         return Text(f"{speed:6.1f} {unit}/s" if speed else f"   ... {unit}/s", style="progress.data.speed")
 
 
+class BoundedTimeRemaining(TimeRemainingColumn):
+    """The ETA, at most the time left to a task's own `deadline` field (the bar's clock, e.g. a --time-budget's end)."""
+
+    def render(self, task: Task) -> Text:
+        deadline = task.fields.get("deadline")
+        left = task.time_remaining
+        if deadline is None or task.total is None or (left is not None and left <= deadline - task.get_time()):
+            return super().render(task)
+        minutes, seconds = divmod(int(max(0.0, deadline - task.get_time())), 60)
+        hours, minutes = divmod(minutes, 60)
+        return Text(f"{hours:d}:{minutes:02d}:{seconds:02d}", style="progress.remaining")
+
+
 def progress(unit: str = "it", *, transient: bool = False) -> Progress:
-    """A progress bar: description, bar, done / total, rate, elapsed, ETA."""
+    """A progress bar: description, bar, done / total, rate, elapsed, ETA (bounded by a task's `deadline`)."""
     return Progress(
         TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
-        RateColumn(unit), TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
+        RateColumn(unit), TimeElapsedColumn(), TextColumn("eta"), BoundedTimeRemaining(),
         console=console, transient=transient,
     )

@@ -148,6 +148,13 @@ def world(tmp_path_factory) -> dict[str, Path]:
     w["fields_transposed"] = d / "f_transposed.nc"
     write_fields(good.assign(v=good["v"] * 0 + 1e30), d / "f_huge.nc")
     w["fields_huge"] = d / "f_huge.nc"
+    write_fields(drifting_blob(30, grid=GridSpec(x0=0.0, y0=0.0, dx=2.0, nx=12, ny=10)), d / "f_dx2.nc")
+    w["fields_dx2"] = d / "f_dx2.nc"  # the model's units, another cell size
+    still = good.copy(deep=True)
+    still["u"].values[:-1] = np.nan  # only the last frame (in the test split) moves
+    still["v"].values[:-1] = np.nan
+    write_fields(still, d / "f_lastmove.nc")
+    w["fields_last_moving"] = d / "f_lastmove.nc"
     return w
 
 
@@ -419,6 +426,33 @@ def test_train_refuses_a_one_cell_grid_naming_its_size(world, tmp_path):
     args = next(a for c, a, _ in CASES if c == "train-one-cell")
     res = run_case(tmp_path, _fill(args, world))  # its status line on the model's size comes first
     assert "its grid of 1 x 1 cells is too small to train on (at least 3 x 3 cells)" in res.output
+
+
+RESUME = ["train", "--fields", "{fields}", "--resume", "{model}", "--model", "full"]  # model: 1 epoch, clip 0.2 s
+
+
+@pytest.mark.parametrize("args,says", [
+    (RESUME[:2] + ["{fields_px}"] + RESUME[3:] + ["--epochs", "2", "--radius", "0.3"],
+     "model.pt was trained on fields in m (dx 1); the --fields are in px (dx 1); resume only on fields of the same "
+     "units and cell size, or train afresh without --resume"),
+    (RESUME[:2] + ["{fields_dx2}"] + RESUME[3:] + ["--epochs", "2"], "in m (dx 1); the --fields are in m (dx 2)"),
+    (RESUME + ["--epochs", "2", "--clip", "0.5s"], "--clip 0.5 s differs from the 0.2 s "),
+    (RESUME + ["--epochs", "2", "--radius", "0.5"], "--radius 0.5 m differs from the 0.3 m "),
+    (RESUME + ["--epochs", "1"], "model.pt already ran 1 epoch; --epochs 1 trains none; give more --epochs"),
+    (["train", "--fields", "{fields}", "--select", "--resume", "{model}", "--epochs", "2"],
+     "--select trains every variant from scratch, --resume continues one model; drop one of them"),
+], ids=["units", "dx", "clip", "radius", "epochs", "select"])
+def test_a_resume_that_cannot_go_on_is_refused_before_training(world, tmp_path, args, says):
+    res = run_case(tmp_path, _fill(args, world))
+    line = next(ln for ln in res.output.splitlines() if ln.startswith("error:"))
+    assert says in line and "epoch   1" not in res.output, res.output
+
+
+def test_training_frames_without_motion_are_named(world, tmp_path):
+    res = run_case(tmp_path, _fill(["train", "--fields", "{fields_last_moving}", "--model", "fluid", "--epochs", "1"],
+                                   world))
+    assert ("the training frames 0..17 of f_lastmove.nc have no valid velocity (every u, v is 0 or missing; only "
+            "frame 29, in the test split, has one)") in res.output
 
 
 def test_the_sweep_says_what_is_wrong_only_of_its_cases():

@@ -331,3 +331,39 @@ def test_resuming_an_optimiser_state_of_one_group_keeps_the_schedule():
     same_sched = torch.optim.lr_scheduler.LambdaLR(same, lambda e: 0.9 ** (e / 50))
     resume_optimiser(same, same_sched, last)
     assert same_sched.last_epoch == 10 and same.param_groups[0]["lr"] == pytest.approx(1e-3 * 0.9 ** 0.2)
+
+
+def test_early_stop_on_tiny_improvements_says_so():
+    from crowdflow.learn.train import EarlyStop
+    stop = EarlyStop(["deterministic"], 2, None)
+    said = [stop.update("deterministic", val, 1.0, last_epoch=False) for val in (1.0, 0.9999, 0.9998)]
+    assert said[-1] == "stopped: validation loss improved by less than 0.1 % in 2 epochs" and stop.done
+    worse = EarlyStop(["deterministic"], 2, None)
+    said = [worse.update("deterministic", val, 1.0, last_epoch=False) for val in (1.0, 1.1, 1.2)]
+    assert said[-1] == "stopped: no better validation loss in 2 epochs"
+
+
+def test_the_eta_is_bounded_by_the_time_budget():
+    from rich.progress import Progress
+
+    from crowdflow.ui import BoundedTimeRemaining
+    now = [0.0]
+    bar = Progress(BoundedTimeRemaining(), get_time=lambda: now[0], auto_refresh=False)
+    task = bar.add_task("train", total=10**12, deadline=5.0)
+    for k in range(1, 4):
+        now[0] = float(k)
+        bar.update(task, completed=k)
+    assert str(bar.columns[0].render(bar.tasks[0])) == "0:00:02"  # not the 10**12 clips' 277777777:46:40
+
+
+def test_a_resume_on_other_validation_frames_forgets_the_old_best():
+    from types import SimpleNamespace
+
+    from crowdflow.learn.splits import time_record
+    from crowdflow.stages.train import _compare_best_on
+    mine = time_record([("a.nc", "sha-a", 30)], (0.6, 0.2, 0.2))
+    other = time_record([("b.nc", "sha-b", 30)], (0.6, 0.2, 0.2))
+    for record, kept in ((mine, 0.5), (other, float("inf"))):
+        ck = SimpleNamespace(best_val=0.5, best_epoch=3, split_record=lambda: mine)
+        _compare_best_on(ck, record)
+        assert ck.best_val == kept and ck.best_epoch == (3 if record is mine else -1)

@@ -32,8 +32,14 @@ def distinct_fields(inputs: list) -> list:
     return out
 
 
-def check_select(select: bool, *, model: str | None) -> None:
-    """`--select` trains every variant of the ladder and keeps one: a --model beside it would be ignored."""
+def check_select(select: bool, *, model: str | None, resume: Path | None = None) -> None:
+    """`--select` trains every variant of the ladder from scratch and keeps one: a --model beside it would be
+    ignored, and a --resume (one model to go on with) cannot be followed."""
+    if select and resume is not None:
+        from crowdflow.errors import BadInput
+
+        raise BadInput("--select trains every variant from scratch, --resume continues one model",
+                       "drop one of them")
     if select and model is not None:
         from crowdflow.errors import BadInput
         from crowdflow.evaluate.select import LADDER

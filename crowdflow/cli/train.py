@@ -57,7 +57,7 @@ def register(app: typer.Typer) -> None:
         from crowdflow.cli._train_support import check_select, train_from_cli
         from crowdflow.stages import train as stage
 
-        check_select(select, model=model)
+        check_select(select, model=model, resume=resume)
         params = stage.Params(model=model or "full", epochs=epochs, seed=seed, radius=radius, clip=clip,
                               drop_frames=drop_frames,
                               lr=lr, clips_per_epoch=clips_per_epoch, dataset=dataset or "", device=device,

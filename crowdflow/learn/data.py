@@ -75,6 +75,13 @@ def series_from_fields(ds: xr.Dataset, *, label: str = "", drop_frames: float = 
                        ref_mass=reference_mass(ds), label=label)
 
 
+def moving_frames(ds: xr.Dataset) -> np.ndarray:
+    """The indices of a fields Dataset's frames with some finite, non-zero velocity (what `velocity_scale` counts)."""
+    u = np.nan_to_num(np.asarray(ds[N.VAR_U].values, dtype=np.float64))
+    v = np.nan_to_num(np.asarray(ds[N.VAR_V].values, dtype=np.float64))
+    return np.flatnonzero(((u**2 + v**2) > 0).reshape(len(u), -1).any(-1))
+
+
 def velocity_scale(series: list[FieldSeries]) -> float:
     """RMS speed over occupied nodes of the training fields (space units s-1)."""
     tot, cnt = 0.0, 0

@@ -15,8 +15,8 @@ from pathlib import Path
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import MODEL_VARIABLES, check_model_grid, check_same_units, open_fields
-from crowdflow.learn.data import series_from_fields
-from crowdflow.learn.splits import DEFAULT_FRACTIONS, SplitRecord, files_record, time_record
+from crowdflow.learn.data import moving_frames, series_from_fields
+from crowdflow.learn.splits import DEFAULT_FRACTIONS, FilePart, SplitRecord, files_record, time_record
 
 FIELDS_FILE = "fields.nc"
 SPLIT = DEFAULT_FRACTIONS
@@ -61,7 +61,31 @@ def split_series(paths: list[Path], *, drop_frames: float, seed: int, record: Sp
             tr.append(series_from_fields(ds, label=f"{part.name}[train]", drop_frames=drop_frames, seed=seed + k))
         elif part.stop - part.start >= 2:
             va.append(series_from_fields(ds, label=f"{part.name}[val]"))
+    if not any(len(moving_frames(s.fields)) for s in tr):
+        raise _no_motion(record, by_sha)
     return tr, va
+
+
+def _no_motion(record: SplitRecord, by_sha: dict[str, Path]) -> BadInput:
+    """The training frames have no motion: name them, and where in the files' other parts motion is."""
+    train = [q for q in record.parts if q.role == "train"]
+    where = ", ".join(f"{_frames(q.start, q.stop - 1)} of {q.name}" for q in train)
+    moving = [_moving_in(q, by_sha[q.sha]) for q in record.parts if q.role != "train" and q.sha in
+              {t.sha for t in train}]
+    others = "; ".join(m for m in moving if m)
+    return BadInput(f"the training {where} have no valid velocity (every u, v is 0 or missing"
+                    + (f"; only {others}, has one)" if others else "), nor does any other frame"),
+                    "train on fields whose training frames show a moving crowd")
+
+
+def _moving_in(part: FilePart, path: Path) -> str:
+    """`frames a..b, in the val split` where the part's frames move, else ''."""
+    idx = moving_frames(open_fields(path).isel({N.DIM_TIME: slice(part.start, part.stop)})) + part.start
+    return f"{_frames(int(idx[0]), int(idx[-1]))}, in the {part.role} split" if len(idx) else ""
+
+
+def _frames(first: int, last: int) -> str:
+    return f"frame {first}" if first == last else f"frames {first}..{last}"
 
 
 def dataset_split(name: str, n_fields: int) -> tuple[tuple[float, float, float], list[str] | None]:

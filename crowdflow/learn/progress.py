@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 from crowdflow.ui import progress
 
 
@@ -9,8 +11,10 @@ class TrainProgress:
     """Context manager; `clip(done, total, stage, loss)`, `epoch(record)` and `work(what, done, total, unit)` are
     the train callbacks."""
 
-    def __init__(self, epochs: int, *, variant_name: str) -> None:
+    def __init__(self, epochs: int, *, variant_name: str, time_budget_s: float | None = None) -> None:
         self.epochs = epochs
+        self.budget_s = time_budget_s  # the ETA is at most what is left of it
+        self.deadline: float | None = None
         self.name = variant_name
         self.bar = progress("clips")
         self.task = None
@@ -19,7 +23,8 @@ class TrainProgress:
 
     def __enter__(self) -> TrainProgress:
         self.bar.__enter__()
-        self.task = self.bar.add_task(f"train {self.name}", total=None)
+        self.deadline = None if self.budget_s is None else time.monotonic() + self.budget_s
+        self.task = self.bar.add_task(f"train {self.name}", total=None, deadline=self.deadline)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -34,7 +39,7 @@ class TrainProgress:
         """The output map's fit after the epochs: `what` (rollouts, the closure's epochs) done of total, in units."""
         if self.work_task is None:
             self.bar.update(self.task, visible=False)
-            self.work_task = self.bar.add_task(what, total=total, unit=unit)
+            self.work_task = self.bar.add_task(what, total=total, unit=unit, deadline=self.deadline)
         elif self.work_unit != unit or done == 0:
             self.bar.reset(self.work_task, total=total, description=what, unit=unit)
         self.work_unit = unit

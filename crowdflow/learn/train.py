@@ -139,6 +139,7 @@ class EarlyStop:
         self.forced = 0
         self.best = math.inf
         self.waited = 0
+        self.nudged = False  # a waited epoch lowered the loss, by less than MIN_IMPROVEMENT
         self.elapsed = 0.0
         self.done = False
         self.current = stages[0]
@@ -152,22 +153,30 @@ class EarlyStop:
     def update(self, stage: str, val_loss: float, seconds: float, *, last_epoch: bool) -> str:
         self.elapsed += seconds
         if math.isfinite(val_loss) and val_loss < self.best * (1.0 - MIN_IMPROVEMENT):
-            self.best, self.waited = val_loss, 0
+            self.best, self.waited, self.nudged = val_loss, 0, False
         else:
             self.waited += 1
+            self.nudged = self.nudged or (math.isfinite(val_loss) and val_loss < self.best)
         reason = ""
         k = self.stages.index(stage)
         if self.patience is not None and self.waited >= self.patience:
             if k + 1 < len(self.stages):
                 self.forced = k + 1
-                return f"{stage}: no better validation loss in {self.patience} epochs: on to {self.stages[k + 1]}"
-            reason = f"stopped: no better validation loss in {self.patience} epochs"
+                return f"{stage}: {self.no_better()}: on to {self.stages[k + 1]}"
+            reason = f"stopped: {self.no_better()}"
         elif self.budget_s is not None and self.elapsed + seconds > self.budget_s:
             reason = f"stopped: the time budget ({self.budget_s:g} s) leaves no time for another epoch"
         elif last_epoch:
             reason = "stopped: the last epoch (--epochs)"
         self.done = bool(reason)
         return reason
+
+
+    def no_better(self) -> str:
+        """Why the patience ran out: no lower validation loss, or only lower by less than MIN_IMPROVEMENT."""
+        if self.nudged:
+            return f"validation loss improved by less than {100 * MIN_IMPROVEMENT:g} % in {self.patience} epochs"
+        return f"no better validation loss in {self.patience} epochs"
 
 
 def people_budget(opts: TrainOptions, train_series: list[FieldSeries], val_series: list[FieldSeries]) -> float | None:

@@ -107,19 +107,64 @@ def _check_radius(radius: float, fields) -> None:
                        "pass a person's radius, e.g. --radius 8 at 40 px per m")
 
 
+def _check_resume(path: Path, fields: list, params: Params) -> None:
+    """A --resume goes on with the same training: a checkpoint of the variant (`load_checkpoint`), on fields of
+    its units and cell size, with its --clip and --radius and epochs left to run; else its best validation
+    loss cannot be compared with the new epochs' (BadInput)."""
+    ck = load_checkpoint(path, variant=load_variant(params.model).name)
+    _check_resume_fields(ck, path, open_fields(as_path(fields[0], FIELDS_FILE)))
+    _check_resume_option(path, "--clip", params.clip, ck.train_params.get("clip_s") or ck.variant.train.clip_s, "s")
+    _check_resume_option(path, "--radius", params.radius, ck.scales.radius, ck.scales.space_units)
+    done = ck.epoch + 1
+    if params.epochs <= done:
+        raise BadInput(f"{path} already ran {done} epoch{'s' if done != 1 else ''}; --epochs {params.epochs} "
+                       "trains none", f"give more --epochs (at least {done + 1})")
+
+
+def _check_resume_fields(ck, path: Path, ds) -> None:
+    """The fields of a resume are in the checkpoint's space units, cell size and image scale."""
+    units, dx = str(ds.attrs.get(N.ATTR_SPACE_UNITS, "px")), grid_of(ds).dx
+    mine = ck.scales.space_units
+    if units != mine or abs(dx / ck.grid.dx - 1.0) > 1e-6:
+        raise BadInput(f"{path} was trained on fields in {mine} (dx {ck.grid.dx:g}); the --fields are in {units} "
+                       f"(dx {dx:g})", "resume only on fields of the same units and cell size, or train afresh "
+                       "without --resume")
+    ppm = ds.attrs.get(N.ATTR_PX_PER_M)
+    ck.check_units(units, float(ppm) if ppm else None, where="the --fields")
+
+
+def _check_resume_option(path: Path, option: str, given: float | None, trained: float | None, unit: str) -> None:
+    if given is not None and trained is not None and abs(given / trained - 1.0) > 1e-6:
+        u = f" {unit}" if unit else ""
+        raise BadInput(f"{option} {given:g}{u} differs from the {trained:g}{u} {path} was trained with",
+                       f"drop {option} to go on with the checkpoint's, or train afresh without --resume")
+
+
+def _compare_best_on(resume, record) -> None:
+    """A checkpoint resumed on other validation frames (other files of the same units and cell size): its best
+    loss was scored on other frames, so the new epochs' best is kept, not compared with it."""
+    def val(rec) -> set:
+        return {(q.sha, q.start, q.stop) for q in rec.parts if q.role == "val"} if rec else set()
+    if val(resume.split_record()) != val(record):
+        resume.best_val, resume.best_epoch = float("inf"), -1
+
+
 def _compute(ctx: StageContext) -> dict:
     p = ctx.params
     paths = [as_path(v, FIELDS_FILE) for v in ctx.inputs["fields"]]
     variant = load_variant(p["model"])
     if p["lr"]:
         variant = replace(variant, train=replace(variant.train, lr=float(p["lr"])))
-    radius = float(p["radius"] or default_radius(paths))
+    resume = load_checkpoint(Path(ctx.inputs["resume"]), variant=variant.name) if "resume" in ctx.inputs else None
+    radius = float(p["radius"] or (resume.scales.radius if resume else default_radius(paths)))
     record = _record(paths, p)
     tr, va = split_series(paths, drop_frames=float(p["drop_frames"]), seed=int(p["seed"]), record=record)
     _check_radius(radius, tr[0].fields)  # the series' own fields: no second read of the file
     scene = scene_of_dataset(p["dataset"], paths)
-    resume = load_checkpoint(Path(ctx.inputs["resume"]), variant=variant.name) if "resume" in ctx.inputs else None
-    opts = TrainOptions(epochs=int(p["epochs"]), seed=int(p["seed"]), radius=radius, clip_s=p["clip"],
+    if resume is not None:
+        _compare_best_on(resume, record)
+    opts = TrainOptions(epochs=int(p["epochs"]), seed=int(p["seed"]), radius=radius,
+                        clip_s=p["clip"] or (resume.train_params.get("clip_s") if resume else None),
                         clips_per_epoch=p["clips_per_epoch"], device=p["device"], threads=int(p["threads"]),
                         scene=scene, dataset=p["dataset"] or ",".join(x.name for x in paths),
                         patience=p.get("patience"), time_budget_s=p.get("time_budget"),
@@ -128,7 +173,7 @@ def _compute(ctx: StageContext) -> dict:
                         one_video=record.kind == "time" and len({part.sha for part in record.parts}) == 1,
                         extra={"drop_frames": p["drop_frames"], "model": variant.name})
     from crowdflow.learn.progress import TrainProgress
-    with TrainProgress(opts.epochs, variant_name=variant.name) as prog:
+    with TrainProgress(opts.epochs, variant_name=variant.name, time_budget_s=opts.time_budget_s) as prog:
         ck = train(variant, tr, va, opts=opts, out_path=ctx.output(MODEL_FILE), resume=resume,
                    on_clip=prog.clip, on_epoch=prog.epoch, on_note=prog.note, on_work=prog.work)
     if va and not math.isfinite(ck.best_val):
@@ -183,6 +228,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     cache_inputs: dict[str, Any] = {"fields": [as_input(f) for f in fields]}
     if inputs.get("resume") is not None:
         require_file(inputs["resume"], "model", "pass a model.pt written by `crowdflow train`")
+        _check_resume(Path(inputs["resume"]), fields, params)
         cache_inputs["resume"] = FileInput(Path(inputs["resume"]))
     label = f"{params.model} on " + ", ".join(f.short if hasattr(f, "short") else Path(f).name for f in fields)
     return Prepared(inputs=cache_inputs, params=p, label=label)
@@ -195,7 +241,7 @@ def show(result: StageResult) -> None:
         f"Errvel {meta.get('val_errvel') or float('nan'):.4g}")
 
 
-SPEC = StageSpec(stage=Stage(name="train", version=20, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
+SPEC = StageSpec(stage=Stage(name="train", version=21, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
                              ignore=("device", "threads")),
                  params=Params,
                  slots=(Slot("fields", upstream=("grid",), many=True,
