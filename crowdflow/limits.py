@@ -114,6 +114,9 @@ def check_count(what: str, n: float, *, unit: str = "steps", limit: float = MAX_
 PX_PER_M_RANGE = (1.0, 1e4)  # video px per metre: a 0.4 m wide body from 0.4 px (far aerial view) to 4000 px wide
 RADIUS_PX_RANGE = (0.5, 1e3)  # a person's radius in video px
 RADIUS_M_RANGE = (0.05, 1.0)  # a person's radius in metres (0.2 m a typical body)
+# a video's frames per second: time-lapse (one frame in 10 s) to high-speed cameras; a container's rate outside it
+# is a broken header (1e6, 0.001 fps), and every speed measured from it is off by the same factor
+FPS_RANGE = (0.1, 1000.0)
 
 
 def check_range(what: str, value: float, bounds: tuple[float, float], *, unit: str, hint: str) -> None:

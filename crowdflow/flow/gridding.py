@@ -269,7 +269,7 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
         elif (camera := world_to_px_of(flow)) is not None:  # the video's camera, for the stages after
             carried[N.ATTR_WORLD_TO_PX] = camera.to_attr()
         kept = {k: v for k, v in asdict(p).items() if k != "segment"}
-        ds = make_fields(grid=grid, time=flow.time[f0:f0 + nt], frame=flow.frame[f0:f0 + nt], fps=flow.fps,
+        ds = make_fields(grid=grid, time=flow.time[f0:f0 + nt], frame=flow.frame[f0:f0 + nt], fps=sample_rate(flow),
                          space_units="px" if calibration is None else "m",
                          source=str(flow.attrs.get("source_name", Path(flow_path).name)),
                          params={**kept, "png_mask": str(png_mask) if png_mask else None},
@@ -279,6 +279,13 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                                 "frame_height": flow.height * lat.pixel_size, **carried})
     write_fields(ds, out)
     return {"frames": nt, "nx": nx, "ny": ny, "missing_frames": missing}
+
+
+def sample_rate(flow: FlowFile) -> float:
+    """Frames per second of the fields: the video's rate over the flow's frame step (`extract --every N` keeps
+    every N-th pair), so that the fields' fps attribute is the rate of their time axis."""
+    step = float(np.median(np.diff(flow.frame))) if flow.n > 1 else 1.0
+    return flow.fps / step if step >= 1 else flow.fps
 
 
 def check_mask_has_crowd(flow: FlowFile, p: GridParams, lat: Lattice, *, png_mask: Path | None = None) -> None:

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from crowdflow.errors import BadInput, require_file
+from crowdflow.limits import FPS_RANGE, check_range
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,14 @@ def probe(path: Path) -> VideoInfo:
         raise BadInput(f"cannot read the frame size of {path}: the video stream is unreadable",
                        "convert it, e.g. `ffmpeg -i IN -c:v libx264 OUT.mp4`")
     return VideoInfo(path=path, width=w, height=h, fps=fps, n_frames=max(n, 0))
+
+
+def check_frame_rate(info: VideoInfo) -> VideoInfo:
+    """BadInput where the container's frame rate lies outside FPS_RANGE (a broken header: every speed measured
+    from the video would be off by its factor); the info unchanged otherwise."""
+    check_range(f"video {info.path.name}: its frame rate of", info.fps, FPS_RANGE, unit="frames per second",
+                hint="re-encode it with its real frame rate (e.g. `ffmpeg -r 25 -i IN -c:v libx264 OUT.mp4`)")
+    return info
 
 
 MIN_FRAMES = 2  # a flow is between two frames

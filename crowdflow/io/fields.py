@@ -25,6 +25,7 @@ from crowdflow import __version__
 from crowdflow.errors import BadInput, require_file
 from crowdflow.io import cf
 from crowdflow.io import names as N
+from crowdflow.io.framerate import check_fps_matches_time
 from crowdflow.io.grid import GridSpec
 
 _VAR_META = {
@@ -162,6 +163,7 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
     if ds.sizes[N.DIM_TIME] == 0:
         raise BadInput(f"{path} holds no time steps", "grid a flow file with at least one frame")
     check_coordinates(ds, path, dx)
+    check_fps_matches_time(ds.attrs, ds[N.DIM_TIME].values, where=path.name)
     check_values(ds, path, require)
     return ds
 

@@ -17,8 +17,10 @@ unit) would take a pixel text file for metres, while it refuses this CSV.
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import io
+import math
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -143,15 +145,40 @@ def _open_text(path: Path) -> io.TextIOBase:
     return open(path, encoding="utf-8-sig")
 
 
-def parse_header(lines: list[str]) -> tuple[float | None, str | None]:
-    """Frame rate and unit from the `#` comment lines of a PeTrack file (None where absent)."""
+_FRAMERATE = re.compile(r"framerate\s*(?:[:=]\s*(\S*)|\s([-+.,\d]\S*))")  # `framerate: V`, or a number after it
+
+
+def _framerate_value(line: str, path: Path, number: int) -> float | None:
+    """The frame rate a header line gives (None where the line states none); BadInput where it is not one
+    positive number: `FILE line N: framerate '2,5' is not a positive number`."""
+    m = _FRAMERATE.search(line.lower())
+    if m is None:
+        return None
+    raw = (m.group(1) if m.group(1) is not None else m.group(2)).removesuffix("fps")
+    try:
+        fps = float(raw)
+    except ValueError:
+        fps = math.nan
+    if not (math.isfinite(fps) and fps > 0):
+        comma = re.fullmatch(r"\d+,\d+", raw)
+        hint = f"use a dot: {raw.replace(',', '.')}" if comma else "write it as `# framerate: 25 fps`"
+        raise BadInput(f"{path} line {number}: framerate '{raw}' is not a positive number", hint)
+    return fps
+
+
+def parse_header(lines: list[str], path: Path = Path("the file")) -> tuple[float | None, str | None]:
+    """Frame rate and unit from the leading `#` comment lines of a PeTrack file (None where absent); a framerate
+    that is not a positive number, or two that disagree, is a BadInput naming the line(s)."""
     fps = unit = None
-    for line in lines:
+    first = 0
+    for number, line in enumerate(lines, start=1):
         low = line.lower()
-        if "framerate" in low and fps is None:
-            m = re.search(r"framerate\s*[:=]?\s*([0-9]*\.?[0-9]+(?:[eE][-+]?\d+)?)", low)
-            if m:
-                fps = float(m.group(1))
+        value = _framerate_value(line, path, number) if "framerate" in low else None
+        if value is not None and fps is not None and value != fps:
+            raise BadInput(f"{path} lines {first} and {number}: framerate {fps:g} and {value:g} disagree",
+                           "keep the one framerate line that is right")
+        if value is not None and fps is None:
+            fps, first = value, number
         if "x/cm" in low or "in cm" in low:
             unit = "cm"
         elif re.search(r"x/m\b", low) or re.search(r"\bin m\b", low):
@@ -197,7 +224,7 @@ def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None 
         why = " ".join(str(exc).replace("Error tokenizing data. C error: ", "").split())  # pandas ends it in \n
         raise BadInput(f"cannot read trajectories from {path} ({why})",
                        "pass a PeTrack text file with columns `id frame x y z`") from exc
-    parsed_fps, parsed_unit = parse_header(header)
+    parsed_fps, parsed_unit = parse_header(header, path)
     fps = float(_resolve("frame rate", parsed_fps, fps, path, fps_option))
     unit = _resolve("unit", parsed_unit, unit, path, "--unit")
     if df.shape[1] < 4:
@@ -214,6 +241,27 @@ def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None 
                              x=cols[:, 2] * scale, y=cols[:, 3] * scale, fps=fps, frame_step=frame_step)
 
 
+JUPEDSIM_HINT = "pass a sqlite file written by JuPedSim's SqliteTrajectoryWriter"
+
+
+def check_sqlite_intact(path: Path) -> None:
+    """BadInput where a .sqlite file is empty or not a readable SQLite database (truncated, overwritten): the
+    cause PedPy's loader hides behind `no 'trajectory_data' table`. Runs SQLite's quick_check (reads the file)."""
+    import sqlite3
+
+    if Path(path).stat().st_size == 0:
+        raise BadInput(f"{path} is empty (0 bytes), not a JuPedSim database", JUPEDSIM_HINT)
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{Path(path).resolve()}?mode=ro", uri=True)) as db:
+            result = db.execute("PRAGMA quick_check").fetchone()
+        why = None if result and result[0] == "ok" else str(result[0] if result else "no answer")
+    except sqlite3.Error as exc:
+        why = str(exc)
+    if why is not None:
+        raise BadInput(f"{path} is damaged: not a readable SQLite database ({why})",
+                       "copy the file again from where JuPedSim wrote it, or run the simulation again")
+
+
 def read_jupedsim_sqlite(path: Path, *, frame_step: int = DEFAULT_FRAME_STEP) -> Trajectories:
     """Read a JuPedSim sqlite trajectory file (via PedPy's loader), positions in metres."""
     import pedpy
@@ -221,11 +269,15 @@ def read_jupedsim_sqlite(path: Path, *, frame_step: int = DEFAULT_FRAME_STEP) ->
     try:
         td = pedpy.load_trajectory_from_jupedsim_sqlite(trajectory_file=Path(path))
     except Exception as exc:  # PedPy raises LoadTrajectoryError, sqlite3 DatabaseError...
-        raise BadInput(f"cannot read JuPedSim trajectories from {path} ({exc})",
-                       "pass a sqlite file written by JuPedSim's SqliteTrajectoryWriter") from exc
+        check_sqlite_intact(path)
+        raise BadInput(f"cannot read JuPedSim trajectories from {path} ({exc})", JUPEDSIM_HINT) from exc
+    fps = float(td.frame_rate)
+    if not (math.isfinite(fps) and fps > 0):
+        raise BadInput(f"{path}: its frame rate is broken (fps = {fps:g} in its metadata table, not a number > 0)",
+                       "write the file again with JuPedSim, or set its metadata fps to the simulation's rate")
     d = td.data
     return make_trajectories(id=d["id"].to_numpy(), frame=d["frame"].to_numpy(), x=d["x"].to_numpy(),
-                             y=d["y"].to_numpy(), fps=float(td.frame_rate), frame_step=frame_step)
+                             y=d["y"].to_numpy(), fps=fps, frame_step=frame_step)
 
 
 def read_jupedsim_geometry(path: Path) -> str:

@@ -147,7 +147,8 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
     return Prepared(inputs=cache_inputs, params=asdict(params), label=label)
 
 
-SPEC = StageSpec(stage=Stage(name="grid", version=3, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
+# version 4: the fields' fps is the rate of their time axis (the video's over `extract --every`)
+SPEC = StageSpec(stage=Stage(name="grid", version=4, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
                              segments=Segmented(open=_open, segment=_segment, join=_join, adopt=_adopt)),
                  params=GridParams,
                  slots=(Slot("flow", upstream=("extract",),

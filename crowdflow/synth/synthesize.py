@@ -87,9 +87,20 @@ def window(traj: Trajectories, start: float, duration: float | None) -> Trajecto
         raise BadInput(f"no trajectory rows between {start:g} s and "
                        f"{'the end' if duration is None else f'{start + duration:g} s'}",
                        f"the trajectories last {t.max():g} s")
+    check_duration_within(t, start, duration, traj.fps)
     f = traj.frame[keep]
     return replace(traj, id=traj.id[keep], frame=f - f.min(), x=traj.x[keep], y=traj.y[keep],
                    vx=traj.vx[keep], vy=traj.vy[keep])
+
+
+def check_duration_within(t: np.ndarray, start: float, duration: float | None, fps: float) -> None:
+    """BadInput where --duration reaches more than a frame past the trajectories' last frame (times t, s): the
+    video would be shorter than asked, as a --start past the end is refused."""
+    left = float(t.max()) + 1.0 / fps - start  # seconds of video from --start to the end of the last frame
+    if duration is not None and duration > left + 0.5 / fps:
+        raise BadInput(f"--duration {duration:g} s is longer than the trajectories from {start:g} s "
+                       f"({left:.3g} s, {round(left * fps)} frames at {fps:g} fps)",
+                       f"pass --duration {left:.3g}s or less, or leave it out")
 
 
 ROW_BYTES = 160  # per resampled person-frame at its peak (int64 / float64 ids, frames, keys, positions, temporaries)
@@ -164,6 +175,16 @@ def scene_view(traj_m: Trajectories, geometry: SceneGeometry | None, p: SynthPar
     return View.covering(bounds, px_per_m=p.px_per_m, margin=margin)
 
 
+def check_two_frames(n_frames: int, span: float, p: SynthParams) -> None:
+    """BadInput where the video would have fewer than two frames (span: s from the first to the last frame)."""
+    if n_frames >= 2:
+        return
+    if p.fps is not None and span > 0:
+        raise BadInput(f"the video at --fps {p.fps:g} would have a single frame (the trajectories last {span:.3g} s)",
+                       f"raise --fps above {1.0 / span:.3g}, or pass a longer --duration")
+    raise BadInput("the trajectories span a single frame", "a video needs at least two frames")
+
+
 def open_video_writer(path: Path, fps: float, view: View) -> cv2.VideoWriter:
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (view.width, view.height))
     if not vw.isOpened():
@@ -176,14 +197,14 @@ def synthesize(traj_m: Trajectories, geometry: SceneGeometry | None, p: SynthPar
                source_name: str = "", source_sha: str = "", show_progress: bool = True) -> dict:
     """Render a scene into out_dir (see OUTPUTS). Returns a summary for the manifest."""
     traj_m = window(traj_m, p.start, p.duration)
+    span = float(traj_m.frame.max()) / traj_m.fps  # s from the first to the last frame rendered
     if p.fps is not None:
         traj_m = resample(traj_m, p.fps)
     fps = traj_m.fps
     view = scene_view(traj_m, geometry, p)
     traj_px = view.trajectories(traj_m)
     idx = frame_index(traj_px)
-    if idx.n_frames < 2:
-        raise BadInput("the trajectories span a single frame", "a video needs at least two frames")
+    check_two_frames(idx.n_frames, span, p)
     if idx.n_frames > MAX_FRAMES:
         raise BadInput(f"{idx.n_frames} frames is too long a video", "pass --duration")
     renderer = Renderer(traj_px, view, geometry, seed=p.seed)
