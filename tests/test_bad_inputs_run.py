@@ -491,3 +491,9 @@ def test_an_added_obstacle_over_the_spawn_is_checked_like_the_scene(tmp_path, ob
     res = run_case(tmp_path, ["simulate", "--scene", "bottleneck", "--add-obstacle", obstacle, "--no-video"])
     _says(res, "scene bottleneck with the what-if edits: ")
     _says(res, says)
+
+
+def test_analyze_refuses_a_model_for_a_map_that_does_not_roll_it_out(tmp_path, files):
+    """`analyze speed --model M` ignored the model (and keyed a cache entry of its own): only stress uses it."""
+    res = run_case(tmp_path, ["analyze", "speed", str(files["fields"]), "--model", str(files["random"])])
+    _says(res, "--model is for `analyze stress` (a model's rollout), not for speed; drop --model")

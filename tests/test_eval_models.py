@@ -81,6 +81,7 @@ def test_model_on_fields_in_other_units_is_one_line(tmp_path):
     res = runner.invoke(app, ["eval", "--fields", str(tmp_path / "f.nc"), "--model", str(tmp_path / "model.pt"),
                               "--baselines", "none", "--horizon", "0.3s", "--cache-dir", str(tmp_path / "c")])
     assert res.exit_code == 2 and "trained on fields in m, the fields are in px" in res.output
+    assert f"the model {tmp_path / 'model.pt'} was trained" in res.output  # of several --model, the one at fault
 
 
 def trained_record(path, fractions=(0.6, 0.2, 0.2)):
@@ -147,3 +148,4 @@ def test_a_split_of_whole_files_fits_on_train_runs_and_pools_the_test_runs(tmp_p
     assert rep["n_starts"] == (40 - 5) + (45 - 5)  # every start of both test runs, pooled
     assert rep["report_horizons_s"] == [0.5]
     assert {r["name"] for r in rep["rows"]} == {"persistence", "damped", "mean-field"}
+

@@ -75,6 +75,7 @@ class Checkpoint:
     split: dict | None = None
     px_per_m: float | None = None
     correction: dict | None = None
+    label: str = field(default="the model", compare=False)  # how errors name it: `the model PATH` once loaded
 
     @property
     def innovation(self) -> Correction | Closure | ClosureBands | None:
@@ -102,10 +103,10 @@ class Checkpoint:
         """BadInput where fields in `space_units` (and image scale) are not in the units trained on."""
         mine = self.scales.space_units
         if space_units != mine:
-            raise BadInput(f"the model was trained on fields in {mine}, {where} are in {space_units}",
+            raise BadInput(f"{self.label} was trained on fields in {mine}, {where} are in {space_units}",
                            f"grid {where} in {mine} (the same units and scale as the training fields)")
         if mine == "px" and self.px_per_m and px_per_m and abs(px_per_m / self.px_per_m - 1.0) > 0.01:
-            raise BadInput(f"the model was trained on fields at {self.px_per_m:g} px per m, {where} are at "
+            raise BadInput(f"{self.label} was trained on fields at {self.px_per_m:g} px per m, {where} are at "
                            f"{px_per_m:g} px per m", "render or calibrate them at the training scale")
 
     def check(self, *, variant: str | None = None, grid: GridSpec | None = None, where: str = "checkpoint") -> None:
@@ -199,7 +200,7 @@ def _from_dict(data: dict[str, Any], path: Path) -> Checkpoint:
                     best_epoch=data["best_epoch"], best_val=data["best_val"], history=data["history"],
                     train_params=data.get("train_params", {}), versions=data.get("versions", {}),
                     split=data.get("split"), px_per_m=data.get("px_per_m"),
-                    correction=data.get("correction"))
+                    correction=data.get("correction"), label=f"the model {path}")
 
 
 def load_weights(model: CrowdMPM, weights: dict) -> None:

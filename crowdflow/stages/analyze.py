@@ -137,6 +137,9 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     if over is not None:
         require_file(over, "video", "pass the source video to --over")
     if model is not None:
+        if params.quantity != "stress":  # only the stress rolls a model out: any other map ignored it
+            raise BadInput(f"--model is for `analyze stress` (a model's rollout), not for {params.quantity}",
+                           "drop --model, or analyze stress")
         require_file(model, "model", "pass a model.pt written by `crowdflow train`")
     if over is not None and not (params.png or params.video):
         params = replace(params, video=True)  # --over only makes sense drawn: it implies --video
