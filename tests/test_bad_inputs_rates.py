@@ -186,3 +186,20 @@ def test_a_truncated_or_empty_jupedsim_file_is_called_damaged(tmp_path):
                               "--cache-dir", str(tmp_path / "c")])
     _one_line_error(res, "cut.sqlite is damaged")
     assert "warning" not in res.output  # not "cannot read the geometry ... rendering without walls" first
+
+
+def test_a_forecast_at_chosen_times_opens_and_analyses(tmp_path):
+    """prediction.nc of `predict --times 0.2s,0.5s,1s` keeps its source's fps beside times 0.3 and 0.5 s apart: no
+    contradiction (its `start_frame` says it is a forecast), and its analysis opens too."""
+    path = _fields_file(tmp_path / "p.nc", [0.2, 0.5, 1.0], 25.0)
+    with pytest.raises(BadInput, match="attribute fps = 25"):
+        open_fields(path)  # observed fields at these times would contradict their fps
+    import xarray as xr
+
+    with xr.open_dataset(path) as d:
+        forecast = d.load().assign_attrs(start_frame=25, start_time=1.0)
+    write_fields(forecast, tmp_path / "forecast.nc")
+    assert open_fields(tmp_path / "forecast.nc").sizes["time"] == 3
+    res = CliRunner().invoke(app, ["analyze", "speed", str(tmp_path / "forecast.nc"), "-o", str(tmp_path / "an"),
+                                   "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output

@@ -54,7 +54,10 @@ def _attribute_fps(attrs: Mapping[str, Any]) -> float:
 
 def check_fps_matches_time(attrs: Mapping[str, Any], times: Any, *, where: str) -> None:
     """BadInput where the `fps` attribute is not the rate of the time axis [T] (s): `WHERE: attribute fps = 10 but
-    its time axis steps 0.04 s (25 fps)`. Nothing to compare (no attribute, fewer than two times) passes."""
+    its time axis steps 0.04 s (25 fps)`. Nothing to compare (no attribute, fewer than two times) passes, and
+    neither does a forecast (`start_frame`): its fps is its source's, its times those asked for (`predict --times`)."""
+    if N.ATTR_START_FRAME in attrs:
+        return
     fps = _attribute_fps(attrs)
     steps = np.diff(np.asarray(times if times is not None else [], dtype=float).ravel())
     steps = steps[np.isfinite(steps) & (steps > 0)]
