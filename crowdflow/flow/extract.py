@@ -37,7 +37,7 @@ from crowdflow.flow.methods import FlowMethod
 from crowdflow.flow.segments import (ATTR_SEGMENT, ATTR_SEGMENT_PAIRS, SEGMENT_PREFIX, SegmentPlan, check_space,
                                      expected_bytes, load_mask, open_work, save_mask, segment_ok, segment_path,
                                      temporary_path)
-from crowdflow.flow.video import (Frame, FrameStream, SeekIndex, VideoInfo, check_frame_rate, first_frame_at, probe,
+from crowdflow.flow.video import (Frame, FrameStream, SeekIndex, VideoInfo, first_frame_at, probe_rated,
                                   sample_frames, seek_index)
 from crowdflow.io import names as N
 from crowdflow.io.codecs import DEFAULT_CODEC, get_codec
@@ -200,7 +200,7 @@ def check_scaled_size(info, p: ExtractParams) -> None:
 
 def _setup(video: Path, p: ExtractParams, *, source_sha: str, world_to_px: WorldToPixel | None,
            work: Path | None) -> _Setup:
-    info = check_frame_rate(probe(video))
+    info = probe_rated(video)
     check_scaled_size(info, p)
     saved = load_mask(work, threshold=p.mask_threshold) if p.mask in SAMPLED_MASKS else None
     if saved is not None:  # a resumed run: the mask its finished segments were made with
@@ -397,7 +397,7 @@ def _check_space_for(video: Path, info, p: ExtractParams, work: Path, *, pairs: 
 
 def _compute_flow(video: Path, out: Path, p: ExtractParams, work: Path, *, source_sha: str, show_progress: bool,
                   world_to_px: WorldToPixel | None, report: Callable[[str], None] | None) -> dict:
-    info = check_frame_rate(probe(video))
+    info = probe_rated(video)
     plan = SegmentPlan.make(p.segment, info.fps, p.every)
     done = open_work(work, plan)
     expected = _expected_pairs(info, p)
@@ -449,7 +449,7 @@ def open_segments(video: Path, p: ExtractParams, work: Path, *, source_sha: str 
     frame count (1 where it gives none); the last task goes on to the video's end, so a short count
     loses nothing. Temporary files are left: each segment task sweeps its own under its lock.
     """
-    info = check_frame_rate(probe(video))
+    info = probe_rated(video)
     check_scaled_size(info, p)
     plan = SegmentPlan.make(p.segment, info.fps, p.every)
     done = open_work(work, plan, temporaries=False)
@@ -482,7 +482,7 @@ def flow_segment(video: Path, p: ExtractParams, work: Path, i: int, *, last: boo
             t.unlink(missing_ok=True)
     if not last and _finished(work, i):
         return {"kept": [i], "made": [], "reach": 0, "read": 0, "timestamps_ok": True}
-    info = check_frame_rate(probe(video))
+    info = probe_rated(video)
     plan = SegmentPlan.make(p.segment, info.fps, p.every)
     kept = {i} if _finished(work, i) else set()
     if last:
@@ -515,7 +515,7 @@ def join_segments(video: Path, p: ExtractParams, work: Path, out: Path, records:
 
     records: every segment task's record (`flow_segment`), by index.
     """
-    info = check_frame_rate(probe(video))
+    info = probe_rated(video)
     plan = SegmentPlan.make(p.segment, info.fps, p.every)
     records = [r for r in records if r is not None]
     # a segment found finished had pairs, so the window reaches at least its first pair's second frame

@@ -83,6 +83,11 @@ def check_frame_rate(info: VideoInfo) -> VideoInfo:
     return info
 
 
+def probe_rated(path: Path) -> VideoInfo:
+    """`probe`, then `check_frame_rate`: a video to measure motion in (extract), whose rate every speed rests on."""
+    return check_frame_rate(probe(path))
+
+
 MIN_FRAMES = 2  # a flow is between two frames
 
 

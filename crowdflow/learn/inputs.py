@@ -61,7 +61,7 @@ def split_series(paths: list[Path], *, drop_frames: float, seed: int, record: Sp
             tr.append(series_from_fields(ds, label=f"{part.name}[train]", drop_frames=drop_frames, seed=seed + k))
         elif part.stop - part.start >= 2:
             va.append(series_from_fields(ds, label=f"{part.name}[val]"))
-    if not any(len(moving_frames(s.fields)) for s in tr):
+    if not any(bool(s.velocity.any()) for s in tr):  # the series' own tensors (NaN as 0): no second read
         raise _no_motion(record, by_sha)
     return tr, va
 

@@ -15,7 +15,7 @@ from typing import Any
 from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext
 from crowdflow.flow.extract import FLOW_FILE, ExtractParams, compute_flow, flow_segment, join_segments, open_segments
 from crowdflow.flow.segments import planned_seconds
-from crowdflow.flow.video import check_frame_rate, probe
+from crowdflow.flow.video import probe_rated
 from crowdflow.io.geometry import read_transform, transform_path
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_path
 
@@ -60,7 +60,7 @@ def _join(ctx: StageContext, records: list) -> dict:
 
 def _prepare(inputs: dict[str, Any], params: ExtractParams) -> Prepared:
     video = as_path(inputs["video"], VIDEO_FILE)
-    check_frame_rate(probe(video))  # fail fast, before hashing, on a missing or unreadable file or a broken rate
+    probe_rated(video)  # fail fast, before hashing, on a missing or unreadable file or a broken rate
     cache_inputs = {"video": FileInput(video)}
     if transform_path(video).is_file():
         read_transform(transform_path(video))  # a broken file fails here, before hashing
