@@ -215,6 +215,38 @@ def test_predict_alarm_writes_the_alarm_map(tmp_path):
     assert (tmp_path / "pred.alarm.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_analyze_density_of_a_prediction_counts_its_people(tmp_path):
+    """A prediction.nc's mass is its people's (pi r_p^2 each): `analyze density` of it is the alarm's density, from
+    the particle radius the prediction carries. It was refused as fields "gridded every pixel" (predict writes no
+    mask); a prediction of an earlier release, without the radius, asks for --radius in one line."""
+    from tests.test_train import drifting_blob
+
+    write_fields(drifting_blob(30), tmp_path / "f.nc")
+    res = runner.invoke(app, ["train", "--fields", str(tmp_path / "f.nc"), "--model", "fluid", "--epochs", "1",
+                              "--radius", "0.3", "--clip", "0.2s", "--clips-per-epoch", "1", "--cache-dir",
+                              str(tmp_path / "c"), "-o", str(tmp_path / "model.pt")])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["predict", "--model", str(tmp_path / "model.pt"), "--fields", str(tmp_path / "f.nc"),
+                              "--start", "2s", "--horizon", "0.3s", "--trials", "1", "--cache-dir",
+                              str(tmp_path / "c"), "-o", str(tmp_path / "pred.nc")])
+    assert res.exit_code == 0, res.output
+    pred = xr.open_dataset(tmp_path / "pred.nc").load()
+    assert pred.attrs["particle_radius"] == pytest.approx(0.3)
+    res = runner.invoke(app, ["analyze", "density", str(tmp_path / "pred.nc"), "--cells", "--cache-dir",
+                              str(tmp_path / "c"), "-o", str(tmp_path / "an")])
+    assert res.exit_code == 0, res.output
+    scale, _ = density_scale(pred)
+    rho = mass_to_density(pred["mass"].values, dx=1.0, radius=0.3, scale=scale)
+    assert rho.max() > 1.0
+    np.testing.assert_allclose(xr.open_dataset(tmp_path / "an" / "analysis.nc")["density"].values, rho, rtol=1e-5)
+    old = pred.copy()
+    del old.attrs["particle_radius"]
+    old.to_netcdf(tmp_path / "old.nc")
+    res = runner.invoke(app, ["analyze", "density", str(tmp_path / "old.nc"), "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "--radius" in res.output and "Traceback" not in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1, res.output
+
+
 def test_the_pressure_neighbourhood_and_the_body_radius_are_not_one_constant():
     """analyze's pressure neighbourhood (1 m) once took the body radius (0.2 m) of an import of the same name."""
     from crowdflow.analysis.pressure import PRESSURE_RADIUS_M

@@ -23,6 +23,7 @@ from crowdflow.errors import BadInput
 from crowdflow.io import cf
 from crowdflow.io import names as N
 from crowdflow.io.fields import ground_mirrors_image
+from crowdflow.io.geometry import own_px_per_m
 
 QUANTITIES = ("divergence", "curl", "speed", "density", "pressure", "stress")
 PERSON_RADIUS_M = DEFAULT_RADIUS_M  # the particle radius of fields in metres where none is given (as train)
@@ -85,11 +86,16 @@ def metres_per_unit(ds: xr.Dataset, opts: AnalysisOptions, *, needed_for: str) -
     units = space_units(ds)
     if units == "m":
         return 1.0
-    px_per_m = opts.px_per_m or ds.attrs.get(N.ATTR_PX_PER_M)
+    px_per_m = opts.px_per_m or own_px_per_m(ds.attrs)[0]
     if px_per_m is None or not (float(px_per_m) > 0 and math.isfinite(float(px_per_m))):
-        raise BadInput(f"{needed_for} needs a pixel scale: the fields are in {units} and carry no {N.ATTR_PX_PER_M}",
-                       "pass --px-per-m (pixels per metre on the ground)")
+        raise BadInput(f"{needed_for} needs a pixel scale: the fields are in {units} and carry no {N.ATTR_PX_PER_M} "
+                       f"or {N.ATTR_WORLD_TO_PX}", "pass --px-per-m (pixels per metre on the ground)")
     return 1.0 / float(px_per_m)
+
+
+def is_forecast_of_people(ds: xr.Dataset) -> bool:
+    """A prediction.nc of a CrowdMPM model: its `mass` is its people's P2G mass (pi r_p^2 per person), not pixels'."""
+    return N.ATTR_START_FRAME in ds.attrs and N.ATTR_MODEL in ds.attrs and N.VAR_MASS in ds
 
 
 def crowd_cells(ds: xr.Dataset) -> np.ndarray | None:
@@ -98,7 +104,7 @@ def crowd_cells(ds: xr.Dataset) -> np.ndarray | None:
         return np.nan_to_num(ds[N.VAR_OCCUPANCY].values) >= EMPTY_OCCUPANCY
     if N.VAR_DENSITY in ds:
         return np.nan_to_num(ds[N.VAR_DENSITY].values) > 0
-    if str(ds.attrs.get(N.ATTR_MASK, "none")) != "none" and N.VAR_MASS in ds:
+    if (str(ds.attrs.get(N.ATTR_MASK, "none")) != "none" and N.VAR_MASS in ds) or is_forecast_of_people(ds):
         mass = np.nan_to_num(ds[N.VAR_MASS].values)
         top = float(mass.max(initial=0.0))
         return mass >= EMPTY_MASS_FRACTION * top if top > 0 else np.zeros(mass.shape, bool)
@@ -114,6 +120,8 @@ def compute_density(ds: xr.Dataset, opts: AnalysisOptions) -> np.ndarray:
     if N.VAR_BODY in ds:
         rho = compute_density_from_bodies(body=np.nan_to_num(ds[N.VAR_BODY].values), body_area_m2=opts.body_area)
         return voronoi_density(rho) if opts.voronoi else rho
+    if is_forecast_of_people(ds):
+        return _forecast_density(ds, opts)
     hint = ("pass --radius (the person radius in the fields' units, e.g. 20 for 20 px) and a pixel scale, "
             "on fields gridded with a crowd mask (`crowdflow grid --mask ...`)")
     if opts.radius is None and space_units(ds) == "m":
@@ -130,6 +138,19 @@ def compute_density(ds: xr.Dataset, opts: AnalysisOptions) -> np.ndarray:
     else:
         rho = compute_density_from_mass(mass=ds[N.VAR_MASS].values, dx=float(ds.attrs[N.ATTR_DX]),
                                         radius=opts.radius, m_per_unit=m_per_unit)
+    return voronoi_density(rho) if opts.voronoi else rho
+
+
+def _forecast_density(ds: xr.Dataset, opts: AnalysisOptions) -> np.ndarray:
+    """Persons m-2 of a prediction's people: their P2G mass over pi r_p^2 per cell area, r_p the model's particle
+    radius (`particle_radius`, or --radius for a prediction written before it was kept), as `predict --alarm`."""
+    radius = opts.radius if opts.radius is not None else ds.attrs.get(N.ATTR_PARTICLE_RADIUS)
+    if radius is None:
+        raise BadInput("the density of a prediction's people needs the model's particle radius, which this "
+                       "prediction.nc does not carry (written by an earlier release)",
+                       "pass --radius (the model's particle radius in the fields' units, e.g. 8 px), or predict again")
+    rho = compute_density_from_mass(mass=np.nan_to_num(ds[N.VAR_MASS].values), dx=float(ds.attrs[N.ATTR_DX]),
+                                    radius=float(radius), m_per_unit=metres_per_unit(ds, opts, needed_for="density"))
     return voronoi_density(rho) if opts.voronoi else rho
 
 

@@ -81,3 +81,4 @@ VAR_MASS_TRIAL = "mass_trial"
 ATTR_START_TIME = "start_time"  # s, time of the observed frame the rollout starts from
 ATTR_START_FRAME = "start_frame"
 ATTR_MODEL = "model"  # the variant name
+ATTR_PARTICLE_RADIUS = "particle_radius"  # a forecast's person radius r_p (space units): its mass / (pi r_p^2) counts persons

@@ -547,9 +547,10 @@ def prediction_dataset(ck: Checkpoint, fields: xr.Dataset, start: int, times: np
     fps = frame_rate(fields)
     mean, std = vel.mean(0), vel.std(0)
     attrs = {k: v for k, v in fields.attrs.items() if k in ("pixel_size", "frame_width", "frame_height",
-                                                             N.ATTR_PX_PER_M)}
+                                                             N.ATTR_PX_PER_M, N.ATTR_WORLD_TO_PX)}
     attrs.update({N.ATTR_START_TIME: t0, N.ATTR_START_FRAME: int(fields[N.COORD_FRAME].values[start])
-                  if N.COORD_FRAME in fields.coords else start, N.ATTR_MODEL: ck.variant.name})
+                  if N.COORD_FRAME in fields.coords else start, N.ATTR_MODEL: ck.variant.name,
+                  N.ATTR_PARTICLE_RADIUS: float(ck.scales.radius)})  # mass / (pi r_p^2): the people (analyze density)
     ds = make_fields(grid=grid, time=t0 + times, frame=np.full(len(times), -1), fps=fps,
                      space_units=str(fields.attrs.get(N.ATTR_SPACE_UNITS, "px")),
                      source=f"crowdflow predict ({ck.variant.name})", attrs=attrs,

@@ -130,7 +130,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
                     label=f"start {params.start}", outputs=outputs)
 
 
-SPEC = StageSpec(stage=Stage(name="predict", version=4, fn=_compute, outputs=(PREDICTION_FILE, TRAJECTORIES_FILE)),
+SPEC = StageSpec(stage=Stage(name="predict", version=5, fn=_compute, outputs=(PREDICTION_FILE, TRAJECTORIES_FILE)),
                  params=Params,
                  slots=(Slot("model", upstream=("train",), hint="run `crowdflow train` first, or pass --model"),
                         Slot("fields", upstream=("grid",), hint="run `crowdflow grid` first, or pass --fields")),
