@@ -56,6 +56,15 @@ def test_predict_writes_trials_mean_spread_and_trajectories_reproducibly(trained
     assert rows.shape[1] == 5 and set(np.unique(rows[:, 0])) == {0, 1, 2}
 
 
+def test_a_start_between_frames_says_which_frame_it_starts_from(trained, tmp_path):
+    """The line said "start 1.013s" while the forecast started from the frame at 1 s (prediction.nc's start_time)."""
+    r = predict(trained, "--start", "1.013s", "--horizon", "0.2s", "--trials", "1", "-o", str(tmp_path / "p.nc"))
+    assert r.exit_code == 0, r.output
+    start = xr.open_dataset(tmp_path / "p.nc").attrs["start_time"]
+    assert start == pytest.approx(1.0)
+    assert f"start {start:g} s (the frame nearest --start 1.013s)" in r.output, r.output
+
+
 @pytest.mark.parametrize("args, message", [
     (["--start", "99s"], "outside the video"),
     (["--start", "1", "--horizon", "0s"], "--horizon '0s' must be > 0 seconds"),

@@ -126,8 +126,11 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     outputs = ((PREDICTION_FILE, TRAJECTORIES_FILE) + ((FLOW_FILE,) if params.flow else ())
                + ((ALARM_FILE, ALARM_PNG) if params.alarm is not None else ()))
     key = {k: v for k, v in asdict(params).items() if k != "alarm" or v is not None}  # no alarm: the key as before
-    return Prepared(inputs={"model": as_input(model), "fields": as_input(fields)}, params=key,
-                    label=f"start {params.start}", outputs=outputs)
+    t0 = float(ds[N.DIM_TIME].values[i])
+    asked = parse_duration(params.start, what="--start", zero=True)
+    label = f"start {t0:g} s" + ("" if abs(asked - t0) < 1e-9 else f" (the frame nearest --start {params.start})")
+    return Prepared(inputs={"model": as_input(model), "fields": as_input(fields)}, params=key, label=label,
+                    outputs=outputs)
 
 
 SPEC = StageSpec(stage=Stage(name="predict", version=5, fn=_compute, outputs=(PREDICTION_FILE, TRAJECTORIES_FILE)),
