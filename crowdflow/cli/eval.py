@@ -15,9 +15,15 @@ ORDER = 50
 
 
 def parse_split(text: str) -> tuple[float, float, float]:
-    """`0.6,0.2,0.2` -> fractions (checked by split_frames later)."""
-    return parse_floats(text, 3, option="--split", meaning="three fractions TRAIN,VAL,TEST",  # type: ignore
-                        example="0.6,0.2,0.2")
+    """`0.6,0.2,0.2` -> fractions (their sum checked by split_frames later); eval needs a test share."""
+    from crowdflow.errors import BadInput
+
+    fractions = parse_floats(text, 3, option="--split", meaning="three fractions TRAIN,VAL,TEST",
+                             example="0.6,0.2,0.2")
+    if not fractions[2] > 0:
+        raise BadInput(f"--split {text} leaves no test frames to evaluate on",
+                       "give TEST a share, e.g. --split 0.6,0.2,0.2")
+    return fractions  # type: ignore
 
 
 def eval_(

@@ -47,9 +47,11 @@ def start_frames(test: slice, steps: int, *, n_input_frames: int = 1, stride: in
     first = max(test.start, n_input_frames - 1)
     starts = np.arange(first, test.stop - steps, max(1, stride))
     if len(starts) == 0:
-        raise BadInput(f"the test split (frames {test.start}..{test.stop - 1}, {test.stop - test.start} frames) "
-                       f"is too short for a horizon of {steps} frames",
-                       "use a shorter --horizon or a longer recording")
+        n = test.stop - test.start
+        held = "no frames" if n <= 0 else (f"frame {test.start} alone" if n == 1 else
+                                            f"frames {test.start}..{test.stop - 1}, {n} frames")
+        raise BadInput(f"the test split ({held}) is too short for a horizon of {steps} frames",
+                       "use a shorter --horizon, a larger test share of --split or a longer recording")
     return starts
 
 
