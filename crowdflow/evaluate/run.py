@@ -50,7 +50,7 @@ def start_frames(test: slice, steps: int, *, n_input_frames: int = 1, stride: in
         n = test.stop - test.start
         held = "no frames" if n <= 0 else (f"frame {test.start} alone" if n == 1 else
                                             f"frames {test.start}..{test.stop - 1}, {n} frames")
-        raise BadInput(f"the test split ({held}) is too short for a horizon of {steps} frames",
+        raise BadInput(f"the test split ({held}) is too short for a horizon of {steps} frame{'s' * (steps != 1)}",
                        "use a shorter --horizon, a larger test share of --split or a longer recording")
     return starts
 
