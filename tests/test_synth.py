@@ -172,6 +172,20 @@ def test_a_headerless_trajectory_file_needs_its_frame_rate(tmp_path):
     assert r.exit_code == 0, r.output
 
 
+def test_one_stray_position_is_named_not_blamed_on_the_pixel_scale(tmp_path):
+    """A tracking error 250 m off made the view too large, and the error said to lower --px-per-m."""
+    traj = _march(n_frames=40)
+    x = traj.x.copy()
+    x[17] = 250.0
+    p = tmp_path / "stray.txt"
+    write_juelich_text(make_trajectories(id=traj.id, frame=traj.frame, x=x, y=traj.y, fps=traj.fps), p)
+    r = runner.invoke(app, ["synth", str(p), "--cache-dir", str(tmp_path / "c")])
+    assert r.exit_code == 2 and "Traceback" not in r.output, r.output
+    assert f"person {traj.id[17]} at frame {traj.frame[17]} is at (250," in r.output and "--geometry" in r.output
+    assert "--px-per-m" not in r.output
+    assert not any((tmp_path / "c").rglob("video.mp4"))
+
+
 def test_a_jupedsim_sqlite_renders_with_its_walkable_area(tmp_path):
     import sqlite3
 

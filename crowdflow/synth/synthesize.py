@@ -172,7 +172,35 @@ class Renderer:
 def scene_view(traj_m: Trajectories, geometry: SceneGeometry | None, p: SynthParams) -> View:
     bounds = geometry.bounds() if geometry is not None else traj_m.bounds()
     margin = p.margin if geometry is not None else max(p.margin, 0.5)
+    if geometry is None:
+        check_no_stray_position(traj_m, bounds, px_per_m=p.px_per_m, margin=margin)
     return View.covering(bounds, px_per_m=p.px_per_m, margin=margin)
+
+
+STRAY_SHARE = 0.001  # of the rows (at least one): the positions at either end of x or y not where people walk
+
+
+def check_no_stray_position(traj: Trajectories, bounds, *, px_per_m: float, margin: float) -> None:
+    """BadInput naming the row that makes the view too large, where the trajectories' bulk would fit it: one
+    position far off the others (a tracking error) is blamed on that row, not on --px-per-m."""
+    from crowdflow.synth.view import MAX_SIDE_PX
+
+    xmin, ymin, xmax, ymax = bounds
+    if max(xmax - xmin, ymax - ymin) + 2 * margin <= MAX_SIDE_PX / px_per_m or len(traj.x) < 10:
+        return
+    n = len(traj.x)
+    k = max(1, int(STRAY_SHARE * n))  # rows left out at each end
+    xs, ys = np.sort(traj.x), np.sort(traj.y)
+    lo, hi = np.array([xs[k], ys[k]]), np.array([xs[n - 1 - k], ys[n - 1 - k]])
+    if max(hi - lo) + 2 * margin > MAX_SIDE_PX / px_per_m:
+        return  # the people themselves span more than the largest video: --px-per-m is what to change
+    xy = np.column_stack((traj.x, traj.y))
+    off = np.max(np.maximum(lo - xy, xy - hi), axis=1)  # m outside the bulk's box
+    k = int(np.argmax(off))
+    where = f"x {lo[0]:.3g}..{hi[0]:.3g}, y {lo[1]:.3g}..{hi[1]:.3g} m"
+    raise BadInput(f"person {int(traj.id[k])} at frame {int(traj.frame[k])} is at ({traj.x[k]:.6g}, {traj.y[k]:.6g}) "
+                   f"m, {off[k]:.3g} m outside where the others walk ({where}): the video would have to cover it",
+                   "drop that row (a tracking error?) or pass --geometry with the scene's walkable area")
 
 
 def check_two_frames(n_frames: int, span: float, p: SynthParams) -> None:
