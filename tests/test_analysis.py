@@ -221,6 +221,19 @@ def test_cli_bad_input_is_one_clear_line(tmp_path, args, message):
     assert "Traceback" not in res.output
 
 
+@pytest.mark.parametrize("quantity", ["density", "pressure"])
+def test_a_radius_the_bodies_make_unused_is_refused(tmp_path, quantity):
+    """Fields with the bodies' silhouettes count persons by their area: --radius changed nothing but the cache key."""
+    fields = _write_rotation(tmp_path / "fields.nc", n=2, units="px")
+    ds = xr.open_dataset(fields).load()
+    ds["body"] = (("time", "y", "x"), np.full(ds["u"].shape, 0.3, np.float32))
+    ds.to_netcdf(tmp_path / "bodies.nc")
+    base = ["analyze", quantity, str(tmp_path / "bodies.nc"), "--px-per-m", "40", "--cache-dir", str(tmp_path / "c")]
+    res = runner.invoke(app, [*base, "--radius", "8"])
+    assert res.exit_code == 2 and "--radius is not used" in res.output and "--body-area" in res.output, res.output
+    assert runner.invoke(app, base).exit_code == 0
+
+
 def test_cli_without_a_file_takes_the_latest_grid_artifact(tmp_path):
     from crowdflow.cache.stage import Stage, run_stage
     from crowdflow.cache.store import Store

@@ -141,9 +141,11 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
             raise BadInput(f"--model is for `analyze stress` (a model's rollout), not for {params.quantity}",
                            "drop --model, or analyze stress")
         require_file(model, "model", "pass a model.pt written by `crowdflow train`")
+    fields = inputs["fields"]
+    if params.radius is not None and params.quantity in ("density", "pressure"):
+        check_radius_is_used(as_path(fields), params.quantity)
     if over is not None and not (params.png or params.video):
         params = replace(params, video=True)  # --over only makes sense drawn: it implies --video
-    fields = inputs["fields"]
     cache_inputs: dict[str, Any] = {"fields": as_input(fields)}
     for name in ("over", "model"):
         if inputs.get(name) is not None:
@@ -151,6 +153,22 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     cache_params = {"quantity": params.quantity, "png": bool(params.png), "video": bool(params.video),
                     "every": int(params.every), "options": params.options().to_params(), "segment": params.segment}
     return Prepared(inputs=cache_inputs, params=cache_params, label=f"{params.quantity} {label_of(fields)}".strip())
+
+
+def check_radius_is_used(path: Path, quantity: str) -> None:
+    """BadInput where --radius would be ignored: fields with their own density, or the bodies' silhouettes, count
+    persons without a disc's radius (the silently ignored option keyed a cache entry of its own)."""
+    from crowdflow.io import names as N
+    from crowdflow.io.fields import open_fields
+
+    with open_fields(path, require=()) as ds:
+        names = set(ds.data_vars)
+    if N.VAR_DENSITY in names:
+        raise BadInput(f"--radius is not used for {quantity}: {path.name} carries its own density",
+                       "drop --radius")
+    if N.VAR_BODY in names:
+        raise BadInput(f"--radius is not used for {quantity}: {path.name} carries the bodies' silhouettes, and persons "
+                       "are their area over one body's (--body-area)", "drop --radius, or set --body-area (m^2)")
 
 
 def show(result: StageResult) -> None:
