@@ -270,6 +270,30 @@ def test_a_videos_world_to_px_file_is_a_calibration_in_its_world_metres(tmp_path
     np.testing.assert_allclose(cal.to_ground(t.apply_xy(world)), world, atol=1e-12)
 
 
+def test_a_scale_for_a_flow_that_carries_its_camera_grids_in_the_cameras_metres(tmp_path):
+    """`grid --px-per-m 40` on a rendered bottleneck's flow put the ground's origin at the frame's corner, off the
+    scene's metres (where its walls and PedPy's areas lie) by (-3.5, -2) m; another scale than the camera's is refused."""
+    import h5py
+
+    from crowdflow.cli.main import app
+    from crowdflow.io.geometry import WorldToPixel
+
+    t = WorldToPixel.top_down(40.0, (-3.5, 8.0))  # the rendered bottleneck's: a 280 x 400 px frame
+    write_flow(tmp_path / "f.h5", np.full((2, 400, 280, 2), 0.5, np.float32), time=np.arange(2) / 25, fps=25.0)
+    with h5py.File(tmp_path / "f.h5", "a") as f:
+        f.attrs[N.H5_ATTR_WORLD_TO_PX] = t.to_attr()
+    runner = CliRunner()
+    base = ["grid", str(tmp_path / "f.h5"), "--mask", "none", "--dx", "0.5", "--cache-dir", str(tmp_path / "c")]
+    r = runner.invoke(app, [*base, "--px-per-m", "40", "-o", str(tmp_path / "m.nc")])
+    assert r.exit_code == 0, r.output
+    ds = xr.open_dataset(tmp_path / "m.nc")
+    assert ds.x.values[0] == pytest.approx(-3.25) and ds.y.values.min() == pytest.approx(-1.75)
+    assert ds.attrs[N.ATTR_PX_PER_M] == pytest.approx(40.0) and "camera" in ds.attrs[N.ATTR_CALIBRATION]
+    ds.close()
+    r = runner.invoke(app, [*base, "--px-per-m", "50"])
+    assert r.exit_code == 2 and "contradicts the camera" in r.output and "--px-per-m 40" in r.output, r.output
+
+
 def test_a_misplaced_point_that_puts_the_horizon_in_view_is_said_to_be_likely(tmp_path):
     f = tmp_path / "points.csv"
     f.write_text("u_px,v_px,x_m,y_m\n0,0,0,7\n280,0,7,7\n280,280,7,0\n0,280,0,0\n140,140,50,-30\n")

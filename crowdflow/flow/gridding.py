@@ -183,7 +183,8 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
         bounds = parse_lines(scene_wkt, source="the scene").bounds()
     with open_flow(flow_path) as flow:
         if calibration is None:
-            calibration = calibration_from(None, p.px_per_m, height_px=frame_height_px(flow))
+            calibration = calibration_from(None, p.px_per_m, height_px=frame_height_px(flow),
+                                           camera=world_to_px_of(flow))
         grid, lat = plan_grid(flow, p, calibration=calibration, scene_bounds=bounds)
         ground = None
         if calibration is not None:  # the hook: pixels and displacements on the ground, then the same deposit
@@ -331,6 +332,8 @@ def ground_attrs(cal: Calibration, scene_wkt: str | None) -> dict:
     out = {N.ATTR_IMAGE_TO_GROUND: cal.to_attr(), N.ATTR_CALIBRATION: cal.describe()}
     if cal.kind == "scale":
         out[N.ATTR_PX_PER_M] = float(1.0 / cal.matrix[0, 0])
+    elif cal.kind == "camera":
+        out[N.ATTR_PX_PER_M] = cal.affine_px_per_m
     if scene_wkt is not None:
         out[N.ATTR_GEOMETRY_WKT] = scene_wkt
     return out

@@ -46,7 +46,8 @@ class Calibration:
 
     Attributes:
         matrix: [3, 3] float64, ground ~ matrix @ (x, y, 1).
-        kind: `scale` (top-down camera) or `points` (fitted homography).
+        kind: `scale` (top-down camera), `points` (fitted homography), `camera` (a video's world_to_px) or
+            `matrix` (a matrix as given).
         rms_m: root-mean-square ground error of the fitted points (m); 0 for a scale.
         n_points: number of point pairs fitted (0 for a scale).
     """
@@ -149,7 +150,14 @@ class Calibration:
             return f"top-down scale {1 / self.matrix[0, 0]:g} px/m"
         if self.kind == "points":
             return f"homography from {self.n_points} points, rms {self.rms_m:.3g} m"
+        if self.kind == "camera":
+            return f"the video's camera (world_to_px), {self.affine_px_per_m:g} px/m"
         return "homography"
+
+    @property
+    def affine_px_per_m(self) -> float:
+        """px per metre of an affine calibration: 1 / sqrt(|det|) of its linear part (m per px squared)."""
+        return float(1.0 / math.sqrt(abs(np.linalg.det(self.matrix[:2, :2]))))
 
 
 def _apply(m: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -198,14 +206,32 @@ def read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
 # image_to_ground, or px_per_m (and origin_px), or world_to_px (a video's transform file, `io.geometry`); the last
 # three are what `write_calibration` writes beside the matrix
 def calibration_from(path: Path | None, px_per_m: float | None, *, height_px: float,
-                     width_px: float | None = None) -> Calibration | None:
+                     width_px: float | None = None, camera=None) -> Calibration | None:
     """The ground calibration of a grid run: the file's (`read_calibration`), else the top-down scale's
-    (`Calibration.from_scale`), else None (pixels); height_px, width_px: the video's frame size."""
+    (`Calibration.from_scale`), else None (pixels); height_px, width_px: the video's frame size.
+
+    camera: the `WorldToPixel` a flow carries (a synth or `datasets add` video's): a scale given for such a flow
+    grids on the camera's own ground (the scene's metres, where its geometry lies), not one whose origin is the
+    frame's corner, and a scale other than the camera's is refused."""
     if path is not None and px_per_m is not None:
         raise BadInput("both a calibration file and px_per_m were given", "give one of them")
     if path is not None:
         return read_calibration(Path(path), height_px=height_px, width_px=width_px)
-    return Calibration.from_scale(px_per_m, height_px=height_px) if px_per_m is not None else None
+    if px_per_m is None:
+        return None
+    if camera is not None:
+        own = camera.px_per_m
+        if not math.isclose(float(px_per_m), own, rel_tol=1e-6):
+            raise BadInput(f"--px-per-m {px_per_m:g} contradicts the camera the flow carries ({own:g} px/m, the "
+                           "world_to_px of its video)", f"pass --px-per-m {own:g}, or drop it to grid in pixels")
+        return camera_calibration(camera)
+    return Calibration.from_scale(px_per_m, height_px=height_px)
+
+
+def camera_calibration(camera) -> Calibration:
+    """The ground of a video's `WorldToPixel` (metres -> px, affine) as a calibration (px -> metres)."""
+    a, b, d, e, xo, yo = camera.matrix
+    return Calibration(np.linalg.inv(np.array([[a, b, xo], [d, e, yo], [0.0, 0.0, 1.0]])), kind="camera")
 
 
 JSON_KEYS = ("image_to_ground", "px_per_m", "origin_px", "world_to_px", "kind", "rms_m", "n_points")
@@ -240,8 +266,7 @@ def read_calibration(path: Path, *, height_px: float, width_px: float | None = N
     if "world_to_px" in data:  # the affine ground (m) -> px a synth or `datasets add` wrote beside a video
         from crowdflow.io.geometry import WorldToPixel
 
-        a, b, d, e, xo, yo = WorldToPixel.from_attr(data["world_to_px"], where=str(path)).matrix
-        return Calibration(np.linalg.inv(np.array([[a, b, xo], [d, e, yo], [0.0, 0.0, 1.0]])), kind="matrix")
+        return camera_calibration(WorldToPixel.from_attr(data["world_to_px"], where=str(path)))
     if "image_to_ground" in data:
         return Calibration.from_attr(_numbers(data["image_to_ground"], 9, "image_to_ground", path), where=str(path))
     if "px_per_m" in data:

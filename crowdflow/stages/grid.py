@@ -58,7 +58,7 @@ def _setup(ctx: StageContext) -> _Setup:
     flow = as_path(ctx.inputs["flow"], FLOW_FILE)
     with open_flow(flow) as ff:  # the grid's cells, for the disk-space check
         cal = calibration_from(ctx.inputs.get("calibration"), gp.px_per_m, height_px=frame_height_px(ff),
-                               width_px=frame_width_px(ff))
+                               width_px=frame_width_px(ff), camera=world_to_px_of(ff))
         cells = plan_grid(ff, gp, calibration=cal, scene_bounds=bounds)[0].n_cells
     return _Setup(flow=flow, params=gp, grid_fn=functools.partial(grid_flow, calibration=cal, scene_wkt=scene),
                   png_mask=ctx.inputs.get("mask_png"), cells=cells)
@@ -93,12 +93,14 @@ def _join(ctx: StageContext, records: list) -> dict:
 MAX_DX_M = 5.0  # a cell size of metres above this was meant in px
 
 
-def _calibration(inputs: dict[str, Any], params: GridParams, *, height_px: float, width_px: float | None = None
-                 ) -> tuple[Calibration | None, tuple | None]:
+def _calibration(inputs: dict[str, Any], params: GridParams, *, height_px: float, width_px: float | None = None,
+                 camera=None) -> tuple[Calibration | None, tuple | None]:
     """The calibration and the scene's bounds a grid run uses, validated (None, None: pixels); height_px, width_px:
-    the video's frame size (a top-down scale's ground origin is its bottom-left corner; points lie in the frame)."""
+    the video's frame size (a top-down scale's ground origin is its bottom-left corner; points lie in the frame);
+    camera: the flow's own world_to_px, whose ground a scale uses."""
     scene = inputs.get("scene")
-    cal = calibration_from(inputs.get("calibration"), params.px_per_m, height_px=height_px, width_px=width_px)
+    cal = calibration_from(inputs.get("calibration"), params.px_per_m, height_px=height_px, width_px=width_px,
+                           camera=camera)
     bounds = None
     if scene is not None:
         if cal is None:
@@ -132,9 +134,9 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
         raise BadInput("mask = png needs the mask image", "pass the PNG (white = crowd) as the mask")
     flow = inputs["flow"]
     with open_flow(as_path(flow, FLOW_FILE)) as ff:  # validate before hashing
-        cal, bounds = _calibration(inputs, params, height_px=frame_height_px(ff), width_px=frame_width_px(ff))
-        if cal is None:
-            world_to_px_of(ff)  # the camera the fields will carry: a singular one is refused here
+        camera = world_to_px_of(ff)  # the camera the fields will carry: a singular one is refused here
+        cal, bounds = _calibration(inputs, params, height_px=frame_height_px(ff), width_px=frame_width_px(ff),
+                                   camera=camera)
         _, lat = plan_grid(ff, params, calibration=cal, scene_bounds=bounds)
         check_mask_has_crowd(ff, params, lat, png_mask=Path(png) if png is not None else None)
     cache_inputs = {"flow": as_input(flow)}
@@ -148,7 +150,8 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
 
 
 # version 4: the fields' fps is the rate of their time axis (the video's over `extract --every`)
-SPEC = StageSpec(stage=Stage(name="grid", version=4, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
+# version 5: --px-per-m on a flow that carries its camera (world_to_px) grids on the camera's ground
+SPEC = StageSpec(stage=Stage(name="grid", version=5, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
                              segments=Segmented(open=_open, segment=_segment, join=_join, adopt=_adopt)),
                  params=GridParams,
                  slots=(Slot("flow", upstream=("extract",),
