@@ -584,6 +584,19 @@ def test_usage_errors_keep_exit_code_2():
     assert runner.invoke(app, ["no-such-verb"]).exit_code == 2
 
 
+def test_an_option_of_one_value_given_twice_is_refused_not_silently_the_last(tmp_path):
+    """`grid --dx 20 --dx 10` gridded at 10 without a word; lists (--model A --model B) and flags may repeat."""
+    for args in (["grid", "f.h5", "--dx", "20", "--dx=10"], ["analyze", "curl", "f.nc", "-o", "a", "--output", "b"],
+                 ["cache", "list", "--cache-dir", "a", "--cache-dir", "b"]):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2 and "given 2 times" in res.output and "Traceback" not in res.output, res.output
+        assert not (tmp_path / "a").exists()
+    res = runner.invoke(app, ["eval", "--model", "a.pt", "--model", "b.pt", "--cache-dir", str(tmp_path / "c")])
+    assert "given 2 times" not in res.output
+    res = runner.invoke(app, ["bench", "engine", "--quick", "--quick", "--threads", "0"])
+    assert "given 2 times" not in res.output
+
+
 # --- the cache after errors, kills and damage ---------------------------------------------------
 
 def test_normal_run_leaves_no_lock_and_a_killed_runs_temporary_is_swept_and_reported(world, tmp_path):

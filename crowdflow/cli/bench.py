@@ -13,11 +13,13 @@ from typing import Annotated, Optional
 import typer
 
 from crowdflow.cli import _bench_parts
+from crowdflow.cli._group import CrowdflowGroup
 from crowdflow.cli.options import CacheDir, output_path
 
 ORDER = 95
 
-bench_app = typer.Typer(help="Measure speed, memory and error: engine, extract, models (reported, never asserted).",
+bench_app = typer.Typer(cls=CrowdflowGroup,
+                        help="Measure speed, memory and error: engine, extract, models (reported, never asserted).",
                         no_args_is_help=False, invoke_without_command=True)
 
 Quick = Annotated[bool, typer.Option("--quick", help="Small sizes only, a few seconds.")]

@@ -10,13 +10,14 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
+from crowdflow.cli._group import CrowdflowGroup
 from crowdflow.cli.options import CacheDir
 from crowdflow.errors import BadInput
 from crowdflow.ui import console, say
 
 ORDER = 90
 
-cache_app = typer.Typer(help="Look into and tidy the stage cache.", no_args_is_help=True)
+cache_app = typer.Typer(cls=CrowdflowGroup, help="Look into and tidy the stage cache.", no_args_is_help=True)
 
 
 def _store(cache_dir):

@@ -1,0 +1,118 @@
+"""The command group every `crowdflow` verb runs under: one line and an exit code for every error, never a
+traceback, and no option that takes one value given twice."""
+
+from __future__ import annotations
+
+import os
+import sys
+import traceback
+
+import typer
+from rich.markup import escape
+from typer.core import TyperGroup
+from typer.exceptions import TyperException
+
+from crowdflow.errors import CrowdflowError, from_unexpected
+from crowdflow.ui import err_console
+
+ENV_DEBUG = "CROWDFLOW_DEBUG"
+_PASS_THROUGH = (typer.Exit, typer.Abort, TyperException, SystemExit)  # usage errors keep exit 2
+
+
+def debug_enabled() -> bool:
+    """`--debug` or CROWDFLOW_DEBUG=1: show the traceback of an unexpected error."""
+    return os.environ.get(ENV_DEBUG, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def print_error(line: str) -> None:
+    """The one `error:` line on stderr; the text is escaped, so `[n, H, W, 2]` prints as written."""
+    line = " ".join(line.split())  # one line even where a library's message carries newlines
+    err_console.print(f"[bold red]error:[/] {escape(line)}", soft_wrap=True)
+
+
+class CrowdflowGroup(TyperGroup):
+    """Turns every error raised by any subcommand into one line and an exit code.
+
+    Domain errors keep their exit code (2 bad input, 1 computation); a full disk or failed write is
+    exit 2; anything unexpected is exit 1 with one line naming the stage and the exception (the
+    traceback only with --debug). Click's own usage errors pass through (exit 2).
+    """
+
+    def list_commands(self, ctx: typer.Context) -> list[str]:
+        return list(self.commands)  # registration order = pipeline order
+
+    def resolve_command(self, ctx: typer.Context, args: list[str]):
+        name, cmd, rest = super().resolve_command(ctx, args)
+        if cmd is not None:
+            try:
+                check_no_repeats(cmd, rest)
+            except CrowdflowError as exc:
+                print_error(exc.line())
+                raise typer.Exit(exc.exit_code) from None
+        return name, cmd, rest
+
+    def invoke(self, ctx: typer.Context):
+        try:
+            return super().invoke(ctx)
+        except _PASS_THROUGH:
+            raise
+        except BrokenPipeError:
+            silence_stdout()  # the reader (`| head`) has gone: nothing is wrong, stop quietly
+            raise typer.Exit(1) from None
+        except CrowdflowError as exc:
+            print_error(exc.line())
+            raise typer.Exit(exc.exit_code) from None
+        except KeyboardInterrupt:
+            err_console.print("[bold red]interrupted[/]: the entries finished so far are in the cache, none "
+                              "half-written; run the same command again to go on", soft_wrap=True)
+            raise typer.Exit(130) from None
+        except BaseException as exc:  # noqa: BLE001 - the boundary: never a bare traceback
+            if not isinstance(exc, Exception) and not isinstance(exc, MemoryError):
+                raise
+            err = from_unexpected(exc, ctx.invoked_subcommand or "crowdflow")
+            if debug_enabled():
+                traceback.print_exception(exc, file=sys.stderr)
+            print_error(err.line())
+            raise typer.Exit(err.exit_code) from None
+
+
+def check_no_repeats(cmd, args: list[str]) -> None:
+    """BadInput where an option that takes one value is given twice (click keeps the last one silently:
+    `grid --dx 0.5 ... --dx 1` gridded at 1). Options that take a list (`--model A --model B`) and flags may
+    repeat; a group's own options are left to it (its subcommand is checked when it is resolved)."""
+    from crowdflow.errors import BadInput
+
+    if hasattr(cmd, "commands"):  # a group (typer carries a click of its own: duck-typed, not isinstance)
+        return
+    single = {}
+    for param in cmd.params:
+        if (getattr(param, "param_type_name", "") == "option" and not param.multiple
+                and not getattr(param, "is_flag", False) and not getattr(param, "count", False)):
+            for opt in (*param.opts, *param.secondary_opts):
+                single[opt] = param
+    seen: dict[str, list[str]] = {}
+    for token in args:
+        if token == "--":
+            break
+        opt = token.split("=", 1)[0] if token.startswith("--") else token
+        if opt in single:
+            seen.setdefault(single[opt].name, []).append(opt)
+    for name, used in seen.items():
+        if len(used) > 1:
+            shown = " and ".join(dict.fromkeys(used))
+            raise BadInput(f"{shown} given {len(used)} times; it takes one value (the last would win silently)",
+                           f"give {used[0]} once")
+
+
+def silence_stdout() -> None:
+    """Point stdout at /dev/null after a broken pipe, so the interpreter's last flush cannot fail.
+
+    The recipe of the Python docs (signal module, "Note on SIGPIPE"): `crowdflow ... | head`
+    ends quietly with exit code 1 instead of a BrokenPipeError traceback.
+    """
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # stdout already closed or not a real file
+        pass
