@@ -240,7 +240,13 @@ def test_cli_writes_trajectories_pedpy_reads_fields_and_video_then_caches(tmp_pa
     assert {N.VAR_U, N.VAR_V, N.VAR_DENSITY, N.VAR_STRESS} <= set(ds.data_vars) and ds.attrs["space_units"] == "m"
     counted = ds[N.VAR_DENSITY].isel(time=0).sum().item() * ds.attrs["dx"] ** 2
     assert counted == pytest.approx(60, rel=1e-4)
+    # the scene is a floor plan, y up (its fields were labelled and drawn y down, the curl's sense reversed)
+    assert ds.attrs[N.ATTR_Y_AXIS] == "up" and "up" in ds["y"].attrs["long_name"]
     ds.close()
+    res = runner.invoke(app, ["analyze", "curl", str(out / "fields.nc"), "--cache-dir", str(tmp_path / "c"),
+                              "-o", str(tmp_path / "curl")])
+    assert res.exit_code == 0, res.output
+    assert "y up" in xr.open_dataset(tmp_path / "curl" / "analysis.nc")["curl"].attrs["long_name"]
     again = runner.invoke(app, args)
     assert again.exit_code == 0 and "cached" in again.output
     # the fields are an analyze input: stress and density maps straight from a simulation

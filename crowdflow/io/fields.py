@@ -52,7 +52,10 @@ def velocity_units(space_units: str) -> str:
 def ground_mirrors_image(attrs: dict[str, Any]) -> bool:
     """Whether fields with these attributes are on the ground (m) through an `image_to_ground` homography that
     turns the image's x right, y down frame over (`Calibration.mirrors` at the frame's centre, where
-    `frame_width` / `frame_height` say, else at the image origin): their y then points up, as on a floor plan."""
+    `frame_width` / `frame_height` say, else at the image origin): their y then points up, as on a floor plan. A
+    producer that knows says so itself (`y_axis`: `simulate` runs its scenes' floor plans y up)."""
+    if N.ATTR_Y_AXIS in attrs:
+        return str(attrs[N.ATTR_Y_AXIS]) == "up"
     if str(attrs.get(N.ATTR_SPACE_UNITS, "px")) != "m" or N.ATTR_IMAGE_TO_GROUND not in attrs:
         return False
     from crowdflow.io.calibration import Calibration

@@ -36,6 +36,7 @@ ATTR_WORLD_TO_PX = "world_to_px"  # (a, b, d, e, xoff, yoff): metres (y up) -> p
 ATTR_IMAGE_TO_GROUND = "image_to_ground"  # 9 numbers, row-major: px of the video -> ground m (io.calibration)
 ATTR_CALIBRATION = "calibration"  # how the ground transform was found (scale, points and their rms error)
 ATTR_GEOMETRY_WKT = "geometry_wkt"  # the rendered scene's geometry, WKT lines in metres (truth.nc)
+ATTR_Y_AXIS = "y_axis"  # "up" or "down": which way the grid's y points, where its producer knows (simulate: up)
 ATTR_CONVENTIONS = "Conventions"
 CONVENTIONS = "CF-1.12"
 ATTR_VERSION = "crowdflow_version"

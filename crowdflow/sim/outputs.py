@@ -132,7 +132,8 @@ def scene_title(cfg: SceneConfig) -> str:
 def write_fields_nc(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, path: Path, params: dict) -> None:
     times = np.asarray(rec.time, dtype=np.float64)
     ds = make_fields(grid=grid, time=times, fps=cfg.fps, space_units="m", source=f"crowdflow simulate {cfg.name}",
-                     params=params, mask="people", attrs={N.ATTR_TITLE: scene_title(cfg)}, u=np.asarray(rec.u), v=np.asarray(rec.v_grid),
+                     params=params, mask="people", attrs={N.ATTR_TITLE: scene_title(cfg), N.ATTR_Y_AXIS: "up"},
+                     u=np.asarray(rec.u), v=np.asarray(rec.v_grid),
                      mass=np.asarray(rec.mass), density=np.asarray(rec.density))
     ds[N.VAR_STRESS] = ((N.DIM_TIME, N.DIM_Y, N.DIM_X), np.asarray(rec.stress_grid, dtype=np.float32),
                         {"long_name": "crowd-material stress (2D pressure, volume-weighted)", "units": STRESS_UNITS})
@@ -174,10 +175,10 @@ class SceneRenderer:
         FigureCanvasAgg(self.fig)
         self.ax = self.fig.add_subplot(1, 1, 1)
         self.ax.set_xlim(x0 - pad, x1 + pad)
-        self.ax.set_ylim(y1 + pad, y0 - pad)  # y down, as the grid
+        self.ax.set_ylim(y0 - pad, y1 + pad)  # the scene's floor plan: y up
         self.ax.set_aspect("equal")
         self.ax.set_xlabel("x (m)")
-        self.ax.set_ylabel("y (m, down)")
+        self.ax.set_ylabel("y (m, up)")
         self.walls = []
         self.draw_walls(walkable)
         for e in cfg.geometry.exits:
