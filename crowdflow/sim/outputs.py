@@ -220,7 +220,8 @@ class SceneRenderer:
         canvas.restore_region(self.background)
         self.ax.draw_artist(self.people)
         rgb = np.ascontiguousarray(np.asarray(canvas.buffer_rgba())[..., :3])
-        cv2.putText(rgb, title, (12, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (20, 20, 20), 1, cv2.LINE_AA)
+        # bottom left, under the axes: at the top it ran over the axes' title (the scene as edited)
+        cv2.putText(rgb, title, (12, rgb.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (20, 20, 20), 1, cv2.LINE_AA)
         return rgb
 
 
