@@ -44,7 +44,8 @@ def eval_(
         show_default=False)] = None,
     trials: Annotated[int, typer.Option(help="Stochastic trials (mean and best are reported).")] = 10,
     baselines: Annotated[str, typer.Option(
-        help="Baselines, comma-separated: persistence, damped, constant-acceleration, mean-field, fluid, simvp; "
+        help="Baselines, comma-separated: persistence, damped, constant-acceleration, mean-field, regression, fluid, "
+             "simvp; "
              "'all' or 'none'.")] = "all",
     noise: Annotated[Optional[list[str]], typer.Option(
         help="Also evaluate with noisy observations: gaussian:STD, uniform:P, or 0.3*gaussian:1+0.7*uniform:0.7 "

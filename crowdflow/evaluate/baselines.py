@@ -9,8 +9,8 @@
 - `mean-field`: the time-mean velocity field of the training frames, per node (in a
   bottleneck the flow is nearly stationary, so this is a strong baseline); on another grid,
   the training mean under each cell centre (0 outside the training grid).
-- `fluid` (the paper's BaselineI) and `simvp` live in their own modules; `make_baseline`
-  builds any of them by name.
+- `regression` (the last frames and the scene's mean by least squares per lag), `fluid` (the paper's
+  BaselineI) and `simvp` live in their own modules; `make_baseline` builds any of them by name.
 """
 
 from __future__ import annotations
@@ -427,15 +427,22 @@ def _fluid() -> Predictor:
     return Fluid()
 
 
+def _regression() -> Predictor:
+    from crowdflow.evaluate.regression import Regression
+
+    return Regression()
+
+
 BASELINES: dict[str, Callable[[], Predictor]] = {
     "persistence": Persistence,
     "damped": DampedPersistence,
     "constant-acceleration": ConstantAcceleration,
     "mean-field": MeanField,
     "fluid": _fluid,
+    "regression": _regression,
     "simvp": _simvp,
 }
-DEFAULT_BASELINES = ("persistence", "damped", "constant-acceleration", "mean-field", "fluid", "simvp")
+DEFAULT_BASELINES = ("persistence", "damped", "constant-acceleration", "mean-field", "regression", "fluid", "simvp")
 
 
 def parse_baselines(spec: str | None) -> list[str]:
