@@ -227,3 +227,32 @@ def test_contconv_neighbour_table_equals_the_pair_scatter(relative):
     for a, b in zip(outs[0][1], outs[1][1]):
         assert torch.allclose(a, b, atol=1e-10)
     assert float(outs[0][1][0].abs().max()) > 0
+
+
+@pytest.mark.parametrize("relative", [False, True])
+def test_contconv_without_gradients_takes_the_sparse_matrix_and_the_same_sums(relative):
+    """Rollouts without gradients (eval, predict, the output map's fit) convolve through one CSR matrix: the
+    same values as the neighbour table's batched matmul, with and without neighbours."""
+    from crowdflow.mpm.neighbours import neighbour_pairs
+    from crowdflow.nn.contconv import pair_stencil
+    torch.manual_seed(3)
+    from crowdflow.nn.contconv import SPARSE_MIN
+
+    x = torch.rand(SPARSE_MIN, 2, dtype=torch.float64) * 15
+    f = torch.randn(SPARSE_MIN, 4, dtype=torch.float64)
+    conv = ContConv(4, 6, kernel=4).double()
+    pairs = neighbour_pairs(x, 1.0)
+    dense = pair_stencil(x, pairs, 1.0, kernel=4)
+    with torch.no_grad():
+        sparse = pair_stencil(x, pairs, 1.0, kernel=4)
+        assert sparse.sparse is not None and sparse.basis is None
+        got = conv(f, stencil=sparse, relative=relative, normaliser=1.0 + sparse.density)
+        want = conv(f, stencil=dense, relative=relative, normaliser=1.0 + dense.density)
+        assert torch.allclose(got, want, atol=1e-12)
+        lonely = torch.arange(2.0 * SPARSE_MIN, dtype=torch.float64).reshape(SPARSE_MIN, 2) * 10.0
+        empty = pair_stencil(lonely, neighbour_pairs(lonely, 1.0), 1.0, kernel=4)
+        assert empty.sparse is not None and empty.i.numel() == 0
+        assert torch.allclose(conv(torch.ones(SPARSE_MIN, 4, dtype=torch.float64), stencil=empty, relative=relative),
+                              conv.bias.expand(SPARSE_MIN, 6))
+        small = pair_stencil(x[:SPARSE_MIN - 1], neighbour_pairs(x[:SPARSE_MIN - 1], 1.0), 1.0, kernel=4)
+        assert small.sparse is None and small.basis is not None

@@ -22,10 +22,15 @@ intermediate (on CPU about half the time of scattering the pairs' corners per la
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+
+SPARSE_MIN = 500  # particles: from here a forward without gradients convolves through a CSR matrix (below, building
+#   it costs more than the batched matmul it saves: the learned step at N = 75 took 4.0 ms against 2.7-2.8)
 
 
 def window(r2: torch.Tensor) -> torch.Tensor:
@@ -70,6 +75,8 @@ class PairStencil:
         n: number of particles; kernel: filter cells per axis.
         table: [N, M] long, the neighbours j of each particle in slots (N in empty slots).
         basis: [N, K*K, M] window * bilinear weight of each slot's neighbour in each filter cell.
+        sparse: without gradients, the same weights as a CSR matrix [N*K*K, N] (row i*K*K + c, column j; no
+            table or basis then), and cell_sum [N, K*K, 1] its row sums (for `relative`).
     """
 
     i: torch.Tensor
@@ -81,6 +88,8 @@ class PairStencil:
     kernel: int
     table: torch.Tensor | None = None
     basis: torch.Tensor | None = None
+    sparse: torch.Tensor | None = None
+    cell_sum: torch.Tensor | None = None
 
 
 def neighbour_table(i: torch.Tensor, j: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor, int]:
@@ -109,11 +118,33 @@ def pair_stencil(positions: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tenso
     kk = kernel * kernel
     density = positions.new_zeros(n).index_add(0, i, win)
     coef = bw * win.unsqueeze(-1)  # [E, 4]
+    slots = (i.unsqueeze(-1) * kk + cell).reshape(-1)
+    if not torch.is_grad_enabled() and positions.device.type == "cpu" and n >= SPARSE_MIN:
+        return _sparse_stencil(i, j, slots, coef, density, n, kernel)
     slot, table, m = neighbour_table(i, j, n)
     where = ((i * kk).unsqueeze(-1) + cell) * m + slot.unsqueeze(-1)  # [E, 4] into [N, K*K, M]
     basis = coef.new_zeros(n * kk * m).index_add(0, where.reshape(-1), coef.reshape(-1)).reshape(n, kk, m)
-    return PairStencil(i=i, j=j, slots=(i.unsqueeze(-1) * kk + cell).reshape(-1), coef=coef.unsqueeze(-1),
-                       density=density, n=n, kernel=kernel, table=table, basis=basis)
+    return PairStencil(i=i, j=j, slots=slots, coef=coef.unsqueeze(-1), density=density, n=n, kernel=kernel,
+                       table=table, basis=basis)
+
+
+def _sparse_stencil(i, j, slots, coef, density, n: int, kernel: int) -> PairStencil:
+    """The stencil of a forward without gradients (rollouts for eval, predict and the output map's fit): the
+    weights as one CSR matrix, sorted by (receiver, filter cell). On CPU, one torch thread, 6,000 particles of 23
+    neighbours: a layer's gather 1.5-3.5 ms against the neighbour table's 4.5-11 ms, built in 8 ms (the table
+    and dense basis it replaces cost more); the same sums to float rounding (`tests/test_nn.py`)."""
+    rows = n * kernel * kernel
+    order = torch.argsort(slots)
+    crow = torch.zeros(rows + 1, dtype=torch.long, device=slots.device)
+    crow[1:] = torch.cumsum(torch.bincount(slots, minlength=rows), 0)
+    cols = j.unsqueeze(-1).expand(-1, 4).reshape(-1).index_select(0, order)  # (repeat_interleave stalls when loaded)
+    vals = coef.reshape(-1)
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": its matmul is all this uses
+        warnings.simplefilter("ignore", UserWarning)
+        sparse = torch.sparse_csr_tensor(crow, cols, vals.index_select(0, order), (rows, n), check_invariants=False)
+    cell_sum = vals.new_zeros(rows).index_add(0, slots, vals).reshape(n, kernel * kernel, 1)
+    return PairStencil(i=i, j=j, slots=slots, coef=coef.unsqueeze(-1), density=density, n=n, kernel=kernel,
+                       sparse=sparse, cell_sum=cell_sum)
 
 
 class ContConv(nn.Module):
@@ -156,7 +187,11 @@ class ContConv(nn.Module):
         if stencil is None:
             stencil = pair_stencil(positions, pairs, radius, kernel=self.kernel)
         kk = self.kernel * self.kernel
-        if stencil.basis is not None:  # the neighbour table: one batched matmul per layer
+        if stencil.sparse is not None:  # no gradients: one sparse matmul per layer
+            gathered = (stencil.sparse @ features).reshape(stencil.n, kk, self.in_channels)
+            if relative:
+                gathered = gathered - stencil.cell_sum * features.unsqueeze(1)
+        elif stencil.basis is not None:  # the neighbour table: one batched matmul per layer
             padded = torch.cat((features, features.new_zeros((1, features.shape[1]))))
             near = padded[stencil.table]  # [N, M, C_in]
             gathered = torch.bmm(stencil.basis, near)  # [N, K*K, C_in]
