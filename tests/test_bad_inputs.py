@@ -584,6 +584,35 @@ def test_usage_errors_keep_exit_code_2():
     assert runner.invoke(app, ["no-such-verb"]).exit_code == 2
 
 
+def test_an_output_that_is_an_input_is_refused_and_the_input_survives(world, tmp_path):
+    """-o (and eval's --json, --csv, --plot) naming one of the command's own inputs overwrote it, exit 0: a flow
+    became fields, fields a model, a model a PNG."""
+    def copy(name):
+        dst = tmp_path / world[name].name
+        shutil.copyfile(world[name], dst)
+        return dst
+    flow, fields, model = copy("flow"), copy("fields"), copy("model")
+    folder = tmp_path / "an"
+    folder.mkdir()
+    shutil.copyfile(world["fields"], folder / "analysis.nc")
+    cache = ["--cache-dir", str(tmp_path / "c")]
+    cases = [(["grid", str(flow), "-o", str(flow)], flow),
+             (["train", "--fields", str(fields), "--model", "fluid", "--epochs", "1", "--clip", "0.2s",
+               "--radius", "0.3", "-o", str(fields)], fields),
+             (["predict", "--model", str(model), "--fields", str(fields), "--horizon", "0.2s", "-o", str(model)], model),
+             (["analyze", "curl", str(folder / "analysis.nc"), "-o", str(folder)], folder / "analysis.nc"),
+             (["eval", "--model", str(model), "--fields", str(fields), "--baselines", "persistence", "--plot",
+               str(model)], model)]
+    for args, victim in cases:
+        before = victim.read_bytes()
+        res = runner.invoke(app, [*args, *cache])
+        assert res.exit_code == 2 and "would overwrite the input" in res.output, (args, res.output)
+        assert victim.read_bytes() == before, args
+    res = runner.invoke(app, ["eval", "--model", str(model), "--fields", str(fields), "--json", str(tmp_path / "m"),
+                              "--csv", str(tmp_path / "m"), *cache])
+    assert res.exit_code == 2 and "name the same file" in res.output
+
+
 def test_an_option_of_one_value_given_twice_is_refused_not_silently_the_last(tmp_path):
     """`grid --dx 20 --dx 10` gridded at 10 without a word; lists (--model A --model B) and flags may repeat."""
     for args in (["grid", "f.h5", "--dx", "20", "--dx=10"], ["analyze", "curl", "f.nc", "-o", "a", "--output", "b"],

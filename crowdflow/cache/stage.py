@@ -211,6 +211,26 @@ def check_writable_output(out: Path, option: str = "-o") -> Path:
     return out
 
 
+def check_not_an_input(out: Path, inputs, option: str = "-o", *, names: tuple[str, ...] | None = None) -> None:
+    """Fail before computing where an output would overwrite one of the command's own input files: `out` itself,
+    or with `names` (a folder output) any of the files it would get. inputs: paths (str or Path), lists of them,
+    or anything else (cache entries, None: not a user's file)."""
+    targets = [Path(out)] if names is None else [Path(out) / n for n in names]
+    files = []
+    for value in inputs:
+        for v in value if isinstance(value, (list, tuple)) else (value,):
+            if isinstance(v, (str, os.PathLike)) and str(v) and Path(v).is_file():
+                files.append(Path(v))
+    for target in targets:
+        if not target.exists():
+            continue
+        for f in files:
+            if os.path.samefile(target, f):
+                raise BadInput(f"{option} {out} would overwrite the input {f}" +
+                               (f" ({target.name} goes there)" if names is not None else ""),
+                               f"choose another {option}: the command reads that file")
+
+
 def check_output_dir(out: Path) -> Path:
     """Fail before computing where `-o FOLDER` cannot be created or written into."""
     out = Path(out)

@@ -76,7 +76,8 @@ def eval_(
 ) -> None:
     """Evaluate trained models and baselines on every start frame of the test split."""
     from crowdflow.cache import default_store
-    from crowdflow.cache.stage import check_writable_output, place_output
+    from crowdflow.cache.stage import check_not_an_input, check_writable_output, place_output
+    from crowdflow.errors import BadInput
     from crowdflow.stages import eval as stage
     from crowdflow.stages import run
     from crowdflow.stages.eval_inputs import resolve_eval_inputs
@@ -85,9 +86,13 @@ def eval_(
                           stride=stride, noise=tuple(noise or ()), drop_frames=tuple(drop_frames or ()),
                           split=None if split is None else parse_split(split), danger=danger,
                           danger_pressure=danger_pressure)
-    for p, option in ((json_out, "--json"), (csv_out, "--csv"), (plot, "--plot")):
-        if p is not None:
-            check_writable_output(p, option)
+    outputs = [(p, option) for p, option in ((json_out, "--json"), (csv_out, "--csv"), (plot, "--plot")) if p]
+    for p, option in outputs:
+        check_writable_output(p, option)
+    for k, (p, option) in enumerate(outputs):  # one file for two of them: the last written would win
+        for q, other in outputs[k + 1:]:
+            if Path(p).resolve() == Path(q).resolve():
+                raise BadInput(f"{option} and {other} name the same file {p}", f"give {other} a file of its own")
     store = default_store(cache_dir)
     found = resolve_eval_inputs(store, dataset=dataset, models=model or [], fields=fields, flow=flow,
                                 train_fields=train_fields, report=say)
@@ -95,6 +100,8 @@ def eval_(
         params = replace(params, dataset=found.dataset)
     inputs = {"fields": found.fields, "flow": found.flow, "models": found.models,
               "train_fields": found.train_fields, "val_fields": found.val_fields}
+    for p, option in outputs:
+        check_not_an_input(p, inputs.values(), option)
     result = run(stage.SPEC, inputs, params, store=store, force=force, out=json_out, report=say, out_option="--json")
     stage.SPEC.show(result)
     for p, name, option in ((csv_out, "metrics.csv", "--csv"), (plot, "curves.png", "--plot")):

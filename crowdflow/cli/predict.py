@@ -42,13 +42,13 @@ def register(app: typer.Typer) -> None:
                               alarm=alarm)
         result = run(stage.SPEC, {"model": model, "fields": fields}, params, store=default_store(cache_dir),
                      force=force, out=output, report=say)
-        if alarm is not None:
-            from crowdflow.analysis.danger import ALARM_FILE, ALARM_PNG
-            from crowdflow.cache.stage import place_output
+        from crowdflow.analysis.danger import ALARM_FILE, ALARM_PNG
+        from crowdflow.cache.stage import place_output
 
-            for name in (ALARM_FILE, ALARM_PNG):  # beside -o PRED.nc: PRED.alarm.nc, PRED.alarm.png
-                where = (output.with_name(f"{output.stem}.{name}") if output is not None
-                         else result.entry.path / name)
-                if output is not None:
-                    place_output(result.output(name), where)
-                say(f"{'':<9}-> {where}")
+        names = ([stage.TRAJECTORIES_FILE] + ([stage.FLOW_FILE] if flow else []) if output is not None else []) + (
+            [ALARM_FILE, ALARM_PNG] if alarm is not None else [])  # without -o: where the alarm map is, as before
+        for name in names:  # beside -o PRED.nc: PRED.trajectories.csv, PRED.flow_pred.h5, PRED.alarm.nc, ...
+            where = output.with_name(f"{output.stem}.{name}") if output is not None else result.entry.path / name
+            if output is not None:
+                place_output(result.output(name), where)
+            say(f"{'':<9}-> {where}")
