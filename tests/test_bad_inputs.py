@@ -613,6 +613,25 @@ def test_an_output_that_is_an_input_is_refused_and_the_input_survives(world, tmp
     assert res.exit_code == 2 and "name the same file" in res.output
 
 
+def test_a_window_that_crosses_where_a_truncated_video_breaks_off_is_refused(tmp_path):
+    """--start / --duration over the part of a truncated file that is gone gave a short flow, exit 0, cached as the
+    whole window; a window before the break is fine, and a window that holds no frame says so (not "corrupt")."""
+    from crowdflow.flow.video import probe
+
+    write_translation_video(tmp_path / "v.avi", n=100, fps=10.0)
+    data = (tmp_path / "v.avi").read_bytes()
+    (tmp_path / "cut.avi").write_bytes(data[: int(0.6 * len(data))])
+    assert probe(tmp_path / "cut.avi").n_frames == 100  # the container still says 100 frames
+    cache = ["--cache-dir", str(tmp_path / "c")]
+    res = runner.invoke(app, ["extract", str(tmp_path / "cut.avi"), "--start", "5s", "--duration", "4s", *cache])
+    assert res.exit_code == 2 and "truncated" in res.output, res.output
+    assert not (tmp_path / "c" / "extract").exists() or not any((tmp_path / "c" / "extract").rglob("flow.h5"))
+    res = runner.invoke(app, ["extract", str(tmp_path / "cut.avi"), "--start", "1s", "--duration", "2s", *cache])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["extract", str(tmp_path / "v.avi"), "--start", "1.02s", "--duration", "0.01s", *cache])
+    assert res.exit_code == 2 and "holds no frame" in res.output, res.output
+
+
 def test_an_option_of_one_value_given_twice_is_refused_not_silently_the_last(tmp_path):
     """`grid --dx 20 --dx 10` gridded at 10 without a word; lists (--model A --model B) and flags may repeat."""
     for args in (["grid", "f.h5", "--dx", "20", "--dx=10"], ["analyze", "curl", "f.nc", "-o", "a", "--output", "b"],

@@ -353,6 +353,12 @@ def _check_window(video: Path, info: VideoInfo, p: ExtractParams, *, n_frames: i
     if n_frames == 0 and p.start > 0 and (length is None or p.start >= length):
         raise BadInput(f"--start {p.start:g} s is at or after the end of {Path(video).name}"
                        + (f" ({length:g} s long)" if length else ""), "pass an earlier --start")
+    window_end = info.n_frames  # the frame the window ends at, where the container says how many it holds
+    if p.duration is not None and info.fps > 0:
+        window_end = min(window_end, int(round((p.start + p.duration) * info.fps))) if info.n_frames > 0 else 0
+    if n_frames == 0 and p.duration is not None and info.fps > 0 and p.duration * info.fps < 1 and n_read > 0:
+        raise BadInput(f"the window --start {p.start:g} s --duration {p.duration:g} s of {Path(video).name} holds no "
+                       f"frame at {info.fps:g} fps", f"pass a --duration of at least {2 / info.fps:g} s")
     if n_frames == 0:
         raise BadInput(f"video {Path(video).name} has no readable frames",
                        "the file is corrupt or its codec is unsupported; re-encode it")
@@ -360,7 +366,8 @@ def _check_window(video: Path, info: VideoInfo, p: ExtractParams, *, n_frames: i
         raise BadInput(f"video {Path(video).name} has {n_frames} frame(s) in the chosen window: "
                        f"flow with stride {p.stride} needs at least {p.stride + 1}",
                        "use a longer video, a later --duration or a smaller --stride")
-    if p.duration is None and p.start == 0 and info.n_frames > 0 and n_read < 0.9 * info.n_frames - 2:
+    first = int(round(p.start * info.fps)) if info.fps > 0 else 0  # a window as well: it crossed where the file breaks
+    if window_end > first and n_read - first < 0.9 * (window_end - first) - 2:
         raise BadInput(f"video {Path(video).name} ends after {n_read} of its {info.n_frames} frames: "
                        "the file is truncated or corrupt", "re-encode or re-download it")
 
