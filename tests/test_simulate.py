@@ -182,6 +182,8 @@ GOOD = (SCENE_DIR / "bottleneck.toml").read_text()
     (lambda s: s + "\n[[events]]\ntime = 1\nkind = \"boom\"\nat = \"POINT (1 1)\"\n", "unknown event kind 'boom'"),
     (lambda s: s.replace("[material]", "[material]\nviscosity = 2"), "unknown key 'viscosity' in material"),
     (lambda s: s.replace("name = ", "name == "), "is not valid TOML"),
+    (lambda s: s.replace("dx = 0.25", "dx = 100"), "dx = 100 m is too coarse for the"),  # peaks 145 m outside
+    (lambda s: s.replace("radius = 0.2", "radius = 5"), "radius = 5 m is outside a person's sensible range"),
     (lambda s: s.replace('door = "LINESTRING (3 1.05, 4 1.05)"', 'door = "POINT (3 1)"'),
      "geometry.exits[0].door is a Point, expected LineString"),
 ])

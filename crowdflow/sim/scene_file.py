@@ -209,10 +209,26 @@ def load_scene(name_or_path: str | Path) -> SceneConfig:
     return cfg
 
 
+MIN_CELLS_ACROSS = 3  # cells across the scene's narrower side: fewer, and the grid cannot hold its flow at all
+
+
 def check_grid_size(cfg: SceneConfig, fail) -> None:
-    """Refuse a dx so fine for the scene's extent that its grid (walkable area and exits) cannot be held."""
+    """Refuse a dx so fine for the scene's extent that its grid (walkable area and exits) cannot be held, or so
+    coarse that the scene spans fewer than MIN_CELLS_ACROSS cells (dx = 100 in a 5 m room put the peaks 45-145 m
+    outside it); and a person's radius outside RADIUS_M_RANGE (a typo or another unit)."""
+    from crowdflow.limits import RADIUS_M_RANGE
+
+    lo, hi = RADIUS_M_RANGE
+    if not lo <= cfg.radius <= hi:
+        raise fail(f"radius = {cfg.radius:g} m is outside a person's sensible range of {lo:g} to {hi:g} m",
+                   "give the person radius in metres, e.g. radius = 0.2")
     geoms = [cfg.geometry.walkable] + [e.area for e in cfg.geometry.exits]
     x0, y0, x1, y1 = shapely.union_all(geoms).bounds
+    side = min(x1 - x0, y1 - y0)
+    if side < MIN_CELLS_ACROSS * cfg.dx:
+        raise fail(f"dx = {cfg.dx:g} m is too coarse for the {x1 - x0:g} x {y1 - y0:g} m scene: fewer than "
+                   f"{MIN_CELLS_ACROSS} cells across it", f"give dx = {side / MIN_CELLS_ACROSS:.2g} m or finer "
+                   "(crowds use 0.2 to 0.5)")
     nx, ny = (x1 - x0) / cfg.dx + 3, (y1 - y0) / cfg.dx + 3  # one cell of margin each side, as scene_grid
     if nx * ny > MAX_GRID_CELLS:
         coarse = cfg.dx * math.sqrt(nx * ny / MAX_GRID_CELLS)
