@@ -306,6 +306,22 @@ def test_bottleneck_material_matches_the_demo_jupedsim_run_from_its_starts():
     assert abs(out - jupedsim_out) <= 10, (out, jupedsim_out)
 
 
+def test_people_first_seen_outside_the_scene_are_counted_and_said(tmp_path):
+    """--start-from the demo's trajectories shifted half of them out of the bottleneck: they were dropped silently."""
+    from crowdflow.io.trajectories import make_trajectories, read_trajectories, write_juelich_text
+
+    traj = read_trajectories(Path(__file__).parents[1] / "crowdflow" / "data" / "demo_bottleneck.txt.gz")
+    away = traj.id % 2 == 0
+    moved = make_trajectories(id=traj.id, frame=traj.frame, x=np.where(away, traj.x + 100.0, traj.x), y=traj.y,
+                              fps=traj.fps)
+    write_juelich_text(moved, tmp_path / "half.txt")
+    res = runner.invoke(app, ["simulate", "--scene", "bottleneck", "--start-from", str(tmp_path / "half.txt"),
+                              "--duration", "0.5s", "--fps", "4", "--no-video", "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    n_away, n = len(np.unique(traj.id[away])), len(np.unique(traj.id))
+    assert f"left out {n_away} of the {n} people of --start-from" in " ".join(res.output.split()), res.output
+
+
 def test_exit_width_edit_is_monotonic_and_valid_for_any_width():
     from hypothesis import given, settings
     from hypothesis import strategies as st

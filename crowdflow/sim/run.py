@@ -126,6 +126,7 @@ class Crowd:
     state: ParticleState
     spawned: int
     entering: int
+    left_out: int = 0  # people of a trajectory file first seen outside the scene's walkable area
 
 
 def crowd_size(cfg: SceneConfig, *, duration: float, people: int | None = None,
@@ -331,8 +332,8 @@ def crowd_from_trajectories(traj, cfg: SceneConfig, *, dtype=torch.float32) -> C
     """The people of a trajectory file (metres), each where and when it was first seen.
 
     Everyone seen in the first frame starts there with their measured velocity; the others join at
-    their first frame (their entry time, s after the first frame). Rows outside the walkable area are
-    dropped, with the count in the BadInput if nobody is left.
+    their first frame (their entry time, s after the first frame). People first seen outside the walkable
+    area are left out (`Crowd.left_out`, which the run reports), with the count in the BadInput if nobody is left.
     """
     if traj.units != "m":
         raise BadInput(f"the trajectories are in {traj.units}; scenes are in metres", "pass trajectories in metres")
@@ -348,4 +349,5 @@ def crowd_from_trajectories(traj, cfg: SceneConfig, *, dtype=torch.float32) -> C
     entry = np.where(t <= 0, -math.inf, t)
     state = ParticleState.create(torch.as_tensor(x, dtype=dtype), torch.as_tensor(v, dtype=dtype), radius=cfg.radius,
                                  entry_time=torch.as_tensor(entry, dtype=dtype), dtype=dtype)
-    return Crowd(state=state, spawned=int((t <= 0).sum()), entering=int((t > 0).sum()))
+    return Crowd(state=state, spawned=int((t <= 0).sum()), entering=int((t > 0).sum()),
+                 left_out=int((~inside).sum()))

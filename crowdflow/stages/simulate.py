@@ -126,6 +126,10 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     check_space(ctx.out_dir, cfg, frames=n_frames + 1, people=crowd.spawned + crowd.entering, video=p["video"])
     say(f"{'':<9}{crowd.spawned} people" + (f" + {crowd.entering} entering" if crowd.entering else "")
         + f", {duration:g} s at {fps:g} fps")
+    if crowd.left_out:
+        total = crowd.left_out + crowd.spawned + crowd.entering
+        say(f"{'':<9}left out {crowd.left_out} of the {total} people of --start-from: first seen outside scene "
+            f"{cfg.name}'s walkable area (trajectories of another place, or of this one in other coordinates?)")
     with progress("frames") as bar:
         task = bar.add_task(f"simulate {cfg.name}", total=n_frames)
         rec, grid = simulate_scene(cfg, params, duration=duration, fps=fps, crowd=crowd, grid_force=grid_force,
