@@ -118,6 +118,12 @@ def world(tmp_path_factory) -> dict[str, Path]:
     w["fields_mass_nan"] = d / "f_massnan.nc"
     write_fields(good.isel(time=slice(0, 1)), d / "f_one.nc")  # one frame: what predict starts from
     w["fields_one"] = d / "f_one.nc"
+    write_fields(good.assign_attrs(units="furlongs"), d / "f_furlongs.nc")  # read as m s-1 without a word
+    w["fields_units_word"] = d / "f_furlongs.nc"
+    write_fields(good.assign_attrs(fps=0.0), d / "f_fps0.nc")
+    w["fields_fps0"] = d / "f_fps0.nc"
+    write_fields(good.assign_attrs(start_frame=3, start_time=0.3, model="full"), d / "f_forecast.nc")
+    w["fields_forecast"] = d / "f_forecast.nc"
     inf = flow.copy()
     inf[2] = np.inf
     write_flow(d / "flow_inf.h5", inf, time=t, fps=10.0)
@@ -230,6 +236,9 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("grid-png-black", ["grid", "{flow}", "--mask", "{black_png}"], True),
     # train
     ("train-flow", ["train", "--fields", "{flow}", "--epochs", "1"], True),
+    ("train-units-word", ["train", "--fields", "{fields_units_word}", "--epochs", "1"], True),
+    ("train-fps0", ["train", "--fields", "{fields_fps0}", "--epochs", "1"], True),
+    ("train-forecast", ["train", "--fields", "{fields_forecast}", "--epochs", "1"], True),
     ("train-text", ["train", "--fields", "{text}", "--epochs", "1"], True),
     ("train-empty", ["train", "--fields", "{empty}", "--epochs", "1"], True),
     ("train-model", ["train", "--fields", "{model}", "--epochs", "1"], True),
@@ -420,6 +429,17 @@ def test_grid_refuses_a_flow_whose_every_frame_is_missing(tmp_path):
     write_flow(tmp_path / "nan.h5", np.full((4, 32, 48, 2), np.nan, np.float32), time=np.arange(4) / 10.0, fps=10.0)
     res = run_case(tmp_path, ["grid", str(tmp_path / "nan.h5"), "--mask", "none", "--allow-missing"])
     assert "every one of its 4 frames has NaN flow (missing)" in res.output
+
+
+@pytest.mark.parametrize("case,says", [("train-fps0", "attribute fps = 0 is not a frame rate"),
+                                       ("train-units-word", "attribute units = 'furlongs' contradicts space_units = "
+                                                            "'m' (velocities in m s-1)"),
+                                       ("train-forecast", "is a prediction of model 'full', not observed fields")])
+def test_train_names_a_broken_fps_and_a_forecast_given_as_fields(world, tmp_path, case, says):
+    """fps = 0 was read as "none", units = furlongs as m s-1 and a prediction.nc trained on, each with exit 0."""
+    args = next(a for c, a, _ in CASES if c == case)
+    res = run_case(tmp_path, _fill(args, world))  # its status line on the model's size comes first
+    assert says in res.output, res.output
 
 
 def test_train_refuses_a_one_cell_grid_naming_its_size(world, tmp_path):

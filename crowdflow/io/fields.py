@@ -166,9 +166,33 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
     if ds.sizes[N.DIM_TIME] == 0:
         raise BadInput(f"{path} holds no time steps", "grid a flow file with at least one frame")
     check_coordinates(ds, path, dx)
+    check_attributes(ds.attrs, path)
     check_fps_matches_time(ds.attrs, ds[N.DIM_TIME].values, where=path.name)
     check_values(ds, path, require)
     return ds
+
+
+def check_attributes(attrs, path: Path) -> None:
+    """BadInput where crowdflow's own attributes contradict what the file is read as: an `fps` that is no frame
+    rate (0 was read as "none" and the time axis used), a velocity `units` other than the space units' (a file of
+    `units = "furlongs"` was read in px s-1 without a word)."""
+    if N.ATTR_FPS in attrs:
+        try:
+            fps = float(attrs[N.ATTR_FPS])
+        except (TypeError, ValueError):
+            fps = math.nan
+        if not (math.isfinite(fps) and fps > 0):
+            raw = attrs[N.ATTR_FPS]
+            shown = f"{float(raw):g}" if isinstance(raw, (int, float, np.number)) else repr(raw)
+            raise BadInput(f"{path}: attribute {N.ATTR_FPS} = {shown} is not a frame rate",
+                           f"set {N.ATTR_FPS} to the frames per second of its time axis, or delete it")
+    units = attrs.get(N.ATTR_UNITS)
+    if units is not None and N.ATTR_SPACE_UNITS in attrs:
+        want = velocity_units(str(attrs[N.ATTR_SPACE_UNITS]))
+        if " ".join(str(units).replace("/s", " s-1").replace("^", "").split()) != want:
+            raise BadInput(f"{path}: attribute {N.ATTR_UNITS} = {units!r} contradicts {N.ATTR_SPACE_UNITS} = "
+                           f"{attrs[N.ATTR_SPACE_UNITS]!r} (velocities in {want})",
+                           f"set {N.ATTR_UNITS} = '{want}', or the space units the velocities are in")
 
 
 COORD_RTOL = 1e-3  # a cell centre may sit this fraction of a cell off its place (float32 coordinates)
@@ -281,7 +305,11 @@ MIN_MODEL_CELLS = 3  # a model or a score needs cells inside the boundary on eac
 
 
 def check_model_grid(ds: xr.Dataset, path: Path, *, what: str) -> None:
-    """BadInput where the grid has fewer than MIN_MODEL_CELLS cells along x or y: too small to model or score."""
+    """BadInput where the grid has fewer than MIN_MODEL_CELLS cells along x or y: too small to model or score; or
+    where the file is a forecast (`predict`'s prediction.nc), not observed fields."""
+    if N.ATTR_START_FRAME in ds.attrs and N.ATTR_MODEL in ds.attrs:
+        raise BadInput(f"{path} is a prediction of model '{ds.attrs[N.ATTR_MODEL]}', not observed fields: a model "
+                       f"cannot {what} its own forecasts", "pass a fields.nc from `crowdflow grid`")
     nx, ny = int(ds.sizes.get(N.DIM_X, 0)), int(ds.sizes.get(N.DIM_Y, 0))
     if min(nx, ny) < MIN_MODEL_CELLS:
         n = MIN_MODEL_CELLS
