@@ -70,6 +70,7 @@ def test_a_start_between_frames_says_which_frame_it_starts_from(trained, tmp_pat
     (["--start", "1", "--horizon", "0s"], "--horizon '0s' must be > 0 seconds"),
     (["--start", "1", "--horizon", "-1s"], "must be > 0"),
     (["--start", "1", "--times", "abc"], "not a duration"),
+    (["--start", "1", "--times", "1e9s"], "frame intervals ahead, more than the limit"),  # it blamed eps and k
 ])
 def test_bad_inputs_are_one_line(trained, args, message):
     r = predict(trained, *args)

@@ -42,6 +42,9 @@ TRAJECTORIES_FILE = "trajectories.csv"
 FLOW_FILE = "flow_pred.h5"
 
 
+MAX_HORIZON_FRAMES = 1e6  # frame intervals a forecast may reach ahead (`predict --horizon` is held to it too)
+
+
 def prediction_times(*, horizon: str | float | None, times: str | None, frame_dt: float) -> np.ndarray:
     """[T] seconds after the start: the listed `times`, else every frame interval up to `horizon`."""
     if times is not None:
@@ -51,6 +54,10 @@ def prediction_times(*, horizon: str | float | None, times: str | None, frame_dt
         out = np.array([parse_duration(t, what="--times entry") for t in items])
         if np.unique(out).size != out.size:
             raise BadInput(f"--times {times} lists a time twice", "list each time once, e.g. --times 0.5s,1s,2s")
+        frames = float(out.max()) / frame_dt
+        if frames > MAX_HORIZON_FRAMES:  # the rollout would run for ever, and its substep limit blamed the model
+            raise BadInput(f"--times {times}: {out.max():g} s is {frames:.3g} frame intervals ahead, more than the "
+                           f"limit of {MAX_HORIZON_FRAMES:.0g}", "predict nearer times")
         return np.sort(out)
     h = parse_duration(horizon if horizon is not None else "2s", what="--horizon")
     if h < frame_dt * (1 - 1e-9):

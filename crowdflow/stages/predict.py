@@ -21,8 +21,8 @@ from crowdflow.io.fields import MODEL_VARIABLES, check_model_grid, grid_of, open
 from crowdflow.learn.checkpoint import load_checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.inputs import FIELDS_FILE
-from crowdflow.learn.predict import (FLOW_FILE, PREDICTION_FILE, TRAJECTORIES_FILE, prediction_times,
-                                     prediction_bytes, predict_to_files, start_index)
+from crowdflow.learn.predict import (FLOW_FILE, MAX_HORIZON_FRAMES, PREDICTION_FILE, TRAJECTORIES_FILE,
+                                     prediction_times, prediction_bytes, predict_to_files, start_index)
 from crowdflow.limits import check_count, check_disk, check_memory, check_seed
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path
 from crowdflow.stages.train import MODEL_FILE
@@ -109,7 +109,8 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     frame_dt = series_from_fields(ds).frame_dt
     if not params.times:  # the horizon's frame count and memory, before prediction_times allocates them
         n = parse_duration(params.horizon, what="--horizon") / frame_dt
-        check_count(f"--horizon {params.horizon}", n, unit="frames", limit=1e6, hint="predict a shorter horizon")
+        check_count(f"--horizon {params.horizon}", n, unit="frames", limit=MAX_HORIZON_FRAMES,
+                    hint="predict a shorter horizon")
         cells = ds.sizes[N.DIM_Y] * ds.sizes[N.DIM_X]
         check_memory(f"predict --horizon {params.horizon}", n * cells * 4 * 4 * (1 + params.trials),
                      "predict a shorter horizon or fewer --trials")
