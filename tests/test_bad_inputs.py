@@ -652,6 +652,18 @@ def test_a_window_that_crosses_where_a_truncated_video_breaks_off_is_refused(tmp
     assert res.exit_code == 2 and "holds no frame" in res.output, res.output
 
 
+def test_an_empty_cache_dir_or_a_file_as_the_cache_is_refused(world, tmp_path, monkeypatch):
+    """--cache-dir '' made the working folder the cache (./grid/...); a file as the cache made predict say
+    "no grid artifact in the cache, run crowdflow grid"."""
+    monkeypatch.chdir(tmp_path)
+    res = runner.invoke(app, ["grid", str(world["flow"]), "--mask", "none", "--cache-dir", ""])
+    assert res.exit_code == 2 and "--cache-dir is empty" in res.output, res.output
+    assert not (tmp_path / "grid").exists()
+    (tmp_path / "afile").write_text("x")
+    res = runner.invoke(app, ["predict", "--model", str(world["model"]), "--cache-dir", str(tmp_path / "afile")])
+    assert res.exit_code == 2 and "is a file, not a folder" in res.output, res.output
+
+
 def test_an_option_of_one_value_given_twice_is_refused_not_silently_the_last(tmp_path):
     """`grid --dx 20 --dx 10` gridded at 10 without a word; lists (--model A --model B) and flags may repeat."""
     for args in (["grid", "f.h5", "--dx", "20", "--dx=10"], ["analyze", "curl", "f.nc", "-o", "a", "--output", "b"],

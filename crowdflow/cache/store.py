@@ -57,7 +57,15 @@ def default_root(cache_dir: Path | None = None) -> Path:
 
 
 def default_store(cache_dir: Path | None = None) -> Store:
-    return Store(default_root(cache_dir))
+    """The store at `default_root`; a root that is a file is refused (every lookup in it would say "nothing
+    cached, run the stage first")."""
+    root = default_root(cache_dir)
+    if root.exists() and not root.is_dir():
+        from crowdflow.errors import BadInput
+
+        raise BadInput(f"the cache {root} is a file, not a folder", "pass the cache folder to --cache-dir (or "
+                       "CROWDFLOW_CACHE)")
+    return Store(root)
 
 
 @dataclass(frozen=True)

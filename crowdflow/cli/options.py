@@ -10,9 +10,18 @@ import typer
 
 from crowdflow.errors import BadInput
 
+def cache_dir_path(text: str | Path) -> Path:
+    """The value of `--cache-dir`: an empty one is refused (Path("") would make the working folder the cache)."""
+    if isinstance(text, Path):
+        return text
+    if not str(text).strip():
+        raise BadInput("--cache-dir is empty", "give the cache folder, or leave --cache-dir out for .crowdflow/cache")
+    return Path(text)
+
+
 CacheDir = Annotated[Optional[Path], typer.Option(
     "--cache-dir", help="Cache root (default: $CROWDFLOW_CACHE or .crowdflow/cache here).",
-    show_default=False)]
+    show_default=False, parser=cache_dir_path)]
 Force = Annotated[bool, typer.Option("--force", help="Recompute even where the cache has the result.")]
 
 

@@ -160,7 +160,13 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
     except (TypeError, ValueError):
         dx = float("nan")
     if not (math.isfinite(dx) and dx > 0):
-        raise BadInput(f"{path}: its cell size {N.ATTR_DX}={ds.attrs[N.ATTR_DX]!r} is not a positive number", hint)
+        raw = ds.attrs[N.ATTR_DX]
+        shown = f"{float(raw):g}" if isinstance(raw, (int, float, np.number)) else repr(raw)
+        raise BadInput(f"{path}: its cell size {N.ATTR_DX} = {shown} is not a positive number", hint)
+    empty = [d for d in (N.DIM_Y, N.DIM_X) if ds.sizes.get(d, 1) == 0]
+    if empty:
+        raise BadInput(f"{path}: its grid has 0 cells along {' and '.join(empty)}",
+                       "grid a region that holds cells (a --roi inside the frame)")
     if N.DIM_TIME not in ds.sizes:
         raise BadInput(f"{path} has no '{N.DIM_TIME}' dimension", hint)
     if ds.sizes[N.DIM_TIME] == 0:
