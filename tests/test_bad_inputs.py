@@ -120,6 +120,8 @@ def world(tmp_path_factory) -> dict[str, Path]:
     w["fields_one"] = d / "f_one.nc"
     write_fields(good.assign_attrs(units="furlongs"), d / "f_furlongs.nc")  # read as m s-1 without a word
     w["fields_units_word"] = d / "f_furlongs.nc"
+    write_fields(good.isel(x=slice(0, 0)), d / "f_nox.nc")  # no cells along x: it was blamed on the crowd mask
+    w["fields_no_x"] = d / "f_nox.nc"
     write_fields(good.assign_attrs(fps=0.0), d / "f_fps0.nc")
     w["fields_fps0"] = d / "f_fps0.nc"
     write_fields(good.assign_attrs(start_frame=3, start_time=0.3, model="full"), d / "f_forecast.nc")
@@ -296,6 +298,7 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("analyze-inf", ["analyze", "divergence", "{fields_inf}"], True),
     ("analyze-quantity", ["analyze", "vorticityy", "{fields}"], True),
     ("analyze-dx-word", ["analyze", "divergence", "{fields_dx_word}"], True),
+    ("analyze-no-x", ["analyze", "divergence", "{fields_no_x}"], True),
     ("analyze-threshold-nan", ["analyze", "density", "{fields}", "--density-threshold", "nan"], True),
     ("analyze-radius-zero", ["analyze", "density", "{fields}", "--radius", "0"], True),
     ("analyze-no-time", ["analyze", "divergence", "{fields_no_time}"], True),
@@ -360,6 +363,7 @@ CASES: list[tuple[str, list[str], bool]] = [
 
 # case id -> what its one line must say (the line names what is wrong, not a symptom of it)
 SAYS = {
+    "analyze-no-x": "its grid has 0 cells along x",
     "analyze-mass-nan": "variable mass holds no finite value",
     "analyze-occupancy-nan": "variable occupancy holds no finite value",
     "grid-inf": "has infinite flow (frame 2)",
