@@ -120,7 +120,10 @@ def world(tmp_path_factory) -> dict[str, Path]:
     w["fields_one"] = d / "f_one.nc"
     write_fields(good.assign_attrs(units="furlongs"), d / "f_furlongs.nc")  # read as m s-1 without a word
     w["fields_units_word"] = d / "f_furlongs.nc"
-    write_fields(good.isel(x=slice(0, 0)), d / "f_nox.nc")  # no cells along x: it was blamed on the crowd mask
+    nox = good.isel(x=slice(0, 0)).copy()  # no cells along x: it was blamed on the crowd mask
+    for v in nox.variables:
+        nox[v].encoding = {}  # no chunks of a zero-length dimension
+    nox.to_netcdf(d / "f_nox.nc")
     w["fields_no_x"] = d / "f_nox.nc"
     write_fields(good.assign_attrs(fps=0.0), d / "f_fps0.nc")
     w["fields_fps0"] = d / "f_fps0.nc"
