@@ -96,6 +96,16 @@ def test_impossible_extract_parameters(translation_video, cache, opt):
     _nothing_cached(cache)
 
 
+@pytest.mark.parametrize("opt", [["--preset", "fast"], ["--finest-scale", "2"]])
+def test_a_dis_option_with_farneback_is_refused_not_ignored(translation_video, cache, opt):
+    """It was ignored and keyed a cache entry of its own, holding the default's flow byte for byte."""
+    video, _ = translation_video
+    res = invoke("extract", str(video), "--method", "farneback", *opt, "--cache-dir", str(cache))
+    assert_one_clear_line(res)
+    assert "is an option of the DIS method" in res.output
+    _nothing_cached(cache)
+
+
 def test_unwritable_output(translation_video, cache, tmp_path):
     video, _ = translation_video
     r = invoke("extract", str(video), "-o", str(tmp_path / "no" / "dir" / "flow.h5"), "--cache-dir", str(cache))
@@ -169,7 +179,7 @@ def test_killed_mid_stage_leaves_nothing_valid(tmp_path):
     write_translation_video(video, n=120, h=240, w=320)
     cache = tmp_path / "cache"
     env = {**os.environ, "CROWDFLOW_CACHE": str(cache)}
-    cmd = [sys.executable, "-m", "crowdflow.cli.main", "extract", str(video), "--finest-scale", "0"]
+    cmd = [sys.executable, "-m", "crowdflow.cli.main", "extract", str(video), "--method", "dis", "--finest-scale", "0"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 60
     def writing():  # the flow being written: a segment in the key's work folder (or flow.h5 in .tmp-)

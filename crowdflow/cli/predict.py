@@ -20,7 +20,8 @@ def register(app: typer.Typer) -> None:
         fields: Annotated[Optional[Path], typer.Option("--fields", help="fields.nc holding the start frame "
                                                        "(default: the latest grid).")] = None,
         start: Annotated[str, typer.Option("--start", help="Time of the observed start frame (e.g. 4s).")] = "0",
-        horizon: Annotated[str, typer.Option("--horizon", help="Predict every frame interval up to this.")] = "2s",
+        horizon: Annotated[Optional[str], typer.Option("--horizon", help="Predict every frame interval up to this "
+                                                       "[default: 2s].", show_default=False)] = None,
         times: Annotated[Optional[str], typer.Option("--times", help="Exact times after the start instead, "
                                                      "e.g. 0.5s,1s,2s.")] = None,
         trials: Annotated[int, typer.Option("--trials", help="Stochastic trials (mean and spread written).")] = 10,
@@ -38,7 +39,11 @@ def register(app: typer.Typer) -> None:
         from crowdflow.stages import predict as stage
         from crowdflow.stages import run
 
-        params = stage.Params(start=start, horizon=horizon, times=times, trials=trials, seed=seed, flow=flow,
+        if times is not None and horizon is not None:  # the horizon was dropped without a word
+            from crowdflow.errors import BadInput
+
+            raise BadInput("--times and --horizon both say when to predict", "give one of them")
+        params = stage.Params(start=start, horizon=horizon or "2s", times=times, trials=trials, seed=seed, flow=flow,
                               alarm=alarm)
         result = run(stage.SPEC, {"model": model, "fields": fields}, params, store=default_store(cache_dir),
                      force=force, out=output, report=say)

@@ -13,6 +13,7 @@ from dataclasses import asdict
 from typing import Any
 
 from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext
+from crowdflow.errors import BadInput
 from crowdflow.flow.extract import FLOW_FILE, ExtractParams, compute_flow, flow_segment, join_segments, open_segments
 from crowdflow.flow.segments import planned_seconds
 from crowdflow.flow.video import probe_rated
@@ -59,6 +60,10 @@ def _join(ctx: StageContext, records: list) -> dict:
 
 
 def _prepare(inputs: dict[str, Any], params: ExtractParams) -> Prepared:
+    if params.method != "dis" and (params.preset != ExtractParams.preset or params.finest_scale is not None):
+        given = "--preset" if params.preset != ExtractParams.preset else "--finest-scale"
+        raise BadInput(f"{given} is an option of the DIS method; --method {params.method} has no use for it",
+                       f"drop {given}, or pass --method dis")  # it was ignored, and keyed an entry of its own
     video = as_path(inputs["video"], VIDEO_FILE)
     probe_rated(video)  # fail fast, before hashing, on a missing or unreadable file or a broken rate
     cache_inputs = {"video": FileInput(video)}
