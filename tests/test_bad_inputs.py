@@ -242,6 +242,8 @@ CASES: list[tuple[str, list[str], bool]] = [
     # train
     ("train-flow", ["train", "--fields", "{flow}", "--epochs", "1"], True),
     ("train-units-word", ["train", "--fields", "{fields_units_word}", "--epochs", "1"], True),
+    ("train-model-empty", ["train", "--fields", "{fields}", "--epochs", "1", "--model", ""], True),
+    ("train-clip-no-frame", ["train", "--fields", "{fields}", "--epochs", "1", "--clip", "1ms"], True),
     ("train-fps0", ["train", "--fields", "{fields_fps0}", "--epochs", "1"], True),
     ("train-forecast", ["train", "--fields", "{fields_forecast}", "--epochs", "1"], True),
     ("train-text", ["train", "--fields", "{text}", "--epochs", "1"], True),
@@ -366,6 +368,7 @@ CASES: list[tuple[str, list[str], bool]] = [
 
 # case id -> what its one line must say (the line names what is wrong, not a symptom of it)
 SAYS = {
+    "train-model-empty": "--model is empty",  # '' trained the full model
     "analyze-no-x": "its grid has 0 cells along x",
     "analyze-mass-nan": "variable mass holds no finite value",
     "analyze-occupancy-nan": "variable occupancy holds no finite value",
@@ -439,6 +442,7 @@ def test_grid_refuses_a_flow_whose_every_frame_is_missing(tmp_path):
 
 
 @pytest.mark.parametrize("case,says", [("train-fps0", "attribute fps = 0 is not a frame rate"),
+                                       ("train-clip-no-frame", "--clip 0.001 s is shorter than one frame interval"),
                                        ("train-units-word", "attribute units = 'furlongs' contradicts space_units = "
                                                             "'m' (velocities in m s-1)"),
                                        ("train-forecast", "is a prediction of model 'full', not observed fields")])

@@ -58,7 +58,7 @@ def register(app: typer.Typer) -> None:
         from crowdflow.stages import train as stage
 
         check_select(select, model=model, resume=resume)
-        params = stage.Params(model=model or "full", epochs=epochs, seed=seed, radius=radius, clip=clip,
+        params = stage.Params(model="full" if model is None else model, epochs=epochs, seed=seed, radius=radius, clip=clip,
                               drop_frames=drop_frames,
                               lr=lr, clips_per_epoch=clips_per_epoch, dataset=dataset or "", device=device,
                               patience=patience, time_budget=time_budget, correction=correction,

@@ -79,6 +79,8 @@ class Params:
         object.__setattr__(self, "time_budget", optional_duration(self.time_budget, what="--time-budget"))
         if self.patience is not None and self.patience < 1:
             raise BadInput(f"--patience {self.patience} must be >= 1", "e.g. --patience 8")
+        if not str(self.model).strip():  # '' was read as the default variant
+            raise BadInput("--model is empty", "give a variant name, e.g. --model full, or leave --model out")
         load_variant(self.model)  # a bad name lists the variants
         check_seed(self.seed)
         if not (is_whole(self.epochs) and self.epochs >= 1):
@@ -223,6 +225,13 @@ def planned_split(fields: list, params: Params):
 
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     fields = inputs["fields"]
+    if params.clip is not None:
+        from crowdflow.io.framerate import frame_interval
+
+        dt = frame_interval(open_fields(as_path(fields[0], FIELDS_FILE)))
+        if params.clip < dt * (1 - 1e-9):  # a clip of no frame trained on nothing and reported a smaller loss
+            raise BadInput(f"--clip {params.clip:g} s is shorter than one frame interval of the fields ({dt:g} s)",
+                           f"give a clip of several frames, e.g. --clip {10 * dt:g}s, or leave --clip out")
     p = _split_params(params, len(fields))
     scene_of_dataset(params.dataset, [as_path(f, FIELDS_FILE) for f in fields])  # walls that cannot be placed
     cache_inputs: dict[str, Any] = {"fields": [as_input(f) for f in fields]}
