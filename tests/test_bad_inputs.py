@@ -675,6 +675,21 @@ def test_an_empty_cache_dir_or_a_file_as_the_cache_is_refused(world, tmp_path, m
     assert res.exit_code == 2 and "is a file, not a folder" in res.output, res.output
 
 
+def test_infinite_flow_is_one_line_without_a_numpy_warning(tmp_path):
+    """numpy's "invalid value encountered in multiply", with its source line, came before the error line."""
+    import warnings
+
+    flow = np.full((4, 32, 48, 2), 0.1, np.float32)
+    flow[1] = np.inf
+    write_flow(tmp_path / "inf.h5", flow, time=np.arange(4) / 10.0, fps=10.0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = runner.invoke(app, ["grid", str(tmp_path / "inf.h5"), "--mask", "none", "--cache-dir",
+                                  str(tmp_path / "c")])
+    assert res.exit_code == 2 and "has infinite flow (frame 1)" in res.output, res.output
+    assert not [w for w in caught if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in caught]
+
+
 def test_an_option_of_one_value_given_twice_is_refused_not_silently_the_last(tmp_path):
     """`grid --dx 20 --dx 10` gridded at 10 without a word; lists (--model A --model B) and flags may repeat."""
     for args in (["grid", "f.h5", "--dx", "20", "--dx=10"], ["analyze", "curl", "f.nc", "-o", "a", "--output", "b"],

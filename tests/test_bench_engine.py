@@ -10,6 +10,9 @@ from crowdflow.cli.main import app
 def test_bench_engine_quick_writes_json_with_every_figure(tmp_path):
     out = tmp_path / "bench" / "engine.json"
     res = CliRunner().invoke(app, ["bench", "engine", "--quick", "--json", str(out), "--device", "cpu"])
+    assert res.exit_code == 2 and "does not exist" in res.output  # a missing folder, as every output option says
+    out.parent.mkdir()
+    res = CliRunner().invoke(app, ["bench", "engine", "--quick", "--json", str(out), "--device", "cpu"])
     assert res.exit_code == 0, res.output
     data = json.loads(out.read_text())
     assert data["bench"] == "engine" and data["quick"] is True

@@ -62,14 +62,8 @@ def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Op
 
     if threads < 1:
         raise BadInput(f"--threads {threads} must be at least 1", "e.g. --threads 1")
-    if json_path is not None:  # before the minutes of measuring, not after
-        if not Path(json_path).is_dir():
-            try:
-                Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-            except OSError as exc:
-                raise BadInput(f"cannot create the folder of --json {json_path} ({exc.strerror})",
-                               "choose another --json") from None
-        check_writable_output(json_path, "--json")
+    if json_path is not None:  # before the minutes of measuring, not after; a missing folder is refused, as by
+        check_writable_output(json_path, "--json")  # every other output option (it was created)
     say(f"bench engine  {'quick' if quick else 'full'}: one subprocess per size, {threads} threads")
     results = run_engine_bench(quick=quick, json_path=json_path, threads=threads,
                                devices=None if device is None else (device,),

@@ -231,13 +231,14 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                     w = np.broadcast_to(fixed, f.shape[:3])
                 else:
                     w = np.ones(f.shape[:3], np.float32)
-                if ground is not None:
-                    x = ground.particles(w, f)  # m^2 and m^2 * m per frame
-                else:
-                    x = np.empty((3, *f.shape[:3]), np.float32)
-                    x[0] = w
-                    np.multiply(w, f[..., 0], out=x[1])
-                    np.multiply(w, f[..., 1], out=x[2])
+                with np.errstate(invalid="ignore", over="ignore"):  # inf flow: said below as one line, not warned
+                    if ground is not None:
+                        x = ground.particles(w, f)  # m^2 and m^2 * m per frame
+                    else:
+                        x = np.empty((3, *f.shape[:3]), np.float32)
+                        x[0] = w
+                        np.multiply(w, f[..., 0], out=x[1])
+                        np.multiply(w, f[..., 1], out=x[2])
                 if not np.isfinite(x[1:]).all():  # NaN: a frame that could not be computed; inf: a broken file
                     bad = ~np.isfinite(x[1:]).all(axis=(0, 2, 3))
                     missing.extend((f0 + s + np.flatnonzero(bad)).tolist())

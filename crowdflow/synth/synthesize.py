@@ -73,6 +73,10 @@ class SynthParams:
             raise BadInput(f"unknown camera '{self.camera}'", f"use --camera {' or '.join(CAMERAS)}")
         if self.fps is not None and not (math.isfinite(self.fps) and self.fps > 0):
             raise BadInput(f"--fps {self.fps:g} must be a positive number")
+        if self.fps is not None:  # above it the encoder fails, and the error blamed the OpenCV install
+            from crowdflow.limits import FPS_RANGE, check_range
+
+            check_range("--fps", self.fps, FPS_RANGE, unit="fps", hint="render at a camera's frame rate, e.g. --fps 25")
         if not (math.isfinite(self.dx) and self.dx > 0):
             raise BadInput(f"--dx {self.dx:g} must be a positive number of pixels")
         object.__setattr__(self, "start", parse_duration(self.start, what="--start", zero=True))
