@@ -17,7 +17,7 @@ from tests.conftest import write_translation_video
 def _pipeline(tmp_path: Path, dx: int = 16) -> Path:
     write_translation_video(tmp_path / "v.avi", n=10)
     p = tmp_path / "p.toml"
-    p.write_text(f'[[stage]]\nname = "extract"\nvideo = "v.avi"\npreset = "fast"\n\n'
+    p.write_text(f'[[stage]]\nname = "extract"\nvideo = "v.avi"\nmethod = "dis"\npreset = "fast"\n\n'
                  f'[[stage]]\nname = "grid"\ndx = {dx}\n')
     return p
 
