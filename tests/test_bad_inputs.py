@@ -690,6 +690,23 @@ def test_infinite_flow_is_one_line_without_a_numpy_warning(tmp_path):
     assert not [w for w in caught if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in caught]
 
 
+def test_frames_too_small_for_flow_are_said_so_not_fixed_by_a_smaller_scale(tmp_path):
+    """A 1 x 1 px video was told to pass --scale 0.5, which only shrinks frames."""
+    import cv2
+
+    wr = cv2.VideoWriter(str(tmp_path / "tiny.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (1, 1))
+    for k in range(6):
+        wr.write(np.full((1, 1, 3), 40 * k, np.uint8))
+    wr.release()
+    res = runner.invoke(app, ["extract", str(tmp_path / "tiny.avi"), "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "too small for flow (at least 8 px a side)" in res.output, res.output
+    assert "--scale" not in res.output
+    write_translation_video(tmp_path / "small.avi", n=6, h=20, w=24)
+    res = runner.invoke(app, ["extract", str(tmp_path / "small.avi"), "--scale", "0.1", "--cache-dir",
+                              str(tmp_path / "c")])
+    assert res.exit_code == 2 and "at least 0.4" in res.output, res.output
+
+
 def test_an_option_of_one_value_given_twice_is_refused_not_silently_the_last(tmp_path):
     """`grid --dx 20 --dx 10` gridded at 10 without a word; lists (--model A --model B) and flags may repeat."""
     for args in (["grid", "f.h5", "--dx", "20", "--dx=10"], ["analyze", "curl", "f.nc", "-o", "a", "--output", "b"],

@@ -192,10 +192,14 @@ MIN_FLOW_PX = 8  # frames scaled below this many pixels a side hold no flow a gr
 
 def check_scaled_size(info, p: ExtractParams) -> None:
     """BadInput where --scale shrinks the video's frames below MIN_FLOW_PX a side."""
+    if min(info.height, info.width) < MIN_FLOW_PX:  # no --scale helps: it only shrinks frames
+        raise BadInput(f"the {info.width} x {info.height} px frames of the video are too small for flow (at least "
+                       f"{MIN_FLOW_PX} px a side)", "pass a video of larger frames")
     h, w = round(info.height * p.scale), round(info.width * p.scale)
     if min(h, w) < MIN_FLOW_PX:
+        smallest = MIN_FLOW_PX / min(info.height, info.width)
         raise BadInput(f"--scale {p.scale:g} shrinks the {info.width} x {info.height} px frames to {w} x {h} px",
-                       f"pass a --scale that keeps at least {MIN_FLOW_PX} px a side, e.g. --scale 0.5")
+                       f"pass a --scale that keeps at least {MIN_FLOW_PX} px a side, at least {smallest:.2g}")
 
 
 def _setup(video: Path, p: ExtractParams, *, source_sha: str, world_to_px: WorldToPixel | None,
