@@ -304,6 +304,8 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("analyze-quantity", ["analyze", "vorticityy", "{fields}"], True),
     ("analyze-dx-word", ["analyze", "divergence", "{fields_dx_word}"], True),
     ("analyze-no-x", ["analyze", "divergence", "{fields_no_x}"], True),
+    ("analyze-body-area-huge", ["analyze", "density", "{fields}", "--body-area", "100"], True),
+    ("analyze-pressure-radius-huge", ["analyze", "pressure", "{fields}", "--pressure-radius", "1e9"], True),
     ("analyze-threshold-nan", ["analyze", "density", "{fields}", "--density-threshold", "nan"], True),
     ("analyze-radius-zero", ["analyze", "density", "{fields}", "--radius", "0"], True),
     ("analyze-no-time", ["analyze", "divergence", "{fields_no_time}"], True),
@@ -368,6 +370,8 @@ CASES: list[tuple[str, list[str], bool]] = [
 
 # case id -> what its one line must say (the line names what is wrong, not a symptom of it)
 SAYS = {
+    "analyze-body-area-huge": "--body-area 100 m^2 is outside the sensible range",  # a map of nothing, exit 0
+    "analyze-pressure-radius-huge": "--pressure-radius 1e+09 m is outside the sensible range",
     "train-model-empty": "--model is empty",  # '' trained the full model
     "analyze-no-x": "its grid has 0 cells along x",
     "analyze-mass-nan": "variable mass holds no finite value",

@@ -74,6 +74,14 @@ class Params:
                               ("--px-per-m", self.px_per_m)):
             if value is not None and not (math.isfinite(float(value)) and float(value) > 0):
                 raise BadInput(f"{option} {value} must be a positive number", f"e.g. {option} {_EXAMPLES[option]}")
+        from crowdflow.limits import check_range
+
+        # a body's plan area and the crowd-pressure neighbourhood are a person's sizes: 100 m^2 per person or a
+        # radius of 1e9 m is another unit or a typo (each gave a map of nothing, exit 0)
+        check_range("--body-area", float(self.body_area), BODY_AREA_RANGE_M2, unit="m^2",
+                    hint="give one body's plan area in m^2, e.g. --body-area 0.084")
+        check_range("--pressure-radius", float(self.pressure_radius_m), PRESSURE_RADIUS_RANGE_M, unit="m",
+                    hint="give the neighbourhood's radius in metres, e.g. --pressure-radius 1")
 
     def options(self) -> AnalysisOptions:
         return AnalysisOptions(radius=self.radius, px_per_m=self.px_per_m, density_threshold=self.density_threshold,
@@ -81,6 +89,8 @@ class Params:
                                voronoi=self.voronoi, body_area=self.body_area)
 
 
+BODY_AREA_RANGE_M2 = (0.01, 1.0)  # m^2 per person seen from above (0.084 measured)
+PRESSURE_RADIUS_RANGE_M = (0.1, 10.0)  # m, Helbing's crowd-pressure neighbourhood (1 m)
 _EXAMPLES = {"--density-threshold": 5, "--pressure-threshold": 0.02, "--pressure-radius": 1, "--radius": 8,
              "--px-per-m": 40}
 
