@@ -322,6 +322,19 @@ def test_people_first_seen_outside_the_scene_are_counted_and_said(tmp_path):
     assert f"left out {n_away} of the {n} people of --start-from" in " ".join(res.output.split()), res.output
 
 
+def test_a_start_from_file_without_a_frame_rate_is_told_to_add_the_header_line(tmp_path):
+    """simulate has no --unit or --traj-fps, and its --fps is the recording's: the fix is the file's header.
+    A `# unit: m` line says the unit."""
+    (tmp_path / "bare.txt").write_text("1 0 1.0 3.0 1.7\n1 1 1.1 3.0 1.7\n")
+    base = ["simulate", "--scene", "bottleneck", "--duration", "0.5s", "--fps", "4", "--no-video", "--cache-dir",
+            str(tmp_path / "c"), "--start-from"]
+    res = runner.invoke(app, [*base, str(tmp_path / "bare.txt")])
+    assert res.exit_code == 2 and "add a `# framerate: 25` line to its header" in res.output, res.output
+    (tmp_path / "said.txt").write_text("# framerate: 16\n# unit: m\n1 0 1.0 3.0 1.7\n1 1 1.1 3.0 1.7\n")
+    res = runner.invoke(app, [*base, str(tmp_path / "said.txt")])
+    assert res.exit_code == 0, res.output
+
+
 def test_exit_width_edit_is_monotonic_and_valid_for_any_width():
     from hypothesis import given, settings
     from hypothesis import strategies as st

@@ -183,12 +183,22 @@ def parse_header(lines: list[str], path: Path = Path("the file")) -> tuple[float
             unit = "cm"
         elif re.search(r"x/m\b", low) or re.search(r"\bin m\b", low):
             unit = "m"
+        elif (said := re.match(r"#\s*units?\s*[:=]\s*(cm|m)\b", low)):  # `# unit: m`
+            unit = said.group(1)
     return fps, unit
 
 
-def _resolve(name: str, parsed, given, path: Path, option: str):
+HEADER_HINTS = {"frame rate": ("`# framerate` line", "a `# framerate: 25` line"),  # (what is missing, the fix)
+                "unit": ("`x/m`, `x/cm` or `# unit:` line", "a `# id frame x/m y/m z/m` (or x/cm) line")}
+
+
+def _resolve(name: str, parsed, given, path: Path, option: str | None):
+    """The header's value, else the option's; option None: the command has no such option (simulate
+    --start-from), and the fix is a header line."""
     if parsed is None and given is None:
-        raise BadInput(f"{path} does not say its {name} (no header line)", f"pass {option}")
+        missing, line = HEADER_HINTS[name]
+        fix = f"pass {option}" if option else f"add {line} to its header"
+        raise BadInput(f"{path} does not say its {name} (its header has no {missing})", fix)
     if parsed is not None and given is not None and parsed != given:
         raise BadInput(f"{path} says {name} {parsed} but {option} {given} was given",
                        f"drop {option} or correct the file's header")
@@ -196,7 +206,8 @@ def _resolve(name: str, parsed, given, path: Path, option: str):
 
 
 def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None = None,
-                      frame_step: int = DEFAULT_FRAME_STEP, fps_option: str = "--fps") -> Trajectories:
+                      frame_step: int = DEFAULT_FRAME_STEP, fps_option: str | None = "--fps",
+                      unit_option: str | None = "--unit") -> Trajectories:
     """Read a PeTrack / Juelich text file (`id frame x y [z]`, optional `.gz`), positions in metres.
 
     fps_option names the caller's option for the frame rate in error messages.
@@ -226,7 +237,7 @@ def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None 
                        "pass a PeTrack text file with columns `id frame x y z`") from exc
     parsed_fps, parsed_unit = parse_header(header, path)
     fps = float(_resolve("frame rate", parsed_fps, fps, path, fps_option))
-    unit = _resolve("unit", parsed_unit, unit, path, "--unit")
+    unit = _resolve("unit", parsed_unit, unit, path, unit_option)
     if df.shape[1] < 4:
         raise BadInput(f"{path} has {df.shape[1]} columns, expected `id frame x y [z]`",
                        "pass a PeTrack text file")
@@ -291,12 +302,15 @@ def read_jupedsim_geometry(path: Path) -> str:
 
 
 def read_trajectories(path: Path, *, fps: float | None = None, unit: str | None = None,
-                      frame_step: int = DEFAULT_FRAME_STEP, fps_option: str = "--fps") -> Trajectories:
-    """Read trajectories from a PeTrack text file (`.txt`, `.txt.gz`, ...) or a JuPedSim sqlite file."""
+                      frame_step: int = DEFAULT_FRAME_STEP, fps_option: str | None = "--fps",
+                      unit_option: str | None = "--unit") -> Trajectories:
+    """Read trajectories from a PeTrack text file (`.txt`, `.txt.gz`, ...) or a JuPedSim sqlite file (options:
+    the caller's options for what the header may not say, None where it has none)."""
     path = require_file(path, "trajectory file", "check the path")
     if path.suffix.lower() in SQLITE_SUFFIXES or is_sqlite(path):
         return read_jupedsim_sqlite(path, frame_step=frame_step)
-    return read_juelich_text(path, fps=fps, unit=unit, frame_step=frame_step, fps_option=fps_option)
+    return read_juelich_text(path, fps=fps, unit=unit, frame_step=frame_step, fps_option=fps_option,
+                             unit_option=unit_option)
 
 
 def is_sqlite(path: Path) -> bool:

@@ -117,7 +117,8 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     cfg = cfg.replace(fps=fps)
     if "start_from" in ctx.inputs:
         from crowdflow.io.trajectories import read_trajectories
-        crowd = crowd_from_trajectories(read_trajectories(Path(ctx.inputs["start_from"])), cfg)
+        traj = read_trajectories(Path(ctx.inputs["start_from"]), fps_option=None, unit_option=None)  # no such options
+        crowd = crowd_from_trajectories(traj, cfg)
     else:
         crowd = make_crowd(cfg, duration=duration, people=p["people"], density=p["density"],
                            rng=np.random.default_rng(p["seed"]))
