@@ -409,6 +409,8 @@ class NewVideoDataset:
         if not _NAME_RE.match(self.name):
             raise BadInput(f"dataset name '{self.name}' is not a plain name",
                            "use letters, digits, '_', '.' or '-' (e.g. mine, concourse-2024)")
+        if self.name.lower().endswith(".toml"):  # it wrote NAME.toml.toml
+            raise BadInput(f"dataset name '{self.name}' ends in .toml", f"give the name alone, e.g. {self.name[:-5]}")
         if self.name in resources.builtin_names("datasets"):
             raise BadInput(f"dataset name '{self.name}' is a built-in dataset",
                            "pick another name (see `crowdflow datasets`)")

@@ -154,6 +154,7 @@ def test_synth_demo_through_the_cli_writes_all_outputs_then_hits_the_cache(tmp_p
     (["synth", "hajj"], "videos, not trajectories"),
     (["synth", "demo", "--px-per-m", "-3"], "px-per-m"),
     (["synth", "demo", "--fps", "65536"], "--fps 65536 fps is outside the sensible range"),  # it blamed OpenCV
+    (["synth", ""], "SOURCE is empty"),  # "trajectory file . is a folder"
 ])
 def test_bad_synth_options_are_one_line_and_exit_2(tmp_path, args, message):
     r = runner.invoke(app, [*args, "--cache-dir", str(tmp_path)])

@@ -103,6 +103,7 @@ def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(us
     (["mine", "--fps", "nan"], "--fps nan must be a number > 0"),
     (["mine", "--px-per-m", "-3"], "--px-per-m -3.0 must be a number > 0"),
     (["my data"], "is not a plain name"),
+    (["x.toml"], "dataset name 'x.toml' ends in .toml"),  # it wrote x.toml.toml
     (["mine", "--body-force", "wind"], "--body-force 'wind' is not one of"),
     (["mine", "--body-force", "goal"], "needs a scene with an exit"),
     (["mine", "--scene", "no.wkt", "--px-per-m", "12"], "scene file not found"),

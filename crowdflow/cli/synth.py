@@ -48,6 +48,10 @@ def synth(
     from crowdflow.stages import run
     from crowdflow.stages import synth as stage
 
+    if not source.strip():  # Path('') is the working folder: "trajectory file . is a folder"
+        from crowdflow.errors import BadInput
+
+        raise BadInput("SOURCE is empty", "pass a trajectory file or a scene name, e.g. crowdflow synth demo")
     is_file = Path(source).is_file()
     params = stage.Params(scene=None if is_file else source, px_per_m=px_per_m, fps=fps, camera=camera, dx=dx,
                           start=start, duration=duration, traj_fps=traj_fps, unit=unit, seed=seed)
