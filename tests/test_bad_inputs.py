@@ -244,6 +244,7 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("train-units-word", ["train", "--fields", "{fields_units_word}", "--epochs", "1"], True),
     ("train-model-empty", ["train", "--fields", "{fields}", "--epochs", "1", "--model", ""], True),
     ("train-clip-no-frame", ["train", "--fields", "{fields}", "--epochs", "1", "--clip", "1ms"], True),
+    ("train-drop-most", ["train", "--fields", "{fields}", "--epochs", "1", "--drop-frames", "0.99"], True),
     ("train-fps0", ["train", "--fields", "{fields_fps0}", "--epochs", "1"], True),
     ("train-forecast", ["train", "--fields", "{fields_forecast}", "--epochs", "1"], True),
     ("train-text", ["train", "--fields", "{text}", "--epochs", "1"], True),
@@ -447,6 +448,7 @@ def test_grid_refuses_a_flow_whose_every_frame_is_missing(tmp_path):
 
 @pytest.mark.parametrize("case,says", [("train-fps0", "attribute fps = 0 is not a frame rate"),
                                        ("train-clip-no-frame", "--clip 0.001 s is shorter than one frame interval"),
+                                       ("train-drop-most", "a smaller --drop-frames"),  # it blamed the fields
                                        ("train-units-word", "attribute units = 'furlongs' contradicts space_units = "
                                                             "'m' (velocities in m s-1)"),
                                        ("train-forecast", "is a prediction of model 'full', not observed fields")])

@@ -519,6 +519,12 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     scenes, val_scenes = [scene] * len(train_series), [scene] * len(val_series)
     all_clips = clips_of(train_series, length)
     if not all_clips:
+        frames = sum(int(s.valid.numel()) for s in train_series)
+        gone = frames - sum(int(s.valid.sum()) for s in train_series)
+        if gone > 0.5 * frames:  # --drop-frames (or missing frames) broke every run of frames
+            raise BadInput(f"the training fields have no clip of observed frames ({length} frames each): {gone} of "
+                           f"their {frames} frames are dropped or missing",
+                           "drop fewer frames (a smaller --drop-frames), or pass fields with fewer missing frames")
         raise BadInput(f"the training fields have no clip of observed frames ({length} frames each)",
                        "pass longer fields or a shorter --clip")
     val_clips = validation_clips(val_series, val_len)
