@@ -10,30 +10,25 @@ import typer
 
 from crowdflow.errors import BadInput
 
-def cache_dir_path(text: str | Path) -> Path:
-    """The value of `--cache-dir`: an empty one is refused (Path("") would make the working folder the cache)."""
-    if isinstance(text, Path):
-        return text
-    if not str(text).strip():
-        raise BadInput("--cache-dir is empty", "give the cache folder, or leave --cache-dir out for .crowdflow/cache")
-    return Path(text)
+
+def nonempty_path(option: str, fix: str):
+    """A typer parser of a path option that refuses an empty value (Path("") is the working folder: as a cache it
+    filled it with stage folders, as an output it named it)."""
+    def parse(text: str | Path) -> Path:
+        if isinstance(text, Path):
+            return text
+        if not str(text).strip():
+            raise BadInput(f"{option} is empty", fix)
+        return Path(text)
+    return parse
 
 
+cache_dir_path = nonempty_path("--cache-dir", "give the cache folder, or leave --cache-dir out for .crowdflow/cache")
 CacheDir = Annotated[Optional[Path], typer.Option(
     "--cache-dir", help="Cache root (default: $CROWDFLOW_CACHE or .crowdflow/cache here).",
     show_default=False, parser=cache_dir_path)]
 Force = Annotated[bool, typer.Option("--force", help="Recompute even where the cache has the result.")]
-
-
-def output_path(text: str | Path) -> Path:
-    """The value of an `-o` option: an empty one is refused (Path("") would be the working directory)."""
-    if isinstance(text, Path):
-        return text
-    if not str(text).strip():
-        raise BadInput("-o/--output is empty", "give the file or folder to write, e.g. -o out/, or leave -o out")
-    return Path(text)
-
-
+output_path = nonempty_path("-o/--output", "give the file or folder to write, e.g. -o out/, or leave -o out")
 Output = Annotated[Optional[Path], typer.Option("-o", "--output", help="Also place the artifact here.",
                                                show_default=False, parser=output_path)]
 
