@@ -56,6 +56,20 @@ def test_predict_writes_trials_mean_spread_and_trajectories_reproducibly(trained
     assert rows.shape[1] == 5 and set(np.unique(rows[:, 0])) == {0, 1, 2}
 
 
+def test_a_prediction_keeps_which_way_its_fields_y_points(trained, tmp_path):
+    """prediction.nc dropped y_axis (simulate's fields: y up), so its coordinate and maps said y down."""
+    from crowdflow.analysis.render import y_is_up
+
+    ds = xr.open_dataset(trained / "f.nc").load()
+    ds.attrs["y_axis"] = "up"
+    ds.to_netcdf(tmp_path / "up.nc")
+    r = CliRunner().invoke(app, ["predict", "--model", str(trained / "model.pt"), "--fields", str(tmp_path / "up.nc"),
+                                 "--start", "1", "--horizon", "0.2s", "--trials", "1", "--cache-dir",
+                                 str(trained / "cache"), "-o", str(tmp_path / "p.nc")])
+    assert r.exit_code == 0, r.output
+    assert y_is_up(xr.open_dataset(tmp_path / "p.nc").attrs)
+
+
 def test_a_start_between_frames_says_which_frame_it_starts_from(trained, tmp_path):
     """The line said "start 1.013s" while the forecast started from the frame at 1 s (prediction.nc's start_time)."""
     r = predict(trained, "--start", "1.013s", "--horizon", "0.2s", "--trials", "1", "-o", str(tmp_path / "p.nc"))

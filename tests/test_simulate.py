@@ -248,7 +248,11 @@ def test_cli_writes_trajectories_pedpy_reads_fields_and_video_then_caches(tmp_pa
     res = runner.invoke(app, ["analyze", "curl", str(out / "fields.nc"), "--cache-dir", str(tmp_path / "c"),
                               "-o", str(tmp_path / "curl")])
     assert res.exit_code == 0, res.output
-    assert "y up" in xr.open_dataset(tmp_path / "curl" / "analysis.nc")["curl"].attrs["long_name"]
+    curl = xr.open_dataset(tmp_path / "curl" / "analysis.nc")
+    assert "y up" in curl["curl"].attrs["long_name"]
+    from crowdflow.analysis.render import y_is_up
+
+    assert y_is_up(curl.attrs)  # the maps drawn from it too (analysis.nc had dropped y_axis)
     again = runner.invoke(app, args)
     assert again.exit_code == 0 and "cached" in again.output
     # the fields are an analyze input: stress and density maps straight from a simulation

@@ -213,6 +213,7 @@ def analyze_fields(ds: xr.Dataset, quantity: str, opts: AnalysisOptions,
     attrs = {k: ds.attrs[k] for k in (N.ATTR_CONVENTIONS, N.ATTR_DX, N.ATTR_FPS, N.ATTR_SPACE_UNITS, N.ATTR_ORIGIN,
                                       N.ATTR_SOURCE, N.ATTR_TITLE, N.ATTR_MASK, N.ATTR_PX_PER_M,
                                       N.ATTR_IMAGE_TO_GROUND, N.ATTR_CALIBRATION, N.ATTR_GEOMETRY_WKT,
+                                      N.ATTR_Y_AXIS, N.ATTR_WORLD_TO_PX,  # which way the maps' y points
                                       N.ATTR_START_TIME, N.ATTR_START_FRAME,  # a forecast's, as it was
                                       "frame_width", "frame_height") if k in ds.attrs}  # the frame: maps' y axis
     attrs[N.ATTR_QUANTITY] = quantity

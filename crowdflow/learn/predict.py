@@ -554,7 +554,8 @@ def prediction_dataset(ck: Checkpoint, fields: xr.Dataset, start: int, times: np
     fps = frame_rate(fields)
     mean, std = vel.mean(0), vel.std(0)
     attrs = {k: v for k, v in fields.attrs.items() if k in ("pixel_size", "frame_width", "frame_height",
-                                                             N.ATTR_PX_PER_M, N.ATTR_WORLD_TO_PX)}
+                                                             N.ATTR_PX_PER_M, N.ATTR_WORLD_TO_PX, N.ATTR_Y_AXIS,
+                                                             N.ATTR_IMAGE_TO_GROUND, N.ATTR_CALIBRATION)}
     attrs.update({N.ATTR_START_TIME: t0, N.ATTR_START_FRAME: int(fields[N.COORD_FRAME].values[start])
                   if N.COORD_FRAME in fields.coords else start, N.ATTR_MODEL: ck.variant.name,
                   N.ATTR_PARTICLE_RADIUS: float(ck.scales.radius)})  # mass / (pi r_p^2): the people (analyze density)

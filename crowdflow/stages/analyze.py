@@ -187,7 +187,7 @@ def show(result: StageResult) -> None:
     say(f"{'':<9}summary: {result.output(FIGURE_FILE)} (series: {SERIES_FILE})")
 
 
-SPEC = StageSpec(stage=Stage(name="analyze", version=4, fn=_compute, outputs=(ANALYSIS_FILE, FIGURE_FILE, SERIES_FILE),
+SPEC = StageSpec(stage=Stage(name="analyze", version=5, fn=_compute, outputs=(ANALYSIS_FILE, FIGURE_FILE, SERIES_FILE),
                              ignore=("segment",),
                              segments=Segmented(open=_open, segment=_segment, join=_join, adopt=_adopt)),
                  params=Params,
