@@ -716,7 +716,8 @@ def test_frames_too_small_for_flow_are_said_so_not_fixed_by_a_smaller_scale(tmp_
 def test_an_option_of_one_value_given_twice_is_refused_not_silently_the_last(tmp_path):
     """`grid --dx 20 --dx 10` gridded at 10 without a word; lists (--model A --model B) and flags may repeat."""
     for args in (["grid", "f.h5", "--dx", "20", "--dx=10"], ["analyze", "curl", "f.nc", "-o", "a", "--output", "b"],
-                 ["cache", "list", "--cache-dir", "a", "--cache-dir", "b"]):
+                 ["cache", "list", "--cache-dir", "a", "--cache-dir", "b"], ["predict", "-o", "a", "-ob"],
+                 ["bench", "--json", "a", "--json", "b", "--quick"]):  # a group's own options too
         res = runner.invoke(app, args)
         assert res.exit_code == 2 and "given 2 times" in res.output and "Traceback" not in res.output, res.output
         assert not (tmp_path / "a").exists()
@@ -724,6 +725,8 @@ def test_an_option_of_one_value_given_twice_is_refused_not_silently_the_last(tmp
     assert "given 2 times" not in res.output
     res = runner.invoke(app, ["bench", "engine", "--quick", "--quick", "--threads", "0"])
     assert "given 2 times" not in res.output
+    res = runner.invoke(app, ["grid", "f.h5", "--dx", "20", "--help"])  # help wins
+    assert res.exit_code == 0 and "Usage" in res.output
 
 
 # --- the cache after errors, kills and damage ---------------------------------------------------

@@ -69,7 +69,10 @@ class CrowdflowGroup(TyperGroup):
         except BaseException as exc:  # noqa: BLE001 - the boundary: never a bare traceback
             if not isinstance(exc, Exception) and not isinstance(exc, MemoryError):
                 raise
-            err = from_unexpected(exc, ctx.invoked_subcommand or "crowdflow")
+            name = ctx.invoked_subcommand or "crowdflow"
+            if ctx.parent is not None:  # a nested group (bench, cache): "bench engine", not "engine"
+                name = f"{ctx.info_name} {name}"
+            err = from_unexpected(exc, name)
             if debug_enabled():
                 traceback.print_exception(exc, file=sys.stderr)
             print_error(err.line())
@@ -79,24 +82,39 @@ class CrowdflowGroup(TyperGroup):
 def check_no_repeats(cmd, args: list[str]) -> None:
     """BadInput where an option that takes one value is given twice (click keeps the last one silently:
     `grid --dx 0.5 ... --dx 1` gridded at 1). Options that take a list (`--model A --model B`) and flags may
-    repeat; a group's own options are left to it (its subcommand is checked when it is resolved)."""
+    repeat. For a group (`bench`, `cache`), its own options before its subcommand; the subcommand's are checked
+    when the group resolves it. `-oX` counts as `-o`; the value after an option is never taken for one."""
     from crowdflow.errors import BadInput
 
-    if hasattr(cmd, "commands"):  # a group (typer carries a click of its own: duck-typed, not isinstance)
+    if "--help" in args:
         return
-    single = {}
+    commands = getattr(cmd, "commands", None)  # a group (typer carries a click of its own: duck-typed)
+    single, takes_value = {}, set()
     for param in cmd.params:
-        if (getattr(param, "param_type_name", "") == "option" and not param.multiple
-                and not getattr(param, "is_flag", False) and not getattr(param, "count", False)):
-            for opt in (*param.opts, *param.secondary_opts):
-                single[opt] = param
+        if getattr(param, "param_type_name", "") != "option":
+            continue
+        names = (*param.opts, *param.secondary_opts)
+        if not (getattr(param, "is_flag", False) or getattr(param, "count", False)):
+            takes_value.update(names)
+            if not param.multiple:
+                single.update({n: param for n in names})
     seen: dict[str, list[str]] = {}
+    skip = False
     for token in args:
-        if token == "--":
+        if skip:  # the value of the option before: not an option, whatever it looks like
+            skip = False
+            continue
+        if token == "--" or (commands is not None and token in commands):
             break
-        opt = token.split("=", 1)[0] if token.startswith("--") else token
+        if token.startswith("--"):
+            opt, attached = token.split("=", 1)[0], "=" in token
+        elif token.startswith("-") and len(token) > 2 and token[:2] in takes_value:
+            opt, attached = token[:2], True  # -oX
+        else:
+            opt, attached = token, False
         if opt in single:
             seen.setdefault(single[opt].name, []).append(opt)
+        skip = opt in takes_value and not attached
     for name, used in seen.items():
         if len(used) > 1:
             shown = " and ".join(dict.fromkeys(used))
