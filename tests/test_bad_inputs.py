@@ -125,8 +125,6 @@ def world(tmp_path_factory) -> dict[str, Path]:
         nox[v].encoding = {}  # no chunks of a zero-length dimension
     nox.to_netcdf(d / "f_nox.nc")
     w["fields_no_x"] = d / "f_nox.nc"
-    write_fields(good.assign_attrs(fps=0.0), d / "f_fps0.nc")
-    w["fields_fps0"] = d / "f_fps0.nc"
     write_fields(good.assign_attrs(start_frame=3, start_time=0.3, model="full"), d / "f_forecast.nc")
     w["fields_forecast"] = d / "f_forecast.nc"
     inf = flow.copy()
@@ -245,7 +243,6 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("train-model-empty", ["train", "--fields", "{fields}", "--epochs", "1", "--model", ""], True),
     ("train-clip-no-frame", ["train", "--fields", "{fields}", "--epochs", "1", "--clip", "1ms"], True),
     ("train-drop-most", ["train", "--fields", "{fields}", "--epochs", "1", "--drop-frames", "0.99"], True),
-    ("train-fps0", ["train", "--fields", "{fields_fps0}", "--epochs", "1"], True),
     ("train-forecast", ["train", "--fields", "{fields_forecast}", "--epochs", "1"], True),
     ("train-text", ["train", "--fields", "{text}", "--epochs", "1"], True),
     ("train-empty", ["train", "--fields", "{empty}", "--epochs", "1"], True),
@@ -446,14 +443,13 @@ def test_grid_refuses_a_flow_whose_every_frame_is_missing(tmp_path):
     assert "every one of its 4 frames has NaN flow (missing)" in res.output
 
 
-@pytest.mark.parametrize("case,says", [("train-fps0", "attribute fps = 0 is not a frame rate"),
-                                       ("train-clip-no-frame", "--clip 0.001 s is shorter than one frame interval"),
+@pytest.mark.parametrize("case,says", [("train-clip-no-frame", "--clip 0.001 s is shorter than one frame interval"),
                                        ("train-drop-most", "a smaller --drop-frames"),  # it blamed the fields
                                        ("train-units-word", "attribute units = 'furlongs' contradicts space_units = "
                                                             "'m' (velocities in m s-1)"),
                                        ("train-forecast", "is a prediction of model 'full', not observed fields")])
-def test_train_names_a_broken_fps_and_a_forecast_given_as_fields(world, tmp_path, case, says):
-    """fps = 0 was read as "none", units = furlongs as m s-1 and a prediction.nc trained on, each with exit 0."""
+def test_train_names_what_is_wrong_with_its_fields_or_options(world, tmp_path, case, says):
+    """units = furlongs was read as m s-1 and a prediction.nc trained on, each with exit 0."""
     args = next(a for c, a, _ in CASES if c == case)
     res = run_case(tmp_path, _fill(args, world))  # its status line on the model's size comes first
     assert says in res.output, res.output

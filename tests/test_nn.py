@@ -246,6 +246,8 @@ def test_contconv_without_gradients_takes_the_sparse_matrix_and_the_same_sums(re
     with torch.no_grad():
         sparse = pair_stencil(x, pairs, 1.0, kernel=4)
         assert sparse.sparse is not None and sparse.basis is None
+        m = sparse.sparse  # a valid CSR matrix: each row's columns sorted and distinct (torch's own check)
+        torch.sparse_csr_tensor(m.crow_indices(), m.col_indices(), m.values(), m.shape, check_invariants=True)
         got = conv(f, stencil=sparse, relative=relative, normaliser=1.0 + sparse.density)
         want = conv(f, stencil=dense, relative=relative, normaliser=1.0 + dense.density)
         assert torch.allclose(got, want, atol=1e-12)

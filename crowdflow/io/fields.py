@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import os
 from pathlib import Path
 from typing import Any
@@ -178,27 +179,25 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
     return ds
 
 
+LENGTH_WORDS = {"px": "px", "pixel": "px", "pixels": "px", "s-1": "px", "m": "m", "meter": "m", "meters": "m",
+                "metre": "m", "metres": "m"}  # the length of a velocity `units` (CF writes px s-1 as s-1)
+
+
 def check_attributes(attrs, path: Path) -> None:
-    """BadInput where crowdflow's own attributes contradict what the file is read as: an `fps` that is no frame
-    rate (0 was read as "none" and the time axis used), a velocity `units` other than the space units' (a file of
-    `units = "furlongs"` was read in px s-1 without a word)."""
-    if N.ATTR_FPS in attrs:
-        try:
-            fps = float(attrs[N.ATTR_FPS])
-        except (TypeError, ValueError):
-            fps = math.nan
-        if not (math.isfinite(fps) and fps > 0):
-            raw = attrs[N.ATTR_FPS]
-            shown = f"{float(raw):g}" if isinstance(raw, (int, float, np.number)) else repr(raw)
-            raise BadInput(f"{path}: attribute {N.ATTR_FPS} = {shown} is not a frame rate",
-                           f"set {N.ATTR_FPS} to the frames per second of its time axis, or delete it")
+    """BadInput where the velocity `units` names another length than `space_units` (a file of `units =
+    "furlongs"` was read in px s-1 without a word); any spelling of the same one passes (m s-1, m/s, m.s-1).
+    An `fps` that is no frame rate is left to the time axis (`crowdflow.io.framerate`)."""
     units = attrs.get(N.ATTR_UNITS)
-    if units is not None and N.ATTR_SPACE_UNITS in attrs:
-        want = velocity_units(str(attrs[N.ATTR_SPACE_UNITS]))
-        if " ".join(str(units).replace("/s", " s-1").replace("^", "").split()) != want:
-            raise BadInput(f"{path}: attribute {N.ATTR_UNITS} = {units!r} contradicts {N.ATTR_SPACE_UNITS} = "
-                           f"{attrs[N.ATTR_SPACE_UNITS]!r} (velocities in {want})",
-                           f"set {N.ATTR_UNITS} = '{want}', or the space units the velocities are in")
+    if units is None or N.ATTR_SPACE_UNITS not in attrs:
+        return
+    space = str(attrs[N.ATTR_SPACE_UNITS])
+    head = re.split(r"[\s/.*^]", str(units).strip().lower(), maxsplit=1)[0]
+    length = LENGTH_WORDS.get("s-1" if str(units).strip() == "s-1" else head)
+    if length != space:
+        want = velocity_units(space)
+        raise BadInput(f"{path}: attribute {N.ATTR_UNITS} = {units!r} contradicts {N.ATTR_SPACE_UNITS} = "
+                       f"{space!r} (velocities in {want})",
+                       f"set {N.ATTR_UNITS} = '{want}', or the space units the velocities are in")
 
 
 COORD_RTOL = 1e-3  # a cell centre may sit this fraction of a cell off its place (float32 coordinates)

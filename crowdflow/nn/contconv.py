@@ -119,7 +119,7 @@ def pair_stencil(positions: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tenso
     density = positions.new_zeros(n).index_add(0, i, win)
     coef = bw * win.unsqueeze(-1)  # [E, 4]
     slots = (i.unsqueeze(-1) * kk + cell).reshape(-1)
-    if not torch.is_grad_enabled() and positions.device.type == "cpu" and n >= SPARSE_MIN:
+    if not torch.is_grad_enabled() and positions.device.type == "cpu" and n >= SPARSE_MIN and kernel >= 2:
         return _sparse_stencil(i, j, slots, coef, density, n, kernel)
     slot, table, m = neighbour_table(i, j, n)
     where = ((i * kk).unsqueeze(-1) + cell) * m + slot.unsqueeze(-1)  # [E, 4] into [N, K*K, M]
@@ -134,14 +134,19 @@ def _sparse_stencil(i, j, slots, coef, density, n: int, kernel: int) -> PairSten
     neighbours: a layer's gather 1.5-3.5 ms against the neighbour table's 4.5-11 ms, built in 8 ms (the table
     and dense basis it replaces cost more); the same sums to float rounding (`tests/test_nn.py`)."""
     rows = n * kernel * kernel
-    order = torch.argsort(slots)
+    senders = j.unsqueeze(-1).expand(-1, 4).reshape(-1)  # (repeat_interleave stalls on a loaded machine)
+    # CSR wants each row's columns sorted and distinct: sorted by (row, column); distinct as they are, since a pair
+    # is listed once and its 4 corners are 4 cells (`bilinear_cells` with kernel >= 2, which `pair_stencil` asks)
+    key, order = torch.sort(slots * n + senders)
+    summed = coef.reshape(-1).index_select(0, order)
+    slot_rows = torch.div(key, n, rounding_mode="floor")
     crow = torch.zeros(rows + 1, dtype=torch.long, device=slots.device)
-    crow[1:] = torch.cumsum(torch.bincount(slots, minlength=rows), 0)
-    cols = j.unsqueeze(-1).expand(-1, 4).reshape(-1).index_select(0, order)  # (repeat_interleave stalls when loaded)
+    crow[1:] = torch.cumsum(torch.bincount(slot_rows, minlength=rows), 0)
+    cols = key - slot_rows * n
     vals = coef.reshape(-1)
     with warnings.catch_warnings():  # "sparse CSR support is in beta": its matmul is all this uses
         warnings.simplefilter("ignore", UserWarning)
-        sparse = torch.sparse_csr_tensor(crow, cols, vals.index_select(0, order), (rows, n), check_invariants=False)
+        sparse = torch.sparse_csr_tensor(crow, cols, summed, (rows, n), check_invariants=False)
     cell_sum = vals.new_zeros(rows).index_add(0, slots, vals).reshape(n, kernel * kernel, 1)
     return PairStencil(i=i, j=j, slots=slots, coef=coef.unsqueeze(-1), density=density, n=n, kernel=kernel,
                        sparse=sparse, cell_sum=cell_sum)
