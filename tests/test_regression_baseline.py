@@ -90,3 +90,13 @@ def test_its_fit_survives_the_cache_round_trip():
     times = np.array([0.1, 0.35, 1.0])
     np.testing.assert_array_equal(p.predict(ds, 170, times), q.predict(ds, 170, times))
     assert q.n_params == p.n_params > 0
+
+
+def test_fields_at_another_frame_rate_are_refused():
+    """Its lags and frames back are the training fields' frames: at 16 fps they would mean other times."""
+    from crowdflow.errors import BadInput
+
+    p = Regression()
+    p.fit([relaxing_scene(n=200, fps=25.0)], [])
+    with pytest.raises(BadInput, match="fitted on fields at 25 fps and would score fields at 16 fps"):
+        p.predict(relaxing_scene(n=60, fps=16.0), 40, np.array([0.5]))

@@ -4,18 +4,20 @@ What a forecaster fits after damped persistence (an AR(1)): per lag tau after th
 
     F(tau) = a1 v(t0) + a2 v(t0 - dt) + a3 v(t0 - 4 dt) + a4 R + a5 M,
 
-with R the mean of the last `RECENT_FRAMES` observed frames up to t0 and M the training frames' mean
+with R the mean of the last `RECENT_FRAMES` frames up to t0 (NaN as 0) and M the training frames' mean
 field per node (the `mean-field` baseline). The five weights of each lag (in training frames) are
 fitted by least squares over the training starts, pooled over nodes, components and files (NaN as
 0); a lag between frames interpolates linearly (lag 0 is the start frame itself), beyond the longest
-fitted lag (`MAX_LAG_S`) the longest one's weights hold. M enters only where it is the scene's own
-mean, as in `full`'s output map (`crowdflow.learn.predict.in_scene`): trained on one video cut in time
-and scored on its grid; elsewhere (other runs, another grid) the same fit without M (four weights).
+fitted lag (`MAX_LAG_S`) the longest one's weights hold. M enters by the rule of `full`'s output map
+(`crowdflow.learn.predict.in_scene`): fitted on one training file and scored on its grid (the scene's own
+mean where that file is the test video cut in time; the rule is the grid, not the video's identity);
+elsewhere (several training runs, another grid) the same fit without M (four weights). Its lags and
+frames back are training frames: fields at another frame rate are refused.
 
 It is the yardstick for how much of a learned model's gain is linear statistics of the observed
-history and the scene's mean: on the demo's test split (fitted on its training frames) 5.36 / 6.81 /
-7.87 (px/s)^2 at 0.5 / 1 / 2 s against `full`'s 5.24 / 6.75 / 7.81 and the mean field's 8.37 / 8.52 /
-8.67; fitted on the test split itself (an oracle), 5.18 / 6.63 / 7.51.
+history and the scene's mean: on the demo's test split (`crowdflow demo`) 5.33 / 6.75 / 7.69 (px/s)^2 at
+0.5 / 1 / 2 s against `full`'s 5.24 / 6.75 / 7.81 and the mean field's 8.37 / 8.52 / 8.67; the same
+regressors fitted on the test split itself (an oracle, not a predictor) 5.18 / 6.63 / 7.51.
 """
 
 from __future__ import annotations
@@ -44,14 +46,18 @@ def torch_tensor(a: np.ndarray):
 
 
 def features(v: np.ndarray, starts: np.ndarray, mean: np.ndarray | None) -> np.ndarray:
-    """[S, F, K] regressors of each start from frames v [T, K] (NaN as 0), F = 4, or 5 with the mean [K]."""
-    c = np.concatenate((np.zeros((1, v.shape[1])), np.cumsum(v, axis=0)))
-    lo = np.maximum(starts - RECENT_FRAMES + 1, 0)
-    recent = (c[starts + 1] - c[lo]) / (starts + 1 - lo)[:, None]
+    """[S, F, K] float64 regressors of each start from frames v [T, K] (NaN as 0), F = 4, or 5 with the mean [K].
+
+    The recent mean is over the window's frames (as many as there are before the start), NaN counted as 0; it
+    reads only the windows of the starts, never the whole run."""
+    back = np.arange(RECENT_FRAMES)
+    window = np.maximum(starts[:, None] - back[None], 0)  # [S, W]
+    count = np.minimum(starts + 1, RECENT_FRAMES)[:, None]
+    recent = np.where((back[None] < count)[..., None], v[window], 0.0).sum(axis=1) / count  # [S, K]
     cols = [v[starts], *(v[np.maximum(starts - k, 0)] for k in BACK), recent]
     if mean is not None:
         cols.append(np.broadcast_to(mean, recent.shape))
-    return np.stack(cols, axis=1)
+    return np.stack(cols, axis=1).astype(np.float64)
 
 
 class Regression:
@@ -75,10 +81,11 @@ class Regression:
     def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
         if not train:
             raise BadInput("regression needs training frames", "give a training split")
-        runs = [np.nan_to_num(velocity_of(ds, slice(None))).astype(np.float64).reshape(ds.sizes[N.DIM_TIME], -1)
-                for ds in train]
+        runs = [np.nan_to_num(velocity_of(ds, slice(None)), copy=False).reshape(ds.sizes[N.DIM_TIME], -1)
+                for ds in train]  # the fields' own float32: the fit casts only its sampled starts
         if max(len(v) for v in runs) < RECENT_FRAMES + 1:
-            raise BadInput(f"regression needs runs of {RECENT_FRAMES + 1} training frames", "give a longer training split")
+            raise BadInput(f"regression needs runs of {RECENT_FRAMES + 1} training frames",
+                           "give a longer training split")
         self.fps = frame_rate(train[0])
         self.grid = grid_of(train[0])
         one_scene = len(train) == 1
@@ -92,7 +99,7 @@ class Regression:
         self.weights = _fit(runs, self.mean.reshape(-1), lags) if self.mean is not None else None
 
     def fit_params(self) -> dict:
-        return {"version": 1, "features": list(FEATURES), "max_lag_s": MAX_LAG_S}
+        return {"version": 2, "features": list(FEATURES), "max_lag_s": MAX_LAG_S}
 
     def fit_state(self) -> dict:
         g = self.grid
@@ -125,12 +132,17 @@ class Regression:
         from crowdflow.learn.checkpoint import same_grid
 
         starts = check_starts(fields, starts, self.n_input_frames, self.name)
+        rate = frame_rate(fields)
+        if abs(rate - self.fps) > 1e-6 * self.fps:  # its frames back and its lags are counted in training frames
+            raise BadInput(f"regression was fitted on fields at {self.fps:g} fps and would score fields at "
+                           f"{rate:g} fps",
+                           "grid the training and test fields at one frame rate, or drop regression from --baselines")
         shape = (fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], 2)
         in_scene = self.weights is not None and same_grid(grid_of(fields), self.grid)
         w = self.weights if in_scene else self.plain
         first = int(max(0, starts.min() - RECENT_FRAMES))
         span = slice(first, int(starts.max()) + 1)
-        v = np.nan_to_num(velocity_of(fields, span)).astype(np.float64).reshape(span.stop - first, -1)
+        v = np.nan_to_num(velocity_of(fields, span), copy=False).reshape(span.stop - first, -1)
         x = features(v, starts - first, self.mean.reshape(-1) if in_scene else None)  # [S, F, K]
         lag = np.asarray(times, dtype=np.float64) * self.fps  # [S, T] in training frames
         lo = np.clip(np.floor(lag).astype(int), 0, len(w) - 1)
@@ -155,12 +167,13 @@ def _fit(runs: list[np.ndarray], mean: np.ndarray | None, lags: int) -> np.ndarr
         starts = all_starts[::step]
         x = features(v, starts, mean)  # [S, F, K]
         per_start = np.einsum("sfk,sgk->sfg", x, x)  # [S, F, F]
+        cum = np.cumsum(per_start, axis=0)  # the starts are sorted: those a lag fits are a prefix of them
         for lag in range(1, lags + 1):
-            ok = starts + lag < t
-            if not ok.any():
+            n = int(np.searchsorted(starts, t - lag))  # starts s with s + lag < t
+            if n == 0:
                 break
-            gram[lag] += per_start[ok].sum(0)
-            rhs[lag] += np.einsum("sfk,sk->f", x[ok], v[starts[ok] + lag])
+            gram[lag] += cum[n - 1]
+            rhs[lag] += np.einsum("sfk,sk->f", x[:n], v[starts[:n] + lag])
     w = np.zeros((lags + 1, n_feat))
     w[0, 0] = 1.0
     for lag in range(1, lags + 1):
