@@ -168,11 +168,15 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
 def check_radius_is_used(path: Path, quantity: str) -> None:
     """BadInput where --radius would be ignored: fields with their own density, or the bodies' silhouettes, count
     persons without a disc's radius (the silently ignored option keyed a cache entry of its own)."""
-    from crowdflow.io import names as N
-    from crowdflow.io.fields import open_fields
+    import xarray as xr
 
-    with open_fields(path, require=()) as ds:
-        names = set(ds.data_vars)
+    from crowdflow.io import names as N
+
+    try:  # the variables' names alone, lazily (open_fields loads and checks the whole file, which the stage does)
+        with xr.open_dataset(path) as ds:
+            names = set(ds.data_vars)
+    except Exception:  # noqa: BLE001 - an unreadable file: the stage's own open says why, in one line
+        return
     if N.VAR_DENSITY in names:
         raise BadInput(f"--radius is not used for {quantity}: {path.name} carries its own density",
                        "drop --radius")

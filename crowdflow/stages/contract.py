@@ -236,10 +236,11 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
     (out_option: the option that named `out`, as errors say it; a folder output's is always -o)."""
     if not isinstance(params, spec.params):
         raise TypeError(f"stage {spec.name} takes {spec.params.__name__}, not {type(params).__name__}")
-    if out is not None:  # an unwritable -o, or one that is an input, is found out before anything is computed
+    if out is not None:  # an unwritable -o is found out before anything is computed
         out = check_output_dir(out) if spec.folder_output else check_writable_output(out, out_option)
-        check_not_an_input(out, inputs.values(), out_option, names=spec.stage.outputs if spec.folder_output else None)
     stage, prep = prepared(spec, inputs, params, store=store, report=report, earlier=earlier)
+    if out is not None:  # and one that is an input (a folder: any file the entry will hold), still before computing
+        check_not_an_input(out, inputs.values(), out_option, names=stage.outputs if spec.folder_output else None)
     result = run_stage(stage, inputs=prep.inputs, params=prep.params, store=store, force=force,
                        label=prep.label, report=report)
     if out is not None:

@@ -226,9 +226,14 @@ def planned_split(fields: list, params: Params):
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     fields = inputs["fields"]
     if params.clip is not None:
-        from crowdflow.io.framerate import frame_interval
+        import xarray as xr
 
-        dt = frame_interval(open_fields(as_path(fields[0], FIELDS_FILE)))
+        try:  # the fps attribute alone, lazily (training opens and checks the fields itself)
+            with xr.open_dataset(as_path(fields[0], FIELDS_FILE)) as first:
+                fps = float(first.attrs.get(N.ATTR_FPS, 0.0))
+        except Exception:  # noqa: BLE001 - an unreadable file: training's own open says why, in one line
+            fps = 0.0
+        dt = 1.0 / fps if math.isfinite(fps) and fps > 0 else 0.0
         if params.clip < dt * (1 - 1e-9):  # a clip of no frame trained on nothing and reported a smaller loss
             raise BadInput(f"--clip {params.clip:g} s is shorter than one frame interval of the fields ({dt:g} s)",
                            f"give a clip of several frames, e.g. --clip {10 * dt:g}s, or leave --clip out")
