@@ -6,6 +6,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -104,6 +105,7 @@ def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(us
     (["mine", "--px-per-m", "-3"], "--px-per-m -3.0 must be a number > 0"),
     (["my data"], "is not a plain name"),
     (["x.toml"], "dataset name 'x.toml' ends in .toml"),  # it wrote x.toml.toml
+    (["mine", "--radius", "1000"], "--radius 1000 px makes a person wider than video.mp4's 84 x 84 px frames"),
     (["mine", "--body-force", "wind"], "--body-force 'wind' is not one of"),
     (["mine", "--body-force", "goal"], "needs a scene with an exit"),
     (["mine", "--scene", "no.wkt", "--px-per-m", "12"], "scene file not found"),
@@ -114,6 +116,20 @@ def test_bad_adds_are_one_line(user_dir, tiny_render, tmp_path, args, says):
     if args and "--video" not in args:
         args += ["--video", str(tiny_render / "video.mp4")]
     assert says in _fails(["datasets", "add", *args]).replace("\n", " ")
+    assert not (user_dir / "datasets").exists() or not list((user_dir / "datasets").iterdir())
+
+
+def test_videos_of_two_frame_sizes_are_refused_when_added(user_dir, tiny_render, tmp_path):
+    """train --dataset failed only after extracting and gridding both, on grids 'of another size'."""
+    import cv2
+
+    wr = cv2.VideoWriter(str(tmp_path / "other.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 6.0, (64, 48))
+    for k in range(30):
+        wr.write(np.full((48, 64, 3), 5 * k, np.uint8))
+    wr.release()
+    out = _fails(["datasets", "add", "mine", "--video", str(tiny_render / "video.mp4"), "--video",
+                  str(tmp_path / "other.avi"), "--horizon", "0.5"]).replace("\n", " ")
+    assert "need one frame size; they are video.mp4 84 x 84, other.avi 64 x 48 px" in out, out
     assert not (user_dir / "datasets").exists() or not list((user_dir / "datasets").iterdir())
 
 

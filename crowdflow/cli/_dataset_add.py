@@ -72,7 +72,15 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
                           horizon=horizon, body_force=body_force, description=description,
                           geometry="" if scene is not None else None)  # every option checked before any file
     infos = [probe(v) for v in videos]  # an unreadable video is one line
+    sizes = {(i.width, i.height) for i in infos}
+    if len(sizes) > 1:  # their fields would lie on different grids: train failed after extracting and gridding all
+        shown = ", ".join(f"{v.name} {i.width} x {i.height}" for v, i in zip(videos, infos))
+        raise BadInput(f"the videos of one dataset need one frame size; they are {shown} px",
+                       "make a dataset of each camera's videos (or rescale them to one size)")
     for v, info in zip(videos, infos):
+        if radius is not None and 2 * radius > min(info.width, info.height):  # a person wider than the frame
+            raise BadInput(f"--radius {radius:g} px makes a person wider than {v.name}'s {info.width} x "
+                           f"{info.height} px frames", "give a person's radius in the video's pixels, e.g. --radius 8")
         check_frames(info)
         if fps is None and not info.fps > 0:
             raise BadInput(f"{v.name} has no usable frame rate in its header", "pass --fps")
