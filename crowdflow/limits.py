@@ -23,6 +23,8 @@ from crowdflow.errors import BadInput
 ENV_MAX_MEMORY = "CROWDFLOW_MAX_MEMORY"
 MAX_SEED = 2**32 - 1
 MAX_STEPS = 10_000_000
+MAX_TRIALS = 1000  # stochastic trials of one forecast: the spread of 1,000 is already exact to a few %; 1e5 ran
+#   for minutes without a progress bar
 
 
 def usable_cpus() -> int:
@@ -142,3 +144,10 @@ def check_seed(seed: object, option: str = "--seed") -> int:
 def is_whole(n: object) -> bool:
     """A whole number (an int, not a bool): counts such as epochs or people."""
     return isinstance(n, int) and not isinstance(n, bool)
+
+
+def check_trials(trials: int) -> int:
+    """--trials as a whole number from 1 to MAX_TRIALS, else a BadInput."""
+    if not 1 <= trials <= MAX_TRIALS:
+        raise BadInput(f"--trials {trials} must be from 1 to {MAX_TRIALS}", "e.g. --trials 10")
+    return trials

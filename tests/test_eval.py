@@ -99,7 +99,8 @@ def test_eval_noise_reports_change(tmp_path):
     (("--horizon", "10s"), "too short for a horizon of 100 frames"),
     (("--baselines", "oracle"), "unknown baseline(s) oracle"),
     (("--noise", "pink:3"), "unknown noise term"),
-    (("--trials", "0"), "--trials 0 must be at least 1"),
+    (("--trials", "0"), "--trials 0 must be from 1 to 1000"),
+    (("--trials", "100000"), "--trials 100000 must be from 1 to 1000"),  # minutes without a bar
     (("--split", "0.5,0.5"), "is not three fractions"),
     (("--split", "0.7,0.3,0"), "--split 0.7,0.3,0 leaves no test frames"),  # it said "frames 73..72, 0 frames"
     (("--split", "0.6,0.39,0.01"), "the test split (frame 59 alone) is too short"),

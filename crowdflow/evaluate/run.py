@@ -475,11 +475,10 @@ class EvalOptions:
         from crowdflow.evaluate.noise import parse_noise
         from crowdflow.learn.splits import split_frames
 
-        from crowdflow.limits import check_seed
+        from crowdflow.limits import check_seed, check_trials
 
         check_seed(self.seed)
-        if self.trials < 1:
-            raise BadInput(f"--trials {self.trials} must be at least 1", "e.g. --trials 10")
+        check_trials(self.trials)
         if self.stride < 1:
             raise BadInput(f"--stride {self.stride} must be at least 1", "e.g. --stride 1 (every start frame)")
         if self.cut < 0:

@@ -23,7 +23,7 @@ from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.inputs import FIELDS_FILE
 from crowdflow.learn.predict import (FLOW_FILE, MAX_HORIZON_FRAMES, PREDICTION_FILE, TRAJECTORIES_FILE,
                                      prediction_times, prediction_bytes, predict_to_files, start_index)
-from crowdflow.limits import check_count, check_disk, check_memory, check_seed
+from crowdflow.limits import check_count, check_disk, check_memory, check_seed, check_trials
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path
 from crowdflow.stages.train import MODEL_FILE
 
@@ -52,8 +52,7 @@ class Params:
     def __post_init__(self) -> None:
         if self.alarm is not None:
             check_alarm(self.alarm)
-        if self.trials < 1:
-            raise BadInput(f"--trials {self.trials} must be >= 1", "e.g. --trials 10")
+        check_trials(self.trials)
         check_seed(self.seed)
         if self.times is not None:
             prediction_times(horizon=self.horizon, times=self.times, frame_dt=1.0)
