@@ -644,6 +644,12 @@ def test_an_output_that_is_an_input_is_refused_and_the_input_survives(world, tmp
     res = runner.invoke(app, ["eval", "--model", str(model), "--fields", str(fields), "--json", str(tmp_path / "m"),
                               "--csv", str(tmp_path / "m"), *cache])
     assert res.exit_code == 2 and "name the same file" in res.output
+    beside = tmp_path / "p.trajectories.csv"  # predict -o p.nc writes its trajectories there
+    shutil.copyfile(world["model"], beside)
+    before = beside.read_bytes()
+    res = runner.invoke(app, ["predict", "--model", str(beside), "--fields", str(fields), "--horizon", "0.2s",
+                              "-o", str(tmp_path / "p.nc"), *cache])
+    assert res.exit_code == 2 and "would overwrite the input" in res.output and beside.read_bytes() == before
 
 
 def test_a_window_that_crosses_where_a_truncated_video_breaks_off_is_refused(tmp_path):

@@ -45,14 +45,17 @@ def register(app: typer.Typer) -> None:
             raise BadInput("--times and --horizon both say when to predict", "give one of them")
         params = stage.Params(start=start, horizon=horizon or "2s", times=times, trials=trials, seed=seed, flow=flow,
                               alarm=alarm)
-        result = run(stage.SPEC, {"model": model, "fields": fields}, params, store=default_store(cache_dir),
-                     force=force, out=output, report=say)
         from crowdflow.analysis.danger import ALARM_FILE, ALARM_PNG
-        from crowdflow.cache.stage import place_output
+        from crowdflow.cache.stage import check_not_an_input, place_output
 
         names = ([stage.TRAJECTORIES_FILE] + ([stage.FLOW_FILE] if flow else []) if output is not None else []) + (
             [ALARM_FILE, ALARM_PNG] if alarm is not None else [])  # without -o: where the alarm map is, as before
-        for name in names:  # beside -o PRED.nc: PRED.trajectories.csv, PRED.flow_pred.h5, PRED.alarm.nc, ...
+        if output is not None:  # beside -o PRED.nc: PRED.trajectories.csv, ... must not be the inputs either
+            for name in names:
+                check_not_an_input(output.with_name(f"{output.stem}.{name}"), [model, fields], "-o")
+        result = run(stage.SPEC, {"model": model, "fields": fields}, params, store=default_store(cache_dir),
+                     force=force, out=output, report=say)
+        for name in names:
             where = output.with_name(f"{output.stem}.{name}") if output is not None else result.entry.path / name
             if output is not None:
                 place_output(result.output(name), where)
