@@ -25,12 +25,13 @@ from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.io.framerate import frame_interval, frame_rate
 from crowdflow.evaluate.metrics import velocity_of
-from crowdflow.evaluate.predictor import check_start, check_starts, repeat_starts, repeat_trials, workers_now
+from crowdflow.evaluate.predictor import (FromStarts, check_start, check_starts, repeat_starts, repeat_trials,
+                                          workers_now)
 from crowdflow.limits import torch_threads
 from crowdflow.evaluate.predictor import Predictor
 
 
-class Persistence:
+class Persistence(FromStarts):
     """The last observed field, held for every future time."""
 
     name = "persistence"
@@ -41,11 +42,6 @@ class Persistence:
     def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
         """Nothing to learn."""
 
-    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
-                seed: int = 0) -> np.ndarray:
-        """From one start: `predict_starts` of that start alone -> [trials, T, ny, nx, 2]."""
-        return self.predict_starts(fields, np.array([start]), np.asarray(times)[None], trials=trials)[0]
-
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                        trials: int = 1, seed: int = 0) -> np.ndarray:
         """`predict` from every start at once: starts [S], times [S, T] -> [S, trials, T, ny, nx, 2]."""
@@ -54,7 +50,7 @@ class Persistence:
         return repeat_starts(np.broadcast_to(last[:, None], (len(starts), times.shape[1], *last.shape[1:])), trials)
 
 
-class ConstantAcceleration:
+class ConstantAcceleration(FromStarts):
     """The velocity extrapolated linearly in time from the last two observed frames, per node."""
 
     name = "constant-acceleration"
@@ -64,11 +60,6 @@ class ConstantAcceleration:
 
     def fit(self, train: list[xr.Dataset], val: list[xr.Dataset]) -> None:
         """Nothing to learn."""
-
-    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
-                seed: int = 0) -> np.ndarray:
-        """From one start: `predict_starts` of that start alone -> [trials, T, ny, nx, 2]."""
-        return self.predict_starts(fields, np.array([start]), np.asarray(times)[None], trials=trials)[0]
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                        trials: int = 1, seed: int = 0) -> np.ndarray:
@@ -85,7 +76,7 @@ class ConstantAcceleration:
         return repeat_starts(last[:, None] + tt * accel[:, None], trials)
 
 
-class DampedPersistence:
+class DampedPersistence(FromStarts):
     """The last observed field shrunk by a factor per horizon fitted on the training frames (AR(1)).
 
     phi(h) for a lag of h frames minimises sum_t |v(t+h) - phi v(t)|^2 over the training pairs:
@@ -151,11 +142,6 @@ class DampedPersistence:
         last = len(self.phi) - 1
         self.used.update(int(k) for k in np.unique(np.concatenate((lo.ravel(), lo[w > 0] + 1))) if k > 0)
         return (1 - w) * self.phi[np.minimum(lo, last)] + np.where(w > 0, w * self.phi[np.minimum(lo + 1, last)], 0.0)
-
-    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
-                seed: int = 0) -> np.ndarray:
-        """From one start: `predict_starts` of that start alone -> [trials, T, ny, nx, 2]."""
-        return self.predict_starts(fields, np.array([start]), np.asarray(times)[None], trials=trials)[0]
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                        trials: int = 1, seed: int = 0) -> np.ndarray:

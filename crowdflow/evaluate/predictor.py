@@ -103,3 +103,13 @@ def repeat_starts(pred: np.ndarray, trials: int) -> np.ndarray:
     """[S, T, ny, nx, 2] -> [S, trials, T, ny, nx, 2] float32 (deterministic predictors)."""
     p = pred.astype(np.float32)[:, None]
     return np.broadcast_to(p, (p.shape[0], max(1, trials), *p.shape[2:])).copy()
+
+
+class FromStarts:
+    """`predict` of one start as `predict_starts` of that start alone, for predictors whose work is batched."""
+
+    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
+                seed: int = 0) -> np.ndarray:
+        """-> [trials, T, ny, nx, 2]."""
+        return self.predict_starts(fields, np.array([start]), np.asarray(times)[None], trials=trials,  # type: ignore
+                                   seed=seed)[0]

@@ -27,7 +27,7 @@ import xarray as xr
 
 from crowdflow.errors import BadInput
 from crowdflow.evaluate.metrics import velocity_of
-from crowdflow.evaluate.predictor import check_starts, repeat_starts
+from crowdflow.evaluate.predictor import FromStarts, check_starts, repeat_starts
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
 from crowdflow.io.framerate import frame_rate
@@ -50,17 +50,18 @@ def features(v: np.ndarray, starts: np.ndarray, mean: np.ndarray | None) -> np.n
 
     The recent mean is over the window's frames (as many as there are before the start), NaN counted as 0; it
     reads only the windows of the starts, never the whole run."""
-    back = np.arange(RECENT_FRAMES)
-    window = np.maximum(starts[:, None] - back[None], 0)  # [S, W]
-    count = np.minimum(starts + 1, RECENT_FRAMES)[:, None]
-    recent = np.where((back[None] < count)[..., None], v[window], 0.0).sum(axis=1) / count  # [S, K]
+    count = np.minimum(starts + 1, RECENT_FRAMES)[:, None]  # the window's frames, fewer at the run's start
+    recent = np.zeros((len(starts), v.shape[1]))
+    for k in range(RECENT_FRAMES):  # one frame offset at a time: [S, K], never [S, window, K]
+        recent += np.where((k < count), v[np.maximum(starts - k, 0)], 0.0)
+    recent /= count
     cols = [v[starts], *(v[np.maximum(starts - k, 0)] for k in BACK), recent]
     if mean is not None:
         cols.append(np.broadcast_to(mean, recent.shape))
     return np.stack(cols, axis=1).astype(np.float64)
 
 
-class Regression:
+class Regression(FromStarts):
     """The linear forecast of the module docstring as a `Predictor` (deterministic, 10 input frames)."""
 
     name = "regression"
@@ -118,11 +119,6 @@ class Regression:
         self.plain = state["plain"].numpy().astype(np.float64)
         self.weights = state["weights"].numpy().astype(np.float64) if "weights" in state else None
         self.mean = state["mean"].numpy().astype(np.float64) if "mean" in state else None
-
-    def predict(self, fields: xr.Dataset, start: int, times: np.ndarray, *, trials: int = 1,
-                seed: int = 0) -> np.ndarray:
-        """From one start: `predict_starts` of that start alone -> [trials, T, ny, nx, 2]."""
-        return self.predict_starts(fields, np.array([start]), np.asarray(times)[None], trials=trials)[0]
 
     def predict_starts(self, fields: xr.Dataset, starts: np.ndarray, times: np.ndarray, *,
                        trials: int = 1, seed: int = 0) -> np.ndarray:
