@@ -12,7 +12,7 @@ from rich.markup import escape
 from typer.core import TyperGroup
 from typer.exceptions import TyperException
 
-from crowdflow.errors import CrowdflowError, from_unexpected
+from crowdflow.errors import BadInput, CrowdflowError, from_unexpected
 from crowdflow.ui import err_console
 
 ENV_DEBUG = "CROWDFLOW_DEBUG"
@@ -44,11 +44,7 @@ class CrowdflowGroup(TyperGroup):
     def resolve_command(self, ctx: typer.Context, args: list[str]):
         name, cmd, rest = super().resolve_command(ctx, args)
         if cmd is not None:
-            try:
-                check_no_repeats(cmd, rest)
-            except CrowdflowError as exc:
-                print_error(exc.line())
-                raise typer.Exit(exc.exit_code) from None
+            check_no_repeats(cmd, rest)  # its BadInput becomes the one line in `invoke`, which resolves commands
         return name, cmd, rest
 
     def invoke(self, ctx: typer.Context):
@@ -84,8 +80,6 @@ def check_no_repeats(cmd, args: list[str]) -> None:
     `grid --dx 0.5 ... --dx 1` gridded at 1). Options that take a list (`--model A --model B`) and flags may
     repeat. For a group (`bench`, `cache`), its own options before its subcommand; the subcommand's are checked
     when the group resolves it. `-oX` counts as `-o`; the value after an option is never taken for one."""
-    from crowdflow.errors import BadInput
-
     if "--help" in args:
         return
     commands = getattr(cmd, "commands", None)  # a group (typer carries a click of its own: duck-typed)
