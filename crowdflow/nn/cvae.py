@@ -104,7 +104,11 @@ class ResidualCVAE(nn.Module):
         zc = torch.cat((z, cond), dim=1)
         k = self.config.decoders
         b, _, ny, nx = zc.shape
-        outs = self.decoders(zc.repeat(1, k, 1, 1)).reshape(b, k, 2, ny, nx)  # x^_k of every decoder
+        # Every decoder reads the same input, so the first grouped convolution of its K copies is one plain
+        # convolution with the same weights ([K h, c_in, 3, 3] either way): no K-fold copy of the input.
+        first = self.decoders[0]
+        h = torch.nn.functional.conv2d(zc, first.weight, first.bias, padding=first.padding)
+        outs = self.decoders[1:](h).reshape(b, k, 2, ny, nx)  # x^_k of every decoder
         w = torch.softmax(self.mix(cond), dim=1).unsqueeze(2)  # [B, K, 1, ny, nx]
         return (w * outs).sum(1).permute(0, 2, 3, 1)
 

@@ -14,10 +14,18 @@ import torch
 
 def partial(f: torch.Tensor, axis: str, dx: float) -> torch.Tensor:
     """d f / d x (axis 'x', the last grid axis) or d f / d y (axis 'y'), f: [..., ny, nx]."""
-    dim = -1 if axis == "x" else -2
-    if f.shape[dim] < 2:
+    return derivative(f, -1 if axis == "x" else -2, dx)
+
+
+def derivative(f: torch.Tensor, dim: int, dx: float) -> torch.Tensor:
+    """d f along `dim`: central inside, one-sided at the two edges (`torch.gradient`'s, edge order 1), 0 along an
+    axis of one cell. Written out in slices: `torch.gradient` costs several times more on the CVAE's small grids."""
+    n = f.shape[dim]
+    if n < 2:
         return torch.zeros_like(f)
-    return torch.gradient(f, spacing=dx, dim=dim)[0]
+    first, last = f.narrow(dim, 1, 1) - f.narrow(dim, 0, 1), f.narrow(dim, n - 1, 1) - f.narrow(dim, n - 2, 1)
+    inner = (f.narrow(dim, 2, n - 2) - f.narrow(dim, 0, n - 2)) * 0.5
+    return torch.cat((first, inner, last), dim=dim) * (1.0 / dx)
 
 
 def laplacian_scalar(f: torch.Tensor, dx: float) -> torch.Tensor:
@@ -63,5 +71,15 @@ def toner_tu_condition(v: torch.Tensor, dx: float) -> torch.Tensor:
     Returns:
         [..., ny, nx, 8].
     """
+    # the same terms as `grad_div`, `laplacian` and `advection`, both components at a time (the CVAE's every call)
     speed2 = (v * v).sum(-1, keepdim=True)
-    return torch.cat((speed2 * v, grad_div(v, dx), laplacian(v, dx), advection(v, dx)), dim=-1)
+    ddx, ddy = derivative(v, -2, dx), derivative(v, -3, dx)  # [..., ny, nx, 2]: d(u, v)/dx, d(u, v)/dy
+    div = (ddx[..., 0] + ddy[..., 1]).unsqueeze(-1)
+    grad = torch.cat((derivative(div, -2, dx), derivative(div, -3, dx)), dim=-1)
+    xp = torch.cat((v[..., 1:, :], v[..., -1:, :]), dim=-2)
+    xm = torch.cat((v[..., :1, :], v[..., :-1, :]), dim=-2)
+    yp = torch.cat((v[..., 1:, :, :], v[..., -1:, :, :]), dim=-3)
+    ym = torch.cat((v[..., :1, :, :], v[..., :-1, :, :]), dim=-3)
+    lap = (xp + xm - 2.0 * v + yp + ym - 2.0 * v) / dx**2
+    adv = v[..., 0:1] * ddx + v[..., 1:2] * ddy
+    return torch.cat((speed2 * v, grad, lap, adv), dim=-1)
