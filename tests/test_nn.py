@@ -10,8 +10,9 @@ import torch
 from crowdflow.nn.alpha import AlphaNet, AlphaNetConfig, alignment_force
 from crowdflow.nn.contconv import ContConv, bilinear_cells, window
 from crowdflow.nn.cvae import CVAEConfig, ResidualCVAE
-from crowdflow.nn.eps_k import ParticleNetConfig, ParticleParameterNet
-from crowdflow.nn.operators import advection, divergence, grad_div, laplacian, toner_tu_condition
+from crowdflow.nn.contconv import pair_stencil
+from crowdflow.nn.eps_k import ParticleNetConfig, ParticleParameterNet, forward_both
+from crowdflow.nn.operators import advection, derivative, divergence, grad_div, laplacian, toner_tu_condition
 
 
 def brute_pairs(x: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -93,6 +94,30 @@ def test_particle_net_is_translation_invariant_and_float64_gradcheck():
         lambda vel: net(positions=x, velocity=vel, pairs=pairs, particle_radius=0.5, velocity_scale=1.0), (vv,))
 
 
+@pytest.mark.parametrize("n, grad", [(40, True), (40, False), (600, False)])  # 600: the sparse path
+def test_eps_and_k_as_one_network_give_both_networks_factors_and_gradients(n, grad):
+    x, v = crowd(n, dtype=torch.float64)
+    x = x * (n / 40) ** 0.5  # the same density at any n
+    a, b = (ParticleParameterNet(ParticleNetConfig(channels=(4, 8, 8))).double() for _ in range(2))
+    g = torch.Generator().manual_seed(2)
+    with torch.no_grad():
+        for p in (*a.parameters(), *b.parameters()):
+            p.normal_(std=0.3, generator=g)
+    with torch.set_grad_enabled(grad):
+        st = pair_stencil(x, brute_pairs(x, 3.0), 3.0, kernel=4)
+        assert (st.sparse is not None) == (n >= 500)
+        fa, fb = forward_both(a, b, velocity=v, velocity_scale=1.0, stencil=st)
+        ra = a(positions=x, velocity=v, particle_radius=0.5, velocity_scale=1.0, stencil=st)
+        rb = b(positions=x, velocity=v, particle_radius=0.5, velocity_scale=1.0, stencil=st)
+    assert fa.std() > 0.01 and fb.std() > 0.01 and not torch.allclose(fa, fb)
+    assert torch.allclose(fa, ra, atol=1e-12) and torch.allclose(fb, rb, atol=1e-12)
+    if grad:
+        got = torch.autograd.grad((fa * fb).sum(), [*a.parameters(), *b.parameters()])
+        ref = torch.autograd.grad((ra * rb).sum(), [*a.parameters(), *b.parameters()])
+        for g, r in zip(got, ref):
+            assert torch.allclose(g, r, atol=1e-12)
+
+
 @pytest.mark.parametrize("shape", [(7, 11), (20, 30), (1, 5)])
 def test_alpha_net_any_grid_size(shape):
     ny, nx = shape
@@ -134,6 +159,19 @@ def test_divergence_grad_div_and_advection_of_known_fields():
     assert torch.allclose(adv, torch.stack((9 * xx, yy), -1), atol=1e-4)
     cond = toner_tu_condition(v, dx)
     assert cond.shape == (8, 10, 8)
+
+
+@pytest.mark.parametrize("shape", [(3, 7, 9), (12, 5), (1, 6), (6, 2), (1, 1)])
+def test_toner_tu_condition_is_its_four_terms_and_torch_gradient_inside(shape):
+    v = torch.randn(*shape, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    cond = toner_tu_condition(v, 0.5)
+    terms = ((v * v).sum(-1, keepdim=True) * v, grad_div(v, 0.5), laplacian(v, 0.5), advection(v, 0.5))
+    assert torch.allclose(cond, torch.cat(terms, -1), atol=1e-12)
+    for dim in (-3, -2):  # the written-out derivative is torch.gradient's where that is defined
+        if v.shape[dim] >= 2:
+            assert torch.allclose(derivative(v, dim, 0.5), torch.gradient(v, spacing=0.5, dim=dim)[0], atol=1e-12)
+        else:
+            assert not derivative(v, dim, 0.5).any()
 
 
 @pytest.mark.parametrize("shape", [(6, 9), (13, 4)])

@@ -31,7 +31,7 @@ from crowdflow.mpm.transfer import g2p, p2g, stencil, velocity_from_momentum
 from crowdflow.nn.alpha import AlphaNet, alignment_force
 from crowdflow.nn.cvae import ResidualCVAE, residual_force
 from crowdflow.nn.contconv import pair_stencil
-from crowdflow.nn.eps_k import ParticleParameterNet
+from crowdflow.nn.eps_k import ParticleParameterNet, forward_both, same_architecture
 
 # Goal attraction f = w m (v_d e - v) / tau (sec. 3.5): a relaxation rate w / tau towards the desired velocity.
 # Chosen on the demo's VALIDATION frames (2 s Errvel (px/s)^2, one checkpoint, desired speed = the training
@@ -200,7 +200,7 @@ class CrowdMPM(nn.Module):
             pairs = (alive[i], alive[j])
         vs = self.scales.velocity_scale
 
-        def factor(net: ParticleParameterNet) -> torch.Tensor:
+        def stencil(net: ParticleParameterNet):
             key = (net.config.radius_factor, net.config.kernel)  # one geometry per ball and filter size
             if key not in stencils:
                 ii, jj = pairs
@@ -210,17 +210,19 @@ class CrowdMPM(nn.Module):
                     inside = d2 < radius * radius
                     ii, jj = ii[inside], jj[inside]
                 stencils[key] = pair_stencil(state.x, (ii, jj), radius, kernel=net.config.kernel)
-            return net(positions=state.x, velocity=state.v, particle_radius=r, velocity_scale=vs,
-                       stencil=stencils[key])
+            return stencils[key]
 
-        if self.log_eps is not None:
-            eps = self.eps0 * torch.exp(self.log_eps.to(dtype))
+        def factor(net: ParticleParameterNet) -> torch.Tensor:
+            return net(positions=state.x, velocity=state.v, particle_radius=r, velocity_scale=vs, stencil=stencil(net))
+
+        both = self.log_eps is None and self.eps_net is not None and self.k_net is not None
+        if both and same_architecture(self.eps_net, self.k_net):  # NN_eps and NN_k as one network
+            f_eps, f_k = forward_both(self.eps_net, self.k_net, velocity=state.v, velocity_scale=vs,
+                                      stencil=stencil(self.eps_net))
+            eps, k = self.eps0 * f_eps, self.k0 * f_k
         else:
-            eps = self.eps0 * factor(self.eps_net)
-        if self.k_net is not None:
-            k = self.k0 * factor(self.k_net)
-        else:
-            k = torch.zeros((), dtype=dtype, device=dev)
+            eps = self.eps0 * (torch.exp(self.log_eps.to(dtype)) if self.log_eps is not None else factor(self.eps_net))
+            k = self.k0 * factor(self.k_net) if self.k_net is not None else torch.zeros((), dtype=dtype, device=dev)
         return MaterialParams(eps=eps, k=k, r_a=torch.tensor(m.r_a_factor * r, dtype=dtype, device=dev),
                               r_b=torch.tensor(m.r_b_factor * r, dtype=dtype, device=dev), gamma=m.gamma,
                               desired_speed=self.desired_speed_at(state.x, state.tile) * torch.exp(

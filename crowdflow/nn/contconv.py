@@ -152,6 +152,28 @@ def _sparse_stencil(i, j, slots, coef, density, n: int, kernel: int) -> PairSten
                        sparse=sparse, cell_sum=cell_sum)
 
 
+def gather_cells(features: torch.Tensor, stencil: PairStencil, *, relative: bool = False) -> torch.Tensor:
+    """[N, C] features f_j -> [N, K*K, C] sum over each particle's neighbours of their bilinear weight in each
+    filter cell times f_j (or f_j - f_i where `relative`): the part of a layer before its weights, of any C."""
+    kk, c = stencil.kernel * stencil.kernel, features.shape[1]
+    if stencil.sparse is not None:  # no gradients: one sparse matmul per layer
+        gathered = (stencil.sparse @ features).reshape(stencil.n, kk, c)
+        if relative:
+            gathered = gathered - stencil.cell_sum * features.unsqueeze(1)
+    elif stencil.basis is not None:  # the neighbour table: one batched matmul per layer
+        padded = torch.cat((features, features.new_zeros((1, c))))
+        near = padded[stencil.table]  # [N, M, C]
+        gathered = torch.bmm(stencil.basis, near)  # [N, K*K, C]
+        if relative:  # sum_j b (f_j - f_i) = B F - (sum_j b) f_i
+            gathered = gathered - stencil.basis.sum(-1, keepdim=True) * features.unsqueeze(1)
+    else:
+        i, j = stencil.i, stencil.j
+        fj = features[j] - features[i] if relative else features[j]
+        contrib = stencil.coef * fj.unsqueeze(1)  # [E, 4, C]
+        gathered = features.new_zeros((stencil.n * kk, c)).index_add(0, stencil.slots, contrib.reshape(-1, c))
+    return gathered.reshape(stencil.n, kk, c)
+
+
 class ContConv(nn.Module):
     """One continuous convolution layer.
 
@@ -169,6 +191,10 @@ class ContConv(nn.Module):
         self.weight = nn.Parameter(torch.empty(kernel * kernel * in_channels, out_channels))
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
         nn.init.normal_(self.weight, std=1.0 / math.sqrt(kernel * kernel * in_channels))
+
+    def gather(self, features: torch.Tensor, *, stencil: PairStencil, relative: bool = False) -> torch.Tensor:
+        """[N, C] -> [N, K*K, C], `gather_cells`: the layer before its weights (C need not be in_channels)."""
+        return gather_cells(features, stencil, relative=relative)
 
     def forward(self, features: torch.Tensor, positions: torch.Tensor | None = None,
                 pairs: tuple[torch.Tensor, torch.Tensor] | None = None, radius: float | None = None,
@@ -191,24 +217,8 @@ class ContConv(nn.Module):
         """
         if stencil is None:
             stencil = pair_stencil(positions, pairs, radius, kernel=self.kernel)
-        kk = self.kernel * self.kernel
-        if stencil.sparse is not None:  # no gradients: one sparse matmul per layer
-            gathered = (stencil.sparse @ features).reshape(stencil.n, kk, self.in_channels)
-            if relative:
-                gathered = gathered - stencil.cell_sum * features.unsqueeze(1)
-        elif stencil.basis is not None:  # the neighbour table: one batched matmul per layer
-            padded = torch.cat((features, features.new_zeros((1, features.shape[1]))))
-            near = padded[stencil.table]  # [N, M, C_in]
-            gathered = torch.bmm(stencil.basis, near)  # [N, K*K, C_in]
-            if relative:  # sum_j b (f_j - f_i) = B F - (sum_j b) f_i
-                gathered = gathered - stencil.basis.sum(-1, keepdim=True) * features.unsqueeze(1)
-        else:
-            i, j = stencil.i, stencil.j
-            fj = features[j] - features[i] if relative else features[j]
-            contrib = stencil.coef * fj.unsqueeze(1)  # [E, 4, C_in]
-            gathered = features.new_zeros((stencil.n * kk, self.in_channels))
-            gathered = gathered.index_add(0, stencil.slots, contrib.reshape(-1, self.in_channels))
-        out = gathered.reshape(stencil.n, kk * self.in_channels) @ self.weight
+        gathered = self.gather(features, stencil=stencil, relative=relative)
+        out = gathered.reshape(stencil.n, self.kernel * self.kernel * self.in_channels) @ self.weight
         if normaliser is not None:
             out = out / normaliser.unsqueeze(-1)
         if self.bias is not None:

@@ -89,10 +89,62 @@ class ParticleParameterNet(nn.Module):
             stencil = pair_stencil(positions, pairs, self.config.radius_factor * particle_radius,
                                    kernel=self.config.kernel)
         norm = 1.0 + stencil.density  # average over the neighbourhood: the same scale sparse or packed
-        h = torch.cat((particle_features(velocity, velocity_scale), torch.log1p(stencil.density).unsqueeze(-1)),
-                      dim=-1)
+        h = net_inputs(velocity, velocity_scale, stencil)
         for layer, (conv, dense) in enumerate(zip(self.convs, self.denses)):
             # First layer: the neighbours' motion relative to the person (local deformation rate).
             out = torch.relu(conv(h, normaliser=norm, relative=layer == 0, stencil=stencil) + dense(h))
             h = out + h if out.shape == h.shape else out  # residual where the sizes agree
         return 1.0 + self.config.output_range * torch.tanh(self.head(h).squeeze(-1))
+
+
+def net_inputs(velocity: torch.Tensor, velocity_scale: float, stencil: PairStencil) -> torch.Tensor:
+    """[N, 4] the networks' input: (u, v, |v|) / scale and log(1 + the neighbourhood's window sum)."""
+    return torch.cat((particle_features(velocity, velocity_scale), torch.log1p(stencil.density).unsqueeze(-1)),
+                     dim=-1)
+
+
+def same_architecture(a: ParticleParameterNet, b: ParticleParameterNet) -> bool:
+    """Whether `forward_both` can run a and b as one network (the same config, hence one stencil)."""
+    return a.config == b.config
+
+
+def forward_both(a: ParticleParameterNet, b: ParticleParameterNet, *, velocity: torch.Tensor,
+                 velocity_scale: float, stencil: PairStencil) -> tuple[torch.Tensor, torch.Tensor]:
+    """`a(...)` and `b(...)` of two networks of one architecture over one stencil, as one network of both widths.
+
+    NN_eps and NN_k see the same input over the same neighbourhood, so each layer gathers the neighbours'
+    features of both at once (one sparse or batched matmul over 2 C channels) and applies both weight sets
+    in one batched matmul [2, N, K*K*C] @ [2, K*K*C, C_out]: half the kernel launches, which are most of the
+    networks' cost at small N (the learned step at N = 75). The same sums as two calls, to float rounding.
+
+    Returns:
+        ([N], [N]) the two factors.
+    """
+    norm = (1.0 + stencil.density).unsqueeze(-1)
+    h0 = net_inputs(velocity, velocity_scale, stencil)
+    n, kk = h0.shape[0], a.config.kernel * a.config.kernel
+    h = None  # [2, N, C] once the two networks' features differ (after the first layer)
+    for layer, (ca, da, cb, db) in enumerate(zip(a.convs, a.denses, b.convs, b.denses)):
+        if h is None:  # one input for both: one gather, the two weight sets side by side
+            g = ca.gather(h0, stencil=stencil, relative=layer == 0).reshape(n, -1)
+            conv = (g @ torch.cat((ca.weight, cb.weight), 1)).reshape(n, 2, -1).transpose(0, 1)
+            dense = (h0 @ torch.cat((da.weight, db.weight)).T).reshape(n, 2, -1).transpose(0, 1)
+        else:
+            c = h.shape[-1]
+            both = h.transpose(0, 1).reshape(n, 2 * c)  # [N, 2C]: a's channels, then b's
+            g = ca.gather(both, stencil=stencil, relative=layer == 0)  # [N, K*K, 2C]
+            g = g.reshape(n, kk, 2, c).permute(2, 0, 1, 3).reshape(2, n, kk * c)
+            conv = torch.bmm(g, torch.stack((ca.weight, cb.weight)))
+            dense = torch.bmm(h, torch.stack((da.weight, db.weight)).transpose(1, 2))
+        out = conv / norm + torch.stack((_bias(ca, conv), _bias(cb, conv))).unsqueeze(1) + dense
+        out = torch.relu(out + torch.stack((da.bias, db.bias)).unsqueeze(1))
+        prev = h0.expand(2, *h0.shape) if h is None else h
+        h = out + prev if out.shape == prev.shape else out  # residual where the sizes agree
+    head = torch.bmm(h, torch.stack((a.head.weight, b.head.weight)).transpose(1, 2)).squeeze(-1)
+    head = head + torch.stack((a.head.bias, b.head.bias))
+    fa, fb = 1.0 + a.config.output_range * torch.tanh(head[0]), 1.0 + b.config.output_range * torch.tanh(head[1])
+    return fa, fb
+
+
+def _bias(conv: ContConv, like: torch.Tensor) -> torch.Tensor:
+    return conv.bias if conv.bias is not None else like.new_zeros(conv.out_channels)
