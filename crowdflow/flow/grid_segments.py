@@ -22,6 +22,7 @@ from crowdflow.flow import gridding
 from crowdflow.flow.gridding import GridParams, fields_bytes, plan_grid, segment_frames
 from crowdflow.io import names as N
 from crowdflow.io.flowfile import open_flow
+from crowdflow.io.interrupt import deferred_interrupt
 
 PLAN_FILE = "grid-segments.json"
 
@@ -75,7 +76,8 @@ def join_fields(parts: list[Path], out: Path, *, after_each=None) -> int:
     with xr.open_dataset(parts[0], decode_times=False, decode_timedelta=False) as first:
         ds = first.load()  # time as stored (seconds since the CF epoch): no round trip through dates
     enc = {name: {"zlib": True, "complevel": 1} for name in ds.data_vars}
-    ds.to_netcdf(out, engine="netcdf4", encoding=enc, unlimited_dims=[N.DIM_TIME])
+    with deferred_interrupt():  # a Ctrl-C inside xarray's locked write hangs its close (crowdflow.io.interrupt)
+        ds.to_netcdf(out, engine="netcdf4", encoding=enc, unlimited_dims=[N.DIM_TIME])
     if after_each is not None:
         after_each(parts[0])
     with netCDF4.Dataset(out, "a") as dst:

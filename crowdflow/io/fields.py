@@ -28,6 +28,7 @@ from crowdflow.io import cf
 from crowdflow.io import names as N
 from crowdflow.io.framerate import check_fps_matches_time
 from crowdflow.io.grid import GridSpec
+from crowdflow.io.interrupt import deferred_interrupt
 
 _VAR_META = {
     N.VAR_U: ("x velocity", "velocity"),
@@ -102,11 +103,12 @@ def make_fields(*, grid: GridSpec, time: np.ndarray, frame: np.ndarray | None = 
 
 def write_fields(ds: xr.Dataset, path: Path) -> None:
     """Write a fields Dataset to netCDF4 (zlib-compressed), via a temporary file and os.replace."""
-    path = Path(path)
+    path = Path(path).absolute()  # netCDF-C expands a leading ~ itself, where Python writes ./~/...
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     enc = {name: {"zlib": True, "complevel": 1} for name in ds.data_vars}
     try:
-        ds.to_netcdf(tmp, engine="netcdf4", encoding=enc)
+        with deferred_interrupt():  # a Ctrl-C inside xarray's locked write hung its close for good
+            ds.to_netcdf(tmp, engine="netcdf4", encoding=enc)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -142,7 +144,8 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
 
     check_fields_file(path)  # before netCDF4, which crashes on a flow.h5
     try:
-        ds = xr.open_dataset(path, engine="netcdf4", decode_times=False, decode_timedelta=False).load()
+        # absolute: netCDF-C expands a leading ~ itself, so a file named ./~/f.nc would be looked for in $HOME
+        ds = xr.open_dataset(path.absolute(), engine="netcdf4", decode_times=False, decode_timedelta=False).load()
     except Exception as exc:  # netCDF4 raises OSError, ValueError, RuntimeError...
         raise BadInput(f"{path} is not a readable netCDF file ({type(exc).__name__}: {exc})", hint) from exc
     ds.close()

@@ -18,6 +18,7 @@ from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import MODEL_VARIABLES, check_model_grid, grid_of, open_fields
+from crowdflow.io.interrupt import deferred_interrupt
 from crowdflow.learn.checkpoint import load_checkpoint
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.inputs import FIELDS_FILE
@@ -92,7 +93,8 @@ def write_alarm(ck, fields, out_dir: Path, threshold: float) -> list[int]:
     pred = open_fields(Path(out_dir) / PREDICTION_FILE).load()
     scale, _ = density_scale(fields)
     ds = alarm_dataset(pred, threshold=threshold, radius=float(ck.scales.radius), scale=scale)
-    ds.to_netcdf(Path(out_dir) / ALARM_FILE, engine="netcdf4")
+    with deferred_interrupt():  # a Ctrl-C inside xarray's locked write hangs its close (crowdflow.io.interrupt)
+        ds.to_netcdf(Path(out_dir) / ALARM_FILE, engine="netcdf4")
     plot_alarm(ds, Path(out_dir) / ALARM_PNG)
     return [int(n) for n in ds["alarm"].values.sum(axis=(1, 2))]
 
