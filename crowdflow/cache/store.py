@@ -50,10 +50,10 @@ def host_tag() -> str:
 
 def default_root(cache_dir: Path | None = None) -> Path:
     """`--cache-dir`, else `$CROWDFLOW_CACHE`, else `.crowdflow/cache` in the working directory."""
-    if cache_dir is not None:
-        return Path(cache_dir)
+    if cache_dir is not None:  # ~ expanded: `--cache-dir=~/x` reaches us unexpanded by the shell
+        return Path(cache_dir).expanduser()
     env = os.environ.get(ENV_CACHE)
-    return Path(env) if env else DEFAULT_ROOT
+    return Path(env).expanduser() if env else DEFAULT_ROOT
 
 
 def default_store(cache_dir: Path | None = None) -> Store:
