@@ -427,7 +427,8 @@ class NewVideoDataset:
             raise BadInput(f"--body-force '{self.body_force}' is not one of {', '.join(BODY_FORCES)}",
                            "pass goal, centripetal or none")
         if self.body_force == "goal" and self.geometry is None:
-            raise BadInput("--body-force goal needs a scene with an exit", "pass --scene scene.wkt with an exit line")
+            raise BadInput("--body-force goal needs a scene with an exit",
+                           "pass --scene scene.wkt with an `exit: POLYGON ((...))` line")
 
     def _check_scale(self) -> None:
         """The scale and the radius within what a camera and a person can be (`crowdflow.limits`)."""

@@ -362,7 +362,12 @@ class SceneGeometry:
                                       velocity=r.vector(t, "velocity", where),
                                       start=r.number(t, "start", where, default=0.0, minimum=0.0),
                                       stop=r.number(t, "stop", where, default=math.inf)))
-        return cls(walkable=r.geometry(geo["walkable"], "geometry.walkable"),
+        walkable = r.geometry(geo["walkable"], "geometry.walkable")
+        for i, e in enumerate(exits):  # a door off the floor plan was accepted and reported with a made-up width
+            if e.door is not None and not e.door.intersects(walkable):
+                raise r.fail(f"geometry.exits[{i}].door lies outside the walkable area",
+                             "draw the door across the exit's opening, on the walkable area's edge")
+        return cls(walkable=walkable,
                    obstacles=r.geometry_list(geo.get("obstacles", []), "geometry.obstacles"),
                    goals=r.geometry_list(geo.get("goals", []), "geometry.goals"),
                    exits=tuple(exits), entrances=tuple(entrances), **rest)
@@ -379,7 +384,11 @@ def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
         kind = kind.strip().lower()
         if kind not in LINE_KINDS:
             raise BadInput(f"{source}: unknown shape '{kind}'", f"use one of {', '.join(LINE_KINDS)}")
-        shapes[kind].append(parse_wkt(body.strip(), f"{source}: '{kind}'"))
+        shape = parse_wkt(body.strip(), f"{source}: '{kind}'")
+        if "Polygon" not in shape.geom_type:  # an exit LINESTRING crashed synth's rasteriser, and leaves no one
+            raise BadInput(f"{source}: '{kind}' is a {shape.geom_type}; each line of a geometry file is an area",
+                           f"draw the {kind} as a POLYGON ((...)), e.g. the area people leave through for an exit")
+        shapes[kind].append(shape)
     if not shapes["walkable"]:
         raise BadInput(f"{source} has no walkable area", "add a line `walkable: POLYGON ((...))`")
     walkable = shapely.union_all(shapes["walkable"])
