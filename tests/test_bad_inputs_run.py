@@ -497,3 +497,143 @@ def test_analyze_refuses_a_model_for_a_map_that_does_not_roll_it_out(tmp_path, f
     """`analyze speed --model M` ignored the model (and keyed a cache entry of its own): only stress uses it."""
     res = run_case(tmp_path, ["analyze", "speed", str(files["fields"]), "--model", str(files["random"])])
     _says(res, "--model is for `analyze stress` (a model's rollout), not for speed; drop --model")
+
+
+# --- a sixth sweep: Ctrl-C inside a netCDF write, ~ in paths, geometry kinds, edges of windows ---------------
+
+def test_a_ctrl_c_inside_a_netcdf_write_waits_for_it_then_interrupts_leaving_nothing(tmp_path, files, monkeypatch):
+    """A KeyboardInterrupt raised inside xarray's locked netCDF write hung its close for good (one Ctrl-C during
+    `grid`). The SIGINT now lands after the write: the write completes, then KeyboardInterrupt, no file left."""
+    import os
+    import signal
+
+    import xarray as xr
+
+    from crowdflow.io.fields import open_fields, write_fields
+
+    real = xr.Dataset.to_netcdf
+    finished = []
+
+    def interrupted(self, *a, **k):
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C arrives mid-write
+        out = real(self, *a, **k)
+        finished.append(True)
+        return out
+
+    monkeypatch.setattr(xr.Dataset, "to_netcdf", interrupted)
+    out = tmp_path / "out.nc"
+    with pytest.raises(KeyboardInterrupt):
+        write_fields(open_fields(files["fields"]), out)
+    assert finished == [True] and not out.exists() and not list(tmp_path.glob(".out.nc*"))
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+
+
+def test_a_cache_dir_with_a_tilde_is_the_home_folder_for_every_writer(tmp_path, files, monkeypatch):
+    """`--cache-dir=~/x` reaches crowdflow unexpanded: h5py wrote ./~/x while netCDF-C expanded ~ itself, so
+    grid failed with a wrong 'Permission denied'. It is the home folder's x throughout."""
+    from crowdflow.cache.store import ENV_CACHE, default_root
+
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.chdir(tmp_path)
+    assert default_root(Path("~/cf")) == tmp_path / "home" / "cf"
+    monkeypatch.setenv(ENV_CACHE, "~/env-cf")
+    assert default_root(None) == tmp_path / "home" / "env-cf"
+    res = runner.invoke(app, ["grid", str(files["flow"]), "--dx", "8", "--mask", "none", "--cache-dir=~/cf"])
+    assert res.exit_code == 0, res.output
+    assert list((tmp_path / "home" / "cf" / "grid").rglob("fields.nc")) and not (tmp_path / "~").exists()
+
+
+def test_a_fields_file_in_a_folder_named_tilde_is_read_from_there(tmp_path, files, monkeypatch):
+    from crowdflow.io.fields import open_fields, write_fields
+
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "~").mkdir()
+    write_fields(open_fields(files["fields"]), Path("~/f.nc"))  # netCDF-C would write $HOME/f.nc
+    assert (tmp_path / "~" / "f.nc").is_file() and not (tmp_path / "home").exists()
+    assert open_fields(Path("~/f.nc")).sizes["time"] > 0
+
+
+def test_grid_with_a_cell_size_that_overflows_the_cell_count_is_refused(tmp_path, files):
+    """`--dx 1e-300`: the cell count overflowed a float (exit 1, OverflowError); --dx 1e-20 was refused."""
+    _says(run_case(tmp_path, ["grid", str(files["flow"]), "--dx", "1e-300"]), "would need about unbounded memory")
+
+
+@pytest.mark.parametrize("shape", ["LINESTRING (3 0, 4 0)", "POINT (3.5 0)"])
+def test_a_geometry_line_that_is_not_an_area_is_refused(tmp_path, shape):
+    """An `exit: LINESTRING` crashed synth's rasteriser (AttributeError: no attribute 'exterior')."""
+    wkt = tmp_path / "scene.wkt"
+    wkt.write_text(f"walkable: POLYGON ((0 2, 0 7, 7 7, 7 2, 4 2, 4 0, 3 0, 3 2, 0 2))\nexit: {shape}\n")
+    res = run_case(tmp_path, ["synth", "demo", "--duration", "0.5s", "--geometry", str(wkt)])
+    _says(res, f"'exit' is a {shape.split()[0].title().replace('string', 'String')}; each line of a geometry file")
+    _says(res, "draw the exit as a POLYGON")
+
+
+def test_a_scene_door_off_the_walkable_area_is_refused(tmp_path):
+    """A door drawn outside the floor plan ran, reporting a 10 m wide door in a 7 m wide room."""
+    from crowdflow.resources import find
+
+    text = find("scenes", "bottleneck").read_text()
+    scene = tmp_path / "door.toml"
+    scene.write_text(text.replace('door = "LINESTRING (3 1.05, 4 1.05)"', 'door = "LINESTRING (30 1.05, 40 1.05)"'))
+    assert scene.read_text() != text
+    res = run_case(tmp_path, ["simulate", "--scene", str(scene), "--duration", "1s", "--no-video"])
+    _says(res, "geometry.exits[0].door lies outside the walkable area")
+
+
+def test_extract_starting_after_the_last_frame_says_so_not_that_the_video_is_corrupt(tmp_path, files):
+    """12 frames at 25 fps: the last at 0.44 s, the video 0.48 s long. --start 0.46 blamed the file."""
+    res = run_case(tmp_path, ["extract", str(files["video"]), "--start", "0.46"])
+    _says(res, "--start 0.46 s is after the last frame (0.44 s) of clip.avi; pass an earlier --start")
+
+
+def test_datasets_add_suggests_a_horizon_shorter_than_the_video(tmp_path, files, user_config):
+    res = _add_fails(tmp_path, user_config, ["mine", "--video", str(files["video"]), "--fps", "1000",
+                                             "--horizon", "0.1"])
+    _says(res, "e.g. --horizon 0.002")  # a fifth of the 12 ms video, not the 0.1 s just refused
+
+
+def test_datasets_add_refuses_one_video_given_twice(tmp_path, files, user_config):
+    again = files["dir"] / ".." / files["dir"].name / files["video"].name
+    res = _add_fails(tmp_path, user_config, ["mine", "--video", str(files["video"]), "--video", str(again),
+                                             "--horizon", "0.1"])
+    _says(res, f"--video {again} is given twice (also as {files['video']})")
+
+
+def test_eval_of_fields_with_no_frame_to_forecast_says_so_once(tmp_path, files):
+    """One time step: it said 'the test split allows 0.04 s at most: evaluating to that horizon', then that the
+    split was too short for that horizon."""
+    from crowdflow.io.fields import open_fields, write_fields
+
+    one = tmp_path / "one.nc"
+    write_fields(open_fields(files["fields"]).isel(time=[0]), one)
+    res = run_case(tmp_path, ["eval", "--fields", str(one), "--trials", "1", "--baselines", "persistence"],
+                   out=False)
+    _says(res, "the test split (no frames) leaves no frame to forecast after a start frame (1 time step in the fields)")
+    assert "evaluating to that horizon" not in res.output
+
+
+def test_eval_baselines_of_commas_alone_are_refused(tmp_path, files):
+    _says(run_case(tmp_path, ["eval", "--fields", str(files["fields"]), "--baselines", ","], out=False),
+          "--baselines ',' names no baseline")
+
+
+def test_train_names_the_fields_file_that_places_a_datasets_walls_differently(tmp_path):
+    """`train --fields mine.nc --dataset demo` of fields at 20 px/m blamed 'the fields of dataset demo'."""
+    from crowdflow.errors import BadInput
+    from crowdflow.io.fields import make_fields, write_fields
+    from crowdflow.io.geometry import WorldToPixel
+    from crowdflow.io.grid import GridSpec
+    from crowdflow.learn.inputs import scene_of_dataset
+
+    z = np.zeros((3, 14, 14))
+    paths = []
+    for ppm in (40.0, 20.0):
+        paths.append(tmp_path / f"f{ppm:g}.nc")
+        attrs = {"px_per_m": ppm, "world_to_px": WorldToPixel.top_down(ppm, (-1.0, 8.0)).to_attr()}
+        write_fields(make_fields(grid=GridSpec(x0=0, y0=0, dx=20, nx=14, ny=14), time=np.arange(3) / 25, fps=25,
+                                 space_units="px", u=z, v=z, mass=z + 1, attrs=attrs), paths[-1])
+    with pytest.raises(BadInput, match=rf"{paths[0]} and {paths[1]} place the geometry of dataset 'demo' differently "
+                                       r"\(40 and 20 px/m\)"):
+        scene_of_dataset("demo", paths)
+    assert scene_of_dataset("demo", paths[:1]) is not None

@@ -103,7 +103,7 @@ def test_eval_noise_reports_change(tmp_path):
     (("--trials", "100000"), "--trials 100000 must be from 1 to 1000"),  # minutes without a bar
     (("--split", "0.5,0.5"), "is not three fractions"),
     (("--split", "0.7,0.3,0"), "--split 0.7,0.3,0 leaves no test frames"),  # it said "frames 73..72, 0 frames"
-    (("--split", "0.6,0.39,0.01"), "the test split (frame 59 alone) is too short"),
+    (("--split", "0.6,0.39,0.01"), "the test split (frame 59 alone) leaves no frame to forecast"),
 ])
 def test_eval_bad_options_are_one_line(tmp_path, args, message):
     res = run_eval_cli(tmp_path, *args)

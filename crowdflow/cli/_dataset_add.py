@@ -68,6 +68,12 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
     from crowdflow.io.geometry import parse_lines
 
     videos = [Path(v).expanduser() for v in videos]
+    seen: dict[Path, Path] = {}
+    for v in videos:  # the same frames twice would weigh them twice in training (train refuses such --fields)
+        first = seen.setdefault(v.resolve(), v)
+        if first is not v:
+            raise BadInput(f"--video {v} is given twice" + ("" if first == v else f" (also as {first})"),
+                           "list each video once")
     new = NewVideoDataset(name=name, videos=tuple(videos), fps=fps, px_per_m=px_per_m, particle_radius=radius,
                           horizon=horizon, body_force=body_force, description=description,
                           geometry="" if scene is not None else None)  # every option checked before any file
@@ -86,7 +92,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
             raise BadInput(f"{v.name} has no usable frame rate in its header", "pass --fps")
         length = info.n_frames / (fps or info.fps)  # 0 where the container does not say
         if length > 0 and horizon >= length:
-            example = min(2.0, round(0.2 * length, 1)) or 0.1
+            example = min(2.0, float(f"{0.2 * length:.1g}"))  # a fifth of the video: 0.01 s of a 0.05 s one
             raise BadInput(f"--horizon {horizon:g} s is not shorter than {v.name} ({length:.3g} s): no forecast "
                            "of it could be checked",
                            f"give a horizon shorter than the video, e.g. --horizon {example:g}")

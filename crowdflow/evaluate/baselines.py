@@ -441,6 +441,9 @@ def parse_baselines(spec: str | None) -> list[str]:
     if spec.strip() == "none":
         return []
     names = [s.strip() for s in spec.split(",") if s.strip()]
+    if not names:  # `--baselines ,` ran as `none`
+        raise BadInput(f"--baselines {spec!r} names no baseline",
+                       "name them (e.g. --baselines persistence,mean-field), 'all' or 'none'")
     bad = [n for n in names if n not in BASELINES]
     if bad:
         raise BadInput(f"unknown baseline(s) {', '.join(bad)}",

@@ -47,12 +47,17 @@ def start_frames(test: slice, steps: int, *, n_input_frames: int = 1, stride: in
     first = max(test.start, n_input_frames - 1)
     starts = np.arange(first, test.stop - steps, max(1, stride))
     if len(starts) == 0:
-        n = test.stop - test.start
-        held = "no frames" if n <= 0 else (f"frame {test.start} alone" if n == 1 else
-                                            f"frames {test.start}..{test.stop - 1}, {n} frames")
-        raise BadInput(f"the test split ({held}) is too short for a horizon of {steps} frame{'s' * (steps != 1)}",
+        raise BadInput(f"the test split ({held_frames(test)}) is too short for a horizon of {steps} "
+                       f"frame{'s' * (steps != 1)}",
                        "use a shorter --horizon, a larger test share of --split or a longer recording")
     return starts
+
+
+def held_frames(test: slice) -> str:
+    """What a test split holds, in words: `no frames`, `frame 59 alone`, `frames 48..59, 12 frames`."""
+    n = test.stop - test.start
+    return "no frames" if n <= 0 else (f"frame {test.start} alone" if n == 1 else
+                                       f"frames {test.start}..{test.stop - 1}, {n} frames")
 
 
 def check_flow_frame(flow: FlowFile, fields: xr.Dataset) -> None:
@@ -614,7 +619,14 @@ def choose_steps(horizon_s: float | None, ref: xr.Dataset, tests: list[slice], n
     if horizon_s is not None:
         return horizon_steps(ref, horizon_s)
     want = horizon_steps(ref, DEFAULT_HORIZON_S)
-    steps = min(want, max(longest_steps(tests, need), 1))
+    room = longest_steps(tests, need)
+    if room < 1:  # said before as "allows 0.04 s at most", then refused as too short for that
+        held = "; ".join(held_frames(sl) for sl in tests)
+        n = ref.sizes[N.DIM_TIME]
+        raise BadInput(f"the test split ({held}) leaves no frame to forecast after a start frame ({n} time "
+                       f"step{'s' * (n != 1)} in the fields)", "pass fields of a longer recording, or a larger test "
+                       "share of --split")
+    steps = min(want, room)
     if steps < want:
         say(f"{'eval':<9}[yellow]the test split allows {steps / frame_rate(ref):g} s at most: "
             f"evaluating to that horizon[/]")

@@ -354,9 +354,11 @@ def _check_window(video: Path, info: VideoInfo, p: ExtractParams, *, n_frames: i
 
     n_frames: window frames up to the last one read; n_read: how far into the video frames were read."""
     length = info.n_frames / info.fps if info.fps > 0 and info.n_frames > 0 else None
-    if n_frames == 0 and p.start > 0 and (length is None or p.start >= length):
-        raise BadInput(f"--start {p.start:g} s is at or after the end of {Path(video).name}"
-                       + (f" ({length:g} s long)" if length else ""), "pass an earlier --start")
+    last = (info.n_frames - 1) / info.fps if length else None  # s: the last frame's time
+    if n_frames == 0 and p.start > 0 and (length is None or p.start > last + 1e-9):
+        where = (f"after the last frame ({last:g} s) of {Path(video).name}" if length and p.start < length
+                 else f"at or after the end of {Path(video).name}" + (f" ({length:g} s long)" if length else ""))
+        raise BadInput(f"--start {p.start:g} s is {where}", "pass an earlier --start")
     window_end = info.n_frames  # the frame the window ends at, where the container says how many it holds
     if p.duration is not None and info.fps > 0:
         window_end = min(window_end, int(round((p.start + p.duration) * info.fps))) if info.n_frames > 0 else 0
@@ -369,7 +371,7 @@ def _check_window(video: Path, info: VideoInfo, p: ExtractParams, *, n_frames: i
     if n_frames <= p.stride:
         raise BadInput(f"video {Path(video).name} has {n_frames} frame(s) in the chosen window: "
                        f"flow with stride {p.stride} needs at least {p.stride + 1}",
-                       "use a longer video, a later --duration or a smaller --stride")
+                       "use a longer video, a longer --duration, an earlier --start or a smaller --stride")
     first = int(round(p.start * info.fps)) if info.fps > 0 else 0  # a window as well: it crossed where the file breaks
     if window_end > first and n_read - first < 0.9 * (window_end - first) - 2:
         raise BadInput(f"video {Path(video).name} ends after {n_read} of its {info.n_frames} frames: "

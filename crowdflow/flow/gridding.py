@@ -128,7 +128,7 @@ def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None 
                        "give a region inside the frame")
     from crowdflow.limits import check_memory
 
-    cells = math.ceil((x1 - x0) / p.dx) * math.ceil((y1 - y0) / p.dx)
+    cells = float(math.ceil((x1 - x0) / p.dx)) * math.ceil((y1 - y0) / p.dx)  # float: --dx 1e-300 overflows an int
     frames = min(flow.n, segment_frames(flow, p))  # one segment's fields are in memory at a time
     check_memory(f"grid --dx {p.dx:g} ({cells:.3g} cells x {frames} frames)", 4.0 * 4 * cells * frames,
                  "choose a larger --dx or a smaller --roi")

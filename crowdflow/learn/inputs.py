@@ -121,12 +121,18 @@ def scene_of_dataset(name: str, paths: list[Path]):
     if not name:
         return None
     from crowdflow.learn.scene import dataset_scene
-    specs = []
+    specs, scales = [], []
     for path in paths:
         ds = open_fields(path)
         specs.append(dataset_scene(name, ds, where=f"fields {path.name}"))
-    if any(sp != specs[0] for sp in specs[1:]):
-        raise BadInput(f"the fields of dataset '{name}' place its geometry differently",
-                       "grid every video of the dataset on the same frame and units")
+        scales.append(ds.attrs.get(N.ATTR_PX_PER_M))
+    odd = next((k for k in range(1, len(specs)) if specs[k] != specs[0]), None)
+    if odd is not None:  # name the two files, and their scales where those differ
+        a, b = paths[0], paths[odd]
+        differ = scales[0] != scales[odd] and None not in (scales[0], scales[odd])
+        scale = f" ({float(scales[0]):g} and {float(scales[odd]):g} px/m)" if differ else ""
+        raise BadInput(f"{a} and {b} place the geometry of dataset '{name}' differently{scale}",
+                       "grid every fields file of the dataset on one frame, scale and units, or train without "
+                       "--dataset")
     return specs[0]
 
