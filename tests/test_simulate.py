@@ -421,3 +421,27 @@ def test_scene_file_events_load_with_their_defaults(tmp_path):
     repel, pillar = cfg.events
     assert (repel.kind, repel.time, repel.radius, repel.is_force) == ("repel", 2.0, 1.5, True)
     assert pillar.obstacle.area == pytest.approx(math.pi * 0.09, rel=0.01) and not pillar.is_force
+
+
+def test_a_field_of_zeros_has_no_peak_place_or_time():
+    """With no stress anywhere the peaks table put it at the first cell's centre, outside the scene."""
+    from crowdflow.io.grid import GridSpec
+    from crowdflow.sim.outputs import peak_of
+
+    grid = GridSpec(x0=-0.25, y0=-0.25, dx=0.25, nx=4, ny=3)
+    times = np.arange(5) * 0.1
+    assert peak_of(np.zeros((5, 3, 4)), grid, times) == {"value": 0.0, "x": None, "y": None, "time": None}
+    field = np.zeros((5, 3, 4))
+    field[3, 2, 1] = 2.0
+    assert peak_of(field, grid, times) == {"value": 2.0, "x": 0.125, "y": 0.375, "time": pytest.approx(0.3)}
+    from rich.console import Console
+
+    from crowdflow.sim.whatif import summary_tables
+
+    summary = {"scene": "s", "exits": [], "stress_units": "s-2", "peak_density": peak_of(field, grid, times),
+               "peak_stress": peak_of(np.zeros((5, 3, 4)), grid, times)}
+    console = Console(width=100, record=True)
+    for table in summary_tables(summary):
+        console.print(table)
+    rows = {ln.split("│")[1].strip(): ln for ln in console.export_text().splitlines() if ln.count("│") >= 4}
+    assert "(0.125, 0.375)" in rows["density"] and "(-0.125" not in rows["stress"] and " - " in rows["stress"]

@@ -72,11 +72,14 @@ def exit_flows(rec: SimRecord, cfg: SceneConfig, grid: GridSpec) -> list[ExitFlo
 
 
 def peak_of(values: np.ndarray, grid: GridSpec, times: np.ndarray) -> dict:
-    """The peak of a [T, ny, nx] field: value, where (cell centre) and when."""
+    """The peak of a [T, ny, nx] field: value, where (cell centre) and when; where and when None if it is
+    nowhere above 0 (a field of zeros has no peak: its first cell may lie outside the scene)."""
     flat = int(np.nanargmax(values))
     t, j, i = np.unravel_index(flat, values.shape)
-    return {"value": float(values.reshape(-1)[flat]), "x": float(grid.x_centres()[i]),
-            "y": float(grid.y_centres()[j]), "time": float(times[t])}
+    value = float(values.reshape(-1)[flat])
+    if not value > 0:
+        return {"value": value, "x": None, "y": None, "time": None}
+    return {"value": value, "x": float(grid.x_centres()[i]), "y": float(grid.y_centres()[j]), "time": float(times[t])}
 
 
 def summarise(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, *, people: int, entering: int) -> dict:

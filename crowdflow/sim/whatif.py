@@ -125,7 +125,8 @@ def summary_tables(summary: dict) -> list[Table]:
         peaks.add_column(col)
     for name, key, units in (("density", "peak_density", "m-2"), ("stress", "peak_stress", summary["stress_units"])):
         pk = summary[key]
-        peaks.add_row(name, f"{pk['value']:.4g} {units}", f"({pk['x']:.3g}, {pk['y']:.3g})", f"{pk['time']:.2f}")
+        where, when = ("-", "-") if pk["x"] is None else (f"({pk['x']:.3g}, {pk['y']:.3g})", f"{pk['time']:.2f}")
+        peaks.add_row(name, f"{pk['value']:.4g} {units}", where, when)
     return [exits, peaks]
 
 
