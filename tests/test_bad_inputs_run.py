@@ -6,6 +6,7 @@ the cache or at -o), for the cases a sweep found hanging, crashing or leaving fo
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -528,6 +529,61 @@ def test_a_ctrl_c_inside_a_netcdf_write_waits_for_it_then_interrupts_leaving_not
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
 
 
+def _sigint_inside_a_deferred_block(times: int = 1, ran: list | None = None) -> list[str]:
+    import os
+    import signal
+
+    from crowdflow.io.interrupt import deferred_interrupt
+
+    ran = [] if ran is None else ran
+    with deferred_interrupt():
+        for _ in range(times):
+            os.kill(os.getpid(), signal.SIGINT)
+            ran.append("after a signal")
+    ran.append("after the block")
+    return ran
+
+
+def test_a_deferred_ctrl_c_goes_to_the_handler_it_had_and_a_second_one_at_once():
+    import signal
+
+    with pytest.raises(KeyboardInterrupt):  # the default handler: KeyboardInterrupt at the block's end
+        _sigint_inside_a_deferred_block()
+    got = []
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)  # ignored: ignored inside too, as it was
+    try:
+        assert _sigint_inside_a_deferred_block() == ["after a signal", "after the block"]
+        signal.signal(signal.SIGINT, lambda s, f: got.append(s))  # a handler of the caller's: called once, after
+        assert _sigint_inside_a_deferred_block() == ["after a signal", "after the block"] and got == [signal.SIGINT]
+    finally:
+        signal.signal(signal.SIGINT, before)
+    ran = []
+    with pytest.raises(KeyboardInterrupt):  # the second Ctrl-C is not held: the block stops there
+        _sigint_inside_a_deferred_block(times=3, ran=ran)
+    assert ran == ["after a signal"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_deferred_block_inside_another_leaves_the_signal_to_the_outer_one():
+    import os
+    import signal
+
+    from crowdflow.io.interrupt import deferred_interrupt
+
+    ran = []
+    with pytest.raises(KeyboardInterrupt):
+        with deferred_interrupt():
+            with deferred_interrupt():
+                os.kill(os.getpid(), signal.SIGINT)
+            ran.append("rest of the outer block")
+    assert ran == ["rest of the outer block"]
+
+
+def test_a_cache_dir_of_an_unknown_users_home_is_one_line(tmp_path, files):
+    res = runner.invoke(app, ["grid", str(files["flow"]), "--dx", "8", "--cache-dir=~nosuchuser_zz/x"])
+    assert res.exit_code == 2 and "--cache-dir ~nosuchuser_zz/x: no such user's home folder" in res.output, res.output
+
+
 def test_a_cache_dir_with_a_tilde_is_the_home_folder_for_every_writer(tmp_path, files, monkeypatch):
     """`--cache-dir=~/x` reaches crowdflow unexpanded: h5py wrote ./~/x while netCDF-C expanded ~ itself, so
     grid failed with a wrong 'Permission denied'. It is the home folder's x throughout."""
@@ -554,9 +610,11 @@ def test_a_fields_file_in_a_folder_named_tilde_is_read_from_there(tmp_path, file
     assert open_fields(Path("~/f.nc")).sizes["time"] > 0
 
 
-def test_grid_with_a_cell_size_that_overflows_the_cell_count_is_refused(tmp_path, files):
-    """`--dx 1e-300`: the cell count overflowed a float (exit 1, OverflowError); --dx 1e-20 was refused."""
-    _says(run_case(tmp_path, ["grid", str(files["flow"]), "--dx", "1e-300"]), "would need about unbounded memory")
+@pytest.mark.parametrize("dx", ["1e-300", "1e-310", "5e-324"])
+def test_grid_with_a_cell_size_that_overflows_the_cell_count_is_refused(tmp_path, files, dx):
+    """The cell count overflowed an int (1e-300) or a float (1e-310): exit 1, OverflowError; --dx 1e-20 was refused."""
+    _says(run_case(tmp_path, ["grid", str(files["flow"]), "--dx", dx]), "makes more cells than can be counted; choose "
+          "a larger --dx, e.g. --dx 0.48 (100 cells across the frame)")
 
 
 @pytest.mark.parametrize("shape", ["LINESTRING (3 0, 4 0)", "POINT (3.5 0)"])
@@ -633,7 +691,7 @@ def test_train_names_the_fields_file_that_places_a_datasets_walls_differently(tm
         attrs = {"px_per_m": ppm, "world_to_px": WorldToPixel.top_down(ppm, (-1.0, 8.0)).to_attr()}
         write_fields(make_fields(grid=GridSpec(x0=0, y0=0, dx=20, nx=14, ny=14), time=np.arange(3) / 25, fps=25,
                                  space_units="px", u=z, v=z, mass=z + 1, attrs=attrs), paths[-1])
-    with pytest.raises(BadInput, match=rf"{paths[0]} and {paths[1]} place the geometry of dataset 'demo' differently "
-                                       r"\(40 and 20 px/m\)"):
+    with pytest.raises(BadInput, match=re.escape(f"{paths[0]} and {paths[1]} place the geometry of dataset 'demo' "
+                                                 "differently (40 and 20 px/m)")):
         scene_of_dataset("demo", paths)
     assert scene_of_dataset("demo", paths[:1]) is not None

@@ -51,9 +51,18 @@ def host_tag() -> str:
 def default_root(cache_dir: Path | None = None) -> Path:
     """`--cache-dir`, else `$CROWDFLOW_CACHE`, else `.crowdflow/cache` in the working directory."""
     if cache_dir is not None:  # ~ expanded: `--cache-dir=~/x` reaches us unexpanded by the shell
-        return Path(cache_dir).expanduser()
+        return _expand(Path(cache_dir), "--cache-dir")
     env = os.environ.get(ENV_CACHE)
-    return Path(env).expanduser() if env else DEFAULT_ROOT
+    return _expand(Path(env), ENV_CACHE) if env else DEFAULT_ROOT
+
+
+def _expand(path: Path, what: str) -> Path:
+    try:
+        return path.expanduser()
+    except RuntimeError:  # ~nosuchuser/x
+        from crowdflow.errors import BadInput
+
+        raise BadInput(f"{what} {path}: no such user's home folder", "give an existing folder's path") from None
 
 
 def default_store(cache_dir: Path | None = None) -> Store:

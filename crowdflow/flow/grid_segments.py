@@ -72,7 +72,7 @@ def join_fields(parts: list[Path], out: Path, *, after_each=None) -> int:
     """
     import netCDF4  # after h5py and hdf5plugin (crowdflow.io)
 
-    parts = [Path(p) for p in parts]
+    parts, out = [Path(p).absolute() for p in parts], Path(out).absolute()  # netCDF-C expands a leading ~ itself
     with xr.open_dataset(parts[0], decode_times=False, decode_timedelta=False) as first:
         ds = first.load()  # time as stored (seconds since the CF epoch): no round trip through dates
     enc = {name: {"zlib": True, "complevel": 1} for name in ds.data_vars}

@@ -105,6 +105,12 @@ def fields_bytes(frames: int, cells: int, *, mask: str) -> float:
     return frames * (variables * 4.0 * cells / FIELDS_RATIO + 16.0)
 
 
+def _count(length: float, dx: float) -> float:
+    """Cells of dx along a length, as a float (inf where they overflow)."""
+    n = length / dx
+    return float(math.ceil(n)) if math.isfinite(n) else math.inf
+
+
 def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None = None,
               scene_bounds: tuple[float, float, float, float] | None = None) -> tuple[GridSpec, Lattice]:
     """The grid and the pixel lattice for a flow file and parameters (validates dx and ROI).
@@ -128,7 +134,10 @@ def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None 
                        "give a region inside the frame")
     from crowdflow.limits import check_memory
 
-    cells = float(math.ceil((x1 - x0) / p.dx)) * math.ceil((y1 - y0) / p.dx)  # float: --dx 1e-300 overflows an int
+    cells = _count(x1 - x0, p.dx) * _count(y1 - y0, p.dx)  # floats: --dx 1e-300 overflowed an int, 1e-310 a float
+    if not math.isfinite(cells):
+        raise BadInput(f"grid --dx {p.dx:g} makes more cells than can be counted", "choose a larger --dx, e.g. "
+                       f"--dx {max(width, height) / 100:.3g} (100 cells across the frame)")
     frames = min(flow.n, segment_frames(flow, p))  # one segment's fields are in memory at a time
     check_memory(f"grid --dx {p.dx:g} ({cells:.3g} cells x {frames} frames)", 4.0 * 4 * cells * frames,
                  "choose a larger --dx or a smaller --roi")

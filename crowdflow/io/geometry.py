@@ -385,7 +385,7 @@ def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
         if kind not in LINE_KINDS:
             raise BadInput(f"{source}: unknown shape '{kind}'", f"use one of {', '.join(LINE_KINDS)}")
         shape = parse_wkt(body.strip(), f"{source}: '{kind}'")
-        if "Polygon" not in shape.geom_type:  # an exit LINESTRING crashed synth's rasteriser, and leaves no one
+        if shape.geom_type not in AREA_KINDS:  # an exit LINESTRING crashed synth's rasteriser, and leaves no one
             raise BadInput(f"{source}: '{kind}' is a {shape.geom_type}; each line of a geometry file is an area",
                            f"draw the {kind} as a POLYGON ((...)), e.g. the area people leave through for an exit")
         shapes[kind].append(shape)

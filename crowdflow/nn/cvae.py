@@ -83,7 +83,8 @@ class ResidualCVAE(nn.Module):
         self.mix = nn.Conv2d(config.embed, config.decoders, 3, padding=1)
         # Channels-last weights (loading a checkpoint copies into them, keeping the layout): oneDNN's grouped
         # convolutions are much faster so on CPU; one torch thread, a training batch's forward and backward
-        # (16 grids of 14 x 14) 32.2 -> 21.9 ms, a prior sample on the 11 x 11 bench grid 1.01 -> 0.78 ms.
+        # (16 grids of 14 x 14) 32.2 -> 21.9 ms, a prior sample on the 11 x 11 bench grid 1.01 -> 0.78 ms (0.57 ms
+        # since `toner_tu_condition` writes its derivatives out).
         self.to(memory_format=torch.channels_last)
 
     @property

@@ -132,7 +132,7 @@ def forward_both(a: ParticleParameterNet, b: ParticleParameterNet, *, velocity: 
         else:
             c = h.shape[-1]
             both = h.transpose(0, 1).reshape(n, 2 * c)  # [N, 2C]: a's channels, then b's
-            g = ca.gather(both, stencil=stencil, relative=layer == 0)  # [N, K*K, 2C]
+            g = ca.gather(both, stencil=stencil)  # [N, K*K, 2C]; only the first layer is relative
             g = g.reshape(n, kk, 2, c).permute(2, 0, 1, 3).reshape(2, n, kk * c)
             conv = torch.bmm(g, torch.stack((ca.weight, cb.weight)))
             dense = torch.bmm(h, torch.stack((da.weight, db.weight)).transpose(1, 2))

@@ -2,9 +2,9 @@
 
 Fields are [..., ny, nx, 2] (u, v) with spacing dx; x along the last grid axis, y along the
 first (image convention). Derivatives are central inside and one-sided at the edges
-(`torch.gradient`); the Laplacian is the 5-point stencil f[i+1] + f[i-1] - 2 f[i] per axis
-(the research code's stencil lacked the 2) with zero-flux (replicated) edges. An axis of one
-cell has zero derivatives.
+(`torch.gradient`'s, written out in slices: `derivative`); the Laplacian is the 5-point stencil
+f[i+1] + f[i-1] - 2 f[i] per axis (the research code's stencil lacked the 2) with zero-flux
+(replicated) edges. An axis of one cell has zero derivatives.
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ def derivative(f: torch.Tensor, dim: int, dx: float) -> torch.Tensor:
     if n < 2:
         return torch.zeros_like(f)
     first, last = f.narrow(dim, 1, 1) - f.narrow(dim, 0, 1), f.narrow(dim, n - 1, 1) - f.narrow(dim, n - 2, 1)
-    inner = (f.narrow(dim, 2, n - 2) - f.narrow(dim, 0, n - 2)) * 0.5
-    return torch.cat((first, inner, last), dim=dim) * (1.0 / dx)
+    inner = (f.narrow(dim, 2, n - 2) - f.narrow(dim, 0, n - 2)) / (2.0 * dx)
+    return torch.cat((first / dx, inner, last / dx), dim=dim)
 
 
 def laplacian_scalar(f: torch.Tensor, dx: float) -> torch.Tensor:

@@ -173,7 +173,7 @@ def check_radius_is_used(path: Path, quantity: str) -> None:
     from crowdflow.io import names as N
 
     try:  # the variables' names alone, lazily (open_fields loads and checks the whole file, which the stage does)
-        with xr.open_dataset(path) as ds:
+        with xr.open_dataset(Path(path).absolute()) as ds:  # absolute: netCDF-C expands a leading ~ itself
             names = set(ds.data_vars)
     except Exception:  # noqa: BLE001 - an unreadable file: the stage's own open says why, in one line
         return

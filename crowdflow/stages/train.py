@@ -229,7 +229,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
         import xarray as xr
 
         try:  # the fps attribute alone, lazily (training opens and checks the fields itself)
-            with xr.open_dataset(as_path(fields[0], FIELDS_FILE)) as first:
+            with xr.open_dataset(as_path(fields[0], FIELDS_FILE).absolute()) as first:  # netCDF-C expands ~
                 fps = float(first.attrs.get(N.ATTR_FPS, 0.0))
         except Exception:  # noqa: BLE001 - an unreadable file: training's own open says why, in one line
             fps = 0.0
