@@ -8,9 +8,8 @@ import pytest
 import torch
 
 from crowdflow.nn.alpha import AlphaNet, AlphaNetConfig, alignment_force
-from crowdflow.nn.contconv import ContConv, bilinear_cells, window
+from crowdflow.nn.contconv import ContConv, bilinear_cells, gather_rows, pair_stencil, window
 from crowdflow.nn.cvae import CVAEConfig, ResidualCVAE
-from crowdflow.nn.contconv import pair_stencil
 from crowdflow.nn.eps_k import ParticleNetConfig, ParticleParameterNet, forward_both
 from crowdflow.nn.operators import advection, derivative, divergence, grad_div, laplacian, toner_tu_condition
 
@@ -94,6 +93,19 @@ def test_particle_net_is_translation_invariant_and_float64_gradcheck():
         lambda vel: net(positions=x, velocity=vel, pairs=pairs, particle_radius=0.5, velocity_scale=1.0), (vv,))
 
 
+def test_gather_rows_is_advanced_indexing_with_its_gradient():
+    g = torch.Generator().manual_seed(3)
+    source = torch.randn(30, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    table = torch.randint(0, 30, (12, 7), generator=g)
+    weight = torch.randn(12, 7, 5, generator=g, dtype=torch.float64)
+    out = gather_rows(source, table)
+    assert torch.equal(out, source[table])
+    (got,) = torch.autograd.grad((out * weight).sum(), source)
+    (ref,) = torch.autograd.grad((source[table] * weight).sum(), source)
+    assert torch.equal(got, ref) and got.abs().sum() > 0  # repeated rows accumulate
+    assert torch.autograd.gradcheck(lambda s: gather_rows(s, table), (source,))
+
+
 @pytest.mark.parametrize("n, grad", [(40, True), (40, False), (600, False)])  # 600: the sparse path
 def test_eps_and_k_as_one_network_give_both_networks_factors_and_gradients(n, grad):
     x, v = crowd(n, dtype=torch.float64)
@@ -167,11 +179,12 @@ def test_toner_tu_condition_is_its_four_terms_and_torch_gradient_inside(shape):
     cond = toner_tu_condition(v, 0.5)
     terms = ((v * v).sum(-1, keepdim=True) * v, grad_div(v, 0.5), laplacian(v, 0.5), advection(v, 0.5))
     assert torch.allclose(cond, torch.cat(terms, -1), atol=1e-12)
-    for dim in (-3, -2):  # the written-out derivative is torch.gradient's where that is defined
-        if v.shape[dim] >= 2:
-            assert torch.allclose(derivative(v, dim, 0.5), torch.gradient(v, spacing=0.5, dim=dim)[0], atol=1e-12)
-        else:
-            assert not derivative(v, dim, 0.5).any()
+    for dim in (-3, -2):  # the written-out derivative is torch.gradient's, to the bit, where that is defined
+        for dx, w in ((0.5, v), (0.3, v.float())):
+            if v.shape[dim] >= 2:
+                assert torch.equal(derivative(w, dim, dx), torch.gradient(w, spacing=dx, dim=dim)[0])
+            else:
+                assert not derivative(w, dim, dx).any()
 
 
 @pytest.mark.parametrize("shape", [(6, 9), (13, 4)])

@@ -152,6 +152,30 @@ def _sparse_stencil(i, j, slots, coef, density, n: int, kernel: int) -> PairSten
                        sparse=sparse, cell_sum=cell_sum)
 
 
+class _GatherRows(torch.autograd.Function):
+    """source[table] ([R, C], [N, M] long -> [N, M, C]) by index_select, its gradient by the accumulating
+    index_put advanced indexing uses: on CPU, one torch thread, 3,000 particles of 24 neighbours and 32 channels,
+    forward and backward 2.3-2.4 ms against 3.4 ms for `source[table]` (forward alone 0.33 against 1.45 ms), the
+    same gradient to the bit (`tests/test_nn.py`)."""
+
+    @staticmethod
+    def forward(ctx, source: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(table)
+        ctx.rows = source.shape[0]
+        return source.index_select(0, table.reshape(-1)).reshape(*table.shape, source.shape[1])
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (table,) = ctx.saved_tensors
+        out = grad.new_zeros((ctx.rows, grad.shape[-1]))
+        return out.index_put_((table,), grad, accumulate=True), None
+
+
+def gather_rows(source: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """[R, C] rows at a [N, M] table of row indices: [N, M, C] (`source[table]`, faster; see `_GatherRows`)."""
+    return _GatherRows.apply(source, table)
+
+
 def gather_cells(features: torch.Tensor, stencil: PairStencil, *, relative: bool = False) -> torch.Tensor:
     """[N, C] features f_j -> [N, K*K, C] sum over each particle's neighbours of their bilinear weight in each
     filter cell times f_j (or f_j - f_i where `relative`): the part of a layer before its weights, of any C."""
@@ -162,7 +186,7 @@ def gather_cells(features: torch.Tensor, stencil: PairStencil, *, relative: bool
             gathered = gathered - stencil.cell_sum * features.unsqueeze(1)
     elif stencil.basis is not None:  # the neighbour table: one batched matmul per layer
         padded = torch.cat((features, features.new_zeros((1, c))))
-        near = padded[stencil.table]  # [N, M, C]
+        near = gather_rows(padded, stencil.table)  # [N, M, C]
         gathered = torch.bmm(stencil.basis, near)  # [N, K*K, C]
         if relative:  # sum_j b (f_j - f_i) = B F - (sum_j b) f_i
             gathered = gathered - stencil.basis.sum(-1, keepdim=True) * features.unsqueeze(1)
