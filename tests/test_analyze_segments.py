@@ -111,3 +111,16 @@ def test_a_segment_late_in_the_video_reads_the_frames_decoding_from_the_start_wo
         wanted = np.arange(first, 60, 7)
         for k, frame in zip(wanted, video_frames(path, wanted)):
             assert np.array_equal(frame, in_order[k]), (first, k)
+
+
+def test_every_maps_title_gives_its_time_in_seconds(tmp_path, monkeypatch):
+    """analysis.nc was reopened with its time decoded as datetime64: a map 0.8 s in was titled t = 800000000 s."""
+    titles = []
+    real = seg.frame_title
+    monkeypatch.setattr(seg, "frame_title", lambda name, t, frame, scene="": titles.append((t, frame)) or
+                        real(name, t, frame, scene))
+    res = _analyze(_fields(tmp_path / "f.nc"), tmp_path / "out", tmp_path / "c")
+    assert res.exit_code == 0, res.output
+    drawn = sorted(set(titles))  # the renderer's first title and one per drawn map: frames 0, 2, ..., 22
+    assert [f for _, f in drawn] == list(range(0, 23, 2))
+    assert np.allclose([t for t, _ in drawn], 0.1 * np.arange(0, 23, 2)), drawn

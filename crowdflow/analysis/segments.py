@@ -206,7 +206,8 @@ def draw_segment(work: Path, i: int, source: MapSource, *, advance: Callable[[],
     names: list[str] = []
     try:
         if steps.size:
-            with xr.open_dataset(work / ANALYSIS_FILE) as ds:
+            # time as stored, seconds: decoded as datetime64 it reached the maps' titles as nanoseconds
+            with xr.open_dataset(work / ANALYSIS_FILE, decode_times=False, decode_timedelta=False) as ds:
                 analysis = ds.load()
             da = analysis[source.name]
             frames = map_frames(analysis, da.shape[0], over=source.over)
