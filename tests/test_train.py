@@ -43,6 +43,29 @@ def test_every_variant_config_loads_and_counts_parameters():
     assert counts["fluid"] < counts["fluid-learned"] < counts["crowd"] < counts["crowd-active"] < counts["full"]
 
 
+@pytest.mark.parametrize("section, key, value, says", [
+    ("train", "lr", -1, r"\[train\]\.lr = -1 must be a number > 0; e\.g\. lr = 0\.003"),  # crashed torch's Adam
+    ("train", "lr", 0, r"lr = 0 must be a number > 0"),  # trained nothing
+    ("material", "eps_scale", -5.0, r"eps_scale = -5\.0 must be a number > 0"),
+    ("material", "refine_sampling", 2.5, r"refine_sampling = 2\.5 must be a whole number >= 0"),
+    ("material", "refine_sampling", -3, r"refine_sampling = -3 must be a whole number >= 0"),
+    ("material", "gamma", 3.0, r"gamma = 3\.0 must be a number >= 0 and at most 2"),
+    ("cvae", "kl_weight", -1, r"kl_weight = -1 must be a number >= 0"),
+    ("alpha_net", "alpha_max", -2, r"alpha_max = -2 must be a number > 0"),
+    ("eps_net", "output_range", 1.5, r"output_range = 1\.5 must be a number > 0 and at most 0\.99"),
+    ("train", "grad_clip", float("nan"), r"grad_clip must be a number, not nan"),
+])
+def test_a_model_configs_numbers_out_of_range_are_one_line(section, key, value, says):
+    with pytest.raises(BadInput, match=says):
+        variant_from_dict({"name": "x", section: {key: value}})
+    assert variant_from_dict({"name": "x", "material": {"refine_sampling": 0}, "cvae": {"kl_weight": 0}})
+
+
+def test_a_model_configs_name_must_be_text():
+    with pytest.raises(BadInput, match="name = 5 must be a string"):
+        variant_from_dict({"name": 5})
+
+
 def test_unknown_config_keys_are_errors_naming_the_valid_ones():
     with pytest.raises(BadInput, match="unknown key.*colour.*valid keys"):
         variant_from_dict({"name": "x", "colour": "red"})

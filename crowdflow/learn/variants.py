@@ -134,6 +134,25 @@ _SECTIONS = {"material": MaterialConfig, "train": TrainConfig, "eps_net": Partic
              "k_net": ParticleNetConfig, "alpha_net": AlphaNetConfig, "cvae": CVAEConfig}
 
 
+# the number keys of a model config that may be 0 (all others must be > 0), and those with an upper bound
+_MAY_BE_ZERO = {"refine_sampling", "kl_weight", "gamma"}
+_AT_MOST = {"gamma": (2.0, "1 removes the velocity into a wall, 2 reflects it"),
+            "output_range": (0.99, "the factor 1 + range tanh(.) stays positive below 1")}
+
+
+def _check_range(value, where: str, name: str, default) -> None:
+    """BadInput for a number key out of its range: finite, > 0 (>= 0 for _MAY_BE_ZERO), whole for a whole-number
+    default, at most _AT_MOST's bound (a negative lr crashed torch's Adam; lr = 0 trained nothing)."""
+    top, why = _AT_MOST.get(name, (math.inf, ""))
+    zero = name in _MAY_BE_ZERO
+    whole = isinstance(default, int)
+    ok = math.isfinite(value) and (value >= 0 if zero else value > 0) and value <= top
+    if not ok or (whole and not float(value).is_integer()):
+        span = (">= 0" if zero else "> 0") + (f" and at most {top:g} ({why})" if math.isfinite(top) else "")
+        raise BadInput(f"{where} = {value!r} must be {'a whole number' if whole else 'a number'} {span}",
+                       f"e.g. {name} = {default!r}")
+
+
 def _build(cls, data: dict, where: str):
     if not isinstance(data, dict):
         raise BadInput(f"{where} must be a table, not {type(data).__name__}")
@@ -157,6 +176,8 @@ def _build(cls, data: dict, where: str):
             raise BadInput(f"{where}.{name} must be a number, not {value!r}")
         elif isinstance(default, int) and cls in _NETS:
             _check_sizes((value,), f"{where}.{name}", default)
+        elif isinstance(default, (int, float)):
+            _check_range(value, f"{where}.{name}", name, default)
         out[name] = value
     return cls(**out)
 
@@ -188,6 +209,9 @@ def variant_from_dict(data: dict[str, Any], *, where: str = "model config") -> V
         raise BadInput(f"{where}: unknown key(s) {', '.join(unknown)}", f"valid keys: {', '.join(sorted(top))}")
     if "name" not in data:
         raise BadInput(f"{where} has no `name`", "add name = \"...\"")
+    for key in ("name", "description"):
+        if key in data and not isinstance(data[key], str):
+            raise BadInput(f"{where}: {key} = {data[key]!r} must be a string", f'e.g. {key} = "mine"')
     sections = {k: _build(cls, data.pop(k), f"{where} [{k}]") for k, cls in _SECTIONS.items() if k in data}
     for key in ("repulsion", "alignment", "residual"):
         if key in data and not isinstance(data[key], bool):
