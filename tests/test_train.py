@@ -390,3 +390,26 @@ def test_a_resume_on_other_validation_frames_forgets_the_old_best():
         ck = SimpleNamespace(best_val=0.5, best_epoch=3, split_record=lambda: mine)
         _compare_best_on(ck, record)
         assert ck.best_val == kept and ck.best_epoch == (3 if record is mine else -1)
+
+
+@pytest.mark.parametrize("damage, says", [
+    ("shape", r"do not fit its variant 'fluid' \(log_eps is 3 x 3, expected a number\)"),
+    ("nan", r"the model file's weight log_eps holds non-finite values"),
+    ("scale", r"missing or damaged field \(ValueError: scales.velocity_scale = nan is not a positive number\)"),
+])
+def test_a_checkpoint_with_damaged_weights_or_scales_is_one_line(tmp_path, damage, says):
+    """A weight of the wrong shape crashed predict, eval and analyze stress in load_state_dict (exit 1); NaN weights
+    or scales were blamed on eps at the first step, and a resumed training kept them."""
+    small_training(tmp_path, 1)
+    data = torch.load(tmp_path / "model.pt", weights_only=False)
+    key = "log_eps"
+    assert key in data["weights"], list(data["weights"])
+    if damage == "shape":
+        data["weights"][key] = torch.zeros(3, 3)
+    elif damage == "nan":
+        data["weights"][key] = data["weights"][key] * float("nan")
+    else:
+        data["scales"]["velocity_scale"] = float("nan")
+    torch.save(data, tmp_path / "bad.pt")
+    with pytest.raises(BadInput, match=says):
+        load_checkpoint(tmp_path / "bad.pt").model()

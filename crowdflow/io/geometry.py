@@ -373,6 +373,9 @@ class SceneGeometry:
                    exits=tuple(exits), entrances=tuple(entrances), **rest)
 
 
+_AREA_EXAMPLE = {"exit": ", the area people leave through", "obstacle": " (a pillar: a small square around it)"}
+
+
 def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
     """`name: WKT` lines (or one bare WKT polygon) -> SceneGeometry (walkable = union minus obstacles)."""
     shapes: dict[str, list] = {k: [] for k in LINE_KINDS}
@@ -387,7 +390,7 @@ def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
         shape = parse_wkt(body.strip(), f"{source}: '{kind}'")
         if shape.geom_type not in AREA_KINDS:  # an exit LINESTRING crashed synth's rasteriser, and leaves no one
             raise BadInput(f"{source}: '{kind}' is a {shape.geom_type}; each line of a geometry file is an area",
-                           f"draw the {kind} as a POLYGON ((...)), e.g. the area people leave through for an exit")
+                           f"draw the {kind} as a POLYGON ((...)){_AREA_EXAMPLE.get(kind, '')}")
         shapes[kind].append(shape)
     if not shapes["walkable"]:
         raise BadInput(f"{source} has no walkable area", "add a line `walkable: POLYGON ((...))`")

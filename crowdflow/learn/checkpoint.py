@@ -14,6 +14,7 @@ BadInput.
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 from dataclasses import asdict, dataclass, field
@@ -192,6 +193,10 @@ def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | 
 
 def _from_dict(data: dict[str, Any], path: Path) -> Checkpoint:
     output_map_from_dict(data.get("correction"))  # a damaged one fails here, with the other fields
+    for key in ("radius", "velocity_scale", "frame_dt"):  # a NaN scale was blamed on eps at the first step
+        value = data["scales"].get(key, 1.0)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"scales.{key} = {value!r} is not a positive number")
     return Checkpoint(variant=variant_from_dict(data["variant"], where=f"{path.name} variant"),
                     scales=DataScales(**data["scales"]), grid=GridSpec(**data["grid"]), dataset=data["dataset"],
                     scene=SceneGeometry.from_dict(data.get("scene")),
@@ -207,9 +212,19 @@ def load_weights(model: CrowdMPM, weights: dict) -> None:
     """Load a state dict; one saved before the goal relaxation was learned keeps its fixed rate and speed."""
     from crowdflow.learn.model import GOAL_PARAMETERS
 
+    hint = "retrain it with `crowdflow train` (the file is damaged or from another version)"
+    own = model.state_dict()
+    for key, value in weights.items():  # load_state_dict raises a RuntimeError of many lines for these
+        if not isinstance(value, torch.Tensor):
+            raise BadInput(f"the model file's weight {key} is a {type(value).__name__}, not a tensor", hint)
+        if key in own and tuple(value.shape) != tuple(own[key].shape):
+            raise BadInput(f"the model file's weights do not fit its variant {model.variant.name!r} ({key} is "
+                           f"{' x '.join(map(str, value.shape)) or 'a number'}, expected "
+                           f"{' x '.join(map(str, own[key].shape)) or 'a number'})", hint)
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise BadInput(f"the model file's weight {key} holds non-finite values", hint)
     missing, unexpected = model.load_state_dict(weights, strict=False)
     bad = [k for k in missing if k not in GOAL_PARAMETERS]
     if bad or unexpected:
         raise BadInput(f"the model file's weights do not fit its variant {model.variant.name!r} "
-                       f"(missing {bad[:3]}, unexpected {list(unexpected)[:3]})",
-                       "retrain it with `crowdflow train` (the file is damaged or from another version)")
+                       f"(missing {bad[:3]}, unexpected {list(unexpected)[:3]})", hint)
