@@ -198,6 +198,29 @@ def test_cli_over_video_draws_on_the_source_frames(tmp_path):
     assert (tmp_path / "o" / "analysis.mp4").stat().st_size > 0
 
 
+@pytest.mark.parametrize("size, frames, says", [
+    ((80, 64), 3, "--over v.avi has frames of 80 x 64 px; the fields come from frames of 160 x 128 px"),
+    ((160, 128), 1, "--over v.avi has 1 frame; the fields reach frame 1"),
+])
+def test_cli_over_a_video_the_fields_do_not_come_from_is_refused_before_drawing(tmp_path, size, frames, says):
+    """A video of another size was drawn into a corner of the maps (or cropped), exit 0; a shorter one failed
+    halfway through them."""
+    from crowdflow.io.fields import open_fields
+
+    g = GridSpec(x0=0.0, y0=0.0, dx=16.0, nx=10, ny=8)
+    ds = open_fields(_write_rotation(tmp_path / "r.nc", n=2, units="px", grid=g))
+    ds.attrs.update(frame_width=160.0, frame_height=128.0)
+    write_fields(ds, tmp_path / "fields.nc")
+    vw = cv2.VideoWriter(str(tmp_path / "v.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, size)
+    for k in range(frames):
+        vw.write(np.full((size[1], size[0], 3), 60 * k, np.uint8))
+    vw.release()
+    res = runner.invoke(app, ["analyze", "speed", str(tmp_path / "fields.nc"), "--over", str(tmp_path / "v.avi"),
+                              "-o", str(tmp_path / "o"), "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and says in res.output, res.output
+    assert not (tmp_path / "o").exists() and "maps" not in res.output
+
+
 @pytest.mark.parametrize("args, message", [
     (["analyze", "vorticity", "{f}"], "unknown quantity 'vorticity'; choose one of divergence, curl"),
     (["analyze", "density", "{f}"], "density needs the person radius"),

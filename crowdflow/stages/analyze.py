@@ -152,6 +152,8 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
                            "drop --model, or analyze stress")
         require_file(model, "model", "pass a model.pt written by `crowdflow train`")
     fields = inputs["fields"]
+    if over is not None:
+        check_over_video(as_path(fields), Path(over))
     if params.radius is not None and params.quantity in ("density", "pressure"):
         check_radius_is_used(as_path(fields), params.quantity)
     if over is not None and not (params.png or params.video):
@@ -163,6 +165,32 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     cache_params = {"quantity": params.quantity, "png": bool(params.png), "video": bool(params.video),
                     "every": int(params.every), "options": params.options().to_params(), "segment": params.segment}
     return Prepared(inputs=cache_inputs, params=cache_params, label=f"{params.quantity} {label_of(fields)}".strip())
+
+
+def check_over_video(path: Path, over: Path) -> None:
+    """BadInput where the --over video is not the one the fields come from, as far as they say: frames of another
+    size (it was drawn into a corner or cropped) or too few frames (it failed halfway through the maps)."""
+    import xarray as xr
+
+    from crowdflow.flow.video import probe
+    from crowdflow.io import names as N
+
+    try:  # the attributes and frame numbers alone, lazily
+        with xr.open_dataset(Path(path).absolute(), decode_times=False, decode_timedelta=False) as ds:
+            attrs = dict(ds.attrs)
+            last = int(ds[N.COORD_FRAME].values.max()) if N.COORD_FRAME in ds.coords and ds.sizes[N.DIM_TIME] else None
+    except Exception:  # noqa: BLE001 - an unreadable file: the stage's own open says why, in one line
+        return
+    hint = "pass the video the fields were extracted from"
+    info = probe(over)
+    if "frame_width" in attrs and "frame_height" in attrs:
+        want = (round(float(attrs["frame_width"])), round(float(attrs["frame_height"])))
+        if (info.width, info.height) != want:
+            raise BadInput(f"--over {over.name} has frames of {info.width} x {info.height} px; the fields come from "
+                           f"frames of {want[0]} x {want[1]} px", hint)
+    if last is not None and info.n_frames > 0 and last >= info.n_frames:
+        n = info.n_frames
+        raise BadInput(f"--over {over.name} has {n} frame{'s' * (n != 1)}; the fields reach frame {last}", hint)
 
 
 def check_radius_is_used(path: Path, quantity: str) -> None:
