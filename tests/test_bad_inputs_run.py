@@ -173,6 +173,16 @@ def test_a_too_fine_dx_is_refused_before_the_disk_check(tmp_path, files):
     assert "no space left" not in res.output
 
 
+@pytest.mark.parametrize("event, says", [
+    ("add-obstacle@0.5 POINT (300 400)", "lies outside scene bottleneck (its walkable area lies within x 0..7, y"),
+    ("repel@0.5 POINT (300 400)", "lies outside scene bottleneck"),
+    ("add-obstacle@0.5 POLYGON ((-5 -5, 50 -5, 50 50, -5 50, -5 -5))", "covers the whole walkable area"),
+])
+def test_an_event_that_acts_nowhere_in_the_scene_is_refused_before_the_run(tmp_path, event, says):
+    """They ran and did nothing (exit 0), or the covering obstacle was refused halfway through the run."""
+    _says(run_case(tmp_path, SIM + ["--event", event]), says)
+
+
 def test_removing_an_obstacle_where_there_is_none_is_refused(tmp_path):
     res = run_case(tmp_path, SIM + ["--event", "remove-obstacle@0.5 POINT (3 4)"])
     _says(res, "removes no obstacle")

@@ -5,6 +5,8 @@ The stage itself is crowdflow.stages.simulate.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,6 +58,7 @@ def apply_what_if(cfg: SceneConfig, what: WhatIf) -> SceneConfig:
         cfg = cfg.replace(events=cfg.events + tuple(parse_event(e) for e in what.events))
         for text in what.events:
             check_removal(cfg, text)
+            check_event_place(cfg, text)
     return cfg.replace(description=edited_description(before, cfg, what))
 
 
@@ -70,6 +73,24 @@ def check_removal(cfg: SceneConfig, text: str) -> None:
         raise BadInput(f"--event '{text}' removes no obstacle: none of the scene's {len(cfg.geometry.obstacles)} "
                        "obstacle(s), nor one added before it, lies there",
                        "give the place (and radius=) of an obstacle of the scene or of an add-obstacle event")
+
+
+def check_event_place(cfg: SceneConfig, text: str) -> None:
+    """Refuse an event that acts nowhere in the scene: an obstacle or a push outside the walkable area (they ran
+    and did nothing), or an obstacle that covers all of it (refused only halfway through the run)."""
+    ev = parse_event(text)
+    if ev.kind == "remove-obstacle":
+        return
+    walk = cfg.geometry.walkable_area()
+    where = ev.obstacle if ev.kind == "add-obstacle" else ev.at if not math.isfinite(ev.radius) else ev.at.buffer(
+        ev.radius)
+    if math.isfinite(ev.radius) and not where.intersects(walk):
+        x0, y0, x1, y1 = walk.bounds
+        raise BadInput(f"--event '{text}' lies outside scene {cfg.name} (its walkable area lies within x {x0:.3g}.."
+                       f"{x1:.3g}, y {y0:.3g}..{y1:.3g} m)",
+                       "place it inside the scene")
+    if ev.kind == "add-obstacle" and walk.difference(where).is_empty:
+        raise BadInput(f"--event '{text}' covers the whole walkable area", "make the obstacle smaller")
 
 
 def edited_description(before: SceneConfig, after: SceneConfig, what: WhatIf) -> str:
