@@ -705,3 +705,12 @@ def test_train_names_the_fields_file_that_places_a_datasets_walls_differently(tm
                                                  "differently (40 and 20 px/m)")):
         scene_of_dataset("demo", paths)
     assert scene_of_dataset("demo", paths[:1]) is not None
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--set", "eps=1,eps=2"], "--set eps is given twice; give each key once"),
+    (["--event", "repel@0.5 POINT (3 4) radius=1 radius=2"], "gives radius twice; give each key once"),
+    (["--set", "r_a=0"], "the incompressible radius r_a=0 must be > 0 (and below r_b="),  # said r_b must exceed it
+])
+def test_simulate_refuses_a_key_given_twice_and_names_a_zero_radius(tmp_path, args, says):
+    _says(run_case(tmp_path, SIM + args), says)

@@ -136,6 +136,8 @@ def parse_event(text: str) -> Event:
     try:
         for kv in opts:
             key, _, val = kv.partition("=")
+            if key in table:  # radius=1 radius=2: the last won silently
+                raise BadInput(f"--event '{text}' gives {key} twice", "give each key once")
             table[key] = (parse_duration(val, what=f"{key} of --event '{text}'", zero=True) if key in _TIMES
                           else float(val.rstrip("sm")))
     except ValueError:

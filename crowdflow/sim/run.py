@@ -79,8 +79,11 @@ class Material:
     def params(self, radius: float, dtype=torch.float32, device=None) -> MaterialParams:
         r_a = self.r_a if self.r_a is not None else 0.75 * radius
         r_b = self.r_b if self.r_b is not None else 1.25 * radius
-        if not r_b > r_a > 0:
-            raise BadInput(f"comfort radius r_b={r_b:g} must exceed the incompressible radius r_a={r_a:g} > 0",
+        if not r_a > 0:  # said before as "r_b=0.25 must exceed r_a=0 > 0", which it did
+            raise BadInput(f"the incompressible radius r_a={r_a:g} must be > 0 (and below r_b={r_b:g} m)",
+                           f"e.g. --set r_a={0.6 * r_b:.2g}")
+        if not r_b > r_a:
+            raise BadInput(f"comfort radius r_b={r_b:g} must exceed the incompressible radius r_a={r_a:g}",
                            "set r_a < r_b (metres)")
         terms = tuple(t for t, on in ((STRESS, self.eps > 0), (REPULSION, self.k > 0)) if on)
         return MaterialParams.uniform(eps=self.eps, k=self.k, r_a=r_a, r_b=r_b, dtype=dtype, device=device,
@@ -104,6 +107,8 @@ def parse_set(text: str | None) -> dict[str, float]:
             raise BadInput(f"--set '{item}' is not key=value", f"write --set eps=100,k=0.5 (keys: {', '.join(SET_KEYS)})")
         if key not in SET_KEYS:
             raise BadInput(f"--set: unknown parameter '{key}'", f"valid: {', '.join(SET_KEYS)}")
+        if key in out:  # the last value won silently, where a repeated option is refused
+            raise BadInput(f"--set {key} is given twice", "give each key once")
         try:
             num = float(val)
         except ValueError:
