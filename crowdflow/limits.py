@@ -53,9 +53,12 @@ def available_memory() -> int:
     env = os.environ.get(ENV_MAX_MEMORY)
     if env:
         try:
-            return int(float(env))
+            value = float(env)
         except ValueError:
-            raise BadInput(f"{ENV_MAX_MEMORY}={env!r} is not a number of bytes", "e.g. 8e9, or unset it") from None
+            value = math.nan
+        if not (math.isfinite(value) and value > 0):  # -5 read as "more than the -0.00488 KiB available"
+            raise BadInput(f"{ENV_MAX_MEMORY}={env!r} is not a positive number of bytes", "e.g. 8e9, or unset it")
+        return int(value)
     try:
         with open("/proc/meminfo") as f:
             for line in f:
@@ -82,7 +85,9 @@ def check_memory(what: str, nbytes: float, hint: str) -> None:
     avail = available_memory()
     if not math.isfinite(nbytes) or nbytes > avail:
         size = gib(nbytes) if math.isfinite(nbytes) else "unbounded memory"
-        raise BadInput(f"{what} would need about {size}, more than the {gib(avail)} available", hint)
+        limit = f" ({ENV_MAX_MEMORY})" if os.environ.get(ENV_MAX_MEMORY) else ""
+        more = f"; or raise {ENV_MAX_MEMORY}" if limit else ""
+        raise BadInput(f"{what} would need about {size}, more than the {gib(avail)} available{limit}", hint + more)
 
 
 SPACE_MARGIN = 1.05  # free space wanted beyond an output's estimate

@@ -475,6 +475,15 @@ def test_the_memory_guard_counts_the_scene_files_own_people(tmp_path, files, mon
     scene = _scene(tmp_path, files, spawn="people = 10")
     res = run_case(tmp_path, ["simulate", "--scene", str(scene), "--no-video"], env={"CROWDFLOW_MAX_MEMORY": "1e5"})
     _says(res, "simulate with 10 people would need about")
+    _says(res, "available (CROWDFLOW_MAX_MEMORY)")  # the limit is the variable's: the fix names it too
+    _says(res, "or raise CROWDFLOW_MAX_MEMORY")
+
+
+@pytest.mark.parametrize("value", ["-5", "0", "inf"])
+def test_a_memory_limit_that_is_no_positive_number_is_named(tmp_path, files, value):
+    """CROWDFLOW_MAX_MEMORY=-5 said grid would need more than the -0.00488 KiB available: choose a larger --dx."""
+    res = run_case(tmp_path, ["grid", str(files["flow"]), "--dx", "8"], env={"CROWDFLOW_MAX_MEMORY": value})
+    _says(res, f"CROWDFLOW_MAX_MEMORY='{value}' is not a positive number of bytes; e.g. 8e9, or unset it")
 
 
 def test_two_exits_of_one_name_are_refused(tmp_path, files):
@@ -714,3 +723,11 @@ def test_train_names_the_fields_file_that_places_a_datasets_walls_differently(tm
 ])
 def test_simulate_refuses_a_key_given_twice_and_names_a_zero_radius(tmp_path, args, says):
     _says(run_case(tmp_path, SIM + args), says)
+
+
+@pytest.mark.parametrize("command", [["grid", "{flow}", "--dx", "8"], ["extract", "{video}"]])
+def test_a_file_output_given_as_a_folder_by_its_slash_is_refused(tmp_path, files, command):
+    """`-o out/` wrote a file named `out` (and predict its alarm map beside it as out.alarm.nc)."""
+    args = [a.format(**{k: str(v) for k, v in files.items()}) for a in command]
+    res = run_case(tmp_path, args + ["-o", f"{tmp_path}/outdir/"], out=False, outs=[tmp_path / "outdir"])
+    _says(res, f"-o {tmp_path}/outdir/ names a folder (it ends in /)")

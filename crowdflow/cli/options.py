@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -29,8 +30,18 @@ CacheDir = Annotated[Optional[Path], typer.Option(
     show_default=False, parser=cache_dir_path)]
 Force = Annotated[bool, typer.Option("--force", help="Recompute even where the cache has the result.")]
 output_path = nonempty_path("-o/--output", "give the file or folder to write, e.g. -o out/, or leave -o out")
-Output = Annotated[Optional[Path], typer.Option("-o", "--output", help="Also place the artifact here.",
-                                               show_default=False, parser=output_path)]
+
+
+def file_output_path(text: str | Path) -> Path:
+    """-o of a command whose artifact is one file: `-o out/` (a folder, by its slash) wrote a file named `out`."""
+    if isinstance(text, str) and text.strip() and text.rstrip().endswith(("/", os.sep)):
+        raise BadInput(f"-o {text} names a folder (it ends in /); this command's -o is the artifact's file path",
+                       f"give a file path, e.g. -o {text.rstrip().rstrip('/' + os.sep)}/result")
+    return output_path(text)
+
+
+Output = Annotated[Optional[Path], typer.Option("-o", "--output", help="Also place the artifact here (a file path).",
+                                               show_default=False, parser=file_output_path)]
 
 
 def parse_floats(text: str, n: int, *, option: str, meaning: str, example: str) -> tuple[float, ...]:
