@@ -731,3 +731,25 @@ def test_a_file_output_given_as_a_folder_by_its_slash_is_refused(tmp_path, files
     args = [a.format(**{k: str(v) for k, v in files.items()}) for a in command]
     res = run_case(tmp_path, args + ["-o", f"{tmp_path}/outdir/"], out=False, outs=[tmp_path / "outdir"])
     _says(res, f"-o {tmp_path}/outdir/ names a folder (it ends in /)")
+
+
+def test_a_sigterm_cleans_up_as_a_ctrl_c_does_and_exits_143(tmp_path, files, monkeypatch):
+    """`timeout`'s SIGTERM killed grid with its default action, leaving the entry's lock and temporary files."""
+    import os
+    import signal
+
+    from crowdflow.flow import gridding
+
+    real = gridding.grid_flow
+
+    def terminated(*a, **k):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(*a, **k)
+
+    monkeypatch.setattr(gridding, "grid_flow", terminated)
+    cache = tmp_path / "cache"
+    res = runner.invoke(app, ["grid", str(files["flow"]), "--dx", "8", "--mask", "none", "--cache-dir", str(cache)])
+    assert res.exit_code == 143 and "terminated: the entries finished so far are in the cache" in res.output, res.output
+    left = [p.name for p in cache.rglob("*") if p.name.endswith(".lock") or ".tmp" in p.name]
+    assert left == [] and not list(cache.rglob("fields.nc"))
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # the handler is the command's alone

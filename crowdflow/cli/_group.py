@@ -4,7 +4,9 @@ traceback, and no option that takes one value given twice."""
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 import traceback
 
 import typer
@@ -48,6 +50,7 @@ class CrowdflowGroup(TyperGroup):
         return name, cmd, rest
 
     def invoke(self, ctx: typer.Context):
+        before = _terminate_as_interrupt()
         try:
             return super().invoke(ctx)
         except _PASS_THROUGH:
@@ -58,10 +61,11 @@ class CrowdflowGroup(TyperGroup):
         except CrowdflowError as exc:
             print_error(exc.line())
             raise typer.Exit(exc.exit_code) from None
-        except KeyboardInterrupt:
-            err_console.print("[bold red]interrupted[/]: the entries finished so far are in the cache, none "
+        except KeyboardInterrupt as exc:
+            word, code = ("terminated", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
+            err_console.print(f"[bold red]{word}[/]: the entries finished so far are in the cache, none "
                               "half-written; run the same command again to go on", soft_wrap=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(code) from None
         except BaseException as exc:  # noqa: BLE001 - the boundary: never a bare traceback
             if not isinstance(exc, Exception) and not isinstance(exc, MemoryError):
                 raise
@@ -73,6 +77,25 @@ class CrowdflowGroup(TyperGroup):
                 traceback.print_exception(exc, file=sys.stderr)
             print_error(err.line())
             raise typer.Exit(err.exit_code) from None
+        finally:
+            if before is not None:
+                signal.signal(signal.SIGTERM, before)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (`timeout`, a scheduler, `docker stop`) as an interrupt: the same clean-up as Ctrl-C runs (the
+    cache's lock and work folder, the temporary files), where the default action killed the process and left them."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated
+
+
+def _terminate_as_interrupt():
+    """Make SIGTERM raise `Terminated` while a command runs (main thread, default action only); the old handler."""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
+        return None
+    return signal.signal(signal.SIGTERM, _raise_terminated)
 
 
 def check_no_repeats(cmd, args: list[str]) -> None:
