@@ -753,3 +753,15 @@ def test_a_sigterm_cleans_up_as_a_ctrl_c_does_and_exits_143(tmp_path, files, mon
     left = [p.name for p in cache.rglob("*") if p.name.endswith(".lock") or ".tmp" in p.name]
     assert left == [] and not list(cache.rglob("fields.nc"))
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # the handler is the command's alone
+
+
+@pytest.mark.parametrize("rows, says", [
+    (["1 0 3 4 1.7", "1 1 3 4.1 1.7", "1.5 0 3 5 1.7"], "row 3 of the data has id 1.5, not a whole number"),
+    (["1 0 3 4 1.7", "9223372036854775808 0 3 6 1.7"], "row 2 of the data has id 9223372036854775808, not a whole"),
+    (["1 0.5 3 4 1.7", "1 1 3 4.1 1.7"], "row 1 of the data has frame 0.5, not a whole number"),
+])
+def test_trajectory_ids_and_frames_must_be_whole_numbers(tmp_path, rows, says):
+    """Id 1.5 became 1 ("person 1 appears twice in frame 0"); 2^63 wrapped around to a person not in the file."""
+    traj = tmp_path / "t.txt"
+    traj.write_text("# framerate: 25 fps\n# id frame x/m y/m z/m\n" + "\n".join(rows) + "\n")
+    _says(run_case(tmp_path, ["synth", str(traj), "--px-per-m", "20"]), says)

@@ -247,6 +247,11 @@ def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None 
         raise BadInput(f"{path} has non-numeric values in `id frame x y`", "pass a PeTrack text file") from exc
     if not np.isfinite(cols).all():
         raise BadInput(f"{path} has missing or non-finite values in `id frame x y`", "remove those rows")
+    for k, name in ((0, "id"), (1, "frame")):  # 1.5 became 1 (then "person 1 appears twice"); 2^63 wrapped around
+        bad = np.flatnonzero((cols[:, k] != np.round(cols[:, k])) | (np.abs(cols[:, k]) >= 2.0**63))
+        if bad.size:
+            raise BadInput(f"{path}: row {bad[0] + 1} of the data has {name} {df.iloc[bad[0], k]}, not a whole number "
+                           "below 2^63", "give whole-number person ids and frame numbers")
     scale = UNITS[unit]
     return make_trajectories(id=cols[:, 0].astype(np.int64), frame=cols[:, 1].astype(np.int64),
                              x=cols[:, 2] * scale, y=cols[:, 3] * scale, fps=fps, frame_step=frame_step)
