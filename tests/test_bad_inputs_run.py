@@ -765,3 +765,9 @@ def test_trajectory_ids_and_frames_must_be_whole_numbers(tmp_path, rows, says):
     traj = tmp_path / "t.txt"
     traj.write_text("# framerate: 25 fps\n# id frame x/m y/m z/m\n" + "\n".join(rows) + "\n")
     _says(run_case(tmp_path, ["synth", str(traj), "--px-per-m", "20"]), says)
+
+
+def test_an_output_inside_a_file_says_the_file_is_no_folder(tmp_path, files):
+    """`-o flow.h5/x.nc` said 'folder flow.h5 does not exist'; it exists, as a file."""
+    res = run_case(tmp_path, ["grid", str(files["flow"]), "--dx", "8", "-o", str(files["flow"] / "x.nc")], out=False)
+    _says(res, f"{files['flow']} is a file, not a folder")

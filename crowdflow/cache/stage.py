@@ -193,6 +193,8 @@ def _resolve(value: InputValue) -> Any:
 
 
 def _writable_folder(folder: Path, what: str, option: str = "-o") -> None:
+    if folder.exists() and not folder.is_dir():  # -o flow.h5/x.nc said "folder flow.h5 does not exist"
+        raise BadInput(f"cannot write {what}: {folder} is a file, not a folder", f"choose another {option}")
     if not folder.is_dir():
         raise BadInput(f"cannot write {what}: folder {folder} does not exist", f"create it or choose another {option}")
     if not os.access(folder, os.W_OK | os.X_OK):

@@ -17,7 +17,8 @@ def parse_roi(text: str | None) -> tuple[float, float, float, float] | None:
     """`X0,Y0,X1,Y1` (px, or m once calibrated) -> a tuple; a malformed ROI is a BadInput."""
     if text is None:
         return None
-    return parse_floats(text, 4, option="--roi", meaning="X0,Y0,X1,Y1 in px", example="0,0,640,480")  # type: ignore
+    return parse_floats(text, 4, option="--roi", meaning="X0,Y0,X1,Y1 (px, or m once calibrated)",  # type: ignore
+                        example="0,0,640,480")
 
 
 def grid(
