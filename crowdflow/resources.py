@@ -88,6 +88,9 @@ def user_config_dir() -> Path:
     return Path.home() / ".config" / "crowdflow"
 
 
+_WARNED: set[str] = set()  # config path entries already said to be no folder
+
+
 def user_folders() -> list[Path]:
     """The user's config folders, highest precedence first: `$CROWDFLOW_CONFIG_PATH`, ./configs, then
     the user config folder (`user_config_dir`).
@@ -95,6 +98,12 @@ def user_folders() -> list[Path]:
     Folders that do not exist are left out, and so is ./configs where it is the built-in folder
     itself (the working directory is the repository of an editable install)."""
     raw = [p for p in os.environ.get(ENV_CONFIG_PATH, "").split(os.pathsep) if p.strip()]
+    for p in raw:  # a mistyped entry was left out without a word
+        if not Path(p).expanduser().is_dir() and p not in _WARNED:
+            from crowdflow.ui import warn
+
+            _WARNED.add(p)
+            warn(f"{ENV_CONFIG_PATH} entry {p} is not a folder: its configs are not read (fix or unset it)")
     candidates = [Path(p).expanduser() for p in raw] + [Path.cwd() / LOCAL_CONFIGS, user_config_dir()]
     builtin = resources.files("crowdflow.configs")
     out: list[Path] = []

@@ -738,21 +738,26 @@ def test_a_sigterm_cleans_up_as_a_ctrl_c_does_and_exits_143(tmp_path, files, mon
     import os
     import signal
 
-    from crowdflow.flow import gridding
+    from crowdflow.stages import grid as grid_stage
 
-    real = gridding.grid_flow
+    real = grid_stage.grid_flow  # the stage's own name for it (bound when the stage module was imported)
 
     def terminated(*a, **k):
         os.kill(os.getpid(), signal.SIGTERM)
         return real(*a, **k)
 
-    monkeypatch.setattr(gridding, "grid_flow", terminated)
+    monkeypatch.setattr(grid_stage, "grid_flow", terminated)
     cache = tmp_path / "cache"
-    res = runner.invoke(app, ["grid", str(files["flow"]), "--dx", "8", "--mask", "none", "--cache-dir", str(cache)])
+    before = signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a new process's (an earlier test may have set another)
+    try:
+        res = runner.invoke(app, ["grid", str(files["flow"]), "--dx", "8", "--mask", "none", "--cache-dir", str(cache)])
+        after = signal.getsignal(signal.SIGTERM)
+    finally:
+        signal.signal(signal.SIGTERM, before)
     assert res.exit_code == 143 and "terminated: the entries finished so far are in the cache" in res.output, res.output
     left = [p.name for p in cache.rglob("*") if p.name.endswith(".lock") or ".tmp" in p.name]
     assert left == [] and not list(cache.rglob("fields.nc"))
-    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # the handler is the command's alone
+    assert after == signal.SIG_DFL  # the handler is the command's alone
 
 
 @pytest.mark.parametrize("rows, says", [
@@ -771,3 +776,15 @@ def test_an_output_inside_a_file_says_the_file_is_no_folder(tmp_path, files):
     """`-o flow.h5/x.nc` said 'folder flow.h5 does not exist'; it exists, as a file."""
     res = run_case(tmp_path, ["grid", str(files["flow"]), "--dx", "8", "-o", str(files["flow"] / "x.nc")], out=False)
     _says(res, f"{files['flow']} is a file, not a folder")
+
+
+def test_a_config_path_entry_that_is_no_folder_is_said_once(tmp_path, monkeypatch):
+    """CROWDFLOW_CONFIG_PATH=/mistyped was left out without a word."""
+    from crowdflow import resources
+
+    monkeypatch.setattr(resources, "_WARNED", set())
+    monkeypatch.setenv(resources.ENV_CONFIG_PATH, str(tmp_path / "nonexist"))
+    res = runner.invoke(app, ["datasets"])
+    assert res.exit_code == 0
+    text = " ".join(res.output.split())  # rich wraps the warning
+    assert text.count(f"{resources.ENV_CONFIG_PATH} entry {tmp_path / 'nonexist'} is not a folder") == 1, text
