@@ -190,7 +190,7 @@ def gather_cells(features: torch.Tensor, stencil: PairStencil, *, relative: bool
         gathered = torch.bmm(stencil.basis, near)  # [N, K*K, C]
         if relative:  # sum_j b (f_j - f_i) = B F - (sum_j b) f_i
             gathered = gathered - stencil.basis.sum(-1, keepdim=True) * features.unsqueeze(1)
-    else:
+    else:  # over the pairs' corners (a stencil without table or basis: the reference the tests hold the others to)
         i, j = stencil.i, stencil.j
         fj = features[j] - features[i] if relative else features[j]
         contrib = stencil.coef * fj.unsqueeze(1)  # [E, 4, C]
@@ -216,10 +216,6 @@ class ContConv(nn.Module):
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
         nn.init.normal_(self.weight, std=1.0 / math.sqrt(kernel * kernel * in_channels))
 
-    def gather(self, features: torch.Tensor, *, stencil: PairStencil, relative: bool = False) -> torch.Tensor:
-        """[N, C] -> [N, K*K, C], `gather_cells`: the layer before its weights (C need not be in_channels)."""
-        return gather_cells(features, stencil, relative=relative)
-
     def forward(self, features: torch.Tensor, positions: torch.Tensor | None = None,
                 pairs: tuple[torch.Tensor, torch.Tensor] | None = None, radius: float | None = None,
                 normaliser: torch.Tensor | None = None, relative: bool = False, *,
@@ -241,7 +237,7 @@ class ContConv(nn.Module):
         """
         if stencil is None:
             stencil = pair_stencil(positions, pairs, radius, kernel=self.kernel)
-        gathered = self.gather(features, stencil=stencil, relative=relative)
+        gathered = gather_cells(features, stencil, relative=relative)
         out = gathered.reshape(stencil.n, self.kernel * self.kernel * self.in_channels) @ self.weight
         if normaliser is not None:
             out = out / normaliser.unsqueeze(-1)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from crowdflow.nn.contconv import ContConv, PairStencil, pair_stencil
+from crowdflow.nn.contconv import ContConv, PairStencil, gather_cells, pair_stencil
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -124,15 +124,15 @@ def forward_both(a: ParticleParameterNet, b: ParticleParameterNet, *, velocity: 
     h0 = net_inputs(velocity, velocity_scale, stencil)
     n, kk = h0.shape[0], a.config.kernel * a.config.kernel
     h = None  # [2, N, C] once the two networks' features differ (after the first layer)
-    for layer, (ca, da, cb, db) in enumerate(zip(a.convs, a.denses, b.convs, b.denses)):
+    for ca, da, cb, db in zip(a.convs, a.denses, b.convs, b.denses):
         if h is None:  # one input for both: one gather, the two weight sets side by side
-            g = ca.gather(h0, stencil=stencil, relative=layer == 0).reshape(n, -1)
+            g = gather_cells(h0, stencil, relative=True).reshape(n, -1)  # the first layer: relative motion
             conv = (g @ torch.cat((ca.weight, cb.weight), 1)).reshape(n, 2, -1).transpose(0, 1)
             dense = (h0 @ torch.cat((da.weight, db.weight)).T).reshape(n, 2, -1).transpose(0, 1)
         else:
             c = h.shape[-1]
             both = h.transpose(0, 1).reshape(n, 2 * c)  # [N, 2C]: a's channels, then b's
-            g = ca.gather(both, stencil=stencil)  # [N, K*K, 2C]; only the first layer is relative
+            g = gather_cells(both, stencil)  # [N, K*K, 2C]
             g = g.reshape(n, kk, 2, c).permute(2, 0, 1, 3).reshape(2, n, kk * c)
             conv = torch.bmm(g, torch.stack((ca.weight, cb.weight)))
             dense = torch.bmm(h, torch.stack((da.weight, db.weight)).transpose(1, 2))
