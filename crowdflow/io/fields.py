@@ -16,6 +16,7 @@ import json
 import math
 import re
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -112,6 +113,32 @@ def write_fields(ds: xr.Dataset, path: Path) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+@dataclass(frozen=True)
+class FieldsPeek:
+    """What a prepare step checks of a fields file without loading it (`peek_fields`).
+
+    Attributes:
+        attrs: the global attributes; variables: the data variables' names;
+        last_frame: the largest `frame` coordinate (None without one or without time steps).
+    """
+
+    attrs: dict[str, Any]
+    variables: frozenset[str]
+    last_frame: int | None
+
+
+def peek_fields(path: Path) -> FieldsPeek | None:
+    """The attributes, variable names and last frame of a fields file, read lazily; None where it cannot be read
+    (the stage's own `open_fields` then says why, in one line)."""
+    try:  # absolute: netCDF-C expands a leading ~ itself
+        with xr.open_dataset(Path(path).absolute(), decode_times=False, decode_timedelta=False) as ds:
+            frames = ds[N.COORD_FRAME].values if N.COORD_FRAME in ds.coords else np.zeros(0)
+            return FieldsPeek(attrs=dict(ds.attrs), variables=frozenset(map(str, ds.data_vars)),
+                              last_frame=int(frames.max()) if frames.size else None)
+    except Exception:  # noqa: BLE001 - netCDF4 raises OSError, ValueError, RuntimeError...
+        return None
 
 
 def grid_of(ds: xr.Dataset) -> GridSpec:

@@ -28,6 +28,7 @@ from crowdflow.analysis.segments import (MapSource, analyze_in_segments, draw_se
 from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext, StageResult
 from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput, require_file
+from crowdflow.io.fields import peek_fields
 from crowdflow.limits import check_disk
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
 from crowdflow.ui import say
@@ -170,24 +171,19 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
 def check_over_video(path: Path, over: Path) -> None:
     """BadInput where the --over video is not the one the fields come from, as far as they say: frames of another
     size (it was drawn into a corner or cropped) or too few frames (it failed halfway through the maps)."""
-    import xarray as xr
-
     from crowdflow.flow.video import probe
-    from crowdflow.io import names as N
 
-    try:  # the attributes and frame numbers alone, lazily
-        with xr.open_dataset(Path(path).absolute(), decode_times=False, decode_timedelta=False) as ds:
-            attrs = dict(ds.attrs)
-            last = int(ds[N.COORD_FRAME].values.max()) if N.COORD_FRAME in ds.coords and ds.sizes[N.DIM_TIME] else None
-    except Exception:  # noqa: BLE001 - an unreadable file: the stage's own open says why, in one line
+    peek = peek_fields(path)
+    if peek is None:
         return
     hint = "pass the video the fields were extracted from"
     info = probe(over)
-    if "frame_width" in attrs and "frame_height" in attrs:
-        want = (round(float(attrs["frame_width"])), round(float(attrs["frame_height"])))
+    if "frame_width" in peek.attrs and "frame_height" in peek.attrs:
+        want = (round(float(peek.attrs["frame_width"])), round(float(peek.attrs["frame_height"])))
         if (info.width, info.height) != want:
             raise BadInput(f"--over {over.name} has frames of {info.width} x {info.height} px; the fields come from "
                            f"frames of {want[0]} x {want[1]} px", hint)
+    last = peek.last_frame
     if last is not None and info.n_frames > 0 and last >= info.n_frames:
         n = info.n_frames
         raise BadInput(f"--over {over.name} has {n} frame{'s' * (n != 1)}; the fields reach frame {last}", hint)
@@ -196,15 +192,10 @@ def check_over_video(path: Path, over: Path) -> None:
 def check_radius_is_used(path: Path, quantity: str) -> None:
     """BadInput where --radius would be ignored: fields with their own density, or the bodies' silhouettes, count
     persons without a disc's radius (the silently ignored option keyed a cache entry of its own)."""
-    import xarray as xr
-
     from crowdflow.io import names as N
 
-    try:  # the variables' names alone, lazily (open_fields loads and checks the whole file, which the stage does)
-        with xr.open_dataset(Path(path).absolute()) as ds:  # absolute: netCDF-C expands a leading ~ itself
-            names = set(ds.data_vars)
-    except Exception:  # noqa: BLE001 - an unreadable file: the stage's own open says why, in one line
-        return
+    peek = peek_fields(path)
+    names = peek.variables if peek is not None else frozenset()
     if N.VAR_DENSITY in names:
         raise BadInput(f"--radius is not used for {quantity}: {path.name} carries its own density",
                        "drop --radius")

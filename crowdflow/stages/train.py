@@ -17,7 +17,7 @@ from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.durations import optional_duration
 from crowdflow.errors import BadInput, NumericalError, require_file
 from crowdflow.io import names as N
-from crowdflow.io.fields import grid_of, open_fields
+from crowdflow.io.fields import grid_of, open_fields, peek_fields
 from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
 from crowdflow.learn.closure import ClosureConfig
 from crowdflow.learn.inputs import (FIELDS_FILE, SPLIT, dataset_split, default_radius, scene_of_dataset,
@@ -226,12 +226,10 @@ def planned_split(fields: list, params: Params):
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     fields = inputs["fields"]
     if params.clip is not None:
-        import xarray as xr
-
-        try:  # the fps attribute alone, lazily (training opens and checks the fields itself)
-            with xr.open_dataset(as_path(fields[0], FIELDS_FILE).absolute()) as first:  # netCDF-C expands ~
-                fps = float(first.attrs.get(N.ATTR_FPS, 0.0))
-        except Exception:  # noqa: BLE001 - an unreadable file: training's own open says why, in one line
+        peek = peek_fields(as_path(fields[0], FIELDS_FILE))  # lazily: training opens and checks the fields itself
+        try:
+            fps = float(peek.attrs.get(N.ATTR_FPS, 0.0)) if peek is not None else 0.0
+        except (TypeError, ValueError):
             fps = 0.0
         dt = 1.0 / fps if math.isfinite(fps) and fps > 0 else 0.0
         if params.clip < dt * (1 - 1e-9):  # a clip of no frame trained on nothing and reported a smaller loss
