@@ -20,8 +20,8 @@ def test_residual_targets_are_estimated_once_per_clip_start_while_the_determinis
     scenes = [T.scene_for(s)]
     clips = clips_of([s], 3)[9:12]
     calls = []
-    real = T.start_people
-    monkeypatch.setattr(T, "start_people", lambda *a, **k: calls.append(a[3]) or real(*a, **k))
+    real = T.starts_people
+    monkeypatch.setattr(T, "starts_people", lambda *a, **k: calls.extend(c.start for c in a[3]) or real(*a, **k))
     cache = T.DeterministicCache()
     first = T.residual_targets(model, [s], scenes, clips, opts=opts, epoch=0, cache=cache)
     assert len(first) == len(clips) and len(calls) == len(clips)
@@ -38,3 +38,21 @@ def test_residual_targets_are_estimated_once_per_clip_start_while_the_determinis
         model.deterministic_parameters()[0].add_(0.5)
     T.residual_targets(model, [s], scenes, clips, opts=opts, epoch=2, cache=cache)
     assert len(calls) == 3 * len(clips)
+
+
+def test_start_states_estimated_together_are_each_clips_own_with_dropped_frames(one_torch_thread):
+    """Training estimates the start people of a batch's clips together (`starts_people`): each clip's
+    are those `start_people` gives it alone, dropped frames (--drop-frames) left out of the windows as there."""
+    s = series_from_fields(drifting_blob(16), label="train", drop_frames=0.3, seed=2)
+    assert not bool(s.valid.all())
+    model = CrowdMPM(load_variant("full"), DataScales(radius=0.5, velocity_scale=1.0, frame_dt=0.1))
+    opts = T.TrainOptions(radius=0.5)
+    scenes = [T.scene_for(s)]
+    clips = [c for c in clips_of([s], 3) if c.start >= 4][:4]
+    seeds = [7, 3, 5, 1]
+    together = T.starts_people(model, [s], scenes, clips, opts=opts, seeds=seeds)
+    for c, seed, got in zip(clips, seeds, together):
+        alone = T.start_people(model, s, scenes[0], c.start, opts=opts, seed=seed)
+        assert got.n == alone.n > 0
+        for name in ("x", "v", "C", "J"):
+            torch.testing.assert_close(getattr(got, name), getattr(alone, name), rtol=1e-5, atol=1e-5)

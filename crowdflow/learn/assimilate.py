@@ -272,7 +272,8 @@ def estimate_state(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fra
 def estimate_states(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_frames, seeds, ref_masses,
                     k: int = DEFAULT_K, gain: float = DEFAULT_GAIN, final_iterations: int = FINAL_ITERATIONS,
                     fill: bool = True, radius: float | None = None, threshold: float | None = None,
-                    walkable=None, settle_iterations: int = SETTLE) -> list[ParticleState]:
+                    walkable=None, settle_iterations: int = SETTLE, velocity: torch.Tensor | None = None,
+                    valid: np.ndarray | None = None) -> list[ParticleState]:
     """`estimate_state` at every frame of end_frames, the windows of many starts run as copies of the scene.
 
     Starts whose windows have the same relative frame times share the engine calls: their people
@@ -283,6 +284,7 @@ def estimate_states(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fr
     Args:
         end_frames: [S] the last observed frame of each start; seeds: [S] its seed; ref_masses: [S]
             its reference cell mass (`sampling.reference_mass` of its frames up to it).
+        velocity, valid: as `estimate_state` ([T, ny, nx, 2] with NaN as 0; [T] bool observed frames).
         the rest: as `estimate_state`.
 
     Returns:
@@ -298,8 +300,9 @@ def estimate_states(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fr
         raise BadInput(f"the scene's grid {scene.grid.shape} is not the fields' {grid.shape}",
                        "build the scene on the fields' grid")
     times = np.asarray(fields[N.DIM_TIME].values, dtype=float)
-    u = np.asarray(fields[N.VAR_U].values)
-    valid = np.isfinite(u).reshape(n, -1).any(-1)
+    if valid is None:
+        valid = np.isfinite(np.asarray(fields[N.VAR_U].values)).reshape(n, -1).any(-1)
+    valid = np.asarray(valid)
     wins = [window(int(e), k, valid) for e in ends]
     groups: dict[tuple, list[int]] = {}  # relative window times -> starts
     for i, w in enumerate(wins):
@@ -312,7 +315,8 @@ def estimate_states(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fr
             frames = np.array([wins[i] for i in members])  # [B, W]
             states = _estimate_copies(model, fields, scene, frames, np.asarray(rel), seeds=[int(seeds[i]) for i in members],
                                       refs=[float(ref_masses[i]) for i in members], gain=gain,
-                                      final_iterations=final_iterations, fill=fill, sample=sample)
+                                      final_iterations=final_iterations, fill=fill, sample=sample,
+                                      velocity=velocity)
             for i, st in zip(members, states):
                 out[i] = st
     if settle_iterations > 0:  # the end state through one force-free step: each start alone
@@ -320,17 +324,17 @@ def estimate_states(model: CrowdMPM, fields: xr.Dataset, scene: Scene, *, end_fr
         with torch.no_grad():
             for i, e in enumerate(ends):
                 with model.speeds(grid, start_speeds(model.variant, fields, [int(e)])):
-                    out[i] = drop_gone(settle(model, out[i], torch.as_tensor(grid_velocity(fields, int(e)),
-                                                                             dtype=torch.float32),
-                                              scene, dt, iterations=settle_iterations))
+                    seen = velocity[int(e)] if velocity is not None else torch.as_tensor(
+                        grid_velocity(fields, int(e)), dtype=torch.float32)
+                    out[i] = drop_gone(settle(model, out[i], seen, scene, dt, iterations=settle_iterations))
     return out
 
 
 def _estimate_copies(model: CrowdMPM, fields: xr.Dataset, scene: Scene, frames: np.ndarray, rel: np.ndarray, *,
                      seeds: list[int], refs: list[float], gain: float, final_iterations: int, fill: bool,
-                     sample: dict) -> list[ParticleState]:
+                     sample: dict, velocity: torch.Tensor | None = None) -> list[ParticleState]:
     """`estimate_state`'s loop (without settle) for B windows frames [B, W] with the same relative times rel [W]
-    (s after each window's first frame), copy b's people on copy b of the scene."""
+    (s after each window's first frame), copy b's people on copy b of the scene; velocity: as `estimate_state`'s."""
     from crowdflow.learn.batch import select_tiles, stack
 
     b = len(frames)
@@ -340,6 +344,8 @@ def _estimate_copies(model: CrowdMPM, fields: xr.Dataset, scene: Scene, frames: 
     threshold = sample["threshold"]
 
     def observed(col: int) -> torch.Tensor:  # [B, ny, nx, 2] the frames of window column col
+        if velocity is not None:
+            return velocity[torch.as_tensor(frames[:, col])]
         return torch.as_tensor(grid_velocities(fields, frames[:, col]), dtype=torch.float32)
 
     ends = frames[:, -1]

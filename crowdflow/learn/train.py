@@ -33,11 +33,12 @@ from crowdflow.learn.batch import Item, batch_errors
 from crowdflow.learn.desired import start_speeds
 from crowdflow.learn.data import Clip, FieldSeries, clips_of, mean_speed, observed_mean, velocity_scale
 from crowdflow.learn.model import GOAL_LR, CrowdMPM, DataScales, observe, rollout
-from crowdflow.learn.assimilate import ASSIMILATION_KEY, Assimilation, estimate_state
+from crowdflow.learn.assimilate import ASSIMILATION_KEY, Assimilation, estimate_state, estimate_states
 from crowdflow.learn.sampling import sample_entries
 from crowdflow.learn.variants import Variant
 from crowdflow.mpm.params import GOAL
 from crowdflow.mpm.scene import Scene
+from crowdflow.mpm.state import ParticleState
 
 STAGE_DETERMINISTIC = "deterministic"
 STAGE_RESIDUAL = "residual"
@@ -238,6 +239,28 @@ def start_people(model: CrowdMPM, s: FieldSeries, scene: Scene, index: int, *, o
                           settle_iterations=a.settle)
 
 
+def starts_people(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clips: list[Clip], *,
+                  opts: TrainOptions, seeds: list[int]) -> list[ParticleState]:
+    """`start_people` of every clip (clip k seeded seeds[k]), the windows of one series' clips estimated
+    together on copies of its scene (`crowdflow.learn.assimilate.estimate_states`: each clip's people
+    those `start_people` gives it alone, to float rounding, from far fewer engine calls)."""
+    a = opts.assimilation
+    out: list[ParticleState | None] = [None] * len(clips)
+    by_series: dict[int, list[int]] = {}
+    for k, c in enumerate(clips):
+        by_series.setdefault(c.series, []).append(k)
+    for i, ks in by_series.items():
+        s = series[i]
+        states = estimate_states(model, s.fields, scenes[i], end_frames=[clips[k].start for k in ks],
+                                 seeds=[seeds[k] for k in ks], ref_masses=[s.ref_mass] * len(ks), k=a.k, gain=a.gain,
+                                 final_iterations=a.final_iterations, fill=a.fill, radius=opts.radius,
+                                 threshold=opts.sample_threshold, settle_iterations=a.settle, velocity=s.velocity,
+                                 valid=s.valid.numpy())
+        for k, state in zip(ks, states):
+            out[k] = state
+    return out
+
+
 def resume_optimiser(optimiser: torch.optim.Optimizer, scheduler, last: dict) -> None:
     """Adam's state and the learning-rate schedule of a checkpoint's last epoch. A state saved before
     the goal parameters had their own group restarts Adam's moments but keeps the schedule's epoch."""
@@ -283,6 +306,15 @@ class DeterministicCache:
         if key not in self.values:
             self.values[key] = make()
         return self.values[key]
+
+    def get_many(self, model: CrowdMPM, keys: list, make: Callable[[list[int]], list]) -> list:
+        """The values under keys, those not stored made at once: make(positions in keys) -> their values."""
+        self.valid_for(model)
+        todo = [k for k, key in enumerate(keys) if key not in self.values]
+        if todo:
+            for k, value in zip(todo, make(todo)):
+                self.values[keys[k]] = value
+        return [self.values[key] for key in keys]
 
 
 def entries_of(s: FieldSeries, clip: Clip, *, opts: TrainOptions, seed: int):
@@ -330,10 +362,9 @@ def batch_loss(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], 
                opts: TrainOptions, seeds: list[int], residual: bool) -> tuple[torch.Tensor, int]:
     """The sum of `clip_loss` over the clips and how many count, from batched engine runs
     (`crowdflow.learn.batch`: the clips side by side in one run, the same loss of the same clips)."""
-    items = [Item(series[c.series], c, start_people(model, series[c.series], scenes[c.series], c.start,
-                                                    opts=opts, seed=sd),
-                  entries_of(series[c.series], c, opts=opts, seed=sd) if opts.entries else None)
-             for c, sd in zip(clips, seeds)]
+    states = starts_people(model, series, scenes, clips, opts=opts, seeds=seeds)
+    items = [Item(series[c.series], c, state, entries_of(series[c.series], c, opts=opts, seed=sd) if opts.entries
+                  else None) for c, sd, state in zip(clips, seeds, states)]
     dev = model_device(model)
     errs = batch_errors(model, items, [scenes[c.series] for c in clips], residual=residual,
                         generator=lambda k: generator(seeds[k], dev))
@@ -361,12 +392,11 @@ def errvel(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clip
     dev = model_device(model)
     cache = cache or DeterministicCache()
     with torch.no_grad():
-        items = []
-        for k, c in enumerate(clips):
-            seed = clip_seed(opts.seed, -1, k)
-            state = cache.get(model, ("val", c.series, c.start, seed), lambda c=c, seed=seed: start_people(
-                model, series[c.series], scenes[c.series], c.start, opts=opts, seed=seed))
-            items.append(Item(series[c.series], c, state))
+        seeds = [clip_seed(opts.seed, -1, k) for k in range(len(clips))]
+        keys = [("val", c.series, c.start, seed) for c, seed in zip(clips, seeds)]
+        states = cache.get_many(model, keys, lambda todo: starts_people(
+            model, series, scenes, [clips[k] for k in todo], opts=opts, seeds=[seeds[k] for k in todo]))
+        items = [Item(series[c.series], c, state) for c, state in zip(clips, states)]
         all_d2 = batch_errors(model, items, [scenes[c.series] for c in clips], residual=True,
                               generator=lambda k: generator(k, dev))
         for d2 in all_d2:
@@ -398,28 +428,28 @@ def residual_targets(model: CrowdMPM, series: list[FieldSeries], scenes: list[Sc
     seed per clip start, not per epoch): `cache` keeps it for the epochs those parameters stay frozen.
     `epoch` is kept for callers; the targets do not depend on it.
     """
-    out = []
     cache = cache or DeterministicCache()
-    for clip in clips:
-        s = series[clip.series]
-        if not bool(s.valid[clip.frames[0]]):
-            continue
-        seed = clip_seed(opts.seed, -2, clip.start + 1_000 * clip.series)
-        target = cache.get(model, ("residual", clip.series, clip.start, seed),
-                           lambda: residual_target(model, s, scenes[clip.series], clip, opts=opts, seed=seed))
-        if target is not None:
-            out.append(target)
-    return out
+    clips = [c for c in clips if bool(series[c.series].valid[c.frames[0]])]
+    seeds = [clip_seed(opts.seed, -2, c.start + 1_000 * c.series) for c in clips]
+    keys = [("residual", c.series, c.start, seed) for c, seed in zip(clips, seeds)]
+
+    def make(todo: list[int]) -> list:
+        chosen = [clips[k] for k in todo]
+        with torch.no_grad():
+            states = starts_people(model, series, scenes, chosen, opts=opts, seeds=[seeds[k] for k in todo])
+        return [residual_target(model, series[c.series], scenes[c.series], c, state)
+                for c, state in zip(chosen, states)]
+    return [t for t in cache.get_many(model, keys, make) if t is not None]
 
 
-def residual_target(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts: TrainOptions, seed: int):
-    """(v0, m0, residual) of one clip start (see `residual_targets`), None where the start shows nobody."""
+def residual_target(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, state: ParticleState):
+    """(v0, m0, residual) of one clip start from its people `state` (see `residual_targets`), None where
+    the start shows nobody."""
     vs = model.scales.velocity_scale
     nxt = clip.frames[0]
+    if state.n == 0:
+        return None
     with torch.no_grad():
-        state = start_people(model, s, scene, clip.start, opts=opts, seed=seed)
-        if state.n == 0:
-            return None
         v0, m0 = observe(state, s.grid)
         with model.speeds(s.grid, start_speeds(model.variant, s.fields, [clip.start])):
             pred = rollout(model, state, scene, s.time[[nxt]], residual=False)
