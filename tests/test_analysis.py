@@ -126,6 +126,21 @@ def test_pressure_in_pixels_is_in_s2_per_metre_scale():
     np.testing.assert_allclose(p[15:25, 15:25], 2.0, rtol=1e-3)
 
 
+@pytest.mark.parametrize("y_axis, sense", [("down", "clockwise"), ("up", "counter-clockwise")])
+def test_curl_map_says_which_turn_is_positive_as_drawn(y_axis, sense):
+    """dv/dx - du/dy > 0 turns from x towards y: clockwise on a map drawn y down (px), counter-clockwise on a
+    floor plan drawn y up; the colour bar says which."""
+    from crowdflow.analysis.outputs import map_style
+
+    x, y = _xy(GRID)
+    ds = _fields(np.stack([-y]), np.stack([x]))
+    ds.attrs[N.ATTR_Y_AXIS] = y_axis
+    out = analyze_fields(ds, "curl", AnalysisOptions())
+    assert out[N.VAR_CURL].attrs[N.ATTR_POSITIVE] == sense
+    assert map_style(out[N.VAR_CURL], "m").label == f"curl (s-1; > 0 {sense})"
+    assert "; >" not in map_style(analyze_fields(ds, "speed", AnalysisOptions())[N.VAR_SPEED], "m").label
+
+
 def test_analysis_blanks_empty_floor_and_finds_the_peak():
     x, y = _xy(GRID)
     u = np.stack([-(y) * 0.5, -(y) * 1.0])

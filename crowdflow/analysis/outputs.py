@@ -52,7 +52,9 @@ def map_style(da: xr.DataArray, su: str) -> MapStyle:
     thr = None if thr is None else float(thr)
     vmin, vmax = robust_limits(da.values, signed=signed, threshold=thr)
     units = cf.display_units(str(da.attrs.get("units", "")), su, kind=cf.kind_of(str(da.name)))
-    return MapStyle(label=f"{da.name} ({units})", signed=signed, vmin=vmin, vmax=vmax, threshold=thr,
+    sense = da.attrs.get(N.ATTR_POSITIVE)  # the curl: which turn a positive value is on the map as drawn
+    label = f"{da.name} ({units}; > 0 {sense})" if sense else f"{da.name} ({units})"
+    return MapStyle(label=label, signed=signed, vmin=vmin, vmax=vmax, threshold=thr,
                     threshold_label=units)
 
 

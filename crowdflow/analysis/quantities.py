@@ -183,9 +183,13 @@ def analyze_fields(ds: xr.Dataset, quantity: str, opts: AnalysisOptions,
         out[N.VAR_DIVERGENCE] = _variable(compute_divergence(u=u, v=v, dx=dx), units="s-1", signed=True,
                                           long_name="divergence of velocity (> 0 spreading, < 0 compressing)")
     elif quantity == "curl":
-        axes = "x right, y up" if ground_mirrors_image(ds.attrs) else "x right, y down"  # as the grid's y attribute
-        out[N.VAR_CURL] = _variable(compute_curl(u=u, v=v, dx=dx), units="s-1", signed=True,
-                                    long_name=f"curl of velocity dv/dx - du/dy ({axes})")
+        y_up = ground_mirrors_image(ds.attrs)  # as the grid's y attribute, and as the maps draw it
+        axes = "x right, y up" if y_up else "x right, y down"
+        curl = _variable(compute_curl(u=u, v=v, dx=dx), units="s-1", signed=True,
+                         long_name=f"curl of velocity dv/dx - du/dy ({axes})")
+        # dv/dx - du/dy > 0 turns from x towards y: counter-clockwise with y up, clockwise with y down
+        curl.attrs[N.ATTR_POSITIVE] = "counter-clockwise" if y_up else "clockwise"
+        out[N.VAR_CURL] = curl
     elif quantity == "speed":
         out[N.VAR_SPEED] = _variable(compute_speed(u=u, v=v), units=cf.velocity_units(su), signed=False,
                                      long_name=f"speed, in {cf.unit_words(su)} per second")

@@ -73,6 +73,7 @@ VAR_PRESSURE = "pressure"  # s-2, crowd pressure (density x velocity variance)
 VAR_STRESS = "stress"  # crowd-material stress magnitude on the grid
 ATTR_SIGNED = "signed"  # 1 where a variable is signed (diverging colour map centred on zero)
 ATTR_THRESHOLD = "danger_threshold"  # the level above which a variable is outlined as dangerous
+ATTR_POSITIVE = "positive_sense"  # what a positive value of a signed variable means on the map, e.g. the curl's turn
 ATTR_QUANTITY = "quantity"  # which quantity an analysis.nc holds
 
 # --- prediction.nc (added by the learning issue) --------------------------------------------
