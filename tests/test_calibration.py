@@ -321,3 +321,37 @@ def test_points_measured_on_a_frame_of_another_size_are_refused(tmp_path, monkey
     res = CliRunner().invoke(app, ["grid", str(tmp_path / "f.h5"), "--mask", "none", "--calibration", str(f),
                                    "--cache-dir", str(tmp_path / "c")])
     assert res.exit_code == 2 and "lie outside the 280 x 280 px frame" in res.output, res.output
+
+
+def test_a_points_file_is_read_as_a_spreadsheet_writes_it_and_its_faults_named_where_they_are(tmp_path):
+    """A UTF-8 byte-order mark (a spreadsheet's "CSV UTF-8") is read; a binary file is one line, not a
+    UnicodeDecodeError; a bad row is named by its line in the file, comments and blank lines counted; one point
+    far outside the frame is named, not called collinear."""
+    corners = "0,280,0,0\n280,280,7,0\n280,0,7,7\n0,0,0,7\n"
+    f = tmp_path / "points.csv"
+    f.write_bytes(b"\xef\xbb\xbfu_px,v_px,x_m,y_m\n" + corners.encode())
+    img, gnd = read_points(f)
+    assert img.shape == (4, 2) and gnd[1].tolist() == [7.0, 0.0]
+    f.write_bytes(b"u_px,v_px,x_m,y_m\n" + corners.encode() + b"\xff\xfe\n")
+    with pytest.raises(BadInput, match="is not a text file"):
+        read_calibration(f, height_px=280)
+    f.write_text("# my points\n\nu_px,v_px,x_m,y_m\n# first\n0,280,0,0\n\n280,280,7,0\n280,0,7,7\n0,0,0,abc\n")
+    with pytest.raises(BadInput, match=r"line 9 \(0,0,0,abc\) is not four numbers"):
+        read_points(f)
+    f.write_text("u_px,v_px,x_m,y_m\n" + corners + "1e9,1e9,0,0\n")
+    with pytest.raises(BadInput, match=r"image point 5 \(1e\+09, 1e\+09\) px lies far outside the 280 x 280 px"):
+        read_calibration(f, height_px=280, width_px=280)
+
+
+@pytest.mark.parametrize("data, says", [({"px_per_m": 1e-300}, "px_per_m = 1e-300 is out of range"),
+                                        ({"px_per_m": 1e300}, "px_per_m = 1e+300 is out of range"),
+                                        ({"image_to_ground": [1e300, 0, 0, 0, 1e300, 0, 0, 0, 1]},
+                                         "out of range (its determinant overflows)")])
+def test_an_absurd_scale_is_one_line_not_an_overflow(tmp_path, data, says, recwarn):
+    j = tmp_path / "cal.json"
+    j.write_text(json.dumps(data))
+    with pytest.raises(BadInput) as exc:
+        read_calibration(j, height_px=280)
+    assert says in str(exc.value) and not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+    with pytest.raises(BadInput, match="--px-per-m 1e-09 is out of range"):
+        Calibration.from_scale(1e-9, height_px=280)

@@ -131,11 +131,16 @@ def ground_grid(cal: Calibration, *, dx: float, roi: tuple[float, float, float, 
                 scene_bounds: tuple[float, float, float, float] | None, frame_width: float,
                 frame_height: float) -> GridSpec:
     """The metric grid: the ROI (m), else the scene's bounds, else the frame's ground footprint."""
-    x0, y0, x1, y1 = roi or scene_bounds or ground_region(cal, frame_width, frame_height)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # an absurd scale is said below, once
+        x0, y0, x1, y1 = roi or scene_bounds or ground_region(cal, frame_width, frame_height)
+    if not all(math.isfinite(v) for v in (x0, y0, x1, y1, x1 - x0, y1 - y0)):
+        raise BadInput(f"the calibration ({cal.describe()}) maps the {frame_width:g} x {frame_height:g} px frame onto "
+                       "no finite ground region", "check the calibration's numbers (a top-down camera sees tens to "
+                                                  "hundreds of px per metre), or give --roi X0,Y0,X1,Y1 in metres")
     if roi or scene_bounds:
         check_in_view(cal, (x0, y0, x1, y1), frame_width, frame_height, what="--roi" if roi else "the --scene's bounds")
     grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=dx)
-    if grid.n_cells > MAX_CELLS_PER_PIXEL * frame_width * frame_height or not math.isfinite(x1 - x0):
+    if grid.n_cells > MAX_CELLS_PER_PIXEL * frame_width * frame_height:
         raise BadInput(f"the ground region {x0:.3g},{y0:.3g},{x1:.3g},{y1:.3g} m is far larger than the frame sees",
                        "give --roi X0,Y0,X1,Y1 in metres or a --scene, or check the calibration points")
     return grid

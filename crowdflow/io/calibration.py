@@ -40,6 +40,9 @@ MIN_POINTS = 4
 COLLINEAR_RATIO = 1e-3  # smaller / larger spread of a point set below which it is a line
 
 
+PX_PER_M_RANGE = (1e-6, 1e9)  # px per metre: a satellite's 1 px per 1000 km to a microscope's 1 px per nm
+
+
 @dataclass(frozen=True)
 class Calibration:
     """Image (px) -> ground (m) homography.
@@ -62,7 +65,13 @@ class Calibration:
         if m.shape != (3, 3) or not np.isfinite(m).all():
             raise BadInput("the image-to-ground matrix is not a 3 x 3 matrix of finite numbers",
                            "give 9 finite numbers of an invertible homography, or fit one from points")
-        if abs(np.linalg.det(m)) < 1e-300:
+        with np.errstate(over="ignore", under="ignore", invalid="ignore"):  # an overflowing one is said below
+            det = np.linalg.det(m)
+        if not math.isfinite(det):
+            raise BadInput(f"the image-to-ground matrix {m.ravel().tolist()} is out of range (its determinant "
+                           "overflows): it maps one pixel onto more ground than there is",
+                           "check its numbers (a top-down camera sees tens to hundreds of px per metre)")
+        if abs(det) < 1e-300:
             raise BadInput(f"the image-to-ground matrix {m.ravel().tolist()} is singular (determinant 0): it maps "
                            "the image onto a line or a point, not onto the ground",
                            "fit it from four or more non-collinear point pairs (a CSV of u_px,v_px,x_m,y_m)")
@@ -84,6 +93,9 @@ class Calibration:
             s = float("nan")
         if not (math.isfinite(s) and s > 0):
             raise BadInput(f"--px-per-m {px_per_m!r} must be a positive number", "give pixels per metre, e.g. 40")
+        if not PX_PER_M_RANGE[0] <= s <= PX_PER_M_RANGE[1]:
+            raise BadInput(f"--px-per-m {s:g} is out of range: a camera sees {PX_PER_M_RANGE[0]:g} to "
+                           f"{PX_PER_M_RANGE[1]:g} px per metre", "give pixels per metre, e.g. 40")
         ox, oy = (0.0, float(height_px)) if origin_px is None else origin_px
         return cls(np.array([[1 / s, 0, -ox / s], [0, -1 / s, oy / s], [0, 0, 1.0]]), kind="scale")
 
@@ -187,12 +199,17 @@ def read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """A points CSV (header u_px,v_px,x_m,y_m; `#` comments) -> (image [N, 2] px, ground [N, 2] m)."""
     path = Path(path)
     fix = f"write a CSV with the header {','.join(POINTS_HEADER)} and one image-to-ground pair per line"
-    rows = [r for r in path.read_text().splitlines() if r.strip() and not r.lstrip().startswith("#")]
-    reader = list(csv.reader(rows))
-    if not reader or tuple(c.strip() for c in reader[0]) != POINTS_HEADER:
+    try:
+        text = path.read_bytes().decode("utf-8-sig")  # a spreadsheet's "CSV UTF-8" starts with a byte-order mark
+    except UnicodeDecodeError:
+        raise BadInput(f"{path} is not a text file (not UTF-8), not a points CSV or calibration JSON", fix) from None
+    # (line number in the file, text) of the lines that are neither blank nor `#` comments
+    lines = [(k, r) for k, r in enumerate(text.splitlines(), start=1) if r.strip() and not r.lstrip().startswith("#")]
+    reader = [(k, row) for (k, _), row in zip(lines, csv.reader([r for _, r in lines]))]
+    if not reader or tuple(c.strip() for c in reader[0][1]) != POINTS_HEADER:
         raise BadInput(f"{path}: the first line must be the header {','.join(POINTS_HEADER)}", fix)
     vals = []
-    for i, r in enumerate(reader[1:], start=2):
+    for i, r in reader[1:]:
         try:
             if len(r) != 4:
                 raise ValueError
@@ -273,6 +290,9 @@ def read_calibration(path: Path, *, height_px: float, width_px: float | None = N
         (s,) = _numbers([data["px_per_m"]], 1, "px_per_m", path)
         if not s > 0:
             raise BadInput(f"{path}: px_per_m = {s:g} is not a positive number", _JSON_FIX)
+        if not PX_PER_M_RANGE[0] <= s <= PX_PER_M_RANGE[1]:
+            raise BadInput(f"{path}: px_per_m = {s:g} is out of range: a camera sees {PX_PER_M_RANGE[0]:g} to "
+                           f"{PX_PER_M_RANGE[1]:g} px per metre", _JSON_FIX)
         origin = data.get("origin_px")
         origin = None if origin is None else tuple(_numbers(origin, 2, "origin_px", path))
         return Calibration.from_scale(s, height_px=height_px, origin_px=origin)
@@ -293,6 +313,11 @@ def check_points_in_frame(img: np.ndarray, width: float, height: float, *, where
                        f"{height:g} px frame (u {img[:, 0].min():g}..{img[:, 0].max():g}, v {img[:, 1].min():g}.."
                        f"{img[:, 1].max():g} px)", "give the points in px of this video (measured on a frame of "
                                                    "another size? scale them to it)")
+    far = ((img[:, 0] < -width) | (img[:, 0] > 2 * width) | (img[:, 1] < -height) | (img[:, 1] > 2 * height))
+    if far.any():  # a point no camera shows: a typo or another unit, and it would dominate the fit
+        k = int(np.flatnonzero(far)[0])
+        raise BadInput(f"{where}: image point {k + 1} ({img[k, 0]:g}, {img[k, 1]:g}) px lies far outside the "
+                       f"{width:g} x {height:g} px frame", "check that point: image points are pixels of this video")
 
 
 def _numbers(value: Any, n: int, key: str, path: Path) -> list[float]:
