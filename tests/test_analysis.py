@@ -247,11 +247,27 @@ def test_cli_over_a_video_the_fields_do_not_come_from_is_refused_before_drawing(
     (["analyze", "curl", "--prediction"], "no predict artifact in the cache"),
     (["analyze", "curl", "{f}", "--prediction"], "--prediction picks the cache's latest prediction"),
     (["analyze", "curl", "{f}", "--over", "{d}/nope.mp4"], "video not found"),
+    # options the quantity never reads (each keyed a cache entry of its own and changed nothing)
+    (["analyze", "divergence", "{f}", "--body-area", "0.1"], "--body-area is not used for divergence"),
+    (["analyze", "curl", "{f}", "--pressure-threshold", "3"], "--pressure-threshold is not used for curl"),
+    (["analyze", "speed", "{f}", "--cells"], "--cells is not used for speed"),
+    (["analyze", "density", "{f}", "--pressure-radius", "2"], "--pressure-radius is not used for density"),
+    (["analyze", "divergence", "{f}", "--every", "7"], "--every 7 thins the drawn maps, and none are drawn"),
+    # a scale that contradicts the fields' own changed every density and pressure, exit 0
+    (["analyze", "pressure", "{f}", "--px-per-m", "4000"], "--px-per-m 4000 contradicts the fields' px_per_m (40"),
+    (["analyze", "pressure", "{m}", "--px-per-m", "40"], "--px-per-m is for fields in pixels; metres.nc is in metres"),
 ])
 def test_cli_bad_input_is_one_clear_line(tmp_path, args, message):
     fields = _write_rotation(tmp_path / "fields.nc", n=1, units="px")
+    if "--px-per-m" in args:
+        with xr.open_dataset(fields) as ds:
+            scaled = ds.load()
+        scaled.attrs[N.ATTR_PX_PER_M] = 40.0
+        fields.unlink()
+        write_fields(scaled, fields)
+    _write_rotation(tmp_path / "metres.nc", n=1, units="m")
     (tmp_path / "notnc.nc").write_text("hello")
-    args = [a.format(f=fields, d=tmp_path) for a in args] + ["--cache-dir", str(tmp_path / "c")]
+    args = [a.format(f=fields, d=tmp_path, m=tmp_path / "metres.nc") for a in args] + ["--cache-dir", str(tmp_path / "c")]
     res = runner.invoke(app, args)
     assert res.exit_code == 2, res.output
     lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]

@@ -153,10 +153,13 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
                            "drop --model, or analyze stress")
         require_file(model, "model", "pass a model.pt written by `crowdflow train`")
     fields = inputs["fields"]
+    check_options_are_used(params, drawn=over is not None)
     if over is not None:
         check_over_video(as_path(fields), Path(over))
     if params.radius is not None and params.quantity in ("density", "pressure"):
         check_radius_is_used(as_path(fields), params.quantity)
+    if params.px_per_m is not None:
+        check_scale(as_path(fields), float(params.px_per_m))
     if over is not None and not (params.png or params.video):
         params = replace(params, video=True)  # --over only makes sense drawn: it implies --video
     cache_inputs: dict[str, Any] = {"fields": as_input(fields)}
@@ -166,6 +169,45 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     cache_params = {"quantity": params.quantity, "png": bool(params.png), "video": bool(params.video),
                     "every": int(params.every), "options": params.options().to_params(), "segment": params.segment}
     return Prepared(inputs=cache_inputs, params=cache_params, label=f"{params.quantity} {label_of(fields)}".strip())
+
+
+# the options each quantity reads (the CLI flag, the Params field); the others keyed a cache entry of their own
+# and changed nothing
+_OPTIONS = (("--radius", "radius"), ("--px-per-m", "px_per_m"), ("--density-threshold", "density_threshold"),
+            ("--pressure-threshold", "pressure_threshold"), ("--pressure-radius", "pressure_radius_m"),
+            ("--cells", "voronoi"), ("--body-area", "body_area"))
+_DENSITY_OPTIONS = {"radius", "px_per_m", "density_threshold", "voronoi", "body_area"}
+USES = {"density": _DENSITY_OPTIONS, "pressure": _DENSITY_OPTIONS | {"pressure_threshold", "pressure_radius_m"}}
+
+
+def check_options_are_used(params: Params, *, drawn: bool = False) -> None:
+    """BadInput for an option the quantity never reads (given, i.e. not its default), and for --every where no
+    map is drawn (`drawn`: --over draws them)."""
+    defaults = Params(quantity=params.quantity)
+    for flag, name in _OPTIONS:
+        if getattr(params, name) != getattr(defaults, name) and name not in USES.get(params.quantity, ()):
+            users = " and ".join(q for q, names in USES.items() if name in names)
+            raise BadInput(f"{flag} is not used for {params.quantity} (it is an option of {users})", f"drop {flag}")
+    if params.every != defaults.every and not (params.png or params.video or drawn):
+        raise BadInput(f"--every {params.every} thins the drawn maps, and none are drawn",
+                       "add --png or --video, or drop --every")
+
+
+def check_scale(path: Path, px_per_m: float) -> None:
+    """BadInput where --px-per-m would override the fields' own scale: fields in metres need none, and fields in
+    px that carry their camera's scale are read at it (another one changed every density and pressure)."""
+    from crowdflow.io import names as N
+    from crowdflow.io.geometry import own_px_per_m
+
+    peek = peek_fields(path)
+    if peek is None:
+        return
+    if str(peek.attrs.get(N.ATTR_SPACE_UNITS, "px")) == "m":
+        raise BadInput(f"--px-per-m is for fields in pixels; {path.name} is in metres", "drop --px-per-m")
+    own, source = own_px_per_m(peek.attrs)
+    if own is not None and not math.isclose(px_per_m, own, rel_tol=1e-6):
+        raise BadInput(f"--px-per-m {px_per_m:g} contradicts {source} ({own:g} px/m) of {path.name}",
+                       f"drop --px-per-m (the fields' own {own:g} px/m is used)")
 
 
 def check_over_video(path: Path, over: Path) -> None:
