@@ -267,7 +267,8 @@ def test_cli_bad_input_is_one_clear_line(tmp_path, args, message):
         write_fields(scaled, fields)
     _write_rotation(tmp_path / "metres.nc", n=1, units="m")
     (tmp_path / "notnc.nc").write_text("hello")
-    args = [a.format(f=fields, d=tmp_path, m=tmp_path / "metres.nc") for a in args] + ["--cache-dir", str(tmp_path / "c")]
+    args = [a.format(f=fields, d=tmp_path, m=tmp_path / "metres.nc") for a in args]
+    args += ["--cache-dir", str(tmp_path / "c")]
     res = runner.invoke(app, args)
     assert res.exit_code == 2, res.output
     lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
