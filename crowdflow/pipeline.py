@@ -131,6 +131,7 @@ def load_steps(path: Path | str) -> tuple[Path, list[tuple[str, dict[str, Any], 
     return path, steps
 
 
+NAMED_SLOTS = {"scene", "trajectories", "geometry"}  # slots that also take a name (a built-in scene), not only files
 # slots whose files are of one kind, checked from their first bytes before any stage runs
 SLOT_KINDS = {"fields": "fields", "train_fields": "fields", "val_fields": "fields", "flow": "flow",
               "model": "model", "models": "model", "resume": "model"}
@@ -138,9 +139,14 @@ SLOT_KINDS = {"fields": "fields", "train_fields": "fields", "val_fields": "field
 
 def check_input_file(stage: str, slot: str, value: Any) -> None:
     """A given input path that does not exist, or whose first bytes are not of the slot's kind: a BadInput."""
-    if not isinstance(value, (str, Path)) or (isinstance(value, str) and not Path(value).exists()):
-        return  # a name (a built-in scene) or a relative path: the stage's prepare decides
+    if not isinstance(value, (str, Path)):
+        return
     path = Path(value)
+    if isinstance(value, str) and not path.exists():  # found neither beside the pipeline file nor from here
+        if slot in NAMED_SLOTS:
+            return  # a name (a built-in scene): the stage's prepare decides
+        raise BadInput(f"stage '{stage}': {slot} file not found: {value} (neither beside the pipeline file nor "
+                       "from the working folder)", f"fix the path of {slot} in the pipeline")
     if not path.exists():
         raise BadInput(f"stage '{stage}': {slot} file not found: {path}", f"fix the path of {slot} in the pipeline")
     if slot not in SLOT_KINDS or path.is_dir():

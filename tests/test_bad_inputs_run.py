@@ -127,6 +127,24 @@ def test_a_later_stages_bad_input_file_is_found_before_the_first_stage_runs(tmp_
     assert _folders(tmp_path / "cache") == []
 
 
+def test_a_later_stages_missing_relative_input_is_found_before_the_first_stage_runs(tmp_path, files):
+    """A relative path found neither beside the pipeline file nor from the working folder (grid committed its
+    entry, then analyze said `file not found`)."""
+    p = tmp_path / "p.toml"
+    p.write_text(f'[[stage]]\nname = "grid"\nflow = "{files["flow"]}"\n'
+                 '[[stage]]\nname = "analyze"\nquantity = "speed"\nfields = "../short/nope.nc"\n')
+    _says(run_case(tmp_path, ["run", str(p)], out=False), "fields file not found: ../short/nope.nc (neither beside")
+    assert _folders(tmp_path / "cache") == []
+
+
+def test_a_pipeline_predict_stage_with_a_horizon_and_times_is_refused(tmp_path, files):
+    """The CLI refused --times with --horizon; a pipeline's predict stage dropped the horizon without a word."""
+    p = tmp_path / "p.toml"
+    p.write_text(f'[[stage]]\nname = "predict"\nfields = "{files["fields"]}"\nstart = "0.1s"\nhorizon = "1s"\n'
+                 'times = "0.5"\n')
+    _says(run_case(tmp_path, ["run", str(p)], out=False), "--times 0.5 and --horizon 1s both say when to predict")
+
+
 @pytest.mark.parametrize("second, says", [
     ("[[stage]]\nname = 3\n", "stage 1 has name 3"),
     ('description = 3\n[[stage]]\nname = "analyze"\n', "description = 3 is not a string"),

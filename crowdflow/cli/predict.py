@@ -39,11 +39,7 @@ def register(app: typer.Typer) -> None:
         from crowdflow.stages import predict as stage
         from crowdflow.stages import run
 
-        if times is not None and horizon is not None:  # the horizon was dropped without a word
-            from crowdflow.errors import BadInput
-
-            raise BadInput("--times and --horizon both say when to predict", "give one of them")
-        params = stage.Params(start=start, horizon=horizon or "2s", times=times, trials=trials, seed=seed, flow=flow,
+        params = stage.Params(start=start, horizon=horizon, times=times, trials=trials, seed=seed, flow=flow,
                               alarm=alarm)
         from crowdflow.analysis.danger import ALARM_FILE, ALARM_PNG
         from crowdflow.cache.stage import check_not_an_input, place_output

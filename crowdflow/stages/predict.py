@@ -29,6 +29,9 @@ from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_pa
 from crowdflow.stages.train import MODEL_FILE
 
 
+DEFAULT_HORIZON = "2s"
+
+
 @dataclass(frozen=True, kw_only=True)
 class Params:
     """Parameters of `predict`.
@@ -43,7 +46,7 @@ class Params:
     """
 
     start: float | str = 0.0
-    horizon: float | str = "2s"
+    horizon: float | str | None = None  # None: 2 s, unless times say when
     times: str | None = None
     trials: int = 10
     seed: int = 0
@@ -55,6 +58,11 @@ class Params:
             check_alarm(self.alarm)
         check_trials(self.trials)
         check_seed(self.seed)
+        if self.times is not None and self.horizon is not None:  # the horizon was dropped without a word
+            raise BadInput(f"--times {self.times} and --horizon {self.horizon} both say when to predict",
+                           "give one of them")
+        if self.horizon is None:
+            object.__setattr__(self, "horizon", DEFAULT_HORIZON)
         if self.times is not None:
             prediction_times(horizon=self.horizon, times=self.times, frame_dt=1.0)
         else:  # the horizon alone: its frame count is checked against the fields' frame interval
