@@ -85,7 +85,7 @@ def test_a_start_between_frames_says_which_frame_it_starts_from(trained, tmp_pat
     (["--start", "1", "--horizon", "-1s"], "must be > 0"),
     (["--start", "1", "--times", "abc"], "not a duration"),
     (["--start", "1", "--times", "1e9s"], "frame intervals ahead, more than the limit"),  # it blamed eps and k
-    (["--start", "1", "--times", "0.2s", "--horizon", "1s"], "--times 0.2s and --horizon 1s both say when"),  # one dropped
+    (["--start", "1", "--times", "0.2s", "--horizon", "1s"], "--times 0.2s and --horizon 1s both say when"),
     (["--start", "1", "--trials", "100000"], "--trials 100000 must be from 1 to 1000"),  # minutes without a bar
 ])
 def test_bad_inputs_are_one_line(trained, args, message):
