@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 import crowdflow.learn.train as T
+from crowdflow.errors import BadInput
 from crowdflow.learn.data import clips_of, series_from_fields
 from crowdflow.learn.model import CrowdMPM, DataScales
 from crowdflow.learn.variants import load_variant
@@ -56,3 +58,11 @@ def test_start_states_estimated_together_are_each_clips_own_with_dropped_frames(
         assert got.n == alone.n > 0
         for name in ("x", "v", "C", "J"):
             torch.testing.assert_close(getattr(got, name), getattr(alone, name), rtol=1e-5, atol=1e-5)
+
+
+def test_a_clip_longer_than_the_training_fields_is_refused(one_torch_thread):
+    """--clip 100s on 1.5 s of training frames cut every clip at the series' end and recorded clip_s 100."""
+    s = series_from_fields(drifting_blob(16), label="train")
+    with pytest.raises(BadInput, match=r"--clip 100 s is longer than the training fields' 1.5 s; give at most"):
+        T.train(load_variant("crowd"), [s], [s], opts=T.TrainOptions(radius=0.5, clip_s=100.0, epochs=1))
+    T.train(load_variant("crowd"), [s], [s], opts=T.TrainOptions(radius=0.5, clip_s=1.5, epochs=1))

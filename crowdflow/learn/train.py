@@ -521,6 +521,10 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     frame_dt = train_series[0].frame_dt
     clip_s = opts.clip_s or variant.train.clip_s
     length = max(1, int(round(clip_s / frame_dt)))
+    longest = max(int(s.valid.numel()) for s in train_series) - 1  # frames after a clip's start frame
+    if opts.clip_s and length > longest:  # every clip was cut at its series' end: what ran was not the clip asked
+        raise BadInput(f"--clip {clip_s:g} s is longer than the training fields' {longest * frame_dt:g} s",
+                       f"give at most --clip {longest * frame_dt:g}s, or leave --clip out")
     val_len = max(1, int(round((opts.val_horizon_s or clip_s) / frame_dt)))
     scales = resume.scales if resume else DataScales(
         radius=opts.radius, velocity_scale=velocity_scale(train_series), frame_dt=frame_dt,
