@@ -192,6 +192,29 @@ def test_a_too_fine_dx_is_refused_before_the_disk_check(tmp_path, files):
 
 
 @pytest.mark.parametrize("event, says", [
+    ("add-obstacle@0.5 POINT (3 4) until=1s", "an add-obstacle event does not use until (it takes radius); drop "
+                                              "until; to take the obstacle away, add a remove-obstacle event"),
+    ("repel@1 POINT (3 4) speed=2", "a repel event does not use speed (it takes radius, strength, until)"),
+    ("remove-obstacle@1 POINT (3 4) strength=2", "a remove-obstacle event does not use strength"),
+])
+def test_an_event_key_its_kind_never_reads_is_refused(tmp_path, event, says):
+    """An obstacle's until= was accepted and never removed it; speed= on a repel changed nothing."""
+    _says(run_case(tmp_path, SIM + ["--event", event], out=False), says)
+
+
+def test_a_scene_files_event_key_its_kind_never_reads_is_refused():
+    from crowdflow.errors import BadInput
+    from crowdflow.sim.events import event_from_table
+
+    with pytest.raises(BadInput, match="events.0.: a repel event does not use speed"):
+        event_from_table({"time": 1, "kind": "repel", "at": "POINT (3 4)", "speed": 3}, where="events[0]",
+                         fail=lambda m, h: BadInput(m, h))
+    ev = event_from_table({"time": 1, "kind": "attract", "at": "POINT (3 4)", "speed": 3, "until": 2},
+                          where="events[0]", fail=lambda m, h: BadInput(m, h))
+    assert ev.speed == 3 and ev.until == 2
+
+
+@pytest.mark.parametrize("event, says", [
     ("add-obstacle@0.5 POINT (300 400)", "lies outside scene bottleneck (its walkable area lies within x 0..7, y"),
     ("repel@0.5 POINT (300 400)", "lies outside scene bottleneck"),
     ("add-obstacle@0.5 POLYGON ((-5 -5, 50 -5, 50 50, -5 50, -5 -5))", "covers the whole walkable area"),

@@ -27,6 +27,9 @@ from crowdflow.io.geometry import parse_wkt
 
 KINDS = ("add-obstacle", "remove-obstacle", "repel", "attract")
 EVENT_KEYS = {"time", "kind", "at", "radius", "strength", "speed", "until"}
+# the options each kind reads (an obstacle is added or removed once and stays so; speed is attract's)
+KIND_KEYS = {"add-obstacle": {"radius"}, "remove-obstacle": {"radius"}, "repel": {"radius", "strength", "until"},
+             "attract": {"radius", "strength", "speed", "until"}}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -99,6 +102,14 @@ def event_from_table(t: dict, *, where: str, fail, valid: set[str] = EVENT_KEYS)
     for key in ("time", "kind", "at"):
         if key not in t:
             raise fail(f"{where} has no {key}", "an event needs time, kind and at")
+    kind = str(t["kind"])
+    unused = sorted(set(t) - {"time", "kind", "at"} - KIND_KEYS.get(kind, EVENT_KEYS))
+    if unused:  # they were accepted and changed nothing (an obstacle's until= never removed it)
+        uses = ", ".join(sorted(KIND_KEYS[kind]))
+        hint = f"drop {', '.join(unused)}" + ("; to take the obstacle away, add a remove-obstacle event at that time"
+                                                if kind == "add-obstacle" and "until" in unused else "")
+        named = "" if where == "event" else f"{where}: "  # the command line's --event names itself
+        raise fail(f"{named}{'an' if kind[0] in 'aeiou' else 'a'} {kind} event does not use {', '.join(unused)} (it takes {uses})", hint)
     at = parse_wkt(str(t["at"]), f"{where}.at", fail=fail)
     nums = {}
     for key in ("time", "radius", "strength", "speed", "until"):
