@@ -109,7 +109,8 @@ def event_from_table(t: dict, *, where: str, fail, valid: set[str] = EVENT_KEYS)
         hint = f"drop {', '.join(unused)}" + ("; to take the obstacle away, add a remove-obstacle event at that time"
                                                 if kind == "add-obstacle" and "until" in unused else "")
         named = "" if where == "event" else f"{where}: "  # the command line's --event names itself
-        raise fail(f"{named}{'an' if kind[0] in 'aeiou' else 'a'} {kind} event does not use {', '.join(unused)} (it takes {uses})", hint)
+        article = "an" if kind[0] in "aeiou" else "a"
+        raise fail(f"{named}{article} {kind} event does not use {', '.join(unused)} (it takes {uses})", hint)
     at = parse_wkt(str(t["at"]), f"{where}.at", fail=fail)
     nums = {}
     for key in ("time", "radius", "strength", "speed", "until"):
