@@ -119,6 +119,21 @@ def test_a_pipeline_value_of_the_wrong_type_names_its_key_and_file(tmp_path, bod
     assert not_said is None or not_said not in res.output, res.output
 
 
+@pytest.mark.parametrize("line, says", [
+    ('events = "repel@0.5 POINT (3 4)"',
+     """events = 'repel@0.5 POINT (3 4)' is one string, not a list of events; write events = ["repel@0.5"""),
+    ('obstacles = ["POINT (3 4)"]', "each obstacle is a pair [WKT, radius in m]"),
+    ('obstacles = "POINT (3 4)"', "each obstacle is a pair [WKT, radius in m]"),
+])
+def test_a_pipeline_string_where_a_list_goes_is_named(tmp_path, line, says):
+    """It was read letter by letter: "cannot read the event 'r'", "obstacle ('P',) is not (WKT, radius m > 0)"."""
+    p = tmp_path / "p.toml"
+    p.write_text(f'[[stage]]\nname = "simulate"\nscene = "bottleneck"\npeople = 5\n{line}\n')
+    res = run_case(tmp_path, ["run", str(p)], out=False)
+    _says(res, says)
+    assert "'r'" not in res.output and "('P'" not in res.output
+
+
 def test_a_later_stages_bad_input_file_is_found_before_the_first_stage_runs(tmp_path, files):
     p = tmp_path / "p.toml"
     p.write_text(f'[[stage]]\nname = "analyze"\nquantity = "speed"\nfields = "{files["fields"]}"\n'

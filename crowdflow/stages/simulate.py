@@ -68,6 +68,12 @@ class Params:
         check_threads(self.threads)
         if self.exit_width is not None:
             object.__setattr__(self, "exit_width", parse_length(self.exit_width))
+        if isinstance(self.events, str):  # a pipeline's `events = "..."` (one string): it was read letter by letter
+            raise BadInput(f"events = {self.events!r} is one string, not a list of events",
+                           f'write events = ["{self.events}"]')
+        if isinstance(self.obstacles, str) or any(isinstance(o, str) for o in self.obstacles):
+            raise BadInput(f"obstacles = {self.obstacles!r}: each obstacle is a pair [WKT, radius in m]",
+                           'write obstacles = [["POINT (3 4)", 0.5]]')
         object.__setattr__(self, "obstacles", tuple(tuple(o) for o in self.obstacles))
         for o in self.obstacles:
             if len(o) != 2 or not isinstance(o[0], str) or isinstance(o[1], bool) \
