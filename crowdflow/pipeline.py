@@ -90,7 +90,7 @@ def split_table(name: str, table: dict[str, Any], base: Path, *,
     inputs = {k: _as_path(v, base) for k, v in table.items() if k in slots}
     values = {k: v for k, v in table.items() if k not in slots}
     check_value_types(sp.params, values, where=f"{file}: stage '{name}'" if file else f"stage '{name}'")
-    params = make_params(sp.params, values, stage=name)
+    params = make_params(sp.params, values, stage=name, inputs=[s.name for s in sp.slots])
     return inputs, params
 
 

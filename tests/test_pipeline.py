@@ -44,6 +44,11 @@ def test_unknown_stage_and_key_are_named(tmp_path):
     p.write_text('[[stage]]\nname = "extract"\nvideo = "v.avi"\npresett = "fast"\n')
     with pytest.raises(BadInput, match="unknown key.*presett.*valid keys"):
         run_pipeline(p, store=Store(tmp_path / "cache"))
+    # an input's name is a valid key too, and the nearest is offered (eval's input is `models`)
+    p.write_text('[[stage]]\nname = "eval"\nmodel = "m.pt"\n')
+    with pytest.raises(BadInput, match=r"unknown key\(s\) model for stage 'eval'; did you mean models\? valid keys: "
+                                       r"inputs fields, flow, models, train_fields, val_fields; options "):
+        run_pipeline(p, store=Store(tmp_path / "cache"))
 
 
 def test_stage_without_its_upstream_says_what_to_add(tmp_path):

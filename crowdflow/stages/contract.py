@@ -13,7 +13,7 @@ upstream artifact, named on a status line) and the placement of the outputs at `
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -168,12 +168,19 @@ def resolve_inputs(spec: StageSpec, given: Mapping[str, Any], params: Any, *, st
     return out
 
 
-def make_params(cls: type, table: Mapping[str, Any], *, stage: str) -> Any:
-    """A parameter dataclass from a table of values (TOML, CLI); unknown keys list the valid ones."""
+def make_params(cls: type, table: Mapping[str, Any], *, stage: str, inputs: Sequence[str] = ()) -> Any:
+    """A parameter dataclass from a table of values (TOML, CLI); unknown keys list the valid ones (the stage's
+    `inputs` too, its slots' names, where the table is a pipeline's) and the nearest of them."""
+    import difflib
+
     valid = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(table) - set(valid))
     if unknown:
-        raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage '{stage}'", f"valid keys: {', '.join(valid)}")
+        keys = list(inputs) + valid
+        near = difflib.get_close_matches(unknown[0], keys, n=1, cutoff=0.6)
+        hint = (f"did you mean {near[0]}? " if near else "") + "valid keys: " + (
+            f"inputs {', '.join(inputs)}; options " if inputs else "") + ", ".join(valid)
+        raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage '{stage}'", hint)
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in table.items()}
     for f in dataclasses.fields(cls):
         if f.name in kw:
