@@ -315,6 +315,26 @@ def test_eval_refuses_a_flow_of_frames_of_another_size_than_the_fields_video(tmp
     _says(res, "pass the flow.h5 of the fields' own video")
 
 
+def test_eval_refuses_a_flow_that_holds_none_of_the_scored_frames_and_says_how_many_it_holds(tmp_path, gridded):
+    """A flow of the video's first second: Errflow was left out without a word (its header still promised it);
+    a flow of the last frames alone scored Errflow on the frames it has without saying so."""
+    from crowdflow.io.flowfile import FlowWriter
+
+    first = tmp_path / "first.h5"
+    write_flow(first, np.full((10, 32, 48, 2), 0.1, np.float32), time=np.arange(10) / 10.0, fps=10.0)
+    res = run_case(tmp_path, EVAL + ["--fields", str(gridded["fields"]), "--flow", str(first)], out=False)
+    _says(res, "the flow first.h5 holds frames 0..9; the forecasts are scored at frames 25..29, none of them in it")
+    last = tmp_path / "last.h5"
+    with FlowWriter(last, height=32, width=48, fps=10.0, method="truth", params={}, source_sha="",
+                    source_name="") as w:
+        for f in (28, 29):
+            w.append(np.full((32, 48, 2), 0.1, np.float32), time=f / 10.0, frame=f, dt=0.1)
+    res = runner.invoke(app, EVAL + ["--fields", str(gridded["fields"]), "--flow", str(last),
+                                     "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    _says(res, "Errflow over 2 of the 5 forecast frames: the flow last.h5 holds frames 28..29")
+
+
 def test_the_flow_check_passes_the_fields_own_flow(gridded):
     from crowdflow.evaluate.run import check_flow_frame
     from crowdflow.io.fields import open_fields

@@ -644,9 +644,28 @@ def plan_runs(data: EvalData, tests: list[slice], *, steps: int, need: int, opti
         starts = start_frames(te, steps, n_input_frames=need, stride=options.stride)
         check_finite(d, name, first=int(starts[0]) - need + 1, last=int(starts[-1]) + steps)
         truth = FlowTruth.open(flow, d, cut=options.cut) if flow is not None and len(data.tests) == 1 else None
+        if truth is not None:
+            check_flow_covers(truth, d, starts, steps, say)
         runs.append(dict(fields=d, starts=starts, steps=steps, trials=options.trials, seed=options.seed,
                          cut=options.cut, flow=truth))
     return runs
+
+
+def check_flow_covers(truth: FlowTruth, fields: xr.Dataset, starts: np.ndarray, steps: int, say) -> None:
+    """BadInput where the flow holds none of the frames the forecasts are scored at (Errflow was left out while
+    the table's header promised it); a line saying how many it holds where it holds some."""
+    frames = fields[N.COORD_FRAME].values if N.COORD_FRAME in fields.coords else np.arange(fields.sizes[N.DIM_TIME])
+    scored = np.unique(frames[np.clip((np.asarray(starts)[:, None] + np.arange(1, steps + 1)).ravel(), 0,
+                                      len(frames) - 1)])
+    held = np.array([int(f) in truth.index for f in scored])
+    have = np.array(sorted(truth.index))
+    if not held.any():
+        raise BadInput(f"the flow {truth.flow.path.name} holds frames {have[0]}..{have[-1]}; the forecasts are scored "
+                       f"at frames {scored[0]}..{scored[-1]}, none of them in it",
+                       "pass the flow.h5 of the fields' whole video (the one `crowdflow grid` read), or drop --flow")
+    if not held.all():
+        say(f"{'eval':<9}[yellow]Errflow over {int(held.sum())} of the {len(scored)} forecast frames: the flow "
+            f"{truth.flow.path.name} holds frames {have[0]}..{have[-1]}[/]")
 
 
 FINITE_VARIABLES = (N.VAR_U, N.VAR_V, N.VAR_MASS)
