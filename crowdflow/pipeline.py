@@ -104,6 +104,14 @@ def check_value_types(cls: type, values: dict[str, Any], *, where: str) -> None:
         if kind.startswith("dict") and not isinstance(value, dict):
             raise BadInput(f"{where}: {key} = {value!r} is not a table",
                            f"write {key} = {{ name = value, ... }}, e.g. {key} = {{ eps = 1.0 }}")
+        sequence = "tuple" in kind or "list" in kind
+        if isinstance(value, list) and not sequence:  # dx = [20]: "must be real number, not tuple", key unnamed
+            raise BadInput(f"{where}: {key} = {value!r} is a list, not a {_kind_word(kind)}",
+                           f"write one value, e.g. {key} = {_example(str(value[0]) if value else '', kind)}")
+        if isinstance(value, dict) and not kind.startswith("dict"):  # roi = { x = 1 }: "not enough values to unpack"
+            raise BadInput(f"{where}: {key} = {{...}} is a table, not a {'list' if sequence else _kind_word(kind)}",
+                           f"write {key} = [x0, y0, x1, y1]" if key == "roi" else
+                           f"write {key} = [...]" if sequence else f"write {key} = {_example('', kind)}")
         if isinstance(value, str) and "str" not in kind and not kind.startswith("dict"):
             raise BadInput(f"{where}: {key} = {value!r} is a string, not a {_kind_word(kind)}",
                            f"write it without quotes, e.g. {key} = {_example(value, kind)}")

@@ -109,6 +109,8 @@ def test_more_local_workers_than_the_machine_runs_are_refused_before_a_cluster_s
     ('name = "predict"\nhorizon = "0.2s"\ntrials = "1"\n', "trials = '1' is a string, not a whole number", "horizon"),
     ('name = "train"\nepochs = "1"\n', "epochs = '1' is a string, not a whole number; write it without quotes, "
                                        "e.g. epochs = 1", "--epochs"),
+    ('name = "grid"\ndx = [20]\n', "dx = [20] is a list, not a number; write one value, e.g. dx = 20", "tuple"),
+    ('name = "grid"\nroi = { x = 1 }\n', "roi = {...} is a table, not a list; write roi = [x0, y0, x1, y1]", "unpack"),
 ])
 def test_a_pipeline_value_of_the_wrong_type_names_its_key_and_file(tmp_path, body, says, not_said):
     p = tmp_path / "p.toml"
