@@ -16,6 +16,7 @@ before its turn (eval fits its baselines while train runs; `crowdflow.stages.pre
 from __future__ import annotations
 
 import dataclasses
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -89,9 +90,28 @@ def split_table(name: str, table: dict[str, Any], base: Path, *,
             raise BadInput(f"stage {name}: {s.name} takes one path, not a list", f'write {s.name} = "PATH"')
     inputs = {k: _as_path(v, base) for k, v in table.items() if k in slots}
     values = {k: v for k, v in table.items() if k not in slots}
-    check_value_types(sp.params, values, where=f"{file}: stage '{name}'" if file else f"stage '{name}'")
-    params = make_params(sp.params, values, stage=name, inputs=[s.name for s in sp.slots])
+    where = f"{file}: stage '{name}'" if file else f"stage '{name}'"
+    check_value_types(sp.params, values, where=where)
+    try:
+        params = make_params(sp.params, values, stage=name, inputs=[s.name for s in sp.slots])
+    except BadInput as exc:  # the parameters' own checks speak of the CLI's flags: say the file's keys
+        keys = {f.name for f in dataclasses.fields(sp.params)}
+        raise BadInput(f"{where}: {as_keys(exc.message, keys)}", exc.hint and as_keys(exc.hint, keys)) from None
     return inputs, params
+
+
+_FLAG = re.compile(r"--([a-z][a-z0-9-]*)(?: (-?[0-9.][^\s,;:)]*|'[^']*'))?")
+
+
+def as_keys(text: str, keys: set[str]) -> str:
+    """A parameter check's words for a pipeline file: `--dx -5` as `dx = -5`, `--every` as `every`, for the
+    stage's keys only (other flags stay as they are)."""
+    def one(m: re.Match) -> str:
+        key = m[1].replace("-", "_")
+        if key not in keys:
+            return m[0]
+        return f"{key} = {m[2]}" if m[2] else key
+    return _FLAG.sub(one, text)
 
 
 def check_value_types(cls: type, values: dict[str, Any], *, where: str) -> None:
