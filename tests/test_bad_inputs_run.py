@@ -489,6 +489,18 @@ def test_eval_output_errors_name_the_option_given(tmp_path, files, option):
     assert "error: -o" not in res.output and "for -o" not in res.output
 
 
+def test_eval_refuses_a_model_given_twice_and_a_plot_that_is_no_png(tmp_path, files):
+    """The same model twice was rolled out and printed twice; --plot x.txt got a PNG under a .txt name."""
+    model = tmp_path / "m.pt"
+    model.write_bytes(b"x")
+    res = run_case(tmp_path, EVAL + ["--fields", str(files["fields"]), "--model", str(model), "--model",
+                                     str(tmp_path / "." / "m.pt")], out=False)
+    _says(res, "is given twice; give each model once")
+    res = run_case(tmp_path, EVAL + ["--fields", str(files["fields"]), "--plot", str(tmp_path / "m.txt")], out=False)
+    _says(res, "the plot is a PNG image; give a file ending in .png, e.g. m.png")
+    assert not (tmp_path / "m.txt").exists()
+
+
 def test_a_failed_copy_names_the_option_that_gave_the_path(tmp_path):
     from crowdflow.cache.stage import place_output
     from crowdflow.errors import BadInput

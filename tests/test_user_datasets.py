@@ -155,6 +155,8 @@ def test_an_existing_name_needs_replace_and_add_options_need_add(user_dir, tiny_
     _ok(["datasets", "add", "mine", "--video", video, "--horizon", "3", "--replace"])
     assert load_dataset("mine").horizon == 3
     assert "belong(s) to `crowdflow datasets add NAME`" in _fails(["datasets", "mine", "--video", video])
+    for option in (["--replace"], ["--horizon", "3"], ["--description", "x"]):  # these were ignored: a listing
+        assert f"{option[0]} belong(s) to `crowdflow datasets add NAME`" in _fails(["datasets", *option])
     assert "unreadable" not in _ok(["datasets", "mine"])
 
 

@@ -37,7 +37,9 @@ def datasets(
     and `crowdflow eval --dataset NAME` work on it like on the built-in ones."""
     from crowdflow.errors import BadInput
 
-    add_only = {"--video": video, "--fps": fps, "--px-per-m": px_per_m, "--scene": scene, "--radius": radius}
+    add_only = {"--video": video, "--fps": fps, "--px-per-m": px_per_m, "--scene": scene, "--radius": radius,
+                "--horizon": horizon != 2.0, "--body-force": body_force != "none", "--description": description,
+                "--replace": replace}  # (the last four given where they differ from their defaults)
     if name == "add":
         if not new_name:
             raise BadInput("`crowdflow datasets add` needs the new dataset's name", "e.g. crowdflow datasets add "

@@ -143,6 +143,12 @@ def resolve_eval_inputs(store: Store, *, dataset: str | None, models: list[Path]
                                                                                                  for m in models]):
         if p is not None:
             require_file(p, f"{opt} file", "check the path")
+    seen: set[Path] = set()
+    for m in models:  # the same model twice was rolled out and printed twice
+        same = Path(m).resolve()
+        if same in seen:
+            raise BadInput(f"--model {m} is given twice", "give each model once")
+        seen.add(same)
     if dataset is not None:
         got = _from_dataset(store, dataset, report)
     elif fields is not None:
