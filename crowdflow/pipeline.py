@@ -95,22 +95,32 @@ def split_table(name: str, table: dict[str, Any], base: Path, *,
     try:
         params = make_params(sp.params, values, stage=name, inputs=[s.name for s in sp.slots])
     except BadInput as exc:  # the parameters' own checks speak of the CLI's flags: say the file's keys
-        keys = {f.name for f in dataclasses.fields(sp.params)}
+        keys = {f.name: str(f.type) for f in dataclasses.fields(sp.params)}
         raise BadInput(f"{where}: {as_keys(exc.message, keys)}", exc.hint and as_keys(exc.hint, keys)) from None
     return inputs, params
 
 
-_FLAG = re.compile(r"--([a-z][a-z0-9-]*)(?: (-?[0-9.][^\s,;:)]*|'[^']*'))?")
+_FLAG = re.compile(r"--([a-z][a-z0-9-]*)(?: (-?[0-9.][^\s;:)]*|'[^']*'))?")
 
 
-def as_keys(text: str, keys: set[str]) -> str:
-    """A parameter check's words for a pipeline file: `--dx -5` as `dx = -5`, `--every` as `every`, for the
-    stage's keys only (other flags stay as they are)."""
+def as_keys(text: str, keys: dict[str, str]) -> str:
+    """A parameter check's words for a pipeline file, as TOML: `--dx -5` as `dx = -5`, `--horizon 2s` as
+    `horizon = "2s"`, `--png` as `png = true` (a flag), `--every` as `every`; for the stage's keys only (keys:
+    name -> type; other flags stay as they are)."""
     def one(m: re.Match) -> str:
         key = m[1].replace("-", "_")
         if key not in keys:
             return m[0]
-        return f"{key} = {m[2]}" if m[2] else key
+        if not m[2]:
+            return f"{key} = true" if keys[key].startswith("bool") else key
+        value, trail = (m[2][:-1], ",") if m[2].endswith(",") else (m[2], "")  # the sentence's comma stays
+        value = value.strip("'")
+        try:
+            float(value)
+            number = "float" in keys[key] or "int" in keys[key]
+        except ValueError:
+            number = False
+        return f"{key} = {value}{trail}" if number else f'{key} = "{value}"{trail}'  # a string is quoted in TOML
     return _FLAG.sub(one, text)
 
 

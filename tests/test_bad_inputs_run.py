@@ -162,7 +162,7 @@ def test_a_pipeline_predict_stage_with_a_horizon_and_times_is_refused(tmp_path, 
     p = tmp_path / "p.toml"
     p.write_text(f'[[stage]]\nname = "predict"\nfields = "{files["fields"]}"\nstart = "0.1s"\nhorizon = "1s"\n'
                  'times = "0.5"\n')
-    _says(run_case(tmp_path, ["run", str(p)], out=False), "times = 0.5 and horizon = 1s both say when to predict")
+    _says(run_case(tmp_path, ["run", str(p)], out=False), 'times = "0.5" and horizon = "1s" both say when to predict')
 
 
 @pytest.mark.parametrize("second, says", [

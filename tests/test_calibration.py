@@ -332,14 +332,16 @@ def test_a_points_file_is_read_as_a_spreadsheet_writes_it_and_its_faults_named_w
     f.write_bytes(b"\xef\xbb\xbfu_px,v_px,x_m,y_m\n" + corners.encode())
     img, gnd = read_points(f)
     assert img.shape == (4, 2) and gnd[1].tolist() == [7.0, 0.0]
-    f.write_bytes(b"u_px,v_px,x_m,y_m\n" + corners.encode() + b"\xff\xfe\n")
-    with pytest.raises(BadInput, match="is not a text file"):
+    f.write_bytes(b"u_px,v_px,x_m,y_m\n# K\xe4mera 1\n" + corners.encode())  # an older spreadsheet's cp1252
+    assert read_points(f)[0].shape == (4, 2)
+    f.write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)))  # a video given as the calibration
+    with pytest.raises(BadInput, match="is a binary file, not a points CSV"):
         read_calibration(f, height_px=280)
     f.write_text("# my points\n\nu_px,v_px,x_m,y_m\n# first\n0,280,0,0\n\n280,280,7,0\n280,0,7,7\n0,0,0,abc\n")
     with pytest.raises(BadInput, match=r"line 9 \(0,0,0,abc\) is not four numbers"):
         read_points(f)
     f.write_text("u_px,v_px,x_m,y_m\n" + corners + "1e9,1e9,0,0\n")
-    with pytest.raises(BadInput, match=r"image point 5 \(1e\+09, 1e\+09\) px lies far outside the 280 x 280 px"):
+    with pytest.raises(BadInput, match=r"the image point \(1e\+09, 1e\+09\) px lies far outside the 280 x 280 px"):
         read_calibration(f, height_px=280, width_px=280)
 
 

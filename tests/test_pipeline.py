@@ -67,3 +67,13 @@ def test_run_through_the_cli(tmp_path):
     assert "2 stage(s), 2 cached, 0 computed" in r.output
     r = CliRunner().invoke(app, ["run", str(tmp_path / "missing.toml")])
     assert r.exit_code == 2 and "pipeline file not found" in r.output
+
+
+def test_a_parameter_checks_flags_are_said_as_the_files_toml_keys():
+    """The hint a user copies into the pipeline file is TOML: strings quoted, flags true, other flags untouched."""
+    from crowdflow.pipeline import as_keys
+
+    keys = {"horizon": "float | str", "times": "str | None", "png": "bool", "every": "int", "dx": "float"}
+    assert as_keys("--dx -5, e.g. --dx 20", keys) == "dx = -5, e.g. dx = 20"
+    assert as_keys("--times 0.5,1 and --horizon 2s", keys) == 'times = "0.5,1" and horizon = "2s"'
+    assert as_keys("add --png, or drop --every; see --model", keys) == "add png = true, or drop every; see --model"

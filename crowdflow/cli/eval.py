@@ -89,8 +89,6 @@ def eval_(
     outputs = [(p, option) for p, option in ((json_out, "--json"), (csv_out, "--csv"), (plot, "--plot")) if p]
     for p, option in outputs:
         check_writable_output(p, option)
-    if plot is not None and plot.suffix.lower() != ".png":  # curves.png copied there under another name
-        raise BadInput(f"--plot {plot}: the plot is a PNG image", f"give a file ending in .png, e.g. {plot.stem}.png")
     for k, (p, option) in enumerate(outputs):  # one file for two of them: the last written would win
         for q, other in outputs[k + 1:]:
             if Path(p).resolve() == Path(q).resolve():
@@ -104,6 +102,8 @@ def eval_(
               "train_fields": found.train_fields, "val_fields": found.val_fields}
     for p, option in outputs:
         check_not_an_input(p, inputs.values(), option)
+    if plot is not None and plot.suffix.lower() != ".png":  # curves.png copied there under another name
+        raise BadInput(f"--plot {plot}: the plot is a PNG image", f"give a file ending in .png, e.g. {plot.stem}.png")
     result = run(stage.SPEC, inputs, params, store=store, force=force, out=json_out, report=say, out_option="--json")
     stage.SPEC.show(result)
     for p, name, option in ((csv_out, "metrics.csv", "--csv"), (plot, "curves.png", "--plot")):

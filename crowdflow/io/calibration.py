@@ -199,10 +199,13 @@ def read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """A points CSV (header u_px,v_px,x_m,y_m; `#` comments) -> (image [N, 2] px, ground [N, 2] m)."""
     path = Path(path)
     fix = f"write a CSV with the header {','.join(POINTS_HEADER)} and one image-to-ground pair per line"
+    data = path.read_bytes()
+    if b"\x00" in data[:4096]:  # a video, an image: no text file holds NUL bytes
+        raise BadInput(f"{path} is a binary file, not a points CSV or calibration JSON", fix)
     try:
-        text = path.read_bytes().decode("utf-8-sig")  # a spreadsheet's "CSV UTF-8" starts with a byte-order mark
-    except UnicodeDecodeError:
-        raise BadInput(f"{path} is not a text file (not UTF-8), not a points CSV or calibration JSON", fix) from None
+        text = data.decode("utf-8-sig")  # a spreadsheet's "CSV UTF-8" starts with a byte-order mark
+    except UnicodeDecodeError:  # a spreadsheet's older "CSV" (cp1252, Latin-1): the numbers read the same
+        text = data.decode("latin-1")
     # (line number in the file, text) of the lines that are neither blank nor `#` comments
     lines = [(k, r) for k, r in enumerate(text.splitlines(), start=1) if r.strip() and not r.lstrip().startswith("#")]
     reader = [(k, row) for (k, _), row in zip(lines, csv.reader([r for _, r in lines]))]
@@ -316,7 +319,7 @@ def check_points_in_frame(img: np.ndarray, width: float, height: float, *, where
     far = ((img[:, 0] < -width) | (img[:, 0] > 2 * width) | (img[:, 1] < -height) | (img[:, 1] > 2 * height))
     if far.any():  # a point no camera shows: a typo or another unit, and it would dominate the fit
         k = int(np.flatnonzero(far)[0])
-        raise BadInput(f"{where}: image point {k + 1} ({img[k, 0]:g}, {img[k, 1]:g}) px lies far outside the "
+        raise BadInput(f"{where}: the image point ({img[k, 0]:g}, {img[k, 1]:g}) px lies far outside the "
                        f"{width:g} x {height:g} px frame", "check that point: image points are pixels of this video")
 
 

@@ -239,6 +239,9 @@ def start_people(model: CrowdMPM, s: FieldSeries, scene: Scene, index: int, *, o
                           settle_iterations=a.settle)
 
 
+START_CHUNK = 32  # clips whose start states are estimated together (`starts_people`)
+
+
 def starts_people(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clips: list[Clip], *,
                   opts: TrainOptions, seeds: list[int]) -> list[ParticleState]:
     """`start_people` of every clip (clip k seeded seeds[k]), the windows of one series' clips estimated
@@ -249,15 +252,17 @@ def starts_people(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene
     by_series: dict[int, list[int]] = {}
     for k, c in enumerate(clips):
         by_series.setdefault(c.series, []).append(k)
-    for i, ks in by_series.items():
+    for i, every in by_series.items():
         s = series[i]
-        states = estimate_states(model, s.fields, scenes[i], end_frames=[clips[k].start for k in ks],
-                                 seeds=[seeds[k] for k in ks], ref_masses=[s.ref_mass] * len(ks), k=a.k, gain=a.gain,
-                                 final_iterations=a.final_iterations, fill=a.fill, radius=opts.radius,
-                                 threshold=opts.sample_threshold, settle_iterations=a.settle, velocity=s.velocity,
-                                 valid=s.valid.numpy())
-        for k, state in zip(ks, states):
-            out[k] = state
+        for first in range(0, len(every), START_CHUNK):  # copies at once: memory bounded however many clips
+            ks = every[first:first + START_CHUNK]
+            states = estimate_states(model, s.fields, scenes[i], end_frames=[clips[k].start for k in ks],
+                                     seeds=[seeds[k] for k in ks], ref_masses=[s.ref_mass] * len(ks), k=a.k,
+                                     gain=a.gain, final_iterations=a.final_iterations, fill=a.fill, radius=opts.radius,
+                                     threshold=opts.sample_threshold, settle_iterations=a.settle,
+                                     velocity=s.velocity, valid=s.valid.numpy())
+            for k, state in zip(ks, states):
+                out[k] = state
     return out
 
 
@@ -523,8 +528,11 @@ def train(variant: Variant, train_series: list[FieldSeries], val_series: list[Fi
     length = max(1, int(round(clip_s / frame_dt)))
     longest = max(int(s.valid.numel()) for s in train_series) - 1  # frames after a clip's start frame
     if opts.clip_s and length > longest:  # every clip was cut at its series' end: what ran was not the clip asked
-        raise BadInput(f"--clip {clip_s:g} s is longer than the training fields' {longest * frame_dt:g} s",
-                       f"give at most --clip {longest * frame_dt:g}s, or leave --clip out")
+        kept = resume is not None and resume.train_params.get("clip_s") == opts.clip_s
+        what = f"the resumed model's clip of {clip_s:g} s" if kept else f"--clip {clip_s:g} s"
+        raise BadInput(f"{what} is longer than the training fields' {longest * frame_dt:g} s",
+                       f"give at most --clip {longest * frame_dt:g}s" + (" (or train anew on these fields)" if kept
+                                                                          else ", or leave --clip out"))
     val_len = max(1, int(round((opts.val_horizon_s or clip_s) / frame_dt)))
     scales = resume.scales if resume else DataScales(
         radius=opts.radius, velocity_scale=velocity_scale(train_series), frame_dt=frame_dt,

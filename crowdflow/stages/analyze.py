@@ -158,8 +158,8 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
         check_over_video(as_path(fields), Path(over))
     if params.radius is not None and params.quantity in ("density", "pressure"):
         check_radius_is_used(as_path(fields), params.quantity)
-    if params.px_per_m is not None:
-        check_scale(as_path(fields), float(params.px_per_m))
+    if params.px_per_m is not None and check_scale(as_path(fields), float(params.px_per_m)):
+        params = replace(params, px_per_m=None)  # the fields' own scale: the same result, the same cache entry
     if over is not None and not (params.png or params.video):
         params = replace(params, video=True)  # --over only makes sense drawn: it implies --video
     cache_inputs: dict[str, Any] = {"fields": as_input(fields)}
@@ -193,21 +193,23 @@ def check_options_are_used(params: Params, *, drawn: bool = False) -> None:
                        "add --png or --video, or drop --every")
 
 
-def check_scale(path: Path, px_per_m: float) -> None:
+def check_scale(path: Path, px_per_m: float) -> bool:
     """BadInput where --px-per-m would override the fields' own scale: fields in metres need none, and fields in
-    px that carry their camera's scale are read at it (another one changed every density and pressure)."""
+    px that carry their camera's scale are read at it (another one changed every density and pressure).
+    Returns whether it is the fields' own scale (it then changes nothing)."""
     from crowdflow.io import names as N
     from crowdflow.io.geometry import own_px_per_m
 
     peek = peek_fields(path)
     if peek is None:
-        return
+        return False
     if str(peek.attrs.get(N.ATTR_SPACE_UNITS, "px")) == "m":
         raise BadInput(f"--px-per-m is for fields in pixels; {path.name} is in metres", "drop --px-per-m")
     own, source = own_px_per_m(peek.attrs)
     if own is not None and not math.isclose(px_per_m, own, rel_tol=1e-6):
         raise BadInput(f"--px-per-m {px_per_m:g} contradicts {source} ({own:g} px/m) of {path.name}",
                        f"drop --px-per-m (the fields' own {own:g} px/m is used)")
+    return own is not None
 
 
 def check_over_video(path: Path, over: Path) -> None:
