@@ -501,6 +501,18 @@ def test_eval_refuses_a_model_given_twice_and_a_plot_that_is_no_png(tmp_path, fi
     assert not (tmp_path / "m.txt").exists()
 
 
+def test_an_output_that_is_a_named_pipe_is_refused_and_stays_one(tmp_path, files):
+    """The atomic replace of an artifact turned a named pipe (or, as root, /dev/null) into a regular file, exit 0."""
+    import os
+    import stat
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    res = run_case(tmp_path, ["grid", str(files["flow"]), "--mask", "none", "-o", str(fifo)], out=False)
+    _says(res, f"-o {fifo} is a named pipe, not a file; give a file path for -o")
+    assert stat.S_ISFIFO(fifo.stat().st_mode)
+
+
 def test_a_failed_copy_names_the_option_that_gave_the_path(tmp_path):
     from crowdflow.cache.stage import place_output
     from crowdflow.errors import BadInput

@@ -14,6 +14,7 @@ import json
 import os
 import platform
 import shutil
+import stat
 import sys
 import time
 from collections.abc import Callable, Mapping
@@ -207,10 +208,20 @@ def check_writable_output(out: Path, option: str = "-o") -> Path:
     parent = out.parent if str(out.parent) else Path(".")
     if out.is_dir():
         raise BadInput(f"{option} {out} is a folder", f"give a file path for {option}")
+    check_not_special(out, option)
     if out.exists() and not os.access(out, os.W_OK):
         raise BadInput(f"cannot write {option} {out}: the file is read-only", f"choose another {option}")
     _writable_folder(parent, f"{option} {out}", option)
     return out
+
+
+def check_not_special(out: Path, option: str = "-o") -> None:
+    """BadInput where `out` exists and is neither a regular file nor a folder: the atomic replace of an artifact
+    turned a device (-o /dev/null, as root) or a named pipe into a regular file, exit 0."""
+    out = Path(out)
+    if out.exists() and not out.is_file() and not out.is_dir():
+        what = "a named pipe" if stat.S_ISFIFO(out.stat().st_mode) else "a device or special file"
+        raise BadInput(f"{option} {out} is {what}, not a file", f"give a file path for {option}, or leave {option} out")
 
 
 def check_not_an_input(out: Path, inputs, option: str = "-o", *, names: tuple[str, ...] | None = None) -> None:
@@ -293,6 +304,7 @@ def place_output(src: Path, out: Path, option: str = "-o") -> None:
     The temporary name carries the process id; one left by a killed copy is swept by the next.
     """
     out = Path(out)
+    check_not_special(out, option)
     sweep_beside(out)
     tmp = _tmp_beside(out)
     try:
