@@ -66,3 +66,19 @@ def test_a_clip_longer_than_the_training_fields_is_refused(one_torch_thread):
     with pytest.raises(BadInput, match=r"--clip 100 s is longer than the training fields' 1.5 s; give at most"):
         T.train(load_variant("crowd"), [s], [s], opts=T.TrainOptions(radius=0.5, clip_s=100.0, epochs=1))
     T.train(load_variant("crowd"), [s], [s], opts=T.TrainOptions(radius=0.5, clip_s=1.5, epochs=1))
+
+
+def test_fields_too_short_to_validate_on_are_refused_and_cache_nothing(tmp_path):
+    """5 frames split 60/20/20 left one validation frame: the part was dropped, training kept no best epoch
+    (val loss inf), cached that model, and showing it crashed on every rerun (exit 1)."""
+    from typer.testing import CliRunner
+
+    from crowdflow.cli.main import app
+    from crowdflow.io.fields import write_fields
+
+    write_fields(drifting_blob(5), tmp_path / "five.nc")
+    res = CliRunner().invoke(app, ["train", "--fields", str(tmp_path / "five.nc"), "--model", "fluid", "--epochs",
+                                   "1", "--no-correction", "--radius", "0.5", "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "has 1 validation frame(s): too few to validate on" in res.output, res.output
+    assert "grid a longer video (at least 10 frames)" in res.output
+    assert not list((tmp_path / "c").rglob("model.pt"))

@@ -10,6 +10,7 @@ fitted on. Same inputs and parameters: a cache hit.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from crowdflow.errors import BadInput
@@ -61,9 +62,19 @@ def split_series(paths: list[Path], *, drop_frames: float, seed: int, record: Sp
             tr.append(series_from_fields(ds, label=f"{part.name}[train]", drop_frames=drop_frames, seed=seed + k))
         elif part.stop - part.start >= 2:
             va.append(series_from_fields(ds, label=f"{part.name}[val]"))
+        else:  # left out, training kept no best epoch (val loss inf) and cached a model that could not be shown
+            raise BadInput(f"{p} has {part.stop - part.start} validation frame(s): too few to validate on",
+                           f"grid a longer video (at least {_frames_for_validation(record, part)} frames)")
     if not any(bool(s.velocity.any()) for s in tr):  # the series' own tensors (NaN as 0): no second read
         raise _no_motion(record, by_sha)
     return tr, va
+
+
+def _frames_for_validation(record: SplitRecord, part: FilePart) -> int:
+    """The fewest frames of part's video whose validation share holds 2 frames (a clip) at the same fractions."""
+    total = max(q.stop for q in record.parts if q.sha == part.sha)
+    share = max(part.stop - part.start, 0.5) / max(total, 1)  # a part of no frame: about half a frame's share
+    return max(5, math.ceil(2 / share))
 
 
 def _no_motion(record: SplitRecord, by_sha: dict[str, Path]) -> BadInput:

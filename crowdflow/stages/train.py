@@ -249,8 +249,14 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
 def show(result: StageResult) -> None:
     """The best epoch and its validation error."""
     meta = result.entry.manifest.get("meta", {})
-    say(f"train    best epoch {meta.get('best_epoch', -1) + 1}: val loss {meta.get('best_val', float('nan')):.4g}, "
-        f"Errvel {meta.get('val_errvel') or float('nan'):.4g}")
+
+    def number(key: str) -> float:  # the manifest's JSON keeps inf and nan as strings
+        try:
+            return float(meta.get(key) or "nan")
+        except (TypeError, ValueError):
+            return float("nan")
+    say(f"train    best epoch {meta.get('best_epoch', -1) + 1}: val loss {number('best_val'):.4g}, "
+        f"Errvel {number('val_errvel'):.4g}")
 
 
 SPEC = StageSpec(stage=Stage(name="train", version=21, fn=_compute, outputs=(MODEL_FILE, LOG_FILE),
