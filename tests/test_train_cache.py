@@ -82,3 +82,16 @@ def test_fields_too_short_to_validate_on_are_refused_and_cache_nothing(tmp_path)
     assert res.exit_code == 2 and "has 1 validation frame(s): too few to validate on" in res.output, res.output
     assert "grid a longer video (at least 10 frames)" in res.output
     assert not list((tmp_path / "c").rglob("model.pt"))
+
+
+def test_a_radius_no_person_has_is_refused_before_sampling(tmp_path):
+    """--radius 0.01 px in 20 px cells sampled a million people per cell: out of memory, killed without a word."""
+    from typer.testing import CliRunner
+
+    from crowdflow.cli.main import app
+    from crowdflow.io.fields import write_fields
+
+    write_fields(drifting_blob(16), tmp_path / "f.nc")
+    res = CliRunner().invoke(app, ["train", "--fields", str(tmp_path / "f.nc"), "--model", "fluid", "--epochs", "1",
+                                   "--no-correction", "--radius", "0.001", "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "--radius 0.001 samples about" in res.output and "(at most 100)" in res.output

@@ -100,13 +100,23 @@ class Params:
         resolve_device(self.device)
 
 
+MAX_PEOPLE_PER_CELL = 100  # people sampled per grid cell (a lattice of spacing 2 r): 1.6 on the demo, 8 at 0.7 m r
+
+
 def _check_radius(radius: float, fields) -> None:
-    """A particle radius larger than the grid itself is not a person's (the fields' space units)."""
+    """A particle radius larger than the grid itself, or so small that each cell samples more than
+    MAX_PEOPLE_PER_CELL people, is not a person's (the fields' space units): the second ran out of memory."""
     g = grid_of(fields)
     extent = g.dx * max(g.nx, g.ny)
     if radius > extent:
         raise BadInput(f"--radius {radius:g} is larger than the fields' grid ({extent:g} across, their units)",
                        "pass a person's radius, e.g. --radius 8 at 40 px per m")
+    per_cell = (g.dx / (2.0 * radius)) ** 2
+    if per_cell > MAX_PEOPLE_PER_CELL:
+        raise BadInput(f"--radius {radius:g} samples about {per_cell:.3g} people in each {g.dx:g}-unit cell of the "
+                       f"fields (at most {MAX_PEOPLE_PER_CELL}): no person is that small",
+                       f"pass a person's radius in the fields' units, e.g. --radius {g.dx / 2.5:g} (0.2 m in 0.5 m "
+                       "cells)")
 
 
 def _check_resume(path: Path, fields: list, params: Params) -> None:
