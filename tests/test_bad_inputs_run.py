@@ -893,3 +893,26 @@ def test_a_config_path_entry_that_is_no_folder_is_said_once(tmp_path, monkeypatc
     assert res.exit_code == 0
     text = " ".join(res.output.split())  # rich wraps the warning
     assert text.count(f"{resources.ENV_CONFIG_PATH} entry {tmp_path / 'nonexist'} is not a folder") == 1, text
+
+
+@pytest.mark.parametrize("edit, says", [
+    ("group", "'flow' is a group, not a dataset"),
+    ("time_str", "'time' holds |S1, not numbers (seconds)"),
+])
+def test_a_flow_file_of_groups_or_strings_is_one_line_not_a_crash(tmp_path, files, edit, says):
+    """h5py's Group has no ndim, numpy's isfinite takes no strings: both were 'failed unexpectedly', exit 1."""
+    import shutil
+
+    import h5py
+
+    bad = tmp_path / "bad.h5"
+    shutil.copy(files["flow"], bad)
+    with h5py.File(bad, "a") as h5:
+        if edit == "group":
+            del h5["flow"]
+            h5.create_group("flow")
+        else:
+            n = h5["time"].shape[0]
+            del h5["time"]
+            h5["time"] = np.array([b"x"] * n)
+    _says(run_case(tmp_path, ["grid", str(bad), "--mask", "none"], out=False), says)

@@ -240,7 +240,16 @@ def open_flow(path: Path) -> FlowFile:
         hint = "pass a flow.h5 written by `crowdflow extract`"
         if N.H5_FLOW not in h5 or N.H5_TIME not in h5:
             raise BadInput(f"{path} has no '{N.H5_FLOW}' and '{N.H5_TIME}' datasets: not a crowdflow flow file", hint)
+        for name in (N.H5_FLOW, N.H5_TIME, N.H5_FRAME, N.H5_DT, N.H5_MASK):
+            if name in h5 and not isinstance(h5[name], h5py.Dataset):  # a group: 'Group' has no attribute 'ndim'
+                raise BadInput(f"{path}: '{name}' is a group, not a dataset", hint)
         flow = h5[N.H5_FLOW]
+        if not np.issubdtype(flow.dtype, np.number):
+            raise BadInput(f"{path}: dataset '{N.H5_FLOW}' holds {flow.dtype}, not numbers (px per frame)", hint)
+        for name in (N.H5_TIME, N.H5_FRAME, N.H5_DT):  # strings there failed in numpy's isfinite, exit 1
+            if name in h5 and not np.issubdtype(h5[name].dtype, np.number):
+                raise BadInput(f"{path}: '{name}' holds {h5[name].dtype}, not numbers"
+                               + (" (seconds)" if name != N.H5_FRAME else ""), hint)
         if flow.ndim != 4 or flow.shape[-1] != 2:
             raise BadInput(f"{path}: dataset '{N.H5_FLOW}' has shape {flow.shape}, expected [n, H, W, 2]", hint)
         n = flow.shape[0]
