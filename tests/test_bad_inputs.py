@@ -376,7 +376,7 @@ SAYS = {
     "analyze-occupancy-nan": "variable occupancy holds no finite value",
     "grid-inf": "has infinite flow (frame 2)",
     "grid-mask-no-crowd": "its crowd mask marks no crowd pixel in any of its 6 frames",
-    "grid-png-black": "marks no crowd (it is all black)",
+    "grid-png-black": "marks no crowd: no pixel is brighter than 127 of 255",
     "train-select-model": "--model fluid would be ignored",
     "predict-alarm-zero": "e.g. --alarm 5 (",
     "predict-times-empty": "--times '' has an empty entry",

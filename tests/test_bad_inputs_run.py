@@ -916,3 +916,29 @@ def test_a_flow_file_of_groups_or_strings_is_one_line_not_a_crash(tmp_path, file
             del h5["time"]
             h5["time"] = np.array([b"x"] * n)
     _says(run_case(tmp_path, ["grid", str(bad), "--mask", "none"], out=False), says)
+
+
+def test_a_still_image_or_a_sound_given_as_the_video_is_named(tmp_path):
+    """A PNG renamed .mp4 read as a video of one frame ("1 frame(s) in the chosen window"); a WAV got a fix (convert
+    it with ffmpeg) that cannot work without a video stream."""
+    import cv2
+
+    png = tmp_path / "still.mp4"
+    cv2.imwrite(str(tmp_path / "s.png"), np.zeros((16, 16, 3), np.uint8))
+    (tmp_path / "s.png").rename(png)
+    _says(run_case(tmp_path, ["extract", str(png)], out=False), "still.mp4 is a PNG image, not a video")
+    wav = tmp_path / "sound.mp4"
+    wav.write_bytes(b"RIFF\x24\x00\x00\x00WAVEfmt " + bytes(32))
+    _says(run_case(tmp_path, ["extract", str(wav)], out=False), "sound.mp4 is an audio file (WAV), not a video")
+
+
+def test_a_time_axis_with_nan_is_said_to_hold_nan_not_to_be_unsorted(tmp_path, files):
+    import xarray as xr
+
+    with xr.open_dataset(files["fields"], decode_times=False) as ds:
+        ds = ds.load()
+    t = ds["time"].values.astype(float)
+    t[1] = np.nan
+    ds = ds.assign_coords(time=("time", t, ds["time"].attrs))
+    ds.to_netcdf(tmp_path / "t.nc")
+    _says(run_case(tmp_path, ["analyze", "speed", str(tmp_path / "t.nc")], out=False), "time is nan at index 1")

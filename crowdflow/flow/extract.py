@@ -369,9 +369,12 @@ def _check_window(video: Path, info: VideoInfo, p: ExtractParams, *, n_frames: i
         raise BadInput(f"video {Path(video).name} has no readable frames",
                        "the file is corrupt or its codec is unsupported; re-encode it")
     if n_frames <= p.stride:
+        cut_by_end = p.duration is None or window_end >= info.n_frames > 0  # a longer --duration cannot help then
         raise BadInput(f"video {Path(video).name} has {n_frames} frame(s) in the chosen window: "
                        f"flow with stride {p.stride} needs at least {p.stride + 1}",
-                       "use a longer video, a longer --duration, an earlier --start or a smaller --stride")
+                       "use " + ", ".join(([] if p.start > 0 else ["a longer video"]) + ([] if cut_by_end else
+                                 ["a longer --duration"]) + (["an earlier --start"] if p.start > 0 else []))
+                       + (" or a smaller --stride" if p.stride > 1 else ""))
     first = int(round(p.start * info.fps)) if info.fps > 0 else 0  # a window as well: it crossed where the file breaks
     if window_end > first and n_read - first < 0.9 * (window_end - first) - 2:
         raise BadInput(f"video {Path(video).name} ends after {n_read} of its {info.n_frames} frames: "

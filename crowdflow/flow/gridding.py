@@ -307,7 +307,8 @@ def check_mask_has_crowd(flow: FlowFile, p: GridParams, lat: Lattice, *, png_mas
     if p.mask == "png" and png_mask is not None:
         img = read_png_mask(png_mask, flow.height, flow.width)[lat.r0:lat.r1, lat.c0:lat.c1]
         if not img.any():
-            raise BadInput(f"mask image {Path(png_mask).name} marks no crowd{inside} (it is all black)",
+            raise BadInput(f"mask image {Path(png_mask).name} marks no crowd{inside}: no pixel is brighter than "
+                           "127 of 255 (crowd is white, floor black)",
                            "paint the crowd white in the PNG, or grid with --mask none")
     elif p.mask == "background" and flow.has_mask:
         coded = flow.h5[N.H5_MASK]

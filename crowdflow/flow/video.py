@@ -58,11 +58,15 @@ def probe(path: Path) -> VideoInfo:
     path = require_file(path, "video", "check the path")
     if path.stat().st_size == 0:
         raise BadInput(f"video {path} is empty (0 bytes)", "pass a complete video file")
+    still = _not_a_video(path)
+    if still:  # OpenCV reads a still image as a video of one frame, then "1 frame(s) in the window"
+        raise BadInput(f"{path} is {still}, not a video", "pass the video file")
     cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():
-            raise BadInput(f"cannot open {path} as a video: not a video, or a codec OpenCV cannot read",
-                           "convert it, e.g. `ffmpeg -i IN -c:v libx264 OUT.mp4`")
+            raise BadInput(f"cannot open {path} as a video: not a video (audio only?), or a codec OpenCV cannot read",
+                           "convert it, e.g. `ffmpeg -i IN -c:v libx264 OUT.mp4` (a file without a video stream "
+                           "cannot be)")
         w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
@@ -73,6 +77,19 @@ def probe(path: Path) -> VideoInfo:
         raise BadInput(f"cannot read the frame size of {path}: the video stream is unreadable",
                        "convert it, e.g. `ffmpeg -i IN -c:v libx264 OUT.mp4`")
     return VideoInfo(path=path, width=w, height=h, fps=fps, n_frames=max(n, 0))
+
+
+_STILLS_AND_SOUNDS = ((b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"), (b"GIF8", "a GIF image"),
+                      (b"ID3", "an audio file (MP3)"), (b"fLaC", "an audio file (FLAC)"), (b"OggS", None))
+
+
+def _not_a_video(path: Path) -> str | None:
+    """What the file is where its first bytes say it is an image or a sound, not a video; else None."""
+    with open(path, "rb") as f:
+        head = f.read(16)
+    if head[:4] == b"RIFF" and head[8:12] == b"WAVE":
+        return "an audio file (WAV)"
+    return next((what for magic, what in _STILLS_AND_SOUNDS if what and head.startswith(magic)), None)
 
 
 def check_frame_rate(info: VideoInfo) -> VideoInfo:

@@ -284,6 +284,9 @@ def _normalise(ds: xr.Dataset, path: Path, require: tuple[str, ...]) -> xr.Datas
     if N.DIM_TIME in ds.coords and N.DIM_TIME in ds.sizes:  # a scalar time is no series (open_fields says so)
         t = ds[N.DIM_TIME]
         secs, ref = cf.decode_time(t.values, dict(t.attrs), where=path.name)
+        if not np.isfinite(secs).all():  # said to be "not increasing", which sorting does not mend
+            k = int(np.flatnonzero(~np.isfinite(secs))[0])
+            raise BadInput(f"{path.name}: time is {secs[k]} at index {k}", "give every time step a finite time")
         if secs.size > 1 and not (np.diff(secs) > 0).all():
             raise BadInput(f"{path.name}: time does not increase", "sort the file by time and drop repeated times")
         attrs = {**t.attrs, **cf.time_attrs(str(t.attrs.get("long_name", "time")).split(",")[0],
