@@ -942,3 +942,13 @@ def test_a_time_axis_with_nan_is_said_to_hold_nan_not_to_be_unsorted(tmp_path, f
     ds = ds.assign_coords(time=("time", t, ds["time"].attrs))
     ds.to_netcdf(tmp_path / "t.nc")
     _says(run_case(tmp_path, ["analyze", "speed", str(tmp_path / "t.nc")], out=False), "time is nan at index 1")
+
+
+def test_grid_allow_missing_says_how_many_frames_it_gridded_as_missing(tmp_path):
+    flow = np.full((6, 32, 48, 2), 0.1, np.float32)
+    flow[2, :4, :4, 0] = np.nan
+    write_flow(tmp_path / "f.h5", flow, time=np.arange(6) / 10.0, fps=10.0)
+    res = runner.invoke(app, ["grid", str(tmp_path / "f.h5"), "--mask", "none", "--allow-missing", "--cache-dir",
+                              str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    _says(res, "1 of 6 frames had NaN or infinite flow: gridded as missing (NaN u and v; the flow's pair 2)")

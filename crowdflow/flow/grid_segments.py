@@ -139,6 +139,7 @@ def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Pat
         parts = [_segment_path(work, i) for i in range(count)]
         frames = join_fields(parts, out, after_each=lambda q: q.unlink())
         check_some_frame(missing, frames, Path(flow_path).name)
+        say_missing(missing, frames, report)
         if not nx:
             with xr.open_dataset(out) as ds:
                 ny, nx = ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]
@@ -212,6 +213,15 @@ def join_grid(work: Path, out: Path, records: list[dict]) -> dict:
             ny, nx = ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]
     return {"frames": frames, "nx": nx, "ny": ny, "missing_frames": [k for r in records for k in r["missing"]],
             "segments": len(records), "resumed_segments": len(records) - len(made)}
+
+
+def say_missing(missing: list[int], frames: int, report) -> None:
+    """--allow-missing's frames said on a status line, not only kept as the fields' NaN."""
+    gone = sorted(set(missing))
+    if gone and report is not None:
+        shown = ", ".join(map(str, gone[:5])) + (", ..." if len(gone) > 5 else "")
+        report(f"{'grid':<9}[yellow]{len(gone)} of {frames} frames had NaN or infinite flow: gridded as missing "
+               f"(NaN u and v; the flow's pair {shown})[/]")
 
 
 def check_some_frame(missing: list[int], frames: int, name: str) -> None:

@@ -166,7 +166,7 @@ def open_fields(path: Path, *, require: tuple[str, ...] = (N.VAR_U, N.VAR_V)) ->
     status line); time is float seconds (`crowdflow.io.cf.decode_time`) whatever the file wrote.
     """
     path = require_file(path, "fields file", "run `crowdflow grid` to make one")
-    hint = "pass a fields.nc written by `crowdflow grid` (dims time, y, x; variables u, v)"
+    hint = f"pass a fields.nc written by `crowdflow grid` (dims time, y, x; variables {', '.join(require) or 'u, v'})"
     from crowdflow.io.kinds import check_fields_file
 
     check_fields_file(path)  # before netCDF4, which crashes on a flow.h5
