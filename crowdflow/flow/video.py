@@ -80,7 +80,7 @@ def probe(path: Path) -> VideoInfo:
 
 
 _STILLS_AND_SOUNDS = ((b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"), (b"GIF8", "a GIF image"),
-                      (b"ID3", "an audio file (MP3)"), (b"fLaC", "an audio file (FLAC)"), (b"OggS", None))
+                      (b"ID3", "an audio file (MP3)"), (b"fLaC", "an audio file (FLAC)"))  # (Ogg may hold video)
 
 
 def _not_a_video(path: Path) -> str | None:
@@ -89,7 +89,7 @@ def _not_a_video(path: Path) -> str | None:
         head = f.read(16)
     if head[:4] == b"RIFF" and head[8:12] == b"WAVE":
         return "an audio file (WAV)"
-    return next((what for magic, what in _STILLS_AND_SOUNDS if what and head.startswith(magic)), None)
+    return next((what for magic, what in _STILLS_AND_SOUNDS if head.startswith(magic)), None)
 
 
 def check_frame_rate(info: VideoInfo) -> VideoInfo:

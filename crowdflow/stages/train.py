@@ -100,7 +100,7 @@ class Params:
         resolve_device(self.device)
 
 
-MAX_PEOPLE_PER_CELL = 100  # people sampled per grid cell (a lattice of spacing 2 r): 1.6 on the demo, 8 at 0.7 m r
+MAX_PEOPLE_PER_CELL = 100  # people sampled per grid cell, a lattice of spacing 2 r: (dx / 2 r)^2, 1.6 on the demo
 
 
 def _check_radius(radius: float, fields) -> None:
