@@ -952,3 +952,14 @@ def test_grid_allow_missing_says_how_many_frames_it_gridded_as_missing(tmp_path)
                               str(tmp_path / "c")])
     assert res.exit_code == 0, res.output
     _says(res, "1 of 6 frames had NaN or infinite flow: gridded as missing (NaN u and v; the flow's pair 2)")
+
+
+@pytest.mark.parametrize("roi, says", [
+    ("0,0,21,21", "--roi 21 x 21 px is no whole number of 20 px cells: the grid spans 0..40 x 0..40 px"),
+    ("0,0,40,20", None),  # a whole number of cells: no line
+])
+def test_grid_says_where_its_cells_reach_past_the_roi(files, tmp_path, roi, says):
+    res = runner.invoke(app, ["grid", str(files["flow"]), "--mask", "none", f"--roi={roi}", "--cache-dir",
+                              str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    assert (says in res.output) if says else ("no whole number" not in res.output), res.output

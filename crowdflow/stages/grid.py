@@ -42,6 +42,7 @@ class _Setup:
     grid_fn: Callable
     png_mask: Path | None
     cells: int
+    note: str | None = None  # a status line on the grid's extent, where it is not the region asked for
 
 
 def _setup(ctx: StageContext) -> _Setup:
@@ -59,15 +60,32 @@ def _setup(ctx: StageContext) -> _Setup:
     with open_flow(flow) as ff:  # the grid's cells, for the disk-space check
         cal = calibration_from(ctx.inputs.get("calibration"), gp.px_per_m, height_px=frame_height_px(ff),
                                width_px=frame_width_px(ff), camera=world_to_px_of(ff))
-        cells = plan_grid(ff, gp, calibration=cal, scene_bounds=bounds)[0].n_cells
+        grid = plan_grid(ff, gp, calibration=cal, scene_bounds=bounds)[0]
+        note = None if cal is not None else extent_note(grid, gp)
     return _Setup(flow=flow, params=gp, grid_fn=functools.partial(grid_flow, calibration=cal, scene_wkt=scene),
-                  png_mask=ctx.inputs.get("mask_png"), cells=cells)
+                  png_mask=ctx.inputs.get("mask_png"), cells=grid.n_cells, note=note)
+
+
+def extent_note(grid, p: GridParams) -> str | None:
+    """A status line where the pixel grid reaches past the --roi asked for: the region is no whole number of --dx
+    cells, so its last row and column of cells hold only the region's edge (the frame's own edge needs no line)."""
+    if p.roi is None:
+        return None
+    x0, y0, x1, y1 = p.roi
+    gx1, gy1 = grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx
+    if gx1 <= x1 + 1e-6 * grid.dx and gy1 <= y1 + 1e-6 * grid.dx:
+        return None
+    return (f"{'grid':<9}[yellow]--roi {x1 - x0:g} x {y1 - y0:g} px is no whole number of {grid.dx:g} px cells: "
+            f"the grid spans {grid.x0:g}..{gx1:g} x {grid.y0:g}..{gy1:g} px[/]")
 
 
 def _compute(ctx: StageContext) -> dict:
     s = _setup(ctx)
-    return grid_in_segments(s.flow, ctx.output(FIELDS_FILE), s.params, png_mask=s.png_mask, work_dir=ctx.work_dir,
+    meta = grid_in_segments(s.flow, ctx.output(FIELDS_FILE), s.params, png_mask=s.png_mask, work_dir=ctx.work_dir,
                             report=ctx.report, grid_fn=s.grid_fn, cells=s.cells)
+    if s.note and ctx.report is not None:  # after the work, so that a refused input stays one line
+        ctx.report(s.note)
+    return meta
 
 
 def _open(ctx: StageContext) -> int:
