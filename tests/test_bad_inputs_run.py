@@ -963,3 +963,13 @@ def test_grid_says_where_its_cells_reach_past_the_roi(files, tmp_path, roi, says
                               str(tmp_path / "c")])
     assert res.exit_code == 0, res.output
     assert (says in res.output) if says else ("no whole number" not in res.output), res.output
+
+
+def test_a_bad_fields_file_beside_a_dataset_is_named_before_the_datasets_chain_runs(tmp_path, files, monkeypatch):
+    import crowdflow.stages.chain as chain
+
+    def chain_ran(*a, **k):
+        raise AssertionError("the dataset's extract and grid ran before --fields was checked")
+    monkeypatch.setattr(chain, "dataset_grids", chain_ran)
+    res = run_case(tmp_path, ["train", "--dataset", "demo", "--fields", str(files["random"]), "--epochs", "1"])
+    _says(res, "random.nc is a binary file of an unknown kind")

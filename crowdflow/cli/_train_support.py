@@ -49,6 +49,16 @@ def check_select(select: bool, *, model: str | None, resume: Path | None = None)
                        f"--model {model} alone")
 
 
+def check_fields_before_the_chain(fields: list[Path]) -> None:
+    """The --fields read and checked as training reads them (BadInput), before a dataset's videos are extracted and
+    gridded: a bad file given beside --dataset was named only after that chain, minutes in on a fresh cache."""
+    from crowdflow.io.fields import MODEL_VARIABLES, check_model_grid, open_fields
+
+    for f in fields:
+        with open_fields(f, require=MODEL_VARIABLES) as opened:
+            check_model_grid(opened, f, what="train on")
+
+
 def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: Path | None, store, force: bool,
                    output: Path | None, select: bool = False):
     """Train on --fields and/or a dataset's gridded videos (its chain found in the cache or run)."""
@@ -62,6 +72,7 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: P
         from crowdflow.datasets import require_dataset
         from crowdflow.stages.chain import dataset_grids
         ds = require_dataset(dataset)
+        check_fields_before_the_chain(fields)
         grids = dataset_grids(ds, store=store, report=say)
         inputs = distinct_fields(grids + inputs) if inputs else grids  # hashed only where --fields could repeat one
         if params.radius is None and ds.particle_radius:
