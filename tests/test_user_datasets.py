@@ -155,7 +155,8 @@ def test_an_existing_name_needs_replace_and_add_options_need_add(user_dir, tiny_
     _ok(["datasets", "add", "mine", "--video", video, "--horizon", "3", "--replace"])
     assert load_dataset("mine").horizon == 3
     assert "belong(s) to `crowdflow datasets add NAME`" in _fails(["datasets", "mine", "--video", video])
-    for option in (["--replace"], ["--horizon", "3"], ["--description", "x"]):  # these were ignored: a listing
+    for option in (["--replace"], ["--horizon", "3"], ["--description", "x"], ["--horizon", "2"],
+                   ["--body-force", "none"], ["--description", ""]):  # these were ignored: a listing (the last three equal the defaults)
         assert f"{option[0]} belong(s) to `crowdflow datasets add NAME`" in _fails(["datasets", *option])
     assert "unreadable" not in _ok(["datasets", "mine"])
 
@@ -205,6 +206,7 @@ def test_a_broken_config_is_marked_in_the_listing_and_hides_none_of_the_others(u
     rows = {ln.split("│")[1].strip(): ln for ln in table.splitlines() if ln.startswith("│")}
     assert "broken" in rows["mine"] and "broken" in rows["raw"] and "broken" not in rows["ok"]
     assert "built-in" in rows["hajj"] and "built-in" in rows["drill1"]
-    listing = table.replace("\n", "")
-    assert "broken mine: " in listing and "unknown key(s) horizn; valid keys:" in listing
-    assert "broken raw: dataset 'raw' config" in listing and "is not UTF-8 text" in listing
+    listing = "".join(table.split())  # rich wraps the long temporary paths anywhere, a word included
+    for said in ("broken mine: ", "unknown key(s) horizn; valid keys:", "broken raw: dataset 'raw' config",
+                 "is not UTF-8 text"):
+        assert "".join(said.split()) in listing, said

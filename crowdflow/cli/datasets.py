@@ -26,9 +26,12 @@ def datasets(
                                                   "bottom-left corner); needs --px-per-m.", show_default=False)] = None,
     radius: Annotated[Optional[float], typer.Option("--radius", help="add: particle radius in px (default: "
                                                     "0.2 m at --px-per-m, else 10 px).", show_default=False)] = None,
-    horizon: Annotated[float, typer.Option("--horizon", help="add: prediction horizon (s).")] = 2.0,
-    body_force: Annotated[str, typer.Option("--body-force", help="add: goal | centripetal | none.")] = "none",
-    description: Annotated[str, typer.Option("--description", help="add: one line about the footage.")] = "",
+    horizon: Annotated[Optional[float], typer.Option("--horizon", help="add: prediction horizon (s; default 2).",
+                                                     show_default=False)] = None,
+    body_force: Annotated[Optional[str], typer.Option("--body-force", help="add: goal | centripetal | none "
+                                                      "(default none).", show_default=False)] = None,
+    description: Annotated[Optional[str], typer.Option("--description", help="add: one line about the footage.",
+                                                       show_default=False)] = None,
     replace: Annotated[bool, typer.Option("--replace", help="add: overwrite your dataset of that name.")] = False,
 ) -> None:
     """List the datasets (configs/datasets/*.toml, built in or your own) with their settings and whether their
@@ -38,8 +41,8 @@ def datasets(
     from crowdflow.errors import BadInput
 
     add_only = {"--video": video, "--fps": fps, "--px-per-m": px_per_m, "--scene": scene, "--radius": radius,
-                "--horizon": horizon != 2.0, "--body-force": body_force != "none", "--description": description,
-                "--replace": replace}  # (the last four given where they differ from their defaults)
+                "--horizon": horizon is not None, "--body-force": body_force is not None,
+                "--description": description is not None, "--replace": replace}  # None: left out
     if name == "add":
         if not new_name:
             raise BadInput("`crowdflow datasets add` needs the new dataset's name", "e.g. crowdflow datasets add "
@@ -47,7 +50,8 @@ def datasets(
         from crowdflow.cli._dataset_add import add_video_dataset
 
         add_video_dataset(new_name, videos=video or [], fps=fps, px_per_m=px_per_m, scene=scene, radius=radius,
-                          horizon=horizon, body_force=body_force, description=description, replace=replace)
+                          horizon=2.0 if horizon is None else horizon, body_force=body_force or "none",
+                          description=description or "", replace=replace)
         return
     given = [k for k, v in add_only.items() if v] + (["a second name"] if new_name else [])
     if given:
