@@ -973,3 +973,22 @@ def test_a_bad_fields_file_beside_a_dataset_is_named_before_the_datasets_chain_r
     monkeypatch.setattr(chain, "dataset_grids", chain_ran)
     res = run_case(tmp_path, ["train", "--dataset", "demo", "--fields", str(files["random"]), "--epochs", "1"])
     _says(res, "random.nc is a binary file of an unknown kind")
+
+
+def test_the_cluster_paths_join_says_the_missing_frames_as_one_machine_does(tmp_path):
+    from crowdflow.flow.gridding import GridParams
+    from crowdflow.flow.grid_segments import grid_in_segments, grid_one, join_grid, open_grid
+
+    flow = np.full((40, 32, 48, 2), 0.1, np.float32)
+    flow[[2, 33], :4, :4, 0] = np.nan  # in the first segment and the last
+    write_flow(tmp_path / "f.h5", flow, time=np.arange(40) / 10.0, fps=10.0)
+    p = GridParams(mask="none", allow_missing=True, segment=0.1)  # one batch of frames a segment
+    said: list[str] = []
+    work = tmp_path / "work"
+    count = open_grid(tmp_path / "f.h5", tmp_path, p, work, cells=6)
+    assert count > 1
+    records = [grid_one(tmp_path / "f.h5", p, work, i) for i in range(count)]  # the segment tasks
+    join_grid(work, tmp_path / "joined.nc", records, report=said.append)
+    alone: list[str] = []
+    grid_in_segments(tmp_path / "f.h5", tmp_path / "alone.nc", p, report=alone.append)
+    assert [s for s in said if "gridded as missing" in s] == [s for s in alone if "gridded as missing" in s] != []

@@ -194,9 +194,9 @@ def grid_one(flow_path: Path, p: GridParams, work: Path, i: int, *, png_mask: Pa
     return {"kept": False, "missing": list(info["missing_frames"]), "nx": info["nx"], "ny": info["ny"]}
 
 
-def join_grid(work: Path, out: Path, records: list[dict]) -> dict:
+def join_grid(work: Path, out: Path, records: list[dict], report=None) -> dict:
     """fields.nc `out` from the finished segments (every task's `grid_one` record, by index); the
-    summary `grid_in_segments` returns."""
+    summary `grid_in_segments` returns, and its status line of missing frames."""
     from crowdflow.errors import BadInput
 
     parts = [_segment_path(work, i) for i in range(len(records))]
@@ -205,14 +205,16 @@ def join_grid(work: Path, out: Path, records: list[dict]) -> dict:
         raise BadInput(f"grid segment {gone[0]} is missing after the run",
                        "run grid again (finished segments are kept)", keep_work=True)
     frames = join_fields(parts, out, after_each=lambda q: q.unlink())
-    check_some_frame([k for r in records for k in r["missing"]], frames, out.name)
+    missing = [k for r in records for k in r["missing"]]
+    check_some_frame(missing, frames, out.name)
+    say_missing(missing, frames, report)
     made = [r for r in records if not r["kept"]]
     nx, ny = (made[-1]["nx"], made[-1]["ny"]) if made else (0, 0)
     if not nx:
         with xr.open_dataset(out) as ds:
             ny, nx = ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]
-    return {"frames": frames, "nx": nx, "ny": ny, "missing_frames": [k for r in records for k in r["missing"]],
-            "segments": len(records), "resumed_segments": len(records) - len(made)}
+    return {"frames": frames, "nx": nx, "ny": ny, "missing_frames": missing, "segments": len(records),
+            "resumed_segments": len(records) - len(made)}
 
 
 def say_missing(missing: list[int], frames: int, report) -> None:

@@ -105,7 +105,11 @@ def _segment(ctx: StageContext, i: int, last: bool) -> dict:
 
 
 def _join(ctx: StageContext, records: list) -> dict:
-    return join_grid(ctx.work_dir, ctx.output(FIELDS_FILE), records)
+    meta = join_grid(ctx.work_dir, ctx.output(FIELDS_FILE), records, report=ctx.report)
+    note = _setup(ctx).note
+    if note and ctx.report is not None:  # the lines a run on one machine gives (`_compute`)
+        ctx.report(note)
+    return meta
 
 
 MAX_DX_M = 5.0  # a cell size of metres above this was meant in px
