@@ -21,6 +21,8 @@ def test_select_trains_the_ladder_and_keeps_the_chosen_variant(tmp_path, monkeyp
     assert "--select keeps" in r.output
     for name in LADDER:
         assert name in r.output
+    sizes = [ln.split()[1].rstrip(":") for ln in r.output.splitlines() if "parameters (the paper" in ln]
+    assert sizes == list(LADDER), sizes  # each rung's size before it trains (it said full's alone, first)
     chosen = r.output.split("--select keeps")[1].split()[0]
     assert chosen in LADDER
     assert load_checkpoint(tmp_path / "chosen.pt").variant.name == chosen

@@ -62,11 +62,12 @@ def check_fields_before_the_chain(fields: list[Path]) -> None:
 def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: Path | None, store, force: bool,
                    output: Path | None, select: bool = False):
     """Train on --fields and/or a dataset's gridded videos (its chain found in the cache or run)."""
-    from crowdflow.learn.model import CrowdMPM, DataScales
     from crowdflow.learn.variants import load_variant
     from crowdflow.stages import run
     from crowdflow.stages import train as stage
 
+    if not select:
+        load_variant(params.model)  # a bad --model is named before a dataset's chain runs
     inputs: list = list(fields)
     if dataset:
         from crowdflow.datasets import require_dataset
@@ -77,15 +78,23 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: P
         inputs = distinct_fields(grids + inputs) if inputs else grids  # hashed only where --fields could repeat one
         if params.radius is None and ds.particle_radius:
             params = replace(params, radius=ds.particle_radius)
-    variant = load_variant(params.model)
-    n = CrowdMPM(variant, DataScales(radius=1.0, velocity_scale=1.0)).n_params
-    say(f"train    {variant.name}: {n:,} parameters (the paper's full model: 3.06 M)")
     given = {"fields": inputs or None, "resume": resume}
-    if select:
+    if select:  # each rung says its own size (`select_from_cli`)
         return select_from_cli(given, params, store=store, force=force, output=output)
+    say_size(params.model)
     result = run(stage.SPEC, given, params, store=store, force=force, out=output, report=say)
     stage.SPEC.show(result)
     return result
+
+
+def say_size(model: str) -> None:
+    """The status line of a variant's size, before it trains."""
+    from crowdflow.learn.model import CrowdMPM, DataScales
+    from crowdflow.learn.variants import load_variant
+
+    variant = load_variant(model)
+    n = CrowdMPM(variant, DataScales(radius=1.0, velocity_scale=1.0)).n_params
+    say(f"train    {variant.name}: {n:,} parameters (the paper's full model: 3.06 M)")
 
 
 def select_from_cli(given: dict, params, *, store, force: bool, output: Path | None):
@@ -98,6 +107,7 @@ def select_from_cli(given: dict, params, *, store, force: bool, output: Path | N
 
     results, errvel, n_params = {}, {}, {}
     for name in LADDER:
+        say_size(name)
         r = run(stage.SPEC, given, replace(params, model=name), store=store, force=force, report=say)
         meta = r.entry.manifest.get("meta", {})
         results[name] = r
