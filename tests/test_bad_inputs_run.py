@@ -992,3 +992,11 @@ def test_the_cluster_paths_join_says_the_missing_frames_as_one_machine_does(tmp_
     alone: list[str] = []
     grid_in_segments(tmp_path / "f.h5", tmp_path / "alone.nc", p, report=alone.append)
     assert [s for s in said if "gridded as missing" in s] == [s for s in alone if "gridded as missing" in s] != []
+
+
+def test_a_flow_that_moves_a_cell_farther_than_the_frame_in_one_frame_is_refused(tmp_path):
+    flow = np.full((6, 32, 48, 2), 0.1, np.float32)
+    flow[3, 10:20, 10:20, 0] = 6e4  # float16's range: a broken or hand-made file, no optical flow
+    write_flow(tmp_path / "f.h5", flow, time=np.arange(6) / 10.0, fps=10.0)
+    res = run_case(tmp_path, ["grid", str(tmp_path / "f.h5"), "--mask", "none"])
+    _says(res, "f.h5: frame 3 moves a cell 7.61e+03 px in one frame, farther than the 60 px the frame and grid span")

@@ -223,6 +223,9 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
             full = transfer.p2g(np.ones((lat.r1 - lat.r0, lat.c1 - lat.c0), np.float32))  # [ny, nx]
             min_mass = MIN_MASS_FRACTION * (grid.dx / lat.pixel_size) ** 2
         ds_flow = flow.h5[N.H5_FLOW]
+        reach = max(grid.nx, grid.ny) * grid.dx  # what the grid spans, or in px the frame where it is larger
+        if ground is None:
+            reach = max(reach, max(flow.width, flow.height) * lat.pixel_size)
         missing: list[int] = []
         bar = progress("frames")
         with bar:
@@ -267,6 +270,8 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                 safe = np.where(has, m, 1.0)
                 u[s:e] = np.where(has, mu / safe, 0.0)
                 v[s:e] = np.where(has, mv / safe, 0.0)
+                check_reach(u[s:e], v[s:e], 1.0 / inv_dt[:, 0, 0], reach, first=f0 + s, name=Path(flow_path).name,
+                            units="px" if ground is None else "m")
                 mass[s:e] = m
                 if occ is not None:
                     occ[s:e] = _share(m, full)
@@ -290,6 +295,20 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                                 "frame_height": flow.height * lat.pixel_size, **carried})
     write_fields(ds, out)
     return {"frames": nt, "nx": nx, "ny": ny, "missing_frames": missing}
+
+
+def check_reach(u: np.ndarray, v: np.ndarray, dt: np.ndarray, reach: float, *, first: int, name: str,
+                units: str) -> None:
+    """BadInput where a cell's velocity ([B, ny, nx], finite) moves it farther in one frame interval (dt [B] s) than
+    `reach` (what the grid spans, in its units): no optical flow of the video does that (a broken or hand-made
+    flow.h5). Checked on the cells, not on every pixel, so that it costs nothing beside the transfer."""
+    moved = np.maximum(np.abs(u), np.abs(v)).max(axis=(1, 2), initial=0.0) * dt
+    over = np.flatnonzero(moved > reach)
+    if over.size:
+        k = int(over[0])
+        raise BadInput(f"{name}: frame {first + k} moves a cell {moved[k]:.3g} {units} in one frame, farther than "
+                       f"the {reach:g} {units} the frame and grid span: not the optical flow of a video",
+                       "re-extract the flow with `crowdflow extract`")
 
 
 def sample_rate(flow: FlowFile) -> float:
