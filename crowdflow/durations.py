@@ -3,7 +3,7 @@
 Every option and config value that is a time (`--horizon`, `--start`, `--duration`, `--clip`,
 `--times`, event times, a pipeline's `horizon = "2s"`) goes through `parse_duration`. A number
 (int or float, e.g. from TOML) is seconds. Anything that is not a finite duration of the allowed
-sign (`inf`, `nan`, `1e400`, a negative time, a word) is a `BadInput` naming the option.
+sign (`inf`, `nan`, `1e400`, a negative time, a word) or longer than `LONGEST` is a `BadInput` naming the option.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from crowdflow.errors import BadInput
 
 UNITS = {"ms": 1e-3, "s": 1.0, "sec": 1.0, "min": 60.0}
 EXAMPLE = "write e.g. 10s, 500ms, 2min or 1.5 (seconds)"
+LONGEST = 1e8  # s, about three years: no video, forecast or budget spans more (1e308 s overflowed frame counts)
 _TEXT = re.compile(r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(ms|sec|min|s)?\s*$")
 
 
@@ -43,6 +44,9 @@ def parse_duration(text: str | float | int, *, what: str = "duration", zero: boo
     if seconds < 0 or (seconds == 0 and not zero):
         bound = ">= 0" if zero else "> 0"
         raise BadInput(f"{what} {text!r} must be {bound} seconds", EXAMPLE)
+    if seconds > LONGEST:
+        raise BadInput(f"{what} {text!r} is {seconds:.3g} s, longer than any recording ({LONGEST:g} s is three years)",
+                       EXAMPLE)
     return seconds
 
 

@@ -244,8 +244,14 @@ def open_flow(path: Path) -> FlowFile:
             if name in h5 and not isinstance(h5[name], h5py.Dataset):  # a group: 'Group' has no attribute 'ndim'
                 raise BadInput(f"{path}: '{name}' is a group, not a dataset", hint)
         flow = h5[N.H5_FLOW]
-        if not np.issubdtype(flow.dtype, np.number):
-            raise BadInput(f"{path}: dataset '{N.H5_FLOW}' holds {flow.dtype}, not numbers (px per frame)", hint)
+        if not np.issubdtype(flow.dtype, np.number) or np.issubdtype(flow.dtype, np.complexfloating):
+            raise BadInput(f"{path}: dataset '{N.H5_FLOW}' holds {flow.dtype}, not real numbers (px per frame)", hint)
+        if N.H5_MASK in h5 and not np.issubdtype(h5[N.H5_MASK].dtype, np.integer):  # its bits: bitwise_and failed
+            raise BadInput(f"{path}: dataset '{N.H5_MASK}' holds {h5[N.H5_MASK].dtype}, not the uint8 crowd bits "
+                           "extract writes", hint + " (or remove the mask and grid with --mask none)")
+        if not _is_flag(h5.attrs.get(N.H5_ATTR_MASK_BODY, 0)):
+            raise BadInput(f"{path}: attribute {N.H5_ATTR_MASK_BODY} = {h5.attrs[N.H5_ATTR_MASK_BODY]!r} is not 0 or 1",
+                           hint)
         for name in (N.H5_TIME, N.H5_FRAME, N.H5_DT):  # strings there failed in numpy's isfinite, exit 1
             if name in h5 and not np.issubdtype(h5[name].dtype, np.number):
                 raise BadInput(f"{path}: '{name}' holds {h5[name].dtype}, not numbers"
@@ -259,11 +265,17 @@ def open_flow(path: Path) -> FlowFile:
         if time.shape != (n,):
             raise BadInput(f"{path}: '{N.H5_TIME}' has {time.shape} values for {n} flow frames", hint)
         fps = fps_from(h5.attrs, time, where=str(path))
+        if fps > MAX_FPS:
+            raise BadInput(f"{path}: attribute fps = {fps:g} is above {MAX_FPS:g} frames per second: no camera's rate",
+                           "set the video's frame rate as the 'fps' attribute, or extract the flow again")
         frame = h5[N.H5_FRAME][()] if N.H5_FRAME in h5 else np.arange(n)
         dt = h5[N.H5_DT][()] if N.H5_DT in h5 else np.full(n, 1.0 / fps)
         if np.shape(dt) != (n,) or not (np.all(np.isfinite(dt)) and np.all(dt > 0)):
             raise BadInput(f"{path}: '{N.H5_DT}' (seconds per pair) must be {n} finite values > 0, "
                            "a zero or NaN step makes infinite velocities", hint)
+        if np.shape(frame) != (n,):
+            raise BadInput(f"{path}: '{N.H5_FRAME}' has {np.shape(frame)} values for {n} flow frames", hint)
+        check_rates(fps, time, frame, dt, where=str(path), hint=hint)
         if N.H5_MASK in h5 and h5[N.H5_MASK].shape != flow.shape[:3]:
             raise BadInput(f"{path}: dataset '{N.H5_MASK}' has shape {h5[N.H5_MASK].shape} for flow frames of "
                            f"{flow.shape[:3]}", hint)
@@ -275,6 +287,37 @@ def open_flow(path: Path) -> FlowFile:
     except BaseException:
         h5.close()
         raise
+
+
+def _is_flag(value: Any) -> bool:
+    """Whether an attribute is 0 or 1 (an int, float or bool of HDF5's), not `'yes'` (int() of it failed, exit 1)."""
+    try:
+        return float(value) in (0.0, 1.0)
+    except (TypeError, ValueError):
+        return False
+
+
+MAX_FPS = 1e5  # frames per second: above any camera's (1e308 overflowed the segment's frame count)
+RATE_FACTOR = 10.0  # how far a pair's dt may lie from the nominal 1 / fps (a variable frame rate's own spread)
+
+
+def check_rates(fps: float, time: np.ndarray, frame: np.ndarray, dt: np.ndarray, *, where: str, hint: str) -> None:
+    """BadInput where a flow's clocks contradict each other: its time step per video frame ([n] time s, [n] frame
+    index) more than a factor 2 from 1 / fps, or a pair's dt [n] (s per frame) more than RATE_FACTOR from it. A
+    hand-made file with fps 1000 over times 0.1 s apart gridded velocities 100 times too large, exit 0."""
+    if len(time) > 1:
+        frames = np.diff(np.asarray(frame, dtype=np.float64))
+        if np.all(frames > 0):
+            step = float(np.median(np.diff(time) / frames))  # s per video frame, whatever `extract --every`
+            if not 0.5 <= step * fps <= 2.0:
+                raise BadInput(f"{where}: its time axis steps {step:.3g} s per video frame ({1 / step:.3g} fps), "
+                               f"but its fps attribute says {fps:g}", hint + " (or set the 'fps' attribute to the "
+                               "video's frame rate)")
+    bad = np.flatnonzero((dt > RATE_FACTOR / fps) | (dt < 1.0 / (RATE_FACTOR * fps)))  # no product: 1e308 overflows
+    if bad.size:
+        k = int(bad[0])
+        raise BadInput(f"{where}: '{N.H5_DT}' of pair {k} is {dt[k]:.3g} s per frame, more than {RATE_FACTOR:g} "
+                       f"times off the {1 / fps:.3g} s of its {fps:g} fps", hint)
 
 
 def join_flow_files(parts: list[Path], out: Path, *, after_each=None, drop_attrs: tuple[str, ...] = ()) -> int:

@@ -142,7 +142,10 @@ class WorldToPixel:
 
     @classmethod
     def from_attr(cls, value: Any, *, where: str) -> WorldToPixel:
-        vals = np.asarray(value, dtype=np.float64).ravel()
+        try:
+            vals = np.asarray(value, dtype=np.float64).ravel()
+        except (TypeError, ValueError):  # a string or a ragged list: numpy's 'could not convert', exit 1
+            vals = np.empty(0)
         if vals.size != 6 or not np.isfinite(vals).all():
             raise BadInput(f"{where}: world_to_px = {value!r} is not six finite numbers",
                            "re-create the file (crowdflow synth / extract / grid --force)")
@@ -170,11 +173,16 @@ def write_transform(video, t: WorldToPixel) -> Path:
 def read_transform(path) -> WorldToPixel:
     """The transform of a `*.world_to_px.json` file."""
     path = Path(path)
+    fix = 'write {"world_to_px": [a, b, d, e, xoff, yoff]} or remove the file'
     try:
-        value = json.loads(path.read_text())[N.ATTR_WORLD_TO_PX]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise BadInput(f"{path} holds no world_to_px transform ({exc})",
-                       'write {"world_to_px": [a, b, d, e, xoff, yoff]} or remove the file') from None
+        doc = json.loads(path.read_text())
+    except IsADirectoryError:
+        raise BadInput(f"{path} is a folder, where the video's world_to_px transform goes", fix) from None
+    except (OSError, ValueError) as exc:
+        raise BadInput(f"{path} holds no world_to_px transform ({exc})", fix) from None
+    if not isinstance(doc, dict) or N.ATTR_WORLD_TO_PX not in doc:
+        raise BadInput(f"{path} holds no world_to_px transform (no \"{N.ATTR_WORLD_TO_PX}\" key in a JSON object)", fix)
+    value = doc[N.ATTR_WORLD_TO_PX]
     return WorldToPixel.from_attr(value, where=str(path))
 
 

@@ -64,10 +64,13 @@ def _prepare(inputs: dict[str, Any], params: ExtractParams) -> Prepared:
         given = "--preset" if params.preset != ExtractParams.preset else "--finest-scale"
         raise BadInput(f"{given} is an option of the DIS method; --method {params.method} has no use for it",
                        f"drop {given}, or pass --method dis")  # it was ignored, and keyed an entry of its own
+    if params.mask == "none" and params.mask_threshold != ExtractParams.mask_threshold:
+        raise BadInput("--mask-threshold sets the crowd mask's threshold; --mask none makes no mask",
+                       "drop --mask-threshold, or pass --mask auto")  # it was ignored, and keyed an entry of its own
     video = as_path(inputs["video"], VIDEO_FILE)
     probe_rated(video)  # fail fast, before hashing, on a missing or unreadable file or a broken rate
     cache_inputs = {"video": FileInput(video)}
-    if transform_path(video).is_file():
+    if transform_path(video).exists():  # a folder of that name is named by read_transform, not silently skipped
         read_transform(transform_path(video))  # a broken file fails here, before hashing
         cache_inputs["world_to_px"] = FileInput(transform_path(video))
     return Prepared(inputs=cache_inputs, params=asdict(params), label=video.name)

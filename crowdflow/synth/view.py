@@ -41,11 +41,11 @@ class View:
             raise BadInput(f"--px-per-m {px_per_m:g} must be a positive number", "pass e.g. --px-per-m 40")
         xmin, ymin, xmax, ymax = bounds
         xmin, ymin, xmax, ymax = xmin - margin, ymin - margin, xmax + margin, ymax + margin
-        w = 2 * math.ceil((xmax - xmin) * px_per_m / 2)
-        h = 2 * math.ceil((ymax - ymin) * px_per_m / 2)
-        if max(w, h) > MAX_SIDE_PX:
-            raise BadInput(f"the scene would be a {w} x {h} px video at {px_per_m:g} px/m",
+        fw, fh = (xmax - xmin) * px_per_m, (ymax - ymin) * px_per_m  # float first: 1e308 px/m overflows an int
+        if max(fw, fh) > MAX_SIDE_PX:
+            raise BadInput(f"the scene would be a {fw:.4g} x {fh:.4g} px video at {px_per_m:g} px/m",
                            f"lower --px-per-m so that neither side exceeds {MAX_SIDE_PX} px")
+        w, h = 2 * math.ceil(fw / 2), 2 * math.ceil(fh / 2)
         if min(w, h) < 16:
             raise BadInput(f"the scene would be a {w} x {h} px video at {px_per_m:g} px/m", "raise --px-per-m")
         return cls(px_per_m=float(px_per_m), origin=(xmin, ymax), width=w, height=h)

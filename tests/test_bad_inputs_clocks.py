@@ -1,0 +1,231 @@
+"""Bad inputs of the front stages that a sweep found crashing (exit 1) or gridding wrong speeds (exit 0).
+
+The promise of tests/test_bad_inputs.py (one `error:` line, exit 2, no traceback, nothing new in the cache or
+at -o): a flow.h5 whose clocks contradict each other (fps, time, dt), whose mask or attributes are of another
+type, a calibration that contradicts the flow's own camera or is in centimetres, durations past any recording.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import xarray as xr
+from typer.testing import CliRunner
+
+from crowdflow.cli.main import app
+from crowdflow.durations import parse_duration
+from crowdflow.errors import BadInput
+from crowdflow.io.flowfile import write_flow
+from crowdflow.io.geometry import WorldToPixel, write_transform
+from tests.conftest import write_translation_video
+from tests.test_bad_inputs import run_case
+
+runner = CliRunner()
+GRID = ["grid", "{f}", "--mask", "none", "--dx", "4"]
+
+
+def _flow(path: Path, *, flow=None, attrs=None, **datasets) -> Path:
+    """A hand-made flow.h5: 4 frames of 32 x 32 px, times 0.1 s apart, fps 10 unless `attrs` says otherwise."""
+    flow = np.random.default_rng(0).normal(0, 1, (4, 32, 32, 2)).astype("f4") if flow is None else flow
+    with h5py.File(path, "w") as f:
+        f["flow"] = flow
+        f["time"] = np.arange(flow.shape[0]) / 10.0
+        for k, v in ({"fps": 10.0} if attrs is None else attrs).items():
+            f.attrs[k] = v
+        for k, v in datasets.items():
+            f[k] = v
+    return path
+
+
+RNG = np.random.default_rng(1)
+FLOWS = {  # case -> (keywords of _flow, what the line says)
+    "fps-contradicts-time": ({"attrs": {"fps": 1000.0}},
+                             "its time axis steps 0.1 s per video frame (10 fps), but its fps attribute says 1000"),
+    "dt-tiny": ({"dt": np.full(4, 1e-300)}, "'dt' of pair 0 is 1e-300 s per frame, more than 10 times off"),
+    "dt-huge": ({"dt": np.full(4, 1e308)}, "'dt' of pair 0 is 1e+308 s per frame"),
+    "fps-huge": ({"attrs": {"fps": 1e308}}, "attribute fps = 1e+308 is above 100000 frames per second"),
+    "complex": ({"flow": np.ones((4, 32, 32, 2), "c8")}, "holds complex64, not real numbers"),
+    "mask-float": ({"mask": RNG.random((4, 32, 32)).astype("f4")}, "dataset 'mask' holds float32, not the uint8"),
+    "mask-body-word": ({"attrs": {"fps": 10.0, "mask_body": "yes"}, "mask": np.ones((4, 32, 32), "u1")},
+                       "attribute mask_body = 'yes' is not 0 or 1"),
+    "world-to-px-word": ({"attrs": {"fps": 10.0, "world_to_px": "hello"}},
+                         "world_to_px = 'hello' is not six finite numbers"),
+}
+
+
+@pytest.mark.parametrize("case", list(FLOWS))
+def test_a_flow_whose_clocks_or_types_contradict_is_one_line(tmp_path, case):
+    kw, says = FLOWS[case]
+    f = _flow(tmp_path / "f.h5", **kw)
+    res = run_case(tmp_path, [a.format(f=f) for a in GRID])
+    assert says in res.output, res.output
+
+
+def test_the_clock_checks_pass_every_and_a_variable_rate(tmp_path):
+    """`extract --every 3` steps its times 3 frames at a time, and a phone's variable rate spreads its dt: both
+    grid (the checks compare per video frame, and dt within a factor 10)."""
+    f = _flow(tmp_path / "f.h5", frame=np.arange(4) * 3, dt=np.array([0.1, 0.25, 0.05, 0.1]))
+    with h5py.File(f, "r+") as h:
+        h["time"][...] = np.arange(4) * 0.3
+    res = runner.invoke(app, ["grid", str(f), "--mask", "none", "--dx", "4", "--cache-dir", str(tmp_path / "c"),
+                              "-o", str(tmp_path / "f.nc")])
+    assert res.exit_code == 0, res.output
+
+
+def test_a_duration_past_any_recording_is_refused():
+    with pytest.raises(BadInput, match=r"--start '1e308' is 1e\+308 s, longer than any recording"):
+        parse_duration("1e308", what="--start", zero=True)
+    assert parse_duration("120min", what="--duration") == 7200.0  # hours of video still pass
+
+
+def test_extract_with_a_start_past_any_recording_is_one_line(tmp_path):
+    write_translation_video(tmp_path / "v.avi", n=8)
+    res = run_case(tmp_path, ["extract", str(tmp_path / "v.avi"), "--start", "1e308"])
+    assert "longer than any recording" in res.output, res.output
+
+
+def test_synth_at_an_overflowing_scale_is_one_line(tmp_path):
+    res = run_case(tmp_path, ["synth", "demo", "--duration", "0.5s", "--fps", "10", "--px-per-m", "1e308"])
+    assert "lower --px-per-m so that neither side exceeds 4096 px" in res.output, res.output
+
+
+@pytest.mark.parametrize("text, says", [('{"world_to_px": "abc"}', "world_to_px = 'abc' is not six finite numbers"),
+                                        ("[]", 'no "world_to_px" key in a JSON object'),
+                                        (None, "is a folder, where the video's world_to_px transform goes")])
+def test_a_broken_transform_beside_the_video_is_one_line(tmp_path, text, says):
+    write_translation_video(tmp_path / "v.avi", n=8)
+    side = tmp_path / "v.world_to_px.json"
+    side.mkdir() if text is None else side.write_text(text)  # a folder of that name was skipped without a word
+    res = run_case(tmp_path, ["extract", str(tmp_path / "v.avi")])
+    assert says in res.output, res.output
+
+
+# --- calibrations -------------------------------------------------------------------------------------
+
+@pytest.fixture
+def camera_flow(tmp_path) -> Path:
+    """A flow.h5 that carries a top-down camera of 20 px/m, 140 x 140 px, as synth's and `datasets add`'s do."""
+    path = tmp_path / "cam.h5"
+    write_flow(path, np.full((4, 140, 140, 2), 0.2, np.float32), time=np.arange(4) / 10.0, fps=10.0)
+    with h5py.File(path, "r+") as f:
+        f.attrs["world_to_px"] = WorldToPixel.top_down(20.0, (0.0, 7.0)).to_attr()
+    return path
+
+
+def test_a_calibration_file_that_contradicts_the_flows_camera_is_refused(tmp_path, camera_flow):
+    wrong = tmp_path / "v40.json"
+    wrong.write_text(json.dumps({"world_to_px": [40, 0, 0, -40, 0, 140]}))  # 40 px/m: every speed halved, exit 0
+    res = run_case(tmp_path, ["grid", str(camera_flow), "--mask", "none", "--calibration", str(wrong)])
+    assert "contradicts the camera the flow carries" in res.output and "--px-per-m 20" in res.output, res.output
+    same = tmp_path / "same.json"
+    same.write_text(json.dumps({"world_to_px": WorldToPixel.top_down(20.0, (0.0, 7.0)).to_attr()}))
+    ok = runner.invoke(app, ["grid", str(camera_flow), "--mask", "none", "--calibration", str(same),
+                             "--cache-dir", str(tmp_path / "c"), "-o", str(tmp_path / "same.nc")])
+    assert ok.exit_code == 0, ok.output
+
+
+def _points(path: Path, rows) -> Path:
+    path.write_text("u_px,v_px,x_m,y_m\n" + "".join(f"{a},{b},{c},{d}\n" for a, b, c, d in rows))
+    return path
+
+
+def test_survey_coordinates_far_from_the_origin_calibrate(tmp_path):
+    """A 7 m square at UTM x 356000, y 5645000: the translation dwarfed the rest of H, and the degeneracy test
+    refused a good square (`no homography fits these points`)."""
+    flow = tmp_path / "f.h5"
+    write_flow(flow, np.full((4, 140, 140, 2), 0.2, np.float32), time=np.arange(4) / 10.0, fps=10.0)
+    x0, y0 = 356000.0, 5645000.0
+    pts = _points(tmp_path / "utm.csv", [(0, 140, x0, y0), (140, 140, x0 + 7, y0), (140, 0, x0 + 7, y0 + 7),
+                                         (0, 0, x0, y0 + 7)])
+    res = runner.invoke(app, ["grid", str(flow), "--mask", "none", "--calibration", str(pts),
+                              "--cache-dir", str(tmp_path / "c"), "-o", str(tmp_path / "f.nc")])
+    assert res.exit_code == 0, res.output
+    with xr.open_dataset(tmp_path / "f.nc") as ds:
+        assert float(ds.x.min()) == pytest.approx(x0 + 0.25) and float(ds.y.max()) == pytest.approx(y0 + 6.75)
+        # 0.2 px/frame (stored as 13/64 px) at 10 fps and 20 px/m
+        assert float(ds.u.median()) == pytest.approx(0.203125 * 10 / 20, rel=1e-4)
+
+
+def test_points_in_centimetres_under_the_metre_header_are_refused(tmp_path):
+    flow = tmp_path / "f.h5"
+    write_flow(flow, np.full((4, 140, 140, 2), 0.2, np.float32), time=np.arange(4) / 10.0, fps=10.0)
+    cm = _points(tmp_path / "cm.csv", [(0, 140, 0, 0), (140, 140, 700, 0), (140, 0, 700, 700), (0, 0, 0, 700)])
+    res = run_case(tmp_path, ["grid", str(flow), "--mask", "none", "--calibration", str(cm)])
+    assert "0.2 px per metre at the frame's centre" in res.output and "in cm or mm?" in res.output, res.output
+
+
+def test_a_calibration_json_may_write_its_matrix_as_three_rows(tmp_path):
+    flow = tmp_path / "f.h5"
+    write_flow(flow, np.full((4, 140, 140, 2), 0.2, np.float32), time=np.arange(4) / 10.0, fps=10.0)
+    rows = tmp_path / "rows.json"
+    rows.write_text(json.dumps({"image_to_ground": [[0.05, 0, 0], [0, -0.05, 7], [0, 0, 1]]}))
+    res = runner.invoke(app, ["grid", str(flow), "--mask", "none", "--calibration", str(rows),
+                              "--cache-dir", str(tmp_path / "c"), "-o", str(tmp_path / "f.nc")])
+    assert res.exit_code == 0, res.output
+
+
+# --- options that did nothing or said the wrong thing ------------------------------------------------
+
+def test_a_mask_threshold_without_a_mask_is_refused(tmp_path):
+    write_translation_video(tmp_path / "v.avi", n=8)
+    res = run_case(tmp_path, ["extract", str(tmp_path / "v.avi"), "--mask", "none", "--mask-threshold", "5"])
+    assert "--mask none makes no mask" in res.output, res.output
+
+
+def test_an_empty_mask_option_is_named(tmp_path):
+    f = _flow(tmp_path / "f.h5")
+    res = run_case(tmp_path, ["grid", str(f), "--mask", ""])
+    assert "--mask '' is empty" in res.output, res.output
+
+
+def test_cache_list_of_a_folder_that_is_not_there_says_so(tmp_path):
+    res = runner.invoke(app, ["cache", "list", "--cache-dir", str(tmp_path / "typo")])
+    assert res.exit_code == 2 and f"there is no cache at {tmp_path / 'typo'}" in res.output.replace("\n", "")
+
+
+def _synth_video(tmp_path: Path, px_per_m: float) -> Path:
+    write_translation_video(tmp_path / "v.avi", n=30)
+    write_transform(tmp_path / "v.avi", WorldToPixel.top_down(px_per_m, (0.0, 96 / px_per_m)))
+    return tmp_path / "v.avi"
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--px-per-m", "20", "--horizon", "0.5"], "--px-per-m 20 contradicts v.world_to_px.json"),
+    (["--horizon", "1e-4"], "--horizon 0.0001 s is shorter than one frame"),
+    (["--body-force", "", "--horizon", "0.5"], "--body-force '' is not one of")])
+def test_datasets_add_refuses_what_its_first_train_would(tmp_path, args, says):
+    video = _synth_video(tmp_path, 30.0)
+    res = runner.invoke(app, ["datasets", "add", "mine", "--video", str(video), *args])
+    assert res.exit_code == 2 and says in res.output.replace("\n", " "), res.output
+    assert "Traceback" not in res.output
+
+
+def test_grid_in_segments_advances_one_bar_over_every_frame(tmp_path, monkeypatch):
+    """A segmented grid (the CLI's path) showed no bar at all: each segment's own was hidden."""
+    from crowdflow.flow import grid_segments
+    from crowdflow.flow.gridding import GridParams
+
+    advanced: list[tuple[int, int]] = []
+
+    class Bar:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return None
+
+        def add_task(self, name, total, completed):
+            advanced.append((total, completed))
+            return 0
+
+        def advance(self, task, k):
+            advanced.append((-1, k))
+
+    monkeypatch.setattr(grid_segments, "progress", lambda unit: Bar())
+    write_flow(tmp_path / "f.h5", np.full((40, 32, 32, 2), 0.1, np.float32), time=np.arange(40) / 10.0, fps=10.0)
+    grid_segments.grid_in_segments(tmp_path / "f.h5", tmp_path / "f.nc", GridParams(dx=8, mask="none", segment=1.0))
+    assert advanced[0] == (40, 0) and sum(k for t, k in advanced[1:]) == 40 and len(advanced) > 2
