@@ -52,9 +52,19 @@ class BoundedTimeRemaining(TimeRemainingColumn):
         return Text(f"{hours:d}:{minutes:02d}:{seconds:02d}", style="progress.remaining")
 
 
+class _Progress(Progress):
+    """A Progress that leaves no half-drawn bar above an error: a refused input mid-run stays its one line (a
+    finished bar stays, unless transient)."""
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.live.transient = True
+        super().__exit__(exc_type, exc, tb)
+
+
 def progress(unit: str = "it", *, transient: bool = False) -> Progress:
     """A progress bar: description, bar, done / total, rate, elapsed, ETA (bounded by a task's `deadline`)."""
-    return Progress(
+    return _Progress(
         TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
         RateColumn(unit), TimeElapsedColumn(), TextColumn("eta"), BoundedTimeRemaining(),
         console=console, transient=transient,

@@ -59,6 +59,22 @@ def _scale_beside(videos: list[Path]) -> float | None:
     return scales.pop() if len(scales) == 1 else None
 
 
+def check_scale_beside(videos: list[Path], px_per_m: float) -> None:
+    """BadInput where a video's world_to_px.json gives another scale than --px-per-m: grid refuses that
+    contradiction, so the dataset would fail at its first train (the config was written, exit 0)."""
+    import math
+
+    from crowdflow.io.geometry import read_transform, transform_path
+
+    for v in videos:
+        beside = transform_path(v)
+        if beside.is_file():
+            own = read_transform(beside).px_per_m
+            if not math.isclose(own, px_per_m, rel_tol=1e-6):
+                raise BadInput(f"--px-per-m {px_per_m:g} contradicts {beside.name} beside {v.name} ({own:g} px/m)",
+                               f"pass --px-per-m {own:g}, or drop it: the scale is read from the file")
+
+
 def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_per_m: float | None,
                       scene: Path | None, radius: float | None, horizon: float, body_force: str, description: str,
                       replace: bool) -> None:
@@ -96,9 +112,15 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
             raise BadInput(f"--horizon {horizon:g} s is not shorter than {v.name} ({length:.3g} s): no forecast "
                            "of it could be checked",
                            f"give a horizon shorter than the video, e.g. --horizon {example:g}")
+        rate = fps or info.fps
+        if horizon < 1.0 / rate:  # no frame to forecast: eval of it refused every start
+            raise BadInput(f"--horizon {horizon:g} s is shorter than one frame of {v.name} ({1 / rate:.3g} s at "
+                           f"{rate:g} fps)", f"give a horizon of at least one frame, e.g. --horizon {min(2.0, 10 / rate):g}")
         if fps is not None and info.fps > 0 and abs(fps - info.fps) > 0.01 * info.fps:
             warn(f"--fps {fps:g} differs from the {info.fps:g} fps {v.name} says: extract times frames by the "
                  "video's own timestamps; the config records --fps")
+    if px_per_m is not None:
+        check_scale_beside(videos, px_per_m)
     if px_per_m is None:
         scale = _scale_beside(videos)
         if scale is not None:

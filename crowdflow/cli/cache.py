@@ -12,6 +12,7 @@ from rich.table import Table
 
 from crowdflow.cli._group import CrowdflowGroup
 from crowdflow.cli.options import CacheDir
+from crowdflow.cache.store import DEFAULT_ROOT
 from crowdflow.errors import BadInput
 from crowdflow.ui import console, say
 
@@ -74,6 +75,9 @@ def list_(stage: Annotated[Optional[str], typer.Argument(help="Only this stage."
                       f"{_size(e) / 1e6:.1f} MB")
     for d in damaged:
         table.add_row(d.stage, d.short, f"[red]damaged:[/] {escape(d.reason)}", "", "", "")
+    if not store.root.exists() and store.root != DEFAULT_ROOT:  # a mistyped one listed as if an empty cache
+        raise BadInput(f"there is no cache at {store.root}", "check --cache-dir (or CROWDFLOW_CACHE); a stage run "
+                       "with it makes the folder")
     console.print(table)
     say(f"{len(entries)} artifact(s)"
         + (f", {len(damaged)} damaged (`crowdflow cache clear KEY` or `crowdflow cache verify` removes them)"

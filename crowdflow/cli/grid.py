@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from crowdflow.cli.options import CacheDir, Force, Output, parse_floats
+from crowdflow.errors import BadInput
 from crowdflow.ui import say
 
 ORDER = 20
@@ -54,6 +55,8 @@ def grid(
 
     png = None
     mode = mask
+    if not mask.strip():  # Path('') is '.': "mask image . is a folder"
+        raise BadInput("--mask '' is empty", "pass --mask background, --mask none or the path of a mask PNG")
     if mask not in ("none", "background"):
         png, mode = Path(mask), "png"
     metric = calibration is not None or px_per_m is not None

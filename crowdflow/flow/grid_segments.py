@@ -10,6 +10,7 @@ at a time, to one fields.nc along an unlimited time axis (netCDF4, raw values, n
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -23,6 +24,7 @@ from crowdflow.flow.gridding import GridParams, fields_bytes, plan_grid, segment
 from crowdflow.io import names as N
 from crowdflow.io.flowfile import open_flow
 from crowdflow.io.interrupt import deferred_interrupt
+from crowdflow.ui import progress
 
 PLAN_FILE = "grid-segments.json"
 
@@ -46,10 +48,11 @@ def _segment_path(work: Path, i: int) -> Path:
 
 
 def grid_segment(flow_path: Path, p: GridParams, i: int, out: Path, *, png_mask: Path | None = None,
-                 grid_fn=None) -> dict | None:
+                 grid_fn=None, advance=None) -> dict | None:
     """Segment i of a flow.h5 gridded into the fields file `out`; None where there is no segment i.
 
-    grid_fn: the gridding function (default crowdflow.flow.gridding.grid_flow)."""
+    grid_fn: the gridding function (default crowdflow.flow.gridding.grid_flow); advance: called with the frames
+    each batch gridded (a bar over all segments), else the segment shows none."""
     with open_flow(flow_path) as flow:
         f, n = segment_frames(flow, p), flow.n
     if i * f >= n:
@@ -57,7 +60,8 @@ def grid_segment(flow_path: Path, p: GridParams, i: int, out: Path, *, png_mask:
     tmp = Path(out).with_name(f".tmp-{os.getpid()}-{Path(out).name}")
     try:
         info = (grid_fn or gridding.grid_flow)(flow_path, tmp, p, png_mask=png_mask, show_progress=False,
-                         frames=range(i * f, min(n, (i + 1) * f)))
+                                               frames=range(i * f, min(n, (i + 1) * f)),
+                                               advance=advance or (lambda k: None))
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
@@ -129,13 +133,16 @@ def grid_in_segments(flow_path: Path, out: Path, p: GridParams, *, work_dir: Pat
             report(f"{'grid':<9}resuming: {len(done)} of {count} segment(s) of {p.segment:g} s kept")
         missing: list[int] = []
         nx = ny = 0
-        for i in range(count):
-            if i in done:  # a kept segment's NaN frames are reported as a run that gridded it would
-                missing.extend(missing_pairs(_segment_path(work, i), first=i * f))
-                continue
-            info = grid_segment(flow_path, p, i, _segment_path(work, i), png_mask=png_mask, grid_fn=grid_fn)
-            missing.extend(info["missing_frames"])
-            nx, ny = info["nx"], info["ny"]
+        with progress("frames") as bar:  # one bar over the segments, the kept ones counted done
+            task = bar.add_task(f"grid {Path(flow_path).name}", total=n, completed=n - todo)
+            for i in range(count):
+                if i in done:  # a kept segment's NaN frames are reported as a run that gridded it would
+                    missing.extend(missing_pairs(_segment_path(work, i), first=i * f))
+                    continue
+                info = grid_segment(flow_path, p, i, _segment_path(work, i), png_mask=png_mask, grid_fn=grid_fn,
+                                    advance=functools.partial(bar.advance, task))
+                missing.extend(info["missing_frames"])
+                nx, ny = info["nx"], info["ny"]
         parts = [_segment_path(work, i) for i in range(count)]
         frames = join_fields(parts, out, after_each=lambda q: q.unlink())
         check_some_frame(missing, frames, Path(flow_path).name)

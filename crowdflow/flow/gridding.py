@@ -15,7 +15,10 @@ in the attribute `image_to_ground`.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -178,8 +181,12 @@ def _share(area: np.ndarray, full: np.ndarray) -> np.ndarray:
 
 def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | None = None,
               show_progress: bool = True, calibration: Calibration | None = None,
-              scene_wkt: str | None = None, frames: range | None = None) -> dict:
+              scene_wkt: str | None = None, frames: range | None = None,
+              advance: Callable[[int], None] | None = None) -> dict:
     """Grid a flow.h5 (its pairs `frames`, default all) into fields.nc. Returns a summary.
+
+    advance: called with the frames each batch gridded, in place of this call's own progress bar (a caller's bar
+        over many calls: `grid_in_segments`).
 
     calibration: image-to-ground homography (None: p.px_per_m's top-down scale, else pixels).
     scene_wkt: the scene in metres (WKT lines, crowdflow.io.geometry): its bounds are the default
@@ -227,9 +234,11 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
         if ground is None:
             reach = max(reach, max(flow.width, flow.height) * lat.pixel_size)
         missing: list[int] = []
-        bar = progress("frames")
+        bar = progress("frames") if advance is None else contextlib.nullcontext()
         with bar:
-            task = bar.add_task(f"grid {Path(flow_path).name}", total=nt, visible=show_progress)
+            if advance is None:
+                advance = functools.partial(bar.advance, bar.add_task(f"grid {Path(flow_path).name}", total=nt,
+                                                                      visible=show_progress))
             for s in range(0, nt, BATCH):
                 e = min(nt, s + BATCH)
                 f = ds_flow[f0 + s:f0 + e, lat.r0:lat.r1, lat.c0:lat.c1, :]  # float16, px/frame
@@ -278,7 +287,7 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                 u[s:e][bad] = np.nan
                 v[s:e][bad] = np.nan
                 mass[s:e][bad] = 0.0
-                bar.advance(task, e - s)
+                advance(e - s)
         carried = {}
         if calibration is not None:
             carried.update(ground_attrs(calibration, scene_wkt))

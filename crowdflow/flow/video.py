@@ -64,7 +64,8 @@ def probe(path: Path) -> VideoInfo:
     cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():
-            raise BadInput(f"cannot open {path} as a video: not a video (audio only?), or a codec OpenCV cannot read",
+            raise BadInput(f"cannot open {path} as a video: not a video (audio only?), a file cut short (an mp4 "
+                           "whose index is lost), or a codec OpenCV cannot read",
                            "convert it, e.g. `ffmpeg -i IN -c:v libx264 OUT.mp4` (a file without a video stream "
                            "cannot be)")
         w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))

@@ -114,9 +114,13 @@ class Calibration:
         for name, pts in (("image", img), ("ground", gnd)):
             if _degenerate(pts):
                 raise BadInput(f"{where}: the {name} points are collinear or repeated", fix)
-        h, _ = cv2.findHomography(img, gnd, 0)
+        # fitted about the ground points' mean: survey or UTM coordinates (x 356000 m) made the translation dwarf
+        # the rest of H, and a good square failed the degeneracy test below
+        centre = gnd.mean(axis=0)
+        h, _ = cv2.findHomography(img, gnd - centre, 0)
         if h is None or not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-12 * np.abs(h).max() ** 3:
             raise BadInput(f"{where}: no homography fits these points (degenerate configuration)", fix)
+        h = np.array([[1.0, 0.0, centre[0]], [0.0, 1.0, centre[1]], [0.0, 0.0, 1.0]]) @ h
         cal = cls(h, kind="points", n_points=len(img))
         rms = float(np.sqrt(np.mean(np.sum((cal.to_ground(img) - gnd) ** 2, axis=1))))
         return cls(cal.matrix, kind="points", rms_m=rms, n_points=len(img))
@@ -236,7 +240,12 @@ def calibration_from(path: Path | None, px_per_m: float | None, *, height_px: fl
     if path is not None and px_per_m is not None:
         raise BadInput("both a calibration file and px_per_m were given", "give one of them")
     if path is not None:
-        return read_calibration(Path(path), height_px=height_px, width_px=width_px)
+        cal = read_calibration(Path(path), height_px=height_px, width_px=width_px)
+        if width_px is not None:
+            check_person_scale(cal, width_px, height_px, where=str(path))
+            if camera is not None:
+                check_agrees_with_camera(cal, camera_calibration(camera), width_px, height_px, where=str(path))
+        return cal
     if px_per_m is None:
         return None
     if camera is not None:
@@ -246,6 +255,47 @@ def calibration_from(path: Path | None, px_per_m: float | None, *, height_px: fl
                            "world_to_px of its video)", f"pass --px-per-m {own:g}, or drop it to grid in pixels")
         return camera_calibration(camera)
     return Calibration.from_scale(px_per_m, height_px=height_px)
+
+
+CROWD_PX_PER_M = (1.0, 1e4)  # at the frame's centre: a person 0.4 px (a drone's far view) to 4,000 px across
+
+
+def check_person_scale(cal: Calibration, width_px: float, height_px: float, *, where: str) -> None:
+    """BadInput where a calibration file's scale at the frame's centre (px per m) is no camera's view of a crowd:
+    ground coordinates in cm or mm under the x_m, y_m header (0.2 px per "m", cells a tenth of a pixel), or in km."""
+    c = np.array([[0.5 * width_px, 0.5 * height_px], [0.5 * width_px + 1, 0.5 * height_px],
+                  [0.5 * width_px, 0.5 * height_px + 1]])
+    g = cal.to_ground(c)
+    (ax, ay), (bx, by) = g[1] - g[0], g[2] - g[0]
+    area = abs(float(ax * by - ay * bx))  # m^2 of the centre pixel
+    scale = 1.0 / math.sqrt(area) if area > 0 else math.inf
+    lo, hi = CROWD_PX_PER_M
+    if not lo <= scale <= hi:
+        unit = "cm or mm" if scale < lo else "km"
+        raise BadInput(f"{where} makes {scale:.3g} px per metre at the frame's centre, outside the {lo:g}-{hi:g} "
+                       f"of a camera that sees people (ground coordinates in {unit}?)",
+                       "write the ground coordinates in metres")
+
+
+CAMERA_AGREEMENT = 0.02  # of the frame's ground diagonal: a user's surveyed points against the camera's metres
+
+
+def check_agrees_with_camera(cal: Calibration, camera: Calibration, width_px: float, height_px: float, *,
+                             where: str) -> None:
+    """BadInput where a calibration file puts the frame's corners (px) elsewhere on the ground than the camera the
+    flow carries does, by more than CAMERA_AGREEMENT of the frame's ground diagonal (m): the camera is the video's
+    own (synth, `datasets add`), so a file that contradicts it gridded every speed at another scale, exit 0."""
+    corners = np.array([[0.0, 0.0], [width_px, 0.0], [width_px, height_px], [0.0, height_px]])
+    own, theirs = camera.to_ground(corners), cal.to_ground(corners)
+    diagonal = float(np.hypot(*(own[2] - own[0])))
+    off = np.hypot(*(theirs - own).T)
+    k = int(np.argmax(off))
+    if not off[k] <= CAMERA_AGREEMENT * diagonal:  # NaN (a corner beyond the horizon) fails too
+        u, v = corners[k]
+        raise BadInput(f"{where} contradicts the camera the flow carries (the world_to_px of its video): it puts "
+                       f"pixel ({u:g}, {v:g}) at ({theirs[k][0]:.3g}, {theirs[k][1]:.3g}) m, the camera at "
+                       f"({own[k][0]:.3g}, {own[k][1]:.3g}) m", "drop --calibration: the flow grids on its "
+                       f"camera's metres with --px-per-m {camera.affine_px_per_m:g}")
 
 
 def camera_calibration(camera) -> Calibration:
@@ -288,7 +338,10 @@ def read_calibration(path: Path, *, height_px: float, width_px: float | None = N
 
         return camera_calibration(WorldToPixel.from_attr(data["world_to_px"], where=str(path)))
     if "image_to_ground" in data:
-        return Calibration.from_attr(_numbers(data["image_to_ground"], 9, "image_to_ground", path), where=str(path))
+        value = data["image_to_ground"]
+        if isinstance(value, list) and len(value) == 3 and all(isinstance(r, list) and len(r) == 3 for r in value):
+            value = [v for r in value for v in r]  # the 3 x 3 rows a numpy user writes: the same row-major nine
+        return Calibration.from_attr(_numbers(value, 9, "image_to_ground", path), where=str(path))
     if "px_per_m" in data:
         (s,) = _numbers([data["px_per_m"]], 1, "px_per_m", path)
         if not s > 0:
