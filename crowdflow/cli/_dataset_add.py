@@ -115,7 +115,8 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
         rate = fps or info.fps
         if horizon < 1.0 / rate:  # no frame to forecast: eval of it refused every start
             raise BadInput(f"--horizon {horizon:g} s is shorter than one frame of {v.name} ({1 / rate:.3g} s at "
-                           f"{rate:g} fps)", f"give a horizon of at least one frame, e.g. --horizon {min(2.0, 10 / rate):g}")
+                           f"{rate:g} fps)",
+                           f"give a horizon of at least one frame, e.g. --horizon {min(2.0, 10 / rate):g}")
         if fps is not None and info.fps > 0 and abs(fps - info.fps) > 0.01 * info.fps:
             warn(f"--fps {fps:g} differs from the {info.fps:g} fps {v.name} says: extract times frames by the "
                  "video's own timestamps; the config records --fps")

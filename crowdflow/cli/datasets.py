@@ -50,7 +50,8 @@ def datasets(
         from crowdflow.cli._dataset_add import add_video_dataset
 
         add_video_dataset(new_name, videos=video or [], fps=fps, px_per_m=px_per_m, scene=scene, radius=radius,
-                          horizon=2.0 if horizon is None else horizon, body_force="none" if body_force is None else body_force,
+                          horizon=2.0 if horizon is None else horizon,
+                          body_force="none" if body_force is None else body_force,
                           description=description or "", replace=replace)
         return
     given = [k for k, v in add_only.items() if v] + (["a second name"] if new_name else [])
