@@ -396,6 +396,7 @@ def test_a_resume_on_other_validation_frames_forgets_the_old_best():
     ("shape", r"do not fit its variant 'fluid' \(log_eps is 3 x 3, expected a number\)"),
     ("nan", r"the model file's weight log_eps holds non-finite values"),
     ("scale", r"missing or damaged field \(ValueError: scales.velocity_scale = nan is not a positive number\)"),
+    ("grid", r"bad.pt is a crowdflow checkpoint with a damaged grid \(grid spacing dx=0.0 must be a positive"),
 ])
 def test_a_checkpoint_with_damaged_weights_or_scales_is_one_line(tmp_path, damage, says):
     """A weight of the wrong shape crashed predict, eval and analyze stress in load_state_dict (exit 1); NaN weights
@@ -408,6 +409,8 @@ def test_a_checkpoint_with_damaged_weights_or_scales_is_one_line(tmp_path, damag
         data["weights"][key] = torch.zeros(3, 3)
     elif damage == "nan":
         data["weights"][key] = data["weights"][key] * float("nan")
+    elif damage == "grid":  # the grid's own check named neither the file nor a fix
+        data["grid"]["dx"] = 0.0
     else:
         data["scales"]["velocity_scale"] = float("nan")
     torch.save(data, tmp_path / "bad.pt")

@@ -78,6 +78,8 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: P
         inputs = distinct_fields(grids + inputs) if inputs else grids  # hashed only where --fields could repeat one
         if params.radius is None and ds.particle_radius:
             params = replace(params, radius=ds.particle_radius)
+    elif len(inputs) > 1 and all(Path(f).is_file() for f in inputs):  # `--fields a --fields a` trained twice
+        inputs = distinct_fields(inputs)  # (a missing one is named by the stage)
     given = {"fields": inputs or None, "resume": resume}
     if select:  # each rung says its own size (`select_from_cli`)
         return select_from_cli(given, params, store=store, force=force, output=output)

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from crowdflow.errors import BadInput, require_file
+from crowdflow.limits import PX_PER_M_RANGE as CROWD_PX_PER_M
 
 POINTS_HEADER = ("u_px", "v_px", "x_m", "y_m")
 MIN_POINTS = 4
@@ -257,9 +258,6 @@ def calibration_from(path: Path | None, px_per_m: float | None, *, height_px: fl
     return Calibration.from_scale(px_per_m, height_px=height_px)
 
 
-CROWD_PX_PER_M = (1.0, 1e4)  # at the frame's centre: a person 0.4 px (a drone's far view) to 4,000 px across
-
-
 def check_person_scale(cal: Calibration, width_px: float, height_px: float, *, where: str) -> None:
     """BadInput where a calibration file's scale at the frame's centre (px per m) is no camera's view of a crowd:
     ground coordinates in cm or mm under the x_m, y_m header (0.2 px per "m", cells a tenth of a pixel), or in km."""
@@ -269,7 +267,7 @@ def check_person_scale(cal: Calibration, width_px: float, height_px: float, *, w
     (ax, ay), (bx, by) = g[1] - g[0], g[2] - g[0]
     area = abs(float(ax * by - ay * bx))  # m^2 of the centre pixel
     scale = 1.0 / math.sqrt(area) if area > 0 else math.inf
-    lo, hi = CROWD_PX_PER_M
+    lo, hi = CROWD_PX_PER_M  # a person 0.4 px (a drone's far view) to 4,000 px across
     if not lo <= scale <= hi:
         unit = "cm or mm" if scale < lo else "km"
         raise BadInput(f"{where} makes {scale:.3g} px per metre at the frame's centre, outside the {lo:g}-{hi:g} "

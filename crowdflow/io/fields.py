@@ -30,6 +30,7 @@ from crowdflow.io import names as N
 from crowdflow.io.framerate import check_fps_matches_time
 from crowdflow.io.grid import GridSpec
 from crowdflow.io.interrupt import deferred_interrupt
+from crowdflow.limits import PX_PER_M_RANGE
 
 _VAR_META = {
     N.VAR_U: ("x velocity", "velocity"),
@@ -216,7 +217,10 @@ LENGTH_WORDS = {"px": "px", "pixel": "px", "pixels": "px", "s-1": "px", "m": "m"
 def check_attributes(attrs, path: Path) -> None:
     """BadInput where the velocity `units` names another length than `space_units` (a file of `units =
     "furlongs"` was read in px s-1 without a word); any spelling of the same one passes (m s-1, m/s, m.s-1).
-    An `fps` that is no frame rate is left to the time axis (`crowdflow.io.framerate`)."""
+    An `fps` that is no frame rate is left to the time axis (`crowdflow.io.framerate`). A `px_per_m` must be a
+    camera's (PX_PER_M_RANGE): `'abc'`, 0, -20 or 1e308 crashed train, predict and analyze or were blamed on a
+    --radius never given."""
+    check_px_per_m(attrs, path)
     units = attrs.get(N.ATTR_UNITS)
     if units is None or N.ATTR_SPACE_UNITS not in attrs:
         return
@@ -228,6 +232,23 @@ def check_attributes(attrs, path: Path) -> None:
         raise BadInput(f"{path}: attribute {N.ATTR_UNITS} = {units!r} contradicts {N.ATTR_SPACE_UNITS} = "
                        f"{space!r} (velocities in {want})",
                        f"set {N.ATTR_UNITS} = '{want}', or the space units the velocities are in")
+
+
+def check_px_per_m(attrs, path: Path) -> None:
+    """BadInput where the `px_per_m` attribute is there but is no camera's scale (not a number, not finite, or
+    outside PX_PER_M_RANGE); a missing one passes (the fields then carry no scale)."""
+    if N.ATTR_PX_PER_M not in attrs:
+        return
+    raw = attrs[N.ATTR_PX_PER_M]
+    try:
+        ppm = float(np.asarray(raw).item())
+    except (TypeError, ValueError):
+        ppm = math.nan
+    lo, hi = PX_PER_M_RANGE
+    if not lo <= ppm <= hi:  # NaN fails too
+        shown = f"{ppm:g}" if math.isfinite(ppm) or isinstance(raw, (int, float, np.number)) else repr(raw)
+        raise BadInput(f"{path}: attribute {N.ATTR_PX_PER_M} = {shown} is no camera's scale ({lo:g} to {hi:g} px "
+                       "per metre)", f"set {N.ATTR_PX_PER_M} to the video's pixels per metre, or delete the attribute")
 
 
 COORD_RTOL = 1e-3  # a cell centre may sit this fraction of a cell off its place (float32 coordinates)

@@ -187,6 +187,9 @@ def load_checkpoint(path: Path, *, variant: str | None = None, grid: GridSpec | 
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise BadInput(f"{path} is a crowdflow checkpoint with a missing or damaged field ({type(exc).__name__}: "
                        f"{exc})", "train the model again with `crowdflow train`") from None
+    except BadInput as exc:  # the grid's own check (dx = 0): named without the file, or a fix
+        raise BadInput(f"{path} is a crowdflow checkpoint with a damaged grid ({exc.message})",
+                       "train the model again with `crowdflow train`") from None
     ck.check(variant=variant, grid=grid, where=str(path))
     return ck
 

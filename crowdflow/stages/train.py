@@ -100,17 +100,20 @@ class Params:
         resolve_device(self.device)
 
 
+MIN_PEOPLE_ACROSS = 4  # people side by side across the grid's longer side, at the least
 MAX_PEOPLE_PER_CELL = 100  # people sampled per grid cell, a lattice of spacing 2 r: (dx / 2 r)^2, 1.6 on the demo
 
 
 def _check_radius(radius: float, fields) -> None:
-    """A particle radius larger than the grid itself, or so small that each cell samples more than
-    MAX_PEOPLE_PER_CELL people, is not a person's (the fields' space units): the second ran out of memory."""
+    """A particle radius so large that fewer than MIN_PEOPLE_ACROSS people fit across the grid, or so small that
+    each cell samples more than MAX_PEOPLE_PER_CELL people, is not a person's (the fields' space units): the first
+    sampled nobody (a crash), the second ran out of memory."""
     g = grid_of(fields)
     extent = g.dx * max(g.nx, g.ny)
-    if radius > extent:
-        raise BadInput(f"--radius {radius:g} is larger than the fields' grid ({extent:g} across, their units)",
-                       "pass a person's radius, e.g. --radius 8 at 40 px per m")
+    if 2.0 * radius * MIN_PEOPLE_ACROSS > extent:  # 100 px on a 140 px grid sampled nobody: a crash in torch
+        raise BadInput(f"--radius {radius:g} makes a person {2 * radius:g} across, more than 1/{MIN_PEOPLE_ACROSS} of "
+                       f"the fields' grid ({extent:g} across, their units): too few people to sample",
+                       "pass a person's radius in the fields' units, e.g. --radius 8 at 40 px per m")
     per_cell = (g.dx / (2.0 * radius)) ** 2
     if per_cell > MAX_PEOPLE_PER_CELL:
         raise BadInput(f"--radius {radius:g} samples about {per_cell:.3g} people in each {g.dx:g}-unit cell of the "
