@@ -88,16 +88,29 @@ def split_table(name: str, table: dict[str, Any], base: Path, *,
     for s in sp.slots:
         if isinstance(table.get(s.name), list) and not s.many:
             raise BadInput(f"stage {name}: {s.name} takes one path, not a list", f'write {s.name} = "PATH"')
-    inputs = {k: _as_path(v, base) for k, v in table.items() if k in slots}
-    values = {k: v for k, v in table.items() if k not in slots}
     where = f"{file}: stage '{name}'" if file else f"stage '{name}'"
+    inputs = {}
+    for k, v in table.items():
+        if k in slots:
+            try:
+                inputs[k] = _as_path(v, base)
+            except BadInput as exc:  # `fields = 5` said "input 5 is not a path", naming neither key nor stage
+                raise BadInput(f"{where}: {k} = {v!r}: {exc.message}", exc.hint) from None
+    values = {k: v for k, v in table.items() if k not in slots}
     check_value_types(sp.params, values, where=where)
     try:
         params = make_params(sp.params, values, stage=name, inputs=[s.name for s in sp.slots])
     except BadInput as exc:  # the parameters' own checks speak of the CLI's flags: say the file's keys
-        keys = {f.name: str(f.type) for f in dataclasses.fields(sp.params)}
-        raise BadInput(f"{where}: {as_keys(exc.message, keys)}", exc.hint and as_keys(exc.hint, keys)) from None
+        raise in_file_words(exc, sp, where=where) from None
     return inputs, params
+
+
+def in_file_words(exc: BadInput, sp, *, where: str) -> BadInput:
+    """A stage's BadInput said in a pipeline file's words: its flags that are the stage's keys as keys (`as_keys`),
+    after the file and stage; exit code and kept work as they were."""
+    keys = {f.name: str(f.type) for f in dataclasses.fields(sp.params)}
+    return BadInput(f"{where}: {as_keys(exc.message, keys)}", exc.hint and as_keys(exc.hint, keys),
+                    exit_code=exc.exit_code, keep_work=exc.keep_work)
 
 
 _FLAG = re.compile(r"--([a-z][a-z0-9-]*)(?: (-?[0-9.][^\s;:)]*|'[^']*'))?")
@@ -165,7 +178,7 @@ def load_steps(path: Path | str) -> tuple[Path, list[tuple[str, dict[str, Any], 
     """A pipeline's file and its (stage, inputs, Params) steps, every table and given input file checked."""
     path = pipeline_path(path)
     steps = [(name, *split_table(name, table, path.parent, file=path)) for name, table in load_pipeline(path)]
-    check_given_inputs(steps)
+    check_given_inputs(steps, file=path)
     return path, steps
 
 
@@ -208,10 +221,11 @@ class LaterResult:
     entry: Later
 
 
-def check_given_inputs(steps: list[tuple[str, dict[str, Any], Any]]) -> None:
+def check_given_inputs(steps: list[tuple[str, dict[str, Any], Any]], *, file: Path | None = None) -> None:
     """`prepare` every stage whose inputs are all given files (none from an earlier stage), before any runs.
 
-    A bad input file of the pipeline's last stage is then found before its first stage commits an entry.
+    A bad input file of the pipeline's last stage is then found before its first stage commits an entry; a
+    check of a parameter there is said in the file's words (`in_file_words`).
     """
     earlier: dict[str, LaterResult] = {}
     for name, inputs, params in steps:
@@ -222,7 +236,11 @@ def check_given_inputs(steps: list[tuple[str, dict[str, Any], Any]]) -> None:
         resolved = resolve_inputs(sp, inputs, params, store=None, earlier=earlier)  # type: ignore[arg-type]
         if not any(isinstance(v, Later) for value in resolved.values()
                    for v in (value if isinstance(value, list) else [value])):
-            sp.prepare(resolved, params)
+            try:
+                sp.prepare(resolved, params)
+            except BadInput as exc:  # exit_width = "0m" was said as --exit-width 0.0, a flag the file has not
+                raise in_file_words(exc, sp, where=f"{file}: stage '{name}'" if file else
+                                    f"stage '{name}'") from None
         earlier[name] = LaterResult(Later(name))
 
 
@@ -256,7 +274,10 @@ def run_pipeline(path: Path, *, store: Store, force: bool = False,
             if ahead is not None:
                 ahead.before(k, results)
             w0, c0 = time.perf_counter(), time.process_time()
-            results[name] = run(sp, inputs, params, store=store, force=force, report=report, earlier=results)
+            try:
+                results[name] = run(sp, inputs, params, store=store, force=force, report=report, earlier=results)
+            except BadInput as exc:  # a check made as the stage runs speaks of the CLI's flags (--exit-width 0.0)
+                raise in_file_words(exc, sp, where=f"{path}: stage '{name}'") from None
             if ahead is not None:
                 ahead.after(k, results)
             profile.append(f"{name} {time.perf_counter() - w0:.1f}/{time.process_time() - c0:.1f}")

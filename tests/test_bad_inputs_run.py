@@ -859,7 +859,7 @@ def test_a_sigterm_cleans_up_as_a_ctrl_c_does_and_exits_143(tmp_path, files, mon
         after = signal.getsignal(signal.SIGTERM)
     finally:
         signal.signal(signal.SIGTERM, before)
-    assert res.exit_code == 143 and "terminated: the entries finished so far are in the cache" in res.output, res.output
+    assert res.exit_code == 143 and "terminated: the stages finished so far are in the cache" in res.output, res.output
     left = [p.name for p in cache.rglob("*") if p.name.endswith(".lock") or ".tmp" in p.name]
     assert left == [] and not list(cache.rglob("fields.nc"))
     assert after == signal.SIG_DFL  # the handler is the command's alone

@@ -489,7 +489,7 @@ def test_ctrl_c_stops_a_local_cluster_run_at_once_with_one_line(tmp_path):
     text = out + err
     assert run.returncode == 130, text
     assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
-    assert [line for line in err.splitlines() if line.strip()][-1].startswith("interrupted: the entries finished")
+    assert [line for line in err.splitlines() if line.strip()][-1].startswith("interrupted: the stages finished")
     deadline = time.monotonic() + 30.0
     try:
         while left := _session_processes(run.pid):

@@ -110,7 +110,7 @@ def test_pillar_file_and_edit_agree():
 
 def test_edit_errors_name_the_problem():
     base = load_scene("evacuation")
-    with pytest.raises(BadInput, match="lies outside the walkable area"):
+    with pytest.raises(BadInput, match="touches none of the walkable area"):
         with_obstacle(base, "POINT (50 50)", radius=0.5)
     with pytest.raises(BadInput, match="positive width"):
         with_exit_width(base, -1.0)
@@ -202,7 +202,7 @@ def test_each_bad_scene_file_gives_one_clear_line(tmp_path, change, message):
     (["--scene", "missing.toml"], "scene file not found: missing.toml"),
     (["--scene", "bottleneck", "--set", "viscosity=2"], "--set: unknown parameter 'viscosity'"),
     (["--scene", "bottleneck", "--set", "eps"], "--set 'eps' is not key=value"),
-    (["--scene", "bottleneck", "--add-obstacle", "POINT (50 50)"], "lies outside the walkable area"),
+    (["--scene", "bottleneck", "--add-obstacle", "POINT (50 50)"], "touches none of the walkable area"),
     (["--scene", "enclosed-push", "--exit-width", "2m"], "has no exit with a door line"),
     (["--scene", "bottleneck", "--exit-width", "wide"], "'wide' is not a length"),
     (["--scene", "bottleneck", "--event", "boom@1 POINT (1 1)"], "unknown event kind 'boom'"),

@@ -66,7 +66,8 @@ def parse_thresholds(value: str | float | Sequence[float] | None, *, option: str
     else:
         parts = list(value)
     hint = f"e.g. {option} 5,6" + (" (or none)" if allow_none else "")
-    out = {_positive(p, f"{option} {p!r} must be a positive number of persons per m^2", hint) for p in parts}
+    out = {_positive(p, f"{option} {p!r} must be a positive number of persons per m^2", hint,
+                     most=MAX_DENSITY_THRESHOLD) for p in parts}
     return tuple(sorted(out))
 
 
@@ -75,7 +76,8 @@ def check_alarm(value: Any) -> float:
     hint = f"e.g. --alarm {DANGER_DENSITY:g} (the density from which a crowd is in danger)"
     if isinstance(value, str) and "," in value:
         raise BadInput(f"--alarm {value!r} lists several densities; it takes one", hint)
-    return _positive(value, f"--alarm {value!r} must be a density > 0 in persons per m^2", hint)
+    return _positive(value, f"--alarm {value!r} must be a density > 0 in persons per m^2", hint,
+                     most=MAX_DENSITY_THRESHOLD)
 
 
 def check_pressure_threshold(value: float) -> float:
@@ -83,14 +85,20 @@ def check_pressure_threshold(value: float) -> float:
                      f"e.g. --danger-pressure {DANGER_PRESSURE:g} (Helbing et al. 2007)")
 
 
-def _positive(value: Any, message: str, hint: str) -> float:
-    """float(value), or BadInput(message, hint) unless it is a finite number > 0."""
+MAX_DENSITY_THRESHOLD = 20.0  # persons m-2: above the densest crowds measured (10-12), a threshold never crossed
+
+
+def _positive(value: Any, message: str, hint: str, *, most: float = math.inf) -> float:
+    """float(value), or BadInput(message, hint) unless it is a finite number > 0 and at most `most`."""
     try:
         x = float(value)
     except (TypeError, ValueError):
         x = math.nan
     if not (math.isfinite(x) and x > 0):
         raise BadInput(message, hint)
+    if x > most:
+        raise BadInput(f"{message.split(' must ')[0]} is above {most:g} persons per m^2, denser than any crowd "
+                       "stands (10-12 at the most): no cell would ever cross it", hint)
     return x
 
 

@@ -115,17 +115,24 @@ def check_models(paths: list[Path]) -> None:
         load_checkpoint(require_file(p, "--model file", "pass a model.pt written by `crowdflow train`"))
 
 
-def _models_on(fields: xr.Dataset, paths: tuple[Path, ...]) -> list:
+def _models_on(fields: xr.Dataset, paths: tuple[Path, ...], *, scene: str = "", report=None) -> list:
+    """The trained models of `paths` that were trained on this scene's grid; each other one is said to be left out
+    (it was dropped without a word: a table of the baselines alone, exit 0)."""
     from crowdflow.io.fields import grid_of
     from crowdflow.learn.checkpoint import same_grid
     from crowdflow.evaluate.trained import TrainedModel
 
     out = []
+    here = grid_of(fields)
     for p in paths:
         m = TrainedModel(p)
-        if same_grid(m.checkpoint.grid, grid_of(fields)):
+        if same_grid(m.checkpoint.grid, here):
             m.name = model_row_name(m.name, Path(p))
             out.append(m)
+        elif report:
+            g = m.checkpoint.grid
+            report(f"{'bench':<9}[yellow]left out[/] --model {p} on {scene}: trained on a {g.nx} x {g.ny} grid of "
+                   f"{g.dx:g}, the scene's is {here.nx} x {here.ny} of {here.dx:g} (bench a model trained on it)")
     return out
 
 
@@ -196,7 +203,7 @@ def bench_scene(name: str, opts: ModelBenchOptions, *, report=None) -> list[dict
     steps = horizon_steps(fields, horizon)
     baselines = quick_baselines() if opts.quick else full_baselines()
     fit_s = fit_predictors(baselines, train, val, report=report)
-    predictors = [*_models_on(fields, opts.models), *baselines]
+    predictors = [*_models_on(fields, opts.models, scene=name, report=report), *baselines]
     stride = max(opts.stride, 10 if opts.quick else 1)
     trials = 2 if opts.quick else opts.trials
     starts = start_frames(test, steps, n_input_frames=max(p.n_input_frames for p in predictors), stride=stride)

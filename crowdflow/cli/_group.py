@@ -63,8 +63,10 @@ class CrowdflowGroup(TyperGroup):
             raise typer.Exit(exc.exit_code) from None
         except KeyboardInterrupt as exc:
             word, code = ("terminated", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
-            err_console.print(f"[bold red]{word}[/]: the entries finished so far are in the cache, none "
-                              "half-written; run the same command again to go on", soft_wrap=True)
+            err_console.print(f"[bold red]{word}[/]: the stages finished so far are in the cache, none "
+                              "half-written; run the same command again to go on from them (extract and grid "
+                              "resume after their last finished segment, a stage cut short elsewhere starts over)",
+                              soft_wrap=True)
             raise typer.Exit(code) from None
         except BaseException as exc:  # noqa: BLE001 - the boundary: never a bare traceback
             if not isinstance(exc, Exception) and not isinstance(exc, MemoryError):

@@ -133,17 +133,23 @@ def parse_length(text: str | float) -> float:
 def with_obstacle(cfg: SceneConfig, geom: BaseGeometry | str, *, radius: float = 0.5) -> SceneConfig:
     """The scene with one more obstacle: a polygon, or a point (a pillar) of `radius` metres."""
     g = parse_wkt(geom, "--add-obstacle") if isinstance(geom, str) else geom
+    walk = cfg.geometry.walkable_area()
     if g.geom_type == "Point":
         if not (radius > 0 and math.isfinite(radius)):
             raise BadInput(f"--radius {radius} must be a positive length in metres", "e.g. --radius 0.5")
+        x0, y0, x1, y1 = walk.bounds
+        span = math.hypot(x1 - x0, y1 - y0)
+        if radius > span:  # 1e308 leaked shapely's buffer warnings before the line
+            raise BadInput(f"--radius {radius:g} m is wider than scene {cfg.name} ({span:.3g} m corner to corner)",
+                           "give the pillar's radius in metres, e.g. --radius 0.5")
         g = g.buffer(radius)
     if g.geom_type not in ("Polygon", "MultiPolygon") or g.area <= 0:
         raise BadInput(f"--add-obstacle must be a POINT or a POLYGON, not a {g.geom_type}",
                        'write it as "POINT (x y)" with --radius, or "POLYGON ((...))"')
-    walk = cfg.geometry.walkable_area()
-    if not g.intersects(walk):
-        raise BadInput(f"the obstacle at {g.centroid.x:.3g}, {g.centroid.y:.3g} lies outside the walkable area "
-                       f"{tuple(round(b, 3) for b in walk.bounds)}", "place it inside the scene")
+    if not g.intersects(walk):  # the bounds alone read as if a point inside them were outside
+        raise BadInput(f"the obstacle at {g.centroid.x:.3g}, {g.centroid.y:.3g} touches none of the walkable area "
+                       f"(its floor lies within x {walk.bounds[0]:.3g} to {walk.bounds[2]:.3g}, y {walk.bounds[1]:.3g}"
+                       f" to {walk.bounds[3]:.3g}, walls and holes excluded)", "place it on the scene's floor")
     if walk.difference(g).is_empty:
         raise BadInput("the obstacle covers the whole walkable area", "make it smaller")
     return cfg.with_geometry(obstacles=cfg.geometry.obstacles + (g,))

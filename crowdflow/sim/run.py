@@ -179,7 +179,8 @@ def make_crowd(cfg: SceneConfig, *, duration: float, people: int | None = None, 
         entering += n
     x = np.concatenate(xs) if xs else np.zeros((0, 2))
     if len(x) == 0:
-        raise BadInput(f"scene {cfg.name} has nobody in it", "give --people N, --density D or a spawn area")
+        raise BadInput(f"scene {cfg.name} has nobody in it: its spawn areas at the density asked for and its "
+                       "entrances place no one", "give more --people N, a higher --density D or a spawn area")
     state = ParticleState.create(torch.as_tensor(x, dtype=dtype), torch.as_tensor(np.concatenate(vs), dtype=dtype),
                                  radius=cfg.radius, entry_time=torch.as_tensor(np.concatenate(ts), dtype=dtype),
                                  dtype=dtype)

@@ -261,14 +261,16 @@ def crowding_problem(density: float, radius: float) -> str | None:
             f"{per_m2(packing_density(radius))}, the densest real crowds {MAX_CROWD_DENSITY:g})")
 
 
-def check_spawns(cfg: SceneConfig, walk: BaseGeometry, fail) -> None:
-    """Every spawn has free space (its area inside the walkable area, less the obstacles) and asks for no more
-    people than can stand there (`check_crowding`); also for a scene the what-if edits changed."""
+def check_spawns(cfg: SceneConfig, walk: BaseGeometry, fail, *, crowding: bool = True) -> None:
+    """Every spawn has free space (its area inside the walkable area, less the obstacles) and, with `crowding`,
+    asks for no more people than can stand there (`check_crowding`); also for a scene the what-if edits changed
+    (without `crowding` where --people or --density replace the spawns' own counts)."""
     for i, s in enumerate(cfg.spawn):
         if s.area.intersection(walk).area <= 0:
             raise fail(f"spawn[{i}].area lies outside the walkable area (or under an obstacle)",
                        "move it inside geometry.walkable, or the obstacle off it")
-    check_crowding(cfg, walk, fail)
+    if crowding:
+        check_crowding(cfg, walk, fail)
 
 
 def check_crowding(cfg: SceneConfig, walk: BaseGeometry, fail) -> None:

@@ -177,8 +177,9 @@ def check_run_size(cfg: SceneConfig, *, people: int | None, density: float | Non
     duration = duration if duration is not None else cfg.duration
     frames = duration * (fps if fps is not None else cfg.fps)
     check_count("the recording", frames, unit="frames", limit=1e6, hint="give a shorter --duration or a lower --fps")
-    check_spawns(cfg, cfg.geometry.walkable_area(),
-                 lambda what, hint: BadInput(f"scene {cfg.name} with the what-if edits: {what}", hint))
+    check_spawns(cfg, cfg.geometry.walkable_area(),  # --people 30 was checked as the scene's own 170 people
+                 lambda what, hint: BadInput(f"scene {cfg.name} with the what-if edits: {what}", hint),
+                 crowding=people is None and density is None)
     check_crowd_override(cfg, people=people, density=density)
     n = crowd_size(cfg, duration=duration, people=people, density=density)
     if n:

@@ -1,0 +1,125 @@
+"""Bad inputs of train, predict, analyze, simulate, bench and pipelines that a sweep found crashing or misread.
+
+The promise of tests/test_bad_inputs.py (one `error:` line, exit 2, no traceback, nothing new in the cache or
+at -o), and the refusals that were wrong: an obstacle edit checked against the scene's own head count where
+--people replaced it, a bench that left a model out without a word.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from crowdflow.cli.main import app
+from crowdflow.errors import BadInput
+from crowdflow.io.fields import write_fields
+from tests.test_bad_inputs import run_case
+from tests.test_train import GRID, drifting_blob
+
+runner = CliRunner()
+
+
+def _fields(path: Path, **attrs) -> Path:
+    ds = drifting_blob(30)
+    ds.attrs.update(attrs)
+    write_fields(ds, path)
+    return path
+
+
+def test_a_radius_too_wide_for_the_grid_to_sample_people_is_one_line(tmp_path):
+    """12 x 10 cells of 1: a radius of 2 makes people 4 across, a third of the grid (it sampled nobody and crashed in
+    torch's max() of no tiles, exit 1)."""
+    f = _fields(tmp_path / "f.nc")
+    res = run_case(tmp_path, ["train", "--fields", str(f), "--epochs", "1", "--clip", "0.2s", "--radius", "2"])
+    assert "--radius 2 makes a person 4 across, more than 1/4 of the fields' grid (12 across" in res.output, res.output
+
+
+@pytest.mark.parametrize("value, shown", [("abc", "'abc'"), (0.0, "0"), (-20.0, "-20"), (np.nan, "nan"),
+                                          (np.inf, "inf"), (1e308, "1e+308")])
+@pytest.mark.parametrize("command", ["train", "analyze"])
+def test_a_fields_scale_that_is_no_cameras_is_one_line(tmp_path, value, shown, command):
+    """px_per_m = 'abc' or 1e308 crashed train, predict and analyze (exit 1); -20 and nan were blamed on a
+    --radius never given; 0 trained with a default radius while predict read the camera's."""
+    f = _fields(tmp_path / "f.nc", px_per_m=value)
+    args = (["train", "--fields", str(f), "--epochs", "1", "--clip", "0.2s"] if command == "train"
+            else ["analyze", "pressure", str(f)])
+    res = run_case(tmp_path, args)
+    assert f"attribute px_per_m = {shown} is no camera's scale (1 to 10000 px per metre)" in res.output, res.output
+
+
+def test_train_on_the_same_fields_twice_trains_on_them_once(tmp_path, monkeypatch):
+    import crowdflow.stages as stages
+
+    f = _fields(tmp_path / "f.nc")
+    seen = {}
+
+    def run(spec, given, params, **kw):
+        seen["fields"] = given["fields"]
+        raise BadInput("stop here")
+
+    monkeypatch.setattr(stages, "run", run)
+    res = runner.invoke(app, ["train", "--fields", str(f), "--fields", str(f), "--epochs", "1"])
+    assert seen["fields"] == [f] and "the same fields as an earlier input, trained on once" in res.output
+
+
+def test_an_alarm_or_danger_density_no_crowd_reaches_is_refused():
+    from crowdflow.analysis.danger import check_alarm, parse_thresholds
+
+    with pytest.raises(BadInput, match=r"--alarm '1e308' is above 20 persons per m\^2"):
+        check_alarm("1e308")  # matplotlib's overflow warnings, then a map no cell could ever light
+    with pytest.raises(BadInput, match=r"--danger '25' is above 20 persons per m\^2"):
+        parse_thresholds("5,25", option="--danger")
+    assert check_alarm(6) == 6.0
+
+
+SIM = ["simulate", "--scene", "bottleneck", "--duration", "0.2s", "--no-video"]
+
+
+def test_an_obstacle_edit_is_checked_against_the_people_asked_for(tmp_path):
+    """--people 30 beside a pillar was refused as the scene's own 170 people in the space left (17 persons/m^2)."""
+    res = runner.invoke(app, SIM + ["--people", "30", "--add-obstacle", "POINT (3.5 4)", "--radius", "3",
+                                    "--cache-dir", str(tmp_path / "c"), "-o", str(tmp_path / "sim")])
+    assert res.exit_code == 0, res.output
+    too_many = run_case(tmp_path, SIM + ["--people", "300", "--add-obstacle", "POINT (3.5 4)", "--radius", "3"])
+    assert "--people 300 puts 30 persons/m^2" in too_many.output, too_many.output
+
+
+def test_a_pillar_wider_than_the_scene_is_one_line(tmp_path):
+    res = run_case(tmp_path, SIM + ["--add-obstacle", "POINT (3.5 4)", "--radius", "1e308"])
+    assert "--radius 1e+308 m is wider than scene bottleneck" in res.output and "warn" not in res.output.lower()
+
+
+def test_a_density_that_places_nobody_says_so(tmp_path):
+    res = run_case(tmp_path, SIM + ["--density", "0.001"])
+    assert "its spawn areas at the density asked for and its entrances place no one" in res.output, res.output
+
+
+@pytest.mark.parametrize("body, says", [
+    ('[[stage]]\nname = "simulate"\nscene = "bottleneck"\nvideo = false\nexit_width = "0m"\n',
+     "stage 'simulate': exit_width = 0.0 must be a positive width in metres; e.g. exit_width = \"2m\""),
+    ('[[stage]]\nname = "train"\nfields = 5\n', "stage 'train': fields = 5: input 5 is not a path"),
+])
+def test_a_pipelines_check_names_its_file_stage_and_key(tmp_path, body, says):
+    """A check made as the stage is prepared said the CLI's flag (--exit-width 0.0), and a number as an input path
+    named neither its key nor its stage."""
+    p = tmp_path / "p.toml"
+    p.write_text(body)
+    res = run_case(tmp_path, ["run", str(p)], out=False)
+    assert f"{p}: {says}" in res.output.replace("\n", ""), res.output
+
+
+def test_bench_says_which_model_it_leaves_out_and_why(tmp_path):
+    from crowdflow.bench.models import _models_on
+    from tests.test_train import small_training
+
+    small_training(tmp_path, 1)  # a model on the 12 x 10 grid of 1
+    other = drifting_blob(30, grid=GRID.__class__(x0=0.0, y0=0.0, dx=2.0, nx=6, ny=5))
+    said: list[str] = []
+    assert _models_on(other, (tmp_path / "model.pt",), scene="demo", report=said.append) == []
+    assert said and "left out[/] --model" in said[0] and "trained on a 12 x 10 grid of 1, the scene's is 6 x 5 of 2" \
+        in said[0], said
+    here = drifting_blob(30)
+    assert len(_models_on(here, (tmp_path / "model.pt",), scene="demo", report=said.append)) == 1
