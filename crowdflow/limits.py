@@ -119,6 +119,8 @@ def check_count(what: str, n: float, *, unit: str = "steps", limit: float = MAX_
 # Sensible ranges of a camera's and a person's figures (`check_range`): outside them a value is a typo or
 # another unit, not a camera or a crowd.
 PX_PER_M_RANGE = (1.0, 1e4)  # video px per metre: a 0.4 m wide body from 0.4 px (far aerial view) to 4000 px wide
+SCALE_RANGE = (1e-6, 1e9)  # any image's px per metre (a satellite's 1 px per 1000 km to a microscope's 1 px per nm):
+#   what a --px-per-m or a file's px_per_m may be at all; PX_PER_M_RANGE is what a camera that sees people has
 RADIUS_PX_RANGE = (0.5, 1e3)  # a person's radius in video px
 RADIUS_M_RANGE = (0.05, 1.0)  # a person's radius in metres (0.2 m a typical body)
 # a video's frames per second: time-lapse (one frame in 10 s) to high-speed cameras; a container's rate outside it

@@ -44,10 +44,11 @@ def _flow(path: Path, *, flow=None, attrs=None, **datasets) -> Path:
 RNG = np.random.default_rng(1)
 FLOWS = {  # case -> (keywords of _flow, what the line says)
     "fps-contradicts-time": ({"attrs": {"fps": 1000.0}},
-                             "its time axis steps 0.1 s per video frame (10 fps), but its fps attribute says 1000"),
-    "dt-tiny": ({"dt": np.full(4, 1e-300)}, "'dt' of pair 0 is 1e-300 s per frame, more than 10 times off"),
+                             "its time axis steps 0.1 s per video frame (10 fps), but its fps says 1000"),
+    "dt-tiny": ({"dt": np.full(4, 1e-300)},
+                "'dt' of pair 0 is 1e-300 s per frame, against the 0.1 s of its 10 fps over 0.3 s"),
     "dt-huge": ({"dt": np.full(4, 1e308)}, "'dt' of pair 0 is 1e+308 s per frame"),
-    "fps-huge": ({"attrs": {"fps": 1e308}}, "attribute fps = 1e+308 is above 100000 frames per second"),
+    "fps-huge": ({"attrs": {"fps": 1e308}}, "its frame rate 1e+308 fps is above 100000: no camera's rate"),
     "complex": ({"flow": np.ones((4, 32, 32, 2), "c8")}, "holds complex64, not real numbers"),
     "mask-float": ({"mask": RNG.random((4, 32, 32)).astype("f4")}, "dataset 'mask' holds float32, not the uint8"),
     "mask-body-word": ({"attrs": {"fps": 10.0, "mask_body": "yes"}, "mask": np.ones((4, 32, 32), "u1")},
@@ -74,6 +75,26 @@ def test_the_clock_checks_pass_every_and_a_variable_rate(tmp_path):
     res = runner.invoke(app, ["grid", str(f), "--mask", "none", "--dx", "4", "--cache-dir", str(tmp_path / "c"),
                               "-o", str(tmp_path / "f.nc")])
     assert res.exit_code == 0, res.output
+
+
+def test_a_pair_across_a_gap_in_the_timestamps_grids(tmp_path):
+    """A CCTV recording that dropped a second: extract's pair across the gap has a dt of the gap (over the stride);
+    the file grids (velocity = flow / gap), as before the clock checks."""
+    time = np.array([0.0, 0.1, 1.2, 1.3])
+    f = _flow(tmp_path / "f.h5", dt=np.array([0.1, 0.55, 0.1, 0.1]))
+    with h5py.File(f, "r+") as h:
+        h["time"][...] = time
+    res = runner.invoke(app, ["grid", str(f), "--mask", "none", "--dx", "4", "--cache-dir", str(tmp_path / "c"),
+                              "-o", str(tmp_path / "f.nc")])
+    assert res.exit_code == 0, res.output
+
+
+def test_a_flow_whose_times_stand_still_is_one_line(tmp_path):
+    f = _flow(tmp_path / "f.h5")
+    with h5py.File(f, "r+") as h:
+        h["time"][...] = 0.5  # the per-frame step divided by zero in the message, a traceback
+    res = run_case(tmp_path, [a.format(f=f) for a in GRID])
+    assert "'time' is not finite and increasing" in res.output, res.output
 
 
 def test_a_duration_past_any_recording_is_refused():
@@ -155,7 +176,21 @@ def test_points_in_centimetres_under_the_metre_header_are_refused(tmp_path):
     write_flow(flow, np.full((4, 140, 140, 2), 0.2, np.float32), time=np.arange(4) / 10.0, fps=10.0)
     cm = _points(tmp_path / "cm.csv", [(0, 140, 0, 0), (140, 140, 700, 0), (140, 0, 700, 700), (0, 0, 0, 700)])
     res = run_case(tmp_path, ["grid", str(flow), "--mask", "none", "--calibration", str(cm)])
-    assert "0.2 px per metre at the frame's centre" in res.output and "in cm or mm?" in res.output, res.output
+    assert "at most 0.2 px per metre anywhere in the frame" in res.output and "in cm or mm?" in res.output, res.output
+
+
+def test_a_level_street_camera_whose_horizon_crosses_the_frame_calibrates():
+    """A camera 1.7 m up, looking level, f = 100 px: its horizon is the frame's middle row, where a pixel spans
+    kilometres, but its near pixels see 40 px per metre; the scale test at the centre alone refused it."""
+    from crowdflow.io.calibration import Calibration, check_person_scale
+
+    f, h, c = 100.0, 1.7, 70.0
+    ground = np.array([[-1.0, 3.0], [1.0, 3.0], [1.0, 6.0], [-1.0, 6.0]])  # (x across, z ahead) metres
+    image = np.stack((c + f * ground[:, 0] / ground[:, 1], c + f * h / ground[:, 1]), axis=-1)
+    cal = Calibration.from_points(image, ground)
+    check_person_scale(cal, 140, 140, where="street.csv")  # passes
+    with pytest.raises(BadInput, match="at most .* px per metre anywhere in the frame"):
+        check_person_scale(Calibration.from_points(image, ground * 100), 140, 140, where="street_cm.csv")
 
 
 def test_a_calibration_json_may_write_its_matrix_as_three_rows(tmp_path):

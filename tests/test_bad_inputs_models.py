@@ -47,7 +47,8 @@ def test_a_fields_scale_that_is_no_cameras_is_one_line(tmp_path, value, shown, c
     args = (["train", "--fields", str(f), "--epochs", "1", "--clip", "0.2s"] if command == "train"
             else ["analyze", "pressure", str(f)])
     res = run_case(tmp_path, args)
-    assert f"attribute px_per_m = {shown} is no camera's scale (1 to 10000 px per metre)" in res.output, res.output
+    assert f"attribute px_per_m = {shown} is not an image's scale (1e-06 to 1e+09 px per metre)" in res.output, \
+        res.output
 
 
 def test_train_on_the_same_fields_twice_trains_on_them_once(tmp_path, monkeypatch):

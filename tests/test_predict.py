@@ -84,7 +84,8 @@ def test_a_start_between_frames_says_which_frame_it_starts_from(trained, tmp_pat
     (["--start", "1", "--horizon", "0s"], "--horizon '0s' must be > 0 seconds"),
     (["--start", "1", "--horizon", "-1s"], "must be > 0"),
     (["--start", "1", "--times", "abc"], "not a duration"),
-    (["--start", "1", "--times", "1e9s"], "frame intervals ahead, more than the limit"),  # it blamed eps and k
+    (["--start", "1", "--times", "1e7s"], "frame intervals ahead, more than the limit"),  # it blamed eps and k
+    (["--start", "1", "--times", "1e9s"], "is 1e+09 s, longer than any recording"),
     (["--start", "1", "--times", "0.2s", "--horizon", "1s"], "--times 0.2s and --horizon 1s both say when"),
     (["--start", "1", "--trials", "100000"], "--trials 100000 must be from 1 to 1000"),  # minutes without a bar
 ])
@@ -130,6 +131,13 @@ def test_predicted_flow_has_the_flow_h5_layout(tmp_path):
     # G2P of the grid prediction, in px per frame: where the crowd moves right, so does the flow
     assert np.nanmax(arr[..., 0]) == pytest.approx(pred.u.values.max() / 10.0, rel=0.2)
     assert "trial" not in pred.dims  # a deterministic model writes no per-trial copies
+    # at uneven times the pairs are numbered by their video frame: the file was refused as 1 fps against 10
+    r = runner.invoke(app, ["predict", "--model", str(tmp_path / "m.pt"), "--fields", str(tmp_path / "f.nc"),
+                            "--start", "1", "--times", "0.1,0.4", "--flow", "--trials", "1", *common])
+    assert r.exit_code == 0, r.output
+    second = [q for q in (tmp_path / "cache" / "predict").rglob("flow_pred.h5") if q != path]
+    with open_flow(second[0]) as uneven:
+        assert list(uneven.frame) == [0, 3]
 
 
 def test_a_trained_crowdmpm_is_a_predictor_like_any_baseline(tmp_path):

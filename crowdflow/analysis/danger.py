@@ -500,7 +500,9 @@ def alarm_dataset(prediction: xr.Dataset, *, threshold: float, radius: float, sc
     attrs = {k: prediction.attrs[k] for k in (N.ATTR_DX, N.ATTR_FPS, N.ATTR_SPACE_UNITS, N.ATTR_START_TIME,
                                               N.ATTR_START_FRAME, N.ATTR_MODEL, N.ATTR_ORIGIN) if k in prediction.attrs}
     attrs.update({"alarm_threshold": float(threshold), "person_radius_m": radius * scale.m_per_unit,
-                  N.ATTR_PX_PER_M: scale.px_per_m or 0.0, "source": "crowdflow predict --alarm"})
+                  "source": "crowdflow predict --alarm"})
+    if scale.px_per_m:  # fields in metres have none (0 read as a scale elsewhere)
+        attrs[N.ATTR_PX_PER_M] = scale.px_per_m
     return xr.Dataset(out, coords=coords, attrs=attrs)
 
 

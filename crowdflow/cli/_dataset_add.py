@@ -72,7 +72,7 @@ def check_scale_beside(videos: list[Path], px_per_m: float) -> None:
             own = read_transform(beside).px_per_m
             if not math.isclose(own, px_per_m, rel_tol=1e-6):
                 raise BadInput(f"--px-per-m {px_per_m:g} contradicts {beside.name} beside {v.name} ({own:g} px/m)",
-                               f"pass --px-per-m {own:g}, or drop it: the scale is read from the file")
+                               f"pass --px-per-m {own:.10g}, or drop it: the scale is read from the file")
 
 
 def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_per_m: float | None,

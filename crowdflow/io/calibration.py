@@ -35,13 +35,11 @@ import numpy as np
 
 from crowdflow.errors import BadInput, require_file
 from crowdflow.limits import PX_PER_M_RANGE as CROWD_PX_PER_M
+from crowdflow.limits import SCALE_RANGE as PX_PER_M_RANGE
 
 POINTS_HEADER = ("u_px", "v_px", "x_m", "y_m")
 MIN_POINTS = 4
 COLLINEAR_RATIO = 1e-3  # smaller / larger spread of a point set below which it is a line
-
-
-PX_PER_M_RANGE = (1e-6, 1e9)  # px per metre: a satellite's 1 px per 1000 km to a microscope's 1 px per nm
 
 
 @dataclass(frozen=True)
@@ -253,26 +251,31 @@ def calibration_from(path: Path | None, px_per_m: float | None, *, height_px: fl
         own = camera.px_per_m
         if not math.isclose(float(px_per_m), own, rel_tol=1e-6):
             raise BadInput(f"--px-per-m {px_per_m:g} contradicts the camera the flow carries ({own:g} px/m, the "
-                           "world_to_px of its video)", f"pass --px-per-m {own:g}, or drop it to grid in pixels")
+                           "world_to_px of its video)", f"pass --px-per-m {own:.10g}, or drop it to grid in pixels")
         return camera_calibration(camera)
     return Calibration.from_scale(px_per_m, height_px=height_px)
 
 
 def check_person_scale(cal: Calibration, width_px: float, height_px: float, *, where: str) -> None:
-    """BadInput where a calibration file's scale at the frame's centre (px per m) is no camera's view of a crowd:
-    ground coordinates in cm or mm under the x_m, y_m header (0.2 px per "m", cells a tenth of a pixel), or in km."""
-    c = np.array([[0.5 * width_px, 0.5 * height_px], [0.5 * width_px + 1, 0.5 * height_px],
-                  [0.5 * width_px, 0.5 * height_px + 1]])
-    g = cal.to_ground(c)
-    (ax, ay), (bx, by) = g[1] - g[0], g[2] - g[0]
-    area = abs(float(ax * by - ay * bx))  # m^2 of the centre pixel
-    scale = 1.0 / math.sqrt(area) if area > 0 else math.inf
+    """BadInput where a calibration file's scale (px per m) is no camera's view of a crowd anywhere in the frame:
+    ground coordinates in cm or mm under the x_m, y_m header (0.2 px per "m", cells a tenth of a pixel), or in km.
+    Such a unit scales every pixel alike, so the test is the largest scale of a 9 x 9 sample of pixels against the
+    low end and the smallest against the high end: a level street camera, whose horizon crosses the frame, keeps
+    its near pixels' scale and passes."""
+    u, v = np.meshgrid(np.linspace(0.5, width_px - 0.5, 9), np.linspace(0.5, height_px - 0.5, 9))
+    p = np.stack((u.ravel(), v.ravel()), axis=-1)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # pixels at the horizon
+        g0, gx, gy = cal.to_ground(p), cal.to_ground(p + [1.0, 0.0]), cal.to_ground(p + [0.0, 1.0])
+        (ax, ay), (bx, by) = (gx - g0).T, (gy - g0).T
+        scale = 1.0 / np.sqrt(np.abs(ax * by - ay * bx))  # px per m: 1 / sqrt(the pixel's m^2)
+    scale = scale[np.isfinite(scale) & (scale > 0)]
     lo, hi = CROWD_PX_PER_M  # a person 0.4 px (a drone's far view) to 4,000 px across
-    if not lo <= scale <= hi:
-        unit = "cm or mm" if scale < lo else "km"
-        raise BadInput(f"{where} makes {scale:.3g} px per metre at the frame's centre, outside the {lo:g}-{hi:g} "
-                       f"of a camera that sees people (ground coordinates in {unit}?)",
-                       "write the ground coordinates in metres")
+    if scale.size and (scale.max() < lo or scale.min() > hi):
+        small = scale.max() < lo
+        shown = scale.max() if small else scale.min()
+        raise BadInput(f"{where} makes {'at most' if small else 'at least'} {shown:.3g} px per metre anywhere in the "
+                       f"frame, outside the {lo:g}-{hi:g} of a camera that sees people (ground coordinates in "
+                       f"{'cm or mm' if small else 'km'}?)", "write the ground coordinates in metres")
 
 
 CAMERA_AGREEMENT = 0.02  # of the frame's ground diagonal: a user's surveyed points against the camera's metres
@@ -293,7 +296,7 @@ def check_agrees_with_camera(cal: Calibration, camera: Calibration, width_px: fl
         raise BadInput(f"{where} contradicts the camera the flow carries (the world_to_px of its video): it puts "
                        f"pixel ({u:g}, {v:g}) at ({theirs[k][0]:.3g}, {theirs[k][1]:.3g}) m, the camera at "
                        f"({own[k][0]:.3g}, {own[k][1]:.3g}) m", "drop --calibration: the flow grids on its "
-                       f"camera's metres with --px-per-m {camera.affine_px_per_m:g}")
+                       f"camera's metres with --px-per-m {camera.affine_px_per_m:.10g}")
 
 
 def camera_calibration(camera) -> Calibration:

@@ -30,7 +30,7 @@ from crowdflow.io import names as N
 from crowdflow.io.framerate import check_fps_matches_time
 from crowdflow.io.grid import GridSpec
 from crowdflow.io.interrupt import deferred_interrupt
-from crowdflow.limits import PX_PER_M_RANGE
+from crowdflow.limits import SCALE_RANGE
 
 _VAR_META = {
     N.VAR_U: ("x velocity", "velocity"),
@@ -218,7 +218,7 @@ def check_attributes(attrs, path: Path) -> None:
     """BadInput where the velocity `units` names another length than `space_units` (a file of `units =
     "furlongs"` was read in px s-1 without a word); any spelling of the same one passes (m s-1, m/s, m.s-1).
     An `fps` that is no frame rate is left to the time axis (`crowdflow.io.framerate`). A `px_per_m` must be a
-    camera's (PX_PER_M_RANGE): `'abc'`, 0, -20 or 1e308 crashed train, predict and analyze or were blamed on a
+    scale (SCALE_RANGE): `'abc'`, 0, -20 or 1e308 crashed train, predict and analyze or were blamed on a
     --radius never given."""
     check_px_per_m(attrs, path)
     units = attrs.get(N.ATTR_UNITS)
@@ -236,7 +236,7 @@ def check_attributes(attrs, path: Path) -> None:
 
 def check_px_per_m(attrs, path: Path) -> None:
     """BadInput where the `px_per_m` attribute is there but is no camera's scale (not a number, not finite, or
-    outside PX_PER_M_RANGE); a missing one passes (the fields then carry no scale)."""
+    outside SCALE_RANGE, what `grid --px-per-m` accepts); a missing one passes (the fields then carry no scale)."""
     if N.ATTR_PX_PER_M not in attrs:
         return
     raw = attrs[N.ATTR_PX_PER_M]
@@ -244,10 +244,10 @@ def check_px_per_m(attrs, path: Path) -> None:
         ppm = float(np.asarray(raw).item())
     except (TypeError, ValueError):
         ppm = math.nan
-    lo, hi = PX_PER_M_RANGE
+    lo, hi = SCALE_RANGE
     if not lo <= ppm <= hi:  # NaN fails too
         shown = f"{ppm:g}" if math.isfinite(ppm) or isinstance(raw, (int, float, np.number)) else repr(raw)
-        raise BadInput(f"{path}: attribute {N.ATTR_PX_PER_M} = {shown} is no camera's scale ({lo:g} to {hi:g} px "
+        raise BadInput(f"{path}: attribute {N.ATTR_PX_PER_M} = {shown} is not an image's scale ({lo:g} to {hi:g} px "
                        "per metre)", f"set {N.ATTR_PX_PER_M} to the video's pixels per metre, or delete the attribute")
 
 

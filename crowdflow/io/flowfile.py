@@ -266,7 +266,7 @@ def open_flow(path: Path) -> FlowFile:
             raise BadInput(f"{path}: '{N.H5_TIME}' has {time.shape} values for {n} flow frames", hint)
         fps = fps_from(h5.attrs, time, where=str(path))
         if fps > MAX_FPS:
-            raise BadInput(f"{path}: attribute fps = {fps:g} is above {MAX_FPS:g} frames per second: no camera's rate",
+            raise BadInput(f"{path}: its frame rate {fps:g} fps is above {MAX_FPS:g}: no camera's rate",
                            "set the video's frame rate as the 'fps' attribute, or extract the flow again")
         frame = h5[N.H5_FRAME][()] if N.H5_FRAME in h5 else np.arange(n)
         dt = h5[N.H5_DT][()] if N.H5_DT in h5 else np.full(n, 1.0 / fps)
@@ -275,12 +275,12 @@ def open_flow(path: Path) -> FlowFile:
                            "a zero or NaN step makes infinite velocities", hint)
         if np.shape(frame) != (n,):
             raise BadInput(f"{path}: '{N.H5_FRAME}' has {np.shape(frame)} values for {n} flow frames", hint)
-        check_rates(fps, time, frame, dt, where=str(path), hint=hint)
         if N.H5_MASK in h5 and h5[N.H5_MASK].shape != flow.shape[:3]:
             raise BadInput(f"{path}: dataset '{N.H5_MASK}' has shape {h5[N.H5_MASK].shape} for flow frames of "
                            f"{flow.shape[:3]}", hint)
         if not np.all(np.isfinite(time)) or (n > 1 and not np.all(np.diff(time) > 0)):
             raise BadInput(f"{path}: '{N.H5_TIME}' is not finite and increasing", hint)
+        check_rates(fps, time, frame, dt, where=str(path), hint=hint)
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in h5.attrs.items()}
         return FlowFile(path=path, h5=h5, n=n, height=flow.shape[1], width=flow.shape[2], fps=fps, time=time,
                         frame=frame, dt=dt, attrs=attrs)
@@ -298,26 +298,29 @@ def _is_flag(value: Any) -> bool:
 
 
 MAX_FPS = 1e5  # frames per second: above any camera's (1e308 overflowed the segment's frame count)
-RATE_FACTOR = 10.0  # how far a pair's dt may lie from the nominal 1 / fps (a variable frame rate's own spread)
+RATE_FACTOR = 100.0  # how much shorter than the nominal 1 / fps a pair's dt may be (a variable rate's bursts)
 
 
 def check_rates(fps: float, time: np.ndarray, frame: np.ndarray, dt: np.ndarray, *, where: str, hint: str) -> None:
-    """BadInput where a flow's clocks contradict each other: its time step per video frame ([n] time s, [n] frame
-    index) more than a factor 2 from 1 / fps, or a pair's dt [n] (s per frame) more than RATE_FACTOR from it. A
-    hand-made file with fps 1000 over times 0.1 s apart gridded velocities 100 times too large, exit 0."""
+    """BadInput where a flow's clocks contradict each other: its median time step per video frame ([n] time s, [n]
+    frame index, increasing) more than a factor 2 from 1 / fps, or a pair's dt [n] (s per frame) under 1 / fps /
+    RATE_FACTOR or longer than the whole recording (a pair across a gap in the timestamps is as long as the gap).
+    A hand-made file with fps 1000 over times 0.1 s apart gridded velocities 100 times too large, exit 0."""
+    span = float(time[-1] - time[0]) if len(time) > 1 else 0.0
     if len(time) > 1:
         frames = np.diff(np.asarray(frame, dtype=np.float64))
         if np.all(frames > 0):
             step = float(np.median(np.diff(time) / frames))  # s per video frame, whatever `extract --every`
             if not 0.5 <= step * fps <= 2.0:
                 raise BadInput(f"{where}: its time axis steps {step:.3g} s per video frame ({1 / step:.3g} fps), "
-                               f"but its fps attribute says {fps:g}", hint + " (or set the 'fps' attribute to the "
+                               f"but its fps says {fps:g}", hint + " (or set the 'fps' attribute to the "
                                "video's frame rate)")
-    bad = np.flatnonzero((dt > RATE_FACTOR / fps) | (dt < 1.0 / (RATE_FACTOR * fps)))  # no product: 1e308 overflows
+    longest = max(span, 1.0 / fps) * 2.0  # a stride's pair past the last time, at the most
+    bad = np.flatnonzero((dt > longest) | (dt < 1.0 / (RATE_FACTOR * fps)))  # no product: 1e308 overflows
     if bad.size:
         k = int(bad[0])
-        raise BadInput(f"{where}: '{N.H5_DT}' of pair {k} is {dt[k]:.3g} s per frame, more than {RATE_FACTOR:g} "
-                       f"times off the {1 / fps:.3g} s of its {fps:g} fps", hint)
+        raise BadInput(f"{where}: '{N.H5_DT}' of pair {k} is {dt[k]:.3g} s per frame, against the {1 / fps:.3g} s "
+                       f"of its {fps:g} fps over {span:.3g} s of time", hint)
 
 
 def join_flow_files(parts: list[Path], out: Path, *, after_each=None, drop_attrs: tuple[str, ...] = ()) -> int:
@@ -381,12 +384,15 @@ def join_flow_files(parts: list[Path], out: Path, *, after_each=None, drop_attrs
 
 def write_flow(path: Path, flow: np.ndarray, *, time: np.ndarray, fps: float, method: str = "truth",
                params: dict | None = None, source_sha: str = "", source_name: str = "",
-               mask: np.ndarray | None = None, dt: np.ndarray | None = None, codec: str = DEFAULT_CODEC) -> None:
-    """Write a whole flow array [n, H, W, 2] (px/frame) at once (ground truth, tests)."""
+               mask: np.ndarray | None = None, dt: np.ndarray | None = None, codec: str = DEFAULT_CODEC,
+               frame: np.ndarray | None = None) -> None:
+    """Write a whole flow array [n, H, W, 2] (px/frame) at once (ground truth, tests); frame: the video frame of
+    each pair [n] (default 0, 1, 2, ...: one pair per frame)."""
     n, h, w, _ = flow.shape
     dt = np.full(n, 1.0 / fps) if dt is None else dt
+    frame = np.arange(n) if frame is None else frame
     with FlowWriter(path, height=h, width=w, fps=fps, method=method, params=params or {}, source_sha=source_sha,
                     source_name=source_name, with_mask=mask is not None, codec=codec) as wr:
         for i in range(n):
-            wr.append(flow[i], time=float(time[i]), frame=i, dt=float(dt[i]),
+            wr.append(flow[i], time=float(time[i]), frame=int(frame[i]), dt=float(dt[i]),
                       mask=None if mask is None else mask[i])

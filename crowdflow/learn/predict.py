@@ -598,8 +598,10 @@ def write_predicted_flow(path: Path, ds: xr.Dataset, fields: xr.Dataset) -> None
     fps = frame_rate(fields)
     flow = fields_to_flow(ds[N.VAR_U].values, ds[N.VAR_V].values, grid_of(fields), height=height, width=width,
                           dt=1.0 / fps, pixel_size=ps)
-    write_flow(path, flow.astype(np.float32), time=ds[N.DIM_TIME].values, fps=fps, method="crowdmpm",
-               params={"model": ds.attrs.get(N.ATTR_MODEL, "")})
+    times = np.asarray(ds[N.DIM_TIME].values, dtype=np.float64)
+    frame = np.round((times - times[0]) * fps).astype(np.int64)  # `--times 0.5,1,2` are frames 0, 5, 15 apart
+    write_flow(path, flow.astype(np.float32), time=times, fps=fps, method="crowdmpm",
+               params={"model": ds.attrs.get(N.ATTR_MODEL, "")}, frame=frame)
 
 
 TRAJECTORY_ROW_BYTES = 48.0  # one trajectories.csv row: "%d,%d,%.6f,%.5f,%.5f" of a few-digit id and positions

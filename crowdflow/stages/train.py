@@ -104,19 +104,19 @@ MIN_PEOPLE_ACROSS = 4  # people side by side across the grid's longer side, at t
 MAX_PEOPLE_PER_CELL = 100  # people sampled per grid cell, a lattice of spacing 2 r: (dx / 2 r)^2, 1.6 on the demo
 
 
-def _check_radius(radius: float, fields) -> None:
+def _check_radius(radius: float, fields, *, what: str = "--radius") -> None:
     """A particle radius so large that fewer than MIN_PEOPLE_ACROSS people fit across the grid, or so small that
     each cell samples more than MAX_PEOPLE_PER_CELL people, is not a person's (the fields' space units): the first
     sampled nobody (a crash), the second ran out of memory."""
     g = grid_of(fields)
     extent = g.dx * max(g.nx, g.ny)
     if 2.0 * radius * MIN_PEOPLE_ACROSS > extent:  # 100 px on a 140 px grid sampled nobody: a crash in torch
-        raise BadInput(f"--radius {radius:g} makes a person {2 * radius:g} across, more than 1/{MIN_PEOPLE_ACROSS} of "
+        raise BadInput(f"{what} {radius:g} makes a person {2 * radius:g} across, more than 1/{MIN_PEOPLE_ACROSS} of "
                        f"the fields' grid ({extent:g} across, their units): too few people to sample",
                        "pass a person's radius in the fields' units, e.g. --radius 8 at 40 px per m")
     per_cell = (g.dx / (2.0 * radius)) ** 2
     if per_cell > MAX_PEOPLE_PER_CELL:
-        raise BadInput(f"--radius {radius:g} samples about {per_cell:.3g} people in each {g.dx:g}-unit cell of the "
+        raise BadInput(f"{what} {radius:g} samples about {per_cell:.3g} people in each {g.dx:g}-unit cell of the "
                        f"fields (at most {MAX_PEOPLE_PER_CELL}): no person is that small",
                        f"pass a person's radius in the fields' units, e.g. --radius {g.dx / 2.5:g} (0.2 m in 0.5 m "
                        "cells)")
@@ -174,7 +174,8 @@ def _compute(ctx: StageContext) -> dict:
     radius = float(p["radius"] or (resume.scales.radius if resume else default_radius(paths)))
     record = _record(paths, p)
     tr, va = split_series(paths, drop_frames=float(p["drop_frames"]), seed=int(p["seed"]), record=record)
-    _check_radius(radius, tr[0].fields)  # the series' own fields: no second read of the file
+    given = "--radius" if p["radius"] else ("the resumed model's radius" if resume else "the default radius")
+    _check_radius(radius, tr[0].fields, what=given)  # the series' own fields: no second read of the file
     scene = scene_of_dataset(p["dataset"], paths)
     if resume is not None:
         _compare_best_on(resume, record)

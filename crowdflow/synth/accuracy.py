@@ -90,7 +90,8 @@ def with_true_mask(flow_path: Path, flow_truth: Path, out: Path) -> Path:
             raise ValueError("the true mask is for another frame size (use --scale 1)")
         flow = np.stack([f.read(i) for i in range(f.n)])
         mask = np.stack([t.read_mask(int(fr)) for fr in f.frame]).astype(np.uint8)
-        write_flow(out, flow, time=f.time, fps=f.fps, method=str(f.attrs.get("method", "")), mask=mask, dt=f.dt)
+        write_flow(out, flow, time=f.time, fps=f.fps, method=str(f.attrs.get("method", "")), mask=mask, dt=f.dt,
+                   frame=f.frame)
     return out
 
 
