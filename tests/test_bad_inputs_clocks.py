@@ -80,8 +80,8 @@ def test_the_clock_checks_pass_every_and_a_variable_rate(tmp_path):
 def test_a_pair_across_a_gap_in_the_timestamps_grids(tmp_path):
     """A CCTV recording that dropped a second: extract's pair across the gap has a dt of the gap (over the stride);
     the file grids (velocity = flow / gap), as before the clock checks."""
-    time = np.array([0.0, 0.1, 1.2, 1.3])
-    f = _flow(tmp_path / "f.h5", dt=np.array([0.1, 0.55, 0.1, 0.1]))
+    time = np.array([0.0, 0.1, 3.2, 3.3])  # 3 s lost: the pair across it is 15 frame intervals long
+    f = _flow(tmp_path / "f.h5", dt=np.array([0.1, 1.55, 0.1, 0.1]))
     with h5py.File(f, "r+") as h:
         h["time"][...] = time
     res = runner.invoke(app, ["grid", str(f), "--mask", "none", "--dx", "4", "--cache-dir", str(tmp_path / "c"),
