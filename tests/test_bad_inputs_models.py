@@ -124,3 +124,21 @@ def test_bench_says_which_model_it_leaves_out_and_why(tmp_path):
         in said[0], said
     here = drifting_blob(30)
     assert len(_models_on(here, (tmp_path / "model.pt",), scene="demo", report=said.append)) == 1
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--set", ""], "--set '' is empty"),  # taken as no setting, where `--set ,` was refused
+    (["--add-obstacle", "POINT (3.5 4 1)"], "has a z coordinate: the scene is a floor plan in x, y"),  # z dropped
+])
+def test_simulate_refuses_an_empty_setting_and_a_third_coordinate(tmp_path, args, says):
+    res = run_case(tmp_path, SIM + args)
+    assert says in res.output, res.output
+
+
+def test_a_pipeline_says_which_earlier_stage_is_not_chained_into_the_next(tmp_path):
+    p = tmp_path / "p.toml"
+    p.write_text('[[stage]]\nname = "simulate"\nscene = "bottleneck"\npeople = 10\nduration = "0.5s"\nvideo = false\n'
+                 '[[stage]]\nname = "analyze"\nquantity = "stress"\n')
+    res = run_case(tmp_path, ["run", str(p)], out=False)
+    assert "stage 'analyze' takes its fields from a 'grid' stage before it in the pipeline ('simulate' before it is " \
+        "not chained into it)" in res.output.replace("\n", ""), res.output

@@ -137,7 +137,7 @@ def test_a_stage_input_not_given_is_the_latest_upstream_artifact_and_a_missing_o
     res = run_spec(after, {}, DoubleParams(times=2), store=store, report=lines.append)
     assert res.output("out.txt").read_text() == "abcabc" * 2
     assert any(f"<- double {first.entry.short}" in line for line in lines)
-    with pytest.raises(BadInput, match="needs a 'double' stage before it"):
+    with pytest.raises(BadInput, match="takes its .* from a 'double' stage before it"):
         run_spec(after, {}, DoubleParams(), store=store, earlier={})
 
 

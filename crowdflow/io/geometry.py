@@ -74,6 +74,9 @@ def parse_wkt(text: Any, what: str, *, kinds: tuple[str, ...] | None = None, fai
         raise fail(f"{what} is not valid WKT ({exc})", 'write it as "POINT (x y)" or "POLYGON ((x y, ...))"') from None
     if not np.isfinite(shapely.get_coordinates(geom)).all():
         raise fail(f"{what} {text.strip()!r} has non-finite coordinates", finite_hint)
+    if geom.has_z:  # POINT (3.5 4 1): the z was dropped without a word
+        raise fail(f"{what} {text.strip()!r} has a z coordinate: the scene is a floor plan in x, y",
+                   'give two coordinates per point, e.g. "POINT (3.5 4)"')
     if kinds is not None and geom.geom_type not in kinds:
         raise fail(f"{what} is a {geom.geom_type}, expected {' or '.join(kinds)}", "give the right kind of geometry")
     if "Polygon" in geom.geom_type and not geom.is_empty and geom.area <= 0 and shapely.make_valid(geom).area > 0:

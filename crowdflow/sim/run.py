@@ -98,8 +98,10 @@ POSITIVE_KEYS = ("goal_tau",)  # divisors: zero is no parameter
 def parse_set(text: str | None) -> dict[str, float]:
     """`eps=100,k=0.5` -> {"eps": 100.0, "k": 0.5}."""
     out: dict[str, float] = {}
-    if not text:
+    if text is None:
         return out
+    if not text.strip():  # `--set ''` was taken as no setting while `--set ,` was refused
+        raise BadInput("--set '' is empty", f"write --set eps=100,k=0.5 (keys: {', '.join(SET_KEYS)}), or leave it out")
     for item in text.split(","):
         key, sep, val = item.partition("=")
         key = key.strip()

@@ -124,8 +124,11 @@ def _from_earlier(slot: Slot, earlier: Mapping[str, StageResult], for_stage: str
             return earlier[name].entry
     if slot.required:
         need = " or ".join(f"'{n}'" for n in slot.upstream)
-        raise BadInput(f"stage '{for_stage}' needs a {need} stage before it in the pipeline",
-                       f"add that [[stage]] earlier, or give its input `{slot.name}` as a path")
+        others = [f"'{n}'" for n in earlier]  # a simulate before analyze: its fields are not chained, say so
+        chained = f" ({' and '.join(others)} before it {'is' if len(others) == 1 else 'are'} not chained into it)" \
+            if others else ""
+        raise BadInput(f"stage '{for_stage}' takes its {slot.name} from a {need} stage before it in the pipeline"
+                       f"{chained}", f"add that [[stage]] earlier, or give its input `{slot.name}` as a path")
     return None
 
 
