@@ -142,3 +142,21 @@ def test_a_pipeline_says_which_earlier_stage_is_not_chained_into_the_next(tmp_pa
     res = run_case(tmp_path, ["run", str(p)], out=False)
     assert "stage 'analyze' takes its fields from a 'grid' stage before it in the pipeline ('simulate' before it is " \
         "not chained into it)" in res.output.replace("\n", ""), res.output
+
+
+@pytest.mark.parametrize("command, out, says", [
+    ("grid", "x.h5", "names a .h5 file; grid writes fields.nc (a .nc file)"),
+    ("analyze", "x.nc", "names a .nc file; analyze's -o is a folder"),  # it made a folder named x.nc
+])
+def test_an_output_named_as_another_kind_of_file_is_refused(tmp_path, command, out, says):
+    from crowdflow.io.flowfile import write_flow
+
+    if command == "grid":
+        write_flow(tmp_path / "f.h5", np.full((4, 32, 32, 2), 0.1, np.float32), time=np.arange(4) / 10.0, fps=10.0)
+        args = ["grid", str(tmp_path / "f.h5"), "--mask", "none", "--dx", "8"]
+    else:
+        args = ["analyze", "divergence", str(_fields(tmp_path / "f.nc"))]
+    res = run_case(tmp_path, [*args, "-o", str(tmp_path / out)], out=False, outs=(tmp_path / out,))
+    assert says in res.output, res.output
+    fine = runner.invoke(app, [*args, "-o", str(tmp_path / "result.fields"), "--cache-dir", str(tmp_path / "c")])
+    assert fine.exit_code == 0, fine.output  # a suffix of no known kind is the user's choice

@@ -54,7 +54,7 @@ def test_unknown_stage_and_key_are_named(tmp_path):
 def test_stage_without_its_upstream_says_what_to_add(tmp_path):
     p = tmp_path / "p.toml"
     p.write_text('[[stage]]\nname = "grid"\n')
-    with pytest.raises(BadInput, match="needs a 'extract' stage"):
+    with pytest.raises(BadInput, match="takes its flow from a 'extract' stage before it"):
         run_pipeline(p, store=Store(tmp_path / "cache"))
 
 

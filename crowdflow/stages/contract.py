@@ -239,6 +239,25 @@ def prepared(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: 
     return stage, prep
 
 
+# the file kinds a reader tells apart by name: an -o of one of them for an artifact of another misleads every reader
+KNOWN_SUFFIXES = (".nc", ".h5", ".hdf5", ".pt", ".png", ".csv", ".json", ".mp4", ".txt", ".toml", ".avi")
+
+
+def check_output_kind(spec: StageSpec, out: Path, option: str = "-o") -> None:
+    """BadInput where -o names a known kind of file other than the artifact's: `predict -o p.txt` wrote netCDF
+    under .txt, `analyze -o x.nc` made a folder of that name. An unknown or no suffix is the user's choice."""
+    suffix = out.suffix.lower()
+    if suffix not in KNOWN_SUFFIXES:
+        return
+    if spec.folder_output:
+        raise BadInput(f"{option} {out} names a {suffix} file; {spec.name}'s {option} is a folder (it writes "
+                       f"{', '.join(spec.stage.outputs)})", f"give a folder, e.g. {option} {out.with_suffix('')}/")
+    want = Path(spec.stage.primary).suffix.lower()
+    if want and suffix != want and not {suffix, want} <= {".h5", ".hdf5"}:
+        raise BadInput(f"{option} {out} names a {suffix} file; {spec.name} writes {spec.stage.primary} (a {want} "
+                       "file)", f"give a path ending in {want}, e.g. {option} {out.with_suffix(want)}")
+
+
 def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store, force: bool = False,
         out: Path | None = None, report: Reporter | None = None,
         earlier: Mapping[str, StageResult] | None = None, out_option: str = "-o") -> StageResult:
@@ -251,6 +270,7 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
     stage, prep = prepared(spec, inputs, params, store=store, report=report, earlier=earlier)
     if out is not None:  # and one that is an input (a folder: any file the entry will hold), still before computing
         check_not_an_input(out, inputs.values(), out_option, names=stage.outputs if spec.folder_output else None)
+        check_output_kind(spec, Path(out), out_option)
     result = run_stage(stage, inputs=prep.inputs, params=prep.params, store=store, force=force,
                        label=prep.label, report=report)
     if out is not None:
