@@ -48,7 +48,7 @@ FLOWS = {  # case -> (keywords of _flow, what the line says)
     "dt-tiny": ({"dt": np.full(4, 1e-300)},
                 "'dt' of pair 0 is 1e-300 s per frame, against the 0.1 s of its 10 fps over 0.3 s"),
     "dt-huge": ({"dt": np.full(4, 1e308)}, "'dt' of pair 0 is 1e+308 s per frame"),
-    "fps-huge": ({"attrs": {"fps": 1e308}}, "its frame rate 1e+308 fps is above 100000: no camera's rate"),
+    "fps-huge": ({"attrs": {"fps": 1e308}}, "its frame rate of 1e+308 frames per second is outside the sensible range of 0.1 to 1000"),
     "complex": ({"flow": np.ones((4, 32, 32, 2), "c8")}, "holds complex64, not real numbers"),
     "mask-float": ({"mask": RNG.random((4, 32, 32)).astype("f4")}, "dataset 'mask' holds float32, not the uint8"),
     "mask-body-word": ({"attrs": {"fps": 10.0, "mask_body": "yes"}, "mask": np.ones((4, 32, 32), "u1")},

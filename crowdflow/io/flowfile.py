@@ -31,6 +31,7 @@ from crowdflow.errors import BadInput, require_file
 from crowdflow.io import names as N
 from crowdflow.io.codecs import DEFAULT_CODEC, get_codec
 from crowdflow.io.framerate import fps_from
+from crowdflow.limits import FPS_RANGE, check_range
 
 # Flow is rounded to 1/128 px before float16 (error <= 0.004 px, far below any flow method's
 # 0.08 px end-point error): the shuffled bytes then compress 3x better and 3x faster
@@ -265,9 +266,8 @@ def open_flow(path: Path) -> FlowFile:
         if time.shape != (n,):
             raise BadInput(f"{path}: '{N.H5_TIME}' has {time.shape} values for {n} flow frames", hint)
         fps = fps_from(h5.attrs, time, where=str(path))
-        if fps > MAX_FPS:
-            raise BadInput(f"{path}: its frame rate {fps:g} fps is above {MAX_FPS:g}: no camera's rate",
-                           "set the video's frame rate as the 'fps' attribute, or extract the flow again")
+        check_range(f"{path}: its frame rate of", fps, FPS_RANGE, unit="frames per second",  # 1e308 overflowed
+                    hint="set the video's frame rate as the 'fps' attribute, or extract the flow again")
         frame = h5[N.H5_FRAME][()] if N.H5_FRAME in h5 else np.arange(n)
         dt = h5[N.H5_DT][()] if N.H5_DT in h5 else np.full(n, 1.0 / fps)
         if np.shape(dt) != (n,) or not (np.all(np.isfinite(dt)) and np.all(dt > 0)):
@@ -297,7 +297,6 @@ def _is_flag(value: Any) -> bool:
         return False
 
 
-MAX_FPS = 1e5  # frames per second: above any camera's (1e308 overflowed the segment's frame count)
 RATE_FACTOR = 100.0  # how much shorter than the nominal 1 / fps a pair's dt may be (a variable rate's bursts)
 
 
