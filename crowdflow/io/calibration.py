@@ -35,7 +35,7 @@ import numpy as np
 
 from crowdflow.errors import BadInput, require_file
 from crowdflow.limits import PX_PER_M_RANGE as CROWD_PX_PER_M
-from crowdflow.limits import SCALE_RANGE as PX_PER_M_RANGE
+from crowdflow.limits import SCALE_RANGE
 
 POINTS_HEADER = ("u_px", "v_px", "x_m", "y_m")
 MIN_POINTS = 4
@@ -92,9 +92,9 @@ class Calibration:
             s = float("nan")
         if not (math.isfinite(s) and s > 0):
             raise BadInput(f"--px-per-m {px_per_m!r} must be a positive number", "give pixels per metre, e.g. 40")
-        if not PX_PER_M_RANGE[0] <= s <= PX_PER_M_RANGE[1]:
-            raise BadInput(f"--px-per-m {s:g} is out of range: a camera sees {PX_PER_M_RANGE[0]:g} to "
-                           f"{PX_PER_M_RANGE[1]:g} px per metre", "give pixels per metre, e.g. 40")
+        if not SCALE_RANGE[0] <= s <= SCALE_RANGE[1]:
+            raise BadInput(f"--px-per-m {s:g} is out of range: a camera sees {SCALE_RANGE[0]:g} to "
+                           f"{SCALE_RANGE[1]:g} px per metre", "give pixels per metre, e.g. 40")
         ox, oy = (0.0, float(height_px)) if origin_px is None else origin_px
         return cls(np.array([[1 / s, 0, -ox / s], [0, -1 / s, oy / s], [0, 0, 1.0]]), kind="scale")
 
@@ -347,9 +347,9 @@ def read_calibration(path: Path, *, height_px: float, width_px: float | None = N
         (s,) = _numbers([data["px_per_m"]], 1, "px_per_m", path)
         if not s > 0:
             raise BadInput(f"{path}: px_per_m = {s:g} is not a positive number", _JSON_FIX)
-        if not PX_PER_M_RANGE[0] <= s <= PX_PER_M_RANGE[1]:
-            raise BadInput(f"{path}: px_per_m = {s:g} is out of range: a camera sees {PX_PER_M_RANGE[0]:g} to "
-                           f"{PX_PER_M_RANGE[1]:g} px per metre", _JSON_FIX)
+        if not SCALE_RANGE[0] <= s <= SCALE_RANGE[1]:
+            raise BadInput(f"{path}: px_per_m = {s:g} is out of range: a camera sees {SCALE_RANGE[0]:g} to "
+                           f"{SCALE_RANGE[1]:g} px per metre", _JSON_FIX)
         origin = data.get("origin_px")
         origin = None if origin is None else tuple(_numbers(origin, 2, "origin_px", path))
         return Calibration.from_scale(s, height_px=height_px, origin_px=origin)
