@@ -160,3 +160,15 @@ def test_an_output_named_as_another_kind_of_file_is_refused(tmp_path, command, o
     assert says in res.output, res.output
     fine = runner.invoke(app, [*args, "-o", str(tmp_path / "result.fields"), "--cache-dir", str(tmp_path / "c")])
     assert fine.exit_code == 0, fine.output  # a suffix of no known kind is the user's choice
+
+
+@pytest.mark.parametrize("peak, warned", [(86.0, True), (14.06, False)])  # a timed obstacle on a standing crowd; the
+def test_simulate_warns_of_a_density_beyond_standing_room(monkeypatch, peak, warned):  # juelich scene's real peak
+    from crowdflow.sim import whatif
+
+    said: list[str] = []
+    monkeypatch.setattr(whatif, "warn", said.append)
+    pk = {"value": peak, "x": 3.5, "y": 4.0, "time": 1.1}
+    whatif.print_summary({"scene": "bottleneck", "exits": [], "peak_density": pk,
+                          "peak_stress": {"value": 1.0, "x": None, "y": None, "time": None}, "stress_units": "m2 s-2"})
+    assert bool(said) == warned and (not said or "86 persons/m^2 at (3.5, 4) m, 1.10 s is more than twice" in said[0])

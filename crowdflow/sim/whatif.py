@@ -17,8 +17,8 @@ from crowdflow.errors import BadInput
 from crowdflow.sim.edits import check_exit_name, with_exit_width, with_obstacle
 from crowdflow.sim.events import parse_event
 from crowdflow.sim.run import Material
-from crowdflow.sim.scene_file import SceneConfig
-from crowdflow.ui import console, say
+from crowdflow.sim.scene_file import MAX_CROWD_DENSITY, SceneConfig
+from crowdflow.ui import console, say, warn
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -162,10 +162,20 @@ def check_device(device: str) -> None:
 
 
 
+IMPOSSIBLE_DENSITY = 2.0 * MAX_CROWD_DENSITY  # persons m-2 in a cell's estimate: a squeeze no body allows (a dense
+#   bottleneck's smoothed peak reaches 14; a timed obstacle dropped on a standing crowd gave 86)
+
+
 def print_summary(summary: dict) -> None:
-    """The tables of a simulate run and its engine speed."""
+    """The tables of a simulate run and its engine speed; a warning where the peak density is beyond standing room."""
     for table in summary_tables(summary):
         console.print(table)
+    peak = summary.get("peak_density") or {}
+    if (peak.get("value") or 0.0) > IMPOSSIBLE_DENSITY:
+        where = "" if peak.get("x") is None else f" at ({peak['x']:.3g}, {peak['y']:.3g}) m, {peak['time']:.2f} s"
+        warn(f"the peak density {peak['value']:.3g} persons/m^2{where} is more than twice the "
+             f"{MAX_CROWD_DENSITY:g} the densest crowds reach: the run squeezed people beyond standing room (an "
+             "obstacle or event placed on a standing crowd, or more people than the space holds)")
     if summary.get("ms_per_step"):
         say(f"{'':<9}{summary['steps']} engine steps, {summary['ms_per_step']:.3g} ms per step "
             f"({summary['steps_per_s']:.0f} steps/s)")
