@@ -67,7 +67,7 @@ def parse_thresholds(value: str | float | Sequence[float] | None, *, option: str
         parts = list(value)
     hint = f"e.g. {option} 5,6" + (" (or none)" if allow_none else "")
     out = {_positive(p, f"{option} {p!r} must be a positive number of persons per m^2", hint,
-                     most=MAX_DENSITY_THRESHOLD) for p in parts}
+                     most=MAX_DENSITY_THRESHOLD, name=f"{option} {p!r}") for p in parts}
     return tuple(sorted(out))
 
 
@@ -77,7 +77,7 @@ def check_alarm(value: Any) -> float:
     if isinstance(value, str) and "," in value:
         raise BadInput(f"--alarm {value!r} lists several densities; it takes one", hint)
     return _positive(value, f"--alarm {value!r} must be a density > 0 in persons per m^2", hint,
-                     most=MAX_DENSITY_THRESHOLD)
+                     most=MAX_DENSITY_THRESHOLD, name=f"--alarm {value!r}")
 
 
 def check_pressure_threshold(value: float) -> float:
@@ -88,8 +88,9 @@ def check_pressure_threshold(value: float) -> float:
 MAX_DENSITY_THRESHOLD = 20.0  # persons m-2: above the densest crowds measured (10-12), a threshold never crossed
 
 
-def _positive(value: Any, message: str, hint: str, *, most: float = math.inf) -> float:
-    """float(value), or BadInput(message, hint) unless it is a finite number > 0 and at most `most`."""
+def _positive(value: Any, message: str, hint: str, *, most: float = math.inf, name: str = "") -> float:
+    """float(value), or BadInput(message, hint) unless it is a finite number > 0; above `most` a BadInput that
+    says the option and value `name` no crowd reaches."""
     try:
         x = float(value)
     except (TypeError, ValueError):
@@ -97,7 +98,7 @@ def _positive(value: Any, message: str, hint: str, *, most: float = math.inf) ->
     if not (math.isfinite(x) and x > 0):
         raise BadInput(message, hint)
     if x > most:
-        raise BadInput(f"{message.split(' must ')[0]} is above {most:g} persons per m^2, denser than any crowd "
+        raise BadInput(f"{name} is above {most:g} persons per m^2, denser than any crowd "
                        "stands (10-12 at the most): no cell would ever cross it", hint)
     return x
 

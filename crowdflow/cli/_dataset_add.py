@@ -49,14 +49,18 @@ def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path], size
     return text
 
 
-def _scale_beside(videos: list[Path]) -> float | None:
-    """The one scale (px per m) the transforms beside every video give, or None."""
+def _scales_beside(videos: list[Path]) -> dict[Path, float]:
+    """The scale (px per m) of the world_to_px.json beside each video that has one."""
     from crowdflow.io.geometry import read_transform, transform_path
 
-    if not all(transform_path(v).is_file() for v in videos):
-        return None
-    scales = {round(read_transform(transform_path(v)).px_per_m, 9) for v in videos}
-    return scales.pop() if len(scales) == 1 else None
+    return {v: read_transform(transform_path(v)).px_per_m for v in videos if transform_path(v).is_file()}
+
+
+def _scale_beside(videos: list[Path]) -> float | None:
+    """The one scale (px per m) the transforms beside every video give, or None."""
+    scales = _scales_beside(videos)
+    one = {round(s, 9) for s in scales.values()}
+    return one.pop() if len(scales) == len(videos) and len(one) == 1 else None
 
 
 def check_scale_beside(videos: list[Path], px_per_m: float) -> None:
@@ -64,15 +68,13 @@ def check_scale_beside(videos: list[Path], px_per_m: float) -> None:
     contradiction, so the dataset would fail at its first train (the config was written, exit 0)."""
     import math
 
-    from crowdflow.io.geometry import read_transform, transform_path
+    from crowdflow.io.geometry import transform_path
 
-    for v in videos:
-        beside = transform_path(v)
-        if beside.is_file():
-            own = read_transform(beside).px_per_m
-            if not math.isclose(own, px_per_m, rel_tol=1e-6):
-                raise BadInput(f"--px-per-m {px_per_m:g} contradicts {beside.name} beside {v.name} ({own:g} px/m)",
-                               f"pass --px-per-m {own:.10g}, or drop it: the scale is read from the file")
+    for v, own in _scales_beside(videos).items():
+        if not math.isclose(own, px_per_m, rel_tol=1e-6):
+            raise BadInput(f"--px-per-m {px_per_m:g} contradicts {transform_path(v).name} beside {v.name} "
+                           f"({own:g} px/m)",
+                           f"pass --px-per-m {own:.10g}, or drop it: the scale is read from the file")
 
 
 def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_per_m: float | None,

@@ -59,9 +59,9 @@ def grid_segment(flow_path: Path, p: GridParams, i: int, out: Path, *, png_mask:
         return None
     tmp = Path(out).with_name(f".tmp-{os.getpid()}-{Path(out).name}")
     try:
-        info = (grid_fn or gridding.grid_flow)(flow_path, tmp, p, png_mask=png_mask, show_progress=False,
+        info = (grid_fn or gridding.grid_flow)(flow_path, tmp, p, png_mask=png_mask,
                                                frames=range(i * f, min(n, (i + 1) * f)),
-                                               advance=advance or (lambda k: None))
+                                               advance=advance or (lambda k: None))  # no bar of its own
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
