@@ -854,6 +854,19 @@ def test_a_pseudo_filesystem_is_not_a_full_disk():
     assert res.exit_code == 2 and "no space left" not in res.output
 
 
+@pytest.mark.parametrize("args", [["synth", "demo", "--duration", "1s", "-o", "/proc/x.mp4"],
+                                  ["simulate", "--scene", "bottleneck", "--people", "5", "--duration", "1s",
+                                   "--no-video", "-o", "/proc/x"]], ids=["synth", "simulate"])
+def test_an_o_in_a_folder_that_takes_no_files_is_refused_before_computing(args):
+    """os.access says /proc is writable to root; the result then failed after the render or the simulation."""
+    if not Path("/proc/self").is_dir():
+        pytest.skip("no /proc on this system")
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2, res.output
+    assert "accepts no new files" in res.output and "computed" not in res.output, res.output
+    assert not list(Path("/proc").glob(".tmp-crowdflow-*"))
+
+
 # --- options refused where they would be ignored, and outputs that are no path -------------------
 
 @pytest.mark.parametrize("args", [

@@ -200,6 +200,20 @@ def _writable_folder(folder: Path, what: str, option: str = "-o") -> None:
         raise BadInput(f"cannot write {what}: folder {folder} does not exist", f"create it or choose another {option}")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise BadInput(f"cannot write {what}: folder {folder} is not writable", f"choose another {option}")
+    _probe_folder(folder, what, option)
+
+
+def _probe_folder(folder: Path, what: str, option: str) -> None:
+    """Create and remove an empty file in `folder`: os.access passes for root on a read-only mount or a
+    pseudo-filesystem (/proc, /sys), where the result would fail only after the computation."""
+    probe = folder / f"{_OUT_TMP}{os.getpid()}-probe"
+    try:
+        probe.touch(exist_ok=True)
+    except OSError as e:
+        reason = {errno.EROFS: "is on a read-only file system", errno.ENOSPC: "is on a full disk (no space left on device)",
+                  errno.EDQUOT: "is over its disk quota"}.get(e.errno, f"accepts no new files ({e.strerror})")
+        raise BadInput(f"cannot write {what}: folder {folder} {reason}", f"choose another {option}") from None
+    probe.unlink(missing_ok=True)
 
 
 def check_writable_output(out: Path, option: str = "-o") -> Path:
