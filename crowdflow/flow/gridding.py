@@ -101,11 +101,34 @@ def segment_frames(flow: FlowFile, p: GridParams) -> int:
 FIELDS_RATIO = 1.0  # zlib level 1 on float32 fields: assumed to save nothing (a moving crowd's velocities hardly compress)
 
 
+def field_variables(mask: str) -> int:
+    """The float32 variables per cell and frame of a fields.nc: u, v, mass, and occupancy where a mask is used,
+    the bodies' share where it is extract's."""
+    return 3 + (mask != "none") + (mask == "background")
+
+
 def fields_bytes(frames: int, cells: int, *, mask: str) -> float:
-    """Bytes on disk of a fields.nc: u, v, mass (and occupancy where a mask is used, the bodies' share where it
-    is extract's) float32 per cell and frame, and its time and frame coordinates (8 bytes each per frame)."""
-    variables = 3 + (mask != "none") + (mask == "background")
-    return frames * (variables * 4.0 * cells / FIELDS_RATIO + 16.0)
+    """Bytes on disk of a fields.nc: its variables (`field_variables`) and its time and frame coordinates (8
+    bytes each per frame)."""
+    return frames * (field_variables(mask) * 4.0 * cells / FIELDS_RATIO + 16.0)
+
+
+BATCH_WORK = 8  # [BATCH, cells] and [BATCH, pixels] float32 arrays a batch holds beside the fields (measured)
+
+
+def grid_memory_bytes(cells: float, frames: int, *, pixels: int, mask: str, segmented: bool) -> float:
+    """Peak memory of gridding `frames` frames (one segment's) of `cells` cells from `pixels` pixels a frame, beyond
+    the process's own.
+
+    The fields' arrays and one more that the netCDF write copies, a batch's working arrays on the cells and on the
+    pixels, and where the run is segmented the join's copy of a segment. Measured on a 73-pair 280 x 280 px flow at
+    6e4-1.3e6 cells (pixels and metres, whole and in 32-frame segments): the peak RSS above the process's came to
+    0.6-0.9 of this, which carries a fifth more for the allocator's swings (the previous estimate, four arrays, came
+    to 1.7-2.3 of its: a run it let through was killed for memory).
+    """
+    held = (field_variables(mask) + 1) * frames * (2 if segmented else 1)
+    work = BATCH_WORK * min(BATCH, frames)
+    return 1.2 * 4.0 * (cells * (held + work) + work * pixels)
 
 
 def _count(length: float, dx: float) -> float:
@@ -129,7 +152,9 @@ def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None 
 
         frames = min(flow.n, segment_frames(flow, p))  # one segment's fields are in memory at a time
         check_memory(f"grid --dx {p.dx:g} m ({grid.n_cells:.3g} cells x {frames} frames)",
-                     4.0 * 4 * grid.n_cells * frames, "choose a larger --dx or a smaller --roi")
+                     grid_memory_bytes(grid.n_cells, frames, pixels=flow.height * flow.width, mask=p.mask,
+                                       segmented=frames < flow.n),
+                     "choose a larger --dx or a smaller --roi")
         return grid, Lattice(r0=0, r1=flow.height, c0=0, c1=flow.width, pixel_size=ps)
     x0, y0, x1, y1 = p.roi if p.roi is not None else (0.0, 0.0, width, height)
     if x0 < 0 or y0 < 0 or x1 > width + 1e-9 or y1 > height + 1e-9:
@@ -142,11 +167,13 @@ def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None 
         raise BadInput(f"grid --dx {p.dx:g} makes more cells than can be counted", "choose a larger --dx, e.g. "
                        f"--dx {max(width, height) / 100:.3g} (100 cells across the frame)")
     frames = min(flow.n, segment_frames(flow, p))  # one segment's fields are in memory at a time
-    check_memory(f"grid --dx {p.dx:g} ({cells:.3g} cells x {frames} frames)", 4.0 * 4 * cells * frames,
-                 "choose a larger --dx or a smaller --roi")
-    grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=p.dx)
     c0, c1 = int(math.floor(x0 / ps)), int(math.ceil(x1 / ps))
     r0, r1 = int(math.floor(y0 / ps)), int(math.ceil(y1 / ps))
+    pixels = (min(r1, flow.height) - r0) * (min(c1, flow.width) - c0)
+    check_memory(f"grid --dx {p.dx:g} ({cells:.3g} cells x {frames} frames)",
+                 grid_memory_bytes(cells, frames, pixels=pixels, mask=p.mask, segmented=frames < flow.n),
+                 "choose a larger --dx or a smaller --roi")
+    grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=p.dx)
     return grid, Lattice(r0=r0, r1=min(r1, flow.height), c0=c0, c1=min(c1, flow.width), pixel_size=ps)
 
 
