@@ -867,6 +867,22 @@ def test_an_o_in_a_folder_that_takes_no_files_is_refused_before_computing(args):
     assert not list(Path("/proc").glob(".tmp-crowdflow-*"))
 
 
+def test_an_o_inside_the_cache_is_refused_and_the_entry_is_left_as_it_was(world, tmp_path):
+    """`synth -o <an entry's folder>` wrote another render over that entry (exit 0), and `extract -o <cache>/x.h5`
+    left a file the cache does not own."""
+    cache = tmp_path / "cache"
+    base = ["--cache-dir", str(cache)]
+    assert runner.invoke(app, ["synth", "demo", "--duration", "0.5s", *base]).exit_code == 0
+    (entry,) = [p.parent for p in cache.glob("synth/*/*/video.mp4")]
+    before = {p.name: p.read_bytes() for p in entry.iterdir() if p.is_file()}
+    for args, out in ((["synth", "demo", "--duration", "0.5s", "--seed", "2"], entry),
+                      (["extract", str(world["video"])], cache / "x.h5"), (["synth", "demo", "--duration", "0.5s"], cache)):
+        res = runner.invoke(app, [*args, *base, "-o", str(out)])
+        assert res.exit_code == 2 and ("inside the cache" in res.output or "is the cache" in res.output), res.output
+    assert {p.name: p.read_bytes() for p in entry.iterdir() if p.is_file()} == before
+    assert not (cache / "x.h5").exists()
+
+
 # --- options refused where they would be ignored, and outputs that are no path -------------------
 
 @pytest.mark.parametrize("args", [

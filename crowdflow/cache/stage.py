@@ -238,6 +238,16 @@ def check_not_special(out: Path, option: str = "-o") -> None:
         raise BadInput(f"{option} {out} is {what}, not a file", f"give a file path for {option}, or leave {option} out")
 
 
+def check_outside_cache(out: Path, root: Path, option: str = "-o") -> None:
+    """BadInput where `out` lies in the cache: an -o there wrote over another artifact's files (`synth -o` an entry's
+    folder) or left files the cache does not own, exit 0."""
+    target, cache = Path(out).resolve(), Path(root).resolve()
+    if target == cache or cache in target.parents:
+        raise BadInput(f"{option} {out} " + ("is the cache" if target == cache else f"lies inside the cache {root}") +
+                       ", whose folders hold its entries",
+                       f"choose an {option} outside {root}; `crowdflow cache list` shows where entries are")
+
+
 def check_not_an_input(out: Path, inputs, option: str = "-o", *, names: tuple[str, ...] | None = None) -> None:
     """Fail before computing where an output would overwrite one of the command's own input files: `out` itself,
     or with `names` (a folder output) any of the files it would get. inputs: paths (str or Path), lists of them,

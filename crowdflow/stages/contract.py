@@ -19,8 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow.cache.stage import (Artifact, FileInput, Stage, StageResult, check_not_an_input, check_output_dir,
-                                   check_writable_output, find_entry, place_output, place_output_folder, run_stage,
-                                   upstream)
+                                   check_outside_cache, check_writable_output, find_entry, place_output,
+                                   place_output_folder, run_stage, upstream)
 from crowdflow.cache.store import Entry, Store
 from crowdflow.errors import BadInput
 
@@ -267,6 +267,7 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
         raise TypeError(f"stage {spec.name} takes {spec.params.__name__}, not {type(params).__name__}")
     if out is not None:  # an unwritable -o is found out before anything is computed
         out = check_output_dir(out) if spec.folder_output else check_writable_output(out, out_option)
+        check_outside_cache(out, store.root, out_option)
     stage, prep = prepared(spec, inputs, params, store=store, report=report, earlier=earlier)
     if out is not None:  # and one that is an input (a folder: any file the entry will hold), still before computing
         check_not_an_input(out, inputs.values(), out_option, names=stage.outputs if spec.folder_output else None)
