@@ -24,7 +24,7 @@ from typing import Any
 
 from crowdflow import resources
 from crowdflow.errors import BadInput, require_file
-from crowdflow.limits import PX_PER_M_RANGE, RADIUS_M_RANGE, RADIUS_PX_RANGE, check_range
+from crowdflow.limits import FPS_RANGE, PX_PER_M_RANGE, RADIUS_M_RANGE, RADIUS_PX_RANGE, check_range
 
 try:
     import tomllib
@@ -418,7 +418,8 @@ class NewVideoDataset:
             raise BadInput("a dataset needs a video", "pass --video clip.mp4")
         for v in self.videos:
             require_file(v, "video", "pass an existing video file to --video")
-        _positive(self.fps, "--fps", "25")
+        if _positive(self.fps, "--fps", "25") is not None:
+            check_range("--fps", self.fps, FPS_RANGE, unit="frames per second", hint="give the video's frame rate")
         _positive(self.px_per_m, "--px-per-m", "40")
         _positive(self.particle_radius, "--radius", "8 (px)")
         _positive(self.horizon, "--horizon", "2")

@@ -92,8 +92,8 @@ def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(us
     assert ds.fps == 6 and ds.px_per_m is None and ds.particle_radius == 10 and ds.geometry is None
     assert ds.body_force == "none" and ds.splits.describe() == "60/20/20 %"
     assert "plain" in _ok(["datasets", "plain"])
-    out = _ok(["datasets", "add", "rendered", "--video", str(tiny_render / "video.mp4"), "--fps", "8"])
-    assert "scale 12 px/m" in out and "differs from the 6 fps" in out.replace("\n", " ")
+    out = _ok(["datasets", "add", "rendered", "--video", str(tiny_render / "video.mp4"), "--fps", "6"])
+    assert "scale 12 px/m" in out
     assert load_dataset("rendered").px_per_m == 12 and load_dataset("rendered").particle_radius == pytest.approx(2.4)
 
 
@@ -102,6 +102,9 @@ def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(us
     (["mine", "--video", "nowhere.mp4"], "video not found: nowhere.mp4"),
     (["mine", "--fps", "0"], "--fps 0.0 must be a number > 0"),
     (["mine", "--fps", "nan"], "--fps nan must be a number > 0"),
+    (["mine", "--fps", "1e9"], "--fps 1e+09 frames per second is outside the sensible range"),  # blamed --horizon
+    (["mine", "--fps", "8"], "--fps 8 contradicts the 6 fps video.mp4 says"),  # recorded, warned, never applied
+    (["mine", "--fps", "1000", "--horizon", "0.001"], "--fps 1000 contradicts"),  # a horizon below one real frame
     (["mine", "--px-per-m", "-3"], "--px-per-m -3.0 must be a number > 0"),
     (["my data"], "is not a plain name"),
     (["x.toml"], "dataset name 'x.toml' ends in .toml"),  # it wrote x.toml.toml

@@ -13,7 +13,7 @@ from pathlib import Path
 import shapely
 
 from crowdflow.errors import BadInput, require_file
-from crowdflow.ui import say, warn
+from crowdflow.ui import say
 
 
 def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path], sizes: list[tuple[int, int]]) -> str:
@@ -82,7 +82,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
                       replace: bool) -> None:
     """Check the videos and options, write the config, and say where it went and how to use it."""
     from crowdflow.datasets import NewVideoDataset, write_user_dataset
-    from crowdflow.flow.video import check_frames, probe
+    from crowdflow.flow.video import check_frame_rate, check_frames, probe
     from crowdflow.io.geometry import parse_lines
 
     videos = [Path(v).expanduser() for v in videos]
@@ -106,22 +106,21 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
             raise BadInput(f"--radius {radius:g} px makes a person wider than {v.name}'s {info.width} x "
                            f"{info.height} px frames", "give a person's radius in the video's pixels, e.g. --radius 8")
         check_frames(info)
-        if fps is None and not info.fps > 0:
-            raise BadInput(f"{v.name} has no usable frame rate in its header", "pass --fps")
-        length = info.n_frames / (fps or info.fps)  # 0 where the container does not say
+        check_frame_rate(info)  # extract refuses a video without a sensible rate: no --fps stands in for it
+        if fps is not None and abs(fps - info.fps) > 0.01 * info.fps:  # it was recorded, warned, and never applied
+            raise BadInput(f"--fps {fps:g} contradicts the {info.fps:g} fps {v.name} says: extract times its "
+                           "frames by the video's own clock", f"drop --fps (or pass --fps {info.fps:g})")
+        length = info.n_frames / info.fps  # 0 where the container does not say
         if length > 0 and horizon >= length:
             example = min(2.0, float(f"{0.2 * length:.1g}"))  # a fifth of the video: 0.01 s of a 0.05 s one
             raise BadInput(f"--horizon {horizon:g} s is not shorter than {v.name} ({length:.3g} s): no forecast "
                            "of it could be checked",
                            f"give a horizon shorter than the video, e.g. --horizon {example:g}")
-        rate = fps or info.fps
+        rate = info.fps
         if horizon < 1.0 / rate:  # no frame to forecast: eval of it refused every start
             raise BadInput(f"--horizon {horizon:g} s is shorter than one frame of {v.name} ({1 / rate:.3g} s at "
                            f"{rate:g} fps)",
                            f"give a horizon of at least one frame, e.g. --horizon {min(2.0, 10 / rate):g}")
-        if fps is not None and info.fps > 0 and abs(fps - info.fps) > 0.01 * info.fps:
-            warn(f"--fps {fps:g} differs from the {info.fps:g} fps {v.name} says: extract times frames by the "
-                 "video's own timestamps; the config records --fps")
     if px_per_m is not None:
         check_scale_beside(videos, px_per_m)
     if px_per_m is None:

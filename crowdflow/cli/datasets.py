@@ -17,8 +17,9 @@ def datasets(
                                                       show_default=False)] = None,
     video: Annotated[Optional[list[Path]], typer.Option("--video", help="add: a video of the dataset "
                                                         "(repeat for several).", show_default=False)] = None,
-    fps: Annotated[Optional[float], typer.Option("--fps", help="add: frame rate (default: the video's).",
-                                                 show_default=False)] = None,
+    fps: Annotated[Optional[float], typer.Option("--fps", help="add: the videos' frame rate, checked against "
+                                                 "their headers (extract times frames by the video's own "
+                                                 "clock).", show_default=False)] = None,
     px_per_m: Annotated[Optional[float], typer.Option("--px-per-m", help="add: pixels per metre of a top-down "
                                                       "camera.", show_default=False)] = None,
     scene: Annotated[Optional[Path], typer.Option("--scene", help="add: the scene's walls and exits, `name: WKT` "
