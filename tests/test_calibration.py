@@ -357,3 +357,19 @@ def test_an_absurd_scale_is_one_line_not_an_overflow(tmp_path, data, says, recwa
     assert says in str(exc.value) and not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
     with pytest.raises(BadInput, match="--px-per-m 1e-09 is out of range"):
         Calibration.from_scale(1e-9, height_px=280)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--px-per-m", "40", "--dx", "1e-4"], "--dx 0.0001 m cuts each pixel (0.025 m across"),  # "check the points"
+    (["--px-per-m", "40", "--dx", "1e-300"], "into countless cells"),  # an OverflowError in the message
+    (["--px-per-m", "40", "--dx", "6.9"], "--dx 6.9 m makes cells wider than 5 m"),  # "give a cell size in metres"
+    (["--px-per-m", "40", "--roi", "0,0,100,100"], "lies over 99 % outside"),  # "100 %" of a region holding the view
+    (["--roi", "-10,-10,100,100"], "reaches beyond the 280 x 280 px frame"),  # "is outside" a region overlapping it
+], ids=["tiny-dx", "underflowing-dx", "wide-dx", "roi-holding-the-view", "roi-past-the-frame"])
+def test_a_grid_option_at_fault_is_the_one_named(tmp_path, args, says):
+    from crowdflow.cli.main import app
+
+    write_flow(tmp_path / "f.h5", np.zeros((2, 280, 280, 2), np.float32), time=np.arange(2) / 25, fps=25.0)
+    res = CliRunner().invoke(app, ["grid", str(tmp_path / "f.h5"), "--mask", "none", *args, "--cache-dir",
+                                   str(tmp_path / "c")])
+    assert res.exit_code == 2 and says in " ".join(res.output.split()), res.output

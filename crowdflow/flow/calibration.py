@@ -139,6 +139,12 @@ def ground_grid(cal: Calibration, *, dx: float, roi: tuple[float, float, float, 
                                                   "hundreds of px per metre), or give --roi X0,Y0,X1,Y1 in metres")
     if roi or scene_bounds:
         check_in_view(cal, (x0, y0, x1, y1), frame_width, frame_height, what="--roi" if roi else "the --scene's bounds")
+    pixel = math.sqrt(float(cal.pixel_area(np.array([[frame_width / 2, frame_height / 2]]))[0]))  # m, at the centre
+    cells = (pixel / dx) * (pixel / dx)  # per pixel; inf for a --dx of 1e-300
+    if math.isfinite(pixel) and cells > MAX_CELLS_PER_PIXEL:  # said as the region's size before
+        raise BadInput(f"--dx {dx:g} m cuts each pixel ({pixel:.3g} m across at the frame's centre) into "
+                       f"{f'{cells:.3g}' if math.isfinite(cells) else 'countless'} cells",
+                       f"choose a larger --dx, e.g. --dx {min(0.5, 20 * pixel):.2g} (cells of a few pixels or more)")
     grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=dx)
     if grid.n_cells > MAX_CELLS_PER_PIXEL * frame_width * frame_height:
         raise BadInput(f"the ground region {x0:.3g},{y0:.3g},{x1:.3g},{y1:.3g} m is far larger than the frame sees",
@@ -162,6 +168,8 @@ def check_in_view(cal: Calibration, region: tuple[float, float, float, float], f
     share = view.intersection(box).area / box.area if box.area > 0 else 0.0
     if share < MIN_SEEN_SHARE:
         gx0, gy0, gx1, gy1 = (round(v, 3) for v in view.bounds)
-        raise BadInput(f"{what} {', '.join(f'{v:g}' for v in region)} m lies {100 * (1 - share):.0f} % outside the "
+        out = 100 * (1 - share)  # "100 %" of a region that holds the whole view read as no overlap at all
+        raise BadInput(f"{what} {', '.join(f'{v:g}' for v in region)} m lies "
+                       f"{'over 99' if 99 < out < 100 else f'{out:.0f}'} % outside the "
                        f"camera's view (its ground {gx0:g},{gy0:g},{gx1:g},{gy1:g} m): those cells would read as "
                        "empty floor", "give a --roi (or a --scene) within the camera's view, or check the calibration")

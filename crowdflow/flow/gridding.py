@@ -158,8 +158,8 @@ def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None 
         return grid, Lattice(r0=0, r1=flow.height, c0=0, c1=flow.width, pixel_size=ps)
     x0, y0, x1, y1 = p.roi if p.roi is not None else (0.0, 0.0, width, height)
     if x0 < 0 or y0 < 0 or x1 > width + 1e-9 or y1 > height + 1e-9:
-        raise BadInput(f"--roi {x0:g},{y0:g},{x1:g},{y1:g} is outside the {width:g} x {height:g} px frame",
-                       "give a region inside the frame")
+        raise BadInput(f"--roi {x0:g},{y0:g},{x1:g},{y1:g} reaches beyond the {width:g} x {height:g} px frame",
+                       f"give a region inside the frame, e.g. --roi 0,0,{width:g},{height:g} (all of it)")
     from crowdflow.limits import check_memory
 
     cells = _count(x1 - x0, p.dx) * _count(y1 - y0, p.dx)  # floats: --dx 1e-300 overflowed an int, 1e-310 a float

@@ -133,8 +133,8 @@ def _calibration(inputs: dict[str, Any], params: GridParams, *, height_px: float
 
         bounds = read_lines(Path(scene)).bounds()
     if cal is not None and params.dx > MAX_DX_M:
-        raise BadInput(f"--dx {params.dx:g} is in metres once the video is calibrated",
-                       "give a cell size in metres, e.g. --dx 0.5")
+        raise BadInput(f"--dx {params.dx:g} m makes cells wider than {MAX_DX_M:g} m: once the video is calibrated, "
+                       "--dx is in metres, not pixels", "give a cell size in metres, e.g. --dx 0.5")
     return cal, bounds
 
 
