@@ -883,6 +883,20 @@ def test_an_o_inside_the_cache_is_refused_and_the_entry_is_left_as_it_was(world,
     assert not (cache / "x.h5").exists()
 
 
+def test_a_cache_under_a_file_names_the_file_and_a_blank_cache_variable_is_unset(tmp_path, monkeypatch):
+    """A cache below a file was "no cache there: a stage run makes it", and the run named the deepest folder;
+    CROWDFLOW_CACHE=" " made a cache folder named " " in the working directory."""
+    (tmp_path / "afile").write_text("x")
+    monkeypatch.setenv("CROWDFLOW_CACHE", str(tmp_path / "afile" / "sub"))
+    for args in (["cache", "list"], ["synth", "demo", "--duration", "0.5s"]):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2 and f"{tmp_path / 'afile'} is a file, not a folder" in res.output, res.output
+    monkeypatch.setenv("CROWDFLOW_CACHE", " ")
+    monkeypatch.chdir(tmp_path)
+    from crowdflow.cache.store import DEFAULT_ROOT, default_root
+    assert default_root() == DEFAULT_ROOT
+
+
 # --- options refused where they would be ignored, and outputs that are no path -------------------
 
 @pytest.mark.parametrize("args", [

@@ -52,8 +52,8 @@ def default_root(cache_dir: Path | None = None) -> Path:
     """`--cache-dir`, else `$CROWDFLOW_CACHE`, else `.crowdflow/cache` in the working directory."""
     if cache_dir is not None:  # ~ expanded: `--cache-dir=~/x` reaches us unexpanded by the shell
         return _expand(Path(cache_dir), "--cache-dir")
-    env = os.environ.get(ENV_CACHE)
-    return _expand(Path(env), ENV_CACHE) if env else DEFAULT_ROOT
+    env = os.environ.get(ENV_CACHE, "")
+    return _expand(Path(env), ENV_CACHE) if env.strip() else DEFAULT_ROOT  # " " made a folder named " " here
 
 
 def _expand(path: Path, what: str) -> Path:
@@ -74,6 +74,12 @@ def default_store(cache_dir: Path | None = None) -> Store:
 
         raise BadInput(f"the cache {root} is a file, not a folder", "pass the cache folder to --cache-dir (or "
                        "CROWDFLOW_CACHE)")
+    blocked = next((p for p in root.absolute().parents if p.exists() and not p.is_dir()), None)
+    if blocked is not None:  # "no cache there; a stage run makes it", and the run named the deepest folder
+        from crowdflow.errors import BadInput
+
+        raise BadInput(f"the cache {root} cannot be made: {blocked} is a file, not a folder",
+                       "pass another --cache-dir (or CROWDFLOW_CACHE)")
     return Store(root)
 
 
