@@ -59,7 +59,15 @@ class _Progress(Progress):
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
             self.live.transient = True
+            self._failed = True
         super().__exit__(exc_type, exc, tb)
+
+    def stop(self) -> None:
+        """Off a terminal rich ends a bar with an empty line: none where the block raised (its one line follows)."""
+        if getattr(self, "_failed", False) and not self.disable:
+            self.live.stop()
+            return
+        super().stop()
 
 
 def progress(unit: str = "it", *, transient: bool = False) -> Progress:

@@ -897,6 +897,24 @@ def test_a_cache_under_a_file_names_the_file_and_a_blank_cache_variable_is_unset
     assert default_root() == DEFAULT_ROOT
 
 
+def test_a_run_refused_inside_its_progress_bar_prints_its_one_line_and_nothing_else(world, tmp_path):
+    """Off a terminal, extract's refused window printed its bar ("0/0 ... pairs/s ... eta") above the error, and a
+    bar cut short by an error ended with rich's empty line."""
+    import subprocess
+    import sys
+
+    f = np.zeros((6, 32, 48, 2), np.float32)
+    f[2] = np.inf
+    write_flow(tmp_path / "inf.h5", f, time=np.arange(6) / 10.0, fps=10.0)
+    for args in (["extract", str(world["video"]), "--stride", "100"], ["grid", str(tmp_path / "inf.h5"), "--mask",
+                                                                        "none"]):
+        r = subprocess.run([sys.executable, "-c", "from crowdflow.cli.main import main; main()", *args, "--cache-dir",
+                            str(tmp_path / "c"), "-o",
+                            str(tmp_path / "out")], capture_output=True, text=True)
+        assert r.returncode == 2, r.stderr
+        assert r.stdout == "" and len(r.stderr.splitlines()) == 1 and r.stderr.startswith("error:"), (r.stdout, r.stderr)
+
+
 # --- options refused where they would be ignored, and outputs that are no path -------------------
 
 @pytest.mark.parametrize("args", [

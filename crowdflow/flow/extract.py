@@ -427,7 +427,7 @@ def _compute_flow(video: Path, out: Path, p: ExtractParams, work: Path, *, sourc
         first = next(i for i in range(len(done) + 1) if i not in done)  # a resumed run seeks past its done head
         stream = _run_segments(s, p, plan, wanted=lambda i: i not in done, path_of=lambda i: segment_path(work, i),
                                first=first, on_pair=lambda: bar.advance(task))
-    _check_stream(video, info, p, stream)
+        _check_stream(video, info, p, stream)  # inside: a refused window leaves no empty bar above its line
     if not stream.frames.timestamps_ok:
         warn(f"{Path(video).name}: container timestamps unusable, using the nominal {info.fps:g} fps")
     last = plan.index(stream.n_frames - 1 - p.stride)
