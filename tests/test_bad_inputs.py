@@ -912,7 +912,8 @@ def test_a_run_refused_inside_its_progress_bar_prints_its_one_line_and_nothing_e
                             str(tmp_path / "c"), "-o",
                             str(tmp_path / "out")], capture_output=True, text=True)
         assert r.returncode == 2, r.stderr
-        assert r.stdout == "" and len(r.stderr.splitlines()) == 1 and r.stderr.startswith("error:"), (r.stdout, r.stderr)
+        assert r.stdout == "" and len(r.stderr.splitlines()) == 1 and r.stderr.startswith("error:"), (r.stdout,
+                                                                                                  r.stderr)
 
 
 # --- options refused where they would be ignored, and outputs that are no path -------------------
