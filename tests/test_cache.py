@@ -62,6 +62,14 @@ def test_changed_parameter_misses(tmp_path, src):
     assert b.primary.read_text() == "abcabcabc"
 
 
+def test_negative_zero_is_the_same_parameter_as_zero():
+    """`--roi=-0,-0,100,100` keyed an entry of its own beside `--roi 0,0,100,100`: the same grid computed twice."""
+    from crowdflow.cache.hashing import canonical_json
+
+    assert canonical_json({"roi": [-0.0, -0.0, 100.0]}) == canonical_json({"roi": [0.0, 0.0, 100.0]})
+    assert canonical_json(-1e-300) != canonical_json(0.0)
+
+
 def test_changed_content_at_the_same_path_misses(tmp_path, src):
     store = Store(tmp_path / "cache")
     a = run(store, src)

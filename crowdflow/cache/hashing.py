@@ -56,6 +56,8 @@ def _canonical(value: Any) -> Any:
     if isinstance(value, float):
         if not math.isfinite(value):
             return repr(value)
+        if value == 0:  # -0.0 (--roi=-0,0,...) is the same parameter as 0.0, and keyed its own entry
+            return 0.0
         return float(repr(value))  # repr round-trips: 0.1 stays 0.1
     if isinstance(value, Path):
         return str(value)
