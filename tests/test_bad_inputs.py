@@ -107,6 +107,8 @@ def world(tmp_path_factory) -> dict[str, Path]:
     w["fields_occ_inf"] = d / "f_occinf.nc"
     write_flow(d / "flow_back.h5", flow, time=t[::-1].copy(), fps=10.0)
     w["flow_time_back"] = d / "flow_back.h5"
+    write_flow(d / "flow_frame_twice.h5", flow, time=t, fps=10.0, frame=np.array([0, 1, 2, 3, 3, 5]))
+    w["flow_frame_twice"] = d / "flow_frame_twice.h5"  # it gridded, exit 0, with the frame repeated in fields.nc
     import h5py
     shutil.copy(d / "flow.h5", d / "flow_mask.h5")
     with h5py.File(d / "flow_mask.h5", "a") as h5:  # a mask of another frame size than the flow's
@@ -234,6 +236,7 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("grid-dx-nan", ["grid", "{flow}", "--mask", "none", "--dx", "nan"], True),
     ("grid-mask-shape", ["grid", "{flow_mask_shape}"], True),
     ("grid-time-back", ["grid", "{flow_time_back}", "--mask", "none"], True),
+    ("grid-frame-twice", ["grid", "{flow_frame_twice}", "--mask", "none"], True),
     ("grid-inf", ["grid", "{flow_inf}", "--mask", "none"], True),
     ("grid-mask-no-crowd", ["grid", "{flow_no_crowd}"], True),
     ("grid-png-black", ["grid", "{flow}", "--mask", "{black_png}"], True),
@@ -368,6 +371,7 @@ CASES: list[tuple[str, list[str], bool]] = [
 
 # case id -> what its one line must say (the line names what is wrong, not a symptom of it)
 SAYS = {
+    "grid-frame-twice": "'frame' is not finite and increasing (pair 4: video frame 3)",
     "analyze-body-area-huge": "--body-area 100 m^2 is outside the sensible range",  # a map of nothing, exit 0
     "analyze-pressure-radius-huge": "--pressure-radius 1e+09 m is outside the sensible range",
     "train-model-empty": "--model is empty",  # '' trained the full model
