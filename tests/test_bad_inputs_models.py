@@ -172,3 +172,33 @@ def test_simulate_warns_of_a_density_beyond_standing_room(monkeypatch, peak, war
     whatif.print_summary({"scene": "bottleneck", "exits": [], "peak_density": pk,
                           "peak_stress": {"value": 1.0, "x": None, "y": None, "time": None}, "stress_units": "m2 s-2"})
     assert bool(said) == warned and (not said or "86 persons/m^2 at (3.5, 4) m, 1.10 s is more than twice" in said[0])
+
+
+def test_predict_refuses_fields_of_another_cell_size_or_of_a_scale_given_as_world_to_px(tmp_path):
+    """Cells of twice the size added hundreds of people a frame (a predict ran for minutes); a model of fields whose
+    scale came as world_to_px (all grid writes) recorded none, so fields at another scale predicted with exit 0."""
+    from crowdflow.io.fields import make_fields
+    from crowdflow.io.grid import GridSpec
+    from crowdflow.learn.checkpoint import load_checkpoint
+
+    def px_fields(path: Path, *, px_per_m: float, dx: float) -> Path:
+        blob = drifting_blob(30)
+        grid = GridSpec(x0=0.0, y0=0.0, dx=dx, nx=GRID.nx, ny=GRID.ny)
+        ds = make_fields(grid=grid, time=blob["time"].values, fps=10, space_units="px", u=blob["u"].values,
+                         v=blob["v"].values, mass=blob["mass"].values)
+        ds.attrs["world_to_px"] = [px_per_m, 0.0, 0.0, -px_per_m, 0.0, 10.0 * px_per_m]
+        write_fields(ds, path)
+        return path
+
+    trained = px_fields(tmp_path / "f40.nc", px_per_m=40.0, dx=1.0)
+    res = runner.invoke(app, ["train", "--fields", str(trained), "--epochs", "1", "--clip", "0.2s", "--radius", "0.3",
+                              "--clips-per-epoch", "1", "--cache-dir", str(tmp_path / "c"), "-o",
+                              str(tmp_path / "m.pt")])
+    assert res.exit_code == 0, res.output
+    assert load_checkpoint(tmp_path / "m.pt").px_per_m == 40.0
+    for other, says in ((px_fields(tmp_path / "f20.nc", px_per_m=20.0, dx=1.0), "at 40 px per m, the fields are at 20"),
+                        (px_fields(tmp_path / "dx2.nc", px_per_m=40.0, dx=2.0), "trained on cells of 1 px, the fields "
+                                                                                 "have cells of 2 px")):
+        res = run_case(tmp_path, ["predict", "--model", str(tmp_path / "m.pt"), "--fields", str(other), "--start",
+                                  "1s", "--horizon", "0.2s", "--trials", "1"])
+        assert says in " ".join(res.output.split()), res.output

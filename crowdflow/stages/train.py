@@ -18,6 +18,7 @@ from crowdflow.durations import optional_duration
 from crowdflow.errors import BadInput, NumericalError, require_file
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, open_fields, peek_fields
+from crowdflow.io.geometry import own_px_per_m
 from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
 from crowdflow.learn.closure import ClosureConfig
 from crowdflow.learn.inputs import (FIELDS_FILE, SPLIT, dataset_split, default_radius, scene_of_dataset,
@@ -144,8 +145,7 @@ def _check_resume_fields(ck, path: Path, ds) -> None:
         raise BadInput(f"{path} was trained on fields in {mine} (dx {ck.grid.dx:g}); the --fields are in {units} "
                        f"(dx {dx:g})", "resume only on fields of the same units and cell size, or train afresh "
                        "without --resume")
-    ppm = ds.attrs.get(N.ATTR_PX_PER_M)
-    ck.check_units(units, float(ppm) if ppm else None, where="the --fields")
+    ck.check_units(units, own_px_per_m(ds.attrs)[0], where="the --fields")
 
 
 def _check_resume_option(path: Path, option: str, given: float | None, trained: float | None, unit: str) -> None:
@@ -196,8 +196,7 @@ def _compute(ctx: StageContext) -> dict:
         raise NumericalError(f"no epoch of {p['model']} reached a finite validation loss (radius {radius:g} in the "
                              "fields' units)", "check --radius against the grid and the fields for NaN or outliers")
     ck.split = record.to_dict()
-    ppm = open_fields(paths[0]).attrs.get(N.ATTR_PX_PER_M)
-    ck.px_per_m = float(ppm) if ppm else None
+    ck.px_per_m = own_px_per_m(open_fields(paths[0]).attrs)[0]  # the scale of world_to_px where grid wrote that
     save_checkpoint(ck, ctx.output(MODEL_FILE))
     ctx.output(LOG_FILE).write_text(json.dumps(ck.history, indent=1))
     best = next((r for r in ck.history if r["epoch"] == ck.best_epoch), {})
