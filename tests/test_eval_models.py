@@ -112,6 +112,34 @@ def test_eval_refuses_to_score_a_model_on_frames_it_trained_on(tmp_path):
     assert json.loads((tmp_path / "m.json").read_text())["split"]["test"] == [32, 40]
 
 
+@pytest.mark.parametrize("edit", ["attribute", "float64", "time-shift"])
+def test_eval_knows_a_resaved_copy_of_the_training_fields(tmp_path, edit):
+    """The record matched the file's bytes only: a copy with one attribute changed, in float64 or with its times
+    shifted was scored on the model's own training frames, exit 0."""
+    import xarray as xr
+
+    from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
+    from crowdflow.learn.inputs import split_record
+
+    grid = crowd_fields(tmp_path / "f.nc")
+    fluid_checkpoint(tmp_path / "model.pt", grid)
+    ck = load_checkpoint(tmp_path / "model.pt")
+    ck.split = split_record([tmp_path / "f.nc"]).to_dict()
+    save_checkpoint(ck, tmp_path / "model.pt")
+    ds = xr.open_dataset(tmp_path / "f.nc", decode_times=False).load()
+    if edit == "attribute":
+        ds.attrs["comment"] = "re-saved"
+    elif edit == "float64":
+        ds = ds.astype("float64")
+    else:
+        ds = ds.assign_coords(time=ds["time"] + 100.0)
+    ds.to_netcdf(tmp_path / "copy.nc")
+    res = runner.invoke(app, ["eval", "--fields", str(tmp_path / "copy.nc"), "--model", str(tmp_path / "model.pt"),
+                              "--baselines", "persistence", "--horizon", "0.3s", "--trials", "1", "--split",
+                              "0.3,0.2,0.5", "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "trained on frames 0..23 of f.nc" in res.output, res.output
+
+
 def test_a_model_trained_on_one_grid_predicts_on_a_larger_one(tmp_path):
     from crowdflow.errors import BadInput
     from crowdflow.evaluate.trained import TrainedModel

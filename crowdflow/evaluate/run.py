@@ -601,12 +601,16 @@ def plan_split(data: EvalData, fractions: tuple) -> tuple[list, list, list[slice
 
 def check_unseen(models: Sequence[Predictor], data: EvalData, tests: list[slice]) -> None:
     """BadInput where a model would be scored on frames it was trained or validated on."""
-    from crowdflow.learn.splits import check_not_fitted
+    from crowdflow.learn.splits import check_not_fitted, velocity_digest
 
+    digests: dict[int, str] = {}  # the test files' velocities, hashed once where a record can match them
     for name, rec in _model_records(models):
-        for sha, fname, te in zip(data.ids, data.names, tests):
-            if sha:
-                check_not_fitted(rec, sha, (te.start, te.stop), model=name, fields=fname)
+        by_data = rec is not None and any(p.data for p in rec.parts)
+        for k, (sha, fname, te) in enumerate(zip(data.ids, data.names, tests)):
+            digest = (digests[k] if k in digests else digests.setdefault(k, velocity_digest(data.tests[k]))
+                      ) if by_data else ""
+            if sha or digest:
+                check_not_fitted(rec, sha, (te.start, te.stop), model=name, fields=fname, data=digest)
 
 
 def longest_steps(slices: list[slice], need: int) -> int:

@@ -17,7 +17,8 @@ from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import MODEL_VARIABLES, check_model_grid, check_same_units, open_fields
 from crowdflow.learn.data import moving_frames, series_from_fields
-from crowdflow.learn.splits import DEFAULT_FRACTIONS, FilePart, SplitRecord, files_record, time_record
+from crowdflow.learn.splits import (DEFAULT_FRACTIONS, FilePart, SplitRecord, files_record, time_record,
+                                    velocity_digest)
 
 FIELDS_FILE = "fields.nc"
 SPLIT = DEFAULT_FRACTIONS
@@ -33,7 +34,7 @@ def split_record(paths: list[Path], *, fractions=SPLIT, roles: list[str] | None 
         ds = open_fields(p, require=MODEL_VARIABLES)
         check_model_grid(ds, p, what="train on")
         name = f"{p.parent.name[:8]}/{p.name}" if p.name == FIELDS_FILE else p.name  # a cache entry's fields.nc
-        files.append((name, hash_file(p), int(ds.sizes[N.DIM_TIME])))
+        files.append((name, hash_file(p), int(ds.sizes[N.DIM_TIME]), velocity_digest(ds)))
         opened.append((name, ds))
     check_same_units(opened, what="the training fields")
     if roles:

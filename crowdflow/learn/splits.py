@@ -14,7 +14,7 @@ in model.pt and `eval` reads it back so that a model is never scored on frames i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -57,14 +57,31 @@ class FilePart:
     role: str
     start: int
     stop: int
+    data: str = field(default="", compare=False)  # `velocity_digest` of the file ("" in records before it)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "sha": self.sha, "role": self.role, "frames": [self.start, self.stop]}
+        d = {"name": self.name, "sha": self.sha, "role": self.role, "frames": [self.start, self.stop]}
+        return {**d, "data": self.data} if self.data else d
 
     @classmethod
     def from_dict(cls, d: dict) -> FilePart:
         return cls(name=str(d["name"]), sha=str(d["sha"]), role=str(d["role"]), start=int(d["frames"][0]),
-                   stop=int(d["frames"][1]))
+                   stop=int(d["frames"][1]), data=str(d.get("data", "")))
+
+
+def velocity_digest(ds) -> str:
+    """A hash of a fields Dataset's u and v as float32: the same velocities whatever the file's bytes (its
+    attributes, float64, another time axis), so a re-saved copy of training fields is known as such."""
+    import xxhash
+
+    from crowdflow.io import names as N
+
+    h = xxhash.xxh3_128()
+    for name in (N.VAR_U, N.VAR_V):
+        a = np.ascontiguousarray(ds[name].values, dtype=np.float32)
+        h.update(str(a.shape).encode())
+        h.update(np.where(np.isfinite(a), a, np.float32(np.nan)).tobytes())
+    return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -96,9 +113,9 @@ class SplitRecord:
         return cls(kind=str(d["kind"]), parts=tuple(FilePart.from_dict(p) for p in d.get("parts", [])),
                    fractions=None if fr is None else tuple(float(x) for x in fr), dataset=str(d.get("dataset", "")))
 
-    def fitted(self, sha: str) -> list[FilePart]:
-        """The train and validation parts of the file with this content hash."""
-        return [p for p in self.parts if p.sha == sha and p.role in ("train", "val")]
+    def fitted(self, sha: str, data: str = "") -> list[FilePart]:
+        """The train and validation parts of the file with this content hash (or these velocities, `data`)."""
+        return [p for p in self.parts if (p.sha == sha or (data and p.data == data)) and p.role in ("train", "val")]
 
     def describe(self) -> str:
         by = {r: [p for p in self.parts if p.role == r] for r in ROLES}
@@ -108,23 +125,22 @@ class SplitRecord:
         return ", ".join(f"{r} " + "+".join(p.name for p in by[r]) for r in ROLES if by[r])
 
 
-def time_record(files: list[tuple[str, str, int]], fractions: tuple[float, float, float],
-                dataset: str = "") -> SplitRecord:
-    """Each (name, sha, n_frames) cut in time by `fractions`."""
+def time_record(files: list[tuple], fractions: tuple[float, float, float], dataset: str = "") -> SplitRecord:
+    """Each (name, sha, n_frames[, velocity digest]) cut in time by `fractions`."""
     parts = []
-    for name, sha, n in files:
+    for name, sha, n, *data in files:
         for role, sl in zip(ROLES, split_frames(n, fractions)):
             if sl.stop > sl.start:
-                parts.append(FilePart(name, sha, role, sl.start, sl.stop))
+                parts.append(FilePart(name, sha, role, sl.start, sl.stop, *data))
     return SplitRecord(kind="time", parts=tuple(parts), fractions=tuple(fractions), dataset=dataset)
 
 
-def files_record(files: list[tuple[str, str, int]], roles: list[str], dataset: str = "") -> SplitRecord:
-    """Whole files, each in its role."""
+def files_record(files: list[tuple], roles: list[str], dataset: str = "") -> SplitRecord:
+    """Whole files (name, sha, n_frames[, velocity digest]), each in its role."""
     bad = sorted(set(roles) - set(ROLES))
     if bad or len(roles) != len(files):
         raise BadInput(f"split roles {roles} must be one of {', '.join(ROLES)} per file", "fix the split")
-    parts = tuple(FilePart(name, sha, role, 0, n) for (name, sha, n), role in zip(files, roles))
+    parts = tuple(FilePart(name, sha, role, 0, n, *data) for (name, sha, n, *data), role in zip(files, roles))
     return SplitRecord(kind="files", parts=parts, dataset=dataset)
 
 
@@ -134,20 +150,23 @@ def overlap(a: tuple[int, int], b: tuple[int, int]) -> bool:
 
 
 def check_not_fitted(record: SplitRecord | None, sha: str, frames: tuple[int, int], *, model: str,
-                     fields: str | Path) -> None:
-    """BadInput where frames [start, stop) of the file `sha` were a model's training or validation frames.
+                     fields: str | Path, data: str = "") -> None:
+    """BadInput where frames [start, stop) of the file `sha` (or of the velocities `data`, a `velocity_digest`)
+    were a model's training or validation frames.
 
-    A model scored on frames it was fitted on reports an error it would not have on new data.
+    A model scored on frames it was fitted on reports an error it would not have on new data; a copy of the
+    training file with one attribute changed was scored so, exit 0.
     """
     if record is None:
         return
-    for p in record.fitted(sha):
+    for p in record.fitted(sha, data):
         if overlap((p.start, p.stop), frames):
             own = ""
             if record.kind == "time" and record.fractions is not None:
                 own = f"; the model's own split is --split {','.join(f'{f:g}' for f in record.fractions)}"
+            seen = Path(fields).name if p.sha == sha else f"{p.name}, whose velocities {Path(fields).name} holds"
             raise BadInput(f"model {model} was {'trained' if p.role == 'train' else 'validated'} on frames "
-                           f"{p.start}..{p.stop - 1} of {Path(fields).name}, and the test frames "
+                           f"{p.start}..{p.stop - 1} of {seen}, and the test frames "
                            f"{frames[0]}..{frames[1] - 1} include some of them",
                            "test it on frames it has not seen: a --split whose test part starts after them"
                            f"{own}, or another video")
