@@ -202,3 +202,21 @@ def test_predict_refuses_fields_of_another_cell_size_or_of_a_scale_given_as_worl
         res = run_case(tmp_path, ["predict", "--model", str(tmp_path / "m.pt"), "--fields", str(other), "--start",
                                   "1s", "--horizon", "0.2s", "--trials", "1"])
         assert says in " ".join(res.output.split()), res.output
+
+
+def test_a_cell_never_measured_is_said_as_such_by_train_and_predict(tmp_path):
+    """A cell NaN in every frame: train trained on it (exit 0), and predict said "the start frame has NaN
+    velocities; pass another --start", which no start could satisfy; eval alone said what it is."""
+    clean = _fields(tmp_path / "f.nc")
+    res = runner.invoke(app, ["train", "--fields", str(clean), "--epochs", "1", "--clip", "0.2s", "--clips-per-epoch",
+                              "1", "--cache-dir", str(tmp_path / "c"), "-o", str(tmp_path / "m.pt")])
+    assert res.exit_code == 0, res.output
+    ds = drifting_blob(30)
+    ds["u"].values[:, 3, 3] = np.nan
+    write_fields(ds, tmp_path / "hole.nc")
+    says = "hole.nc: variable u has no finite value in any frame in 1 cell(s)"
+    for args in (["train", "--fields", str(tmp_path / "hole.nc"), "--epochs", "1", "--clip", "0.2s"],
+                 ["predict", "--model", str(tmp_path / "m.pt"), "--fields", str(tmp_path / "hole.nc"), "--start", "1s",
+                  "--horizon", "0.2s", "--trials", "1"]):
+        res = run_case(tmp_path, args)
+        assert says in res.output, res.output

@@ -23,7 +23,7 @@ import xarray as xr
 
 from crowdflow.errors import BadInput, NumericalError
 from crowdflow.io import names as N
-from crowdflow.io.fields import grid_of
+from crowdflow.io.fields import check_cells_ever_finite, grid_of
 from crowdflow.io.flowfile import FlowFile
 from crowdflow.io.framerate import frame_rate
 from crowdflow.evaluate import metrics as M
@@ -689,11 +689,7 @@ def check_finite(fields: xr.Dataset, name: str, *, first: int, last: int) -> Non
         a = np.asarray(fields[var].values[first:last + 1])
         bad = ~np.isfinite(a).reshape(len(a), -1).all(axis=1)
         if bad.any():
-            never = ~np.isfinite(np.asarray(fields[var].values)).reshape(fields.sizes[N.DIM_TIME], -1).any(axis=0)
-            if never.any():
-                raise BadInput(f"{name}: variable {var} has no finite value in any frame in "
-                               f"{int(never.sum())} cell(s) (outside the measured region?)",
-                               "crop the grid to the cells that have velocities, or fill those cells with 0")
+            check_cells_ever_finite(fields, name, (var,))
             k = first + int(np.argmax(bad))
             t = float(fields[N.DIM_TIME].values[k])
             what = "NaN" if np.isnan(a[k - first]).any() else "infinite"

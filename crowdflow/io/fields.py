@@ -363,6 +363,19 @@ def _check_speed(ds: xr.Dataset, path: Path, v: str) -> None:
 MIN_MODEL_CELLS = 3  # a model or a score needs cells inside the boundary on each axis
 
 
+def check_cells_ever_finite(ds: xr.Dataset, name: str, variables=(N.VAR_U, N.VAR_V, N.VAR_MASS)) -> None:
+    """BadInput where a cell of the grid has no finite value of u, v or mass in any frame (outside a PIV export's
+    measured region): every start would hold NaN there, and train, predict and eval each refused it otherwise."""
+    for var in variables:
+        if var not in ds.data_vars:
+            continue
+        never = ~np.isfinite(np.asarray(ds[var].values)).reshape(ds.sizes[N.DIM_TIME], -1).any(axis=0)
+        if never.any():
+            raise BadInput(f"{name}: variable {var} has no finite value in any frame in {int(never.sum())} cell(s) "
+                           "(outside the measured region?)",
+                           "crop the grid to the cells that have velocities, or fill those cells with 0")
+
+
 def check_model_grid(ds: xr.Dataset, path: Path, *, what: str) -> None:
     """BadInput where the grid has fewer than MIN_MODEL_CELLS cells along x or y: too small to model or score; or
     where the file is a forecast (`predict`'s prediction.nc), not observed fields."""

@@ -15,7 +15,8 @@ from pathlib import Path
 
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.io.fields import MODEL_VARIABLES, check_model_grid, check_same_units, open_fields
+from crowdflow.io.fields import (MODEL_VARIABLES, check_cells_ever_finite, check_model_grid, check_same_units,
+                                 open_fields)
 from crowdflow.learn.data import moving_frames, series_from_fields
 from crowdflow.learn.splits import (DEFAULT_FRACTIONS, FilePart, SplitRecord, files_record, time_record,
                                     velocity_digest)
@@ -33,6 +34,7 @@ def split_record(paths: list[Path], *, fractions=SPLIT, roles: list[str] | None 
     for p in paths:
         ds = open_fields(p, require=MODEL_VARIABLES)
         check_model_grid(ds, p, what="train on")
+        check_cells_ever_finite(ds, p.name)
         name = f"{p.parent.name[:8]}/{p.name}" if p.name == FIELDS_FILE else p.name  # a cache entry's fields.nc
         files.append((name, hash_file(p), int(ds.sizes[N.DIM_TIME]), velocity_digest(ds)))
         opened.append((name, ds))

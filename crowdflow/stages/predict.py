@@ -17,7 +17,8 @@ from crowdflow.cache.stage import Stage, StageContext
 from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.io.fields import MODEL_VARIABLES, check_model_grid, grid_of, open_fields
+from crowdflow.io.fields import (MODEL_VARIABLES, check_cells_ever_finite, check_model_grid, grid_of,
+                                 open_fields)
 from crowdflow.io.interrupt import deferred_interrupt
 from crowdflow.learn.checkpoint import load_checkpoint
 from crowdflow.learn.data import series_from_fields
@@ -125,6 +126,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     prediction_times(horizon=params.horizon, times=params.times, frame_dt=frame_dt)
     start = [ds[v].isel({N.DIM_TIME: i}).values for v in (N.VAR_U, N.VAR_V)]
     if not all(np.isfinite(a).all() for a in start):
+        check_cells_ever_finite(ds, as_path(fields, FIELDS_FILE).name)  # "pass another --start" could not help
         raise BadInput(f"the start frame at {float(ds[N.DIM_TIME][i]):g} s has NaN velocities (a frame that "
                        "could not be computed)", "pass another --start")
     if params.alarm is not None:
