@@ -173,6 +173,8 @@ def test_cli_curl_writes_analysis_png_and_mp4_and_caches(tmp_path):
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     assert "computed" in res.output and "curl: peaks" in res.output
+    placed = " ".join(res.output.split())  # every file placed is named: it said analysis.nc and the summary only
+    assert all(name in placed for name in ("analysis.mp4", "curl_00000.png", "summary.png", "analysis.nc")), placed
     ds = xr.open_dataset(out / "analysis.nc")
     np.testing.assert_allclose(ds[N.VAR_CURL].values, np.broadcast_to(np.array([2.0, 4.0, 6.0])[:, None, None], (3, 12, 16)), atol=1e-5)
     assert ds[N.VAR_CURL].attrs["units"] == "s-1"

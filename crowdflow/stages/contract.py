@@ -13,14 +13,15 @@ upstream artifact, named on a status line) and the placement of the outputs at `
 from __future__ import annotations
 
 import dataclasses
+import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from crowdflow.cache.stage import (Artifact, FileInput, Stage, StageResult, check_not_an_input, check_output_dir,
-                                   check_outside_cache, check_writable_output, find_entry, place_output,
-                                   place_output_folder, run_stage, upstream)
+                                   check_outside_cache, check_writable_output, entry_files, find_entry,
+                                   place_output, place_output_folder, run_stage, upstream)
 from crowdflow.cache.store import Entry, Store
 from crowdflow.errors import BadInput
 
@@ -258,6 +259,18 @@ def check_output_kind(spec: StageSpec, out: Path, option: str = "-o") -> None:
                        "file)", f"give a path ending in {want}, e.g. {option} {out.with_suffix(want)}")
 
 
+def placed_names(files: list[Path], *, listed: int = 6) -> str:
+    """The files an -o folder received, as a line: each name, or where there are many of one kind (a map per
+    frame) the first and a count (`analyze -o` named its declared three, not its video and maps)."""
+    by_pattern: dict[str, list[str]] = {}
+    for f in files:  # divergence_00025.png and divergence_00050.png are one pattern, summary.png another
+        by_pattern.setdefault(re.sub(r"\d+", "#", f.name), []).append(f.name)
+    parts = []
+    for names in by_pattern.values():
+        parts += names if len(names) <= listed else [f"{names[0]} .. {names[-1]}: {len(names)} files"]
+    return ", ".join(parts)
+
+
 def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store, force: bool = False,
         out: Path | None = None, report: Reporter | None = None,
         earlier: Mapping[str, StageResult] | None = None, out_option: str = "-o") -> StageResult:
@@ -277,9 +290,8 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
     if out is not None:
         if spec.folder_output:
             place_output_folder(result.entry, out)
-            names = ", ".join(spec.stage.outputs)
             if report:
-                report(f"{'':<9}-> {out}/ ({names})")
+                report(f"{'':<9}-> {out}/ ({placed_names(entry_files(result.entry))})")
         else:
             place_output(result.primary, out, out_option)
             if report:
