@@ -339,6 +339,8 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("simulate-event-no-place", ["simulate", "--scene", "bottleneck", "--event", "repel@100", "--no-video"], True),
     ("simulate-event-after-end", ["simulate", "--scene", "bottleneck", "--duration", "1s", "--event",
                                   "repel@100 POINT (3 4)", "--no-video"], True),
+    ("simulate-attract-far", ["simulate", "--scene", "bottleneck", "--duration", "1s", "--event",
+                              "attract@0.5 POINT (300 400)", "--no-video"], True),  # ran, exit 0: a pile at a wall
     ("simulate-obstacle-nan", ["simulate", "--scene", "bottleneck", "--add-obstacle", "POINT(nan)", "--no-video"],
      True),
     ("simulate-traj-ragged", ["simulate", "--scene", "bottleneck", "--start-from", "{traj_ragged}", "--no-video"],
@@ -371,6 +373,7 @@ CASES: list[tuple[str, list[str], bool]] = [
 
 # case id -> what its one line must say (the line names what is wrong, not a symptom of it)
 SAYS = {
+    "simulate-attract-far": "lies outside scene bottleneck, farther from it than the scene is wide (490 m)",
     "grid-frame-twice": "'frame' is not finite and increasing (pair 4: video frame 3)",
     "analyze-body-area-huge": "--body-area 100 m^2 is outside the sensible range",  # a map of nothing, exit 0
     "analyze-pressure-radius-huge": "--pressure-radius 1e+09 m is outside the sensible range",
