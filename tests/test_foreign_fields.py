@@ -109,3 +109,21 @@ def test_a_foreign_grid_that_cannot_be_read_is_one_line(tmp_path, kw, message):
     res = runner.invoke(app, ["analyze", "divergence", str(f), "--cache-dir", str(tmp_path / "c")])
     assert res.exit_code == 2 and sum(ln.startswith("error:") for ln in res.output.splitlines()) == 1, res.output
     assert "Traceback" not in res.output
+
+
+def test_crowdflows_own_pixel_fields_without_their_attributes_read_as_before(tmp_path):
+    """grid writes px coordinates with units '1' (px is no UDUNITS unit) and px s-1 as 's-1': with the global
+    attributes gone the file was refused as having no length unit."""
+    from crowdflow.io.fields import make_fields, write_fields
+    from crowdflow.io.grid import GridSpec
+
+    grid = GridSpec(x0=0.0, y0=0.0, dx=20.0, nx=6, ny=5)
+    u = np.random.default_rng(0).normal(size=(4, 5, 6))
+    own = make_fields(grid=grid, time=np.arange(4) / 25, fps=25, space_units="px", u=u, v=-u, mass=np.ones_like(u))
+    write_fields(own, tmp_path / "own.nc")
+    bare = xr.open_dataset(tmp_path / "own.nc", decode_times=False).load()
+    bare.attrs = {}
+    bare.to_netcdf(tmp_path / "bare.nc")
+    a, b = open_fields(tmp_path / "own.nc"), open_fields(tmp_path / "bare.nc")
+    assert grid_of(b) == grid_of(a) and b.attrs["space_units"] == "px"
+    np.testing.assert_allclose(b["u"].values, a["u"].values)

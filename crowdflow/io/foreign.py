@@ -85,8 +85,10 @@ def _velocity_names(ds: xr.Dataset, where: str) -> dict[str, str]:
     return {v[0]: k for k, v in picks.items() if v[0] != k}
 
 
-def _length(units: object, what: str, where: str) -> tuple[str, float]:
+def _length(units: object, what: str, where: str, long_name: object = "") -> tuple[str, float]:
     key = str(units).strip().lower() if units is not None else ""
+    if key == "1" and "pixel" in str(long_name).lower():  # crowdflow's own: px is no UDUNITS unit, so grid writes 1
+        return "px", 1.0
     if key not in _LENGTH:
         raise BadInput(f"{where}: coordinate {what} has units '{units}', not a length crowdflow reads",
                        "give x and y the units m (or cm, mm, km) or px")
@@ -96,6 +98,8 @@ def _length(units: object, what: str, where: str) -> tuple[str, float]:
 def _velocity_scale(units: object, space: str, scale: float, where: str, var: str) -> float:
     """Factor to the space units per second; a velocity without units is taken per second."""
     if units is None:
+        return scale
+    if space == "px" and str(units).strip() == cf.velocity_units("px"):  # crowdflow's own px s-1, written s-1
         return scale
     m = re.fullmatch(r"\s*([A-Za-z]+)\s*(?:/\s*s|\s*[ .*]\s*s\s*\^?\s*-1|\s*s-1)\s*", str(units))
     if m is None or m.group(1).lower() not in _LENGTH:
@@ -136,8 +140,8 @@ def adapt(ds: xr.Dataset, where: str) -> tuple[xr.Dataset, list[str]]:
             raise BadInput(f"{where}: no {c} coordinate: the grid's position and cell size are unknown",
                            f"add the {c} coordinate (cell centres, with units)")
     ds = ds.sortby([N.DIM_Y, N.DIM_X]).transpose(N.DIM_TIME, N.DIM_Y, N.DIM_X, ...)
-    space, scale = _length(ds[N.DIM_X].attrs.get("units"), "x", where)
-    yspace, yscale = _length(ds[N.DIM_Y].attrs.get("units"), "y", where)
+    space, scale = _length(ds[N.DIM_X].attrs.get("units"), "x", where, ds[N.DIM_X].attrs.get("long_name", ""))
+    yspace, yscale = _length(ds[N.DIM_Y].attrs.get("units"), "y", where, ds[N.DIM_Y].attrs.get("long_name", ""))
     if (yspace, yscale) != (space, scale):
         raise BadInput(f"{where}: x and y have different units", "write both coordinates in one length unit")
     x = ds[N.DIM_X].values.astype(np.float64) * scale
