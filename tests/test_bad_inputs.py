@@ -870,7 +870,8 @@ def test_an_o_in_a_folder_that_takes_no_files_is_refused_before_computing(args):
         pytest.skip("no /proc on this system")
     res = runner.invoke(app, args)
     assert res.exit_code == 2, res.output
-    assert "accepts no new files" in res.output and "computed" not in res.output, res.output
+    said = "accepts no new files" if os.geteuid() == 0 else "is not writable"  # os.access passes for root only
+    assert said in res.output and "computed" not in res.output, res.output
     assert not list(Path("/proc").glob(".tmp-crowdflow-*"))
 
 

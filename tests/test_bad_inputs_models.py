@@ -174,9 +174,9 @@ def test_simulate_warns_of_a_density_beyond_standing_room(monkeypatch, peak, war
     assert bool(said) == warned and (not said or "86 persons/m^2 at (3.5, 4) m, 1.10 s is more than twice" in said[0])
 
 
-def test_predict_refuses_fields_of_another_cell_size_or_of_a_scale_given_as_world_to_px(tmp_path):
-    """Cells of twice the size added hundreds of people a frame (a predict ran for minutes); a model of fields whose
-    scale came as world_to_px (all grid writes) recorded none, so fields at another scale predicted with exit 0."""
+def test_predict_refuses_fields_at_another_scale_given_as_world_to_px(tmp_path):
+    """A model of fields whose scale came as world_to_px (what grid writes) recorded none, so fields at another
+    scale predicted with exit 0. Another cell size at the same scale predicts (tests/test_predict.py)."""
     from crowdflow.io.fields import make_fields
     from crowdflow.io.grid import GridSpec
     from crowdflow.learn.checkpoint import load_checkpoint
@@ -196,12 +196,10 @@ def test_predict_refuses_fields_of_another_cell_size_or_of_a_scale_given_as_worl
                               str(tmp_path / "m.pt")])
     assert res.exit_code == 0, res.output
     assert load_checkpoint(tmp_path / "m.pt").px_per_m == 40.0
-    for other, says in ((px_fields(tmp_path / "f20.nc", px_per_m=20.0, dx=1.0), "at 40 px per m, the fields are at 20"),
-                        (px_fields(tmp_path / "dx2.nc", px_per_m=40.0, dx=2.0), "trained on cells of 1 px, the fields "
-                                                                                 "have cells of 2 px")):
-        res = run_case(tmp_path, ["predict", "--model", str(tmp_path / "m.pt"), "--fields", str(other), "--start",
-                                  "1s", "--horizon", "0.2s", "--trials", "1"])
-        assert says in " ".join(res.output.split()), res.output
+    other = px_fields(tmp_path / "f20.nc", px_per_m=20.0, dx=1.0)
+    res = run_case(tmp_path, ["predict", "--model", str(tmp_path / "m.pt"), "--fields", str(other), "--start", "1s",
+                              "--horizon", "0.2s", "--trials", "1"])
+    assert "at 40 px per m, the fields are at 20" in " ".join(res.output.split()), res.output
 
 
 def test_a_cell_never_measured_is_said_as_such_by_train_and_predict(tmp_path):

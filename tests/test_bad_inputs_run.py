@@ -770,9 +770,12 @@ def test_extract_starting_after_the_last_frame_says_so_not_that_the_video_is_cor
 
 
 def test_datasets_add_suggests_a_horizon_shorter_than_the_video(tmp_path, files, user_config):
-    res = _add_fails(tmp_path, user_config, ["mine", "--video", str(files["video"]), "--fps", "1000",
-                                             "--horizon", "0.1"])
-    _says(res, "e.g. --horizon 0.002")  # a fifth of the 12 ms video, not the 0.1 s just refused
+    from crowdflow.flow.video import probe
+
+    info = probe(files["video"])
+    length = info.n_frames / info.fps
+    res = _add_fails(tmp_path, user_config, ["mine", "--video", str(files["video"]), "--horizon", f"{2 * length:g}"])
+    _says(res, f"e.g. --horizon {min(2.0, float(f'{0.2 * length:.1g}')):g}")  # a fifth of the video, not the one refused
 
 
 def test_datasets_add_refuses_one_video_given_twice(tmp_path, files, user_config):

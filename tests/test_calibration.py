@@ -373,3 +373,26 @@ def test_a_grid_option_at_fault_is_the_one_named(tmp_path, args, says):
     res = CliRunner().invoke(app, ["grid", str(tmp_path / "f.h5"), "--mask", "none", *args, "--cache-dir",
                                    str(tmp_path / "c")])
     assert res.exit_code == 2 and says in " ".join(res.output.split()), res.output
+
+
+def test_a_street_camera_whose_horizon_is_near_the_centre_grids_at_a_sensible_dx(tmp_path):
+    """The --dx check measured the pixel at the frame's centre: just below the horizon it covers metres of far
+    ground, so a camera 3 m up refused --dx 0.25 over the near ground its --roi names (the review's finding)."""
+    from crowdflow.cli.main import app
+
+    w, h, f, height = 480, 270, 250.0, 3.0
+    tilt = np.arctan(3.0 / f)  # the horizon 3 px above the centre
+
+    def ground(u, v):
+        a, b = (u - w / 2) / f, (v - h / 2) / f
+        t = height / (b * np.cos(tilt) + np.sin(tilt))
+        return t * a, t * (-b * np.sin(tilt) + np.cos(tilt))
+
+    rows = [f"{u},{v},{ground(u, v)[0]:.6f},{ground(u, v)[1]:.6f}" for u, v in
+            ((40, 260), (440, 260), (40, 200), (440, 200), (240, 230))]
+    (tmp_path / "cal.csv").write_text("u_px,v_px,x_m,y_m\n" + "\n".join(rows) + "\n")
+    write_flow(tmp_path / "f.h5", np.zeros((2, h, w, 2), np.float32), time=np.arange(2) / 25, fps=25.0)
+    res = CliRunner().invoke(app, ["grid", str(tmp_path / "f.h5"), "--mask", "none", "--calibration",
+                                   str(tmp_path / "cal.csv"), "--roi=-4,5,4,11", "--dx", "0.25", "--cache-dir",
+                                   str(tmp_path / "c"), "-o", str(tmp_path / "g.nc")])
+    assert res.exit_code == 0, res.output

@@ -136,7 +136,7 @@ def test_extract_then_bare_grid_chains_through_the_cache(translation_video, cach
 @pytest.mark.parametrize("args,words", [
     (["--dx", "0"], ("--dx",)),
     (["--dx", "1000"], ("larger than",)),
-    (["--roi", "0,0,500,20"], ("outside",)),
+    (["--roi", "0,0,500,20"], ("reaches beyond",)),
     (["--roi", "1,2,3"], ("X0,Y0,X1,Y1",)),
     (["--mask", "missing.png"], ("not found",)),
 ])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -207,6 +208,7 @@ def test_real_video_clip(tmp_path, vtest):
     assert ds.sizes == {"time": 9, "y": 18, "x": 24} and np.isfinite(ds.u).all()
 
 
+@pytest.mark.skipif(not Path("/proc/self/statm").is_file(), reason="reads the resident size from /proc (Linux)")
 def test_grid_memory_estimate_covers_what_the_run_takes(tmp_path):
     """The estimate grid refuses by is at least the peak memory the run then takes: it counted four arrays where the
     run holds five variables, the netCDF write's copy and a batch's work, and a run it let through was killed."""
@@ -219,22 +221,22 @@ def test_grid_memory_estimate_covers_what_the_run_takes(tmp_path):
     mask = np.full((n, h, w), 1 | 2, np.uint8)  # crowd and body everywhere: all five variables
     write_flow(tmp_path / "f.h5", rng.normal(0, 0.5, (n, h, w, 2)).astype(np.float32), time=np.arange(n) / 25.0,
                fps=25.0, mask=mask, codec="none")
-    script = ("import resource, sys; from crowdflow.cli.main import main; sys.argv = ['crowdflow'] + sys.argv[1:]\n"
-              "try:\n    main()\nfinally:\n"
-              "    print('peak', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)")
+    script = ("import os, resource, sys\nimport netCDF4, xarray, crowdflow.flow.gridding, crowdflow.stages.grid\n"
+              "from crowdflow.cli.main import main\nsys.argv = ['crowdflow'] + sys.argv[1:]\n"
+              "rest = int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE') // 1024\n"
+              "try:\n    main()\nfinally:\n    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+              "    print('extra', peak - rest, file=sys.stderr)")  # KiB above the resting process, all imported
 
     def grid(dx: str, **env) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-c", script, "grid", str(tmp_path / "f.h5"), "--dx", dx, "-o",
                                str(tmp_path / f"{dx}.nc"), "--cache-dir", str(tmp_path / "c")],
                               capture_output=True, text=True, env={**os.environ, **env})
 
-    def peak_kib(r: subprocess.CompletedProcess) -> int:
-        assert r.returncode == 0, r.stderr
-        return int(re.search(r"peak (\d+)", r.stderr).group(1))
-
     refused = grid("0.25", CROWDFLOW_MAX_MEMORY="1")
     assert refused.returncode == 2, refused.stderr
     size, unit = re.search(r"would need about ([\d.]+) (MiB|GiB)", refused.stderr).groups()
     estimate_kib = float(size) * 1024 * (1024 if unit == "GiB" else 1)
-    extra_kib = peak_kib(grid("0.25")) - peak_kib(grid("40"))  # 409,600 cells, against a 16-cell run's process
+    run = grid("0.25")  # 409,600 cells
+    assert run.returncode == 0, run.stderr
+    extra_kib = int(re.search(r"extra (-?\d+)", run.stderr).group(1))
     assert 0.4 * estimate_kib < extra_kib <= estimate_kib, (extra_kib, estimate_kib)

@@ -139,9 +139,12 @@ def ground_grid(cal: Calibration, *, dx: float, roi: tuple[float, float, float, 
                                                   "hundreds of px per metre), or give --roi X0,Y0,X1,Y1 in metres")
     if roi or scene_bounds:
         check_in_view(cal, (x0, y0, x1, y1), frame_width, frame_height, what="--roi" if roi else "the --scene's bounds")
+    corners = np.array([[0, 0], [frame_width, 0], [frame_width, frame_height], [0, frame_height]], np.float64)
+    w = cal.w(corners)
     pixel = math.sqrt(float(cal.pixel_area(np.array([[frame_width / 2, frame_height / 2]]))[0]))  # m, at the centre
     cells = (pixel / dx) * (pixel / dx)  # per pixel; inf for a --dx of 1e-300
-    if math.isfinite(pixel) and cells > MAX_CELLS_PER_PIXEL:  # said as the region's size before
+    seen_whole = bool(np.all(w > 0) or np.all(w < 0))  # no horizon in view: the centre's pixel is a typical one
+    if seen_whole and math.isfinite(pixel) and cells > MAX_CELLS_PER_PIXEL:  # said as the region's size before
         raise BadInput(f"--dx {dx:g} m cuts each pixel ({pixel:.3g} m across at the frame's centre) into "
                        f"{f'{cells:.3g}' if math.isfinite(cells) else 'countless'} cells",
                        f"choose a larger --dx, e.g. --dx {min(0.5, 20 * pixel):.2g} (cells of a few pixels or more)")

@@ -123,12 +123,12 @@ def grid_memory_bytes(cells: float, frames: int, *, pixels: int, mask: str, segm
     The fields' arrays and one more that the netCDF write copies, a batch's working arrays on the cells and on the
     pixels, and where the run is segmented the join's copy of a segment. Measured on a 73-pair 280 x 280 px flow at
     6e4-1.3e6 cells (pixels and metres, whole and in 32-frame segments): the peak RSS above the process's came to
-    0.6-0.9 of this, which carries a fifth more for the allocator's swings (the previous estimate, four arrays, came
+    0.55-0.85 of this, which carries 30 % more for the allocator's swings (the previous estimate, four arrays, came
     to 1.7-2.3 of its: a run it let through was killed for memory).
     """
     held = (field_variables(mask) + 1) * frames * (2 if segmented else 1)
     work = BATCH_WORK * min(BATCH, frames)
-    return 1.2 * 4.0 * (cells * (held + work) + work * pixels)
+    return 1.3 * 4.0 * (cells * (held + work) + work * pixels)
 
 
 def _count(length: float, dx: float) -> float:

@@ -110,19 +110,13 @@ class Checkpoint:
             raise BadInput(f"{self.label} was trained on fields at {self.px_per_m:g} px per m, {where} are at "
                            f"{px_per_m:g} px per m", "render or calibrate them at the training scale")
 
-    def check_fields(self, attrs, grid: GridSpec, *, where: str = "the fields") -> None:
-        """BadInput where fields (their attributes and grid) are not in the units, image scale (`px_per_m`, else the
-        scale of `world_to_px`) and cell size trained on; their size and origin may differ. On cells of twice the
-        size the people sampled per cell were the model's four, and the entries added hundreds a frame."""
+    def check_fields(self, attrs, *, where: str = "the fields") -> None:
+        """BadInput where fields (their attributes) are not in the units and image scale (`px_per_m`, else the scale
+        of `world_to_px`, which is what grid writes) trained on; their grid may differ."""
         from crowdflow.io import names as N
         from crowdflow.io.geometry import own_px_per_m
 
-        units = str(attrs.get(N.ATTR_SPACE_UNITS, "px"))
-        self.check_units(units, own_px_per_m(attrs)[0], where=where)
-        if abs(grid.dx / self.grid.dx - 1.0) > 0.01:
-            raise BadInput(f"{self.label} was trained on cells of {self.grid.dx:g} {units}, {where} have cells of "
-                           f"{grid.dx:g} {units}", f"grid them with --dx {self.grid.dx:g} (the model's cell size), "
-                           "or train on these fields")
+        self.check_units(str(attrs.get(N.ATTR_SPACE_UNITS, "px")), own_px_per_m(attrs)[0], where=where)
 
     def check(self, *, variant: str | None = None, grid: GridSpec | None = None, where: str = "checkpoint") -> None:
         """BadInput if this is not a checkpoint of `variant` or not on `grid`."""

@@ -101,7 +101,7 @@ def setup(ck: Checkpoint, fields: xr.Dataset, *, walkable=None, threshold: float
     """The model, scene and sampling settings of a prediction on the fields' grid (any size and
     origin, the training units); scene_spec: the target's scene, default the one trained with."""
     grid = grid_of(fields)
-    ck.check_fields(fields.attrs, grid)
+    ck.check_fields(fields.attrs)
     model = ck.model(grid)
     spec = scene_spec if scene_spec is not None else ck.scene
     if spec is not None:  # the scene (walls, exits, body force): the target's, else the one trained with

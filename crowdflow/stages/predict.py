@@ -113,7 +113,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     model, fields = inputs["model"], inputs["fields"]
     ds = open_fields(as_path(fields, FIELDS_FILE), require=MODEL_VARIABLES)
     check_model_grid(ds, as_path(fields, FIELDS_FILE), what="predict on")
-    load_checkpoint(as_path(model, MODEL_FILE)).check_fields(ds.attrs, grid_of(ds))
+    load_checkpoint(as_path(model, MODEL_FILE)).check_fields(ds.attrs)
     i = start_index(ds, params.start)
     frame_dt = series_from_fields(ds).frame_dt
     if not params.times:  # the horizon's frame count and memory, before prediction_times allocates them
