@@ -775,7 +775,7 @@ def test_datasets_add_suggests_a_horizon_shorter_than_the_video(tmp_path, files,
     info = probe(files["video"])
     length = info.n_frames / info.fps
     res = _add_fails(tmp_path, user_config, ["mine", "--video", str(files["video"]), "--horizon", f"{2 * length:g}"])
-    _says(res, f"e.g. --horizon {min(2.0, float(f'{0.2 * length:.1g}')):g}")  # a fifth of the video, not the one refused
+    _says(res, f"e.g. --horizon {min(2.0, float(f'{0.2 * length:.1g}')):g}")  # a fifth of it, not the one refused
 
 
 def test_datasets_add_refuses_one_video_given_twice(tmp_path, files, user_config):
