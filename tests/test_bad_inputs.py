@@ -883,12 +883,18 @@ def test_an_o_inside_the_cache_is_refused_and_the_entry_is_left_as_it_was(world,
     assert runner.invoke(app, ["synth", "demo", "--duration", "0.5s", *base]).exit_code == 0
     (entry,) = [p.parent for p in cache.glob("synth/*/*/video.mp4")]
     before = {p.name: p.read_bytes() for p in entry.iterdir() if p.is_file()}
+    (cache / "extract").mkdir()  # a stage folder with no entry yet is the cache's too
     for args, out in ((["synth", "demo", "--duration", "0.5s", "--seed", "2"], entry),
-                      (["extract", str(world["video"])], cache / "x.h5"), (["synth", "demo", "--duration", "0.5s"], cache)):
+                      (["extract", str(world["video"])], cache / "synth" / "x.h5"),
+                      (["extract", str(world["video"])], cache / "extract" / "x.h5"),
+                      (["synth", "demo", "--duration", "0.5s"], cache)):
         res = runner.invoke(app, [*args, *base, "-o", str(out)])
-        assert res.exit_code == 2 and ("inside the cache" in res.output or "is the cache" in res.output), res.output
+        assert res.exit_code == 2 and ("folder, which holds its entries" in res.output or "is the cache" in res.output
+                                       ), res.output
     assert {p.name: p.read_bytes() for p in entry.iterdir() if p.is_file()} == before
-    assert not (cache / "x.h5").exists()
+    assert not (cache / "synth" / "x.h5").exists() and not (cache / "extract" / "x.h5").exists()
+    res = runner.invoke(app, ["extract", str(world["video"]), *base, "-o", str(cache / "mine.h5")])
+    assert res.exit_code == 0, res.output  # the rest of the root is the user's: --cache-dir . and -o x.h5 there
 
 
 def test_a_cache_under_a_file_names_the_file_and_a_blank_cache_variable_is_unset(tmp_path, monkeypatch):

@@ -218,3 +218,11 @@ def test_a_cell_never_measured_is_said_as_such_by_train_and_predict(tmp_path):
                   "--horizon", "0.2s", "--trials", "1"]):
         res = run_case(tmp_path, args)
         assert says in res.output, res.output
+
+
+def test_train_select_checks_its_o_before_the_ladder_trains(tmp_path):
+    """`train --select -o` was placed after all five rungs had trained: an -o in a missing folder failed then."""
+    f = _fields(tmp_path / "f.nc")
+    res = run_case(tmp_path, ["train", "--select", "--fields", str(f), "--epochs", "1", "--clip", "0.2s", "-o",
+                              str(tmp_path / "nowhere" / "m.pt")], out=False)
+    assert "folder" in res.output and "does not exist" in res.output and "computed" not in res.output, res.output

@@ -213,7 +213,10 @@ def _probe_folder(folder: Path, what: str, option: str) -> None:
         reason = {errno.EROFS: "is on a read-only file system", errno.ENOSPC: "is on a full disk (no space left on device)",
                   errno.EDQUOT: "is over its disk quota"}.get(e.errno, f"accepts no new files ({e.strerror})")
         raise BadInput(f"cannot write {what}: folder {folder} {reason}", f"choose another {option}") from None
-    probe.unlink(missing_ok=True)
+    try:
+        probe.unlink(missing_ok=True)
+    except OSError:  # a folder that takes files but lets none go (append-only): the result can still be written
+        pass
 
 
 def check_writable_output(out: Path, option: str = "-o") -> Path:
@@ -238,14 +241,25 @@ def check_not_special(out: Path, option: str = "-o") -> None:
         raise BadInput(f"{option} {out} is {what}, not a file", f"give a file path for {option}, or leave {option} out")
 
 
-def check_outside_cache(out: Path, root: Path, option: str = "-o") -> None:
-    """BadInput where `out` lies in the cache: an -o there wrote over another artifact's files (`synth -o` an entry's
-    folder) or left files the cache does not own, exit 0."""
-    target, cache = Path(out).resolve(), Path(root).resolve()
-    if target == cache or cache in target.parents:
-        raise BadInput(f"{option} {out} " + ("is the cache" if target == cache else f"lies inside the cache {root}") +
-                       ", whose folders hold its entries",
-                       f"choose an {option} outside {root}; `crowdflow cache list` shows where entries are")
+def check_outside_cache(out: Path, root: Path, option: str = "-o", *, stages: tuple[str, ...] = ()) -> None:
+    """BadInput where `out` is the cache or lies in one of its stage folders (`stages`, or any folder of the root
+    that holds entries): an -o there wrote over another artifact's files (`synth -o` an entry's folder) or left
+    files the cache does not own, exit 0. The rest of the root is the user's (`--cache-dir .`)."""
+    try:
+        target, cache = Path(out).resolve(), Path(root).resolve()
+    except (OSError, RuntimeError):  # a symlink loop: the placement says what it is
+        return
+    if target == cache:
+        raise BadInput(f"{option} {out} is the cache, whose folders hold its entries",
+                       f"choose an {option} outside {root}")
+    if cache not in target.parents:
+        return
+    top = cache / target.relative_to(cache).parts[0]
+    if top == target and not top.is_dir():
+        return
+    if top.name in stages or (top.is_dir() and any(len(d.name) == 2 and d.is_dir() for d in top.iterdir())):
+        raise BadInput(f"{option} {out} lies in the cache's {top.name} folder, which holds its entries",
+                       f"choose an {option} outside {top}; `crowdflow cache list` shows where entries are")
 
 
 def check_not_an_input(out: Path, inputs, option: str = "-o", *, names: tuple[str, ...] | None = None) -> None:

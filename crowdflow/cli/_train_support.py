@@ -52,11 +52,12 @@ def check_select(select: bool, *, model: str | None, resume: Path | None = None)
 def check_fields_before_the_chain(fields: list[Path]) -> None:
     """The --fields read and checked as training reads them (BadInput), before a dataset's videos are extracted and
     gridded: a bad file given beside --dataset was named only after that chain, minutes in on a fresh cache."""
-    from crowdflow.io.fields import MODEL_VARIABLES, check_model_grid, open_fields
+    from crowdflow.io.fields import MODEL_VARIABLES, check_cells_ever_finite, check_model_grid, open_fields
 
     for f in fields:
         with open_fields(f, require=MODEL_VARIABLES) as opened:
             check_model_grid(opened, f, what="train on")
+            check_cells_ever_finite(opened, Path(f).name)
 
 
 def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: Path | None, store, force: bool,
@@ -101,12 +102,17 @@ def say_size(model: str) -> None:
 
 def select_from_cli(given: dict, params, *, store, force: bool, output: Path | None):
     """`train --select`: train every variant of the ladder, keep the simplest within 2 % of the best."""
-    from crowdflow.cache.stage import place_output
+    from crowdflow.cache.stage import check_outside_cache, check_writable_output, place_output
     from crowdflow.evaluate.select import LADDER, render_selection, select_variant
-    from crowdflow.stages import run
+    from crowdflow.stages import NAMES, run
     from crowdflow.stages import train as stage
+    from crowdflow.stages.contract import check_output_kind
     from crowdflow.ui import console
 
+    if output is not None:  # before the ladder trains, not after (it is placed last)
+        output = check_writable_output(output)
+        check_outside_cache(output, store.root, stages=NAMES)
+        check_output_kind(stage.SPEC, Path(output))
     results, errvel, n_params = {}, {}, {}
     for name in LADDER:
         say_size(name)

@@ -78,6 +78,7 @@ def eval_(
     from crowdflow.cache import default_store
     from crowdflow.cache.stage import check_not_an_input, check_outside_cache, check_writable_output, place_output
     from crowdflow.errors import BadInput
+    from crowdflow.stages import NAMES
     from crowdflow.stages import eval as stage
     from crowdflow.stages import run
     from crowdflow.stages.eval_inputs import resolve_eval_inputs
@@ -95,7 +96,7 @@ def eval_(
                 raise BadInput(f"{option} and {other} name the same file {p}", f"give {other} a file of its own")
     store = default_store(cache_dir)
     for p, option in outputs:
-        check_outside_cache(p, store.root, option)
+        check_outside_cache(p, store.root, option, stages=NAMES)
     found = resolve_eval_inputs(store, dataset=dataset, models=model or [], fields=fields, flow=flow,
                                 train_fields=train_fields, report=say)
     if found.dataset:

@@ -280,11 +280,13 @@ def open_flow(path: Path) -> FlowFile:
                            f"{flow.shape[:3]}", hint)
         if not np.all(np.isfinite(time)) or (n > 1 and not np.all(np.diff(time) > 0)):
             raise BadInput(f"{path}: '{N.H5_TIME}' is not finite and increasing", hint)
-        steps = np.diff(np.asarray(frame, dtype=np.float64))
-        if not np.all(np.isfinite(frame)) or not np.all(steps > 0):  # a repeated frame gridded with exit 0
-            k = int(np.flatnonzero(~(steps > 0))[0]) + 1 if n > 1 and not np.all(steps > 0) else 0
+        frames = np.asarray(frame, dtype=np.float64)
+        bad = ~np.isfinite(frames)
+        bad[1:] |= ~(np.diff(frames) > 0)  # a repeated frame gridded with exit 0
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
             raise BadInput(f"{path}: '{N.H5_FRAME}' is not finite and increasing (pair {k}: video frame "
-                           f"{frame[k]:g})", hint)
+                           f"{frames[k]:g})", hint)
         check_rates(fps, time, frame, dt, where=str(path), hint=hint)
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in h5.attrs.items()}
         return FlowFile(path=path, h5=h5, n=n, height=flow.shape[1], width=flow.shape[2], fps=fps, time=time,

@@ -78,9 +78,11 @@ def velocity_digest(ds) -> str:
 
     h = xxhash.xxh3_128()
     for name in (N.VAR_U, N.VAR_V):
-        a = np.ascontiguousarray(ds[name].values, dtype=np.float32)
-        h.update(str(a.shape).encode())
-        h.update(np.where(np.isfinite(a), a, np.float32(np.nan)).tobytes())
+        da = ds[name]
+        h.update(str(da.shape).encode())
+        for t in range(0, da.shape[0], 64):  # 64 frames at a time (the same bytes): no copy of the whole variable
+            a = np.ascontiguousarray(da.isel({da.dims[0]: slice(t, t + 64)}).values, dtype=np.float32)
+            h.update(np.where(np.isfinite(a), a, np.float32(np.nan)).tobytes())
     return h.hexdigest()
 
 

@@ -280,7 +280,9 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
         raise TypeError(f"stage {spec.name} takes {spec.params.__name__}, not {type(params).__name__}")
     if out is not None:  # an unwritable -o is found out before anything is computed
         out = check_output_dir(out) if spec.folder_output else check_writable_output(out, out_option)
-        check_outside_cache(out, store.root, out_option)
+        from crowdflow.stages import NAMES
+
+        check_outside_cache(out, store.root, out_option, stages=NAMES)
     stage, prep = prepared(spec, inputs, params, store=store, report=report, earlier=earlier)
     if out is not None:  # and one that is an input (a folder: any file the entry will hold), still before computing
         check_not_an_input(out, inputs.values(), out_option, names=stage.outputs if spec.folder_output else None)
