@@ -107,6 +107,9 @@ def world(tmp_path_factory) -> dict[str, Path]:
     w["fields_occ_inf"] = d / "f_occinf.nc"
     write_flow(d / "flow_back.h5", flow, time=t[::-1].copy(), fps=10.0)
     w["flow_time_back"] = d / "flow_back.h5"
+    frame0 = good.assign_coords(frame=good["frame"] * 0)
+    write_fields(frame0, d / "f_frame0.nc")
+    w["fields_frame0"] = d / "f_frame0.nc"  # analyze named frame 0 for every peak, predict wrote start_frame 0
     write_flow(d / "flow_frame_twice.h5", flow, time=t, fps=10.0, frame=np.array([0, 1, 2, 3, 3, 5]))
     w["flow_frame_twice"] = d / "flow_frame_twice.h5"  # it gridded, exit 0, with the frame repeated in fields.nc
     import h5py
@@ -237,6 +240,8 @@ CASES: list[tuple[str, list[str], bool]] = [
     ("grid-mask-shape", ["grid", "{flow_mask_shape}"], True),
     ("grid-time-back", ["grid", "{flow_time_back}", "--mask", "none"], True),
     ("grid-frame-twice", ["grid", "{flow_frame_twice}", "--mask", "none"], True),
+    ("analyze-frame0", ["analyze", "speed", "{fields_frame0}"], True),
+    ("predict-frame0", ["predict", "--model", "{model}", "--fields", "{fields_frame0}", "--horizon", "0.2s"], True),
     ("grid-inf", ["grid", "{flow_inf}", "--mask", "none"], True),
     ("grid-mask-no-crowd", ["grid", "{flow_no_crowd}"], True),
     ("grid-png-black", ["grid", "{flow}", "--mask", "{black_png}"], True),
@@ -373,6 +378,8 @@ CASES: list[tuple[str, list[str], bool]] = [
 
 # case id -> what its one line must say (the line names what is wrong, not a symptom of it)
 SAYS = {
+    "analyze-frame0": "its frame coordinate does not increase with time (index 1: frame 0 after 0)",
+    "predict-frame0": "its frame coordinate does not increase with time (index 1: frame 0 after 0)",
     "simulate-attract-far": "lies outside scene bottleneck, farther from it than the scene is wide (490 m)",
     "grid-frame-twice": "'frame' is not finite and increasing (pair 4: video frame 3)",
     "analyze-body-area-huge": "--body-area 100 m^2 is outside the sensible range",  # a map of nothing, exit 0

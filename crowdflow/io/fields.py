@@ -315,6 +315,13 @@ def _normalise(ds: xr.Dataset, path: Path, require: tuple[str, ...]) -> xr.Datas
         if "calendar" in t.attrs:
             attrs["calendar"] = t.attrs["calendar"]
         ds = ds.assign_coords({N.DIM_TIME: (N.DIM_TIME, secs, attrs)})
+    if N.COORD_FRAME in ds.coords and ds[N.COORD_FRAME].ndim == 1 and ds[N.COORD_FRAME].size > 1:
+        frames = np.asarray(ds[N.COORD_FRAME].values, dtype=np.float64)
+        if not (np.isfinite(frames).all() and (np.diff(frames) > 0).all()):  # reports named frame 0 for every time
+            k = int(np.flatnonzero(~np.isfinite(frames[1:]) | ~(np.diff(frames) > 0))[0]) + 1
+            raise BadInput(f"{path.name}: its frame coordinate does not increase with time (index {k}: frame "
+                           f"{frames[k]:g} after {frames[k - 1]:g})",
+                           "number the frames as the video's, in time order, or drop the frame coordinate")
     if notes:
         if N.ATTR_FPS not in ds.attrs and ds.sizes.get(N.DIM_TIME, 0) > 1:
             ds.attrs[N.ATTR_FPS] = float(1.0 / np.median(np.diff(ds[N.DIM_TIME].values)))
