@@ -346,6 +346,10 @@ CASES: list[tuple[str, list[str], bool]] = [
                                   "repel@100 POINT (3 4)", "--no-video"], True),
     ("simulate-attract-far", ["simulate", "--scene", "bottleneck", "--duration", "1s", "--event",
                               "attract@0.5 POINT (300 400)", "--no-video"], True),  # ran, exit 0: a pile at a wall
+    ("simulate-repel-negative", ["simulate", "--scene", "bottleneck", "--duration", "1s", "--event",
+                                 "repel@0.5 POINT (3 4) strength=-5", "--no-video"], True),  # pulled, exit 0
+    ("simulate-attract-backwards", ["simulate", "--scene", "bottleneck", "--duration", "1s", "--event",
+                                    "attract@0.5 POINT (3 4) speed=-1", "--no-video"], True),
     ("simulate-obstacle-nan", ["simulate", "--scene", "bottleneck", "--add-obstacle", "POINT(nan)", "--no-video"],
      True),
     ("simulate-traj-ragged", ["simulate", "--scene", "bottleneck", "--start-from", "{traj_ragged}", "--no-video"],
@@ -378,6 +382,9 @@ CASES: list[tuple[str, list[str], bool]] = [
 
 # case id -> what its one line must say (the line names what is wrong, not a symptom of it)
 SAYS = {
+    "simulate-repel-negative": "a repel event's strength=-5 must be > 0; e.g. strength=3; to move people the other "
+                               "way use an attract event",
+    "simulate-attract-backwards": "an attract event's speed=-1 must be >= 0",
     "analyze-frame0": "its frame coordinate does not increase with time (index 1: frame 0 after 0)",
     "predict-frame0": "its frame coordinate does not increase with time (index 1: frame 0 after 0)",
     "simulate-attract-far": "lies outside scene bottleneck, farther from it than the scene is wide (490 m)",

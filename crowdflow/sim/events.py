@@ -84,6 +84,13 @@ def _check(ev: Event, fail) -> Event:
         value = getattr(ev, name)
         if not (math.isfinite(value) and abs(value) <= MAX_PUSH):
             raise fail(f"{name}={value} is not a number of at most {MAX_PUSH:g}", f"e.g. {name}=3")
+    if ev.is_force and not ev.strength > 0:  # a repel of -5 pulled, an attract of -1 drove people off their speed
+        other = "an attract" if ev.kind == "repel" else "a repel"
+        raise fail(f"a {ev.kind} event's strength={ev.strength:g} must be > 0",
+                   f"e.g. strength=3; to move people the other way use {other} event")
+    if ev.kind == "attract" and ev.speed < 0:
+        raise fail(f"an attract event's speed={ev.speed:g} must be >= 0 (m s-1 towards its point)",
+                   "e.g. speed=1.3; to send people away use a repel event")
     if ev.at.is_empty or not all(math.isfinite(c) for c in ev.at.bounds):
         raise fail(f"the event's place {ev.at.wkt} is not a finite point or shape", 'give at = "POINT (x y)" in metres')
     if ev.kind in ("add-obstacle", "remove-obstacle") and ev.at.geom_type not in ("Point", "Polygon", "MultiPolygon"):
