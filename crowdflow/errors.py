@@ -46,6 +46,8 @@ def require_file(path: str | Path, what: str, hint: str) -> Path:
     path = Path(path)
     if path.is_dir():
         raise BadInput(f"{what} {path} is a folder, not a file", "give the path of the file itself, not of a folder")
+    if path.exists() and not path.is_file():  # /dev/null was "not found"
+        raise BadInput(f"{what} {path} is a device, pipe or socket, not a file", "give the path of a regular file")
     if not path.is_file():
         raise BadInput(f"{what} not found: {path}", hint)
     return path

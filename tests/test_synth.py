@@ -155,6 +155,8 @@ def test_synth_demo_through_the_cli_writes_all_outputs_then_hits_the_cache(tmp_p
     (["synth", "demo", "--px-per-m", "-3"], "px-per-m"),
     (["synth", "demo", "--fps", "65536"], "--fps 65536 fps is outside the sensible range"),  # it blamed OpenCV
     (["synth", ""], "SOURCE is empty"),  # "trajectory file . is a folder"
+    (["synth", "demo", "--duration", "1", "--geometry", "/dev/null"], "/dev/null is a device, pipe or socket"),
+    (["synth", "demo", "--duration", "1", "--start", "1e6"], "--start 1e+06 s is after the trajectories end (30 s)"),
 ])
 def test_bad_synth_options_are_one_line_and_exit_2(tmp_path, args, message):
     r = runner.invoke(app, [*args, "--cache-dir", str(tmp_path)])
@@ -253,3 +255,15 @@ def test_pixel_trajectories_cannot_be_read_as_metres(tmp_path):
     with pytest.raises(BadInput, match="image pixels"):
         read_trajectories(tmp_path / TRAJ_PX, fps=25.0, unit="m")
     assert metres.n_people == traj.n_people
+
+
+def test_a_sqlite_file_without_trajectories_is_its_one_line(tmp_path):
+    """A sqlite file of another program: "rendering without walls" was warned above the error that it holds no
+    trajectories."""
+    import sqlite3
+
+    with sqlite3.connect(tmp_path / "other.sqlite") as c:
+        c.execute("create table foo(a)")
+    r = runner.invoke(app, ["synth", str(tmp_path / "other.sqlite"), "--duration", "1", "--cache-dir",
+                            str(tmp_path / "c")])
+    assert r.exit_code == 2 and "trajectory_data" in r.output and "without walls" not in r.output, r.output

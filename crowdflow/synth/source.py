@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from crowdflow.errors import BadInput, require_file
-from crowdflow.io.trajectories import check_sqlite_intact, is_sqlite, read_jupedsim_geometry
+from crowdflow.io.trajectories import check_sqlite_intact, is_sqlite, read_jupedsim_geometry, read_trajectories
 from crowdflow.io.geometry import read_lines
 from crowdflow.ui import warn
 
@@ -41,6 +41,7 @@ def resolve_source(source: str | Path, *, geometry: Path | None = None, traj_fps
                 geom = f"walkable: {read_jupedsim_geometry(path)}\n"
             except BadInput as exc:
                 check_sqlite_intact(path)  # a damaged file is an error, not a file without walls
+                read_trajectories(path, fps=traj_fps, unit=unit)  # one without trajectories is its one line, unwarned
                 warn(f"{exc.message}: rendering without walls")
                 geom = ""
         else:

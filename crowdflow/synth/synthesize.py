@@ -87,10 +87,13 @@ def window(traj: Trajectories, start: float, duration: float | None) -> Trajecto
     """The rows within [start, start + duration) s of the first frame, frames renumbered from 0."""
     t = (traj.frame - traj.frame.min()) / traj.fps
     keep = (t >= start - 1e-9) & ((t < start + duration - 1e-9) if duration is not None else True)
+    if not keep.any() and start > t.max():  # "between 1e+06 s and 1e+06 s" for --start 1e6 --duration 1
+        raise BadInput(f"--start {start:g} s is after the trajectories end ({t.max():g} s)",
+                       f"give a --start before {t.max():g} s")
     if not keep.any():
         raise BadInput(f"no trajectory rows between {start:g} s and "
                        f"{'the end' if duration is None else f'{start + duration:g} s'}",
-                       f"the trajectories last {t.max():g} s")
+                       f"the trajectories last {t.max():g} s: give a longer --duration")
     check_duration_within(t, start, duration, traj.fps)
     f = traj.frame[keep]
     return replace(traj, id=traj.id[keep], frame=f - f.min(), x=traj.x[keep], y=traj.y[keep],
