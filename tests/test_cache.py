@@ -265,3 +265,19 @@ def test_verify_removes_work_folders_no_run_will_resume(tmp_path):
         r = CliRunner().invoke(app, ["cache", "verify", "--cache-dir", str(tmp_path / "c")])
         assert "2 idle work folder(s) removed" in r.output
     assert fresh.is_dir() and held.is_dir() and not old.exists() and not done.exists()
+
+
+def test_an_entry_whose_manifest_is_a_folder_is_damaged_and_cleared(tmp_path, src):
+    """`cache list` and `verify` skipped such an entry, and `cache clear` kept its files as not the cache's."""
+    from typer.testing import CliRunner
+
+    from crowdflow.cli.main import app
+
+    store = Store(tmp_path / "cache")
+    entry = run(store, src).entry.path
+    (entry / MANIFEST).unlink()
+    (entry / MANIFEST).mkdir()
+    res = CliRunner().invoke(app, ["cache", "list", "--cache-dir", str(store.root)])
+    assert "damaged: manifest.json is a folder" in " ".join(res.output.split()), res.output
+    res = CliRunner().invoke(app, ["cache", "clear", "--cache-dir", str(store.root)])
+    assert res.exit_code == 0 and not entry.exists(), res.output

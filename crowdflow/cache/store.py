@@ -143,6 +143,8 @@ class Store:
         """
         path = self.entry_path(stage, key)
         mpath = path / MANIFEST
+        if mpath.exists() and not mpath.is_file():  # a folder there hid the entry from list, verify and clear
+            raise CorruptEntry(stage, key, f"{MANIFEST} is a folder, not a file")
         if not mpath.is_file():
             return None
         try:
@@ -162,7 +164,7 @@ class Store:
             return []
         pattern = f"{stage}/*/*/{MANIFEST}" if stage else f"*/*/*/{MANIFEST}"
         return sorted((m.parent.parent.parent.name, m.parent.name) for m in self.root.glob(pattern)
-                      if m.is_file() and is_key(m.parent.name, m.parent.parent.name))
+                      if is_key(m.parent.name, m.parent.parent.name))  # a manifest that is no file is damage
 
     def scan(self, stage: str | None = None) -> tuple[list[Entry], list[Damaged]]:
         """The readable complete entries (optionally of one stage), oldest first, and the damaged ones

@@ -92,7 +92,7 @@ def _classify(p: Path, stage: str) -> Item:
     prefix, name = p.parent.name, p.name
     if p.is_symlink():
         return Item(p, FOREIGN, stage)
-    if p.is_dir() and is_key(name, prefix) and (p / MANIFEST).is_file():
+    if p.is_dir() and is_key(name, prefix) and (p / MANIFEST).exists():  # a manifest folder: a damaged entry
         return Item(p, ENTRY, stage, name)
     if p.is_dir() and name.endswith(WORK_SUFFIX) and is_key(name[:-len(WORK_SUFFIX)], prefix):
         return Item(p, WORK, stage, name[:-len(WORK_SUFFIX)])
