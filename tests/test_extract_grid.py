@@ -232,11 +232,17 @@ def test_grid_memory_estimate_covers_what_the_run_takes(tmp_path):
                                str(tmp_path / f"{dx}.nc"), "--cache-dir", str(tmp_path / "c")],
                               capture_output=True, text=True, env={**os.environ, **env})
 
-    refused = grid("0.25", CROWDFLOW_MAX_MEMORY="1")
-    assert refused.returncode == 2, refused.stderr
-    size, unit = re.search(r"would need about ([\d.]+) (MiB|GiB)", refused.stderr).groups()
-    estimate_kib = float(size) * 1024 * (1024 if unit == "GiB" else 1)
-    run = grid("0.25")  # 409,600 cells
-    assert run.returncode == 0, run.stderr
-    extra_kib = int(re.search(r"extra (-?\d+)", run.stderr).group(1))
-    assert 0.4 * estimate_kib < extra_kib <= estimate_kib, (extra_kib, estimate_kib)
+    def estimate_kib(dx: str) -> float:
+        refused = grid(dx, CROWDFLOW_MAX_MEMORY="1")
+        assert refused.returncode == 2, refused.stderr
+        size, unit = re.search(r"would need about ([\d.]+) (MiB|GiB)", refused.stderr).groups()
+        return float(size) * 1024 * (1024 if unit == "GiB" else 1)
+
+    def extra_kib(dx: str) -> int:
+        run = grid(dx)
+        assert run.returncode == 0, run.stderr
+        return int(re.search(r"extra (-?\d+)", run.stderr).group(1))
+
+    # 409,600 cells against 25,600: the difference leaves out what does not grow with the grid (imports on first use)
+    grown, estimated = extra_kib("0.25") - extra_kib("1"), estimate_kib("0.25") - estimate_kib("1")
+    assert 0.4 * estimated < grown <= estimated, (grown, estimated)

@@ -317,7 +317,8 @@ def _normalise(ds: xr.Dataset, path: Path, require: tuple[str, ...]) -> xr.Datas
         ds = ds.assign_coords({N.DIM_TIME: (N.DIM_TIME, secs, attrs)})
     if N.COORD_FRAME in ds.coords and ds[N.COORD_FRAME].ndim == 1 and ds[N.COORD_FRAME].size > 1:
         frames = np.asarray(ds[N.COORD_FRAME].values, dtype=np.float64)
-        if not (np.isfinite(frames).all() and (np.diff(frames) > 0).all()):  # reports named frame 0 for every time
+        frames = frames[frames >= 0]  # -1: no video frame (a prediction's future)
+        if frames.size > 1 and not (np.isfinite(frames).all() and (np.diff(frames) > 0).all()):  # said frame 0 always
             k = int(np.flatnonzero(~np.isfinite(frames[1:]) | ~(np.diff(frames) > 0))[0]) + 1
             raise BadInput(f"{path.name}: its frame coordinate does not increase with time (index {k}: frame "
                            f"{frames[k]:g} after {frames[k - 1]:g})",
