@@ -221,16 +221,19 @@ def test_grid_memory_estimate_covers_what_the_run_takes(tmp_path):
     mask = np.full((n, h, w), 1 | 2, np.uint8)  # crowd and body everywhere: all five variables
     write_flow(tmp_path / "f.h5", rng.normal(0, 0.5, (n, h, w, 2)).astype(np.float32), time=np.arange(n) / 25.0,
                fps=25.0, mask=mask, codec="none")
-    script = ("import os, resource, sys\nimport netCDF4, xarray, crowdflow.flow.gridding, crowdflow.stages.grid\n"
-              "from crowdflow.cli.main import main\nsys.argv = ['crowdflow'] + sys.argv[1:]\n"
+    script = ("import os, resource, sys\nfrom pathlib import Path\n"
+              "from crowdflow.flow.gridding import GridParams, grid_flow\n"
               "rest = int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE') // 1024\n"
-              "try:\n    main()\nfinally:\n    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-              "    print('extra', peak - rest, file=sys.stderr)")  # KiB above the resting process, all imported
+              "grid_flow(Path(sys.argv[1]), Path(sys.argv[2]), GridParams(dx=float(sys.argv[3])), show_progress=False)\n"
+              "print('extra', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rest, file=sys.stderr)")
 
     def grid(dx: str, **env) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-c", script, "grid", str(tmp_path / "f.h5"), "--dx", dx, "-o",
-                               str(tmp_path / f"{dx}.nc"), "--cache-dir", str(tmp_path / "c")],
-                              capture_output=True, text=True, env={**os.environ, **env})
+        if env:  # the estimate, from the refusal the CLI prints
+            return subprocess.run([sys.executable, "-c", "from crowdflow.cli.main import main; main()", "grid",
+                                   str(tmp_path / "f.h5"), "--dx", dx, "--cache-dir", str(tmp_path / "c")],
+                                  capture_output=True, text=True, env={**os.environ, **env})
+        return subprocess.run([sys.executable, "-c", script, str(tmp_path / "f.h5"), str(tmp_path / f"{dx}.nc"), dx],
+                              capture_output=True, text=True)
 
     def estimate_kib(dx: str) -> float:
         refused = grid(dx, CROWDFLOW_MAX_MEMORY="1")
