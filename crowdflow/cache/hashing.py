@@ -69,6 +69,15 @@ def canonical_json(value: Any) -> str:
     return json.dumps(_canonical(value), sort_keys=True, separators=(",", ":"))
 
 
+def hash_chunks(chunks) -> str:
+    """xxh3-128 hex digest of a sequence of bytes-like chunks, as of their concatenation (arrays hashed a slice at a
+    time, without a copy of the whole)."""
+    h = xxhash.xxh3_128()
+    for c in chunks:
+        h.update(c)
+    return h.hexdigest()
+
+
 def hash_text(text: str) -> str:
     """xxh3-128 hex digest of a string."""
     return xxhash.xxh3_128(text.encode()).hexdigest()

@@ -603,12 +603,17 @@ def check_unseen(models: Sequence[Predictor], data: EvalData, tests: list[slice]
     """BadInput where a model would be scored on frames it was trained or validated on."""
     from crowdflow.learn.splits import check_not_fitted, velocity_digest
 
-    digests: dict[int, str] = {}  # the test files' velocities, hashed once where a record can match them
+    digests: dict[int, str] = {}  # the test files' velocities, hashed once, only where a record can match them
+
+    def digest_of(k: int) -> str:
+        if k not in digests:
+            digests[k] = velocity_digest(data.tests[k])
+        return digests[k]
+
     for name, rec in _model_records(models):
         by_data = rec is not None and any(p.data for p in rec.parts)
         for k, (sha, fname, te) in enumerate(zip(data.ids, data.names, tests)):
-            digest = (digests[k] if k in digests else digests.setdefault(k, velocity_digest(data.tests[k]))
-                      ) if by_data else ""
+            digest = digest_of(k) if by_data else ""
             if sha or digest:
                 check_not_fitted(rec, sha, (te.start, te.stop), model=name, fields=fname, data=digest)
 

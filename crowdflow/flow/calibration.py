@@ -37,11 +37,22 @@ def pixel_centres(height: int, width: int, *, r0: int = 0, c0: int = 0, pixel_si
     return np.stack((gx, gy), -1)
 
 
+def frame_corners(frame_width: float, frame_height: float) -> np.ndarray:
+    """[4, 2] the frame's corners (px), clockwise from the top left."""
+    return np.array([[0, 0], [frame_width, 0], [frame_width, frame_height], [0, frame_height]], np.float64)
+
+
+def horizon_in_view(cal: Calibration, frame_width: float, frame_height: float) -> bool:
+    """Whether the calibration's horizon crosses the frame (its corners on both sides of it): the frame's ground is
+    then unbounded, and a pixel's size ranges from centimetres to the horizon's infinity."""
+    w = cal.w(frame_corners(frame_width, frame_height))
+    return not (np.all(w > 0) or np.all(w < 0))
+
+
 def ground_region(cal: Calibration, frame_width: float, frame_height: float) -> tuple[float, float, float, float]:
     """(x0, y0, x1, y1) m: the bounding box of the frame's ground footprint (BadInput if the horizon is in view)."""
-    corners = np.array([[0, 0], [frame_width, 0], [frame_width, frame_height], [0, frame_height]], np.float64)
-    w = cal.w(corners)
-    if not (np.all(w > 0) or np.all(w < 0)):
+    corners = frame_corners(frame_width, frame_height)
+    if horizon_in_view(cal, frame_width, frame_height):
         fit = (f" (its {cal.n_points} points fit with an rms error of {cal.rms_m:.3g} m: a misplaced point puts "
                "the horizon anywhere)") if cal.kind == "points" and cal.n_points > 4 and cal.rms_m > 0.05 else ""
         raise BadInput(f"the horizon of this calibration is inside the frame: the frame's ground is unbounded{fit}",
@@ -139,12 +150,10 @@ def ground_grid(cal: Calibration, *, dx: float, roi: tuple[float, float, float, 
                                                   "hundreds of px per metre), or give --roi X0,Y0,X1,Y1 in metres")
     if roi or scene_bounds:
         check_in_view(cal, (x0, y0, x1, y1), frame_width, frame_height, what="--roi" if roi else "the --scene's bounds")
-    corners = np.array([[0, 0], [frame_width, 0], [frame_width, frame_height], [0, frame_height]], np.float64)
-    w = cal.w(corners)
     pixel = math.sqrt(float(cal.pixel_area(np.array([[frame_width / 2, frame_height / 2]]))[0]))  # m, at the centre
     cells = (pixel / dx) * (pixel / dx)  # per pixel; inf for a --dx of 1e-300
-    seen_whole = bool(np.all(w > 0) or np.all(w < 0))  # no horizon in view: the centre's pixel is a typical one
-    if seen_whole and math.isfinite(pixel) and cells > MAX_CELLS_PER_PIXEL:  # said as the region's size before
+    typical = not horizon_in_view(cal, frame_width, frame_height)  # else the centre's pixel may see the far ground
+    if typical and math.isfinite(pixel) and cells > MAX_CELLS_PER_PIXEL:  # said as the region's size before
         raise BadInput(f"--dx {dx:g} m cuts each pixel ({pixel:.3g} m across at the frame's centre) into "
                        f"{f'{cells:.3g}' if math.isfinite(cells) else 'countless'} cells",
                        f"choose a larger --dx, e.g. --dx {min(0.5, 20 * pixel):.2g} (cells of a few pixels or more)")
@@ -162,11 +171,9 @@ def check_in_view(cal: Calibration, region: tuple[float, float, float, float], f
     view (the footprint is unbounded, and the frame sees far)."""
     import shapely
 
-    corners = np.array([[0, 0], [frame_width, 0], [frame_width, frame_height], [0, frame_height]], np.float64)
-    w = cal.w(corners)
-    if not (np.all(w > 0) or np.all(w < 0)):
+    if horizon_in_view(cal, frame_width, frame_height):
         return
-    view = shapely.Polygon(cal.to_ground(corners))
+    view = shapely.Polygon(cal.to_ground(frame_corners(frame_width, frame_height)))
     box = shapely.box(*region)
     share = view.intersection(box).area / box.area if box.area > 0 else 0.0
     if share < MIN_SEEN_SHARE:

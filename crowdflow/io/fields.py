@@ -27,7 +27,7 @@ from crowdflow import __version__
 from crowdflow.errors import BadInput, require_file
 from crowdflow.io import cf
 from crowdflow.io import names as N
-from crowdflow.io.framerate import check_fps_matches_time
+from crowdflow.io.framerate import check_fps_matches_time, first_out_of_order
 from crowdflow.io.grid import GridSpec
 from crowdflow.io.interrupt import deferred_interrupt
 from crowdflow.limits import SCALE_RANGE
@@ -317,11 +317,12 @@ def _normalise(ds: xr.Dataset, path: Path, require: tuple[str, ...]) -> xr.Datas
         ds = ds.assign_coords({N.DIM_TIME: (N.DIM_TIME, secs, attrs)})
     if N.COORD_FRAME in ds.coords and ds[N.COORD_FRAME].ndim == 1 and ds[N.COORD_FRAME].size > 1:
         frames = np.asarray(ds[N.COORD_FRAME].values, dtype=np.float64)
-        frames = frames[frames >= 0]  # -1: no video frame (a prediction's future)
-        if frames.size > 1 and not (np.isfinite(frames).all() and (np.diff(frames) > 0).all()):  # said frame 0 always
-            k = int(np.flatnonzero(~np.isfinite(frames[1:]) | ~(np.diff(frames) > 0))[0]) + 1
+        frames = frames[~(frames < 0)]  # -1: no video frame (a prediction's future); NaN stays, to be named
+        k = first_out_of_order(frames)  # analyze named frame 0 for every peak
+        if k is not None:
+            after = f" after {frames[k - 1]:g}" if k else ""
             raise BadInput(f"{path.name}: its frame coordinate does not increase with time (index {k}: frame "
-                           f"{frames[k]:g} after {frames[k - 1]:g})",
+                           f"{frames[k]:g}{after})",
                            "number the frames as the video's, in time order, or drop the frame coordinate")
     if notes:
         if N.ATTR_FPS not in ds.attrs and ds.sizes.get(N.DIM_TIME, 0) > 1:

@@ -30,7 +30,7 @@ from crowdflow import __version__
 from crowdflow.errors import BadInput, require_file
 from crowdflow.io import names as N
 from crowdflow.io.codecs import DEFAULT_CODEC, get_codec
-from crowdflow.io.framerate import fps_from
+from crowdflow.io.framerate import first_out_of_order, fps_from
 from crowdflow.limits import FPS_RANGE, check_range
 
 # Flow is rounded to 1/128 px before float16 (error <= 0.004 px, far below any flow method's
@@ -280,13 +280,10 @@ def open_flow(path: Path) -> FlowFile:
                            f"{flow.shape[:3]}", hint)
         if not np.all(np.isfinite(time)) or (n > 1 and not np.all(np.diff(time) > 0)):
             raise BadInput(f"{path}: '{N.H5_TIME}' is not finite and increasing", hint)
-        frames = np.asarray(frame, dtype=np.float64)
-        bad = ~np.isfinite(frames)
-        bad[1:] |= ~(np.diff(frames) > 0)  # a repeated frame gridded with exit 0
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
+        k = first_out_of_order(frame)  # a repeated frame gridded with exit 0
+        if k is not None:
             raise BadInput(f"{path}: '{N.H5_FRAME}' is not finite and increasing (pair {k}: video frame "
-                           f"{frames[k]:g})", hint)
+                           f"{float(frame[k]):g})", hint)
         check_rates(fps, time, frame, dt, where=str(path), hint=hint)
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in h5.attrs.items()}
         return FlowFile(path=path, h5=h5, n=n, height=flow.shape[1], width=flow.shape[2], fps=fps, time=time,
@@ -313,14 +310,12 @@ def check_rates(fps: float, time: np.ndarray, frame: np.ndarray, dt: np.ndarray,
     RATE_FACTOR or longer than the whole recording (a pair across a gap in the timestamps is as long as the gap).
     A hand-made file with fps 1000 over times 0.1 s apart gridded velocities 100 times too large, exit 0."""
     span = float(time[-1] - time[0]) if len(time) > 1 else 0.0
-    if len(time) > 1:
-        frames = np.diff(np.asarray(frame, dtype=np.float64))
-        if np.all(frames > 0):
-            step = float(np.median(np.diff(time) / frames))  # s per video frame, whatever `extract --every`
-            if not 0.5 <= step * fps <= 2.0:
-                raise BadInput(f"{where}: its time axis steps {step:.3g} s per video frame ({1 / step:.3g} fps), "
-                               f"but its fps says {fps:g}", hint + " (or set the 'fps' attribute to the "
-                               "video's frame rate)")
+    if len(time) > 1:  # frames increase (open_flow checks that first)
+        step = float(np.median(np.diff(time) / np.diff(np.asarray(frame, dtype=np.float64))))  # s per video frame
+        if not 0.5 <= step * fps <= 2.0:
+            raise BadInput(f"{where}: its time axis steps {step:.3g} s per video frame ({1 / step:.3g} fps), "
+                           f"but its fps says {fps:g}", hint + " (or set the 'fps' attribute to the "
+                           "video's frame rate)")
     longest = max(span, 1.0 / fps) * 2.0  # a stride's pair past the last time, at the most
     bad = np.flatnonzero((dt > longest) | (dt < 1.0 / (RATE_FACTOR * fps)))  # no product: 1e308 overflows
     if bad.size:

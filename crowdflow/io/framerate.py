@@ -92,3 +92,12 @@ def frame_rate(source: Any, *, where: str | None = None) -> float:
 def frame_interval(source: Any, *, where: str | None = None) -> float:
     """Seconds between frames, 1 / `frame_rate`."""
     return 1.0 / frame_rate(source, where=where)
+
+
+def first_out_of_order(values: Any) -> int | None:
+    """The index of the first value [n] that is not finite or not above the one before it, else None (a flow's or a
+    fields file's frame numbers, which must increase with time)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    bad = ~np.isfinite(v)
+    bad[1:] |= ~(np.diff(v) > 0)
+    return int(np.flatnonzero(bad)[0]) if bad.any() else None

@@ -72,18 +72,17 @@ class FilePart:
 def velocity_digest(ds) -> str:
     """A hash of a fields Dataset's u and v as float32: the same velocities whatever the file's bytes (its
     attributes, float64, another time axis), so a re-saved copy of training fields is known as such."""
-    import xxhash
-
+    from crowdflow.cache.hashing import hash_chunks
     from crowdflow.io import names as N
 
-    h = xxhash.xxh3_128()
-    for name in (N.VAR_U, N.VAR_V):
-        da = ds[name]
-        h.update(str(da.shape).encode())
-        for t in range(0, da.shape[0], 64):  # 64 frames at a time (the same bytes): no copy of the whole variable
-            a = np.ascontiguousarray(da.isel({da.dims[0]: slice(t, t + 64)}).values, dtype=np.float32)
-            h.update(np.where(np.isfinite(a), a, np.float32(np.nan)).tobytes())
-    return h.hexdigest()
+    def chunks():
+        for name in (N.VAR_U, N.VAR_V):
+            da = ds[name]
+            yield str(da.shape).encode()
+            for t in range(0, da.shape[0], 64):  # 64 frames at a time (the same bytes): no copy of the whole
+                a = np.ascontiguousarray(da.isel({da.dims[0]: slice(t, t + 64)}).values, dtype=np.float32)
+                yield np.where(np.isfinite(a), a, np.float32(np.nan)).tobytes()
+    return hash_chunks(chunks())
 
 
 @dataclass(frozen=True)

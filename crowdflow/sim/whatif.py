@@ -85,10 +85,11 @@ def check_event_place(cfg: SceneConfig, text: str) -> None:
     where = ev.obstacle if ev.kind == "add-obstacle" else ev.at if not math.isfinite(ev.radius) else ev.at.buffer(
         ev.radius)
     x0, y0, x1, y1 = walk.bounds
-    far = not math.isfinite(ev.radius) and where.distance(walk) > math.hypot(x1 - x0, y1 - y0)
-    if (math.isfinite(ev.radius) and not where.intersects(walk)) or far:  # far: an attractor of pixels, not metres
+    gap = where.distance(walk)  # 0 where it reaches the floor
+    far = not math.isfinite(ev.radius) and gap > math.hypot(x1 - x0, y1 - y0)  # an attractor of pixels, not metres
+    if (math.isfinite(ev.radius) and gap > 0) or far:
         raise BadInput(f"--event '{text}' lies outside scene {cfg.name}" + (
-                       f", farther from it than the scene is wide ({where.distance(walk):.3g} m)" if far else "") +
+                       f", farther from it than the scene is wide ({gap:.3g} m)" if far else "") +
                        f" (its walkable area lies within x {x0:.3g}..{x1:.3g}, y {y0:.3g}..{y1:.3g} m)",
                        "place it inside the scene, or near it (coordinates in metres)")
     if ev.kind == "add-obstacle" and walk.difference(where).is_empty:
