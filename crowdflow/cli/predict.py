@@ -30,6 +30,9 @@ def register(app: typer.Typer) -> None:
         alarm: Annotated[Optional[float], typer.Option(
             "--alarm", help="Also write alarm.nc / alarm.png: the cells whose predicted density exceeds this "
                             "many persons per m^2, per predicted time.", show_default=False)] = None,
+        scene: Annotated[Optional[str], typer.Option(
+            "--scene", help="The fields' own scene: a dataset's name, a .wkt file of the scene in metres, or none "
+                            "(no walls) [default: the scene the model was trained in].", show_default=False)] = None,
         cache_dir: CacheDir = None,
         force: Force = False,
         output: Output = None,
@@ -40,7 +43,7 @@ def register(app: typer.Typer) -> None:
         from crowdflow.stages import run
 
         params = stage.Params(start=start, horizon=horizon, times=times, trials=trials, seed=seed, flow=flow,
-                              alarm=alarm)
+                              alarm=alarm, scene=scene)
         from crowdflow.analysis.danger import ALARM_FILE, ALARM_PNG
         from crowdflow.cache.stage import check_not_an_input, place_output
 

@@ -99,14 +99,20 @@ class Setup:
 def setup(ck: Checkpoint, fields: xr.Dataset, *, walkable=None, threshold: float | None = None,
           scene_spec=None) -> Setup:
     """The model, scene and sampling settings of a prediction on the fields' grid (any size and
-    origin, the training units); scene_spec: the target's scene, default the one trained with."""
+    origin, the training units); scene_spec: the target's scene (`crowdflow.learn.scene.NO_SCENE`:
+    none, no walls), default the one trained with.
+
+    Raises:
+        BadInput: the scene misses the grid, or leaves much of the fields' crowd outside its walls.
+    """
+    from crowdflow.learn.scene import NO_SCENE, build_scene, check_fits
+
     grid = grid_of(fields)
     ck.check_fields(fields.attrs)
     model = ck.model(grid)
-    spec = scene_spec if scene_spec is not None else ck.scene
+    spec = None if isinstance(scene_spec, str) and scene_spec == NO_SCENE else scene_spec if scene_spec is not None else ck.scene
     if spec is not None:  # the scene (walls, exits, body force): the target's, else the one trained with
-        from crowdflow.learn.scene import build_scene, check_overlap
-        check_overlap(spec, fields, where="the fields")
+        check_fits(spec, fields, trained_in=scene_spec is None)
         scene = build_scene(spec, grid)
         walkable = spec.walkable_area() if walkable is None else walkable
     else:
@@ -629,12 +635,14 @@ def prediction_bytes(fields: xr.Dataset, *, times: int, trials: int, stochastic:
 
 def predict_to_files(ck: Checkpoint, fields: xr.Dataset, out_dir: Path, *, start: str | float,
                      horizon: str | float | None = None, times: str | None = None, trials: int = 1, seed: int = 0,
-                     flow: bool = False) -> dict:
-    """The predict stage's work: prediction.nc, trajectories.csv (and flow_pred.h5) in out_dir."""
+                     flow: bool = False, scene_spec=None) -> dict:
+    """The predict stage's work: prediction.nc, trajectories.csv (and flow_pred.h5) in out_dir;
+    scene_spec as in `setup`."""
     idx = start_index(fields, start)
     series = series_from_fields(fields)
     rel = prediction_times(horizon=horizon, times=times, frame_dt=series.frame_dt)
-    vel, mass, traj = rollout_trials(ck, fields, idx, rel, trials=trials, seed=seed, persons=True)
+    vel, mass, traj = rollout_trials(ck, fields, idx, rel, trials=trials, seed=seed, persons=True,
+                                     scene_spec=scene_spec)
     ds = prediction_dataset(ck, fields, idx, rel, vel, mass)
     from crowdflow.io.fields import write_fields
     write_fields(ds, Path(out_dir) / PREDICTION_FILE)

@@ -16,13 +16,16 @@ direction along walkable paths (`Scene.from_geometry`, the one simulate uses).
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numpy as np
 import shapely
 import torch
 import xarray as xr
 
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.io.geometry import SceneGeometry, WorldToPixel, parse_lines
+from crowdflow.io.geometry import SceneGeometry, WorldToPixel, parse_lines, read_lines
 from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.params import CENTRIPETAL, GOAL
 from crowdflow.mpm.scene import Scene
@@ -59,12 +62,21 @@ def dataset_scene(name: str, fields: xr.Dataset, *, where: str = "the fields") -
     if GOAL in forces and not geom.exits:
         raise BadInput(f"dataset '{name}' uses the goal force but its geometry has no exit",
                        "add an `exit: POLYGON ((...))` line to its geometry")
+    return placed(geom, fields, forces=forces, name=name, what=f"dataset '{name}'", where=where)
+
+
+def placed(geom: SceneGeometry, fields: xr.Dataset, *, forces: tuple[str, ...], name: str, what: str,
+           where: str) -> SceneGeometry:
+    """A geometry in metres in the fields' space units (through their world-to-pixel transform where
+    they are in px), with its body forces; BadInput where it cannot be placed or misses the grid."""
     units = fields.attrs.get(N.ATTR_SPACE_UNITS, "px")
+    if units == "px" and N.ATTR_WORLD_TO_PX not in fields.attrs and not what.startswith("dataset"):
+        raise BadInput(f"{where} carry no {N.ATTR_WORLD_TO_PX} (the camera's ground transform): {what} in metres "
+                       "cannot be placed on their pixels", "grid them with --calibration, or give --scene none")
     if units == "px":
         geom = geom.transformed(fields_transform(fields, dataset=name, where=where))
     elif units != "m":
-        raise BadInput(f"{where} are in '{units}': dataset '{name}' geometry cannot be placed",
-                       "use fields in px or m")
+        raise BadInput(f"{where} are in '{units}': {what} geometry cannot be placed", "use fields in px or m")
     centre = None
     if CENTRIPETAL in forces:
         c = geom.walkable.centroid
@@ -72,6 +84,63 @@ def dataset_scene(name: str, fields: xr.Dataset, *, where: str = "the fields") -
     scene = geom.replace(body_forces=forces, centre=centre, name=name)
     check_overlap(scene, fields, where=where)
     return scene
+
+
+NO_SCENE = "none"  # `predict --scene none`: no walls, people wherever the fields show crowd
+
+
+def named_scene(value: str, fields: xr.Dataset, *, where: str = "the fields") -> SceneGeometry | str:
+    """The scene a user names for fields (`predict --scene`): a dataset's (its name), a file of
+    `name: WKT` lines in metres (the goal force where it has exits), or NO_SCENE for none."""
+    if value.strip().lower() == NO_SCENE:
+        return NO_SCENE
+    if value.endswith(".wkt") or "/" in value or Path(value).is_file():
+        path = Path(value)
+        geom = read_lines(path)
+        return placed(geom, fields, forces=(GOAL,) if geom.goal_areas() else (), name=path.stem,
+                      what=f"scene {path}", where=where)
+    from crowdflow.datasets import dataset_names
+
+    if value not in dataset_names():
+        raise BadInput(f"--scene {value}: no dataset of that name, and no such file",
+                       f"give a dataset ({', '.join(dataset_names())}), a .wkt file of the scene in metres, or none")
+    scene = dataset_scene(value, fields, where=where)
+    if scene is None:
+        raise BadInput(f"--scene {value}: dataset '{value}' has no geometry", "give a .wkt file of the scene, or none")
+    return scene
+
+
+OUTSIDE_SHARE = 0.1  # the largest share of the crowd a scene may leave outside its walkable area
+SAMPLED_FRAMES = 200  # frames spread over a file that measure where its crowd is
+
+
+def crowd_outside(scene: SceneGeometry, fields: xr.Dataset) -> float:
+    """The share of the fields' crowd (occupancy, else mass, summed over up to SAMPLED_FRAMES frames
+    spread over the file) in cells whose centres lie more than a cell outside the walkable area."""
+    from crowdflow.io.fields import grid_of
+
+    g = grid_of(fields)
+    xs = g.x0 + (np.arange(g.nx) + 0.5) * g.dx
+    ys = g.y0 + (np.arange(g.ny) + 0.5) * g.dx
+    inside = shapely.contains_xy(scene.walkable_area().buffer(g.dx), *np.meshgrid(xs, ys))  # [ny, nx]
+    var = N.VAR_OCCUPANCY if N.VAR_OCCUPANCY in fields else N.VAR_MASS
+    step = max(1, fields.sizes[N.DIM_TIME] // SAMPLED_FRAMES)
+    crowd = np.nan_to_num(np.asarray(fields[var].isel({N.DIM_TIME: slice(None, None, step)}).values,
+                                     dtype=float)).clip(min=0.0).sum(0)
+    total = float(crowd.sum())
+    return float(crowd[~inside].sum()) / total if total > 0 else 0.0
+
+
+SCENE_HINT = "give the fields' own scene (predict --scene NAME, FILE.wkt or none; eval --dataset NAME), or use fields of that scene"
+
+
+def check_crowd_inside(scene: SceneGeometry, fields: xr.Dataset, *, where: str, whose: str,
+                       hint: str = SCENE_HINT) -> None:
+    """BadInput where more than OUTSIDE_SHARE of the fields' crowd lies outside the scene: its walls
+    would pile those people up on their far side (fields of a wider view than the scene's)."""
+    share = crowd_outside(scene, fields)
+    if share > OUTSIDE_SHARE:
+        raise BadInput(f"{share:.0%} of the crowd {where} show lies outside the walkable area of {whose}", hint)
 
 
 def check_overlap(scene: SceneGeometry, fields: xr.Dataset, *, where: str) -> None:
@@ -89,3 +158,13 @@ def check_overlap(scene: SceneGeometry, fields: xr.Dataset, *, where: str) -> No
 def build_scene(scene: SceneGeometry | None, grid: GridSpec, *, device=None, dtype=torch.float32) -> Scene:
     """The engine's scene on `grid` (no walls where scene is None); goal direction along walkable paths."""
     return Scene.from_geometry(grid, scene, goal="path", dtype=dtype, device=device)
+
+
+def check_fits(scene: SceneGeometry, fields: xr.Dataset, *, trained_in: bool, where: str = "the fields",
+               hint: str = SCENE_HINT) -> None:
+    """`check_overlap` and `check_crowd_inside` of a scene that a model rolls out in on these fields
+    (trained_in: the scene is the one the model was trained in, not one given for the fields)."""
+    check_overlap(scene, fields, where=where)
+    whose = (f"scene '{scene.name}'" if scene.name else "the scene") + (
+        ", the one the model was trained in" if trained_in else "")
+    check_crowd_inside(scene, fields, where=where, whose=whose, hint=hint)

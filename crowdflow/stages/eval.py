@@ -182,7 +182,25 @@ def danger_scorer(params: dict[str, Any], dataset: str) -> DangerScorer:
                         px_per_m=ppm, radius_px=radius)
 
 
+def check_model_scenes(inputs: dict[str, Any], params: Params) -> None:
+    """Before any fit: without a dataset a model rolls out in the scene it was trained in, which must
+    hold the test fields' crowd (`crowdflow.learn.scene.check_fits`); a dataset's scene is checked in run."""
+    if params.dataset or not inputs.get("models"):
+        return
+    from crowdflow.learn.checkpoint import load_checkpoint
+    from crowdflow.learn.scene import check_fits
+
+    scenes = [ck.scene for ck in (load_checkpoint(_path(m)) for m in inputs["models"]) if ck.scene is not None]
+    for f in inputs["fields"] if scenes else ():
+        fields = open_fields(_path(f))
+        for scene in scenes:
+            check_fits(scene, fields, trained_in=True, where=f"the test fields {_path(f).name}",
+                       hint="evaluate on fields of that scene, or name their dataset (--dataset NAME), whose scene "
+                            "the model then rolls out in")
+
+
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
+    check_model_scenes(inputs, params)
     cache_inputs: dict[str, Any] = {"fields": [as_input(v) for v in inputs["fields"]]}
     if len(cache_inputs["fields"]) == 1:
         cache_inputs["fields"] = cache_inputs["fields"][0]

@@ -1,0 +1,117 @@
+"""A model's scene on fields of a wider view: refused where its walls would pile the crowd up, and
+`predict --scene` gives the fields' own scene (a dataset, a WKT file in metres, or none)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+import xarray as xr
+from typer.testing import CliRunner
+
+from crowdflow.cli.main import app
+from crowdflow.io.fields import make_fields, open_fields, write_fields
+from crowdflow.io.geometry import Exit, SceneGeometry
+from crowdflow.io.grid import GridSpec
+from crowdflow.learn.scene import crowd_outside
+
+runner = CliRunner()
+ROOM = SceneGeometry(walkable=shapely.box(0.0, 0.0, 5.0, 4.0),
+                     exits=(Exit(name="exit0", area=shapely.box(4.5, 0.0, 5.0, 4.0)),),
+                     body_forces=("goal",), name="room")
+
+
+def crowd(path, grid: GridSpec, n: int = 16):
+    """A dense crowd drifting right at 0.3 m/s over the whole grid, in metres."""
+    t = np.arange(n) / 10.0
+    u = np.full((n, grid.ny, grid.nx), 0.3, np.float32)
+    write_fields(make_fields(grid=grid, time=t, fps=10.0, space_units="m", u=u, v=np.zeros_like(u),
+                             mass=np.full_like(u, 6.0)), path)
+    return open_fields(path)
+
+
+ROOM_GRID = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=10, ny=8)  # the room's own 5 x 4 m
+WIDE_GRID = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=20, ny=8)  # a view twice as wide: 10 x 4 m
+
+
+@pytest.fixture(scope="module")
+def scene_model(tmp_path_factory):
+    """A fluid model trained in the room (its checkpoint keeps the scene), room and wide fields."""
+    from crowdflow.learn.checkpoint import Checkpoint, save_checkpoint
+    from crowdflow.learn.model import CrowdMPM, DataScales
+    from crowdflow.learn.variants import load_variant
+
+    d = tmp_path_factory.mktemp("scenefit")
+    model = CrowdMPM(load_variant("fluid"), DataScales(radius=0.2, velocity_scale=0.3, space_units="m",
+                                                       frame_dt=0.1))
+    save_checkpoint(Checkpoint(variant=model.variant, scales=model.scales, grid=ROOM_GRID, dataset="room",
+                               scene=ROOM, weights=model.state_dict()), d / "model.pt")
+    crowd(d / "room.nc", ROOM_GRID)
+    crowd(d / "wide.nc", WIDE_GRID)
+    (d / "wide.wkt").write_text("walkable: POLYGON ((0 0, 10 0, 10 4, 0 4, 0 0))\n"
+                                "exit: POLYGON ((9.5 0, 10 0, 10 4, 9.5 4, 9.5 0))\n")
+    (d / "room.wkt").write_text(ROOM.to_text())
+    return d
+
+
+def predict(d, fields, *extra, out=None):
+    return runner.invoke(app, ["predict", "--model", str(d / "model.pt"), "--fields", str(d / fields),
+                               "--horizon", "0.3s", "--trials", "1", "--cache-dir", str(d / "cache"),
+                               *(["-o", str(out)] if out else []), *extra])
+
+
+def test_the_share_of_the_crowd_outside_a_scene_is_the_cells_beyond_its_walls(scene_model):
+    assert crowd_outside(ROOM, open_fields(scene_model / "room.nc")) == 0.0
+    # the wide view's right half lies beyond the room; its first column is within a cell of the wall
+    assert crowd_outside(ROOM, open_fields(scene_model / "wide.nc")) == pytest.approx(9 / 20)
+
+
+def test_a_wider_view_than_the_trained_scene_is_refused_before_anything_is_cached(scene_model):
+    """Its people were sampled over the whole view and the room's walls stacked the right half's against
+    the wall (on the demo: 279 of 488 people within 1 m of it), with exit 0."""
+    r = predict(scene_model, "wide.nc")
+    assert r.exit_code == 2, r.output
+    assert ("45% of the crowd the fields show lies outside the walkable area of scene 'room', the one the model "
+            "was trained in") in r.output and "--scene none" in r.output
+    assert "Traceback" not in r.output
+    assert not list((scene_model / "cache").rglob("prediction.nc"))
+
+
+def test_eval_refuses_it_before_fitting_any_baseline(scene_model):
+    r = runner.invoke(app, ["eval", "--model", str(scene_model / "model.pt"), "--fields",
+                            str(scene_model / "wide.nc"), "--horizon", "0.3s", "--cache-dir",
+                            str(scene_model / "cache")])
+    assert r.exit_code == 2, r.output
+    assert "the test fields wide.nc show lies outside" in r.output and "--dataset NAME" in r.output
+    assert "fitted" not in r.output
+
+
+def test_predict_scene_gives_the_fields_own_scene(scene_model, tmp_path):
+    r = predict(scene_model, "wide.nc", "--scene", str(scene_model / "wide.wkt"), out=tmp_path / "wkt.nc")
+    assert r.exit_code == 0, r.output
+    r = predict(scene_model, "wide.nc", "--scene", "none", out=tmp_path / "none.nc")
+    assert r.exit_code == 0, r.output
+    for name in ("wkt.nc", "none.nc"):  # the right half keeps its crowd, drifting right
+        pred = xr.open_dataset(tmp_path / name).load()
+        right = pred.sel(x=slice(6.0, 8.5))
+        assert float(right.mass.isel(time=-1).mean()) > 0.5 * float(pred.mass.isel(time=-1).mean())
+        assert float(right.u.isel(time=-1).mean()) > 0.1
+
+
+def test_the_trained_scene_given_by_file_predicts_what_the_default_does(scene_model, tmp_path):
+    a, b = tmp_path / "a.nc", tmp_path / "b.nc"
+    assert predict(scene_model, "room.nc", out=a).exit_code == 0
+    r = predict(scene_model, "room.nc", "--scene", str(scene_model / "room.wkt"), out=b)
+    assert r.exit_code == 0 and "computed" in r.output, r.output  # its own cache entry
+    np.testing.assert_array_equal(xr.open_dataset(a).u.values, xr.open_dataset(b).u.values)
+
+
+@pytest.mark.parametrize("value, message", [
+    ("nosuch", "--scene nosuch: no dataset of that name, and no such file"),
+    ("hajj", "--scene hajj: dataset 'hajj' has no geometry"),
+    ("missing.wkt", "geometry file not found"),
+])
+def test_a_scene_that_is_not_one_is_one_line(scene_model, value, message):
+    r = predict(scene_model, "room.nc", "--scene", value)
+    assert r.exit_code == 2, r.output
+    assert message in r.output and "Traceback" not in r.output
