@@ -115,3 +115,18 @@ def test_a_scene_that_is_not_one_is_one_line(scene_model, value, message):
     r = predict(scene_model, "room.nc", "--scene", value)
     assert r.exit_code == 2, r.output
     assert message in r.output and "Traceback" not in r.output
+
+
+def test_a_pipeline_reads_a_predict_scene_beside_its_file_and_keys_it_by_content(scene_model, tmp_path):
+    """A path in a pipeline is relative to the file; the scene's content keys the prediction."""
+    (tmp_path / "view.wkt").write_text((scene_model / "wide.wkt").read_text())
+    pipe = tmp_path / "p.toml"
+    pipe.write_text(f'[[stage]]\nname = "predict"\nmodel = "{scene_model / "model.pt"}"\n'
+                    f'fields = "{scene_model / "wide.nc"}"\nscene = "view.wkt"\nhorizon = "0.3s"\ntrials = 1\n')
+    cache = ["--cache-dir", str(tmp_path / "cache")]
+    r = runner.invoke(app, ["run", str(pipe), *cache])
+    assert r.exit_code == 0 and "predict  computed" in r.output, r.output
+    assert "predict  cached" in runner.invoke(app, ["run", str(pipe), *cache]).output
+    (tmp_path / "view.wkt").write_text("walkable: POLYGON ((0 0, 10 0, 10 4, 0 4, 0 0))\n")  # no exit: no goal
+    r = runner.invoke(app, ["run", str(pipe), *cache])
+    assert r.exit_code == 0 and "predict  computed" in r.output, r.output

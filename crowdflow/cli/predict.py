@@ -43,7 +43,7 @@ def register(app: typer.Typer) -> None:
         from crowdflow.stages import run
 
         params = stage.Params(start=start, horizon=horizon, times=times, trials=trials, seed=seed, flow=flow,
-                              alarm=alarm, scene=scene)
+                              alarm=alarm)
         from crowdflow.analysis.danger import ALARM_FILE, ALARM_PNG
         from crowdflow.cache.stage import check_not_an_input, place_output
 
@@ -52,8 +52,8 @@ def register(app: typer.Typer) -> None:
         if output is not None:  # beside -o PRED.nc: PRED.trajectories.csv, ... must not be the inputs either
             for name in names:
                 check_not_an_input(output.with_name(f"{output.stem}.{name}"), [model, fields], "-o")
-        result = run(stage.SPEC, {"model": model, "fields": fields}, params, store=default_store(cache_dir),
-                     force=force, out=output, report=say)
+        result = run(stage.SPEC, {"model": model, "fields": fields, "scene": scene}, params,
+                     store=default_store(cache_dir), force=force, out=output, report=say)
         for name in names:
             where = output.with_name(f"{output.stem}.{name}") if output is not None else result.entry.path / name
             if output is not None:

@@ -110,7 +110,12 @@ def setup(ck: Checkpoint, fields: xr.Dataset, *, walkable=None, threshold: float
     grid = grid_of(fields)
     ck.check_fields(fields.attrs)
     model = ck.model(grid)
-    spec = None if isinstance(scene_spec, str) and scene_spec == NO_SCENE else scene_spec if scene_spec is not None else ck.scene
+    if scene_spec is None:
+        spec = ck.scene
+    elif isinstance(scene_spec, str) and scene_spec == NO_SCENE:
+        spec = None
+    else:
+        spec = scene_spec
     if spec is not None:  # the scene (walls, exits, body force): the target's, else the one trained with
         check_fits(spec, fields, trained_in=scene_spec is None)
         scene = build_scene(spec, grid)

@@ -131,7 +131,8 @@ def crowd_outside(scene: SceneGeometry, fields: xr.Dataset) -> float:
     return float(crowd[~inside].sum()) / total if total > 0 else 0.0
 
 
-SCENE_HINT = "give the fields' own scene (predict --scene NAME, FILE.wkt or none; eval --dataset NAME), or use fields of that scene"
+SCENE_HINT = ("give the fields' own scene (predict --scene NAME, FILE.wkt or none; eval --dataset NAME), "
+              "or use fields of that scene")
 
 
 def check_crowd_inside(scene: SceneGeometry, fields: xr.Dataset, *, where: str, whose: str,

@@ -46,8 +46,10 @@ class Params:
         trials: stochastic trials (>= 1); seed: random seed (>= 0); flow: also the per-pixel flow.
         alarm: also the alarm map (alarm.nc, alarm.png) of the cells whose predicted density
             exceeds this many persons m-2 (`crowdflow.analysis.danger.alarm_dataset`); None: none.
-        scene: the fields' own scene (`crowdflow.learn.scene.named_scene`: a dataset's name, a file
-            of WKT lines in metres, or `none` for no walls); None: the one the model was trained in.
+
+    The optional input `scene` is the fields' own scene (`crowdflow.learn.scene.named_scene`: a
+    dataset's name, a file of WKT lines in metres, or `none` for no walls); without it the model
+    rolls out in the scene it was trained in.
     """
 
     start: float | str = 0.0
@@ -57,7 +59,6 @@ class Params:
     seed: int = 0
     flow: bool = False
     alarm: float | None = None
-    scene: str | None = None
 
     def __post_init__(self) -> None:
         if self.alarm is not None:
@@ -82,7 +83,8 @@ def _compute(ctx: StageContext) -> dict:
     ck = load_checkpoint(as_path(ctx.inputs["model"], MODEL_FILE))
     fields = open_fields(as_path(ctx.inputs["fields"], FIELDS_FILE))
     check_space(ctx.out_dir, ck, fields, p)
-    spec = named_scene(p["scene"], fields) if p.get("scene") is not None else None
+    scene = ctx.inputs.get("scene", p.get("scene"))  # a file (keyed by content), else a name
+    spec = named_scene(str(scene), fields) if scene is not None else None
     out = predict_to_files(ck, fields, ctx.out_dir, start=p["start"], horizon=p["horizon"], times=p["times"],
                            trials=int(p["trials"]), seed=int(p["seed"]), flow=bool(p["flow"]), scene_spec=spec)
     if p.get("alarm") is not None:
@@ -114,22 +116,24 @@ def write_alarm(ck, fields, out_dir: Path, threshold: float) -> list[int]:
     return [int(n) for n in ds["alarm"].values.sum(axis=(1, 2))]
 
 
-def check_scene(ck, fields, scene: str | None) -> dict:
+def check_scene(ck, fields, scene) -> tuple[dict, dict]:
     """The scene predict will use on these fields, checked before the cache (`crowdflow.learn.predict.setup`'s
-    checks); the cache key's part for a named scene: the name or absolute path, and its geometry's digest."""
+    checks). Returns the cache's inputs and key for it: a file as an input (keyed by its content), a
+    dataset's name and its geometry's digest, or `none`, in the key."""
     from crowdflow.learn.scene import NO_SCENE, check_fits
 
-    spec = named_scene(scene, fields) if scene is not None else ck.scene
+    spec = named_scene(str(scene), fields) if scene is not None else ck.scene
     if spec is not None and not isinstance(spec, str):
         check_fits(spec, fields, trained_in=scene is None,
                    hint="give the fields' own scene (--scene NAME of a dataset, --scene FILE.wkt in metres, or "
                         "--scene none for no walls), or predict on fields of that scene")
     if scene is None:
-        return {}
-    key = {"scene": NO_SCENE if isinstance(spec, str) else str(Path(scene).resolve()) if Path(scene).is_file() else scene}
-    if not isinstance(spec, str):
-        key["scene_geometry"] = hash_text(spec.to_text() + repr(spec.body_forces))
-    return key
+        return {}, {}
+    if isinstance(spec, str):
+        return {}, {"scene": NO_SCENE}
+    if Path(scene).is_file():
+        return {"scene": as_input(Path(scene).resolve())}, {}
+    return {}, {"scene": str(scene), "scene_geometry": hash_text(spec.to_text() + repr(spec.body_forces))}
 
 
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
@@ -139,7 +143,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     check_model_grid(ds, as_path(fields, FIELDS_FILE), what="predict on")
     ck = load_checkpoint(as_path(model, MODEL_FILE))
     ck.check_fields(ds.attrs)
-    scene_key = check_scene(ck, ds, params.scene)
+    scene_input, scene_key = check_scene(ck, ds, inputs.get("scene"))
     i = start_index(ds, params.start)
     frame_dt = series_from_fields(ds).frame_dt
     if not params.times:  # the horizon's frame count and memory, before prediction_times allocates them
@@ -162,17 +166,18 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
                            "grid fields whose flow.h5 carries world_to_px, or fields in metres")
     outputs = ((PREDICTION_FILE, TRAJECTORIES_FILE) + ((FLOW_FILE,) if params.flow else ())
                + ((ALARM_FILE, ALARM_PNG) if params.alarm is not None else ()))
-    key = {k: v for k, v in asdict(params).items() if k not in ("alarm", "scene") or v is not None}  # as before
+    key = {k: v for k, v in asdict(params).items() if k != "alarm" or v is not None}  # no alarm: the key as before
     key.update(scene_key)
     t0 = float(ds[N.DIM_TIME].values[i])
     asked = parse_duration(params.start, what="--start", zero=True)
     label = f"start {t0:g} s" + ("" if abs(asked - t0) < 1e-9 else f" (the frame nearest --start {params.start})")
-    return Prepared(inputs={"model": as_input(model), "fields": as_input(fields)}, params=key, label=label,
-                    outputs=outputs)
+    return Prepared(inputs={"model": as_input(model), "fields": as_input(fields), **scene_input}, params=key,
+                    label=label, outputs=outputs)
 
 
 SPEC = StageSpec(stage=Stage(name="predict", version=5, fn=_compute, outputs=(PREDICTION_FILE, TRAJECTORIES_FILE)),
                  params=Params,
                  slots=(Slot("model", upstream=("train",), hint="run `crowdflow train` first, or pass --model"),
-                        Slot("fields", upstream=("grid",), hint="run `crowdflow grid` first, or pass --fields")),
+                        Slot("fields", upstream=("grid",), hint="run `crowdflow grid` first, or pass --fields"),
+                        Slot("scene", required=False)),
                  prepare=_prepare)
