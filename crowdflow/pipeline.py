@@ -155,9 +155,26 @@ def check_value_types(cls: type, values: dict[str, Any], *, where: str) -> None:
             raise BadInput(f"{where}: {key} = {{...}} is a table, not a {'list' if sequence else _kind_word(kind)}",
                            f"write {key} = [x0, y0, x1, y1]" if key == "roi" else
                            f"write {key} = [...]" if sequence else f"write {key} = {_example('', kind)}")
+        check_flag_type(key, value, kind, where=where)
         if isinstance(value, str) and "str" not in kind and not kind.startswith("dict"):
             raise BadInput(f"{where}: {key} = {value!r} is a string, not a {_kind_word(kind)}",
                            f"write it without quotes, e.g. {key} = {_example(value, kind)}")
+
+
+def check_flag_type(key: str, value: Any, kind: str, *, where: str) -> None:
+    """Refuse true/false where a parameter takes a number or text, and a number where it takes true/false.
+
+    Python counts True as 1: `every = true` thinned to every frame and `png = 1` drew maps."""
+    if isinstance(value, bool) and not kind.startswith("bool"):
+        if kind.startswith(("int", "float")):
+            raise BadInput(f"{where}: {key} = {str(value).lower()} is true/false, not a {_kind_word(kind)}",
+                           f"write e.g. {key} = {_example('', kind)}")
+        if kind.startswith("tuple"):
+            raise BadInput(f"{where}: {key} = {str(value).lower()} is true/false, not a list", f"write {key} = [...]")
+        raise BadInput(f"{where}: {key} = {str(value).lower()} is true/false, not text",
+                       f'write it in quotes, e.g. {key} = "..."')
+    if kind.startswith("bool") and isinstance(value, (int, float)) and not isinstance(value, bool):
+        raise BadInput(f"{where}: {key} = {value!r} is a number, not true/false", f"write {key} = true or false")
 
 
 def _kind_word(kind: str) -> str:

@@ -114,6 +114,11 @@ def test_more_local_workers_than_the_machine_runs_are_refused_before_a_cluster_s
     ('name = "analyze"\nevery = 0\npng = true\n', "every = 0 must be a whole number >= 1; e.g. every = 5", "--every"),
     ('name = "grid"\ndx = [20]\n', "dx = [20] is a list, not a number; write one value, e.g. dx = 20", "tuple"),
     ('name = "grid"\nroi = { x = 1 }\n', "roi = {...} is a table, not a list; write roi = [x0, y0, x1, y1]", "unpack"),
+    # true was taken as 1 (every = true thinned to every frame) and 1 as true
+    ('name = "analyze"\nevery = true\npng = true\n', "every = true is true/false, not a whole number; "
+                                                     "write e.g. every = 1", None),
+    ('name = "analyze"\npng = 1\n', "png = 1 is a number, not true/false; write png = true or false", None),
+    ('name = "extract"\nmethod = true\n', 'method = true is true/false, not text; write it in quotes', None),
 ])
 def test_a_pipeline_value_of_the_wrong_type_names_its_key_and_file(tmp_path, body, says, not_said):
     p = tmp_path / "p.toml"
