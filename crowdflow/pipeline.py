@@ -80,6 +80,14 @@ def _as_path(value: Any, base: Path) -> Any:
     return base / q if (base / q).exists() else value
 
 
+def _slot_value(slot: str, value: Any, base: Path) -> Any:
+    """`_as_path`, except that a slot that also takes a name (`NAMED_SLOTS`) keeps a name where only a
+    folder of that name lies beside the pipeline (`scene = "demo"` beside the folder demo/)."""
+    if slot in NAMED_SLOTS and isinstance(value, str) and not Path(value).is_absolute() and (base / value).is_dir():
+        return value
+    return _as_path(value, base)
+
+
 def split_table(name: str, table: dict[str, Any], base: Path, *,
                 file: Path | None = None) -> tuple[dict[str, Any], Any]:
     """A stage table -> (inputs by slot name, the stage's Params); file: the pipeline, for the error lines."""
@@ -93,7 +101,7 @@ def split_table(name: str, table: dict[str, Any], base: Path, *,
     for k, v in table.items():
         if k in slots:
             try:
-                inputs[k] = _as_path(v, base)
+                inputs[k] = _slot_value(k, v, base)
             except BadInput as exc:  # `fields = 5` said "input 5 is not a path", naming neither key nor stage
                 raise BadInput(f"{where}: {k} = {v!r}: {exc.message}", exc.hint) from None
     values = {k: v for k, v in table.items() if k not in slots}

@@ -130,3 +130,78 @@ def test_a_pipeline_reads_a_predict_scene_beside_its_file_and_keys_it_by_content
     (tmp_path / "view.wkt").write_text("walkable: POLYGON ((0 0, 10 0, 10 4, 0 4, 0 0))\n")  # no exit: no goal
     r = runner.invoke(app, ["run", str(pipe), *cache])
     assert r.exit_code == 0 and "predict  computed" in r.output, r.output
+
+
+def test_the_share_reads_y_the_fields_way_in_metres_and_in_pixels(tmp_path):
+    """A crowd below the room's top wall is inside, one above it outside: in metres (y up) and on the
+    pixels of a top-down camera (y down), placed through the fields' world_to_px."""
+    from crowdflow.io.geometry import WorldToPixel
+    from crowdflow.learn.scene import placed
+
+    def rows(path, grid, low: bool, **attrs):
+        t = np.arange(4) / 10.0
+        mass = np.zeros((4, grid.ny, grid.nx), np.float32)
+        half = grid.ny // 2
+        (mass[:, :half] if low else mass[:, half:]).fill(6.0)  # rows 0..half-1 lie at the grid's lowest y
+        write_fields(make_fields(grid=grid, time=t, fps=10.0, u=np.zeros_like(mass), v=np.zeros_like(mass),
+                                 mass=mass, **attrs), path)
+        return open_fields(path)
+
+    tall = GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=10, ny=16)  # 5 x 8 m, the room its lower half
+    assert crowd_outside(ROOM, rows(tmp_path / "lo.nc", tall, True, space_units="m")) == 0.0
+    assert crowd_outside(ROOM, rows(tmp_path / "hi.nc", tall, False, space_units="m")) == pytest.approx(7 / 8)
+    # 20 px/m, the room's top-left corner (0, 4 m) at pixel (0, 0): the room fills rows y < 80 px
+    camera = {"attrs": {"world_to_px": WorldToPixel.top_down(20.0, (0.0, 4.0)).to_attr()}}
+    px = GridSpec(x0=0.0, y0=0.0, dx=10.0, nx=10, ny=16)
+    for low, share in ((True, 0.0), (False, 7 / 8)):  # px rows 0..7 are the image's top: inside the room
+        fields = rows(tmp_path / f"px{low}.nc", px, low, space_units="px", **camera)
+        room = placed(ROOM, fields, forces=("goal",), name="room", what="scene room", where="the fields", given=True)
+        assert crowd_outside(room, fields) == pytest.approx(share)
+
+
+def test_a_scene_given_for_the_fields_is_not_refused_where_it_is_rolled_out(scene_model):
+    """Training's correction fit and eval --dataset hand their dataset's scene to the shared setup,
+    which refused one leaving 10 % of the crowd out after the whole training; only the trained-in scene
+    is checked there (a named scene is checked where it is named)."""
+    from crowdflow.errors import BadInput
+    from crowdflow.learn.checkpoint import load_checkpoint
+    from crowdflow.learn.predict import setup
+
+    ck, wide = load_checkpoint(scene_model / "model.pt"), open_fields(scene_model / "wide.nc")
+    assert setup(ck, wide, scene_spec=ROOM).scene is not None
+    with pytest.raises(BadInput, match="the one the model was trained in"):
+        setup(ck, wide)
+
+
+def test_a_named_scene_rolls_out_with_the_models_own_body_forces(scene_model, tmp_path):
+    """A WKT file with an exit switched the goal force on for a model trained without one."""
+    from crowdflow.learn.scene import named_scene
+
+    wide, wkt = open_fields(scene_model / "wide.nc"), str(scene_model / "wide.wkt")
+    assert named_scene(wkt, wide, trained=()).body_forces == ()
+    assert named_scene(wkt, wide, trained=("goal",)).body_forces == ("goal",)
+    (tmp_path / "room.wkt").write_text("walkable: POLYGON ((0 0, 10 0, 10 4, 0 4, 0 0))\n")  # no exit: no goal
+    assert named_scene(str(tmp_path / "room.wkt"), wide, trained=("goal",)).body_forces == ()
+
+
+def test_a_scene_that_misses_the_fields_says_the_predict_fix(scene_model, tmp_path):
+    (tmp_path / "far.wkt").write_text("walkable: POLYGON ((100 100, 110 100, 110 104, 100 104, 100 100))\n")
+    r = predict(scene_model, "wide.nc", "--scene", str(tmp_path / "far.wkt"))
+    assert r.exit_code == 2, r.output
+    assert "walkable area lies mostly outside the grid" in r.output and "--scene none" in r.output
+    assert "without --dataset" not in r.output
+
+
+def test_a_pipeline_scene_name_stays_a_name_beside_a_folder_of_that_name_and_on_a_cluster(scene_model, tmp_path):
+    """`scene = "none"` became the path /.../none in a cluster's plan; `scene = "demo"` beside a folder
+    demo/ (synth -o demo) was read as that folder."""
+    from crowdflow.cluster.plan import plan
+
+    (tmp_path / "none").mkdir()
+    pipe = tmp_path / "p.toml"
+    pipe.write_text(f'[[stage]]\nname = "predict"\nmodel = "{scene_model / "model.pt"}"\n'
+                    f'fields = "{scene_model / "wide.nc"}"\nscene = "none"\nhorizon = "0.3s"\ntrials = 1\n')
+    r = runner.invoke(app, ["run", str(pipe), "--cache-dir", str(tmp_path / "cache")])
+    assert r.exit_code == 0 and "predict  computed" in r.output, r.output
+    (tmp_path / "none").rmdir()
+    assert [t.inputs["scene"] for t in plan([pipe])] == ["none"]

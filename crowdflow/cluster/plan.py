@@ -49,9 +49,12 @@ class Task:
 
 
 def _absolute(value: Any) -> Any:
-    """Inputs as absolute paths: workers may run in another folder."""
+    """Inputs as absolute paths: workers may run in another folder. A string that names no file or
+    folder stays as written: a name of a slot that also takes one (`scene = "none"`, a dataset)."""
     if isinstance(value, list):
         return [_absolute(v) for v in value]
+    if isinstance(value, str) and not Path(value).exists():
+        return value
     return Path(value).absolute()
 
 

@@ -103,7 +103,7 @@ def setup(ck: Checkpoint, fields: xr.Dataset, *, walkable=None, threshold: float
     none, no walls), default the one trained with.
 
     Raises:
-        BadInput: the scene misses the grid, or leaves much of the fields' crowd outside its walls.
+        BadInput: the scene trained in misses the grid, or leaves much of the fields' crowd outside its walls.
     """
     from crowdflow.learn.scene import NO_SCENE, build_scene, check_fits
 
@@ -117,7 +117,8 @@ def setup(ck: Checkpoint, fields: xr.Dataset, *, walkable=None, threshold: float
     else:
         spec = scene_spec
     if spec is not None:  # the scene (walls, exits, body force): the target's, else the one trained with
-        check_fits(spec, fields, trained_in=scene_spec is None)
+        if scene_spec is None:  # a scene given for these fields (a dataset's, predict --scene) was checked where named
+            check_fits(spec, fields, trained_in=True)
         scene = build_scene(spec, grid)
         walkable = spec.walkable_area() if walkable is None else walkable
     else:

@@ -28,6 +28,7 @@ from crowdflow.io import names as N
 from crowdflow.io.geometry import SceneGeometry, WorldToPixel, parse_lines, read_lines
 from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.params import CENTRIPETAL, GOAL
+from crowdflow.mpm.navigation import walkable_cells
 from crowdflow.mpm.scene import Scene
 
 
@@ -46,8 +47,16 @@ def fields_transform(fields: xr.Dataset, *, dataset: str, where: str) -> WorldTo
     return WorldToPixel.from_attr(value, where=where)
 
 
-def dataset_scene(name: str, fields: xr.Dataset, *, where: str = "the fields") -> SceneGeometry | None:
+TRAIN_HINT = "train on fields of that dataset, or without --dataset"
+GIVEN_HINT = "give the fields' own scene (--scene NAME of a dataset, --scene FILE.wkt in metres, or --scene none)"
+
+
+def dataset_scene(name: str, fields: xr.Dataset, *, where: str = "the fields",
+                  forces: tuple[str, ...] | None = None) -> SceneGeometry | None:
     """The dataset's scene in the fields' space units (None where the dataset has no geometry).
+
+    forces: None, the dataset's own body force (training); else the scene is one a user names for a
+    model's prediction (`named_scene`) and rolls out with the model's own forces, said so in errors.
 
     BadInput for an unknown dataset, or fields the geometry cannot be placed on.
     """
@@ -58,19 +67,29 @@ def dataset_scene(name: str, fields: xr.Dataset, *, where: str = "the fields") -
     if not text:
         return None
     geom = parse_lines(text, source=f"dataset '{name}' geometry")
-    forces = _body_forces(ds.body_force)
+    given = forces is not None
+    forces = model_forces(forces, geom) if given else _body_forces(ds.body_force)
     if GOAL in forces and not geom.exits:
         raise BadInput(f"dataset '{name}' uses the goal force but its geometry has no exit",
                        "add an `exit: POLYGON ((...))` line to its geometry")
-    return placed(geom, fields, forces=forces, name=name, what=f"dataset '{name}'", where=where)
+    return placed(geom, fields, forces=forces, name=name, what=f"dataset '{name}'", where=where, given=given)
+
+
+def model_forces(trained: tuple[str, ...], geom: SceneGeometry) -> tuple[str, ...]:
+    """The body forces a model trained with, in a scene it is given: the goal only where the scene
+    has exits or goals to head for (a model trained without a force never gets one)."""
+    return tuple(f for f in trained if f != GOAL or geom.goal_areas())
 
 
 def placed(geom: SceneGeometry, fields: xr.Dataset, *, forces: tuple[str, ...], name: str, what: str,
-           where: str) -> SceneGeometry:
+           where: str, given: bool = False) -> SceneGeometry:
     """A geometry in metres in the fields' space units (through their world-to-pixel transform where
-    they are in px), with its body forces; BadInput where it cannot be placed or misses the grid."""
+    they are in px), with its body forces; BadInput where it cannot be placed or misses the grid.
+
+    given: a scene a user names for a prediction (`named_scene`), not a training dataset's: the errors' fixes say so.
+    """
     units = fields.attrs.get(N.ATTR_SPACE_UNITS, "px")
-    if units == "px" and N.ATTR_WORLD_TO_PX not in fields.attrs and not what.startswith("dataset"):
+    if units == "px" and N.ATTR_WORLD_TO_PX not in fields.attrs and given:
         raise BadInput(f"{where} carry no {N.ATTR_WORLD_TO_PX} (the camera's ground transform): {what} in metres "
                        "cannot be placed on their pixels", "grid them with --calibration, or give --scene none")
     if units == "px":
@@ -82,29 +101,31 @@ def placed(geom: SceneGeometry, fields: xr.Dataset, *, forces: tuple[str, ...], 
         c = geom.walkable.centroid
         centre = (float(c.x), float(c.y))
     scene = geom.replace(body_forces=forces, centre=centre, name=name)
-    check_overlap(scene, fields, where=where)
+    check_overlap(scene, fields, where=where, what=what, hint=GIVEN_HINT if given else TRAIN_HINT)
     return scene
 
 
 NO_SCENE = "none"  # `predict --scene none`: no walls, people wherever the fields show crowd
 
 
-def named_scene(value: str, fields: xr.Dataset, *, where: str = "the fields") -> SceneGeometry | str:
+def named_scene(value: str, fields: xr.Dataset, *, trained: tuple[str, ...],
+                where: str = "the fields") -> SceneGeometry | str:
     """The scene a user names for fields (`predict --scene`): a dataset's (its name), a file of
-    `name: WKT` lines in metres (the goal force where it has exits), or NO_SCENE for none."""
+    `name: WKT` lines in metres, or NO_SCENE for none. The body forces are `trained`, the model's own
+    (`model_forces`): a scene changes the walls and exits a model rolls out in, not the model."""
     if value.strip().lower() == NO_SCENE:
         return NO_SCENE
     if value.endswith(".wkt") or "/" in value or Path(value).is_file():
         path = Path(value)
         geom = read_lines(path)
-        return placed(geom, fields, forces=(GOAL,) if geom.goal_areas() else (), name=path.stem,
-                      what=f"scene {path}", where=where)
+        return placed(geom, fields, forces=model_forces(trained, geom), name=path.stem, what=f"scene {path}",
+                      where=where, given=True)
     from crowdflow.datasets import dataset_names
 
     if value not in dataset_names():
         raise BadInput(f"--scene {value}: no dataset of that name, and no such file",
                        f"give a dataset ({', '.join(dataset_names())}), a .wkt file of the scene in metres, or none")
-    scene = dataset_scene(value, fields, where=where)
+    scene = dataset_scene(value, fields, where=where, forces=trained)
     if scene is None:
         raise BadInput(f"--scene {value}: dataset '{value}' has no geometry", "give a .wkt file of the scene, or none")
     return scene
@@ -120,13 +141,11 @@ def crowd_outside(scene: SceneGeometry, fields: xr.Dataset) -> float:
     from crowdflow.io.fields import grid_of
 
     g = grid_of(fields)
-    xs = g.x0 + (np.arange(g.nx) + 0.5) * g.dx
-    ys = g.y0 + (np.arange(g.ny) + 0.5) * g.dx
-    inside = shapely.contains_xy(scene.walkable_area().buffer(g.dx), *np.meshgrid(xs, ys))  # [ny, nx]
+    inside = walkable_cells(g, scene.walkable_area().buffer(g.dx))  # [ny, nx]
     var = N.VAR_OCCUPANCY if N.VAR_OCCUPANCY in fields else N.VAR_MASS
-    step = max(1, fields.sizes[N.DIM_TIME] // SAMPLED_FRAMES)
-    crowd = np.nan_to_num(np.asarray(fields[var].isel({N.DIM_TIME: slice(None, None, step)}).values,
-                                     dtype=float)).clip(min=0.0).sum(0)
+    step = -(-fields.sizes[N.DIM_TIME] // SAMPLED_FRAMES)  # ceil: at most SAMPLED_FRAMES frames
+    frames = np.asarray(fields[var].isel({N.DIM_TIME: slice(None, None, step)}).values)
+    crowd = np.nansum(np.maximum(frames, 0), axis=0, dtype=np.float64)  # [ny, nx]; NaN counts as none
     total = float(crowd.sum())
     return float(crowd[~inside].sum()) / total if total > 0 else 0.0
 
@@ -144,16 +163,18 @@ def check_crowd_inside(scene: SceneGeometry, fields: xr.Dataset, *, where: str, 
         raise BadInput(f"{share:.0%} of the crowd {where} show lies outside the walkable area of {whose}", hint)
 
 
-def check_overlap(scene: SceneGeometry, fields: xr.Dataset, *, where: str) -> None:
-    """BadInput where the walkable area misses the fields' grid (geometry of another place)."""
+def check_overlap(scene: SceneGeometry, fields: xr.Dataset, *, where: str, what: str | None = None,
+                  hint: str = TRAIN_HINT) -> None:
+    """BadInput where the walkable area misses the fields' grid (geometry of another place); what: the
+    scene in words (default its name), hint: the fix for the caller's command."""
     from crowdflow.io.fields import grid_of
 
     g = grid_of(fields)
     box = shapely.box(g.x0, g.y0, g.x0 + g.nx * g.dx, g.y0 + g.ny * g.dx)
     walk = scene.walkable_area()
     if walk.intersection(box).area < 0.25 * min(walk.area, box.area):
-        raise BadInput(f"dataset '{scene.name}' walkable area lies mostly outside the grid of {where}",
-                       "train on fields of that dataset, or without --dataset")
+        what = what or (f"scene '{scene.name}'" if scene.name else "the scene")
+        raise BadInput(f"{what}: its walkable area lies mostly outside the grid of {where}", hint)
 
 
 def build_scene(scene: SceneGeometry | None, grid: GridSpec, *, device=None, dtype=torch.float32) -> Scene:
@@ -165,7 +186,7 @@ def check_fits(scene: SceneGeometry, fields: xr.Dataset, *, trained_in: bool, wh
                hint: str = SCENE_HINT) -> None:
     """`check_overlap` and `check_crowd_inside` of a scene that a model rolls out in on these fields
     (trained_in: the scene is the one the model was trained in, not one given for the fields)."""
-    check_overlap(scene, fields, where=where)
+    check_overlap(scene, fields, where=where, hint=hint)
     whose = (f"scene '{scene.name}'" if scene.name else "the scene") + (
         ", the one the model was trained in" if trained_in else "")
     check_crowd_inside(scene, fields, where=where, whose=whose, hint=hint)

@@ -84,7 +84,7 @@ def _compute(ctx: StageContext) -> dict:
     fields = open_fields(as_path(ctx.inputs["fields"], FIELDS_FILE))
     check_space(ctx.out_dir, ck, fields, p)
     scene = ctx.inputs.get("scene", p.get("scene"))  # a file (keyed by content), else a name
-    spec = named_scene(str(scene), fields) if scene is not None else None
+    spec = named_scene(str(scene), fields, trained=trained_forces(ck)) if scene is not None else None
     out = predict_to_files(ck, fields, ctx.out_dir, start=p["start"], horizon=p["horizon"], times=p["times"],
                            trials=int(p["trials"]), seed=int(p["seed"]), flow=bool(p["flow"]), scene_spec=spec)
     if p.get("alarm") is not None:
@@ -116,17 +116,20 @@ def write_alarm(ck, fields, out_dir: Path, threshold: float) -> list[int]:
     return [int(n) for n in ds["alarm"].values.sum(axis=(1, 2))]
 
 
+def trained_forces(ck) -> tuple[str, ...]:
+    """The body forces the checkpoint's model was trained with (none without a scene)."""
+    return tuple(ck.scene.body_forces) if ck.scene is not None else ()
+
+
 def check_scene(ck, fields, scene) -> tuple[dict, dict]:
     """The scene predict will use on these fields, checked before the cache (`crowdflow.learn.predict.setup`'s
     checks). Returns the cache's inputs and key for it: a file as an input (keyed by its content), a
     dataset's name and its geometry's digest, or `none`, in the key."""
-    from crowdflow.learn.scene import NO_SCENE, check_fits
+    from crowdflow.learn.scene import GIVEN_HINT, NO_SCENE, check_fits
 
-    spec = named_scene(str(scene), fields) if scene is not None else ck.scene
+    spec = named_scene(str(scene), fields, trained=trained_forces(ck)) if scene is not None else ck.scene
     if spec is not None and not isinstance(spec, str):
-        check_fits(spec, fields, trained_in=scene is None,
-                   hint="give the fields' own scene (--scene NAME of a dataset, --scene FILE.wkt in metres, or "
-                        "--scene none for no walls), or predict on fields of that scene")
+        check_fits(spec, fields, trained_in=scene is None, hint=f"{GIVEN_HINT}, or predict on fields of that scene")
     if scene is None:
         return {}, {}
     if isinstance(spec, str):
