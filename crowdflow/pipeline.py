@@ -81,11 +81,19 @@ def _as_path(value: Any, base: Path) -> Any:
 
 
 def _slot_value(slot: str, value: Any, base: Path) -> Any:
-    """`_as_path`, except that a slot that also takes a name (`NAMED_SLOTS`) keeps a name where only a
-    folder of that name lies beside the pipeline (`scene = "demo"` beside the folder demo/)."""
-    if slot in NAMED_SLOTS and isinstance(value, str) and not Path(value).is_absolute() and (base / value).is_dir():
+    """`_as_path`, except that a `scene` (predict's and simulate's, a name or a file) keeps a bare word (no
+    folder, no suffix) as a name, as the command line does: `scene = "none"` or `"demo"` beside a file or
+    folder of that name (`synth -o demo`) was read as that path; a file is written `./demo`."""
+    if isinstance(value, str) and not value.strip():
+        raise BadInput(f"input {value!r} is empty", "write a path in quotes, or leave the key out")
+    if slot == "scene" and isinstance(value, str) and is_bare_name(value):
         return value
     return _as_path(value, base)
+
+
+def is_bare_name(value: str) -> bool:
+    """A word with no folder and no suffix (`demo`, `none`): a name, not a path."""
+    return "/" not in value and "\\" not in value and not Path(value).suffix and value not in (".", "..")
 
 
 def split_table(name: str, table: dict[str, Any], base: Path, *,

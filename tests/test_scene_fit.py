@@ -198,10 +198,86 @@ def test_a_pipeline_scene_name_stays_a_name_beside_a_folder_of_that_name_and_on_
     from crowdflow.cluster.plan import plan
 
     (tmp_path / "none").mkdir()
+    (tmp_path / "demo").write_text("a file of the dataset's name\n")
     pipe = tmp_path / "p.toml"
     pipe.write_text(f'[[stage]]\nname = "predict"\nmodel = "{scene_model / "model.pt"}"\n'
                     f'fields = "{scene_model / "wide.nc"}"\nscene = "none"\nhorizon = "0.3s"\ntrials = 1\n')
     r = runner.invoke(app, ["run", str(pipe), "--cache-dir", str(tmp_path / "cache")])
     assert r.exit_code == 0 and "predict  computed" in r.output, r.output
     (tmp_path / "none").rmdir()
+    (tmp_path / "none").write_text("a file of that name\n")
     assert [t.inputs["scene"] for t in plan([pipe])] == ["none"]
+    pipe.write_text(pipe.read_text().replace('scene = "none"', 'scene = "demo"'))
+    r = runner.invoke(app, ["run", str(pipe), "--cache-dir", str(tmp_path / "cache")])
+    assert r.exit_code == 2 and "walkable area of scene 'demo'" in r.output, r.output  # the dataset's, not the file
+
+
+def test_the_training_videos_mean_flow_is_kept_out_of_another_scene(scene_model):
+    """The output map's scene mean (the training video's own mean flow) pulled `--scene none` forecasts on
+    fields of the training grid's size towards the training crowd's direction."""
+    from crowdflow.learn.checkpoint import load_checkpoint
+    from crowdflow.learn.predict import in_scene
+
+    ck, room = load_checkpoint(scene_model / "model.pt"), open_fields(scene_model / "room.nc")
+    other = SceneGeometry(walkable=shapely.box(0.0, 0.0, 5.0, 4.0), name="room")  # the same walls, no exit
+    assert in_scene(ck, room) and in_scene(ck, room, ROOM)  # eval --dataset of the training dataset
+    assert not in_scene(ck, room, "none") and not in_scene(ck, room, other)
+    assert not in_scene(ck, open_fields(scene_model / "wide.nc"))
+
+
+def test_a_dataset_name_wins_over_a_file_of_that_name(scene_model, tmp_path, monkeypatch):
+    """A file `demo` in the working folder replaced the dataset without a word."""
+    import crowdflow.learn.scene as S
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "demo").write_text((scene_model / "wide.wkt").read_text())
+    monkeypatch.setattr(S, "dataset_scene", lambda name, fields, **k: f"dataset {name}")
+    assert S.named_scene("demo", open_fields(scene_model / "wide.nc"), trained=()) == "dataset demo"
+    assert S.named_scene("./demo", open_fields(scene_model / "wide.nc"), trained=()).name == "demo"
+
+
+def test_an_exit_off_the_walkable_area_is_one_line_and_one_out_of_view_is_not(scene_model, tmp_path):
+    """The goal force pulled everyone towards an exit 40 m beyond the walls, with exit 0. An exit off the
+    fields' grid on the walkable area (out of the camera's view, at 19 m of a 10 m view) is a real scene."""
+    def scene(exit_x: float):
+        (tmp_path / "s.wkt").write_text("walkable: POLYGON ((0 0, 20 0, 20 4, 0 4, 0 0))\n"
+                                        f"exit: POLYGON (({exit_x} 0, {exit_x + 1} 0, {exit_x + 1} 4, {exit_x} 4, "
+                                        f"{exit_x} 0))\n")
+        return predict(scene_model, "wide.nc", "--scene", str(tmp_path / "s.wkt"))
+
+    r = scene(50.0)
+    assert r.exit_code == 2, r.output
+    assert "exit 'exit0' lies outside its walkable area" in r.output and "Traceback" not in r.output
+    assert scene(19.0).exit_code == 0
+
+
+def test_a_prediction_says_which_scene_it_rolled_out_in(scene_model, tmp_path):
+    for extra, words in (((), "room (the one the model was trained in)"), (("--scene", "none"), "none (no walls)"),
+                         (("--scene", str(scene_model / "room.wkt")), "room (given)")):
+        r = predict(scene_model, "room.nc", *extra, out=tmp_path / "p.nc")
+        assert r.exit_code == 0, r.output
+        assert xr.open_dataset(tmp_path / "p.nc").attrs["scene"] == words
+
+
+def test_a_wkt_file_with_a_byte_order_mark_reads_and_huge_coordinates_are_one_line(tmp_path):
+    from crowdflow.errors import BadInput
+    from crowdflow.io.geometry import read_lines
+
+    (tmp_path / "bom.wkt").write_bytes(b"\xef\xbb\xbfwalkable: POLYGON ((0 0, 5 0, 5 4, 0 4, 0 0))\n")
+    assert read_lines(tmp_path / "bom.wkt").bounds() == (0.0, 0.0, 5.0, 4.0)  # "unknown shape '\ufeffwalkable'"
+    (tmp_path / "huge.wkt").write_text("walkable: POLYGON ((0 0, 1e308 0, 1e308 4, 0 4, 0 0))\n")
+    with pytest.raises(BadInput, match="coordinates up to 1e[+]308: not metres"):
+        read_lines(tmp_path / "huge.wkt")
+
+
+def test_a_fields_world_to_px_that_is_no_camera_is_one_line_where_fields_are_opened(scene_model, tmp_path):
+    """`world_to_px = 'abc'` crashed predict and eval ("could not convert string to float")."""
+    ds = open_fields(scene_model / "room.nc").load()
+    ds.attrs.update(space_units="px", units="px s-1", world_to_px="abc")
+    write_fields(ds, tmp_path / "bad.nc")
+    r = predict(scene_model, "room.nc", "--scene", "none")
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["predict", "--model", str(scene_model / "model.pt"), "--fields", str(tmp_path / "bad.nc"),
+                            "--horizon", "0.3s", "--cache-dir", str(tmp_path / "cache")])
+    assert r.exit_code == 2, r.output
+    assert "world_to_px = 'abc' is not six finite numbers" in r.output and "Traceback" not in r.output

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow.cache.hashing import canonical_json, hash_text
-from crowdflow.pipeline import Later, LaterResult, load_steps
+from crowdflow.pipeline import Later, LaterResult, is_bare_name, load_steps
 from crowdflow.stages import resolve_inputs, spec
 
 
@@ -48,12 +48,12 @@ class Task:
         return spec(self.stage).stage.segments is not None
 
 
-def _absolute(value: Any) -> Any:
+def _absolute(slot: str, value: Any) -> Any:
     """Inputs as absolute paths: workers may run in another folder. A string that names no file or
-    folder stays as written: a name of a slot that also takes one (`scene = "none"`, a dataset)."""
+    folder stays as written, and so does a scene's bare word: a name (`scene = "none"`, a dataset)."""
     if isinstance(value, list):
-        return [_absolute(v) for v in value]
-    if isinstance(value, str) and not Path(value).exists():
+        return [_absolute(slot, v) for v in value]
+    if isinstance(value, str) and (not Path(value).exists() or slot == "scene" and is_bare_name(value)):
         return value
     return Path(value).absolute()
 
@@ -89,7 +89,7 @@ def plan(pipelines: list[Path | str], *, force: bool = False) -> list[Task]:
         path, steps = load_steps(name)  # every table and given input file checked
         earlier: dict[str, str] = {}
         for stage, inputs, params in steps:
-            inputs = {k: _absolute(v) for k, v in inputs.items()}
+            inputs = {k: _absolute(k, v) for k, v in inputs.items()}
             deps = _deps(stage, inputs, params, earlier)
             tid = task_id(stage, inputs, params, deps, force)
             tasks.setdefault(tid, Task(tid, stage, inputs, params, deps, path.name))

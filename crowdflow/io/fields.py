@@ -219,8 +219,13 @@ def check_attributes(attrs, path: Path) -> None:
     "furlongs"` was read in px s-1 without a word); any spelling of the same one passes (m s-1, m/s, m.s-1).
     An `fps` that is no frame rate is left to the time axis (`crowdflow.io.framerate`). A `px_per_m` must be a
     scale (SCALE_RANGE): `'abc'`, 0, -20 or 1e308 crashed train, predict and analyze or were blamed on a
-    --radius never given."""
+    --radius never given. A `world_to_px` must be six finite numbers of a camera (`WorldToPixel.from_attr`):
+    `'abc'` crashed predict and eval."""
     check_px_per_m(attrs, path)
+    if N.ATTR_WORLD_TO_PX in attrs:
+        from crowdflow.io.geometry import WorldToPixel
+
+        WorldToPixel.from_attr(attrs[N.ATTR_WORLD_TO_PX], where=str(path))
     units = attrs.get(N.ATTR_UNITS)
     if units is None or N.ATTR_SPACE_UNITS not in attrs:
         return

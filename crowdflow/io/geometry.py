@@ -402,6 +402,7 @@ def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
         if shape.geom_type not in AREA_KINDS:  # an exit LINESTRING crashed synth's rasteriser, and leaves no one
             raise BadInput(f"{source}: '{kind}' is a {shape.geom_type}; each line of a geometry file is an area",
                            f"draw the {kind} as a POLYGON ((...)){_AREA_EXAMPLE.get(kind, '')}")
+        check_extent(shape, f"{source}: '{kind}'")
         shapes[kind].append(shape)
     if not shapes["walkable"]:
         raise BadInput(f"{source} has no walkable area", "add a line `walkable: POLYGON ((...))`")
@@ -414,6 +415,17 @@ def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
                                                         for i, e in enumerate(shapes["exit"])))
 
 
+MAX_COORDINATE = 1e9  # m: far beyond any survey grid (UTM northings reach 1e7); 1e308 overflowed shapely's areas
+
+
+def check_extent(shape: BaseGeometry, where: str) -> None:
+    """BadInput for coordinates that are not finite or beyond MAX_COORDINATE metres."""
+    bounds = np.asarray(shape.bounds, dtype=float)
+    if not np.isfinite(bounds).all() or np.abs(bounds).max() > MAX_COORDINATE:
+        raise BadInput(f"{where} has coordinates up to {np.abs(bounds).max():g}: not metres of a scene",
+                       f"write its coordinates in metres (within {MAX_COORDINATE:g})")
+
+
 def read_lines(path) -> SceneGeometry:
     """A WKT-lines geometry file."""
     path = require_file(path, "geometry file", "check the path")
@@ -423,7 +435,7 @@ def read_lines(path) -> SceneGeometry:
 def read_text(path: Path, *, what: str) -> str:
     """A scene or geometry file's text (UTF-8); a binary file or an unreadable one is a BadInput naming it."""
     try:
-        return Path(path).read_text(encoding="utf-8")
+        return Path(path).read_text(encoding="utf-8-sig")  # a byte-order mark (Windows editors) is no shape name
     except UnicodeDecodeError:
         raise BadInput(f"{path} is not {what} (it holds bytes that are not UTF-8 text)",
                        "pass the scene as `name: WKT` lines in a text file") from None

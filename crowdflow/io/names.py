@@ -83,4 +83,5 @@ VAR_MASS_TRIAL = "mass_trial"
 ATTR_START_TIME = "start_time"  # s, time of the observed frame the rollout starts from
 ATTR_START_FRAME = "start_frame"
 ATTR_MODEL = "model"  # the variant name
+ATTR_SCENE = "scene"  # prediction.nc: the scene rolled out in (its name, `none`, or the one trained in)
 ATTR_PARTICLE_RADIUS = "particle_radius"  # a forecast's person radius r_p (space units): its mass / (pi r_p^2) counts persons

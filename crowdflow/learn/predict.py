@@ -201,7 +201,7 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
                 one = rollout(su.model, state, su.scene, torch.tensor([t0 + corr.lag_s], dtype=torch.float64),
                               generator=trial_generator(seed, k))
                 v = corr.apply(v, one.velocity[0].numpy(), observed_history(fields, start, corr.history), times,
-                               mass=out.mass.numpy(), first_mass=one.mass[0].numpy(), in_scene=in_scene(ck, fields),
+                               mass=out.mass.numpy(), first_mass=one.mass[0].numpy(), in_scene=in_scene(ck, fields, scene_spec),
                                recent=recent_of(corr, fields, start, one=True))
             vel.append(v)
             mass.append((persons_along(out, su.scene.grid) if persons else out.mass).numpy())
@@ -325,7 +325,7 @@ def rollout_part(ck: Checkpoint, fields: xr.Dataset, starts: np.ndarray, times: 
             persons_mass[:, 1:] = persons_mass[:, :1]
     if corr is not None and live.any():
         history = observed_history(fields, starts, corr.history)  # [S, K, ny, nx, 2], one read for every start
-        here, recent = in_scene(ck, fields), recent_of(corr, fields, starts)
+        here, recent = in_scene(ck, fields, scene_spec), recent_of(corr, fields, starts)
         for i in np.flatnonzero(live):  # per start: its own times
             vel[i] = corr.apply(vel[i], first[i], history[i], times[i], mass=mass[i], first_mass=first_mass[i],
                                 in_scene=here, recent=None if recent is None else recent[i, None])
@@ -343,10 +343,21 @@ def recent_of(corr, fields: xr.Dataset, starts, *, one: bool = False) -> np.ndar
     return r[0] if one else r
 
 
-def in_scene(ck: Checkpoint, fields: xr.Dataset) -> bool:
+def in_scene(ck: Checkpoint, fields: xr.Dataset, scene_spec=None) -> bool:
     """Whether a forecast on these fields may use the scene mean of ck's output map: they are on its training
-    grid (the mean is kept only for a model trained on one video cut in time, `fit_correction(scene_mean=)`)."""
-    return same_grid(grid_of(fields), ck.grid)
+    grid (the mean is kept only for a model trained on one video cut in time, `fit_correction(scene_mean=)`)
+    and roll out in the scene trained in (scene_spec None, or that very scene: `eval --dataset` of the
+    training dataset). `predict --scene none` or another scene on fields of the training grid's size is
+    another place, whose flow the training video's mean would have pulled towards its own."""
+    if not same_grid(grid_of(fields), ck.grid):
+        return False
+    return scene_spec is None or (not isinstance(scene_spec, str) and ck.scene is not None
+                                  and same_scene(scene_spec, ck.scene))
+
+
+def same_scene(a, b) -> bool:
+    """Whether two `SceneGeometry`s are the same walls, exits and body forces (by their text)."""
+    return a.to_text() == b.to_text() and tuple(a.body_forces) == tuple(b.body_forces)
 
 
 def recent_mean(fields: xr.Dataset, starts, window_s: float) -> np.ndarray:
@@ -639,6 +650,19 @@ def prediction_bytes(fields: xr.Dataset, *, times: int, trials: int, stochastic:
     return total
 
 
+def scene_words(ck: Checkpoint, scene_spec) -> str:
+    """The scene a prediction rolls out in, for its file: `none`, a given scene's name, or the trained-in one."""
+    from crowdflow.learn.scene import NO_SCENE
+
+    if isinstance(scene_spec, str) and scene_spec == NO_SCENE:
+        return "none (no walls)"
+    if scene_spec is not None:
+        return f"{scene_spec.name or 'given'} (given)"
+    if ck.scene is None:
+        return "none (no walls; the model was trained without a scene)"
+    return f"{ck.scene.name or 'unnamed'} (the one the model was trained in)"
+
+
 def predict_to_files(ck: Checkpoint, fields: xr.Dataset, out_dir: Path, *, start: str | float,
                      horizon: str | float | None = None, times: str | None = None, trials: int = 1, seed: int = 0,
                      flow: bool = False, scene_spec=None) -> dict:
@@ -650,6 +674,7 @@ def predict_to_files(ck: Checkpoint, fields: xr.Dataset, out_dir: Path, *, start
     vel, mass, traj = rollout_trials(ck, fields, idx, rel, trials=trials, seed=seed, persons=True,
                                      scene_spec=scene_spec)
     ds = prediction_dataset(ck, fields, idx, rel, vel, mass)
+    ds.attrs[N.ATTR_SCENE] = scene_words(ck, scene_spec)
     from crowdflow.io.fields import write_fields
     write_fields(ds, Path(out_dir) / PREDICTION_FILE)
     write_trajectories(Path(out_dir) / TRAJECTORIES_FILE, traj, ds[N.DIM_TIME].values)

@@ -102,7 +102,21 @@ def placed(geom: SceneGeometry, fields: xr.Dataset, *, forces: tuple[str, ...], 
         centre = (float(c.x), float(c.y))
     scene = geom.replace(body_forces=forces, centre=centre, name=name)
     check_overlap(scene, fields, where=where, what=what, hint=GIVEN_HINT if given else TRAIN_HINT)
+    check_exits_reachable(scene, what=what)
     return scene
+
+
+def check_exits_reachable(scene: SceneGeometry, *, what: str) -> None:
+    """BadInput for an exit or goal off the walkable area (coordinates of another place, or in other units):
+    the goal force pulled everyone towards it, across the walls. One off the fields' grid but on the walkable
+    area is an exit out of the camera's view, which people head for along a straight line."""
+    walk = scene.walkable_area()
+    named = [(f"exit '{e.name}'", e.area) for e in scene.exits] + [(f"goal {k + 1}", a) for k, a in
+                                                                     enumerate(scene.goals)]
+    for label, area in named:
+        if not area.intersects(walk):
+            raise BadInput(f"{what}: {label} lies outside its walkable area",
+                           "an exit is a part of the walkable area; fix its coordinates (metres, y up)")
 
 
 NO_SCENE = "none"  # `predict --scene none`: no walls, people wherever the fields show crowd
@@ -113,18 +127,20 @@ def named_scene(value: str, fields: xr.Dataset, *, trained: tuple[str, ...],
     """The scene a user names for fields (`predict --scene`): a dataset's (its name), a file of
     `name: WKT` lines in metres, or NO_SCENE for none. The body forces are `trained`, the model's own
     (`model_forces`): a scene changes the walls and exits a model rolls out in, not the model."""
+    from crowdflow.datasets import dataset_names
+
     if value.strip().lower() == NO_SCENE:
         return NO_SCENE
-    if value.endswith(".wkt") or "/" in value or Path(value).is_file():
+    named = "/" not in value and not Path(value).suffix and value in dataset_names()  # a dataset wins over a file `demo`
+    if not named and (value.endswith(".wkt") or "/" in value or Path(value).is_file()):
         path = Path(value)
         geom = read_lines(path)
         return placed(geom, fields, forces=model_forces(trained, geom), name=path.stem, what=f"scene {path}",
                       where=where, given=True)
-    from crowdflow.datasets import dataset_names
-
-    if value not in dataset_names():
+    if not named:
         raise BadInput(f"--scene {value}: no dataset of that name, and no such file",
-                       f"give a dataset ({', '.join(dataset_names())}), a .wkt file of the scene in metres, or none")
+                       f"give a dataset ({', '.join(dataset_names())}), a .wkt file of the scene in metres (y up), "
+                       "or none")
     scene = dataset_scene(value, fields, where=where, forces=trained)
     if scene is None:
         raise BadInput(f"--scene {value}: dataset '{value}' has no geometry", "give a .wkt file of the scene, or none")
