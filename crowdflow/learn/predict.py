@@ -201,7 +201,8 @@ def rollout_trials(ck: Checkpoint, fields: xr.Dataset, start: int, times: np.nda
                 one = rollout(su.model, state, su.scene, torch.tensor([t0 + corr.lag_s], dtype=torch.float64),
                               generator=trial_generator(seed, k))
                 v = corr.apply(v, one.velocity[0].numpy(), observed_history(fields, start, corr.history), times,
-                               mass=out.mass.numpy(), first_mass=one.mass[0].numpy(), in_scene=in_scene(ck, fields, scene_spec),
+                               mass=out.mass.numpy(), first_mass=one.mass[0].numpy(),
+                               in_scene=in_scene(ck, fields, scene_spec),
                                recent=recent_of(corr, fields, start, one=True))
             vel.append(v)
             mass.append((persons_along(out, su.scene.grid) if persons else out.mass).numpy())

@@ -131,7 +131,8 @@ def named_scene(value: str, fields: xr.Dataset, *, trained: tuple[str, ...],
 
     if value.strip().lower() == NO_SCENE:
         return NO_SCENE
-    named = "/" not in value and not Path(value).suffix and value in dataset_names()  # a dataset wins over a file `demo`
+    # a dataset's name wins over a file of that name in the working folder (`./demo` is the file)
+    named = "/" not in value and not Path(value).suffix and value in dataset_names()
     if not named and (value.endswith(".wkt") or "/" in value or Path(value).is_file()):
         path = Path(value)
         geom = read_lines(path)
