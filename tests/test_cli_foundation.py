@@ -59,8 +59,10 @@ def test_missing_video(cache):
 
 
 @pytest.mark.parametrize("name,content,words", [
-    ("text.mp4", b"hello, not a video", ("cannot open",)),
+    ("text.mp4", b"hello, not a video", ("is a text file, not a video",)),
     ("empty.mp4", b"", ("empty",)),
+    ("flow.mp4", b"\x89HDF\r\n\x1a\n" + bytes(64), ("is an HDF5 / netCDF-4 file, not a video",)),
+    ("model.mp4", b"PK\x03\x04" + bytes(64), ("is a zip archive",)),
 ])
 def test_not_a_video(tmp_path, cache, name, content, words):
     p = tmp_path / name

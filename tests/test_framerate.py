@@ -33,7 +33,7 @@ def test_without_a_usable_attribute_the_median_time_step_gives_the_rate(attrs):
 def test_no_attribute_and_no_time_step_is_bad_input_naming_the_source(times):
     with pytest.raises(BadInput, match="prediction.nc has no frame rate"):
         frame_rate(fields(times), where="prediction.nc")
-    with pytest.raises(BadInput, match="no frame rate"):
+    with pytest.raises(BadInput, match="the fields have no frame rate"):
         fps_from({}, times)
 
 

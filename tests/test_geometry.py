@@ -72,6 +72,23 @@ def test_bad_wkt_is_one_line_naming_the_shape():
         parse_lines("walkable: POLYGON ((0 0, 1 0, 1 1, 0 0))\nexit: POINT (")
 
 
+def test_bare_wkt_lines_are_told_to_name_their_kind():
+    # two bare polygons: which is the floor and which the pillar? "unknown shape 'polygon ((0 0, ...'" said neither
+    with pytest.raises(BadInput, match=r"'POLYGON \(\(0 0, 9 0.*' is a WKT shape without a name"):
+        parse_lines("POLYGON ((0 0, 9 0, 9 5, 0 5, 0 0))\nPOLYGON ((4 2, 5 2, 5 3, 4 3, 4 2))")
+    with pytest.raises(BadInput, match="unknown shape 'wall'"):
+        parse_lines("wall: POLYGON ((0 0, 1 0, 1 1, 0 0))")
+
+
+def test_an_obstacle_off_the_floor_is_refused_not_dropped():
+    floor = "walkable: POLYGON ((0 0, 9 0, 9 5, 0 5, 0 0))\n"
+    with pytest.raises(BadInput, match=r"obstacle 2 lies outside the walkable area \(0, 0, 9, 5\)"):
+        parse_lines(floor + "obstacle: POLYGON ((4 2, 5 2, 5 3, 4 3, 4 2))\n"
+                    "obstacle: POLYGON ((400 200, 500 200, 500 300, 400 300, 400 200))")  # in cm, say
+    g = parse_lines(floor + "obstacle: POLYGON ((8 4, 10 4, 10 6, 8 6, 8 4))")  # one overlapping the edge stays
+    assert g.walkable.area == pytest.approx(45 - 1)
+
+
 def test_world_to_pixel_is_the_synth_view_and_maps_shapes():
     from crowdflow.synth.view import View
 

@@ -64,8 +64,9 @@ class CrowdflowGroup(TyperGroup):
         except KeyboardInterrupt as exc:
             word, code = ("terminated", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
             err_console.print(f"[bold red]{word}[/]: the stages finished so far are in the cache, none "
-                              "half-written; run the same command again to go on from them (extract and grid "
-                              "resume after their last finished segment, a stage cut short elsewhere starts over)",
+                              "half-written; run the same command again to go on from them (extract, grid and "
+                              "analyze resume after their last finished segment, a stage cut short elsewhere "
+                              "starts over)",
                               soft_wrap=True)
             raise typer.Exit(code) from None
         except BaseException as exc:  # noqa: BLE001 - the boundary: never a bare traceback

@@ -85,11 +85,17 @@ _STILLS_AND_SOUNDS = ((b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG ima
 
 
 def _not_a_video(path: Path) -> str | None:
-    """What the file is where its first bytes say it is an image or a sound, not a video; else None."""
+    """What the file is where its first bytes say it is an image, a sound, text or one of crowdflow's own
+    files (a flow.h5 passed to extract), not a video; else None."""
+    from crowdflow.io.kinds import describe_kind, sniff
+
     with open(path, "rb") as f:
-        head = f.read(16)
+        head = f.read(4096)
     if head[:4] == b"RIFF" and head[8:12] == b"WAVE":
         return "an audio file (WAV)"
+    kind = sniff(path)
+    if kind in ("hdf5", "netcdf3", "zip", "pickle", "sqlite") or kind == "text" and b"\x00" not in head:
+        return describe_kind(kind)
     return next((what for magic, what in _STILLS_AND_SOUNDS if head.startswith(magic)), None)
 
 

@@ -35,7 +35,8 @@ def fps_from(attrs: Mapping[str, Any], times: Any, *, where: str = "the fields")
         step = float(np.median(np.diff(t)))
         if math.isfinite(step) and step > 0:
             return 1.0 / step
-    raise BadInput(f"{where} has no frame rate (no '{N.ATTR_FPS}' attribute > 0 and no time step)",
+    verb = "have" if where.startswith("the fields") else "has"  # "the fields has no frame rate"
+    raise BadInput(f"{where} {verb} no frame rate (no '{N.ATTR_FPS}' attribute > 0 and no time step)",
                    f"set the '{N.ATTR_FPS}' attribute, or write them again with crowdflow")
 
 

@@ -38,6 +38,7 @@ from crowdflow.io import names as N
 
 AREA_KINDS = ("Polygon", "MultiPolygon")
 LINE_KINDS = ("walkable", "obstacle", "exit")
+WKT_WORDS = ("POLYGON", "MULTIPOLYGON", "POINT", "LINESTRING", "MULTIPOINT", "MULTILINESTRING", "GEOMETRYCOLLECTION")
 EXIT_KEYS = {"name", "area", "door", "depth"}
 ENTRANCE_KEYS = {"name", "area", "rate", "velocity", "start", "stop"}
 GEOMETRY_KEYS = {"walkable", "obstacles", "goals", "exits", "entrances"}
@@ -397,6 +398,10 @@ def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
         kind, _, body = ln.partition(":")
         kind = kind.strip().lower()
         if kind not in LINE_KINDS:
+            if kind.split("(")[0].strip().upper() in WKT_WORDS:  # several bare WKT lines: which is the walkable?
+                raise BadInput(f"{source}: the line '{ln[:40]}' is a WKT shape without a name",
+                               f"begin each line with its kind, e.g. `walkable: {ln[:24]}...` "
+                               f"({', '.join(LINE_KINDS)})")
             raise BadInput(f"{source}: unknown shape '{kind}'", f"use one of {', '.join(LINE_KINDS)}")
         shape = parse_wkt(body.strip(), f"{source}: '{kind}'")
         if shape.geom_type not in AREA_KINDS:  # an exit LINESTRING crashed synth's rasteriser, and leaves no one
@@ -406,13 +411,20 @@ def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
         shapes[kind].append(shape)
     if not shapes["walkable"]:
         raise BadInput(f"{source} has no walkable area", "add a line `walkable: POLYGON ((...))`")
-    walkable = shapely.union_all(shapes["walkable"])
-    for ob in shapes["obstacle"]:
+    walkable = floor = shapely.union_all(shapes["walkable"])
+    for k, ob in enumerate(shapes["obstacle"]):
+        if not ob.intersects(floor):  # coordinates of another place or in other units, dropped without a word
+            raise BadInput(f"{source}: obstacle {k + 1} lies outside the walkable area {_rounded(floor.bounds)}",
+                           "fix its coordinates (the same units as the walkable area), or delete the line")
         walkable = walkable.difference(ob)
     if walkable.is_empty or walkable.area <= 0:
         raise BadInput(f"{source}: the walkable area is empty", "check the polygons")
     return SceneGeometry(walkable=walkable, exits=tuple(Exit(name=f"exit{i}", area=e)
                                                         for i, e in enumerate(shapes["exit"])))
+
+
+def _rounded(bounds) -> str:
+    return "(" + ", ".join(f"{v:.4g}" for v in bounds) + ")"
 
 
 MAX_COORDINATE = 1e9  # m: far beyond any survey grid (UTM northings reach 1e7); 1e308 overflowed shapely's areas
