@@ -94,6 +94,7 @@ def test_coordinates_in_metres_have_cf_standard_names_and_pixels_say_so(outputs)
         assert "standard_name" not in px.x.attrs and px.x.attrs["units"] == "1" and "pixels" in px.x.attrs["long_name"]
         assert px.u.attrs["units"] == "s-1" and "pixels per second" in px.u.attrs["long_name"]
         assert m.stress.attrs["units"] == "m2 s-2"
+        assert m.mass.attrs["units"] == "m2" and px.mass.attrs["units"] == "1"  # square metres; a count of pixels
         # a plain xarray open decodes time against its reference, as CF says
         assert np.issubdtype(m.time.dtype, np.datetime64)
     finally:

@@ -43,6 +43,12 @@ def velocity_units(space_units: str) -> str:
     return "m s-1" if space_units == "m" else "s-1" if space_units == "px" else f"{space_units} s-1"
 
 
+def area_units(space_units: str) -> str:
+    """CF units of an area, such as a cell's P2G mass (its people's ground area, or its count of pixels): `m2`, or
+    `1` for a pixel count."""
+    return "m2" if space_units == "m" else "1" if space_units == "px" else f"{space_units}2"
+
+
 def stress_units(space_units: str) -> str:
     """CF units of the 2D crowd stress (mass = area at density 1): `m2 s-2`, or `s-2` for px2 s-2."""
     return "m2 s-2" if space_units == "m" else "s-2" if space_units == "px" else f"{space_units}2 s-2"
@@ -70,11 +76,11 @@ def time_attrs(long_name: str = "time of the first frame of the pair", reference
 
 _KINDS = {"u": "velocity", "v": "velocity", "u_people": "velocity", "v_people": "velocity", "u_std": "velocity",
           "v_std": "velocity", "u_trial": "velocity", "v_trial": "velocity", "speed": "velocity",
-          "x": "length", "y": "length", "stress": "stress"}
+          "x": "length", "y": "length", "stress": "stress", "mass": "area", "mass_trial": "area"}
 
 
 def kind_of(name: str) -> str:
-    """`velocity`, `length` or `stress` for the variables whose pixel units UDUNITS cannot say, else ""."""
+    """`velocity`, `length`, `stress` or `area` for the variables whose pixel units UDUNITS cannot say, else ""."""
     return _KINDS.get(name, "")
 
 
@@ -82,7 +88,7 @@ def display_units(units: str, space_units: str, *, kind: str = "") -> str:
     """The unit to print or label a map with: `px s-1` where the CF string of a pixel quantity is `s-1`."""
     if space_units != "px":
         return units
-    return {"velocity": "px s-1", "length": "px", "stress": "px2 s-2"}.get(kind, units)
+    return {"velocity": "px s-1", "length": "px", "stress": "px2 s-2", "area": "px2"}.get(kind, units)
 
 
 # --- reading the time axis --------------------------------------------------------------------

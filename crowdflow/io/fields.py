@@ -39,7 +39,7 @@ _VAR_META = {
     N.VAR_V_PEOPLE: ("y velocity of the people (P2G of their own velocities)", "velocity"),
     N.VAR_U_STD: ("spread of x velocity over trials", "velocity"),
     N.VAR_V_STD: ("spread of y velocity over trials", "velocity"),
-    N.VAR_MASS: ("P2G weight sum", "1"),
+    N.VAR_MASS: ("P2G weight sum", "area"),  # m2 of ground on a metre grid (the crowd pixels' or people's area)
     N.VAR_MASS_PEOPLE: ("P2G weight sum of the people", "1"),
     N.VAR_OCCUPANCY: ("fraction of crowd pixels per cell", "1"),
     N.VAR_BODY: ("fraction of the cell covered by persons' bodies", "1"),
@@ -85,6 +85,8 @@ def make_fields(*, grid: GridSpec, time: np.ndarray, frame: np.ndarray | None = 
         long_name, kind = _VAR_META.get(name, (name, "1"))
         if kind == "velocity":
             long_name, kind = f"{long_name}, in {cf.unit_words(space_units)} per second", cf.velocity_units(space_units)
+        elif kind == "area":  # it said "1" on metre grids, whose masses are square metres
+            long_name, kind = f"{long_name}, in square {cf.unit_words(space_units)}", cf.area_units(space_units)
         data_vars[name] = ((N.DIM_TIME, N.DIM_Y, N.DIM_X), arr, {"long_name": long_name, "units": kind})
     y_up = ground_mirrors_image({**(attrs or {}), N.ATTR_SPACE_UNITS: space_units})
     coords = {

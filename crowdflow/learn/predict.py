@@ -593,7 +593,8 @@ def prediction_dataset(ck: Checkpoint, fields: xr.Dataset, start: int, times: np
         units = ds[N.VAR_U].attrs["units"]
         ds[N.VAR_U_TRIAL] = (dims, vel[..., 0].astype("f4"), {"long_name": "x velocity per trial", "units": units})
         ds[N.VAR_V_TRIAL] = (dims, vel[..., 1].astype("f4"), {"long_name": "y velocity per trial", "units": units})
-        ds[N.VAR_MASS_TRIAL] = (dims, mass.astype("f4"), {"long_name": "persons' grid mass per trial", "units": "1"})
+        ds[N.VAR_MASS_TRIAL] = (dims, mass.astype("f4"), {"long_name": "persons' grid mass per trial",
+                                                           "units": ds[N.VAR_MASS].attrs["units"]})
     return ds
 
 
