@@ -51,6 +51,25 @@ def test_a_degenerate_point_set_is_one_line(pts):
     assert "\n" not in str(exc.value) and "4" in str(exc.value)
 
 
+def test_a_mistyped_pair_is_named_and_clicks_a_few_px_off_are_not(tmp_path):
+    cal = oblique_calibration(tilt_homography(768, 576), 40.0)
+    img = np.array([[40, 60], [380, 40], [730, 70], [720, 300], [700, 540], [390, 520], [60, 530], [50, 290]], float)
+    clicked = img + np.random.default_rng(3).normal(0, 2.0, img.shape)  # a user's clicks, 2 px off
+    gnd = np.round(cal.to_ground(img), 2)  # the survey's centimetres
+    f = tmp_path / "points.csv"
+    rows = [",".join(f"{c:g}" for c in (*a, *b)) for a, b in zip(clicked, gnd)]
+    f.write_text("u_px,v_px,x_m,y_m\n" + "\n".join(rows) + "\n")
+    good = read_calibration(f, height_px=576, width_px=768)
+    assert good.rms_m < 0.1
+    slip = gnd.copy()
+    slip[5, 0] += 3.0  # one x typed 3 m off: least squares bent the whole view to it without a word
+    rows[5] = ",".join(f"{c:g}" for c in (*clicked[5], *slip[5]))
+    f.write_text("u_px,v_px,x_m,y_m\n" + "\n".join(rows) + "\n")
+    with pytest.raises(BadInput, match=r"pair 6 \(.* m\) lies \d+ px from where the other pairs put it") as exc:
+        read_calibration(f, height_px=576, width_px=768)
+    assert "delete that line" in exc.value.hint
+
+
 def test_points_csv_and_calibration_json(tmp_path):
     f = tmp_path / "points.csv"
     f.write_text("u_px,v_px,x_m,y_m\n# corners of the hall\n0,0,0,0\n400,0,10,0\n400,300,10,7.5\n0,300,0,7.5\n")

@@ -113,13 +113,10 @@ class Calibration:
         for name, pts in (("image", img), ("ground", gnd)):
             if _degenerate(pts):
                 raise BadInput(f"{where}: the {name} points are collinear or repeated", fix)
-        # fitted about the ground points' mean: survey or UTM coordinates (x 356000 m) made the translation dwarf
-        # the rest of H, and a good square failed the degeneracy test below
-        centre = gnd.mean(axis=0)
-        h, _ = cv2.findHomography(img, gnd - centre, 0)
-        if h is None or not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-12 * np.abs(h).max() ** 3:
+        h = _fit_homography(img, gnd)
+        if h is None:
             raise BadInput(f"{where}: no homography fits these points (degenerate configuration)", fix)
-        h = np.array([[1.0, 0.0, centre[0]], [0.0, 1.0, centre[1]], [0.0, 0.0, 1.0]]) @ h
+        check_points_agree(img, gnd, where=where)
         cal = cls(h, kind="points", n_points=len(img))
         rms = float(np.sqrt(np.mean(np.sum((cal.to_ground(img) - gnd) ** 2, axis=1))))
         return cls(cal.matrix, kind="points", rms_m=rms, n_points=len(img))
@@ -173,6 +170,56 @@ class Calibration:
     def affine_px_per_m(self) -> float:
         """px per metre of an affine calibration: 1 / sqrt(|det|) of its linear part (m per px squared)."""
         return float(1.0 / math.sqrt(abs(np.linalg.det(self.matrix[:2, :2]))))
+
+
+def _fit_homography(img: np.ndarray, gnd: np.ndarray) -> np.ndarray | None:
+    """[3, 3] least-squares H of the pairs img [N, 2] px -> gnd [N, 2] m (OpenCV), or None where none fits."""
+    import cv2
+
+    # fitted about the ground points' mean: survey or UTM coordinates (x 356000 m) made the translation dwarf
+    # the rest of H, and a good square failed the degeneracy test
+    centre = gnd.mean(axis=0)
+    h, _ = cv2.findHomography(img, gnd - centre, 0)
+    if h is None or not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-12 * np.abs(h).max() ** 3:
+        return None
+    return np.array([[1.0, 0.0, centre[0]], [0.0, 1.0, centre[1]], [0.0, 0.0, 1.0]]) @ h
+
+
+CONSENSUS_PX = 8.0  # px: RANSAC's inlier distance in the image, a few clicks' error
+MISPLACED_PX = 100.0  # px: a pair the others put this far off in the image (and ...
+MISPLACED_RATIO = 20.0  # ... this many times further than they fit each other) is a typing or clicking slip
+
+
+def check_points_agree(img: np.ndarray, gnd: np.ndarray, *, where: str) -> None:
+    """BadInput naming a pair that the others place far from it, from 6 pairs on: one mistyped or misclicked pair
+    bends a least-squares homography over the whole view, and the fit spreads its error over all the points, so
+    that its rms alone does not say which. The others' consensus is OpenCV's RANSAC fit of ground -> image, so the
+    distance is in pixels, where a click's error is the same everywhere (in metres a far pair's would be larger).
+    Gross slips only: of 300 sets of 6-11 random pairs on a tilted 768 x 576 view (40 px/m near), none with 2 px
+    click errors was refused and 2 with 5 px ones; a 1-5 m slip of one coordinate was caught in 112 of 300 (those
+    beyond 100 px). Pairs [N, 2] px and m."""
+    import cv2
+
+    n = len(img)
+    if n < MIN_POINTS + 2:  # with five, four fit exactly and the fifth may be the one that is right
+        return
+    centre = gnd.mean(axis=0)
+    h, inlier = cv2.findHomography(gnd - centre, img, cv2.RANSAC, CONSENSUS_PX, maxIters=2000, confidence=0.999)
+    if h is None or inlier is None:
+        return
+    inlier = inlier.ravel().astype(bool)
+    if inlier.all() or inlier.sum() < max(MIN_POINTS + 1, n - 2):  # no consensus of nearly all the others
+        return
+    with np.errstate(all="ignore"):
+        off = np.hypot(*(_apply(h, gnd - centre) - img).T)
+    worst = int(np.argmax(np.where(inlier, -1.0, off)))
+    typical = float(np.median(off[inlier]))
+    if off[worst] > MISPLACED_PX and off[worst] > MISPLACED_RATIO * typical:
+        u, v = (f"{c:g}" for c in img[worst])
+        x, y = (f"{c:g}" for c in gnd[worst])
+        raise BadInput(f"{where}: pair {worst + 1} ({u},{v} px -> {x},{y} m) lies {off[worst]:.0f} px from where "
+                       f"the other pairs put it (they fit each other within {typical:.2g} px)",
+                       "check its numbers (a typing slip, or the wrong spot clicked), or delete that line")
 
 
 def _apply(m: np.ndarray, xy: np.ndarray) -> np.ndarray:
