@@ -61,6 +61,20 @@ def test_the_segment_length_changes_no_byte(tmp_path):
     assert again.exit_code == 0 and "cached" in again.output
 
 
+def test_a_rerun_into_the_same_folder_leaves_one_run_and_the_users_own_files(tmp_path):
+    fields, out, cache = _fields(tmp_path / "f.nc"), tmp_path / "maps", tmp_path / "c"
+    r = runner.invoke(app, ["analyze", "curl", str(fields), "-o", str(out), "--png", "--cache-dir", str(cache)])
+    assert r.exit_code == 0, r.output
+    assert sum(f.startswith("curl_") for f in _files(out)) == 23
+    (out / "notes.txt").write_text("mine")
+    r = _analyze(fields, out, cache)  # every 2nd map: the 11 odd ones of the first run stayed, a mix of two runs
+    assert r.exit_code == 0 and "11 files of the last run there removed" in r.output, r.output
+    files = _files(out)
+    assert sum(f.startswith("curl_") for f in files) == 12 and files["notes.txt"] == b"mine"
+    assert _analyze(fields, tmp_path / "fresh", cache).exit_code == 0
+    assert files.keys() - {"notes.txt"} == _files(tmp_path / "fresh").keys()  # the folder of that run alone
+
+
 def test_a_killed_analyze_goes_on_from_its_finished_maps(tmp_path, monkeypatch):
     fields = _fields(tmp_path / "f.nc")
     whole = _analyze(fields, tmp_path / "whole", tmp_path / "c0", "--segment", "0.3s")

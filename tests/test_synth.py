@@ -137,7 +137,7 @@ def test_synth_demo_through_the_cli_writes_all_outputs_then_hits_the_cache(tmp_p
     r1 = runner.invoke(app, args)
     assert r1.exit_code == 0, r1.output
     assert "computed" in r1.output
-    assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUTS)
+    assert sorted(p.name for p in out.iterdir() if p.name != ".crowdflow-placed") == sorted(OUTPUTS)
     r2 = runner.invoke(app, args)
     assert r2.exit_code == 0 and "cached" in r2.output
     t = read_trajectories(out / "trajectories_m.txt")

@@ -354,27 +354,44 @@ def place_output(src: Path, out: Path, option: str = "-o") -> None:
         raise err from exc
 
 
-def place_outputs(files: list[Path], out_dir: Path) -> None:
-    """Copy files into the folder out_dir, all or nothing.
+PLACED = ".crowdflow-placed"  # in a folder output: the names of the files the last run placed there, one per line
+
+
+def placed_before(out_dir: Path) -> set[str]:
+    """The names of the files an earlier run placed in out_dir (its PLACED record; none without one)."""
+    try:
+        names = (out_dir / PLACED).read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError):
+        return set()
+    return {n for n in names if n and "/" not in n and "\\" not in n and not n.startswith(".")}
+
+
+def place_outputs(files: list[Path], out_dir: Path) -> int:
+    """Copy files into the folder out_dir, all or nothing; returns how many files of the last run there it removed.
 
     A new folder is filled under a temporary name and renamed into place; into an existing one,
     every file is first copied to a temporary name, then all are renamed. A failure (full disk)
-    removes what was copied, so no partial folder or file is left.
+    removes what was copied, so no partial folder or file is left. The folder keeps the names placed in
+    it (PLACED): files an earlier run placed and this one does not (the maps past a new --every, a PNG
+    of a quantity no longer drawn) are removed, so that the folder holds one run; a user's own files stay.
     """
     out_dir = check_output_dir(out_dir)
     sweep_beside(out_dir)
+    record = "".join(f"{f.name}\n" for f in files)
     if not out_dir.exists():
         tmp = _tmp_beside(out_dir)
         try:
             tmp.mkdir()
             for f in files:
                 shutil.copyfile(f, tmp / f.name)
+            (tmp / PLACED).write_text(record, encoding="utf-8")
             os.replace(tmp, out_dir)
         except OSError as exc:
             err = _write_failed(exc, out_dir)
             shutil.rmtree(tmp, ignore_errors=True)
             raise err from exc
-        return
+        return 0
+    stale = placed_before(out_dir) - {f.name for f in files}
     staged: list[tuple[Path, Path]] = []
     try:
         for f in files:
@@ -382,6 +399,9 @@ def place_outputs(files: list[Path], out_dir: Path) -> None:
             t = _tmp_beside(out_dir / f.name)
             staged.append((t, out_dir / f.name))
             shutil.copyfile(f, t)
+        t = _tmp_beside(out_dir / PLACED)
+        staged.append((t, out_dir / PLACED))
+        t.write_text(record, encoding="utf-8")
         for t, dest in staged:
             os.replace(t, dest)
     except OSError as exc:
@@ -389,11 +409,19 @@ def place_outputs(files: list[Path], out_dir: Path) -> None:
         for t, _ in staged:
             t.unlink(missing_ok=True)
         raise err from exc
+    removed = 0
+    for name in sorted(stale):
+        p = out_dir / name
+        if p.is_file() and not p.is_symlink():
+            p.unlink(missing_ok=True)
+            removed += 1
+    return removed
 
 
-def place_output_folder(entry: Entry, out: Path) -> None:
-    """Copy every output of an entry into the folder `out`, all or nothing (see place_outputs)."""
-    place_outputs(entry_files(entry), Path(out))
+def place_output_folder(entry: Entry, out: Path) -> int:
+    """Copy every output of an entry into the folder `out`, all or nothing (see place_outputs); returns how many
+    files of the last run there it removed."""
+    return place_outputs(entry_files(entry), Path(out))
 
 
 def entry_files(entry: Entry) -> list[Path]:

@@ -291,9 +291,10 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
                        label=prep.label, report=report)
     if out is not None:
         if spec.folder_output:
-            place_output_folder(result.entry, out)
+            removed = place_output_folder(result.entry, out)
             if report:
-                report(f"{'':<9}-> {out}/ ({placed_names(entry_files(result.entry))})")
+                gone = f"; {removed} file{'s' * (removed != 1)} of the last run there removed" if removed else ""
+                report(f"{'':<9}-> {out}/ ({placed_names(entry_files(result.entry))}{gone})")
         else:
             place_output(result.primary, out, out_option)
             if report:
