@@ -28,6 +28,7 @@ ATTR_FPS = "fps"
 ATTR_UNITS = "units"
 ATTR_SPACE_UNITS = "space_units"
 ATTR_SOURCE = "source"
+ATTR_SOURCE_SHA = "source_sha"  # fields.nc of a video: the video's content hash (its flow.h5's), for analyze --over
 ATTR_TITLE = "title"  # CF global attribute: what the file holds (a simulated scene as edited)
 ATTR_MASK = "mask"
 ATTR_PX_PER_M = "px_per_m"

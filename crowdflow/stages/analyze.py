@@ -100,6 +100,9 @@ def _analysis_of(ctx: StageContext):
     """The analysis Dataset of the stage's fields (the disk space for every output checked first)."""
     p = ctx.params
     ds = open_any_fields(as_path(ctx.inputs["fields"]))
+    if "over" in ctx.inputs:  # its content hash is the cache key's: known only here, read once
+        check_over_is_the_source(ds.attrs, Path(ctx.inputs["over"]), ctx.keys.get("over"),
+                                 name=as_path(ctx.inputs["fields"]).name)
     draw = p["png"] or p["video"]
     nbytes = output_bytes(ds, p["quantity"], png=draw, video=p["video"], every=p["every"])  # maps drawn as PNGs
     check_disk(ctx.work_dir or ctx.out_dir, nbytes,
@@ -231,6 +234,19 @@ def check_over_video(path: Path, over: Path) -> None:
     if last is not None and info.n_frames > 0 and last >= info.n_frames:
         n = info.n_frames
         raise BadInput(f"--over {over.name} has {n} frame{'s' * (n != 1)}; the fields reach frame {last}", hint)
+
+
+def check_over_is_the_source(attrs: dict, over: Path, digest: str | None, *, name: str) -> None:
+    """BadInput where the fields name their video's content (`source_sha`, grid's from the flow) and the --over
+    video's (`digest`, its cache key) is another: another take of the same camera and length drew other people
+    under the maps, exit 0."""
+    from crowdflow.io import names as N
+
+    sha = attrs.get(N.ATTR_SOURCE_SHA)
+    if sha and digest and digest != str(sha):
+        source = str(attrs.get(N.ATTR_SOURCE, "")) or "another video"
+        raise BadInput(f"--over {over.name} is not the video {name} comes from (its frames are not those of "
+                       f"{source})", "pass the video the fields were extracted from")
 
 
 def check_radius_is_used(path: Path, quantity: str) -> None:
