@@ -191,6 +191,23 @@ def test_extract_then_grid_through_the_cache(tmp_path, translation_video):
     assert g.entry.manifest["inputs"]["flow"]["key"] == e.entry.key
 
 
+def test_the_mass_is_video_pixels_whatever_the_extract_scale(tmp_path, translation_video):
+    """A flow at --scale 0.5 has a quarter of the pixels: its cells' mass was a quarter of the full-size one's,
+    though both grid the same video in video px."""
+    video, _ = translation_video
+    store = Store(tmp_path / "cache")
+    totals, us = [], []
+    for scale in (1.0, 0.5):
+        e = run(extract_stage.SPEC, {"video": video}, ExtractParams(scale=scale, mask="none"), store=store)
+        g = run(grid_stage.SPEC, {"flow": e.entry}, GridParams(dx=16, mask="none"), store=store)
+        ds = open_fields(g.primary)
+        inner = ds[N.VAR_MASS].values[:, 1:-1, 1:-1]  # full cells: the frame's edge cells differ with the lattice
+        totals.append(float(inner.mean()))
+        us.append(float(ds[N.VAR_U].values[:, 1:-1, 1:-1].mean()))
+    assert totals[1] == pytest.approx(totals[0], rel=0.02) and totals[0] == pytest.approx(16 * 16, rel=0.02)
+    assert us[1] == pytest.approx(us[0], rel=0.1)  # the same px/s
+
+
 def test_real_video_clip(tmp_path, vtest):
     out = tmp_path / "flow.h5"
     info = compute_flow(vtest, out, ExtractParams(method="dis", preset="fast", stride=1, duration=1.0),

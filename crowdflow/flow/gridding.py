@@ -308,7 +308,7 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
                 v[s:e] = np.where(has, mv / safe, 0.0)
                 check_reach(u[s:e], v[s:e], 1.0 / inv_dt[:, 0, 0], reach, first=f0 + s, name=Path(flow_path).name,
                             units="px" if ground is None else "m")
-                mass[s:e] = m
+                mass[s:e] = m if ground is not None else m * lat.pixel_size ** 2  # video px^2, whatever --scale
                 if occ is not None:
                     occ[s:e] = _share(m, full)
                 u[s:e][bad] = np.nan
