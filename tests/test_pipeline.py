@@ -47,7 +47,7 @@ def test_unknown_stage_and_key_are_named(tmp_path):
     # an input's name is a valid key too, and the nearest is offered (eval's input is `models`)
     p.write_text('[[stage]]\nname = "eval"\nmodel = "m.pt"\n')
     with pytest.raises(BadInput, match=r"unknown key\(s\) model for stage 'eval'; did you mean models\? valid keys: "
-                                       r"inputs fields, flow, models, train_fields, val_fields; options "):
+                                       r"inputs fields, flow, models, train_fields, val_fields, scene; options "):
         run_pipeline(p, store=Store(tmp_path / "cache"))
 
 

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import shapely
@@ -84,6 +86,51 @@ def test_eval_refuses_it_before_fitting_any_baseline(scene_model):
     assert r.exit_code == 2, r.output
     assert "the test fields wide.nc show lies outside" in r.output and "--dataset NAME" in r.output
     assert "fitted" not in r.output
+
+
+def evaluate(d, fields, *extra):
+    return runner.invoke(app, ["eval", "--model", str(d / "model.pt"), "--fields", str(d / fields), "--horizon",
+                               "0.2s", "--trials", "1", "--baselines", "persistence", "--cache-dir",
+                               str(d / "cache"), *extra])
+
+
+def test_eval_scene_gives_the_test_fields_own_scene(scene_model, tmp_path):
+    """The refusal's way out beside --fields: `--dataset NAME` could not be combined with them."""
+    rows = {}
+    for scene in (str(scene_model / "wide.wkt"), "none"):
+        r = evaluate(scene_model, "wide.nc", "--scene", scene, "--json", str(tmp_path / "m.json"))
+        assert r.exit_code == 0 and "eval     computed" in r.output, r.output
+        rows[scene] = {row["name"]: row for row in json.loads((tmp_path / "m.json").read_text())["rows"]}
+    assert rows["none"]["fluid"]["errvel"]["mean"] != rows[str(scene_model / "wide.wkt")]["fluid"]["errvel"]["mean"]
+    r = evaluate(scene_model, "wide.nc", "--scene", "none")
+    assert r.exit_code == 0 and "eval     cached" in r.output, r.output
+
+
+@pytest.mark.parametrize("extra, message", [
+    (("--scene", "{d}/room.wkt"), "of the crowd the test fields wide.nc show lies outside the walkable area of "
+                                  "scene 'room'"),
+    (("--scene", "nosuch"), "--scene nosuch: no dataset of that name, and no such file"),
+])
+def test_an_eval_scene_that_cannot_be_is_one_line_before_any_fit(scene_model, extra, message):
+    r = evaluate(scene_model, "wide.nc", *(e.format(d=scene_model) for e in extra))
+    assert r.exit_code == 2 and message in " ".join(r.output.split()), r.output
+    assert "fitted" not in r.output and "Traceback" not in r.output
+
+
+def test_an_eval_scene_beside_a_dataset_is_one_line(scene_model):
+    from crowdflow.errors import BadInput
+    from crowdflow.stages.eval import Params, check_given_scene
+
+    with pytest.raises(BadInput, match="--scene none and --dataset demo both give the test fields' scene"):
+        check_given_scene({"scene": "none", "models": [scene_model / "model.pt"],
+                           "fields": [scene_model / "wide.nc"]}, Params(dataset="demo"))
+
+
+def test_an_eval_scene_without_a_model_is_one_line(scene_model):
+    r = runner.invoke(app, ["eval", "--fields", str(scene_model / "wide.nc"), "--horizon", "0.3s", "--baselines",
+                            "persistence", "--scene", "none", "--cache-dir", str(scene_model / "cache")])
+    assert r.exit_code == 2 and "the scene the trained models roll out in, and no model is evaluated" in r.output, \
+        r.output
 
 
 def test_predict_scene_gives_the_fields_own_scene(scene_model, tmp_path):

@@ -36,6 +36,10 @@ def eval_(
                                                    show_default=False)] = None,
     flow: Annotated[Optional[Path], typer.Option(help="flow.h5 the fields came from, for Errflow.",
                                                  show_default=False)] = None,
+    scene: Annotated[Optional[str], typer.Option(
+        help="The test fields' own scene for the trained models: a dataset's name, a .wkt file of the scene in "
+             "metres, or none (no walls) [default: --dataset's, else the scene each model was trained in].",
+        show_default=False)] = None,
     train_fields: Annotated[Optional[Path], typer.Option(
         help="Cross-behaviour: fit the baselines on this fields.nc and test on every frame of --fields.",
         show_default=False)] = None,
@@ -102,7 +106,7 @@ def eval_(
     if found.dataset:
         params = replace(params, dataset=found.dataset)
     inputs = {"fields": found.fields, "flow": found.flow, "models": found.models,
-              "train_fields": found.train_fields, "val_fields": found.val_fields}
+              "train_fields": found.train_fields, "val_fields": found.val_fields, "scene": scene}
     for p, option in outputs:
         check_not_an_input(p, inputs.values(), option)
     if plot is not None and plot.suffix.lower() != ".png":  # curves.png copied there under another name

@@ -16,6 +16,7 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -708,7 +709,8 @@ def check_finite(fields: xr.Dataset, name: str, *, first: int, last: int) -> Non
 def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options: EvalOptions,
                    models: Sequence[Predictor] = (), train_fields: xr.Dataset | None = None,
                    flow: FlowFile | None = None, source: dict[str, Any] | None = None, report=None,
-                   store=None, scorers: Sequence[Any] = (), before_fits=None, workers: int = 1) -> dict[str, Any]:
+                   store=None, scorers: Sequence[Any] = (), before_fits=None, workers: int = 1,
+                   scene: str | Path | None = None) -> dict[str, Any]:
     """Fit the baselines, evaluate them and the (trained) models, add the robustness conditions.
 
     Args:
@@ -721,6 +723,8 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
             first, so a pipeline's background fits of the baselines (`crowdflow.stages.prefetch`) finish
             beside them (the report is the same).
         workers: threads the batched rollouts may use (the models' beside the fits run on one).
+        scene: the test fields' own scene for the trained models (`eval --scene`: a dataset's name, a .wkt file in
+            metres, or none), in place of the dataset's (`options.dataset`) or the one each was trained in.
 
     Returns:
         the report dict (see `build_report`); errors are pooled over every test file.
@@ -749,7 +753,7 @@ def run_evaluation(*, fields: xr.Dataset | list[xr.Dataset] | EvalData, options:
         out = None
         for kw in runs:
             for p in preds:
-                scene_for(p, kw["fields"], options.dataset)
+                scene_for(p, kw["fields"], options.dataset, scene=scene)
             got = evaluate_predictors(preds, **kw, **extra)
             out = got if out is None else [merge_rows(a, b) for a, b in zip(out, got)]
         return out
@@ -842,11 +846,15 @@ def merge_rows(a: RowResult, b: RowResult) -> RowResult:
     return a
 
 
-def scene_for(p: Predictor, fields: xr.Dataset, dataset: str) -> None:
-    """Give a trained model the target's own scene (the dataset's walls and exits on these fields)."""
-    if not dataset or not hasattr(p, "scene_spec"):
+def scene_for(p: Predictor, fields: xr.Dataset, dataset: str, *, scene: str | Path | None = None) -> None:
+    """Give a trained model the target's own scene: the one given (`scene`, with the model's own body forces,
+    as `predict --scene`), else the dataset's walls and exits on these fields."""
+    if not hasattr(p, "scene_spec") or not (dataset or scene is not None):
         return
-    from crowdflow.learn.scene import dataset_scene
+    from crowdflow.learn.scene import dataset_scene, named_scene, trained_forces
 
+    if scene is not None:
+        p.scene_spec = named_scene(str(scene), fields, trained=trained_forces(p.checkpoint), where="the test fields")
+        return
     p.scene_spec = dataset_scene(dataset, fields, where="the test fields")
 

@@ -122,6 +122,12 @@ def check_exits_reachable(scene: SceneGeometry, *, what: str) -> None:
 NO_SCENE = "none"  # `predict --scene none`: no walls, people wherever the fields show crowd
 
 
+def trained_forces(ck) -> tuple[str, ...]:
+    """The body forces a checkpoint's model was trained with (none without a scene): a scene named for other
+    fields (`named_scene`) rolls out with these."""
+    return tuple(ck.scene.body_forces) if ck.scene is not None else ()
+
+
 def named_scene(value: str, fields: xr.Dataset, *, trained: tuple[str, ...],
                 where: str = "the fields") -> SceneGeometry | str:
     """The scene a user names for fields (`predict --scene`): a dataset's (its name), a file of

@@ -160,7 +160,7 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     try:
         rep = run_evaluation(fields=data, options=options, models=models, flow=flow, source=source,
                              report=ctx.report, store=ctx.store, scorers=[scorer], before_fits=before_fits,
-                             workers=usable_cpus())
+                             workers=usable_cpus(), scene=ctx.inputs.get("scene", ctx.params.get("scene")))
     finally:
         if flow is not None:
             flow.close()
@@ -182,10 +182,39 @@ def danger_scorer(params: dict[str, Any], dataset: str) -> DangerScorer:
                         px_per_m=ppm, radius_px=radius)
 
 
+def check_given_scene(inputs: dict[str, Any], params: Params) -> tuple[dict, dict]:
+    """Before any fit: the scene given for the test fields (`--scene`: a dataset's name, a .wkt file in metres,
+    or none), placed on each of them for each model (with its own body forces) and holding their crowd.
+    Returns its cache inputs and key (`crowdflow.stages.predict.scene_keys`; nothing where none is given)."""
+    scene = inputs.get("scene")
+    if scene is None:
+        return {}, {}
+    if params.dataset:
+        raise BadInput(f"--scene {scene} and --dataset {params.dataset} both give the test fields' scene",
+                       "drop --scene (--dataset places its own), or pass the fields with --fields")
+    if not inputs.get("models"):
+        raise BadInput(f"--scene {scene} is the scene the trained models roll out in, and no model is evaluated",
+                       "pass --model MODEL.pt, or drop --scene")
+    from crowdflow.learn.checkpoint import load_checkpoint
+    from crowdflow.learn.scene import GIVEN_HINT, check_fits, named_scene, trained_forces
+    from crowdflow.stages.predict import scene_keys
+
+    spec = None
+    for ck in (load_checkpoint(_path(m)) for m in inputs["models"]):
+        for f in inputs["fields"]:
+            fields, where = open_fields(_path(f)), f"the test fields {_path(f).name}"
+            placed = named_scene(str(scene), fields, trained=trained_forces(ck), where=where)
+            if not isinstance(placed, str):
+                check_fits(placed, fields, trained_in=False, where=where, hint=GIVEN_HINT)
+            spec = placed if spec is None else spec
+    return scene_keys(scene, spec)
+
+
 def check_model_scenes(inputs: dict[str, Any], params: Params) -> None:
     """Before any fit: without a dataset a model rolls out in the scene it was trained in, which must
-    hold the test fields' crowd (`crowdflow.learn.scene.check_fits`); a dataset's scene is checked in run."""
-    if params.dataset or not inputs.get("models"):
+    hold the test fields' crowd (`crowdflow.learn.scene.check_fits`); a dataset's scene is checked in run,
+    a given one (`--scene`) by `check_given_scene`."""
+    if params.dataset or not inputs.get("models") or inputs.get("scene") is not None:
         return
     from crowdflow.learn.checkpoint import load_checkpoint
     from crowdflow.learn.scene import check_fits
@@ -195,13 +224,14 @@ def check_model_scenes(inputs: dict[str, Any], params: Params) -> None:
         fields = open_fields(_path(f))
         for scene in scenes:
             check_fits(scene, fields, trained_in=True, where=f"the test fields {_path(f).name}",
-                       hint="evaluate on fields of that scene, or name their dataset (--dataset NAME), whose scene "
-                            "the model then rolls out in")
+                       hint="evaluate on fields of that scene, or give their own: --dataset NAME of a dataset, or "
+                            "--scene NAME, FILE.wkt in metres or none beside --fields")
 
 
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     check_model_scenes(inputs, params)
-    cache_inputs: dict[str, Any] = {"fields": [as_input(v) for v in inputs["fields"]]}
+    scene_input, scene_key = check_given_scene(inputs, params)
+    cache_inputs: dict[str, Any] = {"fields": [as_input(v) for v in inputs["fields"]], **scene_input}
     if len(cache_inputs["fields"]) == 1:
         cache_inputs["fields"] = cache_inputs["fields"][0]
     if inputs.get("flow") is not None:
@@ -214,7 +244,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     if inputs.get("val_fields"):
         cache_inputs["val_fields"] = [as_input(v) for v in inputs["val_fields"]]
     label = params.dataset or label_of(inputs["fields"][0])
-    return Prepared(inputs=cache_inputs, params={**params.options().to_params(), **params.danger_params()},
+    return Prepared(inputs=cache_inputs, params={**params.options().to_params(), **params.danger_params(), **scene_key},
                     label=label)
 
 
@@ -289,5 +319,5 @@ SPEC = StageSpec(stage=Stage(name="eval", version=7, fn=_compute, outputs=EVAL_F
                         Slot("flow", upstream=("extract",), required=False),
                         Slot("models", upstream=("train",), many=True, required=False),
                         Slot("train_fields", many=True, required=False),
-                        Slot("val_fields", many=True, required=False)),
+                        Slot("val_fields", many=True, required=False), Slot("scene", required=False)),
                  prepare=_prepare, show=show, prefetch=_prefetch, overlap_prefetch=True)

@@ -23,7 +23,7 @@ from crowdflow.io.fields import (MODEL_VARIABLES, check_cells_ever_finite, check
 from crowdflow.io.interrupt import deferred_interrupt
 from crowdflow.learn.checkpoint import load_checkpoint
 from crowdflow.learn.data import series_from_fields
-from crowdflow.learn.scene import named_scene
+from crowdflow.learn.scene import named_scene, trained_forces
 from crowdflow.learn.inputs import FIELDS_FILE
 from crowdflow.learn.predict import (FLOW_FILE, MAX_HORIZON_FRAMES, PREDICTION_FILE, TRAJECTORIES_FILE,
                                      prediction_times, prediction_bytes, predict_to_files, start_index)
@@ -116,20 +116,24 @@ def write_alarm(ck, fields, out_dir: Path, threshold: float) -> list[int]:
     return [int(n) for n in ds["alarm"].values.sum(axis=(1, 2))]
 
 
-def trained_forces(ck) -> tuple[str, ...]:
-    """The body forces the checkpoint's model was trained with (none without a scene)."""
-    return tuple(ck.scene.body_forces) if ck.scene is not None else ()
-
-
 def check_scene(ck, fields, scene) -> tuple[dict, dict]:
     """The scene predict will use on these fields, checked before the cache (`crowdflow.learn.predict.setup`'s
     checks). Returns the cache's inputs and key for it: a file as an input (keyed by its content), a
     dataset's name and its geometry's digest, or `none`, in the key."""
-    from crowdflow.learn.scene import GIVEN_HINT, NO_SCENE, check_fits
+    from crowdflow.learn.scene import GIVEN_HINT, check_fits
 
     spec = named_scene(str(scene), fields, trained=trained_forces(ck)) if scene is not None else ck.scene
     if spec is not None and not isinstance(spec, str):
         check_fits(spec, fields, trained_in=scene is None, hint=f"{GIVEN_HINT}, or predict on fields of that scene")
+    return scene_keys(scene, spec)
+
+
+def scene_keys(scene, spec) -> tuple[dict, dict]:
+    """The cache's inputs and key of a scene given as `scene` (a file, a dataset's name, `none`; None: not
+    given) and placed as `spec`: a file as an input (keyed by its content), a dataset's name and its
+    geometry's digest, or `none`, in the key."""
+    from crowdflow.learn.scene import NO_SCENE
+
     if scene is None:
         return {}, {}
     if isinstance(spec, str):
