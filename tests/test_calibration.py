@@ -134,6 +134,31 @@ def test_oblique_velocity_is_the_ground_displacement_over_dt(tmp_path):
     np.testing.assert_allclose(m[N.VAR_V].values[full], 0.02 * 25, rtol=5e-3)
 
 
+def test_an_analysis_leaves_what_a_tilted_camera_never_sees_blank(tmp_path):
+    """The default ground grid is the footprint's bounding box: the cells beside its slanted sides hold no pixel,
+    and read as a crowd standing still (speed 0, density 0) on the maps and in the share above a threshold."""
+    import shapely
+
+    from crowdflow.cli.main import app
+
+    tilt = tilt_homography(200, 160)
+    cal = oblique_calibration(tilt, 20.0)
+    write_flow(tmp_path / "f.h5", np.full((3, 160, 200, 2), 0.5, np.float32), time=np.arange(3) / 25, fps=25.0)
+    grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, mask="none"), calibration=cal,
+              show_progress=False)
+    m = open_fields(tmp_path / "m.nc")
+    r = CliRunner().invoke(app, ["analyze", "speed", str(tmp_path / "m.nc"), "-o", str(tmp_path / "a"), "--png",
+                                 "--cache-dir", str(tmp_path / "c")])
+    assert r.exit_code == 0, r.output
+    speed = xr.open_dataset(tmp_path / "a" / "analysis.nc")[N.VAR_SPEED].values
+    gx, gy = np.meshgrid(m[N.DIM_X].values, m[N.DIM_Y].values)
+    view = shapely.Polygon(cal.to_ground(np.array([[0, 0], [200, 0], [200, 160], [0, 160]], float)))
+    far = ~shapely.contains_xy(view.buffer(0.5), gx, gy)  # beyond any pixel's reach
+    near = shapely.contains_xy(view.buffer(-0.5), gx, gy)  # seen whole
+    assert far.mean() > 0.1 and np.isnan(speed[:, far]).all()  # blank, not a crowd standing still
+    assert np.isfinite(speed[:, near]).all() and (speed[:, near] > 0).all()
+
+
 def test_grid_cli_on_the_ground(tmp_path, monkeypatch):
     from crowdflow.cli.main import app
 

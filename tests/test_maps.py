@@ -61,7 +61,8 @@ def test_peak_series_of_a_signed_field_with_nan():
     s = peak_series(vals, time=np.arange(3.0), frame=np.arange(3), signed=True, threshold=1.5)
     np.testing.assert_array_equal(s.peak, [2.0, np.nan, 3.0])
     np.testing.assert_array_equal(s.low, [-4.0, np.nan, -1.0])
-    np.testing.assert_array_equal(s.share_above, [0.25, 0.0, 0.25])
+    # of the cells with a value (a tilted camera's unseen cells are none of the area): 1 of 3, none, 1 of 2
+    np.testing.assert_allclose(s.share_above, [1 / 3, np.nan, 0.5])
     np.testing.assert_array_equal(peak_map(vals, signed=True), [[1.0, -4.0], [2.0, np.nan]])
     np.testing.assert_array_equal(peak_map(vals, signed=False), [[1.0, 3.0], [2.0, np.nan]])
 

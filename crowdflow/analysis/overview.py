@@ -34,7 +34,7 @@ class PeakSeries:
         peak: [T] maximum over the grid's cells (the variable's units); NaN where a step has no value.
         low: [T] minimum over the cells, for signed quantities (None otherwise).
         threshold: the danger level (None without one); share_above: [T] fraction of the grid's
-            cells above it (None without one).
+            cells with a value (out of view: none) above it (None without one; NaN where none has one).
     """
 
     time: np.ndarray
@@ -53,7 +53,9 @@ def peak_series(values: np.ndarray, *, time: np.ndarray, frame: np.ndarray, sign
     low = np.fmin.reduce(flat, axis=1) if signed else None
     share = None
     if threshold is not None:
-        share = (np.nan_to_num(flat, nan=-np.inf) > threshold).mean(axis=1)
+        seen = np.isfinite(flat).sum(axis=1)  # of the cells with a value: out of view is no area at all
+        above = (np.nan_to_num(flat, nan=-np.inf) > threshold).sum(axis=1)
+        share = np.where(seen > 0, above / np.maximum(seen, 1), np.nan)
     return PeakSeries(time=np.asarray(time, dtype=np.float64), frame=np.asarray(frame, dtype=np.int64), peak=peak,
                       low=low, threshold=threshold, share_above=share)
 

@@ -3,7 +3,8 @@
 Every quantity is a [time, y, x] variable with its unit, a `signed` flag (diverging colour map)
 and, where one applies, its danger threshold. Cells with no crowd (where the fields were
 gridded with a crowd mask) are NaN, so the floor's zero velocity is not read as a crowd
-stopping: derivatives at the crowd's edge are kept, empty floor is blank.
+stopping: derivatives at the crowd's edge are kept, empty floor is blank. So are the cells of a
+tilted camera's ground grid beyond what it sees (`crowdflow.analysis.view`), for every quantity.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from crowdflow.analysis.density import (DANGER_DENSITY, compute_density_from_bod
                                         compute_density_from_mass, compute_density_from_occupancy, voronoi_density)
 from crowdflow.analysis.differential import compute_curl, compute_divergence, compute_speed
 from crowdflow.analysis.pressure import DANGER_PRESSURE, PRESSURE_RADIUS_M, compute_crowd_pressure
+from crowdflow.analysis.view import out_of_view
 from crowdflow.datasets import BODY_AREA_M2, DEFAULT_RADIUS_M
 from crowdflow.errors import BadInput
 from crowdflow.io import cf
@@ -213,6 +215,10 @@ def analyze_fields(ds: xr.Dataset, quantity: str, opts: AnalysisOptions,
     if crowd is not None and quantity in ("divergence", "curl", "speed"):
         for name, var in out.items():
             out[name] = var.copy(data=np.where(crowd, var.values, np.nan).astype(np.float32))
+    unseen = out_of_view(ds)  # a tilted camera's grid: the cells beyond its footprint are no observation
+    if unseen is not None:
+        for name, var in out.items():
+            out[name] = var.copy(data=np.where(unseen, np.nan, var.values).astype(np.float32))
     coords = {name: ds.coords[name] for name in (N.DIM_TIME, N.COORD_FRAME, N.DIM_Y, N.DIM_X) if name in ds.coords}
     attrs = {k: ds.attrs[k] for k in (N.ATTR_CONVENTIONS, N.ATTR_DX, N.ATTR_FPS, N.ATTR_SPACE_UNITS, N.ATTR_ORIGIN,
                                       N.ATTR_SOURCE, N.ATTR_TITLE, N.ATTR_MASK, N.ATTR_PX_PER_M,

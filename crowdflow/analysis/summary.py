@@ -20,7 +20,8 @@ class Peak:
         name: variable name; kind: "max" or "min".
         value: the extreme value (units); units: its unit.
         time: s; frame: frame index; x, y: cell centre (space units).
-        over_threshold: fraction of (time, cell) samples above the danger threshold (None without one).
+        over_threshold: fraction of the (time, cell) samples with a value above the danger threshold (None
+            without one).
         first_over: first time (s) the threshold was exceeded (None if never or without one).
     """
 
@@ -67,7 +68,7 @@ def compute_peaks(ds: xr.Dataset, *, thresholds: dict[str, float] | None = None)
             over = first = None
             if thr is not None:
                 above = np.nan_to_num(da.values, nan=-np.inf) > thr
-                over = float(above.mean())
+                over = float(above.sum() / max(int(np.isfinite(da.values).sum()), 1))  # of the cells with a value
                 hit = np.flatnonzero(above.any(axis=(1, 2)))
                 first = float(ds[N.DIM_TIME].values[hit[0]]) if hit.size else None
             frame = int(ds[N.COORD_FRAME].values[t]) if N.COORD_FRAME in ds.coords else int(t)
