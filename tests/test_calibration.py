@@ -159,6 +159,30 @@ def test_an_analysis_leaves_what_a_tilted_camera_never_sees_blank(tmp_path):
     assert np.isfinite(speed[:, near]).all() and (speed[:, near] > 0).all()
 
 
+def test_eval_scores_only_what_a_tilted_camera_sees(tmp_path):
+    """The cells beside the footprint's slanted sides hold zeros, not a crowd's velocity: a forecast of the
+    crowd's own motion there was scored against 0 (persistence, which keeps those zeros, scored nothing there)."""
+    from crowdflow.evaluate.metrics import ErrorSums, interior_mask
+    from crowdflow.evaluate.report import METRICS, RowResult
+    from crowdflow.evaluate.run import score_batch
+    from crowdflow.flow.view import out_of_view
+
+    cal = oblique_calibration(tilt_homography(200, 160), 20.0)
+    write_flow(tmp_path / "f.h5", np.full((6, 160, 200, 2), 0.5, np.float32), time=np.arange(6) / 25, fps=25.0)
+    grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, mask="none"), calibration=cal,
+              show_progress=False)
+    fields = open_fields(tmp_path / "m.nc")
+    unseen = out_of_view(fields)
+    assert unseen is not None and (unseen & interior_mask(*unseen.shape, cut=1)).any()
+    truth = np.stack([fields[N.VAR_U].values, fields[N.VAR_V].values], -1)  # [T, ny, nx, 2]
+    pred = np.repeat(truth[1:3][None, None], 1, axis=1)  # [S=1, k=1, T=2, ny, nx, 2]: the truth itself...
+    pred[..., unseen, :] = 1.0  # ...but moving where nothing is seen
+    row = RowResult(name="p", n_params=0, n_input_frames=1, stochastic=False,
+                    errors={m: ErrorSums.empty(1, 2) for m in METRICS[:2]})
+    score_batch([row], [pred], fields=fields, batch=np.array([0]), steps=2, cut=1, flow=None, trials=1)
+    assert float(np.nansum(row.errors["errvel"].sums)) == pytest.approx(0.0, abs=1e-9)
+
+
 def test_grid_cli_on_the_ground(tmp_path, monkeypatch):
     from crowdflow.cli.main import app
 

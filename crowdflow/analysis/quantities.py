@@ -4,7 +4,7 @@ Every quantity is a [time, y, x] variable with its unit, a `signed` flag (diverg
 and, where one applies, its danger threshold. Cells with no crowd (where the fields were
 gridded with a crowd mask) are NaN, so the floor's zero velocity is not read as a crowd
 stopping: derivatives at the crowd's edge are kept, empty floor is blank. So are the cells of a
-tilted camera's ground grid beyond what it sees (`crowdflow.analysis.view`), for every quantity.
+tilted camera's ground grid beyond what it sees (`crowdflow.flow.view`), for every quantity.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from crowdflow.analysis.density import (DANGER_DENSITY, compute_density_from_bod
                                         compute_density_from_mass, compute_density_from_occupancy, voronoi_density)
 from crowdflow.analysis.differential import compute_curl, compute_divergence, compute_speed
 from crowdflow.analysis.pressure import DANGER_PRESSURE, PRESSURE_RADIUS_M, compute_crowd_pressure
-from crowdflow.analysis.view import out_of_view
+from crowdflow.flow.view import out_of_view
 from crowdflow.datasets import BODY_AREA_M2, DEFAULT_RADIUS_M
 from crowdflow.errors import BadInput
 from crowdflow.io import cf

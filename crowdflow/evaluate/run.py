@@ -23,6 +23,7 @@ import numpy as np
 import xarray as xr
 
 from crowdflow.errors import BadInput, NumericalError
+from crowdflow.flow.view import out_of_view
 from crowdflow.io import names as N
 from crowdflow.io.fields import check_cells_ever_finite, grid_of
 from crowdflow.io.flowfile import FlowFile
@@ -384,6 +385,9 @@ def score_batch(rows: list[RowResult], preds: list[np.ndarray], *, fields: xr.Da
     frames = fields[N.COORD_FRAME].values
     ny, nx = fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X]
     inner = M.interior_mask(ny, nx, cut=cut)
+    unseen = out_of_view(fields)  # a tilted camera's cells beyond its footprint: zeros, not a crowd's velocity
+    if unseen is not None:
+        inner = inner & ~unseen
     first = 0
     for chunk in start_batches(batch, steps, ny, nx, trials):
         at = slice(first, first + len(chunk))

@@ -270,7 +270,7 @@ def show(result: StageResult) -> None:
     say(f"{'':<9}summary: {result.output(FIGURE_FILE)} (series: {SERIES_FILE})")
 
 
-# version 6: a tilted camera's unseen cells are NaN (`crowdflow.analysis.view`); the share above a threshold is
+# version 6: a tilted camera's unseen cells are NaN (`crowdflow.flow.view`); the share above a threshold is
 #            of the cells with a value
 SPEC = StageSpec(stage=Stage(name="analyze", version=6, fn=_compute, outputs=(ANALYSIS_FILE, FIGURE_FILE, SERIES_FILE),
                              ignore=("segment",),

@@ -313,7 +313,8 @@ def show(result: StageResult) -> dict[str, Any]:
     return report
 
 
-SPEC = StageSpec(stage=Stage(name="eval", version=7, fn=_compute, outputs=EVAL_FILES), params=Params,
+# version 8: a tilted camera's cells beyond its footprint are out of Errvel's region (`crowdflow.flow.view`)
+SPEC = StageSpec(stage=Stage(name="eval", version=8, fn=_compute, outputs=EVAL_FILES), params=Params,
                  slots=(Slot("fields", upstream=("grid", "synth"), many=True,
                              hint="run `crowdflow grid` first, or pass --fields FIELDS.nc or --dataset NAME"),
                         Slot("flow", upstream=("extract",), required=False),

@@ -3,8 +3,9 @@
 A tilted camera's ground footprint is a quadrilateral (a trapezoid, the far side shrunk), and `grid`
 covers its bounding box by default: the cells beyond the footprint's slanted sides hold no pixel, so
 their fields read zero velocity and zero crowd. An analysis of them is not empty floor but no
-observation at all, so `out_of_view` finds them for the analysis to leave blank (NaN): the maps show
-the view's edge, and the peaks and the share above a danger threshold count only what was seen.
+observation at all, so `out_of_view` finds them: `analyze` leaves them blank (NaN), so that the maps
+show the view's edge and the peaks and the share above a danger threshold count only what was seen, and
+`eval` leaves them out of Errvel's region (the zeros there are no crowd's velocity to score against).
 """
 
 from __future__ import annotations
