@@ -186,6 +186,14 @@ GOOD = (SCENE_DIR / "bottleneck.toml").read_text()
     (lambda s: s.replace("radius = 0.2", "radius = 5"), "radius = 5 m is outside a person's sensible range"),
     (lambda s: s.replace('door = "LINESTRING (3 1.05, 4 1.05)"', 'door = "POINT (3 1)"'),
      "geometry.exits[0].door is a Point, expected LineString"),
+    # a door in the room: --exit-width moved the exit off the corridor, and nobody could leave (exit 0)
+    (lambda s: s.replace('door = "LINESTRING (3 1.05, 4 1.05)"', 'door = "LINESTRING (1 5, 2 5)"'),
+     "geometry.exits[0].door spans no opening: its ends lie 1 m and 2 m from the nearest wall"),
+    (lambda s: s.replace('door = "LINESTRING (3 1.05, 4 1.05)"', 'door = "LINESTRING (3.5 1.05, 3.5 1.05)"'),
+     "geometry.exits[0].door has no length"),  # the table said the exit was 0 m wide
+    (lambda s: s.replace("people = 170", "people = 170\nvelocity = [1e30, 0]"),
+     "spawn[0].velocity = [1e+30, 0] m/s is faster than anyone walks or runs"),
+    (lambda s: "seed = 1.5\n" + s, "top level.seed = 1.5 is not a whole number"),
 ])
 def test_each_bad_scene_file_gives_one_clear_line(tmp_path, change, message):
     bad = tmp_path / "bad.toml"
@@ -195,6 +203,42 @@ def test_each_bad_scene_file_gives_one_clear_line(tmp_path, change, message):
     out = " ".join(res.output.split())
     assert out.startswith("error: scene ") and message in out, res.output
     assert len(res.output.strip().splitlines()) <= 3 and "Traceback" not in res.output  # one (wrapped) line
+
+
+ENTRANCE = '\n[[geometry.entrances]]\narea = "POLYGON ((0 6, 1 6, 1 7, 0 7, 0 6))"\nrate = 1\nstart = 40\n'
+
+
+@pytest.mark.parametrize("extra, args, message", [
+    # a scene file's events ran without a word where the same --event is refused
+    ('\n[[events]]\ntime = 100\nkind = "repel"\nat = "POINT (3.5 4)"\n', [],
+     "the scene file's events[0] starts at 100 s, at or after the end of the 30 s run"),
+    ('\n[[events]]\ntime = 1\nkind = "repel"\nat = "POINT (300 4)"\n', [], "the scene file's events[0] lies outside scene bottleneck"),
+    ('\n[[events]]\ntime = 1\nkind = "remove-obstacle"\nat = "POINT (3.5 4)"\n', [],
+     "the scene file's events[0] removes no obstacle"),
+    (ENTRANCE, [], "the scene file's geometry.entrances[0] starts at 40 s, at or after the end of the 30 s run"),
+    ("", ["--set", "centripetal_weight=5"],  # it ran and changed nothing: the scene has the goal force only
+     "--set centripetal_weight is a value of the centripetal force, and scene bottleneck has goal"),
+    ("", ["--event", "repel@40 POINT (3.5 4)"], "--event 'repel@40 POINT (3.5 4)' starts at 40 s"),
+])
+def test_what_a_scene_file_or_option_would_never_do_is_one_line(tmp_path, extra, args, message):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(GOOD + extra)
+    res = runner.invoke(app, ["simulate", "--scene", str(bad), *args, "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and message in " ".join(res.output.split()), res.output
+    assert "Traceback" not in res.output and not list((tmp_path / "c").rglob("trajectories.csv"))
+
+
+def test_the_scene_files_seed_is_the_runs_seed(tmp_path):
+    """`seed = 5` in the scene file was read and ignored: the run was the unseeded one."""
+    f = tmp_path / "s.toml"
+    f.write_text("seed = 5\n" + GOOD)
+    cache = ["--duration", "0.5s", "--no-video", "--cache-dir", str(tmp_path / "c")]
+    r = runner.invoke(app, ["simulate", "--scene", str(f), *cache])
+    assert r.exit_code == 0 and "computed" in r.output, r.output
+    r = runner.invoke(app, ["simulate", "--scene", str(f), "--seed", "5", *cache])
+    assert r.exit_code == 0 and "cached" in r.output, r.output  # the same run
+    r = runner.invoke(app, ["simulate", "--scene", str(f), "--seed", "0", *cache])
+    assert r.exit_code == 0 and "computed" in r.output, r.output
 
 
 @pytest.mark.parametrize("args, message", [

@@ -190,6 +190,17 @@ def test_one_stray_position_is_named_not_blamed_on_the_pixel_scale(tmp_path):
     assert not any((tmp_path / "c").rglob("video.mp4"))
 
 
+def test_a_geometry_away_from_the_people_is_refused(tmp_path):
+    """The view covers the geometry: with its walkable area at x 20..27 m everyone of the demo (at 0..7 m) was
+    rendered off the frame, a video with nobody in it and a truth.nc of zero mass, exit 0."""
+    (tmp_path / "elsewhere.wkt").write_text("walkable: POLYGON ((20 0, 27 0, 27 5, 20 5, 20 0))\n")
+    r = runner.invoke(app, ["synth", "demo", "--geometry", str(tmp_path / "elsewhere.wkt"), "--duration", "1s",
+                            "--cache-dir", str(tmp_path / "c")])
+    assert r.exit_code == 2 and "Traceback" not in r.output, r.output
+    assert "% of the trajectories' positions lie on the --geometry's walkable area (x 20..27" in r.output
+    assert not any((tmp_path / "c").rglob("video.mp4"))
+
+
 def test_a_jupedsim_sqlite_renders_with_its_walkable_area(tmp_path):
     import sqlite3
 

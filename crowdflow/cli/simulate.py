@@ -20,7 +20,8 @@ def simulate_command(
                                                   "for the crowd material.", show_default=False)] = None,
     set_values: Annotated[Optional[str], typer.Option("--set", help="Hand-set material, e.g. eps=100,k=0 "
                                                       "(eps: mass s-2, k: force; 0 switches a term off; also r_a, "
-                                                      "r_b, desired_speed, goal_weight, goal_tau, gamma).",
+                                                      "r_b, gamma; desired_speed, goal_weight, goal_tau of the "
+                                                      "goal force; centripetal_weight of the centripetal one).",
                                                       show_default=False)] = None,
     people: Annotated[Optional[int], typer.Option("--people", help="Head count spread over the spawn areas.",
                                                   show_default=False)] = None,
@@ -47,7 +48,8 @@ def simulate_command(
                                                        "attract (an evacuation call), e.g. \"repel@5 POINT (3 4) "
                                                        "radius=1.5 strength=4\"; repeatable.",
                                                        show_default=False)] = None,
-    seed: Annotated[int, typer.Option("--seed", help="Random seed of the initial positions.")] = 0,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed of the initial positions [default: the "
+                                                "scene file's seed, else 0].", show_default=False)] = None,
     video: Annotated[bool, typer.Option("--video/--no-video", help="Write simulate.mp4.")] = True,
     threads: Annotated[int, typer.Option("--threads", help="Torch CPU threads (1 is fastest below a few "
                                          "thousand people).")] = 1,

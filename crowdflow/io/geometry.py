@@ -371,18 +371,39 @@ class SceneGeometry:
             entrances.append(Entrance(name=str(t.get("name", f"entrance{i}")),
                                       area=r.geometry(t["area"], f"{where}.area"),
                                       rate=r.number(t, "rate", where, positive=True),
-                                      velocity=r.vector(t, "velocity", where),
+                                      velocity=r.velocity(t, "velocity", where),
                                       start=r.number(t, "start", where, default=0.0, minimum=0.0),
                                       stop=r.number(t, "stop", where, default=math.inf)))
         walkable = r.geometry(geo["walkable"], "geometry.walkable")
+        obstacles = r.geometry_list(geo.get("obstacles", []), "geometry.obstacles")
+        floor = walkable.difference(shapely.union_all(obstacles)) if obstacles else walkable
         for i, e in enumerate(exits):  # a door off the floor plan was accepted and reported with a made-up width
-            if e.door is not None and not e.door.intersects(walkable):
-                raise r.fail(f"geometry.exits[{i}].door lies outside the walkable area",
-                             "draw the door across the exit's opening, on the walkable area's edge")
-        return cls(walkable=walkable,
-                   obstacles=r.geometry_list(geo.get("obstacles", []), "geometry.obstacles"),
+            if e.door is not None:
+                check_door(e.door, floor, where=f"geometry.exits[{i}].door", fail=r.fail)
+        return cls(walkable=walkable, obstacles=obstacles,
                    goals=r.geometry_list(geo.get("goals", []), "geometry.goals"),
                    exits=tuple(exits), entrances=tuple(entrances), **rest)
+
+
+DOOR_END_TOLERANCE = 0.1  # of the door's length (at least DOOR_END_MIN_M): how far its ends may lie from a wall
+DOOR_END_MIN_M = 0.1
+
+
+def check_door(door: BaseGeometry, floor: BaseGeometry, *, where: str, fail) -> None:
+    """BadInput where an exit's door line spans no opening: a point (its width was reported as 0 m), off the
+    walkable area, or with an end far from a wall (a door drawn in the room moved the resized exit off the floor,
+    and nobody could leave)."""
+    fix = "draw the door from wall to wall across the exit's opening, on the walkable area"
+    if door.length <= 0:
+        raise fail(f"{where} has no length (its two points coincide)", fix)
+    if not door.intersects(floor):
+        raise fail(f"{where} lies outside the walkable area", fix)
+    walls = floor.boundary
+    ends = [shapely.Point(door.coords[0]), shapely.Point(door.coords[-1])]
+    off = [p.distance(walls) for p in ends]
+    if max(off) > max(DOOR_END_TOLERANCE * door.length, DOOR_END_MIN_M):
+        raise fail(f"{where} spans no opening: its ends lie {off[0]:.3g} m and {off[1]:.3g} m from the nearest wall",
+                   fix)
 
 
 _AREA_EXAMPLE = {"exit": ", the area people leave through", "obstacle": " (a pillar: a small square around it)"}
@@ -427,6 +448,7 @@ def _rounded(bounds) -> str:
     return "(" + ", ".join(f"{v:.4g}" for v in bounds) + ")"
 
 
+MAX_PERSON_SPEED = 12.0  # m s-1: a sprinter's top speed; a spawn's or an entrance's people start slower
 MAX_COORDINATE = 1e9  # m: far beyond any survey grid (UTM northings reach 1e7); 1e308 overflowed shapely's areas
 
 
@@ -499,7 +521,18 @@ class TableReader:
         if (not isinstance(val, list) or len(val) != 2
                 or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in val)):
             raise self.fail(f"{where}.{key} = {val!r} is not a pair of numbers", f"write {key} = [x, y]")
+        if not all(math.isfinite(float(c)) for c in val):
+            raise self.fail(f"{where}.{key} = {val!r} is not a pair of finite numbers", f"write {key} = [x, y]")
         return float(val[0]), float(val[1])
+
+    def velocity(self, table: dict, key: str, where: str) -> tuple[float, float]:
+        """A person's velocity (m s-1): a pair of numbers no faster than MAX_PERSON_SPEED (1e30 stopped the run
+        only at its first step, with a message on the stable step that named no spawn)."""
+        vx, vy = self.vector(table, key, where)
+        if math.hypot(vx, vy) > MAX_PERSON_SPEED:
+            raise self.fail(f"{where}.{key} = [{vx:g}, {vy:g}] m/s is faster than anyone walks or runs "
+                            f"(at most {MAX_PERSON_SPEED:g} m/s)", f"give {key} in m/s, e.g. [1.3, 0]")
+        return vx, vy
 
     def table_list(self, value: Any, where: str) -> list[dict]:
         if isinstance(value, dict):

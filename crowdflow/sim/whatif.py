@@ -15,7 +15,7 @@ from rich.table import Table
 
 from crowdflow.errors import BadInput
 from crowdflow.sim.edits import check_exit_name, with_exit_width, with_obstacle
-from crowdflow.sim.events import parse_event
+from crowdflow.sim.events import Event, parse_event
 from crowdflow.sim.run import Material
 from crowdflow.sim.scene_file import MAX_CROWD_DENSITY, SceneConfig
 from crowdflow.ui import console, say, warn
@@ -54,31 +54,64 @@ def apply_what_if(cfg: SceneConfig, what: WhatIf) -> SceneConfig:
                        "is given", "add --exit-width (e.g. --exit-width 2m), or leave --exit out")
     for wkt, radius in what.obstacles:
         cfg = with_obstacle(cfg, wkt, radius=radius)
+    own = len(cfg.events)  # the scene file's own events, checked as the command line's are
     if what.events:
         cfg = cfg.replace(events=cfg.events + tuple(parse_event(e) for e in what.events))
-        for text in what.events:
-            check_removal(cfg, text)
-            check_event_place(cfg, text)
+    for ev, label in zip(cfg.events, event_labels(cfg.name, own, what.events)):
+        check_removal(cfg, ev, label)
+        check_event_place(cfg, ev, label)
     return cfg.replace(description=edited_description(before, cfg, what))
 
 
-def check_removal(cfg: SceneConfig, text: str) -> None:
-    """Refuse a `remove-obstacle` event where no obstacle is: none of the scene's, nor one an earlier event adds."""
-    ev = parse_event(text)
+def event_labels(scene: str, own: int, texts: tuple[str, ...] | list[str]) -> list[str]:
+    """How messages name a run's events: the scene file's `own` first events, then the command line's."""
+    return [f"the scene file's events[{i}]" for i in range(own)] + [f"--event '{t}'" for t in texts]
+
+
+def check_event_times(cfg: SceneConfig, duration: float, *, own: int, texts: tuple[str, ...]) -> None:
+    """Refuse an event (the scene file's `own` first ones, then the command line's `texts`) or an entrance that
+    starts at or after the end of the run: it would never happen (a scene file's were run without a word)."""
+    hint = f"give a time before {duration:g} s, or a longer --duration"
+    for ev, label in zip(cfg.events, event_labels(cfg.name, own, texts)):
+        if ev.time >= duration:
+            raise BadInput(f"{label} starts at {ev.time:g} s, at or after the end of the {duration:g} s run", hint)
+    for i, e in enumerate(cfg.geometry.entrances):
+        if e.start >= duration:
+            raise BadInput(f"the scene file's geometry.entrances[{i}] starts at {e.start:g} s, at or after the end of "
+                           f"the {duration:g} s run: nobody would enter", hint)
+
+
+FORCE_OF_KEY = {"desired_speed": "goal", "goal_weight": "goal", "goal_tau": "goal", "centripetal_weight": "centripetal"}
+
+
+def check_force_keys(cfg: SceneConfig, values: dict[str, float], *, where: str) -> None:
+    """Refuse a material value of a body force the scene does not switch on (`where`: `--set` or the scene file's
+    `material`): `--set centripetal_weight=5` in a scene of the goal force ran and changed nothing."""
+    on = set(cfg.geometry.body_forces)
+    for key in values:
+        force = FORCE_OF_KEY.get(key)
+        if force is not None and force not in on:
+            forces = " and ".join(sorted(on)) or "no body force"
+            raise BadInput(f"{where} {key} is a value of the {force} force, and scene {cfg.name} has {forces}",
+                           f"drop {key}, or add \"{force}\" to [forces] body in the scene file")
+
+
+def check_removal(cfg: SceneConfig, ev: Event, label: str) -> None:
+    """Refuse a `remove-obstacle` event where no obstacle is: none of the scene's, nor one an earlier event adds
+    (label: how the message names the event, `--event '...'` or `the scene file's events[i]`)."""
     if ev.kind != "remove-obstacle":
         return
     there = list(cfg.geometry.obstacles) + [e.obstacle for e in cfg.events
                                             if e.kind == "add-obstacle" and e.time <= ev.time]
     if not any(o.intersects(ev.obstacle) for o in there):
-        raise BadInput(f"--event '{text}' removes no obstacle: none of the scene's {len(cfg.geometry.obstacles)} "
+        raise BadInput(f"{label} removes no obstacle: none of the scene's {len(cfg.geometry.obstacles)} "
                        "obstacle(s), nor one added before it, lies there",
                        "give the place (and radius=) of an obstacle of the scene or of an add-obstacle event")
 
 
-def check_event_place(cfg: SceneConfig, text: str) -> None:
+def check_event_place(cfg: SceneConfig, ev: Event, label: str) -> None:
     """Refuse an event that acts nowhere in the scene: an obstacle or a push outside the walkable area (they ran
     and did nothing), or an obstacle that covers all of it (refused only halfway through the run)."""
-    ev = parse_event(text)
     if ev.kind == "remove-obstacle":
         return
     walk = cfg.geometry.walkable_area()
@@ -88,12 +121,12 @@ def check_event_place(cfg: SceneConfig, text: str) -> None:
     gap = where.distance(walk)  # 0 where it reaches the floor
     far = not math.isfinite(ev.radius) and gap > math.hypot(x1 - x0, y1 - y0)  # an attractor of pixels, not metres
     if (math.isfinite(ev.radius) and gap > 0) or far:
-        raise BadInput(f"--event '{text}' lies outside scene {cfg.name}" + (
+        raise BadInput(f"{label} lies outside scene {cfg.name}" + (
                        f", farther from it than the scene is wide ({gap:.3g} m)" if far else "") +
                        f" (its walkable area lies within x {x0:.3g}..{x1:.3g}, y {y0:.3g}..{y1:.3g} m)",
                        "place it inside the scene, or near it (coordinates in metres)")
     if ev.kind == "add-obstacle" and walk.difference(where).is_empty:
-        raise BadInput(f"--event '{text}' covers the whole walkable area", "make the obstacle smaller")
+        raise BadInput(f"{label} covers the whole walkable area", "make the obstacle smaller")
 
 
 def edited_description(before: SceneConfig, after: SceneConfig, what: WhatIf) -> str:

@@ -26,11 +26,11 @@ from crowdflow.errors import BadInput, require_file
 from crowdflow.limits import check_count, check_disk, check_memory, check_seed, is_whole
 from crowdflow.sim import outputs as O
 from crowdflow.sim.edits import parse_length
-from crowdflow.sim.events import parse_event
 from crowdflow.sim.run import Material, crowd_from_trajectories, crowd_size, make_crowd, scene_grid, simulate_scene
 from crowdflow.sim.scene_file import (MAX_FPS, SceneConfig, check_spawns, crowding_problem, load_scene, per_m2,
                                       scene_path)
-from crowdflow.sim.whatif import WhatIf, apply_what_if, check_device, model_params, print_summary
+from crowdflow.sim.whatif import (WhatIf, apply_what_if, check_device, check_event_times, check_force_keys,
+                                  model_params, print_summary)
 from crowdflow.stages.contract import Prepared, Slot, StageSpec
 from crowdflow.ui import progress, say
 
@@ -47,7 +47,8 @@ class Params:
         set: hand-set material values (eps, k, r_a, r_b, desired_speed, goal_weight, goal_tau, gamma).
         people, density: the crowd (a head count, or persons m-2 in the spawn areas).
         duration (s), fps: run length and recorded frame rate.
-        seed: initial positions; video: write simulate.mp4; threads, device: where it runs.
+        seed: initial positions (None: the scene file's `seed`, else 0); video: write simulate.mp4; threads,
+            device: where it runs.
     """
 
     exit_width: float | str | None = None
@@ -59,7 +60,7 @@ class Params:
     density: float | None = None
     duration: float | str | None = None
     fps: float | None = None
-    seed: int = 0
+    seed: int | None = None
     video: bool = True
     threads: int = 1
     device: str = "cpu"
@@ -84,7 +85,8 @@ class Params:
                 raise BadInput(f"event {e!r} is not a string", 'e.g. "repel@5 POINT (3 4) radius=1.5"')
         object.__setattr__(self, "duration", optional_duration(self.duration, what="--duration"))
         check_device(self.device)
-        check_seed(self.seed)
+        if self.seed is not None:
+            check_seed(self.seed)
         if self.people is not None and self.density is not None:
             raise BadInput("--people and --density both set the crowd", "pass one of them")
         if self.people is not None and not (is_whole(self.people) and self.people >= 1):
@@ -204,15 +206,6 @@ def check_crowd_override(cfg: SceneConfig, *, people: int | None, density: float
                    f"areas, {problem}", f"give a lower {option.split()[0]}")
 
 
-def check_event_times(events: tuple[str, ...], duration: float) -> None:
-    """Refuse an `--event` that starts at or after the end of the run: it would never happen."""
-    for text in events:
-        ev = parse_event(text)
-        if ev.time >= duration:
-            raise BadInput(f"--event '{text}' starts at {ev.time:g} s, at or after the end of the {duration:g} s run",
-                           f"give a time before {duration:g} s, or a longer --duration")
-
-
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     path = scene_path(inputs["scene"])
     model, start_from = inputs.get("model"), inputs.get("start_from")
@@ -225,9 +218,13 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     if start_from is not None:
         require_file(start_from, "trajectory file", "pass a PeTrack text or JuPedSim sqlite file")
     # the scene and the edits are checked before anything is computed or cached
-    cfg = apply_what_if(load_scene(path), params.what_if())
+    base = load_scene(path)
+    cfg = apply_what_if(base, params.what_if())
     check_run_size(cfg, people=params.people, density=params.density, duration=params.duration, fps=params.fps)
-    check_event_times(params.events, params.duration if params.duration is not None else cfg.duration)
+    check_event_times(cfg, params.duration if params.duration is not None else cfg.duration, own=len(base.events),
+                      texts=tuple(params.events))
+    check_force_keys(cfg, cfg.material, where="the scene's material")
+    check_force_keys(cfg, params.set, where="--set")
     material = Material.from_values({**cfg.material, **params.set})
     material.params(cfg.radius)
     if model is not None:
@@ -239,8 +236,8 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
         cache_inputs["start_from"] = FileInput(Path(start_from))
     cache_params = {"what_if": params.what_if().to_params(), "set": dict(params.set), "people": params.people,
                     "density": params.density, "duration": params.duration, "fps": params.fps,
-                    "seed": int(params.seed), "video": bool(params.video), "threads": int(params.threads),
-                    "device": params.device}
+                    "seed": int(cfg.seed if params.seed is None else params.seed),  # the scene's own was ignored
+                    "video": bool(params.video), "threads": int(params.threads), "device": params.device}
     return Prepared(inputs=cache_inputs, params=cache_params, label=cfg.name)
 
 

@@ -181,7 +181,33 @@ def scene_view(traj_m: Trajectories, geometry: SceneGeometry | None, p: SynthPar
     margin = p.margin if geometry is not None else max(p.margin, 0.5)
     if geometry is None:
         check_no_stray_position(traj_m, bounds, px_per_m=p.px_per_m, margin=margin)
+    else:
+        check_people_in_geometry(traj_m, geometry)
     return View.covering(bounds, px_per_m=p.px_per_m, margin=margin)
+
+
+MIN_INSIDE_SHARE = 0.5  # of the positions: fewer within a metre of the walkable area, and it is another scene's
+SAMPLED_POSITIONS = 100_000
+
+
+def check_people_in_geometry(traj: Trajectories, geometry: SceneGeometry) -> None:
+    """BadInput where most positions lie more than a metre off the geometry's walkable area: the view covers the
+    geometry, so the people were rendered outside the frame (a video with nobody in it, exit 0)."""
+    import shapely
+
+    n = len(traj.x)
+    if n == 0:
+        return
+    step = max(1, n // SAMPLED_POSITIONS)
+    near = geometry.walkable.buffer(1.0)
+    inside = float(np.mean(shapely.contains_xy(near, traj.x[::step], traj.y[::step])))
+    if inside < MIN_INSIDE_SHARE:
+        x0, y0, x1, y1 = geometry.walkable.bounds
+        raise BadInput(f"only {100 * inside:.0f} % of the trajectories' positions lie on the --geometry's walkable "
+                       f"area (x {x0:.3g}..{x1:.3g}, y {y0:.3g}..{y1:.3g} m); the people walk at x "
+                       f"{traj.x.min():.3g}..{traj.x.max():.3g}, y {traj.y.min():.3g}..{traj.y.max():.3g} m",
+                       "give the geometry of the scene the trajectories come from, in the same coordinates and "
+                       "units (metres)")
 
 
 STRAY_SHARE = 0.001  # of the rows (at least one): the positions at either end of x or y not where people walk
