@@ -212,7 +212,8 @@ ENTRANCE = '\n[[geometry.entrances]]\narea = "POLYGON ((0 6, 1 6, 1 7, 0 7, 0 6)
     # a scene file's events ran without a word where the same --event is refused
     ('\n[[events]]\ntime = 100\nkind = "repel"\nat = "POINT (3.5 4)"\n', [],
      "the scene file's events[0] starts at 100 s, at or after the end of the 30 s run"),
-    ('\n[[events]]\ntime = 1\nkind = "repel"\nat = "POINT (300 4)"\n', [], "the scene file's events[0] lies outside scene bottleneck"),
+    ('\n[[events]]\ntime = 1\nkind = "repel"\nat = "POINT (300 4)"\n', [],
+     "the scene file's events[0] lies outside scene bottleneck"),
     ('\n[[events]]\ntime = 1\nkind = "remove-obstacle"\nat = "POINT (3.5 4)"\n', [],
      "the scene file's events[0] removes no obstacle"),
     (ENTRANCE, [], "the scene file's geometry.entrances[0] starts at 40 s, at or after the end of the 30 s run"),

@@ -203,7 +203,8 @@ def load_scene(name_or_path: str | Path) -> SceneConfig:
         dx=r.number(top, "dx", "top level", positive=True), radius=r.number(top, "radius", "top level", positive=True),
         duration=r.number(top, "duration", "top level", default=20.0, positive=True),
         fps=r.number(top, "fps", "top level", default=10.0, positive=True),
-        seed=int(r.number(top, "seed", "top level", default=0.0, whole=True, minimum=0)), geometry=geometry, spawn=tuple(spawns),
+        seed=int(r.number(top, "seed", "top level", default=0.0, whole=True, minimum=0)), geometry=geometry,
+        spawn=tuple(spawns),
         material=material, events=events, source=str(path))
     check_consistent(cfg, r.fail)
     return cfg
