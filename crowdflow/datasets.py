@@ -474,17 +474,25 @@ class NewVideoDataset:
         return "\n".join(lines)
 
 
-def write_user_dataset(new: NewVideoDataset, *, replace_existing: bool = False) -> Dataset:
-    """Write the config into the user config folder (atomically) and return it as loaded.
-
-    BadInput where a config of that name is there already (unless replace_existing) or the folder
-    cannot be written."""
+def check_new_dataset(new: NewVideoDataset, *, replace_existing: bool = False) -> str:
+    """The config's text, checked to load; BadInput where a config of that name is there already (unless
+    replace_existing)."""
     path = user_dataset_path(new.name)
     if path.exists() and not replace_existing:
         raise BadInput(f"dataset '{new.name}' exists already ({path})",
                        "pass --replace to overwrite it, or pick another name")
     text = new.to_toml()
     parse_dataset(new.name, tomllib.loads(text), where=f"dataset {new.name}")  # what is written loads
+    return text
+
+
+def write_user_dataset(new: NewVideoDataset, *, replace_existing: bool = False) -> Dataset:
+    """Write the config into the user config folder (atomically) and return it as loaded.
+
+    BadInput where a config of that name is there already (unless replace_existing) or the folder
+    cannot be written."""
+    path = user_dataset_path(new.name)
+    text = check_new_dataset(new, replace_existing=replace_existing)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

@@ -136,6 +136,25 @@ def test_videos_of_two_frame_sizes_are_refused_when_added(user_dir, tiny_render,
     assert not (user_dir / "datasets").exists() or not list((user_dir / "datasets").iterdir())
 
 
+def test_a_failed_add_writes_no_transform_beside_the_video(user_dir, tiny_render, tmp_path):
+    """The transform was written before the name and the exits were checked, and the next add took its scale."""
+    clip = tmp_path / "clip.mp4"
+    shutil.copy(tiny_render / "video.mp4", clip)
+    noexit = tmp_path / "noexit.wkt"
+    noexit.write_text("walkable: POLYGON ((0 0, 7 0, 7 7, 0 7, 0 0))\n")
+    assert "--body-force goal needs an exit" in _fails(["datasets", "add", "m5", "--video", str(clip), "--scene",
+                                                        str(noexit), "--px-per-m", "12", "--body-force", "goal"])
+    assert not clip.with_name("clip.world_to_px.json").exists()
+    other = tmp_path / "other.mp4"
+    shutil.copy(tiny_render / "video.mp4", other)
+    _ok(["datasets", "add", "mine", "--video", str(other)])
+    assert "exists already" in _fails(["datasets", "add", "mine", "--video", str(clip), "--scene", str(DEMO_WKT),
+                                       "--px-per-m", "11"])
+    assert not clip.with_name("clip.world_to_px.json").exists()
+    out = _ok(["datasets", "add", "m6", "--video", str(clip)])
+    assert "px/m from the world_to_px.json" not in out and "uncalibrated px" in out
+
+
 def test_a_scene_without_a_scale_or_off_the_video_is_one_line(user_dir, tiny_render, tmp_path):
     clip = tmp_path / "clip.mp4"
     shutil.copy(tiny_render / "video.mp4", clip)

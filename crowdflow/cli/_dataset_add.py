@@ -16,14 +16,17 @@ from crowdflow.errors import BadInput, require_file
 from crowdflow.ui import say
 
 
-def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path], sizes: list[tuple[int, int]]) -> str:
-    """The scene file's text, checked: it parses, and it lies on every video at the scale (or its transform)."""
-    from crowdflow.io.geometry import (WorldToPixel, parse_lines, read_text, read_transform, transform_path,
-                                       write_transform)
+def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path],
+                sizes: list[tuple[int, int]]) -> tuple[str, list]:
+    """The scene file's text, checked: it parses, and it lies on every video at the scale (or its transform); and
+    the (video, WorldToPixel) transforms to write beside the videos that have none (`write_transforms`, once
+    every check has passed: a failed add left one that later adds took their scale from)."""
+    from crowdflow.io.geometry import WorldToPixel, parse_lines, read_text, read_transform, transform_path
 
     require_file(scene, "scene file", "pass `name: WKT` lines in metres to --scene")
     text = read_text(scene, what="a text file of WKT lines")
     geom = parse_lines(text, source=str(scene))
+    pending = []
     for v, (w, h) in zip(videos, sizes):
         beside = transform_path(v)
         if beside.is_file():
@@ -40,13 +43,30 @@ def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path], size
             raise BadInput(f"the scene's walkable area lies mostly outside {v.name} ({w} x {h} px at the scale)",
                            "give its coordinates in metres from the video's bottom-left corner, or fix --px-per-m")
         if not beside.is_file():
-            try:
-                write_transform(v, t)
-            except OSError as exc:
-                raise BadInput(f"cannot write {beside} ({exc.strerror or exc})",
-                               "put the video in a folder you can write") from None
-            say(f"{'':<9}wrote {beside} (top-down, {px_per_m:g} px/m)")
-    return text
+            pending.append((v, t))
+    return text, pending
+
+
+def write_transforms(pending: list) -> list[Path]:
+    """Write each (video, WorldToPixel) transform beside its video; the files written (removed again where one
+    cannot be written)."""
+    from crowdflow.io.geometry import transform_path, write_transform
+
+    written: list[Path] = []
+    for v, t in pending:
+        try:
+            write_transform(v, t)
+        except OSError as exc:
+            remove(written)
+            raise BadInput(f"cannot write {transform_path(v)} ({exc.strerror or exc})",
+                           "put the video in a folder you can write") from None
+        written.append(transform_path(v))
+    return written
+
+
+def remove(paths: list[Path]) -> None:
+    for p in paths:
+        p.unlink(missing_ok=True)
 
 
 def _scales_beside(videos: list[Path]) -> dict[Path, float]:
@@ -81,7 +101,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
                       scene: Path | None, radius: float | None, horizon: float, body_force: str, description: str,
                       replace: bool) -> None:
     """Check the videos and options, write the config, and say where it went and how to use it."""
-    from crowdflow.datasets import NewVideoDataset, write_user_dataset
+    from crowdflow.datasets import NewVideoDataset, check_new_dataset, write_user_dataset
     from crowdflow.flow.video import check_frame_rate, check_frames, probe
     from crowdflow.io.geometry import parse_lines
 
@@ -129,12 +149,22 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
             say(f"{'':<9}scale {scale:g} px/m from the world_to_px.json beside the video(s)")
             new = dataclasses.replace(new, px_per_m=scale)
             px_per_m = scale
+    pending: list = []
     if scene is not None:
-        text = _scene_text(Path(scene), px_per_m=px_per_m, videos=videos, sizes=[(i.width, i.height) for i in infos])
+        text, pending = _scene_text(Path(scene), px_per_m=px_per_m, videos=videos,
+                                    sizes=[(i.width, i.height) for i in infos])
         if body_force == "goal" and not parse_lines(text, source=str(scene)).exits:
             raise BadInput(f"--body-force goal needs an exit in {scene}", "add an `exit: POLYGON ((...))` line")
         new = dataclasses.replace(new, geometry=text)
-    ds = write_user_dataset(new, replace_existing=replace)
+    check_new_dataset(new, replace_existing=replace)  # before any file is written
+    written = write_transforms(pending)
+    try:
+        ds = write_user_dataset(new, replace_existing=replace)
+    except BadInput:
+        remove(written)
+        raise
+    for path in written:
+        say(f"{'':<9}wrote {path} (top-down, {px_per_m:g} px/m)")
     n = sum(i.n_frames for i in infos)
     say(f"dataset  {ds.name}  -> {ds.path}")
     say(f"{'':<9}{len(videos)} video(s), {n} frames, radius {ds.particle_radius:g} px, splits {ds.splits.describe()}"
