@@ -87,6 +87,8 @@ def test_an_obstacle_off_the_floor_is_refused_not_dropped():
                     "obstacle: POLYGON ((400 200, 500 200, 500 300, 400 300, 400 200))")  # in cm, say
     g = parse_lines(floor + "obstacle: POLYGON ((8 4, 10 4, 10 6, 8 6, 8 4))")  # one overlapping the edge stays
     assert g.walkable.area == pytest.approx(45 - 1)
+    with pytest.raises(BadInput, match=r"exit 1 lies outside the walkable area \(0, 0, 9, 5\)"):  # datasets add
+        parse_lines(floor + "exit: POLYGON ((30 0, 40 0, 40 5, 30 5, 30 0))")  # and synth took it, exit 0
 
 
 def test_world_to_pixel_is_the_synth_view_and_maps_shapes():

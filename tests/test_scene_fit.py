@@ -294,7 +294,7 @@ def test_an_exit_off_the_walkable_area_is_one_line_and_one_out_of_view_is_not(sc
 
     r = scene(50.0)
     assert r.exit_code == 2, r.output
-    assert "exit 'exit0' lies outside its walkable area" in r.output and "Traceback" not in r.output
+    assert "exit 1 lies outside the walkable area (0, 0, 20, 4)" in r.output and "Traceback" not in r.output
     assert scene(19.0).exit_code == 0
 
 

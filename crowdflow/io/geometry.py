@@ -440,6 +440,10 @@ def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
         walkable = walkable.difference(ob)
     if walkable.is_empty or walkable.area <= 0:
         raise BadInput(f"{source}: the walkable area is empty", "check the polygons")
+    for k, ex in enumerate(shapes["exit"]):  # the goal force pulled everyone towards it, across the walls
+        if not ex.intersects(walkable):
+            raise BadInput(f"{source}: exit {k + 1} lies outside the walkable area {_rounded(walkable.bounds)}",
+                           "an exit is a part of the walkable area: fix its coordinates (the walkable area's units)")
     return SceneGeometry(walkable=walkable, exits=tuple(Exit(name=f"exit{i}", area=e)
                                                         for i, e in enumerate(shapes["exit"])))
 
