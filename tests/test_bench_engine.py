@@ -2,6 +2,7 @@
 
 import json
 
+import pytest
 from typer.testing import CliRunner
 
 from crowdflow.cli.main import app
@@ -37,6 +38,30 @@ def test_bench_engine_rejects_an_unknown_device_in_one_line():
     res = CliRunner().invoke(app, ["bench", "engine", "--quick", "--device", "tpu"])
     assert res.exit_code == 2
     assert "unknown device 'tpu'; use --device cpu or --device cuda" in res.output
+
+
+def test_bench_engine_refuses_more_threads_than_the_machine_could_start():
+    res = CliRunner().invoke(app, ["bench", "engine", "--quick", "--threads", "100000"])  # "failed: (no output)"
+    assert res.exit_code == 2 and "--threads 100000 must be from 1 to" in res.output, res.output
+
+
+def test_bench_files_land_all_or_none_and_a_file_at_o_is_refused_first(tmp_path, monkeypatch):
+    """A Ctrl-C while the plot was drawn left bench.json and bench.csv; -o a file said 'File exists' after the
+    run."""
+    import crowdflow.bench.aggregate as agg
+
+    def interrupted(report, path):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(agg, "plot_bench", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        agg.write_bench({"rows": []}, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    (tmp_path / "afile").write_text("x")
+    res = CliRunner().invoke(app, ["bench", "extract", "--quick", "-o", str(tmp_path / "afile"), "--cache-dir",
+                                   str(tmp_path / "c")])
+    assert res.exit_code == 2 and f"-o {tmp_path / 'afile'} is a file" in " ".join(res.output.split()), res.output
+    assert "rows in" not in res.output  # refused before the rows were measured
 
 
 def test_phase_timing_wraps_the_step_from_outside_and_changes_nothing():

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from crowdflow.errors import BadInput
+from crowdflow.cache.stage import check_output_dir, place_outputs
 
 BENCH_SCHEMA = "crowdflow.bench"
 BENCH_VERSION = 1
@@ -63,8 +64,7 @@ def run_bench(*, quick: bool, out_dir: Path, store, groups: Sequence[str] = ("en
     unknown = sorted(set(groups) - {"engine", "extract", "models"})
     if unknown:
         raise BadInput(f"unknown bench group(s) {', '.join(unknown)}", "choose from engine, extract, models")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = check_output_dir(Path(out_dir))  # a file there was "File exists" after the run; made at the end
     say = report or (lambda line: None)
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
@@ -92,7 +92,17 @@ def run_bench(*, quick: bool, out_dir: Path, store, groups: Sequence[str] = ("en
 
 
 def write_bench(report: dict[str, Any], out_dir: Path) -> dict[str, Path]:
-    """bench.json, bench.csv (one line per row) and bench.png."""
+    """bench.json, bench.csv (one line per row) and bench.png in out_dir, all or none (a Ctrl-C while the plot was
+    drawn left the other two, and one before the end an empty folder)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="crowdflow-bench-") as tmp:
+        made = _write_bench_files(report, Path(tmp))
+        place_outputs(list(made.values()), out_dir)
+    return {k: out_dir / p.name for k, p in made.items()}
+
+
+def _write_bench_files(report: dict[str, Any], out_dir: Path) -> dict[str, Path]:
     paths = {"json": out_dir / "bench.json", "csv": out_dir / "bench.csv", "png": out_dir / "bench.png"}
     paths["json"].write_text(json.dumps(report, indent=2) + "\n")
     with open(paths["csv"], "w", newline="") as fh:

@@ -57,11 +57,10 @@ def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Op
                threads: int = 1) -> None:
     from crowdflow.bench.engine import run_engine_bench
     from crowdflow.cache.stage import check_writable_output
-    from crowdflow.errors import BadInput
+    from crowdflow.stages.simulate import check_threads
     from crowdflow.ui import say
 
-    if threads < 1:
-        raise BadInput(f"--threads {threads} must be at least 1", "e.g. --threads 1")
+    check_threads(threads)  # 100000 failed each size's subprocess with "(no output)"
     if json_path is not None:  # before the minutes of measuring, not after; a missing folder is refused, as by
         check_writable_output(json_path, "--json")  # every other output option (it was created)
     say(f"bench engine  {'quick' if quick else 'full'}: one subprocess per size, {threads} threads")
