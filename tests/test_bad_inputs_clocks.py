@@ -218,9 +218,15 @@ def test_an_empty_mask_option_is_named(tmp_path):
     assert "--mask '' is empty" in res.output, res.output
 
 
-def test_cache_list_of_a_folder_that_is_not_there_says_so(tmp_path):
-    res = runner.invoke(app, ["cache", "list", "--cache-dir", str(tmp_path / "typo")])
+@pytest.mark.parametrize("args", [["list"], ["verify"], ["show", "897a"]])  # verify and show said all was well
+def test_cache_list_of_a_folder_that_is_not_there_says_so(tmp_path, args):
+    res = runner.invoke(app, ["cache", *args, "--cache-dir", str(tmp_path / "typo")])
     assert res.exit_code == 2 and f"there is no cache at {tmp_path / 'typo'}" in res.output.replace("\n", "")
+
+
+def test_cache_show_of_an_empty_key_is_refused(tmp_path):
+    res = runner.invoke(app, ["cache", "show", "", "--cache-dir", str(tmp_path)])  # "'' matches 11 artifacts"
+    assert res.exit_code == 2 and "cache show needs a key or its first characters" in res.output, res.output
 
 
 def _synth_video(tmp_path: Path, px_per_m: float) -> Path:

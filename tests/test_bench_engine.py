@@ -38,6 +38,7 @@ def test_bench_engine_rejects_an_unknown_device_in_one_line():
     res = CliRunner().invoke(app, ["bench", "engine", "--quick", "--device", "tpu"])
     assert res.exit_code == 2
     assert "unknown device 'tpu'; use --device cpu or --device cuda" in res.output
+    assert len(res.output.strip().splitlines()) == 1, res.output  # the header line came first
 
 
 def test_bench_engine_refuses_more_threads_than_the_machine_could_start():

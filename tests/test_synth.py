@@ -278,3 +278,4 @@ def test_a_sqlite_file_without_trajectories_is_its_one_line(tmp_path):
     r = runner.invoke(app, ["synth", str(tmp_path / "other.sqlite"), "--duration", "1", "--cache-dir",
                             str(tmp_path / "c")])
     assert r.exit_code == 2 and "trajectory_data" in r.output and "without walls" not in r.output, r.output
+    assert "not not" not in r.output  # PedPy's wording, passed through

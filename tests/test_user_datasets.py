@@ -176,10 +176,10 @@ def test_an_existing_name_needs_replace_and_add_options_need_add(user_dir, tiny_
     assert "exists already" in _fails(["datasets", "add", "mine", "--video", video, "--horizon", "3"])
     _ok(["datasets", "add", "mine", "--video", video, "--horizon", "3", "--replace"])
     assert load_dataset("mine").horizon == 3
-    assert "belong(s) to `crowdflow datasets add NAME`" in _fails(["datasets", "mine", "--video", video])
+    assert "belongs to `crowdflow datasets add NAME`" in _fails(["datasets", "mine", "--video", video])
     for option in (["--replace"], ["--horizon", "3"], ["--description", "x"], ["--horizon", "2"],
                    ["--body-force", "none"], ["--description", ""]):  # ignored by a listing (the last 3: the defaults)
-        assert f"{option[0]} belong(s) to `crowdflow datasets add NAME`" in _fails(["datasets", *option])
+        assert f"{option[0]} belongs to `crowdflow datasets add NAME`" in _fails(["datasets", *option])
     assert "unreadable" not in _ok(["datasets", "mine"])
 
 

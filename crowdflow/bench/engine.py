@@ -235,6 +235,19 @@ def measure_in_subprocess(n: int, per_cell: float, *, device: str, threads: int,
     return EngineResult(**json.loads(out.stdout.strip().splitlines()[-1]))
 
 
+def check_devices(devices) -> tuple[str, ...]:
+    """The devices to measure (default cpu, plus cuda when present); BadInput for one that is not there."""
+    import torch
+
+    devices = tuple(devices or (("cpu", "cuda") if torch.cuda.is_available() else ("cpu",)))
+    for d in devices:
+        if d not in ("cpu", "cuda"):
+            raise BadInput(f"unknown device '{d}'", "use --device cpu or --device cuda")
+        if d == "cuda" and not torch.cuda.is_available():
+            raise BadInput("--device cuda but torch sees no CUDA device", "use --device cpu")
+    return devices
+
+
 def run_engine_bench(*, quick: bool = False, sizes=None, per_cell=None, devices=None, threads: int = THREADS,
                      json_path: Path | None = None, report=None) -> list[EngineResult]:
     """Measure every (device, N, density) and write the results as JSON when asked.
@@ -251,12 +264,7 @@ def run_engine_bench(*, quick: bool = False, sizes=None, per_cell=None, devices=
     per_cell = tuple(per_cell or ((2.0,) if quick else PER_CELL))
     if any(n < 2 for n in sizes) or any(d <= 0 for d in per_cell):
         raise BadInput("bench sizes must be >= 2 people and densities > 0 people per cell")
-    devices = tuple(devices or (("cpu", "cuda") if torch.cuda.is_available() else ("cpu",)))
-    for d in devices:
-        if d not in ("cpu", "cuda"):
-            raise BadInput(f"unknown device '{d}'", "use --device cpu or --device cuda")
-        if d == "cuda" and not torch.cuda.is_available():
-            raise BadInput("--device cuda but torch sees no CUDA device", "use --device cpu")
+    devices = check_devices(devices)
     results = []
     for device in devices:
         for d in per_cell:

@@ -130,9 +130,11 @@ def _models_on(fields: xr.Dataset, paths: tuple[Path, ...], *, scene: str = "", 
             m.name = model_row_name(m.name, Path(p))
             out.append(m)
         elif report:
-            g = m.checkpoint.grid
+            g, units = m.checkpoint.grid, m.checkpoint.scales.space_units
+            own = str(fields.attrs.get("space_units", "px"))
             report(f"{'bench':<9}[yellow]left out[/] --model {p} on {scene}: trained on a {g.nx} x {g.ny} grid of "
-                   f"{g.dx:g}, the scene's is {here.nx} x {here.ny} of {here.dx:g} (bench a model trained on it)")
+                   f"{g.dx:g} {units} cells, the scene's is {here.nx} x {here.ny} of {here.dx:g} {own} "
+                   "(bench a model trained on it)")
     return out
 
 

@@ -75,20 +75,30 @@ def list_(stage: Annotated[Optional[str], typer.Argument(help="Only this stage."
                       f"{_size(e) / 1e6:.1f} MB")
     for d in damaged:
         table.add_row(d.stage, d.short, f"[red]damaged:[/] {escape(d.reason)}", "", "", "")
-    if not store.root.exists() and store.root != DEFAULT_ROOT:  # a mistyped one listed as if an empty cache
-        raise BadInput(f"there is no cache at {store.root}", "check --cache-dir (or CROWDFLOW_CACHE); a stage run "
-                       "with it makes the folder")
+    _require_cache(store)
     console.print(table)
     say(f"{len(entries)} artifact(s)"
         + (f", {len(damaged)} damaged (`crowdflow cache clear KEY` or `crowdflow cache verify` removes them)"
            if damaged else ""))
 
 
+def _require_cache(store) -> None:
+    """BadInput where a cache folder given (not the default) does not exist: a mistyped one was listed or verified
+    as an empty cache, exit 0."""
+    if not store.root.exists() and store.root != DEFAULT_ROOT:
+        raise BadInput(f"there is no cache at {store.root}", "check --cache-dir (or CROWDFLOW_CACHE); a stage run "
+                       "with it makes the folder")
+
+
 @cache_app.command()
 def show(key: Annotated[str, typer.Argument(help="A key or its first characters.")],
          cache_dir: CacheDir = None) -> None:
     """Show one artifact's manifest (stage, parameters, inputs, outputs, versions)."""
-    entries, damaged = _store(cache_dir).scan()
+    if not key.strip():  # '' is the start of every key: "'' matches 11 artifacts"
+        raise BadInput("cache show needs a key or its first characters, not an empty one", "see `crowdflow cache list`")
+    store = _store(cache_dir)
+    _require_cache(store)
+    entries, damaged = store.scan()
     found = [e for e in entries if e.key.startswith(key)]
     broken = [d for d in damaged if d.key.startswith(key)]
     if not found and not broken:
@@ -162,6 +172,7 @@ def verify(cache_dir: CacheDir = None) -> None:
     from crowdflow.cache.store import CorruptEntry
 
     store = _store(cache_dir)
+    _require_cache(store)
     ok = bad = 0
     for stage, key in store.keys():
         try:

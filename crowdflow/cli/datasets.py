@@ -57,7 +57,8 @@ def datasets(
         return
     given = [k for k, v in add_only.items() if v] + (["a second name"] if new_name else [])
     if given:
-        raise BadInput(f"{', '.join(given)} belong(s) to `crowdflow datasets add NAME`",
+        verb = "belongs" if len(given) == 1 else "belong"
+        raise BadInput(f"{', '.join(given)} {verb} to `crowdflow datasets add NAME`",
                        "write crowdflow datasets add NAME --video clip.mp4 ...")
     from rich.markup import escape
     from rich.table import Table

@@ -278,6 +278,11 @@ def check_sqlite_intact(path: Path) -> None:
                        "copy the file again from where JuPedSim wrote it, or run the simulation again")
 
 
+def _said(exc: Exception) -> str:
+    """PedPy's message, its "does not not contain" mended."""
+    return str(exc).replace("does not not", "does not")
+
+
 def read_jupedsim_sqlite(path: Path, *, frame_step: int = DEFAULT_FRAME_STEP) -> Trajectories:
     """Read a JuPedSim sqlite trajectory file (via PedPy's loader), positions in metres."""
     import pedpy
@@ -286,7 +291,7 @@ def read_jupedsim_sqlite(path: Path, *, frame_step: int = DEFAULT_FRAME_STEP) ->
         td = pedpy.load_trajectory_from_jupedsim_sqlite(trajectory_file=Path(path))
     except Exception as exc:  # PedPy raises LoadTrajectoryError, sqlite3 DatabaseError...
         check_sqlite_intact(path)
-        raise BadInput(f"cannot read JuPedSim trajectories from {path} ({exc})", JUPEDSIM_HINT) from exc
+        raise BadInput(f"cannot read JuPedSim trajectories from {path} ({_said(exc)})", JUPEDSIM_HINT) from exc
     fps = float(td.frame_rate)
     if not (math.isfinite(fps) and fps > 0):
         raise BadInput(f"{path}: its frame rate is broken (fps = {fps:g} in its metadata table, not a number > 0)",
@@ -303,7 +308,7 @@ def read_jupedsim_geometry(path: Path) -> str:
     try:
         return pedpy.load_walkable_area_from_jupedsim_sqlite(trajectory_file=Path(path)).polygon.wkt
     except Exception as exc:
-        raise BadInput(f"cannot read the geometry of {path} ({exc})", "pass a JuPedSim sqlite file") from exc
+        raise BadInput(f"cannot read the geometry of {path} ({_said(exc)})", "pass a JuPedSim sqlite file") from exc
 
 
 def read_trajectories(path: Path, *, fps: float | None = None, unit: str | None = None,
