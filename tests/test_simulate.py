@@ -248,6 +248,10 @@ def test_the_scene_files_seed_is_the_runs_seed(tmp_path):
     (["--scene", "bottleneck", "--set", "viscosity=2"], "--set: unknown parameter 'viscosity'"),
     (["--scene", "bottleneck", "--set", "eps"], "--set 'eps' is not key=value"),
     (["--scene", "bottleneck", "--add-obstacle", "POINT (50 50)"], "touches none of the walkable area"),
+    # what-ifs that ran as the unedited scene, exit 0: an obstacle on the outer wall's far side, the exit's own width
+    (["--scene", "bottleneck", "--add-obstacle", "POLYGON ((7 3, 8 3, 8 4, 7 4, 7 3))"],
+     "touches none of the walkable area"),
+    (["--scene", "bottleneck", "--exit-width", "1m"], "--exit-width 1 m is the width the exit has already"),
     (["--scene", "enclosed-push", "--exit-width", "2m"], "has no exit with a door line"),
     (["--scene", "bottleneck", "--exit-width", "wide"], "'wide' is not a length"),
     (["--scene", "bottleneck", "--event", "boom@1 POINT (1 1)"], "unknown event kind 'boom'"),

@@ -64,6 +64,11 @@ def with_exit_width(cfg: SceneConfig, width: float, *, name: str | None = None) 
         what = f"no exit named '{name}' with a door" if name else "no exit with a door line"
         raise BadInput(f"scene {cfg.name} has {what} to resize (exits with doors: {names})",
                        "add door = \"LINESTRING (...)\" and depth to the exit in the scene file")
+    if all(math.isclose(width, e.width, rel_tol=1e-9, abs_tol=1e-9) for e in doors):  # the unedited scene, exit 0
+        said = ", ".join(f"{e.name} {e.width:g} m" for e in doors)
+        raise BadInput(f"--exit-width {width:g} m is the width the exit has already ({said}): the run would be the "
+                       f"unedited scene's", f"drop --exit-width to simulate scene {cfg.name} as it is, or give "
+                                           "another width")
     for e in doors:
         span = _wall_span(geo.walkable, e.door)
         if width > span + 1e-9:
@@ -146,7 +151,8 @@ def with_obstacle(cfg: SceneConfig, geom: BaseGeometry | str, *, radius: float =
     if g.geom_type not in ("Polygon", "MultiPolygon") or g.area <= 0:
         raise BadInput(f"--add-obstacle must be a POINT or a POLYGON, not a {g.geom_type}",
                        'write it as "POINT (x y)" with --radius, or "POLYGON ((...))"')
-    if not g.intersects(walk):  # the bounds alone read as if a point inside them were outside
+    if g.intersection(walk).area <= 0:  # the bounds alone read as if a point inside them were outside; and one
+        # that only shares the outer wall's edge (or touches it) took no floor: the run was the unedited one
         raise BadInput(f"the obstacle at {g.centroid.x:.3g}, {g.centroid.y:.3g} touches none of the walkable area "
                        f"(its floor lies within x {walk.bounds[0]:.3g} to {walk.bounds[2]:.3g}, y {walk.bounds[1]:.3g}"
                        f" to {walk.bounds[3]:.3g}, walls and holes excluded)", "place it on the scene's floor")
