@@ -120,8 +120,8 @@ def test_bench_says_which_model_it_leaves_out_and_why(tmp_path):
     other = drifting_blob(30, grid=GRID.__class__(x0=0.0, y0=0.0, dx=2.0, nx=6, ny=5))
     said: list[str] = []
     assert _models_on(other, (tmp_path / "model.pt",), scene="demo", report=said.append) == []
-    assert said and "left out[/] --model" in said[0] and "trained on a 12 x 10 grid of 1 m cells, the scene's is 6 x 5 of 2 m" \
-        in said[0], said
+    assert said and "left out[/] --model" in said[0], said
+    assert "trained on a 12 x 10 grid of 1 m cells, the scene's is 6 x 5 of 2 m" in said[0], said
     here = drifting_blob(30)
     assert len(_models_on(here, (tmp_path / "model.pt",), scene="demo", report=said.append)) == 1
 
