@@ -238,9 +238,9 @@ def test_cli_over_a_video_the_fields_do_not_come_from_is_refused_before_drawing(
     assert not (tmp_path / "o").exists() and "maps" not in res.output
 
 
-def test_cli_over_another_take_of_the_same_size_and_length_is_refused(tmp_path):
+def test_cli_over_another_take_of_the_same_size_and_length_is_said(tmp_path):
     """Fields name their video's content: another video of the camera, as large and as long, drew other people
-    under the maps, exit 0."""
+    under the maps without a word."""
     from tests.conftest import write_translation_video
 
     cache = ["--cache-dir", str(tmp_path / "c")]
@@ -251,12 +251,11 @@ def test_cli_over_another_take_of_the_same_size_and_length_is_refused(tmp_path):
         assert (r := runner.invoke(app, [*args, *cache])).exit_code == 0, r.output
     over = ["analyze", "speed", str(tmp_path / "fields.nc"), "--over"]
     res = runner.invoke(app, [*over, str(tmp_path / "take2.avi"), "-o", str(tmp_path / "o"), *cache])
-    assert res.exit_code == 2, res.output
-    assert "--over take2.avi is not the video fields.nc comes from (its frames are not those of take1.avi)" \
-        in " ".join(res.output.split())
-    assert not (tmp_path / "o").exists()
-    res = runner.invoke(app, [*over, str(tmp_path / "take1.avi"), "-o", str(tmp_path / "o"), *cache])
-    assert res.exit_code == 0 and (tmp_path / "o" / "analysis.mp4").stat().st_size > 0, res.output
+    assert res.exit_code == 0, res.output  # said, not refused: a re-encoded copy is another file of the same frames
+    assert "--over take2.avi is not the file fields.nc was extracted from (take1.avi)" in " ".join(res.output.split())
+    res = runner.invoke(app, [*over, str(tmp_path / "take1.avi"), "-o", str(tmp_path / "o1"), *cache])
+    assert res.exit_code == 0 and (tmp_path / "o1" / "analysis.mp4").stat().st_size > 0, res.output
+    assert "is not the file" not in res.output
 
 
 @pytest.mark.parametrize("args, message", [

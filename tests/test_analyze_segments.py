@@ -30,7 +30,7 @@ def _fields(path: Path, n: int = 23) -> Path:
 
 
 def _files(folder: Path) -> dict[str, bytes]:
-    return {f.name: f.read_bytes() for f in sorted(folder.iterdir()) if f.is_file()}
+    return {f.name: f.read_bytes() for f in sorted(folder.iterdir()) if f.is_file() and f.name != ".crowdflow-placed"}
 
 
 def _analyze(fields: Path, out: Path, cache: Path, *extra: str):
@@ -68,11 +68,21 @@ def test_a_rerun_into_the_same_folder_leaves_one_run_and_the_users_own_files(tmp
     assert sum(f.startswith("curl_") for f in _files(out)) == 23
     (out / "notes.txt").write_text("mine")
     r = _analyze(fields, out, cache)  # every 2nd map: the 11 odd ones of the first run stayed, a mix of two runs
-    assert r.exit_code == 0 and "11 files of the last run there removed" in r.output, r.output
+    assert r.exit_code == 0 and "11 files of its last run there removed" in r.output, r.output
     files = _files(out)
     assert sum(f.startswith("curl_") for f in files) == 12 and files["notes.txt"] == b"mine"
     assert _analyze(fields, tmp_path / "fresh", cache).exit_code == 0
     assert files.keys() - {"notes.txt"} == _files(tmp_path / "fresh").keys()  # the folder of that run alone
+    # another command's outputs, and a file of a placed name that the user wrote since, stay
+    sim = runner.invoke(app, ["simulate", "--scene", "bottleneck", "--duration", "0.5s", "--no-video", "-o",
+                              str(out), "--cache-dir", str(cache)])
+    assert sim.exit_code == 0 and (out / "fields.nc").is_file(), sim.output
+    (out / "curl_0000.png").write_bytes(b"mine now")
+    r = runner.invoke(app, ["analyze", "curl", str(out / "fields.nc"), "-o", str(out), "--cache-dir", str(cache)])
+    assert r.exit_code == 0, r.output  # no maps this time: analyze's 11 other maps go, its input and mine stay
+    after = _files(out)
+    assert (out / "fields.nc").is_file() and after["curl_0000.png"] == b"mine now" and after["notes.txt"] == b"mine"
+    assert sum(f.startswith("curl_") for f in after) == 1
 
 
 def test_a_killed_analyze_goes_on_from_its_finished_maps(tmp_path, monkeypatch):

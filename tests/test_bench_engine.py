@@ -58,11 +58,14 @@ def test_bench_files_land_all_or_none_and_a_file_at_o_is_refused_first(tmp_path,
     with pytest.raises(KeyboardInterrupt):
         agg.write_bench({"rows": []}, tmp_path / "out")
     assert not (tmp_path / "out").exists()
+    monkeypatch.undo()
     (tmp_path / "afile").write_text("x")
     res = CliRunner().invoke(app, ["bench", "extract", "--quick", "-o", str(tmp_path / "afile"), "--cache-dir",
                                    str(tmp_path / "c")])
     assert res.exit_code == 2 and f"-o {tmp_path / 'afile'} is a file" in " ".join(res.output.split()), res.output
     assert "rows in" not in res.output  # refused before the rows were measured
+    res = CliRunner().invoke(app, ["bench", "extract", "--quick", "--cache-dir", str(tmp_path / "fresh" / "c")])
+    assert res.exit_code == 0 and (tmp_path / "fresh" / "bench" / "bench.csv").is_file(), res.output  # no -o given
 
 
 def test_phase_timing_wraps_the_step_from_outside_and_changes_nothing():

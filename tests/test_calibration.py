@@ -65,9 +65,17 @@ def test_a_mistyped_pair_is_named_and_clicks_a_few_px_off_are_not(tmp_path):
     slip[5, 0] += 3.0  # one x typed 3 m off: least squares bent the whole view to it without a word
     rows[5] = ",".join(f"{c:g}" for c in (*clicked[5], *slip[5]))
     f.write_text("u_px,v_px,x_m,y_m\n" + "\n".join(rows) + "\n")
-    with pytest.raises(BadInput, match=r"pair 6 \(.* m\) lies \d+ px from where the other pairs put it") as exc:
+    with pytest.raises(BadInput, match=r"pair 6 \(.* m\) lies \d+ px from where the other 7 pairs put it") as exc:
         read_calibration(f, height_px=576, width_px=768)
     assert "delete that line" in exc.value.hint
+
+
+def test_a_sound_calibration_with_noisy_clicks_is_not_blamed_on_one_pair():
+    """RANSAC alone refused these six 1080p pairs, all within 3.4 px of the least-squares fit ("pair 4 lies 124 px
+    from where the other pairs put it"): its exact 4-pair models left one sound pair out and extrapolated it."""
+    pairs = np.array([[847, 143, -2.3, 29.39], [1346.9, 405.9, 4.85, 17.27], [1137.1, 61.3, 4.26, 37.2],
+                      [263.5, 899, -5.3, 8.54], [1427.6, 235.2, 7.74, 23.92], [1143.8, 435.2, 2.27, 16.45]])
+    assert Calibration.from_points(pairs[:, :2], pairs[:, 2:]).n_points == 6
 
 
 def test_points_csv_and_calibration_json(tmp_path):
@@ -153,9 +161,10 @@ def test_an_analysis_leaves_what_a_tilted_camera_never_sees_blank(tmp_path):
     speed = xr.open_dataset(tmp_path / "a" / "analysis.nc")[N.VAR_SPEED].values
     gx, gy = np.meshgrid(m[N.DIM_X].values, m[N.DIM_Y].values)
     view = shapely.Polygon(cal.to_ground(np.array([[0, 0], [200, 0], [200, 160], [0, 160]], float)))
-    far = ~shapely.contains_xy(view.buffer(0.5), gx, gy)  # beyond any pixel's reach
+    far = ~shapely.contains_xy(view.buffer(1.1), gx, gy)  # beyond any pixel's reach: 1.5 cells each way
     near = shapely.contains_xy(view.buffer(-0.5), gx, gy)  # seen whole
-    assert far.mean() > 0.1 and np.isnan(speed[:, far]).all()  # blank, not a crowd standing still
+    assert far.mean() > 0.1 and (m[N.VAR_MASS].values[:, far] == 0).all()  # no observation at all there
+    assert np.isnan(speed[:, far]).all()  # blank, not a crowd standing still
     assert np.isfinite(speed[:, near]).all() and (speed[:, near] > 0).all()
 
 

@@ -71,6 +71,19 @@ def test_not_a_video(tmp_path, cache, name, content, words):
     _nothing_cached(cache)
 
 
+def test_a_y4m_video_whose_frames_read_as_text_is_a_video(tmp_path, cache):
+    """Its header is text and dark frames (bytes 16..80) decode as UTF-8: it was refused as 'a text file'."""
+    rng = np.random.default_rng(0)
+    frames = []
+    for k in range(6):
+        y = np.full((32, 32), 16, np.uint8)
+        y[8:24, 4 + k:20 + k] = rng.integers(40, 80, (16, 16))  # a dark patch moving right
+        frames.append(b"FRAME\n" + y.tobytes() + bytes([64]) * (2 * 16 * 16))
+    (tmp_path / "dark.y4m").write_bytes(b"YUV4MPEG2 W32 H32 F10:1 Ip A1:1 C420jpeg\n" + b"".join(frames))
+    r = invoke("extract", str(tmp_path / "dark.y4m"), "--mask", "none", "--cache-dir", str(cache))
+    assert r.exit_code == 0 and "computed" in r.output, r.output
+
+
 def test_one_frame_video(tmp_path, cache):
     p = tmp_path / "one.avi"
     write_translation_video(p, n=1)

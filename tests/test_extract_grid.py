@@ -208,6 +208,15 @@ def test_the_mass_is_video_pixels_whatever_the_extract_scale(tmp_path, translati
     assert us[1] == pytest.approx(us[0], rel=0.1)  # the same px/s
 
 
+@pytest.mark.parametrize("method, kept", [("farneback", True), ("truth", False)])
+def test_the_fields_name_the_video_they_come_from(tmp_path, method, kept):
+    """analyze --over compares it with the video given; synth's true flow names its trajectories, not a video."""
+    write_flow(tmp_path / "f.h5", np.zeros((2, 32, 32, 2), np.float32), time=np.arange(2) / 10, fps=10.0,
+               method=method, source_sha="ab12" * 8)
+    grid_flow(tmp_path / "f.h5", tmp_path / "f.nc", GridParams(dx=8, mask="none"), show_progress=False)
+    assert (open_fields(tmp_path / "f.nc").attrs.get(N.ATTR_SOURCE_SHA) == "ab12" * 8) == kept
+
+
 def test_real_video_clip(tmp_path, vtest):
     out = tmp_path / "flow.h5"
     info = compute_flow(vtest, out, ExtractParams(method="dis", preset="fast", stride=1, duration=1.0),

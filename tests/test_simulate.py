@@ -193,7 +193,8 @@ GOOD = (SCENE_DIR / "bottleneck.toml").read_text()
      "geometry.exits[0].door has no length"),  # the table said the exit was 0 m wide
     (lambda s: s.replace("people = 170", "people = 170\nvelocity = [1e30, 0]"),
      "spawn[0].velocity = [1e+30, 0] m/s is faster than anyone walks or runs"),
-    (lambda s: "seed = 1.5\n" + s, "top level.seed = 1.5 is not a whole number"),
+    (lambda s: "seed = 1.5\n" + s, "seed = 1.5 is not a whole number from 0 to 4294967295"),
+    (lambda s: "seed = 5000000000\n" + s, "seed = 5000000000 is not a whole number from 0 to 4294967295"),
 ])
 def test_each_bad_scene_file_gives_one_clear_line(tmp_path, change, message):
     bad = tmp_path / "bad.toml"
@@ -216,7 +217,7 @@ ENTRANCE = '\n[[geometry.entrances]]\narea = "POLYGON ((0 6, 1 6, 1 7, 0 7, 0 6)
      "the scene file's events[0] lies outside scene bottleneck"),
     ('\n[[events]]\ntime = 1\nkind = "remove-obstacle"\nat = "POINT (3.5 4)"\n', [],
      "the scene file's events[0] removes no obstacle"),
-    (ENTRANCE, [], "the scene file's geometry.entrances[0] starts at 40 s, at or after the end of the 30 s run"),
+    (ENTRANCE, [], "the scene file's geometry.entrances[0] starts at 40 s, at or after the end of its 30 s run"),
     ("", ["--set", "centripetal_weight=5"],  # it ran and changed nothing: the scene has the goal force only
      "--set centripetal_weight is a value of the centripetal force, and scene bottleneck has goal"),
     ("", ["--event", "repel@40 POINT (3.5 4)"], "--event 'repel@40 POINT (3.5 4)' starts at 40 s"),
@@ -226,7 +227,24 @@ def test_what_a_scene_file_or_option_would_never_do_is_one_line(tmp_path, extra,
     bad.write_text(GOOD + extra)
     res = runner.invoke(app, ["simulate", "--scene", str(bad), *args, "--cache-dir", str(tmp_path / "c")])
     assert res.exit_code == 2 and message in " ".join(res.output.split()), res.output
-    assert "Traceback" not in res.output and not list((tmp_path / "c").rglob("trajectories.csv"))
+    assert "Traceback" not in res.output and not list((tmp_path / "c").rglob("trajectories.txt"))
+
+
+def test_an_exit_width_the_exit_has_already_is_said_and_runs(tmp_path):
+    """It ran as the unedited scene without a word; a sweep of widths may include it, so it is said, not refused."""
+    r = runner.invoke(app, ["simulate", "--scene", "bottleneck", "--exit-width", "1m", "--duration", "0.5s",
+                            "--no-video", "--cache-dir", str(tmp_path / "c")])
+    assert r.exit_code == 0 and "--exit-width 1 m is the width the exit has already" in " ".join(r.output.split())
+
+
+def test_a_shorter_preview_of_a_scene_with_later_events_runs(tmp_path):
+    """The scene file's events are checked against its own duration, not a shorter --duration."""
+    f = tmp_path / "s.toml"
+    later = '\n[[events]]\ntime = 10\nkind = "repel"\nat = "POINT (3.5 4)"\n'
+    f.write_text(GOOD + later + ENTRANCE.replace("40", "20"))
+    r = runner.invoke(app, ["simulate", "--scene", str(f), "--duration", "0.5s", "--no-video", "--cache-dir",
+                            str(tmp_path / "c")])
+    assert r.exit_code == 0, r.output
 
 
 def test_the_scene_files_seed_is_the_runs_seed(tmp_path):
@@ -251,7 +269,6 @@ def test_the_scene_files_seed_is_the_runs_seed(tmp_path):
     # what-ifs that ran as the unedited scene, exit 0: an obstacle on the outer wall's far side, the exit's own width
     (["--scene", "bottleneck", "--add-obstacle", "POLYGON ((7 3, 8 3, 8 4, 7 4, 7 3))"],
      "touches none of the walkable area"),
-    (["--scene", "bottleneck", "--exit-width", "1m"], "--exit-width 1 m is the width the exit has already"),
     (["--scene", "enclosed-push", "--exit-width", "2m"], "has no exit with a door line"),
     (["--scene", "bottleneck", "--exit-width", "wide"], "'wide' is not a length"),
     (["--scene", "bottleneck", "--event", "boom@1 POINT (1 1)"], "unknown event kind 'boom'"),

@@ -98,7 +98,7 @@ def write_bench(report: dict[str, Any], out_dir: Path) -> dict[str, Path]:
 
     with tempfile.TemporaryDirectory(prefix="crowdflow-bench-") as tmp:
         made = _write_bench_files(report, Path(tmp))
-        place_outputs(list(made.values()), out_dir)
+        place_outputs(list(made.values()), out_dir, by="bench")
     return {k: out_dir / p.name for k, p in made.items()}
 
 

@@ -354,44 +354,66 @@ def place_output(src: Path, out: Path, option: str = "-o") -> None:
         raise err from exc
 
 
-PLACED = ".crowdflow-placed"  # in a folder output: the names of the files the last run placed there, one per line
+PLACED = ".crowdflow-placed"  # in a folder output: JSON, each file a command placed there (name: by, size, mtime)
 
 
-def placed_before(out_dir: Path) -> set[str]:
-    """The names of the files an earlier run placed in out_dir (its PLACED record; none without one)."""
+def read_placed(out_dir: Path) -> dict[str, dict]:
+    """The files earlier runs placed in out_dir: name -> {"by": command, "size": bytes, "mtime_ns": ...} (PLACED;
+    empty without one, or where it cannot be read)."""
     try:
-        names = (out_dir / PLACED).read_text(encoding="utf-8").splitlines()
-    except (OSError, UnicodeDecodeError):
-        return set()
-    return {n for n in names if n and "/" not in n and "\\" not in n and not n.startswith(".")}
+        record = json.loads((out_dir / PLACED).read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return {}
+    if not isinstance(record, dict):
+        return {}
+    return {n: r for n, r in record.items() if isinstance(n, str) and isinstance(r, dict) and n
+            and "/" not in n and "\\" not in n and not n.startswith(".")}
 
 
-def place_outputs(files: list[Path], out_dir: Path) -> int:
-    """Copy files into the folder out_dir, all or nothing; returns how many files of the last run there it removed.
+def _placed_as(path: Path, by: str) -> dict:
+    st = path.stat()
+    return {"by": by, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def _still_as_placed(path: Path, rec: dict) -> bool:
+    """Whether the file is the one a run placed: a regular file of the recorded size and time (one a user wrote
+    or replaced since has another)."""
+    try:
+        st = path.lstat()
+    except OSError:
+        return False
+    return (path.is_file() and not path.is_symlink() and st.st_size == rec.get("size")
+            and st.st_mtime_ns == rec.get("mtime_ns"))
+
+
+def place_outputs(files: list[Path], out_dir: Path, *, by: str) -> int:
+    """Copy files into the folder out_dir, all or nothing; returns how many files of `by`'s last run there it
+    removed.
 
     A new folder is filled under a temporary name and renamed into place; into an existing one,
     every file is first copied to a temporary name, then all are renamed. A failure (full disk)
-    removes what was copied, so no partial folder or file is left. The folder keeps the names placed in
-    it (PLACED): files an earlier run placed and this one does not (the maps past a new --every, a PNG
-    of a quantity no longer drawn) are removed, so that the folder holds one run; a user's own files stay.
+    removes what was copied, so no partial folder or file is left. The folder records what each command
+    (`by`: a stage's name, `bench`) placed in it (PLACED): the files the same command placed before and does
+    not write now (the maps past a new --every) are removed, where they are still as it placed them, so that
+    the folder holds its last run. Other commands' outputs and a user's own files stay.
     """
     out_dir = check_output_dir(out_dir)
     sweep_beside(out_dir)
-    record = "".join(f"{f.name}\n" for f in files)
+    names = {f.name for f in files}
     if not out_dir.exists():
         tmp = _tmp_beside(out_dir)
         try:
             tmp.mkdir()
             for f in files:
                 shutil.copyfile(f, tmp / f.name)
-            (tmp / PLACED).write_text(record, encoding="utf-8")
             os.replace(tmp, out_dir)
         except OSError as exc:
             err = _write_failed(exc, out_dir)
             shutil.rmtree(tmp, ignore_errors=True)
             raise err from exc
+        _write_placed(out_dir, {n: _placed_as(out_dir / n, by) for n in names})
         return 0
-    stale = placed_before(out_dir) - {f.name for f in files}
+    before = read_placed(out_dir)
     staged: list[tuple[Path, Path]] = []
     try:
         for f in files:
@@ -399,9 +421,6 @@ def place_outputs(files: list[Path], out_dir: Path) -> int:
             t = _tmp_beside(out_dir / f.name)
             staged.append((t, out_dir / f.name))
             shutil.copyfile(f, t)
-        t = _tmp_beside(out_dir / PLACED)
-        staged.append((t, out_dir / PLACED))
-        t.write_text(record, encoding="utf-8")
         for t, dest in staged:
             os.replace(t, dest)
     except OSError as exc:
@@ -410,18 +429,29 @@ def place_outputs(files: list[Path], out_dir: Path) -> int:
             t.unlink(missing_ok=True)
         raise err from exc
     removed = 0
-    for name in sorted(stale):
-        p = out_dir / name
-        if p.is_file() and not p.is_symlink():
-            p.unlink(missing_ok=True)
+    for name, rec in sorted(before.items()):
+        if rec.get("by") == by and name not in names and _still_as_placed(out_dir / name, rec):
+            (out_dir / name).unlink(missing_ok=True)
             removed += 1
+    kept = {n: r for n, r in before.items() if n not in names and _still_as_placed(out_dir / n, r)}
+    _write_placed(out_dir, {**kept, **{n: _placed_as(out_dir / n, by) for n in names}})
     return removed
+
+
+def _write_placed(out_dir: Path, record: dict[str, dict]) -> None:
+    """PLACED, atomically; a folder it cannot be written into keeps the outputs without it."""
+    t = _tmp_beside(out_dir / PLACED)
+    try:
+        t.write_text(json.dumps(record, sort_keys=True), encoding="utf-8")
+        os.replace(t, out_dir / PLACED)
+    except OSError:
+        t.unlink(missing_ok=True)
 
 
 def place_output_folder(entry: Entry, out: Path) -> int:
     """Copy every output of an entry into the folder `out`, all or nothing (see place_outputs); returns how many
-    files of the last run there it removed."""
-    return place_outputs(entry_files(entry), Path(out))
+    files of its stage's last run there it removed."""
+    return place_outputs(entry_files(entry), Path(out), by=entry.stage)
 
 
 def entry_files(entry: Entry) -> list[Path]:

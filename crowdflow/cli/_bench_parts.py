@@ -39,6 +39,8 @@ def aggregate(*, quick: bool, output: Path | None, json_out: Path | None, cache_
         check_models(models)
     store = default_store(cache_dir)
     out_dir = output or store.root.parent / "bench"
+    if output is None:  # the default beside the cache, whose folder a fresh project has not made yet
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
     if models is None:  # every trained model in the cache; each is a row on the scene whose grid it matches
         models = [e.output("model.pt") for e in store.entries("train") if e.output("model.pt").is_file()]
         if models:

@@ -101,7 +101,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
                       scene: Path | None, radius: float | None, horizon: float, body_force: str, description: str,
                       replace: bool) -> None:
     """Check the videos and options, write the config, and say where it went and how to use it."""
-    from crowdflow.datasets import NewVideoDataset, check_new_dataset, write_user_dataset
+    from crowdflow.datasets import NewVideoDataset, check_new_dataset, user_dataset_path, write_user_dataset
     from crowdflow.flow.video import check_frame_rate, check_frames, probe
     from crowdflow.io.geometry import parse_lines
 
@@ -156,12 +156,14 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
         if body_force == "goal" and not parse_lines(text, source=str(scene)).exits:
             raise BadInput(f"--body-force goal needs an exit in {scene}", "add an `exit: POLYGON ((...))` line")
         new = dataclasses.replace(new, geometry=text)
-    check_new_dataset(new, replace_existing=replace)  # before any file is written
+    text = check_new_dataset(new, replace_existing=replace)  # before any file is written
     written = write_transforms(pending)
     try:
         ds = write_user_dataset(new, replace_existing=replace)
     except BadInput:
-        remove(written)
+        path = user_dataset_path(new.name)
+        if not (path.is_file() and path.read_text(encoding="utf-8") == text):  # a config written stays whole
+            remove(written)
         raise
     for path in written:
         say(f"{'':<9}wrote {path} (top-down, {px_per_m:g} px/m)")

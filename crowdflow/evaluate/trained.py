@@ -24,7 +24,7 @@ class TrainedModel:
         from crowdflow.learn.assimilate import assimilation_of
         from crowdflow.learn.checkpoint import load_checkpoint
 
-        self.scene_spec = None  # the target's scene (eval sets it from the dataset), else the one trained with
+        self.scene_spec = None  # the target's scene (eval sets it: --scene, else the dataset's), else the trained one
 
         self.path = Path(path)
         self.checkpoint = load_checkpoint(self.path)

@@ -320,7 +320,8 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
             carried.update(ground_attrs(calibration, scene_wkt))
         elif (camera := world_to_px_of(flow)) is not None:  # the video's camera, for the stages after
             carried[N.ATTR_WORLD_TO_PX] = camera.to_attr()
-        if flow.attrs.get(N.H5_ATTR_SOURCE_SHA):  # which video: analyze --over checks it is the one given
+        # which video: analyze --over says where it is given another (synth's true flow names its trajectories)
+        if flow.attrs.get(N.H5_ATTR_SOURCE_SHA) and str(flow.attrs.get(N.H5_ATTR_METHOD, "")) != "truth":
             carried[N.ATTR_SOURCE_SHA] = str(flow.attrs[N.H5_ATTR_SOURCE_SHA])
         kept = {k: v for k, v in asdict(p).items() if k != "segment"}
         ds = make_fields(grid=grid, time=flow.time[f0:f0 + nt], frame=flow.frame[f0:f0 + nt], fps=sample_rate(flow),

@@ -64,6 +64,8 @@ def probe(path: Path) -> VideoInfo:
     cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():
+            if _is_text(path):  # after OpenCV: a Y4M's header is text, and its dark frames decode as such
+                raise BadInput(f"{path} is a text file, not a video", "pass the video file")
             raise BadInput(f"cannot open {path} as a video: not a video (audio only?), a file cut short (an mp4 "
                            "whose index is lost), or a codec OpenCV cannot read",
                            "convert it, e.g. `ffmpeg -i IN -c:v libx264 OUT.mp4` (a file without a video stream "
@@ -85,18 +87,26 @@ _STILLS_AND_SOUNDS = ((b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG ima
 
 
 def _not_a_video(path: Path) -> str | None:
-    """What the file is where its first bytes say it is an image, a sound, text or one of crowdflow's own
-    files (a flow.h5 passed to extract), not a video; else None."""
+    """What the file is where its first bytes say it is an image, a sound or one of crowdflow's own files (a
+    flow.h5 passed to extract), not a video; else None. Text is told only where OpenCV cannot open the file
+    (`_is_text`): a Y4M video starts with a text header."""
     from crowdflow.io.kinds import describe_kind, sniff
 
     with open(path, "rb") as f:
-        head = f.read(4096)
+        head = f.read(16)
     if head[:4] == b"RIFF" and head[8:12] == b"WAVE":
         return "an audio file (WAV)"
     kind = sniff(path)
-    if kind in ("hdf5", "netcdf3", "zip", "pickle", "sqlite") or kind == "text" and b"\x00" not in head:
+    if kind in ("hdf5", "netcdf3", "zip", "pickle", "sqlite"):
         return describe_kind(kind)
     return next((what for magic, what in _STILLS_AND_SOUNDS if head.startswith(magic)), None)
+
+
+def _is_text(path: Path) -> bool:
+    from crowdflow.io.kinds import sniff
+
+    with open(path, "rb") as f:
+        return sniff(path) == "text" and b"\x00" not in f.read(4096)
 
 
 def check_frame_rate(info: VideoInfo) -> VideoInfo:

@@ -186,18 +186,36 @@ def _fit_homography(img: np.ndarray, gnd: np.ndarray) -> np.ndarray | None:
 
 
 CONSENSUS_PX = 8.0  # px: RANSAC's inlier distance in the image, a few clicks' error
-MISPLACED_PX = 100.0  # px: a pair the others put this far off in the image (and ...
-MISPLACED_RATIO = 20.0  # ... this many times further than they fit each other) is a typing or clicking slip
+MISPLACED_PX = 25.0  # px: a pair this far off the fits in the image (and ...
+MISPLACED_RATIO = 6.0  # ... this many times the others' median off the fit without it) is a typing or clicking slip
+BENT_RATIO = 3.0  # ... and still this many times the others' median off the fit of all the pairs
+
+
+def _image_offsets(fit_img: np.ndarray, fit_gnd: np.ndarray, img: np.ndarray, gnd: np.ndarray) -> np.ndarray:
+    """[N] px from each image point to where the least-squares ground -> image fit of the pairs (fit_img, fit_gnd)
+    puts its ground point (NaN where none fits)."""
+    import cv2
+
+    centre = fit_gnd.mean(axis=0)
+    h, _ = cv2.findHomography(fit_gnd - centre, fit_img, 0)
+    if h is None:
+        return np.full(len(img), np.nan)
+    with np.errstate(all="ignore"):
+        return np.hypot(*(_apply(h, gnd - centre) - img).T)
 
 
 def check_points_agree(img: np.ndarray, gnd: np.ndarray, *, where: str) -> None:
     """BadInput naming a pair that the others place far from it, from 6 pairs on: one mistyped or misclicked pair
     bends a least-squares homography over the whole view, and the fit spreads its error over all the points, so
-    that its rms alone does not say which. The others' consensus is OpenCV's RANSAC fit of ground -> image, so the
-    distance is in pixels, where a click's error is the same everywhere (in metres a far pair's would be larger).
-    Gross slips only: of 300 sets of 6-11 random pairs on a tilted 768 x 576 view (40 px/m near), none with 2 px
-    click errors was refused and 2 with 5 px ones; a 1-5 m slip of one coordinate was caught in 112 of 300 (those
-    beyond 100 px). Pairs [N, 2] px and m."""
+    that its rms alone does not say which. A pair is blamed only where three say so, in the image (where a
+    click's error is the same everywhere; in metres a far pair's would be larger): OpenCV's RANSAC fit of
+    ground -> image leaves it out of its consensus; the least-squares fit of the others leaves it MISPLACED_PX and
+    MISPLACED_RATIO x their median off; and the fit of all the pairs still leaves it MISPLACED_PX and BENT_RATIO x
+    the others' median off. RANSAC alone blamed sound pairs: its models go exactly through 4 pairs, so with noisy
+    clicks one pair is left out and extrapolated far. Measured on 300 sets of 6-11 random pairs per case, tilted
+    views of 768 x 576, 1920 x 1080 and 3840 x 2160 px: none refused with 2, 3 or 5 px click errors, nor at
+    1080p with radial lens distortion k1 = -0.05 or -0.1 (3 at -0.2, a lens no homography fits); a slip of 1-5 m
+    in one coordinate caught in 170-189 of 300 with 2-3 px clicks (77-88 with 5 px). Pairs [N, 2] px and m."""
     import cv2
 
     n = len(img)
@@ -210,15 +228,19 @@ def check_points_agree(img: np.ndarray, gnd: np.ndarray, *, where: str) -> None:
     inlier = inlier.ravel().astype(bool)
     if inlier.all() or inlier.sum() < max(MIN_POINTS + 1, n - 2):  # no consensus of nearly all the others
         return
-    with np.errstate(all="ignore"):
-        off = np.hypot(*(_apply(h, gnd - centre) - img).T)
-    worst = int(np.argmax(np.where(inlier, -1.0, off)))
-    typical = float(np.median(off[inlier]))
-    if off[worst] > MISPLACED_PX and off[worst] > MISPLACED_RATIO * typical:
+    bent = _image_offsets(img, gnd, img, gnd)
+    worst = int(np.argmax(np.where(inlier, -1.0, np.nan_to_num(bent))))
+    keep = np.arange(n) != worst
+    off = _image_offsets(img[keep], gnd[keep], img, gnd)
+    if not (np.isfinite(bent).all() and np.isfinite(off).all()):
+        return
+    typical = float(np.median(off[keep]))
+    if (off[worst] > MISPLACED_PX and off[worst] > MISPLACED_RATIO * typical and bent[worst] > MISPLACED_PX
+            and bent[worst] > BENT_RATIO * float(np.median(bent[keep]))):
         u, v = (f"{c:g}" for c in img[worst])
         x, y = (f"{c:g}" for c in gnd[worst])
         raise BadInput(f"{where}: pair {worst + 1} ({u},{v} px -> {x},{y} m) lies {off[worst]:.0f} px from where "
-                       f"the other pairs put it (they fit each other within {typical:.2g} px)",
+                       f"the other {n - 1} pairs put it (they fit within {typical:.2g} px, median)",
                        "check its numbers (a typing slip, or the wrong spot clicked), or delete that line")
 
 

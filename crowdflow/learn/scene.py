@@ -173,7 +173,7 @@ def crowd_outside(scene: SceneGeometry, fields: xr.Dataset) -> float:
     return float(crowd[~inside].sum()) / total if total > 0 else 0.0
 
 
-SCENE_HINT = ("give the fields' own scene (predict --scene NAME, FILE.wkt or none; eval --dataset NAME), "
+SCENE_HINT = ("give the fields' own scene (predict or eval --scene NAME, FILE.wkt or none; eval --dataset NAME), "
               "or use fields of that scene")
 
 

@@ -64,11 +64,6 @@ def with_exit_width(cfg: SceneConfig, width: float, *, name: str | None = None) 
         what = f"no exit named '{name}' with a door" if name else "no exit with a door line"
         raise BadInput(f"scene {cfg.name} has {what} to resize (exits with doors: {names})",
                        "add door = \"LINESTRING (...)\" and depth to the exit in the scene file")
-    if all(math.isclose(width, e.width, rel_tol=1e-9, abs_tol=1e-9) for e in doors):  # the unedited scene, exit 0
-        said = ", ".join(f"{e.name} {e.width:g} m" for e in doors)
-        raise BadInput(f"--exit-width {width:g} m is the width the exit has already ({said}): the run would be the "
-                       f"unedited scene's", f"drop --exit-width to simulate scene {cfg.name} as it is, or give "
-                                           "another width")
     for e in doors:
         span = _wall_span(geo.walkable, e.door)
         if width > span + 1e-9:
@@ -82,6 +77,16 @@ def with_exit_width(cfg: SceneConfig, width: float, *, name: str | None = None) 
     if walk.geom_type != "Polygon":
         walk = max(getattr(walk, "geoms", [walk]), key=lambda g: g.area)
     return cfg.with_geometry(walkable=walk, exits=tuple(exits))
+
+
+def unchanged_width(cfg: SceneConfig, width: float, *, name: str | None = None) -> str | None:
+    """A line to say where --exit-width is the width every exit it resizes has already (the run is the unedited
+    scene's, which a sweep of widths may mean); else None."""
+    doors = [e for e in cfg.geometry.exits if e.door is not None and (name is None or e.name == name)]
+    if doors and all(math.isclose(width, e.width, rel_tol=1e-9, abs_tol=1e-9) for e in doors):
+        said = ", ".join(f"{e.name} {e.width:g} m" for e in doors)
+        return f"--exit-width {width:g} m is the width the exit has already ({said}): the run is the unedited scene's"
+    return None
 
 
 def check_exit_name(cfg: SceneConfig, name: str | None) -> None:

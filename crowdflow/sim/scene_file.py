@@ -203,11 +203,20 @@ def load_scene(name_or_path: str | Path) -> SceneConfig:
         dx=r.number(top, "dx", "top level", positive=True), radius=r.number(top, "radius", "top level", positive=True),
         duration=r.number(top, "duration", "top level", default=20.0, positive=True),
         fps=r.number(top, "fps", "top level", default=10.0, positive=True),
-        seed=int(r.number(top, "seed", "top level", default=0.0, whole=True, minimum=0)), geometry=geometry,
+        seed=_seed(top.get("seed", 0), r), geometry=geometry,
         spawn=tuple(spawns),
         material=material, events=events, source=str(path))
     check_consistent(cfg, r.fail)
     return cfg
+
+
+def _seed(value, r) -> int:
+    """The scene file's seed, in --seed's range (5e9 and 1e300 ran; read as a float it lost its last digits)."""
+    from crowdflow.limits import MAX_SEED
+
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:
+        raise r.fail(f"seed = {value!r} is not a whole number from 0 to {MAX_SEED}", "write e.g. seed = 0")
+    return value
 
 
 MIN_CELLS_ACROSS = 3  # cells across the scene's narrower side: fewer, and the grid cannot hold its flow at all

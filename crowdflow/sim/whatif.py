@@ -69,16 +69,22 @@ def event_labels(scene: str, own: int, texts: tuple[str, ...] | list[str]) -> li
 
 
 def check_event_times(cfg: SceneConfig, duration: float, *, own: int, texts: tuple[str, ...]) -> None:
-    """Refuse an event (the scene file's `own` first ones, then the command line's `texts`) or an entrance that
-    starts at or after the end of the run: it would never happen (a scene file's were run without a word)."""
-    hint = f"give a time before {duration:g} s, or a longer --duration"
-    for ev, label in zip(cfg.events, event_labels(cfg.name, own, texts)):
-        if ev.time >= duration:
-            raise BadInput(f"{label} starts at {ev.time:g} s, at or after the end of the {duration:g} s run", hint)
+    """Refuse an event or an entrance that starts at or after the end of the run: it would never happen (a scene
+    file's were run without a word). The command line's events (`texts`) are checked against the run's
+    `duration`; the scene file's `own` first events and its entrances against the file's own duration (a
+    shorter --duration previews the first seconds of a scene whose events come later)."""
+    labels = event_labels(cfg.name, own, texts)
+    for k, (ev, label) in enumerate(zip(cfg.events, labels)):
+        end = cfg.duration if k < own else duration
+        if ev.time >= end:
+            raise BadInput(f"{label} starts at {ev.time:g} s, at or after the end of the {end:g} s run",
+                           f"give a time before {end:g} s, or a longer " + ("duration in the scene file" if k < own
+                                                                          else "--duration"))
     for i, e in enumerate(cfg.geometry.entrances):
-        if e.start >= duration:
+        if e.start >= cfg.duration:
             raise BadInput(f"the scene file's geometry.entrances[{i}] starts at {e.start:g} s, at or after the end of "
-                           f"the {duration:g} s run: nobody would enter", hint)
+                           f"its {cfg.duration:g} s run: nobody would enter",
+                           f"give a start before {cfg.duration:g} s, or a longer duration in the scene file")
 
 
 FORCE_OF_KEY = {"desired_speed": "goal", "goal_weight": "goal", "goal_tau": "goal", "centripetal_weight": "centripetal"}

@@ -100,9 +100,11 @@ def _analysis_of(ctx: StageContext):
     """The analysis Dataset of the stage's fields (the disk space for every output checked first)."""
     p = ctx.params
     ds = open_any_fields(as_path(ctx.inputs["fields"]))
-    if "over" in ctx.inputs:  # its content hash is the cache key's: known only here, read once
-        check_over_is_the_source(ds.attrs, Path(ctx.inputs["over"]), ctx.keys.get("over"),
-                                 name=as_path(ctx.inputs["fields"]).name)
+    if "over" in ctx.inputs and ctx.report is not None:  # its content hash is the cache key's: known only here
+        note = over_is_not_the_source(ds.attrs, Path(ctx.inputs["over"]), ctx.keys.get("over"),
+                                      name=as_path(ctx.inputs["fields"]).name)
+        if note:
+            ctx.report(note)
     draw = p["png"] or p["video"]
     nbytes = output_bytes(ds, p["quantity"], png=draw, video=p["video"], every=p["every"])  # maps drawn as PNGs
     check_disk(ctx.work_dir or ctx.out_dir, nbytes,
@@ -236,17 +238,19 @@ def check_over_video(path: Path, over: Path) -> None:
         raise BadInput(f"--over {over.name} has {n} frame{'s' * (n != 1)}; the fields reach frame {last}", hint)
 
 
-def check_over_is_the_source(attrs: dict, over: Path, digest: str | None, *, name: str) -> None:
-    """BadInput where the fields name their video's content (`source_sha`, grid's from the flow) and the --over
-    video's (`digest`, its cache key) is another: another take of the same camera and length drew other people
-    under the maps, exit 0."""
+def over_is_not_the_source(attrs: dict, over: Path, digest: str | None, *, name: str) -> str | None:
+    """A warning line where the fields name their video's content (`source_sha`, grid's from the flow) and the
+    --over video's (`digest`, its cache key) is another: another take of the same camera and length drew other
+    people under the maps without a word. Not refused: a re-encoded or remuxed copy of the footage is another
+    file of the same frames. None where they agree or the fields do not say."""
     from crowdflow.io import names as N
 
     sha = attrs.get(N.ATTR_SOURCE_SHA)
-    if sha and digest and digest != str(sha):
-        source = str(attrs.get(N.ATTR_SOURCE, "")) or "another video"
-        raise BadInput(f"--over {over.name} is not the video {name} comes from (its frames are not those of "
-                       f"{source})", "pass the video the fields were extracted from")
+    if not (sha and digest and digest != str(sha)):
+        return None
+    source = str(attrs.get(N.ATTR_SOURCE, "")) or "another video"
+    return (f"{'analyze':<9}[yellow]--over {over.name} is not the file {name} was extracted from ({source}): the "
+            "maps are drawn over it as given; if it is other footage, pass the video the fields come from[/]")
 
 
 def check_radius_is_used(path: Path, quantity: str) -> None:

@@ -293,7 +293,8 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
         if spec.folder_output:
             removed = place_output_folder(result.entry, out)
             if report:
-                gone = f"; {removed} file{'s' * (removed != 1)} of the last run there removed" if removed else ""
+                gone = (f"; {removed} file{'s' * (removed != 1)} of its last run there removed" if removed
+                        else "")
                 report(f"{'':<9}-> {out}/ ({placed_names(entry_files(result.entry))}{gone})")
         else:
             place_output(result.primary, out, out_option)

@@ -25,14 +25,14 @@ from crowdflow.durations import optional_duration
 from crowdflow.errors import BadInput, require_file
 from crowdflow.limits import check_count, check_disk, check_memory, check_seed, is_whole
 from crowdflow.sim import outputs as O
-from crowdflow.sim.edits import parse_length
+from crowdflow.sim.edits import parse_length, unchanged_width
 from crowdflow.sim.run import Material, crowd_from_trajectories, crowd_size, make_crowd, scene_grid, simulate_scene
 from crowdflow.sim.scene_file import (MAX_FPS, SceneConfig, check_spawns, crowding_problem, load_scene, per_m2,
                                       scene_path)
 from crowdflow.sim.whatif import (WhatIf, apply_what_if, check_device, check_event_times, check_force_keys,
                                   model_params, print_summary)
 from crowdflow.stages.contract import Prepared, Slot, StageSpec
-from crowdflow.ui import progress, say
+from crowdflow.ui import progress, say, warn
 
 MAX_THREADS = 256
 
@@ -44,7 +44,8 @@ class Params:
     Attributes:
         exit_width: what-if width of the exits with a door line (m, or `2m`, `50cm`); exit_name: only this exit.
         obstacles: (WKT, radius m) added at t = 0; events: `KIND@TIME WKT [key=value ...]` strings.
-        set: hand-set material values (eps, k, r_a, r_b, desired_speed, goal_weight, goal_tau, gamma).
+        set: hand-set material values (eps, k, r_a, r_b, gamma; desired_speed, goal_weight, goal_tau of the goal
+            force; centripetal_weight of the centripetal one: refused where the scene has not that force).
         people, density: the crowd (a head count, or persons m-2 in the spawn areas).
         duration (s), fps: run length and recorded frame rate.
         seed: initial positions (None: the scene file's `seed`, else 0); video: write simulate.mp4; threads,
@@ -220,6 +221,9 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     # the scene and the edits are checked before anything is computed or cached
     base = load_scene(path)
     cfg = apply_what_if(base, params.what_if())
+    same = unchanged_width(base, params.exit_width, name=params.exit_name) if params.exit_width is not None else None
+    if same:
+        warn(same)
     check_run_size(cfg, people=params.people, density=params.density, duration=params.duration, fps=params.fps)
     check_event_times(cfg, params.duration if params.duration is not None else cfg.duration, own=len(base.events),
                       texts=tuple(params.events))
