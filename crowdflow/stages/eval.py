@@ -196,18 +196,17 @@ def check_given_scene(inputs: dict[str, Any], params: Params) -> tuple[dict, dic
         raise BadInput(f"--scene {scene} is the scene the trained models roll out in, and no model is evaluated",
                        "pass --model MODEL.pt, or drop --scene")
     from crowdflow.learn.checkpoint import load_checkpoint
-    from crowdflow.learn.scene import GIVEN_HINT, check_fits, named_scene, trained_forces
-    from crowdflow.stages.predict import scene_keys
+    from crowdflow.learn.scene import GIVEN_HINT
+    from crowdflow.stages.predict import check_scene
 
-    spec = None
-    for ck in (load_checkpoint(_path(m)) for m in inputs["models"]):
-        for f in inputs["fields"]:
-            fields, where = open_fields(_path(f)), f"the test fields {_path(f).name}"
-            placed = named_scene(str(scene), fields, trained=trained_forces(ck), where=where)
-            if not isinstance(placed, str):
-                check_fits(placed, fields, trained_in=False, where=where, hint=GIVEN_HINT)
-            spec = placed if spec is None else spec
-    return scene_keys(scene, spec)
+    checkpoints = [load_checkpoint(_path(m)) for m in inputs["models"]]
+    keys = None
+    for f in inputs["fields"]:
+        fields = open_fields(_path(f))
+        for ck in checkpoints:
+            found = check_scene(ck, fields, scene, where=f"the test fields {_path(f).name}", hint=GIVEN_HINT)
+            keys = found if keys is None else keys  # the first placing keys it, as predict's one does
+    return keys
 
 
 def check_model_scenes(inputs: dict[str, Any], params: Params) -> None:

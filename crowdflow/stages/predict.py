@@ -116,15 +116,16 @@ def write_alarm(ck, fields, out_dir: Path, threshold: float) -> list[int]:
     return [int(n) for n in ds["alarm"].values.sum(axis=(1, 2))]
 
 
-def check_scene(ck, fields, scene) -> tuple[dict, dict]:
-    """The scene predict will use on these fields, checked before the cache (`crowdflow.learn.predict.setup`'s
-    checks). Returns the cache's inputs and key for it: a file as an input (keyed by its content), a
+def check_scene(ck, fields, scene, *, where: str = "the fields", hint: str | None = None) -> tuple[dict, dict]:
+    """The scene predict (or eval) will use on these fields, checked before the cache (`crowdflow.learn.predict.
+    setup`'s checks). Returns the cache's inputs and key for it: a file as an input (keyed by its content), a
     dataset's name and its geometry's digest, or `none`, in the key."""
     from crowdflow.learn.scene import GIVEN_HINT, check_fits
 
-    spec = named_scene(str(scene), fields, trained=trained_forces(ck)) if scene is not None else ck.scene
+    spec = named_scene(str(scene), fields, trained=trained_forces(ck), where=where) if scene is not None else ck.scene
     if spec is not None and not isinstance(spec, str):
-        check_fits(spec, fields, trained_in=scene is None, hint=f"{GIVEN_HINT}, or predict on fields of that scene")
+        check_fits(spec, fields, trained_in=scene is None, where=where,
+                   hint=hint or f"{GIVEN_HINT}, or predict on fields of that scene")
     return scene_keys(scene, spec)
 
 
