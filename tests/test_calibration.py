@@ -192,6 +192,26 @@ def test_eval_scores_only_what_a_tilted_camera_sees(tmp_path):
     assert float(np.nansum(row.errors["errvel"].sums)) == pytest.approx(0.0, abs=1e-9)
 
 
+def test_training_leaves_what_a_tilted_camera_never_sees_out_of_its_loss(tmp_path):
+    """The loss asked the people walking on into the unseen cells to stop at the view's edge (their zeros)."""
+    import torch
+
+    from crowdflow.flow.view import out_of_view
+    from crowdflow.learn.data import series_from_fields
+    from crowdflow.learn.train import interior_mean
+
+    cal = oblique_calibration(tilt_homography(200, 160), 20.0)
+    write_flow(tmp_path / "f.h5", np.full((3, 160, 200, 2), 0.5, np.float32), time=np.arange(3) / 25, fps=25.0)
+    grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, mask="none"), calibration=cal,
+              show_progress=False)
+    s = series_from_fields(open_fields(tmp_path / "m.nc"))
+    unseen = torch.from_numpy(out_of_view(s.fields))
+    assert s.seen is not None and torch.equal(s.seen, ~unseen)
+    d2 = torch.where(unseen, 5.0, 1.0)[None].repeat(2, 1, 1)  # an error of 1 where seen, 5 where nothing is
+    assert float(interior_mean(d2, s.seen)) == pytest.approx(1.0)
+    assert float(interior_mean(d2, None)) > 1.0  # the mean the loss took before
+
+
 def test_grid_cli_on_the_ground(tmp_path, monkeypatch):
     from crowdflow.cli.main import app
 

@@ -17,6 +17,7 @@ import xarray as xr
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of
+from crowdflow.flow.view import out_of_view
 from crowdflow.learn.sampling import reference_mass
 from crowdflow.io.grid import GridSpec
 
@@ -33,6 +34,8 @@ class FieldSeries:
         valid: [T] bool, frames that are observed (finite and not dropped).
         ref_mass: typical full-cell mass (for the occupied-cell threshold).
         label: where it came from.
+        seen: [ny, nx] bool, the cells a pixel of the camera reaches (a tilted camera's ground grid,
+            `crowdflow.flow.view`), or None where every cell is seen: the loss leaves the others out.
     """
 
     fields: xr.Dataset
@@ -42,6 +45,7 @@ class FieldSeries:
     valid: torch.Tensor
     ref_mass: float
     label: str = ""
+    seen: torch.Tensor | None = None
 
     @property
     def n(self) -> int:
@@ -70,9 +74,11 @@ def series_from_fields(ds: xr.Dataset, *, label: str = "", drop_frames: float = 
         rng = np.random.default_rng(seed)
         drop = rng.random(len(vel)) < drop_frames
         valid &= ~drop
+    unseen = out_of_view(ds)  # a tilted camera's cells beyond its footprint: zeros, no crowd's velocity
     return FieldSeries(fields=ds, grid=grid_of(ds), time=torch.as_tensor(np.array(ds[N.DIM_TIME].values), dtype=torch.float64),
                        velocity=torch.as_tensor(np.nan_to_num(vel)), valid=torch.as_tensor(valid),
-                       ref_mass=reference_mass(ds), label=label)
+                       ref_mass=reference_mass(ds), label=label,
+                       seen=None if unseen is None else torch.from_numpy(~unseen))
 
 
 def moving_frames(ds: xr.Dataset) -> np.ndarray:

@@ -340,6 +340,17 @@ def interior(d2: torch.Tensor) -> torch.Tensor:
     return d2[:, c:d2.shape[1] - c, c:d2.shape[2] - c]
 
 
+def interior_mean(d2: torch.Tensor, seen: torch.Tensor | None) -> torch.Tensor:
+    """The mean of [T, ny, nx] errors over the interior cells a pixel of the camera reaches (`FieldSeries.seen`;
+    None: all of them), as eval's Errvel counts them: a tilted camera's unseen cells hold zeros, and a forecast of
+    the crowd walking on into them was penalised as if it should stop at the view's edge."""
+    inner = interior(d2)
+    if seen is None:
+        return inner.mean()
+    w = interior(seen.to(device=d2.device, dtype=d2.dtype)[None].expand(d2.shape[0], -1, -1))
+    return (inner * w).sum() / w.sum().clamp_min(1.0)
+
+
 def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts: TrainOptions, seed: int,
               residual: bool) -> tuple[torch.Tensor, int]:
     """Mean squared velocity error over the clip's observed frames (dimensionless) and their count."""
@@ -356,7 +367,7 @@ def clip_loss(model: CrowdMPM, s: FieldSeries, scene: Scene, clip: Clip, *, opts
         return torch.zeros(()), 0
     target = s.velocity[list(clip.frames)].to(out.velocity.device)
     err = ((out.velocity - target) ** 2).sum(-1)[keep.to(out.velocity.device)]  # [T_kept, ny, nx]
-    loss = interior(err).mean() / model.scales.velocity_scale**2
+    loss = interior_mean(err, s.seen) / model.scales.velocity_scale**2
     if not torch.isfinite(loss):
         raise NumericalError(f"training loss is not finite on clip {s.label}:{clip.start} ({state.n} people)",
                              "lower the learning rate or check the fields' units")
@@ -377,7 +388,7 @@ def batch_loss(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], 
     for err, it in zip(errs, items):
         if err is None:
             continue
-        loss = interior(err).mean() / model.scales.velocity_scale**2
+        loss = interior_mean(err, it.series.seen) / model.scales.velocity_scale**2
         if not torch.isfinite(loss):
             raise NumericalError(f"training loss is not finite on clip {it.series.label}:{it.clip.start} "
                                  f"({it.state.n} people)", "lower the learning rate or check the fields' units")
@@ -404,12 +415,12 @@ def errvel(model: CrowdMPM, series: list[FieldSeries], scenes: list[Scene], clip
         items = [Item(series[c.series], c, state) for c, state in zip(clips, states)]
         all_d2 = batch_errors(model, items, [scenes[c.series] for c in clips], residual=True,
                               generator=lambda k: generator(k, dev))
-        for d2 in all_d2:
+        for d2, it in zip(all_d2, items):
             if d2 is None:
                 continue
-            inner = interior(d2)
-            losses.append(float(inner.mean()) / model.scales.velocity_scale**2)
-            errs.append(float(inner.mean()))
+            mean = float(interior_mean(d2, it.series.seen))
+            losses.append(mean / model.scales.velocity_scale**2)
+            errs.append(mean)
     return float(np.mean(losses)) if losses else float("nan"), float(np.mean(errs)) if errs else float("nan")
 
 
