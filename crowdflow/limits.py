@@ -136,6 +136,17 @@ def check_range(what: str, value: float, bounds: tuple[float, float], *, unit: s
         raise BadInput(f"{what} {value:g} {unit} is outside the sensible range of {lo:g} to {hi:g} {unit}", hint)
 
 
+MAX_THREADS = 256
+
+
+def check_threads(threads: int) -> None:
+    """Refuse a thread count below 1 or beyond what the machine could start (train, simulate, bench)."""
+    limit = min(MAX_THREADS, 4 * (os.cpu_count() or 1))
+    if not 1 <= int(threads) <= limit:
+        raise BadInput(f"--threads {threads} must be from 1 to {limit} ({os.cpu_count()} cores here)",
+                       f"e.g. --threads {os.cpu_count() or 1}")
+
+
 def check_seed(seed: object, option: str = "--seed") -> int:
     """The seed as an int in [0, 2^32 - 1] (numpy's and torch's range), else a BadInput."""
     try:

@@ -226,3 +226,36 @@ def test_train_select_checks_its_o_before_the_ladder_trains(tmp_path):
     res = run_case(tmp_path, ["train", "--select", "--fields", str(f), "--epochs", "1", "--clip", "0.2s", "-o",
                               str(tmp_path / "nowhere" / "m.pt")], out=False)
     assert "folder" in res.output and "does not exist" in res.output and "computed" not in res.output, res.output
+
+
+def test_train_threads_beyond_the_machine_is_one_line(tmp_path):
+    """threads = 100000 crashed loading the profiler ("failed to map segment from shared object", exit 1)."""
+    write_fields(drifting_blob(30), tmp_path / "f.nc")
+    (tmp_path / "p.toml").write_text('[[stage]]\nname = "train"\nfields = "f.nc"\nmodel = "fluid"\nepochs = 1\n'
+                                     'threads = 100000\n')
+    r = CliRunner().invoke(app, ["run", str(tmp_path / "p.toml"), "--cache-dir", str(tmp_path / "c")])
+    assert r.exit_code == 2 and "100000 must be from 1 to" in r.output and "unexpectedly" not in r.output, r.output
+
+
+def test_fields_whose_split_leaves_no_validation_frame_are_refused(tmp_path):
+    """3 frames: 'val nan Errvel nan', 'best epoch 1: val loss inf', and a model cached and written, exit 0."""
+    write_fields(drifting_blob(3), tmp_path / "three.nc")
+    r = CliRunner().invoke(app, ["train", "--fields", str(tmp_path / "three.nc"), "--model", "fluid", "--epochs",
+                                 "1", "-o", str(tmp_path / "m.pt"), "--cache-dir", str(tmp_path / "c")])
+    assert r.exit_code == 2 and "leaves no validation frames" in r.output, r.output
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_the_default_radius_is_a_persons_at_the_cameras_scale(tmp_path):
+    """grid writes the camera's world_to_px, not px_per_m: 10 px stood for 0.5 m at 20 px/m."""
+    from crowdflow.io import names as N
+    from crowdflow.learn.inputs import default_radius
+
+    from crowdflow.io.fields import make_fields
+
+    blob = drifting_blob(10)
+    ds = make_fields(grid=GRID, time=blob.time.values, fps=10.0, space_units="px", u=blob.u.values,
+                     v=blob.v.values, mass=blob.mass.values,
+                     attrs={N.ATTR_WORLD_TO_PX: [20.0, 0.0, 0.0, -20.0, 0.0, 140.0]})
+    write_fields(ds, tmp_path / "px.nc")
+    assert default_radius([tmp_path / "px.nc"]) == pytest.approx(4.0)

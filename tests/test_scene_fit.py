@@ -164,6 +164,28 @@ def test_a_scene_that_is_not_one_is_one_line(scene_model, value, message):
     assert message in r.output and "Traceback" not in r.output
 
 
+def test_a_config_given_as_the_scene_is_named_for_what_it_is(scene_model, tmp_path):
+    (tmp_path / "demo.toml").write_text('description = "a dataset config"\n')  # "unknown shape 'description = ...'"
+    r = predict(scene_model, "room.nc", "--scene", str(tmp_path / "demo.toml"))
+    assert r.exit_code == 2 and "is a .toml file, not a scene of `name: WKT` lines in metres" in r.output, r.output
+
+
+def test_two_models_of_one_variant_get_names_of_their_own(tmp_path, monkeypatch):
+    """A relative model.pt made the row "fluid ()", and two files of one folder had one name."""
+    from pathlib import Path
+
+    from crowdflow.evaluate.trained import TrainedModel, unique_names
+
+    monkeypatch.chdir(tmp_path)
+    models = []
+    for path in (Path("model.pt"), tmp_path / "a.pt", tmp_path / "b.pt"):
+        m = object.__new__(TrainedModel)
+        m.name, m.path = "fluid", path
+        models.append(m)
+    names = [m.name for m in unique_names(models)]
+    assert names == [f"fluid ({tmp_path.name[:8]})", "fluid (a.pt)", "fluid (b.pt)"]
+
+
 def test_a_pipeline_reads_a_predict_scene_beside_its_file_and_keys_it_by_content(scene_model, tmp_path):
     """A path in a pipeline is relative to the file; the scene's content keys the prediction."""
     (tmp_path / "view.wkt").write_text((scene_model / "wide.wkt").read_text())

@@ -57,7 +57,7 @@ def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Op
                threads: int = 1) -> None:
     from crowdflow.bench.engine import check_devices, run_engine_bench
     from crowdflow.cache.stage import check_writable_output
-    from crowdflow.stages.simulate import check_threads
+    from crowdflow.limits import check_threads
     from crowdflow.ui import say
 
     check_threads(threads)  # 100000 failed each size's subprocess with "(no output)"

@@ -92,11 +92,14 @@ def load_model(path: Path) -> Predictor:
 
 
 def unique_names(models: list[Predictor]) -> list[Predictor]:
-    """Two models of one variant get their file's folder in the row name."""
+    """Two models of one variant get their file's name in the row name, or for a cache entry's model.pt its
+    folder's (the key's first characters): a relative model.pt gave "fluid ()", and two files of one folder the
+    same name."""
     seen: dict[str, int] = {}
     for m in models:
         seen[m.name] = seen.get(m.name, 0) + 1
     for m in models:
         if seen[m.name] > 1 and isinstance(m, TrainedModel):
-            m.name = f"{m.name} ({m.path.parent.name[:8]})"
+            label = m.path.name if m.path.name != "model.pt" else m.path.resolve().parent.name[:8]
+            m.name = f"{m.name} ({label})"
     return models

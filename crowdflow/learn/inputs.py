@@ -68,6 +68,11 @@ def split_series(paths: list[Path], *, drop_frames: float, seed: int, record: Sp
         else:  # left out, training kept no best epoch (val loss inf) and cached a model that could not be shown
             raise BadInput(f"{p} has {part.stop - part.start} validation frame(s): too few to validate on",
                            f"grid a longer video (at least {_frames_for_validation(record, part)} frames)")
+    if not va:  # a split that leaves no validation part at all (3 frames): val nan, and a model cached, exit 0
+        names = ", ".join(sorted({q.name for q in record.parts}))
+        raise BadInput(f"the split of {names} leaves no validation frames: nothing to choose the best epoch on",
+                       "grid a longer video (at least 10 frames at the default 60/20/20 split), or give a split "
+                       "with a validation share")
     if not any(bool(s.velocity.any()) for s in tr):  # the series' own tensors (NaN as 0): no second read
         raise _no_motion(record, by_sha)
     return tr, va
@@ -119,12 +124,15 @@ def dataset_split(name: str, n_fields: int) -> tuple[tuple[float, float, float],
 
 
 def default_radius(paths: list[Path]) -> float:
-    """Without --radius: 0.2 m in metres, else 0.2 m at the fields' px_per_m, else 10 px."""
+    """Without --radius: 0.2 m in metres, else 0.2 m at the fields' own scale (their px_per_m, else their camera's
+    world_to_px: grid writes only that, and 10 px stood for 0.5 m at 20 px/m), else 10 px."""
+    from crowdflow.io.geometry import own_px_per_m
+
     ds = open_fields(paths[0])  # a foreign grid's space units come from its coordinates
     if ds.attrs.get(N.ATTR_SPACE_UNITS) == "m":
         return 0.2
-    ppm = ds.attrs.get(N.ATTR_PX_PER_M)
-    return 0.2 * float(ppm) if ppm else 10.0
+    ppm, _ = own_px_per_m(ds.attrs)
+    return 0.2 * ppm if ppm else 10.0
 
 
 def scene_of_dataset(name: str, paths: list[Path]):

@@ -141,6 +141,9 @@ def named_scene(value: str, fields: xr.Dataset, *, trained: tuple[str, ...],
     named = "/" not in value and not Path(value).suffix and value in dataset_names()
     if not named and (value.endswith(".wkt") or "/" in value or Path(value).is_file()):
         path = Path(value)
+        if path.suffix.lower() in NOT_WKT:  # "unknown shape 'description = ...'" for a dataset's config
+            raise BadInput(f"--scene {value} is a {path.suffix} file, not a scene of `name: WKT` lines in metres",
+                           "give a .wkt file (`walkable: POLYGON ((...))` lines), a dataset's name, or none")
         geom = read_lines(path)
         return placed(geom, fields, forces=model_forces(trained, geom), name=path.stem, what=f"scene {path}",
                       where=where, given=True)
@@ -154,6 +157,7 @@ def named_scene(value: str, fields: xr.Dataset, *, trained: tuple[str, ...],
     return scene
 
 
+NOT_WKT = (".toml", ".nc", ".h5", ".json", ".pt", ".csv", ".mp4", ".avi")  # files --scene is often given by mistake
 OUTSIDE_SHARE = 0.1  # the largest share of the crowd a scene may leave outside its walkable area
 SAMPLED_FRAMES = 200  # frames spread over a file that measure where its crowd is
 

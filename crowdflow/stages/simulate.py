@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ import torch
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.durations import optional_duration
 from crowdflow.errors import BadInput, require_file
-from crowdflow.limits import check_count, check_disk, check_memory, check_seed, is_whole
+from crowdflow.limits import check_count, check_disk, check_memory, check_seed, check_threads, is_whole
 from crowdflow.sim import outputs as O
 from crowdflow.sim.edits import parse_length, unchanged_width
 from crowdflow.sim.run import Material, crowd_from_trajectories, crowd_size, make_crowd, scene_grid, simulate_scene
@@ -34,7 +33,6 @@ from crowdflow.sim.whatif import (WhatIf, apply_what_if, check_device, check_eve
 from crowdflow.stages.contract import Prepared, Slot, StageSpec
 from crowdflow.ui import progress, say, warn
 
-MAX_THREADS = 256
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -155,14 +153,6 @@ def check_space(out_dir: Path, cfg: SceneConfig, *, frames: int, people: int, vi
                what=f"the run of {people} people x {frames} frames" + (" with its video" if video else ""),
                hint="free space, pass --cache-dir on a larger disk, or simulate less (a shorter --duration, "
                     "a lower --fps, --no-video)")
-
-
-def check_threads(threads: int) -> None:
-    """Refuse a thread count below 1 or beyond what the machine could start."""
-    limit = min(MAX_THREADS, 4 * (os.cpu_count() or 1))
-    if not 1 <= int(threads) <= limit:
-        raise BadInput(f"--threads {threads} must be from 1 to {limit} ({os.cpu_count()} cores here)",
-                       f"e.g. --threads {os.cpu_count() or 1}")
 
 
 def check_fps(fps: float, *, what: str) -> None:

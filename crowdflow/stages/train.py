@@ -19,6 +19,7 @@ from crowdflow.errors import BadInput, NumericalError, require_file
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, open_fields, peek_fields
 from crowdflow.io.geometry import own_px_per_m
+from crowdflow.limits import check_threads
 from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
 from crowdflow.learn.closure import ClosureConfig
 from crowdflow.learn.inputs import (FIELDS_FILE, SPLIT, dataset_split, default_radius, scene_of_dataset,
@@ -96,8 +97,7 @@ class Params:
         if self.clips_per_epoch is not None and not (is_whole(self.clips_per_epoch) and self.clips_per_epoch >= 1):
             raise BadInput(f"--clips-per-epoch {self.clips_per_epoch!r} must be a whole number >= 1",
                            "e.g. --clips-per-epoch 16, or leave it out for the variant's")
-        if self.threads < 1:
-            raise BadInput(f"--threads {self.threads} must be >= 1")
+        check_threads(self.threads)  # 100000 crashed loading the profiler ("failed to map segment")
         resolve_device(self.device)
 
 
