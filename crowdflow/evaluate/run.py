@@ -347,6 +347,7 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
     from crowdflow.limits import torch_threads
 
     ks = [row.errors["errvel"].sums.shape[0] for row in rows]
+    region = scored_region(fields, cut)  # once: a tilted camera's footprint is placed on the grid per file
     want_mass = any(getattr(sc, "wants_mass", False) for sc in scorers)
     # One torch thread: rollouts are many small ops, and on 2 shared cores a second thread made a
     # 2 s CrowdMPM rollout 25x slower (13 s against 0.5 s).
@@ -373,21 +374,28 @@ def evaluate_predictors(predictors: Sequence[Predictor], *, fields: xr.Dataset, 
                     sc.add(p.name, pred, mass, getattr(p, "person_radius", None))
                 row.predicted_s += float(times[:, -1].sum()) * k
                 preds.append(pred)
-            score_batch(rows, preds, fields=fields, batch=batch, steps=steps, cut=cut, flow=flow, trials=trials)
+            score_batch(rows, preds, fields=fields, batch=batch, steps=steps, cut=cut, flow=flow, trials=trials,
+                        region=region)
             bar.advance(task, len(batch))
     return rows
 
 
+def scored_region(fields: xr.Dataset, cut: int) -> np.ndarray:
+    """[ny, nx] bool, the cells Errvel counts: the interior, less a tilted camera's cells beyond its footprint
+    (`crowdflow.flow.view`: zeros there, not a crowd's velocity)."""
+    inner = M.interior_mask(fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X], cut=cut)
+    unseen = out_of_view(fields)
+    return inner if unseen is None else inner & ~unseen
+
+
 def score_batch(rows: list[RowResult], preds: list[np.ndarray], *, fields: xr.Dataset, batch: np.ndarray,
-                steps: int, cut: int, flow: FlowTruth | None, trials: int) -> None:
+                steps: int, cut: int, flow: FlowTruth | None, trials: int, region: np.ndarray | None = None) -> None:
     """Add the errors of every predictor's rollouts preds [S, k, T, ny, nx, 2] from starts batch [S] to its row,
-    chunk by chunk of starts (`start_batches`), the truth of each chunk read once for every predictor."""
+    chunk by chunk of starts (`start_batches`), the truth of each chunk read once for every predictor.
+    region: `scored_region(fields, cut)`, made once by a caller that scores many batches (None: made here)."""
     frames = fields[N.COORD_FRAME].values
     ny, nx = fields.sizes[N.DIM_Y], fields.sizes[N.DIM_X]
-    inner = M.interior_mask(ny, nx, cut=cut)
-    unseen = out_of_view(fields)  # a tilted camera's cells beyond its footprint: zeros, not a crowd's velocity
-    if unseen is not None:
-        inner = inner & ~unseen
+    inner = scored_region(fields, cut) if region is None else region
     first = 0
     for chunk in start_batches(batch, steps, ny, nx, trials):
         at = slice(first, first + len(chunk))

@@ -433,23 +433,25 @@ def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
     if not shapes["walkable"]:
         raise BadInput(f"{source} has no walkable area", "add a line `walkable: POLYGON ((...))`")
     walkable = floor = shapely.union_all(shapes["walkable"])
-    for k, ob in enumerate(shapes["obstacle"]):
-        if not ob.intersects(floor):  # coordinates of another place or in other units, dropped without a word
-            raise BadInput(f"{source}: obstacle {k + 1} lies outside the walkable area {_rounded(floor.bounds)}",
-                           "fix its coordinates (the same units as the walkable area), or delete the line")
+    # an obstacle elsewhere (another place, other units) was dropped without a word
+    _check_on(floor, shapes["obstacle"], "obstacle", source, "or delete the line")
+    for ob in shapes["obstacle"]:
         walkable = walkable.difference(ob)
     if walkable.is_empty or walkable.area <= 0:
         raise BadInput(f"{source}: the walkable area is empty", "check the polygons")
-    for k, ex in enumerate(shapes["exit"]):  # the goal force pulled everyone towards it, across the walls
-        if not ex.intersects(walkable):
-            raise BadInput(f"{source}: exit {k + 1} lies outside the walkable area {_rounded(walkable.bounds)}",
-                           "an exit is a part of the walkable area: fix its coordinates (the walkable area's units)")
+    # the goal force pulled everyone towards an exit elsewhere, across the walls
+    _check_on(walkable, shapes["exit"], "exit", source, "an exit is a part of the walkable area")
     return SceneGeometry(walkable=walkable, exits=tuple(Exit(name=f"exit{i}", area=e)
                                                         for i, e in enumerate(shapes["exit"])))
 
 
-def _rounded(bounds) -> str:
-    return "(" + ", ".join(f"{v:.4g}" for v in bounds) + ")"
+def _check_on(area: BaseGeometry, shapes: list, kind: str, source: str, also: str) -> None:
+    """BadInput naming the first of a WKT file's shapes of `kind` that does not touch `area` (the walkable area)."""
+    for k, shape in enumerate(shapes):
+        if not shape.intersects(area):
+            bounds = "(" + ", ".join(f"{v:.4g}" for v in area.bounds) + ")"
+            raise BadInput(f"{source}: {kind} {k + 1} lies outside the walkable area {bounds}",
+                           f"fix its coordinates (the walkable area's units), {also}")
 
 
 MAX_PERSON_SPEED = 12.0  # m s-1: a sprinter's top speed; a spawn's or an entrance's people start slower
