@@ -212,6 +212,31 @@ def test_training_leaves_what_a_tilted_camera_never_sees_out_of_its_loss(tmp_pat
     assert float(interior_mean(d2, None)) > 1.0  # the mean the loss took before
 
 
+def test_the_output_maps_fitting_starts_know_what_a_tilted_camera_sees(tmp_path, one_torch_thread):
+    """The rollouts the output map and the closure are fitted on carry the cells the camera sees
+    (crowdflow.learn.correction.FitData.seen): the fits leave the others out."""
+    from crowdflow.flow.view import out_of_view
+    from crowdflow.io.fields import grid_of
+    from crowdflow.learn.checkpoint import load_checkpoint
+    from crowdflow.learn.closure import observation_windows
+    from crowdflow.learn.predict import fit_data
+    from tests.test_predict_starts import _checkpoint
+
+    cal = oblique_calibration(tilt_homography(200, 160), 20.0)
+    write_flow(tmp_path / "f.h5", np.full((16, 160, 200, 2), 0.5, np.float32), time=np.arange(16) / 25, fps=25.0)
+    grid_flow(tmp_path / "f.h5", tmp_path / "m.nc", GridParams(dx=0.5, mask="none"), calibration=cal,
+              show_progress=False)
+    fields = open_fields(tmp_path / "m.nc").load()
+    _checkpoint(tmp_path / "model.pt", grid_of(fields), "fluid")
+    data, lags = fit_data(load_checkpoint(tmp_path / "model.pt"), [fields], horizon_s=0.12, max_starts=3)
+    unseen = out_of_view(fields)
+    assert data is not None and unseen is not None and len(lags) == 3
+    assert data.seen.shape == (len(data.velocity),) + unseen.shape
+    assert (data.seen == ~unseen).all()
+    windows = observation_windows([fields], history=10, steps=3, scale=1.0, shape=unseen.shape, frame_dt=0.04)
+    assert len(windows) == 4 and (windows.seen_of(np.arange(4)) == ~unseen).all()  # the closure's windows too
+
+
 def test_grid_cli_on_the_ground(tmp_path, monkeypatch):
     from crowdflow.cli.main import app
 

@@ -509,3 +509,63 @@ def test_windows_of_a_long_video_are_evenly_spread_blocks_within_the_memory_budg
     for a, b in zip(cut.batch(np.array([w]), np.array([[2, 0]]), history=10, tau=tau),
                     every.batch(np.array([same]), np.array([[2, 0]]), history=10, tau=tau)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_closure_learns_nothing_from_the_cells_a_tilted_camera_never_sees(one_torch_thread):
+    """Its loss is the misfit over the interior cells each start's camera sees: what the frames say beyond the
+    footprint (zeros, or anything) leaves the fitted network as it is, and a start seen whole fits as before."""
+    rng = np.random.default_rng(5)
+    data = _fit_data(rng, 8)
+    seen = np.ones(data.target.shape[:1] + data.target.shape[2:4], bool)
+    seen[:, :, 15:] = False
+    cfg = ClosureConfig(form=LAG_HEADS, hidden=8, depth=1, epochs=2, lags_per_start=3, batch=8, lr=5e-3, mirror="x")
+    other = data.target.copy()
+    other[:, :, :, 15:] = 40.0 * rng.normal(size=other[:, :, :, 15:].shape)  # anything where nothing is seen
+
+    def fitted(d: FitData) -> dict:
+        return fit_closure(d, lag_s=0.1, times_s=TIMES, cfg=cfg).state
+
+    a = fitted(dataclasses.replace(data, seen=seen))
+    b = fitted(dataclasses.replace(data, seen=seen, target=other))
+    blind = fitted(dataclasses.replace(data, target=other))
+    for name in a:
+        torch.testing.assert_close(a[name], b[name])
+    assert any(not torch.allclose(a[n], blind[n]) for n in a)
+    whole, before = fitted(dataclasses.replace(data, seen=np.ones_like(seen))), fitted(data)
+    for name in whole:
+        torch.testing.assert_close(whole[name], before[name])
+
+
+@pytest.mark.parametrize("flip", [False, True], ids=["as-seen", "mirrored"])
+def test_a_window_beyond_a_tilted_cameras_footprint_is_no_misfit(flip):
+    """The windows of the training fields have the same unseen cells as its rollouts: what the frames after a
+    window's start say there (targets only) leaves its loss as it is, its mirror image too."""
+    from crowdflow.learn.closure import LEAD_CHANNELS, WINDOW, Features, Samples, Seen, Windows, _sample_loss, network
+    from crowdflow.learn.correction import interior_mask
+
+    ny, nx, k = 16, 20, 10
+    rng = np.random.default_rng(0)
+    seen = np.ones((ny, nx), bool)
+    seen[:, 15:] = False
+    frames = rng.normal(size=(20, 2, ny, nx)).astype(np.float32)
+    other = frames.copy()
+    other[11:14, :, :, 15:] = 40.0  # the frames after the start, beyond the footprint
+    torch.manual_seed(0)
+    net = network(LAG_HEADS, history=k, hidden=8, depth=1)
+    part = Samples(np.array([WINDOW, WINDOW]), np.array([0, 0]), np.array([[0, 1, 2], [0, 1, 2]]))
+    none = Features(base=np.zeros((1, 2 * k + 2, ny, nx), np.float32),
+                    lead=np.zeros((1, 3, LEAD_CHANNELS, ny, nx), np.float32))
+    inner = interior_mask(ny, nx)
+
+    def loss(f: np.ndarray, cells: tuple) -> float:
+        windows = Windows(frames=(f,), observed=(np.ones(20, bool),), starts=np.array([[0, 10]]), seen=cells)
+        with torch.no_grad():
+            return float(_sample_loss(net, part, none, np.zeros((1, 3, 2, ny, nx), np.float32), np.ones((1, 3), bool),
+                                      windows, history=k, tau=np.array([1 / 3, 2 / 3, 1], np.float32),
+                                      mask=torch.from_numpy(inner).float(), lag_weights=torch.ones(3),
+                                      flips={"x": torch.tensor([False, flip])},
+                                      seen=Seen(rollouts=np.ones((1, ny, nx), bool), interior=inner) if cells
+                                      else None))
+
+    assert loss(frames, (seen,)) == loss(other, (seen,))
+    assert loss(frames, ()) != loss(other, ())

@@ -354,3 +354,43 @@ def test_a_forecast_that_stays_where_the_start_frame_was_is_pulled_there():
     f = c.apply(velocity, data.first, history[:, :c.history], np.asarray(c.times_s), mass=data.mass,
                 first_mass=data.first_mass)
     assert np.abs(f - target).mean() < 0.1
+
+
+def test_the_output_map_leaves_out_the_cells_a_tilted_camera_never_sees():
+    """Beyond a tilted camera's footprint the observed frames are zeros while the people walk on: those cells asked
+    the map to shrink every forecast. With FitData.seen every form is fitted and scored as on the seen cells alone
+    (the same data cut to them), whatever the people do beyond."""
+    from crowdflow.learn.correction import CANDIDATES, fit_candidate, forecast_error, pulled_candidates
+
+    rng = np.random.default_rng(8)
+    s, t, ny, nx, edge = 16, 3, 14, 20, 12  # columns from `edge` on are never seen
+    history = rng.normal(size=(s, 10, ny, nx, 2))
+    history[:, :, :, edge:] = 0.0  # what the camera shows there: nothing
+    fade = np.array([0.8, 0.5, 0.2])[None, :, None, None, None]
+    velocity = 0.3 * rng.normal(size=(s, t, ny, nx, 2))
+    target = velocity + fade * history[:, :1] + 0.05 * rng.normal(size=velocity.shape)
+    first = np.zeros_like(history[:, 0])
+    mass = 1.0 + rng.random(target.shape[:-1])
+    velocity[:, :, :, edge:], first[:, :, edge:], mass[..., edge:] = 30.0, 30.0, 5.0  # the people walk on there...
+    target[:, :, :, edge:] = 0.0  # ... where the frames say zero
+    seen = np.ones((s, ny, nx), bool)
+    seen[:, :, edge:] = False
+    full = FitData(velocity=velocity, mass=mass, first=first, first_mass=np.ones((s, ny, nx)), target=target,
+                   observed=np.ones((s, t), bool), history=history)
+    crop = edge + 3  # the cut data's interior is the seen interior (3 boundary cells off each side)
+    cut = FitData(velocity=velocity[..., :crop, :], mass=mass[..., :crop], first=first[..., :crop, :],
+                  first_mass=full.first_mass[..., :crop], target=target[..., :crop, :], observed=full.observed,
+                  history=history[..., :crop, :])
+    masked = dataclasses.replace(full, seen=seen)
+    times = (0.1, 0.2, 0.3)
+    for cand in pulled_candidates(CANDIDATES, scene_mean=False, recent=False):  # each fit: gain, factor, regression
+        a, b = (fit_candidate(d, cand, lag_s=0.1, times_s=times).to_dict() for d in (masked, cut))
+        for key in ("factors", "gains", "start_factors", "mass_ref"):
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-9, atol=1e-12, err_msg=f"{cand.label()}: {key}")
+    on_seen, on_cut, blind = (select_and_fit(d, lag_s=0.1, times_s=times) for d in (masked, cut, full))
+    assert on_seen.to_dict()["factors"] == pytest.approx(on_cut.to_dict()["factors"], rel=1e-9, abs=1e-12)
+    assert forecast_error(on_seen, masked) == pytest.approx(forecast_error(on_cut, cut), rel=1e-9)
+    assert forecast_error(on_seen, masked) < 0.5 * forecast_error(blind, masked)  # the map fitted on every cell
+    assert masked.subset(np.arange(4)).seen.shape == (4, ny, nx)
+    both = FitData.concatenate([masked.subset(np.arange(2)), full.subset(np.arange(2))])
+    assert both.seen.shape == (4, ny, nx) and both.seen[2:].all()  # a file seen whole sees every cell

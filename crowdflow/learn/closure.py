@@ -79,6 +79,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from crowdflow.flow.view import out_of_view
 from crowdflow.io import names as N
 from crowdflow.io.framerate import frame_interval
 from crowdflow.learn.correction import FitData, interior_mask
@@ -321,11 +322,23 @@ class Windows:
     Attributes:
         frames: per file [n, 2, ny, nx] float32 the observed fields / s (NaN as 0); observed: per file [n] bool.
         starts: [W, 2] int (file, t0): t0 has `history` frames up to it and len(times) after it.
+        seen: per file [ny, nx] bool, the cells its camera sees (`crowdflow.flow.view`), or None: every cell;
+            () where no file has unseen cells.
     """
 
     frames: tuple[np.ndarray, ...]
     observed: tuple[np.ndarray, ...]
     starts: np.ndarray
+    seen: tuple[np.ndarray | None, ...] = ()
+
+    def seen_of(self, w: np.ndarray) -> np.ndarray:
+        """[B, ny, nx] bool, the cells the camera of each window w [B] sees."""
+        ny, nx = self.frames[0].shape[2:]
+        out = np.ones((len(w), ny, nx), dtype=bool)
+        for i, f in enumerate(self.starts[w, 0]):
+            if self.seen and self.seen[f] is not None:
+                out[i] = self.seen[f]
+        return out
 
     def __len__(self) -> int:
         return len(self.starts)
@@ -375,20 +388,23 @@ def observation_windows(fields, *, history: int, steps: int, scale: float, shape
     files = [ds for ds in fields if (ds.sizes[N.DIM_Y], ds.sizes[N.DIM_X]) == tuple(shape)
              and ds.sizes[N.DIM_TIME] >= need and np.isclose(frame_interval(ds), frame_dt, rtol=1e-3)]
     budget = int(max_values // (2 * shape[0] * shape[1] * max(len(files), 1)))
-    frames, observed, starts = [], [], []
+    frames, observed, starts, seen = [], [], [], []
     for ds in files:
+        unseen = out_of_view(ds)  # a tilted camera's cells beyond its footprint
         for span in window_spans(ds.sizes[N.DIM_TIME], need=need, budget=max(budget, need)):
             index = np.arange(span.start, span.stop)
             v = grid_velocities(ds, index).transpose(0, 3, 1, 2) / scale  # [n, 2, ny, nx]
             u = np.asarray(ds[N.VAR_U].values[index])
             f = len(frames)
             frames.append(v.astype(np.float32))
+            seen.append(None if unseen is None else ~unseen)
             observed.append(np.isfinite(u).reshape(len(index), -1).any(-1))
             t0 = np.arange(history - 1, len(index) - steps)
             starts.append(np.stack([np.full_like(t0, f), t0], -1))
     if not frames:
         return None
-    return Windows(frames=tuple(frames), observed=tuple(observed), starts=np.concatenate(starts))
+    return Windows(frames=tuple(frames), observed=tuple(observed), starts=np.concatenate(starts),
+                   seen=tuple(seen) if any(c is not None for c in seen) else ())
 
 
 APPLY_FRAMES = 64  # predicted frames per network call when a closure is applied
@@ -614,10 +630,17 @@ def lag_weights_of(target: np.ndarray, observed: np.ndarray, mask: np.ndarray, p
     """[T] float32 (e_mean / e_tau)^power, e_tau the mean squared target over the interior of observed frames.
 
     Args:
-        target: [S, T, 2, ny, nx] the normalised misfit; observed: [S, T] bool; mask: [ny, nx] the interior.
+        target: [S, T, 2, ny, nx] the normalised misfit; observed: [S, T] bool; mask: [ny, nx] the interior, or
+            [S, ny, nx] the interior cells each start's camera sees.
     """
     w = np.asarray(observed, dtype=np.float64)
-    sq = (target.astype(np.float64) ** 2 * mask).sum(axis=(2, 3, 4)) / max(2.0 * mask.sum(), 1.0)  # [S, T]
+    if mask.ndim == 3:
+        per_start = mask[:, None, None]
+        sq = (target.astype(np.float64) ** 2 * per_start).sum(axis=(2, 3, 4)) / np.maximum(
+            2.0 * mask.sum(axis=(1, 2)), 1.0)[:, None]  # [S, T]
+        w = w * mask.any(axis=(1, 2))[:, None]  # a start that sees none of the interior counts for nothing
+    else:
+        sq = (target.astype(np.float64) ** 2 * mask).sum(axis=(2, 3, 4)) / max(2.0 * mask.sum(), 1.0)  # [S, T]
     e = (sq * w).sum(axis=0) / np.maximum(w.sum(axis=0), 1.0)
     e = np.where(e > 0, e, np.nan)
     ratio = np.nan_to_num(np.nanmean(e) / e, nan=1.0) if np.isfinite(e).any() else np.ones(len(e))
@@ -625,11 +648,27 @@ def lag_weights_of(target: np.ndarray, observed: np.ndarray, mask: np.ndarray, p
 
 
 def _scales(data: FitData) -> tuple[float, float]:
-    """(s, m_ref) of fitting data: the RMS observed velocity and the 90th percentile of the positive P2G mass."""
+    """(s, m_ref) of fitting data: the RMS observed velocity and the 90th percentile of the positive P2G mass, over
+    the cells the cameras see."""
     w = np.asarray(data.observed, dtype=bool)
+    if data.seen is not None:  # [S, T, ny, nx]: the observed frames' seen cells
+        w = w[:, :, None, None] & data.seen[:, None]
     s = float(np.sqrt(np.mean(data.target[w] ** 2))) if w.any() else 1.0
     positive = data.mass[w][data.mass[w] > 0]
     return max(s, 1e-6), float(np.percentile(positive, 90)) if positive.size else 1.0
+
+
+@dataclass(frozen=True)
+class Seen:
+    """The cells a tilted camera sees, for the closure's loss: rollouts [S, ny, nx] bool per fitting start (its
+    file's camera), interior [ny, nx] bool (Errvel's interior cells)."""
+
+    rollouts: np.ndarray
+    interior: np.ndarray
+
+    def rollout_mask(self, b: np.ndarray) -> np.ndarray:
+        """[B, ny, nx] bool, the interior cells seen from starts b [B]."""
+        return self.rollouts[np.asarray(b)] & self.interior
 
 
 ROLLOUT, WINDOW = 0, 1  # the source of a fitting sample
@@ -705,8 +744,13 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
     observed = np.asarray(data.observed, dtype=bool)
     ny, nx = target.shape[-2:]
     mask = torch.from_numpy(interior_mask(ny, nx)).float()  # Errvel's interior cells
-    lag_weights = torch.from_numpy(lag_weights_of(target, observed, mask.numpy(), cfg.lag_weight_power))
     windows = windows_of(s) if windows_of is not None and cfg.window_ratio > 0 else None
+    seen = None
+    if data.seen is not None or (windows is not None and windows.seen):  # a tilted camera's: only what it sees
+        seen = Seen(rollouts=np.ones((len(target), ny, nx), bool) if data.seen is None else np.asarray(data.seen),
+                    interior=mask.numpy().astype(bool))
+    lag_weights = torch.from_numpy(lag_weights_of(target, observed, mask.numpy() if seen is None else
+                                                  seen.rollout_mask(np.arange(len(target))), cfg.lag_weight_power))
     torch.manual_seed(cfg.seed)
     embed = cfg.lag_embedding and cfg.form == LAG_HEADS
     net = network(cfg.form, history=k, hidden=cfg.hidden, depth=cfg.depth, head_depth=cfg.head_depth,
@@ -732,7 +776,7 @@ def fit_closure(data: FitData, *, lag_s: float, times_s: tuple[float, ...], cfg:
             part = samples[j:j + per_step]
             flips = {a: torch.from_numpy(rng.random(len(part)) < 0.5) for a in axes}
             loss = _sample_loss(net, part, feats, target, observed, windows, history=k, tau=tau, mask=mask,
-                                lag_weights=lag_weights, flips=flips)
+                                lag_weights=lag_weights, flips=flips, seen=seen)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -792,7 +836,13 @@ def mirror_axes(mirror: str, data: FitData) -> tuple[str, ...]:
         if set(mirror) - {"x", "y"}:
             raise ValueError(f"mirror {mirror!r}: use 'x', 'y', 'xy', '' or {AUTO!r}")
         return tuple(a for a in "xy" if a in mirror)
-    frames = np.nan_to_num(data.target[np.asarray(data.observed, dtype=bool)])  # [n, ny, nx, 2]
+    observed = np.asarray(data.observed, dtype=bool)
+    if data.seen is None:
+        frames = np.nan_to_num(data.target[observed])  # [n, ny, nx, 2]
+    else:  # the cells the cameras see, [n, 1, 1, 2] (a tilted camera's zeros beyond its footprint are no flow)
+        frames = np.nan_to_num(data.target[observed[:, :, None, None] & data.seen[:, None]])[:, None, None]
+    if frames.size == 0:
+        return ()
     mean = np.abs(frames.mean(axis=(0, 1, 2)))  # [2] |mean u|, |mean v|
     small, large = int(np.argmin(mean)), int(np.argmax(mean))
     rms = float(np.sqrt((frames ** 2).sum(axis=-1).mean()))  # a mean flow is one above ACROSS of the rms speed
@@ -819,10 +869,12 @@ def mirrored(t: torch.Tensor, which: torch.Tensor, axis: str, lagged: bool) -> t
 
 def _sample_loss(net: nn.Module, part: Samples, feats: Features, target: np.ndarray, observed: np.ndarray,
                  windows: Windows | None, *, history: int, tau: np.ndarray, mask: torch.Tensor,
-                 lag_weights: torch.Tensor, flips: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+                 lag_weights: torch.Tensor, flips: dict[str, torch.Tensor] | None = None,
+                 seen: Seen | None = None) -> torch.Tensor:
     """The weighted mean squared misfit over the interior of one Adam step's samples and their lags; flips:
-    axis -> [B] bool, the samples reflected across it (`mirrored`)."""
-    bases, leads, ys, ws = [], [], [], []
+    axis -> [B] bool, the samples reflected across it (`mirrored`); seen: the cells a tilted camera sees (None:
+    every cell), a sample's misfit then its mean over the interior cells its camera sees."""
+    bases, leads, ys, ws, masks = [], [], [], [], []
     roll, win = part.source == ROLLOUT, part.source == WINDOW
     if roll.any():
         b, t = part.index[roll], part.lags[roll]
@@ -831,15 +883,26 @@ def _sample_loss(net: nn.Module, part: Samples, feats: Features, target: np.ndar
         leads.append(lead)
         ys.append(torch.from_numpy(target[b[:, None], t]))
         ws.append(lag_weights[t] * torch.from_numpy(observed[b[:, None], t].astype(np.float32)))
+        if seen is not None:
+            masks.append(seen.rollout_mask(b))
     if win.any():
-        base, lead, y, seen = windows.batch(part.index[win], part.lags[win], history=history, tau=tau)
+        base, lead, y, observed_lags = windows.batch(part.index[win], part.lags[win], history=history, tau=tau)
         bases.append(base)
         leads.append(lead)
         ys.append(y)
-        ws.append(lag_weights[part.lags[win]] * torch.from_numpy(seen.astype(np.float32)))
+        ws.append(lag_weights[part.lags[win]] * torch.from_numpy(observed_lags.astype(np.float32)))
+        if seen is not None:
+            masks.append(seen.interior & windows.seen_of(part.index[win]))
     base, lead, y = torch.cat(bases), torch.cat(leads), torch.cat(ys)
+    cells = None if seen is None else torch.from_numpy(np.concatenate(masks))  # [B, ny, nx] bool
     for axis, which in (flips or {}).items():
         base, lead, y = (mirrored(t, which, axis, lagged) for t, lagged in ((base, False), (lead, True), (y, True)))
+        if cells is not None:  # the cells seen are mirrored with their sample
+            cells = torch.where(which[:, None, None], torch.flip(cells, dims=(-1 if axis == "x" else -2,)), cells)
     out = net(base, lead)  # [B, L, 2, ny, nx], either form
-    sq = ((out - y) ** 2 * mask).mean(dim=(2, 3, 4))  # [B, L]
+    if cells is None:
+        sq = ((out - y) ** 2 * mask).mean(dim=(2, 3, 4))  # [B, L]
+    else:  # the mean over the interior cells seen, on the interior's scale: a sample seen whole weighs as before
+        on = cells.to(out.dtype)[:, None, None]
+        sq = ((out - y) ** 2 * on).mean(dim=(2, 3, 4)) * (mask.sum() / on.sum(dim=(2, 3, 4)).clamp_min(1.0))
     return (sq * torch.cat(ws)).mean()

@@ -310,7 +310,7 @@ class Correction:
 
 
 def least_squares_factors(error: np.ndarray, innovation: np.ndarray, observed: np.ndarray, *,
-                          cut: int = CUT) -> np.ndarray:
+                          cut: int = CUT, cells: np.ndarray | None = None) -> np.ndarray:
     """[T] a(tau_k) minimising sum |error_k - a_k r|^2 over starts, interior cells and components
     (the `innovation` design).
 
@@ -318,25 +318,27 @@ def least_squares_factors(error: np.ndarray, innovation: np.ndarray, observed: n
         error: [S, T, ny, nx, 2] v_obs(t0 + tau_k) - P(t0 + tau_k).
         innovation: [S, ny, nx, 2] r of each start.
         observed: [S, T] bool, the frame at t0 + tau_k is observed (others are left out).
+        cells: [S, ny', nx'] the interior cells each start's camera sees (`FitData.cells`), None: all.
     """
-    e, r = interior(error, cut, 2), interior(innovation, cut, 1)
+    e, r = on_cells(interior(error, cut, 2), cells, 2), interior(innovation, cut, 1)
     w = np.asarray(observed, dtype=np.float64)  # [S, T]
     num = np.einsum("st,styxc,syxc->t", w, e, r)
-    den = w.T @ (r * r).sum(axis=(1, 2, 3))  # [T]
+    den = w.T @ (on_cells(r, cells, 1) * r).sum(axis=(1, 2, 3))  # [T]
     a = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
     return np.clip(a, *FACTOR_RANGE)
 
 
-def pull_factors(error: np.ndarray, pulls: list[np.ndarray], observed: np.ndarray, *, cut: int = CUT) -> np.ndarray:
+def pull_factors(error: np.ndarray, pulls: list[np.ndarray], observed: np.ndarray, *, cut: int = CUT,
+                 cells: np.ndarray | None = None) -> np.ndarray:
     """[T, P] the factors k_j(tau) minimising sum |error - sum_j k_j d_j|^2 per lag over starts, interior cells
     and components (a P x P solve per lag, a tiny ridge), clipped to `PULL_RANGE`.
 
     Args:
         error: [S, T, ny, nx, 2] v_obs(t0 + tau_k) - F(t0 + tau_k); pulls: P arrays [S, T, ny, nx, 2], d_j = M_j - F
-            (M_j the mean pulled towards); observed: [S, T] bool.
+            (M_j the mean pulled towards); observed: [S, T] bool; cells: as `least_squares_factors`'.
     """
-    e = interior(error, cut, 2)
-    d = np.stack([interior(p, cut, 2) for p in pulls], axis=-1)  # [S, T, ny', nx', 2, P]
+    e = on_cells(interior(error, cut, 2), cells, 2)
+    d = np.stack([on_cells(interior(p, cut, 2), cells, 2) for p in pulls], axis=-1)  # [S, T, ny', nx', 2, P]
     w = np.asarray(observed, dtype=np.float64)
     gram = np.einsum("st,styxci,styxcj->tij", w, d, d)
     rhs = np.einsum("st,styxc,styxci->ti", w, e, d)
@@ -357,6 +359,14 @@ def interior(a: np.ndarray, cut: int, axis: int) -> np.ndarray:
     return a[tuple(index)].astype(np.float64)
 
 
+def on_cells(a: np.ndarray, cells: np.ndarray | None, axis: int) -> np.ndarray:
+    """a (on the interior) times cells [S, ny', nx'] along its axes 0 and (axis, axis + 1): 0 on the cells a tilted
+    camera never sees, so their rows drop out of a least-squares fit (cells is 0 or 1); a itself where cells is None."""
+    if cells is None:
+        return a
+    return a * cells.reshape(cells.shape[:1] + (1,) * (axis - 1) + cells.shape[1:] + (1,) * (a.ndim - axis - 2))
+
+
 def interior_mask(ny: int, nx: int, cut: int = CUT) -> np.ndarray:
     """[ny, nx] bool, True on the `interior_slices`."""
     m = np.zeros((ny, nx), dtype=bool)
@@ -365,22 +375,23 @@ def interior_mask(ny: int, nx: int, cut: int = CUT) -> np.ndarray:
 
 
 def fit_gains(velocity: np.ndarray, mass: np.ndarray, target: np.ndarray, observed: np.ndarray, *,
-              cut: int = CUT, ridge: float = GAIN_RIDGE) -> tuple[float, tuple[float, ...]]:
+              cut: int = CUT, ridge: float = GAIN_RIDGE, cells: np.ndarray | None = None
+              ) -> tuple[float, tuple[float, ...]]:
     """(m_ref, gains): g(m) P closest to the observed frames in least squares, pooled over lags and components,
     with a ridge towards g = 1 (`ridge` of the Gram's mean diagonal: a mass bin the starts barely fill stays
     near 1) and clipped to `GAIN_RANGE`.
 
     Args:
         velocity: [S, T, ny, nx, 2] P; mass: [S, T, ny, nx]; target: [S, T, ny, nx, 2] v_obs;
-        observed: [S, T] bool.
+        observed: [S, T] bool; cells: as `least_squares_factors`'.
     """
-    m = interior(mass, cut, 2)
+    m = on_cells(interior(mass, cut, 2), cells, 2)
     positive = m[observed][m[observed] > 0]
     if positive.size == 0:
         return 0.0, ()
     mass_ref = float(np.percentile(positive, 90))
     b = gain_basis(m, mass_ref)[observed]  # [n, ny', nx', B]
-    p, t = interior(velocity, cut, 2)[observed], interior(target, cut, 2)[observed]
+    p, t = (on_cells(interior(a, cut, 2), cells, 2)[observed] for a in (velocity, target))
     design = np.einsum("nyxb,nyxc->nyxcb", b, p).reshape(-1, b.shape[-1])
     gram = design.T @ design
     lam = max(ridge, 1e-9) * max(np.trace(gram) / len(gram), 1e-12)
@@ -389,14 +400,14 @@ def fit_gains(velocity: np.ndarray, mass: np.ndarray, target: np.ndarray, observ
 
 
 def fit_regression(error: np.ndarray, x: np.ndarray, observed: np.ndarray, *, cut: int = CUT,
-                   ridge: float = RIDGE) -> np.ndarray:
+                   ridge: float = RIDGE, cells: np.ndarray | None = None) -> np.ndarray:
     """[T, 2, J] W(tau_k) minimising |error_k,c - X_c W_kc|^2 per lag and component over starts and interior cells.
 
     Args:
         error: [S, T, ny, nx, 2] v_obs(t0 + tau_k) - g P(t0 + tau_k); x: [S, ny, nx, 2, J] the regressors;
-        observed: [S, T] bool (unobserved frames left out).
+        observed: [S, T] bool (unobserved frames left out); cells: as `least_squares_factors`'.
     """
-    e, xs = interior(error, cut, 2), interior(x, cut, 1)
+    e, xs = on_cells(interior(error, cut, 2), cells, 2), on_cells(interior(x, cut, 1), cells, 1)
     w = np.asarray(observed, dtype=np.float64)
     grams = np.einsum("syxcj,syxck->scjk", xs, xs)  # [S, 2, J, J], the same for every lag
     rhs = np.einsum("st,styxc,syxcj->tcj", w, e, xs)  # [T, 2, J]
@@ -451,6 +462,9 @@ class FitData:
         history: [S, K, ny, nx, 2] the observed frames t0, t0 - dt, ... before each start.
         recent: [S, len(RECENT_WINDOWS_S), ny, nx, 2] the observed mean over each window up to each start
             (`crowdflow.learn.predict.recent_mean`), or None (no pull towards it is tried).
+        seen: [S, ny, nx] bool, the cells each start's camera sees (a tilted camera's ground grid,
+            `crowdflow.flow.view`), or None where every cell is seen: the fits and their errors leave the others out
+            (their zeros are no observation; the people walking on into them are no error).
     """
 
     velocity: np.ndarray
@@ -461,6 +475,11 @@ class FitData:
     observed: np.ndarray
     history: np.ndarray
     recent: np.ndarray | None = None
+    seen: np.ndarray | None = None
+
+    def cells(self, cut: int = CUT) -> np.ndarray | None:
+        """[S, ny', nx'] float64, 1 on the interior cells each start's camera sees (`on_cells`), or None: all."""
+        return None if self.seen is None else interior(self.seen, cut, 1)
 
     def subset(self, index: np.ndarray) -> FitData:
         return FitData(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[index]
@@ -482,6 +501,9 @@ class FitData:
         """The starts of every part (the same lags and history length) in order."""
         def joined(name: str):
             values = [getattr(p, name) for p in parts]
+            if name == "seen" and any(v is not None for v in values):  # a start of a file seen whole sees every cell
+                values = [np.ones(p.velocity.shape[:1] + p.velocity.shape[2:4], bool) if v is None else v
+                          for p, v in zip(parts, values)]
             return None if any(v is None for v in values) else np.concatenate(values)
 
         return FitData(**{f.name: joined(f.name) for f in dataclasses.fields(FitData)})
@@ -497,16 +519,18 @@ def fit_linear(data: FitData, cand: Candidate, *, lag_s: float, times_s: tuple[f
     """The candidate's linear maps (its pulls left out) fitted by least squares on `data`: the gain first, then what
     the gained field misses."""
     k = data.history.shape[1] if cand.design == NEIGHBOURHOOD else 1
-    mass_ref, gains = fit_gains(data.velocity, data.mass, data.target, data.observed) if cand.gain else (0.0, ())
+    cells = data.cells()
+    mass_ref, gains = (fit_gains(data.velocity, data.mass, data.target, data.observed, cells=cells) if cand.gain
+                       else (0.0, ()))
     draft = Correction(lag_s=lag_s, times_s=times_s, factors=(), design=cand.design, history=k, mass_ref=mass_ref,
                        gains=gains, ridge=cand.ridge)
     velocity, first = data.velocity * draft.gain(data.mass)[..., None], data.first * draft.gain(data.first_mass)[..., None]
     r = data.history[:, 0] - first
     if cand.design == INNOVATION:
-        w = least_squares_factors(data.target - velocity, r, data.observed)
+        w = least_squares_factors(data.target - velocity, r, data.observed, cells=cells)
     else:
         w = fit_regression(data.target - velocity, regressors(r, data.history, design=cand.design), data.observed,
-                           ridge=cand.ridge)
+                           ridge=cand.ridge, cells=cells)
     return dataclasses.replace(draft, factors=tuple(float(x) for x in np.ravel(w)), n_starts=len(data.velocity))
 
 
@@ -528,7 +552,7 @@ def with_pulls(corr: Correction, data: FitData, cand: Candidate, *, scene_mean: 
     f = linear_forecast(corr, data) if linear is None else linear
     means = (([scene_mean] if cand.mean else []) + ([data.recent_of(cand.recent_s)[:, None]] if cand.recent_s else [])
              + ([data.history[:, 0, None]] if cand.start else []))
-    k = pull_factors(data.target - f, [m - f for m in means], data.observed)  # [T, P]
+    k = pull_factors(data.target - f, [m - f for m in means], data.observed, cells=data.cells())  # [T, P]
     if cand.mean:
         corr = dataclasses.replace(corr, scene_mean=tuple(float(x) for x in np.ravel(scene_mean)),
                                    mean_shape=tuple(int(n) for n in scene_mean.shape[:2]),
@@ -559,7 +583,13 @@ def errvel_of(f: np.ndarray, data: FitData, *, cut: int = CUT) -> float:
     """Errvel of a forecast f [S, T, ny, nx, 2] of the fitting starts, as `forecast_error`."""
     e = (interior(f, cut, 2) - interior(data.target, cut, 2)) ** 2  # [S, T, ny', nx', 2]
     w = np.asarray(data.observed, dtype=np.float64)
-    return float((e.mean(axis=(2, 3, 4)) * w).sum() / max(w.sum(), 1.0) / 2.0)
+    cells = data.cells(cut)
+    if cells is None:
+        per_lag = e.mean(axis=(2, 3, 4))
+    else:  # the mean over the cells seen; a start that sees none of the interior counts for nothing
+        per_lag = on_cells(e, cells, 2).sum(axis=(2, 3, 4)) / np.maximum(2.0 * cells.sum(axis=(1, 2)), 1.0)[:, None]
+        w = w * cells.any(axis=(1, 2))[:, None]
+    return float((per_lag * w).sum() / max(w.sum(), 1.0) / 2.0)
 
 
 def pulled_candidates(candidates: tuple[Candidate, ...], *, scene_mean: bool, recent: bool) -> tuple[Candidate, ...]:

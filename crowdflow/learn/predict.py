@@ -25,6 +25,7 @@ from crowdflow.errors import BadInput
 from crowdflow.io import names as N
 from crowdflow.io.fields import grid_of, make_fields
 from crowdflow.io.framerate import frame_interval, frame_rate
+from crowdflow.flow.view import out_of_view
 from crowdflow.learn.checkpoint import Checkpoint, same_grid
 from crowdflow.learn.data import series_from_fields
 from crowdflow.learn.assimilate import assimilation_of, estimate_state, estimate_states
@@ -460,11 +461,13 @@ def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scen
         steps = len(rel)
         frames = starts[:, None] + np.arange(1, steps + 1)[None]  # [S, T]
         u = np.asarray(ds[N.VAR_U].values)
+        unseen = out_of_view(ds)  # a tilted camera's cells beyond its footprint: no observation, no error
         parts.append(FitData(velocity=vel[live, 0], mass=mass[live, 0], first=first[live, 0],
                              first_mass=first_mass[live, 0],
                              target=grid_velocities(ds, frames.ravel()).reshape(vel[live, 0].shape),
                              observed=np.isfinite(u[frames]).reshape(*frames.shape, -1).any(-1),
-                             history=observed_history(ds, starts, k), recent=recent_means(ds, starts)))
+                             history=observed_history(ds, starts, k), recent=recent_means(ds, starts),
+                             seen=None if unseen is None else np.broadcast_to(~unseen, (len(starts),) + unseen.shape)))
     if not parts:
         return None, None
     return FitData.concatenate(parts), lags
@@ -545,10 +548,10 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     train, train_lags = fit_data(ck, train_fields, horizon_s=horizon_s, scene_spec=scene_spec, max_starts=n_train,
                                  progress=progress, what="closure: training rollouts")
     n_fit = (2 * len(val.velocity)) // 3
-    seen, held = val.subset(np.arange(n_fit)), val.subset(np.arange(n_fit, len(val.velocity)))
+    fit_val, held = val.subset(np.arange(n_fit)), val.subset(np.arange(n_fit, len(val.velocity)))
     if train is None or len(train_lags) != len(lags) or not np.allclose(train_lags, lags):
         return linear
-    data = FitData.concatenate([train, seen])
+    data = FitData.concatenate([train, fit_val])
     if len(data.velocity) < closure.min_starts:
         return linear
     def windows_of(scale: float):  # every start of the training fields (never the validation ones: held decides)
@@ -559,12 +562,12 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
     net = fit_closure_bands(data, lag_s=lag_s, times_s=times_s, cfg=closure, windows_of=windows_of, log=log,
                             progress=progress, seconds=seconds)
     kept = linear_candidate(linear)
-    linear_score = forecast_error(fit_candidate(seen, kept, lag_s=lag_s, times_s=times_s, scene_mean=scene_mean),
+    linear_score = forecast_error(fit_candidate(fit_val, kept, lag_s=lag_s, times_s=times_s, scene_mean=scene_mean),
                                   held)
     net_score = forecast_error(net, held)
     note = (f"closure {net_score:.4g} against {kept.label()} {linear_score:.4g} on {len(held.velocity)} held-out "
             f"validation starts (the closure fitted on {len(data.velocity)} starts and {net.n_windows} windows of the "
-            f"training fields, the linear form on {len(seen.velocity)} starts)")
+            f"training fields, the linear form on {len(fit_val.velocity)} starts)")
     if net_score < linear_score:
         return replace(net, selection=f"kept the closure network: {note}; the linear form's CV: {linear.selection}")
     return replace(linear, selection=f"kept {kept.label()}: {note}; {linear.selection}")
