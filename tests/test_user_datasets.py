@@ -84,6 +84,26 @@ def test_add_then_train_and_eval_by_name(user_dir, tiny_render, tmp_path):
     assert "extract  cached" in out and "persistence" in out and "fluid" in out
 
 
+def test_a_dataset_replaced_with_another_scene_trains_again(user_dir, tiny_render, tmp_path):
+    """train's cache key held the dataset's name, not its scene: after `datasets add --replace` without the walls
+    and the goal force, `train --dataset` was a cache hit on the model with them (exit 0)."""
+    from crowdflow.learn.checkpoint import load_checkpoint
+
+    clip = tmp_path / "clip.mp4"
+    shutil.copy(tiny_render / "video.mp4", clip)
+    add = ["datasets", "add", "mine", "--video", str(clip), "--px-per-m", "12"]
+    train = ["train", "--dataset", "mine", "--model", "fluid", "--epochs", "1", "--clips-per-epoch", "2",
+             "--no-correction", "--cache-dir", str(tmp_path / "c")]
+    _ok([*add, "--scene", str(DEMO_WKT), "--body-force", "goal"])
+    assert "train    computed" in _ok([*train, "-o", str(tmp_path / "walls.pt")])
+    _ok([*add, "--replace"])
+    out = _ok([*train, "-o", str(tmp_path / "open.pt")])
+    assert "train    computed" in out and "grid     cached" in out  # the same video's fields, another model
+    walls, open_ = (load_checkpoint(tmp_path / f) for f in ("walls.pt", "open.pt"))
+    assert walls.scene is not None and "goal" in walls.scene.body_forces and open_.scene is None
+    assert "train    cached" in _ok(train)  # the replaced dataset's own model from now on
+
+
 def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(user_dir, tiny_render, tmp_path):
     clip = tmp_path / "clip.mp4"
     shutil.copy(tiny_render / "video.mp4", clip)

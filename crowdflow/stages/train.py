@@ -7,6 +7,7 @@ Same inputs and parameters: a cache hit.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass, replace
@@ -217,6 +218,18 @@ def correction_horizon(dataset: str) -> float:
     return CORRECTION_HORIZON_S
 
 
+def dataset_key(name: str) -> str:
+    """A digest of what train reads of a dataset's config beside its files and split (in the cache key): its
+    scene (geometry, body force, goal) and the horizon the output map is fitted to. `datasets add --replace`
+    with another scene retrained nothing before: the key held the dataset's name alone."""
+    from crowdflow.datasets import load_dataset
+
+    ds = load_dataset(name)
+    what = {"geometry": ds.geometry_text(), "body_force": ds.body_force, "goal": ds.goal,
+            "horizon": correction_horizon(name)}
+    return hashlib.sha256(json.dumps(what, sort_keys=True, default=list).encode()).hexdigest()[:16]
+
+
 def _split_params(params: Params, n_fields: int) -> dict[str, Any]:
     """The parameters with the split filled in: the given split or roles, else the dataset's own (in the key)."""
     p = asdict(params)
@@ -250,6 +263,8 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
                            f"give a clip of several frames, e.g. --clip {10 * dt:g}s, or leave --clip out")
     p = _split_params(params, len(fields))
     scene_of_dataset(params.dataset, [as_path(f, FIELDS_FILE) for f in fields])  # walls that cannot be placed
+    if params.dataset:
+        p["dataset_scene"] = dataset_key(params.dataset)
     cache_inputs: dict[str, Any] = {"fields": [as_input(f) for f in fields]}
     if inputs.get("resume") is not None:
         require_file(inputs["resume"], "model", "pass a model.pt written by `crowdflow train`")
