@@ -345,6 +345,27 @@ def test_eval_refuses_a_flow_that_holds_none_of_the_scored_frames_and_says_how_m
     _says(res, "Errflow over 2 of the 5 forecast frames: the flow last.h5 holds frames 28..29")
 
 
+def test_eval_refuses_the_flow_of_another_video_of_the_same_size(tmp_path):
+    """The flow of another take of the same camera (frames of the same size) scored Errflow against other people's
+    motion with exit 0: the fields keep their video's content hash (`source_sha`) and so does the flow."""
+    t = np.arange(30) / 10.0
+    flows = {}
+    for name, sha in (("own", "a1" * 16), ("other", "b2" * 16)):
+        flows[name] = tmp_path / f"{name}.h5"
+        write_flow(flows[name], np.full((30, 32, 48, 2), 0.1, np.float32), time=t, fps=10.0, method="farneback",
+                   source_sha=sha, source_name=f"{name}.mp4")
+    fields = tmp_path / "fields.nc"
+    res = runner.invoke(app, ["grid", str(flows["own"]), "--mask", "none", "--dx", "4", "--cache-dir",
+                              str(tmp_path / "c"), "-o", str(fields)])
+    assert res.exit_code == 0, res.output
+    res = run_case(tmp_path, EVAL + ["--fields", str(fields), "--flow", str(flows["other"])], out=False)
+    _says(res, "the flow other.h5 was extracted from another video than the fields' (own.mp4)")
+    _says(res, "pass the flow.h5 the fields were gridded from, or drop --flow")
+    res = runner.invoke(app, EVAL + ["--fields", str(fields), "--flow", str(flows["own"]),
+                                     "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0 and "Errflow" in res.output, res.output
+
+
 def test_the_flow_check_passes_the_fields_own_flow(gridded):
     from crowdflow.evaluate.run import check_flow_frame
     from crowdflow.io.fields import open_fields

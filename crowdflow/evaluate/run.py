@@ -64,7 +64,15 @@ def held_frames(test: slice) -> str:
 
 def check_flow_frame(flow: FlowFile, fields: xr.Dataset) -> None:
     """BadInput where the flow's frames are not the size of those the fields were gridded from (their
-    `frame_width` / `frame_height` in video px over `pixel_size`): its Errflow would be of other pixels."""
+    `frame_width` / `frame_height` in video px over `pixel_size`): its Errflow would be of other pixels; or where
+    both name their video's content (`source_sha`, extract's key of it) and the two differ: the flow of another
+    video of the same size scored every forecast against other people's motion (exit 0)."""
+    sha, flow_sha = fields.attrs.get(N.ATTR_SOURCE_SHA), flow.attrs.get(N.H5_ATTR_SOURCE_SHA)
+    if sha and flow_sha and str(flow.attrs.get(N.H5_ATTR_METHOD, "")) != "truth" and str(sha) != str(flow_sha):
+        raise BadInput(f"the flow {flow.path.name} was extracted from another video than the fields' "
+                       f"({str(fields.attrs.get(N.ATTR_SOURCE, '')) or 'their own'}): its Errflow would score the "
+                       "forecasts against other people's motion",
+                       "pass the flow.h5 the fields were gridded from, or drop --flow")
     if "frame_width" not in fields.attrs or "frame_height" not in fields.attrs:
         return  # fields that do not say (foreign, simulated): nothing to compare
     ps = float(fields.attrs.get("pixel_size", 1.0))
