@@ -297,6 +297,9 @@ def test_cli_writes_trajectories_pedpy_reads_fields_and_video_then_caches(tmp_pa
                  "simulate.mp4"):
         assert (out / name).stat().st_size > 0, name
     assert "people out" in res.output and "corridor" in res.output and "ms per step" in res.output
+    from crowdflow.io.geometry import parse_lines
+    scene = parse_lines((out / "geometry.wkt").read_text())  # crowdflow reads its own scene back (predict --scene)
+    assert len(scene.exits) == 1 and "# exit corridor end" in (out / "geometry.wkt").read_text()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["people"] == 60 and summary["exits"][0]["width"] == pytest.approx(1.5)
     assert sum(summary["exits"][0]["per_second"]) == summary["exits"][0]["people"] == summary["left"]

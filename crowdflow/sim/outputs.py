@@ -265,7 +265,9 @@ def write_outputs(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, out_dir: Pat
     write_fields_nc(rec, cfg, grid, out_dir / FIELDS, params)
     walk = rec.walls[-1][1]
     lines = [f"# crowdflow simulate {cfg.name} (metres); walkable area at the end of the run",
-             f"walkable: {walk.wkt}"] + [f"exit {e.name}: {e.area.wkt}" for e in cfg.geometry.exits]
+             f"walkable: {walk.wkt}"]
+    for e in cfg.geometry.exits:  # the name on a comment line: a scene file's line is `exit: WKT` (`parse_lines`)
+        lines += [f"# exit {e.name}" if e.name else "# exit", f"exit: {e.area.wkt}"]
     (out_dir / GEOMETRY).write_text("\n".join(lines) + "\n")
     write_video_and_map(rec, cfg, out_dir, video=video)
     text = json.dumps(summary, indent=2, default=float)  # numpy scalars as plain numbers

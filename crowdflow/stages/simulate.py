@@ -240,7 +240,7 @@ def show(result: StageResult) -> None:
     print_summary(json.loads(result.output(O.SUMMARY).read_text()))
 
 
-SPEC = StageSpec(stage=Stage(name="simulate", version=7, fn=_compute,
+SPEC = StageSpec(stage=Stage(name="simulate", version=8, fn=_compute,
                              outputs=(O.FIELDS, O.TRAJECTORIES, O.PEOPLE, O.GEOMETRY, O.STRESS_MAP, O.SUMMARY),
                              ignore=("threads", "device")),
                  params=Params,
