@@ -281,3 +281,44 @@ def test_an_entry_whose_manifest_is_a_folder_is_damaged_and_cleared(tmp_path, sr
     assert "damaged: manifest.json is a folder" in " ".join(res.output.split()), res.output
     res = CliRunner().invoke(app, ["cache", "clear", "--cache-dir", str(store.root)])
     assert res.exit_code == 0 and not entry.exists(), res.output
+
+
+def _files(tmp_path, names, text="new"):
+    made = tmp_path / "made"
+    made.mkdir(exist_ok=True)
+    for n in names:
+        (made / n).write_text(text)
+    return [made / n for n in names]
+
+
+@pytest.mark.parametrize("record", [
+    "[" * 100_000 + "]" * 100_000,  # nested past Python's recursion limit: RecursionError, exit 1
+    '{"a\\u0000b": {"by": "synth", "size": 1, "mtime_ns": 1}}',  # a NUL in a name: ValueError from lstat, exit 1
+    "not json", '{"x.png": "text"}', "[]",
+])
+def test_a_damaged_folder_record_is_no_record(tmp_path, record):
+    """`.crowdflow-placed` is the user's folder's file: a damaged one is ignored (the rerun removes nothing and
+    writes a sound record), never a crash."""
+    from crowdflow.cache.stage import PLACED, place_outputs, read_placed
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / PLACED).write_text(record)
+    assert place_outputs(_files(tmp_path, ["a.png"]), out, by="synth") == 0
+    assert set(read_placed(out)) == {"a.png"} and (out / "a.png").read_text() == "new"
+
+
+def test_a_folder_in_the_way_leaves_the_output_folder_as_it_was(tmp_path):
+    """A folder where the command writes one of its files failed at its rename, after the files before it were
+    replaced: half the folder was the new run, half the old. It is named before anything is copied."""
+    from crowdflow.cache.stage import place_outputs
+    from crowdflow.errors import BadInput
+
+    out = tmp_path / "out"
+    place_outputs(_files(tmp_path, ["a.h5", "b.nc", "c.txt"], "old"), out, by="synth")
+    (out / "b.nc").unlink()
+    (out / "b.nc").mkdir()
+    with pytest.raises(BadInput, match=r"b\.nc is a folder, where this command writes its b\.nc"):
+        place_outputs(_files(tmp_path, ["a.h5", "b.nc", "c.txt"], "new"), out, by="synth")
+    assert (out / "a.h5").read_text() == (out / "c.txt").read_text() == "old" and (out / "b.nc").is_dir()
+    assert sorted(p.name for p in out.iterdir()) == [".crowdflow-placed", "a.h5", "b.nc", "c.txt"]  # no temporaries

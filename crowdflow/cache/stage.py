@@ -355,19 +355,23 @@ def place_output(src: Path, out: Path, option: str = "-o") -> None:
 
 
 PLACED = ".crowdflow-placed"  # in a folder output: JSON, each file a command placed there (name: by, size, mtime)
+PLACED_MAX_BYTES = 1 << 24  # a record larger than this is no record of ours (100 bytes a file: 160,000 files)
 
 
 def read_placed(out_dir: Path) -> dict[str, dict]:
     """The files earlier runs placed in out_dir: name -> {"by": command, "size": bytes, "mtime_ns": ...} (PLACED;
     empty without one, or where it cannot be read)."""
+    path = out_dir / PLACED
     try:
-        record = json.loads((out_dir / PLACED).read_text(encoding="utf-8"))
-    except (OSError, ValueError, UnicodeDecodeError):
+        if path.stat().st_size > PLACED_MAX_BYTES:  # no run writes that much: not a record (186 MB took 68 s, 1.9 GB)
+            return {}
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError, RecursionError):  # RecursionError: JSON nested 1e5 deep
         return {}
     if not isinstance(record, dict):
         return {}
     return {n: r for n, r in record.items() if isinstance(n, str) and isinstance(r, dict) and n
-            and "/" not in n and "\\" not in n and not n.startswith(".")}
+            and "/" not in n and "\\" not in n and "\0" not in n and not n.startswith(".")}
 
 
 def _placed_as(path: Path, by: str) -> dict:
@@ -414,6 +418,10 @@ def place_outputs(files: list[Path], out_dir: Path, *, by: str) -> int:
         _write_placed(out_dir, {n: _placed_as(out_dir / n, by) for n in names})
         return 0
     before = read_placed(out_dir)
+    for f in files:  # before anything is copied: a rename onto a folder failed halfway through the renames
+        if (out_dir / f.name).is_dir() and not (out_dir / f.name).is_symlink():
+            raise BadInput(f"cannot write -o {out_dir}: {out_dir / f.name} is a folder, where this command writes "
+                           f"its {f.name}", "move or remove that folder, or choose another -o")
     staged: list[tuple[Path, Path]] = []
     try:
         for f in files:
