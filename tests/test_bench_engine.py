@@ -93,3 +93,19 @@ def test_step_settings_converge_to_the_reference_run():
     assert all(e > 0 for e in errors) and errors[-1] < errors[0]  # a smaller step is nearer the tiny-dt run
     assert rows[0]["cost_ratio"] == 1.0 and all(r["cost"] > 0 for r in rows)
     assert len({r["scene"] for r in rows}) == 1  # one Pareto front per scene
+
+
+@pytest.mark.parametrize("args", [
+    ["bench", "--quick", "-o", "{cache}/grid"],
+    ["bench", "extract", "--quick", "--json", "{cache}/grid/b.json"],
+    ["bench", "engine", "--quick", "--json", "{cache}/grid/b.json"],
+])
+def test_bench_writes_nothing_among_the_caches_entries(tmp_path, monkeypatch, args):
+    """bench.json and .crowdflow-placed went among the cache's entries (exit 0), where every other command's -o
+    is refused; before any measuring."""
+    cache = tmp_path / "cache"
+    (cache / "grid" / "4f").mkdir(parents=True)
+    monkeypatch.setenv("CROWDFLOW_CACHE", str(cache))
+    res = CliRunner().invoke(app, [a.format(cache=cache) for a in args])
+    assert res.exit_code == 2 and "lies in the cache's grid folder" in res.output, res.output
+    assert sorted(p.name for p in (cache / "grid").iterdir()) == ["4f"] and not any((cache / "grid" / "4f").iterdir())

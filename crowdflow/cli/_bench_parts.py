@@ -28,7 +28,8 @@ def aggregate(*, quick: bool, output: Path | None, json_out: Path | None, cache_
     """Run bench groups, print the table, write the report files (one library call)."""
     from crowdflow.bench.aggregate import render_bench, run_bench
     from crowdflow.cache import default_store
-    from crowdflow.cache.stage import check_writable_output, place_output
+    from crowdflow.cache.stage import check_outside_cache, check_writable_output, place_output
+    from crowdflow.stages import NAMES
     from crowdflow.ui import console
 
     if json_out is not None:
@@ -38,6 +39,9 @@ def aggregate(*, quick: bool, output: Path | None, json_out: Path | None, cache_
 
         check_models(models)
     store = default_store(cache_dir)
+    for path, option in ((output, "-o"), (json_out, "--json")):  # bench.* among the entries, exit 0
+        if path is not None:
+            check_outside_cache(path, store.root, option, stages=NAMES)
     out_dir = output or store.root.parent / "bench"
     if output is None:  # the default beside the cache, whose folder a fresh project has not made yet
         out_dir.parent.mkdir(parents=True, exist_ok=True)
