@@ -350,3 +350,29 @@ def test_a_fields_world_to_px_that_is_no_camera_is_one_line_where_fields_are_ope
                             "--horizon", "0.3s", "--cache-dir", str(tmp_path / "cache")])
     assert r.exit_code == 2, r.output
     assert "world_to_px = 'abc' is not six finite numbers" in r.output and "Traceback" not in r.output
+
+
+def test_a_scene_written_in_pixels_is_refused_and_a_large_plan_in_metres_is_not(scene_model, tmp_path):
+    """Walls traced on a video frame, in px, read as metres: the scene held the whole view with no wall in it and
+    passed every overlap check, and its far exit drove the goal force (exit 0). Its span, about the fields'
+    px per m times the view's, says so; a plan a few times larger than the view, in metres, still predicts."""
+    with xr.open_dataset(scene_model / "wide.nc") as ds:
+        ds = ds.load()
+    ds.attrs["px_per_m"] = 40.0  # fields of a top-down camera at 40 px/m, gridded in metres
+    write_fields(ds, tmp_path / "cam.nc")
+    (tmp_path / "px.wkt").write_text("walkable: POLYGON ((0 0, 400 0, 400 160, 0 160, 0 0))\n"
+                                     "exit: POLYGON ((380 0, 400 0, 400 160, 380 160, 380 0))\n")
+    (tmp_path / "plan.wkt").write_text("walkable: POLYGON ((-20 -10, 30 -10, 30 14, -20 14, -20 -10))\n"
+                                       "exit: POLYGON ((29.5 -10, 30 -10, 30 14, 29.5 14, 29.5 -10))\n")
+    base = ["--model", str(scene_model / "model.pt"), "--fields", str(tmp_path / "cam.nc"), "--cache-dir",
+            str(tmp_path / "c")]
+    for command in (["predict", "--horizon", "0.3s", "--trials", "1"],
+                    ["eval", "--horizon", "0.2s", "--trials", "1", "--baselines", "persistence", "--danger", "none"]):
+        r = runner.invoke(app, [*command, *base, "--scene", str(tmp_path / "px.wkt")])
+        assert r.exit_code == 2 and "Traceback" not in r.output, r.output
+        said = " ".join(r.output.split())
+        assert "spans 40 times the grid of" in said and "its coordinates look like pixels" in said
+        assert "write the scene in metres (its coordinates / 40)" in said
+    assert not (tmp_path / "c" / "predict").exists() and not (tmp_path / "c" / "eval").exists()
+    r = runner.invoke(app, ["predict", "--horizon", "0.3s", "--trials", "1", *base, "--scene", str(tmp_path / "plan.wkt")])
+    assert r.exit_code == 0, r.output

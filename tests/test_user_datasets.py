@@ -185,6 +185,13 @@ def test_a_scene_without_a_scale_or_off_the_video_is_one_line(user_dir, tiny_ren
     assert "lies mostly outside clip.mp4" in _fails(["datasets", "add", "mine", "--video", str(clip), "--scene",
                                                      str(far), "--px-per-m", "12"])
     assert not clip.with_name("clip.world_to_px.json").exists()
+    pixels = tmp_path / "pixels.wkt"  # a room traced on the 84 x 84 px frame, in px: read as metres, 84 m across
+    pixels.write_text("walkable: POLYGON ((0 0, 84 0, 84 60, 0 60, 0 0))\n"
+                      "exit: POLYGON ((80 0, 84 0, 84 60, 80 60, 80 0))\n")
+    said = " ".join(_fails(["datasets", "add", "mine", "--video", str(clip), "--scene", str(pixels),
+                            "--px-per-m", "12"]).split())
+    assert "its coordinates look like pixels" in said and "(its coordinates / 12)" in said
+    assert not clip.with_name("clip.world_to_px.json").exists() and not user_dataset_path("mine").exists()
     bad = tmp_path / "bad.wkt"
     bad.write_text("walkable: POLYGON ((0 0, 1 0\n")
     _fails(["datasets", "add", "mine", "--video", str(clip), "--scene", str(bad), "--px-per-m", "12"])

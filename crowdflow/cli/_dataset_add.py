@@ -21,7 +21,8 @@ def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path],
     """The scene file's text, checked: it parses, and it lies on every video at the scale (or its transform); and
     the (video, WorldToPixel) transforms to write beside the videos that have none (`write_transforms`, once
     every check has passed: a failed add left one that later adds took their scale from)."""
-    from crowdflow.io.geometry import WorldToPixel, parse_lines, read_text, read_transform, transform_path
+    from crowdflow.io.geometry import (WorldToPixel, check_not_in_pixels, parse_lines, read_text, read_transform,
+                                       transform_path)
 
     require_file(scene, "scene file", "pass `name: WKT` lines in metres to --scene")
     text = read_text(scene, what="a text file of WKT lines")
@@ -42,6 +43,7 @@ def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path],
         if walk.intersection(frame).area < 0.25 * min(walk.area, frame.area):
             raise BadInput(f"the scene's walkable area lies mostly outside {v.name} ({w} x {h} px at the scale)",
                            "give its coordinates in metres from the video's bottom-left corner, or fix --px-per-m")
+        check_not_in_pixels(walk, frame, t.px_per_m, what=f"the scene {Path(scene).name}", view_name=f"{v.name}")
         if not beside.is_file():
             pending.append((v, t))
     return text, pending

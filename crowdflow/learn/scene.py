@@ -25,7 +25,9 @@ import xarray as xr
 
 from crowdflow.errors import BadInput
 from crowdflow.io import names as N
-from crowdflow.io.geometry import SceneGeometry, WorldToPixel, parse_lines, read_lines
+from crowdflow.io.fields import grid_of
+from crowdflow.io.geometry import (SceneGeometry, WorldToPixel, check_not_in_pixels, own_px_per_m, parse_lines,
+                                   read_lines)
 from crowdflow.io.grid import GridSpec
 from crowdflow.mpm.params import CENTRIPETAL, GOAL
 from crowdflow.mpm.navigation import walkable_cells
@@ -214,6 +216,11 @@ def check_fits(scene: SceneGeometry, fields: xr.Dataset, *, trained_in: bool, wh
     """`check_overlap` and `check_crowd_inside` of a scene that a model rolls out in on these fields
     (trained_in: the scene is the one the model was trained in, not one given for the fields)."""
     check_overlap(scene, fields, where=where, hint=hint)
+    if not trained_in:  # a scene given for the fields (predict / eval --scene): not one written in pixels
+        g = grid_of(fields)
+        check_not_in_pixels(scene.walkable_area(), shapely.box(g.x0, g.y0, g.x0 + g.nx * g.dx, g.y0 + g.ny * g.dx),
+                            own_px_per_m(fields.attrs)[0], what=f"scene '{scene.name}'" if scene.name else "the scene",
+                            view_name=f"the grid of {where}")
     whose = (f"scene '{scene.name}'" if scene.name else "the scene") + (
         ", the one the model was trained in" if trained_in else "")
     check_crowd_inside(scene, fields, where=where, whose=whose, hint=hint)
