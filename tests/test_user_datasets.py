@@ -102,6 +102,9 @@ def test_a_dataset_replaced_with_another_scene_trains_again(user_dir, tiny_rende
     walls, open_ = (load_checkpoint(tmp_path / f) for f in ("walls.pt", "open.pt"))
     assert walls.scene is not None and "goal" in walls.scene.body_forces and open_.scene is None
     assert "train    cached" in _ok(train)  # the replaced dataset's own model from now on
+    out = _ok(["eval", "--dataset", "mine", "--model", str(tmp_path / "walls.pt"), "--horizon", "1s", "--baselines",
+               "persistence", "--boundary-cells", "1", "--trials", "1", "--cache-dir", str(tmp_path / "c")])
+    assert "<- train" not in out  # it named the cache's latest model of the dataset, not the --model evaluated
 
 
 def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(user_dir, tiny_render, tmp_path):

@@ -149,8 +149,8 @@ def resolve_eval_inputs(store: Store, *, dataset: str | None, models: list[Path]
         if same in seen:
             raise BadInput(f"--model {m} is given twice", "give each model once")
         seen.add(same)
-    if dataset is not None:
-        got = _from_dataset(store, dataset, report)
+    if dataset is not None:  # the --model files given, if any: not the cache's latest model of the dataset
+        got = _from_dataset(store, dataset, report, models=[Path(m) for m in models] if models else None)
     elif fields is not None:
         got = EvalInputs(fields=Path(fields), label=Path(fields).name)
     elif models:
