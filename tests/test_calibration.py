@@ -487,7 +487,8 @@ def test_an_absurd_scale_is_one_line_not_an_overflow(tmp_path, data, says, recwa
     (["--px-per-m", "40", "--dx", "6.9"], "--dx 6.9 m makes cells wider than 5 m"),  # "give a cell size in metres"
     (["--px-per-m", "40", "--roi", "0,0,100,100"], "lies over 99 % outside"),  # "100 %" of a region holding the view
     (["--roi", "-10,-10,100,100"], "reaches beyond the 280 x 280 px frame"),  # "is outside" a region overlapping it
-], ids=["tiny-dx", "underflowing-dx", "wide-dx", "roi-holding-the-view", "roi-past-the-frame"])
+    (["--px-per-m", "40", "--dx", "0"], "m with --calibration or --px-per-m); give e.g. --dx 16 (px) or --dx 0.5"),
+], ids=["tiny-dx", "underflowing-dx", "wide-dx", "roi-holding-the-view", "roi-past-the-frame", "zero-dx-in-m"])
 def test_a_grid_option_at_fault_is_the_one_named(tmp_path, args, says):
     from crowdflow.cli.main import app
 

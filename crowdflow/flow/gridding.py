@@ -72,7 +72,8 @@ class GridParams:
         if self.px_per_m is not None and not (math.isfinite(self.px_per_m) and self.px_per_m > 0):
             raise BadInput(f"--px-per-m {self.px_per_m:g} must be a positive number", "give pixels per metre, e.g. 40")
         if not (math.isfinite(self.dx) and self.dx > 0):
-            raise BadInput(f"--dx {self.dx:g} must be a positive number of pixels")
+            raise BadInput(f"--dx {self.dx:g} must be a positive cell size (px; m with --calibration or --px-per-m)",
+                           "give e.g. --dx 16 (px) or --dx 0.5 (m on the ground)")
         if self.mask not in MASK_MODES:
             raise BadInput(f"unknown mask '{self.mask}'", "use none, background or a PNG file")
         if self.roi is not None:
