@@ -445,6 +445,18 @@ def test_points_measured_on_a_frame_of_another_size_are_refused(tmp_path, monkey
     assert res.exit_code == 2 and "lie outside the 280 x 280 px frame" in res.output, res.output
 
 
+def test_metres_in_the_pixel_columns_are_named_as_such(tmp_path):
+    """x_m, y_m in the u_px, v_px columns: points within 7 px of a corner of the 280 px frame. It was called a grid
+    of 119 GiB ('choose a larger --dx'), and a larger --dx then gridded 11 km with exit 0 (speeds of 249 m/s)."""
+    f = tmp_path / "points.csv"
+    f.write_text("u_px,v_px,x_m,y_m\n0,7,56,56\n7,7,224,56\n7,0,280,280\n0,0,0,280\n")
+    with pytest.raises(BadInput, match=r"the image points span only 7 x 7 px of the 280 x 280 px frame") as exc:
+        read_calibration(f, height_px=280, width_px=280)
+    assert "put the pixels first (u_px,v_px,x_m,y_m)" in str(exc.value)
+    f.write_text("u_px,v_px,x_m,y_m\n100,100,0,0\n130,100,1,0\n130,130,1,1\n100,130,0,1\n")  # 30 px: a patch, but
+    read_calibration(f, height_px=280, width_px=280)  # more than a tenth of the frame each way
+
+
 def test_a_points_file_is_read_as_a_spreadsheet_writes_it_and_its_faults_named_where_they_are(tmp_path):
     """A UTF-8 byte-order mark (a spreadsheet's "CSV UTF-8") is read; a binary file is one line, not a
     UnicodeDecodeError; a bad row is named by its line in the file, comments and blank lines counted; one point

@@ -426,6 +426,7 @@ def read_calibration(path: Path, *, height_px: float, width_px: float | None = N
 
 
 FRAME_MARGIN = 0.05  # of the frame's size: image points this far beyond its edge still count as in it
+MIN_POINT_SPREAD = 0.1  # of the frame's width and height: image points spread over less of both fit no view
 
 
 def check_points_in_frame(img: np.ndarray, width: float, height: float, *, where: str) -> None:
@@ -439,6 +440,12 @@ def check_points_in_frame(img: np.ndarray, width: float, height: float, *, where
                        f"{height:g} px frame (u {img[:, 0].min():g}..{img[:, 0].max():g}, v {img[:, 1].min():g}.."
                        f"{img[:, 1].max():g} px)", "give the points in px of this video (measured on a frame of "
                                                    "another size? scale them to it)")
+    span = np.ptp(img, axis=0) if len(img) else np.zeros(2)
+    if len(img) and span[0] < MIN_POINT_SPREAD * width and span[1] < MIN_POINT_SPREAD * height:
+        raise BadInput(f"{where}: the image points span only {span[0]:g} x {span[1]:g} px of the {width:g} x "
+                       f"{height:g} px frame: the homography would stretch that patch over the whole view (the "
+                       "metres in the pixel columns?)", "put the pixels first (u_px,v_px,x_m,y_m), points spread "
+                                                       "over the frame")
     far = ((img[:, 0] < -width) | (img[:, 0] > 2 * width) | (img[:, 1] < -height) | (img[:, 1] > 2 * height))
     if far.any():  # a point no camera shows: a typo or another unit, and it would dominate the fit
         k = int(np.flatnonzero(far)[0])
