@@ -110,7 +110,7 @@ def test_more_local_workers_than_the_machine_runs_are_refused_before_a_cluster_s
     ('name = "train"\nepochs = "1"\n', "epochs = '1' is a string, not a whole number; write it without quotes, "
                                        "e.g. epochs = 1", "--epochs"),
     # a parameter's own check said the CLI's flag (--dx -5), which the file does not have
-    ('name = "grid"\ndx = -5\n', "stage 'grid': dx = -5 must be a positive number", "--dx"),
+    ('name = "grid"\ndx = -5\n', "stage 'grid': dx = -5 must be a positive cell size", "--dx"),
     ('name = "analyze"\nevery = 0\npng = true\n', "every = 0 must be a whole number >= 1; e.g. every = 5", "--every"),
     ('name = "grid"\ndx = [20]\n', "dx = [20] is a list, not a number; write one value, e.g. dx = 20", "tuple"),
     ('name = "grid"\nroi = { x = 1 }\n', "roi = {...} is a table, not a list; write roi = [x0, y0, x1, y1]", "unpack"),
