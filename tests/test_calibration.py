@@ -455,6 +455,8 @@ def test_metres_in_the_pixel_columns_are_named_as_such(tmp_path):
     assert "put the pixels first (u_px,v_px,x_m,y_m)" in str(exc.value)
     f.write_text("u_px,v_px,x_m,y_m\n100,100,0,0\n130,100,1,0\n130,130,1,1\n100,130,0,1\n")  # 30 px: a patch, but
     read_calibration(f, height_px=280, width_px=280)  # more than a tenth of the frame each way
+    f.write_text("u_px,v_px,x_m,y_m\n0,0,0,3\n150,0,4,3\n150,100,4,0\n0,100,0,0\n")  # a corner of 1080p, in metres
+    read_calibration(f, height_px=1080, width_px=1920)
 
 
 def test_a_points_file_is_read_as_a_spreadsheet_writes_it_and_its_faults_named_where_they_are(tmp_path):

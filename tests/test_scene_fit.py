@@ -374,6 +374,8 @@ def test_a_scene_written_in_pixels_is_refused_and_a_large_plan_in_metres_is_not(
         assert "spans 40 times the grid of" in said and "its coordinates look like pixels" in said
         assert "write the scene in metres (its coordinates / 40)" in said
     assert not (tmp_path / "c" / "predict").exists() and not (tmp_path / "c" / "eval").exists()
-    r = runner.invoke(app, ["predict", "--horizon", "0.3s", "--trials", "1", *base, "--scene",
-                            str(tmp_path / "plan.wkt")])
-    assert r.exit_code == 0, r.output
+    (tmp_path / "street.wkt").write_text("walkable: POLYGON ((-200 -1, 200 -1, 200 5, -200 5, -200 -1))\n")
+    for plan in ("plan.wkt", "street.wkt"):  # a few views across; 40 views long but 1.5 wide (px scale both axes)
+        r = runner.invoke(app, ["predict", "--horizon", "0.3s", "--trials", "1", *base, "--scene",
+                                str(tmp_path / plan)])
+        assert r.exit_code == 0, r.output

@@ -56,8 +56,8 @@ def _floor_cell(r) -> str:
 def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Optional[str] = None,
                threads: int = 1) -> None:
     from crowdflow.bench.engine import check_devices, run_engine_bench
-    from crowdflow.cache import default_store
     from crowdflow.cache.stage import check_outside_cache, check_writable_output
+    from crowdflow.cache.store import default_root
     from crowdflow.limits import check_threads
     from crowdflow.stages import NAMES
     from crowdflow.ui import say
@@ -66,7 +66,7 @@ def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Op
     check_devices(None if device is None else (device,))  # before the header line: one line, not two
     if json_path is not None:  # before the minutes of measuring, not after; a missing folder is refused, as by
         check_writable_output(json_path, "--json")  # every other output option (it was created)
-        check_outside_cache(json_path, default_store(None).root, "--json", stages=NAMES)  # not among its entries
+        check_outside_cache(json_path, default_root(None), "--json", stages=NAMES)  # not among its entries
     say(f"bench engine  {'quick' if quick else 'full'}: one subprocess per size, {threads} threads")
     results = run_engine_bench(quick=quick, json_path=json_path, threads=threads,
                                devices=None if device is None else (device,),

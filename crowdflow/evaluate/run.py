@@ -72,7 +72,8 @@ def check_flow_frame(flow: FlowFile, fields: xr.Dataset) -> None:
         raise BadInput(f"the flow {flow.path.name} was extracted from another video than the fields' "
                        f"({str(fields.attrs.get(N.ATTR_SOURCE, '')) or 'their own'}): its Errflow would score the "
                        "forecasts against other people's motion",
-                       "pass the flow.h5 the fields were gridded from, or drop --flow")
+                       "pass the flow.h5 the fields were gridded from, or drop --flow (a re-encoded copy of the "
+                       "video is another file: grid its own flow)")
     if "frame_width" not in fields.attrs or "frame_height" not in fields.attrs:
         return  # fields that do not say (foreign, simulated): nothing to compare
     ps = float(fields.attrs.get("pixel_size", 1.0))

@@ -386,7 +386,7 @@ def read_calibration(path: Path, *, height_px: float, width_px: float | None = N
     if path.suffix.lower() != ".json":
         img, gnd = read_points(path)
         if width_px is not None:
-            check_points_in_frame(img, width_px, height_px, where=str(path))
+            check_points_in_frame(img, width_px, height_px, where=str(path), gnd=gnd)
         return Calibration.from_points(img, gnd, where=str(path))
     try:
         data = json.loads(path.read_text())
@@ -429,7 +429,8 @@ FRAME_MARGIN = 0.05  # of the frame's size: image points this far beyond its edg
 MIN_POINT_SPREAD = 0.1  # of the frame's width and height: image points spread over less of both fit no view
 
 
-def check_points_in_frame(img: np.ndarray, width: float, height: float, *, where: str) -> None:
+def check_points_in_frame(img: np.ndarray, width: float, height: float, *, where: str,
+                          gnd: np.ndarray | None = None) -> None:
     """BadInput where half or more of the image points [N, 2] (px) lie outside the frame (beyond FRAME_MARGIN):
     they were measured on another image (another resolution, a crop), and the homography would be of it."""
     img = np.asarray(img, dtype=np.float64).reshape(-1, 2)
@@ -441,7 +442,9 @@ def check_points_in_frame(img: np.ndarray, width: float, height: float, *, where
                        f"{img[:, 1].max():g} px)", "give the points in px of this video (measured on a frame of "
                                                    "another size? scale them to it)")
     span = np.ptp(img, axis=0) if len(img) else np.zeros(2)
-    if len(img) and span[0] < MIN_POINT_SPREAD * width and span[1] < MIN_POINT_SPREAD * height:
+    ground = np.ptp(np.asarray(gnd, dtype=np.float64).reshape(-1, 2), axis=0) if gnd is not None else span
+    if len(img) >= 4 and span[0] < MIN_POINT_SPREAD * width and span[1] < MIN_POINT_SPREAD * height \
+            and ground.max() > span.max():  # more "metres" than pixels: the columns swapped (a corner patch is not)
         raise BadInput(f"{where}: the image points span only {span[0]:g} x {span[1]:g} px of the {width:g} x "
                        f"{height:g} px frame: the homography would stretch that patch over the whole view (the "
                        "metres in the pixel columns?)", "put the pixels first (u_px,v_px,x_m,y_m), points spread "

@@ -569,18 +569,22 @@ def own_px_per_m(attrs) -> tuple[float | None, str]:
 
 
 PIXEL_SCENE_RANGE = (0.5, 2.0)  # a placed scene spanning this many times px_per_m views across looks written in px
+PIXEL_SCENE_MIN_SCALE = 10.0  # px per m: below, a plan a few views across would fall in that range
 
 
-def check_not_in_pixels(walk, view, px_per_m: float | None, *, what: str, view_name: str) -> None:
+def check_not_in_pixels(walk, view, px_per_m: float | None, *, what: str, view_name: str,
+                        extent: tuple[float, float] | None = None) -> None:
     """BadInput where a scene read as metres looks written in pixels (walls traced on a video frame): placed, its
     walkable area holds the whole view (`view`, a shapely box in the same units) with no wall in it, and spans
-    about `px_per_m` times the view across (PIXEL_SCENE_RANGE). Such a scene passed every overlap check, and its
-    far exits drove the goal force (eval Errvel 13.9 against 3.68 with the scene in metres). Nothing to tell
-    without a scale (px_per_m None, or under 2 px per m)."""
-    if px_per_m is None or not px_per_m >= 2.0 or view.area <= 0 or not walk.contains(view):
+    about `px_per_m` times the frame (`extent` (w, h) in those units, default the view's) along both axes
+    (PIXEL_SCENE_RANGE): a scene in px is scaled along both. Such a scene passed every overlap check, and its far
+    exits drove the goal force (eval Errvel 13.9 against 3.68 with the scene in metres). Nothing to tell without a
+    scale, or at a wide camera's few px per m (PIXEL_SCENE_MIN_SCALE)."""
+    if px_per_m is None or not px_per_m >= PIXEL_SCENE_MIN_SCALE or view.area <= 0 or not walk.contains(view):
         return
     (sx0, sy0, sx1, sy1), (vx0, vy0, vx1, vy1) = walk.bounds, view.bounds
-    ratio = max((sx1 - sx0) / (vx1 - vx0), (sy1 - sy0) / (vy1 - vy0))
+    w, h = extent if extent is not None else (vx1 - vx0, vy1 - vy0)
+    ratio = min((sx1 - sx0) / max(w, vx1 - vx0), (sy1 - sy0) / max(h, vy1 - vy0))
     lo, hi = PIXEL_SCENE_RANGE
     if lo * px_per_m <= ratio <= hi * px_per_m:
         raise BadInput(f"{what} spans {ratio:.3g} times {view_name} across, with none of its walls in it, about the "

@@ -211,6 +211,18 @@ def build_scene(scene: SceneGeometry | None, grid: GridSpec, *, device=None, dty
     return Scene.from_geometry(grid, scene, goal="path", dtype=dtype, device=device)
 
 
+def frame_extent(fields: xr.Dataset, px_per_m: float | None) -> tuple[float, float] | None:
+    """(width, height) of the video frame the fields were gridded from, in their space units (a --roi grid is a
+    part of it), or None where they do not say."""
+    try:
+        w, h = float(fields.attrs["frame_width"]), float(fields.attrs["frame_height"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if str(fields.attrs.get(N.ATTR_SPACE_UNITS, "px")) == "m":
+        return (w / px_per_m, h / px_per_m) if px_per_m else None
+    return w, h
+
+
 def check_fits(scene: SceneGeometry, fields: xr.Dataset, *, trained_in: bool, where: str = "the fields",
                hint: str = SCENE_HINT) -> None:
     """`check_overlap` and `check_crowd_inside` of a scene that a model rolls out in on these fields
@@ -218,9 +230,10 @@ def check_fits(scene: SceneGeometry, fields: xr.Dataset, *, trained_in: bool, wh
     check_overlap(scene, fields, where=where, hint=hint)
     if not trained_in:  # a scene given for the fields (predict / eval --scene): not one written in pixels
         g = grid_of(fields)
+        ppm = own_px_per_m(fields.attrs)[0]
         check_not_in_pixels(scene.walkable_area(), shapely.box(g.x0, g.y0, g.x0 + g.nx * g.dx, g.y0 + g.ny * g.dx),
-                            own_px_per_m(fields.attrs)[0], what=f"scene '{scene.name}'" if scene.name else "the scene",
-                            view_name=f"the grid of {where}")
+                            ppm, what=f"scene '{scene.name}'" if scene.name else "the scene",
+                            view_name=f"the grid of {where}", extent=frame_extent(fields, ppm))
     whose = (f"scene '{scene.name}'" if scene.name else "the scene") + (
         ", the one the model was trained in" if trained_in else "")
     check_crowd_inside(scene, fields, where=where, whose=whose, hint=hint)

@@ -226,7 +226,7 @@ def dataset_key(name: str) -> str:
 
     ds = load_dataset(name)
     what = {"geometry": ds.geometry_text(), "body_force": ds.body_force, "goal": ds.goal,
-            "horizon": correction_horizon(name)}
+            "horizon": float(ds.horizon or CORRECTION_HORIZON_S)}
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=list).encode()).hexdigest()[:16]
 
 
