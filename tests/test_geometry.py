@@ -40,6 +40,16 @@ def test_wkt_lines_round_trip_with_holes_and_exits():
     assert _same(back.walkable, g.walkable) and _same(back.exits[0].area, g.exits[0].area)
 
 
+def test_a_comment_after_a_shape_is_a_comment():
+    """`exit: POLYGON (...) # door` was refused with a hint to write a POINT, which no scene line takes."""
+    text = ("# hall 3\nwalkable: POLYGON ((0 0, 6 0, 6 4, 0 4, 0 0))   # the floor\n"
+            "exit: POLYGON ((0 0, 0.3 0, 0.3 4, 0 4, 0 0)) # door\n")
+    g = parse_lines(text)
+    plain = parse_lines("walkable: POLYGON ((0 0, 6 0, 6 4, 0 4, 0 0))\n"
+                        "exit: POLYGON ((0 0, 0.3 0, 0.3 4, 0 4, 0 0))\n")
+    assert _same(g.walkable, plain.walkable) and len(g.exits) == 1 and _same(g.exits[0].area, plain.exits[0].area)
+
+
 @pytest.mark.parametrize("name", ["bottleneck", "enclosed-push", "evacuation-pillar"])
 def test_scene_file_geometry_round_trips_through_toml_and_dict(name):
     g = load_scene(name).geometry

@@ -410,9 +410,11 @@ _AREA_EXAMPLE = {"exit": ", the area people leave through", "obstacle": " (a pil
 
 
 def parse_lines(text: str, *, source: str = "geometry") -> SceneGeometry:
-    """`name: WKT` lines (or one bare WKT polygon) -> SceneGeometry (walkable = union minus obstacles)."""
+    """`name: WKT` lines (or one bare WKT polygon) -> SceneGeometry (walkable = union minus obstacles). A `#` starts
+    a comment, on a line of its own or after a shape (no WKT holds one)."""
     shapes: dict[str, list] = {k: [] for k in LINE_KINDS}
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+    lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln]
     if len(lines) == 1 and ":" not in lines[0]:
         lines = [f"walkable: {lines[0]}"]
     for ln in lines:
