@@ -105,6 +105,10 @@ def test_a_dataset_replaced_with_another_scene_trains_again(user_dir, tiny_rende
     out = _ok(["eval", "--dataset", "mine", "--model", str(tmp_path / "walls.pt"), "--horizon", "1s", "--baselines",
                "persistence", "--boundary-cells", "1", "--trials", "1", "--cache-dir", str(tmp_path / "c")])
     assert "<- train" not in out  # it named the cache's latest model of the dataset, not the --model evaluated
+    _ok([*add, "--replace", "--horizon", "3"])  # another horizon, no model of it yet: none of the old ones is taken
+    out = " ".join(_ok(["eval", "--dataset", "mine", "--horizon", "1s", "--baselines", "persistence",
+                        "--boundary-cells", "1", "--trials", "1", "--cache-dir", str(tmp_path / "c")]).split())
+    assert "<- train" not in out and "are of its earlier config" in out and "baselines only" in out
 
 
 def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(user_dir, tiny_render, tmp_path):

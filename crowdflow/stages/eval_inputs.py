@@ -113,9 +113,16 @@ def _from_dataset(store: Store, name: str, report, models: list | None = None) -
     if not grids:
         raise BadInput(f"--dataset {name} resolved to no gridded video", "check `crowdflow datasets`")
     if models is None:
-        found = [e for e in store.entries("train") if e.manifest.get("params", {}).get("dataset") == name]
+        from crowdflow.stages.train import dataset_key
+
+        named = [e for e in store.entries("train") if e.manifest.get("params", {}).get("dataset") == name]
+        key = dataset_key(name)  # a model of the dataset as it is now (`datasets add --replace` changes its scene)
+        found = [e for e in named if e.manifest.get("params", {}).get("dataset_scene", key) == key]
         if found:
             report(f"{'eval':<9}<- train {found[-1].short} ({found[-1].manifest.get('label', '')})")
+        elif named:
+            report(f"{'eval':<9}[yellow]the models trained on {name} in the cache are of its earlier config (another "
+                   f"scene, body force or horizon): baselines only; `crowdflow train --dataset {name}` trains one[/]")
         else:
             report(f"{'eval':<9}no model trained on {name} in the cache: baselines only")
         models = found[-1:]
