@@ -322,3 +322,30 @@ def test_a_folder_in_the_way_leaves_the_output_folder_as_it_was(tmp_path):
         place_outputs(_files(tmp_path, ["a.h5", "b.nc", "c.txt"], "new"), out, by="synth")
     assert (out / "a.h5").read_text() == (out / "c.txt").read_text() == "old" and (out / "b.nc").is_dir()
     assert sorted(p.name for p in out.iterdir()) == [".crowdflow-placed", "a.h5", "b.nc", "c.txt"]  # no temporaries
+
+
+def test_a_file_that_cannot_be_replaced_leaves_the_output_folder_as_it_was(tmp_path, monkeypatch):
+    """An immutable file (`chattr +i`) among a folder's outputs failed its rename after the files before it were
+    replaced: half the folder the new run. Each old file is moved aside first and put back on a failure."""
+    import os
+
+    from crowdflow.cache.stage import place_outputs
+
+    out = tmp_path / "out"
+    place_outputs(_files(tmp_path, ["a.h5", "b.nc", "c.txt"], "old"), out, by="synth")
+    real = os.replace
+
+    def immutable(src, dst):
+        if Path(src) == out / "b.nc":  # the rename an immutable file refuses
+            raise PermissionError(1, "Operation not permitted")
+        return real(src, dst)
+
+    monkeypatch.setattr(os, "replace", immutable)
+    with pytest.raises(BadInput, match=r"cannot write -o .*out \(b\.nc: Operation not permitted\)"):
+        place_outputs(_files(tmp_path, ["a.h5", "b.nc", "c.txt"], "new"), out, by="synth")
+    monkeypatch.setattr(os, "replace", real)
+    assert [(out / n).read_text() for n in ("a.h5", "b.nc", "c.txt")] == ["old"] * 3
+    assert sorted(p.name for p in out.iterdir()) == [".crowdflow-placed", "a.h5", "b.nc", "c.txt"]  # no temporaries
+    assert place_outputs(_files(tmp_path, ["a.h5", "b.nc", "c.txt"], "new"), out, by="synth") == 0
+    assert [(out / n).read_text() for n in ("a.h5", "b.nc", "c.txt")] == ["new"] * 3
+    assert sorted(p.name for p in out.iterdir()) == [".crowdflow-placed", "a.h5", "b.nc", "c.txt"]

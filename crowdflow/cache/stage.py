@@ -9,6 +9,7 @@ No stage builds a cache path by hand.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
@@ -329,10 +330,11 @@ def disk_full(path: Path) -> bool:
     return st.f_bavail * st.f_frsize < _LOW_SPACE
 
 
-def _write_failed(exc: OSError, out: Path, option: str = "-o") -> BadInput:
+def _write_failed(exc: OSError, out: Path, option: str = "-o", *, name: str | None = None) -> BadInput:
     if exc.errno in (errno.ENOSPC, errno.EDQUOT) or disk_full(out):
         return BadInput(f"no space left on device writing {option} {out}", f"free space or choose another {option}")
-    return BadInput(f"cannot write {option} {out} ({exc.strerror})", f"choose another {option}")
+    what = f" ({name}: {exc.strerror})" if name else f" ({exc.strerror})"
+    return BadInput(f"cannot write {option} {out}{what}", f"choose another {option}")
 
 
 def place_output(src: Path, out: Path, option: str = "-o") -> None:
@@ -423,19 +425,37 @@ def place_outputs(files: list[Path], out_dir: Path, *, by: str) -> int:
             raise BadInput(f"cannot write -o {out_dir}: {out_dir / f.name} is a folder, where this command writes "
                            f"its {f.name}", "move or remove that folder, or choose another -o")
     staged: list[tuple[Path, Path]] = []
+    moved: list[tuple[Path, Path | None, bool]] = []  # (dest, the file it held moved aside, the new one in place)
+    current = None  # the name being copied or placed, for the message
     try:
         for f in files:
+            current = f.name
             sweep_beside(out_dir / f.name)
             t = _tmp_beside(out_dir / f.name)
             staged.append((t, out_dir / f.name))
             shutil.copyfile(f, t)
-        for t, dest in staged:
+        for t, dest in staged:  # each old file moved aside first, so that a failed rename can be undone
+            current = dest.name
+            aside = dest.with_name(f"{_OUT_TMP}{os.getpid()}-old-{dest.name}") if os.path.lexists(dest) else None
+            if aside is not None:
+                os.replace(dest, aside)
+            moved.append((dest, aside, False))
             os.replace(t, dest)
+            moved[-1] = (dest, aside, True)
     except OSError as exc:
-        err = _write_failed(exc, out_dir)
+        err = _write_failed(exc, out_dir, name=current)
+        for dest, aside, placed in reversed(moved):  # the folder as it was (an immutable file stopped it halfway)
+            with contextlib.suppress(OSError):
+                if placed:
+                    dest.unlink()
+                if aside is not None:
+                    os.replace(aside, dest)
         for t, _ in staged:
             t.unlink(missing_ok=True)
         raise err from exc
+    for _, aside, _ in moved:
+        if aside is not None:
+            aside.unlink(missing_ok=True)
     removed = 0
     for name, rec in sorted(before.items()):
         if rec.get("by") == by and name not in names and _still_as_placed(out_dir / name, rec):
