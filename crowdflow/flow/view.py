@@ -5,7 +5,8 @@ covers its bounding box by default: the cells beyond the footprint's slanted sid
 those beyond the P2G's reach of any pixel read zero velocity and zero crowd. An analysis of them is not
 empty floor but no observation at all, so `out_of_view` finds them: `analyze` leaves them blank (NaN), so
 that the maps show the view's edge and the peaks and the share above a danger threshold count only what
-was seen, and `eval` leaves them out of Errvel's region (the zeros there are no crowd's velocity).
+was seen, and `eval`, `train`'s loss and the output map fitted after training leave them out of Errvel's
+region (the zeros there are no crowd's velocity).
 """
 
 from __future__ import annotations

@@ -432,7 +432,9 @@ MIN_POINT_SPREAD = 0.1  # of the frame's width and height: image points spread o
 def check_points_in_frame(img: np.ndarray, width: float, height: float, *, where: str,
                           gnd: np.ndarray | None = None) -> None:
     """BadInput where half or more of the image points [N, 2] (px) lie outside the frame (beyond FRAME_MARGIN):
-    they were measured on another image (another resolution, a crop), and the homography would be of it."""
+    they were measured on another image (another resolution, a crop), and the homography would be of it; where
+    four or more spread over under MIN_POINT_SPREAD of the frame both ways while their ground points `gnd` [N, 2]
+    (m) span more than they do: the metres in the pixel columns; or where one lies far outside the frame."""
     img = np.asarray(img, dtype=np.float64).reshape(-1, 2)
     mx, my = FRAME_MARGIN * width, FRAME_MARGIN * height
     inside = ((img[:, 0] >= -mx) & (img[:, 0] <= width + mx) & (img[:, 1] >= -my) & (img[:, 1] <= height + my))

@@ -7,13 +7,13 @@ Same inputs and parameters: a cache hit.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from crowdflow.cache.hashing import hash_text
 from crowdflow.cache.stage import FileInput, Stage, StageContext, StageResult
 from crowdflow.durations import optional_duration
 from crowdflow.errors import BadInput, NumericalError, require_file
@@ -226,8 +226,8 @@ def dataset_key(name: str) -> str:
 
     ds = load_dataset(name)
     what = {"geometry": ds.geometry_text(), "body_force": ds.body_force, "goal": ds.goal,
-            "horizon": float(ds.horizon or CORRECTION_HORIZON_S)}
-    return hashlib.sha256(json.dumps(what, sort_keys=True, default=list).encode()).hexdigest()[:16]
+            "horizon": correction_horizon(name)}
+    return hash_text(json.dumps(what, sort_keys=True, default=list))
 
 
 def _split_params(params: Params, n_fields: int) -> dict[str, Any]:
