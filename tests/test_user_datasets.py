@@ -105,10 +105,25 @@ def test_a_dataset_replaced_with_another_scene_trains_again(user_dir, tiny_rende
     out = _ok(["eval", "--dataset", "mine", "--model", str(tmp_path / "walls.pt"), "--horizon", "1s", "--baselines",
                "persistence", "--boundary-cells", "1", "--trials", "1", "--cache-dir", str(tmp_path / "c")])
     assert "<- train" not in out  # it named the cache's latest model of the dataset, not the --model evaluated
-    _ok([*add, "--replace", "--horizon", "3"])  # another horizon, no model of it yet: none of the old ones is taken
-    out = " ".join(_ok(["eval", "--dataset", "mine", "--horizon", "1s", "--baselines", "persistence",
-                        "--boundary-cells", "1", "--trials", "1", "--cache-dir", str(tmp_path / "c")]).split())
+    evaluate = ["eval", "--dataset", "mine", "--horizon", "1s", "--baselines", "persistence", "--boundary-cells", "1",
+                "--trials", "1", "--cache-dir", str(tmp_path / "c")]
+    _ok([*add, "--replace", "--horizon", "3"])  # another horizon: a model without the output map does not use it
+    assert "train    cached" in _ok(train) and "<- train" in _ok(evaluate)
+    _ok([*add, "--replace", "--horizon", "3", "--scene", str(DEMO_WKT)])  # no model of this scene yet
+    out = " ".join(_ok(evaluate).split())
     assert "<- train" not in out and "are of its earlier config" in out and "baselines only" in out
+
+
+def test_the_horizon_is_in_the_key_of_a_model_with_its_output_map_only(user_dir, tiny_render, tmp_path):
+    from crowdflow.stages.train import dataset_key
+
+    clip = tmp_path / "clip.mp4"
+    shutil.copy(tiny_render / "video.mp4", clip)
+    add = ["datasets", "add", "mine", "--video", str(clip), "--px-per-m", "12"]
+    _ok(add)
+    keys = dataset_key("mine"), dataset_key("mine", correction=False)
+    _ok([*add, "--replace", "--horizon", "3"])
+    assert dataset_key("mine") != keys[0] and dataset_key("mine", correction=False) == keys[1]
 
 
 def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(user_dir, tiny_render, tmp_path):

@@ -116,8 +116,12 @@ def _from_dataset(store: Store, name: str, report, models: list | None = None) -
         from crowdflow.stages.train import dataset_key
 
         named = [e for e in store.entries("train") if e.manifest.get("params", {}).get("dataset") == name]
-        key = dataset_key(name)  # a model of the dataset as it is now (`datasets add --replace` changes its scene)
-        found = [e for e in named if e.manifest.get("params", {}).get("dataset_scene", key) == key]
+        keys = {c: dataset_key(name, correction=c) for c in (True, False)}  # of the dataset as it is now
+
+        def current(params: dict) -> bool:  # (`datasets add --replace` changes its scene or horizon)
+            key = keys[bool(params.get("correction", True))]
+            return params.get("dataset_scene", key) == key
+        found = [e for e in named if current(e.manifest.get("params", {}))]
         if found:
             report(f"{'eval':<9}<- train {found[-1].short} ({found[-1].manifest.get('label', '')})")
         elif named:

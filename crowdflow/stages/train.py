@@ -218,15 +218,17 @@ def correction_horizon(dataset: str) -> float:
     return CORRECTION_HORIZON_S
 
 
-def dataset_key(name: str) -> str:
+def dataset_key(name: str, *, correction: bool = True) -> str:
     """A digest of what train reads of a dataset's config beside its files and split (in the cache key): its
-    scene (geometry, body force, goal) and the horizon the output map is fitted to. `datasets add --replace`
-    with another scene retrained nothing before: the key held the dataset's name alone."""
+    scene (geometry, body force, goal) and, where the output map is fitted (`correction`), the horizon it is
+    fitted to. `datasets add --replace` with another scene retrained nothing before: the key held the dataset's
+    name alone; a model trained with --no-correction does not depend on the horizon."""
     from crowdflow.datasets import load_dataset
 
     ds = load_dataset(name)
-    what = {"geometry": ds.geometry_text(), "body_force": ds.body_force, "goal": ds.goal,
-            "horizon": correction_horizon(name)}
+    what = {"geometry": ds.geometry_text(), "body_force": ds.body_force, "goal": ds.goal}
+    if correction:
+        what["horizon"] = correction_horizon(name)
     return hash_text(json.dumps(what, sort_keys=True, default=list))
 
 
@@ -264,7 +266,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     p = _split_params(params, len(fields))
     scene_of_dataset(params.dataset, [as_path(f, FIELDS_FILE) for f in fields])  # walls that cannot be placed
     if params.dataset:
-        p["dataset_scene"] = dataset_key(params.dataset)
+        p["dataset_scene"] = dataset_key(params.dataset, correction=params.correction)
     cache_inputs: dict[str, Any] = {"fields": [as_input(f) for f in fields]}
     if inputs.get("resume") is not None:
         require_file(inputs["resume"], "model", "pass a model.pt written by `crowdflow train`")
