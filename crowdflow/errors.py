@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import errno
+import signal
+import threading
 from pathlib import Path
 
 
@@ -97,3 +99,30 @@ def from_unexpected(exc: BaseException, stage: str) -> CrowdflowError:
     return CrowdflowError(f"{stage} failed unexpectedly: {name}" + (f": {detail}" if detail else ""),
                           "report this: `crowdflow --debug ...` (or CROWDFLOW_DEBUG=1) shows the traceback",
                           exit_code=1)
+
+
+INTERRUPTED = ("the stages finished so far are in the cache, none half-written; run the same command again to go "
+               "on from them (extract, grid and analyze resume after their last finished segment, a stage cut short "
+               "elsewhere starts over)")
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (`timeout`, a scheduler, `docker stop`) as an interrupt: the same clean-up as Ctrl-C runs (the
+    cache's lock and work folder, the temporary files), where the default action killed the process and left them."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated
+
+
+def terminate_as_interrupt():
+    """Make SIGTERM raise `Terminated` (main thread, default action only): the old handler to put back, or None
+    where it was left alone (another thread, or a handler already set, such as the entry point's)."""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
+        return None
+    return signal.signal(signal.SIGTERM, _raise_terminated)
+
+
+def interrupt_word(exc: KeyboardInterrupt) -> tuple[str, int]:
+    """("terminated", 143) for SIGTERM's `Terminated`, else ("interrupted", 130): the shell's codes of the signals."""
+    return ("terminated", 143) if isinstance(exc, Terminated) else ("interrupted", 130)

@@ -14,7 +14,8 @@ from rich.markup import escape
 from typer.core import TyperGroup
 from typer.exceptions import TyperException
 
-from crowdflow.errors import BadInput, CrowdflowError, from_unexpected
+from crowdflow.errors import (INTERRUPTED, BadInput, CrowdflowError, from_unexpected, interrupt_word,
+                              terminate_as_interrupt)
 from crowdflow.ui import err_console
 
 ENV_DEBUG = "CROWDFLOW_DEBUG"
@@ -50,7 +51,7 @@ class CrowdflowGroup(TyperGroup):
         return name, cmd, rest
 
     def invoke(self, ctx: typer.Context):
-        before = _terminate_as_interrupt()
+        before = terminate_as_interrupt()
         try:
             return super().invoke(ctx)
         except _PASS_THROUGH:
@@ -62,12 +63,8 @@ class CrowdflowGroup(TyperGroup):
             print_error(exc.line())
             raise typer.Exit(exc.exit_code) from None
         except KeyboardInterrupt as exc:
-            word, code = ("terminated", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
-            err_console.print(f"[bold red]{word}[/]: the stages finished so far are in the cache, none "
-                              "half-written; run the same command again to go on from them (extract, grid and "
-                              "analyze resume after their last finished segment, a stage cut short elsewhere "
-                              "starts over)",
-                              soft_wrap=True)
+            word, code = interrupt_word(exc)
+            err_console.print(f"[bold red]{word}[/]: {INTERRUPTED}", soft_wrap=True)
             raise typer.Exit(code) from None
         except BaseException as exc:  # noqa: BLE001 - the boundary: never a bare traceback
             if not isinstance(exc, Exception) and not isinstance(exc, MemoryError):
@@ -83,22 +80,6 @@ class CrowdflowGroup(TyperGroup):
         finally:
             if before is not None:
                 signal.signal(signal.SIGTERM, before)
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (`timeout`, a scheduler, `docker stop`) as an interrupt: the same clean-up as Ctrl-C runs (the
-    cache's lock and work folder, the temporary files), where the default action killed the process and left them."""
-
-
-def _raise_terminated(signum, frame) -> None:
-    raise Terminated
-
-
-def _terminate_as_interrupt():
-    """Make SIGTERM raise `Terminated` while a command runs (main thread, default action only); the old handler."""
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
-        return None
-    return signal.signal(signal.SIGTERM, _raise_terminated)
 
 
 def check_no_repeats(cmd, args: list[str]) -> None:
