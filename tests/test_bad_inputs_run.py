@@ -1029,3 +1029,33 @@ def test_a_flow_that_moves_a_cell_farther_than_the_frame_in_one_frame_is_refused
     write_flow(tmp_path / "f.h5", flow, time=np.arange(6) / 10.0, fps=10.0)
     res = run_case(tmp_path, ["grid", str(tmp_path / "f.h5"), "--mask", "none"])
     _says(res, "f.h5: frame 3 moves a cell 7.61e+03 px in one frame, farther than the 60 px the frame and grid span")
+
+
+@pytest.mark.parametrize("command, says", [
+    (["grid", "{video}"], "is a video, not an HDF5 file (flow.h5); run `crowdflow extract {video}` first"),
+    (["analyze", "divergence", "{video}"], "is a video, not a readable netCDF file (fields.nc); run `crowdflow "
+                                            "extract {video}` and then `crowdflow grid`"),
+    (["train", "--fields", "{video}", "--epochs", "1"], "run `crowdflow extract {video}` and then `crowdflow grid`"),
+    (["predict", "--model", "{video}", "--fields", "{fields}"], "is a video, not a readable model checkpoint"),
+], ids=["grid", "analyze", "train", "predict"])
+def test_a_video_where_a_stages_file_is_asked_for_is_named_with_extract(tmp_path, files, command, says):
+    """The first thing a new user types, `crowdflow grid video.mp4`, said the video was 'a binary file of an
+    unknown kind' and asked for a flow.h5 without saying how to get one."""
+    video = str(files["video"])
+    res = run_case(tmp_path, [c.format(video=video, fields=files["fields"]) for c in command])
+    _says(res, says.format(video=video))
+
+
+@pytest.mark.parametrize("head", [
+    b"\x00\x00\x00\x20ftypisom" + bytes(20),  # MP4
+    b"\x00\x00\x00\x14ftypqt  " + bytes(20),  # QuickTime MOV
+    b"RIFF\x10\x00\x00\x00AVI LIST" + bytes(16),  # AVI
+    b"\x1a\x45\xdf\xa3\x9f\x42\x86\x81" + bytes(24),  # Matroska / WebM
+    b"FLV\x01\x05" + bytes(27),  # FLV
+    (b"\x47" + bytes(187)) * 3,  # MPEG-TS: a sync byte every 188 bytes
+], ids=["mp4", "mov", "avi", "mkv", "flv", "ts"])
+def test_video_containers_are_told_from_their_first_bytes(tmp_path, head):
+    from crowdflow.io.kinds import sniff
+
+    (tmp_path / "v").write_bytes(head + bytes(range(256)))
+    assert sniff(tmp_path / "v") == "video"

@@ -3,7 +3,8 @@
 netCDF4 and HDF5 libraries crash (segfault) or raise obscure errors on files of another kind, so
 every reader asks here first: `require_kind(path, "fields")` raises a BadInput that names what
 the file is and what was expected. Kinds: `empty`, `hdf5` (netCDF-4 is HDF5), `netcdf3`, `zip`
-(torch checkpoints), `pickle`, `sqlite`, `png`, `text`, `other`.
+(torch checkpoints), `pickle`, `sqlite`, `png`, `video` (MP4 / MOV, AVI, Matroska / WebM, MPEG-TS, FLV),
+`text`, `other`.
 """
 
 from __future__ import annotations
@@ -18,12 +19,23 @@ _MAGIC = [
     (b"PK\x03\x04", "zip"), (b"SQLite format 3\x00", "sqlite"), (b"\x89PNG", "png"),
 ]
 _HDF5_OFFSETS = (0, 512, 1024, 2048)  # the superblock may follow a user block of 512 * 2^k bytes
+_FROM_VIDEO = {"flow": "run `crowdflow extract {path}` first (its optical flow is the flow.h5)",
+               "fields": "run `crowdflow extract {path}` and then `crowdflow grid` (its velocity fields are the "
+                         "fields.nc)"}
 
 _EXPECT = {
     "fields": ("a readable netCDF file (fields.nc)", ("hdf5", "netcdf3"), "pass a fields.nc written by `crowdflow grid`"),
     "flow": ("an HDF5 file (flow.h5)", ("hdf5",), "pass a flow.h5 written by `crowdflow extract`"),
     "model": ("a readable model checkpoint (model.pt)", ("zip", "pickle"), "pass a model.pt written by `crowdflow train`"),
 }
+
+
+def _is_video(head: bytes) -> bool:
+    """Whether the first bytes are those of a common video container (a video given where a stage's file was
+    asked for, the first thing a new user types: `crowdflow grid video.mp4`)."""
+    return (head[4:8] == b"ftyp"  # ISO base media: MP4, MOV, M4V, 3GP
+            or (head[:4] == b"RIFF" and head[8:12] == b"AVI ") or head[:4] == b"\x1a\x45\xdf\xa3"  # AVI, Matroska
+            or head[:3] == b"FLV" or (len(head) > 376 and head[0] == head[188] == head[376] == 0x47))  # FLV, MPEG-TS
 
 
 def sniff(path: Path) -> str:
@@ -38,6 +50,8 @@ def sniff(path: Path) -> str:
     for magic, kind in _MAGIC:
         if head.startswith(magic):
             return kind
+    if _is_video(head):
+        return "video"
     if head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05"):
         return "pickle"
     try:
@@ -50,7 +64,7 @@ def sniff(path: Path) -> str:
 def describe_kind(kind: str) -> str:
     return {"empty": "an empty (zero-byte) file", "hdf5": "an HDF5 / netCDF-4 file", "netcdf3": "a netCDF-3 file",
             "zip": "a zip archive (a torch checkpoint?)", "pickle": "a Python pickle", "sqlite": "an SQLite database",
-            "png": "a PNG image", "text": "a text file", "other": "a binary file of an unknown kind"}.get(kind, kind)
+            "png": "a PNG image", "video": "a video", "text": "a text file", "other": "a binary file of an unknown kind"}.get(kind, kind)
 
 
 def require_kind(path: Path, expected: str) -> str:
@@ -62,6 +76,8 @@ def require_kind(path: Path, expected: str) -> str:
     except OSError as exc:
         raise BadInput(f"cannot read {path} ({exc.strerror})", "check the path and its permissions") from exc
     if kind not in kinds:
+        if kind == "video" and expected in _FROM_VIDEO:
+            hint = _FROM_VIDEO[expected].format(path=path)
         raise BadInput(f"{path} is {describe_kind(kind)}, not {what}", hint)
     return kind
 
