@@ -64,7 +64,8 @@ def sniff(path: Path) -> str:
 def describe_kind(kind: str) -> str:
     return {"empty": "an empty (zero-byte) file", "hdf5": "an HDF5 / netCDF-4 file", "netcdf3": "a netCDF-3 file",
             "zip": "a zip archive (a torch checkpoint?)", "pickle": "a Python pickle", "sqlite": "an SQLite database",
-            "png": "a PNG image", "video": "a video", "text": "a text file", "other": "a binary file of an unknown kind"}.get(kind, kind)
+            "png": "a PNG image", "video": "a video", "text": "a text file",
+            "other": "a binary file of an unknown kind"}.get(kind, kind)
 
 
 def require_kind(path: Path, expected: str) -> str:
