@@ -167,6 +167,30 @@ def test_roi_grids_only_the_region(tmp_path):
     assert ds.sizes["x"] == 4 and ds.sizes["y"] == 4 and float(ds.x[0]) == 25.0 and float(ds.y[0]) == 15.0
 
 
+@pytest.mark.parametrize("roi", [(20, 10, 60, 50), (0, 10, 60, 64), (30, 0, 96, 40)],
+                         ids=["inside", "on-the-left-and-bottom", "on-the-top-and-right"])
+@pytest.mark.parametrize("mask", ["none", "png"])
+def test_a_roi_grid_holds_what_the_whole_frames_grid_holds_in_its_cells(tmp_path, roi, mask):
+    """The edge cells of a --roi inside the frame left out the pixels beyond it within their B-spline's reach,
+    which the same cells of the whole frame's grid hold (u off by 0.7 of 3.6 px/s on a rendered scene)."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    h, w = 64, 96
+    flow = rng.normal(0.0, 0.5, (3, h, w, 2)).astype(np.float32)
+    path = tmp_path / "f.h5"
+    write_flow(path, flow, time=np.arange(3) / 10, fps=10)
+    png = tmp_path / "mask.png"
+    cv2.imwrite(str(png), np.where(rng.random((h, w)) < 0.6, 255, 0).astype(np.uint8))
+    kw = dict(show_progress=False, png_mask=png if mask == "png" else None)
+    grid_flow(path, tmp_path / "whole.nc", GridParams(dx=10, mask=mask), **kw)
+    grid_flow(path, tmp_path / "roi.nc", GridParams(dx=10, mask=mask, roi=roi), **kw)
+    whole, part = open_fields(tmp_path / "whole.nc"), open_fields(tmp_path / "roi.nc")
+    same = whole.sel(x=part.x, y=part.y)
+    for name in ("u", "v", "mass", "occupancy") if mask == "png" else ("u", "v", "mass"):
+        np.testing.assert_allclose(part[name].values, same[name].values, rtol=1e-5, atol=1e-5, err_msg=name)
+
+
 def test_nan_frames_fail_unless_allowed_as_missing(tmp_path):
     flow = np.ones((3, 32, 32, 2), np.float32)
     flow[1] = np.nan

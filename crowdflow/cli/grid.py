@@ -29,7 +29,8 @@ def grid(
     dx: Annotated[Optional[float], typer.Option(help="Cell size in px (in m once calibrated). [default: 20 px, "
                                                   "0.5 m]", show_default=False)] = None,
     roi: Annotated[Optional[str], typer.Option(help="Region X0,Y0,X1,Y1 in px, in m once calibrated (default: "
-                                                    "the whole frame or its ground).", show_default=False)] = None,
+                                                    "the whole frame or its ground); its cells hold what they hold "
+                                                    "in the whole frame's grid.", show_default=False)] = None,
     calibration: Annotated[Optional[Path], typer.Option(
         help="Grid on the ground in metres: a CSV of 4+ image-to-ground points (header u_px,v_px,x_m,y_m), "
              "a JSON with image_to_ground (9 numbers) or px_per_m, or a video's *.world_to_px.json.",

@@ -168,8 +168,9 @@ def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None 
         raise BadInput(f"grid --dx {p.dx:g} makes more cells than can be counted", "choose a larger --dx, e.g. "
                        f"--dx {max(width, height) / 100:.3g} (100 cells across the frame)")
     frames = min(flow.n, segment_frames(flow, p))  # one segment's fields are in memory at a time
-    c0, c1 = int(math.floor(x0 / ps)), int(math.ceil(x1 / ps))
-    r0, r1 = int(math.floor(y0 / ps)), int(math.ceil(y1 / ps))
+    reach = SUPPORT_CELLS * p.dx  # the pixels beyond a --roi inside the frame that its edge cells hold
+    c0, c1 = int(math.floor(max(0.0, x0 - reach) / ps)), int(math.ceil(min(width, x1 + reach) / ps))
+    r0, r1 = int(math.floor(max(0.0, y0 - reach) / ps)), int(math.ceil(min(height, y1 + reach) / ps))
     pixels = (min(r1, flow.height) - r0) * (min(c1, flow.width) - c0)
     check_memory(f"grid --dx {p.dx:g} ({cells:.3g} cells x {frames} frames)",
                  grid_memory_bytes(cells, frames, pixels=pixels, mask=p.mask, segmented=frames < flow.n),
@@ -178,11 +179,28 @@ def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None 
     return grid, Lattice(r0=r0, r1=min(r1, flow.height), c0=c0, c1=min(c1, flow.width), pixel_size=ps)
 
 
+SUPPORT_CELLS = 1.5  # the reach of a cell's quadratic B-spline weight, in cells from its centre
+
+
 def lattice_transfer(grid: GridSpec, lat: Lattice) -> LatticeTransfer:
-    """The separable P2G/G2P between the lattice's pixel centres and the grid."""
-    ps = lat.pixel_size
-    return LatticeTransfer.for_image(grid, height=lat.r1 - lat.r0, width=lat.c1 - lat.c0,
-                                     x_first=(lat.c0 + 0.5) * ps, y_first=(lat.r0 + 0.5) * ps, step=ps)
+    """The separable P2G/G2P between the lattice's pixel centres and the grid.
+
+    Where the lattice reaches beyond the grid (a --roi inside the frame: `plan_grid` takes the pixels within a
+    cell's B-spline reach of it), the weights are those of the grid extended by two cells on that side, cut to the
+    grid's own rows and columns: each cell gets what it gets in a grid over the whole frame, where the outer pixels
+    were folded into the edge cells (the transfer's boundary) or left out. At the frame's edge the grid is not
+    extended, and the fold stays as it is in the whole frame's grid."""
+    ps, tol = lat.pixel_size, 1e-9 * max(1.0, abs(grid.dx))
+    pad = [2 if lat.c0 * ps < grid.x0 - tol else 0, 2 if lat.c1 * ps > grid.x0 + grid.nx * grid.dx + tol else 0,
+           2 if lat.r0 * ps < grid.y0 - tol else 0, 2 if lat.r1 * ps > grid.y0 + grid.ny * grid.dx + tol else 0]
+    wide = GridSpec(x0=grid.x0 - pad[0] * grid.dx, y0=grid.y0 - pad[2] * grid.dx, dx=grid.dx,
+                    nx=grid.nx + pad[0] + pad[1], ny=grid.ny + pad[2] + pad[3])
+    tr = LatticeTransfer.for_image(wide, height=lat.r1 - lat.r0, width=lat.c1 - lat.c0,
+                                   x_first=(lat.c0 + 0.5) * ps, y_first=(lat.r0 + 0.5) * ps, step=ps)
+    if not any(pad):
+        return tr
+    return LatticeTransfer(wy=np.ascontiguousarray(tr.wy[pad[2]:pad[2] + grid.ny]),
+                           wx=np.ascontiguousarray(tr.wx[pad[0]:pad[0] + grid.nx]))
 
 
 def read_png_mask(path: Path, height: int, width: int) -> np.ndarray:

@@ -175,7 +175,7 @@ def _prepare(inputs: dict[str, Any], params: GridParams) -> Prepared:
 # version 5: --px-per-m on a flow that carries its camera (world_to_px) grids on the camera's ground
 # version 6: a pixel grid's mass in video px^2 whatever extract --scale (it counted the flow's pixels); the fields
 #            keep their video's content hash (source_sha), and a metre grid's mass says m2
-SPEC = StageSpec(stage=Stage(name="grid", version=6, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
+SPEC = StageSpec(stage=Stage(name="grid", version=7, fn=_compute, outputs=(FIELDS_FILE,), ignore=("segment",),
                              segments=Segmented(open=_open, segment=_segment, join=_join, adopt=_adopt)),
                  params=GridParams,
                  slots=(Slot("flow", upstream=("extract",),
