@@ -142,6 +142,27 @@ def test_oblique_velocity_is_the_ground_displacement_over_dt(tmp_path):
     np.testing.assert_allclose(m[N.VAR_V].values[full], 0.02 * 25, rtol=5e-3)
 
 
+def test_a_roi_on_the_ground_holds_what_the_whole_footprints_grid_holds_in_its_cells(tmp_path):
+    """The pixels beyond a --roi in metres were dropped, so its edge cells left out what the same cells of the
+    whole footprint's grid hold within their B-spline's reach (and those cells' velocity and mass differed)."""
+    cal = oblique_calibration(tilt_homography(200, 160), 20.0)
+    rng = np.random.default_rng(1)
+    write_flow(tmp_path / "f.h5", rng.normal(0.0, 0.5, (2, 160, 200, 2)).astype(np.float32), time=np.arange(2) / 25,
+               fps=25.0)
+    grid_flow(tmp_path / "f.h5", tmp_path / "whole.nc", GridParams(dx=0.5, mask="none"), calibration=cal,
+              show_progress=False)
+    whole = open_fields(tmp_path / "whole.nc")
+    x, y = whole[N.DIM_X].values, whole[N.DIM_Y].values
+    roi = (float(x[3] - 0.25), float(y[2] - 0.25), float(x[-4] + 0.25), float(y[-3] + 0.25))  # on whole cells
+    grid_flow(tmp_path / "f.h5", tmp_path / "roi.nc", GridParams(dx=0.5, mask="none", roi=roi), calibration=cal,
+              show_progress=False)
+    part = open_fields(tmp_path / "roi.nc")
+    same = whole.sel({N.DIM_X: part[N.DIM_X], N.DIM_Y: part[N.DIM_Y]})
+    assert part.sizes[N.DIM_X] == whole.sizes[N.DIM_X] - 6
+    for name in (N.VAR_U, N.VAR_V, N.VAR_MASS):
+        np.testing.assert_allclose(part[name].values, same[name].values, rtol=1e-5, atol=1e-6, err_msg=name)
+
+
 def test_an_analysis_leaves_what_a_tilted_camera_never_sees_blank(tmp_path):
     """The default ground grid is the footprint's bounding box: the cells beside its slanted sides hold no pixel,
     and read as a crowd standing still (speed 0, density 0) on the maps and in the share above a threshold."""

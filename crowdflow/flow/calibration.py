@@ -62,6 +62,9 @@ def ground_region(cal: Calibration, frame_width: float, frame_height: float) -> 
     return float(g[:, 0].min()), float(g[:, 1].min()), float(g[:, 0].max()), float(g[:, 1].max())
 
 
+SUPPORT_CELLS = 1.5  # the reach of a cell's quadratic B-spline weight, in cells from its centre
+
+
 @dataclass(frozen=True)
 class GroundTransfer:
     """P2G from a pixel lattice's ground points to a metric grid.
@@ -70,7 +73,8 @@ class GroundTransfer:
         cal: the image-to-ground homography.
         centres: [h, w, 2] px, the lattice's pixel centres in the original video.
         ground: [h, w, 2] m, their ground points.
-        area: [h, w] m^2 ground area of each pixel (0 where dropped).
+        area: [h, w] m^2 ground area of each pixel (0 where dropped: behind the camera, or beyond the reach of the
+            grid's cells).
         matrix: sparse [n_cells, h * w] B-spline weights (float32, CSR).
         grid: the metric grid.
     """
@@ -89,18 +93,30 @@ class GroundTransfer:
         wsign = np.sign(np.median(cal.w(centres)))
         ground = cal.to_ground(centres)
         area = cal.pixel_area(centres) * pixel_size**2
+        seen = (np.sign(cal.w(centres)) == wsign) & np.isfinite(area)
+        gx, gy = ground[..., 0], ground[..., 1]
         x1, y1 = grid.x0 + grid.nx * grid.dx, grid.y0 + grid.ny * grid.dx
-        keep = ((np.sign(cal.w(centres)) == wsign) & (ground[..., 0] >= grid.x0) & (ground[..., 0] < x1)
-                & (ground[..., 1] >= grid.y0) & (ground[..., 1] < y1) & np.isfinite(area))
-        if not keep.any():
+        if not (seen & (gx >= grid.x0) & (gx < x1) & (gy >= grid.y0) & (gy < y1)).any():
             raise BadInput("no pixel of the video lies on the gridded ground region",
                            "check the calibration points and the --roi (in metres)")
+        # Pixels beyond an edge (a --roi inside the footprint) within a cell's B-spline reach of it deposit their
+        # weights for the edge cells, as in the whole footprint's grid, on the grid widened by two cells there
+        reach = SUPPORT_CELLS * grid.dx
+        out = [seen & (gx < grid.x0) & (gx >= grid.x0 - reach), seen & (gx >= x1) & (gx < x1 + reach),
+               seen & (gy < grid.y0) & (gy >= grid.y0 - reach), seen & (gy >= y1) & (gy < y1 + reach)]
+        pad = [2 if side.any() else 0 for side in out]
+        keep = (seen & (gx >= grid.x0 - reach * (pad[0] > 0)) & (gx < x1 + reach * (pad[1] > 0))
+                & (gy >= grid.y0 - reach * (pad[2] > 0)) & (gy < y1 + reach * (pad[3] > 0)))
         area = np.where(keep, area, 0.0)
         flat = np.flatnonzero(keep.ravel())
-        st = stencil(torch.as_tensor(ground.reshape(-1, 2)[flat]), grid)
-        rows = st.index.reshape(-1)
-        cols = torch.as_tensor(flat).repeat_interleave(9)
-        vals = st.weight.reshape(-1).to(torch.float32)
+        wide = GridSpec(x0=grid.x0 - pad[0] * grid.dx, y0=grid.y0 - pad[2] * grid.dx, dx=grid.dx,
+                        nx=grid.nx + pad[0] + pad[1], ny=grid.ny + pad[2] + pad[3])
+        st = stencil(torch.as_tensor(ground.reshape(-1, 2)[flat]), wide)
+        iy, ix = st.index.reshape(-1) // wide.nx - pad[2], st.index.reshape(-1) % wide.nx - pad[0]
+        inside = (ix >= 0) & (ix < grid.nx) & (iy >= 0) & (iy < grid.ny)  # the widened rows and columns cut off
+        rows = (iy * grid.nx + ix)[inside]
+        cols = torch.as_tensor(flat).repeat_interleave(9)[inside]
+        vals = st.weight.reshape(-1).to(torch.float32)[inside]
         with warnings.catch_warnings():  # torch's beta notice for sparse CSR
             warnings.simplefilter("ignore", UserWarning)
             mat = torch.sparse_coo_tensor(torch.stack((rows, cols)), vals, (grid.n_cells, h * w)).coalesce()

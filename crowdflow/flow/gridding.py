@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from crowdflow.errors import BadInput
-from crowdflow.flow.calibration import GroundTransfer, ground_grid, pixel_centres
+from crowdflow.flow.calibration import SUPPORT_CELLS, GroundTransfer, ground_grid, pixel_centres
 from crowdflow.flow.mask import body_of, crowd_of
 from crowdflow.io import names as N
 from crowdflow.io.calibration import Calibration, calibration_from
@@ -177,9 +177,6 @@ def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None 
                  "choose a larger --dx or a smaller --roi")
     grid = GridSpec.covering(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, dx=p.dx)
     return grid, Lattice(r0=r0, r1=min(r1, flow.height), c0=c0, c1=min(c1, flow.width), pixel_size=ps)
-
-
-SUPPORT_CELLS = 1.5  # the reach of a cell's quadratic B-spline weight, in cells from its centre
 
 
 def lattice_transfer(grid: GridSpec, lat: Lattice) -> LatticeTransfer:
