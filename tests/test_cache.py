@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import multiprocessing as mp
 import time
 from dataclasses import dataclass
@@ -349,3 +350,31 @@ def test_a_file_that_cannot_be_replaced_leaves_the_output_folder_as_it_was(tmp_p
     assert place_outputs(_files(tmp_path, ["a.h5", "b.nc", "c.txt"], "new"), out, by="synth") == 0
     assert [(out / n).read_text() for n in ("a.h5", "b.nc", "c.txt")] == ["new"] * 3
     assert sorted(p.name for p in out.iterdir()) == [".crowdflow-placed", "a.h5", "b.nc", "c.txt"]
+
+
+@pytest.mark.parametrize("damage", ["truncated output", "manifest not JSON"])
+def test_a_damaged_latest_artifact_is_named_not_passed_over_for_an_older_one(tmp_path, src, damage):
+    """A truncated output of the latest grid handed analyze the grid before it, of another video, with exit 0."""
+    store = Store(tmp_path / "cache")
+    older = run(store, src)
+    time.sleep(0.01)
+    newer = run(store, src, times=4)
+    if damage == "truncated output":
+        (newer.entry.path / "out.txt").write_text("x")
+    else:
+        (newer.entry.path / MANIFEST).write_text("{")
+        os.utime(newer.entry.path / MANIFEST)
+    with pytest.raises(BadInput, match=f"the latest double artifact in the cache, {newer.entry.short}, is damaged") as e:
+        upstream(store, "double", for_stage="next")
+    assert f"cache clear {newer.entry.short}` to take the one before it, {older.entry.short}" in str(e.value.hint)
+    store.remove("double", newer.entry.key)
+    assert upstream(store, "double", for_stage="next").key == older.entry.key
+
+
+def test_a_damaged_artifact_older_than_the_latest_is_no_obstacle(tmp_path, src):
+    store = Store(tmp_path / "cache")
+    older = run(store, src)
+    time.sleep(0.01)
+    newer = run(store, src, times=4)
+    (older.entry.path / "out.txt").write_text("x")
+    assert upstream(store, "double", for_stage="next").key == newer.entry.key

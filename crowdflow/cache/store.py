@@ -191,14 +191,30 @@ class Store:
         return self.scan(stage)[1]
 
     def latest(self, stage: str) -> Entry | None:
-        """The most recently created entry of a stage."""
-        for e in reversed(self.entries(stage)):
+        """The most recently created entry of a stage (None where there is no whole one).
+
+        Raises BadInput where an entry made after it is damaged: the command would take an older artifact, maybe
+        of another video, without a word (a truncated fields.nc of the latest grid handed analyze the grid
+        before it)."""
+        found, damaged = self.scan(stage)
+        for e in reversed(found):
             try:
                 if self.load(stage, e.key) is not None:  # the one handed over: its fast hash too
-                    return e
-            except CorruptEntry:
-                self.remove(stage, e.key)
-        return None
+                    break
+            except CorruptEntry as exc:
+                damaged.append(Damaged(stage=stage, key=e.key, path=e.path, reason=exc.reason))
+        else:
+            return None
+        made = e.manifest.get("created", 0.0)
+        newer = [d for d in damaged if _made(d) > made]
+        if newer:
+            d = max(newer, key=_made)
+            label = e.manifest.get("label", "")
+            raise BadInput(f"the latest {stage} artifact in the cache, {d.short}, is damaged ({d.reason})",
+                           f"rerun the {stage} that made it (a damaged entry is computed again), or `crowdflow "
+                           f"cache clear {d.short}` to take the one before it, {e.short}"
+                           + (f" ({label})" if label else ""))
+        return e
 
     def find(self, prefix: str) -> list[Entry]:
         """Entries whose key starts with prefix (any stage)."""
@@ -354,6 +370,18 @@ def locked(lock_path: Path) -> Iterator[None]:
             os.unlink(lock_path)
         fcntl.flock(fh, fcntl.LOCK_UN)
         fh.close()
+
+
+def _made(d: Damaged) -> float:
+    """When a damaged entry was made: its manifest's `created`, else the time its manifest was last written."""
+    mpath = d.path / MANIFEST
+    try:
+        return float(_read_manifest(mpath).get("created", 0.0))
+    except (ValueError, TypeError):
+        try:
+            return mpath.stat().st_mtime
+        except OSError:
+            return 0.0
 
 
 def _read_manifest(mpath: Path) -> dict:
