@@ -297,7 +297,7 @@ def run_pipeline(path: Path, *, store: Store, force: bool = False,
     """
     path, steps = load_steps(path) if steps is None else (pipeline_path(path), steps)  # all checked first
     results: dict[str, StageResult] = {}
-    t0 = time.perf_counter()
+    t0, n_cached = time.perf_counter(), 0
     profile = []
     ahead = (Prefetcher({n: spec(n) for n, _, _ in steps}, [Step(*s) for s in steps], store=store, report=report,
                         force=force) if prefetch_enabled(prefetch) else None)
@@ -309,6 +309,7 @@ def run_pipeline(path: Path, *, store: Store, force: bool = False,
             w0, c0 = time.perf_counter(), time.process_time()
             try:
                 results[name] = run(sp, inputs, params, store=store, force=force, report=report, earlier=results)
+                n_cached += results[name].cached  # per step: a stage named twice keeps its last result by name
             except BadInput as exc:  # a check made as the stage runs speaks of the CLI's flags (--exit-width 0.0)
                 raise in_file_words(exc, sp, where=f"{path}: stage '{name}'") from None
             if ahead is not None:
@@ -320,7 +321,6 @@ def run_pipeline(path: Path, *, store: Store, force: bool = False,
         if ahead is not None:
             ahead.close()
     profile += ahead.profile if ahead is not None else []
-    n_cached = sum(r.cached for r in results.values())
     report(f"[bold]pipeline[/] {path.name}: {len(steps)} stage(s), {n_cached} cached, "
            f"{len(steps) - n_cached} computed, {time.perf_counter() - t0:.1f} s")
     # wall / CPU seconds of this process per stage: on a loaded machine the CPU time is the stage's cost

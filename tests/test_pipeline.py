@@ -51,6 +51,19 @@ def test_unknown_stage_and_key_are_named(tmp_path):
         run_pipeline(p, store=Store(tmp_path / "cache"))
 
 
+def test_a_stage_named_twice_is_counted_twice(tmp_path):
+    """The summary counted the results by stage name: two extracts and a grid, all cached, read '2 cached, 1
+    computed'."""
+    p = _pipeline(tmp_path)
+    text = p.read_text().split("\n\n")
+    p.write_text(f"{text[0]}\n\n{text[0]}\nstride = 2\n\n{text[1]}")
+    lines: list[str] = []
+    store = Store(tmp_path / "cache")
+    run_pipeline(p, store=store)
+    run_pipeline(p, store=store, report=lines.append)
+    assert any("3 stage(s), 3 cached, 0 computed" in line for line in lines), lines
+
+
 def test_stage_without_its_upstream_says_what_to_add(tmp_path):
     p = tmp_path / "p.toml"
     p.write_text('[[stage]]\nname = "grid"\n')
