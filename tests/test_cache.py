@@ -364,7 +364,8 @@ def test_a_damaged_latest_artifact_is_named_not_passed_over_for_an_older_one(tmp
     else:
         (newer.entry.path / MANIFEST).write_text("{")
         os.utime(newer.entry.path / MANIFEST)
-    with pytest.raises(BadInput, match=f"the latest double artifact in the cache, {newer.entry.short}, is damaged") as e:
+    says = f"the latest double artifact in the cache, {newer.entry.short}, is damaged"
+    with pytest.raises(BadInput, match=says) as e:
         upstream(store, "double", for_stage="next")
     assert f"cache clear {newer.entry.short}` to take the one before it, {older.entry.short}" in str(e.value.hint)
     store.remove("double", newer.entry.key)
