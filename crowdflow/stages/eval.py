@@ -18,6 +18,7 @@ from crowdflow.analysis.danger import (DEFAULT_DANGER, DangerScorer, check_press
 from crowdflow.analysis.pressure import DANGER_PRESSURE
 from crowdflow.cache.hashing import hash_file
 from crowdflow.cache.stage import Stage, StageContext, StageResult
+from crowdflow.cache.store import Entry
 from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput
 from crowdflow.evaluate import metrics as M
@@ -227,7 +228,20 @@ def check_model_scenes(inputs: dict[str, Any], params: Params) -> None:
                             "--scene NAME, FILE.wkt in metres or none beside --fields")
 
 
+def check_dataset_or_files(inputs: dict[str, Any], params: Params) -> None:
+    """BadInput where a dataset is named beside fields files: a dataset evaluates on its own gridded videos (the
+    cache entries `--dataset` resolves to), and beside a file it gave that file's evaluation the dataset's pixel
+    scale, split and walls (the CLI refuses `--dataset` with `--fields`; a pipeline ran it, exit 0)."""
+    files = [v for v in _as_list(inputs.get("fields")) if not isinstance(v, Entry)]
+    if params.dataset and files:
+        raise BadInput(f'dataset = "{params.dataset}" and fields = "{Path(files[0]).name}" both name what to '
+                       "evaluate on", f'drop dataset to evaluate the fields (scene = "{params.dataset}" gives a model '
+                       "the dataset's walls), or drop fields to evaluate the dataset's video gridded by the stages "
+                       "before")
+
+
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
+    check_dataset_or_files(inputs, params)
     check_model_scenes(inputs, params)
     scene_input, scene_key = check_given_scene(inputs, params)
     cache_inputs: dict[str, Any] = {"fields": [as_input(v) for v in inputs["fields"]], **scene_input}
