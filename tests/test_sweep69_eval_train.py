@@ -35,3 +35,25 @@ def test_a_pipelines_eval_refuses_a_dataset_beside_its_fields(tmp_path, files):
     p = _pipeline(tmp_path, f'[[stage]]\nname = "eval"\nfields = "{files["fields"]}"\ndataset = "demo"\n'
                             'baselines = "persistence"\ntrials = 1\nstride = 5\nhorizon = "0.5s"\ndanger = "none"\n')
     _says(run_case(tmp_path, ["run", str(p)], out=False), 'dataset = "demo" and fields = "f.nc" both name what')
+
+
+def test_eval_refuses_baselines_fitted_on_the_test_file(tmp_path, files):
+    """`--train-fields` of the test file fitted mean-field on the frames it was scored on: it came first, exit 0."""
+    res = run_case(tmp_path, ["eval", "--fields", str(files["fields"]), "--train-fields", str(files["fields"]),
+                              "--baselines", "mean-field,persistence", *EVAL], out=False)
+    _says(res, "the training fields f.nc hold the velocities of the test fields f.nc")
+
+
+def test_a_pipelines_eval_refuses_validation_fields_of_the_test_velocities(tmp_path, files):
+    """A copy of the test file (other bytes, the same u and v) as the validation fields, in a pipeline."""
+    import xarray as xr
+
+    with xr.open_dataset(files["fields"]) as ds:
+        copy = ds.load().assign_attrs(note="a copy")
+    copy.to_netcdf(tmp_path / "copy.nc")
+    other = _fields(tmp_path / "other.nc", u_value=0.5)
+    p = _pipeline(tmp_path, f'[[stage]]\nname = "eval"\nfields = "{files["fields"]}"\ntrain_fields = ["{other}"]\n'
+                            f'val_fields = ["{tmp_path / "copy.nc"}"]\nbaselines = "mean-field"\ntrials = 1\n'
+                            'stride = 5\nhorizon = "0.5s"\ndanger = "none"\n')
+    _says(run_case(tmp_path, ["run", str(p)], out=False), "the validation fields copy.nc hold the velocities of the "
+                                                          "test fields f.nc")

@@ -240,8 +240,39 @@ def check_dataset_or_files(inputs: dict[str, Any], params: Params) -> None:
                        "before")
 
 
+def check_fits_apart(inputs: dict[str, Any], params: Params) -> None:
+    """BadInput where a file the baselines are fitted on (train_fields, val_fields) is a test file, by its content
+    or its velocities (a re-saved copy): mean-field fitted on the frames it was scored on came first, exit 0.
+    A model's own training frames are checked by `crowdflow.evaluate.run.check_unseen`."""
+    if not params.options().baselines:
+        return
+    tests = [_path(v) for v in _as_list(inputs.get("fields"))]
+    for slot, what in (("train_fields", "training"), ("val_fields", "validation")):
+        for fit in (_path(v) for v in _as_list(inputs.get(slot))):
+            test = next((t for t in tests if same_fields(fit, t)), None)
+            if test is not None:
+                raise BadInput(f"the {what} fields {_name(fit)} hold the velocities of the test fields {_name(test)}: "
+                               "the baselines would be fitted on the frames they are scored on",
+                               "fit them on another recording's fields, or leave the training fields out (each test "
+                               "file is then split in time)")
+
+
+def same_fields(a: Path, b: Path) -> bool:
+    """Whether two fields files are one: the same bytes, or the same u and v (`velocity_digest`, read only where
+    their shapes agree)."""
+    from crowdflow.learn.splits import velocity_digest
+
+    if a.resolve() == b.resolve() or hash_file(a) == hash_file(b):
+        return True
+    da, db = open_fields(a), open_fields(b)
+    if da[N.VAR_U].shape != db[N.VAR_U].shape:
+        return False
+    return velocity_digest(da) == velocity_digest(db)
+
+
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     check_dataset_or_files(inputs, params)
+    check_fits_apart(inputs, params)
     check_model_scenes(inputs, params)
     scene_input, scene_key = check_given_scene(inputs, params)
     cache_inputs: dict[str, Any] = {"fields": [as_input(v) for v in inputs["fields"]], **scene_input}
