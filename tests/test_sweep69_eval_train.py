@@ -46,14 +46,29 @@ def test_eval_refuses_baselines_fitted_on_the_test_file(tmp_path, files):
 
 def test_a_pipelines_eval_refuses_validation_fields_of_the_test_velocities(tmp_path, files):
     """A copy of the test file (other bytes, the same u and v) as the validation fields, in a pipeline."""
-    import xarray as xr
-
-    with xr.open_dataset(files["fields"]) as ds:
-        copy = ds.load().assign_attrs(note="a copy")
-    copy.to_netcdf(tmp_path / "copy.nc")
+    _copy(files["fields"], tmp_path / "copy.nc")
     other = _fields(tmp_path / "other.nc", u_value=0.5)
     p = _pipeline(tmp_path, f'[[stage]]\nname = "eval"\nfields = "{files["fields"]}"\ntrain_fields = ["{other}"]\n'
                             f'val_fields = ["{tmp_path / "copy.nc"}"]\nbaselines = "mean-field"\ntrials = 1\n'
                             'stride = 5\nhorizon = "0.5s"\ndanger = "none"\n')
     _says(run_case(tmp_path, ["run", str(p)], out=False), "the validation fields copy.nc hold the velocities of the "
                                                           "test fields f.nc")
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    """The same fields saved again: other bytes, the same u and v."""
+    import xarray as xr
+
+    with xr.open_dataset(src) as ds:
+        ds.load().assign_attrs(note="a copy").to_netcdf(dst)
+    return dst
+
+
+@pytest.mark.parametrize("copy", [False, True])
+def test_a_pipelines_train_refuses_one_file_as_training_and_validation(tmp_path, files, copy):
+    """fields = [a, a], roles = ["train", "val"] chose the best epoch on the training frames, exit 0."""
+    second = _copy(files["fields"], tmp_path / "copy.nc") if copy else files["fields"]
+    p = _pipeline(tmp_path, f'[[stage]]\nname = "train"\nfields = ["{files["fields"]}", "{second}"]\n'
+                            'roles = ["train", "val"]\nepochs = 1\nclips_per_epoch = 1\n')
+    says = "f.nc (train) and copy.nc (val) hold the same fields" if copy else "f.nc is both a train and a val file"
+    _says(run_case(tmp_path, ["run", str(p)], out=False), says)

@@ -18,8 +18,8 @@ from crowdflow.io import names as N
 from crowdflow.io.fields import (MODEL_VARIABLES, check_cells_ever_finite, check_model_grid, check_same_units,
                                  open_fields)
 from crowdflow.learn.data import moving_frames, series_from_fields
-from crowdflow.learn.splits import (DEFAULT_FRACTIONS, FilePart, SplitRecord, files_record, time_record,
-                                    velocity_digest)
+from crowdflow.learn.splits import (DEFAULT_FRACTIONS, FilePart, SplitRecord, check_one_role, files_record,
+                                    time_record, velocity_digest)
 
 FIELDS_FILE = "fields.nc"
 SPLIT = DEFAULT_FRACTIONS
@@ -35,7 +35,7 @@ def split_record(paths: list[Path], *, fractions=SPLIT, roles: list[str] | None 
         ds = open_fields(p, require=MODEL_VARIABLES)
         check_model_grid(ds, p, what="train on")
         check_cells_ever_finite(ds, p.name)
-        name = f"{p.parent.name[:8]}/{p.name}" if p.name == FIELDS_FILE else p.name  # a cache entry's fields.nc
+        name = fields_name(p)
         files.append((name, hash_file(p), int(ds.sizes[N.DIM_TIME]), velocity_digest(ds)))
         opened.append((name, ds))
     check_same_units(opened, what="the training fields")
@@ -44,6 +44,20 @@ def split_record(paths: list[Path], *, fractions=SPLIT, roles: list[str] | None 
             raise BadInput("the split has no training file", "put at least one file in the dataset's train split")
         return files_record(files, list(roles), dataset=dataset)
     return time_record(files, tuple(float(f) for f in fractions), dataset=dataset)
+
+
+def fields_name(path: Path) -> str:
+    """A fields file's name for messages: a cache entry's fields.nc as `KEY8/fields.nc`."""
+    return f"{path.parent.name[:8]}/{path.name}" if path.name == FIELDS_FILE else path.name
+
+
+def check_roles_apart(paths: list[Path], roles: list[str] | None) -> None:
+    """Before a cache lookup: no file (by content hash) in two roles of a split of whole files (`check_one_role`,
+    which `files_record` runs again on the velocities too); a model trained so before was found again."""
+    from crowdflow.cache.hashing import hash_file
+
+    if roles:
+        check_one_role([(fields_name(p), hash_file(p), 0) for p in paths], list(roles))
 
 
 def split_series(paths: list[Path], *, drop_frames: float, seed: int, record: SplitRecord | None = None):

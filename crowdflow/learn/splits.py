@@ -141,8 +141,24 @@ def files_record(files: list[tuple], roles: list[str], dataset: str = "") -> Spl
     bad = sorted(set(roles) - set(ROLES))
     if bad or len(roles) != len(files):
         raise BadInput(f"split roles {roles} must be one of {', '.join(ROLES)} per file", "fix the split")
+    check_one_role(files, roles)
     parts = tuple(FilePart(name, sha, role, 0, n, *data) for (name, sha, n, *data), role in zip(files, roles))
     return SplitRecord(kind="files", parts=parts, dataset=dataset)
+
+
+def check_one_role(files: list[tuple], roles: list[str]) -> None:
+    """BadInput where one file (its content hash, or its velocities: a re-saved copy) takes two roles: training
+    chose its best epoch on its own training frames (a pipeline's fields = [a, a], roles = ["train", "val"], exit 0),
+    and eval would score a model on them."""
+    seen: dict[str, tuple[str, str]] = {}
+    for (name, sha, _n, *data), role in zip(files, roles):
+        for key in (sha, *(d for d in data if d)):
+            other, was = seen.setdefault(key, (name, role))
+            if was != role:
+                what = f"{name} is" if other == name else f"{other} ({was}) and {name} ({role}) hold the same fields:"
+                raise BadInput(f"{what} both a {was} and a {role} file of the split",
+                               "give each role fields of its own (another video or run), or leave roles out to split "
+                               "each file in time")
 
 
 def overlap(a: tuple[int, int], b: tuple[int, int]) -> bool:

@@ -23,8 +23,8 @@ from crowdflow.io.geometry import own_px_per_m
 from crowdflow.limits import check_threads
 from crowdflow.learn.checkpoint import load_checkpoint, save_checkpoint
 from crowdflow.learn.closure import ClosureConfig
-from crowdflow.learn.inputs import (FIELDS_FILE, SPLIT, dataset_split, default_radius, scene_of_dataset,
-                                    split_record, split_series)
+from crowdflow.learn.inputs import (FIELDS_FILE, SPLIT, check_roles_apart, dataset_split, default_radius,
+                                    scene_of_dataset, split_record, split_series)
 from crowdflow.learn.train import TrainOptions, resolve_device, train
 from crowdflow.learn.variants import load_variant
 from crowdflow.limits import check_seed, is_whole
@@ -264,6 +264,7 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
             raise BadInput(f"--clip {params.clip:g} s is shorter than one frame interval of the fields ({dt:g} s)",
                            f"give a clip of several frames, e.g. --clip {10 * dt:g}s, or leave --clip out")
     p = _split_params(params, len(fields))
+    check_roles_apart([as_path(f, FIELDS_FILE) for f in fields], p["roles"])
     scene_of_dataset(params.dataset, [as_path(f, FIELDS_FILE) for f in fields])  # walls that cannot be placed
     if params.dataset:
         p["dataset_scene"] = dataset_key(params.dataset, correction=params.correction)
