@@ -72,3 +72,31 @@ def test_a_pipelines_train_refuses_one_file_as_training_and_validation(tmp_path,
                             'roles = ["train", "val"]\nepochs = 1\nclips_per_epoch = 1\n')
     says = "f.nc (train) and copy.nc (val) hold the same fields" if copy else "f.nc is both a train and a val file"
     _says(run_case(tmp_path, ["run", str(p)], out=False), says)
+
+
+def _fields_at(path: Path, px_per_m: float) -> Path:
+    """Fields in px of an 84 px camera at px_per_m (the demo's walls can be placed on them at 12 px/m)."""
+    import numpy as np
+
+    from crowdflow.io.fields import make_fields, write_fields
+    from crowdflow.io.grid import GridSpec
+
+    g, n = GridSpec(x0=0.0, y0=0.0, dx=8.0, nx=11, ny=11), 30
+    yy, xx = np.meshgrid(g.y_centres(), g.x_centres(), indexing="ij")
+    blob = np.stack([((xx - 30 - 0.5 * t) ** 2 + (yy - 30) ** 2) < 300 for t in range(n)])
+    write_fields(make_fields(grid=g, time=np.arange(n) / 10, fps=10, u=3.0 * blob, v=np.zeros(blob.shape),
+                             mass=2.0 * blob, attrs={"world_to_px": np.array([px_per_m, 0, 0, -px_per_m, 0, 84.0])}),
+                 path)
+    return path
+
+
+def test_train_names_fields_of_another_scale_than_the_datasets_before_its_chain(tmp_path, monkeypatch):
+    """`train --dataset demo --fields f.nc` at 12 px/m was refused only after the demo's synth, extract and grid."""
+    import crowdflow.stages.chain as chain
+
+    def chain_ran(*a, **k):
+        raise AssertionError("the dataset's synth, extract and grid ran before --fields was checked")
+    monkeypatch.setattr(chain, "dataset_grids", chain_ran)
+    f = _fields_at(tmp_path / "px12.nc", 12.0)
+    res = run_case(tmp_path, ["train", "--dataset", "demo", "--fields", str(f), "--epochs", "1"])
+    _says(res, "px12.nc (12 px/m) and the videos of dataset 'demo' (40 px/m) place its geometry differently")

@@ -49,15 +49,38 @@ def check_select(select: bool, *, model: str | None, resume: Path | None = None)
                        f"--model {model} alone")
 
 
-def check_fields_before_the_chain(fields: list[Path]) -> None:
+def check_fields_before_the_chain(fields: list[Path], dataset: str = "") -> None:
     """The --fields read and checked as training reads them (BadInput), before a dataset's videos are extracted and
-    gridded: a bad file given beside --dataset was named only after that chain, minutes in on a fresh cache."""
+    gridded: a bad file given beside --dataset was named only after that chain, minutes in on a fresh cache; so
+    were fields the dataset's walls are placed on otherwise than on its own videos (`check_dataset_scale`)."""
     from crowdflow.io.fields import MODEL_VARIABLES, check_cells_ever_finite, check_model_grid, open_fields
+    from crowdflow.learn.inputs import scene_of_dataset
 
     for f in fields:
         with open_fields(f, require=MODEL_VARIABLES) as opened:
             check_model_grid(opened, f, what="train on")
             check_cells_ever_finite(opened, Path(f).name)
+    if fields and dataset and scene_of_dataset(dataset, [Path(f) for f in fields]) is not None:  # placed on them
+        for f in fields:
+            check_dataset_scale(Path(f), dataset)
+
+
+def check_dataset_scale(path: Path, dataset: str) -> None:
+    """BadInput where fields in px are of another pixel scale than the dataset's videos: its geometry is placed on
+    them otherwise than on its own grids, which `crowdflow.learn.inputs.scene_of_dataset` refuses after the chain."""
+    from crowdflow.errors import BadInput
+    from crowdflow.evaluate.run import dataset_scale
+    from crowdflow.io import names as N
+    from crowdflow.io.fields import open_fields
+    from crowdflow.io.geometry import own_px_per_m
+
+    with open_fields(path) as ds:
+        units, mine = ds.attrs.get(N.ATTR_SPACE_UNITS, "px"), own_px_per_m(ds.attrs)[0]
+    theirs = dataset_scale(dataset)
+    if units == "px" and None not in (mine, theirs) and abs(mine / theirs - 1) > 1e-6:
+        raise BadInput(f"{path} ({mine:g} px/m) and the videos of dataset '{dataset}' ({theirs:g} px/m) place its "
+                       "geometry differently", "grid every fields file of the dataset on one frame, scale and units, "
+                       "or train without --dataset")
 
 
 def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: Path | None, store, force: bool,
@@ -74,7 +97,7 @@ def train_from_cli(*, fields: list[Path], dataset: str | None, params, resume: P
         from crowdflow.datasets import require_dataset
         from crowdflow.stages.chain import dataset_grids
         ds = require_dataset(dataset)
-        check_fields_before_the_chain(fields)
+        check_fields_before_the_chain(fields, dataset)
         grids = dataset_grids(ds, store=store, report=say)
         inputs = distinct_fields(grids + inputs) if inputs else grids  # hashed only where --fields could repeat one
         if params.radius is None and ds.particle_radius:
