@@ -100,3 +100,25 @@ def test_train_names_fields_of_another_scale_than_the_datasets_before_its_chain(
     f = _fields_at(tmp_path / "px12.nc", 12.0)
     res = run_case(tmp_path, ["train", "--dataset", "demo", "--fields", str(f), "--epochs", "1"])
     _says(res, "px12.nc (12 px/m) and the videos of dataset 'demo' (40 px/m) place its geometry differently")
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--baselines", "none", "--drop-frames", "0.5"], "--baselines 'none' fits none: it has no effect"),
+    (["--baselines", "persistence", "--drop-frames", "0.5"], "--baselines 'persistence' fits nothing"),
+])
+def test_eval_refuses_drop_frames_with_no_baseline_to_refit(tmp_path, files, args, says):
+    """A robustness row 'drop-frames 0.5 (training) | -' with nothing refitted, exit 0."""
+    _says(run_case(tmp_path, ["eval", "--fields", str(files["fields"]), *EVAL, *args], out=False), says)
+
+
+def test_eval_refuses_a_pressure_threshold_with_the_danger_forecast_off(tmp_path, files):
+    res = run_case(tmp_path, ["eval", "--fields", str(files["fields"]), *EVAL, "--baselines", "persistence",
+                              "--danger-pressure", "0.5"], out=False)
+    _says(res, "--danger-pressure 0.5 is the danger forecast's threshold, and --danger 'none' turns the forecast off")
+
+
+def test_a_pipelines_eval_says_its_keys_that_have_no_effect(tmp_path, files):
+    p = _pipeline(tmp_path, f'[[stage]]\nname = "eval"\nfields = "{files["fields"]}"\nbaselines = "none"\n'
+                            'drop_frames = 0.5\n')
+    _says(run_case(tmp_path, ["run", str(p)], out=False), 'drop_frames = 0.5 refits the baselines on fewer training '
+                                                          'frames, and baselines = "none" fits none')

@@ -428,6 +428,7 @@ BASELINES: dict[str, Callable[[], Predictor]] = {
     "regression": _regression,
     "simvp": _simvp,
 }
+UNFITTED = ("persistence", "constant-acceleration")  # fit nothing: the same forecasts whatever the training frames
 DEFAULT_BASELINES = ("persistence", "damped", "constant-acceleration", "mean-field", "regression", "fluid", "simvp")
 
 

@@ -516,9 +516,22 @@ class EvalOptions:
         for f in self.drop_frames:
             if not 0.0 <= f < 1.0:
                 raise BadInput(f"--drop-frames {f:g} must be in [0, 1)", "e.g. --drop-frames 0.5")
+        self.check_refits()
         if self.split is not None:
             split_frames(10, self.split)
         return self
+
+    def check_refits(self) -> None:
+        """BadInput where --drop-frames has no baseline to refit: it refits only those fitted on the training frames
+        (not the models, nor persistence), and printed a robustness row of '-' with exit 0."""
+        from crowdflow.evaluate.baselines import UNFITTED
+
+        if not self.drop_frames or any(b not in UNFITTED for b in self.baselines):
+            return
+        named = f"--baselines '{','.join(self.baselines) or 'none'}' fits {'nothing' if self.baselines else 'none'}"
+        raise BadInput(f"--drop-frames {self.drop_frames[0]:g} refits the baselines on fewer training frames, and "
+                       f"{named}: it has no effect", "drop --drop-frames, or name a baseline fitted on the training "
+                       "frames, e.g. --baselines 'mean-field,regression'")
 
 
 # --- one evaluation run: fit, evaluate, robustness ------------------------------------------

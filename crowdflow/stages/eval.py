@@ -71,9 +71,15 @@ class Params:
         self.danger_params()
 
     def danger_params(self) -> dict[str, Any]:
-        """The danger forecast's stage parameters (checked: one BadInput line for a bad threshold)."""
-        return {"danger": list(parse_thresholds(self.danger)),
-                "danger_pressure": check_pressure_threshold(self.danger_pressure)}
+        """The danger forecast's stage parameters (checked: one BadInput line for a bad threshold, or for a pressure
+        threshold with the forecast off, which ignored it with exit 0)."""
+        thresholds = list(parse_thresholds(self.danger))
+        pressure = check_pressure_threshold(self.danger_pressure)
+        if not thresholds and pressure != DANGER_PRESSURE:
+            raise BadInput(f"--danger-pressure {self.danger_pressure:g} is the danger forecast's threshold, and "
+                           "--danger 'none' turns the forecast off: it has no effect",
+                           "drop --danger-pressure, or give density thresholds, e.g. --danger 5,6")
+        return {"danger": thresholds, "danger_pressure": pressure}
 
     def options(self) -> EvalOptions:
         base = ",".join(self.baselines) if isinstance(self.baselines, (list, tuple)) else self.baselines
