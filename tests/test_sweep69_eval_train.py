@@ -122,3 +122,15 @@ def test_a_pipelines_eval_says_its_keys_that_have_no_effect(tmp_path, files):
                             'drop_frames = 0.5\n')
     _says(run_case(tmp_path, ["run", str(p)], out=False), 'drop_frames = 0.5 refits the baselines on fewer training '
                                                           'frames, and baselines = "none" fits none')
+
+
+def test_eval_of_fields_without_a_model_says_it_scores_the_baselines_alone(tmp_path, files):
+    """The help promised the latest train artifact; `--fields F` alone quietly scored the baselines only."""
+    from crowdflow.cli.main import app
+
+    res = runner.invoke(app, ["eval", "--fields", str(files["fields"]), *EVAL, "--baselines", "persistence",
+                              "--cache-dir", str(tmp_path / "cache")])
+    assert res.exit_code == 0, res.output
+    _says(res, "no --model beside --fields: the baselines alone")
+    helped = runner.invoke(app, ["eval", "--help"], env={"COLUMNS": "200"}).output
+    assert "with --fields none" in helped, helped

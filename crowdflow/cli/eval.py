@@ -30,7 +30,8 @@ def eval_(
     dataset: Annotated[Optional[str], typer.Option(help="Dataset name: evaluate on its test split.",
                                                    show_default=False)] = None,
     model: Annotated[Optional[list[Path]], typer.Option(
-        help="Trained model.pt (repeat for several; default: the latest train artifact).",
+        help="Trained model.pt (repeat for several; default: the latest train artifact, with --dataset its latest "
+             "model, with --fields none).",
         show_default=False)] = None,
     fields: Annotated[Optional[Path], typer.Option(help="fields.nc to evaluate on (its test split in time).",
                                                    show_default=False)] = None,

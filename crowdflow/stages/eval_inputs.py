@@ -1,7 +1,7 @@
 """What `eval` runs on when the user names little: explicit files, a dataset, or the cache.
 
 Resolution, each choice said on a status line:
-- `--fields F.nc [--flow F.h5] [--model M.pt ...]`: those files;
+- `--fields F.nc [--flow F.h5] [--model M.pt ...]`: those files (no --model: the baselines alone, said so);
 - `--dataset NAME`: the dataset's fields (and flow) through its pipeline (`crowdflow.datasets`),
   in its own split: whole files (train on its train files, fit nothing on its test files) or each
   file in time by its fractions;
@@ -164,6 +164,9 @@ def resolve_eval_inputs(store: Store, *, dataset: str | None, models: list[Path]
         got = _from_dataset(store, dataset, report, models=[Path(m) for m in models] if models else None)
     elif fields is not None:
         got = EvalInputs(fields=Path(fields), label=Path(fields).name)
+        if not models:  # the cache's latest model was trained on other fields, maybe of another scene
+            report(f"{'eval':<9}[yellow]no --model beside --fields: the baselines alone (--model MODEL.pt scores "
+                   "one)[/]")
     elif models:
         raise BadInput("--model needs the fields to evaluate on", "pass --fields FIELDS.nc or --dataset NAME")
     else:
