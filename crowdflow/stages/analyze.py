@@ -28,7 +28,7 @@ from crowdflow.analysis.segments import (MapSource, analyze_in_segments, draw_se
 from crowdflow.cache.stage import FileInput, Segmented, Stage, StageContext, StageResult
 from crowdflow.durations import parse_duration
 from crowdflow.errors import BadInput, require_file
-from crowdflow.io.fields import peek_fields
+from crowdflow.io.fields import FieldsPeek, peek_fields
 from crowdflow.limits import check_disk
 from crowdflow.stages.contract import Prepared, Slot, StageSpec, as_input, as_path, label_of
 from crowdflow.ui import say
@@ -161,8 +161,8 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
     check_options_are_used(params, drawn=over is not None)
     if over is not None:
         check_over_video(as_path(fields), Path(over))
-    if params.radius is not None and params.quantity in ("density", "pressure"):
-        check_radius_is_used(as_path(fields), params.quantity)
+    if params.quantity in ("density", "pressure"):
+        params = check_density_options(as_path(fields), params)
     if params.px_per_m is not None and check_scale(as_path(fields), float(params.px_per_m)):
         params = replace(params, px_per_m=None)  # the fields' own scale: the same result, the same cache entry
     if over is not None and not (params.png or params.video):
@@ -253,19 +253,54 @@ def over_is_not_the_source(attrs: dict, over: Path, digest: str | None, *, name:
             "maps are drawn over it as given; if it is other footage, pass the video the fields come from[/]")
 
 
-def check_radius_is_used(path: Path, quantity: str) -> None:
-    """BadInput where --radius would be ignored: fields with their own density, or the bodies' silhouettes, count
-    persons without a disc's radius (the silently ignored option keyed a cache entry of its own)."""
+def check_density_options(path: Path, params: Params) -> Params:
+    """BadInput where --radius, --cells or --body-area would be ignored by the density these fields give (each
+    silently ignored option keyed a cache entry of its own), and where --radius contradicts a prediction's own
+    particle radius (it overrode the model's: 18.9 m-2 for 3.28). Returns the params, --radius dropped where it is
+    the prediction's own (the same result, the same cache entry)."""
+    peek = peek_fields(path)
+    if peek is None:
+        return params
+    source, reads = _density_source(peek, path.name)
+    defaults = Params(quantity=params.quantity)
+    for flag, name in (("--radius", "radius"), ("--cells", "voronoi"), ("--body-area", "body_area")):
+        if getattr(params, name) != getattr(defaults, name) and name not in reads:
+            hint = f"drop {flag}" + (", or set --body-area (m^2)" if "body_area" in reads else "")
+            raise BadInput(f"{flag} is not used for {params.quantity}: {source}", hint)
+    if params.radius is not None and "radius" in reads:
+        return replace(params, radius=None) if _own_radius(peek, float(params.radius), path.name) else params
+    return params
+
+
+def _density_source(peek: FieldsPeek, name: str) -> tuple[str, frozenset[str]]:
+    """Words for where the density of a fields file comes from, and which of radius, voronoi and body_area
+    (Params' names) it reads: as `compute_density` picks it."""
     from crowdflow.io import names as N
 
-    peek = peek_fields(path)
-    names = peek.variables if peek is not None else frozenset()
-    if N.VAR_DENSITY in names:
-        raise BadInput(f"--radius is not used for {quantity}: {path.name} carries its own density",
-                       "drop --radius")
-    if N.VAR_BODY in names:
-        raise BadInput(f"--radius is not used for {quantity}: {path.name} carries the bodies' silhouettes, and persons "
-                       "are their area over one body's (--body-area)", "drop --radius, or set --body-area (m^2)")
+    if N.VAR_DENSITY in peek.variables:
+        return f"{name} carries its own density", frozenset()
+    if N.VAR_BODY in peek.variables:
+        return (f"{name} carries the bodies' silhouettes, and persons are their area over one body's (--body-area)",
+                frozenset({"voronoi", "body_area"}))
+    if N.ATTR_START_FRAME in peek.attrs and N.ATTR_MODEL in peek.attrs and N.VAR_MASS in peek.variables:
+        return (f"{name} is a prediction, whose density is its people's mass over the model's particle radius",
+                frozenset({"radius", "voronoi"}))
+    return (f"{name} gives persons from its crowd mass or occupancy and a person's radius (no bodies' silhouettes)",
+            frozenset({"radius", "voronoi"}))
+
+
+def _own_radius(peek: FieldsPeek, radius: float, name: str) -> bool:
+    """Whether --radius is the particle radius a prediction carries; BadInput where it is another (the density
+    of a model's people is theirs, pi r_p^2 each). False where the file carries none (--radius is then needed)."""
+    from crowdflow.io import names as N
+
+    own = peek.attrs.get(N.ATTR_PARTICLE_RADIUS)
+    if own is None:
+        return False
+    if not math.isclose(radius, float(own), rel_tol=1e-6):
+        raise BadInput(f"--radius {radius:g} contradicts the model's particle radius ({float(own):g}) that {name} "
+                       "carries", f"drop --radius (the prediction's own {float(own):g} is used)")
+    return True
 
 
 def show(result: StageResult) -> None:

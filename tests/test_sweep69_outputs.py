@@ -1,0 +1,63 @@
+"""Sweep 69/80: options that changed nothing or overrode what a file carries, and outputs placed half or stale.
+
+Each refused case is one `error:` line, exit 2, no traceback and nothing new in the cache (`run_case`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from crowdflow.cli.main import app
+from crowdflow.io.fields import write_fields
+from tests.test_bad_inputs import run_case
+from tests.test_train import drifting_blob
+
+runner = CliRunner()
+
+
+# --- analyze density: what the file's own density reads ------------------------------------------
+
+def _prediction(path: Path, *, radius: float = 0.3) -> Path:
+    """A file read as a prediction (start_frame, model, mass): its density is mass over pi r_p^2."""
+    ds = drifting_blob(6).assign_attrs(start_frame=2, model="full", particle_radius=radius)
+    write_fields(ds, path)
+    return path
+
+
+def _own_density(path: Path) -> Path:
+    """Fields that carry their own density, as simulate writes them."""
+    ds = drifting_blob(6)
+    write_fields(ds.assign(density=ds["mass"] * 2.0), path)
+    return path
+
+
+@pytest.mark.parametrize("make, option, says", [
+    (_prediction, ["--radius", "1"], "--radius 1 contradicts the model's particle radius (0.3)"),
+    (_prediction, ["--body-area", "0.2"], "--body-area is not used for density: p.nc is a prediction"),
+    (_own_density, ["--body-area", "0.2"], "--body-area is not used for density: p.nc carries its own density"),
+    (_own_density, ["--cells"], "--cells is not used for density: p.nc carries its own density"),
+])
+def test_a_density_option_the_file_makes_unused_or_contradicts_is_refused(tmp_path, make, option, says):
+    """--radius overrode a prediction's particle radius (18.9 m-2 for 3.28); --body-area and --cells changed
+    nothing where the density is the file's own, each a cache entry of its own with exit 0."""
+    f = make(tmp_path / "p.nc")
+    res = run_case(tmp_path, ["analyze", "density", str(f), *option])
+    assert says in " ".join(res.output.split()), res.output
+
+
+def test_the_predictions_own_radius_is_the_same_entry_and_a_pipeline_refuses_another(tmp_path):
+    f = _prediction(tmp_path / "p.nc")
+    cache = ["--cache-dir", str(tmp_path / "c")]
+    plain = runner.invoke(app, ["analyze", "density", str(f), *cache])
+    same = runner.invoke(app, ["analyze", "density", str(f), "--radius", "0.3", *cache])
+    assert plain.exit_code == same.exit_code == 0, plain.output + same.output
+    assert len(list((tmp_path / "c").glob("analyze/*/*/"))) == 1
+    toml = tmp_path / "p.toml"
+    toml.write_text(f'[[stage]]\nname = "analyze"\nquantity = "pressure"\nfields = "{f}"\nradius = 2\n')
+    res = run_case(tmp_path, ["run", str(toml)], out=False)
+    assert "radius = 2 contradicts the model's particle radius" in " ".join(res.output.split()), res.output
+
