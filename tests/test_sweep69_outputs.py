@@ -61,3 +61,20 @@ def test_the_predictions_own_radius_is_the_same_entry_and_a_pipeline_refuses_ano
     res = run_case(tmp_path, ["run", str(toml)], out=False)
     assert "radius = 2 contradicts the model's particle radius" in " ".join(res.output.split()), res.output
 
+
+# --- simulate: --radius of polygons, --seed of a crowd the trajectories give ----------------------
+
+SIM = ["simulate", "--scene", "evacuation", "--duration", "1s", "--no-video"]
+SQUARE = "POLYGON ((3 3, 4 3, 4 4, 3 4, 3 3))"
+
+
+@pytest.mark.parametrize("extra, says", [
+    (["--add-obstacle", SQUARE, "--radius", "2"], "--radius sizes the pillars of --add-obstacle \"POINT (x y)\", "
+                                                  "and every obstacle added is a polygon"),
+    (["--event", f"add-obstacle@0.5 {SQUARE} radius=2"], "an add-obstacle event of a Polygon does not use radius"),
+])
+def test_a_radius_no_point_obstacle_takes_is_refused(tmp_path, extra, says):
+    """A polygon keeps its shape: --radius 2 ran the unedited obstacle, exit 0, in a cache entry of its own."""
+    res = run_case(tmp_path, SIM + extra)
+    assert says in " ".join(res.output.split()), res.output
+

@@ -102,13 +102,17 @@ DEFAULT_PILLAR_RADIUS = 0.5  # m: a point obstacle's radius where --radius is no
 
 
 def point_obstacles(wkts: list[str] | tuple[str, ...] | None, radius: float | None) -> tuple[tuple[str, float], ...]:
-    """(WKT, radius m) of each `--add-obstacle`; `--radius` is checked, and refused where no obstacle is added."""
+    """(WKT, radius m) of each `--add-obstacle`; `--radius` is checked, and refused where no obstacle is a point
+    (it sized none, and keyed a run of its own)."""
     if radius is not None:
         if not (math.isfinite(radius) and radius > 0):
             raise BadInput(f"--radius {radius:g} must be a positive length in metres", "e.g. --radius 0.5")
         if not wkts:
             raise BadInput("--radius sizes the pillars of --add-obstacle \"POINT (x y)\", and no obstacle is added",
                            "add --add-obstacle \"POINT (x y)\", or leave --radius out")
+        if not any(parse_wkt(w, "--add-obstacle").geom_type == "Point" for w in wkts):  # a polygon keeps its shape
+            raise BadInput("--radius sizes the pillars of --add-obstacle \"POINT (x y)\", and every obstacle added is "
+                           "a polygon", "leave --radius out, or add a POINT obstacle")
     r = DEFAULT_PILLAR_RADIUS if radius is None else float(radius)
     return tuple((str(w), r) for w in (wkts or ()))
 

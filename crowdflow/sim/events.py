@@ -110,15 +110,19 @@ def event_from_table(t: dict, *, where: str, fail, valid: set[str] = EVENT_KEYS)
         if key not in t:
             raise fail(f"{where} has no {key}", "an event needs time, kind and at")
     kind = str(t["kind"])
+    named = "" if where == "event" else f"{where}: "  # the command line's --event names itself
+    article = "an" if kind[0:1] in "aeiou" else "a"
     unused = sorted(set(t) - {"time", "kind", "at"} - KIND_KEYS.get(kind, EVENT_KEYS))
     if unused:  # they were accepted and changed nothing (an obstacle's until= never removed it)
         uses = ", ".join(sorted(KIND_KEYS[kind]))
         hint = f"drop {', '.join(unused)}" + ("; to take the obstacle away, add a remove-obstacle event at that time"
                                                 if kind == "add-obstacle" and "until" in unused else "")
-        named = "" if where == "event" else f"{where}: "  # the command line's --event names itself
-        article = "an" if kind[0] in "aeiou" else "a"
         raise fail(f"{named}{article} {kind} event does not use {', '.join(unused)} (it takes {uses})", hint)
     at = parse_wkt(str(t["at"]), f"{where}.at", fail=fail)
+    if "radius" in t and kind in ("add-obstacle", "remove-obstacle") and at.geom_type != "Point":
+        # a polygon keeps its own shape: the radius changed nothing and keyed a run of its own
+        raise fail(f"{named}{article} {kind} event of a {at.geom_type} does not use radius (it sizes a POINT "
+                   "obstacle, a pillar)", "drop radius, or give a POINT")
     nums = {}
     for key in ("time", "radius", "strength", "speed", "until"):
         if key in t:
