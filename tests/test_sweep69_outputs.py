@@ -78,3 +78,11 @@ def test_a_radius_no_point_obstacle_takes_is_refused(tmp_path, extra, says):
     res = run_case(tmp_path, SIM + extra)
     assert says in " ".join(res.output.split()), res.output
 
+
+def test_a_seed_with_start_from_is_refused(tmp_path):
+    """The seed draws only the spawn areas' positions: every person of --start-from starts from the file, and the
+    run with --seed 7 was the run without it, to the byte."""
+    traj = tmp_path / "t.txt"
+    traj.write_text("# framerate: 10\n1 0 1 3\n1 1 1.1 3\n2 0 2 3\n2 1 2.1 3\n")
+    res = run_case(tmp_path, SIM + ["--start-from", str(traj), "--seed", "7"])
+    assert "--seed 7 draws the people's initial positions, and --start-from gives everyone's" in res.output

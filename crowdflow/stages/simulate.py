@@ -206,6 +206,9 @@ def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
         require_file(model, "model", "pass a model.pt written by `crowdflow train`")
     if start_from is not None and (params.people is not None or params.density is not None):
         raise BadInput("--start-from gives the people; --people / --density cannot change them", "pass one of them")
+    if start_from is not None and params.seed is not None:  # it draws only the positions --start-from gives
+        raise BadInput(f"--seed {params.seed} draws the people's initial positions, and --start-from gives everyone's",
+                       "drop --seed")
     if start_from is not None:
         require_file(start_from, "trajectory file", "pass a PeTrack text or JuPedSim sqlite file")
     # the scene and the edits are checked before anything is computed or cached
