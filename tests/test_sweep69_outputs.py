@@ -86,3 +86,53 @@ def test_a_seed_with_start_from_is_refused(tmp_path):
     traj.write_text("# framerate: 10\n1 0 1 3\n1 1 1.1 3\n2 0 2 3\n2 1 2.1 3\n")
     res = run_case(tmp_path, SIM + ["--start-from", str(traj), "--seed", "7"])
     assert "--seed 7 draws the people's initial positions, and --start-from gives everyone's" in res.output
+
+
+# --- predict -o PRED.nc: the files beside it --------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("trained")
+    write_fields(drifting_blob(30), d / "f.nc")
+    res = runner.invoke(app, ["train", "--fields", str(d / "f.nc"), "--model", "fluid", "--epochs", "1",
+                              "--radius", "0.3", "--clip", "0.2s", "--clips-per-epoch", "1", "--cache-dir",
+                              str(d / "c"), "-o", str(d / "model.pt")])
+    assert res.exit_code == 0, res.output
+    return {"fields": d / "f.nc", "model": d / "model.pt"}
+
+
+def _predict(trained, cache: Path | None, *extra: str) -> list[str]:
+    return ["predict", "--model", str(trained["model"]), "--fields", str(trained["fields"]), "--horizon", "0.3s",
+            "--trials", "1", *(["--cache-dir", str(cache)] if cache else []), *extra]
+
+
+def test_a_folder_where_predict_writes_beside_its_output_is_refused_before_computing(trained, tmp_path):
+    """A folder at PRED.alarm.png was found only after pred.nc, its trajectories and alarm.nc were placed."""
+    out = tmp_path / "al"
+    (out / "pr.alarm.png").mkdir(parents=True)
+    res = run_case(tmp_path, _predict(trained, None, "--start", "2s", "--alarm", "5", "-o", str(out / "pr.nc")),
+                   out=False, outs=[out / "pr.nc", out / "pr.trajectories.csv", out / "pr.alarm.nc"])
+    assert f"{out / 'pr.alarm.png'} is a folder, where this command writes its alarm.png" in res.output, res.output
+    assert sorted(p.name for p in out.iterdir()) == ["pr.alarm.png"]
+
+
+def test_the_files_an_earlier_predict_wrote_beside_and_this_one_does_not_are_removed(trained, tmp_path):
+    """--alarm (or --flow), then not: pr.alarm.nc and pr.alarm.png of the first run stayed beside the new pr.nc
+    (the fields of a video's flow take --flow too, and its pr.flow_pred.h5 stayed alike). A user's own file, and
+    another prediction's, stay."""
+    out = tmp_path / "al"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    first = runner.invoke(app, _predict(trained, tmp_path / "c", "--start", "2s", "--alarm", "5", "-o",
+                                        str(out / "pr.nc")))
+    other = runner.invoke(app, _predict(trained, tmp_path / "c", "--start", "2s", "--alarm", "5", "-o",
+                                        str(out / "other.nc")))
+    assert first.exit_code == other.exit_code == 0, first.output + other.output
+    assert {"pr.alarm.nc", "pr.alarm.png"} <= {p.name for p in out.iterdir()}
+    again = runner.invoke(app, _predict(trained, tmp_path / "c", "--start", "2.5s", "-o", str(out / "pr.nc")))
+    assert again.exit_code == 0, again.output
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == [
+        "notes.txt", "other.alarm.nc", "other.alarm.png", "other.nc", "other.trajectories.csv", "pr.nc",
+        "pr.trajectories.csv"]
+    assert "pr.alarm.nc, pr.alarm.png of its last run removed" in " ".join(again.output.split())
+

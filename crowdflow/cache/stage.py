@@ -424,16 +424,70 @@ def place_outputs(files: list[Path], out_dir: Path, *, by: str) -> int:
         if (out_dir / f.name).is_dir() and not (out_dir / f.name).is_symlink():
             raise BadInput(f"cannot write -o {out_dir}: {out_dir / f.name} is a folder, where this command writes "
                            f"its {f.name}", "move or remove that folder, or choose another -o")
+    replace_all([(f, out_dir / f.name) for f in files], out_dir)
+    removed = 0
+    for name, rec in sorted(before.items()):
+        if rec.get("by") == by and name not in names and _still_as_placed(out_dir / name, rec):
+            (out_dir / name).unlink(missing_ok=True)
+            removed += 1
+    kept = {n: r for n, r in before.items() if n not in names and _still_as_placed(out_dir / n, r)}
+    _write_placed(out_dir, {**kept, **{n: _placed_as(out_dir / n, by) for n in names}})
+    return removed
+
+
+def beside(out: Path, name: str) -> Path:
+    """Where an output goes beside a file -o: PRED.nc's trajectories.csv is PRED.trajectories.csv."""
+    return Path(out).with_name(f"{Path(out).stem}.{name}")
+
+
+def check_beside(out: Path, names, option: str = "-o") -> None:
+    """Fail before computing where a file placed beside -o (`beside`) cannot be written: a folder in its way, a
+    special or a read-only file (the main output and the files before it were placed, then it failed)."""
+    for name in names:
+        path = beside(out, name)
+        if path.is_dir():
+            raise BadInput(f"cannot write {option} {out}: {path} is a folder, where this command writes its {name}",
+                           f"move or remove that folder, or choose another {option}")
+        check_writable_output(path, option)
+
+
+def place_beside(primary: Path, out: Path, files: Mapping[str, Path], *, by: str,
+                 family: tuple[str, ...]) -> list[str]:
+    """Place `primary` at the file `out` and `files` (name -> source) beside it, all or nothing (`replace_all`);
+    returns the files of `family` (every name `by` may place beside `out`) it removed: those an earlier run
+    placed there that this one does not write (a stale alarm map beside a prediction without one), where still
+    as placed, so that the folder holds one run's files. The folder's PLACED records what was placed."""
+    out = Path(out)
+    folder = out.parent
+    before = read_placed(folder)
+    pairs = [(Path(primary), out)] + [(Path(src), beside(out, name)) for name, src in files.items()]
+    replace_all(pairs, out)
+    names = {dest.name for _, dest in pairs}
+    removed = []
+    for name in family:
+        path, rec = beside(out, name), before.get(beside(out, name).name)
+        if name not in files and rec is not None and rec.get("by") == by and _still_as_placed(path, rec):
+            path.unlink(missing_ok=True)
+            removed.append(path.name)
+    kept = {n: r for n, r in before.items() if n not in names and _still_as_placed(folder / n, r)}
+    _write_placed(folder, {**kept, **{n: _placed_as(folder / n, by) for n in names}})
+    return removed
+
+
+def replace_all(pairs: list[tuple[Path, Path]], out: Path) -> None:
+    """Copy each (source, destination) pair, all or nothing: every file is first copied to a temporary name, then
+    each old file is moved aside and the new one renamed into its place; a failure (full disk, an immutable file)
+    puts the old ones back and removes the copies (`out`: what the message names)."""
     staged: list[tuple[Path, Path]] = []
     moved: list[tuple[Path, Path | None, bool]] = []  # (dest, the file it held moved aside, the new one in place)
     current = None  # the name being copied or placed, for the message
     try:
-        for f in files:
-            current = f.name
-            sweep_beside(out_dir / f.name)
-            t = _tmp_beside(out_dir / f.name)
-            staged.append((t, out_dir / f.name))
-            shutil.copyfile(f, t)
+        for src, dest in pairs:
+            current = dest.name
+            sweep_beside(dest)
+            t = _tmp_beside(dest)
+            staged.append((t, dest))
+            shutil.copyfile(src, t)
         for t, dest in staged:  # each old file moved aside first, so that a failed rename can be undone
             current = dest.name
             aside = dest.with_name(f"{_OUT_TMP}{os.getpid()}-old-{dest.name}") if os.path.lexists(dest) else None
@@ -443,7 +497,7 @@ def place_outputs(files: list[Path], out_dir: Path, *, by: str) -> int:
             os.replace(t, dest)
             moved[-1] = (dest, aside, True)
     except OSError as exc:
-        err = _write_failed(exc, out_dir, name=current)
+        err = _write_failed(exc, out, name=current)
         for dest, aside, placed in reversed(moved):  # the folder as it was (an immutable file stopped it halfway)
             with contextlib.suppress(OSError):
                 if placed:
@@ -456,14 +510,6 @@ def place_outputs(files: list[Path], out_dir: Path, *, by: str) -> int:
     for _, aside, _ in moved:
         if aside is not None:
             aside.unlink(missing_ok=True)
-    removed = 0
-    for name, rec in sorted(before.items()):
-        if rec.get("by") == by and name not in names and _still_as_placed(out_dir / name, rec):
-            (out_dir / name).unlink(missing_ok=True)
-            removed += 1
-    kept = {n: r for n, r in before.items() if n not in names and _still_as_placed(out_dir / n, r)}
-    _write_placed(out_dir, {**kept, **{n: _placed_as(out_dir / n, by) for n in names}})
-    return removed
 
 
 def _write_placed(out_dir: Path, record: dict[str, dict]) -> None:

@@ -45,17 +45,14 @@ def register(app: typer.Typer) -> None:
         params = stage.Params(start=start, horizon=horizon, times=times, trials=trials, seed=seed, flow=flow,
                               alarm=alarm)
         from crowdflow.analysis.danger import ALARM_FILE, ALARM_PNG
-        from crowdflow.cache.stage import check_not_an_input, place_output
+        from crowdflow.cache.stage import beside
 
-        names = ([stage.TRAJECTORIES_FILE] + ([stage.FLOW_FILE] if flow else []) if output is not None else []) + (
-            [ALARM_FILE, ALARM_PNG] if alarm is not None else [])  # without -o: where the alarm map is, as before
-        if output is not None:  # beside -o PRED.nc: PRED.trajectories.csv, ... must not be the inputs either
-            for name in names:
-                check_not_an_input(output.with_name(f"{output.stem}.{name}"), [model, fields], "-o")
+        # beside -o PRED.nc: PRED.trajectories.csv, ..., checked before computing and placed with it; those an
+        # earlier predict placed there and this run does not write are removed
+        written = {stage.TRAJECTORIES_FILE: True, stage.FLOW_FILE: flow, ALARM_FILE: alarm is not None,
+                   ALARM_PNG: alarm is not None}
         result = run(stage.SPEC, {"model": model, "fields": fields, "scene": scene}, params,
-                     store=default_store(cache_dir), force=force, out=output, report=say)
-        for name in names:
-            where = output.with_name(f"{output.stem}.{name}") if output is not None else result.entry.path / name
-            if output is not None:
-                place_output(result.output(name), where)
-            say(f"{'':<9}-> {where}")
+                     store=default_store(cache_dir), force=force, out=output, report=say,
+                     beside=written if output is not None else None)
+        for name in (n for n, on in written.items() if on and (output is not None or n in (ALARM_FILE, ALARM_PNG))):
+            say(f"{'':<9}-> {beside(output, name) if output is not None else result.entry.path / name}")

@@ -19,9 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from crowdflow.cache.stage import (Artifact, FileInput, Stage, StageResult, check_not_an_input, check_output_dir,
-                                   check_outside_cache, check_writable_output, entry_files, find_entry,
-                                   place_output, place_output_folder, run_stage, upstream)
+from crowdflow.cache.stage import (Artifact, FileInput, Stage, StageResult, check_beside, check_not_an_input,
+                                   check_output_dir, check_outside_cache, check_writable_output, entry_files,
+                                   find_entry, place_beside, place_output, place_output_folder, run_stage, upstream)
+from crowdflow.cache.stage import beside as beside_path
 from crowdflow.cache.store import Entry, Store
 from crowdflow.errors import BadInput
 
@@ -273,19 +274,26 @@ def placed_names(files: list[Path], *, listed: int = 6) -> str:
 
 def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store, force: bool = False,
         out: Path | None = None, report: Reporter | None = None,
-        earlier: Mapping[str, StageResult] | None = None, out_option: str = "-o") -> StageResult:
+        earlier: Mapping[str, StageResult] | None = None, out_option: str = "-o",
+        beside: Mapping[str, bool] | None = None) -> StageResult:
     """Run a stage through the cache: resolve its inputs, prepare, find or compute, place at `-o`
-    (out_option: the option that named `out`, as errors say it; a folder output's is always -o)."""
+    (out_option: the option that named `out`, as errors say it; a folder output's is always -o). `beside`: the
+    entry's files placed beside a file -o (PRED.trajectories.csv), name -> whether this run writes it; those it
+    does not are removed where an earlier run placed them (`place_beside`)."""
     if not isinstance(params, spec.params):
         raise TypeError(f"stage {spec.name} takes {spec.params.__name__}, not {type(params).__name__}")
+    written = [name for name, on in (beside or {}).items() if on]
     if out is not None:  # an unwritable -o is found out before anything is computed
         out = check_output_dir(out) if spec.folder_output else check_writable_output(out, out_option)
         from crowdflow.stages import NAMES
 
         check_outside_cache(out, store.root, out_option, stages=NAMES)
+        check_beside(out, written, out_option)
     stage, prep = prepared(spec, inputs, params, store=store, report=report, earlier=earlier)
     if out is not None:  # and one that is an input (a folder: any file the entry will hold), still before computing
         check_not_an_input(out, inputs.values(), out_option, names=stage.outputs if spec.folder_output else None)
+        for name in written:
+            check_not_an_input(beside_path(out, name), inputs.values(), out_option)
         check_output_kind(spec, Path(out), out_option)
     result = run_stage(stage, inputs=prep.inputs, params=prep.params, store=store, force=force,
                        label=prep.label, report=report)
@@ -296,6 +304,11 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
                 gone = (f"; {removed} file{'s' * (removed != 1)} of its last run there removed" if removed
                         else "")
                 report(f"{'':<9}-> {out}/ ({placed_names(entry_files(result.entry))}{gone})")
+        elif beside:
+            removed = place_beside(result.primary, out, {name: result.output(name) for name in written},
+                                   by=spec.name, family=tuple(beside))
+            if report:
+                report(f"{'':<9}-> {out}" + (f" ({', '.join(removed)} of its last run removed)" if removed else ""))
         else:
             place_output(result.primary, out, out_option)
             if report:
