@@ -136,3 +136,22 @@ def test_the_files_an_earlier_predict_wrote_beside_and_this_one_does_not_are_rem
         "pr.trajectories.csv"]
     assert "pr.alarm.nc, pr.alarm.png of its last run removed" in " ".join(again.output.split())
 
+
+# --- simulate --start-from: who enters within the run, and a file that is no trajectory text --------
+
+def test_people_first_seen_after_the_end_of_the_run_are_left_out_in_one_line(tmp_path):
+    """Person 2, first seen at 50 s, was '1 entering' of a 1 s run and summary.json's entering: 1."""
+    import json
+
+    late = tmp_path / "late.txt"
+    late.write_text("# framerate: 10\n# id frame x/m y/m\n1 0 1 3\n2 500 3 3\n")
+    res = runner.invoke(app, SIM + ["--start-from", str(late), "--cache-dir", str(tmp_path / "c"), "-o",
+                                    str(tmp_path / "o")])
+    assert res.exit_code == 0, res.output
+    text = " ".join(res.output.split())
+    assert "1 people, 1 s" in text and "entering" not in text.split("people out")[0], res.output
+    assert "left out 1 of the 2 people of --start-from: first seen at or after the end of the 1 s run" in text
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["entering"] == 0
+    late.write_text("# framerate: 10\n# id frame x/m y/m\n1 0 -50 3\n2 500 3 3\n")  # the one inside comes too late
+    res = run_case(tmp_path, SIM + ["--start-from", str(late)])
+    assert "nobody of the trajectories is seen inside scene evacuation before the end of the 1 s run" in res.output

@@ -134,6 +134,7 @@ class Crowd:
     spawned: int
     entering: int
     left_out: int = 0  # people of a trajectory file first seen outside the scene's walkable area
+    late: int = 0  # people of a trajectory file first seen at or after the end of the run
 
 
 def crowd_size(cfg: SceneConfig, *, duration: float, people: int | None = None,
@@ -336,12 +337,14 @@ def record(rec: SimRecord, state: ParticleState, scene: Scene, params: MaterialP
     rec.stress_grid.append(stress_on_grid(state, scene, ps).cpu().numpy())
 
 
-def crowd_from_trajectories(traj, cfg: SceneConfig, *, dtype=torch.float32) -> Crowd:
+def crowd_from_trajectories(traj, cfg: SceneConfig, *, duration: float = math.inf, dtype=torch.float32) -> Crowd:
     """The people of a trajectory file (metres), each where and when it was first seen.
 
     Everyone seen in the first frame starts there with their measured velocity; the others join at
     their first frame (their entry time, s after the first frame). People first seen outside the walkable
-    area are left out (`Crowd.left_out`, which the run reports), with the count in the BadInput if nobody is left.
+    area are left out (`Crowd.left_out`, which the run reports), with the count in the BadInput if nobody is left;
+    so are those first seen at or after the end of the `duration` s run (`Crowd.late`: they never entered, and
+    were counted as entering).
     """
     if traj.units != "m":
         raise BadInput(f"the trajectories are in {traj.units}; scenes are in metres", "pass trajectories in metres")
@@ -353,9 +356,15 @@ def crowd_from_trajectories(traj, cfg: SceneConfig, *, dtype=torch.float32) -> C
     if not inside.any():
         raise BadInput(f"none of the {len(x)} people of the trajectories starts inside scene {cfg.name}",
                        "pass trajectories recorded in this scene's coordinates")
-    x, v, t = x[inside], v[inside], t[inside]
+    within = inside & (t < duration)
+    if not within.any():
+        first_in = float(t[inside].min())
+        raise BadInput(f"nobody of the trajectories is seen inside scene {cfg.name} before the end of the "
+                       f"{duration:g} s run (the first of the {int(inside.sum())} there at {first_in:g} s)",
+                       f"give a --duration longer than {first_in:g} s")
+    x, v, t = x[within], v[within], t[within]
     entry = np.where(t <= 0, -math.inf, t)
     state = ParticleState.create(torch.as_tensor(x, dtype=dtype), torch.as_tensor(v, dtype=dtype), radius=cfg.radius,
                                  entry_time=torch.as_tensor(entry, dtype=dtype), dtype=dtype)
     return Crowd(state=state, spawned=int((t <= 0).sum()), entering=int((t > 0).sum()),
-                 left_out=int((~inside).sum()))
+                 left_out=int((~inside).sum()), late=int((inside & ~within).sum()))

@@ -125,7 +125,7 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     if "start_from" in ctx.inputs:
         from crowdflow.io.trajectories import read_trajectories
         traj = read_trajectories(Path(ctx.inputs["start_from"]), fps_option=None, unit_option=None)  # no such options
-        crowd = crowd_from_trajectories(traj, cfg)
+        crowd = crowd_from_trajectories(traj, cfg, duration=duration)
     else:
         crowd = make_crowd(cfg, duration=duration, people=p["people"], density=p["density"],
                            rng=np.random.default_rng(p["seed"]))
@@ -134,10 +134,7 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     check_space(ctx.out_dir, cfg, frames=n_frames + 1, people=crowd.spawned + crowd.entering, video=p["video"])
     say(f"{'':<9}{crowd.spawned} people" + (f" + {crowd.entering} entering" if crowd.entering else "")
         + f", {duration:g} s at {fps:g} fps")
-    if crowd.left_out:
-        total = crowd.left_out + crowd.spawned + crowd.entering
-        say(f"{'':<9}left out {crowd.left_out} of the {total} people of --start-from: first seen outside scene "
-            f"{cfg.name}'s walkable area (trajectories of another place, or of this one in other coordinates?)")
+    say_left_out(crowd, cfg.name, duration)
     with progress("frames") as bar:
         task = bar.add_task(f"simulate {cfg.name}", total=n_frames)
         rec, grid = simulate_scene(cfg, params, duration=duration, fps=fps, crowd=crowd, grid_force=grid_force,
@@ -145,6 +142,18 @@ def _compute(ctx: StageContext) -> dict[str, Any]:
     summary = O.write_outputs(rec, cfg, grid, ctx.out_dir, params=p, people=crowd.spawned, entering=crowd.entering,
                               video=p["video"])
     return {"summary": summary}
+
+
+def say_left_out(crowd, scene: str, duration: float) -> None:
+    """A line for each kind of person of --start-from the run leaves out: first seen outside the scene, or at or
+    after the end of the run (they never enter)."""
+    total = crowd.left_out + crowd.late + crowd.spawned + crowd.entering
+    if crowd.left_out:
+        say(f"{'':<9}left out {crowd.left_out} of the {total} people of --start-from: first seen outside scene "
+            f"{scene}'s walkable area (trajectories of another place, or of this one in other coordinates?)")
+    if crowd.late:
+        say(f"{'':<9}left out {crowd.late} of the {total} people of --start-from: first seen at or after the end of "
+            f"the {duration:g} s run (a longer --duration takes them in)")
 
 
 def check_space(out_dir: Path, cfg: SceneConfig, *, frames: int, people: int, video: bool) -> None:
@@ -243,7 +252,9 @@ def show(result: StageResult) -> None:
     print_summary(json.loads(result.output(O.SUMMARY).read_text()))
 
 
-SPEC = StageSpec(stage=Stage(name="simulate", version=8, fn=_compute,
+# version 9: the people of --start-from first seen at or after the end of the run are left out, not counted as
+#            entering (summary.json's entering)
+SPEC = StageSpec(stage=Stage(name="simulate", version=9, fn=_compute,
                              outputs=(O.FIELDS, O.TRAJECTORIES, O.PEOPLE, O.GEOMETRY, O.STRESS_MAP, O.SUMMARY),
                              ignore=("threads", "device")),
                  params=Params,
