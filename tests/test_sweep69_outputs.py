@@ -155,3 +155,13 @@ def test_people_first_seen_after_the_end_of_the_run_are_left_out_in_one_line(tmp
     late.write_text("# framerate: 10\n# id frame x/m y/m\n1 0 -50 3\n2 500 3 3\n")  # the one inside comes too late
     res = run_case(tmp_path, SIM + ["--start-from", str(late)])
     assert "nobody of the trajectories is seen inside scene evacuation before the end of the 1 s run" in res.output
+
+
+def test_a_netcdf_given_as_start_from_is_named_not_a_codec_error(tmp_path):
+    """synth's truth.nc as --start-from said "'utf-8' codec can't decode byte 0x89 in position 0"."""
+    nc = tmp_path / "truth.nc"
+    write_fields(drifting_blob(2), nc)
+    res = run_case(tmp_path, SIM + ["--start-from", str(nc)])
+    text = " ".join(res.output.split())
+    assert "truth.nc is an HDF5 / netCDF-4 file, not a trajectory text file" in text and "codec" not in text
+    assert "synth writes trajectories_m.txt" in text

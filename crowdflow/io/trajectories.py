@@ -205,6 +205,28 @@ def _resolve(name: str, parsed, given, path: Path, option: str | None):
     return parsed if parsed is not None else given
 
 
+TEXT_HINT = ("pass a PeTrack text file with rows `id frame x y z` (synth writes trajectories_m.txt), or a JuPedSim "
+             "sqlite file")
+
+
+def check_is_text(path: Path) -> None:
+    """BadInput naming a file of another kind given as trajectory text (a fields.nc, a model.pt, a video): the
+    text reader said only "'utf-8' codec can't decode byte 0x89". A .gz is read as it unpacks."""
+    from crowdflow.io.kinds import describe_kind, sniff
+
+    if path.suffix.lower() == ".gz":
+        return
+    try:
+        kind = sniff(path)
+    except OSError:
+        return  # the reader says why
+    if kind == "other":
+        raise BadInput(f"{path} is not UTF-8 text (a binary file, or text in another encoding), not a trajectory "
+                       "text file", TEXT_HINT + "; save a text file as UTF-8")
+    if kind not in ("text", "empty"):
+        raise BadInput(f"{path} is {describe_kind(kind)}, not a trajectory text file", TEXT_HINT)
+
+
 def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None = None,
                       frame_step: int = DEFAULT_FRAME_STEP, fps_option: str | None = "--fps",
                       unit_option: str | None = "--unit") -> Trajectories:
@@ -217,6 +239,7 @@ def read_juelich_text(path: Path, *, fps: float | None = None, unit: str | None 
     path = Path(path)
     if unit is not None and unit not in UNITS:
         raise BadInput(f"unknown unit '{unit}'", f"pass --unit {' or '.join(UNITS)}")
+    check_is_text(path)
     try:
         with _open_text(path) as f:
             header, line = [], ""
