@@ -114,6 +114,8 @@ def eval_(
         raise BadInput(f"--plot {plot}: the plot is a PNG image", f"give a file ending in .png, e.g. {plot.stem}.png")
     result = run(stage.SPEC, inputs, params, store=store, force=force, out=json_out, report=say, out_option="--json")
     stage.SPEC.show(result)
+    if fields is not None and not model:  # the cache's latest model was trained on other fields, maybe another scene
+        say(f"{'eval':<9}[yellow]no --model beside --fields: the baselines alone (--model MODEL.pt scores one)[/]")
     for p, name, option in ((csv_out, "metrics.csv", "--csv"), (plot, "curves.png", "--plot")):
         if p is not None:
             place_output(result.output(name), p, option)

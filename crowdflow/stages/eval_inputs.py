@@ -164,9 +164,6 @@ def resolve_eval_inputs(store: Store, *, dataset: str | None, models: list[Path]
         got = _from_dataset(store, dataset, report, models=[Path(m) for m in models] if models else None)
     elif fields is not None:
         got = EvalInputs(fields=Path(fields), label=Path(fields).name)
-        if not models:  # the cache's latest model was trained on other fields, maybe of another scene
-            report(f"{'eval':<9}[yellow]no --model beside --fields: the baselines alone (--model MODEL.pt scores "
-                   "one)[/]")
     elif models:
         raise BadInput("--model needs the fields to evaluate on", "pass --fields FIELDS.nc or --dataset NAME")
     else:
