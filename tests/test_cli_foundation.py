@@ -54,6 +54,31 @@ def test_version_and_help_list_the_stages():
         assert verb in r.output
 
 
+def _option_helps() -> list[tuple[str, str, str]]:
+    """(command, option, help text) of every option of every command, as the source writes it."""
+    import typer.main
+
+    group = typer.main.get_command(app)
+    out = []
+    for name, cmd in group.commands.items():
+        for sub_name, sub in (getattr(cmd, "commands", None) or {name: cmd}).items():
+            for param in sub.params:
+                if getattr(param, "help", None):
+                    out.append((f"{name} {sub_name}" if sub is not cmd else name, param.opts[-1], param.help))
+    return out
+
+
+@pytest.mark.parametrize("command, option, text", [h for h in _option_helps() if "default:" in h[2]],
+                         ids=lambda v: v if isinstance(v, str) and v.startswith("-") else None)
+def test_every_default_an_option_help_states_is_shown(command, option, text):
+    """rich took '[default: 20 px, 0.5 m]' in a help text for a markup tag and dropped it: `grid --help` said
+    'Cell size in px.' and no default (11 options)."""
+    said = " ".join(runner.invoke(app, [*command.split(), "--help"], env={"COLUMNS": "400"}).output.split())
+    default = text[text.index("default:"):].replace("\\[", "[")
+    shown = " ".join(default.split("]")[0].split(")")[0].split())
+    assert shown in said, (option, shown)
+
+
 def test_missing_video(cache):
     assert_one_clear_line(invoke("extract", "nope.mp4", "--cache-dir", str(cache)), "not found", "nope.mp4")
 

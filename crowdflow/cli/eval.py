@@ -39,7 +39,7 @@ def eval_(
                                                  show_default=False)] = None,
     scene: Annotated[Optional[str], typer.Option(
         help="The test fields' own scene for the trained models: a dataset's name, a .wkt file of the scene in "
-             "metres, or none (no walls) [default: --dataset's, else the scene each model was trained in].",
+             "metres, or none (no walls) \\[default: --dataset's, else the scene each model was trained in].",
         show_default=False)] = None,
     train_fields: Annotated[Optional[Path], typer.Option(
         help="Cross-behaviour: fit the baselines on this fields.nc and test on every frame of --fields.",

@@ -26,7 +26,7 @@ def grid(
     flow: Annotated[Optional[Path], typer.Argument(
         help="flow.h5 (default: the latest extract artifact in the cache).", show_default=False)] = None,
     output: Output = None,
-    dx: Annotated[Optional[float], typer.Option(help="Cell size in px (in m once calibrated). [default: 20 px, "
+    dx: Annotated[Optional[float], typer.Option(help="Cell size in px (in m once calibrated). \\[default: 20 px, "
                                                   "0.5 m]", show_default=False)] = None,
     roi: Annotated[Optional[str], typer.Option(help="Region X0,Y0,X1,Y1 in px, in m once calibrated (default: "
                                                     "the whole frame or its ground); its cells hold what they hold "

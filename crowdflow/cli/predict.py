@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
                                                        "(default: the latest grid).")] = None,
         start: Annotated[str, typer.Option("--start", help="Time of the observed start frame (e.g. 4s).")] = "0",
         horizon: Annotated[Optional[str], typer.Option("--horizon", help="Predict every frame interval up to this "
-                                                       "[default: 2s].", show_default=False)] = None,
+                                                       "\\[default: 2s].", show_default=False)] = None,
         times: Annotated[Optional[str], typer.Option("--times", help="Exact times after the start instead, "
                                                      "e.g. 0.5s,1s,2s.")] = None,
         trials: Annotated[int, typer.Option("--trials", help="Stochastic trials (mean and spread written).")] = 10,
@@ -32,7 +32,7 @@ def register(app: typer.Typer) -> None:
                             "many persons per m^2, per predicted time.", show_default=False)] = None,
         scene: Annotated[Optional[str], typer.Option(
             "--scene", help="The fields' own scene: a dataset's name, a .wkt file of the scene in metres, or none "
-                            "(no walls) [default: the scene the model was trained in].", show_default=False)] = None,
+                            "(no walls) \\[default: the scene the model was trained in].", show_default=False)] = None,
         cache_dir: CacheDir = None,
         force: Force = False,
         output: Output = None,

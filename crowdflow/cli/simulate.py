@@ -42,13 +42,13 @@ def simulate_command(
                                                               "\"POINT (x y)\" (a pillar of --radius) or a "
                                                               "POLYGON; repeatable.", show_default=False)] = None,
     radius: Annotated[Optional[float], typer.Option("--radius", help="Radius (m) of point obstacles "
-                                                    "[default: 0.5].", show_default=False)] = None,
+                                                    "\\[default: 0.5].", show_default=False)] = None,
     event: Annotated[Optional[list[str]], typer.Option("--event", help="Timed event KIND@TIME WKT [key=value]: "
                                                        "add-obstacle, remove-obstacle, repel (an explosion), "
                                                        "attract (an evacuation call), e.g. \"repel@5 POINT (3 4) "
                                                        "radius=1.5 strength=4\"; repeatable.",
                                                        show_default=False)] = None,
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed of the initial positions [default: the "
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed of the initial positions \\[default: the "
                                                 "scene file's seed, else 0].", show_default=False)] = None,
     video: Annotated[bool, typer.Option("--video/--no-video", help="Write simulate.mp4.")] = True,
     threads: Annotated[int, typer.Option("--threads", help="Torch CPU threads (1 is fastest below a few "

@@ -21,16 +21,16 @@ def synth(
         "-o", "--output", help="Also copy all outputs (video.mp4, flow_truth.h5, truth.nc, trajectories) "
                                "into this folder.", show_default=False, parser=output_path)] = None,
     px_per_m: Annotated[Optional[float], typer.Option(
-        help="Image scale in px per metre [default: the scene's, else 40].", show_default=False)] = None,
+        help="Image scale in px per metre \\[default: the scene's, else 40].", show_default=False)] = None,
     fps: Annotated[Optional[float], typer.Option(
-        help="Video frame rate; trajectories are resampled to it [default: theirs].", show_default=False)] = None,
+        help="Video frame rate; trajectories are resampled to it \\[default: theirs].", show_default=False)] = None,
     camera: Annotated[str, typer.Option(help="clean, or cctv (blur, sensor noise, JPEG compression).")] = "clean",
     dx: Annotated[Optional[float], typer.Option(
-        help="Cell size of truth.nc in px, as `grid --dx` [default: the scene's, else 20].",
+        help="Cell size of truth.nc in px, as `grid --dx` \\[default: the scene's, else 20].",
         show_default=False)] = None,
     start: Annotated[str, typer.Option(help="Where in the trajectories to begin: 10s, 500ms, 2min or "
                                             "seconds.")] = "0",
-    duration: Annotated[Optional[str], typer.Option(help="How much to render, e.g. 10s [default: to the end].",
+    duration: Annotated[Optional[str], typer.Option(help="How much to render, e.g. 10s \\[default: to the end].",
                                                     show_default=False)] = None,
     geometry: Annotated[Optional[Path], typer.Option(
         help="Scene geometry: `walkable: WKT`, `obstacle: WKT`, `exit: WKT` lines, metres.",

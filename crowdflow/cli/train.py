@@ -19,7 +19,7 @@ def register(app: typer.Typer) -> None:
                                                              "each is split 60/20/20 % in time.")] = None,
         dataset: Annotated[Optional[str], typer.Option("--dataset", help="Train on a dataset's gridded videos.")] = None,
         model: Annotated[Optional[str], typer.Option("--model", help="Variant: fluid, fluid-learned, crowd, "
-                                                     "crowd-active, full, or a .toml [default: full].",
+                                                     "crowd-active, full, or a .toml \\[default: full].",
                                                      show_default=False)] = None,
         epochs: Annotated[int, typer.Option("--epochs", help="Most epochs (training stops earlier once the "
                                             "validation loss stops improving, see --patience).")] = 100,
