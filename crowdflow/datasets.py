@@ -313,7 +313,8 @@ def require_dataset(name: str) -> Dataset:
         more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
         origin = f" from {ds.url or ds.source}" if (ds.url or ds.source) else ""
         raise BadInput(f"dataset '{name}' is missing {missing[0]}{more}",
-                       f"put it at {expected_path(missing[0])}{origin} (see data/README.md)")
+                       f"put it at {expected_path(missing[0])}{origin} (data/README.md of the crowdflow source says "
+                       "more)")
     return ds
 
 

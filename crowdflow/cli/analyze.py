@@ -31,7 +31,8 @@ def analyze_command(
                                          "run redraws only its last segment; a cluster draws each on a worker.")
                        ] = "60s",
     over: Annotated[Optional[Path], typer.Option("--over", help="Draw the maps over this source video "
-                                                 "(implies --video).", show_default=False)] = None,
+                                                 "(implies --video unless --png is given).",
+                                                 show_default=False)] = None,
     model: Annotated[Optional[Path], typer.Option("--model", help="model.pt whose rollout gives the stress.",
                                                   show_default=False)] = None,
     prediction: Annotated[bool, typer.Option("--prediction", help="Without FIELDS, take the latest `predict` "

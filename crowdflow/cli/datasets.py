@@ -103,7 +103,7 @@ def datasets(
         console.print(f"[red]broken[/] {st.name}: {escape(st.problem)}")
     console.print(resources.describe_folders())
     console.print("files are looked for in " + ", ".join(str(r) for r in data_roots())
-                  + "; see data/README.md for where to get them")
+                  + "; data/README.md of the crowdflow source says where to get them")
 
 
 def _origin(origin: str) -> str:

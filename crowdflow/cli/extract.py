@@ -28,9 +28,9 @@ def extract(
     duration: Annotated[Optional[str], typer.Option(help="How much of the video to use, e.g. 10s "
                                                          "(default: to the end).", show_default=False)] = None,
     every: Annotated[int, typer.Option(help="Keep every N-th frame pair.")] = 1,
-    mask: Annotated[str, typer.Option(help="Crowd mask stored beside the flow: auto (the median background "
-                                           "where the floor shows, motion where it never does), median, motion "
-                                           "or none.")] = "auto",
+    mask: Annotated[str, typer.Option(help="Crowd mask stored beside the flow: auto (the mode of sampled "
+                                           "frames as the background where the floor shows, motion where it never "
+                                           "does), median, motion or none.")] = "auto",
     mask_threshold: Annotated[float, typer.Option(help="Grey-level difference from the background "
                                                        "that marks crowd.")] = 18.0,
     codec: Annotated[str, typer.Option(help="How flow.h5 is compressed: blosc-lz4 (fast; h5py needs "

@@ -1,4 +1,4 @@
-"""`crowdflow predict`: roll a trained model out from one observed frame."""
+"""`crowdflow predict`: roll a trained model out from the frames observed up to a start."""
 
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def register(app: typer.Typer) -> None:
         force: Force = False,
         output: Output = None,
     ) -> None:
-        """Predict u, v, mass at any times from ONE observed frame; trajectories of the people too."""
+        """Predict u, v, mass at any times from the frames observed up to the start; trajectories of the people too."""
         from crowdflow.cache import default_store
         from crowdflow.stages import predict as stage
         from crowdflow.stages import run

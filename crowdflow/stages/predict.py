@@ -1,4 +1,4 @@
-"""`predict`: a model and ONE observed frame of fields in, the next seconds out.
+"""`predict`: a model and the fields observed up to a start in, the next seconds out.
 
 Outputs: prediction.nc (u, v, mass at the asked times, per trial), trajectories.csv (the
 people), and with `flow` the predicted per-pixel flow flow_pred.h5 (crowdflow.learn.predict).
