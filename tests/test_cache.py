@@ -284,6 +284,29 @@ def test_an_entry_whose_manifest_is_a_folder_is_damaged_and_cleared(tmp_path, sr
     assert res.exit_code == 0 and not entry.exists(), res.output
 
 
+def test_cache_list_shows_an_unfinished_runs_segments_and_clear_removes_them_by_key(tmp_path, src):
+    """A killed segmented grid's finished segments held disk that `cache list` never showed, and `cache clear KEY`
+    said no artifact had that key."""
+    from typer.testing import CliRunner
+
+    from crowdflow.cli.main import app
+
+    store = Store(tmp_path / "cache")
+    run(store, src)
+    key = "ab" + "c" * 30
+    work = store.work_path("grid", key)
+    work.mkdir(parents=True)
+    for i in range(3):
+        (work / f"segment-{i:06d}.nc").write_bytes(b"x" * 500_000)
+    res = CliRunner().invoke(app, ["cache", "list", "--cache-dir", str(store.root)], terminal_width=200)
+    said = " ".join(res.output.split())
+    assert res.exit_code == 0 and "unfinished: 3 segments done" in said and key[:8] in said, res.output
+    assert "1 artifact(s), 1 unfinished run(s) holding 1.5 MB" in said, res.output
+    res = CliRunner().invoke(app, ["cache", "clear", key[:8], "--cache-dir", str(store.root)])
+    assert res.exit_code == 0 and not work.exists(), res.output
+    assert "unfinished" not in CliRunner().invoke(app, ["cache", "list", "--cache-dir", str(store.root)]).output
+
+
 def _files(tmp_path, names, text="new"):
     made = tmp_path / "made"
     made.mkdir(exist_ok=True)

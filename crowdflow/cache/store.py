@@ -123,6 +123,23 @@ class Damaged:
         return self.key[:8]
 
 
+@dataclass(frozen=True)
+class Unfinished:
+    """The work folder of a run cut short (killed, failed, interrupted), with the segments it finished: the next run
+    of the same command resumes after them (`WORK_KEEP`); `cache list` shows them beside the entries."""
+
+    stage: str
+    key: str
+    path: Path
+    segments: int
+    size: int  # bytes
+    modified: float  # the newest file's mtime
+
+    @property
+    def short(self) -> str:
+        return self.key[:8]
+
+
 class Store:
     """A cache root."""
 
@@ -274,6 +291,25 @@ class Store:
             if (p.parent / key / MANIFEST).is_file() or time.time() - newest > WORK_STALE_S:
                 found.append(p)
         return sorted(found)
+
+    def unfinished(self, stage: str | None = None) -> list[Unfinished]:
+        """Work folders (optionally of one stage) holding finished segments of a run whose entry does not exist yet:
+        the disk a resumable run holds, oldest first."""
+        if not self.root.is_dir():
+            return []
+        found = []
+        for p in self.root.glob(f"{stage or '*'}/*/*{WORK_SUFFIX}"):
+            key = p.name[:-len(WORK_SUFFIX)]
+            if not p.is_dir() or not is_key(key, p.parent.name) or (p.parent / key / MANIFEST).is_file():
+                continue
+            try:
+                done = [(f.stat().st_size, f.stat().st_mtime) for f in p.glob(WORK_KEEP) if f.is_file()]
+            except OSError:
+                continue
+            if done:
+                found.append(Unfinished(stage=p.parent.parent.name, key=key, path=p, segments=len(done),
+                                        size=sum(n for n, _ in done), modified=max(t for _, t in done)))
+        return sorted(found, key=lambda u: u.modified)
 
     def stale_locks(self) -> list[Path]:
         """Lock files no process holds (left by older versions, which kept them)."""

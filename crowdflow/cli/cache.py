@@ -75,11 +75,18 @@ def list_(stage: Annotated[Optional[str], typer.Argument(help="Only this stage."
                       f"{_size(e) / 1e6:.1f} MB")
     for d in damaged:
         table.add_row(d.stage, d.short, f"[red]damaged:[/] {escape(d.reason)}", "", "", "")
+    unfinished = store.unfinished(stage)
+    for u in unfinished:  # a killed extract or grid: its finished segments hold disk until the run is resumed
+        changed = dt.datetime.fromtimestamp(u.modified).strftime("%Y-%m-%d %H:%M:%S")
+        table.add_row(u.stage, u.short, f"[yellow]unfinished:[/] {u.segments} segment{'s' * (u.segments != 1)} done",
+                      changed, "", f"{u.size / 1e6:.1f} MB")
     _require_cache(store)
     console.print(table)
     say(f"{len(entries)} artifact(s)"
         + (f", {len(damaged)} damaged (`crowdflow cache clear KEY` or `crowdflow cache verify` removes them)"
-           if damaged else ""))
+           if damaged else "")
+        + (f", {len(unfinished)} unfinished run(s) holding {sum(u.size for u in unfinished) / 1e6:.1f} MB (the same "
+           "command resumes after their segments; `crowdflow cache clear KEY` removes one)" if unfinished else ""))
 
 
 def _require_cache(store) -> None:
@@ -136,6 +143,8 @@ def _clear_target(store, target: str | None) -> tuple[str | None, str | None]:
         return target, None
     if target and set(target) <= set("0123456789abcdef"):
         keys = [(st, k) for st, k in store.keys() if k.startswith(target)]
+        keys += [(u.stage, u.key) for u in store.unfinished() if u.key.startswith(target) and (u.stage, u.key)
+                 not in keys]  # an unfinished run's segments, which `cache list` shows by key
         if len(keys) > 1:
             raise BadInput(f"'{target}' matches {len(keys)} artifacts", "give more characters of the key")
         if not keys:
