@@ -126,6 +126,43 @@ def test_bench_says_which_model_it_leaves_out_and_why(tmp_path):
     assert len(_models_on(here, (tmp_path / "model.pt",), scene="demo", report=said.append)) == 1
 
 
+def test_bench_names_the_caches_models_by_key_not_as_a_users_model(tmp_path):
+    """`bench --quick` said `left out --model /cache/train/..../model.pt` for cached models the user never passed,
+    one line each: they are `cached model KEY skipped`, one line per reason."""
+    import shutil
+
+    from crowdflow.bench.models import _models_on
+    from tests.test_train import small_training
+
+    small_training(tmp_path, 1)
+    keys = ("ab12cd34" + "0" * 24, "ef56ab78" + "0" * 24)
+    paths = []
+    for key in keys:
+        (tmp_path / "train" / key).mkdir(parents=True)
+        paths.append(Path(shutil.copy(tmp_path / "model.pt", tmp_path / "train" / key / "model.pt")))
+    other = drifting_blob(30, grid=GRID.__class__(x0=0.0, y0=0.0, dx=2.0, nx=6, ny=5))
+    said: list[str] = []
+    assert _models_on(other, tuple(paths), scene="demo", report=said.append, cached=True) == []
+    assert len(said) == 1 and "--model" not in said[0], said
+    assert "cached models ab12cd34, ef56ab78 [yellow]skipped[/] on demo: trained on a 12 x 10 grid of 1 m" in said[0]
+
+
+def test_bench_says_a_px_model_on_the_scenes_grid_in_metres_needs_metre_fields():
+    """The demo's own model (14 x 14 cells of 20 px at 40 px per m) on the demo scene (14 x 14 of 0.5 m) was told to
+    'bench a model trained on it', which it is, in px: it says how to train one in metres."""
+    from types import SimpleNamespace
+
+    from crowdflow.bench.models import _off_grid
+    from crowdflow.io.grid import GridSpec
+
+    ck = SimpleNamespace(grid=GridSpec(x0=0.0, y0=0.0, dx=20.0, nx=14, ny=14), px_per_m=40.0,
+                         scales=SimpleNamespace(space_units="px"))
+    why = _off_grid(ck, GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=14, ny=14), "m")
+    assert "its 20 px cells are 0.5 m at 40 px per m" in why and "--px-per-m 40 --dx 0.5" in why, why
+    ck.px_per_m = 12.0
+    assert "bench a model trained on it" in _off_grid(ck, GridSpec(x0=0.0, y0=0.0, dx=0.5, nx=14, ny=14), "m")
+
+
 @pytest.mark.parametrize("args, says", [
     (["--set", ""], "--set '' is empty"),  # taken as no setting, where `--set ,` was refused
     (["--add-obstacle", "POINT (3.5 4 1)"], "has a z coordinate: the scene is a floor plan in x, y"),  # z dropped

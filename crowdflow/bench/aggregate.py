@@ -56,8 +56,10 @@ def _engine_rows(quick: bool, report) -> tuple[list[dict], str | None]:
 
 
 def run_bench(*, quick: bool, out_dir: Path, store, groups: Sequence[str] = ("engine", "extract", "models"),
-              models: Sequence[Path] = (), report: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run the groups, mark the fronts, write bench.json / bench.csv / bench.png into out_dir."""
+              models: Sequence[Path] = (), models_cached: bool = False,
+              report: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run the groups, mark the fronts, write bench.json / bench.csv / bench.png into out_dir; `models_cached`:
+    `models` are the cache's trained models, not the user's --model (they are named apart where skipped)."""
     from crowdflow.bench.extract import ExtractBenchOptions, bench_extract
     from crowdflow.bench.models import ModelBenchOptions, bench_models
 
@@ -80,7 +82,8 @@ def run_bench(*, quick: bool, out_dir: Path, store, groups: Sequence[str] = ("en
         elif g == "extract":
             got = bench_extract(ExtractBenchOptions(quick=quick), store=store, report=say)
         else:
-            got = bench_models(ModelBenchOptions(quick=quick, models=tuple(models)), report=say)
+            got = bench_models(ModelBenchOptions(quick=quick, models=tuple(models),
+                                                   models_cached=models_cached), report=say)
         rows.extend(got)
         timings[g] = round(time.perf_counter() - tg, 2)
     mark_pareto(rows)

@@ -37,7 +37,8 @@ class ModelBenchOptions:
     """Attributes:
         quick: fewer start frames, a cheaper SimVP and fluid search, the demo scene only.
         scenes: dataset names; stride: every stride-th start frame; trials: stochastic trials.
-        models: trained model.pt files to add as rows (on a scene whose grid they match).
+        models: trained model.pt files to add as rows (on a scene whose grid they match); models_cached: they are
+            the cache's, not the user's --model (a model of another grid is said as `cached model KEY skipped`).
         variants: train each variant of the ablation ladder (fluid ... full) on the scene's training
             split for `VARIANT_TRAIN_S` and give it a row (None: in the full bench only), scored on
             every `VARIANT_STRIDE`-th test start with `VARIANT_TRIALS` trials; variant_dir: their
@@ -49,6 +50,7 @@ class ModelBenchOptions:
     stride: int = 1
     trials: int = 10
     models: tuple[Path, ...] = ()
+    models_cached: bool = False
     variants: bool | None = None  # train each CrowdMPM variant as a row (None: in the full bench)
     variant_dir: Path | None = None  # where their model.pt files go (None: a temporary folder)
 
@@ -115,27 +117,66 @@ def check_models(paths: list[Path]) -> None:
         load_checkpoint(require_file(p, "--model file", "pass a model.pt written by `crowdflow train`"))
 
 
-def _models_on(fields: xr.Dataset, paths: tuple[Path, ...], *, scene: str = "", report=None) -> list:
+def _models_on(fields: xr.Dataset, paths: tuple[Path, ...], *, scene: str = "", report=None,
+               cached: bool = False) -> list:
     """The trained models of `paths` that were trained on this scene's grid; each other one is said to be left out
-    (it was dropped without a word: a table of the baselines alone, exit 0)."""
+    (it was dropped without a word: a table of the baselines alone, exit 0). `cached`: the paths are the cache's
+    trained models, which the user never passed: said as `cached model KEY skipped`, one line per reason, not as a
+    --model of theirs."""
     from crowdflow.io.fields import grid_of
     from crowdflow.learn.checkpoint import same_grid
     from crowdflow.evaluate.trained import TrainedModel
 
-    out = []
+    out, skipped = [], {}
     here = grid_of(fields)
+    own = str(fields.attrs.get("space_units", "px"))
     for p in paths:
         m = TrainedModel(p)
         if same_grid(m.checkpoint.grid, here):
             m.name = model_row_name(m.name, Path(p))
             out.append(m)
-        elif report:
-            g, units = m.checkpoint.grid, m.checkpoint.scales.space_units
-            own = str(fields.attrs.get("space_units", "px"))
-            report(f"{'bench':<9}[yellow]left out[/] --model {p} on {scene}: trained on a {g.nx} x {g.ny} grid of "
-                   f"{g.dx:g} {units} cells, the scene's is {here.nx} x {here.ny} of {here.dx:g} {own} "
-                   "(bench a model trained on it)")
+        else:
+            skipped.setdefault(_off_grid(m.checkpoint, here, own), []).append(Path(p))
+    if report:
+        _say_skipped(skipped, scene, report, cached=cached)
     return out
+
+
+def _say_skipped(skipped: dict[str, list[Path]], scene: str, report, *, cached: bool) -> None:
+    """One line per user's --model left out; the cache's models, which the user never named, by key, one line per
+    reason (ten cached models of one video were ten lines of `--model /long/cache/path`)."""
+    for why, left in skipped.items():
+        if cached:
+            keys = ", ".join(_cache_key(p) for p in left)
+            report(f"{'bench':<9}cached model{'s' * (len(left) > 1)} {keys} [yellow]skipped[/] on {scene}: {why}")
+        else:
+            for p in left:
+                report(f"{'bench':<9}[yellow]left out[/] --model {p} on {scene}: {why}")
+
+
+def _cache_key(path: Path) -> str:
+    """A cached model.pt by its entry's key, first 8 digits (as its row is named); another file by its path."""
+    return path.parent.name[:8] if path.name == "model.pt" else str(path)
+
+
+def _off_grid(ck, here: GridSpec, own: str) -> str:
+    """Why a model trained on grid `ck.grid` is no row on a scene's grid `here` (in `own` units), and what to bench.
+
+    A model trained on px fields is not matched to a scene in metres even where its grid, at the checkpoint's
+    px per m, is the scene's (the demo's 20 px cells at 40 px/m are its 0.5 m): its mass is crowd pixels of a video,
+    the scene's one per person; its image y axis points down; its velocity scale, radius and walls are in px. Its
+    video gridded in metres (grid --px-per-m) trains a model that is.
+    """
+    g, units = ck.grid, ck.scales.space_units
+    why = (f"trained on a {g.nx} x {g.ny} grid of {g.dx:g} {units} cells, the scene's is {here.nx} x {here.ny} "
+           f"of {here.dx:g} {own}")
+    ppm = ck.px_per_m
+    if units == "px" and own == "m" and ppm and (g.nx, g.ny) == (here.nx, here.ny) and \
+            abs(g.dx / ppm - here.dx) <= 1e-6 * here.dx:
+        return (f"{why} (its {g.dx:g} px cells are {here.dx:g} m at {ppm:g} px per m, but it learned a video's px "
+                f"fields, crowd-pixel mass and y down, not metres: grid the video in metres, --px-per-m {ppm:g} "
+                f"--dx {here.dx:g}, and train on that)")
+    return f"{why} (bench a model trained on it)"
 
 
 def model_row_name(variant: str, path: Path) -> str:
@@ -205,7 +246,8 @@ def bench_scene(name: str, opts: ModelBenchOptions, *, report=None) -> list[dict
     steps = horizon_steps(fields, horizon)
     baselines = quick_baselines() if opts.quick else full_baselines()
     fit_s = fit_predictors(baselines, train, val, report=report)
-    predictors = [*_models_on(fields, opts.models, scene=name, report=report), *baselines]
+    predictors = [*_models_on(fields, opts.models, scene=name, report=report, cached=opts.models_cached),
+                  *baselines]
     stride = max(opts.stride, 10 if opts.quick else 1)
     trials = 2 if opts.quick else opts.trials
     starts = start_frames(test, steps, n_input_frames=max(p.n_input_frames for p in predictors), stride=stride)

@@ -14,7 +14,8 @@ import typer
 from crowdflow.cli.options import CacheDir, output_path
 from crowdflow.ui import say
 
-Quick = Annotated[bool, typer.Option("--quick", help="A small configuration of each row (under a minute).")]
+Quick = Annotated[bool, typer.Option("--quick", help="A small configuration of each row: "
+                                     "about 10-15 s.")]
 OutDir = Annotated[Optional[Path], typer.Option("-o", "--output", help="Folder for bench.json, bench.csv, "
                                                 "bench.png (default: .crowdflow/bench).", show_default=False,
                                                 parser=output_path)]
@@ -45,11 +46,13 @@ def aggregate(*, quick: bool, output: Path | None, json_out: Path | None, cache_
     out_dir = output or store.root.parent / "bench"
     if output is None:  # the default beside the cache, whose folder a fresh project has not made yet
         out_dir.parent.mkdir(parents=True, exist_ok=True)
-    if models is None:  # every trained model in the cache; each is a row on the scene whose grid it matches
+    cached = models is None
+    if cached:  # every trained model in the cache; each is a row on the scene whose grid it matches
         models = [e.output("model.pt") for e in store.entries("train") if e.output("model.pt").is_file()]
         if models:
             say(f"{'bench':<9}<- {len(models)} trained model(s) from the cache")
-    report = run_bench(quick=quick, out_dir=out_dir, store=store, groups=groups, models=models, report=say)
+    report = run_bench(quick=quick, out_dir=out_dir, store=store, groups=groups, models=models,
+                       models_cached=cached, report=say)
     for table in render_bench(report):
         console.print(table)
     say(f"{'bench':<9}{len(report['rows'])} rows in {report['seconds']:g} s "

@@ -22,7 +22,10 @@ bench_app = typer.Typer(cls=CrowdflowGroup,
                         help="Measure speed, memory and error: engine, extract, models (reported, never asserted).",
                         no_args_is_help=False, invoke_without_command=True)
 
-Quick = Annotated[bool, typer.Option("--quick", help="Small sizes only, a few seconds.")]
+# measured on the shared 2-core machine: bare --quick 19 s of work (engine 7, extract 5, models 8) plus start-up
+Quick = Annotated[bool, typer.Option("--quick", help="A small configuration of each benchmark: about 20-30 s "
+                                     "(the full bench: about 20 min).")]
+EngineQuick = Annotated[bool, typer.Option("--quick", help="Small sizes only: about 10 s.")]
 JsonOut = Annotated[Optional[Path], typer.Option("--json", help="Also write the results as JSON here.",
                                                  show_default=False)]
 
@@ -80,7 +83,7 @@ def run_engine(quick: bool = False, json_path: Optional[Path] = None, device: Op
 
 
 @bench_app.command("engine")
-def engine(quick: Quick = False, json_path: JsonOut = None,
+def engine(quick: EngineQuick = False, json_path: JsonOut = None,
            device: Annotated[Optional[str], typer.Option(help="cpu or cuda (default: cpu, and cuda when present).",
                                                          show_default=False)] = None,
            threads: Annotated[int, typer.Option(help="CPU threads (torch.set_num_threads; 1: the step is many "
