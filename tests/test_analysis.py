@@ -188,6 +188,17 @@ def test_cli_curl_writes_analysis_png_and_mp4_and_caches(tmp_path):
     assert again.exit_code == 0 and "cached" in again.output
 
 
+def test_cli_summary_line_points_into_the_output_folder(tmp_path):
+    """`analyze ... -o OUT` said `summary: <cache entry>/summary.png`, not the copy in OUT it had just placed."""
+    fields = _write_rotation(tmp_path / "fields.nc")
+    args = ["analyze", "curl", str(fields), "--cache-dir", str(tmp_path / "c")]
+    res = runner.invoke(app, [*args, "-o", str(tmp_path / "out")])
+    assert res.exit_code == 0, res.output
+    assert f"summary:{tmp_path / 'out' / 'summary.png'}(series:summary.csv)" in "".join(res.output.split()), res.output
+    res = runner.invoke(app, args)  # without -o the cache's copy is the one there is
+    assert f"summary:{tmp_path / 'c' / 'analyze'}" in "".join(res.output.split()), res.output
+
+
 def test_cli_density_and_pressure_of_fields_with_density(tmp_path):
     jj, ii = np.indices(GRID.shape)
     rho = np.where(ii > 8, 6.0, 2.0)[None].repeat(2, 0)

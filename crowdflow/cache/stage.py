@@ -145,6 +145,7 @@ class StageResult:
     entry: Entry
     cached: bool
     seconds: float
+    out_dir: Path | None = None  # the -o folder a folder output's files were copied into, else None
 
     @property
     def primary(self) -> Path:
@@ -152,6 +153,11 @@ class StageResult:
 
     def output(self, name: str) -> Path:
         return self.entry.path / name
+
+    def shown(self, name: str) -> Path:
+        """The output `name` where the user asked for it: in the -o folder it was copied into, else in the cache
+        (`analyze -o OUT` pointed its `summary:` line into the cache entry, not at OUT/summary.png)."""
+        return self.out_dir / name if self.out_dir is not None else self.output(name)
 
 
 Reporter = Callable[[str], None]

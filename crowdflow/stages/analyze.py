@@ -304,9 +304,10 @@ def _own_radius(peek: FieldsPeek, radius: float, name: str) -> bool:
 
 
 def show(result: StageResult) -> None:
-    """Where and when the analysed quantity peaks, and where its summary figure is."""
+    """Where and when the analysed quantity peaks, and where its summary figure is (in the -o folder where one was
+    given)."""
     print_peaks(result.output(ANALYSIS_FILE), quantity=result.entry.manifest["params"]["quantity"])
-    say(f"{'':<9}summary: {result.output(FIGURE_FILE)} (series: {SERIES_FILE})")
+    say(f"{'':<9}summary: {result.shown(FIGURE_FILE)} (series: {SERIES_FILE})")
 
 
 # version 6: a tilted camera's unseen cells are NaN (`crowdflow.flow.view`); the share above a threshold is

@@ -304,6 +304,7 @@ def run(spec: StageSpec, inputs: Mapping[str, Any], params: Any, *, store: Store
                 gone = (f"; {removed} file{'s' * (removed != 1)} of its last run there removed" if removed
                         else "")
                 report(f"{'':<9}-> {out}/ ({placed_names(entry_files(result.entry))}{gone})")
+            result = dataclasses.replace(result, out_dir=Path(out))
         elif beside:
             removed = place_beside(result.primary, out, {name: result.output(name) for name in written},
                                    by=spec.name, family=tuple(beside))
