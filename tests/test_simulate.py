@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -514,3 +515,18 @@ def test_a_field_of_zeros_has_no_peak_place_or_time():
         console.print(table)
     rows = {ln.split("│")[1].strip(): ln for ln in console.export_text().splitlines() if ln.count("│") >= 4}
     assert "(0.125, 0.375)" in rows["density"] and "(-0.125" not in rows["stress"] and " - " in rows["stress"]
+
+
+def test_summary_json_numbers_are_rounded_where_written(tmp_path):
+    """An exit widened to 2 m was `"width": 1.9999999999999964` and a 1 s run `"duration": 0.9999999999999999`
+    in summary.json (the float arithmetic of the scene edit and the clock): 6 significant digits as written."""
+    out = tmp_path / "o"
+    res = runner.invoke(app, ["simulate", "--scene", "evacuation", "--exit-width", "2m", "--duration", "1s",
+                              "--people", "20", "--fps", "5", "--no-video", "-o", str(out),
+                              "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["exit_widths"] == {"exit": 2.0} and summary["exits"][0]["width"] == 2.0, summary
+    assert summary["duration"] == 1.0, summary
+    floats = re.findall(r"-?\d+\.\d+(?:e-?\d+)?", (out / "summary.json").read_text())
+    assert floats and all(len(f.lstrip("-").split("e")[0].replace(".", "").lstrip("0")) <= 6 for f in floats), floats

@@ -9,6 +9,7 @@ import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -255,6 +256,22 @@ def write_video_and_map(rec: SimRecord, cfg: SceneConfig, out_dir: Path, *, vide
             writer.close()
 
 
+SUMMARY_DIGITS = 6  # significant digits of summary.json's numbers: 0.1 mm of a 100 m scene
+
+
+def rounded(value: Any, digits: int = SUMMARY_DIGITS) -> Any:
+    """`value` with every float in it (nested dicts and lists) to `digits` significant digits, for the summary as
+    written: the run's float arithmetic wrote an exit 2 m wide as 1.9999999999999964 and 6 s as 5.9999999999999885
+    (the simulation and its other files keep every digit)."""
+    if isinstance(value, dict):
+        return {k: rounded(v, digits) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [rounded(v, digits) for v in value]
+    if isinstance(value, (float, np.floating)) and math.isfinite(value):
+        return float(f"{float(value):.{digits}g}")
+    return value
+
+
 def write_outputs(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, out_dir: Path, *, params: dict,
                   people: int, entering: int, video: bool) -> dict:
     """Every output file of a run into out_dir; returns the summary."""
@@ -270,6 +287,6 @@ def write_outputs(rec: SimRecord, cfg: SceneConfig, grid: GridSpec, out_dir: Pat
         lines += [f"# exit {e.name}" if e.name else "# exit", f"exit: {e.area.wkt}"]
     (out_dir / GEOMETRY).write_text("\n".join(lines) + "\n")
     write_video_and_map(rec, cfg, out_dir, video=video)
-    text = json.dumps(summary, indent=2, default=float)  # numpy scalars as plain numbers
+    text = json.dumps(rounded(summary), indent=2, default=float)  # numpy scalars as plain numbers
     (out_dir / SUMMARY).write_text(text)
     return json.loads(text)
