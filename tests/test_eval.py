@@ -201,3 +201,16 @@ def test_nan_in_the_test_split_is_named_not_blamed_on_a_predictor(tmp_path, wher
     assert f"nan.nc: variable {var} is NaN at time {frame / 10:g} s (frame {frame})" in text
     assert "diverged" not in text and "persistence" not in text and "--split" in text
     assert sum(ln.startswith("error:") for ln in res.output.splitlines()) == 1
+
+
+def test_eval_header_mentions_errflow_only_where_it_is_scored(tmp_path):
+    """Without --flow the table's header still described Errflow (units, horizon, crowd pixels, best of N trials),
+    a column the table did not have."""
+    f, fl = scene(tmp_path)
+    args = ["eval", "--fields", str(f), "--baselines", "persistence", "--horizon", "500ms",
+            "--cache-dir", str(tmp_path / "c")]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "Errvel" in res.output and "Errflow" not in res.output and "trials" not in res.output, res.output
+    res = runner.invoke(app, [*args, "--flow", str(fl)])
+    assert res.exit_code == 0 and "Errflow (px frame-1)^2 at 0.5 s" in " ".join(res.output.split()), res.output

@@ -171,26 +171,35 @@ def _count(n: int) -> str:
     return f"{n / 1e6:.3g}M"
 
 
+def _table_title(report: dict, *, scored_flow: bool) -> str:
+    """The table's header: the errors it shows and their units; Errflow only where a row scored it, and stochastic
+    rows only where there are any (without --flow the header described an Errflow column the table did not have)."""
+    u, horizon, trials = report["units"], report["horizon_s"], report["trials"]
+    scale = (f"; in (m s-1)^2 divide by {report['px_per_m'] ** 2:g} ({report['px_per_m']:g} px per m)"
+             if report.get("px_per_m") else "")
+    stochastic = any(r.get("stochastic") for r in report["rows"])
+    more = f"; Errflow {u['errflow']} at {horizon:g} s (interior, crowd pixels)" if scored_flow else ""
+    if stochastic:
+        more += (f"; stochastic rows: mean (Errflow mean / best of {trials} trials)" if scored_flow
+                 else f"; stochastic rows: mean of {trials} trials")
+    return (f"{report['n_starts']} start frames, horizons to {horizon:g} s: Errvel {u['errvel']} "
+            f"interior / occupied cells{scale}{more}; cost: s per predicted s")
+
+
 def render_table(report: dict):
     """The report as a rich Table, one row per predictor: Errvel over interior / occupied cells at
     each of `report_horizons_s`, Errflow at the longest horizon (mean / best of a stochastic row's trials)."""
     from rich import box
     from rich.table import Table
 
-    u = report["units"]
     shown_h = report.get("report_horizons_s") or [report["horizon_s"]]
-    scale = (f"; in (m s-1)^2 divide by {report['px_per_m'] ** 2:g} ({report['px_per_m']:g} px per m)"
-             if report.get("px_per_m") else "")
-    title = (f"{report['n_starts']} start frames, horizons to {report['horizon_s']:g} s: Errvel {u['errvel']} "
-             f"interior / occupied cells{scale}; Errflow {u['errflow']} at {report['horizon_s']:g} s (interior, "
-             f"crowd pixels); stochastic rows: mean (Errflow mean / best of {report['trials']} trials); "
-             "cost: s per predicted s")
-    table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    flows = [m for m in METRICS[2:] if any(r.get(m) for r in report["rows"])]
+    table = Table(title=_table_title(report, scored_flow=bool(flows)), title_justify="left", box=box.SIMPLE_HEAD,
+                  pad_edge=False)
     for col in ("predictor", "params", "inputs"):
         table.add_column(col, justify="left" if col == "predictor" else "right", no_wrap=col == "predictor")
     for h in shown_h:
         table.add_column(f"{h:g} s", justify="right")
-    flows = [m for m in METRICS[2:] if any(r.get(m) for r in report["rows"])]
     for m in flows:
         table.add_column(METRIC_LABELS[m], justify="right", min_width=len(METRIC_LABELS[m]))
     table.add_column("cost", justify="right")
