@@ -55,6 +55,20 @@ def test_second_run_is_a_hit_and_ignored_params_stay_out_of_the_key(tmp_path, sr
     assert a.entry.path.parent.name == a.entry.key[:2]
 
 
+def test_a_cache_hits_line_says_how_long_it_took_as_a_computed_one_does(tmp_path, src):
+    """`double   cached    KEY  in.txt` gave no time, where the README says every stage line says how long it took."""
+    import re
+
+    store = Store(tmp_path / "cache")
+    lines: list[str] = []
+    for _ in range(2):
+        run_stage(DOUBLE, inputs={"src": FileInput(src)}, params={"times": 2, "workers": 1}, store=store,
+                  label=src.name, report=lines.append)
+    key = lines[0].split()[-2]
+    assert re.fullmatch(rf"double   \[cyan\]computed\[/\]  \d+\.\d s  {key}  in\.txt", lines[0]), lines
+    assert re.fullmatch(rf"double   \[green\]cached\[/\]    \d+\.\d s  {key}  in\.txt", lines[1]), lines
+
+
 def test_changed_parameter_misses(tmp_path, src):
     store = Store(tmp_path / "cache")
     a = run(store, src)

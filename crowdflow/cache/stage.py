@@ -576,7 +576,7 @@ def run_stage(
                 store.remove(stage.name, key)
         if entry is not None:
             result = StageResult(entry=entry, cached=True, seconds=time.perf_counter() - t0)
-            say(f"{stage.name:<9}[green]cached[/]    {entry.short}  {label}".rstrip())
+            say(cached_line(stage.name, result.seconds, entry.short, label))
         else:
             tmp = store.tempdir(stage.name, key)
             work = store.work_path(stage.name, key)
@@ -600,6 +600,12 @@ def run_stage(
             result = StageResult(entry=entry, cached=False, seconds=seconds)
             say(f"{stage.name:<9}[cyan]computed[/]  {seconds:.1f} s  {entry.short}  {label}".rstrip())
     return result
+
+
+def cached_line(name: str, seconds: float, short: str, label: str) -> str:
+    """A cache hit's status line, timed as a computed one is (`train    cached    0.0 s  KEY  label`): the README
+    promises every stage line says whether it was cached or computed and how long it took."""
+    return f"{name:<9}[green]cached[/]    {seconds:.1f} s  {short}  {label}".rstrip()
 
 
 def make_manifest(stage: Stage, key: str, *, label: str, params: Mapping[str, Any], described: Mapping[str, Any],

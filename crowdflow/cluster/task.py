@@ -23,6 +23,7 @@ from typing import Any
 
 from crowdflow.cache import StageResult, Store
 from crowdflow.cache.segmented import Opened, SegmentDone, join_entry, open_entry, run_segment
+from crowdflow.cache.stage import cached_line
 from crowdflow.errors import CrowdflowError
 from crowdflow.stages import run, spec
 from crowdflow.stages.contract import prepared
@@ -106,9 +107,9 @@ def open_stage(stage: str, inputs: dict[str, Any], params: Any, root: str, force
                        report=lines.append)
     if isinstance(found, Opened):
         return found
-    lines.append(f"{stage:<9}[green]cached[/]    {found.entry.short}  {prep.label}".rstrip())
-    return Done(stage=stage, key=found.entry.key, cached=True, seconds=time.perf_counter() - t0, worker=_worker(),
-                lines=tuple(lines))
+    seconds = time.perf_counter() - t0
+    lines.append(cached_line(stage, seconds, found.entry.short, prep.label))
+    return Done(stage=stage, key=found.entry.key, cached=True, seconds=seconds, worker=_worker(), lines=tuple(lines))
 
 
 def segment_task(stage: str, opened: Opened, i: int, last: bool) -> SegmentDone:
@@ -121,11 +122,12 @@ def join_task(stage: str, opened: Opened, *segments: SegmentDone) -> Done:
     """The entry of an opened key joined from its finished segments (or found, where another join was first)."""
     _quiet()
     lines: list[str] = []
+    t0 = time.perf_counter()
     result = join_entry(spec(stage).stage, opened, list(segments), report=lines.append)
     made = [d for d in segments if not d.entry_found and d.record is not None]
     workers = sorted({d.worker for d in made})
     if result.cached:
-        lines.append(f"{stage:<9}[green]cached[/]    {result.entry.short}  {opened.label}".rstrip())
+        lines.append(cached_line(stage, time.perf_counter() - t0, result.entry.short, opened.label))
     else:
         kept = result.entry.manifest["meta"].get("resumed_segments", 0)
         lines.append(f"{stage:<9}[cyan]computed[/]  {result.seconds:.1f} s  {result.entry.short}  {opened.label}  "
