@@ -90,3 +90,22 @@ def test_a_parameter_checks_flags_are_said_as_the_files_toml_keys():
     assert as_keys("--dx -5, e.g. --dx 20", keys) == "dx = -5, e.g. dx = 20"
     assert as_keys("--times 0.5,1 and --horizon 2s", keys) == 'times = "0.5,1" and horizon = "2s"'
     assert as_keys("add --png, or drop --every; see --model", keys) == "add png = true, or drop every; see --model"
+
+
+def test_a_pipelines_whole_numbers_key_the_same_entry_as_the_command_lines_floats(tmp_path):
+    """`px_per_m = 12`, `fps = 6` (TOML ints) keyed another entry than `synth --px-per-m 12 --fps 6` (typer's
+    floats): the manifests differed in 12 vs 12.0 only, and the pipeline rendered the scene again."""
+    from crowdflow.cache.stage import input_keys, stage_key
+    from crowdflow.pipeline import split_table
+    from crowdflow.stages import synth
+
+    table = {"scene": "demo", "px_per_m": 12, "fps": 6, "start": "5s", "duration": "20s"}
+    _, from_file = split_table("synth", table, tmp_path)
+    from_cli = synth.Params(scene="demo", px_per_m=12.0, fps=6.0, start="5s", duration="20s")
+
+    def key(params) -> str:
+        prep = synth.SPEC.prepare({}, params)
+        return stage_key(synth.SPEC.stage, prep.params, input_keys(prep.inputs)[0])
+
+    assert key(from_file) == key(from_cli)
+    assert (from_file.px_per_m, from_file.fps) == (12.0, 6.0) and isinstance(from_file.fps, float)

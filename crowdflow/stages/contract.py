@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import types
+import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -187,15 +189,37 @@ def make_params(cls: type, table: Mapping[str, Any], *, stage: str, inputs: Sequ
             f"inputs {', '.join(inputs)}; options " if inputs else "") + ", ".join(valid)
         raise BadInput(f"unknown key(s) {', '.join(unknown)} for stage '{stage}'", hint)
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in table.items()}
+    hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         if f.name in kw:
-            kw[f.name] = _typed(kw[f.name], f.default, f"{f.name} of stage '{stage}'")
+            kw[f.name] = as_declared(_typed(kw[f.name], f.default, f"{f.name} of stage '{stage}'"), hints[f.name])
     try:
         return cls(**kw)
     except (TypeError, ValueError) as exc:  # e.g. dx = "twenty": a word where a number goes
         bad = ", ".join(f"{k} = {v!r}" for k, v in kw.items() if isinstance(v, str))
         raise BadInput(f"stage '{stage}' cannot use its values ({bad or exc})",
                        "give numbers as numbers in the pipeline file, e.g. dx = 20") from None
+
+
+def _takes_float_not_int(hint: Any) -> bool:
+    """Whether a field's type admits a float and no int (`float`, `float | None`, `float | str | None`)."""
+    args = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+    return float in args and int not in args
+
+
+def as_declared(value: Any, hint: Any) -> Any:
+    """A TOML int as a float where the field is declared a float (also in a `tuple[float, ...]`); bool stays.
+
+    The command line hands typer's floats (`--fps 6` is 6.0) and a pipeline TOML's `fps = 6` an int: the cache
+    keyed them apart (6 and 6.0 are different JSON), so the same synth rendered twice."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return float(value) if _takes_float_not_int(hint) else value
+    if isinstance(value, tuple):
+        args = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+        seq = [a for a in args if typing.get_origin(a) is tuple]
+        if len(seq) == 1 and typing.get_args(seq[0])[-1:] == (...,):
+            return tuple(as_declared(v, typing.get_args(seq[0])[0]) for v in value)
+    return value
 
 
 def _typed(value: Any, default: Any, what: str) -> Any:
