@@ -41,7 +41,7 @@ _TOP_KEYS = {
     "description": str, "source": str, "url": str, "licence": str, "kind": str, "videos": list,
     "trajectories": (str, list), "traj_fps": (int, float), "unit": str, "geometry": str, "geometry_file": str,
     "px_per_m": (int, float), "particle_radius": (int, float), "fps": (int, float), "horizon": (int, float),
-    "body_force": str, "goal": list, "splits": dict, "synth": dict,
+    "body_force": str, "goal": list, "splits": dict, "synth": dict, "dx": (int, float),
 }
 _SYNTH_KEYS = {"px_per_m": (int, float), "fps": (int, float), "camera": str, "dx": (int, float),
                "start": (int, float), "duration": (int, float), "margin": (int, float), "seed": int}
@@ -102,6 +102,7 @@ class Dataset:
         body_force: goal, centripetal or none; goal: [x, y] px of the goal, where given.
         geometry: WKT lines of the scene (metres, see crowdflow.io.geometry), where given.
         synth: parameters `synth` uses for a trajectory scene.
+        dx: grid cell size (px) of a video dataset's fields, where given (see `grid_dx`).
         path: the config file; origin: `built-in` or the user folder it came from.
     """
 
@@ -126,8 +127,17 @@ class Dataset:
     fps: float | None = None
     goal: tuple[float, float] | None = None
     synth: dict[str, Any] = field(default_factory=dict)
+    dx: float | None = None
     path: Path | None = None
     origin: str = resources.BUILTIN
+
+    @property
+    def grid_dx(self) -> float | None:
+        """The cell size (px) its fields are gridded at: `dx`, else [synth]'s (the rendered truth's cells), else
+        None (grid's default, 20 px)."""
+        if self.dx is not None:
+            return self.dx
+        return float(self.synth["dx"]) if "dx" in self.synth else None
 
     @property
     def files(self) -> tuple[str, ...]:
@@ -231,7 +241,7 @@ def parse_dataset(name: str, raw: dict, *, where: str | None = None, path: Path 
         raise BadInput(f"{where}: a video dataset needs `videos`", "list its video files")
     if raw["kind"] == "trajectories" and "trajectories" not in raw:
         raise BadInput(f"{where}: a trajectories dataset needs `trajectories`", "name its trajectory file")
-    for k in ("particle_radius", "horizon", "px_per_m", "fps", "traj_fps"):
+    for k in ("particle_radius", "horizon", "px_per_m", "fps", "traj_fps", "dx"):
         if k in raw and (isinstance(raw[k], bool) or not isinstance(raw[k], (int, float))
                          or not (math.isfinite(raw[k]) and raw[k] > 0)):
             raise BadInput(f"{where}: '{k}' must be a finite number > 0, not {raw[k]!r}", "fix the config")
@@ -247,7 +257,7 @@ def parse_dataset(name: str, raw: dict, *, where: str | None = None, path: Path 
     runs = _runs(where, raw.get("trajectories"))
     kw = {k: raw[k] for k in ("description", "source", "url", "licence", "kind", "unit",
                               "geometry", "geometry_file", "body_force") if k in raw}
-    kw.update({k: float(raw[k]) for k in ("px_per_m", "fps", "traj_fps") if k in raw})
+    kw.update({k: float(raw[k]) for k in ("px_per_m", "fps", "traj_fps", "dx") if k in raw})
     return Dataset(name=name, videos=videos, runs=runs, trajectories=runs[0] if runs else None,
                    particle_radius=float(raw["particle_radius"]),
                    horizon=float(raw["horizon"]), splits=_parse_splits(where, raw["splits"], videos + runs),
@@ -361,6 +371,8 @@ DEFAULT_RADIUS_M = 0.2  # a body's radius (m)
 # per person on those scenes
 BODY_AREA_M2 = 0.084
 DEFAULT_RADIUS_PX = 10.0  # where the scale is unknown (as `train` without one)
+DEFAULT_CELL_M = 0.5  # the grid's cell on the ground (m), as grid's default with --px-per-m
+DEFAULT_CELL_PX = 20.0  # where the scale is unknown (grid's default --dx)
 
 
 def user_dataset_path(name: str) -> Path:
@@ -386,6 +398,7 @@ class NewVideoDataset:
         fps: frame rate where the user gives it (None: the video's own).
         px_per_m: image scale (None: uncalibrated px).
         particle_radius: px (None: 0.2 m at px_per_m, else 10 px).
+        dx: grid cell size in px (None: 0.5 m at px_per_m, else 20 px; see `cell_px`).
         horizon: prediction horizon (s); body_force: goal, centripetal or none.
         geometry: the scene as `name: WKT` lines in metres (x right, y up), placed on the video by the
             world-to-pixel transform beside it (`datasets add` writes a top-down one at px_per_m with
@@ -398,6 +411,7 @@ class NewVideoDataset:
     fps: float | None = None
     px_per_m: float | None = None
     particle_radius: float | None = None
+    dx: float | None = None
     horizon: float = 2.0
     body_force: str = "none"
     geometry: str | None = None
@@ -423,6 +437,7 @@ class NewVideoDataset:
             check_range("--fps", self.fps, FPS_RANGE, unit="frames per second", hint="give the video's frame rate")
         _positive(self.px_per_m, "--px-per-m", "40")
         _positive(self.particle_radius, "--radius", "8 (px)")
+        _positive(self.dx, "--dx", "6 (px)")
         _positive(self.horizon, "--horizon", "2")
         self._check_scale()
         if self.body_force not in BODY_FORCES:
@@ -452,6 +467,16 @@ class NewVideoDataset:
             return float(self.particle_radius)
         return DEFAULT_RADIUS_M * self.px_per_m if self.px_per_m else DEFAULT_RADIUS_PX
 
+    @property
+    def cell_px(self) -> float:
+        """The grid cell (px) train and eval grid its videos at: --dx, else 0.5 m at the scale, else 20 px.
+
+        grid's own default is 20 px whatever the scale: 1.7 m cells at 12 px/m, a 5 x 5 grid of an 84 px video
+        that eval, cutting 3 boundary cells, could not score."""
+        if self.dx is not None:
+            return float(self.dx)
+        return DEFAULT_CELL_M * self.px_per_m if self.px_per_m else DEFAULT_CELL_PX
+
     def to_toml(self) -> str:
         """The config text (keys of configs/datasets/*.toml; strings as TOML basic strings)."""
         q = json.dumps  # a JSON string is a TOML basic string
@@ -462,6 +487,8 @@ class NewVideoDataset:
                  'kind = "video"',
                  f"videos = [{', '.join(q(v) for v in videos)}]",
                  f"particle_radius = {self.radius_px:g}  # px",
+                 f"dx = {self.cell_px:g}  # px, the grid's cells" + (
+                     f" ({self.cell_px / self.px_per_m:g} m)" if self.px_per_m else ""),
                  f"horizon = {self.horizon:g}  # s",
                  f"body_force = {q(self.body_force)}"]
         if self.px_per_m is not None:

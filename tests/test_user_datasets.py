@@ -67,6 +67,7 @@ def test_add_then_train_and_eval_by_name(user_dir, tiny_render, tmp_path):
     ds = load_dataset("mine")
     assert ds.origin == str(user_dir) and ds.px_per_m == 12 and ds.particle_radius == pytest.approx(2.4)
     assert ds.videos == (str(clip.resolve()),) and not ds.missing() and "exit: POLYGON" in ds.geometry_text()
+    assert ds.dx == 6 and ds.grid_dx == 6  # 0.5 m cells at 12 px/m: grid's 20 px made a 5 x 5 grid eval refused
     listing = _ok(["datasets"])
     row = next(ln for ln in listing.splitlines() if ln.startswith("│ mine"))
     assert "1/1" in row and "built-in" not in row and "/" in row.split("│")[-2]  # a folder, not built-in
@@ -79,8 +80,11 @@ def test_add_then_train_and_eval_by_name(user_dir, tiny_render, tmp_path):
     out = _ok(["train", "--dataset", "mine", "--fields", str(grid), "--model", "fluid", "--epochs", "1",
                "--clips-per-epoch", "2", *cache])
     assert "the same fields as an earlier input, trained on once" in out and "train    cached" in out
-    out = _ok(["eval", "--dataset", "mine", "--horizon", "1s", "--baselines", "persistence", "--boundary-cells", "1",
-               *cache])
+    from crowdflow.io.fields import grid_of, open_fields
+
+    with open_fields(grid) as fields:
+        assert (grid_of(fields).dx, grid_of(fields).nx) == (6, 14)
+    out = _ok(["eval", "--dataset", "mine", "--horizon", "1s", "--baselines", "persistence", *cache])  # 3 cells cut
     assert "extract  cached" in out and "persistence" in out and "fluid" in out
 
 
@@ -129,9 +133,9 @@ def test_the_horizon_is_in_the_key_of_a_model_with_its_output_map_only(user_dir,
 def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(user_dir, tiny_render, tmp_path):
     clip = tmp_path / "clip.mp4"
     shutil.copy(tiny_render / "video.mp4", clip)
-    _ok(["datasets", "add", "plain", "--video", str(clip), "--fps", "6"])
+    _ok(["datasets", "add", "plain", "--video", str(clip), "--fps", "6", "--dx", "10"])
     ds = load_dataset("plain")
-    assert ds.fps == 6 and ds.px_per_m is None and ds.particle_radius == 10 and ds.geometry is None
+    assert ds.fps == 6 and ds.px_per_m is None and ds.particle_radius == 10 and ds.geometry is None and ds.dx == 10
     assert ds.body_force == "none" and ds.splits.describe() == "60/20/20 %"
     assert "plain" in _ok(["datasets", "plain"])
     out = _ok(["datasets", "add", "rendered", "--video", str(tiny_render / "video.mp4"), "--fps", "6"])
@@ -151,6 +155,10 @@ def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(us
     (["my data"], "is not a plain name"),
     (["x.toml"], "dataset name 'x.toml' ends in .toml"),  # it wrote x.toml.toml
     (["mine", "--radius", "1000"], "--radius 1000 px makes a person wider than video.mp4's 84 x 84 px frames"),
+    (["mine", "--dx", "0"], "--dx 0.0 must be a number > 0"),
+    (["mine", "--px-per-m", "12", "--dx", "20"], "--dx 20 (1.67 m) grid video.mp4 (84 x 84 px) into 5 x 5 cells: no "
+                                                 "interior once eval cuts its 3 boundary cells off each side; pass "
+                                                 "--dx 12 or less"),
     (["mine", "--body-force", "wind"], "--body-force 'wind' is not one of"),
     (["mine", "--body-force", "goal"], "needs a scene with an exit"),
     (["mine", "--scene", "no.wkt", "--px-per-m", "12"], "scene file not found"),
@@ -162,6 +170,23 @@ def test_bad_adds_are_one_line(user_dir, tiny_render, tmp_path, args, says):
         args += ["--video", str(tiny_render / "video.mp4")]
     assert says in _fails(["datasets", "add", *args]).replace("\n", " ")
     assert not (user_dir / "datasets").exists() or not list((user_dir / "datasets").iterdir())
+
+
+def test_the_default_cells_of_an_uncalibrated_video_must_leave_eval_an_interior(user_dir, tiny_render, tmp_path):
+    """Without a scale the cells are grid's 20 px: an 84 px video's 5 x 5 grid, which eval refused after training."""
+    clip = tmp_path / "clip.mp4"  # no transform beside it: no scale
+    shutil.copy(tiny_render / "video.mp4", clip)
+    out = " ".join(_fails(["datasets", "add", "plain", "--video", str(clip)]).split())
+    assert "the default cells, 20 px, grid clip.mp4 (84 x 84 px) into 5 x 5 cells: no interior" in out
+    assert "pass --dx 12 or less" in out and not user_dataset_path("plain").exists()
+    _ok(["datasets", "add", "plain", "--video", str(clip), "--dx", "12"])  # 7 x 7: the hint's --dx works
+    assert load_dataset("plain").grid_dx == 12 and "grid cell       12 px" in _ok(["datasets", "plain"])
+
+
+def test_built_in_datasets_keep_their_cells():
+    """A config without `dx` grids as before: a scene at its [synth] dx, a video at grid's default."""
+    assert load_dataset("demo").grid_dx == 20 and load_dataset("demo").dx is None
+    assert load_dataset("hajj").grid_dx is None
 
 
 def test_videos_of_two_frame_sizes_are_refused_when_added(user_dir, tiny_render, tmp_path):
@@ -189,11 +214,11 @@ def test_a_failed_add_writes_no_transform_beside_the_video(user_dir, tiny_render
     assert not clip.with_name("clip.world_to_px.json").exists()
     other = tmp_path / "other.mp4"
     shutil.copy(tiny_render / "video.mp4", other)
-    _ok(["datasets", "add", "mine", "--video", str(other)])
+    _ok(["datasets", "add", "mine", "--video", str(other), "--dx", "10"])
     assert "exists already" in _fails(["datasets", "add", "mine", "--video", str(clip), "--scene", str(DEMO_WKT),
                                        "--px-per-m", "11"])
     assert not clip.with_name("clip.world_to_px.json").exists()
-    out = _ok(["datasets", "add", "m6", "--video", str(clip)])
+    out = _ok(["datasets", "add", "m6", "--video", str(clip), "--dx", "10"])
     assert "px/m from the world_to_px.json" not in out and "uncalibrated px" in out
 
 

@@ -49,6 +49,29 @@ def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path],
     return text, pending
 
 
+def check_interior(new, video: str, width: int, height: int) -> None:
+    """BadInput where the dataset's cells (`NewVideoDataset.cell_px`) grid the video too coarsely for eval to
+    score: eval cuts --boundary-cells (3) off each side, and a grid of 2 * 3 cells or fewer has no interior left.
+    The add wrote the config, and `eval --dataset` failed after train had run."""
+    import math
+
+    from crowdflow.evaluate.metrics import BOUNDARY_CELLS
+    from crowdflow.io.grid import GridSpec
+
+    dx = new.cell_px
+    grid = GridSpec.covering(x0=0.0, y0=0.0, width=width, height=height, dx=min(dx, max(width, height)))
+    need = 2 * BOUNDARY_CELLS + 1
+    if min(grid.nx, grid.ny) >= need:
+        return
+    metres = f" ({dx / new.px_per_m:.3g} m)" if new.px_per_m else ""
+    cells = (f"--dx {dx:g}{metres}" if new.dx is not None else
+             f"the default cells, {dx:g} px{metres}" + (f" at --px-per-m {new.px_per_m:g}," if new.px_per_m else ","))
+    fits = math.floor(10 * min(width, height) / need) / 10  # the largest tenth of a px that gives `need` cells
+    raise BadInput(f"{cells} grid {video} ({width} x {height} px) into {grid.nx} x {grid.ny} cells: no interior "
+                   f"once eval cuts its {BOUNDARY_CELLS} boundary cells off each side",
+                   f"pass --dx {fits:g} or less (px; at least {need} cells each way)")
+
+
 def write_transforms(pending: list) -> list[Path]:
     """Write each (video, WorldToPixel) transform beside its video; the files written (removed again where one
     cannot be written)."""
@@ -101,7 +124,7 @@ def check_scale_beside(videos: list[Path], px_per_m: float) -> None:
 
 def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_per_m: float | None,
                       scene: Path | None, radius: float | None, horizon: float, body_force: str, description: str,
-                      replace: bool) -> None:
+                      replace: bool, dx: float | None = None) -> None:
     """Check the videos and options, write the config, and say where it went and how to use it."""
     from crowdflow.datasets import NewVideoDataset, check_new_dataset, user_dataset_path, write_user_dataset
     from crowdflow.flow.video import check_frame_rate, check_frames, probe
@@ -114,7 +137,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
         if first is not v:
             raise BadInput(f"--video {v} is given twice" + ("" if first == v else f" (also as {first})"),
                            "list each video once")
-    new = NewVideoDataset(name=name, videos=tuple(videos), fps=fps, px_per_m=px_per_m, particle_radius=radius,
+    new = NewVideoDataset(name=name, videos=tuple(videos), fps=fps, px_per_m=px_per_m, particle_radius=radius, dx=dx,
                           horizon=horizon, body_force=body_force, description=description,
                           geometry="" if scene is not None else None)  # every option checked before any file
     infos = [probe(v) for v in videos]  # an unreadable video is one line
@@ -158,6 +181,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
         if body_force == "goal" and not parse_lines(text, source=str(scene)).exits:
             raise BadInput(f"--body-force goal needs an exit in {scene}", "add an `exit: POLYGON ((...))` line")
         new = dataclasses.replace(new, geometry=text)
+    check_interior(new, videos[0].name, infos[0].width, infos[0].height)
     text = check_new_dataset(new, replace_existing=replace)  # before any file is written
     written = write_transforms(pending)
     try:
@@ -171,6 +195,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
         say(f"{'':<9}wrote {path} (top-down, {px_per_m:g} px/m)")
     n = sum(i.n_frames for i in infos)
     say(f"dataset  {ds.name}  -> {ds.path}")
-    say(f"{'':<9}{len(videos)} video(s), {n} frames, radius {ds.particle_radius:g} px, splits {ds.splits.describe()}"
+    say(f"{'':<9}{len(videos)} video(s), {n} frames, radius {ds.particle_radius:g} px, {ds.dx:g} px cells, "
+        f"splits {ds.splits.describe()}"
         + (f", {ds.px_per_m:g} px/m" if ds.px_per_m else ", uncalibrated px"))
     say(f"{'':<9}next: crowdflow train --dataset {ds.name}; crowdflow eval --dataset {ds.name}")

@@ -27,6 +27,9 @@ def datasets(
                                                   "bottom-left corner); needs --px-per-m.", show_default=False)] = None,
     radius: Annotated[Optional[float], typer.Option("--radius", help="add: particle radius in px (default: "
                                                     "0.2 m at --px-per-m, else 10 px).", show_default=False)] = None,
+    dx: Annotated[Optional[float], typer.Option("--dx", help="add: the grid's cell size in px, as train and eval "
+                                                "grid the videos (default: 0.5 m at --px-per-m, else 20 px).",
+                                                show_default=False)] = None,
     horizon: Annotated[Optional[float], typer.Option("--horizon", help="add: prediction horizon (s; default 2).",
                                                      show_default=False)] = None,
     body_force: Annotated[Optional[str], typer.Option("--body-force", help="add: goal | centripetal | none "
@@ -36,13 +39,13 @@ def datasets(
     replace: Annotated[bool, typer.Option("--replace", help="add: overwrite your dataset of that name.")] = False,
 ) -> None:
     """List the datasets (configs/datasets/*.toml, built in or your own) with their settings and whether their
-    files are present. `crowdflow datasets add NAME --video clip.mp4 [--fps F] [--px-per-m S] [--scene
-    scene.wkt]` makes your own video a dataset (in your config folder), so `crowdflow train --dataset NAME`
+    files are present. `crowdflow datasets add NAME --video clip.mp4 [--fps F] [--px-per-m S] [--dx PX]
+    [--scene scene.wkt]` makes your own video a dataset (in your config folder), so `crowdflow train --dataset NAME`
     and `crowdflow eval --dataset NAME` work on it like on the built-in ones."""
     from crowdflow.errors import BadInput
 
     add_only = {"--video": video, "--fps": fps, "--px-per-m": px_per_m, "--scene": scene, "--radius": radius,
-                "--horizon": horizon is not None, "--body-force": body_force is not None,
+                "--dx": dx, "--horizon": horizon is not None, "--body-force": body_force is not None,
                 "--description": description is not None, "--replace": replace}  # None: left out
     if name == "add":
         if not new_name:
@@ -51,7 +54,7 @@ def datasets(
         from crowdflow.cli._dataset_add import add_video_dataset
 
         add_video_dataset(new_name, videos=video or [], fps=fps, px_per_m=px_per_m, scene=scene, radius=radius,
-                          horizon=2.0 if horizon is None else horizon,
+                          dx=dx, horizon=2.0 if horizon is None else horizon,
                           body_force="none" if body_force is None else body_force,
                           description=description or "", replace=replace)
         return
@@ -73,6 +76,7 @@ def datasets(
         for label, value in (("source", ds.source), ("url", ds.url), ("licence", ds.licence),
                              ("px per m", ds.px_per_m or "uncalibrated (px)"),
                              ("particle radius", f"{ds.particle_radius:g} px"),
+                             ("grid cell", _cell_text(ds)),
                              ("fps", ds.fps or "the video's"), ("horizon", f"{ds.horizon:g} s"),
                              ("splits", ds.splits.describe()), ("body force", ds.body_force),
                              ("config", f"{ds.path} ({ds.origin})")):
@@ -116,6 +120,15 @@ def _origin(origin: str) -> str:
         return str(Path(origin).relative_to(Path.cwd()))
     except ValueError:
         return origin
+
+
+def _cell_text(ds) -> str:
+    """The grid cell train and eval grid a dataset at, in px and (where its scale is known) metres."""
+    from crowdflow.datasets import DEFAULT_CELL_PX
+
+    dx = ds.grid_dx
+    text = f"{dx if dx is not None else DEFAULT_CELL_PX:g} px" + ("" if dx is not None else " (grid's default)")
+    return text + (f", {(dx or DEFAULT_CELL_PX) / ds.px_per_m:g} m" if ds.px_per_m else "")
 
 
 def register(app: typer.Typer) -> None:

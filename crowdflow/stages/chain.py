@@ -20,12 +20,12 @@ def dataset_grids(ds, *, store: Store, report: Callable[[str], None] = lambda s:
 
     Args:
         ds: a `crowdflow.datasets.Dataset` whose files are present (see `require_dataset`).
-        extract_params, grid_params: the stages' parameters (default: theirs; grid's dx from the
-            dataset's synth settings where it has them).
+        extract_params, grid_params: the stages' parameters (default: theirs; grid's dx the dataset's
+            `grid_dx` where it has one: its `dx`, or its synth settings').
     """
     extract_params = extract_params or extract.Params()
     if grid_params is None:
-        grid_params = grid.Params(dx=float(ds.synth["dx"])) if "dx" in ds.synth else grid.Params()
+        grid_params = grid.Params(dx=ds.grid_dx) if ds.grid_dx is not None else grid.Params()
     if ds.kind == "trajectories":
         runs = ds.runs if len(ds.runs) > 1 else (None,)
         videos: list = [run(synth.SPEC, {}, synth.Params(scene=ds.name, run=r, quiet=True), store=store, force=force,
