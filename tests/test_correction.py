@@ -394,3 +394,41 @@ def test_the_output_map_leaves_out_the_cells_a_tilted_camera_never_sees():
     assert masked.subset(np.arange(4)).seen.shape == (4, ny, nx)
     both = FitData.concatenate([masked.subset(np.arange(2)), full.subset(np.arange(2))])
     assert both.seen.shape == (4, ny, nx) and both.seen[2:].all()  # a file seen whole sees every cell
+
+
+def test_a_selection_says_the_kept_form_and_a_few_runners_up_in_one_short_line():
+    """The demo's train log listed every one of the 48 forms tried: one line of ~2,000 characters."""
+    rng = np.random.default_rng(5)
+    mean = rng.normal(size=(14, 12, 2))
+    c = select_and_fit(_relaxing_data(rng, mean, (0.2, 0.5, 0.8)), lag_s=0.1, times_s=(0.1, 0.2, 0.3),
+                       scene_mean=mean)
+    assert c.selection.startswith("kept ") and len(c.selection) < 400, c.selection
+    assert ("the lowest of 16: 4 forms, alone and pulled towards the scene mean, the start frame and their "
+            "combinations; next: ") in c.selection
+    assert c.selection.split("; next: ")[1].count("; ") == 2  # the next three, not all 15
+
+
+def test_too_few_starts_to_choose_a_form_say_so():
+    """With fewer than 4 validation starts the simplest form is kept: the log said "output map: " and nothing."""
+    rng = np.random.default_rng(4)
+    c = select_and_fit(_fit_data(rng, lambda r: np.stack([0.8 * r] * 3, axis=1), noise=0.1, s=2), lag_s=0.1,
+                       times_s=(0.1, 0.2, 0.3))
+    assert c.design == INNOVATION
+    assert c.selection == "innovation alone (2 validation starts; 4 are needed to choose a form)"
+
+
+def test_a_validation_split_too_short_for_a_start_says_the_map_is_dropped(tmp_path, one_torch_thread):
+    """A 7 s scene's validation split (8 frames) holds no start: the map was dropped and the log said nothing."""
+    from crowdflow.learn.data import series_from_fields
+    from crowdflow.learn.train import TrainOptions, train
+    from crowdflow.learn.variants import load_variant
+
+    crowd_fields(tmp_path / "f.nc", n=38)
+    ds = open_fields(tmp_path / "f.nc").load()
+    tr, va = series_from_fields(ds.isel(time=slice(0, 30))), series_from_fields(ds.isel(time=slice(30, 38)))
+    notes: list[str] = []
+    ck = train(load_variant("fluid"), [tr], [va], opts=TrainOptions(epochs=1, radius=0.2, clips_per_epoch=2,
+                                                                    correction_horizon_s=4.0), on_note=notes.append)
+    assert ck.innovation is None
+    assert notes[-1] == ("output map: none (the validation split's 8 frames cannot hold one start: its state takes 10 "
+                         "frames, its 4 s forecast at least one more)"), notes

@@ -602,6 +602,10 @@ def pulled_candidates(candidates: tuple[Candidate, ...], *, scene_mean: bool, re
                                      for c in candidates if not c.pulls)
 
 
+MIN_CV_STARTS = 4  # validation starts two-fold cross-validation needs (two in each half) to choose a form
+SHOWN_RUNNERS_UP = 3  # the forms a selection names after the kept one: the demo's listing of all 48 ran to 2,000 chars
+
+
 def select_and_fit(data: FitData, *, lag_s: float, times_s: tuple[float, ...],
                    candidates: tuple[Candidate, ...] = CANDIDATES, scene_mean: np.ndarray | None = None) -> Correction:
     """The candidate with the lowest two-fold cross-validated error, refitted on all starts.
@@ -616,8 +620,11 @@ def select_and_fit(data: FitData, *, lag_s: float, times_s: tuple[float, ...],
     corridor's the regression with the gain (87.1 against 91.5): the forms the test splits prefer too.
     """
     n = len(data.velocity)
-    if n < 4:  # too few starts to cross-validate: the simplest form
-        return fit_candidate(data, candidates[0], lag_s=lag_s, times_s=times_s)
+    if n < MIN_CV_STARTS:  # too few starts to cross-validate: the simplest form
+        corr = fit_candidate(data, candidates[0], lag_s=lag_s, times_s=times_s)
+        return dataclasses.replace(corr, selection=f"{candidates[0].label()} alone ({n} validation start"
+                                   f"{'s' * (n != 1)}; {MIN_CV_STARTS} are needed to choose a form)")
+    n_forms = len(candidates)
     candidates = pulled_candidates(candidates, scene_mean=scene_mean is not None, recent=data.recent is not None)
     halves = (np.arange(n // 2), np.arange(n // 2, n))
     errors = np.zeros((2, len(candidates)))
@@ -636,8 +643,27 @@ def select_and_fit(data: FitData, *, lag_s: float, times_s: tuple[float, ...],
     scores = [float(x) for x in errors.mean(axis=0)]
     best = int(np.argmin(scores))
     corr = fit_candidate(data, candidates[best], lag_s=lag_s, times_s=times_s, scene_mean=scene_mean)
-    note = "; ".join(f"{c.label()} {s:.4g}" for c, s in zip(candidates, scores))
-    return dataclasses.replace(corr, selection=f"kept {candidates[best].label()} (2-fold CV Errvel: {note})")
+    tried = tried_text(n_forms, scene_mean=scene_mean is not None, recent=data.recent is not None)
+    return dataclasses.replace(corr, selection=selection_text(candidates, scores, best, tried=tried))
+
+
+def tried_text(n_forms: int, *, scene_mean: bool, recent: bool) -> str:
+    """What `pulled_candidates` made of `n_forms` forms, in words: the pulls each was also tried with."""
+    windows = " or ".join(f"{w:g}" for w in RECENT_WINDOWS_S)
+    towards = (["the scene mean"] if scene_mean else []) + ([f"the last {windows} s mean"] if recent else []) + [
+        "the start frame"]
+    return f"{n_forms} forms, alone and pulled towards {', '.join(towards)}" + (
+        " and their combinations" if len(towards) > 1 else "")
+
+
+def selection_text(candidates: tuple[Candidate, ...], scores: list[float], best: int, *, tried: str) -> str:
+    """The log line of a cross-validated choice: the kept form and its error, how many were tried, and the
+    `SHOWN_RUNNERS_UP` next best (every candidate's error made one line of ~2,000 characters)."""
+    ranked = sorted(range(len(scores)), key=lambda i: (not np.isfinite(scores[i]), scores[i]))  # a NaN last
+    order = [i for i in ranked if i != best]
+    nxt = "; ".join(f"{candidates[i].label()} {scores[i]:.4g}" for i in order[:SHOWN_RUNNERS_UP])
+    return (f"kept {candidates[best].label()} (2-fold CV Errvel {scores[best]:.4g}, the lowest of {len(candidates)}: "
+            f"{tried}" + (f"; next: {nxt})" if nxt else ")"))
 
 
 def spread_starts(n_frames: int, *, first: int, steps: int, count: int) -> np.ndarray:

@@ -473,6 +473,15 @@ def fit_data(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float, scen
     return FitData.concatenate(parts), lags
 
 
+def too_short_text(ck: Checkpoint, fields: list[xr.Dataset], horizon_s: float) -> str:
+    """Why `fit_data` found no start in the fields, in words: a start needs the K frames its state is estimated
+    from and one after it. Said where the map is dropped: the train log stopped at "rolling out" before."""
+    k = assimilation_of(ck.train_params).k
+    longest = max(ds.sizes[N.DIM_TIME] for ds in fields)
+    return (f"the validation split's {longest} frame{'s' * (longest != 1)} cannot hold one start: its state takes {k} "
+            f"frames, its {horizon_s:g} s forecast at least one more")
+
+
 CLOSURE_STARTS = 192  # training starts the closure network is fitted on (with 2/3 of the validation starts and
 #                      every observed window of the training fields)
 CLOSURE_VALUES = 2e7  # at most this many cell-lags of rollouts (S x T x ny x nx) for it: ~80 MB per float32 field
@@ -526,6 +535,8 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
                          what="output map: validation rollouts")
     val_s = time.perf_counter() - t_val
     if val is None:
+        if log:
+            log(f"output map: none ({too_short_text(ck, fields, horizon_s)})")
         return None
     times_s = tuple(float(t) for t in lags)
     lag_s = float(ck.scales.frame_dt)
