@@ -51,3 +51,17 @@ def test_table_renders_and_empty_is_bad_input():
     assert "chosen" in text and "+1.0 %" in text
     with pytest.raises(BadInput):
         select_variant({})
+
+
+def test_the_table_shows_enough_decimals_to_agree_with_its_verdict():
+    """3.29 against 3.225 is +2.016 %: the table said +2.0 % beside `within: no` and 'no simpler variant is within
+    2 %'."""
+    from rich.console import Console
+
+    sel = select_variant({"crowd": 3.29, "full": 3.225})
+    assert sel.chosen == "full" and "no simpler variant is within 2 %" in sel.reason
+    con = Console(record=True, width=120)
+    con.print(render_selection(sel))
+    row = next(ln for ln in con.export_text().splitlines() if "crowd" in ln)
+    assert "+2.02 %" in row and "no" in row.split("%")[1]
+    assert "+1.0 %" in select_variant({"crowd": 1.01, "full": 1.0}).reason  # one decimal where that agrees

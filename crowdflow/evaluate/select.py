@@ -93,8 +93,20 @@ def select_variant(val_errvel: Mapping[str, float], *, n_params: Mapping[str, in
                   f"{100 * tolerance:g} % of it")
     else:
         reason = (f"{chosen.name} is within {100 * tolerance:g} % of the best ({best}, {b:.4g}): "
-                  f"{chosen.val_errvel:.4g}, {100 * chosen.excess:+.1f} %, and simpler")
+                  f"{chosen.val_errvel:.4g}, {excess_text(chosen.excess, tolerance)}, and simpler")
     return Selection(chosen=chosen.name, best=best, tolerance=tolerance, table=tuple(table), reason=reason)
+
+
+def excess_text(excess: float, tolerance: float) -> str:
+    """`+2.02 %`: the excess over the best with as many decimals (one at least) as it takes to fall on the same side
+    of the tolerance as the value does. 3.29 against 3.225 (+2.016 %) showed as +2.0 % beside `within: no`."""
+    pct, limit = 100 * excess, 100 * tolerance
+    within = excess <= tolerance + 1e-12  # as select_variant decides
+    for digits in range(1, 7):
+        shown = round(pct, digits)
+        if (shown <= limit) == within:
+            break
+    return f"{pct:+.{digits}f} %"
 
 
 def render_selection(sel: Selection):
@@ -109,5 +121,6 @@ def render_selection(sel: Selection):
         mark = "[bold green]chosen[/]" if c.name == sel.chosen else ("best" if c.name == sel.best else "")
         t.add_row(c.name, "-" if c.n_params is None else f"{c.n_params:,}",
                   "failed" if math.isnan(c.val_errvel) else f"{c.val_errvel:.4g}",
-                  "-" if math.isnan(c.excess) else f"{100 * c.excess:+.1f} %", "yes" if c.within else "no", mark)
+                  "-" if math.isnan(c.excess) else excess_text(c.excess, sel.tolerance), "yes" if c.within else "no",
+                  mark)
     return t
