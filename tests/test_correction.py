@@ -432,3 +432,21 @@ def test_a_validation_split_too_short_for_a_start_says_the_map_is_dropped(tmp_pa
     assert ck.innovation is None
     assert notes[-1] == ("output map: none (the validation split's 8 frames cannot hold one start: its state takes 10 "
                          "frames, its 4 s forecast at least one more)"), notes
+
+
+def test_an_output_map_fitted_short_of_the_horizon_says_so(tmp_path, one_torch_thread):
+    """A validation split of 16 frames holds forecasts to 0.6 s only: the map was fitted there, not to the 4 s
+    horizon asked for, and the log said nothing (a forecast beyond holds the last lag's factors)."""
+    from crowdflow.learn.data import series_from_fields
+    from crowdflow.learn.train import TrainOptions, train
+    from crowdflow.learn.variants import load_variant
+
+    crowd_fields(tmp_path / "f.nc", n=46)
+    ds = open_fields(tmp_path / "f.nc").load()
+    tr, va = series_from_fields(ds.isel(time=slice(0, 30))), series_from_fields(ds.isel(time=slice(30, 46)))
+    notes: list[str] = []
+    ck = train(load_variant("fluid"), [tr], [va], opts=TrainOptions(epochs=1, radius=0.2, clips_per_epoch=2,
+                                                                    correction_horizon_s=4.0), on_note=notes.append)
+    said = [n for n in notes if "not the 4 s horizon" in n]
+    assert ck.innovation is not None and len(said) == 1, notes
+    assert said[0].startswith("output map: fitted to ") and "the validation split holds no longer forecast" in said[0]

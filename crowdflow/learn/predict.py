@@ -539,6 +539,9 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
             log(f"output map: none ({too_short_text(ck, fields, horizon_s)})")
         return None
     times_s = tuple(float(t) for t in lags)
+    if log and times_s and times_s[-1] < horizon_s * (1 - 1e-6):  # fit_data cut it to what the split holds
+        log(f"output map: fitted to {times_s[-1]:.3g} s, not the {horizon_s:g} s horizon: the validation split holds "
+            f"no longer forecast (a forecast beyond {times_s[-1]:.3g} s takes the last lag's factors)")
     lag_s = float(ck.scales.frame_dt)
     linear = select_and_fit(val, lag_s=lag_s, times_s=times_s, scene_mean=scene_mean)
     if closure is None or len(val.velocity) < 3:
