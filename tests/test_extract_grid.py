@@ -191,6 +191,17 @@ def test_a_roi_grid_holds_what_the_whole_frames_grid_holds_in_its_cells(tmp_path
         np.testing.assert_allclose(part[name].values, same[name].values, rtol=1e-5, atol=1e-5, err_msg=name)
 
 
+def test_a_uniform_field_of_a_roi_grid_maps_back_to_uniform_flow():
+    """predict --flow maps a --roi grid's velocities back to the whole frame's pixels: with the cut weights of the
+    deposit, a uniform 1 px/s read 0.72 and 0.45 at pixels inside the region, 0 beyond (review, helper-75)."""
+    from crowdflow.io.grid import GridSpec
+
+    grid = GridSpec(x0=20.0, y0=10.0, dx=10.0, nx=6, ny=4)  # --roi 20,10,80,50 of a 96 x 64 frame
+    flow = fields_to_flow(np.ones((4, 6)), np.zeros((4, 6)), grid, height=64, width=96, dt=0.1)
+    np.testing.assert_allclose(flow[..., 0], 0.1, rtol=1e-5)  # each pixel's G2P weights sum to 1
+    np.testing.assert_allclose(flow[..., 1], 0.0, atol=1e-7)
+
+
 def test_nan_frames_fail_unless_allowed_as_missing(tmp_path):
     flow = np.ones((3, 32, 32, 2), np.float32)
     flow[1] = np.nan

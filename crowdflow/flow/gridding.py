@@ -180,22 +180,28 @@ def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None 
 
 
 def lattice_transfer(grid: GridSpec, lat: Lattice) -> LatticeTransfer:
-    """The separable P2G/G2P between the lattice's pixel centres and the grid.
+    """The separable P2G/G2P between the lattice's pixel centres and the grid (G2P: each pixel's weights sum to 1,
+    the grid's edge nodes taking the weight of nodes beyond it)."""
+    ps = lat.pixel_size
+    return LatticeTransfer.for_image(grid, height=lat.r1 - lat.r0, width=lat.c1 - lat.c0,
+                                     x_first=(lat.c0 + 0.5) * ps, y_first=(lat.r0 + 0.5) * ps, step=ps)
 
-    Where the lattice reaches beyond the grid (a --roi inside the frame: `plan_grid` takes the pixels within a
-    cell's B-spline reach of it), the weights are those of the grid extended by two cells on that side, cut to the
-    grid's own rows and columns: each cell gets what it gets in a grid over the whole frame, where the outer pixels
-    were folded into the edge cells (the transfer's boundary) or left out. At the frame's edge the grid is not
-    extended, and the fold stays as it is in the whole frame's grid."""
+
+def deposit_transfer(grid: GridSpec, lat: Lattice) -> LatticeTransfer:
+    """The P2G of gridding: `lattice_transfer`, except where the lattice reaches beyond the grid (a --roi inside the
+    frame: `plan_grid` takes the pixels within a cell's B-spline reach of it). There the weights are those of the grid
+    extended by two cells on that side, cut to the grid's own rows and columns: each cell gets what it gets in a grid
+    over the whole frame, where the outer pixels were folded into the edge cells (the transfer's boundary) or left
+    out. At the frame's edge the grid is not extended, and the fold stays as in the whole frame's grid. For P2G only:
+    cut, a pixel's weights no longer sum to 1 (its G2P is `lattice_transfer`'s)."""
     ps, tol = lat.pixel_size, 1e-9 * max(1.0, abs(grid.dx))
     pad = [2 if lat.c0 * ps < grid.x0 - tol else 0, 2 if lat.c1 * ps > grid.x0 + grid.nx * grid.dx + tol else 0,
            2 if lat.r0 * ps < grid.y0 - tol else 0, 2 if lat.r1 * ps > grid.y0 + grid.ny * grid.dx + tol else 0]
+    if not any(pad):
+        return lattice_transfer(grid, lat)
     wide = GridSpec(x0=grid.x0 - pad[0] * grid.dx, y0=grid.y0 - pad[2] * grid.dx, dx=grid.dx,
                     nx=grid.nx + pad[0] + pad[1], ny=grid.ny + pad[2] + pad[3])
-    tr = LatticeTransfer.for_image(wide, height=lat.r1 - lat.r0, width=lat.c1 - lat.c0,
-                                   x_first=(lat.c0 + 0.5) * ps, y_first=(lat.r0 + 0.5) * ps, step=ps)
-    if not any(pad):
-        return tr
+    tr = lattice_transfer(wide, lat)
     return LatticeTransfer(wy=np.ascontiguousarray(tr.wy[pad[2]:pad[2] + grid.ny]),
                            wx=np.ascontiguousarray(tr.wx[pad[0]:pad[0] + grid.nx]))
 
@@ -250,7 +256,7 @@ def grid_flow(flow_path: Path, out: Path, p: GridParams, *, png_mask: Path | Non
             centres = pixel_centres(lat.r1 - lat.r0, lat.c1 - lat.c0, r0=lat.r0, c0=lat.c0, pixel_size=lat.pixel_size)
             transfer = ground = GroundTransfer.build(calibration, grid, centres, pixel_size=lat.pixel_size)
         else:
-            transfer = lattice_transfer(grid, lat)
+            transfer = deposit_transfer(grid, lat)
         fixed = None
         if p.mask == "png":
             if png_mask is None:
