@@ -1059,3 +1059,15 @@ def test_video_containers_are_told_from_their_first_bytes(tmp_path, head):
 
     (tmp_path / "v").write_bytes(head + bytes(range(256)))
     assert sniff(tmp_path / "v") == "video"
+
+
+def test_utf8_text_whose_character_the_first_read_cuts_is_text(tmp_path):
+    """sniff decodes the first 4096 bytes: an accented character across byte 4096 made a UTF-8 trajectory file
+    'not UTF-8 text' (review, helper-75)."""
+    from crowdflow.io.kinds import sniff
+
+    path = tmp_path / "t.txt"
+    path.write_bytes(b"#" * 4095 + "\u00e9\n1 0 1.0 2.0\n".encode())
+    assert sniff(path) == "text"
+    path.write_bytes(b"#" * 4095 + b"\xc3")  # the file itself ends inside a character: not text
+    assert sniff(path) == "other"

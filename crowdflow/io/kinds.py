@@ -9,6 +9,7 @@ the file is and what was expected. Kinds: `empty`, `hdf5` (netCDF-4 is HDF5), `n
 
 from __future__ import annotations
 
+import codecs
 from pathlib import Path
 
 from crowdflow.errors import BadInput
@@ -18,6 +19,7 @@ _MAGIC = [
     (b"CDF\x01", "netcdf3"), (b"CDF\x02", "netcdf3"), (b"CDF\x05", "netcdf3"),
     (b"PK\x03\x04", "zip"), (b"SQLite format 3\x00", "sqlite"), (b"\x89PNG", "png"),
 ]
+_HEAD = 4099  # bytes read: 4 KiB and the 3 a UTF-8 character may carry past it
 _HDF5_OFFSETS = (0, 512, 1024, 2048)  # the superblock may follow a user block of 512 * 2^k bytes
 _FROM_VIDEO = {"flow": "run `crowdflow extract {path}` first (its optical flow is the flow.h5)",
                "fields": "run `crowdflow extract {path}` and then `crowdflow grid` (its velocity fields are the "
@@ -41,7 +43,7 @@ def _is_video(head: bytes) -> bool:
 def sniff(path: Path) -> str:
     """The kind of file at path, from its first bytes (see the module docstring)."""
     with open(path, "rb") as f:
-        head = f.read(4096)
+        head = f.read(_HEAD)
     if not head:
         return "empty"
     for off in _HDF5_OFFSETS:
@@ -54,8 +56,8 @@ def sniff(path: Path) -> str:
         return "video"
     if head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05"):
         return "pickle"
-    try:
-        head.decode("utf-8")
+    try:  # incremental: a character cut by the 4096-byte read is no decoding error
+        codecs.getincrementaldecoder("utf-8")().decode(head, final=len(head) < _HEAD)
         return "text"
     except UnicodeDecodeError:
         return "other"
