@@ -57,3 +57,25 @@ def test_an_interrupt_outside_a_command_but_after_loading_says_where_the_work_st
 def test_python_dash_m_runs_the_command_line():
     r = subprocess.run([sys.executable, "-m", "crowdflow", "--version"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.startswith("crowdflow "), r.stderr
+
+
+@pytest.mark.parametrize("code, word", [(130, "interrupted"), (143, "terminated")])
+def test_a_signal_while_the_options_are_parsed_is_one_line(monkeypatch, capsys, code, word):
+    """typer turned a KeyboardInterrupt while it parsed the options into a silent exit 130, SIGTERM's too
+    (review, helper-75)."""
+    import sys as system
+
+    from typer.core import TyperGroup
+
+    import crowdflow.__main__ as entry
+    from crowdflow.errors import Terminated
+
+    def cut_short(self, ctx, args):
+        raise Terminated if code == 143 else KeyboardInterrupt
+    monkeypatch.setattr(TyperGroup, "parse_args", cut_short)
+    monkeypatch.setattr(system, "argv", ["crowdflow", "cache", "list"])
+    with pytest.raises(SystemExit) as stop:
+        entry.main()
+    assert stop.value.code == code
+    assert " ".join(capsys.readouterr().err.split()) == (f"{word} while crowdflow read its options: nothing was run; "
+                                                          "run the command again")

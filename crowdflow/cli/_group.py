@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import signal
 import sys
-import threading
 import traceback
 
 import typer
@@ -49,6 +48,17 @@ class CrowdflowGroup(TyperGroup):
         if cmd is not None:
             check_no_repeats(cmd, rest)  # its BadInput becomes the one line in `invoke`, which resolves commands
         return name, cmd, rest
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        """The context, its options parsed; a Ctrl-C or SIGTERM while they are (before `invoke`) is one line and
+        the shell's code: typer turned it into a silent exit 130, SIGTERM's too."""
+        try:
+            return super().make_context(info_name, args, parent=parent, **extra)
+        except KeyboardInterrupt as exc:
+            word, code = interrupt_word(exc)
+            err_console.print(f"[bold red]{word}[/] while crowdflow read its options: nothing was run; run the "
+                              "command again", soft_wrap=True)
+            raise typer.Exit(code) from None
 
     def invoke(self, ctx: typer.Context):
         before = terminate_as_interrupt()
