@@ -109,3 +109,13 @@ def test_a_pipelines_whole_numbers_key_the_same_entry_as_the_command_lines_float
 
     assert key(from_file) == key(from_cli)
     assert (from_file.px_per_m, from_file.fps) == (12.0, 6.0) and isinstance(from_file.fps, float)
+
+
+def test_whole_numbers_inside_fixed_length_and_nested_tuples_are_floats_too(tmp_path):
+    """grid's `roi = [0, 0, 60, 40]` kept its ints (only `tuple[float, ...]` was converted) where `--roi 0,0,60,40`
+    gives floats: another cache entry (review, helper-75)."""
+    from crowdflow.pipeline import split_table
+
+    _, from_file = split_table("grid", {"roi": [0, 0, 60, 40], "dx": 6}, tmp_path)
+    assert from_file.roi == (0.0, 0.0, 60.0, 40.0) and all(isinstance(v, float) for v in from_file.roi)
+    assert isinstance(from_file.dx, float)

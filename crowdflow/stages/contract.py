@@ -208,17 +208,22 @@ def _takes_float_not_int(hint: Any) -> bool:
 
 
 def as_declared(value: Any, hint: Any) -> Any:
-    """A TOML int as a float where the field is declared a float (also in a `tuple[float, ...]`); bool stays.
+    """A TOML int as a float where the field is declared a float (also inside tuples, of fixed length or `X, ...`,
+    nested); bool stays.
 
     The command line hands typer's floats (`--fps 6` is 6.0) and a pipeline TOML's `fps = 6` an int: the cache
     keyed them apart (6 and 6.0 are different JSON), so the same synth rendered twice."""
     if isinstance(value, int) and not isinstance(value, bool):
         return float(value) if _takes_float_not_int(hint) else value
-    if isinstance(value, tuple):
+    if isinstance(value, (tuple, list)):
         args = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
         seq = [a for a in args if typing.get_origin(a) is tuple]
-        if len(seq) == 1 and typing.get_args(seq[0])[-1:] == (...,):
-            return tuple(as_declared(v, typing.get_args(seq[0])[0]) for v in value)
+        if len(seq) == 1:
+            items = typing.get_args(seq[0])
+            if items[-1:] == (...,):  # tuple[X, ...]: each item an X
+                return tuple(as_declared(v, items[0]) for v in value)
+            if len(items) == len(value):  # tuple[X, Y, ...] of fixed length: item by item (--roi, nested pairs)
+                return tuple(as_declared(v, h) for v, h in zip(value, items))
     return value
 
 
