@@ -416,3 +416,14 @@ def test_a_damaged_artifact_older_than_the_latest_is_no_obstacle(tmp_path, src):
     newer = run(store, src, times=4)
     (older.entry.path / "out.txt").write_text("x")
     assert upstream(store, "double", for_stage="next").key == newer.entry.key
+
+
+def test_an_only_artifact_damaged_in_place_is_named_not_taken_for_none(tmp_path, src):
+    """A same-size corruption (its fast hash alone differs) of the only entry read as 'no double artifact' with no
+    word of it, and eval then scored the baselines alone (review, helper-75)."""
+    store = Store(tmp_path / "cache")
+    only = run(store, src)
+    out = only.entry.path / "out.txt"
+    out.write_bytes(bytes(b ^ 1 for b in out.read_bytes()))  # the same size, other bytes
+    with pytest.raises(BadInput, match=f"no double artifact in the cache .* \\(only 1 damaged: {only.entry.short}, "):
+        upstream(store, "double", for_stage="next")

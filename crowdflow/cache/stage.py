@@ -667,18 +667,9 @@ def upstream(store: Store, stage_name: str, *, for_stage: str, report: Reporter 
     """
     entry = store.latest(stage_name)
     if entry is None:
-        raise BadInput(f"no {stage_name} artifact in the cache {store.root}{_damaged_note(store, stage_name)}",
+        raise BadInput(f"no {stage_name} artifact in the cache {store.root}",  # (all damaged: `Store.latest` says)
                        hint or f"run `crowdflow {stage_name}` first, or pass the input file")
     if report:
         label = entry.manifest.get("label", "")
         report(f"{for_stage:<9}<- {stage_name} {entry.short}" + (f" ({label})" if label else ""))
     return entry
-
-
-def _damaged_note(store: Store, stage_name: str) -> str:
-    """` (only 1 damaged: KEY, why; ...)` where the stage's entries in the cache are all damaged, else ``."""
-    damaged = store.damaged(stage_name)
-    if not damaged:
-        return ""
-    d = damaged[-1]
-    return f" (only {len(damaged)} damaged: {d.short}, {d.reason}; `crowdflow cache clear {d.short}` removes it)"

@@ -208,11 +208,11 @@ class Store:
         return self.scan(stage)[1]
 
     def latest(self, stage: str) -> Entry | None:
-        """The most recently created entry of a stage (None where there is no whole one).
+        """The most recently created entry of a stage (None where the stage has none).
 
-        Raises BadInput where an entry made after it is damaged: the command would take an older artifact, maybe
-        of another video, without a word (a truncated fields.nc of the latest grid handed analyze the grid
-        before it)."""
+        Raises BadInput where an entry made after it is damaged, or every one is: the command would take an older
+        artifact, maybe of another video, or none, without a word (a truncated fields.nc of the latest grid handed
+        analyze the grid before it; a damaged only model made eval score the baselines alone)."""
         found, damaged = self.scan(stage)
         for e in reversed(found):
             try:
@@ -221,6 +221,11 @@ class Store:
             except CorruptEntry as exc:
                 damaged.append(Damaged(stage=stage, key=e.key, path=e.path, reason=exc.reason))
         else:
+            if damaged:
+                d = max(damaged, key=_made)
+                raise BadInput(f"no {stage} artifact in the cache {self.root} (only {len(damaged)} damaged: {d.short}, "
+                               f"{d.reason}; `crowdflow cache clear {d.short}` removes it)",
+                               f"rerun the {stage} that made it (a damaged entry is computed again)")
             return None
         made = e.manifest.get("created", 0.0)
         newer = [d for d in damaged if _made(d) > made]
