@@ -156,7 +156,7 @@ def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(us
     (["x.toml"], "dataset name 'x.toml' ends in .toml"),  # it wrote x.toml.toml
     (["mine", "--radius", "1000"], "--radius 1000 px makes a person wider than video.mp4's 84 x 84 px frames"),
     (["mine", "--dx", "0"], "--dx 0.0 must be a number > 0"),
-    (["mine", "--px-per-m", "12", "--dx", "20"], "--dx 20 (1.67 m) grid video.mp4 (84 x 84 px) into 5 x 5 cells: no "
+    (["mine", "--px-per-m", "12", "--dx", "20"], "--dx 20 (1.67 m) grids video.mp4 (84 x 84 px) into 5 x 5 cells: no "
                                                  "interior once eval cuts its 3 boundary cells off each side; pass "
                                                  "--dx 12 or less"),
     (["mine", "--body-force", "wind"], "--body-force 'wind' is not one of"),
@@ -172,15 +172,17 @@ def test_bad_adds_are_one_line(user_dir, tiny_render, tmp_path, args, says):
     assert not (user_dir / "datasets").exists() or not list((user_dir / "datasets").iterdir())
 
 
-def test_the_default_cells_of_an_uncalibrated_video_must_leave_eval_an_interior(user_dir, tiny_render, tmp_path):
-    """Without a scale the cells are grid's 20 px: an 84 px video's 5 x 5 grid, which eval refused after training."""
+def test_the_default_cells_of_an_uncalibrated_video_leave_eval_an_interior(user_dir, tiny_render, tmp_path):
+    """Without a scale the cells were grid's 20 px: an 84 px video's 5 x 5 grid, which eval refused after training.
+    The default cells shrink to leave 7 each way (a line says so); the add was refused at first, which refused a
+    video that had worked (review, helper-75)."""
     clip = tmp_path / "clip.mp4"  # no transform beside it: no scale
     shutil.copy(tiny_render / "video.mp4", clip)
-    out = " ".join(_fails(["datasets", "add", "plain", "--video", str(clip)]).split())
-    assert "the default cells, 20 px, grid clip.mp4 (84 x 84 px) into 5 x 5 cells: no interior" in out
-    assert "pass --dx 12 or less" in out and not user_dataset_path("plain").exists()
-    _ok(["datasets", "add", "plain", "--video", str(clip), "--dx", "12"])  # 7 x 7: the hint's --dx works
+    out = " ".join(_ok(["datasets", "add", "plain", "--video", str(clip)]).split())
+    assert "cells of 12 px: the default 20 px grid clip.mp4 (84 x 84 px) into 5 x 5, no interior" in out, out
     assert load_dataset("plain").grid_dx == 12 and "grid cell       12 px" in _ok(["datasets", "plain"])
+    _ok(["datasets", "add", "plain", "--video", str(clip), "--dx", "12", "--replace"])  # 7 x 7: the hint's --dx
+    assert load_dataset("plain").grid_dx == 12
 
 
 def test_built_in_datasets_keep_their_cells():

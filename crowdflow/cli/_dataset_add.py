@@ -8,6 +8,7 @@ With a scene (metres) and a scale, the video's top-down world-to-pixel transform
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import shapely
@@ -49,27 +50,28 @@ def _scene_text(scene: Path, *, px_per_m: float | None, videos: list[Path],
     return text, pending
 
 
-def check_interior(new, video: str, width: int, height: int) -> None:
-    """BadInput where the dataset's cells (`NewVideoDataset.cell_px`) grid the video too coarsely for eval to
-    score: eval cuts --boundary-cells (3) off each side, and a grid of 2 * 3 cells or fewer has no interior left.
-    The add wrote the config, and `eval --dataset` failed after train had run."""
-    import math
-
+def interior_cells(new, video: str, width: int, height: int):
+    """The dataset with cells that leave eval an interior: eval cuts --boundary-cells (3) off each side, and a grid
+    of 2 * 3 cells or fewer each way has none (the add wrote the config, and `eval --dataset` failed after train).
+    Default cells (`NewVideoDataset.cell_px`: 0.5 m, else 20 px) too coarse for the video become the largest that
+    leave 7 each way (said on a line); a --dx too coarse is a BadInput."""
     from crowdflow.evaluate.metrics import BOUNDARY_CELLS
     from crowdflow.io.grid import GridSpec
 
-    dx = new.cell_px
+    dx, need = new.cell_px, 2 * BOUNDARY_CELLS + 1
     grid = GridSpec.covering(x0=0.0, y0=0.0, width=width, height=height, dx=min(dx, max(width, height)))
-    need = 2 * BOUNDARY_CELLS + 1
     if min(grid.nx, grid.ny) >= need:
-        return
-    metres = f" ({dx / new.px_per_m:.3g} m)" if new.px_per_m else ""
-    cells = (f"--dx {dx:g}{metres}" if new.dx is not None else
-             f"the default cells, {dx:g} px{metres}" + (f" at --px-per-m {new.px_per_m:g}," if new.px_per_m else ","))
-    fits = math.floor(10 * min(width, height) / need) / 10  # the largest tenth of a px that gives `need` cells
-    raise BadInput(f"{cells} grid {video} ({width} x {height} px) into {grid.nx} x {grid.ny} cells: no interior "
-                   f"once eval cuts its {BOUNDARY_CELLS} boundary cells off each side",
-                   f"pass --dx {fits:g} or less (px; at least {need} cells each way)")
+        return new
+    fits = math.floor(10 * min(width, height) / need) / 10  # a tenth of a px that gives `need` cells, or more
+    metres = (lambda d: f" ({d / new.px_per_m:.3g} m)" if new.px_per_m else "")
+    if new.dx is None:
+        say(f"{'':<9}[yellow]cells of {fits:g} px{metres(fits)}: the default {dx:g} px{metres(dx)} grid {video} "
+            f"({width} x {height} px) into {grid.nx} x {grid.ny}, no interior once eval cuts {BOUNDARY_CELLS} boundary "
+            "cells off each side[/]")
+        return dataclasses.replace(new, dx=fits)
+    raise BadInput(f"--dx {dx:g}{metres(dx)} grids {video} ({width} x {height} px) into {grid.nx} x {grid.ny} cells: "
+                   f"no interior once eval cuts its {BOUNDARY_CELLS} boundary cells off each side",
+                   f"pass --dx {fits:g} or less (px; at least {need} cells each way), or leave --dx out")
 
 
 def write_transforms(pending: list) -> list[Path]:
@@ -181,7 +183,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
         if body_force == "goal" and not parse_lines(text, source=str(scene)).exits:
             raise BadInput(f"--body-force goal needs an exit in {scene}", "add an `exit: POLYGON ((...))` line")
         new = dataclasses.replace(new, geometry=text)
-    check_interior(new, videos[0].name, infos[0].width, infos[0].height)
+    new = interior_cells(new, videos[0].name, infos[0].width, infos[0].height)
     text = check_new_dataset(new, replace_existing=replace)  # before any file is written
     written = write_transforms(pending)
     try:
