@@ -44,6 +44,16 @@ def test_eval_refuses_baselines_fitted_on_the_test_file(tmp_path, files):
     _says(res, "the training fields f.nc hold the velocities of the test fields f.nc")
 
 
+def test_baselines_that_fit_nothing_may_name_the_test_file_as_training_fields(tmp_path, files):
+    """persistence fits nothing: `--train-fields F --fields F --baselines persistence` was refused as fitted on the
+    frames it is scored on (review, helper-75)."""
+    from crowdflow.cli.main import app
+
+    res = runner.invoke(app, ["eval", "--fields", str(files["fields"]), "--train-fields", str(files["fields"]),
+                              "--baselines", "persistence", *EVAL, "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0 and "would be fitted on the frames" not in res.output, res.output
+
+
 def test_a_pipelines_eval_refuses_validation_fields_of_the_test_velocities(tmp_path, files):
     """A copy of the test file (other bytes, the same u and v) as the validation fields, in a pipeline."""
     _copy(files["fields"], tmp_path / "copy.nc")

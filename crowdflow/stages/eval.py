@@ -249,13 +249,17 @@ def check_dataset_or_files(inputs: dict[str, Any], params: Params) -> None:
 def check_fits_apart(inputs: dict[str, Any], params: Params) -> None:
     """BadInput where a file the baselines are fitted on (train_fields, val_fields) is a test file, by its content
     or its velocities (a re-saved copy): mean-field fitted on the frames it was scored on came first, exit 0.
-    A model's own training frames are checked by `crowdflow.evaluate.run.check_unseen`."""
-    if not params.options().baselines:
+    Baselines that fit nothing (persistence) are no reason; each file is hashed once, and velocities are read only
+    of files of one shape. A model's own training frames are checked by `crowdflow.evaluate.run.check_unseen`."""
+    from crowdflow.evaluate.baselines import UNFITTED
+
+    if all(b in UNFITTED for b in params.options().baselines):
         return
     tests = [_path(v) for v in _as_list(inputs.get("fields"))]
+    same = _SameFields()
     for slot, what in (("train_fields", "training"), ("val_fields", "validation")):
         for fit in (_path(v) for v in _as_list(inputs.get(slot))):
-            test = next((t for t in tests if same_fields(fit, t)), None)
+            test = next((t for t in tests if same(fit, t)), None)
             if test is not None:
                 raise BadInput(f"the {what} fields {_name(fit)} hold the velocities of the test fields {_name(test)}: "
                                "the baselines would be fitted on the frames they are scored on",
@@ -263,17 +267,39 @@ def check_fits_apart(inputs: dict[str, Any], params: Params) -> None:
                                "file is then split in time)")
 
 
-def same_fields(a: Path, b: Path) -> bool:
-    """Whether two fields files are one: the same bytes, or the same u and v (`velocity_digest`, read only where
-    their shapes agree)."""
-    from crowdflow.learn.splits import velocity_digest
+class _SameFields:
+    """Whether two fields files are one: the same bytes, or the same u and v (`velocity_digest`), each file's hash,
+    shape and digest computed once (eval's _prepare runs on every call, cache hits too)."""
 
-    if a.resolve() == b.resolve() or hash_file(a) == hash_file(b):
-        return True
-    da, db = open_fields(a), open_fields(b)
-    if da[N.VAR_U].shape != db[N.VAR_U].shape:
-        return False
-    return velocity_digest(da) == velocity_digest(db)
+    def __init__(self) -> None:
+        self.memo: dict[tuple[str, Path], Any] = {}
+
+    def _once(self, what: str, path: Path, fn):
+        key = (what, path.resolve())
+        if key not in self.memo:
+            self.memo[key] = fn(path)
+        return self.memo[key]
+
+    def __call__(self, a: Path, b: Path) -> bool:
+        from crowdflow.learn.splits import velocity_digest
+
+        if a.resolve() == b.resolve() or self._once("hash", a, hash_file) == self._once("hash", b, hash_file):
+            return True
+        if self._once("shape", a, _velocity_shape) != self._once("shape", b, _velocity_shape):
+            return False
+        digest = lambda p: velocity_digest(open_fields(p))  # noqa: E731 - read only for files of one shape
+        return self._once("digest", a, digest) == self._once("digest", b, digest)
+
+
+def _velocity_shape(path: Path) -> tuple | None:
+    """u's shape, read lazily (None where the file cannot be opened: its own check says why)."""
+    import xarray as xr
+
+    try:
+        with xr.open_dataset(Path(path).absolute(), decode_times=False, decode_timedelta=False) as ds:
+            return tuple(ds[N.VAR_U].shape) if N.VAR_U in ds else None
+    except (OSError, ValueError):
+        return None
 
 
 def _prepare(inputs: dict[str, Any], params: Params) -> Prepared:
