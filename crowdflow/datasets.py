@@ -241,6 +241,9 @@ def parse_dataset(name: str, raw: dict, *, where: str | None = None, path: Path 
         raise BadInput(f"{where}: a video dataset needs `videos`", "list its video files")
     if raw["kind"] == "trajectories" and "trajectories" not in raw:
         raise BadInput(f"{where}: a trajectories dataset needs `trajectories`", "name its trajectory file")
+    if raw["kind"] == "trajectories" and "dx" in raw:  # its truth.nc and its grid would take other cells
+        raise BadInput(f"{where}: a trajectories dataset's cells are its [synth] dx, not a top-level 'dx'",
+                       "move dx into the [synth] table")
     for k in ("particle_radius", "horizon", "px_per_m", "fps", "traj_fps", "dx"):
         if k in raw and (isinstance(raw[k], bool) or not isinstance(raw[k], (int, float))
                          or not (math.isfinite(raw[k]) and raw[k] > 0)):

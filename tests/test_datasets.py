@@ -69,6 +69,7 @@ def test_unknown_keys_are_an_error_listing_the_valid_ones():
     ({"particle_radius": 0}, "particle_radius"),
     ({"horizon": "2s"}, "horizon"),
     ({"kind": "trajectories"}, "needs `trajectories`"),
+    ({"kind": "trajectories", "trajectories": "t.txt", "dx": 10}, r"cells are its \[synth\] dx"),  # (review)
 ])
 def test_bad_configs_name_the_problem(over, match):
     with pytest.raises(BadInput, match=match):
