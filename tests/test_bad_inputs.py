@@ -736,6 +736,21 @@ def test_frames_too_small_for_flow_are_said_so_not_fixed_by_a_smaller_scale(tmp_
     assert res.exit_code == 2 and "at least 0.4" in res.output, res.output
 
 
+@pytest.mark.parametrize("size, scale, says", [
+    ((10, 10), "1", "DIS flow needs frames of at least 12 px along one side, and these are 10 x 10 px; pass --method "
+                    "farneback (from 8 px a side)"),
+    ((40, 40), "0.25", "these are 10 x 10 px (at --scale 0.25); pass --method farneback (from 8 px a side), or a "
+                       "larger --scale"),
+])
+def test_frames_too_small_for_dis_are_one_line(tmp_path, size, scale, says):
+    """OpenCV's DIS asserts 12 px along one side: an 8 x 8 or a --scale 0.12 video was 'extract failed unexpectedly'
+    with OpenCV's assertion, exit 1 (helper-76)."""
+    write_translation_video(tmp_path / "v.avi", n=4, h=size[0], w=size[1])
+    res = runner.invoke(app, ["extract", str(tmp_path / "v.avi"), "--method", "dis", "--scale", scale,
+                              "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 2 and says in " ".join(res.output.split()), res.output
+
+
 def test_an_option_of_one_value_given_twice_is_refused_not_silently_the_last(tmp_path):
     """`grid --dx 20 --dx 10` gridded at 10 without a word; lists (--model A --model B) and flags may repeat."""
     for args in (["grid", "f.h5", "--dx", "20", "--dx=10"], ["analyze", "curl", "f.nc", "-o", "a", "--output", "b"],
