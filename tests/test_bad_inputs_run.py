@@ -811,6 +811,20 @@ def test_datasets_add_refuses_one_video_given_twice(tmp_path, files, user_config
     _says(res, f"--video {again} is given twice (also as {files['video']})")
 
 
+@pytest.mark.parametrize("how", ["copy", "hard link"])
+def test_datasets_add_refuses_two_videos_of_the_same_bytes(tmp_path, files, user_config, how):
+    """A byte-identical copy (or a hard link) trained on the same frames twice, recorded as one file split in time:
+    only the paths were compared (helper-76)."""
+    import os
+    import shutil
+
+    twin = tmp_path / "twin.avi"
+    (shutil.copy if how == "copy" else os.link)(files["video"], twin)
+    res = _add_fails(tmp_path, user_config, ["mine", "--video", str(files["video"]), "--video", str(twin),
+                                             "--horizon", "0.1"])
+    _says(res, f"--video {twin} holds the same bytes as --video {files['video']}")
+
+
 def test_eval_of_fields_with_no_frame_to_forecast_says_so_once(tmp_path, files):
     """One time step: it said 'the test split allows 0.04 s at most: evaluating to that horizon', then that the
     split was too short for that horizon."""

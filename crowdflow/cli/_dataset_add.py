@@ -74,6 +74,23 @@ def interior_cells(new, video: str, width: int, height: int):
                    f"pass --dx {fits:g} or less (px; at least {need} cells each way), or leave --dx out")
 
 
+def check_distinct_contents(videos: list[Path]) -> None:
+    """BadInput where two --video files hold the same bytes (a copy, a hard link): the same frames would weigh
+    twice in training, recorded as one file split in time. Only files of one size are hashed."""
+    from crowdflow.cache.hashing import hash_file
+
+    by_size: dict[int, list[Path]] = {}
+    for v in videos:
+        if v.is_file():
+            by_size.setdefault(v.stat().st_size, []).append(v)
+    for same in (group for group in by_size.values() if len(group) > 1):
+        first: dict[str, Path] = {}
+        for v in same:
+            other = first.setdefault(hash_file(v), v)
+            if other is not v:
+                raise BadInput(f"--video {v} holds the same bytes as --video {other}", "list each video once")
+
+
 def write_transforms(pending: list) -> list[Path]:
     """Write each (video, WorldToPixel) transform beside its video; the files written (removed again where one
     cannot be written)."""
@@ -139,6 +156,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
         if first is not v:
             raise BadInput(f"--video {v} is given twice" + ("" if first == v else f" (also as {first})"),
                            "list each video once")
+    check_distinct_contents(videos)
     new = NewVideoDataset(name=name, videos=tuple(videos), fps=fps, px_per_m=px_per_m, particle_radius=radius, dx=dx,
                           horizon=horizon, body_force=body_force, description=description,
                           geometry="" if scene is not None else None)  # every option checked before any file

@@ -205,7 +205,8 @@ def check_scaled_size(info, p: ExtractParams) -> None:
         scaled = f" (at --scale {p.scale:g})" if p.scale != 1 else ""
         raise BadInput(f"DIS flow needs frames of at least {DIS_MIN_PX} px along one side, and these are {w} x {h} px"
                        f"{scaled}", "pass --method farneback (from 8 px a side)"
-                       + (", or a larger --scale" if p.scale < 1 and max(info.height, info.width) >= DIS_MIN_PX else ""))
+                       + (", or a larger --scale" if p.scale < 1 and max(info.height, info.width) >= DIS_MIN_PX
+                          else ""))
 
 
 def _setup(video: Path, p: ExtractParams, *, source_sha: str, world_to_px: WorldToPixel | None,
