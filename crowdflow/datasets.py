@@ -441,6 +441,11 @@ class NewVideoDataset:
         _positive(self.px_per_m, "--px-per-m", "40")
         _positive(self.particle_radius, "--radius", "8 (px)")
         _positive(self.dx, "--dx", "6 (px)")
+        if self.dx is not None and self.dx < 1.0:  # a cell under a pixel holds none (grid's --dx is m once calibrated)
+            at = f" ({self.dx / self.px_per_m:.3g} m at {self.px_per_m:g} px/m)" if self.px_per_m else ""
+            cell = f"; 0.5 m cells are --dx {0.5 * self.px_per_m:g}, or leave --dx out" if self.px_per_m else ""
+            raise BadInput(f"--dx {self.dx:g} px{at} is smaller than a pixel of the video: datasets add's --dx is in "
+                           "px", f"give the cell in px of the video{cell}")
         _positive(self.horizon, "--horizon", "2")
         self._check_scale()
         if self.body_force not in BODY_FORCES:

@@ -751,6 +751,19 @@ def test_frames_too_small_for_dis_are_one_line(tmp_path, size, scale, says):
     assert res.exit_code == 2 and says in " ".join(res.output.split()), res.output
 
 
+def test_grid_cells_smaller_than_a_pixel_are_refused(tmp_path):
+    """`grid --dx 0.5` on px fields (0.5 meant in metres) gridded cells of half a pixel, most holding none, and train
+    ran on them, exit 0 (helper-76)."""
+    from crowdflow.io.flowfile import write_flow
+
+    write_flow(tmp_path / "f.h5", np.full((3, 32, 48, 2), 0.1, np.float32), time=np.arange(3) / 10.0, fps=10.0)
+    res = runner.invoke(app, ["grid", str(tmp_path / "f.h5"), "--mask", "none", "--dx", "0.5", "--cache-dir",
+                              str(tmp_path / "c")])
+    said = " ".join(res.output.split())
+    assert res.exit_code == 2 and "grid --dx 0.5 px is smaller than a pixel of the flow (1 px)" in said, res.output
+    assert "or calibrate (--px-per-m, --calibration) to give it in metres" in said
+
+
 def test_an_option_of_one_value_given_twice_is_refused_not_silently_the_last(tmp_path):
     """`grid --dx 20 --dx 10` gridded at 10 without a word; lists (--model A --model B) and flags may repeat."""
     for args in (["grid", "f.h5", "--dx", "20", "--dx=10"], ["analyze", "curl", "f.nc", "-o", "a", "--output", "b"],

@@ -156,6 +156,9 @@ def test_a_video_alone_is_a_dataset_and_a_transform_beside_it_gives_the_scale(us
     (["x.toml"], "dataset name 'x.toml' ends in .toml"),  # it wrote x.toml.toml
     (["mine", "--radius", "1000"], "--radius 1000 px makes a person wider than video.mp4's 84 x 84 px frames"),
     (["mine", "--dx", "0"], "--dx 0.0 must be a number > 0"),
+    (["mine", "--px-per-m", "12", "--dx", "0.5"], "--dx 0.5 px (0.0417 m at 12 px/m) is smaller than a pixel of the "
+                                                  "video: datasets add's --dx is in px; give the cell in px of the "
+                                                  "video; 0.5 m cells are --dx 6, or leave --dx out"),  # (helper-76)
     (["mine", "--px-per-m", "12", "--dx", "20"], "--dx 20 (1.67 m) grids video.mp4 (84 x 84 px) into 5 x 5 cells: no "
                                                  "interior once eval cuts its 3 boundary cells off each side; pass "
                                                  "--dx 12 or less"),
