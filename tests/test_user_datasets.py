@@ -311,3 +311,19 @@ def test_a_broken_config_is_marked_in_the_listing_and_hides_none_of_the_others(u
     for said in ("broken mine: ", "unknown key(s) horizn; valid keys:", "broken raw: dataset 'raw' config",
                  "is not UTF-8 text"):
         assert "".join(said.split()) in listing, said
+
+
+def test_replacing_a_datasets_scale_says_to_remove_the_transform_an_earlier_add_wrote(user_dir, tiny_render, tmp_path):
+    """`datasets add --replace` with another --px-per-m was refused by the transform the first add had written
+    beside the video, and the hint said only to pass the old scale (helper-76)."""
+    clip = tmp_path / "plain.mp4"
+    shutil.copy(tiny_render / "video.mp4", clip)
+    scene = ["--scene", str(DEMO_WKT)]  # the scene is placed by a top-down transform the add writes
+    _ok(["datasets", "add", "sc", "--video", str(clip), "--px-per-m", "12", *scene])
+    assert (tmp_path / "plain.world_to_px.json").is_file()
+    out = " ".join(_fails(["datasets", "add", "sc", "--video", str(clip), "--px-per-m", "10", "--replace",
+                           *scene]).split())
+    assert f"for another scale remove {tmp_path / 'plain.world_to_px.json'}" in out, out
+    (tmp_path / "plain.world_to_px.json").unlink()
+    _ok(["datasets", "add", "sc", "--video", str(clip), "--px-per-m", "10", "--replace", *scene])  # the hint works
+    assert load_dataset("sc").px_per_m == 10

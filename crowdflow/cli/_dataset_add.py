@@ -138,7 +138,8 @@ def check_scale_beside(videos: list[Path], px_per_m: float) -> None:
         if not math.isclose(own, px_per_m, rel_tol=1e-6):
             raise BadInput(f"--px-per-m {px_per_m:g} contradicts {transform_path(v).name} beside {v.name} "
                            f"({own:g} px/m)",
-                           f"pass --px-per-m {own:.10g}, or drop it: the scale is read from the file")
+                           f"pass --px-per-m {own:.10g}, or drop it: the scale is read from the file; for another "
+                           f"scale remove {transform_path(v)} (an earlier `datasets add --px-per-m` writes it)")
 
 
 def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_per_m: float | None,
