@@ -327,3 +327,14 @@ def test_replacing_a_datasets_scale_says_to_remove_the_transform_an_earlier_add_
     (tmp_path / "plain.world_to_px.json").unlink()
     _ok(["datasets", "add", "sc", "--video", str(clip), "--px-per-m", "10", "--replace", *scene])  # the hint works
     assert load_dataset("sc").px_per_m == 10
+
+
+def test_a_horizon_the_test_split_cannot_hold_is_said_at_the_add(user_dir, tiny_render, tmp_path):
+    """A 7 s video's test split holds 8 frames: the default 2 s horizon was accepted without a word, and eval --dataset
+    then scored 1.17 s (or refused --horizon 2s) after training (helper-76)."""
+    clip = tmp_path / "clip.mp4"
+    shutil.copy(tiny_render / "video.mp4", clip)
+    out = " ".join(_ok(["datasets", "add", "short", "--video", str(clip)]).split())
+    assert "--horizon 2 s is 12 frames, and clip.mp4's test split (its last 20 %) holds 8: eval --dataset scores " \
+           "1.17 s at most" in out, out
+    assert "test split" not in _ok(["datasets", "add", "short", "--video", str(clip), "--horizon", "1", "--replace"])

@@ -91,6 +91,25 @@ def check_distinct_contents(videos: list[Path]) -> None:
                 raise BadInput(f"--video {v} holds the same bytes as --video {other}", "list each video once")
 
 
+def short_test_split(video: Path, n_frames: int, rate: float, horizon: float) -> str | None:
+    """The line to say where the video's test split (its last 20 % in time, as the config splits it) holds no start
+    with `horizon` s after it: eval --dataset then scores a shorter horizon, and train may fit no output map, where
+    the add said only 'next: crowdflow train'. The fields hold a frame per flow pair: n_frames - 2 at extract's
+    default stride."""
+    from crowdflow.learn.splits import split_frames
+
+    fields = n_frames - 2
+    if fields < 3:
+        return None  # check_frames and extract say what is wrong with so short a video
+    test = split_frames(fields, (0.6, 0.2, 0.2))[2]
+    held, steps = test.stop - test.start, int(round(horizon * rate))
+    if steps + 1 <= held:
+        return None
+    return (f"{'':<9}[yellow]--horizon {horizon:g} s is {steps} frames, and {video.name}'s test split (its last 20 %) "
+            f"holds {held}: eval --dataset scores {(held - 1) / rate:.3g} s at most (--horizon "
+            f"{(held - 1) / rate:.3g} fits; a longer video holds more)[/]")
+
+
 def write_transforms(pending: list) -> list[Path]:
     """Write each (video, WorldToPixel) transform beside its video; the files written (removed again where one
     cannot be written)."""
@@ -167,6 +186,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
         shown = ", ".join(f"{v.name} {i.width} x {i.height}" for v, i in zip(videos, infos))
         raise BadInput(f"the videos of one dataset need one frame size; they are {shown} px",
                        "make a dataset of each camera's videos (or rescale them to one size)")
+    notes: list[str | None] = []
     for v, info in zip(videos, infos):
         if radius is not None and 2 * radius > min(info.width, info.height):  # a person wider than the frame
             raise BadInput(f"--radius {radius:g} px makes a person wider than {v.name}'s {info.width} x "
@@ -187,6 +207,7 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
             raise BadInput(f"--horizon {horizon:g} s is shorter than one frame of {v.name} ({1 / rate:.3g} s at "
                            f"{rate:g} fps)",
                            f"give a horizon of at least one frame, e.g. --horizon {min(2.0, 10 / rate):g}")
+        notes.append(short_test_split(v, info.n_frames, rate, horizon))  # said once the config is written
     if px_per_m is not None:
         check_scale_beside(videos, px_per_m)
     if px_per_m is None:
@@ -219,4 +240,6 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
     say(f"{'':<9}{len(videos)} video(s), {n} frames, radius {ds.particle_radius:g} px, {ds.dx:g} px cells, "
         f"splits {ds.splits.describe()}"
         + (f", {ds.px_per_m:g} px/m" if ds.px_per_m else ", uncalibrated px"))
+    for note in dict.fromkeys(n for n in notes if n):
+        say(note)
     say(f"{'':<9}next: crowdflow train --dataset {ds.name}; crowdflow eval --dataset {ds.name}")
