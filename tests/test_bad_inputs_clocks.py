@@ -78,6 +78,24 @@ def test_the_clock_checks_pass_every_and_a_variable_rate(tmp_path):
     assert res.exit_code == 0, res.output
 
 
+def test_a_variable_rate_videos_fields_take_the_rate_of_their_time_axis(tmp_path):
+    """A video at 6 fps, then 3, whose header gives the average 4.2: grid wrote fps 4.2, and every stage after it
+    refused the fields ('attribute fps = 4.2 but its time axis steps 0.1667 s'; set fps = 6) (helper-76)."""
+    from crowdflow.io.fields import open_fields
+
+    time = np.array([0.0, 1, 2, 3, 4, 6, 8, 10]) / 6.0
+    f = _flow(tmp_path / "f.h5", flow=np.random.default_rng(0).normal(0, 1, (8, 32, 32, 2)).astype("f4"),
+              attrs={"fps": 4.2}, dt=np.diff(np.append(time, time[-1] + 1 / 3)))
+    with h5py.File(f, "r+") as h:
+        h["time"][...] = time
+    res = runner.invoke(app, ["grid", str(f), "--mask", "none", "--dx", "4", "--cache-dir", str(tmp_path / "c"),
+                              "-o", str(tmp_path / "f.nc")])
+    assert res.exit_code == 0, res.output
+    assert abs(float(open_fields(tmp_path / "f.nc").attrs["fps"]) - 6.0) < 1e-6
+    res = runner.invoke(app, ["analyze", "divergence", str(tmp_path / "f.nc"), "--cache-dir", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+
+
 def test_a_pair_across_a_gap_in_the_timestamps_grids(tmp_path):
     """A CCTV recording that dropped a second: extract's pair across the gap has a dt of the gap (over the stride);
     the file grids (velocity = flow / gap), as before the clock checks."""

@@ -378,9 +378,19 @@ def check_reach(u: np.ndarray, v: np.ndarray, dt: np.ndarray, reach: float, *, f
 
 def sample_rate(flow: FlowFile) -> float:
     """Frames per second of the fields: the video's rate over the flow's frame step (`extract --every N` keeps
-    every N-th pair), so that the fields' fps attribute is the rate of their time axis."""
+    every N-th pair), so that the fields' fps attribute is the rate of their time axis. Where the container's rate
+    is neither that of the median nor of the smallest time step (a variable-rate video's header gives its average:
+    4.2 for 6 fps, then 3), the median step's: fields.nc said fps 4.2 and every stage after grid refused it, with
+    a hint to set fps = 6 (helper-76)."""
+    from crowdflow.io.framerate import FPS_RTOL
+
     step = float(np.median(np.diff(flow.frame))) if flow.n > 1 else 1.0
-    return flow.fps / step if step >= 1 else flow.fps
+    fps = flow.fps / step if step >= 1 else flow.fps
+    steps = np.diff(np.asarray(flow.time, dtype=float))
+    steps = steps[np.isfinite(steps) & (steps > 0)]
+    if steps.size and not any(abs(fps * s - 1.0) <= FPS_RTOL for s in (float(np.median(steps)), float(steps.min()))):
+        return 1.0 / float(np.median(steps))
+    return fps
 
 
 def check_mask_has_crowd(flow: FlowFile, p: GridParams, lat: Lattice, *, png_mask: Path | None = None) -> None:
