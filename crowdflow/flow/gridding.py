@@ -163,14 +163,14 @@ def plan_grid(flow: FlowFile, p: GridParams, *, calibration: Calibration | None 
                        f"give a region inside the frame, e.g. --roi 0,0,{width:g},{height:g} (all of it)")
     from crowdflow.limits import check_memory
 
-    if p.dx < ps * (1 - 1e-9):  # --dx 0.5 meant in metres on px fields: a grid 1600x too fine, trained on (helper-76)
-        raise BadInput(f"grid --dx {p.dx:g} px is smaller than a pixel of the flow ({ps:g} px): its cells hold no "
-                       "pixel", f"give --dx in px, at least {ps:g} (20 px is the default), or calibrate (--px-per-m, "
-                       "--calibration) to give it in metres")
     cells = _count(x1 - x0, p.dx) * _count(y1 - y0, p.dx)  # floats: --dx 1e-300 overflowed an int, 1e-310 a float
     if not math.isfinite(cells):
         raise BadInput(f"grid --dx {p.dx:g} makes more cells than can be counted", "choose a larger --dx, e.g. "
                        f"--dx {max(width, height) / 100:.3g} (100 cells across the frame)")
+    if p.dx < ps * (1 - 1e-9):  # --dx 0.5 meant in metres on px fields: a grid 1600x too fine, trained on (helper-76)
+        raise BadInput(f"grid --dx {p.dx:g} px is smaller than a pixel of the flow ({ps:g} px): its cells hold no "
+                       "pixel", f"give --dx in px, at least {ps:g} (20 px is the default), or calibrate (--px-per-m, "
+                       "--calibration) to give it in metres")
     frames = min(flow.n, segment_frames(flow, p))  # one segment's fields are in memory at a time
     reach = SUPPORT_CELLS * p.dx  # the pixels beyond a --roi inside the frame that its edge cells hold
     c0, c1 = int(math.floor(max(0.0, x0 - reach) / ps)), int(math.ceil(min(width, x1 + reach) / ps))
