@@ -417,18 +417,25 @@ def test_too_few_starts_to_choose_a_form_say_so():
     assert c.selection == "innovation alone (2 validation starts; 4 are needed to choose a form)"
 
 
-def test_a_validation_split_too_short_for_a_start_says_the_map_is_dropped(tmp_path, one_torch_thread):
-    """A 7 s scene's validation split (8 frames) holds no start: the map was dropped and the log said nothing."""
+def _trained_on_a_short_split(tmp_path, *, val_frames: int):
+    """`fluid` trained one epoch on 30 frames and validated on the next `val_frames`, to a 4 s horizon: (the
+    checkpoint, the notes train logged)."""
     from crowdflow.learn.data import series_from_fields
     from crowdflow.learn.train import TrainOptions, train
     from crowdflow.learn.variants import load_variant
 
-    crowd_fields(tmp_path / "f.nc", n=38)
+    crowd_fields(tmp_path / "f.nc", n=30 + val_frames)
     ds = open_fields(tmp_path / "f.nc").load()
-    tr, va = series_from_fields(ds.isel(time=slice(0, 30))), series_from_fields(ds.isel(time=slice(30, 38)))
+    tr, va = series_from_fields(ds.isel(time=slice(0, 30))), series_from_fields(ds.isel(time=slice(30, None)))
     notes: list[str] = []
     ck = train(load_variant("fluid"), [tr], [va], opts=TrainOptions(epochs=1, radius=0.2, clips_per_epoch=2,
                                                                     correction_horizon_s=4.0), on_note=notes.append)
+    return ck, notes
+
+
+def test_a_validation_split_too_short_for_a_start_says_the_map_is_dropped(tmp_path, one_torch_thread):
+    """A 7 s scene's validation split (8 frames) holds no start: the map was dropped and the log said nothing."""
+    ck, notes = _trained_on_a_short_split(tmp_path, val_frames=8)
     assert ck.innovation is None
     assert notes[-1] == ("output map: none (the validation split's 8 frames cannot hold one start: its state takes 10 "
                          "frames, its 4 s forecast at least one more)"), notes
@@ -437,16 +444,7 @@ def test_a_validation_split_too_short_for_a_start_says_the_map_is_dropped(tmp_pa
 def test_an_output_map_fitted_short_of_the_horizon_says_so(tmp_path, one_torch_thread):
     """A validation split of 16 frames holds forecasts to 0.6 s only: the map was fitted there, not to the 4 s
     horizon asked for, and the log said nothing (a forecast beyond holds the last lag's factors)."""
-    from crowdflow.learn.data import series_from_fields
-    from crowdflow.learn.train import TrainOptions, train
-    from crowdflow.learn.variants import load_variant
-
-    crowd_fields(tmp_path / "f.nc", n=46)
-    ds = open_fields(tmp_path / "f.nc").load()
-    tr, va = series_from_fields(ds.isel(time=slice(0, 30))), series_from_fields(ds.isel(time=slice(30, 46)))
-    notes: list[str] = []
-    ck = train(load_variant("fluid"), [tr], [va], opts=TrainOptions(epochs=1, radius=0.2, clips_per_epoch=2,
-                                                                    correction_horizon_s=4.0), on_note=notes.append)
+    ck, notes = _trained_on_a_short_split(tmp_path, val_frames=16)
     said = [n for n in notes if "not the 4 s horizon" in n]
     assert ck.innovation is not None and len(said) == 1, notes
     assert said[0].startswith("output map: fitted to ") and "the validation split holds no longer forecast" in said[0]
