@@ -737,10 +737,11 @@ def test_frames_too_small_for_flow_are_said_so_not_fixed_by_a_smaller_scale(tmp_
 
 
 @pytest.mark.parametrize("size, scale, says", [
-    ((10, 10), "1", "DIS flow needs frames of at least 12 px along one side, and these are 10 x 10 px; pass --method "
+    ((10, 10), "1", "DIS flow needs frames of at least 16 px a side, and these are 10 x 10 px; pass --method "
                     "farneback (from 8 px a side)"),
     ((40, 40), "0.25", "these are 10 x 10 px (at --scale 0.25); pass --method farneback (from 8 px a side), or a "
                        "larger --scale"),
+    ((12, 64), "1", "these are 64 x 12 px; pass --method farneback"),  # OpenCV segfaulted: exit 139, no line (review)
 ])
 def test_frames_too_small_for_dis_are_one_line(tmp_path, size, scale, says):
     """OpenCV's DIS asserts 12 px along one side: an 8 x 8 or a --scale 0.12 video was 'extract failed unexpectedly'

@@ -188,7 +188,7 @@ class _Setup:
 
 
 MIN_FLOW_PX = 8  # frames scaled below this many pixels a side hold no flow a grid can read
-DIS_MIN_PX = 12  # OpenCV's DIS asserts a frame of at least this many pixels along one side
+DIS_MIN_PX = 16  # OpenCV's DIS asserts 12 px along one side, and crashes (SIGSEGV) on 12-15 px high frames 40 wide
 
 
 def check_scaled_size(info, p: ExtractParams) -> None:
@@ -201,11 +201,11 @@ def check_scaled_size(info, p: ExtractParams) -> None:
         smallest = MIN_FLOW_PX / min(info.height, info.width)
         raise BadInput(f"--scale {p.scale:g} shrinks the {info.width} x {info.height} px frames to {w} x {h} px",
                        f"pass a --scale that keeps at least {MIN_FLOW_PX} px a side, at least {smallest:.2g}")
-    if p.method == "dis" and max(h, w) < DIS_MIN_PX:  # OpenCV's own assertion, an 'unexpected' error before
+    if p.method == "dis" and min(h, w) < DIS_MIN_PX:  # an 'unexpected' error, or a segfault (exit 139), before
         scaled = f" (at --scale {p.scale:g})" if p.scale != 1 else ""
-        raise BadInput(f"DIS flow needs frames of at least {DIS_MIN_PX} px along one side, and these are {w} x {h} px"
+        raise BadInput(f"DIS flow needs frames of at least {DIS_MIN_PX} px a side, and these are {w} x {h} px"
                        f"{scaled}", "pass --method farneback (from 8 px a side)"
-                       + (", or a larger --scale" if p.scale < 1 and max(info.height, info.width) >= DIS_MIN_PX
+                       + (", or a larger --scale" if p.scale < 1 and min(info.height, info.width) >= DIS_MIN_PX
                           else ""))
 
 

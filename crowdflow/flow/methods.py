@@ -65,7 +65,13 @@ def _dis(m: FlowMethod) -> FlowFn:
             dis = local.dis = cv2.DISOpticalFlow_create(DIS_PRESETS[m.preset])
             if m.finest_scale is not None:
                 dis.setFinestScale(int(m.finest_scale))
-        return dis.calc(a, b, None)
+        try:
+            return dis.calc(a, b, None)
+        except cv2.error as exc:  # its size assertions ("width or height >= 12"), as one line
+            from crowdflow.errors import BadInput
+
+            raise BadInput(f"DIS flow failed on {a.shape[1]} x {a.shape[0]} px frames (OpenCV: "
+                           f"{str(exc).strip().splitlines()[-1][:120]})", "pass --method farneback") from None
 
     return calc
 
