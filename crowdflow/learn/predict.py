@@ -12,6 +12,8 @@ with `flow`, the predicted optical flow per pixel by G2P (`flow_pred.h5`, the fl
 
 from __future__ import annotations
 
+import math
+
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -539,7 +541,8 @@ def fit_correction(ck: Checkpoint, fields: list[xr.Dataset], *, horizon_s: float
             log(f"output map: none ({too_short_text(ck, fields, horizon_s)})")
         return None
     times_s = tuple(float(t) for t in lags)
-    if log and times_s and times_s[-1] < horizon_s * (1 - 1e-6):  # fit_data cut it to what the split holds
+    whole = int(math.floor(horizon_s / float(ck.scales.frame_dt) + 1e-9))  # the lags a long split gives
+    if log and times_s and len(times_s) < whole:  # fit_data cut it to what the split holds
         log(f"output map: fitted to {times_s[-1]:.3g} s, not the {horizon_s:g} s horizon: the validation split holds "
             f"no longer forecast (a forecast beyond {times_s[-1]:.3g} s takes the last lag's factors)")
     lag_s = float(ck.scales.frame_dt)
