@@ -289,3 +289,17 @@ def test_grid_in_segments_advances_one_bar_over_every_frame(tmp_path, monkeypatc
     write_flow(tmp_path / "f.h5", np.full((40, 32, 32, 2), 0.1, np.float32), time=np.arange(40) / 10.0, fps=10.0)
     grid_segments.grid_in_segments(tmp_path / "f.h5", tmp_path / "f.nc", GridParams(dx=8, mask="none", segment=1.0))
     assert advanced[0] == (40, 0) and sum(k for t, k in advanced[1:]) == 40 and len(advanced) > 2
+
+
+@pytest.mark.parametrize("fps, time", [
+    (120.0, np.round(np.arange(200) / 120.0 * 1000) / 1000),  # ms timestamps: steps of 8 and 9 ms
+    (30.0, (36000 + np.arange(300) / 30.0).astype(np.float32).astype(float)),  # float32 times ten hours in
+], ids=["ms", "float32"])
+def test_a_constant_rate_whose_timestamps_are_rounded_keeps_its_header_rate(fps, time):
+    """The variable-rate fallback took 1 / the median step: 125 fps for a 120 fps video timed in ms (review,
+    helper-77); over 10 frames the rounding averages out and the header's rate stands."""
+    from types import SimpleNamespace
+
+    from crowdflow.flow.gridding import sample_rate
+
+    assert sample_rate(SimpleNamespace(n=len(time), frame=np.arange(len(time)), fps=fps, time=time)) == fps

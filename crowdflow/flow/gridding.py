@@ -386,11 +386,17 @@ def sample_rate(flow: FlowFile) -> float:
 
     step = float(np.median(np.diff(flow.frame))) if flow.n > 1 else 1.0
     fps = flow.fps / step if step >= 1 else flow.fps
-    steps = np.diff(np.asarray(flow.time, dtype=float))
+    t = np.asarray(flow.time, dtype=float)
+    steps = np.diff(t)
     steps = steps[np.isfinite(steps) & (steps > 0)]
-    if steps.size and not any(abs(fps * s - 1.0) <= FPS_RTOL for s in (float(np.median(steps)), float(steps.min()))):
-        return 1.0 / float(np.median(steps))
-    return fps
+    if not steps.size or any(abs(fps * s - 1.0) <= FPS_RTOL for s in (float(np.median(steps)), float(steps.min()))):
+        return fps
+    k = min(10, max(1, (len(t) - 1) // 4))  # steps over k frames: ms or float32 timestamps' rounding averaged out
+    spans = (t[k:] - t[:-k]) / k  # (a 120 fps video's 8 / 9 ms steps), the header's rate still the rate
+    spans = spans[np.isfinite(spans) & (spans > 0)]
+    if spans.size and abs(fps * float(np.median(spans)) - 1.0) <= FPS_RTOL:
+        return fps
+    return float(f"{1.0 / float(np.median(steps)):.9g}")
 
 
 def check_mask_has_crowd(flow: FlowFile, p: GridParams, lat: Lattice, *, png_mask: Path | None = None) -> None:
