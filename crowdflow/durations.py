@@ -19,10 +19,15 @@ LONGEST = 1e8  # s, about three years: no video, forecast or budget spans more (
 _TEXT = re.compile(r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(ms|sec|min|s)?\s*$")
 
 
-def _in_seconds(value: float, unit: str) -> float:
-    """value in `unit` as seconds, ms divided by 1000 (700 * 1e-3 is 0.7000000000000001: `700ms` and `0.7s` keyed
-    two cache entries)."""
-    return value / 1000.0 if unit == "ms" else value * UNITS[unit]
+def _in_seconds(text: str, unit: str) -> float:
+    """The number `text` in `unit` as seconds, in decimal arithmetic: 700 * 1e-3 is 0.7000000000000001 and 0.03 * 60
+    is 1.7999999999999998, so `700ms` and `0.7s`, `0.03min` and `1.8s` keyed two cache entries each."""
+    import decimal
+
+    try:
+        return float(decimal.Decimal(text) * decimal.Decimal(str(UNITS[unit])))
+    except (decimal.InvalidOperation, OverflowError):
+        return float(text) * UNITS[unit]
 
 
 def parse_duration(text: str | float | int, *, what: str = "duration", zero: bool = False) -> float:
@@ -44,7 +49,7 @@ def parse_duration(text: str | float | int, *, what: str = "duration", zero: boo
         m = _TEXT.match(str(text).lower())
         if not m:
             raise BadInput(f"{what} {text!r} is not a duration", EXAMPLE)
-        seconds = _in_seconds(float(m.group(1)), m.group(2) or "s")
+        seconds = _in_seconds(m.group(1), m.group(2) or "s")
     if not math.isfinite(seconds):
         raise BadInput(f"{what} {text!r} is not a finite duration", EXAMPLE)
     if seconds < 0 or (seconds == 0 and not zero):

@@ -86,7 +86,8 @@ def test_extract_takes_a_duration_with_units(tmp_path, translation_video):
     assert res.exit_code == 0, res.output
 
 
-@pytest.mark.parametrize("ms, s", [("700ms", "0.7s"), ("300ms", "0.3"), ("1100ms", "1.1s"), ("70ms", "0.07")])
+@pytest.mark.parametrize("ms, s", [("700ms", "0.7s"), ("300ms", "0.3"), ("1100ms", "1.1s"), ("70ms", "0.07"),
+                                   ("0.03min", "1.8s"), ("0.07min", "4.2")])  # 0.03 * 60 is 1.7999999999999998
 def test_a_duration_in_ms_is_the_same_number_as_in_s(ms, s):
     """700 * 1e-3 is 0.7000000000000001: `--duration 700ms` and `0.7s` keyed two cache entries (helper-76)."""
     assert parse_duration(ms) == parse_duration(s)
