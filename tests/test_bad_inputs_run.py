@@ -1083,5 +1083,6 @@ def test_utf8_text_whose_character_the_first_read_cuts_is_text(tmp_path):
     path = tmp_path / "t.txt"
     path.write_bytes(b"#" * 4095 + "\u00e9\n1 0 1.0 2.0\n".encode())
     assert sniff(path) == "text"
-    path.write_bytes(b"#" * 4095 + b"\xc3")  # the file itself ends inside a character: not text
-    assert sniff(path) == "other"
+    for n in (4095, 4098):  # the file itself ends inside a character (4099 bytes: as long as the read): not text
+        path.write_bytes(b"#" * n + b"\xc3")
+        assert sniff(path) == "other", n

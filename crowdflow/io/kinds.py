@@ -43,7 +43,7 @@ def _is_video(head: bytes) -> bool:
 def sniff(path: Path) -> str:
     """The kind of file at path, from its first bytes (see the module docstring)."""
     with open(path, "rb") as f:
-        head = f.read(_HEAD)
+        head = f.read(_HEAD + 1)  # one byte more: whether the file goes on past what is decoded
     if not head:
         return "empty"
     for off in _HDF5_OFFSETS:
@@ -57,7 +57,7 @@ def sniff(path: Path) -> str:
     if head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05"):
         return "pickle"
     try:  # incremental: a character cut by the 4096-byte read is no decoding error
-        codecs.getincrementaldecoder("utf-8")().decode(head, final=len(head) < _HEAD)
+        codecs.getincrementaldecoder("utf-8")().decode(head[:_HEAD], final=len(head) <= _HEAD)
         return "text"
     except UnicodeDecodeError:
         return "other"
