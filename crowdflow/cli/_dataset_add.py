@@ -81,8 +81,7 @@ def check_distinct_contents(videos: list[Path]) -> None:
 
     by_size: dict[int, list[Path]] = {}
     for v in videos:
-        if v.is_file():
-            by_size.setdefault(v.stat().st_size, []).append(v)
+        by_size.setdefault(v.stat().st_size, []).append(v)  # probed: a readable file
     for same in (group for group in by_size.values() if len(group) > 1):
         first: dict[str, Path] = {}
         for v in same:
@@ -176,11 +175,11 @@ def add_video_dataset(name: str, *, videos: list[Path], fps: float | None, px_pe
         if first is not v:
             raise BadInput(f"--video {v} is given twice" + ("" if first == v else f" (also as {first})"),
                            "list each video once")
-    check_distinct_contents(videos)
     new = NewVideoDataset(name=name, videos=tuple(videos), fps=fps, px_per_m=px_per_m, particle_radius=radius, dx=dx,
                           horizon=horizon, body_force=body_force, description=description,
                           geometry="" if scene is not None else None)  # every option checked before any file
     infos = [probe(v) for v in videos]  # an unreadable video is one line
+    check_distinct_contents(videos)  # after the options and probes: it hashes videos of one size whole
     sizes = {(i.width, i.height) for i in infos}
     if len(sizes) > 1:  # their fields would lie on different grids: train failed after extracting and gridding all
         shown = ", ".join(f"{v.name} {i.width} x {i.height}" for v, i in zip(videos, infos))

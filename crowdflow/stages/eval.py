@@ -285,14 +285,16 @@ class _SameFields:
 
         if a.resolve() == b.resolve() or self._once("hash", a, hash_file) == self._once("hash", b, hash_file):
             return True
-        if self._once("shape", a, _velocity_shape) != self._once("shape", b, _velocity_shape):
+        shapes = self._once("shape", a, _velocity_shape), self._once("shape", b, _velocity_shape)
+        if None not in shapes and shapes[0] != shapes[1]:  # None: not crowdflow's u (a foreign CF file), read whole
             return False
         digest = lambda p: velocity_digest(open_fields(p))  # noqa: E731 - read only for files of one shape
         return self._once("digest", a, digest) == self._once("digest", b, digest)
 
 
 def _velocity_shape(path: Path) -> tuple | None:
-    """u's shape, read lazily (None where the file cannot be opened: its own check says why)."""
+    """u's shape, read lazily (None where the file has no `u`, a foreign CF grid `open_fields` renames, or cannot be
+    opened: its own check says why)."""
     import xarray as xr
 
     try:
