@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from crowdflow.cli.main import app
-from crowdflow.io.fields import make_fields, write_fields
+from crowdflow.io.fields import write_fields
 from crowdflow.io.flowfile import write_flow
 from crowdflow.io.grid import GridSpec
 from tests.conftest import write_translation_video

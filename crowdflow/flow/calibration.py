@@ -109,8 +109,7 @@ class GroundTransfer:
                 & (gy >= grid.y0 - reach * (pad[2] > 0)) & (gy < y1 + reach * (pad[3] > 0)))
         area = np.where(keep, area, 0.0)
         flat = np.flatnonzero(keep.ravel())
-        wide = GridSpec(x0=grid.x0 - pad[0] * grid.dx, y0=grid.y0 - pad[2] * grid.dx, dx=grid.dx,
-                        nx=grid.nx + pad[0] + pad[1], ny=grid.ny + pad[2] + pad[3])
+        wide = grid.widened(*pad)
         st = stencil(torch.as_tensor(ground.reshape(-1, 2)[flat]), wide)
         iy, ix = st.index.reshape(-1) // wide.nx - pad[2], st.index.reshape(-1) % wide.nx - pad[0]
         inside = (ix >= 0) & (ix < grid.nx) & (iy >= 0) & (iy < grid.ny)  # the widened rows and columns cut off

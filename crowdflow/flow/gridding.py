@@ -203,8 +203,7 @@ def deposit_transfer(grid: GridSpec, lat: Lattice) -> LatticeTransfer:
            2 if lat.r0 * ps < grid.y0 - tol else 0, 2 if lat.r1 * ps > grid.y0 + grid.ny * grid.dx + tol else 0]
     if not any(pad):
         return lattice_transfer(grid, lat)
-    wide = GridSpec(x0=grid.x0 - pad[0] * grid.dx, y0=grid.y0 - pad[2] * grid.dx, dx=grid.dx,
-                    nx=grid.nx + pad[0] + pad[1], ny=grid.ny + pad[2] + pad[3])
+    wide = grid.widened(*pad)
     tr = lattice_transfer(wide, lat)
     return LatticeTransfer(wy=np.ascontiguousarray(tr.wy[pad[2]:pad[2] + grid.ny]),
                            wx=np.ascontiguousarray(tr.wx[pad[0]:pad[0] + grid.nx]))

@@ -101,8 +101,6 @@ class Calibration:
     @classmethod
     def from_points(cls, image_px: np.ndarray, ground_m: np.ndarray, *, where: str = "the points") -> Calibration:
         """Fit H to N >= 4 pairs: image_px [N, 2] (px), ground_m [N, 2] (m)."""
-        import cv2
-
         img = np.asarray(image_px, dtype=np.float64).reshape(-1, 2)
         gnd = np.asarray(ground_m, dtype=np.float64).reshape(-1, 2)
         fix = "give at least 4 image-to-ground pairs that span an area (no three of four on one line)"

@@ -48,6 +48,12 @@ class GridSpec:
             )
         return cls(x0=x0, y0=y0, dx=dx, nx=_cells(width, dx), ny=_cells(height, dx))
 
+    def widened(self, left: int = 0, right: int = 0, low: int = 0, high: int = 0) -> GridSpec:
+        """The grid with whole cells added on each side (`low`: before y0, `high`: after the last row); its cells
+        lie where the same cells of a larger grid of this one's origin and dx lie."""
+        return GridSpec(x0=self.x0 - left * self.dx, y0=self.y0 - low * self.dx, dx=self.dx,
+                        nx=self.nx + left + right, ny=self.ny + low + high)
+
     @property
     def shape(self) -> tuple[int, int]:
         """(ny, nx)."""
